@@ -1,0 +1,270 @@
+"""The mission config: pydantic models, loaded from TOML, with `--set dotted.path=value` overrides.
+
+One loader (`load_config`) for every role and command. Unknown keys are rejected; every
+error becomes a `ConfigError` naming the field and the bad value.
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from common.errors import ConfigError
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+# --------------------------------------------------------------------------- links
+
+
+class LossConfig(Strict):
+    """Packet loss: none, Bernoulli(p), or Gilbert-Elliott (two-state Markov chain)."""
+
+    model: Literal["none", "bernoulli", "gilbert_elliott"] = "none"
+    p: float = Field(0.0, ge=0.0, le=1.0, description="Bernoulli loss probability")
+    p_good_to_bad: float = Field(0.0, ge=0.0, le=1.0, description="GE: P(good -> bad) per message")
+    p_bad_to_good: float = Field(1.0, ge=0.0, le=1.0, description="GE: P(bad -> good) per message")
+    loss_good: float = Field(0.0, ge=0.0, le=1.0, description="GE: loss probability in the good state")
+    loss_bad: float = Field(1.0, ge=0.0, le=1.0, description="GE: loss probability in the bad state")
+
+    @model_validator(mode="after")
+    def _infer_model(self) -> LossConfig:
+        # `--set links.wireless.loss.p=0.2` alone should mean Bernoulli loss.
+        if self.model == "none" and self.p > 0:
+            object.__setattr__(self, "model", "bernoulli")
+        return self
+
+
+class OutageConfig(Strict):
+    """Link outages: a fixed schedule of [start_s, end_s) windows, or random up/down periods."""
+
+    schedule: list[tuple[float, float]] = Field(default_factory=list, description="[start, end) seconds from start")
+    mean_up_s: float = Field(0.0, ge=0.0, description="random outages: mean up time (0 = none)")
+    mean_down_s: float = Field(0.0, ge=0.0, description="random outages: mean down time")
+
+    @model_validator(mode="after")
+    def _check(self) -> OutageConfig:
+        for start, end in self.schedule:
+            if not 0 <= start < end:
+                raise ValueError(f"outage window [{start}, {end}) must have 0 <= start < end")
+        if (self.mean_up_s > 0) != (self.mean_down_s > 0):
+            raise ValueError("random outages need both mean_up_s and mean_down_s > 0")
+        return self
+
+
+class LinkProfile(Strict):
+    """One emulated link: bandwidth, latency, jitter, loss, outages and a queue limit."""
+
+    bandwidth_kbps: float = Field(0.0, ge=0.0, description="token-bucket rate in kbit/s; 0 = unlimited")
+    burst_bytes: int = Field(16_384, ge=1, description="token-bucket depth")
+    latency_ms: float = Field(0.0, ge=0.0)
+    jitter_ms: float = Field(0.0, ge=0.0)
+    loss: LossConfig = Field(default_factory=LossConfig)
+    outages: OutageConfig = Field(default_factory=OutageConfig)
+    queue_limit_bytes: int = Field(4_000_000, ge=1, description="bytes waiting for the link before the policy applies")
+    queue_policy: Literal["drop", "block"] = "block"
+    enabled: bool = True
+
+
+def _default_links() -> dict[str, LinkProfile]:
+    return {"wireless": LinkProfile(), "cable": LinkProfile(), "control": LinkProfile(enabled=False)}
+
+
+def _default_assignment() -> dict[str, str]:
+    return {
+        "ap->robot": "wireless",
+        "robot->ap": "wireless",
+        "ap->ap": "cable",
+        "scanner->ap": "cable",
+        "scanner->robot": "cable",
+        "any->launcher": "control",
+    }
+
+
+# --------------------------------------------------------------------------- world and roles
+
+
+class WorldConfig(Strict):
+    """Where the map comes from: a file, or a seeded generator."""
+
+    map: str | None = Field(None, description="path to a .npy or .png map; overrides the generator")
+    kind: Literal["rubble", "city", "random"] = "rubble"
+    size: int = Field(48, ge=8, le=1024)
+    density: float = Field(0.2, ge=0.0, lt=0.6)
+
+
+class AllocationConfig(Strict):
+    algorithm: str = Field("greedy", description="allocator name (see `bjot up --help`)")
+    b_re: float = Field(0.2, ge=0.0, lt=1.0, description="residual energy buffer, fraction of full energy")
+    pretrain_seconds: float = Field(30.0, gt=0.0, description="wall-time budget for MHDQN pre-training")
+    further_training: bool = True
+    ap_map: Literal["knowledge", "world"] = "knowledge"
+
+
+class RobotConfig(Strict):
+    pathfinder: str = Field("astar-replan", description="ccq, ccq-memory or astar-replan")
+    step_delay_s: float = Field(0.0, ge=0.0, description="real time per move, to pace a mission")
+    status_period_s: float = Field(0.5, gt=0.0)
+    max_steps_per_target: int = Field(2000, ge=1)
+    reserve_factor: float = Field(1.25, ge=1.0, description="energy reserve on estimated station distance")
+    fine_tune: bool = True
+
+
+class ModelConfig(Strict):
+    codec: Literal["fp32", "fp16", "int8"] = "int8"
+    chunk_bytes: int = Field(1024, ge=64, le=60_000)
+    fec_k: int = Field(0, ge=0, le=255, description="data chunks per FEC group (0 = no FEC)")
+    fec_m: int = Field(0, ge=0, le=255, description="data + parity chunks per FEC group")
+    recovery: list[Literal["retransmit", "fec", "peer_mean", "fallback"]] = Field(
+        default_factory=lambda: ["retransmit", "fec", "peer_mean", "fallback"]
+    )
+    retransmit_attempts: int = Field(3, ge=0)
+    retransmit_timeout_s: float = Field(5.0, gt=0.0)
+    upload: bool = True
+
+    @model_validator(mode="after")
+    def _check_fec(self) -> ModelConfig:
+        if self.fec_k and not self.fec_m > self.fec_k:
+            raise ValueError(f"fec_m ({self.fec_m}) must exceed fec_k ({self.fec_k})")
+        return self
+
+
+class ZenohConfig(Strict):
+    connect: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    listen: list[str] = Field(default_factory=list)
+    mode: Literal["client", "peer"] = "client"
+    config_file: str | None = None
+    shared_memory: bool = False
+
+
+class MissionConfig(Strict):
+    """Everything a mission needs; every process rebuilds the same world from it."""
+
+    mission: str = Field("m1", pattern=r"^[A-Za-z0-9_-]{1,64}$", description="mission id, namespace of keys")
+    seed: int = Field(1, ge=0)
+    robots: int = Field(6, ge=1, le=256)
+    aps: int = Field(2, ge=1, le=32)
+    victims: int = Field(48, ge=1, le=4096)
+    stations: int | None = Field(None, ge=1, le=1024, description="charging stations; default = robots")
+    world: WorldConfig = Field(default_factory=WorldConfig)
+    links: dict[str, LinkProfile] = Field(default_factory=_default_links)
+    link_assignment: dict[str, str] = Field(default_factory=_default_assignment)
+    allocation: AllocationConfig = Field(default_factory=AllocationConfig)
+    robot: RobotConfig = Field(default_factory=RobotConfig)
+    model: ModelConfig = Field(default_factory=ModelConfig)
+    zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
+    timeout_s: float = Field(600.0, gt=0.0, description="the mission's wall-time limit")
+    join_timeout_s: float = Field(30.0, gt=0.0, description="how long APs wait for robots to announce")
+
+    @model_validator(mode="after")
+    def _check_links(self) -> MissionConfig:
+        for pair, link in self.link_assignment.items():
+            if link not in self.links:
+                raise ValueError(f"link_assignment[{pair!r}] names unknown link {link!r}")
+        return self
+
+    @property
+    def n_stations(self) -> int:
+        return self.stations if self.stations is not None else self.robots
+
+    def link_for(self, sender: str, receiver: str) -> str:
+        """The link profile name for traffic from `sender` role to `receiver` role."""
+        for key in (f"{sender}->{receiver}", f"any->{receiver}", f"{sender}->any"):
+            if key in self.link_assignment:
+                return self.link_assignment[key]
+        return "control"
+
+
+# --------------------------------------------------------------------------- loading
+
+
+def _format_validation_error(e: ValidationError, origin: str) -> str:
+    first = e.errors()[0]
+    where = ".".join(str(p) for p in first["loc"]) or "(root)"
+    value = first.get("input")
+    shown = json.dumps(value, default=str)[:80] if not isinstance(value, dict) else "{...}"
+    more = f" (and {len(e.errors()) - 1} more)" if len(e.errors()) > 1 else ""
+    return f"{origin}: {where}: {first['msg']} (got {shown}){more}"
+
+
+def parse_override(item: str) -> tuple[list[str], Any]:
+    """'a.b.c=value' -> (['a','b','c'], parsed value); the value is TOML-parsed, else a string."""
+    if "=" not in item:
+        raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. links.wireless.loss.p=0.2")
+    key, raw = item.split("=", 1)
+    path = [p for p in key.strip().split(".") if p]
+    if not path:
+        raise ConfigError(f"--set {item!r}: empty key")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return path, value
+
+
+def apply_override(data: dict[str, Any], path: list[str], value: Any) -> None:
+    node = data
+    for part in path[:-1]:
+        nxt = node.setdefault(part, {})
+        if not isinstance(nxt, dict):
+            raise ConfigError(f"--set {'.'.join(path)}: {part!r} is not a table")
+        node = nxt
+    node[path[-1]] = value
+
+
+def _merge_link_defaults(data: dict[str, Any]) -> None:
+    # A TOML that names only `links.wireless` keeps the default `cable` and `control` links.
+    links = data.get("links")
+    if isinstance(links, dict):
+        for name, profile in _default_links().items():
+            links.setdefault(name, profile.model_dump())
+
+
+def load_config(
+    path: str | Path | None = None, overrides: list[str] | None = None, base: dict[str, Any] | None = None
+) -> MissionConfig:
+    """Load a mission config from TOML (or defaults), apply `--set` overrides, validate."""
+    data: dict[str, Any] = dict(base or {})
+    origin = "defaults"
+    if path is not None:
+        p = Path(path)
+        origin = str(p)
+        try:
+            data.update(tomllib.loads(p.read_text()))
+        except FileNotFoundError:
+            raise ConfigError(f"config file {origin!r} does not exist") from None
+        except (OSError, UnicodeDecodeError) as e:
+            raise ConfigError(f"config file {origin!r} cannot be read: {e}") from None
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError(f"config file {origin!r} is not valid TOML: {e}") from None
+    for item in overrides or []:
+        key_path, value = parse_override(item)
+        apply_override(data, key_path, value)
+        origin = f"{origin} + --set"
+    _merge_link_defaults(data)
+    try:
+        return MissionConfig.model_validate(data)
+    except ValidationError as e:
+        raise ConfigError(_format_validation_error(e, origin)) from None
+
+
+def config_from_json(text: str) -> MissionConfig:
+    """Rebuild a config saved by `save_config` (the launcher hands it to every child this way)."""
+    try:
+        return MissionConfig.model_validate_json(text)
+    except ValidationError as e:
+        raise ConfigError(_format_validation_error(e, "config json")) from None
+
+
+def save_config(cfg: MissionConfig, run_dir: Path) -> None:
+    """Record the exact config of a run (TOML-like JSON and the JSON the children read)."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.json").write_text(cfg.model_dump_json(indent=2))
+
+

@@ -1,0 +1,323 @@
+"""The disaster area: grid maps, points of interest, the move rule, energy rules and the sensor.
+
+Conventions used everywhere in bjot:
+- a grid is a 2-D ``numpy.uint8`` array of shape (height, width); 0 = free, 1 = obstacle;
+- a position is ``(x, y)`` with ``x`` the column and ``y`` the row, so a cell is ``grid[y, x]``;
+- the 8 moves are indexed as in `MOVES` (N, NE, E, SE, S, SW, W, NW); the sensor returns one
+  obstacle bit per move in the same order (1 = obstacle or outside the map);
+- a move is allowed when its destination is free and inside the map (the paper's rule: the
+  8 bits are the only constraint, so diagonals may pass between two obstacles);
+- a straight move costs 1 energy, a diagonal sqrt(2); a rescue costs U[10, 20]; a station
+  refills to `FULL_ENERGY`.
+
+Pure logic only: no I/O except `load_map`.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from common.errors import InfeasibleError, MapError
+
+FULL_ENERGY = 100.0
+RESCUE_COST_MIN = 10.0
+RESCUE_COST_MAX = 20.0
+SQRT2 = math.sqrt(2.0)
+
+#: (dx, dy) of the 8 moves, in action order: N, NE, E, SE, S, SW, W, NW.
+MOVES: tuple[tuple[int, int], ...] = ((0, -1), (1, -1), (1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1))
+MOVES_ARRAY = np.array(MOVES, dtype=np.int64)
+MOVE_COSTS = np.array([SQRT2 if dx and dy else 1.0 for dx, dy in MOVES], dtype=np.float64)
+
+MAP_KINDS = ("rubble", "city", "random")
+
+
+# --------------------------------------------------------------------------- sensing and moves
+
+
+def sense(grid: np.ndarray, pos: tuple[int, int]) -> np.ndarray:
+    """The 8-neighbour sensor: one uint8 per move, 1 where the neighbour is an obstacle or off the map."""
+    h, w = grid.shape
+    x, y = pos
+    bits = np.ones(8, dtype=np.uint8)
+    for k, (dx, dy) in enumerate(MOVES):
+        nx, ny = x + dx, y + dy
+        if 0 <= nx < w and 0 <= ny < h:
+            bits[k] = grid[ny, nx]
+    return bits
+
+
+def move_cost(action: int) -> float:
+    """Energy (and path length) of one move."""
+    return float(MOVE_COSTS[action])
+
+
+def octile(a: tuple[int, int] | np.ndarray, b: tuple[int, int] | np.ndarray) -> float:
+    """Octile distance: the shortest 8-connected path length with no obstacles."""
+    dx, dy = abs(int(a[0]) - int(b[0])), abs(int(a[1]) - int(b[1]))
+    return (SQRT2 - 1.0) * min(dx, dy) + max(dx, dy)
+
+
+def euclidean(a: tuple[int, int] | np.ndarray, b: tuple[int, int] | np.ndarray) -> float:
+    return math.hypot(float(a[0]) - float(b[0]), float(a[1]) - float(b[1]))
+
+
+def rescue_cost(seed: int, victim_id: int) -> float:
+    """The energy one rescue of `victim_id` costs, U[10, 20], the same in every process for a seed."""
+    rng = np.random.default_rng([int(seed), 0x5E5C, int(victim_id)])
+    return float(rng.uniform(RESCUE_COST_MIN, RESCUE_COST_MAX))
+
+
+# --------------------------------------------------------------------------- distances
+
+
+def distance_field(grid: np.ndarray, sources: Iterable[tuple[int, int]]) -> np.ndarray:
+    """Shortest path length (octile costs, the move rule) from the nearest source to every cell; inf if unreachable."""
+    h, w = grid.shape
+    dist = np.full((h, w), np.inf)
+    heap: list[tuple[float, int, int]] = []
+    for x, y in sources:
+        if grid[y, x] == 0:
+            dist[y, x] = 0.0
+            heap.append((0.0, int(x), int(y)))
+    heapq.heapify(heap)
+    free = grid == 0
+    while heap:
+        d, x, y = heapq.heappop(heap)
+        if d > dist[y, x]:
+            continue
+        for k, (dx, dy) in enumerate(MOVES):
+            nx, ny = x + dx, y + dy
+            if 0 <= nx < w and 0 <= ny < h and free[ny, nx]:
+                nd = d + MOVE_COSTS[k]
+                if nd < dist[ny, nx]:
+                    dist[ny, nx] = nd
+                    heapq.heappush(heap, (nd, nx, ny))
+    return dist
+
+
+def largest_free_component(grid: np.ndarray) -> np.ndarray:
+    """Boolean mask of the largest set of free cells connected under the move rule."""
+    h, w = grid.shape
+    label = np.full((h, w), -1, dtype=np.int64)
+    best_label, best_size, current = -1, 0, 0
+    for y0 in range(h):
+        for x0 in range(w):
+            if grid[y0, x0] or label[y0, x0] >= 0:
+                continue
+            stack = [(x0, y0)]
+            label[y0, x0] = current
+            size = 0
+            while stack:
+                x, y = stack.pop()
+                size += 1
+                for dx, dy in MOVES:
+                    nx, ny = x + dx, y + dy
+                    if 0 <= nx < w and 0 <= ny < h and not grid[ny, nx] and label[ny, nx] < 0:
+                        label[ny, nx] = current
+                        stack.append((nx, ny))
+            if size > best_size:
+                best_label, best_size = current, size
+            current += 1
+    return label == best_label
+
+
+# --------------------------------------------------------------------------- generators
+
+
+def generate_map(kind: str, size: int | tuple[int, int], seed: int, density: float = 0.2) -> np.ndarray:
+    """A seeded map: 'rubble' (collapsed blocks and debris), 'city' (streets, blocked segments) or 'random'.
+
+    `size` is the side of a square map or (width, height); `density` is the target obstacle fraction.
+    """
+    width, height = (size, size) if isinstance(size, int) else size
+    if kind not in MAP_KINDS:
+        raise MapError(f"unknown map kind {kind!r}; expected one of {', '.join(MAP_KINDS)}")
+    if width < 4 or height < 4:
+        raise MapError(f"map size {width}x{height} is too small (at least 4x4)")
+    if not 0.0 <= density < 0.6:
+        raise MapError(f"map density {density} outside [0, 0.6)")
+    rng = np.random.default_rng([int(seed), 0x3A9])
+    grid = np.zeros((height, width), dtype=np.uint8)
+    if kind == "random":
+        grid[:] = rng.random((height, width)) < density
+    elif kind == "rubble":
+        _rubble(grid, rng, density)
+    else:
+        _city(grid, rng, density)
+    return grid
+
+
+def _rubble(grid: np.ndarray, rng: np.random.Generator, density: float) -> None:
+    """Collapsed buildings (rectangles, some L-shaped and hollow) plus scattered debris."""
+    h, w = grid.shape
+    target = density * h * w
+    debris_share = 0.3
+    attempts = 0
+    while grid.sum() < target * (1 - debris_share) and attempts < 10_000:
+        attempts += 1
+        bw, bh = int(rng.integers(2, max(3, w // 8) + 1)), int(rng.integers(2, max(3, h // 8) + 1))
+        x, y = int(rng.integers(0, w - bw + 1)), int(rng.integers(0, h - bh + 1))
+        shape = rng.random()
+        if shape < 0.6:
+            grid[y : y + bh, x : x + bw] = 1
+        elif shape < 0.85:  # an L: two walls of a collapsed room (a concave trap)
+            grid[y : y + bh, x] = 1
+            grid[y + bh - 1, x : x + bw] = 1
+        else:  # a U
+            grid[y : y + bh, x] = 1
+            grid[y : y + bh, x + bw - 1] = 1
+            grid[y + bh - 1, x : x + bw] = 1
+    free = np.argwhere(grid == 0)
+    n_debris = max(0, int(target - grid.sum()))
+    if n_debris and len(free):
+        pick = free[rng.choice(len(free), size=min(n_debris, len(free)), replace=False)]
+        grid[pick[:, 0], pick[:, 1]] = 1
+
+
+def _city(grid: np.ndarray, rng: np.random.Generator, density: float) -> None:
+    """City blocks separated by streets; some street segments blocked by rubble."""
+    h, w = grid.shape
+    block, street = max(3, min(w, h) // 8), 2
+    period = block + street
+    for by in range(0, h, period):
+        for bx in range(0, w, period):
+            if rng.random() < 0.85:
+                grid[by : by + block, bx : bx + block] = 1
+    # Block some street segments, and knock some gaps into blocks.
+    n_blocked = int(density * (w + h) / 2)
+    for _ in range(n_blocked):
+        x, y = int(rng.integers(0, w)), int(rng.integers(0, h))
+        grid[y : y + 1 + int(rng.integers(0, 2)), x : x + 1 + int(rng.integers(0, 2))] = 1
+    for _ in range(int(0.02 * w * h)):
+        x, y = int(rng.integers(0, w)), int(rng.integers(0, h))
+        grid[y, x] = 0
+
+
+# --------------------------------------------------------------------------- loading
+
+
+def load_map(path: str | Path) -> np.ndarray:
+    """Load a map from .npy (2-D, 0/1 or bool) or .png (dark pixels are obstacles); raises MapError."""
+    p = Path(path)
+    if not p.exists():
+        raise MapError(f"map file {str(p)!r} does not exist")
+    suffix = p.suffix.lower()
+    try:
+        if suffix == ".npy":
+            arr = np.load(p, allow_pickle=False)
+        elif suffix == ".png":
+            from PIL import Image
+
+            with Image.open(p) as img:
+                arr = (np.asarray(img.convert("L")) < 128).astype(np.uint8)
+        else:
+            raise MapError(f"map file {str(p)!r}: unsupported extension {suffix!r} (use .npy or .png)")
+    except MapError:
+        raise
+    except Exception as e:  # numpy/PIL raise many types on corrupt files
+        raise MapError(f"map file {str(p)!r} is corrupt or unreadable: {e}") from None
+    return validate_grid(arr, source=str(p))
+
+
+def validate_grid(arr: np.ndarray, source: str = "map") -> np.ndarray:
+    """Check a grid array and return it as uint8 0/1; raises MapError naming the problem."""
+    if not isinstance(arr, np.ndarray) or arr.ndim != 2:
+        raise MapError(f"{source}: a map must be a 2-D array, got shape {getattr(arr, 'shape', None)}")
+    if arr.shape[0] < 4 or arr.shape[1] < 4 or arr.shape[0] > 4096 or arr.shape[1] > 4096:
+        raise MapError(f"{source}: map size {arr.shape[1]}x{arr.shape[0]} outside 4..4096")
+    if arr.dtype == bool:
+        return arr.astype(np.uint8)
+    if not np.issubdtype(arr.dtype, np.number):
+        raise MapError(f"{source}: map dtype {arr.dtype} is not numeric")
+    values = np.unique(arr)
+    if not set(values.tolist()) <= {0, 1}:
+        raise MapError(f"{source}: map cells must be 0 (free) or 1 (obstacle), found {values[:5].tolist()}")
+    return arr.astype(np.uint8)
+
+
+def save_map_png(grid: np.ndarray, path: str | Path) -> None:
+    """Write a grid as a black (obstacle) / white (free) PNG that `load_map` reads back."""
+    from PIL import Image
+
+    Image.fromarray(np.where(grid > 0, 0, 255).astype(np.uint8), mode="L").save(path)
+
+
+# --------------------------------------------------------------------------- PoIs and worlds
+
+
+@dataclass(frozen=True)
+class World:
+    """A mission's ground truth: the grid, victims, charging stations and robot start cells."""
+
+    grid: np.ndarray
+    victims: np.ndarray  # (V, 2) int64 (x, y)
+    stations: np.ndarray  # (S, 2) int64 (x, y)
+    robot_starts: np.ndarray  # (R, 2) int64 (x, y)
+    seed: int
+
+    @property
+    def width(self) -> int:
+        return int(self.grid.shape[1])
+
+    @property
+    def height(self) -> int:
+        return int(self.grid.shape[0])
+
+    def targets(self) -> np.ndarray:
+        """Positions of every target id: victims first (ids 0..V-1), then stations (V..V+S-1)."""
+        return np.concatenate([self.victims, self.stations]).astype(np.int64)
+
+    def rescue_cost(self, victim_id: int) -> float:
+        return rescue_cost(self.seed, victim_id)
+
+
+#: A victim must lie within this path length of a station so that station → victim → rescue → station
+#: fits in one full battery with a margin: 2 * 32 + 20 = 84 < 100.
+MAX_VICTIM_STATION_DISTANCE = 32.0
+
+
+def place_pois(
+    grid: np.ndarray, n_victims: int, n_stations: int, n_robots: int, seed: int
+) -> World:
+    """Place stations (spread out), victims (each within reach of a station) and robot starts.
+
+    All lie in the largest connected free component. Raises InfeasibleError if they cannot.
+    """
+    for name, n, lo in (("victims", n_victims, 0), ("stations", n_stations, 1), ("robots", n_robots, 1)):
+        if n < lo:
+            raise InfeasibleError(f"number of {name} is {n}; at least {lo} needed")
+    rng = np.random.default_rng([int(seed), 0x901])
+    component = largest_free_component(grid)
+    cells = np.argwhere(component)[:, ::-1]  # (x, y)
+    needed = n_victims + n_stations + n_robots
+    if len(cells) < needed:
+        raise InfeasibleError(f"the largest free area has {len(cells)} cells, fewer than the {needed} PoIs and robots")
+    # Stations: farthest-point sampling over the component's path distances, from a random start.
+    stations = [tuple(cells[rng.integers(len(cells))])]
+    field = distance_field(grid, stations)
+    for _ in range(n_stations - 1):
+        masked = np.where(component, field, -1.0)
+        y, x = np.unravel_index(int(np.argmax(masked)), masked.shape)
+        stations.append((int(x), int(y)))
+        field = np.minimum(field, distance_field(grid, [(int(x), int(y))]))
+    station_set = set(stations)
+    reachable = component & (field <= MAX_VICTIM_STATION_DISTANCE)
+    candidates = [tuple(c) for c in np.argwhere(reachable)[:, ::-1] if tuple(c) not in station_set]
+    if len(candidates) < n_victims + n_robots:
+        raise InfeasibleError(
+            f"only {len(candidates)} free cells lie within {MAX_VICTIM_STATION_DISTANCE} of a station; "
+            f"{n_victims} victims and {n_robots} robots need more (add stations or lower the density)"
+        )
+    order = rng.permutation(len(candidates))
+    victims = [candidates[i] for i in order[:n_victims]]
+    robots = [candidates[i] for i in order[n_victims : n_victims + n_robots]]
+    as_array = lambda pts: np.array(pts, dtype=np.int64).reshape(-1, 2)  # noqa: E731
+    return World(grid=grid, victims=as_array(victims), stations=as_array(stations),
+                 robot_starts=as_array(robots), seed=int(seed))

@@ -1,0 +1,1 @@
+"""bjot robot package."""

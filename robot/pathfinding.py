@@ -1,0 +1,133 @@
+"""Classical pathfinders, with the same move rule and costs as the rest of bjot (see common.world).
+
+- `astar`: A* on the full map (optimal, octile heuristic): the reference for path ratios.
+- `AStarReplanner`: map-free A* that plans on what the robot has sensed, unknown cells taken
+  as free, and replans when a sensed obstacle blocks its plan (D* Lite-like behaviour, plain
+  A* per replan). It is a robot pathfinder: it sees the world only through `common.world.sense`.
+"""
+
+from __future__ import annotations
+
+import heapq
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.world import MOVE_COSTS, MOVES, octile
+
+
+@dataclass
+class PathResult:
+    """A path from start to goal (inclusive), its length, and how many cells the search expanded."""
+
+    path: list[tuple[int, int]]
+    length: float
+    expanded: int
+
+    @property
+    def found(self) -> bool:
+        return bool(self.path)
+
+
+def astar(
+    grid: np.ndarray, start: tuple[int, int], goal: tuple[int, int], unknown_free: np.ndarray | None = None
+) -> PathResult:
+    """Optimal 8-connected path on `grid` (1 = obstacle); empty path if unreachable."""
+    h, w = grid.shape
+    start, goal = (int(start[0]), int(start[1])), (int(goal[0]), int(goal[1]))
+    if grid[goal[1], goal[0]] or grid[start[1], start[0]]:
+        return PathResult([], float("inf"), 0)
+    g = {start: 0.0}
+    parent: dict[tuple[int, int], tuple[int, int]] = {}
+    heap = [(octile(start, goal), 0.0, start)]
+    closed: set[tuple[int, int]] = set()
+    while heap:
+        _, gc, cur = heapq.heappop(heap)
+        if cur in closed:
+            continue
+        closed.add(cur)
+        if cur == goal:
+            path = [cur]
+            while path[-1] in parent:
+                path.append(parent[path[-1]])
+            return PathResult(path[::-1], gc, len(closed))
+        x, y = cur
+        for k, (dx, dy) in enumerate(MOVES):
+            nx, ny = x + dx, y + dy
+            if 0 <= nx < w and 0 <= ny < h and not grid[ny, nx]:
+                nxt = (nx, ny)
+                ng = gc + MOVE_COSTS[k]
+                if ng < g.get(nxt, float("inf")):
+                    g[nxt] = ng
+                    parent[nxt] = cur
+                    heapq.heappush(heap, (ng + octile(nxt, goal), ng, nxt))
+    return PathResult([], float("inf"), len(closed))
+
+
+def action_between(a: tuple[int, int], b: tuple[int, int]) -> int:
+    """The move index that goes from cell a to the neighbouring cell b."""
+    return MOVES.index((b[0] - a[0], b[1] - a[1]))
+
+
+@dataclass
+class AStarReplanner:
+    """A* on the sensed map (unknown = free), replanned when the plan meets a sensed obstacle.
+
+    `known` holds -1 unknown, 0 free, 1 obstacle. The robot calls `observe` with its sensor
+    bits at every cell, then `next_action`. `expanded` counts the cells every replan examined.
+    """
+
+    width: int
+    height: int
+    known: np.ndarray = field(init=False)
+    plan: list[tuple[int, int]] = field(default_factory=list, init=False)
+    goal: tuple[int, int] | None = field(default=None, init=False)
+    expanded: int = field(default=0, init=False)
+    replans: int = field(default=0, init=False)
+
+    def __post_init__(self) -> None:
+        self.known = np.full((self.height, self.width), -1, dtype=np.int8)
+
+    def observe(self, pos: tuple[int, int], bits: np.ndarray) -> list[tuple[int, int]]:
+        """Record the sensor reading at `pos`; returns newly seen obstacle cells (in bounds)."""
+        x, y = pos
+        self.known[y, x] = 0
+        new_obstacles = []
+        for k, (dx, dy) in enumerate(MOVES):
+            nx, ny = x + dx, y + dy
+            if 0 <= nx < self.width and 0 <= ny < self.height:
+                value = int(bits[k])
+                if value and self.known[ny, nx] != 1:
+                    new_obstacles.append((nx, ny))
+                self.known[ny, nx] = value
+        return new_obstacles
+
+    def set_goal(self, goal: tuple[int, int]) -> None:
+        self.goal = (int(goal[0]), int(goal[1]))
+        self.plan = []
+
+    def next_action(self, pos: tuple[int, int]) -> int | None:
+        """The next move toward the goal, or None if the goal is unreachable on the known map."""
+        assert self.goal is not None, "set_goal first"
+        pos = (int(pos[0]), int(pos[1]))
+        if pos == self.goal:
+            return None
+        if not self.plan or self.plan[0] != pos or self._blocked(self.plan):
+            result = astar((self.known == 1).astype(np.uint8), pos, self.goal)
+            self.expanded += result.expanded
+            self.replans += 1
+            if not result.found:
+                self.plan = []
+                return None
+            self.plan = result.path
+        nxt = self.plan[1]
+        self.plan = self.plan[1:]
+        return action_between(pos, nxt)
+
+    def _blocked(self, plan: list[tuple[int, int]]) -> bool:
+        return any(self.known[y, x] == 1 for x, y in plan)
+
+    def estimate(self, a: tuple[int, int], b: tuple[int, int]) -> float:
+        """Path length from a to b on the known map (unknown free); inf if known to be blocked."""
+        result = astar((self.known == 1).astype(np.uint8), a, b)
+        return result.length

@@ -1,0 +1,1 @@
+"""bjot scanner package."""
