@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import heapq
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -131,3 +132,45 @@ class AStarReplanner:
         """Path length from a to b on the known map (unknown free); inf if known to be blocked."""
         result = astar((self.known == 1).astype(np.uint8), a, b)
         return result.length
+
+
+class Pathfinder(Protocol):
+    """What the robot process drives: a map-free pathfinder fed only by the 8-cell sensor.
+
+    Per target: `set_goal`, then per cell `next_action(pos, bits, battery)` until it returns
+    None (arrived or given up). `record_step` is the online-learning hook (a no-op for A*).
+    """
+
+    name: str
+
+    def set_goal(self, pos: tuple[int, int], goal: tuple[int, int], battery: float) -> None: ...
+
+    def next_action(self, pos: tuple[int, int], bits: np.ndarray, battery: float) -> int | None: ...
+
+    def record_step(self, pos: tuple[int, int], action: int, next_pos: tuple[int, int],
+                    next_bits: np.ndarray, battery: float, arrived: bool) -> None: ...
+
+    def expanded_cells(self) -> int: ...
+
+
+class AStarReplanPathfinder:
+    """`AStarReplanner` behind the `Pathfinder` interface (the map-free classical baseline)."""
+
+    name = "astar-replan"
+
+    def __init__(self, width: int, height: int) -> None:
+        self.planner = AStarReplanner(width, height)
+
+    def set_goal(self, pos: tuple[int, int], goal: tuple[int, int], battery: float) -> None:
+        self.planner.set_goal(goal)
+
+    def next_action(self, pos: tuple[int, int], bits: np.ndarray, battery: float) -> int | None:
+        self.planner.observe(pos, bits)
+        return self.planner.next_action(pos)
+
+    def record_step(self, pos: tuple[int, int], action: int, next_pos: tuple[int, int],
+                    next_bits: np.ndarray, battery: float, arrived: bool) -> None:
+        return None
+
+    def expanded_cells(self) -> int:
+        return self.planner.expanded
