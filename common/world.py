@@ -20,10 +20,14 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from common.errors import InfeasibleError, MapError
+
+if TYPE_CHECKING:
+    from common.config import MissionConfig
 
 FULL_ENERGY = 100.0
 RESCUE_COST_MIN = 10.0
@@ -321,3 +325,10 @@ def place_pois(
     as_array = lambda pts: np.array(pts, dtype=np.int64).reshape(-1, 2)  # noqa: E731
     return World(grid=grid, victims=as_array(victims), stations=as_array(stations),
                  robot_starts=as_array(robots), seed=int(seed))
+
+
+def build_world(cfg: MissionConfig) -> World:
+    """The mission's world, rebuilt identically in every process from the config (no map crosses the network)."""
+    w = cfg.world
+    grid = load_map(w.map) if w.map else generate_map(w.kind, w.size, cfg.seed, w.density)
+    return place_pois(grid, cfg.victims, cfg.n_stations, cfg.robots, cfg.seed)

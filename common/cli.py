@@ -1,0 +1,240 @@
+"""The `bjot` command: one subcommand per role, plus `up`, `report` and `experiment`.
+
+A user error (bad config, missing map, unreachable router) prints one line naming the problem
+and exits with code 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+
+from common.config import MissionConfig, config_from_json, load_config
+from common.errors import BjotError, ConfigError
+from common.zenoh_cli import DEFAULT_PORT, ZenohOptions, add_zenoh_arguments, open_session, options_from_args
+
+log = logging.getLogger("bjot")
+
+EXPERIMENTS = {
+    "fig3": ("edge.experiments", "run_fig3"),
+    "fig4a": ("edge.experiments", "run_fig4a"),
+    "fig4b": ("edge.experiments", "run_fig4b"),
+    "table1": ("edge.experiments", "run_table1"),
+    "fig4c": ("edge.model_experiments", "run_fig4c"),
+    "recovery": ("edge.model_experiments", "run_recovery"),
+    "bytes": ("edge.model_experiments", "run_bytes"),
+    "fig5a": ("robot.experiments", "run_fig5a"),
+    "fig5b": ("robot.experiments", "run_fig5b"),
+    "fig5c": ("robot.experiments", "run_fig5c"),
+    "fig6": ("robot.experiments", "run_fig6"),
+}
+
+
+def setup_logging(level: str = "INFO") -> None:
+    """The one logging setup: timestamped lines on stderr."""
+    logging.basicConfig(level=getattr(logging, level.upper(), logging.INFO), stream=sys.stderr,
+                        format="%(asctime)s %(levelname)-7s %(name)s: %(message)s", datefmt="%H:%M:%S")
+
+
+# --------------------------------------------------------------------------- shared option groups
+
+
+def add_mission_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("mission")
+    g.add_argument("--config", metavar="FILE", help="mission config (TOML, or the config.json of a run folder)")
+    g.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any config field by its dotted path, e.g. links.wireless.loss.p=0.2")
+    g.add_argument("--seed", type=int, help="mission seed")
+    g.add_argument("--robots", type=int, help="number of robots")
+    g.add_argument("--aps", type=int, help="number of APs")
+    g.add_argument("--victims", type=int, help="number of victims")
+    g.add_argument("--stations", type=int, help="number of charging stations (default: robots)")
+    g.add_argument("--map", metavar="PATH", help="map file (.npy or .png) instead of the generator")
+    g.add_argument("--map-size", type=int, help="side of the generated map")
+    g.add_argument("--map-kind", choices=["rubble", "city", "random"], help="map generator")
+    g.add_argument("--allocator", help="allocation algorithm: mhdqn, dqn, greedy, auction, behavior, nn2opt, ortools")
+    g.add_argument("--pathfinder", help="robot pathfinder: ccq, ccq-memory, astar-replan")
+
+
+def mission_config(args: argparse.Namespace) -> MissionConfig:
+    """The one place CLI flags become a validated MissionConfig."""
+    overrides = list(args.set or [])
+    flag_paths = {"seed": "seed", "robots": "robots", "aps": "aps", "victims": "victims", "stations": "stations",
+                  "map_size": "world.size", "mission": "mission"}
+    for attr, path in flag_paths.items():
+        value = getattr(args, attr, None)
+        if value is not None:
+            overrides.append(f"{path}={value}")
+    for attr, path in (("map", "world.map"), ("map_kind", "world.kind"), ("allocator", "allocation.algorithm"),
+                       ("pathfinder", "robot.pathfinder")):
+        value = getattr(args, attr, None)
+        if value is not None:
+            overrides.append(f'{path}="{value}"')
+    path = getattr(args, "config", None)
+    if path and path.endswith(".json"):
+        try:
+            base = config_from_json(Path(path).read_text()).model_dump()
+        except OSError as e:
+            raise ConfigError(f"config file {path!r} cannot be read: {e}") from None
+        return load_config(None, overrides, base=base)
+    return load_config(path, overrides)
+
+
+def role_options(args: argparse.Namespace, cfg: MissionConfig) -> ZenohOptions:
+    """Zenoh options: CLI flags first, then the mission config's [zenoh] table."""
+    opts = options_from_args(args)
+    if not args.connect:
+        opts.connect = list(cfg.zenoh.connect)
+    if not args.listen:
+        opts.listen = list(cfg.zenoh.listen)
+    if not args.mode:
+        opts.mode = cfg.zenoh.mode
+    if not args.zenoh_config:
+        opts.config_file = cfg.zenoh.config_file
+    opts.shared_memory = opts.shared_memory or cfg.zenoh.shared_memory
+    return opts
+
+
+# --------------------------------------------------------------------------- subcommands
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    opts = options_from_args(args, default_mode="router")
+    opts.mode = "router"
+    opts.config_file = args.config or args.zenoh_config
+    if not opts.listen:
+        opts.listen = [f"tcp/0.0.0.0:{DEFAULT_PORT}"]
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    session = open_session(opts)
+    log.info("router listening on %s", ", ".join(opts.listen))
+    print(f"bjot router ready on {', '.join(opts.listen)}", flush=True)
+    try:
+        while not stop.wait(0.5):
+            pass
+    finally:
+        session.close()
+    return 0
+
+
+def _run_role(args: argparse.Namespace, role: str) -> int:
+    cfg = mission_config(args)
+    opts = role_options(args, cfg)
+    if role == "scanner":
+        from scanner.process import ScannerProcess
+
+        proc = ScannerProcess(cfg, 0, opts)
+    elif role == "ap":
+        from edge.ap import APProcess
+
+        proc = APProcess(cfg, args.id, opts)
+    else:
+        from robot.process import RobotProcess
+
+        proc = RobotProcess(cfg, args.id, opts)
+    return proc.run()
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    from common.launcher import run_mission
+
+    cfg = mission_config(args)
+    report = run_mission(cfg, run_dir=Path(args.run_dir) if args.run_dir else None, live=not args.no_live,
+                         netns=args.netns, port=args.port)
+    return 0 if report["mission"]["completed"] else 1
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from common.report import load_report, print_report
+
+    print_report(load_report(Path(args.run_dir)))
+    return 0
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    import importlib
+
+    module_name, func_name = EXPERIMENTS[args.name]
+    try:
+        func = getattr(importlib.import_module(module_name), func_name)
+    except (ImportError, AttributeError) as e:
+        raise BjotError(f"experiment {args.name} is not available: {e}") from None
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    kwargs = {"quick": args.quick}
+    if args.seeds is not None:
+        kwargs["seeds"] = args.seeds
+    if args.map:
+        kwargs["maps"] = args.map
+    result = func(out, **kwargs)
+    print(f"wrote {result}")
+    return 0
+
+
+# --------------------------------------------------------------------------- parser
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="bjot", description=__doc__.splitlines()[0])
+    parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("router", help="run a Zenoh router (Zenoh router mode, from Python)")
+    p.add_argument("--config", metavar="FILE", help="a Zenoh json5 config for the router")
+    add_zenoh_arguments(p, with_mission=False)
+    p.set_defaults(func=cmd_router)
+
+    for role, text in (("scanner", "scan the map and publish the PoIs"),
+                       ("ap", "run an edge access point (grouping, allocation, dispatch, model recovery)"),
+                       ("robot", "run a rescue robot")):
+        p = sub.add_parser(role, help=text)
+        if role != "scanner":
+            p.add_argument("--id", type=int, required=True, help=f"{role} id (0-based)")
+        add_mission_arguments(p)
+        add_zenoh_arguments(p)
+        p.set_defaults(func=lambda a, r=role: _run_role(a, r))
+
+    p = sub.add_parser("up", help="run a whole mission: a router and every role as separate processes")
+    add_mission_arguments(p)
+    p.add_argument("--mission", metavar="ID", help="mission id")
+    p.add_argument("--run-dir", metavar="DIR", help="run folder (default runs/<time>-<mission>)")
+    p.add_argument("--port", type=int, default=0, help="router port (default: a free one)")
+    p.add_argument("--no-live", action="store_true", help="no live status table (plain log lines)")
+    p.add_argument("--netns", action="store_true",
+                   help="put every role in its own network namespace, links shaped by tc tbf (root)")
+    p.set_defaults(func=cmd_up)
+
+    p = sub.add_parser("report", help="print the tables of a finished run")
+    p.add_argument("run_dir", metavar="RUN_DIR")
+    p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("experiment", help="reproduce a figure or table of the paper (CSV + PNG)")
+    p.add_argument("name", choices=sorted(EXPERIMENTS))
+    p.add_argument("--quick", action="store_true", help="a small, fast version")
+    p.add_argument("--seeds", type=int, help="number of seeds")
+    p.add_argument("--map", action="append", metavar="PATH", help="a user map (.npy/.png), repeatable")
+    p.add_argument("--out", default="out", metavar="DIR", help="output folder (default out/)")
+    p.set_defaults(func=cmd_experiment)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    setup_logging(args.log_level)
+    try:
+        return int(args.func(args) or 0)
+    except BjotError as e:
+        print(f"bjot {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

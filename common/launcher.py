@@ -1,0 +1,295 @@
+"""`bjot up`: a router and every role as separate OS processes on this machine, one whole mission,
+a live status, then the run folder (config, logs, report.json, CSVs, plots).
+
+The children talk only through Zenoh on 127.0.0.1. On completion (or timeout, or Ctrl-C) the
+launcher asks every role to stop, collects each one's counters, and stops any child that does not
+exit by a deadline.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+from common import wire
+from common.config import MissionConfig, save_config
+from common.errors import BjotError
+from common.report import build_report, print_report, write_run_outputs
+from common.transport import Inbound, ZenohBus
+from common.world import build_world
+from common.zenoh_cli import ZenohOptions
+
+log = logging.getLogger("bjot.up")
+
+STOP_DEADLINE_S = 20.0
+METRICS_DEADLINE_S = 20.0
+
+
+@dataclass
+class Child:
+    role: str
+    id: int
+    proc: subprocess.Popen
+    log_path: Path
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def wait_for_port(port: int, timeout: float, proc: subprocess.Popen | None = None) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc is not None and proc.poll() is not None:
+            raise BjotError(f"the router exited with code {proc.returncode} before listening on port {port}")
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.settimeout(0.2)
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.05)
+    raise BjotError(f"the router did not listen on 127.0.0.1:{port} within {timeout:.0f} s")
+
+
+def default_run_dir(cfg: MissionConfig) -> Path:
+    return Path("runs") / f"{datetime.now().strftime('%Y%m%d-%H%M%S')}-{cfg.mission}"
+
+
+def bjot_command() -> list[str]:
+    return [sys.executable, "-m", "common.cli"]
+
+
+class Launcher:
+    """Starts, watches and stops the processes of one mission."""
+
+    def __init__(self, cfg: MissionConfig, run_dir: Path, port: int = 0, live: bool = True) -> None:
+        self.cfg = cfg
+        self.run_dir = run_dir
+        self.port = port or free_port()
+        self.live = live
+        self.children: list[Child] = []
+        self.router: Child | None = None
+        self.metrics: dict[tuple[str, int], dict[str, Any]] = {}
+        self.status: dict[int, wire.StatusMessage] = {}
+        self.rescued: set[int] = set()
+        self.complete: wire.ControlMessage | None = None
+        self.stop_reason = ""
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+
+    # ----------------------------------------------------------------- processes
+
+    def _spawn(self, role: str, pid: int, args: list[str]) -> Child:
+        name = role if role in ("router", "scanner") else f"{role}-{pid}"
+        log_path = self.run_dir / "logs" / f"{name}.log"
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+        with open(log_path, "wb") as out:
+            proc = subprocess.Popen([*bjot_command(), *args], stdout=out, stderr=subprocess.STDOUT, env=env,
+                                    start_new_session=True)
+        return Child(role, pid, proc, log_path)
+
+    def start(self) -> None:
+        self.router = self._spawn("router", 0, ["router", "--listen", self.endpoint])
+        wait_for_port(self.port, 15.0, self.router.proc)
+        config = str(self.run_dir / "config.json")
+        common = ["--config", config, "--connect", self.endpoint]
+        self.children.append(self._spawn("scanner", 0, ["scanner", *common]))
+        for i in range(self.cfg.aps):
+            self.children.append(self._spawn("ap", i, ["ap", "--id", str(i), *common]))
+        for i in range(self.cfg.robots):
+            self.children.append(self._spawn("robot", i, ["robot", "--id", str(i), *common]))
+
+    def stop_children(self, deadline_s: float = STOP_DEADLINE_S) -> None:
+        end = time.monotonic() + deadline_s
+        for c in self.children:
+            while c.proc.poll() is None and time.monotonic() < end:
+                time.sleep(0.05)
+        for c in [*self.children, *([self.router] if self.router else [])]:
+            if c.proc.poll() is None:
+                if c is not self.router:
+                    log.warning("%s %d did not exit in time: terminating", c.role, c.id)
+                _signal_group(c.proc, signal.SIGTERM)
+        for c in [*self.children, *([self.router] if self.router else [])]:
+            try:
+                c.proc.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                _signal_group(c.proc, signal.SIGKILL)
+                c.proc.wait(timeout=5.0)
+
+    # ----------------------------------------------------------------- watching
+
+    def run(self) -> dict[str, Any]:
+        started = time.monotonic()
+        interrupted = False
+        bus: ZenohBus | None = None
+        try:
+            self.start()
+            opts = ZenohOptions(mode="client", connect=[self.endpoint])
+            bus = ZenohBus(self.cfg, "launcher", 0, opts)
+            for expr in (f"{bus.keys.root}/metrics/**", bus.keys.control(), f"{bus.keys.root}/robot/*/status",
+                         f"{bus.keys.root}/robot/*/event"):
+                bus.subscribe(expr)
+            try:
+                self._watch(bus, started)
+            except KeyboardInterrupt:
+                interrupted = True
+                self.stop_reason = "interrupted (Ctrl-C)"
+                log.warning("interrupted: stopping every process")
+            self._collect(bus)
+        finally:
+            if bus is not None:
+                bus.close()
+            self.stop_children()
+        wall = time.monotonic() - started
+        world = build_world(self.cfg)
+        launched = [{"role": c.role, "id": c.id, "pid": c.proc.pid, "host": socket.gethostname(),
+                     "exit_code": c.proc.returncode} for c in self.children]
+        report = build_report(self.cfg, world, self.metrics, launched, wall,
+                              extra={"stop_reason": self.stop_reason, "router": self.endpoint})
+        write_run_outputs(self.run_dir, report, world, self.metrics)
+        if interrupted:
+            raise KeyboardInterrupt
+        return report
+
+    def _watch(self, bus: ZenohBus, started: float) -> None:
+        deadline = started + self.cfg.timeout_s
+        display = _LiveStatus(self) if self.live else None
+        next_log = 0.0
+        try:
+            while True:
+                now = time.monotonic()
+                self._drain(bus, 0.2)
+                if display:
+                    display.update(now - started)
+                elif now >= next_log:
+                    next_log = now + 5.0
+                    log.info("t=%.0fs rescued %d/%d, robots reporting %d/%d", now - started, len(self.rescued),
+                             self.cfg.victims, len(self.status), self.cfg.robots)
+                if self.complete is not None:
+                    self.stop_reason = f"mission complete: {self.complete.reason}"
+                    return
+                if now >= deadline:
+                    self.stop_reason = f"timeout after {self.cfg.timeout_s:.0f} s"
+                    log.warning("mission timed out after %.0f s", self.cfg.timeout_s)
+                    return
+                dead = [c for c in self.children if c.proc.poll() is not None and c.proc.returncode != 0]
+                if dead and all(c.proc.poll() is not None for c in self.children if c.role == "robot"):
+                    self.stop_reason = "every robot exited"
+                    return
+                if self.router and self.router.proc.poll() is not None:
+                    self.stop_reason = f"the router exited with code {self.router.proc.returncode}"
+                    return
+        finally:
+            if display:
+                display.close()
+
+    def _drain(self, bus: ZenohBus, wait: float) -> None:
+        try:
+            item = bus.inbox.get(timeout=wait)
+        except queue.Empty:
+            return
+        while True:
+            if isinstance(item, Inbound):
+                msg = item.message
+                if isinstance(msg, wire.MetricsMessage):
+                    self.metrics[(msg.role, int(msg.role_id))] = msg.counters
+                elif isinstance(msg, wire.StatusMessage):
+                    self.status[msg.robot_id] = msg
+                    self.rescued.update(int(v) for v in msg.rescued)
+                elif isinstance(msg, wire.EventMessage) and msg.kind.name == "rescued":
+                    self.rescued.add(int(msg.target_id))
+                elif isinstance(msg, wire.ControlMessage) and msg.kind.name == "mission_complete":
+                    self.complete = msg
+            try:
+                item = bus.inbox.get_nowait()
+            except queue.Empty:
+                return
+
+    def _collect(self, bus: ZenohBus) -> None:
+        """Ask every role to stop and wait for every role's metrics (or the deadline)."""
+        expected = {(c.role, c.id) for c in self.children}
+        stop = wire.ControlMessage(kind="stop", victims_rescued=len(self.rescued), victims_total=self.cfg.victims,
+                                   reason=self.stop_reason or "stop")
+        end = time.monotonic() + METRICS_DEADLINE_S
+        next_stop = 0.0
+        while time.monotonic() < end:
+            now = time.monotonic()
+            if now >= next_stop:  # repeat: a role may still be starting its session
+                bus.publish_direct(bus.keys.control(), stop)
+                next_stop = now + 1.0
+            self._drain(bus, 0.1)
+            running = {(c.role, c.id) for c in self.children if c.proc.poll() is None}
+            if expected <= set(self.metrics) or not running - set(self.metrics):
+                break
+        missing = expected - set(self.metrics)
+        if missing:
+            log.warning("no metrics from %s", ", ".join(f"{r} {i}" for r, i in sorted(missing)))
+
+
+def _signal_group(proc: subprocess.Popen, sig: int) -> None:
+    try:
+        os.killpg(proc.pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+class _LiveStatus:
+    """A rich live table of the robots while the mission runs."""
+
+    def __init__(self, launcher: Launcher) -> None:
+        from rich.console import Console
+        from rich.live import Live
+
+        self.launcher = launcher
+        self.live = Live(console=Console(stderr=True), refresh_per_second=4, transient=False)
+        self.live.start()
+
+    def update(self, elapsed: float) -> None:
+        from rich.table import Table
+
+        la = self.launcher
+        t = Table(title=f"bjot mission {la.cfg.mission}: {len(la.rescued)}/{la.cfg.victims} victims rescued, "
+                        f"{elapsed:.0f}s / {la.cfg.timeout_s:.0f}s")
+        for col in ("robot", "state", "position", "battery", "alloc", "task", "rescued", "steps"):
+            t.add_column(col, justify="right")
+        for rid in range(la.cfg.robots):
+            st = la.status.get(rid)
+            if st is None:
+                t.add_row(str(rid), "starting", "", "", "", "", "", "")
+                continue
+            t.add_row(str(rid), st.state.name, f"({st.x},{st.y})", f"{st.battery:.1f}", f"v{st.allocation_version}",
+                      str(st.task_index), str(len(st.rescued)), str(st.steps))
+        self.live.update(t)
+
+    def close(self) -> None:
+        self.live.stop()
+
+
+def run_mission(cfg: MissionConfig, run_dir: Path | None = None, live: bool = True, netns: bool = False,
+                port: int = 0, quiet: bool = False) -> dict[str, Any]:
+    """Run one whole mission; returns the report (also written to RUN_DIR/report.json)."""
+    if netns:
+        from common.netns import run_mission_netns
+
+        return run_mission_netns(cfg, run_dir or default_run_dir(cfg))
+    run_dir = run_dir or default_run_dir(cfg)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    build_world(cfg)  # a bad map or an infeasible PoI placement fails here, before any process starts
+    save_config(cfg, run_dir)
+    launcher = Launcher(cfg, run_dir, port=port, live=live and sys.stderr.isatty())
+    report = launcher.run()
+    if not quiet:
+        print_report(report)
+        print(f"run folder: {run_dir}")
+    return report

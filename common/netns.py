@@ -1,0 +1,602 @@
+"""Multi-host on one box: every role in its own Linux network namespace, star-wired to a router namespace.
+
+`run_in_netns(nodes)` creates, for one run,
+
+- a router namespace ``bj<pid>-router`` holding the router's address (``10.213.0.1`` on its loopback
+  by default) and one veth end per node (``n0``, ``n1``, ...);
+- one namespace per node (``bj<pid>-robot-0``, ...) holding the other veth end (``eth0``,
+  ``10.213.<i+1>.2/24``) and a default route to the router namespace;
+- `tc tbf` on both ends of every shaped veth (``tbf`` shapes egress, so one qdisc per direction);
+
+and tears everything down when the block ends, whatever happened: it kills every process still
+inside its namespaces, then deletes the namespaces (which deletes the veths). No address is ever
+put on an interface outside the namespaces it created.
+
+The launcher itself stays in the host namespace; it reaches the router through the Unix socket
+`NetnsTopology.launcher_endpoint` (the router must listen on it), which crosses no veth, so the
+veth counters hold role traffic only. `NetnsTopology.counters()` reads the veth byte counters
+(``ip -s -j link``, the wire truth: Ethernet + IP + TCP + Zenoh framing), and `link_report()`
+puts them beside the application's own byte counts for report.json.
+
+Turn Zenoh shared memory off in every process of such a run (``transport.shared_memory.enabled:
+false``): /dev/shm is shared across network namespaces, so large payloads would bypass the veths.
+
+Needs root (CAP_NET_ADMIN) and iproute2; `netns_available()` says whether this host can do it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ipaddress
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import tempfile
+import time
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from common.config import MissionConfig
+from common.errors import BjotError
+
+NS_PREFIX = "bj"
+ROUTER = "router"
+_NAME_RE = re.compile(r"^[A-Za-z0-9_.-]{1,40}$")
+_MTU = 1500
+
+
+class NetnsError(BjotError):
+    """A namespace, veth or qdisc could not be created or read (message names the command)."""
+
+
+@dataclass(frozen=True)
+class NodeSpec:
+    """One process's namespace and its link to the router namespace."""
+
+    name: str
+    """the node's name, e.g. ``robot-0`` (letters, digits, ``_.-``)"""
+    rate_kbit: float = 0.0
+    """tbf rate in kbit/s applied in both directions of the link; 0 = unshaped"""
+    up_rate_kbit: float | None = None
+    """node -> router rate if different from `rate_kbit` (None = same)"""
+    burst_bytes: int = 0
+    """tbf bucket depth; 0 = max(10 ms of rate, 2 MTU)"""
+    queue_ms: float = 1000.0
+    """how long a packet may wait in tbf before it is dropped (sets tbf's byte limit)"""
+    role: str = ""
+    """the role, for reports (defaults to the name up to its last ``-``)"""
+
+
+@dataclass
+class LinkInfo:
+    """What was built for one node."""
+
+    node: str
+    role: str
+    netns: str
+    router_if: str
+    node_if: str
+    router_addr: str
+    node_addr: str
+    down_rate_kbit: float
+    up_rate_kbit: float
+
+
+@dataclass
+class LinkCounters:
+    """Veth byte counters of one link, from the node's side (tx = node -> router)."""
+
+    node: str
+    role: str
+    tx_bytes: int
+    rx_bytes: int
+    tx_packets: int
+    rx_packets: int
+    tx_dropped: int
+    router_tx_dropped: int
+    up_rate_kbit: float
+    down_rate_kbit: float
+
+
+def netns_available() -> tuple[bool, str]:
+    """(True, "") when this process can create network namespaces; else (False, why)."""
+    if os.name != "posix" or not Path("/proc/self/ns/net").exists():
+        return False, "network namespaces need Linux"
+    if os.geteuid() != 0:
+        return False, "network namespaces need root (CAP_NET_ADMIN)"
+    for tool in ("ip", "tc"):
+        if shutil.which(tool) is None:
+            return False, f"`{tool}` (iproute2) not found"
+    return True, ""
+
+
+def _run(argv: Sequence[str], *, check: bool = True, timeout: float = 20.0) -> subprocess.CompletedProcess[str]:
+    try:
+        proc = subprocess.run(list(argv), capture_output=True, text=True, timeout=timeout)
+    except (OSError, subprocess.TimeoutExpired) as e:
+        raise NetnsError(f"{' '.join(argv)}: {e}") from e
+    if check and proc.returncode != 0:
+        raise NetnsError(f"{' '.join(argv)}: {proc.stderr.strip() or f'exit {proc.returncode}'}")
+    return proc
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def list_namespaces() -> list[str]:
+    """Every network namespace name that `ip netns` knows."""
+    out = _run(["ip", "-j", "netns", "list"], check=False).stdout.strip()
+    if not out:
+        return []
+    try:
+        return [entry["name"] for entry in json.loads(out)]
+    except (ValueError, KeyError, TypeError):
+        return [line.split()[0] for line in out.splitlines() if line.strip()]
+
+
+def _kill_namespace_processes(ns: str, deadline_s: float = 3.0) -> None:
+    pids = [int(p) for p in _run(["ip", "netns", "pids", ns], check=False).stdout.split() if p.isdigit()]
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        pids = [p for p in pids if _pid_alive(p)]
+        for p in pids:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(p, sig)
+        end = time.monotonic() + deadline_s
+        while pids and time.monotonic() < end:
+            pids = [p for p in pids if _pid_alive(p)]
+            time.sleep(0.05)
+        if not pids:
+            return
+
+
+def delete_namespace(ns: str) -> None:
+    """Kill what runs inside `ns`, then delete it (its veths go with it)."""
+    _kill_namespace_processes(ns)
+    _run(["ip", "netns", "delete", ns], check=False)
+
+
+def cleanup_stale(prefix: str = NS_PREFIX) -> list[str]:
+    """Delete namespaces left by a bjot run whose launcher died (``<prefix><pid>-*`` with a dead pid)."""
+    removed = []
+    pattern = re.compile(rf"^{re.escape(prefix)}(\d+)-")
+    for ns in list_namespaces():
+        m = pattern.match(ns)
+        if m and not _pid_alive(int(m.group(1))):
+            delete_namespace(ns)
+            removed.append(ns)
+    return removed
+
+
+def _tbf(ns: str, dev: str, rate_kbit: float, burst_bytes: int, queue_ms: float) -> None:
+    rate_bps = rate_kbit * 1000.0 / 8.0
+    burst = burst_bytes or max(int(rate_bps * 0.010), 2 * (_MTU + 14))
+    limit = max(int(rate_bps * queue_ms / 1000.0), 4 * (_MTU + 14)) + burst
+    _run(
+        ["tc", "-n", ns, "qdisc", "replace", "dev", dev, "root", "tbf",
+         "rate", f"{rate_kbit:g}kbit", "burst", str(burst), "limit", str(limit)]
+    )  # fmt: skip
+
+
+class NetnsTopology:
+    """A router namespace and one namespace per node; use it through `run_in_netns`."""
+
+    def __init__(
+        self,
+        nodes: Sequence[NodeSpec | str],
+        *,
+        subnet: str = "10.213.0.0/16",
+        tag: str | None = None,
+        socket_dir: str | Path | None = None,
+    ) -> None:
+        specs = [n if isinstance(n, NodeSpec) else NodeSpec(name=n) for n in nodes]
+        names = [s.name for s in specs]
+        for name in names:
+            if not _NAME_RE.match(name) or name == ROUTER:
+                raise NetnsError(f"bad node name {name!r}: use letters, digits, '_.-', not {ROUTER!r}")
+        if len(set(names)) != len(names):
+            raise NetnsError(f"node names must be unique: {names}")
+        net = ipaddress.ip_network(subnet)
+        if net.version != 4 or net.prefixlen > 16:
+            raise NetnsError(f"subnet {subnet}: need an IPv4 /16 or larger (one /24 per link)")
+        if len(specs) > 254:
+            raise NetnsError(f"{len(specs)} nodes: at most 254")
+        self.specs = specs
+        self.tag = tag or f"{NS_PREFIX}{os.getpid()}-"
+        self._base = net.network_address
+        self.router_ns = self.tag + ROUTER
+        self.router_addr = str(self._base + 1)
+        self.links: dict[str, LinkInfo] = {}
+        self.final_counters: dict[str, LinkCounters] = {}
+        self._created: list[str] = []
+        self._procs: list[subprocess.Popen[Any]] = []
+        self._own_socket_dir = socket_dir is None
+        self.socket_dir = Path(socket_dir) if socket_dir else Path(tempfile.mkdtemp(prefix="bjot-netns-"))
+        self.closed = False
+
+    # ------------------------------------------------------------------ building
+
+    def _add_ns(self, ns: str) -> None:
+        if ns in list_namespaces():
+            raise NetnsError(f"network namespace {ns} already exists (another run? `ip netns delete {ns}`)")
+        _run(["ip", "netns", "add", ns])
+        self._created.append(ns)
+        _run(["ip", "-n", ns, "link", "set", "lo", "up"])
+
+    def build(self) -> NetnsTopology:
+        """Create the namespaces, veths, addresses, routes and qdiscs (undone by `close`)."""
+        self._add_ns(self.router_ns)
+        _run(["ip", "-n", self.router_ns, "addr", "add", f"{self.router_addr}/32", "dev", "lo"])
+        _run(["ip", "netns", "exec", self.router_ns, "sysctl", "-q", "-w", "net.ipv4.ip_forward=0"], check=False)
+        for i, spec in enumerate(self.specs):
+            ns = self.tag + spec.name
+            self._add_ns(ns)
+            r_if, n_if = f"n{i}", "eth0"
+            r_addr, n_addr = str(self._base + 256 * (i + 1) + 1), str(self._base + 256 * (i + 1) + 2)
+            _run(["ip", "link", "add", r_if, "netns", self.router_ns,
+                  "type", "veth", "peer", "name", n_if, "netns", ns])  # fmt: skip
+            _run(["ip", "-n", self.router_ns, "addr", "add", f"{r_addr}/24", "dev", r_if])
+            _run(["ip", "-n", ns, "addr", "add", f"{n_addr}/24", "dev", n_if])
+            _run(["ip", "-n", self.router_ns, "link", "set", r_if, "up"])
+            _run(["ip", "-n", ns, "link", "set", n_if, "up"])
+            _run(["ip", "-n", ns, "route", "add", "default", "via", r_addr])
+            up = spec.rate_kbit if spec.up_rate_kbit is None else spec.up_rate_kbit
+            if spec.rate_kbit > 0:
+                _tbf(self.router_ns, r_if, spec.rate_kbit, spec.burst_bytes, spec.queue_ms)
+            if up > 0:
+                _tbf(ns, n_if, up, spec.burst_bytes, spec.queue_ms)
+            role = spec.role or (spec.name.rsplit("-", 1)[0] if "-" in spec.name else spec.name)
+            self.links[spec.name] = LinkInfo(spec.name, role, ns, r_if, n_if, r_addr, n_addr, spec.rate_kbit, up)
+        return self
+
+    # ------------------------------------------------------------------ using
+
+    def netns_of(self, node: str) -> str:
+        """The namespace name of `node` (``router`` for the router namespace)."""
+        if node == ROUTER:
+            return self.router_ns
+        if node not in self.links:
+            raise NetnsError(f"unknown node {node!r}; nodes: {', '.join(self.links)}")
+        return self.links[node].netns
+
+    def router_endpoint(self, port: int = 7447, proto: str = "tcp") -> str:
+        """The endpoint every node dials: the router namespace's address, the same from every node."""
+        return f"{proto}/{self.router_addr}:{port}"
+
+    def router_listen(self, port: int = 7447, proto: str = "tcp") -> list[str]:
+        """What the router listens on: the address nodes dial plus the launcher's Unix socket."""
+        return [f"{proto}/0.0.0.0:{port}", self.launcher_endpoint]
+
+    @property
+    def launcher_endpoint(self) -> str:
+        """A Unix-socket endpoint for processes of the host namespace (the launcher); crosses no veth."""
+        return f"unixsock-stream/{self.socket_dir / 'router.sock'}"
+
+    def wrap(self, node: str, argv: Sequence[str]) -> list[str]:
+        """`argv` prefixed so that it runs inside `node`'s namespace (``router`` for the router's)."""
+        return ["ip", "netns", "exec", self.netns_of(node), *argv]
+
+    def popen(self, node: str, argv: Sequence[str], **kwargs: Any) -> subprocess.Popen[Any]:
+        """Start `argv` inside `node`'s namespace; the process is stopped by `close` if still running."""
+        proc = subprocess.Popen(self.wrap(node, argv), **kwargs)
+        self._procs.append(proc)
+        return proc
+
+    def counters(self) -> dict[str, LinkCounters]:
+        """Current veth counters per node (node side: tx = node -> router; plus router-side drops)."""
+        out: dict[str, LinkCounters] = {}
+        for name, link in self.links.items():
+            node = _link_stats(link.netns, link.node_if)
+            router = _link_stats(self.router_ns, link.router_if)
+            out[name] = LinkCounters(
+                node=name,
+                role=link.role,
+                tx_bytes=node["tx"]["bytes"],
+                rx_bytes=node["rx"]["bytes"],
+                tx_packets=node["tx"]["packets"],
+                rx_packets=node["rx"]["packets"],
+                tx_dropped=node["tx"].get("dropped", 0) + _qdisc_drops(link.netns, link.node_if),
+                router_tx_dropped=router["tx"].get("dropped", 0) + _qdisc_drops(self.router_ns, link.router_if),
+                up_rate_kbit=link.up_rate_kbit,
+                down_rate_kbit=link.down_rate_kbit,
+            )
+        return out
+
+    # ------------------------------------------------------------------ teardown
+
+    def close(self, deadline_s: float = 5.0) -> None:
+        """Stop our processes (SIGTERM, then SIGKILL after `deadline_s`), read the counters, delete everything."""
+        if self.closed:
+            return
+        self.closed = True
+        try:
+            for proc in self._procs:
+                if proc.poll() is None:
+                    with contextlib.suppress(ProcessLookupError):
+                        proc.terminate()
+            end = time.monotonic() + deadline_s
+            for proc in self._procs:
+                try:
+                    proc.wait(timeout=max(0.0, end - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+            if self.links and self.router_ns in self._created:
+                with contextlib.suppress(NetnsError):
+                    self.final_counters = self.counters()
+        finally:
+            for ns in reversed(self._created):
+                delete_namespace(ns)
+            self._created.clear()
+            if self._own_socket_dir:
+                shutil.rmtree(self.socket_dir, ignore_errors=True)
+
+    def __enter__(self) -> NetnsTopology:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _link_stats(ns: str, dev: str) -> dict[str, dict[str, int]]:
+    out = _run(["ip", "-n", ns, "-s", "-j", "link", "show", "dev", dev]).stdout
+    try:
+        stats = json.loads(out)[0]["stats64"]
+        return {"rx": dict(stats["rx"]), "tx": dict(stats["tx"])}
+    except (ValueError, KeyError, IndexError, TypeError) as e:
+        raise NetnsError(f"ip -n {ns} -s -j link show dev {dev}: unexpected output {out[:120]!r}") from e
+
+
+def _qdisc_drops(ns: str, dev: str) -> int:
+    out = _run(["tc", "-n", ns, "-s", "-j", "qdisc", "show", "dev", dev], check=False).stdout
+    try:
+        return sum(int(q.get("drops", 0)) for q in json.loads(out) if q.get("kind") == "tbf")
+    except (ValueError, TypeError, AttributeError):
+        return 0
+
+
+@contextlib.contextmanager
+def run_in_netns(
+    nodes: Sequence[NodeSpec | str],
+    *,
+    subnet: str = "10.213.0.0/16",
+    socket_dir: str | Path | None = None,
+    handle_sigterm: bool = True,
+) -> Iterator[NetnsTopology]:
+    """Build the namespaces for `nodes`, yield the topology, and always tear it down.
+
+    Removes namespaces of dead earlier runs first (`cleanup_stale`). With `handle_sigterm` (main
+    thread only) a SIGTERM raises SystemExit inside the block, so teardown runs then too.
+    """
+    ok, why = netns_available()
+    if not ok:
+        raise NetnsError(why)
+    cleanup_stale()
+    topo = NetnsTopology(nodes, subnet=subnet, socket_dir=socket_dir)
+    previous: Any = None
+    installed = False
+    if handle_sigterm:
+        with contextlib.suppress(ValueError):  # not the main thread
+            previous = signal.signal(signal.SIGTERM, _raise_system_exit)
+            installed = True
+    try:
+        topo.build()
+        yield topo
+    finally:
+        try:
+            topo.close()
+        finally:
+            if installed:
+                signal.signal(signal.SIGTERM, previous)
+
+
+def _raise_system_exit(signum: int, frame: object) -> None:
+    raise SystemExit(128 + signum)
+
+
+def nodes_for_mission(
+    robots: int,
+    aps: int,
+    *,
+    wireless_kbit: float = 0.0,
+    cable_kbit: float = 0.0,
+    scanner: bool = True,
+    burst_bytes: int = 0,
+) -> list[NodeSpec]:
+    """The standard node set: scanner and APs on cable links, robots on wireless links.
+
+    Every message between an AP and a robot crosses the robot's veth, so shaping that veth at the
+    wireless rate (both directions) is the AP <-> robot wireless link.
+    """
+    specs: list[NodeSpec] = []
+    if scanner:
+        specs.append(NodeSpec("scanner", cable_kbit, burst_bytes=burst_bytes, role="scanner"))
+    specs += [NodeSpec(f"ap-{i}", cable_kbit, burst_bytes=burst_bytes, role="ap") for i in range(aps)]
+    specs += [NodeSpec(f"robot-{i}", wireless_kbit, burst_bytes=burst_bytes, role="robot") for i in range(robots)]
+    return specs
+
+
+@dataclass
+class NetnsPlan:
+    """What `bjot up --netns` runs: the nodes to build and the config its children get."""
+
+    nodes: list[NodeSpec]
+    child_config: MissionConfig
+    """the mission config with kernel-enforced bandwidths zeroed in the emulator, shared memory off"""
+    kernel_links: dict[str, float]
+    """link name -> rate (kbit/s) now enforced by tc tbf instead of the emulator"""
+
+
+def plan_netns(cfg: MissionConfig) -> NetnsPlan:
+    """Map the mission's link profiles onto veths: robots get the robot<->ap link's bandwidth, the
+    scanner and the APs the scanner->ap link's. Bandwidth moves from the emulator to tbf (DESIGN §6);
+    latency, jitter, loss and outages stay in the emulator (this kernel has no netem)."""
+    wireless = cfg.link_for("robot", "ap")
+    cable = cfg.link_for("scanner", "ap")
+    rates = {name: cfg.links[name].bandwidth_kbps for name in {wireless, cable} if cfg.links[name].enabled}
+    nodes = nodes_for_mission(
+        cfg.robots,
+        cfg.aps,
+        wireless_kbit=rates.get(wireless, 0.0),
+        cable_kbit=rates.get(cable, 0.0),
+        burst_bytes=cfg.links[wireless].burst_bytes if wireless in rates else 0,
+    )
+    child = cfg.model_copy(deep=True)
+    for name in rates:
+        child.links[name].bandwidth_kbps = 0.0
+    child.zenoh.shared_memory = False
+    return NetnsPlan(nodes=nodes, child_config=child, kernel_links={k: v for k, v in rates.items() if v > 0})
+
+
+def link_report(
+    counters: Mapping[str, LinkCounters],
+    app_tx_bytes: Mapping[str, int] | None = None,
+    app_rx_bytes: Mapping[str, int] | None = None,
+) -> dict[str, Any]:
+    """The ``netns`` section of report.json: per veth link its counters and, where the application's
+    own count for that node is given, ``wire_over_app`` = veth bytes / application bytes, per direction."""
+    links: dict[str, Any] = {}
+    for name, c in counters.items():
+        entry: dict[str, Any] = asdict(c)
+        for direction, app, wire in (("tx", app_tx_bytes, c.tx_bytes), ("rx", app_rx_bytes, c.rx_bytes)):
+            if app is not None and name in app:
+                entry[f"app_{direction}_bytes"] = int(app[name])
+                entry[f"{direction}_wire_over_app"] = round(wire / app[name], 4) if app[name] else None
+        links[name] = entry
+    return {"links": links, "note": "veth counters: Ethernet+IP+TCP+Zenoh framing; tx = node -> router"}
+
+
+@dataclass
+class TransferResult:
+    """One timed transfer through a shaped link (used by tests and the netns launcher)."""
+
+    bytes: int
+    seconds: float
+    rate_kbit: float
+    expected_s: float = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.expected_s = self.bytes * 8 / (self.rate_kbit * 1000.0) if self.rate_kbit else 0.0
+
+
+# --------------------------------------------------------------------------- `bjot up --netns`
+
+
+def app_bytes_by_node(metrics: Mapping[tuple[str, int], Mapping[str, Any]]) -> tuple[dict[str, int], dict[str, int]]:
+    """(bytes each node's application handed to Zenoh, bytes it received) from the roles' metrics."""
+    tx: dict[str, int] = {}
+    rx: dict[str, int] = {}
+    for (role, rid), m in metrics.items():
+        name = role if role == "scanner" else f"{role}-{rid}"
+        snap = m.get("bytes", {})
+        tx[name] = sum(int(e.get("delivered", {}).get("bytes", 0))
+                       for by_type in snap.get("send", {}).values() for e in by_type.values())
+        rx[name] = sum(int(e.get(k, {}).get("bytes", 0)) for by_type in snap.get("recv", {}).values()
+                       for e in by_type.values() for k in ("received", "malformed"))
+    return tx, rx
+
+
+def _wait_for_unix_socket(path: Path, timeout: float, proc: subprocess.Popen[Any]) -> None:
+    import socket
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise NetnsError(f"the router exited with code {proc.returncode} before listening on {path}")
+        if path.exists():
+            with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+                if s.connect_ex(str(path)) == 0:
+                    return
+        time.sleep(0.05)
+    raise NetnsError(f"the router did not listen on {path} within {timeout:.0f} s")
+
+
+def run_mission_netns(cfg: MissionConfig, run_dir: Path, live: bool = False, port: int = 7447,
+                      quiet: bool = False) -> dict[str, Any]:
+    """`bjot up --netns`: one whole mission with the router and every role in its own namespace.
+
+    Bandwidths of the wireless and cable profiles are enforced by tc tbf on the veths (the
+    children's emulator keeps latency, jitter, loss and outages); report.json gets a ``netns``
+    section with every veth's counters beside the application's own byte count per node.
+    """
+    import sys
+
+    from common.config import save_config
+    from common.launcher import Child, Launcher, bjot_command
+    from common.report import print_report, write_run_outputs
+    from common.world import build_world
+
+    plan = plan_netns(cfg)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    world = build_world(cfg)  # a bad map fails here, before any namespace exists
+    save_config(plan.child_config, run_dir)
+
+    with run_in_netns(plan.nodes) as net:
+
+        class NetnsLauncher(Launcher):
+            def _spawn(self, role: str, pid: int, args: list[str]) -> Child:
+                name = role if role in ("router", "scanner") else f"{role}-{pid}"
+                log_path = self.run_dir / "logs" / f"{name}.log"
+                log_path.parent.mkdir(parents=True, exist_ok=True)
+                env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+                with open(log_path, "wb") as out:
+                    proc = subprocess.Popen(net.wrap(name, [*bjot_command(), *args]), stdout=out,
+                                            stderr=subprocess.STDOUT, env=env, start_new_session=True)
+                return Child(role, pid, proc, log_path)
+
+            def start(self) -> None:
+                listen = [a for ep in net.router_listen(port) for a in ("--listen", ep)]
+                self.router = self._spawn("router", 0, ["router", *listen])
+                _wait_for_unix_socket(net.socket_dir / "router.sock", 15.0, self.router.proc)
+                common = ["--config", str(self.run_dir / "config.json"), "--connect", net.router_endpoint(port)]
+                self.children.append(self._spawn("scanner", 0, ["scanner", *common]))
+                for i in range(self.cfg.aps):
+                    self.children.append(self._spawn("ap", i, ["ap", "--id", str(i), *common]))
+                for i in range(self.cfg.robots):
+                    self.children.append(self._spawn("robot", i, ["robot", "--id", str(i), *common]))
+
+        launcher = NetnsLauncher(plan.child_config, run_dir, port=port, live=live and sys.stderr.isatty())
+        launcher.endpoint = net.launcher_endpoint  # the launcher's own session, from the host namespace
+        report = launcher.run()  # every child has exited when this returns
+        counters = net.counters()
+        links = {name: asdict(link) for name, link in net.links.items()}
+
+    tx, rx = app_bytes_by_node(launcher.metrics)
+    section = link_report(counters, tx, rx)
+    section["kernel_links"] = plan.kernel_links
+    section["topology"] = links
+    section["router_endpoint"] = f"tcp/{NetnsTopology([]).router_addr}:{port}"
+    report["netns"] = section
+    report["mission"]["config_bandwidth_kbps"] = {k: v.bandwidth_kbps for k, v in cfg.links.items()}
+    write_run_outputs(run_dir, report, world, launcher.metrics)
+    if not quiet:
+        print_report(report)
+        print(format_netns_table(section))
+        print(f"run folder: {run_dir}")
+    return report
+
+
+def format_netns_table(section: Mapping[str, Any]) -> str:
+    """A plain-text table of the veth counters against the application's counts."""
+    rows = [f"{'node':<12}{'rate kbit/s':>12}{'veth tx B':>12}{'app tx B':>12}{'tx wire/app':>12}"
+            f"{'veth rx B':>12}{'app rx B':>12}{'rx wire/app':>12}"]
+    for name, link in section.get("links", {}).items():
+        def num(key: str) -> str:
+            v = link.get(key)
+            return "-" if v is None else f"{v:g}" if isinstance(v, float) else str(v)
+
+        rows.append(f"{name:<12}{link['up_rate_kbit'] or 0:>12g}{num('tx_bytes'):>12}{num('app_tx_bytes'):>12}"
+                    f"{num('tx_wire_over_app'):>12}{num('rx_bytes'):>12}{num('app_rx_bytes'):>12}"
+                    f"{num('rx_wire_over_app'):>12}")
+    return "veth links (tx = node -> router)\n" + "\n".join(rows)

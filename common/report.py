@@ -1,0 +1,262 @@
+"""Build report.json from every process's final counters, write the run's CSVs and plots, print tables."""
+
+from __future__ import annotations
+
+import csv
+import json
+import statistics
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.config import MissionConfig
+from common.errors import BjotError
+from common.meter import check_balance, merge
+from common.world import World
+from robot.pathfinding import astar
+
+
+def path_quality(world: World, robot_metrics: list[dict[str, Any]]) -> dict[str, Any]:
+    """Success rate of the legs robots walked, and walked length / A* optimal length on the true map."""
+    ratios, reached, total = [], 0, 0
+    cache: dict[tuple[tuple[int, int], tuple[int, int]], float] = {}
+    for m in robot_metrics:
+        for leg in m.get("counters", {}).get("legs", []):
+            total += 1
+            if not leg["reached"]:
+                continue
+            reached += 1
+            start, goal = tuple(leg["start"]), tuple(leg["goal"])
+            if start == goal:
+                continue
+            key = (start, goal)
+            if key not in cache:
+                cache[key] = astar(world.grid, start, goal).length
+            optimal = cache[key]
+            if np.isfinite(optimal) and optimal > 0:
+                ratios.append(leg["length"] / optimal)
+    names = sorted({m.get("counters", {}).get("pathfinder", "?") for m in robot_metrics})
+    return {
+        "algorithm": ",".join(names),
+        "legs": total,
+        "success_rate": reached / total if total else 1.0,
+        "ratio_to_astar": statistics.median(ratios) if ratios else 1.0,
+        "ratio_p90": float(np.percentile(ratios, 90)) if ratios else 1.0,
+        "ratio_mean": statistics.fmean(ratios) if ratios else 1.0,
+    }
+
+
+def build_report(cfg: MissionConfig, world: World, metrics: dict[tuple[str, int], dict[str, Any]],
+                 launched: list[dict[str, Any]], wall_s: float, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """report.json (DESIGN §10) from the launcher's view and every process's metrics message."""
+    robots = [m for (role, _), m in sorted(metrics.items()) if role == "robot"]
+    aps = [m for (role, _), m in sorted(metrics.items()) if role == "ap"]
+    rescued_truth = sorted({v for m in robots for v in m["counters"].get("rescued", [])})
+    lead = next((m for m in aps if m["counters"].get("lead")), aps[0] if aps else None)
+    lead_c = lead["counters"] if lead else {}
+    out_of_energy = sorted(int(m["id"]) for m in robots if m["counters"].get("out_of_energy"))
+    processes = []
+    for p in launched:
+        m = metrics.get((p["role"], p["id"]))
+        processes.append({"role": p["role"], "id": p["id"], "pid": m["pid"] if m else p["pid"],
+                          "host": m["host"] if m else p.get("host", "localhost"), "reported": m is not None,
+                          "exit_code": p.get("exit_code")})
+    bytes_section = merge([m["bytes"] for m in metrics.values()])
+    plans = lead_c.get("plans", [])
+    first_plan = plans[0] if plans else {}
+    tasks_per_robot = [0] * cfg.robots
+    for m in robots:
+        tasks_per_robot[int(m["id"])] = len(m["counters"].get("rescued", []))
+    allocation = {
+        "algorithm": first_plan.get("algorithm", cfg.allocation.algorithm),
+        "total_travel": round(sum(m["counters"].get("distance", 0.0) for m in robots), 3),
+        "estimated_travel": first_plan.get("total_travel"),
+        "tasks_per_robot": tasks_per_robot,
+        "planned_tasks_per_robot": first_plan.get("tasks_per_robot"),
+        "plans": plans,
+    }
+    missing = [v for v in range(len(world.victims)) if v not in set(rescued_truth)]
+    report = {
+        "mission": {
+            "id": cfg.mission, "seed": cfg.seed, "robots": cfg.robots, "aps": cfg.aps,
+            "victims_total": len(world.victims), "victims_rescued": len(rescued_truth),
+            "stations": len(world.stations), "completed": not missing,
+            "robots_out_of_energy": len(out_of_energy), "robots_out_of_energy_ids": out_of_energy,
+            "wall_s": round(wall_s, 3),
+            "energy_used": round(sum(m["counters"].get("energy_used", 0.0) for m in robots), 3),
+            "steps": sum(m["counters"].get("steps", 0) for m in robots),
+            "victims_missed": {int(v): lead_c.get("given_up", {}).get(str(v), lead_c.get("given_up", {}).get(v,
+                               "not rescued when the mission stopped")) for v in missing},
+            "ap_victims_rescued": lead_c.get("victims_rescued"),
+            "duplicate_rescues": lead_c.get("duplicate_rescues", 0),
+            "map": {"width": world.width, "height": world.height, "kind": cfg.world.map or cfg.world.kind},
+        },
+        "processes": processes,
+        "bytes": bytes_section,
+        "bytes_balance_problems": check_balance(bytes_section),
+        "models": [m for ap in aps for m in ap["counters"].get("models", [])],
+        "allocation": allocation,
+        "paths": path_quality(world, robots),
+        "robots": [{"id": int(m["id"]), **{k: v for k, v in m["counters"].items() if k != "legs"}} for m in robots],
+    }
+    if extra:
+        report.update(extra)
+    return report
+
+
+def write_run_outputs(run_dir: Path, report: dict[str, Any], world: World,
+                      metrics: dict[tuple[str, int], dict[str, Any]]) -> None:
+    """report.json, bytes.csv, legs.csv and two PNGs (the mission map, bytes per type)."""
+    (run_dir / "report.json").write_text(json.dumps(report, indent=2, default=_json_default))
+    with open(run_dir / "bytes.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["kind", "name", "messages", "offered", "delivered", "dropped", "retransmitted"])
+        for link, c in report["bytes"]["by_link"].items():
+            w.writerow(["link", link, c["messages"], c["offered"], c["delivered"], c["dropped"], c["retransmitted"]])
+        for t, c in report["bytes"]["by_type"].items():
+            w.writerow(["type", t, c["messages"], c["bytes"], c.get("delivered", 0), c.get("dropped", 0),
+                        c.get("retransmitted", 0)])
+    with open(run_dir / "legs.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["robot", "target", "start_x", "start_y", "goal_x", "goal_y", "steps", "length", "reached",
+                    "detour"])
+        for (role, rid), m in sorted(metrics.items()):
+            if role != "robot":
+                continue
+            for leg in m["counters"].get("legs", []):
+                w.writerow([rid, leg["target"], *leg["start"], *leg["goal"], leg["steps"], leg["length"],
+                            leg["reached"], leg["detour"]])
+    _plot_mission(run_dir / "mission.png", report, world, metrics)
+    _plot_bytes(run_dir / "bytes.png", report)
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, set):
+        return sorted(o)
+    raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+def _plot_mission(path: Path, report: dict[str, Any], world: World,
+                  metrics: dict[tuple[str, int], dict[str, Any]]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 7))
+    ax.imshow(world.grid, cmap="Greys", origin="upper")
+    missed = {int(v) for v in report["mission"]["victims_missed"]}
+    colours = plt.cm.tab10.colors
+    for (role, rid), m in sorted(metrics.items()):
+        if role != "robot":
+            continue
+        for leg in m["counters"].get("legs", []):
+            ax.plot([leg["start"][0], leg["goal"][0]], [leg["start"][1], leg["goal"][1]],
+                    color=colours[rid % 10], lw=0.8, alpha=0.7)
+    v = world.victims
+    ok = np.array([i not in missed for i in range(len(v))], dtype=bool)
+    ax.scatter(v[ok, 0], v[ok, 1], c="tab:red", s=18, label="victim (rescued)")
+    if (~ok).any():
+        ax.scatter(v[~ok, 0], v[~ok, 1], c="black", marker="x", s=30, label="victim (missed)")
+    ax.scatter(world.stations[:, 0], world.stations[:, 1], c="tab:blue", marker="s", s=40, label="station")
+    ax.scatter(world.robot_starts[:, 0], world.robot_starts[:, 1], c="tab:green", marker="^", s=40,
+               label="robot start")
+    ms = report["mission"]
+    ax.set_title(f"mission {ms['id']}: {ms['victims_rescued']}/{ms['victims_total']} rescued, "
+                 f"{ms['wall_s']:.1f} s (lines: legs start→target)")
+    ax.legend(loc="upper right", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _plot_bytes(path: Path, report: dict[str, Any]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    types = report["bytes"]["by_type"]
+    names = list(types)
+    fig, ax = plt.subplots(figsize=(8, 4))
+    delivered = [types[n].get("delivered", 0) for n in names]
+    dropped = [types[n].get("dropped", 0) for n in names]
+    ax.bar(names, delivered, label="delivered")
+    ax.bar(names, dropped, bottom=delivered, label="dropped")
+    ax.set_yscale("symlog")
+    ax.set_ylabel("bytes")
+    ax.set_title("bytes offered per message type")
+    ax.legend()
+    plt.setp(ax.get_xticklabels(), rotation=30, ha="right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def load_report(run_dir: Path) -> dict[str, Any]:
+    path = run_dir / "report.json"
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise BjotError(f"{path} does not exist (is {run_dir} a finished run folder?)") from None
+    except (OSError, ValueError) as e:
+        raise BjotError(f"{path} cannot be read: {e}") from None
+
+
+def print_report(report: dict[str, Any]) -> None:
+    """The run's tables: mission, allocation and paths, bytes per link and per message type."""
+    from rich.console import Console
+    from rich.table import Table
+
+    console = Console()
+    ms = report["mission"]
+    t = Table(title=f"mission {ms['id']} (seed {ms['seed']})")
+    for col in ("robots", "aps", "victims", "rescued", "completed", "out of energy", "energy", "steps", "wall s"):
+        t.add_column(col, justify="right")
+    t.add_row(str(ms["robots"]), str(ms["aps"]), str(ms["victims_total"]), str(ms["victims_rescued"]),
+              str(ms["completed"]), str(ms["robots_out_of_energy"]), f"{ms.get('energy_used', 0):.1f}",
+              str(ms.get("steps", "")), f"{ms['wall_s']:.1f}")
+    console.print(t)
+    if ms.get("victims_missed"):
+        for v, why in ms["victims_missed"].items():
+            console.print(f"  victim {v} not rescued: {why}")
+    al, pa = report["allocation"], report["paths"]
+    t = Table(title="allocation and paths")
+    for col in ("allocator", "travel walked", "travel estimated", "tasks per robot", "pathfinder", "legs ok",
+                "ratio to A* (median)"):
+        t.add_column(col, justify="right")
+    est = al.get("estimated_travel")
+    t.add_row(str(al["algorithm"]), f"{al['total_travel']:.1f}", f"{est:.1f}" if est is not None else "-",
+              str(al["tasks_per_robot"]), str(pa["algorithm"]), f"{pa['success_rate']:.1%}",
+              f"{pa['ratio_to_astar']:.3f}")
+    console.print(t)
+    t = Table(title="bytes per link")
+    for col in ("link", "messages", "offered", "delivered", "dropped", "retransmitted"):
+        t.add_column(col, justify="right")
+    for link, c in report["bytes"]["by_link"].items():
+        t.add_row(link, str(c["messages"]), str(c["offered"]), str(c["delivered"]), str(c["dropped"]),
+                  str(c["retransmitted"]))
+    console.print(t)
+    t = Table(title="bytes per message type")
+    for col in ("type", "messages", "bytes", "delivered", "dropped", "retransmitted", "received", "malformed"):
+        t.add_column(col, justify="right")
+    for name, c in report["bytes"]["by_type"].items():
+        t.add_row(name, str(c["messages"]), str(c["bytes"]), str(c.get("delivered", 0)), str(c.get("dropped", 0)),
+                  str(c.get("retransmitted", 0)), str(c.get("received_bytes", 0)),
+                  str(c.get("malformed_messages", 0)))
+    console.print(t)
+    if report.get("models"):
+        t = Table(title="models")
+        for col in ("robot", "version", "codec", "bytes", "chunks", "lost", "filled", "weight RMSE"):
+            t.add_column(col, justify="right")
+        for m in report["models"]:
+            rmse = m.get("weight_rmse")
+            t.add_row(str(m["robot"]), str(m["version"]), m["codec"], str(m["bytes"]), str(m["chunks"]),
+                      str(m["lost"]), ", ".join(f"{k} {v}" for k, v in m["filled"].items() if v) or "-",
+                      f"{rmse:.2e}" if isinstance(rmse, float) else "-")
+        console.print(t)

@@ -1,0 +1,107 @@
+"""The loop every role process runs: read the inbox, do periodic work, stop on a control message
+or a signal, and report its counters to the launcher before it exits."""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import signal
+import socket
+import threading
+import time
+from typing import Any
+
+from common import wire
+from common.config import MissionConfig
+from common.transport import Inbound, Presence, ZenohBus
+from common.zenoh_cli import ZenohOptions
+
+log = logging.getLogger("bjot.role")
+
+
+class RoleProcess:
+    """Base of the scanner, AP and robot processes."""
+
+    role = "role"
+
+    def __init__(self, cfg: MissionConfig, pid: int, options: ZenohOptions) -> None:
+        self.cfg = cfg
+        self.pid = pid
+        self.bus = ZenohBus(cfg, self.role, pid, options)
+        self.keys = self.bus.keys
+        self.stop_requested = threading.Event()
+        self.started = time.monotonic()
+        self.stop_reason = ""
+        self.idle_wait_s = 0.05
+
+    # ----------------------------------------------------------------- hooks
+
+    def setup(self) -> None:
+        """Declare subscriptions, queryables and liveliness."""
+
+    def handle(self, item: Inbound | Presence) -> None:
+        """React to one inbound message or presence change."""
+
+    def tick(self) -> bool:
+        """Periodic work; return True while there is more to do at once (no idle wait)."""
+        return False
+
+    def counters(self) -> dict[str, Any]:
+        """Role-specific counters for the final report."""
+        return {}
+
+    # ----------------------------------------------------------------- loop
+
+    def run(self) -> int:
+        signal.signal(signal.SIGTERM, lambda *_: self.request_stop("SIGTERM"))
+        signal.signal(signal.SIGINT, lambda *_: self.request_stop("SIGINT"))
+        try:
+            self.bus.subscribe(self.keys.control())
+            self.setup()
+            self.bus.declare_alive()
+            while not self.stop_requested.is_set():
+                busy = self.tick()
+                self._drain(0.0 if busy else self.idle_wait_s)
+            self.finish()
+        finally:
+            self.bus.close()
+        return 0
+
+    def _drain(self, wait: float) -> None:
+        try:
+            item = self.bus.inbox.get(timeout=wait) if wait > 0 else self.bus.inbox.get_nowait()
+        except queue.Empty:
+            return
+        while True:
+            if isinstance(item, Inbound) and isinstance(item.message, wire.ControlMessage):
+                if item.message.kind.name == "stop":
+                    self.request_stop(item.message.reason or "stop")
+            self.handle(item)
+            try:
+                item = self.bus.inbox.get_nowait()
+            except queue.Empty:
+                return
+
+    def request_stop(self, reason: str) -> None:
+        if not self.stop_requested.is_set():
+            self.stop_reason = reason
+            self.stop_requested.set()
+
+    def finish(self) -> None:
+        """Flush what is still on the emulated links, then report the counters (unemulated)."""
+        self.bus.flush(timeout=5.0)
+        report = {
+            "role": self.role,
+            "id": self.pid,
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "wall_s": round(time.monotonic() - self.started, 3),
+            "stop_reason": self.stop_reason,
+            "bytes": self.bus.meter.snapshot(),
+            "counters": self.counters(),
+        }
+        msg = wire.MetricsMessage(role=self.role, role_id=self.pid, pid=os.getpid(), host=socket.gethostname(),
+                                  counters=report)
+        self.bus.publish_direct(self.keys.metrics(self.role, self.pid), msg)
+        time.sleep(0.2)  # let Zenoh hand the last put to the router before the session closes

@@ -1,0 +1,273 @@
+"""The Zenoh session wrapper every role uses: key expressions, the link emulator on every send,
+the byte meter, BLOCK congestion control, liveliness, and an inbox the role's loop reads.
+
+Callbacks only decode and queue (zenoh-python guidance); role logic runs in the role's thread.
+A malformed message is counted per type and dropped; the process carries on.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import zlib
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import zenoh
+
+from common import wire
+from common.config import MissionConfig
+from common.meter import ByteMeter
+from common.netem import LinkEmulator, Verdict
+from common.zenoh_cli import ZenohOptions, open_session
+
+log = logging.getLogger("bjot.transport")
+
+#: Key suffix → (receiver role) for byte accounting of puts. The sender role is the process's own.
+RECEIVER_BY_KEY = {
+    "poi": "ap",
+    "status": "ap",
+    "event": "ap",
+    "knowledge": "ap",
+    "tasks": "robot",
+    "manifest": "ap",
+    "chunk": "ap",
+    "plan": "ap",
+    "metrics": "launcher",
+    "control": "any",
+}
+
+
+class Keys:
+    """Key expressions of DESIGN §3 for one mission."""
+
+    def __init__(self, mission: str) -> None:
+        self.root = f"bjot/{mission}"
+
+    def poi(self) -> str:
+        return f"{self.root}/poi"
+
+    def robot(self, rid: int | str, leaf: str) -> str:
+        return f"{self.root}/robot/{rid}/{leaf}"
+
+    def model_manifest(self, rid: int | str, version: int | str) -> str:
+        return f"{self.root}/robot/{rid}/model/{version}/manifest"
+
+    def model_chunk(self, rid: int | str, version: int | str, index: int | str) -> str:
+        return f"{self.root}/robot/{rid}/model/{version}/{index}"
+
+    def ap(self, aid: int | str, leaf: str) -> str:
+        return f"{self.root}/ap/{aid}/{leaf}"
+
+    def metrics(self, role: str, pid: int | str) -> str:
+        return f"{self.root}/metrics/{role}/{pid}"
+
+    def alive(self, role: str, pid: int | str) -> str:
+        return f"{self.root}/alive/{role}/{pid}"
+
+    def control(self) -> str:
+        return f"{self.root}/control"
+
+
+@dataclass
+class Inbound:
+    """A decoded message as the role's loop sees it."""
+
+    key: str
+    message: Any
+
+
+@dataclass
+class Presence:
+    """A liveliness change: a role's process appeared (alive=True) or vanished."""
+
+    role: str
+    pid: int
+    alive: bool
+
+
+class Bus(Protocol):
+    """The narrow transport interface role logic depends on (a fake ships in common.testing)."""
+
+    keys: Keys
+    inbox: queue.Queue
+
+    def publish(self, key: str, message: Any, receiver: str | None = None, retransmit: bool = False) -> bool: ...
+
+    def subscribe(self, key_expr: str) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class ZenohBus:
+    """A role's Zenoh session with emulated, metered sends and a decoding inbox."""
+
+    def __init__(self, cfg: MissionConfig, role: str, pid: int, options: ZenohOptions,
+                 meter: ByteMeter | None = None, inbox_limit: int = 10_000) -> None:
+        self.cfg = cfg
+        self.role = role
+        self.pid = pid
+        self.keys = Keys(cfg.mission)
+        self.meter = meter or ByteMeter()
+        # Bounded: a flood cannot grow memory without limit; overflow is counted and dropped.
+        self.inbox: queue.Queue[Inbound | Presence] = queue.Queue(maxsize=inbox_limit)
+        self.session = open_session(options)
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._emulators: dict[str, LinkEmulator] = {}
+        self._lock = threading.Lock()
+        self._handles: list[Any] = []
+        self._closed = False
+
+    # ----------------------------------------------------------------- sending
+
+    def link_name(self, key: str, receiver: str | None = None) -> str:
+        leaf = key.rsplit("/", 1)[-1]
+        if receiver is None:
+            receiver = RECEIVER_BY_KEY.get(leaf, "ap" if "/model/" in key else "any")
+        return self.cfg.link_for(self.role, receiver)
+
+    def emulator(self, link: str) -> LinkEmulator:
+        with self._lock:
+            if link not in self._emulators:
+                profile = self.cfg.links[link]
+                seed = zlib.crc32(f"{self.cfg.seed}/{self.role}/{self.pid}/{link}".encode())
+                self._emulators[link] = LinkEmulator(profile, seed=seed, name=link, meter=self.meter)
+            return self._emulators[link]
+
+    def _publisher(self, key: str) -> zenoh.Publisher:
+        with self._lock:
+            pub = self._publishers.get(key)
+            if pub is None:
+                # BLOCK: the emulator, not Zenoh, decides what is lost (DESIGN §11).
+                pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+                self._publishers[key] = pub
+            return pub
+
+    def publish(self, key: str, message: Any, receiver: str | None = None, retransmit: bool = False) -> bool:
+        """Encode and send through the link's emulator; returns False if the emulator dropped it."""
+        payload = wire.encode(message)
+        link = self.link_name(key, receiver)
+        pub = self._publisher(key)
+        verdict = self.emulator(link).submit(payload, pub.put, wire.message_type_name(message),
+                                             retransmit=retransmit)
+        return verdict is Verdict.ACCEPTED
+
+    def publish_direct(self, key: str, message: Any) -> None:
+        """Send without emulation or counting: only for the final metrics report, taken after the last count."""
+        self._publisher(key).put(wire.encode(message))
+
+    def publish_raw(self, key: str, payload: bytes, msg_type: str, receiver: str | None = None) -> bool:
+        """Send bytes as they are (tests use it to put malformed messages on the wire)."""
+        link = self.link_name(key, receiver)
+        return self.emulator(link).submit(payload, self._publisher(key).put, msg_type) is Verdict.ACCEPTED
+
+    # ----------------------------------------------------------------- receiving
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        data = sample.payload.to_bytes()
+        try:
+            message = wire.decode(data)
+        except wire.WireError as e:
+            self.meter.count_malformed(_type_from_key(key), len(data))
+            log.warning("dropped malformed message on %s (%d bytes): %s", key, len(data), e)
+            return
+        self.meter.count_received(wire.message_type_name(message), len(data))
+        self._enqueue(Inbound(key, message))
+
+    def _enqueue(self, item: Inbound | Presence) -> None:
+        try:
+            self.inbox.put_nowait(item)
+        except queue.Full:
+            self.meter.count_malformed("inbox_overflow", 0)
+
+    def subscribe(self, key_expr: str) -> None:
+        self._handles.append(self.session.declare_subscriber(key_expr, self._on_sample))
+
+    def serve(self, key_expr: str, handler: Callable[[str, bytes | None], list[tuple[str, Any]]],
+              receiver: str = "ap", retransmit_replies: bool = False) -> None:
+        """A queryable: `handler(key, payload)` returns (key, message) replies, sent through the emulator.
+
+        `retransmit_replies` counts the replies as retransmissions (model chunk repair)."""
+
+        def on_query(query: zenoh.Query) -> None:
+            payload = query.payload.to_bytes() if query.payload is not None else None
+            try:
+                replies = handler(str(query.key_expr), payload)
+            except wire.WireError as e:
+                self.meter.count_malformed("query", len(payload or b""))
+                log.warning("bad query on %s: %s", query.key_expr, e)
+                return
+            link = self.cfg.link_for(self.role, receiver)
+            for key, message in replies:
+                data = wire.encode(message)
+                # The closure keeps the query alive until the emulator delivers the reply at its time.
+                self.emulator(link).submit(data, lambda d, k=key, q=query: q.reply(k, d),
+                                           wire.message_type_name(message), retransmit=retransmit_replies)
+
+        self._handles.append(self.session.declare_queryable(key_expr, on_query))
+
+    def query(self, key: str, payload: Any | None = None, timeout: float = 2.0) -> list[Inbound]:
+        """A Zenoh get; decoded replies (malformed ones counted and dropped)."""
+        data = wire.encode(payload) if payload is not None else None
+        out: list[Inbound] = []
+        replies = self.session.get(key, payload=data, timeout=timeout,
+                                   consolidation=zenoh.ConsolidationMode.NONE)
+        for reply in replies:
+            if reply.ok is None:
+                continue
+            raw = reply.ok.payload.to_bytes()
+            try:
+                msg = wire.decode(raw)
+            except wire.WireError as e:
+                self.meter.count_malformed(_type_from_key(str(reply.ok.key_expr)), len(raw))
+                log.warning("dropped malformed reply on %s: %s", reply.ok.key_expr, e)
+                continue
+            self.meter.count_received(wire.message_type_name(msg), len(raw))
+            out.append(Inbound(str(reply.ok.key_expr), msg))
+        return out
+
+    # ----------------------------------------------------------------- presence
+
+    def declare_alive(self) -> None:
+        self._handles.append(self.session.liveliness().declare_token(self.keys.alive(self.role, self.pid)))
+
+    def watch_presence(self, role: str = "*") -> None:
+        def on_change(sample: zenoh.Sample) -> None:
+            parts = str(sample.key_expr).split("/")
+            try:
+                presence = Presence(parts[-2], int(parts[-1]), sample.kind == zenoh.SampleKind.PUT)
+            except (ValueError, IndexError):
+                return
+            self._enqueue(presence)
+
+        expr = f"{self.keys.root}/alive/{role}/*"
+        self._handles.append(self.session.liveliness().declare_subscriber(expr, on_change, history=True))
+
+    # ----------------------------------------------------------------- shutdown
+
+    def flush(self, timeout: float = 30.0) -> None:
+        for emu in list(self._emulators.values()):
+            emu.close(flush=True, timeout=timeout)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for emu in list(self._emulators.values()):
+            emu.close(flush=False, timeout=1.0)
+        for h in self._handles:
+            try:
+                h.undeclare()
+            except Exception:  # already gone with the session; nothing to do
+                pass
+        self.session.close()
+
+
+def _type_from_key(key: str) -> str:
+    leaf = key.rsplit("/", 1)[-1]
+    if "/model/" in key:
+        return "model_manifest" if leaf == "manifest" else "model_chunk"
+    return leaf if leaf in RECEIVER_BY_KEY else "unknown"

@@ -1,0 +1,525 @@
+"""MHDQN (paper §III-B, Algorithm 2) and the single-head DQN baseline, trained vectorised.
+
+Network: a shared trunk of three 256-unit ReLU layers. MHDQN puts one output layer of size
+m = V + S per robot on it; robot i's Q-values come from head i applied to robot i's own state.
+The DQN baseline (paper §IV-A) has one output layer of size m × N_r over one team state; slice i
+is robot i's Q-values, trained as one agent on the team reward (the mean of the robots' rewards).
+
+Training (Algorithm 2): ε-greedy from 0.9 to 0.01 over 100k env steps, replay (preallocated
+numpy ring buffers) starting once it holds 10 × batch transitions, Adam lr 1e-4, batch 32 per
+head, MSE on the TD error against a target network synced every 100 updates.
+
+- ``head_update="sequential"``: exactly Algorithm 2: per training step, for each robot i one
+  batch of its transitions, one Adam step on the trunk and head i (the trunk moves N_r times,
+  each head once).
+- ``head_update="fused"`` (default, faster): the same N_r batches and per-head MSE losses,
+  summed into one backward pass and one Adam step: every head gets its own gradient once and the
+  trunk the sum of the N_r gradients.
+
+Speed: `n_envs` episodes stepped together (numpy), one forward pass for all heads of all envs,
+`updates_per_step` training steps per vectorised step.
+
+The greedy rollout of the trained net gives each robot's task sequence; it masks only the
+actions the paper's rules reject (−100, stay) or that cannot do any work (a victim already
+visited, a no-op station with a full battery). Victims the policy leaves are handed to the greedy
+allocator from the robots' final states (`repair`) and recorded in `Allocation.info`.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from edge.allocation.base import Allocation, AllocationProblem, sequence_cost, unreachable_victims
+from edge.allocation.env import AllocationEnv, EnvConfig
+
+
+@dataclass
+class TrainConfig:
+    lr: float = 1e-4
+    batch_size: int = 32  # per head
+    gamma: float = 0.9
+    eps_start: float = 0.9
+    eps_end: float = 0.01
+    eps_decay_steps: int = 100_000  # env steps (one step = every robot acts once in one episode)
+    learning_starts_factor: int = 10  # replay must hold this × batch_size transitions
+    target_sync: int = 100  # updates between target-network syncs
+    buffer_size: int = 20_000  # transitions per robot
+    hidden: int = 256
+    n_envs: int = 16
+    updates_per_step: float = 1.0  # training steps per vectorised step (fractions allowed)
+    head_update: str = "fused"  # "fused" or "sequential" (Algorithm 2 literally)
+    total_steps: int = 120_000  # env steps
+    time_budget_s: float | None = None
+    threads: int = 2
+    fused_adam: bool = True
+
+
+# --------------------------------------------------------------------------- networks
+
+
+class QNet(nn.Module):
+    """Shared 3×hidden trunk; `multi_head`: one Linear(hidden, m) per robot, else one Linear(hidden, m × N)."""
+
+    def __init__(self, obs_dim: int, n_actions: int, n_robots: int, multi_head: bool, hidden: int = 256) -> None:
+        super().__init__()
+        self.multi_head, self.n_actions, self.n_robots = multi_head, n_actions, n_robots
+        self.trunk = nn.Sequential(
+            nn.Linear(obs_dim, hidden), nn.ReLU(),
+            nn.Linear(hidden, hidden), nn.ReLU(),
+            nn.Linear(hidden, hidden), nn.ReLU(),
+        )
+        if multi_head:
+            self.heads = nn.ModuleList(nn.Linear(hidden, n_actions) for _ in range(n_robots))
+        else:
+            self.out = nn.Linear(hidden, n_actions * n_robots)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Multi-head: x (..., N, d) → (..., N, m), head i on x[..., i, :]. Single: x (..., d) → (..., N, m)."""
+        h = self.trunk(x)
+        if not self.multi_head:
+            return self.out(h).reshape(*h.shape[:-1], self.n_robots, self.n_actions)
+        w = torch.stack([hd.weight for hd in self.heads])  # (N, m, H)
+        b = torch.stack([hd.bias for hd in self.heads])  # (N, m)
+        return torch.einsum("...nk,nmk->...nm", h, w) + b
+
+    def head(self, x: torch.Tensor, robot: int) -> torch.Tensor:
+        """Head `robot` only (multi-head): x (..., d) → (..., m)."""
+        return self.heads[robot](self.trunk(x))
+
+
+# --------------------------------------------------------------------------- replay
+
+
+class Replay:
+    """Preallocated ring buffer of (s, a, r, s', terminal); `per_robot` stores N slots per step."""
+
+    def __init__(self, capacity: int, obs_shape: tuple[int, ...], n_robots: int, team: bool) -> None:
+        self.capacity, self.team = capacity, team
+        self.obs = np.zeros((capacity, *obs_shape), dtype=np.float32)
+        self.next_obs = np.zeros((capacity, *obs_shape), dtype=np.float32)
+        self.actions = np.zeros((capacity, n_robots), dtype=np.int64)
+        self.rewards = np.zeros((capacity,) if team else (capacity, n_robots), dtype=np.float32)
+        self.terminal = np.zeros(capacity, dtype=np.float32)
+        self.size = 0
+        self.ptr = 0
+
+    def add(self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, next_obs: np.ndarray,
+            terminal: np.ndarray) -> None:
+        k = len(obs)
+        idx = (self.ptr + np.arange(k)) % self.capacity
+        self.obs[idx], self.actions[idx], self.rewards[idx] = obs, actions, rewards
+        self.next_obs[idx], self.terminal[idx] = next_obs, terminal
+        self.ptr = int((self.ptr + k) % self.capacity)
+        self.size = min(self.capacity, self.size + k)
+
+
+# --------------------------------------------------------------------------- trainer
+
+
+@dataclass
+class TrainResult:
+    history: list[dict[str, float]] = field(default_factory=list)  # one row per finished episode
+    env_steps: int = 0
+    updates: int = 0
+    wall_s: float = 0.0
+
+
+class Trainer:
+    """Trains MHDQN (`multi_head=True`) or the single-head DQN on an `AllocationEnv`."""
+
+    def __init__(self, env: AllocationEnv, multi_head: bool = True, config: TrainConfig | None = None,
+                 seed: int = 0) -> None:
+        self.env, self.multi_head = env, multi_head
+        self.cfg = config or TrainConfig()
+        if self.cfg.head_update not in ("fused", "sequential"):
+            raise ValueError(f"head_update must be 'fused' or 'sequential', not {self.cfg.head_update!r}")
+        torch.set_num_threads(max(1, min(2, self.cfg.threads)))
+        torch.manual_seed(seed)
+        self.rng = np.random.default_rng([seed, 77])
+        n, m = env.n_robots, env.n_actions
+        obs_dim = env.obs_dim if multi_head else env.joint_obs_dim
+        self.q = QNet(obs_dim, m, n, multi_head, self.cfg.hidden)
+        self.target = copy.deepcopy(self.q)
+        self.opt = self._optimizer()
+        shape = (n, env.obs_dim) if multi_head else (env.joint_obs_dim,)
+        self.replay = Replay(self.cfg.buffer_size, shape, n, team=not multi_head)
+        self.env_steps = 0
+        self.updates = 0
+        self.episodes = 0
+
+    def _optimizer(self) -> torch.optim.Optimizer:
+        try:
+            return torch.optim.Adam(self.q.parameters(), lr=self.cfg.lr, fused=self.cfg.fused_adam)
+        except (RuntimeError, TypeError):  # fused Adam not available on this build
+            return torch.optim.Adam(self.q.parameters(), lr=self.cfg.lr)
+
+    def reset_for(self, env: AllocationEnv, eps_start: float | None = None) -> None:
+        """Continue training the same weights on another env of the same shape (further training)."""
+        if (env.obs_dim, env.n_actions, env.n_robots) != (self.env.obs_dim, self.env.n_actions, self.env.n_robots):
+            raise ValueError("further training needs an env of the same shape")
+        self.env = env
+        shape = self.replay.obs.shape[1:]
+        self.replay = Replay(self.cfg.buffer_size, shape, env.n_robots, team=not self.multi_head)
+        self.env_steps = 0
+        if eps_start is not None:
+            self.cfg = replace(self.cfg, eps_start=eps_start)
+
+    # -- acting
+    def epsilon(self) -> float:
+        c = self.cfg
+        frac = min(1.0, self.env_steps / max(1, c.eps_decay_steps))
+        return c.eps_start + (c.eps_end - c.eps_start) * frac
+
+    def _state(self) -> np.ndarray:
+        return self.env.obs() if self.multi_head else self.env.joint_obs()
+
+    @torch.inference_mode()
+    def q_values(self, state: np.ndarray) -> np.ndarray:
+        """(B, N, m) Q-values for a batch of states, all heads in one forward pass."""
+        return self.q(torch.from_numpy(np.ascontiguousarray(state))).numpy()
+
+    def act(self, state: np.ndarray, eps: float) -> np.ndarray:
+        q = self.q_values(state)
+        actions = q.argmax(axis=-1)
+        explore = self.rng.random(actions.shape) < eps
+        if explore.any():
+            actions[explore] = self.rng.integers(0, self.env.n_actions, size=int(explore.sum()))
+        return actions
+
+    # -- learning
+    def _sample(self, k: int, per_robot: bool) -> np.ndarray:
+        n = self.env.n_robots
+        return self.rng.integers(0, self.replay.size, size=(n, k) if per_robot else k)
+
+    def _td_fused(self) -> float:
+        rp, b, n = self.replay, self.cfg.batch_size, self.env.n_robots
+        idx = self._sample(b, per_robot=True)  # (N, B)
+        ar = np.arange(n)[:, None]
+        obs = torch.from_numpy(rp.obs[idx, ar])  # (N, B, d)
+        nxt = torch.from_numpy(rp.next_obs[idx, ar])
+        act = torch.from_numpy(rp.actions[idx, ar])  # (N, B)
+        rew = torch.from_numpy(rp.rewards[idx, ar])
+        term = torch.from_numpy(rp.terminal[idx])
+        # (B, N, d): column i holds robot i's batch, which QNet sends through head i.
+        q = self.q(obs.transpose(0, 1))  # (B, N, m)
+        with torch.no_grad():
+            t_max = self.target(nxt.transpose(0, 1)).max(-1).values  # (B, N)
+        q_sa = q.gather(-1, act.transpose(0, 1).unsqueeze(-1)).squeeze(-1)  # (B, N)
+        y = rew.transpose(0, 1) + self.cfg.gamma * (1.0 - term.transpose(0, 1)) * t_max
+        loss = ((q_sa - y) ** 2).mean(dim=0).sum()
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        return float(loss.detach())
+
+    def _td_sequential(self) -> float:
+        rp, b, total = self.replay, self.cfg.batch_size, 0.0
+        for i in range(self.env.n_robots):
+            idx = self._sample(b, per_robot=False)
+            obs = torch.from_numpy(rp.obs[idx, i])
+            nxt = torch.from_numpy(rp.next_obs[idx, i])
+            act = torch.from_numpy(rp.actions[idx, i])
+            q_sa = self.q.head(obs, i).gather(-1, act[:, None]).squeeze(-1)
+            with torch.no_grad():
+                y = torch.from_numpy(rp.rewards[idx, i]) + self.cfg.gamma * (
+                    1.0 - torch.from_numpy(rp.terminal[idx])) * self.target.head(nxt, i).max(-1).values
+            loss = ((q_sa - y) ** 2).mean()
+            self.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            self.opt.step()
+            total += float(loss.detach())
+        return total
+
+    def _td_team(self) -> float:
+        rp, b = self.replay, self.cfg.batch_size
+        idx = self._sample(b, per_robot=False)
+        obs, nxt = torch.from_numpy(rp.obs[idx]), torch.from_numpy(rp.next_obs[idx])
+        act = torch.from_numpy(rp.actions[idx])  # (B, N)
+        q_sa = self.q(obs).gather(-1, act.unsqueeze(-1)).squeeze(-1)  # (B, N)
+        with torch.no_grad():
+            nxt_max = self.target(nxt).max(-1).values  # (B, N)
+            y = torch.from_numpy(rp.rewards[idx])[:, None] + self.cfg.gamma * (
+                1.0 - torch.from_numpy(rp.terminal[idx]))[:, None] * nxt_max
+        loss = ((q_sa - y) ** 2).mean()
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        return float(loss.detach())
+
+    def update(self) -> float:
+        if not self.multi_head:
+            loss = self._td_team()
+        elif self.cfg.head_update == "sequential":
+            loss = self._td_sequential()
+        else:
+            loss = self._td_fused()
+        self.updates += 1
+        if self.updates % self.cfg.target_sync == 0:
+            self.target.load_state_dict(self.q.state_dict())
+        return loss
+
+    def train(self, total_steps: int | None = None, time_budget_s: float | None = None,
+              callback: Callable[[dict[str, float]], None] | None = None) -> TrainResult:
+        """Run until `total_steps` env steps or `time_budget_s` seconds; one history row per finished episode."""
+        c, env = self.cfg, self.env
+        total_steps = c.total_steps if total_steps is None else total_steps
+        budget = c.time_budget_s if time_budget_s is None else time_budget_s
+        result = TrainResult()
+        start = time.perf_counter()
+        learn_after = c.learning_starts_factor * c.batch_size
+        credit = 0.0
+        state = self._state()
+        target_steps = self.env_steps + total_steps
+        while self.env_steps < target_steps:
+            eps = self.epsilon()
+            actions = self.act(state, eps)
+            rewards, term, trunc, info = env.step(actions)
+            nxt = self._state()
+            if self.multi_head:
+                self.replay.add(state, actions, rewards, nxt, term)
+            else:
+                self.replay.add(state, actions, rewards.mean(axis=1), nxt, term)
+            self.env_steps += env.n_envs
+            if "done_envs" in info:
+                wall = time.perf_counter() - start
+                for r, k in zip(info["episode_reward"], info["episode_rescued"], strict=True):
+                    self.episodes += 1
+                    row = {"episode": self.episodes, "env_steps": self.env_steps, "wall_s": wall,
+                           "reward": float(r), "rescued": int(k), "epsilon": eps}
+                    result.history.append(row)
+                    if callback:
+                        callback(row)
+                env.reset(info["done_envs"])
+                nxt = self._state()
+            state = nxt
+            if self.replay.size >= learn_after:
+                credit += c.updates_per_step
+                while credit >= 1.0:
+                    self.update()
+                    credit -= 1.0
+            if budget is not None and time.perf_counter() - start >= budget:
+                break
+        result.env_steps, result.updates = self.env_steps, self.updates
+        result.wall_s = time.perf_counter() - start
+        return result
+
+    @torch.inference_mode()
+    def greedy_reward(self, episodes: int = 16, seed: int = 1) -> float:
+        """Average reward per agent per step of greedy (ε = 0) episodes on fresh random starts."""
+        env = self.env
+        probe = AllocationEnv(env.victims, env.stations, env.n_robots, n_envs=episodes, config=env.config,
+                              cost=env.cost, extent=tuple(env.extent), rescue_costs=env.budget,
+                              start_pool=getattr(env, "start_pool", None), seed=seed)
+        done = np.zeros(episodes, dtype=bool)
+        out = np.zeros(episodes)
+        state_fn = probe.obs if self.multi_head else probe.joint_obs
+        for _ in range(probe.max_steps):
+            _, term, trunc, info = probe.step(self.q_values(state_fn()).argmax(-1))
+            if "done_envs" in info:
+                fresh = ~done[info["done_envs"]]
+                out[info["done_envs"][fresh]] = info["episode_reward"][fresh]
+                done[info["done_envs"]] = True
+            if done.all():
+                break
+        return float(out.mean())
+
+
+# --------------------------------------------------------------------------- plateau
+
+
+def smooth(values: np.ndarray, window: int) -> np.ndarray:
+    """Trailing moving average."""
+    values = np.asarray(values, dtype=np.float64)
+    if len(values) == 0:
+        return values
+    c = np.cumsum(np.insert(values, 0, 0.0))
+    out = np.empty(len(values))
+    for i in range(len(values)):
+        lo = max(0, i + 1 - window)
+        out[i] = (c[i + 1] - c[lo]) / (i + 1 - lo)
+    return out
+
+
+def plateau(history: list[dict[str, float]], window: int = 200, tol: float = 0.05) -> dict[str, float]:
+    """The smoothed reward's final value and the first episode/time from which it stays within
+    `tol` × (final − first) of it (or within 1 reward unit if the curve is flat)."""
+    if not history:
+        return {"final": math.nan, "episode": math.nan, "wall_s": math.nan, "env_steps": math.nan}
+    r = smooth(np.array([h["reward"] for h in history]), window)
+    final = float(np.mean(r[-max(1, window // 2):]))
+    band = max(1.0, tol * abs(final - float(r[0])))
+    outside = np.flatnonzero(np.abs(r - final) > band)
+    i = int(outside[-1] + 1) if outside.size else 0
+    i = min(i, len(history) - 1)
+    return {"final": final, "episode": float(history[i]["episode"]), "wall_s": float(history[i]["wall_s"]),
+            "env_steps": float(history[i]["env_steps"])}
+
+
+# --------------------------------------------------------------------------- rollout
+
+
+def rollout(trainer: Trainer, problem: AllocationProblem, repair: bool = True,
+            max_steps: int | None = None) -> Allocation:
+    """Greedy rollout of the trained net from the problem's real robot states → task sequences."""
+    from edge.allocation.greedy import GreedyAllocator
+
+    env0 = trainer.env
+    n, v = problem.n_robots, problem.n_victims
+    cfg = replace(env0.config, b_re=problem.b_re, rescue="budget")
+    env = AllocationEnv(problem.victims, problem.stations, n, n_envs=1, config=cfg, cost=problem.cost,
+                        extent=tuple(env0.extent), rescue_costs=problem.rescue_vector()[:v],
+                        start_pool=problem.robot_positions, seed=0)
+    rows = problem.distances()[problem.n_targets:]
+    env.set_state(0, problem.robot_positions, problem.robot_energy, problem.visited, dist_rows=rows)
+    reasons = unreachable_victims(problem)
+    seqs: list[list[int]] = [[] for _ in range(n)]
+    active = np.ones(n, dtype=bool)
+    wanted = ~problem.visited.copy()
+    for i in reasons:
+        wanted[i] = False
+    limit = max_steps or (3 * (v + problem.n_stations) + 4 * n)
+    picks = masked = 0
+    for _ in range(limit):
+        if not (wanted & ~env.visited[0]).any() or not active.any():
+            break
+        for r in range(n):
+            if not active[r] or not (wanted & ~env.visited[0]).any():
+                continue
+            state = env.obs() if trainer.multi_head else env.joint_obs()
+            q = trainer.q_values(state)[0, r]
+            mask = env.action_masks()[0, r]
+            mask[:v] &= ~env.visited[0]
+            noop = env.is_station & (env.cur_dist[0, r] <= 0.0) & (env.energy[0, r] >= env.full - 1e-9)
+            mask &= ~noop
+            if not mask.any():
+                active[r] = False
+                continue
+            best = int(np.argmax(q))
+            a = int(np.argmax(np.where(mask, q, -np.inf)))
+            picks += 1
+            masked += int(best != a)
+            env.step_robot(r, np.array([a]), envs=np.array([0]))
+            seqs[r].append(a)
+    # Stations after a robot's last victim do no work: drop them.
+    for s in seqs:
+        while s and s[-1] >= v:
+            s.pop()
+    info: dict[str, Any] = {"policy_picks": picks, "masked_picks": masked, "repaired": 0}
+    left = wanted & ~env.visited[0]
+    unassigned = dict(reasons)
+    if left.any():
+        if repair:
+            energies, positions = _replay_states(problem, seqs)
+            sub = replace(problem, robot_positions=positions, robot_energy=energies,
+                          visited=~left, robot_ids=None)
+            sub._dist = None
+            extra = GreedyAllocator().allocate(sub)
+            for r in range(n):
+                seqs[r].extend(extra.sequences[r])
+            info["repaired"] = int(left.sum()) - len(extra.unassigned)
+            unassigned.update(extra.reasons)
+        else:
+            for i in np.flatnonzero(left):
+                unassigned[int(i)] = f"victim {int(i)}: the policy did not assign it within {limit} steps"
+    return Allocation(
+        algorithm="mhdqn" if trainer.multi_head else "dqn",
+        sequences=seqs,
+        estimated_cost=[sequence_cost(problem, r, s) for r, s in enumerate(seqs)],
+        unassigned=sorted(unassigned),
+        reasons=unassigned,
+        info=info,
+    )
+
+
+def _replay_states(problem: AllocationProblem, seqs: list[list[int]]) -> tuple[np.ndarray, np.ndarray]:
+    """Each robot's battery and position after its sequence."""
+    targets = problem.targets()
+    dist = problem.distances()
+    energies = problem.robot_energy.copy()
+    positions = problem.robot_positions.copy()
+    for r, seq in enumerate(seqs):
+        row, e = problem.robot_row(r), float(energies[r])
+        for t in seq:
+            e = problem.full_energy if problem.is_station(t) else e - float(dist[row, t]) - problem.rescue_of(t)
+            row = t
+        energies[r] = e
+        if seq:
+            positions[r] = targets[seq[-1]]
+    return energies, positions
+
+
+# --------------------------------------------------------------------------- allocator
+
+
+@dataclass
+class DQNAllocator:
+    """MHDQN (`multi_head=True`, registry "mhdqn") or the single-head DQN ("dqn") behind `Allocator`.
+
+    `allocate` trains on the problem's victims/stations/cost (random robot starts, full batteries)
+    for `config.total_steps` env steps or `config.time_budget_s`, then rolls out greedily from the
+    real robot states. With `warm_start`, a later call on a problem of the same shape continues
+    from the previous weights (further training, e.g. on a path-length cost) with `fine_tune_steps`.
+    """
+
+    multi_head: bool = True
+    config: TrainConfig = field(default_factory=TrainConfig)
+    extent: tuple[float, float] | None = None
+    rescue: str = "budget"
+    repair: bool = True
+    warm_start: bool = True
+    fine_tune_steps: int = 30_000
+    fine_tune_eps: float = 0.3
+    name: str = "mhdqn"
+    trainer: Trainer | None = field(default=None, repr=False)
+    last_train: TrainResult | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.config, dict):
+            self.config = TrainConfig(**self.config)
+        self.name = "mhdqn" if self.multi_head else "dqn"
+
+    def make_env(self, problem: AllocationProblem, seed: int) -> AllocationEnv:
+        cfg = EnvConfig(b_re=problem.b_re, full_energy=problem.full_energy, rescue=self.rescue)
+        return AllocationEnv(problem.victims, problem.stations, problem.n_robots, n_envs=self.config.n_envs,
+                             config=cfg, cost=problem.cost, extent=self.extent,
+                             rescue_costs=problem.rescue_vector()[: problem.n_victims],
+                             robot_positions=problem.robot_positions, seed=seed)
+
+    def train(self, problem: AllocationProblem, seed: int = 0) -> TrainResult:
+        env = self.make_env(problem, seed)
+        t = self.trainer
+        if self.warm_start and t is not None and (t.env.obs_dim, t.env.n_actions, t.env.n_robots) == (
+                env.obs_dim, env.n_actions, env.n_robots):
+            t.reset_for(env, eps_start=self.fine_tune_eps)
+            t.cfg = replace(t.cfg, eps_decay_steps=max(1, self.fine_tune_steps // 2))
+            self.last_train = t.train(total_steps=self.fine_tune_steps)
+        else:
+            self.trainer = Trainer(env, multi_head=self.multi_head, config=self.config, seed=seed)
+            self.last_train = self.trainer.train()
+        return self.last_train
+
+    def allocate(self, problem: AllocationProblem, seed: int = 0) -> Allocation:
+        if problem.n_victims == 0 or (problem.visited.all() if problem.n_victims else True):
+            reasons = unreachable_victims(problem)
+            return Allocation(self.name, [[] for _ in range(problem.n_robots)], [0.0] * problem.n_robots,
+                              sorted(reasons), reasons)
+        t0 = time.perf_counter()
+        result = self.train(problem, seed)
+        assert self.trainer is not None
+        alloc = rollout(self.trainer, problem, repair=self.repair)
+        alloc.algorithm = self.name
+        alloc.info.update({"train_s": result.wall_s, "env_steps": result.env_steps, "updates": result.updates,
+                           "episodes": len(result.history), "total_s": time.perf_counter() - t0,
+                           "config": asdict(self.trainer.cfg)})
+        if result.history:
+            alloc.info["final_reward"] = float(np.mean([h["reward"] for h in result.history[-50:]]))
+        return alloc

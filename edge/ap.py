@@ -1,0 +1,347 @@
+"""The AP (edge access point) process.
+
+Every AP hears every robot's status and events. The lead AP (the lowest AP id alive) groups the
+robots, runs the allocator and publishes the plan to the other APs over the cable link; each AP
+dispatches its own group's task sequences over the wireless link and re-sends them until the
+robot's status shows it has them. When every robot is done and victims remain, the lead
+re-allocates the remaining victims. The lead declares the mission complete.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from common import wire
+from common.config import MissionConfig
+from common.errors import ConfigError
+from common.role import RoleProcess
+from common.transport import Inbound, Presence
+from common.zenoh_cli import ZenohOptions
+from edge.allocation import AllocationProblem, make_allocator
+from edge.grouping import group_robots
+
+log = logging.getLogger("bjot.ap")
+
+RESEND_AFTER_S = 1.5
+PLAN_REPEAT_S = 2.0
+#: A victim reported unreachable by this many robots, or planned this many times unrescued, is given up.
+GIVE_UP_REPORTS = 2
+GIVE_UP_PLANS = 3
+
+
+@dataclass
+class MissionState:
+    """What an AP knows of the mission (pure bookkeeping, no I/O)."""
+
+    n_victims: int = 0
+    rescued: dict[int, int] = field(default_factory=dict)  # victim -> robot that rescued it first
+    duplicate_rescues: int = 0
+    unreachable_reports: dict[int, set[int]] = field(default_factory=dict)
+    times_planned: dict[int, int] = field(default_factory=dict)
+    given_up: dict[int, str] = field(default_factory=dict)
+
+    def record_rescue(self, victim: int, robot: int) -> bool:
+        if not 0 <= victim < self.n_victims:
+            return False
+        if victim in self.rescued:
+            if self.rescued[victim] != robot:
+                self.duplicate_rescues += 1
+            return False
+        self.rescued[victim] = robot
+        self.given_up.pop(victim, None)
+        return True
+
+    def record_unreachable(self, victim: int, robot: int, reason: str = "") -> None:
+        if not 0 <= victim < self.n_victims or victim in self.rescued:
+            return
+        reporters = self.unreachable_reports.setdefault(victim, set())
+        reporters.add(robot)
+        if len(reporters) >= GIVE_UP_REPORTS:
+            self.given_up[victim] = f"unreachable for robots {sorted(reporters)}" + (f": {reason}" if reason else "")
+
+    def remaining(self) -> list[int]:
+        return [v for v in range(self.n_victims) if v not in self.rescued and v not in self.given_up]
+
+    def planned(self, victims: list[int]) -> None:
+        for v in victims:
+            self.times_planned[v] = self.times_planned.get(v, 0) + 1
+            if self.times_planned[v] > GIVE_UP_PLANS and v not in self.rescued:
+                self.given_up[v] = f"planned {self.times_planned[v] - 1} times and never rescued"
+
+
+class APProcess(RoleProcess):
+    role = "ap"
+
+    def __init__(self, cfg: MissionConfig, pid: int, options: ZenohOptions) -> None:
+        super().__init__(cfg, pid, options)
+        if not 0 <= pid < cfg.aps:
+            raise ConfigError(f"AP id {pid} outside 0..{cfg.aps - 1}")
+        self.poi: wire.PoiMessage | None = None
+        self.status: dict[int, wire.StatusMessage] = {}
+        self.alive_aps: set[int] = {pid}
+        self.alive_robots: set[int] = set()
+        self.state = MissionState()
+        self.plan: wire.PlanMessage | None = None
+        self.plans: list[dict[str, Any]] = []
+        self.sent: dict[int, tuple[int, float]] = {}  # robot -> (version, time sent)
+        self.first_status_at: float | None = None
+        self.all_done_since: float | None = None
+        self.completed_at: float | None = None
+        self._next_poi_query = 0.0
+        self._next_plan_repeat = 0.0
+        self._next_complete = 0.0
+        self.allocator = make_allocator(cfg.allocation.algorithm, **self._allocator_options())
+
+    def _allocator_options(self) -> dict[str, Any]:
+        name = self.cfg.allocation.algorithm.lower()
+        if name in ("mhdqn", "dqn"):
+            return {"train_seconds": self.cfg.allocation.pretrain_seconds, "seed": self.cfg.seed}
+        return {}
+
+    @property
+    def is_lead(self) -> bool:
+        return self.pid == min(self.alive_aps)
+
+    def setup(self) -> None:
+        self.bus.subscribe(self.keys.poi())
+        self.bus.subscribe(f"{self.keys.root}/robot/*/status")
+        self.bus.subscribe(f"{self.keys.root}/robot/*/event")
+        self.bus.subscribe(f"{self.keys.root}/robot/*/knowledge")
+        self.bus.subscribe(f"{self.keys.root}/ap/*/plan")
+        self.bus.watch_presence("*")
+
+    # ----------------------------------------------------------------- inbound
+
+    def handle(self, item: Inbound | Presence) -> None:
+        if isinstance(item, Presence):
+            self._presence(item)
+            return
+        msg = item.message
+        if isinstance(msg, wire.PoiMessage):
+            if self.poi is None or msg.version > self.poi.version:
+                self.poi = msg
+                self.state.n_victims = len(msg.victims)
+        elif isinstance(msg, wire.StatusMessage):
+            self._on_status(msg)
+        elif isinstance(msg, wire.EventMessage):
+            self._on_event(msg)
+        elif isinstance(msg, wire.PlanMessage):
+            if self.plan is None or msg.allocation_version > self.plan.allocation_version:
+                self._adopt_plan(msg)
+
+    def _presence(self, p: Presence) -> None:
+        target = self.alive_aps if p.role == "ap" else self.alive_robots if p.role == "robot" else None
+        if target is None:
+            return
+        if p.alive:
+            target.add(p.pid)
+        elif p.pid != self.pid:
+            target.discard(p.pid)
+            log.warning("AP %d: %s %d left", self.pid, p.role, p.pid)
+            if p.role == "ap" and self.is_lead and self.plan is not None:
+                self._regroup_after_ap_loss()
+
+    def _on_status(self, msg: wire.StatusMessage) -> None:
+        if not 0 <= msg.robot_id < self.cfg.robots:
+            return
+        prev = self.status.get(msg.robot_id)
+        if prev is not None and msg.seq <= prev.seq and msg.allocation_version >= 0:
+            return
+        self.status[msg.robot_id] = msg
+        if self.first_status_at is None:
+            self.first_status_at = time.monotonic()
+        for v in msg.rescued.tolist():
+            self.state.record_rescue(int(v), msg.robot_id)
+
+    def _on_event(self, msg: wire.EventMessage) -> None:
+        if msg.kind.name == "rescued":
+            if self.state.record_rescue(msg.target_id, msg.robot_id):
+                log.info("AP %d: victim %d rescued by robot %d (%d/%d)", self.pid, msg.target_id, msg.robot_id,
+                         len(self.state.rescued), self.state.n_victims)
+        elif msg.kind.name == "unreachable":
+            self.state.record_unreachable(msg.target_id, msg.robot_id)
+
+    # ----------------------------------------------------------------- periodic work
+
+    def tick(self) -> bool:
+        now = time.monotonic()
+        if self.poi is None:
+            if now >= self._next_poi_query:
+                self._next_poi_query = now + 1.0
+                for reply in self.bus.query(self.keys.poi(), timeout=1.0):
+                    self.handle(reply)
+            return False
+        if self.is_lead:
+            self._lead_tick(now)
+        self._dispatch(now)
+        return False
+
+    def _lead_tick(self, now: float) -> None:
+        if self.plan is None:
+            joined = len(self.status) >= self.cfg.robots
+            waited = self.first_status_at is not None and now - self.first_status_at >= self.cfg.join_timeout_s
+            if joined or waited:
+                self._make_plan(sorted(self.status))
+            return
+        if not self.state.remaining():
+            if now >= self._next_complete:
+                self._next_complete = now + 1.0
+                if self.completed_at is None:
+                    self.completed_at = now
+                    log.info("AP %d: mission complete: %d/%d rescued, %d given up", self.pid,
+                             len(self.state.rescued), self.state.n_victims, len(self.state.given_up))
+                done = wire.ControlMessage(kind="mission_complete", victims_rescued=len(self.state.rescued),
+                                           victims_total=self.state.n_victims,
+                                           reason="all victims rescued" if not self.state.given_up
+                                           else f"{len(self.state.given_up)} victims given up")
+                self.bus.publish(self.keys.control(), done, receiver="launcher")
+            return
+        if now >= self._next_plan_repeat:  # the cable may lose a plan too
+            self._next_plan_repeat = now + PLAN_REPEAT_S
+            self.bus.publish(self.keys.ap(self.pid, "plan"), self.plan, receiver="ap")
+        if self._all_robots_done():
+            if self.all_done_since is None:
+                self.all_done_since = now
+            elif now - self.all_done_since > 1.0:  # late events may still arrive
+                self.all_done_since = None
+                remaining = self.state.remaining()
+                if remaining:
+                    log.info("AP %d: %d victims remain after allocation v%d: re-dispatching", self.pid,
+                             len(remaining), self.plan.allocation_version)
+                    self._make_plan(sorted(self.status))
+        else:
+            self.all_done_since = None
+
+    def _all_robots_done(self) -> bool:
+        assert self.plan is not None
+        for rid in self._plan_robots(self.plan):
+            st = self.status.get(rid)
+            if st is None:
+                return False
+            if st.state.name == "out_of_energy":
+                continue
+            if st.allocation_version < self.plan.allocation_version or st.state.name != "done":
+                return False
+        return True
+
+    # ----------------------------------------------------------------- allocation
+
+    def _make_plan(self, robot_ids: list[int]) -> None:
+        assert self.poi is not None
+        robot_ids = [r for r in robot_ids if self.status[r].state.name != "out_of_energy"]
+        if not robot_ids:
+            log.error("AP %d: no robot can take tasks", self.pid)
+            return
+        remaining = self.state.remaining()
+        visited = np.ones(len(self.poi.victims), dtype=bool)
+        visited[remaining] = False
+        problem = AllocationProblem(
+            robot_positions=np.array([[self.status[r].x, self.status[r].y] for r in robot_ids], dtype=np.float64),
+            robot_energy=np.array([self.status[r].battery for r in robot_ids], dtype=np.float64),
+            victims=self.poi.victims.astype(np.float64), stations=self.poi.stations.astype(np.float64),
+            visited=visited, b_re=self.cfg.allocation.b_re, robot_ids=robot_ids,
+        )
+        t0 = time.monotonic()
+        allocation = self.allocator.allocate(problem, seed=self.cfg.seed)
+        took = time.monotonic() - t0
+        for v, reason in allocation.reasons.items():
+            if v in remaining and v not in self.state.rescued:
+                self.state.given_up[int(v)] = f"allocator: {reason}"
+        self.state.planned([v for v in allocation.assigned_victims(len(self.poi.victims))])
+        groups = group_robots(problem.robot_positions, len(self.alive_aps))
+        ap_ids = sorted(self.alive_aps)
+        version = (self.plan.allocation_version + 1) if self.plan else 1
+        sequences = dict(zip(robot_ids, allocation.sequences, strict=True))
+        group_of = {r: ap_ids[g] for r, g in zip(robot_ids, groups, strict=True)}
+        plan = self._plan_message(version, allocation.algorithm, sequences, group_of)
+        self.plans.append({"version": version, "algorithm": allocation.algorithm, "seconds": round(took, 3),
+                           "total_travel": allocation.total_cost, "robots": robot_ids,
+                           "tasks_per_robot": allocation.tasks_per_robot(len(self.poi.victims)),
+                           "victims": len(remaining), "unassigned": list(map(int, allocation.unassigned)),
+                           "groups": {int(r): int(ap_ids[g]) for r, g in zip(robot_ids, groups, strict=True)}})
+        log.info("AP %d: allocation v%d by %s in %.2fs: %s", self.pid, version, allocation.algorithm, took,
+                 self.plans[-1]["tasks_per_robot"])
+        self._adopt_plan(plan)
+        self.bus.publish(self.keys.ap(self.pid, "plan"), plan, receiver="ap")
+        self._next_plan_repeat = time.monotonic() + PLAN_REPEAT_S
+
+    def _regroup_after_ap_loss(self) -> None:
+        """Hand a lost AP's robots to the APs still alive: same sequences minus what is done."""
+        assert self.plan is not None and self.poi is not None
+        sequences: dict[int, list[int]] = {}
+        for rid in self._plan_robots(self.plan):
+            st = self.status.get(rid)
+            seq = [int(t) for t in self.plan.sequence(rid)]
+            done = st.task_index if st is not None and st.allocation_version == self.plan.allocation_version else 0
+            sequences[rid] = [t for t in seq[done:] if t >= len(self.poi.victims) or t not in self.state.rescued]
+        robot_ids = sorted(sequences)
+        positions = np.array([[self.status[r].x, self.status[r].y] if r in self.status else [0, 0]
+                              for r in robot_ids], dtype=np.float64)
+        groups = group_robots(positions, len(self.alive_aps))
+        ap_ids = sorted(self.alive_aps)
+        plan = self._plan_message(self.plan.allocation_version + 1, self.plan.algorithm, sequences,
+                                  {r: ap_ids[g] for r, g in zip(robot_ids, groups, strict=True)})
+        log.warning("AP %d: regrouped %d robots over APs %s", self.pid, len(robot_ids), ap_ids)
+        self._adopt_plan(plan)
+        self.bus.publish(self.keys.ap(self.pid, "plan"), plan, receiver="ap")
+
+    def _plan_message(self, version: int, algorithm: str, sequences: dict[int, list[int]],
+                      groups: dict[int, int]) -> wire.PlanMessage:
+        """A plan indexed by robot id; robots outside it get no targets."""
+        n = self.cfg.robots
+        return wire.PlanMessage.from_sequences(
+            self.pid, version, algorithm[:32],
+            np.array([groups.get(r, min(self.alive_aps)) for r in range(n)], dtype=np.uint8),
+            [np.array(sequences.get(r, []), dtype=np.int64) for r in range(n)])
+
+    def _adopt_plan(self, plan: wire.PlanMessage) -> None:
+        self.plan = plan
+        self.sent = {}
+
+    @staticmethod
+    def _plan_robots(plan: wire.PlanMessage) -> list[int]:
+        """Robots with targets in the plan."""
+        return [r for r in range(len(plan.groups)) if len(plan.sequence(r))]
+
+    # ----------------------------------------------------------------- dispatch
+
+    def _dispatch(self, now: float) -> None:
+        plan = self.plan
+        if plan is None or self.poi is None:
+            return
+        for rid in self._plan_robots(plan):
+            if int(plan.groups[rid]) != self.pid:
+                continue
+            st = self.status.get(rid)
+            if st is not None and st.allocation_version >= plan.allocation_version:
+                continue
+            version, at = self.sent.get(rid, (-1, 0.0))
+            if version == plan.allocation_version and now - at < RESEND_AFTER_S:
+                continue
+            targets = [int(t) for t in plan.sequence(rid)
+                       if t >= len(self.poi.victims) or int(t) not in self.state.rescued]
+            msg = wire.TasksMessage(robot_id=rid, ap_id=self.pid, allocation_version=plan.allocation_version,
+                                    targets=np.array(targets, dtype=np.uint16))
+            self.bus.publish(self.keys.robot(rid, "tasks"), msg, receiver="robot")
+            self.sent[rid] = (plan.allocation_version, now)
+
+    # ----------------------------------------------------------------- report
+
+    def counters(self) -> dict[str, Any]:
+        return {
+            "lead": self.is_lead,
+            "victims_total": self.state.n_victims,
+            "victims_rescued": len(self.state.rescued),
+            "rescued_by": {int(v): int(r) for v, r in sorted(self.state.rescued.items())},
+            "duplicate_rescues": self.state.duplicate_rescues,
+            "given_up": {int(v): r for v, r in sorted(self.state.given_up.items())},
+            "plans": self.plans,
+            "completed": self.completed_at is not None and not self.state.given_up,
+            "robots_seen": sorted(self.status),
+            "robots_out_of_energy": sorted(r for r, s in self.status.items() if s.state.name == "out_of_energy"),
+        }

@@ -1,0 +1,297 @@
+"""Executes a robot's task sequence: pathfinding leg by leg, exact energy accounting, charging.
+
+Pure logic over a `RobotBody` and a `Pathfinder`; no Zenoh. The robot knows no map: it builds
+its own *known map* from the sensor (unknown cells taken as free) to estimate distances for its
+energy safety rule, and reports newly sensed obstacles so the AP can build a knowledge map.
+
+Energy rule (why the robot never reaches zero): before a victim leg it checks that the estimated
+path to the victim, the worst-case rescue and the way from the victim to the nearest station fit
+in its battery; at every step it checks that the nearest station stays reachable with a reserve.
+Estimates on the known map are lower bounds, so a reserve factor covers unseen obstacles.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.config import RobotConfig
+from common.world import FULL_ENERGY, MOVES, RESCUE_COST_MAX, distance_field, octile
+from robot.body import OutOfEnergy, RobotBody
+from robot.pathfinding import Pathfinder, astar
+
+ENERGY_MARGIN = 2.0
+
+
+@dataclass
+class RobotEvent:
+    """Something the AP should hear about (becomes an EventMessage on the wire)."""
+
+    kind: str  # arrived, rescued, charged, stuck, unreachable, sequence_done
+    target_id: int
+    position: tuple[int, int]
+    battery: float
+    steps: int
+    path_length: float = 0.0
+    reason: str = ""
+
+
+@dataclass
+class Leg:
+    """One walk from a start cell to a target (for path-quality metrics)."""
+
+    target_id: int
+    start: tuple[int, int]
+    goal: tuple[int, int]
+    steps: int = 0
+    length: float = 0.0
+    reached: bool = False
+    detour: bool = False
+
+
+@dataclass
+class KnownMap:
+    """What the robot has sensed: -1 unknown, 0 free, 1 obstacle."""
+
+    width: int
+    height: int
+    cells: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.cells = np.full((self.height, self.width), -1, dtype=np.int8)
+
+    def observe(self, pos: tuple[int, int], bits: np.ndarray) -> list[tuple[int, int]]:
+        """Record a sensor reading; returns obstacle cells not known before."""
+        x, y = pos
+        self.cells[y, x] = 0
+        new = []
+        for k, (dx, dy) in enumerate(MOVES):
+            nx, ny = x + dx, y + dy
+            if 0 <= nx < self.width and 0 <= ny < self.height:
+                if bits[k] and self.cells[ny, nx] != 1:
+                    new.append((nx, ny))
+                self.cells[ny, nx] = int(bits[k])
+        return new
+
+    def obstacles(self) -> np.ndarray:
+        return (self.cells == 1).astype(np.uint8)
+
+
+class TaskExecutor:
+    """Walks a robot through its target sequence, one `step()` per move or action."""
+
+    def __init__(self, body: RobotBody, pathfinder: Pathfinder, targets_xy: np.ndarray, n_victims: int,
+                 cfg: RobotConfig) -> None:
+        self.body = body
+        self.pathfinder = pathfinder
+        self.targets_xy = np.asarray(targets_xy, dtype=np.int64)
+        self.n_victims = n_victims
+        self.cfg = cfg
+        self.known = KnownMap(body.width, body.height)
+        self.queue: list[int] = []
+        self.allocation_version = -1
+        self.task_index = 0
+        self.state = "idle"
+        self.rescued: list[int] = []
+        self.charges = 0
+        self.legs: list[Leg] = []
+        self.leg: Leg | None = None
+        self.detour_station: int | None = None
+        self.new_obstacles: list[tuple[int, int]] = []
+        self.out_of_energy = False
+        self._station_field: np.ndarray | None = None
+        self._field_dirty = True
+        self._sequence_reported = True
+        self.new_obstacles.extend(self.known.observe(body.position, body.sense()))
+
+    # ----------------------------------------------------------------- assignment
+
+    def assign(self, targets: list[int], allocation_version: int) -> bool:
+        """Take a new task sequence (ignored if not newer than the current one)."""
+        if allocation_version <= self.allocation_version:
+            return False
+        self.allocation_version = allocation_version
+        self.queue = [t for t in targets if 0 <= t < len(self.targets_xy)]
+        self.task_index = 0
+        self.leg = None
+        self.detour_station = None
+        self._sequence_reported = False
+        if self.state in ("idle", "done"):
+            self.state = "moving"
+        return True
+
+    @property
+    def busy(self) -> bool:
+        return not self.out_of_energy and (bool(self.queue) or not self._sequence_reported)
+
+    # ----------------------------------------------------------------- stepping
+
+    def step(self) -> list[RobotEvent]:
+        if self.out_of_energy:
+            return []
+        if not self.queue:
+            self.state = "done"
+            if not self._sequence_reported:
+                self._sequence_reported = True
+                return [self._event("sequence_done", -1)]
+            return []
+        target = self.detour_station if self.detour_station is not None else self.queue[0]
+        goal = self._xy(target)
+        if self.leg is None or self.leg.target_id != target:
+            events = self._start_leg(target)
+            if events:
+                return events
+            target = self.detour_station if self.detour_station is not None else self.queue[0]
+            goal = self._xy(target)
+        if self.body.position == goal:
+            return self._arrive(target)
+        if self.detour_station is None and self._needs_charge():
+            station = self._nearest_station(self.body.position)
+            if station is not None and station != target:
+                self.detour_station = station
+                return self.step()
+        return self._move_toward(target, goal)
+
+    def _start_leg(self, target: int) -> list[RobotEvent]:
+        pos = self.body.position
+        if target < self.n_victims and self.detour_station is None and not self._victim_leg_fits(target):
+            station = self._nearest_station(pos)
+            at_station = station is not None and self._xy(station) == pos
+            if station is None or (at_station and self.body.battery >= FULL_ENERGY - 1e-9):
+                self.queue.pop(0)
+                self.task_index += 1
+                return [self._event("unreachable", target, reason="not enough energy even when full")]
+            if not at_station:
+                self.detour_station = station
+                target = station
+            else:
+                self.body.charge()
+                self.charges += 1
+                return [self._event("charged", station)]
+        self.leg = Leg(target, pos, self._xy(target), detour=self.detour_station is not None)
+        self.pathfinder.set_goal(pos, self._xy(target), self.body.battery)
+        return []
+
+    def _move_toward(self, target: int, goal: tuple[int, int]) -> list[RobotEvent]:
+        assert self.leg is not None
+        pos = self.body.position
+        bits = self.body.sense()
+        action = None if self.leg.steps >= self.cfg.max_steps_per_target else \
+            self.pathfinder.next_action(pos, bits, self.body.battery)
+        if action is None:
+            return self._give_up(target, "step budget spent" if self.leg.steps >= self.cfg.max_steps_per_target
+                                 else "no path on the sensed map")
+        try:
+            cost = self.body.move(action)
+        except OutOfEnergy as e:
+            self.out_of_energy = True
+            self.state = "out_of_energy"
+            return [self._event("stuck", target, reason=str(e))]
+        except ValueError:
+            # The pathfinder chose a blocked move (it may only know the 8 bits): count it as stuck.
+            return self._give_up(target, "pathfinder chose a blocked move")
+        self.state = "moving"
+        self.leg.steps += 1
+        self.leg.length += cost
+        new_bits = self.body.sense()
+        new = self.known.observe(self.body.position, new_bits)
+        if new:
+            self.new_obstacles.extend(new)
+            self._field_dirty = True
+        arrived = self.body.position == goal
+        self.pathfinder.record_step(pos, action, self.body.position, new_bits, self.body.battery, arrived)
+        return []
+
+    def _arrive(self, target: int) -> list[RobotEvent]:
+        assert self.leg is not None
+        self.leg.reached = True
+        self.legs.append(self.leg)
+        length = self.leg.length
+        self.leg = None
+        if target == self.detour_station:
+            self.detour_station = None
+            self.body.charge()
+            self.charges += 1
+            self.state = "charging"
+            return [self._event("charged", target, path_length=length)]
+        self.queue.pop(0)
+        self.task_index += 1
+        if target < self.n_victims:
+            try:
+                self.body.rescue(target)
+            except OutOfEnergy as e:
+                self.out_of_energy = True
+                self.state = "out_of_energy"
+                return [self._event("stuck", target, reason=str(e))]
+            self.rescued.append(target)
+            self.state = "rescuing"
+            return [self._event("rescued", target, path_length=length)]
+        self.body.charge()
+        self.charges += 1
+        self.state = "charging"
+        return [self._event("charged", target, path_length=length)]
+
+    def _give_up(self, target: int, reason: str) -> list[RobotEvent]:
+        assert self.leg is not None
+        self.legs.append(self.leg)
+        self.leg = None
+        if target == self.detour_station:
+            self.detour_station = None
+        else:
+            self.queue.pop(0)
+            self.task_index += 1
+        return [self._event("unreachable", target, reason=reason)]
+
+    # ----------------------------------------------------------------- energy rule
+
+    def _victim_leg_fits(self, victim: int) -> bool:
+        pos, goal = self.body.position, self._xy(victim)
+        to_victim = astar(self.known.obstacles(), pos, goal).length
+        back = self._station_distance(goal)
+        if not np.isfinite(to_victim) or not np.isfinite(back):
+            return False
+        slack = (self.cfg.reserve_factor - 1.0) * (to_victim + back)
+        need = to_victim + back + RESCUE_COST_MAX + ENERGY_MARGIN
+        if self.body.battery >= FULL_ENERGY - 1e-9:
+            return need <= self.body.battery  # full already: the reserve cannot be had anyway
+        return need + slack <= self.body.battery
+
+    def _needs_charge(self) -> bool:
+        pos = self.body.position
+        stale = self._station_distance(pos, refresh=False)
+        if self.body.battery >= 1.3 * (stale * self.cfg.reserve_factor + ENERGY_MARGIN):
+            return False
+        d = self._station_distance(pos)
+        if d == 0.0:
+            return False
+        return self.body.battery < d * self.cfg.reserve_factor + ENERGY_MARGIN
+
+    def _station_distance(self, pos: tuple[int, int], refresh: bool = True) -> float:
+        if self._station_field is None or (refresh and self._field_dirty):
+            stations = [self._xy(s) for s in range(self.n_victims, len(self.targets_xy))]
+            self._station_field = distance_field(self.known.obstacles(), stations)
+            self._field_dirty = False
+        return float(self._station_field[pos[1], pos[0]])
+
+    def _nearest_station(self, pos: tuple[int, int]) -> int | None:
+        best, best_d = None, float("inf")
+        obstacles = self.known.obstacles()
+        for s in sorted(range(self.n_victims, len(self.targets_xy)), key=lambda s: octile(pos, self._xy(s)))[:4]:
+            d = astar(obstacles, pos, self._xy(s)).length
+            if d < best_d:
+                best, best_d = s, d
+        return best
+
+    # ----------------------------------------------------------------- helpers
+
+    def _xy(self, target: int) -> tuple[int, int]:
+        x, y = self.targets_xy[target]
+        return int(x), int(y)
+
+    def _event(self, kind: str, target: int, path_length: float = 0.0, reason: str = "") -> RobotEvent:
+        return RobotEvent(kind, target, self.body.position, self.body.battery, self.body.steps, path_length, reason)
+
+    def take_new_obstacles(self) -> list[tuple[int, int]]:
+        out, self.new_obstacles = self.new_obstacles, []
+        return out

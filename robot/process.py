@@ -1,0 +1,172 @@
+"""The robot process: announces itself, receives its task sequence, walks it with its pathfinder
+over the world it simulates (sensing only the 8 cells around it), and reports status, events and
+the obstacles it sensed."""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Any
+
+import numpy as np
+
+from common import wire
+from common.config import MissionConfig
+from common.errors import ConfigError
+from common.role import RoleProcess
+from common.transport import Inbound, Presence
+from common.world import build_world
+from common.zenoh_cli import ZenohOptions
+from robot.body import RobotBody
+from robot.executor import RobotEvent, TaskExecutor
+from robot.pathfinding import AStarReplanPathfinder, Pathfinder
+
+log = logging.getLogger("bjot.robot")
+
+EVENT_KINDS = ("arrived", "rescued", "charged", "stuck", "unreachable", "sequence_done", "model_sent")
+
+
+def make_robot_pathfinder(name: str, width: int, height: int, seed: int) -> Pathfinder:
+    """The pathfinder a robot drives: 'astar-replan' or a CCQ variant."""
+    if name == "astar-replan":
+        return AStarReplanPathfinder(width, height)
+    from robot.ccq_pathfinder import make_pathfinder  # torch is only loaded for CCQ robots
+
+    return make_pathfinder(name, width, height, seed)
+
+
+class RobotProcess(RoleProcess):
+    role = "robot"
+
+    def __init__(self, cfg: MissionConfig, pid: int, options: ZenohOptions) -> None:
+        super().__init__(cfg, pid, options)
+        if not 0 <= pid < cfg.robots:
+            raise ConfigError(f"robot id {pid} outside 0..{cfg.robots - 1}")
+        world = build_world(cfg)
+        self.body = RobotBody(world, pid)
+        self.pathfinder = make_robot_pathfinder(cfg.robot.pathfinder, world.width, world.height, cfg.seed + pid)
+        self.executor: TaskExecutor | None = None
+        self.pending_tasks: wire.TasksMessage | None = None
+        self.status_seq = 0
+        self.event_seq = 0
+        self.knowledge_seq = 0
+        self._next_status = 0.0
+        self._next_poi_query = 0.0
+        self.assigned_from: int = -1
+
+    def setup(self) -> None:
+        self.bus.subscribe(self.keys.robot(self.pid, "tasks"))
+
+    # ----------------------------------------------------------------- inbound
+
+    def handle(self, item: Inbound | Presence) -> None:
+        if not isinstance(item, Inbound):
+            return
+        msg = item.message
+        if isinstance(msg, wire.TasksMessage) and msg.robot_id == self.pid:
+            if self.executor is None:
+                self.pending_tasks = msg
+            else:
+                self._assign(msg)
+
+    def _assign(self, msg: wire.TasksMessage) -> None:
+        assert self.executor is not None
+        if self.executor.assign([int(t) for t in msg.targets], msg.allocation_version):
+            self.assigned_from = msg.ap_id
+            log.info("robot %d: allocation v%d from AP %d: %d targets", self.pid, msg.allocation_version,
+                     msg.ap_id, len(msg.targets))
+            self._publish_status()
+
+    # ----------------------------------------------------------------- periodic work
+
+    def tick(self) -> bool:
+        now = time.monotonic()
+        if self.executor is None:
+            if now >= self._next_poi_query:
+                self._next_poi_query = now + 1.0
+                self._fetch_pois()
+            if now >= self._next_status:
+                self._publish_status()
+            return False
+        busy = self.executor.busy
+        if busy:
+            for event in self.executor.step():
+                self._publish_event(event)
+            if self.cfg.robot.step_delay_s:
+                time.sleep(self.cfg.robot.step_delay_s)
+        if now >= self._next_status or not self.executor.busy and busy:
+            self._publish_status()
+            self._publish_knowledge()
+        return self.executor.busy
+
+    def _fetch_pois(self) -> None:
+        for reply in self.bus.query(self.keys.poi(), timeout=1.0):
+            if isinstance(reply.message, wire.PoiMessage):
+                poi = reply.message
+                targets = np.concatenate([poi.victims, poi.stations]).astype(np.int64)
+                self.executor = TaskExecutor(self.body, self.pathfinder, targets, len(poi.victims), self.cfg.robot)
+                log.info("robot %d: got %d PoIs", self.pid, len(targets))
+                if self.pending_tasks is not None:
+                    self._assign(self.pending_tasks)
+                    self.pending_tasks = None
+                return
+
+    def _publish_status(self) -> None:
+        self._next_status = time.monotonic() + self.cfg.robot.status_period_s
+        ex = self.executor
+        x, y = self.body.position
+        msg = wire.StatusMessage(
+            robot_id=self.pid, seq=self.status_seq, x=x, y=y, battery=self.body.battery,
+            state=ex.state if ex else "idle", task_index=ex.task_index if ex else 0,
+            allocation_version=ex.allocation_version if ex else -1, steps=self.body.steps,
+            energy_used=self.body.energy_used,
+            rescued=np.array(ex.rescued if ex else [], dtype=np.uint16),
+        )
+        self.status_seq += 1
+        self.bus.publish(self.keys.robot(self.pid, "status"), msg)
+
+    def _publish_event(self, event: RobotEvent) -> None:
+        msg = wire.EventMessage(
+            robot_id=self.pid, seq=self.event_seq, kind=event.kind, target_id=event.target_id,
+            x=event.position[0], y=event.position[1], battery=event.battery, steps=event.steps,
+            path_length=event.path_length, time_s=time.monotonic() - self.started,
+        )
+        self.event_seq += 1
+        if event.reason:
+            log.info("robot %d: %s target %d: %s", self.pid, event.kind, event.target_id, event.reason)
+        self.bus.publish(self.keys.robot(self.pid, "event"), msg)
+
+    def _publish_knowledge(self) -> None:
+        if self.executor is None:
+            return
+        cells = self.executor.take_new_obstacles()
+        if not cells:
+            return
+        msg = wire.KnowledgeMessage(robot_id=self.pid, seq=self.knowledge_seq,
+                                    obstacles=np.array(cells, dtype=np.uint16).reshape(-1, 2))
+        self.knowledge_seq += 1
+        if not self.bus.publish(self.keys.robot(self.pid, "knowledge"), msg):
+            self.executor.new_obstacles[:0] = cells  # lost on the link: send again with the next batch
+
+    # ----------------------------------------------------------------- report
+
+    def counters(self) -> dict[str, Any]:
+        ex = self.executor
+        legs = [
+            {"target": leg.target_id, "start": list(leg.start), "goal": list(leg.goal), "steps": leg.steps,
+             "length": round(leg.length, 4), "reached": leg.reached, "detour": leg.detour}
+            for leg in (ex.legs if ex else [])
+        ]
+        return {
+            "pathfinder": self.pathfinder.name,
+            "steps": self.body.steps,
+            "distance": round(self.body.distance, 4),
+            "energy_used": round(self.body.energy_used, 4),
+            "battery": round(self.body.battery, 4),
+            "rescued": list(ex.rescued) if ex else [],
+            "charges": ex.charges if ex else 0,
+            "out_of_energy": bool(ex.out_of_energy) if ex else False,
+            "allocation_version": ex.allocation_version if ex else -1,
+            "expanded_cells": self.pathfinder.expanded_cells(),
+            "legs": legs,
+        }

@@ -1,0 +1,59 @@
+"""The scanner process: owns the ground-truth map, 'scans' it, publishes the PoI message, and
+answers late joiners from a queryable on the same key."""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Any
+
+import numpy as np
+
+from common import wire
+from common.config import MissionConfig
+from common.role import RoleProcess
+from common.world import World, build_world
+from common.zenoh_cli import ZenohOptions
+
+log = logging.getLogger("bjot.scanner")
+
+
+def scan_pois(world: World, version: int = 1) -> wire.PoiMessage:
+    """The PoI message of a world: victims then stations, as uint16 (x, y)."""
+    return wire.PoiMessage(version=version, width=world.width, height=world.height,
+                           victims=world.victims.astype(np.uint16), stations=world.stations.astype(np.uint16))
+
+
+class ScannerProcess(RoleProcess):
+    role = "scanner"
+
+    def __init__(self, cfg: MissionConfig, pid: int, options: ZenohOptions, republish_s: float = 2.0) -> None:
+        super().__init__(cfg, pid, options)
+        self.world = build_world(cfg)
+        self.poi = scan_pois(self.world)
+        self.republish_s = republish_s
+        self.published = 0
+        self.queries_answered = 0
+        self._next_publish = 0.0
+
+    def setup(self) -> None:
+        self.bus.serve(self.keys.poi(), self._answer, receiver="robot")
+        log.info("scanned %dx%d map: %d victims, %d stations", self.world.width, self.world.height,
+                 len(self.world.victims), len(self.world.stations))
+
+    def _answer(self, key: str, payload: bytes | None) -> list[tuple[str, Any]]:
+        self.queries_answered += 1
+        return [(self.keys.poi(), self.poi)]
+
+    def tick(self) -> bool:
+        # A few repeats cover a subscriber that joined a moment late; the queryable covers the rest.
+        now = time.monotonic()
+        if self.published < 3 and now >= self._next_publish:
+            self.bus.publish(self.keys.poi(), self.poi, receiver="ap")
+            self.published += 1
+            self._next_publish = now + self.republish_s
+        return False
+
+    def counters(self) -> dict[str, Any]:
+        return {"poi_bytes": len(wire.encode(self.poi)), "published": self.published,
+                "queries_answered": self.queries_answered}

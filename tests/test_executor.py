@@ -1,0 +1,67 @@
+"""The robot's task executor: energy rule, charging, unreachable targets, no map reading."""
+
+import numpy as np
+import pytest
+
+from common.config import RobotConfig
+from common.world import MAP_KINDS, World, generate_map, octile, place_pois
+from robot.body import RobotBody
+from robot.executor import TaskExecutor
+from robot.pathfinding import AStarReplanPathfinder
+
+
+def run(ex: TaskExecutor, limit: int = 100_000) -> tuple[list, float]:
+    events, low = [], ex.body.battery
+    for _ in range(limit):
+        if not ex.busy:
+            break
+        events += ex.step()
+        low = min(low, ex.body.battery)
+    assert not ex.busy, "executor did not finish within its step limit"
+    return events, low
+
+
+def nearest_order(world: World, start) -> list[int]:
+    order, pos, left = [], tuple(start), set(range(len(world.victims)))
+    while left:
+        v = min(left, key=lambda v: octile(pos, world.victims[v]))
+        order.append(v)
+        left.remove(v)
+        pos = tuple(world.victims[v])
+    return order
+
+
+@pytest.mark.parametrize("kind", MAP_KINDS)
+def test_one_robot_rescues_every_victim_without_running_dry(kind):
+    world = place_pois(generate_map(kind, 32, 4), 20, 4, 1, 4)
+    body = RobotBody(world, 0)
+    ex = TaskExecutor(body, AStarReplanPathfinder(32, 32), world.targets(), 20, RobotConfig())
+    ex.assign(nearest_order(world, world.robot_starts[0]), 1)
+    events, low = run(ex)
+    kinds = [e.kind for e in events]
+    assert kinds.count("rescued") == 20 and sorted(ex.rescued) == list(range(20))
+    assert kinds[-1] == "sequence_done"
+    assert low > 0 and not ex.out_of_energy
+    assert "charged" in kinds, "20 victims cannot be done on one battery: the robot must have charged"
+    assert body.energy_used == pytest.approx(body.distance + sum(world.rescue_cost(v) for v in range(20)))
+
+
+def test_walled_in_victim_is_reported_unreachable_within_budget():
+    grid = np.zeros((16, 16), dtype=np.uint8)
+    grid[5:10, 5] = grid[5:10, 9] = grid[5, 5:10] = grid[9, 5:10] = 1  # a closed box around (7, 7)
+    world = World(grid, np.array([[7, 7], [2, 2]]), np.array([[1, 1]]), np.array([[12, 12]]), seed=0)
+    ex = TaskExecutor(RobotBody(world, 0), AStarReplanPathfinder(16, 16), world.targets(), 2,
+                      RobotConfig(max_steps_per_target=300))
+    ex.assign([0, 1], 1)
+    events, low = run(ex, limit=5000)
+    kinds = [(e.kind, e.target_id) for e in events]
+    assert ("unreachable", 0) in kinds and ("rescued", 1) in kinds
+    assert low > 0
+
+
+def test_newer_allocation_replaces_older_only():
+    world = place_pois(generate_map("random", 16, 2, 0.1), 3, 1, 1, 2)
+    ex = TaskExecutor(RobotBody(world, 0), AStarReplanPathfinder(16, 16), world.targets(), 3, RobotConfig())
+    assert ex.assign([0, 1], 2)
+    assert not ex.assign([2], 1)
+    assert ex.queue == [0, 1]

@@ -1,0 +1,59 @@
+"""Whole missions: a real Zenoh router and every role as a separate OS process on 127.0.0.1."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from common.config import load_config
+from common.launcher import run_mission
+
+pytestmark = pytest.mark.integration
+
+CHECK_REPORT = Path(__file__).resolve().parents[2] / "shared" / "tools" / "check_report.py"
+
+
+def small_mission(tmp_path: Path, *extra: str):
+    cfg = load_config(overrides=["robots=3", "aps=2", "victims=10", "world.size=24", "seed=3",
+                                 "timeout_s=120", "join_timeout_s=20", *extra])
+    return run_mission(cfg, run_dir=tmp_path / "run", live=False, quiet=True)
+
+
+def assert_bytes_balance(report):
+    assert report["bytes"]["by_link"], "no link carried any bytes"
+    for link, c in report["bytes"]["by_link"].items():
+        assert c["offered"] == c["delivered"] + c["dropped"], f"link {link} does not add up: {c}"
+
+
+def test_small_mission_completes(tmp_path):
+    report = small_mission(tmp_path)
+    ms = report["mission"]
+    assert ms["completed"] and ms["victims_rescued"] == 10, ms
+    assert ms["robots_out_of_energy"] == 0
+    assert_bytes_balance(report)
+    roles = sorted((p["role"], p["id"]) for p in report["processes"])
+    assert roles == [("ap", 0), ("ap", 1), ("robot", 0), ("robot", 1), ("robot", 2), ("scanner", 0)]
+    assert all(p["reported"] for p in report["processes"])
+    assert len({p["pid"] for p in report["processes"]}) == 6, "each role must be its own OS process"
+    for t in ("poi", "tasks", "status", "event"):
+        assert report["bytes"]["by_type"][t]["messages"] > 0, t
+    run = tmp_path / "run"
+    for name in ("report.json", "config.json", "bytes.csv", "mission.png", "bytes.png"):
+        assert (run / name).exists(), name
+    if CHECK_REPORT.exists():
+        out = subprocess.run([sys.executable, str(CHECK_REPORT), str(run), "--expect-complete"],
+                             capture_output=True, text=True)
+        assert out.returncode == 0, out.stdout
+    assert json.loads((run / "config.json").read_text())["seed"] == 3
+
+
+def test_mission_on_degraded_wireless_completes(tmp_path):
+    report = small_mission(tmp_path, "links.wireless.loss.p=0.2", "links.wireless.bandwidth_kbps=100",
+                           "links.wireless.latency_ms=200")
+    ms = report["mission"]
+    assert ms["completed"] and ms["robots_out_of_energy"] == 0, ms
+    assert_bytes_balance(report)
+    wireless = report["bytes"]["by_link"]["wireless"]
+    assert wireless["dropped"] > 0, "20 % loss should have dropped something"

@@ -1,0 +1,613 @@
+"""The link emulator (DESIGN §6), checked statistically with fixed seeds.
+
+Most checks run the pure `LinkModel` / components on a fake clock (no sleeping); a few short ones
+run `LinkEmulator` in real time to check that the delivery thread keeps the decided times.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import statistics
+import threading
+import time
+
+import pytest
+
+from common.config import LinkProfile, LossConfig, OutageConfig
+from common.meter import ByteMeter, check_balance, merge
+from common.netem import (
+    BernoulliLoss,
+    GilbertElliottLoss,
+    LinkEmulator,
+    LinkModel,
+    OutageSchedule,
+    TokenBucket,
+    Verdict,
+    is_passthrough,
+    kbps_to_bytes_per_s,
+)
+
+Z99 = 2.5758  # two-sided 99 % normal quantile
+
+
+def binom_interval(n: int, p: float, conf: float = 0.99) -> tuple[int, int]:
+    """Exact central interval [lo, hi] of Binomial(n, p) holding at least `conf` of the mass."""
+    alpha = (1.0 - conf) / 2.0
+    log_pmf = [
+        math.lgamma(n + 1) - math.lgamma(k + 1) - math.lgamma(n - k + 1) + k * math.log(p) + (n - k) * math.log1p(-p)
+        for k in range(n + 1)
+    ]
+    cdf, lo, hi = 0.0, None, n
+    for k, lp in enumerate(log_pmf):
+        cdf += math.exp(lp)
+        if lo is None and cdf >= alpha:
+            lo = k
+        if cdf >= 1.0 - alpha:
+            hi = k
+            break
+    assert lo is not None
+    return lo, hi
+
+
+def profile(**kw: object) -> LinkProfile:
+    return LinkProfile.model_validate(kw)
+
+
+def sleep_until(t: float) -> None:
+    left = t - time.monotonic()
+    if left > 0:
+        time.sleep(left)
+
+
+class FakeClock:
+    def __init__(self, t: float = 0.0) -> None:
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
+# --------------------------------------------------------------------------- loss
+
+
+@pytest.mark.parametrize("p", [0.01, 0.05, 0.2, 0.5])
+def test_bernoulli_rate_within_99_binomial_ci(p: float) -> None:
+    n = 10_000
+    loss = BernoulliLoss(p, random.Random(f"bern-{p}"))
+    lost = sum(loss.lost() for _ in range(n))
+    lo, hi = binom_interval(n, p)
+    assert lo <= lost <= hi, f"p={p}: {lost} lost of {n}, 99 % interval [{lo}, {hi}]"
+
+
+def test_bernoulli_through_the_emulator_matches_its_counters() -> None:
+    n, p = 10_000, 0.2
+    delivered: list[bytes] = []
+    emu = LinkEmulator(profile(loss={"p": p}), seed=3, name="wireless")
+    verdicts = [emu.submit(b"x" * 10, delivered.append, "status") for _ in range(n)]
+    emu.close()
+    lost = verdicts.count(Verdict.LOSS)
+    lo, hi = binom_interval(n, p)
+    assert lo <= lost <= hi
+    assert len(delivered) == verdicts.count(Verdict.ACCEPTED) == n - lost
+    c = emu.counters()
+    assert c["loss"]["messages"] == lost and c["delivered"]["messages"] == n - lost
+
+
+def _runs(flags: list[bool]) -> list[int]:
+    runs, cur = [], 0
+    for f in flags:
+        if f:
+            cur += 1
+        elif cur:
+            runs.append(cur)
+            cur = 0
+    if cur:
+        runs.append(cur)
+    return runs
+
+
+@pytest.mark.parametrize("p_gb,p_bg", [(0.02, 0.25), (0.05, 0.5), (0.01, 0.1)])
+def test_gilbert_elliott_rate_and_burst_length(p_gb: float, p_bg: float) -> None:
+    n = 20_000
+    ge = GilbertElliottLoss(p_gb, p_bg, 0.0, 1.0, random.Random(f"ge-{p_gb}-{p_bg}"))
+    flags = [ge.lost() for _ in range(n)]
+    # Loss rate: the stationary bad fraction; the variance of a two-state chain's occupancy is the
+    # binomial one inflated by (1 + lam) / (1 - lam), lam = 1 - p_gb - p_bg its second eigenvalue.
+    pi = p_gb / (p_gb + p_bg)
+    lam = 1.0 - p_gb - p_bg
+    sd = math.sqrt(n * pi * (1 - pi) * (1 + lam) / (1 - lam))
+    lost = sum(flags)
+    assert abs(lost - n * pi) <= Z99 * sd, f"lost {lost}, expected {n * pi:.0f} +- {Z99 * sd:.0f}"
+    assert ge.expected_loss_rate == pytest.approx(pi)
+    # Bursts are the bad sojourns: geometric with mean 1 / p_bg, variance (1 - p_bg) / p_bg^2.
+    runs = _runs(flags)
+    mean = 1.0 / p_bg
+    se = math.sqrt((1 - p_bg) / p_bg**2 / len(runs))
+    assert abs(statistics.fmean(runs) - mean) <= Z99 * se, f"mean burst {statistics.fmean(runs):.2f}, want {mean}"
+    assert ge.expected_bad_run == pytest.approx(mean)
+
+
+def test_gilbert_elliott_with_partial_losses_matches_stationary_rate() -> None:
+    n, p_gb, p_bg, lg, lb = 30_000, 0.03, 0.2, 0.01, 0.7
+    ge = GilbertElliottLoss(p_gb, p_bg, lg, lb, random.Random("ge-mixed"))
+    lost = sum(ge.lost() for _ in range(n))
+    pi = p_gb / (p_gb + p_bg)
+    lam = 1 - p_gb - p_bg
+    expected = (1 - pi) * lg + pi * lb
+    # Var = E[Var | states] + Var(E | states) for losses that are independent given the state sequence.
+    var = n * ((1 - pi) * lg * (1 - lg) + pi * lb * (1 - lb)) + (lb - lg) ** 2 * n * pi * (1 - pi) * (1 + lam) / (
+        1 - lam
+    )
+    assert abs(lost - n * expected) <= Z99 * math.sqrt(var)
+    assert ge.expected_loss_rate == pytest.approx(expected)
+
+
+def test_gilbert_elliott_through_link_model_bursts() -> None:
+    prof = profile(loss={"model": "gilbert_elliott", "p_good_to_bad": 0.05, "p_bad_to_good": 0.25})
+    m = LinkModel(prof, seed=5, name="wireless")
+    flags = [m.decide(100, 0.0).verdict is Verdict.LOSS for _ in range(20_000)]
+    runs = _runs(flags)
+    se = math.sqrt((1 - 0.25) / 0.25**2 / len(runs))
+    assert abs(statistics.fmean(runs) - 4.0) <= Z99 * se
+
+
+# --------------------------------------------------------------------------- bandwidth
+
+
+def test_token_bucket_burst_then_rate() -> None:
+    rate = kbps_to_bytes_per_s(200)  # 25 000 B/s
+    assert rate == 25_000
+    tb = TokenBucket(rate, 16_384)
+    ends = [tb.consume(1000, 0.0) for _ in range(100)]
+    assert ends[:16] == [0.0] * 16  # the first 16 KB leave at once
+    assert ends[-1] == pytest.approx((100_000 - 16_384) / rate)
+    assert all(b >= a for a, b in zip(ends, ends[1:], strict=False))
+
+
+def test_token_bucket_larger_than_depth_and_idle_refill() -> None:
+    tb = TokenBucket(25_000, 100)
+    assert tb.consume(1000, 0.0) == pytest.approx(900 / 25_000)  # on credit: pays the missing 900 bytes
+    assert tb.finish_time(100, 10.0) == 10.0  # refilled while idle, capped at the depth
+    assert tb.consume(200, 10.0) == pytest.approx(10.0 + 100 / 25_000)
+
+
+def test_link_model_long_run_rate_is_the_configured_bandwidth() -> None:
+    # Offered at twice the bandwidth for 60 s of fake time: serialisation ends follow the bucket rate.
+    prof = profile(bandwidth_kbps=250, burst_bytes=4096, queue_limit_bytes=10**9)
+    m = LinkModel(prof, seed=1, name="w")
+    rate = kbps_to_bytes_per_s(250)
+    n, size = 3000, 1024
+    decisions = [m.decide(size, i * size / (2 * rate)) for i in range(n)]
+    ends = [d.tx_end for d in decisions]
+    measured = (n * size - 4096) / ends[-1]
+    assert measured == pytest.approx(rate, rel=1e-6)
+    # The DESIGN example: a 550 KB model on a 250 kbit/s link takes ~18 s.
+    m2 = LinkModel(profile(bandwidth_kbps=250, burst_bytes=1024), seed=1, name="w")
+    last = [m2.decide(1024, 0.0) for _ in range(550_000 // 1024)][-1]
+    assert last.tx_end == pytest.approx(17.6, rel=0.02)
+
+
+def test_real_delivered_rate_within_5_percent() -> None:
+    size, n = 1024, 50  # 200 kbit/s = 25 000 B/s: 49 KiB after the 1 KiB burst, ~2 s
+    times: list[float] = []
+    emu = LinkEmulator(profile(bandwidth_kbps=200, burst_bytes=size), seed=1, name="wireless")
+    for _ in range(n):
+        emu.submit(bytes(size), lambda _b: times.append(time.monotonic()), "model_chunk")
+    emu.close(timeout=10)
+    assert len(times) == n
+    rate = (n - 1) * size / (times[-1] - times[0])
+    assert rate == pytest.approx(25_000, rel=0.05), f"measured {rate:.0f} B/s"
+
+
+# --------------------------------------------------------------------------- latency and jitter
+
+
+def test_latency_and_jitter_distribution_fake_clock() -> None:
+    lat, jit = 0.100, 0.030
+    m = LinkModel(profile(latency_ms=lat * 1000, jitter_ms=jit * 1000), seed=2, name="w")
+    # Spaced wider than 2 x jitter, so the FIFO clamp never applies: the delay is uniform on [L-J, L+J].
+    delays = [m.decide(100, i * 1.0).deliver_at - i * 1.0 for i in range(5000)]  # type: ignore[operator]
+    assert min(delays) >= lat - jit - 1e-9 and max(delays) <= lat + jit + 1e-9
+    se = jit / math.sqrt(3) / math.sqrt(len(delays))
+    assert abs(statistics.fmean(delays) - lat) <= Z99 * se
+    assert min(delays) < lat - 0.9 * jit and max(delays) > lat + 0.9 * jit  # the full range is used
+
+
+def test_jitter_never_reorders_fake_clock() -> None:
+    lat, jit = 0.050, 0.040
+    m = LinkModel(profile(latency_ms=lat * 1000, jitter_ms=jit * 1000), seed=2, name="w")
+    ds = [m.decide(100, i * 0.001) for i in range(2000)]
+    at = [d.deliver_at for d in ds]
+    assert all(b >= a for a, b in zip(at, at[1:], strict=False))  # type: ignore[operator]
+    for i, d in enumerate(ds):
+        assert lat - jit - 1e-9 <= d.deliver_at - i * 0.001 <= lat + jit + 1e-9  # type: ignore[operator]
+
+
+def test_real_latency_jitter_bounds_and_fifo() -> None:
+    lat, jit = 0.040, 0.015
+    got: list[tuple[int, float]] = []
+    sent: dict[int, float] = {}
+    emu = LinkEmulator(profile(latency_ms=lat * 1000, jitter_ms=jit * 1000), seed=4, name="wireless")
+    t0 = time.monotonic()
+    for i in range(60):
+        sleep_until(t0 + i * 0.005)
+        sent[i] = time.monotonic()
+        emu.submit(i.to_bytes(4, "little"), lambda b: got.append((int.from_bytes(b, "little"), time.monotonic())), "e")
+    emu.close(timeout=5)
+    assert [i for i, _ in got] == list(range(60)), "FIFO order kept"
+    delays = [t - sent[i] for i, t in got]
+    assert min(delays) >= lat - jit - 0.001, "never delivered early"
+    assert max(delays) <= lat + jit + 0.030, f"late by {max(delays) - lat - jit:.3f} s"  # thread wake-up slack
+
+
+# --------------------------------------------------------------------------- outages
+
+
+def test_outage_schedule_fixed_windows() -> None:
+    o = OutageSchedule([(1.0, 2.0), (1.5, 3.0), (5.0, 6.0)], origin=10.0)
+    assert o.windows(100) == [(11.0, 13.0), (15.0, 16.0)]  # relative to the origin, overlaps merged
+    assert o.is_up(10.99) and not o.is_up(11.0) and not o.is_up(12.99) and o.is_up(13.0)
+    assert o.up_at(11.5) == 13.0 and o.up_at(14.0) == 14.0
+    assert o.first_down(10.0, 11.0) is None and o.first_down(10.0, 11.0, include_end=True) == 11.0
+    assert o.first_down(13.0, 20.0) == 15.0 and o.first_down(12.0, 12.5) == 12.0
+
+
+def test_outage_schedule_random_periods_match_means() -> None:
+    up, down, horizon = 2.0, 0.5, 20_000.0
+    o = OutageSchedule(mean_up_s=up, mean_down_s=down, rng=random.Random("outage"))
+    w = o.windows(horizon)
+    downs = [e - s for s, e in w]
+    ups = [b[0] - a[1] for a, b in zip(w, w[1:], strict=False)]
+    # Exponential periods: the sample mean's standard error is mean / sqrt(count).
+    assert abs(statistics.fmean(downs) - down) <= Z99 * down / math.sqrt(len(downs))
+    assert abs(statistics.fmean(ups) - up) <= Z99 * up / math.sqrt(len(ups))
+    frac = sum(downs) / w[-1][1]
+    assert frac == pytest.approx(down / (up + down), abs=0.02)
+    assert all(not o.is_up(s) and o.is_up(e) for s, e in w[:50])
+    # Same seed, same schedule, whatever order the queries come in.
+    o2 = OutageSchedule(mean_up_s=up, mean_down_s=down, rng=random.Random("outage"))
+    o2.is_up(5000.0)
+    assert o2.windows(horizon) == w
+
+
+@pytest.mark.parametrize(
+    "outages",
+    [{"schedule": [(0.3, 0.8), (1.2, 1.25)]}, {"mean_up_s": 0.2, "mean_down_s": 0.1}],
+    ids=["fixed", "random"],
+)
+def test_link_model_never_delivers_while_down(outages: dict) -> None:
+    prof = profile(bandwidth_kbps=400, burst_bytes=1024, latency_ms=20, jitter_ms=5, outages=outages)
+    m = LinkModel(prof, seed=9, name="w")
+    ds = [(i * 0.002, m.decide(512, i * 0.002)) for i in range(2000)]
+    windows = m.outages.windows(10.0)
+    assert windows
+    for t, d in ds:
+        if not m.is_up(t):
+            assert d.verdict is Verdict.OUTAGE
+        if d.deliver_at is not None:
+            assert m.is_up(d.deliver_at)
+            assert m.outages.first_down(d.tx_start, d.tx_end) is None, "serialised only while up"
+            assert m.outages.first_down(d.tx_end, d.deliver_at, include_end=True) is None, "in the air only while up"
+    assert sum(d.verdict is Verdict.OUTAGE for _, d in ds) > 0
+
+
+def test_real_outage_schedule_drops_and_wait_until_up() -> None:
+    got: list[float] = []
+    meter = ByteMeter()
+    prof = profile(latency_ms=20, outages={"schedule": [(0.15, 0.45)]})
+    emu = LinkEmulator(prof, seed=1, name="wireless", meter=meter)
+    t0 = emu.origin
+    submitted: list[tuple[float, Verdict]] = []
+    for i in range(60):
+        sleep_until(t0 + i * 0.010)
+        t = time.monotonic() - t0
+        submitted.append((t, emu.submit(b"m" * 100, lambda _b: got.append(time.monotonic() - t0), "status")))
+    emu.close(timeout=5)
+    for t, v in submitted:
+        if 0.151 <= t < 0.449:
+            assert v is Verdict.OUTAGE, f"submitted at {t:.3f} while down, got {v}"
+        if t < 0.12 or t >= 0.451:
+            assert v is Verdict.ACCEPTED, f"submitted at {t:.3f} while up, got {v}"
+    assert not [t for t in got if 0.16 <= t < 0.45], "nothing delivered while down"
+    n_out = sum(v is Verdict.OUTAGE for _, v in submitted)
+    assert n_out >= 29  # ~30 submitted while down, ~2 more in the air when it went down
+    by = merge([meter.snapshot()])["by_link"]["wireless"]
+    assert by["messages_dropped_by_reason"]["outage"] == n_out == emu.counters()["outage"]["messages"]
+    assert by["offered"] == by["delivered"] + by["dropped"]
+
+    emu2 = LinkEmulator(profile(outages={"schedule": [(0.0, 0.25)]}), seed=1, name="w")
+    assert not emu2.is_up()
+    start = time.monotonic()
+    assert emu2.wait_until_up(timeout=0.05) is False
+    assert time.monotonic() - start == pytest.approx(0.05, abs=0.03)
+    assert emu2.wait_until_up(timeout=2.0) is True
+    assert time.monotonic() - emu2.origin == pytest.approx(0.25, abs=0.03)
+    assert emu2.is_up() and emu2.up_at() <= time.monotonic()
+    emu2.close()
+
+
+def test_real_random_outages_nothing_delivered_while_down() -> None:
+    got: list[float] = []
+    prof = profile(latency_ms=5, outages={"mean_up_s": 0.12, "mean_down_s": 0.08})
+    emu = LinkEmulator(prof, seed=11, name="wireless")
+    t0 = emu.origin
+    verdicts = []
+    for i in range(150):
+        sleep_until(t0 + i * 0.006)
+        verdicts.append(emu.submit(b"m" * 50, lambda _b: got.append(time.monotonic()), "status"))
+    emu.close(timeout=5)
+    windows = emu.outage_windows(t0 + 1.0)
+    assert windows, "the seed gives outages in the first second"
+    slack = 0.010  # a delivery decided just before an outage may run a few ms late
+    bad = [t for t in got for s, e in windows if s + slack <= t < e]
+    assert not bad, f"{len(bad)} deliveries while down"
+    assert verdicts.count(Verdict.OUTAGE) > 0 and verdicts.count(Verdict.ACCEPTED) == len(got)
+
+
+# --------------------------------------------------------------------------- queue limit
+
+
+def test_queue_drop_policy_fake_clock() -> None:
+    prof = profile(bandwidth_kbps=80, burst_bytes=1024, queue_limit_bytes=4096, queue_policy="drop")
+    m = LinkModel(prof, seed=1, name="w")  # 10 000 B/s
+    vs = [m.decide(1024, 0.0).verdict for _ in range(10)]
+    # The first leaves at once on the burst; four more fill the 4096-byte queue; the rest are dropped.
+    assert vs == [Verdict.ACCEPTED] * 5 + [Verdict.QUEUE] * 5
+    assert m.queue_bytes(0.0) == 4096 and m.queue_bytes(0.1025) == 3072
+    assert m.decide(1024, 0.1025).verdict is Verdict.ACCEPTED  # one slot freed after 1024 B at 10 kB/s
+
+
+def test_queue_block_policy_fake_clock_releases_in_order() -> None:
+    prof = profile(bandwidth_kbps=80, burst_bytes=1024, queue_limit_bytes=4096, queue_policy="block")
+    m = LinkModel(prof, seed=1, name="w")
+    ds = [m.decide(1024, 0.0) for _ in range(10)]
+    assert all(d.verdict is Verdict.ACCEPTED for d in ds)
+    release = [d.release_at for d in ds]
+    assert release[:5] == [0.0] * 5
+    assert release[5:] == pytest.approx([k * 0.1024 for k in range(1, 6)])  # one departure frees one slot
+    assert all(d.tx_start >= d.release_at for d in ds)  # type: ignore[operator]
+    # A message bigger than the whole limit still passes once the queue is empty (no deadlock).
+    big = m.decide(10_000, 0.0)
+    assert big.verdict is Verdict.ACCEPTED and big.release_at == pytest.approx(ds[-1].tx_end)
+
+
+def test_real_queue_drop_policy() -> None:
+    meter = ByteMeter()
+    prof = profile(bandwidth_kbps=80, burst_bytes=1024, queue_limit_bytes=4096, queue_policy="drop")
+    got: list[bytes] = []
+    emu = LinkEmulator(prof, seed=1, name="wireless", meter=meter)
+    vs = [emu.submit(bytes(1024), got.append, "model_chunk") for _ in range(10)]
+    emu.close(timeout=5)
+    assert vs.count(Verdict.QUEUE) == 5 and len(got) == 5
+    by = merge([meter.snapshot()])["by_link"]["wireless"]
+    assert by["dropped_by_reason"]["queue"] == 5 * 1024 and by["delivered"] == 5 * 1024
+
+
+def test_real_queue_block_policy_blocks_and_delivers_everything() -> None:
+    prof = profile(bandwidth_kbps=160, burst_bytes=1024, queue_limit_bytes=4096, queue_policy="block")
+    got: list[int] = []
+    emu = LinkEmulator(prof, seed=1, name="wireless")  # 20 000 B/s
+    start = time.monotonic()
+    queued = []
+    for i in range(20):
+        assert emu.submit(i.to_bytes(2, "little") + bytes(1022), lambda b: got.append(b[0]), "model_chunk").value == (
+            "accepted"
+        )
+        queued.append(emu.queue_bytes())
+    blocked_for = time.monotonic() - start
+    emu.close(timeout=5)
+    assert got == list(range(20))
+    assert max(queued) <= 4096
+    # 15 messages had to wait for a departure: 15 x 1024 B at 20 000 B/s = 0.77 s.
+    assert blocked_for == pytest.approx(15 * 1024 / 20_000, abs=0.08)
+
+
+def test_block_policy_many_threads() -> None:
+    prof = profile(bandwidth_kbps=800, burst_bytes=512, queue_limit_bytes=2048, queue_policy="block")
+    got: list[tuple[int, int]] = []
+    emu = LinkEmulator(prof, seed=1, name="w")
+
+    def sender(k: int) -> None:
+        for i in range(15):
+            emu.submit(bytes([k, i]) + bytes(510), lambda b: got.append((b[0], b[1])), "model_chunk")
+
+    threads = [threading.Thread(target=sender, args=(k,)) for k in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(10)
+    emu.close(timeout=5)
+    assert len(got) == 45
+    for k in range(3):
+        assert [i for kk, i in got if kk == k] == list(range(15)), "each sender's order kept"
+
+
+# --------------------------------------------------------------------------- determinism
+
+
+RICH = {
+    "bandwidth_kbps": 300,
+    "burst_bytes": 2048,
+    "latency_ms": 30,
+    "jitter_ms": 20,
+    "loss": {"model": "gilbert_elliott", "p_good_to_bad": 0.05, "p_bad_to_good": 0.3, "loss_good": 0.01},
+    "outages": {"mean_up_s": 0.5, "mean_down_s": 0.1},
+    "queue_limit_bytes": 8192,
+    "queue_policy": "drop",
+}
+
+
+def _run_model(seed: int) -> list:
+    m = LinkModel(profile(**RICH), seed=seed, name="wireless")
+    rng = random.Random(0)  # the same arrival times for every seed
+    t, out = 0.0, []
+    for _ in range(3000):
+        t += rng.expovariate(60.0)
+        out.append(m.decide(rng.randint(50, 1500), t))
+    return out
+
+
+def test_same_seed_same_decisions_different_seed_differs() -> None:
+    a, b, c = _run_model(7), _run_model(7), _run_model(8)
+    assert a == b
+    assert [d.verdict for d in a] != [d.verdict for d in c]
+    assert {d.verdict for d in a} == {Verdict.ACCEPTED, Verdict.LOSS, Verdict.OUTAGE, Verdict.QUEUE}
+
+
+def test_same_seed_same_verdicts_real_emulator() -> None:
+    def run(seed: int, name: str = "wireless") -> list[Verdict]:
+        emu = LinkEmulator(profile(loss={"p": 0.3}), seed=seed, name=name)
+        vs = [emu.submit(b"x", lambda _b: None, "status") for _ in range(500)]
+        emu.close()
+        return vs
+
+    assert run(1) == run(1)
+    assert run(1) != run(2)
+    assert run(1) != run(1, "cable"), "links with the same seed draw independent streams"
+
+
+# --------------------------------------------------------------------------- passthrough, close, threads
+
+
+def test_disabled_or_zero_profile_is_synchronous_without_thread() -> None:
+    for prof in (LinkProfile(), profile(enabled=False, latency_ms=100, loss={"p": 0.5})):
+        assert is_passthrough(prof)
+        before = threading.active_count()
+        emu = LinkEmulator(prof, seed=1, name="control")
+        assert threading.active_count() == before and not emu.timed
+        caller = threading.get_ident()
+        seen: list[int] = []
+
+        def record(_b: bytes, seen: list[int] = seen) -> None:
+            seen.append(threading.get_ident())
+
+        assert emu.submit(b"abc", record, "status") is Verdict.ACCEPTED
+        assert seen == [caller], "delivered in the caller's thread, before submit returned"
+        emu.close()
+        assert emu.submit(b"abc", seen.append, "status") is Verdict.CLOSED
+    assert not is_passthrough(profile(loss={"p": 0.1}))
+    assert is_passthrough(profile(loss={"model": "gilbert_elliott", "p_good_to_bad": 0.0}))
+
+
+def test_untimed_lossy_link_delivers_synchronously_and_reraises() -> None:
+    meter = ByteMeter()
+    emu = LinkEmulator(profile(loss={"p": 0.0001}), seed=1, name="wireless", meter=meter)
+    assert not emu.timed and not emu.passthrough
+
+    def boom(_b: bytes) -> None:
+        raise ConnectionError("session closed")
+
+    with pytest.raises(ConnectionError):
+        emu.submit(b"abcd", boom, "status")
+    emu.close()
+    by = merge([meter.snapshot()])["by_link"]["wireless"]
+    assert by["dropped_by_reason"]["error"] == 4 and not check_balance({"by_link": {"wireless": by}})
+
+
+def test_close_without_flush_discards_and_balances() -> None:
+    meter = ByteMeter()
+    emu = LinkEmulator(profile(latency_ms=500), seed=1, name="wireless", meter=meter)
+    for _ in range(10):
+        assert emu.submit(b"x" * 100, lambda _b: pytest.fail("discarded messages must not arrive"), "e").value == (
+            "accepted"
+        )
+    assert emu.pending() == 10
+    assert merge([meter.snapshot()])["by_link"]["wireless"]["in_flight"] == 1000
+    assert emu.close(flush=False) == 10
+    assert emu.submit(b"late", lambda _b: None, "e") is Verdict.CLOSED
+    merged = merge([meter.snapshot()])
+    assert merged["by_link"]["wireless"]["dropped_by_reason"]["closed"] == 1004
+    assert check_balance(merged) == []
+
+
+def test_close_flush_timeout_discards_the_rest_and_releases_blocked_sender() -> None:
+    prof = profile(bandwidth_kbps=8, burst_bytes=100, queue_limit_bytes=200, queue_policy="block")  # 1000 B/s
+    emu = LinkEmulator(prof, seed=1, name="w")
+    done = threading.Event()
+
+    def sender() -> None:
+        for _ in range(20):
+            emu.submit(bytes(100), lambda _b: None, "e")
+        done.set()
+
+    t = threading.Thread(target=sender)
+    t.start()
+    time.sleep(0.15)
+    start = time.monotonic()
+    discarded = emu.close(flush=True, timeout=0.2)
+    t.join(2)
+    assert done.is_set(), "a sender blocked on a full queue is released by close()"
+    assert time.monotonic() - start < 1.0 and discarded >= 1
+    c = emu.counters()
+    assert c["offered"]["messages"] == sum(c[k]["messages"] for k in ("delivered", "loss", "outage", "queue", "closed"))
+
+
+def test_deliver_error_on_thread_is_counted_and_thread_survives() -> None:
+    meter = ByteMeter()
+    got: list[bytes] = []
+    emu = LinkEmulator(profile(latency_ms=5), seed=1, name="wireless", meter=meter)
+
+    def flaky(b: bytes) -> None:
+        if b == b"bad":
+            raise RuntimeError("put failed")
+        got.append(b)
+
+    for p in (b"a", b"bad", b"c"):
+        emu.submit(p, flaky, "e")
+    emu.close()
+    assert got == [b"a", b"c"]
+    assert emu.counters()["error"]["messages"] == 1
+    assert check_balance(merge([meter.snapshot()])) == []
+
+
+def test_many_threads_lossy_link_meter_balances() -> None:
+    meter = ByteMeter()
+    prof = profile(bandwidth_kbps=50_000, latency_ms=3, jitter_ms=2, loss={"p": 0.2}, queue_policy="drop")
+    emu = LinkEmulator(prof, seed=1, name="wireless", meter=meter)
+    got: list[bytes] = []
+    lock = threading.Lock()
+
+    def sink(b: bytes) -> None:
+        with lock:
+            got.append(b)
+
+    def sender(k: int) -> None:
+        for i in range(500):
+            emu.submit(bytes([k]) * (50 + i % 200), sink, "status" if i % 2 else "event")
+
+    threads = [threading.Thread(target=sender, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(20)
+    emu.close(timeout=10)
+    merged = merge([meter.snapshot()])
+    by = merged["by_link"]["wireless"]
+    assert by["messages"] == 2000 and check_balance(merged) == []
+    assert by["messages_delivered"] == len(got) == emu.counters()["delivered"]["messages"]
+    assert by["delivered"] == sum(map(len, got))
+    lo, hi = binom_interval(2000, 0.2)
+    assert lo <= by["messages_dropped_by_reason"]["loss"] <= hi
+    assert set(merged["by_type"]) == {"status", "event"}
+
+
+def test_retransmit_is_offered_again() -> None:
+    meter = ByteMeter()
+    emu = LinkEmulator(LinkProfile(), seed=1, name="wireless", meter=meter)
+    emu.submit(b"c" * 1024, lambda _b: None, "model_chunk")
+    emu.submit(b"c" * 1024, lambda _b: None, "model_chunk", retransmit=True)
+    emu.close()
+    by = merge([meter.snapshot()])["by_link"]["wireless"]
+    assert by["offered"] == 2048 and by["retransmitted"] == 1024 and by["delivered"] == 2048
+
+
+def test_profile_models_validate_inputs() -> None:
+    with pytest.raises(ValueError):
+        LossConfig(p=1.5)
+    with pytest.raises(ValueError):
+        OutageConfig(schedule=[(2.0, 1.0)])
+    with pytest.raises(ValueError):
+        BernoulliLoss(-0.1, random.Random())
+    with pytest.raises(ValueError):
+        TokenBucket(0, 10)

@@ -1,0 +1,156 @@
+"""Network-namespace launcher: topology, tbf shaping measured with a real Zenoh put stream, teardown.
+
+The shaping test runs a Zenoh router (Python, router mode) in the router namespace and a client in a
+node namespace, streams N bytes with BLOCK puts through a tbf-limited veth (shared memory off),
+and checks the transfer time against bytes / rate. Tests that touch the kernel need root and are
+skipped with the reason otherwise (CI runs as root, so they run there).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from common.config import load_config
+from common.netns import (
+    LinkCounters,
+    NetnsError,
+    NetnsTopology,
+    NodeSpec,
+    link_report,
+    list_namespaces,
+    netns_available,
+    plan_netns,
+    run_in_netns,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+PROBE = str(ROOT / "deploy" / "probe.py")
+NETNS_OK, NETNS_WHY = netns_available()
+needs_netns = pytest.mark.skipif(not NETNS_OK, reason=f"netns tests skipped: {NETNS_WHY}")
+BASE_CFG = ["--cfg", "scouting/multicast/enabled:false", "--cfg", "transport/shared_memory/enabled:false"]
+
+
+def _read_event(proc: subprocess.Popen[str], event: str, timeout: float = 30.0) -> dict[str, Any]:
+    """The next JSON line of `proc` whose event is `event` (fails on EOF or timeout)."""
+    end = time.monotonic() + timeout
+    assert proc.stdout is not None
+    while time.monotonic() < end:
+        line = proc.stdout.readline()
+        if not line:
+            raise AssertionError(f"process exited (rc={proc.poll()}) before event {event!r}")
+        msg = json.loads(line)
+        if msg["event"] == event:
+            return msg
+        if msg["event"] == "refused":
+            raise AssertionError(f"session refused: {msg}")
+    raise AssertionError(f"no {event!r} within {timeout} s")
+
+
+def _ours(tag: str) -> list[str]:
+    return [ns for ns in list_namespaces() if ns.startswith(tag)]
+
+
+# --------------------------------------------------------------------------- pure logic (no root)
+
+
+def test_plan_moves_bandwidth_from_emulator_to_tbf() -> None:
+    cfg = load_config(None, ["robots=3", "aps=2", "links.wireless.bandwidth_kbps=250",
+                             "links.wireless.loss.p=0.1", "links.cable.bandwidth_kbps=10000"])
+    plan = plan_netns(cfg)
+    names = [n.name for n in plan.nodes]
+    assert names == ["scanner", "ap-0", "ap-1", "robot-0", "robot-1", "robot-2"]
+    rates = {n.name: n.rate_kbit for n in plan.nodes}
+    assert rates["robot-2"] == 250 and rates["ap-0"] == 10000 and rates["scanner"] == 10000
+    assert plan.kernel_links == {"wireless": 250, "cable": 10000}
+    # the children's emulator no longer limits bandwidth but still loses messages
+    assert plan.child_config.links["wireless"].bandwidth_kbps == 0
+    assert plan.child_config.links["wireless"].loss.p == pytest.approx(0.1)
+    assert plan.child_config.zenoh.shared_memory is False
+    assert cfg.links["wireless"].bandwidth_kbps == 250  # the caller's config is untouched
+
+
+def test_link_report_ratios() -> None:
+    c = LinkCounters("robot-0", "robot", tx_bytes=10_450, rx_bytes=2_000, tx_packets=9, rx_packets=8,
+                     tx_dropped=0, router_tx_dropped=0, up_rate_kbit=250, down_rate_kbit=250)
+    rep = link_report({"robot-0": c}, app_tx_bytes={"robot-0": 10_000}, app_rx_bytes={"robot-0": 0})
+    link = rep["links"]["robot-0"]
+    assert link["tx_wire_over_app"] == pytest.approx(1.045)
+    assert link["rx_wire_over_app"] is None and link["app_tx_bytes"] == 10_000
+    json.dumps(rep)  # report.json-ready
+
+
+def test_bad_node_names_rejected() -> None:
+    with pytest.raises(NetnsError, match="bad node name"):
+        NetnsTopology(["router"])
+    with pytest.raises(NetnsError, match="unique"):
+        NetnsTopology(["a", "a"])
+    with pytest.raises(NetnsError, match="bad node name"):
+        NetnsTopology(["has space"])
+
+
+# --------------------------------------------------------------------------- kernel (root)
+
+
+@needs_netns
+def test_topology_addresses_only_inside_and_teardown_always() -> None:
+    host_before = subprocess.run(["ip", "-j", "addr"], capture_output=True, text=True, check=True).stdout
+    tag = ""
+    sleeper: subprocess.Popen[bytes] | None = None
+    with pytest.raises(RuntimeError, match="boom"):
+        with run_in_netns([NodeSpec("robot-0", rate_kbit=1000), "ap-0"]) as net:
+            tag = net.tag
+            assert sorted(_ours(tag)) == sorted([net.router_ns, tag + "robot-0", tag + "ap-0"])
+            # the router is reachable from a node, at the one address every node dials
+            # (a closed port answers with a reset: reachable; a timeout would mean no route)
+            probe = ("import socket, sys\ns = socket.create_connection\ntry: s((sys.argv[1], 9), timeout=2)\n"
+                     "except ConnectionRefusedError: print('reachable')")
+            out = subprocess.run(net.wrap("ap-0", [sys.executable, "-c", probe, net.router_addr]),
+                                 capture_output=True, text=True, timeout=20)
+            assert out.stdout.strip() == "reachable", out.stderr
+            qdisc = subprocess.run(["tc", "-n", tag + "robot-0", "qdisc", "show", "dev", "eth0"],
+                                   capture_output=True, text=True, check=True).stdout
+            assert "tbf" in qdisc and "1Mbit" in qdisc
+            # nothing was added to the host's own interfaces
+            host_now = subprocess.run(["ip", "-j", "addr"], capture_output=True, text=True, check=True).stdout
+            assert net.router_addr not in host_now and host_now == host_before
+            sleeper = net.popen("robot-0", ["sleep", "60"])
+            raise RuntimeError("boom")
+    assert tag and _ours(tag) == []
+    assert sleeper is not None and sleeper.poll() is not None
+
+
+@needs_netns
+def test_tbf_limits_zenoh_put_stream_to_rate() -> None:
+    """A 600 kB model-sized upload through a 2 Mbit/s tbf link takes bytes/rate within 10 %."""
+    rate_kbit, n_bytes = 2000.0, 600_000
+    expected_s = n_bytes * 8 / (rate_kbit * 1000)
+    py = sys.executable
+    with run_in_netns([NodeSpec("robot-0", rate_kbit=rate_kbit)]) as net:
+        sink = net.popen("router", [py, PROBE, "sink", *BASE_CFG, "--cfg", 'mode:"router"',
+                                    "--cfg", 'listen/endpoints:["tcp/0.0.0.0:7447"]', "--key", "bjot/m1/probe",
+                                    "--bytes", str(n_bytes), "--seconds", "30"],
+                         stdout=subprocess.PIPE, text=True)
+        _read_event(sink, "ready")
+        before = net.counters()["robot-0"]
+        stream = net.popen("robot-0", [py, PROBE, "stream", *BASE_CFG, "--cfg", 'mode:"client"',
+                                       "--cfg", f'connect/endpoints:["{net.router_endpoint()}"]',
+                                       "--key", "bjot/m1/probe", "--bytes", str(n_bytes), "--linger", "2"],
+                           stdout=subprocess.PIPE, text=True)
+        sent = _read_event(stream, "sent")
+        done = _read_event(sink, "done", timeout=40)
+        after = net.counters()["robot-0"]
+    took = done["t_end"] - sent["t_start"]
+    wire = after.tx_bytes - before.tx_bytes
+    print(f"tbf {rate_kbit:g} kbit/s, {n_bytes} B: {took:.3f} s vs bytes/rate {expected_s:.3f} s "
+          f"(x{took / expected_s:.3f}); veth tx {wire} B = app x{wire / n_bytes:.4f}")
+    assert done["bytes"] == n_bytes
+    assert abs(took / expected_s - 1) < 0.10, f"transfer took {took:.3f} s, bytes/rate is {expected_s:.3f} s"
+    # the veth counts every byte plus Ethernet/IP/TCP/Zenoh framing: a few percent more, not less
+    assert 1.0 < wire / n_bytes < 1.12

@@ -1,0 +1,490 @@
+"""Wire formats: golden bytes per message type, round trips, and malformed input that must raise WireError only."""
+
+from __future__ import annotations
+
+import json
+import math
+import zlib
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from common import wire
+from common.wire import (
+    ChunkCrcError,
+    Codec,
+    ControlMessage,
+    EventMessage,
+    KnowledgeMessage,
+    MetricsMessage,
+    ModelChunk,
+    ModelManifest,
+    PlanMessage,
+    PoiMessage,
+    RepairRequest,
+    RobotState,
+    StatusMessage,
+    TasksMessage,
+    WireError,
+    decode,
+    encode,
+    message_type_name,
+)
+
+# One fixed message per type and its exact bytes (docs/wire.md shows the same dumps).
+GOLDEN: dict[str, tuple[wire.Message, str]] = {
+    "poi": (
+        PoiMessage(version=3, width=48, height=40, victims=[[1, 2], [47, 39], [12, 5]], stations=[[0, 0]]),
+        "970101033028c40c010002002f0027000c000500c40400000000",
+    ),
+    "tasks": (
+        TasksMessage(robot_id=2, ap_id=1, allocation_version=7, targets=[5, 0, 48, 300]),
+        "960102020107c4080500000030002c01",
+    ),
+    "status": (
+        StatusMessage(robot_id=2, seq=41, x=10, y=20, battery=87.5, state="moving", task_index=1,
+                      allocation_version=7, steps=123, energy_used=12.5),
+        "9c010302290a14ca42af00000101077bcb4029000000000000",
+    ),
+    "event": (
+        EventMessage(robot_id=2, seq=42, kind="rescued", target_id=5, x=11, y=20, battery=70.25, steps=130,
+                     path_length=9.0, time_s=12.75),
+        "9c0104022a01050b14ca428c8000cc82cb4022000000000000cb4029800000000000",
+    ),
+    "knowledge": (
+        KnowledgeMessage(robot_id=2, seq=43, width=48, height=40, obstacles=[[3, 4], [4, 4], [5, 6]], free=[[3, 5]]),
+        "980105022b3028c404c3010060c402f301",
+    ),
+    "plan": (
+        PlanMessage.from_sequences(ap_id=0, allocation_version=7, algorithm="greedy", groups=[0, 1, 0],
+                                   sequences=[[5, 0], [], [48]]),
+        "9801060007a6677265656479c403000100c406050000003000c4080000020002000300",
+    ),
+    "model_manifest": (
+        ModelManifest(robot_id=2, model_version=1, codec="int8",
+                      tensors=[("w", (2, 3), "float32"), ("b", (2,), "float32")], scales=[0.5, 0.25],
+                      total_bytes=8, chunk_size=4, chunk_count=2, blob_hash=bytes(range(16)), fec_k=2, fec_m=3,
+                      source_time=1700000000.5),
+        "9e01070201029293a177a7666c6f61743332c408020000000300000093a162a7666c6f61743332c40402000000c4080000003f"
+        "0000803e080402c410000102030405060708090a0b0c0d0e0f0203cb41d954fc40200000",
+    ),
+    "model_chunk": (
+        ModelChunk.make(robot_id=2, model_version=1, chunk_index=1, payload=b"\x01\x02\x03\x04"),
+        "980108020101c2ceb63cfbcdc40401020304",
+    ),
+    "repair_request": (
+        RepairRequest(robot_id=2, model_version=1, missing=[0, 2, 300]),
+        "9501090201c406000002002c01",
+    ),
+    "metrics": (
+        MetricsMessage(role="robot", role_id=2, pid=4242, host="h1",
+                       counters={"sent": {"status": 10, "bytes": 1234}, "ok": True, "rmse": 0.5, "tags": ["a", 1]}),
+        "97010aa5726f626f7402cd1092a2683184a473656e7482a67374617475730aa56279746573cd04d2a26f6bc3a4726d7365cb3fe0"
+        "000000000000a47461677392a16101",
+    ),
+    "control": (
+        ControlMessage(kind="mission_complete", victims_rescued=48, victims_total=48, reason="all rescued"),
+        "96010b013030ab616c6c2072657363756564",
+    ),
+}
+NAMES = sorted(GOLDEN)
+
+
+def raw(name: str) -> list:
+    """The golden message as a plain msgpack list, to corrupt field by field."""
+    return msgpack.unpackb(bytes.fromhex(GOLDEN[name][1]))
+
+
+def repack(obj: object) -> bytes:
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+# --------------------------------------------------------------------------- golden bytes and round trips
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_golden_bytes(name: str) -> None:
+    msg, hexstr = GOLDEN[name]
+    assert encode(msg).hex() == hexstr
+    assert decode(bytes.fromhex(hexstr)) == msg
+    assert message_type_name(msg) == name
+
+
+def test_every_type_has_a_golden_message() -> None:
+    assert {cls.TYPE_NAME for cls in wire.MESSAGE_TYPES} == set(GOLDEN)
+    assert len({cls.TYPE_CODE for cls in wire.MESSAGE_TYPES}) == len(wire.MESSAGE_TYPES)
+    for cls in wire.MESSAGE_TYPES:  # fixarray header: at most 15 elements
+        assert 2 + len(cls._KINDS) <= 15
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_decode_accepts_bytearray_and_memoryview(name: str) -> None:
+    data = bytes.fromhex(GOLDEN[name][1])
+    assert decode(bytearray(data)) == decode(memoryview(data)) == GOLDEN[name][0]
+
+
+def test_decode_expected_type() -> None:
+    data = encode(GOLDEN["tasks"][0])
+    assert isinstance(decode(data, TasksMessage), TasksMessage)
+    with pytest.raises(WireError, match="expected poi"):
+        decode(data, PoiMessage)
+
+
+def test_round_trip_random_messages() -> None:
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        w, h = (int(v) for v in rng.integers(1, 2000, 2))
+        n = int(rng.integers(0, 300))
+        pts = np.stack([rng.integers(0, w, n), rng.integers(0, h, n)], axis=1)
+        msgs = [
+            PoiMessage(int(rng.integers(0, 2**32)), w, h, pts, pts[: n // 4]),
+            KnowledgeMessage(1, 2, w, h, pts, pts[::-1][: n // 3]),
+            TasksMessage(3, 1, 9, rng.integers(0, 65535, n)),
+            RepairRequest(1, 2, np.unique(rng.integers(0, 65536, n))),
+            StatusMessage(1, 2, 3, 4, float(rng.random() * 100), RobotState.stuck, 0, 0, 5, float(rng.random())),
+        ]
+        for m in msgs:
+            assert decode(encode(m)) == m
+
+
+def test_arrays_are_read_only_and_typed() -> None:
+    m = decode(encode(GOLDEN["poi"][0]))
+    assert m.victims.dtype == np.uint16 and m.victims.shape == (3, 2)
+    with pytest.raises(ValueError):
+        m.victims[0, 0] = 5
+    with pytest.raises(AttributeError):
+        m.width = 3  # type: ignore[misc]
+    np.testing.assert_array_equal(m.targets, [[1, 2], [47, 39], [12, 5], [0, 0]])
+
+
+def test_floats_are_rounded_to_their_wire_width() -> None:
+    m = StatusMessage(1, 2, 3, 4, 0.1, "idle", 0, 0, 0, 0.1)
+    assert m.battery == float(np.float32(0.1)) and m.energy_used == 0.1
+    assert decode(encode(m)) == m
+
+
+def test_knowledge_cells_are_canonical() -> None:
+    a = KnowledgeMessage(0, 0, 10, 10, [[5, 5], [1, 0], [5, 5], [0, 1]])
+    np.testing.assert_array_equal(a.obstacles, [[1, 0], [0, 1], [5, 5]])
+    assert len(a.free) == 0 and a.free.shape == (0, 2)
+    assert decode(encode(a)) == a
+
+
+def test_knowledge_varints_cross_byte_boundaries() -> None:
+    # indices chosen so the gaps need 1, 2, 3, 4 and 5 varint bytes
+    w = h = 65535
+    idx = np.array([0, 200, 200 + 20_000, 200 + 20_000 + 3_000_000, 3_020_200 + 300_000_000, w * h - 1])
+    cells = np.stack([idx % w, idx // w], axis=1)
+    m = KnowledgeMessage(0, 0, w, h, cells)
+    assert decode(encode(m)) == m
+
+
+def test_plan_sequences() -> None:
+    plan = GOLDEN["plan"][0]
+    assert [s.tolist() for s in plan.sequences()] == [[5, 0], [], [48]]
+    assert plan.sequence(2).tolist() == [48]
+
+
+# --------------------------------------------------------------------------- sizes
+
+
+def test_poi_message_size_48_victims_6_stations() -> None:
+    rng = np.random.default_rng(1)
+    victims, stations = rng.integers(0, 48, (48, 2)), rng.integers(0, 48, (6, 2))
+    data = encode(PoiMessage(1, 48, 48, victims, stations))
+    as_json = json.dumps({"version": 1, "width": 48, "height": 48, "victims": victims.tolist(),
+                          "stations": stations.tolist()}, separators=(",", ":"))
+    assert len(data) == 226  # 54 PoIs x 4 B + 10 B header
+    assert len(data) <= 4 * 54 + 32 < len(as_json)
+
+
+def test_knowledge_bytes_per_cell() -> None:
+    # cells along a robot's path are clustered: the delta varints cost 1-2 B per cell, not 4 as (x, y) pairs
+    rng = np.random.default_rng(3)
+    path = np.cumsum(rng.integers(-1, 2, (300, 2)), axis=0) + 24
+    path = np.clip(path, 0, 47)
+    cells = np.unique(np.concatenate([path + d for d in ((1, 0), (0, 1), (-1, -1))]).clip(0, 47), axis=0)
+    msg = KnowledgeMessage(0, 0, 48, 48, cells)
+    header = len(encode(KnowledgeMessage(0, 0, 48, 48, [])))
+    assert (len(encode(msg)) - header) / len(msg.obstacles) < 1.5
+
+
+# --------------------------------------------------------------------------- malformed input
+
+
+@pytest.mark.parametrize(
+    "data",
+    [b"", b"\xc1", b"\x01", b"\x90", b"\x91\x01", b"\x80", b"\xa3abc", b"\x92\x01\x02\x03", b"\xdd\xff\xff\xff\xff",
+     b"\xc6\x7f\xff\xff\xff", b"\xdf\x7f\xff\xff\xff", b"\x91" * 100_000, b"\xd4\x01\x00", b"\x92\x01\xc7\x00\x05"],
+)
+def test_not_a_message(data: bytes) -> None:
+    with pytest.raises(WireError):
+        decode(data)
+
+
+@pytest.mark.parametrize("data", [None, "97", 5, [1, 2], {"a": 1}])
+def test_not_bytes(data: object) -> None:
+    with pytest.raises(WireError):
+        decode(data)  # type: ignore[arg-type]
+
+
+def test_too_large() -> None:
+    with pytest.raises(WireError, match="exceeds"):
+        decode(b"\x00" * (wire.MAX_MESSAGE_BYTES + 1))
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_truncated_and_trailing(name: str) -> None:
+    data = bytes.fromhex(GOLDEN[name][1])
+    for n in range(len(data)):
+        with pytest.raises(WireError):
+            decode(data[:n])
+    with pytest.raises(WireError):
+        decode(data + b"\x00")
+
+
+@pytest.mark.parametrize("version", [0, 2, -1, 255, "1", True, 1.0, None])
+def test_wrong_version(version: object) -> None:
+    obj = raw("tasks")
+    obj[0] = version
+    with pytest.raises(WireError, match="version"):
+        decode(repack(obj))
+
+
+@pytest.mark.parametrize("code", [0, 12, 99, -1, "poi", True, None, 1.0])
+def test_unknown_type(code: object) -> None:
+    obj = raw("tasks")
+    obj[1] = code
+    with pytest.raises(WireError, match="type"):
+        decode(repack(obj))
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_wrong_field_count(name: str) -> None:
+    obj = raw(name)
+    for bad in (obj[:-1], obj + [0], obj[:2]):
+        with pytest.raises(WireError, match="fields"):
+            decode(repack(bad))
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_wrong_field_types(name: str) -> None:
+    obj = raw(name)
+    for i in range(2, len(obj)):
+        for bad in (None, [], {1: 1}, "zz" * 3000, -(2**40)):
+            mutated = list(obj)
+            mutated[i] = bad
+            with pytest.raises(WireError):
+                decode(repack(mutated))
+
+
+def test_bool_and_float_are_not_ints() -> None:
+    for bad in (True, 2.0):
+        obj = raw("tasks")
+        obj[2] = bad
+        with pytest.raises(WireError, match="robot_id"):
+            decode(repack(obj))
+
+
+def test_str_is_not_bin() -> None:
+    obj = raw("tasks")
+    obj[5] = "\x05\x00"
+    with pytest.raises(WireError, match="bin"):
+        decode(repack(obj))
+
+
+def field(name: str, fname: str) -> int:
+    """Index of a field in the wire array."""
+    cls = next(c for c in wire.MESSAGE_TYPES if c.TYPE_NAME == name)
+    return 2 + [f.name for f in wire.fields(cls)].index(fname)
+
+
+# (type, field, bad value, error text)
+OUT_OF_RANGE = [
+    ("poi", "victims", (48).to_bytes(2, "little") + b"\x00\x00", "outside"),
+    ("poi", "stations", b"\x00\x00" + (40).to_bytes(2, "little"), "outside"),
+    ("poi", "victims", b"\x00\x00\x00", "multiple of 4"),
+    ("poi", "width", 0, "outside"),
+    ("poi", "width", 70_000, "outside"),
+    ("poi", "version", -1, "outside"),
+    ("tasks", "robot_id", 65_536, "outside"),
+    ("tasks", "ap_id", 256, "outside"),
+    ("tasks", "targets", b"\x01\x00\x02", "multiple of 2"),
+    ("status", "battery", float("nan"), "finite"),
+    ("status", "battery", float("inf"), "finite"),
+    ("status", "battery", -1.0, "outside"),
+    ("status", "battery", 1e39, "finite"),
+    ("status", "state", 7, "RobotState"),
+    ("status", "energy_used", -0.5, "outside"),
+    ("status", "x", -1, "outside"),
+    ("event", "target_id", -2, "outside"),
+    ("event", "target_id", 65_535, "outside"),
+    ("event", "kind", 99, "EventKind"),
+    ("event", "path_length", float("nan"), "finite"),
+    ("event", "time_s", -1.0, "outside"),
+    ("knowledge", "obstacles", bytes([0xC0, 0x0F]), "outside"),  # index 1984 >= 48 * 40
+    ("knowledge", "obstacles", b"\x83", "truncated"),
+    ("knowledge", "obstacles", b"\x80\x00", "non-minimal"),
+    ("knowledge", "obstacles", b"\x80\x80\x80\x80\x80\x01", "longer"),
+    ("plan", "offsets", b"\x00\x00\x02\x00\x01\x00\x03\x00", "never decrease"),
+    ("plan", "offsets", b"\x00\x00\x02\x00\x02\x00", "robots \\+ 1"),
+    ("plan", "offsets", b"\x01\x00\x02\x00\x02\x00\x03\x00", "start at 0"),
+    ("plan", "algorithm", "no spaces", "match"),
+    ("plan", "algorithm", "", "match"),
+    ("model_manifest", "codec", 3, "Codec"),
+    ("model_manifest", "total_bytes", 9, "total_bytes"),
+    ("model_manifest", "chunk_count", 3, "chunk_count"),
+    ("model_manifest", "chunk_size", 61_441, "outside"),
+    ("model_manifest", "scales", b"\x00\x00\x00\x3f", "scales"),
+    ("model_manifest", "scales", b"\x00\x00\x00\x00\x00\x00\x80\x3e", "> 0"),
+    ("model_manifest", "scales", b"\x00\x00\xc0\x7f\x00\x00\x80\x3e", "finite"),
+    ("model_manifest", "blob_hash", bytes(15), "16..16"),
+    ("model_manifest", "fec_m", 2, "FEC"),
+    ("model_manifest", "fec_k", 0, "FEC"),
+    ("model_manifest", "tensors", [], "tensors"),
+    ("model_manifest", "tensors", [["w", "float32", b"\x08\x00\x00\x00"], ["w", "float32", b""]], "unique"),
+    ("model_manifest", "tensors", [["w", "int64", b"\x08\x00\x00\x00"]], "dtype"),
+    ("model_manifest", "tensors", [["w", "float32", b"\x00\x00\x00\x00"]], "outside"),
+    ("model_manifest", "tensors", [["w", "float32", b"\x08\x00\x00"]], "multiple of 4"),
+    ("model_manifest", "tensors", [["", "float32", b"\x08\x00\x00\x00"]], "match"),
+    ("model_manifest", "tensors", [["w", "float32"]], "expected"),
+    ("model_manifest", "source_time", float("nan"), "finite"),
+    ("model_chunk", "chunk_index", 65_536, "outside"),
+    ("model_chunk", "payload", b"", "bytes, expected"),
+    ("model_chunk", "payload", b"\x00" * (wire.MAX_CHUNK_PAYLOAD + 1), "bytes, expected"),
+    ("model_chunk", "is_parity", 0, "bool"),
+    ("repair_request", "missing", b"\x02\x00\x01\x00", "increasing"),
+    ("repair_request", "missing", b"\x02\x00\x02\x00", "increasing"),
+    ("metrics", "role", "Robot", "match"),
+    ("metrics", "counters", {"a": float("nan")}, "finite"),
+    ("metrics", "counters", {"a": b"bin"}, "bytes"),
+    ("metrics", "counters", {"a": {"b": {"c": {"d": {"e": {"f": {"g": 1}}}}}}}, "deeper"),
+    ("metrics", "counters", {"a": [[[[[[1]]]]]]}, "deeper"),
+    ("metrics", "counters", {b"k": 1}, "not a str"),
+    ("metrics", "counters", {"a": msgpack.ExtType(1, b"x")}, "msgpack"),
+    ("control", "victims_rescued", 49, "victims_total"),
+    ("control", "kind", 2, "ControlKind"),
+    ("control", "reason", "x" * 257, "longer"),
+]
+
+
+@pytest.mark.parametrize(("name", "fname", "bad", "match"), OUT_OF_RANGE)
+def test_out_of_range(name: str, fname: str, bad: object, match: str) -> None:
+    obj = raw(name)
+    obj[field(name, fname)] = bad
+    with pytest.raises(WireError, match=match):
+        decode(repack(obj))
+
+
+def test_counters_depth_six_is_allowed() -> None:
+    obj = raw("metrics")
+    obj[field("metrics", "counters")] = {"a": {"b": {"c": {"d": {"e": {"f": 1}}}}}, "n": None, "l": [1, [2]]}
+    assert decode(repack(obj)).counters["a"]["b"]["c"]["d"]["e"] == {"f": 1}
+
+
+def test_chunk_crc_mismatch_names_the_chunk() -> None:
+    data = bytearray.fromhex(GOLDEN["model_chunk"][1])
+    data[-1] ^= 0x01  # a bit flip in the payload
+    with pytest.raises(ChunkCrcError) as err:
+        decode(bytes(data))
+    assert (err.value.robot_id, err.value.model_version, err.value.chunk_index, err.value.is_parity) == (2, 1, 1, False)
+    assert isinstance(err.value, WireError)
+
+
+def test_int8_manifest_needs_one_scale_per_tensor_and_others_none() -> None:
+    m = GOLDEN["model_manifest"][0]
+    kwargs = {f.name: getattr(m, f.name) for f in wire.fields(m)}
+    with pytest.raises(WireError, match="scales"):
+        ModelManifest(**{**kwargs, "codec": Codec.fp32, "total_bytes": 32, "chunk_count": 8})
+    ok = ModelManifest(**{**kwargs, "codec": "fp32", "total_bytes": 32, "chunk_count": 8, "scales": []})
+    assert ok.parity_count == 4 and ok.fec_groups == 4 and ok.n_elements == 8
+    with pytest.raises(WireError, match="multiple of 4"):
+        ModelManifest(**{**kwargs, "codec": "fp32", "total_bytes": 32, "chunk_size": 6, "chunk_count": 6,
+                         "scales": []})
+
+
+def test_python_side_construction_validates() -> None:
+    with pytest.raises(WireError):
+        PoiMessage(1, 10, 10, [[10, 0]], [])
+    with pytest.raises(WireError):
+        TasksMessage(1, 1, 1, [-1])
+    with pytest.raises(WireError):
+        TasksMessage(1, 1, 1, [1.5])
+    with pytest.raises(WireError):
+        TasksMessage(1, 1, 1, [[1, 2]])
+    with pytest.raises(WireError):
+        StatusMessage(1, 2, 3, 4, math.nan, "idle", 0, 0, 0, 0.0)
+    with pytest.raises(WireError):
+        StatusMessage(1, 2, 3, 4, 50.0, "flying", 0, 0, 0, 0.0)
+    with pytest.raises(WireError):
+        ModelChunk(1, 1, 0, False, 123, b"abc")
+    with pytest.raises(WireError):
+        MetricsMessage("ap", 0, 1, "h", {"x": object()})
+    with pytest.raises(WireError):
+        ControlMessage("stop", 0, 0, "\ud800")
+    with pytest.raises(TypeError):
+        encode("not a message")  # type: ignore[arg-type]
+
+
+def test_numpy_inputs_are_accepted_python_side() -> None:
+    m = MetricsMessage("ap", np.int64(1), np.uint32(5), "h", {"a": np.float32(0.5), "b": (np.int64(2), np.bool_(1))})
+    assert m.counters == {"a": 0.5, "b": [2, True]} and m.role_id == 1
+    assert decode(encode(m)) == m
+    assert ModelChunk.make(1, 1, 0, b"x").crc32 == zlib.crc32(b"x")
+
+
+# --------------------------------------------------------------------------- property tests
+
+
+def _decode_only_wire_errors(data: bytes) -> None:
+    try:
+        decode(data)
+    except WireError:
+        pass
+
+
+GOLDEN_BYTES = [bytes.fromhex(h) for _, h in GOLDEN.values()]
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.binary(max_size=200))
+def test_random_bytes_raise_only_wire_error(data: bytes) -> None:
+    _decode_only_wire_errors(data)
+    _decode_only_wire_errors(b"\x97\x01" + data)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(GOLDEN_BYTES), st.lists(st.tuples(st.integers(0, 10_000), st.integers(0, 255)), max_size=4),
+       st.integers(0, 3))
+def test_mutated_bytes_raise_only_wire_error(data: bytes, edits: list[tuple[int, int]], op: int) -> None:
+    buf = bytearray(data)
+    for pos, value in edits:
+        pos %= len(buf) + 1
+        if op == 0 and pos < len(buf):
+            buf[pos] = value
+        elif op == 1:
+            buf.insert(pos, value)
+        elif op == 2 and pos < len(buf):
+            del buf[pos]
+        elif pos < len(buf):
+            buf[pos] ^= 1 << (value % 8)
+    _decode_only_wire_errors(bytes(buf))
+
+
+MSGPACK_VALUES = st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats() | st.text(max_size=8)
+    | st.binary(max_size=12),
+    lambda kids: st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=4), kids, max_size=4),
+    max_leaves=10,
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(NAMES), st.integers(0, 20), MSGPACK_VALUES)
+def test_mutated_fields_raise_only_wire_error(name: str, index: int, value: object) -> None:
+    obj = raw(name)
+    obj[index % len(obj)] = value
+    _decode_only_wire_errors(repack(obj))
