@@ -109,7 +109,7 @@ class AllocationConfig(Strict):
 
 class RobotConfig(Strict):
     pathfinder: str = Field("astar-replan", description="ccq, ccq-memory or astar-replan")
-    step_delay_s: float = Field(0.0, ge=0.0, description="real time per move, to pace a mission")
+    step_delay_s: float = Field(0.005, ge=0.0, description="real time per move, to pace a mission")
     status_period_s: float = Field(0.5, gt=0.0)
     max_steps_per_target: int = Field(2000, ge=1)
     reserve_factor: float = Field(1.25, ge=1.0, description="energy reserve on estimated station distance")

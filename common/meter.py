@@ -254,7 +254,7 @@ def merge(snapshots: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
     return {
         "by_link": by_link,
         "by_type": dict(sorted(by_type.items())),
-        "processes": len(total["processes"]),
+        "snapshots": len(total["processes"]),
     }
 
 

@@ -3,7 +3,7 @@
 It runs in the sending process around every publish:
 
     emulator = LinkEmulator(cfg.links["wireless"], seed=cfg.seed, name="wireless", meter=meter)
-    emulator.submit(payload, publisher.put, "model_chunk")   # returns a Verdict at once
+    emulator.submit(payload, publisher.put, "model_chunk")   # the Verdict is decided at once
     ...
     emulator.close()                                         # before meter.snapshot()
 
@@ -19,9 +19,13 @@ Semantics (the choices are marked):
   it, so the loss pattern of a run depends on the seed and the message order only, never on timing.
 - A message submitted while the link is down is dropped (reason outage). An accepted message is
   serialised only while the link is up: a transmission that would overlap an outage starts again after
-  it *(choice: the radio keeps its queue across an outage, like a Wi-Fi station re-associating)*; a
-  message that is in the air (between the end of its serialisation and its delivery) when an outage
-  starts is lost (reason outage). Nothing is ever delivered while the link is down.
+  it *(choice: the radio keeps its queue across an outage, like a Wi-Fi station re-associating; the
+  token bucket fills while the link is idle, so the queue restarts with a burst)*, and a sender blocked
+  on a full queue stays blocked until the queue drains after the outage. A message that is in the air
+  (between the end of its serialisation and its delivery) when an outage starts is lost (reason
+  outage). Nothing is ever delivered while the link is down. Outage windows count from the emulator's
+  `origin` (its creation time unless given; time.monotonic is shared by the processes of one host, so
+  the launcher can pass one mission start to every process).
 - Serialisation follows a token bucket (rate bandwidth_kbps * 1000 / 8 bytes/s, depth burst_bytes,
   full at start): a message goes out at once while the bucket holds its bytes, else when the bucket
   has refilled them; a message larger than the bucket is let through on credit and finishes when the
@@ -551,12 +555,20 @@ class LinkEmulator:
         nbytes = len(payload)
         self.meter.count_offered(self.name, msg_type, nbytes, retransmit=retransmit)
         model = self._model
+        if model is None:  # pass-through: nothing can delay or drop it, so no decision to make
+            with self._cond:
+                self._count("offered", nbytes)
+                verdict = Verdict.CLOSED if self._closing else Verdict.ACCEPTED
+                self._count(verdict.value, nbytes)
+            if verdict is Verdict.CLOSED:
+                self.meter.count_dropped(self.name, msg_type, nbytes, "closed")
+            else:
+                self._deliver_now(payload, deliver, msg_type, nbytes, reraise=True)
+            return verdict
         with self._cond:
             self._count("offered", nbytes)
             if self._closing:
                 decision = Decision(Verdict.CLOSED, 0.0)
-            elif model is None:
-                decision = Decision(Verdict.ACCEPTED, 0.0)
             else:
                 decision = model.decide(nbytes, self._clock())
             verdict = decision.verdict
@@ -568,10 +580,11 @@ class LinkEmulator:
                     self._cond.notify_all()
         if verdict is not Verdict.ACCEPTED:
             self.meter.count_dropped(self.name, msg_type, nbytes, verdict.value)
-            return verdict
-        if not self.timed:
+        elif not self.timed:
             self._deliver_now(payload, deliver, msg_type, nbytes, reraise=True)
-        elif decision.release_at > self._clock():
+        # Under policy "block" the sender waits for its turn even when the link turns out to be down by
+        # then: reporting that drop early would let a sender spin through drops while the link is still up.
+        if decision.release_at > self._clock():
             self._block_until(decision.release_at)
         return verdict
 
@@ -695,7 +708,8 @@ class LinkEmulator:
                 return 0
             self._closing = True
             self._cond.notify_all()
-            if flush and self._thread is not None:
+            # A deliver callback that closes its own link must not wait for itself.
+            if flush and self._thread is not None and self._thread is not threading.current_thread():
                 deadline = None if timeout is None else time.monotonic() + timeout
                 while self._pending or self._delivering:
                     left = None if deadline is None else deadline - time.monotonic()

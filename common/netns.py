@@ -2,9 +2,9 @@
 
 `run_in_netns(nodes)` creates, for one run,
 
-- a router namespace ``bj<pid>-router`` holding the router's address (``10.213.0.1`` on its loopback
+- a router namespace ``bjot<pid>-router`` holding the router's address (``10.213.0.1`` on its loopback
   by default) and one veth end per node (``n0``, ``n1``, ...);
-- one namespace per node (``bj<pid>-robot-0``, ...) holding the other veth end (``eth0``,
+- one namespace per node (``bjot<pid>-robot-0``, ...) holding the other veth end (``eth0``,
   ``10.213.<i+1>.2/24``) and a default route to the router namespace;
 - `tc tbf` on both ends of every shaped veth (``tbf`` shapes egress, so one qdisc per direction);
 
@@ -44,7 +44,7 @@ from typing import Any
 from common.config import MissionConfig
 from common.errors import BjotError
 
-NS_PREFIX = "bj"
+NS_PREFIX = "bjot"
 ROUTER = "router"
 _NAME_RE = re.compile(r"^[A-Za-z0-9_.-]{1,40}$")
 _MTU = 1500
@@ -571,12 +571,13 @@ def run_mission_netns(cfg: MissionConfig, run_dir: Path, live: bool = False, por
         report = launcher.run()  # every child has exited when this returns
         counters = net.counters()
         links = {name: asdict(link) for name, link in net.links.items()}
+        router_endpoint = net.router_endpoint(port)
 
     tx, rx = app_bytes_by_node(launcher.metrics)
     section = link_report(counters, tx, rx)
     section["kernel_links"] = plan.kernel_links
     section["topology"] = links
-    section["router_endpoint"] = f"tcp/{NetnsTopology([]).router_addr}:{port}"
+    section["router_endpoint"] = router_endpoint
     report["netns"] = section
     report["mission"]["config_bandwidth_kbps"] = {k: v.bandwidth_kbps for k, v in cfg.links.items()}
     write_run_outputs(run_dir, report, world, launcher.metrics)
@@ -591,12 +592,12 @@ def format_netns_table(section: Mapping[str, Any]) -> str:
     """A plain-text table of the veth counters against the application's counts."""
     rows = [f"{'node':<12}{'rate kbit/s':>12}{'veth tx B':>12}{'app tx B':>12}{'tx wire/app':>12}"
             f"{'veth rx B':>12}{'app rx B':>12}{'rx wire/app':>12}"]
-    for name, link in section.get("links", {}).items():
-        def num(key: str) -> str:
-            v = link.get(key)
-            return "-" if v is None else f"{v:g}" if isinstance(v, float) else str(v)
+    def num(link: Mapping[str, Any], key: str) -> str:
+        v = link.get(key)
+        return "-" if v is None else f"{v:g}" if isinstance(v, float) else str(v)
 
-        rows.append(f"{name:<12}{link['up_rate_kbit'] or 0:>12g}{num('tx_bytes'):>12}{num('app_tx_bytes'):>12}"
-                    f"{num('tx_wire_over_app'):>12}{num('rx_bytes'):>12}{num('app_rx_bytes'):>12}"
-                    f"{num('rx_wire_over_app'):>12}")
+    for name, link in section.get("links", {}).items():
+        rows.append(f"{name:<12}{link['up_rate_kbit'] or 0:>12g}{num(link, 'tx_bytes'):>12}"
+                    f"{num(link, 'app_tx_bytes'):>12}{num(link, 'tx_wire_over_app'):>12}{num(link, 'rx_bytes'):>12}"
+                    f"{num(link, 'app_rx_bytes'):>12}{num(link, 'rx_wire_over_app'):>12}")
     return "veth links (tx = node -> router)\n" + "\n".join(rows)

@@ -34,6 +34,7 @@ class RoleProcess:
         self.started = time.monotonic()
         self.stop_reason = ""
         self.idle_wait_s = 0.05
+        self.error = ""
 
     # ----------------------------------------------------------------- hooks
 
@@ -56,6 +57,7 @@ class RoleProcess:
     def run(self) -> int:
         signal.signal(signal.SIGTERM, lambda *_: self.request_stop("SIGTERM"))
         signal.signal(signal.SIGINT, lambda *_: self.request_stop("SIGINT"))
+        code = 0
         try:
             self.bus.subscribe(self.keys.control())
             self.setup()
@@ -63,10 +65,15 @@ class RoleProcess:
             while not self.stop_requested.is_set():
                 busy = self.tick()
                 self._drain(0.0 if busy else self.idle_wait_s)
+        except Exception as e:  # a bug must still leave a report and a clean session behind
+            log.exception("%s %d failed", self.role, self.pid)
+            self.error = f"{type(e).__name__}: {e}"
+            code = 1
+        try:
             self.finish()
         finally:
             self.bus.close()
-        return 0
+        return code
 
     def _drain(self, wait: float) -> None:
         try:
@@ -98,6 +105,7 @@ class RoleProcess:
             "host": socket.gethostname(),
             "wall_s": round(time.monotonic() - self.started, 3),
             "stop_reason": self.stop_reason,
+            "error": self.error,
             "bytes": self.bus.meter.snapshot(),
             "counters": self.counters(),
         }

@@ -16,7 +16,7 @@ import re
 import zlib
 from dataclasses import dataclass, fields
 from enum import IntEnum
-from typing import Any, ClassVar, NamedTuple
+from typing import Any, ClassVar, NamedTuple, TypeVar, overload
 
 import msgpack
 import numpy as np
@@ -33,7 +33,7 @@ MAX_MAP_LEN = 4096
 MAX_CHUNK_PAYLOAD = 61_440
 #: Chunk indices (data then parity) are uint16 on the wire.
 MAX_CHUNKS = 65_536
-MAX_COUNTERS_DEPTH = 6
+MAX_COUNTERS_DEPTH = 10
 MAX_TENSORS = 256
 MAX_TENSOR_NDIM = 8
 MAX_CELLS = 65_536
@@ -584,7 +584,7 @@ class TasksMessage(Message):
 
 @dataclass(frozen=True, eq=False)
 class StatusMessage(Message):
-    """A robot's periodic status."""
+    """A robot's periodic status; `rescued` repeats every victim it rescued, so lost events do no harm."""
 
     TYPE_CODE: ClassVar[int] = 3
     TYPE_NAME: ClassVar[str] = "status"
@@ -595,10 +595,17 @@ class StatusMessage(Message):
     battery: float
     state: RobotState
     task_index: int
-    allocation_version: int
+    allocation_version: int  # -1 = no allocation received yet
     steps: int
     energy_used: float
-    _KINDS: ClassVar = (ID, SEQ, U16, U16, ENERGY, _Enum(RobotState), U32, VERSION, U32, _Float(0.0))
+    rescued: np.ndarray = ()  # type: ignore[assignment]
+    _KINDS: ClassVar = (
+        ID, SEQ, U16, U16, ENERGY, _Enum(RobotState), U32, _Int(-1, U32_MAX), U32, _Float(0.0), U16_ARRAY
+    )
+
+    def _check(self) -> None:
+        if np.any(np.diff(self.rescued.astype(np.int64)) <= 0):  # kept sorted and unique, in any input order
+            object.__setattr__(self, "rescued", _frozen(np.unique(self.rescued)))
 
 
 @dataclass(frozen=True, eq=False)
@@ -858,6 +865,15 @@ def encode(msg: Message) -> bytes:
     parts = [bytes([0x90 | n]), _packb(FORMAT_VERSION), _packb(msg.TYPE_CODE)]  # fixarray: n <= 15
     parts += [kind.pack(getattr(msg, f.name), msg) for f, kind in zip(fields(msg), msg._KINDS, strict=True)]
     return b"".join(parts)
+
+
+M = TypeVar("M", bound=Message)
+
+
+@overload
+def decode(data: bytes | bytearray | memoryview) -> Message: ...
+@overload
+def decode(data: bytes | bytearray | memoryview, expected: type[M]) -> M: ...
 
 
 def decode(data: bytes | bytearray | memoryview, expected: type[Message] | None = None) -> Message:

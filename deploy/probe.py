@@ -100,13 +100,22 @@ def cmd_sink(args: argparse.Namespace) -> None:
         emit("ready")
         done.wait(args.seconds)
         sub.undeclare()
-        emit("done", bytes=state["bytes"], messages=state["messages"], t_first=state["first"], t_end=state["end"])
+        result = {"bytes": state["bytes"], "messages": state["messages"], "t_first": state["first"],
+                  "t_end": state["end"]}
+        session.put(f"{args.key}/ack", json.dumps(result).encode())  # the sender may close now
+        emit("done", **result)
         time.sleep(args.linger)
 
 
 def cmd_stream(args: argparse.Namespace) -> None:
-    """`bytes` in `chunk`-sized BLOCK puts (how a model upload leaves a robot), timed from the first put."""
+    """`bytes` in `chunk`-sized BLOCK puts (how a model upload leaves a robot), timed from the first put.
+
+    A put returns once Zenoh has queued it, long before a slow link has carried it: the stream keeps
+    its session open until the sink's ack (or `--seconds`), so closing cannot cut the transfer short.
+    """
+    acked = threading.Event()
     with open_or_exit(args) as session:
+        ack = session.declare_subscriber(f"{args.key}/ack", lambda _sample: acked.set())
         pub = session.declare_publisher(args.key, congestion_control=zenoh.CongestionControl.BLOCK)
         emit("ready")
         time.sleep(args.delay)
@@ -118,8 +127,10 @@ def cmd_stream(args: argparse.Namespace) -> None:
             pub.put(chunk[:n])
             sent += n
         emit("sent", bytes=sent, t_start=t_start, t_queued=time.monotonic())
+        emit("acked" if acked.wait(args.seconds) else "no-ack")
         time.sleep(args.linger)
         pub.undeclare()
+        ack.undeclare()
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -263,7 +263,7 @@ class APProcess(RoleProcess):
                            "total_travel": allocation.total_cost, "robots": robot_ids,
                            "tasks_per_robot": allocation.tasks_per_robot(len(self.poi.victims)),
                            "victims": len(remaining), "unassigned": list(map(int, allocation.unassigned)),
-                           "groups": {int(r): int(ap_ids[g]) for r, g in zip(robot_ids, groups, strict=True)}})
+                           "groups": {str(r): int(ap_ids[g]) for r, g in zip(robot_ids, groups, strict=True)}})
         log.info("AP %d: allocation v%d by %s in %.2fs: %s", self.pid, version, allocation.algorithm, took,
                  self.plans[-1]["tasks_per_robot"])
         self._adopt_plan(plan)
@@ -337,9 +337,9 @@ class APProcess(RoleProcess):
             "lead": self.is_lead,
             "victims_total": self.state.n_victims,
             "victims_rescued": len(self.state.rescued),
-            "rescued_by": {int(v): int(r) for v, r in sorted(self.state.rescued.items())},
+            "rescued_by": {str(v): int(r) for v, r in sorted(self.state.rescued.items())},
             "duplicate_rescues": self.state.duplicate_rescues,
-            "given_up": {int(v): r for v, r in sorted(self.state.given_up.items())},
+            "given_up": {str(v): r for v, r in sorted(self.state.given_up.items())},
             "plans": self.plans,
             "completed": self.completed_at is not None and not self.state.given_up,
             "robots_seen": sorted(self.status),

@@ -3,8 +3,8 @@
 What lives here, all pure logic (no I/O apart from the checkpoint helpers at the bottom):
 
 - the state features: the paper's (position, battery, target, 8 obstacle bits, normalised) and
-  the ``memory`` variant's (target relative to the robot, battery, 8 bits, 8 neighbour visit
-  counts), see docs/ccq.md for why the variant exists;
+  the ``relative`` set of bjot's ``ccq-memory`` variant (target relative to the robot, battery,
+  8 bits), which does not depend on absolute position or map size (docs/ccq.md says why);
 - the reward, eq. (6): ``100 * exp(-d_t / d_0)``, 100 on arrival;
 - `CCQNet`, the 3 x 256 -> 8 network, and a pure-numpy forward pass of the same weights;
 - masked action selection (eq. 8, ε-greedy included) and the masked TD target (eq. 9);
@@ -34,15 +34,13 @@ HIDDEN = 256
 TENSOR_NAMES: tuple[str, ...] = (
     "fc1.weight", "fc1.bias", "fc2.weight", "fc2.bias", "fc3.weight", "fc3.bias", "out.weight", "out.bias",
 )
-FEATURE_SETS = ("paper", "memory")
+FEATURE_SETS = ("paper", "relative")
 #: position (2), battery, target (2), 8 obstacle bits.
 PAPER_DIM = 13
-#: relative target (dx, dy scaled; unit direction; distance), battery, 8 bits, 8 neighbour visit levels.
-MEMORY_DIM = 22
-#: Cells over which the memory variant's relative offsets saturate: keeps inputs in [-1, 1] on any map size.
+#: relative target (dx, dy scaled; unit direction; distance), battery, 8 obstacle bits.
+RELATIVE_DIM = 14
+#: Cells over which the relative offsets saturate: keeps inputs in [-1, 1] on any map size.
 REL_SCALE = 32.0
-#: Visit counts saturate here (0, 1, 2, 3+ visits are what matter for loops).
-VISIT_CAP = 3
 ARRIVAL_REWARD = 100.0
 
 _DX = MOVES_ARRAY[:, 0]
@@ -56,8 +54,8 @@ def feature_dim(features: str) -> int:
     """Input width of a feature set."""
     if features == "paper":
         return PAPER_DIM
-    if features == "memory":
-        return MEMORY_DIM
+    if features == "relative":
+        return RELATIVE_DIM
     raise ConfigError(f"unknown CCQ feature set {features!r}; expected one of {', '.join(FEATURE_SETS)}")
 
 
@@ -66,7 +64,7 @@ def features_for_dim(dim: int) -> str:
     for name in FEATURE_SETS:
         if feature_dim(name) == dim:
             return name
-    raise ConfigError(f"a CCQ network with input width {dim} matches no feature set ({PAPER_DIM} or {MEMORY_DIM})")
+    raise ConfigError(f"a CCQ network with input width {dim} matches no feature set ({PAPER_DIM} or {RELATIVE_DIM})")
 
 
 def paper_features(pos: np.ndarray, goal: np.ndarray, battery: np.ndarray, bits: np.ndarray,
@@ -84,21 +82,19 @@ def paper_features(pos: np.ndarray, goal: np.ndarray, battery: np.ndarray, bits:
     return out
 
 
-def memory_features(pos: np.ndarray, goal: np.ndarray, battery: np.ndarray, bits: np.ndarray,
-                    visits: np.ndarray) -> np.ndarray:
-    """The memory variant's state, batched; independent of absolute position and map size.
+def relative_features(pos: np.ndarray, goal: np.ndarray, battery: np.ndarray, bits: np.ndarray) -> np.ndarray:
+    """The variant's state, batched: target relative to the robot, battery, 8 bits. Returns (N, 14) float32.
 
-    visits: (N, 8) how often the robot already stood on each neighbour during this task. Returns (N, 22).
+    Nothing in it depends on absolute position or map size, so what is learnt on small maps holds on large ones.
     """
     rel = (np.asarray(goal, dtype=np.float32) - np.asarray(pos, dtype=np.float32))
     dist = np.sqrt((rel * rel).sum(axis=1))
-    out = np.empty((len(pos), MEMORY_DIM), dtype=np.float32)
+    out = np.empty((len(pos), RELATIVE_DIM), dtype=np.float32)
     out[:, 0:2] = np.clip(rel / REL_SCALE, -1.0, 1.0)
     out[:, 2:4] = rel / np.maximum(dist, 1e-6)[:, None]
     out[:, 4] = np.minimum(dist / (2.0 * REL_SCALE), 1.0)
     out[:, 5] = np.asarray(battery, dtype=np.float32) / FULL_ENERGY
     out[:, 6:14] = bits
-    out[:, 14:22] = np.minimum(visits, VISIT_CAP) / VISIT_CAP
     return out
 
 
@@ -106,13 +102,6 @@ def ccq_reward(dist: np.ndarray, d0: np.ndarray, arrived: np.ndarray) -> np.ndar
     """Eq. (6): 100 * exp(-d_t / d_0) away from the target, 100 on arrival (d_0 > 0 by construction)."""
     r = ARRIVAL_REWARD * np.exp(-np.asarray(dist, dtype=np.float64) / np.maximum(d0, 1e-9))
     return np.where(arrived, ARRIVAL_REWARD, r)
-
-
-def neighbour_values(field_padded: np.ndarray, pos: np.ndarray) -> np.ndarray:
-    """Values of the 8 neighbours of each (x, y) in a grid padded by one cell on every side: (N, 8)."""
-    x = pos[:, 0:1] + 1
-    y = pos[:, 1:2] + 1
-    return field_padded[y + _DY[None, :], x + _DX[None, :]]
 
 
 # --------------------------------------------------------------------------- network

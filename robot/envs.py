@@ -14,7 +14,6 @@ The rules are those of `common.world`: a move needs its destination free and in 
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -23,7 +22,7 @@ import numpy as np
 
 from common.errors import ConfigError, MapError
 from common.world import MOVE_COSTS, MOVES_ARRAY, generate_map, largest_free_component, validate_grid
-from robot.ccq import ccq_reward, feature_dim, memory_features, neighbour_values, paper_features
+from robot.ccq import ccq_reward, feature_dim, paper_features, relative_features
 
 try:  # the wrappers need the optional 'envs' extra; the numpy core does not
     import gymnasium as gym
@@ -164,8 +163,6 @@ class VecGridCore:
         self.steps = np.zeros(n, dtype=np.int64)
         self.ep_reward = np.zeros(n, dtype=np.float64)
         self.ep_length = np.zeros(n, dtype=np.float64)
-        # Visit counts are the memory variant's only extra state; the paper's state needs none.
-        self.visits = (np.zeros((n,) + bank.grids.shape[1:], dtype=np.uint8) if features == "memory" else None)
 
     # ----------------------------------------------------------------- resets
 
@@ -209,9 +206,6 @@ class VecGridCore:
         self.steps[idx] = 0
         self.ep_reward[idx] = 0.0
         self.ep_length[idx] = 0.0
-        if self.visits is not None:
-            self.visits[idx] = 0
-            self.visits[idx, self.pos[idx, 1] + 1, self.pos[idx, 0] + 1] = 1
 
     def _check_cell(self, m: int, cell: np.ndarray, what: str, allow_obstacle: bool = False) -> None:
         w, h = self.bank.sizes[m]
@@ -238,11 +232,7 @@ class VecGridCore:
             obs = paper_features(self.pos[sel], self.goal[sel], self.battery[sel], bits,
                                  self.bank.sizes[self.map_idx[sel]])
         else:
-            assert self.visits is not None
-            rows = np.arange(self.n)[sel]
-            pos = self.pos[sel]
-            vis = self.visits[rows[:, None], pos[:, 1:2] + 1 + _DY[None, :], pos[:, 0:1] + 1 + _DX[None, :]]
-            obs = memory_features(pos, self.goal[sel], self.battery[sel], bits, vis)
+            obs = relative_features(self.pos[sel], self.goal[sel], self.battery[sel], bits)
         return obs, bits == 0
 
     # ----------------------------------------------------------------- step
@@ -261,10 +251,6 @@ class VecGridCore:
         invalid = act & ~free
         self.pos = np.where(valid[:, None], dest, self.pos)
         self.battery = self.battery - np.where(valid, MOVE_COSTS[a], 0.0)
-        if self.visits is not None:
-            rows = np.flatnonzero(valid)
-            cur = self.visits[rows, self.pos[rows, 1] + 1, self.pos[rows, 0] + 1]
-            self.visits[rows, self.pos[rows, 1] + 1, self.pos[rows, 0] + 1] = np.minimum(cur.astype(np.int64) + 1, 255)
         self.steps += act
         at_goal = (self.pos == self.goal).all(axis=1) & act
         dead = act & ((self.battery < 0.0) | (~at_goal & (self.battery < MIN_MOVE_ENERGY)))
@@ -375,11 +361,10 @@ class CCQParallelEnv(ParallelEnv):  # type: ignore[misc]
         self._obs_space = _obs_space(features)
         self._act_space = spaces.Discrete(8)
 
-    @functools.lru_cache(maxsize=None)  # noqa: B019 - PettingZoo requires the same object per agent
     def observation_space(self, agent: str) -> Any:
+        # PettingZoo requires the very same space object on every call.
         return self._obs_space
 
-    @functools.lru_cache(maxsize=None)  # noqa: B019
     def action_space(self, agent: str) -> Any:
         return self._act_space
 

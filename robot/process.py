@@ -142,8 +142,8 @@ class RobotProcess(RoleProcess):
         cells = self.executor.take_new_obstacles()
         if not cells:
             return
-        msg = wire.KnowledgeMessage(robot_id=self.pid, seq=self.knowledge_seq,
-                                    obstacles=np.array(cells, dtype=np.uint16).reshape(-1, 2))
+        msg = wire.KnowledgeMessage(robot_id=self.pid, seq=self.knowledge_seq, width=self.body.width,
+                                    height=self.body.height, obstacles=np.array(cells, dtype=np.uint16).reshape(-1, 2))
         self.knowledge_seq += 1
         if not self.bus.publish(self.keys.robot(self.pid, "knowledge"), msg):
             self.executor.new_obstacles[:0] = cells  # lost on the link: send again with the next batch

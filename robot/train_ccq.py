@@ -8,7 +8,7 @@ held-out maps }. Speed comes from fewer, larger updates (DESIGN §8), not from t
 Regenerate the shipped checkpoints (each run <= 10 min on 2 cores):
 
     python -m robot.train_ccq --features paper  --out robot/checkpoints/ccq.safetensors
-    python -m robot.train_ccq --features memory --out robot/checkpoints/ccq_memory.safetensors
+    python -m robot.train_ccq --features relative --out robot/checkpoints/ccq_memory.safetensors
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ class TrainConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    features: str = Field("paper", description="'paper' (the paper's state) or 'memory' (bjot's variant)")
+    features: str = Field("paper", description="'paper' (the paper's state) or 'relative' (ccq-memory's)")
     seed: int = Field(0, ge=0, description="seeds maps, tasks, exploration and the network")
     n_maps: int = Field(256, ge=1, description="training maps in the bank")
     map_kinds: tuple[str, ...] = Field(("rubble", "city", "random"), description="generator kinds cycled")
@@ -247,7 +247,7 @@ def train(cfg: TrainConfig, rng: np.random.Generator | None = None,
 def main(argv: list[str] | None = None) -> int:
     """Train and write a checkpoint (safetensors, float16) plus a JSON summary beside it."""
     ap = argparse.ArgumentParser(prog="python -m robot.train_ccq", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--features", choices=("paper", "memory"), default="paper")
+    ap.add_argument("--features", choices=("paper", "relative"), default="paper")
     ap.add_argument("--out", type=Path, required=True, help="checkpoint path (.safetensors)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--steps", type=int, default=None, help="env steps (default: the config's)")

@@ -13,6 +13,8 @@ import threading
 import time
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from common.config import LinkProfile, LossConfig, OutageConfig
 from common.meter import ByteMeter, check_balance, merge
@@ -292,6 +294,44 @@ def test_link_model_never_delivers_while_down(outages: dict) -> None:
     assert sum(d.verdict is Verdict.OUTAGE for _, d in ds) > 0
 
 
+def test_queued_messages_wait_out_an_outage_in_flight_ones_are_lost() -> None:
+    prof = profile(bandwidth_kbps=80, burst_bytes=1024, outages={"schedule": [(0.05, 0.2)]})  # 10 000 B/s
+    m = LinkModel(prof, seed=1, name="w")
+    ds = [m.decide(1024, 0.0) for _ in range(4)]
+    assert [d.verdict for d in ds] == [Verdict.ACCEPTED] * 4
+    assert ds[0].tx_end == 0.0  # on the burst, before the outage
+    # The second would still be serialising at 0.05: it starts again when the link is back, and the
+    # bucket, idle during the outage, is full again then: it leaves on the burst, the next ones at the rate.
+    assert ds[1].tx_start == pytest.approx(0.2) and ds[1].tx_end == pytest.approx(0.2)
+    assert ds[3].tx_end == pytest.approx(0.2 + 2 * 0.1024)
+    lat = LinkModel(profile(latency_ms=100, outages={"schedule": [(0.05, 0.2)]}), seed=1, name="w")
+    assert lat.decide(100, 0.0).verdict is Verdict.OUTAGE  # in the air from 0 to 0.1 when the link went down
+    assert lat.decide(100, 0.1).verdict is Verdict.OUTAGE  # submitted while down
+    assert lat.decide(100, 0.2).deliver_at == pytest.approx(0.3)
+
+
+def test_blocked_sender_waits_out_an_outage() -> None:
+    prof = profile(
+        bandwidth_kbps=80, burst_bytes=1024, queue_limit_bytes=2048, queue_policy="block",
+        outages={"schedule": [(0.25, 1.0)]},
+    )  # fmt: skip
+    m = LinkModel(prof, seed=1, name="w")
+    ds = [m.decide(1024, 0.0) for _ in range(6)]
+    assert all(d.verdict is Verdict.ACCEPTED for d in ds)  # all submitted while up
+    assert [d.release_at for d in ds[3:]] == pytest.approx([0.1024, 0.2048, 1.0])
+    # The 4th would overlap the outage: it waits for the link; the 6th sender stays blocked until then.
+    assert ds[3].tx_start == pytest.approx(1.0) and ds[5].tx_start >= 1.0
+    assert m.decide(1024, 0.3).verdict is Verdict.OUTAGE  # a new submit while down is dropped
+
+
+def test_fixed_and_random_outages_combine() -> None:
+    o = OutageSchedule([(0.0, 1.0)], mean_up_s=0.5, mean_down_s=0.5, rng=random.Random(1))
+    w = o.windows(50.0)
+    assert w[0][0] == 0.0 and w[0][1] >= 1.0
+    for s, e in w:
+        assert not o.is_up(s) and o.is_up(e) and o.up_at(s) == e
+
+
 def test_real_outage_schedule_drops_and_wait_until_up() -> None:
     got: list[float] = []
     meter = ByteMeter()
@@ -543,6 +583,22 @@ def test_close_flush_timeout_discards_the_rest_and_releases_blocked_sender() -> 
     assert c["offered"]["messages"] == sum(c[k]["messages"] for k in ("delivered", "loss", "outage", "queue", "closed"))
 
 
+def test_close_from_a_deliver_callback_does_not_hang() -> None:
+    emu = LinkEmulator(profile(latency_ms=5), seed=1, name="w")
+    closed = threading.Event()
+
+    def deliver(_b: bytes) -> None:
+        emu.close(flush=True, timeout=5)
+        closed.set()
+
+    start = time.monotonic()
+    emu.submit(b"a", deliver, "e")
+    emu.submit(b"b", lambda _b: None, "e")
+    assert closed.wait(2) and time.monotonic() - start < 1.0
+    c = emu.counters()
+    assert c["delivered"]["messages"] == 1 and c["closed"]["messages"] == 1
+
+
 def test_deliver_error_on_thread_is_counted_and_thread_survives() -> None:
     meter = ByteMeter()
     got: list[bytes] = []
@@ -611,3 +667,51 @@ def test_profile_models_validate_inputs() -> None:
         BernoulliLoss(-0.1, random.Random())
     with pytest.raises(ValueError):
         TokenBucket(0, 10)
+
+
+# --------------------------------------------------------------------------- properties over random profiles
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    bw=st.sampled_from([0.0, 20.0, 250.0, 5000.0]),
+    burst=st.integers(64, 20_000),
+    latency=st.floats(0, 300),
+    jitter=st.floats(0, 100),
+    p=st.floats(0, 0.6),
+    limit=st.integers(1, 50_000),
+    policy=st.sampled_from(["drop", "block"]),
+    outages=st.sampled_from([{}, {"schedule": [(0.2, 0.7), (1.5, 1.6)]}, {"mean_up_s": 0.3, "mean_down_s": 0.1}]),
+    seed=st.integers(0, 2**31),
+)
+def test_link_model_invariants(
+    bw: float, burst: int, latency: float, jitter: float, p: float, limit: int, policy: str, outages: dict, seed: int
+) -> None:
+    prof = profile(
+        bandwidth_kbps=bw, burst_bytes=burst, latency_ms=latency, jitter_ms=jitter, loss={"p": p},
+        queue_limit_bytes=limit, queue_policy=policy, outages=outages,
+    )  # fmt: skip
+    m = LinkModel(prof, seed=seed, name="w")
+    rng = random.Random(seed)
+    t, last_deliver, last_end = 0.0, -1.0, -1.0
+    for _ in range(300):
+        t += rng.expovariate(200.0)
+        n = rng.randint(1, 3000)
+        d = m.decide(n, t)
+        assert d.release_at >= t
+        if policy == "drop":
+            assert d.release_at == t
+        if not m.is_up(t):
+            assert d.verdict is Verdict.OUTAGE and d.tx_start is None
+        if d.tx_start is not None:
+            assert d.tx_end is not None and d.tx_start >= d.release_at and d.tx_end >= d.tx_start >= last_end - 1e-12
+            assert m.outages.first_down(d.tx_start, d.tx_end) is None
+            last_end = d.tx_end
+            assert m.queue_bytes(d.release_at) <= max(limit, n), "queue limit holds"
+        if d.verdict is Verdict.ACCEPTED:
+            assert d.deliver_at is not None and d.deliver_at >= last_deliver and m.is_up(d.deliver_at)
+            assert d.deliver_at >= d.tx_end + max(0.0, latency - jitter) / 1000 - 1e-9  # type: ignore[operator]
+            last_deliver = d.deliver_at
+        else:
+            assert d.deliver_at is None
+        t = max(t, d.release_at) if policy == "block" else t  # a blocked sender submits its next one later

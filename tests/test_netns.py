@@ -141,7 +141,8 @@ def test_tbf_limits_zenoh_put_stream_to_rate() -> None:
         before = net.counters()["robot-0"]
         stream = net.popen("robot-0", [py, PROBE, "stream", *BASE_CFG, "--cfg", 'mode:"client"',
                                        "--cfg", f'connect/endpoints:["{net.router_endpoint()}"]',
-                                       "--key", "bjot/m1/probe", "--bytes", str(n_bytes), "--linger", "2"],
+                                       "--key", "bjot/m1/probe", "--bytes", str(n_bytes), "--linger", "0.2",
+                                       "--seconds", "60"],
                            stdout=subprocess.PIPE, text=True)
         sent = _read_event(stream, "sent")
         done = _read_event(sink, "done", timeout=40)

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import zlib
+from pathlib import Path
 
 import msgpack
 import numpy as np
@@ -46,8 +48,8 @@ GOLDEN: dict[str, tuple[wire.Message, str]] = {
     ),
     "status": (
         StatusMessage(robot_id=2, seq=41, x=10, y=20, battery=87.5, state="moving", task_index=1,
-                      allocation_version=7, steps=123, energy_used=12.5),
-        "9c010302290a14ca42af00000101077bcb4029000000000000",
+                      allocation_version=7, steps=123, energy_used=12.5, rescued=[3, 9]),
+        "9d010302290a14ca42af00000101077bcb4029000000000000c40403000900",
     ),
     "event": (
         EventMessage(robot_id=2, seq=42, kind="rescued", target_id=5, x=11, y=20, battery=70.25, steps=130,
@@ -126,6 +128,18 @@ def test_decode_accepts_bytearray_and_memoryview(name: str) -> None:
     assert decode(bytearray(data)) == decode(memoryview(data)) == GOLDEN[name][0]
 
 
+def test_docs_hex_dumps_are_the_golden_messages() -> None:
+    text = (Path(__file__).resolve().parent.parent / "docs" / "wire.md").read_text()
+    seen = set()
+    for block in re.findall(r"```\n(.*?)```", text, re.S):
+        hexes = re.findall(r"^((?:[0-9a-f]{2} )*[0-9a-f]{2})", block, re.M)
+        if hexes:
+            msg = decode(bytes.fromhex(" ".join(hexes)))
+            assert msg == GOLDEN[msg.TYPE_NAME][0]
+            seen.add(msg.TYPE_NAME)
+    assert seen == set(GOLDEN)
+
+
 def test_decode_expected_type() -> None:
     data = encode(GOLDEN["tasks"][0])
     assert isinstance(decode(data, TasksMessage), TasksMessage)
@@ -158,6 +172,13 @@ def test_arrays_are_read_only_and_typed() -> None:
     with pytest.raises(AttributeError):
         m.width = 3  # type: ignore[misc]
     np.testing.assert_array_equal(m.targets, [[1, 2], [47, 39], [12, 5], [0, 0]])
+
+
+def test_status_rescued_is_sorted_and_allocation_may_be_none() -> None:
+    m = StatusMessage(1, 2, 3, 4, 50.0, "idle", 0, -1, 0, 0.0, rescued=np.array([9, 3, 3]))
+    assert m.rescued.tolist() == [3, 9] and m.allocation_version == -1
+    assert decode(encode(m)) == m
+    assert StatusMessage(1, 2, 3, 4, 50.0, "idle", 0, 0, 0, 0.0).rescued.shape == (0,)
 
 
 def test_floats_are_rounded_to_their_wire_width() -> None:
@@ -320,6 +341,8 @@ OUT_OF_RANGE = [
     ("status", "state", 7, "RobotState"),
     ("status", "energy_used", -0.5, "outside"),
     ("status", "x", -1, "outside"),
+    ("status", "allocation_version", -2, "outside"),
+    ("status", "rescued", b"\x01", "multiple of 2"),
     ("event", "target_id", -2, "outside"),
     ("event", "target_id", 65_535, "outside"),
     ("event", "kind", 99, "EventKind"),
@@ -361,8 +384,8 @@ OUT_OF_RANGE = [
     ("metrics", "role", "Robot", "match"),
     ("metrics", "counters", {"a": float("nan")}, "finite"),
     ("metrics", "counters", {"a": b"bin"}, "bytes"),
-    ("metrics", "counters", {"a": {"b": {"c": {"d": {"e": {"f": {"g": 1}}}}}}}, "deeper"),
-    ("metrics", "counters", {"a": [[[[[[1]]]]]]}, "deeper"),
+    ("metrics", "counters", {"a": {"b": {"c": {"d": {"e": {"f": {"g": {"h": {"i": {"j": {"k": 1}}}}}}}}}}}, "deeper"),
+    ("metrics", "counters", {"a": [[[[[[[[[[1]]]]]]]]]]}, "deeper"),
     ("metrics", "counters", {b"k": 1}, "not a str"),
     ("metrics", "counters", {"a": msgpack.ExtType(1, b"x")}, "msgpack"),
     ("control", "victims_rescued", 49, "victims_total"),
@@ -379,10 +402,10 @@ def test_out_of_range(name: str, fname: str, bad: object, match: str) -> None:
         decode(repack(obj))
 
 
-def test_counters_depth_six_is_allowed() -> None:
+def test_counters_depth_ten_is_allowed() -> None:
     obj = raw("metrics")
-    obj[field("metrics", "counters")] = {"a": {"b": {"c": {"d": {"e": {"f": 1}}}}}, "n": None, "l": [1, [2]]}
-    assert decode(repack(obj)).counters["a"]["b"]["c"]["d"]["e"] == {"f": 1}
+    obj[field("metrics", "counters")] = {"a": {"b": {"c": {"d": {"e": {"f": {"g": {"h": {"i": {"j": 1}}}}}}}}}, "n": None, "l": [1, [2]]}
+    assert decode(repack(obj)).counters["a"]["b"]["c"]["d"]["e"]["f"]["g"]["h"]["i"] == {"j": 1}
 
 
 def test_chunk_crc_mismatch_names_the_chunk() -> None:

@@ -22,6 +22,7 @@ DAYS="${DAYS:-365}"
 
 command -v openssl >/dev/null || { echo "make_certs.sh: openssl not found" >&2; exit 2; }
 mkdir -p "$OUT"
+[[ -f "$OUT/.gitignore" ]] || printf "*\n" > "$OUT/.gitignore"  # keys never get committed
 umask 077
 cd "$OUT"
 

@@ -47,19 +47,20 @@ class TrainConfig:
     lr: float = 1e-4
     batch_size: int = 32  # per head
     gamma: float = 0.9
+    reward_scale: float = 0.01  # the net learns Q × this (rewards stay the paper's; only the units change)
     eps_start: float = 0.9
     eps_end: float = 0.01
-    eps_decay_steps: int = 100_000  # env steps (one step = every robot acts once in one episode)
+    eps_decay_steps: int = 100_000  # robot decisions (Algorithm 2's inner step: one robot, one action)
     learning_starts_factor: int = 10  # replay must hold this × batch_size transitions
     target_sync: int = 100  # updates between target-network syncs
     buffer_size: int = 20_000  # transitions per robot
     hidden: int = 256
     n_envs: int = 16
-    updates_per_step: float = 1.0  # training steps per vectorised step (fractions allowed)
+    train_ratio: float = 1.0  # training steps per env step (1 = Algorithm 2: every robot's head once per step)
     head_update: str = "fused"  # "fused" or "sequential" (Algorithm 2 literally)
-    total_steps: int = 120_000  # env steps
+    total_steps: int = 120_000  # robot decisions (env steps × N)
     time_budget_s: float | None = None
-    threads: int = 2
+    threads: int = 1  # 1 is much faster than 2 when the 2 cores are shared
     fused_adam: bool = True
 
 
@@ -156,6 +157,11 @@ class Trainer:
         self.updates = 0
         self.episodes = 0
 
+    @property
+    def decisions(self) -> int:
+        """Robot decisions so far (env steps × robots): the unit of ε decay and of `total_steps`."""
+        return self.env_steps * self.env.n_robots
+
     def _optimizer(self) -> torch.optim.Optimizer:
         try:
             return torch.optim.Adam(self.q.parameters(), lr=self.cfg.lr, fused=self.cfg.fused_adam)
@@ -176,7 +182,7 @@ class Trainer:
     # -- acting
     def epsilon(self) -> float:
         c = self.cfg
-        frac = min(1.0, self.env_steps / max(1, c.eps_decay_steps))
+        frac = min(1.0, self.decisions / max(1, c.eps_decay_steps))
         return c.eps_start + (c.eps_end - c.eps_start) * frac
 
     def _state(self) -> np.ndarray:
@@ -278,22 +284,23 @@ class Trainer:
         learn_after = c.learning_starts_factor * c.batch_size
         credit = 0.0
         state = self._state()
-        target_steps = self.env_steps + total_steps
-        while self.env_steps < target_steps:
+        target = self.decisions + total_steps
+        while self.decisions < target:
             eps = self.epsilon()
             actions = self.act(state, eps)
             rewards, term, trunc, info = env.step(actions)
             nxt = self._state()
             if self.multi_head:
-                self.replay.add(state, actions, rewards, nxt, term)
+                self.replay.add(state, actions, rewards * c.reward_scale, nxt, term)
             else:
-                self.replay.add(state, actions, rewards.mean(axis=1), nxt, term)
+                self.replay.add(state, actions, rewards.mean(axis=1) * c.reward_scale, nxt, term)
             self.env_steps += env.n_envs
             if "done_envs" in info:
                 wall = time.perf_counter() - start
                 for r, k in zip(info["episode_reward"], info["episode_rescued"], strict=True):
                     self.episodes += 1
-                    row = {"episode": self.episodes, "env_steps": self.env_steps, "wall_s": wall,
+                    row = {"episode": self.episodes, "env_steps": self.env_steps, "decisions": self.decisions,
+                           "wall_s": wall,
                            "reward": float(r), "rescued": int(k), "epsilon": eps}
                     result.history.append(row)
                     if callback:
@@ -302,7 +309,7 @@ class Trainer:
                 nxt = self._state()
             state = nxt
             if self.replay.size >= learn_after:
-                credit += c.updates_per_step
+                credit += c.train_ratio * env.n_envs
                 while credit >= 1.0:
                     self.update()
                     credit -= 1.0

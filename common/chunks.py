@@ -1,0 +1,482 @@
+"""Model blobs over lossy links: codecs, chunks of fixed weight ranges, FEC parity, reassembly and recovery.
+
+A model's tensors are flattened in order into one weight vector and encoded (fp32, fp16, or int8 with a
+per-tensor symmetric scale) into a blob; the blob is cut into `chunk_size`-byte chunks, so chunk i always
+holds weights [i * chunk_size / element_size, ...) and a lost chunk is a known range of lost weights
+(DESIGN §4, §5). Optional systematic zfec parity is added per group of fec_k data chunks. Pure logic: the
+transport hands chunks in and gives a retransmission callback; docs/wire.md has the blob layout.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import time
+from collections import Counter
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+import numpy as np
+import zfec
+
+from common.wire import (
+    TENSOR_DTYPES,
+    ChunkCrcError,
+    Codec,
+    ModelChunk,
+    ModelManifest,
+    TensorSpec,
+    WireError,
+    decode,
+)
+
+RECOVERY_METHODS = ("retransmit", "fec", "peer_mean", "fallback")
+BLOB_HASH_BYTES = 16
+_WIRE_DTYPE = {Codec.fp32: np.dtype("<f4"), Codec.fp16: np.dtype("<f2"), Codec.int8: np.dtype("i1")}
+_FP16_MAX = float(np.finfo(np.float16).max)
+INT8_LEVELS = 127
+
+
+class ModelRecoveryError(ValueError):
+    """A model cannot be rebuilt without guessing: chunks no method could fill, a missing manifest, a bad hash."""
+
+    def __init__(self, message: str, report: RecoveryReport | None = None) -> None:
+        super().__init__(message)
+        self.report = report
+
+
+def blob_hash(blob: bytes) -> bytes:
+    """The manifest's blob hash: blake2b with a 16-byte digest."""
+    return hashlib.blake2b(blob, digest_size=BLOB_HASH_BYTES).digest()
+
+
+# --------------------------------------------------------------------------- codecs and layout
+
+
+def flatten_tensors(tensors: Mapping[str, np.ndarray], manifest: ModelManifest | None = None) -> np.ndarray:
+    """One float64 vector of every tensor in order (the manifest's order when given)."""
+    names = [t.name for t in manifest.tensors] if manifest is not None else list(tensors)
+    parts = [np.asarray(tensors[n], dtype=np.float64).reshape(-1) for n in names]
+    return np.concatenate(parts) if parts else np.empty(0, dtype=np.float64)
+
+
+def unflatten(manifest: ModelManifest, flat: np.ndarray) -> dict[str, np.ndarray]:
+    """Split a flattened weight vector back into the manifest's tensors, shapes and dtypes."""
+    if flat.shape != (manifest.n_elements,):
+        raise ValueError(f"flat weights have shape {flat.shape}, the manifest needs ({manifest.n_elements},)")
+    out, start = {}, 0
+    for t in manifest.tensors:
+        n = math.prod(t.shape)
+        out[t.name] = flat[start : start + n].reshape(t.shape).astype(t.dtype)
+        start += n
+    return out
+
+
+def _element_scales(manifest: ModelManifest) -> np.ndarray:
+    sizes = [math.prod(t.shape) for t in manifest.tensors]
+    return np.repeat(manifest.scales.astype(np.float32), sizes)
+
+
+def decode_blob(manifest: ModelManifest, blob: bytes) -> np.ndarray:
+    """Flattened float32 weights of a whole blob."""
+    if len(blob) != manifest.total_bytes:
+        raise ValueError(f"blob of {len(blob)} bytes, the manifest says {manifest.total_bytes}")
+    raw = np.frombuffer(blob, dtype=_WIRE_DTYPE[manifest.codec])
+    if manifest.codec == Codec.int8:
+        return raw.astype(np.float32) * _element_scales(manifest)
+    return raw.astype(np.float32)
+
+
+def chunk_weight_range(manifest: ModelManifest, index: int) -> tuple[int, int]:
+    """The flattened-weight indices [start, stop) that data chunk `index` carries."""
+    if not 0 <= index < manifest.chunk_count:
+        raise IndexError(f"data chunk {index} outside 0..{manifest.chunk_count - 1}")
+    per_chunk = manifest.chunk_size // manifest.codec.element_size
+    return index * per_chunk, min(manifest.n_elements, (index + 1) * per_chunk)
+
+
+def chunk_byte_length(manifest: ModelManifest, index: int) -> int:
+    """Payload bytes of chunk `index` (data chunks are not padded; parity chunks are chunk_size)."""
+    if index >= manifest.chunk_count:
+        return manifest.chunk_size
+    return min(manifest.chunk_size, manifest.total_bytes - index * manifest.chunk_size)
+
+
+def _quantise(tensors: Mapping[str, np.ndarray], codec: Codec) -> tuple[list[TensorSpec], np.ndarray, bytes]:
+    specs, scales, parts = [], [], []
+    for name, value in tensors.items():
+        arr = np.asarray(value)
+        if arr.dtype.name not in TENSOR_DTYPES:
+            raise ValueError(f"tensor {name!r}: dtype {arr.dtype} is not one of {TENSOR_DTYPES}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"tensor {name!r} holds non-finite values")
+        specs.append(TensorSpec(name, tuple(int(d) for d in arr.shape), arr.dtype.name))
+        flat = arr.astype(np.float32).reshape(-1)
+        if codec == Codec.int8:
+            peak = float(np.max(np.abs(flat))) if flat.size else 0.0
+            scale = np.float32(peak / INT8_LEVELS) if peak > 0 else np.float32(1.0)
+            scales.append(scale)
+            parts.append(np.clip(np.rint(flat / scale), -INT8_LEVELS, INT8_LEVELS).astype(np.int8).tobytes())
+        else:
+            if codec == Codec.fp16 and flat.size and float(np.max(np.abs(flat))) > _FP16_MAX:
+                raise ValueError(f"tensor {name!r} exceeds the fp16 range ({_FP16_MAX}); use fp32 or int8")
+            parts.append(flat.astype(_WIRE_DTYPE[codec]).tobytes())
+    return specs, np.asarray(scales, dtype=np.float32), b"".join(parts)
+
+
+def _parity_blocks(blocks: list[bytes], k: int, m: int, chunk_size: int) -> list[bytes]:
+    """m-k parity blocks per group of k data blocks (each zero-padded to chunk_size; the last group too)."""
+    encoder = zfec.Encoder(k, m)
+    parity: list[bytes] = []
+    for g in range(0, len(blocks), k):
+        group = [b.ljust(chunk_size, b"\x00") for b in blocks[g : g + k]]
+        group += [bytes(chunk_size)] * (k - len(group))
+        parity += encoder.encode(tuple(group), tuple(range(k, m)))
+    return parity
+
+
+def encode_model(
+    tensors: Mapping[str, np.ndarray],
+    codec: Codec | str,
+    chunk_size: int,
+    robot_id: int,
+    model_version: int,
+    fec_k: int = 0,
+    fec_m: int = 0,
+    source_time: float | None = None,
+) -> tuple[ModelManifest, list[ModelChunk]]:
+    """Encode a model into its manifest and chunks: data chunks 0..n-1, then parity chunks n..n+p-1."""
+    codec = Codec[codec] if isinstance(codec, str) else Codec(codec)
+    if chunk_size % codec.element_size:
+        raise ValueError(f"chunk_size {chunk_size} is not a multiple of the {codec.name} element size")
+    if (fec_k, fec_m) != (0, 0) and not 1 <= fec_k < fec_m <= 255:
+        raise ValueError(f"FEC needs 1 <= fec_k < fec_m <= 255 (or both 0), got k={fec_k}, m={fec_m}")
+    specs, scales, blob = _quantise(tensors, codec)
+    if not blob:
+        raise ValueError("a model needs at least one weight")
+    blocks = [blob[i : i + chunk_size] for i in range(0, len(blob), chunk_size)]
+    manifest = ModelManifest(
+        robot_id=robot_id,
+        model_version=model_version,
+        codec=codec,
+        tensors=specs,
+        scales=scales,
+        total_bytes=len(blob),
+        chunk_size=chunk_size,
+        chunk_count=len(blocks),
+        blob_hash=blob_hash(blob),
+        fec_k=fec_k,
+        fec_m=fec_m,
+        source_time=time.time() if source_time is None else source_time,
+    )
+    chunks = [ModelChunk.make(robot_id, model_version, i, b) for i, b in enumerate(blocks)]
+    if fec_k:
+        parity = _parity_blocks(blocks, fec_k, fec_m, chunk_size)
+        chunks += [ModelChunk.make(robot_id, model_version, len(blocks) + j, p, True) for j, p in enumerate(parity)]
+    return manifest, chunks
+
+
+# --------------------------------------------------------------------------- reassembly
+
+
+class ChunkOutcome(StrEnum):
+    """What the assembler did with one message; each outcome is counted in `ModelAssembler.counts`."""
+
+    accepted = "accepted"
+    duplicate = "duplicate"
+    conflict = "conflict"  # same index, different (CRC-valid) payload: the first one is kept
+    buffered = "buffered"  # arrived before the manifest
+    buffer_full = "buffer_full"
+    out_of_range = "out_of_range"
+    bad_length = "bad_length"
+    stale = "stale"  # an older model version of this robot
+    newer = "newer"  # a newer model version: the caller should open a new assembler
+    unknown_robot = "unknown_robot"
+    crc_failure = "crc_failure"
+    malformed = "malformed"
+    unexpected = "unexpected"  # a valid message that is neither a manifest nor a chunk
+
+
+class ModelAssembler:
+    """Receiver side of one model upload (one robot, one version): collects, checks and counts chunks."""
+
+    def __init__(
+        self,
+        robot_id: int,
+        model_version: int,
+        manifest: ModelManifest | None = None,
+        max_buffered_bytes: int = 16 << 20,
+    ) -> None:
+        self.robot_id = robot_id
+        self.model_version = model_version
+        self.manifest: ModelManifest | None = None
+        self.data: dict[int, bytes] = {}
+        self.parity: dict[int, bytes] = {}
+        self.counts: Counter[str] = Counter()
+        self._buffer: dict[int, ModelChunk] = {}
+        self._buffered_bytes = 0
+        self._max_buffered_bytes = max_buffered_bytes
+        if manifest is not None:
+            self.add_manifest(manifest)
+
+    def _count(self, outcome: ChunkOutcome) -> ChunkOutcome:
+        self.counts[outcome.value] += 1
+        return outcome
+
+    def _identity(self, robot_id: int, model_version: int) -> ChunkOutcome | None:
+        if robot_id != self.robot_id:
+            return ChunkOutcome.unknown_robot
+        if model_version < self.model_version:
+            return ChunkOutcome.stale
+        if model_version > self.model_version:
+            return ChunkOutcome.newer
+        return None
+
+    def add_manifest(self, manifest: ModelManifest) -> ChunkOutcome:
+        """Take the manifest (once), then replay the chunks that came before it."""
+        wrong = self._identity(manifest.robot_id, manifest.model_version)
+        if wrong is not None:
+            return self._count(wrong)
+        if self.manifest is not None:
+            return self._count(ChunkOutcome.duplicate if manifest == self.manifest else ChunkOutcome.conflict)
+        self.manifest = manifest
+        self.counts["manifest"] += 1
+        buffered, self._buffer, self._buffered_bytes = self._buffer, {}, 0
+        for chunk in buffered.values():
+            self.add_chunk(chunk)
+        return ChunkOutcome.accepted
+
+    def add_chunk(self, chunk: ModelChunk) -> ChunkOutcome:
+        """Check one (CRC-valid, decoded) chunk against the manifest and keep it; returns what happened."""
+        wrong = self._identity(chunk.robot_id, chunk.model_version)
+        if wrong is not None:
+            return self._count(wrong)
+        m = self.manifest
+        if m is None:
+            if chunk.chunk_index in self._buffer:
+                same = self._buffer[chunk.chunk_index].payload == chunk.payload
+                return self._count(ChunkOutcome.duplicate if same else ChunkOutcome.conflict)
+            if self._buffered_bytes + len(chunk.payload) > self._max_buffered_bytes:
+                return self._count(ChunkOutcome.buffer_full)
+            self._buffer[chunk.chunk_index] = chunk
+            self._buffered_bytes += len(chunk.payload)
+            return self._count(ChunkOutcome.buffered)
+        index = chunk.chunk_index
+        if index >= m.chunk_count + m.parity_count or chunk.is_parity != (index >= m.chunk_count):
+            return self._count(ChunkOutcome.out_of_range)
+        if len(chunk.payload) != chunk_byte_length(m, index):
+            return self._count(ChunkOutcome.bad_length)
+        store = self.parity if chunk.is_parity else self.data
+        if index in store:
+            return self._count(ChunkOutcome.duplicate if store[index] == chunk.payload else ChunkOutcome.conflict)
+        store[index] = chunk.payload
+        return self._count(ChunkOutcome.accepted)
+
+    def count_crc_failure(self, error: ChunkCrcError | None = None) -> ChunkOutcome:
+        """Count a chunk that decode() rejected for its CRC (the transport calls this)."""
+        return self._count(ChunkOutcome.crc_failure)
+
+    def add_bytes(self, data: bytes) -> ChunkOutcome:
+        """Decode one network message (manifest or chunk) and take it; malformed input is counted, never raised."""
+        try:
+            msg = decode(data)
+        except ChunkCrcError as err:
+            return self.count_crc_failure(err)
+        except WireError:
+            return self._count(ChunkOutcome.malformed)
+        if isinstance(msg, ModelManifest):
+            return self.add_manifest(msg)
+        if isinstance(msg, ModelChunk):
+            return self.add_chunk(msg)
+        return self._count(ChunkOutcome.unexpected)
+
+    def missing(self) -> list[int]:
+        """Data chunk indices not received yet (needs the manifest)."""
+        if self.manifest is None:
+            raise ModelRecoveryError(f"robot {self.robot_id} v{self.model_version}: no manifest yet")
+        return [i for i in range(self.manifest.chunk_count) if i not in self.data]
+
+    @property
+    def complete(self) -> bool:
+        """Every data chunk has arrived."""
+        return self.manifest is not None and len(self.data) == self.manifest.chunk_count
+
+
+# --------------------------------------------------------------------------- recovery
+
+
+@dataclass
+class RecoveryReport:
+    """How one model was rebuilt: chunks lost and how each was filled (DESIGN §5, report.json `models`)."""
+
+    robot_id: int
+    model_version: int
+    codec: str
+    bytes: int
+    chunks: int
+    parity_chunks: int
+    lost: int = 0
+    filled: dict[str, int] = field(default_factory=lambda: dict.fromkeys(RECOVERY_METHODS, 0))
+    filled_by: dict[int, str] = field(default_factory=dict)
+    unfilled: list[int] = field(default_factory=list)
+    hash_verified: bool = False
+    peers_used: int = 0
+    weight_rmse: float | None = None
+    counts: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def exact(self) -> bool:
+        """The rebuilt blob is byte-identical to the sent one (its hash was checked)."""
+        return self.hash_verified
+
+    def to_dict(self) -> dict[str, object]:
+        """The report.json `models` entry."""
+        return {
+            "robot": self.robot_id,
+            "version": self.model_version,
+            "codec": self.codec,
+            "bytes": self.bytes,
+            "chunks": self.chunks,
+            "parity_chunks": self.parity_chunks,
+            "lost": self.lost,
+            "filled": dict(self.filled),
+            "unfilled": len(self.unfilled),
+            "hash_verified": self.hash_verified,
+            "weight_rmse": self.weight_rmse,
+            "counts": dict(self.counts),
+        }
+
+
+RepairCallback = Callable[[list[int]], Iterable[ModelChunk | bytes] | None]
+
+
+def _fec_fill(assembler: ModelAssembler, missing: set[int]) -> dict[int, bytes]:
+    """Data chunks that parity rebuilds exactly: a group with at least k of its m blocks decodes."""
+    m = assembler.manifest
+    assert m is not None
+    k, n, cs = m.fec_k, m.fec_m, m.chunk_size
+    decoder = zfec.Decoder(k, n)
+    rebuilt: dict[int, bytes] = {}
+    for g in sorted({i // k for i in missing}):
+        blocks, nums = [], []
+        for j in range(k):
+            i = g * k + j
+            if i >= m.chunk_count:  # padding of the last group: known zeros, never sent
+                blocks.append(bytes(cs))
+                nums.append(j)
+            elif i in assembler.data:
+                blocks.append(assembler.data[i].ljust(cs, b"\x00"))
+                nums.append(j)
+        for j in range(n - k):
+            p = m.chunk_count + g * (n - k) + j
+            if p in assembler.parity and len(blocks) < k:
+                blocks.append(assembler.parity[p])
+                nums.append(k + j)
+        if len(blocks) < k:
+            continue
+        primary = decoder.decode(tuple(blocks[:k]), tuple(nums[:k]))
+        for j, block in enumerate(primary):
+            i = g * k + j
+            if i in missing:
+                rebuilt[i] = bytes(block[: chunk_byte_length(m, i)])
+    return rebuilt
+
+
+def _usable(vectors: Sequence[np.ndarray] | None, n: int) -> list[np.ndarray]:
+    out = []
+    for v in vectors or ():
+        arr = np.asarray(v, dtype=np.float64).reshape(-1)
+        if arr.shape == (n,) and np.all(np.isfinite(arr)):
+            out.append(arr)
+    return out
+
+
+def recover(
+    assembler: ModelAssembler,
+    order: Sequence[str] = RECOVERY_METHODS,
+    peers: Sequence[np.ndarray] | None = None,
+    fallback: np.ndarray | None = None,
+    repair: RepairCallback | None = None,
+) -> tuple[dict[str, np.ndarray], RecoveryReport]:
+    """Rebuild the model, filling missing data chunks by the methods in `order`; raises ModelRecoveryError
+    (with `.report`) if any chunk stays unfilled or an exact blob fails its hash. Never guesses silently."""
+    unknown = [name for name in order if name not in RECOVERY_METHODS]
+    if unknown:
+        raise ValueError(f"unknown recovery methods {unknown}; choose from {RECOVERY_METHODS}")
+    m = assembler.manifest
+    if m is None:
+        raise ModelRecoveryError(f"robot {assembler.robot_id} v{assembler.model_version}: the manifest never arrived")
+    report = RecoveryReport(
+        assembler.robot_id, assembler.model_version, m.codec.name, m.total_bytes, m.chunk_count, m.parity_count
+    )
+    missing = set(assembler.missing())
+    report.lost = len(missing)
+    approx: dict[int, np.ndarray] = {}  # chunk index -> filled float weights of its range
+    peer_vectors = _usable(peers, m.n_elements)
+    fallback_vectors = _usable([fallback] if fallback is not None else None, m.n_elements)
+
+    def mark(index: int, method: str) -> None:
+        missing.discard(index)
+        report.filled[method] += 1
+        report.filled_by[index] = method
+
+    for method in order:
+        if not missing:
+            break
+        if method == "retransmit" and repair is not None:
+            for item in repair(sorted(missing)) or ():
+                if isinstance(item, ModelChunk):
+                    assembler.add_chunk(item)
+                else:
+                    assembler.add_bytes(item)
+            for i in sorted(missing & assembler.data.keys()):
+                mark(i, method)
+        elif method == "fec" and m.fec_k:
+            for i, payload in _fec_fill(assembler, missing).items():
+                assembler.data[i] = payload
+                mark(i, method)
+        elif method in ("peer_mean", "fallback"):
+            vectors = peer_vectors if method == "peer_mean" else fallback_vectors
+            if not vectors:
+                continue
+            if method == "peer_mean":
+                report.peers_used = len(vectors)
+            for i in sorted(missing):
+                start, stop = chunk_weight_range(m, i)
+                approx[i] = np.mean([v[start:stop] for v in vectors], axis=0)
+                mark(i, method)
+    report.counts = dict(assembler.counts)
+    if missing:
+        report.unfilled = sorted(missing)
+        raise ModelRecoveryError(
+            f"robot {m.robot_id} v{m.model_version}: {len(missing)} of {m.chunk_count} chunks could not be filled "
+            f"by {list(order)}",
+            report,
+        )
+    blob = b"".join(assembler.data.get(i, bytes(chunk_byte_length(m, i))) for i in range(m.chunk_count))
+    if not approx:
+        if blob_hash(blob) != m.blob_hash:
+            raise ModelRecoveryError(f"robot {m.robot_id} v{m.model_version}: blob hash mismatch", report)
+        report.hash_verified = True
+    flat = decode_blob(m, blob)
+    for i, values in approx.items():
+        start, stop = chunk_weight_range(m, i)
+        flat[start:stop] = values
+    return unflatten(m, flat), report
+
+
+def weight_rmse(
+    recovered: Mapping[str, np.ndarray] | np.ndarray, original: Mapping[str, np.ndarray] | np.ndarray
+) -> float:
+    """Root-mean-square error over every weight (dicts are flattened in `original`'s order)."""
+    if isinstance(original, Mapping):
+        names = list(original)
+        a = flatten_tensors({n: recovered[n] for n in names})  # type: ignore[index]
+        b = flatten_tensors(original)
+    else:
+        a = np.asarray(recovered, dtype=np.float64).reshape(-1)
+        b = np.asarray(original, dtype=np.float64).reshape(-1)
+    if a.shape != b.shape:
+        raise ValueError(f"cannot compare {a.shape[0]} weights with {b.shape[0]}")
+    return float(np.sqrt(np.mean((a - b) ** 2))) if a.size else 0.0

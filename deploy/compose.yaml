@@ -1,0 +1,71 @@
+# The whole mission as containers: a router, the scanner, 2 APs and 6 robots, each its own container.
+#   docker compose -f deploy/compose.yaml up --build        (from the repository root, or cd deploy)
+#   docker compose -f deploy/compose.yaml logs -f ap-0
+#   docker compose -f deploy/compose.yaml down              (SIGTERM: every role reports its counters)
+# Secured (TLS + usrpwd + access control): add -f deploy/compose.secure.yaml (docs/security.md).
+# Every role dials the router by its service name; the mission config is mounted read-only.
+name: bjot
+
+x-role: &role
+  image: bjot:latest
+  volumes:
+    - ./mission.toml:/etc/bjot/mission.toml:ro
+  depends_on:
+    router:
+      condition: service_healthy
+  restart: "no"
+  stop_grace_period: 30s
+  environment:
+    OMP_NUM_THREADS: "1"
+
+services:
+  router:
+    image: bjot:latest
+    build:
+      context: ..
+      dockerfile: deploy/Dockerfile
+    command: ["router", "--listen", "tcp/0.0.0.0:7447"]
+    ports:
+      - "7447:7447"
+    healthcheck:
+      test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), 2)"]
+      interval: 2s
+      timeout: 3s
+      retries: 15
+    stop_grace_period: 10s
+
+  scanner:
+    <<: *role
+    command: ["scanner", "--config", "/etc/bjot/mission.toml", "--connect", "tcp/router:7447"]
+
+  ap-0:
+    <<: *role
+    command: ["ap", "--id", "0", "--config", "/etc/bjot/mission.toml", "--connect", "tcp/router:7447"]
+
+  ap-1:
+    <<: *role
+    command: ["ap", "--id", "1", "--config", "/etc/bjot/mission.toml", "--connect", "tcp/router:7447"]
+
+  robot-0:
+    <<: *role
+    command: ["robot", "--id", "0", "--config", "/etc/bjot/mission.toml", "--connect", "tcp/router:7447"]
+
+  robot-1:
+    <<: *role
+    command: ["robot", "--id", "1", "--config", "/etc/bjot/mission.toml", "--connect", "tcp/router:7447"]
+
+  robot-2:
+    <<: *role
+    command: ["robot", "--id", "2", "--config", "/etc/bjot/mission.toml", "--connect", "tcp/router:7447"]
+
+  robot-3:
+    <<: *role
+    command: ["robot", "--id", "3", "--config", "/etc/bjot/mission.toml", "--connect", "tcp/router:7447"]
+
+  robot-4:
+    <<: *role
+    command: ["robot", "--id", "4", "--config", "/etc/bjot/mission.toml", "--connect", "tcp/router:7447"]
+
+  robot-5:
+    <<: *role
+    command: ["robot", "--id", "5", "--config", "/etc/bjot/mission.toml", "--connect", "tcp/router:7447"]

@@ -1,0 +1,48 @@
+# The APs: a StatefulSet, so AP i is pod bjot-ap-i and keeps id i across restarts.
+# The id is the pod ordinal, read from the pod-index label (Kubernetes >= 1.28) through the downward
+# API; Kubernetes expands $(POD_INDEX) in args. replicas must equal `aps` in the mission config.
+apiVersion: v1
+kind: Service
+metadata:
+  name: bjot-ap
+  labels: {app.kubernetes.io/name: bjot, app.kubernetes.io/component: ap}
+spec:
+  clusterIP: None  # headless: the StatefulSet's stable pod names; nothing listens
+  selector: {app.kubernetes.io/name: bjot, app.kubernetes.io/component: ap}
+---
+apiVersion: apps/v1
+kind: StatefulSet
+metadata:
+  name: bjot-ap
+  labels: {app.kubernetes.io/name: bjot, app.kubernetes.io/component: ap}
+spec:
+  serviceName: bjot-ap
+  replicas: 2
+  podManagementPolicy: Parallel
+  selector:
+    matchLabels: {app.kubernetes.io/name: bjot, app.kubernetes.io/component: ap}
+  template:
+    metadata:
+      labels: {app.kubernetes.io/name: bjot, app.kubernetes.io/component: ap}
+    spec:
+      terminationGracePeriodSeconds: 30
+      securityContext: {runAsNonRoot: true, runAsUser: 10001, runAsGroup: 10001, fsGroup: 10001}
+      containers:
+        - name: ap
+          image: bjot:latest
+          imagePullPolicy: IfNotPresent
+          env:
+            - name: POD_INDEX
+              valueFrom:
+                fieldRef: {fieldPath: "metadata.labels['apps.kubernetes.io/pod-index']"}
+          args: ["ap", "--id", "$(POD_INDEX)", "--config", "/etc/bjot/mission.toml",
+                 "--connect", "tcp/bjot-router:7447"]
+          volumeMounts:
+            - {name: mission, mountPath: /etc/bjot/mission.toml, subPath: mission.toml, readOnly: true}
+          resources:
+            requests: {cpu: 250m, memory: 512Mi}
+            limits: {cpu: "1", memory: 2Gi}
+          securityContext: {allowPrivilegeEscalation: false, capabilities: {drop: [ALL]}}
+      volumes:
+        - name: mission
+          configMap: {name: bjot-mission}

@@ -1,0 +1,232 @@
+"""What can be checked here of deploy/ without Docker or Kubernetes: every file parses, every command a
+container starts is a valid `bjot` command line, every Zenoh config loads, the copies agree."""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.util
+import io
+import re
+import shutil
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+
+from common.cli import build_parser
+from common.config import load_config
+
+yaml = pytest.importorskip("yaml", reason="PyYAML is in the `test` extra: pip install -e '.[test]'")
+
+ROOT = Path(__file__).resolve().parents[1]
+DEPLOY = ROOT / "deploy"
+MISSION = load_config(DEPLOY / "mission.toml")
+
+
+def _load_generator() -> Any:
+    spec = importlib.util.spec_from_file_location("bjot_zenoh_configs", DEPLOY / "zenoh_configs.py")
+    assert spec and spec.loader
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def bjot_argv_ok(argv: list[str]) -> None:
+    """Parse `argv` with the real `bjot` parser; fail with its message if it would not start."""
+    argv = [re.sub(r"\$\(POD_INDEX\)", "0", a) for a in argv]  # Kubernetes expands this from the pod ordinal
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            args = build_parser().parse_args(argv)
+    except SystemExit as e:
+        raise AssertionError(f"`bjot {' '.join(argv)}` is not a valid command: {err.getvalue().strip()}") from e
+    assert callable(args.func)
+    for flag in ("config", "zenoh_config"):  # files the command names must be ones the image or a mount provides
+        path = getattr(args, flag, None)
+        if path:
+            assert path.startswith("/etc/bjot/"), f"{flag} {path} is outside /etc/bjot"
+
+
+def compose_files() -> list[Path]:
+    return sorted(DEPLOY.glob("compose*.yaml"))
+
+
+def k8s_docs() -> list[tuple[Path, dict[str, Any]]]:
+    docs = []
+    for path in sorted((DEPLOY / "k8s").glob("*.yaml")):
+        if path.name == "kustomization.yaml":
+            continue
+        docs += [(path, d) for d in yaml.safe_load_all(path.read_text()) if d]
+    return docs
+
+
+def containers(doc: dict[str, Any]) -> list[dict[str, Any]]:
+    return doc.get("spec", {}).get("template", {}).get("spec", {}).get("containers", [])
+
+
+# --------------------------------------------------------------------------- compose
+
+
+def test_compose_has_every_role_and_valid_commands() -> None:
+    base = yaml.safe_load((DEPLOY / "compose.yaml").read_text())
+    services = base["services"]
+    expected = {"router", "scanner", *(f"ap-{i}" for i in range(MISSION.aps)),
+                *(f"robot-{i}" for i in range(MISSION.robots))}
+    assert set(services) == expected
+    assert MISSION.robots == 6 and MISSION.aps == 2
+    for path in compose_files():
+        for name, svc in yaml.safe_load(path.read_text())["services"].items():
+            bjot_argv_ok(svc["command"])
+            role = svc["command"][0]
+            assert name.split("-")[0] == role, f"{path.name}: service {name} runs {role}"
+            if "-" in name:
+                assert svc["command"][svc["command"].index("--id") + 1] == name.split("-")[1]
+            if role != "router":
+                assert "/etc/bjot/mission.toml" in svc["command"]
+                assert any(v.endswith(":/etc/bjot/mission.toml:ro") for v in svc.get("volumes", []))
+    assert services["router"]["build"]["dockerfile"] == "deploy/Dockerfile"
+    for name, svc in services.items():
+        if name != "router":
+            assert "router" in svc["depends_on"]
+            assert "tcp/router:7447" in svc["command"]
+
+
+def test_compose_mounts_exist() -> None:
+    for path in compose_files():
+        for svc in yaml.safe_load(path.read_text())["services"].values():
+            for vol in svc.get("volumes", []):
+                src = vol.split(":")[0]
+                if src.startswith("./") and "secrets" not in src and "tls/out" not in src:  # made at deploy time
+                    assert (DEPLOY / src).exists(), f"{path.name}: mount source {src} missing"
+
+
+# --------------------------------------------------------------------------- kubernetes
+
+
+def test_k8s_manifests_parse_and_start_valid_commands() -> None:
+    docs = k8s_docs()
+    kinds = {(d["kind"], d["metadata"]["name"]) for _, d in docs}
+    assert {("Deployment", "bjot-router"), ("Service", "bjot-router"), ("Deployment", "bjot-scanner"),
+            ("StatefulSet", "bjot-ap"), ("StatefulSet", "bjot-robot"), ("ConfigMap", "bjot-mission")} <= kinds
+    for path, doc in docs:
+        assert doc["apiVersion"] and doc["metadata"]["name"], path
+        if doc["kind"] in ("Deployment", "StatefulSet"):
+            sel = doc["spec"]["selector"]["matchLabels"]
+            labels = doc["spec"]["template"]["metadata"]["labels"]
+            assert sel.items() <= labels.items(), f"{path.name}: selector does not match the pod labels"
+            for c in containers(doc):
+                bjot_argv_ok(c["args"])
+                assert c["image"] == "bjot:latest"
+        if doc["kind"] == "StatefulSet":
+            role = doc["spec"]["template"]["spec"]["containers"][0]["args"][0]
+            assert doc["spec"]["replicas"] == {"robot": MISSION.robots, "ap": MISSION.aps}[role]
+            c = containers(doc)[0]
+            assert c["args"][c["args"].index("--id") + 1] == "$(POD_INDEX)"
+            env = {e["name"]: e for e in c["env"]}
+            assert env["POD_INDEX"]["valueFrom"]["fieldRef"]["fieldPath"] == \
+                "metadata.labels['apps.kubernetes.io/pod-index']"
+            assert any(d["kind"] == "Service" and d["metadata"]["name"] == doc["spec"]["serviceName"]
+                       for _, d in docs)
+
+
+def test_k8s_router_service_matches_what_roles_dial() -> None:
+    docs = {(d["kind"], d["metadata"]["name"]): d for _, d in k8s_docs()}
+    svc = docs[("Service", "bjot-router")]
+    assert svc["spec"]["ports"][0]["port"] == 7447
+    assert svc["spec"]["selector"].items() <= docs[("Deployment", "bjot-router")]["spec"]["template"]["metadata"][
+        "labels"].items()
+    for key in (("Deployment", "bjot-scanner"), ("StatefulSet", "bjot-ap"), ("StatefulSet", "bjot-robot")):
+        assert "tcp/bjot-router:7447" in containers(docs[key])[0]["args"]
+
+
+def test_k8s_configmap_is_the_mission_toml() -> None:
+    cm = next(d for _, d in k8s_docs() if d["kind"] == "ConfigMap")
+    assert tomllib.loads(cm["data"]["mission.toml"]) == tomllib.loads((DEPLOY / "mission.toml").read_text()), \
+        "deploy/k8s/configmap.yaml must hold a copy of deploy/mission.toml: copy it over"
+
+
+def test_kustomizations_name_existing_files_and_valid_commands() -> None:
+    base = yaml.safe_load((DEPLOY / "k8s" / "kustomization.yaml").read_text())
+    for res in base["resources"]:
+        assert (DEPLOY / "k8s" / res).exists(), res
+    secure = yaml.safe_load((DEPLOY / "k8s" / "secure" / "kustomization.yaml").read_text())
+    assert secure["resources"] == ["../"]
+    patched = set()
+    for patch in secure["patches"]:
+        ops = yaml.safe_load(patch["patch"])
+        for op in ops:
+            if op["path"].endswith("/args"):
+                bjot_argv_ok(op["value"])
+                assert any(a.startswith("tls/") for a in op["value"])
+                patched.add(patch["target"]["name"])
+            if isinstance(op.get("value"), dict) and "secret" in op["value"]:
+                assert op["value"]["secret"]["defaultMode"] == 0o440  # 288 in the file: YAML 1.1/1.2 agree
+    assert patched == {"bjot-router", "bjot-scanner", "bjot-ap", "bjot-robot"}
+
+
+# --------------------------------------------------------------------------- image
+
+
+def test_dockerfile_copies_every_package_and_runs_bjot() -> None:
+    text = (DEPLOY / "Dockerfile").read_text()
+    ignore = (DEPLOY / "Dockerfile.dockerignore").read_text()
+    packages = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["hatch"]["build"]["targets"]["wheel"][
+        "packages"]
+    for pkg in packages:
+        assert re.search(rf"^COPY {pkg} ", text, re.M), f"Dockerfile does not COPY {pkg}"
+        assert f"!{pkg}/**" in ignore, f"Dockerfile.dockerignore excludes {pkg}"
+    for src in re.findall(r"^COPY (\S+) ", text, re.M):
+        assert (ROOT / src).exists(), f"COPY source {src} missing"
+    assert 'ENTRYPOINT ["bjot"]' in text and "USER 10001" in text
+    assert re.search(r'TORCH_SPEC="torch==2\.13\.0"', text)
+
+
+def test_shell_scripts_parse() -> None:
+    for script in DEPLOY.rglob("*.sh"):
+        subprocess.run(["bash", "-n", str(script)], check=True)
+        if shutil.which("shellcheck"):
+            subprocess.run(["shellcheck", str(script)], check=True)
+
+
+# --------------------------------------------------------------------------- zenoh configs
+
+
+def test_every_committed_zenoh_config_loads() -> None:
+    files = sorted((DEPLOY / "zenoh").glob("*.json5"))
+    assert len(files) >= 7
+    for path in files:
+        zenoh.Config.from_file(str(path))
+
+
+def test_committed_zenoh_configs_are_the_generators_output(tmp_path: Path) -> None:
+    zc = _load_generator()
+    zc.write_committed(tmp_path)
+    for path in sorted(tmp_path.glob("*.json5")):
+        committed = DEPLOY / "zenoh" / path.name
+        assert committed.exists() and committed.read_text() == path.read_text(), \
+            f"deploy/zenoh/{path.name} is stale: run `python deploy/zenoh_configs.py`"
+
+
+def test_generated_secret_configs_load(tmp_path: Path) -> None:
+    zc = _load_generator()
+    pw = zc.write_secrets(tmp_path, "m1", robots=MISSION.robots, aps=MISSION.aps)
+    assert len(pw) == MISSION.robots + MISSION.aps + 2 and len(set(pw.values())) == len(pw)
+    for path in sorted(tmp_path.glob("*.json5")):
+        assert path.stat().st_mode & 0o077 == 0
+        zenoh.Config.from_file(str(path))
+    lines = (tmp_path / "users.txt").read_text().splitlines()
+    assert sorted(line.split(":")[0] for line in lines) == sorted(pw)
+
+
+def test_compose_secure_names_generated_files() -> None:
+    zc = _load_generator()
+    names = {f"{u.name}.json5" for u in zc.mission_users(MISSION.mission, MISSION.robots, MISSION.aps)}
+    names.add("router.json5")
+    sec = yaml.safe_load((DEPLOY / "compose.secure.yaml").read_text())
+    used = {Path(a).name for svc in sec["services"].values() for a in svc["command"] if "/etc/bjot/secrets/" in a}
+    assert used <= names and len(used) == 1 + 1 + MISSION.aps + MISSION.robots

@@ -1,0 +1,306 @@
+"""Secured Zenoh against a real router: TLS with the generated CA, usrpwd authentication, access
+control per role, and mission isolation on one router.
+
+The router is `deploy/probe.py router` (Zenoh router mode from Python) in a subprocess on
+127.0.0.1 with a random free port and multicast scouting off; its configs come from
+`deploy/zenoh_configs.py`, the generator of the committed deploy/zenoh/ files. Clients are
+sessions in this process. A refused client only sees a connect timeout (DESIGN §11), so the
+refusal tests use a 1 s connect timeout.
+
+Whether a denied message was dropped is decided without sleeping: after the denied puts, the
+same session puts an allowed "fence" message; Zenoh keeps one session's messages in order, so
+once the fence has arrived, anything allowed before it would have arrived too.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import queue
+import shutil
+import socket
+import subprocess
+import sys
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+
+ROOT = Path(__file__).resolve().parents[1]
+PROBE = ROOT / "deploy" / "probe.py"
+MAKE_CERTS = ROOT / "deploy" / "tls" / "make_certs.sh"
+
+
+def _load_generator() -> Any:
+    spec = importlib.util.spec_from_file_location("bjot_zenoh_configs", ROOT / "deploy" / "zenoh_configs.py")
+    assert spec and spec.loader
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+zc = _load_generator()
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@contextmanager
+def router(tmp: Path, cfg: dict[str, Any]) -> Iterator[None]:
+    """A real router process with `cfg`; stopped (then killed) on exit."""
+    path = tmp / f"router-{free_port()}.json5"
+    path.write_text(json.dumps(cfg))
+    proc = subprocess.Popen([sys.executable, str(PROBE), "router", "--config", str(path), "--seconds", "120"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        if json.loads(line or '{"event": "eof"}')["event"] != "ready":
+            proc.kill()
+            raise AssertionError(f"router did not start: {line} {proc.communicate()[1][-2000:]}")
+        yield
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def open_client(cfg: dict[str, Any]) -> zenoh.Session:
+    return zenoh.open(zenoh.Config.from_json5(json.dumps(cfg)))
+
+
+def assert_refused(cfg: dict[str, Any]) -> None:
+    with pytest.raises(zenoh.ZError):
+        session = open_client(cfg)
+        session.close()
+
+
+class Inbox:
+    """A subscriber's received (key, payload) pairs, with a wait for a given key."""
+
+    def __init__(self, session: zenoh.Session, key_expr: str) -> None:
+        self.q: queue.Queue[tuple[str, bytes]] = queue.Queue()
+        self.sub = session.declare_subscriber(key_expr, lambda s: self.q.put((str(s.key_expr), s.payload.to_bytes())))
+        self.seen: list[tuple[str, bytes]] = []
+
+    def until(self, key: str, payload: bytes, timeout: float = 5.0) -> list[tuple[str, bytes]]:
+        """Everything received up to and including (key, payload); fails if it does not come."""
+        while True:
+            try:
+                item = self.q.get(timeout=timeout)
+            except queue.Empty:
+                raise AssertionError(f"never received {key} {payload!r}; got {self.seen}") from None
+            self.seen.append(item)
+            if item == (key, payload):
+                return list(self.seen)
+
+
+def fence_through(pub: zenoh.Session, inbox: Inbox, key: str, tries: int = 20) -> list[tuple[str, bytes]]:
+    """Put the fence until the subscriber (whose declaration may still be propagating) gets it."""
+    for i in range(tries):
+        pub.put(key, f"fence {i}".encode())
+        try:
+            return inbox.until(key, f"fence {i}".encode(), timeout=0.25)
+        except AssertionError:
+            continue
+    raise AssertionError(f"fence on {key} never arrived; got {inbox.seen}")
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl not installed: cannot make certificates")
+    out: dict[str, Path] = {}
+    for name, clients in (("ours", ["m1.robot-0"]), ("foreign", [])):
+        d = tmp_path_factory.mktemp(f"certs-{name}")
+        subprocess.run(["bash", str(MAKE_CERTS), str(d), *clients], check=True, capture_output=True, timeout=60)
+        out[name] = d
+    return out
+
+
+# --------------------------------------------------------------------------- TLS
+
+
+def test_make_certs_outputs_verify(certs: dict[str, Path]) -> None:
+    d = certs["ours"]
+    for f in ("ca.pem", "ca.key", "router.pem", "router.key", "m1.robot-0.pem", "m1.robot-0.key"):
+        assert (d / f).stat().st_size > 0, f
+    assert (d / "router.key").stat().st_mode & 0o077 == 0, "private keys must not be world-readable"
+    text = subprocess.run(["openssl", "x509", "-in", str(d / "router.pem"), "-noout", "-ext", "subjectAltName"],
+                          capture_output=True, text=True, check=True).stdout
+    assert "localhost" in text and "127.0.0.1" in text and "bjot-router" in text
+    foreign = subprocess.run(["openssl", "verify", "-CAfile", str(certs["foreign"] / "ca.pem"), str(d / "router.pem")],
+                             capture_output=True, text=True)
+    assert foreign.returncode != 0
+
+
+def test_tls_router_accepts_our_ca_and_refuses_others(tmp_path: Path, certs: dict[str, Path]) -> None:
+    port = free_port()
+    ours, foreign = certs["ours"], certs["foreign"]
+    with router(tmp_path, zc.router_config([f"tls/127.0.0.1:{port}"], tls_dir=str(ours))):
+        good = zc.client_config([f"tls/localhost:{port}"], ca=str(ours / "ca.pem"), timeout_ms=3000)
+        with open_client(good) as sub_s, open_client(good) as pub_s:
+            inbox = Inbox(sub_s, "bjot/m1/**")
+            fence_through(pub_s, inbox, "bjot/m1/robot/0/status")
+        assert_refused(zc.client_config([f"tls/localhost:{port}"], timeout_ms=1000))  # no CA: system roots
+        assert_refused(zc.client_config([f"tls/localhost:{port}"], ca=str(foreign / "ca.pem"), timeout_ms=1000))
+        assert_refused(zc.client_config([f"tcp/127.0.0.1:{port}"], timeout_ms=1000))  # plain TCP to a TLS port
+
+
+def test_mtls_router_requires_a_client_certificate(tmp_path: Path, certs: dict[str, Path]) -> None:
+    port = free_port()
+    d = certs["ours"]
+    with router(tmp_path, zc.router_config([f"tls/127.0.0.1:{port}"], tls_dir=str(d), mtls=True)):
+        with_cert = zc.client_config([f"tls/localhost:{port}"], ca=str(d / "ca.pem"), cert=str(d / "m1.robot-0.pem"),
+                                     key=str(d / "m1.robot-0.key"), timeout_ms=3000)
+        with open_client(with_cert):
+            pass
+        assert_refused(zc.client_config([f"tls/localhost:{port}"], ca=str(d / "ca.pem"), timeout_ms=1000))
+
+
+# --------------------------------------------------------------------------- usrpwd + access control
+
+
+@pytest.fixture(scope="module")
+def secured(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    """One router with usrpwd + ACL for missions m1 and m2 (2 robots, 1 AP each), over TCP."""
+    tmp = tmp_path_factory.mktemp("secured")
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    pw: dict[str, str] = {}
+    for mission in ("m1", "m2"):
+        pw.update(zc.write_secrets(tmp / mission, mission, robots=2, aps=1, connect=[endpoint], tls_dir=None,
+                                   dir_in_container=str(tmp / mission)))
+    users = tmp / "users.txt"
+    users.write_text((tmp / "m1" / "users.txt").read_text() + (tmp / "m2" / "users.txt").read_text())
+    cfg = zc.router_config([endpoint], users_file=str(users), acl=zc.acl_config({"m1": (2, 1), "m2": (2, 1)}))
+    with router(tmp, cfg):
+        yield {"endpoint": endpoint, "pw": pw, "dir": tmp}
+
+
+def user_cfg(secured: dict[str, Any], user: str, password: str | None = None, timeout_ms: int = 3000) -> dict[str, Any]:
+    return zc.client_config([secured["endpoint"]], user=user,
+                            password=secured["pw"][user] if password is None else password, timeout_ms=timeout_ms)
+
+
+def test_generated_client_configs_connect(secured: dict[str, Any]) -> None:
+    path = secured["dir"] / "m1" / "m1.robot-1.json5"
+    assert path.stat().st_mode & 0o077 == 0
+    with zenoh.open(zenoh.Config.from_file(str(path))):
+        pass
+
+
+def test_usrpwd_refuses_missing_wrong_or_unknown_credentials(secured: dict[str, Any]) -> None:
+    ep = [secured["endpoint"]]
+    assert_refused(zc.client_config(ep, timeout_ms=1000))
+    assert_refused(user_cfg(secured, "m1.robot-0", password="not-the-password", timeout_ms=1000))
+    assert_refused(zc.client_config(ep, user="m1.robot-7", password=secured["pw"]["m1.robot-0"], timeout_ms=1000))
+    with open_client(user_cfg(secured, "m1.robot-0")):
+        pass
+
+
+def test_acl_robot_publishes_only_its_own_keys(secured: dict[str, Any]) -> None:
+    with ExitStack() as stack:
+        ap = stack.enter_context(open_client(user_cfg(secured, "m1.ap-0")))
+        robot0 = stack.enter_context(open_client(user_cfg(secured, "m1.robot-0")))
+        inbox = Inbox(ap, "bjot/m1/**")
+        fence_through(robot0, inbox, "bjot/m1/robot/0/status")  # subscription live; robot 0's own key passes
+        inbox.seen.clear()
+        robot0.put("bjot/m1/robot/1/status", b"spoofed status of robot 1")
+        robot0.put("bjot/m1/robot/1/model/1/0", b"spoofed chunk")
+        robot0.put("bjot/m1/robot/0/tasks", b"robot assigning itself tasks")
+        robot0.put("bjot/m1/poi", b"robot posing as the scanner")
+        robot0.put("bjot/m1/control", b"robot stopping the mission")
+        robot0.put("bjot/m1/robot/0/event", b"own event")
+        robot0.put("bjot/m1/robot/0/model/1/manifest", b"own manifest")
+        robot0.put("bjot/m1/robot/0/status", b"fence-end")
+        keys = [k for k, _ in inbox.until("bjot/m1/robot/0/status", b"fence-end")]
+        assert keys == ["bjot/m1/robot/0/event", "bjot/m1/robot/0/model/1/manifest", "bjot/m1/robot/0/status"]
+
+
+def test_acl_only_aps_publish_tasks_only_scanner_publishes_poi(secured: dict[str, Any]) -> None:
+    with ExitStack() as stack:
+        robot1 = stack.enter_context(open_client(user_cfg(secured, "m1.robot-1")))
+        ap = stack.enter_context(open_client(user_cfg(secured, "m1.ap-0")))
+        scanner = stack.enter_context(open_client(user_cfg(secured, "m1.scanner")))
+        robot0 = stack.enter_context(open_client(user_cfg(secured, "m1.robot-0")))
+        tasks = Inbox(robot1, "bjot/m1/robot/1/tasks")
+        fence_through(ap, tasks, "bjot/m1/robot/1/tasks")  # an AP sends tasks
+        tasks.seen.clear()
+        for who in (scanner, robot0):
+            who.put("bjot/m1/robot/1/tasks", b"forged tasks")
+        ap.put("bjot/m1/robot/1/tasks", b"real tasks")
+        assert [p for _, p in tasks.until("bjot/m1/robot/1/tasks", b"real tasks")] == [b"real tasks"]
+
+        poi = Inbox(ap, "bjot/m1/poi")
+        fence_through(scanner, poi, "bjot/m1/poi")  # the scanner publishes PoIs
+        poi.seen.clear()
+        for who in (robot0, robot1):
+            who.put("bjot/m1/poi", b"forged pois")
+        scanner.put("bjot/m1/poi", b"real pois")
+        assert [p for _, p in poi.until("bjot/m1/poi", b"real pois")] == [b"real pois"]
+
+
+def test_two_missions_on_one_router_never_see_each_other(secured: dict[str, Any]) -> None:
+    with ExitStack() as stack:
+        ap1 = stack.enter_context(open_client(user_cfg(secured, "m1.ap-0")))
+        ap2 = stack.enter_context(open_client(user_cfg(secured, "m2.ap-0")))
+        r1 = stack.enter_context(open_client(user_cfg(secured, "m1.robot-0")))
+        r2 = stack.enter_context(open_client(user_cfg(secured, "m2.robot-0")))
+        in1, in2 = Inbox(ap1, "bjot/m1/**"), Inbox(ap2, "bjot/m2/**")
+        greedy = Inbox(ap2, "bjot/**")  # an m2 user asking for everything gets nothing of m1
+        fence_through(r1, in1, "bjot/m1/robot/0/status")
+        fence_through(r2, in2, "bjot/m2/robot/0/status")
+        in1.seen.clear()
+        in2.seen.clear()
+        r2.put("bjot/m1/robot/0/status", b"m2 robot writing into m1")
+        r1.put("bjot/m2/robot/0/status", b"m1 robot writing into m2")
+        # each end marker is sent after the router has handled the other mission's forged put
+        r2.put("bjot/m2/robot/0/status", b"m2 end")
+        in2.until("bjot/m2/robot/0/status", b"m2 end")
+        r1.put("bjot/m1/robot/0/status", b"m1 end")
+        assert in1.until("bjot/m1/robot/0/status", b"m1 end") == [("bjot/m1/robot/0/status", b"m1 end")]
+        r2.put("bjot/m2/robot/0/status", b"m2 end 2")
+        assert [p for _, p in in2.until("bjot/m2/robot/0/status", b"m2 end 2")] == [b"m2 end", b"m2 end 2"]
+        leaked = [k for k, _ in greedy.seen + _drain(greedy) if k.startswith("bjot/m1/")]
+        assert leaked == []
+
+
+def _drain(inbox: Inbox) -> list[tuple[str, bytes]]:
+    out = []
+    while True:
+        try:
+            out.append(inbox.q.get_nowait())
+        except queue.Empty:
+            return out
+
+
+def test_zenoh_namespace_isolates_same_mission_id(tmp_path: Path) -> None:
+    """Two deployments both using mission `m1` on one router, kept apart by Zenoh's `namespace`."""
+    port = free_port()
+    with router(tmp_path, zc.router_config([f"tcp/127.0.0.1:{port}"])):
+        def tenant(ns: str) -> dict[str, Any]:
+            cfg = zc.client_config([f"tcp/127.0.0.1:{port}"], timeout_ms=3000)
+            cfg["namespace"] = ns
+            return cfg
+
+        with ExitStack() as stack:
+            a_sub = stack.enter_context(open_client(tenant("site-a")))
+            a_pub = stack.enter_context(open_client(tenant("site-a")))
+            b_pub = stack.enter_context(open_client(tenant("site-b")))
+            inbox = Inbox(a_sub, "bjot/m1/**")
+            fence_through(a_pub, inbox, "bjot/m1/robot/0/status")
+            inbox.seen.clear()
+            b_pub.put("bjot/m1/robot/0/status", b"site b")
+            a_pub.put("bjot/m1/robot/0/status", b"site a")
+            assert inbox.until("bjot/m1/robot/0/status", b"site a") == [("bjot/m1/robot/0/status", b"site a")]
