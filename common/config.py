@@ -132,6 +132,9 @@ class ModelConfig(Strict):
     def _check_fec(self) -> ModelConfig:
         if self.fec_k and not self.fec_m > self.fec_k:
             raise ValueError(f"fec_m ({self.fec_m}) must exceed fec_k ({self.fec_k})")
+        # A chunk must hold whole weights of every codec (fp32 is 4 bytes), so a lost chunk is a weight range.
+        if self.chunk_bytes % 4:
+            raise ValueError(f"chunk_bytes ({self.chunk_bytes}) must be a multiple of 4")
         return self
 
 
@@ -161,6 +164,13 @@ class MissionConfig(Strict):
     zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
     timeout_s: float = Field(600.0, gt=0.0, description="the mission's wall-time limit")
     join_timeout_s: float = Field(30.0, gt=0.0, description="how long APs wait for robots to announce")
+    clock_origin_unix: float | None = Field(
+        None, description="wall time the mission started; link outage schedules count from it in every process")
+    robot_lost_s: float = Field(10.0, gt=0.0, description="a robot gone this long has its tasks re-allocated")
+    ap_lost_s: float = Field(6.0, gt=0.0, description="an AP gone this long has its group taken over")
+    output_dir: str | None = Field(
+        None, description="run folder; where simulation-only artefacts such as original model weights go"
+    )
 
     @model_validator(mode="after")
     def _check_links(self) -> MissionConfig:

@@ -86,12 +86,16 @@ class Launcher:
         self.complete: wire.ControlMessage | None = None
         self.stop_reason = ""
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.bus: ZenohBus | None = None
+        self.started = time.monotonic()
+        self.faults: list[dict[str, Any]] = []
+        self.router_restarting = False
 
     # ----------------------------------------------------------------- processes
 
-    def _spawn(self, role: str, pid: int, args: list[str]) -> Child:
+    def _spawn(self, role: str, pid: int, args: list[str], suffix: str = "") -> Child:
         name = role if role in ("router", "scanner") else f"{role}-{pid}"
-        log_path = self.run_dir / "logs" / f"{name}.log"
+        log_path = self.run_dir / "logs" / f"{name}{suffix}.log"
         log_path.parent.mkdir(parents=True, exist_ok=True)
         env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
         with open(log_path, "wb") as out:
@@ -129,38 +133,95 @@ class Launcher:
 
     # ----------------------------------------------------------------- watching
 
+    def open(self) -> None:
+        """Start the router and every role, and the launcher's own session."""
+        self.started = time.monotonic()
+        self.start()
+        self.bus = ZenohBus(self.cfg, "launcher", 0, ZenohOptions(mode="client", connect=[self.endpoint]))
+        for expr in (f"{self.bus.keys.root}/metrics/**", self.bus.keys.control(),
+                     f"{self.bus.keys.root}/robot/*/status", f"{self.bus.keys.root}/robot/*/event"):
+            self.bus.subscribe(expr)
+
     def run(self) -> dict[str, Any]:
-        started = time.monotonic()
+        """Run the mission to its end (complete, timeout, Ctrl-C) and return the report."""
         interrupted = False
-        bus: ZenohBus | None = None
         try:
-            self.start()
-            opts = ZenohOptions(mode="client", connect=[self.endpoint])
-            bus = ZenohBus(self.cfg, "launcher", 0, opts)
-            for expr in (f"{bus.keys.root}/metrics/**", bus.keys.control(), f"{bus.keys.root}/robot/*/status",
-                         f"{bus.keys.root}/robot/*/event"):
-                bus.subscribe(expr)
+            self.open()
             try:
-                self._watch(bus, started)
+                self._watch(self.bus, self.started)
             except KeyboardInterrupt:
                 interrupted = True
                 self.stop_reason = "interrupted (Ctrl-C)"
                 log.warning("interrupted: stopping every process")
-            self._collect(bus)
+            report = self.finish()
         finally:
-            if bus is not None:
-                bus.close()
-            self.stop_children()
-        wall = time.monotonic() - started
+            self.shutdown()
+        if interrupted:
+            raise KeyboardInterrupt
+        return report
+
+    def wait_until(self, condition: Any, timeout: float) -> bool:
+        """Follow the mission until `condition()` holds (tests drive faults between such waits)."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            self._drain(self.bus, 0.1)
+            if condition():
+                return True
+        return False
+
+    def finish(self, watch: bool = False) -> dict[str, Any]:
+        """Collect every role's counters, stop the processes, write the run folder; returns the report."""
+        if watch:
+            self._watch(self.bus, self.started)
+        self._collect(self.bus)
+        self.shutdown()
+        wall = time.monotonic() - self.started
         world = build_world(self.cfg)
         launched = [{"role": c.role, "id": c.id, "pid": c.proc.pid, "host": socket.gethostname(),
                      "exit_code": c.proc.returncode} for c in self.children]
         report = build_report(self.cfg, world, self.metrics, launched, wall,
-                              extra={"stop_reason": self.stop_reason, "router": self.endpoint})
+                              extra={"stop_reason": self.stop_reason, "router": self.endpoint,
+                                     "faults": self.faults})
         write_run_outputs(self.run_dir, report, world, self.metrics)
-        if interrupted:
-            raise KeyboardInterrupt
         return report
+
+    def shutdown(self) -> None:
+        if self.bus is not None:
+            self.bus.close()
+            self.bus = None
+        self.stop_children()
+
+    # ----------------------------------------------------------------- fault injection
+
+    def child(self, role: str, pid: int) -> Child:
+        return next(c for c in self.children if (c.role, c.id) == (role, pid))
+
+    def kill(self, role: str, pid: int, sig: int = signal.SIGKILL) -> None:
+        """Kill a role's process (kill -9 by default), as a crash would."""
+        c = self.child(role, pid)
+        _signal_group(c.proc, sig)
+        c.proc.wait(timeout=10)
+        self.faults.append({"t": round(time.monotonic() - self.started, 2), "fault": f"kill {role} {pid}"})
+
+    def restart(self, role: str, pid: int) -> None:
+        c = self.child(role, pid)
+        args = ["--config", str(self.run_dir / "config.json"), "--connect", self.endpoint]
+        new = self._spawn(role, pid, [role, *(["--id", str(pid)] if role != "scanner" else []), *args],
+                          suffix="-restart")
+        self.children[self.children.index(c)] = new
+        self.faults.append({"t": round(time.monotonic() - self.started, 2), "fault": f"restart {role} {pid}"})
+
+    def restart_router(self, down_s: float = 1.0) -> None:
+        """Kill the router, wait, start a new one on the same port: every process must reconnect."""
+        assert self.router is not None
+        self.router_restarting = True
+        _signal_group(self.router.proc, signal.SIGKILL)
+        self.router.proc.wait(timeout=10)
+        time.sleep(down_s)
+        self.router = self._spawn("router", 0, ["router", "--listen", self.endpoint], suffix="-restart")
+        wait_for_port(self.port, 15.0, self.router.proc)
+        self.router_restarting = False
+        self.faults.append({"t": round(time.monotonic() - self.started, 2), "fault": "restart router"})
 
     def _watch(self, bus: ZenohBus, started: float) -> None:
         deadline = started + self.cfg.timeout_s
@@ -187,7 +248,7 @@ class Launcher:
                 if dead and all(c.proc.poll() is not None for c in self.children if c.role == "robot"):
                     self.stop_reason = "every robot exited"
                     return
-                if self.router and self.router.proc.poll() is not None:
+                if self.router and self.router.proc.poll() is not None and not self.router_restarting:
                     self.stop_reason = f"the router exited with code {self.router.proc.returncode}"
                     return
         finally:
@@ -276,6 +337,17 @@ class _LiveStatus:
         self.live.stop()
 
 
+def prepare_launcher(cfg: MissionConfig, run_dir: Path | None = None, port: int = 0,
+                     live: bool = False) -> Launcher:
+    """Check the world, fix the run folder and the shared clock origin in the config, save it."""
+    run_dir = (run_dir or default_run_dir(cfg)).resolve()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    build_world(cfg)  # a bad map or an infeasible PoI placement fails here, before any process starts
+    cfg = cfg.model_copy(update={"output_dir": str(run_dir), "clock_origin_unix": time.time() + 1.0})
+    save_config(cfg, run_dir)
+    return Launcher(cfg, run_dir, port=port, live=live and sys.stderr.isatty())
+
+
 def run_mission(cfg: MissionConfig, run_dir: Path | None = None, live: bool = True, netns: bool = False,
                 port: int = 0, quiet: bool = False) -> dict[str, Any]:
     """Run one whole mission; returns the report (also written to RUN_DIR/report.json)."""
@@ -283,11 +355,7 @@ def run_mission(cfg: MissionConfig, run_dir: Path | None = None, live: bool = Tr
         from common.netns import run_mission_netns
 
         return run_mission_netns(cfg, run_dir or default_run_dir(cfg))
-    run_dir = run_dir or default_run_dir(cfg)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    build_world(cfg)  # a bad map or an infeasible PoI placement fails here, before any process starts
-    save_config(cfg, run_dir)
-    launcher = Launcher(cfg, run_dir, port=port, live=live and sys.stderr.isatty())
+    launcher = prepare_launcher(cfg, run_dir, port=port, live=live)
     report = launcher.run()
     if not quiet:
         print_report(report)

@@ -540,7 +540,10 @@ def run_mission_netns(cfg: MissionConfig, run_dir: Path, live: bool = False, por
     plan = plan_netns(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
     world = build_world(cfg)  # a bad map fails here, before any namespace exists
-    save_config(plan.child_config, run_dir)
+    save_config(cfg, run_dir)  # config.json: the mission as asked
+    # what the children read: the same mission with the kernel-enforced bandwidths zeroed in their emulator
+    child_config = run_dir / "config.netns-children.json"
+    child_config.write_text(plan.child_config.model_dump_json(indent=2))
 
     with run_in_netns(plan.nodes) as net:
 
@@ -559,7 +562,7 @@ def run_mission_netns(cfg: MissionConfig, run_dir: Path, live: bool = False, por
                 listen = [a for ep in net.router_listen(port) for a in ("--listen", ep)]
                 self.router = self._spawn("router", 0, ["router", *listen])
                 _wait_for_unix_socket(net.socket_dir / "router.sock", 15.0, self.router.proc)
-                common = ["--config", str(self.run_dir / "config.json"), "--connect", net.router_endpoint(port)]
+                common = ["--config", str(child_config), "--connect", net.router_endpoint(port)]
                 self.children.append(self._spawn("scanner", 0, ["scanner", *common]))
                 for i in range(self.cfg.aps):
                     self.children.append(self._spawn("ap", i, ["ap", "--id", str(i), *common]))
@@ -576,10 +579,10 @@ def run_mission_netns(cfg: MissionConfig, run_dir: Path, live: bool = False, por
     tx, rx = app_bytes_by_node(launcher.metrics)
     section = link_report(counters, tx, rx)
     section["kernel_links"] = plan.kernel_links
+    section["children_config"] = child_config.name
     section["topology"] = links
     section["router_endpoint"] = router_endpoint
     report["netns"] = section
-    report["mission"]["config_bandwidth_kbps"] = {k: v.bandwidth_kbps for k, v in cfg.links.items()}
     write_run_outputs(run_dir, report, world, launcher.metrics)
     if not quiet:
         print_report(report)

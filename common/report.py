@@ -47,10 +47,31 @@ def path_quality(world: World, robot_metrics: list[dict[str, Any]]) -> dict[str,
     }
 
 
+def _unreported_robots(cfg: MissionConfig, metrics: dict[tuple[str, int], dict[str, Any]]) -> list[dict[str, Any]]:
+    """Robots that sent no metrics (killed, never restarted): their body's last saved state stands in."""
+    out = []
+    for rid in range(cfg.robots):
+        if ("robot", rid) in metrics or not cfg.output_dir:
+            continue
+        path = Path(cfg.output_dir) / "state" / f"robot-{rid}.json"
+        try:
+            state = json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue
+        legs = [{"target": g["target_id"], "start": g["start"], "goal": g["goal"], "steps": g["steps"],
+                 "length": g["length"], "reached": g["reached"], "detour": g["detour"]} for g in state["legs"]]
+        out.append({"id": rid, "counters": {"rescued": state["rescued"], "distance": state["distance"],
+                                             "energy_used": state["energy_used"], "steps": state["steps"],
+                                             "battery": state["battery"], "charges": state["charges"],
+                                             "legs": legs, "from_state_file": True}})
+    return out
+
+
 def build_report(cfg: MissionConfig, world: World, metrics: dict[tuple[str, int], dict[str, Any]],
                  launched: list[dict[str, Any]], wall_s: float, extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """report.json (DESIGN §10) from the launcher's view and every process's metrics message."""
     robots = [m for (role, _), m in sorted(metrics.items()) if role == "robot"]
+    robots += _unreported_robots(cfg, metrics)
     aps = [m for (role, _), m in sorted(metrics.items()) if role == "ap"]
     rescued_truth = sorted({v for m in robots for v in m["counters"].get("rescued", [])})
     lead = next((m for m in aps if m["counters"].get("lead")), aps[0] if aps else None)

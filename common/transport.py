@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+import time
 import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -133,8 +134,15 @@ class ZenohBus:
             if link not in self._emulators:
                 profile = self.cfg.links[link]
                 seed = zlib.crc32(f"{self.cfg.seed}/{self.role}/{self.pid}/{link}".encode())
-                self._emulators[link] = LinkEmulator(profile, seed=seed, name=link, meter=self.meter)
+                self._emulators[link] = LinkEmulator(profile, seed=seed, name=link, meter=self.meter,
+                                                     origin=self._clock_origin())
             return self._emulators[link]
+
+    def _clock_origin(self) -> float | None:
+        """The mission start on this process's monotonic clock, so outage windows line up across processes."""
+        if self.cfg.clock_origin_unix is None:
+            return None
+        return time.monotonic() - (time.time() - self.cfg.clock_origin_unix)
 
     def _publisher(self, key: str) -> zenoh.Publisher:
         with self._lock:

@@ -215,6 +215,9 @@ def load_map(path: str | Path) -> np.ndarray:
     suffix = p.suffix.lower()
     try:
         if suffix == ".npy":
+            with open(p, "rb") as f:
+                if f.read(6) != b"\x93NUMPY":
+                    raise MapError(f"map file {str(p)!r} is corrupt: not a .npy file")
             arr = np.load(p, allow_pickle=False)
         elif suffix == ".png":
             from PIL import Image

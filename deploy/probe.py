@@ -150,6 +150,7 @@ def main(argv: list[str] | None = None) -> None:
         p.add_argument("--delay", type=float, default=0.5, help="pub/stream: wait before sending (s)")
         p.add_argument("--linger", type=float, default=0.5, help="wait after the last send (s)")
     args = parser.parse_args(argv)
+    zenoh.init_log_from_env_or("error")  # RUST_LOG=zenoh=debug shows, e.g., access-control denials
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
     args.fn(args)
 

@@ -78,13 +78,14 @@ class APProcess(RoleProcess):
     role = "ap"
 
     def __init__(self, cfg: MissionConfig, pid: int, options: ZenohOptions) -> None:
-        super().__init__(cfg, pid, options)
         if not 0 <= pid < cfg.aps:
             raise ConfigError(f"AP id {pid} outside 0..{cfg.aps - 1}")
+        super().__init__(cfg, pid, options)
         self.poi: wire.PoiMessage | None = None
         self.status: dict[int, wire.StatusMessage] = {}
         self.alive_aps: set[int] = {pid}
         self.alive_robots: set[int] = set()
+        self.gone_since: dict[tuple[str, int], float] = {}
         self.state = MissionState()
         self.plan: wire.PlanMessage | None = None
         self.plans: list[dict[str, Any]] = []
@@ -105,7 +106,10 @@ class APProcess(RoleProcess):
 
     @property
     def is_lead(self) -> bool:
-        return self.pid == min(self.alive_aps)
+        """The lowest AP id alive, or gone for less than its grace time (a router restart is not a loss)."""
+        now = time.monotonic()
+        recent = {a for (role, a), t in self.gone_since.items() if role == "ap" and now - t <= self.cfg.ap_lost_s}
+        return self.pid == min(self.alive_aps | recent)
 
     def setup(self) -> None:
         self.bus.subscribe(self.keys.poi())
@@ -131,20 +135,40 @@ class APProcess(RoleProcess):
         elif isinstance(msg, wire.EventMessage):
             self._on_event(msg)
         elif isinstance(msg, wire.PlanMessage):
-            if self.plan is None or msg.allocation_version > self.plan.allocation_version:
+            # Ties (two APs both believed they led, e.g. across a router restart) go to the lower AP id.
+            if self.plan is None or (msg.allocation_version, -msg.ap_id) > (self.plan.allocation_version,
+                                                                              -self.plan.ap_id):
                 self._adopt_plan(msg)
 
     def _presence(self, p: Presence) -> None:
-        target = self.alive_aps if p.role == "ap" else self.alive_robots if p.role == "robot" else None
-        if target is None:
+        alive = self.alive_aps if p.role == "ap" else self.alive_robots if p.role == "robot" else None
+        if alive is None:
             return
         if p.alive:
-            target.add(p.pid)
-        elif p.pid != self.pid:
-            target.discard(p.pid)
+            alive.add(p.pid)
+            self.gone_since.pop((p.role, p.pid), None)
+        elif (p.role, p.pid) != ("ap", self.pid):
+            alive.discard(p.pid)
+            self.gone_since[(p.role, p.pid)] = time.monotonic()
             log.warning("AP %d: %s %d left", self.pid, p.role, p.pid)
-            if p.role == "ap" and self.is_lead and self.plan is not None:
-                self._regroup_after_ap_loss()
+
+    def _gone_for(self, role: str, pid: int, now: float) -> float:
+        """Seconds since a process's liveliness token vanished (0 while it is alive)."""
+        t = self.gone_since.get((role, pid))
+        return 0.0 if t is None else now - t
+
+    def _robot_lost(self, rid: int, now: float) -> bool:
+        return self._gone_for("robot", rid, now) > self.cfg.robot_lost_s
+
+    def _check_lost_aps(self, now: float) -> None:
+        """Hand the robots of an AP gone past its grace time to the APs still alive (lead only)."""
+        if self.plan is None:
+            return
+        owners = {int(self.plan.groups[r]) for r in self._plan_robots(self.plan)}
+        lost = {a for a in owners if a not in self.alive_aps and self._gone_for("ap", a, now) > self.cfg.ap_lost_s}
+        if lost:
+            log.warning("AP %d: APs %s lost: taking over their robots", self.pid, sorted(lost))
+            self._regroup_after_ap_loss()
 
     def _on_status(self, msg: wire.StatusMessage) -> None:
         if not 0 <= msg.robot_id < self.cfg.robots:
@@ -201,10 +225,11 @@ class APProcess(RoleProcess):
                                            else f"{len(self.state.given_up)} victims given up")
                 self.bus.publish(self.keys.control(), done, receiver="launcher")
             return
+        self._check_lost_aps(now)
         if now >= self._next_plan_repeat:  # the cable may lose a plan too
             self._next_plan_repeat = now + PLAN_REPEAT_S
             self.bus.publish(self.keys.ap(self.pid, "plan"), self.plan, receiver="ap")
-        if self._all_robots_done():
+        if self._all_robots_done(now):
             if self.all_done_since is None:
                 self.all_done_since = now
             elif now - self.all_done_since > 1.0:  # late events may still arrive
@@ -217,14 +242,14 @@ class APProcess(RoleProcess):
         else:
             self.all_done_since = None
 
-    def _all_robots_done(self) -> bool:
+    def _all_robots_done(self, now: float) -> bool:
         assert self.plan is not None
         for rid in self._plan_robots(self.plan):
             st = self.status.get(rid)
+            if self._robot_lost(rid, now) or (st is not None and st.state.name == "out_of_energy"):
+                continue  # its victims go to the others at the next allocation
             if st is None:
                 return False
-            if st.state.name == "out_of_energy":
-                continue
             if st.allocation_version < self.plan.allocation_version or st.state.name != "done":
                 return False
         return True
@@ -233,7 +258,9 @@ class APProcess(RoleProcess):
 
     def _make_plan(self, robot_ids: list[int]) -> None:
         assert self.poi is not None
-        robot_ids = [r for r in robot_ids if self.status[r].state.name != "out_of_energy"]
+        now = time.monotonic()
+        robot_ids = [r for r in robot_ids
+                     if self.status[r].state.name != "out_of_energy" and not self._robot_lost(r, now)]
         if not robot_ids:
             log.error("AP %d: no robot can take tasks", self.pid)
             return
@@ -289,6 +316,9 @@ class APProcess(RoleProcess):
         log.warning("AP %d: regrouped %d robots over APs %s", self.pid, len(robot_ids), ap_ids)
         self._adopt_plan(plan)
         self.bus.publish(self.keys.ap(self.pid, "plan"), plan, receiver="ap")
+        self.plans.append({"version": plan.allocation_version, "algorithm": "regroup", "seconds": 0.0,
+                           "total_travel": None, "robots": robot_ids, "groups": {str(r): int(plan.groups[r])
+                                                                                 for r in robot_ids}})
 
     def _plan_message(self, version: int, algorithm: str, sequences: dict[int, list[int]],
                       groups: dict[int, int]) -> wire.PlanMessage:

@@ -121,6 +121,13 @@ class TaskExecutor:
             self.state = "moving"
         return True
 
+    def restore(self, state: dict) -> None:
+        """Take back what a previous incarnation of this robot's software had done (rescues, legs)."""
+        self.rescued = [int(v) for v in state.get("rescued", [])]
+        self.charges = int(state.get("charges", 0))
+        self.legs = [Leg(int(g["target_id"]), tuple(g["start"]), tuple(g["goal"]), int(g["steps"]),
+                         float(g["length"]), bool(g["reached"]), bool(g["detour"])) for g in state.get("legs", [])]
+
     @property
     def busy(self) -> bool:
         return not self.out_of_energy and (bool(self.queue) or not self._sequence_reported)

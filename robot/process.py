@@ -4,8 +4,10 @@ the obstacles it sensed."""
 
 from __future__ import annotations
 
+import json
 import logging
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -39,9 +41,9 @@ class RobotProcess(RoleProcess):
     role = "robot"
 
     def __init__(self, cfg: MissionConfig, pid: int, options: ZenohOptions) -> None:
-        super().__init__(cfg, pid, options)
         if not 0 <= pid < cfg.robots:
             raise ConfigError(f"robot id {pid} outside 0..{cfg.robots - 1}")
+        super().__init__(cfg, pid, options)
         world = build_world(cfg)
         self.body = RobotBody(world, pid)
         self.pathfinder = make_robot_pathfinder(cfg.robot.pathfinder, world.width, world.height, cfg.seed + pid)
@@ -53,6 +55,9 @@ class RobotProcess(RoleProcess):
         self._next_status = 0.0
         self._next_poi_query = 0.0
         self.assigned_from: int = -1
+        # The simulated hardware outlives the software: a restarted robot process resumes where its body is.
+        self.state_path = Path(cfg.output_dir) / "state" / f"robot-{pid}.json" if cfg.output_dir else None
+        self._restored = self._load_body_state()
 
     def setup(self) -> None:
         self.bus.subscribe(self.keys.robot(self.pid, "tasks"))
@@ -90,7 +95,10 @@ class RobotProcess(RoleProcess):
             return False
         busy = self.executor.busy
         if busy:
-            for event in self.executor.step():
+            events = self.executor.step()
+            if events:
+                self._save_body_state()  # before telling anyone: a crash must not forget a rescue it reported
+            for event in events:
                 self._publish_event(event)
             if self.cfg.robot.step_delay_s:
                 time.sleep(self.cfg.robot.step_delay_s)
@@ -99,12 +107,44 @@ class RobotProcess(RoleProcess):
             self._publish_knowledge()
         return self.executor.busy
 
+    def _load_body_state(self) -> dict[str, Any] | None:
+        if self.state_path is None or not self.state_path.exists():
+            return None
+        try:
+            state = json.loads(self.state_path.read_text())
+            self.body.position = (int(state["position"][0]), int(state["position"][1]))
+            self.body.battery = float(state["battery"])
+            self.body.steps, self.body.distance = int(state["steps"]), float(state["distance"])
+            self.body.energy_used = float(state["energy_used"])
+        except (OSError, ValueError, KeyError, TypeError, IndexError) as e:
+            log.warning("robot %d: ignoring unreadable state file %s: %s", self.pid, self.state_path, e)
+            return None
+        log.info("robot %d: resumed at %s with battery %.1f", self.pid, self.body.position, self.body.battery)
+        return state
+
+    def _save_body_state(self) -> None:
+        if self.state_path is None:
+            return
+        ex = self.executor
+        state = {"position": list(self.body.position), "battery": self.body.battery, "steps": self.body.steps,
+                 "distance": self.body.distance, "energy_used": self.body.energy_used,
+                 "rescued": list(ex.rescued) if ex else (self._restored or {}).get("rescued", []),
+                 "charges": ex.charges if ex else 0,
+                 "legs": [vars(leg) | {"start": list(leg.start), "goal": list(leg.goal)} for leg in ex.legs]
+                 if ex else (self._restored or {}).get("legs", [])}
+        self.state_path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.state_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(state))
+        tmp.replace(self.state_path)
+
     def _fetch_pois(self) -> None:
         for reply in self.bus.query(self.keys.poi(), timeout=1.0):
             if isinstance(reply.message, wire.PoiMessage):
                 poi = reply.message
                 targets = np.concatenate([poi.victims, poi.stations]).astype(np.int64)
                 self.executor = TaskExecutor(self.body, self.pathfinder, targets, len(poi.victims), self.cfg.robot)
+                if self._restored:
+                    self.executor.restore(self._restored)
                 log.info("robot %d: got %d PoIs", self.pid, len(targets))
                 if self.pending_tasks is not None:
                     self._assign(self.pending_tasks)
@@ -113,6 +153,7 @@ class RobotProcess(RoleProcess):
 
     def _publish_status(self) -> None:
         self._next_status = time.monotonic() + self.cfg.robot.status_period_s
+        self._save_body_state()
         ex = self.executor
         x, y = self.body.position
         msg = wire.StatusMessage(

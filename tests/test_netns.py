@@ -95,6 +95,17 @@ def test_bad_node_names_rejected() -> None:
         NetnsTopology(["has space"])
 
 
+def test_netns_unavailable_without_root_says_why(monkeypatch: pytest.MonkeyPatch) -> None:
+    import common.netns as netns_mod
+
+    monkeypatch.setattr(netns_mod.os, "geteuid", lambda: 1000)
+    ok, why = netns_available()
+    assert not ok and "root" in why
+    with pytest.raises(NetnsError, match="root"):
+        with run_in_netns(["robot-0"]):
+            pass
+
+
 # --------------------------------------------------------------------------- kernel (root)
 
 
@@ -155,3 +166,34 @@ def test_tbf_limits_zenoh_put_stream_to_rate() -> None:
     assert abs(took / expected_s - 1) < 0.10, f"transfer took {took:.3f} s, bytes/rate is {expected_s:.3f} s"
     # the veth counts every byte plus Ethernet/IP/TCP/Zenoh framing: a few percent more, not less
     assert 1.0 < wire / n_bytes < 1.12
+
+
+@needs_netns
+@pytest.mark.integration
+def test_netns_mission_completes_and_reports_veth_counters(tmp_path: Path) -> None:
+    """`bjot up --netns`: every role in its own namespace, wireless shaped by tbf, veth counters in report.json."""
+    from common.netns import run_mission_netns
+
+    cfg = load_config(None, ["robots=3", "aps=2", "victims=10", "world.size=24", "seed=3", "timeout_s=120",
+                             "join_timeout_s=20", "links.wireless.bandwidth_kbps=250"])
+    before = set(list_namespaces())
+    report = run_mission_netns(cfg, tmp_path / "run", quiet=True)
+    assert set(list_namespaces()) <= before, "namespaces left behind"
+    ms = report["mission"]
+    assert ms["completed"] and ms["robots_out_of_energy"] == 0, (ms, report.get("stop_reason"))
+    links = report["netns"]["links"]
+    assert sorted(links) == ["ap-0", "ap-1", "robot-0", "robot-1", "robot-2", "scanner"]
+    for name, link in links.items():
+        assert link["tx_bytes"] > 0 and link["rx_bytes"] > 0, name
+        # the wire carries at least what the application sent, plus framing, sessions and keep-alives
+        assert link["tx_bytes"] >= link.get("app_tx_bytes", 0), (name, link)
+    assert links["robot-0"]["up_rate_kbit"] == 250 and links["ap-0"]["up_rate_kbit"] == 0
+    assert report["netns"]["kernel_links"] == {"wireless": 250}
+    saved = json.loads((tmp_path / "run" / "report.json").read_text())
+    assert saved["netns"]["links"]["robot-1"]["tx_bytes"] == links["robot-1"]["tx_bytes"]
+    # the children ran with the bandwidth in the kernel, not in their emulator
+    children = json.loads((tmp_path / "run" / "config.netns-children.json").read_text())
+    assert children["links"]["wireless"]["bandwidth_kbps"] == 0
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["links"]["wireless"]["bandwidth_kbps"] == 250
+    ratios = {n: (l["tx_bytes"], l.get("app_tx_bytes"), l.get("tx_wire_over_app")) for n, l in links.items()}
+    print("veth tx bytes, app tx bytes, ratio per link:", ratios)

@@ -304,3 +304,42 @@ def test_zenoh_namespace_isolates_same_mission_id(tmp_path: Path) -> None:
             b_pub.put("bjot/m1/robot/0/status", b"site b")
             a_pub.put("bjot/m1/robot/0/status", b"site a")
             assert inbox.until("bjot/m1/robot/0/status", b"site a") == [("bjot/m1/robot/0/status", b"site a")]
+
+
+@pytest.mark.integration
+def test_whole_mission_completes_under_usrpwd_and_acl(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every bjot process with its own user, the router enforcing the ACL: the rules allow all the
+    framework needs (a key the rules forgot would stall the mission or lose a role's metrics)."""
+    import common.launcher as launcher_mod
+    from common.config import load_config, save_config
+
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    sec = tmp_path / "secrets"
+    zc.write_secrets(sec, "m1", robots=3, aps=2, connect=[endpoint], tls_dir=None, dir_in_container=str(sec))
+
+    class SecuredLauncher(launcher_mod.Launcher):
+        def start(self) -> None:
+            self.router = self._spawn("router", 0, ["router", "--config", str(sec / "router.json5"),
+                                                    "--listen", endpoint])
+            launcher_mod.wait_for_port(self.port, 15.0, self.router.proc)
+            common = ["--config", str(self.run_dir / "config.json"), "--connect", endpoint]
+            roles = [("scanner", 0, [], "m1.scanner")]
+            roles += [("ap", i, ["--id", str(i)], f"m1.ap-{i}") for i in range(self.cfg.aps)]
+            roles += [("robot", i, ["--id", str(i)], f"m1.robot-{i}") for i in range(self.cfg.robots)]
+            for role, rid, ident, user in roles:
+                self.children.append(self._spawn(role, rid, [role, *ident, *common,
+                                                             "--zenoh-config", str(sec / f"{user}.json5")]))
+
+    # the launcher's own session logs in as m1.launcher
+    original = launcher_mod.ZenohOptions
+    monkeypatch.setattr(launcher_mod, "ZenohOptions",
+                        lambda **kw: original(**kw, config_file=str(sec / "m1.launcher.json5")))
+    cfg = load_config(None, ["robots=3", "aps=2", "victims=10", "world.size=24", "seed=3", "timeout_s=120",
+                             "join_timeout_s=20"])
+    run = tmp_path / "run"
+    save_config(cfg, run)
+    report = SecuredLauncher(cfg, run, port=port, live=False).run()
+    ms = report["mission"]
+    assert ms["completed"] and ms["victims_rescued"] == 10, (ms, report.get("stop_reason"))
+    assert all(p["reported"] for p in report["processes"]), report["processes"]

@@ -49,6 +49,9 @@ class EnvConfig:
     rescue: str = "uniform"  # "uniform": U[10, 20] drawn per victim per episode; "budget": the given costs
     max_steps: int | None = None  # default: 3 * ceil(V / N) + 4
     start: str = "uniform"  # "uniform" over the map extent, or "pool" (rows of start_pool)
+    #: Append each target's travel cost from the robot (÷ full energy) to the paper's state. The paper's
+    #: state holds it implicitly (own position, fixed targets); making it explicit is an input feature only.
+    observe_travel: bool = False
 
 
 class AllocationEnv:
@@ -119,8 +122,10 @@ class AllocationEnv:
         self.steps = np.zeros(b, dtype=np.int64)
         self.returns = np.zeros((b, n))
         self._stations_flat = (self.stations / self.extent).reshape(-1).astype(np.float32)
-        self.obs_dim = 3 + 2 * n + 2 * self.n_stations + v
-        self.joint_obs_dim = 3 * n + 2 * self.n_stations + v
+        self.observe_travel = bool(self.config.observe_travel)
+        extra = self.n_actions if self.observe_travel else 0
+        self.obs_dim = 3 + 2 * n + 2 * self.n_stations + v + extra
+        self.joint_obs_dim = 3 * n + 2 * self.n_stations + v + n * extra
         self.reset()
 
     # ------------------------------------------------------------------ episodes
@@ -173,7 +178,10 @@ class AllocationEnv:
         out[:, :, 3 : 3 + 2 * n] = norm.reshape(b, 1, 2 * n)
         s0 = 3 + 2 * n
         out[:, :, s0 : s0 + 2 * self.n_stations] = self._stations_flat
-        out[:, :, s0 + 2 * self.n_stations :] = self.visited[:, None, :]
+        s1 = s0 + 2 * self.n_stations
+        out[:, :, s1 : s1 + self.n_victims] = self.visited[:, None, :]
+        if self.observe_travel:
+            out[:, :, s1 + self.n_victims :] = np.minimum(self.cur_dist / self.full, 10.0)
         return out
 
     def joint_obs(self) -> np.ndarray:
@@ -184,7 +192,10 @@ class AllocationEnv:
         out[:, 2 * n : 3 * n] = self.energy / self.full
         s0 = 3 * n
         out[:, s0 : s0 + 2 * self.n_stations] = self._stations_flat
-        out[:, s0 + 2 * self.n_stations :] = self.visited
+        s1 = s0 + 2 * self.n_stations
+        out[:, s1 : s1 + self.n_victims] = self.visited
+        if self.observe_travel:
+            out[:, s1 + self.n_victims :] = np.minimum(self.cur_dist / self.full, 10.0).reshape(b, -1)
         return out
 
     def action_masks(self) -> np.ndarray:

@@ -39,7 +39,7 @@ import torch
 from torch import nn
 
 from edge.allocation.base import Allocation, AllocationProblem, sequence_cost, unreachable_victims
-from edge.allocation.env import AllocationEnv, EnvConfig
+from edge.allocation.env import REWARD_STATION, AllocationEnv, EnvConfig
 
 
 @dataclass
@@ -48,6 +48,9 @@ class TrainConfig:
     batch_size: int = 32  # per head
     gamma: float = 0.9
     reward_scale: float = 0.01  # the net learns Q × this (rewards stay the paper's; only the units change)
+    #: Value of the state where every victim is visited: "continuing" = +10 per step at a station forever,
+    #: 10 / (1 − γ) (finishing then costs no future reward); "zero" = the classic episodic 0.
+    terminal_value: str = "continuing"
     eps_start: float = 0.9
     eps_end: float = 0.01
     eps_decay_steps: int = 100_000  # robot decisions (Algorithm 2's inner step: one robot, one action)
@@ -206,6 +209,14 @@ class Trainer:
         n = self.env.n_robots
         return self.rng.integers(0, self.replay.size, size=(n, k) if per_robot else k)
 
+    def _bootstrap(self, next_max: torch.Tensor, terminal: torch.Tensor) -> torch.Tensor:
+        """max_a T(s', a), or the value of a finished episode where every victim is visited."""
+        if self.cfg.terminal_value == "zero":
+            done = 0.0
+        else:  # continuing: nothing is left but +10 per step at a station, forever
+            done = self.cfg.reward_scale * REWARD_STATION / (1.0 - self.cfg.gamma)
+        return torch.where(terminal > 0.5, torch.full_like(next_max, done), next_max)
+
     def _td_fused(self) -> float:
         rp, b, n = self.replay, self.cfg.batch_size, self.env.n_robots
         idx = self._sample(b, per_robot=True)  # (N, B)
@@ -220,7 +231,7 @@ class Trainer:
         with torch.no_grad():
             t_max = self.target(nxt.transpose(0, 1)).max(-1).values  # (B, N)
         q_sa = q.gather(-1, act.transpose(0, 1).unsqueeze(-1)).squeeze(-1)  # (B, N)
-        y = rew.transpose(0, 1) + self.cfg.gamma * (1.0 - term.transpose(0, 1)) * t_max
+        y = rew.transpose(0, 1) + self.cfg.gamma * self._bootstrap(t_max, term.transpose(0, 1))
         loss = ((q_sa - y) ** 2).mean(dim=0).sum()
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -236,8 +247,9 @@ class Trainer:
             act = torch.from_numpy(rp.actions[idx, i])
             q_sa = self.q.head(obs, i).gather(-1, act[:, None]).squeeze(-1)
             with torch.no_grad():
-                y = torch.from_numpy(rp.rewards[idx, i]) + self.cfg.gamma * (
-                    1.0 - torch.from_numpy(rp.terminal[idx])) * self.target.head(nxt, i).max(-1).values
+                t_max = self.target.head(nxt, i).max(-1).values
+                y = torch.from_numpy(rp.rewards[idx, i]) + self.cfg.gamma * self._bootstrap(
+                    t_max, torch.from_numpy(rp.terminal[idx]))
             loss = ((q_sa - y) ** 2).mean()
             self.opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -253,8 +265,8 @@ class Trainer:
         q_sa = self.q(obs).gather(-1, act.unsqueeze(-1)).squeeze(-1)  # (B, N)
         with torch.no_grad():
             nxt_max = self.target(nxt).max(-1).values  # (B, N)
-            y = torch.from_numpy(rp.rewards[idx])[:, None] + self.cfg.gamma * (
-                1.0 - torch.from_numpy(rp.terminal[idx]))[:, None] * nxt_max
+            y = torch.from_numpy(rp.rewards[idx])[:, None] + self.cfg.gamma * self._bootstrap(
+                nxt_max, torch.from_numpy(rp.terminal[idx])[:, None])
         loss = ((q_sa - y) ** 2).mean()
         self.opt.zero_grad(set_to_none=True)
         loss.backward()

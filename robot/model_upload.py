@@ -1,0 +1,329 @@
+"""Robot side of model transfer (DESIGN §4, §5): send the CCQ evaluation network to the AP, answer repairs.
+
+`ModelUploader.upload(tensors, version)` encodes the weights (common.chunks: codec, fixed-range chunks,
+CRC32, optional zfec parity), keeps the encoded chunks of the last few versions, and sends the manifest
+then every chunk over the robot->ap link through that link's emulator (bandwidth, loss, outages) and
+the byte meter. `serve_repairs()` declares one queryable on ``bjot/<m>/robot/<rid>/model/**``:
+
+- a get whose payload is a `RepairRequest` is answered with the requested chunks (data or parity);
+- a plain get of ``.../model/<ver>/manifest`` (``*`` for the newest version) with that manifest.
+
+Replies go through the same emulator and count as retransmitted. Each query is finalised (``drop``) as
+soon as its last reply has been delivered or dropped, so the AP's `get` returns then instead of waiting
+for its timeout; replies are submitted from a worker thread because the emulator's "block" policy may
+hold the sender, and a Zenoh callback thread must not be held.
+
+`save_original` / `load_original` keep the robot's exact weights in the run folder (simulation only) so
+the AP can report the error of what it rebuilt. Both use `np.savez` / `np.load(allow_pickle=False)`.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import threading
+import time
+from collections import Counter, OrderedDict
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from common import wire
+from common.chunks import encode_model
+from common.config import ModelConfig
+from common.netem import Verdict
+from common.transport import ZenohBus
+
+log = logging.getLogger("bjot.model_upload")
+
+#: Versions whose chunks stay in memory for repair (an int8 CCQ net is ~140 KB a version).
+DEFAULT_KEEP_VERSIONS = 3
+#: Repair queries waiting for the worker; beyond this a query gets no replies (the AP asks again).
+REPAIR_QUEUE_LIMIT = 32
+_BLOCK = zenoh.CongestionControl.BLOCK
+
+
+def original_path(output_dir: str | Path, robot_id: int, version: int) -> Path:
+    """Where a robot's original weights of one model version are saved in the run folder."""
+    return Path(output_dir) / "models" / f"robot-{int(robot_id)}-v{int(version)}.npz"
+
+
+def save_original(output_dir: str | Path, robot_id: int, version: int, tensors: Mapping[str, np.ndarray]) -> Path:
+    """Save the exact weights a robot uploads (simulation only; the AP computes weight_rmse against them)."""
+    path = original_path(output_dir, robot_id, version)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, **{name: np.asarray(value) for name, value in tensors.items()})
+    os.replace(tmp, path)  # the AP may read it at any moment: it sees the whole file or none
+    return path
+
+
+def load_original(output_dir: str | Path | None, robot_id: int, version: int) -> dict[str, np.ndarray] | None:
+    """The weights `save_original` wrote, or None when there is no such file (or it is unreadable)."""
+    if output_dir is None:
+        return None
+    path = original_path(output_dir, robot_id, version)
+    if not path.exists():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            return {name: npz[name] for name in npz.files}
+    except (OSError, ValueError) as e:
+        log.warning("cannot read original weights %s: %s", path, e)
+        return None
+
+
+@dataclass
+class _Upload:
+    """One version as sent: the messages and their encoded bytes (kept so repairs are not re-encoded)."""
+
+    manifest: wire.ModelManifest
+    manifest_bytes: bytes
+    chunks: list[wire.ModelChunk]
+    encoded: list[bytes]
+
+
+class _QueryReplies:
+    """Finalises one query once each of its replies was delivered or dropped."""
+
+    def __init__(self, query: zenoh.Query, n: int) -> None:
+        self.query = query
+        self._left = n
+        self._lock = threading.Lock()
+
+    def one_done(self) -> None:
+        with self._lock:
+            self._left -= 1
+            last = self._left == 0
+        if last:
+            _drop(self.query)
+
+
+def _drop(query: zenoh.Query) -> None:
+    try:
+        query.drop()
+    except Exception:  # already finalised, or the session is gone: nothing left to tell the querier
+        pass
+
+
+class ModelUploader:
+    """Sends one robot's model versions to its AP and answers the AP's repair queries."""
+
+    def __init__(self, bus: ZenohBus, robot_id: int, cfg: ModelConfig, *, keep_versions: int = DEFAULT_KEEP_VERSIONS,
+                 receiver: str = "ap") -> None:
+        if keep_versions < 1:
+            raise ValueError(f"keep_versions must be >= 1, got {keep_versions}")
+        self.bus = bus
+        self.robot_id = int(robot_id)
+        self.cfg = cfg
+        self.keys = bus.keys
+        self.link = bus.cfg.link_for(bus.role, receiver)
+        self.keep_versions = keep_versions
+        self.counters: Counter[str] = Counter()
+        self.summaries: list[dict[str, Any]] = []
+        self._store: OrderedDict[int, _Upload] = OrderedDict()
+        self._lock = threading.Lock()  # guards _store and counters: upload (role thread) vs queries (Zenoh)
+        self._jobs: queue.Queue[tuple[zenoh.Query, list[tuple[str, bytes, str]]] | None] = queue.Queue(
+            REPAIR_QUEUE_LIMIT)
+        self._worker: threading.Thread | None = None
+        self._queryable: Any = None
+        self._closed = False
+
+    # ----------------------------------------------------------------- sending
+
+    @property
+    def versions(self) -> list[int]:
+        """Versions held for repair, oldest first."""
+        with self._lock:
+            return list(self._store)
+
+    def _send(self, key: str, data: bytes, msg_type: str, deliver: Any = None, retransmit: bool = False) -> Verdict:
+        # session.put, not a declared publisher per key: chunk keys are many and one-off, and declaring a
+        # publisher costs ~0.2 ms and stays in the session forever. BLOCK: only the emulator loses chunks.
+        session = self.bus.session
+
+        def put(payload: bytes) -> None:
+            session.put(key, payload, congestion_control=_BLOCK)
+
+        return self.bus.emulator(self.link).submit(data, deliver or put, msg_type, retransmit=retransmit)
+
+    def upload(self, tensors: Mapping[str, np.ndarray], version: int, *, wait: bool = False,
+               timeout: float = 120.0) -> dict[str, Any]:
+        """Send model `version` (strictly above the last one sent): the manifest, then every chunk.
+
+        Returns once every message was handed to the link (the emulator queues them; with `wait`, once the
+        link has delivered what it holds, up to `timeout` s). The summary: robot, version, codec, bytes (blob),
+        wire_bytes (every message), manifest_bytes, chunks, parity_chunks, dropped (indices lost at
+        submit), manifest_dropped, seconds."""
+        version = int(version)
+        with self._lock:
+            if self._store and version <= next(reversed(self._store)):
+                raise ValueError(f"robot {self.robot_id}: model version {version} is not above the last one sent "
+                                 f"({next(reversed(self._store))}); the AP would take it as stale")
+        t0 = time.monotonic()
+        manifest, chunks = encode_model(tensors, self.cfg.codec, self.cfg.chunk_bytes, self.robot_id, version,
+                                        self.cfg.fec_k, self.cfg.fec_m)
+        entry = _Upload(manifest, wire.encode(manifest), chunks, [wire.encode(c) for c in chunks])
+        with self._lock:
+            # Stored before the first send: a repair query may come while the rest is still going out.
+            self._store[version] = entry
+            while len(self._store) > self.keep_versions:
+                self._store.popitem(last=False)
+            self.counters["uploads"] += 1
+        manifest_ok = self._send(self.keys.model_manifest(self.robot_id, version), entry.manifest_bytes,
+                                 "model_manifest") is Verdict.ACCEPTED
+        dropped = []
+        for chunk, data in zip(chunks, entry.encoded, strict=True):
+            key = self.keys.model_chunk(self.robot_id, version, chunk.chunk_index)
+            if self._send(key, data, "model_chunk") is not Verdict.ACCEPTED:
+                dropped.append(chunk.chunk_index)
+        drained = self.wait_drained(timeout) if wait else None
+        summary: dict[str, Any] = {
+            "robot": self.robot_id,
+            "version": version,
+            "codec": manifest.codec.name,
+            "bytes": manifest.total_bytes,
+            "wire_bytes": len(entry.manifest_bytes) + sum(len(d) for d in entry.encoded),
+            "manifest_bytes": len(entry.manifest_bytes),
+            "chunks": manifest.chunk_count,
+            "parity_chunks": manifest.parity_count,
+            "dropped": dropped,
+            "manifest_dropped": not manifest_ok,
+            "seconds": round(time.monotonic() - t0, 6),
+        }
+        if drained is not None:
+            summary["drained"] = drained
+        log.info("robot %d: model v%d sent: %d B %s in %d+%d chunks, %d dropped on the link", self.robot_id, version,
+                 manifest.total_bytes, manifest.codec.name, manifest.chunk_count, manifest.parity_count, len(dropped))
+        self.summaries.append(summary)
+        return summary
+
+    def wait_drained(self, timeout: float) -> bool:
+        """Wait until the link has delivered (or dropped) everything it holds; False on timeout."""
+        emu = self.bus.emulator(self.link)
+        deadline = time.monotonic() + timeout
+        while emu.pending():
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.005)
+        return True
+
+    # ----------------------------------------------------------------- repairs
+
+    def serve_repairs(self) -> None:
+        """Declare the queryable on this robot's model keys (idempotent)."""
+        if self._queryable is not None:
+            return
+        self._worker = threading.Thread(target=self._repair_loop, name=f"model-repair-{self.robot_id}", daemon=True)
+        self._worker.start()
+        expr = f"{self.keys.root}/robot/{self.robot_id}/model/**"
+        self._queryable = self.bus.session.declare_queryable(expr, self._on_query)
+
+    def answer(self, key: str, payload: bytes | None) -> list[tuple[str, wire.Message]]:
+        """The (key, message) replies to one query; raises WireError on a malformed payload.
+
+        Same shape as a `ZenohBus.serve` handler."""
+        return [(k, wire.decode(data)) for k, data, _ in self._replies(key, payload)]
+
+    def _replies(self, key: str, payload: bytes | None) -> list[tuple[str, bytes, str]]:
+        if payload:
+            req = wire.decode(payload, wire.RepairRequest)
+            with self._lock:
+                entry = self._store.get(req.model_version) if req.robot_id == self.robot_id else None
+                if entry is None:
+                    self.counters["repair_unknown"] += 1
+                    return []
+                self.counters["repair_queries"] += 1
+                wanted = [int(i) for i in req.missing if int(i) < len(entry.chunks)]
+                self.counters["repair_chunks"] += len(wanted)
+            ver = req.model_version
+            return [(self.keys.model_chunk(self.robot_id, ver, i), entry.encoded[i], "model_chunk") for i in wanted]
+        parts = key.split("/")
+        if len(parts) < 2 or parts[-1] != "manifest":
+            return []
+        with self._lock:
+            if parts[-2].isdigit():
+                entry = self._store.get(int(parts[-2]))
+            else:  # "*" or "**": the newest version held
+                entry = self._store[next(reversed(self._store))] if self._store else None
+            if entry is None:
+                self.counters["manifest_unknown"] += 1
+                return []
+            self.counters["manifest_queries"] += 1
+        m = entry.manifest
+        return [(self.keys.model_manifest(self.robot_id, m.model_version), entry.manifest_bytes, "model_manifest")]
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        # Zenoh callback thread: decide the replies (cheap), hand the sending to the worker.
+        payload = query.payload.to_bytes() if query.payload is not None else None
+        try:
+            replies = self._replies(str(query.key_expr), payload)
+        except wire.WireError as e:
+            self.bus.meter.count_malformed("repair_request", len(payload or b""))
+            log.warning("robot %d: bad repair query on %s: %s", self.robot_id, query.key_expr, e)
+            _drop(query)
+            return
+        if not replies or self._closed:
+            _drop(query)
+            return
+        try:
+            self._jobs.put_nowait((query, replies))
+        except queue.Full:
+            with self._lock:
+                self.counters["repair_busy"] += 1
+            _drop(query)
+
+    def _repair_loop(self) -> None:
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                return
+            query, replies = job
+            tracker = _QueryReplies(query, len(replies))
+            for key, data, msg_type in replies:
+                called = [False]
+
+                # Defaults bind this reply's query: the emulator calls deliver later, after the loop moved on.
+                def deliver(d: bytes, k: str = key, q: zenoh.Query = query, t: _QueryReplies = tracker,
+                            c: list[bool] = called) -> None:
+                    c[0] = True
+                    try:
+                        q.reply(k, d)
+                    finally:
+                        t.one_done()
+
+                try:
+                    verdict = self._send(key, data, msg_type, deliver=deliver, retransmit=True)
+                except Exception:  # the session closed under us: the reply is lost, the query must still end
+                    log.debug("robot %d: repair reply on %s failed", self.robot_id, key, exc_info=True)
+                    verdict = Verdict.CLOSED
+                # A reply lost in the air after acceptance never calls deliver: that query ends at the AP's timeout.
+                if verdict is not Verdict.ACCEPTED and not called[0]:
+                    tracker.one_done()
+
+    def close(self) -> None:
+        """Undeclare the queryable and stop the worker (the bus stays open)."""
+        self._closed = True
+        if self._queryable is not None:
+            try:
+                self._queryable.undeclare()
+            except Exception:  # gone with the session already
+                pass
+            self._queryable = None
+        if self._worker is not None:
+            while True:  # pending queries get no replies; dropping them lets the APs' gets return
+                try:
+                    job = self._jobs.get_nowait()
+                except queue.Empty:
+                    break
+                if job is not None:
+                    _drop(job[0])
+            self._jobs.put(None)
+            self._worker.join(timeout=5.0)
+            self._worker = None

@@ -1,0 +1,96 @@
+"""Faults with real processes: kill -9 a robot or an AP, restart the router, a 10 s radio outage.
+
+Each test runs a small mission through `Launcher`, injects the fault mid-mission, and checks that
+the mission still completes with every victim rescued exactly once and no robot out of energy.
+"""
+
+import pytest
+
+from common.config import load_config
+from common.launcher import prepare_launcher
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+
+VICTIMS = 16
+
+
+def launcher_for(tmp_path, *extra):
+    cfg = load_config(overrides=["robots=3", "aps=2", f"victims={VICTIMS}", "world.size=32", "seed=5",
+                                 "robot.step_delay_s=0.03", "timeout_s=150", "robot_lost_s=6", "ap_lost_s=3",
+                                 *extra])
+    return prepare_launcher(cfg, tmp_path / "run")
+
+
+def assert_complete_once(report):
+    ms = report["mission"]
+    assert ms["completed"], (ms["victims_rescued"], ms["victims_missed"], report["stop_reason"])
+    assert ms["robots_out_of_energy"] == 0
+    rescued = [v for r in report["robots"] for v in r["rescued"]]
+    assert sorted(rescued) == list(range(VICTIMS)), "a victim was rescued twice or not at all"
+    for link, c in report["bytes"]["by_link"].items():
+        assert c["offered"] == c["delivered"] + c["dropped"], link
+
+
+def test_killed_robot_restarts_and_rejoins(tmp_path):
+    la = launcher_for(tmp_path)
+    try:
+        la.open()
+        assert la.wait_until(lambda: len(la.rescued) >= 3, 60), "mission did not start"
+        la.kill("robot", 1)
+        la.wait_until(lambda: False, 2.0)
+        la.restart("robot", 1)
+        report = la.finish(watch=True)
+    finally:
+        la.shutdown()
+    assert_complete_once(report)
+    assert any(f["fault"] == "kill robot 1" for f in report["faults"])
+
+
+def test_robot_that_never_returns_has_its_tasks_reallocated(tmp_path):
+    la = launcher_for(tmp_path)
+    try:
+        la.open()
+        assert la.wait_until(lambda: len(la.rescued) >= 2, 60)
+        la.kill("robot", 2)
+        report = la.finish(watch=True)
+    finally:
+        la.shutdown()
+    ms = report["mission"]
+    assert ms["completed"], (ms["victims_missed"], report["stop_reason"])
+    assert len(report["allocation"]["plans"]) >= 2, "the lost robot's victims needed a new allocation"
+
+
+def test_killed_ap_group_taken_over(tmp_path):
+    la = launcher_for(tmp_path)
+    try:
+        la.open()
+        assert la.wait_until(lambda: len(la.rescued) >= 2, 60)
+        la.kill("ap", 0)  # the lead: AP 1 must take over its robots and the lead role
+        report = la.finish(watch=True)
+    finally:
+        la.shutdown()
+    assert_complete_once(report)
+
+
+def test_router_restart_every_process_reconnects(tmp_path):
+    la = launcher_for(tmp_path)
+    try:
+        la.open()
+        assert la.wait_until(lambda: len(la.rescued) >= 2, 60)
+        la.restart_router(down_s=1.0)
+        report = la.finish(watch=True)
+    finally:
+        la.shutdown()
+    assert_complete_once(report)
+    assert all(p["reported"] for p in report["processes"])
+
+
+def test_ten_second_outage_on_every_wireless_link(tmp_path):
+    la = launcher_for(tmp_path, "links.wireless.outages.schedule=[[3.0, 13.0]]")
+    try:
+        la.open()
+        report = la.finish(watch=True)
+    finally:
+        la.shutdown()
+    assert_complete_once(report)
+    assert report["bytes"]["by_link"]["wireless"]["dropped_by_reason"]["outage"] > 0
