@@ -112,7 +112,7 @@ class RobotConfig(Strict):
     step_delay_s: float = Field(0.005, ge=0.0, description="real time per move, to pace a mission")
     status_period_s: float = Field(0.5, gt=0.0)
     max_steps_per_target: int = Field(2000, ge=1)
-    reserve_factor: float = Field(1.25, ge=1.0, description="energy reserve on estimated station distance")
+    reserve_factor: float = Field(1.5, ge=1.0, description="energy reserve on estimated station distance")
     fine_tune: bool = True
 
 

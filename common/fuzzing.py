@@ -74,12 +74,19 @@ from common.wire import (
 
 
 class InvariantViolation(AssertionError):
-    """An input was accepted although it breaks a documented invariant (a fuzzing finding)."""
+    """An input was accepted although it breaks a documented invariant (a fuzzing finding).
+
+    `gap` names a known, documented design gap (docs/reliability.md) rather than a plain bug, so that
+    fuzzers can count it apart: "manifest-not-hashed" (a changed manifest passes the blob hash)."""
+
+    def __init__(self, what: str, gap: str = "") -> None:
+        super().__init__(what)
+        self.gap = gap
 
 
-def _require(ok: bool, what: str) -> None:
+def _require(ok: bool, what: str, gap: str = "") -> None:
     if not ok:
-        raise InvariantViolation(what)
+        raise InvariantViolation(what, gap)
 
 
 # --------------------------------------------------------------------------- random valid messages
@@ -486,8 +493,13 @@ def mutate_bytes(data: bytes, rnd: random.Random, other: bytes | None = None, ro
 
 def mutate_fields(data: bytes, rnd: random.Random) -> bytes:
     """Re-pack a valid message with 1-2 fields (or the envelope) replaced by wrong or boundary values,
-    or with a binary field bit-flipped / resized."""
-    obj = msgpack.unpackb(data, raw=False)
+    or with a binary field bit-flipped / resized. Input that is not a msgpack array gets `mutate_bytes`."""
+    try:
+        obj = msgpack.unpackb(data, raw=False)
+    except Exception:  # not msgpack at all (msgpack raises many types): mutate it as bytes
+        return mutate_bytes(data, rnd)
+    if type(obj) is not list or not obj:
+        return mutate_bytes(data, rnd)
     for _ in range(rnd.randint(1, 2)):
         i = rnd.randrange(len(obj))
         cur = obj[i]
@@ -538,7 +550,7 @@ def random_upload(rnd: random.Random, robot_id: int = 1, model_version: int = 1)
     for i in range(rnd.randint(1, 3)):
         shape = tuple(rnd.randint(1, 8) for _ in range(rnd.randint(1, 2)))
         values = [rnd.uniform(-2.0, 2.0) for _ in range(math.prod(shape))]
-        tensors[f"t{i}"] = np.array(values, dtype=np.float32).reshape(shape)
+        tensors[f"t{i}"] = np.array(values, dtype=rnd.choice(wire.TENSOR_DTYPES)).reshape(shape)
     chunk_size = codec.element_size * rnd.randint(1, 12)
     fec = (0, 0) if rnd.random() < 0.4 else (k := rnd.randint(1, 4), rnd.randint(k + 1, k + 3))
     manifest, chunks = encode_model(tensors, codec, chunk_size, robot_id, model_version, *fec, source_time=1.0)
@@ -561,17 +573,19 @@ class UploadResult:
     outcomes: list[ChunkOutcome]
     result: str  # "exact" (hash verified), "approximate" (peer mean / fallback used) or "refused"
     report: Any = None
+    model: dict[str, np.ndarray] | None = None
 
 
 def check_upload(
     upload: Upload,
-    received: Sequence[bytes],
+    received: Sequence[bytes | ModelManifest | ModelChunk],
     order: Sequence[str] = RECOVERY_METHODS,
-    repair: Sequence[bytes] | None = None,
+    repair: Sequence[bytes | ModelChunk] | None = None,
     peers: Sequence[np.ndarray] | None = None,
     fallback: np.ndarray | None = None,
 ) -> UploadResult:
-    """Feed `received` (any bytes) to a receiver of `upload`'s robot and version, then `recover`.
+    """Feed `received` (any bytes through `add_bytes`; decoded manifests and chunks through `add_manifest` /
+    `add_chunk`) to a receiver of `upload`'s robot and version, then `recover`.
 
     Checks: add_bytes returns a ChunkOutcome for every input; recover returns or raises ModelRecoveryError
     only; its report adds up (lost = filled + unfilled, one method per lost chunk); a hash-verified model
@@ -579,8 +593,13 @@ def check_upload(
     m = upload.manifest
     asm = ModelAssembler(m.robot_id, m.model_version)
     outcomes = []
-    for data in received:
-        out = asm.add_bytes(data)
+    for item in received:
+        if isinstance(item, ModelManifest):
+            out = asm.add_manifest(item)
+        elif isinstance(item, ModelChunk):
+            out = asm.add_chunk(item)
+        else:
+            out = asm.add_bytes(item)
         _require(isinstance(out, ChunkOutcome), f"add_bytes returned {out!r}")
         outcomes.append(out)
     _require(sum(asm.counts[o.value] for o in ChunkOutcome) + asm.counts["manifest"] >= len(received),
@@ -590,7 +609,7 @@ def check_upload(
     for store in (asm.data, asm.parity):
         _require(all(type(p) is bytes for p in store.values()), "assembler stores a non-bytes payload")
 
-    def repair_cb(missing: list[int]) -> list[bytes] | None:
+    def repair_cb(missing: list[int]) -> list[bytes | ModelChunk] | None:
         return list(repair) if repair is not None else None
 
     lost_before = set(asm.missing()) if asm.manifest is not None else None
@@ -600,9 +619,13 @@ def check_upload(
     except ModelRecoveryError as e:
         rep = e.report
         if rep is not None:
-            _require(rep.unfilled and not rep.hash_verified, "a refused model has no unfilled chunks or a hash")
-            _require(rep.lost == sum(rep.filled.values()) + len(rep.unfilled)
-                     or "hash" in str(e), f"report does not add up: {rep}")
+            _require(not rep.hash_verified, "a refused model is marked hash-verified")
+            if "hash" in str(e):
+                _require(not rep.unfilled, "a hash mismatch with unfilled chunks")
+            else:
+                _require(bool(rep.unfilled) and rep.lost == sum(rep.filled.values()) + len(rep.unfilled),
+                         f"refused, yet the report does not add up: lost {rep.lost}, filled {rep.filled}, "
+                         f"unfilled {rep.unfilled}")
         return UploadResult(outcomes, "refused", rep)
     _require(not report.unfilled, "recover returned a model with unfilled chunks")
     _require(report.lost == sum(report.filled.values()) == len(report.filled_by),
@@ -612,12 +635,20 @@ def check_upload(
     if report.hash_verified:
         _require(not approximated, "hash-verified although chunks were approximated")
         _require(asm.manifest is not None and blob_hash(_blob(asm)) == asm.manifest.blob_hash, "hash flag is wrong")
-        _require(same_model(model, upload.expected), "hash verified, yet the model differs from the one sent")
-        return UploadResult(outcomes, "exact", report)
+        if not same_model(model, upload.expected):
+            changed = [f.name for f in fields(m) if not _field_equal(getattr(m, f.name), getattr(asm.manifest, f.name))]
+            _require(not changed, f"hash verified a model whose manifest was changed in {changed}: wrong weights",
+                     gap="manifest-not-hashed")
+            _require(False, "hash verified, yet the model differs from the one sent")
+        return UploadResult(outcomes, "exact", report, model)
     _require(bool(approximated), "not hash-verified although no chunk was approximated")
     flat = flatten_tensors(model, asm.manifest)
     _require(bool(np.all(np.isfinite(flat))), "the recovered model holds non-finite weights")
-    return UploadResult(outcomes, "approximate", report)
+    return UploadResult(outcomes, "approximate", report, model)
+
+
+def _field_equal(a: Any, b: Any) -> bool:
+    return bool(np.array_equal(a, b)) if isinstance(a, np.ndarray) else bool(a == b)
 
 
 def _blob(asm: ModelAssembler) -> bytes:
@@ -625,10 +656,14 @@ def _blob(asm: ModelAssembler) -> bytes:
     return b"".join(asm.data[i] for i in range(asm.manifest.chunk_count))
 
 
-def approximate_ranges_ok(upload: Upload, result: UploadResult, model: dict[str, np.ndarray]) -> bool:
-    """Whether every chunk that was *not* approximated holds the sent weights (see `check_upload`)."""
+def kept_chunks_intact(upload: Upload, result: UploadResult) -> bool:
+    """Whether every data chunk that was *not* approximated holds the sent weights (for "approximate" results,
+    where no hash covers them)."""
     m = upload.manifest
-    got, want = flatten_tensors(model, m), flatten_tensors(upload.expected, m)
+    assert result.model is not None and result.report is not None
+    if list(result.model) != list(upload.expected):
+        return False
+    got, want = flatten_tensors(result.model, m), flatten_tensors(upload.expected, m)
     for i in range(m.chunk_count):
         if result.report.filled_by.get(i) in ("peer_mean", "fallback"):
             continue

@@ -354,7 +354,7 @@ def run_mission(cfg: MissionConfig, run_dir: Path | None = None, live: bool = Tr
     if netns:
         from common.netns import run_mission_netns
 
-        return run_mission_netns(cfg, run_dir or default_run_dir(cfg))
+        return run_mission_netns(cfg, run_dir or default_run_dir(cfg), live=live, quiet=quiet)
     launcher = prepare_launcher(cfg, run_dir, port=port, live=live)
     report = launcher.run()
     if not quiet:

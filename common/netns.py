@@ -37,7 +37,7 @@ import subprocess
 import tempfile
 import time
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -477,19 +477,6 @@ def link_report(
     return {"links": links, "note": "veth counters: Ethernet+IP+TCP+Zenoh framing; tx = node -> router"}
 
 
-@dataclass
-class TransferResult:
-    """One timed transfer through a shaped link (used by tests and the netns launcher)."""
-
-    bytes: int
-    seconds: float
-    rate_kbit: float
-    expected_s: float = field(init=False)
-
-    def __post_init__(self) -> None:
-        self.expected_s = self.bytes * 8 / (self.rate_kbit * 1000.0) if self.rate_kbit else 0.0
-
-
 # --------------------------------------------------------------------------- `bjot up --netns`
 
 
@@ -537,6 +524,9 @@ def run_mission_netns(cfg: MissionConfig, run_dir: Path, live: bool = False, por
     from common.report import print_report, write_run_outputs
     from common.world import build_world
 
+    ok, why = netns_available()
+    if not ok:
+        raise NetnsError(f"--netns: {why}")
     plan = plan_netns(cfg)
     run_dir.mkdir(parents=True, exist_ok=True)
     world = build_world(cfg)  # a bad map fails here, before any namespace exists

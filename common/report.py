@@ -271,6 +271,10 @@ def print_report(report: dict[str, Any]) -> None:
                   str(c.get("retransmitted", 0)), str(c.get("received_bytes", 0)),
                   str(c.get("malformed_messages", 0)))
     console.print(t)
+    if report.get("netns"):
+        from common.netns import format_netns_table
+
+        console.print(format_netns_table(report["netns"]))
     if report.get("models"):
         t = Table(title="models")
         for col in ("robot", "version", "codec", "bytes", "chunks", "lost", "filled", "weight RMSE"):

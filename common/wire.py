@@ -143,6 +143,8 @@ class _Int(_Kind):
     hi: int
 
     def py(self, v: Any, name: str) -> int:
+        if type(v) is int and self.lo <= v <= self.hi:  # the common case, without the generic checks
+            return v
         if isinstance(v, bool) or not isinstance(v, int | np.integer):
             raise _fail(name, f"expected an integer, got {type(v).__name__}")
         v = int(v)
@@ -222,6 +224,8 @@ class _Bytes(_Kind):
     max_len: int = MAX_BIN_BYTES
 
     def py(self, v: Any, name: str) -> bytes:
+        if type(v) is bytes and self.min_len <= len(v) <= self.max_len:  # the common case: no copy, no checks
+            return v
         if not isinstance(v, bytes | bytearray | memoryview):
             raise _fail(name, f"expected bytes, got {type(v).__name__}")
         v = bytes(v)
@@ -511,6 +515,17 @@ POINTS = _Array("uint16", cols=2)
 # --------------------------------------------------------------------------- messages
 
 
+_FIELD_NAMES: dict[type, tuple[str, ...]] = {}
+
+
+def _field_names(cls: type) -> tuple[str, ...]:
+    # dataclasses.fields() costs ~2 us a call; messages are encoded and decoded per model chunk.
+    names = _FIELD_NAMES.get(cls)
+    if names is None:
+        names = _FIELD_NAMES[cls] = tuple(f.name for f in fields(cls))
+    return names
+
+
 @dataclass(frozen=True, eq=False)
 class Message:
     """Base of every wire message; subclasses list their fields in wire order and one kind per field."""
@@ -520,8 +535,8 @@ class Message:
     _KINDS: ClassVar[tuple[_Kind, ...]] = ()
 
     def __post_init__(self) -> None:
-        for f, kind in zip(fields(self), self._KINDS, strict=True):
-            object.__setattr__(self, f.name, kind.py(getattr(self, f.name), f.name))
+        for fname, kind in zip(_field_names(type(self)), self._KINDS, strict=True):
+            object.__setattr__(self, fname, kind.py(getattr(self, fname), fname))
         self._check()
 
     def _check(self) -> None:
@@ -863,7 +878,7 @@ def encode(msg: Message) -> bytes:
         raise TypeError(f"not a bjot wire message: {type(msg).__name__}")
     n = 2 + len(msg._KINDS)
     parts = [bytes([0x90 | n]), _packb(FORMAT_VERSION), _packb(msg.TYPE_CODE)]  # fixarray: n <= 15
-    parts += [kind.pack(getattr(msg, f.name), msg) for f, kind in zip(fields(msg), msg._KINDS, strict=True)]
+    parts += [kind.pack(getattr(msg, n), msg) for n, kind in zip(_field_names(type(msg)), msg._KINDS, strict=True)]
     return b"".join(parts)
 
 
@@ -919,9 +934,15 @@ def _decode_fields(obj: Any, expected: type[Message] | None) -> Message:
     if len(raw) != len(cls._KINDS):
         raise WireError(f"{cls.TYPE_NAME}: {len(raw)} fields, expected {len(cls._KINDS)}")
     prior: dict[str, Any] = {}
-    for f, kind, value in zip(fields(cls), cls._KINDS, raw, strict=True):
-        prior[f.name] = kind.wire(value, f"{cls.TYPE_NAME}.{f.name}", prior)
-    return cls(**prior)
+    for fname, kind, value in zip(_field_names(cls), cls._KINDS, raw, strict=True):
+        prior[fname] = kind.wire(value, f"{cls.TYPE_NAME}.{fname}", prior)
+    # Every kind's wire() already returns what its py() would (checked strictly), so the message is built
+    # without the constructor's second pass over the fields; the cross-field check still runs.
+    msg = object.__new__(cls)
+    for fname, value in prior.items():
+        object.__setattr__(msg, fname, value)
+    msg._check()
+    return msg
 
 
 def message_type_name(msg: Message | type[Message]) -> str:

@@ -283,6 +283,12 @@ class CCQLearner:
     def ready(self) -> bool:
         return self.buffer.size >= max(self.cfg.learning_starts, self.cfg.batch_size)
 
+    def td_targets(self, next_obs: torch.Tensor, next_mask: torch.Tensor, reward: torch.Tensor, done: torch.Tensor,
+                   done_value: torch.Tensor) -> torch.Tensor:
+        """The masked TD targets of a batch from the target network T (no gradient)."""
+        with torch.no_grad():
+            return td_target(self.target(next_obs), next_mask, reward, done, done_value, self.cfg.gamma)
+
     def update(self, n_updates: int = 1, batch_size: int | None = None) -> float:
         """Run `n_updates` TD steps (MSE) on fresh samples; sync T every `target_sync` updates. Returns the loss."""
         bs = batch_size or self.cfg.batch_size
@@ -290,8 +296,7 @@ class CCQLearner:
         for _ in range(n_updates):
             obs, action, reward, next_obs, next_mask, done, done_value = (
                 torch.from_numpy(a) for a in self.buffer.sample(bs, self.rng))
-            with torch.no_grad():
-                y = td_target(self.target(next_obs), next_mask, reward, done, done_value, self.cfg.gamma)
+            y = self.td_targets(next_obs, next_mask, reward, done, done_value)
             q = self.q(obs).gather(1, action[:, None]).squeeze(1)
             loss = torch.nn.functional.mse_loss(q, y)
             self.opt.zero_grad(set_to_none=True)

@@ -42,7 +42,10 @@ from robot.ccq import (
 from robot.pathfinding import AStarReplanner, AStarReplanPathfinder, Pathfinder
 
 CHECKPOINT_DIR = Path(__file__).parent / "checkpoints"
-DEFAULT_CHECKPOINTS = {"ccq": CHECKPOINT_DIR / "ccq.safetensors", "ccq-memory": CHECKPOINT_DIR / "ccq_memory.safetensors"}
+DEFAULT_CHECKPOINTS = {
+    "ccq": CHECKPOINT_DIR / "ccq.safetensors",
+    "ccq-memory": CHECKPOINT_DIR / "ccq_memory.safetensors",
+}
 PATHFINDERS = ("ccq", "ccq-memory", "astar-replan")
 
 
@@ -274,6 +277,7 @@ class Episode:
     steps: int
     battery: float
     reason: str  # arrived | out_of_energy | step_budget | unreachable | no_move | gave_up
+    expanded: int = 0  # cells the pathfinder examined for this task
 
 
 def simulate(pathfinder: Pathfinder, grid: np.ndarray, start: tuple[int, int], goal: tuple[int, int],
@@ -285,6 +289,7 @@ def simulate(pathfinder: Pathfinder, grid: np.ndarray, start: tuple[int, int], g
     goal = (int(goal[0]), int(goal[1]))
     path = [pos]
     length = 0.0
+    expanded0 = pathfinder.expanded_cells()
     pathfinder.set_goal(pos, goal, battery)
     reason = "arrived" if pos == goal else "step_budget"
     for _ in range(budget):
@@ -313,7 +318,7 @@ def simulate(pathfinder: Pathfinder, grid: np.ndarray, start: tuple[int, int], g
     else:
         reason = "arrived" if pos == goal else "step_budget"
     return Episode(path=path, length=length, reached=pos == goal, steps=len(path) - 1, battery=battery,
-                   reason=reason)
+                   reason=reason, expanded=pathfinder.expanded_cells() - expanded0)
 
 
 def rollout_path(weights: Mapping[str, np.ndarray], known_grid: np.ndarray, start: tuple[int, int],

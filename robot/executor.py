@@ -17,11 +17,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.config import RobotConfig
-from common.world import FULL_ENERGY, MOVES, RESCUE_COST_MAX, distance_field, octile
+from common.world import FULL_ENERGY, MOVES, RESCUE_COST_MAX, SQRT2, distance_field, octile
 from robot.body import OutOfEnergy, RobotBody
-from robot.pathfinding import Pathfinder, astar
+from robot.pathfinding import Pathfinder, PathResult, astar
 
-ENERGY_MARGIN = 2.0
+ENERGY_MARGIN = 4.0
 
 
 @dataclass
@@ -100,8 +100,16 @@ class TaskExecutor:
         self.detour_station: int | None = None
         self.new_obstacles: list[tuple[int, int]] = []
         self.out_of_energy = False
+        self.charge_before_rescue: set[int] = set()
+        self.return_path: list[tuple[int, int]] = []
+        self.safe_returns = 0
+        self._safe_field: np.ndarray | None = None
+        self._safe_dirty = True
+        self._safe_checked_at = -100
+        self._safe_upper = float("inf")  # an upper bound of the way home from the current cell
         self._station_field: np.ndarray | None = None
         self._field_dirty = True
+        self._field_at = -100
         self._sequence_reported = True
         self.new_obstacles.extend(self.known.observe(body.position, body.sense()))
 
@@ -143,6 +151,8 @@ class TaskExecutor:
                 self._sequence_reported = True
                 return [self._event("sequence_done", -1)]
             return []
+        if self.return_path:
+            return self._follow_return_path()
         target = self.detour_station if self.detour_station is not None else self.queue[0]
         goal = self._xy(target)
         if self.leg is None or self.leg.target_id != target:
@@ -152,12 +162,22 @@ class TaskExecutor:
             target = self.detour_station if self.detour_station is not None else self.queue[0]
             goal = self._xy(target)
         if self.body.position == goal:
+            if target < self.n_victims and self._must_return(extra=RESCUE_COST_MAX):
+                return self._start_return()
+            if target < self.n_victims and self.detour_station is None and not self._rescue_leaves_reserve(target):
+                station = self._nearest_station(self.body.position)
+                if station is not None:  # charge first, come back, then rescue
+                    self.charge_before_rescue.add(target)
+                    self.detour_station = station
+                    return self.step()
             return self._arrive(target)
-        if self.detour_station is None and self._needs_charge():
+        if self.detour_station is None and self._needs_charge(target):
             station = self._nearest_station(self.body.position)
             if station is not None and station != target:
                 self.detour_station = station
                 return self.step()
+        if self._must_return():
+            return self._start_return()
         return self._move_toward(target, goal)
 
     def _start_leg(self, target: int) -> list[RobotEvent]:
@@ -173,7 +193,7 @@ class TaskExecutor:
                 self.detour_station = station
                 target = station
             else:
-                self.body.charge()
+                self._charged()
                 self.charges += 1
                 return [self._event("charged", station)]
         self.leg = Leg(target, pos, self._xy(target), detour=self.detour_station is not None)
@@ -199,10 +219,12 @@ class TaskExecutor:
             # The pathfinder chose a blocked move (it may only know the 8 bits): count it as stuck.
             return self._give_up(target, "pathfinder chose a blocked move")
         self.state = "moving"
+        self._safe_upper += cost
         self.leg.steps += 1
         self.leg.length += cost
         new_bits = self.body.sense()
         new = self.known.observe(self.body.position, new_bits)
+        self._safe_dirty = True
         if new:
             self.new_obstacles.extend(new)
             self._field_dirty = True
@@ -218,7 +240,7 @@ class TaskExecutor:
         self.leg = None
         if target == self.detour_station:
             self.detour_station = None
-            self.body.charge()
+            self._charged()
             self.charges += 1
             self.state = "charging"
             return [self._event("charged", target, path_length=length)]
@@ -234,7 +256,7 @@ class TaskExecutor:
             self.rescued.append(target)
             self.state = "rescuing"
             return [self._event("rescued", target, path_length=length)]
-        self.body.charge()
+        self._charged()
         self.charges += 1
         self.state = "charging"
         return [self._event("charged", target, path_length=length)]
@@ -264,18 +286,118 @@ class TaskExecutor:
             return need <= self.body.battery  # full already: the reserve cannot be had anyway
         return need + slack <= self.body.battery
 
-    def _needs_charge(self) -> bool:
+    # The hard rule. Cells the robot has seen free are certainly free, so a path over them to a station
+    # is a guaranteed way home. Before every move (and before a rescue) the robot keeps enough energy to
+    # walk that path after the move; if not, it walks it now. Until it knows such a path (before it first
+    # reaches a station) only the estimates above apply.
+
+    def _safe_distance(self, pos: tuple[int, int], refresh: bool = True) -> float:
+        if self._safe_field is None or (refresh and self._safe_dirty):
+            unknown_or_blocked = (self.known.cells != 0).astype(np.uint8)
+            stations = [self._xy(s) for s in range(self.n_victims, len(self.targets_xy))]
+            self._safe_field = distance_field(unknown_or_blocked, stations)
+            self._safe_dirty = False
+        return float(self._safe_field[pos[1], pos[0]])
+
+    def _must_return(self, extra: float = 0.0) -> bool:
+        """Whether the next move (or a rescue costing `extra`) would leave too little to walk home safely."""
         pos = self.body.position
+        need_beyond = extra + 2 * SQRT2 + ENERGY_MARGIN  # this move, the move back, a margin
+        # Both bounds only overestimate the way home: a stale field (cells only ever become known free), and
+        # the way back through the cell the robot came from.
+        stale = min(self._safe_distance(pos, refresh=False), self._safe_upper)
+        if np.isfinite(stale) and self.body.battery >= stale + need_beyond:
+            return False
+        if not np.isfinite(stale):
+            # No known way home yet: look again now and then, not at every step (the search is not free).
+            if self.body.steps - self._safe_checked_at < 8 and not extra:
+                return False
+            self._safe_checked_at = self.body.steps
+        s = self._safe_distance(pos)
+        self._safe_upper = min(self._safe_upper, s)
+        return bool(np.isfinite(s) and s > 0 and self.body.battery < s + need_beyond)
+
+    def _start_return(self) -> list[RobotEvent]:
+        unknown_or_blocked = (self.known.cells != 0).astype(np.uint8)
+        best: PathResult | None = None
+        for st in range(self.n_victims, len(self.targets_xy)):
+            r = astar(unknown_or_blocked, self.body.position, self._xy(st))
+            if r.found and (best is None or r.length < best.length):
+                best = r
+        if best is None:  # cannot happen while the safe field is finite; keep going on the estimates
+            return []
+        self.safe_returns += 1
+        self.return_path = best.path[1:]
+        if self.leg is not None:
+            self.legs.append(self.leg)
+            self.leg = None
+        self.detour_station = None
+        return self._follow_return_path()
+
+    def _follow_return_path(self) -> list[RobotEvent]:
+        if not self.return_path:
+            return []
+        nxt = self.return_path.pop(0)
+        pos = self.body.position
+        try:
+            self._safe_upper += self.body.move(MOVES.index((nxt[0] - pos[0], nxt[1] - pos[1])))
+        except OutOfEnergy as e:
+            self.out_of_energy = True
+            self.state = "out_of_energy"
+            return [self._event("stuck", -1, reason=str(e))]
+        self.state = "moving"
+        self.known.observe(self.body.position, self.body.sense())
+        if self.return_path:
+            return []
+        self._charged()
+        self.charges += 1
+        self.state = "charging"
+        station = next(s for s in range(self.n_victims, len(self.targets_xy)) if self._xy(s) == self.body.position)
+        return [self._event("charged", station, reason="safe return")]
+
+    def _charged(self) -> None:
+        self.body.charge()
+        self._safe_upper = 0.0  # standing on a station
+
+    def _rescue_leaves_reserve(self, victim: int) -> bool:
+        """Whether, after a worst-case rescue here, the nearest station stays reachable with the reserve.
+
+        After one charge for this victim the reserve factor is dropped: the victim is as close to a
+        station as it will ever be, and refusing again would only loop.
+        """
+        d = self._station_distance(self.body.position)
+        factor = 1.0 if victim in self.charge_before_rescue else self.cfg.reserve_factor
+        return self.body.battery - RESCUE_COST_MAX >= d * factor + ENERGY_MARGIN
+
+    def _needs_charge(self, target: int) -> bool:
+        """Per-step rule: keep the nearest station reachable, and, on the way to a victim, keep the rescue and
+        the way from the victim to a station affordable (octile distance: a lower bound, cheap each step)."""
+        pos = self.body.position
+        still_to_pay = 0.0
+        if target < self.n_victims:
+            goal = self._xy(target)
+            still_to_pay = octile(pos, goal) + RESCUE_COST_MAX + self._station_distance(goal, refresh=False)
         stale = self._station_distance(pos, refresh=False)
-        if self.body.battery >= 1.3 * (stale * self.cfg.reserve_factor + ENERGY_MARGIN):
+        # Until the robot has charged once it knows no certain way to a station: budget twice the estimate.
+        factor = self.cfg.reserve_factor if self.charges else max(2.0, self.cfg.reserve_factor)
+        need = max(stale * factor, still_to_pay) + ENERGY_MARGIN
+        if self.body.battery >= 1.3 * need:
             return False
         d = self._station_distance(pos)
         if d == 0.0:
             return False
-        return self.body.battery < d * self.cfg.reserve_factor + ENERGY_MARGIN
+        if target < self.n_victims:
+            goal = self._xy(target)
+            still_to_pay = octile(pos, goal) + RESCUE_COST_MAX + self._station_distance(goal)
+            if self.body.battery < still_to_pay + ENERGY_MARGIN and self.body.battery < FULL_ENERGY - d - 1e-9:
+                return True
+        return self.body.battery < d * factor + ENERGY_MARGIN
 
     def _station_distance(self, pos: tuple[int, int], refresh: bool = True) -> float:
-        if self._station_field is None or (refresh and self._field_dirty):
+        # The estimate rules are advisory (the safe-return rule is the guarantee): refresh them now and then.
+        stale_ok = self.body.steps - self._field_at < 15
+        if self._station_field is None or (refresh and self._field_dirty and not stale_ok):
+            self._field_at = self.body.steps
             stations = [self._xy(s) for s in range(self.n_victims, len(self.targets_xy))]
             self._station_field = distance_field(self.known.obstacles(), stations)
             self._field_dirty = False

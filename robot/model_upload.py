@@ -160,7 +160,7 @@ class ModelUploader:
         Returns once every message was handed to the link (the emulator queues them; with `wait`, once the
         link has delivered what it holds, up to `timeout` s). The summary: robot, version, codec, bytes (blob),
         wire_bytes (every message), manifest_bytes, chunks, parity_chunks, dropped (indices lost at
-        submit), manifest_dropped, seconds."""
+        submit), manifest_dropped, encode_s, seconds (encoding included)."""
         version = int(version)
         with self._lock:
             if self._store and version <= next(reversed(self._store)):
@@ -170,6 +170,7 @@ class ModelUploader:
         manifest, chunks = encode_model(tensors, self.cfg.codec, self.cfg.chunk_bytes, self.robot_id, version,
                                         self.cfg.fec_k, self.cfg.fec_m)
         entry = _Upload(manifest, wire.encode(manifest), chunks, [wire.encode(c) for c in chunks])
+        t_send = time.monotonic()
         with self._lock:
             # Stored before the first send: a repair query may come while the rest is still going out.
             self._store[version] = entry
@@ -195,6 +196,7 @@ class ModelUploader:
             "parity_chunks": manifest.parity_count,
             "dropped": dropped,
             "manifest_dropped": not manifest_ok,
+            "encode_s": round(t_send - t0, 6),
             "seconds": round(time.monotonic() - t0, 6),
         }
         if drained is not None:

@@ -172,13 +172,15 @@ def linear_schedule(start: float, end: float, duration: int, t: int) -> float:
 
 
 def train(cfg: TrainConfig, rng: np.random.Generator | None = None,
-          progress: Callable[[dict[str, float]], None] | None = None) -> TrainResult:
-    """Pre-train one CCQ network; `progress` receives each held-out evaluation as it happens."""
+          progress: Callable[[dict[str, float]], None] | None = None, bank: MapBank | None = None) -> TrainResult:
+    """Pre-train one CCQ network; `progress` receives each held-out evaluation; `bank` replaces generated maps."""
     torch.set_num_threads(cfg.threads)
     rng = rng or np.random.default_rng(cfg.seed)
     seed = int(rng.integers(2**31))
     # 1. Worlds: a bank of training maps and held-out tasks on maps of unseen seeds.
-    bank = MapBank.generate(cfg.n_maps, seed=cfg.seed, kinds=cfg.map_kinds, sizes=cfg.map_sizes, density=cfg.density)
+    if bank is None:
+        bank = MapBank.generate(cfg.n_maps, seed=cfg.seed, kinds=cfg.map_kinds, sizes=cfg.map_sizes,
+                                density=cfg.density)
     eval_tasks = make_eval_tasks(cfg.eval_tasks, cfg.seed, sizes=cfg.eval_map_sizes, n_maps=cfg.eval_maps,
                                  kinds=cfg.map_kinds, max_goal_distance=cfg.max_goal_distance)
     core = VecGridCore(bank, cfg.n_envs, cfg.features, max_steps=cfg.max_steps,

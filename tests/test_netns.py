@@ -1,17 +1,18 @@
-"""Network-namespace launcher: topology, tbf shaping measured with a real Zenoh put stream, teardown.
+"""Network-namespace launcher: topology, teardown, tbf shaping measured with real Zenoh traffic, and
+a whole `bjot up --netns` mission.
 
-The shaping test runs a Zenoh router (Python, router mode) in the router namespace and a client in a
-node namespace, streams N bytes with BLOCK puts through a tbf-limited veth (shared memory off),
-and checks the transfer time against bytes / rate. Tests that touch the kernel need root and are
-skipped with the reason otherwise (CI runs as root, so they run there).
+The shaping tests (through `deploy/netns.py`) run a Zenoh router (Python, router mode) in the router
+namespace and a client in a node namespace: a plain put stream and a real CCQ model upload go
+through a tbf-limited veth (BLOCK puts, shared memory off), timed against bytes / rate. Tests that
+touch the kernel need root and are skipped with the reason otherwise (CI runs as root).
 """
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -31,26 +32,17 @@ from common.netns import (
 )
 
 ROOT = Path(__file__).resolve().parents[1]
-PROBE = str(ROOT / "deploy" / "probe.py")
 NETNS_OK, NETNS_WHY = netns_available()
 needs_netns = pytest.mark.skipif(not NETNS_OK, reason=f"netns tests skipped: {NETNS_WHY}")
-BASE_CFG = ["--cfg", "scouting/multicast/enabled:false", "--cfg", "transport/shared_memory/enabled:false"]
 
 
-def _read_event(proc: subprocess.Popen[str], event: str, timeout: float = 30.0) -> dict[str, Any]:
-    """The next JSON line of `proc` whose event is `event` (fails on EOF or timeout)."""
-    end = time.monotonic() + timeout
-    assert proc.stdout is not None
-    while time.monotonic() < end:
-        line = proc.stdout.readline()
-        if not line:
-            raise AssertionError(f"process exited (rc={proc.poll()}) before event {event!r}")
-        msg = json.loads(line)
-        if msg["event"] == event:
-            return msg
-        if msg["event"] == "refused":
-            raise AssertionError(f"session refused: {msg}")
-    raise AssertionError(f"no {event!r} within {timeout} s")
+def _load_netns_script() -> Any:
+    spec = importlib.util.spec_from_file_location("bjot_deploy_netns", ROOT / "deploy" / "netns.py")
+    assert spec and spec.loader
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
 
 
 def _ours(tag: str) -> list[str]:
@@ -139,33 +131,14 @@ def test_topology_addresses_only_inside_and_teardown_always() -> None:
 
 @needs_netns
 def test_tbf_limits_zenoh_put_stream_to_rate() -> None:
-    """A 600 kB model-sized upload through a 2 Mbit/s tbf link takes bytes/rate within 10 %."""
-    rate_kbit, n_bytes = 2000.0, 600_000
-    expected_s = n_bytes * 8 / (rate_kbit * 1000)
-    py = sys.executable
-    with run_in_netns([NodeSpec("robot-0", rate_kbit=rate_kbit)]) as net:
-        sink = net.popen("router", [py, PROBE, "sink", *BASE_CFG, "--cfg", 'mode:"router"',
-                                    "--cfg", 'listen/endpoints:["tcp/0.0.0.0:7447"]', "--key", "bjot/m1/probe",
-                                    "--bytes", str(n_bytes), "--seconds", "30"],
-                         stdout=subprocess.PIPE, text=True)
-        _read_event(sink, "ready")
-        before = net.counters()["robot-0"]
-        stream = net.popen("robot-0", [py, PROBE, "stream", *BASE_CFG, "--cfg", 'mode:"client"',
-                                       "--cfg", f'connect/endpoints:["{net.router_endpoint()}"]',
-                                       "--key", "bjot/m1/probe", "--bytes", str(n_bytes), "--linger", "0.2",
-                                       "--seconds", "60"],
-                           stdout=subprocess.PIPE, text=True)
-        sent = _read_event(stream, "sent")
-        done = _read_event(sink, "done", timeout=40)
-        after = net.counters()["robot-0"]
-    took = done["t_end"] - sent["t_start"]
-    wire = after.tx_bytes - before.tx_bytes
-    print(f"tbf {rate_kbit:g} kbit/s, {n_bytes} B: {took:.3f} s vs bytes/rate {expected_s:.3f} s "
-          f"(x{took / expected_s:.3f}); veth tx {wire} B = app x{wire / n_bytes:.4f}")
-    assert done["bytes"] == n_bytes
-    assert abs(took / expected_s - 1) < 0.10, f"transfer took {took:.3f} s, bytes/rate is {expected_s:.3f} s"
+    """A 600 kB put stream (router in one namespace, client in another, BLOCK puts, shared memory off)
+    through a 2 Mbit/s tbf link takes bytes/rate within 10 %."""
+    result = _load_netns_script().bench(2000.0, 600_000, 16_384)
+    print("tbf put stream:", result)
+    assert result["received"] == 600_000
+    assert abs(result["time_ratio"] - 1) < 0.10, result
     # the veth counts every byte plus Ethernet/IP/TCP/Zenoh framing: a few percent more, not less
-    assert 1.0 < wire / n_bytes < 1.12
+    assert 1.0 < result["wire_over_app"] < 1.12, result
 
 
 @needs_netns
@@ -197,3 +170,15 @@ def test_netns_mission_completes_and_reports_veth_counters(tmp_path: Path) -> No
     assert json.loads((tmp_path / "run" / "config.json").read_text())["links"]["wireless"]["bandwidth_kbps"] == 250
     ratios = {n: (l["tx_bytes"], l.get("app_tx_bytes"), l.get("tx_wire_over_app")) for n, l in links.items()}
     print("veth tx bytes, app tx bytes, ratio per link:", ratios)
+
+
+@needs_netns
+def test_ccq_model_upload_through_tbf_takes_bytes_over_rate() -> None:
+    """A real model upload (137k fp32 weights, manifest + 537 CRC'd 1 KiB chunks on the DESIGN §3 keys,
+    BLOCK puts) through a 2 Mbit/s tbf veth: reassembled, hash-checked, within 10 % of bytes / rate."""
+    result = _load_netns_script().model_upload(2000.0, "fp32", 1024)
+    print("model upload:", result)
+    assert result["complete"], result
+    assert result["weight_bytes"] == 137_224 * 4
+    assert abs(result["time_ratio"] - 1) < 0.10, result
+    assert 1.0 < result["wire_over_app"] < 1.12, result

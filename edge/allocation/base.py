@@ -370,14 +370,19 @@ def sequence_cost(problem: AllocationProblem, robot: int, sequence: Sequence[int
     return total
 
 
-def check_feasible(problem: AllocationProblem, allocation: Allocation, rules: bool = True) -> list[str]:
+def check_feasible(problem: AllocationProblem, allocation: Allocation, rules: bool = True,
+                   allow_duplicates: bool | None = None) -> list[str]:
     """Simulate every robot's battery along its sequence; return the violations (empty = feasible).
 
     With `rules` (default) each step must satisfy the paper's energy rules (b_re and the
     nearest-station reserve); otherwise only a battery that never goes below zero is required.
     Also checks ids, robots count, victims assigned twice or already visited, and that every
-    unvisited victim is either assigned or listed in `unassigned`.
+    unvisited victim is either assigned or listed in `unassigned`. `allow_duplicates` (default: the
+    allocation's ``info["allow_duplicates"]``, set by allocators that can duplicate work) accepts a
+    victim in two sequences.
     """
+    if allow_duplicates is None:
+        allow_duplicates = bool(allocation.info.get("allow_duplicates", False))
     problems: list[str] = []
     n, v, t_count = problem.n_robots, problem.n_victims, problem.n_targets
     if len(allocation.sequences) != n:
@@ -395,7 +400,7 @@ def check_feasible(problem: AllocationProblem, allocation: Allocation, rules: bo
             if t < v:
                 if problem.visited[t]:
                     problems.append(f"robot {problem.id_of(r)} step {k}: victim {t} was already rescued")
-                if t in seen:
+                if t in seen and not allow_duplicates:
                     problems.append(f"victim {t} assigned twice (robots {problem.id_of(seen[t])}, {problem.id_of(r)})")
                 seen[t] = r
             if rules and not _allowed(problem, energy, row, t, dist, sdist):

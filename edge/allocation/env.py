@@ -184,6 +184,22 @@ class AllocationEnv:
             out[:, :, s1 + self.n_victims :] = np.minimum(self.cur_dist / self.full, 10.0)
         return out
 
+    def obs_robot(self, robot: int) -> np.ndarray:
+        """(n_envs, obs_dim) float32: robot `robot`'s state now (cheaper than `obs()[:, robot]`)."""
+        b, n = self.n_envs, self.n_robots
+        out = np.empty((b, self.obs_dim), dtype=np.float32)
+        norm = self.pos / self.extent
+        out[:, 0:2] = norm[:, robot]
+        out[:, 2] = self.energy[:, robot] / self.full
+        out[:, 3 : 3 + 2 * n] = norm.reshape(b, 2 * n)
+        s0 = 3 + 2 * n
+        out[:, s0 : s0 + 2 * self.n_stations] = self._stations_flat
+        s1 = s0 + 2 * self.n_stations
+        out[:, s1 : s1 + self.n_victims] = self.visited
+        if self.observe_travel:
+            out[:, s1 + self.n_victims :] = np.minimum(self.cur_dist[:, robot] / self.full, 10.0)
+        return out
+
     def joint_obs(self) -> np.ndarray:
         """(n_envs, joint_obs_dim) float32: one state for the whole team (for the single-head DQN)."""
         b, n = self.n_envs, self.n_robots
@@ -204,6 +220,13 @@ class AllocationEnv:
         cost[:, :, : self.n_victims] += (self.rescue * ~self.visited)[:, None, :]
         left = self.energy[:, :, None] - cost - self.reserve
         return np.isfinite(left) & (left >= self.station_dist[None, None, :] - ENERGY_EPS)
+
+    def action_mask_robot(self, robot: int) -> np.ndarray:
+        """(n_envs, V+S) bool: `action_masks()[:, robot]`."""
+        cost = self.cur_dist[:, robot].copy()
+        cost[:, : self.n_victims] += self.rescue * ~self.visited
+        left = self.energy[:, robot, None] - cost - self.reserve
+        return np.isfinite(left) & (left >= self.station_dist[None, :] - ENERGY_EPS)
 
     # ------------------------------------------------------------------ dynamics
 
@@ -242,6 +265,11 @@ class AllocationEnv:
         rewards = np.empty((self.n_envs, self.n_robots))
         for r in range(self.n_robots):
             rewards[:, r] = self.step_robot(r, actions[:, r])
+        terminated, truncated, info = self.end_step()
+        return rewards, terminated, truncated, info
+
+    def end_step(self) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+        """Close a step whose robots acted through `step_robot`: count it, report finished episodes."""
         self.steps += 1
         terminated = self.visited.all(axis=1)
         truncated = ~terminated & (self.steps >= self.max_steps)
@@ -252,7 +280,7 @@ class AllocationEnv:
             info["done_envs"] = d
             info["episode_reward"] = (self.returns[d] / self.steps[d, None]).mean(axis=1)
             info["episode_rescued"] = self.visited[d].sum(axis=1)
-        return rewards, terminated, truncated, info
+        return terminated, truncated, info
 
 
 def env_from_problem(problem: AllocationProblem, n_envs: int = 1, extent: tuple[float, float] | None = None,

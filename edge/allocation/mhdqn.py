@@ -51,6 +51,11 @@ class TrainConfig:
     #: Value of the state where every victim is visited: "continuing" = +10 per step at a station forever,
     #: 10 / (1 − γ) (finishing then costs no future reward); "zero" = the classic episodic 0.
     terminal_value: str = "continuing"
+    #: Action masking in training: "none" (the paper: ε-greedy over every target, −100 teaches the rules),
+    #: "explore" (random actions only among the targets the energy rules accept), "full" (also the greedy
+    #: choice and the TD target's max over accepted targets only, as CCQ does with its moves).
+    mask: str = "full"
+    mask_visited: bool = True  # with a mask, also leave out victims already visited (−20, no work)
     eps_start: float = 0.9
     eps_end: float = 0.01
     eps_decay_steps: int = 100_000  # robot decisions (Algorithm 2's inner step: one robot, one action)
@@ -59,7 +64,7 @@ class TrainConfig:
     buffer_size: int = 20_000  # transitions per robot
     hidden: int = 256
     n_envs: int = 16
-    train_ratio: float = 1.0  # training steps per env step (1 = Algorithm 2: every robot's head once per step)
+    train_ratio: float = 0.25  # training steps per env step (Algorithm 2 literally: 1; 0.25 = 4 steps per update)
     head_update: str = "fused"  # "fused" or "sequential" (Algorithm 2 literally)
     total_steps: int = 120_000  # robot decisions (env steps × N)
     time_budget_s: float | None = None
@@ -106,8 +111,10 @@ class QNet(nn.Module):
 class Replay:
     """Preallocated ring buffer of (s, a, r, s', terminal); `per_robot` stores N slots per step."""
 
-    def __init__(self, capacity: int, obs_shape: tuple[int, ...], n_robots: int, team: bool) -> None:
+    def __init__(self, capacity: int, obs_shape: tuple[int, ...], n_robots: int, team: bool,
+                 n_actions: int = 0) -> None:
         self.capacity, self.team = capacity, team
+        self.next_mask = np.ones((capacity, n_robots, n_actions), dtype=bool) if n_actions else None
         self.obs = np.zeros((capacity, *obs_shape), dtype=np.float32)
         self.next_obs = np.zeros((capacity, *obs_shape), dtype=np.float32)
         self.actions = np.zeros((capacity, n_robots), dtype=np.int64)
@@ -117,9 +124,11 @@ class Replay:
         self.ptr = 0
 
     def add(self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, next_obs: np.ndarray,
-            terminal: np.ndarray) -> None:
+            terminal: np.ndarray, next_mask: np.ndarray | None = None) -> None:
         k = len(obs)
         idx = (self.ptr + np.arange(k)) % self.capacity
+        if self.next_mask is not None and next_mask is not None:
+            self.next_mask[idx] = next_mask
         self.obs[idx], self.actions[idx], self.rewards[idx] = obs, actions, rewards
         self.next_obs[idx], self.terminal[idx] = next_obs, terminal
         self.ptr = int((self.ptr + k) % self.capacity)
@@ -155,7 +164,10 @@ class Trainer:
         self.target = copy.deepcopy(self.q)
         self.opt = self._optimizer()
         shape = (n, env.obs_dim) if multi_head else (env.joint_obs_dim,)
-        self.replay = Replay(self.cfg.buffer_size, shape, n, team=not multi_head)
+        if self.cfg.mask not in ("none", "explore", "full"):
+            raise ValueError(f"mask must be 'none', 'explore' or 'full', not {self.cfg.mask!r}")
+        self.replay = Replay(self.cfg.buffer_size, shape, n, team=not multi_head,
+                             n_actions=m if self.cfg.mask == "full" else 0)
         self.env_steps = 0
         self.updates = 0
         self.episodes = 0
@@ -177,7 +189,8 @@ class Trainer:
             raise ValueError("further training needs an env of the same shape")
         self.env = env
         shape = self.replay.obs.shape[1:]
-        self.replay = Replay(self.cfg.buffer_size, shape, env.n_robots, team=not self.multi_head)
+        self.replay = Replay(self.cfg.buffer_size, shape, env.n_robots, team=not self.multi_head,
+                             n_actions=env.n_actions if self.cfg.mask == "full" else 0)
         self.env_steps = 0
         if eps_start is not None:
             self.cfg = replace(self.cfg, eps_start=eps_start)
@@ -196,13 +209,36 @@ class Trainer:
         """(B, N, m) Q-values for a batch of states, all heads in one forward pass."""
         return self.q(torch.from_numpy(np.ascontiguousarray(state))).numpy()
 
-    def act(self, state: np.ndarray, eps: float) -> np.ndarray:
+    def masks(self) -> np.ndarray | None:
+        """(B, N, m) accepted targets under `cfg.mask`, or None when training unmasked."""
+        if self.cfg.mask == "none":
+            return None
+        m = self.env.action_masks()
+        if self.cfg.mask_visited:
+            m[:, :, : self.env.n_victims] &= ~self.env.visited[:, None, :]
+        m[~m.any(axis=-1)] = True  # a stranded robot: every action is "allowed" (and gives −100)
+        return m
+
+    def act(self, state: np.ndarray, eps: float, mask: np.ndarray | None = None) -> np.ndarray:
         q = self.q_values(state)
+        if mask is not None and self.cfg.mask == "full":
+            q = np.where(mask, q, -np.inf)
         actions = q.argmax(axis=-1)
         explore = self.rng.random(actions.shape) < eps
         if explore.any():
-            actions[explore] = self.rng.integers(0, self.env.n_actions, size=int(explore.sum()))
+            if mask is None:
+                actions[explore] = self.rng.integers(0, self.env.n_actions, size=int(explore.sum()))
+            else:
+                scores = self.rng.random(mask.shape) * mask
+                actions[explore] = scores.argmax(axis=-1)[explore]
         return actions
+
+    def _next_max(self, values: torch.Tensor, idx: np.ndarray, robots: np.ndarray | int | None) -> torch.Tensor:
+        """max over actions of target-net values, over accepted targets only with `mask="full"`."""
+        if self.replay.next_mask is None:
+            return values.max(-1).values
+        nm = self.replay.next_mask[idx] if robots is None else self.replay.next_mask[idx, robots]
+        return values.masked_fill(~torch.from_numpy(np.ascontiguousarray(nm)), -1e9).max(-1).values
 
     # -- learning
     def _sample(self, k: int, per_robot: bool) -> np.ndarray:
@@ -229,7 +265,8 @@ class Trainer:
         # (B, N, d): column i holds robot i's batch, which QNet sends through head i.
         q = self.q(obs.transpose(0, 1))  # (B, N, m)
         with torch.no_grad():
-            t_max = self.target(nxt.transpose(0, 1)).max(-1).values  # (B, N)
+            t_vals = self.target(nxt.transpose(0, 1))  # (B, N, m)
+            t_max = self._next_max(t_vals, idx.T, np.arange(n)[None, :])  # (B, N)
         q_sa = q.gather(-1, act.transpose(0, 1).unsqueeze(-1)).squeeze(-1)  # (B, N)
         y = rew.transpose(0, 1) + self.cfg.gamma * self._bootstrap(t_max, term.transpose(0, 1))
         loss = ((q_sa - y) ** 2).mean(dim=0).sum()
@@ -247,7 +284,7 @@ class Trainer:
             act = torch.from_numpy(rp.actions[idx, i])
             q_sa = self.q.head(obs, i).gather(-1, act[:, None]).squeeze(-1)
             with torch.no_grad():
-                t_max = self.target.head(nxt, i).max(-1).values
+                t_max = self._next_max(self.target.head(nxt, i), idx, i)
                 y = torch.from_numpy(rp.rewards[idx, i]) + self.cfg.gamma * self._bootstrap(
                     t_max, torch.from_numpy(rp.terminal[idx]))
             loss = ((q_sa - y) ** 2).mean()
@@ -264,7 +301,7 @@ class Trainer:
         act = torch.from_numpy(rp.actions[idx])  # (B, N)
         q_sa = self.q(obs).gather(-1, act.unsqueeze(-1)).squeeze(-1)  # (B, N)
         with torch.no_grad():
-            nxt_max = self.target(nxt).max(-1).values  # (B, N)
+            nxt_max = self._next_max(self.target(nxt), idx, None)  # (B, N)
             y = torch.from_numpy(rp.rewards[idx])[:, None] + self.cfg.gamma * self._bootstrap(
                 nxt_max, torch.from_numpy(rp.terminal[idx])[:, None])
         loss = ((q_sa - y) ** 2).mean()
@@ -285,6 +322,47 @@ class Trainer:
             self.target.load_state_dict(self.q.state_dict())
         return loss
 
+    def _robot_mask(self, robot: int, env: AllocationEnv | None = None) -> np.ndarray | None:
+        env = env or self.env
+        if self.cfg.mask == "none":
+            return None
+        m = env.action_mask_robot(robot)
+        if self.cfg.mask_visited:
+            m[:, : env.n_victims] &= ~env.visited
+        m[~m.any(axis=-1)] = True
+        return m
+
+    @torch.inference_mode()
+    def _turns(self, eps: float, env: AllocationEnv | None = None
+               ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray, np.ndarray]:
+        """Every robot acts once in every env, in index order; returns each robot's state and mask at its
+        turn, the actions and the rewards, all (B, N, ...)."""
+        env = env or self.env
+        b, n = env.n_envs, env.n_robots
+        obs = np.empty((b, n, env.obs_dim), dtype=np.float32)
+        masks = None if self.cfg.mask == "none" else np.empty((b, n, env.n_actions), dtype=bool)
+        actions = np.empty((b, n), dtype=np.int64)
+        rewards = np.empty((b, n))
+        for i in range(n):
+            o = env.obs_robot(i)
+            m = self._robot_mask(i, env)
+            q = self.q.head(torch.from_numpy(o), i).numpy()
+            if m is not None and self.cfg.mask == "full":
+                q = np.where(m, q, -np.inf)
+            a = q.argmax(axis=-1)
+            explore = self.rng.random(b) < eps
+            if explore.any():
+                if m is None:
+                    a[explore] = self.rng.integers(0, env.n_actions, size=int(explore.sum()))
+                else:
+                    a[explore] = (self.rng.random(m.shape) * m).argmax(axis=-1)[explore]
+            obs[:, i] = o
+            if masks is not None:
+                masks[:, i] = m
+            actions[:, i] = a
+            rewards[:, i] = env.step_robot(i, a)
+        return obs, masks, actions, rewards
+
     def train(self, total_steps: int | None = None, time_budget_s: float | None = None,
               callback: Callable[[dict[str, float]], None] | None = None) -> TrainResult:
         """Run until `total_steps` env steps or `time_budget_s` seconds; one history row per finished episode."""
@@ -295,31 +373,49 @@ class Trainer:
         start = time.perf_counter()
         learn_after = c.learning_starts_factor * c.batch_size
         credit = 0.0
-        state = self._state()
         target = self.decisions + total_steps
+        pending: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None  # (s, a, r, valid)
+        state, mask = self._state(), self.masks()
         while self.decisions < target:
             eps = self.epsilon()
-            actions = self.act(state, eps)
-            rewards, term, trunc, info = env.step(actions)
-            nxt = self._state()
             if self.multi_head:
-                self.replay.add(state, actions, rewards * c.reward_scale, nxt, term)
+                # Algorithm 2: the robots act in turn, each on the state the previous ones left.
+                turn_obs, turn_mask, actions, rewards = self._turns(eps)
+                if pending is not None and pending[3].any():  # robot i's last transition ends at its turn now
+                    v = pending[3]
+                    self.replay.add(pending[0][v], pending[1][v], pending[2][v], turn_obs[v],
+                                    np.zeros(int(v.sum())), None if turn_mask is None else turn_mask[v])
+                term, trunc, info = env.end_step()
+                valid = np.ones(env.n_envs, dtype=bool)
+                scaled = rewards * c.reward_scale
+                if "done_envs" in info:
+                    d = info["done_envs"]
+                    final_mask = self.masks()
+                    self.replay.add(turn_obs[d], actions[d], scaled[d], env.obs()[d], term[d],
+                                    None if final_mask is None else final_mask[d])
+                    valid[d] = False
+                    env.reset(d)
+                pending = (turn_obs, actions, scaled, valid)
             else:
-                self.replay.add(state, actions, rewards.mean(axis=1) * c.reward_scale, nxt, term)
+                # The single-head DQN is one agent: one joint action from the team state per step.
+                actions = self.act(state, eps, mask)
+                rewards, term, trunc, info = env.step(actions)
+                nxt, mask = self._state(), self.masks()
+                self.replay.add(state, actions, rewards.mean(axis=1) * c.reward_scale, nxt, term, mask)
+                if "done_envs" in info:
+                    env.reset(info["done_envs"])
+                    nxt, mask = self._state(), self.masks()
+                state = nxt
             self.env_steps += env.n_envs
             if "done_envs" in info:
                 wall = time.perf_counter() - start
                 for r, k in zip(info["episode_reward"], info["episode_rescued"], strict=True):
                     self.episodes += 1
                     row = {"episode": self.episodes, "env_steps": self.env_steps, "decisions": self.decisions,
-                           "wall_s": wall,
-                           "reward": float(r), "rescued": int(k), "epsilon": eps}
+                           "wall_s": wall, "reward": float(r), "rescued": int(k), "epsilon": eps}
                     result.history.append(row)
                     if callback:
                         callback(row)
-                env.reset(info["done_envs"])
-                nxt = self._state()
-            state = nxt
             if self.replay.size >= learn_after:
                 credit += c.train_ratio * env.n_envs
                 while credit >= 1.0:
@@ -340,9 +436,21 @@ class Trainer:
                               start_pool=getattr(env, "start_pool", None), seed=seed)
         done = np.zeros(episodes, dtype=bool)
         out = np.zeros(episodes)
-        state_fn = probe.obs if self.multi_head else probe.joint_obs
         for _ in range(probe.max_steps):
-            _, term, trunc, info = probe.step(self.q_values(state_fn()).argmax(-1))
+            if self.multi_head:
+                self._turns(0.0, probe)
+                _, _, info = probe.end_step()
+            else:
+                m = None
+                if self.cfg.mask != "none":
+                    m = probe.action_masks()
+                    if self.cfg.mask_visited:
+                        m[:, :, : probe.n_victims] &= ~probe.visited[:, None, :]
+                    m[~m.any(axis=-1)] = True
+                q = self.q_values(probe.joint_obs())
+                if m is not None and self.cfg.mask == "full":
+                    q = np.where(m, q, -np.inf)
+                _, _, _, info = probe.step(q.argmax(-1))
             if "done_envs" in info:
                 fresh = ~done[info["done_envs"]]
                 out[info["done_envs"][fresh]] = info["episode_reward"][fresh]
@@ -476,6 +584,29 @@ def _replay_states(problem: AllocationProblem, seqs: list[list[int]]) -> tuple[n
     return energies, positions
 
 
+def polish_routes(problem: AllocationProblem, alloc: Allocation, time_limit_s: float = 5.0) -> Allocation:
+    """2-opt each robot's victim order (stations re-inserted), in place; keeps a route if 2-opt cannot help."""
+    from edge.allocation.nn2opt import NN2OptAllocator
+    from edge.allocation.routes import RouteContext
+
+    ctx, v = RouteContext(problem), problem.n_victims
+    start = time.perf_counter()
+    for r, seq in enumerate(alloc.sequences):
+        order = [t for t in seq if t < v]
+        orders, costs = [order], [ctx.route_cost(r, order)]
+        if not math.isfinite(costs[0]):
+            continue
+        # _two_opt works on lists indexed by robot; give it a one-robot view.
+        view_o = {r: orders[0]}
+        view_c = {r: costs[0]}
+        NN2OptAllocator._two_opt(ctx, r, view_o, view_c, lambda: time.perf_counter() - start > time_limit_s)
+        out = ctx.with_stations(r, view_o[r])
+        if out is not None and out[1] < alloc.estimated_cost[r] - 1e-9:
+            alloc.sequences[r], alloc.estimated_cost[r] = out[0], out[1]
+    alloc.info["polished"] = True
+    return alloc
+
+
 # --------------------------------------------------------------------------- allocator
 
 
@@ -493,7 +624,11 @@ class DQNAllocator:
     config: TrainConfig = field(default_factory=TrainConfig)
     extent: tuple[float, float] | None = None
     rescue: str = "budget"
+    observe_travel: bool = False
     repair: bool = True
+    #: Reorder each robot's victims by 2-opt (stations re-inserted) after the rollout; the assignment of
+    #: victims to robots stays the policy's. The raw rollout's cost is kept in info["raw_cost"].
+    polish: bool = False
     warm_start: bool = True
     fine_tune_steps: int = 30_000
     fine_tune_eps: float = 0.3
@@ -507,7 +642,8 @@ class DQNAllocator:
         self.name = "mhdqn" if self.multi_head else "dqn"
 
     def make_env(self, problem: AllocationProblem, seed: int) -> AllocationEnv:
-        cfg = EnvConfig(b_re=problem.b_re, full_energy=problem.full_energy, rescue=self.rescue)
+        cfg = EnvConfig(b_re=problem.b_re, full_energy=problem.full_energy, rescue=self.rescue,
+                        observe_travel=self.observe_travel)
         return AllocationEnv(problem.victims, problem.stations, problem.n_robots, n_envs=self.config.n_envs,
                              config=cfg, cost=problem.cost, extent=self.extent,
                              rescue_costs=problem.rescue_vector()[: problem.n_victims],
@@ -536,6 +672,10 @@ class DQNAllocator:
         assert self.trainer is not None
         alloc = rollout(self.trainer, problem, repair=self.repair)
         alloc.algorithm = self.name
+        alloc.info["raw_cost"] = alloc.total_cost
+        alloc.info["raw_sequences"] = [list(sq) for sq in alloc.sequences]
+        if self.polish:
+            polish_routes(problem, alloc)
         alloc.info.update({"train_s": result.wall_s, "env_steps": result.env_steps, "updates": result.updates,
                            "episodes": len(result.history), "total_s": time.perf_counter() - t0,
                            "config": asdict(self.trainer.cfg)})

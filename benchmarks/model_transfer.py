@@ -1,0 +1,428 @@
+"""Model transfer throughput, printed as JSON: goodput on an emulated link, and chunk transport on loopback.
+
+    .venv/bin/python benchmarks/model_transfer.py [--quick] [--repeats 3] [--bandwidths 250,1000]
+
+Both parts run in this one process against a Zenoh router in router mode on a free 127.0.0.1 port,
+with a robot-role and an AP-role `ZenohBus` (shared memory off, multicast scouting off).
+
+goodput: a CCQ-sized model (137,224 weights: 3 x 256 hidden, 13 inputs) is uploaded with
+`ModelUploader` over the wireless link emulated at each bandwidth (no loss, no latency, token-bucket
+depth 2 KiB so the initial burst does not inflate the rate) and rebuilt by `ModelReceiver`.
+goodput = blob bytes * 8 / (last chunk handled at the AP - first send), reported against the emulated
+bandwidth; link_utilisation counts every message byte (chunk headers and the manifest too).
+
+chunk transport: the emulator off (pass-through), a larger model (--loopback-weights, fp32) uploaded
+in chunks of each --chunk-sizes, from the first put to the last chunk handled by the AP's receiver (a
+consumer thread plays the AP's role loop: inbox -> handle), against raw `session.put`s of the same
+payload sizes to a subscriber that only takes the bytes, in the same process. Medians over repeats.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import queue
+import socket
+import statistics
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from common.config import MissionConfig, load_config
+from common.transport import ZenohBus
+from common.zenoh_cli import ZenohOptions, open_session
+from edge.model_receiver import ModelReceiver
+from robot.model_upload import ModelUploader
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def ccq_shaped(n_in: int = 13, hidden: int = 256, layers: int = 3, seed: int = 0) -> dict[str, np.ndarray]:
+    """Random weights with the CCQ network's names and shapes."""
+    rng = np.random.default_rng(seed)
+    dims = [n_in] + [hidden] * layers
+    out: dict[str, np.ndarray] = {}
+    for i in range(layers):
+        out[f"fc{i + 1}.weight"] = rng.normal(0, 0.1, (dims[i + 1], dims[i])).astype(np.float32)
+        out[f"fc{i + 1}.bias"] = rng.normal(0, 0.1, dims[i + 1]).astype(np.float32)
+    out["out.weight"] = rng.normal(0, 0.1, (8, hidden)).astype(np.float32)
+    out["out.bias"] = rng.normal(0, 0.1, 8).astype(np.float32)
+    return out
+
+
+@contextmanager
+def _pair(endpoint: str, overrides: list[str]) -> Iterator[tuple[MissionConfig, ZenohBus, ZenohBus]]:
+    cfg = load_config(overrides=[f"mission='b{uuid.uuid4().hex[:8]}'", "robots=1", *overrides])
+    opts = ZenohOptions(connect=[endpoint])
+    robot = ZenohBus(cfg, "robot", 0, opts)
+    ap = ZenohBus(cfg, "ap", 0, opts)
+    try:
+        yield cfg, robot, ap
+    finally:
+        robot.close()
+        ap.close()
+
+
+class _APLoop:
+    """The AP's role loop in a thread: inbox -> receiver.handle; records when a model is complete."""
+
+    def __init__(self, rx: ModelReceiver, bus: ZenohBus) -> None:
+        self.rx, self.bus = rx, bus
+        self.done: queue.Queue[tuple[int, float]] = queue.Queue()
+        self._want: int | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def expect(self, version: int) -> None:
+        self._want = version
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                item = self.bus.inbox.get(timeout=0.05)
+            except queue.Empty:
+                continue
+            self.rx.handle(item)
+            want = self._want
+            if want is not None and self.rx.is_complete(0, want):
+                self.done.put((want, time.monotonic()))
+                self._want = None
+                self.rx.poll()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+
+
+def _wait_route(robot: ZenohBus, ap: ZenohBus) -> None:
+    """Return once the robot's puts reach the AP's subscribers (declared before this call)."""
+    heard = threading.Event()
+    key = f"{ap.keys.root}/probe"
+    sub = ap.session.declare_subscriber(key, lambda _s: heard.set())
+    deadline = time.monotonic() + 10
+    while not heard.is_set():
+        if time.monotonic() > deadline:
+            raise RuntimeError("the AP never heard the robot")
+        robot.session.put(key, b"x")
+        time.sleep(0.02)
+    sub.undeclare()
+
+
+def goodput(endpoint: str, bandwidth_kbps: float, codec: str, repeats: int) -> dict[str, Any]:
+    tensors = ccq_shaped()
+    overrides = [f"links.wireless.bandwidth_kbps={bandwidth_kbps}", "links.wireless.burst_bytes=2048",
+                 f"model.codec='{codec}'"]
+    results = []
+    with _pair(endpoint, overrides) as (cfg, robot, ap):
+        rx = ModelReceiver(ap, cfg.model, settle_s=30.0)
+        rx.subscribe()
+        _wait_route(robot, ap)
+        loop = _APLoop(rx, ap)
+        up = ModelUploader(robot, 0, cfg.model)
+        try:
+            for version in range(1, repeats + 1):
+                time.sleep(0.3)  # let the token bucket refill between uploads, as between real checkpoints
+                loop.expect(version)
+                t0 = time.monotonic()
+                summary = up.upload(tensors, version)
+                _, t_end = loop.done.get(timeout=120)
+                elapsed = t_end - (t0 + summary["encode_s"])
+                results.append((summary, elapsed))
+        finally:
+            loop.stop()
+            up.close()
+    summary = results[0][0]
+    secs = [e for _, e in results]
+    med = statistics.median(secs)
+    goodput_kbps = summary["bytes"] * 8 / 1000 / med
+    return {
+        "bandwidth_kbps": bandwidth_kbps, "codec": codec, "blob_bytes": summary["bytes"],
+        "wire_bytes": summary["wire_bytes"], "chunks": summary["chunks"], "seconds": [round(s, 3) for s in secs],
+        "median_s": round(med, 3), "ideal_s": round(summary["wire_bytes"] * 8 / 1000 / bandwidth_kbps, 3),
+        "goodput_kbps": round(goodput_kbps, 1), "goodput_ratio": round(goodput_kbps / bandwidth_kbps, 4),
+        "link_utilisation": round(summary["wire_bytes"] * 8 / 1000 / med / bandwidth_kbps, 4),
+    }
+
+
+def _raw_puts(robot: ZenohBus, ap: ZenohBus, sizes: list[int], root: str) -> float:
+    """Seconds from the first raw put to the last delivery of payloads of `sizes` (one key per message)."""
+    n = len(sizes)
+    got = [0]
+    done = threading.Event()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        sample.payload.to_bytes()  # a receiver needs the bytes at least
+        got[0] += 1
+        if got[0] == n:
+            done.set()
+
+    sub = ap.session.declare_subscriber(f"{root}/**", on_sample)
+    _wait_route_key(robot, ap, f"{root}-probe")  # outside root/**: the count stays clean
+    payloads = [bytes(s) for s in sizes]
+    keys = [f"{root}/{i}" for i in range(n)]
+    put = robot.session.put
+    block = zenoh.CongestionControl.BLOCK
+    t0 = time.monotonic()
+    for k, p in zip(keys, payloads, strict=True):
+        put(k, p, congestion_control=block)
+    if not done.wait(60):
+        raise RuntimeError(f"raw puts: {got[0]} of {n} arrived")
+    elapsed = time.monotonic() - t0
+    sub.undeclare()
+    return elapsed
+
+
+def _wait_route_key(robot: ZenohBus, ap: ZenohBus, key: str) -> None:
+    # Declared after the caller's subscriber on the same session: once this one hears, so does that one.
+    heard = threading.Event()
+    sub = ap.session.declare_subscriber(key, lambda _s: heard.set())
+    deadline = time.monotonic() + 10
+    while not heard.is_set():
+        if time.monotonic() > deadline:
+            raise RuntimeError("the AP never heard the robot")
+        robot.session.put(key, b"x")
+        time.sleep(0.02)
+    sub.undeclare()
+
+
+def chunk_transport(endpoint: str, chunk_bytes: int, n_weights: int, repeats: int) -> dict[str, Any]:
+    rng = np.random.default_rng(1)
+    tensors = {"w": rng.normal(0, 0.1, n_weights).astype(np.float32)}
+    ours, raw = [], []
+    with _pair(endpoint, ["links.wireless.enabled=false", "model.codec='fp32'",
+                          f"model.chunk_bytes={chunk_bytes}"]) as (cfg, robot, ap):
+        rx = ModelReceiver(ap, cfg.model, settle_s=30.0)
+        rx.subscribe()
+        _wait_route(robot, ap)
+        loop = _APLoop(rx, ap)
+        up = ModelUploader(robot, 0, cfg.model)
+        sizes: list[int] = []
+        try:
+            for version in range(1, repeats + 1):
+                loop.expect(version)
+                t0 = time.monotonic()
+                summary = up.upload(tensors, version)
+                _, t_end = loop.done.get(timeout=60)
+                ours.append(t_end - (t0 + summary["encode_s"]))
+                wire_bytes = summary["wire_bytes"]
+                if not sizes:
+                    # the same message sizes as the upload: the manifest, then each chunk
+                    per = summary["wire_bytes"] - summary["manifest_bytes"]
+                    n = summary["chunks"]
+                    sizes = [summary["manifest_bytes"]] + [per // n] * n
+                rx.models.clear()  # keep memory flat over repeats
+                # raw puts in between, so both see the same machine load
+                raw.append(_raw_puts(robot, ap, sizes, f"{robot.keys.root}/raw{version}"))
+        finally:
+            loop.stop()
+            up.close()
+    ours_s, raw_s = statistics.median(ours), statistics.median(raw)
+    return {
+        "chunk_bytes": chunk_bytes, "messages": len(sizes), "bytes": wire_bytes,
+        "ours_MBps": round(wire_bytes / ours_s / 1e6, 2), "raw_MBps": round(sum(sizes) / raw_s / 1e6, 2),
+        "ours_us_per_chunk": round(ours_s / len(sizes) * 1e6, 2), "raw_us_per_put": round(raw_s / len(sizes) * 1e6, 2),
+        "ratio": round((wire_bytes / ours_s) / (sum(sizes) / raw_s), 4),
+    }
+
+
+# --------------------------------------------------------------------------- AP in its own process
+
+def ap_sink(endpoint: str, mission: str, chunk_bytes: int) -> int:
+    """The AP side in a child process (robots and APs are separate processes in bjot): reads commands on
+    stdin, prints JSON events. `{"model": V}` arms for model version V, `{"raw": N, "root": R}` for N raw
+    messages under R/; each reports `{"done": monotonic time}` (one clock for every process of a host)."""
+    cfg = load_config(overrides=[f"mission='{mission}'", "robots=1", "links.wireless.enabled=false",
+                                 "model.codec='fp32'", f"model.chunk_bytes={chunk_bytes}"])
+    bus = ZenohBus(cfg, "ap", 0, ZenohOptions(connect=[endpoint]))
+    rx = ModelReceiver(bus, cfg.model, settle_s=30.0)
+    rx.subscribe()
+    raw_count = [0, -1]  # received, wanted
+
+    def on_raw(sample: zenoh.Sample) -> None:
+        sample.payload.to_bytes()  # a receiver needs the bytes at least
+        raw_count[0] += 1
+        if raw_count[0] == raw_count[1]:
+            print(json.dumps({"done": time.monotonic()}), flush=True)
+
+    raw_sub = bus.session.declare_subscriber(f"{bus.keys.root}/raw/**", on_raw)
+    heard = threading.Event()
+    probe = bus.session.declare_subscriber(f"{bus.keys.root}/probe", lambda _s: heard.set())
+    print(json.dumps({"event": "ready"}), flush=True)
+    heard.wait(30)
+    probe.undeclare()
+    print(json.dumps({"event": "heard"}), flush=True)
+    want: list[int | None] = [None]
+    stop = threading.Event()
+
+    def commands() -> None:
+        for line in sys.stdin:
+            cmd = json.loads(line)
+            if "model" in cmd:
+                want[0] = int(cmd["model"])
+            elif "raw" in cmd:
+                raw_count[:] = [0, int(cmd["raw"])]
+            print(json.dumps({"event": "armed"}), flush=True)
+        stop.set()
+
+    threading.Thread(target=commands, daemon=True).start()
+    while not stop.is_set():  # the AP's role loop: inbox -> handle
+        try:
+            item = bus.inbox.get(timeout=0.05)
+        except queue.Empty:
+            continue
+        rx.handle(item)
+        v = want[0]
+        if v is not None and rx.is_complete(0, v):
+            print(json.dumps({"done": time.monotonic()}), flush=True)
+            want[0] = None
+            rx.poll()
+            rx.models.clear()
+    raw_sub.undeclare()
+    rx.close()
+    bus.close()
+    return 0
+
+
+class _Child:
+    def __init__(self, endpoint: str, mission: str, chunk_bytes: int) -> None:
+        self.proc = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--ap-sink", endpoint, mission,
+                                      str(chunk_bytes)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                                     cwd=str(Path(__file__).resolve().parents[1]))
+
+    def read(self) -> dict[str, Any]:
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline()
+        if not line:
+            raise RuntimeError("the AP process ended early")
+        return json.loads(line)
+
+    def send(self, cmd: dict[str, Any]) -> None:
+        assert self.proc.stdin is not None
+        self.proc.stdin.write(json.dumps(cmd) + "\n")
+        self.proc.stdin.flush()
+        if self.read().get("event") != "armed":
+            raise RuntimeError("the AP process did not arm")
+
+    def close(self) -> None:
+        if self.proc.stdin is not None:
+            self.proc.stdin.close()
+        try:
+            self.proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+
+def chunk_transport_processes(endpoint: str, chunk_bytes: int, n_weights: int, repeats: int) -> dict[str, Any]:
+    """As `chunk_transport`, with the AP in its own process (the raw subscriber there too)."""
+    mission = f"x{uuid.uuid4().hex[:8]}"
+    cfg = load_config(overrides=[f"mission='{mission}'", "robots=1", "links.wireless.enabled=false",
+                                 "model.codec='fp32'", f"model.chunk_bytes={chunk_bytes}"])
+    robot = ZenohBus(cfg, "robot", 0, ZenohOptions(connect=[endpoint]))
+    child = _Child(endpoint, mission, chunk_bytes)
+    ours, raw = [], []
+    try:
+        if child.read().get("event") != "ready":
+            raise RuntimeError("the AP process did not start")
+        heard = threading.Event()
+
+        def probe() -> None:
+            while not heard.is_set():
+                robot.session.put(f"{robot.keys.root}/probe", b"x")
+                time.sleep(0.02)
+
+        threading.Thread(target=probe, daemon=True).start()
+        event = child.read()
+        heard.set()
+        if event.get("event") != "heard":
+            raise RuntimeError(f"unexpected {event}")
+        rng = np.random.default_rng(1)
+        tensors = {"w": rng.normal(0, 0.1, n_weights).astype(np.float32)}
+        up = ModelUploader(robot, 0, cfg.model)
+        sizes: list[int] = []
+        put = robot.session.put
+        block = zenoh.CongestionControl.BLOCK
+        for version in range(1, repeats + 1):
+            child.send({"model": version})
+            t0 = time.monotonic()
+            summary = up.upload(tensors, version)
+            ours.append(child.read()["done"] - (t0 + summary["encode_s"]))
+            if not sizes:
+                per = summary["wire_bytes"] - summary["manifest_bytes"]
+                sizes = [summary["manifest_bytes"]] + [per // summary["chunks"]] * summary["chunks"]
+                payloads = [bytes(n) for n in sizes]
+            keys = [f"{robot.keys.root}/raw/{version}/{i}" for i in range(len(sizes))]
+            child.send({"raw": len(sizes)})
+            t0 = time.monotonic()
+            for k, payload in zip(keys, payloads, strict=True):
+                put(k, payload, congestion_control=block)
+            raw.append(child.read()["done"] - t0)
+        up.close()
+    finally:
+        child.close()
+        robot.close()
+    ours_s, raw_s = statistics.median(ours), statistics.median(raw)
+    total = sum(sizes)
+    return {
+        "chunk_bytes": chunk_bytes, "messages": len(sizes), "bytes": total,
+        "ours_MBps": round(total / ours_s / 1e6, 2), "raw_MBps": round(total / raw_s / 1e6, 2),
+        "ours_us_per_chunk": round(ours_s / len(sizes) * 1e6, 2), "raw_us_per_put": round(raw_s / len(sizes) * 1e6, 2),
+        "ratio": round(raw_s / ours_s, 4),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="1 repeat, int8 only, fewer sizes")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--bandwidths", default="250,1000", help="kbit/s, comma-separated")
+    ap.add_argument("--codecs", default="int8,fp32")
+    ap.add_argument("--chunk-sizes", default="1024,4096,16384,60000")
+    ap.add_argument("--loopback-weights", type=int, default=1_000_000, help="fp32 weights of the loopback model")
+    ap.add_argument("--loopback-repeats", type=int, default=5)
+    ap.add_argument("--ap-sink", nargs=3, metavar=("ENDPOINT", "MISSION", "CHUNK"), help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.ap_sink:
+        return ap_sink(args.ap_sink[0], args.ap_sink[1], int(args.ap_sink[2]))
+    repeats = 1 if args.quick else args.repeats
+    codecs = ["int8"] if args.quick else args.codecs.split(",")
+    sizes = [1024, 16384] if args.quick else [int(s) for s in args.chunk_sizes.split(",")]
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    router = open_session(ZenohOptions(mode="router", connect=[], listen=[endpoint]))
+    try:
+        rows = [goodput(endpoint, float(bw), codec, repeats)
+                for bw in args.bandwidths.split(",") for codec in codecs]
+        n_loop = 2 if args.quick else args.loopback_repeats
+        procs = [chunk_transport_processes(endpoint, s, args.loopback_weights, n_loop) for s in sizes]
+        loop = [chunk_transport(endpoint, s, args.loopback_weights, n_loop) for s in sizes]
+    finally:
+        router.close()
+    out = {
+        "goodput": rows,
+        "goodput_ratio_min": min(r["goodput_ratio"] for r in rows),
+        "chunk_transport": procs,
+        "chunk_transport_ratio": {str(r["chunk_bytes"]): r["ratio"] for r in procs},
+        "chunk_transport_one_process": loop,
+        "chunk_transport_one_process_ratio": {str(r["chunk_bytes"]): r["ratio"] for r in loop},
+        "targets": {"goodput_ratio": 0.9, "chunk_transport_ratio": 0.8},
+    }
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

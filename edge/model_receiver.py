@@ -1,0 +1,414 @@
+"""AP side of model transfer (DESIGN §5): reassemble robots' CCQ models, repair them, report how.
+
+The AP's role thread feeds every inbound manifest and chunk to `ModelReceiver.handle`; per (robot,
+version) a `common.chunks.ModelAssembler` collects them. `poll(now, peers_of)` finishes a model when
+all its data chunks are in, when its chunks went quiet for `settle_s`, or when a newer version of
+the same robot started: first the manifest is fetched by query if it never came, then
+`common.chunks.recover` fills what is missing in the configured order:
+
+- retransmit: a query on the chunk key with a `RepairRequest` (the missing indices), up to
+  `retransmit_attempts` times and `retransmit_attempts * retransmit_timeout_s` in all, only while the
+  link is up;
+- fec: zfec parity, when the robot sent it;
+- peer_mean: the mean of the same weight range over the other robots' received models (`peers_of`);
+- fallback: the last copy held of that robot's model, else the initial model the AP was given.
+
+Chunks that cannot belong to an open model are counted, never used: unknown robot, stale (a version
+older than the robot's newest), late (after the model was finished), CRC failure, key mismatch.
+
+CRC failures: `ZenohBus._on_sample` counts a message that fails to decode as malformed and drops it,
+so the chunk's identity is lost. `subscribe()` therefore declares this receiver's own subscriber on
+the model keys; its callback decodes like the transport (same meter counts) but queues a
+`ChunkCrcError` into the inbox too, so the role thread can count the failure on its model.
+
+Finishing blocks the calling thread for at most the retransmission budget (the AP's loop).
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import time
+from collections import Counter
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from common import wire
+from common.chunks import (
+    ModelAssembler,
+    ModelRecoveryError,
+    RecoveryReport,
+    chunk_byte_length,
+    flatten_tensors,
+    recover,
+    weight_rmse,
+)
+from common.config import ModelConfig
+from common.transport import Inbound, ZenohBus
+from robot.model_upload import load_original
+
+log = logging.getLogger("bjot.model_receiver")
+
+#: How long a model's chunks may stay quiet before the AP repairs and finishes it.
+DEFAULT_SETTLE_S = 2.0
+
+PeersOf = Callable[[int], Sequence[np.ndarray]]
+
+
+@dataclass
+class ReceivedModel:
+    """One finished model: its tensors, the report.json `models` entry, and timings (seconds)."""
+
+    robot_id: int
+    version: int
+    tensors: dict[str, np.ndarray]
+    report: dict[str, Any]
+    timings: dict[str, float]
+    flat: np.ndarray  # float64, manifest order: what peer_mean and fallback use for later models
+
+    @property
+    def exact(self) -> bool:
+        """Byte-identical to what the robot sent (hash verified)."""
+        return bool(self.report.get("hash_verified"))
+
+
+@dataclass
+class _Slot:
+    assembler: ModelAssembler
+    opened_at: float
+    first_at: float | None = None
+    last_at: float | None = None
+    superseded: bool = False
+
+
+@dataclass
+class _Held:
+    version: int
+    flat: np.ndarray
+    names: tuple[str, ...] = field(default_factory=tuple)
+
+
+def _key_identity(key: str) -> tuple[int, int, str] | None:
+    """(robot, version, leaf) from ``.../robot/<rid>/model/<ver>/<leaf>``, or None for another shape."""
+    parts = key.split("/")
+    if len(parts) < 5 or parts[-5] != "robot" or parts[-3] != "model":
+        return None
+    try:
+        return int(parts[-4]), int(parts[-2]), parts[-1]
+    except ValueError:
+        return None
+
+
+class ModelReceiver:
+    """Reassembles, repairs and reports the models robots upload to this AP."""
+
+    def __init__(self, bus: ZenohBus, cfg: ModelConfig, robots: Iterable[int] | None = None, *,
+                 initial: Mapping[str, np.ndarray] | None = None, output_dir: str | Path | None = None,
+                 settle_s: float = DEFAULT_SETTLE_S, sender_role: str = "robot",
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.bus = bus
+        self.cfg = cfg
+        self.keys = bus.keys
+        self.robots: set[int] = set(range(bus.cfg.robots) if robots is None else robots)
+        self.initial = dict(initial) if initial is not None else None
+        self.output_dir = output_dir
+        self.settle_s = settle_s
+        self.clock = clock
+        #: the link the chunks come over (recovered bytes are counted on it) and the one queries go over
+        self.link = bus.cfg.link_for(sender_role, bus.role)
+        self.query_link = bus.cfg.link_for(bus.role, sender_role)
+        self.counts: Counter[str] = Counter()
+        self.models: list[ReceivedModel] = []
+        self.failures: list[dict[str, Any]] = []
+        self._slots: dict[tuple[int, int], _Slot] = {}
+        self._newest: dict[int, int] = {}  # robot -> newest version seen (open or finished)
+        self._held: dict[int, _Held] = {}  # robot -> last finished model
+        self._subscriber: Any = None
+
+    # ----------------------------------------------------------------- configuration
+
+    def set_robots(self, robots: Iterable[int]) -> None:
+        """The robots whose models this AP takes (its group); others count as unknown_robot."""
+        self.robots = {int(r) for r in robots}
+
+    def subscribe(self) -> None:
+        """Declare this receiver's subscriber on every robot's model keys (instead of `bus.subscribe`)."""
+        if self._subscriber is None:
+            expr = f"{self.keys.root}/robot/*/model/**"
+            self._subscriber = self.bus.session.declare_subscriber(expr, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        # Zenoh callback thread: decode and queue only; the role thread does the bookkeeping.
+        key = str(sample.key_expr)
+        data = sample.payload.to_bytes()
+        msg_type = "model_manifest" if key.endswith("/manifest") else "model_chunk"
+        try:
+            message: Any = wire.decode(data)
+        except wire.ChunkCrcError as e:
+            self.bus.meter.count_malformed(msg_type, len(data))
+            message = e
+        except wire.WireError as e:
+            self.bus.meter.count_malformed(msg_type, len(data))
+            log.debug("dropped malformed model message on %s (%d bytes): %s", key, len(data), e)
+            return
+        else:
+            self.bus.meter.count_received(wire.message_type_name(message), len(data))
+        try:
+            self.bus.inbox.put_nowait(Inbound(key, message))
+        except queue.Full:
+            self.bus.meter.count_malformed("inbox_overflow", 0)
+
+    def close(self) -> None:
+        if self._subscriber is not None:
+            try:
+                self._subscriber.undeclare()
+            except Exception:  # gone with the session already
+                pass
+            self._subscriber = None
+
+    # ----------------------------------------------------------------- inbound
+
+    def handle(self, item: Any, now: float | None = None) -> bool:
+        """Take a manifest, a chunk or a ChunkCrcError (an `Inbound` or the bare message); False for others."""
+        key = item.key if isinstance(item, Inbound) else None
+        msg = item.message if isinstance(item, Inbound) else item
+        if isinstance(msg, wire.ChunkCrcError):
+            self._on_crc(msg)
+            return True
+        if not isinstance(msg, wire.ModelManifest | wire.ModelChunk):
+            return False
+        now = self.clock() if now is None else now
+        if key is not None:
+            ident = _key_identity(key)
+            leaf_ok = ident is not None and (
+                ident[2] == "manifest" if isinstance(msg, wire.ModelManifest) else ident[2] == str(msg.chunk_index))
+            if ident is None or not leaf_ok or ident[:2] != (msg.robot_id, msg.model_version):
+                self.counts["key_mismatch"] += 1  # fields and key disagree: trust neither
+                return True
+        slot = self._slot_for(msg.robot_id, msg.model_version, now)
+        if slot is None:
+            return True
+        if isinstance(msg, wire.ModelManifest):
+            slot.assembler.add_manifest(msg)
+        else:
+            slot.assembler.add_chunk(msg)
+            slot.first_at = now if slot.first_at is None else slot.first_at
+        slot.last_at = now
+        return True
+
+    def expect(self, robot_id: int, version: int, now: float | None = None) -> bool:
+        """Open a model the robot says it sent (e.g. on its model_sent event), so that even a model whose
+        every message was lost is fetched by query when it settles. False if it is not one to wait for."""
+        return self._slot_for(int(robot_id), int(version), self.clock() if now is None else now, quiet=True) \
+            is not None
+
+    def _slot_for(self, rid: int, ver: int, now: float, quiet: bool = False) -> _Slot | None:
+        if rid not in self.robots:
+            if not quiet:
+                self.counts["unknown_robot"] += 1
+            return None
+        slot = self._slots.get((rid, ver))
+        if slot is not None:
+            return slot
+        newest = self._newest.get(rid, -1)
+        if ver < newest:
+            if not quiet:
+                self.counts["stale"] += 1
+            return None
+        if ver == newest:  # seen before and no longer open: it was finished
+            if not quiet:
+                self.counts["late"] += 1
+            return None
+        for (r, _), other in self._slots.items():
+            if r == rid:
+                other.superseded = True  # finish it at the next poll: the robot moved on
+        self._newest[rid] = ver
+        slot = _Slot(ModelAssembler(rid, ver), opened_at=now, last_at=now)
+        self._slots[(rid, ver)] = slot
+        return slot
+
+    def _on_crc(self, err: wire.ChunkCrcError) -> None:
+        self.counts["crc_failure"] += 1
+        slot = self._slots.get((err.robot_id, err.model_version))
+        if slot is not None:  # the ids are untrusted: count it on the model, never open one for it
+            slot.assembler.count_crc_failure(err)
+
+    # ----------------------------------------------------------------- finishing
+
+    def is_complete(self, robot_id: int, version: int) -> bool:
+        """Whether every data chunk of an open model has arrived (it finishes at the next poll)."""
+        slot = self._slots.get((robot_id, version))
+        return slot is not None and slot.assembler.complete
+
+    @property
+    def open_models(self) -> list[tuple[int, int]]:
+        """(robot, version) of the models still being received."""
+        return sorted(self._slots)
+
+    def poll(self, now: float | None = None, peers_of: PeersOf | None = None) -> list[ReceivedModel]:
+        """Finish every model that is complete, quiet for settle_s, or superseded; returns those rebuilt.
+
+        `peers_of(robot)` gives the flattened weights of the same group's other robots' received models
+        (default: the last model held of every other robot this receiver takes). Failures go to
+        `self.failures`."""
+        now = self.clock() if now is None else now
+        ready = [key for key, s in self._slots.items()
+                 if s.superseded or s.assembler.complete or now - (s.last_at or s.opened_at) >= self.settle_s]
+        out = []
+        for key in sorted(ready):
+            slot = self._slots.pop(key)
+            model = self._finish(slot, peers_of)
+            if model is not None:
+                out.append(model)
+        return out
+
+    def peers(self, robot_id: int, group: Iterable[int] | None = None) -> list[np.ndarray]:
+        """Flattened weights of the last model held of each robot in `group` (default: all taken) but `robot_id`."""
+        members = self.robots if group is None else set(group)
+        return [h.flat for r, h in sorted(self._held.items()) if r != robot_id and r in members]
+
+    def held(self, robot_id: int) -> ReceivedModel | None:
+        """The last finished model of a robot."""
+        for m in reversed(self.models):
+            if m.robot_id == robot_id:
+                return m
+        return None
+
+    def _finish(self, slot: _Slot, peers_of: PeersOf | None) -> ReceivedModel | None:
+        asm = slot.assembler
+        rid, ver = asm.robot_id, asm.model_version
+        t0 = self.clock()
+        if asm.manifest is None:
+            self._fetch_manifest(asm)
+        m = asm.manifest
+        if m is None:
+            return self._fail(asm, "the manifest never arrived and could not be fetched")
+        peers = list(peers_of(rid)) if peers_of is not None else self.peers(rid)
+        fallback = self._fallback(rid, m)
+        repair = self._repairer(asm) if "retransmit" in self.cfg.recovery else None
+        try:
+            tensors, report = recover(asm, self.cfg.recovery, peers=peers, fallback=fallback, repair=repair)
+        except ModelRecoveryError as e:
+            return self._fail(asm, str(e), e.report)
+        t1 = self.clock()
+        original = load_original(self.output_dir, rid, ver)
+        if original is not None:
+            try:
+                report.weight_rmse = weight_rmse(tensors, original)
+            except (KeyError, ValueError) as e:
+                log.warning("robot %d v%d: original weights do not match the model: %s", rid, ver, e)
+        self._count_recovered(report, m)
+        flat = flatten_tensors(tensors, m)
+        self._held[rid] = _Held(ver, flat, tuple(t.name for t in m.tensors))
+        timings = {
+            "transfer_s": (slot.last_at or t0) - (slot.first_at or slot.opened_at),
+            "wait_s": t0 - (slot.last_at or slot.opened_at),
+            "recovery_s": t1 - t0,
+            "age_s": max(0.0, time.time() - m.source_time),
+        }
+        model = ReceivedModel(rid, ver, tensors, report.to_dict(), {k: round(v, 6) for k, v in timings.items()}, flat)
+        self.models.append(model)
+        self.counts["models"] += 1
+        self.counts["models_exact"] += int(report.hash_verified)
+        log.info("AP: model of robot %d v%d: %d/%d chunks lost, filled %s, rmse %s", rid, ver, report.lost,
+                 report.chunks, {k: v for k, v in report.filled.items() if v}, report.weight_rmse)
+        return model
+
+    def _fail(self, asm: ModelAssembler, reason: str, report: RecoveryReport | None = None) -> None:
+        self.counts["models_failed"] += 1
+        entry: dict[str, Any] = {"robot": asm.robot_id, "version": asm.model_version, "error": reason,
+                                 "counts": dict(asm.counts)}
+        if report is not None:
+            entry["report"] = report.to_dict()
+        self.failures.append(entry)
+        log.warning("AP: model of robot %d v%d not rebuilt: %s", asm.robot_id, asm.model_version, reason)
+
+    def _fallback(self, rid: int, m: wire.ModelManifest) -> np.ndarray | None:
+        names = tuple(t.name for t in m.tensors)
+        held = self._held.get(rid)
+        if held is not None and held.names == names and held.flat.size == m.n_elements:
+            return held.flat
+        if self.initial is not None:
+            try:
+                flat = flatten_tensors(self.initial, m)
+            except KeyError:
+                return None
+            return flat if flat.size == m.n_elements else None
+        return None
+
+    def _count_recovered(self, report: RecoveryReport, m: wire.ModelManifest) -> None:
+        # One recovered message per filled chunk, with the payload bytes it stands for.
+        for index, method in sorted(report.filled_by.items()):
+            self.bus.meter.count_recovered(self.link, "model_chunk", chunk_byte_length(m, index), method)
+
+    # ----------------------------------------------------------------- queries
+
+    def _budget(self) -> tuple[int, float]:
+        attempts = max(0, self.cfg.retransmit_attempts)
+        return attempts, attempts * self.cfg.retransmit_timeout_s
+
+    def _link_up(self, deadline: float) -> bool:
+        """Whether the link is up now, waiting for it until `deadline` at most."""
+        emu = self.bus.emulator(self.query_link)
+        if emu.is_up():
+            return True
+        return emu.wait_until_up(max(0.0, deadline - self.clock()))
+
+    def _fetch_manifest(self, asm: ModelAssembler) -> None:
+        attempts, budget = self._budget()
+        deadline = self.clock() + max(budget, self.cfg.retransmit_timeout_s)
+        key = self.keys.model_manifest(asm.robot_id, asm.model_version)
+        for _ in range(max(1, attempts)):
+            left = deadline - self.clock()
+            if left <= 0 or not self._link_up(deadline):
+                return
+            self.counts["manifest_queries"] += 1
+            for reply in self.bus.query(key, None, timeout=min(self.cfg.retransmit_timeout_s, left)):
+                if isinstance(reply.message, wire.ModelManifest):
+                    asm.add_manifest(reply.message)
+            if asm.manifest is not None:
+                return
+
+    def _repairer(self, asm: ModelAssembler) -> Callable[[list[int]], list[wire.ModelChunk]]:
+        def repair(missing: list[int]) -> list[wire.ModelChunk]:
+            attempts, budget = self._budget()
+            deadline = self.clock() + budget
+            key = self.keys.model_chunk(asm.robot_id, asm.model_version, "*")
+            want = set(missing)
+            for _ in range(attempts):
+                want -= asm.data.keys()
+                left = deadline - self.clock()
+                if not want or left <= 0 or not self._link_up(deadline):
+                    break
+                req = wire.RepairRequest(robot_id=asm.robot_id, model_version=asm.model_version,
+                                         missing=np.array(sorted(want), dtype=np.uint16))
+                self.counts["repair_queries"] += 1
+                replies = self.bus.query(key, req, timeout=min(self.cfg.retransmit_timeout_s, left))
+                for reply in replies:
+                    if isinstance(reply.message, wire.ModelChunk):
+                        self.counts["repair_replies"] += 1
+                        asm.add_chunk(reply.message)  # the assembler checks identity, range, length
+            return []  # added to the assembler already; recover() sees them there
+
+        return repair
+
+    # ----------------------------------------------------------------- report
+
+    def report_entries(self) -> list[dict[str, Any]]:
+        """The report.json `models` list (models rebuilt; failures are in `self.failures`)."""
+        return [m.report for m in self.models]
+
+    def counters(self) -> dict[str, Any]:
+        """Receiver counts plus every finished model's assembler counts, for the AP's counters()."""
+        chunks: Counter[str] = Counter()
+        for m in self.models:
+            chunks.update(m.report.get("counts", {}))
+        for f in self.failures:
+            chunks.update(f.get("counts", {}))
+        return {"receiver": dict(self.counts), "chunks": dict(chunks), "open": len(self._slots),
+                "failures": self.failures}

@@ -1,0 +1,427 @@
+"""CCQ experiments of the paper (Fig. 5a, 5b, 5c, 6): each writes DIR/NAME.csv, DIR/NAME.png and DIR/NAME.json.
+
+- fig5a: CCQ reward per step vs episode during training from scratch, N_r = 4, 6, 8 robots
+  learning together, with the 63.2 straight-line bound (paper §IV-C).
+- fig5b: CCQ / A* path length on maps never used in training (several kinds and sizes, or the
+  user's --map files), for ccq, ccq-memory and A* replanning; success rates beside them.
+- fig5c: exploration steps: steps walked by CCQ against A* executed by a robot that must walk to
+  every cell A* expands (no teleportation) and against A* replanning on the sensed map.
+- fig6: trajectories of robots to their targets over one map.
+
+The JSON beside each CSV holds the summary numbers quoted in docs/ccq.md. Computation is pure;
+only the `_write_*` helpers and the `run_*` entry points touch files.
+"""
+
+from __future__ import annotations
+
+import csv
+import heapq
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from common.world import MOVE_COSTS, MOVES, distance_field, generate_map, load_map, octile, place_pois
+from robot.ccq_pathfinder import DEFAULT_CHECKPOINTS, Episode, make_pathfinder, simulate
+from robot.envs import MapBank, sample_task
+from robot.train_ccq import EVAL_SEED_OFFSET, TrainConfig, train
+
+PATHFINDER_NAMES = ("ccq", "ccq-memory", "astar-replan")
+#: The paper's bound on the mean reward per step of a straight-line approach: 100 (1 - 1/e).
+STRAIGHT_LINE_BOUND = 100.0 * (1.0 - math.exp(-1.0))
+
+
+# --------------------------------------------------------------------------- A* executed by a walking robot
+
+
+@dataclass
+class AStarWalk:
+    """Full-map A* as a map-less robot would have to run it: it walks to every cell it expands."""
+
+    optimal_length: float
+    expanded: int
+    walked_steps: int
+    walked_length: float
+
+
+def astar_walk(grid: np.ndarray, start: tuple[int, int], goal: tuple[int, int]) -> AStarWalk:
+    """Run A* (octile) and add up the moves a robot needs to visit its expanded cells in order.
+
+    Between two consecutive expansions the robot walks through the search tree (up to the common
+    ancestor, then down), the only cells it is known to be able to cross: the paper's "A*
+    exploration steps without teleportation". Unreachable goals give inf lengths.
+    """
+    h, w = grid.shape
+    start, goal = (int(start[0]), int(start[1])), (int(goal[0]), int(goal[1]))
+    g = {start: 0.0}
+    parent: dict[tuple[int, int], tuple[int, int]] = {}
+    depth = {start: 0}
+    heap = [(octile(start, goal), 0.0, start)]
+    closed: set[tuple[int, int]] = set()
+    order: list[tuple[int, int]] = []
+    while heap:
+        _, gc, cur = heapq.heappop(heap)
+        if cur in closed:
+            continue
+        closed.add(cur)
+        order.append(cur)
+        if cur == goal:
+            break
+        x, y = cur
+        for k, (dx, dy) in enumerate(MOVES):
+            nx, ny = x + dx, y + dy
+            if 0 <= nx < w and 0 <= ny < h and not grid[ny, nx] and (nx, ny) not in closed:
+                ng = gc + MOVE_COSTS[k]
+                if ng < g.get((nx, ny), math.inf):
+                    g[(nx, ny)] = ng
+                    parent[(nx, ny)] = cur
+                    depth[(nx, ny)] = depth[cur] + 1
+                    heapq.heappush(heap, (ng + octile((nx, ny), goal), ng, (nx, ny)))
+    if goal not in closed:
+        return AStarWalk(math.inf, len(closed), 0, math.inf)
+    steps, length = 0, 0.0
+    here = start
+    for nxt in order[1:]:
+        a, b = here, nxt
+        # Climb the deeper one until both meet at their lowest common ancestor.
+        while a != b:
+            if depth[a] >= depth[b]:
+                pa = parent[a]
+                length += g[a] - g[pa]
+                a = pa
+            else:
+                pb = parent[b]
+                length += g[b] - g[pb]
+                b = pb
+            steps += 1
+        here = nxt
+    return AStarWalk(optimal_length=g[goal], expanded=len(closed), walked_steps=steps, walked_length=length)
+
+
+# --------------------------------------------------------------------------- held-out maps and tasks
+
+
+@dataclass
+class TaskSet:
+    """Evaluation tasks: which map (name and grid), start, target and the optimal path length."""
+
+    map_names: list[str]
+    grids: list[np.ndarray]
+    task_map: np.ndarray
+    starts: np.ndarray
+    goals: np.ndarray
+    optimal: np.ndarray
+
+
+def held_out_maps(quick: bool, seed: int, maps: Sequence[str | Path] | None = None
+                  ) -> tuple[list[str], list[np.ndarray]]:
+    """User maps if given, else generated maps of every kind at sizes 24, 48 and 64 from unseen seeds.
+
+    Training uses sides up to 48 from other seeds, so 64 is an unseen size as well as unseen maps.
+    """
+    if maps:
+        return [Path(m).name for m in maps], [load_map(m) for m in maps]
+    sizes = (24, 48) if quick else (24, 48, 64)
+    per = 1 if quick else 2
+    names, grids = [], []
+    for kind in ("rubble", "city", "random"):
+        for size in sizes:
+            for j in range(per):
+                s = EVAL_SEED_OFFSET * 7 + seed * 1000 + size * 10 + j
+                names.append(f"{kind}{size}-{j}")
+                grids.append(generate_map(kind, size, seed=s, density=0.2))
+    return names, grids
+
+
+def make_tasks(names: list[str], grids: list[np.ndarray], tasks_per_map: int, seed: int,
+               max_goal_distance: float = 40.0) -> TaskSet:
+    """`tasks_per_map` start/target pairs in each map's largest free component, with optimal lengths."""
+    bank = MapBank.from_grids(grids)
+    rng = np.random.default_rng([int(seed), 0xF15])
+    task_map, starts, goals, optimal = [], [], [], []
+    for m in range(len(grids)):
+        for _ in range(tasks_per_map):
+            s, t = sample_task(bank, m, rng, max_goal_distance)
+            task_map.append(m)
+            starts.append(s)
+            goals.append(t)
+            optimal.append(distance_field(grids[m], [(int(s[0]), int(s[1]))])[t[1], t[0]])
+    return TaskSet(map_names=names, grids=grids, task_map=np.array(task_map), starts=np.array(starts),
+                   goals=np.array(goals), optimal=np.array(optimal))
+
+
+def run_pathfinder(name: str, tasks: TaskSet, seed: int, battery: float = 100.0, fine_tune: bool = False,
+                   checkpoint: str | Path | None = None) -> list[Episode]:
+    """One fresh pathfinder per task (no learning across tasks unless `fine_tune` on the same map)."""
+    episodes = []
+    for i in range(len(tasks.task_map)):
+        grid = tasks.grids[int(tasks.task_map[i])]
+        h, w = grid.shape
+        pf = make_pathfinder(name, w, h, seed=seed, checkpoint=checkpoint, fine_tune=fine_tune)
+        episodes.append(simulate(pf, grid, tuple(int(v) for v in tasks.starts[i]),
+                                 tuple(int(v) for v in tasks.goals[i]), battery))
+    return episodes
+
+
+def summarise(episodes: list[Episode], optimal: np.ndarray) -> dict[str, float]:
+    reached = np.array([e.reached for e in episodes])
+    lengths = np.array([e.length for e in episodes])
+    ratios = lengths[reached] / np.maximum(optimal[reached], 1e-9)
+    return {
+        "tasks": float(len(episodes)),
+        "success": float(reached.mean()) if len(reached) else float("nan"),
+        "ratio_median": float(np.median(ratios)) if len(ratios) else float("nan"),
+        "ratio_p90": float(np.percentile(ratios, 90)) if len(ratios) else float("nan"),
+        "ratio_mean": float(ratios.mean()) if len(ratios) else float("nan"),
+        "steps_median": float(np.median([e.steps for e in episodes])) if episodes else float("nan"),
+    }
+
+
+# --------------------------------------------------------------------------- output helpers (I/O)
+
+
+def _write_csv(path: Path, rows: list[dict[str, object]]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0].keys()) if rows else ["empty"])
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def _write_json(path: Path, data: dict[str, object]) -> None:
+    path.write_text(json.dumps(data, indent=2, default=float))
+
+
+def _pyplot():  # noqa: ANN202 - matplotlib's module type
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+# --------------------------------------------------------------------------- fig5a
+
+
+def fig5a_config(quick: bool, n_robots: int, seed: int) -> TrainConfig:
+    """From-scratch training of the paper's CCQ with N_r robots stepping and learning together."""
+    steps = 20_000 if quick else 120_000
+    return TrainConfig(features="paper", seed=seed, n_envs=n_robots * 4, n_maps=32 if quick else 128,
+                       total_steps=steps, eps_decay_steps=steps // 3, eval_every_steps=steps, eval_tasks=60)
+
+
+def run_fig5a(out_dir: str | Path, quick: bool = False, seeds: int = 1, maps: Sequence[str | Path] | None = None
+              ) -> Path:
+    """Reward per robot per step vs episode for N_r = 4, 6, 8 (from scratch), with the 63.2 bound."""
+    out = Path(out_dir)
+    rows: list[dict[str, object]] = []
+    summary: dict[str, object] = {"bound": STRAIGHT_LINE_BOUND}
+    user_bank = MapBank.from_grids([load_map(m) for m in maps]) if maps else None
+    window = 50 if quick else 200
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for n_robots in (4, 6, 8):
+        curves = []
+        for seed in range(seeds):
+            cfg = fig5a_config(quick, n_robots, seed)
+            if user_bank is not None:
+                cfg = cfg.model_copy(update={"n_maps": len(user_bank)})
+            result = train(cfg, np.random.default_rng(seed), bank=user_bank)
+            rps = result.episode_reward_per_step
+            # Episodes of the N_r robots interleave; an "episode" on the x axis is one per robot.
+            per_robot = np.arange(len(rps)) / cfg.n_envs
+            for i in range(0, len(rps), max(1, len(rps) // 400)):
+                rows.append({"robots": n_robots, "seed": seed, "episode_per_robot": round(float(per_robot[i]), 3),
+                             "reward_per_step": round(float(rps[i]), 4)})
+            kernel = np.ones(window) / window
+            smooth = np.convolve(rps, kernel, mode="valid") if len(rps) >= window else rps
+            curves.append((per_robot[: len(smooth)] + window / cfg.n_envs / 2, smooth))
+            summary[f"robots{n_robots}_seed{seed}"] = {
+                "episodes": len(rps), "final_reward_per_step": float(np.mean(rps[-window:])) if len(rps) else None,
+                "wall_s": result.wall_s, "env_steps": result.env_steps,
+            }
+        x, y = curves[0]
+        ax.plot(x, y, label=f"N_r = {n_robots}")
+    ax.axhline(STRAIGHT_LINE_BOUND, color="k", ls="--", lw=1, label="straight-line bound 63.2")
+    ax.set_xlabel("episodes per robot")
+    ax.set_ylabel("reward per step")
+    ax.set_title("Fig. 5a: CCQ reward per step (from scratch)")
+    ax.legend()
+    fig.tight_layout()
+    out.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out / "fig5a.png", dpi=120)
+    plt.close(fig)
+    _write_csv(out / "fig5a.csv", rows)
+    _write_json(out / "fig5a.json", summary)
+    return out / "fig5a.csv"
+
+
+# --------------------------------------------------------------------------- fig5b
+
+
+def run_fig5b(out_dir: str | Path, quick: bool = False, seeds: int = 1, maps: Sequence[str | Path] | None = None
+              ) -> Path:
+    """CCQ / A* path length on unseen maps for ccq, ccq-memory and A* replanning (shipped checkpoints)."""
+    out = Path(out_dir)
+    rows: list[dict[str, object]] = []
+    summary: dict[str, object] = {}
+    per_name: dict[str, list[float]] = {n: [] for n in PATHFINDER_NAMES}
+    all_eps: dict[str, list[Episode]] = {n: [] for n in PATHFINDER_NAMES}
+    all_opt: list[np.ndarray] = []
+    for seed in range(seeds):
+        names, grids = held_out_maps(quick, seed, maps)
+        tasks = make_tasks(names, grids, 10 if quick else 40, seed)
+        all_opt.append(tasks.optimal)
+        for name in PATHFINDER_NAMES:
+            eps = run_pathfinder(name, tasks, seed)
+            all_eps[name].extend(eps)
+            for i, ep in enumerate(eps):
+                ratio = ep.length / tasks.optimal[i] if ep.reached else float("nan")
+                if ep.reached:
+                    per_name[name].append(ratio)
+                rows.append({
+                    "seed": seed, "pathfinder": name, "map": names[int(tasks.task_map[i])],
+                    "start_x": int(tasks.starts[i][0]), "start_y": int(tasks.starts[i][1]),
+                    "goal_x": int(tasks.goals[i][0]), "goal_y": int(tasks.goals[i][1]),
+                    "optimal": round(float(tasks.optimal[i]), 4), "length": round(ep.length, 4),
+                    "reached": int(ep.reached), "ratio": round(ratio, 4), "steps": ep.steps,
+                    "expanded": ep.expanded, "reason": ep.reason,
+                })
+    optimal = np.concatenate(all_opt)
+    for name in PATHFINDER_NAMES:
+        summary[name] = summarise(all_eps[name], optimal)
+        by_map: dict[str, dict[str, float]] = {}
+        for r in rows:
+            if r["pathfinder"] == name:
+                d = by_map.setdefault(str(r["map"]), {"tasks": 0, "reached": 0})
+                d["tasks"] += 1
+                d["reached"] += int(r["reached"])  # type: ignore[call-overload]
+        summary[name]["success_by_map"] = {k: v["reached"] / v["tasks"] for k, v in by_map.items()}  # type: ignore[index]
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4))
+    data = [per_name[n] or [float("nan")] for n in PATHFINDER_NAMES]
+    ax.boxplot(data, showfliers=False)
+    ax.set_xticks(range(1, len(PATHFINDER_NAMES) + 1))
+    ax.set_xticklabels([f"{n}\nsuccess {summary[n]['success']:.1%}" for n in PATHFINDER_NAMES])  # type: ignore[index]
+    ax.axhline(1.0, color="k", lw=0.8)
+    ax.set_ylabel("path length / A* (full map)")
+    ax.set_title("Fig. 5b: path length ratio on unseen maps (reached tasks)")
+    fig.tight_layout()
+    out.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out / "fig5b.png", dpi=120)
+    plt.close(fig)
+    _write_csv(out / "fig5b.csv", rows)
+    _write_json(out / "fig5b.json", summary)
+    return out / "fig5b.csv"
+
+
+# --------------------------------------------------------------------------- fig5c
+
+
+def run_fig5c(out_dir: str | Path, quick: bool = False, seeds: int = 1, maps: Sequence[str | Path] | None = None
+              ) -> Path:
+    """Exploration steps: CCQ walked steps vs A* walked to every expanded cell vs A* replanning."""
+    out = Path(out_dir)
+    rows: list[dict[str, object]] = []
+    series: dict[str, list[float]] = {"ccq": [], "ccq-memory": [], "astar-walk": [], "astar-replan": []}
+    ratios: dict[str, list[float]] = {"ccq/astar-walk": [], "ccq-memory/astar-walk": [],
+                                      "ccq-memory/astar-replan": [], "astar-replan/astar-walk": []}
+    expanded: dict[str, list[float]] = {k: [] for k in series}
+    for seed in range(seeds):
+        names, grids = held_out_maps(quick, seed, maps)
+        tasks = make_tasks(names, grids, 6 if quick else 20, seed)
+        eps = {n: run_pathfinder(n, tasks, seed) for n in ("ccq", "ccq-memory", "astar-replan")}
+        for i in range(len(tasks.task_map)):
+            grid = tasks.grids[int(tasks.task_map[i])]
+            walk = astar_walk(grid, tuple(tasks.starts[i]), tuple(tasks.goals[i]))
+            row: dict[str, object] = {"seed": seed, "map": names[int(tasks.task_map[i])],
+                                      "optimal": round(float(tasks.optimal[i]), 4),
+                                      "astar_walk_steps": walk.walked_steps, "astar_expanded": walk.expanded}
+            series["astar-walk"].append(walk.walked_steps)
+            expanded["astar-walk"].append(walk.expanded)
+            for n, e in eps.items():
+                row[f"{n}_steps"] = e[i].steps
+                row[f"{n}_reached"] = int(e[i].reached)
+                row[f"{n}_expanded"] = e[i].expanded
+                series[n].append(e[i].steps)
+                expanded[n].append(float(e[i].expanded))
+            rows.append(row)
+            aw = max(walk.walked_steps, 1)
+            if eps["ccq"][i].reached:
+                ratios["ccq/astar-walk"].append(eps["ccq"][i].steps / aw)
+            mem = eps["ccq-memory"][i]
+            if mem.reached:
+                ratios["ccq-memory/astar-walk"].append(mem.steps / aw)
+                ratios["ccq-memory/astar-replan"].append(mem.steps / max(eps["astar-replan"][i].steps, 1))
+            if eps["astar-replan"][i].reached:
+                ratios["astar-replan/astar-walk"].append(eps["astar-replan"][i].steps / aw)
+    summary: dict[str, object] = {
+        "steps_median": {k: float(np.median(v)) for k, v in series.items() if v},
+        "expanded_median": {k: float(np.median(v)) for k, v in expanded.items() if v},
+        "ratio_median": {k: float(np.median(v)) for k, v in ratios.items() if v},
+        "note": "ratios over tasks the numerator reached; steps = moves walked, no teleportation",
+    }
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4))
+    keys = list(series)
+    ax.bar(range(len(keys)), [float(np.median(series[k])) if series[k] else 0.0 for k in keys],
+           color=["tab:blue", "tab:green", "tab:red", "tab:orange"])
+    ax.set_xticks(range(len(keys)))
+    ax.set_xticklabels(keys)
+    ax.set_yscale("log")
+    ax.set_ylabel("median moves walked per task (log)")
+    ax.set_title("Fig. 5c: exploration steps (A* walks to each expanded cell)")
+    fig.tight_layout()
+    out.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out / "fig5c.png", dpi=120)
+    plt.close(fig)
+    _write_csv(out / "fig5c.csv", rows)
+    _write_json(out / "fig5c.json", summary)
+    return out / "fig5c.csv"
+
+
+# --------------------------------------------------------------------------- fig6
+
+
+def run_fig6(out_dir: str | Path, quick: bool = False, seeds: int = 1, maps: Sequence[str | Path] | None = None
+             ) -> Path:
+    """Trajectories of robots from their starts (green) to allocated targets (red), ccq and ccq-memory."""
+    out = Path(out_dir)
+    grid = load_map(maps[0]) if maps else generate_map("rubble", 48, seed=EVAL_SEED_OFFSET + 6, density=0.2)
+    n_robots = 4 if quick else 6
+    world = place_pois(grid, n_victims=n_robots, n_stations=1, n_robots=n_robots, seed=seeds)
+    rows: list[dict[str, object]] = []
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 5))
+    for ax, name in zip(axes, ("ccq", "ccq-memory"), strict=True):
+        ax.imshow(grid, cmap="Greys", origin="upper", interpolation="nearest")
+        for r in range(n_robots):
+            start = tuple(int(v) for v in world.robot_starts[r])
+            goal = tuple(int(v) for v in world.victims[r])
+            pf = make_pathfinder(name, grid.shape[1], grid.shape[0], seed=r, fine_tune=False)
+            ep = simulate(pf, grid, start, goal, 100.0)
+            xs = [p[0] for p in ep.path]
+            ys = [p[1] for p in ep.path]
+            ax.plot(xs, ys, lw=1.5)
+            ax.plot(*start, "o", color="limegreen", ms=7)
+            ax.plot(*goal, "o", color="red", ms=7)
+            for k, (x, y) in enumerate(ep.path):
+                rows.append({"pathfinder": name, "robot": r, "step": k, "x": x, "y": y, "reached": int(ep.reached)})
+        ax.set_title(f"{name}")
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.suptitle("Fig. 6: trajectories (green: start, red: target)")
+    fig.tight_layout()
+    out.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out / "fig6.png", dpi=120)
+    plt.close(fig)
+    _write_csv(out / "fig6.csv", rows)
+    return out / "fig6.csv"
+
+
+EXPERIMENTS = {"fig5a": run_fig5a, "fig5b": run_fig5b, "fig5c": run_fig5c, "fig6": run_fig6}
+__all__ = ["EXPERIMENTS", "run_fig5a", "run_fig5b", "run_fig5c", "run_fig6", "astar_walk", "DEFAULT_CHECKPOINTS"]

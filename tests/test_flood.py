@@ -1,0 +1,239 @@
+"""Load: a real AP process flooded with 10x the normal status rate of 32 robots, plus malformed bytes, keeps
+bounded memory and keeps serving.
+
+A real router (`python -m common.cli router`) and one real AP (`python -m common.cli ap`) as subprocesses;
+this test process plays the scanner (a PoI queryable) and 32 robots. Normal load is 2 status messages per
+robot per second (robot.status_period_s = 0.5): 64 msg/s for 32 robots. The flood is 640 valid status
+messages/s plus 160 malformed messages/s for FLOOD_S seconds, then BURST_S seconds as fast as this process
+can publish. Checked: the AP's RSS (/proc/PID/status VmRSS) grows by less than 50 MB; it keeps dispatching
+(task messages for the fake robots keep arriving during and after the flood, resent every 1.5 s because the
+fake robots never acknowledge them); its liveliness token answers; on a stop ControlMessage it reports its
+metrics, and those count every malformed message we sent (none decoded, none crashed it).
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from common import fuzzing, wire
+from common.launcher import free_port, wait_for_port
+from common.zenoh_cli import ZenohOptions, open_session
+
+pytestmark = pytest.mark.integration
+
+ROBOTS = 32
+NORMAL_HZ = 2.0  # per robot
+FLOOD_FACTOR = 10
+MALFORMED_SHARE = 0.25  # malformed messages per valid one
+FLOOD_S = 8.0
+BURST_S = 0.0
+RSS_GROWTH_LIMIT_MB = 50.0
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def rss_mb(pid: int) -> float:
+    """Resident set size of a process, from /proc/PID/status (VmRSS, kB)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise AssertionError(f"no VmRSS for pid {pid}")
+
+
+def spawn(args: list[str], log: Path) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
+    with open(log, "wb") as out:  # a file, not a pipe: the AP logs one line per malformed message
+        return subprocess.Popen([sys.executable, "-m", "common.cli", *args], stdout=out, stderr=subprocess.STDOUT,
+                                cwd=ROOT, env=env, start_new_session=True)
+
+
+def stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=5)
+
+
+def malformed_inputs(rnd: random.Random, n: int) -> list[bytes]:
+    """n byte strings that decode() rejects: mutated statuses, truncations, junk, huge declared lengths."""
+    out: list[bytes] = []
+    while len(out) < n:
+        base = wire.encode(fuzzing.random_message(rnd, wire.StatusMessage))
+        kind = len(out) % 4
+        data = (fuzzing.mutate_bytes(base, rnd) if kind == 0 else base[: rnd.randrange(len(base))] if kind == 1
+                else rnd.randbytes(rnd.randint(1, 200)) if kind == 2 else base[:3] + rnd.choice(fuzzing.HUGE_HEADERS))
+        try:
+            wire.decode(data)
+        except wire.WireError:
+            out.append(data)
+    return out
+
+
+@pytest.fixture
+def router(tmp_path: Path) -> Iterator[str]:
+    port = free_port()
+    proc = spawn(["router", "--listen", f"tcp/127.0.0.1:{port}"], tmp_path / "router.log")
+    try:
+        wait_for_port(port, 15.0, proc)
+        yield f"tcp/127.0.0.1:{port}"
+    finally:
+        stop(proc)
+
+
+class FakeFleet:
+    """The test's side: a PoI queryable, 32 robots' status publishers, task and metrics subscribers."""
+
+    def __init__(self, session: zenoh.Session, mission: str) -> None:
+        self.session = session
+        self.root = f"bjot/{mission}"
+        self.poi = wire.PoiMessage(1, 24, 24, victims=[[(3 + i) % 24, 5 + (i * 7) % 17] for i in range(ROBOTS)],
+                                   stations=[[0, 0], [23, 23]])
+        self.tasks: list[tuple[float, int]] = []  # (arrival time, robot id)
+        self.metrics: wire.MetricsMessage | None = None
+        self.lock = threading.Lock()
+        self.seq = [0] * ROBOTS
+        cc = zenoh.CongestionControl.BLOCK  # count exactly: nothing dropped by Zenoh on the way
+        self.pubs = [session.declare_publisher(f"{self.root}/robot/{r}/status", congestion_control=cc)
+                     for r in range(ROBOTS)]
+        self.control = session.declare_publisher(f"{self.root}/control", congestion_control=cc)
+        self.handles = [
+            session.declare_queryable(f"{self.root}/poi", lambda q: q.reply(f"{self.root}/poi", wire.encode(self.poi))),
+            session.declare_subscriber(f"{self.root}/robot/*/tasks", self._on_tasks),
+            session.declare_subscriber(f"{self.root}/metrics/ap/0", self._on_metrics),
+            session.liveliness().declare_subscriber(f"{self.root}/alive/**", self._on_presence),
+        ]
+        self.presence: list[tuple[float, str, str]] = []  # (time, key, PUT/DELETE)
+
+    def _on_tasks(self, sample: zenoh.Sample) -> None:
+        msg = wire.decode(sample.payload.to_bytes(), wire.TasksMessage)
+        with self.lock:
+            self.tasks.append((time.monotonic(), msg.robot_id))
+
+    def _on_presence(self, sample: zenoh.Sample) -> None:
+        with self.lock:
+            self.presence.append((time.monotonic(), str(sample.key_expr), str(sample.kind)))
+
+    def _on_metrics(self, sample: zenoh.Sample) -> None:
+        self.metrics = wire.decode(sample.payload.to_bytes(), wire.MetricsMessage)
+
+    def tasks_between(self, t0: float, t1: float) -> set[int]:
+        with self.lock:
+            return {r for t, r in self.tasks if t0 <= t < t1}
+
+    def status(self, rid: int) -> bytes:
+        self.seq[rid] += 1
+        x, y = (rid * 5) % 24, (rid * 11) % 24
+        return wire.encode(wire.StatusMessage(rid, self.seq[rid], x, y, 100.0, "idle", 0, -1, 0, 0.0))
+
+    def alive(self, role: str, pid: int) -> bool:
+        replies = self.session.liveliness().get(f"{self.root}/alive/{role}/{pid}", timeout=2.0)
+        return any(r.ok is not None for r in replies)
+
+    def close(self) -> None:
+        for h in self.handles:
+            h.undeclare()
+
+
+def test_ap_under_a_status_flood_keeps_bounded_memory_and_serves(router: str, tmp_path: Path) -> None:
+    mission = f"flood{uuid.uuid4().hex[:8]}"
+    ap = spawn(["ap", "--id", "0", "--robots", str(ROBOTS), "--aps", "1", "--connect", router, "--mission", mission,
+                "--set", "join_timeout_s=2"], tmp_path / "ap.log")
+    rnd = random.Random(1)
+    malformed = malformed_inputs(rnd, 4000)
+    with open_session(ZenohOptions(mode="client", connect=[router])) as session:
+        fleet = FakeFleet(session, mission)
+        try:
+            deadline = time.monotonic() + 30
+            while not fleet.alive("ap", 0):
+                assert ap.poll() is None and time.monotonic() < deadline, (tmp_path / "ap.log").read_text()[-3000:]
+                time.sleep(0.2)
+
+            # ---- normal load until the AP has planned and dispatches (it resends every 1.5 s: no acks)
+            t0 = time.monotonic()
+            warmup = 0
+            while len(fleet.tasks_between(t0, time.monotonic())) < ROBOTS:
+                assert time.monotonic() - t0 < 20, "no dispatch under normal load: " + (tmp_path / "ap.log").read_text()
+                for r in range(ROBOTS):
+                    fleet.pubs[r].put(fleet.status(r))
+                    warmup += 1
+                time.sleep(1 / NORMAL_HZ)
+            baseline = rss_mb(ap.pid)
+
+            # ---- the flood: paced at 10x, then a burst as fast as we can publish
+            sent_valid = sent_bad = 0
+            peak = baseline
+            flood_start = time.monotonic()
+            tick = 0.05
+            per_tick = ROBOTS * NORMAL_HZ * FLOOD_FACTOR * tick
+            next_tick, next_rss = flood_start, flood_start
+            while (now := time.monotonic()) < flood_start + FLOOD_S + BURST_S:
+                burst = now >= flood_start + FLOOD_S
+                for _ in range(int(per_tick) if not burst else 200):
+                    r = sent_valid % ROBOTS
+                    fleet.pubs[r].put(fleet.status(r))
+                    sent_valid += 1
+                    if rnd.random() < MALFORMED_SHARE:
+                        fleet.pubs[rnd.randrange(ROBOTS)].put(malformed[sent_bad % len(malformed)])
+                        sent_bad += 1
+                if now >= next_rss:
+                    peak = max(peak, rss_mb(ap.pid))
+                    next_rss = now + 0.25
+                if not burst:
+                    next_tick += tick
+                    time.sleep(max(0.0, next_tick - time.monotonic()))
+            flood_end = time.monotonic()
+            assert ap.poll() is None, "the AP died under the flood"
+            peak = max(peak, rss_mb(ap.pid))
+            rate = sent_valid / (flood_end - flood_start)
+
+            # ---- it keeps serving: dispatch continued during and after the flood; its token answers
+            time.sleep(3.0)
+            during = fleet.tasks_between(flood_start + 1.5, flood_start + FLOOD_S)
+            after = fleet.tasks_between(flood_end, time.monotonic())
+            assert fleet.alive("ap", 0), "the AP's liveliness token is gone"
+            peak = max(peak, rss_mb(ap.pid))
+
+            # ---- stop it as the launcher does and read its metrics
+            stop_msg = wire.encode(wire.ControlMessage("stop", 0, ROBOTS, "flood test done"))
+            deadline = time.monotonic() + 20
+            while fleet.metrics is None and time.monotonic() < deadline:
+                fleet.control.put(stop_msg)
+                time.sleep(0.5)
+            ap_rc = ap.wait(timeout=20)
+        finally:
+            fleet.close()
+            stop(ap)
+
+    growth = peak - baseline
+    summary = (f"sent {sent_valid} valid ({rate:.0f}/s, normal {ROBOTS * NORMAL_HZ:.0f}/s) + {sent_bad} malformed; "
+               f"RSS {baseline:.1f} -> peak {peak:.1f} MB (+{growth:.1f}); robots dispatched during flood "
+               f"{len(during)}, after {len(after)}; presence changes {fleet.presence}")
+    print(summary)
+    (tmp_path / "summary.txt").write_text(summary + "\n")
+    assert growth < RSS_GROWTH_LIMIT_MB, summary
+    assert rate >= ROBOTS * NORMAL_HZ * FLOOD_FACTOR * 0.9, f"the flood was below 10x: {summary}"
+    assert len(during) == ROBOTS and len(after) == ROBOTS, f"the AP stopped dispatching: {summary}"
+    assert fleet.metrics is not None, f"no metrics after stop: {(tmp_path / 'ap.log').read_text()[-3000:]}"
+    report = fleet.metrics.counters
+    assert ap_rc == 0 and report["error"] == "" and report["stop_reason"] == "flood test done", report
+    recv = report["bytes"]["recv"]["unknown"]
+    assert recv["status"]["malformed"]["messages"] == sent_bad, (summary, recv["status"])
+    assert recv["status"]["received"]["messages"] == warmup + sent_valid, (summary, recv["status"])
+    assert "Traceback" not in (tmp_path / "ap.log").read_text()
+    overflow = recv.get("inbox_overflow", {}).get("malformed", {}).get("messages", 0)
+    assert report["counters"]["robots_seen"] == list(range(ROBOTS))
+    print(f"AP metrics: malformed {sent_bad} counted, inbox overflow {overflow}")
