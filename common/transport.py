@@ -209,11 +209,23 @@ class ZenohBus:
                 log.warning("bad query on %s: %s", query.key_expr, e)
                 return
             link = self.cfg.link_for(self.role, receiver)
+            # The query ends (the querier's get returns) once every reply was delivered or dropped.
+            pending = QueryReplies(query, len(replies))
+            if not replies:
+                drop_query(query)
             for key, message in replies:
                 data = wire.encode(message)
-                # The closure keeps the query alive until the emulator delivers the reply at its time.
-                self.emulator(link).submit(data, lambda d, k=key, q=query: q.reply(k, d),
-                                           wire.message_type_name(message), retransmit=retransmit_replies)
+
+                def deliver(d: bytes, k: str = key) -> None:
+                    try:
+                        query.reply(k, d)
+                    finally:
+                        pending.one_done()
+
+                verdict = self.emulator(link).submit(data, deliver, wire.message_type_name(message),
+                                                     retransmit=retransmit_replies)
+                if verdict is not Verdict.ACCEPTED:
+                    pending.one_done()
 
         self._handles.append(self.session.declare_queryable(key_expr, on_query))
 
@@ -272,6 +284,29 @@ class ZenohBus:
             except Exception:  # already gone with the session; nothing to do
                 pass
         self.session.close()
+
+
+class QueryReplies:
+    """Finalises one query once each of its replies was delivered or dropped."""
+
+    def __init__(self, query: zenoh.Query, n: int) -> None:
+        self.query = query
+        self._left = n
+        self._lock = threading.Lock()
+
+    def one_done(self) -> None:
+        with self._lock:
+            self._left -= 1
+            last = self._left == 0
+        if last:
+            drop_query(self.query)
+
+
+def drop_query(query: zenoh.Query) -> None:
+    try:
+        query.drop()
+    except Exception:  # already finalised, or the session is gone: nothing left to tell the querier
+        pass
 
 
 def _type_from_key(key: str) -> str:

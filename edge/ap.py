@@ -24,6 +24,7 @@ from common.transport import Inbound, Presence
 from common.zenoh_cli import ZenohOptions
 from edge.allocation import AllocationProblem, make_allocator
 from edge.grouping import group_robots
+from edge.model_receiver import ModelReceiver, ReceivedModel
 
 log = logging.getLogger("bjot.ap")
 
@@ -74,6 +75,19 @@ class MissionState:
                 self.given_up[v] = f"planned {self.times_planned[v] - 1} times and never rescued"
 
 
+def initial_model(cfg: MissionConfig) -> dict[str, np.ndarray] | None:
+    """The shared pre-trained CCQ model every robot starts from: the last-resort fallback for lost chunks."""
+    if not cfg.robot.pathfinder.startswith("ccq"):
+        return None
+    from robot.ccq import load_checkpoint
+    from robot.ccq_pathfinder import DEFAULT_CHECKPOINTS
+
+    path = DEFAULT_CHECKPOINTS.get(cfg.robot.pathfinder)
+    if path is None or not path.exists():
+        return None
+    return load_checkpoint(path)[0]
+
+
 class APProcess(RoleProcess):
     role = "ap"
 
@@ -97,6 +111,11 @@ class APProcess(RoleProcess):
         self._next_plan_repeat = 0.0
         self._next_complete = 0.0
         self.allocator = make_allocator(cfg.allocation.algorithm, **self._allocator_options())
+        # Every AP hears every robot's uploads and keeps every model, so any AP can take over as lead;
+        # peer-mean recovery uses the robots of the same group.
+        self.models = ModelReceiver(self.bus, cfg.model, robots=None, initial=initial_model(cfg),
+                                    output_dir=cfg.output_dir)
+        self.received: dict[int, ReceivedModel] = {}
 
     def _allocator_options(self) -> dict[str, Any]:
         name = self.cfg.allocation.algorithm.lower()
@@ -118,12 +137,15 @@ class APProcess(RoleProcess):
         self.bus.subscribe(f"{self.keys.root}/robot/*/knowledge")
         self.bus.subscribe(f"{self.keys.root}/ap/*/plan")
         self.bus.watch_presence("*")
+        self.models.subscribe()
 
     # ----------------------------------------------------------------- inbound
 
     def handle(self, item: Inbound | Presence) -> None:
         if isinstance(item, Presence):
             self._presence(item)
+            return
+        if self.models.handle(item):
             return
         msg = item.message
         if isinstance(msg, wire.PoiMessage):
@@ -146,7 +168,8 @@ class APProcess(RoleProcess):
             return
         if p.alive:
             alive.add(p.pid)
-            self.gone_since.pop((p.role, p.pid), None)
+            if self.gone_since.pop((p.role, p.pid), None) is not None and p.role == "robot":
+                self.models.forget_versions(p.pid)  # a restarted robot numbers its models afresh
         elif (p.role, p.pid) != ("ap", self.pid):
             alive.discard(p.pid)
             self.gone_since[(p.role, p.pid)] = time.monotonic()
@@ -200,10 +223,25 @@ class APProcess(RoleProcess):
                 for reply in self.bus.query(self.keys.poi(), timeout=1.0):
                     self.handle(reply)
             return False
+        self._poll_models(now)
         if self.is_lead:
             self._lead_tick(now)
         self._dispatch(now)
         return False
+
+    def _group_of(self, rid: int) -> list[int]:
+        """The other robots of `rid`'s group in the current plan (the peers for peer-mean recovery)."""
+        if self.plan is None:
+            return [r for r in range(self.cfg.robots) if r != rid]
+        g = int(self.plan.groups[rid])
+        return [r for r in range(len(self.plan.groups)) if r != rid and int(self.plan.groups[r]) == g]
+
+    def _poll_models(self, now: float) -> None:
+        for model in self.models.poll(now, peers_of=lambda r: self.models.peers(r, self._group_of(r))):
+            self.received[model.robot_id] = model
+            rep = model.report
+            log.info("AP %d: model of robot %d v%d: %d chunks, %d lost, filled %s", self.pid, model.robot_id,
+                     model.version, rep.get("chunks", 0), rep.get("lost", 0), rep.get("filled"))
 
     def _lead_tick(self, now: float) -> None:
         if self.plan is None:
@@ -374,4 +412,7 @@ class APProcess(RoleProcess):
             "completed": self.completed_at is not None and not self.state.given_up,
             "robots_seen": sorted(self.status),
             "robots_out_of_energy": sorted(r for r, s in self.status.items() if s.state.name == "out_of_energy"),
+            "models": self.models.report_entries() if self.is_lead else [],
+            "model_rx": self.models.counters(),
+            "model_failures": self.models.failures,
         }

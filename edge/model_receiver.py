@@ -136,6 +136,15 @@ class ModelReceiver:
         """The robots whose models this AP takes (its group); others count as unknown_robot."""
         self.robots = {int(r) for r in robots}
 
+    def forget_versions(self, robot_id: int) -> None:
+        """A robot restarted (its liveliness came back): its version numbers may start again, so the ones seen
+        so far no longer make its new uploads stale. Its open models are dropped; the last one held stays the
+        fallback."""
+        self._newest.pop(int(robot_id), None)
+        for key in [k for k in self._slots if k[0] == int(robot_id)]:
+            del self._slots[key]
+            self.counts["dropped_on_restart"] += 1
+
     def subscribe(self) -> None:
         """Declare this receiver's subscriber on every robot's model keys (instead of `bus.subscribe`)."""
         if self._subscriber is None:

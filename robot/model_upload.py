@@ -37,7 +37,7 @@ from common import wire
 from common.chunks import encode_model
 from common.config import ModelConfig
 from common.netem import Verdict
-from common.transport import ZenohBus
+from common.transport import QueryReplies, ZenohBus, drop_query
 
 log = logging.getLogger("bjot.model_upload")
 
@@ -87,29 +87,6 @@ class _Upload:
     manifest_bytes: bytes
     chunks: list[wire.ModelChunk]
     encoded: list[bytes]
-
-
-class _QueryReplies:
-    """Finalises one query once each of its replies was delivered or dropped."""
-
-    def __init__(self, query: zenoh.Query, n: int) -> None:
-        self.query = query
-        self._left = n
-        self._lock = threading.Lock()
-
-    def one_done(self) -> None:
-        with self._lock:
-            self._left -= 1
-            last = self._left == 0
-        if last:
-            _drop(self.query)
-
-
-def _drop(query: zenoh.Query) -> None:
-    try:
-        query.drop()
-    except Exception:  # already finalised, or the session is gone: nothing left to tell the querier
-        pass
 
 
 class ModelUploader:
@@ -269,17 +246,17 @@ class ModelUploader:
         except wire.WireError as e:
             self.bus.meter.count_malformed("repair_request", len(payload or b""))
             log.warning("robot %d: bad repair query on %s: %s", self.robot_id, query.key_expr, e)
-            _drop(query)
+            drop_query(query)
             return
         if not replies or self._closed:
-            _drop(query)
+            drop_query(query)
             return
         try:
             self._jobs.put_nowait((query, replies))
         except queue.Full:
             with self._lock:
                 self.counters["repair_busy"] += 1
-            _drop(query)
+            drop_query(query)
 
     def _repair_loop(self) -> None:
         while True:
@@ -287,12 +264,12 @@ class ModelUploader:
             if job is None:
                 return
             query, replies = job
-            tracker = _QueryReplies(query, len(replies))
+            tracker = QueryReplies(query, len(replies))
             for key, data, msg_type in replies:
                 called = [False]
 
                 # Defaults bind this reply's query: the emulator calls deliver later, after the loop moved on.
-                def deliver(d: bytes, k: str = key, q: zenoh.Query = query, t: _QueryReplies = tracker,
+                def deliver(d: bytes, k: str = key, q: zenoh.Query = query, t: QueryReplies = tracker,
                             c: list[bool] = called) -> None:
                     c[0] = True
                     try:
@@ -325,7 +302,7 @@ class ModelUploader:
                 except queue.Empty:
                     break
                 if job is not None:
-                    _drop(job[0])
+                    drop_query(job[0])
             self._jobs.put(None)
             self._worker.join(timeout=5.0)
             self._worker = None

@@ -21,6 +21,7 @@ from common.world import build_world
 from common.zenoh_cli import ZenohOptions
 from robot.body import RobotBody
 from robot.executor import RobotEvent, TaskExecutor
+from robot.model_upload import ModelUploader, save_original
 from robot.pathfinding import AStarReplanPathfinder, Pathfinder
 
 log = logging.getLogger("bjot.robot")
@@ -58,9 +59,16 @@ class RobotProcess(RoleProcess):
         # The simulated hardware outlives the software: a restarted robot process resumes where its body is.
         self.state_path = Path(cfg.output_dir) / "state" / f"robot-{pid}.json" if cfg.output_dir else None
         self._restored = self._load_body_state()
+        # Only a learning pathfinder has a model to send back to the APs (the joint training loop).
+        learns = callable(getattr(self.pathfinder, "model_weights", None))
+        self.uploader = ModelUploader(self.bus, pid, cfg.model) if cfg.model.upload and learns else None
+        self.model_version = 0
+        self.uploads: list[dict[str, Any]] = []
 
     def setup(self) -> None:
         self.bus.subscribe(self.keys.robot(self.pid, "tasks"))
+        if self.uploader is not None:
+            self.uploader.serve_repairs()
 
     # ----------------------------------------------------------------- inbound
 
@@ -100,6 +108,8 @@ class RobotProcess(RoleProcess):
                 self._save_body_state()  # before telling anyone: a crash must not forget a rescue it reported
             for event in events:
                 self._publish_event(event)
+                if event.kind == "sequence_done":
+                    self._upload_model()
             if self.cfg.robot.step_delay_s:
                 time.sleep(self.cfg.robot.step_delay_s)
         if now >= self._next_status or not self.executor.busy and busy:
@@ -177,6 +187,30 @@ class RobotProcess(RoleProcess):
             log.info("robot %d: %s target %d: %s", self.pid, event.kind, event.target_id, event.reason)
         self.bus.publish(self.keys.robot(self.pid, "event"), msg)
 
+    def _upload_model(self) -> None:
+        """Send the CCQ evaluation network to the APs, chunked, over the emulated radio link."""
+        if self.uploader is None:
+            return
+        weights = self.pathfinder.model_weights()  # type: ignore[attr-defined]
+        # Time-based versions keep rising across a restart of this process.
+        self.model_version = max(self.model_version + 1, int(time.time()))
+        if self.cfg.output_dir:
+            save_original(self.cfg.output_dir, self.pid, self.model_version, weights)  # simulation only: RMSE
+        self._publish_status()
+        self._publish_knowledge()  # the AP rolls the model out on what robots sensed: send that first
+        summary = self.uploader.upload(weights, self.model_version)
+        self.uploads.append({k: v for k, v in summary.items() if k != "dropped"} |
+                            {"dropped": len(summary.get("dropped", []))})
+        self._publish_event(RobotEvent("model_sent", -1, self.body.position, self.body.battery, self.body.steps))
+        log.info("robot %d: model v%d sent: %d bytes in %d chunks", self.pid, self.model_version,
+                 summary.get("wire_bytes", 0), summary.get("chunks", 0))
+
+    def finish(self) -> None:
+        if self.uploader is not None:
+            self.uploader.wait_drained(timeout=5.0)
+            self.uploader.close()
+        super().finish()
+
     def _publish_knowledge(self) -> None:
         if self.executor is None:
             return
@@ -209,5 +243,7 @@ class RobotProcess(RoleProcess):
             "out_of_energy": bool(ex.out_of_energy) if ex else False,
             "allocation_version": ex.allocation_version if ex else -1,
             "expanded_cells": self.pathfinder.expanded_cells(),
+            "model_uploads": self.uploads,
+            "ccq_updates": int(getattr(self.pathfinder, "updates", 0) or 0),
             "legs": legs,
         }

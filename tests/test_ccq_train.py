@@ -71,7 +71,10 @@ def test_entry_point_writes_a_small_safetensors_checkpoint(tmp_path, capsys) -> 
     out = tmp_path / "c.safetensors"
     sets = ["n_maps=3", "map_sizes=[8]", "n_envs=4", "batch_size=16", "eval_tasks=4", "eval_maps=1",
             "eval_map_sizes=[8]", "threads=1", 'learner={"learning_starts": 32, "buffer_size": 500}']
-    assert main(["--features", "relative", "--out", str(out), "--steps", "200", *sum((["--set", s] for s in sets), [])]) == 0
+    argv = ["--features", "relative", "--out", str(out), "--steps", "200"]
+    for item in sets:
+        argv += ["--set", item]
+    assert main(argv) == 0
     weights, meta = load_checkpoint(out)
     assert meta["features"] == "relative" and weights["fc1.weight"].shape == (256, 14)
     assert out.stat().st_size < 300_000

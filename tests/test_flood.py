@@ -37,8 +37,8 @@ ROBOTS = 32
 NORMAL_HZ = 2.0  # per robot
 FLOOD_FACTOR = 10
 MALFORMED_SHARE = 0.25  # malformed messages per valid one
-FLOOD_S = 8.0
-BURST_S = 0.0
+FLOOD_S = 8.0  # paced at 10x
+BURST_S = 2.0
 RSS_GROWTH_LIMIT_MB = 50.0
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -173,39 +173,58 @@ def test_ap_under_a_status_flood_keeps_bounded_memory_and_serves(router: str, tm
                 time.sleep(1 / NORMAL_HZ)
             baseline = rss_mb(ap.pid)
 
-            # ---- the flood: paced at 10x, then a burst as fast as we can publish
-            sent_valid = sent_bad = 0
-            peak = baseline
+            # ---- the flood: 10x the normal rate, paced, with malformed messages mixed in
+            sent = {"valid": 0, "bad": 0}
+            peak = [baseline]
+
+            def send_batch(n: int) -> float:
+                """n valid status messages (round robin over the robots) and ~n/4 malformed ones; the longest put."""
+                longest = 0.0
+                for _ in range(n):
+                    r = sent["valid"] % ROBOTS
+                    items = [(r, fleet.status(r), "valid")]
+                    if rnd.random() < MALFORMED_SHARE:
+                        items.append((rnd.randrange(ROBOTS), malformed[sent["bad"] % len(malformed)], "bad"))
+                    for rid, data, kind in items:
+                        t = time.perf_counter()
+                        fleet.pubs[rid].put(data)
+                        longest = max(longest, time.perf_counter() - t)
+                        sent[kind] += 1
+                return longest
+
             flood_start = time.monotonic()
             tick = 0.05
-            per_tick = ROBOTS * NORMAL_HZ * FLOOD_FACTOR * tick
-            next_tick, next_rss = flood_start, flood_start
-            while (now := time.monotonic()) < flood_start + FLOOD_S + BURST_S:
-                burst = now >= flood_start + FLOOD_S
-                for _ in range(int(per_tick) if not burst else 200):
-                    r = sent_valid % ROBOTS
-                    fleet.pubs[r].put(fleet.status(r))
-                    sent_valid += 1
-                    if rnd.random() < MALFORMED_SHARE:
-                        fleet.pubs[rnd.randrange(ROBOTS)].put(malformed[sent_bad % len(malformed)])
-                        sent_bad += 1
+            next_tick = next_rss = flood_start
+            while (now := time.monotonic()) < flood_start + FLOOD_S:
+                send_batch(int(ROBOTS * NORMAL_HZ * FLOOD_FACTOR * tick))
                 if now >= next_rss:
-                    peak = max(peak, rss_mb(ap.pid))
+                    peak[0] = max(peak[0], rss_mb(ap.pid))
                     next_rss = now + 0.25
-                if not burst:
-                    next_tick += tick
-                    time.sleep(max(0.0, next_tick - time.monotonic()))
-            flood_end = time.monotonic()
-            assert ap.poll() is None, "the AP died under the flood"
-            peak = max(peak, rss_mb(ap.pid))
-            rate = sent_valid / (flood_end - flood_start)
-
-            # ---- it keeps serving: dispatch continued during and after the flood; its token answers
-            time.sleep(3.0)
+                next_tick += tick
+                time.sleep(max(0.0, next_tick - time.monotonic()))
+            paced = dict(sent)
+            rate = paced["valid"] / (time.monotonic() - flood_start)
+            time.sleep(1.0)  # the AP has caught up: what follows cannot hide a paced message
             during = fleet.tasks_between(flood_start + 1.5, flood_start + FLOOD_S)
-            after = fleet.tasks_between(flood_end, time.monotonic())
+
+            # ---- then an overload burst: as fast as this process can publish
+            burst_start = time.monotonic()
+            longest_put = 0.0
+            while (now := time.monotonic()) < burst_start + BURST_S:
+                longest_put = max(longest_put, send_batch(200))
+                if now >= next_rss:
+                    peak[0] = max(peak[0], rss_mb(ap.pid))
+                    next_rss = now + 0.25
+            burst_end = time.monotonic()
+            in_burst = fleet.tasks_between(burst_start, burst_end)
+            burst_rate = (sent["valid"] - paced["valid"]) / (burst_end - burst_start)
+            assert ap.poll() is None, "the AP died under the flood"
+
+            # ---- it keeps serving: dispatch goes on after the burst; its token answers
+            time.sleep(3.0)
+            after = fleet.tasks_between(burst_end, time.monotonic())
             assert fleet.alive("ap", 0), "the AP's liveliness token is gone"
-            peak = max(peak, rss_mb(ap.pid))
+            peak[0] = max(peak[0], rss_mb(ap.pid))
 
             # ---- stop it as the launcher does and read its metrics
             stop_msg = wire.encode(wire.ControlMessage("stop", 0, ROBOTS, "flood test done"))
@@ -218,10 +237,12 @@ def test_ap_under_a_status_flood_keeps_bounded_memory_and_serves(router: str, tm
             fleet.close()
             stop(ap)
 
-    growth = peak - baseline
-    summary = (f"sent {sent_valid} valid ({rate:.0f}/s, normal {ROBOTS * NORMAL_HZ:.0f}/s) + {sent_bad} malformed; "
-               f"RSS {baseline:.1f} -> peak {peak:.1f} MB (+{growth:.1f}); robots dispatched during flood "
-               f"{len(during)}, after {len(after)}; presence changes {fleet.presence}")
+    growth = peak[0] - baseline
+    summary = (f"paced: {paced['valid']} valid ({rate:.0f}/s; normal {ROBOTS * NORMAL_HZ:.0f}/s) + {paced['bad']} "
+               f"malformed; burst: {sent['valid'] - paced['valid']} valid ({burst_rate:.0f}/s) + "
+               f"{sent['bad'] - paced['bad']} malformed, longest put {longest_put:.2f} s; RSS {baseline:.1f} -> peak "
+               f"{peak[0]:.1f} MB (+{growth:.1f}); robots dispatched during the flood {len(during)}, during the burst "
+               f"{len(in_burst)}, after it {len(after)}")
     print(summary)
     (tmp_path / "summary.txt").write_text(summary + "\n")
     assert growth < RSS_GROWTH_LIMIT_MB, summary
@@ -230,10 +251,13 @@ def test_ap_under_a_status_flood_keeps_bounded_memory_and_serves(router: str, tm
     assert fleet.metrics is not None, f"no metrics after stop: {(tmp_path / 'ap.log').read_text()[-3000:]}"
     report = fleet.metrics.counters
     assert ap_rc == 0 and report["error"] == "" and report["stop_reason"] == "flood test done", report
-    recv = report["bytes"]["recv"]["unknown"]
-    assert recv["status"]["malformed"]["messages"] == sent_bad, (summary, recv["status"])
-    assert recv["status"]["received"]["messages"] == warmup + sent_valid, (summary, recv["status"])
     assert "Traceback" not in (tmp_path / "ap.log").read_text()
-    overflow = recv.get("inbox_overflow", {}).get("malformed", {}).get("messages", 0)
     assert report["counters"]["robots_seen"] == list(range(ROBOTS))
-    print(f"AP metrics: malformed {sent_bad} counted, inbox overflow {overflow}")
+    status = report["bytes"]["recv"]["unknown"]["status"]
+    counted = (status["received"]["messages"], status["malformed"]["messages"])
+    # Nothing is invented, every malformed message of the paced flood is counted as malformed. A put that
+    # blocks longer than Zenoh's wait_before_close (5 s) closes the transport and loses what it queued (a
+    # Zenoh fact, docs/reliability.md): only then may burst messages be missing.
+    assert counted[0] <= warmup + sent["valid"] and paced["bad"] <= counted[1] <= sent["bad"], (summary, status)
+    if longest_put < 4.0:
+        assert counted == (warmup + sent["valid"], sent["bad"]), (summary, status)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import queue
 import socket
+import threading
 import time
 import uuid
 from collections.abc import Callable, Iterator
@@ -30,7 +31,7 @@ from robot.model_upload import ModelUploader, load_original, save_original
 
 pytestmark = pytest.mark.integration
 
-SETTLE_S = 0.3
+SETTLE_S = 1.0  # quiet time before repair: long enough that a loaded CI box never pauses that long
 
 
 def _free_port() -> int:
@@ -167,6 +168,13 @@ def test_lossless_upload_arrives_exactly(endpoint: str, tmp_path: Path) -> None:
         assert load_original(tmp_path, 0, 1) is not None and load_original(tmp_path, 0, 2) is None
         assert rx.counters()["receiver"]["models_exact"] == 1
         up.close()
+        # The robot restarts and counts versions from 1 again: once told, the AP takes its v1 anew.
+        rx.forget_versions(0)
+        again = ModelUploader(robot, 0, cfg.model)
+        again.upload(_tensors(2), 1)
+        [model] = _pump(rx, ap, lambda d: len(d) == 1)
+        assert model.exact and rx.counts["late"] == 0
+        again.close()
 
 
 def test_bernoulli_20pct_loss_is_fully_repaired_by_retransmission(endpoint: str, tmp_path: Path) -> None:
@@ -338,4 +346,44 @@ def test_lost_manifest_is_fetched_by_query(endpoint: str) -> None:
         assert summary["manifest_dropped"]
         [model] = _pump(rx, ap, lambda d: len(d) == 1)
         assert model.exact and rx.counts["manifest_queries"] == 1
+        up.close()
+
+
+def test_uploads_on_the_role_thread_while_repairs_are_answered(endpoint: str) -> None:
+    with buses(endpoint, "links.wireless.bandwidth_kbps=4000", "model.retransmit_timeout_s=2.0") as (cfg, robot, ap):
+        up = ModelUploader(robot, 0, cfg.model, keep_versions=2)
+        up.serve_repairs()
+        up.upload(_tensors(40), 1)
+        first = wire.RepairRequest(robot_id=0, model_version=1, missing=np.arange(1, dtype=np.uint16))
+        deadline = time.monotonic() + 10
+        while not ap.query(ap.keys.model_chunk(0, 1, "*"), first, timeout=1.0):  # the queryable is routed
+            assert time.monotonic() < deadline, "the robot's queryable never answered"
+        stop, problems, answered = False, [], [0]
+
+        def hammer() -> None:
+            while not stop:
+                newest = max(up.versions)
+                req = wire.RepairRequest(robot_id=0, model_version=newest, missing=np.arange(0, 6, dtype=np.uint16))
+                for reply in ap.query(ap.keys.model_chunk(0, newest, "*"), req, timeout=2.0):
+                    msg = reply.message
+                    answered[0] += 1
+                    if not isinstance(msg, wire.ModelChunk) or msg.model_version not in (newest, newest + 1) \
+                            or not reply.key.endswith(f"/{msg.model_version}/{msg.chunk_index}"):
+                        problems.append(reply)
+
+        worker = threading.Thread(target=hammer)
+        worker.start()
+        try:
+            for version in range(2, 8):
+                up.upload(_tensors(40 + version), version, wait=True)  # ~10 ms on the link: queries overlap
+                assert up.versions == [version - 1, version]  # the last two kept for repair
+        finally:
+            stop = True
+            worker.join(timeout=10)
+        assert not problems and answered[0] > 0
+        # an evicted version is not answered, and the query still ends at once (no timeout wait)
+        t0 = time.monotonic()
+        req = wire.RepairRequest(robot_id=0, model_version=1, missing=np.arange(3, dtype=np.uint16))
+        assert ap.query(ap.keys.model_chunk(0, 1, "*"), req, timeout=2.0) == []
+        assert time.monotonic() - t0 < 1.0
         up.close()

@@ -495,8 +495,12 @@ def plateau(history: list[dict[str, float]], window: int = 200, tol: float = 0.0
 
 
 def rollout(trainer: Trainer, problem: AllocationProblem, repair: bool = True,
-            max_steps: int | None = None) -> Allocation:
-    """Greedy rollout of the trained net from the problem's real robot states → task sequences."""
+            max_steps: int | None = None, tie_tolerance: float = 0.0) -> Allocation:
+    """Greedy rollout of the trained net from the problem's real robot states → task sequences.
+
+    `tie_tolerance` (reward units): targets whose Q-value is within it of the best count as ties,
+    broken by the shorter travel (the paper's reward does not tell victims apart by distance).
+    """
     from edge.allocation.greedy import GreedyAllocator
 
     env0 = trainer.env
@@ -531,7 +535,11 @@ def rollout(trainer: Trainer, problem: AllocationProblem, repair: bool = True,
                 active[r] = False
                 continue
             best = int(np.argmax(q))
-            a = int(np.argmax(np.where(mask, q, -np.inf)))
+            qm = np.where(mask, q, -np.inf)
+            a = int(np.argmax(qm))
+            if tie_tolerance > 0.0:
+                ties = qm >= qm[a] - tie_tolerance * trainer.cfg.reward_scale
+                a = int(np.argmin(np.where(ties, env.cur_dist[0, r], np.inf)))
             picks += 1
             masked += int(best != a)
             env.step_robot(r, np.array([a]), envs=np.array([0]))
@@ -628,7 +636,12 @@ class DQNAllocator:
     repair: bool = True
     #: Reorder each robot's victims by 2-opt (stations re-inserted) after the rollout; the assignment of
     #: victims to robots stays the policy's. The raw rollout's cost is kept in info["raw_cost"].
-    polish: bool = False
+    polish: bool = True
+    tie_tolerance: float = 10.0  # see `rollout`; 0 = the plain argmax
+    #: Wall-time budget for one training (the AP's `pretrain_seconds`): the step schedule (total steps,
+    #: ε decay) is scaled to what this machine does in that time, measured over the first second.
+    train_seconds: float | None = None
+    seed: int = 0
     warm_start: bool = True
     fine_tune_steps: int = 30_000
     fine_tune_eps: float = 0.3
@@ -656,11 +669,33 @@ class DQNAllocator:
                 env.obs_dim, env.n_actions, env.n_robots):
             t.reset_for(env, eps_start=self.fine_tune_eps)
             t.cfg = replace(t.cfg, eps_decay_steps=max(1, self.fine_tune_steps // 2))
-            self.last_train = t.train(total_steps=self.fine_tune_steps)
+            self.last_train = t.train(total_steps=self.fine_tune_steps, time_budget_s=self.train_seconds)
         else:
             self.trainer = Trainer(env, multi_head=self.multi_head, config=self.config, seed=seed)
-            self.last_train = self.trainer.train()
+            if self.train_seconds is None:
+                self.last_train = self.trainer.train()
+            else:
+                self.last_train = self._train_for(self.trainer, self.train_seconds)
         return self.last_train
+
+    @staticmethod
+    def _train_for(trainer: Trainer, seconds: float) -> TrainResult:
+        """Fit the schedule to `seconds`: measure the rate once learning runs, then scale steps and ε decay."""
+        cfg = trainer.cfg
+        t0 = time.perf_counter()
+        warm = min(cfg.total_steps, cfg.learning_starts_factor * cfg.batch_size * 4 + 2000)
+        first = trainer.train(total_steps=warm, time_budget_s=seconds)
+        spent = time.perf_counter() - t0
+        rate = trainer.decisions / max(spent, 1e-3)
+        left = max(0.0, seconds - spent)
+        total = int(min(cfg.total_steps, trainer.decisions + rate * left))
+        ratio = cfg.eps_decay_steps / max(1, cfg.total_steps)
+        trainer.cfg = replace(cfg, eps_decay_steps=max(1, int(total * ratio)))
+        rest = trainer.train(total_steps=max(0, total - trainer.decisions), time_budget_s=left)
+        for row in rest.history:
+            row["wall_s"] += spent
+        return TrainResult(history=first.history + rest.history, env_steps=trainer.env_steps,
+                           updates=trainer.updates, wall_s=time.perf_counter() - t0)
 
     def allocate(self, problem: AllocationProblem, seed: int = 0) -> Allocation:
         if problem.n_victims == 0 or (problem.visited.all() if problem.n_victims else True):
@@ -668,9 +703,9 @@ class DQNAllocator:
             return Allocation(self.name, [[] for _ in range(problem.n_robots)], [0.0] * problem.n_robots,
                               sorted(reasons), reasons)
         t0 = time.perf_counter()
-        result = self.train(problem, seed)
+        result = self.train(problem, seed if seed else self.seed)
         assert self.trainer is not None
-        alloc = rollout(self.trainer, problem, repair=self.repair)
+        alloc = rollout(self.trainer, problem, repair=self.repair, tie_tolerance=self.tie_tolerance)
         alloc.algorithm = self.name
         alloc.info["raw_cost"] = alloc.total_cost
         alloc.info["raw_sequences"] = [list(sq) for sq in alloc.sequences]

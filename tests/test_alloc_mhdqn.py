@@ -1,0 +1,113 @@
+"""MHDQN and the single-head DQN: network shapes, Algorithm 2's updates, schedule, rollout → feasible plans."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from common.world import generate_map, place_pois
+from edge.allocation import AllocationProblem, check_feasible, make_allocator, problem_from_world
+from edge.allocation.env import AllocationEnv, EnvConfig
+from edge.allocation.mhdqn import DQNAllocator, QNet, TrainConfig, Trainer, plateau, rollout
+
+
+def small_env(n_envs: int = 8, seed: int = 0, **cfg) -> AllocationEnv:
+    world = place_pois(generate_map("rubble", 24, seed=seed), 8, 2, 2, seed=seed)
+    return AllocationEnv(world.victims, world.stations, 2, n_envs=n_envs, extent=(24, 24), seed=seed,
+                         config=EnvConfig(**cfg))
+
+
+def test_qnet_shapes() -> None:
+    mh = QNet(20, 7, 3, multi_head=True)
+    assert mh(torch.zeros(5, 3, 20)).shape == (5, 3, 7)
+    assert mh.head(torch.zeros(5, 20), 1).shape == (5, 7)
+    assert torch.allclose(mh(torch.ones(1, 3, 20))[0, 2], mh.head(torch.ones(1, 20), 2)[0])
+    single = QNet(20, 7, 3, multi_head=False)
+    assert single(torch.zeros(5, 20)).shape == (5, 3, 7)
+    assert single.out.out_features == 21  # one m × N_r output layer
+    assert [m.out_features for m in mh.trunk if isinstance(m, torch.nn.Linear)] == [256, 256, 256]
+
+
+def test_schedule_and_replay_start() -> None:
+    cfg = TrainConfig(total_steps=200, eps_decay_steps=1000)
+    t = Trainer(small_env(), config=cfg)
+    assert t.epsilon() == pytest.approx(0.9)
+    t.train(total_steps=200)
+    assert t.updates == 0  # replay below 10 × 32 transitions per robot
+    t.env_steps = 10_000
+    assert t.epsilon() == pytest.approx(0.01)
+    defaults = TrainConfig()
+    assert (defaults.lr, defaults.batch_size, defaults.eps_start, defaults.eps_end, defaults.eps_decay_steps,
+            defaults.learning_starts_factor, defaults.target_sync) == (1e-4, 32, 0.9, 0.01, 100_000, 10, 100)
+
+
+@pytest.mark.parametrize("mode", ["fused", "sequential"])
+def test_each_head_learns_only_from_its_robot(mode: str) -> None:
+    t = Trainer(small_env(), config=TrainConfig(head_update=mode, total_steps=800))
+    t.train(total_steps=800)
+    assert t.replay.size >= 320
+    t.opt.step = lambda *a, **k: None  # keep the weights; look at the gradients
+    t.replay.rewards[:, 0] = 1000.0  # robot 0's rewards change …
+    t.rng = np.random.default_rng(5)
+    t.update()
+    g1 = t.q.heads[1].weight.grad.clone()
+    t.replay.rewards[:, 0] = -1000.0
+    t.rng = np.random.default_rng(5)
+    t.update()
+    assert torch.allclose(t.q.heads[1].weight.grad, g1)  # … head 1's gradient does not
+
+
+def test_training_beats_random_on_a_small_problem() -> None:
+    env = small_env()
+    before = Trainer(env, config=TrainConfig(total_steps=1)).greedy_reward(16)
+    t = Trainer(small_env(), config=TrainConfig(total_steps=12_000, eps_decay_steps=8_000, train_ratio=0.5))
+    res = t.train()
+    assert len(res.history) > 50
+    after = t.greedy_reward(16)
+    assert after > before and after > 15.0
+
+
+def test_dqn_trains_and_rolls_out() -> None:
+    t = Trainer(small_env(), multi_head=False, config=TrainConfig(total_steps=3000, eps_decay_steps=2000))
+    t.train()
+    world = place_pois(generate_map("rubble", 24, seed=0), 8, 2, 2, seed=0)
+    p = problem_from_world(world)
+    a = rollout(t, p)
+    assert a.algorithm == "dqn" and check_feasible(p, a) == []
+
+
+def test_allocator_gives_a_feasible_complete_plan() -> None:
+    world = place_pois(generate_map("rubble", 32, seed=4), 16, 3, 3, seed=4)
+    p = problem_from_world(world)
+    al = make_allocator("mhdqn", config={"total_steps": 6000, "eps_decay_steps": 4000})
+    a = al.allocate(p, seed=1)
+    assert check_feasible(p, a) == []
+    assert a.unassigned == [] and sorted(a.assigned_victims(16)) == list(range(16))
+    assert a.info["policy_picks"] > 0 and a.info["raw_cost"] >= a.total_cost - 1e-9
+    # Further training on another cost continues from the same weights.
+    before = al.trainer
+    al.fine_tune_steps = 1000
+    al.allocate(p, seed=1)
+    assert al.trainer is before
+
+
+def test_allocator_reports_unreachable_victims() -> None:
+    p = AllocationProblem(np.array([[0.0, 0.0], [2.0, 0.0]]), np.array([100.0, 100.0]),
+                          np.array([[5.0, 0.0], [6.0, 1.0], [300.0, 0.0]]), np.array([[0.0, 0.0]]), np.zeros(3, bool))
+    a = DQNAllocator(config=TrainConfig(total_steps=2000, eps_decay_steps=1000)).allocate(p)
+    assert a.unassigned == [2] and "too far" in a.reasons[2]
+    assert check_feasible(p, a) == []
+
+
+def test_train_seconds_budget_is_kept() -> None:
+    world = place_pois(generate_map("rubble", 32, seed=4), 16, 3, 3, seed=4)
+    a = make_allocator("mhdqn", train_seconds=3.0, seed=2).allocate(problem_from_world(world))
+    assert a.info["train_s"] < 6.0
+
+
+def test_plateau() -> None:
+    hist = [{"episode": i, "wall_s": i / 10, "env_steps": i, "reward": min(30.0, i / 10)} for i in range(1, 1001)]
+    pl = plateau(hist, window=20)
+    assert pl["final"] == pytest.approx(30.0, abs=0.5)
+    assert 280 <= pl["episode"] <= 320
