@@ -166,6 +166,7 @@ class MissionConfig(Strict):
     join_timeout_s: float = Field(30.0, gt=0.0, description="how long APs wait for robots to announce")
     clock_origin_unix: float | None = Field(
         None, description="wall time the mission started; link outage schedules count from it in every process")
+    model_wait_s: float = Field(20.0, gt=0.0, description="how long the lead AP waits for models before training")
     robot_lost_s: float = Field(10.0, gt=0.0, description="a robot gone this long has its tasks re-allocated")
     ap_lost_s: float = Field(6.0, gt=0.0, description="an AP gone this long has its group taken over")
     output_dir: str | None = Field(

@@ -121,9 +121,30 @@ def build_report(cfg: MissionConfig, world: World, metrics: dict[tuple[str, int]
         "paths": path_quality(world, robots),
         "robots": [{"id": int(m["id"]), **{k: v for k, v in m["counters"].items() if k != "legs"}} for m in robots],
     }
+    report["joint"] = joint_summary(lead_c.get("joint"), robots)
     if extra:
         report.update(extra)
     return report
+
+
+def joint_summary(joint: dict[str, Any] | None, robot_metrics: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """The AP's further training, and how well its path-cost estimates matched the legs robots walked."""
+    if not joint:
+        return joint
+    out = {k: v for k, v in joint.items() if k != "estimates"}
+    estimates = {(e[0], e[1], e[2], e[3]): e[4] for e in joint.get("estimates", [])}
+    errors = []
+    for m in robot_metrics:
+        for leg in m.get("counters", {}).get("legs", []):
+            key = (*leg["start"], *leg["goal"])
+            if leg["reached"] and key in estimates and leg["length"] > 0:
+                errors.append((estimates[key] - leg["length"]) / leg["length"])
+    out["cost_estimate_error"] = {
+        "legs_compared": len(errors),
+        "median_relative_error": statistics.median(errors) if errors else None,
+        "median_abs_relative_error": statistics.median([abs(e) for e in errors]) if errors else None,
+    }
+    return out
 
 
 def write_run_outputs(run_dir: Path, report: dict[str, Any], world: World,
@@ -271,6 +292,22 @@ def print_report(report: dict[str, Any]) -> None:
                   str(c.get("retransmitted", 0)), str(c.get("received_bytes", 0)),
                   str(c.get("malformed_messages", 0)))
     console.print(t)
+    joint = report.get("joint")
+    if joint and "pretrained" in joint:
+        t = Table(title=f"joint training: allocation before and after further training on CCQ costs "
+                        f"({joint['ap_map']} map, {len(joint['models_used'])} models)")
+        for col in ("allocation", "travel", "energy", "victims", "feasible", "tasks per robot"):
+            t.add_column(col, justify="right")
+        for name in ("pretrained", "further_trained"):
+            e = joint[name]
+            t.add_row(name.replace("_", "-"), f"{e['total_travel']:.1f}", f"{e['energy']:.1f}",
+                      f"{e['success_rate']:.0%}", str(e["feasible"]), str(e["tasks_per_robot"]))
+        console.print(t)
+        err = joint.get("cost_estimate_error", {})
+        if err.get("legs_compared"):
+            console.print(f"  AP path-cost estimates vs walked legs: median error "
+                          f"{err['median_relative_error']:+.1%} (|error| {err['median_abs_relative_error']:.1%}) "
+                          f"over {err['legs_compared']} legs")
     if report.get("netns"):
         from common.netns import format_netns_table
 

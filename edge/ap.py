@@ -21,9 +21,11 @@ from common.config import MissionConfig
 from common.errors import ConfigError
 from common.role import RoleProcess
 from common.transport import Inbound, Presence
+from common.world import build_world
 from common.zenoh_cli import ZenohOptions
-from edge.allocation import AllocationProblem, make_allocator
+from edge.allocation import Allocation, AllocationProblem, CostModel, make_allocator
 from edge.grouping import group_robots
+from edge.joint import KnowledgeMap, ccq_cost_matrix, evaluate_allocation, fleet_model
 from edge.model_receiver import ModelReceiver, ReceivedModel
 
 log = logging.getLogger("bjot.ap")
@@ -116,6 +118,12 @@ class APProcess(RoleProcess):
         self.models = ModelReceiver(self.bus, cfg.model, robots=None, initial=initial_model(cfg),
                                     output_dir=cfg.output_dir)
         self.received: dict[int, ReceivedModel] = {}
+        self.knowledge: KnowledgeMap | None = None
+        self.first_problem: AllocationProblem | None = None
+        self.first_allocation: Allocation | None = None
+        self.cost_model: CostModel | None = None
+        self.joint: dict[str, Any] | None = None
+        self._joint_wait_since: float | None = None
 
     def _allocator_options(self) -> dict[str, Any]:
         name = self.cfg.allocation.algorithm.lower()
@@ -152,6 +160,10 @@ class APProcess(RoleProcess):
             if self.poi is None or msg.version > self.poi.version:
                 self.poi = msg
                 self.state.n_victims = len(msg.victims)
+                self.knowledge = KnowledgeMap(msg.width, msg.height)
+        elif isinstance(msg, wire.KnowledgeMessage):
+            if self.knowledge is not None:
+                self.knowledge.add(msg.obstacles)
         elif isinstance(msg, wire.StatusMessage):
             self._on_status(msg)
         elif isinstance(msg, wire.EventMessage):
@@ -250,35 +262,104 @@ class APProcess(RoleProcess):
             if joined or waited:
                 self._make_plan(sorted(self.status))
             return
-        if not self.state.remaining():
-            if now >= self._next_complete:
-                self._next_complete = now + 1.0
-                if self.completed_at is None:
-                    self.completed_at = now
-                    log.info("AP %d: mission complete: %d/%d rescued, %d given up", self.pid,
-                             len(self.state.rescued), self.state.n_victims, len(self.state.given_up))
-                done = wire.ControlMessage(kind="mission_complete", victims_rescued=len(self.state.rescued),
-                                           victims_total=self.state.n_victims,
-                                           reason="all victims rescued" if not self.state.given_up
-                                           else f"{len(self.state.given_up)} victims given up")
-                self.bus.publish(self.keys.control(), done, receiver="launcher")
-            return
         self._check_lost_aps(now)
         if now >= self._next_plan_repeat:  # the cable may lose a plan too
             self._next_plan_repeat = now + PLAN_REPEAT_S
             self.bus.publish(self.keys.ap(self.pid, "plan"), self.plan, receiver="ap")
-        if self._all_robots_done(now):
+        remaining = self.state.remaining()
+        all_done = self._all_robots_done(now)
+        if (all_done or not remaining) and self.joint is None and self._joint_wanted():
+            if not self._models_in(now):
+                return  # Algorithm 1: the models come back before the allocator trains further
+            self._further_train()
+        if not remaining:
+            self._declare_complete(now)
+            return
+        if all_done:
             if self.all_done_since is None:
                 self.all_done_since = now
             elif now - self.all_done_since > 1.0:  # late events may still arrive
                 self.all_done_since = None
-                remaining = self.state.remaining()
-                if remaining:
-                    log.info("AP %d: %d victims remain after allocation v%d: re-dispatching", self.pid,
-                             len(remaining), self.plan.allocation_version)
-                    self._make_plan(sorted(self.status))
+                log.info("AP %d: %d victims remain after allocation v%d: re-dispatching", self.pid,
+                         len(remaining), self.plan.allocation_version)
+                self._make_plan(sorted(self.status))
         else:
             self.all_done_since = None
+
+    def _declare_complete(self, now: float) -> None:
+        if now < self._next_complete:
+            return
+        self._next_complete = now + 1.0
+        if self.completed_at is None:
+            self.completed_at = now
+            log.info("AP %d: mission complete: %d/%d rescued, %d given up", self.pid,
+                     len(self.state.rescued), self.state.n_victims, len(self.state.given_up))
+        done = wire.ControlMessage(kind="mission_complete", victims_rescued=len(self.state.rescued),
+                                   victims_total=self.state.n_victims,
+                                   reason="all victims rescued" if not self.state.given_up
+                                   else f"{len(self.state.given_up)} victims given up")
+        self.bus.publish(self.keys.control(), done, receiver="launcher")
+
+    # ----------------------------------------------------------------- joint training
+
+    def _joint_wanted(self) -> bool:
+        return (self.cfg.allocation.further_training and self.cfg.model.upload and self.first_problem is not None
+                and self.cfg.robot.pathfinder.startswith("ccq"))
+
+    def _models_in(self, now: float) -> bool:
+        """Every robot of the plan still alive has sent its model, or we waited long enough."""
+        assert self.plan is not None
+        expected = {r for r in self._plan_robots(self.plan) if not self._robot_lost(r, now)}
+        if expected <= set(self.received):
+            return True
+        if self._joint_wait_since is None:
+            self._joint_wait_since = now
+        if now - self._joint_wait_since >= self.cfg.model_wait_s:
+            log.warning("AP %d: models of robots %s did not arrive in %.0f s: training on the %d received",
+                        self.pid, sorted(expected - set(self.received)), self.cfg.model_wait_s, len(self.received))
+            return True
+        return False
+
+    def _further_train(self) -> None:
+        """Path costs from the received CCQ models on the knowledge map; the allocator trained on them."""
+        from robot.ccq_pathfinder import rollout_path
+
+        assert self.first_problem is not None and self.first_allocation is not None and self.knowledge is not None
+        if not self.received:
+            self.joint = {"skipped": "no CCQ model was received"}
+            return
+        t0 = time.monotonic()
+        weights = fleet_model([m.tensors for m in self.received.values()])
+        grid = self.knowledge.grid if self.cfg.allocation.ap_map == "knowledge" else build_world(self.cfg).grid
+        first = self.first_problem
+        points = np.concatenate([first.robot_positions, first.targets()])
+        costs = ccq_cost_matrix(weights, grid, points, first.n_robots, rollout_path)
+        self.cost_model = costs.cost_model()
+        problem = self._problem_like(first, cost=self.cost_model, b_re=0.0)
+        pre = evaluate_allocation(problem, self.first_allocation)
+        t1 = time.monotonic()
+        further = self.allocator.allocate(problem, seed=self.cfg.seed)
+        train_s = time.monotonic() - t1
+        self.joint = {
+            "ap_map": self.cfg.allocation.ap_map,
+            "models_used": sorted(self.received),
+            "known_obstacles": self.knowledge.known_obstacles,
+            "rollouts": costs.rollouts, "rollouts_reached": costs.reached,
+            "rollout_ratio_to_euclidean": round(costs.ratio_median, 4),
+            "cost_seconds": round(costs.seconds, 2), "train_seconds": round(train_s, 2),
+            "pretrained": pre, "further_trained": evaluate_allocation(problem, further),
+            "estimates": [[a[0], a[1], b[0], b[1], round(v, 3)] for (a, b), v in list(costs.estimates.items())[:4000]],
+        }
+        log.info("AP %d: further training with CCQ costs (%d rollouts, %.1f s): travel %.1f -> %.1f",
+                 self.pid, costs.rollouts, time.monotonic() - t0, pre["total_travel"],
+                 self.joint["further_trained"]["total_travel"])
+
+    @staticmethod
+    def _problem_like(p: AllocationProblem, **changes: Any) -> AllocationProblem:
+        fields = dict(robot_positions=p.robot_positions, robot_energy=p.robot_energy, victims=p.victims,
+                      stations=p.stations, visited=p.visited, b_re=p.b_re, rescue_cost=p.rescue_cost, cost=p.cost,
+                      robot_ids=p.robot_ids)
+        return AllocationProblem(**(fields | changes))
 
     def _all_robots_done(self, now: float) -> bool:
         assert self.plan is not None
@@ -309,11 +390,16 @@ class APProcess(RoleProcess):
             robot_positions=np.array([[self.status[r].x, self.status[r].y] for r in robot_ids], dtype=np.float64),
             robot_energy=np.array([self.status[r].battery for r in robot_ids], dtype=np.float64),
             victims=self.poi.victims.astype(np.float64), stations=self.poi.stations.astype(np.float64),
-            visited=visited, b_re=self.cfg.allocation.b_re, robot_ids=robot_ids,
+            visited=visited, robot_ids=robot_ids,
+            # Pre-training: Euclidean costs and the buffer b_re; after the models came back: their costs, no b_re.
+            b_re=0.0 if self.cost_model is not None else self.cfg.allocation.b_re,
+            **({"cost": self.cost_model} if self.cost_model is not None else {}),
         )
         t0 = time.monotonic()
         allocation = self.allocator.allocate(problem, seed=self.cfg.seed)
         took = time.monotonic() - t0
+        if self.first_problem is None:
+            self.first_problem, self.first_allocation = problem, allocation
         for v, reason in allocation.reasons.items():
             if v in remaining and v not in self.state.rescued:
                 self.state.given_up[int(v)] = f"allocator: {reason}"
@@ -415,4 +501,5 @@ class APProcess(RoleProcess):
             "models": self.models.report_entries() if self.is_lead else [],
             "model_rx": self.models.counters(),
             "model_failures": self.models.failures,
+            "joint": self.joint,
         }
