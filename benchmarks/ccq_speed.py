@@ -60,8 +60,8 @@ class ScaledReward(gym.RewardWrapper):
 
 
 def mask_of(obs: torch.Tensor | np.ndarray, features: str) -> Any:
-    """Eligible moves from the observation's obstacle bits (columns 5:13 paper, 6:14 relative)."""
-    lo = 5 if features == "paper" else 6
+    """Eligible moves from the observation's obstacle bits (columns 5:13 paper, 7:15 relative)."""
+    lo = 5 if features == "paper" else 7
     return obs[:, lo : lo + 8] < 0.5
 
 

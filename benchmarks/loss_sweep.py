@@ -4,6 +4,7 @@ under Bernoulli loss 0-60 % and two Gilbert-Elliott burst profiles. Outside CI; 
     .venv/bin/python benchmarks/loss_sweep.py                 # 6 robots, 2 APs, 48 victims, 48x48 map
     .venv/bin/python benchmarks/loss_sweep.py --quick         # 3 robots, 2 APs, 12 victims, 24x24 map
     .venv/bin/python benchmarks/loss_sweep.py --only bern30 ge-long --out runs/loss-sweep
+    .venv/bin/python benchmarks/loss_sweep.py --also-bernoulli 80 90 95      # only these: where does it break?
 
 Per profile: completed, victims rescued, robots out of energy, the victims not reached and why
 (report.json `mission.victims_missed`), wall time, wireless bytes offered / dropped (and messages), and,
@@ -132,18 +133,25 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--latency-ms", type=float, default=20.0, help="wireless one-way latency")
     p.add_argument("--timeout", type=float, default=600.0, help="each mission's wall-time limit, s")
     p.add_argument("--only", nargs="+", choices=sorted(PROFILES), help="run these profiles only")
+    p.add_argument("--also-bernoulli", nargs="+", type=int, default=[], metavar="PERCENT",
+                   help="add Bernoulli profiles beyond the sweep, e.g. 80 90 (to find where missions break)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="extra config override")
     p.add_argument("--out", default="runs/loss-sweep", help="folder for the run folders and sweep.json")
     args = p.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    names = list(args.only or ([] if args.also_bernoulli else PROFILES))
+    for pct in args.also_bernoulli:
+        PROFILES[f"bern{pct:02d}"] = [f"links.wireless.loss.p={pct / 100}"]
+        names.append(f"bern{pct:02d}")
     rows = []
-    for name in args.only or list(PROFILES):
+    for name in names:
         print(f"[loss_sweep] {name} ...", file=sys.stderr, flush=True)
         rows.append(run_profile(name, args, out))
         print(table(rows[-1:]).splitlines()[-1], file=sys.stderr, flush=True)
     result = {"overrides": mission_overrides(args), "profiles": PROFILES, "ge_expected": GE_EXPECTED, "runs": rows}
-    (out / "sweep.json").write_text(json.dumps(result, indent=2) + "\n")
+    stem = "sweep" if not (args.only or args.also_bernoulli) else "sweep-" + "-".join(names)
+    (out / f"{stem}.json").write_text(json.dumps(result, indent=2) + "\n")
     print(table(rows))
     print(json.dumps(result, indent=2))
     return 0 if all(r["completed"] and not r["robots_out_of_energy"] for r in rows) else 1

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from common.world import FULL_ENERGY, World, generate_map, place_pois
+from common.world import FULL_ENERGY, World, generate_map, load_map, place_pois
 from edge.allocation import (
     Allocation,
     AllocationProblem,
@@ -56,8 +56,11 @@ FIG4B_ALGORITHMS = ("mhdqn", "mhdqn-raw", "auction", "behavior", "nn2opt", "orto
 
 
 def make_world(seed: int, n_victims: int, n_robots: int, n_stations: int | None = None,
-               size: int = MAP_SIZE, kind: str = MAP_KIND, grid: np.ndarray | None = None) -> World:
-    """A seeded map with PoIs; n_cs = N_r unless given."""
+               size: int = MAP_SIZE, kind: str = MAP_KIND, grid: np.ndarray | None = None,
+               maps: Sequence[str] | None = None) -> World:
+    """A seeded map with PoIs (n_cs = N_r unless given); with `maps`, the user's map `maps[seed % len]`."""
+    if grid is None and maps:
+        grid = load_map(maps[seed % len(maps)])
     g = generate_map(kind, size, seed) if grid is None else grid
     return place_pois(g, n_victims, n_robots if n_stations is None else n_stations, n_robots, seed)
 
@@ -193,15 +196,18 @@ def make_named(name: str, quick: bool, seed: int) -> Any:
 
 
 def fig3_rows(quick: bool, seeds: int, robot_counts: Sequence[int] = ROBOT_COUNTS, n_victims: int = 48,
-              total: int | None = None) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+              total: int | None = None, mask: str | None = None, maps: Sequence[str] | None = None
+              ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     rows: list[dict[str, Any]] = []
     summary: dict[str, Any] = {}
     cfg = train_config(quick, total)
+    if mask is not None:
+        cfg = TrainConfig(**{**cfg.__dict__, "mask": mask})
     for n in robot_counts:
         for alg, multi in (("mhdqn", True), ("dqn", False)):
             plateaus = []
             for seed in range(seeds):
-                world = make_world(seed, n_victims, n)
+                world = make_world(seed, n_victims, n, maps=maps)
                 env = AllocationEnv(world.victims, world.stations, n, n_envs=cfg.n_envs,
                                     config=EnvConfig(b_re=0.2, rescue="uniform"),
                                     extent=(world.width, world.height), seed=seed)
@@ -231,8 +237,9 @@ def fig3_rows(quick: bool, seeds: int, robot_counts: Sequence[int] = ROBOT_COUNT
     return rows, summary
 
 
-def run_fig3(out_dir: str | Path, quick: bool = False, seeds: int = 1, **_: Any) -> Path:
-    rows, summary = fig3_rows(quick, seeds)
+def run_fig3(out_dir: str | Path, quick: bool = False, seeds: int = 1, robot_counts: Sequence[int] = ROBOT_COUNTS,
+             mask: str | None = None, maps: Sequence[str] | None = None, **_: Any) -> Path:
+    rows, summary = fig3_rows(quick, seeds, robot_counts, mask=mask, maps=maps)
     out = Path(out_dir)
     path = _write_csv(out / "fig3.csv", rows)
     _write_json(out / "fig3.json", summary)
@@ -248,12 +255,13 @@ def _path_problem(world: World, paths: MapPaths, b_re: float = 0.2) -> Allocatio
 
 
 def fig4a_rows(quick: bool, seeds: int, victim_counts: Sequence[int] = VICTIM_COUNTS,
-               robot_counts: Sequence[int] = ROBOT_COUNTS, pathfinder: str = "astar") -> list[dict[str, Any]]:
+               robot_counts: Sequence[int] = ROBOT_COUNTS, pathfinder: str = "astar",
+               maps: Sequence[str] | None = None) -> list[dict[str, Any]]:
     rows = []
     for n in robot_counts:
         for v in victim_counts:
             for seed in range(seeds):
-                world = make_world(seed, v, n)
+                world = make_world(seed, v, n, maps=maps)
                 paths = MapPaths(world.grid, pathfinder)
                 problem = _path_problem(world, paths)
                 alloc = make_named("mhdqn", quick, seed).allocate(problem, seed=seed)
@@ -268,9 +276,11 @@ def fig4a_rows(quick: bool, seeds: int, victim_counts: Sequence[int] = VICTIM_CO
     return rows
 
 
-def run_fig4a(out_dir: str | Path, quick: bool = False, seeds: int = 1, **_: Any) -> Path:
-    counts = (24, 72, 120) if quick else VICTIM_COUNTS
-    rows = fig4a_rows(quick, seeds, counts)
+def run_fig4a(out_dir: str | Path, quick: bool = False, seeds: int = 1, victim_counts: Sequence[int] | None = None,
+              robot_counts: Sequence[int] = ROBOT_COUNTS, pathfinder: str = "astar",
+              maps: Sequence[str] | None = None, **_: Any) -> Path:
+    counts = victim_counts or ((24, 72, 120) if quick else VICTIM_COUNTS)
+    rows = fig4a_rows(quick, seeds, counts, robot_counts, pathfinder, maps)
     out = Path(out_dir)
     path = _write_csv(out / "fig4a.csv", rows)
     _write_json(out / "fig4a.json", _linear_fits(rows))
@@ -279,11 +289,12 @@ def run_fig4a(out_dir: str | Path, quick: bool = False, seeds: int = 1, **_: Any
 
 
 def fig4b_rows(quick: bool, seeds: int, victim_counts: Sequence[int] = VICTIM_COUNTS, n_robots: int = 6,
-               algorithms: Sequence[str] = FIG4B_ALGORITHMS, pathfinder: str = "astar") -> list[dict[str, Any]]:
+               algorithms: Sequence[str] = FIG4B_ALGORITHMS, pathfinder: str = "astar",
+               maps: Sequence[str] | None = None) -> list[dict[str, Any]]:
     rows = []
     for v in victim_counts:
         for seed in range(seeds):
-            world = make_world(seed, v, n_robots)
+            world = make_world(seed, v, n_robots, maps=maps)
             paths = MapPaths(world.grid, pathfinder)
             problem = _path_problem(world, paths)
             mh: DQNAllocator | None = None
@@ -308,14 +319,26 @@ def fig4b_rows(quick: bool, seeds: int, victim_counts: Sequence[int] = VICTIM_CO
     return rows
 
 
-def run_fig4b(out_dir: str | Path, quick: bool = False, seeds: int = 3, **_: Any) -> Path:
-    counts = (24, 72, 120) if quick else VICTIM_COUNTS
-    rows = fig4b_rows(quick, max(2, seeds) if quick else seeds, counts)
+def run_fig4b(out_dir: str | Path, quick: bool = False, seeds: int = 3, victim_counts: Sequence[int] | None = None,
+              algorithms: Sequence[str] = FIG4B_ALGORITHMS, pathfinder: str = "astar",
+              maps: Sequence[str] | None = None, **_: Any) -> Path:
+    counts = victim_counts or ((24, 72, 120) if quick else VICTIM_COUNTS)
+    rows = fig4b_rows(quick, max(2, seeds), counts, algorithms=algorithms, pathfinder=pathfinder, maps=maps)
+    return write_fig4b(out_dir, rows)
+
+
+def write_fig4b(out_dir: str | Path, rows: list[dict[str, Any]]) -> Path:
+    """CSV, JSON (mean, 95 % CI per algorithm and victim count; gap to OR-Tools) and PNG of fig4b rows."""
     out = Path(out_dir)
     path = _write_csv(out / "fig4b.csv", rows)
     summary = _ci_table(rows, "victims", "algorithm", "travel")
+    if "ortools" in summary:
+        summary["gap_to_ortools"] = {
+            g: {x: series[x]["mean"] / summary["ortools"][x]["mean"] - 1.0 for x in series if x in summary["ortools"]}
+            for g, series in list(summary.items()) if g != "ortools"}
     _write_json(out / "fig4b.json", summary)
-    _plot_ci(out / "fig4b.png", summary, "victims", "total travel distance (A* path length)",
+    curves = {k: v for k, v in summary.items() if k != "gap_to_ortools"}
+    _plot_ci(out / "fig4b.png", curves, "victims", "total travel distance (A* path length)",
              "Fig. 4(b): total travel distance, N_r = 6, b_re = 20 %")
     return path
 
@@ -324,8 +347,8 @@ def run_fig4b(out_dir: str | Path, quick: bool = False, seeds: int = 3, **_: Any
 
 
 def table1_rows(quick: bool, seeds: int, b_values: Sequence[float] = B_RE_VALUES, n_robots: int = 6,
-                n_victims: int = 48, pathfinder: str = "astar", rescue_budget: float | None = None
-                ) -> list[dict[str, Any]]:
+                n_victims: int = 48, pathfinder: str = "astar", rescue_budget: float | None = None,
+                maps: Sequence[str] | None = None) -> list[dict[str, Any]]:
     """MHDQN pre-trained on Euclidean costs with each b_re, its plan walked on the map.
 
     The allocator does not know the true rescue costs: it budgets its own U[10, 20] draw per victim
@@ -336,7 +359,7 @@ def table1_rows(quick: bool, seeds: int, b_values: Sequence[float] = B_RE_VALUES
     for b in b_values:
         ex_all = Execution()
         for seed in range(seeds):
-            world = make_world(seed, n_victims, n_robots)
+            world = make_world(seed, n_victims, n_robots, maps=maps)
             paths = MapPaths(world.grid, pathfinder)
             problem = problem_from_world(world, b_re=b, rescue_cost=rescue_budget or 15.0)
             if rescue_budget is None:
@@ -352,9 +375,10 @@ def table1_rows(quick: bool, seeds: int, b_values: Sequence[float] = B_RE_VALUES
     return rows
 
 
-def run_table1(out_dir: str | Path, quick: bool = False, seeds: int = 1, **_: Any) -> Path:
-    values = (0.10, 0.20, 0.30, 0.40) if quick else B_RE_VALUES
-    rows = table1_rows(quick, seeds, values)
+def run_table1(out_dir: str | Path, quick: bool = False, seeds: int = 1, b_values: Sequence[float] | None = None,
+               pathfinder: str = "astar", maps: Sequence[str] | None = None, **_: Any) -> Path:
+    values = b_values or ((0.10, 0.20, 0.30, 0.40) if quick else B_RE_VALUES)
+    rows = table1_rows(quick, seeds, values, pathfinder=pathfinder, maps=maps)
     out = Path(out_dir)
     path = _write_csv(out / "table1.csv", rows)
     _write_json(out / "table1.json", {"rows": rows})

@@ -3,8 +3,8 @@
 What lives here, all pure logic (no I/O apart from the checkpoint helpers at the bottom):
 
 - the state features: the paper's (position, battery, target, 8 obstacle bits, normalised) and
-  the ``relative`` set of bjot's ``ccq-memory`` variant (target relative to the robot, battery,
-  8 bits), which does not depend on absolute position or map size (docs/ccq.md says why);
+  the ``relative`` set of bjot's ``ccq-memory`` variant (target relative to the robot, d_0,
+  battery, 8 bits), which does not depend on absolute position or map size (docs/ccq.md says why);
 - the reward, eq. (6): ``100 * exp(-d_t / d_0)``, 100 on arrival;
 - `CCQNet`, the 3 x 256 -> 8 network, and a pure-numpy forward pass of the same weights;
 - masked action selection (eq. 8, ε-greedy included) and the masked TD target (eq. 9);
@@ -37,8 +37,8 @@ TENSOR_NAMES: tuple[str, ...] = (
 FEATURE_SETS = ("paper", "relative")
 #: position (2), battery, target (2), 8 obstacle bits.
 PAPER_DIM = 13
-#: relative target (dx, dy scaled; unit direction; distance), battery, 8 obstacle bits.
-RELATIVE_DIM = 14
+#: relative target (dx, dy scaled; unit direction; distance), d_0, battery, 8 obstacle bits.
+RELATIVE_DIM = 15
 #: Cells over which the relative offsets saturate: keeps inputs in [-1, 1] on any map size.
 REL_SCALE = 32.0
 ARRIVAL_REWARD = 100.0
@@ -82,10 +82,13 @@ def paper_features(pos: np.ndarray, goal: np.ndarray, battery: np.ndarray, bits:
     return out
 
 
-def relative_features(pos: np.ndarray, goal: np.ndarray, battery: np.ndarray, bits: np.ndarray) -> np.ndarray:
-    """The variant's state, batched: target relative to the robot, battery, 8 bits. Returns (N, 14) float32.
+def relative_features(pos: np.ndarray, goal: np.ndarray, battery: np.ndarray, bits: np.ndarray,
+                      d0: np.ndarray) -> np.ndarray:
+    """The variant's state, batched: target relative to the robot, d_0, battery, 8 bits. Returns (N, 15) float32.
 
     Nothing in it depends on absolute position or map size, so what is learnt on small maps holds on large ones.
+    d_0 (the task's start-target distance) is the reward's own normaliser: without it the same state earns
+    different rewards in different tasks, noise that hides the small value gaps between neighbouring moves.
     """
     rel = (np.asarray(goal, dtype=np.float32) - np.asarray(pos, dtype=np.float32))
     dist = np.sqrt((rel * rel).sum(axis=1))
@@ -93,8 +96,9 @@ def relative_features(pos: np.ndarray, goal: np.ndarray, battery: np.ndarray, bi
     out[:, 0:2] = np.clip(rel / REL_SCALE, -1.0, 1.0)
     out[:, 2:4] = rel / np.maximum(dist, 1e-6)[:, None]
     out[:, 4] = np.minimum(dist / (2.0 * REL_SCALE), 1.0)
-    out[:, 5] = np.asarray(battery, dtype=np.float32) / FULL_ENERGY
-    out[:, 6:14] = bits
+    out[:, 5] = np.minimum(np.asarray(d0, dtype=np.float32) / (2.0 * REL_SCALE), 1.0)
+    out[:, 6] = np.asarray(battery, dtype=np.float32) / FULL_ENERGY
+    out[:, 7:15] = bits
     return out
 
 
@@ -179,7 +183,7 @@ class LearnerConfig(BaseModel):
 
     lr: float = Field(1e-4, gt=0, description="Adam learning rate (paper)")
     batch_size: int = Field(32, ge=1, description="samples per update (paper: 32; the vectorised trainer uses more)")
-    gamma: float = Field(0.9, ge=0.0, lt=1.0, description="discount (not in the paper; choice, docs/ccq.md)")
+    gamma: float = Field(0.5, ge=0.0, lt=1.0, description="discount (not in the paper; measured choice, docs/ccq.md)")
     target_sync: int = Field(100, ge=1, description="copy Q into T every this many updates (paper)")
     buffer_size: int = Field(200_000, ge=64, description="replay capacity in transitions")
     learning_starts: int = Field(320, ge=1, description="no update before this many transitions (10 x batch 32)")

@@ -162,7 +162,7 @@ class CCQPathfinder:
         bb = np.asarray(bits, dtype=np.float32)[None, :]
         if self.features == "paper":
             return paper_features(p, g, b, bb, self._size)
-        return relative_features(p, g, b, bb)
+        return relative_features(p, g, b, bb, np.array([self.d0], dtype=np.float32))
 
     def _observe(self, pos: tuple[int, int], bits: np.ndarray, battery: float) -> tuple[np.ndarray, np.ndarray]:
         return self._features(pos, bits, battery), np.asarray(bits) == 0
@@ -325,6 +325,8 @@ def rollout_path(weights: Mapping[str, np.ndarray], known_grid: np.ndarray, star
                  goal: tuple[int, int], battery: float, max_steps: int, *, variant: str | None = None
                  ) -> tuple[list[tuple[int, int]], float, bool]:
     """Roll a CCQ model out greedily (masked, no learning) on `known_grid` (the AP's knowledge map).
+
+    known_grid: 1 = obstacle; anything else (0 free, -1 unknown) is taken as free, as the AP assumes.
 
     variant: "ccq" or "ccq-memory"; by default the one its features belong to (paper -> ccq,
     relative -> ccq-memory). Returns (walked cells including start, length, reached).

@@ -232,7 +232,7 @@ class VecGridCore:
             obs = paper_features(self.pos[sel], self.goal[sel], self.battery[sel], bits,
                                  self.bank.sizes[self.map_idx[sel]])
         else:
-            obs = relative_features(self.pos[sel], self.goal[sel], self.battery[sel], bits)
+            obs = relative_features(self.pos[sel], self.goal[sel], self.battery[sel], bits, self.d0[sel])
         return obs, bits == 0
 
     # ----------------------------------------------------------------- step

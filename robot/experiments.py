@@ -30,6 +30,8 @@ from robot.envs import MapBank, sample_task
 from robot.train_ccq import EVAL_SEED_OFFSET, TrainConfig, train
 
 PATHFINDER_NAMES = ("ccq", "ccq-memory", "astar-replan")
+#: fig5b's series: (pathfinder, fine-tuned online over the map's tasks); "+ft" in labels.
+FIG5B_SERIES = (("ccq", False), ("ccq", True), ("ccq-memory", False), ("ccq-memory", True), ("astar-replan", False))
 #: The paper's bound on the mean reward per step of a straight-line approach: 100 (1 - 1/e).
 STRAIGHT_LINE_BOUND = 100.0 * (1.0 - math.exp(-1.0))
 
@@ -155,13 +157,18 @@ def make_tasks(names: list[str], grids: list[np.ndarray], tasks_per_map: int, se
 
 def run_pathfinder(name: str, tasks: TaskSet, seed: int, battery: float = 100.0, fine_tune: bool = False,
                    checkpoint: str | Path | None = None) -> list[Episode]:
-    """One fresh pathfinder per task (no learning across tasks unless `fine_tune` on the same map)."""
+    """Without fine-tuning, a fresh pathfinder per task; with it, one per map that walks that map's tasks
+    in order and learns online as a robot does during a mission."""
     episodes = []
+    current: tuple[int, object] | None = None
     for i in range(len(tasks.task_map)):
-        grid = tasks.grids[int(tasks.task_map[i])]
+        m = int(tasks.task_map[i])
+        grid = tasks.grids[m]
         h, w = grid.shape
-        pf = make_pathfinder(name, w, h, seed=seed, checkpoint=checkpoint, fine_tune=fine_tune)
-        episodes.append(simulate(pf, grid, tuple(int(v) for v in tasks.starts[i]),
+        if not fine_tune or current is None or current[0] != m:
+            current = (m, make_pathfinder(name, w, h, seed=seed, checkpoint=checkpoint, fine_tune=fine_tune))
+        pf = current[1]
+        episodes.append(simulate(pf, grid, tuple(int(v) for v in tasks.starts[i]),  # type: ignore[arg-type]
                                  tuple(int(v) for v in tasks.goals[i]), battery))
     return episodes
 
@@ -265,26 +272,27 @@ def run_fig5a(out_dir: str | Path, quick: bool = False, seeds: int = 1, maps: Se
 
 def run_fig5b(out_dir: str | Path, quick: bool = False, seeds: int = 1, maps: Sequence[str | Path] | None = None
               ) -> Path:
-    """CCQ / A* path length on unseen maps for ccq, ccq-memory and A* replanning (shipped checkpoints)."""
+    """CCQ / A* path length on unseen maps: ccq, ccq-memory (each also fine-tuned online) and A* replanning."""
     out = Path(out_dir)
     rows: list[dict[str, object]] = []
-    summary: dict[str, object] = {}
-    per_name: dict[str, list[float]] = {n: [] for n in PATHFINDER_NAMES}
-    all_eps: dict[str, list[Episode]] = {n: [] for n in PATHFINDER_NAMES}
+    labels = [n + ("+ft" if ft else "") for n, ft in FIG5B_SERIES]
+    per_label: dict[str, list[float]] = {lab: [] for lab in labels}
+    all_eps: dict[str, list[Episode]] = {lab: [] for lab in labels}
     all_opt: list[np.ndarray] = []
+    names: list[str] = []
     for seed in range(seeds):
         names, grids = held_out_maps(quick, seed, maps)
         tasks = make_tasks(names, grids, 10 if quick else 40, seed)
         all_opt.append(tasks.optimal)
-        for name in PATHFINDER_NAMES:
-            eps = run_pathfinder(name, tasks, seed)
-            all_eps[name].extend(eps)
+        for (name, ft), label in zip(FIG5B_SERIES, labels, strict=True):
+            eps = run_pathfinder(name, tasks, seed, fine_tune=ft)
+            all_eps[label].extend(eps)
             for i, ep in enumerate(eps):
                 ratio = ep.length / tasks.optimal[i] if ep.reached else float("nan")
                 if ep.reached:
-                    per_name[name].append(ratio)
+                    per_label[label].append(ratio)
                 rows.append({
-                    "seed": seed, "pathfinder": name, "map": names[int(tasks.task_map[i])],
+                    "seed": seed, "pathfinder": label, "map": names[int(tasks.task_map[i])],
                     "start_x": int(tasks.starts[i][0]), "start_y": int(tasks.starts[i][1]),
                     "goal_x": int(tasks.goals[i][0]), "goal_y": int(tasks.goals[i][1]),
                     "optimal": round(float(tasks.optimal[i]), 4), "length": round(ep.length, 4),
@@ -292,30 +300,28 @@ def run_fig5b(out_dir: str | Path, quick: bool = False, seeds: int = 1, maps: Se
                     "expanded": ep.expanded, "reason": ep.reason,
                 })
     optimal = np.concatenate(all_opt)
-    for name in PATHFINDER_NAMES:
-        summary[name] = summarise(all_eps[name], optimal)
-        by_map: dict[str, dict[str, float]] = {}
+    summary: dict[str, dict[str, object]] = {}
+    for label in labels:
+        summary[label] = dict(summarise(all_eps[label], optimal))
+        by_kind: dict[str, list[int]] = {}
         for r in rows:
-            if r["pathfinder"] == name:
-                d = by_map.setdefault(str(r["map"]), {"tasks": 0, "reached": 0})
-                d["tasks"] += 1
-                d["reached"] += int(r["reached"])  # type: ignore[call-overload]
-        summary[name]["success_by_map"] = {k: v["reached"] / v["tasks"] for k, v in by_map.items()}  # type: ignore[index]
+            if r["pathfinder"] == label:
+                by_kind.setdefault(str(r["map"]).split("-")[0], []).append(int(r["reached"]))  # type: ignore[call-overload]
+        summary[label]["success_by_map"] = {k: float(np.mean(v)) for k, v in by_kind.items()}
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4))
-    data = [per_name[n] or [float("nan")] for n in PATHFINDER_NAMES]
-    ax.boxplot(data, showfliers=False)
-    ax.set_xticks(range(1, len(PATHFINDER_NAMES) + 1))
-    ax.set_xticklabels([f"{n}\nsuccess {summary[n]['success']:.1%}" for n in PATHFINDER_NAMES])  # type: ignore[index]
+    fig, ax = plt.subplots(figsize=(9, 4))
+    ax.boxplot([per_label[lab] or [float("nan")] for lab in labels], showfliers=False)
+    ax.set_xticks(range(1, len(labels) + 1))
+    ax.set_xticklabels([f"{lab}\nsuccess {summary[lab]['success']:.1%}" for lab in labels], fontsize=8)
     ax.axhline(1.0, color="k", lw=0.8)
     ax.set_ylabel("path length / A* (full map)")
-    ax.set_title("Fig. 5b: path length ratio on unseen maps (reached tasks)")
+    ax.set_title("Fig. 5b: path length ratio on unseen maps (reached tasks; +ft = fine-tuned online)")
     fig.tight_layout()
     out.mkdir(parents=True, exist_ok=True)
     fig.savefig(out / "fig5b.png", dpi=120)
     plt.close(fig)
     _write_csv(out / "fig5b.csv", rows)
-    _write_json(out / "fig5b.json", summary)
+    _write_json(out / "fig5b.json", summary)  # type: ignore[arg-type]
     return out / "fig5b.csv"
 
 

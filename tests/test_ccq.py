@@ -51,7 +51,8 @@ def test_paper_features_are_normalised_and_ordered() -> None:
 
 def test_relative_features_do_not_depend_on_absolute_position() -> None:
     bits = np.zeros((2, 8))
-    a = relative_features(np.array([[3, 4], [30, 40]]), np.array([[8, 4], [35, 40]]), np.array([80.0, 80.0]), bits)
+    a = relative_features(np.array([[3, 4], [30, 40]]), np.array([[8, 4], [35, 40]]), np.array([80.0, 80.0]), bits,
+                          np.array([5.0, 5.0]))
     assert a.shape == (2, RELATIVE_DIM)
     np.testing.assert_allclose(a[0], a[1])
     np.testing.assert_allclose(a[0, 2:4], [1.0, 0.0])  # unit direction east

@@ -7,8 +7,8 @@ robot per second (robot.status_period_s = 0.5): 64 msg/s for 32 robots. The floo
 messages/s plus 160 malformed messages/s for FLOOD_S seconds, then BURST_S seconds as fast as this process
 can publish. Checked: the AP's RSS (/proc/PID/status VmRSS) grows by less than 50 MB; it keeps dispatching
 (task messages for the fake robots keep arriving during and after the flood, resent every 1.5 s because the
-fake robots never acknowledge them); its liveliness token answers; on a stop ControlMessage it reports its
-metrics, and those count every malformed message we sent (none decoded, none crashed it).
+fake robots never acknowledge them); its liveliness token never goes away and answers; on a stop
+ControlMessage it exits 0 and reports metrics that count every malformed message sent, as malformed.
 """
 
 from __future__ import annotations
@@ -104,6 +104,7 @@ class FakeFleet:
                                    stations=[[0, 0], [23, 23]])
         self.tasks: list[tuple[float, int]] = []  # (arrival time, robot id)
         self.metrics: wire.MetricsMessage | None = None
+        self.presence: list[tuple[float, str, str]] = []  # (time, key, PUT/DELETE) of liveliness tokens
         self.lock = threading.Lock()
         self.seq = [0] * ROBOTS
         cc = zenoh.CongestionControl.BLOCK  # count exactly: nothing dropped by Zenoh on the way
@@ -116,7 +117,6 @@ class FakeFleet:
             session.declare_subscriber(f"{self.root}/metrics/ap/0", self._on_metrics),
             session.liveliness().declare_subscriber(f"{self.root}/alive/**", self._on_presence),
         ]
-        self.presence: list[tuple[float, str, str]] = []  # (time, key, PUT/DELETE)
 
     def _on_tasks(self, sample: zenoh.Sample) -> None:
         msg = wire.decode(sample.payload.to_bytes(), wire.TasksMessage)
@@ -228,7 +228,8 @@ def test_ap_under_a_status_flood_keeps_bounded_memory_and_serves(router: str, tm
 
             # ---- stop it as the launcher does and read its metrics
             stop_msg = wire.encode(wire.ControlMessage("stop", 0, ROBOTS, "flood test done"))
-            deadline = time.monotonic() + 20
+            stop_sent = deadline = time.monotonic()
+            deadline += 20
             while fleet.metrics is None and time.monotonic() < deadline:
                 fleet.control.put(stop_msg)
                 time.sleep(0.5)
@@ -248,6 +249,8 @@ def test_ap_under_a_status_flood_keeps_bounded_memory_and_serves(router: str, tm
     assert growth < RSS_GROWTH_LIMIT_MB, summary
     assert rate >= ROBOTS * NORMAL_HZ * FLOOD_FACTOR * 0.9, f"the flood was below 10x: {summary}"
     assert len(during) == ROBOTS and len(after) == ROBOTS, f"the AP stopped dispatching: {summary}"
+    flaps = [(t, k, kind) for t, k, kind in fleet.presence if t < stop_sent and "DELETE" in kind]
+    assert not flaps, f"a liveliness token went away during the flood (a session was lost): {flaps}"
     assert fleet.metrics is not None, f"no metrics after stop: {(tmp_path / 'ap.log').read_text()[-3000:]}"
     report = fleet.metrics.counters
     assert ap_rc == 0 and report["error"] == "" and report["stop_reason"] == "flood test done", report
