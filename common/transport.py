@@ -120,6 +120,8 @@ class ZenohBus:
         self._lock = threading.Lock()
         self._handles: list[Any] = []
         self._closed = False
+        self._malformed_logged_at = 0.0
+        self._malformed_since_log = 0
 
     # ----------------------------------------------------------------- sending
 
@@ -180,10 +182,20 @@ class ZenohBus:
             message = wire.decode(data)
         except wire.WireError as e:
             self.meter.count_malformed(_type_from_key(key), len(data))
-            log.warning("dropped malformed message on %s (%d bytes): %s", key, len(data), e)
+            self._warn_malformed(f"dropped malformed message on {key} ({len(data)} bytes): {e}")
             return
         self.meter.count_received(wire.message_type_name(message), len(data))
         self._enqueue(Inbound(key, message))
+
+    def _warn_malformed(self, text: str) -> None:
+        """Log malformed input at most once a second (a flood must not flood the log); all are counted."""
+        now = time.monotonic()
+        self._malformed_since_log += 1
+        if now - self._malformed_logged_at >= 1.0:
+            more = f" (+{self._malformed_since_log - 1} more since the last report)" if self._malformed_since_log > 1 \
+                else ""
+            log.warning("%s%s", text, more)
+            self._malformed_logged_at, self._malformed_since_log = now, 0
 
     def _enqueue(self, item: Inbound | Presence) -> None:
         try:
@@ -243,7 +255,7 @@ class ZenohBus:
                 msg = wire.decode(raw)
             except wire.WireError as e:
                 self.meter.count_malformed(_type_from_key(str(reply.ok.key_expr)), len(raw))
-                log.warning("dropped malformed reply on %s: %s", reply.ok.key_expr, e)
+                self._warn_malformed(f"dropped malformed reply on {reply.ok.key_expr}: {e}")
                 continue
             self.meter.count_received(wire.message_type_name(msg), len(raw))
             out.append(Inbound(str(reply.ok.key_expr), msg))

@@ -23,6 +23,9 @@ def launcher_for(tmp_path, *extra):
 
 def assert_complete_once(report):
     ms = report["mission"]
+    print(f"\n[fault result] {report.get('faults')} completed={ms['completed']} rescued={ms['victims_rescued']}/"
+          f"{ms['victims_total']} duplicates={ms['duplicate_rescues']} out_of_energy={ms['robots_out_of_energy']} "
+          f"plans={len(report['allocation']['plans'])} wall={ms['wall_s']}s")
     assert ms["completed"], (ms["victims_rescued"], ms["victims_missed"], report["stop_reason"])
     assert ms["robots_out_of_energy"] == 0
     rescued = [v for r in report["robots"] for v in r["rescued"]]
@@ -56,6 +59,8 @@ def test_robot_that_never_returns_has_its_tasks_reallocated(tmp_path):
     finally:
         la.shutdown()
     ms = report["mission"]
+    print(f"\n[fault result] {report.get('faults')} completed={ms['completed']} rescued={ms['victims_rescued']}/"
+          f"{ms['victims_total']} plans={len(report['allocation']['plans'])} wall={ms['wall_s']}s")
     assert ms["completed"], (ms["victims_missed"], report["stop_reason"])
     assert len(report["allocation"]["plans"]) >= 2, "the lost robot's victims needed a new allocation"
 
@@ -70,6 +75,7 @@ def test_killed_ap_group_taken_over(tmp_path):
     finally:
         la.shutdown()
     assert_complete_once(report)
+    assert any(p["algorithm"] == "regroup" for p in report["allocation"]["plans"]), "AP 1 did not take over"
 
 
 def test_router_restart_every_process_reconnects(tmp_path):
