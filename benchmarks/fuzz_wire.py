@@ -137,7 +137,12 @@ class Campaign:
         for o in result.outcomes:
             self.outcomes[o.value] += 1
         if result.result == "approximate" and not fuzzing.kept_chunks_intact(up, result):
-            self._gap("chunk-crc-excludes-header", data)
+            # A kept chunk is checked by its CRC (ids included) and dropped on a conflict; only a changed manifest
+            # can still misplace it: an approximated blob has no hash to check, so neither has its manifest.
+            if _is_other_manifest(data[2:], up.manifest):
+                self._gap("approximate-manifest-unverified", data)
+            else:
+                self._finding("upload", data, fuzzing.InvariantViolation("approximate: a kept chunk is wrong"))
 
     def _gap(self, gap: str, data: bytes) -> None:
         self.gaps[gap] += 1
@@ -151,7 +156,7 @@ class Campaign:
         self.finding_keys.add(key)
         self.findings.append({
             "where": where, "exception": type(e).__name__, "message": str(e)[:500],
-            "traceback": traceback.format_exc(limit=-4)[-1500:], "input_hex": data.hex(),
+            "traceback": "".join(traceback.format_exception(e, limit=-4))[-1500:], "input_hex": data.hex(),
         })  # fmt: skip
 
     # ----------------------------------------------------------------- output
@@ -174,6 +179,14 @@ class Campaign:
             "findings_total": self.counts["findings"],
             "findings": self.findings,
         }
+
+
+def _is_other_manifest(data: bytes, manifest: wire.ModelManifest) -> bool:
+    try:
+        msg = wire.decode(data)
+    except wire.WireError:
+        return False
+    return isinstance(msg, wire.ModelManifest) and wire.encode(msg) != wire.encode(manifest)
 
 
 # --------------------------------------------------------------------------- engines

@@ -9,8 +9,10 @@ transport hands chunks in and gives a retransmission callback; docs/wire.md has 
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
+import struct
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -46,9 +48,22 @@ class ModelRecoveryError(ValueError):
         self.report = report
 
 
-def blob_hash(blob: bytes) -> bytes:
-    """The manifest's blob hash: blake2b with a 16-byte digest."""
-    return hashlib.blake2b(blob, digest_size=BLOB_HASH_BYTES).digest()
+def blob_hash(manifest: ModelManifest, blob: bytes) -> bytes:
+    """The manifest's blob_hash: blake2b-128 over what decodes the blob (codec, tensor specs, scales), then the
+    blob, so that a manifest changed on the way fails verification like a changed blob (layout: docs/wire.md §3).
+
+    Every variable-length part is length-prefixed, so two different (metadata, blob) pairs never hash the same
+    byte string. `manifest.blob_hash` itself is not read."""
+    h = hashlib.blake2b(digest_size=BLOB_HASH_BYTES)
+    h.update(struct.pack("<BH", manifest.codec, len(manifest.tensors)))
+    for t in manifest.tensors:
+        name, dtype = t.name.encode(), t.dtype.encode()
+        h.update(struct.pack(f"<B{len(name)}sB{len(dtype)}sB{len(t.shape)}I", len(name), name, len(dtype), dtype,
+                             len(t.shape), *t.shape))
+    scales = np.asarray(manifest.scales, dtype="<f4")
+    h.update(struct.pack("<H", len(scales)) + scales.tobytes())
+    h.update(blob)
+    return h.digest()
 
 
 # --------------------------------------------------------------------------- codecs and layout
@@ -156,7 +171,7 @@ def encode_model(
     if not blob:
         raise ValueError("a model needs at least one weight")
     blocks = [blob[i : i + chunk_size] for i in range(0, len(blob), chunk_size)]
-    manifest = ModelManifest(
+    manifest = ModelManifest(  # validated before its metadata is hashed (tensor names, shapes)
         robot_id=robot_id,
         model_version=model_version,
         codec=codec,
@@ -165,11 +180,12 @@ def encode_model(
         total_bytes=len(blob),
         chunk_size=chunk_size,
         chunk_count=len(blocks),
-        blob_hash=blob_hash(blob),
+        blob_hash=bytes(BLOB_HASH_BYTES),
         fec_k=fec_k,
         fec_m=fec_m,
         source_time=time.time() if source_time is None else source_time,
     )
+    manifest = dataclasses.replace(manifest, blob_hash=blob_hash(manifest, blob))
     chunks = [ModelChunk.make(robot_id, model_version, i, b) for i, b in enumerate(blocks)]
     if fec_k:
         parity = _parity_blocks(blocks, fec_k, fec_m, chunk_size)
@@ -185,7 +201,7 @@ class ChunkOutcome(StrEnum):
 
     accepted = "accepted"
     duplicate = "duplicate"
-    conflict = "conflict"  # same index, different (CRC-valid) payload: the first one is kept
+    conflict = "conflict"  # same index, different (CRC-valid) payload: both dropped, the index is missing again
     buffered = "buffered"  # arrived before the manifest
     buffer_full = "buffer_full"
     out_of_range = "out_of_range"
@@ -254,9 +270,13 @@ class ModelAssembler:
             return self._count(wrong)
         m = self.manifest
         if m is None:
-            if chunk.chunk_index in self._buffer:
-                same = self._buffer[chunk.chunk_index].payload == chunk.payload
-                return self._count(ChunkOutcome.duplicate if same else ChunkOutcome.conflict)
+            held = self._buffer.get(chunk.chunk_index)
+            if held is not None:
+                if (held.is_parity, held.payload) == (chunk.is_parity, chunk.payload):
+                    return self._count(ChunkOutcome.duplicate)
+                del self._buffer[chunk.chunk_index]  # a conflict: keep neither (see below)
+                self._buffered_bytes -= len(held.payload)
+                return self._count(ChunkOutcome.conflict)
             if self._buffered_bytes + len(chunk.payload) > self._max_buffered_bytes:
                 return self._count(ChunkOutcome.buffer_full)
             self._buffer[chunk.chunk_index] = chunk
@@ -269,7 +289,13 @@ class ModelAssembler:
             return self._count(ChunkOutcome.bad_length)
         store = self.parity if chunk.is_parity else self.data
         if index in store:
-            return self._count(ChunkOutcome.duplicate if store[index] == chunk.payload else ChunkOutcome.conflict)
+            if store[index] == chunk.payload:
+                return self._count(ChunkOutcome.duplicate)
+            # Two CRC-valid copies disagree and nothing says which is right (the first may be the forgery):
+            # keep neither, so the index is missing and recovery fetches or rebuilds it. A later copy is taken
+            # anew (a retransmission); a repeated conflict drops it again.
+            del store[index]
+            return self._count(ChunkOutcome.conflict)
         store[index] = chunk.payload
         return self._count(ChunkOutcome.accepted)
 
@@ -421,15 +447,31 @@ def recover(
         report.filled[method] += 1
         report.filled_by[index] = method
 
+    def lost_again() -> None:
+        # A repair reply that conflicts with a held (or FEC-rebuilt) chunk drops it (ModelAssembler.add_chunk):
+        # that chunk is lost now too, never silently left as zeros in the blob.
+        for i in range(m.chunk_count):
+            if i in assembler.data or i in missing or i in approx:
+                continue
+            how = report.filled_by.pop(i, None)
+            if how is None:
+                report.lost += 1
+            else:
+                report.filled[how] -= 1
+            missing.add(i)
+
     for method in order:
         if not missing:
             break
         if method == "retransmit" and repair is not None:
+            conflicts = assembler.counts["conflict"]
             for item in repair(sorted(missing)) or ():
                 if isinstance(item, ModelChunk):
                     assembler.add_chunk(item)
                 else:
                     assembler.add_bytes(item)
+            if assembler.counts["conflict"] != conflicts:
+                lost_again()
             for i in sorted(missing & assembler.data.keys()):
                 mark(i, method)
         elif method == "fec" and m.fec_k:
@@ -456,7 +498,7 @@ def recover(
         )
     blob = b"".join(assembler.data.get(i, bytes(chunk_byte_length(m, i))) for i in range(m.chunk_count))
     if not approx:
-        if blob_hash(blob) != m.blob_hash:
+        if blob_hash(m, blob) != m.blob_hash:
             raise ModelRecoveryError(f"robot {m.robot_id} v{m.model_version}: blob hash mismatch", report)
         report.hash_verified = True
     flat = decode_blob(m, blob)

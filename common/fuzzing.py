@@ -77,7 +77,8 @@ class InvariantViolation(AssertionError):
     """An input was accepted although it breaks a documented invariant (a fuzzing finding).
 
     `gap` names a known, documented design gap (docs/reliability.md) rather than a plain bug, so that
-    fuzzers can count it apart: "manifest-not-hashed" (a changed manifest passes the blob hash)."""
+    fuzzers can count it apart. None is open at present: the two found so far, "manifest-not-hashed" and
+    "chunk-crc-excludes-header", are fixed (docs/reliability.md), so hitting either is a plain finding now."""
 
     def __init__(self, what: str, gap: str = "") -> None:
         super().__init__(what)
@@ -353,7 +354,8 @@ def check_message(msg: Message) -> None:
               crc32=(0, U32_MAX))
         _require(type(msg.is_parity) is bool, "model_chunk.is_parity is not a bool")
         _require(type(msg.payload) is bytes and 1 <= len(msg.payload) <= MAX_CHUNK_PAYLOAD, "model_chunk.payload")
-        _require(zlib.crc32(msg.payload) == msg.crc32, "model_chunk: CRC32 does not match the payload")
+        ids = struct.pack("<HIHB", msg.robot_id, msg.model_version, msg.chunk_index, msg.is_parity)
+        _require(zlib.crc32(ids + msg.payload) == msg.crc32, "model_chunk: CRC32 does not match its ids and payload")
     elif isinstance(msg, RepairRequest):
         _ints(msg, robot_id=(0, U16_MAX), model_version=(0, U32_MAX))
         _require(_strictly_increasing(_array(msg, "missing", "uint16")), "repair_request.missing not increasing")
@@ -613,6 +615,7 @@ def check_upload(
         return list(repair) if repair is not None else None
 
     lost_before = set(asm.missing()) if asm.manifest is not None else None
+    conflicts_before = asm.counts["conflict"]
     try:
         model, report = recover(asm, order=order, peers=peers, fallback=fallback,
                                 repair=repair_cb if repair is not None else None)
@@ -630,15 +633,18 @@ def check_upload(
     _require(not report.unfilled, "recover returned a model with unfilled chunks")
     _require(report.lost == sum(report.filled.values()) == len(report.filled_by),
              f"report does not add up: lost {report.lost}, filled {report.filled}")
-    _require(lost_before is not None and set(report.filled_by) == lost_before, "filled chunks != lost chunks")
+    # a repair reply that conflicts with a held chunk drops it during recover: then it is lost (and filled) too
+    relost = set(report.filled_by) - (lost_before or set())
+    _require(lost_before is not None and lost_before <= set(report.filled_by)
+             and (not relost or asm.counts["conflict"] > conflicts_before), "filled chunks != lost chunks")
     approximated = {i for i, how in report.filled_by.items() if how in ("peer_mean", "fallback")}
     if report.hash_verified:
         _require(not approximated, "hash-verified although chunks were approximated")
-        _require(asm.manifest is not None and blob_hash(_blob(asm)) == asm.manifest.blob_hash, "hash flag is wrong")
+        _require(asm.manifest is not None and blob_hash(asm.manifest, _blob(asm)) == asm.manifest.blob_hash,
+                 "hash flag is wrong")
         if not same_model(model, upload.expected):
             changed = [f.name for f in fields(m) if not _field_equal(getattr(m, f.name), getattr(asm.manifest, f.name))]
-            _require(not changed, f"hash verified a model whose manifest was changed in {changed}: wrong weights",
-                     gap="manifest-not-hashed")
+            _require(not changed, f"hash verified a model whose manifest was changed in {changed}: wrong weights")
             _require(False, "hash verified, yet the model differs from the one sent")
         return UploadResult(outcomes, "exact", report, model)
     _require(bool(approximated), "not hash-verified although no chunk was approximated")

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import re
+import struct
 import zlib
 from dataclasses import dataclass, fields
 from enum import IntEnum
@@ -50,7 +51,8 @@ class WireError(ValueError):
 
 
 class ChunkCrcError(WireError):
-    """A model chunk's payload does not match its CRC32; carries the (untrusted) ids so receivers can count it."""
+    """A model chunk's header and payload do not match its CRC32; carries the (untrusted) ids so receivers can
+    count it."""
 
     def __init__(self, robot_id: int, model_version: int, chunk_index: int, is_parity: bool) -> None:
         super().__init__(f"model chunk {chunk_index} of robot {robot_id} v{model_version}: CRC32 mismatch")
@@ -780,9 +782,24 @@ class ModelManifest(Message):
         return self.fec_groups * (self.fec_m - self.fec_k)
 
 
+#: What a chunk's CRC32 covers before its payload: robot_id u16, model_version u32, chunk_index u16, is_parity u8
+#: (0 or 1), little-endian, no padding (docs/wire.md §2.8). The ids are covered so that a chunk relabelled to
+#: another robot, version, index or kind fails its CRC instead of being filed under the wrong identity.
+_CHUNK_CRC_HEADER = struct.Struct("<HIHB")
+
+
+def chunk_crc32(robot_id: int, model_version: int, chunk_index: int, is_parity: bool, payload: bytes) -> int:
+    """The CRC-32 (zlib / IEEE 802.3) a model chunk carries: over its 9-byte id header, then its payload."""
+    try:
+        header = _CHUNK_CRC_HEADER.pack(robot_id, model_version, chunk_index, int(is_parity))
+    except struct.error:  # an id out of range (only via make(): decode and the constructor check them first)
+        raise WireError(f"model_chunk: ids {robot_id}, {model_version}, {chunk_index} out of range") from None
+    return zlib.crc32(payload, zlib.crc32(header))
+
+
 @dataclass(frozen=True, eq=False)
 class ModelChunk(Message):
-    """One chunk of a model blob (data, or FEC parity when is_parity); the payload is checked against crc32."""
+    """One chunk of a model blob (data, or FEC parity when is_parity); crc32 covers its ids and payload."""
 
     TYPE_CODE: ClassVar[int] = 8
     TYPE_NAME: ClassVar[str] = "model_chunk"
@@ -795,7 +812,7 @@ class ModelChunk(Message):
     _KINDS: ClassVar = (ID, VERSION, _Int(0, MAX_CHUNKS - 1), _Bool(), U32, _Bytes(1, MAX_CHUNK_PAYLOAD))
 
     def _check(self) -> None:
-        if zlib.crc32(self.payload) != self.crc32:
+        if chunk_crc32(self.robot_id, self.model_version, self.chunk_index, self.is_parity, self.payload) != self.crc32:
             raise ChunkCrcError(self.robot_id, self.model_version, self.chunk_index, self.is_parity)
 
     @classmethod
@@ -803,7 +820,8 @@ class ModelChunk(Message):
         cls, robot_id: int, model_version: int, chunk_index: int, payload: bytes, is_parity: bool = False
     ) -> ModelChunk:
         """A chunk with its CRC32 computed."""
-        return cls(robot_id, model_version, chunk_index, is_parity, zlib.crc32(payload), payload)
+        return cls(robot_id, model_version, chunk_index, is_parity,
+                   chunk_crc32(robot_id, model_version, chunk_index, is_parity, payload), payload)
 
 
 @dataclass(frozen=True, eq=False)

@@ -130,7 +130,8 @@ def _model_sink(port: int, timeout: float) -> None:
             if ok:
                 from common.chunks import blob_hash
 
-                ok = blob_hash(b"".join(asm.data[i] for i in range(asm.manifest.chunk_count))) == asm.manifest.blob_hash
+                blob = b"".join(asm.data[i] for i in range(asm.manifest.chunk_count))
+                ok = blob_hash(asm.manifest, blob) == asm.manifest.blob_hash
             result = {**state, "complete": ok, "counts": dict(asm.counts)}
         session.put(f"{keys.root}/robot/0/model/ack", b"done")
         print(json.dumps({"event": "done", **result}), flush=True)

@@ -351,9 +351,9 @@ def table1_rows(quick: bool, seeds: int, b_values: Sequence[float] = B_RE_VALUES
                 maps: Sequence[str] | None = None) -> list[dict[str, Any]]:
     """MHDQN pre-trained on Euclidean costs with each b_re, its plan walked on the map.
 
-    The allocator does not know the true rescue costs: it budgets its own U[10, 20] draw per victim
-    (as its pre-training sees random draws; `rescue_budget` = a fixed value instead), the walk pays
-    the true draw (`World.rescue_cost`).
+    The allocator budgets each victim's true rescue cost (`World.rescue_cost`, U[10, 20]), so the plan
+    and the walk differ only in the travel model, Euclidean vs the pathfinder's paths: the cause of
+    failures the paper names. `rescue_budget` = a fixed budget per rescue instead (e.g. 15, the mean).
     """
     rows = []
     for b in b_values:
@@ -361,9 +361,8 @@ def table1_rows(quick: bool, seeds: int, b_values: Sequence[float] = B_RE_VALUES
         for seed in range(seeds):
             world = make_world(seed, n_victims, n_robots, maps=maps)
             paths = MapPaths(world.grid, pathfinder)
-            problem = problem_from_world(world, b_re=b, rescue_cost=rescue_budget or 15.0)
-            if rescue_budget is None:
-                problem.rescue_costs = np.random.default_rng([seed, 0x7AB1]).uniform(10.0, 20.0, n_victims)
+            problem = problem_from_world(world, b_re=b, rescue_cost=rescue_budget or 20.0,
+                                         true_rescue_costs=rescue_budget is None)
             alloc = make_named("mhdqn", quick, seed).allocate(problem, seed=seed)
             ex = execute_on_map(paths, world, problem, alloc)
             ex_all.reached += ex.reached

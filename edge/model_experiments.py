@@ -520,3 +520,185 @@ def _plot_bytes(rows: list[dict[str, Any]], run_rows: list[dict[str, Any]], path
 
 def _smallest_chunk(rows: list[dict[str, Any]]) -> int:
     return min(r["chunk_bytes"] for r in rows if r["section"] == "codec_chunk")
+
+
+# --------------------------------------------------------------------------- fig4c: travel with and without chunk loss
+
+FIG4C_VICTIMS = (24, 48, 72, 96, 120)
+FIG4C_ROBOTS = 6
+FIG4C_STATIONS = 6
+#: (name, chunk loss, recovery order, FEC k/m): the paper's "without dropout", peer-mean recovery alone (what a
+#: range no peer received still takes from the AP's copy is counted), and bjot's full chain with FEC 8/10.
+FIG4C_CONDITIONS: tuple[tuple[str, float, tuple[str, ...], tuple[int, int]], ...] = (
+    ("lossless", 0.0, RECOVERY_METHODS, (0, 0)),
+    ("loss20_peer_mean", 0.2, ("peer_mean", "fallback"), (0, 0)),
+    ("loss20_chain", 0.2, RECOVERY_METHODS, (8, 10)),
+)
+
+
+@dataclass
+class Fig4cBudget:
+    """Training budgets per world (MHDQN): pre-training seconds, further-training decisions and their time cap."""
+
+    pretrain_seconds: float
+    further_steps: int
+    further_seconds: float
+    k_nearest: int = 10
+
+    @classmethod
+    def for_run(cls, quick: bool) -> Fig4cBudget:
+        # Sized so that the full run of one victim count stays within minutes on a shared 2-core machine.
+        return cls(3.0, 4000, 3.0, 6) if quick else cls(12.0, 16_000, 8.0, 10)
+
+
+def fig4c_rows(quick: bool, seeds: Sequence[int], victim_counts: Sequence[int], *, pathfinder: str = "ccq",
+               weights: Mapping[str, np.ndarray] | None = None, evaluate: str = "rollout",
+               budget: Fig4cBudget | None = None, conditions: Sequence[tuple[str, float, Sequence[str],
+                                                                          tuple[int, int]]] = FIG4C_CONDITIONS,
+               done: set[tuple[int, int]] | None = None, maps: Sequence[str] | None = None,
+               map_size: int | None = None) -> list[dict[str, Any]]:
+    """One row per (victims, seed, condition): the further-trained plan's travel walked on the true map.
+
+    Every condition of a (victims, seed) shares the pre-training and the robots' walk (same fine-tuned
+    models, same knowledge map); only the upload differs, then further training starts from a copy of
+    the same pre-trained allocator (edge.joint_sim.close_loop)."""
+    import torch
+
+    from edge.experiments import make_world
+    from edge.joint_sim import close_loop, pretrain_and_walk
+
+    torch.set_num_threads(1)  # the machine is shared; MHDQN is faster on one thread here anyway
+    b = budget or Fig4cBudget.for_run(quick)
+    rows = []
+    for v in victim_counts:
+        for seed in seeds:
+            if done and (v, seed) in done:
+                continue
+            world = make_world(seed, v, FIG4C_ROBOTS, FIG4C_STATIONS, maps=maps,
+                               **({"size": map_size} if map_size else {}))
+            field = pretrain_and_walk(world, "mhdqn", pathfinder, seed, weights=weights, b_re=0.2,
+                                      pretrain_seconds=b.pretrain_seconds)
+            for name, loss, order, fec in conditions:
+                out = close_loop(field, loss, order, seed, fec=fec, further_seconds=b.further_seconds,
+                                 further_steps=b.further_steps, evaluate=evaluate, k_nearest=b.k_nearest)
+                walked, rec = out["further_trained"]["walked"], out["recovery"]
+                pre = out["pretrained"]["walked"] or {}
+                rows.append({
+                    "victims": v, "seed": seed, "condition": name, "loss_p": loss, "recovery": "+".join(order),
+                    "fec": f"{fec[0]}/{fec[1]}", "evaluate": evaluate,
+                    "total_travel": walked["travel"], "success_rate": round(walked["success_rate"], 4),
+                    "legs": walked["legs"], "legs_reached": walked["legs_reached"],
+                    "ratio_to_astar": walked.get("ratio_to_astar", math.nan),
+                    "ap_estimated_travel": out["further_trained"]["plan"]["total_travel"],
+                    "pretrained_travel": pre.get("travel", math.nan),
+                    "pretrained_success_rate": round(pre.get("success_rate", math.nan), 4),
+                    "fieldwork_travel": field.walk["travel"], "fieldwork_rescued": field.walk["victims_rescued"],
+                    "known_obstacles": field.walk["known_obstacles"], "chunks": rec["chunks"], "lost": rec["lost"],
+                    **{f"filled_{m}": rec["filled"][m] for m in RECOVERY_METHODS},
+                    "peer_gaps": rec["peer_gaps"], "fleet_rmse_vs_lossless": rec["fleet_rmse_vs_lossless"],
+                    "rollouts_reached": round(out["costs"]["rollouts_reached"] / max(1, out["costs"]["rollouts"]), 4),
+                    "seconds": round(sum(out["seconds"].values()) + out["costs"]["seconds"], 2),
+                    "fieldwork_seconds": round(sum(field.seconds.values()), 2),
+                })
+                log.info("fig4c: %d victims seed %d %s: travel %.1f success %.3f (lost %d of %d)", v, seed, name,
+                         walked["travel"], walked["success_rate"], rec["lost"], rec["chunks"])
+    return rows
+
+
+def run_fig4c(out_dir: str | Path, quick: bool = False, seeds: int | Sequence[int] | None = None, *,
+              victim_counts: Sequence[int] | None = None, pathfinder: str = "ccq",
+              weights: Mapping[str, np.ndarray] | None = None, evaluate: str = "rollout",
+              budget: Fig4cBudget | None = None, resume: bool = False, maps: Sequence[str] | None = None,
+              map_size: int | None = None) -> Path:
+    """Fig. 4(c): total travel of the further-trained plan with and without 20 % chunk loss, victims 24…120,
+    6 robots, 6 stations, b_re 20 %; mean and 95 % CI over seeds. Writes DIR/fig4c.csv, .json and .png.
+
+    `resume`: keep the (victims, seed) already in DIR/fig4c.csv and run only the others, so a full run can
+    be done in pieces (one `victim_counts` at a time). `evaluate`: see edge.joint_sim ("rollout" or "execute").
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    seed_list = _seed_list(seeds, 2 if quick else 3)
+    counts = tuple(victim_counts) if victim_counts else ((24, 72) if quick else FIG4C_VICTIMS)
+    path = out / "fig4c.csv"
+    old: list[dict[str, Any]] = []
+    if resume and path.exists():
+        with open(path, newline="") as f:
+            old = [_typed(r) for r in csv.DictReader(f)]
+    done = {(int(r["victims"]), int(r["seed"])) for r in old}
+    rows = old + fig4c_rows(quick, seed_list, counts, pathfinder=pathfinder, weights=weights, evaluate=evaluate,
+                            budget=budget, done=done, maps=maps, map_size=map_size)
+    _write_csv(path, rows)
+    summary = summarise_fig4c(rows)
+    (out / "fig4c.json").write_text(json.dumps(summary, indent=2, default=float))
+    _plot_fig4c(summary, out / "fig4c.png")
+    return path
+
+
+def _typed(row: Mapping[str, str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in row.items():
+        try:
+            out[k] = int(v)
+        except ValueError:
+            try:
+                out[k] = float(v)
+            except ValueError:
+                out[k] = v
+    return out
+
+
+def summarise_fig4c(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Per condition and victim count: mean and 95 % CI of travel and success, and the paired travel gap to
+    lossless over the same seeds (the question fig4c asks)."""
+    from edge.experiments import confidence_interval
+
+    def ci(vals: Sequence[float]) -> dict[str, float]:
+        m, hw = confidence_interval([float(x) for x in vals])
+        return {"mean": round(m, 4), "ci95": round(hw, 4), "n": len(vals)}
+
+    conditions = list(dict.fromkeys(str(r["condition"]) for r in rows))
+    counts = sorted({int(r["victims"]) for r in rows})
+    key = {(str(r["condition"]), int(r["victims"]), int(r["seed"])): r for r in rows}
+    out: dict[str, Any] = {"travel": {}, "success_rate": {}, "gap_to_lossless": {}}
+    for c in conditions:
+        for metric in ("travel", "success_rate"):
+            col = "total_travel" if metric == "travel" else "success_rate"
+            out[metric][c] = {str(v): ci([r[col] for r in rows if r["condition"] == c and int(r["victims"]) == v])
+                              for v in counts if any(r["condition"] == c and int(r["victims"]) == v for r in rows)}
+        if c == "lossless":
+            continue
+        gaps = {}
+        for v in counts:
+            pairs = [(key[(c, v, s)], key[("lossless", v, s)]) for (cc, vv, s) in key
+                     if cc == c and vv == v and ("lossless", v, s) in key]
+            if pairs:
+                gaps[str(v)] = ci([a["total_travel"] / b["total_travel"] - 1.0 for a, b in pairs])
+        out["gap_to_lossless"][c] = gaps
+    return out
+
+
+def _plot_fig4c(summary: Mapping[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11.0, 4.2))
+    for ax, metric, label in ((axes[0], "travel", "total travel distance (walked on the true map)"),
+                              (axes[1], "success_rate", "legs reached by the CCQ fleet model")):
+        for cond, series in summary[metric].items():
+            xs = [float(k) for k in series]
+            ms = np.array([series[k]["mean"] for k in series])
+            hw = np.array([series[k]["ci95"] for k in series])
+            ax.plot(xs, ms, marker="o", label=cond, ls="-" if cond == "lossless" else "--")
+            ax.fill_between(xs, ms - hw, ms + hw, alpha=0.15)
+        ax.set_xlabel("victims")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].set_title("Fig. 4(c): after further training, N_r = 6, b_re = 20 %")
+    axes[1].set_title("path success of the rebuilt fleet model")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

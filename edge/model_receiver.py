@@ -104,6 +104,15 @@ def _key_identity(key: str) -> tuple[int, int, str] | None:
         return None
 
 
+def _key_matches(key: str, msg: wire.ModelManifest | wire.ModelChunk) -> bool:
+    """Whether a message's key names what its fields say: robot, version, and the leaf (``manifest``, or the
+    chunk's own ``chunk_index``), so that a chunk cannot be filed under an index its key does not carry."""
+    ident = _key_identity(key)
+    if ident is None or ident[:2] != (msg.robot_id, msg.model_version):
+        return False
+    return ident[2] == ("manifest" if isinstance(msg, wire.ModelManifest) else str(msg.chunk_index))
+
+
 class ModelReceiver:
     """Reassembles, repairs and reports the models robots upload to this AP."""
 
@@ -192,13 +201,9 @@ class ModelReceiver:
         if not isinstance(msg, wire.ModelManifest | wire.ModelChunk):
             return False
         now = self.clock() if now is None else now
-        if key is not None:
-            ident = _key_identity(key)
-            leaf_ok = ident is not None and (
-                ident[2] == "manifest" if isinstance(msg, wire.ModelManifest) else ident[2] == str(msg.chunk_index))
-            if ident is None or not leaf_ok or ident[:2] != (msg.robot_id, msg.model_version):
-                self.counts["key_mismatch"] += 1  # fields and key disagree: trust neither
-                return True
+        if key is not None and not _key_matches(key, msg):
+            self.counts["key_mismatch"] += 1  # fields and key disagree: trust neither
+            return True
         slot = self._slot_for(msg.robot_id, msg.model_version, now)
         if slot is None:
             return True
@@ -379,6 +384,9 @@ class ModelReceiver:
             self.counts["manifest_queries"] += 1
             for reply in self.bus.query(key, None, timeout=min(self.cfg.retransmit_timeout_s, left)):
                 if isinstance(reply.message, wire.ModelManifest):
+                    if not _key_matches(reply.key, reply.message):
+                        self.counts["key_mismatch"] += 1
+                        continue
                     asm.add_manifest(reply.message)
             if asm.manifest is not None:
                 return
@@ -401,6 +409,9 @@ class ModelReceiver:
                 for reply in replies:
                     if isinstance(reply.message, wire.ModelChunk):
                         self.counts["repair_replies"] += 1
+                        if not _key_matches(reply.key, reply.message):  # the reply's key, as for published chunks
+                            self.counts["key_mismatch"] += 1
+                            continue
                         asm.add_chunk(reply.message)  # the assembler checks identity, range, length
             return []  # added to the assembler already; recover() sees them there
 

@@ -37,14 +37,13 @@ TENSOR_NAMES: tuple[str, ...] = (
 FEATURE_SETS = ("paper", "relative")
 #: position (2), battery, target (2), 8 obstacle bits.
 PAPER_DIM = 13
-#: relative target (dx, dy scaled; unit direction; distance), d_0, battery, 8 obstacle bits.
-RELATIVE_DIM = 15
+#: relative target (dx, dy scaled; unit direction; distance), d_0, battery, 8 obstacle bits, 8 per-move progresses.
+RELATIVE_DIM = 23
 #: Cells over which the relative offsets saturate: keeps inputs in [-1, 1] on any map size.
 REL_SCALE = 32.0
 ARRIVAL_REWARD = 100.0
+_MOVES_F = MOVES_ARRAY.astype(np.float32)
 
-_DX = MOVES_ARRAY[:, 0]
-_DY = MOVES_ARRAY[:, 1]
 
 
 # --------------------------------------------------------------------------- features and reward
@@ -84,11 +83,14 @@ def paper_features(pos: np.ndarray, goal: np.ndarray, battery: np.ndarray, bits:
 
 def relative_features(pos: np.ndarray, goal: np.ndarray, battery: np.ndarray, bits: np.ndarray,
                       d0: np.ndarray) -> np.ndarray:
-    """The variant's state, batched: target relative to the robot, d_0, battery, 8 bits. Returns (N, 15) float32.
+    """The variant's state, batched: target relative to the robot, d_0, battery, 8 bits, 8 progresses. (N, 23).
 
     Nothing in it depends on absolute position or map size, so what is learnt on small maps holds on large ones.
     d_0 (the task's start-target distance) is the reward's own normaliser: without it the same state earns
     different rewards in different tasks, noise that hides the small value gaps between neighbouring moves.
+    The progress of move k is how much closer (straight-line) it brings the robot to the target: the
+    reward's gaps between moves are ~1 % of Q far from the target, and a net reading them off the
+    target offset alone picks among near-equal moves almost at random; with them the gaps are inputs.
     """
     rel = (np.asarray(goal, dtype=np.float32) - np.asarray(pos, dtype=np.float32))
     dist = np.sqrt((rel * rel).sum(axis=1))
@@ -99,6 +101,8 @@ def relative_features(pos: np.ndarray, goal: np.ndarray, battery: np.ndarray, bi
     out[:, 5] = np.minimum(np.asarray(d0, dtype=np.float32) / (2.0 * REL_SCALE), 1.0)
     out[:, 6] = np.asarray(battery, dtype=np.float32) / FULL_ENERGY
     out[:, 7:15] = bits
+    after = rel[:, None, :] - _MOVES_F[None, :, :]
+    out[:, 15:23] = (dist[:, None] - np.sqrt((after * after).sum(axis=2))) / np.sqrt(2.0)
     return out
 
 
@@ -396,6 +400,7 @@ def save_checkpoint(weights: Mapping[str, np.ndarray], path: str | Path, metadat
     meta = {"format": CHECKPOINT_FORMAT, "features": features_for_dim(tensors["fc1.weight"].shape[1])}
     meta.update({str(k): str(v) for k, v in (metadata or {}).items()})
     save_file(tensors, str(p), metadata=meta)
+    p.chmod(0o644)  # safetensors creates the file private; a shipped checkpoint must be readable by all
     return p
 
 

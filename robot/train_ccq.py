@@ -45,7 +45,7 @@ class TrainConfig(BaseModel):
     map_sizes: tuple[int, ...] = Field((16, 24, 32, 48), description="square map sides drawn from")
     density: tuple[float, float] = Field((0.1, 0.3), description="obstacle density range")
     n_envs: int = Field(16, ge=1, description="robots stepped together")
-    total_steps: int = Field(600_000, ge=1, description="env steps (robot moves) in all")
+    total_steps: int = Field(500_000, ge=1, description="env steps (robot moves) in all")
     time_limit_s: float | None = Field(None, gt=0, description="stop after this wall time")
     batch_size: int = Field(512, ge=1, description="samples per update")
     updates_per_vector_step: float = Field(1.0, gt=0, description="updates per n_envs env steps (may be < 1)")
@@ -55,11 +55,12 @@ class TrainConfig(BaseModel):
     max_steps: int = Field(256, ge=1, description="moves per task before truncation")
     max_goal_distance: float = Field(40.0, gt=0, description="octile start-target distance bound of a task")
     battery_min: float = Field(20.0, ge=1, le=100)
-    eval_every_steps: int = Field(50_000, ge=1, description="env steps between held-out evaluations")
+    eval_every_steps: int = Field(25_000, ge=1, description="env steps between held-out evaluations")
     eval_tasks: int = Field(300, ge=1, description="held-out tasks per evaluation")
     eval_map_sizes: tuple[int, ...] = Field((24, 48), description="held-out map sides")
     eval_maps: int = Field(12, ge=1)
     stop_at_success: float | None = Field(None, gt=0, le=1, description="stop once held-out success reaches this")
+    keep_best: bool = Field(True, description="return the weights of the best held-out evaluation, not the last")
     threads: int = Field(2, ge=1, le=2, description="torch threads (2 at most on the shared machine)")
     learner: LearnerConfig = Field(default_factory=LearnerConfig)
 
@@ -163,6 +164,11 @@ def evaluate_greedy(q_fn: Callable[[np.ndarray], np.ndarray], tasks: EvalTasks, 
                       lengths=lengths, steps=steps)
 
 
+def selection_score(success: float, ratio_median: float) -> float:
+    """Held-out model selection: success first, then path quality (DQN policies oscillate between evaluations)."""
+    return success - (ratio_median - 1.0 if np.isfinite(ratio_median) else 1.0)
+
+
 def linear_schedule(start: float, end: float, duration: int, t: int) -> float:
     """ε at env step t: linear from start to end over duration, then end."""
     return end + (start - end) * max(0.0, 1.0 - t / duration)
@@ -194,6 +200,7 @@ def train(cfg: TrainConfig, rng: np.random.Generator | None = None,
     env_steps = 0
     next_eval = cfg.eval_every_steps
     time_to_success: float | None = None
+    best: tuple[float, dict[str, np.ndarray]] | None = None
     eval_time = 0.0
     t0 = time.perf_counter()
     while env_steps < cfg.total_steps:
@@ -226,6 +233,10 @@ def train(cfg: TrainConfig, rng: np.random.Generator | None = None,
                      "success": res.success, "ratio_median": res.ratio_median, "ratio_p90": res.ratio_p90,
                      "eps": eps, "loss": learner.last_loss}
             evals.append(point)
+            score = selection_score(res.success, res.ratio_median)
+            if cfg.keep_best and (best is None or score > best[0]):
+                best = (score, learner.weights())
+                point["selected"] = 1.0
             if progress is not None:
                 progress(point)
             if cfg.stop_at_success is not None and res.success >= cfg.stop_at_success:
@@ -235,7 +246,8 @@ def train(cfg: TrainConfig, rng: np.random.Generator | None = None,
             break
     wall = time.perf_counter() - t0 - eval_time
     return TrainResult(
-        weights=learner.weights(), features=cfg.features, env_steps=env_steps, updates=learner.updates, wall_s=wall,
+        weights=best[1] if best is not None else learner.weights(), features=cfg.features, env_steps=env_steps,
+        updates=learner.updates, wall_s=wall,
         env_steps_per_s=env_steps / max(wall, 1e-9), evals=evals,
         episode_reward_per_step=np.concatenate(ep_rps) if ep_rps else np.zeros(0),
         episode_success=np.concatenate(ep_succ) if ep_succ else np.zeros(0, dtype=bool),

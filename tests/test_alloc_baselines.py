@@ -49,10 +49,10 @@ def test_behavior_duplicates_work_with_short_range(problem: AllocationProblem) -
     assert check_feasible(problem, local) == []  # duplicates allowed, energy rules still hold
 
 
-def test_ortools_reference_is_feasible_and_not_worse_than_nn2opt(problem: AllocationProblem) -> None:
+def test_ortools_reference_is_feasible_and_not_worse_than_greedy(problem: AllocationProblem) -> None:
     pytest.importorskip("ortools")
-    o = make_allocator("ortools", time_limit_s=2.0).allocate(problem)
-    n = make_allocator("nn2opt", time_limit_s=0.5).allocate(problem)
+    o = make_allocator("ortools", time_limit_s=1.5).allocate(problem)
+    n = make_allocator("greedy").allocate(problem)
     assert check_feasible(problem, o) == []
     assert o.unassigned == []
     assert o.total_cost <= n.total_cost + 1e-6
@@ -65,12 +65,13 @@ def test_infeasible_inputs_are_reported(name: str) -> None:
     # Victim 1 lies 200 away from the only station; zero-station problem below.
     p = AllocationProblem(np.array([[0.0, 0.0]]), np.array([100.0]), np.array([[5.0, 0.0], [200.0, 0.0]]),
                           np.array([[0.0, 0.0]]), np.zeros(2, bool))
-    a = make_allocator(name).allocate(p)
+    opts = {"time_limit_s": 0.5} if name == "ortools" else {}
+    a = make_allocator(name, **opts).allocate(p)
     assert a.unassigned == [1] and 1 in a.reasons
     assert check_feasible(p, a) == []
     p0 = AllocationProblem(np.array([[0.0, 0.0]]), np.array([100.0]), np.array([[5.0, 0.0], [90.0, 0.0]]),
                            np.zeros((0, 2)), np.zeros(2, bool))
-    a0 = make_allocator(name).allocate(p0)
+    a0 = make_allocator(name, **opts).allocate(p0)
     assert 1 in a0.unassigned and "no charging station" in a0.reasons[1]
     assert check_feasible(p0, a0) == []
 

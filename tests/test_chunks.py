@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import itertools
+import struct
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,6 +15,7 @@ from common.chunks import (
     ChunkOutcome,
     ModelAssembler,
     ModelRecoveryError,
+    blob_hash,
     chunk_weight_range,
     decode_blob,
     encode_model,
@@ -19,7 +24,7 @@ from common.chunks import (
     unflatten,
     weight_rmse,
 )
-from common.wire import ModelChunk, decode, encode
+from common.wire import ModelChunk, ModelManifest, decode, encode
 
 MLP_SHAPES = {"W1": (256, 13), "b1": (256,), "W2": (256, 256), "b2": (256,), "W3": (256, 256), "b3": (256,),
               "W4": (8, 256), "b4": (8,)}
@@ -277,9 +282,64 @@ def test_out_of_range_bad_length_conflict_and_parity_flag() -> None:
     assert asm.add_chunk(ModelChunk.make(1, 1, 17, b"x" * 16, False)) == ChunkOutcome.out_of_range
     assert asm.add_chunk(ModelChunk.make(1, 1, 16, b"x" * 16)) == ChunkOutcome.bad_length  # last chunk is 8 bytes
     assert asm.add_chunk(ModelChunk.make(1, 1, 2, b"x" * 16)) == ChunkOutcome.conflict
+    assert 2 not in asm.data and asm.missing() == [2]  # neither copy is trusted
     assert asm.add_manifest(manifest) == ChunkOutcome.duplicate
     _, recovered = recover(asm)
-    assert recovered.hash_verified  # the first copy of chunk 2 was kept
+    assert recovered.hash_verified and recovered.filled_by == {2: "fec"}  # rebuilt from the group's parity
+
+
+def test_conflicting_copies_are_both_dropped_then_a_retransmission_is_taken() -> None:
+    manifest, chunks = encode_model(model(), "fp32", 16, 1, 1)
+    fake = ModelChunk.make(1, 1, 3, chunks[2].payload)  # chunk 2's bytes with a valid CRC for index 3
+    asm = ModelAssembler(1, 1, max_buffered_bytes=64)
+    assert [asm.add_chunk(c) for c in (chunks[3], fake, chunks[3])] == [
+        ChunkOutcome.buffered, ChunkOutcome.conflict, ChunkOutcome.buffered]  # before the manifest: buffer freed
+    assert asm.add_chunk(fake) == ChunkOutcome.conflict and asm._buffered_bytes == 0
+    asm.add_manifest(manifest)
+    for c in chunks:
+        asm.add_chunk(c if c.chunk_index != 3 else fake)
+    assert asm.add_chunk(chunks[3]) == ChunkOutcome.conflict and asm.missing() == [3]
+    _, report = recover(asm, repair=lambda missing: [chunks[i] for i in missing])
+    assert report.hash_verified and report.filled_by == {3: "retransmit"} and report.counts["conflict"] == 3
+
+
+def test_a_repair_reply_that_conflicts_drops_the_held_chunk_too() -> None:
+    """A conflict during recovery makes the held chunk lost as well: refilled (FEC here) or refused, never zeros."""
+    manifest, chunks = encode_model(model(), "fp32", 16, 1, 1, fec_k=4, fec_m=6)
+    asm = assemble(manifest, chunks, drop={0})
+    forged = ModelChunk.make(1, 1, 1, chunks[2].payload)
+    _, report = recover(asm, order=("retransmit", "fec"), repair=lambda missing: [forged])
+    assert report.hash_verified and report.lost == 2 and report.filled_by == {0: "fec", 1: "fec"}
+    asm = assemble(manifest, chunks[:manifest.chunk_count], drop={0})  # no parity: chunk 1 cannot come back
+    with pytest.raises(ModelRecoveryError, match="2 of") as err:
+        recover(asm, order=("retransmit", "fec"), repair=lambda missing: [forged])
+    assert err.value.report.unfilled == [0, 1] and err.value.report.lost == 2
+
+
+def test_blob_hash_covers_the_decoding_metadata() -> None:
+    """Codec, every tensor's name, dtype and shape, and the int8 scales are hashed with the blob (docs/wire.md §3)."""
+    m = ModelManifest(robot_id=2, model_version=1, codec="int8", tensors=[("w", (2, 3), "float32"),
+                      ("b", (2,), "float32")], scales=[0.5, 0.25], total_bytes=8, chunk_size=4, chunk_count=2,
+                      blob_hash=bytes(range(16)), fec_k=2, fec_m=3, source_time=1700000000.5)  # tests/test_wire.py
+    blob = bytes(range(8))
+    meta = (struct.pack("<BH", 2, 2) + b"\x01w\x07float32\x02" + struct.pack("<2I", 2, 3)
+            + b"\x01b\x07float32\x01" + struct.pack("<I", 2) + struct.pack("<H2f", 2, 0.5, 0.25))
+    want = hashlib.blake2b(meta + blob, digest_size=16).digest()
+    assert blob_hash(m, blob) == want and want.hex() == "1a0125579d0b1d35ed2840ccec3b7c3e"
+    docs = (Path(__file__).resolve().parent.parent / "docs" / "wire.md").read_text()
+    assert want.hex() in docs and " ".join(f"{b:02x}" for b in meta) in docs
+    variants = [
+        {"scales": [0.5, 0.25000003]},
+        {"tensors": [("v", (2, 3), "float32"), ("b", (2,), "float32")]},
+        {"tensors": [("w", (2, 3), "float64"), ("b", (2,), "float32")]},
+        {"tensors": [("w", (3, 2), "float32"), ("b", (2,), "float32")]},
+        {"tensors": [("w", (6,), "float32"), ("b", (2,), "float32")]},
+        {"tensors": [("b", (2,), "float32"), ("w", (2, 3), "float32")], "scales": [0.25, 0.5]},
+        {"codec": "fp32", "scales": [], "total_bytes": 32, "chunk_count": 8},
+    ]
+    for change in variants:
+        assert blob_hash(dataclasses.replace(m, **change), blob) != want, change
+    assert blob_hash(dataclasses.replace(m, source_time=0.0, fec_k=0, fec_m=0, robot_id=9), blob) == want
 
 
 def test_valid_crc_but_wrong_content_fails_the_hash() -> None:

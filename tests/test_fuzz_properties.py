@@ -39,17 +39,6 @@ FAST = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCh
 RANDOMS = st.randoms(use_true_random=False)
 
 
-def check_upload_but_the_known_gap(*args: Any, **kwargs: Any) -> fuzzing.UploadResult | None:
-    """`fuzzing.check_upload`, letting only the known "manifest-not-hashed" gap through (an xfail test below
-    pins it): for streams in which the manifest itself may be damaged."""
-    try:
-        return fuzzing.check_upload(*args, **kwargs)
-    except fuzzing.InvariantViolation as e:
-        if e.gap != "manifest-not-hashed":
-            raise
-        return None
-
-
 def raises_wire_error(data: Any) -> None:
     with pytest.raises(WireError):
         decode(data)
@@ -189,8 +178,8 @@ def test_add_bytes_counts_anything_and_never_raises(junk: list[bytes], rnd: rand
     stream = [*upload.messages, *junk, *others]
     stream += [fuzzing.mutate_bytes(rnd.choice(stream), rnd) for _ in range(5)]
     rnd.shuffle(stream)
-    result = check_upload_but_the_known_gap(upload, stream, order=("retransmit", "fec"))
-    assert result is None or result.result in ("exact", "refused")
+    result = fuzzing.check_upload(upload, stream, order=("retransmit", "fec"))
+    assert result.result in ("exact", "refused")
 
 
 def _mutate_upload(upload: fuzzing.Upload, rnd: random.Random, n: int, with_manifest: bool) -> list[bytes]:
@@ -241,13 +230,13 @@ def test_approximate_recovery_is_never_called_verified(rnd: random.Random, n: in
 @settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(RANDOMS, st.permutations(RECOVERY_METHODS))
 def test_mutated_manifests_raise_only_typed_errors(rnd: random.Random, order: list[str]) -> None:
-    """A damaged manifest: refused, or a model, never an untyped exception. One gap is known and allowed here
-    (it has its own xfail test below): the blob hash does not cover the manifest itself."""
+    """A damaged manifest: refused, or a model, never an untyped exception; a model called hash-verified is the
+    one sent (the blob hash covers the manifest's decoding metadata)."""
     upload = fuzzing.random_upload(rnd)
     msgs = upload.messages
     msgs[0] = fuzzing.mutate_bytes(msgs[0], rnd) if rnd.random() < 0.5 else fuzzing.mutate_fields(msgs[0], rnd)
     flat = flatten_tensors(upload.expected, upload.manifest)
-    check_upload_but_the_known_gap(upload, msgs, order=order, repair=upload.messages[1:], peers=[flat])
+    fuzzing.check_upload(upload, msgs, order=order, repair=upload.messages[1:], peers=[flat])
 
 
 def test_a_manifest_declaring_4_gb_allocates_nothing() -> None:
@@ -279,12 +268,12 @@ def test_recover_checks_its_order_argument() -> None:
         recover(asm, order=["guess"])
 
 
-# --------------------------------------------------------------------------- known gaps (xfail until fixed)
+# --------------------------------------------------------------------------- the two gaps the fuzzers found (fixed)
 
 
-@pytest.mark.xfail(strict=True, reason="blob_hash covers the blob only, not the manifest's scales and tensor "
-                   "specs: a changed int8 scale passes hash verification (see docs/reliability.md)")
 def test_a_changed_scale_fails_hash_verification() -> None:
+    """Was "manifest-not-hashed": the blob hash now covers the scales and tensor specs, so a flipped scale bit
+    (the manifest still decodes) is a hash mismatch, not wrong weights reported as exact."""
     rnd = random.Random(11)
     while (upload := fuzzing.random_upload(rnd)).manifest.codec != wire.Codec.int8:
         pass
@@ -293,12 +282,18 @@ def test_a_changed_scale_fails_hash_verification() -> None:
     scales[0] ^= 0x08  # a low mantissa bit of the first tensor's scale
     obj[6] = bytes(scales)
     messages = [msgpack.packb(obj, use_bin_type=True), *upload.messages[1:]]
-    fuzzing.check_upload(upload, messages, order=("fec",))  # InvariantViolation: verified, yet different
+    result = fuzzing.check_upload(upload, messages, order=("fec",))
+    assert result.result == "refused" and result.report.lost == 0  # every chunk there: refused for the hash
+    asm = ModelAssembler(1, 1)
+    for data in messages:
+        asm.add_bytes(data)
+    with pytest.raises(ModelRecoveryError, match="hash mismatch"):
+        recover(asm, order=("fec",))
 
 
-@pytest.mark.xfail(strict=True, reason="a chunk's CRC32 covers its payload only: a chunk relabelled to another "
-                   "index keeps a valid CRC and, when a peer mean fills the gap, no hash is checked")
 def test_a_relabelled_chunk_is_not_kept_under_peer_mean() -> None:
+    """Was "chunk-crc-excludes-header": a chunk relabelled to another index now fails its CRC; and one forged
+    with a fresh CRC for that index conflicts with the real copy, so both are dropped and peer-filled."""
     rnd = random.Random(4)
     while (upload := fuzzing.random_upload(rnd)).manifest.chunk_count < 4 or upload.manifest.fec_k:
         pass
@@ -310,5 +305,13 @@ def test_a_relabelled_chunk_is_not_kept_under_peer_mean() -> None:
     received = [msgs[0], relabelled, *msgs[2:]]  # chunk 0 "lost", the fake arrives before the real last-1
     flat = flatten_tensors(upload.expected, upload.manifest)
     result = fuzzing.check_upload(upload, received, order=("peer_mean",), peers=[flat + 0.5])
-    assert result.result == "approximate" and result.report.counts.get("conflict") == 1
+    assert result.result == "approximate" and result.report.counts.get("crc_failure") == 1
+    assert result.report.filled_by == {0: "peer_mean"} and "conflict" not in result.report.counts
     assert fuzzing.kept_chunks_intact(upload, result), "chunk last-1 holds chunk 0's weights"
+
+    forged = ModelChunk.make(1, 1, last - 1, upload.chunks[0].payload)  # a valid CRC: only the conflict tells
+    result = fuzzing.check_upload(upload, [msgs[0], encode(forged), *msgs[2:]], order=("peer_mean",),
+                                  peers=[flat + 0.5])
+    assert result.result == "approximate" and result.report.counts.get("conflict") == 1
+    assert result.report.filled_by == {0: "peer_mean", last - 1: "peer_mean"}
+    assert fuzzing.kept_chunks_intact(upload, result)

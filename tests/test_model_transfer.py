@@ -283,12 +283,14 @@ def test_duplicate_reordered_stale_crc_and_unknown_chunks_are_counted_not_used(e
 
         emu.submit = corrupting  # type: ignore[method-assign]
         up.upload(tensors0, 2)
-        # Robot 1, v1 by hand: chunks in reverse order, the manifest last, duplicates and a conflicting copy.
+        # Robot 1, v1 by hand: chunks in reverse order, the manifest last, duplicates and a conflicting copy
+        # (both copies of chunk 2 are dropped), then chunk 2 again, which is taken.
         manifest1, chunks1 = encode_model(tensors1, "fp32", 1024, 1, 1)
         raw = [(robot.keys.model_chunk(1, 1, c.chunk_index), wire.encode(c), "model_chunk") for c in chunks1[::-1]]
         raw += [(robot.keys.model_chunk(1, 1, 0), wire.encode(chunks1[0]), "model_chunk")] * 2
         evil = wire.ModelChunk.make(1, 1, 2, bytes(len(chunks1[2].payload)))
         raw.append((robot.keys.model_chunk(1, 1, 2), wire.encode(evil), "model_chunk"))
+        raw.append((robot.keys.model_chunk(1, 1, 2), wire.encode(chunks1[2]), "model_chunk"))
         raw.append((robot.keys.model_manifest(1, 1), wire.encode(manifest1), "model_manifest"))
         # A chunk of robot 1 on robot 0's key, an unknown robot, and (after v2 opened) robot 0's stale v1.
         raw.append((robot.keys.model_chunk(0, 2, 3), wire.encode(chunks1[3]), "model_chunk"))
@@ -311,7 +313,8 @@ def test_duplicate_reordered_stale_crc_and_unknown_chunks_are_counted_not_used(e
         assert by_robot[0].report["filled"]["retransmit"] == 1  # the corrupted chunk, asked for again
         assert by_robot[0].report["counts"]["crc_failure"] == 1
         counts1 = by_robot[1].report["counts"]
-        assert counts1["duplicate"] == 2 and counts1["conflict"] == 1 and counts1["buffered"] == len(chunks1)
+        assert counts1["duplicate"] == 2 and counts1["conflict"] == 1 and counts1["buffered"] == len(chunks1) + 1
+        assert by_robot[1].report["lost"] == 0  # chunk 2 came again before the manifest
         receiver = rx.counters()["receiver"]
         assert receiver["crc_failure"] == 1
         assert receiver["key_mismatch"] == 1

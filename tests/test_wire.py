@@ -75,7 +75,7 @@ GOLDEN: dict[str, tuple[wire.Message, str]] = {
     ),
     "model_chunk": (
         ModelChunk.make(robot_id=2, model_version=1, chunk_index=1, payload=b"\x01\x02\x03\x04"),
-        "980108020101c2ceb63cfbcdc40401020304",
+        "980108020101c2ce9fa9036cc40401020304",
     ),
     "repair_request": (
         RepairRequest(robot_id=2, model_version=1, missing=[0, 2, 300]),
@@ -404,7 +404,8 @@ def test_out_of_range(name: str, fname: str, bad: object, match: str) -> None:
 
 def test_counters_depth_ten_is_allowed() -> None:
     obj = raw("metrics")
-    obj[field("metrics", "counters")] = {"a": {"b": {"c": {"d": {"e": {"f": {"g": {"h": {"i": {"j": 1}}}}}}}}}, "n": None, "l": [1, [2]]}
+    deep = {"a": {"b": {"c": {"d": {"e": {"f": {"g": {"h": {"i": {"j": 1}}}}}}}}}}
+    obj[field("metrics", "counters")] = {**deep, "n": None, "l": [1, [2]]}
     assert decode(repack(obj)).counters["a"]["b"]["c"]["d"]["e"]["f"]["g"]["h"]["i"] == {"j": 1}
 
 
@@ -415,6 +416,29 @@ def test_chunk_crc_mismatch_names_the_chunk() -> None:
         decode(bytes(data))
     assert (err.value.robot_id, err.value.model_version, err.value.chunk_index, err.value.is_parity) == (2, 1, 1, False)
     assert isinstance(err.value, WireError)
+
+
+# The golden chunk's CRC input (docs/wire.md §2.8): robot_id u16, model_version u32, chunk_index u16, is_parity u8,
+# little-endian, then the payload.
+GOLDEN_CHUNK_CRC_INPUT = "0200" "01000000" "0100" "00" "01020304"
+
+
+def test_chunk_crc_covers_the_ids_in_the_documented_layout() -> None:
+    chunk = GOLDEN["model_chunk"][0]
+    assert chunk.crc32 == zlib.crc32(bytes.fromhex(GOLDEN_CHUNK_CRC_INPUT)) == 0x9FA9036C
+    assert wire.chunk_crc32(2, 1, 1, False, b"\x01\x02\x03\x04") == chunk.crc32
+    text = (Path(__file__).resolve().parent.parent / "docs" / "wire.md").read_text()
+    assert " ".join(re.findall("..", GOLDEN_CHUNK_CRC_INPUT)) in text
+
+
+@pytest.mark.parametrize(("fname", "value"), [("robot_id", 3), ("model_version", 2), ("chunk_index", 0),
+                                              ("is_parity", True)])
+def test_a_relabelled_chunk_fails_its_crc(fname: str, value: object) -> None:
+    """Any id changed with the CRC kept (a relabelled or misrouted chunk) is a CRC failure, not another chunk."""
+    obj = raw("model_chunk")
+    obj[field("model_chunk", fname)] = value
+    with pytest.raises(ChunkCrcError):
+        decode(repack(obj))
 
 
 def test_int8_manifest_needs_one_scale_per_tensor_and_others_none() -> None:
@@ -456,7 +480,8 @@ def test_numpy_inputs_are_accepted_python_side() -> None:
     m = MetricsMessage("ap", np.int64(1), np.uint32(5), "h", {"a": np.float32(0.5), "b": (np.int64(2), np.bool_(1))})
     assert m.counters == {"a": 0.5, "b": [2, True]} and m.role_id == 1
     assert decode(encode(m)) == m
-    assert ModelChunk.make(1, 1, 0, b"x").crc32 == zlib.crc32(b"x")
+    crc = zlib.crc32(bytes.fromhex("0100" "01000000" "0000" "00") + b"x")  # robot 1, v1, chunk 0, data
+    assert ModelChunk.make(np.int64(1), np.uint32(1), np.int16(0), b"x").crc32 == crc
 
 
 # --------------------------------------------------------------------------- property tests

@@ -5,9 +5,10 @@ m = V + S per robot on it; robot i's Q-values come from head i applied to robot 
 The DQN baseline (paper §IV-A) has one output layer of size m × N_r over one team state; slice i
 is robot i's Q-values, trained as one agent on the team reward (the mean of the robots' rewards).
 
-Training (Algorithm 2): ε-greedy from 0.9 to 0.01 over 100k env steps, replay (preallocated
+Training (Algorithm 2): ε-greedy from 0.9 to 0.01 over 100k robot decisions, replay (preallocated
 numpy ring buffers) starting once it holds 10 × batch transitions, Adam lr 1e-4, batch 32 per
-head, MSE on the TD error against a target network synced every 100 updates.
+head, MSE on the TD error against a target network synced every 100 updates. The robots act in
+turn, each on the state the previous robots left; a robot's transition ends at its next turn.
 
 - ``head_update="sequential"``: exactly Algorithm 2: per training step, for each robot i one
   batch of its transitions, one Adam step on the trunk and head i (the trunk moves N_r times,
@@ -16,8 +17,10 @@ head, MSE on the TD error against a target network synced every 100 updates.
   summed into one backward pass and one Adam step: every head gets its own gradient once and the
   trunk the sum of the N_r gradients.
 
-Speed: `n_envs` episodes stepped together (numpy), one forward pass for all heads of all envs,
-`updates_per_step` training steps per vectorised step.
+Speed: `n_envs` episodes stepped together (numpy), one forward pass for all heads per training
+step, `train_ratio` training steps per env step. Choices beyond the paper (reward scale, the
+value of a finished mission, action masks in training, tie-break and polish in the rollout) are
+`TrainConfig` / `DQNAllocator` fields, listed with their reasons in docs/allocation.md.
 
 The greedy rollout of the trained net gives each robot's task sequence; it masks only the
 actions the paper's rules reject (−100, stay) or that cannot do any work (a victim already

@@ -107,7 +107,8 @@ class ORToolsAllocator:
         params = pywrapcp.DefaultRoutingSearchParameters()
         params.first_solution_strategy = routing_enums_pb2.FirstSolutionStrategy.PARALLEL_CHEAPEST_INSERTION
         params.local_search_metaheuristic = routing_enums_pb2.LocalSearchMetaheuristic.GUIDED_LOCAL_SEARCH
-        params.time_limit.FromMilliseconds(int(self.time_limit_s * 1000))
+        limit = self.time_limit_s if len(tasks) > 10 else min(self.time_limit_s, 1.0)  # tiny: no need to search long
+        params.time_limit.FromMilliseconds(int(limit * 1000))
         solution = None
         if warm is not None:
             routes, used = [], {j: 0 for j in range(s)}
