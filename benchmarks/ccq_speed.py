@@ -3,12 +3,13 @@
 Both learn the same task (robot/envs.py, the same training maps and features), with the same
 network (3 x 256 ReLU -> 8), optimiser (Adam), loss (MSE, no gradient clipping), discount,
 reward scaling, ε schedule, target sync every 100 updates, the action mask in acting, in the
-ε branch and in the TD max. SB3 runs as designed: one batch-32 update per env step. bjot steps
-16 envs at once and runs one batch-512 update per vector step (the same 32 replayed samples per
-env step). Both are evaluated greedily on the same held-out tasks every `--eval-every` env steps;
-evaluation time is excluded from both clocks.
+ε branch and in the TD max. SB3 runs as designed: one batch-32 update per env step at the paper's
+lr 1e-4. bjot steps ENVS envs at once and runs UPDATES batch-512 updates per vector step; the
+default config (1e-4:16:1) keeps the paper's lr and SB3's 32 replayed samples per env step, others
+trade replayed samples for env steps and raise the lr with the batch. Both are evaluated greedily on
+the same held-out tasks every `--eval-every` env steps; evaluation time is excluded from both clocks.
 
-    python benchmarks/ccq_speed.py [--features paper|relative] [--target 0.8] [--cap 300] [--bjot-lr 1e-4]
+    python benchmarks/ccq_speed.py [--features paper|relative] [--target 0.6] [--cap 420] [--bjot LR:ENVS:UPDATES]...
 
 Reported: wall time until held-out success >= target (or the cap, then a lower bound), env
 steps per second, and bjot / SB3 ratios. SB3 is a benchmark-only extra (pip install 'bjot[bench]').
@@ -160,17 +161,21 @@ def run_sb3(cfg: TrainConfig, bank: MapBank, tasks: Any, target: float, cap_s: f
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--features", choices=("paper", "relative"), default="relative")
-    ap.add_argument("--target", type=float, default=0.8, help="held-out success rate to reach")
+    ap.add_argument("--features", choices=("paper", "relative"), default="paper")
+    ap.add_argument("--target", type=float, default=0.6, help="held-out success rate to reach")
     ap.add_argument("--cap", type=float, default=300.0, help="wall-time cap per trainer, seconds")
     ap.add_argument("--eval-every", type=int, default=2000, help="env steps between evaluations")
-    ap.add_argument("--bjot-lr", type=float, default=1e-4, help="bjot's learning rate (SB3 keeps the paper's 1e-4)")
+    ap.add_argument("--bjot", action="append", default=None, metavar="LR:ENVS:UPDATES",
+                    help="a bjot config: learning rate, envs stepped together, batch-512 updates per vector step "
+                         "(repeatable; default 1e-4:16:1, the paper's lr and SB3's 32 samples per env step)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads for both trainers")
     ap.add_argument("--skip-sb3", action="store_true")
     args = ap.parse_args()
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
     max_steps = 2_000_000
     base = TrainConfig(features=args.features, seed=args.seed, n_maps=256, eval_every_steps=args.eval_every,
+                       threads=args.threads,
                        eval_tasks=300, total_steps=max_steps, eps_decay_steps=40_000,
                        learner=LearnerConfig(lr=1e-4))
     bank = MapBank.generate(base.n_maps, seed=base.seed, kinds=base.map_kinds, sizes=base.map_sizes,
@@ -178,24 +183,33 @@ def main() -> None:
     tasks = make_eval_tasks(base.eval_tasks, base.seed, sizes=base.eval_map_sizes, n_maps=base.eval_maps,
                             kinds=base.map_kinds, max_goal_distance=base.max_goal_distance)
     load0 = os.getloadavg()[0]
-    bj_cfg = base.model_copy(update={"stop_at_success": args.target, "time_limit_s": args.cap,
-                                     "learner": LearnerConfig(lr=args.bjot_lr)})
-    bj = train(bj_cfg, np.random.default_rng(args.seed), bank=bank)
-    bjot = {"time_to_success_s": bj.time_to_success_s, "wall_s": bj.wall_s, "env_steps": bj.env_steps,
-            "env_steps_per_s": bj.env_steps_per_s, "updates": bj.updates, "lr": args.bjot_lr, "batch": 512,
-            "n_envs": base.n_envs, "evals": bj.evals}
     out: dict[str, Any] = {"features": args.features, "target_success": args.target, "cap_s": args.cap,
-                           "bjot": bjot, "loadavg_start": load0}
+                           "threads": args.threads, "loadavg_start": load0, "bjot": []}
+    for spec in args.bjot or ["1e-4:16:1"]:
+        lr_s, envs_s, upd_s = spec.split(":")
+        lr, envs, upd = float(lr_s), int(envs_s), float(upd_s)
+        cfg = base.model_copy(update={"stop_at_success": args.target, "time_limit_s": args.cap, "n_envs": envs,
+                                      "updates_per_vector_step": upd, "learner": LearnerConfig(lr=lr)})
+        bj = train(cfg, np.random.default_rng(args.seed), bank=bank)
+        out["bjot"].append({
+            "lr": lr, "batch": 512, "n_envs": envs, "updates_per_vector_step": upd,
+            "samples_per_env_step": 512 * upd / envs, "time_to_success_s": bj.time_to_success_s,
+            "wall_s": bj.wall_s, "env_steps": bj.env_steps, "env_steps_per_s": bj.env_steps_per_s,
+            "updates": bj.updates, "success_curve": [[e["env_steps"], round(e["success"], 3)] for e in bj.evals],
+        })
     if not args.skip_sb3:
         sb3 = run_sb3(base, bank, tasks, args.target, args.cap, max_steps)
-        sb3.update({"lr": 1e-4, "batch": 32})
+        sb3.update({"lr": 1e-4, "batch": 32, "samples_per_env_step": 32.0})
+        sb3["success_curve"] = [[e["env_steps"], round(e["success"], 3)] for e in sb3.pop("evals")]
         out["sb3"] = sb3
-        out["env_steps_per_s_ratio"] = bjot["env_steps_per_s"] / sb3["env_steps_per_s"]
-        if bjot["time_to_success_s"] is not None:
+        for b in out["bjot"]:
+            b["env_steps_per_s_ratio"] = b["env_steps_per_s"] / sb3["env_steps_per_s"]
+            if b["time_to_success_s"] is None:
+                continue
             if sb3["time_to_success_s"] is not None:
-                out["time_to_success_ratio"] = sb3["time_to_success_s"] / bjot["time_to_success_s"]
-            else:  # SB3 hit the cap: its time is at least the cap
-                out["time_to_success_ratio_at_least"] = sb3["wall_s"] / bjot["time_to_success_s"]
+                b["time_to_success_ratio"] = sb3["time_to_success_s"] / b["time_to_success_s"]
+            else:  # SB3 hit the cap: its time to success is at least the cap
+                b["time_to_success_ratio_at_least"] = sb3["wall_s"] / b["time_to_success_s"]
     out["loadavg_end"] = os.getloadavg()[0]
     print(json.dumps(out, indent=2))
 

@@ -9,7 +9,8 @@ A. int8 vs fp32 (issue 5: "path quality within 1 % of fp32"): each robot's model
    (`robot.ccq_pathfinder.rollout_path`) on the same held-out start/goal pairs (generated maps no training or
    fine-tuning used; 24 x 24 with goals <= 24 away and 48 x 48 with goals <= 40 away): success rate, mean
    CCQ/A* path ratio over reached tasks, the same ratio over the tasks both reached (paired), and the share of
-   tasks whose walked path is identical.
+   tasks whose walked path is identical. fp16 (about 100 x closer to fp32 than int8) is measured the same way:
+   how far its paths move shows how sensitive the greedy policy is to any change of its weights.
 B. 20 % Bernoulli chunk loss (issue 5: "peer-mean-recovered success within 2 points of the lossless one"): a
    group of `--group` fine-tuned copies, robot 0's copy sent, its lost chunks filled with the mean of the same
    range over the others (`common.chunks.recover` order ["peer_mean"]); `--draws` independent loss draws.
@@ -21,6 +22,7 @@ Prints one JSON object (and writes it to --out). Single-threaded: the machine ma
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import random
 import time
@@ -37,9 +39,9 @@ from robot.ccq import load_checkpoint
 from robot.ccq_pathfinder import DEFAULT_CHECKPOINTS, rollout_path
 
 
-def int8_roundtrip(weights: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """What the AP decodes from a lossless int8 upload in 1 KiB chunks."""
-    manifest, chunks = encode_model(weights, "int8", 1024, 0, 1, source_time=0.0)
+def roundtrip(weights: Mapping[str, np.ndarray], codec: str = "int8") -> dict[str, np.ndarray]:
+    """What the AP decodes from a lossless upload in 1 KiB chunks."""
+    manifest, chunks = encode_model(weights, codec, 1024, 0, 1, source_time=0.0)
     return unflatten(manifest, decode_blob(manifest, b"".join(c.payload for c in chunks if not c.is_parity)))
 
 
@@ -89,20 +91,27 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     result: dict[str, Any] = {"tasks_per_size": args.tasks, "loss": args.loss, "draws": args.draws,
                               "group": args.group, "seed": args.seed, "variants": {}}
     for variant in args.variants:
-        base, _ = load_checkpoint(DEFAULT_CHECKPOINTS[variant])
+        path = DEFAULT_CHECKPOINTS[variant]
+        digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]  # checkpoints get retrained: say which one
+        base, _ = load_checkpoint(path)
         group = fine_tuned_copies(base, args.group, args.seed)
         sent = group[0]
-        lossless = int8_roundtrip(sent)
+        lossless = roundtrip(sent)
+        half = roundtrip(sent, "fp16")
         names = list(sent)
         peers = [flatten_tensors({n: g[n] for n in names}) for g in group[1:]]
         flat_base = flatten_tensors({n: base[n] for n in names})
-        v: dict[str, Any] = {"int8_rmse_vs_fp32": weight_rmse(lossless, sent),
+        v: dict[str, Any] = {"checkpoint_sha256_16": digest, "int8_rmse_vs_fp32": weight_rmse(lossless, sent),
+                             "fp16_rmse_vs_fp32": weight_rmse(half, sent),
                              "peer_rmse_vs_sent": float(np.mean([weight_rmse(g, sent) for g in group[1:]]))}
         for size, tasks in task_sets.items():
             fp32 = rollouts(sent, tasks)
             int8 = rollouts(lossless, tasks)
+            fp16 = rollouts(half, tasks)
+            # fp16 is 100x closer to fp32 than int8: how far its paths move is the policy's own sensitivity.
             row: dict[str, Any] = {"fp32": quality(fp32, tasks), "int8": quality(int8, tasks),
-                                   "int8_vs_fp32": compare(fp32, int8, tasks)}
+                                   "fp16": quality(fp16, tasks), "int8_vs_fp32": compare(fp32, int8, tasks),
+                                   "fp16_vs_fp32": compare(fp32, fp16, tasks)}
             draws: dict[str, list[dict[str, float]]] = {"peer_mean": [], "fallback": [], "zero": []}
             for d in range(args.draws):
                 for method, fallback in (("peer_mean", None), ("fallback", flat_base),
@@ -114,6 +123,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                     q["lost"] = res.lost
                     q["rmse_vs_lossless"] = weight_rmse(res.tensors, lossless)
                     draws[method].append(q)
+            if not args.draws:
+                v[size] = row
+                continue
             row["loss_draws"] = {
                 m: {"success_rate_mean": round(float(np.mean([q["success_rate"] for q in qs])), 4),
                     "success_rate_min": round(float(np.min([q["success_rate"] for q in qs])), 4),

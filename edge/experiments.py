@@ -514,11 +514,11 @@ def _plot_table1(path: Path, rows: list[dict[str, Any]]) -> None:
     fig, ax = plt.subplots(figsize=(7.5, 2.2))
     ax.axis("off")
     cells = [[f"{100 * r['b_re']:.0f}%" for r in rows],
-             [f"{100 * r['success_rate']:.0f}%" for r in rows],
+             [f"{100 * r['success_rate']:.1f}%" for r in rows],
              [str(r["steps"]) if r["steps"] == "Fail" else f"{float(r['steps']):.0f}" for r in rows]]
     table = ax.table(cellText=cells, rowLabels=["b_re", "success rate", "steps"], loc="center")
     table.scale(1, 1.6)
-    ax.set_title("Table I: influence of b_re (MHDQN on Euclidean costs, walked on the map with A*)")
+    ax.set_title("Table I: b_re (MHDQN on Euclidean costs, walked on the map)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -136,9 +136,11 @@ def _make_allocator(name: str, seed: int, pretrain_seconds: float | None, option
 
 
 def walk_sequences(world: World, pathfinder: str, weights: Mapping[str, np.ndarray], sequences: Sequence[Sequence[int]],
-                   seed: int, fine_tune: bool, max_actions: int | None = None
+                   seed: int, fine_tune: bool, max_moves: int | None = None
                    ) -> tuple[list[TaskExecutor], dict[str, Any]]:
-    """Each robot walks its sequence from its start with its own CCQ pathfinder (robots do not interact)."""
+    """Each robot walks its sequence from its start with its own CCQ pathfinder (robots do not interact).
+
+    `max_moves`: a robot stops after this many moves (its sequence unfinished): the field work's budget."""
     n_v = len(world.victims)
     budget = default_step_budget(world.width, world.height)
     # The executor gives a leg up after the same budget the pathfinder keeps, so a stuck policy costs bounded time.
@@ -149,11 +151,11 @@ def walk_sequences(world: World, pathfinder: str, weights: Mapping[str, np.ndarr
         pf = _pathfinder(pathfinder, world, weights, seed * 1000 + r, fine_tune)
         ex = TaskExecutor(body, pf, world.targets(), n_v, cfg)
         ex.assign(list(seq), 0)
-        # Every action either moves or ends a task, and each task's moves are bounded: this cap only guards
-        # against an executor bug (a detour loop), it is never reached in a sane run.
-        cap = max_actions or (len(seq) + 1) * 4 * (budget + 4)
+        # Every action either moves or ends a task, and each task's moves are bounded: the action cap only
+        # guards against an executor bug (a detour loop), it is never reached in a sane run.
+        cap = (len(seq) + 1) * 4 * (budget + 4)
         actions = 0
-        while ex.busy and actions < cap:
+        while ex.busy and actions < cap and (max_moves is None or body.steps < max_moves):
             ex.step()
             actions += 1
         executors.append(ex)
@@ -171,6 +173,7 @@ def walk_sequences(world: World, pathfinder: str, weights: Mapping[str, np.ndarr
         "out_of_energy": sum(ex.out_of_energy for ex in executors),
         "moves": int(sum(ex.body.steps for ex in executors)),
         "td_updates": int(sum(getattr(ex.pathfinder, "updates", 0) for ex in executors)),
+        "stopped_at_move_budget": sum(bool(ex.busy) and not ex.out_of_energy for ex in executors),
     }
     return executors, summary
 
@@ -178,16 +181,22 @@ def walk_sequences(world: World, pathfinder: str, weights: Mapping[str, np.ndarr
 def pretrain_and_walk(world: World, allocator_name: str = "mhdqn", pathfinder_name: str = "ccq", seed: int = 0, *,
                       weights: Mapping[str, np.ndarray] | None = None, b_re: float = 0.2,
                       pretrain_seconds: float | None = None, allocator_options: Mapping[str, Any] | None = None,
-                      fine_tune: bool = True, n_groups: int = 2) -> Fieldwork:
-    """Algorithm 1 lines 1-15: pre-train and plan (Euclidean, b_re), then the robots walk and fine-tune."""
+                      fine_tune: bool = True, n_groups: int = 2, max_moves: int | None = None) -> Fieldwork:
+    """Algorithm 1 lines 1-15: pre-train and plan (Euclidean, b_re), then the robots walk and fine-tune.
+
+    `max_moves`: each robot's field work stops after this many moves (a fine-tuning budget; None: the whole
+    sequence). The walk summary also gives the pre-trained plan rolled out with the untouched `base` model,
+    so what online fine-tuning did to the policy shows next to the rebuilt fleet model's numbers."""
     t0 = time.perf_counter()
     base = load_base_weights(pathfinder_name, weights)
     problem = problem_from_world(world, b_re=b_re)
     allocator = _make_allocator(allocator_name, seed, pretrain_seconds, allocator_options)
     pretrained = allocator.allocate(problem, seed=seed)
     t1 = time.perf_counter()
-    executors, walk = walk_sequences(world, pathfinder_name, base, pretrained.sequences, seed, fine_tune)
+    executors, walk = walk_sequences(world, pathfinder_name, base, pretrained.sequences, seed, fine_tune, max_moves)
     t2 = time.perf_counter()
+    walk["base_model_on_pretrained_plan"] = rollout_plan(base, world.grid, world.robot_starts, world.targets(),
+                                                         pretrained.sequences, len(world.victims))
     knowledge = KnowledgeMap(world.width, world.height)
     for ex in executors:  # what each robot reports: the obstacle cells it sensed, nothing of the free space
         cells = ex.take_new_obstacles()
@@ -487,7 +496,8 @@ def simulate_joint(world: World, allocator_name: str = "mhdqn", pathfinder_name:
                    weights: Mapping[str, np.ndarray] | None = None, b_re: float = 0.2,
                    pretrain_seconds: float | None = None, further_seconds: float | None = None,
                    further_steps: int | None = None, allocator_options: Mapping[str, Any] | None = None,
-                   fine_tune: bool = True, n_groups: int = 2, codec: str = "int8", chunk_bytes: int = 1024,
+                   fine_tune: bool = True, n_groups: int = 2, max_moves: int | None = None, codec: str = "int8",
+                   chunk_bytes: int = 1024,
                    fec: tuple[int, int] = (0, 0), attempts: int = 3, evaluate: str = "rollout",
                    k_nearest: int = 10) -> dict[str, Any]:
     """Algorithm 1 end to end on `world` in this process; returns the report of `close_loop` plus the walk.
@@ -497,7 +507,7 @@ def simulate_joint(world: World, allocator_name: str = "mhdqn", pathfinder_name:
     """
     field = pretrain_and_walk(world, allocator_name, pathfinder_name, seed, weights=weights, b_re=b_re,
                               pretrain_seconds=pretrain_seconds, allocator_options=allocator_options,
-                              fine_tune=fine_tune, n_groups=n_groups)
+                              fine_tune=fine_tune, n_groups=n_groups, max_moves=max_moves)
     out = close_loop(field, loss, recovery_order, seed, codec=codec, chunk_bytes=chunk_bytes, fec=fec,
                      attempts=attempts, further_seconds=further_seconds, further_steps=further_steps,
                      evaluate=evaluate, k_nearest=k_nearest)

@@ -544,11 +544,14 @@ class Fig4cBudget:
     further_steps: int
     further_seconds: float
     k_nearest: int = 10
+    #: Field work per robot (moves): a plain CCQ policy that loops on an unseen map spends the whole step budget
+    #: on a leg, and online fine-tuning costs a TD update every 4 moves; the cap bounds a world's time.
+    field_moves: int | None = None
 
     @classmethod
     def for_run(cls, quick: bool) -> Fig4cBudget:
         # Sized so that the full run of one victim count stays within minutes on a shared 2-core machine.
-        return cls(3.0, 4000, 3.0, 6) if quick else cls(12.0, 16_000, 8.0, 10)
+        return cls(3.0, 4000, 3.0, 6, 1500) if quick else cls(12.0, 16_000, 8.0, 10, 6000)
 
 
 def fig4c_rows(quick: bool, seeds: Sequence[int], victim_counts: Sequence[int], *, pathfinder: str = "ccq",
@@ -577,7 +580,7 @@ def fig4c_rows(quick: bool, seeds: Sequence[int], victim_counts: Sequence[int], 
             world = make_world(seed, v, FIG4C_ROBOTS, FIG4C_STATIONS, maps=maps,
                                **({"size": map_size} if map_size else {}))
             field = pretrain_and_walk(world, "mhdqn", pathfinder, seed, weights=weights, b_re=0.2,
-                                      pretrain_seconds=b.pretrain_seconds)
+                                      pretrain_seconds=b.pretrain_seconds, max_moves=b.field_moves)
             for name, loss, order, fec in conditions:
                 out = close_loop(field, loss, order, seed, fec=fec, further_seconds=b.further_seconds,
                                  further_steps=b.further_steps, evaluate=evaluate, k_nearest=b.k_nearest)
@@ -593,6 +596,10 @@ def fig4c_rows(quick: bool, seeds: Sequence[int], victim_counts: Sequence[int], 
                     "pretrained_travel": pre.get("travel", math.nan),
                     "pretrained_success_rate": round(pre.get("success_rate", math.nan), 4),
                     "fieldwork_travel": field.walk["travel"], "fieldwork_rescued": field.walk["victims_rescued"],
+                    "fieldwork_td_updates": field.walk["td_updates"],
+                    "base_model_pretrained_travel": field.walk["base_model_on_pretrained_plan"]["travel"],
+                    "base_model_pretrained_success_rate": round(
+                        field.walk["base_model_on_pretrained_plan"]["success_rate"], 4),
                     "known_obstacles": field.walk["known_obstacles"], "chunks": rec["chunks"], "lost": rec["lost"],
                     **{f"filled_{m}": rec["filled"][m] for m in RECOVERY_METHODS},
                     "peer_gaps": rec["peer_gaps"], "fleet_rmse_vs_lossless": rec["fleet_rmse_vs_lossless"],
@@ -619,17 +626,23 @@ def run_fig4c(out_dir: str | Path, quick: bool = False, seeds: int | Sequence[in
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     seed_list = _seed_list(seeds, 2 if quick else 3)
-    counts = tuple(victim_counts) if victim_counts else ((24, 72) if quick else FIG4C_VICTIMS)
+    counts = tuple(victim_counts) if victim_counts else ((24, 48) if quick else FIG4C_VICTIMS)
     path = out / "fig4c.csv"
     old: list[dict[str, Any]] = []
     if resume and path.exists():
         with open(path, newline="") as f:
             old = [_typed(r) for r in csv.DictReader(f)]
     done = {(int(r["victims"]), int(r["seed"])) for r in old}
+    if weights is None:  # once, so a checkpoint rewritten during the run cannot mix two models
+        from edge.joint_sim import load_base_weights
+
+        weights = load_base_weights(pathfinder)
+    digest = hashlib.blake2b(flatten_tensors(weights).astype(np.float32).tobytes(), digest_size=8).hexdigest()
     rows = old + fig4c_rows(quick, seed_list, counts, pathfinder=pathfinder, weights=weights, evaluate=evaluate,
                             budget=budget, done=done, maps=maps, map_size=map_size)
     _write_csv(path, rows)
     summary = summarise_fig4c(rows)
+    summary["model"] = {"pathfinder": pathfinder, "weights_blake2b_8": digest, "evaluate": evaluate}
     (out / "fig4c.json").write_text(json.dumps(summary, indent=2, default=float))
     _plot_fig4c(summary, out / "fig4c.png")
     return path
@@ -696,6 +709,8 @@ def _plot_fig4c(summary: Mapping[str, Any], path: Path) -> None:
         ax.set_xlabel("victims")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
+    axes[1].set_ylim(0.0, 1.05)  # a 2-seed t interval can pass 1; a rate cannot
+    axes[0].set_ylim(bottom=0.0)
     axes[0].set_title("Fig. 4(c): after further training, N_r = 6, b_re = 20 %")
     axes[1].set_title("path success of the rebuilt fleet model")
     axes[0].legend(fontsize=8)

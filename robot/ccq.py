@@ -26,7 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 
 from common.errors import ConfigError
-from common.world import FULL_ENERGY, MOVES_ARRAY
+from common.world import FULL_ENERGY
 
 N_ACTIONS = 8
 HIDDEN = 256
@@ -37,12 +37,11 @@ TENSOR_NAMES: tuple[str, ...] = (
 FEATURE_SETS = ("paper", "relative")
 #: position (2), battery, target (2), 8 obstacle bits.
 PAPER_DIM = 13
-#: relative target (dx, dy scaled; unit direction; distance), d_0, battery, 8 obstacle bits, 8 per-move progresses.
-RELATIVE_DIM = 23
+#: relative target (dx, dy scaled; unit direction; distance), d_0, battery, 8 obstacle bits.
+RELATIVE_DIM = 15
 #: Cells over which the relative offsets saturate: keeps inputs in [-1, 1] on any map size.
 REL_SCALE = 32.0
 ARRIVAL_REWARD = 100.0
-_MOVES_F = MOVES_ARRAY.astype(np.float32)
 
 
 
@@ -83,14 +82,11 @@ def paper_features(pos: np.ndarray, goal: np.ndarray, battery: np.ndarray, bits:
 
 def relative_features(pos: np.ndarray, goal: np.ndarray, battery: np.ndarray, bits: np.ndarray,
                       d0: np.ndarray) -> np.ndarray:
-    """The variant's state, batched: target relative to the robot, d_0, battery, 8 bits, 8 progresses. (N, 23).
+    """The variant's state, batched: target relative to the robot, d_0, battery, 8 bits. Returns (N, 15) float32.
 
     Nothing in it depends on absolute position or map size, so what is learnt on small maps holds on large ones.
     d_0 (the task's start-target distance) is the reward's own normaliser: without it the same state earns
     different rewards in different tasks, noise that hides the small value gaps between neighbouring moves.
-    The progress of move k is how much closer (straight-line) it brings the robot to the target: the
-    reward's gaps between moves are ~1 % of Q far from the target, and a net reading them off the
-    target offset alone picks among near-equal moves almost at random; with them the gaps are inputs.
     """
     rel = (np.asarray(goal, dtype=np.float32) - np.asarray(pos, dtype=np.float32))
     dist = np.sqrt((rel * rel).sum(axis=1))
@@ -101,8 +97,6 @@ def relative_features(pos: np.ndarray, goal: np.ndarray, battery: np.ndarray, bi
     out[:, 5] = np.minimum(np.asarray(d0, dtype=np.float32) / (2.0 * REL_SCALE), 1.0)
     out[:, 6] = np.asarray(battery, dtype=np.float32) / FULL_ENERGY
     out[:, 7:15] = bits
-    after = rel[:, None, :] - _MOVES_F[None, :, :]
-    out[:, 15:23] = (dist[:, None] - np.sqrt((after * after).sum(axis=2))) / np.sqrt(2.0)
     return out
 
 
@@ -194,6 +188,8 @@ class LearnerConfig(BaseModel):
     reward_scale: float = Field(0.01, gt=0, description="the network learns Q in units of 100 reward (choice)")
     absorbing_target: bool = Field(True, description="arrival is an absorbing state paying 100 per step (choice)")
     fused_adam: bool = Field(True, description="torch fused Adam kernel (+30 % here)")
+    advantage_learning: float = Field(0.0, ge=0.0, lt=1.0, description=(
+        "α of advantage learning (Bellemare et al. 2016); 0 = the paper's TD target. ccq-memory only, docs/ccq.md"))
 
 
 @dataclass
@@ -203,6 +199,7 @@ class ReplayBuffer:
     capacity: int
     obs_dim: int
     obs: np.ndarray = field(init=False)
+    mask: np.ndarray = field(init=False)
     action: np.ndarray = field(init=False)
     reward: np.ndarray = field(init=False)
     next_obs: np.ndarray = field(init=False)
@@ -215,6 +212,7 @@ class ReplayBuffer:
     def __post_init__(self) -> None:
         c, d = self.capacity, self.obs_dim
         self.obs = np.zeros((c, d), dtype=np.float32)
+        self.mask = np.ones((c, N_ACTIONS), dtype=bool)
         self.action = np.zeros(c, dtype=np.int64)
         self.reward = np.zeros(c, dtype=np.float32)
         self.next_obs = np.zeros((c, d), dtype=np.float32)
@@ -223,10 +221,11 @@ class ReplayBuffer:
         self.done_value = np.zeros(c, dtype=np.float32)
 
     def add(self, obs: np.ndarray, action: np.ndarray, reward: np.ndarray, next_obs: np.ndarray,
-            next_mask: np.ndarray, done: np.ndarray, done_value: np.ndarray) -> None:
+            next_mask: np.ndarray, done: np.ndarray, done_value: np.ndarray, mask: np.ndarray | None = None) -> None:
         n = len(action)
         idx = (self.head + np.arange(n)) % self.capacity
         self.obs[idx] = obs
+        self.mask[idx] = True if mask is None else mask
         self.action[idx] = action
         self.reward[idx] = reward
         self.next_obs[idx] = next_obs
@@ -238,8 +237,8 @@ class ReplayBuffer:
 
     def sample(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
         idx = rng.integers(0, self.size, size=n)
-        return (self.obs[idx], self.action[idx], self.reward[idx], self.next_obs[idx], self.next_mask[idx],
-                self.done[idx], self.done_value[idx])
+        return (self.obs[idx], self.mask[idx], self.action[idx], self.reward[idx], self.next_obs[idx],
+                self.next_mask[idx], self.done[idx], self.done_value[idx])
 
 
 class CCQLearner:
@@ -281,30 +280,44 @@ class CCQLearner:
         return epsilon_greedy(self.q_values(obs), mask, eps, self.rng)
 
     def add(self, obs: np.ndarray, action: np.ndarray, reward: np.ndarray, next_obs: np.ndarray,
-            next_mask: np.ndarray, arrived: np.ndarray, dead: np.ndarray) -> None:
-        """Store a batch of transitions; rewards in the paper's units. `dead`: out of energy (terminal, value 0)."""
+            next_mask: np.ndarray, arrived: np.ndarray, dead: np.ndarray, mask: np.ndarray | None = None) -> None:
+        """Store a batch of transitions; rewards in the paper's units. `dead`: out of energy (terminal, value 0).
+
+        `mask` (the eligible moves in s) is only needed for advantage learning.
+        """
         done = np.asarray(arrived, dtype=bool) | np.asarray(dead, dtype=bool)
         done_value = np.where(arrived, self.arrival_value, 0.0).astype(np.float32)
         self.buffer.add(obs, action, np.asarray(reward, dtype=np.float32) * self.cfg.reward_scale, next_obs,
-                        next_mask, done, done_value)
+                        next_mask, done, done_value, mask)
 
     def ready(self) -> bool:
         return self.buffer.size >= max(self.cfg.learning_starts, self.cfg.batch_size)
 
     def td_targets(self, next_obs: torch.Tensor, next_mask: torch.Tensor, reward: torch.Tensor, done: torch.Tensor,
-                   done_value: torch.Tensor) -> torch.Tensor:
-        """The masked TD targets of a batch from the target network T (no gradient)."""
+                   done_value: torch.Tensor, obs: torch.Tensor | None = None, mask: torch.Tensor | None = None,
+                   action: torch.Tensor | None = None) -> torch.Tensor:
+        """The masked TD targets of a batch from the target network T (no gradient).
+
+        With advantage learning (α > 0) the target also subtracts α (max_{A_eli(s)} T(s, ·) - T(s, a)): the
+        value gaps between moves grow by 1 / (1 - α) while the greedy policy stays the same, so that
+        approximation error no longer flips the argmax between near-equal moves.
+        """
         with torch.no_grad():
-            return td_target(self.target(next_obs), next_mask, reward, done, done_value, self.cfg.gamma)
+            y = td_target(self.target(next_obs), next_mask, reward, done, done_value, self.cfg.gamma)
+            alpha = self.cfg.advantage_learning
+            if alpha > 0.0 and obs is not None and mask is not None and action is not None:
+                tq = self.target(obs)
+                y = y - alpha * (masked_max_torch(tq, mask) - tq.gather(1, action[:, None]).squeeze(1))
+            return y
 
     def update(self, n_updates: int = 1, batch_size: int | None = None) -> float:
         """Run `n_updates` TD steps (MSE) on fresh samples; sync T every `target_sync` updates. Returns the loss."""
         bs = batch_size or self.cfg.batch_size
         loss_value = self.last_loss
         for _ in range(n_updates):
-            obs, action, reward, next_obs, next_mask, done, done_value = (
+            obs, mask, action, reward, next_obs, next_mask, done, done_value = (
                 torch.from_numpy(a) for a in self.buffer.sample(bs, self.rng))
-            y = self.td_targets(next_obs, next_mask, reward, done, done_value)
+            y = self.td_targets(next_obs, next_mask, reward, done, done_value, obs, mask, action)
             q = self.q(obs).gather(1, action[:, None]).squeeze(1)
             loss = torch.nn.functional.mse_loss(q, y)
             self.opt.zero_grad(set_to_none=True)

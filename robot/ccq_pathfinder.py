@@ -81,7 +81,7 @@ class CCQPathfinder:
         self.decisions = 0
         self.recorded = 0
         self.failure: str | None = None
-        self._pending: tuple[tuple[int, int], int, np.ndarray] | None = None
+        self._pending: tuple[tuple[int, int], int, np.ndarray, np.ndarray] | None = None
 
     # ----------------------------------------------------------------- Pathfinder interface
 
@@ -102,7 +102,7 @@ class CCQPathfinder:
         action = self._choose(pos, obs, mask)
         if action is None:
             return None
-        self._pending = (pos, action, obs)
+        self._pending = (pos, action, obs, mask)
         self.steps += 1
         self.decisions += 1
         return action
@@ -114,16 +114,17 @@ class CCQPathfinder:
             return
         pos = (int(pos[0]), int(pos[1]))
         if self._pending is not None and self._pending[0] == pos and self._pending[1] == action:
-            obs = self._pending[2]
+            obs, mask = self._pending[2], self._pending[3]
         else:  # the robot moved without asking us (e.g. a manual override): rebuild the state it left
             obs = self._features(pos, np.ones(8, dtype=np.uint8), battery + float(MOVE_COSTS[action]))
+            mask = np.ones(8, dtype=bool)
         next_obs, next_mask = self._observe((int(next_pos[0]), int(next_pos[1])), next_bits, battery)
         dist = math.hypot(self.goal[0] - next_pos[0], self.goal[1] - next_pos[1])
         reward = ccq_reward(np.array([dist]), np.array([self.d0]), np.array([arrived]))
         dead = not arrived and battery < 1.0
         learner = self._get_learner()
         learner.add(obs, np.array([action]), reward, next_obs, next_mask[None, :], np.array([arrived]),
-                    np.array([dead]))
+                    np.array([dead]), mask[None, :])
         self.recorded += 1
         if self.recorded % self.update_every == 0 and learner.ready():
             learner.update(1)
@@ -187,21 +188,24 @@ class CCQPathfinder:
 class CCQMemoryPathfinder(CCQPathfinder):
     """bjot's variant: CCQ + a visit penalty + loop detection with A* on the sensed cells as the fallback.
 
-    `visit_penalty` is in Q units (the network learns Q / 100): large enough that an unvisited eligible
-    neighbour beats a visited one. A loop is declared when the robot stands on a cell for the
-    `loop_visits`-th time; the fallback then plans on what the robot has sensed (unknown = free) and
-    hands back as soon as the robot is closer to the target than it ever was before the loop.
+    `visit_penalty` is in Q units (the network learns Q / 100) and breaks near-ties towards unvisited
+    cells. The fallback starts when the robot stands on a cell for the `loop_visits`-th time, or is more
+    than `escape_slack` farther from the target than its best so far (None: loops only); it plans on
+    what the robot has sensed (unknown = free) and hands back as soon as the robot is closer to the
+    target than it ever was (a Bug-like leave rule, so the hand-overs cannot cycle).
     """
 
     name = "ccq-memory"
 
     def __init__(self, width: int, height: int, weights: Mapping[str, np.ndarray], *, fine_tune: bool = True,
                  seed: int = 0, max_steps: int | None = None, learner: LearnerConfig | None = None,
-                 update_every: int = 4, visit_penalty: float = 1.0, loop_visits: int = 3) -> None:
+                 update_every: int = 4, visit_penalty: float = 0.05, loop_visits: int = 2,
+                 escape_slack: float | None = 0.0) -> None:
         super().__init__(width, height, weights, fine_tune=fine_tune, seed=seed, max_steps=max_steps,
                          learner=learner, update_every=update_every)
         self.visit_penalty = float(visit_penalty)
         self.loop_visits = int(loop_visits)
+        self.escape_slack = escape_slack
         # The sensed map persists across targets: what the robot saw stays true.
         self.replanner = AStarReplanner(self.width, self.height)
         self.visits = np.zeros((self.height, self.width), dtype=np.int32)
@@ -227,7 +231,8 @@ class CCQMemoryPathfinder(CCQPathfinder):
         dist = math.hypot(self.goal[0] - pos[0], self.goal[1] - pos[1])
         if self.escaping and dist < self.best_distance:
             self.escaping = False  # closer than ever before the loop: the policy takes over again
-        if not self.escaping and self.visits[pos[1], pos[0]] >= self.loop_visits:
+        if not self.escaping and (self.visits[pos[1], pos[0]] >= self.loop_visits or (
+                self.escape_slack is not None and dist > self.best_distance + self.escape_slack)):
             self.escaping = True
             self.loops += 1
         obs, mask = self._observe(pos, bits, battery)
@@ -242,7 +247,7 @@ class CCQMemoryPathfinder(CCQPathfinder):
             action = self._choose(pos, obs, mask)
             if action is None:
                 return None
-        self._pending = (pos, action, obs)
+        self._pending = (pos, action, obs, mask)
         self.steps += 1
         self.decisions += 1
         return action
@@ -352,6 +357,16 @@ def _construct(name: str, width: int, height: int, weights: Mapping[str, np.ndar
     raise ConfigError(f"unknown CCQ pathfinder {name!r}; expected ccq or ccq-memory")
 
 
+def fine_tune_config(metadata: Mapping[str, str]) -> LearnerConfig:
+    """The on-robot learner: the paper's batch 32, with the discount and advantage-learning α of pre-training."""
+    cfg = LearnerConfig(batch_size=32, buffer_size=20_000)
+    try:
+        update = {k: float(metadata[k]) for k in ("gamma", "advantage_learning") if k in metadata}
+    except ValueError as e:
+        raise ConfigError(f"CCQ checkpoint metadata holds a non-numeric learner setting: {e}") from None
+    return cfg.model_copy(update=update)
+
+
 def make_pathfinder(name: str, width: int, height: int, seed: int, checkpoint: str | Path | None = None, *,
                     fine_tune: bool = True, max_steps: int | None = None) -> Pathfinder:
     """The robot's pathfinder by name: "ccq" (default checkpoint ccq.safetensors), "ccq-memory", "astar-replan"."""
@@ -359,5 +374,7 @@ def make_pathfinder(name: str, width: int, height: int, seed: int, checkpoint: s
         return AStarReplanPathfinder(width, height)
     if name not in DEFAULT_CHECKPOINTS:
         raise ConfigError(f"unknown pathfinder {name!r}; expected one of {', '.join(PATHFINDERS)}")
-    weights, _ = load_checkpoint(checkpoint if checkpoint is not None else DEFAULT_CHECKPOINTS[name])
-    return _construct(name, width, height, weights, seed=seed, fine_tune=fine_tune, max_steps=max_steps)
+    weights, meta = load_checkpoint(checkpoint if checkpoint is not None else DEFAULT_CHECKPOINTS[name])
+    pf = _construct(name, width, height, weights, seed=seed, fine_tune=fine_tune, max_steps=max_steps)
+    pf.learner_cfg = fine_tune_config(meta)
+    return pf

@@ -24,8 +24,17 @@ from pathlib import Path
 
 import numpy as np
 
-from common.world import MOVE_COSTS, MOVES, distance_field, generate_map, load_map, octile, place_pois
-from robot.ccq_pathfinder import DEFAULT_CHECKPOINTS, Episode, make_pathfinder, simulate
+from common.world import (
+    MOVE_COSTS,
+    MOVES,
+    distance_field,
+    generate_map,
+    largest_free_component,
+    load_map,
+    octile,
+    place_pois,
+)
+from robot.ccq_pathfinder import DEFAULT_CHECKPOINTS, Episode, default_step_budget, make_pathfinder, simulate
 from robot.envs import MapBank, sample_task
 from robot.train_ccq import EVAL_SEED_OFFSET, TrainConfig, train
 
@@ -187,6 +196,33 @@ def summarise(episodes: list[Episode], optimal: np.ndarray) -> dict[str, float]:
     }
 
 
+def unreachable_check(names: list[str], grids: list[np.ndarray], per_map: int, seed: int = 0
+                      ) -> dict[str, dict[str, object]]:
+    """Targets that cannot be reached (an obstacle cell, or a cell outside the start's component):
+    every pathfinder must end them as a failure within its step budget. Returns moves and end reasons."""
+    rng = np.random.default_rng([seed, 0xDEAD])
+    out: dict[str, dict[str, object]] = {}
+    for name in PATHFINDER_NAMES:
+        steps, reasons, budget_ok = [], {}, True
+        for grid in grids:
+            h, w = grid.shape
+            comp = largest_free_component(grid)
+            inside = np.argwhere(comp)[:, ::-1]
+            outside = np.argwhere(~comp)[:, ::-1]  # obstacles and free cells cut off from the component
+            for _ in range(per_map):
+                start = tuple(int(v) for v in inside[rng.integers(len(inside))])
+                goal = tuple(int(v) for v in outside[rng.integers(len(outside))])
+                pf = make_pathfinder(name, w, h, seed=seed, fine_tune=False)
+                ep = simulate(pf, grid, start, goal, battery=1e9)  # energy never ends it: only the budget may
+                assert not ep.reached
+                steps.append(ep.steps)
+                reasons[ep.reason] = reasons.get(ep.reason, 0) + 1
+                budget_ok &= ep.steps <= default_step_budget(w, h)
+        out[name] = {"tasks": len(steps), "steps_median": float(np.median(steps)), "steps_max": int(max(steps)),
+                     "within_budget": bool(budget_ok), "reasons": reasons}
+    return out
+
+
 # --------------------------------------------------------------------------- output helpers (I/O)
 
 
@@ -215,10 +251,12 @@ def _pyplot():  # noqa: ANN202 - matplotlib's module type
 
 
 def fig5a_config(quick: bool, n_robots: int, seed: int) -> TrainConfig:
-    """From-scratch training of the paper's CCQ with N_r robots stepping and learning together."""
+    """From-scratch training of the paper's CCQ: N_r robots step together and feed one learner with
+    SB3's 32 replayed samples per env step (one batch-512 update per 16 robot moves)."""
     steps = 20_000 if quick else 120_000
-    return TrainConfig(features="paper", seed=seed, n_envs=n_robots * 4, n_maps=32 if quick else 128,
-                       total_steps=steps, eps_decay_steps=steps // 3, eval_every_steps=steps, eval_tasks=60)
+    return TrainConfig(features="paper", seed=seed, n_envs=n_robots, updates_per_vector_step=n_robots / 16,
+                       n_maps=32 if quick else 128, total_steps=steps, eps_decay_steps=steps // 3,
+                       eval_every_steps=steps, eval_tasks=60, keep_best=False)
 
 
 def run_fig5a(out_dir: str | Path, quick: bool = False, seeds: int = 1, maps: Sequence[str | Path] | None = None
@@ -300,7 +338,7 @@ def run_fig5b(out_dir: str | Path, quick: bool = False, seeds: int = 1, maps: Se
                     "expanded": ep.expanded, "reason": ep.reason,
                 })
     optimal = np.concatenate(all_opt)
-    summary: dict[str, dict[str, object]] = {}
+    summary: dict[str, dict[str, object]] = {"unreachable": unreachable_check(names, grids, 3 if quick else 10)}
     for label in labels:
         summary[label] = dict(summarise(all_eps[label], optimal))
         by_kind: dict[str, list[int]] = {}

@@ -5,10 +5,11 @@ loop { act masked-ε-greedy for all envs at once -> step the numpy core -> store
 every vector step run a few large batched TD updates -> now and then evaluate greedily on
 held-out maps }. Speed comes from fewer, larger updates (DESIGN §8), not from the env.
 
-Regenerate the shipped checkpoints (each run <= 10 min on 2 cores):
+Regenerate the shipped checkpoints (each run <= 10 min on the shared 2-core machine, one torch thread):
 
-    python -m robot.train_ccq --features paper  --out robot/checkpoints/ccq.safetensors
-    python -m robot.train_ccq --features relative --out robot/checkpoints/ccq_memory.safetensors
+    python -m robot.train_ccq --features paper --out robot/checkpoints/ccq.safetensors --steps 350000
+    python -m robot.train_ccq --features relative --out robot/checkpoints/ccq_memory.safetensors \
+        --steps 300000 --set learner.advantage_learning=0.9
 """
 
 from __future__ import annotations
@@ -61,7 +62,8 @@ class TrainConfig(BaseModel):
     eval_maps: int = Field(12, ge=1)
     stop_at_success: float | None = Field(None, gt=0, le=1, description="stop once held-out success reaches this")
     keep_best: bool = Field(True, description="return the weights of the best held-out evaluation, not the last")
-    threads: int = Field(2, ge=1, le=2, description="torch threads (2 at most on the shared machine)")
+    threads: int = Field(1, ge=1, le=2, description=(
+        "torch threads (2 at most here); 1 by default: on a loaded 2-core box two OpenMP threads wait on each other"))
     learner: LearnerConfig = Field(default_factory=LearnerConfig)
 
 
@@ -102,6 +104,7 @@ class TrainResult:
     episode_success: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     time_to_success_s: float | None = None
     parameters: int = 0
+    selected_env_steps: int | None = None  # the evaluation whose weights were kept (keep_best)
 
     def summary(self) -> dict[str, object]:
         last = self.evals[-1] if self.evals else {}
@@ -109,6 +112,7 @@ class TrainResult:
             "features": self.features, "env_steps": self.env_steps, "updates": self.updates,
             "wall_s": round(self.wall_s, 2), "env_steps_per_s": round(self.env_steps_per_s, 1),
             "parameters": self.parameters, "time_to_success_s": self.time_to_success_s,
+            "selected_env_steps": self.selected_env_steps,
             "final_eval": last,
         }
 
@@ -200,7 +204,7 @@ def train(cfg: TrainConfig, rng: np.random.Generator | None = None,
     env_steps = 0
     next_eval = cfg.eval_every_steps
     time_to_success: float | None = None
-    best: tuple[float, dict[str, np.ndarray]] | None = None
+    best: tuple[float, dict[str, np.ndarray], int] | None = None
     eval_time = 0.0
     t0 = time.perf_counter()
     while env_steps < cfg.total_steps:
@@ -208,7 +212,7 @@ def train(cfg: TrainConfig, rng: np.random.Generator | None = None,
         eps = linear_schedule(cfg.eps_start, cfg.eps_end, cfg.eps_decay_steps, env_steps)
         actions = learner.act(obs, mask, eps)
         r = core.step(actions)
-        learner.add(obs, actions, r.reward, r.next_obs, r.next_mask, r.arrived, r.dead)
+        learner.add(obs, actions, r.reward, r.next_obs, r.next_mask, r.arrived, r.dead, mask)
         env_steps += cfg.n_envs
         if len(r.finished):
             ep_rps.append(r.episode_reward_per_step)
@@ -235,7 +239,7 @@ def train(cfg: TrainConfig, rng: np.random.Generator | None = None,
             evals.append(point)
             score = selection_score(res.success, res.ratio_median)
             if cfg.keep_best and (best is None or score > best[0]):
-                best = (score, learner.weights())
+                best = (score, learner.weights(), env_steps)
                 point["selected"] = 1.0
             if progress is not None:
                 progress(point)
@@ -252,6 +256,7 @@ def train(cfg: TrainConfig, rng: np.random.Generator | None = None,
         episode_reward_per_step=np.concatenate(ep_rps) if ep_rps else np.zeros(0),
         episode_success=np.concatenate(ep_succ) if ep_succ else np.zeros(0, dtype=bool),
         time_to_success_s=time_to_success, parameters=parameter_count(learner.q),
+        selected_env_steps=best[2] if best is not None else None,
     )
 
 
@@ -287,8 +292,10 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps({k: round(v, 4) for k, v in point.items()}), file=sys.stderr, flush=True)
 
     result = train(cfg, np.random.default_rng(cfg.seed), progress=show)
-    save_checkpoint(result.weights, args.out, metadata={"features": cfg.features, "seed": str(cfg.seed),
-                                                        "env_steps": str(result.env_steps)})
+    save_checkpoint(result.weights, args.out, metadata={
+        "features": cfg.features, "seed": str(cfg.seed), "env_steps": str(result.env_steps),
+        "gamma": str(cfg.learner.gamma), "advantage_learning": str(cfg.learner.advantage_learning),
+        "selected_env_steps": str(result.selected_env_steps)})
     summary = result.summary() | {"checkpoint": str(args.out), "bytes": args.out.stat().st_size,
                                   "config": cfg.model_dump(mode="json")}
     args.out.with_suffix(".json").write_text(json.dumps(summary, indent=2))

@@ -61,7 +61,7 @@ def test_each_head_learns_only_from_its_robot(mode: str) -> None:
 def test_training_beats_random_on_a_small_problem() -> None:
     env = small_env()
     before = Trainer(env, config=TrainConfig(total_steps=1)).greedy_reward(16)
-    t = Trainer(small_env(), config=TrainConfig(total_steps=12_000, eps_decay_steps=8_000, train_ratio=0.5))
+    t = Trainer(small_env(), config=TrainConfig(total_steps=8_000, eps_decay_steps=5_000, train_ratio=0.5))
     res = t.train()
     assert len(res.history) > 50
     after = t.greedy_reward(16)

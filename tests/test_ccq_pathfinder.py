@@ -106,13 +106,16 @@ def test_greedy_policy_loops_in_a_u_and_the_memory_variant_escapes() -> None:
     # Any map-free method walks into the U before it can see its closed end: compare with A* replanning.
     replan = simulate(AStarReplanPathfinder(15, 15), grid, (1, 7), (13, 7), battery=100.0)
     assert replan.reached and replan.length > 1.5 * astar(grid, (1, 7), (13, 7)).length
-    # The visit penalty alone walks it out of the U; without it, loop detection hands over to A*.
-    for penalty, bound in ((1.0, 1.3), (0.0, 1.15)):
-        mem = GreedyMemory(15, 15, w, fine_tune=False, visit_penalty=penalty)
-        ep = simulate(mem, grid, (1, 7), (13, 7), battery=100.0)
-        assert ep.reached and ep.length < bound * replan.length, (penalty, ep.length, replan.length)
-        check_walk(grid, ep.path)
-        assert (mem.loops >= 1) == (penalty == 0.0)
+    # Default: the fallback takes over as soon as the robot backs away from its best distance.
+    mem = GreedyMemory(15, 15, w, fine_tune=False)
+    ep = simulate(mem, grid, (1, 7), (13, 7), battery=100.0)
+    assert ep.reached and mem.loops >= 1 and ep.length < 1.15 * replan.length
+    check_walk(grid, ep.path)
+    # The visit penalty alone (no fallback) also walks it out, on a longer path.
+    mem = GreedyMemory(15, 15, w, fine_tune=False, visit_penalty=1.0, loop_visits=10**6, escape_slack=None)
+    ep = simulate(mem, grid, (1, 7), (13, 7), battery=100.0)
+    assert ep.reached and mem.loops == 0 and ep.length < 1.3 * replan.length
+    check_walk(grid, ep.path)
 
 
 def test_memory_variant_is_complete_even_with_an_untrained_net() -> None:

@@ -76,7 +76,7 @@ def test_entry_point_writes_a_small_safetensors_checkpoint(tmp_path, capsys) -> 
         argv += ["--set", item]
     assert main(argv) == 0
     weights, meta = load_checkpoint(out)
-    assert meta["features"] == "relative" and weights["fc1.weight"].shape == (256, 23)
+    assert meta["features"] == "relative" and weights["fc1.weight"].shape == (256, 15)
     assert out.stat().st_size < 300_000
     summary = json.loads(out.with_suffix(".json").read_text())
     assert summary["env_steps"] == 200 and summary["config"]["features"] == "relative"

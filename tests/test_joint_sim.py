@@ -121,3 +121,13 @@ def test_run_fig4c_writes_csv_json_png_and_resumes(tmp_path, weights) -> None:  
               resume=True)
     rows = list(csv.DictReader(open(path)))
     assert sorted({r["seed"] for r in rows}) == ["1", "2"] and len(rows) == 2 * len(FIG4C_CONDITIONS)
+
+
+def test_execute_evaluation_walks_the_plan_with_fresh_robots(world, weights) -> None:  # noqa: ANN001
+    field = pretrain_and_walk(world, "greedy", "ccq", seed=3, weights=weights, n_groups=1, max_moves=200)
+    assert field.walk["moves"] <= 2 * 200  # two robots, each capped at 200 moves
+    out = close_loop(field, 0.0, ("fallback",), evaluate="execute", evaluate_pretrained=False)
+    walked = out["further_trained"]["walked"]
+    assert math.isfinite(walked["travel"]) and walked["victims_assigned"] >= walked["victims_rescued"]
+    with pytest.raises(ValueError):
+        close_loop(field, 0.0, ("fallback",), evaluate="teleport")
