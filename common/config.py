@@ -100,7 +100,7 @@ class WorldConfig(Strict):
 
 
 class AllocationConfig(Strict):
-    algorithm: str = Field("greedy", description="allocator name (see `bjot up --help`)")
+    algorithm: str = Field("mhdqn", description="allocator: mhdqn, dqn, greedy, auction, behavior, nn2opt, ortools")
     b_re: float = Field(0.2, ge=0.0, lt=1.0, description="residual energy buffer, fraction of full energy")
     pretrain_seconds: float = Field(30.0, gt=0.0, description="wall-time budget for MHDQN pre-training")
     further_training: bool = True

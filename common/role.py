@@ -19,6 +19,9 @@ from common.zenoh_cli import ZenohOptions
 
 log = logging.getLogger("bjot.role")
 
+#: A process asked to stop is gone this many seconds later, finished or not.
+EXIT_DEADLINE_S = 30.0
+
 
 class RoleProcess:
     """Base of the scanner, AP and robot processes."""
@@ -94,6 +97,10 @@ class RoleProcess:
         if not self.stop_requested.is_set():
             self.stop_reason = reason
             self.stop_requested.set()
+            # Whatever happens while finishing (a router gone, a session that will not close), the process ends.
+            watchdog = threading.Timer(EXIT_DEADLINE_S, lambda: os._exit(3))
+            watchdog.daemon = True
+            watchdog.start()
 
     def finish(self) -> None:
         """Flush what is still on the emulated links, then report the counters (unemulated)."""

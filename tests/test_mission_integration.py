@@ -17,7 +17,8 @@ CHECK_REPORT = Path(__file__).resolve().parents[2] / "shared" / "tools" / "check
 
 def small_mission(tmp_path: Path, *extra: str):
     cfg = load_config(overrides=["robots=3", "aps=2", "victims=10", "world.size=24", "seed=3",
-                                 "timeout_s=120", "join_timeout_s=20", *extra])
+                                 "timeout_s=120", "join_timeout_s=20", "allocation.algorithm=greedy",
+                                 "robot.pathfinder=astar-replan", *extra])
     return run_mission(cfg, run_dir=tmp_path / "run", live=False, quiet=True)
 
 
@@ -57,3 +58,25 @@ def test_mission_on_degraded_wireless_completes(tmp_path):
     assert_bytes_balance(report)
     wireless = report["bytes"]["by_link"]["wireless"]
     assert wireless["dropped"] > 0, "20 % loss should have dropped something"
+
+
+def test_joint_training_mission_with_ccq_and_mhdqn(tmp_path):
+    """The paper's loop across processes: MHDQN pre-training, CCQ robots, models uploaded over a lossy
+    radio, recovered, rolled out on the knowledge map, and the allocator trained further."""
+    report = small_mission(tmp_path, "allocation.algorithm=mhdqn", "allocation.pretrain_seconds=4",
+                           "robot.pathfinder=ccq-memory", "links.wireless.loss.p=0.1", "model_wait_s=30",
+                           "model.recovery=['peer_mean', 'fallback']")
+    ms = report["mission"]
+    assert ms["completed"] and ms["robots_out_of_energy"] == 0, ms["victims_missed"]
+    assert_bytes_balance(report)
+    models = report["models"]
+    assert len(models) == 3, models
+    for m in models:
+        assert m["codec"] == "int8" and m["bytes"] <= 150_000
+        assert sum(m["filled"].values()) >= m["lost"]
+        assert m["weight_rmse"] is not None and m["weight_rmse"] < 0.05
+    assert report["bytes"]["by_type"]["model_chunk"]["messages"] >= 3 * 135
+    joint = report["joint"]
+    assert joint["models_used"] == [0, 1, 2] and joint["rollouts"] > 0
+    assert joint["pretrained"]["victims_assigned"] == 10 and "further_trained" in joint
+    assert report["allocation"]["algorithm"] == "mhdqn"
