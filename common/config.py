@@ -100,7 +100,7 @@ class WorldConfig(Strict):
 
 
 class AllocationConfig(Strict):
-    algorithm: str = Field("mhdqn", description="allocator: mhdqn, dqn, greedy, auction, behavior, nn2opt, ortools")
+    algorithm: Literal["mhdqn", "dqn", "greedy", "auction", "behavior", "nn2opt", "ortools"] = "mhdqn"
     b_re: float = Field(0.2, ge=0.0, lt=1.0, description="residual energy buffer, fraction of full energy")
     pretrain_seconds: float = Field(30.0, gt=0.0, description="wall-time budget for MHDQN pre-training")
     further_training: bool = True
@@ -108,7 +108,7 @@ class AllocationConfig(Strict):
 
 
 class RobotConfig(Strict):
-    pathfinder: str = Field("astar-replan", description="ccq, ccq-memory or astar-replan")
+    pathfinder: Literal["ccq", "ccq-memory", "astar-replan"] = "astar-replan"
     step_delay_s: float = Field(0.005, ge=0.0, description="real time per move, to pace a mission")
     status_period_s: float = Field(0.5, gt=0.0)
     max_steps_per_target: int = Field(2000, ge=1)

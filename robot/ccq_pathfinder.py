@@ -47,6 +47,10 @@ DEFAULT_CHECKPOINTS = {
     "ccq-memory": CHECKPOINT_DIR / "ccq_memory.safetensors",
 }
 PATHFINDERS = ("ccq", "ccq-memory", "astar-replan")
+#: On-robot learning rate (choice): at the paper's 1e-4 a fresh Adam moves every weight of the converged
+#: net by ~1e-4 per update whatever its gradient, on the robot's own greedy moves only, and the policy
+#: drifts (unseen maps: 83.5 % -> 76.7 % success for ccq); 1e-5 keeps what pre-training learnt.
+FINE_TUNE_LR = 1e-5
 
 
 def default_step_budget(width: int, height: int) -> int:
@@ -71,7 +75,7 @@ class CCQPathfinder:
         self.max_steps = max_steps if max_steps is not None else default_step_budget(width, height)
         # Fine-tuning on a robot: the paper's batch 32, one update per `update_every` moves, so that
         # learning costs a fraction of a millisecond per move on a small CPU.
-        self.learner_cfg = learner or LearnerConfig(batch_size=32, buffer_size=20_000)
+        self.learner_cfg = learner or LearnerConfig(batch_size=32, buffer_size=20_000, lr=FINE_TUNE_LR)
         self.update_every = max(1, int(update_every))
         self._learner: CCQLearner | None = None
         self._size = np.array([[self.width, self.height]], dtype=np.float32)
@@ -358,8 +362,8 @@ def _construct(name: str, width: int, height: int, weights: Mapping[str, np.ndar
 
 
 def fine_tune_config(metadata: Mapping[str, str]) -> LearnerConfig:
-    """The on-robot learner: the paper's batch 32, with the discount and advantage-learning α of pre-training."""
-    cfg = LearnerConfig(batch_size=32, buffer_size=20_000)
+    """The on-robot learner: batch 32 (paper), lr `FINE_TUNE_LR`, γ and advantage-learning α of pre-training."""
+    cfg = LearnerConfig(batch_size=32, buffer_size=20_000, lr=FINE_TUNE_LR)
     try:
         update = {k: float(metadata[k]) for k in ("gamma", "advantage_learning") if k in metadata}
     except ValueError as e:

@@ -22,6 +22,8 @@ from robot.body import OutOfEnergy, RobotBody
 from robot.pathfinding import Pathfinder, PathResult, astar
 
 ENERGY_MARGIN = 4.0
+#: Safe returns forced while heading to one target before the robot reports it unreachable.
+MAX_RETURNS_PER_TARGET = 3
 
 
 @dataclass
@@ -102,6 +104,8 @@ class TaskExecutor:
         self.out_of_energy = False
         self.charge_before_rescue: set[int] = set()
         self.return_path: list[tuple[int, int]] = []
+        self.returns_for: dict[int, int] = {}
+        self.probed: set[tuple[int, int]] = set()
         self.safe_returns = 0
         self._safe_field: np.ndarray | None = None
         self._safe_dirty = True
@@ -163,6 +167,13 @@ class TaskExecutor:
             goal = self._xy(target)
         if self.body.position == goal:
             if target < self.n_victims and self._must_return(extra=RESCUE_COST_MAX):
+                # The rescue would cut off the known way home. A nearer station the robot has not walked to
+                # yet may still be within reach: try it first (the per-step rule keeps guarding the way home).
+                station = self._nearest_station(self.body.position)
+                if station is not None and (target, station) not in self.probed and self.detour_station is None:
+                    self.probed.add((target, station))
+                    self.detour_station = station
+                    return self.step()
                 return self._start_return()
             if target < self.n_victims and self.detour_station is None and not self._rescue_leaves_reserve(target):
                 station = self._nearest_station(self.body.position)
@@ -177,6 +188,11 @@ class TaskExecutor:
                 self.detour_station = station
                 return self.step()
         if self._must_return():
+            station = self._nearest_station(self.body.position)
+            if station is not None and station != target and (target, station) not in self.probed:
+                self.probed.add((target, station))  # as at a rescue: try the nearest station by estimate once
+                self.detour_station = station
+                return self.step()
             return self._start_return()
         return self._move_toward(target, goal)
 
@@ -302,7 +318,8 @@ class TaskExecutor:
     def _must_return(self, extra: float = 0.0) -> bool:
         """Whether the next move (or a rescue costing `extra`) would leave too little to walk home safely."""
         pos = self.body.position
-        need_beyond = extra + 2 * SQRT2 + ENERGY_MARGIN  # this move, the move back, a margin
+        # Before a move: that move, the move back, a margin. Before a rescue (no move): the rescue, a margin.
+        need_beyond = (extra if extra else 2 * SQRT2) + ENERGY_MARGIN
         # Both bounds only overestimate the way home: a stale field (cells only ever become known free), and
         # the way back through the cell the robot came from.
         stale = min(self._safe_distance(pos, refresh=False), self._safe_upper)
@@ -318,6 +335,17 @@ class TaskExecutor:
         return bool(np.isfinite(s) and s > 0 and self.body.battery < s + need_beyond)
 
     def _start_return(self) -> list[RobotEvent]:
+        target = self.queue[0] if self.queue else -1
+        self.returns_for[target] = self.returns_for.get(target, 0) + 1
+        if target >= 0 and self.returns_for[target] > MAX_RETURNS_PER_TARGET:
+            # Out and back the same way again and again: the target lies beyond what the known ways home
+            # allow. Say so; the AP gives it to another robot (or gives it up, with this reason).
+            self.queue.pop(0)
+            self.task_index += 1
+            if self.leg is not None:
+                self.legs.append(self.leg)
+                self.leg = None
+            return [self._event("unreachable", target, reason="beyond the safe range of the stations it knows")]
         unknown_or_blocked = (self.known.cells != 0).astype(np.uint8)
         best: PathResult | None = None
         for st in range(self.n_victims, len(self.targets_xy)):

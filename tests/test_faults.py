@@ -17,7 +17,8 @@ VICTIMS = 16
 def launcher_for(tmp_path, *extra):
     cfg = load_config(overrides=["robots=3", "aps=2", f"victims={VICTIMS}", "world.size=32", "seed=5",
                                  "robot.step_delay_s=0.03", "timeout_s=150",
-                                 "allocation.algorithm=greedy", "robot.pathfinder=astar-replan", "robot_lost_s=8", "ap_lost_s=6",
+                                 "allocation.algorithm=greedy", "robot.pathfinder=astar-replan", "robot_lost_s=8",
+                                 "ap_lost_s=6",
                                  *extra])
     return prepare_launcher(cfg, tmp_path / "run")
 

@@ -150,8 +150,8 @@ class FakeFleet:
 
 def test_ap_under_a_status_flood_keeps_bounded_memory_and_serves(router: str, tmp_path: Path) -> None:
     mission = f"flood{uuid.uuid4().hex[:8]}"
-    ap = spawn(["ap", "--id", "0", "--robots", str(ROBOTS), "--aps", "1", "--connect", router, "--mission", mission,
-                "--set", "join_timeout_s=2"], tmp_path / "ap.log")
+    ap = spawn(["ap", "--id", "0", "--allocator", "greedy", "--robots", str(ROBOTS), "--aps", "1", "--connect", router,
+                "--mission", mission, "--set", "join_timeout_s=2"], tmp_path / "ap.log")
     rnd = random.Random(1)
     malformed = malformed_inputs(rnd, 4000)
     with open_session(ZenohOptions(mode="client", connect=[router])) as session:

@@ -148,7 +148,7 @@ def test_netns_mission_completes_and_reports_veth_counters(tmp_path: Path) -> No
     from common.netns import run_mission_netns
 
     cfg = load_config(None, ["robots=3", "aps=2", "victims=10", "world.size=24", "seed=3", "timeout_s=120",
-                             "join_timeout_s=20", "links.wireless.bandwidth_kbps=250"])
+                             "join_timeout_s=20", "allocation.algorithm=greedy", "links.wireless.bandwidth_kbps=250"])
     before = set(list_namespaces())
     report = run_mission_netns(cfg, tmp_path / "run", quiet=True)
     assert set(list_namespaces()) <= before, "namespaces left behind"

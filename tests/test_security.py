@@ -336,7 +336,7 @@ def test_whole_mission_completes_under_usrpwd_and_acl(tmp_path: Path, monkeypatc
     monkeypatch.setattr(launcher_mod, "ZenohOptions",
                         lambda **kw: original(**kw, config_file=str(sec / "m1.launcher.json5")))
     cfg = load_config(None, ["robots=3", "aps=2", "victims=10", "world.size=24", "seed=3", "timeout_s=120",
-                             "join_timeout_s=20"])
+                             "join_timeout_s=20", "allocation.algorithm=greedy"])
     run = tmp_path / "run"
     save_config(cfg, run)
     report = SecuredLauncher(cfg, run, port=port, live=False).run()
