@@ -108,7 +108,7 @@ class AllocationConfig(Strict):
 
 
 class RobotConfig(Strict):
-    pathfinder: Literal["ccq", "ccq-memory", "astar-replan"] = "astar-replan"
+    pathfinder: Literal["ccq", "ccq-memory", "astar-replan"] = "ccq-memory"
     step_delay_s: float = Field(0.005, ge=0.0, description="real time per move, to pace a mission")
     status_period_s: float = Field(0.5, gt=0.0)
     max_steps_per_target: int = Field(2000, ge=1)
