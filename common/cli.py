@@ -149,6 +149,16 @@ def cmd_up(args: argparse.Namespace) -> int:
     return 0 if report["mission"]["completed"] else 1
 
 
+def cmd_collect(args: argparse.Namespace) -> int:
+    from common.launcher import collect_mission
+
+    cfg = mission_config(args)
+    endpoint = (args.connect or cfg.zenoh.connect)[0]
+    report = collect_mission(cfg, endpoint, run_dir=Path(args.run_dir) if args.run_dir else None,
+                             live=not args.no_live)
+    return 0 if report["mission"]["completed"] else 1
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from common.report import load_report, print_report
 
@@ -208,6 +218,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--netns", action="store_true",
                    help="put every role in its own network namespace, links shaped by tc tbf (root)")
     p.set_defaults(func=cmd_up)
+
+    p = sub.add_parser("collect", help="follow a mission whose roles run elsewhere, stop it when complete, "
+                                       "gather every role's counters into a run folder")
+    add_mission_arguments(p)
+    p.add_argument("--mission", metavar="ID", help="mission id")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="the router (default from the config)")
+    p.add_argument("--run-dir", metavar="DIR", help="run folder (default runs/<time>-<mission>)")
+    p.add_argument("--no-live", action="store_true", help="no live status table")
+    p.set_defaults(func=cmd_collect)
 
     p = sub.add_parser("report", help="print the tables of a finished run")
     p.add_argument("run_dir", metavar="RUN_DIR")

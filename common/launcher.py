@@ -178,7 +178,9 @@ class Launcher:
         wall = time.monotonic() - self.started
         world = build_world(self.cfg)
         launched = [{"role": c.role, "id": c.id, "pid": c.proc.pid, "host": socket.gethostname(),
-                     "exit_code": c.proc.returncode} for c in self.children]
+                     "exit_code": c.proc.returncode} for c in self.children] or \
+            [{"role": r, "id": i, "pid": None, "host": "?", "exit_code": None}
+             for r, i in sorted(self.expected_roles())]
         report = build_report(self.cfg, world, self.metrics, launched, wall,
                               extra={"stop_reason": self.stop_reason, "router": self.endpoint,
                                      "faults": self.faults})
@@ -190,6 +192,20 @@ class Launcher:
             self.bus.close()
             self.bus = None
         self.stop_children()
+
+    def expected_roles(self) -> set[tuple[str, int]]:
+        """Every process a mission of this config has (for `bjot collect`, which started none of them)."""
+        return {("scanner", 0), *(("ap", i) for i in range(self.cfg.aps)),
+                *(("robot", i) for i in range(self.cfg.robots))}
+
+    def attach(self, endpoint: str) -> None:
+        """Follow a mission whose processes run elsewhere (started by hand, compose, Kubernetes)."""
+        self.started = time.monotonic()
+        self.endpoint = endpoint
+        self.bus = ZenohBus(self.cfg, "launcher", 0, ZenohOptions(mode="client", connect=[endpoint]))
+        for expr in (f"{self.bus.keys.root}/metrics/**", self.bus.keys.control(),
+                     f"{self.bus.keys.root}/robot/*/status", f"{self.bus.keys.root}/robot/*/event"):
+            self.bus.subscribe(expr)
 
     # ----------------------------------------------------------------- fault injection
 
@@ -279,7 +295,7 @@ class Launcher:
 
     def _collect(self, bus: ZenohBus) -> None:
         """Ask every role to stop and wait for every role's metrics (or the deadline)."""
-        expected = {(c.role, c.id) for c in self.children}
+        expected = {(c.role, c.id) for c in self.children} if self.children else self.expected_roles()
         stop = wire.ControlMessage(kind="stop", victims_rescued=len(self.rescued), victims_total=self.cfg.victims,
                                    reason=self.stop_reason or "stop")
         end = time.monotonic() + METRICS_DEADLINE_S
@@ -290,7 +306,7 @@ class Launcher:
                 bus.publish_direct(bus.keys.control(), stop)
                 next_stop = now + 1.0
             self._drain(bus, 0.1)
-            running = {(c.role, c.id) for c in self.children if c.proc.poll() is None}
+            running = {(c.role, c.id) for c in self.children if c.proc.poll() is None} if self.children else expected
             if expected <= set(self.metrics) or not running - set(self.metrics):
                 break
         missing = expected - set(self.metrics)
@@ -357,6 +373,29 @@ def run_mission(cfg: MissionConfig, run_dir: Path | None = None, live: bool = Tr
         return run_mission_netns(cfg, run_dir or default_run_dir(cfg), live=live, quiet=quiet)
     launcher = prepare_launcher(cfg, run_dir, port=port, live=live)
     report = launcher.run()
+    if not quiet:
+        print_report(report)
+        print(f"run folder: {run_dir}")
+    return report
+
+
+def collect_mission(cfg: MissionConfig, endpoint: str, run_dir: Path | None = None, live: bool = True,
+                    quiet: bool = False) -> dict[str, Any]:
+    """`bjot collect`: follow a mission started elsewhere until it completes (or times out), stop every
+    role, gather their counters and write the run folder, as `bjot up` does for its own children."""
+    run_dir = (run_dir or default_run_dir(cfg)).resolve()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, run_dir)
+    launcher = Launcher(cfg, run_dir, live=live and sys.stderr.isatty())
+    try:
+        launcher.attach(endpoint)
+        try:
+            launcher._watch(launcher.bus, launcher.started)
+        except KeyboardInterrupt:
+            launcher.stop_reason = "interrupted (Ctrl-C)"
+        report = launcher.finish()
+    finally:
+        launcher.shutdown()
     if not quiet:
         print_report(report)
         print(f"run folder: {run_dir}")
