@@ -141,6 +141,7 @@ class Launcher:
         for expr in (f"{self.bus.keys.root}/metrics/**", self.bus.keys.control(),
                      f"{self.bus.keys.root}/robot/*/status", f"{self.bus.keys.root}/robot/*/event"):
             self.bus.subscribe(expr)
+        self.bus.acknowledge(f"{self.bus.keys.root}/collected/*/*", self._has_metrics)
 
     def run(self) -> dict[str, Any]:
         """Run the mission to its end (complete, timeout, Ctrl-C) and return the report."""
@@ -193,6 +194,13 @@ class Launcher:
             self.bus = None
         self.stop_children()
 
+    def _has_metrics(self, key: str) -> bool:
+        parts = key.split("/")
+        try:
+            return (parts[-2], int(parts[-1])) in self.metrics
+        except (ValueError, IndexError):
+            return False
+
     def expected_roles(self) -> set[tuple[str, int]]:
         """Every process a mission of this config has (for `bjot collect`, which started none of them)."""
         return {("scanner", 0), *(("ap", i) for i in range(self.cfg.aps)),
@@ -206,6 +214,7 @@ class Launcher:
         for expr in (f"{self.bus.keys.root}/metrics/**", self.bus.keys.control(),
                      f"{self.bus.keys.root}/robot/*/status", f"{self.bus.keys.root}/robot/*/event"):
             self.bus.subscribe(expr)
+        self.bus.acknowledge(f"{self.bus.keys.root}/collected/*/*", self._has_metrics)
 
     # ----------------------------------------------------------------- fault injection
 

@@ -73,9 +73,11 @@ def build_report(cfg: MissionConfig, world: World, metrics: dict[tuple[str, int]
     robots = [m for (role, _), m in sorted(metrics.items()) if role == "robot"]
     robots += _unreported_robots(cfg, metrics)
     aps = [m for (role, _), m in sorted(metrics.items()) if role == "ap"]
-    rescued_truth = sorted({v for m in robots for v in m["counters"].get("rescued", [])})
     lead = next((m for m in aps if m["counters"].get("lead")), aps[0] if aps else None)
     lead_c = lead["counters"] if lead else {}
+    # The robots' own lists; a robot whose final report never arrived still told the APs of each rescue.
+    rescued_truth = sorted({v for m in robots for v in m["counters"].get("rescued", [])}
+                           | {int(v) for a in aps for v in a["counters"].get("rescued_by", {})})
     out_of_energy = sorted(int(m["id"]) for m in robots if m["counters"].get("out_of_energy"))
     processes = []
     for p in launched:
@@ -102,6 +104,7 @@ def build_report(cfg: MissionConfig, world: World, metrics: dict[tuple[str, int]
         "mission": {
             "id": cfg.mission, "seed": cfg.seed, "robots": cfg.robots, "aps": cfg.aps,
             "victims_total": len(world.victims), "victims_rescued": len(rescued_truth),
+            "robots_unreported": sorted(i for i in range(cfg.robots) if ("robot", i) not in metrics),
             "stations": len(world.stations), "completed": not missing,
             "robots_out_of_energy": len(out_of_energy), "robots_out_of_energy_ids": out_of_energy,
             "wall_s": round(wall_s, 3),

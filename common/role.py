@@ -118,5 +118,13 @@ class RoleProcess:
         }
         msg = wire.MetricsMessage(role=self.role, role_id=self.pid, pid=os.getpid(), host=socket.gethostname(),
                                   counters=report)
-        self.bus.publish_direct(self.keys.metrics(self.role, self.pid), msg)
-        time.sleep(0.2)  # let Zenoh hand the last put to the router before the session closes
+        # A put still queued when the session closes is lost (a slow link, a busy router): send the report
+        # until the launcher confirms it has it. Stopped by a signal, no launcher may be listening: try once.
+        attempts = 5 if self.stop_reason not in ("SIGTERM", "SIGINT") else 1
+        for attempt in range(attempts):
+            self.bus.publish_direct(self.keys.metrics(self.role, self.pid), msg)
+            if self.bus.confirmed(self.keys.collected(self.role, self.pid), timeout=2.0):
+                log.info("%s %d: final report confirmed (attempt %d)", self.role, self.pid, attempt + 1)
+                return
+        log.info("%s %d: no confirmation of the final report (the launcher may be gone already)", self.role, self.pid)
+        time.sleep(0.2)

@@ -65,6 +65,10 @@ class Keys:
     def metrics(self, role: str, pid: int | str) -> str:
         return f"{self.root}/metrics/{role}/{pid}"
 
+    def collected(self, role: str, pid: int | str) -> str:
+        """The launcher answers a get here once it holds that process's final metrics."""
+        return f"{self.root}/collected/{role}/{pid}"
+
     def alive(self, role: str, pid: int | str) -> str:
         return f"{self.root}/alive/{role}/{pid}"
 
@@ -260,6 +264,23 @@ class ZenohBus:
             self.meter.count_received(wire.message_type_name(msg), len(raw))
             out.append(Inbound(str(reply.ok.key_expr), msg))
         return out
+
+    def confirmed(self, key: str, timeout: float) -> bool:
+        """Whether a get on `key` gets any reply within `timeout` (a plain acknowledgement, no payload)."""
+        try:
+            return any(r.ok is not None for r in self.session.get(key, timeout=timeout))
+        except Exception:  # the session is going away: no confirmation
+            return False
+
+    def acknowledge(self, key_expr: str, answer: Callable[[str], bool]) -> None:
+        """Answer gets on `key_expr` with an empty reply when `answer(key)` holds."""
+
+        def on_query(query: zenoh.Query) -> None:
+            key = str(query.key_expr)
+            if answer(key):
+                query.reply(key, b"")
+
+        self._handles.append(self.session.declare_queryable(key_expr, on_query))
 
     # ----------------------------------------------------------------- presence
 

@@ -12,6 +12,7 @@ import zenoh
 from common.errors import TransportError
 
 DEFAULT_PORT = 7447
+BLOCK_WAIT_BEFORE_CLOSE_US = 120_000_000
 
 
 @dataclass
@@ -75,6 +76,10 @@ def build_zenoh_config(opts: ZenohOptions) -> zenoh.Config:
             conf.insert_json5("listen/endpoints", json.dumps(opts.listen))
         if not opts.shared_memory:
             conf.insert_json5("transport/shared_memory/enabled", "false")
+        # BLOCK puts (model chunks) may wait for a slow radio (tc tbf at 250 kbit/s: 140 KB = 4.5 s). Zenoh
+        # closes a transport whose put blocked longer than this (default 5 s), losing what was queued.
+        conf.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close",
+                          str(BLOCK_WAIT_BEFORE_CLOSE_US))
         for item in opts.extra:
             key, _, value = item.partition(":")
             conf.insert_json5(key, value)
