@@ -137,11 +137,7 @@ class Launcher:
         """Start the router and every role, and the launcher's own session."""
         self.started = time.monotonic()
         self.start()
-        self.bus = ZenohBus(self.cfg, "launcher", 0, ZenohOptions(mode="client", connect=[self.endpoint]))
-        for expr in (f"{self.bus.keys.root}/metrics/**", self.bus.keys.control(),
-                     f"{self.bus.keys.root}/robot/*/status", f"{self.bus.keys.root}/robot/*/event"):
-            self.bus.subscribe(expr)
-        self.bus.acknowledge(f"{self.bus.keys.root}/collected/*/*", self._has_metrics)
+        self._connect(self.endpoint)
 
     def run(self) -> dict[str, Any]:
         """Run the mission to its end (complete, timeout, Ctrl-C) and return the report."""
@@ -194,6 +190,14 @@ class Launcher:
             self.bus = None
         self.stop_children()
 
+    def _connect(self, endpoint: str) -> None:
+        """The launcher's own session: metrics, control, status and events; it confirms final reports."""
+        self.bus = ZenohBus(self.cfg, "launcher", 0, ZenohOptions(mode="client", connect=[endpoint]))
+        for expr in (f"{self.bus.keys.root}/metrics/**", self.bus.keys.control(),
+                     f"{self.bus.keys.root}/robot/*/status", f"{self.bus.keys.root}/robot/*/event"):
+            self.bus.subscribe(expr)
+        self.bus.acknowledge(f"{self.bus.keys.root}/collected/*/*", self._has_metrics)
+
     def _has_metrics(self, key: str) -> bool:
         parts = key.split("/")
         try:
@@ -210,11 +214,7 @@ class Launcher:
         """Follow a mission whose processes run elsewhere (started by hand, compose, Kubernetes)."""
         self.started = time.monotonic()
         self.endpoint = endpoint
-        self.bus = ZenohBus(self.cfg, "launcher", 0, ZenohOptions(mode="client", connect=[endpoint]))
-        for expr in (f"{self.bus.keys.root}/metrics/**", self.bus.keys.control(),
-                     f"{self.bus.keys.root}/robot/*/status", f"{self.bus.keys.root}/robot/*/event"):
-            self.bus.subscribe(expr)
-        self.bus.acknowledge(f"{self.bus.keys.root}/collected/*/*", self._has_metrics)
+        self._connect(endpoint)
 
     # ----------------------------------------------------------------- fault injection
 
