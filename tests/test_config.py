@@ -45,3 +45,10 @@ def test_bad_files(tmp_path):
         load_config(tmp_path / "bad.toml")
     with pytest.raises(ConfigError, match="KEY=VALUE"):
         load_config(overrides=["novalue"])
+
+
+def test_example_mission_loads():
+    from pathlib import Path
+
+    cfg = load_config(Path(__file__).resolve().parents[1] / "examples" / "mission.toml")
+    assert cfg.links["wireless"].loss.model == "gilbert_elliott" and cfg.robot.pathfinder == "ccq-memory"
