@@ -21,6 +21,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -226,6 +227,20 @@ def unreachable_check(names: list[str], grids: list[np.ndarray], per_map: int, s
 # --------------------------------------------------------------------------- output helpers (I/O)
 
 
+def _save_outputs(out: Path, name: str, fig: Any, rows: list[dict[str, object]],
+                  summary: dict[str, Any] | None) -> Path:
+    """Write NAME.png (and close the figure), NAME.csv and, when given, NAME.json; returns the CSV's path."""
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out / f"{name}.png", dpi=120)
+    plt.close(fig)
+    _write_csv(out / f"{name}.csv", rows)
+    if summary is not None:
+        _write_json(out / f"{name}.json", summary)
+    return out / f"{name}.csv"
+
+
 def _write_csv(path: Path, rows: list[dict[str, object]]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("w", newline="") as f:
@@ -297,12 +312,7 @@ def run_fig5a(out_dir: str | Path, quick: bool = False, seeds: int = 1, maps: Se
     ax.set_title("Fig. 5a: CCQ reward per step (from scratch)")
     ax.legend()
     fig.tight_layout()
-    out.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out / "fig5a.png", dpi=120)
-    plt.close(fig)
-    _write_csv(out / "fig5a.csv", rows)
-    _write_json(out / "fig5a.json", summary)
-    return out / "fig5a.csv"
+    return _save_outputs(out, "fig5a", fig, rows, summary)
 
 
 # --------------------------------------------------------------------------- fig5b
@@ -355,12 +365,7 @@ def run_fig5b(out_dir: str | Path, quick: bool = False, seeds: int = 1, maps: Se
     ax.set_ylabel("path length / A* (full map)")
     ax.set_title("Fig. 5b: path length ratio on unseen maps (reached tasks; +ft = fine-tuned online)")
     fig.tight_layout()
-    out.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out / "fig5b.png", dpi=120)
-    plt.close(fig)
-    _write_csv(out / "fig5b.csv", rows)
-    _write_json(out / "fig5b.json", summary)  # type: ignore[arg-type]
-    return out / "fig5b.csv"
+    return _save_outputs(out, "fig5b", fig, rows, summary)  # type: ignore[arg-type]
 
 
 # --------------------------------------------------------------------------- fig5c
@@ -420,12 +425,7 @@ def run_fig5c(out_dir: str | Path, quick: bool = False, seeds: int = 1, maps: Se
     ax.set_ylabel("median moves walked per task (log)")
     ax.set_title("Fig. 5c: exploration steps (A* walks to each expanded cell)")
     fig.tight_layout()
-    out.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out / "fig5c.png", dpi=120)
-    plt.close(fig)
-    _write_csv(out / "fig5c.csv", rows)
-    _write_json(out / "fig5c.json", summary)
-    return out / "fig5c.csv"
+    return _save_outputs(out, "fig5c", fig, rows, summary)
 
 
 # --------------------------------------------------------------------------- fig6
@@ -460,11 +460,7 @@ def run_fig6(out_dir: str | Path, quick: bool = False, seeds: int = 1, maps: Seq
         ax.set_yticks([])
     fig.suptitle("Fig. 6: trajectories (green: start, red: target)")
     fig.tight_layout()
-    out.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out / "fig6.png", dpi=120)
-    plt.close(fig)
-    _write_csv(out / "fig6.csv", rows)
-    return out / "fig6.csv"
+    return _save_outputs(out, "fig6", fig, rows, None)
 
 
 EXPERIMENTS = {"fig5a": run_fig5a, "fig5b": run_fig5b, "fig5c": run_fig5c, "fig6": run_fig6}
