@@ -110,16 +110,7 @@ class _APLoop:
 
 def _wait_route(robot: ZenohBus, ap: ZenohBus) -> None:
     """Return once the robot's puts reach the AP's subscribers (declared before this call)."""
-    heard = threading.Event()
-    key = f"{ap.keys.root}/probe"
-    sub = ap.session.declare_subscriber(key, lambda _s: heard.set())
-    deadline = time.monotonic() + 10
-    while not heard.is_set():
-        if time.monotonic() > deadline:
-            raise RuntimeError("the AP never heard the robot")
-        robot.session.put(key, b"x")
-        time.sleep(0.02)
-    sub.undeclare()
+    _wait_route_key(robot, ap, f"{ap.keys.root}/probe")
 
 
 def goodput(endpoint: str, bandwidth_kbps: float, codec: str, repeats: int) -> dict[str, Any]:
