@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -335,7 +335,7 @@ class APProcess(RoleProcess):
         points = np.concatenate([first.robot_positions, first.targets()])
         costs = ccq_cost_matrix(weights, grid, points, first.n_robots, rollout_path)
         self.cost_model = costs.cost_model()
-        problem = self._problem_like(first, cost=self.cost_model, b_re=0.0)
+        problem = replace(first, cost=self.cost_model, b_re=0.0)  # further training: no b_re
         pre = evaluate_allocation(problem, self.first_allocation)
         t1 = time.monotonic()
         further = self.allocator.allocate(problem, seed=self.cfg.seed)
@@ -353,13 +353,6 @@ class APProcess(RoleProcess):
         log.info("AP %d: further training with CCQ costs (%d rollouts, %.1f s): travel %.1f -> %.1f",
                  self.pid, costs.rollouts, time.monotonic() - t0, pre["total_travel"],
                  self.joint["further_trained"]["total_travel"])
-
-    @staticmethod
-    def _problem_like(p: AllocationProblem, **changes: Any) -> AllocationProblem:
-        fields = dict(robot_positions=p.robot_positions, robot_energy=p.robot_energy, victims=p.victims,
-                      stations=p.stations, visited=p.visited, b_re=p.b_re, rescue_cost=p.rescue_cost, cost=p.cost,
-                      robot_ids=p.robot_ids)
-        return AllocationProblem(**(fields | changes))
 
     def _all_robots_done(self, now: float) -> bool:
         assert self.plan is not None
