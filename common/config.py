@@ -102,7 +102,15 @@ class WorldConfig(Strict):
 class AllocationConfig(Strict):
     algorithm: Literal["mhdqn", "dqn", "greedy", "auction", "behavior", "nn2opt", "ortools"] = "mhdqn"
     b_re: float = Field(0.2, ge=0.0, lt=1.0, description="residual energy buffer, fraction of full energy")
-    pretrain_seconds: float = Field(30.0, gt=0.0, description="wall-time budget for MHDQN pre-training")
+    # Budgets are robot decisions, never seconds, so a seed gives the same plan on an idle or a loaded machine.
+    pretrain_steps: int = Field(
+        120_000, ge=1, description="MHDQN pre-training budget in robot decisions (~30 s on the idle 2-core dev "
+                                   "machine); epsilon decays over the first 5/6 of it")
+    pretrain_seconds: float = Field(
+        120.0, gt=0.0, description="wall-clock cap on each MHDQN training (pre- and further training); hitting it "
+                                   "stops training early, is recorded in the plan and makes the plan speed-dependent")
+    further_steps: int = Field(
+        30_000, ge=1, description="MHDQN further-training budget in robot decisions, once the CCQ models are back")
     further_training: bool = True
     ap_map: Literal["knowledge", "world"] = "knowledge"
 

@@ -100,10 +100,54 @@ def test_allocator_reports_unreachable_victims() -> None:
     assert check_feasible(p, a) == []
 
 
-def test_train_seconds_budget_is_kept() -> None:
+def test_train_seconds_is_only_a_cap_and_is_reported() -> None:
     world = place_pois(generate_map("rubble", 32, seed=4), 16, 3, 3, seed=4)
-    a = make_allocator("mhdqn", train_seconds=3.0, seed=2).allocate(problem_from_world(world))
-    assert a.info["train_s"] < 6.0
+    p = problem_from_world(world)
+    a = make_allocator("mhdqn", pretrain_steps=10**7, train_seconds=1.0, seed=2).allocate(p)
+    tr = a.info["training"]
+    assert a.info["train_s"] < 4.0 and tr["cap_hit"] and "cap of 1 s" in tr["cap_reason"]
+    assert tr["steps_budget"] == 10**7 and 0 < tr["steps_done"] < 10**7
+    assert check_feasible(p, a) == []
+    # A budget the cap does not reach: done in full, no cap reported.
+    b = make_allocator("mhdqn", pretrain_steps=1200, train_seconds=60.0, seed=2).allocate(p)
+    tb = b.info["training"]
+    assert (tb["phase"], tb["cap_hit"], tb["cap_reason"], tb["cap_s"]) == ("pretrain", False, "", 60.0)
+    assert 1200 <= tb["steps_done"] < 1200 + 8 * 3 * 2  # at most one vector step (n_envs × robots) over
+
+
+def test_pretrain_steps_set_the_schedule_in_steps() -> None:
+    al = DQNAllocator(pretrain_steps=12_000)
+    cfg = al.pretrain_config()
+    assert (cfg.total_steps, cfg.eps_decay_steps) == (12_000, 10_000)  # the paper's 100k of 120k, scaled
+    assert DQNAllocator().pretrain_config() == TrainConfig()
+
+
+def _plan_and_weights(p: AllocationProblem, seed: int) -> tuple[list[list[int]], list[list[int]], list[np.ndarray]]:
+    al = make_allocator("mhdqn", pretrain_steps=3000, fine_tune_steps=600, seed=seed,
+                        config={"n_envs": 8, "eps_decay_steps": 2000, "total_steps": 3000})
+    first = al.allocate(p)
+    further = al.allocate(p)  # warm start: further training, also counted in steps
+    assert further.info["training"]["phase"] == "further"
+    weights = [v.numpy().copy() for v in al.trainer.q.state_dict().values()]
+    return first.info["raw_sequences"], further.info["raw_sequences"], weights
+
+
+def test_same_seed_gives_the_same_plan_whatever_the_torch_threads() -> None:
+    world = place_pois(generate_map("rubble", 24, seed=6), 10, 2, 3, seed=6)
+    p = problem_from_world(world)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        a = _plan_and_weights(p, seed=3)
+        torch.set_num_threads(2)  # the caller's thread setting must not change the plan
+        b = _plan_and_weights(p, seed=3)
+        assert torch.get_num_threads() == 2  # the allocator restored it
+    finally:
+        torch.set_num_threads(before)
+    assert a[0] == b[0] and a[1] == b[1]
+    assert all(np.array_equal(x, y) for x, y in zip(a[2], b[2], strict=True))
+    c = _plan_and_weights(p, seed=4)
+    assert not all(np.array_equal(x, y) for x, y in zip(a[2], c[2], strict=True))  # the seed does matter
 
 
 def test_plateau() -> None:

@@ -1,12 +1,13 @@
 """Task allocation on the APs: the interface, the allocators and the registry.
 
 `make_allocator(name, **options)` builds one of `ALLOCATORS`; MHDQN is the paper's allocator,
-the others are baselines (see docs/allocation.md).
+the others are baselines (see docs/allocation.md). `allocator_options(cfg.allocation, cfg.seed)`
+gives the options a mission's config asks for.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from edge.allocation.base import (
     Allocation,
@@ -27,10 +28,30 @@ from edge.allocation.base import (
 ALLOCATORS: tuple[str, ...] = ("mhdqn", "dqn", "greedy", "auction", "behavior", "nn2opt", "ortools")
 DEFAULT_ALLOCATOR = "mhdqn"
 
+if TYPE_CHECKING:
+    from common.config import AllocationConfig
+
+
+def _key(name: str) -> str:
+    return name.lower().replace("-", "").replace("_", "")
+
+
+def allocator_options(allocation: AllocationConfig, seed: int) -> dict[str, Any]:
+    """The `make_allocator(allocation.algorithm, **options)` options for a mission's `allocation` section.
+
+    MHDQN/DQN: budgets in robot decisions (`pretrain_steps`, `further_steps`), so the same seed gives the
+    same plan on any machine; `pretrain_seconds` becomes a wall-clock cap on each training (reported in
+    `Allocation.info["training"]` when it acts). The other allocators take no options from the config.
+    """
+    if _key(allocation.algorithm) in ("mhdqn", "dqn"):
+        return {"seed": seed, "pretrain_steps": allocation.pretrain_steps,
+                "fine_tune_steps": allocation.further_steps, "train_seconds": allocation.pretrain_seconds}
+    return {}
+
 
 def make_allocator(name: str, **options: Any) -> Allocator:
     """Build an allocator by registry name; `options` go to its constructor. Raises ValueError if unknown."""
-    key = name.lower().replace("-", "").replace("_", "")
+    key = _key(name)
     if key == "greedy":
         from edge.allocation.greedy import GreedyAllocator
 
@@ -68,6 +89,7 @@ __all__ = [
     "CostModel",
     "EuclideanCost",
     "MatrixCost",
+    "allocator_options",
     "check_feasible",
     "make_allocator",
     "pairwise_costs",

@@ -30,10 +30,11 @@ allocator from the robots' final states (`repair`) and recorded in `Allocation.i
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
@@ -70,7 +71,7 @@ class TrainConfig:
     train_ratio: float = 0.25  # training steps per env step (Algorithm 2 literally: 1; 0.25 = 4 steps per update)
     head_update: str = "fused"  # "fused" or "sequential" (Algorithm 2 literally)
     total_steps: int = 120_000  # robot decisions (env steps × N)
-    time_budget_s: float | None = None
+    time_budget_s: float | None = None  # wall-clock cap only (a safety net): hitting it is reported, see TrainResult
     threads: int = 1  # 1 is much faster than 2 when the 2 cores are shared
     fused_adam: bool = True
 
@@ -141,12 +142,33 @@ class Replay:
 # --------------------------------------------------------------------------- trainer
 
 
+@contextlib.contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """Run the block with `n` intra-op torch threads, then restore the caller's setting.
+
+    A fixed count keeps the float reductions (and so the trained net) the same whatever else the process
+    set, and one thread is the fastest on the shared 2 cores."""
+    before = torch.get_num_threads()
+    if before != n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != before:
+            torch.set_num_threads(before)
+
+
 @dataclass
 class TrainResult:
     history: list[dict[str, float]] = field(default_factory=list)  # one row per finished episode
     env_steps: int = 0
     updates: int = 0
     wall_s: float = 0.0
+    steps_budget: int = 0  # robot decisions asked for in this call
+    steps_done: int = 0  # robot decisions made in this call (≥ the budget by < one vector step, unless capped)
+    cap_s: float | None = None  # the wall-clock cap this call ran under
+    cap_hit: bool = False  # True: the cap stopped training before the budget, so the result depends on speed
+    cap_reason: str = ""
 
 
 class Trainer:
@@ -158,12 +180,14 @@ class Trainer:
         self.cfg = config or TrainConfig()
         if self.cfg.head_update not in ("fused", "sequential"):
             raise ValueError(f"head_update must be 'fused' or 'sequential', not {self.cfg.head_update!r}")
-        torch.set_num_threads(max(1, min(2, self.cfg.threads)))
-        torch.manual_seed(seed)
+        self.threads = max(1, min(2, self.cfg.threads))
         self.rng = np.random.default_rng([seed, 77])
         n, m = env.n_robots, env.n_actions
         obs_dim = env.obs_dim if multi_head else env.joint_obs_dim
-        self.q = QNet(obs_dim, m, n, multi_head, self.cfg.hidden)
+        # The initial weights come from `seed` alone; fork_rng leaves the caller's global torch RNG untouched.
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            self.q = QNet(obs_dim, m, n, multi_head, self.cfg.hidden)
         self.target = copy.deepcopy(self.q)
         self.opt = self._optimizer()
         shape = (n, env.obs_dim) if multi_head else (env.joint_obs_dim,)
@@ -368,12 +392,21 @@ class Trainer:
 
     def train(self, total_steps: int | None = None, time_budget_s: float | None = None,
               callback: Callable[[dict[str, float]], None] | None = None) -> TrainResult:
-        """Run until `total_steps` env steps or `time_budget_s` seconds; one history row per finished episode."""
+        """Run `total_steps` robot decisions; one history row per finished episode.
+
+        The result depends only on the seed and the step counts. `time_budget_s` is a wall-clock cap:
+        when it stops training early, `cap_hit` is set (and the result then depends on the machine's speed)."""
+        with torch_threads(self.threads):
+            return self._train(total_steps, time_budget_s, callback)
+
+    def _train(self, total_steps: int | None, time_budget_s: float | None,
+               callback: Callable[[dict[str, float]], None] | None) -> TrainResult:
         c, env = self.cfg, self.env
         total_steps = c.total_steps if total_steps is None else total_steps
         budget = c.time_budget_s if time_budget_s is None else time_budget_s
-        result = TrainResult()
+        result = TrainResult(steps_budget=int(total_steps), cap_s=budget)
         start = time.perf_counter()
+        first = self.decisions
         learn_after = c.learning_starts_factor * c.batch_size
         credit = 0.0
         target = self.decisions + total_steps
@@ -424,9 +457,13 @@ class Trainer:
                 while credit >= 1.0:
                     self.update()
                     credit -= 1.0
-            if budget is not None and time.perf_counter() - start >= budget:
+            if budget is not None and self.decisions < target and time.perf_counter() - start >= budget:
+                result.cap_hit = True
+                result.cap_reason = (f"wall-clock cap of {budget:g} s hit after {self.decisions - first} of "
+                                     f"{total_steps} robot decisions")
                 break
         result.env_steps, result.updates = self.env_steps, self.updates
+        result.steps_done = self.decisions - first
         result.wall_s = time.perf_counter() - start
         return result
 
@@ -602,6 +639,13 @@ def polish_routes(problem: AllocationProblem, alloc: Allocation, time_limit_s: f
 
     ctx, v = RouteContext(problem), problem.n_victims
     start = time.perf_counter()
+    hit = [False]
+
+    def timed_out() -> bool:
+        # 2-opt ends by itself (strict improvements only); the time limit is a safety net, reported if it acts.
+        hit[0] = hit[0] or time.perf_counter() - start > time_limit_s
+        return hit[0]
+
     for r, seq in enumerate(alloc.sequences):
         order = [t for t in seq if t < v]
         orders, costs = [order], [ctx.route_cost(r, order)]
@@ -610,11 +654,12 @@ def polish_routes(problem: AllocationProblem, alloc: Allocation, time_limit_s: f
         # _two_opt works on lists indexed by robot; give it a one-robot view.
         view_o = {r: orders[0]}
         view_c = {r: costs[0]}
-        NN2OptAllocator._two_opt(ctx, r, view_o, view_c, lambda: time.perf_counter() - start > time_limit_s)
+        NN2OptAllocator._two_opt(ctx, r, view_o, view_c, timed_out)
         out = ctx.with_stations(r, view_o[r])
         if out is not None and out[1] < alloc.estimated_cost[r] - 1e-9:
             alloc.sequences[r], alloc.estimated_cost[r] = out[0], out[1]
     alloc.info["polished"] = True
+    alloc.info["polish_cap_hit"] = hit[0]
     return alloc
 
 
@@ -626,9 +671,11 @@ class DQNAllocator:
     """MHDQN (`multi_head=True`, registry "mhdqn") or the single-head DQN ("dqn") behind `Allocator`.
 
     `allocate` trains on the problem's victims/stations/cost (random robot starts, full batteries)
-    for `config.total_steps` env steps or `config.time_budget_s`, then rolls out greedily from the
-    real robot states. With `warm_start`, a later call on a problem of the same shape continues
-    from the previous weights (further training, e.g. on a path-length cost) with `fine_tune_steps`.
+    for `pretrain_steps` robot decisions (default `config.total_steps`), then rolls out greedily from
+    the real robot states. With `warm_start`, a later call on a problem of the same shape continues
+    from the previous weights (further training, e.g. on a path-length cost) for `fine_tune_steps`.
+    Every budget is a step count, so a seed gives the same plan on an idle or a loaded machine;
+    `train_seconds` only caps the wall time, and `info["training"]` says whether it cut training short.
     """
 
     multi_head: bool = True
@@ -641,8 +688,11 @@ class DQNAllocator:
     #: victims to robots stays the policy's. The raw rollout's cost is kept in info["raw_cost"].
     polish: bool = True
     tie_tolerance: float = 10.0  # see `rollout`; 0 = the plain argmax
-    #: Wall-time budget for one training (the AP's `pretrain_seconds`): the step schedule (total steps,
-    #: ε decay) is scaled to what this machine does in that time, measured over the first second.
+    #: Pre-training budget in robot decisions (the AP's `allocation.pretrain_steps`); None = `config.total_steps`.
+    #: ε decays over the same fraction of it as in `config` (the paper: 100k of 120k), so the schedule is in steps.
+    pretrain_steps: int | None = None
+    #: Wall-clock cap on each training, pre-training and further training (the AP's `pretrain_seconds`). A safety
+    #: net only: when it stops training early, info["training"]["cap_hit"] is True and the plan depends on speed.
     train_seconds: float | None = None
     seed: int = 0
     warm_start: bool = True
@@ -651,6 +701,7 @@ class DQNAllocator:
     name: str = "mhdqn"
     trainer: Trainer | None = field(default=None, repr=False)
     last_train: TrainResult | None = field(default=None, repr=False)
+    phase: str = field(default="", repr=False)  # of the last training: "pretrain" or "further"
 
     def __post_init__(self) -> None:
         if isinstance(self.config, dict):
@@ -665,40 +716,30 @@ class DQNAllocator:
                              rescue_costs=problem.rescue_vector()[: problem.n_victims],
                              robot_positions=problem.robot_positions, seed=seed)
 
+    def pretrain_config(self) -> TrainConfig:
+        """`config` with the pre-training budget `pretrain_steps` and ε decay over the same fraction of it."""
+        c = self.config
+        if self.pretrain_steps is None:
+            return c
+        ratio = c.eps_decay_steps / max(1, c.total_steps)
+        return replace(c, total_steps=int(self.pretrain_steps),
+                       eps_decay_steps=max(1, round(self.pretrain_steps * ratio)))
+
     def train(self, problem: AllocationProblem, seed: int = 0) -> TrainResult:
+        """Pre-train a fresh net, or (`warm_start`, same shape) train the last one further; budgets in steps."""
         env = self.make_env(problem, seed)
         t = self.trainer
         if self.warm_start and t is not None and (t.env.obs_dim, t.env.n_actions, t.env.n_robots) == (
                 env.obs_dim, env.n_actions, env.n_robots):
+            self.phase = "further"
             t.reset_for(env, eps_start=self.fine_tune_eps)
             t.cfg = replace(t.cfg, eps_decay_steps=max(1, self.fine_tune_steps // 2))
             self.last_train = t.train(total_steps=self.fine_tune_steps, time_budget_s=self.train_seconds)
         else:
-            self.trainer = Trainer(env, multi_head=self.multi_head, config=self.config, seed=seed)
-            if self.train_seconds is None:
-                self.last_train = self.trainer.train()
-            else:
-                self.last_train = self._train_for(self.trainer, self.train_seconds)
+            self.phase = "pretrain"
+            self.trainer = Trainer(env, multi_head=self.multi_head, config=self.pretrain_config(), seed=seed)
+            self.last_train = self.trainer.train(time_budget_s=self.train_seconds)
         return self.last_train
-
-    @staticmethod
-    def _train_for(trainer: Trainer, seconds: float) -> TrainResult:
-        """Fit the schedule to `seconds`: measure the rate once learning runs, then scale steps and ε decay."""
-        cfg = trainer.cfg
-        t0 = time.perf_counter()
-        warm = min(cfg.total_steps, cfg.learning_starts_factor * cfg.batch_size * 4 + 2000)
-        first = trainer.train(total_steps=warm, time_budget_s=seconds)
-        spent = time.perf_counter() - t0
-        rate = trainer.decisions / max(spent, 1e-3)
-        left = max(0.0, seconds - spent)
-        total = int(min(cfg.total_steps, trainer.decisions + rate * left))
-        ratio = cfg.eps_decay_steps / max(1, cfg.total_steps)
-        trainer.cfg = replace(cfg, eps_decay_steps=max(1, int(total * ratio)))
-        rest = trainer.train(total_steps=max(0, total - trainer.decisions), time_budget_s=left)
-        for row in rest.history:
-            row["wall_s"] += spent
-        return TrainResult(history=first.history + rest.history, env_steps=trainer.env_steps,
-                           updates=trainer.updates, wall_s=time.perf_counter() - t0)
 
     def allocate(self, problem: AllocationProblem, seed: int = 0) -> Allocation:
         if problem.n_victims == 0 or (problem.visited.all() if problem.n_victims else True):
@@ -706,9 +747,11 @@ class DQNAllocator:
             return Allocation(self.name, [[] for _ in range(problem.n_robots)], [0.0] * problem.n_robots,
                               sorted(reasons), reasons)
         t0 = time.perf_counter()
-        result = self.train(problem, seed if seed else self.seed)
+        seed = seed if seed else self.seed
+        result = self.train(problem, seed)
         assert self.trainer is not None
-        alloc = rollout(self.trainer, problem, repair=self.repair, tie_tolerance=self.tie_tolerance)
+        with torch_threads(self.trainer.threads):  # the rollout's argmax on the same float path as training
+            alloc = rollout(self.trainer, problem, repair=self.repair, tie_tolerance=self.tie_tolerance)
         alloc.algorithm = self.name
         alloc.info["raw_cost"] = alloc.total_cost
         alloc.info["raw_sequences"] = [list(sq) for sq in alloc.sequences]
@@ -717,6 +760,19 @@ class DQNAllocator:
         alloc.info.update({"train_s": result.wall_s, "env_steps": result.env_steps, "updates": result.updates,
                            "episodes": len(result.history), "total_s": time.perf_counter() - t0,
                            "config": asdict(self.trainer.cfg)})
+        alloc.info["training"] = self.training_record(result, seed, alloc.info.get("polish_cap_hit", False))
         if result.history:
             alloc.info["final_reward"] = float(np.mean([h["reward"] for h in result.history[-50:]]))
         return alloc
+
+    def training_record(self, result: TrainResult, seed: int, polish_cap_hit: bool = False) -> dict[str, Any]:
+        """What the AP puts in its plan record: the budget in steps, what ran, and whether a time cap acted.
+
+        `cap_hit` False means the plan is a function of the problem and the seed only."""
+        reasons = [result.cap_reason] if result.cap_hit else []
+        if polish_cap_hit:
+            reasons.append("2-opt polish stopped at its time limit")
+        return {"phase": self.phase, "seed": int(seed), "steps_budget": result.steps_budget,
+                "steps_done": result.steps_done, "wall_s": round(result.wall_s, 3), "cap_s": result.cap_s,
+                "cap_hit": bool(reasons), "cap_reason": "; ".join(reasons),
+                "steps_per_s": round(result.steps_done / max(result.wall_s, 1e-9), 1)}
