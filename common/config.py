@@ -121,6 +121,7 @@ class RobotConfig(Strict):
     status_period_s: float = Field(0.5, gt=0.0)
     max_steps_per_target: int = Field(2000, ge=1)
     reserve_factor: float = Field(1.5, ge=1.0, description="energy reserve on estimated station distance")
+    max_charges_per_task: int = Field(8, ge=1, description="charging trips for one victim before the robot refuses it")
     fine_tune: bool = True
 
 
@@ -177,6 +178,11 @@ class MissionConfig(Strict):
     model_wait_s: float = Field(20.0, gt=0.0, description="how long the lead AP waits for models before training")
     robot_lost_s: float = Field(10.0, gt=0.0, description="a robot gone this long has its tasks re-allocated")
     ap_lost_s: float = Field(6.0, gt=0.0, description="an AP gone this long has its group taken over")
+    watchdog_s: float = Field(
+        45.0, gt=0.0, description="a robot with tasks that neither rescues nor nears its target this long has its "
+                                  "tasks taken back and re-planned")
+    stall_s: float = Field(
+        150.0, gt=0.0, description="a mission with victims left and no rescue this long ends as 'stalled'")
     output_dir: str | None = Field(
         None, description="run folder; where simulation-only artefacts such as original model weights go"
     )

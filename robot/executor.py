@@ -1,29 +1,58 @@
 """Executes a robot's task sequence: pathfinding leg by leg, exact energy accounting, charging.
 
 Pure logic over a `RobotBody` and a `Pathfinder`; no Zenoh. The robot knows no map: it builds
-its own *known map* from the sensor (unknown cells taken as free) to estimate distances for its
-energy safety rule, and reports newly sensed obstacles so the AP can build a knowledge map.
+its own *known map* from the sensor (unknown cells taken as free) and reports newly sensed
+obstacles so the AP can build a knowledge map.
 
-Energy rule (why the robot never reaches zero): before a victim leg it checks that the estimated
-path to the victim, the worst-case rescue and the way from the victim to the nearest station fit
-in its battery; at every step it checks that the nearest station stays reachable with a reserve.
-Estimates on the known map are lower bounds, so a reserve factor covers unseen obstacles.
+Two layers of energy rule:
+
+1. **The shared plan rule** (`common.energy`, the same functions the AP plans with): before a
+   victim the robot checks that the way there, the worst-case rescue and the way on to a station
+   fit in its battery; if not it first charges at the station `charge_stop` names. A victim that
+   no full battery can do even from its nearest station (on the known map, a lower bound of the
+   true distances) is refused with that proof.
+2. **The hard rule** (why no robot ever runs dry): after its first charge a robot always keeps
+   enough energy to walk home over cells it has *seen* free. Before every move and every rescue it
+   checks that rule; when the unknown turns out blocked and the rule bites, it walks home (a safe
+   return) and tries again.
+
+Guaranteed progress. After a failed attempt (a safe return, or a rescue the hard rule forbade) the
+next attempt starts, full, from the victim's nearest station by the current estimate. Without a
+surprise (an obstacle found on the planned path) such an attempt succeeds: out and back over the
+same cells costs at most the full-battery need, which the victim passed. Every failed attempt
+therefore found an obstacle, and there are finitely many, so attempts end; `max_charges_per_task`
+and `max_steps_per_target` bound them anyway, and a bound that bites is reported with its numbers.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from common.config import RobotConfig
-from common.world import FULL_ENERGY, MOVES, RESCUE_COST_MAX, SQRT2, distance_field, octile
+from common.energy import (
+    RESCUE_BUDGET,
+    RESERVE,
+    charge_stop,
+    full_battery_need,
+    reachable_from_full,
+    station_hops,
+    victim_leg_need,
+)
+from common.world import FULL_ENERGY, MOVE_COSTS, MOVES, distance_field
 from robot.body import OutOfEnergy, RobotBody
-from robot.pathfinding import Pathfinder, PathResult, astar
+from robot.pathfinding import Pathfinder, action_between, astar
 
-ENERGY_MARGIN = 4.0
-#: Safe returns forced while heading to one target before the robot reports it unreachable.
-MAX_RETURNS_PER_TARGET = 3
+#: Refusal reason codes (on the wire in EventMessage.reason).
+REFUSAL_REASONS = ("none", "beyond_reach", "charge_bound", "step_bound", "no_path")
+#: A leg the learned pathfinder has not finished in this many times its estimate (plus a slack) is
+#: finished by A* on the known map: a bound on moves per leg.
+LEG_STEP_FACTOR = 2.0
+LEG_STEP_SLACK = 20
+#: Before it has seen a station a robot knows no way home; only then does it budget on an estimate, this factor.
+BLIND_HOME_FACTOR = 2.0
 
 
 @dataclass
@@ -37,6 +66,10 @@ class RobotEvent:
     steps: int
     path_length: float = 0.0
     reason: str = ""
+    #: For a refusal: its code (REFUSAL_REASONS), the energy the robot computed it needed, its way home.
+    code: str = "none"
+    need: float = 0.0
+    home: float = 0.0
 
 
 @dataclass
@@ -59,6 +92,7 @@ class KnownMap:
     width: int
     height: int
     cells: np.ndarray = field(init=False)
+    version: int = field(default=0, init=False)  # bumps when an obstacle is learnt (optimistic fields go stale)
 
     def __post_init__(self) -> None:
         self.cells = np.full((self.height, self.width), -1, dtype=np.int8)
@@ -74,10 +108,15 @@ class KnownMap:
                 if bits[k] and self.cells[ny, nx] != 1:
                     new.append((nx, ny))
                 self.cells[ny, nx] = int(bits[k])
+        if new:
+            self.version += 1
         return new
 
     def obstacles(self) -> np.ndarray:
         return (self.cells == 1).astype(np.uint8)
+
+    def not_known_free(self) -> np.ndarray:
+        return (self.cells != 0).astype(np.uint8)
 
 
 class TaskExecutor:
@@ -99,22 +138,29 @@ class TaskExecutor:
         self.charges = 0
         self.legs: list[Leg] = []
         self.leg: Leg | None = None
-        self.detour_station: int | None = None
         self.new_obstacles: list[tuple[int, int]] = []
         self.out_of_energy = False
-        self.charge_before_rescue: set[int] = set()
-        self.return_path: list[tuple[int, int]] = []
-        self.returns_for: dict[int, int] = {}
-        self.probed: set[tuple[int, int]] = set()
         self.safe_returns = 0
+        self.fallback_legs = 0  # legs finished by A* after the learned pathfinder spent its step bound
+        self.refusals: list[dict] = []
+        self.return_path: list[tuple[int, int]] = []
+        # Per task (queue[0]); reset whenever the task changes.
+        self.stop: int | None = None  # a charging stop the plan rule put before the task
+        self.via: int | None = None  # the station the next attempt starts from, after a failed one
+        self.task_charges = 0
+        self.task_failures = 0  # failed attempts (safe returns) at this task
+        self.task_steps = 0
+        self._leg_budget = 0
+        self._fallback_path: list[tuple[int, int]] = []
+        self._pathfinder_chose = False
+        self._sequence_reported = True
+        # Distance fields: `_safe` over cells seen free (stale values only overestimate: cells only ever become
+        # known free); `_opt` over known obstacles (unknown = free), recomputed when an obstacle is learnt.
         self._safe_field: np.ndarray | None = None
         self._safe_dirty = True
-        self._safe_checked_at = -100
-        self._safe_upper = float("inf")  # an upper bound of the way home from the current cell
-        self._station_field: np.ndarray | None = None
-        self._field_dirty = True
-        self._field_at = -100
-        self._sequence_reported = True
+        self._opt_field: np.ndarray | None = None
+        self._opt_version = -1
+        self._target_fields: dict[int, tuple[int, np.ndarray]] = {}
         self.new_obstacles.extend(self.known.observe(body.position, body.sense()))
 
     # ----------------------------------------------------------------- assignment
@@ -124,10 +170,14 @@ class TaskExecutor:
         if allocation_version <= self.allocation_version:
             return False
         self.allocation_version = allocation_version
-        self.queue = [t for t in targets if 0 <= t < len(self.targets_xy)]
+        new_queue = [t for t in targets if 0 <= t < len(self.targets_xy)]
+        keep_leg = bool(self.queue) and bool(new_queue) and new_queue[0] == self.queue[0]
+        self.queue = new_queue
         self.task_index = 0
-        self.leg = None
-        self.detour_station = None
+        if not keep_leg:  # the same first task: keep walking (and keep what this attempt learnt)
+            returning = self.return_path
+            self._reset_task()
+            self.return_path = returning  # a safe return in progress is finished whatever the plan says
         self._sequence_reported = False
         if self.state in ("idle", "done"):
             self.state = "moving"
@@ -157,288 +207,332 @@ class TaskExecutor:
             return []
         if self.return_path:
             return self._follow_return_path()
-        target = self.detour_station if self.detour_station is not None else self.queue[0]
-        goal = self._xy(target)
-        if self.leg is None or self.leg.target_id != target:
-            events = self._start_leg(target)
-            if events:
+        task = self.queue[0]
+        goal_id = self._leg_target(task)
+        if self.leg is None or self.leg.target_id != goal_id:
+            events = self._begin(task)
+            if events is not None:
                 return events
-            target = self.detour_station if self.detour_station is not None else self.queue[0]
-            goal = self._xy(target)
+            goal_id = self._leg_target(task)
+        goal = self._xy(goal_id)
         if self.body.position == goal:
-            if target < self.n_victims and self._must_return(extra=RESCUE_COST_MAX):
-                # The rescue would cut off the known way home. A nearer station the robot has not walked to
-                # yet may still be within reach: try it first (the per-step rule keeps guarding the way home).
-                station = self._nearest_station(self.body.position)
-                if station is not None and (target, station) not in self.probed and self.detour_station is None:
-                    self.probed.add((target, station))
-                    self.detour_station = station
-                    return self.step()
-                return self._start_return()
-            if target < self.n_victims and self.detour_station is None and not self._rescue_leaves_reserve(target):
-                station = self._nearest_station(self.body.position)
-                if station is not None:  # charge first, come back, then rescue
-                    self.charge_before_rescue.add(target)
-                    self.detour_station = station
-                    return self.step()
-            return self._arrive(target)
-        if self.detour_station is None and self._needs_charge(target):
-            station = self._nearest_station(self.body.position)
-            if station is not None and station != target:
-                self.detour_station = station
-                return self.step()
-        if self._must_return():
-            station = self._nearest_station(self.body.position)
-            if station is not None and station != target and (target, station) not in self.probed:
-                self.probed.add((target, station))  # as at a rescue: try the nearest station by estimate once
-                self.detour_station = station
-                return self.step()
-            return self._start_return()
-        return self._move_toward(target, goal)
+            return self._at_goal(goal_id, task)
+        if self.task_steps >= self.cfg.max_steps_per_target:
+            return self._refuse(task, "step_bound", f"{self.task_steps} moves spent on this target")
+        action = self._next_action(goal)
+        if action is None:
+            return self._refuse(task, "no_path", "no path on the sensed map")
+        if not self._move_is_safe(action, heading_to_station=goal_id >= self.n_victims):
+            return self._start_return(task)
+        return self._move(action, goal)
 
-    def _start_leg(self, target: int) -> list[RobotEvent]:
+    def _leg_target(self, task: int) -> int:
+        if self.stop is not None:
+            return self.stop
+        if self.via is not None:
+            return self.via
+        return task
+
+    def _begin(self, task: int) -> list[RobotEvent] | None:
+        """Decide the next leg for `task`: a charging stop, the station to start from, or the task itself.
+
+        Returns events when the decision itself is an action (a refusal, a charge where it stands), else
+        None with `self.leg` set."""
         pos = self.body.position
-        if target < self.n_victims and self.detour_station is None and not self._victim_leg_fits(target):
-            station = self._nearest_station(pos)
-            at_station = station is not None and self._xy(station) == pos
-            if station is None or (at_station and self.body.battery >= FULL_ENERGY - 1e-9):
-                self.queue.pop(0)
-                self.task_index += 1
-                return [self._event("unreachable", target, reason="not enough energy even when full")]
-            if not at_station:
-                self.detour_station = station
-                target = station
-            else:
-                self._charged()
-                self.charges += 1
-                return [self._event("charged", station)]
-        self.leg = Leg(target, pos, self._xy(target), detour=self.detour_station is not None)
-        self.pathfinder.set_goal(pos, self._xy(target), self.body.battery)
-        return []
+        if self.stop is None and self.via is None and task < self.n_victims:
+            field_v = self._target_field(task)
+            st_to_v = field_v[self._station_rows()]
+            home = float(st_to_v.min()) if len(st_to_v) else math.inf
+            if not reachable_from_full(home):
+                return self._refuse(task, "beyond_reach", "no full battery can do it even from its nearest station",
+                                    need=full_battery_need(home) if math.isfinite(home) else math.inf, home=home)
+            back = self._safe_distance(pos, fresh=True)
+            need = victim_leg_need(float(field_v[pos[1], pos[0]]), back)
+            if self.body.battery < need - 1e-9:
+                here = self._at_station()
+                if here is not None and self.body.battery >= FULL_ENERGY - 1e-9:
+                    # Not from this station: hop, station by station, to one the victim fits from.
+                    hops = station_hops(self._station_matrix(), st_to_v, here - self.n_victims)
+                    if not hops:
+                        return self._refuse(task, "no_path", "no chain of station hops reaches it", need=need,
+                                            home=home)
+                    self.via = self.n_victims + hops[0]
+                else:
+                    rows = self._station_rows()
+                    opt_to = distance_field(self.known.obstacles(), [pos])[rows]
+                    known_to = distance_field(self.known.not_known_free(), [pos])[rows]
+                    s = charge_stop(self.body.battery, back, opt_to, known_to, st_to_v)
+                    if s is None:
+                        return self._refuse(task, "no_path", "no station reachable on the sensed map", need=need,
+                                            home=home)
+                    self.stop = self.n_victims + s
+                if self._count_charge(task):
+                    return self._refuse(task, "charge_bound", f"{self.task_charges - 1} charging trips spent",
+                                        need=need, home=home)
+        goal_id = self._leg_target(task)
+        if self.body.position == self._xy(goal_id):
+            return self._at_goal(goal_id, task)
+        self._start_leg(goal_id)
+        return None
 
-    def _move_toward(self, target: int, goal: tuple[int, int]) -> list[RobotEvent]:
+    def _start_leg(self, target: int) -> None:
+        pos = self.body.position
+        self.leg = Leg(target, pos, self._xy(target), detour=target != (self.queue[0] if self.queue else -1))
+        estimate = float(self._target_field(target)[pos[1], pos[0]])
+        # A retry after a failed attempt walks the optimistic shortest path (A*): the progress argument needs it.
+        self._leg_budget = 0 if self.task_failures else \
+            int(LEG_STEP_FACTOR * (estimate if math.isfinite(estimate) else 0.0)) + LEG_STEP_SLACK
+        self._fallback_path = []
+        self.pathfinder.set_goal(pos, self._xy(target), self.body.battery)
+
+    def _next_action(self, goal: tuple[int, int]) -> int | None:
         assert self.leg is not None
         pos = self.body.position
-        bits = self.body.sense()
-        action = None if self.leg.steps >= self.cfg.max_steps_per_target else \
-            self.pathfinder.next_action(pos, bits, self.body.battery)
-        if action is None:
-            return self._give_up(target, "step budget spent" if self.leg.steps >= self.cfg.max_steps_per_target
-                                 else "no path on the sensed map")
+        self._pathfinder_chose = False
+        if self.leg.steps < self._leg_budget:
+            action = self.pathfinder.next_action(pos, self.body.sense(), self.body.battery)
+            if action is not None and self._free(pos, action):
+                self._pathfinder_chose = True
+                return action
+        # The learned policy spent its bound (or gave up): A* on the known map finishes the leg.
+        if not self._fallback_path or self._fallback_path[0] != pos or any(
+                self.known.cells[y, x] == 1 for x, y in self._fallback_path):
+            if not self._fallback_path:
+                self.fallback_legs += 1
+            result = astar(self.known.obstacles(), pos, goal)
+            if not result.found:
+                return None
+            self._fallback_path = result.path
+        nxt = self._fallback_path[1]
+        self._fallback_path = self._fallback_path[1:]
+        return action_between(pos, nxt)
+
+    def _free(self, pos: tuple[int, int], action: int) -> bool:
+        dx, dy = MOVES[action]
+        x, y = pos[0] + dx, pos[1] + dy
+        return 0 <= x < self.body.width and 0 <= y < self.body.height and self.known.cells[y, x] == 0
+
+    def _move(self, action: int, goal: tuple[int, int]) -> list[RobotEvent]:
+        assert self.leg is not None
+        pos = self.body.position
         try:
             cost = self.body.move(action)
         except OutOfEnergy as e:
             self.out_of_energy = True
             self.state = "out_of_energy"
-            return [self._event("stuck", target, reason=str(e))]
+            return [self._event("stuck", self.queue[0], reason=str(e))]
         except ValueError:
-            # The pathfinder chose a blocked move (it may only know the 8 bits): count it as stuck.
-            return self._give_up(target, "pathfinder chose a blocked move")
+            self._fallback_path = []  # cannot happen: only moves to cells sensed free are made
+            return []
         self.state = "moving"
-        self._safe_upper += cost
         self.leg.steps += 1
         self.leg.length += cost
-        new_bits = self.body.sense()
-        new = self.known.observe(self.body.position, new_bits)
+        self.task_steps += 1
+        bits = self._sense()
+        if self._pathfinder_chose:
+            self.pathfinder.record_step(pos, action, self.body.position, bits, self.body.battery,
+                                        self.body.position == goal)
+        return []
+
+    def _sense(self) -> np.ndarray:
+        bits = self.body.sense()
+        new = self.known.observe(self.body.position, bits)
         self._safe_dirty = True
         if new:
             self.new_obstacles.extend(new)
-            self._field_dirty = True
-        arrived = self.body.position == goal
-        self.pathfinder.record_step(pos, action, self.body.position, new_bits, self.body.battery, arrived)
-        return []
+        return bits
 
-    def _arrive(self, target: int) -> list[RobotEvent]:
-        assert self.leg is not None
-        self.leg.reached = True
-        self.legs.append(self.leg)
-        length = self.leg.length
-        self.leg = None
-        if target == self.detour_station:
-            self.detour_station = None
-            self._charged()
-            self.charges += 1
-            self.state = "charging"
-            return [self._event("charged", target, path_length=length)]
+    def _at_goal(self, goal_id: int, task: int) -> list[RobotEvent]:
+        if self.leg is not None:
+            self.leg.reached = True
+            self.legs.append(self.leg)
+            length = self.leg.length
+            self.leg = None
+        else:
+            length = 0.0
+        if goal_id >= self.n_victims:  # a station: a stop, the start of a new attempt, or a task of its own
+            if goal_id == self.stop:
+                self.stop = None
+            elif goal_id == self.via:
+                self.via = None
+            else:
+                self._pop_task()
+            return [self._charge(goal_id, length)]
+        if not self._rescue_is_safe(goal_id):
+            # The hard rule forbids the rescue here: a failed attempt. Go home, come back from the victim's
+            # nearest station (where the out-and-back fits the full-battery need).
+            return self._start_return(task)
+        try:
+            self.body.rescue(goal_id)
+        except OutOfEnergy as e:
+            self.out_of_energy = True
+            self.state = "out_of_energy"
+            return [self._event("stuck", goal_id, reason=str(e))]
+        self._pop_task()
+        self.rescued.append(goal_id)
+        self.state = "rescuing"
+        return [self._event("rescued", goal_id, path_length=length)]
+
+    def _pop_task(self) -> None:
         self.queue.pop(0)
         self.task_index += 1
-        if target < self.n_victims:
-            try:
-                self.body.rescue(target)
-            except OutOfEnergy as e:
-                self.out_of_energy = True
-                self.state = "out_of_energy"
-                return [self._event("stuck", target, reason=str(e))]
-            self.rescued.append(target)
-            self.state = "rescuing"
-            return [self._event("rescued", target, path_length=length)]
-        self._charged()
+        self._reset_task()
+
+    def _reset_task(self) -> None:
+        self.stop = self.via = None
+        self.task_charges = self.task_failures = self.task_steps = 0
+        self.leg = None
+        self.return_path = []
+
+    def _count_charge(self, task: int) -> bool:
+        """Count a charging trip for this task; True when the bound is spent."""
+        self.task_charges += 1
+        return self.task_charges > self.cfg.max_charges_per_task
+
+    def _refuse(self, task: int, code: str, why: str, need: float = 0.0, home: float = 0.0) -> list[RobotEvent]:
+        if self.leg is not None:
+            self.legs.append(self.leg)
+        self._pop_task()
+        self.refusals.append({"target": task, "code": code, "why": why, "battery": round(self.body.battery, 3),
+                              "position": list(self.body.position), "need": _finite(need), "home": _finite(home)})
+        return [self._event("unreachable", task, reason=why, code=code, need=need, home=home)]
+
+    def _charge(self, station: int, length: float, reason: str = "") -> RobotEvent:
+        self.body.charge()
         self.charges += 1
         self.state = "charging"
-        return [self._event("charged", target, path_length=length)]
+        return self._event("charged", station, path_length=length, reason=reason)
 
-    def _give_up(self, target: int, reason: str) -> list[RobotEvent]:
-        assert self.leg is not None
-        self.legs.append(self.leg)
-        self.leg = None
-        if target == self.detour_station:
-            self.detour_station = None
-        else:
-            self.queue.pop(0)
-            self.task_index += 1
-        return [self._event("unreachable", target, reason=reason)]
+    # ----------------------------------------------------------------- the hard rule
 
-    # ----------------------------------------------------------------- energy rule
-
-    def _victim_leg_fits(self, victim: int) -> bool:
-        pos, goal = self.body.position, self._xy(victim)
-        to_victim = astar(self.known.obstacles(), pos, goal).length
-        back = self._station_distance(goal)
-        if not np.isfinite(to_victim) or not np.isfinite(back):
-            return False
-        slack = (self.cfg.reserve_factor - 1.0) * (to_victim + back)
-        need = to_victim + back + RESCUE_COST_MAX + ENERGY_MARGIN
-        if self.body.battery >= FULL_ENERGY - 1e-9:
-            return need <= self.body.battery  # full already: the reserve cannot be had anyway
-        return need + slack <= self.body.battery
-
-    # The hard rule. Cells the robot has seen free are certainly free, so a path over them to a station
-    # is a guaranteed way home. Before every move (and before a rescue) the robot keeps enough energy to
-    # walk that path after the move; if not, it walks it now. Until it knows such a path (before it first
-    # reaches a station) only the estimates above apply.
-
-    def _safe_distance(self, pos: tuple[int, int], refresh: bool = True) -> float:
-        if self._safe_field is None or (refresh and self._safe_dirty):
-            unknown_or_blocked = (self.known.cells != 0).astype(np.uint8)
-            stations = [self._xy(s) for s in range(self.n_victims, len(self.targets_xy))]
-            self._safe_field = distance_field(unknown_or_blocked, stations)
-            self._safe_dirty = False
-        return float(self._safe_field[pos[1], pos[0]])
-
-    def _must_return(self, extra: float = 0.0) -> bool:
-        """Whether the next move (or a rescue costing `extra`) would leave too little to walk home safely."""
+    def _move_is_safe(self, action: int, heading_to_station: bool) -> bool:
+        """After this move, is there still energy to walk home over cells seen free (plus the reserve)?"""
         pos = self.body.position
-        # Before a move: that move, the move back, a margin. Before a rescue (no move): the rescue, a margin.
-        need_beyond = (extra if extra else 2 * SQRT2) + ENERGY_MARGIN
-        # Both bounds only overestimate the way home: a stale field (cells only ever become known free), and
-        # the way back through the cell the robot came from.
-        stale = min(self._safe_distance(pos, refresh=False), self._safe_upper)
-        if np.isfinite(stale) and self.body.battery >= stale + need_beyond:
-            return False
-        if not np.isfinite(stale):
-            # No known way home yet: look again now and then, not at every step (the search is not free).
-            if self.body.steps - self._safe_checked_at < 8 and not extra:
-                return False
-            self._safe_checked_at = self.body.steps
-        s = self._safe_distance(pos)
-        self._safe_upper = min(self._safe_upper, s)
-        return bool(np.isfinite(s) and s > 0 and self.body.battery < s + need_beyond)
+        dx, dy = MOVES[action]
+        nxt = (pos[0] + dx, pos[1] + dy)
+        after = self.body.battery - float(MOVE_COSTS[action])
+        here = self._safe_distance(pos, fresh=False)
+        if not math.isfinite(here):
+            here = self._safe_distance(pos, fresh=True)
+        if not math.isfinite(here):
+            # No known way home yet (before the first station): the estimate rule, except on the way to a station,
+            # which is the best the robot can do.
+            return heading_to_station or after >= BLIND_HOME_FACTOR * self._opt_home(nxt) + RESERVE
+        # Both bounds only overestimate the way home from `nxt`: a stale field, and the way back through `pos`.
+        bound = min(self._safe_distance(nxt, fresh=False), here + float(MOVE_COSTS[action]))
+        if after >= bound + RESERVE:
+            return True
+        bound = min(self._safe_distance(nxt, fresh=True), self._safe_distance(pos, fresh=False) +
+                    float(MOVE_COSTS[action]))
+        return after >= bound + RESERVE
 
-    def _start_return(self) -> list[RobotEvent]:
-        target = self.queue[0] if self.queue else -1
-        self.returns_for[target] = self.returns_for.get(target, 0) + 1
-        if target >= 0 and self.returns_for[target] > MAX_RETURNS_PER_TARGET:
-            # Out and back the same way again and again: the target lies beyond what the known ways home
-            # allow. Say so; the AP gives it to another robot (or gives it up, with this reason).
-            self.queue.pop(0)
-            self.task_index += 1
-            if self.leg is not None:
-                self.legs.append(self.leg)
-                self.leg = None
-            return [self._event("unreachable", target, reason="beyond the safe range of the stations it knows")]
-        unknown_or_blocked = (self.known.cells != 0).astype(np.uint8)
-        best: PathResult | None = None
-        for st in range(self.n_victims, len(self.targets_xy)):
-            r = astar(unknown_or_blocked, self.body.position, self._xy(st))
-            if r.found and (best is None or r.length < best.length):
-                best = r
-        if best is None:  # cannot happen while the safe field is finite; keep going on the estimates
-            return []
+    def _rescue_is_safe(self, victim: int) -> bool:
+        pos = self.body.position
+        home = self._safe_distance(pos, fresh=True)
+        if not math.isfinite(home):
+            home = BLIND_HOME_FACTOR * self._opt_home(pos)
+        return self.body.battery - RESCUE_BUDGET >= home + RESERVE - 1e-9
+
+    def _start_return(self, task: int) -> list[RobotEvent]:
+        """A failed attempt: walk home over cells seen free; the next attempt starts from the victim's station."""
         self.safe_returns += 1
-        self.return_path = best.path[1:]
+        self.task_failures += 1
         if self.leg is not None:
             self.legs.append(self.leg)
             self.leg = None
-        self.detour_station = None
-        return self._follow_return_path()
+        self.stop = self.via = None  # the next attempt is decided afresh at the station it comes home to
+        if self._count_charge(task):
+            refusal = self._refuse(task, "charge_bound", f"{self.task_charges - 1} charging trips spent",
+                                   need=full_battery_need(self._opt_home(self._xy(task))),
+                                   home=self._safe_distance(self.body.position, fresh=True))
+        else:
+            refusal = []
+        blocked = self.known.not_known_free()
+        best = None
+        for s in self._station_rows_ids():
+            r = astar(blocked, self.body.position, self._xy(s))
+            if r.found and (best is None or r.length < best.length):
+                best = r
+        if best is None:
+            # No way home over seen cells (only before the first station): head for the nearest one by estimate.
+            if self.queue and not refusal:
+                self.stop = self._nearest_station_by_estimate()
+            return refusal
+        self.return_path = best.path[1:]
+        if not self.return_path:  # standing on a station already
+            return [*refusal, self._charge(self._at_station() or 0, 0.0, reason="safe return")]
+        return refusal + self._follow_return_path()
 
     def _follow_return_path(self) -> list[RobotEvent]:
-        if not self.return_path:
-            return []
         nxt = self.return_path.pop(0)
-        pos = self.body.position
         try:
-            self._safe_upper += self.body.move(MOVES.index((nxt[0] - pos[0], nxt[1] - pos[1])))
+            self.body.move(action_between(self.body.position, nxt))
         except OutOfEnergy as e:
             self.out_of_energy = True
             self.state = "out_of_energy"
             return [self._event("stuck", -1, reason=str(e))]
         self.state = "moving"
-        self.known.observe(self.body.position, self.body.sense())
+        self.task_steps += 1
+        self._sense()
         if self.return_path:
             return []
-        self._charged()
-        self.charges += 1
-        self.state = "charging"
-        station = next(s for s in range(self.n_victims, len(self.targets_xy)) if self._xy(s) == self.body.position)
-        return [self._event("charged", station, reason="safe return")]
+        station = self._at_station()
+        assert station is not None
+        if station == self.via:
+            self.via = None
+        return [self._charge(station, 0.0, reason="safe return")]
 
-    def _charged(self) -> None:
-        self.body.charge()
-        self._safe_upper = 0.0  # standing on a station
+    # ----------------------------------------------------------------- distances on the known map
 
-    def _rescue_leaves_reserve(self, victim: int) -> bool:
-        """Whether, after a worst-case rescue here, the nearest station stays reachable with the reserve.
+    def _station_rows_ids(self) -> range:
+        return range(self.n_victims, len(self.targets_xy))
 
-        After one charge for this victim the reserve factor is dropped: the victim is as close to a
-        station as it will ever be, and refusing again would only loop.
-        """
-        d = self._station_distance(self.body.position)
-        factor = 1.0 if victim in self.charge_before_rescue else self.cfg.reserve_factor
-        return self.body.battery - RESCUE_COST_MAX >= d * factor + ENERGY_MARGIN
+    def _station_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        xy = self.targets_xy[self.n_victims:]
+        return xy[:, 1], xy[:, 0]
 
-    def _needs_charge(self, target: int) -> bool:
-        """Per-step rule: keep the nearest station reachable, and, on the way to a victim, keep the rescue and
-        the way from the victim to a station affordable (octile distance: a lower bound, cheap each step)."""
+    def _target_field(self, target: int) -> np.ndarray:
+        """Optimistic path lengths from every cell to `target` (cached per known-obstacle version)."""
+        cached = self._target_fields.get(target)
+        if cached is None or cached[0] != self.known.version:
+            if len(self._target_fields) > 64:
+                self._target_fields.clear()
+            cached = (self.known.version, distance_field(self.known.obstacles(), [self._xy(target)]))
+            self._target_fields[target] = cached
+        return cached[1]
+
+    def _station_matrix(self) -> np.ndarray:
+        """Optimistic path lengths between every pair of stations on the known map."""
+        rows = self._station_rows()
+        return np.stack([self._target_field(s)[rows] for s in self._station_rows_ids()])
+
+    def _opt_home(self, pos: tuple[int, int]) -> float:
+        if self._opt_field is None or self._opt_version != self.known.version:
+            stations = [self._xy(s) for s in self._station_rows_ids()]
+            self._opt_field = distance_field(self.known.obstacles(), stations)
+            self._opt_version = self.known.version
+        return float(self._opt_field[pos[1], pos[0]])
+
+    def _nearest_station_by_estimate(self) -> int | None:
         pos = self.body.position
-        still_to_pay = 0.0
-        if target < self.n_victims:
-            goal = self._xy(target)
-            still_to_pay = octile(pos, goal) + RESCUE_COST_MAX + self._station_distance(goal, refresh=False)
-        stale = self._station_distance(pos, refresh=False)
-        # Until the robot has charged once it knows no certain way to a station: budget twice the estimate.
-        factor = self.cfg.reserve_factor if self.charges else max(2.0, self.cfg.reserve_factor)
-        need = max(stale * factor, still_to_pay) + ENERGY_MARGIN
-        if self.body.battery >= 1.3 * need:
-            return False
-        d = self._station_distance(pos)
-        if d == 0.0:
-            return False
-        if target < self.n_victims:
-            goal = self._xy(target)
-            still_to_pay = octile(pos, goal) + RESCUE_COST_MAX + self._station_distance(goal)
-            if self.body.battery < still_to_pay + ENERGY_MARGIN and self.body.battery < FULL_ENERGY - d - 1e-9:
-                return True
-        return self.body.battery < d * factor + ENERGY_MARGIN
+        field_here = distance_field(self.known.obstacles(), [pos])[self._station_rows()]
+        return self.n_victims + int(np.argmin(field_here)) if np.isfinite(field_here).any() else None
 
-    def _station_distance(self, pos: tuple[int, int], refresh: bool = True) -> float:
-        # The estimate rules are advisory (the safe-return rule is the guarantee): refresh them now and then.
-        stale_ok = self.body.steps - self._field_at < 15
-        if self._station_field is None or (refresh and self._field_dirty and not stale_ok):
-            self._field_at = self.body.steps
-            stations = [self._xy(s) for s in range(self.n_victims, len(self.targets_xy))]
-            self._station_field = distance_field(self.known.obstacles(), stations)
-            self._field_dirty = False
-        return float(self._station_field[pos[1], pos[0]])
+    def _safe_distance(self, pos: tuple[int, int], fresh: bool) -> float:
+        if self._safe_field is None or (fresh and self._safe_dirty):
+            stations = [self._xy(s) for s in self._station_rows_ids()]
+            if not any(self.known.cells[y, x] == 0 for x, y in stations):
+                return math.inf  # no station seen yet: no way home over seen cells (and no search to pay for)
+            self._safe_field = distance_field(self.known.not_known_free(), stations)
+            self._safe_dirty = False
+        return float(self._safe_field[pos[1], pos[0]])
 
-    def _nearest_station(self, pos: tuple[int, int]) -> int | None:
-        best, best_d = None, float("inf")
-        obstacles = self.known.obstacles()
-        for s in sorted(range(self.n_victims, len(self.targets_xy)), key=lambda s: octile(pos, self._xy(s)))[:4]:
-            d = astar(obstacles, pos, self._xy(s)).length
-            if d < best_d:
-                best, best_d = s, d
-        return best
+    def _at_station(self) -> int | None:
+        pos = self.body.position
+        for s in self._station_rows_ids():
+            if self._xy(s) == pos:
+                return s
+        return None
 
     # ----------------------------------------------------------------- helpers
 
@@ -446,9 +540,16 @@ class TaskExecutor:
         x, y = self.targets_xy[target]
         return int(x), int(y)
 
-    def _event(self, kind: str, target: int, path_length: float = 0.0, reason: str = "") -> RobotEvent:
-        return RobotEvent(kind, target, self.body.position, self.body.battery, self.body.steps, path_length, reason)
+    def _event(self, kind: str, target: int, path_length: float = 0.0, reason: str = "", code: str = "none",
+               need: float = 0.0, home: float = 0.0) -> RobotEvent:
+        return RobotEvent(kind, target, self.body.position, self.body.battery, self.body.steps, path_length, reason,
+                          code, _finite(need), _finite(home))
 
     def take_new_obstacles(self) -> list[tuple[int, int]]:
         out, self.new_obstacles = self.new_obstacles, []
         return out
+
+
+def _finite(value: float, cap: float = 65_535.0) -> float:
+    """Numbers for the wire and the report: an unknown or infinite distance travels as `cap`."""
+    return cap if not math.isfinite(value) else round(float(value), 3)

@@ -1,0 +1,234 @@
+"""One feasibility model for the whole fleet: the energy rule a robot enforces and the AP plans with.
+
+A robot's hard rule (`robot.executor`) is that after its first charge it always keeps enough
+energy to walk home over cells it has *seen* free. What it has seen is, above all, the way it came.
+So the rule a plan must respect is a tether: a robot that left its last station and has a known
+way home of length ``back`` may set out for a victim at path distance ``d`` only when it can go
+there, rescue, and come back the way it came:
+
+    battery >= back + 2 * d + RESCUE_BUDGET + RESERVE          (`victim_leg_need`)
+
+Otherwise it first charges at the station `charge_stop` names. A robot that knows no way home yet
+(it has not stood on a station since it started) goes to a station first. Both sides call these
+functions, the robot with what it knows exactly (its sensed map, its own way home), the AP with
+what it knows (its knowledge map, and an upper bound of each robot's way home), and `expand_route`
+writes the charging stops into the plan, so the plan's estimate includes them.
+
+Distances come from knowledge maps with every unknown cell taken as free, so they never exceed the
+true ones: a victim that fails `reachable_from_full` on any knowledge is truly beyond reach.
+
+    2 * victim_home + RESCUE_BUDGET + RESERVE <= FULL_ENERGY     (`reachable_from_full`)
+
+Pure logic, no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.world import FULL_ENERGY, RESCUE_COST_MAX
+
+#: Energy budgeted per rescue: the worst case of U[10, 20] (the real draw is only known afterwards).
+RESCUE_BUDGET = RESCUE_COST_MAX
+#: Energy kept beyond every need: the last move's cost and float slack.
+RESERVE = 4.0
+_EPS = 1e-9
+
+
+def victim_leg_need(to_victim: float, back: float) -> float:
+    """Battery a robot needs to set out for a victim `to_victim` away, with a known way home `back` long:
+    there, the rescue, and back the way it came (infinite while it knows no way home)."""
+    if not math.isfinite(back):
+        return math.inf
+    return back + 2.0 * to_victim + RESCUE_BUDGET + RESERVE
+
+
+def full_battery_need(victim_home: float) -> float:
+    """Battery the best possible trip to a victim needs: from its nearest station and back, with the rescue."""
+    return 2.0 * victim_home + RESCUE_BUDGET + RESERVE
+
+
+def reachable_from_full(victim_home: float) -> bool:
+    """Whether a robot starting full from the victim's nearest station can rescue it and get home under the rule."""
+    return math.isfinite(victim_home) and full_battery_need(victim_home) <= FULL_ENERGY + _EPS
+
+
+def reach_proof(victim: int, victim_home: float, nearest_station: int | None, knowledge: str) -> dict[str, object]:
+    """The numbers behind a verdict on a victim's reach (given-up victims carry it into the report)."""
+    finite = math.isfinite(victim_home)
+    return {
+        "victim": int(victim),
+        "nearest_station": None if nearest_station is None else int(nearest_station),
+        "distance_to_station": round(victim_home, 3) if finite else None,
+        "need_from_full": round(full_battery_need(victim_home), 3) if finite else None,
+        "full_energy": FULL_ENERGY,
+        "rule": "2 * distance + rescue budget %.0f + reserve %.0f <= full" % (RESCUE_BUDGET, RESERVE),
+        "reachable": reachable_from_full(victim_home),
+        "on": knowledge,
+    }
+
+
+def charge_stop(battery: float, back: float, to_station: np.ndarray, known_to_station: np.ndarray,
+                station_to_victim: np.ndarray) -> int | None:
+    """Where to charge before a victim (an index into the station arrays).
+
+    A station is within reach over a way already known (`known_to_station`, inf where none is known)
+    when the battery covers that way, or over unknown cells (`to_station`, the optimistic distance)
+    when it covers the tether there and back. Among those, the one with the shortest detour to the
+    victim from which the victim then fits a full battery; else the shortest detour. A robot that
+    knows no way home (`back` infinite) takes the shortest detour over every station (it has nothing
+    better); None only when no station has a path at all.
+    """
+    to_station = np.asarray(to_station, dtype=np.float64)
+    known = np.asarray(known_to_station, dtype=np.float64)
+    station_to_victim = np.asarray(station_to_victim, dtype=np.float64)
+    if to_station.size == 0:
+        return None
+    detour = to_station + station_to_victim
+    if math.isfinite(back):
+        reach_now = (known + RESERVE <= battery + _EPS) | (back + 2.0 * to_station + RESERVE <= battery + _EPS)
+    else:
+        reach_now = np.isfinite(to_station)
+    fits_after = 2.0 * station_to_victim + RESCUE_BUDGET + RESERVE <= FULL_ENERGY + _EPS
+    for mask in (reach_now & fits_after, reach_now):
+        if mask.any():
+            return int(np.argmin(np.where(mask, detour, np.inf)))
+    # Nothing within the tether (cannot happen while the robot keeps to the hard rule): the known way home.
+    finite = np.isfinite(known)
+    return int(np.argmin(np.where(finite, known, np.inf))) if finite.any() else None
+
+
+def hop_fits(distance: float) -> bool:
+    """Whether a robot, full at a station, may set out for another one over unknown cells: the tether there and
+    back fits (the far station is only seen, and becomes a way home, once the robot stands next to it)."""
+    return math.isfinite(distance) and 2.0 * distance + RESERVE <= FULL_ENERGY + _EPS
+
+
+def station_hops(station_dist: np.ndarray, station_to_victim: np.ndarray, start: int) -> list[int] | None:
+    """The stations (indices) a robot full at station `start` hops through to one the victim fits from, the
+    last one included and `start` excluded; [] if the victim fits from `start`; None if no chain of hops
+    that `hop_fits` reaches such a station. Shortest total: hops plus the final way to the victim."""
+    n = len(station_to_victim)
+    fits = 2.0 * np.asarray(station_to_victim, dtype=np.float64) + RESCUE_BUDGET + RESERVE <= FULL_ENERGY + _EPS
+    if fits[start]:
+        return []
+    best = np.full(n, np.inf)
+    parent = [-1] * n
+    best[start] = 0.0
+    done = np.zeros(n, dtype=bool)
+    for _ in range(n):
+        open_ = np.where(done, np.inf, best)
+        u = int(np.argmin(open_))
+        if not math.isfinite(open_[u]):
+            break
+        done[u] = True
+        for w in range(n):
+            d = float(station_dist[u, w])
+            if not done[w] and hop_fits(d) and best[u] + d < best[w]:
+                best[w], parent[w] = best[u] + d, u
+    total = np.where(fits, best + station_to_victim, np.inf)
+    end = int(np.argmin(total))
+    if not math.isfinite(total[end]):
+        return None
+    chain = [end]
+    while parent[chain[-1]] != -1 and parent[chain[-1]] != start:
+        chain.append(parent[chain[-1]])
+    return chain[::-1]
+
+
+@dataclass
+class ExpandedRoute:
+    """A robot's route as the robot will walk it: victims in order, with the charging stops the rule needs."""
+
+    sequence: list[int] = field(default_factory=list)  # target ids (victims 0..V-1, stations V..)
+    travel: float = 0.0  # estimated path length, station visits included
+    charges: int = 0
+    beyond_reach: list[int] = field(default_factory=list)  # victims dropped: no full battery can do them
+    out_of_hops: list[int] = field(default_factory=list)  # victims dropped: no chain of station hops gets there
+
+
+def expand_route(victims_in_order: list[int], dist: np.ndarray, start_row: int, battery: float, n_victims: int,
+                 back: float = math.inf, last_station: int | None = None) -> ExpandedRoute:
+    """Insert the charging stops the shared rule makes a robot take, and estimate the whole route's travel.
+
+    `dist` has one row per target id (victims, then stations) plus extra rows for robot positions
+    (`start_row` is this robot's), and one column per target id: path lengths on a knowledge map.
+    `back` bounds the robot's known way home (inf: it knows none) and `last_station` is the target id
+    of the station that way leads to. Stations in `victims_in_order` are ignored (the rule decides where
+    to charge). A victim beyond reach even from full is left out and listed in `beyond_reach`.
+    """
+    n_targets = dist.shape[1]
+    n_stations = n_targets - n_victims
+    home_dist = dist[:n_targets, n_victims:].min(axis=1) if n_stations else np.full(n_targets, np.inf)
+    route = ExpandedRoute()
+    row, b = start_row, float(battery)
+    for v in victims_in_order:
+        if v >= n_victims:
+            continue
+        if not reachable_from_full(float(home_dist[v])):
+            route.beyond_reach.append(int(v))
+            continue
+        if b < victim_leg_need(float(dist[row, v]), back) - _EPS:
+            known = np.full(n_stations, np.inf)
+            if last_station is not None and math.isfinite(back):
+                known[last_station - n_victims] = back
+            s = charge_stop(b, back, dist[row, n_victims:], known, dist[n_victims:n_targets, v])
+            if s is not None:
+                sid = n_victims + s
+                if sid != row:
+                    route.travel += float(dist[row, sid])
+                    route.sequence.append(sid)
+                route.charges += 1
+                row, b, back, last_station = sid, FULL_ENERGY, 0.0, sid
+                if b < victim_leg_need(float(dist[row, v]), back) - _EPS:
+                    # Not from this station: hop on, station by station, to one it fits from (as the robot does).
+                    hops = station_hops(dist[n_victims:n_targets, n_victims:], dist[n_victims:n_targets, v],
+                                        sid - n_victims)
+                    if hops is None:
+                        route.out_of_hops.append(int(v))
+                        continue
+                    for h in hops:
+                        hid = n_victims + h
+                        route.travel += float(dist[row, hid])
+                        route.sequence.append(hid)
+                        route.charges += 1
+                        row = hid
+                    b, back, last_station = FULL_ENERGY, 0.0, row
+        d = float(dist[row, v])
+        route.travel += d
+        route.sequence.append(int(v))
+        b -= d + RESCUE_BUDGET  # the plan budgets the worst-case rescue, as the robot does
+        back += d  # the way it came is the way home it knows
+        row = v
+    return route
+
+
+def route_cost(victims_in_order: list[int], dist: np.ndarray, start_row: int, battery: float, n_victims: int,
+               back: float = math.inf, last_station: int | None = None) -> float:
+    """Estimated travel of a victim order once its charging stops are in (for insertion and local search)."""
+    return expand_route(victims_in_order, dist, start_row, battery, n_victims, back, last_station).travel
+
+
+def insert_cheapest(orders: list[list[int]], victim: int, dist: np.ndarray, start_rows: list[int],
+                    batteries: list[float], n_victims: int, backs: list[float], last_stations: list[int | None],
+                    allowed: list[bool] | None = None) -> int | None:
+    """Insert `victim` where it adds the least estimated travel (charging stops included); returns the robot
+    index it went to, or None when no robot is allowed to take it. `orders` is changed in place."""
+    best: tuple[float, int, int] | None = None
+    for r, order in enumerate(orders):
+        if allowed is not None and not allowed[r]:
+            continue
+        base = route_cost(order, dist, start_rows[r], batteries[r], n_victims, backs[r], last_stations[r])
+        for k in range(len(order) + 1):
+            trial = order[:k] + [victim] + order[k:]
+            added = route_cost(trial, dist, start_rows[r], batteries[r], n_victims, backs[r], last_stations[r]) - base
+            if best is None or added < best[0] - _EPS:
+                best = (added, r, k)
+    if best is None:
+        return None
+    _, r, k = best
+    orders[r].insert(k, victim)
+    return r
