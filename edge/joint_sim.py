@@ -125,12 +125,14 @@ def _pathfinder(name: str, world: World, weights: Mapping[str, np.ndarray], seed
     return CCQ_VARIANTS[name](world.width, world.height, weights, fine_tune=fine_tune, seed=seed)
 
 
-def _make_allocator(name: str, seed: int, pretrain_seconds: float | None, options: Mapping[str, Any] | None
-                    ) -> Allocator:
+def _make_allocator(name: str, seed: int, pretrain_seconds: float | None, options: Mapping[str, Any] | None,
+                    pretrain_steps: int | None = None) -> Allocator:
     opts = dict(options or {})
     if name.lower().replace("-", "").replace("_", "") in ("mhdqn", "dqn"):
         opts.setdefault("seed", seed)
-        if pretrain_seconds is not None:
+        if pretrain_steps is not None:
+            opts.setdefault("pretrain_steps", pretrain_steps)
+        if pretrain_seconds is not None:  # a wall-clock cap only; the budget is `pretrain_steps`
             opts.setdefault("train_seconds", pretrain_seconds)
     return make_allocator(name, **opts)
 
@@ -181,8 +183,12 @@ def walk_sequences(world: World, pathfinder: str, weights: Mapping[str, np.ndarr
 def pretrain_and_walk(world: World, allocator_name: str = "mhdqn", pathfinder_name: str = "ccq", seed: int = 0, *,
                       weights: Mapping[str, np.ndarray] | None = None, b_re: float = 0.2,
                       pretrain_seconds: float | None = None, allocator_options: Mapping[str, Any] | None = None,
-                      fine_tune: bool = True, n_groups: int = 2, max_moves: int | None = None) -> Fieldwork:
+                      fine_tune: bool = True, n_groups: int = 2, max_moves: int | None = None,
+                      pretrain_steps: int | None = None) -> Fieldwork:
     """Algorithm 1 lines 1-15: pre-train and plan (Euclidean, b_re), then the robots walk and fine-tune.
+
+    MHDQN pre-trains for `pretrain_steps` robot decisions (None: the allocator's default); `pretrain_seconds`
+    only caps its wall time (`pretrained.info["training"]["cap_hit"]` says whether it acted).
 
     `max_moves`: each robot's field work stops after this many moves (a fine-tuning budget; None: the whole
     sequence). The walk summary also gives the pre-trained plan rolled out with the untouched `base` model,
@@ -190,7 +196,7 @@ def pretrain_and_walk(world: World, allocator_name: str = "mhdqn", pathfinder_na
     t0 = time.perf_counter()
     base = load_base_weights(pathfinder_name, weights)
     problem = problem_from_world(world, b_re=b_re)
-    allocator = _make_allocator(allocator_name, seed, pretrain_seconds, allocator_options)
+    allocator = _make_allocator(allocator_name, seed, pretrain_seconds, allocator_options, pretrain_steps)
     pretrained = allocator.allocate(problem, seed=seed)
     t1 = time.perf_counter()
     executors, walk = walk_sequences(world, pathfinder_name, base, pretrained.sequences, seed, fine_tune, max_moves)
@@ -428,7 +434,7 @@ def further_train(field: Fieldwork, allocator: Allocator, weights: Mapping[str, 
                             k_nearest=k_nearest)
     problem = problem_from_world(world, b_re=0.0, cost=costs.cost_model())
     if hasattr(allocator, "warm_start"):  # MHDQN / DQN: continue from the pre-trained weights
-        if further_seconds is not None:
+        if further_seconds is not None:  # a wall-clock cap on the `further_steps` budget
             allocator.train_seconds = further_seconds  # type: ignore[attr-defined]
         if further_steps is not None:
             allocator.fine_tune_steps = further_steps  # type: ignore[attr-defined]
@@ -499,15 +505,17 @@ def simulate_joint(world: World, allocator_name: str = "mhdqn", pathfinder_name:
                    fine_tune: bool = True, n_groups: int = 2, max_moves: int | None = None, codec: str = "int8",
                    chunk_bytes: int = 1024,
                    fec: tuple[int, int] = (0, 0), attempts: int = 3, evaluate: str = "rollout",
-                   k_nearest: int = 10) -> dict[str, Any]:
+                   k_nearest: int = 10, pretrain_steps: int | None = None) -> dict[str, Any]:
     """Algorithm 1 end to end on `world` in this process; returns the report of `close_loop` plus the walk.
 
     `weights`: the robots' initial CCQ model (default: the pathfinder's shipped checkpoint). MHDQN's
-    budgets: `pretrain_seconds` (pre-training), `further_seconds` / `further_steps` (further training).
+    budgets, in robot decisions: `pretrain_steps` (pre-training), `further_steps` (further training);
+    `pretrain_seconds` / `further_seconds` are wall-clock caps on them only.
     """
     field = pretrain_and_walk(world, allocator_name, pathfinder_name, seed, weights=weights, b_re=b_re,
                               pretrain_seconds=pretrain_seconds, allocator_options=allocator_options,
-                              fine_tune=fine_tune, n_groups=n_groups, max_moves=max_moves)
+                              fine_tune=fine_tune, n_groups=n_groups, max_moves=max_moves,
+                              pretrain_steps=pretrain_steps)
     out = close_loop(field, loss, recovery_order, seed, codec=codec, chunk_bytes=chunk_bytes, fec=fec,
                      attempts=attempts, further_seconds=further_seconds, further_steps=further_steps,
                      evaluate=evaluate, k_nearest=k_nearest)

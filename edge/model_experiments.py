@@ -538,7 +538,8 @@ FIG4C_CONDITIONS: tuple[tuple[str, float, tuple[str, ...], tuple[int, int]], ...
 
 @dataclass
 class Fig4cBudget:
-    """Training budgets per world (MHDQN): pre-training seconds, further-training decisions and their time cap."""
+    """Training budgets per world (MHDQN) in robot decisions, so a seed gives the same rows on any machine;
+    `pretrain_seconds` / `further_seconds` are wall-clock caps on them only."""
 
     pretrain_seconds: float
     further_steps: int
@@ -547,11 +548,17 @@ class Fig4cBudget:
     #: Field work per robot (moves): a plain CCQ policy that loops on an unseen map spends the whole step budget
     #: on a leg, and online fine-tuning costs a TD update every 4 moves; the cap bounds a world's time.
     field_moves: int | None = None
+    pretrain_steps: int | None = None  # None: the allocator's default (120k decisions)
 
     @classmethod
     def for_run(cls, quick: bool) -> Fig4cBudget:
-        # Sized so that the full run of one victim count stays within minutes on a shared 2-core machine.
-        return cls(3.0, 4000, 3.0, 6, 1500) if quick else cls(12.0, 16_000, 8.0, 10, 6000)
+        # Sized so that the full run of one victim count stays within minutes on a shared 2-core machine: about
+        # 12 s (3 s quick) of pre-training at the idle ~4,000 decisions/s; the caps leave 4-5x headroom.
+        if quick:
+            return cls(pretrain_seconds=15.0, further_steps=4000, further_seconds=15.0, k_nearest=6,
+                       field_moves=1500, pretrain_steps=12_000)
+        return cls(pretrain_seconds=60.0, further_steps=16_000, further_seconds=40.0, k_nearest=10,
+                   field_moves=6000, pretrain_steps=48_000)
 
 
 def fig4c_rows(quick: bool, seeds: Sequence[int], victim_counts: Sequence[int], *, pathfinder: str = "ccq",
@@ -580,7 +587,8 @@ def fig4c_rows(quick: bool, seeds: Sequence[int], victim_counts: Sequence[int], 
             world = make_world(seed, v, FIG4C_ROBOTS, FIG4C_STATIONS, maps=maps,
                                **({"size": map_size} if map_size else {}))
             field = pretrain_and_walk(world, "mhdqn", pathfinder, seed, weights=weights, b_re=0.2,
-                                      pretrain_seconds=b.pretrain_seconds, max_moves=b.field_moves)
+                                      pretrain_seconds=b.pretrain_seconds, max_moves=b.field_moves,
+                                      pretrain_steps=b.pretrain_steps)
             for name, loss, order, fec in conditions:
                 out = close_loop(field, loss, order, seed, fec=fec, further_seconds=b.further_seconds,
                                  further_steps=b.further_steps, evaluate=evaluate, k_nearest=b.k_nearest)

@@ -52,3 +52,22 @@ def test_example_mission_loads():
 
     cfg = load_config(Path(__file__).resolve().parents[1] / "examples" / "mission.toml")
     assert cfg.links["wireless"].loss.model == "gilbert_elliott" and cfg.robot.pathfinder == "ccq-memory"
+
+
+def test_allocation_budgets_are_steps_and_become_allocator_options():
+    from edge.allocation import allocator_options, make_allocator
+
+    cfg = load_config(overrides=["allocation.pretrain_steps=5000", "allocation.further_steps=700",
+                                 "allocation.pretrain_seconds=9", "seed=4"])
+    opts = allocator_options(cfg.allocation, cfg.seed)
+    assert opts == {"seed": 4, "pretrain_steps": 5000, "fine_tune_steps": 700, "train_seconds": 9.0}
+    al = make_allocator(cfg.allocation.algorithm, **opts)
+    assert (al.pretrain_steps, al.fine_tune_steps, al.train_seconds, al.seed) == (5000, 700, 9.0, 4)
+    assert al.pretrain_config().total_steps == 5000
+    # The defaults: the paper's 120k-decision schedule (~30 s on the idle dev machine) under a 120 s cap.
+    d = load_config().allocation
+    assert (d.pretrain_steps, d.pretrain_seconds, d.further_steps) == (120_000, 120.0, 30_000)
+    greedy = load_config(overrides=["allocation.algorithm=greedy"])
+    assert allocator_options(greedy.allocation, 1) == {}
+    with pytest.raises(ConfigError):
+        load_config(overrides=["allocation.pretrain_steps=0"])

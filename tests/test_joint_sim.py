@@ -102,7 +102,8 @@ def test_run_fig4c_writes_csv_json_png_and_resumes(tmp_path, weights) -> None:  
 
     from edge.model_experiments import FIG4C_CONDITIONS, Fig4cBudget, run_fig4c
 
-    budget = Fig4cBudget(pretrain_seconds=1.0, further_steps=500, further_seconds=1.0, k_nearest=3)
+    budget = Fig4cBudget(pretrain_seconds=10.0, further_steps=500, further_seconds=10.0, k_nearest=3,
+                         pretrain_steps=1500)
     path = run_fig4c(tmp_path, quick=True, seeds=[1], victim_counts=(6,), weights=weights, budget=budget,
                      map_size=20)
     rows = list(csv.DictReader(open(path)))

@@ -63,7 +63,7 @@ def test_mission_on_degraded_wireless_completes(tmp_path):
 def test_joint_training_mission_with_ccq_and_mhdqn(tmp_path):
     """The paper's loop across processes: MHDQN pre-training, CCQ robots, models uploaded over a lossy
     radio, recovered, rolled out on the knowledge map, and the allocator trained further."""
-    report = small_mission(tmp_path, "allocation.algorithm=mhdqn", "allocation.pretrain_seconds=4",
+    report = small_mission(tmp_path, "allocation.algorithm=mhdqn", "allocation.pretrain_steps=16000",
                            "robot.pathfinder=ccq-memory", "links.wireless.loss.p=0.1", "model_wait_s=30",
                            "model.recovery=['peer_mean', 'fallback']")
     ms = report["mission"]
