@@ -362,14 +362,22 @@ class _LiveStatus:
         self.live.stop()
 
 
-def prepare_launcher(cfg: MissionConfig, run_dir: Path | None = None, port: int = 0,
-                     live: bool = False) -> Launcher:
-    """Check the world, fix the run folder and the shared clock origin in the config, save it."""
+def prepare_run(cfg: MissionConfig, run_dir: Path | None = None) -> tuple[MissionConfig, Path]:
+    """What every `bjot up` does before a process starts (also with --netns): check the world, fix the run
+    folder (also the config's output_dir, where roles keep state files) and the shared clock origin for
+    outages in the config, save it as RUN_DIR/config.json. Returns the config the children get and the folder."""
     run_dir = (run_dir or default_run_dir(cfg)).resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
     build_world(cfg)  # a bad map or an infeasible PoI placement fails here, before any process starts
     cfg = cfg.model_copy(update={"output_dir": str(run_dir), "clock_origin_unix": time.time() + 1.0})
     save_config(cfg, run_dir)
+    return cfg, run_dir
+
+
+def prepare_launcher(cfg: MissionConfig, run_dir: Path | None = None, port: int = 0,
+                     live: bool = False) -> Launcher:
+    """`prepare_run`, then a launcher for that config and folder."""
+    cfg, run_dir = prepare_run(cfg, run_dir)
     return Launcher(cfg, run_dir, port=port, live=live and sys.stderr.isatty())
 
 
@@ -379,12 +387,13 @@ def run_mission(cfg: MissionConfig, run_dir: Path | None = None, live: bool = Tr
     if netns:
         from common.netns import run_mission_netns
 
-        return run_mission_netns(cfg, run_dir or default_run_dir(cfg), live=live, quiet=quiet)
+        # It runs the same `prepare_run`; port 0 (any free port) becomes its default there.
+        return run_mission_netns(cfg, run_dir, live=live, port=port, quiet=quiet)
     launcher = prepare_launcher(cfg, run_dir, port=port, live=live)
     report = launcher.run()
     if not quiet:
         print_report(report)
-        print(f"run folder: {run_dir}")
+        print(f"run folder: {launcher.run_dir}")  # the folder used, also when none was given
     return report
 
 

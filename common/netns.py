@@ -509,28 +509,30 @@ def _wait_for_unix_socket(path: Path, timeout: float, proc: subprocess.Popen[Any
     raise NetnsError(f"the router did not listen on {path} within {timeout:.0f} s")
 
 
-def run_mission_netns(cfg: MissionConfig, run_dir: Path, live: bool = False, port: int = 7447,
+def run_mission_netns(cfg: MissionConfig, run_dir: Path | None = None, live: bool = False, port: int = 7447,
                       quiet: bool = False) -> dict[str, Any]:
     """`bjot up --netns`: one whole mission with the router and every role in its own namespace.
 
     Bandwidths of the wireless and cable profiles are enforced by tc tbf on the veths (the
     children's emulator keeps latency, jitter, loss and outages); report.json gets a ``netns``
     section with every veth's counters beside the application's own byte count per node.
+    `port`: the router's port inside its namespace (0 = the default 7447: every namespace has its own ports).
     """
     import sys
 
-    from common.config import save_config
-    from common.launcher import Child, Launcher, bjot_command
+    from common.launcher import Child, Launcher, bjot_command, prepare_run
     from common.report import print_report, write_run_outputs
     from common.world import build_world
 
     ok, why = netns_available()
     if not ok:
         raise NetnsError(f"--netns: {why}")
+    port = port or 7447
+    # The same preparation as without --netns, before any namespace exists: the world check, the run folder as
+    # output_dir, the shared clock origin for outages, config.json (the mission as asked, bandwidths included).
+    cfg, run_dir = prepare_run(cfg, run_dir)
+    world = build_world(cfg)
     plan = plan_netns(cfg)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    world = build_world(cfg)  # a bad map fails here, before any namespace exists
-    save_config(cfg, run_dir)  # config.json: the mission as asked
     # what the children read: the same mission with the kernel-enforced bandwidths zeroed in their emulator
     child_config = run_dir / "config.netns-children.json"
     child_config.write_text(plan.child_config.model_dump_json(indent=2))
@@ -538,9 +540,9 @@ def run_mission_netns(cfg: MissionConfig, run_dir: Path, live: bool = False, por
     with run_in_netns(plan.nodes) as net:
 
         class NetnsLauncher(Launcher):
-            def _spawn(self, role: str, pid: int, args: list[str]) -> Child:
+            def _spawn(self, role: str, pid: int, args: list[str], suffix: str = "") -> Child:
                 name = role if role in ("router", "scanner") else f"{role}-{pid}"
-                log_path = self.run_dir / "logs" / f"{name}.log"
+                log_path = self.run_dir / "logs" / f"{name}{suffix}.log"
                 log_path.parent.mkdir(parents=True, exist_ok=True)
                 env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
                 with open(log_path, "wb") as out:

@@ -167,6 +167,8 @@ def test_netns_mission_completes_and_reports_veth_counters(tmp_path: Path) -> No
     # the children ran with the bandwidth in the kernel, not in their emulator
     children = json.loads((tmp_path / "run" / "config.netns-children.json").read_text())
     assert children["links"]["wireless"]["bandwidth_kbps"] == 0
+    # the launcher's preparation: the run folder as output_dir, one clock origin for every child's outages
+    assert children["output_dir"] == str((tmp_path / "run").resolve()) and children["clock_origin_unix"]
     assert json.loads((tmp_path / "run" / "config.json").read_text())["links"]["wireless"]["bandwidth_kbps"] == 250
     ratios = {n: (l["tx_bytes"], l.get("app_tx_bytes"), l.get("tx_wire_over_app")) for n, l in links.items()}
     print("veth tx bytes, app tx bytes, ratio per link:", ratios)
