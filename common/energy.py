@@ -65,7 +65,7 @@ def reach_proof(victim: int, victim_home: float, nearest_station: int | None, kn
         "distance_to_station": round(victim_home, 3) if finite else None,
         "need_from_full": round(full_battery_need(victim_home), 3) if finite else None,
         "full_energy": FULL_ENERGY,
-        "rule": "2 * distance + rescue budget %.0f + reserve %.0f <= full" % (RESCUE_BUDGET, RESERVE),
+        "rule": f"2 * distance + rescue budget {RESCUE_BUDGET:.0f} + reserve {RESERVE:.0f} <= full",
         "reachable": reachable_from_full(victim_home),
         "on": knowledge,
     }
@@ -101,10 +101,15 @@ def charge_stop(battery: float, back: float, to_station: np.ndarray, known_to_st
     return int(np.argmin(np.where(finite, known, np.inf))) if finite.any() else None
 
 
+#: Hops between stations are planned with this slack on their estimate: a hop whose unknown cells turn out
+#: blocked cannot be retried into new ground (the tether stops at the same place), so plan it with room.
+HOP_SLACK = 1.2
+
+
 def hop_fits(distance: float) -> bool:
     """Whether a robot, full at a station, may set out for another one over unknown cells: the tether there and
     back fits (the far station is only seen, and becomes a way home, once the robot stands next to it)."""
-    return math.isfinite(distance) and 2.0 * distance + RESERVE <= FULL_ENERGY + _EPS
+    return math.isfinite(distance) and 2.0 * HOP_SLACK * distance + RESERVE <= FULL_ENERGY + _EPS
 
 
 def station_hops(station_dist: np.ndarray, station_to_victim: np.ndarray, start: int) -> list[int] | None:

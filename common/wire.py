@@ -86,6 +86,16 @@ class EventKind(IntEnum):
     model_sent = 6
 
 
+class RefusalReason(IntEnum):
+    """Why a robot refused a victim (EventMessage.reason of an `unreachable` event; `none` otherwise)."""
+
+    none = 0
+    beyond_reach = 1  # no full battery does it from its nearest station (a proof: known map is a lower bound)
+    charge_bound = 2  # robot.max_charges_per_task charging trips spent on it
+    step_bound = 3  # robot.max_steps_per_target moves spent on it
+    no_path = 4  # no path on the robot's sensed map, or no chain of station hops to it
+
+
 class ControlKind(IntEnum):
     stop = 0
     mission_complete = 1
@@ -641,7 +651,11 @@ class EventMessage(Message):
     steps: int
     path_length: float
     time_s: float
-    _KINDS: ClassVar = (ID, SEQ, _Enum(EventKind), _Int(-1, U16_MAX - 1), U16, U16, ENERGY, U32, LENGTH, SECONDS)
+    reason: RefusalReason = RefusalReason.none
+    need: float = 0.0  # energy the robot computed it needed (refusals)
+    home: float = 0.0  # the robot's way home it computed (refusals; 65535 = none known)
+    _KINDS: ClassVar = (ID, SEQ, _Enum(EventKind), _Int(-1, U16_MAX - 1), U16, U16, ENERGY, U32, LENGTH, SECONDS,
+                        _Enum(RefusalReason), ENERGY, LENGTH)
 
 
 @dataclass(frozen=True, eq=False)

@@ -21,32 +21,38 @@ from common.config import MissionConfig
 from common.errors import ConfigError
 from common.role import RoleProcess
 from common.transport import Inbound, Presence
-from common.world import build_world
+from common.world import FULL_ENERGY, build_world, octile
 from common.zenoh_cli import ZenohOptions
-from edge.allocation import Allocation, AllocationProblem, CostModel, make_allocator
+from edge.allocation import Allocation, AllocationProblem, CostModel, allocator_options, make_allocator
 from edge.grouping import group_robots
 from edge.joint import KnowledgeMap, ccq_cost_matrix, evaluate_allocation, fleet_model
 from edge.model_receiver import ModelReceiver, ReceivedModel
+from edge.planning import FleetPlan, RobotPlanState, knowledge_distances, plan_routes
 
 log = logging.getLogger("bjot.ap")
 
 RESEND_AFTER_S = 1.5
 PLAN_REPEAT_S = 2.0
-#: A victim reported unreachable by this many robots, or planned this many times unrescued, is given up.
-GIVE_UP_REPORTS = 2
-GIVE_UP_PLANS = 3
+#: Refusal codes that carry a proof that no robot can do the victim (the robot's known map is a lower bound).
+PROOF_CODES = ("beyond_reach",)
 
 
 @dataclass
 class MissionState:
-    """What an AP knows of the mission (pure bookkeeping, no I/O)."""
+    """What an AP knows of the mission (pure bookkeeping, no I/O).
+
+    A victim is given up only with a proof that no full battery can reach it (`give_up`); a refusal
+    without one only keeps that robot from being offered the victim again in the same state.
+    """
 
     n_victims: int = 0
     rescued: dict[int, int] = field(default_factory=dict)  # victim -> robot that rescued it first
     duplicate_rescues: int = 0
-    unreachable_reports: dict[int, set[int]] = field(default_factory=dict)
-    times_planned: dict[int, int] = field(default_factory=dict)
     given_up: dict[int, str] = field(default_factory=dict)
+    proofs: dict[int, dict[str, Any]] = field(default_factory=dict)
+    #: victim -> robot -> the robot's (x, y) when it refused or had the victim taken back
+    refused: dict[int, dict[int, tuple[int, int] | None]] = field(default_factory=dict)
+    refusals: list[dict[str, Any]] = field(default_factory=list)
 
     def record_rescue(self, victim: int, robot: int) -> bool:
         if not 0 <= victim < self.n_victims:
@@ -57,24 +63,30 @@ class MissionState:
             return False
         self.rescued[victim] = robot
         self.given_up.pop(victim, None)
+        self.proofs.pop(victim, None)
         return True
 
-    def record_unreachable(self, victim: int, robot: int, reason: str = "") -> None:
-        if not 0 <= victim < self.n_victims or victim in self.rescued:
-            return
-        reporters = self.unreachable_reports.setdefault(victim, set())
-        reporters.add(robot)
-        if len(reporters) >= GIVE_UP_REPORTS:
-            self.given_up[victim] = f"unreachable for robots {sorted(reporters)}" + (f": {reason}" if reason else "")
+    def record_refusal(self, victim: int, robot: int, where: tuple[int, int] | None, record: dict[str, Any]) -> bool:
+        """Note that `robot` will not take `victim` from `where`; False if the victim is not open any more."""
+        if not 0 <= victim < self.n_victims or victim in self.rescued or victim in self.given_up:
+            return False
+        self.refused.setdefault(victim, {})[robot] = where
+        self.refusals.append(record)
+        return True
+
+    def give_up(self, victim: int, reason: str, proof: dict[str, Any]) -> None:
+        if victim not in self.rescued:
+            self.given_up[victim] = reason
+            self.proofs[victim] = proof
+
+    def forbidden(self, positions: dict[int, tuple[int, int]]) -> dict[int, set[int]]:
+        """Victim -> robots not to offer it to: those that refused it and stand where they refused it, and those
+        it was taken back from by the watchdog (position None: for good)."""
+        return {v: {r for r, at in by.items() if at is None or positions.get(r) == at}
+                for v, by in self.refused.items()}
 
     def remaining(self) -> list[int]:
         return [v for v in range(self.n_victims) if v not in self.rescued and v not in self.given_up]
-
-    def planned(self, victims: list[int]) -> None:
-        for v in victims:
-            self.times_planned[v] = self.times_planned.get(v, 0) + 1
-            if self.times_planned[v] > GIVE_UP_PLANS and v not in self.rescued:
-                self.given_up[v] = f"planned {self.times_planned[v] - 1} times and never rescued"
 
 
 def initial_model(cfg: MissionConfig) -> dict[str, np.ndarray] | None:
@@ -112,7 +124,7 @@ class APProcess(RoleProcess):
         self._next_poi_query = 0.0
         self._next_plan_repeat = 0.0
         self._next_complete = 0.0
-        self.allocator = make_allocator(cfg.allocation.algorithm, **self._allocator_options())
+        self.allocator = make_allocator(cfg.allocation.algorithm, **allocator_options(cfg.allocation, cfg.seed))
         # Every AP hears every robot's uploads and keeps every model, so any AP can take over as lead;
         # peer-mean recovery uses the robots of the same group.
         self.models = ModelReceiver(self.bus, cfg.model, robots=None, initial=initial_model(cfg),
@@ -124,12 +136,12 @@ class APProcess(RoleProcess):
         self.cost_model: CostModel | None = None
         self.joint: dict[str, Any] | None = None
         self._joint_wait_since: float | None = None
-
-    def _allocator_options(self) -> dict[str, Any]:
-        name = self.cfg.allocation.algorithm.lower()
-        if name in ("mhdqn", "dqn"):
-            return {"train_seconds": self.cfg.allocation.pretrain_seconds, "seed": self.cfg.seed}
-        return {}
+        self.started_at = time.monotonic()
+        self.last_charge: dict[int, int] = {}  # robot -> target id of the station it last charged at
+        self.returned: dict[int, str] = {}  # victims to re-plan now -> why
+        self.taken_back: set[int] = set()  # robots whose tasks were taken back (lost, dry, watchdog) in this plan
+        self.progress: dict[int, tuple[float, tuple[int, int, int], float]] = {}  # robot -> (since, key, best dist)
+        self.watchdog_events: list[dict[str, Any]] = []
 
     @property
     def is_lead(self) -> bool:
@@ -182,6 +194,7 @@ class APProcess(RoleProcess):
             alive.add(p.pid)
             if self.gone_since.pop((p.role, p.pid), None) is not None and p.role == "robot":
                 self.models.forget_versions(p.pid)  # a restarted robot numbers its models afresh
+                self.taken_back.discard(p.pid)
         elif (p.role, p.pid) != ("ap", self.pid):
             alive.discard(p.pid)
             self.gone_since[(p.role, p.pid)] = time.monotonic()
@@ -218,12 +231,34 @@ class APProcess(RoleProcess):
             self.state.record_rescue(int(v), msg.robot_id)
 
     def _on_event(self, msg: wire.EventMessage) -> None:
+        if not 0 <= msg.robot_id < self.cfg.robots:
+            return
         if msg.kind.name == "rescued":
             if self.state.record_rescue(msg.target_id, msg.robot_id):
                 log.info("AP %d: victim %d rescued by robot %d (%d/%d)", self.pid, msg.target_id, msg.robot_id,
                          len(self.state.rescued), self.state.n_victims)
-        elif msg.kind.name == "unreachable":
-            self.state.record_unreachable(msg.target_id, msg.robot_id)
+        elif msg.kind.name == "charged" and self.poi is not None and msg.target_id >= len(self.poi.victims):
+            self.last_charge[msg.robot_id] = msg.target_id
+        elif msg.kind.name == "unreachable" and self.poi is not None and 0 <= msg.target_id < len(self.poi.victims):
+            self._on_refusal(msg)
+
+    def _on_refusal(self, msg: wire.EventMessage) -> None:
+        v, code = msg.target_id, msg.reason.name
+        record = {"robot": msg.robot_id, "victim": v, "code": code, "position": [msg.x, msg.y],
+                  "battery": round(msg.battery, 3), "need": round(msg.need, 3), "home": round(msg.home, 3),
+                  "t": round(time.monotonic() - self.started_at, 2)}
+        if not self.state.record_refusal(v, msg.robot_id, (msg.x, msg.y), record):
+            return
+        log.info("AP %d: robot %d refused victim %d (%s: battery %.1f at (%d,%d), needs %.1f, way home %.1f)",
+                 self.pid, msg.robot_id, v, code, msg.battery, msg.x, msg.y, msg.need, msg.home)
+        if code in PROOF_CODES:
+            home = msg.home if msg.home < 65_535 else float("inf")
+            proof = {"victim": v, "distance_to_station": None if home == float("inf") else round(home, 3),
+                     "need_from_full": round(msg.need, 3), "full_energy": FULL_ENERGY, "reachable": False,
+                     "on": f"robot {msg.robot_id}'s sensed map (unknown cells free: a lower bound)"}
+            self.state.give_up(v, f"beyond reach: {code} reported by robot {msg.robot_id}", proof)
+        else:
+            self.returned[v] = f"refused by robot {msg.robot_id} ({code})"
 
     # ----------------------------------------------------------------- periodic work
 
@@ -260,9 +295,12 @@ class APProcess(RoleProcess):
             joined = len(self.status) >= self.cfg.robots
             waited = self.first_status_at is not None and now - self.first_status_at >= self.cfg.join_timeout_s
             if joined or waited:
-                self._make_plan(sorted(self.status))
+                self._make_plan(reason="first plan")
             return
         self._check_lost_aps(now)
+        self._take_back(now)
+        if self.returned and self.state.remaining():
+            self._make_plan(reason="; ".join(sorted(set(self.returned.values())))[:200], quick=True)
         if now >= self._next_plan_repeat:  # the cable may lose a plan too
             self._next_plan_repeat = now + PLAN_REPEAT_S
             self.bus.publish(self.keys.ap(self.pid, "plan"), self.plan, receiver="ap")
@@ -282,7 +320,7 @@ class APProcess(RoleProcess):
                 self.all_done_since = None
                 log.info("AP %d: %d victims remain after allocation v%d: re-dispatching", self.pid,
                          len(remaining), self.plan.allocation_version)
-                self._make_plan(sorted(self.status))
+                self._make_plan(reason=f"{len(remaining)} victims left when every robot was done")
         else:
             self.all_done_since = None
 
@@ -368,51 +406,168 @@ class APProcess(RoleProcess):
 
     # ----------------------------------------------------------------- allocation
 
-    def _make_plan(self, robot_ids: list[int]) -> None:
-        assert self.poi is not None
-        now = time.monotonic()
-        robot_ids = [r for r in robot_ids
-                     if self.status[r].state.name != "out_of_energy" and not self._robot_lost(r, now)]
+    def _planning_robots(self) -> list[int]:
+        """Robots a plan may use: alive now (liveliness token present), reporting, not dry, not taken back."""
+        return [r for r in sorted(self.status) if r in self.alive_robots and r not in self.taken_back
+                and self.status[r].state.name != "out_of_energy"]
+
+    def _remaining_orders(self, robot_ids: list[int]) -> dict[int, list[int]]:
+        """Per robot, the victims it still has to do in the plan in force, in order."""
+        assert self.plan is not None
+        open_ = set(self.state.remaining())
+        orders = {}
+        for r in robot_ids:
+            st = self.status.get(r)
+            seq = [int(t) for t in self.plan.sequence(r)]
+            done = st.task_index if st is not None and st.allocation_version == self.plan.allocation_version else 0
+            orders[r] = [t for t in seq[done:] if t in open_]
+        return orders
+
+    def _robot_states(self, robot_ids: list[int]) -> list[RobotPlanState]:
+        # A robot's known way home is at most what it walked since its last charge, which is at most the energy
+        # it spent since (full - battery): the AP's upper bound; the robot knows its own exactly.
+        states = []
+        for r in robot_ids:
+            st = self.status[r]
+            charged = r in self.last_charge
+            states.append(RobotPlanState(r, (int(st.x), int(st.y)), float(st.battery),
+                                         back=max(0.0, FULL_ENERGY - float(st.battery)) if charged else float("inf"),
+                                         last_station=self.last_charge.get(r)))
+        return states
+
+    def _make_plan(self, reason: str, quick: bool = False) -> None:
+        """A new plan version: the allocator's (first plan, or every robot done), or, for victims that came back
+        (refused, a robot lost or stalled), the plan in force with those victims inserted where they cost least."""
+        assert self.poi is not None and self.knowledge is not None
+        n_v = len(self.poi.victims)
+        robot_ids = self._planning_robots()
         if not robot_ids:
             log.error("AP %d: no robot can take tasks", self.pid)
             return
         remaining = self.state.remaining()
-        visited = np.ones(len(self.poi.victims), dtype=bool)
-        visited[remaining] = False
-        problem = AllocationProblem(
-            robot_positions=np.array([[self.status[r].x, self.status[r].y] for r in robot_ids], dtype=np.float64),
-            robot_energy=np.array([self.status[r].battery for r in robot_ids], dtype=np.float64),
-            victims=self.poi.victims.astype(np.float64), stations=self.poi.stations.astype(np.float64),
-            visited=visited, robot_ids=robot_ids,
-            # Pre-training: Euclidean costs and the buffer b_re; after the models came back: their costs, no b_re.
-            b_re=0.0 if self.cost_model is not None else self.cfg.allocation.b_re,
-            **({"cost": self.cost_model} if self.cost_model is not None else {}),
-        )
+        open_ = set(remaining)
+        returned = [v for v in self.returned if v in open_]
+        self.returned = {}
         t0 = time.monotonic()
-        allocation = self.allocator.allocate(problem, seed=self.cfg.seed)
+        allocation: Allocation | None = None
+        if quick and self.plan is not None:
+            orders = self._remaining_orders(robot_ids)
+            algorithm = "insertion"
+        else:
+            visited = np.ones(n_v, dtype=bool)
+            visited[remaining] = False
+            problem = AllocationProblem(
+                robot_positions=np.array([[self.status[r].x, self.status[r].y] for r in robot_ids], dtype=np.float64),
+                robot_energy=np.array([self.status[r].battery for r in robot_ids], dtype=np.float64),
+                victims=self.poi.victims.astype(np.float64), stations=self.poi.stations.astype(np.float64),
+                visited=visited, robot_ids=robot_ids,
+                # Pre-training: Euclidean costs and the buffer b_re; after the models came back: their costs, no b_re.
+                b_re=0.0 if self.cost_model is not None else self.cfg.allocation.b_re,
+                **({"cost": self.cost_model} if self.cost_model is not None else {}),
+            )
+            allocation = self.allocator.allocate(problem, seed=self.cfg.seed)
+            if self.first_problem is None:
+                self.first_problem, self.first_allocation = problem, allocation
+            orders = {r: [int(t) for t in seq if int(t) in open_]
+                      for r, seq in zip(robot_ids, allocation.sequences, strict=True)}
+            algorithm = allocation.algorithm
+        in_orders = {v for order in orders.values() for v in order}
+        extra = returned + [v for v in remaining if v not in in_orders and v not in returned]
+        states = self._robot_states(robot_ids)
+        targets = np.concatenate([self.poi.victims, self.poi.stations]).astype(np.int64)
+        dist = knowledge_distances(self.knowledge.grid, targets, states)
+        fleet = plan_routes(orders, extra, states, dist, n_v, self.state.forbidden(
+            {r: (int(self.status[r].x), int(self.status[r].y)) for r in robot_ids}))
+        for v, proof in fleet.beyond_reach.items():
+            self.state.give_up(v, "beyond reach: no full battery gets there and home from its nearest station", proof)
         took = time.monotonic() - t0
-        if self.first_problem is None:
-            self.first_problem, self.first_allocation = problem, allocation
-        for v, reason in allocation.reasons.items():
-            if v in remaining and v not in self.state.rescued:
-                self.state.given_up[int(v)] = f"allocator: {reason}"
-        self.state.planned([v for v in allocation.assigned_victims(len(self.poi.victims))])
-        groups = group_robots(problem.robot_positions, len(self.alive_aps))
+        self._publish_plan(fleet, algorithm, reason, robot_ids, allocation, took, len(remaining))
+
+    def _publish_plan(self, fleet: FleetPlan, algorithm: str, reason: str, robot_ids: list[int],
+                      allocation: Allocation | None, took: float, n_remaining: int) -> None:
+        assert self.poi is not None
+        n_v = len(self.poi.victims)
+        positions = np.array([[self.status[r].x, self.status[r].y] for r in robot_ids], dtype=np.float64)
+        groups = group_robots(positions, len(self.alive_aps))
         ap_ids = sorted(self.alive_aps)
         version = (self.plan.allocation_version + 1) if self.plan else 1
-        sequences = dict(zip(robot_ids, allocation.sequences, strict=True))
         group_of = {r: ap_ids[g] for r, g in zip(robot_ids, groups, strict=True)}
-        plan = self._plan_message(version, allocation.algorithm, sequences, group_of)
-        self.plans.append({"version": version, "algorithm": allocation.algorithm, "seconds": round(took, 3),
-                           "total_travel": allocation.total_cost, "robots": robot_ids,
-                           "tasks_per_robot": allocation.tasks_per_robot(len(self.poi.victims)),
-                           "victims": len(remaining), "unassigned": list(map(int, allocation.unassigned)),
-                           "groups": {str(r): int(ap_ids[g]) for r, g in zip(robot_ids, groups, strict=True)}})
-        log.info("AP %d: allocation v%d by %s in %.2fs: %s", self.pid, version, allocation.algorithm, took,
-                 self.plans[-1]["tasks_per_robot"])
+        plan = self._plan_message(version, algorithm, fleet.sequences, group_of)
+        record: dict[str, Any] = {
+            "version": version, "algorithm": algorithm, "reason": reason,
+            "made_at_s": round(time.monotonic() - self.started_at, 2), "seconds": round(took, 3),
+            # The estimate of what the robots will walk: every leg on the AP's knowledge map, charging stops included.
+            "total_travel": round(fleet.total_travel, 3), "charges_planned": fleet.charges,
+            "robots": robot_ids, "tasks_per_robot": [fleet.tasks_per_robot(n_v).get(r, 0) for r in robot_ids],
+            "sequences": {str(r): fleet.sequences.get(r, []) for r in robot_ids},
+            "victims": n_remaining, "unplaced": sorted(fleet.unplaced), "given_up": sorted(fleet.beyond_reach),
+            "groups": {str(r): int(g) for r, g in group_of.items()},
+        }
+        if allocation is not None:
+            record["allocator_travel"] = round(allocation.total_cost, 3)
+            training = allocation.info.get("training")
+            if training is not None:
+                record["training"] = training
+        self.plans.append(record)
+        log.info("AP %d: allocation v%d by %s in %.2fs (%s): %s, estimate %.1f with %d charging stops%s", self.pid,
+                 version, algorithm, took, reason, record["tasks_per_robot"], fleet.total_travel, fleet.charges,
+                 f", unplaced {sorted(fleet.unplaced)}" if fleet.unplaced else "")
         self._adopt_plan(plan)
         self.bus.publish(self.keys.ap(self.pid, "plan"), plan, receiver="ap")
         self._next_plan_repeat = time.monotonic() + PLAN_REPEAT_S
+
+    def _take_back(self, now: float) -> None:
+        """Victims of robots that are lost, dry, or make no progress go back to be re-planned (lead only)."""
+        if self.plan is None or self.poi is None:
+            return
+        for r in self._plan_robots(self.plan):
+            if r in self.taken_back:
+                continue
+            victims = self._remaining_orders([r])[r]
+            st = self.status.get(r)
+            if not victims or st is None:
+                self.progress.pop(r, None)
+                continue
+            if r not in self.alive_robots:
+                if not self._robot_lost(r, now):
+                    continue  # gone only for a moment so far (a router restart is not a loss)
+                why: str | None = "lost"
+            elif st.state.name == "out_of_energy":
+                why = "out of energy"
+            else:
+                why = self._watchdog(r, st, now)
+            if why is None:
+                continue
+            if why.startswith("watchdog"):
+                for v in victims:  # never offered again to this robot in this mission
+                    self.state.refused.setdefault(v, {})[r] = None
+            else:
+                self.taken_back.add(r)
+            for v in victims:
+                self.returned[v] = f"taken back from robot {r} ({why})"
+            self.progress.pop(r, None)
+            self.watchdog_events.append({"robot": r, "why": why, "victims": victims,
+                                         "t": round(now - self.started_at, 2)})
+            log.warning("AP %d: robot %d %s: re-planning its victims %s", self.pid, r, why, victims)
+
+    def _watchdog(self, r: int, st: wire.StatusMessage, now: float) -> str | None:
+        """No rescue and no approach to its current target for `watchdog_s`: the robot's tasks go back."""
+        assert self.plan is not None and self.poi is not None
+        seq = self.plan.sequence(r)
+        if st.allocation_version != self.plan.allocation_version or st.task_index >= len(seq):
+            return None  # the robot has not taken this plan yet: dispatch re-sends it
+        target = int(seq[st.task_index])
+        xy = (self.poi.victims if target < len(self.poi.victims) else self.poi.stations)[
+            target if target < len(self.poi.victims) else target - len(self.poi.victims)]
+        d = octile((int(st.x), int(st.y)), (int(xy[0]), int(xy[1])))
+        key = (st.allocation_version, st.task_index, len(st.rescued))
+        since, old_key, best = self.progress.get(r, (now, key, float("inf")))
+        if old_key != key or d < best - 0.5:
+            self.progress[r] = (now, key, d if old_key != key else min(d, best))
+            return None
+        if now - since > self.cfg.watchdog_s:
+            return f"watchdog: no rescue and no approach to target {target} for {now - since:.0f} s"
+        return None
 
     def _regroup_after_ap_loss(self) -> None:
         """Hand a lost AP's robots to the APs still alive: same sequences minus what is done."""
@@ -487,8 +642,11 @@ class APProcess(RoleProcess):
             "rescued_by": {str(v): int(r) for v, r in sorted(self.state.rescued.items())},
             "duplicate_rescues": self.state.duplicate_rescues,
             "given_up": {str(v): r for v, r in sorted(self.state.given_up.items())},
+            "given_up_proofs": {str(v): p for v, p in sorted(self.state.proofs.items())},
+            "refusals": self.state.refusals,
+            "taken_back": self.watchdog_events,
             "plans": self.plans,
-            "completed": self.completed_at is not None and not self.state.given_up,
+            "completed": self.completed_at is not None,
             "robots_seen": sorted(self.status),
             "robots_out_of_energy": sorted(r for r, s in self.status.items() if s.state.name == "out_of_energy"),
             "models": self.models.report_entries() if self.is_lead else [],

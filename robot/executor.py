@@ -149,6 +149,7 @@ class TaskExecutor:
         self.via: int | None = None  # the station the next attempt starts from, after a failed one
         self.task_charges = 0
         self.task_failures = 0  # failed attempts (safe returns) at this task
+        self.task_bad_stations: set[int] = set()  # stations the tether did not reach for this task
         self.task_steps = 0
         self._leg_budget = 0
         self._fallback_path: list[tuple[int, int]] = []
@@ -252,7 +253,7 @@ class TaskExecutor:
                 here = self._at_station()
                 if here is not None and self.body.battery >= FULL_ENERGY - 1e-9:
                     # Not from this station: hop, station by station, to one the victim fits from.
-                    hops = station_hops(self._station_matrix(), st_to_v, here - self.n_victims)
+                    hops = station_hops(self._station_matrix(), self._without_bad(st_to_v), here - self.n_victims)
                     if not hops:
                         return self._refuse(task, "no_path", "no chain of station hops reaches it", need=need,
                                             home=home)
@@ -261,7 +262,7 @@ class TaskExecutor:
                     rows = self._station_rows()
                     opt_to = distance_field(self.known.obstacles(), [pos])[rows]
                     known_to = distance_field(self.known.not_known_free(), [pos])[rows]
-                    s = charge_stop(self.body.battery, back, opt_to, known_to, st_to_v)
+                    s = charge_stop(self.body.battery, back, self._without_bad(opt_to), known_to, st_to_v)
                     if s is None:
                         return self._refuse(task, "no_path", "no station reachable on the sensed map", need=need,
                                             home=home)
@@ -381,6 +382,7 @@ class TaskExecutor:
     def _reset_task(self) -> None:
         self.stop = self.via = None
         self.task_charges = self.task_failures = self.task_steps = 0
+        self.task_bad_stations = set()
         self.leg = None
         self.return_path = []
 
@@ -437,16 +439,27 @@ class TaskExecutor:
         """A failed attempt: walk home over cells seen free; the next attempt starts from the victim's station."""
         self.safe_returns += 1
         self.task_failures += 1
+        heading = self._leg_target(task)
         if self.leg is not None:
             self.legs.append(self.leg)
             self.leg = None
         self.stop = self.via = None  # the next attempt is decided afresh at the station it comes home to
+        if heading >= self.n_victims:
+            # A station out of the tether's reach: retrying would stop at the same place. Another way, or refuse.
+            self.task_bad_stations.add(heading)
+            if heading == task:
+                refusal = self._refuse(task, "no_path", "station beyond the tether from here")
+                return refusal + self._walk_home(refusal)
         if self._count_charge(task):
             refusal = self._refuse(task, "charge_bound", f"{self.task_charges - 1} charging trips spent",
                                    need=full_battery_need(self._opt_home(self._xy(task))),
                                    home=self._safe_distance(self.body.position, fresh=True))
         else:
             refusal = []
+        return refusal + self._walk_home(refusal)
+
+    def _walk_home(self, refusal: list[RobotEvent]) -> list[RobotEvent]:
+        """Start walking the shortest way home over cells seen free."""
         blocked = self.known.not_known_free()
         best = None
         for s in self._station_rows_ids():
@@ -457,11 +470,11 @@ class TaskExecutor:
             # No way home over seen cells (only before the first station): head for the nearest one by estimate.
             if self.queue and not refusal:
                 self.stop = self._nearest_station_by_estimate()
-            return refusal
+            return []
         self.return_path = best.path[1:]
         if not self.return_path:  # standing on a station already
-            return [*refusal, self._charge(self._at_station() or 0, 0.0, reason="safe return")]
-        return refusal + self._follow_return_path()
+            return [self._charge(self._at_station() or 0, 0.0, reason="safe return")]
+        return self._follow_return_path()
 
     def _follow_return_path(self) -> list[RobotEvent]:
         nxt = self.return_path.pop(0)
@@ -501,10 +514,19 @@ class TaskExecutor:
             self._target_fields[target] = cached
         return cached[1]
 
+    def _without_bad(self, per_station: np.ndarray) -> np.ndarray:
+        out = np.array(per_station, dtype=np.float64)
+        for s in self.task_bad_stations:
+            out[s - self.n_victims] = np.inf
+        return out
+
     def _station_matrix(self) -> np.ndarray:
         """Optimistic path lengths between every pair of stations on the known map."""
         rows = self._station_rows()
-        return np.stack([self._target_field(s)[rows] for s in self._station_rows_ids()])
+        matrix = np.stack([self._target_field(s)[rows] for s in self._station_rows_ids()])
+        for s in self.task_bad_stations:  # no hop into a station the tether did not reach
+            matrix[:, s - self.n_victims] = np.inf
+        return matrix
 
     def _opt_home(self, pos: tuple[int, int]) -> float:
         if self._opt_field is None or self._opt_version != self.known.version:

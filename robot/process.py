@@ -181,6 +181,7 @@ class RobotProcess(RoleProcess):
             robot_id=self.pid, seq=self.event_seq, kind=event.kind, target_id=event.target_id,
             x=event.position[0], y=event.position[1], battery=event.battery, steps=event.steps,
             path_length=event.path_length, time_s=time.monotonic() - self.started,
+            reason=event.code, need=event.need, home=event.home,
         )
         self.event_seq += 1
         if event.reason:

@@ -54,7 +54,7 @@ GOLDEN: dict[str, tuple[wire.Message, str]] = {
     "event": (
         EventMessage(robot_id=2, seq=42, kind="rescued", target_id=5, x=11, y=20, battery=70.25, steps=130,
                      path_length=9.0, time_s=12.75),
-        "9c0104022a01050b14ca428c8000cc82cb4022000000000000cb4029800000000000",
+        "9f0104022a01050b14ca428c8000cc82cb4022000000000000cb402980000000000000ca00000000cb0000000000000000",
     ),
     "knowledge": (
         KnowledgeMessage(robot_id=2, seq=43, width=48, height=40, obstacles=[[3, 4], [4, 4], [5, 6]], free=[[3, 5]]),

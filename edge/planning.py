@@ -1,0 +1,128 @@
+"""From victim orders to the routes robots will walk: the AP's side of the shared energy rule.
+
+An allocator (MHDQN or a baseline) decides which robot takes which victims, in which order. This
+module turns that into the sequences the AP dispatches: the charging stops the shared rule
+(`common.energy`) makes each robot take are written in, victims no full battery can reach are set
+apart with their proof, and victims a robot cannot take (it refused them, or no chain of station
+hops gets it there) go, by cheapest insertion, to a robot that can. The estimate of each route
+includes its station visits, so a plan's estimate is what the robots will walk when the map holds
+no surprise.
+
+Pure logic, no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.energy import expand_route, insert_cheapest, reach_proof, reachable_from_full
+from edge.allocation.base import MatrixCost
+
+
+@dataclass(frozen=True)
+class RobotPlanState:
+    """What the AP knows of a robot when it plans: where it is and how far its known way home may be."""
+
+    robot_id: int
+    position: tuple[int, int]
+    battery: float
+    back: float = math.inf  # an upper bound of its known way home (inf: it has not charged yet)
+    last_station: int | None = None  # target id of the station it last charged at
+
+
+@dataclass
+class FleetPlan:
+    """Routes per robot id, with their estimates and what could not be placed."""
+
+    sequences: dict[int, list[int]] = field(default_factory=dict)
+    travel: dict[int, float] = field(default_factory=dict)
+    charges: int = 0
+    beyond_reach: dict[int, dict] = field(default_factory=dict)  # victim -> proof
+    unplaced: list[int] = field(default_factory=list)  # victims no allowed robot can take now
+
+    @property
+    def total_travel(self) -> float:
+        return float(sum(self.travel.values()))
+
+    def tasks_per_robot(self, n_victims: int) -> dict[int, int]:
+        return {r: sum(1 for t in s if t < n_victims) for r, s in self.sequences.items()}
+
+
+def knowledge_distances(grid: np.ndarray, targets: np.ndarray, robots: list[RobotPlanState]) -> np.ndarray:
+    """Path lengths on a knowledge map (1 = known obstacle, the rest taken as free): one row per target id,
+    then one per robot in `robots` order; one column per target id."""
+    points = np.concatenate([np.asarray(targets, dtype=np.int64).reshape(-1, 2),
+                             np.array([r.position for r in robots], dtype=np.int64).reshape(-1, 2)])
+    return MatrixCost.from_grid(grid, points).matrix[:, : len(targets)]
+
+
+def plan_routes(orders: dict[int, list[int]], extra: list[int], robots: list[RobotPlanState], dist: np.ndarray,
+                n_victims: int, forbidden: dict[int, set[int]] | None = None,
+                knowledge: str = "AP knowledge map") -> FleetPlan:
+    """Expand every robot's victim order into its route and place the victims that need a new robot.
+
+    `orders` maps robot id to its victims in order (stations are ignored: the rule places them);
+    `extra` are victims to insert where they cost least; `forbidden` maps a victim to the robots that
+    may not take it. `dist` comes from `knowledge_distances` with the same `robots` order.
+    """
+    forbidden = forbidden or {}
+    n_targets = dist.shape[1]
+    work: list[list[int]] = []
+    pending = [v for v in dict.fromkeys(extra) if v < n_victims]
+    seen = set(pending)
+    for r in robots:
+        order = []
+        for v in orders.get(r.robot_id, []):
+            if v >= n_victims or v in seen:
+                continue
+            seen.add(v)
+            (pending if r.robot_id in forbidden.get(v, set()) else order).append(v)
+        work.append(order)
+    plan = FleetPlan()
+    home = dist[:n_targets, n_victims:].min(axis=1) if n_targets > n_victims else np.full(n_targets, np.inf)
+    for v in list(pending):
+        if not reachable_from_full(float(home[v])):
+            pending.remove(v)
+            plan.beyond_reach[v] = _proof(v, dist, n_victims, knowledge)
+    rows = [n_targets + k for k in range(len(robots))]
+    batteries = [r.battery for r in robots]
+    backs = [r.back for r in robots]
+    lasts = [r.last_station for r in robots]
+    # Expand once to find what each robot cannot do (no chain of station hops), then place those elsewhere.
+    for k, order in enumerate(work):
+        route = expand_route(order, dist, rows[k], batteries[k], n_victims, backs[k], lasts[k])
+        for v in route.beyond_reach:
+            order.remove(v)
+            plan.beyond_reach[v] = _proof(v, dist, n_victims, knowledge)
+        for v in route.out_of_hops:
+            order.remove(v)
+            pending.append(v)
+            forbidden = {**forbidden, v: forbidden.get(v, set()) | {robots[k].robot_id}}
+    for v in pending:
+        allowed = [robots[k].robot_id not in forbidden.get(v, set()) for k in range(len(robots))]
+        placed = insert_cheapest(work, v, dist, rows, batteries, n_victims, backs, lasts, allowed)
+        if placed is None:
+            plan.unplaced.append(v)
+            continue
+        route = expand_route(work[placed], dist, rows[placed], batteries[placed], n_victims, backs[placed],
+                             lasts[placed])
+        if v in route.out_of_hops:  # cheapest for travel, yet out of that robot's hops: nobody else was allowed
+            work[placed].remove(v)
+            plan.unplaced.append(v)
+    for k, r in enumerate(robots):
+        route = expand_route(work[k], dist, rows[k], batteries[k], n_victims, backs[k], lasts[k])
+        plan.sequences[r.robot_id] = route.sequence
+        plan.travel[r.robot_id] = route.travel
+        plan.charges += route.charges
+    return plan
+
+
+def _proof(victim: int, dist: np.ndarray, n_victims: int, knowledge: str) -> dict:
+    n_targets = dist.shape[1]
+    st = dist[victim, n_victims:n_targets]
+    nearest = n_victims + int(np.argmin(st)) if len(st) else None
+    return reach_proof(victim, float(st.min()) if len(st) else math.inf, nearest,
+                       f"{knowledge} (unknown cells free: a lower bound of the true distances)")
