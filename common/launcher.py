@@ -90,6 +90,7 @@ class Launcher:
         self.started = time.monotonic()
         self.faults: list[dict[str, Any]] = []
         self.router_restarting = False
+        self.last_progress = time.monotonic()  # the last new rescue (or the start): the stall watch
 
     # ----------------------------------------------------------------- processes
 
@@ -135,7 +136,7 @@ class Launcher:
 
     def open(self) -> None:
         """Start the router and every role, and the launcher's own session."""
-        self.started = time.monotonic()
+        self.started = self.last_progress = time.monotonic()
         self.start()
         self._connect(self.endpoint)
 
@@ -212,7 +213,7 @@ class Launcher:
 
     def attach(self, endpoint: str) -> None:
         """Follow a mission whose processes run elsewhere (started by hand, compose, Kubernetes)."""
-        self.started = time.monotonic()
+        self.started = self.last_progress = time.monotonic()
         self.endpoint = endpoint
         self._connect(endpoint)
 
@@ -265,6 +266,10 @@ class Launcher:
                 if self.complete is not None:
                     self.stop_reason = f"mission complete: {self.complete.reason}"
                     return
+                if now - self.last_progress > self.cfg.stall_s and len(self.rescued) < self.cfg.victims:
+                    self.stop_reason = self._stall_reason(now - self.last_progress)
+                    log.warning("mission %s", self.stop_reason)
+                    return
                 if now >= deadline:
                     self.stop_reason = f"timeout after {self.cfg.timeout_s:.0f} s"
                     log.warning("mission timed out after %.0f s", self.cfg.timeout_s)
@@ -280,6 +285,18 @@ class Launcher:
             if display:
                 display.close()
 
+    def _stall_reason(self, quiet_s: float) -> str:
+        """'stalled: …' naming the victims left and every robot's last state."""
+        left = [v for v in range(self.cfg.victims) if v not in self.rescued]
+        robots = []
+        for rid in range(self.cfg.robots):
+            st = self.status.get(rid)
+            robots.append(f"robot {rid} never reported" if st is None else
+                          f"robot {rid} {st.state.name} at ({st.x},{st.y}) battery {st.battery:.0f} "
+                          f"plan v{st.allocation_version} task {st.task_index}")
+        return (f"stalled: no rescue for {quiet_s:.0f} s (stall_s {self.cfg.stall_s:.0f}); victims left "
+                f"{left[:20]}{' …' if len(left) > 20 else ''}; " + "; ".join(robots))
+
     def _drain(self, bus: ZenohBus, wait: float) -> None:
         try:
             item = bus.inbox.get(timeout=wait)
@@ -292,15 +309,21 @@ class Launcher:
                     self.metrics[(msg.role, int(msg.role_id))] = msg.counters
                 elif isinstance(msg, wire.StatusMessage):
                     self.status[msg.robot_id] = msg
-                    self.rescued.update(int(v) for v in msg.rescued)
+                    self._note_rescues(int(v) for v in msg.rescued)
                 elif isinstance(msg, wire.EventMessage) and msg.kind.name == "rescued":
-                    self.rescued.add(int(msg.target_id))
+                    self._note_rescues([int(msg.target_id)])
                 elif isinstance(msg, wire.ControlMessage) and msg.kind.name == "mission_complete":
                     self.complete = msg
             try:
                 item = bus.inbox.get_nowait()
             except queue.Empty:
                 return
+
+    def _note_rescues(self, victims: Any) -> None:
+        before = len(self.rescued)
+        self.rescued.update(v for v in victims if 0 <= v < self.cfg.victims)
+        if len(self.rescued) > before:
+            self.last_progress = time.monotonic()
 
     def _collect(self, bus: ZenohBus) -> None:
         """Ask every role to stop and wait for every role's metrics (or the deadline)."""

@@ -11,9 +11,10 @@ from typing import Any
 import numpy as np
 
 from common.config import MissionConfig
+from common.energy import reach_proof
 from common.errors import BjotError
 from common.meter import check_balance, merge
-from common.world import World
+from common.world import World, distance_field
 from robot.pathfinding import astar
 
 
@@ -125,9 +126,40 @@ def build_report(cfg: MissionConfig, world: World, metrics: dict[tuple[str, int]
         "robots": [{"id": int(m["id"]), **{k: v for k, v in m["counters"].items() if k != "legs"}} for m in robots],
     }
     report["joint"] = joint_summary(lead_c.get("joint"), robots)
+    report["mission"].update(mission_outcome(world, lead_c, robots, rescued_truth, allocation))
     if extra:
         report.update(extra)
     return report
+
+
+def mission_outcome(world: World, lead: dict[str, Any], robots: list[dict[str, Any]], rescued: list[int],
+                    allocation: dict[str, Any]) -> dict[str, Any]:
+    """What the mission promised, checked on the true map: every victim within reach rescued, every give-up
+    with a proof the true map confirms, walked travel against the plan's estimate, legs reached."""
+    station_field = distance_field(world.grid, [tuple(map(int, s)) for s in world.stations])
+    given_up = {}
+    for key, reason in (lead.get("given_up") or {}).items():
+        v = int(key)
+        if v in rescued:
+            continue
+        true = reach_proof(v, float(station_field[int(world.victims[v][1]), int(world.victims[v][0])]), None,
+                           "true map")
+        given_up[str(v)] = {"reason": reason, "proof": (lead.get("given_up_proofs") or {}).get(key),
+                            "true_map": true, "refuted": bool(true["reachable"])}
+    lost = [v for v in range(len(world.victims)) if v not in set(rescued) and
+            (str(v) not in given_up or given_up[str(v)]["refuted"])]
+    legs = [g for m in robots for g in m["counters"].get("legs", [])]
+    estimate = allocation.get("estimated_travel")
+    walked = allocation.get("total_travel", 0.0)
+    charges = sum(int(m["counters"].get("charges", 0)) for m in robots)
+    return {
+        "given_up": given_up,
+        "victims_lost": lost,  # not rescued, and no proof (or the true map refutes it): the promise broken
+        "walked_over_planned": round(walked / estimate, 4) if estimate else None,
+        "legs_reached": round(sum(bool(g.get("reached")) for g in legs) / len(legs), 4) if legs else None,
+        "charges": charges, "charges_per_rescue": round(charges / len(rescued), 3) if rescued else None,
+        "refusals": lead.get("refusals", []), "taken_back": lead.get("taken_back", []),
+    }
 
 
 def joint_summary(joint: dict[str, Any] | None, robot_metrics: list[dict[str, Any]]) -> dict[str, Any] | None:
