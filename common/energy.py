@@ -36,6 +36,9 @@ RESCUE_BUDGET = RESCUE_COST_MAX
 #: Energy kept beyond every need: the last move's cost and float slack.
 RESERVE = 4.0
 _EPS = 1e-9
+#: Stations reached over unknown cells are planned with this slack on their estimate: a hop whose unknown cells
+#: turn out blocked cannot be retried into new ground (the tether stops at the same place), so plan it with room.
+HOP_SLACK = 1.2
 
 
 def victim_leg_need(to_victim: float, back: float) -> float:
@@ -77,7 +80,7 @@ def charge_stop(battery: float, back: float, to_station: np.ndarray, known_to_st
 
     A station is within reach over a way already known (`known_to_station`, inf where none is known)
     when the battery covers that way, or over unknown cells (`to_station`, the optimistic distance)
-    when it covers the tether there and back. Among those, the one with the shortest detour to the
+    when it covers the tether there and back, with `HOP_SLACK`. Among those, the one with the shortest detour to the
     victim from which the victim then fits a full battery; else the shortest detour. A robot that
     knows no way home (`back` infinite) takes the shortest detour over every station (it has nothing
     better); None only when no station has a path at all.
@@ -89,7 +92,8 @@ def charge_stop(battery: float, back: float, to_station: np.ndarray, known_to_st
         return None
     detour = to_station + station_to_victim
     if math.isfinite(back):
-        reach_now = (known + RESERVE <= battery + _EPS) | (back + 2.0 * to_station + RESERVE <= battery + _EPS)
+        reach_now = (known + RESERVE <= battery + _EPS) | (
+            back + 2.0 * HOP_SLACK * to_station + RESERVE <= battery + _EPS)
     else:
         reach_now = np.isfinite(to_station)
     fits_after = 2.0 * station_to_victim + RESCUE_BUDGET + RESERVE <= FULL_ENERGY + _EPS
@@ -99,11 +103,6 @@ def charge_stop(battery: float, back: float, to_station: np.ndarray, known_to_st
     # Nothing within the tether (cannot happen while the robot keeps to the hard rule): the known way home.
     finite = np.isfinite(known)
     return int(np.argmin(np.where(finite, known, np.inf))) if finite.any() else None
-
-
-#: Hops between stations are planned with this slack on their estimate: a hop whose unknown cells turn out
-#: blocked cannot be retried into new ground (the tether stops at the same place), so plan it with room.
-HOP_SLACK = 1.2
 
 
 def hop_fits(distance: float) -> bool:

@@ -150,16 +150,37 @@ def mission_outcome(world: World, lead: dict[str, Any], robots: list[dict[str, A
             (str(v) not in given_up or given_up[str(v)]["refuted"])]
     legs = [g for m in robots for g in m["counters"].get("legs", [])]
     estimate = allocation.get("estimated_travel")
+    true_cost = _first_plan_on_true_map(world, allocation.get("plans") or [])
     walked = allocation.get("total_travel", 0.0)
     charges = sum(int(m["counters"].get("charges", 0)) for m in robots)
     return {
         "given_up": given_up,
         "victims_lost": lost,  # not rescued, and no proof (or the true map refutes it): the promise broken
         "walked_over_planned": round(walked / estimate, 4) if estimate else None,
+        # The same routes costed on the true map: what is left is execution, not the AP's blind estimate.
+        "first_plan_on_true_map": round(true_cost, 3) if true_cost else None,
+        "walked_over_planned_true_map": round(walked / true_cost, 4) if true_cost else None,
         "legs_reached": round(sum(bool(g.get("reached")) for g in legs) / len(legs), 4) if legs else None,
         "charges": charges, "charges_per_rescue": round(charges / len(rescued), 3) if rescued else None,
         "refusals": lead.get("refusals", []), "taken_back": lead.get("taken_back", []),
     }
+
+
+def _first_plan_on_true_map(world: World, plans: list[dict[str, Any]]) -> float | None:
+    """The first plan's routes (charging stops included) as path lengths on the true map, from the robot starts."""
+    if not plans or "sequences" not in plans[0] or plans[0].get("algorithm") == "regroup":
+        return None
+    targets = world.targets()
+    fields: dict[int, np.ndarray] = {}
+    total = 0.0
+    for rid, seq in plans[0]["sequences"].items():
+        pos = tuple(map(int, world.robot_starts[int(rid)]))
+        for t in seq:
+            if t not in fields:
+                fields[t] = distance_field(world.grid, [tuple(map(int, targets[t]))])
+            total += float(fields[t][pos[1], pos[0]])
+            pos = tuple(map(int, targets[t]))
+    return total if np.isfinite(total) else None
 
 
 def joint_summary(joint: dict[str, Any] | None, robot_metrics: list[dict[str, Any]]) -> dict[str, Any] | None:

@@ -142,6 +142,7 @@ class APProcess(RoleProcess):
         self.taken_back: set[int] = set()  # robots whose tasks were taken back (lost, dry, watchdog) in this plan
         self.progress: dict[int, tuple[float, tuple[int, int, int], float]] = {}  # robot -> (since, key, best dist)
         self.watchdog_events: list[dict[str, Any]] = []
+        self._next_no_robot_log = 0.0
 
     @property
     def is_lead(self) -> bool:
@@ -442,7 +443,11 @@ class APProcess(RoleProcess):
         n_v = len(self.poi.victims)
         robot_ids = self._planning_robots()
         if not robot_ids:
-            log.error("AP %d: no robot can take tasks", self.pid)
+            now = time.monotonic()
+            if now >= self._next_no_robot_log:  # asked again every tick: say it now and then
+                self._next_no_robot_log = now + 5.0
+                log.error("AP %d: no robot can take tasks (none alive and able among %s)", self.pid,
+                          sorted(self.status))
             return
         remaining = self.state.remaining()
         open_ = set(remaining)

@@ -209,6 +209,9 @@ class TaskExecutor:
         if self.return_path:
             return self._follow_return_path()
         task = self.queue[0]
+        if self.leg is None and self._planned_stop_not_needed():
+            self._pop_task()  # the rescues cost less than budgeted, or the way home is shorter than the AP knew
+            return []
         goal_id = self._leg_target(task)
         if self.leg is None or self.leg.target_id != goal_id:
             events = self._begin(task)
@@ -226,6 +229,17 @@ class TaskExecutor:
         if not self._move_is_safe(action, heading_to_station=goal_id >= self.n_victims):
             return self._start_return(task)
         return self._move(action, goal)
+
+    def _planned_stop_not_needed(self) -> bool:
+        """A station in the plan before a victim that the robot can set out for from here without it."""
+        if len(self.queue) < 2 or self.queue[0] < self.n_victims or self.queue[1] >= self.n_victims:
+            return False
+        if self.stop is not None or self.via is not None or self.task_failures:
+            return False
+        victim = self.queue[1]
+        pos = self.body.position
+        to_v = float(self._target_field(victim)[pos[1], pos[0]])
+        return self.body.battery >= victim_leg_need(to_v, self._safe_distance(pos, fresh=True)) + 1e-9
 
     def _leg_target(self, task: int) -> int:
         if self.stop is not None:

@@ -55,7 +55,8 @@ def test_robot_that_never_returns_has_its_tasks_reallocated(tmp_path):
     la = launcher_for(tmp_path)
     try:
         la.open()
-        assert la.wait_until(lambda: len(la.rescued) >= 2, 60)
+        # Killed as soon as it has its first plan, so its victims are surely still to do.
+        assert la.wait_until(lambda: 2 in la.status and la.status[2].allocation_version >= 1, 60)
         la.kill("robot", 2)
         report = la.finish(watch=True)
     finally:
@@ -65,6 +66,8 @@ def test_robot_that_never_returns_has_its_tasks_reallocated(tmp_path):
           f"{ms['victims_total']} plans={len(report['allocation']['plans'])} wall={ms['wall_s']}s")
     assert ms["completed"], (ms["victims_missed"], report["stop_reason"])
     assert len(report["allocation"]["plans"]) >= 2, "the lost robot's victims needed a new allocation"
+    assert any(t["robot"] == 2 and t["why"] == "lost" for t in ms["taken_back"]), ms["taken_back"]
+    assert all(2 not in p["robots"] for p in report["allocation"]["plans"][1:]), "a dead robot was planned"
 
 
 def test_killed_ap_group_taken_over(tmp_path):

@@ -116,6 +116,8 @@ class FakeFleet:
             session.declare_subscriber(f"{self.root}/robot/*/tasks", self._on_tasks),
             session.declare_subscriber(f"{self.root}/metrics/ap/0", self._on_metrics),
             session.liveliness().declare_subscriber(f"{self.root}/alive/**", self._on_presence),
+            # Robots are alive as real ones are (liveliness tokens): the AP plans only for robots alive.
+            *(session.liveliness().declare_token(f"{self.root}/alive/robot/{r}") for r in range(ROBOTS)),
         ]
 
     def _on_tasks(self, sample: zenoh.Sample) -> None:
