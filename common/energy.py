@@ -183,7 +183,10 @@ def expand_route(victims_in_order: list[int], dist: np.ndarray, start_row: int, 
             if s is not None:
                 sid = n_victims + s
                 if sid != row:
-                    route.travel += float(dist[row, sid])
+                    opt = float(dist[row, sid])
+                    # Where the tether over unknown cells does not fit, the robot walks back the way it came.
+                    fits_unknown = back + 2.0 * HOP_SLACK * opt + RESERVE <= b + _EPS
+                    route.travel += opt if fits_unknown or not math.isfinite(back) else max(opt, back)
                     route.sequence.append(sid)
                 route.charges += 1
                 row, b, back, last_station = sid, FULL_ENERGY, 0.0, sid

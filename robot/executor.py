@@ -33,6 +33,7 @@ import numpy as np
 
 from common.config import RobotConfig
 from common.energy import (
+    HOP_SLACK,
     RESCUE_BUDGET,
     RESERVE,
     charge_stop,
@@ -154,6 +155,7 @@ class TaskExecutor:
         self._leg_budget = 0
         self._fallback_path: list[tuple[int, int]] = []
         self._pathfinder_chose = False
+        self._walk_reason = "safe return"
         self._sequence_reported = True
         # Distance fields: `_safe` over cells seen free (stale values only overestimate: cells only ever become
         # known free); `_opt` over known obstacles (unknown = free), recomputed when an obstacle is learnt.
@@ -287,6 +289,8 @@ class TaskExecutor:
         goal_id = self._leg_target(task)
         if self.body.position == self._xy(goal_id):
             return self._at_goal(goal_id, task)
+        if goal_id >= self.n_victims and self._walk_known_way(goal_id):
+            return self._follow_return_path()
         self._start_leg(goal_id)
         return None
 
@@ -505,9 +509,32 @@ class TaskExecutor:
             return []
         station = self._at_station()
         assert station is not None
-        if station == self.via:
+        if station == self.stop:
+            self.stop = None
+        elif station == self.via:
             self.via = None
-        return [self._charge(station, 0.0, reason="safe return")]
+        elif self.queue and self.queue[0] == station:
+            self._pop_task()
+        reason, self._walk_reason = self._walk_reason, "safe return"
+        return [self._charge(station, 0.0, reason=reason)]
+
+    def _walk_known_way(self, station: int) -> bool:
+        """For a station the tether over unknown cells does not fit: walk there over cells seen free, if the
+        battery covers that way (the plan's 'back the way it came'). True when such a walk was started."""
+        pos = self.body.position
+        back = self._safe_distance(pos, fresh=True)
+        opt = float(self._target_field(station)[pos[1], pos[0]])
+        if not math.isfinite(back) or back + 2.0 * HOP_SLACK * opt + RESERVE <= self.body.battery:
+            return False  # no known way yet, or the optimistic way fits: the pathfinder walks it
+        known = astar(self.known.not_known_free(), pos, self._xy(station))
+        if not known.found or known.length + RESERVE > self.body.battery + 1e-9:
+            return False
+        self.return_path = known.path[1:]
+        self._walk_reason = "known way"
+        # A leg like any other (over seen cells and paid for before it starts, it is walked to the end).
+        self.legs.append(Leg(station, pos, self._xy(station), len(self.return_path), known.length, True,
+                             station != (self.queue[0] if self.queue else -1)))
+        return True
 
     # ----------------------------------------------------------------- distances on the known map
 
