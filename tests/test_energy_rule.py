@@ -1,0 +1,176 @@
+"""The shared energy rule (common.energy), the AP's route planning with it (edge.planning), and the robot's
+side of it (robot.executor): every reachable victim rescued, never dry, refusals only with reasons, bounded."""
+
+import math
+
+import numpy as np
+import pytest
+
+from common.config import RobotConfig
+from common.energy import (
+    RESCUE_BUDGET,
+    RESERVE,
+    charge_stop,
+    expand_route,
+    full_battery_need,
+    hop_fits,
+    reachable_from_full,
+    station_hops,
+    victim_leg_need,
+)
+from common.world import FULL_ENERGY, MAP_KINDS, World, generate_map, place_pois
+from edge.allocation import AllocationProblem, make_allocator
+from edge.planning import RobotPlanState, knowledge_distances, plan_routes
+from robot.body import RobotBody
+from robot.executor import TaskExecutor
+from robot.pathfinding import AStarReplanPathfinder
+
+
+def test_the_tether_rule_in_numbers():
+    assert victim_leg_need(10.0, 5.0) == 5.0 + 20.0 + RESCUE_BUDGET + RESERVE
+    assert math.isinf(victim_leg_need(10.0, math.inf)), "no known way home: go to a station first"
+    assert reachable_from_full(38.0) and not reachable_from_full(38.1)  # 2 * 38 + 20 + 4 = 100
+    assert full_battery_need(30.0) == 84.0
+    assert hop_fits(40.0) and not hop_fits(41.0)
+
+
+def test_charge_stop_prefers_a_reachable_station_the_victim_fits_from():
+    # Three stations: 0 unreachable now, 1 reachable but the victim is too far from it, 2 reachable and fits.
+    to_station = np.array([10.0, 12.0, 15.0])
+    known = np.full(3, np.inf)
+    to_victim = np.array([5.0, 45.0, 20.0])
+    s = charge_stop(battery=60.0, back=5.0, to_station=np.array([30.0, 12.0, 15.0]), known_to_station=known,
+                    station_to_victim=to_victim)
+    assert s == 2
+    # Nothing within the tether over unknown cells: the known way home.
+    s = charge_stop(battery=30.0, back=25.0, to_station=to_station, known_to_station=np.array([np.inf, 25.0, np.inf]),
+                    station_to_victim=to_victim)
+    assert s == 1
+
+
+def test_station_hops_chain_to_a_station_the_victim_fits_from():
+    d = np.array([[0, 35, 70], [35, 0, 35], [70, 35, 0]], dtype=float)
+    assert station_hops(d, np.array([60.0, 50.0, 10.0]), 0) == [1, 2]
+    assert station_hops(d, np.array([10.0, 50.0, 60.0]), 0) == []
+    far = np.array([[0, 60], [60, 0]], dtype=float)
+    assert station_hops(far, np.array([60.0, 10.0]), 0) is None
+
+
+def _world(kind: str, seed: int, size: int = 40, victims: int = 24, robots: int = 4) -> World:
+    return place_pois(generate_map(kind, size, seed), victims, robots, robots, seed)
+
+
+def test_expand_route_starts_at_a_station_and_keeps_every_leg_within_the_tether():
+    world = _world("rubble", 3)
+    targets = world.targets()
+    states = [RobotPlanState(r, tuple(map(int, world.robot_starts[r])), FULL_ENERGY) for r in range(4)]
+    dist = knowledge_distances(np.zeros_like(world.grid), targets, states)
+    v = len(world.victims)
+    route = expand_route(list(range(v)), dist, len(targets), FULL_ENERGY, v)
+    assert route.sequence[0] >= v, "a robot that never charged goes to a station first"
+    assert sorted(t for t in route.sequence if t < v) == list(range(v))
+    # Replay the route: the battery never falls below the tether back to the last station.
+    b, back, row = FULL_ENERGY, math.inf, len(targets)
+    for t in route.sequence:
+        if t >= v:
+            b, back, row = FULL_ENERGY, 0.0, t
+            continue
+        assert b + 1e-9 >= victim_leg_need(dist[row, t], back)
+        b -= dist[row, t] + RESCUE_BUDGET
+        back += dist[row, t]
+        row = t
+    assert route.travel == pytest.approx(sum(dist[a if i else len(targets), b_]
+                                             for i, (a, b_) in enumerate(zip([len(targets), *route.sequence],
+                                                                             route.sequence, strict=False))))
+
+
+def test_plan_routes_gives_up_only_with_a_proof_and_never_offers_a_refuser():
+    grid = np.zeros((60, 60), dtype=np.uint8)
+    world = World(grid, victims=np.array([[5, 5], [8, 8], [58, 58]]), stations=np.array([[2, 2], [12, 2]]),
+                  robot_starts=np.array([[3, 3], [10, 3]]), seed=0)
+    states = [RobotPlanState(0, (3, 3), 100.0, back=1.0, last_station=3),
+              RobotPlanState(1, (10, 3), 100.0, back=2.0, last_station=4)]
+    dist = knowledge_distances(grid, world.targets(), states)
+    plan = plan_routes({0: [0, 1, 2]}, [], states, dist, 3, forbidden={1: {0}})
+    assert set(plan.beyond_reach) == {2}, "victim 2 lies ~79 cells from every station: beyond a full battery"
+    proof = plan.beyond_reach[2]
+    assert not proof["reachable"] and proof["need_from_full"] > FULL_ENERGY
+    assert 1 in plan.sequences[1] and 1 not in plan.sequences[0], "robot 0 refused victim 1: robot 1 takes it"
+    assert 0 in plan.sequences[0]
+    plan = plan_routes({0: [0, 1]}, [], states, dist, 3, forbidden={1: {0, 1}})
+    assert plan.unplaced == [1], "nobody may take it: unplaced, not dropped"
+
+
+def _walk(ex: TaskExecutor, limit: int = 200_000) -> list:
+    events = []
+    for _ in range(limit):
+        if not ex.busy:
+            return events
+        events += ex.step()
+    raise AssertionError("executor did not finish")
+
+
+@pytest.mark.parametrize("kind", MAP_KINDS)
+@pytest.mark.parametrize("seed", [11, 12, 13])
+def test_every_planned_victim_is_rescued_and_no_robot_runs_dry(kind, seed):
+    """The property, over map kinds and seeds: a blind AP plan (no obstacle known), walked by robots that
+    sense only their 8 cells, rescues every victim, never runs a battery dry, and refuses nothing."""
+    world = _world(kind, seed)
+    v = len(world.victims)
+    problem = AllocationProblem(world.robot_starts.astype(float), np.full(4, 100.0), world.victims, world.stations,
+                                np.zeros(v, bool))
+    allocation = make_allocator("greedy").allocate(problem)
+    states = [RobotPlanState(r, tuple(map(int, world.robot_starts[r])), FULL_ENERGY) for r in range(4)]
+    dist = knowledge_distances(np.zeros_like(world.grid), world.targets(), states)
+    plan = plan_routes({r: list(s) for r, s in enumerate(allocation.sequences)}, [], states, dist, v)
+    assert not plan.beyond_reach and not plan.unplaced
+    rescued = []
+    for r in range(4):
+        body = RobotBody(world, r)
+        ex = TaskExecutor(body, AStarReplanPathfinder(world.width, world.height), world.targets(), v, RobotConfig())
+        ex.assign(plan.sequences[r], 1)
+        events = _walk(ex)
+        assert not ex.out_of_energy
+        assert [e for e in events if e.kind == "unreachable" and e.target_id < v] == []
+        assert all(e.battery >= 0 for e in events)
+        rescued += ex.rescued
+    assert sorted(rescued) == list(range(v))
+
+
+def test_a_victim_beyond_reach_is_refused_with_its_proof():
+    grid = np.zeros((70, 70), dtype=np.uint8)
+    world = World(grid, victims=np.array([[4, 4], [66, 66]]), stations=np.array([[2, 2]]),
+                  robot_starts=np.array([[3, 2]]), seed=0)
+    ex = TaskExecutor(RobotBody(world, 0), AStarReplanPathfinder(70, 70), world.targets(), 2, RobotConfig())
+    ex.assign([2, 0, 1], 1)
+    events = _walk(ex)
+    refusal = next(e for e in events if e.kind == "unreachable")
+    assert refusal.target_id == 1 and refusal.code == "beyond_reach"
+    assert refusal.need > FULL_ENERGY and refusal.home == pytest.approx(64 * math.sqrt(2), abs=1e-2)
+    assert ex.rescued == [0] and not ex.out_of_energy
+
+
+def test_a_walled_in_victim_is_refused_within_the_bounds():
+    grid = np.zeros((20, 20), dtype=np.uint8)
+    grid[6:11, 6] = grid[6:11, 10] = grid[6, 6:11] = grid[10, 6:11] = 1  # a closed box around (8, 8)
+    world = World(grid, victims=np.array([[8, 8], [2, 5]]), stations=np.array([[2, 2]]),
+                  robot_starts=np.array([[3, 3]]), seed=0)
+    ex = TaskExecutor(RobotBody(world, 0), AStarReplanPathfinder(20, 20), world.targets(), 2,
+                      RobotConfig(max_charges_per_task=3))
+    ex.assign([2, 0, 1], 1)
+    events = _walk(ex, limit=20_000)
+    refusal = next(e for e in events if e.kind == "unreachable")
+    assert refusal.target_id == 0 and refusal.code in ("no_path", "charge_bound", "step_bound")
+    assert ex.rescued == [1] and not ex.out_of_energy
+
+
+def test_a_new_plan_with_the_same_first_task_keeps_the_walk_going():
+    world = _world("random", 2, size=24, victims=4, robots=1)
+    ex = TaskExecutor(RobotBody(world, 0), AStarReplanPathfinder(24, 24), world.targets(), 4, RobotConfig())
+    station = 4
+    ex.assign([station, 0, 1], 1)
+    for _ in range(3):
+        ex.step()
+    leg = ex.leg
+    assert ex.assign([station, 1, 0], 2)
+    assert ex.leg is leg and ex.queue == [station, 1, 0]
