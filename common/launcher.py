@@ -295,7 +295,7 @@ class Launcher:
                           f"robot {rid} {st.state.name} at ({st.x},{st.y}) battery {st.battery:.0f} "
                           f"plan v{st.allocation_version} task {st.task_index}")
         return (f"stalled: no rescue for {quiet_s:.0f} s (stall_s {self.cfg.stall_s:.0f}); victims left "
-                f"{left[:20]}{' …' if len(left) > 20 else ''}; " + "; ".join(robots))
+                f"{left[:20]}{' ...' if len(left) > 20 else ''}; " + "; ".join(robots))
 
     def _drain(self, bus: ZenohBus, wait: float) -> None:
         try:
@@ -329,7 +329,7 @@ class Launcher:
         """Ask every role to stop and wait for every role's metrics (or the deadline)."""
         expected = {(c.role, c.id) for c in self.children} if self.children else self.expected_roles()
         stop = wire.ControlMessage(kind="stop", victims_rescued=len(self.rescued), victims_total=self.cfg.victims,
-                                   reason=self.stop_reason or "stop")
+                                   reason=(self.stop_reason or "stop")[:200])
         end = time.monotonic() + METRICS_DEADLINE_S
         next_stop = 0.0
         while time.monotonic() < end:

@@ -105,3 +105,14 @@ def test_ten_second_outage_on_every_wireless_link(tmp_path):
         la.shutdown()
     assert_complete_once(report)
     assert report["bytes"]["by_link"]["wireless"]["dropped_by_reason"]["outage"] > 0
+
+
+def test_a_mission_that_cannot_progress_ends_as_stalled_with_its_report(tmp_path):
+    # Robots that take 3 s per move rescue nothing within stall_s: the mission must end, not run on.
+    la = launcher_for(tmp_path, "robot.step_delay_s=3.0", "stall_s=12", "timeout_s=120")
+    report = la.run()
+    reason = report["stop_reason"]
+    assert reason.startswith("stalled: no rescue for"), reason
+    assert "victims left [" in reason and "robot 0 " in reason, reason
+    assert report["mission"]["wall_s"] < 60
+    assert (tmp_path / "run" / "report.json").exists()
