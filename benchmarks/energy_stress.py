@@ -1,24 +1,29 @@
-"""Energy rules under stress: many robot tours on generated maps, no Zenoh; prints JSON.
+"""Energy rule under stress: many robot tours on generated maps, no Zenoh; prints JSON.
 
-Each tour: a greedy allocation (b_re 20 %) over 64 victims for 8 robots, every robot walking its
-sequence with the chosen pathfinder. Counts robots out of energy (the rule says: never), targets
-given up (and why), and victims rescued.
+Each tour: a greedy allocation over the victims, turned into routes by the AP's own planning
+(`edge.planning.plan_routes`, the shared energy rule, charging stops included) on a *blind*
+knowledge map (no obstacle known, as at a mission's first plan) or, with `--ap-map world`, on the
+true map; then every robot walks its route with the chosen pathfinder, sensing only its 8 cells.
+Counts robots out of energy (the rule says: never), refusals by reason, victims rescued, safe
+returns, legs reached, and walked travel against the plan's estimate (per robot; median and total).
 
-    python benchmarks/energy_stress.py --seeds 6 [--pathfinder astar-replan|ccq|ccq-memory]
+    python benchmarks/energy_stress.py --seeds 6 [--pathfinder astar-replan|ccq|ccq-memory] [--ap-map world]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import time
 from collections import Counter
 
 import numpy as np
 
 from common.config import RobotConfig
-from common.world import MAP_KINDS, generate_map, place_pois
+from common.world import FULL_ENERGY, MAP_KINDS, generate_map, place_pois
 from edge.allocation import AllocationProblem, make_allocator
+from edge.planning import RobotPlanState, knowledge_distances, plan_routes
 from robot.body import RobotBody
 from robot.executor import TaskExecutor
 from robot.process import make_robot_pathfinder
@@ -27,37 +32,66 @@ from robot.process import make_robot_pathfinder
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=6)
+    ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--pathfinder", default="astar-replan")
-    ap.add_argument("--robots", type=int, default=8)
-    ap.add_argument("--victims", type=int, default=64)
+    ap.add_argument("--robots", type=int, default=6)
+    ap.add_argument("--victims", type=int, default=48)
+    ap.add_argument("--size", type=int, default=48)
+    ap.add_argument("--ap-map", choices=("blind", "world"), default="blind")
     args = ap.parse_args()
     t0 = time.monotonic()
-    tours = out_of_energy = rescued = planned = 0
-    reasons: Counter[str] = Counter()
-    for seed in range(args.seeds):
+    n = Counter()
+    codes: Counter[str] = Counter()
+    ratios = []
+    for seed in range(args.first_seed, args.first_seed + args.seeds):
         for kind in MAP_KINDS:
-            size = 64 if seed % 2 else 48
-            world = place_pois(generate_map(kind, size, seed), args.victims, args.robots, args.robots, seed)
-            problem = AllocationProblem(world.robot_starts.astype(float), np.full(args.robots, 100.0), world.victims,
-                                        world.stations, np.zeros(args.victims, bool), b_re=0.2)
+            world = place_pois(generate_map(kind, args.size, seed), args.victims, args.robots, args.robots, seed)
+            v = args.victims
+            problem = AllocationProblem(world.robot_starts.astype(float), np.full(args.robots, FULL_ENERGY),
+                                        world.victims, world.stations, np.zeros(v, bool))
             allocation = make_allocator("greedy").allocate(problem)
+            states = [RobotPlanState(r, tuple(map(int, world.robot_starts[r])), FULL_ENERGY)
+                      for r in range(args.robots)]
+            known = world.grid if args.ap_map == "world" else np.zeros_like(world.grid)
+            dist = knowledge_distances(known, world.targets(), states)
+            orders = {r: list(s) for r, s in enumerate(allocation.sequences)}
+            missing = sorted(set(range(v)) - {t for s in orders.values() for t in s})  # as the AP: insert them
+            plan = plan_routes(orders, missing, states, dist, v)
+            n["given_up_by_plan"] += len(plan.beyond_reach)
+            n["unplaced"] += len(plan.unplaced)
             for r in range(args.robots):
-                pf = make_robot_pathfinder(args.pathfinder, size, size, seed * 100 + r)
-                ex = TaskExecutor(RobotBody(world, r), pf, world.targets(), args.victims, RobotConfig())
-                ex.assign(allocation.sequences[r], 1)
-                planned += sum(1 for t in allocation.sequences[r] if t < args.victims)
-                for _ in range(50_000):
+                pf = make_robot_pathfinder(args.pathfinder, args.size, args.size, seed * 100 + r)
+                ex = TaskExecutor(RobotBody(world, r), pf, world.targets(), v, RobotConfig())
+                ex.assign(plan.sequences[r], 1)
+                for _ in range(200_000):
                     if not ex.busy:
                         break
                     for event in ex.step():
-                        if event.kind == "unreachable":
-                            reasons[event.reason] += 1
-                tours += 1
-                rescued += len(ex.rescued)
-                out_of_energy += int(ex.out_of_energy)
-    print(json.dumps({"pathfinder": args.pathfinder, "tours": tours, "robots_out_of_energy": out_of_energy,
-                      "victims_planned": planned, "victims_rescued": rescued, "given_up": dict(reasons),
-                      "wall_s": round(time.monotonic() - t0, 1)}, indent=2))
+                        if event.kind == "unreachable" and event.target_id < v:
+                            codes[event.code] += 1
+                n["tours"] += 1
+                n["planned"] += sum(1 for t in plan.sequences[r] if t < v)
+                n["rescued"] += len(ex.rescued)
+                n["out_of_energy"] += int(ex.out_of_energy)
+                n["safe_returns"] += ex.safe_returns
+                n["charges"] += ex.charges
+                n["legs"] += len(ex.legs)
+                n["legs_reached"] += sum(g.reached for g in ex.legs)
+                n["walked"] += ex.body.distance
+                n["estimated"] += plan.travel[r]
+                n["unfinished"] += int(ex.busy)
+                if plan.travel[r]:
+                    ratios.append(ex.body.distance / plan.travel[r])
+    print(json.dumps({
+        "pathfinder": args.pathfinder, "ap_map": args.ap_map, "tours": n["tours"],
+        "robots_out_of_energy": n["out_of_energy"], "victims_planned": n["planned"],
+        "victims_rescued": n["rescued"], "given_up_by_plan": n["given_up_by_plan"], "unplaced": n["unplaced"],
+        "refusals": dict(codes), "unfinished": n["unfinished"],
+        "safe_returns": n["safe_returns"], "charges": n["charges"],
+        "legs_reached": round(n["legs_reached"] / max(1, n["legs"]), 4),
+        "walked_over_planned_median": round(statistics.median(ratios), 4) if ratios else None,
+        "walked_over_planned_total": round(n["walked"] / max(1e-9, n["estimated"]), 4),
+        "wall_s": round(time.monotonic() - t0, 1)}, indent=2))
 
 
 if __name__ == "__main__":

@@ -118,6 +118,62 @@ def chunk_byte_length(manifest: ModelManifest, index: int) -> int:
     return min(manifest.chunk_size, manifest.total_bytes - index * manifest.chunk_size)
 
 
+def chunk_weights(manifest: ModelManifest, index: int, payload: bytes) -> np.ndarray:
+    """The float32 weights a data chunk's payload decodes to (as `decode_blob` decodes them in the blob)."""
+    start, stop = chunk_weight_range(manifest, index)
+    raw = np.frombuffer(payload, dtype=_WIRE_DTYPE[manifest.codec]).astype(np.float32)
+    if raw.size != stop - start:
+        raise ValueError(f"chunk {index}: {raw.size} weights, its range holds {stop - start}")
+    if manifest.codec == Codec.int8:
+        scales = np.empty(raw.size, dtype=np.float32)
+        for lo, hi, _, scale in _tensor_segments(manifest, start, stop):
+            scales[lo - start : hi - start] = scale
+        with np.errstate(over="ignore"):
+            return raw * scales
+    return raw
+
+
+def _tensor_segments(manifest: ModelManifest, start: int, stop: int) -> Iterable[tuple[int, int, str, float]]:
+    """(lo, hi, dtype, int8 scale or 1.0) of each tensor's part of the flattened weights [start, stop)."""
+    pos = 0
+    scales = manifest.scales if manifest.codec == Codec.int8 else ()
+    for i, t in enumerate(manifest.tensors):
+        n = math.prod(t.shape)
+        lo, hi = max(pos, start), min(pos + n, stop)
+        if lo < hi:
+            yield lo, hi, t.dtype, float(scales[i]) if len(scales) else 1.0
+        pos += n
+        if pos >= stop:
+            return
+
+
+def weights_finite(manifest: ModelManifest, values: np.ndarray, start: int = 0) -> bool:
+    """Whether flattened weights `values` (weight indices start, start + 1, ...) stay finite as the recovered
+    model holds them: as float32 (what a blob decodes to) and then as each tensor's dtype (float16 overflows
+    past 65,504).
+
+    A model that was sent always does (`encode_model` refuses non-finite tensors and fp16 overflow), so a
+    weight that does not is damage, never a weight: a data chunk that decodes to one is not kept
+    (`ChunkOutcome.bad_value`, also for a chunk FEC rebuilds), and a peer or fallback vector holding one is
+    not used at all by `recover`."""
+    v = np.asarray(values).reshape(-1)
+    with np.errstate(over="ignore", invalid="ignore"):
+        v32 = v.astype(np.float32)
+        if not np.all(np.isfinite(v32)):
+            return False
+        for lo, hi, dtype, _ in _tensor_segments(manifest, start, start + v.size):
+            if np.finfo(dtype).max < np.finfo(np.float32).max and not np.all(
+                np.isfinite(v32[lo - start : hi - start].astype(dtype))
+            ):
+                return False
+    return True
+
+
+def chunk_finite(manifest: ModelManifest, index: int, payload: bytes) -> bool:
+    """Whether data chunk `index`'s payload decodes to weights that are finite in the model (`weights_finite`)."""
+    return weights_finite(manifest, chunk_weights(manifest, index, payload), chunk_weight_range(manifest, index)[0])
+
+
 def _quantise(tensors: Mapping[str, np.ndarray], codec: Codec) -> tuple[list[TensorSpec], np.ndarray, bytes]:
     specs, scales, parts = [], [], []
     for name, value in tensors.items():
@@ -130,7 +186,9 @@ def _quantise(tensors: Mapping[str, np.ndarray], codec: Codec) -> tuple[list[Ten
         flat = arr.astype(np.float32).reshape(-1)
         if codec == Codec.int8:
             peak = float(np.max(np.abs(flat))) if flat.size else 0.0
-            scale = np.float32(peak / INT8_LEVELS) if peak > 0 else np.float32(1.0)
+            # A subnormal peak / 127 can round to 0 in float32: the smallest positive scale then (scales are > 0).
+            tiny = float(np.finfo(np.float32).smallest_subnormal)
+            scale = np.float32(max(peak / INT8_LEVELS, tiny)) if peak > 0 else np.float32(1.0)
             scales.append(scale)
             parts.append(np.clip(np.rint(flat / scale), -INT8_LEVELS, INT8_LEVELS).astype(np.int8).tobytes())
         else:
@@ -206,6 +264,7 @@ class ChunkOutcome(StrEnum):
     buffer_full = "buffer_full"
     out_of_range = "out_of_range"
     bad_length = "bad_length"
+    bad_value = "bad_value"  # a CRC-valid data chunk whose weights decode to NaN/inf: no sender makes one, not kept
     stale = "stale"  # an older model version of this robot
     newer = "newer"  # a newer model version: the caller should open a new assembler
     unknown_robot = "unknown_robot"
@@ -287,6 +346,10 @@ class ModelAssembler:
             return self._count(ChunkOutcome.out_of_range)
         if len(chunk.payload) != chunk_byte_length(m, index):
             return self._count(ChunkOutcome.bad_length)
+        if not chunk.is_parity and not chunk_finite(m, index, chunk.payload):
+            # A forgery or a buggy sender (the CRC only catches accidents): a held copy is kept, the index is
+            # otherwise still missing and is retransmitted or rebuilt like a lost one.
+            return self._count(ChunkOutcome.bad_value)
         store = self.parity if chunk.is_parity else self.data
         if index in store:
             if store[index] == chunk.payload:
@@ -409,11 +472,14 @@ def _fec_fill(assembler: ModelAssembler, missing: set[int]) -> dict[int, bytes]:
     return rebuilt
 
 
-def _usable(vectors: Sequence[np.ndarray] | None, n: int) -> list[np.ndarray]:
+def _usable(vectors: Sequence[np.ndarray] | None, manifest: ModelManifest) -> list[np.ndarray]:
+    """The peer (or fallback) vectors recover may use. A vector of the wrong length, or holding any weight that
+    is not finite in the model (`weights_finite`: NaN, inf, or past float32 / a float16 tensor's range), is a
+    broken model: it is ignored as a whole, for every chunk, and not counted in `peers_used`."""
     out = []
     for v in vectors or ():
         arr = np.asarray(v, dtype=np.float64).reshape(-1)
-        if arr.shape == (n,) and np.all(np.isfinite(arr)):
+        if arr.shape == (manifest.n_elements,) and weights_finite(manifest, arr):
             out.append(arr)
     return out
 
@@ -439,8 +505,8 @@ def recover(
     missing = set(assembler.missing())
     report.lost = len(missing)
     approx: dict[int, np.ndarray] = {}  # chunk index -> filled float weights of its range
-    peer_vectors = _usable(peers, m.n_elements)
-    fallback_vectors = _usable([fallback] if fallback is not None else None, m.n_elements)
+    peer_vectors = _usable(peers, m)
+    fallback_vectors = _usable([fallback] if fallback is not None else None, m)
 
     def mark(index: int, method: str) -> None:
         missing.discard(index)
@@ -476,6 +542,9 @@ def recover(
                 mark(i, method)
         elif method == "fec" and m.fec_k:
             for i, payload in _fec_fill(assembler, missing).items():
+                if not chunk_finite(m, i, payload):
+                    assembler.counts[ChunkOutcome.bad_value.value] += 1  # rebuilt from a forged block: still lost
+                    continue
                 assembler.data[i] = payload
                 mark(i, method)
         elif method in ("peer_mean", "fallback"):

@@ -120,7 +120,6 @@ class RobotConfig(Strict):
     step_delay_s: float = Field(0.005, ge=0.0, description="real time per move, to pace a mission")
     status_period_s: float = Field(0.5, gt=0.0)
     max_steps_per_target: int = Field(2000, ge=1)
-    reserve_factor: float = Field(1.5, ge=1.0, description="energy reserve on estimated station distance")
     max_charges_per_task: int = Field(8, ge=1, description="charging trips for one victim before the robot refuses it")
     fine_tune: bool = True
 

@@ -222,16 +222,20 @@ def route_cost(victims_in_order: list[int], dist: np.ndarray, start_row: int, ba
 def insert_cheapest(orders: list[list[int]], victim: int, dist: np.ndarray, start_rows: list[int],
                     batteries: list[float], n_victims: int, backs: list[float], last_stations: list[int | None],
                     allowed: list[bool] | None = None) -> int | None:
-    """Insert `victim` where it adds the least estimated travel (charging stops included); returns the robot
-    index it went to, or None when no robot is allowed to take it. `orders` is changed in place."""
+    """Insert `victim` where it adds the least estimated travel (charging stops included) without leaving any
+    victim of that route out of its station hops; returns the robot index it went to, or None when no robot
+    may take it there. `orders` is changed in place."""
     best: tuple[float, int, int] | None = None
     for r, order in enumerate(orders):
         if allowed is not None and not allowed[r]:
             continue
-        base = route_cost(order, dist, start_rows[r], batteries[r], n_victims, backs[r], last_stations[r])
+        base = expand_route(order, dist, start_rows[r], batteries[r], n_victims, backs[r], last_stations[r])
         for k in range(len(order) + 1):
-            trial = order[:k] + [victim] + order[k:]
-            added = route_cost(trial, dist, start_rows[r], batteries[r], n_victims, backs[r], last_stations[r]) - base
+            trial = expand_route(order[:k] + [victim] + order[k:], dist, start_rows[r], batteries[r], n_victims,
+                                 backs[r], last_stations[r])
+            if len(trial.out_of_hops) > len(base.out_of_hops):
+                continue
+            added = trial.travel - base.travel
             if best is None or added < best[0] - _EPS:
                 best = (added, r, k)
     if best is None:

@@ -103,17 +103,11 @@ def plan_routes(orders: dict[int, list[int]], extra: list[int], robots: list[Rob
             forbidden = {**forbidden, v: forbidden.get(v, set()) | {robots[k].robot_id}}
     for v in pending:
         allowed = [robots[k].robot_id not in forbidden.get(v, set()) for k in range(len(robots))]
-        placed = insert_cheapest(work, v, dist, rows, batteries, n_victims, backs, lasts, allowed)
-        if placed is None:
-            plan.unplaced.append(v)
-            continue
-        route = expand_route(work[placed], dist, rows[placed], batteries[placed], n_victims, backs[placed],
-                             lasts[placed])
-        if v in route.out_of_hops:  # cheapest for travel, yet out of that robot's hops: nobody else was allowed
-            work[placed].remove(v)
+        if insert_cheapest(work, v, dist, rows, batteries, n_victims, backs, lasts, allowed) is None:
             plan.unplaced.append(v)
     for k, r in enumerate(robots):
         route = expand_route(work[k], dist, rows[k], batteries[k], n_victims, backs[k], lasts[k])
+        plan.unplaced.extend(route.out_of_hops)  # never dropped in silence
         plan.sequences[r.robot_id] = route.sequence
         plan.travel[r.robot_id] = route.travel
         plan.charges += route.charges
