@@ -1,0 +1,57 @@
+"""A thin slice of benchmarks/mission_matrix.py: a few short whole missions through the script's own functions.
+
+Small size on a 32x32 map, greedy allocation, A*-replan robots, seeds 1 and 2, no fault and robot 0 killed as
+soon as it first reports (timed by a condition on the launcher's view, not a sleep). Every mission must complete
+with every victim rescued exactly once and no stall.
+"""
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "mission_matrix.py"
+_spec = importlib.util.spec_from_file_location("mission_matrix", _PATH)
+mm = importlib.util.module_from_spec(_spec)
+sys.modules["mission_matrix"] = mm  # dataclasses look their module up by name
+_spec.loader.exec_module(mm)
+
+FAST = ["allocation.algorithm=greedy", "robot.pathfinder=astar-replan", "world.size=32", "robot_lost_s=6"]
+
+
+def test_seed_and_name_parsing():
+    assert mm.parse_seeds("3") == [1, 2, 3]
+    assert mm.parse_seeds("1,5") == [1, 5]
+    # canonical order: default runs first so outage10 can calibrate on it
+    assert mm.parse_names("outage10,default", mm.CONDITIONS, "conditions") == ["default", "outage10"]
+    with pytest.raises(SystemExit):
+        mm.parse_names("nope", mm.CONDITIONS, "conditions")
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+def test_small_missions_default_and_early_robot_kill(tmp_path):
+    rows = mm.run_matrix(["small"], [1, 2], ["default", "kill_robot_early"], tmp_path, FAST, timeout_s=150.0,
+                         progress=lambda r: print(mm.progress_line(r)))
+    mm.write_outputs(tmp_path, rows, {"test": True})
+    print("\n" + mm.markdown(rows))
+    assert len(rows) == 4
+    for r in rows:
+        what = (r["size"], r["condition"], r["seed"])
+        assert "error" not in r, (what, r.get("error"))
+        assert r["completed"], (what, r["given_up_reasons"], r["victims_lost"], r["stop_reason"])
+        assert r["rescued_exactly_once"] and r["duplicates_in_robot_lists"] == 0, what
+        assert not r["stalled"] and not r["timed_out"], (what, r["stop_reason"])
+        assert r["victims_rescued"] == r["victims_total"] == 16, what
+        assert r["first_move_s"] is not None and r["walked_over_planned"] is not None, what
+        assert r["ok"], what
+    for r in rows:
+        if r["condition"] == "kill_robot_early":
+            assert [f["fault"] for f in r["faults"]] == ["kill robot 0"], r["faults"]
+            assert r["robots_unreported"] == [0], r["robots_unreported"]
+    saved = json.loads((tmp_path / "matrix.json").read_text())
+    assert saved["aggregate"]["missions"] == 4 and saved["aggregate"]["completed_fraction"] == 1.0
+    assert mm.failures(rows) == []
+    assert (tmp_path / "matrix.csv").read_text().count("\n") == 5
