@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 import os
 import queue
+import shutil
 import signal
 import socket
 import subprocess
@@ -278,6 +279,9 @@ class Launcher:
                 if dead and all(c.proc.poll() is not None for c in self.children if c.role == "robot"):
                     self.stop_reason = "every robot exited"
                     return
+                if dead and all(c.proc.poll() is not None for c in self.children if c.role == "ap"):
+                    self.stop_reason = "every AP exited"
+                    return
                 if self.router and self.router.proc.poll() is not None and not self.router_restarting:
                     self.stop_reason = f"the router exited with code {self.router.proc.returncode}"
                     return
@@ -392,6 +396,8 @@ def prepare_run(cfg: MissionConfig, run_dir: Path | None = None) -> tuple[Missio
     run_dir = (run_dir or default_run_dir(cfg)).resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
     build_world(cfg)  # a bad map or an infeasible PoI placement fails here, before any process starts
+    # A reused folder: robots of this mission must not resume bodies of an earlier one.
+    shutil.rmtree(run_dir / "state", ignore_errors=True)
     cfg = cfg.model_copy(update={"output_dir": str(run_dir), "clock_origin_unix": time.time() + 1.0})
     save_config(cfg, run_dir)
     return cfg, run_dir

@@ -87,7 +87,7 @@ def build_report(cfg: MissionConfig, world: World, metrics: dict[tuple[str, int]
                           "host": m["host"] if m else p.get("host", "localhost"), "reported": m is not None,
                           "exit_code": p.get("exit_code")})
     bytes_section = merge([m["bytes"] for m in metrics.values()])
-    plans = lead_c.get("plans", [])
+    plans = merged_plans(aps)
     first_plan = plans[0] if plans else {}
     tasks_per_robot = [0] * cfg.robots
     for m in robots:
@@ -130,6 +130,19 @@ def build_report(cfg: MissionConfig, world: World, metrics: dict[tuple[str, int]
     if extra:
         report.update(extra)
     return report
+
+
+def merged_plans(aps: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Every plan version any AP made or adopted, by version: the maker's own record wins (it has the estimate),
+    so the report keeps a plan even when its maker died or another AP leads at the end."""
+    by_version: dict[int, dict[str, Any]] = {}
+    for ap in aps:
+        c = ap["counters"]
+        for p in [*c.get("plans", []), *c.get("adopted_plans", [])]:
+            old = by_version.get(int(p["version"]))
+            if old is None or (old.get("adopted") and not p.get("adopted")):
+                by_version[int(p["version"])] = p
+    return [by_version[v] for v in sorted(by_version)]
 
 
 def mission_outcome(world: World, lead: dict[str, Any], robots: list[dict[str, Any]], rescued: list[int],

@@ -33,6 +33,8 @@ log = logging.getLogger("bjot.ap")
 
 RESEND_AFTER_S = 1.5
 PLAN_REPEAT_S = 2.0
+#: Once every robot alive has reported, the first plan waits this long for robots still starting.
+JOIN_GRACE_S = 10.0
 #: Refusal codes that carry a proof that no robot can do the victim (the robot's known map is a lower bound).
 PROOF_CODES = ("beyond_reach",)
 
@@ -143,6 +145,7 @@ class APProcess(RoleProcess):
         self.progress: dict[int, tuple[float, tuple[int, int, int], float]] = {}  # robot -> (since, key, best dist)
         self.watchdog_events: list[dict[str, Any]] = []
         self._next_no_robot_log = 0.0
+        self.adopted: list[dict[str, Any]] = []  # plans other APs made, as this AP received them
 
     @property
     def is_lead(self) -> bool:
@@ -186,6 +189,12 @@ class APProcess(RoleProcess):
             if self.plan is None or (msg.allocation_version, -msg.ap_id) > (self.plan.allocation_version,
                                                                               -self.plan.ap_id):
                 self._adopt_plan(msg)
+                if msg.ap_id != self.pid and not any(p["version"] == msg.allocation_version for p in self.plans):
+                    # Another AP's plan: kept here too, so the report has it whichever AP leads at the end.
+                    self.adopted.append({"version": msg.allocation_version, "algorithm": msg.algorithm,
+                                         "by_ap": msg.ap_id, "adopted": True,
+                                         "sequences": {str(r): [int(t) for t in msg.sequence(r)]
+                                                       for r in range(len(msg.groups)) if len(msg.sequence(r))}})
 
     def _presence(self, p: Presence) -> None:
         alive = self.alive_aps if p.role == "ap" else self.alive_robots if p.role == "robot" else None
@@ -207,7 +216,12 @@ class APProcess(RoleProcess):
         return 0.0 if t is None else now - t
 
     def _robot_lost(self, rid: int, now: float) -> bool:
-        return self._gone_for("robot", rid, now) > self.cfg.robot_lost_s
+        """A robot without a liveliness token for `robot_lost_s`: since its token vanished, or, for one this AP
+        never saw alive (it died before this AP started), since this AP started."""
+        if rid in self.alive_robots:
+            return False
+        since = self.gone_since.get(("robot", rid), self.started_at)
+        return now - since > self.cfg.robot_lost_s
 
     def _check_lost_aps(self, now: float) -> None:
         """Hand the robots of an AP gone past its grace time to the APs still alive (lead only)."""
@@ -295,6 +309,11 @@ class APProcess(RoleProcess):
         if self.plan is None:
             joined = len(self.status) >= self.cfg.robots
             waited = self.first_status_at is not None and now - self.first_status_at >= self.cfg.join_timeout_s
+            # A robot that died before reporting need not cost the whole join timeout: once every robot alive has
+            # reported, a short grace for late starters is enough.
+            alive_reported = bool(self.alive_robots) and self.alive_robots <= set(self.status)
+            waited = waited or (alive_reported and self.first_status_at is not None
+                                and now - self.first_status_at >= min(self.cfg.join_timeout_s, JOIN_GRACE_S))
             if joined or waited:
                 self._make_plan(reason="first plan")
             return
@@ -651,6 +670,7 @@ class APProcess(RoleProcess):
             "refusals": self.state.refusals,
             "taken_back": self.watchdog_events,
             "plans": self.plans,
+            "adopted_plans": self.adopted,
             "completed": self.completed_at is not None,
             "robots_seen": sorted(self.status),
             "robots_out_of_energy": sorted(r for r, s in self.status.items() if s.state.name == "out_of_energy"),

@@ -308,7 +308,7 @@ class TaskExecutor:
         assert self.leg is not None
         pos = self.body.position
         self._pathfinder_chose = False
-        if self.leg.steps < self._leg_budget:
+        if self.leg.steps < self._leg_budget and self._slack_for_policy():
             action = self.pathfinder.next_action(pos, self.body.sense(), self.body.battery)
             if action is not None and self._free(pos, action):
                 self._pathfinder_chose = True
@@ -325,6 +325,20 @@ class TaskExecutor:
         nxt = self._fallback_path[1]
         self._fallback_path = self._fallback_path[1:]
         return action_between(pos, nxt)
+
+    def _slack_for_policy(self) -> bool:
+        """Whether the learned policy may still choose the next move of a victim leg: while the tether to the
+        victim keeps room for one more move that leads nowhere (a move costs at most √2 and can add √2 to the way
+        there and back, and to the way home: 4·√2). Below that, A* walks the optimistic shortest path, on which
+        the rescue is still allowed when the map holds no surprise."""
+        assert self.leg is not None
+        target = self.leg.target_id
+        if target >= self.n_victims:
+            return True
+        pos = self.body.position
+        back = self._safe_distance(pos, fresh=False)
+        to_v = float(self._target_field(target)[pos[1], pos[0]])
+        return self.body.battery - victim_leg_need(to_v, back) >= 4.0 * math.sqrt(2.0)
 
     def _free(self, pos: tuple[int, int], action: int) -> bool:
         dx, dy = MOVES[action]
