@@ -14,8 +14,8 @@ from common.config import MissionConfig
 from common.energy import reach_proof
 from common.errors import BjotError
 from common.meter import check_balance, merge
+from common.pathfinding import astar
 from common.world import World, distance_field
-from robot.pathfinding import astar
 
 
 def path_quality(world: World, robot_metrics: list[dict[str, Any]]) -> dict[str, Any]:

@@ -88,7 +88,7 @@ class MapPaths:
         if a == b:
             return 0.0, 0, True
         if self.pathfinder == "astar":
-            from robot.pathfinding import astar
+            from common.pathfinding import astar
 
             res = astar(self.grid, a, b)
             return (res.length, len(res.path) - 1, True) if res.found else (math.inf, 0, False)

@@ -23,9 +23,9 @@ from typing import Any
 
 import numpy as np
 
+from common.pathfinding import astar
 from common.world import FULL_ENERGY, euclidean
 from edge.allocation import Allocation, AllocationProblem, MatrixCost, check_feasible, sequence_cost
-from robot.pathfinding import astar
 
 #: rollout(weights, grid, start, goal, battery, max_steps) -> (cells, length, reached)
 Rollout = Callable[[Mapping[str, np.ndarray], np.ndarray, tuple[int, int], tuple[int, int], float, int],

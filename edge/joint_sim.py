@@ -57,6 +57,7 @@ from common.chunks import (
 )
 from common.config import LossConfig, RobotConfig
 from common.netem import BernoulliLoss, LossModel, make_loss_model
+from common.pathfinding import astar
 from common.wire import ModelChunk, ModelManifest
 from common.world import FULL_ENERGY, World
 from edge.allocation import Allocation, AllocationProblem, Allocator, make_allocator, problem_from_world
@@ -71,7 +72,6 @@ from robot.ccq_pathfinder import (
     rollout_path,
 )
 from robot.executor import TaskExecutor
-from robot.pathfinding import astar
 
 log = logging.getLogger("bjot.joint_sim")
 

@@ -163,7 +163,7 @@ def _sample_pair(grid: np.ndarray, rng: np.random.Generator, max_dist: float) ->
 
 def make_tasks(n: int, seed: int, map_size: int = 24, max_dist: float = 24.0) -> list[Task]:
     """Held-out start/goal pairs on generated maps (seeds no fine-tuning uses), with their A* lengths."""
-    from robot.pathfinding import astar
+    from common.pathfinding import astar
 
     rng = np.random.default_rng([seed, 0x7A5C])
     tasks = []

@@ -42,9 +42,10 @@ from common.energy import (
     station_hops,
     victim_leg_need,
 )
+from common.pathfinding import action_between, astar
 from common.world import FULL_ENERGY, MOVE_COSTS, MOVES, distance_field
 from robot.body import OutOfEnergy, RobotBody
-from robot.pathfinding import Pathfinder, action_between, astar
+from robot.pathfinding import Pathfinder
 
 #: Refusal reason codes (on the wire in EventMessage.reason).
 REFUSAL_REASONS = ("none", "beyond_reach", "charge_bound", "step_bound", "no_path")

@@ -1,6 +1,6 @@
 """Classical pathfinders, with the same move rule and costs as the rest of bjot (see common.world).
 
-- `astar`: A* on the full map (optimal, octile heuristic): the reference for path ratios.
+- `astar` lives in common.pathfinding: A* on the full map, the reference for path ratios.
 - `AStarReplanner`: map-free A* that plans on what the robot has sensed, unknown cells taken
   as free, and replans when a sensed obstacle blocks its plan (D* Lite-like behaviour, plain
   A* per replan). It is a robot pathfinder: it sees the world only through `common.world.sense`.
@@ -8,66 +8,13 @@
 
 from __future__ import annotations
 
-import heapq
 from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
 
-from common.world import MOVE_COSTS, MOVES, octile
-
-
-@dataclass
-class PathResult:
-    """A path from start to goal (inclusive), its length, and how many cells the search expanded."""
-
-    path: list[tuple[int, int]]
-    length: float
-    expanded: int
-
-    @property
-    def found(self) -> bool:
-        return bool(self.path)
-
-
-def astar(
-    grid: np.ndarray, start: tuple[int, int], goal: tuple[int, int], unknown_free: np.ndarray | None = None
-) -> PathResult:
-    """Optimal 8-connected path on `grid` (1 = obstacle); empty path if unreachable."""
-    h, w = grid.shape
-    start, goal = (int(start[0]), int(start[1])), (int(goal[0]), int(goal[1]))
-    if grid[goal[1], goal[0]] or grid[start[1], start[0]]:
-        return PathResult([], float("inf"), 0)
-    g = {start: 0.0}
-    parent: dict[tuple[int, int], tuple[int, int]] = {}
-    heap = [(octile(start, goal), 0.0, start)]
-    closed: set[tuple[int, int]] = set()
-    while heap:
-        _, gc, cur = heapq.heappop(heap)
-        if cur in closed:
-            continue
-        closed.add(cur)
-        if cur == goal:
-            path = [cur]
-            while path[-1] in parent:
-                path.append(parent[path[-1]])
-            return PathResult(path[::-1], gc, len(closed))
-        x, y = cur
-        for k, (dx, dy) in enumerate(MOVES):
-            nx, ny = x + dx, y + dy
-            if 0 <= nx < w and 0 <= ny < h and not grid[ny, nx]:
-                nxt = (nx, ny)
-                ng = gc + MOVE_COSTS[k]
-                if ng < g.get(nxt, float("inf")):
-                    g[nxt] = ng
-                    parent[nxt] = cur
-                    heapq.heappush(heap, (ng + octile(nxt, goal), ng, nxt))
-    return PathResult([], float("inf"), len(closed))
-
-
-def action_between(a: tuple[int, int], b: tuple[int, int]) -> int:
-    """The move index that goes from cell a to the neighbouring cell b."""
-    return MOVES.index((b[0] - a[0], b[1] - a[1]))
+from common.pathfinding import action_between, astar
+from common.world import MOVES
 
 
 @dataclass

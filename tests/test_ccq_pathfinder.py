@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from common.errors import ConfigError
+from common.pathfinding import astar
 from common.world import MOVES, MOVES_ARRAY, generate_map, largest_free_component
 from robot.ccq import PAPER_DIM, RELATIVE_DIM, CCQNet, LearnerConfig, ccq_state_dict_numpy, save_checkpoint
 from robot.ccq_pathfinder import (
@@ -16,7 +17,7 @@ from robot.ccq_pathfinder import (
     rollout_path,
     simulate,
 )
-from robot.pathfinding import AStarReplanPathfinder, astar
+from robot.pathfinding import AStarReplanPathfinder
 
 torch.set_num_threads(1)
 

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import torch
 
+from common.pathfinding import astar
 from common.world import MOVES_ARRAY, generate_map
 from robot.ccq import LearnerConfig, load_checkpoint
 from robot.envs import MapBank
 from robot.experiments import astar_walk, held_out_maps, make_tasks
-from robot.pathfinding import astar
 from robot.train_ccq import TrainConfig, evaluate_greedy, linear_schedule, main, make_eval_tasks, train
 
 torch.set_num_threads(1)

@@ -1,0 +1,70 @@
+"""A* on a full grid, with the move rule and costs of common.world.
+
+The reference shortest path every layer uses: the report's path ratios, the AP's knowledge-map
+costs, the robot's replanner and executor. It lives here, below every role, so none of them has to
+import another role to get it.
+"""
+
+from __future__ import annotations
+
+import heapq
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.world import MOVE_COSTS, MOVES, octile
+
+__all__ = ["PathResult", "action_between", "astar"]
+
+
+@dataclass
+class PathResult:
+    """A path from start to goal (inclusive), its length, and how many cells the search expanded."""
+
+    path: list[tuple[int, int]]
+    length: float
+    expanded: int
+
+    @property
+    def found(self) -> bool:
+        return bool(self.path)
+
+
+def astar(
+    grid: np.ndarray, start: tuple[int, int], goal: tuple[int, int], unknown_free: np.ndarray | None = None
+) -> PathResult:
+    """Optimal 8-connected path on `grid` (1 = obstacle); empty path if unreachable."""
+    h, w = grid.shape
+    start, goal = (int(start[0]), int(start[1])), (int(goal[0]), int(goal[1]))
+    if grid[goal[1], goal[0]] or grid[start[1], start[0]]:
+        return PathResult([], float("inf"), 0)
+    g = {start: 0.0}
+    parent: dict[tuple[int, int], tuple[int, int]] = {}
+    heap = [(octile(start, goal), 0.0, start)]
+    closed: set[tuple[int, int]] = set()
+    while heap:
+        _, gc, cur = heapq.heappop(heap)
+        if cur in closed:
+            continue
+        closed.add(cur)
+        if cur == goal:
+            path = [cur]
+            while path[-1] in parent:
+                path.append(parent[path[-1]])
+            return PathResult(path[::-1], gc, len(closed))
+        x, y = cur
+        for k, (dx, dy) in enumerate(MOVES):
+            nx, ny = x + dx, y + dy
+            if 0 <= nx < w and 0 <= ny < h and not grid[ny, nx]:
+                nxt = (nx, ny)
+                ng = gc + MOVE_COSTS[k]
+                if ng < g.get(nxt, float("inf")):
+                    g[nxt] = ng
+                    parent[nxt] = cur
+                    heapq.heappush(heap, (ng + octile(nxt, goal), ng, nxt))
+    return PathResult([], float("inf"), len(closed))
+
+
+def action_between(a: tuple[int, int], b: tuple[int, int]) -> int:
+    """The move index that goes from cell a to the neighbouring cell b."""
+    return MOVES.index((b[0] - a[0], b[1] - a[1]))
