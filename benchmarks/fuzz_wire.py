@@ -5,12 +5,12 @@
     .venv/bin/python benchmarks/fuzz_wire.py --seconds 600 --engine random --seed 1   # seeded mutation fuzzer
 
 An input is two routing bytes and a candidate message M = input[2:]. M goes two ways:
-1. `decode(M)`: a message (then `common.fuzzing.check_accepted`: every limit of docs/wire.md holds and it
+1. `decode(M)`: a message (then `common.testing.fuzzing.check_accepted`: every limit of docs/wire.md holds and it
    re-encodes to the same content), or `WireError`; anything else is a finding;
 2. a model upload: input[0] picks one of 8 reference uploads (codec, dtypes, chunk size, FEC vary) and the
    recovery order, input[1] the message of that upload that M replaces (the others go in decoded, through
    `add_manifest` / `add_chunk`; M through `add_bytes`); then `recover`, with retransmission, FEC, a peer
-   (`common.fuzzing.check_upload`): every input counted, only `ModelRecoveryError` raised, a hash-verified
+   (`common.testing.fuzzing.check_upload`): every input counted, only `ModelRecoveryError` raised, a hash-verified
    model bit-identical to the one sent.
 Seeds: random valid messages of every type and every message of every reference upload.
 
@@ -60,9 +60,11 @@ except ImportError:  # no atheris for this Python: the seeded mutation engine st
 _ENGINE = build_parser().parse_known_args()[0].engine if __name__ == "__main__" else "random"
 if atheris is not None and _ENGINE != "random":  # instrument bjot's own modules for coverage guidance
     with atheris.instrument_imports(include=["common.wire", "common.chunks"]):
-        from common import chunks, fuzzing, wire
+        from common import chunks, wire
+        from common.testing import fuzzing
 else:
-    from common import chunks, fuzzing, wire
+    from common import chunks, wire
+    from common.testing import fuzzing
 
 #: Numbers and quoted values, stripped from a WireError's text to count errors by reason.
 _NUMBERS = re.compile(r"-?\d+(\.\d+)?(e[+-]?\d+)?|'[^']*'|\"[^\"]*\"")

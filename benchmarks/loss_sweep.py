@@ -24,8 +24,8 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from app.launcher import run_mission  # noqa: E402
 from common.config import load_config  # noqa: E402
-from common.launcher import run_mission  # noqa: E402
 
 #: name -> --set overrides of links.wireless.loss
 PROFILES: dict[str, list[str]] = {

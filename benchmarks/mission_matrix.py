@@ -37,9 +37,9 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from app.launcher import Launcher, prepare_launcher  # noqa: E402
 from common.config import MissionConfig, load_config  # noqa: E402
 from common.errors import BjotError  # noqa: E402
-from common.launcher import Launcher, prepare_launcher  # noqa: E402
 from common.wire import WireError  # noqa: E402
 from common.world import MAX_VICTIM_STATION_DISTANCE, build_world, distance_field  # noqa: E402
 
@@ -49,7 +49,7 @@ SIZES: dict[str, list[str]] = {
     "default": ["robots=6", "victims=48", "aps=2"],
     "large": ["robots=8", "victims=120", "aps=2"],
 }
-#: The AP's reason for a victim it did not give up (common/report.py build_report).
+#: The AP's reason for a victim it did not give up (app/report.py build_report).
 NOT_GIVEN_UP = "not rescued when the mission stopped"
 FALLBACK_OUTAGE = (15.0, 25.0)
 OUTAGE_S = 10.0
@@ -361,7 +361,7 @@ def _refuted(world: Any, victims: list[int]) -> list[int]:
 
 
 def summarise(report: dict[str, Any], world: Any) -> dict[str, Any]:
-    """One matrix row from report.json (common/report.py build_report)."""
+    """One matrix row from report.json (app/report.py build_report)."""
     ms, al, paths = report["mission"], report["allocation"], report["paths"]
     n = ms["victims_total"]
     missed = {int(v): why for v, why in ms.get("victims_missed", {}).items()}

@@ -19,6 +19,7 @@ RUN pip install ${PIP_EXTRA_INDEX_URL:+--extra-index-url "$PIP_EXTRA_INDEX_URL"}
 
 WORKDIR /opt/bjot
 COPY pyproject.toml README.md ./
+COPY app ./app
 COPY common ./common
 COPY edge ./edge
 COPY robot ./robot

@@ -13,7 +13,7 @@
     deploy/netns.py list                       namespaces of bjot runs (bjot<pid>-*)
     deploy/netns.py cleanup                    delete those left by runs whose launcher died
 
-The topology and its teardown live in `common.netns` (`run_in_netns`); see docs/deploy.md.
+The topology and its teardown live in `app.netns` (`run_in_netns`); see docs/deploy.md.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run from a checkout without installing
     sys.path.insert(0, str(ROOT))
 
-from common.netns import NS_PREFIX, NodeSpec, cleanup_stale, list_namespaces, run_in_netns  # noqa: E402
+from app.netns import NS_PREFIX, NodeSpec, cleanup_stale, list_namespaces, run_in_netns  # noqa: E402
 
 PROBE = str(ROOT / "deploy" / "probe.py")
 ZENOH_BASE = ["--cfg", "scouting/multicast/enabled:false", "--cfg", "transport/shared_memory/enabled:false"]
@@ -218,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("cleanup", help="delete namespaces of dead bjot runs")
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["up"]:
-        from common.cli import main as bjot_main
+        from app.cli import main as bjot_main
 
         return bjot_main(["up", "--netns", *argv[1:]])
     args = parser.parse_args(argv)

@@ -95,6 +95,7 @@ def initial_model(cfg: MissionConfig) -> dict[str, np.ndarray] | None:
     """The shared pre-trained CCQ model every robot starts from: the last-resort fallback for lost chunks."""
     if not cfg.robot.pathfinder.startswith("ccq"):
         return None
+    # torch-only (CCQ robots): an AP of an A* mission never loads torch
     from robot.ccq import load_checkpoint
     from robot.ccq_pathfinder import DEFAULT_CHECKPOINTS
 
@@ -380,7 +381,7 @@ class APProcess(RoleProcess):
 
     def _further_train(self) -> None:
         """Path costs from the received CCQ models on the knowledge map; the allocator trained on them."""
-        from robot.ccq_pathfinder import rollout_path
+        from robot.ccq_pathfinder import rollout_path  # torch-only, as in initial_model
 
         assert self.first_problem is not None and self.first_allocation is not None and self.knowledge is not None
         if not self.received:

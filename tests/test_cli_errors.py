@@ -6,11 +6,11 @@ import sys
 import numpy as np
 import pytest
 
-from common.launcher import free_port
+from app.launcher import free_port
 
 
 def bjot(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "common.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True, text=True,
                           timeout=timeout)
 
 

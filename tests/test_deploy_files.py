@@ -17,7 +17,7 @@ from typing import Any
 import pytest
 import zenoh
 
-from common.cli import build_parser
+from app.cli import build_parser
 from common.config import load_config
 
 yaml = pytest.importorskip("yaml", reason="PyYAML is in the `test` extra: pip install -e '.[test]'")

@@ -6,8 +6,8 @@ the mission still completes with every victim rescued exactly once and no robot 
 
 import pytest
 
+from app.launcher import prepare_launcher
 from common.config import load_config
-from common.launcher import prepare_launcher
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 

@@ -1,7 +1,7 @@
 """Load: a real AP process flooded with 10x the normal status rate of 32 robots, plus malformed bytes, keeps
 bounded memory and keeps serving.
 
-A real router (`python -m common.cli router`) and one real AP (`python -m common.cli ap`) as subprocesses;
+A real router (`python -m app.cli router`) and one real AP (`python -m app.cli ap`) as subprocesses;
 this test process plays the scanner (a PoI queryable) and 32 robots. Normal load is 2 status messages per
 robot per second (robot.status_period_s = 0.5): 64 msg/s for 32 robots. The flood is 640 valid status
 messages/s plus 160 malformed messages/s for FLOOD_S seconds, then BURST_S seconds as fast as this process
@@ -27,8 +27,9 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from common import fuzzing, wire
-from common.launcher import free_port, wait_for_port
+from app.launcher import free_port, wait_for_port
+from common import wire
+from common.testing import fuzzing
 from common.zenoh_cli import ZenohOptions, open_session
 
 pytestmark = pytest.mark.integration
@@ -54,7 +55,7 @@ def rss_mb(pid: int) -> float:
 def spawn(args: list[str], log: Path) -> subprocess.Popen:
     env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
     with open(log, "wb") as out:  # a file, not a pipe: the AP logs one line per malformed message
-        return subprocess.Popen([sys.executable, "-m", "common.cli", *args], stdout=out, stderr=subprocess.STDOUT,
+        return subprocess.Popen([sys.executable, "-m", "app.cli", *args], stdout=out, stderr=subprocess.STDOUT,
                                 cwd=ROOT, env=env, start_new_session=True)
 
 

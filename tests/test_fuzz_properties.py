@@ -4,7 +4,7 @@ paths (`ModelAssembler.add_bytes` / `add_chunk` / `add_manifest`, `recover`).
 tests/test_wire.py already feeds random bytes and mutated *golden* messages to decode and checks that only
 WireError comes out; tests/test_chunks.py has hand-written hostile chunks. This file adds what they do not
 check: random valid messages of every type (not just the golden ones), and, for every mutant that still
-decodes, that it is valid (`common.fuzzing.check_accepted`: every limit of docs/wire.md, re-encodes to the
+decodes, that it is valid (`common.testing.fuzzing.check_accepted`: every limit of docs/wire.md, re-encodes to the
 same content); every prefix of every message type; huge declared lengths inside a valid envelope; inputs of
 the wrong Python type; the assembler under random and mutated uploads; and that `recover` never calls a
 model hash-verified unless it is, bit for bit, the model that was sent.
@@ -23,7 +23,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from common import fuzzing, wire
+from common import wire
 from common.chunks import (
     RECOVERY_METHODS,
     ChunkOutcome,
@@ -32,6 +32,7 @@ from common.chunks import (
     flatten_tensors,
     recover,
 )
+from common.testing import fuzzing
 from common.wire import ModelChunk, ModelManifest, WireError, decode, encode
 
 TYPES = list(wire.MESSAGE_TYPES)

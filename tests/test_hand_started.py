@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from common.launcher import free_port, wait_for_port
+from app.launcher import free_port, wait_for_port
 
 pytestmark = pytest.mark.integration
 
@@ -22,7 +22,7 @@ def test_roles_started_by_hand_complete_a_mission(tmp_path):
 
     def start(*args: str) -> subprocess.Popen:
         log = open(tmp_path / f"{args[0]}-{len(procs)}.log", "wb")
-        p = subprocess.Popen([sys.executable, "-m", "common.cli", *args], stdout=log, stderr=subprocess.STDOUT)
+        p = subprocess.Popen([sys.executable, "-m", "app.cli", *args], stdout=log, stderr=subprocess.STDOUT)
         procs.append(p)
         return p
 
@@ -33,7 +33,7 @@ def test_roles_started_by_hand_complete_a_mission(tmp_path):
         start("ap", "--id", "0", *MISSION, "--connect", endpoint)
         for rid in (0, 1):
             start("robot", "--id", str(rid), *MISSION, "--connect", endpoint)
-        out = subprocess.run([sys.executable, "-m", "common.cli", "collect", *MISSION, "--connect", endpoint,
+        out = subprocess.run([sys.executable, "-m", "app.cli", "collect", *MISSION, "--connect", endpoint,
                               "--run-dir", str(tmp_path / "run"), "--no-live"], capture_output=True, text=True,
                              timeout=120)
         assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]

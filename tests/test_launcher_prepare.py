@@ -10,8 +10,8 @@ from typing import Any
 
 import pytest
 
-import common.launcher as launcher_mod
-import common.netns as netns_mod
+import app.launcher as launcher_mod
+import app.netns as netns_mod
 from common.config import load_config
 from common.errors import InfeasibleError
 
@@ -52,7 +52,7 @@ def test_netns_mission_gets_the_same_preparation(tmp_path: Path, monkeypatch: py
     monkeypatch.setattr(netns_mod, "run_in_netns", fake_netns)
     run = tmp_path / "run"
     with pytest.raises(_Stop):
-        netns_mod.run_mission_netns(small_cfg(), run, quiet=True)
+        launcher_mod.run_mission_netns(small_cfg(), run, quiet=True)
     saved = json.loads((run / "config.json").read_text())
     children = json.loads((run / "config.netns-children.json").read_text())
     assert saved["output_dir"] == str(run.resolve()) == children["output_dir"]
@@ -66,7 +66,7 @@ def test_netns_checks_the_world_before_any_namespace(tmp_path: Path, monkeypatch
     monkeypatch.setattr(netns_mod, "run_in_netns", lambda nodes: pytest.fail("a namespace was built"))
     cfg = small_cfg().model_copy(update={"victims": 400})  # more victims than a 16 × 16 map's free cells
     with pytest.raises(InfeasibleError, match="fewer than"):
-        netns_mod.run_mission_netns(cfg, tmp_path / "run", quiet=True)
+        launcher_mod.run_mission_netns(cfg, tmp_path / "run", quiet=True)
 
 
 def test_up_netns_keeps_the_port_and_the_run_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -76,7 +76,7 @@ def test_up_netns_keeps_the_port_and_the_run_dir(tmp_path: Path, monkeypatch: py
         calls.append((run_dir, port))
         return {}
 
-    monkeypatch.setattr(netns_mod, "run_mission_netns", fake)
+    monkeypatch.setattr(launcher_mod, "run_mission_netns", fake)
     launcher_mod.run_mission(small_cfg(), run_dir=tmp_path / "r", live=False, netns=True, port=7555, quiet=True)
     launcher_mod.run_mission(small_cfg(), live=False, netns=True, quiet=True)
     assert calls == [(tmp_path / "r", 7555), (None, 0)]

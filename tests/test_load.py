@@ -2,8 +2,8 @@
 
 import pytest
 
+from app.launcher import run_mission
 from common.config import load_config
-from common.launcher import run_mission
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from app.launcher import run_mission
 from common.config import load_config
-from common.launcher import run_mission
 
 pytestmark = pytest.mark.integration
 

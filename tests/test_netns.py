@@ -18,8 +18,7 @@ from typing import Any
 
 import pytest
 
-from common.config import load_config
-from common.netns import (
+from app.netns import (
     LinkCounters,
     NetnsError,
     NetnsTopology,
@@ -30,6 +29,7 @@ from common.netns import (
     plan_netns,
     run_in_netns,
 )
+from common.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 NETNS_OK, NETNS_WHY = netns_available()
@@ -88,7 +88,7 @@ def test_bad_node_names_rejected() -> None:
 
 
 def test_netns_unavailable_without_root_says_why(monkeypatch: pytest.MonkeyPatch) -> None:
-    import common.netns as netns_mod
+    import app.netns as netns_mod
 
     monkeypatch.setattr(netns_mod.os, "geteuid", lambda: 1000)
     ok, why = netns_available()
@@ -145,7 +145,7 @@ def test_tbf_limits_zenoh_put_stream_to_rate() -> None:
 @pytest.mark.integration
 def test_netns_mission_completes_and_reports_veth_counters(tmp_path: Path) -> None:
     """`bjot up --netns`: every role in its own namespace, wireless shaped by tbf, veth counters in report.json."""
-    from common.netns import run_mission_netns
+    from app.launcher import run_mission_netns
 
     cfg = load_config(None, ["robots=3", "aps=2", "victims=10", "world.size=24", "seed=3", "timeout_s=120",
                              "join_timeout_s=20", "allocation.algorithm=greedy", "links.wireless.bandwidth_kbps=250"])

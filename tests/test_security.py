@@ -310,7 +310,7 @@ def test_zenoh_namespace_isolates_same_mission_id(tmp_path: Path) -> None:
 def test_whole_mission_completes_under_usrpwd_and_acl(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Every bjot process with its own user, the router enforcing the ACL: the rules allow all the
     framework needs (a key the rules forgot would stall the mission or lose a role's metrics)."""
-    import common.launcher as launcher_mod
+    import app.launcher as launcher_mod
     from common.config import load_config, save_config
 
     port = free_port()

@@ -7,8 +7,10 @@ gives the options a mission's config asks for.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
+from common.config import AllocationConfig
+from edge.allocation.auction import AuctionAllocator
 from edge.allocation.base import (
     Allocation,
     AllocationProblem,
@@ -23,13 +25,14 @@ from edge.allocation.base import (
     sequence_cost,
     unreachable_victims,
 )
+from edge.allocation.behavior import BehaviorAllocator
+from edge.allocation.greedy import GreedyAllocator
+from edge.allocation.nn2opt import NN2OptAllocator
+from edge.allocation.ortools_ref import ORToolsAllocator  # OR-Tools itself is imported only when it solves
 
 #: Registry names. "mhdqn" is the default in the AP process.
 ALLOCATORS: tuple[str, ...] = ("mhdqn", "dqn", "greedy", "auction", "behavior", "nn2opt", "ortools")
 DEFAULT_ALLOCATOR = "mhdqn"
-
-if TYPE_CHECKING:
-    from common.config import AllocationConfig
 
 
 def _key(name: str) -> str:
@@ -53,28 +56,19 @@ def make_allocator(name: str, **options: Any) -> Allocator:
     """Build an allocator by registry name; `options` go to its constructor. Raises ValueError if unknown."""
     key = _key(name)
     if key == "greedy":
-        from edge.allocation.greedy import GreedyAllocator
-
         return GreedyAllocator(**options)
     if key in ("mhdqn", "dqn"):
+        # torch-only: a greedy or auction AP never loads torch (and starts in a fraction of the time)
         from edge.allocation.mhdqn import DQNAllocator
 
         return DQNAllocator(multi_head=(key == "mhdqn"), **options)
     if key == "auction":
-        from edge.allocation.auction import AuctionAllocator
-
         return AuctionAllocator(**options)
     if key == "behavior":
-        from edge.allocation.behavior import BehaviorAllocator
-
         return BehaviorAllocator(**options)
     if key == "nn2opt":
-        from edge.allocation.nn2opt import NN2OptAllocator
-
         return NN2OptAllocator(**options)
     if key == "ortools":
-        from edge.allocation.ortools_ref import ORToolsAllocator
-
         return ORToolsAllocator(**options)
     raise ValueError(f"unknown allocator {name!r}; expected one of {', '.join(ALLOCATORS)}")
 

@@ -44,6 +44,9 @@ from torch import nn
 
 from edge.allocation.base import Allocation, AllocationProblem, sequence_cost, unreachable_victims
 from edge.allocation.env import REWARD_STATION, AllocationEnv, EnvConfig
+from edge.allocation.greedy import GreedyAllocator
+from edge.allocation.nn2opt import NN2OptAllocator
+from edge.allocation.routes import RouteContext
 
 
 @dataclass
@@ -541,8 +544,6 @@ def rollout(trainer: Trainer, problem: AllocationProblem, repair: bool = True,
     `tie_tolerance` (reward units): targets whose Q-value is within it of the best count as ties,
     broken by the shorter travel (the paper's reward does not tell victims apart by distance).
     """
-    from edge.allocation.greedy import GreedyAllocator
-
     env0 = trainer.env
     n, v = problem.n_robots, problem.n_victims
     cfg = replace(env0.config, b_re=problem.b_re, rescue="budget")
@@ -634,9 +635,6 @@ def _replay_states(problem: AllocationProblem, seqs: list[list[int]]) -> tuple[n
 
 def polish_routes(problem: AllocationProblem, alloc: Allocation, time_limit_s: float = 5.0) -> Allocation:
     """2-opt each robot's victim order (stations re-inserted), in place; keeps a route if 2-opt cannot help."""
-    from edge.allocation.nn2opt import NN2OptAllocator
-    from edge.allocation.routes import RouteContext
-
     ctx, v = RouteContext(problem), problem.n_victims
     start = time.perf_counter()
     hit = [False]

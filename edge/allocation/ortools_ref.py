@@ -19,6 +19,7 @@ import numpy as np
 
 from common.errors import BjotError
 from edge.allocation.base import Allocation, AllocationProblem, sequence_cost, unreachable_victims
+from edge.allocation.nn2opt import NN2OptAllocator
 
 
 @dataclass
@@ -39,8 +40,6 @@ class ORToolsAllocator:
         tasks = [i for i in range(v) if not problem.visited[i] and i not in reasons]
         warm = None
         if self.warm_start:  # a feasible first solution: NN + 2-opt with station insertion
-            from edge.allocation.nn2opt import NN2OptAllocator
-
             warm = NN2OptAllocator(time_limit_s=min(2.0, self.time_limit_s / 4)).allocate(problem)
         need = max([sum(1 for t in sq if t == v + j) for sq in warm.sequences for j in range(s)] or [0]) if warm else 0
         copies = self.station_copies if self.station_copies is not None else (

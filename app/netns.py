@@ -33,6 +33,7 @@ import os
 import re
 import shutil
 import signal
+import socket
 import subprocess
 import tempfile
 import time
@@ -494,9 +495,7 @@ def app_bytes_by_node(metrics: Mapping[tuple[str, int], Mapping[str, Any]]) -> t
     return tx, rx
 
 
-def _wait_for_unix_socket(path: Path, timeout: float, proc: subprocess.Popen[Any]) -> None:
-    import socket
-
+def wait_for_unix_socket(path: Path, timeout: float, proc: subprocess.Popen[Any]) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if proc.poll() is not None:
@@ -507,80 +506,6 @@ def _wait_for_unix_socket(path: Path, timeout: float, proc: subprocess.Popen[Any
                     return
         time.sleep(0.05)
     raise NetnsError(f"the router did not listen on {path} within {timeout:.0f} s")
-
-
-def run_mission_netns(cfg: MissionConfig, run_dir: Path | None = None, live: bool = False, port: int = 7447,
-                      quiet: bool = False) -> dict[str, Any]:
-    """`bjot up --netns`: one whole mission with the router and every role in its own namespace.
-
-    Bandwidths of the wireless and cable profiles are enforced by tc tbf on the veths (the
-    children's emulator keeps latency, jitter, loss and outages); report.json gets a ``netns``
-    section with every veth's counters beside the application's own byte count per node.
-    `port`: the router's port inside its namespace (0 = the default 7447: every namespace has its own ports).
-    """
-    import sys
-
-    from common.launcher import Child, Launcher, bjot_command, prepare_run
-    from common.report import print_report, write_run_outputs
-    from common.world import build_world
-
-    ok, why = netns_available()
-    if not ok:
-        raise NetnsError(f"--netns: {why}")
-    port = port or 7447
-    # The same preparation as without --netns, before any namespace exists: the world check, the run folder as
-    # output_dir, the shared clock origin for outages, config.json (the mission as asked, bandwidths included).
-    cfg, run_dir = prepare_run(cfg, run_dir)
-    world = build_world(cfg)
-    plan = plan_netns(cfg)
-    # what the children read: the same mission with the kernel-enforced bandwidths zeroed in their emulator
-    child_config = run_dir / "config.netns-children.json"
-    child_config.write_text(plan.child_config.model_dump_json(indent=2))
-
-    with run_in_netns(plan.nodes) as net:
-
-        class NetnsLauncher(Launcher):
-            def _spawn(self, role: str, pid: int, args: list[str], suffix: str = "") -> Child:
-                name = role if role in ("router", "scanner") else f"{role}-{pid}"
-                log_path = self.run_dir / "logs" / f"{name}{suffix}.log"
-                log_path.parent.mkdir(parents=True, exist_ok=True)
-                env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-                with open(log_path, "wb") as out:
-                    proc = subprocess.Popen(net.wrap(name, [*bjot_command(), *args]), stdout=out,
-                                            stderr=subprocess.STDOUT, env=env, start_new_session=True)
-                return Child(role, pid, proc, log_path)
-
-            def start(self) -> None:
-                listen = [a for ep in net.router_listen(port) for a in ("--listen", ep)]
-                self.router = self._spawn("router", 0, ["router", *listen])
-                _wait_for_unix_socket(net.socket_dir / "router.sock", 15.0, self.router.proc)
-                common = ["--config", str(child_config), "--connect", net.router_endpoint(port)]
-                self.children.append(self._spawn("scanner", 0, ["scanner", *common]))
-                for i in range(self.cfg.aps):
-                    self.children.append(self._spawn("ap", i, ["ap", "--id", str(i), *common]))
-                for i in range(self.cfg.robots):
-                    self.children.append(self._spawn("robot", i, ["robot", "--id", str(i), *common]))
-
-        launcher = NetnsLauncher(plan.child_config, run_dir, port=port, live=live and sys.stderr.isatty())
-        launcher.endpoint = net.launcher_endpoint  # the launcher's own session, from the host namespace
-        report = launcher.run()  # every child has exited when this returns
-        counters = net.counters()
-        links = {name: asdict(link) for name, link in net.links.items()}
-        router_endpoint = net.router_endpoint(port)
-
-    tx, rx = app_bytes_by_node(launcher.metrics)
-    section = link_report(counters, tx, rx)
-    section["kernel_links"] = plan.kernel_links
-    section["children_config"] = child_config.name
-    section["topology"] = links
-    section["router_endpoint"] = router_endpoint
-    report["netns"] = section
-    write_run_outputs(run_dir, report, world, launcher.metrics)
-    if not quiet:
-        print_report(report)
-        print(format_netns_table(section))
-        print(f"run folder: {run_dir}")
-    return report
 
 
 def format_netns_table(section: Mapping[str, Any]) -> str:

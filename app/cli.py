@@ -7,15 +7,21 @@ and exits with code 2, never a traceback.
 from __future__ import annotations
 
 import argparse
+import importlib
 import logging
 import signal
 import sys
 import threading
 from pathlib import Path
 
+from app.launcher import collect_mission, run_mission
+from app.report import load_report, print_report
 from common.config import MissionConfig, config_from_json, load_config
 from common.errors import BjotError, ConfigError
 from common.zenoh_cli import DEFAULT_PORT, ZenohOptions, add_zenoh_arguments, open_session, options_from_args
+from edge.ap import APProcess
+from robot.process import RobotProcess
+from scanner.process import ScannerProcess
 
 log = logging.getLogger("bjot")
 
@@ -126,23 +132,15 @@ def _run_role(args: argparse.Namespace, role: str) -> int:
     cfg = mission_config(args)
     opts = role_options(args, cfg)
     if role == "scanner":
-        from scanner.process import ScannerProcess
-
         proc = ScannerProcess(cfg, 0, opts)
     elif role == "ap":
-        from edge.ap import APProcess
-
         proc = APProcess(cfg, args.id, opts)
     else:
-        from robot.process import RobotProcess
-
         proc = RobotProcess(cfg, args.id, opts)
     return proc.run()
 
 
 def cmd_up(args: argparse.Namespace) -> int:
-    from common.launcher import run_mission
-
     cfg = mission_config(args)
     report = run_mission(cfg, run_dir=Path(args.run_dir) if args.run_dir else None, live=not args.no_live,
                          netns=args.netns, port=args.port)
@@ -150,8 +148,6 @@ def cmd_up(args: argparse.Namespace) -> int:
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
-    from common.launcher import collect_mission
-
     cfg = mission_config(args)
     endpoint = (args.connect or cfg.zenoh.connect)[0]
     report = collect_mission(cfg, endpoint, run_dir=Path(args.run_dir) if args.run_dir else None,
@@ -160,15 +156,11 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from common.report import load_report, print_report
-
     print_report(load_report(Path(args.run_dir)))
     return 0
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
-    import importlib
-
     module_name, func_name = EXPERIMENTS[args.name]
     try:
         func = getattr(importlib.import_module(module_name), func_name)

@@ -17,15 +17,17 @@ import socket
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
 from datetime import datetime
 from pathlib import Path
 from typing import Any
 
+from app import netns
+from app.report import build_report, print_report, write_run_outputs
 from common import wire
 from common.config import MissionConfig, save_config
 from common.errors import BjotError
-from common.report import build_report, print_report, write_run_outputs
 from common.transport import Inbound, ZenohBus
 from common.world import build_world
 from common.zenoh_cli import ZenohOptions
@@ -68,13 +70,51 @@ def default_run_dir(cfg: MissionConfig) -> Path:
 
 
 def bjot_command() -> list[str]:
-    return [sys.executable, "-m", "common.cli"]
+    return [sys.executable, "-m", "app.cli"]
+
+
+def node_name(role: str, pid: int) -> str:
+    """A process's name in logs and namespaces: `router`, `scanner`, `ap-0`, `robot-3`."""
+    return role if role in ("router", "scanner") else f"{role}-{pid}"
+
+
+def mission_roles(cfg: MissionConfig) -> list[tuple[str, int]]:
+    """Every (role, id) a mission of this config runs, in start order: the scanner, the APs, the robots."""
+    return [("scanner", 0), *(("ap", i) for i in range(cfg.aps)), *(("robot", i) for i in range(cfg.robots))]
+
+
+def _unwrapped(name: str, argv: list[str]) -> list[str]:
+    return argv
+
+
+@dataclass
+class Spawn:
+    """Where a mission's processes run and how they reach the router: the one thing `bjot up` and
+    `bjot up --netns` do differently (this host and 127.0.0.1, or one network namespace per node)."""
+
+    router_listen: list[str]
+    """the router's --listen endpoints"""
+    child_endpoint: str
+    """what every role --connects to"""
+    child_config: Path
+    """the mission config every role reads"""
+    wait_for_router: Callable[[subprocess.Popen], None]
+    """returns once the router listens (raises if it exited)"""
+    wrap: Callable[[str, list[str]], list[str]] = _unwrapped
+    """the command line of a node, given its name (netns: run it inside the node's namespace)"""
+
+
+def local_spawn(endpoint: str, port: int, config: Path) -> Spawn:
+    """Every process on this host, the router on 127.0.0.1:`port`."""
+    return Spawn(router_listen=[endpoint], child_endpoint=endpoint, child_config=config,
+                 wait_for_router=lambda proc: wait_for_port(port, 15.0, proc))
 
 
 class Launcher:
     """Starts, watches and stops the processes of one mission."""
 
-    def __init__(self, cfg: MissionConfig, run_dir: Path, port: int = 0, live: bool = True) -> None:
+    def __init__(self, cfg: MissionConfig, run_dir: Path, port: int = 0, live: bool = True,
+                 spawn: Spawn | None = None) -> None:
         self.cfg = cfg
         self.run_dir = run_dir
         self.port = port or free_port()
@@ -86,7 +126,8 @@ class Launcher:
         self.rescued: set[int] = set()
         self.complete: wire.ControlMessage | None = None
         self.stop_reason = ""
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"  # the launcher's own session
+        self.spawn = spawn or local_spawn(self.endpoint, self.port, run_dir / "config.json")
         self.bus: ZenohBus | None = None
         self.started = time.monotonic()
         self.faults: list[dict[str, Any]] = []
@@ -96,25 +137,29 @@ class Launcher:
     # ----------------------------------------------------------------- processes
 
     def _spawn(self, role: str, pid: int, args: list[str], suffix: str = "") -> Child:
-        name = role if role in ("router", "scanner") else f"{role}-{pid}"
+        name = node_name(role, pid)
         log_path = self.run_dir / "logs" / f"{name}{suffix}.log"
         log_path.parent.mkdir(parents=True, exist_ok=True)
         env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
         with open(log_path, "wb") as out:
-            proc = subprocess.Popen([*bjot_command(), *args], stdout=out, stderr=subprocess.STDOUT, env=env,
-                                    start_new_session=True)
+            proc = subprocess.Popen(self.spawn.wrap(name, [*bjot_command(), *args]), stdout=out,
+                                    stderr=subprocess.STDOUT, env=env, start_new_session=True)
         return Child(role, pid, proc, log_path)
 
+    def _start_router(self, suffix: str = "") -> None:
+        listen = [a for ep in self.spawn.router_listen for a in ("--listen", ep)]
+        self.router = self._spawn("router", 0, ["router", *listen], suffix=suffix)
+        self.spawn.wait_for_router(self.router.proc)
+
+    def _role_args(self, role: str, pid: int) -> list[str]:
+        """The command line of one role: `bjot ROLE [--id I] --config C --connect E`."""
+        ident = [] if role == "scanner" else ["--id", str(pid)]
+        return [role, *ident, "--config", str(self.spawn.child_config), "--connect", self.spawn.child_endpoint]
+
     def start(self) -> None:
-        self.router = self._spawn("router", 0, ["router", "--listen", self.endpoint])
-        wait_for_port(self.port, 15.0, self.router.proc)
-        config = str(self.run_dir / "config.json")
-        common = ["--config", config, "--connect", self.endpoint]
-        self.children.append(self._spawn("scanner", 0, ["scanner", *common]))
-        for i in range(self.cfg.aps):
-            self.children.append(self._spawn("ap", i, ["ap", "--id", str(i), *common]))
-        for i in range(self.cfg.robots):
-            self.children.append(self._spawn("robot", i, ["robot", "--id", str(i), *common]))
+        self._start_router()
+        for role, pid in mission_roles(self.cfg):
+            self.children.append(self._spawn(role, pid, self._role_args(role, pid)))
 
     def stop_children(self, deadline_s: float = STOP_DEADLINE_S) -> None:
         end = time.monotonic() + deadline_s
@@ -209,8 +254,7 @@ class Launcher:
 
     def expected_roles(self) -> set[tuple[str, int]]:
         """Every process a mission of this config has (for `bjot collect`, which started none of them)."""
-        return {("scanner", 0), *(("ap", i) for i in range(self.cfg.aps)),
-                *(("robot", i) for i in range(self.cfg.robots))}
+        return set(mission_roles(self.cfg))
 
     def attach(self, endpoint: str) -> None:
         """Follow a mission whose processes run elsewhere (started by hand, compose, Kubernetes)."""
@@ -232,9 +276,7 @@ class Launcher:
 
     def restart(self, role: str, pid: int) -> None:
         c = self.child(role, pid)
-        args = ["--config", str(self.run_dir / "config.json"), "--connect", self.endpoint]
-        new = self._spawn(role, pid, [role, *(["--id", str(pid)] if role != "scanner" else []), *args],
-                          suffix="-restart")
+        new = self._spawn(role, pid, self._role_args(role, pid), suffix="-restart")
         self.children[self.children.index(c)] = new
         self.faults.append({"t": round(time.monotonic() - self.started, 2), "fault": f"restart {role} {pid}"})
 
@@ -245,8 +287,7 @@ class Launcher:
         _signal_group(self.router.proc, signal.SIGKILL)
         self.router.proc.wait(timeout=10)
         time.sleep(down_s)
-        self.router = self._spawn("router", 0, ["router", "--listen", self.endpoint], suffix="-restart")
-        wait_for_port(self.port, 15.0, self.router.proc)
+        self._start_router(suffix="-restart")
         self.router_restarting = False
         self.faults.append({"t": round(time.monotonic() - self.started, 2), "fault": "restart router"})
 
@@ -414,8 +455,6 @@ def run_mission(cfg: MissionConfig, run_dir: Path | None = None, live: bool = Tr
                 port: int = 0, quiet: bool = False) -> dict[str, Any]:
     """Run one whole mission; returns the report (also written to RUN_DIR/report.json)."""
     if netns:
-        from common.netns import run_mission_netns
-
         # It runs the same `prepare_run`; port 0 (any free port) becomes its default there.
         return run_mission_netns(cfg, run_dir, live=live, port=port, quiet=quiet)
     launcher = prepare_launcher(cfg, run_dir, port=port, live=live)
@@ -424,6 +463,58 @@ def run_mission(cfg: MissionConfig, run_dir: Path | None = None, live: bool = Tr
         print_report(report)
         print(f"run folder: {launcher.run_dir}")  # the folder used, also when none was given
     return report
+
+
+def run_mission_netns(cfg: MissionConfig, run_dir: Path | None = None, live: bool = False, port: int = 7447,
+                      quiet: bool = False) -> dict[str, Any]:
+    """`bjot up --netns`: one whole mission with the router and every role in its own namespace.
+
+    Bandwidths of the wireless and cable profiles are enforced by tc tbf on the veths (the
+    children's emulator keeps latency, jitter, loss and outages); report.json gets a ``netns``
+    section with every veth's counters beside the application's own byte count per node.
+    `port`: the router's port inside its namespace (0 = the default 7447: every namespace has its own ports).
+    """
+    ok, why = netns.netns_available()
+    if not ok:
+        raise netns.NetnsError(f"--netns: {why}")
+    port = port or 7447
+    # The same preparation as without --netns, before any namespace exists: the world check, the run folder as
+    # output_dir, the shared clock origin for outages, config.json (the mission as asked, bandwidths included).
+    cfg, run_dir = prepare_run(cfg, run_dir)
+    world = build_world(cfg)
+    plan = netns.plan_netns(cfg)
+    # what the children read: the same mission with the kernel-enforced bandwidths zeroed in their emulator
+    child_config = run_dir / "config.netns-children.json"
+    child_config.write_text(plan.child_config.model_dump_json(indent=2))
+
+    with netns.run_in_netns(plan.nodes) as net:
+
+        router_socket = net.socket_dir / "router.sock"
+        spawn = Spawn(router_listen=net.router_listen(port), child_endpoint=net.router_endpoint(port),
+                      child_config=child_config, wrap=net.wrap,
+                      wait_for_router=lambda proc: netns.wait_for_unix_socket(router_socket, 15.0, proc))
+        launcher = Launcher(plan.child_config, run_dir, port=port, live=live and sys.stderr.isatty(), spawn=spawn)
+        launcher.endpoint = net.launcher_endpoint  # the launcher's own session, from the host namespace
+        report = launcher.run()  # every child has exited when this returns
+        counters = net.counters()
+        links = {name: asdict(link) for name, link in net.links.items()}
+        router_endpoint = net.router_endpoint(port)
+
+    tx, rx = netns.app_bytes_by_node(launcher.metrics)
+    section = netns.link_report(counters, tx, rx)
+    section["kernel_links"] = plan.kernel_links
+    section["children_config"] = child_config.name
+    section["topology"] = links
+    section["router_endpoint"] = router_endpoint
+    report["netns"] = section
+    write_run_outputs(run_dir, report, world, launcher.metrics)
+    if not quiet:
+        print_report(report)
+        print(netns.format_netns_table(section))
+        print(f"run folder: {run_dir}")
+    return report
+
+
 
 
 def collect_mission(cfg: MissionConfig, endpoint: str, run_dir: Path | None = None, live: bool = True,

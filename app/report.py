@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from app.netns import format_netns_table
 from common.config import MissionConfig
 from common.energy import reach_proof
 from common.errors import BjotError
@@ -378,8 +379,6 @@ def print_report(report: dict[str, Any]) -> None:
                           f"{err['median_relative_error']:+.1%} (|error| {err['median_abs_relative_error']:.1%}) "
                           f"over {err['legs_compared']} legs")
     if report.get("netns"):
-        from common.netns import format_netns_table
-
         console.print(format_netns_table(report["netns"]))
     if report.get("models"):
         t = Table(title="models")

@@ -1,0 +1,1 @@
+"""Support for tests and fuzzers: wire and upload invariants (fuzzing), fakes of the transport."""
