@@ -20,24 +20,12 @@ from common.config import MissionConfig, config_from_json, load_config
 from common.errors import BjotError, ConfigError
 from common.zenoh_cli import DEFAULT_PORT, ZenohOptions, add_zenoh_arguments, open_session, options_from_args
 from edge.ap import APProcess
+from experiments import EXPERIMENTS
 from robot.process import RobotProcess
 from scanner.process import ScannerProcess
 
 log = logging.getLogger("bjot")
 
-EXPERIMENTS = {
-    "fig3": ("edge.experiments", "run_fig3"),
-    "fig4a": ("edge.experiments", "run_fig4a"),
-    "fig4b": ("edge.experiments", "run_fig4b"),
-    "table1": ("edge.experiments", "run_table1"),
-    "fig4c": ("edge.model_experiments", "run_fig4c"),
-    "recovery": ("edge.model_experiments", "run_recovery"),
-    "bytes": ("edge.model_experiments", "run_bytes"),
-    "fig5a": ("robot.experiments", "run_fig5a"),
-    "fig5b": ("robot.experiments", "run_fig5b"),
-    "fig5c": ("robot.experiments", "run_fig5c"),
-    "fig6": ("robot.experiments", "run_fig6"),
-}
 
 
 def setup_logging(level: str = "INFO") -> None:
@@ -162,6 +150,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 def cmd_experiment(args: argparse.Namespace) -> int:
     module_name, func_name = EXPERIMENTS[args.name]
+    # by name: an experiment's module (and torch) is loaded only when that experiment runs
     try:
         func = getattr(importlib.import_module(module_name), func_name)
     except (ImportError, AttributeError) as e:

@@ -4,7 +4,7 @@
                                        [--group 3] [--seed 1] [--out FILE.json]
 
 A. int8 vs fp32 (issue 5: "path quality within 1 % of fp32"): each robot's model as it is sent (the shipped
-   checkpoint fine-tuned online by one robot, `edge.model_experiments.fine_tuned_copies`, fp32) and the same
+   checkpoint fine-tuned online by one robot, `experiments.models.fine_tuned_copies`, fp32) and the same
    model int8-encoded in 1 KiB chunks and decoded as the AP does. Both are rolled out greedily
    (`robot.ccq_pathfinder.rollout_path`) on the same held-out start/goal pairs (generated maps no training or
    fine-tuning used; 24 x 24 with goals <= 24 away and 48 x 48 with goals <= 40 away): success rate, mean
@@ -34,7 +34,7 @@ import torch
 
 from common.chunks import decode_blob, encode_model, flatten_tensors, unflatten, weight_rmse
 from common.netem import BernoulliLoss
-from edge.model_experiments import Task, fine_tuned_copies, make_tasks, simulate_transfer
+from experiments.models import Task, fine_tuned_copies, make_tasks, simulate_transfer
 from robot.ccq import load_checkpoint
 from robot.ccq_pathfinder import DEFAULT_CHECKPOINTS, rollout_path
 

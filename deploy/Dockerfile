@@ -22,6 +22,7 @@ COPY pyproject.toml README.md ./
 COPY app ./app
 COPY common ./common
 COPY edge ./edge
+COPY experiments ./experiments
 COPY robot ./robot
 COPY scanner ./scanner
 RUN pip install . && rm -rf /root/.cache

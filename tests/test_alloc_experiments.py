@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from common.world import distance_field
-from edge import experiments as E
 from edge.allocation import Allocation, make_allocator, problem_from_world
+from experiments import alloc as E
 
 
 @pytest.fixture(scope="module")

@@ -1,5 +1,5 @@
-"""The layers point one way (app -> edge -> robot | scanner -> common): `lint-imports` checks the contracts
-of pyproject.toml's [tool.importlinter], so CI fails on an upward import or a cycle."""
+"""The layers point one way (app -> experiments -> edge -> robot | scanner -> common): `lint-imports`
+checks the contracts of pyproject.toml's [tool.importlinter], so CI fails on an upward import or a cycle."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("app", "common", "edge", "robot", "scanner")
+PACKAGES = ("app", "common", "edge", "experiments", "robot", "scanner")
 
 
 def lint_imports(cwd: Path) -> subprocess.CompletedProcess[str]:

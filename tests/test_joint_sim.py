@@ -1,4 +1,4 @@
-"""The in-process joint training loop (edge.joint_sim) on a tiny world with an untrained CCQ net."""
+"""The in-process joint training loop (experiments.joint_sim) on a tiny world with an untrained CCQ net."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import torch
 from common.chunks import RECOVERY_METHODS, ModelRecoveryError, weight_rmse
 from common.config import LossConfig
 from common.world import generate_map, place_pois
-from edge.joint_sim import close_loop, pretrain_and_walk, simulate_joint, upload_models
+from experiments.joint_sim import close_loop, pretrain_and_walk, simulate_joint, upload_models
 from robot.ccq import CCQNet, ccq_state_dict_numpy
 
 torch.set_num_threads(1)
@@ -100,7 +100,7 @@ def test_run_fig4c_writes_csv_json_png_and_resumes(tmp_path, weights) -> None:  
     import csv
     import json
 
-    from edge.model_experiments import FIG4C_CONDITIONS, Fig4cBudget, run_fig4c
+    from experiments.models import FIG4C_CONDITIONS, Fig4cBudget, run_fig4c
 
     budget = Fig4cBudget(pretrain_seconds=10.0, further_steps=500, further_seconds=10.0, k_nearest=3,
                          pretrain_steps=1500)

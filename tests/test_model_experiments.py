@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from edge.model_experiments import model_wire_bytes, run_bytes, run_recovery, summarise_recovery
+from experiments.models import model_wire_bytes, run_bytes, run_recovery, summarise_recovery
 
 
 def _small_ccq_mlp(hidden: int = 32) -> dict[str, np.ndarray]:

@@ -29,11 +29,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from common import wire
 from common.chunks import (
     RECOVERY_METHODS,
-    ModelAssembler,
     ModelRecoveryError,
     decode_blob,
     encode_model,
@@ -42,8 +42,16 @@ from common.chunks import (
     unflatten,
     weight_rmse,
 )
+from common.errors import ConfigError
 from common.netem import BernoulliLoss, GilbertElliottLoss, LossModel
+from common.pathfinding import astar
 from common.world import generate_map, largest_free_component, octile
+from experiments.alloc import confidence_interval, make_world
+from experiments.joint_sim import close_loop, load_base_weights, pretrain_and_walk
+from experiments.output import plt, save_figure, write_csv, write_json
+from experiments.upload import LossyUpload
+from robot.ccq import HIDDEN, CCQNet, ccq_state_dict_numpy, check_weights, load_checkpoint
+from robot.ccq_pathfinder import DEFAULT_CHECKPOINTS, CCQPathfinder, rollout_path, simulate
 
 log = logging.getLogger("bjot.model_experiments")
 
@@ -79,22 +87,9 @@ def simulate_transfer(tensors: Mapping[str, np.ndarray], loss: LossModel, order:
 
     Retransmission asks up to `attempts` times for what is still missing; each reply is drawn from the
     same loss process. The manifest is taken as received (a lost one is fetched by query)."""
-    manifest, chunks = encode_model(tensors, codec, chunk_bytes, 0, 1, *fec, source_time=0.0)
-    asm = ModelAssembler(0, 1, manifest)
-    for chunk in chunks:
-        if not loss.lost():
-            asm.add_chunk(chunk)
-
-    def repair(missing: list[int]) -> list[wire.ModelChunk]:
-        want = list(missing)
-        for _ in range(attempts):
-            want = [i for i in want if i not in asm.data]
-            for i in want:
-                if not loss.lost():
-                    asm.add_chunk(chunks[i])
-        return []
-
-    rebuilt, report = recover(asm, order, peers=peers, fallback=fallback, repair=repair)
+    upload = LossyUpload.send(*encode_model(tensors, codec, chunk_bytes, 0, 1, *fec, source_time=0.0), loss)
+    rebuilt, report = recover(upload.assembler, order, peers=peers, fallback=fallback,
+                              repair=upload.repairer(attempts))
     return TransferResult(rebuilt, report.lost, dict(report.filled), report.hash_verified)
 
 
@@ -124,8 +119,6 @@ def perturbed_copies(weights: Mapping[str, np.ndarray], n: int, seed: int, rel: 
 def fine_tuned_copies(weights: Mapping[str, np.ndarray], n: int, seed: int, moves: int = 1000,
                       map_size: int = 24) -> list[Weights]:
     """n copies of a CCQ model, each fine-tuned online (robot.ccq_pathfinder) on its own random maps."""
-    from robot.ccq_pathfinder import CCQPathfinder, simulate
-
     out = []
     for r in range(n):
         rng = np.random.default_rng([seed, r, 0xF17E])
@@ -163,8 +156,6 @@ def _sample_pair(grid: np.ndarray, rng: np.random.Generator, max_dist: float) ->
 
 def make_tasks(n: int, seed: int, map_size: int = 24, max_dist: float = 24.0) -> list[Task]:
     """Held-out start/goal pairs on generated maps (seeds no fine-tuning uses), with their A* lengths."""
-    from common.pathfinding import astar
-
     rng = np.random.default_rng([seed, 0x7A5C])
     tasks = []
     for i in range(n):
@@ -187,21 +178,14 @@ def path_quality(weights: Mapping[str, np.ndarray], tasks: Sequence[Task], rollo
 
 
 def _default_rollout() -> Rollout:
-    from robot.ccq_pathfinder import rollout_path
-
     return rollout_path  # type: ignore[return-value]
 
 
 def _default_weights(seed: int) -> tuple[Weights, bool]:
     """The shipped CCQ checkpoint (trained: True), else a seeded untrained CCQ net (path metrics skipped)."""
-    from robot.ccq import CCQNet, ccq_state_dict_numpy, load_checkpoint
-    from robot.ccq_pathfinder import DEFAULT_CHECKPOINTS
-
     path = DEFAULT_CHECKPOINTS["ccq"]
     if path.exists():
         return load_checkpoint(path)[0], True
-    import torch
-
     log.warning("no CCQ checkpoint at %s: weight errors only, on an untrained net (no path metrics)", path)
     torch.manual_seed(seed)
     return ccq_state_dict_numpy(CCQNet(13)), False
@@ -308,16 +292,13 @@ def run_recovery(out_dir: str | Path, quick: bool = False, seeds: int | Sequence
                     path_ratio=ratio, lossless_success_rate=ref_success, lossless_path_ratio=ref_ratio))
         log.info("recovery: seed %d done (%d rows)", seed, len(rows))
     path = out / "recovery.csv"
-    _write_csv(path, [asdict(r) for r in rows])
+    write_csv(path, [asdict(r) for r in rows])
     _plot_recovery(rows, out / "recovery.png", trained and rollout is not None)
     return path
 
 
 def _is_ccq(weights: Mapping[str, np.ndarray], shipped_shape: bool = False) -> bool:
     """Whether `weights` are a CCQ net (of the shipped 3 x 256 shape, which the learner builds)."""
-    from common.errors import ConfigError
-    from robot.ccq import HIDDEN, check_weights
-
     try:
         check_weights(weights)
     except ConfigError:
@@ -340,18 +321,6 @@ def _seed_list(seeds: int | Sequence[int] | None, default: int) -> list[int]:
     return [int(s) for s in seeds]
 
 
-def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
-    if not rows:
-        raise ValueError(f"{path.name}: no rows to write")
-    fields = list(rows[0])
-    for r in rows[1:]:
-        fields += [k for k in r if k not in fields]
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=fields)
-        writer.writeheader()
-        writer.writerows(rows)
-
-
 def summarise_recovery(rows: Sequence[RecoveryRow] | Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     """Mean over seeds per (loss setting, method): the table the closing notes quote."""
     groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
@@ -371,11 +340,6 @@ def summarise_recovery(rows: Sequence[RecoveryRow] | Sequence[dict[str, Any]]) -
 
 
 def _plot_recovery(rows: list[RecoveryRow], path: Path, with_paths: bool) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     table = summarise_recovery(rows)
     panels = [("weight_rmse", "weight RMSE vs the sent model")]
     if with_paths:
@@ -402,9 +366,7 @@ def _plot_recovery(rows: list[RecoveryRow], path: Path, with_paths: bool) -> Non
         ax.set_title(title)
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path, dpi=120, tight=True)
 
 
 # --------------------------------------------------------------------------- bytes experiment
@@ -469,17 +431,12 @@ def run_bytes(out_dir: str | Path, quick: bool = False, seeds: int | Sequence[in
         run_rows = report_bytes_rows(json.loads(p.read_text()))
         rows += run_rows
     path = out / "bytes.csv"
-    _write_csv(path, rows)
+    write_csv(path, rows)
     _plot_bytes(rows, run_rows, out / "bytes.png")
     return path
 
 
 def _plot_bytes(rows: list[dict[str, Any]], run_rows: list[dict[str, Any]], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     n = 3 if run_rows else 2
     fig, axes = plt.subplots(1, n, figsize=(5.2 * n, 4.0))
     ax = axes[0]
@@ -513,9 +470,7 @@ def _plot_bytes(rows: list[dict[str, Any]], run_rows: list[dict[str, Any]], path
         ax3.barh([r["msg_type"] for r in types], [r.get("bytes", 0) / 1000 for r in types])
         ax3.set_xlabel("kB in the run")
         ax3.set_title("bytes per message type")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path, dpi=120, tight=True)
 
 
 def _smallest_chunk(rows: list[dict[str, Any]]) -> int:
@@ -571,11 +526,7 @@ def fig4c_rows(quick: bool, seeds: Sequence[int], victim_counts: Sequence[int], 
 
     Every condition of a (victims, seed) shares the pre-training and the robots' walk (same fine-tuned
     models, same knowledge map); only the upload differs, then further training starts from a copy of
-    the same pre-trained allocator (edge.joint_sim.close_loop)."""
-    import torch
-
-    from edge.experiments import make_world
-    from edge.joint_sim import close_loop, pretrain_and_walk
+    the same pre-trained allocator (experiments.joint_sim.close_loop)."""
 
     torch.set_num_threads(1)  # the machine is shared; MHDQN is faster on one thread here anyway
     b = budget or Fig4cBudget.for_run(quick)
@@ -629,7 +580,7 @@ def run_fig4c(out_dir: str | Path, quick: bool = False, seeds: int | Sequence[in
     6 robots, 6 stations, b_re 20 %; mean and 95 % CI over seeds. Writes DIR/fig4c.csv, .json and .png.
 
     `resume`: keep the (victims, seed) already in DIR/fig4c.csv and run only the others, so a full run can
-    be done in pieces (one `victim_counts` at a time). `evaluate`: see edge.joint_sim ("rollout" or "execute").
+    be done in pieces (one `victim_counts` at a time). `evaluate`: see experiments.joint_sim ("rollout" or "execute").
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -642,16 +593,14 @@ def run_fig4c(out_dir: str | Path, quick: bool = False, seeds: int | Sequence[in
             old = [_typed(r) for r in csv.DictReader(f)]
     done = {(int(r["victims"]), int(r["seed"])) for r in old}
     if weights is None:  # once, so a checkpoint rewritten during the run cannot mix two models
-        from edge.joint_sim import load_base_weights
-
         weights = load_base_weights(pathfinder)
     digest = hashlib.blake2b(flatten_tensors(weights).astype(np.float32).tobytes(), digest_size=8).hexdigest()
     rows = old + fig4c_rows(quick, seed_list, counts, pathfinder=pathfinder, weights=weights, evaluate=evaluate,
                             budget=budget, done=done, maps=maps, map_size=map_size)
-    _write_csv(path, rows)
+    write_csv(path, rows)
     summary = summarise_fig4c(rows)
     summary["model"] = {"pathfinder": pathfinder, "weights_blake2b_8": digest, "evaluate": evaluate}
-    (out / "fig4c.json").write_text(json.dumps(summary, indent=2, default=float))
+    write_json(out / "fig4c.json", summary)
     _plot_fig4c(summary, out / "fig4c.png")
     return path
 
@@ -672,8 +621,6 @@ def _typed(row: Mapping[str, str]) -> dict[str, Any]:
 def summarise_fig4c(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """Per condition and victim count: mean and 95 % CI of travel and success, and the paired travel gap to
     lossless over the same seeds (the question fig4c asks)."""
-    from edge.experiments import confidence_interval
-
     def ci(vals: Sequence[float]) -> dict[str, float]:
         m, hw = confidence_interval([float(x) for x in vals])
         return {"mean": round(m, 4), "ci95": round(hw, 4), "n": len(vals)}
@@ -700,11 +647,6 @@ def summarise_fig4c(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 
 
 def _plot_fig4c(summary: Mapping[str, Any], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     fig, axes = plt.subplots(1, 2, figsize=(11.0, 4.2))
     for ax, metric, label in ((axes[0], "travel", "total travel distance (walked on the true map)"),
                               (axes[1], "success_rate", "legs reached by the CCQ fleet model")):
@@ -722,6 +664,4 @@ def _plot_fig4c(summary: Mapping[str, Any], path: Path) -> None:
     axes[0].set_title("Fig. 4(c): after further training, N_r = 6, b_re = 20 %")
     axes[1].set_title("path success of the rebuilt fleet model")
     axes[0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path, dpi=120, tight=True)

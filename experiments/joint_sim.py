@@ -7,7 +7,7 @@
 3. Each robot's model crosses the link as chunks (`common.chunks`: int8, 1 KiB by default), each chunk
    dropped by the loss model (seeded, one stream per robot), and is rebuilt on the "AP" side in the given
    recovery order (line 16). Retransmissions are drawn from the same loss stream, as in
-   `edge.model_experiments.simulate_transfer`.
+   `experiments.models.simulate_transfer`.
 4. The fleet model (mean of the rebuilt models) is rolled out on the knowledge map for path costs
    (`edge.joint.ccq_cost_matrix`); the allocator is trained further on them with no b_re (lines 17-18)
    and plans again from the same starts.
@@ -43,7 +43,6 @@ import numpy as np
 
 from common.chunks import (
     RECOVERY_METHODS,
-    ModelAssembler,
     ModelRecoveryError,
     RecoveryReport,
     chunk_byte_length,
@@ -58,12 +57,13 @@ from common.chunks import (
 from common.config import LossConfig, RobotConfig
 from common.netem import BernoulliLoss, LossModel, make_loss_model
 from common.pathfinding import astar
-from common.wire import ModelChunk, ModelManifest
 from common.world import FULL_ENERGY, World
 from edge.allocation import Allocation, AllocationProblem, Allocator, make_allocator, problem_from_world
 from edge.grouping import group_robots
 from edge.joint import CostMatrixResult, KnowledgeMap, ccq_cost_matrix, evaluate_allocation, fleet_model
+from experiments.upload import LossyUpload
 from robot.body import RobotBody
+from robot.ccq import load_checkpoint
 from robot.ccq_pathfinder import (
     DEFAULT_CHECKPOINTS,
     CCQMemoryPathfinder,
@@ -111,8 +111,6 @@ def load_base_weights(pathfinder: str, weights: Mapping[str, np.ndarray] | None 
     """`weights` as float32, else the pathfinder's shipped checkpoint."""
     if weights is not None:
         return {k: np.asarray(v, dtype=np.float32) for k, v in weights.items()}
-    from robot.ccq import load_checkpoint
-
     if pathfinder not in DEFAULT_CHECKPOINTS:
         raise ValueError(f"joint training needs a CCQ pathfinder ({', '.join(CCQ_VARIANTS)}), not {pathfinder!r}")
     return load_checkpoint(DEFAULT_CHECKPOINTS[pathfinder])[0]
@@ -242,26 +240,11 @@ def _check_order(order: Sequence[str]) -> list[str]:
 
 
 @dataclass
-class _Upload:
-    robot: int
-    manifest: ModelManifest
-    chunks: list[ModelChunk]
-    assembler: ModelAssembler
-    loss: LossModel
+class _Upload(LossyUpload):
+    """One robot's upload in the simulation, with what recovery made of it before peers were asked."""
+
+    robot: int = 0
     first: RecoveryReport | None = None  # the pass before peer_mean
-
-
-def _repairer(up: _Upload, attempts: int):  # noqa: ANN202 - a RepairCallback
-    def repair(missing: list[int]) -> list[ModelChunk]:
-        want = list(missing)
-        for _ in range(attempts):  # each reply crosses the same lossy link
-            want = [i for i in want if i not in up.assembler.data]
-            for i in want:
-                if not up.loss.lost():
-                    up.assembler.add_chunk(up.chunks[i])
-        return []  # added to the assembler already; recover() sees them there
-
-    return repair
 
 
 def _received_flat(up: _Upload) -> np.ndarray:
@@ -301,11 +284,8 @@ def upload_models(models: Sequence[Mapping[str, np.ndarray]], groups: Sequence[i
     ups = []
     for r, model in enumerate(models):
         manifest, chunks = encode_model({n: model[n] for n in names}, codec, chunk_bytes, r, 1, *fec, source_time=0.0)
-        up = _Upload(r, manifest, chunks, ModelAssembler(r, 1, manifest), make_loss(loss, seed, r))
-        for c in chunks:  # data chunks, then parity, one loss draw each
-            if not up.loss.lost():
-                up.assembler.add_chunk(c)
-        ups.append(up)
+        sent = LossyUpload.send(manifest, chunks, make_loss(loss, seed, r))
+        ups.append(_Upload(sent.manifest, sent.chunks, sent.loss, sent.assembler, robot=r))
     rebuilt: dict[int, Weights] = {}
     reports: dict[int, RecoveryReport] = {}
     peer_gaps = dict.fromkeys(range(len(ups)), 0)
@@ -313,7 +293,7 @@ def upload_models(models: Sequence[Mapping[str, np.ndarray]], groups: Sequence[i
     for up in ups:
         try:
             rebuilt[up.robot], reports[up.robot] = recover(up.assembler, pre, fallback=base_flat,
-                                                           repair=_repairer(up, attempts))
+                                                           repair=up.repairer(attempts))
         except ModelRecoveryError as e:
             if "peer_mean" not in order:
                 raise

@@ -21,8 +21,6 @@ the same pathfinder's lengths. Computation is pure; only `_write_*` and `run_*` 
 
 from __future__ import annotations
 
-import csv
-import json
 import math
 import time
 from collections.abc import Sequence
@@ -32,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from common.pathfinding import astar
 from common.world import FULL_ENERGY, World, generate_map, load_map, place_pois
 from edge.allocation import (
     Allocation,
@@ -43,6 +42,9 @@ from edge.allocation import (
 )
 from edge.allocation.env import AllocationEnv, EnvConfig
 from edge.allocation.mhdqn import DQNAllocator, TrainConfig, Trainer, plateau, rollout, smooth
+from experiments.output import plt, save_figure, write_csv, write_json
+from robot.ccq import load_checkpoint
+from robot.ccq_pathfinder import DEFAULT_CHECKPOINTS, rollout_path
 
 MAP_SIZE = 48
 MAP_KIND = "rubble"
@@ -88,14 +90,9 @@ class MapPaths:
         if a == b:
             return 0.0, 0, True
         if self.pathfinder == "astar":
-            from common.pathfinding import astar
-
             res = astar(self.grid, a, b)
             return (res.length, len(res.path) - 1, True) if res.found else (math.inf, 0, False)
         if self.pathfinder == "ccq":
-            from robot.ccq import load_checkpoint
-            from robot.ccq_pathfinder import DEFAULT_CHECKPOINTS, rollout_path
-
             if self._weights is None:
                 self._weights, _ = load_checkpoint(self.checkpoint or DEFAULT_CHECKPOINTS["ccq"])
             h, w = self.grid.shape
@@ -241,8 +238,8 @@ def run_fig3(out_dir: str | Path, quick: bool = False, seeds: int = 1, robot_cou
              mask: str | None = None, maps: Sequence[str] | None = None, **_: Any) -> Path:
     rows, summary = fig3_rows(quick, seeds, robot_counts, mask=mask, maps=maps)
     out = Path(out_dir)
-    path = _write_csv(out / "fig3.csv", rows)
-    _write_json(out / "fig3.json", summary)
+    path = write_csv(out / "fig3.csv", rows)
+    write_json(out / "fig3.json", summary)
     _plot_fig3(out / "fig3.png", rows)
     return path
 
@@ -282,8 +279,8 @@ def run_fig4a(out_dir: str | Path, quick: bool = False, seeds: int = 1, victim_c
     counts = victim_counts or ((24, 72, 120) if quick else VICTIM_COUNTS)
     rows = fig4a_rows(quick, seeds, counts, robot_counts, pathfinder, maps)
     out = Path(out_dir)
-    path = _write_csv(out / "fig4a.csv", rows)
-    _write_json(out / "fig4a.json", _linear_fits(rows))
+    path = write_csv(out / "fig4a.csv", rows)
+    write_json(out / "fig4a.json", _linear_fits(rows))
     _plot_fig4a(out / "fig4a.png", rows)
     return path
 
@@ -330,13 +327,13 @@ def run_fig4b(out_dir: str | Path, quick: bool = False, seeds: int = 3, victim_c
 def write_fig4b(out_dir: str | Path, rows: list[dict[str, Any]]) -> Path:
     """CSV, JSON (mean, 95 % CI per algorithm and victim count; gap to OR-Tools) and PNG of fig4b rows."""
     out = Path(out_dir)
-    path = _write_csv(out / "fig4b.csv", rows)
+    path = write_csv(out / "fig4b.csv", rows)
     summary = _ci_table(rows, "victims", "algorithm", "travel")
     if "ortools" in summary:
         summary["gap_to_ortools"] = {
             g: {x: series[x]["mean"] / summary["ortools"][x]["mean"] - 1.0 for x in series if x in summary["ortools"]}
             for g, series in list(summary.items()) if g != "ortools"}
-    _write_json(out / "fig4b.json", summary)
+    write_json(out / "fig4b.json", summary)
     curves = {k: v for k, v in summary.items() if k != "gap_to_ortools"}
     _plot_ci(out / "fig4b.png", curves, "victims", "total travel distance (A* path length)",
              "Fig. 4(b): total travel distance, N_r = 6, b_re = 20 %")
@@ -379,8 +376,8 @@ def run_table1(out_dir: str | Path, quick: bool = False, seeds: int = 1, b_value
     values = b_values or ((0.10, 0.20, 0.30, 0.40) if quick else B_RE_VALUES)
     rows = table1_rows(quick, seeds, values, pathfinder=pathfinder, maps=maps)
     out = Path(out_dir)
-    path = _write_csv(out / "table1.csv", rows)
-    _write_json(out / "table1.json", {"rows": rows})
+    path = write_csv(out / "table1.csv", rows)
+    write_json(out / "table1.json", {"rows": rows})
     _plot_table1(out / "table1.png", rows)
     return path
 
@@ -432,32 +429,7 @@ def _linear_fits(rows: list[dict[str, Any]]) -> dict[str, Any]:
 # --------------------------------------------------------------------------- output
 
 
-def _write_csv(path: Path, rows: list[dict[str, Any]]) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    keys: list[str] = list(dict.fromkeys(k for r in rows for k in r))
-    with path.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=keys)
-        w.writeheader()
-        w.writerows(rows)
-    return path
-
-
-def _write_json(path: Path, data: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(data, indent=2, default=float))
-
-
-def _figure() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def _plot_fig3(path: Path, rows: list[dict[str, Any]]) -> None:
-    plt = _figure()
     ns = sorted({r["n_robots"] for r in rows})
     fig, axes = plt.subplots(1, len(ns), figsize=(4.5 * len(ns), 3.6), squeeze=False)
     for ax, n in zip(axes[0], ns, strict=True):
@@ -470,13 +442,10 @@ def _plot_fig3(path: Path, rows: list[dict[str, Any]]) -> None:
         ax.set_xlabel("episode")
         ax.set_ylabel("average reward per agent")
         ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110, tight=True)
 
 
 def _plot_fig4a(path: Path, rows: list[dict[str, Any]]) -> None:
-    plt = _figure()
     fig, ax = plt.subplots(figsize=(5.5, 4))
     for n in sorted({r["n_robots"] for r in rows}):
         xs = sorted({r["victims"] for r in rows if r["n_robots"] == n})
@@ -486,13 +455,10 @@ def _plot_fig4a(path: Path, rows: list[dict[str, Any]]) -> None:
     ax.set_ylabel("tasks (victims + stations) per robot")
     ax.set_title("Fig. 4(a): MHDQN allocations, b_re = 20 %")
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110, tight=True)
 
 
 def _plot_ci(path: Path, summary: dict[str, Any], xlabel: str, ylabel: str, title: str) -> None:
-    plt = _figure()
     fig, ax = plt.subplots(figsize=(6.5, 4.5))
     for g, series in summary.items():
         xs = [float(k) for k in series]
@@ -504,13 +470,10 @@ def _plot_ci(path: Path, summary: dict[str, Any], xlabel: str, ylabel: str, titl
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110, tight=True)
 
 
 def _plot_table1(path: Path, rows: list[dict[str, Any]]) -> None:
-    plt = _figure()
     fig, ax = plt.subplots(figsize=(7.5, 2.2))
     ax.axis("off")
     cells = [[f"{100 * r['b_re']:.0f}%" for r in rows],
@@ -519,9 +482,7 @@ def _plot_table1(path: Path, rows: list[dict[str, Any]]) -> None:
     table = ax.table(cellText=cells, rowLabels=["b_re", "success rate", "steps"], loc="center")
     table.scale(1, 1.6)
     ax.set_title("Table I: b_re (MHDQN on Euclidean costs, walked on the map)", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110, tight=True)
 
 
 __all__ = [

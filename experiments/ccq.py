@@ -14,9 +14,7 @@ only the `_write_*` helpers and the `run_*` entry points touch files.
 
 from __future__ import annotations
 
-import csv
 import heapq
-import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -35,6 +33,7 @@ from common.world import (
     octile,
     place_pois,
 )
+from experiments.output import plt, save_figure, write_csv, write_json
 from robot.ccq_pathfinder import DEFAULT_CHECKPOINTS, Episode, default_step_budget, make_pathfinder, simulate
 from robot.envs import MapBank, sample_task
 from robot.train_ccq import EVAL_SEED_OFFSET, TrainConfig, train
@@ -230,36 +229,10 @@ def unreachable_check(names: list[str], grids: list[np.ndarray], per_map: int, s
 def _save_outputs(out: Path, name: str, fig: Any, rows: list[dict[str, object]],
                   summary: dict[str, Any] | None) -> Path:
     """Write NAME.png (and close the figure), NAME.csv and, when given, NAME.json; returns the CSV's path."""
-    import matplotlib.pyplot as plt
-
-    out.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out / f"{name}.png", dpi=120)
-    plt.close(fig)
-    _write_csv(out / f"{name}.csv", rows)
+    save_figure(fig, out / f"{name}.png", dpi=120)
     if summary is not None:
-        _write_json(out / f"{name}.json", summary)
-    return out / f"{name}.csv"
-
-
-def _write_csv(path: Path, rows: list[dict[str, object]]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0].keys()) if rows else ["empty"])
-        writer.writeheader()
-        writer.writerows(rows)
-
-
-def _write_json(path: Path, data: dict[str, object]) -> None:
-    path.write_text(json.dumps(data, indent=2, default=float))
-
-
-def _pyplot():  # noqa: ANN202 - matplotlib's module type
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+        write_json(out / f"{name}.json", summary)
+    return write_csv(out / f"{name}.csv", rows)
 
 
 # --------------------------------------------------------------------------- fig5a
@@ -282,7 +255,6 @@ def run_fig5a(out_dir: str | Path, quick: bool = False, seeds: int = 1, maps: Se
     summary: dict[str, object] = {"bound": STRAIGHT_LINE_BOUND}
     user_bank = MapBank.from_grids([load_map(m) for m in maps]) if maps else None
     window = 50 if quick else 200
-    plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 4))
     for n_robots in (4, 6, 8):
         curves = []
@@ -356,7 +328,6 @@ def run_fig5b(out_dir: str | Path, quick: bool = False, seeds: int = 1, maps: Se
             if r["pathfinder"] == label:
                 by_kind.setdefault(str(r["map"]).split("-")[0], []).append(int(r["reached"]))  # type: ignore[call-overload]
         summary[label]["success_by_map"] = {k: float(np.mean(v)) for k, v in by_kind.items()}
-    plt = _pyplot()
     fig, ax = plt.subplots(figsize=(9, 4))
     ax.boxplot([per_label[lab] or [float("nan")] for lab in labels], showfliers=False)
     ax.set_xticks(range(1, len(labels) + 1))
@@ -414,7 +385,6 @@ def run_fig5c(out_dir: str | Path, quick: bool = False, seeds: int = 1, maps: Se
         "ratio_median": {k: float(np.median(v)) for k, v in ratios.items() if v},
         "note": "ratios over tasks the numerator reached; steps = moves walked, no teleportation",
     }
-    plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 4))
     keys = list(series)
     ax.bar(range(len(keys)), [float(np.median(series[k])) if series[k] else 0.0 for k in keys],
@@ -439,7 +409,6 @@ def run_fig6(out_dir: str | Path, quick: bool = False, seeds: int = 1, maps: Seq
     n_robots = 4 if quick else 6
     world = place_pois(grid, n_victims=n_robots, n_stations=1, n_robots=n_robots, seed=seeds)
     rows: list[dict[str, object]] = []
-    plt = _pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 5))
     for ax, name in zip(axes, ("ccq", "ccq-memory"), strict=True):
         ax.imshow(grid, cmap="Greys", origin="upper", interpolation="nearest")
