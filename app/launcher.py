@@ -240,10 +240,10 @@ class Launcher:
     def _connect(self, endpoint: str) -> None:
         """The launcher's own session: metrics, control, status and events; it confirms final reports."""
         self.bus = ZenohBus(self.cfg, "launcher", 0, ZenohOptions(mode="client", connect=[endpoint]))
-        for expr in (f"{self.bus.keys.root}/metrics/**", self.bus.keys.control(),
-                     f"{self.bus.keys.root}/robot/*/status", f"{self.bus.keys.root}/robot/*/event"):
+        keys = self.bus.keys
+        for expr in (keys.all_metrics(), keys.control(), keys.status(), keys.event()):
             self.bus.subscribe(expr)
-        self.bus.acknowledge(f"{self.bus.keys.root}/collected/*/*", self._has_metrics)
+        self.bus.acknowledge(keys.collected(), self._has_metrics)
 
     def _has_metrics(self, key: str) -> bool:
         parts = key.split("/")

@@ -20,6 +20,7 @@ import zenoh
 
 from common import wire
 from common.config import MissionConfig
+from common.keys import Keys
 from common.meter import ByteMeter
 from common.netem import LinkEmulator, Verdict
 from common.zenoh_cli import ZenohOptions, open_session
@@ -39,41 +40,6 @@ RECEIVER_BY_KEY = {
     "metrics": "launcher",
     "control": "any",
 }
-
-
-class Keys:
-    """Key expressions of DESIGN §3 for one mission."""
-
-    def __init__(self, mission: str) -> None:
-        self.root = f"bjot/{mission}"
-
-    def poi(self) -> str:
-        return f"{self.root}/poi"
-
-    def robot(self, rid: int | str, leaf: str) -> str:
-        return f"{self.root}/robot/{rid}/{leaf}"
-
-    def model_manifest(self, rid: int | str, version: int | str) -> str:
-        return f"{self.root}/robot/{rid}/model/{version}/manifest"
-
-    def model_chunk(self, rid: int | str, version: int | str, index: int | str) -> str:
-        return f"{self.root}/robot/{rid}/model/{version}/{index}"
-
-    def ap(self, aid: int | str, leaf: str) -> str:
-        return f"{self.root}/ap/{aid}/{leaf}"
-
-    def metrics(self, role: str, pid: int | str) -> str:
-        return f"{self.root}/metrics/{role}/{pid}"
-
-    def collected(self, role: str, pid: int | str) -> str:
-        """The launcher answers a get here once it holds that process's final metrics."""
-        return f"{self.root}/collected/{role}/{pid}"
-
-    def alive(self, role: str, pid: int | str) -> str:
-        return f"{self.root}/alive/{role}/{pid}"
-
-    def control(self) -> str:
-        return f"{self.root}/control"
 
 
 @dataclass
@@ -296,7 +262,7 @@ class ZenohBus:
                 return
             self._enqueue(presence)
 
-        expr = f"{self.keys.root}/alive/{role}/*"
+        expr = self.keys.alive(role)
         self._handles.append(self.session.liveliness().declare_subscriber(expr, on_change, history=True))
 
     # ----------------------------------------------------------------- shutdown

@@ -98,7 +98,7 @@ def _model_sink(port: int, timeout: float) -> None:
     import zenoh
 
     from common.chunks import ModelAssembler
-    from common.transport import Keys
+    from common.keys import Keys
 
     keys = Keys("m1")
     asm = ModelAssembler(robot_id=0, model_version=1)
@@ -146,7 +146,7 @@ def _model_send(endpoint: str, codec: str, chunk: int, timeout: float) -> None:
 
     from common import wire
     from common.chunks import encode_model
-    from common.transport import Keys
+    from common.keys import Keys
 
     keys = Keys("m1")
     manifest, chunks = encode_model(ccq_sized_model(), codec, chunk, robot_id=0, model_version=1)

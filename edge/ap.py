@@ -157,10 +157,10 @@ class APProcess(RoleProcess):
 
     def setup(self) -> None:
         self.bus.subscribe(self.keys.poi())
-        self.bus.subscribe(f"{self.keys.root}/robot/*/status")
-        self.bus.subscribe(f"{self.keys.root}/robot/*/event")
-        self.bus.subscribe(f"{self.keys.root}/robot/*/knowledge")
-        self.bus.subscribe(f"{self.keys.root}/ap/*/plan")
+        self.bus.subscribe(self.keys.status())
+        self.bus.subscribe(self.keys.event())
+        self.bus.subscribe(self.keys.knowledge())
+        self.bus.subscribe(self.keys.plan())
         self.bus.watch_presence("*")
         self.models.subscribe()
 
@@ -324,7 +324,7 @@ class APProcess(RoleProcess):
             self._make_plan(reason="; ".join(sorted(set(self.returned.values())))[:200], quick=True)
         if now >= self._next_plan_repeat:  # the cable may lose a plan too
             self._next_plan_repeat = now + PLAN_REPEAT_S
-            self.bus.publish(self.keys.ap(self.pid, "plan"), self.plan, receiver="ap")
+            self.bus.publish(self.keys.plan(self.pid), self.plan, receiver="ap")
         remaining = self.state.remaining()
         all_done = self._all_robots_done(now)
         if (all_done or not remaining) and self.joint is None and self._joint_wanted():
@@ -538,7 +538,7 @@ class APProcess(RoleProcess):
                  version, algorithm, took, reason, record["tasks_per_robot"], fleet.total_travel, fleet.charges,
                  f", unplaced {sorted(fleet.unplaced)}" if fleet.unplaced else "")
         self._adopt_plan(plan)
-        self.bus.publish(self.keys.ap(self.pid, "plan"), plan, receiver="ap")
+        self.bus.publish(self.keys.plan(self.pid), plan, receiver="ap")
         self._next_plan_repeat = time.monotonic() + PLAN_REPEAT_S
 
     def _take_back(self, now: float) -> None:
@@ -612,7 +612,7 @@ class APProcess(RoleProcess):
                                   {r: ap_ids[g] for r, g in zip(robot_ids, groups, strict=True)})
         log.warning("AP %d: regrouped %d robots over APs %s", self.pid, len(robot_ids), ap_ids)
         self._adopt_plan(plan)
-        self.bus.publish(self.keys.ap(self.pid, "plan"), plan, receiver="ap")
+        self.bus.publish(self.keys.plan(self.pid), plan, receiver="ap")
         self.plans.append({"version": plan.allocation_version, "algorithm": "regroup", "seconds": 0.0,
                            "total_travel": None, "robots": robot_ids, "groups": {str(r): int(plan.groups[r])
                                                                                  for r in robot_ids}})
@@ -654,7 +654,7 @@ class APProcess(RoleProcess):
                        if t >= len(self.poi.victims) or int(t) not in self.state.rescued]
             msg = wire.TasksMessage(robot_id=rid, ap_id=self.pid, allocation_version=plan.allocation_version,
                                     targets=np.array(targets, dtype=np.uint16))
-            self.bus.publish(self.keys.robot(rid, "tasks"), msg, receiver="robot")
+            self.bus.publish(self.keys.tasks(rid), msg, receiver="robot")
             self.sent[rid] = (plan.allocation_version, now)
 
     # ----------------------------------------------------------------- report

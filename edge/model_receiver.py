@@ -157,7 +157,7 @@ class ModelReceiver:
     def subscribe(self) -> None:
         """Declare this receiver's subscriber on every robot's model keys (instead of `bus.subscribe`)."""
         if self._subscriber is None:
-            expr = f"{self.keys.root}/robot/*/model/**"
+            expr = self.keys.models()
             self._subscriber = self.bus.session.declare_subscriber(expr, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:

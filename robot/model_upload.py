@@ -201,7 +201,7 @@ class ModelUploader:
             return
         self._worker = threading.Thread(target=self._repair_loop, name=f"model-repair-{self.robot_id}", daemon=True)
         self._worker.start()
-        expr = f"{self.keys.root}/robot/{self.robot_id}/model/**"
+        expr = self.keys.models(self.robot_id)
         self._queryable = self.bus.session.declare_queryable(expr, self._on_query)
 
     def answer(self, key: str, payload: bytes | None) -> list[tuple[str, wire.Message]]:

@@ -66,7 +66,7 @@ class RobotProcess(RoleProcess):
         self.uploads: list[dict[str, Any]] = []
 
     def setup(self) -> None:
-        self.bus.subscribe(self.keys.robot(self.pid, "tasks"))
+        self.bus.subscribe(self.keys.tasks(self.pid))
         if self.uploader is not None:
             self.uploader.serve_repairs()
 
@@ -174,7 +174,7 @@ class RobotProcess(RoleProcess):
             rescued=np.array(ex.rescued if ex else [], dtype=np.uint16),
         )
         self.status_seq += 1
-        self.bus.publish(self.keys.robot(self.pid, "status"), msg)
+        self.bus.publish(self.keys.status(self.pid), msg)
 
     def _publish_event(self, event: RobotEvent) -> None:
         msg = wire.EventMessage(
@@ -186,7 +186,7 @@ class RobotProcess(RoleProcess):
         self.event_seq += 1
         if event.reason:
             log.info("robot %d: %s target %d: %s", self.pid, event.kind, event.target_id, event.reason)
-        self.bus.publish(self.keys.robot(self.pid, "event"), msg)
+        self.bus.publish(self.keys.event(self.pid), msg)
 
     def _upload_model(self) -> None:
         """Send the CCQ evaluation network to the APs, chunked, over the emulated radio link."""
@@ -221,7 +221,7 @@ class RobotProcess(RoleProcess):
         msg = wire.KnowledgeMessage(robot_id=self.pid, seq=self.knowledge_seq, width=self.body.width,
                                     height=self.body.height, obstacles=np.array(cells, dtype=np.uint16).reshape(-1, 2))
         self.knowledge_seq += 1
-        if not self.bus.publish(self.keys.robot(self.pid, "knowledge"), msg):
+        if not self.bus.publish(self.keys.knowledge(self.pid), msg):
             self.executor.new_obstacles[:0] = cells  # lost on the link: send again with the next batch
 
     # ----------------------------------------------------------------- report
