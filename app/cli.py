@@ -18,6 +18,7 @@ from app.launcher import collect_mission, run_mission
 from app.report import load_report, print_report
 from common.config import MissionConfig, config_from_json, load_config
 from common.errors import BjotError, ConfigError
+from common.names import ALLOCATORS, MAP_KINDS, PATHFINDERS
 from common.zenoh_cli import DEFAULT_PORT, ZenohOptions, add_zenoh_arguments, open_session, options_from_args
 from edge.ap import APProcess
 from experiments import EXPERIMENTS
@@ -49,9 +50,10 @@ def add_mission_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--stations", type=int, help="number of charging stations (default: robots)")
     g.add_argument("--map", metavar="PATH", help="map file (.npy or .png) instead of the generator")
     g.add_argument("--map-size", type=int, help="side of the generated map")
-    g.add_argument("--map-kind", choices=["rubble", "city", "random"], help="map generator")
-    g.add_argument("--allocator", help="allocation algorithm: mhdqn, dqn, greedy, auction, behavior, nn2opt, ortools")
-    g.add_argument("--pathfinder", help="robot pathfinder: ccq, ccq-memory, astar-replan")
+    g.add_argument("--map-kind", choices=MAP_KINDS, help="map generator")
+    # no argparse choices: a wrong name is the config's one-line error, as with --set
+    g.add_argument("--allocator", help=f"allocation algorithm: {', '.join(ALLOCATORS)}")
+    g.add_argument("--pathfinder", help=f"robot pathfinder: {', '.join(PATHFINDERS)}")
 
 
 def mission_config(args: argparse.Namespace) -> MissionConfig:

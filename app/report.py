@@ -16,6 +16,7 @@ from common.energy import reach_proof
 from common.errors import BjotError
 from common.meter import check_balance, merge
 from common.pathfinding import astar
+from common.state import RobotState, robot_state_path
 from common.world import World, distance_field
 
 
@@ -55,16 +56,15 @@ def _unreported_robots(cfg: MissionConfig, metrics: dict[tuple[str, int], dict[s
     for rid in range(cfg.robots):
         if ("robot", rid) in metrics or not cfg.output_dir:
             continue
-        path = Path(cfg.output_dir) / "state" / f"robot-{rid}.json"
         try:
-            state = json.loads(path.read_text())
+            state = RobotState.load(robot_state_path(cfg.output_dir, rid))
         except (OSError, ValueError):
             continue
-        legs = [{"target": g["target_id"], "start": g["start"], "goal": g["goal"], "steps": g["steps"],
-                 "length": g["length"], "reached": g["reached"], "detour": g["detour"]} for g in state["legs"]]
-        out.append({"id": rid, "counters": {"rescued": state["rescued"], "distance": state["distance"],
-                                             "energy_used": state["energy_used"], "steps": state["steps"],
-                                             "battery": state["battery"], "charges": state["charges"],
+        legs = [{"target": g.target_id, "start": list(g.start), "goal": list(g.goal), "steps": g.steps,
+                 "length": g.length, "reached": g.reached, "detour": g.detour} for g in state.legs]
+        out.append({"id": rid, "counters": {"rescued": state.rescued, "distance": state.distance,
+                                             "energy_used": state.energy_used, "steps": state.steps,
+                                             "battery": state.battery, "charges": state.charges,
                                              "legs": legs, "from_state_file": True}})
     return out
 

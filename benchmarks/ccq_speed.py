@@ -33,7 +33,7 @@ from torch.nn import functional as F
 
 from robot.ccq import LearnerConfig, feature_dim
 from robot.envs import CCQGymEnv, MapBank
-from robot.train_ccq import TrainConfig, evaluate_greedy, make_eval_tasks, train
+from robot.train_ccq import CCQTrainConfig, evaluate_greedy, make_eval_tasks, train
 
 
 class FlatMaskedObs(gym.ObservationWrapper):
@@ -137,7 +137,8 @@ class EvalStop(BaseCallback):
         return self.wall() < self.cap_s
 
 
-def run_sb3(cfg: TrainConfig, bank: MapBank, tasks: Any, target: float, cap_s: float, max_steps: int) -> dict[str, Any]:
+def run_sb3(cfg: CCQTrainConfig, bank: MapBank, tasks: Any, target: float, cap_s: float,
+            max_steps: int) -> dict[str, Any]:
     lc = cfg.learner
     env = ScaledReward(FlatMaskedObs(CCQGymEnv(bank, features=cfg.features, max_steps=cfg.max_steps,
                                                max_goal_distance=cfg.max_goal_distance, battery_min=cfg.battery_min)),
@@ -174,7 +175,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     max_steps = 2_000_000
-    base = TrainConfig(features=args.features, seed=args.seed, n_maps=256, eval_every_steps=args.eval_every,
+    base = CCQTrainConfig(features=args.features, seed=args.seed, n_maps=256, eval_every_steps=args.eval_every,
                        threads=args.threads,
                        eval_tasks=300, total_steps=max_steps, eps_decay_steps=40_000,
                        learner=LearnerConfig(lr=1e-4))

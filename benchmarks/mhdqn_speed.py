@@ -22,7 +22,7 @@ import numpy as np
 
 from common.world import generate_map, place_pois
 from edge.allocation.env import AllocationEnv, EnvConfig
-from edge.allocation.mhdqn import TrainConfig, Trainer, plateau
+from edge.allocation.mhdqn import MHDQNTrainConfig, Trainer, plateau
 
 
 def heuristic_reward(env: AllocationEnv) -> float:
@@ -59,18 +59,18 @@ def main() -> None:
     ap.add_argument("--stations", type=int, default=6)
     ap.add_argument("--dqn", action="store_true", help="the single-head DQN baseline instead")
     ap.add_argument("--head-update", default="fused", choices=["fused", "sequential"])
-    ap.add_argument("--train-ratio", type=float, default=TrainConfig.train_ratio)
-    ap.add_argument("--n-envs", type=int, default=TrainConfig.n_envs)
-    ap.add_argument("--mask", default=TrainConfig.mask, choices=["none", "explore", "full"])
+    ap.add_argument("--train-ratio", type=float, default=MHDQNTrainConfig.train_ratio)
+    ap.add_argument("--n-envs", type=int, default=MHDQNTrainConfig.n_envs)
+    ap.add_argument("--mask", default=MHDQNTrainConfig.mask, choices=["none", "explore", "full"])
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--total", type=int, default=TrainConfig.total_steps, help="robot decisions")
-    ap.add_argument("--eps-decay", type=int, default=TrainConfig.eps_decay_steps)
+    ap.add_argument("--total", type=int, default=MHDQNTrainConfig.total_steps, help="robot decisions")
+    ap.add_argument("--eps-decay", type=int, default=MHDQNTrainConfig.eps_decay_steps)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--json", type=Path, help="also write the result here")
     args = ap.parse_args()
 
     world = place_pois(generate_map("rubble", 48, args.seed), args.victims, args.stations, args.robots, args.seed)
-    cfg = TrainConfig(head_update=args.head_update, train_ratio=args.train_ratio, n_envs=args.n_envs,
+    cfg = MHDQNTrainConfig(head_update=args.head_update, train_ratio=args.train_ratio, n_envs=args.n_envs,
                       mask=args.mask, threads=args.threads, total_steps=args.total, eps_decay_steps=args.eps_decay)
     env = AllocationEnv(world.victims, world.stations, args.robots, n_envs=cfg.n_envs,
                         config=EnvConfig(b_re=0.2, rescue="uniform"), extent=(48, 48), seed=args.seed)

@@ -40,6 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from app.launcher import Launcher, prepare_launcher  # noqa: E402
 from common.config import MissionConfig, load_config  # noqa: E402
 from common.errors import BjotError  # noqa: E402
+from common.state import RobotState, robot_state_path  # noqa: E402
 from common.wire import WireError  # noqa: E402
 from common.world import MAX_VICTIM_STATION_DISTANCE, build_world, distance_field  # noqa: E402
 
@@ -180,7 +181,7 @@ def _state_files(m: Mission) -> dict[int, dict[str, Any]]:
     out = {}
     for rid in range(m.cfg.robots):
         try:
-            out[rid] = json.loads((m.la.run_dir / "state" / f"robot-{rid}.json").read_text())
+            out[rid] = RobotState.load(robot_state_path(m.la.run_dir, rid)).model_dump()
         except (OSError, ValueError):  # not written yet, or caught mid-replace
             continue
     return out

@@ -22,6 +22,7 @@ from enum import StrEnum
 import numpy as np
 import zfec
 
+from common.names import RECOVERY_METHODS
 from common.wire import (
     TENSOR_DTYPES,
     ChunkCrcError,
@@ -33,7 +34,6 @@ from common.wire import (
     decode,
 )
 
-RECOVERY_METHODS = ("retransmit", "fec", "peer_mean", "fallback")
 BLOB_HASH_BYTES = 16
 _WIRE_DTYPE = {Codec.fp32: np.dtype("<f4"), Codec.fp16: np.dtype("<f2"), Codec.int8: np.dtype("i1")}
 _FP16_MAX = float(np.finfo(np.float16).max)

@@ -14,6 +14,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from common.errors import ConfigError
+from common.names import RECOVERY_METHODS, AllocatorName, MapKind, PathfinderName, RecoveryMethod
 
 
 class Strict(BaseModel):
@@ -94,13 +95,13 @@ class WorldConfig(Strict):
     """Where the map comes from: a file, or a seeded generator."""
 
     map: str | None = Field(None, description="path to a .npy or .png map; overrides the generator")
-    kind: Literal["rubble", "city", "random"] = "rubble"
+    kind: MapKind = "rubble"
     size: int = Field(48, ge=8, le=1024)
     density: float = Field(0.2, ge=0.0, lt=0.6)
 
 
 class AllocationConfig(Strict):
-    algorithm: Literal["mhdqn", "dqn", "greedy", "auction", "behavior", "nn2opt", "ortools"] = "mhdqn"
+    algorithm: AllocatorName = "mhdqn"
     b_re: float = Field(0.2, ge=0.0, lt=1.0, description="residual energy buffer, fraction of full energy")
     # Budgets are robot decisions, never seconds, so a seed gives the same plan on an idle or a loaded machine.
     pretrain_steps: int = Field(
@@ -116,7 +117,7 @@ class AllocationConfig(Strict):
 
 
 class RobotConfig(Strict):
-    pathfinder: Literal["ccq", "ccq-memory", "astar-replan"] = "ccq-memory"
+    pathfinder: PathfinderName = "ccq-memory"
     step_delay_s: float = Field(0.005, ge=0.0, description="real time per move, to pace a mission")
     status_period_s: float = Field(0.5, gt=0.0)
     max_steps_per_target: int = Field(2000, ge=1)
@@ -129,9 +130,7 @@ class ModelConfig(Strict):
     chunk_bytes: int = Field(1024, ge=64, le=60_000)
     fec_k: int = Field(0, ge=0, le=255, description="data chunks per FEC group (0 = no FEC)")
     fec_m: int = Field(0, ge=0, le=255, description="data + parity chunks per FEC group")
-    recovery: list[Literal["retransmit", "fec", "peer_mean", "fallback"]] = Field(
-        default_factory=lambda: ["retransmit", "fec", "peer_mean", "fallback"]
-    )
+    recovery: list[RecoveryMethod] = Field(default_factory=lambda: list(RECOVERY_METHODS))
     retransmit_attempts: int = Field(3, ge=0)
     retransmit_timeout_s: float = Field(5.0, gt=0.0)
     upload: bool = True

@@ -24,9 +24,10 @@ import threading
 from collections.abc import Iterable, Mapping
 from typing import Any
 
+from common.names import RECOVERY_METHODS
+
 SNAPSHOT_FORMAT = "bjot.bytes/1"
 DROP_REASONS = ("loss", "outage", "queue", "closed", "error")
-RECOVERY_METHODS = ("retransmit", "fec", "peer_mean", "fallback")
 # Counters of one (link, message type) on the sending side, and of one message type on the receiving side.
 _SEND_COUNTERS = ("offered", "retransmitted", "delivered")
 _RECV_COUNTERS = ("received", "malformed")

@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from common.errors import InfeasibleError, MapError
+from common.names import MAP_KINDS
 
 if TYPE_CHECKING:
     from common.config import MissionConfig
@@ -39,7 +40,6 @@ MOVES: tuple[tuple[int, int], ...] = ((0, -1), (1, -1), (1, 0), (1, 1), (0, 1), 
 MOVES_ARRAY = np.array(MOVES, dtype=np.int64)
 MOVE_COSTS = np.array([SQRT2 if dx and dy else 1.0 for dx, dy in MOVES], dtype=np.float64)
 
-MAP_KINDS = ("rubble", "city", "random")
 
 
 # --------------------------------------------------------------------------- sensing and moves

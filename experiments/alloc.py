@@ -41,7 +41,7 @@ from edge.allocation import (
     problem_from_world,
 )
 from edge.allocation.env import AllocationEnv, EnvConfig
-from edge.allocation.mhdqn import DQNAllocator, TrainConfig, Trainer, plateau, rollout, smooth
+from edge.allocation.mhdqn import DQNAllocator, MHDQNTrainConfig, Trainer, plateau, rollout, smooth
 from experiments.output import plt, save_figure, write_csv, write_json
 from robot.ccq import load_checkpoint
 from robot.ccq_pathfinder import DEFAULT_CHECKPOINTS, rollout_path
@@ -166,11 +166,11 @@ def execute_on_map(paths: MapPaths, world: World, problem: AllocationProblem, al
 # --------------------------------------------------------------------------- training presets
 
 
-def train_config(quick: bool, total: int | None = None) -> TrainConfig:
+def train_config(quick: bool, total: int | None = None) -> MHDQNTrainConfig:
     """The paper's schedule (ε over 100k decisions) in full runs; a shorter one with --quick."""
     if quick:
-        return TrainConfig(total_steps=total or 24_000, eps_decay_steps=int(0.8 * (total or 24_000)))
-    return TrainConfig(total_steps=total or 120_000, eps_decay_steps=min(100_000, int(0.85 * (total or 120_000))))
+        return MHDQNTrainConfig(total_steps=total or 24_000, eps_decay_steps=int(0.8 * (total or 24_000)))
+    return MHDQNTrainConfig(total_steps=total or 120_000, eps_decay_steps=min(100_000, int(0.85 * (total or 120_000))))
 
 
 def allocation_steps(quick: bool) -> int:
@@ -199,7 +199,7 @@ def fig3_rows(quick: bool, seeds: int, robot_counts: Sequence[int] = ROBOT_COUNT
     summary: dict[str, Any] = {}
     cfg = train_config(quick, total)
     if mask is not None:
-        cfg = TrainConfig(**{**cfg.__dict__, "mask": mask})
+        cfg = MHDQNTrainConfig(**{**cfg.__dict__, "mask": mask})
     for n in robot_counts:
         for alg, multi in (("mhdqn", True), ("dqn", False)):
             plateaus = []

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from common.names import MAP_KINDS, PATHFINDERS
 from common.world import (
     MOVE_COSTS,
     MOVES,
@@ -36,9 +37,9 @@ from common.world import (
 from experiments.output import plt, save_figure, write_csv, write_json
 from robot.ccq_pathfinder import DEFAULT_CHECKPOINTS, Episode, default_step_budget, make_pathfinder, simulate
 from robot.envs import MapBank, sample_task
-from robot.train_ccq import EVAL_SEED_OFFSET, TrainConfig, train
+from robot.train_ccq import EVAL_SEED_OFFSET, CCQTrainConfig, train
 
-PATHFINDER_NAMES = ("ccq", "ccq-memory", "astar-replan")
+PATHFINDER_NAMES = PATHFINDERS
 #: fig5b's series: (pathfinder, fine-tuned online over the map's tasks); "+ft" in labels.
 FIG5B_SERIES = (("ccq", False), ("ccq", True), ("ccq-memory", False), ("ccq-memory", True), ("astar-replan", False))
 #: The paper's bound on the mean reward per step of a straight-line approach: 100 (1 - 1/e).
@@ -138,7 +139,7 @@ def held_out_maps(quick: bool, seed: int, maps: Sequence[str | Path] | None = No
     sizes = (24, 48) if quick else (24, 48, 64)
     per = 1 if quick else 2
     names, grids = [], []
-    for kind in ("rubble", "city", "random"):
+    for kind in MAP_KINDS:
         for size in sizes:
             for j in range(per):
                 s = EVAL_SEED_OFFSET * 7 + seed * 1000 + size * 10 + j
@@ -238,11 +239,11 @@ def _save_outputs(out: Path, name: str, fig: Any, rows: list[dict[str, object]],
 # --------------------------------------------------------------------------- fig5a
 
 
-def fig5a_config(quick: bool, n_robots: int, seed: int) -> TrainConfig:
+def fig5a_config(quick: bool, n_robots: int, seed: int) -> CCQTrainConfig:
     """From-scratch training of the paper's CCQ: N_r robots step together and feed one learner with
     SB3's 32 replayed samples per env step (one batch-512 update per 16 robot moves)."""
     steps = 20_000 if quick else 120_000
-    return TrainConfig(features="paper", seed=seed, n_envs=n_robots, updates_per_vector_step=n_robots / 16,
+    return CCQTrainConfig(features="paper", seed=seed, n_envs=n_robots, updates_per_vector_step=n_robots / 16,
                        n_maps=32 if quick else 128, total_steps=steps, eps_decay_steps=steps // 3,
                        eval_every_steps=steps, eval_tasks=60, keep_best=False)
 

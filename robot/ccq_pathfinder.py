@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from common.errors import ConfigError
+from common.names import PATHFINDERS
 from common.world import FULL_ENERGY, MOVE_COSTS, MOVES, sense
 from robot.ccq import (
     CCQLearner,
@@ -46,7 +47,6 @@ DEFAULT_CHECKPOINTS = {
     "ccq": CHECKPOINT_DIR / "ccq.safetensors",
     "ccq-memory": CHECKPOINT_DIR / "ccq_memory.safetensors",
 }
-PATHFINDERS = ("ccq", "ccq-memory", "astar-replan")
 #: On-robot learning rate (choice): at the paper's 1e-4 a fresh Adam moves every weight of the converged
 #: net by ~1e-4 per update whatever its gradient, on the robot's own greedy moves only, and the policy
 #: drifts (unseen maps: 83.5 % -> 76.7 % success for ccq); 1e-5 keeps what pre-training learnt.

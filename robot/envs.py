@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from common.errors import ConfigError, MapError
+from common.names import MAP_KINDS
 from common.world import MOVE_COSTS, MOVES_ARRAY, generate_map, largest_free_component, validate_grid
 from robot.ccq import ccq_reward, feature_dim, paper_features, relative_features
 
@@ -71,7 +72,7 @@ class MapBank:
         return cls(grids=padded, sizes=sizes, cells=tuple(cells))
 
     @classmethod
-    def generate(cls, n_maps: int, seed: int, kinds: Sequence[str] = ("rubble", "city", "random"),
+    def generate(cls, n_maps: int, seed: int, kinds: Sequence[str] = MAP_KINDS,
                  sizes: Sequence[int] = (16, 24, 32, 48), density: tuple[float, float] = (0.1, 0.3)) -> MapBank:
         """`n_maps` generated maps cycling through `kinds`, with random sizes and densities (seeded)."""
         rng = np.random.default_rng([int(seed), 0xBA4C])

@@ -43,6 +43,7 @@ from common.energy import (
     victim_leg_need,
 )
 from common.pathfinding import action_between, astar
+from common.state import RobotState
 from common.world import FULL_ENERGY, MOVE_COSTS, MOVES, distance_field
 from robot.body import OutOfEnergy, RobotBody
 from robot.pathfinding import Pathfinder
@@ -187,12 +188,11 @@ class TaskExecutor:
             self.state = "moving"
         return True
 
-    def restore(self, state: dict) -> None:
+    def restore(self, state: RobotState) -> None:
         """Take back what a previous incarnation of this robot's software had done (rescues, legs)."""
-        self.rescued = [int(v) for v in state.get("rescued", [])]
-        self.charges = int(state.get("charges", 0))
-        self.legs = [Leg(int(g["target_id"]), tuple(g["start"]), tuple(g["goal"]), int(g["steps"]),
-                         float(g["length"]), bool(g["reached"]), bool(g["detour"])) for g in state.get("legs", [])]
+        self.rescued = list(state.rescued)
+        self.charges = state.charges
+        self.legs = [Leg(**g.model_dump()) for g in state.legs]
 
     @property
     def busy(self) -> bool:

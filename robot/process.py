@@ -4,10 +4,8 @@ the obstacles it sensed."""
 
 from __future__ import annotations
 
-import json
 import logging
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -16,6 +14,7 @@ from common import wire
 from common.config import MissionConfig
 from common.errors import ConfigError
 from common.role import RoleProcess
+from common.state import LegRecord, RobotState, robot_state_path
 from common.transport import Inbound, Presence
 from common.world import build_world
 from common.zenoh_cli import ZenohOptions
@@ -57,7 +56,7 @@ class RobotProcess(RoleProcess):
         self._next_poi_query = 0.0
         self.assigned_from: int = -1
         # The simulated hardware outlives the software: a restarted robot process resumes where its body is.
-        self.state_path = Path(cfg.output_dir) / "state" / f"robot-{pid}.json" if cfg.output_dir else None
+        self.state_path = robot_state_path(cfg.output_dir, pid) if cfg.output_dir else None
         self._restored = self._load_body_state()
         # Only a learning pathfinder has a model to send back to the APs (the joint training loop).
         learns = callable(getattr(self.pathfinder, "model_weights", None))
@@ -117,35 +116,30 @@ class RobotProcess(RoleProcess):
             self._publish_knowledge()
         return self.executor.busy
 
-    def _load_body_state(self) -> dict[str, Any] | None:
+    def _load_body_state(self) -> RobotState | None:
         if self.state_path is None or not self.state_path.exists():
             return None
         try:
-            state = json.loads(self.state_path.read_text())
-            self.body.position = (int(state["position"][0]), int(state["position"][1]))
-            self.body.battery = float(state["battery"])
-            self.body.steps, self.body.distance = int(state["steps"]), float(state["distance"])
-            self.body.energy_used = float(state["energy_used"])
-        except (OSError, ValueError, KeyError, TypeError, IndexError) as e:
+            state = RobotState.load(self.state_path)
+        except (OSError, ValueError) as e:
             log.warning("robot %d: ignoring unreadable state file %s: %s", self.pid, self.state_path, e)
             return None
+        self.body.position, self.body.battery = state.position, state.battery
+        self.body.steps, self.body.distance, self.body.energy_used = state.steps, state.distance, state.energy_used
         log.info("robot %d: resumed at %s with battery %.1f", self.pid, self.body.position, self.body.battery)
         return state
 
     def _save_body_state(self) -> None:
         if self.state_path is None:
             return
-        ex = self.executor
-        state = {"position": list(self.body.position), "battery": self.body.battery, "steps": self.body.steps,
-                 "distance": self.body.distance, "energy_used": self.body.energy_used,
-                 "rescued": list(ex.rescued) if ex else (self._restored or {}).get("rescued", []),
-                 "charges": ex.charges if ex else 0,
-                 "legs": [vars(leg) | {"start": list(leg.start), "goal": list(leg.goal)} for leg in ex.legs]
-                 if ex else (self._restored or {}).get("legs", [])}
-        self.state_path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.state_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(state))
-        tmp.replace(self.state_path)
+        ex, body = self.executor, self.body
+        # before the PoIs arrive there is no executor yet: what an earlier incarnation saved still stands
+        done = (list(ex.rescued), [LegRecord(**vars(leg)) for leg in ex.legs]) if ex else (
+            (self._restored.rescued, self._restored.legs) if self._restored else ([], []))
+        state = RobotState(position=body.position, battery=body.battery, steps=body.steps, distance=body.distance,
+                           energy_used=body.energy_used, rescued=done[0], charges=ex.charges if ex else 0,
+                           legs=done[1])
+        state.save(self.state_path)
 
     def _fetch_pois(self) -> None:
         for reply in self.bus.query(self.keys.poi(), timeout=1.0):

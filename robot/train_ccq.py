@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
+from common.names import MAP_KINDS
 from common.world import distance_field
 from robot.ccq import CCQLearner, LearnerConfig, feature_dim, masked_argmax, parameter_count, save_checkpoint
 from robot.envs import MapBank, VecGridCore, sample_task
@@ -34,7 +35,7 @@ from robot.envs import MapBank, VecGridCore, sample_task
 EVAL_SEED_OFFSET = 1_000_003
 
 
-class TrainConfig(BaseModel):
+class CCQTrainConfig(BaseModel):
     """One pre-training run of CCQ (vectorised envs, batched updates)."""
 
     model_config = ConfigDict(extra="forbid")
@@ -42,7 +43,7 @@ class TrainConfig(BaseModel):
     features: str = Field("paper", description="'paper' (the paper's state) or 'relative' (ccq-memory's)")
     seed: int = Field(0, ge=0, description="seeds maps, tasks, exploration and the network")
     n_maps: int = Field(256, ge=1, description="training maps in the bank")
-    map_kinds: tuple[str, ...] = Field(("rubble", "city", "random"), description="generator kinds cycled")
+    map_kinds: tuple[str, ...] = Field(MAP_KINDS, description="generator kinds cycled")
     map_sizes: tuple[int, ...] = Field((16, 24, 32, 48), description="square map sides drawn from")
     density: tuple[float, float] = Field((0.1, 0.3), description="obstacle density range")
     n_envs: int = Field(16, ge=1, description="robots stepped together")
@@ -121,7 +122,7 @@ class TrainResult:
 
 
 def make_eval_tasks(n_tasks: int, seed: int, sizes: tuple[int, ...] = (24, 48), n_maps: int = 12,
-                    kinds: tuple[str, ...] = ("rubble", "city", "random"), max_goal_distance: float = 40.0,
+                    kinds: tuple[str, ...] = MAP_KINDS, max_goal_distance: float = 40.0,
                     battery: float = 100.0, bank: MapBank | None = None) -> EvalTasks:
     """Tasks on maps generated from unseen seeds (or on `bank`), with their optimal path lengths."""
     rng = np.random.default_rng([int(seed), 0xE7A1])
@@ -181,7 +182,7 @@ def linear_schedule(start: float, end: float, duration: int, t: int) -> float:
 # --------------------------------------------------------------------------- training
 
 
-def train(cfg: TrainConfig, rng: np.random.Generator | None = None,
+def train(cfg: CCQTrainConfig, rng: np.random.Generator | None = None,
           progress: Callable[[dict[str, float]], None] | None = None, bank: MapBank | None = None) -> TrainResult:
     """Pre-train one CCQ network; `progress` receives each held-out evaluation; `bank` replaces generated maps."""
     torch.set_num_threads(cfg.threads)
@@ -272,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=None, help="env steps (default: the config's)")
     ap.add_argument("--time-limit", type=float, default=None, help="seconds of training at most")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=JSON",
-                    help="override a TrainConfig field, e.g. --set n_envs=32 --set learner.gamma=0.95")
+                    help="override a CCQTrainConfig field, e.g. --set n_envs=32 --set learner.gamma=0.95")
     args = ap.parse_args(argv)
     data: dict[str, object] = {"features": args.features, "seed": args.seed}
     if args.steps is not None:
@@ -286,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
         for part in parts[:-1]:
             node = node.setdefault(part, {})  # type: ignore[assignment]
         node[parts[-1]] = json.loads(raw)  # type: ignore[index]
-    cfg = TrainConfig.model_validate(data)
+    cfg = CCQTrainConfig.model_validate(data)
 
     def show(point: dict[str, float]) -> None:
         print(json.dumps({k: round(v, 4) for k, v in point.items()}), file=sys.stderr, flush=True)

@@ -9,7 +9,7 @@ import torch
 from common.world import generate_map, place_pois
 from edge.allocation import AllocationProblem, check_feasible, make_allocator, problem_from_world
 from edge.allocation.env import AllocationEnv, EnvConfig
-from edge.allocation.mhdqn import DQNAllocator, QNet, TrainConfig, Trainer, plateau, rollout
+from edge.allocation.mhdqn import DQNAllocator, MHDQNTrainConfig, QNet, Trainer, plateau, rollout
 
 
 def small_env(n_envs: int = 8, seed: int = 0, **cfg) -> AllocationEnv:
@@ -30,21 +30,21 @@ def test_qnet_shapes() -> None:
 
 
 def test_schedule_and_replay_start() -> None:
-    cfg = TrainConfig(total_steps=200, eps_decay_steps=1000)
+    cfg = MHDQNTrainConfig(total_steps=200, eps_decay_steps=1000)
     t = Trainer(small_env(), config=cfg)
     assert t.epsilon() == pytest.approx(0.9)
     t.train(total_steps=200)
     assert t.updates == 0  # replay below 10 × 32 transitions per robot
     t.env_steps = 10_000
     assert t.epsilon() == pytest.approx(0.01)
-    defaults = TrainConfig()
+    defaults = MHDQNTrainConfig()
     assert (defaults.lr, defaults.batch_size, defaults.eps_start, defaults.eps_end, defaults.eps_decay_steps,
             defaults.learning_starts_factor, defaults.target_sync) == (1e-4, 32, 0.9, 0.01, 100_000, 10, 100)
 
 
 @pytest.mark.parametrize("mode", ["fused", "sequential"])
 def test_each_head_learns_only_from_its_robot(mode: str) -> None:
-    t = Trainer(small_env(), config=TrainConfig(head_update=mode, total_steps=800))
+    t = Trainer(small_env(), config=MHDQNTrainConfig(head_update=mode, total_steps=800))
     t.train(total_steps=800)
     assert t.replay.size >= 320
     t.opt.step = lambda *a, **k: None  # keep the weights; look at the gradients
@@ -60,8 +60,8 @@ def test_each_head_learns_only_from_its_robot(mode: str) -> None:
 
 def test_training_beats_random_on_a_small_problem() -> None:
     env = small_env()
-    before = Trainer(env, config=TrainConfig(total_steps=1)).greedy_reward(16)
-    t = Trainer(small_env(), config=TrainConfig(total_steps=8_000, eps_decay_steps=5_000, train_ratio=0.5))
+    before = Trainer(env, config=MHDQNTrainConfig(total_steps=1)).greedy_reward(16)
+    t = Trainer(small_env(), config=MHDQNTrainConfig(total_steps=8_000, eps_decay_steps=5_000, train_ratio=0.5))
     res = t.train()
     assert len(res.history) > 50
     after = t.greedy_reward(16)
@@ -69,7 +69,7 @@ def test_training_beats_random_on_a_small_problem() -> None:
 
 
 def test_dqn_trains_and_rolls_out() -> None:
-    t = Trainer(small_env(), multi_head=False, config=TrainConfig(total_steps=3000, eps_decay_steps=2000))
+    t = Trainer(small_env(), multi_head=False, config=MHDQNTrainConfig(total_steps=3000, eps_decay_steps=2000))
     t.train()
     world = place_pois(generate_map("rubble", 24, seed=0), 8, 2, 2, seed=0)
     p = problem_from_world(world)
@@ -95,7 +95,7 @@ def test_allocator_gives_a_feasible_complete_plan() -> None:
 def test_allocator_reports_unreachable_victims() -> None:
     p = AllocationProblem(np.array([[0.0, 0.0], [2.0, 0.0]]), np.array([100.0, 100.0]),
                           np.array([[5.0, 0.0], [6.0, 1.0], [300.0, 0.0]]), np.array([[0.0, 0.0]]), np.zeros(3, bool))
-    a = DQNAllocator(config=TrainConfig(total_steps=2000, eps_decay_steps=1000)).allocate(p)
+    a = DQNAllocator(config=MHDQNTrainConfig(total_steps=2000, eps_decay_steps=1000)).allocate(p)
     assert a.unassigned == [2] and "too far" in a.reasons[2]
     assert check_feasible(p, a) == []
 
@@ -119,7 +119,7 @@ def test_pretrain_steps_set_the_schedule_in_steps() -> None:
     al = DQNAllocator(pretrain_steps=12_000)
     cfg = al.pretrain_config()
     assert (cfg.total_steps, cfg.eps_decay_steps) == (12_000, 10_000)  # the paper's 100k of 120k, scaled
-    assert DQNAllocator().pretrain_config() == TrainConfig()
+    assert DQNAllocator().pretrain_config() == MHDQNTrainConfig()
 
 
 def _plan_and_weights(p: AllocationProblem, seed: int) -> tuple[list[list[int]], list[list[int]], list[np.ndarray]]:

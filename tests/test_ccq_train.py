@@ -13,19 +13,19 @@ from common.world import MOVES_ARRAY, generate_map
 from experiments.ccq import astar_walk, held_out_maps, make_tasks
 from robot.ccq import LearnerConfig, load_checkpoint
 from robot.envs import MapBank
-from robot.train_ccq import TrainConfig, evaluate_greedy, linear_schedule, main, make_eval_tasks, train
+from robot.train_ccq import CCQTrainConfig, evaluate_greedy, linear_schedule, main, make_eval_tasks, train
 
 torch.set_num_threads(1)
 
 
-def tiny(**kw: object) -> TrainConfig:
+def tiny(**kw: object) -> CCQTrainConfig:
     base: dict[str, object] = dict(
         n_maps=4, map_sizes=(8, 10), n_envs=4, total_steps=600, batch_size=32, eval_every_steps=300, eval_tasks=8,
         eval_maps=2, eval_map_sizes=(8,), eps_decay_steps=300, threads=1,
         learner=LearnerConfig(learning_starts=64, buffer_size=2000),
     )
     base.update(kw)
-    return TrainConfig.model_validate(base)
+    return CCQTrainConfig.model_validate(base)
 
 
 def test_tiny_training_run_produces_weights_evals_and_episodes() -> None:

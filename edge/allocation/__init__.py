@@ -10,6 +10,7 @@ from __future__ import annotations
 from typing import Any
 
 from common.config import AllocationConfig
+from common.names import ALLOCATORS
 from edge.allocation.auction import AuctionAllocator
 from edge.allocation.base import (
     Allocation,
@@ -30,8 +31,7 @@ from edge.allocation.greedy import GreedyAllocator
 from edge.allocation.nn2opt import NN2OptAllocator
 from edge.allocation.ortools_ref import ORToolsAllocator  # OR-Tools itself is imported only when it solves
 
-#: Registry names. "mhdqn" is the default in the AP process.
-ALLOCATORS: tuple[str, ...] = ("mhdqn", "dqn", "greedy", "auction", "behavior", "nn2opt", "ortools")
+#: Registry names (common.names). "mhdqn" is the default in the AP process.
 DEFAULT_ALLOCATOR = "mhdqn"
 
 

@@ -20,7 +20,7 @@ turn, each on the state the previous robots left; a robot's transition ends at i
 Speed: `n_envs` episodes stepped together (numpy), one forward pass for all heads per training
 step, `train_ratio` training steps per env step. Choices beyond the paper (reward scale, the
 value of a finished mission, action masks in training, tie-break and polish in the rollout) are
-`TrainConfig` / `DQNAllocator` fields, listed with their reasons in docs/allocation.md.
+`MHDQNTrainConfig` / `DQNAllocator` fields, listed with their reasons in docs/allocation.md.
 
 The greedy rollout of the trained net gives each robot's task sequence; it masks only the
 actions the paper's rules reject (−100, stay) or that cannot do any work (a victim already
@@ -50,7 +50,7 @@ from edge.allocation.routes import RouteContext
 
 
 @dataclass
-class TrainConfig:
+class MHDQNTrainConfig:
     lr: float = 1e-4
     batch_size: int = 32  # per head
     gamma: float = 0.9
@@ -177,10 +177,10 @@ class TrainResult:
 class Trainer:
     """Trains MHDQN (`multi_head=True`) or the single-head DQN on an `AllocationEnv`."""
 
-    def __init__(self, env: AllocationEnv, multi_head: bool = True, config: TrainConfig | None = None,
+    def __init__(self, env: AllocationEnv, multi_head: bool = True, config: MHDQNTrainConfig | None = None,
                  seed: int = 0) -> None:
         self.env, self.multi_head = env, multi_head
-        self.cfg = config or TrainConfig()
+        self.cfg = config or MHDQNTrainConfig()
         if self.cfg.head_update not in ("fused", "sequential"):
             raise ValueError(f"head_update must be 'fused' or 'sequential', not {self.cfg.head_update!r}")
         self.threads = max(1, min(2, self.cfg.threads))
@@ -677,7 +677,7 @@ class DQNAllocator:
     """
 
     multi_head: bool = True
-    config: TrainConfig = field(default_factory=TrainConfig)
+    config: MHDQNTrainConfig = field(default_factory=MHDQNTrainConfig)
     extent: tuple[float, float] | None = None
     rescue: str = "budget"
     observe_travel: bool = False
@@ -703,7 +703,7 @@ class DQNAllocator:
 
     def __post_init__(self) -> None:
         if isinstance(self.config, dict):
-            self.config = TrainConfig(**self.config)
+            self.config = MHDQNTrainConfig(**self.config)
         self.name = "mhdqn" if self.multi_head else "dqn"
 
     def make_env(self, problem: AllocationProblem, seed: int) -> AllocationEnv:
@@ -714,7 +714,7 @@ class DQNAllocator:
                              rescue_costs=problem.rescue_vector()[: problem.n_victims],
                              robot_positions=problem.robot_positions, seed=seed)
 
-    def pretrain_config(self) -> TrainConfig:
+    def pretrain_config(self) -> MHDQNTrainConfig:
         """`config` with the pre-training budget `pretrain_steps` and ε decay over the same fraction of it."""
         c = self.config
         if self.pretrain_steps is None:
