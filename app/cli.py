@@ -16,14 +16,13 @@ from pathlib import Path
 
 from app.launcher import collect_mission, run_mission
 from app.report import load_report, print_report
+from app.roles import ROLES, RoleSpec
 from common.config import MissionConfig, config_from_json, load_config
 from common.errors import BjotError, ConfigError
 from common.names import ALLOCATORS, MAP_KINDS, PATHFINDERS
+from common.transport import ZenohBus
 from common.zenoh_cli import DEFAULT_PORT, ZenohOptions, add_zenoh_arguments, open_session, options_from_args
-from edge.ap import APProcess
 from experiments import EXPERIMENTS
-from robot.process import RobotProcess
-from scanner.process import ScannerProcess
 
 log = logging.getLogger("bjot")
 
@@ -118,16 +117,12 @@ def cmd_router(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run_role(args: argparse.Namespace, role: str) -> int:
+def _run_role(args: argparse.Namespace, spec: RoleSpec) -> int:
     cfg = mission_config(args)
     opts = role_options(args, cfg)
-    if role == "scanner":
-        proc = ScannerProcess(cfg, 0, opts)
-    elif role == "ap":
-        proc = APProcess(cfg, args.id, opts)
-    else:
-        proc = RobotProcess(cfg, args.id, opts)
-    return proc.run()
+    pid = args.id if spec.has_id else 0
+    spec.process.check_id(cfg, pid)  # a wrong id is a config error, before any session is opened
+    return spec.process(cfg, pid, ZenohBus(cfg, spec.name, pid, opts)).run()
 
 
 def cmd_up(args: argparse.Namespace) -> int:
@@ -172,7 +167,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------- parser
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(roles: tuple[RoleSpec, ...] = ROLES) -> argparse.ArgumentParser:
+    """The `bjot` parser; `roles`: the registry rows that get a subcommand each (default: every role)."""
     parser = argparse.ArgumentParser(prog="bjot", description=__doc__.splitlines()[0])
     parser.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -182,15 +178,13 @@ def build_parser() -> argparse.ArgumentParser:
     add_zenoh_arguments(p, with_mission=False)
     p.set_defaults(func=cmd_router)
 
-    for role, text in (("scanner", "scan the map and publish the PoIs"),
-                       ("ap", "run an edge access point (grouping, allocation, dispatch, model recovery)"),
-                       ("robot", "run a rescue robot")):
-        p = sub.add_parser(role, help=text)
-        if role != "scanner":
-            p.add_argument("--id", type=int, required=True, help=f"{role} id (0-based)")
+    for spec in roles:
+        p = sub.add_parser(spec.name, help=spec.help)
+        if spec.has_id:
+            p.add_argument("--id", type=int, required=True, help=f"{spec.name} id (0-based)")
         add_mission_arguments(p)
         add_zenoh_arguments(p)
-        p.set_defaults(func=lambda a, r=role: _run_role(a, r))
+        p.set_defaults(func=lambda a, s=spec: _run_role(a, s))
 
     p = sub.add_parser("up", help="run a whole mission: a router and every role as separate processes")
     add_mission_arguments(p)

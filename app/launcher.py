@@ -25,6 +25,7 @@ from typing import Any
 
 from app import netns
 from app.report import build_report, print_report, write_run_outputs
+from app.roles import mission_roles, node_name, role_spec
 from common import wire
 from common.config import MissionConfig, save_config
 from common.errors import BjotError
@@ -71,16 +72,6 @@ def default_run_dir(cfg: MissionConfig) -> Path:
 
 def bjot_command() -> list[str]:
     return [sys.executable, "-m", "app.cli"]
-
-
-def node_name(role: str, pid: int) -> str:
-    """A process's name in logs and namespaces: `router`, `scanner`, `ap-0`, `robot-3`."""
-    return role if role in ("router", "scanner") else f"{role}-{pid}"
-
-
-def mission_roles(cfg: MissionConfig) -> list[tuple[str, int]]:
-    """Every (role, id) a mission of this config runs, in start order: the scanner, the APs, the robots."""
-    return [("scanner", 0), *(("ap", i) for i in range(cfg.aps)), *(("robot", i) for i in range(cfg.robots))]
 
 
 def _unwrapped(name: str, argv: list[str]) -> list[str]:
@@ -153,7 +144,7 @@ class Launcher:
 
     def _role_args(self, role: str, pid: int) -> list[str]:
         """The command line of one role: `bjot ROLE [--id I] --config C --connect E`."""
-        ident = [] if role == "scanner" else ["--id", str(pid)]
+        ident = ["--id", str(pid)] if role_spec(role).has_id else []
         return [role, *ident, "--config", str(self.spawn.child_config), "--connect", self.spawn.child_endpoint]
 
     def start(self) -> None:

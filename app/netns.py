@@ -42,6 +42,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from app.roles import ROLES, mission_roles, node_name
 from common.config import MissionConfig
 from common.errors import BjotError
 
@@ -406,28 +407,6 @@ def _raise_system_exit(signum: int, frame: object) -> None:
     raise SystemExit(128 + signum)
 
 
-def nodes_for_mission(
-    robots: int,
-    aps: int,
-    *,
-    wireless_kbit: float = 0.0,
-    cable_kbit: float = 0.0,
-    scanner: bool = True,
-    burst_bytes: int = 0,
-) -> list[NodeSpec]:
-    """The standard node set: scanner and APs on cable links, robots on wireless links.
-
-    Every message between an AP and a robot crosses the robot's veth, so shaping that veth at the
-    wireless rate (both directions) is the AP <-> robot wireless link.
-    """
-    specs: list[NodeSpec] = []
-    if scanner:
-        specs.append(NodeSpec("scanner", cable_kbit, burst_bytes=burst_bytes, role="scanner"))
-    specs += [NodeSpec(f"ap-{i}", cable_kbit, burst_bytes=burst_bytes, role="ap") for i in range(aps)]
-    specs += [NodeSpec(f"robot-{i}", wireless_kbit, burst_bytes=burst_bytes, role="robot") for i in range(robots)]
-    return specs
-
-
 @dataclass
 class NetnsPlan:
     """What `bjot up --netns` runs: the nodes to build and the config its children get."""
@@ -444,15 +423,14 @@ def plan_netns(cfg: MissionConfig) -> NetnsPlan:
     scanner and the APs the scanner->ap link's. Bandwidth moves from the emulator to tbf (DESIGN §6);
     latency, jitter, loss and outages stay in the emulator (this kernel has no netem)."""
     wireless = cfg.link_for("robot", "ap")
-    cable = cfg.link_for("scanner", "ap")
-    rates = {name: cfg.links[name].bandwidth_kbps for name in {wireless, cable} if cfg.links[name].enabled}
-    nodes = nodes_for_mission(
-        cfg.robots,
-        cfg.aps,
-        wireless_kbit=rates.get(wireless, 0.0),
-        cable_kbit=rates.get(cable, 0.0),
-        burst_bytes=cfg.links[wireless].burst_bytes if wireless in rates else 0,
-    )
+    link_of = {spec.name: cfg.link_for(*spec.link) for spec in ROLES}
+    shaped = {wireless, *link_of.values()}
+    rates = {name: cfg.links[name].bandwidth_kbps for name in shaped if cfg.links[name].enabled}
+    burst = cfg.links[wireless].burst_bytes if wireless in rates else 0
+    # Every message between an AP and a robot crosses the robot's veth, so shaping that veth at the wireless
+    # rate (both directions) is the AP <-> robot wireless link; the scanner and the APs sit on the cable.
+    nodes = [NodeSpec(node_name(role, pid), rates.get(link_of[role], 0.0), burst_bytes=burst, role=role)
+             for role, pid in mission_roles(cfg)]
     child = cfg.model_copy(deep=True)
     for name in rates:
         child.links[name].bandwidth_kbps = 0.0
@@ -486,7 +464,7 @@ def app_bytes_by_node(metrics: Mapping[tuple[str, int], Mapping[str, Any]]) -> t
     tx: dict[str, int] = {}
     rx: dict[str, int] = {}
     for (role, rid), m in metrics.items():
-        name = role if role == "scanner" else f"{role}-{rid}"
+        name = node_name(role, rid)
         snap = m.get("bytes", {})
         tx[name] = sum(int(e.get("delivered", {}).get("bytes", 0))
                        for by_type in snap.get("send", {}).values() for e in by_type.values())

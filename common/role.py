@@ -14,8 +14,7 @@ from typing import Any
 
 from common import wire
 from common.config import MissionConfig
-from common.transport import Inbound, Presence, ZenohBus
-from common.zenoh_cli import ZenohOptions
+from common.transport import Bus, Inbound, Presence
 
 log = logging.getLogger("bjot.role")
 
@@ -28,16 +27,22 @@ class RoleProcess:
 
     role = "role"
 
-    def __init__(self, cfg: MissionConfig, pid: int, options: ZenohOptions) -> None:
+    def __init__(self, cfg: MissionConfig, pid: int, bus: Bus) -> None:
+        """`bus`: the process's transport (a `ZenohBus` for `role` and `pid`; a fake one in unit tests)."""
+        self.check_id(cfg, pid)
         self.cfg = cfg
         self.pid = pid
-        self.bus = ZenohBus(cfg, self.role, pid, options)
-        self.keys = self.bus.keys
+        self.bus = bus
+        self.keys = bus.keys
         self.stop_requested = threading.Event()
         self.started = time.monotonic()
         self.stop_reason = ""
         self.idle_wait_s = 0.05
         self.error = ""
+
+    @classmethod
+    def check_id(cls, cfg: MissionConfig, pid: int) -> None:
+        """Raise ConfigError if a mission of `cfg` has no process `pid` of this role (before any session opens)."""
 
     # ----------------------------------------------------------------- hooks
 

@@ -60,14 +60,32 @@ class Presence:
 
 
 class Bus(Protocol):
-    """The narrow transport interface role logic depends on (a fake ships in common.testing)."""
+    """The transport interface role logic depends on: `ZenohBus` here, `common.testing.fakebus.FakeBus` in tests."""
 
     keys: Keys
+    meter: ByteMeter
     inbox: queue.Queue
 
     def publish(self, key: str, message: Any, receiver: str | None = None, retransmit: bool = False) -> bool: ...
 
+    def publish_direct(self, key: str, message: Any) -> None: ...
+
     def subscribe(self, key_expr: str) -> None: ...
+
+    def serve(self, key_expr: str, handler: Callable[[str, bytes | None], list[tuple[str, Any]]],
+              receiver: str = "ap", retransmit_replies: bool = False) -> None: ...
+
+    def query(self, key: str, payload: Any | None = None, timeout: float = 2.0) -> list[Inbound]: ...
+
+    def confirmed(self, key: str, timeout: float) -> bool: ...
+
+    def declare_alive(self) -> None: ...
+
+    def watch_presence(self, role: str = "*") -> None: ...
+
+    def emulator(self, link: str) -> Any: ...
+
+    def flush(self, timeout: float = 30.0) -> None: ...
 
     def close(self) -> None: ...
 
@@ -149,12 +167,17 @@ class ZenohBus:
         key = str(sample.key_expr)
         data = sample.payload.to_bytes()
         try:
-            message = wire.decode(data)
+            message: Any = wire.decode(data)
+        except wire.ChunkCrcError as e:
+            # a chunk damaged in transit: counted malformed, yet queued, since it says which chunk to ask again
+            self.meter.count_malformed(_type_from_key(key), len(data))
+            message = e
         except wire.WireError as e:
             self.meter.count_malformed(_type_from_key(key), len(data))
             self._warn_malformed(f"dropped malformed message on {key} ({len(data)} bytes): {e}")
             return
-        self.meter.count_received(wire.message_type_name(message), len(data))
+        else:
+            self.meter.count_received(wire.message_type_name(message), len(data))
         self._enqueue(Inbound(key, message))
 
     def _warn_malformed(self, text: str) -> None:

@@ -20,9 +20,8 @@ from common import wire
 from common.config import MissionConfig
 from common.errors import ConfigError
 from common.role import RoleProcess
-from common.transport import Inbound, Presence
+from common.transport import Bus, Inbound, Presence
 from common.world import FULL_ENERGY, build_world, octile
-from common.zenoh_cli import ZenohOptions
 from edge.allocation import Allocation, AllocationProblem, CostModel, allocator_options, make_allocator
 from edge.grouping import group_robots
 from edge.joint import KnowledgeMap, ccq_cost_matrix, evaluate_allocation, fleet_model
@@ -108,10 +107,13 @@ def initial_model(cfg: MissionConfig) -> dict[str, np.ndarray] | None:
 class APProcess(RoleProcess):
     role = "ap"
 
-    def __init__(self, cfg: MissionConfig, pid: int, options: ZenohOptions) -> None:
+    @classmethod
+    def check_id(cls, cfg: MissionConfig, pid: int) -> None:
         if not 0 <= pid < cfg.aps:
             raise ConfigError(f"AP id {pid} outside 0..{cfg.aps - 1}")
-        super().__init__(cfg, pid, options)
+
+    def __init__(self, cfg: MissionConfig, pid: int, bus: Bus) -> None:
+        super().__init__(cfg, pid, bus)
         self.poi: wire.PoiMessage | None = None
         self.status: dict[int, wire.StatusMessage] = {}
         self.alive_aps: set[int] = {pid}

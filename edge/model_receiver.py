@@ -16,10 +16,9 @@ the same robot started: first the manifest is fetched by query if it never came,
 Chunks that cannot belong to an open model are counted, never used: unknown robot, stale (a version
 older than the robot's newest), late (after the model was finished), CRC failure, key mismatch.
 
-CRC failures: `ZenohBus._on_sample` counts a message that fails to decode as malformed and drops it,
-so the chunk's identity is lost. `subscribe()` therefore declares this receiver's own subscriber on
-the model keys; its callback decodes like the transport (same meter counts) but queues a
-`ChunkCrcError` into the inbox too, so the role thread can count the failure on its model.
+CRC failures: the transport counts a chunk that fails its CRC as malformed and queues the `ChunkCrcError`
+(it names the robot, version and chunk) into the inbox, so the role thread can count the failure on its
+model.
 
 Finishing blocks the calling thread for at most the retransmission budget (the AP's loop).
 """
@@ -27,7 +26,6 @@ Finishing blocks the calling thread for at most the retransmission budget (the A
 from __future__ import annotations
 
 import logging
-import queue
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -36,7 +34,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import zenoh
 
 from common import wire
 from common.chunks import (
@@ -49,7 +46,7 @@ from common.chunks import (
     weight_rmse,
 )
 from common.config import ModelConfig
-from common.transport import Inbound, ZenohBus
+from common.transport import Bus, Inbound
 from robot.model_upload import load_original
 
 log = logging.getLogger("bjot.model_receiver")
@@ -116,7 +113,7 @@ def _key_matches(key: str, msg: wire.ModelManifest | wire.ModelChunk) -> bool:
 class ModelReceiver:
     """Reassembles, repairs and reports the models robots upload to this AP."""
 
-    def __init__(self, bus: ZenohBus, cfg: ModelConfig, robots: Iterable[int] | None = None, *,
+    def __init__(self, bus: Bus, cfg: ModelConfig, robots: Iterable[int] | None = None, *,
                  initial: Mapping[str, np.ndarray] | None = None, output_dir: str | Path | None = None,
                  settle_s: float = DEFAULT_SETTLE_S, sender_role: str = "robot",
                  clock: Callable[[], float] = time.monotonic) -> None:
@@ -137,7 +134,7 @@ class ModelReceiver:
         self._slots: dict[tuple[int, int], _Slot] = {}
         self._newest: dict[int, int] = {}  # robot -> newest version seen (open or finished)
         self._held: dict[int, _Held] = {}  # robot -> last finished model
-        self._subscriber: Any = None
+        self._subscribed = False
 
     # ----------------------------------------------------------------- configuration
 
@@ -155,39 +152,11 @@ class ModelReceiver:
             self.counts["dropped_on_restart"] += 1
 
     def subscribe(self) -> None:
-        """Declare this receiver's subscriber on every robot's model keys (instead of `bus.subscribe`)."""
-        if self._subscriber is None:
-            expr = self.keys.models()
-            self._subscriber = self.bus.session.declare_subscriber(expr, self._on_sample)
-
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        # Zenoh callback thread: decode and queue only; the role thread does the bookkeeping.
-        key = str(sample.key_expr)
-        data = sample.payload.to_bytes()
-        msg_type = "model_manifest" if key.endswith("/manifest") else "model_chunk"
-        try:
-            message: Any = wire.decode(data)
-        except wire.ChunkCrcError as e:
-            self.bus.meter.count_malformed(msg_type, len(data))
-            message = e
-        except wire.WireError as e:
-            self.bus.meter.count_malformed(msg_type, len(data))
-            log.debug("dropped malformed model message on %s (%d bytes): %s", key, len(data), e)
-            return
-        else:
-            self.bus.meter.count_received(wire.message_type_name(message), len(data))
-        try:
-            self.bus.inbox.put_nowait(Inbound(key, message))
-        except queue.Full:
-            self.bus.meter.count_malformed("inbox_overflow", 0)
-
-    def close(self) -> None:
-        if self._subscriber is not None:
-            try:
-                self._subscriber.undeclare()
-            except Exception:  # gone with the session already
-                pass
-            self._subscriber = None
+        """Subscribe the bus to every robot's model keys; manifests, chunks and damaged chunks (ChunkCrcError)
+        arrive in the role's inbox, for `handle`."""
+        if not self._subscribed:
+            self.bus.subscribe(self.keys.models())
+            self._subscribed = True
 
     # ----------------------------------------------------------------- inbound
 

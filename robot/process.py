@@ -15,9 +15,8 @@ from common.config import MissionConfig
 from common.errors import ConfigError
 from common.role import RoleProcess
 from common.state import LegRecord, RobotState, robot_state_path
-from common.transport import Inbound, Presence
+from common.transport import Bus, Inbound, Presence
 from common.world import build_world
-from common.zenoh_cli import ZenohOptions
 from robot.body import RobotBody
 from robot.executor import RobotEvent, TaskExecutor
 from robot.model_upload import ModelUploader, save_original
@@ -40,10 +39,13 @@ def make_robot_pathfinder(name: str, width: int, height: int, seed: int) -> Path
 class RobotProcess(RoleProcess):
     role = "robot"
 
-    def __init__(self, cfg: MissionConfig, pid: int, options: ZenohOptions) -> None:
+    @classmethod
+    def check_id(cls, cfg: MissionConfig, pid: int) -> None:
         if not 0 <= pid < cfg.robots:
             raise ConfigError(f"robot id {pid} outside 0..{cfg.robots - 1}")
-        super().__init__(cfg, pid, options)
+
+    def __init__(self, cfg: MissionConfig, pid: int, bus: Bus) -> None:
+        super().__init__(cfg, pid, bus)
         world = build_world(cfg)
         self.body = RobotBody(world, pid)
         self.pathfinder = make_robot_pathfinder(cfg.robot.pathfinder, world.width, world.height, cfg.seed + pid)

@@ -12,8 +12,8 @@ import numpy as np
 from common import wire
 from common.config import MissionConfig
 from common.role import RoleProcess
+from common.transport import Bus
 from common.world import World, build_world
-from common.zenoh_cli import ZenohOptions
 
 log = logging.getLogger("bjot.scanner")
 
@@ -27,8 +27,8 @@ def scan_pois(world: World, version: int = 1) -> wire.PoiMessage:
 class ScannerProcess(RoleProcess):
     role = "scanner"
 
-    def __init__(self, cfg: MissionConfig, pid: int, options: ZenohOptions, republish_s: float = 2.0) -> None:
-        super().__init__(cfg, pid, options)
+    def __init__(self, cfg: MissionConfig, pid: int, bus: Bus, republish_s: float = 2.0) -> None:
+        super().__init__(cfg, pid, bus)
         self.world = build_world(cfg)
         self.poi = scan_pois(self.world)
         self.republish_s = republish_s
