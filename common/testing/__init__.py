@@ -1,1 +1,4 @@
-"""Support for tests and fuzzers: wire and upload invariants (fuzzing), fakes of the transport."""
+"""Support for tests and fuzzers: `fuzzing` (the wire and upload invariants) and `fakebus` (an in-process
+transport implementing `common.transport.Bus`)."""
+
+__all__: list[str] = []
