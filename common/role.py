@@ -21,6 +21,8 @@ log = logging.getLogger("bjot.role")
 
 #: A process asked to stop is gone this many seconds later, finished or not.
 EXIT_DEADLINE_S = 30.0
+#: A role still running this long after the mission's timeout, with no stop received, stops by itself.
+ORPHAN_GRACE_S = 120.0
 
 
 class RoleProcess:
@@ -65,9 +67,13 @@ class RoleProcess:
             self.bus.subscribe(self.keys.control())
             self.setup()
             self.bus.declare_alive()
+            give_up_at = self.started + self.cfg.timeout_s + ORPHAN_GRACE_S
             while not self.stop_requested.is_set():
                 busy = self.tick()
                 self._drain(0.0 if busy else self.idle_wait_s)
+                if time.monotonic() > give_up_at:
+                    # No stop came long after the mission's time ran out (its launcher died): never run on forever.
+                    self.request_stop("mission time over and no stop received")
         except Exception as e:  # a bug must still leave a report and a clean session behind
             log.exception("%s %d failed", self.role, self.pid)
             self.error = f"{type(e).__name__}: {e}"

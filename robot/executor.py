@@ -270,10 +270,11 @@ class TaskExecutor:
                 if here is not None and self.body.battery >= FULL_ENERGY - 1e-9:
                     # Not from this station: hop, station by station, to one the victim fits from.
                     hops = station_hops(self._station_matrix(), self._without_bad(st_to_v), here - self.n_victims)
-                    if not hops:
+                    if hops is None:
                         return self._refuse(task, "no_path", "no chain of station hops reaches it", need=need,
                                             home=home)
-                    self.via = self.n_victims + hops[0]
+                    if hops:  # [] would mean it fits from here after all: go
+                        self.via = self.n_victims + hops[0]
                 else:
                     rows = self._station_rows()
                     opt_to = distance_field(self.known.obstacles(), [pos])[rows]
