@@ -71,10 +71,15 @@ def test_robot_that_never_returns_has_its_tasks_reallocated(tmp_path):
 
 
 def test_killed_ap_group_taken_over(tmp_path):
-    la = launcher_for(tmp_path)
+    # The takeover comes ap_lost_s after the kill; the mission must still be running then, whatever the load.
+    # Moves are paced by sleeps, so killing as soon as every robot has its plan leaves each robot its whole
+    # walk (>= 100 moves in this world, >= 8 s at 80 ms/move) against 3 s + detection. (With 2 rescues done,
+    # 30 ms/move and ap_lost_s=6 the robots often finished first and nothing was taken over.)
+    la = launcher_for(tmp_path, "robot.step_delay_s=0.08", "ap_lost_s=3")
     try:
         la.open()
-        assert la.wait_until(lambda: len(la.rescued) >= 2, 60)
+        assert la.wait_until(lambda: len(la.status) == 3 and all(s.allocation_version >= 1
+                                                                 for s in la.status.values()), 60)
         la.kill("ap", 0)  # the lead: AP 1 must take over its robots and the lead role
         report = la.finish(watch=True)
     finally:

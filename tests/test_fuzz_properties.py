@@ -20,7 +20,7 @@ from typing import Any
 import msgpack
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from common import fuzzing, wire
@@ -29,8 +29,11 @@ from common.chunks import (
     ChunkOutcome,
     ModelAssembler,
     ModelRecoveryError,
+    decode_blob,
+    encode_model,
     flatten_tensors,
     recover,
+    unflatten,
 )
 from common.wire import ModelChunk, ModelManifest, WireError, decode, encode
 
@@ -218,6 +221,8 @@ def test_exact_recovery_never_accepts_wrong_bytes(rnd: random.Random, n: int, or
 
 @settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(RANDOMS, st.integers(1, 3), st.permutations(RECOVERY_METHODS))
+# Was "non-finite-kept-chunk" (fixed): a forged fp32 chunk decoding to NaN was kept while peer mean filled others.
+@example(random.Random(379), 2, ["fec", "peer_mean", "retransmit", "fallback"])
 def test_approximate_recovery_is_never_called_verified(rnd: random.Random, n: int, order: list[str]) -> None:
     upload = fuzzing.random_upload(rnd)
     flat = flatten_tensors(upload.expected, upload.manifest)
@@ -268,7 +273,7 @@ def test_recover_checks_its_order_argument() -> None:
         recover(asm, order=["guess"])
 
 
-# --------------------------------------------------------------------------- the two gaps the fuzzers found (fixed)
+# --------------------------------------------------------------------------- the gaps the fuzzers found (fixed)
 
 
 def test_a_changed_scale_fails_hash_verification() -> None:
@@ -315,3 +320,93 @@ def test_a_relabelled_chunk_is_not_kept_under_peer_mean() -> None:
     assert result.result == "approximate" and result.report.counts.get("conflict") == 1
     assert result.report.filled_by == {0: "peer_mean", last - 1: "peer_mean"}
     assert fuzzing.kept_chunks_intact(upload, result)
+
+
+def _upload(tensors: dict[str, np.ndarray], codec: str, size: int, fec: tuple[int, int] = (0, 0)) -> fuzzing.Upload:
+    manifest, chunks = encode_model(tensors, codec, size, 1, 1, *fec, source_time=1.0)
+    blob = b"".join(c.payload for c in chunks if not c.is_parity)
+    return fuzzing.Upload(tensors, manifest, chunks, unflatten(manifest, decode_blob(manifest, blob)))
+
+
+def _nan_forgery(upload: fuzzing.Upload, index: int) -> ModelChunk:
+    """Data chunk `index` with its first weight's exponent bits all set (NaN or inf) and a fresh, valid CRC."""
+    m, c = upload.manifest, upload.chunks[index]
+    payload = bytearray(c.payload)
+    if m.codec == wire.Codec.fp32:
+        payload[3] |= 0x7F
+        payload[2] |= 0x80
+    else:
+        payload[1] |= 0x7C
+    return ModelChunk.make(c.robot_id, c.model_version, index, bytes(payload))
+
+
+@pytest.mark.parametrize("codec", [wire.Codec.fp32, wire.Codec.fp16], ids=lambda c: c.name)
+def test_a_chunk_decoding_to_nan_is_not_kept_under_peer_mean(codec: wire.Codec) -> None:
+    """Was "non-finite-kept-chunk" (hypothesis: n=2, order fec, peer_mean, retransmit, fallback): a CRC-valid
+    chunk whose weights decode to NaN/inf was kept while peer mean filled a lost chunk, so no hash was checked
+    and the "approximate" model held NaN. No sender encodes such a weight: the chunk is `bad_value`, not
+    kept, and is filled like a lost one; a wrong-size and a NaN peer are ignored as a whole."""
+    rnd = random.Random(2)
+    while (m := (upload := fuzzing.random_upload(rnd)).manifest).codec != codec or m.chunk_count < 3 or m.fec_k:
+        pass
+    msgs = upload.messages
+    flat = flatten_tensors(upload.expected, upload.manifest)
+    peers = [flat + 0.05, flat[:-1], np.full_like(flat, np.nan)]
+    received = [msgs[0], encode(_nan_forgery(upload, 1)), *msgs[3:]]  # chunk 0 lost, chunk 1 forged
+    result = fuzzing.check_upload(upload, received, order=["fec", "peer_mean", "retransmit", "fallback"],
+                                  repair=msgs[1:], peers=peers, fallback=np.zeros_like(flat))
+    assert result.result == "approximate" and result.report.counts.get("bad_value") == 1
+    assert result.report.filled_by == {0: "peer_mean", 1: "peer_mean"} and result.report.peers_used == 1
+    assert fuzzing.kept_chunks_intact(upload, result)
+    # With retransmission first the real chunk 1 is taken (no conflict with the forgery: it was never held).
+    result = fuzzing.check_upload(upload, received, order=RECOVERY_METHODS, repair=msgs[1:], peers=peers)
+    assert result.result == "exact" and result.report.filled_by == {0: "retransmit", 1: "retransmit"}
+    # A forged copy after the real one: the real one stays.
+    asm = ModelAssembler(1, 1, upload.manifest)
+    assert asm.add_chunk(upload.chunks[1]) == ChunkOutcome.accepted
+    assert asm.add_chunk(_nan_forgery(upload, 1)) == ChunkOutcome.bad_value and asm.data[1] == upload.chunks[1].payload
+
+
+def test_peers_and_fallback_out_of_the_models_range_are_ignored() -> None:
+    """A peer is used whole or not at all: one with a weight that is not finite as the model holds it (NaN, inf,
+    past float32, past float16 in a float16 tensor) is ignored for every chunk, like a wrong-size one."""
+    tensors = {"a": np.linspace(-1, 1, 8, dtype=np.float16), "b": np.linspace(-1, 1, 8, dtype=np.float32)}
+    upload = _upload(tensors, "fp32", 16)  # 4 chunks of 4 weights
+    flat = flatten_tensors(tensors, upload.manifest)
+    past16, past32, inf = flat.copy(), flat.copy(), flat.copy()
+    past16[7] = 1e5  # finite as float32, inf as the float16 tensor "a"
+    past32[12] = 1e39  # finite as float64, inf as float32
+    inf[0] = np.inf
+    received = [upload.messages[0], *upload.messages[2:]]  # chunk 0 (weights 0-3 of "a") lost
+    for bad in (past16, past32, inf):
+        result = fuzzing.check_upload(upload, received, order=("peer_mean", "fallback"), peers=[bad, flat + 0.25],
+                                      fallback=bad)
+        assert result.result == "approximate" and result.report.peers_used == 1
+        np.testing.assert_allclose(result.model["a"][:4], (flat[:4] + 0.25).astype(np.float16))
+        refused = fuzzing.check_upload(upload, received, order=("peer_mean", "fallback"), peers=[bad], fallback=bad)
+        assert refused.result == "refused" and refused.report.peers_used == 0
+
+
+def test_a_chunk_fec_rebuilds_as_nan_is_not_kept() -> None:
+    """A forged parity chunk (valid CRC) makes FEC rebuild a NaN chunk: it stays lost for the next method."""
+    tensors = {"w": np.linspace(-1.5, 1.5, 6, dtype=np.float32)}
+    upload = _upload(tensors, "fp32", 8, fec=(1, 2))
+    manifest, chunks = upload.manifest, upload.chunks
+    parity = next(c for c in chunks if c.is_parity and c.chunk_index == manifest.chunk_count)  # k=1: a copy of 0
+    nan = ModelChunk.make(1, 1, parity.chunk_index, np.full(2, np.nan, dtype="<f4").tobytes(), True)
+    received = [upload.messages[0], *upload.messages[2:1 + manifest.chunk_count], encode(nan)]  # chunk 0 lost
+    flat = flatten_tensors(tensors, manifest)
+    result = fuzzing.check_upload(upload, received, order=("fec", "peer_mean"), peers=[flat + 0.5])
+    assert result.result == "approximate" and result.report.counts.get("bad_value") == 1
+    assert result.report.filled_by == {0: "peer_mean"}
+
+
+@pytest.mark.parametrize("peak", [1e-44, 1.4e-45, 1e-40])
+def test_a_subnormal_peak_gets_a_positive_int8_scale(peak: float) -> None:
+    """Found by test_add_bytes_counts_anything_and_never_raises (HypothesisRandom draws subnormal uniforms):
+    int8's scale peak / 127 rounded to 0 in float32, and the manifest (scales > 0) could not be built."""
+    tensors = {"w": np.array([peak, -peak / 2, 0.0], dtype=np.float32)}
+    upload = _upload(tensors, "int8", 3)
+    assert upload.manifest.scales[0] > 0
+    result = fuzzing.check_upload(upload, upload.messages, order=())
+    assert result.result == "exact" and np.all(np.abs(result.model["w"] - tensors["w"]) <= peak)
