@@ -425,11 +425,10 @@ def summarise(report: dict[str, Any], world: Any) -> dict[str, Any]:
 
 
 def parse_seeds(text: str) -> list[int]:
-    """'1,2,3' -> [1, 2, 3]; a single 'N' -> 1..N."""
-    parts = [p for p in text.split(",") if p.strip()]
-    if len(parts) == 1:
-        return list(range(1, int(parts[0]) + 1))
-    return [int(p) for p in parts]
+    """'1,2,3' -> [1, 2, 3]; '41,' -> [41]; a bare 'N' -> 1..N."""
+    if "," not in text:
+        return list(range(1, int(text) + 1))
+    return [int(p) for p in text.split(",") if p.strip()]
 
 
 def parse_names(text: str | None, known: dict[str, Any], what: str) -> list[str]:
@@ -587,7 +586,7 @@ def failures(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--seeds", default="1", help="'1,2,3', or N for 1..N (default 1)")
+    p.add_argument("--seeds", default="1", help="'1,2,3' ('41,' for seed 41 alone), or N for 1..N (default 1)")
     p.add_argument("--conditions", default=None, help=f"comma-separated (default all): {', '.join(CONDITIONS)}")
     p.add_argument("--sizes", default=None, help=f"comma-separated (default all): {', '.join(SIZES)}")
     p.add_argument("--out", default="out/mission_matrix", help="matrix.json, matrix.csv and runs/ go here")

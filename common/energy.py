@@ -111,10 +111,13 @@ def hop_fits(distance: float) -> bool:
     return math.isfinite(distance) and 2.0 * HOP_SLACK * distance + RESERVE <= FULL_ENERGY + _EPS
 
 
-def station_hops(station_dist: np.ndarray, station_to_victim: np.ndarray, start: int) -> list[int] | None:
+def station_hops(station_dist: np.ndarray, station_to_victim: np.ndarray, start: int,
+                 known_dist: np.ndarray | None = None) -> list[int] | None:
     """The stations (indices) a robot full at station `start` hops through to one the victim fits from, the
     last one included and `start` excluded; [] if the victim fits from `start`; None if no chain of hops
-    that `hop_fits` reaches such a station. Shortest total: hops plus the final way to the victim."""
+    reaches such a station. A hop is allowed when `hop_fits` its optimistic length (`station_dist`), or when a
+    way over cells already seen free (`known_dist`, inf where none) fits one battery: there the tether does
+    not apply. Shortest total: hops plus the final way to the victim."""
     n = len(station_to_victim)
     fits = 2.0 * np.asarray(station_to_victim, dtype=np.float64) + RESCUE_BUDGET + RESERVE <= FULL_ENERGY + _EPS
     if fits[start]:
@@ -131,7 +134,14 @@ def station_hops(station_dist: np.ndarray, station_to_victim: np.ndarray, start:
         done[u] = True
         for w in range(n):
             d = float(station_dist[u, w])
-            if not done[w] and hop_fits(d) and best[u] + d < best[w]:
+            k = float(known_dist[u, w]) if known_dist is not None else math.inf
+            if hop_fits(d):
+                pass
+            elif k + RESERVE <= FULL_ENERGY + _EPS:
+                d = k
+            else:
+                continue
+            if not done[w] and best[u] + d < best[w]:
                 best[w], parent[w] = best[u] + d, u
     total = np.where(fits, best + station_to_victim, np.inf)
     end = int(np.argmin(total))

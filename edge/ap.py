@@ -146,6 +146,7 @@ class APProcess(RoleProcess):
         self.watchdog_events: list[dict[str, Any]] = []
         self._next_no_robot_log = 0.0
         self.adopted: list[dict[str, Any]] = []  # plans other APs made, as this AP received them
+        self._futile_key: tuple | None = None
 
     @property
     def is_lead(self) -> bool:
@@ -336,11 +337,15 @@ class APProcess(RoleProcess):
         if all_done:
             if self.all_done_since is None:
                 self.all_done_since = now
-            elif now - self.all_done_since > 1.0:  # late events may still arrive
+            elif now - self.all_done_since > 1.0 and self._replan_key() != self._futile_key:  # late events may arrive
                 self.all_done_since = None
                 log.info("AP %d: %d victims remain after allocation v%d: re-dispatching", self.pid,
                          len(remaining), self.plan.allocation_version)
                 self._make_plan(reason=f"{len(remaining)} victims left when every robot was done")
+                last = self.plans[-1].get("sequences") or {} if self.plans else {}
+                placed = {t for seq in last.values() for t in seq}
+                # A plan that placed none of them, in a state that has not changed, is not made again and again.
+                self._futile_key = self._replan_key() if not placed & set(remaining) else None
         else:
             self.all_done_since = None
 
@@ -425,6 +430,11 @@ class APProcess(RoleProcess):
         return True
 
     # ----------------------------------------------------------------- allocation
+
+    def _replan_key(self) -> tuple:
+        """What a re-plan depends on: the victims left, and where every robot is and what it refused."""
+        return (tuple(self.state.remaining()), tuple(sorted((r, s.x, s.y) for r, s in self.status.items())),
+                len(self.state.refusals), tuple(sorted(self.alive_robots)))
 
     def _planning_robots(self) -> list[int]:
         """Robots a plan may use: alive now (liveliness token present), reporting, not dry, not taken back."""
@@ -525,6 +535,7 @@ class APProcess(RoleProcess):
             "robots": robot_ids, "tasks_per_robot": [fleet.tasks_per_robot(n_v).get(r, 0) for r in robot_ids],
             "sequences": {str(r): fleet.sequences.get(r, []) for r in robot_ids},
             "victims": n_remaining, "unplaced": sorted(fleet.unplaced), "given_up": sorted(fleet.beyond_reach),
+            "offered_unproven": sorted(fleet.offered_unproven),
             "groups": {str(r): int(g) for r, g in group_of.items()},
         }
         if allocation is not None:

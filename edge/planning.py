@@ -41,7 +41,8 @@ class FleetPlan:
     travel: dict[int, float] = field(default_factory=dict)
     charges: int = 0
     beyond_reach: dict[int, dict] = field(default_factory=dict)  # victim -> proof
-    unplaced: list[int] = field(default_factory=list)  # victims no allowed robot can take now
+    unplaced: list[int] = field(default_factory=list)  # victims no allowed robot may take now
+    offered_unproven: list[int] = field(default_factory=list)  # offered without a route the AP can prove
 
     @property
     def total_travel(self) -> float:
@@ -101,14 +102,25 @@ def plan_routes(orders: dict[int, list[int]], extra: list[int], robots: list[Rob
             order.remove(v)
             pending.append(v)
             forbidden = {**forbidden, v: forbidden.get(v, set()) | {robots[k].robot_id}}
+    last_resort: dict[int, list[int]] = {}
     for v in pending:
         allowed = [robots[k].robot_id not in forbidden.get(v, set()) for k in range(len(robots))]
-        if insert_cheapest(work, v, dist, rows, batteries, n_victims, backs, lasts, allowed) is None:
+        if insert_cheapest(work, v, dist, rows, batteries, n_victims, backs, lasts, allowed) is not None:
+            continue
+        # No route the AP can prove (it knows the robots' obstacles, not the ways they have seen free): offer it
+        # to the allowed robot nearest to it, at the end of its route. The robot knows its own ways, and takes it
+        # or refuses it with a reason; a victim nobody may take stays unplaced, never dropped.
+        candidates = [k for k in range(len(robots)) if allowed[k]]
+        if not candidates:
             plan.unplaced.append(v)
+            continue
+        k = min(candidates, key=lambda k: float(dist[rows[k], v]))
+        last_resort.setdefault(k, []).append(v)
     for k, r in enumerate(robots):
         route = expand_route(work[k], dist, rows[k], batteries[k], n_victims, backs[k], lasts[k])
         plan.unplaced.extend(route.out_of_hops)  # never dropped in silence
-        plan.sequences[r.robot_id] = route.sequence
+        plan.sequences[r.robot_id] = route.sequence + last_resort.get(k, [])
+        plan.offered_unproven.extend(last_resort.get(k, []))
         plan.travel[r.robot_id] = route.travel
         plan.charges += route.charges
     return plan

@@ -94,13 +94,16 @@ class KnownMap:
     height: int
     cells: np.ndarray = field(init=False)
     version: int = field(default=0, init=False)  # bumps when an obstacle is learnt (optimistic fields go stale)
+    new_free: list[tuple[int, int]] = field(default_factory=list, init=False)  # sensed free, not yet reported
 
     def __post_init__(self) -> None:
         self.cells = np.full((self.height, self.width), -1, dtype=np.int8)
 
     def observe(self, pos: tuple[int, int], bits: np.ndarray) -> list[tuple[int, int]]:
-        """Record a sensor reading; returns obstacle cells not known before."""
+        """Record a sensor reading; returns obstacle cells not known before (free ones go to `new_free`)."""
         x, y = pos
+        if self.cells[y, x] != 0:
+            self.new_free.append((x, y))
         self.cells[y, x] = 0
         new = []
         for k, (dx, dy) in enumerate(MOVES):
@@ -108,10 +111,26 @@ class KnownMap:
             if 0 <= nx < self.width and 0 <= ny < self.height:
                 if bits[k] and self.cells[ny, nx] != 1:
                     new.append((nx, ny))
+                elif not bits[k] and self.cells[ny, nx] == -1:
+                    self.new_free.append((nx, ny))
                 self.cells[ny, nx] = int(bits[k])
         if new:
             self.version += 1
         return new
+
+    def merge(self, obstacles: np.ndarray, free: np.ndarray) -> bool:
+        """Cells another robot sensed (the map does not change: what it saw holds). True if anything was new."""
+        changed = False
+        for x, y in np.asarray(obstacles, dtype=np.int64).reshape(-1, 2):
+            if 0 <= x < self.width and 0 <= y < self.height and self.cells[y, x] == -1:
+                self.cells[y, x] = 1
+                self.version += 1
+                changed = True
+        for x, y in np.asarray(free, dtype=np.int64).reshape(-1, 2):
+            if 0 <= x < self.width and 0 <= y < self.height and self.cells[y, x] == -1:
+                self.cells[y, x] = 0
+                changed = True
+        return changed
 
     def obstacles(self) -> np.ndarray:
         return (self.cells == 1).astype(np.uint8)
@@ -269,7 +288,8 @@ class TaskExecutor:
                 here = self._at_station()
                 if here is not None and self.body.battery >= FULL_ENERGY - 1e-9:
                     # Not from this station: hop, station by station, to one the victim fits from.
-                    hops = station_hops(self._station_matrix(), self._without_bad(st_to_v), here - self.n_victims)
+                    hops = station_hops(self._station_matrix(), self._without_bad(st_to_v), here - self.n_victims,
+                                        known_dist=self._known_station_matrix())
                     if hops is None:
                         return self._refuse(task, "no_path", "no chain of station hops reaches it", need=need,
                                             home=home)
@@ -576,6 +596,15 @@ class TaskExecutor:
             out[s - self.n_victims] = np.inf
         return out
 
+    def _known_station_matrix(self) -> np.ndarray:
+        """Path lengths between stations over cells seen free (inf where no such way is known)."""
+        rows = self._station_rows()
+        blocked = self.known.not_known_free()
+        matrix = np.stack([distance_field(blocked, [self._xy(s)])[rows] for s in self._station_rows_ids()])
+        for s in self.task_bad_stations:
+            matrix[:, s - self.n_victims] = np.inf
+        return matrix
+
     def _station_matrix(self) -> np.ndarray:
         """Optimistic path lengths between every pair of stations on the known map."""
         rows = self._station_rows()
@@ -626,6 +655,15 @@ class TaskExecutor:
     def take_new_obstacles(self) -> list[tuple[int, int]]:
         out, self.new_obstacles = self.new_obstacles, []
         return out
+
+    def take_new_free(self) -> list[tuple[int, int]]:
+        out, self.known.new_free = self.known.new_free, []
+        return out
+
+    def merge_knowledge(self, obstacles: np.ndarray, free: np.ndarray) -> None:
+        """What other robots sensed: their free cells become ways home for this robot too (the fleet's map)."""
+        if self.known.merge(obstacles, free):
+            self._safe_dirty = True
 
 
 def _finite(value: float, cap: float = 65_535.0) -> float:

@@ -67,6 +67,9 @@ class RobotProcess(RoleProcess):
 
     def setup(self) -> None:
         self.bus.subscribe(self.keys.robot(self.pid, "tasks"))
+        # The fleet's map: every robot's sensed cells (obstacles and free), so a way another robot walked is a
+        # known way home here too.
+        self.bus.subscribe(f"{self.keys.root}/robot/*/knowledge")
         if self.uploader is not None:
             self.uploader.serve_repairs()
 
@@ -76,6 +79,12 @@ class RobotProcess(RoleProcess):
         if not isinstance(item, Inbound):
             return
         msg = item.message
+        if isinstance(msg, wire.KnowledgeMessage):
+            if (self.executor is not None and msg.robot_id != self.pid and 0 <= msg.robot_id < self.cfg.robots
+                    and (msg.width, msg.height) == (self.body.width, self.body.height)):
+                free = msg.free if msg.free is not None else np.zeros((0, 2), dtype=np.uint16)
+                self.executor.merge_knowledge(msg.obstacles, free)
+            return
         if isinstance(msg, wire.TasksMessage) and msg.robot_id == self.pid:
             if self.executor is None:
                 self.pending_tasks = msg
@@ -216,13 +225,16 @@ class RobotProcess(RoleProcess):
         if self.executor is None:
             return
         cells = self.executor.take_new_obstacles()
-        if not cells:
+        free = self.executor.take_new_free()
+        if not cells and not free:
             return
         msg = wire.KnowledgeMessage(robot_id=self.pid, seq=self.knowledge_seq, width=self.body.width,
-                                    height=self.body.height, obstacles=np.array(cells, dtype=np.uint16).reshape(-1, 2))
+                                    height=self.body.height, obstacles=np.array(cells, dtype=np.uint16).reshape(-1, 2),
+                                    free=np.array(free, dtype=np.uint16).reshape(-1, 2))
         self.knowledge_seq += 1
         if not self.bus.publish(self.keys.robot(self.pid, "knowledge"), msg):
             self.executor.new_obstacles[:0] = cells  # lost on the link: send again with the next batch
+            self.executor.known.new_free[:0] = free
 
     # ----------------------------------------------------------------- report
 
