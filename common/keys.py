@@ -39,7 +39,7 @@ KEY_TABLE: tuple[KeySpec, ...] = (
     KeySpec("tasks", "robot/<rid>/tasks", "tasks", publishers=("ap",), subscribers=("robot",),
             note="re-sent until the robot's status shows the allocation version"),
     KeySpec("event", "robot/<rid>/event", "event", publishers=("robot",), subscribers=("ap", "launcher")),
-    KeySpec("knowledge", "robot/<rid>/knowledge", "knowledge", publishers=("robot",), subscribers=("ap",)),
+    KeySpec("knowledge", "robot/<rid>/knowledge", "knowledge", publishers=("robot",), subscribers=("ap", "robot")),
     KeySpec("model_manifest", "robot/<rid>/model/<ver>/manifest", "model_manifest", publishers=("robot",),
             subscribers=("ap",), queriers=("ap",), declarers=("robot",),
             note="a lost manifest is fetched by a get (no payload)"),
