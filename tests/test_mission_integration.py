@@ -16,8 +16,10 @@ CHECK_REPORT = Path(__file__).resolve().parents[2] / "shared" / "tools" / "check
 
 
 def small_mission(tmp_path: Path, *extra: str):
+    # timeout_s is only a deadline (a mission ends when it completes): generous, so that a loaded machine
+    # (CI) slows a mission down without failing it (the joint mission takes ~25 s idle, > 120 s at load 20).
     cfg = load_config(overrides=["robots=3", "aps=2", "victims=10", "world.size=24", "seed=3",
-                                 "timeout_s=120", "join_timeout_s=20", "allocation.algorithm=greedy",
+                                 "timeout_s=600", "join_timeout_s=20", "allocation.algorithm=greedy",
                                  "robot.pathfinder=astar-replan", *extra])
     return run_mission(cfg, run_dir=tmp_path / "run", live=False, quiet=True)
 
@@ -64,7 +66,7 @@ def test_joint_training_mission_with_ccq_and_mhdqn(tmp_path):
     """The paper's loop across processes: MHDQN pre-training, CCQ robots, models uploaded over a lossy
     radio, recovered, rolled out on the knowledge map, and the allocator trained further."""
     report = small_mission(tmp_path, "allocation.algorithm=mhdqn", "allocation.pretrain_steps=16000",
-                           "robot.pathfinder=ccq-memory", "links.wireless.loss.p=0.1", "model_wait_s=30",
+                           "robot.pathfinder=ccq-memory", "links.wireless.loss.p=0.1", "model_wait_s=120",
                            "model.recovery=['peer_mean', 'fallback']")
     ms = report["mission"]
     assert ms["completed"] and ms["robots_out_of_energy"] == 0, ms["victims_missed"]

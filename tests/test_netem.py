@@ -1,7 +1,11 @@
 """The link emulator (DESIGN §6), checked statistically with fixed seeds.
 
 Most checks run the pure `LinkModel` / components on a fake clock (no sleeping); a few short ones
-run `LinkEmulator` in real time to check that the delivery thread keeps the decided times.
+run `LinkEmulator` in real time to check that the delivery thread keeps the decided times. Those record
+the clock reading each `submit` decided on (`DecisionClock`) and replay it on a `LinkModel` of the same
+seed: the verdicts and times a real run must give are then exact, however late this test's threads run on
+a loaded machine. Deliveries are checked never to come before their decided time and at most `LATE_S`
+after it (the host's scheduling delay, not the link's).
 """
 
 from __future__ import annotations
@@ -60,6 +64,58 @@ def sleep_until(t: float) -> None:
     left = t - time.monotonic()
     if left > 0:
         time.sleep(left)
+
+
+LATE_S = 2.0  # how late a delivery thread may run behind its schedule on a loaded machine (idle: ~1 ms)
+
+
+class DecisionClock:
+    """`time.monotonic` for a `LinkEmulator`, remembering the reading each `submit` decided on.
+
+    `submit` reads the clock first to decide (`LinkModel.decide(nbytes, now)`); the reading is kept per
+    submitting thread (the delivery thread's readings are not). `freeze()` makes the submitting thread see one
+    instant: messages offered together then have one decision time however slowly they are submitted."""
+
+    def __init__(self) -> None:
+        self._local = threading.local()
+        self._frozen: tuple[int, float] | None = None
+
+    def __call__(self) -> float:
+        t = time.monotonic()
+        if self._frozen is not None and self._frozen[0] == threading.get_ident():
+            t = self._frozen[1]
+        if getattr(self._local, "armed", False):
+            self._local.armed = False
+            self._local.decided = t
+        return t
+
+    def freeze(self) -> None:
+        self._frozen = (threading.get_ident(), time.monotonic())
+
+    def thaw(self) -> None:
+        self._frozen = None
+
+    def submit(self, emu: LinkEmulator, payload: bytes, deliver, msg_type: str) -> tuple[float, Verdict]:
+        """(the link-clock time the message was decided at, its verdict)."""
+        self._local.armed = True
+        verdict = emu.submit(payload, deliver, msg_type)
+        assert not self._local.armed, "submit did not read the clock"
+        return self._local.decided, verdict
+
+
+def replay(prof: LinkProfile, seed: int, name: str, origin: float, offered: list[tuple[float, int]]) -> list:
+    """The decisions a `LinkModel` of the same seed and origin makes for (decision time, bytes) in order: what
+    the emulator had to decide."""
+    m = LinkModel(prof, seed=seed, name=name, origin=origin)
+    return [m.decide(n, t) for t, n in offered]
+
+
+def assert_on_schedule(delivered_at: list[float], deliver_at: list[float]) -> None:
+    """Each delivery ran at or after its decided time (never early), and at most LATE_S after it."""
+    assert len(delivered_at) == len(deliver_at)
+    for real, planned in zip(delivered_at, deliver_at, strict=True):
+        assert real >= planned, f"delivered {planned - real:.4f} s early"
+        assert real - planned <= LATE_S, f"delivered {real - planned:.3f} s late"
 
 
 class FakeClock:
@@ -192,14 +248,21 @@ def test_link_model_long_run_rate_is_the_configured_bandwidth() -> None:
 
 def test_real_delivered_rate_within_5_percent() -> None:
     size, n = 1024, 50  # 200 kbit/s = 25 000 B/s: 49 KiB after the 1 KiB burst, ~2 s
+    prof = profile(bandwidth_kbps=200, burst_bytes=size)
     times: list[float] = []
-    emu = LinkEmulator(profile(bandwidth_kbps=200, burst_bytes=size), seed=1, name="wireless")
-    for _ in range(n):
-        emu.submit(bytes(size), lambda _b: times.append(time.monotonic()), "model_chunk")
-    emu.close(timeout=10)
+    clock = DecisionClock()
+    emu = LinkEmulator(prof, seed=1, name="wireless", clock=clock)
+    clock.freeze()  # all 50 offered at one instant of the link's clock, however slowly this thread runs
+    decided = [clock.submit(emu, bytes(size), lambda _b: times.append(time.monotonic()), "model_chunk")[0]
+               for _ in range(n)]
+    clock.thaw()
+    emu.close(timeout=10 + LATE_S)
     assert len(times) == n
-    rate = (n - 1) * size / (times[-1] - times[0])
-    assert rate == pytest.approx(25_000, rel=0.05), f"measured {rate:.0f} B/s"
+    planned = [d.deliver_at for d in replay(prof, 1, "wireless", emu.origin, [(t, size) for t in decided])]
+    rate = (n - 1) * size / (planned[-1] - planned[0])
+    assert rate == pytest.approx(25_000, rel=0.05), f"scheduled {rate:.0f} B/s"
+    assert_on_schedule(times, planned)  # and so never faster than the rate in real time
+    assert (n - 1) * size / (times[-1] - decided[0]) <= 25_000 * (1 + 1e-9)
 
 
 # --------------------------------------------------------------------------- latency and jitter
@@ -228,19 +291,22 @@ def test_jitter_never_reorders_fake_clock() -> None:
 
 def test_real_latency_jitter_bounds_and_fifo() -> None:
     lat, jit = 0.040, 0.015
+    prof = profile(latency_ms=lat * 1000, jitter_ms=jit * 1000)
     got: list[tuple[int, float]] = []
-    sent: dict[int, float] = {}
-    emu = LinkEmulator(profile(latency_ms=lat * 1000, jitter_ms=jit * 1000), seed=4, name="wireless")
+    sent: list[float] = []
+    clock = DecisionClock()
+    emu = LinkEmulator(prof, seed=4, name="wireless", clock=clock)
     t0 = time.monotonic()
     for i in range(60):
         sleep_until(t0 + i * 0.005)
-        sent[i] = time.monotonic()
-        emu.submit(i.to_bytes(4, "little"), lambda b: got.append((int.from_bytes(b, "little"), time.monotonic())), "e")
-    emu.close(timeout=5)
+        sent.append(clock.submit(emu, i.to_bytes(4, "little"),
+                                 lambda b: got.append((int.from_bytes(b, "little"), time.monotonic())), "e")[0])
+    emu.close(timeout=5 + LATE_S)
     assert [i for i, _ in got] == list(range(60)), "FIFO order kept"
-    delays = [t - sent[i] for i, t in got]
-    assert min(delays) >= lat - jit - 0.001, "never delivered early"
-    assert max(delays) <= lat + jit + 0.030, f"late by {max(delays) - lat - jit:.3f} s"  # thread wake-up slack
+    planned = [d.deliver_at for d in replay(prof, 4, "wireless", emu.origin, [(t, 4) for t in sent])]
+    delays = [at - t for at, t in zip(planned, sent, strict=True)]
+    assert min(delays) >= lat - jit - 1e-9 and max(delays) <= lat + jit + 1e-9, "decided within latency +- jitter"
+    assert_on_schedule([t for _, t in got], planned)
 
 
 # --------------------------------------------------------------------------- outages
@@ -336,33 +402,40 @@ def test_real_outage_schedule_drops_and_wait_until_up() -> None:
     got: list[float] = []
     meter = ByteMeter()
     prof = profile(latency_ms=20, outages={"schedule": [(0.15, 0.45)]})
-    emu = LinkEmulator(prof, seed=1, name="wireless", meter=meter)
+    clock = DecisionClock()
+    emu = LinkEmulator(prof, seed=1, name="wireless", meter=meter, clock=clock)
     t0 = emu.origin
     submitted: list[tuple[float, Verdict]] = []
     for i in range(60):
         sleep_until(t0 + i * 0.010)
-        t = time.monotonic() - t0
-        submitted.append((t, emu.submit(b"m" * 100, lambda _b: got.append(time.monotonic() - t0), "status")))
-    emu.close(timeout=5)
-    for t, v in submitted:
-        if 0.151 <= t < 0.449:
+        t, v = clock.submit(emu, b"m" * 100, lambda _b: got.append(time.monotonic()), "status")
+        submitted.append((t - t0, v))
+    emu.close(timeout=5 + LATE_S)
+    for t, v in submitted:  # t: when the link decided, in its own clock
+        if 0.1501 <= t < 0.4499:
             assert v is Verdict.OUTAGE, f"submitted at {t:.3f} while down, got {v}"
-        if t < 0.12 or t >= 0.451:
+        elif 0.1299 < t < 0.1501:
+            assert v is Verdict.OUTAGE, f"submitted at {t:.3f}, in the air at 0.15, got {v}"
+        elif t <= 0.1299 or t >= 0.4501:
             assert v is Verdict.ACCEPTED, f"submitted at {t:.3f} while up, got {v}"
-    assert not [t for t in got if 0.16 <= t < 0.45], "nothing delivered while down"
+    plan = replay(prof, 1, "wireless", t0, [(t0 + t, 100) for t, _ in submitted])
+    assert [d.verdict for d in plan] == [v for _, v in submitted]
+    planned = [d.deliver_at for d in plan if d.verdict is Verdict.ACCEPTED]
+    assert not [t for t in planned if 0.15 <= t - t0 <= 0.45], "nothing delivered while down"
+    assert_on_schedule(got, planned)
     n_out = sum(v is Verdict.OUTAGE for _, v in submitted)
-    assert n_out >= 29  # ~30 submitted while down, ~2 more in the air when it went down
+    assert n_out == sum(0.13 <= t < 0.45 for t, _ in submitted) > 0  # submitted while down or in the air then
     by = merge([meter.snapshot()])["by_link"]["wireless"]
     assert by["messages_dropped_by_reason"]["outage"] == n_out == emu.counters()["outage"]["messages"]
     assert by["offered"] == by["delivered"] + by["dropped"]
 
-    emu2 = LinkEmulator(profile(outages={"schedule": [(0.0, 0.25)]}), seed=1, name="w")
-    assert not emu2.is_up()
+    emu2 = LinkEmulator(profile(outages={"schedule": [(0.0, 0.5)]}), seed=1, name="w")
     start = time.monotonic()
-    assert emu2.wait_until_up(timeout=0.05) is False
-    assert time.monotonic() - start == pytest.approx(0.05, abs=0.03)
-    assert emu2.wait_until_up(timeout=2.0) is True
-    assert time.monotonic() - emu2.origin == pytest.approx(0.25, abs=0.03)
+    up = emu2.wait_until_up(timeout=0.05)  # False (the link is down until 0.5) unless this thread ran 0.45 s late
+    after = time.monotonic()
+    assert after - emu2.origin >= 0.5 if up else after - start >= 0.05, "returned before the timeout, link down"
+    assert emu2.wait_until_up(timeout=30.0) is True
+    assert 0.5 <= time.monotonic() - emu2.origin < 0.5 + LATE_S  # woken when the link came back, not at 30 s
     assert emu2.is_up() and emu2.up_at() <= time.monotonic()
     emu2.close()
 
@@ -370,18 +443,23 @@ def test_real_outage_schedule_drops_and_wait_until_up() -> None:
 def test_real_random_outages_nothing_delivered_while_down() -> None:
     got: list[float] = []
     prof = profile(latency_ms=5, outages={"mean_up_s": 0.12, "mean_down_s": 0.08})
-    emu = LinkEmulator(prof, seed=11, name="wireless")
+    clock = DecisionClock()
+    emu = LinkEmulator(prof, seed=11, name="wireless", clock=clock)
     t0 = emu.origin
-    verdicts = []
+    submitted = []
     for i in range(150):
         sleep_until(t0 + i * 0.006)
-        verdicts.append(emu.submit(b"m" * 50, lambda _b: got.append(time.monotonic()), "status"))
-    emu.close(timeout=5)
+        submitted.append(clock.submit(emu, b"m" * 50, lambda _b: got.append(time.monotonic()), "status"))
+    emu.close(timeout=5 + LATE_S)
     windows = emu.outage_windows(t0 + 1.0)
     assert windows, "the seed gives outages in the first second"
-    slack = 0.010  # a delivery decided just before an outage may run a few ms late
-    bad = [t for t in got for s, e in windows if s + slack <= t < e]
-    assert not bad, f"{len(bad)} deliveries while down"
+    plan = replay(prof, 11, "wireless", t0, [(t, 50) for t, _ in submitted])
+    verdicts = [v for _, v in submitted]
+    assert [d.verdict for d in plan] == verdicts
+    planned = [d.deliver_at for d in plan if d.verdict is Verdict.ACCEPTED]
+    bad = [t for t in planned for s, e in emu.outage_windows(max(planned) + 1) if s <= t <= e]
+    assert not bad, f"{len(bad)} deliveries decided while down"
+    assert_on_schedule(got, planned)  # and the delivery thread kept those times
     assert verdicts.count(Verdict.OUTAGE) > 0 and verdicts.count(Verdict.ACCEPTED) == len(got)
 
 
@@ -416,10 +494,13 @@ def test_real_queue_drop_policy() -> None:
     meter = ByteMeter()
     prof = profile(bandwidth_kbps=80, burst_bytes=1024, queue_limit_bytes=4096, queue_policy="drop")
     got: list[bytes] = []
-    emu = LinkEmulator(prof, seed=1, name="wireless", meter=meter)
-    vs = [emu.submit(bytes(1024), got.append, "model_chunk") for _ in range(10)]
-    emu.close(timeout=5)
-    assert vs.count(Verdict.QUEUE) == 5 and len(got) == 5
+    clock = DecisionClock()
+    emu = LinkEmulator(prof, seed=1, name="wireless", meter=meter, clock=clock)
+    clock.freeze()  # ten offered at one instant, as in test_queue_drop_policy_fake_clock, whatever the load
+    vs = [clock.submit(emu, bytes(1024), got.append, "model_chunk")[1] for _ in range(10)]
+    clock.thaw()
+    emu.close(timeout=5 + LATE_S)
+    assert vs == [Verdict.ACCEPTED] * 5 + [Verdict.QUEUE] * 5 and len(got) == 5
     by = merge([meter.snapshot()])["by_link"]["wireless"]
     assert by["dropped_by_reason"]["queue"] == 5 * 1024 and by["delivered"] == 5 * 1024
 
@@ -427,20 +508,24 @@ def test_real_queue_drop_policy() -> None:
 def test_real_queue_block_policy_blocks_and_delivers_everything() -> None:
     prof = profile(bandwidth_kbps=160, burst_bytes=1024, queue_limit_bytes=4096, queue_policy="block")
     got: list[int] = []
-    emu = LinkEmulator(prof, seed=1, name="wireless")  # 20 000 B/s
+    clock = DecisionClock()
+    emu = LinkEmulator(prof, seed=1, name="wireless", clock=clock)  # 20 000 B/s
     start = time.monotonic()
-    queued = []
+    queued, decided, returned = [], [], []
     for i in range(20):
-        assert emu.submit(i.to_bytes(2, "little") + bytes(1022), lambda b: got.append(b[0]), "model_chunk").value == (
-            "accepted"
-        )
+        t, v = clock.submit(emu, i.to_bytes(2, "little") + bytes(1022), lambda b: got.append(b[0]), "model_chunk")
+        returned.append(time.monotonic())
+        assert v is Verdict.ACCEPTED
+        decided.append(t)
         queued.append(emu.queue_bytes())
     blocked_for = time.monotonic() - start
-    emu.close(timeout=5)
+    emu.close(timeout=5 + LATE_S)
     assert got == list(range(20))
     assert max(queued) <= 4096
-    # 15 messages had to wait for a departure: 15 x 1024 B at 20 000 B/s = 0.77 s.
-    assert blocked_for == pytest.approx(15 * 1024 / 20_000, abs=0.08)
+    plan = replay(prof, 1, "wireless", emu.origin, [(t, 1024) for t in decided])
+    assert_on_schedule(returned, [d.release_at for d in plan])  # each sender released when its slot freed
+    # 15 messages had to wait for a departure: 15 x 1024 B at 20 000 B/s = 0.77 s, at least (load only adds).
+    assert blocked_for >= plan[-1].release_at - decided[0] >= 15 * 1024 / 20_000 - 1e-9
 
 
 def test_block_policy_many_threads() -> None:
@@ -562,7 +647,7 @@ def test_close_without_flush_discards_and_balances() -> None:
 
 
 def test_close_flush_timeout_discards_the_rest_and_releases_blocked_sender() -> None:
-    prof = profile(bandwidth_kbps=8, burst_bytes=100, queue_limit_bytes=200, queue_policy="block")  # 1000 B/s
+    prof = profile(bandwidth_kbps=0.8, burst_bytes=100, queue_limit_bytes=200, queue_policy="block")  # 100 B/s
     emu = LinkEmulator(prof, seed=1, name="w")
     done = threading.Event()
 
@@ -573,12 +658,18 @@ def test_close_flush_timeout_discards_the_rest_and_releases_blocked_sender() -> 
 
     t = threading.Thread(target=sender)
     t.start()
-    time.sleep(0.15)
+    # Wait until the sender is blocked behind a full queue: deliveries 1 s apart are then pending, some of them
+    # seconds away, so a 0.2 s flush cannot deliver them all (however late this thread gets here).
+    deadline = time.monotonic() + 30
+    while emu.queue_bytes() < 200 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert emu.queue_bytes() >= 200, "the sender never filled the queue"
     start = time.monotonic()
     discarded = emu.close(flush=True, timeout=0.2)
-    t.join(2)
+    assert time.monotonic() - start < 0.2 + LATE_S, "close() kept flushing past its timeout"
+    t.join(30)
     assert done.is_set(), "a sender blocked on a full queue is released by close()"
-    assert time.monotonic() - start < 1.0 and discarded >= 1
+    assert discarded >= 1
     c = emu.counters()
     assert c["offered"]["messages"] == sum(c[k]["messages"] for k in ("delivered", "loss", "outage", "queue", "closed"))
 
@@ -588,13 +679,12 @@ def test_close_from_a_deliver_callback_does_not_hang() -> None:
     closed = threading.Event()
 
     def deliver(_b: bytes) -> None:
-        emu.close(flush=True, timeout=5)
+        emu.close(flush=True, timeout=120)  # waiting on itself would take this long: the wait below is shorter
         closed.set()
 
-    start = time.monotonic()
     emu.submit(b"a", deliver, "e")
     emu.submit(b"b", lambda _b: None, "e")
-    assert closed.wait(2) and time.monotonic() - start < 1.0
+    assert closed.wait(30), "close() from the delivery thread waited for itself"
     c = emu.counters()
     assert c["delivered"]["messages"] == 1 and c["closed"]["messages"] == 1
 
