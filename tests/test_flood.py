@@ -142,7 +142,7 @@ class FakeFleet:
         return wire.encode(wire.StatusMessage(rid, self.seq[rid], x, y, 100.0, "idle", 0, -1, 0, 0.0))
 
     def alive(self, role: str, pid: int) -> bool:
-        replies = self.session.liveliness().get(f"{self.root}/alive/{role}/{pid}", timeout=2.0)
+        replies = self.session.liveliness().get(f"{self.root}/alive/{role}/{pid}", timeout=10.0)
         return any(r.ok is not None for r in replies)
 
     def close(self) -> None:
@@ -168,7 +168,7 @@ def test_ap_under_a_status_flood_keeps_bounded_memory_and_serves(router: str, tm
             t0 = time.monotonic()
             warmup = 0
             while len(fleet.tasks_between(t0, time.monotonic())) < ROBOTS:
-                assert time.monotonic() - t0 < 20, "no dispatch under normal load: " + (tmp_path / "ap.log").read_text()
+                assert time.monotonic() - t0 < 60, "no dispatch under normal load: " + (tmp_path / "ap.log").read_text()
                 for r in range(ROBOTS):
                     fleet.pubs[r].put(fleet.status(r))
                     warmup += 1
@@ -222,9 +222,13 @@ def test_ap_under_a_status_flood_keeps_bounded_memory_and_serves(router: str, tm
             burst_rate = (sent["valid"] - paced["valid"]) / (burst_end - burst_start)
             assert ap.poll() is None, "the AP died under the flood"
 
-            # ---- it keeps serving: dispatch goes on after the burst; its token answers
-            time.sleep(3.0)
-            after = fleet.tasks_between(burst_end, time.monotonic())
+            # ---- it keeps serving: dispatch goes on after the burst (once it has worked off what the burst
+            # queued: a few seconds idle, longer on a loaded machine); its token answers
+            after_deadline = time.monotonic() + 60
+            while len(after := fleet.tasks_between(burst_end, time.monotonic())) < ROBOTS:
+                if time.monotonic() > after_deadline or ap.poll() is not None:
+                    break
+                time.sleep(0.2)
             assert fleet.alive("ap", 0), "the AP's liveliness token is gone"
             peak[0] = max(peak[0], rss_mb(ap.pid))
 

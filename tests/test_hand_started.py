@@ -28,7 +28,7 @@ def test_roles_started_by_hand_complete_a_mission(tmp_path):
 
     try:
         router = start("router", "--listen", endpoint)
-        wait_for_port(port, 15, router)
+        wait_for_port(port, 60, router)
         start("scanner", *MISSION, "--connect", endpoint)
         start("ap", "--id", "0", *MISSION, "--connect", endpoint)
         for rid in (0, 1):

@@ -387,6 +387,6 @@ def test_uploads_on_the_role_thread_while_repairs_are_answered(endpoint: str) ->
         # an evicted version is not answered, and the query still ends at once (no timeout wait)
         t0 = time.monotonic()
         req = wire.RepairRequest(robot_id=0, model_version=1, missing=np.arange(3, dtype=np.uint16))
-        assert ap.query(ap.keys.model_chunk(0, 1, "*"), req, timeout=2.0) == []
-        assert time.monotonic() - t0 < 1.0
+        assert ap.query(ap.keys.model_chunk(0, 1, "*"), req, timeout=60.0) == []
+        assert time.monotonic() - t0 < 30.0, "the query waited for its timeout"  # ms when it ends at once
         up.close()

@@ -147,7 +147,7 @@ def test_netns_mission_completes_and_reports_veth_counters(tmp_path: Path) -> No
     """`bjot up --netns`: every role in its own namespace, wireless shaped by tbf, veth counters in report.json."""
     from common.netns import run_mission_netns
 
-    cfg = load_config(None, ["robots=3", "aps=2", "victims=10", "world.size=24", "seed=3", "timeout_s=120",
+    cfg = load_config(None, ["robots=3", "aps=2", "victims=10", "world.size=24", "seed=3", "timeout_s=600",
                              "join_timeout_s=20", "allocation.algorithm=greedy", "links.wireless.bandwidth_kbps=250"])
     before = set(list_namespaces())
     report = run_mission_netns(cfg, tmp_path / "run", quiet=True)

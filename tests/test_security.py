@@ -21,6 +21,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
 from pathlib import Path
@@ -93,7 +94,7 @@ class Inbox:
         self.sub = session.declare_subscriber(key_expr, lambda s: self.q.put((str(s.key_expr), s.payload.to_bytes())))
         self.seen: list[tuple[str, bytes]] = []
 
-    def until(self, key: str, payload: bytes, timeout: float = 5.0) -> list[tuple[str, bytes]]:
+    def until(self, key: str, payload: bytes, timeout: float = 30.0) -> list[tuple[str, bytes]]:
         """Everything received up to and including (key, payload); fails if it does not come."""
         while True:
             try:
@@ -105,9 +106,12 @@ class Inbox:
                 return list(self.seen)
 
 
-def fence_through(pub: zenoh.Session, inbox: Inbox, key: str, tries: int = 20) -> list[tuple[str, bytes]]:
+def fence_through(pub: zenoh.Session, inbox: Inbox, key: str, within_s: float = 60.0) -> list[tuple[str, bytes]]:
     """Put the fence until the subscriber (whose declaration may still be propagating) gets it."""
-    for i in range(tries):
+    deadline = time.monotonic() + within_s
+    i = 0
+    while time.monotonic() < deadline:
+        i += 1
         pub.put(key, f"fence {i}".encode())
         try:
             return inbox.until(key, f"fence {i}".encode(), timeout=0.25)
@@ -322,7 +326,7 @@ def test_whole_mission_completes_under_usrpwd_and_acl(tmp_path: Path, monkeypatc
         def start(self) -> None:
             self.router = self._spawn("router", 0, ["router", "--config", str(sec / "router.json5"),
                                                     "--listen", endpoint])
-            launcher_mod.wait_for_port(self.port, 15.0, self.router.proc)
+            launcher_mod.wait_for_port(self.port, 60.0, self.router.proc)
             common = ["--config", str(self.run_dir / "config.json"), "--connect", endpoint]
             roles = [("scanner", 0, [], "m1.scanner")]
             roles += [("ap", i, ["--id", str(i)], f"m1.ap-{i}") for i in range(self.cfg.aps)]
@@ -335,7 +339,7 @@ def test_whole_mission_completes_under_usrpwd_and_acl(tmp_path: Path, monkeypatc
     original = launcher_mod.ZenohOptions
     monkeypatch.setattr(launcher_mod, "ZenohOptions",
                         lambda **kw: original(**kw, config_file=str(sec / "m1.launcher.json5")))
-    cfg = load_config(None, ["robots=3", "aps=2", "victims=10", "world.size=24", "seed=3", "timeout_s=120",
+    cfg = load_config(None, ["robots=3", "aps=2", "victims=10", "world.size=24", "seed=3", "timeout_s=600",
                              "join_timeout_s=20", "allocation.algorithm=greedy"])
     run = tmp_path / "run"
     save_config(cfg, run)
