@@ -24,6 +24,7 @@ import uuid
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 
@@ -105,6 +106,7 @@ class FakeFleet:
                                    stations=[[0, 0], [23, 23]])
         self.tasks: list[tuple[float, int]] = []  # (arrival time, robot id)
         self.metrics: wire.MetricsMessage | None = None
+        self.complete = threading.Event()  # the AP declared the mission complete
         self.presence: list[tuple[float, str, str]] = []  # (time, key, PUT/DELETE) of liveliness tokens
         self.lock = threading.Lock()
         self.seq = [0] * ROBOTS
@@ -116,6 +118,7 @@ class FakeFleet:
             session.declare_queryable(f"{self.root}/poi", lambda q: q.reply(f"{self.root}/poi", wire.encode(self.poi))),
             session.declare_subscriber(f"{self.root}/robot/*/tasks", self._on_tasks),
             session.declare_subscriber(f"{self.root}/metrics/ap/0", self._on_metrics),
+            session.declare_subscriber(f"{self.root}/control", self._on_control),
             session.liveliness().declare_subscriber(f"{self.root}/alive/**", self._on_presence),
             # Robots are alive as real ones are (liveliness tokens): the AP plans only for robots alive.
             *(session.liveliness().declare_token(f"{self.root}/alive/robot/{r}") for r in range(ROBOTS)),
@@ -130,6 +133,11 @@ class FakeFleet:
         with self.lock:
             self.presence.append((time.monotonic(), str(sample.key_expr), str(sample.kind)))
 
+    def _on_control(self, sample: zenoh.Sample) -> None:
+        msg = wire.decode(sample.payload.to_bytes(), wire.ControlMessage)
+        if msg.kind.name == "mission_complete":
+            self.complete.set()
+
     def _on_metrics(self, sample: zenoh.Sample) -> None:
         self.metrics = wire.decode(sample.payload.to_bytes(), wire.MetricsMessage)
 
@@ -137,14 +145,23 @@ class FakeFleet:
         with self.lock:
             return {r for t, r in self.tasks if t0 <= t < t1}
 
-    def status(self, rid: int) -> bytes:
+    def status(self, rid: int, rescued: list[int] | None = None) -> bytes:
         self.seq[rid] += 1
         x, y = (rid * 5) % 24, (rid * 11) % 24
-        return wire.encode(wire.StatusMessage(rid, self.seq[rid], x, y, 100.0, "idle", 0, -1, 0, 0.0))
+        return wire.encode(wire.StatusMessage(rid, self.seq[rid], x, y, 100.0, "idle", 0, -1, 0, 0.0,
+                                              rescued=np.array(rescued or [], dtype=np.int64)))
 
-    def alive(self, role: str, pid: int) -> bool:
-        replies = self.session.liveliness().get(f"{self.root}/alive/{role}/{pid}", timeout=10.0)
-        return any(r.ok is not None for r in replies)
+    def alive(self, role: str, pid: int, within_s: float = 60.0) -> bool:
+        """Whether the token answers a liveliness query, asked until `within_s` (a router still working off a
+        burst may not answer the first); that it never went away is checked apart, on `presence`."""
+        deadline = time.monotonic() + within_s
+        while True:
+            replies = self.session.liveliness().get(f"{self.root}/alive/{role}/{pid}", timeout=2.0)
+            if any(r.ok is not None for r in replies):
+                return True
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.2)
 
     def close(self) -> None:
         for h in self.handles:
@@ -154,14 +171,16 @@ class FakeFleet:
 def test_ap_under_a_status_flood_keeps_bounded_memory_and_serves(router: str, tmp_path: Path) -> None:
     mission = f"flood{uuid.uuid4().hex[:8]}"
     ap = spawn(["ap", "--id", "0", "--allocator", "greedy", "--robots", str(ROBOTS), "--aps", "1", "--connect", router,
-                "--mission", mission, "--set", "join_timeout_s=2"], tmp_path / "ap.log")
+                "--mission", mission, "--set", "join_timeout_s=2",
+                # no models come from fake robots: the mission completes without waiting for them (the fence)
+                "--set", "allocation.further_training=false"], tmp_path / "ap.log")
     rnd = random.Random(1)
     malformed = malformed_inputs(rnd, 4000)
     with open_session(ZenohOptions(mode="client", connect=[router])) as session:
         fleet = FakeFleet(session, mission)
         try:
-            deadline = time.monotonic() + 30
-            while not fleet.alive("ap", 0):
+            deadline = time.monotonic() + 60
+            while not fleet.alive("ap", 0, within_s=0):
                 assert ap.poll() is None and time.monotonic() < deadline, (tmp_path / "ap.log").read_text()[-3000:]
                 time.sleep(0.2)
 
@@ -232,6 +251,16 @@ def test_ap_under_a_status_flood_keeps_bounded_memory_and_serves(router: str, tm
                 time.sleep(0.2)
             assert fleet.alive("ap", 0), "the AP's liveliness token is gone"
             peak[0] = max(peak[0], rss_mb(ap.pid))
+
+            # ---- a fence before the stop. zenoh-python runs each subscriber's callback on a thread of its own,
+            # so a stop on the control key can overtake statuses the AP has not taken yet (after the burst,
+            # seconds of them on a loaded machine), and its final counts would miss them. The AP takes
+            # (and counts) its statuses in arrival order on one subscriber: this last one reports every victim
+            # rescued, so once the AP declares the mission complete it has counted everything sent before.
+            fleet.pubs[0].put(fleet.status(0, rescued=list(range(len(fleet.poi.victims)))))
+            sent["valid"] += 1
+            log = tmp_path / "ap.log"
+            assert fleet.complete.wait(120), "the AP never took the last status: " + log.read_text()[-3000:]
 
             # ---- stop it as the launcher does and read its metrics
             stop_msg = wire.encode(wire.ControlMessage("stop", 0, ROBOTS, "flood test done"))
