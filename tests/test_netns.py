@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -19,6 +20,7 @@ from typing import Any
 import pytest
 
 from app.netns import (
+    NS_PREFIX,
     LinkCounters,
     NetnsError,
     NetnsTopology,
@@ -149,9 +151,11 @@ def test_netns_mission_completes_and_reports_veth_counters(tmp_path: Path) -> No
 
     cfg = load_config(None, ["robots=3", "aps=2", "victims=10", "world.size=24", "seed=3", "timeout_s=600",
                              "join_timeout_s=20", "allocation.algorithm=greedy", "links.wireless.bandwidth_kbps=250"])
-    before = set(list_namespaces())
+    # Only this process's namespaces (bjot<pid>-...): another test run on the host may be making its own now.
+    mine = f"{NS_PREFIX}{os.getpid()}-"
+    before = set(_ours(mine))
     report = run_mission_netns(cfg, tmp_path / "run", quiet=True)
-    assert set(list_namespaces()) <= before, "namespaces left behind"
+    assert set(_ours(mine)) <= before, "namespaces left behind"
     ms = report["mission"]
     assert ms["completed"] and ms["robots_out_of_energy"] == 0, (ms, report.get("stop_reason"))
     links = report["netns"]["links"]
