@@ -223,12 +223,6 @@ def expand_route(victims_in_order: list[int], dist: np.ndarray, start_row: int, 
     return route
 
 
-def route_cost(victims_in_order: list[int], dist: np.ndarray, start_row: int, battery: float, n_victims: int,
-               back: float = math.inf, last_station: int | None = None) -> float:
-    """Estimated travel of a victim order once its charging stops are in (for insertion and local search)."""
-    return expand_route(victims_in_order, dist, start_row, battery, n_victims, back, last_station).travel
-
-
 def insert_cheapest(orders: list[list[int]], victim: int, dist: np.ndarray, start_rows: list[int],
                     batteries: list[float], n_victims: int, backs: list[float], last_stations: list[int | None],
                     allowed: list[bool] | None = None) -> int | None:
