@@ -17,6 +17,7 @@ from pathlib import Path
 from app.launcher import collect_mission, run_mission
 from app.report import load_report, print_report
 from app.roles import ROLES, RoleSpec
+from app.topology import DEFAULT_TOPOLOGY, TOPOLOGIES
 from common.config import MissionConfig, config_from_json, load_config
 from common.errors import BjotError, ConfigError
 from common.names import ALLOCATORS, MAP_KINDS, PATHFINDERS
@@ -82,7 +83,9 @@ def mission_config(args: argparse.Namespace) -> MissionConfig:
 def role_options(args: argparse.Namespace, cfg: MissionConfig) -> ZenohOptions:
     """Zenoh options: CLI flags first, then the mission config's [zenoh] table."""
     opts = options_from_args(args)
-    if not args.connect:
+    # A router (an AP of the edge topology) dials only the routers named on its command line (none: it waits
+    # to be dialled); the mission's default endpoint is for clients.
+    if not args.connect and opts.mode != "router":
         opts.connect = list(cfg.zenoh.connect)
     if not args.listen:
         opts.listen = list(cfg.zenoh.listen)
@@ -128,15 +131,14 @@ def _run_role(args: argparse.Namespace, spec: RoleSpec) -> int:
 def cmd_up(args: argparse.Namespace) -> int:
     cfg = mission_config(args)
     report = run_mission(cfg, run_dir=Path(args.run_dir) if args.run_dir else None, live=not args.no_live,
-                         netns=args.netns, port=args.port)
+                         netns=args.netns, port=args.port, topology=args.topology)
     return 0 if report["mission"]["completed"] else 1
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
     cfg = mission_config(args)
-    endpoint = (args.connect or cfg.zenoh.connect)[0]
-    report = collect_mission(cfg, endpoint, run_dir=Path(args.run_dir) if args.run_dir else None,
-                             live=not args.no_live)
+    report = collect_mission(cfg, list(args.connect or cfg.zenoh.connect),
+                             run_dir=Path(args.run_dir) if args.run_dir else None, live=not args.no_live)
     return 0 if report["mission"]["completed"] else 1
 
 
@@ -186,11 +188,15 @@ def build_parser(roles: tuple[RoleSpec, ...] = ROLES) -> argparse.ArgumentParser
         add_zenoh_arguments(p)
         p.set_defaults(func=lambda a, s=spec: _run_role(a, s))
 
-    p = sub.add_parser("up", help="run a whole mission: a router and every role as separate processes")
+    p = sub.add_parser("up", help="run a whole mission: every role (and its routers) as separate processes")
     add_mission_arguments(p)
     p.add_argument("--mission", metavar="ID", help="mission id")
     p.add_argument("--run-dir", metavar="DIR", help="run folder (default runs/<time>-<mission>)")
-    p.add_argument("--port", type=int, default=0, help="router port (default: a free one)")
+    p.add_argument("--topology", choices=TOPOLOGIES, default=DEFAULT_TOPOLOGY,
+                   help="edge (default): a Zenoh router in every AP, robots on their AP's router, the APs' routers "
+                        "peered; star: one central router, every role its client")
+    p.add_argument("--port", type=int, default=0,
+                   help="router port (edge: AP 0's, AP I listens on PORT+I; default: free ones; --netns: 7447)")
     p.add_argument("--no-live", action="store_true", help="no live status table (plain log lines)")
     p.add_argument("--netns", action="store_true",
                    help="put every role in its own network namespace, links shaped by tc tbf (root)")
@@ -200,7 +206,9 @@ def build_parser(roles: tuple[RoleSpec, ...] = ROLES) -> argparse.ArgumentParser
                                        "gather every role's counters into a run folder")
     add_mission_arguments(p)
     p.add_argument("--mission", metavar="ID", help="mission id")
-    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="the router (default from the config)")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="a router, or an AP's router in the edge topology (repeatable: the first that answers; "
+                        "default from the config)")
     p.add_argument("--run-dir", metavar="DIR", help="run folder (default runs/<time>-<mission>)")
     p.add_argument("--no-live", action="store_true", help="no live status table")
     p.set_defaults(func=cmd_collect)

@@ -1,9 +1,10 @@
-"""`bjot up`: a router and every role as separate OS processes on this machine, one whole mission,
-a live status, then the run folder (config, logs, report.json, CSVs, plots).
+"""`bjot up`: every role as separate OS processes on this machine, one whole mission, a live status,
+then the run folder (config, logs, report.json, CSVs, plots).
 
-The children talk only through Zenoh on 127.0.0.1. On completion (or timeout, or Ctrl-C) the
-launcher asks every role to stop, collects each one's counters, and stops any child that does not
-exit by a deadline.
+The children talk only through Zenoh on 127.0.0.1: in the edge topology (the default) each AP hosts a
+Zenoh router the others dial (app.topology); in the star topology one `bjot router` serves them all.
+On completion (or timeout, or Ctrl-C) the launcher asks every role to stop, collects each one's counters,
+and stops any child that does not exit by a deadline.
 """
 
 from __future__ import annotations
@@ -24,8 +25,9 @@ from pathlib import Path
 from typing import Any
 
 from app import netns
-from app.report import build_report, print_report, write_run_outputs
+from app.report import build_report, failover_section, print_report, write_run_outputs
 from app.roles import mission_roles, node_name, role_spec
+from app.topology import DEFAULT_TOPOLOGY, Topology, check_topology, edge_dial, servers
 from common import wire
 from common.config import MissionConfig, save_config
 from common.errors import BjotError
@@ -80,35 +82,57 @@ def _unwrapped(name: str, argv: list[str]) -> list[str]:
 
 @dataclass
 class Spawn:
-    """Where a mission's processes run and how they reach the router: the one thing `bjot up` and
-    `bjot up --netns` do differently (this host and 127.0.0.1, or one network namespace per node)."""
+    """Where a mission's processes run and how they reach each other: what `bjot up` and `bjot up --netns`
+    do differently (this host and 127.0.0.1, or one network namespace per node), per topology."""
 
-    router_listen: list[str]
-    """the router's --listen endpoints"""
-    child_endpoint: str
-    """what every role --connects to"""
+    topology: Topology
+    listen: Callable[[str, int], list[str]]
+    """(role, id) of a server (`app.topology.servers`: the router, or an AP) -> its --listen endpoints"""
+    connect: Callable[[str, int], list[str]]
+    """(role, id) -> the endpoints it --connects to, first preferred (("launcher", 0): the launcher's own)"""
     child_config: Path
     """the mission config every role reads"""
-    wait_for_router: Callable[[subprocess.Popen], None]
-    """returns once the router listens (raises if it exited)"""
+    wait_listening: Callable[[str, int, subprocess.Popen], None]
+    """returns once that server listens (raises if it exited)"""
     wrap: Callable[[str, list[str]], list[str]] = _unwrapped
     """the command line of a node, given its name (netns: run it inside the node's namespace)"""
 
 
-def local_spawn(endpoint: str, port: int, config: Path) -> Spawn:
-    """Every process on this host, the router on 127.0.0.1:`port`."""
-    return Spawn(router_listen=[endpoint], child_endpoint=endpoint, child_config=config,
-                 wait_for_router=lambda proc: wait_for_port(port, 15.0, proc))
+def _free_ports(n: int) -> list[int]:
+    ports: list[int] = []
+    while len(ports) < n:
+        p = free_port()
+        if p not in ports:
+            ports.append(p)
+    return ports
+
+
+def local_spawn(topology: Topology, aps: int, config: Path, port: int = 0) -> Spawn:
+    """Every process on this host. Star: the router on 127.0.0.1:`port`; edge: AP `a` listens on
+    127.0.0.1:`port`+a (`port` 0: free ports)."""
+    if topology == "star":
+        star_port = port or free_port()
+        ep = f"tcp/127.0.0.1:{star_port}"
+        return Spawn("star", listen=lambda role, pid: [ep], connect=lambda role, pid: [ep], child_config=config,
+                     wait_listening=lambda role, pid, proc: wait_for_port(star_port, 60.0, proc))
+    ports = [port + a for a in range(aps)] if port else _free_ports(aps)
+
+    def ap_ep(a: int) -> str:
+        return f"tcp/127.0.0.1:{ports[a]}"
+
+    return Spawn("edge", listen=lambda role, pid: [ap_ep(pid)],
+                 connect=lambda role, pid: [ap_ep(a) for a in edge_dial(role, pid, aps)], child_config=config,
+                 wait_listening=lambda role, pid, proc: wait_for_port(ports[pid], 60.0, proc))
 
 
 class Launcher:
     """Starts, watches and stops the processes of one mission."""
 
     def __init__(self, cfg: MissionConfig, run_dir: Path, port: int = 0, live: bool = True,
-                 spawn: Spawn | None = None) -> None:
+                 spawn: Spawn | None = None, topology: str = DEFAULT_TOPOLOGY) -> None:
         self.cfg = cfg
         self.run_dir = run_dir
-        self.port = port or free_port()
+        self.port = port or free_port()  # star: the router's; edge: AP 0's (AP a: port + a)
         self.live = live
         self.children: list[Child] = []
         self.router: Child | None = None
@@ -117,8 +141,9 @@ class Launcher:
         self.rescued: set[int] = set()
         self.complete: wire.ControlMessage | None = None
         self.stop_reason = ""
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"  # the launcher's own session
-        self.spawn = spawn or local_spawn(self.endpoint, self.port, run_dir / "config.json")
+        self.spawn = spawn or local_spawn(check_topology(topology), cfg.aps, run_dir / "config.json", self.port)
+        self.topology: Topology = self.spawn.topology
+        self.endpoints = self.spawn.connect("launcher", 0)  # the launcher's own session
         self.bus: ZenohBus | None = None
         self.started = time.monotonic()
         self.faults: list[dict[str, Any]] = []
@@ -138,33 +163,53 @@ class Launcher:
         return Child(role, pid, proc, log_path)
 
     def _start_router(self, suffix: str = "") -> None:
-        listen = [a for ep in self.spawn.router_listen for a in ("--listen", ep)]
+        listen = [a for ep in self.spawn.listen("router", 0) for a in ("--listen", ep)]
         self.router = self._spawn("router", 0, ["router", *listen], suffix=suffix)
-        self.spawn.wait_for_router(self.router.proc)
+        self.spawn.wait_listening("router", 0, self.router.proc)
 
     def _role_args(self, role: str, pid: int) -> list[str]:
-        """The command line of one role: `bjot ROLE [--id I] --config C --connect E`."""
+        """The command line of one role: `bjot ROLE [--id I] --config C [--mode router --listen L] --connect E...`
+        (an AP of the edge topology hosts its router: router mode, listening)."""
         ident = ["--id", str(pid)] if role_spec(role).has_id else []
-        return [role, *ident, "--config", str(self.spawn.child_config), "--connect", self.spawn.child_endpoint]
+        args = [role, *ident, "--config", str(self.spawn.child_config)]
+        if (role, pid) in servers(self.topology, self.cfg.aps):
+            args += ["--mode", "router", *(a for ep in self.spawn.listen(role, pid) for a in ("--listen", ep))]
+        return [*args, *(a for ep in self.spawn.connect(role, pid) for a in ("--connect", ep))]
 
     def start(self) -> None:
-        self._start_router()
+        """The servers first (the router, or every AP with its router), each waited for until it listens,
+        so that every client finds one; then every other role."""
+        first = servers(self.topology, self.cfg.aps)
+        if self.topology == "star":
+            self._start_router()
+        else:
+            for role, pid in first:
+                self.children.append(self._spawn(role, pid, self._role_args(role, pid)))
+            for c in list(self.children):
+                self.spawn.wait_listening(c.role, c.id, c.proc)
         for role, pid in mission_roles(self.cfg):
-            self.children.append(self._spawn(role, pid, self._role_args(role, pid)))
+            if (role, pid) not in first:
+                self.children.append(self._spawn(role, pid, self._role_args(role, pid)))
 
     def stop_children(self, deadline_s: float = STOP_DEADLINE_S) -> None:
+        """Wait for the roles to exit (they were asked to stop), then end the servers: the star's router, or
+        the edge's APs, which keep their routers up after their own report until this SIGTERM (so that every
+        client's final report can still pass through them); then anything left."""
         end = time.monotonic() + deadline_s
-        for c in self.children:
+        hosts = servers(self.topology, self.cfg.aps)
+        clients = [c for c in self.children if (c.role, c.id) not in hosts]
+        routers = [c for c in self.children if (c.role, c.id) in hosts] + ([self.router] if self.router else [])
+        for c in clients:
             while c.proc.poll() is None and time.monotonic() < end:
                 time.sleep(0.05)
-        for c in [*self.children, *([self.router] if self.router else [])]:
+        for c in [*clients, *routers]:
             if c.proc.poll() is None:
-                if c is not self.router:
+                if c in clients:
                     log.warning("%s %d did not exit in time: terminating", c.role, c.id)
                 _signal_group(c.proc, signal.SIGTERM)
-        for c in [*self.children, *([self.router] if self.router else [])]:
+        for c in [*clients, *routers]:
             try:
-                c.proc.wait(timeout=5.0)
+                c.proc.wait(timeout=10.0)
             except subprocess.TimeoutExpired:
                 _signal_group(c.proc, signal.SIGKILL)
                 c.proc.wait(timeout=5.0)
@@ -175,7 +220,7 @@ class Launcher:
         """Start the router and every role, and the launcher's own session."""
         self.started = self.last_progress = time.monotonic()
         self.start()
-        self._connect(self.endpoint)
+        self._connect(self.endpoints)
 
     def run(self) -> dict[str, Any]:
         """Run the mission to its end (complete, timeout, Ctrl-C) and return the report."""
@@ -209,6 +254,7 @@ class Launcher:
         if watch:
             self._watch(self.bus, self.started)
         self._collect(self.bus)
+        own_routers = self.bus.router_history() if self.bus is not None else []
         self.shutdown()
         wall = time.monotonic() - self.started
         world = build_world(self.cfg)
@@ -217,8 +263,9 @@ class Launcher:
             [{"role": r, "id": i, "pid": None, "host": "?", "exit_code": None}
              for r, i in sorted(self.expected_roles())]
         report = build_report(self.cfg, world, self.metrics, launched, wall,
-                              extra={"stop_reason": self.stop_reason, "router": self.endpoint,
-                                     "faults": self.faults})
+                              extra={"stop_reason": self.stop_reason, "topology": self.topology,
+                                     "router": ", ".join(self.endpoints), "faults": self.faults,
+                                     "failover": failover_section(self.metrics, self.faults, own_routers)})
         write_run_outputs(self.run_dir, report, world, self.metrics)
         return report
 
@@ -228,9 +275,9 @@ class Launcher:
             self.bus = None
         self.stop_children()
 
-    def _connect(self, endpoint: str) -> None:
+    def _connect(self, endpoints: list[str]) -> None:
         """The launcher's own session: metrics, control, status and events; it confirms final reports."""
-        self.bus = ZenohBus(self.cfg, "launcher", 0, ZenohOptions(mode="client", connect=[endpoint]))
+        self.bus = ZenohBus(self.cfg, "launcher", 0, ZenohOptions(mode="client", connect=list(endpoints)))
         keys = self.bus.keys
         for expr in (keys.all_metrics(), keys.control(), keys.status(), keys.event()):
             self.bus.subscribe(expr)
@@ -247,11 +294,12 @@ class Launcher:
         """Every process a mission of this config has (for `bjot collect`, which started none of them)."""
         return set(mission_roles(self.cfg))
 
-    def attach(self, endpoint: str) -> None:
-        """Follow a mission whose processes run elsewhere (started by hand, compose, Kubernetes)."""
+    def attach(self, endpoints: list[str]) -> None:
+        """Follow a mission whose processes run elsewhere (started by hand, compose, Kubernetes): dial
+        `endpoints` (a router, or one or more AP routers), the first that answers."""
         self.started = self.last_progress = time.monotonic()
-        self.endpoint = endpoint
-        self._connect(endpoint)
+        self.endpoints = list(endpoints)
+        self._connect(self.endpoints)
 
     # ----------------------------------------------------------------- fault injection
 
@@ -262,8 +310,10 @@ class Launcher:
         """Kill a role's process (kill -9 by default), as a crash would."""
         c = self.child(role, pid)
         _signal_group(c.proc, sig)
+        killed = time.monotonic()
         c.proc.wait(timeout=10)
-        self.faults.append({"t": round(time.monotonic() - self.started, 2), "fault": f"kill {role} {pid}"})
+        self.faults.append({"t": round(killed - self.started, 2), "t_mono": round(killed, 4),
+                            "fault": f"kill {role} {pid}"})
 
     def restart(self, role: str, pid: int) -> None:
         c = self.child(role, pid)
@@ -272,8 +322,10 @@ class Launcher:
         self.faults.append({"t": round(time.monotonic() - self.started, 2), "fault": f"restart {role} {pid}"})
 
     def restart_router(self, down_s: float = 1.0) -> None:
-        """Kill the router, wait, start a new one on the same port: every process must reconnect."""
-        assert self.router is not None
+        """Kill the router, wait, start a new one on the same port: every process must reconnect (star only;
+        in the edge topology a router dies with its AP: `kill("ap", a)`)."""
+        if self.router is None:
+            raise BjotError(f"no central router to restart in the {self.topology} topology")
         self.router_restarting = True
         _signal_group(self.router.proc, signal.SIGKILL)
         self.router.proc.wait(timeout=10)
@@ -436,19 +488,20 @@ def prepare_run(cfg: MissionConfig, run_dir: Path | None = None) -> tuple[Missio
 
 
 def prepare_launcher(cfg: MissionConfig, run_dir: Path | None = None, port: int = 0,
-                     live: bool = False) -> Launcher:
+                     live: bool = False, topology: str = DEFAULT_TOPOLOGY) -> Launcher:
     """`prepare_run`, then a launcher for that config and folder."""
+    topo = check_topology(topology)
     cfg, run_dir = prepare_run(cfg, run_dir)
-    return Launcher(cfg, run_dir, port=port, live=live and sys.stderr.isatty())
+    return Launcher(cfg, run_dir, port=port, live=live and sys.stderr.isatty(), topology=topo)
 
 
 def run_mission(cfg: MissionConfig, run_dir: Path | None = None, live: bool = True, netns: bool = False,
-                port: int = 0, quiet: bool = False) -> dict[str, Any]:
+                port: int = 0, quiet: bool = False, topology: str = DEFAULT_TOPOLOGY) -> dict[str, Any]:
     """Run one whole mission; returns the report (also written to RUN_DIR/report.json)."""
     if netns:
         # It runs the same `prepare_run`; port 0 (any free port) becomes its default there.
-        return run_mission_netns(cfg, run_dir, live=live, port=port, quiet=quiet)
-    launcher = prepare_launcher(cfg, run_dir, port=port, live=live)
+        return run_mission_netns(cfg, run_dir, live=live, port=port, quiet=quiet, topology=topology)
+    launcher = prepare_launcher(cfg, run_dir, port=port, live=live, topology=topology)
     report = launcher.run()
     if not quiet:
         print_report(report)
@@ -457,14 +510,17 @@ def run_mission(cfg: MissionConfig, run_dir: Path | None = None, live: bool = Tr
 
 
 def run_mission_netns(cfg: MissionConfig, run_dir: Path | None = None, live: bool = False, port: int = 7447,
-                      quiet: bool = False) -> dict[str, Any]:
-    """`bjot up --netns`: one whole mission with the router and every role in its own namespace.
+                      quiet: bool = False, topology: str = DEFAULT_TOPOLOGY) -> dict[str, Any]:
+    """`bjot up --netns`: one whole mission with every role (and the star's router) in its own namespace.
 
     Bandwidths of the wireless and cable profiles are enforced by tc tbf on the veths (the
     children's emulator keeps latency, jitter, loss and outages); report.json gets a ``netns``
     section with every veth's counters beside the application's own byte count per node.
-    `port`: the router's port inside its namespace (0 = the default 7447: every namespace has its own ports).
+    Edge: each robot's radio veth ends in its AP's namespace, the APs and the scanner are cabled together
+    (`netns.EdgeNetnsTopology`); star: every node's veth ends in the router's namespace.
+    `port`: the routers' port inside their namespaces (0 = the default 7447: every namespace has its own ports).
     """
+    topo = check_topology(topology)
     ok, why = netns.netns_available()
     if not ok:
         raise netns.NetnsError(f"--netns: {why}")
@@ -473,30 +529,26 @@ def run_mission_netns(cfg: MissionConfig, run_dir: Path | None = None, live: boo
     # output_dir, the shared clock origin for outages, config.json (the mission as asked, bandwidths included).
     cfg, run_dir = prepare_run(cfg, run_dir)
     world = build_world(cfg)
-    plan = netns.plan_netns(cfg)
+    plan = netns.plan_netns(cfg, topo)
     # what the children read: the same mission with the kernel-enforced bandwidths zeroed in their emulator
     child_config = run_dir / "config.netns-children.json"
     child_config.write_text(plan.child_config.model_dump_json(indent=2))
 
-    with netns.run_in_netns(plan.nodes) as net:
-
-        router_socket = net.socket_dir / "router.sock"
-        spawn = Spawn(router_listen=net.router_listen(port), child_endpoint=net.router_endpoint(port),
-                      child_config=child_config, wrap=net.wrap,
-                      wait_for_router=lambda proc: netns.wait_for_unix_socket(router_socket, 15.0, proc))
+    with netns.run_in_netns(plan.nodes, home=plan.home) as net:
+        spawn = _netns_spawn(net, topo, cfg.aps, port, child_config)
         launcher = Launcher(plan.child_config, run_dir, port=port, live=live and sys.stderr.isatty(), spawn=spawn)
-        launcher.endpoint = net.launcher_endpoint  # the launcher's own session, from the host namespace
         report = launcher.run()  # every child has exited when this returns
         counters = net.counters()
         links = {name: asdict(link) for name, link in net.links.items()}
-        router_endpoint = net.router_endpoint(port)
+        endpoints = {node_name(role, pid): spawn.connect(role, pid) for role, pid in mission_roles(cfg)}
 
     tx, rx = netns.app_bytes_by_node(launcher.metrics)
     section = netns.link_report(counters, tx, rx)
     section["kernel_links"] = plan.kernel_links
     section["children_config"] = child_config.name
     section["topology"] = links
-    section["router_endpoint"] = router_endpoint
+    section["wiring"] = topo
+    section["endpoints"] = endpoints
     report["netns"] = section
     write_run_outputs(run_dir, report, world, launcher.metrics)
     if not quiet:
@@ -506,9 +558,31 @@ def run_mission_netns(cfg: MissionConfig, run_dir: Path | None = None, live: boo
     return report
 
 
+def _netns_spawn(net: netns.NetnsTopology, topology: Topology, aps: int, port: int, child_config: Path) -> Spawn:
+    """How the processes of a --netns mission reach each other: the launcher (host namespace) through Unix
+    sockets, every role over its veth."""
+    if topology == "star":
+        router_socket = net.socket_dir / "router.sock"
+        return Spawn("star", listen=lambda role, pid: net.router_listen(port),
+                     connect=lambda role, pid: [net.launcher_endpoint if role == "launcher"
+                                                else net.router_endpoint(port)],
+                     child_config=child_config, wrap=net.wrap,
+                     wait_listening=lambda role, pid, proc: netns.wait_for_unix_socket(router_socket, 60.0, proc))
+    assert isinstance(net, netns.EdgeNetnsTopology)
+
+    def connect(role: str, pid: int) -> list[str]:
+        order = [node_name("ap", a) for a in edge_dial(role, pid, aps)]
+        if role == "launcher":
+            return [f"unixsock-stream/{net.ap_socket(ap)}" for ap in order]
+        return [net.ap_endpoint(node_name(role, pid), ap, port) for ap in order]
+
+    return Spawn("edge", listen=lambda role, pid: net.ap_listen(node_name(role, pid), port), connect=connect,
+                 child_config=child_config, wrap=net.wrap,
+                 wait_listening=lambda role, pid, proc: netns.wait_for_unix_socket(
+                     net.ap_socket(node_name(role, pid)), 60.0, proc))
 
 
-def collect_mission(cfg: MissionConfig, endpoint: str, run_dir: Path | None = None, live: bool = True,
+def collect_mission(cfg: MissionConfig, endpoints: list[str], run_dir: Path | None = None, live: bool = True,
                     quiet: bool = False) -> dict[str, Any]:
     """`bjot collect`: follow a mission started elsewhere until it completes (or times out), stop every
     role, gather their counters and write the run folder, as `bjot up` does for its own children."""
@@ -517,7 +591,7 @@ def collect_mission(cfg: MissionConfig, endpoint: str, run_dir: Path | None = No
     save_config(cfg, run_dir)
     launcher = Launcher(cfg, run_dir, live=live and sys.stderr.isatty())
     try:
-        launcher.attach(endpoint)
+        launcher.attach(endpoints)
         try:
             launcher._watch(launcher.bus, launcher.started)
         except KeyboardInterrupt:

@@ -1,4 +1,6 @@
-"""Multi-host on one box: every role in its own Linux network namespace, star-wired to a router namespace.
+"""Multi-host on one box: every role in its own Linux network namespace, star-wired to a router namespace
+(the star topology) or wired as the edge (`EdgeNetnsTopology`: robots' radios to their AP's namespace, the APs
+cabled together).
 
 `run_in_netns(nodes)` creates, for one run,
 
@@ -43,6 +45,7 @@ from pathlib import Path
 from typing import Any
 
 from app.roles import ROLES, mission_roles, node_name
+from app.topology import DEFAULT_TOPOLOGY, home_ap
 from common.config import MissionConfig
 from common.errors import BjotError
 
@@ -87,6 +90,12 @@ class LinkInfo:
     node_addr: str
     down_rate_kbit: float
     up_rate_kbit: float
+    far_netns: str = ""
+    """the namespace of the far end (`router_if` lives there): the router's (star), an AP's or the cable's (edge)"""
+    kind: str = "star"
+    """``star`` (to the router), ``radio`` (a robot to its AP) or ``cable`` (an AP or the scanner to the others)"""
+    peer: str = ROUTER
+    """the node at the far end: ``router``, ``ap-I`` (a radio link) or ``cable``"""
 
 
 @dataclass
@@ -103,6 +112,8 @@ class LinkCounters:
     router_tx_dropped: int
     up_rate_kbit: float
     down_rate_kbit: float
+    kind: str = "star"
+    peer: str = ROUTER
 
 
 def netns_available() -> tuple[bool, str]:
@@ -300,7 +311,8 @@ class NetnsTopology:
         out: dict[str, LinkCounters] = {}
         for name, link in self.links.items():
             node = _link_stats(link.netns, link.node_if)
-            router = _link_stats(self.router_ns, link.router_if)
+            far_ns = link.far_netns or self.router_ns
+            router = _link_stats(far_ns, link.router_if)
             out[name] = LinkCounters(
                 node=name,
                 role=link.role,
@@ -309,9 +321,11 @@ class NetnsTopology:
                 tx_packets=node["tx"]["packets"],
                 rx_packets=node["rx"]["packets"],
                 tx_dropped=node["tx"].get("dropped", 0) + _qdisc_drops(link.netns, link.node_if),
-                router_tx_dropped=router["tx"].get("dropped", 0) + _qdisc_drops(self.router_ns, link.router_if),
+                router_tx_dropped=router["tx"].get("dropped", 0) + _qdisc_drops(far_ns, link.router_if),
                 up_rate_kbit=link.up_rate_kbit,
                 down_rate_kbit=link.down_rate_kbit,
+                kind=link.kind,
+                peer=link.peer,
             )
         return out
 
@@ -351,6 +365,98 @@ class NetnsTopology:
         self.close()
 
 
+class EdgeNetnsTopology(NetnsTopology):
+    """The edge topology in namespaces: no router namespace; each robot's radio veth ends in its home AP's
+    namespace, and the APs and the scanner are cabled to a ``cable`` namespace (the AP sites' wired
+    network: it forwards IP and runs no process).
+
+    - radio link of robot ``i``: ``eth0`` 10.213.<i+1>.2/24 in the robot's namespace <-> ``w<i>``
+      10.213.<i+1>.1/24 in its AP's namespace; tbf at the radio rate on both ends (one per direction);
+    - cable link ``k`` (the scanner, then each AP): ``eth0`` 10.214.<k+1>.2/24 in the node's namespace <->
+      ``c<k>`` 10.214.<k+1>.1/24 in the cable namespace; tbf at the cable rate on the node's end only, so a
+      byte that crosses the cable from one site to another is shaped once, leaving its sender's site;
+    - AP namespaces forward IP (a robot whose AP died reaches another AP's router through its AP's site
+      and the cable); the cable namespace routes each radio subnet to its AP.
+
+    A robot dials its AP's radio address first; every other dial (AP to AP, scanner, failover) goes to an
+    AP's cable address. The launcher dials every AP's Unix socket (`ap_socket`), which crosses no veth.
+    """
+
+    def __init__(self, nodes: Sequence[NodeSpec | str], home: Mapping[str, str], **kwargs: Any) -> None:
+        super().__init__(nodes, subnet="10.213.0.0/16", **kwargs)
+        self.home = dict(home)
+        """radio node -> its AP node; every other node is on the cable"""
+        self.router_ns = self.tag + "cable"
+        self.cable_base = ipaddress.ip_network("10.214.0.0/16").network_address
+        names = {s.name for s in self.specs}
+        for node, ap in self.home.items():
+            if node not in names or ap not in names or ap in self.home:
+                raise NetnsError(f"radio link {node} -> {ap}: both must be nodes, and {ap} on the cable")
+        if len(self.home) > 254 or len(self.specs) - len(self.home) > 254:
+            raise NetnsError("at most 254 radio links and 254 cable links")
+
+    def build(self) -> EdgeNetnsTopology:
+        self._add_ns(self.router_ns)
+        _run(["ip", "netns", "exec", self.router_ns, "sysctl", "-q", "-w", "net.ipv4.ip_forward=1"])
+        cabled = [s for s in self.specs if s.name not in self.home]
+        radios = [s for s in self.specs if s.name in self.home]
+        for spec in self.specs:
+            self._add_ns(self.tag + spec.name)
+        for k, spec in enumerate(cabled):
+            ns = self.tag + spec.name
+            c_if, c_addr, n_addr = f"c{k}", str(self.cable_base + 256 * (k + 1) + 1), \
+                str(self.cable_base + 256 * (k + 1) + 2)
+            self._veth(self.router_ns, c_if, c_addr, ns, "eth0", n_addr)
+            _run(["ip", "-n", ns, "route", "add", "default", "via", c_addr])
+            _run(["ip", "netns", "exec", ns, "sysctl", "-q", "-w", "net.ipv4.ip_forward=1"])
+            up = spec.rate_kbit if spec.up_rate_kbit is None else spec.up_rate_kbit
+            if up > 0:
+                _tbf(ns, "eth0", up, spec.burst_bytes, spec.queue_ms)
+            self.links[spec.name] = LinkInfo(spec.name, spec.role or spec.name.rsplit("-", 1)[0], ns, c_if, "eth0",
+                                             c_addr, n_addr, 0.0, up, far_netns=self.router_ns, kind="cable",
+                                             peer="cable")
+        for i, spec in enumerate(radios):
+            ns, ap = self.tag + spec.name, self.home[spec.name]
+            ap_ns = self.tag + ap
+            w_if, w_addr, n_addr = f"w{i}", str(self._base + 256 * (i + 1) + 1), str(self._base + 256 * (i + 1) + 2)
+            self._veth(ap_ns, w_if, w_addr, ns, "eth0", n_addr)
+            _run(["ip", "-n", ns, "route", "add", "default", "via", w_addr])
+            # the cable reaches this radio subnet through its AP's site
+            _run(["ip", "-n", self.router_ns, "route", "add", f"{self._base + 256 * (i + 1)}/24",
+                  "via", self.links[ap].node_addr])  # fmt: skip
+            up = spec.rate_kbit if spec.up_rate_kbit is None else spec.up_rate_kbit
+            if spec.rate_kbit > 0:
+                _tbf(ap_ns, w_if, spec.rate_kbit, spec.burst_bytes, spec.queue_ms)
+            if up > 0:
+                _tbf(ns, "eth0", up, spec.burst_bytes, spec.queue_ms)
+            self.links[spec.name] = LinkInfo(spec.name, spec.role or spec.name.rsplit("-", 1)[0], ns, w_if, "eth0",
+                                             w_addr, n_addr, spec.rate_kbit, up, far_netns=ap_ns, kind="radio",
+                                             peer=ap)
+        return self
+
+    def _veth(self, far_ns: str, far_if: str, far_addr: str, ns: str, node_if: str, node_addr: str) -> None:
+        _run(["ip", "link", "add", far_if, "netns", far_ns, "type", "veth", "peer", "name", node_if, "netns", ns])
+        _run(["ip", "-n", far_ns, "addr", "add", f"{far_addr}/24", "dev", far_if])
+        _run(["ip", "-n", ns, "addr", "add", f"{node_addr}/24", "dev", node_if])
+        _run(["ip", "-n", far_ns, "link", "set", far_if, "up"])
+        _run(["ip", "-n", ns, "link", "set", node_if, "up"])
+
+    def ap_socket(self, ap: str) -> Path:
+        """The Unix socket AP node `ap`'s router listens on for the launcher."""
+        return self.socket_dir / f"{ap}.sock"
+
+    def ap_listen(self, ap: str, port: int = 7447) -> list[str]:
+        """What AP node `ap`'s router listens on: every address of its namespace, and the launcher's socket."""
+        return [f"tcp/0.0.0.0:{port}", f"unixsock-stream/{self.ap_socket(ap)}"]
+
+    def ap_endpoint(self, node: str, ap: str, port: int = 7447) -> str:
+        """The endpoint `node` dials to reach AP node `ap`'s router: over its radio if `ap` is its AP, else
+        the AP's cable address."""
+        if self.home.get(node) == ap:
+            return f"tcp/{self.links[node].router_addr}:{port}"
+        return f"tcp/{self.links[ap].node_addr}:{port}"
+
+
 def _link_stats(ns: str, dev: str) -> dict[str, dict[str, int]]:
     out = _run(["ip", "-n", ns, "-s", "-j", "link", "show", "dev", dev]).stdout
     try:
@@ -375,8 +481,10 @@ def run_in_netns(
     subnet: str = "10.213.0.0/16",
     socket_dir: str | Path | None = None,
     handle_sigterm: bool = True,
+    home: Mapping[str, str] | None = None,
 ) -> Iterator[NetnsTopology]:
-    """Build the namespaces for `nodes`, yield the topology, and always tear it down.
+    """Build the namespaces for `nodes`, yield the topology, and always tear it down. With `home` (radio
+    node -> its AP node) the edge topology (`EdgeNetnsTopology`), else the star around a router namespace.
 
     Removes namespaces of dead earlier runs first (`cleanup_stale`). With `handle_sigterm` (main
     thread only) a SIGTERM raises SystemExit inside the block, so teardown runs then too.
@@ -385,7 +493,8 @@ def run_in_netns(
     if not ok:
         raise NetnsError(why)
     cleanup_stale()
-    topo = NetnsTopology(nodes, subnet=subnet, socket_dir=socket_dir)
+    topo = NetnsTopology(nodes, subnet=subnet, socket_dir=socket_dir) if home is None else \
+        EdgeNetnsTopology(nodes, home, socket_dir=socket_dir)
     previous: Any = None
     installed = False
     if handle_sigterm:
@@ -416,9 +525,11 @@ class NetnsPlan:
     """the mission config with kernel-enforced bandwidths zeroed in the emulator, shared memory off"""
     kernel_links: dict[str, float]
     """link name -> rate (kbit/s) now enforced by tc tbf instead of the emulator"""
+    home: dict[str, str] | None = None
+    """edge topology: robot node -> its AP node (its radio veth ends there); None: the star"""
 
 
-def plan_netns(cfg: MissionConfig) -> NetnsPlan:
+def plan_netns(cfg: MissionConfig, topology: str = DEFAULT_TOPOLOGY) -> NetnsPlan:
     """Map the mission's link profiles onto veths: robots get the robot<->ap link's bandwidth, the
     scanner and the APs the scanner->ap link's. Bandwidth moves from the emulator to tbf (DESIGN §6);
     latency, jitter, loss and outages stay in the emulator (this kernel has no netem)."""
@@ -435,7 +546,10 @@ def plan_netns(cfg: MissionConfig) -> NetnsPlan:
     for name in rates:
         child.links[name].bandwidth_kbps = 0.0
     child.zenoh.shared_memory = False
-    return NetnsPlan(nodes=nodes, child_config=child, kernel_links={k: v for k, v in rates.items() if v > 0})
+    home = None if topology == "star" else \
+        {node_name("robot", r): node_name("ap", home_ap(r, cfg.aps)) for r in range(cfg.robots)}
+    return NetnsPlan(nodes=nodes, child_config=child, kernel_links={k: v for k, v in rates.items() if v > 0},
+                     home=home)
 
 
 def link_report(
@@ -453,7 +567,8 @@ def link_report(
                 entry[f"app_{direction}_bytes"] = int(app[name])
                 entry[f"{direction}_wire_over_app"] = round(wire / app[name], 4) if app[name] else None
         links[name] = entry
-    return {"links": links, "note": "veth counters: Ethernet+IP+TCP+Zenoh framing; tx = node -> router"}
+    return {"links": links, "note": "veth counters: Ethernet+IP+TCP+Zenoh framing; tx = node -> its peer (the router "
+                                    "in the star; a robot's AP over the radio, or the cable, in the edge)"}
 
 
 # --------------------------------------------------------------------------- `bjot up --netns`
@@ -498,4 +613,4 @@ def format_netns_table(section: Mapping[str, Any]) -> str:
         rows.append(f"{name:<12}{link['up_rate_kbit'] or 0:>12g}{num(link, 'tx_bytes'):>12}"
                     f"{num(link, 'app_tx_bytes'):>12}{num(link, 'tx_wire_over_app'):>12}{num(link, 'rx_bytes'):>12}"
                     f"{num(link, 'app_rx_bytes'):>12}{num(link, 'rx_wire_over_app'):>12}")
-    return "veth links (tx = node -> router)\n" + "\n".join(rows)
+    return "veth links (tx = node -> peer: router, its AP's radio, or the cable)\n" + "\n".join(rows)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import statistics
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -337,6 +338,9 @@ def print_report(report: dict[str, Any]) -> None:
     if ms.get("victims_missed"):
         for v, why in ms["victims_missed"].items():
             console.print(f"  victim {v} not rescued: {why}")
+    for f in report.get("failover") or []:
+        moved = ", ".join(f"{m['role']} {m['id']} {m['reconnected_s']:.3f}s" for m in f["failed_over"])
+        console.print(f"  {f['fault']} at t={f['t']}s: failed over to another router: {moved or 'none'}")
     al, pa = report["allocation"], report["paths"]
     t = Table(title="allocation and paths")
     for col in ("allocator", "travel walked", "travel estimated", "tasks per robot", "pathfinder", "legs ok",
@@ -390,3 +394,37 @@ def print_report(report: dict[str, Any]) -> None:
                       str(m["lost"]), ", ".join(f"{k} {v}" for k, v in m["filled"].items() if v) or "-",
                       f"{rmse:.2e}" if isinstance(rmse, float) else "-")
         console.print(t)
+
+
+def failover_section(metrics: Mapping[tuple[str, int], Mapping[str, Any]], faults: list[dict[str, Any]],
+                     launcher_routers: list[dict[str, Any]] | None = None) -> list[dict[str, Any]]:
+    """Per `kill` fault: every process whose session moved to routers it had not had before (a client of the
+    killed AP's router failing over to another AP's), and how long after the kill it had one again.
+
+    Uses each process's `routers` history (`ZenohBus.router_history`: time.monotonic(), one clock for every
+    process of a host, polled every `ROUTER_POLL_S`) and the fault's `t_mono`."""
+    histories = {key: list(m.get("routers", [])) for key, m in metrics.items()}
+    if launcher_routers is not None:
+        histories[("launcher", 0)] = list(launcher_routers)
+    out = []
+    for f in faults:
+        if "t_mono" not in f or not str(f.get("fault", "")).startswith("kill"):
+            continue
+        t0 = float(f["t_mono"])
+        moved = []
+        for (role, rid), hist in sorted(histories.items()):
+            before = [h for h in hist if h["t_mono"] <= t0]
+            if not before or not before[-1]["routers"]:
+                continue
+            prev = set(before[-1]["routers"])
+            back = next((h for h in hist if h["t_mono"] > t0 and h["routers"] and prev.isdisjoint(h["routers"])),
+                        None)
+            if back is not None:
+                moved.append({"role": role, "id": rid, "from": sorted(prev), "to": back["routers"],
+                              "reconnected_s": round(back["t_mono"] - t0, 3)})
+        times = [m["reconnected_s"] for m in moved]
+        out.append({"fault": f["fault"], "t": f.get("t"), "failed_over": moved,
+                    "max_reconnected_s": max(times) if times else None,
+                    "median_reconnected_s": sorted(times)[len(times) // 2] if times else None})
+    return out
+

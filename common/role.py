@@ -22,6 +22,10 @@ log = logging.getLogger("bjot.role")
 EXIT_DEADLINE_S = 30.0
 #: A role still running this long after the mission's timeout, with no stop received, stops by itself.
 ORPHAN_GRACE_S = 120.0
+#: A process hosting a Zenoh router (an AP of the edge topology) keeps it up this long after its own final
+#: report, or until SIGTERM (the launcher sends it once every other role has reported), so that the clients
+#: still sending their final reports through it are not cut off.
+ROUTER_LINGER_S = 15.0
 
 
 class RoleProcess:
@@ -41,6 +45,8 @@ class RoleProcess:
         self.stop_reason = ""
         self.idle_wait_s = 0.05
         self.error = ""
+        self.released = threading.Event()  # a signal: no reason to linger any more
+        self.stop_at = 0.0
 
     @classmethod
     def check_id(cls, cfg: MissionConfig, pid: int) -> None:
@@ -65,8 +71,8 @@ class RoleProcess:
     # ----------------------------------------------------------------- loop
 
     def run(self) -> int:
-        signal.signal(signal.SIGTERM, lambda *_: self.request_stop("SIGTERM"))
-        signal.signal(signal.SIGINT, lambda *_: self.request_stop("SIGINT"))
+        signal.signal(signal.SIGTERM, lambda *_: self._on_signal("SIGTERM"))
+        signal.signal(signal.SIGINT, lambda *_: self._on_signal("SIGINT"))
         code = 0
         try:
             self.bus.subscribe(self.keys.control())
@@ -104,9 +110,14 @@ class RoleProcess:
             except queue.Empty:
                 return
 
+    def _on_signal(self, name: str) -> None:
+        self.released.set()
+        self.request_stop(name)
+
     def request_stop(self, reason: str) -> None:
         if not self.stop_requested.is_set():
             self.stop_reason = reason
+            self.stop_at = time.monotonic()
             self.stop_requested.set()
             # Whatever happens while finishing (a router gone, a session that will not close), the process ends.
             watchdog = threading.Timer(EXIT_DEADLINE_S, lambda: os._exit(3))
@@ -125,6 +136,7 @@ class RoleProcess:
             "stop_reason": self.stop_reason,
             "error": self.error,
             "bytes": self.bus.meter.snapshot(),
+            "routers": self.bus.router_history(),
             "counters": self.counters(),
         }
         msg = wire.MetricsMessage(role=self.role, role_id=self.pid, pid=os.getpid(), host=socket.gethostname(),
@@ -136,6 +148,12 @@ class RoleProcess:
             self.bus.publish_direct(self.keys.metrics(self.role, self.pid), msg)
             if self.bus.confirmed(self.keys.collected(self.role, self.pid), timeout=2.0):
                 log.info("%s %d: final report confirmed (attempt %d)", self.role, self.pid, attempt + 1)
-                return
-        log.info("%s %d: no confirmation of the final report (the launcher may be gone already)", self.role, self.pid)
-        time.sleep(0.2)
+                break
+        else:
+            log.info("%s %d: no confirmation of the final report (the launcher may be gone already)", self.role,
+                     self.pid)
+            time.sleep(0.2)
+        # never past the exit watchdog (EXIT_DEADLINE_S after the stop)
+        left = EXIT_DEADLINE_S - (time.monotonic() - self.stop_at) - 3.0
+        if self.bus.hosts_router and self.released.wait(max(0.0, min(ROUTER_LINGER_S, left))):
+            log.info("%s %d: released, closing the router it hosts", self.role, self.pid)

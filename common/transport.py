@@ -27,6 +27,9 @@ from common.zenoh_cli import ZenohOptions, open_session
 
 log = logging.getLogger("bjot.transport")
 
+#: How often a session's routers are looked at (`ZenohBus.router_history`): the resolution of a failover time.
+ROUTER_POLL_S = 0.02
+
 #: Key suffix → (receiver role) for byte accounting of puts. The sender role is the process's own.
 RECEIVER_BY_KEY = {
     "poi": "ap",
@@ -65,6 +68,8 @@ class Bus(Protocol):
     keys: Keys
     meter: ByteMeter
     inbox: queue.Queue
+    hosts_router: bool
+    """the session is a Zenoh router other processes may depend on (an AP of the edge topology)"""
 
     def publish(self, key: str, message: Any, receiver: str | None = None, retransmit: bool = False) -> bool: ...
 
@@ -87,6 +92,8 @@ class Bus(Protocol):
 
     def flush(self, timeout: float = 30.0) -> None: ...
 
+    def router_history(self) -> list[dict[str, Any]]: ...
+
     def close(self) -> None: ...
 
 
@@ -103,6 +110,7 @@ class ZenohBus:
         # Bounded: a flood cannot grow memory without limit; overflow is counted and dropped.
         self.inbox: queue.Queue[Inbound | Presence] = queue.Queue(maxsize=inbox_limit)
         self.session = open_session(options)
+        self.hosts_router = options.mode == "router"
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._emulators: dict[str, LinkEmulator] = {}
         self._lock = threading.Lock()
@@ -110,6 +118,9 @@ class ZenohBus:
         self._closed = False
         self._malformed_logged_at = 0.0
         self._malformed_since_log = 0
+        self._routers: list[dict[str, Any]] = []
+        self._router_watch = threading.Thread(target=self._watch_routers, name="router-watch", daemon=True)
+        self._router_watch.start()
 
     # ----------------------------------------------------------------- sending
 
@@ -287,6 +298,28 @@ class ZenohBus:
 
         expr = self.keys.alive(role)
         self._handles.append(self.session.liveliness().declare_subscriber(expr, on_change, history=True))
+
+    # ----------------------------------------------------------------- routers
+
+    def _watch_routers(self) -> None:
+        """Note every change of the routers this session is connected to (Zenoh tells no event of it):
+        a client failing over from a dead AP's router to another shows as [A] -> [] -> [B] or [A] -> [B]."""
+        last: list[str] | None = None
+        while not self._closed:
+            try:
+                now = [str(z) for z in self.session.info.routers_zid()]
+            except Exception:  # the session is closing
+                return
+            if now != last:
+                with self._lock:
+                    self._routers.append({"t_mono": round(time.monotonic(), 4), "routers": now})
+                last = now
+            time.sleep(ROUTER_POLL_S)
+
+    def router_history(self) -> list[dict[str, Any]]:
+        """Every change of this session's routers: [{t_mono (time.monotonic(), one clock per host), routers}]."""
+        with self._lock:
+            return list(self._routers)
 
     # ----------------------------------------------------------------- shutdown
 

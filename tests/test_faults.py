@@ -1,7 +1,9 @@
-"""Faults with real processes: kill -9 a robot or an AP, restart the router, a 10 s radio outage.
+"""Faults with real processes: kill -9 a robot or an AP (with the router it hosts), restart the star's
+router, a 10 s radio outage.
 
-Each test runs a small mission through `Launcher`, injects the fault mid-mission, and checks that
-the mission still completes with every victim rescued exactly once and no robot out of energy.
+Each test runs a small mission through `Launcher` (the edge topology unless it says otherwise), injects
+the fault mid-mission, and checks that the mission still completes with every victim rescued exactly
+once and no robot out of energy.
 """
 
 import pytest
@@ -14,13 +16,13 @@ pytestmark = [pytest.mark.integration, pytest.mark.slow]
 VICTIMS = 16
 
 
-def launcher_for(tmp_path, *extra):
+def launcher_for(tmp_path, *extra, topology="edge"):
     cfg = load_config(overrides=["robots=3", "aps=2", f"victims={VICTIMS}", "world.size=32", "seed=5",
                                  "robot.step_delay_s=0.03", "timeout_s=150",
                                  "allocation.algorithm=greedy", "robot.pathfinder=astar-replan", "robot_lost_s=8",
                                  "ap_lost_s=6",
                                  *extra])
-    return prepare_launcher(cfg, tmp_path / "run")
+    return prepare_launcher(cfg, tmp_path / "run", topology=topology)
 
 
 def assert_complete_once(report):
@@ -70,26 +72,37 @@ def test_robot_that_never_returns_has_its_tasks_reallocated(tmp_path):
     assert all(2 not in p["robots"] for p in report["allocation"]["plans"][1:]), "a dead robot was planned"
 
 
-def test_killed_ap_group_taken_over(tmp_path):
+def test_killed_lead_ap_and_its_router_robots_fail_over(tmp_path):
+    """Edge topology: AP 0 is the lead and hosts the router robots 0 and 2 (home AP 0) are clients of.
+    kill -9 takes the AP and its router at once: those robots' Zenoh clients reconnect to AP 1's router
+    (their next endpoint), AP 1 takes over the lead and AP 0's group, and the mission completes."""
     # The takeover comes ap_lost_s after the kill; the mission must still be running then, whatever the load.
     # Moves are paced by sleeps, so killing as soon as every robot has its plan leaves each robot its whole
     # walk (>= 100 moves in this world, >= 8 s at 80 ms/move) against 3 s + detection. (With 2 rescues done,
     # 30 ms/move and ap_lost_s=6 the robots often finished first and nothing was taken over.)
     la = launcher_for(tmp_path, "robot.step_delay_s=0.08", "ap_lost_s=3")
+    assert la.topology == "edge"
     try:
         la.open()
         assert la.wait_until(lambda: len(la.status) == 3 and all(s.allocation_version >= 1
                                                                  for s in la.status.values()), 60)
-        la.kill("ap", 0)  # the lead: AP 1 must take over its robots and the lead role
+        la.kill("ap", 0)  # the lead and its router: AP 1 must take over its robots and the lead role
         report = la.finish(watch=True)
     finally:
         la.shutdown()
     assert_complete_once(report)
     assert any(p["algorithm"] == "regroup" for p in report["allocation"]["plans"]), "AP 1 did not take over"
+    (failover,) = report["failover"]
+    moved = {(m["role"], m["id"]): m["reconnected_s"] for m in failover["failed_over"]}
+    print(f"[failover] kill -9 ap 0 -> reconnected after (s): {moved}")
+    # robots 0 and 2 had AP 0's router only; the scanner and the launcher dial AP 0 first
+    assert {("robot", 0), ("robot", 2), ("scanner", 0), ("launcher", 0)} <= set(moved), failover
+    assert ("robot", 1) not in moved, "robot 1's router (AP 1) never went away"
+    assert all(0 <= s < 30 for s in moved.values()), moved
 
 
-def test_router_restart_every_process_reconnects(tmp_path):
-    la = launcher_for(tmp_path)
+def test_star_router_restart_every_process_reconnects(tmp_path):
+    la = launcher_for(tmp_path, topology="star")
     try:
         la.open()
         assert la.wait_until(lambda: len(la.rescued) >= 2, 60)

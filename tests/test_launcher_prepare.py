@@ -44,7 +44,7 @@ def test_netns_mission_gets_the_same_preparation(tmp_path: Path, monkeypatch: py
     seen: dict[str, Any] = {}
 
     @contextlib.contextmanager
-    def fake_netns(nodes: Any) -> Iterator[Any]:
+    def fake_netns(nodes: Any, **kwargs: Any) -> Iterator[Any]:
         seen["nodes"] = [n.name for n in nodes]
         raise _Stop  # stop before any namespace or process; the preparation is done by now
         yield
@@ -63,7 +63,7 @@ def test_netns_mission_gets_the_same_preparation(tmp_path: Path, monkeypatch: py
 
 def test_netns_checks_the_world_before_any_namespace(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(netns_mod, "netns_available", lambda: (True, ""))
-    monkeypatch.setattr(netns_mod, "run_in_netns", lambda nodes: pytest.fail("a namespace was built"))
+    monkeypatch.setattr(netns_mod, "run_in_netns", lambda nodes, **kw: pytest.fail("a namespace was built"))
     cfg = small_cfg().model_copy(update={"victims": 400})  # more victims than a 16 × 16 map's free cells
     with pytest.raises(InfeasibleError, match="fewer than"):
         launcher_mod.run_mission_netns(cfg, tmp_path / "run", quiet=True)
@@ -72,11 +72,12 @@ def test_netns_checks_the_world_before_any_namespace(tmp_path: Path, monkeypatch
 def test_up_netns_keeps_the_port_and_the_run_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     calls: list[tuple[Any, ...]] = []
 
-    def fake(cfg: Any, run_dir: Any, live: bool = False, port: int = 7447, quiet: bool = False) -> dict[str, Any]:
-        calls.append((run_dir, port))
+    def fake(cfg: Any, run_dir: Any, live: bool = False, port: int = 7447, quiet: bool = False,
+             topology: str = "edge") -> dict[str, Any]:
+        calls.append((run_dir, port, topology))
         return {}
 
     monkeypatch.setattr(launcher_mod, "run_mission_netns", fake)
     launcher_mod.run_mission(small_cfg(), run_dir=tmp_path / "r", live=False, netns=True, port=7555, quiet=True)
-    launcher_mod.run_mission(small_cfg(), live=False, netns=True, quiet=True)
-    assert calls == [(tmp_path / "r", 7555), (None, 0)]
+    launcher_mod.run_mission(small_cfg(), live=False, netns=True, quiet=True, topology="star")
+    assert calls == [(tmp_path / "r", 7555, "edge"), (None, 0, "star")]

@@ -343,7 +343,7 @@ def test_whole_mission_completes_under_usrpwd_and_acl(tmp_path: Path, monkeypatc
                              "join_timeout_s=20", "allocation.algorithm=greedy"])
     run = tmp_path / "run"
     save_config(cfg, run)
-    report = SecuredLauncher(cfg, run, port=port, live=False).run()
+    report = SecuredLauncher(cfg, run, port=port, live=False, topology="star").run()
     ms = report["mission"]
     assert ms["completed"] and ms["victims_rescued"] == 10, (ms, report.get("stop_reason"))
     assert all(p["reported"] for p in report["processes"]), report["processes"]

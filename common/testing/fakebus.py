@@ -75,6 +75,7 @@ class FakeBus:
         self._acknowledgers: list[tuple[str, Callable[[str], bool]]] = []
         self._presence_watches: list[str] = []
         self.closed = False
+        self.hosts_router = False
 
     # ----------------------------------------------------------------- sending
 
@@ -140,6 +141,10 @@ class FakeBus:
 
     def flush(self, timeout: float = 30.0) -> None:
         """Nothing is ever queued."""
+
+    def router_history(self) -> list[dict[str, Any]]:
+        """No routers in memory: nothing ever changes."""
+        return []
 
     def close(self) -> None:
         if self.closed:
