@@ -53,6 +53,7 @@ NS_PREFIX = "bjot"
 ROUTER = "router"
 _NAME_RE = re.compile(r"^[A-Za-z0-9_.-]{1,40}$")
 _MTU = 1500
+TCP_CC = "cubic"
 
 
 class NetnsError(BjotError):
@@ -246,6 +247,11 @@ class NetnsTopology:
         _run(["ip", "netns", "add", ns])
         self._created.append(ns)
         _run(["ip", "-n", ns, "link", "set", "lo", "up"])
+        # A new namespace inherits the host's TCP congestion control; this host's BBR (v1) ignores loss and keeps
+        # overfilling tbf's queue (seen: a model upload on a 250 kbit/s radio retransmitted 6x and the AP gave
+        # up on its chunks). CUBIC, Linux's default, backs off on loss, as TCP over a real radio would.
+        _run(["ip", "netns", "exec", ns, "sysctl", "-q", "-w", f"net.ipv4.tcp_congestion_control={TCP_CC}"],
+             check=False)
 
     def build(self) -> NetnsTopology:
         """Create the namespaces, veths, addresses, routes and qdiscs (undone by `close`)."""

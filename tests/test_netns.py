@@ -21,6 +21,7 @@ import pytest
 
 from app.netns import (
     NS_PREFIX,
+    EdgeNetnsTopology,
     LinkCounters,
     NetnsError,
     NetnsTopology,
@@ -68,6 +69,15 @@ def test_plan_moves_bandwidth_from_emulator_to_tbf() -> None:
     assert plan.child_config.links["wireless"].loss.p == pytest.approx(0.1)
     assert plan.child_config.zenoh.shared_memory is False
     assert cfg.links["wireless"].bandwidth_kbps == 250  # the caller's config is untouched
+
+
+def test_edge_plan_puts_each_robot_radio_on_its_home_ap() -> None:
+    cfg = load_config(None, ["robots=5", "aps=2", "links.wireless.bandwidth_kbps=250"])
+    assert plan_netns(cfg, "star").home is None
+    home = plan_netns(cfg, "edge").home
+    assert home == {"robot-0": "ap-0", "robot-1": "ap-1", "robot-2": "ap-0", "robot-3": "ap-1", "robot-4": "ap-0"}
+    with pytest.raises(NetnsError, match="on the cable"):
+        EdgeNetnsTopology(["ap-0", "robot-0", "robot-1"], {"robot-0": "robot-1", "robot-1": "ap-0"})
 
 
 def test_link_report_ratios() -> None:
@@ -144,9 +154,74 @@ def test_tbf_limits_zenoh_put_stream_to_rate() -> None:
 
 
 @needs_netns
+def test_edge_topology_radio_to_its_ap_cable_between_sites() -> None:
+    """Edge wiring: a robot reaches its AP over its radio veth and another AP's cable address through its AP's
+    site; tbf on both radio ends, on the cable only where a site sends."""
+    nodes = [NodeSpec("ap-0", role="ap"), NodeSpec("ap-1", rate_kbit=5000, role="ap"),
+             NodeSpec("robot-0", rate_kbit=1000, role="robot")]
+    probe = ("import socket, sys\ntry: socket.create_connection((sys.argv[1], 9), timeout=5)\n"
+             "except ConnectionRefusedError: print('reachable')")
+    with run_in_netns(nodes, home={"robot-0": "ap-1"}) as net:
+        assert isinstance(net, EdgeNetnsTopology)
+        radio, cable = net.links["robot-0"], net.links["ap-1"]
+        assert (radio.kind, radio.peer, radio.far_netns) == ("radio", "ap-1", net.tag + "ap-1")
+        assert (cable.kind, cable.peer) == ("cable", "cable")
+        assert net.ap_endpoint("robot-0", "ap-1") == f"tcp/{radio.router_addr}:7447"
+        assert net.ap_endpoint("robot-0", "ap-0") == f"tcp/{net.links['ap-0'].node_addr}:7447"
+        for target in (radio.router_addr, net.links["ap-0"].node_addr):  # its AP, and the other site
+            out = subprocess.run(net.wrap("robot-0", [sys.executable, "-c", probe, target]),
+                                 capture_output=True, text=True, timeout=20)
+            assert out.stdout.strip() == "reachable", (target, out.stderr)
+
+        def qdisc(node: str, dev: str) -> str:
+            return subprocess.run(["tc", "-n", net.tag + node, "qdisc", "show", "dev", dev],
+                                  capture_output=True, text=True, check=True).stdout
+
+        assert "tbf" in qdisc("robot-0", "eth0") and "tbf" in qdisc("ap-1", radio.router_if)
+        assert "tbf" in qdisc("ap-1", "eth0") and "5Mbit" in qdisc("ap-1", "eth0")
+        cable_side = subprocess.run(["tc", "-n", net.router_ns, "qdisc", "show", "dev", cable.router_if],
+                                    capture_output=True, text=True, check=True).stdout
+        assert "tbf" not in cable_side, "a cable byte must be shaped once, where it leaves its site"
+        counters = net.counters()
+        assert counters["robot-0"].kind == "radio" and counters["robot-0"].tx_bytes > 0
+        tag = net.tag
+    assert _ours(tag) == []
+
+
+@needs_netns
+@pytest.mark.integration
+def test_edge_netns_mission_completes_with_radio_and_cable_counters(tmp_path: Path) -> None:
+    """`bjot up --netns` (edge): robots' radio veths end in their AP's namespace, APs cabled; veth counters of
+    every radio link beside the robot's own counts, and the bytes between AP routers on the cable links."""
+    from app.launcher import run_mission_netns
+
+    cfg = load_config(None, ["robots=3", "aps=2", "victims=10", "world.size=24", "seed=3", "timeout_s=600",
+                             "join_timeout_s=20", "allocation.algorithm=greedy", "links.wireless.bandwidth_kbps=250"])
+    mine = f"{NS_PREFIX}{os.getpid()}-"
+    before = set(_ours(mine))
+    report = run_mission_netns(cfg, tmp_path / "run", quiet=True, topology="edge")
+    assert set(_ours(mine)) <= before, "namespaces left behind"
+    ms = report["mission"]
+    assert ms["completed"] and ms["robots_out_of_energy"] == 0, (ms, report.get("stop_reason"))
+    assert report["topology"] == "edge" and report["netns"]["wiring"] == "edge"
+    links = report["netns"]["links"]
+    for rid in range(3):
+        radio = links[f"robot-{rid}"]
+        assert (radio["kind"], radio["peer"], radio["up_rate_kbit"]) == ("radio", f"ap-{rid % 2}", 250)
+        assert radio["tx_bytes"] > 0 and radio["rx_bytes"] > 0
+        if "app_tx_bytes" in radio:
+            assert radio["tx_bytes"] >= radio["app_tx_bytes"], radio
+    assert report["netns"]["endpoints"]["robot-1"][0].startswith("tcp/10.213.2.1:")
+    for ap in ("ap-0", "ap-1"):  # each AP's router takes the other's share of robot traffic over the cable
+        assert links[ap]["kind"] == "cable" and links[ap]["tx_bytes"] > 10_000 and links[ap]["rx_bytes"] > 10_000
+    print("edge netns links:", {n: (l["kind"], l["tx_bytes"], l.get("app_tx_bytes")) for n, l in links.items()})
+
+
+@needs_netns
 @pytest.mark.integration
 def test_netns_mission_completes_and_reports_veth_counters(tmp_path: Path) -> None:
-    """`bjot up --netns`: every role in its own namespace, wireless shaped by tbf, veth counters in report.json."""
+    """`bjot up --netns --topology star`: every role in its own namespace around the router's, wireless shaped
+    by tbf, veth counters in report.json."""
     from app.launcher import run_mission_netns
 
     cfg = load_config(None, ["robots=3", "aps=2", "victims=10", "world.size=24", "seed=3", "timeout_s=600",
@@ -154,7 +229,7 @@ def test_netns_mission_completes_and_reports_veth_counters(tmp_path: Path) -> No
     # Only this process's namespaces (bjot<pid>-...): another test run on the host may be making its own now.
     mine = f"{NS_PREFIX}{os.getpid()}-"
     before = set(_ours(mine))
-    report = run_mission_netns(cfg, tmp_path / "run", quiet=True)
+    report = run_mission_netns(cfg, tmp_path / "run", quiet=True, topology="star")
     assert set(_ours(mine)) <= before, "namespaces left behind"
     ms = report["mission"]
     assert ms["completed"] and ms["robots_out_of_energy"] == 0, (ms, report.get("stop_reason"))
