@@ -17,7 +17,7 @@ from pathlib import Path
 from app.launcher import collect_mission, run_mission
 from app.report import load_report, print_report
 from app.roles import ROLES, RoleSpec
-from app.topology import DEFAULT_TOPOLOGY, TOPOLOGIES
+from app.topology import DEFAULT_TOPOLOGY, TOPOLOGIES, edge_dial
 from common.config import MissionConfig, config_from_json, load_config
 from common.errors import BjotError, ConfigError
 from common.names import ALLOCATORS, MAP_KINDS, PATHFINDERS
@@ -80,8 +80,29 @@ def mission_config(args: argparse.Namespace) -> MissionConfig:
     return load_config(path, overrides)
 
 
-def role_options(args: argparse.Namespace, cfg: MissionConfig) -> ZenohOptions:
-    """Zenoh options: CLI flags first, then the mission config's [zenoh] table."""
+def edge_options(role: str, pid: int, aps: int, pattern: str) -> tuple[str, list[str], list[str]]:
+    """(mode, listen, connect) of process (`role`, `pid`) in the edge topology (app.topology), AP `a`'s router
+    at `pattern` with ``{}`` replaced by `a`, e.g. ``tcp/ap-{}:7447``: an AP hosts a router listening on that
+    port on every address and dials the APs below it; any other role dials its APs in `edge_dial` order."""
+    if pattern.count("{}") != 1 or ":" not in pattern.rsplit("{}", 1)[1]:
+        raise ConfigError(f"--edge {pattern!r}: expected an endpoint with {{}} for the AP id and a port, "
+                          "e.g. tcp/ap-{}:7447")
+    connect = [pattern.replace("{}", str(a)) for a in edge_dial(role, pid, aps)]
+    if role != "ap":
+        return "client", [], connect
+    proto = pattern.split("/", 1)[0]
+    port = pattern.rsplit(":", 1)[1]
+    return "router", [f"{proto}/0.0.0.0:{port}"], connect
+
+
+def role_options(args: argparse.Namespace, cfg: MissionConfig, role: str = "", pid: int = 0) -> ZenohOptions:
+    """Zenoh options: CLI flags first (`--edge` stands for the edge topology's mode, listen and connect), then
+    the mission config's [zenoh] table."""
+    if getattr(args, "edge", None):
+        if args.connect or args.mode:
+            raise ConfigError("--edge sets the mode and the endpoints to dial: drop --connect and --mode")
+        args.mode, listen, args.connect = edge_options(role, pid, cfg.aps, args.edge)
+        args.listen = args.listen or listen or None
     opts = options_from_args(args)
     # A router (an AP of the edge topology) dials only the routers named on its command line (none: it waits
     # to be dialled); the mission's default endpoint is for clients.
@@ -122,8 +143,8 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 def _run_role(args: argparse.Namespace, spec: RoleSpec) -> int:
     cfg = mission_config(args)
-    opts = role_options(args, cfg)
     pid = args.id if spec.has_id else 0
+    opts = role_options(args, cfg, spec.name, pid)
     spec.process.check_id(cfg, pid)  # a wrong id is a config error, before any session is opened
     return spec.process(cfg, pid, ZenohBus(cfg, spec.name, pid, opts)).run()
 
@@ -186,6 +207,9 @@ def build_parser(roles: tuple[RoleSpec, ...] = ROLES) -> argparse.ArgumentParser
             p.add_argument("--id", type=int, required=True, help=f"{spec.name} id (0-based)")
         add_mission_arguments(p)
         add_zenoh_arguments(p)
+        p.add_argument("--edge", metavar="PATTERN",
+                       help="the edge topology by its rule: AP I's router at PATTERN with {} = I (e.g. "
+                            "tcp/ap-{}:7447); an AP hosts its router there, other roles dial their APs in order")
         p.set_defaults(func=lambda a, s=spec: _run_role(a, s))
 
     p = sub.add_parser("up", help="run a whole mission: every role (and its routers) as separate processes")

@@ -148,6 +148,7 @@ class Launcher:
         self.started = time.monotonic()
         self.faults: list[dict[str, Any]] = []
         self.router_restarting = False
+        self.router_cpu_s: float | None = None
         self.last_progress = time.monotonic()  # the last new rescue (or the start): the stall watch
 
     # ----------------------------------------------------------------- processes
@@ -202,6 +203,8 @@ class Launcher:
         for c in clients:
             while c.proc.poll() is None and time.monotonic() < end:
                 time.sleep(0.05)
+        if self.router is not None and self.router.proc.poll() is None:
+            self.router_cpu_s = _cpu_seconds(self.router.proc.pid)  # the star's router reports no counters
         for c in [*clients, *routers]:
             if c.proc.poll() is None:
                 if c in clients:
@@ -264,7 +267,9 @@ class Launcher:
              for r, i in sorted(self.expected_roles())]
         report = build_report(self.cfg, world, self.metrics, launched, wall,
                               extra={"stop_reason": self.stop_reason, "topology": self.topology,
-                                     "router": ", ".join(self.endpoints), "faults": self.faults,
+                                     "router": ", ".join(self.endpoints), "router_cpu_s": self.router_cpu_s,
+                                     "started_mono": round(self.started, 4),
+                                     "faults": self.faults,
                                      "failover": failover_section(self.metrics, self.faults, own_routers)})
         write_run_outputs(self.run_dir, report, world, self.metrics)
         return report
@@ -432,6 +437,15 @@ class Launcher:
         missing = expected - set(self.metrics)
         if missing:
             log.warning("no metrics from %s", ", ".join(f"{r} {i}" for r, i in sorted(missing)))
+
+
+def _cpu_seconds(pid: int) -> float | None:
+    """User + system CPU seconds of a running process (Linux /proc), None if it cannot be read."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return round((int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK"), 3)
+    except (OSError, IndexError, ValueError):
+        return None
 
 
 def _signal_group(proc: subprocess.Popen, sig: int) -> None:

@@ -87,7 +87,8 @@ def build_report(cfg: MissionConfig, world: World, metrics: dict[tuple[str, int]
         m = metrics.get((p["role"], p["id"]))
         processes.append({"role": p["role"], "id": p["id"], "pid": m["pid"] if m else p["pid"],
                           "host": m["host"] if m else p.get("host", "localhost"), "reported": m is not None,
-                          "exit_code": p.get("exit_code")})
+                          "exit_code": p.get("exit_code"), "cpu_s": m.get("cpu_s") if m else None,
+                          "max_rss_mb": m.get("max_rss_mb") if m else None})
     bytes_section = merge([m["bytes"] for m in metrics.values()])
     plans = merged_plans(aps)
     first_plan = plans[0] if plans else {}
@@ -127,11 +128,31 @@ def build_report(cfg: MissionConfig, world: World, metrics: dict[tuple[str, int]
         "paths": path_quality(world, robots),
         "robots": [{"id": int(m["id"]), **{k: v for k, v in m["counters"].items() if k != "legs"}} for m in robots],
     }
+    report["timing"] = dispatch_timing(aps, robots)
     report["joint"] = joint_summary(lead_c.get("joint"), robots)
     report["mission"].update(mission_outcome(world, lead_c, robots, rescued_truth, allocation))
     if extra:
         report.update(extra)
     return report
+
+
+def dispatch_timing(aps: list[Mapping[str, Any]], robots: list[Mapping[str, Any]]) -> dict[str, Any]:
+    """Per robot, seconds from the first tasks message any AP sent it to its first move (both on
+    time.monotonic(), one clock for every process of a host); their median and max."""
+    dispatched: dict[str, float] = {}
+    for ap in aps:
+        for rid, t in ap["counters"].get("first_dispatch_mono", {}).items():
+            dispatched[rid] = min(float(t), dispatched.get(rid, float("inf")))
+    per_robot = {}
+    for m in robots:
+        moved, rid = m["counters"].get("first_move_mono"), str(m["id"])
+        if moved is not None and rid in dispatched:
+            per_robot[rid] = round(float(moved) - dispatched[rid], 4)
+    values = sorted(per_robot.values())
+    return {"dispatch_to_first_move_s": per_robot,
+            "median_dispatch_to_first_move_s": statistics.median(values) if values else None,
+            "max_dispatch_to_first_move_s": values[-1] if values else None,
+            "first_dispatch_mono": min(dispatched.values()) if dispatched else None}
 
 
 def merged_plans(aps: list[dict[str, Any]]) -> list[dict[str, Any]]:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 import os
 import queue
+import resource
 import signal
 import socket
 import threading
@@ -133,6 +134,9 @@ class RoleProcess:
             "pid": os.getpid(),
             "host": socket.gethostname(),
             "wall_s": round(time.monotonic() - self.started, 3),
+            # the whole process: every thread, Zenoh's included (an AP of the edge topology routes in them)
+            "cpu_s": round(time.process_time(), 3),
+            "max_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
             "stop_reason": self.stop_reason,
             "error": self.error,
             "bytes": self.bus.meter.snapshot(),

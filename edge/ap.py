@@ -123,6 +123,7 @@ class APProcess(RoleProcess):
         self.plan: wire.PlanMessage | None = None
         self.plans: list[dict[str, Any]] = []
         self.sent: dict[int, tuple[int, float]] = {}  # robot -> (version, time sent)
+        self.first_dispatch_mono: dict[int, float] = {}  # robot -> time.monotonic() of its first tasks message
         self.first_status_at: float | None = None
         self.all_done_since: float | None = None
         self.completed_at: float | None = None
@@ -669,12 +670,14 @@ class APProcess(RoleProcess):
                                     targets=np.array(targets, dtype=np.uint16))
             self.bus.publish(self.keys.tasks(rid), msg, receiver="robot")
             self.sent[rid] = (plan.allocation_version, now)
+            self.first_dispatch_mono.setdefault(rid, time.monotonic())
 
     # ----------------------------------------------------------------- report
 
     def counters(self) -> dict[str, Any]:
         return {
             "lead": self.is_lead,
+            "first_dispatch_mono": {str(r): round(t, 4) for r, t in sorted(self.first_dispatch_mono.items())},
             "victims_total": self.state.n_victims,
             "victims_rescued": len(self.state.rescued),
             "rescued_by": {str(v): int(r) for v, r in sorted(self.state.rescued.items())},

@@ -50,6 +50,10 @@ class RobotProcess(RoleProcess):
         self.body = RobotBody(world, pid)
         self.pathfinder = make_robot_pathfinder(cfg.robot.pathfinder, world.width, world.height, cfg.seed + pid)
         self.executor: TaskExecutor | None = None
+        # time.monotonic() (one clock per host) of the first task sequence taken and the first move made:
+        # with the AP's first dispatch, the dispatch-to-first-move time of benchmarks/scale.py
+        self.first_tasks_mono: float | None = None
+        self.first_move_mono: float | None = None
         self.pending_tasks: wire.TasksMessage | None = None
         self.status_seq = 0
         self.event_seq = 0
@@ -96,6 +100,8 @@ class RobotProcess(RoleProcess):
         assert self.executor is not None
         if self.executor.assign([int(t) for t in msg.targets], msg.allocation_version):
             self.assigned_from = msg.ap_id
+            if self.first_tasks_mono is None:
+                self.first_tasks_mono = time.monotonic()
             log.info("robot %d: allocation v%d from AP %d: %d targets", self.pid, msg.allocation_version,
                      msg.ap_id, len(msg.targets))
             self._publish_status()
@@ -114,6 +120,8 @@ class RobotProcess(RoleProcess):
         busy = self.executor.busy
         if busy:
             events = self.executor.step()
+            if self.first_move_mono is None and self.body.steps > 0:
+                self.first_move_mono = time.monotonic()
             if events:
                 self._save_body_state()  # before telling anyone: a crash must not forget a rescue it reported
             for event in events:
@@ -255,4 +263,6 @@ class RobotProcess(RoleProcess):
             "model_uploads": self.uploads,
             "ccq_updates": int(getattr(self.pathfinder, "updates", 0) or 0),
             "legs": legs,
+            "first_tasks_mono": self.first_tasks_mono,
+            "first_move_mono": self.first_move_mono,
         }

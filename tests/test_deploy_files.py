@@ -230,3 +230,65 @@ def test_compose_secure_names_generated_files() -> None:
     sec = yaml.safe_load((DEPLOY / "compose.secure.yaml").read_text())
     used = {Path(a).name for svc in sec["services"].values() for a in svc["command"] if "/etc/bjot/secrets/" in a}
     assert used <= names and len(used) == 1 + 1 + MISSION.aps + MISSION.robots
+
+
+# --------------------------------------------------------------------------- the edge topology
+
+
+def _edge_opts(argv: list[str], pod_index: int | None = None) -> tuple[str, int, Any]:
+    """(role, id, ZenohOptions) a container's `bjot` command line starts with, mission file from deploy/."""
+    from app.cli import mission_config, role_options
+
+    argv = [str(pod_index) if a == "$(POD_INDEX)" else a for a in argv]
+    argv = [str(DEPLOY / "mission.toml") if a == "/etc/bjot/mission.toml" else a for a in argv]
+    args = build_parser().parse_args(argv)
+    role, pid = argv[0], int(args.id) if hasattr(args, "id") else 0
+    return role, pid, role_options(args, mission_config(args), role, pid)
+
+
+def _assert_follows_the_edge_rule(role: str, pid: int, opts: Any, ap_endpoint: str) -> None:
+    from app.topology import edge_dial
+
+    assert opts.connect == [ap_endpoint.format(a) for a in edge_dial(role, pid, MISSION.aps)], (role, pid)
+    if role == "ap":
+        assert opts.mode == "router" and opts.listen == ["tcp/0.0.0.0:7447"], (role, pid, opts)
+    else:
+        assert opts.mode == "client" and not opts.listen, (role, pid, opts)
+
+
+def test_compose_edge_has_a_router_in_every_ap_and_no_central_one() -> None:
+    services = yaml.safe_load((DEPLOY / "compose.edge.yaml").read_text())["services"]
+    assert set(services) == {"scanner", *(f"ap-{i}" for i in range(MISSION.aps)),
+                             *(f"robot-{i}" for i in range(MISSION.robots))}
+    for name, svc in services.items():
+        role, pid, opts = _edge_opts(svc["command"])
+        _assert_follows_the_edge_rule(role, pid, opts, "tcp/ap-{}:7447")
+        if role == "ap":
+            assert "7447" in " ".join(svc["healthcheck"]["test"])
+        else:  # clients start once every AP's router listens
+            assert set(svc["depends_on"]) == {f"ap-{a}" for a in range(MISSION.aps)}, name
+    # robot 1's radio is AP 1's; when AP 1 dies it fails over to AP 0's router
+    assert _edge_opts(services["robot-1"]["command"])[2].connect == ["tcp/ap-1:7447", "tcp/ap-0:7447"]
+
+
+def test_k8s_edge_overlay_drops_the_router_and_follows_the_edge_rule() -> None:
+    overlay = yaml.safe_load((DEPLOY / "k8s" / "edge" / "kustomization.yaml").read_text())
+    assert overlay["resources"] == ["../"]
+    deleted, patched = set(), {}
+    for patch in overlay["patches"]:
+        body = yaml.safe_load(patch["patch"])
+        if isinstance(body, dict):
+            assert body["$patch"] == "delete"
+            deleted.add((body["kind"], body["metadata"]["name"]))
+            continue
+        for op in body:
+            if op["path"].endswith("/args"):
+                patched[patch["target"]["name"]] = op["value"]
+    assert deleted == {("Deployment", "bjot-router"), ("Service", "bjot-router")}
+    assert set(patched) == {"bjot-scanner", "bjot-ap", "bjot-robot"}
+    replicas = {"bjot-ap": MISSION.aps, "bjot-robot": MISSION.robots, "bjot-scanner": 1}
+    for name, argv in patched.items():
+        bjot_argv_ok(argv)
+        for index in range(replicas[name]):
+            role, pid, opts = _edge_opts(argv, index)
+            _assert_follows_the_edge_rule(role, pid, opts, "tcp/bjot-ap-{}.bjot-ap:7447")

@@ -88,3 +88,21 @@ def test_failover_section_from_router_histories() -> None:
     assert [(m["role"], m["id"], m["reconnected_s"]) for m in section["failed_over"]] == \
         [("launcher", 0, 0.05), ("robot", 0, 0.35)]
     assert section["max_reconnected_s"] == 0.35
+
+
+def test_edge_flag_applies_the_rule_and_rejects_bad_patterns() -> None:
+    parser = build_parser()
+    args = parser.parse_args(["robot", "--id", "4", "--aps", "3", "--edge", "tcp/ap-{}:7447"])
+    opts = role_options(args, mission_config(args), "robot", 4)
+    assert (opts.mode, opts.connect) == ("client", ["tcp/ap-1:7447", "tcp/ap-2:7447", "tcp/ap-0:7447"])
+    args = parser.parse_args(["ap", "--id", "2", "--aps", "3", "--edge", "tcp/ap-{}:7447"])
+    opts = role_options(args, mission_config(args), "ap", 2)
+    assert (opts.mode, opts.listen, opts.connect) == ("router", ["tcp/0.0.0.0:7447"],
+                                                      ["tcp/ap-0:7447", "tcp/ap-1:7447"])
+    for bad in ("tcp/ap-0:7447", "tcp/ap-{}"):
+        args = parser.parse_args(["robot", "--id", "0", "--edge", bad])
+        with pytest.raises(ConfigError, match="--edge"):
+            role_options(args, mission_config(args), "robot", 0)
+    args = parser.parse_args(["robot", "--id", "0", "--edge", "tcp/ap-{}:7447", "--connect", "tcp/x:1"])
+    with pytest.raises(ConfigError, match="drop --connect"):
+        role_options(args, mission_config(args), "robot", 0)
