@@ -88,7 +88,8 @@ def build_report(cfg: MissionConfig, world: World, metrics: dict[tuple[str, int]
         processes.append({"role": p["role"], "id": p["id"], "pid": m["pid"] if m else p["pid"],
                           "host": m["host"] if m else p.get("host", "localhost"), "reported": m is not None,
                           "exit_code": p.get("exit_code"), "cpu_s": m.get("cpu_s") if m else None,
-                          "max_rss_mb": m.get("max_rss_mb") if m else None})
+                          "max_rss_mb": m.get("max_rss_mb") if m else None,
+                          "private_mb": m.get("private_mb") if m else None})
     bytes_section = merge([m["bytes"] for m in metrics.values()])
     plans = merged_plans(aps)
     first_plan = plans[0] if plans else {}

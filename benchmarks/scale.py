@@ -15,8 +15,10 @@ A size ``R:A`` is R robots and A APs; victims = --victims-per-robot x R (default
 - ``dispatch_to_first_move_s``: from the first tasks message an AP sent a robot to that robot's first move,
   median and max (report.json ``timing``);
 - ``start_to_first_dispatch_s`` (process start-up, grouping, allocation) and ``wall_s`` (to the mission's end);
-- ``rss_mb``: the processes' peak resident memory, summed and per robot; ``min_mem_available_mb``: the host's
-  lowest MemAvailable while the mission ran; ``load_max``: the highest 1-minute load average seen.
+- ``rss_mb``: the processes' peak resident memory, summed and per robot (shared library pages counted in every
+  process); ``private_mb``: their private memory at the end (what each really adds);
+  ``min_mem_available_mb``: the host's lowest MemAvailable while the mission ran; ``load_max``: the highest
+  1-minute load average seen.
 """
 
 from __future__ import annotations
@@ -83,6 +85,7 @@ def summarize(report: dict[str, Any], host: HostWatch, topology: str) -> dict[st
     procs = report["processes"]
     ap_cpu = [p["cpu_s"] for p in procs if p["role"] == "ap" and p.get("cpu_s") is not None]
     robot_rss = [p["max_rss_mb"] for p in procs if p["role"] == "robot" and p.get("max_rss_mb") is not None]
+    robot_private = [p["private_mb"] for p in procs if p["role"] == "robot" and p.get("private_mb") is not None]
     timing = report.get("timing", {})
     first = timing.get("first_dispatch_mono")
     row: dict[str, Any] = {
@@ -103,6 +106,8 @@ def summarize(report: dict[str, Any], host: HostWatch, topology: str) -> dict[st
         if first is not None and report.get("started_mono") is not None else None,
         "rss_mb_total": round(sum(p["max_rss_mb"] or 0 for p in procs), 0),
         "rss_mb_per_robot": round(statistics.mean(robot_rss), 1) if robot_rss else None,
+        "private_mb_per_robot": round(statistics.mean(robot_private), 1) if robot_private else None,
+        "private_mb_total": round(sum(p.get("private_mb") or 0 for p in procs), 0),
         "min_mem_available_mb": round(host.min_available_mb, 0),
         "load_max": host.load_max,
     }

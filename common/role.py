@@ -29,6 +29,21 @@ ORPHAN_GRACE_S = 120.0
 ROUTER_LINGER_S = 15.0
 
 
+def _memory_now() -> dict[str, float]:
+    """This process's proportional and private memory now (Linux smaps_rollup), in MB: what it really costs the
+    host, unlike RSS, which counts every shared library page (torch's) in full in every process."""
+    out: dict[str, float] = {}
+    try:
+        for line in open("/proc/self/smaps_rollup").read().splitlines():
+            key, _, rest = line.partition(":")
+            if key in ("Pss", "Private_Clean", "Private_Dirty"):
+                out[key] = int(rest.split()[0]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        return {}
+    return {"pss_mb": round(out.get("Pss", 0.0), 1),
+            "private_mb": round(out.get("Private_Clean", 0.0) + out.get("Private_Dirty", 0.0), 1)}
+
+
 class RoleProcess:
     """Base of the scanner, AP and robot processes."""
 
@@ -137,6 +152,7 @@ class RoleProcess:
             # the whole process: every thread, Zenoh's included (an AP of the edge topology routes in them)
             "cpu_s": round(time.process_time(), 3),
             "max_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
+            **_memory_now(),
             "stop_reason": self.stop_reason,
             "error": self.error,
             "bytes": self.bus.meter.snapshot(),
