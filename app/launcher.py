@@ -149,7 +149,11 @@ class Launcher:
         self.faults: list[dict[str, Any]] = []
         self.router_restarting = False
         self.router_cpu_s: float | None = None
-        self.last_progress = time.monotonic()  # the last new rescue (or the start): the stall watch
+        # the stall watch: the last new rescue or new plan at a robot; it runs from the first plan on (before it,
+        # start-up, grouping and allocation take what they take: 137 processes starting and a greedy plan for
+        # 128 robots took > 150 s here, MHDQN pre-training longer; the mission's timeout_s bounds them)
+        self.last_progress = time.monotonic()
+        self.planned = False
 
     # ----------------------------------------------------------------- processes
 
@@ -356,7 +360,8 @@ class Launcher:
                 if self.complete is not None:
                     self.stop_reason = f"mission complete: {self.complete.reason}"
                     return
-                if now - self.last_progress > self.cfg.stall_s and len(self.rescued) < self.cfg.victims:
+                if self.planned and now - self.last_progress > self.cfg.stall_s and \
+                        len(self.rescued) < self.cfg.victims:
                     self.stop_reason = self._stall_reason(now - self.last_progress)
                     log.warning("mission %s", self.stop_reason)
                     return
@@ -401,7 +406,12 @@ class Launcher:
                 if isinstance(msg, wire.MetricsMessage):
                     self.metrics[(msg.role, int(msg.role_id))] = msg.counters
                 elif isinstance(msg, wire.StatusMessage):
+                    before = self.status.get(msg.robot_id)
                     self.status[msg.robot_id] = msg
+                    if msg.allocation_version >= 0 and (before is None or msg.allocation_version >
+                                                         before.allocation_version):
+                        self.planned = True  # a plan reached a robot: progress, and the stall watch runs
+                        self.last_progress = time.monotonic()
                     self._note_rescues(int(v) for v in msg.rescued)
                 elif isinstance(msg, wire.EventMessage) and msg.kind.name == "rescued":
                     self._note_rescues([int(msg.target_id)])

@@ -48,6 +48,7 @@ from app.roles import ROLES, mission_roles, node_name
 from app.topology import DEFAULT_TOPOLOGY, home_ap
 from common.config import MissionConfig
 from common.errors import BjotError
+from common.meter import totals
 
 NS_PREFIX = "bjot"
 ROUTER = "router"
@@ -586,11 +587,8 @@ def app_bytes_by_node(metrics: Mapping[tuple[str, int], Mapping[str, Any]]) -> t
     rx: dict[str, int] = {}
     for (role, rid), m in metrics.items():
         name = node_name(role, rid)
-        snap = m.get("bytes", {})
-        tx[name] = sum(int(e.get("delivered", {}).get("bytes", 0))
-                       for by_type in snap.get("send", {}).values() for e in by_type.values())
-        rx[name] = sum(int(e.get(k, {}).get("bytes", 0)) for by_type in snap.get("recv", {}).values()
-                       for e in by_type.values() for k in ("received", "malformed"))
+        t = totals(m.get("bytes", {}))
+        tx[name], rx[name] = t["sent"], t["received"]
     return tx, rx
 
 

@@ -15,7 +15,7 @@ from app.netns import format_netns_table
 from common.config import MissionConfig
 from common.energy import reach_proof
 from common.errors import BjotError
-from common.meter import check_balance, merge
+from common.meter import check_balance, merge, totals
 from common.pathfinding import astar
 from common.state import RobotState, robot_state_path
 from common.world import World, distance_field
@@ -89,7 +89,8 @@ def build_report(cfg: MissionConfig, world: World, metrics: dict[tuple[str, int]
                           "host": m["host"] if m else p.get("host", "localhost"), "reported": m is not None,
                           "exit_code": p.get("exit_code"), "cpu_s": m.get("cpu_s") if m else None,
                           "max_rss_mb": m.get("max_rss_mb") if m else None,
-                          "private_mb": m.get("private_mb") if m else None})
+                          "private_mb": m.get("private_mb") if m else None,
+                          **({"app_bytes": totals(m.get("bytes", {}))} if m else {})})
     bytes_section = merge([m["bytes"] for m in metrics.values()])
     plans = merged_plans(aps)
     first_plan = plans[0] if plans else {}

@@ -8,8 +8,10 @@ one mission at a time; prints one JSON object (and writes it with --out).
 A size ``R:A`` is R robots and A APs; victims = --victims-per-robot x R (default 3), stations = R. Per mission:
 
 - ``radio_bytes_per_robot``: bytes the application handed Zenoh on the robot <-> AP link (both directions:
-  the robots' and the APs' sends on that link profile), divided by the robots; with --netns also the veth
-  bytes (both directions) of each robot's radio link;
+  the robots' and the APs' sends on that link profile), divided by the robots; ``robot_sent_bytes_mean`` /
+  ``robot_received_bytes_mean``: what one robot sent and what was delivered to it (Zenoh fans a put out to
+  every subscriber, so a receiver's count can grow with N while every sender's stays flat); with --netns
+  also the veth bytes (both directions) of each robot's radio link;
 - ``ap_cpu_s``: CPU seconds of each AP process (every thread: an edge AP routes in them), mean and max, and
   ``router_cpu_s``, the star's central router;
 - ``dispatch_to_first_move_s``: from the first tasks message an AP sent a robot to that robot's first move,
@@ -77,6 +79,11 @@ class HostWatch:
         self._thread.join(timeout=5)
 
 
+def _mean(values: Any) -> float | None:
+    values = list(values)
+    return round(statistics.mean(values), 1) if values else None
+
+
 def summarize(report: dict[str, Any], host: HostWatch, topology: str) -> dict[str, Any]:
     """One row of the table from a mission's report.json."""
     ms = report["mission"]
@@ -95,6 +102,13 @@ def summarize(report: dict[str, Any], host: HostWatch, topology: str) -> dict[st
         "processes_reported": sum(1 for p in procs if p["reported"]), "processes": len(procs),
         "radio_bytes_per_robot": round(wireless.get("delivered", 0) / robots, 1),
         "radio_messages_per_robot": round(wireless.get("messages", 0) / robots, 1),
+        # what each robot's radio carried at the application level: its sends and everything delivered to it
+        "robot_sent_bytes_mean": _mean(p["app_bytes"]["sent"] for p in procs if p["role"] == "robot" and
+                                       "app_bytes" in p),
+        "robot_received_bytes_mean": _mean(p["app_bytes"]["received"] for p in procs if p["role"] == "robot" and
+                                           "app_bytes" in p),
+        "ap_received_bytes_mean": _mean(p["app_bytes"]["received"] for p in procs if p["role"] == "ap" and
+                                        "app_bytes" in p),
         "ap_cpu_s_mean": round(statistics.mean(ap_cpu), 2) if ap_cpu else None,
         "ap_cpu_s_max": max(ap_cpu) if ap_cpu else None,
         "ap_cpu_s_per_robot": round(sum(ap_cpu) / robots, 3) if ap_cpu else None,

@@ -180,7 +180,8 @@ class MissionConfig(Strict):
         45.0, gt=0.0, description="a robot with tasks that neither rescues nor nears its target this long has its "
                                   "tasks taken back and re-planned")
     stall_s: float = Field(
-        150.0, gt=0.0, description="a mission with victims left and no rescue this long ends as 'stalled'")
+        150.0, gt=0.0, description="a mission with victims left and no rescue (nor new plan) this long, from the "
+                                   "first plan on, ends as 'stalled'")
     output_dir: str | None = Field(
         None, description="run folder; where simulation-only artefacts such as original model weights go"
     )

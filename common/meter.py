@@ -141,6 +141,16 @@ def _export_send(entry: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def totals(snap: Mapping[str, Any]) -> dict[str, int]:
+    """One process's snapshot summed: bytes its emulators delivered to Zenoh (``sent``) and bytes it received,
+    malformed included (``received``), over every link and type."""
+    sent = sum(int(e.get("delivered", {}).get("bytes", 0))
+               for by_type in snap.get("send", {}).values() for e in by_type.values())
+    received = sum(int(e.get(k, {}).get("bytes", 0)) for by_type in snap.get("recv", {}).values()
+                   for e in by_type.values() for k in ("received", "malformed"))
+    return {"sent": sent, "received": received}
+
+
 # --------------------------------------------------------------------------- merging
 
 
