@@ -135,6 +135,26 @@ def summarize(report: dict[str, Any], host: HostWatch, topology: str) -> dict[st
     return row
 
 
+COLUMNS = (("topology", "topology"), ("robots", "robots"), ("aps", "APs"), ("completed", "complete"),
+           ("wall_s", "time to end s"), ("start_to_first_dispatch_s", "start to 1st dispatch s"),
+           ("dispatch_to_first_move_s_median", "dispatch to 1st move s (median)"),
+           ("dispatch_to_first_move_s_max", "(max)"), ("robot_sent_bytes_mean", "radio B sent / robot"),
+           ("robot_received_bytes_mean", "radio B received / robot"), ("ap_cpu_s_mean", "AP CPU s (mean)"),
+           ("ap_cpu_s_max", "(max)"), ("router_cpu_s", "star router CPU s"),
+           ("private_mb_per_robot", "private MB / robot"), ("min_mem_available_mb", "host MemAvailable min MB"),
+           ("load_max", "load max"))
+
+
+def markdown(rows: list[dict[str, Any]]) -> str:
+    """The rows as a markdown table (docs/scale.md)."""
+    def cell(v: Any) -> str:
+        return "-" if v is None else f"{v:g}" if isinstance(v, float) else str(v)
+
+    lines = ["| " + " | ".join(title for _, title in COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
+    lines += ["| " + " | ".join(cell(r.get(key)) for key, _ in COLUMNS) + " |" for r in rows]
+    return "\n".join(lines)
+
+
 def run_one(robots: int, aps: int, topology: str, args: argparse.Namespace) -> dict[str, Any]:
     cfg = load_config(args.config, [f"robots={robots}", f"aps={aps}", f"victims={args.victims_per_robot * robots}",
                                     f"seed={args.seed}", f"timeout_s={args.timeout}", *args.set])
@@ -166,7 +186,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--netns", action="store_true", help="every role in its own network namespace (root)")
     p.add_argument("--runs", default="runs/scale", help="folder of the run folders")
     p.add_argument("--out", help="also write the JSON here")
+    p.add_argument("--markdown", nargs="+", metavar="JSON", help="print the rows of these --out files as a "
+                                                                 "markdown table, run nothing")
     args = p.parse_args(argv)
+    if args.markdown:
+        print(markdown([r for f in args.markdown for r in json.loads(Path(f).read_text())["rows"]]))
+        return 0
     try:
         sizes = parse_sizes(args.sizes)
     except ValueError as e:
