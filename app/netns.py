@@ -195,6 +195,10 @@ def cleanup_stale(prefix: str = NS_PREFIX) -> list[str]:
 
 
 def _tbf(ns: str, dev: str, rate_kbit: float, burst_bytes: int, queue_ms: float) -> None:
+    # One MTU per packet on a shaped veth: with GSO the stack hands tbf 64 KB super-packets, far more than its
+    # bucket and most of its queue, and tbf drops dozens of segments at once (seen: 290 drops, TCP backing off
+    # for seconds, a model's chunks all given up by the AP); a radio carries frames, not 64 KB bursts.
+    _run(["ip", "-n", ns, "link", "set", "dev", dev, "gso_max_segs", "1"])
     rate_bps = rate_kbit * 1000.0 / 8.0
     burst = burst_bytes or max(int(rate_bps * 0.010), 2 * (_MTU + 14))
     limit = max(int(rate_bps * queue_ms / 1000.0), 4 * (_MTU + 14)) + burst
