@@ -136,6 +136,7 @@ def summarize(report: dict[str, Any], host: HostWatch, topology: str) -> dict[st
 
 
 COLUMNS = (("topology", "topology"), ("robots", "robots"), ("aps", "APs"), ("completed", "complete"),
+           ("robots_moved", "robots that moved"),
            ("wall_s", "time to end s"), ("start_to_first_dispatch_s", "start to 1st dispatch s"),
            ("dispatch_to_first_move_s_median", "dispatch to 1st move s (median)"),
            ("dispatch_to_first_move_s_max", "(max)"), ("robot_sent_bytes_mean", "radio B sent / robot"),
