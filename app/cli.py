@@ -1,4 +1,4 @@
-"""The `bjot` command: one subcommand per role, plus `up`, `report` and `experiment`.
+"""The `bjot` command: one subcommand per role, plus `up`, `collect`, `view`, `report` and `experiment`.
 
 A user error (bad config, missing map, unreachable router) prints one line naming the problem
 and exits with code 2, never a traceback.
@@ -17,6 +17,8 @@ from pathlib import Path
 from app.launcher import collect_mission, run_mission
 from app.report import load_report, print_report
 from app.roles import ROLES, RoleSpec
+from app.view.server import DEFAULT_PORT as DEFAULT_VIEW_PORT
+from app.view.server import replay
 from common.config import MissionConfig, config_from_json, load_config
 from common.errors import BjotError, ConfigError
 from common.names import ALLOCATORS, MAP_KINDS, PATHFINDERS
@@ -53,6 +55,24 @@ def add_mission_arguments(p: argparse.ArgumentParser) -> None:
     # no argparse choices: a wrong name is the config's one-line error, as with --set
     g.add_argument("--allocator", help=f"allocation algorithm: {', '.join(ALLOCATORS)}")
     g.add_argument("--pathfinder", help=f"robot pathfinder: {', '.join(PATHFINDERS)}")
+
+
+def _port(text: str) -> int:
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"{port} is not a port (0-65535; 0 = any free port)")
+    return port
+
+
+def add_view_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("live view (docs/view.md)")
+    g.add_argument("--view-port", type=_port, default=None,
+                   help=f"port of the live page on 127.0.0.1 (default {DEFAULT_VIEW_PORT}, or any free port if "
+                        "taken; 0 = any)")
+    g.add_argument("--no-view", action="store_true", help="no live page")
 
 
 def mission_config(args: argparse.Namespace) -> MissionConfig:
@@ -128,7 +148,7 @@ def _run_role(args: argparse.Namespace, spec: RoleSpec) -> int:
 def cmd_up(args: argparse.Namespace) -> int:
     cfg = mission_config(args)
     report = run_mission(cfg, run_dir=Path(args.run_dir) if args.run_dir else None, live=not args.no_live,
-                         netns=args.netns, port=args.port)
+                         netns=args.netns, port=args.port, view=not args.no_view, view_port=args.view_port)
     return 0 if report["mission"]["completed"] else 1
 
 
@@ -136,8 +156,13 @@ def cmd_collect(args: argparse.Namespace) -> int:
     cfg = mission_config(args)
     endpoint = (args.connect or cfg.zenoh.connect)[0]
     report = collect_mission(cfg, endpoint, run_dir=Path(args.run_dir) if args.run_dir else None,
-                             live=not args.no_live)
+                             live=not args.no_live, view=not args.no_view, view_port=args.view_port)
     return 0 if report["mission"]["completed"] else 1
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    replay(Path(args.run_dir), args.port)
+    return 0
 
 
 def cmd_report(args: argparse.Namespace) -> int:
@@ -194,6 +219,7 @@ def build_parser(roles: tuple[RoleSpec, ...] = ROLES) -> argparse.ArgumentParser
     p.add_argument("--no-live", action="store_true", help="no live status table (plain log lines)")
     p.add_argument("--netns", action="store_true",
                    help="put every role in its own network namespace, links shaped by tc tbf (root)")
+    add_view_arguments(p)
     p.set_defaults(func=cmd_up)
 
     p = sub.add_parser("collect", help="follow a mission whose roles run elsewhere, stop it when complete, "
@@ -203,7 +229,14 @@ def build_parser(roles: tuple[RoleSpec, ...] = ROLES) -> argparse.ArgumentParser
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="the router (default from the config)")
     p.add_argument("--run-dir", metavar="DIR", help="run folder (default runs/<time>-<mission>)")
     p.add_argument("--no-live", action="store_true", help="no live status table")
+    add_view_arguments(p)
     p.set_defaults(func=cmd_collect)
+
+    p = sub.add_parser("view", help="replay a finished run in the browser (its timeline, to scrub)")
+    p.add_argument("run_dir", metavar="RUN_DIR")
+    p.add_argument("--port", type=_port, default=None,
+                   help=f"port on 127.0.0.1 (default {DEFAULT_VIEW_PORT}, or any free port if taken; 0 = any)")
+    p.set_defaults(func=cmd_view)
 
     p = sub.add_parser("report", help="print the tables of a finished run")
     p.add_argument("run_dir", metavar="RUN_DIR")

@@ -26,6 +26,8 @@ from typing import Any
 from app import netns
 from app.report import build_report, print_report, write_run_outputs
 from app.roles import mission_roles, node_name, role_spec
+from app.view.server import serve_live, view_socket
+from app.view.timeline import Timeline, view_keys
 from common import wire
 from common.config import MissionConfig, save_config
 from common.errors import BjotError
@@ -120,10 +122,12 @@ class Launcher:
         self.endpoint = f"tcp/127.0.0.1:{self.port}"  # the launcher's own session
         self.spawn = spawn or local_spawn(self.endpoint, self.port, run_dir / "config.json")
         self.bus: ZenohBus | None = None
+        self.collector_meter: Any = None
         self.started = time.monotonic()
         self.faults: list[dict[str, Any]] = []
         self.router_restarting = False
         self.last_progress = time.monotonic()  # the last new rescue (or the start): the stall watch
+        self.timeline = Timeline(cfg, run_dir, build_world(cfg))  # RUN_DIR/timeline.jsonl; the view reads it
 
     # ----------------------------------------------------------------- processes
 
@@ -174,6 +178,7 @@ class Launcher:
     def open(self) -> None:
         """Start the router and every role, and the launcher's own session."""
         self.started = self.last_progress = time.monotonic()
+        self.timeline.start(self.started)
         self.start()
         self._connect(self.endpoint)
 
@@ -220,6 +225,7 @@ class Launcher:
                               extra={"stop_reason": self.stop_reason, "router": self.endpoint,
                                      "faults": self.faults})
         write_run_outputs(self.run_dir, report, world, self.metrics)
+        self.timeline.close(report, self.collector_meter.snapshot() if self.collector_meter else None)
         return report
 
     def shutdown(self) -> None:
@@ -231,8 +237,9 @@ class Launcher:
     def _connect(self, endpoint: str) -> None:
         """The launcher's own session: metrics, control, status and events; it confirms final reports."""
         self.bus = ZenohBus(self.cfg, "launcher", 0, ZenohOptions(mode="client", connect=[endpoint]))
+        self.collector_meter = self.bus.meter  # what the launcher itself sent: nothing emulated (docs/view.md)
         keys = self.bus.keys
-        for expr in (keys.all_metrics(), keys.control(), keys.status(), keys.event()):
+        for expr in (keys.all_metrics(), keys.control(), keys.status(), keys.event(), *view_keys(keys)):
             self.bus.subscribe(expr)
         self.bus.acknowledge(keys.collected(), self._has_metrics)
 
@@ -250,6 +257,7 @@ class Launcher:
     def attach(self, endpoint: str) -> None:
         """Follow a mission whose processes run elsewhere (started by hand, compose, Kubernetes)."""
         self.started = self.last_progress = time.monotonic()
+        self.timeline.start(self.started)
         self.endpoint = endpoint
         self._connect(endpoint)
 
@@ -334,6 +342,7 @@ class Launcher:
                 f"{left[:20]}{' ...' if len(left) > 20 else ''}; " + "; ".join(robots))
 
     def _drain(self, bus: ZenohBus, wait: float) -> None:
+        self.timeline.tick()
         try:
             item = bus.inbox.get(timeout=wait)
         except queue.Empty:
@@ -341,6 +350,7 @@ class Launcher:
         while True:
             if isinstance(item, Inbound):
                 msg = item.message
+                self.timeline.hear(msg)
                 if isinstance(msg, wire.MetricsMessage):
                     self.metrics[(msg.role, int(msg.role_id))] = msg.counters
                 elif isinstance(msg, wire.StatusMessage):
@@ -443,13 +453,17 @@ def prepare_launcher(cfg: MissionConfig, run_dir: Path | None = None, port: int 
 
 
 def run_mission(cfg: MissionConfig, run_dir: Path | None = None, live: bool = True, netns: bool = False,
-                port: int = 0, quiet: bool = False) -> dict[str, Any]:
-    """Run one whole mission; returns the report (also written to RUN_DIR/report.json)."""
+                port: int = 0, quiet: bool = False, view: bool = False, view_port: int | None = None) -> dict[str, Any]:
+    """Run one whole mission; returns the report (also written to RUN_DIR/report.json).
+
+    `view`: serve the live page (app/view) on `view_port` (None: 8765, or any free port if that is taken)."""
+    sock = view_socket("127.0.0.1", view_port) if view else None  # a port in use fails before anything starts
     if netns:
         # It runs the same `prepare_run`; port 0 (any free port) becomes its default there.
-        return run_mission_netns(cfg, run_dir, live=live, port=port, quiet=quiet)
+        return run_mission_netns(cfg, run_dir, live=live, port=port, quiet=quiet, view_sock=sock)
     launcher = prepare_launcher(cfg, run_dir, port=port, live=live)
-    report = launcher.run()
+    with serve_live(launcher.timeline.log, sock):
+        report = launcher.run()
     if not quiet:
         print_report(report)
         print(f"run folder: {launcher.run_dir}")  # the folder used, also when none was given
@@ -457,7 +471,7 @@ def run_mission(cfg: MissionConfig, run_dir: Path | None = None, live: bool = Tr
 
 
 def run_mission_netns(cfg: MissionConfig, run_dir: Path | None = None, live: bool = False, port: int = 7447,
-                      quiet: bool = False) -> dict[str, Any]:
+                      quiet: bool = False, view_sock: socket.socket | None = None) -> dict[str, Any]:
     """`bjot up --netns`: one whole mission with the router and every role in its own namespace.
 
     Bandwidths of the wireless and cable profiles are enforced by tc tbf on the veths (the
@@ -486,7 +500,8 @@ def run_mission_netns(cfg: MissionConfig, run_dir: Path | None = None, live: boo
                       wait_for_router=lambda proc: netns.wait_for_unix_socket(router_socket, 15.0, proc))
         launcher = Launcher(plan.child_config, run_dir, port=port, live=live and sys.stderr.isatty(), spawn=spawn)
         launcher.endpoint = net.launcher_endpoint  # the launcher's own session, from the host namespace
-        report = launcher.run()  # every child has exited when this returns
+        with serve_live(launcher.timeline.log, view_sock):
+            report = launcher.run()  # every child has exited when this returns
         counters = net.counters()
         links = {name: asdict(link) for name, link in net.links.items()}
         router_endpoint = net.router_endpoint(port)
@@ -509,22 +524,24 @@ def run_mission_netns(cfg: MissionConfig, run_dir: Path | None = None, live: boo
 
 
 def collect_mission(cfg: MissionConfig, endpoint: str, run_dir: Path | None = None, live: bool = True,
-                    quiet: bool = False) -> dict[str, Any]:
+                    quiet: bool = False, view: bool = False, view_port: int | None = None) -> dict[str, Any]:
     """`bjot collect`: follow a mission started elsewhere until it completes (or times out), stop every
     role, gather their counters and write the run folder, as `bjot up` does for its own children."""
+    sock = view_socket("127.0.0.1", view_port) if view else None
     run_dir = (run_dir or default_run_dir(cfg)).resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
     save_config(cfg, run_dir)
     launcher = Launcher(cfg, run_dir, live=live and sys.stderr.isatty())
-    try:
-        launcher.attach(endpoint)
+    with serve_live(launcher.timeline.log, sock):
         try:
-            launcher._watch(launcher.bus, launcher.started)
-        except KeyboardInterrupt:
-            launcher.stop_reason = "interrupted (Ctrl-C)"
-        report = launcher.finish()
-    finally:
-        launcher.shutdown()
+            launcher.attach(endpoint)
+            try:
+                launcher._watch(launcher.bus, launcher.started)
+            except KeyboardInterrupt:
+                launcher.stop_reason = "interrupted (Ctrl-C)"
+            report = launcher.finish()
+        finally:
+            launcher.shutdown()
     if not quiet:
         print_report(report)
         print(f"run folder: {run_dir}")

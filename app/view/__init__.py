@@ -1,0 +1,11 @@
+"""The mission view: a timeline of what the collector hears, a live web page, its replay, and an MCAP log.
+
+- `timeline`: what the collector (`bjot up`, `bjot collect`) hears over Zenoh, as timed JSON records
+  (RUN_DIR/timeline.jsonl), and the append-only log the page reads;
+- `server`: the page (static files in `static/`) and its data over HTTP and server-sent events (starlette, uvicorn);
+- `mcap_log`: the timeline as RUN_DIR/mission.mcap (JSON-schema channels and Foxglove's well-known schemas).
+
+The view only listens: no role sends anything for it (docs/view.md).
+"""
+
+__all__: list[str] = []

@@ -1,0 +1,254 @@
+// The page: live (server-sent events from /api/stream) or replay (/api/timeline, a timeline to scrub).
+import { apply, newState, remaining, targetXY, victimState } from "./state.js";
+
+const SVG = "http://www.w3.org/2000/svg";
+const COLOURS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#17becf",
+                 "#bcbd22", "#7f7f7f"];
+const $ = (id) => document.getElementById(id);
+// What tests and benchmarks read: records applied, marker moves, receipt-to-drawn latencies (ms), frames drawn.
+const probe = (window.__bjot = { records: 0, moves: 0, frames: 0, lat: [], mode: null, done: false });
+
+let st = null;
+let dirty = false;
+let mode = "live";
+let records = [];   // replay: every record; live: every record heard (for a reconnect's index)
+let lastDrawn = []; // per robot: the position drawn
+
+function el(tag, attrs = {}, parent = null) {
+  const e = document.createElementNS(SVG, tag);
+  for (const [k, v] of Object.entries(attrs)) e.setAttribute(k, v);
+  if (parent) parent.appendChild(e);
+  return e;
+}
+
+function drawMap() {
+  const { width: w, height: h, grid } = st.init;
+  const canvas = $("map");
+  const scale = Math.max(4, Math.floor(640 / Math.max(w, h)));
+  canvas.width = w * scale; canvas.height = h * scale;
+  const g = canvas.getContext("2d");
+  for (let y = 0; y < h; y++) for (let x = 0; x < w; x++) {
+    const known = st.known[y * w + x];
+    const wall = grid[y][x] === "1";
+    g.fillStyle = known === 2 ? "#222" : known === 1 ? "#dfeaf5" : wall ? "#9a9a9a" : "#f7f7f7";
+    g.fillRect(x * scale, y * scale, scale, scale);
+  }
+  const svg = $("overlay");
+  svg.setAttribute("viewBox", `0 0 ${w} ${h}`);
+  svg.style.width = `${w * scale}px`; svg.style.height = `${h * scale}px`;
+}
+
+let mapKnown = -1;
+
+function drawOverlay() {
+  const svg = $("overlay");
+  svg.replaceChildren();
+  const n = st.init.n_victims;
+  st.init.stations.forEach(([x, y], i) => {
+    el("rect", { x: x + 0.1, y: y + 0.1, width: 0.8, height: 0.8, class: "station", id: `station-${n + i}` }, svg);
+  });
+  st.init.victims.forEach(([x, y], v) => {
+    const s = victimState(st, v);
+    const c = el("circle", { cx: x + 0.5, cy: y + 0.5, r: 0.38, class: `victim ${s}`, id: `victim-${v}` }, svg);
+    const why = st.givenUp.get(v) || st.refused.get(v) || "";
+    el("title", {}, c).textContent = `victim ${v}: ${s}${why ? ` (${why})` : ""}`;
+  });
+  st.robots.forEach((r, i) => {
+    const colour = COLOURS[i % COLOURS.length];
+    const route = remaining(r);
+    if (route.length) {
+      const pts = [[r.x, r.y], ...route.map((t) => targetXY(st, t))].map(([x, y]) => `${x + 0.5},${y + 0.5}`);
+      el("polyline", { points: pts.join(" "), class: "route", stroke: colour }, svg);
+      const [gx, gy] = targetXY(st, route[0]);
+      el("line", { x1: r.x + 0.5, y1: r.y + 0.5, x2: gx + 0.5, y2: gy + 0.5, class: "leg", stroke: colour }, svg);
+    }
+    const g = el("g", { id: `robot-${i}`, class: "robot", "data-x": r.x, "data-y": r.y,
+                        transform: `translate(${r.x + 0.5},${r.y + 0.5})` }, svg);
+    el("circle", { r: 0.48, fill: colour, class: r.s }, g);
+    el("text", { y: 0.22, "text-anchor": "middle", class: "robot-label" }, g).textContent = i;
+    if (r.b !== null) {
+      const full = st.init.battery_capacity || 100;
+      el("rect", { x: -0.6, y: -0.95, width: 1.2, height: 0.25, class: "battery-bg" }, g);
+      el("rect", { x: -0.6, y: -0.95, width: 1.2 * Math.max(0, Math.min(1, r.b / full)), height: 0.25,
+                   class: "battery" }, g);
+    }
+  });
+}
+
+function fmtBytes(b) {
+  if (b >= 1e6) return `${(b / 1e6).toFixed(2)} MB`;
+  if (b >= 1e3) return `${(b / 1e3).toFixed(1)} kB`;
+  return `${b} B`;
+}
+
+function drawBytes() {
+  const svg = $("byteplot");
+  svg.replaceChildren();
+  const W = 460, H = 170, L = 52, B = 18;
+  svg.setAttribute("viewBox", `0 0 ${W} ${H}`);
+  const series = st.bytes;
+  const links = [...new Set(series.flatMap((p) => Object.keys(p.links)))].sort();
+  const tMax = Math.max(1, st.t, ...series.map((p) => p.t));
+  let yMax = 1;
+  for (const p of series) for (const v of Object.values(p.links)) yMax = Math.max(yMax, v[0] + v[1]);
+  const X = (t) => L + (t / tMax) * (W - L - 8), Y = (v) => H - B - (v / yMax) * (H - B - 8);
+  el("line", { x1: L, y1: H - B, x2: W - 8, y2: H - B, class: "axis" }, svg);
+  el("line", { x1: L, y1: 8, x2: L, y2: H - B, class: "axis" }, svg);
+  el("text", { x: L - 4, y: 14, "text-anchor": "end", class: "tick" }, svg).textContent = fmtBytes(yMax);
+  el("text", { x: W - 8, y: H - 4, "text-anchor": "end", class: "tick" }, svg).textContent = `${tMax.toFixed(0)} s`;
+  links.forEach((link, i) => {
+    const colour = COLOURS[i % COLOURS.length];
+    const pts = series.filter((p) => p.links[link]).map((p) => [p.t, p.links[link]]);
+    el("polyline", { points: pts.map(([t, v]) => `${X(t)},${Y(v[0])}`).join(" "), stroke: colour,
+                     class: "series delivered", "data-link": link, "data-points": pts.length }, svg);
+    el("polyline", { points: pts.map(([t, v]) => `${X(t)},${Y(v[0] + v[1])}`).join(" "), stroke: colour,
+                     class: "series offered", "data-link": link }, svg);
+    el("text", { x: L + 6, y: 20 + 13 * i, fill: colour, class: "legend" }, svg).textContent =
+      `${link}: delivered (solid), offered (dashed)`;
+  });
+  // per link and per message type: live (heard; dropped inferred), then exact from the meters at the end
+  const f = st.final;
+  const last = series[series.length - 1];
+  const rows = [];
+  const linkRows = f ? Object.entries(f.links).map(([k, c]) => [k, c.offered, c.delivered, c.dropped])
+    : Object.entries(last ? last.links : {}).map(([k, v]) => [k, v[0] + v[1], v[0], v[1]]);
+  const typeRows = f ? Object.entries(f.types).map(([k, c]) => [k, c.offered, c.delivered, c.dropped])
+    : Object.entries(st.types).map(([k, v]) => [k, v[0] + v[1], v[0], v[1]]);
+  for (const [title, list] of [["link", linkRows], ["type", typeRows]]) {
+    rows.push(`<tr><th>${title}</th><th>offered</th><th>delivered</th><th>dropped</th></tr>`);
+    for (const [k, o, d, x] of list) {
+      rows.push(`<tr><td>${k}</td><td>${fmtBytes(o)}</td><td>${fmtBytes(d)}</td><td>${fmtBytes(x)}</td></tr>`);
+    }
+  }
+  $("bytes-table").innerHTML = rows.join("");
+  $("bytes-source").textContent = f ? "exact: every role's byte meter at the end"
+    : "live: bytes the collector heard; dropped inferred from sequence gaps";
+}
+
+function drawPanels() {
+  const n = st.init.n_victims;
+  const f = st.final;
+  $("clock").textContent = `${st.t.toFixed(1)} s`;
+  $("rescued").textContent = `${st.rescued.size} / ${n}`;
+  const reason = f ? f.stop_reason : st.control ? `mission complete: ${st.control.reason}` : "";
+  $("stop").textContent = reason || "running";
+  $("stop").className = f ? (f.completed ? "ok" : "bad") : "";
+  $("robots-table").innerHTML = "<tr><th>robot</th><th>state</th><th>at</th><th>battery</th><th>plan</th>" +
+    "<th>leg to</th><th>left</th><th>charges</th><th>returns</th><th>rescued</th></tr>" +
+    st.robots.map((r) => {
+      const route = remaining(r);
+      const to = route.length ? (route[0] >= n ? `station ${route[0]}` : `victim ${route[0]}`) : "-";
+      return `<tr><td style="color:${COLOURS[r.id % COLOURS.length]}">${r.id}</td><td>${r.s}</td>` +
+        `<td>(${r.x},${r.y})</td><td>${r.b === null ? "-" : r.b.toFixed(1)}</td><td>v${r.v}</td><td>${to}</td>` +
+        `<td>${route.length}</td><td>${r.charges}</td><td>${r.returns}</td><td>${r.rescued.length}</td></tr>`;
+    }).join("");
+  $("plans").innerHTML = st.plans.slice(-8).reverse().map((p) =>
+    `<li>v${p.v} by AP ${p.ap} (${p.algorithm}) at ${p.t.toFixed(1)} s: ` +
+    p.seqs.map((s, i) => `r${i} ${s.filter((v) => v < n).length}`).join(", ") + "</li>").join("");
+  const finals = new Map((f ? f.models : []).map((m) => [`${m.r}/${m.ver}`, m]));
+  $("models-table").innerHTML = "<tr><th>robot</th><th>version</th><th>chunks</th><th>heard</th><th>lost</th>" +
+    "<th>filled</th></tr>" + st.uploads.map((u) => {
+      const m = finals.get(`${u.r}/${u.ver}`);
+      const filled = m ? Object.entries(m.filled).filter(([, c]) => c).map(([k, c]) => `${k} ${c}`).join(", ") || "-"
+        : "…";
+      return `<tr><td>${u.r}</td><td>${u.ver}</td><td>${u.expected}</td><td>${u.got}</td>` +
+        `<td>${m ? m.lost : u.lost}</td><td>${filled}</td></tr>`;
+    }).join("");
+  const gone = [...st.givenUp.entries(), ...[...st.refused.entries()].filter(([v]) => !st.givenUp.has(v))];
+  $("victims-out").innerHTML = gone.map(([v, why]) =>
+    `<li>victim ${v}: ${st.givenUp.has(v) ? "given up" : "refused"}: ${why}</li>`).join("");
+  $("events").innerHTML = st.events.slice().reverse().map((e) =>
+    `<li>${e.t.toFixed(1)} s robot ${e.r} ${e.kind}${e.target >= 0 ? ` ${e.target}` : ""}` +
+    `${e.reason !== "none" ? ` (${e.reason})` : ""}</li>`).join("");
+}
+
+function render() {
+  if (!dirty || !st) return;
+  dirty = false;
+  const known = st.known.reduce((a, b) => a + b, 0);
+  if (known !== mapKnown) { drawMap(); mapKnown = known; }
+  drawOverlay();
+  drawBytes();
+  drawPanels();
+  const now = Date.now();
+  st.robots.forEach((r, i) => {
+    const was = lastDrawn[i];
+    if (was && (was[0] !== r.x || was[1] !== r.y)) {
+      probe.moves += 1;
+      if (mode === "live" && r.w) probe.lat.push(now - r.w * 1000);
+    }
+    lastDrawn[i] = [r.x, r.y];
+  });
+  probe.frames += 1;
+}
+
+function loop() { render(); requestAnimationFrame(loop); }
+
+function take(batch) {
+  for (const rec of batch) {
+    records.push(rec);
+    if (rec.k === "init") { st = newState(rec); mapKnown = -1; lastDrawn = []; } else if (st) apply(st, rec);
+    probe.records += 1;
+  }
+  dirty = true;
+}
+
+function live() {
+  const src = new EventSource(`/api/stream?from=${records.length}`);
+  $("conn").textContent = "connected";
+  src.onmessage = (e) => take(JSON.parse(e.data));
+  src.addEventListener("end", () => { src.close(); probe.done = true; $("conn").textContent = "mission over"; });
+  src.onerror = () => {
+    if (probe.done) return;
+    // the collector is gone (the mission ended) or the network hiccuped: try again from where we are
+    src.close();
+    $("conn").textContent = "reconnecting…";
+    setTimeout(live, 1000);
+  };
+}
+
+function rebuild(T) {
+  st = newState(records[0]);
+  mapKnown = -1;
+  for (const rec of records) { if (rec.k !== "init" && rec.t <= T) apply(st, rec); }
+  st.t = T;
+  dirty = true;
+}
+
+async function replay() {
+  const text = await (await fetch("/api/timeline")).text();
+  records = text.split("\n").filter((l) => l.trim()).map((l) => JSON.parse(l));
+  probe.records = records.length;
+  const end = records.reduce((a, r) => Math.max(a, r.t), 0);
+  const scrub = $("scrub");
+  scrub.max = end.toFixed(1);
+  scrub.value = scrub.max;
+  $("scrub-end").textContent = `${end.toFixed(1)} s`;
+  $("timebar").hidden = false;
+  rebuild(end);
+  let timer = null;
+  scrub.addEventListener("input", () => rebuild(Number(scrub.value)));
+  $("play").addEventListener("click", () => {
+    if (timer) { clearInterval(timer); timer = null; $("play").textContent = "play"; return; }
+    if (Number(scrub.value) >= end) scrub.value = 0;
+    $("play").textContent = "pause";
+    timer = setInterval(() => {
+      const T = Math.min(end, Number(scrub.value) + 0.5);
+      scrub.value = T;
+      rebuild(T);
+      if (T >= end) { clearInterval(timer); timer = null; $("play").textContent = "play"; }
+    }, 100);
+  });
+  probe.done = true;
+}
+
+async function main() {
+  const meta = await (await fetch("/api/meta")).json();
+  mode = probe.mode = meta.mode;
+  $("mode").textContent = mode === "live" ? "LIVE" : "REPLAY";
+  $("mode").className = mode;
+  requestAnimationFrame(loop);
+  if (mode === "live") live(); else await replay();
+}
+
+main();
