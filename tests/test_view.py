@@ -38,7 +38,8 @@ def heard_timeline(run_dir: Path) -> Timeline:
     tl.start(time.monotonic())
     tasks = wire.TasksMessage(robot_id=0, ap_id=0, allocation_version=1, targets=np.array([1, 4], dtype=np.uint16))
     plan = wire.PlanMessage.from_sequences(0, 1, "greedy", np.array([0, 0], dtype=np.uint8), [[1, 4], [0, 2, 3]])
-    manifest = wire.ModelManifest(robot_id=1, model_version=7, codec="fp32", tensors=(wire.TensorSpec("w", (8,), "float32"),),
+    manifest = wire.ModelManifest(robot_id=1, model_version=7, codec="fp32",
+                                  tensors=(wire.TensorSpec("w", (8,), "float32"),),
                                   scales=np.zeros(0, dtype=np.float32), total_bytes=32, chunk_size=8, chunk_count=4,
                                   blob_hash=b"\0" * 16, fec_k=0, fec_m=0, source_time=1.0)
     messages = [
