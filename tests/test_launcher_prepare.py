@@ -72,7 +72,8 @@ def test_netns_checks_the_world_before_any_namespace(tmp_path: Path, monkeypatch
 def test_up_netns_keeps_the_port_and_the_run_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     calls: list[tuple[Any, ...]] = []
 
-    def fake(cfg: Any, run_dir: Any, live: bool = False, port: int = 7447, quiet: bool = False) -> dict[str, Any]:
+    def fake(cfg: Any, run_dir: Any, live: bool = False, port: int = 7447, quiet: bool = False,
+             view_sock: Any = None) -> dict[str, Any]:
         calls.append((run_dir, port))
         return {}
 
