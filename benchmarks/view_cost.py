@@ -31,6 +31,8 @@ from mcap.reader import make_reader
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT = ["--robots", "6", "--aps", "2", "--victims", "48", "--seed", "1"]
+# a loaded machine stretches MHDQN pre-training past the stall watch (150 s of no rescue): not what is measured
+LOAD_PROOF = ["--set", "stall_s=900"]
 
 
 def cpu_seconds(pid: int) -> float | None:
@@ -49,7 +51,7 @@ def pct(values: list[float], q: float) -> float:
 def run(mode: str, mission: list[str], out: Path, shots: Path | None) -> dict:
     run_dir = out / mode
     view = ["--no-view"] if mode == "no-view" else ["--view-port", "0"]
-    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "up", *mission, "--no-live", *view,
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "up", *mission, *LOAD_PROOF, "--no-live", *view,
                              "--run-dir", str(run_dir)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                             text=True, cwd=ROOT)
     cpu = [0.0]

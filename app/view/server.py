@@ -68,8 +68,16 @@ def view_socket(host: str, port: int | None) -> socket.socket:
         return bind_socket(host, 0)
 
 
-def make_app(records: RecordLog, mode: str) -> Starlette:
+class _Streams:
+    """How many event streams are open (changed on the server's loop, read by `ViewServer.stop`)."""
+
+    def __init__(self) -> None:
+        self.open = 0
+
+
+def make_app(records: RecordLog, mode: str, streams: _Streams | None = None) -> Starlette:
     """The page's routes over `records`; `mode` is "live" or "replay"."""
+    streams = streams or _Streams()
 
     async def index(request: Request) -> Response:
         return FileResponse(STATIC / "index.html")
@@ -85,7 +93,7 @@ def make_app(records: RecordLog, mode: str) -> Starlette:
             start = max(0, int(request.query_params.get("from", "0")))
         except ValueError:
             return PlainTextResponse("from: expected a record index (an integer)", status_code=400)
-        return StreamingResponse(_events(records, start), media_type="text/event-stream",
+        return StreamingResponse(_events(records, start, streams), media_type="text/event-stream",
                                  headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
 
     return Starlette(routes=[
@@ -94,7 +102,7 @@ def make_app(records: RecordLog, mode: str) -> Starlette:
     ])
 
 
-async def _events(records: RecordLog, index: int) -> AsyncIterator[str]:
+async def _events(records: RecordLog, index: int, streams: _Streams) -> AsyncIterator[str]:
     loop = asyncio.get_running_loop()
     wake = asyncio.Event()
 
@@ -103,6 +111,7 @@ async def _events(records: RecordLog, index: int) -> AsyncIterator[str]:
             loop.call_soon_threadsafe(wake.set)
 
     records.add_waker(waker)
+    streams.open += 1
     try:
         while True:
             lines = records.since(index, BATCH)
@@ -121,6 +130,7 @@ async def _events(records: RecordLog, index: int) -> AsyncIterator[str]:
             except TimeoutError:
                 yield ": ping\n\n"
     finally:
+        streams.open -= 1
         records.remove_waker(waker)
 
 
@@ -131,8 +141,9 @@ class ViewServer:
         self.sock = sock
         host, port = sock.getsockname()[:2]
         self.url = f"http://{host}:{port}/"
-        config = uvicorn.Config(make_app(records, mode), log_level="warning", access_log=False, lifespan="off",
-                                timeout_graceful_shutdown=2)
+        self.streams = _Streams()
+        config = uvicorn.Config(make_app(records, mode, self.streams), log_level="warning", access_log=False,
+                                lifespan="off", timeout_graceful_shutdown=2)
         self.server = uvicorn.Server(config)
         self.thread: threading.Thread | None = None
 
@@ -147,7 +158,12 @@ class ViewServer:
                 raise ViewError(f"the view server did not start on {self.url}")
             time.sleep(0.02)
 
-    def stop(self) -> None:
+    def stop(self, drain_s: float = 0.0) -> None:
+        """Stop serving; first, up to `drain_s`, let the open streams send what they have not sent yet (a
+        browser behind at the mission's end still gets its end); a stalled one is cut off after that."""
+        end = time.monotonic() + drain_s
+        while self.streams.open and time.monotonic() < end:
+            time.sleep(0.05)
         self.server.should_exit = True
         if self.thread is not None:
             self.thread.join(timeout=10.0)
@@ -173,7 +189,7 @@ def serve_live(records: RecordLog, sock: socket.socket | None) -> Iterator[ViewS
     try:
         yield server
     finally:
-        server.stop()
+        server.stop(drain_s=5.0)  # the mission is over: this only delays the exit
 
 
 def replay_log(run_dir: Path) -> RecordLog:
