@@ -201,11 +201,20 @@ def replay_log(run_dir: Path) -> RecordLog:
         raise ViewError(f"{path} does not exist: {run_dir} is not a run folder, or its run recorded no timeline")
     try:
         records = load_log(run_dir)
-        first = json.loads(records.since(0, 1)[0]) if len(records) else None
-    except (OSError, UnicodeDecodeError, ValueError) as e:
+    except (OSError, UnicodeDecodeError) as e:
         raise ViewError(f"{path} cannot be read: {e}") from None
-    if not isinstance(first, dict) or first.get("k") != "init" or first.get("format") != FORMAT:
-        raise ViewError(f"{path} is not a bjot timeline (its first line must be the {FORMAT} init record)")
+    lines = records.since(0, len(records))
+    for n, line in enumerate(lines, 1):  # the page parses every line: a broken one is named here, not there
+        try:
+            rec = json.loads(line)
+        except ValueError as e:
+            raise ViewError(f"{path} cannot be read: line {n} is not JSON ({e})") from None
+        if not isinstance(rec, dict) or not isinstance(rec.get("k"), str) or not isinstance(rec.get("t"), int | float):
+            raise ViewError(f"{path} cannot be read: line {n} is not a timeline record (no kind k or time t)")
+        if n == 1 and (rec["k"] != "init" or rec.get("format") != FORMAT):
+            raise ViewError(f"{path} is not a bjot timeline (its first line must be the {FORMAT} init record)")
+    if not lines:
+        raise ViewError(f"{path} is empty: the run recorded no timeline")
     return records
 
 

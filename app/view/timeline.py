@@ -234,7 +234,7 @@ class RecordLog:
 
 
 def load_log(run_dir: Path) -> RecordLog:
-    """A finished run's timeline, for the replay; BjotError-free: the caller names what is wrong."""
+    """A finished run's timeline, for the replay (OSError and UnicodeDecodeError: `server.replay_log` names them)."""
     path = run_dir / TIMELINE_FILE
     lines = [line for line in path.read_text().splitlines() if line.strip()]
     return RecordLog(lines, done=True)
