@@ -34,7 +34,8 @@ def test_roles_started_by_hand_complete_a_mission(tmp_path):
         for rid in (0, 1):
             start("robot", "--id", str(rid), *MISSION, "--connect", endpoint)
         out = subprocess.run([sys.executable, "-m", "app.cli", "collect", *MISSION, "--connect", endpoint,
-                              "--run-dir", str(tmp_path / "run"), "--no-live"], capture_output=True, text=True,
+                              "--run-dir", str(tmp_path / "run"), "--no-live", "--view-port", "0"],
+                             capture_output=True, text=True,
                              timeout=120)
         assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
         for p in procs[1:]:
@@ -47,3 +48,8 @@ def test_roles_started_by_hand_complete_a_mission(tmp_path):
     report = json.loads((tmp_path / "run" / "report.json").read_text())
     assert report["mission"]["completed"] and report["mission"]["victims_rescued"] == 6
     assert all(p["reported"] for p in report["processes"]) and len(report["processes"]) == 4
+    # the collector served the live view and recorded the timeline and mission.mcap (docs/view.md)
+    assert "live view: http://127.0.0.1:" in out.stdout
+    final = json.loads((tmp_path / "run" / "timeline.jsonl").read_text().splitlines()[-1])
+    assert final["k"] == "final" and final["rescued"] == 6 and final["collector_offered_bytes"] == 0
+    assert (tmp_path / "run" / "mission.mcap").stat().st_size > 0
