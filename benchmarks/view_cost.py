@@ -138,10 +138,12 @@ def replay_shot(run_dir: Path, shots: Path) -> None:
             page = browser.new_page(viewport={"width": 1400, "height": 960})
             page.goto(url)
             page.wait_for_function("window.__bjot.done", timeout=60_000)
-            end = float(page.get_attribute("#scrub", "max"))
-            page.eval_on_selector("#scrub", "(s, t) => { s.value = t; s.dispatchEvent(new Event('input')); }",
-                                  round(end * 0.45, 1))
-            page.wait_for_timeout(300)
+            # the moment half the victims were rescued: robots on their way, routes drawn
+            records = [json.loads(line) for line in (run_dir / "timeline.jsonl").read_text().splitlines()]
+            rescues = sorted(r["t"] for r in records if r["k"] == "event" and r["kind"] == "rescued")
+            t = round(rescues[len(rescues) // 2], 1)
+            page.eval_on_selector("#scrub", "(s, t) => { s.value = t; s.dispatchEvent(new Event('input')); }", t)
+            page.wait_for_function(f"document.getElementById('clock').textContent === '{t:.1f} s'", timeout=60_000)
             page.screenshot(path=str(shots / "view-replay.png"), full_page=True)
             browser.close()
     finally:

@@ -10,6 +10,8 @@ const probe = (window.__bjot = { records: 0, moves: 0, frames: 0, lat: [], mode:
 
 let st = null;
 let dirty = false;
+let panelsDirty = false;
+let ending = false; // the stream ended (live) or the timeline is loaded (replay): `done` once drawn
 let mode = "live";
 let records = [];   // replay: every record; live: every record heard (for a reconnect's index)
 let lastDrawn = []; // per robot: the position drawn
@@ -134,13 +136,14 @@ function drawPanels() {
   $("stop").textContent = reason || "running";
   $("stop").className = f ? (f.completed ? "ok" : "bad") : "";
   $("robots-table").innerHTML = "<tr><th>robot</th><th>state</th><th>at</th><th>battery</th><th>plan</th>" +
-    "<th>leg to</th><th>left</th><th>charges</th><th>returns</th><th>rescued</th></tr>" +
+    "<th>leg to</th><th>left</th><th>charges</th><th>rescued</th></tr>" +
     st.robots.map((r) => {
       const route = remaining(r);
-      const to = route.length ? (route[0] >= n ? `station ${route[0]}` : `victim ${route[0]}`) : "-";
+      // a leg to a station is a return to charge (the energy rule writes every charging stop into the route)
+      const to = route.length ? (route[0] >= n ? `return: station ${route[0]}` : `victim ${route[0]}`) : "-";
       return `<tr><td style="color:${COLOURS[r.id % COLOURS.length]}">${r.id}</td><td>${r.s}</td>` +
         `<td>(${r.x},${r.y})</td><td>${r.b === null ? "-" : r.b.toFixed(1)}</td><td>v${r.v}</td><td>${to}</td>` +
-        `<td>${route.length}</td><td>${r.charges}</td><td>${r.returns}</td><td>${r.rescued.length}</td></tr>`;
+        `<td>${route.length}</td><td>${r.charges}</td><td>${r.rescued.length}</td></tr>`;
     }).join("");
   $("plans").innerHTML = st.plans.slice(-8).reverse().map((p) =>
     `<li>v${p.v} by AP ${p.ap} (${p.algorithm}) at ${p.t.toFixed(1)} s: ` +
@@ -162,15 +165,25 @@ function drawPanels() {
     `${e.reason !== "none" ? ` (${e.reason})` : ""}</li>`).join("");
 }
 
+let panelsAt = 0;
+const PANELS_EVERY_MS = 250; // the tables and the byte plot: a few times a second is enough; markers every frame
+
 function render() {
-  if (!dirty || !st) return;
+  if (!st) return;
+  const now = Date.now();
+  if (panelsDirty && (now - panelsAt >= PANELS_EVERY_MS || st.final || mode === "replay")) {
+    drawBytes();
+    drawPanels();
+    panelsAt = now;
+    panelsDirty = false;
+    if (!dirty && ending) probe.done = true; // what the page shows now is the end (tests wait for it)
+  }
+  if (!dirty) return;
   dirty = false;
+  panelsDirty = true;
   const known = st.known.reduce((a, b) => a + b, 0);
   if (known !== mapKnown) { drawMap(); mapKnown = known; }
   drawOverlay();
-  drawBytes();
-  drawPanels();
-  const now = Date.now();
   st.robots.forEach((r, i) => {
     const was = lastDrawn[i];
     if (was && (was[0] !== r.x || was[1] !== r.y)) {
@@ -197,9 +210,13 @@ function live() {
   const src = new EventSource(`/api/stream?from=${records.length}`);
   $("conn").textContent = "connected";
   src.onmessage = (e) => take(JSON.parse(e.data));
-  src.addEventListener("end", () => { src.close(); probe.done = true; $("conn").textContent = "mission over"; });
+  src.addEventListener("end", () => {
+    src.close();
+    ending = panelsDirty = true; // drawn once more, then `done`
+    $("conn").textContent = "mission over";
+  });
   src.onerror = () => {
-    if (probe.done) return;
+    if (ending) return;
     // the collector is gone (the mission ended) or the network hiccuped: try again from where we are
     src.close();
     $("conn").textContent = "reconnecting…";
@@ -239,7 +256,7 @@ async function replay() {
       if (T >= end) { clearInterval(timer); timer = null; $("play").textContent = "play"; }
     }, 100);
   });
-  probe.done = true;
+  ending = panelsDirty = true;
 }
 
 async function main() {

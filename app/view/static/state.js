@@ -7,7 +7,7 @@ export function newState(init) {
     init, t: 0,
     robots: init.starts.map((p, i) => ({
       id: i, x: p[0], y: p[1], b: null, s: "starting", v: -1, ti: 0, steps: 0, targets: [], tasksV: -1,
-      charges: 0, returns: 0, rescued: [], heard: false, w: null,
+      charges: 0, rescued: [], heard: false, w: null,
     })),
     rescued: new Set(), refused: new Map(), givenUp: new Map(),
     plans: [], known: new Uint8Array(w * h), // 0 unknown, 1 free, 2 obstacle: the AP's knowledge map
@@ -36,7 +36,6 @@ export function apply(st, rec) {
         st.refused.set(rec.target, `robot ${rec.r}: ${rec.reason.replace(/_/g, " ")}`);
       }
       if (r && rec.kind === "charged") r.charges += 1;
-      if (r && rec.kind === "arrived" && rec.target >= n) r.returns += 1;
       st.events.push(rec);
       if (st.events.length > KEEP_EVENTS) st.events.shift();
       break;
