@@ -17,6 +17,7 @@ from pathlib import Path
 from app.launcher import collect_mission, run_mission
 from app.report import load_report, print_report
 from app.roles import ROLES, RoleSpec
+from app.topology import DEFAULT_TOPOLOGY, TOPOLOGIES, edge_dial
 from app.view.server import DEFAULT_PORT as DEFAULT_VIEW_PORT
 from app.view.server import replay
 from common.config import MissionConfig, config_from_json, load_config
@@ -99,10 +100,33 @@ def mission_config(args: argparse.Namespace) -> MissionConfig:
     return load_config(path, overrides)
 
 
-def role_options(args: argparse.Namespace, cfg: MissionConfig) -> ZenohOptions:
-    """Zenoh options: CLI flags first, then the mission config's [zenoh] table."""
+def edge_options(role: str, pid: int, aps: int, pattern: str) -> tuple[str, list[str], list[str]]:
+    """(mode, listen, connect) of process (`role`, `pid`) in the edge topology (app.topology), AP `a`'s router
+    at `pattern` with ``{}`` replaced by `a`, e.g. ``tcp/ap-{}:7447``: an AP hosts a router listening on that
+    port on every address and dials the APs below it; any other role dials its APs in `edge_dial` order."""
+    if pattern.count("{}") != 1 or ":" not in pattern.rsplit("{}", 1)[1]:
+        raise ConfigError(f"--edge {pattern!r}: expected an endpoint with {{}} for the AP id and a port, "
+                          "e.g. tcp/ap-{}:7447")
+    connect = [pattern.replace("{}", str(a)) for a in edge_dial(role, pid, aps)]
+    if role != "ap":
+        return "client", [], connect
+    proto = pattern.split("/", 1)[0]
+    port = pattern.rsplit(":", 1)[1]
+    return "router", [f"{proto}/0.0.0.0:{port}"], connect
+
+
+def role_options(args: argparse.Namespace, cfg: MissionConfig, role: str = "", pid: int = 0) -> ZenohOptions:
+    """Zenoh options: CLI flags first (`--edge` stands for the edge topology's mode, listen and connect), then
+    the mission config's [zenoh] table."""
+    if getattr(args, "edge", None):
+        if args.connect or args.mode:
+            raise ConfigError("--edge sets the mode and the endpoints to dial: drop --connect and --mode")
+        args.mode, listen, args.connect = edge_options(role, pid, cfg.aps, args.edge)
+        args.listen = args.listen or listen or None
     opts = options_from_args(args)
-    if not args.connect:
+    # A router (an AP of the edge topology) dials only the routers named on its command line (none: it waits
+    # to be dialled); the mission's default endpoint is for clients.
+    if not args.connect and opts.mode != "router":
         opts.connect = list(cfg.zenoh.connect)
     if not args.listen:
         opts.listen = list(cfg.zenoh.listen)
@@ -139,8 +163,8 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 def _run_role(args: argparse.Namespace, spec: RoleSpec) -> int:
     cfg = mission_config(args)
-    opts = role_options(args, cfg)
     pid = args.id if spec.has_id else 0
+    opts = role_options(args, cfg, spec.name, pid)
     spec.process.check_id(cfg, pid)  # a wrong id is a config error, before any session is opened
     return spec.process(cfg, pid, ZenohBus(cfg, spec.name, pid, opts)).run()
 
@@ -148,15 +172,16 @@ def _run_role(args: argparse.Namespace, spec: RoleSpec) -> int:
 def cmd_up(args: argparse.Namespace) -> int:
     cfg = mission_config(args)
     report = run_mission(cfg, run_dir=Path(args.run_dir) if args.run_dir else None, live=not args.no_live,
-                         netns=args.netns, port=args.port, view=not args.no_view, view_port=args.view_port)
+                         netns=args.netns, port=args.port, topology=args.topology, view=not args.no_view,
+                         view_port=args.view_port)
     return 0 if report["mission"]["completed"] else 1
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
     cfg = mission_config(args)
-    endpoint = (args.connect or cfg.zenoh.connect)[0]
-    report = collect_mission(cfg, endpoint, run_dir=Path(args.run_dir) if args.run_dir else None,
-                             live=not args.no_live, view=not args.no_view, view_port=args.view_port)
+    report = collect_mission(cfg, list(args.connect or cfg.zenoh.connect),
+                             run_dir=Path(args.run_dir) if args.run_dir else None, live=not args.no_live,
+                             view=not args.no_view, view_port=args.view_port)
     return 0 if report["mission"]["completed"] else 1
 
 
@@ -209,13 +234,20 @@ def build_parser(roles: tuple[RoleSpec, ...] = ROLES) -> argparse.ArgumentParser
             p.add_argument("--id", type=int, required=True, help=f"{spec.name} id (0-based)")
         add_mission_arguments(p)
         add_zenoh_arguments(p)
+        p.add_argument("--edge", metavar="PATTERN",
+                       help="the edge topology by its rule: AP I's router at PATTERN with {} = I (e.g. "
+                            "tcp/ap-{}:7447); an AP hosts its router there, other roles dial their APs in order")
         p.set_defaults(func=lambda a, s=spec: _run_role(a, s))
 
-    p = sub.add_parser("up", help="run a whole mission: a router and every role as separate processes")
+    p = sub.add_parser("up", help="run a whole mission: every role (and its routers) as separate processes")
     add_mission_arguments(p)
     p.add_argument("--mission", metavar="ID", help="mission id")
     p.add_argument("--run-dir", metavar="DIR", help="run folder (default runs/<time>-<mission>)")
-    p.add_argument("--port", type=int, default=0, help="router port (default: a free one)")
+    p.add_argument("--topology", choices=TOPOLOGIES, default=DEFAULT_TOPOLOGY,
+                   help="edge (default): a Zenoh router in every AP, robots on their AP's router, the APs' routers "
+                        "peered; star: one central router, every role its client")
+    p.add_argument("--port", type=int, default=0,
+                   help="router port (edge: AP 0's, AP I listens on PORT+I; default: free ones; --netns: 7447)")
     p.add_argument("--no-live", action="store_true", help="no live status table (plain log lines)")
     p.add_argument("--netns", action="store_true",
                    help="put every role in its own network namespace, links shaped by tc tbf (root)")
@@ -226,7 +258,9 @@ def build_parser(roles: tuple[RoleSpec, ...] = ROLES) -> argparse.ArgumentParser
                                        "gather every role's counters into a run folder")
     add_mission_arguments(p)
     p.add_argument("--mission", metavar="ID", help="mission id")
-    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="the router (default from the config)")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="a router, or an AP's router in the edge topology (repeatable: the first that answers; "
+                        "default from the config)")
     p.add_argument("--run-dir", metavar="DIR", help="run folder (default runs/<time>-<mission>)")
     p.add_argument("--no-live", action="store_true", help="no live status table")
     add_view_arguments(p)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import statistics
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -86,7 +87,8 @@ def build_report(cfg: MissionConfig, world: World, metrics: dict[tuple[str, int]
         m = metrics.get((p["role"], p["id"]))
         processes.append({"role": p["role"], "id": p["id"], "pid": m["pid"] if m else p["pid"],
                           "host": m["host"] if m else p.get("host", "localhost"), "reported": m is not None,
-                          "exit_code": p.get("exit_code")})
+                          "exit_code": p.get("exit_code"), "cpu_s": m.get("cpu_s") if m else None,
+                          "max_rss_mb": m.get("max_rss_mb") if m else None})
     bytes_section = merge([m["bytes"] for m in metrics.values()])
     plans = merged_plans(aps)
     first_plan = plans[0] if plans else {}
@@ -126,11 +128,31 @@ def build_report(cfg: MissionConfig, world: World, metrics: dict[tuple[str, int]
         "paths": path_quality(world, robots),
         "robots": [{"id": int(m["id"]), **{k: v for k, v in m["counters"].items() if k != "legs"}} for m in robots],
     }
+    report["timing"] = dispatch_timing(aps, robots)
     report["joint"] = joint_summary(lead_c.get("joint"), robots)
     report["mission"].update(mission_outcome(world, lead_c, robots, rescued_truth, allocation))
     if extra:
         report.update(extra)
     return report
+
+
+def dispatch_timing(aps: list[Mapping[str, Any]], robots: list[Mapping[str, Any]]) -> dict[str, Any]:
+    """Per robot, seconds from the first tasks message any AP sent it to its first move (both on
+    time.monotonic(), one clock for every process of a host); their median and max."""
+    dispatched: dict[str, float] = {}
+    for ap in aps:
+        for rid, t in ap["counters"].get("first_dispatch_mono", {}).items():
+            dispatched[rid] = min(float(t), dispatched.get(rid, float("inf")))
+    per_robot = {}
+    for m in robots:
+        moved, rid = m["counters"].get("first_move_mono"), str(m["id"])
+        if moved is not None and rid in dispatched:
+            per_robot[rid] = round(float(moved) - dispatched[rid], 4)
+    values = sorted(per_robot.values())
+    return {"dispatch_to_first_move_s": per_robot,
+            "median_dispatch_to_first_move_s": statistics.median(values) if values else None,
+            "max_dispatch_to_first_move_s": values[-1] if values else None,
+            "first_dispatch_mono": min(dispatched.values()) if dispatched else None}
 
 
 def merged_plans(aps: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -337,6 +359,9 @@ def print_report(report: dict[str, Any]) -> None:
     if ms.get("victims_missed"):
         for v, why in ms["victims_missed"].items():
             console.print(f"  victim {v} not rescued: {why}")
+    for f in report.get("failover") or []:
+        moved = ", ".join(f"{m['role']} {m['id']} {m['reconnected_s']:.3f}s" for m in f["failed_over"])
+        console.print(f"  {f['fault']} at t={f['t']}s: failed over to another router: {moved or 'none'}")
     al, pa = report["allocation"], report["paths"]
     t = Table(title="allocation and paths")
     for col in ("allocator", "travel walked", "travel estimated", "tasks per robot", "pathfinder", "legs ok",
@@ -390,3 +415,37 @@ def print_report(report: dict[str, Any]) -> None:
                       str(m["lost"]), ", ".join(f"{k} {v}" for k, v in m["filled"].items() if v) or "-",
                       f"{rmse:.2e}" if isinstance(rmse, float) else "-")
         console.print(t)
+
+
+def failover_section(metrics: Mapping[tuple[str, int], Mapping[str, Any]], faults: list[dict[str, Any]],
+                     launcher_routers: list[dict[str, Any]] | None = None) -> list[dict[str, Any]]:
+    """Per `kill` fault: every process whose session moved to routers it had not had before (a client of the
+    killed AP's router failing over to another AP's), and how long after the kill it had one again.
+
+    Uses each process's `routers` history (`ZenohBus.router_history`: time.monotonic(), one clock for every
+    process of a host, polled every `ROUTER_POLL_S`) and the fault's `t_mono`."""
+    histories = {key: list(m.get("routers", [])) for key, m in metrics.items()}
+    if launcher_routers is not None:
+        histories[("launcher", 0)] = list(launcher_routers)
+    out = []
+    for f in faults:
+        if "t_mono" not in f or not str(f.get("fault", "")).startswith("kill"):
+            continue
+        t0 = float(f["t_mono"])
+        moved = []
+        for (role, rid), hist in sorted(histories.items()):
+            before = [h for h in hist if h["t_mono"] <= t0]
+            if not before or not before[-1]["routers"]:
+                continue
+            prev = set(before[-1]["routers"])
+            back = next((h for h in hist if h["t_mono"] > t0 and h["routers"] and prev.isdisjoint(h["routers"])),
+                        None)
+            if back is not None:
+                moved.append({"role": role, "id": rid, "from": sorted(prev), "to": back["routers"],
+                              "reconnected_s": round(back["t_mono"] - t0, 3)})
+        times = [m["reconnected_s"] for m in moved]
+        out.append({"fault": f["fault"], "t": f.get("t"), "failed_over": moved,
+                    "max_reconnected_s": max(times) if times else None,
+                    "median_reconnected_s": sorted(times)[len(times) // 2] if times else None})
+    return out
+
