@@ -18,8 +18,7 @@ from app.launcher import collect_mission, run_mission
 from app.report import load_report, print_report
 from app.roles import ROLES, RoleSpec
 from app.topology import DEFAULT_TOPOLOGY, TOPOLOGIES, edge_dial
-from app.view.server import DEFAULT_PORT as DEFAULT_VIEW_PORT
-from app.view.server import replay
+from app.view import DEFAULT_PORT as DEFAULT_VIEW_PORT
 from common.config import MissionConfig, config_from_json, load_config
 from common.errors import BjotError, ConfigError
 from common.names import ALLOCATORS, MAP_KINDS, PATHFINDERS
@@ -186,6 +185,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
+    from app.view.server import replay  # the web server is loaded by the commands that serve a page only
+
     replay(Path(args.run_dir), args.port)
     return 0
 

@@ -28,7 +28,6 @@ from app import netns
 from app.report import build_report, failover_section, print_report, write_run_outputs
 from app.roles import mission_roles, node_name, role_spec
 from app.topology import DEFAULT_TOPOLOGY, Topology, check_topology, edge_dial, servers
-from app.view.server import serve_live, view_socket
 from app.view.timeline import Timeline, view_keys
 from common import wire
 from common.config import MissionConfig, save_config
@@ -525,6 +524,8 @@ def run_mission(cfg: MissionConfig, run_dir: Path | None = None, live: bool = Tr
     """Run one whole mission; returns the report (also written to RUN_DIR/report.json).
 
     `view`: serve the live page (app/view) on `view_port` (None: 8765, or any free port if that is taken)."""
+    from app.view.server import serve_live, view_socket  # not at the top: every role process imports this module
+
     sock = view_socket("127.0.0.1", view_port) if view else None  # a port in use fails before anything starts
     if netns:
         # It runs the same `prepare_run`; port 0 (any free port) becomes its default there.
@@ -563,6 +564,8 @@ def run_mission_netns(cfg: MissionConfig, run_dir: Path | None = None, live: boo
     # what the children read: the same mission with the kernel-enforced bandwidths zeroed in their emulator
     child_config = run_dir / "config.netns-children.json"
     child_config.write_text(plan.child_config.model_dump_json(indent=2))
+
+    from app.view.server import serve_live  # not at the top: every role process imports this module
 
     with netns.run_in_netns(plan.nodes, home=plan.home) as net:
         spawn = _netns_spawn(net, topo, cfg.aps, port, child_config)
@@ -617,6 +620,8 @@ def collect_mission(cfg: MissionConfig, endpoints: list[str], run_dir: Path | No
                     quiet: bool = False, view: bool = False, view_port: int | None = None) -> dict[str, Any]:
     """`bjot collect`: follow a mission started elsewhere until it completes (or times out), stop every
     role, gather their counters and write the run folder, as `bjot up` does for its own children."""
+    from app.view.server import serve_live, view_socket  # not at the top: every role process imports this module
+
     sock = view_socket("127.0.0.1", view_port) if view else None
     run_dir = (run_dir or default_run_dir(cfg)).resolve()
     run_dir.mkdir(parents=True, exist_ok=True)

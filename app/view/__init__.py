@@ -8,4 +8,8 @@
 The view only listens: no role sends anything for it (docs/view.md).
 """
 
-__all__: list[str] = []
+__all__ = ["DEFAULT_PORT"]
+
+#: The page's port when none is asked for (a free one when another program has it). Here, not in `server`, so
+#: that the CLI names it without importing the server: every role process imports the CLI, none serves a page.
+DEFAULT_PORT = 8765

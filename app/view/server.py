@@ -28,13 +28,13 @@ from starlette.responses import FileResponse, JSONResponse, PlainTextResponse, R
 from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 
+from app.view import DEFAULT_PORT
 from app.view.timeline import FORMAT, TIMELINE_FILE, RecordLog, load_log
 from common.errors import BjotError
 
 log = logging.getLogger("bjot.view")
 
 STATIC = Path(__file__).resolve().parent / "static"
-DEFAULT_PORT = 8765
 BATCH = 500  # records per server-sent event: a client catching up gets the past in few messages
 PING_S = 15.0
 

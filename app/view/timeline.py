@@ -21,7 +21,6 @@ from typing import Any
 
 import numpy as np
 
-from app.view.mcap_log import MCAP_FILE, write_mcap
 from common import wire
 from common.config import MissionConfig
 from common.keys import Keys
@@ -361,6 +360,8 @@ class Timeline:
             self._file = None
         self.log.close()
         if report is not None:
+            from app.view.mcap_log import MCAP_FILE, write_mcap  # at the end only: roles never load mcap
+
             write_mcap(self.path.parent / MCAP_FILE, parse_records(self.log.since(0, len(self.log))))
 
 
