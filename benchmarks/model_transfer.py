@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import queue
 import socket
 import statistics
@@ -42,6 +43,34 @@ from common.transport import ZenohBus
 from common.zenoh_cli import ZenohOptions, open_session
 from edge.model_receiver import ModelReceiver
 from robot.model_upload import ModelUploader
+
+
+def thread_cpu_ns(pid: int | None = None) -> dict[str, int]:
+    """CPU time (ns, from /proc/<pid>/task/*/schedstat) of a process's threads, by group: `main` (the
+    thread that runs the role loop or the send loop), `py` (other Python threads: Zenoh callback threads
+    run subscriber callbacks), `zenoh` (Zenoh's Rust runtime threads: rx, tx, net, app, acc; in the robot's
+    process of this benchmark, the router's too). Empty where /proc has no schedstat."""
+    pid = os.getpid() if pid is None else pid
+    out = {"main": 0, "py": 0, "zenoh": 0}
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return {}
+    for tid in tids:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/schedstat") as f:
+                ns = int(f.read().split()[0])
+            with open(f"/proc/{pid}/task/{tid}/comm") as f:
+                comm = f.read().strip()
+        except (OSError, ValueError, IndexError):
+            continue  # a thread that ended meanwhile
+        group = "main" if int(tid) == pid else "py" if comm.startswith("python") else "zenoh"
+        out[group] += ns
+    return out
+
+
+def _cpu_delta(after: dict[str, int], before: dict[str, int], prefix: str) -> dict[str, int]:
+    return {f"{prefix}.{k}": after[k] - before.get(k, 0) for k in after}
 
 
 def _free_port() -> int:
@@ -234,8 +263,9 @@ def chunk_transport(endpoint: str, chunk_bytes: int, n_weights: int, repeats: in
 
 def ap_sink(endpoint: str, mission: str, chunk_bytes: int) -> int:
     """The AP side in a child process (robots and APs are separate processes in bjot): reads commands on
-    stdin, prints JSON events. `{"model": V}` arms for model version V, `{"raw": N, "root": R}` for N raw
-    messages under R/; each reports `{"done": monotonic time}` (one clock for every process of a host)."""
+    stdin, prints JSON events. `{"model": V}` arms for model version V, `{"raw": N}` for N raw messages under
+    <root>/raw/; each answers `{"event": "armed", "cpu": ...}` and reports `{"done": monotonic time, "cpu": ...}`
+    (one clock for every process of a host; cpu: `thread_cpu_ns` of this process)."""
     cfg = load_config(overrides=[f"mission='{mission}'", "robots=1", "links.wireless.enabled=false",
                                  "model.codec='fp32'", f"model.chunk_bytes={chunk_bytes}"])
     bus = ZenohBus(cfg, "ap", 0, ZenohOptions(connect=[endpoint]))
@@ -247,7 +277,7 @@ def ap_sink(endpoint: str, mission: str, chunk_bytes: int) -> int:
         sample.payload.to_bytes()  # a receiver needs the bytes at least
         raw_count[0] += 1
         if raw_count[0] == raw_count[1]:
-            print(json.dumps({"done": time.monotonic()}), flush=True)
+            print(json.dumps({"done": time.monotonic(), "cpu": thread_cpu_ns()}), flush=True)
 
     raw_sub = bus.session.declare_subscriber(f"{bus.keys.root}/raw/**", on_raw)
     heard = threading.Event()
@@ -266,7 +296,7 @@ def ap_sink(endpoint: str, mission: str, chunk_bytes: int) -> int:
                 want[0] = int(cmd["model"])
             elif "raw" in cmd:
                 raw_count[:] = [0, int(cmd["raw"])]
-            print(json.dumps({"event": "armed"}), flush=True)
+            print(json.dumps({"event": "armed", "cpu": thread_cpu_ns()}), flush=True)
         stop.set()
 
     threading.Thread(target=commands, daemon=True).start()
@@ -278,12 +308,11 @@ def ap_sink(endpoint: str, mission: str, chunk_bytes: int) -> int:
         rx.handle(item)
         v = want[0]
         if v is not None and rx.is_complete(0, v):
-            print(json.dumps({"done": time.monotonic()}), flush=True)
+            print(json.dumps({"done": time.monotonic(), "cpu": thread_cpu_ns()}), flush=True)
             want[0] = None
             rx.poll()
             rx.models.clear()
     raw_sub.undeclare()
-    rx.close()
     bus.close()
     return 0
 
@@ -301,12 +330,15 @@ class _Child:
             raise RuntimeError("the AP process ended early")
         return json.loads(line)
 
-    def send(self, cmd: dict[str, Any]) -> None:
+    def send(self, cmd: dict[str, Any]) -> dict[str, int]:
+        """Arm the AP; returns its CPU snapshot at arming."""
         assert self.proc.stdin is not None
         self.proc.stdin.write(json.dumps(cmd) + "\n")
         self.proc.stdin.flush()
-        if self.read().get("event") != "armed":
+        event = self.read()
+        if event.get("event") != "armed":
             raise RuntimeError("the AP process did not arm")
+        return event["cpu"]
 
     def close(self) -> None:
         if self.proc.stdin is not None:
@@ -318,14 +350,27 @@ class _Child:
             self.proc.wait()
 
 
+def _cpu_us_per_message(samples: list[dict[str, int]], n: int) -> dict[str, float]:
+    """Median over repeats of each group's CPU time, in microseconds per message."""
+    keys = sorted({k for s in samples for k in s})
+    out = {k: round(statistics.median(s.get(k, 0) for s in samples) / n / 1e3, 2) for k in keys}
+    out["total"] = round(statistics.median(sum(s.values()) for s in samples) / n / 1e3, 2)
+    return out
+
+
 def chunk_transport_processes(endpoint: str, chunk_bytes: int, n_weights: int, repeats: int) -> dict[str, Any]:
-    """As `chunk_transport`, with the AP in its own process (the raw subscriber there too)."""
+    """As `chunk_transport`, with the AP in its own process (the raw subscriber there too), and the CPU time
+    each process's threads spent per message (`thread_cpu_ns`), for both paths. Each repeat runs both paths
+    back to back, in alternating order, so that both see the same machine load."""
     mission = f"x{uuid.uuid4().hex[:8]}"
     cfg = load_config(overrides=[f"mission='{mission}'", "robots=1", "links.wireless.enabled=false",
                                  "model.codec='fp32'", f"model.chunk_bytes={chunk_bytes}"])
     robot = ZenohBus(cfg, "robot", 0, ZenohOptions(connect=[endpoint]))
     child = _Child(endpoint, mission, chunk_bytes)
-    ours, raw = [], []
+    ours: list[float] = []
+    raw: list[float] = []
+    ours_cpu: list[dict[str, int]] = []
+    raw_cpu: list[dict[str, int]] = []
     try:
         if child.read().get("event") != "ready":
             raise RuntimeError("the AP process did not start")
@@ -345,34 +390,62 @@ def chunk_transport_processes(endpoint: str, chunk_bytes: int, n_weights: int, r
         tensors = {"w": rng.normal(0, 0.1, n_weights).astype(np.float32)}
         up = ModelUploader(robot, 0, cfg.model)
         sizes: list[int] = []
+        payloads: list[bytes] = []
         put = robot.session.put
         block = zenoh.CongestionControl.BLOCK
-        for version in range(1, repeats + 1):
-            child.send({"model": version})
+
+        def run_ours(version: int) -> None:
+            nonlocal sizes, payloads
+            c_ap = child.send({"model": version})
+            c_robot = thread_cpu_ns()
             t0 = time.monotonic()
             summary = up.upload(tensors, version)
-            ours.append(child.read()["done"] - (t0 + summary["encode_s"]))
+            done = child.read()
+            c_robot_end = thread_cpu_ns()
+            ours.append(done["done"] - (t0 + summary["encode_s"]))
+            cpu = _cpu_delta(c_robot_end, c_robot, "robot") | _cpu_delta(done["cpu"], c_ap, "ap")
+            cpu["robot.main"] -= int(summary["encode_cpu_s"] * 1e9)  # encoding is not transport
+            ours_cpu.append(cpu)
             if not sizes:
+                # the same message sizes as the upload: the manifest, then each chunk
                 per = summary["wire_bytes"] - summary["manifest_bytes"]
                 sizes = [summary["manifest_bytes"]] + [per // summary["chunks"]] * summary["chunks"]
                 payloads = [bytes(n) for n in sizes]
+
+        def run_raw(version: int) -> None:
             keys = [f"{robot.keys.root}/raw/{version}/{i}" for i in range(len(sizes))]
-            child.send({"raw": len(sizes)})
+            c_ap = child.send({"raw": len(sizes)})
+            c_robot = thread_cpu_ns()
             t0 = time.monotonic()
             for k, payload in zip(keys, payloads, strict=True):
                 put(k, payload, congestion_control=block)
-            raw.append(child.read()["done"] - t0)
+            done = child.read()
+            c_robot_end = thread_cpu_ns()
+            raw.append(done["done"] - t0)
+            raw_cpu.append(_cpu_delta(c_robot_end, c_robot, "robot") | _cpu_delta(done["cpu"], c_ap, "ap"))
+
+        for version in range(1, repeats + 1):
+            if version % 2 or not sizes:
+                run_ours(version)
+                run_raw(version)
+            else:
+                run_raw(version)
+                run_ours(version)
         up.close()
     finally:
         child.close()
         robot.close()
     ours_s, raw_s = statistics.median(ours), statistics.median(raw)
     total = sum(sizes)
+    ratios = [r / o for o, r in zip(ours, raw, strict=True)]
     return {
-        "chunk_bytes": chunk_bytes, "messages": len(sizes), "bytes": total,
+        "chunk_bytes": chunk_bytes, "messages": len(sizes), "bytes": total, "repeats": repeats,
         "ours_MBps": round(total / ours_s / 1e6, 2), "raw_MBps": round(total / raw_s / 1e6, 2),
         "ours_us_per_chunk": round(ours_s / len(sizes) * 1e6, 2), "raw_us_per_put": round(raw_s / len(sizes) * 1e6, 2),
         "ratio": round(raw_s / ours_s, 4),
+        "ratio_per_repeat": [round(r, 3) for r in ratios],
+        "ours_cpu_us_per_message": _cpu_us_per_message(ours_cpu, len(sizes)),
+        "raw_cpu_us_per_message": _cpu_us_per_message(raw_cpu, len(sizes)),
     }
 
 

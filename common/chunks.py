@@ -174,6 +174,57 @@ def chunk_finite(manifest: ModelManifest, index: int, payload: bytes) -> bool:
     return weights_finite(manifest, chunk_weights(manifest, index, payload), chunk_weight_range(manifest, index)[0])
 
 
+ChunkValueCheck = Callable[[int, bytes], bool]
+
+
+def _f32_finite(manifest: ModelManifest, index: int, payload: bytes) -> bool:
+    # A float32 is inf or NaN only when its exponent is all ones, so its top byte (little-endian: sign and
+    # the exponent's 7 high bits) is 0x7F or 0xFF. Two memchr scans clear almost every chunk; one that has
+    # such a byte (|weight| >= 2**127, or damage) gets the exact check.
+    top = payload[3::4]
+    return (b"\x7f" not in top and b"\xff" not in top) or chunk_finite(manifest, index, payload)
+
+
+def _f16_finite(manifest: ModelManifest, index: int, payload: bytes) -> bool:
+    # A finite fp16 stays finite as float32 and as every tensor dtype (float16, 32, 64).
+    return bool(np.isfinite(np.frombuffer(payload, dtype=_WIRE_DTYPE[Codec.fp16])).all())
+
+
+def _always_finite(manifest: ModelManifest, index: int, payload: bytes) -> bool:
+    return True
+
+
+def chunk_value_check(manifest: ModelManifest) -> ChunkValueCheck:
+    """`check(index, payload)`, the same answer as `chunk_finite(manifest, index, payload)` for a data chunk of
+    the right length, worked out once per manifest so that the receiver's per-chunk cost stays small (a chunk
+    of 1 KiB is checked in well under a microsecond instead of ~9 µs of numpy calls):
+
+    - fp32 with no float16 tensor: a scan of the payload's exponent bytes;
+    - fp16: one isfinite (a finite fp16 is finite in every tensor dtype);
+    - int8 where every tensor's largest possible weight, 128 x scale, is finite as float32 (and at most
+      65,504 for a float16 tensor): always finite, whatever the payload;
+    - anything else: `chunk_finite` itself."""
+    dtypes = {t.dtype for t in manifest.tensors}
+    if manifest.codec == Codec.fp32 and "float16" not in dtypes:
+        check = _f32_finite
+    elif manifest.codec == Codec.fp16:
+        check = _f16_finite
+    elif manifest.codec == Codec.int8 and _int8_always_finite(manifest):
+        check = _always_finite
+    else:
+        check = chunk_finite
+    return lambda index, payload: check(manifest, index, payload)
+
+
+def _int8_always_finite(manifest: ModelManifest) -> bool:
+    with np.errstate(over="ignore"):
+        peaks = np.float32(128) * manifest.scales.astype(np.float32)  # |int8| <= 128; the product is monotone
+    for t, peak in zip(manifest.tensors, peaks, strict=True):
+        if not np.isfinite(peak) or (t.dtype == "float16" and peak > _FP16_MAX):
+            return False
+    return True
+
+
 def _quantise(tensors: Mapping[str, np.ndarray], codec: Codec) -> tuple[list[TensorSpec], np.ndarray, bytes]:
     specs, scales, parts = [], [], []
     for name, value in tensors.items():
@@ -292,6 +343,7 @@ class ModelAssembler:
         self._buffer: dict[int, ModelChunk] = {}
         self._buffered_bytes = 0
         self._max_buffered_bytes = max_buffered_bytes
+        self._value_ok: ChunkValueCheck | None = None
         if manifest is not None:
             self.add_manifest(manifest)
 
@@ -316,6 +368,7 @@ class ModelAssembler:
         if self.manifest is not None:
             return self._count(ChunkOutcome.duplicate if manifest == self.manifest else ChunkOutcome.conflict)
         self.manifest = manifest
+        self._value_ok = chunk_value_check(manifest)
         self.counts["manifest"] += 1
         buffered, self._buffer, self._buffered_bytes = self._buffer, {}, 0
         for chunk in buffered.values():
@@ -346,7 +399,7 @@ class ModelAssembler:
             return self._count(ChunkOutcome.out_of_range)
         if len(chunk.payload) != chunk_byte_length(m, index):
             return self._count(ChunkOutcome.bad_length)
-        if not chunk.is_parity and not chunk_finite(m, index, chunk.payload):
+        if not chunk.is_parity and not self._value_ok(index, chunk.payload):  # type: ignore[misc]  # set with m
             # A forgery or a buggy sender (the CRC only catches accidents): a held copy is kept, the index is
             # otherwise still missing and is retransmitted or rebuilt like a lost one.
             return self._count(ChunkOutcome.bad_value)

@@ -165,6 +165,8 @@ class _Int(_Kind):
         return v
 
     def wire(self, v: Any, name: str, prior: dict[str, Any]) -> int:
+        if type(v) is int and self.lo <= v <= self.hi:  # the common case in one test (decoded per model chunk)
+            return v
         if type(v) is not int:
             raise _fail(name, f"expected a msgpack int, got {type(v).__name__}")
         return self.py(v, name)
@@ -246,6 +248,8 @@ class _Bytes(_Kind):
         return v
 
     def wire(self, v: Any, name: str, prior: dict[str, Any]) -> bytes:
+        if type(v) is bytes and self.min_len <= len(v) <= self.max_len:  # the common case in one test
+            return v
         if type(v) is not bytes:
             raise _fail(name, f"expected msgpack bin, got {type(v).__name__}")
         return self.py(v, name)
@@ -528,6 +532,7 @@ POINTS = _Array("uint16", cols=2)
 
 
 _FIELD_NAMES: dict[type, tuple[str, ...]] = {}
+_DECODE_PLAN: dict[type, tuple[tuple[str, _Kind, str], ...]] = {}
 
 
 def _field_names(cls: type) -> tuple[str, ...]:
@@ -536,6 +541,15 @@ def _field_names(cls: type) -> tuple[str, ...]:
     if names is None:
         names = _FIELD_NAMES[cls] = tuple(f.name for f in fields(cls))
     return names
+
+
+def _decode_plan(cls: type[Message]) -> tuple[tuple[str, _Kind, str], ...]:
+    """(field name, kind, name for errors) per field, built once per class: decoding runs per model chunk."""
+    plan = _DECODE_PLAN.get(cls)
+    if plan is None:
+        plan = _DECODE_PLAN[cls] = tuple(
+            (f, kind, f"{cls.TYPE_NAME}.{f}") for f, kind in zip(_field_names(cls), cls._KINDS, strict=True))
+    return plan
 
 
 @dataclass(frozen=True, eq=False)
@@ -965,16 +979,41 @@ def _decode_fields(obj: Any, expected: type[Message] | None) -> Message:
     raw = obj[2:]
     if len(raw) != len(cls._KINDS):
         raise WireError(f"{cls.TYPE_NAME}: {len(raw)} fields, expected {len(cls._KINDS)}")
+    if cls is ModelChunk:
+        chunk = _decode_chunk_fast(raw)
+        if chunk is not None:
+            return chunk
     prior: dict[str, Any] = {}
-    for fname, kind, value in zip(_field_names(cls), cls._KINDS, raw, strict=True):
-        prior[fname] = kind.wire(value, f"{cls.TYPE_NAME}.{fname}", prior)
+    for (fname, kind, label), value in zip(_decode_plan(cls), raw, strict=True):
+        prior[fname] = kind.wire(value, label, prior)
     # Every kind's wire() already returns what its py() would (checked strictly), so the message is built
-    # without the constructor's second pass over the fields; the cross-field check still runs.
+    # without the constructor's second pass over the fields (the frozen dataclass's __dict__ is filled in one
+    # call); the cross-field check still runs.
     msg = object.__new__(cls)
-    for fname, value in prior.items():
-        object.__setattr__(msg, fname, value)
+    msg.__dict__.update(prior)
     msg._check()
     return msg
+
+
+_RID, _VER, _INDEX, _, _CRC, _PAYLOAD = ModelChunk._KINDS
+
+
+def _decode_chunk_fast(raw: list[Any]) -> ModelChunk | None:
+    """A model chunk whose fields are all of the ordinary shape, checked in one expression against the limits of
+    ModelChunk's own kinds (the same tests their wire() make), or None: the generic per-field checks then run
+    and raise the precise WireError. The chunk is the message decoded thousands of times per model; this
+    halves its decoding time. The CRC check (`_check`) runs either way."""
+    rid, ver, index, parity, crc, payload = raw
+    if (type(rid) is int and _RID.lo <= rid <= _RID.hi and type(ver) is int and _VER.lo <= ver <= _VER.hi
+            and type(index) is int and _INDEX.lo <= index <= _INDEX.hi and type(parity) is bool
+            and type(crc) is int and _CRC.lo <= crc <= _CRC.hi
+            and type(payload) is bytes and _PAYLOAD.min_len <= len(payload) <= _PAYLOAD.max_len):
+        msg = object.__new__(ModelChunk)
+        msg.__dict__.update(robot_id=rid, model_version=ver, chunk_index=index, is_parity=parity, crc32=crc,
+                            payload=payload)
+        msg._check()
+        return msg
+    return None
 
 
 def message_type_name(msg: Message | type[Message]) -> str:

@@ -137,17 +137,18 @@ class ModelUploader:
         Returns once every message was handed to the link (the emulator queues them; with `wait`, once the
         link has delivered what it holds, up to `timeout` s). The summary: robot, version, codec, bytes (blob),
         wire_bytes (every message), manifest_bytes, chunks, parity_chunks, dropped (indices lost at
-        submit), manifest_dropped, encode_s, seconds (encoding included)."""
+        submit), manifest_dropped, encode_s, encode_cpu_s (this thread's CPU time for encoding), seconds
+        (encoding included)."""
         version = int(version)
         with self._lock:
             if self._store and version <= next(reversed(self._store)):
                 raise ValueError(f"robot {self.robot_id}: model version {version} is not above the last one sent "
                                  f"({next(reversed(self._store))}); the AP would take it as stale")
-        t0 = time.monotonic()
+        t0, cpu0 = time.monotonic(), time.thread_time()
         manifest, chunks = encode_model(tensors, self.cfg.codec, self.cfg.chunk_bytes, self.robot_id, version,
                                         self.cfg.fec_k, self.cfg.fec_m)
         entry = _Upload(manifest, wire.encode(manifest), chunks, [wire.encode(c) for c in chunks])
-        t_send = time.monotonic()
+        t_send, cpu_send = time.monotonic(), time.thread_time()
         with self._lock:
             # Stored before the first send: a repair query may come while the rest is still going out.
             self._store[version] = entry
@@ -174,6 +175,7 @@ class ModelUploader:
             "dropped": dropped,
             "manifest_dropped": not manifest_ok,
             "encode_s": round(t_send - t0, 6),
+            "encode_cpu_s": round(cpu_send - cpu0, 6),
             "seconds": round(time.monotonic() - t0, 6),
         }
         if drained is not None:
