@@ -69,6 +69,18 @@ class ByteMeter:
             if retransmit:
                 _add(entry["retransmitted"], nbytes)
 
+    def count_passed(self, link: str, msg_type: str, nbytes: int, *, retransmit: bool = False) -> None:
+        """A message was offered and delivered at once (a pass-through link): both counts under one lock."""
+        with self._lock:
+            entry = self._send_entry(link, msg_type)
+            offered, delivered = entry["offered"], entry["delivered"]
+            offered[0] += 1
+            offered[1] += nbytes
+            delivered[0] += 1
+            delivered[1] += nbytes
+            if retransmit:
+                _add(entry["retransmitted"], nbytes)
+
     def count_dropped(self, link: str, msg_type: str, nbytes: int, reason: str) -> None:
         """An offered message was dropped; `reason` is one of DROP_REASONS."""
         if reason not in DROP_REASONS:

@@ -498,6 +498,7 @@ class _Pending:
 
 
 _COUNTER_NAMES = ("offered", "accepted", "delivered", "loss", "outage", "queue", "closed", "error")
+_PASSED = ("offered", "accepted", "delivered")  # what one message through the pass-through path counts
 
 
 class LinkEmulator:
@@ -531,6 +532,7 @@ class LinkEmulator:
         self._closing = False
         self._stopped = False
         self._counts = {k: [0, 0] for k in _COUNTER_NAMES}
+        self._passed = [0, 0]  # messages, bytes that went through the pass-through path
         self._thread: threading.Thread | None = None
         if self.timed:
             self._thread = threading.Thread(target=self._run, name=f"netem-{name}", daemon=True)
@@ -553,18 +555,10 @@ class LinkEmulator:
         If a synchronous `deliver` raises, the error is counted (reason error) and re-raised.
         """
         nbytes = len(payload)
-        self.meter.count_offered(self.name, msg_type, nbytes, retransmit=retransmit)
         model = self._model
-        if model is None:  # pass-through: nothing can delay or drop it, so no decision to make
-            with self._cond:
-                self._count("offered", nbytes)
-                verdict = Verdict.CLOSED if self._closing else Verdict.ACCEPTED
-                self._count(verdict.value, nbytes)
-            if verdict is Verdict.CLOSED:
-                self.meter.count_dropped(self.name, msg_type, nbytes, "closed")
-            else:
-                self._deliver_now(payload, deliver, msg_type, nbytes, reraise=True)
-            return verdict
+        if model is None:
+            return self._pass(payload, deliver, msg_type, nbytes, retransmit)
+        self.meter.count_offered(self.name, msg_type, nbytes, retransmit=retransmit)
         with self._cond:
             self._count("offered", nbytes)
             if self._closing:
@@ -587,6 +581,38 @@ class LinkEmulator:
         if decision.release_at > self._clock():
             self._block_until(decision.release_at)
         return verdict
+
+    def _pass(
+        self, payload: bytes, deliver: Callable[[bytes], object], msg_type: str, nbytes: int, retransmit: bool
+    ) -> Verdict:
+        """A pass-through link: nothing can delay or drop the message, so there is no decision to make. It is
+        delivered in the caller's thread and counted after (offered, accepted, delivered under one lock of
+        each counter set): per message this path costs about a microsecond, the model chunks' send loop
+        runs it thousands of times per upload."""
+        # Read without the lock: a submit racing close() may deliver, as it may when it takes the lock first.
+        if self._closing:
+            self.meter.count_offered(self.name, msg_type, nbytes, retransmit=retransmit)
+            self.meter.count_dropped(self.name, msg_type, nbytes, "closed")
+            with self._cond:
+                self._count("offered", nbytes)
+                self._count("closed", nbytes)
+            return Verdict.CLOSED
+        try:
+            deliver(payload)
+        except Exception:
+            self.meter.count_offered(self.name, msg_type, nbytes, retransmit=retransmit)
+            self.meter.count_dropped(self.name, msg_type, nbytes, "error")
+            with self._cond:
+                self._count("offered", nbytes)
+                self._count("accepted", nbytes)
+                self._count("error", nbytes)
+            raise
+        self.meter.count_passed(self.name, msg_type, nbytes, retransmit=retransmit)
+        with self._cond:
+            passed = self._passed  # offered, accepted and delivered at once: added in by counters()
+            passed[0] += 1
+            passed[1] += nbytes
+        return Verdict.ACCEPTED
 
     def _deliver_now(
         self, payload: bytes, deliver: Callable[[bytes], object], msg_type: str, nbytes: int, reraise: bool
@@ -693,7 +719,9 @@ class LinkEmulator:
     def counters(self) -> dict[str, dict[str, int]]:
         """Messages and bytes per outcome: offered, accepted, delivered, loss, outage, queue, closed, error."""
         with self._cond:
-            return {k: {"messages": m, "bytes": b} for k, (m, b) in self._counts.items()}
+            pm, pb = self._passed
+            return {k: {"messages": m + pm * (k in _PASSED), "bytes": b + pb * (k in _PASSED)}
+                    for k, (m, b) in self._counts.items()}
 
     # ------------------------------------------------------------------ shutdown
 

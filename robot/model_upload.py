@@ -27,6 +27,7 @@ import time
 from collections import Counter, OrderedDict
 from collections.abc import Mapping
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -157,11 +158,16 @@ class ModelUploader:
             self.counters["uploads"] += 1
         manifest_ok = self._send(self.keys.model_manifest(self.robot_id, version), entry.manifest_bytes,
                                  "model_manifest") is Verdict.ACCEPTED
+        # The chunk loop runs thousands of times per model: the emulator and the put are looked up once.
+        submit = self.bus.emulator(self.link).submit
+        put = self.bus.session.put
+        chunk_key = self.keys.model_chunk
         dropped = []
         for chunk, data in zip(chunks, entry.encoded, strict=True):
-            key = self.keys.model_chunk(self.robot_id, version, chunk.chunk_index)
-            if self._send(key, data, "model_chunk") is not Verdict.ACCEPTED:
-                dropped.append(chunk.chunk_index)
+            index = chunk.chunk_index
+            deliver = partial(put, chunk_key(self.robot_id, version, index), congestion_control=_BLOCK)
+            if submit(data, deliver, "model_chunk") is not Verdict.ACCEPTED:
+                dropped.append(index)
         drained = self.wait_drained(timeout) if wait else None
         summary: dict[str, Any] = {
             "robot": self.robot_id,
