@@ -288,9 +288,12 @@ def ap_sink(endpoint: str, mission: str, chunk_bytes: int) -> int:
     print(json.dumps({"event": "heard"}), flush=True)
     want: list[int | None] = [None]
     stop = threading.Event()
+    idle = threading.Event()  # no model being finished: the next path measured has the machine to itself
+    idle.set()
 
     def commands() -> None:
         for line in sys.stdin:
+            idle.wait(60)
             cmd = json.loads(line)
             if "model" in cmd:
                 want[0] = int(cmd["model"])
@@ -308,10 +311,16 @@ def ap_sink(endpoint: str, mission: str, chunk_bytes: int) -> int:
         rx.handle(item)
         v = want[0]
         if v is not None and rx.is_complete(0, v):
-            print(json.dumps({"done": time.monotonic(), "cpu": thread_cpu_ns()}), flush=True)
+            idle.clear()
+            done = time.monotonic()
+            cpu = thread_cpu_ns()
             want[0] = None
-            rx.poll()
+            finished = rx.poll()  # reassembly: the blob joined, its hash checked, the weights decoded
+            if not finished or not finished[0].exact:
+                raise RuntimeError(f"model v{v} was not rebuilt exactly: {rx.failures}")
+            print(json.dumps({"done": done, "cpu": cpu, "finish_s": time.monotonic() - done}), flush=True)
             rx.models.clear()
+            idle.set()
     raw_sub.undeclare()
     bus.close()
     return 0
@@ -371,6 +380,7 @@ def chunk_transport_processes(endpoint: str, chunk_bytes: int, n_weights: int, r
     raw: list[float] = []
     ours_cpu: list[dict[str, int]] = []
     raw_cpu: list[dict[str, int]] = []
+    finish: list[float] = []
     try:
         if child.read().get("event") != "ready":
             raise RuntimeError("the AP process did not start")
@@ -403,6 +413,7 @@ def chunk_transport_processes(endpoint: str, chunk_bytes: int, n_weights: int, r
             done = child.read()
             c_robot_end = thread_cpu_ns()
             ours.append(done["done"] - (t0 + summary["encode_s"]))
+            finish.append(done["finish_s"])
             cpu = _cpu_delta(c_robot_end, c_robot, "robot") | _cpu_delta(done["cpu"], c_ap, "ap")
             cpu["robot.main"] -= int(summary["encode_cpu_s"] * 1e9)  # encoding is not transport
             ours_cpu.append(cpu)
@@ -444,6 +455,7 @@ def chunk_transport_processes(endpoint: str, chunk_bytes: int, n_weights: int, r
         "ours_us_per_chunk": round(ours_s / len(sizes) * 1e6, 2), "raw_us_per_put": round(raw_s / len(sizes) * 1e6, 2),
         "ratio": round(raw_s / ours_s, 4),
         "ratio_per_repeat": [round(r, 3) for r in ratios],
+        "finish_ms": round(statistics.median(finish) * 1e3, 2),
         "ours_cpu_us_per_message": _cpu_us_per_message(ours_cpu, len(sizes)),
         "raw_cpu_us_per_message": _cpu_us_per_message(raw_cpu, len(sizes)),
     }

@@ -174,7 +174,7 @@ def chunk_finite(manifest: ModelManifest, index: int, payload: bytes) -> bool:
     return weights_finite(manifest, chunk_weights(manifest, index, payload), chunk_weight_range(manifest, index)[0])
 
 
-ChunkValueCheck = Callable[[int, bytes], bool]
+ChunkValueCheck = Callable[[ModelManifest, int, bytes], bool]
 
 
 def _f32_finite(manifest: ModelManifest, index: int, payload: bytes) -> bool:
@@ -195,7 +195,7 @@ def _always_finite(manifest: ModelManifest, index: int, payload: bytes) -> bool:
 
 
 def chunk_value_check(manifest: ModelManifest) -> ChunkValueCheck:
-    """`check(index, payload)`, the same answer as `chunk_finite(manifest, index, payload)` for a data chunk of
+    """`check(manifest, index, payload)`, the same answer as `chunk_finite` for a data chunk of
     the right length, worked out once per manifest so that the receiver's per-chunk cost stays small (a chunk
     of 1 KiB is checked in well under a microsecond instead of ~9 µs of numpy calls):
 
@@ -213,7 +213,7 @@ def chunk_value_check(manifest: ModelManifest) -> ChunkValueCheck:
         check = _always_finite
     else:
         check = chunk_finite
-    return lambda index, payload: check(manifest, index, payload)
+    return check
 
 
 def _int8_always_finite(manifest: ModelManifest) -> bool:
@@ -343,12 +343,13 @@ class ModelAssembler:
         self._buffer: dict[int, ModelChunk] = {}
         self._buffered_bytes = 0
         self._max_buffered_bytes = max_buffered_bytes
-        self._value_ok: ChunkValueCheck | None = None
+        self._value_ok: ChunkValueCheck = chunk_finite  # set from the manifest
+        self._indices = 0  # data and parity chunks the manifest announces
         if manifest is not None:
             self.add_manifest(manifest)
 
     def _count(self, outcome: ChunkOutcome) -> ChunkOutcome:
-        self.counts[outcome.value] += 1
+        self.counts[outcome._value_] += 1  # not .value: an enum property costs ~0.5 us per chunk
         return outcome
 
     def _identity(self, robot_id: int, model_version: int) -> ChunkOutcome | None:
@@ -369,6 +370,7 @@ class ModelAssembler:
             return self._count(ChunkOutcome.duplicate if manifest == self.manifest else ChunkOutcome.conflict)
         self.manifest = manifest
         self._value_ok = chunk_value_check(manifest)
+        self._indices = manifest.chunk_count + manifest.parity_count
         self.counts["manifest"] += 1
         buffered, self._buffer, self._buffered_bytes = self._buffer, {}, 0
         for chunk in buffered.values():
@@ -394,25 +396,25 @@ class ModelAssembler:
             self._buffer[chunk.chunk_index] = chunk
             self._buffered_bytes += len(chunk.payload)
             return self._count(ChunkOutcome.buffered)
-        index = chunk.chunk_index
-        if index >= m.chunk_count + m.parity_count or chunk.is_parity != (index >= m.chunk_count):
+        index, payload = chunk.chunk_index, chunk.payload
+        if index >= self._indices or chunk.is_parity != (index >= m.chunk_count):
             return self._count(ChunkOutcome.out_of_range)
-        if len(chunk.payload) != chunk_byte_length(m, index):
+        if len(payload) != chunk_byte_length(m, index):
             return self._count(ChunkOutcome.bad_length)
-        if not chunk.is_parity and not self._value_ok(index, chunk.payload):  # type: ignore[misc]  # set with m
+        if not chunk.is_parity and not self._value_ok(m, index, payload):
             # A forgery or a buggy sender (the CRC only catches accidents): a held copy is kept, the index is
             # otherwise still missing and is retransmitted or rebuilt like a lost one.
             return self._count(ChunkOutcome.bad_value)
         store = self.parity if chunk.is_parity else self.data
         if index in store:
-            if store[index] == chunk.payload:
+            if store[index] == payload:
                 return self._count(ChunkOutcome.duplicate)
             # Two CRC-valid copies disagree and nothing says which is right (the first may be the forgery):
             # keep neither, so the index is missing and recovery fetches or rebuilds it. A later copy is taken
             # anew (a retransmission); a repeated conflict drops it again.
             del store[index]
             return self._count(ChunkOutcome.conflict)
-        store[index] = chunk.payload
+        store[index] = payload
         return self._count(ChunkOutcome.accepted)
 
     def count_crc_failure(self, error: ChunkCrcError | None = None) -> ChunkOutcome:

@@ -14,6 +14,7 @@ import time
 import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from typing import Any, Protocol
 
 import zenoh
@@ -75,7 +76,7 @@ class Bus(Protocol):
 
     def publish_direct(self, key: str, message: Any) -> None: ...
 
-    def subscribe(self, key_expr: str) -> None: ...
+    def subscribe(self, key_expr: str, handler: Callable[[Inbound], None] | None = None) -> None: ...
 
     def serve(self, key_expr: str, handler: Callable[[str, bytes | None], list[tuple[str, Any]]],
               receiver: str = "ap", retransmit_replies: bool = False) -> None: ...
@@ -174,7 +175,7 @@ class ZenohBus:
 
     # ----------------------------------------------------------------- receiving
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
+    def _on_sample(self, sample: zenoh.Sample, handler: Callable[[Inbound], None] | None = None) -> None:
         key = str(sample.key_expr)
         data = sample.payload.to_bytes()
         try:
@@ -189,7 +190,13 @@ class ZenohBus:
             return
         else:
             self.meter.count_received(wire.message_type_name(message), len(data))
-        self._enqueue(Inbound(key, message))
+        if handler is None:
+            self._enqueue(Inbound(key, message))
+            return
+        try:
+            handler(Inbound(key, message))
+        except Exception:  # a bug in a handler must not kill Zenoh's callback thread: logged, the message lost
+            log.exception("handler of %s failed on a %s", key, type(message).__name__)
 
     def _warn_malformed(self, text: str) -> None:
         """Log malformed input at most once a second (a flood must not flood the log); all are counted."""
@@ -207,8 +214,13 @@ class ZenohBus:
         except queue.Full:
             self.meter.count_malformed("inbox_overflow", 0)
 
-    def subscribe(self, key_expr: str) -> None:
-        self._handles.append(self.session.declare_subscriber(key_expr, self._on_sample))
+    def subscribe(self, key_expr: str, handler: Callable[[Inbound], None] | None = None) -> None:
+        """Decoded messages on `key_expr` go to the inbox, or with `handler`, to `handler(inbound)` on Zenoh's
+        callback thread (one thread per subscription). A handler must be quick and thread-safe: it is for
+        traffic where the hand-off to the role's thread costs more than the work itself (model chunks: a
+        queue hand-off per chunk doubled the AP's CPU time per chunk)."""
+        callback = self._on_sample if handler is None else partial(self._on_sample, handler=handler)
+        self._handles.append(self.session.declare_subscriber(key_expr, callback))
 
     def serve(self, key_expr: str, handler: Callable[[str, bytes | None], list[tuple[str, Any]]],
               receiver: str = "ap", retransmit_replies: bool = False) -> None:

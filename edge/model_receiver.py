@@ -1,7 +1,12 @@
 """AP side of model transfer (DESIGN §5): reassemble robots' CCQ models, repair them, report how.
 
-The AP's role thread feeds every inbound manifest and chunk to `ModelReceiver.handle`; per (robot,
-version) a `common.chunks.ModelAssembler` collects them. `poll(now, peers_of)` finishes a model when
+`subscribe()` files every manifest and chunk as it arrives, on Zenoh's callback thread (`ZenohBus.subscribe`
+with a handler): a hand-off through the role's inbox per chunk cost more than filing the chunk, and a burst
+of models (16 robots' at once) would overflow the inbox. When a model's last data chunk is filed, a
+`ModelReady` notice goes to the inbox so the role loop wakes and finishes it. `handle` files one message
+from the role's own thread (an inbox, a test). Per (robot, version) a `common.chunks.ModelAssembler`
+collects them; one lock guards the open models, so filing and the role thread's calls may interleave, and
+finishing (recovery, queries) runs outside it. `poll(now, peers_of)` finishes a model when
 all its data chunks are in, when its chunks went quiet for `settle_s`, or when a newer version of
 the same robot started: first the manifest is fetched by query if it never came, then
 `common.chunks.recover` fills what is missing in the configured order:
@@ -16,9 +21,8 @@ the same robot started: first the manifest is fetched by query if it never came,
 Chunks that cannot belong to an open model are counted, never used: unknown robot, stale (a version
 older than the robot's newest), late (after the model was finished), CRC failure, key mismatch.
 
-CRC failures: the transport counts a chunk that fails its CRC as malformed and queues the `ChunkCrcError`
-(it names the robot, version and chunk) into the inbox, so the role thread can count the failure on its
-model.
+CRC failures: the transport counts a chunk that fails its CRC as malformed and hands on the `ChunkCrcError`
+(it names the robot, version and chunk), so the failure is counted on its model.
 
 Finishing blocks the calling thread for at most the retransmission budget (the AP's loop).
 """
@@ -26,6 +30,8 @@ Finishing blocks the calling thread for at most the retransmission budget (the A
 from __future__ import annotations
 
 import logging
+import queue
+import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -74,6 +80,16 @@ class ReceivedModel:
         return bool(self.report.get("hash_verified"))
 
 
+@dataclass(frozen=True)
+class ModelReady:
+    """Put into the role's inbox when the last data chunk of a model was filed on Zenoh's callback thread, so
+    the role loop wakes and finishes it (`poll`) at once; `at` is when (time.monotonic)."""
+
+    robot_id: int
+    version: int
+    at: float
+
+
 @dataclass
 class _Slot:
     assembler: ModelAssembler
@@ -81,6 +97,7 @@ class _Slot:
     first_at: float | None = None
     last_at: float | None = None
     superseded: bool = False
+    announced: bool = False  # ModelReady was sent
 
 
 @dataclass
@@ -104,6 +121,9 @@ def _key_identity(key: str) -> tuple[int, int, str] | None:
 def _key_matches(key: str, msg: wire.ModelManifest | wire.ModelChunk) -> bool:
     """Whether a message's key names what its fields say: robot, version, and the leaf (``manifest``, or the
     chunk's own ``chunk_index``), so that a chunk cannot be filed under an index its key does not carry."""
+    leaf = "manifest" if isinstance(msg, wire.ModelManifest) else msg.chunk_index
+    if key.endswith(f"/robot/{msg.robot_id}/model/{msg.model_version}/{leaf}"):  # the usual spelling, per chunk
+        return True
     ident = _key_identity(key)
     if ident is None or ident[:2] != (msg.robot_id, msg.model_version):
         return False
@@ -135,62 +155,96 @@ class ModelReceiver:
         self._newest: dict[int, int] = {}  # robot -> newest version seen (open or finished)
         self._held: dict[int, _Held] = {}  # robot -> last finished model
         self._subscribed = False
+        # Guards robots, counts, _slots (and their assemblers while open) and _newest: Zenoh's callback thread
+        # files chunks while the role thread polls. Never held while a model is finished.
+        self._lock = threading.Lock()
 
     # ----------------------------------------------------------------- configuration
 
     def set_robots(self, robots: Iterable[int]) -> None:
         """The robots whose models this AP takes (its group); others count as unknown_robot."""
-        self.robots = {int(r) for r in robots}
+        with self._lock:
+            self.robots = {int(r) for r in robots}
 
     def forget_versions(self, robot_id: int) -> None:
         """A robot restarted (its liveliness came back): its version numbers may start again, so the ones seen
         so far no longer make its new uploads stale. Its open models are dropped; the last one held stays the
         fallback."""
-        self._newest.pop(int(robot_id), None)
-        for key in [k for k in self._slots if k[0] == int(robot_id)]:
-            del self._slots[key]
-            self.counts["dropped_on_restart"] += 1
+        with self._lock:
+            self._newest.pop(int(robot_id), None)
+            for key in [k for k in self._slots if k[0] == int(robot_id)]:
+                del self._slots[key]
+                self.counts["dropped_on_restart"] += 1
 
     def subscribe(self) -> None:
-        """Subscribe the bus to every robot's model keys; manifests, chunks and damaged chunks (ChunkCrcError)
-        arrive in the role's inbox, for `handle`."""
+        """Subscribe the bus to every robot's model keys: manifests, chunks and damaged chunks (ChunkCrcError)
+        are filed as they arrive, on Zenoh's callback thread; a `ModelReady` in the inbox tells of a complete
+        model."""
         if not self._subscribed:
-            self.bus.subscribe(self.keys.models())
+            self.bus.subscribe(self.keys.models(), handler=self._file)
             self._subscribed = True
 
     # ----------------------------------------------------------------- inbound
 
     def handle(self, item: Any, now: float | None = None) -> bool:
-        """Take a manifest, a chunk or a ChunkCrcError (an `Inbound` or the bare message); False for others."""
-        key = item.key if isinstance(item, Inbound) else None
+        """Take a manifest, a chunk or a ChunkCrcError (an `Inbound` or the bare message), or a `ModelReady`
+        (nothing to do: the caller polls); False for anything else."""
+        if isinstance(item, ModelReady):
+            return True
         msg = item.message if isinstance(item, Inbound) else item
+        if not isinstance(msg, wire.ModelManifest | wire.ModelChunk | wire.ChunkCrcError):
+            return False
+        with self._lock:
+            self._take(item, msg, now)
+        return True
+
+    def _file(self, item: Inbound) -> None:
+        """The subscription's handler, on Zenoh's callback thread: file the message; announce a complete model."""
+        msg = item.message
+        if not isinstance(msg, wire.ModelManifest | wire.ModelChunk | wire.ChunkCrcError):
+            return
+        with self._lock:
+            slot = self._take(item, msg, None)
+            ready = slot is not None and not slot.announced and slot.assembler.complete
+            if ready:
+                slot.announced = True
+        if ready:
+            try:
+                self.bus.inbox.put_nowait(ModelReady(msg.robot_id, msg.model_version, self.clock()))
+            except queue.Full:  # the role loop is behind anyway: its next poll finds the model complete
+                pass
+
+    def _take(self, item: Any, msg: wire.ModelManifest | wire.ModelChunk | wire.ChunkCrcError,
+              now: float | None) -> _Slot | None:
+        # The lock is held. Returns the open model the message was filed in, if any.
         if isinstance(msg, wire.ChunkCrcError):
             self._on_crc(msg)
-            return True
-        if not isinstance(msg, wire.ModelManifest | wire.ModelChunk):
-            return False
+            return None
         now = self.clock() if now is None else now
-        if key is not None and not _key_matches(key, msg):
+        if isinstance(item, Inbound) and not _key_matches(item.key, msg):
             self.counts["key_mismatch"] += 1  # fields and key disagree: trust neither
-            return True
+            return None
         slot = self._slot_for(msg.robot_id, msg.model_version, now)
         if slot is None:
-            return True
+            return None
         if isinstance(msg, wire.ModelManifest):
             slot.assembler.add_manifest(msg)
         else:
             slot.assembler.add_chunk(msg)
-            slot.first_at = now if slot.first_at is None else slot.first_at
+            if slot.first_at is None:
+                slot.first_at = now
         slot.last_at = now
-        return True
+        return slot
 
     def expect(self, robot_id: int, version: int, now: float | None = None) -> bool:
         """Open a model the robot says it sent (e.g. on its model_sent event), so that even a model whose
         every message was lost is fetched by query when it settles. False if it is not one to wait for."""
-        return self._slot_for(int(robot_id), int(version), self.clock() if now is None else now, quiet=True) \
-            is not None
+        with self._lock:
+            return self._slot_for(int(robot_id), int(version), self.clock() if now is None else now,
+                                  quiet=True) is not None
 
     def _slot_for(self, rid: int, ver: int, now: float, quiet: bool = False) -> _Slot | None:
+        # The lock is held.
         if rid not in self.robots:
             if not quiet:
                 self.counts["unknown_robot"] += 1
@@ -215,7 +269,13 @@ class ModelReceiver:
         self._slots[(rid, ver)] = slot
         return slot
 
+    def _bump(self, name: str, n: int = 1) -> None:
+        """Count outside the lock's sections (the finishing path)."""
+        with self._lock:
+            self.counts[name] += n
+
     def _on_crc(self, err: wire.ChunkCrcError) -> None:
+        # The lock is held.
         self.counts["crc_failure"] += 1
         slot = self._slots.get((err.robot_id, err.model_version))
         if slot is not None:  # the ids are untrusted: count it on the model, never open one for it
@@ -225,13 +285,15 @@ class ModelReceiver:
 
     def is_complete(self, robot_id: int, version: int) -> bool:
         """Whether every data chunk of an open model has arrived (it finishes at the next poll)."""
-        slot = self._slots.get((robot_id, version))
-        return slot is not None and slot.assembler.complete
+        with self._lock:
+            slot = self._slots.get((robot_id, version))
+            return slot is not None and slot.assembler.complete
 
     @property
     def open_models(self) -> list[tuple[int, int]]:
         """(robot, version) of the models still being received."""
-        return sorted(self._slots)
+        with self._lock:
+            return sorted(self._slots)
 
     def poll(self, now: float | None = None, peers_of: PeersOf | None = None) -> list[ReceivedModel]:
         """Finish every model that is complete, quiet for settle_s, or superseded; returns those rebuilt.
@@ -240,11 +302,11 @@ class ModelReceiver:
         (default: the last model held of every other robot this receiver takes). Failures go to
         `self.failures`."""
         now = self.clock() if now is None else now
-        ready = [key for key, s in self._slots.items()
-                 if s.superseded or s.assembler.complete or now - (s.last_at or s.opened_at) >= self.settle_s]
+        with self._lock:  # taken out of _slots: from here on no filing touches them (a later chunk is "late")
+            ready = [self._slots.pop(key) for key, s in sorted(self._slots.items())
+                     if s.superseded or s.assembler.complete or now - (s.last_at or s.opened_at) >= self.settle_s]
         out = []
-        for key in sorted(ready):
-            slot = self._slots.pop(key)
+        for slot in ready:
             model = self._finish(slot, peers_of)
             if model is not None:
                 out.append(model)
@@ -252,8 +314,9 @@ class ModelReceiver:
 
     def peers(self, robot_id: int, group: Iterable[int] | None = None) -> list[np.ndarray]:
         """Flattened weights of the last model held of each robot in `group` (default: all taken) but `robot_id`."""
-        members = self.robots if group is None else set(group)
-        return [h.flat for r, h in sorted(self._held.items()) if r != robot_id and r in members]
+        with self._lock:
+            members = set(self.robots) if group is None else set(group)
+            return [h.flat for r, h in sorted(self._held.items()) if r != robot_id and r in members]
 
     def held(self, robot_id: int) -> ReceivedModel | None:
         """The last finished model of a robot."""
@@ -287,7 +350,8 @@ class ModelReceiver:
                 log.warning("robot %d v%d: original weights do not match the model: %s", rid, ver, e)
         self._count_recovered(report, m)
         flat = flatten_tensors(tensors, m)
-        self._held[rid] = _Held(ver, flat, tuple(t.name for t in m.tensors))
+        with self._lock:
+            self._held[rid] = _Held(ver, flat, tuple(t.name for t in m.tensors))
         timings = {
             "transfer_s": (slot.last_at or t0) - (slot.first_at or slot.opened_at),
             "wait_s": t0 - (slot.last_at or slot.opened_at),
@@ -296,14 +360,14 @@ class ModelReceiver:
         }
         model = ReceivedModel(rid, ver, tensors, report.to_dict(), {k: round(v, 6) for k, v in timings.items()}, flat)
         self.models.append(model)
-        self.counts["models"] += 1
-        self.counts["models_exact"] += int(report.hash_verified)
+        self._bump("models")
+        self._bump("models_exact", int(report.hash_verified))
         log.info("AP: model of robot %d v%d: %d/%d chunks lost, filled %s, rmse %s", rid, ver, report.lost,
                  report.chunks, {k: v for k, v in report.filled.items() if v}, report.weight_rmse)
         return model
 
     def _fail(self, asm: ModelAssembler, reason: str, report: RecoveryReport | None = None) -> None:
-        self.counts["models_failed"] += 1
+        self._bump("models_failed")
         entry: dict[str, Any] = {"robot": asm.robot_id, "version": asm.model_version, "error": reason,
                                  "counts": dict(asm.counts)}
         if report is not None:
@@ -350,11 +414,11 @@ class ModelReceiver:
             left = deadline - self.clock()
             if left <= 0 or not self._link_up(deadline):
                 return
-            self.counts["manifest_queries"] += 1
+            self._bump("manifest_queries")
             for reply in self.bus.query(key, None, timeout=min(self.cfg.retransmit_timeout_s, left)):
                 if isinstance(reply.message, wire.ModelManifest):
                     if not _key_matches(reply.key, reply.message):
-                        self.counts["key_mismatch"] += 1
+                        self._bump("key_mismatch")
                         continue
                     asm.add_manifest(reply.message)
             if asm.manifest is not None:
@@ -373,13 +437,13 @@ class ModelReceiver:
                     break
                 req = wire.RepairRequest(robot_id=asm.robot_id, model_version=asm.model_version,
                                          missing=np.array(sorted(want), dtype=np.uint16))
-                self.counts["repair_queries"] += 1
+                self._bump("repair_queries")
                 replies = self.bus.query(key, req, timeout=min(self.cfg.retransmit_timeout_s, left))
                 for reply in replies:
                     if isinstance(reply.message, wire.ModelChunk):
-                        self.counts["repair_replies"] += 1
+                        self._bump("repair_replies")
                         if not _key_matches(reply.key, reply.message):  # the reply's key, as for published chunks
-                            self.counts["key_mismatch"] += 1
+                            self._bump("key_mismatch")
                             continue
                         asm.add_chunk(reply.message)  # the assembler checks identity, range, length
             return []  # added to the assembler already; recover() sees them there
@@ -399,5 +463,6 @@ class ModelReceiver:
             chunks.update(m.report.get("counts", {}))
         for f in self.failures:
             chunks.update(f.get("counts", {}))
-        return {"receiver": dict(self.counts), "chunks": dict(chunks), "open": len(self._slots),
-                "failures": self.failures}
+        with self._lock:
+            receiver, n_open = dict(self.counts), len(self._slots)
+        return {"receiver": receiver, "chunks": dict(chunks), "open": n_open, "failures": self.failures}

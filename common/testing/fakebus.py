@@ -70,7 +70,7 @@ class FakeBus:
         self.network = network or FakeNetwork()
         self.network.buses.append(self)
         self.published: list[tuple[str, Any]] = []
-        self._subscriptions: list[str] = []
+        self._subscriptions: list[tuple[str, Callable[[Inbound], None] | None]] = []
         self._queryables: list[tuple[str, Callable[[str, bytes | None], list[tuple[str, Any]]]]] = []
         self._acknowledgers: list[tuple[str, Callable[[str], bool]]] = []
         self._presence_watches: list[str] = []
@@ -84,15 +84,22 @@ class FakeBus:
         data = wire.encode(message)
         self.published.append((key, message))
         for bus in list(self.network.buses):
-            if not bus.closed and any(key_matches(expr, key) for expr in bus._subscriptions):
+            if bus.closed:
+                continue
+            matching = [handler for expr, handler in bus._subscriptions if key_matches(expr, key)]
+            for handler in matching:
+                if handler is not None:
+                    handler(Inbound(key, wire.decode(data)))
+            if None in matching:
                 bus.inbox.put_nowait(Inbound(key, wire.decode(data)))
         return True
 
     def publish_direct(self, key: str, message: Any) -> None:
         self.publish(key, message)
 
-    def subscribe(self, key_expr: str) -> None:
-        self._subscriptions.append(key_expr)
+    def subscribe(self, key_expr: str, handler: Callable[[Inbound], None] | None = None) -> None:
+        """As `ZenohBus.subscribe`; a handler is called in the publisher's thread, before `publish` returns."""
+        self._subscriptions.append((key_expr, handler))
 
     # ----------------------------------------------------------------- queries
 
