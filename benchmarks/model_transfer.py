@@ -38,6 +38,8 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from common import wire
+from common.chunks import encode_model
 from common.config import MissionConfig, load_config
 from common.transport import ZenohBus
 from common.zenoh_cli import ZenohOptions, open_session
@@ -128,9 +130,10 @@ class _APLoop:
             self.rx.handle(item)
             want = self._want
             if want is not None and self.rx.is_complete(0, want):
-                self.done.put((want, time.monotonic()))
+                done = time.monotonic()
                 self._want = None
-                self.rx.poll()
+                self.rx.poll()  # reassembly, before the caller goes on: nothing else runs meanwhile
+                self.done.put((want, done))
 
     def stop(self) -> None:
         self._stop.set()
@@ -178,9 +181,9 @@ def goodput(endpoint: str, bandwidth_kbps: float, codec: str, repeats: int) -> d
     }
 
 
-def _raw_puts(robot: ZenohBus, ap: ZenohBus, sizes: list[int], root: str) -> float:
-    """Seconds from the first raw put to the last delivery of payloads of `sizes` (one key per message)."""
-    n = len(sizes)
+def _raw_puts(robot: ZenohBus, ap: ZenohBus, payloads: list[bytes], root: str) -> float:
+    """Seconds from the first raw put to the last delivery of `payloads` (one key per message)."""
+    n = len(payloads)
     got = [0]
     done = threading.Event()
 
@@ -192,7 +195,6 @@ def _raw_puts(robot: ZenohBus, ap: ZenohBus, sizes: list[int], root: str) -> flo
 
     sub = ap.session.declare_subscriber(f"{root}/**", on_sample)
     _wait_route_key(robot, ap, f"{root}-probe")  # outside root/**: the count stays clean
-    payloads = [bytes(s) for s in sizes]
     keys = [f"{root}/{i}" for i in range(n)]
     put = robot.session.put
     block = zenoh.CongestionControl.BLOCK
@@ -239,14 +241,12 @@ def chunk_transport(endpoint: str, chunk_bytes: int, n_weights: int, repeats: in
                 _, t_end = loop.done.get(timeout=60)
                 ours.append(t_end - (t0 + summary["encode_s"]))
                 wire_bytes = summary["wire_bytes"]
-                if not sizes:
-                    # the same message sizes as the upload: the manifest, then each chunk
-                    per = summary["wire_bytes"] - summary["manifest_bytes"]
-                    n = summary["chunks"]
-                    sizes = [summary["manifest_bytes"]] + [per // n] * n
                 rx.models.clear()  # keep memory flat over repeats
-                # raw puts in between, so both see the same machine load
-                raw.append(_raw_puts(robot, ap, sizes, f"{robot.keys.root}/raw{version}"))
+                # raw puts in between, so both see the same machine load; the same bytes as the upload
+                manifest, chunks = encode_model(tensors, "fp32", chunk_bytes, 0, version)
+                payloads = [wire.encode(manifest)] + [wire.encode(c) for c in chunks]
+                sizes = [len(p) for p in payloads]
+                raw.append(_raw_puts(robot, ap, payloads, f"{robot.keys.root}/raw{version}"))
         finally:
             loop.stop()
             up.close()
@@ -400,12 +400,10 @@ def chunk_transport_processes(endpoint: str, chunk_bytes: int, n_weights: int, r
         tensors = {"w": rng.normal(0, 0.1, n_weights).astype(np.float32)}
         up = ModelUploader(robot, 0, cfg.model)
         sizes: list[int] = []
-        payloads: list[bytes] = []
         put = robot.session.put
         block = zenoh.CongestionControl.BLOCK
 
         def run_ours(version: int) -> None:
-            nonlocal sizes, payloads
             c_ap = child.send({"model": version})
             c_robot = thread_cpu_ns()
             t0 = time.monotonic()
@@ -417,15 +415,15 @@ def chunk_transport_processes(endpoint: str, chunk_bytes: int, n_weights: int, r
             cpu = _cpu_delta(c_robot_end, c_robot, "robot") | _cpu_delta(done["cpu"], c_ap, "ap")
             cpu["robot.main"] -= int(summary["encode_cpu_s"] * 1e9)  # encoding is not transport
             ours_cpu.append(cpu)
-            if not sizes:
-                # the same message sizes as the upload: the manifest, then each chunk
-                per = summary["wire_bytes"] - summary["manifest_bytes"]
-                sizes = [summary["manifest_bytes"]] + [per // summary["chunks"]] * summary["chunks"]
-                payloads = [bytes(n) for n in sizes]
 
         def run_raw(version: int) -> None:
-            keys = [f"{robot.keys.root}/raw/{version}/{i}" for i in range(len(sizes))]
-            c_ap = child.send({"raw": len(sizes)})
+            # The same bytes as the upload of this version (the manifest, then each chunk), encoded just before,
+            # as the upload encodes them: the same memory traffic (zero-filled buffers would all read one page).
+            manifest, chunks = encode_model(tensors, cfg.model.codec, cfg.model.chunk_bytes, 0, version)
+            payloads = [wire.encode(manifest)] + [wire.encode(c) for c in chunks]
+            sizes[:] = [len(p) for p in payloads]
+            keys = [f"{robot.keys.root}/raw/{version}/{i}" for i in range(len(payloads))]
+            c_ap = child.send({"raw": len(payloads)})
             c_robot = thread_cpu_ns()
             t0 = time.monotonic()
             for k, payload in zip(keys, payloads, strict=True):
@@ -436,7 +434,7 @@ def chunk_transport_processes(endpoint: str, chunk_bytes: int, n_weights: int, r
             raw_cpu.append(_cpu_delta(c_robot_end, c_robot, "robot") | _cpu_delta(done["cpu"], c_ap, "ap"))
 
         for version in range(1, repeats + 1):
-            if version % 2 or not sizes:
+            if version % 2:
                 run_ours(version)
                 run_raw(version)
             else:

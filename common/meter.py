@@ -52,7 +52,9 @@ class ByteMeter:
     # ------------------------------------------------------------------ sending side
 
     def _send_entry(self, link: str, msg_type: str) -> dict[str, Any]:
-        by_type = self._send.setdefault(link, {})
+        by_type = self._send.get(link)
+        if by_type is None:  # not setdefault: its default dict would be built on every count
+            by_type = self._send[link] = {}
         entry = by_type.get(msg_type)
         if entry is None:
             entry = {name: _pair() for name in _SEND_COUNTERS}
@@ -69,17 +71,16 @@ class ByteMeter:
             if retransmit:
                 _add(entry["retransmitted"], nbytes)
 
-    def count_passed(self, link: str, msg_type: str, nbytes: int, *, retransmit: bool = False) -> None:
-        """A message was offered and delivered at once (a pass-through link): both counts under one lock."""
+    def count_passed(self, link: str, msg_type: str, nbytes: int, *, messages: int = 1,
+                     retransmit: bool = False) -> None:
+        """`messages` messages of `nbytes` bytes in all were offered and delivered at once (a pass-through
+        link): both counts under one lock."""
         with self._lock:
             entry = self._send_entry(link, msg_type)
-            offered, delivered = entry["offered"], entry["delivered"]
-            offered[0] += 1
-            offered[1] += nbytes
-            delivered[0] += 1
-            delivered[1] += nbytes
-            if retransmit:
-                _add(entry["retransmitted"], nbytes)
+            for name in ("offered", "delivered", "retransmitted") if retransmit else ("offered", "delivered"):
+                pair = entry[name]
+                pair[0] += messages
+                pair[1] += nbytes
 
     def count_dropped(self, link: str, msg_type: str, nbytes: int, reason: str) -> None:
         """An offered message was dropped; `reason` is one of DROP_REASONS."""
@@ -105,7 +106,10 @@ class ByteMeter:
     # ------------------------------------------------------------------ receiving side
 
     def _recv_entry(self, link: str | None, msg_type: str) -> dict[str, list[int]]:
-        by_type = self._recv.setdefault(link or UNKNOWN_LINK, {})
+        link = link or UNKNOWN_LINK
+        by_type = self._recv.get(link)
+        if by_type is None:
+            by_type = self._recv[link] = {}
         entry = by_type.get(msg_type)
         if entry is None:
             entry = by_type[msg_type] = {name: _pair() for name in _RECV_COUNTERS}
@@ -114,7 +118,9 @@ class ByteMeter:
     def count_received(self, msg_type: str, nbytes: int, link: str | None = None) -> None:
         """A message arrived and decoded."""
         with self._lock:
-            _add(self._recv_entry(link, msg_type)["received"], nbytes)
+            pair = self._recv_entry(link, msg_type)["received"]  # per model chunk: no helper calls
+            pair[0] += 1
+            pair[1] += nbytes
 
     def count_malformed(self, msg_type: str, nbytes: int, link: str | None = None) -> None:
         """A message arrived and was dropped because it did not decode (`msg_type` may be 'unknown')."""

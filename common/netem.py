@@ -62,8 +62,9 @@ import random
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
+from functools import partial
 from typing import Protocol
 
 from common.config import LinkProfile, LossConfig, OutageConfig
@@ -587,32 +588,72 @@ class LinkEmulator:
     ) -> Verdict:
         """A pass-through link: nothing can delay or drop the message, so there is no decision to make. It is
         delivered in the caller's thread and counted after (offered, accepted, delivered under one lock of
-        each counter set): per message this path costs about a microsecond, the model chunks' send loop
-        runs it thousands of times per upload."""
+        each counter set): per message this path costs about a microsecond."""
         # Read without the lock: a submit racing close() may deliver, as it may when it takes the lock first.
         if self._closing:
-            self.meter.count_offered(self.name, msg_type, nbytes, retransmit=retransmit)
-            self.meter.count_dropped(self.name, msg_type, nbytes, "closed")
-            with self._cond:
-                self._count("offered", nbytes)
-                self._count("closed", nbytes)
+            self._count_closed(msg_type, nbytes, retransmit)
             return Verdict.CLOSED
         try:
             deliver(payload)
         except Exception:
-            self.meter.count_offered(self.name, msg_type, nbytes, retransmit=retransmit)
-            self.meter.count_dropped(self.name, msg_type, nbytes, "error")
-            with self._cond:
-                self._count("offered", nbytes)
-                self._count("accepted", nbytes)
-                self._count("error", nbytes)
+            self._count_error(msg_type, nbytes, retransmit)
             raise
-        self.meter.count_passed(self.name, msg_type, nbytes, retransmit=retransmit)
-        with self._cond:
-            passed = self._passed  # offered, accepted and delivered at once: added in by counters()
-            passed[0] += 1
-            passed[1] += nbytes
+        self._count_passed(msg_type, 1, nbytes, retransmit)
         return Verdict.ACCEPTED
+
+    def _count_passed(self, msg_type: str, messages: int, nbytes: int, retransmit: bool) -> None:
+        if messages:
+            self.meter.count_passed(self.name, msg_type, nbytes, messages=messages, retransmit=retransmit)
+            with self._cond:
+                passed = self._passed  # offered, accepted and delivered at once: added in by counters()
+                passed[0] += messages
+                passed[1] += nbytes
+
+    def _count_closed(self, msg_type: str, nbytes: int, retransmit: bool) -> None:
+        self.meter.count_offered(self.name, msg_type, nbytes, retransmit=retransmit)
+        self.meter.count_dropped(self.name, msg_type, nbytes, "closed")
+        with self._cond:
+            self._count("offered", nbytes)
+            self._count("closed", nbytes)
+
+    def _count_error(self, msg_type: str, nbytes: int, retransmit: bool) -> None:
+        self.meter.count_offered(self.name, msg_type, nbytes, retransmit=retransmit)
+        self.meter.count_dropped(self.name, msg_type, nbytes, "error")
+        with self._cond:
+            self._count("offered", nbytes)
+            self._count("accepted", nbytes)
+            self._count("error", nbytes)
+
+    def submit_all(
+        self, payloads: Sequence[bytes], deliver: Callable[[int, bytes], object], msg_type: str, *,
+        retransmit: bool = False,
+    ) -> list[Verdict]:
+        """`submit` each payload in order, with `deliver(i, payload)` for the i-th; returns their verdicts.
+
+        For a burst of messages (a model's chunks). A link that can delay or drop submits them one by one, as
+        `submit` does, timing and all. On a pass-through link the burst is delivered in this thread and counted
+        once at the end, so that a message costs its deliver call alone (a model of 1 KiB chunks: ~0.3 us a
+        chunk instead of ~1.5); messages left after a close() are CLOSED; a deliver that raises is counted
+        (reason error) after the ones before it, and re-raised (the ones after it are not offered)."""
+        if self._model is not None:
+            return [self.submit(p, partial(deliver, i), msg_type, retransmit=retransmit)
+                    for i, p in enumerate(payloads)]
+        sent = nbytes = 0
+        try:
+            for i, payload in enumerate(payloads):
+                if self._closing:  # read without the lock, as in _pass
+                    break
+                deliver(i, payload)
+                sent += 1
+                nbytes += len(payload)
+        except Exception:
+            self._count_passed(msg_type, sent, nbytes, retransmit)
+            self._count_error(msg_type, len(payloads[sent]), retransmit)
+            raise
+        self._count_passed(msg_type, sent, nbytes, retransmit)
+        for payload in payloads[sent:]:
+            self._count_closed(msg_type, len(payload), retransmit)
+        return [Verdict.ACCEPTED] * sent + [Verdict.CLOSED] * (len(payloads) - sent)
 
     def _deliver_now(
         self, payload: bytes, deliver: Callable[[bytes], object], msg_type: str, nbytes: int, reraise: bool

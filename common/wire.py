@@ -14,13 +14,16 @@ from __future__ import annotations
 import math
 import re
 import struct
-import zlib
 from dataclasses import dataclass, fields
 from enum import IntEnum
 from typing import Any, ClassVar, NamedTuple, TypeVar, overload
 
 import msgpack
 import numpy as np
+
+# zlib-ng's crc32 is zlib's CRC-32 (the same values; tests check against the standard library's), 8-15x faster
+# on chunk payloads (16 KiB: 0.25 us against 3.6 us): it is computed per chunk on both ends.
+from zlib_ng.zlib_ng import crc32
 
 FORMAT_VERSION = 1
 
@@ -822,7 +825,7 @@ def chunk_crc32(robot_id: int, model_version: int, chunk_index: int, is_parity: 
         header = _CHUNK_CRC_HEADER.pack(robot_id, model_version, chunk_index, int(is_parity))
     except struct.error:  # an id out of range (only via make(): decode and the constructor check them first)
         raise WireError(f"model_chunk: ids {robot_id}, {model_version}, {chunk_index} out of range") from None
-    return zlib.crc32(payload, zlib.crc32(header))
+    return crc32(payload, crc32(header))
 
 
 @dataclass(frozen=True, eq=False)

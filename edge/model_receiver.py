@@ -61,6 +61,7 @@ log = logging.getLogger("bjot.model_receiver")
 DEFAULT_SETTLE_S = 2.0
 
 PeersOf = Callable[[int], Sequence[np.ndarray]]
+_MODEL_MESSAGES = (wire.ModelManifest, wire.ModelChunk, wire.ChunkCrcError)
 
 
 @dataclass
@@ -192,7 +193,7 @@ class ModelReceiver:
         if isinstance(item, ModelReady):
             return True
         msg = item.message if isinstance(item, Inbound) else item
-        if not isinstance(msg, wire.ModelManifest | wire.ModelChunk | wire.ChunkCrcError):
+        if not isinstance(msg, _MODEL_MESSAGES):
             return False
         with self._lock:
             self._take(item, msg, now)
@@ -201,7 +202,7 @@ class ModelReceiver:
     def _file(self, item: Inbound) -> None:
         """The subscription's handler, on Zenoh's callback thread: file the message; announce a complete model."""
         msg = item.message
-        if not isinstance(msg, wire.ModelManifest | wire.ModelChunk | wire.ChunkCrcError):
+        if not isinstance(msg, _MODEL_MESSAGES):
             return
         with self._lock:
             slot = self._take(item, msg, None)
@@ -216,23 +217,27 @@ class ModelReceiver:
 
     def _take(self, item: Any, msg: wire.ModelManifest | wire.ModelChunk | wire.ChunkCrcError,
               now: float | None) -> _Slot | None:
-        # The lock is held. Returns the open model the message was filed in, if any.
-        if isinstance(msg, wire.ChunkCrcError):
+        # The lock is held. Returns the open model the message was filed in, if any. Runs per chunk: type()
+        # tests, the open model looked up before the general _slot_for.
+        if type(msg) is wire.ChunkCrcError:
             self._on_crc(msg)
             return None
         now = self.clock() if now is None else now
-        if isinstance(item, Inbound) and not _key_matches(item.key, msg):
+        if type(item) is Inbound and not _key_matches(item.key, msg):
             self.counts["key_mismatch"] += 1  # fields and key disagree: trust neither
             return None
-        slot = self._slot_for(msg.robot_id, msg.model_version, now)
+        rid, ver = msg.robot_id, msg.model_version
+        slot = self._slots.get((rid, ver)) if rid in self.robots else None
         if slot is None:
-            return None
-        if isinstance(msg, wire.ModelManifest):
-            slot.assembler.add_manifest(msg)
-        else:
+            slot = self._slot_for(rid, ver, now)
+            if slot is None:
+                return None
+        if type(msg) is wire.ModelChunk:
             slot.assembler.add_chunk(msg)
             if slot.first_at is None:
                 slot.first_at = now
+        else:
+            slot.assembler.add_manifest(msg)
         slot.last_at = now
         return slot
 

@@ -27,7 +27,6 @@ import time
 from collections import Counter, OrderedDict
 from collections.abc import Mapping
 from dataclasses import dataclass
-from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -158,16 +157,16 @@ class ModelUploader:
             self.counters["uploads"] += 1
         manifest_ok = self._send(self.keys.model_manifest(self.robot_id, version), entry.manifest_bytes,
                                  "model_manifest") is Verdict.ACCEPTED
-        # The chunk loop runs thousands of times per model: the emulator and the put are looked up once.
-        submit = self.bus.emulator(self.link).submit
+        # One burst: on a pass-through link the chunks are counted once, not one by one (the emulator's timing,
+        # where it has any, still applies per chunk).
         put = self.bus.session.put
-        chunk_key = self.keys.model_chunk
-        dropped = []
-        for chunk, data in zip(chunks, entry.encoded, strict=True):
-            index = chunk.chunk_index
-            deliver = partial(put, chunk_key(self.robot_id, version, index), congestion_control=_BLOCK)
-            if submit(data, deliver, "model_chunk") is not Verdict.ACCEPTED:
-                dropped.append(index)
+        keys = [self.keys.model_chunk(self.robot_id, version, c.chunk_index) for c in chunks]
+
+        def deliver(i: int, data: bytes) -> None:
+            put(keys[i], data, congestion_control=_BLOCK)
+
+        verdicts = self.bus.emulator(self.link).submit_all(entry.encoded, deliver, "model_chunk")
+        dropped = [c.chunk_index for c, v in zip(chunks, verdicts, strict=True) if v is not Verdict.ACCEPTED]
         drained = self.wait_drained(timeout) if wait else None
         summary: dict[str, Any] = {
             "robot": self.robot_id,

@@ -16,6 +16,9 @@ from common.chunks import (
     ModelAssembler,
     ModelRecoveryError,
     blob_hash,
+    chunk_byte_length,
+    chunk_finite,
+    chunk_value_check,
     chunk_weight_range,
     decode_blob,
     encode_model,
@@ -371,6 +374,35 @@ def test_manifest_for_another_robot_or_conflicting() -> None:
     asm = ModelAssembler(1, 1, manifest)
     assert asm.add_manifest(other) == ChunkOutcome.conflict and asm.manifest is manifest
     assert asm.add_bytes(encode(other)) == ChunkOutcome.conflict
+
+
+F32_MAX = float(np.finfo(np.float32).max)
+
+
+@pytest.mark.parametrize(("codec", "tensors", "some_bad"), [
+    ("fp32", model(1), True),
+    ("fp32", {"a": np.full(300, 3e38, np.float32), "b": np.ones(300, np.float32)}, True),  # top byte 0x7F: exact
+    ("fp32", {"h": np.ones(400, np.float16), "f": np.ones(200, np.float32)}, True),  # a float16 tensor: exact
+    ("fp16", {"h": np.ones(400, np.float16), "d": np.ones(300, np.float64)}, True),
+    ("int8", model(2), False),  # no int8 byte times these scales leaves float32
+    ("int8", {"big": np.array([0.995 * F32_MAX, -1.0] * 300, np.float32)}, True),  # 128 x scale: inf
+    ("int8", {"h": np.array([65504, 1] * 300, np.float16), "f": np.ones(64, np.float32)}, True),  # -128: past fp16
+])
+def test_the_per_manifest_value_check_agrees_with_chunk_finite(codec: str, tensors: dict, some_bad: bool) -> None:
+    """`chunk_value_check` (the receiver's per-chunk test) answers as `chunk_finite` for every payload: the sent
+    chunks, random bit patterns (NaN, inf, huge values) and every int8 byte, -128 included."""
+    manifest, chunks = encode_model(tensors, codec, 256, 1, 1)
+    check = chunk_value_check(manifest)
+    rng = np.random.default_rng(7)
+    cases = [(c.chunk_index, c.payload) for c in chunks]
+    for i in range(manifest.chunk_count):
+        n = chunk_byte_length(manifest, i)
+        cases += [(i, rng.integers(0, 256, n, dtype=np.uint8).tobytes()) for _ in range(20)]
+        cases += [(i, bytes([b]) * n) for b in (0x7F, 0x80, 0xFF, 0x7C, 0xFC)]
+    verdicts = [check(manifest, i, p) for i, p in cases]
+    assert verdicts == [chunk_finite(manifest, i, p) for i, p in cases]
+    assert all(verdicts[: len(chunks)]), "every chunk a sender makes is finite"
+    assert all(verdicts) is not some_bad
 
 
 def test_unflatten_and_rmse_helpers() -> None:

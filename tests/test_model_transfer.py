@@ -15,6 +15,7 @@ import time
 import uuid
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -23,10 +24,11 @@ import pytest
 from common import wire
 from common.chunks import chunk_weight_range, encode_model, flatten_tensors
 from common.config import MissionConfig, load_config
-from common.netem import Verdict
+from common.meter import merge
+from common.netem import LinkEmulator, Verdict
 from common.transport import ZenohBus
 from common.zenoh_cli import ZenohOptions, open_session
-from edge.model_receiver import ModelReceiver, ReceivedModel
+from edge.model_receiver import ModelReady, ModelReceiver, ReceivedModel
 from robot.model_upload import ModelUploader, load_original, save_original
 
 pytestmark = pytest.mark.integration
@@ -97,7 +99,7 @@ def _receiver(cfg: MissionConfig, ap: ZenohBus, robot: ZenohBus, **kw: object) -
 
 def _pump(rx: ModelReceiver, ap: ZenohBus, until: Callable[[list[ReceivedModel]], bool], timeout: float = 15.0,
           peers_of: Callable[[int], list[np.ndarray]] | None = None) -> list[ReceivedModel]:
-    """Run the AP's loop (inbox -> handle, then poll) until `until(finished)` or the timeout."""
+    """Run the AP's loop (inbox -> handle: ModelReady notices, then poll) until `until(finished)` or the timeout."""
     done: list[ReceivedModel] = []
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -134,6 +136,17 @@ def _messages(v: object) -> int:
     return 0
 
 
+def _intercept(emu: LinkEmulator, submit_one: Callable[..., Verdict]) -> None:
+    """Send every message through `submit_one` (a test's loss or damage), the uploader's chunk bursts too."""
+
+    def submit_all(payloads: list[bytes], deliver: Callable[[int, bytes], object], msg_type: str, *,
+                   retransmit: bool = False) -> list[Verdict]:
+        return [submit_one(p, partial(deliver, i), msg_type, retransmit=retransmit) for i, p in enumerate(payloads)]
+
+    emu.submit = submit_one  # type: ignore[method-assign]
+    emu.submit_all = submit_all  # type: ignore[method-assign]
+
+
 def _drop_chunks(bus: ZenohBus, link: str, drop: Callable[[wire.ModelChunk], bool]) -> None:
     """Make the robot's link lose exactly the first copy of each chunk `drop` picks (repairs pass)."""
     emu = bus.emulator(link)
@@ -150,7 +163,23 @@ def _drop_chunks(bus: ZenohBus, link: str, drop: Callable[[wire.ModelChunk], boo
                 return Verdict.LOSS
         return submit(payload, deliver, msg_type, retransmit=retransmit)
 
-    emu.submit = lossy  # type: ignore[method-assign]
+    _intercept(emu, lossy)
+
+
+def test_chunks_are_filed_on_zenohs_thread_and_the_inbox_gets_one_notice(endpoint: str) -> None:
+    with buses(endpoint, "model.codec='fp32'") as (cfg, robot, ap):
+        rx = _receiver(cfg, ap, robot)
+        up = ModelUploader(robot, 0, cfg.model)
+        up.upload(_tensors(5), 1)
+        ready = ap.inbox.get(timeout=15)
+        assert isinstance(ready, ModelReady) and (ready.robot_id, ready.version) == (0, 1)
+        assert rx.is_complete(0, 1), "every chunk filed before the role thread did anything"
+        assert ap.inbox.empty(), "no manifest or chunk goes through the inbox"
+        [model] = rx.poll()
+        assert model.exact
+        rx_bytes = merge([ap.meter.snapshot()])["by_type"]["model_chunk"]
+        assert rx_bytes["received_messages"] == model.report["chunks"], "received chunks are still counted"
+        up.close()
 
 
 def test_lossless_upload_arrives_exactly(endpoint: str, tmp_path: Path) -> None:
@@ -281,7 +310,7 @@ def test_duplicate_reordered_stale_crc_and_unknown_chunks_are_counted_not_used(e
                     payload = payload[:-1] + bytes([payload[-1] ^ 0xFF])  # last payload byte: CRC now fails
             return submit(payload, deliver, msg_type, retransmit=retransmit)
 
-        emu.submit = corrupting  # type: ignore[method-assign]
+        _intercept(emu, corrupting)
         up.upload(tensors0, 2)
         # Robot 1, v1 by hand: chunks in reverse order, the manifest last, duplicates and a conflicting copy
         # (both copies of chunk 2 are dropped), then chunk 2 again, which is taken.
@@ -344,7 +373,7 @@ def test_lost_manifest_is_fetched_by_query(endpoint: str) -> None:
                 return Verdict.LOSS
             return submit(payload, deliver, msg_type, retransmit=retransmit)
 
-        emu.submit = no_manifest  # type: ignore[method-assign]
+        _intercept(emu, no_manifest)
         summary = up.upload(_tensors(30), 1)
         assert summary["manifest_dropped"]
         [model] = _pump(rx, ap, lambda d: len(d) == 1)

@@ -615,6 +615,61 @@ def test_disabled_or_zero_profile_is_synchronous_without_thread() -> None:
     assert is_passthrough(profile(loss={"model": "gilbert_elliott", "p_good_to_bad": 0.0}))
 
 
+def test_submit_all_on_a_pass_through_link_counts_the_burst_as_one_by_one_submits_would() -> None:
+    payloads = [bytes([i]) * (10 + i) for i in range(50)]
+    one, burst = ByteMeter(), ByteMeter()
+    emu_one = LinkEmulator(LinkProfile(), seed=1, name="wireless", meter=one)
+    emu_burst = LinkEmulator(LinkProfile(), seed=1, name="wireless", meter=burst)
+    got: list[tuple[int, bytes]] = []
+    for p in payloads:
+        assert emu_one.submit(p, lambda _b: None, "model_chunk", retransmit=True) is Verdict.ACCEPTED
+    verdicts = emu_burst.submit_all(payloads, lambda i, b: got.append((i, b)), "model_chunk", retransmit=True)
+    assert verdicts == [Verdict.ACCEPTED] * 50
+    assert got == list(enumerate(payloads)), "in order, in this thread, each with its index"
+    assert one.snapshot()["send"] == burst.snapshot()["send"]
+    assert emu_one.counters() == emu_burst.counters()
+    emu_burst.close()
+    assert emu_burst.submit_all(payloads[:3], lambda i, b: got.append((i, b)), "model_chunk") == [Verdict.CLOSED] * 3
+    c = emu_burst.counters()
+    assert c["offered"]["messages"] == 53 and c["closed"]["messages"] == 3 and len(got) == 50
+    assert check_balance(merge([burst.snapshot()])) == []
+
+
+def test_submit_all_counts_a_failing_deliver_and_offers_nothing_after_it() -> None:
+    meter = ByteMeter()
+    emu = LinkEmulator(LinkProfile(), seed=1, name="wireless", meter=meter)
+    got: list[int] = []
+
+    def put(i: int, _b: bytes) -> None:
+        if i == 3:
+            raise ConnectionError("session closed")
+        got.append(i)
+
+    with pytest.raises(ConnectionError):
+        emu.submit_all([b"abcd"] * 6, put, "model_chunk")
+    assert got == [0, 1, 2]
+    by = merge([meter.snapshot()])["by_link"]["wireless"]
+    assert (by["messages"], by["messages_delivered"], by["dropped_by_reason"]["error"]) == (4, 3, 4)
+    assert check_balance({"by_link": {"wireless": by}}) == []
+
+
+def test_submit_all_on_a_timed_lossy_link_is_submit_one_by_one() -> None:
+    """The same seed gives the same loss pattern as single submits, and the bandwidth still paces the burst."""
+    prof = profile(bandwidth_kbps=800, burst_bytes=1000, loss={"p": 0.3})  # 100 kB/s
+    single = LinkEmulator(prof, seed=4, name="wireless")
+    burst = LinkEmulator(prof, seed=4, name="wireless")
+    payloads = [bytes(500)] * 40  # 20 kB: 0.19 s past the bucket's 1 kB
+    want = [single.submit(p, lambda _b: None, "model_chunk") for p in payloads]
+    delivered: list[int] = []
+    start = time.monotonic()
+    got = burst.submit_all(payloads, lambda i, _b: delivered.append(i), "model_chunk")
+    burst.close(flush=True, timeout=30)
+    single.close(flush=False)
+    assert got == want and Verdict.LOSS in got
+    assert delivered == [i for i, v in enumerate(got) if v is Verdict.ACCEPTED]
+    assert time.monotonic() - start >= 0.19 * 0.95, "the token bucket paced the burst"
+
+
 def test_untimed_lossy_link_delivers_synchronously_and_reraises() -> None:
     meter = ByteMeter()
     emu = LinkEmulator(profile(loss={"p": 0.0001}), seed=1, name="wireless", meter=meter)

@@ -376,6 +376,13 @@ OUT_OF_RANGE = [
     ("model_manifest", "tensors", [["w", "float32"]], "expected"),
     ("model_manifest", "source_time", float("nan"), "finite"),
     ("model_chunk", "chunk_index", 65_536, "outside"),
+    ("model_chunk", "chunk_index", -1, "outside"),
+    ("model_chunk", "robot_id", 65_536, "outside"),
+    ("model_chunk", "model_version", 2**32, "outside"),
+    ("model_chunk", "crc32", 2**32, "outside"),
+    ("model_chunk", "crc32", -1, "outside"),
+    ("model_chunk", "chunk_index", True, "msgpack int"),
+    ("model_chunk", "payload", "text", "msgpack bin"),
     ("model_chunk", "payload", b"", "bytes, expected"),
     ("model_chunk", "payload", b"\x00" * (wire.MAX_CHUNK_PAYLOAD + 1), "bytes, expected"),
     ("model_chunk", "is_parity", 0, "bool"),
@@ -439,6 +446,17 @@ def test_a_relabelled_chunk_fails_its_crc(fname: str, value: object) -> None:
     obj[field("model_chunk", fname)] = value
     with pytest.raises(ChunkCrcError):
         decode(repack(obj))
+
+
+def test_chunks_at_every_limit_decode_as_constructed() -> None:
+    """Model chunks are decoded by a fast path (`common.wire._decode_chunk_fast`): at each field's limits it
+    accepts what the constructor accepts, and just past them the generic checks raise (test_out_of_range)."""
+    for rid, ver, index, parity, payload in [(0, 0, 0, False, b"\x00"), (65_535, 2**32 - 1, 65_535, True,
+                                             b"\xff" * wire.MAX_CHUNK_PAYLOAD), (127, 128, 255, False, b"ab")]:
+        chunk = ModelChunk.make(rid, ver, index, payload, parity)
+        assert decode(encode(chunk)) == chunk
+        obj = msgpack.unpackb(encode(chunk))
+        assert obj[2:] == [rid, ver, index, parity, chunk.crc32, payload]
 
 
 def test_int8_manifest_needs_one_scale_per_tensor_and_others_none() -> None:

@@ -3,7 +3,8 @@
 `FakeNetwork` is the router: every `FakeBus` joined to it hears the puts on keys it subscribed to (Zenoh key
 expression rules: `*` one chunk, `**` any), answers gets with its queryables and sees the others' liveliness.
 Every message is encoded and decoded on the way (the wire codec stays in the loop); nothing is emulated or
-lost, and delivery is synchronous: a put is in every subscriber's inbox when `publish` returns.
+lost, and delivery is synchronous: a put is in every subscriber's inbox (or through its handler) when `publish`
+returns.
 """
 
 from __future__ import annotations
