@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import queue
 import socket
 import statistics
@@ -37,11 +38,41 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from common import wire
+from common.chunks import encode_model
 from common.config import MissionConfig, load_config
 from common.transport import ZenohBus
 from common.zenoh_cli import ZenohOptions, open_session
 from edge.model_receiver import ModelReceiver
 from robot.model_upload import ModelUploader
+
+
+def thread_cpu_ns(pid: int | None = None) -> dict[str, int]:
+    """CPU time (ns, from /proc/<pid>/task/*/schedstat) of a process's threads, by group: `main` (the
+    thread that runs the role loop or the send loop), `py` (other Python threads: Zenoh callback threads
+    run subscriber callbacks), `zenoh` (Zenoh's Rust runtime threads: rx, tx, net, app, acc; in the robot's
+    process of this benchmark, the router's too). Empty where /proc has no schedstat."""
+    pid = os.getpid() if pid is None else pid
+    out = {"main": 0, "py": 0, "zenoh": 0}
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return {}
+    for tid in tids:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/schedstat") as f:
+                ns = int(f.read().split()[0])
+            with open(f"/proc/{pid}/task/{tid}/comm") as f:
+                comm = f.read().strip()
+        except (OSError, ValueError, IndexError):
+            continue  # a thread that ended meanwhile
+        group = "main" if int(tid) == pid else "py" if comm.startswith("python") else "zenoh"
+        out[group] += ns
+    return out
+
+
+def _cpu_delta(after: dict[str, int], before: dict[str, int], prefix: str) -> dict[str, int]:
+    return {f"{prefix}.{k}": after[k] - before.get(k, 0) for k in after}
 
 
 def _free_port() -> int:
@@ -99,9 +130,10 @@ class _APLoop:
             self.rx.handle(item)
             want = self._want
             if want is not None and self.rx.is_complete(0, want):
-                self.done.put((want, time.monotonic()))
+                done = time.monotonic()
                 self._want = None
-                self.rx.poll()
+                self.rx.poll()  # reassembly, before the caller goes on: nothing else runs meanwhile
+                self.done.put((want, done))
 
     def stop(self) -> None:
         self._stop.set()
@@ -149,9 +181,9 @@ def goodput(endpoint: str, bandwidth_kbps: float, codec: str, repeats: int) -> d
     }
 
 
-def _raw_puts(robot: ZenohBus, ap: ZenohBus, sizes: list[int], root: str) -> float:
-    """Seconds from the first raw put to the last delivery of payloads of `sizes` (one key per message)."""
-    n = len(sizes)
+def _raw_puts(robot: ZenohBus, ap: ZenohBus, payloads: list[bytes], root: str) -> float:
+    """Seconds from the first raw put to the last delivery of `payloads` (one key per message)."""
+    n = len(payloads)
     got = [0]
     done = threading.Event()
 
@@ -163,7 +195,6 @@ def _raw_puts(robot: ZenohBus, ap: ZenohBus, sizes: list[int], root: str) -> flo
 
     sub = ap.session.declare_subscriber(f"{root}/**", on_sample)
     _wait_route_key(robot, ap, f"{root}-probe")  # outside root/**: the count stays clean
-    payloads = [bytes(s) for s in sizes]
     keys = [f"{root}/{i}" for i in range(n)]
     put = robot.session.put
     block = zenoh.CongestionControl.BLOCK
@@ -210,14 +241,12 @@ def chunk_transport(endpoint: str, chunk_bytes: int, n_weights: int, repeats: in
                 _, t_end = loop.done.get(timeout=60)
                 ours.append(t_end - (t0 + summary["encode_s"]))
                 wire_bytes = summary["wire_bytes"]
-                if not sizes:
-                    # the same message sizes as the upload: the manifest, then each chunk
-                    per = summary["wire_bytes"] - summary["manifest_bytes"]
-                    n = summary["chunks"]
-                    sizes = [summary["manifest_bytes"]] + [per // n] * n
                 rx.models.clear()  # keep memory flat over repeats
-                # raw puts in between, so both see the same machine load
-                raw.append(_raw_puts(robot, ap, sizes, f"{robot.keys.root}/raw{version}"))
+                # raw puts in between, so both see the same machine load; the same bytes as the upload
+                manifest, chunks = encode_model(tensors, "fp32", chunk_bytes, 0, version)
+                payloads = [wire.encode(manifest)] + [wire.encode(c) for c in chunks]
+                sizes = [len(p) for p in payloads]
+                raw.append(_raw_puts(robot, ap, payloads, f"{robot.keys.root}/raw{version}"))
         finally:
             loop.stop()
             up.close()
@@ -234,8 +263,9 @@ def chunk_transport(endpoint: str, chunk_bytes: int, n_weights: int, repeats: in
 
 def ap_sink(endpoint: str, mission: str, chunk_bytes: int) -> int:
     """The AP side in a child process (robots and APs are separate processes in bjot): reads commands on
-    stdin, prints JSON events. `{"model": V}` arms for model version V, `{"raw": N, "root": R}` for N raw
-    messages under R/; each reports `{"done": monotonic time}` (one clock for every process of a host)."""
+    stdin, prints JSON events. `{"model": V}` arms for model version V, `{"raw": N}` for N raw messages under
+    <root>/raw/; each answers `{"event": "armed", "cpu": ...}` and reports `{"done": monotonic time, "cpu": ...}`
+    (one clock for every process of a host; cpu: `thread_cpu_ns` of this process)."""
     cfg = load_config(overrides=[f"mission='{mission}'", "robots=1", "links.wireless.enabled=false",
                                  "model.codec='fp32'", f"model.chunk_bytes={chunk_bytes}"])
     bus = ZenohBus(cfg, "ap", 0, ZenohOptions(connect=[endpoint]))
@@ -247,7 +277,7 @@ def ap_sink(endpoint: str, mission: str, chunk_bytes: int) -> int:
         sample.payload.to_bytes()  # a receiver needs the bytes at least
         raw_count[0] += 1
         if raw_count[0] == raw_count[1]:
-            print(json.dumps({"done": time.monotonic()}), flush=True)
+            print(json.dumps({"done": time.monotonic(), "cpu": thread_cpu_ns()}), flush=True)
 
     raw_sub = bus.session.declare_subscriber(f"{bus.keys.root}/raw/**", on_raw)
     heard = threading.Event()
@@ -258,15 +288,18 @@ def ap_sink(endpoint: str, mission: str, chunk_bytes: int) -> int:
     print(json.dumps({"event": "heard"}), flush=True)
     want: list[int | None] = [None]
     stop = threading.Event()
+    idle = threading.Event()  # no model being finished: the next path measured has the machine to itself
+    idle.set()
 
     def commands() -> None:
         for line in sys.stdin:
+            idle.wait(60)
             cmd = json.loads(line)
             if "model" in cmd:
                 want[0] = int(cmd["model"])
             elif "raw" in cmd:
                 raw_count[:] = [0, int(cmd["raw"])]
-            print(json.dumps({"event": "armed"}), flush=True)
+            print(json.dumps({"event": "armed", "cpu": thread_cpu_ns()}), flush=True)
         stop.set()
 
     threading.Thread(target=commands, daemon=True).start()
@@ -278,12 +311,17 @@ def ap_sink(endpoint: str, mission: str, chunk_bytes: int) -> int:
         rx.handle(item)
         v = want[0]
         if v is not None and rx.is_complete(0, v):
-            print(json.dumps({"done": time.monotonic()}), flush=True)
+            idle.clear()
+            done = time.monotonic()
+            cpu = thread_cpu_ns()
             want[0] = None
-            rx.poll()
+            finished = rx.poll()  # reassembly: the blob joined, its hash checked, the weights decoded
+            if not finished or not finished[0].exact:
+                raise RuntimeError(f"model v{v} was not rebuilt exactly: {rx.failures}")
+            print(json.dumps({"done": done, "cpu": cpu, "finish_s": time.monotonic() - done}), flush=True)
             rx.models.clear()
+            idle.set()
     raw_sub.undeclare()
-    rx.close()
     bus.close()
     return 0
 
@@ -301,12 +339,15 @@ class _Child:
             raise RuntimeError("the AP process ended early")
         return json.loads(line)
 
-    def send(self, cmd: dict[str, Any]) -> None:
+    def send(self, cmd: dict[str, Any]) -> dict[str, int]:
+        """Arm the AP; returns its CPU snapshot at arming."""
         assert self.proc.stdin is not None
         self.proc.stdin.write(json.dumps(cmd) + "\n")
         self.proc.stdin.flush()
-        if self.read().get("event") != "armed":
+        event = self.read()
+        if event.get("event") != "armed":
             raise RuntimeError("the AP process did not arm")
+        return event["cpu"]
 
     def close(self) -> None:
         if self.proc.stdin is not None:
@@ -318,14 +359,28 @@ class _Child:
             self.proc.wait()
 
 
+def _cpu_us_per_message(samples: list[dict[str, int]], n: int) -> dict[str, float]:
+    """Median over repeats of each group's CPU time, in microseconds per message."""
+    keys = sorted({k for s in samples for k in s})
+    out = {k: round(statistics.median(s.get(k, 0) for s in samples) / n / 1e3, 2) for k in keys}
+    out["total"] = round(statistics.median(sum(s.values()) for s in samples) / n / 1e3, 2)
+    return out
+
+
 def chunk_transport_processes(endpoint: str, chunk_bytes: int, n_weights: int, repeats: int) -> dict[str, Any]:
-    """As `chunk_transport`, with the AP in its own process (the raw subscriber there too)."""
+    """As `chunk_transport`, with the AP in its own process (the raw subscriber there too), and the CPU time
+    each process's threads spent per message (`thread_cpu_ns`), for both paths. Each repeat runs both paths
+    back to back, in alternating order, so that both see the same machine load."""
     mission = f"x{uuid.uuid4().hex[:8]}"
     cfg = load_config(overrides=[f"mission='{mission}'", "robots=1", "links.wireless.enabled=false",
                                  "model.codec='fp32'", f"model.chunk_bytes={chunk_bytes}"])
     robot = ZenohBus(cfg, "robot", 0, ZenohOptions(connect=[endpoint]))
     child = _Child(endpoint, mission, chunk_bytes)
-    ours, raw = [], []
+    ours: list[float] = []
+    raw: list[float] = []
+    ours_cpu: list[dict[str, int]] = []
+    raw_cpu: list[dict[str, int]] = []
+    finish: list[float] = []
     try:
         if child.read().get("event") != "ready":
             raise RuntimeError("the AP process did not start")
@@ -347,32 +402,60 @@ def chunk_transport_processes(endpoint: str, chunk_bytes: int, n_weights: int, r
         sizes: list[int] = []
         put = robot.session.put
         block = zenoh.CongestionControl.BLOCK
-        for version in range(1, repeats + 1):
-            child.send({"model": version})
+
+        def run_ours(version: int) -> None:
+            c_ap = child.send({"model": version})
+            c_robot = thread_cpu_ns()
             t0 = time.monotonic()
             summary = up.upload(tensors, version)
-            ours.append(child.read()["done"] - (t0 + summary["encode_s"]))
-            if not sizes:
-                per = summary["wire_bytes"] - summary["manifest_bytes"]
-                sizes = [summary["manifest_bytes"]] + [per // summary["chunks"]] * summary["chunks"]
-                payloads = [bytes(n) for n in sizes]
-            keys = [f"{robot.keys.root}/raw/{version}/{i}" for i in range(len(sizes))]
-            child.send({"raw": len(sizes)})
+            done = child.read()
+            c_robot_end = thread_cpu_ns()
+            ours.append(done["done"] - (t0 + summary["encode_s"]))
+            finish.append(done["finish_s"])
+            cpu = _cpu_delta(c_robot_end, c_robot, "robot") | _cpu_delta(done["cpu"], c_ap, "ap")
+            cpu["robot.main"] -= int(summary["encode_cpu_s"] * 1e9)  # encoding is not transport
+            ours_cpu.append(cpu)
+
+        def run_raw(version: int) -> None:
+            # The same bytes as the upload of this version (the manifest, then each chunk), encoded just before,
+            # as the upload encodes them: the same memory traffic (zero-filled buffers would all read one page).
+            manifest, chunks = encode_model(tensors, cfg.model.codec, cfg.model.chunk_bytes, 0, version)
+            payloads = [wire.encode(manifest)] + [wire.encode(c) for c in chunks]
+            sizes[:] = [len(p) for p in payloads]
+            keys = [f"{robot.keys.root}/raw/{version}/{i}" for i in range(len(payloads))]
+            c_ap = child.send({"raw": len(payloads)})
+            c_robot = thread_cpu_ns()
             t0 = time.monotonic()
             for k, payload in zip(keys, payloads, strict=True):
                 put(k, payload, congestion_control=block)
-            raw.append(child.read()["done"] - t0)
+            done = child.read()
+            c_robot_end = thread_cpu_ns()
+            raw.append(done["done"] - t0)
+            raw_cpu.append(_cpu_delta(c_robot_end, c_robot, "robot") | _cpu_delta(done["cpu"], c_ap, "ap"))
+
+        for version in range(1, repeats + 1):
+            if version % 2:
+                run_ours(version)
+                run_raw(version)
+            else:
+                run_raw(version)
+                run_ours(version)
         up.close()
     finally:
         child.close()
         robot.close()
     ours_s, raw_s = statistics.median(ours), statistics.median(raw)
     total = sum(sizes)
+    ratios = [r / o for o, r in zip(ours, raw, strict=True)]
     return {
-        "chunk_bytes": chunk_bytes, "messages": len(sizes), "bytes": total,
+        "chunk_bytes": chunk_bytes, "messages": len(sizes), "bytes": total, "repeats": repeats,
         "ours_MBps": round(total / ours_s / 1e6, 2), "raw_MBps": round(total / raw_s / 1e6, 2),
         "ours_us_per_chunk": round(ours_s / len(sizes) * 1e6, 2), "raw_us_per_put": round(raw_s / len(sizes) * 1e6, 2),
         "ratio": round(raw_s / ours_s, 4),
+        "ratio_per_repeat": [round(r, 3) for r in ratios],
+        "finish_ms": round(statistics.median(finish) * 1e3, 2),
+        "ours_cpu_us_per_message": _cpu_us_per_message(ours_cpu, len(sizes)),
+        "raw_cpu_us_per_message": _cpu_us_per_message(raw_cpu, len(sizes)),
     }
 
 
