@@ -28,6 +28,7 @@ from app import netns
 from app.report import build_report, failover_section, print_report, write_run_outputs
 from app.roles import mission_roles, node_name, role_spec
 from app.topology import DEFAULT_TOPOLOGY, Topology, check_topology, edge_dial, servers
+from app.view.timeline import Timeline, view_keys
 from common import wire
 from common.config import MissionConfig, save_config
 from common.errors import BjotError
@@ -145,6 +146,7 @@ class Launcher:
         self.topology: Topology = self.spawn.topology
         self.endpoints = self.spawn.connect("launcher", 0)  # the launcher's own session
         self.bus: ZenohBus | None = None
+        self.collector_meter: Any = None
         self.started = time.monotonic()
         self.faults: list[dict[str, Any]] = []
         self.router_restarting = False
@@ -154,6 +156,7 @@ class Launcher:
         # 128 robots took > 150 s here, MHDQN pre-training longer; the mission's timeout_s bounds them)
         self.last_progress = time.monotonic()
         self.planned = False
+        self.timeline = Timeline(cfg, run_dir, build_world(cfg))  # RUN_DIR/timeline.jsonl; the view reads it
 
     # ----------------------------------------------------------------- processes
 
@@ -226,6 +229,7 @@ class Launcher:
     def open(self) -> None:
         """Start the router and every role, and the launcher's own session."""
         self.started = self.last_progress = time.monotonic()
+        self.timeline.start(self.started)
         self.start()
         self._connect(self.endpoints)
 
@@ -276,6 +280,7 @@ class Launcher:
                                      "faults": self.faults,
                                      "failover": failover_section(self.metrics, self.faults, own_routers)})
         write_run_outputs(self.run_dir, report, world, self.metrics)
+        self.timeline.close(report, self.collector_meter.snapshot() if self.collector_meter else None)
         return report
 
     def shutdown(self) -> None:
@@ -287,8 +292,9 @@ class Launcher:
     def _connect(self, endpoints: list[str]) -> None:
         """The launcher's own session: metrics, control, status and events; it confirms final reports."""
         self.bus = ZenohBus(self.cfg, "launcher", 0, ZenohOptions(mode="client", connect=list(endpoints)))
+        self.collector_meter = self.bus.meter  # what the launcher itself sent: nothing emulated (docs/view.md)
         keys = self.bus.keys
-        for expr in (keys.all_metrics(), keys.control(), keys.status(), keys.event()):
+        for expr in (keys.all_metrics(), keys.control(), keys.status(), keys.event(), *view_keys(keys)):
             self.bus.subscribe(expr)
         self.bus.acknowledge(keys.collected(), self._has_metrics)
 
@@ -307,6 +313,7 @@ class Launcher:
         """Follow a mission whose processes run elsewhere (started by hand, compose, Kubernetes): dial
         `endpoints` (a router, or one or more AP routers), the first that answers."""
         self.started = self.last_progress = time.monotonic()
+        self.timeline.start(self.started)
         self.endpoints = list(endpoints)
         self._connect(self.endpoints)
 
@@ -396,6 +403,7 @@ class Launcher:
                 f"{left[:20]}{' ...' if len(left) > 20 else ''}; " + "; ".join(robots))
 
     def _drain(self, bus: ZenohBus, wait: float) -> None:
+        self.timeline.tick()
         try:
             item = bus.inbox.get(timeout=wait)
         except queue.Empty:
@@ -403,6 +411,7 @@ class Launcher:
         while True:
             if isinstance(item, Inbound):
                 msg = item.message
+                self.timeline.hear(msg)
                 if isinstance(msg, wire.MetricsMessage):
                     self.metrics[(msg.role, int(msg.role_id))] = msg.counters
                 elif isinstance(msg, wire.StatusMessage):
@@ -520,13 +529,20 @@ def prepare_launcher(cfg: MissionConfig, run_dir: Path | None = None, port: int 
 
 
 def run_mission(cfg: MissionConfig, run_dir: Path | None = None, live: bool = True, netns: bool = False,
-                port: int = 0, quiet: bool = False, topology: str = DEFAULT_TOPOLOGY) -> dict[str, Any]:
-    """Run one whole mission; returns the report (also written to RUN_DIR/report.json)."""
+                port: int = 0, quiet: bool = False, topology: str = DEFAULT_TOPOLOGY, view: bool = False,
+                view_port: int | None = None) -> dict[str, Any]:
+    """Run one whole mission; returns the report (also written to RUN_DIR/report.json).
+
+    `view`: serve the live page (app/view) on `view_port` (None: 8765, or any free port if that is taken)."""
+    from app.view.server import serve_live, view_socket  # not at the top: every role process imports this module
+
+    sock = view_socket("127.0.0.1", view_port) if view else None  # a port in use fails before anything starts
     if netns:
         # It runs the same `prepare_run`; port 0 (any free port) becomes its default there.
-        return run_mission_netns(cfg, run_dir, live=live, port=port, quiet=quiet, topology=topology)
+        return run_mission_netns(cfg, run_dir, live=live, port=port, quiet=quiet, topology=topology, view_sock=sock)
     launcher = prepare_launcher(cfg, run_dir, port=port, live=live, topology=topology)
-    report = launcher.run()
+    with serve_live(launcher.timeline.log, sock):
+        report = launcher.run()
     if not quiet:
         print_report(report)
         print(f"run folder: {launcher.run_dir}")  # the folder used, also when none was given
@@ -534,7 +550,8 @@ def run_mission(cfg: MissionConfig, run_dir: Path | None = None, live: bool = Tr
 
 
 def run_mission_netns(cfg: MissionConfig, run_dir: Path | None = None, live: bool = False, port: int = 7447,
-                      quiet: bool = False, topology: str = DEFAULT_TOPOLOGY) -> dict[str, Any]:
+                      quiet: bool = False, topology: str = DEFAULT_TOPOLOGY,
+                      view_sock: socket.socket | None = None) -> dict[str, Any]:
     """`bjot up --netns`: one whole mission with every role (and the star's router) in its own namespace.
 
     Bandwidths of the wireless and cable profiles are enforced by tc tbf on the veths (the
@@ -558,10 +575,13 @@ def run_mission_netns(cfg: MissionConfig, run_dir: Path | None = None, live: boo
     child_config = run_dir / "config.netns-children.json"
     child_config.write_text(plan.child_config.model_dump_json(indent=2))
 
+    from app.view.server import serve_live  # not at the top: every role process imports this module
+
     with netns.run_in_netns(plan.nodes, home=plan.home) as net:
         spawn = _netns_spawn(net, topo, cfg.aps, port, child_config)
         launcher = Launcher(plan.child_config, run_dir, port=port, live=live and sys.stderr.isatty(), spawn=spawn)
-        report = launcher.run()  # every child has exited when this returns
+        with serve_live(launcher.timeline.log, view_sock):
+            report = launcher.run()  # every child has exited when this returns
         counters = net.counters()
         links = {name: asdict(link) for name, link in net.links.items()}
         endpoints = {node_name(role, pid): spawn.connect(role, pid) for role, pid in mission_roles(cfg)}
@@ -607,22 +627,26 @@ def _netns_spawn(net: netns.NetnsTopology, topology: Topology, aps: int, port: i
 
 
 def collect_mission(cfg: MissionConfig, endpoints: list[str], run_dir: Path | None = None, live: bool = True,
-                    quiet: bool = False) -> dict[str, Any]:
+                    quiet: bool = False, view: bool = False, view_port: int | None = None) -> dict[str, Any]:
     """`bjot collect`: follow a mission started elsewhere until it completes (or times out), stop every
     role, gather their counters and write the run folder, as `bjot up` does for its own children."""
+    from app.view.server import serve_live, view_socket  # not at the top: every role process imports this module
+
+    sock = view_socket("127.0.0.1", view_port) if view else None
     run_dir = (run_dir or default_run_dir(cfg)).resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
     save_config(cfg, run_dir)
     launcher = Launcher(cfg, run_dir, live=live and sys.stderr.isatty())
-    try:
-        launcher.attach(endpoints)
+    with serve_live(launcher.timeline.log, sock):
         try:
-            launcher._watch(launcher.bus, launcher.started)
-        except KeyboardInterrupt:
-            launcher.stop_reason = "interrupted (Ctrl-C)"
-        report = launcher.finish()
-    finally:
-        launcher.shutdown()
+            launcher.attach(endpoints)
+            try:
+                launcher._watch(launcher.bus, launcher.started)
+            except KeyboardInterrupt:
+                launcher.stop_reason = "interrupted (Ctrl-C)"
+            report = launcher.finish()
+        finally:
+            launcher.shutdown()
     if not quiet:
         print_report(report)
         print(f"run folder: {run_dir}")
