@@ -349,7 +349,8 @@ class Launcher:
                 elif isinstance(msg, wire.EventMessage) and msg.kind.name == "rescued":
                     self._note_rescues([int(msg.target_id)])
                 elif isinstance(msg, wire.ControlMessage) and msg.kind.name == "mission_complete":
-                    self.complete = msg
+                    if item.key == bus.keys.control():
+                        self.complete = msg
             try:
                 item = bus.inbox.get_nowait()
             except queue.Empty:
@@ -371,7 +372,7 @@ class Launcher:
         while time.monotonic() < end:
             now = time.monotonic()
             if now >= next_stop:  # repeat: a role may still be starting its session
-                bus.publish_direct(bus.keys.control(), stop)
+                bus.publish_direct(bus.keys.stop(), stop)
                 next_stop = now + 1.0
             self._drain(bus, 0.1)
             running = {(c.role, c.id) for c in self.children if c.proc.poll() is None} if self.children else expected

@@ -17,6 +17,7 @@ from common.errors import BjotError
 from common.meter import check_balance, merge
 from common.pathfinding import astar
 from common.state import RobotState, robot_state_path
+from common.trust import merge_refusals
 from common.world import World, distance_field
 
 
@@ -77,9 +78,7 @@ def build_report(cfg: MissionConfig, world: World, metrics: dict[tuple[str, int]
     aps = [m for (role, _), m in sorted(metrics.items()) if role == "ap"]
     lead = next((m for m in aps if m["counters"].get("lead")), aps[0] if aps else None)
     lead_c = lead["counters"] if lead else {}
-    # The robots' own lists; a robot whose final report never arrived still told the APs of each rescue.
-    rescued_truth = sorted({v for m in robots for v in m["counters"].get("rescued", [])}
-                           | {int(v) for a in aps for v in a["counters"].get("rescued_by", {})})
+    rescued_truth, anomalies = rescue_truth(cfg, robots, aps)
     out_of_energy = sorted(int(m["id"]) for m in robots if m["counters"].get("out_of_energy"))
     processes = []
     for p in launched:
@@ -107,7 +106,8 @@ def build_report(cfg: MissionConfig, world: World, metrics: dict[tuple[str, int]
             "id": cfg.mission, "seed": cfg.seed, "robots": cfg.robots, "aps": cfg.aps,
             "victims_total": len(world.victims), "victims_rescued": len(rescued_truth),
             "robots_unreported": sorted(i for i in range(cfg.robots) if ("robot", i) not in metrics),
-            "stations": len(world.stations), "completed": not missing,
+            "stations": len(world.stations), "completed": not missing and not anomalies,
+            "anomalies": anomalies,
             "robots_out_of_energy": len(out_of_energy), "robots_out_of_energy_ids": out_of_energy,
             "wall_s": round(wall_s, 3),
             "energy_used": round(sum(m["counters"].get("energy_used", 0.0) for m in robots), 3),
@@ -125,12 +125,50 @@ def build_report(cfg: MissionConfig, world: World, metrics: dict[tuple[str, int]
         "allocation": allocation,
         "paths": path_quality(world, robots),
         "robots": [{"id": int(m["id"]), **{k: v for k, v in m["counters"].items() if k != "legs"}} for m in robots],
+        "refused": refused_section(metrics, extra),
     }
     report["joint"] = joint_summary(lead_c.get("joint"), robots)
     report["mission"].update(mission_outcome(world, lead_c, robots, rescued_truth, allocation))
     if extra:
         report.update(extra)
     return report
+
+
+def rescue_truth(cfg: MissionConfig, robots: list[dict[str, Any]],
+                 aps: list[dict[str, Any]]) -> tuple[list[int], list[dict[str, Any]]]:
+    """The victims rescued, from each robot's own counters (its final report, or its body's state file), cross-
+    checked with the rescues the APs accepted. A robot that left no counters at all is taken at what the APs
+    heard from it. Every disagreement is an anomaly: a mission with one is never `completed`."""
+    own = {int(m["id"]): {int(v) for v in m["counters"].get("rescued", [])} for m in robots}
+    heard: dict[int, set[int]] = {}  # robot -> victims an AP credited to it
+    for a in aps:
+        for v, r in (a["counters"].get("rescued_by") or {}).items():
+            heard.setdefault(int(r), set()).add(int(v))
+    truth = set().union(*own.values()) if own else set()
+    anomalies: list[dict[str, Any]] = []
+    for r in range(cfg.robots):
+        if r not in own:
+            truth |= heard.get(r, set())  # no counters of its own: only the APs' word
+            continue
+        claimed_not_done = sorted(heard.get(r, set()) - own[r])
+        if claimed_not_done:
+            anomalies.append({"kind": "ap_credited_rescues_the_robot_did_not_make", "robot": r,
+                              "victims": claimed_not_done})
+        done_not_heard = sorted(own[r] - set().union(*heard.values()) if heard else own[r])
+        if done_not_heard and aps:
+            anomalies.append({"kind": "robot_rescues_no_ap_accepted", "robot": r, "victims": done_not_heard})
+    return sorted(v for v in truth if 0 <= v < cfg.victims), anomalies
+
+
+def refused_section(metrics: dict[tuple[str, int], dict[str, Any]], extra: dict[str, Any] | None) -> dict[str, Any]:
+    """Every well-formed message a process refused, by message type and reason, in total and per process."""
+    by_process = {f"{role}/{pid}": m.get("refused") or {} for (role, pid), m in sorted(metrics.items())}
+    if extra and extra.get("launcher_refused"):
+        by_process["launcher/0"] = extra["launcher_refused"]
+    by_process = {k: v for k, v in by_process.items() if v}
+    merged = merge_refusals(list(by_process.values()))
+    return {"total": sum(n for reasons in merged.values() for n in reasons.values()), "by_type": merged,
+            "by_process": by_process}
 
 
 def merged_plans(aps: list[dict[str, Any]]) -> list[dict[str, Any]]:

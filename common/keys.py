@@ -46,16 +46,20 @@ KEY_TABLE: tuple[KeySpec, ...] = (
     KeySpec("model_chunk", "robot/<rid>/model/<ver>/<chunk>", "model_chunk", publishers=("robot",),
             subscribers=("ap",), queriers=("ap",), declarers=("robot",),
             note="repair: a get on robot/<rid>/model/<ver>/* with a repair_request payload"),
-    KeySpec("plan", "ap/<aid>/plan", "plan", publishers=("ap",), subscribers=("ap",),
-            note="the lead AP's plan, to the other APs"),
-    KeySpec("control", "control", "control", publishers=("ap", "launcher"),
-            subscribers=(*EVERY_ROLE, "launcher"), note="mission_complete from the lead AP; stop from the launcher"),
+    KeySpec("plan", "ap/<aid>/plan", "plan", publishers=("ap",), subscribers=("ap", "robot"),
+            note="the lead AP's plan (only the lead publishes, on its own <aid>), to the other APs and to the "
+                 "robots, which take tasks only from the AP the plan names for them"),
+    KeySpec("control", "control", "control", publishers=("ap",), subscribers=("launcher",),
+            note="mission_complete from the lead AP (a stop here is refused)"),
+    KeySpec("stop", "stop", "control", publishers=("launcher",), subscribers=EVERY_ROLE,
+            note="stop from the launcher or an operator only (a mission_complete here is refused)"),
     KeySpec("metrics", "metrics/<role>/<id>", "metrics", publishers=EVERY_ROLE, subscribers=("launcher",),
             note="re-sent until collected/<role>/<id> confirms it: a subscriber must keep one per (role, id)"),
     KeySpec("collected", "collected/<role>/<id>", "-", queriers=EVERY_ROLE, declarers=("launcher",),
             note="the launcher answers once it holds that process's metrics"),
-    KeySpec("alive", "alive/<role>/<id>", "-", subscribers=("ap",), declarers=EVERY_ROLE,
-            note="liveliness tokens; the AP watches alive/*/* for lost robots and APs"),
+    KeySpec("alive", "alive/<role>/<id>", "-", subscribers=("ap", "robot"), declarers=EVERY_ROLE,
+            note="liveliness tokens; the AP watches alive/*/* for lost robots and APs, a robot alive/ap/* for "
+                 "the lead; ids outside the mission are refused"),
 )
 
 
@@ -115,4 +119,10 @@ class Keys:
         return f"{self.root}/alive/{role}/{pid}"
 
     def control(self) -> str:
+        """mission_complete, from the lead AP to the launcher."""
         return f"{self.root}/control"
+
+    def stop(self) -> str:
+        """stop, from the launcher (or an operator) to every role: a key of its own, so that the ACL can keep
+        the power to stop a mission apart from the power to declare it complete."""
+        return f"{self.root}/stop"

@@ -15,6 +15,7 @@ from typing import Any
 from common import wire
 from common.config import MissionConfig
 from common.transport import Bus, Inbound, Presence
+from common.trust import Refusals
 
 log = logging.getLogger("bjot.role")
 
@@ -41,6 +42,7 @@ class RoleProcess:
         self.stop_reason = ""
         self.idle_wait_s = 0.05
         self.error = ""
+        self.refusals = Refusals(f"{self.role} {pid}")
 
     @classmethod
     def check_id(cls, cfg: MissionConfig, pid: int) -> None:
@@ -69,7 +71,7 @@ class RoleProcess:
         signal.signal(signal.SIGINT, lambda *_: self.request_stop("SIGINT"))
         code = 0
         try:
-            self.bus.subscribe(self.keys.control())
+            self.bus.subscribe(self.keys.stop())
             self.setup()
             self.bus.declare_alive()
             give_up_at = self.started + self.cfg.timeout_s + ORPHAN_GRACE_S
@@ -96,13 +98,32 @@ class RoleProcess:
             return
         while True:
             if isinstance(item, Inbound) and isinstance(item.message, wire.ControlMessage):
-                if item.message.kind.name == "stop":
-                    self.request_stop(item.message.reason or "stop")
-            self.handle(item)
+                self._on_control(item)
+            else:
+                self.handle(item)
             try:
                 item = self.bus.inbox.get_nowait()
             except queue.Empty:
                 return
+
+    def _on_control(self, item: Inbound) -> None:
+        """A stop counts only on the stop key (the launcher's alone under the ACL); nothing else stops a role."""
+        msg = item.message
+        if msg.kind.name != "stop":
+            if item.key != self.keys.control():  # mission_complete is the launcher's business, on its own key
+                self.refusals.refuse("control", f"{msg.kind.name} on {item.key.rsplit('/', 1)[-1]}")
+        elif item.key != self.keys.stop():
+            self.refusals.refuse("control", "stop off the stop key", item.key)
+        else:
+            self.request_stop(msg.reason or "stop")
+
+    def presence_in_range(self, p: Presence) -> bool:
+        """Whether a liveliness token names a process this mission has (`alive/ap/-1` does not); refused if not."""
+        limits = {"ap": self.cfg.aps, "robot": self.cfg.robots, "scanner": 1, "launcher": 1}
+        if p.role in limits and 0 <= p.pid < limits[p.role]:
+            return True
+        self.refusals.refuse("liveliness", "id outside the mission", f"{p.role} {p.pid}")
+        return False
 
     def request_stop(self, reason: str) -> None:
         if not self.stop_requested.is_set():
@@ -126,6 +147,7 @@ class RoleProcess:
             "error": self.error,
             "bytes": self.bus.meter.snapshot(),
             "counters": self.counters(),
+            "refused": self.refusals.snapshot(),
         }
         msg = wire.MetricsMessage(role=self.role, role_id=self.pid, pid=os.getpid(), host=socket.gethostname(),
                                   counters=report)

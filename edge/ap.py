@@ -21,8 +21,10 @@ from common.config import MissionConfig
 from common.errors import ConfigError
 from common.role import RoleProcess
 from common.transport import Bus, Inbound, Presence
+from common.trust import MAX_SEQ_STEP, MAX_VERSION, MAX_VERSION_STEP, id_in_key, next_version
 from common.world import FULL_ENERGY, build_world, octile
 from edge.allocation import Allocation, AllocationProblem, CostModel, allocator_options, make_allocator
+from edge.claims import RESCUE_REACH, RobotTrail, chebyshev
 from edge.grouping import group_robots
 from edge.joint import KnowledgeMap, ccq_cost_matrix, evaluate_allocation, fleet_model
 from edge.model_receiver import ModelReceiver, ReceivedModel
@@ -150,6 +152,10 @@ class APProcess(RoleProcess):
         self._next_no_robot_log = 0.0
         self.adopted: list[dict[str, Any]] = []  # plans other APs made, as this AP received them
         self._futile_key: tuple | None = None
+        self.trails: dict[int, RobotTrail] = {}  # robot -> its reported (steps, position) points
+        self.own_versions: set[int] = set()  # plan versions this AP made (its own plans come back to it)
+        self.refused_claims: set[tuple[int, int]] = set()  # (robot, victim) rescue claims refused
+        self.unverified_claims: list[dict[str, int]] = []  # claims in the first status heard: nothing to check
 
     @property
     def is_lead(self) -> bool:
@@ -171,13 +177,20 @@ class APProcess(RoleProcess):
 
     def handle(self, item: Inbound | Presence) -> None:
         if isinstance(item, Presence):
-            self._presence(item)
+            if self.presence_in_range(item):
+                self._presence(item)
             return
         if self.models.handle(item):
             return
         msg = item.message
         if isinstance(msg, wire.PoiMessage):
-            if self.poi is None or msg.version > self.poi.version:
+            if (len(msg.victims), len(msg.stations)) != (self.cfg.victims, self.cfg.n_stations):
+                self.refusals.refuse("poi", "not this mission's victims and stations",
+                                     f"{len(msg.victims)} victims, {len(msg.stations)} stations")
+            elif self.poi is not None and msg != self.poi:
+                # Plans and rescues index the PoI set in force: one that changes under them is refused.
+                self.refusals.refuse("poi", "differs from the PoI set in force", f"v{msg.version}")
+            elif self.poi is None:
                 self.poi = msg
                 self.state.n_victims = len(msg.victims)
                 self.knowledge = KnowledgeMap(msg.width, msg.height)
@@ -185,10 +198,12 @@ class APProcess(RoleProcess):
             if self.knowledge is not None:
                 self.knowledge.add(msg.obstacles)
         elif isinstance(msg, wire.StatusMessage):
-            self._on_status(msg)
+            self._on_status(msg, item.key)
         elif isinstance(msg, wire.EventMessage):
-            self._on_event(msg)
+            self._on_event(msg, item.key)
         elif isinstance(msg, wire.PlanMessage):
+            if not self._plan_plausible(msg, item.key):
+                return
             # Ties (two APs both believed they led, e.g. across a router restart) go to the lower AP id.
             if self.plan is None or (msg.allocation_version, -msg.ap_id) > (self.plan.allocation_version,
                                                                               -self.plan.ap_id):
@@ -237,21 +252,139 @@ class APProcess(RoleProcess):
             log.warning("AP %d: APs %s lost: taking over their robots", self.pid, sorted(lost))
             self._regroup_after_ap_loss()
 
-    def _on_status(self, msg: wire.StatusMessage) -> None:
-        if not 0 <= msg.robot_id < self.cfg.robots:
+    # ----------------------------------------------------------------- checks on what robots and APs say
+
+    def _robot_sender_ok(self, msg_type: str, rid: int, key: str) -> bool:
+        """A robot id of this mission, the one its key names."""
+        if not 0 <= rid < self.cfg.robots:
+            self.refusals.refuse(msg_type, "robot id outside the mission", f"robot {rid}")
+            return False
+        if id_in_key(key, "robot") != rid:
+            self.refusals.refuse(msg_type, "robot id differs from its key", f"robot {rid} on {key}")
+            return False
+        return True
+
+    def _plan_plausible(self, msg: wire.PlanMessage, key: str) -> bool:
+        """A plan from an AP of this mission, on that AP's own key, for this fleet, a plausible version step
+        ahead; a plan in this AP's own name that it never made is refused and overtaken by its own."""
+        v = msg.allocation_version
+        if msg.ap_id >= self.cfg.aps or id_in_key(key, "ap") != msg.ap_id:
+            self.refusals.refuse("plan", "ap id outside the mission or differs from its key", f"AP {msg.ap_id}")
+            return False
+        if len(msg.groups) != self.cfg.robots or (len(msg.groups) and int(msg.groups.max()) >= self.cfg.aps):
+            self.refusals.refuse("plan", "groups do not fit the mission", f"{len(msg.groups)} robots")
+            return False
+        if self.poi is not None and len(msg.targets) and int(msg.targets.max()) >= len(self.poi.targets):
+            self.refusals.refuse("plan", "target id outside the PoI set")
+            return False
+        if msg.ap_id == self.pid:
+            if v not in self.own_versions:
+                self.refusals.refuse("plan", "in this AP's name, never made by it", f"v{v}")
+                self._overtake(v)
+            return False  # its own plans come back to it: nothing to adopt
+        known = self.plan.allocation_version if self.plan is not None else 0
+        if v > min(known + MAX_VERSION_STEP, MAX_VERSION):
+            self.refusals.refuse("plan", "version jump", f"v{v} after v{known}")
+            return False
+        return True
+
+    def _overtake(self, forged_version: int) -> None:
+        """Someone published a plan in this AP's name: as lead, publish the plan in force again under a version
+        above it (if plausible), so that robots and APs that took the forgery come back."""
+        known = self.plan.allocation_version if self.plan is not None else 0
+        if not self.is_lead or self.plan is None or self.plan.ap_id != self.pid or forged_version <= known:
             return
-        prev = self.status.get(msg.robot_id)
-        if prev is not None and msg.seq <= prev.seq and msg.allocation_version >= 0:
+        if forged_version > min(known + MAX_VERSION_STEP, MAX_VERSION - 1):
+            return  # an implausible version: no robot or AP takes it
+        plan = wire.PlanMessage(self.pid, forged_version + 1, self.plan.algorithm, self.plan.groups,
+                                self.plan.targets, self.plan.offsets)
+        log.warning("AP %d: a plan v%d in this AP's name: the plan in force again as v%d", self.pid, forged_version,
+                    plan.allocation_version)
+        self.plans.append({"version": plan.allocation_version, "algorithm": "overtake", "seconds": 0.0,
+                           "total_travel": None, "reason": f"a forged plan v{forged_version} in this AP's name"})
+        self._send_plan(plan)
+
+    def _send_plan(self, plan: wire.PlanMessage) -> None:
+        """Adopt and publish one of this AP's own plans."""
+        self.own_versions.add(plan.allocation_version)
+        self._adopt_plan(plan)
+        self.bus.publish(self.keys.plan(self.pid), plan, receiver="ap")
+        self._next_plan_repeat = time.monotonic() + PLAN_REPEAT_S
+
+    def _on_status(self, msg: wire.StatusMessage, key: str) -> None:
+        rid = msg.robot_id
+        if not self._robot_sender_ok("status", rid, key):
             return
-        self.status[msg.robot_id] = msg
+        prev = self.status.get(rid)
+        restarted = msg.allocation_version < 0  # a robot process that (re)started numbers afresh
+        if prev is not None and not restarted:
+            if msg.seq <= prev.seq:
+                return  # an old one, overtaken on the way
+            if msg.seq - prev.seq > MAX_SEQ_STEP:
+                self.refusals.refuse("status", "sequence jump", f"robot {rid} seq {msg.seq} after {prev.seq}")
+                return
+        trail = self.trails.setdefault(rid, RobotTrail())
+        xy = (int(msg.x), int(msg.y))
+        if prev is not None and msg.steps < prev.steps:
+            if not restarted:
+                self.refusals.refuse("status", "steps went back", f"robot {rid} {msg.steps} after {prev.steps}")
+                return
+            trail.reset()  # a robot whose body started again (no state file): a new trail
+        if not trail.consistent(int(msg.steps), xy):
+            self.refusals.refuse("status", "position unreachable from its last reports",
+                                 f"robot {rid} at {xy} after {msg.steps} steps")
+            return
+        first_heard = not len(trail)
+        trail.add(int(msg.steps), xy)
+        self.status[rid] = msg
         if self.first_status_at is None:
             self.first_status_at = time.monotonic()
         for v in msg.rescued.tolist():
-            self.state.record_rescue(int(v), msg.robot_id)
+            v = int(v)
+            if v in self.state.rescued or (rid, v) in self.refused_claims:
+                continue
+            if self._claim_possible("status", rid, v, trail, first_heard):
+                self.state.record_rescue(v, rid)
 
-    def _on_event(self, msg: wire.EventMessage) -> None:
-        if not 0 <= msg.robot_id < self.cfg.robots:
+    def _claim_possible(self, msg_type: str, rid: int, v: int, trail: RobotTrail, first_heard: bool) -> bool:
+        """A rescue claim whose victim the robot's reported trail came near; refused (once per robot and victim,
+        counted, logged) if it never did. Claims in the first status heard of a robot cannot be checked."""
+        if self.poi is None:
+            return False  # the status repeats every rescue: checked once the PoIs are known
+        if not 0 <= v < len(self.poi.victims):
+            self.refusals.refuse(msg_type, "victim id outside the PoI set", f"robot {rid} victim {v}")
+            self.refused_claims.add((rid, v))
+            return False
+        if first_heard:
+            self.unverified_claims.append({"robot": rid, "victim": v})
+            return True
+        xy = (int(self.poi.victims[v][0]), int(self.poi.victims[v][1]))
+        if trail.passed_near(xy):
+            return True
+        self.refused_claims.add((rid, v))
+        self.refusals.refuse(msg_type, "rescue claim off the robot's reported path",
+                             f"robot {rid} victim {v} at {xy}")
+        return False
+
+    def _on_event(self, msg: wire.EventMessage, key: str) -> None:
+        rid = msg.robot_id
+        if not self._robot_sender_ok("event", rid, key):
             return
+        trail = self.trails.setdefault(rid, RobotTrail())
+        xy = (int(msg.x), int(msg.y))
+        if not trail.consistent(int(msg.steps), xy):
+            self.refusals.refuse("event", "position unreachable from its last reports",
+                                 f"robot {rid} {msg.kind.name} at {xy} after {msg.steps} steps")
+            return
+        if msg.kind.name == "rescued":
+            v = msg.target_id
+            if self.poi is None or not 0 <= v < len(self.poi.victims):
+                return  # the status repeats it once the PoIs are known
+            if chebyshev(xy, (int(self.poi.victims[v][0]), int(self.poi.victims[v][1]))) > RESCUE_REACH:
+                self.refused_claims.add((rid, v))
+                self.refusals.refuse("event", "rescue away from the victim", f"robot {rid} victim {v} at {xy}")
+                return
+        trail.add(int(msg.steps), xy)
         if msg.kind.name == "rescued":
             if self.state.record_rescue(msg.target_id, msg.robot_id):
                 log.info("AP %d: victim %d rescued by robot %d (%d/%d)", self.pid, msg.target_id, msg.robot_id,
@@ -327,7 +460,8 @@ class APProcess(RoleProcess):
             self._make_plan(reason="; ".join(sorted(set(self.returned.values())))[:200], quick=True)
         if now >= self._next_plan_repeat:  # the cable may lose a plan too
             self._next_plan_repeat = now + PLAN_REPEAT_S
-            self.bus.publish(self.keys.plan(self.pid), self.plan, receiver="ap")
+            if self.plan.ap_id == self.pid:  # another AP's plan is its maker's to repeat, on its own key
+                self.bus.publish(self.keys.plan(self.pid), self.plan, receiver="ap")
         remaining = self.state.remaining()
         all_done = self._all_robots_done(now)
         if (all_done or not remaining) and self.joint is None and self._joint_wanted():
@@ -527,7 +661,10 @@ class APProcess(RoleProcess):
         positions = np.array([[self.status[r].x, self.status[r].y] for r in robot_ids], dtype=np.float64)
         groups = group_robots(positions, len(self.alive_aps))
         ap_ids = sorted(self.alive_aps)
-        version = (self.plan.allocation_version + 1) if self.plan else 1
+        version = next_version(self.plan.allocation_version if self.plan else None)
+        if version is None:
+            log.error("AP %d: allocation versions exhausted: no new plan", self.pid)
+            return
         group_of = {r: ap_ids[g] for r, g in zip(robot_ids, groups, strict=True)}
         plan = self._plan_message(version, algorithm, fleet.sequences, group_of)
         record: dict[str, Any] = {
@@ -550,9 +687,7 @@ class APProcess(RoleProcess):
         log.info("AP %d: allocation v%d by %s in %.2fs (%s): %s, estimate %.1f with %d charging stops%s", self.pid,
                  version, algorithm, took, reason, record["tasks_per_robot"], fleet.total_travel, fleet.charges,
                  f", unplaced {sorted(fleet.unplaced)}" if fleet.unplaced else "")
-        self._adopt_plan(plan)
-        self.bus.publish(self.keys.plan(self.pid), plan, receiver="ap")
-        self._next_plan_repeat = time.monotonic() + PLAN_REPEAT_S
+        self._send_plan(plan)
 
     def _take_back(self, now: float) -> None:
         """Victims of robots that are lost, dry, or make no progress go back to be re-planned (lead only)."""
@@ -621,11 +756,14 @@ class APProcess(RoleProcess):
                               for r in robot_ids], dtype=np.float64)
         groups = group_robots(positions, len(self.alive_aps))
         ap_ids = sorted(self.alive_aps)
-        plan = self._plan_message(self.plan.allocation_version + 1, self.plan.algorithm, sequences,
+        version = next_version(self.plan.allocation_version)
+        if version is None:
+            log.error("AP %d: allocation versions exhausted: cannot regroup", self.pid)
+            return
+        plan = self._plan_message(version, self.plan.algorithm, sequences,
                                   {r: ap_ids[g] for r, g in zip(robot_ids, groups, strict=True)})
         log.warning("AP %d: regrouped %d robots over APs %s", self.pid, len(robot_ids), ap_ids)
-        self._adopt_plan(plan)
-        self.bus.publish(self.keys.plan(self.pid), plan, receiver="ap")
+        self._send_plan(plan)
         self.plans.append({"version": plan.allocation_version, "algorithm": "regroup", "seconds": 0.0,
                            "total_travel": None, "robots": robot_ids, "groups": {str(r): int(plan.groups[r])
                                                                                  for r in robot_ids}})
@@ -692,4 +830,6 @@ class APProcess(RoleProcess):
             "model_rx": self.models.counters(),
             "model_failures": self.models.failures,
             "joint": self.joint,
+            "refused_claims": [{"robot": r, "victim": v} for r, v in sorted(self.refused_claims)],
+            "unverified_claims": self.unverified_claims,
         }

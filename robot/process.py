@@ -16,6 +16,7 @@ from common.errors import ConfigError
 from common.role import RoleProcess
 from common.state import LegRecord, RobotState, robot_state_path
 from common.transport import Bus, Inbound, Presence
+from common.trust import MAX_VERSION, MAX_VERSION_STEP, id_in_key
 from common.world import build_world
 from robot.body import RobotBody
 from robot.executor import RobotEvent, TaskExecutor
@@ -23,6 +24,9 @@ from robot.model_upload import ModelUploader, save_original
 from robot.pathfinding import AStarReplanPathfinder, Pathfinder
 
 log = logging.getLogger("bjot.robot")
+
+#: Plans kept (by version) to check the tasks that name them; tasks kept while their plan is on its way.
+PLANS_KEPT = 8
 
 EVENT_KINDS = ("arrived", "rescued", "charged", "stuck", "unreachable", "sequence_done", "model_sent")
 
@@ -57,6 +61,10 @@ class RobotProcess(RoleProcess):
         self._next_status = 0.0
         self._next_poi_query = 0.0
         self.assigned_from: int = -1
+        self.plans: dict[int, wire.PlanMessage] = {}  # version -> the lead AP's plan of that version
+        self.waiting_tasks: dict[int, wire.TasksMessage] = {}  # version -> tasks whose plan has not come yet
+        self.alive_aps: set[int] = set()
+        self.ap_gone_since: dict[int, float] = {}
         # The simulated hardware outlives the software: a restarted robot process resumes where its body is.
         self.state_path = robot_state_path(cfg.output_dir, pid) if cfg.output_dir else None
         self._restored = self._load_body_state()
@@ -68,6 +76,9 @@ class RobotProcess(RoleProcess):
 
     def setup(self) -> None:
         self.bus.subscribe(self.keys.tasks(self.pid))
+        # Tasks count only from the AP that the lead AP's plan names for this robot.
+        self.bus.subscribe(self.keys.plan())
+        self.bus.watch_presence("ap")
         # The fleet's map: every robot's sensed cells (obstacles and free), so a way another robot walked is a
         # known way home here too.
         self.bus.subscribe(self.keys.knowledge())
@@ -77,20 +88,105 @@ class RobotProcess(RoleProcess):
     # ----------------------------------------------------------------- inbound
 
     def handle(self, item: Inbound | Presence) -> None:
-        if not isinstance(item, Inbound):
+        if isinstance(item, Presence):
+            if item.role == "ap" and self.presence_in_range(item):
+                if item.alive:
+                    self.alive_aps.add(item.pid)
+                    self.ap_gone_since.pop(item.pid, None)
+                elif item.pid in self.alive_aps:
+                    self.alive_aps.discard(item.pid)
+                    self.ap_gone_since[item.pid] = time.monotonic()
             return
         msg = item.message
         if isinstance(msg, wire.KnowledgeMessage):
-            if (self.executor is not None and msg.robot_id != self.pid and 0 <= msg.robot_id < self.cfg.robots
+            if not 0 <= msg.robot_id < self.cfg.robots or id_in_key(item.key, "robot") != msg.robot_id:
+                self.refusals.refuse("knowledge", "robot id outside the mission or differs from its key")
+            elif (self.executor is not None and msg.robot_id != self.pid
                     and (msg.width, msg.height) == (self.body.width, self.body.height)):
                 free = msg.free if msg.free is not None else np.zeros((0, 2), dtype=np.uint16)
                 self.executor.merge_knowledge(msg.obstacles, free)
             return
-        if isinstance(msg, wire.TasksMessage) and msg.robot_id == self.pid:
-            if self.executor is None:
-                self.pending_tasks = msg
-            else:
-                self._assign(msg)
+        if isinstance(msg, wire.PlanMessage):
+            self._on_plan(msg, item.key)
+        elif isinstance(msg, wire.TasksMessage):
+            self._on_tasks(msg, item.key)
+
+    # ----------------------------------------------------------------- what to believe
+
+    def lead_ap(self) -> int | None:
+        """The lowest AP id alive, or gone for less than its grace time (as the APs reckon it); None if no AP's
+        liveliness was seen yet."""
+        now = time.monotonic()
+        recent = {a for a, t in self.ap_gone_since.items() if now - t <= self.cfg.ap_lost_s}
+        candidates = self.alive_aps | recent
+        return min(candidates) if candidates else None
+
+    def known_version(self) -> int:
+        """The highest allocation version this robot holds: its tasks' or a plan's (0: none yet)."""
+        held = self.executor.allocation_version if self.executor is not None else -1
+        return max([held, 0, *self.plans])
+
+    def _version_plausible(self, msg_type: str, version: int) -> bool:
+        known = self.known_version()
+        if version > min(known + MAX_VERSION_STEP, MAX_VERSION):
+            self.refusals.refuse(msg_type, "version jump", f"v{version} after v{known}")
+            return False
+        return True
+
+    def _on_plan(self, msg: wire.PlanMessage, key: str) -> None:
+        v = msg.allocation_version
+        if msg.ap_id >= self.cfg.aps or id_in_key(key, "ap") != msg.ap_id:
+            self.refusals.refuse("plan", "ap id outside the mission or differs from its key", f"AP {msg.ap_id}")
+            return
+        if len(msg.groups) != self.cfg.robots or int(msg.groups[self.pid]) >= self.cfg.aps:
+            self.refusals.refuse("plan", "groups do not fit the mission", f"{len(msg.groups)} robots")
+            return
+        if v in self.plans and self.plans[v].ap_id <= msg.ap_id:
+            return  # a repeat (or the loser of a tie, which goes to the lower AP id as at the APs)
+        lead = self.lead_ap()
+        if lead is not None and msg.ap_id != lead:
+            self.refusals.refuse("plan", "not from the lead AP", f"AP {msg.ap_id}, lead {lead}")
+            return
+        if not self._version_plausible("plan", v):
+            return
+        self.plans[v] = msg
+        for old in sorted(self.plans)[:-PLANS_KEPT]:
+            del self.plans[old]
+        waiting = self.waiting_tasks.pop(v, None)
+        if waiting is not None:
+            self._on_tasks(waiting, self.keys.tasks(self.pid))
+
+    def _on_tasks(self, msg: wire.TasksMessage, key: str) -> None:
+        """Tasks count only for this robot, from the AP its group has in the plan of the same version, and only
+        targets that plan gives it; tasks whose plan has not arrived yet wait for it."""
+        v = msg.allocation_version
+        if msg.robot_id != self.pid or id_in_key(key, "robot") != self.pid:
+            self.refusals.refuse("tasks", "for another robot", f"robot {msg.robot_id} on {key}")
+            return
+        if msg.ap_id >= self.cfg.aps:
+            self.refusals.refuse("tasks", "ap id outside the mission", f"AP {msg.ap_id}")
+            return
+        if self.executor is not None and v <= self.executor.allocation_version:
+            return  # a repeat of tasks already taken (or older)
+        if not self._version_plausible("tasks", v):
+            return
+        plan = self.plans.get(v)
+        if plan is None:
+            self.waiting_tasks[v] = msg
+            for old in sorted(self.waiting_tasks)[:-PLANS_KEPT]:
+                del self.waiting_tasks[old]
+            return
+        if int(plan.groups[self.pid]) != msg.ap_id:
+            self.refusals.refuse("tasks", "not from the robot's group AP",
+                                 f"v{v} from AP {msg.ap_id}, plan says AP {int(plan.groups[self.pid])}")
+            return
+        if not set(msg.targets.tolist()) <= set(plan.sequence(self.pid).tolist()):
+            self.refusals.refuse("tasks", "targets not in the plan", f"v{v} from AP {msg.ap_id}")
+            return
+        if self.executor is None:
+            self.pending_tasks = msg
+        else:
+            self._assign(msg)
 
     def _assign(self, msg: wire.TasksMessage) -> None:
         assert self.executor is not None

@@ -113,7 +113,7 @@ class FakeFleet:
         cc = zenoh.CongestionControl.BLOCK  # count exactly: nothing dropped by Zenoh on the way
         self.pubs = [session.declare_publisher(f"{self.root}/robot/{r}/status", congestion_control=cc)
                      for r in range(ROBOTS)]
-        self.control = session.declare_publisher(f"{self.root}/control", congestion_control=cc)
+        self.stop = session.declare_publisher(f"{self.root}/stop", congestion_control=cc)
         self.handles = [
             session.declare_queryable(f"{self.root}/poi", lambda q: q.reply(f"{self.root}/poi", wire.encode(self.poi))),
             session.declare_subscriber(f"{self.root}/robot/*/tasks", self._on_tasks),
@@ -145,10 +145,10 @@ class FakeFleet:
         with self.lock:
             return {r for t, r in self.tasks if t0 <= t < t1}
 
-    def status(self, rid: int, rescued: list[int] | None = None) -> bytes:
+    def status(self, rid: int, rescued: list[int] | None = None, steps: int = 0) -> bytes:
         self.seq[rid] += 1
         x, y = (rid * 5) % 24, (rid * 11) % 24
-        return wire.encode(wire.StatusMessage(rid, self.seq[rid], x, y, 100.0, "idle", 0, -1, 0, 0.0,
+        return wire.encode(wire.StatusMessage(rid, self.seq[rid], x, y, 100.0, "idle", 0, -1, steps, 0.0,
                                               rescued=np.array(rescued or [], dtype=np.int64)))
 
     def alive(self, role: str, pid: int, within_s: float = 60.0) -> bool:
@@ -253,11 +253,12 @@ def test_ap_under_a_status_flood_keeps_bounded_memory_and_serves(router: str, tm
             peak[0] = max(peak[0], rss_mb(ap.pid))
 
             # ---- a fence before the stop. zenoh-python runs each subscriber's callback on a thread of its own,
-            # so a stop on the control key can overtake statuses the AP has not taken yet (after the burst,
+            # so a stop on the stop key can overtake statuses the AP has not taken yet (after the burst,
             # seconds of them on a loaded machine), and its final counts would miss them. The AP takes
             # (and counts) its statuses in arrival order on one subscriber: this last one reports every victim
             # rescued, so once the AP declares the mission complete it has counted everything sent before.
-            fleet.pubs[0].put(fleet.status(0, rescued=list(range(len(fleet.poi.victims)))))
+            # Enough steps since its last report for robot 0 to have walked past every victim: a possible claim.
+            fleet.pubs[0].put(fleet.status(0, rescued=list(range(len(fleet.poi.victims))), steps=10_000))
             sent["valid"] += 1
             log = tmp_path / "ap.log"
             assert fleet.complete.wait(120), "the AP never took the last status: " + log.read_text()[-3000:]
@@ -267,7 +268,7 @@ def test_ap_under_a_status_flood_keeps_bounded_memory_and_serves(router: str, tm
             stop_sent = deadline = time.monotonic()
             deadline += 20
             while fleet.metrics is None and time.monotonic() < deadline:
-                fleet.control.put(stop_msg)
+                fleet.stop.put(stop_msg)
                 time.sleep(0.5)
             ap_rc = ap.wait(timeout=20)
         finally:
