@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import logging
+import secrets
 import signal
 import sys
 import threading
@@ -17,11 +19,19 @@ from pathlib import Path
 from app.launcher import collect_mission, run_mission
 from app.report import load_report, print_report
 from app.roles import ROLES, RoleSpec
+from app.zenoh_security import is_loopback, router_is_secured
 from common.config import MissionConfig, config_from_json, load_config
 from common.errors import BjotError, ConfigError
 from common.names import ALLOCATORS, MAP_KINDS, PATHFINDERS
 from common.transport import ZenohBus
-from common.zenoh_cli import DEFAULT_PORT, ZenohOptions, add_zenoh_arguments, open_session, options_from_args
+from common.zenoh_cli import (
+    DEFAULT_PORT,
+    ZenohOptions,
+    add_zenoh_arguments,
+    build_zenoh_config,
+    open_session,
+    options_from_args,
+)
 from experiments import EXPERIMENTS
 
 log = logging.getLogger("bjot")
@@ -97,12 +107,39 @@ def role_options(args: argparse.Namespace, cfg: MissionConfig) -> ZenohOptions:
 # --------------------------------------------------------------------------- subcommands
 
 
+def router_listen_checked(opts: ZenohOptions, insecure: bool) -> list[str]:
+    """The router's endpoints (--listen, else its config's, else loopback only). Beyond loopback a router must
+    authenticate every client and enforce an ACL (docs/security.md), unless `insecure` says so explicitly."""
+    conf = build_zenoh_config(opts)
+    listen = list(opts.listen)
+    if not listen:
+        configured = json.loads(conf.get_json("listen/endpoints"))
+        listen = configured if isinstance(configured, list) and opts.config_file else []
+        listen = listen or [f"tcp/127.0.0.1:{DEFAULT_PORT}"]
+    exposed = [ep for ep in listen if not is_loopback(ep)]
+    if not exposed:
+        return listen
+    mtls = json.loads(conf.get_json("transport/link/tls/enable_mtls"))
+    section = {"transport": {"auth": {"usrpwd": json.loads(conf.get_json("transport/auth/usrpwd"))},
+                             "link": {"tls": {"enable_mtls": mtls}}},
+               "access_control": json.loads(conf.get_json("access_control"))}
+    secured, missing = router_is_secured(section)
+    if secured:
+        return listen
+    if not insecure:
+        raise ConfigError(f"refusing to listen on {', '.join(exposed)} without {missing}: any client that reaches "
+                          f"it could read and forge every message. Give a --config with usrpwd and access control "
+                          f"(deploy/zenoh_configs.py secrets, docs/security.md), listen on 127.0.0.1, or pass "
+                          f"--insecure to accept it")
+    log.warning("INSECURE: router listening on %s without %s (--insecure)", ", ".join(exposed), missing)
+    return listen
+
+
 def cmd_router(args: argparse.Namespace) -> int:
     opts = options_from_args(args, default_mode="router")
     opts.mode = "router"
     opts.config_file = args.config or args.zenoh_config
-    if not opts.listen:
-        opts.listen = [f"tcp/0.0.0.0:{DEFAULT_PORT}"]
+    opts.listen = router_listen_checked(opts, args.insecure)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
@@ -125,18 +162,29 @@ def _run_role(args: argparse.Namespace, spec: RoleSpec) -> int:
     return spec.process(cfg, pid, ZenohBus(cfg, spec.name, pid, opts)).run()
 
 
+def unique_mission(cfg: MissionConfig) -> MissionConfig:
+    """A mission id nobody chose (the default) gets a random suffix, so that two default deployments on one
+    router never share keys. Only keys carry it: no seed or RNG reads the mission id, plans stay per-seed."""
+    if "mission" in cfg.model_fields_set:
+        return cfg
+    return cfg.model_copy(update={"mission": f"{cfg.mission}-{secrets.token_hex(4)}"})
+
+
 def cmd_up(args: argparse.Namespace) -> int:
-    cfg = mission_config(args)
+    cfg = unique_mission(mission_config(args))
+    if args.secure and args.netns:
+        raise ConfigError("--secure and --netns together are not supported yet")
     report = run_mission(cfg, run_dir=Path(args.run_dir) if args.run_dir else None, live=not args.no_live,
-                         netns=args.netns, port=args.port)
+                         netns=args.netns, port=args.port, secure=args.secure)
     return 0 if report["mission"]["completed"] else 1
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
     cfg = mission_config(args)
     endpoint = (args.connect or cfg.zenoh.connect)[0]
+    # The collector's own session: with a secured router, the launcher user's config (its credentials, the CA).
     report = collect_mission(cfg, endpoint, run_dir=Path(args.run_dir) if args.run_dir else None,
-                             live=not args.no_live)
+                             live=not args.no_live, zenoh_config=args.zenoh_config or cfg.zenoh.config_file)
     return 0 if report["mission"]["completed"] else 1
 
 
@@ -175,6 +223,9 @@ def build_parser(roles: tuple[RoleSpec, ...] = ROLES) -> argparse.ArgumentParser
 
     p = sub.add_parser("router", help="run a Zenoh router (Zenoh router mode, from Python)")
     p.add_argument("--config", metavar="FILE", help="a Zenoh json5 config for the router")
+    p.add_argument("--insecure", action="store_true",
+                   help="listen beyond loopback without authentication and access control (anyone reaching the "
+                        "port reads and forges every message)")
     add_zenoh_arguments(p, with_mission=False)
     p.set_defaults(func=cmd_router)
 
@@ -194,6 +245,9 @@ def build_parser(roles: tuple[RoleSpec, ...] = ROLES) -> argparse.ArgumentParser
     p.add_argument("--no-live", action="store_true", help="no live status table (plain log lines)")
     p.add_argument("--netns", action="store_true",
                    help="put every role in its own network namespace, links shaped by tc tbf (root)")
+    p.add_argument("--secure", action="store_true",
+                   help="a per-run CA, one user per process, access control: the whole mission over TLS + usrpwd "
+                        "+ ACL (needs openssl)")
     p.set_defaults(func=cmd_up)
 
     p = sub.add_parser("collect", help="follow a mission whose roles run elsewhere, stop it when complete, "
@@ -201,6 +255,8 @@ def build_parser(roles: tuple[RoleSpec, ...] = ROLES) -> argparse.ArgumentParser
     add_mission_arguments(p)
     p.add_argument("--mission", metavar="ID", help="mission id")
     p.add_argument("--connect", action="append", metavar="ENDPOINT", help="the router (default from the config)")
+    p.add_argument("--zenoh-config", metavar="FILE",
+                   help="the collector's Zenoh config: for a secured router the launcher user's (m1.launcher.json5)")
     p.add_argument("--run-dir", metavar="DIR", help="run folder (default runs/<time>-<mission>)")
     p.add_argument("--no-live", action="store_true", help="no live status table")
     p.set_defaults(func=cmd_collect)

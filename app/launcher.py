@@ -26,6 +26,7 @@ from typing import Any
 from app import netns
 from app.report import build_report, print_report, write_run_outputs
 from app.roles import mission_roles, node_name, role_spec
+from app.zenoh_security import SecureRun, prepare_secure_run
 from common import wire
 from common.config import MissionConfig, save_config
 from common.errors import BjotError
@@ -93,6 +94,8 @@ class Spawn:
     """returns once the router listens (raises if it exited)"""
     wrap: Callable[[str, list[str]], list[str]] = _unwrapped
     """the command line of a node, given its name (netns: run it inside the node's namespace)"""
+    router_args: tuple[str, ...] = ()
+    """more `bjot router` flags (netns: --insecure, its veths being the namespaces' own network)"""
 
 
 def local_spawn(endpoint: str, port: int, config: Path) -> Spawn:
@@ -105,7 +108,10 @@ class Launcher:
     """Starts, watches and stops the processes of one mission."""
 
     def __init__(self, cfg: MissionConfig, run_dir: Path, port: int = 0, live: bool = True,
-                 spawn: Spawn | None = None) -> None:
+                 spawn: Spawn | None = None, secure: SecureRun | None = None,
+                 session_config: str | None = None) -> None:
+        """`secure`: every process with its own user and config (`bjot up --secure`); `session_config`: the
+        Zenoh config of the launcher's own session (`bjot collect` against a secured router)."""
         self.cfg = cfg
         self.run_dir = run_dir
         self.port = port or free_port()
@@ -117,7 +123,9 @@ class Launcher:
         self.rescued: set[int] = set()
         self.complete: wire.ControlMessage | None = None
         self.stop_reason = ""
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"  # the launcher's own session
+        self.secure = secure
+        self.session_config = session_config or (str(secure.user_config("launcher", None)) if secure else None)
+        self.endpoint = secure.endpoint if secure else f"tcp/127.0.0.1:{self.port}"  # the launcher's own session
         self.spawn = spawn or local_spawn(self.endpoint, self.port, run_dir / "config.json")
         self.bus: ZenohBus | None = None
         self.started = time.monotonic()
@@ -139,13 +147,16 @@ class Launcher:
 
     def _start_router(self, suffix: str = "") -> None:
         listen = [a for ep in self.spawn.router_listen for a in ("--listen", ep)]
-        self.router = self._spawn("router", 0, ["router", *listen], suffix=suffix)
+        secured = ["--config", str(self.secure.router_config)] if self.secure else []
+        self.router = self._spawn("router", 0, ["router", *listen, *secured, *self.spawn.router_args], suffix=suffix)
         self.spawn.wait_for_router(self.router.proc)
 
     def _role_args(self, role: str, pid: int) -> list[str]:
         """The command line of one role: `bjot ROLE [--id I] --config C --connect E`."""
         ident = ["--id", str(pid)] if role_spec(role).has_id else []
-        return [role, *ident, "--config", str(self.spawn.child_config), "--connect", self.spawn.child_endpoint]
+        secured = ["--zenoh-config", str(self.secure.user_config(role, pid))] if self.secure else []
+        return [role, *ident, "--config", str(self.spawn.child_config), "--connect", self.spawn.child_endpoint,
+                *secured]
 
     def start(self) -> None:
         self._start_router()
@@ -218,7 +229,10 @@ class Launcher:
              for r, i in sorted(self.expected_roles())]
         report = build_report(self.cfg, world, self.metrics, launched, wall,
                               extra={"stop_reason": self.stop_reason, "router": self.endpoint,
-                                     "faults": self.faults})
+                                     "faults": self.faults,
+                                     "security": {"tls": self.endpoint.startswith("tls/"),
+                                                  "per_process_users": self.secure is not None,
+                                                  "access_control": self.secure is not None}})
         write_run_outputs(self.run_dir, report, world, self.metrics)
         return report
 
@@ -230,7 +244,8 @@ class Launcher:
 
     def _connect(self, endpoint: str) -> None:
         """The launcher's own session: metrics, control, status and events; it confirms final reports."""
-        self.bus = ZenohBus(self.cfg, "launcher", 0, ZenohOptions(mode="client", connect=[endpoint]))
+        self.bus = ZenohBus(self.cfg, "launcher", 0, ZenohOptions(mode="client", connect=[endpoint],
+                                                                  config_file=self.session_config))
         keys = self.bus.keys
         for expr in (keys.all_metrics(), keys.control(), keys.status(), keys.event()):
             self.bus.subscribe(expr)
@@ -437,20 +452,27 @@ def prepare_run(cfg: MissionConfig, run_dir: Path | None = None) -> tuple[Missio
 
 
 def prepare_launcher(cfg: MissionConfig, run_dir: Path | None = None, port: int = 0,
-                     live: bool = False) -> Launcher:
-    """`prepare_run`, then a launcher for that config and folder."""
+                     live: bool = False, secure: bool = False) -> Launcher:
+    """`prepare_run`, then a launcher for that config and folder (`secure`: with `prepare_secure_run`'s users,
+    ACL and per-run CA, in RUN_DIR/secrets, removed when the mission is over)."""
     cfg, run_dir = prepare_run(cfg, run_dir)
-    return Launcher(cfg, run_dir, port=port, live=live and sys.stderr.isatty())
+    port = port or free_port()
+    sec = prepare_secure_run(run_dir / "secrets", cfg.mission, cfg.robots, cfg.aps, port) if secure else None
+    return Launcher(cfg, run_dir, port=port, live=live and sys.stderr.isatty(), secure=sec)
 
 
 def run_mission(cfg: MissionConfig, run_dir: Path | None = None, live: bool = True, netns: bool = False,
-                port: int = 0, quiet: bool = False) -> dict[str, Any]:
+                port: int = 0, quiet: bool = False, secure: bool = False) -> dict[str, Any]:
     """Run one whole mission; returns the report (also written to RUN_DIR/report.json)."""
     if netns:
         # It runs the same `prepare_run`; port 0 (any free port) becomes its default there.
         return run_mission_netns(cfg, run_dir, live=live, port=port, quiet=quiet)
-    launcher = prepare_launcher(cfg, run_dir, port=port, live=live)
-    report = launcher.run()
+    launcher = prepare_launcher(cfg, run_dir, port=port, live=live, secure=secure)
+    try:
+        report = launcher.run()
+    finally:
+        if launcher.secure is not None:  # the run's passwords and router key: of no use once it is over
+            shutil.rmtree(launcher.secure.dir, ignore_errors=True)
     if not quiet:
         print_report(report)
         print(f"run folder: {launcher.run_dir}")  # the folder used, also when none was given
@@ -483,7 +505,7 @@ def run_mission_netns(cfg: MissionConfig, run_dir: Path | None = None, live: boo
 
         router_socket = net.socket_dir / "router.sock"
         spawn = Spawn(router_listen=net.router_listen(port), child_endpoint=net.router_endpoint(port),
-                      child_config=child_config, wrap=net.wrap,
+                      child_config=child_config, wrap=net.wrap, router_args=("--insecure",),
                       wait_for_router=lambda proc: netns.wait_for_unix_socket(router_socket, 15.0, proc))
         launcher = Launcher(plan.child_config, run_dir, port=port, live=live and sys.stderr.isatty(), spawn=spawn)
         launcher.endpoint = net.launcher_endpoint  # the launcher's own session, from the host namespace
@@ -510,13 +532,13 @@ def run_mission_netns(cfg: MissionConfig, run_dir: Path | None = None, live: boo
 
 
 def collect_mission(cfg: MissionConfig, endpoint: str, run_dir: Path | None = None, live: bool = True,
-                    quiet: bool = False) -> dict[str, Any]:
+                    quiet: bool = False, zenoh_config: str | None = None) -> dict[str, Any]:
     """`bjot collect`: follow a mission started elsewhere until it completes (or times out), stop every
     role, gather their counters and write the run folder, as `bjot up` does for its own children."""
     run_dir = (run_dir or default_run_dir(cfg)).resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
     save_config(cfg, run_dir)
-    launcher = Launcher(cfg, run_dir, live=live and sys.stderr.isatty())
+    launcher = Launcher(cfg, run_dir, live=live and sys.stderr.isatty(), session_config=zenoh_config)
     try:
         launcher.attach(endpoint)
         try:

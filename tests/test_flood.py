@@ -170,7 +170,9 @@ class FakeFleet:
 
 def test_ap_under_a_status_flood_keeps_bounded_memory_and_serves(router: str, tmp_path: Path) -> None:
     mission = f"flood{uuid.uuid4().hex[:8]}"
-    ap = spawn(["ap", "--id", "0", "--allocator", "greedy", "--robots", str(ROBOTS), "--aps", "1", "--connect", router,
+    # the fake PoI set is this mission's (an AP refuses one with other victim or station counts)
+    ap = spawn(["ap", "--id", "0", "--allocator", "greedy", "--robots", str(ROBOTS), "--aps", "1", "--victims",
+                str(ROBOTS), "--stations", "2", "--connect", router,
                 "--mission", mission, "--set", "join_timeout_s=2",
                 # no models come from fake robots: the mission completes without waiting for them (the fence)
                 "--set", "allocation.further_training=false"], tmp_path / "ap.log")

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import queue
 import shutil
 import socket
@@ -89,9 +90,10 @@ def assert_refused(cfg: dict[str, Any]) -> None:
 class Inbox:
     """A subscriber's received (key, payload) pairs, with a wait for a given key."""
 
-    def __init__(self, session: zenoh.Session, key_expr: str) -> None:
+    def __init__(self, session: zenoh.Session, *key_exprs: str) -> None:
         self.q: queue.Queue[tuple[str, bytes]] = queue.Queue()
-        self.sub = session.declare_subscriber(key_expr, lambda s: self.q.put((str(s.key_expr), s.payload.to_bytes())))
+        self.subs = [session.declare_subscriber(k, lambda s: self.q.put((str(s.key_expr), s.payload.to_bytes())))
+                     for k in key_exprs]
         self.seen: list[tuple[str, bytes]] = []
 
     def until(self, key: str, payload: bytes, timeout: float = 30.0) -> list[tuple[str, bytes]]:
@@ -127,8 +129,11 @@ def certs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     out: dict[str, Path] = {}
     for name, clients in (("ours", ["m1.robot-0"]), ("foreign", [])):
         d = tmp_path_factory.mktemp(f"certs-{name}")
-        subprocess.run(["bash", str(MAKE_CERTS), str(d), *clients], check=True, capture_output=True, timeout=60)
-        out[name] = d
+        env = dict(os.environ, CA_DIR=str(d / "ca"))
+        subprocess.run(["bash", str(MAKE_CERTS), str(d / "out"), *clients], check=True, capture_output=True,
+                       timeout=60, env=env)
+        out[name] = d / "out"
+        out[f"{name}-ca"] = d / "ca"
     return out
 
 
@@ -137,9 +142,11 @@ def certs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 def test_make_certs_outputs_verify(certs: dict[str, Path]) -> None:
     d = certs["ours"]
-    for f in ("ca.pem", "ca.key", "router.pem", "router.key", "m1.robot-0.pem", "m1.robot-0.key"):
+    for f in ("ca.pem", "router.pem", "router.key", "m1.robot-0.pem", "m1.robot-0.key"):
         assert (d / f).stat().st_size > 0, f
     assert (d / "router.key").stat().st_mode & 0o077 == 0, "private keys must not be world-readable"
+    # the CA's key is made outside the folder a deployment hands its nodes
+    assert not (d / "ca.key").exists() and (certs["ours-ca"] / "ca.key").stat().st_mode & 0o077 == 0
     text = subprocess.run(["openssl", "x509", "-in", str(d / "router.pem"), "-noout", "-ext", "subjectAltName"],
                           capture_output=True, text=True, check=True).stdout
     assert "localhost" in text and "127.0.0.1" in text and "bjot-router" in text
@@ -213,23 +220,35 @@ def test_usrpwd_refuses_missing_wrong_or_unknown_credentials(secured: dict[str, 
         pass
 
 
+#: What an AP subscribes to (a subscription on more than its role reads, `bjot/m1/**`, is refused whole).
+AP_READS = ("bjot/m1/poi", "bjot/m1/robot/*/status", "bjot/m1/robot/*/event", "bjot/m1/robot/*/model/**",
+            "bjot/m1/ap/*/plan", "bjot/m1/stop")
+
+
 def test_acl_robot_publishes_only_its_own_keys(secured: dict[str, Any]) -> None:
     with ExitStack() as stack:
         ap = stack.enter_context(open_client(user_cfg(secured, "m1.ap-0")))
+        launcher = stack.enter_context(open_client(user_cfg(secured, "m1.launcher")))
         robot0 = stack.enter_context(open_client(user_cfg(secured, "m1.robot-0")))
-        inbox = Inbox(ap, "bjot/m1/**")
+        inbox = Inbox(ap, *AP_READS)
+        control = Inbox(launcher, "bjot/m1/control")
         fence_through(robot0, inbox, "bjot/m1/robot/0/status")  # subscription live; robot 0's own key passes
+        fence_through(ap, control, "bjot/m1/control")
         inbox.seen.clear()
+        control.seen.clear()
         robot0.put("bjot/m1/robot/1/status", b"spoofed status of robot 1")
         robot0.put("bjot/m1/robot/1/model/1/0", b"spoofed chunk")
-        robot0.put("bjot/m1/robot/0/tasks", b"robot assigning itself tasks")
         robot0.put("bjot/m1/poi", b"robot posing as the scanner")
-        robot0.put("bjot/m1/control", b"robot stopping the mission")
+        robot0.put("bjot/m1/ap/0/plan", b"robot posing as the lead AP")
+        robot0.put("bjot/m1/control", b"robot declaring the mission complete")
+        robot0.put("bjot/m1/stop", b"robot stopping the mission")
         robot0.put("bjot/m1/robot/0/event", b"own event")
         robot0.put("bjot/m1/robot/0/model/1/manifest", b"own manifest")
         robot0.put("bjot/m1/robot/0/status", b"fence-end")
         keys = [k for k, _ in inbox.until("bjot/m1/robot/0/status", b"fence-end")]
         assert keys == ["bjot/m1/robot/0/event", "bjot/m1/robot/0/model/1/manifest", "bjot/m1/robot/0/status"]
+        ap.put("bjot/m1/control", b"control-end")
+        assert [p for _, p in control.until("bjot/m1/control", b"control-end")] == [b"control-end"]
 
 
 def test_acl_only_aps_publish_tasks_only_scanner_publishes_poi(secured: dict[str, Any]) -> None:
@@ -261,7 +280,7 @@ def test_two_missions_on_one_router_never_see_each_other(secured: dict[str, Any]
         ap2 = stack.enter_context(open_client(user_cfg(secured, "m2.ap-0")))
         r1 = stack.enter_context(open_client(user_cfg(secured, "m1.robot-0")))
         r2 = stack.enter_context(open_client(user_cfg(secured, "m2.robot-0")))
-        in1, in2 = Inbox(ap1, "bjot/m1/**"), Inbox(ap2, "bjot/m2/**")
+        in1, in2 = Inbox(ap1, "bjot/m1/robot/*/status"), Inbox(ap2, "bjot/m2/robot/*/status")
         greedy = Inbox(ap2, "bjot/**")  # an m2 user asking for everything gets nothing of m1
         fence_through(r1, in1, "bjot/m1/robot/0/status")
         fence_through(r2, in2, "bjot/m2/robot/0/status")
@@ -310,40 +329,83 @@ def test_zenoh_namespace_isolates_same_mission_id(tmp_path: Path) -> None:
             assert inbox.until("bjot/m1/robot/0/status", b"site a") == [("bjot/m1/robot/0/status", b"site a")]
 
 
+def test_acl_reads_are_least_privilege(secured: dict[str, Any]) -> None:
+    """Robot 0 asking for everything of its mission gets its own tasks, but not robot 1's tasks, statuses,
+    models or metrics."""
+    with ExitStack() as stack:
+        ap = stack.enter_context(open_client(user_cfg(secured, "m1.ap-0")))
+        robot0 = stack.enter_context(open_client(user_cfg(secured, "m1.robot-0")))
+        robot1 = stack.enter_context(open_client(user_cfg(secured, "m1.robot-1")))
+        greedy = Inbox(robot0, "bjot/m1/**")
+        own = Inbox(robot0, "bjot/m1/robot/0/tasks")
+        fence_through(ap, own, "bjot/m1/robot/0/tasks")
+        ap.put("bjot/m1/robot/1/tasks", b"robot 1's tasks")
+        robot1.put("bjot/m1/robot/1/status", b"robot 1's status")
+        robot1.put("bjot/m1/robot/1/model/1/0", b"robot 1's model")
+        robot1.put("bjot/m1/metrics/robot/1", b"robot 1's metrics")
+        ap.put("bjot/m1/robot/0/tasks", b"fence-end")
+        own.until("bjot/m1/robot/0/tasks", b"fence-end")
+        # the greedy subscription saw nothing of robot 1 (each session's messages keep their order: robot 1's
+        # were put before the end fence of robot 1's own, which the AP sees)
+        watch = Inbox(ap, "bjot/m1/robot/1/status")
+        fence_through(robot1, watch, "bjot/m1/robot/1/status")
+        leaked = [k for k, _ in greedy.seen + _drain(greedy) if "/robot/1/" in k or "/metrics/" in k]
+        assert leaked == []
+
+
+def test_stop_is_the_launchers_alone_and_complete_the_aps(secured: dict[str, Any]) -> None:
+    with ExitStack() as stack:
+        scanner = stack.enter_context(open_client(user_cfg(secured, "m1.scanner")))
+        ap = stack.enter_context(open_client(user_cfg(secured, "m1.ap-0")))
+        launcher = stack.enter_context(open_client(user_cfg(secured, "m1.launcher")))
+        # a second launcher session listens: a session's own puts reach its own subscribers without the router
+        watcher = stack.enter_context(open_client(user_cfg(secured, "m1.launcher")))
+        stops = Inbox(scanner, "bjot/m1/stop")
+        complete = Inbox(watcher, "bjot/m1/control")
+        fence_through(launcher, stops, "bjot/m1/stop")  # the launcher stops
+        fence_through(ap, complete, "bjot/m1/control")  # an AP declares the mission complete
+        stops.seen.clear()
+        complete.seen.clear()
+        ap.put("bjot/m1/stop", b"an AP stopping the mission")
+        launcher.put("bjot/m1/control", b"the launcher declaring it complete")
+        launcher.put("bjot/m1/stop", b"stop-end")
+        ap.put("bjot/m1/control", b"complete-end")
+        assert [p for _, p in stops.until("bjot/m1/stop", b"stop-end")] == [b"stop-end"]
+        assert [p for _, p in complete.until("bjot/m1/control", b"complete-end")] == [b"complete-end"]
+
+
+def test_router_refuses_to_listen_beyond_loopback_unsecured(tmp_path: Path, secured: dict[str, Any]) -> None:
+    def router_cli(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "app.cli", "router", *args], capture_output=True, text=True,
+                              timeout=60)
+
+    done = router_cli("--listen", f"tcp/0.0.0.0:{free_port()}")
+    assert done.returncode == 2 and "refusing to listen on tcp/0.0.0.0" in done.stderr and "--insecure" in done.stderr
+    auth_only = tmp_path / "auth-only.json5"
+    auth_only.write_text(json.dumps(zc.router_config(users_file=str(secured["dir"] / "users.txt"))))
+    done = router_cli("--config", str(auth_only), "--listen", f"tcp/0.0.0.0:{free_port()}")
+    assert done.returncode == 2 and "access control" in done.stderr
+
+
 @pytest.mark.integration
-def test_whole_mission_completes_under_usrpwd_and_acl(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """Every bjot process with its own user, the router enforcing the ACL: the rules allow all the
-    framework needs (a key the rules forgot would stall the mission or lose a role's metrics)."""
-    import app.launcher as launcher_mod
-    from common.config import load_config, save_config
-
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    sec = tmp_path / "secrets"
-    zc.write_secrets(sec, "m1", robots=3, aps=2, connect=[endpoint], tls_dir=None, dir_in_container=str(sec))
-
-    class SecuredLauncher(launcher_mod.Launcher):
-        def start(self) -> None:
-            self.router = self._spawn("router", 0, ["router", "--config", str(sec / "router.json5"),
-                                                    "--listen", endpoint])
-            launcher_mod.wait_for_port(self.port, 60.0, self.router.proc)
-            common = ["--config", str(self.run_dir / "config.json"), "--connect", endpoint]
-            roles = [("scanner", 0, [], "m1.scanner")]
-            roles += [("ap", i, ["--id", str(i)], f"m1.ap-{i}") for i in range(self.cfg.aps)]
-            roles += [("robot", i, ["--id", str(i)], f"m1.robot-{i}") for i in range(self.cfg.robots)]
-            for role, rid, ident, user in roles:
-                self.children.append(self._spawn(role, rid, [role, *ident, *common,
-                                                             "--zenoh-config", str(sec / f"{user}.json5")]))
-
-    # the launcher's own session logs in as m1.launcher
-    original = launcher_mod.ZenohOptions
-    monkeypatch.setattr(launcher_mod, "ZenohOptions",
-                        lambda **kw: original(**kw, config_file=str(sec / "m1.launcher.json5")))
-    cfg = load_config(None, ["robots=3", "aps=2", "victims=10", "world.size=24", "seed=3", "timeout_s=600",
-                             "join_timeout_s=20", "allocation.algorithm=greedy"])
+def test_bjot_up_secure_runs_the_whole_mission_over_tls_usrpwd_and_acl(tmp_path: Path) -> None:
+    """`bjot up --secure`: a per-run CA, one user per process, the ACL; every bjot process logs in as itself
+    over TLS, and the rules allow all the framework needs (a key they forgot would stall the mission or lose a
+    role's metrics). Nothing of the run's secrets is left behind, and the CA's key never was in the run."""
     run = tmp_path / "run"
-    save_config(cfg, run)
-    report = SecuredLauncher(cfg, run, port=port, live=False).run()
+    done = subprocess.run([sys.executable, "-m", "app.cli", "up", "--secure", "--robots", "3", "--aps", "1",
+                           "--victims", "8", "--map-size", "24", "--seed", "1", "--allocator", "greedy",
+                           "--no-live", "--run-dir", str(run), "--set", "timeout_s=600", "--set", "join_timeout_s=20"],
+                          capture_output=True, text=True, timeout=900, cwd=ROOT)
+    report = json.loads((run / "report.json").read_text())
     ms = report["mission"]
-    assert ms["completed"] and ms["victims_rescued"] == 10, (ms, report.get("stop_reason"))
+    assert done.returncode == 0 and ms["completed"] and ms["victims_rescued"] == 8, (ms, done.stderr[-3000:])
     assert all(p["reported"] for p in report["processes"]), report["processes"]
+    assert report["security"] == {"tls": True, "per_process_users": True, "access_control": True}
+    assert report["router"].startswith("tls/127.0.0.1:")
+    assert ms["id"].startswith("m1-"), "a default mission id is unique per run"
+    assert not (run / "secrets").exists()
+    assert "ca.key" not in subprocess.run(["ls", "-R", str(run)], capture_output=True, text=True).stdout
+    logs = "".join(p.read_text() for p in (run / "logs").glob("*.log"))
+    assert "refused" not in logs and "Traceback" not in logs
+    assert "no confirmation of the final report" not in logs  # the launcher's collected/** answers pass the ACL

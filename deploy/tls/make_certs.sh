@@ -3,12 +3,15 @@
 #
 #   deploy/tls/make_certs.sh [OUT_DIR] [CLIENT_NAME...]
 #
-# OUT_DIR (default deploy/tls/out) receives:
-#   ca.pem, ca.key             the CA (keep ca.key offline; every node gets ca.pem)
+# OUT_DIR (default deploy/tls/out), what a deployment hands its nodes, receives:
+#   ca.pem                     the CA's certificate (every node gets it)
 #   router.pem, router.key     the router's certificate (serverAuth + clientAuth, so routers can mesh)
 #   <name>.pem, <name>.key     one client certificate per CLIENT_NAME, CN=<name> (for mTLS and
 #                              cert_common_names in access control), e.g. m1.robot-0 m1.ap-0
+# CA_DIR (default: a folder `ca` beside OUT_DIR, deploy/tls/ca) receives ca.key and ca.pem: the CA's key
+# never lands in OUT_DIR, so mounting OUT_DIR (or a part of it) never hands a node the power to sign.
 # Environment:
+#   CA_DIR       where the CA's key is made and kept (keep it off the deployment, ideally offline)
 #   ROUTER_SANS  subjectAltName of the router certificate: every name or address clients dial
 #                (default: DNS:localhost,IP:127.0.0.1,DNS:router,DNS:bjot-router)
 #   DAYS         validity in days (default 365)
@@ -21,22 +24,31 @@ ROUTER_SANS="${ROUTER_SANS:-DNS:localhost,IP:127.0.0.1,DNS:router,DNS:bjot-route
 DAYS="${DAYS:-365}"
 
 command -v openssl >/dev/null || { echo "make_certs.sh: openssl not found" >&2; exit 2; }
-mkdir -p "$OUT"
-[[ -f "$OUT/.gitignore" ]] || printf "*\n" > "$OUT/.gitignore"  # keys never get committed
+CA_DIR="${CA_DIR:-$(dirname "$OUT")/ca}"
+mkdir -p "$OUT" "$CA_DIR"
+for d in "$OUT" "$CA_DIR"; do
+  [[ -f "$d/.gitignore" ]] || printf "*\n" > "$d/.gitignore"  # keys never get committed
+done
+CA_DIR="$(cd "$CA_DIR" && pwd)"
+[[ "$CA_DIR" != "$(cd "$OUT" && pwd)" ]] || { echo "make_certs.sh: CA_DIR must not be OUT_DIR" >&2; exit 2; }
+chmod 700 "$CA_DIR"
 umask 077
 cd "$OUT"
+rm -f ca.key  # an older layout kept it here
 
 # EC P-256 keys in PKCS#8 PEM: what rustls (Zenoh's TLS) reads.
 newkey() { openssl genpkey -algorithm EC -pkeyopt ec_paramgen_curve:P-256 -out "$1" 2>/dev/null; }
 
-if [[ ! -f ca.pem || ! -f ca.key || "${FORCE:-0}" == 1 ]]; then
-  newkey ca.key
-  openssl req -x509 -new -key ca.key -sha256 -days "$DAYS" -subj "/CN=bjot-ca" \
+CA_KEY="$CA_DIR/ca.key"
+if [[ ! -f "$CA_DIR/ca.pem" || ! -f "$CA_KEY" || "${FORCE:-0}" == 1 ]]; then
+  newkey "$CA_KEY"
+  openssl req -x509 -new -key "$CA_KEY" -sha256 -days "$DAYS" -subj "/CN=bjot-ca" \
     -addext "basicConstraints=critical,CA:TRUE" \
     -addext "keyUsage=critical,keyCertSign,cRLSign" \
     -addext "subjectKeyIdentifier=hash" \
-    -out ca.pem
+    -out "$CA_DIR/ca.pem"
 fi
+cp "$CA_DIR/ca.pem" ca.pem
 
 # sign NAME CN SANS EKU: a leaf key + certificate signed by the CA.
 sign() {
@@ -52,8 +64,8 @@ sign() {
     echo "authorityKeyIdentifier=keyid,issuer"
     [[ -n "$sans" ]] && echo "subjectAltName=$sans"
   } > "$ext"
-  openssl x509 -req -in "$name.csr" -CA ca.pem -CAkey ca.key -CAcreateserial -sha256 -days "$DAYS" \
-    -extfile "$ext" -out "$name.pem" 2>/dev/null
+  openssl x509 -req -in "$name.csr" -CA ca.pem -CAkey "$CA_KEY" -set_serial "0x$(openssl rand -hex 16)" \
+    -sha256 -days "$DAYS" -extfile "$ext" -out "$name.pem" 2>/dev/null
   rm -f "$name.csr" "$ext"
 }
 
@@ -62,7 +74,6 @@ for client in "$@"; do
   [[ "$client" =~ ^[A-Za-z0-9._-]+$ ]] || { echo "make_certs.sh: bad client name '$client'" >&2; exit 2; }
   sign "$client" "$client" "DNS:$client" "clientAuth"
 done
-rm -f ca.srl
 chmod 644 ./*.pem
 openssl verify -CAfile ca.pem router.pem >/dev/null
-echo "certificates in $(pwd): ca.pem router.pem${*:+ $*}"
+echo "certificates in $(pwd): ca.pem router.pem${*:+ $*}; the CA's key in $CA_DIR"

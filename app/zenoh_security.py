@@ -1,0 +1,334 @@
+"""Zenoh security for bjot: per-process users, least-privilege access control, TLS certificates from a
+per-run CA, and the router's refusal to listen beyond loopback unsecured.
+
+Users (one per process): ``<mission>.scanner``, ``<mission>.ap-<i>``, ``<mission>.robot-<i>``,
+``<mission>.launcher`` (`bjot up`, `bjot collect`, an operator console). Access control (common/keys.py
+KEY_TABLE), default deny, per user:
+- publish (put, delete, reply, queryable, liveliness token; ingress) only its own keys: robot i its
+  ``robot/i/{status,event,knowledge,model/**}``; AP i ``robot/*/tasks``, ``ap/i/**`` (its plan) and
+  ``control`` (mission_complete); scanner ``poi``; launcher ``stop`` and ``collected/**``; each its own
+  ``alive/<role>/<id>`` token and ``metrics/<role>/<id>``;
+- read (subscribe, query, liveliness; ingress, and the router's egress of puts, replies, queries and
+  tokens) only what its role uses: a robot its own tasks, the plans, the fleet's knowledge, the PoIs, the
+  stop, the APs' tokens; the launcher metrics, mission_complete, status and events; and so on.
+So a robot cannot pose as another robot or read other robots' tasks and models, only APs send tasks and
+plans, only the launcher stops a mission, only an AP declares it complete, and two missions on one router
+never see each other. Which AP leads and which robots form its group change during a mission (k-means
+over positions, regrouping on an AP's loss), so those rules are the application's: robots take plans only
+from the lead (the lowest AP id whose liveliness token, pinned per AP by the ACL, is alive) and tasks only
+from the AP the lead's plan names for them (robot/process.py).
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import os
+import secrets
+import shutil
+import subprocess
+import tempfile
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from common.errors import BjotError
+
+__all__ = ["PORT", "SecureRun", "User", "acl_config", "client_config", "is_loopback", "make_certs",
+           "mission_users", "prepare_secure_run", "router_config", "router_is_secured", "write_json5",
+           "write_secrets"]
+
+PORT = 7447
+CONTAINER_TLS_DIR = "/etc/bjot/tls"
+CONTAINER_SECRETS_DIR = "/etc/bjot/secrets"
+MAKE_CERTS = Path(__file__).resolve().parents[1] / "deploy" / "tls" / "make_certs.sh"
+
+# ACL message kinds (Zenoh 1.x access_control).
+PUBLISH = ["put", "delete", "reply", "declare_queryable", "liveliness_token"]
+OBSERVE = ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"]
+#: what the router hands a user on the keys it may read: data, replies, queries to its queryables, tokens
+DELIVER = ["put", "delete", "query", "reply", "liveliness_token"]
+#: declarations the router passes on (metadata: that a subscriber or queryable exists), mission-wide
+DECLARATIONS = ["declare_subscriber", "declare_queryable", "liveliness_query", "declare_liveliness_subscriber"]
+
+
+class SecurityError(BjotError):
+    """A secured deployment cannot be set up (no openssl, a certificate that will not sign) or is refused."""
+
+
+@dataclass(frozen=True)
+class User:
+    """One process identity: its Zenoh username, the keys it may publish and the keys it may read."""
+
+    mission: str
+    role: str
+    id: int | None = None
+
+    @property
+    def name(self) -> str:
+        return f"{self.mission}.{self.role}" + ("" if self.id is None else f"-{self.id}")
+
+    def _own(self) -> tuple[str, int]:
+        return f"bjot/{self.mission}", 0 if self.id is None else self.id
+
+    def publish_keys(self) -> list[str]:
+        root, i = self._own()
+        own = [f"{root}/alive/{self.role}/{i}", f"{root}/metrics/{self.role}/{i}"]
+        if self.role == "robot":
+            return [*(f"{root}/robot/{i}/{leaf}" for leaf in ("status", "event", "knowledge", "model/**")), *own]
+        if self.role == "ap":
+            return [f"{root}/robot/*/tasks", f"{root}/ap/{i}/**", f"{root}/control", *own]
+        if self.role == "scanner":
+            return [f"{root}/poi", *own]
+        if self.role == "launcher":
+            return [f"{root}/stop", f"{root}/collected/**", f"{root}/alive/launcher/**", f"{root}/metrics/launcher/**"]
+        raise ValueError(f"unknown role {self.role!r}")
+
+    def read_keys(self) -> list[str]:
+        """What this role subscribes to, queries, or is queried on (its queryables: in `publish_keys`)."""
+        root, i = self._own()
+        if self.role == "robot":
+            return [f"{root}/robot/{i}/tasks", f"{root}/robot/*/knowledge", f"{root}/ap/*/plan", f"{root}/poi",
+                    f"{root}/stop", f"{root}/alive/ap/*", f"{root}/collected/robot/{i}", f"{root}/robot/{i}/model/**"]
+        if self.role == "ap":
+            return [f"{root}/poi", *(f"{root}/robot/*/{leaf}" for leaf in ("status", "event", "knowledge", "model/**")),
+                    f"{root}/ap/*/plan", f"{root}/stop", f"{root}/alive/**", f"{root}/collected/ap/{i}",
+                    f"{root}/ap/{i}/**"]
+        if self.role == "scanner":
+            return [f"{root}/poi", f"{root}/stop", f"{root}/collected/scanner/{i}"]
+        if self.role == "launcher":
+            return [f"{root}/metrics/**", f"{root}/control", f"{root}/robot/*/status", f"{root}/robot/*/event",
+                    f"{root}/collected/**", f"{root}/alive/**"]
+        raise ValueError(f"unknown role {self.role!r}")
+
+
+def mission_users(mission: str, robots: int, aps: int) -> list[User]:
+    """Every user of one mission: scanner, APs, robots, launcher."""
+    return [User(mission, "scanner"), *(User(mission, "ap", i) for i in range(aps)),
+            *(User(mission, "robot", i) for i in range(robots)), User(mission, "launcher")]
+
+
+def acl_config(missions: Mapping[str, tuple[int, int]]) -> dict[str, Any]:
+    """The router's `access_control` section for missions {id: (robots, aps)}; default deny."""
+    rules: list[dict[str, Any]] = []
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    for mission, (robots, aps) in missions.items():
+        users = mission_users(mission, robots, aps)
+        rules.append({"id": f"{mission}/declarations", "messages": DECLARATIONS, "flows": ["egress"],
+                      "permission": "allow", "key_exprs": [f"bjot/{mission}/**"]})
+        subjects.append({"id": f"{mission}/all", "usernames": [u.name for u in users]})
+        policies.append({"id": f"{mission}/members", "rules": [f"{mission}/declarations"],
+                         "subjects": [f"{mission}/all"]})
+        for u in users:
+            rules += [
+                {"id": f"{u.name}/publish", "messages": PUBLISH, "flows": ["ingress"], "permission": "allow",
+                 "key_exprs": u.publish_keys()},
+                {"id": f"{u.name}/observe", "messages": OBSERVE, "flows": ["ingress"], "permission": "allow",
+                 "key_exprs": u.read_keys()},
+                {"id": f"{u.name}/deliver", "messages": DELIVER, "flows": ["egress"], "permission": "allow",
+                 "key_exprs": sorted(set(u.read_keys()) | set(u.publish_keys()))},
+            ]
+            subjects.append({"id": u.name, "usernames": [u.name]})
+            policies.append({"id": f"{u.name}/own", "rules": [f"{u.name}/{r}" for r in ("publish", "observe",
+                                                                                         "deliver")],
+                             "subjects": [u.name]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+def _base(mode: str) -> dict[str, Any]:
+    # Containers and CI have no multicast: explicit endpoints only (DESIGN §11). Shared memory off,
+    # so every byte crosses the network and the byte counts mean what they say.
+    return {"mode": mode, "scouting": {"multicast": {"enabled": False}},
+            "transport": {"shared_memory": {"enabled": False}}}
+
+
+def router_config(
+    listen: Sequence[str] = (f"tcp/0.0.0.0:{PORT}",),
+    *,
+    tls_dir: str | None = None,
+    mtls: bool = False,
+    users_file: str | None = None,
+    router_password: str | None = None,
+    acl: Mapping[str, Any] | None = None,
+    connect: Sequence[str] = (),
+) -> dict[str, Any]:
+    """A router: listens on `listen`; TLS with `tls_dir`/router.{pem,key}; usrpwd with `users_file`;
+    `acl` from `acl_config`; `connect` meshes it with other routers."""
+    cfg = _base("router")
+    cfg["listen"] = {"endpoints": list(listen)}
+    if connect:
+        cfg["connect"] = {"endpoints": list(connect)}
+    if tls_dir is not None:
+        cfg["transport"]["link"] = {"tls": {
+            "root_ca_certificate": f"{tls_dir}/ca.pem",
+            "listen_certificate": f"{tls_dir}/router.pem",
+            "listen_private_key": f"{tls_dir}/router.key",
+            "connect_certificate": f"{tls_dir}/router.pem",
+            "connect_private_key": f"{tls_dir}/router.key",
+            "enable_mtls": mtls,
+        }}
+    if users_file is not None:
+        usrpwd: dict[str, Any] = {"dictionary_file": users_file}
+        if router_password is not None:  # the router's own identity when it connects to another router
+            usrpwd.update(user="router", password=router_password)
+        cfg["transport"]["auth"] = {"usrpwd": usrpwd}
+    if acl is not None:
+        cfg["access_control"] = dict(acl)
+    return cfg
+
+
+def client_config(
+    connect: Sequence[str] = (f"tcp/router:{PORT}",),
+    *,
+    ca: str | None = None,
+    cert: str | None = None,
+    key: str | None = None,
+    user: str | None = None,
+    password: str | None = None,
+    timeout_ms: int | None = None,
+) -> dict[str, Any]:
+    """A role's client session: `ca` to trust the router's TLS certificate, `cert`/`key` for mTLS,
+    `user`/`password` for usrpwd. `bjot <role> --connect` still overrides the endpoints."""
+    cfg = _base("client")
+    cfg["connect"] = {"endpoints": list(connect)}
+    if timeout_ms is not None:
+        cfg["connect"]["timeout_ms"] = timeout_ms
+    tls: dict[str, Any] = {}
+    if ca is not None:
+        tls["root_ca_certificate"] = ca
+    if cert is not None and key is not None:
+        tls.update(connect_certificate=cert, connect_private_key=key, enable_mtls=True)
+    if tls:
+        cfg["transport"]["link"] = {"tls": tls}
+    if user is not None:
+        cfg["transport"]["auth"] = {"usrpwd": {"user": user, "password": password or ""}}
+    return cfg
+
+
+def write_json5(path: Path, cfg: Mapping[str, Any], comment: str, mode: int = 0o644) -> Path:
+    """Write `cfg` as json5 (JSON is json5) under a comment header."""
+    header = "".join(f"// {line}\n" for line in comment.strip().splitlines())
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(header + json.dumps(cfg, indent=2) + "\n")
+    path.chmod(mode)
+    return path
+
+
+def write_secrets(
+    out: Path,
+    mission: str = "m1",
+    robots: int = 6,
+    aps: int = 2,
+    *,
+    connect: Sequence[str] = (f"tls/router:{PORT}",),
+    tls_dir: str | None = CONTAINER_TLS_DIR,
+    dir_in_container: str = CONTAINER_SECRETS_DIR,
+    listen: Sequence[str] | None = None,
+    passwords: Mapping[str, str] | None = None,
+) -> dict[str, str]:
+    """Random passwords for every user of the mission; users.txt, the router's config and one client config
+    per user in `out` (files 0600). Returns {username: password}."""
+    users = mission_users(mission, robots, aps)
+    pw = {u.name: (passwords or {}).get(u.name) or secrets.token_urlsafe(18) for u in users}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "users.txt").write_text("".join(f"{name}:{p}\n" for name, p in pw.items()))
+    (out / "users.txt").chmod(0o600)
+    (out / ".gitignore").write_text("*\n")
+    use_tls = any(ep.startswith("tls/") for ep in connect)
+    listen = list(listen or [f"{'tls' if use_tls else 'tcp'}/0.0.0.0:{PORT}"])
+    acl = acl_config({mission: (robots, aps)})
+    users_file = f"{dir_in_container}/users.txt"
+    write_json5(out / "router.json5", router_config(listen, tls_dir=tls_dir if use_tls else None,
+                                                    users_file=users_file, acl=acl),
+                f"bjot router for mission {mission!r}: usrpwd + access control{' + TLS' if use_tls else ''}.",
+                0o600)
+    for u in users:
+        cfg = client_config(connect, ca=f"{tls_dir}/ca.pem" if use_tls and tls_dir else None,
+                            user=u.name, password=pw[u.name])
+        write_json5(out / f"{u.name}.json5", cfg, f"bjot {u.role} credentials: user {u.name}.", 0o600)
+    return pw
+
+
+# --------------------------------------------------------------------------- certificates
+
+
+def make_certs(out: Path, ca_dir: Path, sans: str | None = None, clients: Sequence[str] = ()) -> None:
+    """deploy/tls/make_certs.sh: the CA's key in `ca_dir`, the CA certificate and the router's in `out`."""
+    if shutil.which("openssl") is None:
+        raise SecurityError("openssl is not installed: it makes the TLS certificates")
+    if not MAKE_CERTS.exists():
+        raise SecurityError(f"{MAKE_CERTS} is missing (run from a bjot checkout)")
+    env = dict(os.environ, CA_DIR=str(ca_dir), FORCE="1")
+    if sans:
+        env["ROUTER_SANS"] = sans
+    done = subprocess.run(["bash", str(MAKE_CERTS), str(out), *clients], env=env, capture_output=True, text=True,
+                          timeout=120)
+    if done.returncode != 0:
+        raise SecurityError(f"make_certs.sh failed: {done.stderr.strip()[-500:]}")
+
+
+@dataclass(frozen=True)
+class SecureRun:
+    """What `bjot up --secure` hands its processes: a folder of their configs (the CA's key is not in it)."""
+
+    dir: Path
+    mission: str
+    endpoint: str
+
+    @property
+    def router_config(self) -> Path:
+        return self.dir / "router.json5"
+
+    def user_config(self, role: str, pid: int | None) -> Path:
+        return self.dir / f"{User(self.mission, role, None if role in ('scanner', 'launcher') else pid).name}.json5"
+
+
+def prepare_secure_run(secrets_dir: Path, mission: str, robots: int, aps: int, port: int) -> SecureRun:
+    """A per-run CA (its key made in a private temporary folder and destroyed once the router's certificate is
+    signed: no process of the run, and nothing left behind, holds it), the router's certificate for 127.0.0.1,
+    one user and password per process, the ACL, and every process's config, in `secrets_dir` (mode 0700)."""
+    secrets_dir.mkdir(parents=True, exist_ok=True)
+    secrets_dir.chmod(0o700)
+    tls = secrets_dir / "tls"
+    with tempfile.TemporaryDirectory(prefix="bjot-ca-") as ca_dir:
+        make_certs(tls, Path(ca_dir), sans="DNS:localhost,IP:127.0.0.1")
+    endpoint = f"tls/127.0.0.1:{port}"
+    write_secrets(secrets_dir, mission, robots, aps, connect=[endpoint], tls_dir=str(tls),
+                  dir_in_container=str(secrets_dir), listen=[endpoint])
+    return SecureRun(secrets_dir, mission, endpoint)
+
+
+# --------------------------------------------------------------------------- the router's own check
+
+
+def is_loopback(endpoint: str) -> bool:
+    """Whether a Zenoh endpoint (`tcp/127.0.0.1:7447`, `tls/[::1]:7447`, `unixsock-stream/...`) is reachable
+    from this host only."""
+    proto, _, address = endpoint.partition("/")
+    if proto.startswith("unixsock") or proto == "unixpipe":
+        return True
+    host = address.rsplit(":", 1)[0].strip("[]").split("#", 1)[0]
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a host name: whatever it resolves to, maybe not this host only
+
+
+def router_is_secured(config: Mapping[str, Any]) -> tuple[bool, str]:
+    """Whether a router config authenticates every client (usrpwd or mTLS) and enforces an ACL that denies by
+    default; (False, what is missing) otherwise."""
+    transport = config.get("transport") or {}
+    auth = (transport.get("auth") or {}).get("usrpwd") or {}
+    mtls = ((transport.get("link") or {}).get("tls") or {}).get("enable_mtls") is True
+    acl = config.get("access_control") or {}
+    missing = []
+    if not auth.get("dictionary_file") and not mtls:
+        missing.append("authentication (transport.auth.usrpwd.dictionary_file, or mTLS)")
+    if acl.get("enabled") is not True or acl.get("default_permission") != "deny":
+        missing.append("access control (access_control.enabled, default_permission deny)")
+    return not missing, " and ".join(missing)
