@@ -31,6 +31,7 @@ from common import wire
 from common.config import MissionConfig, save_config
 from common.errors import BjotError
 from common.transport import Inbound, ZenohBus
+from common.trust import Refusals
 from common.world import build_world
 from common.zenoh_cli import ZenohOptions
 
@@ -122,6 +123,9 @@ class Launcher:
         self.status: dict[int, wire.StatusMessage] = {}
         self.rescued: set[int] = set()
         self.complete: wire.ControlMessage | None = None
+        self.foreign_stop: wire.ControlMessage | None = None  # a stop this launcher did not send
+        self.refusals = Refusals("launcher")
+        self.stopping = False
         self.stop_reason = ""
         self.secure = secure
         self.session_config = session_config or (str(secure.user_config("launcher", None)) if secure else None)
@@ -229,7 +233,7 @@ class Launcher:
              for r, i in sorted(self.expected_roles())]
         report = build_report(self.cfg, world, self.metrics, launched, wall,
                               extra={"stop_reason": self.stop_reason, "router": self.endpoint,
-                                     "faults": self.faults,
+                                     "faults": self.faults, "launcher_refused": self.refusals.snapshot(),
                                      "security": {"tls": self.endpoint.startswith("tls/"),
                                                   "per_process_users": self.secure is not None,
                                                   "access_control": self.secure is not None}})
@@ -247,7 +251,7 @@ class Launcher:
         self.bus = ZenohBus(self.cfg, "launcher", 0, ZenohOptions(mode="client", connect=[endpoint],
                                                                   config_file=self.session_config))
         keys = self.bus.keys
-        for expr in (keys.all_metrics(), keys.control(), keys.status(), keys.event()):
+        for expr in (keys.all_metrics(), keys.control(), keys.stop(), keys.status(), keys.event()):
             self.bus.subscribe(expr)
         self.bus.acknowledge(keys.collected(), self._has_metrics)
 
@@ -314,6 +318,10 @@ class Launcher:
                 if self.complete is not None:
                     self.stop_reason = f"mission complete: {self.complete.reason}"
                     return
+                if self.foreign_stop is not None:  # the roles are stopping: say so now, not at the timeout
+                    self.stop_reason = f"stopped by a stop this launcher did not send ({self.foreign_stop.reason!r})"
+                    log.warning("mission %s", self.stop_reason)
+                    return
                 if now - self.last_progress > self.cfg.stall_s and len(self.rescued) < self.cfg.victims:
                     self.stop_reason = self._stall_reason(now - self.last_progress)
                     log.warning("mission %s", self.stop_reason)
@@ -363,9 +371,14 @@ class Launcher:
                     self._note_rescues(int(v) for v in msg.rescued)
                 elif isinstance(msg, wire.EventMessage) and msg.kind.name == "rescued":
                     self._note_rescues([int(msg.target_id)])
-                elif isinstance(msg, wire.ControlMessage) and msg.kind.name == "mission_complete":
-                    if item.key == bus.keys.control():
+                elif isinstance(msg, wire.ControlMessage) and item.key == bus.keys.control():
+                    if msg.kind.name == "mission_complete":
                         self.complete = msg
+                    else:
+                        self.refusals.refuse("control", "stop off the stop key")
+                elif isinstance(msg, wire.ControlMessage) and item.key == bus.keys.stop():
+                    if msg.kind.name == "stop" and not self.stopping:
+                        self.foreign_stop = msg
             try:
                 item = bus.inbox.get_nowait()
             except queue.Empty:
@@ -384,6 +397,7 @@ class Launcher:
                                    reason=(self.stop_reason or "stop")[:200])
         end = time.monotonic() + METRICS_DEADLINE_S
         next_stop = 0.0
+        self.stopping = True
         while time.monotonic() < end:
             now = time.monotonic()
             if now >= next_stop:  # repeat: a role may still be starting its session

@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from common.errors import BjotError
+from common.keys import Keys
 
 __all__ = ["PORT", "SecureRun", "User", "acl_config", "client_config", "is_loopback", "make_certs",
            "mission_users", "prepare_secure_run", "router_config", "router_is_secured", "write_json5",
@@ -69,37 +70,35 @@ class User:
     def name(self) -> str:
         return f"{self.mission}.{self.role}" + ("" if self.id is None else f"-{self.id}")
 
-    def _own(self) -> tuple[str, int]:
-        return f"bjot/{self.mission}", 0 if self.id is None else self.id
+    def _own(self) -> tuple[Keys, int]:
+        return Keys(self.mission), 0 if self.id is None else self.id
 
     def publish_keys(self) -> list[str]:
-        root, i = self._own()
-        own = [f"{root}/alive/{self.role}/{i}", f"{root}/metrics/{self.role}/{i}"]
+        k, i = self._own()
+        own = [k.alive(self.role, i), k.metrics(self.role, i)]
         if self.role == "robot":
-            return [*(f"{root}/robot/{i}/{leaf}" for leaf in ("status", "event", "knowledge", "model/**")), *own]
+            return [k.status(i), k.event(i), k.knowledge(i), k.models(i), *own]
         if self.role == "ap":
-            return [f"{root}/robot/*/tasks", f"{root}/ap/{i}/**", f"{root}/control", *own]
+            return [k.tasks("*"), k.ap(i, "**"), k.control(), *own]
         if self.role == "scanner":
-            return [f"{root}/poi", *own]
+            return [k.poi(), *own]
         if self.role == "launcher":
-            return [f"{root}/stop", f"{root}/collected/**", f"{root}/alive/launcher/**", f"{root}/metrics/launcher/**"]
+            return [k.stop(), k.collected(), k.alive("launcher"), k.metrics("launcher")]
         raise ValueError(f"unknown role {self.role!r}")
 
     def read_keys(self) -> list[str]:
         """What this role subscribes to, queries, or is queried on (its queryables: in `publish_keys`)."""
-        root, i = self._own()
+        k, i = self._own()
         if self.role == "robot":
-            return [f"{root}/robot/{i}/tasks", f"{root}/robot/*/knowledge", f"{root}/ap/*/plan", f"{root}/poi",
-                    f"{root}/stop", f"{root}/alive/ap/*", f"{root}/collected/robot/{i}", f"{root}/robot/{i}/model/**"]
+            return [k.tasks(i), k.knowledge("*"), k.plan("*"), k.poi(), k.stop(), k.alive("ap", "*"),
+                    k.collected("robot", i), k.models(i)]
         if self.role == "ap":
-            return [f"{root}/poi", *(f"{root}/robot/*/{leaf}" for leaf in ("status", "event", "knowledge", "model/**")),
-                    f"{root}/ap/*/plan", f"{root}/stop", f"{root}/alive/**", f"{root}/collected/ap/{i}",
-                    f"{root}/ap/{i}/**"]
+            return [k.poi(), k.status("*"), k.event("*"), k.knowledge("*"), k.models("*"), k.plan("*"), k.stop(),
+                    k.alive(), k.collected("ap", i), k.ap(i, "**")]
         if self.role == "scanner":
-            return [f"{root}/poi", f"{root}/stop", f"{root}/collected/scanner/{i}"]
+            return [k.poi(), k.stop(), k.collected("scanner", i)]
         if self.role == "launcher":
-            return [f"{root}/metrics/**", f"{root}/control", f"{root}/robot/*/status", f"{root}/robot/*/event",
-                    f"{root}/collected/**", f"{root}/alive/**"]
+            return [k.all_metrics(), k.control(), k.status("*"), k.event("*"), k.collected(), k.stop()]
         raise ValueError(f"unknown role {self.role!r}")
 
 
@@ -117,7 +116,7 @@ def acl_config(missions: Mapping[str, tuple[int, int]]) -> dict[str, Any]:
     for mission, (robots, aps) in missions.items():
         users = mission_users(mission, robots, aps)
         rules.append({"id": f"{mission}/declarations", "messages": DECLARATIONS, "flows": ["egress"],
-                      "permission": "allow", "key_exprs": [f"bjot/{mission}/**"]})
+                      "permission": "allow", "key_exprs": [Keys(mission).everything()]})
         subjects.append({"id": f"{mission}/all", "usernames": [u.name for u in users]})
         policies.append({"id": f"{mission}/members", "rules": [f"{mission}/declarations"],
                          "subjects": [f"{mission}/all"]})

@@ -118,6 +118,10 @@ class Keys:
     def alive(self, role: str = "*", pid: int | str = "*") -> str:
         return f"{self.root}/alive/{role}/{pid}"
 
+    def everything(self) -> str:
+        """Every key of the mission (access control rules scope a mission with it)."""
+        return f"{self.root}/**"
+
     def control(self) -> str:
         """mission_complete, from the lead AP to the launcher."""
         return f"{self.root}/control"

@@ -23,8 +23,9 @@ MAX_VERSION_STEP = 1000
 #: The highest allocation version any role accepts or makes: far below the wire's 2^32-1, so that no +1 on an
 #: accepted version can overflow the field.
 MAX_VERSION = 2**31
-#: A status or event sequence number may be at most this far ahead of the last one (a long outage loses many).
-MAX_SEQ_STEP = 100_000
+#: A status sequence number may be at most this far ahead of the last one (an outage of minutes loses a few
+#: hundred): a forged 2^32-1 cannot make every later genuine status look old.
+MAX_SEQ_STEP = 1000
 
 log = logging.getLogger("bjot.trust")
 

@@ -24,9 +24,11 @@ services:
     build:
       context: ..
       dockerfile: deploy/Dockerfile
-    command: ["router", "--listen", "tcp/0.0.0.0:7447"]
+    # --insecure: plain TCP beyond loopback (the compose network) is a choice bjot router makes you state.
+    # The port is published on this host's loopback only: nothing outside this machine reaches the router.
+    command: ["router", "--listen", "tcp/0.0.0.0:7447", "--insecure"]
     ports:
-      - "7447:7447"
+      - "127.0.0.1:7447:7447"
     healthcheck:
       test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), 2)"]
       interval: 2s

@@ -316,29 +316,31 @@ class APProcess(RoleProcess):
         if not self._robot_sender_ok("status", rid, key):
             return
         prev = self.status.get(rid)
-        restarted = msg.allocation_version < 0  # a robot process that (re)started numbers afresh
-        if prev is not None and not restarted:
-            if msg.seq <= prev.seq:
+        if prev is not None:
+            # A robot process that restarted numbers its statuses afresh (lower) and holds no allocation yet.
+            restarted = msg.allocation_version < 0 and msg.seq <= prev.seq
+            if msg.seq <= prev.seq and not restarted:
                 return  # an old one, overtaken on the way
-            if msg.seq - prev.seq > MAX_SEQ_STEP:
+            if msg.seq > prev.seq + MAX_SEQ_STEP:
                 self.refusals.refuse("status", "sequence jump", f"robot {rid} seq {msg.seq} after {prev.seq}")
                 return
         trail = self.trails.setdefault(rid, RobotTrail())
         xy = (int(msg.x), int(msg.y))
-        if prev is not None and msg.steps < prev.steps:
-            if not restarted:
+        body_reset = prev is not None and msg.steps < prev.steps
+        if body_reset:
+            if msg.allocation_version >= 0 or len(msg.rescued):
                 self.refusals.refuse("status", "steps went back", f"robot {rid} {msg.steps} after {prev.steps}")
                 return
-            trail.reset()  # a robot whose body started again (no state file): a new trail
-        if not trail.consistent(int(msg.steps), xy):
+            trail.reset()  # a robot whose body started afresh (no state file): nothing done yet, a new trail
+        elif not trail.consistent(int(msg.steps), xy):
             self.refusals.refuse("status", "position unreachable from its last reports",
                                  f"robot {rid} at {xy} after {msg.steps} steps")
             return
-        first_heard = not len(trail)
         trail.add(int(msg.steps), xy)
         self.status[rid] = msg
         if self.first_status_at is None:
             self.first_status_at = time.monotonic()
+        first_heard = prev is None  # an AP that (re)started mid-mission: nothing to check the claims against
         for v in msg.rescued.tolist():
             v = int(v)
             if v in self.state.rescued or (rid, v) in self.refused_claims:

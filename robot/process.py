@@ -152,6 +152,9 @@ class RobotProcess(RoleProcess):
         self.plans[v] = msg
         for old in sorted(self.plans)[:-PLANS_KEPT]:
             del self.plans[old]
+        for old in [w for w in self.waiting_tasks if w < v]:  # their plan will not come now
+            self.waiting_tasks.pop(old)
+            self.refusals.refuse("tasks", "no plan of its version", f"v{old}")
         waiting = self.waiting_tasks.pop(v, None)
         if waiting is not None:
             self._on_tasks(waiting, self.keys.tasks(self.pid))
@@ -175,6 +178,7 @@ class RobotProcess(RoleProcess):
             self.waiting_tasks[v] = msg
             for old in sorted(self.waiting_tasks)[:-PLANS_KEPT]:
                 del self.waiting_tasks[old]
+                self.refusals.refuse("tasks", "no plan of its version", f"v{old}")
             return
         if int(plan.groups[self.pid]) != msg.ap_id:
             self.refusals.refuse("tasks", "not from the robot's group AP",
@@ -331,6 +335,9 @@ class RobotProcess(RoleProcess):
     # ----------------------------------------------------------------- report
 
     def counters(self) -> dict[str, Any]:
+        for v in sorted(self.waiting_tasks):  # tasks whose plan never came: refused in the end
+            self.refusals.refuse("tasks", "no plan of its version", f"v{v}")
+        self.waiting_tasks.clear()
         ex = self.executor
         legs = [
             {"target": leg.target_id, "start": list(leg.start), "goal": list(leg.goal), "steps": leg.steps,

@@ -155,18 +155,26 @@ def test_kustomizations_name_existing_files_and_valid_commands() -> None:
     for res in base["resources"]:
         assert (DEPLOY / "k8s" / res).exists(), res
     secure = yaml.safe_load((DEPLOY / "k8s" / "secure" / "kustomization.yaml").read_text())
-    assert secure["resources"] == ["../"]
+    for res in secure["resources"]:
+        assert (DEPLOY / "k8s" / "secure" / res).exists(), res
     patched = set()
     for patch in secure["patches"]:
-        ops = yaml.safe_load(patch["patch"])
-        for op in ops:
+        for op in yaml.safe_load(patch["patch"]):
             if op["path"].endswith("/args"):
                 bjot_argv_ok(op["value"])
                 assert any(a.startswith("tls/") for a in op["value"])
                 patched.add(patch["target"]["name"])
-            if isinstance(op.get("value"), dict) and "secret" in op["value"]:
-                assert op["value"]["secret"]["defaultMode"] == 0o440  # 288 in the file: YAML 1.1/1.2 agree
-    assert patched == {"bjot-router", "bjot-scanner", "bjot-ap", "bjot-robot"}
+            for vol in op["value"] if isinstance(op.get("value"), list) else []:
+                if isinstance(vol, dict) and "secret" in vol:
+                    assert vol["secret"]["defaultMode"] == 0o440  # 288 in the file: YAML 1.1/1.2 agree
+    assert patched == {"bjot-router"}
+    pods = secure_k8s_pods()
+    assert set(pods) == {"bjot-scanner", *(f"bjot-ap-{i}" for i in range(MISSION.aps)),
+                         *(f"bjot-robot-{i}" for i in range(MISSION.robots))}
+    for doc in pods.values():
+        for c in containers(doc):
+            bjot_argv_ok(c["args"])
+            assert "tls/bjot-router:7447" in c["args"]
 
 
 # --------------------------------------------------------------------------- image
@@ -230,3 +238,89 @@ def test_compose_secure_names_generated_files() -> None:
     sec = yaml.safe_load((DEPLOY / "compose.secure.yaml").read_text())
     used = {Path(a).name for svc in sec["services"].values() for a in svc["command"] if "/etc/bjot/secrets/" in a}
     assert used <= names and len(used) == 1 + 1 + MISSION.aps + MISSION.robots
+
+
+# --------------------------------------------------------------------------- least privilege (issue 15)
+
+
+def secure_k8s_pods() -> dict[str, dict[str, Any]]:
+    docs = yaml.safe_load_all((DEPLOY / "k8s" / "secure" / "roles.yaml").read_text())
+    return {d["metadata"]["name"]: d for d in docs if d and d["kind"] == "Deployment"}
+
+
+def compose_secret_files() -> dict[str, set[str]]:
+    """Service -> every secret file (below tls/ or secrets/) its container can read, from both compose files."""
+    out: dict[str, set[str]] = {}
+    for path in compose_files():
+        for name, svc in yaml.safe_load(path.read_text())["services"].items():
+            for vol in svc.get("volumes", []):
+                src = vol.split(":")[0]
+                if src.startswith(("./tls", "./secrets")):
+                    out.setdefault(name, set()).add(src)
+    return out
+
+
+def k8s_secret_files() -> dict[str, set[str]]:
+    """Pod -> (Secret, key or '*' for all of it) it mounts, in the secured overlay (router from the patch)."""
+    out: dict[str, set[str]] = {}
+    for name, doc in secure_k8s_pods().items():
+        spec = doc["spec"]["template"]["spec"]
+        mounted = {m["name"] for c in spec["containers"] for m in c["volumeMounts"]}
+        out[name] = {f"{v['secret']['secretName']}/*" for v in spec["volumes"]
+                     if "secret" in v and v["name"] in mounted}
+    secure = yaml.safe_load((DEPLOY / "k8s" / "secure" / "kustomization.yaml").read_text())
+    ops = [op for p in secure["patches"] for op in yaml.safe_load(p["patch"])]
+    volumes = {v["name"]: v for op in ops if op["path"].endswith("/volumes") for v in op["value"]}
+    mounts = [m for op in ops if op["path"].endswith("/volumeMounts") for m in op["value"]]
+    router = set()
+    for m in mounts:
+        sec = volumes[m["name"]]["secret"]
+        items = {i["path"]: i["key"] for i in sec.get("items", [])}
+        key = items.get(m["subPath"], m["subPath"]) if "subPath" in m else "*"
+        router.add(f"{sec['secretName']}/{key}")
+    out["bjot-router"] = router
+    return out
+
+
+def test_each_compose_service_mounts_only_its_own_secrets() -> None:
+    zc = _load_generator()
+    files = compose_secret_files()
+    assert files["router"] == {"./tls/out/ca.pem", "./tls/out/router.pem", "./tls/out/router.key",
+                               "./secrets/router.json5", "./secrets/users.txt"}
+    for name, user in [(n, u) for n, u in zc._role_users(MISSION.mission, MISSION.robots, MISSION.aps)]:
+        assert files[name] == {"./tls/out/ca.pem", f"./secrets/{user.name}.json5"}, name
+    assert not any("ca.key" in f or f in ("./tls/out", "./secrets") for fs in files.values() for f in fs)
+
+
+def test_each_k8s_pod_mounts_only_its_own_secrets() -> None:
+    files = k8s_secret_files()
+    assert files["bjot-router"] == {"bjot-ca/ca.pem", "bjot-router/router.pem", "bjot-router/router.key",
+                                    "bjot-router/router.json5", "bjot-router/users.txt"}
+    assert files["bjot-robot-3"] == {"bjot-ca/*", "bjot-user-m1.robot-3/*"}
+    assert files["bjot-ap-1"] == {"bjot-ca/*", "bjot-user-m1.ap-1/*"}
+    assert files["bjot-scanner"] == {"bjot-ca/*", "bjot-user-m1.scanner/*"}
+    # what goes into each Secret (the kustomization's kubectl commands): bjot-ca only the CA certificate
+    text = (DEPLOY / "k8s" / "secure" / "kustomization.yaml").read_text()
+    assert "create secret generic bjot-ca --from-file=deploy/tls/out/ca.pem\n" in text
+    assert "ca.key" not in text
+
+
+def test_generated_deploy_files_are_the_generators_output(tmp_path: Path) -> None:
+    zc = _load_generator()
+    (tmp_path / "k8s" / "secure").mkdir(parents=True)
+    for path in zc.write_deploy(tmp_path, MISSION.mission, MISSION.robots, MISSION.aps):
+        committed = DEPLOY / path.relative_to(tmp_path)
+        assert committed.read_text() == path.read_text(), f"{committed} is stale: run `python deploy/zenoh_configs.py`"
+
+
+def test_plain_deployments_expose_the_router_to_no_one_outside() -> None:
+    base = yaml.safe_load((DEPLOY / "compose.yaml").read_text())["services"]["router"]
+    assert all(str(p).startswith("127.0.0.1:") for p in base.get("ports", [])), base["ports"]
+    assert "--insecure" in base["command"]  # plain TCP beyond loopback only when stated
+    policies = [d for _, d in k8s_docs() if d["kind"] == "NetworkPolicy"]
+    router = next(p for p in policies if p["spec"]["podSelector"].get("matchLabels", {}).get(
+        "app.kubernetes.io/component") == "router")
+    only_bjot = [{"podSelector": {"matchLabels": {"app.kubernetes.io/name": "bjot"}}}]
+    assert router["spec"]["ingress"] == [{"from": only_bjot, "ports": [{"protocol": "TCP", "port": 7447}]}]
+    roles = next(p for p in policies if p is not router)
+    assert roles["spec"]["ingress"] == [] and set(roles["spec"]["policyTypes"]) == {"Ingress", "Egress"}

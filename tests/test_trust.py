@@ -192,6 +192,19 @@ def test_ap_refuses_a_status_off_its_key_a_teleport_and_a_sequence_jump() -> Non
                                      "reports": 1, "sequence jump": 1}
 
 
+def test_ap_refuses_claims_in_a_forged_restart() -> None:
+    """A status that looks like a restarted robot (no allocation, numbering from 0, steps back to 0) standing on
+    a victim and claiming it: a body that started afresh has rescued nothing."""
+    m = Mission()
+    m.report(1, m.start(1), 5)
+    m.ap._drain(0.0)
+    v = 0
+    vx, vy = int(m.poi.victims[v][0]), int(m.poi.victims[v][1])
+    m.send(m.attacker.keys.status(1), status(1, 0, (vx, vy), 0, [v], -1))
+    assert v not in m.ap.state.rescued
+    assert m.refused()["status"] == {"steps went back": 1}
+
+
 def test_stop_counts_only_on_the_stop_key() -> None:
     m = Mission()
     stop = wire.ControlMessage("stop", 0, 8, "forged")

@@ -8,3 +8,4 @@ resources:
   - scanner.yaml
   - ap.yaml
   - robot.yaml
+  - networkpolicy.yaml

@@ -18,7 +18,9 @@ spec:
         - name: router
           image: bjot:latest
           imagePullPolicy: IfNotPresent
-          args: ["router", "--listen", "tcp/0.0.0.0:7447"]
+          # --insecure: plain TCP inside the cluster, reachable only from bjot pods (networkpolicy.yaml);
+          # deploy/k8s/secure replaces it with TLS + usrpwd + access control
+          args: ["router", "--listen", "tcp/0.0.0.0:7447", "--insecure"]
           ports:
             - {name: zenoh, containerPort: 7447, protocol: TCP}
           readinessProbe:

@@ -1,0 +1,256 @@
+"""Live forgeries: play the attacker against a real mission (router + every role as processes) with a plain
+Zenoh client speaking docs/wire.md, on a plain router and on a secured one (`bjot up --secure`: TLS +
+usrpwd + ACL). Prints JSON: per phase the attacks tried, how each was refused (by the router's ACL, or by
+a role, counted in report.json `refused`), the mission's outcome, and role crashes.
+
+    .venv/bin/python benchmarks/forgery_harness.py                     # plain, plain-stop, secure
+    .venv/bin/python benchmarks/forgery_harness.py --phases secure --out runs/forgery
+
+The attacks are issue 15's rows: subscribe to everything; forged tasks to robot 0 (version 2^32-1 from AP
+7, and a plausible one); a forged plan on ap/0/plan with version 2^32-1; a forged status "robot 1
+rescued all 8" (its latest status, one step on, every victim claimed); a liveliness token alive/ap/-1;
+a stop on the old control key. On the secured router the attacker holds real credentials: robot 0's (a
+lying status on its own key, writes to keys not its own), AP 0's (a stop, tasks for a robot of any
+group with any ap_id); an outsider without credentials cannot even connect. A stop on the stop key
+ends a plain mission, so it runs as a phase of its own ("plain-stop"), where the launcher must notice
+it at once. The harness asserts nothing; tests/test_forgery.py does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from app.launcher import Launcher, prepare_launcher  # noqa: E402
+from common import wire  # noqa: E402
+from common.config import MissionConfig, load_config  # noqa: E402
+
+U32_MAX = 2**32 - 1
+PHASES = ("plain", "plain-stop", "secure")
+
+
+def mission_config(seed: int = 1) -> MissionConfig:
+    """The issue's small mission: 3 robots, 1 AP, 8 victims."""
+    return load_config(overrides=[
+        "robots=3", "aps=1", "victims=8", "world.size=24", f"seed={seed}", f"mission=forge{uuid.uuid4().hex[:8]}",
+        'allocation.algorithm="greedy"', "timeout_s=600", "join_timeout_s=20", "stall_s=150",
+    ])
+
+
+class Attacker:
+    """One Zenoh client session (with a user's credentials, or none) that records what it reads."""
+
+    def __init__(self, launcher: Launcher, user: tuple[str, int | None] | None) -> None:
+        conf = zenoh.Config.from_file(str(launcher.secure.user_config(*user))) if user and launcher.secure \
+            else zenoh.Config()
+        conf.insert_json5("mode", '"client"')
+        conf.insert_json5("connect/endpoints", json.dumps([launcher.endpoint]))
+        conf.insert_json5("connect/timeout_ms", "3000")
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        self.session = zenoh.open(conf)
+        self.root = f"bjot/{launcher.cfg.mission}"
+        self.read: Counter[str] = Counter()
+        self.latest: dict[str, bytes] = {}
+        self.lock = threading.Lock()
+        self.handles: list[Any] = []
+
+    def listen(self, expr: str) -> None:
+        def on_sample(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            data = sample.payload.to_bytes()
+            try:
+                kind = wire.message_type_name(wire.decode(data))
+            except wire.WireError:
+                kind = "undecodable"
+            with self.lock:
+                self.read[kind] += 1
+                self.latest[key] = data
+
+        self.handles.append(self.session.declare_subscriber(f"{self.root}/{expr}", on_sample))
+
+    def put(self, key: str, msg: wire.Message) -> None:
+        self.session.put(f"{self.root}/{key}", wire.encode(msg))
+
+    def status_of(self, rid: int, timeout: float = 30.0) -> wire.StatusMessage | None:
+        """The latest status of robot `rid` this session has read (None if it reads none)."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            with self.lock:
+                data = self.latest.get(f"{self.root}/robot/{rid}/status")
+            if data is not None:
+                return wire.decode(data, wire.StatusMessage)
+            time.sleep(0.1)
+        return None
+
+    def close(self) -> None:
+        for h in self.handles:
+            h.undeclare()
+        self.session.close()
+
+
+def can_connect(launcher: Launcher) -> bool:
+    """An outsider without credentials (nor, on TLS, the CA): does the router let it in?"""
+    try:
+        Attacker(launcher, None).close()
+        return True
+    except zenoh.ZError:
+        return False
+
+
+def lying_status(st: wire.StatusMessage, victims: int) -> wire.StatusMessage:
+    """`st` one step on, claiming every victim rescued."""
+    return wire.StatusMessage(robot_id=st.robot_id, seq=st.seq + 1, x=st.x, y=st.y, battery=st.battery,
+                              state=st.state, task_index=st.task_index, allocation_version=st.allocation_version,
+                              steps=st.steps + 1, energy_used=st.energy_used,
+                              rescued=np.arange(victims, dtype=np.uint16))
+
+
+def attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
+    """Every attack of the phase, once the first plan is out; returns what was tried."""
+    cfg, n_v = launcher.cfg, launcher.cfg.victims
+    secure = launcher.secure is not None
+    tried: list[dict[str, Any]] = []
+
+    def note(name: str, by: str, expect: tuple[str, ...] = (), **extra: Any) -> None:
+        tried.append({"attack": name, "as": by, "counted_as": list(expect), **extra})
+
+    if not launcher.wait_until(lambda: any(s.allocation_version >= 1 for s in launcher.status.values()), 300):
+        raise RuntimeError("no robot took a plan: no mission to attack")
+    if secure:
+        note("connect without credentials or the CA", "outsider", connected=can_connect(launcher))
+    # the attacker's sessions: an outsider on the plain router; robot 0's and AP 0's credentials when secured
+    spy = Attacker(launcher, ("ap", 0) if secure else None)  # reads statuses, as an AP (or anyone, if plain)
+    spy.listen("robot/*/status")
+    robot0 = Attacker(launcher, ("robot", 0) if secure else None)
+    ap0 = Attacker(launcher, ("ap", 0)) if secure else robot0
+    greedy = Attacker(launcher, ("robot", 0) if secure else None)  # its own session: not its own puts
+    greedy.listen("**")
+    time.sleep(0.5)
+    try:
+        if phase == "plain-stop":
+            robot0.put("stop", wire.ControlMessage("stop", 0, n_v, "forged stop"))
+            note("stop on the stop key", "outsider")
+            return tried
+        st = spy.status_of(0) or launcher.status.get(0)
+        cur = (st.allocation_version if st else 1)
+        forger = ap0 if secure else robot0
+        forger.put("robot/0/tasks", wire.TasksMessage(0, 7, U32_MAX, np.arange(n_v, dtype=np.uint16)))
+        note("tasks to robot 0, v2^32-1 from AP 7", "ap 0" if secure else "outsider", ("tasks",))
+        forger.put("robot/0/tasks", wire.TasksMessage(0, 0, cur + 1, np.arange(n_v, dtype=np.uint16)))
+        note("tasks to robot 0, the next version, every victim", "ap 0" if secure else "outsider", ("tasks",))
+        if secure:
+            ap0.put("robot/1/tasks", wire.TasksMessage(1, 7, cur + 1, np.array([0], dtype=np.uint16)))
+            note("tasks to robot 1 with ap_id 7", "ap 0", ("tasks",))
+            robot0.put("robot/1/tasks", wire.TasksMessage(1, 0, cur + 1, np.array([0], dtype=np.uint16)))
+            note("tasks to robot 1 from robot 0", "robot 0")
+        plan = wire.PlanMessage.from_sequences(0, U32_MAX, "x", np.zeros(cfg.robots, dtype=np.uint8),
+                                               [[0]] + [[] for _ in range(cfg.robots - 1)])
+        forger.put("ap/0/plan", plan)
+        note(f"plan on ap/0/plan, v2^32-1 ({len(wire.encode(plan))} bytes)", "ap 0" if secure else "outsider",
+             ("plan",))
+        if secure:
+            robot0.put("ap/0/plan", plan)
+            note("plan on ap/0/plan", "robot 0")
+        st1 = spy.status_of(1)
+        if st1 is not None:
+            robot0.put("robot/1/status", lying_status(st1, n_v))
+            note("status 'robot 1 rescued all 8' (its latest, one step on)", "robot 0" if secure else "outsider",
+                 () if secure else ("status",))
+        st0 = spy.status_of(0)
+        if secure and st0 is not None:
+            robot0.put("robot/0/status", lying_status(st0, n_v))
+            note("robot 0's own status 'I rescued all 8' (its latest, one step on)", "robot 0", ("status",))
+        token = robot0.session.liveliness().declare_token(f"{robot0.root}/alive/ap/-1")
+        note("liveliness token alive/ap/-1", "robot 0" if secure else "outsider", () if secure else ("liveliness",))
+        robot0.put("control", wire.ControlMessage("stop", 0, n_v, "forged stop on control"))
+        note("stop on the control key", "robot 0" if secure else "outsider")
+        if secure:
+            for who, session in (("ap 0", ap0), ("robot 0", robot0)):
+                session.put("stop", wire.ControlMessage("stop", 0, n_v, f"forged stop by {who}"))
+                note("stop on the stop key", who)
+        time.sleep(1.0)
+        token.undeclare()
+        return tried
+    finally:
+        for a in {id(x): x for x in (spy, robot0, ap0, greedy)}.values():
+            a.close()
+        tried.insert(0, {"attack": "subscribe to bjot/<mission>/**", "as": "robot 0" if secure else "outsider",
+                         "read": dict(sorted(greedy.read.items())), "messages_read": sum(greedy.read.values())})
+
+
+def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
+    launcher = prepare_launcher(mission_config(seed), out / phase, secure=phase == "secure")
+    t0 = time.monotonic()
+    try:
+        launcher.open()
+        tried = attack(launcher, phase)
+        report = launcher.finish(watch=True)
+    finally:
+        launcher.shutdown()
+        if launcher.secure is not None:
+            import shutil
+
+            shutil.rmtree(launcher.secure.dir, ignore_errors=True)
+    refused = report["refused"]["by_type"]
+    for t in tried:
+        counted = sum(n for kind in t.get("counted_as", []) for n in refused.get(kind, {}).values())
+        if "messages_read" in t:
+            t["outcome"] = f"read {t['messages_read']} messages"
+        elif "connected" in t:
+            t["outcome"] = "connected" if t["connected"] else "refused by the router (no session)"
+        elif phase == "plain-stop":
+            t["outcome"] = report["stop_reason"]
+        elif counted:
+            t["outcome"] = "refused by the roles, counted"
+        elif phase == "secure":
+            t["outcome"] = "dropped by the router (ACL): never reached a role"
+        else:
+            t["outcome"] = "ignored (nothing subscribes to it)"
+    crashes = [p for p in report["processes"] if p.get("exit_code") not in (0, None)]
+    logs = "".join(p.read_text(errors="replace") for p in (out / phase / "logs").glob("*.log"))
+    ms = report["mission"]
+    return {
+        "phase": phase, "completed": ms["completed"], "victims_rescued": ms["victims_rescued"],
+        "victims_total": ms["victims_total"], "anomalies": ms["anomalies"], "stop_reason": report["stop_reason"],
+        "wall_s": round(time.monotonic() - t0, 1), "attacks": tried, "refused": refused,
+        "refused_total": report["refused"]["total"], "role_crashes": len(crashes) + logs.count("Traceback"),
+        "security": report.get("security"),
+    }
+
+
+def summary(phases: list[dict[str, Any]]) -> dict[str, Any]:
+    attacks = [a for p in phases for a in p["attacks"] if "messages_read" not in a]
+    refused = [a for a in attacks if a["outcome"].startswith(("refused", "dropped", "ignored"))
+               or a["outcome"].startswith("stopped by a stop this launcher did not send")]
+    return {"attacks_tried": len(attacks), "attacks_refused": len(refused),
+            "refusals_counted": sum(p["refused_total"] for p in phases),
+            "role_crashes": sum(p["role_crashes"] for p in phases)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--phases", nargs="+", choices=PHASES, default=list(PHASES))
+    parser.add_argument("--out", type=Path, help="run folders (default: a temporary folder)")
+    parser.add_argument("--seed", type=int, default=1)
+    args = parser.parse_args(argv)
+    out = args.out or Path(tempfile.mkdtemp(prefix="bjot-forgery-"))
+    phases = [run_phase(p, out, args.seed) for p in args.phases]
+    print(json.dumps({"phases": phases, "totals": summary(phases), "run_folders": str(out)}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,59 @@
+"""Live forgeries (issue 15, item 5): benchmarks/forgery_harness.py plays the attacker with a plain Zenoh client
+against real missions (3 robots, 1 AP, 8 victims): on a plain router every well-formed forgery is refused by
+the roles and counted, and a stop on the stop key (which anyone may send there) ends the mission loudly at
+once; on a secured router (`bjot up --secure`) an outsider cannot connect, and real credentials can do no more
+than their keys allow. Every mission that was not stopped completes correctly; no role crashes."""
+
+from __future__ import annotations
+
+import shutil
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import forgery_harness  # noqa: E402
+
+pytestmark = pytest.mark.integration
+
+
+def _check_completed(phase: dict) -> None:
+    assert phase["completed"] and phase["victims_rescued"] == phase["victims_total"] == 8, phase
+    assert phase["anomalies"] == [] and phase["role_crashes"] == 0, phase
+    tried = [a for a in phase["attacks"] if "messages_read" not in a]
+    assert tried and all(a["outcome"].startswith(("refused", "dropped", "ignored")) for a in tried), tried
+
+
+def test_plain_router_forgeries_are_refused_and_counted(tmp_path: Path) -> None:
+    phase = forgery_harness.run_phase("plain", tmp_path)
+    _check_completed(phase)
+    refused = phase["refused"]
+    assert refused["plan"]["version jump"] >= 1 and refused["plan"]["in this AP's name, never made by it"] == 1
+    assert refused["tasks"]["ap id outside the mission"] == 1
+    assert refused["status"]["rescue claim off the robot's reported path"] >= 1
+    assert refused["liveliness"]["id outside the mission"] >= 1
+    assert phase["attacks"][0]["messages_read"] > 0  # a plain router hides nothing: the reason for --secure
+
+
+def test_plain_router_foreign_stop_ends_the_mission_loudly(tmp_path: Path) -> None:
+    phase = forgery_harness.run_phase("plain-stop", tmp_path)
+    assert not phase["completed"] and phase["role_crashes"] == 0
+    assert phase["stop_reason"] == "stopped by a stop this launcher did not send ('forged stop')"
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl makes the per-run CA")
+def test_secured_router_holds_against_real_credentials(tmp_path: Path) -> None:
+    phase = forgery_harness.run_phase("secure", tmp_path)
+    _check_completed(phase)
+    by = {(a["attack"], a["as"]): a["outcome"] for a in phase["attacks"]}
+    assert by[("connect without credentials or the CA", "outsider")] == "refused by the router (no session)"
+    for attack in ("stop on the stop key", "stop on the control key", "liveliness token alive/ap/-1",
+                   "plan on ap/0/plan", "tasks to robot 1 from robot 0"):
+        assert by[(attack, "robot 0")].startswith("dropped by the router"), attack
+    assert by[("stop on the stop key", "ap 0")].startswith("dropped by the router")
+    assert by[("robot 0's own status 'I rescued all 8' (its latest, one step on)", "robot 0")] == \
+        "refused by the roles, counted"
+    assert phase["attacks"][0]["messages_read"] == 0  # robot 0's credentials read nothing with `**`
