@@ -155,9 +155,13 @@ class RoleProcess:
         # until the launcher confirms it has it. Stopped by a signal, no launcher may be listening: try once.
         attempts = 5 if self.stop_reason not in ("SIGTERM", "SIGINT") else 1
         for attempt in range(attempts):
+            sent_at = time.monotonic()
             self.bus.publish_direct(self.keys.metrics(self.role, self.pid), msg)
             if self.bus.confirmed(self.keys.collected(self.role, self.pid), timeout=2.0):
                 log.info("%s %d: final report confirmed (attempt %d)", self.role, self.pid, attempt + 1)
                 return
+            # The launcher answers "not yet" by not replying, which ends the get at once: give the report time to
+            # arrive before asking again, or five attempts pass in a moment.
+            time.sleep(max(0.0, 2.0 - (time.monotonic() - sent_at)))
         log.info("%s %d: no confirmation of the final report (the launcher may be gone already)", self.role, self.pid)
         time.sleep(0.2)

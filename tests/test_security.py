@@ -232,7 +232,9 @@ def test_acl_robot_publishes_only_its_own_keys(secured: dict[str, Any]) -> None:
         robot0 = stack.enter_context(open_client(user_cfg(secured, "m1.robot-0")))
         inbox = Inbox(ap, *AP_READS)
         control = Inbox(launcher, "bjot/m1/control")
-        fence_through(robot0, inbox, "bjot/m1/robot/0/status")  # subscription live; robot 0's own key passes
+        # every subscription live (each propagates on its own); robot 0's own keys pass
+        for key in ("bjot/m1/robot/0/status", "bjot/m1/robot/0/event", "bjot/m1/robot/0/model/0/manifest"):
+            fence_through(robot0, inbox, key)
         fence_through(ap, control, "bjot/m1/control")
         inbox.seen.clear()
         control.seen.clear()
