@@ -19,6 +19,7 @@ from pathlib import Path
 from app.launcher import collect_mission, run_mission
 from app.report import load_report, print_report
 from app.roles import ROLES, RoleSpec
+from app.topology import DEFAULT_TOPOLOGY, TOPOLOGIES
 from app.zenoh_security import is_loopback, router_is_secured
 from common.config import MissionConfig, config_from_json, load_config
 from common.errors import BjotError, ConfigError
@@ -92,7 +93,9 @@ def mission_config(args: argparse.Namespace) -> MissionConfig:
 def role_options(args: argparse.Namespace, cfg: MissionConfig) -> ZenohOptions:
     """Zenoh options: CLI flags first, then the mission config's [zenoh] table."""
     opts = options_from_args(args)
-    if not args.connect:
+    # A router (an AP of the edge topology) dials only the routers named on its command line (none: it waits
+    # to be dialled); the mission's default endpoint is for clients.
+    if not args.connect and opts.mode != "router":
         opts.connect = list(cfg.zenoh.connect)
     if not args.listen:
         opts.listen = list(cfg.zenoh.listen)
@@ -174,17 +177,22 @@ def cmd_up(args: argparse.Namespace) -> int:
     cfg = unique_mission(mission_config(args))
     if args.secure and args.netns:
         raise ConfigError("--secure and --netns together are not supported yet")
+    if args.secure and args.topology == "edge":
+        raise ConfigError("--secure runs in the star topology (one router enforcing TLS, users and the ACL); "
+                          "the edge topology's AP routers are not secured yet")
+    # --secure: one router enforces TLS, usrpwd and the ACL (star); otherwise the default topology
+    topology = args.topology or ("star" if args.secure else DEFAULT_TOPOLOGY)
     report = run_mission(cfg, run_dir=Path(args.run_dir) if args.run_dir else None, live=not args.no_live,
-                         netns=args.netns, port=args.port, secure=args.secure)
+                         netns=args.netns, port=args.port, topology=topology, secure=args.secure)
     return 0 if report["mission"]["completed"] else 1
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
     cfg = mission_config(args)
-    endpoint = (args.connect or cfg.zenoh.connect)[0]
     # The collector's own session: with a secured router, the launcher user's config (its credentials, the CA).
-    report = collect_mission(cfg, endpoint, run_dir=Path(args.run_dir) if args.run_dir else None,
-                             live=not args.no_live, zenoh_config=args.zenoh_config or cfg.zenoh.config_file)
+    report = collect_mission(cfg, list(args.connect or cfg.zenoh.connect),
+                             run_dir=Path(args.run_dir) if args.run_dir else None, live=not args.no_live,
+                             zenoh_config=args.zenoh_config or cfg.zenoh.config_file)
     return 0 if report["mission"]["completed"] else 1
 
 
@@ -237,24 +245,30 @@ def build_parser(roles: tuple[RoleSpec, ...] = ROLES) -> argparse.ArgumentParser
         add_zenoh_arguments(p)
         p.set_defaults(func=lambda a, s=spec: _run_role(a, s))
 
-    p = sub.add_parser("up", help="run a whole mission: a router and every role as separate processes")
+    p = sub.add_parser("up", help="run a whole mission: every role (and its routers) as separate processes")
     add_mission_arguments(p)
     p.add_argument("--mission", metavar="ID", help="mission id")
     p.add_argument("--run-dir", metavar="DIR", help="run folder (default runs/<time>-<mission>)")
-    p.add_argument("--port", type=int, default=0, help="router port (default: a free one)")
+    p.add_argument("--topology", choices=TOPOLOGIES, default=None,
+                   help="edge (default): a Zenoh router in every AP, robots on their AP's router, the APs' routers "
+                        "peered; star (the default with --secure): one central router, every role its client")
+    p.add_argument("--port", type=int, default=0,
+                   help="router port (edge: AP 0's, AP I listens on PORT+I; default: free ones; --netns: 7447)")
     p.add_argument("--no-live", action="store_true", help="no live status table (plain log lines)")
     p.add_argument("--netns", action="store_true",
                    help="put every role in its own network namespace, links shaped by tc tbf (root)")
     p.add_argument("--secure", action="store_true",
                    help="a per-run CA, one user per process, access control: the whole mission over TLS + usrpwd "
-                        "+ ACL (needs openssl)")
+                        "+ ACL, star topology (needs openssl)")
     p.set_defaults(func=cmd_up)
 
     p = sub.add_parser("collect", help="follow a mission whose roles run elsewhere, stop it when complete, "
                                        "gather every role's counters into a run folder")
     add_mission_arguments(p)
     p.add_argument("--mission", metavar="ID", help="mission id")
-    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="the router (default from the config)")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="a router, or an AP's router in the edge topology (repeatable: the first that answers; "
+                        "default from the config)")
     p.add_argument("--zenoh-config", metavar="FILE",
                    help="the collector's Zenoh config: for a secured router the launcher user's (m1.launcher.json5)")
     p.add_argument("--run-dir", metavar="DIR", help="run folder (default runs/<time>-<mission>)")

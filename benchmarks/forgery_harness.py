@@ -57,7 +57,7 @@ class Attacker:
         conf = zenoh.Config.from_file(str(launcher.secure.user_config(*user))) if user and launcher.secure \
             else zenoh.Config()
         conf.insert_json5("mode", '"client"')
-        conf.insert_json5("connect/endpoints", json.dumps([launcher.endpoint]))
+        conf.insert_json5("connect/endpoints", json.dumps(launcher.endpoints))
         conf.insert_json5("connect/timeout_ms", "3000")
         conf.insert_json5("scouting/multicast/enabled", "false")
         self.session = zenoh.open(conf)
@@ -192,7 +192,9 @@ def attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
 
 
 def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
-    launcher = prepare_launcher(mission_config(seed), out / phase, secure=phase == "secure")
+    # the plain phases in the default (edge) topology, an AP's router their entry; secured: the star's one router
+    secure = phase == "secure"
+    launcher = prepare_launcher(mission_config(seed), out / phase, secure=secure, topology="star" if secure else "edge")
     t0 = time.monotonic()
     try:
         launcher.open()
