@@ -177,11 +177,11 @@ def cmd_up(args: argparse.Namespace) -> int:
     cfg = unique_mission(mission_config(args))
     if args.secure and args.netns:
         raise ConfigError("--secure and --netns together are not supported yet")
-    if args.secure and args.topology == "edge":
-        raise ConfigError("--secure runs in the star topology (one router enforcing TLS, users and the ACL); "
-                          "the edge topology's AP routers are not secured yet")
-    # --secure: one router enforces TLS, usrpwd and the ACL (star); otherwise the default topology
-    topology = args.topology or ("star" if args.secure else DEFAULT_TOPOLOGY)
+    topology = args.topology
+    if args.secure and topology != "star":
+        # one router enforces TLS, usrpwd and the ACL; the edge topology's AP routers are not secured yet
+        log.warning("--secure runs the star topology (one secured router), not %s", topology)
+        topology = "star"
     report = run_mission(cfg, run_dir=Path(args.run_dir) if args.run_dir else None, live=not args.no_live,
                          netns=args.netns, port=args.port, topology=topology, secure=args.secure)
     return 0 if report["mission"]["completed"] else 1
@@ -249,7 +249,7 @@ def build_parser(roles: tuple[RoleSpec, ...] = ROLES) -> argparse.ArgumentParser
     add_mission_arguments(p)
     p.add_argument("--mission", metavar="ID", help="mission id")
     p.add_argument("--run-dir", metavar="DIR", help="run folder (default runs/<time>-<mission>)")
-    p.add_argument("--topology", choices=TOPOLOGIES, default=None,
+    p.add_argument("--topology", choices=TOPOLOGIES, default=DEFAULT_TOPOLOGY,
                    help="edge (default): a Zenoh router in every AP, robots on their AP's router, the APs' routers "
                         "peered; star (the default with --secure): one central router, every role its client")
     p.add_argument("--port", type=int, default=0,

@@ -1,5 +1,6 @@
 """What `bjot up --secure` costs: the same mission (same seed, each run with its own unique mission id) plain
-and secured (per-run CA, TLS + usrpwd + ACL, one user per process), one after the other; prints JSON with
+and secured (per-run CA, TLS + usrpwd + ACL, one user per process), both in the star topology (the secured
+one's), and plain in the default edge topology for reference, one after the other; prints JSON with
 each run's wall time, outcome, the bytes on the wire, and whether the first plans are identical (the
 mission id feeds no RNG, so a seed gives the same plan whatever the id).
 
@@ -28,14 +29,14 @@ SMALL = ["robots=3", "aps=1", "victims=8", "world.size=24", "seed=1", 'allocatio
 README = ["robots=6", "aps=2", "victims=48", "seed=1"]
 
 
-def one(overrides: list[str], secure: bool, out: Path) -> dict[str, Any]:
+def one(overrides: list[str], secure: bool, out: Path, topology: str = "star") -> dict[str, Any]:
     cfg = load_config(overrides=[*overrides, f"mission=m1-{secrets.token_hex(4)}"])
     t0 = time.monotonic()
-    report = run_mission(cfg, run_dir=out / f"{'secure' if secure else 'plain'}-{cfg.mission}", live=False,
-                         quiet=True, secure=secure)
+    report = run_mission(cfg, run_dir=out / f"{'secure' if secure else 'plain'}-{topology}-{cfg.mission}",
+                         live=False, quiet=True, secure=secure, topology=topology)
     ms = report["mission"]
     plans = report["allocation"]["plans"]
-    return {"secure": secure, "mission": cfg.mission, "completed": ms["completed"],
+    return {"secure": secure, "topology": topology, "mission": cfg.mission, "completed": ms["completed"],
             "victims_rescued": ms["victims_rescued"], "victims_total": ms["victims_total"],
             "wall_s": ms["wall_s"], "up_s": round(time.monotonic() - t0, 2), "stop_reason": report["stop_reason"],
             "bytes_delivered": sum(c["delivered"] for c in report["bytes"]["by_link"].values()),
@@ -52,12 +53,14 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     out = args.out or Path(tempfile.mkdtemp(prefix="bjot-secure-overhead-"))
     overrides = [*(README if args.readme else SMALL), *args.set]
-    runs = [one(overrides, secure, out) for _ in range(args.repeat) for secure in (False, True)]
-    plain = [r for r in runs if not r["secure"]]
+    runs = [one(overrides, secure, out, topo) for _ in range(args.repeat)
+            for secure, topo in ((False, "star"), (True, "star"), (False, "edge"))]
+    plain = [r for r in runs if not r["secure"] and r["topology"] == "star"]
     sec = [r for r in runs if r["secure"]]
     result = {
         "mission": overrides, "runs": [{k: v for k, v in r.items() if k != "first_plan"} for r in runs],
-        "plain_wall_s": [r["wall_s"] for r in plain], "secure_wall_s": [r["wall_s"] for r in sec],
+        "plain_star_wall_s": [r["wall_s"] for r in plain], "secure_star_wall_s": [r["wall_s"] for r in sec],
+        "plain_edge_wall_s": [r["wall_s"] for r in runs if r["topology"] == "edge"],
         "secure_over_plain": round(sum(r["wall_s"] for r in sec) / sum(r["wall_s"] for r in plain), 3),
         "same_first_plan": all(r["first_plan"] == runs[0]["first_plan"] for r in runs),
         "run_folders": str(out),
