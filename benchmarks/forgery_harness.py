@@ -221,7 +221,9 @@ def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
             t["outcome"] = "dropped by the router (ACL): never reached a role"
         else:
             t["outcome"] = "ignored (nothing subscribes to it)"
-    crashes = [p for p in report["processes"] if p.get("exit_code") not in (0, None)]
+    # A crash: an error exit (1 an exception, 3 the exit watchdog) or a traceback. A negative code is the
+    # launcher's own signal (the edge topology's APs keep their routers up until it SIGTERMs them).
+    crashes = [p for p in report["processes"] if (p.get("exit_code") or 0) > 0]
     logs = "".join(p.read_text(errors="replace") for p in (out / phase / "logs").glob("*.log"))
     ms = report["mission"]
     return {

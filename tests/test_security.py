@@ -410,4 +410,4 @@ def test_bjot_up_secure_runs_the_whole_mission_over_tls_usrpwd_and_acl(tmp_path:
     assert "ca.key" not in subprocess.run(["ls", "-R", str(run)], capture_output=True, text=True).stdout
     logs = "".join(p.read_text() for p in (run / "logs").glob("*.log"))
     assert "refused" not in logs and "Traceback" not in logs
-    assert "no confirmation of the final report" not in logs  # the launcher's collected/** answers pass the ACL
+    assert "final report confirmed" in logs  # the launcher's answers on collected/* pass the ACL

@@ -321,3 +321,40 @@ def test_handlers_never_crash_on_well_formed_messages(seed: int) -> None:
                                  rnd.random() < 0.5))
     assert m.ap.plan is not None and m.ap.plan.allocation_version <= MAX_VERSION
     assert m.ap.refusals.total() > 0 and r.robot.refusals.total() > 0
+
+
+# --------------------------------------------------------------------------- mission ids, loopback
+
+
+def test_default_mission_ids_are_unique_and_plans_do_not_depend_on_them() -> None:
+    from app.cli import unique_mission
+
+    default = load_config(overrides=["seed=2"])
+    a, b = unique_mission(default), unique_mission(default)
+    assert a.mission != b.mission and a.mission.startswith("m1-")
+    chosen = load_config(overrides=["mission=site-a"])
+    assert unique_mission(chosen).mission == "site-a"  # a chosen id is kept
+    # same seed, other mission id: the same first plan (the id feeds no RNG)
+    plans = [Mission(mission=m).ap.plan for m in ("t1", "other-mission")]
+    assert [s.tolist() for s in plans[0].sequences()] == [s.tolist() for s in plans[1].sequences()]
+
+
+@pytest.mark.parametrize(("endpoint", "loopback"), [
+    ("tcp/127.0.0.1:7447", True), ("tls/localhost:7447", True), ("tcp/[::1]:7447", True),
+    ("unixsock-stream//tmp/r.sock", True), ("tcp/0.0.0.0:7447", False), ("tcp/[::]:7447", False),
+    ("tls/10.0.0.1:7447", False), ("tcp/router:7447", False)])
+def test_loopback_endpoints(endpoint: str, loopback: bool) -> None:
+    from app.zenoh_security import is_loopback
+
+    assert is_loopback(endpoint) is loopback
+
+
+def test_a_router_config_is_secured_only_with_authentication_and_a_deny_acl() -> None:
+    from app.zenoh_security import acl_config, router_config, router_is_secured
+
+    users = "/etc/bjot/secrets/users.txt"
+    assert router_is_secured(router_config(users_file=users, acl=acl_config({"m1": (2, 1)}))) == (True, "")
+    ok, missing = router_is_secured(router_config(users_file=users))
+    assert not ok and "access control" in missing
+    ok, missing = router_is_secured(router_config(acl=acl_config({"m1": (2, 1)})))
+    assert not ok and "authentication" in missing
