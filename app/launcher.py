@@ -41,6 +41,8 @@ log = logging.getLogger("bjot.up")
 
 STOP_DEADLINE_S = 20.0
 METRICS_DEADLINE_S = 20.0
+#: Once every report is in, the launcher keeps its session this long: roles ask for a confirmation after sending.
+CONFIRM_GRACE_S = 1.0
 
 
 @dataclass
@@ -466,6 +468,10 @@ class Launcher:
             self._drain(bus, 0.1)
             running = {(c.role, c.id) for c in self.children if c.proc.poll() is None} if self.children else expected
             if expected <= set(self.metrics) or not running - set(self.metrics):
+                # a moment more to answer the last roles' confirmation queries before this session closes
+                grace = time.monotonic() + CONFIRM_GRACE_S
+                while time.monotonic() < grace:
+                    self._drain(bus, 0.05)
                 break
         missing = expected - set(self.metrics)
         if missing:

@@ -170,16 +170,20 @@ class RoleProcess:
         # A put still queued when the session closes is lost (a slow link, a busy router): send the report
         # until the launcher confirms it has it. Stopped by a signal, no launcher may be listening: try once.
         attempts = 5 if self.stop_reason not in ("SIGTERM", "SIGINT") else 1
-        for attempt in range(attempts):
-            sent_at = time.monotonic()
-            self.bus.publish_direct(self.keys.metrics(self.role, self.pid), msg)
+        # The launcher answers "not yet" by not replying, which ends the get at once, and it closes its session once
+        # it holds every report: ask often (every 0.1 s) and send the report again every 2 s, `attempts` times.
+        confirmed, sent, next_send = False, 0, 0.0
+        end = time.monotonic() + 2.0 * attempts
+        while time.monotonic() < end:
+            if time.monotonic() >= next_send and sent < attempts:
+                self.bus.publish_direct(self.keys.metrics(self.role, self.pid), msg)
+                sent, next_send = sent + 1, time.monotonic() + 2.0
             if self.bus.confirmed(self.keys.collected(self.role, self.pid), timeout=2.0):
-                log.info("%s %d: final report confirmed (attempt %d)", self.role, self.pid, attempt + 1)
+                confirmed = True
+                log.info("%s %d: final report confirmed (sent %d times)", self.role, self.pid, sent)
                 break
-            # The launcher answers "not yet" by not replying, which ends the get at once: give the report time to
-            # arrive before asking again, or five attempts pass in a moment.
-            time.sleep(max(0.0, 2.0 - (time.monotonic() - sent_at)))
-        else:
+            time.sleep(0.1)
+        if not confirmed:
             log.info("%s %d: no confirmation of the final report (the launcher may be gone already)", self.role,
                      self.pid)
             time.sleep(0.2)

@@ -98,6 +98,8 @@ class Inbox:
 
     def until(self, key: str, payload: bytes, timeout: float = 30.0) -> list[tuple[str, bytes]]:
         """Everything received up to and including (key, payload); fails if it does not come."""
+        if (key, payload) in self.seen:
+            return list(self.seen)
         while True:
             try:
                 item = self.q.get(timeout=timeout)
@@ -246,9 +248,15 @@ def test_acl_robot_publishes_only_its_own_keys(secured: dict[str, Any]) -> None:
         robot0.put("bjot/m1/stop", b"robot stopping the mission")
         robot0.put("bjot/m1/robot/0/event", b"own event")
         robot0.put("bjot/m1/robot/0/model/1/manifest", b"own manifest")
-        robot0.put("bjot/m1/robot/0/status", b"fence-end")
-        keys = [k for k, _ in inbox.until("bjot/m1/robot/0/status", b"fence-end")]
-        assert keys == ["bjot/m1/robot/0/event", "bjot/m1/robot/0/model/1/manifest", "bjot/m1/robot/0/status"]
+        # each subscriber's callbacks run on a thread of their own: an end fence through every subscription
+        ends = [("bjot/m1/robot/0/status", b"end"), ("bjot/m1/robot/0/event", b"end"),
+                ("bjot/m1/robot/0/model/0/manifest", b"end")]
+        for key, payload in ends:
+            robot0.put(key, payload)
+        for key, payload in ends:
+            inbox.until(key, payload)
+        keys = sorted({k for k, p in inbox.seen if p != b"end"})
+        assert keys == ["bjot/m1/robot/0/event", "bjot/m1/robot/0/model/1/manifest"]
         ap.put("bjot/m1/control", b"control-end")
         assert [p for _, p in control.until("bjot/m1/control", b"control-end")] == [b"control-end"]
 
