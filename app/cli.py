@@ -1,4 +1,4 @@
-"""The `bjot` command: one subcommand per role, plus `up`, `report` and `experiment`.
+"""The `bjot` command: one subcommand per role, plus `up`, `collect`, `view`, `report` and `experiment`.
 
 A user error (bad config, missing map, unreachable router) prints one line naming the problem
 and exits with code 2, never a traceback.
@@ -20,6 +20,7 @@ from app.launcher import collect_mission, run_mission
 from app.report import load_report, print_report
 from app.roles import ROLES, RoleSpec
 from app.topology import DEFAULT_TOPOLOGY, TOPOLOGIES, edge_dial
+from app.view import DEFAULT_PORT as DEFAULT_VIEW_PORT
 from app.zenoh_security import is_loopback, router_is_secured
 from common.config import MissionConfig, config_from_json, load_config
 from common.errors import BjotError, ConfigError
@@ -64,6 +65,24 @@ def add_mission_arguments(p: argparse.ArgumentParser) -> None:
     # no argparse choices: a wrong name is the config's one-line error, as with --set
     g.add_argument("--allocator", help=f"allocation algorithm: {', '.join(ALLOCATORS)}")
     g.add_argument("--pathfinder", help=f"robot pathfinder: {', '.join(PATHFINDERS)}")
+
+
+def _port(text: str) -> int:
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port number") from None
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"{port} is not a port (0-65535; 0 = any free port)")
+    return port
+
+
+def add_view_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("live view (docs/view.md)")
+    g.add_argument("--view-port", type=_port, default=None,
+                   help=f"port of the live page on 127.0.0.1 (default {DEFAULT_VIEW_PORT}, or any free port if "
+                        "taken; 0 = any)")
+    g.add_argument("--no-view", action="store_true", help="no live page")
 
 
 def mission_config(args: argparse.Namespace) -> MissionConfig:
@@ -204,7 +223,8 @@ def cmd_up(args: argparse.Namespace) -> int:
         log.warning("--secure runs the star topology (one secured router), not %s", topology)
         topology = "star"
     report = run_mission(cfg, run_dir=Path(args.run_dir) if args.run_dir else None, live=not args.no_live,
-                         netns=args.netns, port=args.port, topology=topology, secure=args.secure)
+                         netns=args.netns, port=args.port, topology=topology, secure=args.secure,
+                         view=not args.no_view, view_port=args.view_port)
     return 0 if report["mission"]["completed"] else 1
 
 
@@ -213,8 +233,16 @@ def cmd_collect(args: argparse.Namespace) -> int:
     # The collector's own session: with a secured router, the launcher user's config (its credentials, the CA).
     report = collect_mission(cfg, list(args.connect or cfg.zenoh.connect),
                              run_dir=Path(args.run_dir) if args.run_dir else None, live=not args.no_live,
-                             zenoh_config=args.zenoh_config or cfg.zenoh.config_file)
+                             zenoh_config=args.zenoh_config or cfg.zenoh.config_file,
+                             view=not args.no_view, view_port=args.view_port)
     return 0 if report["mission"]["completed"] else 1
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    from app.view.server import replay  # the web server is loaded by the commands that serve a page only
+
+    replay(Path(args.run_dir), args.port)
+    return 0
 
 
 def cmd_report(args: argparse.Namespace) -> int:
@@ -284,6 +312,7 @@ def build_parser(roles: tuple[RoleSpec, ...] = ROLES) -> argparse.ArgumentParser
     p.add_argument("--secure", action="store_true",
                    help="a per-run CA, one user per process, access control: the whole mission over TLS + usrpwd "
                         "+ ACL, star topology (needs openssl)")
+    add_view_arguments(p)
     p.set_defaults(func=cmd_up)
 
     p = sub.add_parser("collect", help="follow a mission whose roles run elsewhere, stop it when complete, "
@@ -297,7 +326,14 @@ def build_parser(roles: tuple[RoleSpec, ...] = ROLES) -> argparse.ArgumentParser
                    help="the collector's Zenoh config: for a secured router the launcher user's (m1.launcher.json5)")
     p.add_argument("--run-dir", metavar="DIR", help="run folder (default runs/<time>-<mission>)")
     p.add_argument("--no-live", action="store_true", help="no live status table")
+    add_view_arguments(p)
     p.set_defaults(func=cmd_collect)
+
+    p = sub.add_parser("view", help="replay a finished run in the browser (its timeline, to scrub)")
+    p.add_argument("run_dir", metavar="RUN_DIR")
+    p.add_argument("--port", type=_port, default=None,
+                   help=f"port on 127.0.0.1 (default {DEFAULT_VIEW_PORT}, or any free port if taken; 0 = any)")
+    p.set_defaults(func=cmd_view)
 
     p = sub.add_parser("report", help="print the tables of a finished run")
     p.add_argument("run_dir", metavar="RUN_DIR")

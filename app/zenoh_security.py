@@ -98,7 +98,9 @@ class User:
         if self.role == "scanner":
             return [k.poi(), k.stop(), k.collected("scanner", i)]
         if self.role == "launcher":
-            return [k.all_metrics(), k.control(), k.status("*"), k.event("*"), k.collected(), k.stop()]
+            # the live view (app/view) also follows the plans, tasks, the fleet map and the model uploads
+            return [k.all_metrics(), k.control(), k.status("*"), k.event("*"), k.collected(), k.stop(), k.plan("*"),
+                    k.tasks("*"), k.knowledge("*"), k.models("*")]
         raise ValueError(f"unknown role {self.role!r}")
 
 

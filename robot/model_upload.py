@@ -137,17 +137,18 @@ class ModelUploader:
         Returns once every message was handed to the link (the emulator queues them; with `wait`, once the
         link has delivered what it holds, up to `timeout` s). The summary: robot, version, codec, bytes (blob),
         wire_bytes (every message), manifest_bytes, chunks, parity_chunks, dropped (indices lost at
-        submit), manifest_dropped, encode_s, seconds (encoding included)."""
+        submit), manifest_dropped, encode_s, encode_cpu_s (this thread's CPU time for encoding), seconds
+        (encoding included)."""
         version = int(version)
         with self._lock:
             if self._store and version <= next(reversed(self._store)):
                 raise ValueError(f"robot {self.robot_id}: model version {version} is not above the last one sent "
                                  f"({next(reversed(self._store))}); the AP would take it as stale")
-        t0 = time.monotonic()
+        t0, cpu0 = time.monotonic(), time.thread_time()
         manifest, chunks = encode_model(tensors, self.cfg.codec, self.cfg.chunk_bytes, self.robot_id, version,
                                         self.cfg.fec_k, self.cfg.fec_m)
         entry = _Upload(manifest, wire.encode(manifest), chunks, [wire.encode(c) for c in chunks])
-        t_send = time.monotonic()
+        t_send, cpu_send = time.monotonic(), time.thread_time()
         with self._lock:
             # Stored before the first send: a repair query may come while the rest is still going out.
             self._store[version] = entry
@@ -156,11 +157,16 @@ class ModelUploader:
             self.counters["uploads"] += 1
         manifest_ok = self._send(self.keys.model_manifest(self.robot_id, version), entry.manifest_bytes,
                                  "model_manifest") is Verdict.ACCEPTED
-        dropped = []
-        for chunk, data in zip(chunks, entry.encoded, strict=True):
-            key = self.keys.model_chunk(self.robot_id, version, chunk.chunk_index)
-            if self._send(key, data, "model_chunk") is not Verdict.ACCEPTED:
-                dropped.append(chunk.chunk_index)
+        # One burst: on a pass-through link the chunks are counted once, not one by one (the emulator's timing,
+        # where it has any, still applies per chunk).
+        put = self.bus.session.put
+        keys = [self.keys.model_chunk(self.robot_id, version, c.chunk_index) for c in chunks]
+
+        def deliver(i: int, data: bytes) -> None:
+            put(keys[i], data, congestion_control=_BLOCK)
+
+        verdicts = self.bus.emulator(self.link).submit_all(entry.encoded, deliver, "model_chunk")
+        dropped = [c.chunk_index for c, v in zip(chunks, verdicts, strict=True) if v is not Verdict.ACCEPTED]
         drained = self.wait_drained(timeout) if wait else None
         summary: dict[str, Any] = {
             "robot": self.robot_id,
@@ -174,6 +180,7 @@ class ModelUploader:
             "dropped": dropped,
             "manifest_dropped": not manifest_ok,
             "encode_s": round(t_send - t0, 6),
+            "encode_cpu_s": round(cpu_send - cpu0, 6),
             "seconds": round(time.monotonic() - t0, 6),
         }
         if drained is not None:

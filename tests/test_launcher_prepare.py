@@ -73,7 +73,7 @@ def test_up_netns_keeps_the_port_and_the_run_dir(tmp_path: Path, monkeypatch: py
     calls: list[tuple[Any, ...]] = []
 
     def fake(cfg: Any, run_dir: Any, live: bool = False, port: int = 7447, quiet: bool = False,
-             topology: str = "edge") -> dict[str, Any]:
+             topology: str = "edge", view_sock: Any = None) -> dict[str, Any]:
         calls.append((run_dir, port, topology))
         return {}
 
