@@ -121,6 +121,7 @@ class Launcher:
         self.spawn = spawn or local_spawn(self.endpoint, self.port, run_dir / "config.json")
         self.bus: ZenohBus | None = None
         self.started = time.monotonic()
+        self.started_epoch = time.time()  # robots stamp moves and rescues in wall-clock time
         self.faults: list[dict[str, Any]] = []
         self.router_restarting = False
         self.last_progress = time.monotonic()  # the last new rescue (or the start): the stall watch
@@ -216,7 +217,7 @@ class Launcher:
                      "exit_code": c.proc.returncode} for c in self.children] or \
             [{"role": r, "id": i, "pid": None, "host": "?", "exit_code": None}
              for r, i in sorted(self.expected_roles())]
-        report = build_report(self.cfg, world, self.metrics, launched, wall,
+        report = build_report(self.cfg, world, self.metrics, launched, wall, started_epoch=self.started_epoch,
                               extra={"stop_reason": self.stop_reason, "router": self.endpoint,
                                      "faults": self.faults})
         write_run_outputs(self.run_dir, report, world, self.metrics)

@@ -70,7 +70,8 @@ def _unreported_robots(cfg: MissionConfig, metrics: dict[tuple[str, int], dict[s
 
 
 def build_report(cfg: MissionConfig, world: World, metrics: dict[tuple[str, int], dict[str, Any]],
-                 launched: list[dict[str, Any]], wall_s: float, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+                 launched: list[dict[str, Any]], wall_s: float, extra: dict[str, Any] | None = None,
+                 started_epoch: float | None = None) -> dict[str, Any]:
     """report.json (DESIGN §10) from the launcher's view and every process's metrics message."""
     robots = [m for (role, _), m in sorted(metrics.items()) if role == "robot"]
     robots += _unreported_robots(cfg, metrics)
@@ -128,9 +129,28 @@ def build_report(cfg: MissionConfig, world: World, metrics: dict[tuple[str, int]
     }
     report["joint"] = joint_summary(lead_c.get("joint"), robots)
     report["mission"].update(mission_outcome(world, lead_c, robots, rescued_truth, allocation))
+    report["mission"].update(mission_timing(robots, started_epoch, lead_c, plans))
+    allocation["learned_candidates"] = lead_c.get("learned_candidates", [])
     if extra:
         report.update(extra)
     return report
+
+
+def mission_timing(robots: list[dict[str, Any]], started_epoch: float | None, lead: dict[str, Any],
+                   plans: list[dict[str, Any]]) -> dict[str, Any]:
+    """When robots first moved and when the last victim was rescued (seconds from the launch), the walked
+    makespan (the longest robot's walk, in cells), and how many plan versions there were."""
+    moves = [float(m["counters"]["first_move_at"]) for m in robots if m["counters"].get("first_move_at")]
+    rescues = [float(t) for m in robots for t in m["counters"].get("rescue_times", [])]
+    out: dict[str, Any] = {
+        "time_to_first_move_s": round(min(moves) - started_epoch, 2) if moves and started_epoch else None,
+        "time_to_last_rescue_s": round(max(rescues) - started_epoch, 2) if rescues and started_epoch else None,
+        "walked_makespan": round(max((float(m["counters"].get("distance", 0.0)) for m in robots), default=0.0), 3),
+        "plan_versions": len(plans),
+    }
+    if lead.get("poi_received_s") is not None:
+        out["lead_ap_poi_received_s"] = lead["poi_received_s"]
+    return out
 
 
 def merged_plans(aps: list[dict[str, Any]]) -> list[dict[str, Any]]:

@@ -102,6 +102,13 @@ class WorldConfig(Strict):
 
 class AllocationConfig(Strict):
     algorithm: AllocatorName = "mhdqn"
+    mode: Literal["anytime", "pretrain-first"] = Field(
+        "anytime", description="anytime: a fast plan (nn2opt) within seconds, the learned allocator trained in the "
+                               "background and its plan taken when it beats the one in force; pretrain-first: the "
+                               "paper's order, nothing dispatched before pre-training ends")
+    switch_margin: float = Field(
+        0.02, ge=0.0, lt=1.0, description="anytime: a learned plan replaces the one in force only when its estimate "
+                                          "on the robots' current states is at least this fraction cheaper")
     b_re: float = Field(0.2, ge=0.0, lt=1.0, description="residual energy buffer, fraction of full energy")
     # Budgets are robot decisions, never seconds, so a seed gives the same plan on an idle or a loaded machine.
     pretrain_steps: int = Field(

@@ -17,7 +17,7 @@ __all__ = [
     "RecoveryMethod",
 ]
 
-AllocatorName = Literal["mhdqn", "dqn", "greedy", "auction", "behavior", "nn2opt", "ortools"]
+AllocatorName = Literal["mhdqn", "mhdqn-travel", "dqn", "greedy", "auction", "behavior", "nn2opt", "ortools"]
 """MHDQN is the paper's allocator (the default); the others are baselines (docs/allocation.md)."""
 PathfinderName = Literal["ccq", "ccq-memory", "astar-replan"]
 """A robot's pathfinder: CCQ (the paper's), CCQ with a memory of visits, or A* replanned on the sensed map."""

@@ -23,6 +23,7 @@ from common.role import RoleProcess
 from common.transport import Bus, Inbound, Presence
 from common.world import FULL_ENERGY, build_world, octile
 from edge.allocation import Allocation, AllocationProblem, CostModel, allocator_options, make_allocator
+from edge.anytime import BackgroundTraining, commit_problem, learned_orders, switch_decision, training_summary
 from edge.grouping import group_robots
 from edge.joint import KnowledgeMap, ccq_cost_matrix, evaluate_allocation, fleet_model
 from edge.model_receiver import ModelReceiver, ReceivedModel
@@ -34,6 +35,12 @@ RESEND_AFTER_S = 1.5
 PLAN_REPEAT_S = 2.0
 #: Once every robot alive has reported, the first plan waits this long for robots still starting.
 JOIN_GRACE_S = 10.0
+#: Anytime mode: a safety cap on the first plan's local search (about 0.6 s for 48 victims on the idle dev machine;
+#: the search ends by itself, so the plan does not depend on speed unless the cap acts).
+FAST_PLAN_SECONDS = 20.0
+#: Anytime mode: how long after the last rescue the lead waits for the background pre-training, so that joint
+#: training (Algorithm 1) can follow; past it the mission completes without joint training, and says so.
+PRETRAIN_WAIT_S = 60.0
 #: Refusal codes that carry a proof that no robot can do the victim (the robot's known map is a lower bound).
 PROOF_CODES = ("beyond_reach",)
 
@@ -130,6 +137,15 @@ class APProcess(RoleProcess):
         self._next_plan_repeat = 0.0
         self._next_complete = 0.0
         self.allocator = make_allocator(cfg.allocation.algorithm, **allocator_options(cfg.allocation, cfg.seed))
+        # Anytime mode (the default) with a learned allocator: the first plan comes from a fast heuristic, and the
+        # learned one trains in the background (`background`) and replaces it only where it is better.
+        self.anytime = cfg.allocation.mode == "anytime" and hasattr(self.allocator, "replan")
+        self.fast_allocator = make_allocator("nn2opt", time_limit_s=FAST_PLAN_SECONDS)
+        self.background: BackgroundTraining | None = None
+        self.background_done = False
+        self._all_rescued_at: float | None = None
+        self.candidates: list[dict[str, Any]] = []  # learned plans weighed against the plan in force
+        self.poi_at: float | None = None
         # Every AP hears every robot's uploads and keeps every model, so any AP can take over as lead;
         # peer-mean recovery uses the robots of the same group.
         self.models = ModelReceiver(self.bus, cfg.model, robots=None, initial=initial_model(cfg),
@@ -179,6 +195,8 @@ class APProcess(RoleProcess):
         if isinstance(msg, wire.PoiMessage):
             if self.poi is None or msg.version > self.poi.version:
                 self.poi = msg
+                if self.poi_at is None:
+                    self.poi_at = round(time.monotonic() - self.started_at, 3)
                 self.state.n_victims = len(msg.victims)
                 self.knowledge = KnowledgeMap(msg.width, msg.height)
         elif isinstance(msg, wire.KnowledgeMessage):
@@ -323,6 +341,8 @@ class APProcess(RoleProcess):
             return
         self._check_lost_aps(now)
         self._take_back(now)
+        if self.background is not None and not self.background_done and self.background.done():
+            self._consider_learned()
         if self.returned and self.state.remaining():
             self._make_plan(reason="; ".join(sorted(set(self.returned.values())))[:200], quick=True)
         if now >= self._next_plan_repeat:  # the cable may lose a plan too
@@ -330,10 +350,23 @@ class APProcess(RoleProcess):
             self.bus.publish(self.keys.plan(self.pid), self.plan, receiver="ap")
         remaining = self.state.remaining()
         all_done = self._all_robots_done(now)
+        training = self.background is not None and not self.background_done
         if (all_done or not remaining) and self.joint is None and self._joint_wanted():
-            if not self._models_in(now):
+            if training and not remaining:
+                # Algorithm 1 trains the pre-trained allocator further once the models are back: wait for the
+                # background pre-training, but not for ever (every victim is rescued already).
+                self._all_rescued_at = self._all_rescued_at or now
+                if now - self._all_rescued_at < PRETRAIN_WAIT_S:
+                    return
+                self.joint = {"skipped": f"the background pre-training had not finished {PRETRAIN_WAIT_S:.0f} s "
+                                         "after the last rescue (allocation.mode = \"pretrain-first\" runs the "
+                                         "paper's order)"}
+            elif training:
+                pass  # victims remain: re-dispatch below; joint training once pre-training is done
+            elif not self._models_in(now):
                 return  # Algorithm 1: the models come back before the allocator trains further
-            self._further_train()
+            else:
+                self._further_train()
         if not remaining:
             self._declare_complete(now)
             return
@@ -487,7 +520,10 @@ class APProcess(RoleProcess):
         self.returned = {}
         t0 = time.monotonic()
         allocation: Allocation | None = None
-        if quick and self.plan is not None:
+        learn_from: AllocationProblem | None = None
+        # Anytime: after the first plan every re-plan is an insertion into the plan in force (milliseconds);
+        # the learned allocator's plan arrives through `_consider_learned`.
+        if (quick or self.anytime) and self.plan is not None:
             orders = self._remaining_orders(robot_ids)
             algorithm = "insertion"
         else:
@@ -502,7 +538,11 @@ class APProcess(RoleProcess):
                 b_re=0.0 if self.cost_model is not None else self.cfg.allocation.b_re,
                 **({"cost": self.cost_model} if self.cost_model is not None else {}),
             )
-            allocation = self.allocator.allocate(problem, seed=self.cfg.seed)
+            if self.anytime:
+                allocation = self.fast_allocator.allocate(problem, seed=self.cfg.seed)
+                learn_from = problem
+            else:
+                allocation = self.allocator.allocate(problem, seed=self.cfg.seed)
             if self.first_problem is None:
                 self.first_problem, self.first_allocation = problem, allocation
             orders = {r: [int(t) for t in seq if int(t) in open_]
@@ -519,6 +559,60 @@ class APProcess(RoleProcess):
             self.state.give_up(v, "beyond reach: no full battery gets there and home from its nearest station", proof)
         took = time.monotonic() - t0
         self._publish_plan(fleet, algorithm, reason, robot_ids, allocation, took, len(remaining))
+        if learn_from is not None and self.background is None:  # after the plan is out: the thread takes CPU
+            self.background = BackgroundTraining(self.allocator, learn_from, self.cfg.seed)
+            log.info("AP %d: %s training in the background on %d victims", self.pid, self.allocator.name,
+                     len(remaining))
+
+    def _consider_learned(self) -> None:
+        """The background training is done: re-plan with the trained net from the robots' current states and take
+        its plan if it beats the plan in force there (each robot's leg in progress kept)."""
+        job, self.background_done = self.background, True
+        assert job is not None and self.plan is not None and self.poi is not None and self.knowledge is not None
+        made_at = round(time.monotonic() - self.started_at, 2)
+        record: dict[str, Any] = {"algorithm": self.allocator.name, "made_at_s": made_at,
+                                  "training": training_summary(job), "in_force": self.plan.allocation_version}
+        if job.error is not None or job.result is None:
+            log.error("AP %d: background %s training failed: %s", self.pid, self.allocator.name, job.error)
+            self.candidates.append({**record, "taken": False, "why": f"training failed: {job.error}"})
+            return
+        if job.result.info.get("training") is not None:
+            record["training"]["record"] = job.result.info["training"]
+        robot_ids = self._planning_robots()
+        trained_ids = list(job.problem.robot_ids or [])
+        remaining = self.state.remaining()
+        if robot_ids != trained_ids or not remaining:
+            why = "no victim left" if not remaining else f"the robots changed ({trained_ids} -> {robot_ids})"
+            self.candidates.append({**record, "taken": False, "why": why})
+            return
+        t0 = time.monotonic()
+        in_force = self._remaining_orders(robot_ids)
+        committed = {r: order[0] for r, order in in_force.items() if order}
+        problem = commit_problem(job.problem, {r: (self.status[r].x, self.status[r].y) for r in robot_ids},
+                                 {r: float(self.status[r].battery) for r in robot_ids}, remaining, committed)
+        allocation = self.allocator.replan(problem)  # type: ignore[attr-defined]
+        open_ = set(remaining)
+        orders = learned_orders(allocation, robot_ids, len(self.poi.victims), open_, committed)
+        states = self._robot_states(robot_ids)
+        targets = np.concatenate([self.poi.victims, self.poi.stations]).astype(np.int64)
+        dist = knowledge_distances(self.knowledge.grid, targets, states)
+        forbidden = self.state.forbidden({r: (int(self.status[r].x), int(self.status[r].y)) for r in robot_ids})
+
+        def fleet_of(plan_orders: dict[int, list[int]]) -> FleetPlan:
+            placed = {v for order in plan_orders.values() for v in order}
+            return plan_routes(plan_orders, [v for v in remaining if v not in placed], states, dist,
+                               len(self.poi.victims), forbidden)
+
+        current, learned = fleet_of(in_force), fleet_of(orders)
+        take, why = switch_decision(current.total_travel, len(current.unplaced), learned.total_travel,
+                                    len(learned.unplaced), self.cfg.allocation.switch_margin)
+        record.update({"estimate": round(learned.total_travel, 3), "in_force_estimate": round(current.total_travel, 3),
+                       "victims": len(remaining), "taken": take, "why": why})
+        self.candidates.append(record)
+        log.info("AP %d: learned %s plan %s: %s", self.pid, self.allocator.name, "taken" if take else "not taken", why)
+        if take:
+            self._publish_plan(learned, self.allocator.name, f"learned plan replaces v{self.plan.allocation_version}: "
+                               f"{why}", robot_ids, allocation, time.monotonic() - t0, len(remaining))
 
     def _publish_plan(self, fleet: FleetPlan, algorithm: str, reason: str, robot_ids: list[int],
                       allocation: Allocation | None, took: float, n_remaining: int) -> None:
@@ -535,6 +629,8 @@ class APProcess(RoleProcess):
             "made_at_s": round(time.monotonic() - self.started_at, 2), "seconds": round(took, 3),
             # The estimate of what the robots will walk: every leg on the AP's knowledge map, charging stops included.
             "total_travel": round(fleet.total_travel, 3), "charges_planned": fleet.charges,
+            # The longest route from here: when the last of this plan's victims is reached (cells of travel).
+            "makespan": round(max(fleet.travel.values(), default=0.0), 3),
             "robots": robot_ids, "tasks_per_robot": [fleet.tasks_per_robot(n_v).get(r, 0) for r in robot_ids],
             "sequences": {str(r): fleet.sequences.get(r, []) for r in robot_ids},
             "victims": n_remaining, "unplaced": sorted(fleet.unplaced), "given_up": sorted(fleet.beyond_reach),
@@ -684,6 +780,8 @@ class APProcess(RoleProcess):
             "refusals": self.state.refusals,
             "taken_back": self.watchdog_events,
             "plans": self.plans,
+            "learned_candidates": self.candidates,
+            "poi_received_s": self.poi_at,
             "adopted_plans": self.adopted,
             "completed": self.completed_at is not None,
             "robots_seen": sorted(self.status),

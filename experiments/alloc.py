@@ -51,7 +51,7 @@ MAP_KIND = "rubble"
 VICTIM_COUNTS = (24, 48, 72, 96, 120)
 ROBOT_COUNTS = (4, 6, 8)
 B_RE_VALUES = (0.10, 0.15, 0.20, 0.25, 0.30, 0.35, 0.40)
-FIG4B_ALGORITHMS = ("mhdqn", "mhdqn-raw", "auction", "behavior", "nn2opt", "ortools")
+FIG4B_ALGORITHMS = ("mhdqn", "mhdqn-raw", "mhdqn-travel", "auction", "behavior", "nn2opt", "ortools")
 
 
 # --------------------------------------------------------------------------- worlds and paths
@@ -111,16 +111,30 @@ def world_points(world: World) -> np.ndarray:
     return np.concatenate([world.victims, world.stations, world.robot_starts])
 
 
-def travel_on_map(paths: MapPaths, problem: AllocationProblem, allocation: Allocation) -> float:
-    """Total path length of every robot walking its sequence from its position."""
+def robot_travel_on_map(paths: MapPaths, problem: AllocationProblem, allocation: Allocation) -> list[float]:
+    """Each robot's path length walking its sequence from its position."""
     targets = problem.targets()
-    total = 0.0
+    out = []
     for r, seq in enumerate(allocation.sequences):
-        here = problem.robot_positions[r]
+        here, total = problem.robot_positions[r], 0.0
         for t in seq:
             total += paths.leg(here, targets[t])[0]
             here = targets[t]
-    return total
+        out.append(total)
+    return out
+
+
+def travel_on_map(paths: MapPaths, problem: AllocationProblem, allocation: Allocation) -> float:
+    """Total path length of every robot walking its sequence from its position."""
+    return sum(robot_travel_on_map(paths, problem, allocation))
+
+
+def makespan_on_map(paths: MapPaths, problem: AllocationProblem, allocation: Allocation) -> float:
+    """When the last victim is reached: the longest robot's path length plus its rescues (one unit of rescue
+    energy = one step of time; charging counts as instant, as in the allocation environment)."""
+    walks = robot_travel_on_map(paths, problem, allocation)
+    return max((walk + sum(problem.rescue_of(t) for t in seq if t < problem.n_victims)
+                for walk, seq in zip(walks, allocation.sequences, strict=True)), default=0.0)
 
 
 @dataclass
@@ -182,6 +196,9 @@ def make_named(name: str, quick: bool, seed: int) -> Any:
     if name in ("mhdqn", "mhdqn-raw", "dqn"):
         cfg = train_config(quick, allocation_steps(quick))
         return DQNAllocator(multi_head=name != "dqn", config=cfg, polish=name == "mhdqn", seed=seed)
+    if name == "mhdqn-travel":
+        cfg = train_config(quick, allocation_steps(quick))
+        return make_allocator(name, config=cfg, seed=seed, search_seconds=2.0 if quick else 10.0)
     if name == "ortools":
         return make_allocator("ortools", time_limit_s=2.0 if quick else 5.0)
     if name == "nn2opt":
@@ -311,6 +328,7 @@ def fig4b_rows(quick: bool, seeds: int, victim_counts: Sequence[int] = VICTIM_CO
                 problems = check_feasible(problem, alloc)
                 rows.append({"victims": v, "seed": seed, "algorithm": name,
                              "travel": round(travel_on_map(paths, problem, alloc), 2),
+                             "makespan": round(makespan_on_map(paths, problem, alloc), 2),
                              "unassigned": len(alloc.unassigned), "feasible": not problems,
                              "duplicates": int(alloc.info.get("duplicates", 0)), "seconds": round(took, 2)})
     return rows
@@ -329,15 +347,33 @@ def write_fig4b(out_dir: str | Path, rows: list[dict[str, Any]]) -> Path:
     out = Path(out_dir)
     path = write_csv(out / "fig4b.csv", rows)
     summary = _ci_table(rows, "victims", "algorithm", "travel")
+    curves = dict(summary)
+    has_makespan = all("makespan" in r for r in rows)
+    spans = _ci_table(rows, "victims", "algorithm", "makespan") if has_makespan else {}
     if "ortools" in summary:
         summary["gap_to_ortools"] = {
             g: {x: series[x]["mean"] / summary["ortools"][x]["mean"] - 1.0 for x in series if x in summary["ortools"]}
-            for g, series in list(summary.items()) if g != "ortools"}
+            for g, series in curves.items() if g != "ortools"}
+        summary["gap_to_ortools_ci"] = _gap_table(rows, "travel")
+        if has_makespan:
+            summary["makespan_gap_to_ortools_ci"] = _gap_table(rows, "makespan")
+    if has_makespan:
+        summary["makespan"] = spans
     write_json(out / "fig4b.json", summary)
-    curves = {k: v for k, v in summary.items() if k != "gap_to_ortools"}
     _plot_ci(out / "fig4b.png", curves, "victims", "total travel distance (A* path length)",
              "Fig. 4(b): total travel distance, N_r = 6, b_re = 20 %")
+    if has_makespan:
+        _plot_ci(out / "fig4b_makespan.png", spans, "victims", "makespan (longest robot: path length + rescues)",
+                 "Fig. 4(b), beside it: makespan, N_r = 6, b_re = 20 %")
     return path
+
+
+def _gap_table(rows: list[dict[str, Any]], y: str) -> dict[str, Any]:
+    """Per algorithm and victim count: mean ± 95 % CI of (value / OR-Tools' on the same map) − 1, over seeds."""
+    ref = {(r["victims"], r["seed"]): float(r[y]) for r in rows if r["algorithm"] == "ortools"}
+    gaps = [{**r, "gap": float(r[y]) / ref[(r["victims"], r["seed"])] - 1.0} for r in rows
+            if r["algorithm"] != "ortools" and ref.get((r["victims"], r["seed"]))]
+    return _ci_table(gaps, "victims", "algorithm", "gap")
 
 
 # --------------------------------------------------------------------------- table1

@@ -182,6 +182,12 @@ class CCQPathfinder:
         q = np.where(mask, self.q_values(obs), -np.inf)
         return int(np.argmax(q))
 
+    def warm_up(self) -> None:
+        """Build the online learner now: it imports torch's optimisers, seconds on a loaded machine, which the
+        first move of the mission would otherwise wait for."""
+        if self.fine_tune:
+            self._get_learner()
+
     def _get_learner(self) -> CCQLearner:
         if self._learner is None:
             self._learner = CCQLearner(self.weights["fc1.weight"].shape[1], self.learner_cfg, seed=self.seed,

@@ -99,6 +99,9 @@ class Pathfinder(Protocol):
 
     def expanded_cells(self) -> int: ...
 
+    def warm_up(self) -> None:
+        """Load what the first move would otherwise wait for (called before any task arrives)."""
+
 
 class AStarReplanPathfinder:
     """`AStarReplanner` behind the `Pathfinder` interface (the map-free classical baseline)."""
@@ -121,3 +124,6 @@ class AStarReplanPathfinder:
 
     def expanded_cells(self) -> int:
         return self.planner.expanded
+
+    def warm_up(self) -> None:
+        return None

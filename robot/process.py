@@ -52,6 +52,8 @@ class RobotProcess(RoleProcess):
         self.executor: TaskExecutor | None = None
         self.pending_tasks: wire.TasksMessage | None = None
         self.status_seq = 0
+        self.first_move_at: float | None = None
+        self.rescue_times: list[float] = []
         self.event_seq = 0
         self.knowledge_seq = 0
         self._next_status = 0.0
@@ -73,6 +75,7 @@ class RobotProcess(RoleProcess):
         self.bus.subscribe(self.keys.knowledge())
         if self.uploader is not None:
             self.uploader.serve_repairs()
+        self.pathfinder.warm_up()  # while the PoIs and the first plan are on their way
 
     # ----------------------------------------------------------------- inbound
 
@@ -113,7 +116,11 @@ class RobotProcess(RoleProcess):
             return False
         busy = self.executor.busy
         if busy:
+            steps_before = self.body.steps
             events = self.executor.step()
+            if self.first_move_at is None and self.body.steps > steps_before:
+                self.first_move_at = time.time()  # wall clock: compared with the launcher's start in the report
+            self.rescue_times.extend(time.time() for e in events if e.kind == "rescued")
             if events:
                 self._save_body_state()  # before telling anyone: a crash must not forget a rescue it reported
             for event in events:
@@ -248,6 +255,8 @@ class RobotProcess(RoleProcess):
             "energy_used": round(self.body.energy_used, 4),
             "battery": round(self.body.battery, 4),
             "rescued": list(ex.rescued) if ex else [],
+            "first_move_at": self.first_move_at,
+            "rescue_times": [round(t, 3) for t in self.rescue_times],
             "charges": ex.charges if ex else 0,
             "out_of_energy": bool(ex.out_of_energy) if ex else False,
             "allocation_version": ex.allocation_version if ex else -1,

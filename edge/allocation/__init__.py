@@ -33,6 +33,9 @@ from edge.allocation.ortools_ref import ORToolsAllocator  # OR-Tools itself is i
 
 #: Registry names (common.names). "mhdqn" is the default in the AP process.
 DEFAULT_ALLOCATOR = "mhdqn"
+#: "mhdqn-travel": the paper's MHDQN made to see travel (reward shaping, travel as an input, and the policy's plan
+#: as the start of a local search). Measured beside the paper's in docs/allocation.md.
+TRAVEL_VARIANT: dict[str, Any] = {"travel_weight": 1.0, "observe_travel": True, "local_search": True}
 
 
 def _key(name: str) -> str:
@@ -46,7 +49,7 @@ def allocator_options(allocation: AllocationConfig, seed: int) -> dict[str, Any]
     same plan on any machine; `pretrain_seconds` becomes a wall-clock cap on each training (reported in
     `Allocation.info["training"]` when it acts). The other allocators take no options from the config.
     """
-    if _key(allocation.algorithm) in ("mhdqn", "dqn"):
+    if _key(allocation.algorithm) in ("mhdqn", "dqn", "mhdqntravel"):
         return {"seed": seed, "pretrain_steps": allocation.pretrain_steps,
                 "fine_tune_steps": allocation.further_steps, "train_seconds": allocation.pretrain_seconds}
     return {}
@@ -57,11 +60,13 @@ def make_allocator(name: str, **options: Any) -> Allocator:
     key = _key(name)
     if key == "greedy":
         return GreedyAllocator(**options)
-    if key in ("mhdqn", "dqn"):
+    if key in ("mhdqn", "dqn", "mhdqntravel"):
         # torch-only: a greedy or auction AP never loads torch (and starts in a fraction of the time)
         from edge.allocation.mhdqn import DQNAllocator
 
-        return DQNAllocator(multi_head=(key == "mhdqn"), **options)
+        if key == "mhdqntravel":  # beyond the paper: see docs/allocation.md, "mhdqn-travel"
+            options = {**TRAVEL_VARIANT, **options}
+        return DQNAllocator(multi_head=(key != "dqn"), **options)
     if key == "auction":
         return AuctionAllocator(**options)
     if key == "behavior":

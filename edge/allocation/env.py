@@ -52,6 +52,9 @@ class EnvConfig:
     #: Append each target's travel cost from the robot (÷ full energy) to the paper's state. The paper's
     #: state holds it implicitly (own position, fixed targets); making it explicit is an input feature only.
     observe_travel: bool = False
+    #: Beyond the paper (the "mhdqn-travel" variant): every move also costs this much reward per unit of travel,
+    #: so the learned values tell near targets from far ones. 0 = the paper's reward, which ignores distance.
+    travel_weight: float = 0.0
 
 
 class AllocationEnv:
@@ -246,6 +249,8 @@ class AllocationEnv:
             ~accept, REWARD_STAY,
             np.where(is_st, REWARD_STATION, np.where(was_visited, REWARD_VISITED, REWARD_NEW_VICTIM)),
         )
+        if self.config.travel_weight:
+            reward = reward - np.where(accept, self.config.travel_weight * np.nan_to_num(travel, posinf=0.0), 0.0)
         moved = idx[accept]
         am = a[accept]
         self.energy[moved, robot] = np.where(is_st[accept], self.full, (e - travel - resc)[accept])

@@ -45,7 +45,7 @@ from torch import nn
 from edge.allocation.base import Allocation, AllocationProblem, sequence_cost, unreachable_victims
 from edge.allocation.env import REWARD_STATION, AllocationEnv, EnvConfig
 from edge.allocation.greedy import GreedyAllocator
-from edge.allocation.nn2opt import NN2OptAllocator
+from edge.allocation.nn2opt import local_search, two_opt
 from edge.allocation.routes import RouteContext
 
 
@@ -652,12 +652,32 @@ def polish_routes(problem: AllocationProblem, alloc: Allocation, time_limit_s: f
         # _two_opt works on lists indexed by robot; give it a one-robot view.
         view_o = {r: orders[0]}
         view_c = {r: costs[0]}
-        NN2OptAllocator._two_opt(ctx, r, view_o, view_c, timed_out)
+        two_opt(ctx, r, view_o, view_c, timed_out)
         out = ctx.with_stations(r, view_o[r])
         if out is not None and out[1] < alloc.estimated_cost[r] - 1e-9:
             alloc.sequences[r], alloc.estimated_cost[r] = out[0], out[1]
     alloc.info["polished"] = True
     alloc.info["polish_cap_hit"] = hit[0]
+    return alloc
+
+
+def improve_by_local_search(problem: AllocationProblem, alloc: Allocation, time_limit_s: float = 10.0) -> Allocation:
+    """nn2opt's local search (2-opt and relocations, stations re-inserted) started from `alloc`, in place."""
+    ctx, v = RouteContext(problem), problem.n_victims
+    orders = [[t for t in seq if t < v] for seq in alloc.sequences]
+    costs = [ctx.route_cost(r, o) for r, o in enumerate(orders)]
+    if not all(math.isfinite(c) for c in costs):  # an infeasible start: keep the policy's own plan
+        alloc.info["local_search"] = "skipped: the policy's plan breaks the energy rules"
+        return alloc
+    start = time.perf_counter()
+    passes = local_search(ctx, orders, costs, deadline=start + time_limit_s)
+    for r, order in enumerate(orders):
+        out = ctx.with_stations(r, order)
+        assert out is not None  # every accepted move kept the route feasible
+        alloc.sequences[r], alloc.estimated_cost[r] = out[0], out[1]
+    took = time.perf_counter() - start
+    alloc.info["local_search"] = {"passes": passes, "seconds": round(took, 3)}
+    alloc.info["polish_cap_hit"] = took > time_limit_s  # stopped by the clock: the plan depends on speed
     return alloc
 
 
@@ -696,6 +716,13 @@ class DQNAllocator:
     warm_start: bool = True
     fine_tune_steps: int = 30_000
     fine_tune_eps: float = 0.3
+    #: Beyond the paper ("mhdqn-travel"): reward −travel_weight per unit of travel (see EnvConfig.travel_weight).
+    travel_weight: float = 0.0
+    #: Beyond the paper ("mhdqn-travel"): the policy's plan is the start of a local search (2-opt within and
+    #: relocations between robots, as nn2opt's), bounded by `search_seconds`, instead of the 2-opt polish only.
+    local_search: bool = False
+    search_seconds: float = 10.0
+    search_starts: tuple[float, ...] = (0.0, 10.0, 40.0)
     name: str = "mhdqn"
     trainer: Trainer | None = field(default=None, repr=False)
     last_train: TrainResult | None = field(default=None, repr=False)
@@ -704,11 +731,12 @@ class DQNAllocator:
     def __post_init__(self) -> None:
         if isinstance(self.config, dict):
             self.config = MHDQNTrainConfig(**self.config)
-        self.name = "mhdqn" if self.multi_head else "dqn"
+        self.name = ("mhdqn-travel" if self.travel_weight or self.local_search else "mhdqn") if self.multi_head \
+            else "dqn"
 
     def make_env(self, problem: AllocationProblem, seed: int) -> AllocationEnv:
         cfg = EnvConfig(b_re=problem.b_re, full_energy=problem.full_energy, rescue=self.rescue,
-                        observe_travel=self.observe_travel)
+                        observe_travel=self.observe_travel, travel_weight=self.travel_weight)
         return AllocationEnv(problem.victims, problem.stations, problem.n_robots, n_envs=self.config.n_envs,
                              config=cfg, cost=problem.cost, extent=self.extent,
                              rescue_costs=problem.rescue_vector()[: problem.n_victims],
@@ -747,14 +775,7 @@ class DQNAllocator:
         t0 = time.perf_counter()
         seed = seed if seed else self.seed
         result = self.train(problem, seed)
-        assert self.trainer is not None
-        with torch_threads(self.trainer.threads):  # the rollout's argmax on the same float path as training
-            alloc = rollout(self.trainer, problem, repair=self.repair, tie_tolerance=self.tie_tolerance)
-        alloc.algorithm = self.name
-        alloc.info["raw_cost"] = alloc.total_cost
-        alloc.info["raw_sequences"] = [list(sq) for sq in alloc.sequences]
-        if self.polish:
-            polish_routes(problem, alloc)
+        alloc = self.replan(problem)
         alloc.info.update({"train_s": result.wall_s, "env_steps": result.env_steps, "updates": result.updates,
                            "episodes": len(result.history), "total_s": time.perf_counter() - t0,
                            "config": asdict(self.trainer.cfg)})
@@ -762,6 +783,43 @@ class DQNAllocator:
         if result.history:
             alloc.info["final_reward"] = float(np.mean([h["reward"] for h in result.history[-50:]]))
         return alloc
+
+    def replan(self, problem: AllocationProblem) -> Allocation:
+        """The trained net's plan for `problem` (same robots, victims and stations as it was trained on; any robot
+        states and visited victims), improved as configured. No training: milliseconds to a second or so."""
+        if self.trainer is None:
+            raise RuntimeError(f"{self.name}: replan before any training")
+        if self.local_search:
+            return self._searched(problem)
+        with torch_threads(self.trainer.threads):  # the rollout's argmax on the same float path as training
+            alloc = rollout(self.trainer, problem, repair=self.repair, tie_tolerance=self.tie_tolerance)
+        alloc.algorithm = self.name
+        alloc.info["raw_cost"] = alloc.total_cost
+        alloc.info["raw_sequences"] = [list(sq) for sq in alloc.sequences]
+        if self.polish:
+            polish_routes(problem, alloc)
+        return alloc
+
+    def _searched(self, problem: AllocationProblem) -> Allocation:
+        """One rollout per tie tolerance in `search_starts` (how far the policy's values may be bent towards the
+        nearer target), each the start of a local search; the cheapest result wins."""
+        assert self.trainer is not None
+        best: Allocation | None = None
+        budget = self.search_seconds / max(1, len(self.search_starts))
+        cap_hit = False
+        for tolerance in self.search_starts:
+            with torch_threads(self.trainer.threads):
+                alloc = rollout(self.trainer, problem, repair=self.repair, tie_tolerance=tolerance)
+            raw = alloc.total_cost
+            improve_by_local_search(problem, alloc, budget)
+            cap_hit = cap_hit or bool(alloc.info.get("polish_cap_hit"))
+            alloc.info.update({"raw_cost": raw, "tie_tolerance": tolerance})
+            if best is None or (len(alloc.unassigned), alloc.total_cost) < (len(best.unassigned), best.total_cost):
+                best = alloc
+        assert best is not None
+        best.algorithm = self.name
+        best.info["polish_cap_hit"] = cap_hit
+        return best
 
     def training_record(self, result: TrainResult, seed: int, polish_cap_hit: bool = False) -> dict[str, Any]:
         """What the AP puts in its plan record: the budget in steps, what ran, and whether a time cap acted.

@@ -3,7 +3,8 @@
 1. Construction: the greedy allocator (nearest neighbour with station insertion) splits the
    victims among the robots.
 2. Improvement, until no move helps or `time_limit_s` passes: per robot, 2-opt reversals of its
-   victim order; between robots, moving one victim to the best position of another route. Every
+   victim order; between robots, moving one victim to the best position of another route, and
+   swapping two victims of two routes. Every
    candidate is costed with stations re-inserted (`RouteContext.with_stations`), so each accepted
    route stays feasible under the energy rules. Open routes: a robot ends at its last victim.
 Deterministic.
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from edge.allocation.base import Allocation, AllocationProblem
@@ -30,21 +32,11 @@ class NN2OptAllocator:
         start = time.perf_counter()
         ctx = RouteContext(problem)
         base = GreedyAllocator().allocate(problem)
-        v, n = problem.n_victims, problem.n_robots
+        v = problem.n_victims
         orders = [[t for t in s if t < v] for s in base.sequences]
         costs = [ctx.route_cost(r, o) for r, o in enumerate(orders)]
 
-        def timed_out() -> bool:
-            return time.perf_counter() - start > self.time_limit_s
-
-        improved, passes = True, 0
-        while improved and not timed_out():
-            improved = False
-            passes += 1
-            for r in range(n):
-                improved |= self._two_opt(ctx, r, orders, costs, timed_out)
-            if self.relocate:
-                improved |= self._relocate(ctx, orders, costs, timed_out)
+        passes = local_search(ctx, orders, costs, deadline=start + self.time_limit_s, relocate=self.relocate)
         seqs, est = [], []
         for r, o in enumerate(orders):
             out = ctx.with_stations(r, o)
@@ -55,47 +47,94 @@ class NN2OptAllocator:
                           info={"passes": passes, "greedy_cost": base.total_cost,
                                 "wall_s": time.perf_counter() - start})
 
-    @staticmethod
-    def _two_opt(ctx: RouteContext, r: int, orders: list[list[int]], costs: list[float], timed_out) -> bool:
-        order, best, improved = orders[r], costs[r], False
-        k = len(order)
-        changed = True
-        while changed and not timed_out():
-            changed = False
-            for i in range(k - 1):
-                for j in range(i + 1, k):
-                    cand = order[:i] + order[i : j + 1][::-1] + order[j + 1 :]
-                    c = ctx.route_cost(r, cand)
-                    if c < best - 1e-9:
-                        order, best, changed, improved = cand, c, True, True
-        orders[r], costs[r] = order, best
-        return improved
 
-    @staticmethod
-    def _relocate(ctx: RouteContext, orders: list[list[int]], costs: list[float], timed_out) -> bool:
-        n, improved = len(orders), False
-        for a in range(n):
+def local_search(ctx: RouteContext, orders: list[list[int]], costs: list[float], deadline: float,
+                 relocate: bool = True) -> int:
+    """Improve victim orders in place (2-opt per robot, then relocations between robots) until no move helps or
+    `deadline` (time.perf_counter) passes; `costs` are kept in step. Returns the passes made."""
+
+    def timed_out() -> bool:
+        return time.perf_counter() > deadline
+
+    improved, passes = True, 0
+    while improved and not timed_out():
+        improved = False
+        passes += 1
+        for r in range(len(orders)):
+            improved |= two_opt(ctx, r, orders, costs, timed_out)
+        if relocate:
+            improved |= relocate_between(ctx, orders, costs, timed_out)
+            improved |= exchange_between(ctx, orders, costs, timed_out)
+    return passes
+
+
+def exchange_between(ctx: RouteContext, orders: list[list[int]], costs: list[float],
+                     timed_out: Callable[[], bool]) -> bool:
+    """Swap one victim of a robot with one of another (each keeps the other's place) while that saves travel:
+    the move relocation cannot make when both routes are full of energy."""
+    n, improved = len(orders), False
+    for a in range(n):
+        for b in range(a + 1, n):
             i = 0
             while i < len(orders[a]) and not timed_out():
-                victim = orders[a][i]
-                without = orders[a][:i] + orders[a][i + 1 :]
-                ca = ctx.route_cost(a, without)
-                best = (0.0, -1, -1, math.inf)
-                for b in range(n):
-                    if b == a:
-                        continue
-                    for pos in range(len(orders[b]) + 1):
-                        cand = orders[b][:pos] + [victim] + orders[b][pos:]
-                        cb = ctx.route_cost(b, cand)
-                        gain = costs[a] + costs[b] - ca - cb
-                        if gain > best[0] + 1e-9:
-                            best = (gain, b, pos, cb)
-                if best[1] >= 0:
-                    _, b, pos, cb = best
-                    orders[a], costs[a] = without, ca
-                    orders[b] = orders[b][:pos] + [victim] + orders[b][pos:]
-                    costs[b] = cb
-                    improved = True
-                else:
+                swapped = False
+                for j in range(len(orders[b])):
+                    ra, rb = list(orders[a]), list(orders[b])
+                    ra[i], rb[j] = orders[b][j], orders[a][i]
+                    ca, cb = ctx.route_cost(a, ra), ctx.route_cost(b, rb)
+                    if ca + cb < costs[a] + costs[b] - 1e-9:
+                        orders[a], orders[b], costs[a], costs[b] = ra, rb, ca, cb
+                        improved = swapped = True
+                        break
+                if not swapped:
                     i += 1
-        return improved
+    return improved
+
+
+def two_opt(ctx: RouteContext, r: int, orders: list[list[int]], costs: list[float],
+            timed_out: Callable[[], bool]) -> bool:
+    """Reverse segments of robot `r`'s order while that shortens it (stations re-inserted); True if it did."""
+    order, best, improved = orders[r], costs[r], False
+    k = len(order)
+    changed = True
+    while changed and not timed_out():
+        changed = False
+        for i in range(k - 1):
+            for j in range(i + 1, k):
+                cand = order[:i] + order[i : j + 1][::-1] + order[j + 1 :]
+                c = ctx.route_cost(r, cand)
+                if c < best - 1e-9:
+                    order, best, changed, improved = cand, c, True, True
+    orders[r], costs[r] = order, best
+    return improved
+
+
+def relocate_between(ctx: RouteContext, orders: list[list[int]], costs: list[float],
+                     timed_out: Callable[[], bool]) -> bool:
+    """Move single victims to the best position of another robot's order while that saves travel."""
+    n, improved = len(orders), False
+    for a in range(n):
+        i = 0
+        while i < len(orders[a]) and not timed_out():
+            victim = orders[a][i]
+            without = orders[a][:i] + orders[a][i + 1 :]
+            ca = ctx.route_cost(a, without)
+            best = (0.0, -1, -1, math.inf)
+            for b in range(n):
+                if b == a:
+                    continue
+                for pos in range(len(orders[b]) + 1):
+                    cand = orders[b][:pos] + [victim] + orders[b][pos:]
+                    cb = ctx.route_cost(b, cand)
+                    gain = costs[a] + costs[b] - ca - cb
+                    if gain > best[0] + 1e-9:
+                        best = (gain, b, pos, cb)
+            if best[1] >= 0:
+                _, b, pos, cb = best
+                orders[a], costs[a] = without, ca
+                orders[b] = orders[b][:pos] + [victim] + orders[b][pos:]
+                costs[b] = cb
+                improved = True
+            else:
+                i += 1
+    return improved

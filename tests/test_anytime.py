@@ -1,0 +1,152 @@
+"""Anytime allocation: the fast first plan, the learned plan weighed on the robots' current states, and the
+pieces it is made of (edge.anytime)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from common import wire
+from common.config import load_config
+from common.testing.fakebus import FakeNetwork
+from common.world import build_world
+from edge.allocation import Allocation, AllocationProblem, NN2OptAllocator
+from edge.anytime import BackgroundTraining, commit_problem, learned_orders, switch_decision
+from edge.ap import APProcess
+from scanner.process import scan_pois
+
+
+def _problem() -> AllocationProblem:
+    return AllocationProblem(robot_positions=np.array([[0.0, 0.0], [10.0, 0.0]]), robot_energy=np.array([100.0, 80.0]),
+                             victims=np.array([[3.0, 4.0], [10.0, 5.0], [20.0, 0.0]]),
+                             stations=np.array([[5.0, 5.0]]), visited=np.zeros(3, dtype=bool), robot_ids=[0, 2])
+
+
+def test_commit_problem_moves_each_robot_past_its_leg_in_progress() -> None:
+    p = commit_problem(_problem(), {0: (0.0, 0.0), 2: (10.0, 0.0)}, {0: 90.0, 2: 50.0}, open_victims=[0, 2],
+                       committed={0: 0})
+    assert p.robot_positions.tolist() == [[3.0, 4.0], [10.0, 0.0]]
+    assert p.robot_energy[0] == pytest.approx(90.0 - 5.0 - p.rescue_of(0)) and p.robot_energy[1] == 50.0
+    assert p.visited.tolist() == [True, True, False]  # 0 committed, 1 closed, 2 open
+
+
+def test_learned_orders_keep_the_committed_victim_first_and_drop_closed_ones() -> None:
+    alloc = Allocation("mhdqn", [[1, 2, 3], [0]], [0.0, 0.0], [], {})  # 3 is a station (V = 3)
+    orders = learned_orders(alloc, [0, 2], 3, open_victims={0, 2}, committed={2: 0})
+    assert orders == {0: [2], 2: [0]}
+
+
+@pytest.mark.parametrize(("in_force", "u_in", "learned", "u_l", "take"), [
+    (100.0, 0, 97.0, 0, True), (100.0, 0, 99.0, 0, False), (100.0, 1, 150.0, 0, True), (100.0, 0, 50.0, 1, False)])
+def test_switch_decision(in_force: float, u_in: int, learned: float, u_l: int, take: bool) -> None:
+    took, why = switch_decision(in_force, u_in, learned, u_l, margin=0.02)
+    assert took is take and why
+
+
+class _Learned:
+    """A stand-in learned allocator (pure logic under test is the AP's; the net is tested in test_alloc_mhdqn):
+    its training takes `delay` seconds, its re-plan gives every open victim to robot 0 in id order."""
+
+    name = "mhdqn"
+
+    def __init__(self, delay: float, good: bool = False) -> None:
+        self.delay, self.good, self.replanned_from = delay, good, None
+
+    def allocate(self, problem: AllocationProblem, seed: int = 0) -> Allocation:
+        time.sleep(self.delay)
+        return self.replan(problem)
+
+    def replan(self, problem: AllocationProblem) -> Allocation:
+        self.replanned_from = problem
+        if self.good:  # the learned plan as good as nn2opt's from the current states
+            return NN2OptAllocator().allocate(problem)
+        open_ = [int(v) for v in np.flatnonzero(~problem.visited)]
+        seqs = [open_] + [[] for _ in range(problem.n_robots - 1)]
+        return Allocation(self.name, seqs, [0.0] * problem.n_robots, [], {})
+
+
+def _ap_with_robots(cfg):  # noqa: ANN001, ANN202
+    net = FakeNetwork()
+    ap_bus, robot_bus = net.bus(cfg, "ap", 0), net.bus(cfg, "robot", 0)
+    ap = APProcess(cfg, 0, ap_bus)
+    ap.setup()
+    ap_bus.declare_alive()
+    world = build_world(cfg)
+    robot_bus.publish(robot_bus.keys.poi(), scan_pois(world))
+    for rid in range(cfg.robots):
+        net.bus(cfg, "robot", rid).declare_alive()
+        x, y = (int(v) for v in world.robot_starts[rid])
+        robot_bus.publish(robot_bus.keys.status(rid), wire.StatusMessage(
+            robot_id=rid, seq=1, x=x, y=y, battery=100.0, state=wire.RobotState.idle, task_index=0,
+            allocation_version=-1, steps=0, energy_used=0.0, rescued=np.zeros(0, dtype=np.uint16)))
+    ap._drain(0.0)
+    return ap, ap_bus
+
+
+def _cfg(mode: str):  # noqa: ANN202
+    return load_config(overrides=["robots=2", "aps=1", "victims=6", "world.size=16", "seed=2", "mission=t1",
+                                  f'allocation.mode="{mode}"', 'robot.pathfinder="astar-replan"',
+                                  "model.upload=false", "allocation.further_training=false"])
+
+
+def test_anytime_dispatches_a_fast_plan_first_and_weighs_the_learned_one_later() -> None:
+    ap, bus = _ap_with_robots(_cfg("anytime"))
+    learned = _Learned(delay=0.3)
+    ap.allocator = learned
+    ap.tick()
+    first = [m for _, m in bus.published if isinstance(m, wire.PlanMessage)]
+    assert len(first) == 1 and ap.plans[0]["algorithm"] == "nn2opt"
+    assert ap.background is not None and ap.plans[0]["seconds"] < 2.0  # dispatched while the learned one trains
+    assert ap.background.wait(10.0)
+    ap.tick()
+    assert len(ap.candidates) == 1
+    cand = ap.candidates[0]
+    assert cand["algorithm"] == "mhdqn" and cand["in_force"] == 1 and "estimate" in cand and cand["why"]
+    # Robot 0 gets every victim: far worse than nn2opt's split, so the plan in force stays.
+    assert cand["taken"] is False and len(ap.plans) == 1
+    assert learned.replanned_from is not None and learned.replanned_from.robot_ids == [0, 1]
+
+
+def test_anytime_takes_a_learned_plan_that_beats_the_one_in_force() -> None:
+    ap, bus = _ap_with_robots(_cfg("anytime"))
+    ap.allocator = _Learned(delay=0.0, good=True)
+    ap.tick()
+    ap.background.wait(10.0)
+    # The plan in force made artificially bad: every victim on robot 1, in reverse order.
+    n_v = len(ap.poi.victims)
+    ap.plan = ap._plan_message(1, "nn2opt", {0: [], 1: list(range(n_v))[::-1]}, {0: 0, 1: 0})
+    ap.cfg.allocation.switch_margin = 0.0
+    before = ap._remaining_orders([0, 1])
+    ap.tick()
+    cand = ap.candidates[0]
+    assert before[1] == list(range(n_v))[::-1]
+    assert cand["taken"] and cand["estimate"] < cand["in_force_estimate"]
+    assert len(ap.plans) == 2 and ap.plans[1]["algorithm"] == "mhdqn"
+    assert "replaces v1" in ap.plans[1]["reason"] and ap.plan.allocation_version == 2
+    # Robot 1's leg in progress (the first victim of its old order) stays its first task; every open victim is
+    # in exactly one route of the new plan.
+    seqs = ap.plans[1]["sequences"]
+    assert [t for t in seqs["1"] if t < n_v][0] == before[1][0]
+    placed = sorted(t for s in seqs.values() for t in s if t < n_v)
+    assert placed == sorted(set(placed)) == sorted(ap.state.remaining())
+
+
+def test_pretrain_first_is_the_papers_order() -> None:
+    ap, bus = _ap_with_robots(_cfg("pretrain-first"))
+    ap.allocator = _Learned(delay=0.0)
+    ap.anytime = False
+    ap.tick()
+    assert ap.plans[0]["algorithm"] == "mhdqn" and ap.background is None
+
+
+def test_background_training_reports_a_failure_instead_of_raising() -> None:
+    class Broken:
+        name = "mhdqn"
+
+        def allocate(self, problem: AllocationProblem, seed: int = 0) -> Allocation:
+            raise RuntimeError("boom")
+
+    job = BackgroundTraining(Broken(), _problem(), seed=1)
+    assert job.wait(5.0) and job.result is None and isinstance(job.error, RuntimeError)
