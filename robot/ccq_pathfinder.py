@@ -19,6 +19,7 @@ to be unreachable, or after its step budget; a failure is never a hang.
 
 from __future__ import annotations
 
+import importlib
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -183,10 +184,10 @@ class CCQPathfinder:
         return int(np.argmax(q))
 
     def warm_up(self) -> None:
-        """Build the online learner now: it imports torch's optimisers, seconds on a loaded machine, which the
-        first move of the mission would otherwise wait for."""
+        """Import what the online learner needs (torch's optimisers: seconds on a loaded machine), which the first
+        move of the mission would otherwise wait for. Safe on any thread: Python's import lock orders it."""
         if self.fine_tune:
-            self._get_learner()
+            importlib.import_module("torch.optim")
 
     def _get_learner(self) -> CCQLearner:
         if self._learner is None:

@@ -5,6 +5,7 @@ the obstacles it sensed."""
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from typing import Any
 
@@ -75,7 +76,8 @@ class RobotProcess(RoleProcess):
         self.bus.subscribe(self.keys.knowledge())
         if self.uploader is not None:
             self.uploader.serve_repairs()
-        self.pathfinder.warm_up()  # while the PoIs and the first plan are on their way
+        # While the PoIs and the first plan are on their way, and without delaying this robot's first status.
+        threading.Thread(target=self.pathfinder.warm_up, name="warm-up", daemon=True).start()
 
     # ----------------------------------------------------------------- inbound
 
