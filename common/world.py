@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import heapq
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -104,6 +104,46 @@ def distance_field(grid: np.ndarray, sources: Iterable[tuple[int, int]]) -> np.n
                     dist[ny, nx] = nd
                     heapq.heappush(heap, (nd, nx, ny))
     return dist
+
+
+def distance_fields(grid: np.ndarray, points: Sequence[tuple[int, int]]) -> np.ndarray:
+    """`distance_field(grid, [p])` for every point p at once, shape (len(points), H, W).
+
+    Instead of one Python Dijkstra per point (the AP re-plans with ~60 fields), sweeps vectorised over the points:
+    rows top to bottom (each cell takes its three upper neighbours plus the move cost), bottom to top, then columns
+    left to right and right to left, until a whole round changes nothing. Each value is a sum along a shortest path
+    in path order, as Dijkstra's, so the fields equal `distance_field`'s."""
+    free = np.asarray(grid) == 0
+    h, w = free.shape
+    d = np.full((len(points), h, w), np.inf)
+    for i, (x, y) in enumerate(points):
+        if free[y, x]:
+            d[i, y, x] = 0.0
+    diag = float(MOVE_COSTS[1])
+
+    def relax_from(line: np.ndarray, prev: np.ndarray, ok: np.ndarray) -> bool:
+        """One row (or column) from the one before it: straight (+1) and both diagonals (+sqrt 2)."""
+        best = prev + 1.0
+        np.minimum(best[:, 1:], prev[:, :-1] + diag, out=best[:, 1:])
+        np.minimum(best[:, :-1], prev[:, 1:] + diag, out=best[:, :-1])
+        better = (best < line) & ok
+        if better.any():
+            line[better] = best[better]
+            return True
+        return False
+
+    changed = True
+    while changed:
+        changed = False
+        for y in range(1, h):
+            changed |= relax_from(d[:, y], d[:, y - 1], free[y][None, :])
+        for y in range(h - 2, -1, -1):
+            changed |= relax_from(d[:, y], d[:, y + 1], free[y][None, :])
+        for x in range(1, w):
+            changed |= relax_from(d[:, :, x], d[:, :, x - 1], free[:, x][None, :])
+        for x in range(w - 2, -1, -1):
+            changed |= relax_from(d[:, :, x], d[:, :, x + 1], free[:, x][None, :])
+    return d
 
 
 def largest_free_component(grid: np.ndarray) -> np.ndarray:

@@ -150,3 +150,44 @@ def test_background_training_reports_a_failure_instead_of_raising() -> None:
 
     job = BackgroundTraining(Broken(), _problem(), seed=1)
     assert job.wait(5.0) and job.result is None and isinstance(job.error, RuntimeError)
+
+
+# --------------------------------------------------------------------------- what re-planning is made of
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_distance_fields_equal_one_dijkstra_per_point(seed: int) -> None:
+    from common.world import distance_field, distance_fields
+
+    rng = np.random.default_rng(seed)
+    grid = (rng.random((23, 31)) < 0.1 + 0.07 * seed).astype(np.uint8)  # from open to mazy
+    points = [(int(rng.integers(31)), int(rng.integers(23))) for _ in range(7)]
+    fields = distance_fields(grid, points)
+    for p, f in zip(points, fields, strict=True):
+        ref = distance_field(grid, [p])
+        assert np.array_equal(np.isfinite(ref), np.isfinite(f))
+        assert np.array_equal(ref[np.isfinite(ref)], f[np.isfinite(f)])  # the same sums, bit for bit
+
+
+def test_the_travel_variant_trains_searches_and_is_named() -> None:
+    from edge.allocation import check_feasible, make_allocator
+
+    p = AllocationProblem(robot_positions=np.array([[1.0, 1.0], [14.0, 14.0]]), robot_energy=np.array([100.0, 100.0]),
+                          victims=np.array([[2.0, 9.0], [12.0, 3.0], [8.0, 8.0], [3.0, 14.0], [14.0, 6.0]]),
+                          stations=np.array([[8.0, 1.0]]), visited=np.zeros(5, dtype=bool))
+    alloc = make_allocator("mhdqn-travel", seed=3, pretrain_steps=1500).allocate(p, seed=3)
+    assert alloc.algorithm == "mhdqn-travel" and not check_feasible(p, alloc) and not alloc.unassigned
+    assert alloc.info["local_search"]["passes"] >= 1 and "tie_tolerance" in alloc.info
+    again = make_allocator("mhdqn-travel", seed=3, pretrain_steps=1500).allocate(p, seed=3)
+    assert again.sequences == alloc.sequences  # step budgets and a search that ends by itself: deterministic
+
+
+def test_makespan_is_the_longest_robot_with_its_rescues() -> None:
+    from experiments.alloc import MapPaths, makespan_on_map, robot_travel_on_map
+
+    p = _problem()
+    paths = MapPaths(np.zeros((25, 25), dtype=np.uint8))
+    alloc = Allocation("x", [[0], [1, 2]], [0.0, 0.0], [], {})
+    walks = robot_travel_on_map(paths, p, alloc)
+    span = makespan_on_map(paths, p, alloc)
+    assert span == pytest.approx(max(walks[0] + p.rescue_of(0), walks[1] + p.rescue_of(1) + p.rescue_of(2)))

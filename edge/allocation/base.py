@@ -28,7 +28,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from common.world import FULL_ENERGY, distance_field
+from common.world import FULL_ENERGY, distance_fields
 
 #: Float tolerance of the energy rules (energies are sums of square roots).
 ENERGY_EPS = 1e-9
@@ -112,13 +112,13 @@ class MatrixCost:
     def from_grid(cls, grid: np.ndarray, points: np.ndarray, fallback_factor: float = 1.0) -> MatrixCost:
         """Shortest path lengths on `grid` (the move rule, octile costs) between all `points`.
 
-        Equal to `common.pathfinding.astar` lengths; computed with one Dijkstra field per point.
+        Equal to `common.pathfinding.astar` lengths; computed with one distance field per point (all at once).
         Unreachable pairs are `inf` (no fallback: the rules then reject them).
         """
         points = np.asarray(points).reshape(-1, 2)
         keys = [_key(p) for p in points]
         unique = list(dict.fromkeys(keys))
-        fields = {k: distance_field(grid, [k]) for k in unique}
+        fields = dict(zip(unique, distance_fields(grid, unique), strict=True))
         matrix = np.empty((len(points), len(points)))
         for i, ki in enumerate(keys):
             f = fields[ki]
