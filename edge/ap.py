@@ -38,9 +38,10 @@ JOIN_GRACE_S = 10.0
 #: Anytime mode: a safety cap on the first plan's local search (about 0.6 s for 48 victims on the idle dev machine;
 #: the search ends by itself, so the plan does not depend on speed unless the cap acts).
 FAST_PLAN_SECONDS = 20.0
-#: Anytime mode: how long after the last rescue the lead waits for the background pre-training, so that joint
-#: training (Algorithm 1) can follow; past it the mission completes without joint training, and says so.
-PRETRAIN_WAIT_S = 60.0
+#: Anytime mode: every victim is rescued and the background pre-training still runs. The lead waits for it (it
+#: stops at `allocation.pretrain_seconds`), so that joint training (Algorithm 1) follows, plus this much slack;
+#: past that the mission completes without joint training, and says so.
+PRETRAIN_WAIT_SLACK_S = 30.0
 #: Refusal codes that carry a proof that no robot can do the victim (the robot's known map is a lower bound).
 PROOF_CODES = ("beyond_reach",)
 
@@ -356,11 +357,11 @@ class APProcess(RoleProcess):
                 # Algorithm 1 trains the pre-trained allocator further once the models are back: wait for the
                 # background pre-training, but not for ever (every victim is rescued already).
                 self._all_rescued_at = self._all_rescued_at or now
-                if now - self._all_rescued_at < PRETRAIN_WAIT_S:
+                wait = self.cfg.allocation.pretrain_seconds + PRETRAIN_WAIT_SLACK_S  # training stops at its cap
+                if now - self._all_rescued_at < wait:
                     return
-                self.joint = {"skipped": f"the background pre-training had not finished {PRETRAIN_WAIT_S:.0f} s "
-                                         "after the last rescue (allocation.mode = \"pretrain-first\" runs the "
-                                         "paper's order)"}
+                self.joint = {"skipped": f"the background pre-training had not finished {wait:.0f} s after the "
+                                         "last rescue"}
             elif training:
                 pass  # victims remain: re-dispatch below; joint training once pre-training is done
             elif not self._models_in(now):
