@@ -148,8 +148,10 @@ def mission_timing(robots: list[dict[str, Any]], started_epoch: float | None, le
         "walked_makespan": round(max((float(m["counters"].get("distance", 0.0)) for m in robots), default=0.0), 3),
         "plan_versions": len(plans),
     }
-    if lead.get("poi_received_s") is not None:
-        out["lead_ap_poi_received_s"] = lead["poi_received_s"]
+    first = (lead.get("plans") or [{}])[0]
+    if lead.get("poi_received_s") is not None and first.get("made_at_s") is not None:
+        # What the lead AP itself adds: from holding the PoIs to the first plan out (robots' reports included).
+        out["first_plan_after_poi_s"] = round(float(first["made_at_s"]) - float(lead["poi_received_s"]), 2)
     return out
 
 
@@ -340,6 +342,10 @@ def load_report(run_dir: Path) -> dict[str, Any]:
         raise BjotError(f"{path} cannot be read: {e}") from None
 
 
+def _s(value: float | None) -> str:
+    return "-" if value is None else f"{value:.1f}"
+
+
 def print_report(report: dict[str, Any]) -> None:
     """The run's tables: mission, allocation and paths, bytes per link and per message type."""
     from rich.console import Console
@@ -366,6 +372,19 @@ def print_report(report: dict[str, Any]) -> None:
     t.add_row(str(al["algorithm"]), f"{al['total_travel']:.1f}", f"{est:.1f}" if est is not None else "-",
               str(al["tasks_per_robot"]), str(pa["algorithm"]), f"{pa['success_rate']:.1%}",
               f"{pa['ratio_to_astar']:.3f}")
+    console.print(t)
+    t = Table(title=f"plan versions (first move {_s(ms.get('time_to_first_move_s'))}, last rescue "
+                    f"{_s(ms.get('time_to_last_rescue_s'))} after launch; walked makespan "
+                    f"{ms.get('walked_makespan', 0):.1f})")
+    for col in ("version", "algorithm", "made at s", "took s", "estimate", "makespan", "why"):
+        t.add_column(col, justify="right")
+    for plan in al.get("plans", []):
+        t.add_row(str(plan["version"]), str(plan["algorithm"]), _s(plan.get("made_at_s")), _s(plan.get("seconds")),
+                  _s(plan.get("total_travel")), _s(plan.get("makespan")), str(plan.get("reason", ""))[:60])
+    for cand in al.get("learned_candidates", []):
+        if not cand.get("taken"):
+            t.add_row("-", f"{cand['algorithm']} (not taken)", _s(cand.get("made_at_s")), "-",
+                      _s(cand.get("estimate")), "-", str(cand.get("why", ""))[:60])
     console.print(t)
     t = Table(title="bytes per link")
     for col in ("link", "messages", "offered", "delivered", "dropped", "retransmitted"):
