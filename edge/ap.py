@@ -579,6 +579,8 @@ class APProcess(RoleProcess):
             return
         if job.result.info.get("training") is not None:
             record["training"]["record"] = job.result.info["training"]
+        if job.problem is self.first_problem:  # joint training compares against the pre-trained allocator's plan
+            self.first_allocation = job.result
         robot_ids = self._planning_robots()
         trained_ids = list(job.problem.robot_ids or [])
         remaining = self.state.remaining()

@@ -81,4 +81,18 @@ def test_joint_training_mission_with_ccq_and_mhdqn(tmp_path):
     joint = report["joint"]
     assert joint["models_used"] == [0, 1, 2] and joint["rollouts"] > 0
     assert joint["pretrained"]["victims_assigned"] == 10 and "further_trained" in joint
-    assert report["allocation"]["algorithm"] == "mhdqn"
+    # Anytime (the default): nn2opt's plan first, MHDQN pre-trained in the background and weighed against the
+    # plan in force (taken only if better there); every victim rescued exactly once either way.
+    plans = report["allocation"]["plans"]
+    assert plans[0]["algorithm"] == "nn2opt" and ms["duplicate_rescues"] == 0
+    (cand,) = report["allocation"]["learned_candidates"]
+    assert cand["algorithm"] == "mhdqn" and cand["why"] and cand["training"]["record"]["steps_done"] >= 16000
+    assert any(p["algorithm"] == "mhdqn" for p in plans) == cand["taken"]
+
+
+def test_pretrain_first_mission_dispatches_the_papers_mhdqn_plan(tmp_path):
+    report = small_mission(tmp_path, "allocation.algorithm=mhdqn", "allocation.pretrain_steps=4000",
+                           "allocation.mode=pretrain-first", "allocation.further_training=false")
+    assert report["mission"]["completed"]
+    assert report["allocation"]["plans"][0]["algorithm"] == "mhdqn"
+    assert report["allocation"]["learned_candidates"] == []
