@@ -146,9 +146,9 @@ class Launcher:
         self.endpoints = self.spawn.connect("launcher", 0)  # the launcher's own session
         self.bus: ZenohBus | None = None
         self.started = time.monotonic()
-        self.started_epoch = time.time()  # robots stamp moves and rescues in wall-clock time
         self.faults: list[dict[str, Any]] = []
         self.router_restarting = False
+        self.router_cpu_s: float | None = None
         self.last_progress = time.monotonic()  # the last new rescue (or the start): the stall watch
 
     # ----------------------------------------------------------------- processes
@@ -203,6 +203,8 @@ class Launcher:
         for c in clients:
             while c.proc.poll() is None and time.monotonic() < end:
                 time.sleep(0.05)
+        if self.router is not None and self.router.proc.poll() is None:
+            self.router_cpu_s = _cpu_seconds(self.router.proc.pid)  # the star's router reports no counters
         for c in [*clients, *routers]:
             if c.proc.poll() is None:
                 if c in clients:
@@ -263,9 +265,11 @@ class Launcher:
                      "exit_code": c.proc.returncode} for c in self.children] or \
             [{"role": r, "id": i, "pid": None, "host": "?", "exit_code": None}
              for r, i in sorted(self.expected_roles())]
-        report = build_report(self.cfg, world, self.metrics, launched, wall, started_epoch=self.started_epoch,
+        report = build_report(self.cfg, world, self.metrics, launched, wall, started_mono=self.started,
                               extra={"stop_reason": self.stop_reason, "topology": self.topology,
-                                     "router": ", ".join(self.endpoints), "faults": self.faults,
+                                     "router": ", ".join(self.endpoints), "router_cpu_s": self.router_cpu_s,
+                                     "started_mono": round(self.started, 4),
+                                     "faults": self.faults,
                                      "failover": failover_section(self.metrics, self.faults, own_routers)})
         write_run_outputs(self.run_dir, report, world, self.metrics)
         return report
@@ -433,6 +437,15 @@ class Launcher:
         missing = expected - set(self.metrics)
         if missing:
             log.warning("no metrics from %s", ", ".join(f"{r} {i}" for r, i in sorted(missing)))
+
+
+def _cpu_seconds(pid: int) -> float | None:
+    """User + system CPU seconds of a running process (Linux /proc), None if it cannot be read."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return round((int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK"), 3)
+    except (OSError, IndexError, ValueError):
+        return None
 
 
 def _signal_group(proc: subprocess.Popen, sig: int) -> None:

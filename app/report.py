@@ -72,7 +72,7 @@ def _unreported_robots(cfg: MissionConfig, metrics: dict[tuple[str, int], dict[s
 
 def build_report(cfg: MissionConfig, world: World, metrics: dict[tuple[str, int], dict[str, Any]],
                  launched: list[dict[str, Any]], wall_s: float, extra: dict[str, Any] | None = None,
-                 started_epoch: float | None = None) -> dict[str, Any]:
+                 started_mono: float | None = None) -> dict[str, Any]:
     """report.json (DESIGN §10) from the launcher's view and every process's metrics message."""
     robots = [m for (role, _), m in sorted(metrics.items()) if role == "robot"]
     robots += _unreported_robots(cfg, metrics)
@@ -88,7 +88,8 @@ def build_report(cfg: MissionConfig, world: World, metrics: dict[tuple[str, int]
         m = metrics.get((p["role"], p["id"]))
         processes.append({"role": p["role"], "id": p["id"], "pid": m["pid"] if m else p["pid"],
                           "host": m["host"] if m else p.get("host", "localhost"), "reported": m is not None,
-                          "exit_code": p.get("exit_code")})
+                          "exit_code": p.get("exit_code"), "cpu_s": m.get("cpu_s") if m else None,
+                          "max_rss_mb": m.get("max_rss_mb") if m else None})
     bytes_section = merge([m["bytes"] for m in metrics.values()])
     plans = merged_plans(aps)
     first_plan = plans[0] if plans else {}
@@ -128,24 +129,26 @@ def build_report(cfg: MissionConfig, world: World, metrics: dict[tuple[str, int]
         "paths": path_quality(world, robots),
         "robots": [{"id": int(m["id"]), **{k: v for k, v in m["counters"].items() if k != "legs"}} for m in robots],
     }
+    report["timing"] = dispatch_timing(aps, robots)
     report["joint"] = joint_summary(lead_c.get("joint"), robots)
     report["mission"].update(mission_outcome(world, lead_c, robots, rescued_truth, allocation))
-    report["mission"].update(mission_timing(robots, started_epoch, lead_c, plans))
+    report["mission"].update(mission_timing(robots, started_mono, lead_c, plans))
     allocation["learned_candidates"] = lead_c.get("learned_candidates", [])
     if extra:
         report.update(extra)
     return report
 
 
-def mission_timing(robots: list[dict[str, Any]], started_epoch: float | None, lead: dict[str, Any],
+def mission_timing(robots: list[dict[str, Any]], started_mono: float | None, lead: dict[str, Any],
                    plans: list[dict[str, Any]]) -> dict[str, Any]:
-    """When robots first moved and when the last victim was rescued (seconds from the launch), the walked
-    makespan (the longest robot's walk, in cells), and how many plan versions there were."""
-    moves = [float(m["counters"]["first_move_at"]) for m in robots if m["counters"].get("first_move_at")]
-    rescues = [float(t) for m in robots for t in m["counters"].get("rescue_times", [])]
+    """When robots first moved and when the last victim was rescued (seconds from the launch; time.monotonic(),
+    one clock for every process of a host), the walked makespan (the longest robot's walk, in cells), and how
+    many plan versions there were."""
+    moves = [float(m["counters"]["first_move_mono"]) for m in robots if m["counters"].get("first_move_mono")]
+    rescues = [float(t) for m in robots for t in m["counters"].get("rescue_mono", [])]
     out: dict[str, Any] = {
-        "time_to_first_move_s": round(min(moves) - started_epoch, 2) if moves and started_epoch else None,
-        "time_to_last_rescue_s": round(max(rescues) - started_epoch, 2) if rescues and started_epoch else None,
+        "time_to_first_move_s": round(min(moves) - started_mono, 2) if moves and started_mono else None,
+        "time_to_last_rescue_s": round(max(rescues) - started_mono, 2) if rescues and started_mono else None,
         "walked_makespan": round(max((float(m["counters"].get("distance", 0.0)) for m in robots), default=0.0), 3),
         "plan_versions": len(plans),
     }
@@ -154,6 +157,25 @@ def mission_timing(robots: list[dict[str, Any]], started_epoch: float | None, le
         # What the lead AP itself adds: from holding the PoIs to the first plan out (robots' reports included).
         out["first_plan_after_poi_s"] = round(float(first["made_at_s"]) - float(lead["poi_received_s"]), 2)
     return out
+
+
+def dispatch_timing(aps: list[Mapping[str, Any]], robots: list[Mapping[str, Any]]) -> dict[str, Any]:
+    """Per robot, seconds from the first tasks message any AP sent it to its first move (both on
+    time.monotonic(), one clock for every process of a host); their median and max."""
+    dispatched: dict[str, float] = {}
+    for ap in aps:
+        for rid, t in ap["counters"].get("first_dispatch_mono", {}).items():
+            dispatched[rid] = min(float(t), dispatched.get(rid, float("inf")))
+    per_robot = {}
+    for m in robots:
+        moved, rid = m["counters"].get("first_move_mono"), str(m["id"])
+        if moved is not None and rid in dispatched:
+            per_robot[rid] = round(float(moved) - dispatched[rid], 4)
+    values = sorted(per_robot.values())
+    return {"dispatch_to_first_move_s": per_robot,
+            "median_dispatch_to_first_move_s": statistics.median(values) if values else None,
+            "max_dispatch_to_first_move_s": values[-1] if values else None,
+            "first_dispatch_mono": min(dispatched.values()) if dispatched else None}
 
 
 def merged_plans(aps: list[dict[str, Any]]) -> list[dict[str, Any]]:

@@ -51,10 +51,13 @@ class RobotProcess(RoleProcess):
         self.body = RobotBody(world, pid)
         self.pathfinder = make_robot_pathfinder(cfg.robot.pathfinder, world.width, world.height, cfg.seed + pid)
         self.executor: TaskExecutor | None = None
+        # time.monotonic() (one clock per host) of the first task sequence taken and the first move made:
+        # with the AP's first dispatch, the dispatch-to-first-move time of benchmarks/scale.py
+        self.first_tasks_mono: float | None = None
+        self.first_move_mono: float | None = None
         self.pending_tasks: wire.TasksMessage | None = None
         self.status_seq = 0
-        self.first_move_at: float | None = None
-        self.rescue_times: list[float] = []
+        self.rescue_mono: list[float] = []
         self.event_seq = 0
         self.knowledge_seq = 0
         self._next_status = 0.0
@@ -101,6 +104,8 @@ class RobotProcess(RoleProcess):
         assert self.executor is not None
         if self.executor.assign([int(t) for t in msg.targets], msg.allocation_version):
             self.assigned_from = msg.ap_id
+            if self.first_tasks_mono is None:
+                self.first_tasks_mono = time.monotonic()
             log.info("robot %d: allocation v%d from AP %d: %d targets", self.pid, msg.allocation_version,
                      msg.ap_id, len(msg.targets))
             self._publish_status()
@@ -118,11 +123,10 @@ class RobotProcess(RoleProcess):
             return False
         busy = self.executor.busy
         if busy:
-            steps_before = self.body.steps
             events = self.executor.step()
-            if self.first_move_at is None and self.body.steps > steps_before:
-                self.first_move_at = time.time()  # wall clock: compared with the launcher's start in the report
-            self.rescue_times.extend(time.time() for e in events if e.kind == "rescued")
+            if self.first_move_mono is None and self.body.steps > 0:
+                self.first_move_mono = time.monotonic()
+            self.rescue_mono.extend(time.monotonic() for e in events if e.kind == "rescued")
             if events:
                 self._save_body_state()  # before telling anyone: a crash must not forget a rescue it reported
             for event in events:
@@ -257,8 +261,7 @@ class RobotProcess(RoleProcess):
             "energy_used": round(self.body.energy_used, 4),
             "battery": round(self.body.battery, 4),
             "rescued": list(ex.rescued) if ex else [],
-            "first_move_at": self.first_move_at,
-            "rescue_times": [round(t, 3) for t in self.rescue_times],
+            "rescue_mono": [round(t, 3) for t in self.rescue_mono],
             "charges": ex.charges if ex else 0,
             "out_of_energy": bool(ex.out_of_energy) if ex else False,
             "allocation_version": ex.allocation_version if ex else -1,
@@ -266,4 +269,6 @@ class RobotProcess(RoleProcess):
             "model_uploads": self.uploads,
             "ccq_updates": int(getattr(self.pathfinder, "updates", 0) or 0),
             "legs": legs,
+            "first_tasks_mono": self.first_tasks_mono,
+            "first_move_mono": self.first_move_mono,
         }
