@@ -288,7 +288,7 @@ class Launcher:
                      "exit_code": c.proc.returncode} for c in self.children] or \
             [{"role": r, "id": i, "pid": None, "host": "?", "exit_code": None}
              for r, i in sorted(self.expected_roles())]
-        report = build_report(self.cfg, world, self.metrics, launched, wall,
+        report = build_report(self.cfg, world, self.metrics, launched, wall, started_mono=self.started,
                               extra={"stop_reason": self.stop_reason, "topology": self.topology,
                                      "router": ", ".join(self.endpoints), "router_cpu_s": self.router_cpu_s,
                                      "started_mono": round(self.started, 4),

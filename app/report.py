@@ -72,7 +72,8 @@ def _unreported_robots(cfg: MissionConfig, metrics: dict[tuple[str, int], dict[s
 
 
 def build_report(cfg: MissionConfig, world: World, metrics: dict[tuple[str, int], dict[str, Any]],
-                 launched: list[dict[str, Any]], wall_s: float, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+                 launched: list[dict[str, Any]], wall_s: float, extra: dict[str, Any] | None = None,
+                 started_mono: float | None = None) -> dict[str, Any]:
     """report.json (DESIGN §10) from the launcher's view and every process's metrics message."""
     robots = [m for (role, _), m in sorted(metrics.items()) if role == "robot"]
     robots += _unreported_robots(cfg, metrics)
@@ -132,6 +133,8 @@ def build_report(cfg: MissionConfig, world: World, metrics: dict[tuple[str, int]
     report["timing"] = dispatch_timing(aps, robots)
     report["joint"] = joint_summary(lead_c.get("joint"), robots)
     report["mission"].update(mission_outcome(world, lead_c, robots, rescued_truth, allocation))
+    report["mission"].update(mission_timing(robots, started_mono, lead_c, plans))
+    allocation["learned_candidates"] = lead_c.get("learned_candidates", [])
     if extra:
         report.update(extra)
     return report
@@ -172,6 +175,26 @@ def refused_section(metrics: dict[tuple[str, int], dict[str, Any]], extra: dict[
     merged = merge_refusals(list(by_process.values()))
     return {"total": sum(n for reasons in merged.values() for n in reasons.values()), "by_type": merged,
             "by_process": by_process}
+
+
+def mission_timing(robots: list[dict[str, Any]], started_mono: float | None, lead: dict[str, Any],
+                   plans: list[dict[str, Any]]) -> dict[str, Any]:
+    """When robots first moved and when the last victim was rescued (seconds from the launch; time.monotonic(),
+    one clock for every process of a host), the walked makespan (the longest robot's walk, in cells), and how
+    many plan versions there were."""
+    moves = [float(m["counters"]["first_move_mono"]) for m in robots if m["counters"].get("first_move_mono")]
+    rescues = [float(t) for m in robots for t in m["counters"].get("rescue_mono", [])]
+    out: dict[str, Any] = {
+        "time_to_first_move_s": round(min(moves) - started_mono, 2) if moves and started_mono else None,
+        "time_to_last_rescue_s": round(max(rescues) - started_mono, 2) if rescues and started_mono else None,
+        "walked_makespan": round(max((float(m["counters"].get("distance", 0.0)) for m in robots), default=0.0), 3),
+        "plan_versions": len(plans),
+    }
+    first = (lead.get("plans") or [{}])[0]
+    if lead.get("poi_received_s") is not None and first.get("made_at_s") is not None:
+        # What the lead AP itself adds: from holding the PoIs to the first plan out (robots' reports included).
+        out["first_plan_after_poi_s"] = round(float(first["made_at_s"]) - float(lead["poi_received_s"]), 2)
+    return out
 
 
 def dispatch_timing(aps: list[Mapping[str, Any]], robots: list[Mapping[str, Any]]) -> dict[str, Any]:
@@ -380,6 +403,10 @@ def load_report(run_dir: Path) -> dict[str, Any]:
         raise BjotError(f"{path} cannot be read: {e}") from None
 
 
+def _s(value: float | None) -> str:
+    return "-" if value is None else f"{value:.1f}"
+
+
 def print_report(report: dict[str, Any]) -> None:
     """The run's tables: mission, allocation and paths, bytes per link and per message type."""
     from rich.console import Console
@@ -409,6 +436,19 @@ def print_report(report: dict[str, Any]) -> None:
     t.add_row(str(al["algorithm"]), f"{al['total_travel']:.1f}", f"{est:.1f}" if est is not None else "-",
               str(al["tasks_per_robot"]), str(pa["algorithm"]), f"{pa['success_rate']:.1%}",
               f"{pa['ratio_to_astar']:.3f}")
+    console.print(t)
+    t = Table(title=f"plan versions (first move {_s(ms.get('time_to_first_move_s'))}, last rescue "
+                    f"{_s(ms.get('time_to_last_rescue_s'))} after launch; walked makespan "
+                    f"{ms.get('walked_makespan', 0):.1f})")
+    for col in ("version", "algorithm", "made at s", "took s", "estimate", "makespan", "why"):
+        t.add_column(col, justify="right")
+    for plan in al.get("plans", []):
+        t.add_row(str(plan["version"]), str(plan["algorithm"]), _s(plan.get("made_at_s")), _s(plan.get("seconds")),
+                  _s(plan.get("total_travel")), _s(plan.get("makespan")), str(plan.get("reason", ""))[:60])
+    for cand in al.get("learned_candidates", []):
+        if not cand.get("taken"):
+            t.add_row("-", f"{cand['algorithm']} (not taken)", _s(cand.get("made_at_s")), "-",
+                      _s(cand.get("estimate")), "-", str(cand.get("why", ""))[:60])
     console.print(t)
     t = Table(title="bytes per link")
     for col in ("link", "messages", "offered", "delivered", "dropped", "retransmitted"):

@@ -5,6 +5,7 @@ the obstacles it sensed."""
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from typing import Any
 
@@ -60,6 +61,7 @@ class RobotProcess(RoleProcess):
         self.first_move_mono: float | None = None
         self.pending_tasks: wire.TasksMessage | None = None
         self.status_seq = 0
+        self.rescue_mono: list[float] = []
         self.event_seq = 0
         self.knowledge_seq = 0
         self._next_status = 0.0
@@ -88,6 +90,8 @@ class RobotProcess(RoleProcess):
         self.bus.subscribe(self.keys.knowledge())
         if self.uploader is not None:
             self.uploader.serve_repairs()
+        # While the PoIs and the first plan are on their way, and without delaying this robot's first status.
+        threading.Thread(target=self.pathfinder.warm_up, name="warm-up", daemon=True).start()
 
     # ----------------------------------------------------------------- inbound
 
@@ -222,6 +226,7 @@ class RobotProcess(RoleProcess):
             events = self.executor.step()
             if self.first_move_mono is None and self.body.steps > 0:
                 self.first_move_mono = time.monotonic()
+            self.rescue_mono.extend(time.monotonic() for e in events if e.kind == "rescued")
             if events:
                 self._save_body_state()  # before telling anyone: a crash must not forget a rescue it reported
             for event in events:
@@ -359,6 +364,7 @@ class RobotProcess(RoleProcess):
             "energy_used": round(self.body.energy_used, 4),
             "battery": round(self.body.battery, 4),
             "rescued": list(ex.rescued) if ex else [],
+            "rescue_mono": [round(t, 3) for t in self.rescue_mono],
             "charges": ex.charges if ex else 0,
             "out_of_energy": bool(ex.out_of_energy) if ex else False,
             "allocation_version": ex.allocation_version if ex else -1,
