@@ -39,14 +39,14 @@ services:
       context: ..
       dockerfile: deploy/Dockerfile
     command: ["ap", "--id", "0", "--config", "/etc/bjot/mission.toml", "--edge", "tcp/ap-{}:7447"]
-    ports:
-      - "7447:7447"
+    ports:  # this host's loopback only: plain TCP reaches no one outside the machine
+      - "127.0.0.1:7447:7447"
 
   ap-1:
     <<: *ap
     command: ["ap", "--id", "1", "--config", "/etc/bjot/mission.toml", "--edge", "tcp/ap-{}:7447"]
     ports:
-      - "7448:7447"
+      - "127.0.0.1:7448:7447"
 
   scanner:
     <<: *client

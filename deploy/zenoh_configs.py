@@ -1,186 +1,51 @@
 #!/usr/bin/env python3
 """Zenoh json5 configs for a bjot deployment: plain, TLS, usrpwd authentication, access control.
 
-    python deploy/zenoh_configs.py                 rewrite the committed configs in deploy/zenoh/
+    python deploy/zenoh_configs.py                 rewrite the committed configs in deploy/zenoh/, and
+                                                   deploy/compose.secure.yaml, deploy/k8s/secure/ (least privilege)
     python deploy/zenoh_configs.py secrets OUT     per-user credentials + configs for one deployment:
         [--mission m1 --robots 6 --aps 2]          OUT/users.txt (the router's dictionary), OUT/router-*.json5,
         [--connect tls/router:7447]                OUT/<mission>.<role>-<id>.json5 per user (mode 0600)
         [--tls-dir /etc/bjot/tls] [--dir-in-container /etc/bjot/secrets]
 
 The committed files hold no secret: the router configs name a dictionary file, and the client
-configs with credentials are made per deployment by `secrets`. The tests build their configs with
-these same functions, so what is tested is what is deployed.
-
-Users (one per process): ``<mission>.scanner``, ``<mission>.ap-<i>``, ``<mission>.robot-<i>``,
-``<mission>.launcher`` (`bjot up`, an operator console). Access control (DESIGN §3 keys), default deny:
-- every user of mission M may subscribe to / query / receive anything under ``bjot/M/**`` and nothing else;
-- a user publishes (put, delete, reply, queryable, liveliness token) only its own keys:
-  robot i: ``bjot/M/robot/i/{status,event,knowledge,model/**}``; AP i: ``bjot/M/robot/*/tasks``,
-  ``bjot/M/ap/i/**``, ``bjot/M/control``; scanner: ``bjot/M/poi``; launcher: ``bjot/M/control``;
-  each also its ``bjot/M/alive/<role>/<id>`` token and ``bjot/M/metrics/<role>/<id>``.
-So a robot cannot pose as another robot, only APs send tasks, only the scanner publishes PoIs,
-and two missions on one router never see each other's messages.
+configs with credentials are made per deployment by `secrets`. The users, the access control rules and
+the config builders are `app/zenoh_security.py` (`bjot up --secure` uses the same ones); the tests build
+their configs with these same functions, so what is tested is what is deployed.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import secrets
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+import sys
 from pathlib import Path
 from typing import Any
 
+try:
+    import app.zenoh_security  # noqa: F401  (bjot installed: pip install -e .)
+except ImportError:  # run from a checkout without installing
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from app.zenoh_security import (  # noqa: E402  re-exported: the tests and scripts use them from here
+    CONTAINER_SECRETS_DIR,
+    CONTAINER_TLS_DIR,
+    PORT,
+    User,
+    acl_config,
+    client_config,
+    mission_users,
+    router_config,
+    write_json5,
+    write_secrets,
+)
+
+__all__ = ["PORT", "User", "acl_config", "client_config", "committed_configs", "compose_secure", "k8s_secure",
+           "mission_users", "mounted_files", "router_config", "write_committed", "write_deploy", "write_json5",
+           "write_secrets"]
+
 HERE = Path(__file__).resolve().parent
 CONFIG_DIR = HERE / "zenoh"
-PORT = 7447
-CONTAINER_TLS_DIR = "/etc/bjot/tls"
-CONTAINER_SECRETS_DIR = "/etc/bjot/secrets"
-
-# ACL message kinds (Zenoh 1.x access_control).
-PUBLISH = ["put", "delete", "reply", "declare_queryable", "liveliness_token"]
-OBSERVE = ["declare_subscriber", "query", "declare_liveliness_subscriber", "liveliness_query"]
-RECEIVE = ["put", "delete", "query", "reply", "declare_subscriber", "declare_queryable",
-           "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"]
-
-
-@dataclass(frozen=True)
-class User:
-    """One process identity: its Zenoh username and the keys it may publish."""
-
-    mission: str
-    role: str
-    id: int | None = None
-
-    @property
-    def name(self) -> str:
-        return f"{self.mission}.{self.role}" + ("" if self.id is None else f"-{self.id}")
-
-    def publish_keys(self) -> list[str]:
-        root = f"bjot/{self.mission}"
-        rid = 0 if self.id is None else self.id
-        own = [f"{root}/alive/{self.role}/{rid}", f"{root}/metrics/{self.role}/{rid}"]
-        if self.role == "robot":
-            return [*(f"{root}/robot/{rid}/{leaf}" for leaf in ("status", "event", "knowledge", "model/**")), *own]
-        if self.role == "ap":
-            return [f"{root}/robot/*/tasks", f"{root}/ap/{rid}/**", f"{root}/control", *own]
-        if self.role == "scanner":
-            return [f"{root}/poi", *own]
-        if self.role == "launcher":
-            return [f"{root}/control", f"{root}/alive/launcher/**", f"{root}/metrics/launcher/**"]
-        raise ValueError(f"unknown role {self.role!r}")
-
-
-def mission_users(mission: str, robots: int, aps: int) -> list[User]:
-    """Every user of one mission: scanner, APs, robots, launcher."""
-    return [User(mission, "scanner"), *(User(mission, "ap", i) for i in range(aps)),
-            *(User(mission, "robot", i) for i in range(robots)), User(mission, "launcher")]
-
-
-def acl_config(missions: Mapping[str, tuple[int, int]]) -> dict[str, Any]:
-    """The router's `access_control` section for missions {id: (robots, aps)}; default deny."""
-    rules: list[dict[str, Any]] = []
-    subjects: list[dict[str, Any]] = []
-    policies: list[dict[str, Any]] = []
-    for mission, (robots, aps) in missions.items():
-        users = mission_users(mission, robots, aps)
-        root = f"bjot/{mission}/**"
-        rules += [
-            {"id": f"{mission}/receive", "messages": RECEIVE, "flows": ["egress"], "permission": "allow",
-             "key_exprs": [root]},
-            {"id": f"{mission}/observe", "messages": OBSERVE, "flows": ["ingress"], "permission": "allow",
-             "key_exprs": [root]},
-        ]
-        subjects.append({"id": f"{mission}/all", "usernames": [u.name for u in users]})
-        policies.append({"id": f"{mission}/members", "rules": [f"{mission}/receive", f"{mission}/observe"],
-                         "subjects": [f"{mission}/all"]})
-        for u in users:
-            rules.append({"id": f"{u.name}/publish", "messages": PUBLISH, "flows": ["ingress"],
-                          "permission": "allow", "key_exprs": u.publish_keys()})
-            subjects.append({"id": u.name, "usernames": [u.name]})
-            policies.append({"id": f"{u.name}/own", "rules": [f"{u.name}/publish"], "subjects": [u.name]})
-    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
-            "policies": policies}
-
-
-def _base(mode: str) -> dict[str, Any]:
-    # Containers and CI have no multicast: explicit endpoints only (DESIGN §11). Shared memory off,
-    # so every byte crosses the network and the byte counts mean what they say.
-    return {"mode": mode, "scouting": {"multicast": {"enabled": False}},
-            "transport": {"shared_memory": {"enabled": False}}}
-
-
-def router_config(
-    listen: Sequence[str] = (f"tcp/0.0.0.0:{PORT}",),
-    *,
-    tls_dir: str | None = None,
-    mtls: bool = False,
-    users_file: str | None = None,
-    router_password: str | None = None,
-    acl: Mapping[str, Any] | None = None,
-    connect: Sequence[str] = (),
-) -> dict[str, Any]:
-    """A router: listens on `listen`; TLS with `tls_dir`/router.{pem,key}; usrpwd with `users_file`;
-    `acl` from `acl_config`; `connect` meshes it with other routers."""
-    cfg = _base("router")
-    cfg["listen"] = {"endpoints": list(listen)}
-    if connect:
-        cfg["connect"] = {"endpoints": list(connect)}
-    if tls_dir is not None:
-        cfg["transport"]["link"] = {"tls": {
-            "root_ca_certificate": f"{tls_dir}/ca.pem",
-            "listen_certificate": f"{tls_dir}/router.pem",
-            "listen_private_key": f"{tls_dir}/router.key",
-            "connect_certificate": f"{tls_dir}/router.pem",
-            "connect_private_key": f"{tls_dir}/router.key",
-            "enable_mtls": mtls,
-        }}
-    if users_file is not None:
-        usrpwd: dict[str, Any] = {"dictionary_file": users_file}
-        if router_password is not None:  # the router's own identity when it connects to another router
-            usrpwd.update(user="router", password=router_password)
-        cfg["transport"]["auth"] = {"usrpwd": usrpwd}
-    if acl is not None:
-        cfg["access_control"] = dict(acl)
-    return cfg
-
-
-def client_config(
-    connect: Sequence[str] = (f"tcp/router:{PORT}",),
-    *,
-    ca: str | None = None,
-    cert: str | None = None,
-    key: str | None = None,
-    user: str | None = None,
-    password: str | None = None,
-    timeout_ms: int | None = None,
-) -> dict[str, Any]:
-    """A role's client session: `ca` to trust the router's TLS certificate, `cert`/`key` for mTLS,
-    `user`/`password` for usrpwd. `bjot <role> --connect` still overrides the endpoints."""
-    cfg = _base("client")
-    cfg["connect"] = {"endpoints": list(connect)}
-    if timeout_ms is not None:
-        cfg["connect"]["timeout_ms"] = timeout_ms
-    tls: dict[str, Any] = {}
-    if ca is not None:
-        tls["root_ca_certificate"] = ca
-    if cert is not None and key is not None:
-        tls.update(connect_certificate=cert, connect_private_key=key, enable_mtls=True)
-    if tls:
-        cfg["transport"]["link"] = {"tls": tls}
-    if user is not None:
-        cfg["transport"]["auth"] = {"usrpwd": {"user": user, "password": password or ""}}
-    return cfg
-
-
-def write_json5(path: Path, cfg: Mapping[str, Any], comment: str, mode: int = 0o644) -> Path:
-    """Write `cfg` as json5 (JSON is json5) under a comment header."""
-    header = "".join(f"// {line}\n" for line in comment.strip().splitlines())
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(header + json.dumps(cfg, indent=2) + "\n")
-    path.chmod(mode)
-    return path
 
 
 def committed_configs(mission: str = "m1", robots: int = 6, aps: int = 2) -> dict[str, tuple[dict[str, Any], str]]:
@@ -213,39 +78,188 @@ def write_committed(out: Path = CONFIG_DIR) -> list[Path]:
     return [write_json5(out / name, cfg, comment) for name, (cfg, comment) in committed_configs().items()]
 
 
-def write_secrets(
-    out: Path,
-    mission: str = "m1",
-    robots: int = 6,
-    aps: int = 2,
-    *,
-    connect: Sequence[str] = (f"tls/router:{PORT}",),
-    tls_dir: str | None = CONTAINER_TLS_DIR,
-    dir_in_container: str = CONTAINER_SECRETS_DIR,
-    listen: Sequence[str] | None = None,
-    passwords: Mapping[str, str] | None = None,
-) -> dict[str, str]:
-    """Random passwords for every user of the mission; users.txt, router configs and one client config
-    per user in `out` (files 0600). Returns {username: password}."""
-    users = mission_users(mission, robots, aps)
-    pw = {u.name: (passwords or {}).get(u.name) or secrets.token_urlsafe(18) for u in users}
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "users.txt").write_text("".join(f"{name}:{p}\n" for name, p in pw.items()))
-    (out / "users.txt").chmod(0o600)
-    (out / ".gitignore").write_text("*\n")
-    use_tls = any(ep.startswith("tls/") for ep in connect)
-    listen = list(listen or [f"{'tls' if use_tls else 'tcp'}/0.0.0.0:{PORT}"])
-    acl = acl_config({mission: (robots, aps)})
-    users_file = f"{dir_in_container}/users.txt"
-    write_json5(out / "router.json5", router_config(listen, tls_dir=tls_dir if use_tls else None,
-                                                    users_file=users_file, acl=acl),
-                f"bjot router for mission {mission!r}: usrpwd + access control{' + TLS' if use_tls else ''}.",
-                0o600)
-    for u in users:
-        cfg = client_config(connect, ca=f"{tls_dir}/ca.pem" if use_tls and tls_dir else None,
-                            user=u.name, password=pw[u.name])
-        write_json5(out / f"{u.name}.json5", cfg, f"bjot {u.role} credentials: user {u.name}.", 0o600)
-    return pw
+# --------------------------------------------------------------------------- least-privilege deployments
+
+SECRETS_OUT = "./secrets"  # `secrets` output, as compose.secure.yaml mounts it (relative to deploy/)
+TLS_OUT = "./tls/out"  # make_certs.sh output; the CA's key is in ./tls/ca, never mounted
+ROUTER_SECURE_ARGS = ["router", "--config", f"{CONTAINER_SECRETS_DIR}/router.json5", "--listen", f"tls/0.0.0.0:{PORT}"]
+
+
+def mounted_files(user: User | None) -> dict[str, str]:
+    """Container path -> deploy-relative source of every secret file one process gets (None: the router): the
+    CA certificate, its own credentials; the router also its key, its config and the password list."""
+    tls, sec = CONTAINER_TLS_DIR, CONTAINER_SECRETS_DIR
+    files = {f"{tls}/ca.pem": f"{TLS_OUT}/ca.pem"}
+    if user is None:
+        files |= {f"{tls}/router.pem": f"{TLS_OUT}/router.pem", f"{tls}/router.key": f"{TLS_OUT}/router.key",
+                  f"{sec}/router.json5": f"{SECRETS_OUT}/router.json5", f"{sec}/users.txt": f"{SECRETS_OUT}/users.txt"}
+    else:
+        files[f"{sec}/{user.name}.json5"] = f"{SECRETS_OUT}/{user.name}.json5"
+    return files
+
+
+def _role_users(mission: str, robots: int, aps: int) -> list[tuple[str, User]]:
+    """(service name, user) of every role process (the launcher is not a service)."""
+    return [(u.role if u.id is None else f"{u.role}-{u.id}", u) for u in mission_users(mission, robots, aps)
+            if u.role != "launcher"]
+
+
+def _role_args(u: User, endpoint: str) -> list[str]:
+    ident = [] if u.id is None else ["--id", str(u.id)]
+    return [u.role, *ident, "--config", "/etc/bjot/mission.toml", "--connect", endpoint,
+            "--zenoh-config", f"{CONTAINER_SECRETS_DIR}/{u.name}.json5"]
+
+
+def compose_secure(mission: str = "m1", robots: int = 6, aps: int = 2) -> str:
+    """deploy/compose.secure.yaml: each service mounts only its own secret files (`mounted_files`)."""
+    lines = [
+        "# Secured overlay: TLS on the router, usrpwd per process, access control (deploy/zenoh_configs.py).",
+        "#   deploy/tls/make_certs.sh deploy/tls/out          (the CA's key goes to deploy/tls/ca: never mounted)",
+        f"#   python deploy/zenoh_configs.py secrets deploy/secrets --mission {mission} --robots {robots} --aps {aps}",
+        "#   BJOT_UID=$(id -u) BJOT_GID=$(id -g) \\",
+        "#     docker compose -f deploy/compose.yaml -f deploy/compose.secure.yaml up --build",
+        "# Each service mounts the CA certificate and its own credentials only; the router also its key, its",
+        "# config and the password list. Keys and credential files are 0600 and yours: containers run as your uid.",
+        "# Generated by deploy/zenoh_configs.py (`deploy`): edit that script, not this file.",
+        "x-user: &user",
+        '  user: "${BJOT_UID:-10001}:${BJOT_GID:-10001}"',
+        "",
+        "services:",
+    ]
+
+    def service(name: str, command: list[str], files: dict[str, str], mission_toml: bool) -> None:
+        lines.extend([f"  {name}:", "    <<: *user", f"    command: {json.dumps(command)}", "    volumes:"])
+        if mission_toml:
+            lines.append("      - ./mission.toml:/etc/bjot/mission.toml:ro")
+        lines.extend(f"      - {src}:{dst}:ro" for dst, src in files.items())
+        lines.append("")
+
+    service("router", ROUTER_SECURE_ARGS, mounted_files(None), False)
+    for name, u in _role_users(mission, robots, aps):
+        service(name, _role_args(u, f"tls/router:{PORT}"), mounted_files(u), True)
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def k8s_secret_name(user: User | None) -> str:
+    """The Secret holding one process's files (`bjot-user-m1.robot-3`; the router's: `bjot-router`)."""
+    return "bjot-router" if user is None else f"bjot-user-{user.name}".lower()
+
+
+K8S_POD = """---
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: bjot-{name}
+  labels: {{app.kubernetes.io/name: bjot, app.kubernetes.io/component: {role}, bjot/id: "{id}"}}
+spec:
+  replicas: 1
+  selector:
+    matchLabels: {{app.kubernetes.io/name: bjot, app.kubernetes.io/component: {role}, bjot/id: "{id}"}}
+  template:
+    metadata:
+      labels: {{app.kubernetes.io/name: bjot, app.kubernetes.io/component: {role}, bjot/id: "{id}"}}
+    spec:
+      terminationGracePeriodSeconds: 30
+      securityContext: {{runAsNonRoot: true, runAsUser: 10001, runAsGroup: 10001, fsGroup: 10001}}
+      containers:
+        - name: {role}
+          image: bjot:latest
+          imagePullPolicy: IfNotPresent
+          args: {args}
+          volumeMounts:
+            - {{name: mission, mountPath: /etc/bjot/mission.toml, subPath: mission.toml, readOnly: true}}
+            - {{name: ca, mountPath: {tls}, readOnly: true}}
+            - {{name: credentials, mountPath: {sec}, readOnly: true}}
+          resources:
+            requests: {{cpu: 250m, memory: 512Mi}}
+            limits: {{cpu: "1", memory: 2Gi}}
+          securityContext: {{allowPrivilegeEscalation: false, capabilities: {{drop: [ALL]}}}}
+      volumes:
+        - name: mission
+          configMap: {{name: bjot-mission}}
+        - name: ca
+          secret: {{secretName: bjot-ca, defaultMode: 288}}
+        - name: credentials
+          secret: {{secretName: {secret}, defaultMode: 288}}
+"""
+
+
+def k8s_secure(mission: str = "m1", robots: int = 6, aps: int = 2) -> dict[str, str]:
+    """deploy/k8s/secure/: one Deployment per AP and robot (a StatefulSet's pods share one template, so they
+    could only share one Secret), each mounting the CA certificate and its own credentials; the router the CA
+    certificate and its own Secret; the NetworkPolicy of the base."""
+    gen = "# Generated by deploy/zenoh_configs.py (`deploy`): edit that script, not this file."
+    users = _role_users(mission, robots, aps)
+    creates = [
+        "#   ROUTER_SANS=DNS:bjot-router,DNS:bjot-router.default.svc.cluster.local deploy/tls/make_certs.sh "
+        "deploy/tls/out",
+        f"#   python deploy/zenoh_configs.py secrets deploy/secrets --mission {mission} --robots {robots} "
+        f"--aps {aps} --connect tls/bjot-router:{PORT}",
+        "#   kubectl create secret generic bjot-ca --from-file=deploy/tls/out/ca.pem",
+        "#   kubectl create secret generic bjot-router --from-file=deploy/tls/out/router.pem "
+        "--from-file=deploy/tls/out/router.key \\",
+        "#       --from-file=deploy/secrets/router.json5 --from-file=deploy/secrets/users.txt",
+        f"#   for u in {' '.join(u.name for _, u in users)}; do",
+        '#     kubectl create secret generic "bjot-user-$u" --from-file="deploy/secrets/$u.json5"; done',
+    ]
+    kustomization = "\n".join([
+        "# Secured deployment: TLS on the router, usrpwd per process, access control (docs/security.md).",
+        "# Every pod mounts the CA certificate and its own credentials only (its own Secret); the router also",
+        "# its key, its config and the password list. The CA's key is in deploy/tls/ca: it never enters the",
+        "# cluster. Before `kubectl apply -k deploy/k8s/secure`:",
+        *creates,
+        gen,
+        "apiVersion: kustomize.config.k8s.io/v1beta1",
+        "kind: Kustomization",
+        "resources:",
+        "  - ../configmap.yaml",
+        "  - ../router.yaml",
+        "  - ../networkpolicy.yaml",
+        "  - roles.yaml",
+        "patches:",
+        "  - target: {kind: Deployment, name: bjot-router}",
+        "    patch: |-",
+        "      - op: add",
+        "        path: /spec/template/spec/volumes",
+        "        value:",
+        "          - {name: ca, secret: {secretName: bjot-ca, defaultMode: 288}}",
+        f"          - {{name: router, secret: {{secretName: {k8s_secret_name(None)}, defaultMode: 288, items: "
+        "[{key: router.pem, path: tls/router.pem}, {key: router.key, path: tls/router.key}, "
+        "{key: router.json5, path: secrets/router.json5}, {key: users.txt, path: secrets/users.txt}]}}",
+        "      - op: add",
+        "        path: /spec/template/spec/containers/0/volumeMounts",
+        "        value:",
+        f"          - {{name: ca, mountPath: {CONTAINER_TLS_DIR}/ca.pem, subPath: ca.pem, readOnly: true}}",
+        f"          - {{name: router, mountPath: {CONTAINER_TLS_DIR}/router.pem, subPath: tls/router.pem, "
+        "readOnly: true}",
+        f"          - {{name: router, mountPath: {CONTAINER_TLS_DIR}/router.key, subPath: tls/router.key, "
+        "readOnly: true}",
+        f"          - {{name: router, mountPath: {CONTAINER_SECRETS_DIR}/router.json5, subPath: secrets/router.json5, "
+        "readOnly: true}",
+        f"          - {{name: router, mountPath: {CONTAINER_SECRETS_DIR}/users.txt, subPath: secrets/users.txt, "
+        "readOnly: true}",
+        "      - op: replace",
+        "        path: /spec/template/spec/containers/0/args",
+        f"        value: {json.dumps(ROUTER_SECURE_ARGS)}",
+    ]) + "\n"
+    pods = [f"# One Deployment per role process, each with its own Secret (`bjot-user-<user>`).\n{gen}\n"]
+    for name, u in users:
+        pods.append(K8S_POD.format(name=name, role=u.role, id=0 if u.id is None else u.id,
+                                   args=json.dumps(_role_args(u, f"tls/bjot-router:{PORT}")),
+                                   tls=CONTAINER_TLS_DIR, sec=CONTAINER_SECRETS_DIR, secret=k8s_secret_name(u)))
+    return {"kustomization.yaml": kustomization, "roles.yaml": "".join(pods)}
+
+
+def write_deploy(deploy: Path = HERE, mission: str = "m1", robots: int = 6, aps: int = 2) -> list[Path]:
+    """Rewrite deploy/compose.secure.yaml and deploy/k8s/secure/ (for deploy/mission.toml's fleet)."""
+    out = [deploy / "compose.secure.yaml"]
+    out[0].write_text(compose_secure(mission, robots, aps))
+    for name, text in k8s_secure(mission, robots, aps).items():
+        path = deploy / "k8s" / "secure" / name
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+        out.append(path)
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -272,6 +286,9 @@ def main(argv: list[str] | None = None) -> int:
     else:
         for path in write_committed(getattr(args, "out", CONFIG_DIR)):
             print(path)
+        if getattr(args, "out", CONFIG_DIR) == CONFIG_DIR:
+            for path in write_deploy():
+                print(path)
     return 0
 
 
