@@ -12,9 +12,19 @@ goodput = blob bytes * 8 / (last chunk handled at the AP - first send), reported
 bandwidth; link_utilisation counts every message byte (chunk headers and the manifest too).
 
 chunk transport: the emulator off (pass-through), a larger model (--loopback-weights, fp32) uploaded
-in chunks of each --chunk-sizes, from the first put to the last chunk handled by the AP's receiver (a
-consumer thread plays the AP's role loop: inbox -> handle), against raw `session.put`s of the same
-payload sizes to a subscriber that only takes the bytes, in the same process. Medians over repeats.
+in chunks of each --chunk-sizes, from the first put to the moment the AP's role loop (inbox -> handle)
+knows the model is complete, against raw `session.put`s of the same bytes (the upload's manifest and
+chunks, encoded just before, one key per message) to a subscriber that only takes the bytes. Each repeat
+runs both paths back to back, in alternating order; medians over repeats, and the ratio per repeat.
+`chunk_transport` (the headline) has the AP in its own process, as in bjot; `chunk_transport_one_process`
+has both ends in this one. Reassembly after the last chunk (blob joined, hash checked, weights decoded)
+is timed apart (`finish_ms`) and done before the next path starts. `*_cpu_us_per_message`: CPU time per
+message of each process's threads (`thread_cpu_ns`: robot.main = the send loop, encoding taken out;
+ap.py = Zenoh's callback threads, where chunks are decoded and filed; *.zenoh = Zenoh's Rust threads, the
+router's among the robot's): on a loaded 2-core machine, where wall times swing from repeat to repeat,
+the steadier measure of where the time goes.
+
+    .venv/bin/python benchmarks/model_transfer.py --quick --loopback-only --loopback-repeats 9
 """
 
 from __future__ import annotations
@@ -403,6 +413,15 @@ def chunk_transport_processes(endpoint: str, chunk_bytes: int, n_weights: int, r
         put = robot.session.put
         block = zenoh.CongestionControl.BLOCK
 
+        def encode_cpu_s(summary: dict[str, Any]) -> float:
+            if "encode_cpu_s" in summary:
+                return float(summary["encode_cpu_s"])
+            # An uploader that does not say (the code before it did): the same encoding, timed here.
+            c0 = time.thread_time()
+            manifest, chunks = encode_model(tensors, cfg.model.codec, cfg.model.chunk_bytes, 0, 10**6)
+            [wire.encode(manifest)] + [wire.encode(c) for c in chunks]
+            return time.thread_time() - c0
+
         def run_ours(version: int) -> None:
             c_ap = child.send({"model": version})
             c_robot = thread_cpu_ns()
@@ -413,7 +432,7 @@ def chunk_transport_processes(endpoint: str, chunk_bytes: int, n_weights: int, r
             ours.append(done["done"] - (t0 + summary["encode_s"]))
             finish.append(done["finish_s"])
             cpu = _cpu_delta(c_robot_end, c_robot, "robot") | _cpu_delta(done["cpu"], c_ap, "ap")
-            cpu["robot.main"] -= int(summary["encode_cpu_s"] * 1e9)  # encoding is not transport
+            cpu["robot.main"] -= int(encode_cpu_s(summary) * 1e9)  # encoding is not transport
             ours_cpu.append(cpu)
 
         def run_raw(version: int) -> None:
@@ -467,7 +486,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--codecs", default="int8,fp32")
     ap.add_argument("--chunk-sizes", default="1024,4096,16384,60000")
     ap.add_argument("--loopback-weights", type=int, default=1_000_000, help="fp32 weights of the loopback model")
-    ap.add_argument("--loopback-repeats", type=int, default=5)
+    ap.add_argument("--loopback-repeats", type=int, default=None, help="repeats of each loopback path "
+                    "(default 5; 2 with --quick)")
+    ap.add_argument("--loopback-only", action="store_true", help="skip the emulated-link goodput part")
     ap.add_argument("--ap-sink", nargs=3, metavar=("ENDPOINT", "MISSION", "CHUNK"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.ap_sink:
@@ -478,16 +499,16 @@ def main(argv: list[str] | None = None) -> int:
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     router = open_session(ZenohOptions(mode="router", connect=[], listen=[endpoint]))
     try:
-        rows = [goodput(endpoint, float(bw), codec, repeats)
-                for bw in args.bandwidths.split(",") for codec in codecs]
-        n_loop = 2 if args.quick else args.loopback_repeats
+        rows = [] if args.loopback_only else [goodput(endpoint, float(bw), codec, repeats)
+                                               for bw in args.bandwidths.split(",") for codec in codecs]
+        n_loop = args.loopback_repeats or (2 if args.quick else 5)
         procs = [chunk_transport_processes(endpoint, s, args.loopback_weights, n_loop) for s in sizes]
         loop = [chunk_transport(endpoint, s, args.loopback_weights, n_loop) for s in sizes]
     finally:
         router.close()
     out = {
         "goodput": rows,
-        "goodput_ratio_min": min(r["goodput_ratio"] for r in rows),
+        "goodput_ratio_min": min((r["goodput_ratio"] for r in rows), default=None),
         "chunk_transport": procs,
         "chunk_transport_ratio": {str(r["chunk_bytes"]): r["ratio"] for r in procs},
         "chunk_transport_one_process": loop,
