@@ -28,10 +28,13 @@ from app import netns
 from app.report import build_report, failover_section, print_report, write_run_outputs
 from app.roles import mission_roles, node_name, role_spec
 from app.topology import DEFAULT_TOPOLOGY, Topology, check_topology, edge_dial, servers
+from app.view.timeline import Timeline, view_keys
+from app.zenoh_security import SecureRun, prepare_secure_run
 from common import wire
 from common.config import MissionConfig, save_config
 from common.errors import BjotError
 from common.transport import Inbound, ZenohBus
+from common.trust import Refusals
 from common.world import build_world
 from common.zenoh_cli import ZenohOptions
 
@@ -39,6 +42,8 @@ log = logging.getLogger("bjot.up")
 
 STOP_DEADLINE_S = 20.0
 METRICS_DEADLINE_S = 20.0
+#: Once every report is in, the launcher keeps its session this long: roles ask for a confirmation after sending.
+CONFIRM_GRACE_S = 1.0
 
 
 @dataclass
@@ -96,6 +101,8 @@ class Spawn:
     """returns once that server listens (raises if it exited)"""
     wrap: Callable[[str, list[str]], list[str]] = _unwrapped
     """the command line of a node, given its name (netns: run it inside the node's namespace)"""
+    router_args: tuple[str, ...] = ()
+    """more `bjot router` flags (netns: --insecure, its veths being the namespaces' own network)"""
 
 
 def _free_ports(n: int) -> list[int]:
@@ -107,12 +114,12 @@ def _free_ports(n: int) -> list[int]:
     return ports
 
 
-def local_spawn(topology: Topology, aps: int, config: Path, port: int = 0) -> Spawn:
-    """Every process on this host. Star: the router on 127.0.0.1:`port`; edge: AP `a` listens on
-    127.0.0.1:`port`+a (`port` 0: free ports)."""
+def local_spawn(topology: Topology, aps: int, config: Path, port: int = 0, endpoint: str | None = None) -> Spawn:
+    """Every process on this host. Star: the router on 127.0.0.1:`port` (`endpoint`: another protocol on that
+    port, `tls/127.0.0.1:port`); edge: AP `a` listens on 127.0.0.1:`port`+a (`port` 0: free ports)."""
     if topology == "star":
         star_port = port or free_port()
-        ep = f"tcp/127.0.0.1:{star_port}"
+        ep = endpoint or f"tcp/127.0.0.1:{star_port}"
         return Spawn("star", listen=lambda role, pid: [ep], connect=lambda role, pid: [ep], child_config=config,
                      wait_listening=lambda role, pid, proc: wait_for_port(star_port, 60.0, proc))
     ports = [port + a for a in range(aps)] if port else _free_ports(aps)
@@ -129,7 +136,10 @@ class Launcher:
     """Starts, watches and stops the processes of one mission."""
 
     def __init__(self, cfg: MissionConfig, run_dir: Path, port: int = 0, live: bool = True,
-                 spawn: Spawn | None = None, topology: str = DEFAULT_TOPOLOGY) -> None:
+                 spawn: Spawn | None = None, topology: str = DEFAULT_TOPOLOGY, secure: SecureRun | None = None,
+                 session_config: str | None = None) -> None:
+        """`secure`: every process with its own user and config (`bjot up --secure`, star topology);
+        `session_config`: the Zenoh config of the launcher's own session (`bjot collect`, secured router)."""
         self.cfg = cfg
         self.run_dir = run_dir
         self.port = port or free_port()  # star: the router's; edge: AP 0's (AP a: port + a)
@@ -140,16 +150,26 @@ class Launcher:
         self.status: dict[int, wire.StatusMessage] = {}
         self.rescued: set[int] = set()
         self.complete: wire.ControlMessage | None = None
+        self.foreign_stop: wire.ControlMessage | None = None  # a stop this launcher did not send
+        self.stopping = False
+        self.refusals = Refusals("launcher")
         self.stop_reason = ""
-        self.spawn = spawn or local_spawn(check_topology(topology), cfg.aps, run_dir / "config.json", self.port)
+        if secure is not None and check_topology(topology) != "star":
+            raise BjotError("a secured mission runs in the star topology (one router enforcing TLS, users, ACL)")
+        self.secure = secure
+        self.session_config = session_config or (str(secure.user_config("launcher", None)) if secure else None)
+        self.spawn = spawn or local_spawn(check_topology(topology), cfg.aps, run_dir / "config.json", self.port,
+                                          endpoint=secure.endpoint if secure else None)
         self.topology: Topology = self.spawn.topology
         self.endpoints = self.spawn.connect("launcher", 0)  # the launcher's own session
         self.bus: ZenohBus | None = None
+        self.collector_meter: Any = None
         self.started = time.monotonic()
         self.faults: list[dict[str, Any]] = []
         self.router_restarting = False
         self.router_cpu_s: float | None = None
         self.last_progress = time.monotonic()  # the last new rescue (or the start): the stall watch
+        self.timeline = Timeline(cfg, run_dir, build_world(cfg))  # RUN_DIR/timeline.jsonl; the view reads it
 
     # ----------------------------------------------------------------- processes
 
@@ -165,7 +185,8 @@ class Launcher:
 
     def _start_router(self, suffix: str = "") -> None:
         listen = [a for ep in self.spawn.listen("router", 0) for a in ("--listen", ep)]
-        self.router = self._spawn("router", 0, ["router", *listen], suffix=suffix)
+        secured = ["--config", str(self.secure.router_config)] if self.secure else []
+        self.router = self._spawn("router", 0, ["router", *listen, *secured, *self.spawn.router_args], suffix=suffix)
         self.spawn.wait_listening("router", 0, self.router.proc)
 
     def _role_args(self, role: str, pid: int) -> list[str]:
@@ -175,7 +196,8 @@ class Launcher:
         args = [role, *ident, "--config", str(self.spawn.child_config)]
         if (role, pid) in servers(self.topology, self.cfg.aps):
             args += ["--mode", "router", *(a for ep in self.spawn.listen(role, pid) for a in ("--listen", ep))]
-        return [*args, *(a for ep in self.spawn.connect(role, pid) for a in ("--connect", ep))]
+        secured = ["--zenoh-config", str(self.secure.user_config(role, pid))] if self.secure else []
+        return [*args, *(a for ep in self.spawn.connect(role, pid) for a in ("--connect", ep)), *secured]
 
     def start(self) -> None:
         """The servers first (the router, or every AP with its router), each waited for until it listens,
@@ -222,6 +244,7 @@ class Launcher:
     def open(self) -> None:
         """Start the router and every role, and the launcher's own session."""
         self.started = self.last_progress = time.monotonic()
+        self.timeline.start(self.started)
         self.start()
         self._connect(self.endpoints)
 
@@ -265,13 +288,18 @@ class Launcher:
                      "exit_code": c.proc.returncode} for c in self.children] or \
             [{"role": r, "id": i, "pid": None, "host": "?", "exit_code": None}
              for r, i in sorted(self.expected_roles())]
-        report = build_report(self.cfg, world, self.metrics, launched, wall,
+        report = build_report(self.cfg, world, self.metrics, launched, wall, started_mono=self.started,
                               extra={"stop_reason": self.stop_reason, "topology": self.topology,
                                      "router": ", ".join(self.endpoints), "router_cpu_s": self.router_cpu_s,
                                      "started_mono": round(self.started, 4),
                                      "faults": self.faults,
-                                     "failover": failover_section(self.metrics, self.faults, own_routers)})
+                                     "failover": failover_section(self.metrics, self.faults, own_routers),
+                                     "launcher_refused": self.refusals.snapshot(),
+                                     "security": {"tls": all(e.startswith("tls/") for e in self.endpoints),
+                                                  "per_process_users": self.secure is not None,
+                                                  "access_control": self.secure is not None}})
         write_run_outputs(self.run_dir, report, world, self.metrics)
+        self.timeline.close(report, self.collector_meter.snapshot() if self.collector_meter else None)
         return report
 
     def shutdown(self) -> None:
@@ -282,9 +310,11 @@ class Launcher:
 
     def _connect(self, endpoints: list[str]) -> None:
         """The launcher's own session: metrics, control, status and events; it confirms final reports."""
-        self.bus = ZenohBus(self.cfg, "launcher", 0, ZenohOptions(mode="client", connect=list(endpoints)))
+        self.bus = ZenohBus(self.cfg, "launcher", 0, ZenohOptions(mode="client", connect=list(endpoints),
+                                                                  config_file=self.session_config))
+        self.collector_meter = self.bus.meter  # what the launcher itself sent: nothing emulated (docs/view.md)
         keys = self.bus.keys
-        for expr in (keys.all_metrics(), keys.control(), keys.status(), keys.event()):
+        for expr in (keys.all_metrics(), keys.control(), keys.stop(), keys.status(), keys.event(), *view_keys(keys)):
             self.bus.subscribe(expr)
         self.bus.acknowledge(keys.collected(), self._has_metrics)
 
@@ -303,6 +333,7 @@ class Launcher:
         """Follow a mission whose processes run elsewhere (started by hand, compose, Kubernetes): dial
         `endpoints` (a router, or one or more AP routers), the first that answers."""
         self.started = self.last_progress = time.monotonic()
+        self.timeline.start(self.started)
         self.endpoints = list(endpoints)
         self._connect(self.endpoints)
 
@@ -356,6 +387,10 @@ class Launcher:
                 if self.complete is not None:
                     self.stop_reason = f"mission complete: {self.complete.reason}"
                     return
+                if self.foreign_stop is not None:  # the roles are stopping: say so now, not at the timeout
+                    self.stop_reason = f"stopped by a stop this launcher did not send ({self.foreign_stop.reason!r})"
+                    log.warning("mission %s", self.stop_reason)
+                    return
                 if now - self.last_progress > self.cfg.stall_s and len(self.rescued) < self.cfg.victims:
                     self.stop_reason = self._stall_reason(now - self.last_progress)
                     log.warning("mission %s", self.stop_reason)
@@ -391,6 +426,7 @@ class Launcher:
                 f"{left[:20]}{' ...' if len(left) > 20 else ''}; " + "; ".join(robots))
 
     def _drain(self, bus: ZenohBus, wait: float) -> None:
+        self.timeline.tick()
         try:
             item = bus.inbox.get(timeout=wait)
         except queue.Empty:
@@ -398,6 +434,7 @@ class Launcher:
         while True:
             if isinstance(item, Inbound):
                 msg = item.message
+                self.timeline.hear(msg)
                 if isinstance(msg, wire.MetricsMessage):
                     self.metrics[(msg.role, int(msg.role_id))] = msg.counters
                 elif isinstance(msg, wire.StatusMessage):
@@ -405,8 +442,14 @@ class Launcher:
                     self._note_rescues(int(v) for v in msg.rescued)
                 elif isinstance(msg, wire.EventMessage) and msg.kind.name == "rescued":
                     self._note_rescues([int(msg.target_id)])
-                elif isinstance(msg, wire.ControlMessage) and msg.kind.name == "mission_complete":
-                    self.complete = msg
+                elif isinstance(msg, wire.ControlMessage) and item.key == bus.keys.control():
+                    if msg.kind.name == "mission_complete":
+                        self.complete = msg
+                    else:
+                        self.refusals.refuse("control", "stop off the stop key")
+                elif isinstance(msg, wire.ControlMessage) and item.key == bus.keys.stop():
+                    if msg.kind.name == "stop" and not self.stopping:
+                        self.foreign_stop = msg
             try:
                 item = bus.inbox.get_nowait()
             except queue.Empty:
@@ -425,14 +468,19 @@ class Launcher:
                                    reason=(self.stop_reason or "stop")[:200])
         end = time.monotonic() + METRICS_DEADLINE_S
         next_stop = 0.0
+        self.stopping = True
         while time.monotonic() < end:
             now = time.monotonic()
             if now >= next_stop:  # repeat: a role may still be starting its session
-                bus.publish_direct(bus.keys.control(), stop)
+                bus.publish_direct(bus.keys.stop(), stop)
                 next_stop = now + 1.0
             self._drain(bus, 0.1)
             running = {(c.role, c.id) for c in self.children if c.proc.poll() is None} if self.children else expected
             if expected <= set(self.metrics) or not running - set(self.metrics):
+                # a moment more to answer the last roles' confirmation queries before this session closes
+                grace = time.monotonic() + CONFIRM_GRACE_S
+                while time.monotonic() < grace:
+                    self._drain(bus, 0.05)
                 break
         missing = expected - set(self.metrics)
         if missing:
@@ -502,21 +550,39 @@ def prepare_run(cfg: MissionConfig, run_dir: Path | None = None) -> tuple[Missio
 
 
 def prepare_launcher(cfg: MissionConfig, run_dir: Path | None = None, port: int = 0,
-                     live: bool = False, topology: str = DEFAULT_TOPOLOGY) -> Launcher:
-    """`prepare_run`, then a launcher for that config and folder."""
+                     live: bool = False, topology: str = DEFAULT_TOPOLOGY, secure: bool = False) -> Launcher:
+    """`prepare_run`, then a launcher for that config and folder (`secure`: star topology, with
+    `prepare_secure_run`'s per-run CA, users and ACL in RUN_DIR/secrets, removed when the mission is over)."""
     topo = check_topology(topology)
+    if secure and topo != "star":
+        raise BjotError("--secure runs in the star topology (one router enforcing TLS, users and the ACL): "
+                        "pass --topology star")
     cfg, run_dir = prepare_run(cfg, run_dir)
-    return Launcher(cfg, run_dir, port=port, live=live and sys.stderr.isatty(), topology=topo)
+    port = port or free_port()
+    sec = prepare_secure_run(run_dir / "secrets", cfg.mission, cfg.robots, cfg.aps, port) if secure else None
+    return Launcher(cfg, run_dir, port=port, live=live and sys.stderr.isatty(), topology=topo, secure=sec)
 
 
 def run_mission(cfg: MissionConfig, run_dir: Path | None = None, live: bool = True, netns: bool = False,
-                port: int = 0, quiet: bool = False, topology: str = DEFAULT_TOPOLOGY) -> dict[str, Any]:
-    """Run one whole mission; returns the report (also written to RUN_DIR/report.json)."""
+                port: int = 0, quiet: bool = False, topology: str = DEFAULT_TOPOLOGY, view: bool = False,
+                view_port: int | None = None, secure: bool = False) -> dict[str, Any]:
+    """Run one whole mission; returns the report (also written to RUN_DIR/report.json).
+
+    `view`: serve the live page (app/view) on `view_port` (None: 8765, or any free port if that is taken).
+    `secure`: TLS + usrpwd + ACL with a per-run CA (star topology; `prepare_launcher`)."""
+    from app.view.server import serve_live, view_socket  # not at the top: every role process imports this module
+
+    sock = view_socket("127.0.0.1", view_port) if view else None  # a port in use fails before anything starts
     if netns:
         # It runs the same `prepare_run`; port 0 (any free port) becomes its default there.
-        return run_mission_netns(cfg, run_dir, live=live, port=port, quiet=quiet, topology=topology)
-    launcher = prepare_launcher(cfg, run_dir, port=port, live=live, topology=topology)
-    report = launcher.run()
+        return run_mission_netns(cfg, run_dir, live=live, port=port, quiet=quiet, topology=topology, view_sock=sock)
+    launcher = prepare_launcher(cfg, run_dir, port=port, live=live, topology=topology, secure=secure)
+    try:
+        with serve_live(launcher.timeline.log, sock):
+            report = launcher.run()
+    finally:
+        if launcher.secure is not None:  # the run's passwords and router key: of no use once it is over
+            shutil.rmtree(launcher.secure.dir, ignore_errors=True)
     if not quiet:
         print_report(report)
         print(f"run folder: {launcher.run_dir}")  # the folder used, also when none was given
@@ -524,7 +590,8 @@ def run_mission(cfg: MissionConfig, run_dir: Path | None = None, live: bool = Tr
 
 
 def run_mission_netns(cfg: MissionConfig, run_dir: Path | None = None, live: bool = False, port: int = 7447,
-                      quiet: bool = False, topology: str = DEFAULT_TOPOLOGY) -> dict[str, Any]:
+                      quiet: bool = False, topology: str = DEFAULT_TOPOLOGY,
+                      view_sock: socket.socket | None = None) -> dict[str, Any]:
     """`bjot up --netns`: one whole mission with every role (and the star's router) in its own namespace.
 
     Bandwidths of the wireless and cable profiles are enforced by tc tbf on the veths (the
@@ -548,10 +615,13 @@ def run_mission_netns(cfg: MissionConfig, run_dir: Path | None = None, live: boo
     child_config = run_dir / "config.netns-children.json"
     child_config.write_text(plan.child_config.model_dump_json(indent=2))
 
+    from app.view.server import serve_live  # not at the top: every role process imports this module
+
     with netns.run_in_netns(plan.nodes, home=plan.home) as net:
         spawn = _netns_spawn(net, topo, cfg.aps, port, child_config)
         launcher = Launcher(plan.child_config, run_dir, port=port, live=live and sys.stderr.isatty(), spawn=spawn)
-        report = launcher.run()  # every child has exited when this returns
+        with serve_live(launcher.timeline.log, view_sock):
+            report = launcher.run()  # every child has exited when this returns
         counters = net.counters()
         links = {name: asdict(link) for name, link in net.links.items()}
         endpoints = {node_name(role, pid): spawn.connect(role, pid) for role, pid in mission_roles(cfg)}
@@ -580,7 +650,7 @@ def _netns_spawn(net: netns.NetnsTopology, topology: Topology, aps: int, port: i
         return Spawn("star", listen=lambda role, pid: net.router_listen(port),
                      connect=lambda role, pid: [net.launcher_endpoint if role == "launcher"
                                                 else net.router_endpoint(port)],
-                     child_config=child_config, wrap=net.wrap,
+                     child_config=child_config, wrap=net.wrap, router_args=("--insecure",),
                      wait_listening=lambda role, pid, proc: netns.wait_for_unix_socket(router_socket, 60.0, proc))
     assert isinstance(net, netns.EdgeNetnsTopology)
 
@@ -597,22 +667,27 @@ def _netns_spawn(net: netns.NetnsTopology, topology: Topology, aps: int, port: i
 
 
 def collect_mission(cfg: MissionConfig, endpoints: list[str], run_dir: Path | None = None, live: bool = True,
-                    quiet: bool = False) -> dict[str, Any]:
+                    quiet: bool = False, view: bool = False, view_port: int | None = None,
+                    zenoh_config: str | None = None) -> dict[str, Any]:
     """`bjot collect`: follow a mission started elsewhere until it completes (or times out), stop every
     role, gather their counters and write the run folder, as `bjot up` does for its own children."""
+    from app.view.server import serve_live, view_socket  # not at the top: every role process imports this module
+
+    sock = view_socket("127.0.0.1", view_port) if view else None
     run_dir = (run_dir or default_run_dir(cfg)).resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
     save_config(cfg, run_dir)
-    launcher = Launcher(cfg, run_dir, live=live and sys.stderr.isatty())
-    try:
-        launcher.attach(endpoints)
+    launcher = Launcher(cfg, run_dir, live=live and sys.stderr.isatty(), session_config=zenoh_config)
+    with serve_live(launcher.timeline.log, sock):
         try:
-            launcher._watch(launcher.bus, launcher.started)
-        except KeyboardInterrupt:
-            launcher.stop_reason = "interrupted (Ctrl-C)"
-        report = launcher.finish()
-    finally:
-        launcher.shutdown()
+            launcher.attach(endpoints)
+            try:
+                launcher._watch(launcher.bus, launcher.started)
+            except KeyboardInterrupt:
+                launcher.stop_reason = "interrupted (Ctrl-C)"
+            report = launcher.finish()
+        finally:
+            launcher.shutdown()
     if not quiet:
         print_report(report)
         print(f"run folder: {run_dir}")

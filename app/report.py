@@ -18,6 +18,7 @@ from common.errors import BjotError
 from common.meter import check_balance, merge
 from common.pathfinding import astar
 from common.state import RobotState, robot_state_path
+from common.trust import merge_refusals
 from common.world import World, distance_field
 
 
@@ -71,16 +72,15 @@ def _unreported_robots(cfg: MissionConfig, metrics: dict[tuple[str, int], dict[s
 
 
 def build_report(cfg: MissionConfig, world: World, metrics: dict[tuple[str, int], dict[str, Any]],
-                 launched: list[dict[str, Any]], wall_s: float, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+                 launched: list[dict[str, Any]], wall_s: float, extra: dict[str, Any] | None = None,
+                 started_mono: float | None = None) -> dict[str, Any]:
     """report.json (DESIGN §10) from the launcher's view and every process's metrics message."""
     robots = [m for (role, _), m in sorted(metrics.items()) if role == "robot"]
     robots += _unreported_robots(cfg, metrics)
     aps = [m for (role, _), m in sorted(metrics.items()) if role == "ap"]
     lead = next((m for m in aps if m["counters"].get("lead")), aps[0] if aps else None)
     lead_c = lead["counters"] if lead else {}
-    # The robots' own lists; a robot whose final report never arrived still told the APs of each rescue.
-    rescued_truth = sorted({v for m in robots for v in m["counters"].get("rescued", [])}
-                           | {int(v) for a in aps for v in a["counters"].get("rescued_by", {})})
+    rescued_truth, anomalies = rescue_truth(cfg, robots, aps)
     out_of_energy = sorted(int(m["id"]) for m in robots if m["counters"].get("out_of_energy"))
     processes = []
     for p in launched:
@@ -109,7 +109,8 @@ def build_report(cfg: MissionConfig, world: World, metrics: dict[tuple[str, int]
             "id": cfg.mission, "seed": cfg.seed, "robots": cfg.robots, "aps": cfg.aps,
             "victims_total": len(world.victims), "victims_rescued": len(rescued_truth),
             "robots_unreported": sorted(i for i in range(cfg.robots) if ("robot", i) not in metrics),
-            "stations": len(world.stations), "completed": not missing,
+            "stations": len(world.stations), "completed": not missing and not anomalies,
+            "anomalies": anomalies,
             "robots_out_of_energy": len(out_of_energy), "robots_out_of_energy_ids": out_of_energy,
             "wall_s": round(wall_s, 3),
             "energy_used": round(sum(m["counters"].get("energy_used", 0.0) for m in robots), 3),
@@ -127,13 +128,73 @@ def build_report(cfg: MissionConfig, world: World, metrics: dict[tuple[str, int]
         "allocation": allocation,
         "paths": path_quality(world, robots),
         "robots": [{"id": int(m["id"]), **{k: v for k, v in m["counters"].items() if k != "legs"}} for m in robots],
+        "refused": refused_section(metrics, extra),
     }
     report["timing"] = dispatch_timing(aps, robots)
     report["joint"] = joint_summary(lead_c.get("joint"), robots)
     report["mission"].update(mission_outcome(world, lead_c, robots, rescued_truth, allocation))
+    report["mission"].update(mission_timing(robots, started_mono, lead_c, plans))
+    allocation["learned_candidates"] = lead_c.get("learned_candidates", [])
     if extra:
         report.update(extra)
     return report
+
+
+def rescue_truth(cfg: MissionConfig, robots: list[dict[str, Any]],
+                 aps: list[dict[str, Any]]) -> tuple[list[int], list[dict[str, Any]]]:
+    """The victims rescued, from each robot's own counters (its final report, or its body's state file), cross-
+    checked with the rescues the APs accepted. A robot that left no counters at all is taken at what the APs
+    heard from it. Every disagreement is an anomaly: a mission with one is never `completed`."""
+    own = {int(m["id"]): {int(v) for v in m["counters"].get("rescued", [])} for m in robots}
+    heard: dict[int, set[int]] = {}  # robot -> victims an AP credited to it
+    for a in aps:
+        for v, r in (a["counters"].get("rescued_by") or {}).items():
+            heard.setdefault(int(r), set()).add(int(v))
+    truth = set().union(*own.values()) if own else set()
+    anomalies: list[dict[str, Any]] = []
+    for r in range(cfg.robots):
+        if r not in own:
+            truth |= heard.get(r, set())  # no counters of its own: only the APs' word
+            continue
+        claimed_not_done = sorted(heard.get(r, set()) - own[r])
+        if claimed_not_done:
+            anomalies.append({"kind": "ap_credited_rescues_the_robot_did_not_make", "robot": r,
+                              "victims": claimed_not_done})
+        done_not_heard = sorted(own[r] - set().union(*heard.values()) if heard else own[r])
+        if done_not_heard and aps:
+            anomalies.append({"kind": "robot_rescues_no_ap_accepted", "robot": r, "victims": done_not_heard})
+    return sorted(v for v in truth if 0 <= v < cfg.victims), anomalies
+
+
+def refused_section(metrics: dict[tuple[str, int], dict[str, Any]], extra: dict[str, Any] | None) -> dict[str, Any]:
+    """Every well-formed message a process refused, by message type and reason, in total and per process."""
+    by_process = {f"{role}/{pid}": m.get("refused") or {} for (role, pid), m in sorted(metrics.items())}
+    if extra and extra.get("launcher_refused"):
+        by_process["launcher/0"] = extra["launcher_refused"]
+    by_process = {k: v for k, v in by_process.items() if v}
+    merged = merge_refusals(list(by_process.values()))
+    return {"total": sum(n for reasons in merged.values() for n in reasons.values()), "by_type": merged,
+            "by_process": by_process}
+
+
+def mission_timing(robots: list[dict[str, Any]], started_mono: float | None, lead: dict[str, Any],
+                   plans: list[dict[str, Any]]) -> dict[str, Any]:
+    """When robots first moved and when the last victim was rescued (seconds from the launch; time.monotonic(),
+    one clock for every process of a host), the walked makespan (the longest robot's walk, in cells), and how
+    many plan versions there were."""
+    moves = [float(m["counters"]["first_move_mono"]) for m in robots if m["counters"].get("first_move_mono")]
+    rescues = [float(t) for m in robots for t in m["counters"].get("rescue_mono", [])]
+    out: dict[str, Any] = {
+        "time_to_first_move_s": round(min(moves) - started_mono, 2) if moves and started_mono else None,
+        "time_to_last_rescue_s": round(max(rescues) - started_mono, 2) if rescues and started_mono else None,
+        "walked_makespan": round(max((float(m["counters"].get("distance", 0.0)) for m in robots), default=0.0), 3),
+        "plan_versions": len(plans),
+    }
+    first = (lead.get("plans") or [{}])[0]
+    if lead.get("poi_received_s") is not None and first.get("made_at_s") is not None:
+        # What the lead AP itself adds: from holding the PoIs to the first plan out (robots' reports included).
+        out["first_plan_after_poi_s"] = round(float(first["made_at_s"]) - float(lead["poi_received_s"]), 2)
+    return out
 
 
 def dispatch_timing(aps: list[Mapping[str, Any]], robots: list[Mapping[str, Any]]) -> dict[str, Any]:
@@ -342,6 +403,10 @@ def load_report(run_dir: Path) -> dict[str, Any]:
         raise BjotError(f"{path} cannot be read: {e}") from None
 
 
+def _s(value: float | None) -> str:
+    return "-" if value is None else f"{value:.1f}"
+
+
 def print_report(report: dict[str, Any]) -> None:
     """The run's tables: mission, allocation and paths, bytes per link and per message type."""
     from rich.console import Console
@@ -371,6 +436,19 @@ def print_report(report: dict[str, Any]) -> None:
     t.add_row(str(al["algorithm"]), f"{al['total_travel']:.1f}", f"{est:.1f}" if est is not None else "-",
               str(al["tasks_per_robot"]), str(pa["algorithm"]), f"{pa['success_rate']:.1%}",
               f"{pa['ratio_to_astar']:.3f}")
+    console.print(t)
+    t = Table(title=f"plan versions (first move {_s(ms.get('time_to_first_move_s'))}, last rescue "
+                    f"{_s(ms.get('time_to_last_rescue_s'))} after launch; walked makespan "
+                    f"{ms.get('walked_makespan', 0):.1f})")
+    for col in ("version", "algorithm", "made at s", "took s", "estimate", "makespan", "why"):
+        t.add_column(col, justify="right")
+    for plan in al.get("plans", []):
+        t.add_row(str(plan["version"]), str(plan["algorithm"]), _s(plan.get("made_at_s")), _s(plan.get("seconds")),
+                  _s(plan.get("total_travel")), _s(plan.get("makespan")), str(plan.get("reason", ""))[:60])
+    for cand in al.get("learned_candidates", []):
+        if not cand.get("taken"):
+            t.add_row("-", f"{cand['algorithm']} (not taken)", _s(cand.get("made_at_s")), "-",
+                      _s(cand.get("estimate")), "-", str(cand.get("why", ""))[:60])
     console.print(t)
     t = Table(title="bytes per link")
     for col in ("link", "messages", "offered", "delivered", "dropped", "retransmitted"):

@@ -16,6 +16,7 @@ from typing import Any
 from common import wire
 from common.config import MissionConfig
 from common.transport import Bus, Inbound, Presence
+from common.trust import Refusals
 
 log = logging.getLogger("bjot.role")
 
@@ -46,6 +47,7 @@ class RoleProcess:
         self.stop_reason = ""
         self.idle_wait_s = 0.05
         self.error = ""
+        self.refusals = Refusals(f"{self.role} {pid}")
         self.released = threading.Event()  # a signal: no reason to linger any more
         self.stop_at = 0.0
 
@@ -76,7 +78,7 @@ class RoleProcess:
         signal.signal(signal.SIGINT, lambda *_: self._on_signal("SIGINT"))
         code = 0
         try:
-            self.bus.subscribe(self.keys.control())
+            self.bus.subscribe(self.keys.stop())
             self.setup()
             self.bus.declare_alive()
             give_up_at = self.started + self.cfg.timeout_s + ORPHAN_GRACE_S
@@ -103,13 +105,32 @@ class RoleProcess:
             return
         while True:
             if isinstance(item, Inbound) and isinstance(item.message, wire.ControlMessage):
-                if item.message.kind.name == "stop":
-                    self.request_stop(item.message.reason or "stop")
-            self.handle(item)
+                self._on_control(item)
+            else:
+                self.handle(item)
             try:
                 item = self.bus.inbox.get_nowait()
             except queue.Empty:
                 return
+
+    def _on_control(self, item: Inbound) -> None:
+        """A stop counts only on the stop key (the launcher's alone under the ACL); nothing else stops a role."""
+        msg = item.message
+        if msg.kind.name != "stop":
+            if item.key != self.keys.control():  # mission_complete is the launcher's business, on its own key
+                self.refusals.refuse("control", f"{msg.kind.name} on {item.key.rsplit('/', 1)[-1]}")
+        elif item.key != self.keys.stop():
+            self.refusals.refuse("control", "stop off the stop key", item.key)
+        else:
+            self.request_stop(msg.reason or "stop")
+
+    def presence_in_range(self, p: Presence) -> bool:
+        """Whether a liveliness token names a process this mission has (`alive/ap/-1` does not); refused if not."""
+        limits = {"ap": self.cfg.aps, "robot": self.cfg.robots, "scanner": 1, "launcher": 1}
+        if p.role in limits and 0 <= p.pid < limits[p.role]:
+            return True
+        self.refusals.refuse("liveliness", "id outside the mission", f"{p.role} {p.pid}")
+        return False
 
     def _on_signal(self, name: str) -> None:
         self.released.set()
@@ -142,18 +163,27 @@ class RoleProcess:
             "bytes": self.bus.meter.snapshot(),
             "routers": self.bus.router_history(),
             "counters": self.counters(),
+            "refused": self.refusals.snapshot(),
         }
         msg = wire.MetricsMessage(role=self.role, role_id=self.pid, pid=os.getpid(), host=socket.gethostname(),
                                   counters=report)
         # A put still queued when the session closes is lost (a slow link, a busy router): send the report
         # until the launcher confirms it has it. Stopped by a signal, no launcher may be listening: try once.
         attempts = 5 if self.stop_reason not in ("SIGTERM", "SIGINT") else 1
-        for attempt in range(attempts):
-            self.bus.publish_direct(self.keys.metrics(self.role, self.pid), msg)
+        # The launcher answers "not yet" by not replying, which ends the get at once, and it closes its session once
+        # it holds every report: ask often (every 0.1 s) and send the report again every 2 s, `attempts` times.
+        confirmed, sent, next_send = False, 0, 0.0
+        end = time.monotonic() + 2.0 * attempts
+        while time.monotonic() < end:
+            if time.monotonic() >= next_send and sent < attempts:
+                self.bus.publish_direct(self.keys.metrics(self.role, self.pid), msg)
+                sent, next_send = sent + 1, time.monotonic() + 2.0
             if self.bus.confirmed(self.keys.collected(self.role, self.pid), timeout=2.0):
-                log.info("%s %d: final report confirmed (attempt %d)", self.role, self.pid, attempt + 1)
+                confirmed = True
+                log.info("%s %d: final report confirmed (sent %d times)", self.role, self.pid, sent)
                 break
-        else:
+            time.sleep(0.1)
+        if not confirmed:
             log.info("%s %d: no confirmation of the final report (the launcher may be gone already)", self.role,
                      self.pid)
             time.sleep(0.2)

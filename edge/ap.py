@@ -21,8 +21,11 @@ from common.config import MissionConfig
 from common.errors import ConfigError
 from common.role import RoleProcess
 from common.transport import Bus, Inbound, Presence
+from common.trust import MAX_SEQ_STEP, MAX_VERSION, MAX_VERSION_STEP, id_in_key, next_version
 from common.world import FULL_ENERGY, build_world, octile
 from edge.allocation import Allocation, AllocationProblem, CostModel, allocator_options, make_allocator
+from edge.anytime import BackgroundTraining, commit_problem, learned_orders, switch_decision, training_summary
+from edge.claims import RESCUE_REACH, RobotTrail, chebyshev
 from edge.grouping import group_robots
 from edge.joint import KnowledgeMap, ccq_cost_matrix, evaluate_allocation, fleet_model
 from edge.model_receiver import ModelReceiver, ReceivedModel
@@ -34,6 +37,13 @@ RESEND_AFTER_S = 1.5
 PLAN_REPEAT_S = 2.0
 #: Once every robot alive has reported, the first plan waits this long for robots still starting.
 JOIN_GRACE_S = 10.0
+#: Anytime mode: a safety cap on the first plan's local search (about 0.6 s for 48 victims on the idle dev machine;
+#: the search ends by itself, so the plan does not depend on speed unless the cap acts).
+FAST_PLAN_SECONDS = 20.0
+#: Anytime mode: every victim is rescued and the background pre-training still runs. The lead waits for it (it
+#: stops at `allocation.pretrain_seconds`), so that joint training (Algorithm 1) follows, plus this much slack;
+#: past that the mission completes without joint training, and says so.
+PRETRAIN_WAIT_SLACK_S = 30.0
 #: Refusal codes that carry a proof that no robot can do the victim (the robot's known map is a lower bound).
 PROOF_CODES = ("beyond_reach",)
 
@@ -131,6 +141,15 @@ class APProcess(RoleProcess):
         self._next_plan_repeat = 0.0
         self._next_complete = 0.0
         self.allocator = make_allocator(cfg.allocation.algorithm, **allocator_options(cfg.allocation, cfg.seed))
+        # Anytime mode (the default) with a learned allocator: the first plan comes from a fast heuristic, and the
+        # learned one trains in the background (`background`) and replaces it only where it is better.
+        self.anytime = cfg.allocation.mode == "anytime" and hasattr(self.allocator, "replan")
+        self.fast_allocator = make_allocator("nn2opt", time_limit_s=FAST_PLAN_SECONDS)
+        self.background: BackgroundTraining | None = None
+        self.background_done = False
+        self._all_rescued_at: float | None = None
+        self.candidates: list[dict[str, Any]] = []  # learned plans weighed against the plan in force
+        self.poi_at: float | None = None
         # Every AP hears every robot's uploads and keeps every model, so any AP can take over as lead;
         # peer-mean recovery uses the robots of the same group.
         self.models = ModelReceiver(self.bus, cfg.model, robots=None, initial=initial_model(cfg),
@@ -151,6 +170,10 @@ class APProcess(RoleProcess):
         self._next_no_robot_log = 0.0
         self.adopted: list[dict[str, Any]] = []  # plans other APs made, as this AP received them
         self._futile_key: tuple | None = None
+        self.trails: dict[int, RobotTrail] = {}  # robot -> its reported (steps, position) points
+        self.own_versions: set[int] = set()  # plan versions this AP made (its own plans come back to it)
+        self.refused_claims: set[tuple[int, int]] = set()  # (robot, victim) rescue claims refused
+        self.unverified_claims: list[dict[str, int]] = []  # claims in the first status heard: nothing to check
 
     @property
     def is_lead(self) -> bool:
@@ -172,24 +195,35 @@ class APProcess(RoleProcess):
 
     def handle(self, item: Inbound | Presence) -> None:
         if isinstance(item, Presence):
-            self._presence(item)
+            if self.presence_in_range(item):
+                self._presence(item)
             return
         if self.models.handle(item):
             return
         msg = item.message
         if isinstance(msg, wire.PoiMessage):
-            if self.poi is None or msg.version > self.poi.version:
+            if (len(msg.victims), len(msg.stations)) != (self.cfg.victims, self.cfg.n_stations):
+                self.refusals.refuse("poi", "not this mission's victims and stations",
+                                     f"{len(msg.victims)} victims, {len(msg.stations)} stations")
+            elif self.poi is not None and msg != self.poi:
+                # Plans and rescues index the PoI set in force: one that changes under them is refused.
+                self.refusals.refuse("poi", "differs from the PoI set in force", f"v{msg.version}")
+            elif self.poi is None:
                 self.poi = msg
+                if self.poi_at is None:
+                    self.poi_at = round(time.monotonic() - self.started_at, 3)
                 self.state.n_victims = len(msg.victims)
                 self.knowledge = KnowledgeMap(msg.width, msg.height)
         elif isinstance(msg, wire.KnowledgeMessage):
             if self.knowledge is not None:
                 self.knowledge.add(msg.obstacles)
         elif isinstance(msg, wire.StatusMessage):
-            self._on_status(msg)
+            self._on_status(msg, item.key)
         elif isinstance(msg, wire.EventMessage):
-            self._on_event(msg)
+            self._on_event(msg, item.key)
         elif isinstance(msg, wire.PlanMessage):
+            if not self._plan_plausible(msg, item.key):
+                return
             # Ties (two APs both believed they led, e.g. across a router restart) go to the lower AP id.
             if self.plan is None or (msg.allocation_version, -msg.ap_id) > (self.plan.allocation_version,
                                                                               -self.plan.ap_id):
@@ -238,21 +272,141 @@ class APProcess(RoleProcess):
             log.warning("AP %d: APs %s lost: taking over their robots", self.pid, sorted(lost))
             self._regroup_after_ap_loss()
 
-    def _on_status(self, msg: wire.StatusMessage) -> None:
-        if not 0 <= msg.robot_id < self.cfg.robots:
+    # ----------------------------------------------------------------- checks on what robots and APs say
+
+    def _robot_sender_ok(self, msg_type: str, rid: int, key: str) -> bool:
+        """A robot id of this mission, the one its key names."""
+        if not 0 <= rid < self.cfg.robots:
+            self.refusals.refuse(msg_type, "robot id outside the mission", f"robot {rid}")
+            return False
+        if id_in_key(key, "robot") != rid:
+            self.refusals.refuse(msg_type, "robot id differs from its key", f"robot {rid} on {key}")
+            return False
+        return True
+
+    def _plan_plausible(self, msg: wire.PlanMessage, key: str) -> bool:
+        """A plan from an AP of this mission, on that AP's own key, for this fleet, a plausible version step
+        ahead; a plan in this AP's own name that it never made is refused and overtaken by its own."""
+        v = msg.allocation_version
+        if msg.ap_id >= self.cfg.aps or id_in_key(key, "ap") != msg.ap_id:
+            self.refusals.refuse("plan", "ap id outside the mission or differs from its key", f"AP {msg.ap_id}")
+            return False
+        if len(msg.groups) != self.cfg.robots or (len(msg.groups) and int(msg.groups.max()) >= self.cfg.aps):
+            self.refusals.refuse("plan", "groups do not fit the mission", f"{len(msg.groups)} robots")
+            return False
+        if self.poi is not None and len(msg.targets) and int(msg.targets.max()) >= len(self.poi.targets):
+            self.refusals.refuse("plan", "target id outside the PoI set")
+            return False
+        if msg.ap_id == self.pid:
+            if v not in self.own_versions:
+                self.refusals.refuse("plan", "in this AP's name, never made by it", f"v{v}")
+                self._overtake(v)
+            return False  # its own plans come back to it: nothing to adopt
+        known = self.plan.allocation_version if self.plan is not None else 0
+        if v > min(known + MAX_VERSION_STEP, MAX_VERSION):
+            self.refusals.refuse("plan", "version jump", f"v{v} after v{known}")
+            return False
+        return True
+
+    def _overtake(self, forged_version: int) -> None:
+        """Someone published a plan in this AP's name: as lead, publish the plan in force again under a version
+        above it (if plausible), so that robots and APs that took the forgery come back."""
+        known = self.plan.allocation_version if self.plan is not None else 0
+        if not self.is_lead or self.plan is None or self.plan.ap_id != self.pid or forged_version <= known:
             return
-        prev = self.status.get(msg.robot_id)
-        if prev is not None and msg.seq <= prev.seq and msg.allocation_version >= 0:
+        if forged_version > min(known + MAX_VERSION_STEP, MAX_VERSION - 1):
+            return  # an implausible version: no robot or AP takes it
+        plan = wire.PlanMessage(self.pid, forged_version + 1, self.plan.algorithm, self.plan.groups,
+                                self.plan.targets, self.plan.offsets)
+        log.warning("AP %d: a plan v%d in this AP's name: the plan in force again as v%d", self.pid, forged_version,
+                    plan.allocation_version)
+        self.plans.append({"version": plan.allocation_version, "algorithm": "overtake", "seconds": 0.0,
+                           "total_travel": None, "reason": f"a forged plan v{forged_version} in this AP's name"})
+        self._send_plan(plan)
+
+    def _send_plan(self, plan: wire.PlanMessage) -> None:
+        """Adopt and publish one of this AP's own plans."""
+        self.own_versions.add(plan.allocation_version)
+        self._adopt_plan(plan)
+        self.bus.publish(self.keys.plan(self.pid), plan, receiver="ap")
+        self._next_plan_repeat = time.monotonic() + PLAN_REPEAT_S
+
+    def _on_status(self, msg: wire.StatusMessage, key: str) -> None:
+        rid = msg.robot_id
+        if not self._robot_sender_ok("status", rid, key):
             return
-        self.status[msg.robot_id] = msg
+        prev = self.status.get(rid)
+        if prev is not None:
+            # A robot process that restarted numbers its statuses afresh (lower) and holds no allocation yet.
+            restarted = msg.allocation_version < 0 and msg.seq <= prev.seq
+            if msg.seq <= prev.seq and not restarted:
+                return  # an old one, overtaken on the way
+            if msg.seq > prev.seq + MAX_SEQ_STEP:
+                self.refusals.refuse("status", "sequence jump", f"robot {rid} seq {msg.seq} after {prev.seq}")
+                return
+        trail = self.trails.setdefault(rid, RobotTrail())
+        xy = (int(msg.x), int(msg.y))
+        body_reset = prev is not None and msg.steps < prev.steps
+        if body_reset:
+            if msg.allocation_version >= 0 or len(msg.rescued):
+                self.refusals.refuse("status", "steps went back", f"robot {rid} {msg.steps} after {prev.steps}")
+                return
+            trail.reset()  # a robot whose body started afresh (no state file): nothing done yet, a new trail
+        elif not trail.consistent(int(msg.steps), xy):
+            self.refusals.refuse("status", "position unreachable from its last reports",
+                                 f"robot {rid} at {xy} after {msg.steps} steps")
+            return
+        trail.add(int(msg.steps), xy)
+        self.status[rid] = msg
         if self.first_status_at is None:
             self.first_status_at = time.monotonic()
+        first_heard = prev is None  # an AP that (re)started mid-mission: nothing to check the claims against
         for v in msg.rescued.tolist():
-            self.state.record_rescue(int(v), msg.robot_id)
+            v = int(v)
+            if v in self.state.rescued or (rid, v) in self.refused_claims:
+                continue
+            if self._claim_possible("status", rid, v, trail, first_heard):
+                self.state.record_rescue(v, rid)
 
-    def _on_event(self, msg: wire.EventMessage) -> None:
-        if not 0 <= msg.robot_id < self.cfg.robots:
+    def _claim_possible(self, msg_type: str, rid: int, v: int, trail: RobotTrail, first_heard: bool) -> bool:
+        """A rescue claim whose victim the robot's reported trail came near; refused (once per robot and victim,
+        counted, logged) if it never did. Claims in the first status heard of a robot cannot be checked."""
+        if self.poi is None:
+            return False  # the status repeats every rescue: checked once the PoIs are known
+        if not 0 <= v < len(self.poi.victims):
+            self.refusals.refuse(msg_type, "victim id outside the PoI set", f"robot {rid} victim {v}")
+            self.refused_claims.add((rid, v))
+            return False
+        if first_heard:
+            self.unverified_claims.append({"robot": rid, "victim": v})
+            return True
+        xy = (int(self.poi.victims[v][0]), int(self.poi.victims[v][1]))
+        if trail.passed_near(xy):
+            return True
+        self.refused_claims.add((rid, v))
+        self.refusals.refuse(msg_type, "rescue claim off the robot's reported path",
+                             f"robot {rid} victim {v} at {xy}")
+        return False
+
+    def _on_event(self, msg: wire.EventMessage, key: str) -> None:
+        rid = msg.robot_id
+        if not self._robot_sender_ok("event", rid, key):
             return
+        trail = self.trails.setdefault(rid, RobotTrail())
+        xy = (int(msg.x), int(msg.y))
+        if not trail.consistent(int(msg.steps), xy):
+            self.refusals.refuse("event", "position unreachable from its last reports",
+                                 f"robot {rid} {msg.kind.name} at {xy} after {msg.steps} steps")
+            return
+        if msg.kind.name == "rescued":
+            v = msg.target_id
+            if self.poi is None or not 0 <= v < len(self.poi.victims):
+                return  # the status repeats it once the PoIs are known
+            if chebyshev(xy, (int(self.poi.victims[v][0]), int(self.poi.victims[v][1]))) > RESCUE_REACH:
+                self.refused_claims.add((rid, v))
+                self.refusals.refuse("event", "rescue away from the victim", f"robot {rid} victim {v} at {xy}")
+                return
+        trail.add(int(msg.steps), xy)
         if msg.kind.name == "rescued":
             if self.state.record_rescue(msg.target_id, msg.robot_id):
                 log.info("AP %d: victim %d rescued by robot %d (%d/%d)", self.pid, msg.target_id, msg.robot_id,
@@ -324,17 +478,33 @@ class APProcess(RoleProcess):
             return
         self._check_lost_aps(now)
         self._take_back(now)
+        if self.background is not None and not self.background_done and self.background.done():
+            self._consider_learned()
         if self.returned and self.state.remaining():
             self._make_plan(reason="; ".join(sorted(set(self.returned.values())))[:200], quick=True)
         if now >= self._next_plan_repeat:  # the cable may lose a plan too
             self._next_plan_repeat = now + PLAN_REPEAT_S
-            self.bus.publish(self.keys.plan(self.pid), self.plan, receiver="ap")
+            if self.plan.ap_id == self.pid:  # another AP's plan is its maker's to repeat, on its own key
+                self.bus.publish(self.keys.plan(self.pid), self.plan, receiver="ap")
         remaining = self.state.remaining()
         all_done = self._all_robots_done(now)
+        training = self.background is not None and not self.background_done
         if (all_done or not remaining) and self.joint is None and self._joint_wanted():
-            if not self._models_in(now):
+            if training and not remaining:
+                # Algorithm 1 trains the pre-trained allocator further once the models are back: wait for the
+                # background pre-training, but not for ever (every victim is rescued already).
+                self._all_rescued_at = self._all_rescued_at or now
+                wait = self.cfg.allocation.pretrain_seconds + PRETRAIN_WAIT_SLACK_S  # training stops at its cap
+                if now - self._all_rescued_at < wait:
+                    return
+                self.joint = {"skipped": f"the background pre-training had not finished {wait:.0f} s after the "
+                                         "last rescue"}
+            elif training:
+                pass  # victims remain: re-dispatch below; joint training once pre-training is done
+            elif not self._models_in(now):
                 return  # Algorithm 1: the models come back before the allocator trains further
-            self._further_train()
+            else:
+                self._further_train()
         if not remaining:
             self._declare_complete(now)
             return
@@ -488,7 +658,10 @@ class APProcess(RoleProcess):
         self.returned = {}
         t0 = time.monotonic()
         allocation: Allocation | None = None
-        if quick and self.plan is not None:
+        learn_from: AllocationProblem | None = None
+        # Anytime: after the first plan every re-plan is an insertion into the plan in force (milliseconds);
+        # the learned allocator's plan arrives through `_consider_learned`.
+        if (quick or self.anytime) and self.plan is not None:
             orders = self._remaining_orders(robot_ids)
             algorithm = "insertion"
         else:
@@ -503,7 +676,11 @@ class APProcess(RoleProcess):
                 b_re=0.0 if self.cost_model is not None else self.cfg.allocation.b_re,
                 **({"cost": self.cost_model} if self.cost_model is not None else {}),
             )
-            allocation = self.allocator.allocate(problem, seed=self.cfg.seed)
+            if self.anytime:
+                allocation = self.fast_allocator.allocate(problem, seed=self.cfg.seed)
+                learn_from = problem
+            else:
+                allocation = self.allocator.allocate(problem, seed=self.cfg.seed)
             if self.first_problem is None:
                 self.first_problem, self.first_allocation = problem, allocation
             orders = {r: [int(t) for t in seq if int(t) in open_]
@@ -520,6 +697,62 @@ class APProcess(RoleProcess):
             self.state.give_up(v, "beyond reach: no full battery gets there and home from its nearest station", proof)
         took = time.monotonic() - t0
         self._publish_plan(fleet, algorithm, reason, robot_ids, allocation, took, len(remaining))
+        if learn_from is not None and self.background is None:  # after the plan is out: the thread takes CPU
+            self.background = BackgroundTraining(self.allocator, learn_from, self.cfg.seed)
+            log.info("AP %d: %s training in the background on %d victims", self.pid, self.allocator.name,
+                     len(remaining))
+
+    def _consider_learned(self) -> None:
+        """The background training is done: re-plan with the trained net from the robots' current states and take
+        its plan if it beats the plan in force there (each robot's leg in progress kept)."""
+        job, self.background_done = self.background, True
+        assert job is not None and self.plan is not None and self.poi is not None and self.knowledge is not None
+        made_at = round(time.monotonic() - self.started_at, 2)
+        record: dict[str, Any] = {"algorithm": self.allocator.name, "made_at_s": made_at,
+                                  "training": training_summary(job), "in_force": self.plan.allocation_version}
+        if job.error is not None or job.result is None:
+            log.error("AP %d: background %s training failed: %s", self.pid, self.allocator.name, job.error)
+            self.candidates.append({**record, "taken": False, "why": f"training failed: {job.error}"})
+            return
+        if job.result.info.get("training") is not None:
+            record["training"]["record"] = job.result.info["training"]
+        if job.problem is self.first_problem:  # joint training compares against the pre-trained allocator's plan
+            self.first_allocation = job.result
+        robot_ids = self._planning_robots()
+        trained_ids = list(job.problem.robot_ids or [])
+        remaining = self.state.remaining()
+        if robot_ids != trained_ids or not remaining:
+            why = "no victim left" if not remaining else f"the robots changed ({trained_ids} -> {robot_ids})"
+            self.candidates.append({**record, "taken": False, "why": why})
+            return
+        t0 = time.monotonic()
+        in_force = self._remaining_orders(robot_ids)
+        committed = {r: order[0] for r, order in in_force.items() if order}
+        problem = commit_problem(job.problem, {r: (self.status[r].x, self.status[r].y) for r in robot_ids},
+                                 {r: float(self.status[r].battery) for r in robot_ids}, remaining, committed)
+        allocation = self.allocator.replan(problem)  # type: ignore[attr-defined]
+        open_ = set(remaining)
+        orders = learned_orders(allocation, robot_ids, len(self.poi.victims), open_, committed)
+        states = self._robot_states(robot_ids)
+        targets = np.concatenate([self.poi.victims, self.poi.stations]).astype(np.int64)
+        dist = knowledge_distances(self.knowledge.grid, targets, states)
+        forbidden = self.state.forbidden({r: (int(self.status[r].x), int(self.status[r].y)) for r in robot_ids})
+
+        def fleet_of(plan_orders: dict[int, list[int]]) -> FleetPlan:
+            placed = {v for order in plan_orders.values() for v in order}
+            return plan_routes(plan_orders, [v for v in remaining if v not in placed], states, dist,
+                               len(self.poi.victims), forbidden)
+
+        current, learned = fleet_of(in_force), fleet_of(orders)
+        take, why = switch_decision(current.total_travel, len(current.unplaced), learned.total_travel,
+                                    len(learned.unplaced), self.cfg.allocation.switch_margin)
+        record.update({"estimate": round(learned.total_travel, 3), "in_force_estimate": round(current.total_travel, 3),
+                       "victims": len(remaining), "taken": take, "why": why})
+        self.candidates.append(record)
+        log.info("AP %d: learned %s plan %s: %s", self.pid, self.allocator.name, "taken" if take else "not taken", why)
+        if take:
+            self._publish_plan(learned, self.allocator.name, f"learned plan replaces v{self.plan.allocation_version}: "
+                               f"{why}", robot_ids, allocation, time.monotonic() - t0, len(remaining))
 
     def _publish_plan(self, fleet: FleetPlan, algorithm: str, reason: str, robot_ids: list[int],
                       allocation: Allocation | None, took: float, n_remaining: int) -> None:
@@ -528,7 +761,10 @@ class APProcess(RoleProcess):
         positions = np.array([[self.status[r].x, self.status[r].y] for r in robot_ids], dtype=np.float64)
         groups = group_robots(positions, len(self.alive_aps))
         ap_ids = sorted(self.alive_aps)
-        version = (self.plan.allocation_version + 1) if self.plan else 1
+        version = next_version(self.plan.allocation_version if self.plan else None)
+        if version is None:
+            log.error("AP %d: allocation versions exhausted: no new plan", self.pid)
+            return
         group_of = {r: ap_ids[g] for r, g in zip(robot_ids, groups, strict=True)}
         plan = self._plan_message(version, algorithm, fleet.sequences, group_of)
         record: dict[str, Any] = {
@@ -536,6 +772,8 @@ class APProcess(RoleProcess):
             "made_at_s": round(time.monotonic() - self.started_at, 2), "seconds": round(took, 3),
             # The estimate of what the robots will walk: every leg on the AP's knowledge map, charging stops included.
             "total_travel": round(fleet.total_travel, 3), "charges_planned": fleet.charges,
+            # The longest route from here: when the last of this plan's victims is reached (cells of travel).
+            "makespan": round(max(fleet.travel.values(), default=0.0), 3),
             "robots": robot_ids, "tasks_per_robot": [fleet.tasks_per_robot(n_v).get(r, 0) for r in robot_ids],
             "sequences": {str(r): fleet.sequences.get(r, []) for r in robot_ids},
             "victims": n_remaining, "unplaced": sorted(fleet.unplaced), "given_up": sorted(fleet.beyond_reach),
@@ -551,9 +789,7 @@ class APProcess(RoleProcess):
         log.info("AP %d: allocation v%d by %s in %.2fs (%s): %s, estimate %.1f with %d charging stops%s", self.pid,
                  version, algorithm, took, reason, record["tasks_per_robot"], fleet.total_travel, fleet.charges,
                  f", unplaced {sorted(fleet.unplaced)}" if fleet.unplaced else "")
-        self._adopt_plan(plan)
-        self.bus.publish(self.keys.plan(self.pid), plan, receiver="ap")
-        self._next_plan_repeat = time.monotonic() + PLAN_REPEAT_S
+        self._send_plan(plan)
 
     def _take_back(self, now: float) -> None:
         """Victims of robots that are lost, dry, or make no progress go back to be re-planned (lead only)."""
@@ -622,11 +858,14 @@ class APProcess(RoleProcess):
                               for r in robot_ids], dtype=np.float64)
         groups = group_robots(positions, len(self.alive_aps))
         ap_ids = sorted(self.alive_aps)
-        plan = self._plan_message(self.plan.allocation_version + 1, self.plan.algorithm, sequences,
+        version = next_version(self.plan.allocation_version)
+        if version is None:
+            log.error("AP %d: allocation versions exhausted: cannot regroup", self.pid)
+            return
+        plan = self._plan_message(version, self.plan.algorithm, sequences,
                                   {r: ap_ids[g] for r, g in zip(robot_ids, groups, strict=True)})
         log.warning("AP %d: regrouped %d robots over APs %s", self.pid, len(robot_ids), ap_ids)
-        self._adopt_plan(plan)
-        self.bus.publish(self.keys.plan(self.pid), plan, receiver="ap")
+        self._send_plan(plan)
         self.plans.append({"version": plan.allocation_version, "algorithm": "regroup", "seconds": 0.0,
                            "total_travel": None, "robots": robot_ids, "groups": {str(r): int(plan.groups[r])
                                                                                  for r in robot_ids}})
@@ -687,6 +926,8 @@ class APProcess(RoleProcess):
             "refusals": self.state.refusals,
             "taken_back": self.watchdog_events,
             "plans": self.plans,
+            "learned_candidates": self.candidates,
+            "poi_received_s": self.poi_at,
             "adopted_plans": self.adopted,
             "completed": self.completed_at is not None,
             "robots_seen": sorted(self.status),
@@ -695,4 +936,6 @@ class APProcess(RoleProcess):
             "model_rx": self.models.counters(),
             "model_failures": self.models.failures,
             "joint": self.joint,
+            "refused_claims": [{"robot": r, "victim": v} for r, v in sorted(self.refused_claims)],
+            "unverified_claims": self.unverified_claims,
         }
