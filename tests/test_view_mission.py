@@ -73,19 +73,30 @@ class Mission:
             self.proc.wait(timeout=60)
 
 
+LAUNCH_FAILED: list[str] = []
+
+
 @pytest.fixture(scope="module")
 def browser():
-    reason = no_browser_reason()
-    if reason is not None:
+    if no_browser_reason() is not None:
         yield None
         return
-    from playwright.sync_api import sync_playwright
+    from playwright.sync_api import Error, sync_playwright
 
     with sync_playwright() as p:
-        # root in a container has no user namespaces for chromium's sandbox
-        b = p.chromium.launch(executable_path=shutil.which("chromium"), args=["--no-sandbox"])
+        try:
+            # root in a container has no user namespaces for chromium's sandbox
+            b = p.chromium.launch(executable_path=shutil.which("chromium"), args=["--no-sandbox"])
+        except Error as e:  # a chromium that cannot start here (libraries missing, no /dev/shm)
+            LAUNCH_FAILED.append(f"chromium does not start: {str(e).splitlines()[0]}")
+            yield None
+            return
         yield b
         b.close()
+
+
+def skip_reason() -> str:
+    return no_browser_reason() or (LAUNCH_FAILED[0] if LAUNCH_FAILED else "no browser")
 
 
 @pytest.fixture(scope="module")
@@ -132,7 +143,7 @@ def marker_positions(page) -> list[tuple[str, str]]:  # noqa: ANN001
 
 def test_live_page_in_a_browser(mission, browser):
     if browser is None:
-        pytest.skip(no_browser_reason())
+        pytest.skip(skip_reason())
     page = mission.page
     page.wait_for_function("window.__bjot && window.__bjot.records > 0", timeout=120_000)
     page.wait_for_selector("g.robot")
@@ -210,7 +221,7 @@ def test_replay_over_http(mission, replay):
 
 def test_replay_in_a_browser_scrubs(mission, replay, browser):
     if browser is None:
-        pytest.skip(no_browser_reason())
+        pytest.skip(skip_reason())
     page = browser.new_page(viewport={"width": 1400, "height": 960})
     page.goto(replay)
     page.wait_for_function("window.__bjot.done && window.__bjot.mode === 'replay'", timeout=60_000)
