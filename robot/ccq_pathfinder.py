@@ -19,6 +19,7 @@ to be unreachable, or after its step budget; a failure is never a hang.
 
 from __future__ import annotations
 
+import importlib
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -181,6 +182,12 @@ class CCQPathfinder:
             return None
         q = np.where(mask, self.q_values(obs), -np.inf)
         return int(np.argmax(q))
+
+    def warm_up(self) -> None:
+        """Import what the online learner needs (torch's optimisers: seconds on a loaded machine), which the first
+        move of the mission would otherwise wait for. Safe on any thread: Python's import lock orders it."""
+        if self.fine_tune:
+            importlib.import_module("torch.optim")
 
     def _get_learner(self) -> CCQLearner:
         if self._learner is None:
