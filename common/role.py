@@ -65,6 +65,7 @@ class RoleProcess:
         self.refusals = Refusals(f"{self.role} {pid}")
         self.released = threading.Event()  # a signal: no reason to linger any more
         self.stop_at = 0.0
+        self.watchdog: threading.Timer | None = None  # ends the process EXIT_DEADLINE_S after a stop, whatever
 
     @classmethod
     def check_id(cls, cfg: MissionConfig, pid: int) -> None:
@@ -157,9 +158,9 @@ class RoleProcess:
             self.stop_at = time.monotonic()
             self.stop_requested.set()
             # Whatever happens while finishing (a router gone, a session that will not close), the process ends.
-            watchdog = threading.Timer(EXIT_DEADLINE_S, lambda: os._exit(3))
-            watchdog.daemon = True
-            watchdog.start()
+            self.watchdog = threading.Timer(EXIT_DEADLINE_S, lambda: os._exit(3))
+            self.watchdog.daemon = True
+            self.watchdog.start()
 
     def finish(self) -> None:
         """Flush what is still on the emulated links, then report the counters (unemulated)."""

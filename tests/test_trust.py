@@ -212,6 +212,7 @@ def test_stop_counts_only_on_the_stop_key() -> None:
     assert not m.ap.stop_requested.is_set() and m.refused() == {"control": {"stop off the stop key": 1}}
     m.ap._on_control(Inbound(m.ap.keys.stop(), stop))
     assert m.ap.stop_requested.is_set()
+    m.ap.watchdog.cancel()  # in-process: its os._exit(3) 30 s on would end the whole test run
 
 
 # --------------------------------------------------------------------------- the robot
