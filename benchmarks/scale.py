@@ -8,15 +8,19 @@ one mission at a time; prints one JSON object (and writes it with --out).
 A size ``R:A`` is R robots and A APs; victims = --victims-per-robot x R (default 3), stations = R. Per mission:
 
 - ``radio_bytes_per_robot``: bytes the application handed Zenoh on the robot <-> AP link (both directions:
-  the robots' and the APs' sends on that link profile), divided by the robots; with --netns also the veth
-  bytes (both directions) of each robot's radio link;
+  the robots' and the APs' sends on that link profile), divided by the robots; ``robot_sent_bytes_mean`` /
+  ``robot_received_bytes_mean``: what one robot sent and what was delivered to it (Zenoh fans a put out to
+  every subscriber, so a receiver's count can grow with N while every sender's stays flat); with --netns
+  also the veth bytes (both directions) of each robot's radio link;
 - ``ap_cpu_s``: CPU seconds of each AP process (every thread: an edge AP routes in them), mean and max, and
   ``router_cpu_s``, the star's central router;
 - ``dispatch_to_first_move_s``: from the first tasks message an AP sent a robot to that robot's first move,
   median and max (report.json ``timing``);
 - ``start_to_first_dispatch_s`` (process start-up, grouping, allocation) and ``wall_s`` (to the mission's end);
-- ``rss_mb``: the processes' peak resident memory, summed and per robot; ``min_mem_available_mb``: the host's
-  lowest MemAvailable while the mission ran; ``load_max``: the highest 1-minute load average seen.
+- ``rss_mb``: the processes' peak resident memory, summed and per robot (shared library pages counted in every
+  process); ``private_mb``: their private memory at the end (what each really adds);
+  ``min_mem_available_mb``: the host's lowest MemAvailable while the mission ran; ``load_max``: the highest
+  1-minute load average seen.
 """
 
 from __future__ import annotations
@@ -75,6 +79,11 @@ class HostWatch:
         self._thread.join(timeout=5)
 
 
+def _mean(values: Any) -> float | None:
+    values = list(values)
+    return round(statistics.mean(values), 1) if values else None
+
+
 def summarize(report: dict[str, Any], host: HostWatch, topology: str) -> dict[str, Any]:
     """One row of the table from a mission's report.json."""
     ms = report["mission"]
@@ -83,6 +92,7 @@ def summarize(report: dict[str, Any], host: HostWatch, topology: str) -> dict[st
     procs = report["processes"]
     ap_cpu = [p["cpu_s"] for p in procs if p["role"] == "ap" and p.get("cpu_s") is not None]
     robot_rss = [p["max_rss_mb"] for p in procs if p["role"] == "robot" and p.get("max_rss_mb") is not None]
+    robot_private = [p["private_mb"] for p in procs if p["role"] == "robot" and p.get("private_mb") is not None]
     timing = report.get("timing", {})
     first = timing.get("first_dispatch_mono")
     row: dict[str, Any] = {
@@ -92,6 +102,13 @@ def summarize(report: dict[str, Any], host: HostWatch, topology: str) -> dict[st
         "processes_reported": sum(1 for p in procs if p["reported"]), "processes": len(procs),
         "radio_bytes_per_robot": round(wireless.get("delivered", 0) / robots, 1),
         "radio_messages_per_robot": round(wireless.get("messages", 0) / robots, 1),
+        # what each robot's radio carried at the application level: its sends and everything delivered to it
+        "robot_sent_bytes_mean": _mean(p["app_bytes"]["sent"] for p in procs if p["role"] == "robot" and
+                                       "app_bytes" in p),
+        "robot_received_bytes_mean": _mean(p["app_bytes"]["received"] for p in procs if p["role"] == "robot" and
+                                           "app_bytes" in p),
+        "ap_received_bytes_mean": _mean(p["app_bytes"]["received"] for p in procs if p["role"] == "ap" and
+                                        "app_bytes" in p),
         "ap_cpu_s_mean": round(statistics.mean(ap_cpu), 2) if ap_cpu else None,
         "ap_cpu_s_max": max(ap_cpu) if ap_cpu else None,
         "ap_cpu_s_per_robot": round(sum(ap_cpu) / robots, 3) if ap_cpu else None,
@@ -103,6 +120,8 @@ def summarize(report: dict[str, Any], host: HostWatch, topology: str) -> dict[st
         if first is not None and report.get("started_mono") is not None else None,
         "rss_mb_total": round(sum(p["max_rss_mb"] or 0 for p in procs), 0),
         "rss_mb_per_robot": round(statistics.mean(robot_rss), 1) if robot_rss else None,
+        "private_mb_per_robot": round(statistics.mean(robot_private), 1) if robot_private else None,
+        "private_mb_total": round(sum(p.get("private_mb") or 0 for p in procs), 0),
         "min_mem_available_mb": round(host.min_available_mb, 0),
         "load_max": host.load_max,
     }
@@ -114,6 +133,27 @@ def summarize(report: dict[str, Any], host: HostWatch, topology: str) -> dict[st
         row["veth_ap_link_bytes_per_ap"] = round(sum(link["tx_bytes"] + link["rx_bytes"] for link in cable)
                                                  / max(1, len(cable)), 1)
     return row
+
+
+COLUMNS = (("topology", "topology"), ("robots", "robots"), ("aps", "APs"), ("completed", "complete"),
+           ("robots_moved", "robots that moved"),
+           ("wall_s", "time to end s"), ("start_to_first_dispatch_s", "start to 1st dispatch s"),
+           ("dispatch_to_first_move_s_median", "dispatch to 1st move s (median)"),
+           ("dispatch_to_first_move_s_max", "(max)"), ("robot_sent_bytes_mean", "radio B sent / robot"),
+           ("robot_received_bytes_mean", "radio B received / robot"), ("ap_cpu_s_mean", "AP CPU s (mean)"),
+           ("ap_cpu_s_max", "(max)"), ("router_cpu_s", "star router CPU s"),
+           ("private_mb_per_robot", "private MB / robot"), ("min_mem_available_mb", "host MemAvailable min MB"),
+           ("load_max", "load max"))
+
+
+def markdown(rows: list[dict[str, Any]]) -> str:
+    """The rows as a markdown table (docs/scale.md)."""
+    def cell(v: Any) -> str:
+        return "-" if v is None else f"{v:g}" if isinstance(v, float) else str(v)
+
+    lines = ["| " + " | ".join(title for _, title in COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
+    lines += ["| " + " | ".join(cell(r.get(key)) for key, _ in COLUMNS) + " |" for r in rows]
+    return "\n".join(lines)
 
 
 def run_one(robots: int, aps: int, topology: str, args: argparse.Namespace) -> dict[str, Any]:
@@ -147,7 +187,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--netns", action="store_true", help="every role in its own network namespace (root)")
     p.add_argument("--runs", default="runs/scale", help="folder of the run folders")
     p.add_argument("--out", help="also write the JSON here")
+    p.add_argument("--markdown", nargs="+", metavar="JSON", help="print the rows of these --out files as a "
+                                                                 "markdown table, run nothing")
     args = p.parse_args(argv)
+    if args.markdown:
+        print(markdown([r for f in args.markdown for r in json.loads(Path(f).read_text())["rows"]]))
+        return 0
     try:
         sizes = parse_sizes(args.sizes)
     except ValueError as e:
