@@ -48,6 +48,7 @@ from app.roles import ROLES, mission_roles, node_name
 from app.topology import DEFAULT_TOPOLOGY, home_ap
 from common.config import MissionConfig
 from common.errors import BjotError
+from common.meter import totals
 
 NS_PREFIX = "bjot"
 ROUTER = "router"
@@ -194,6 +195,10 @@ def cleanup_stale(prefix: str = NS_PREFIX) -> list[str]:
 
 
 def _tbf(ns: str, dev: str, rate_kbit: float, burst_bytes: int, queue_ms: float) -> None:
+    # One MTU per packet on a shaped veth: with GSO the stack hands tbf 64 KB super-packets, far more than its
+    # bucket and most of its queue, and tbf drops dozens of segments at once (seen: 290 drops, TCP backing off
+    # for seconds, a model's chunks all given up by the AP); a radio carries frames, not 64 KB bursts.
+    _run(["ip", "-n", ns, "link", "set", "dev", dev, "gso_max_segs", "1"])
     rate_bps = rate_kbit * 1000.0 / 8.0
     burst = burst_bytes or max(int(rate_bps * 0.010), 2 * (_MTU + 14))
     limit = max(int(rate_bps * queue_ms / 1000.0), 4 * (_MTU + 14)) + burst
@@ -586,11 +591,8 @@ def app_bytes_by_node(metrics: Mapping[tuple[str, int], Mapping[str, Any]]) -> t
     rx: dict[str, int] = {}
     for (role, rid), m in metrics.items():
         name = node_name(role, rid)
-        snap = m.get("bytes", {})
-        tx[name] = sum(int(e.get("delivered", {}).get("bytes", 0))
-                       for by_type in snap.get("send", {}).values() for e in by_type.values())
-        rx[name] = sum(int(e.get(k, {}).get("bytes", 0)) for by_type in snap.get("recv", {}).values()
-                       for e in by_type.values() for k in ("received", "malformed"))
+        t = totals(m.get("bytes", {}))
+        tx[name], rx[name] = t["sent"], t["received"]
     return tx, rx
 
 
