@@ -27,31 +27,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from common import wire  # noqa: E402
 from common.config import load_config  # noqa: E402
-from common.testing.fakebus import FakeNetwork  # noqa: E402
-from common.world import build_world  # noqa: E402
 from edge.allocation import make_allocator  # noqa: E402
 from edge.ap import APProcess  # noqa: E402
-from scanner.process import scan_pois  # noqa: E402
+from edge.testing import lead_on_fake_bus  # noqa: E402
 
 
 def lead_with_first_plan(seed: int) -> APProcess:
     cfg = load_config(overrides=["robots=6", "aps=1", "victims=48", f"seed={seed}", "mission=bench",
                                  'allocation.algorithm="nn2opt"', "model.upload=false",
                                  "allocation.further_training=false"])
-    net = FakeNetwork()
-    bus, robot_bus = net.bus(cfg, "ap", 0), net.bus(cfg, "robot", 0)
-    ap = APProcess(cfg, 0, bus)
-    ap.setup()
-    bus.declare_alive()
-    world = build_world(cfg)
-    robot_bus.publish(robot_bus.keys.poi(), scan_pois(world))
-    for rid in range(cfg.robots):
-        net.bus(cfg, "robot", rid).declare_alive()
-        x, y = (int(v) for v in world.robot_starts[rid])
-        robot_bus.publish(robot_bus.keys.status(rid), wire.StatusMessage(
-            robot_id=rid, seq=1, x=x, y=y, battery=100.0, state=wire.RobotState.moving, task_index=0,
-            allocation_version=-1, steps=0, energy_used=0.0, rescued=np.zeros(0, dtype=np.uint16)))
-    ap._drain(0.0)
+    ap, _ = lead_on_fake_bus(cfg, robot_state=wire.RobotState.moving)
     ap.tick()
     assert ap.plan is not None
     return ap

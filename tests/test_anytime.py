@@ -10,12 +10,9 @@ import pytest
 
 from common import wire
 from common.config import load_config
-from common.testing.fakebus import FakeNetwork
-from common.world import build_world
 from edge.allocation import Allocation, AllocationProblem, NN2OptAllocator
 from edge.anytime import BackgroundTraining, commit_problem, learned_orders, switch_decision
-from edge.ap import APProcess
-from scanner.process import scan_pois
+from edge.testing import lead_on_fake_bus
 
 
 def _problem() -> AllocationProblem:
@@ -67,24 +64,6 @@ class _Learned:
         return Allocation(self.name, seqs, [0.0] * problem.n_robots, [], {})
 
 
-def _ap_with_robots(cfg):  # noqa: ANN001, ANN202
-    net = FakeNetwork()
-    ap_bus, robot_bus = net.bus(cfg, "ap", 0), net.bus(cfg, "robot", 0)
-    ap = APProcess(cfg, 0, ap_bus)
-    ap.setup()
-    ap_bus.declare_alive()
-    world = build_world(cfg)
-    robot_bus.publish(robot_bus.keys.poi(), scan_pois(world))
-    for rid in range(cfg.robots):
-        net.bus(cfg, "robot", rid).declare_alive()
-        x, y = (int(v) for v in world.robot_starts[rid])
-        robot_bus.publish(robot_bus.keys.status(rid), wire.StatusMessage(
-            robot_id=rid, seq=1, x=x, y=y, battery=100.0, state=wire.RobotState.idle, task_index=0,
-            allocation_version=-1, steps=0, energy_used=0.0, rescued=np.zeros(0, dtype=np.uint16)))
-    ap._drain(0.0)
-    return ap, ap_bus
-
-
 def _cfg(mode: str):  # noqa: ANN202
     return load_config(overrides=["robots=2", "aps=1", "victims=6", "world.size=16", "seed=2", "mission=t1",
                                   f'allocation.mode="{mode}"', 'robot.pathfinder="astar-replan"',
@@ -92,7 +71,7 @@ def _cfg(mode: str):  # noqa: ANN202
 
 
 def test_anytime_dispatches_a_fast_plan_first_and_weighs_the_learned_one_later() -> None:
-    ap, bus = _ap_with_robots(_cfg("anytime"))
+    ap, bus = lead_on_fake_bus(_cfg("anytime"))
     learned = _Learned(delay=0.3)
     ap.allocator = learned
     ap.tick()
@@ -110,7 +89,7 @@ def test_anytime_dispatches_a_fast_plan_first_and_weighs_the_learned_one_later()
 
 
 def test_anytime_takes_a_learned_plan_that_beats_the_one_in_force() -> None:
-    ap, bus = _ap_with_robots(_cfg("anytime"))
+    ap, bus = lead_on_fake_bus(_cfg("anytime"))
     ap.allocator = _Learned(delay=0.0, good=True)
     ap.tick()
     ap.background.wait(10.0)
@@ -134,7 +113,7 @@ def test_anytime_takes_a_learned_plan_that_beats_the_one_in_force() -> None:
 
 
 def test_pretrain_first_is_the_papers_order() -> None:
-    ap, bus = _ap_with_robots(_cfg("pretrain-first"))
+    ap, bus = lead_on_fake_bus(_cfg("pretrain-first"))
     ap.allocator = _Learned(delay=0.0)
     ap.anytime = False
     ap.tick()

@@ -1,0 +1,35 @@
+"""A lead AP on the in-process fake bus, for unit tests and benchmarks of its planning (no Zenoh, no timing).
+
+`lead_on_fake_bus(cfg)`: the PoIs of the config's world published, every robot alive and reporting from its
+start with a full battery; nothing planned yet (call `ap.tick()`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common import wire
+from common.config import MissionConfig
+from common.testing.fakebus import FakeBus, FakeNetwork
+from common.world import build_world
+from edge.ap import APProcess
+from scanner.process import scan_pois
+
+
+def lead_on_fake_bus(cfg: MissionConfig, robot_state: wire.RobotState = wire.RobotState.idle
+                     ) -> tuple[APProcess, FakeBus]:
+    net = FakeNetwork()
+    ap_bus, robot_bus = net.bus(cfg, "ap", 0), net.bus(cfg, "robot", 0)
+    ap = APProcess(cfg, 0, ap_bus)
+    ap.setup()
+    ap_bus.declare_alive()
+    world = build_world(cfg)
+    robot_bus.publish(robot_bus.keys.poi(), scan_pois(world))
+    for rid in range(cfg.robots):
+        net.bus(cfg, "robot", rid).declare_alive()
+        x, y = (int(v) for v in world.robot_starts[rid])
+        robot_bus.publish(robot_bus.keys.status(rid), wire.StatusMessage(
+            robot_id=rid, seq=1, x=x, y=y, battery=100.0, state=robot_state, task_index=0,
+            allocation_version=-1, steps=0, energy_used=0.0, rescued=np.zeros(0, dtype=np.uint16)))
+    ap._drain(0.0)
+    return ap, ap_bus
