@@ -194,7 +194,9 @@ class TaskExecutor:
         if allocation_version <= self.allocation_version:
             return False
         self.allocation_version = allocation_version
-        new_queue = [t for t in targets if 0 <= t < len(self.targets_xy)]
+        # A plan made before the AP heard of a rescue may list that victim again: never rescue it twice.
+        done = set(self.rescued)
+        new_queue = [t for t in targets if 0 <= t < len(self.targets_xy) and t not in done]
         keep_leg = bool(self.queue) and bool(new_queue) and new_queue[0] == self.queue[0]
         self.queue = new_queue
         self.task_index = 0

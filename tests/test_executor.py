@@ -65,3 +65,16 @@ def test_newer_allocation_replaces_older_only():
     assert ex.assign([0, 1], 2)
     assert not ex.assign([2], 1)
     assert ex.queue == [0, 1]
+
+
+def test_a_plan_listing_a_victim_already_rescued_does_not_rescue_it_twice():
+    # A plan made before the AP heard of a rescue (a takeover, a late status) may list that victim again.
+    world = place_pois(generate_map("rubble", 24, 5), 4, 2, 1, 5)
+    ex = TaskExecutor(RobotBody(world, 0), AStarReplanPathfinder(24, 24), world.targets(), 4, RobotConfig())
+    ex.assign([0, 1], 1)
+    run(ex)
+    assert sorted(ex.rescued) == [0, 1]
+    ex.assign([1, 2, 0, 3], 2)
+    events, _ = run(ex)
+    assert [e.target_id for e in events if e.kind == "rescued"] == [2, 3]
+    assert sorted(ex.rescued) == [0, 1, 2, 3] and len(ex.rescued) == len(set(ex.rescued))
