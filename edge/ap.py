@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -688,11 +689,7 @@ class APProcess(RoleProcess):
             algorithm = allocation.algorithm
         in_orders = {v for order in orders.values() for v in order}
         extra = returned + [v for v in remaining if v not in in_orders and v not in returned]
-        states = self._robot_states(robot_ids)
-        targets = np.concatenate([self.poi.victims, self.poi.stations]).astype(np.int64)
-        dist = knowledge_distances(self.knowledge.grid, targets, states)
-        fleet = plan_routes(orders, extra, states, dist, n_v, self.state.forbidden(
-            {r: (int(self.status[r].x), int(self.status[r].y)) for r in robot_ids}))
+        fleet = self._route_planner(robot_ids)(orders, extra)
         for v, proof in fleet.beyond_reach.items():
             self.state.give_up(v, "beyond reach: no full battery gets there and home from its nearest station", proof)
         took = time.monotonic() - t0
@@ -701,6 +698,17 @@ class APProcess(RoleProcess):
             self.background = BackgroundTraining(self.allocator, learn_from, self.cfg.seed)
             log.info("AP %d: %s training in the background on %d victims", self.pid, self.allocator.name,
                      len(remaining))
+
+    def _route_planner(self, robot_ids: list[int]) -> Callable[[dict[int, list[int]], list[int]], FleetPlan]:
+        """`plan_routes` from these robots' current states on the knowledge map (distances computed once), as a
+        function of the victim orders and the victims still to insert."""
+        assert self.poi is not None and self.knowledge is not None
+        states = self._robot_states(robot_ids)
+        targets = np.concatenate([self.poi.victims, self.poi.stations]).astype(np.int64)
+        dist = knowledge_distances(self.knowledge.grid, targets, states)
+        forbidden = self.state.forbidden({r: (int(self.status[r].x), int(self.status[r].y)) for r in robot_ids})
+        n_v = len(self.poi.victims)
+        return lambda orders, extra: plan_routes(orders, extra, states, dist, n_v, forbidden)
 
     def _consider_learned(self) -> None:
         """The background training is done: re-plan with the trained net from the robots' current states and take
@@ -733,15 +741,11 @@ class APProcess(RoleProcess):
         allocation = self.allocator.replan(problem)  # type: ignore[attr-defined]
         open_ = set(remaining)
         orders = learned_orders(allocation, robot_ids, len(self.poi.victims), open_, committed)
-        states = self._robot_states(robot_ids)
-        targets = np.concatenate([self.poi.victims, self.poi.stations]).astype(np.int64)
-        dist = knowledge_distances(self.knowledge.grid, targets, states)
-        forbidden = self.state.forbidden({r: (int(self.status[r].x), int(self.status[r].y)) for r in robot_ids})
+        route = self._route_planner(robot_ids)
 
         def fleet_of(plan_orders: dict[int, list[int]]) -> FleetPlan:
             placed = {v for order in plan_orders.values() for v in order}
-            return plan_routes(plan_orders, [v for v in remaining if v not in placed], states, dist,
-                               len(self.poi.victims), forbidden)
+            return route(plan_orders, [v for v in remaining if v not in placed])
 
         current, learned = fleet_of(in_force), fleet_of(orders)
         take, why = switch_decision(current.total_travel, len(current.unplaced), learned.total_travel,

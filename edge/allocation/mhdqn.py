@@ -45,7 +45,7 @@ from torch import nn
 from edge.allocation.base import Allocation, AllocationProblem, sequence_cost, unreachable_victims
 from edge.allocation.env import REWARD_STATION, AllocationEnv, EnvConfig
 from edge.allocation.greedy import GreedyAllocator
-from edge.allocation.nn2opt import local_search, two_opt
+from edge.allocation.nn2opt import search_from, two_opt
 from edge.allocation.routes import RouteContext
 
 
@@ -664,17 +664,11 @@ def polish_routes(problem: AllocationProblem, alloc: Allocation, time_limit_s: f
 def improve_by_local_search(problem: AllocationProblem, alloc: Allocation, time_limit_s: float = 10.0) -> Allocation:
     """nn2opt's local search (2-opt and relocations, stations re-inserted) started from `alloc`, in place."""
     ctx, v = RouteContext(problem), problem.n_victims
-    orders = [[t for t in seq if t < v] for seq in alloc.sequences]
-    costs = [ctx.route_cost(r, o) for r, o in enumerate(orders)]
-    if not all(math.isfinite(c) for c in costs):  # an infeasible start: keep the policy's own plan
+    if not all(math.isfinite(ctx.route_cost(r, [t for t in seq if t < v])) for r, seq in enumerate(alloc.sequences)):
         alloc.info["local_search"] = "skipped: the policy's plan breaks the energy rules"
         return alloc
     start = time.perf_counter()
-    passes = local_search(ctx, orders, costs, deadline=start + time_limit_s)
-    for r, order in enumerate(orders):
-        out = ctx.with_stations(r, order)
-        assert out is not None  # every accepted move kept the route feasible
-        alloc.sequences[r], alloc.estimated_cost[r] = out[0], out[1]
+    alloc.sequences, alloc.estimated_cost, passes = search_from(ctx, alloc.sequences, deadline=start + time_limit_s)
     took = time.perf_counter() - start
     alloc.info["local_search"] = {"passes": passes, "seconds": round(took, 3)}
     alloc.info["polish_cap_hit"] = took > time_limit_s  # stopped by the clock: the plan depends on speed

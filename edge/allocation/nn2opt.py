@@ -32,20 +32,27 @@ class NN2OptAllocator:
         start = time.perf_counter()
         ctx = RouteContext(problem)
         base = GreedyAllocator().allocate(problem)
-        v = problem.n_victims
-        orders = [[t for t in s if t < v] for s in base.sequences]
-        costs = [ctx.route_cost(r, o) for r, o in enumerate(orders)]
-
-        passes = local_search(ctx, orders, costs, deadline=start + self.time_limit_s, relocate=self.relocate)
-        seqs, est = [], []
-        for r, o in enumerate(orders):
-            out = ctx.with_stations(r, o)
-            assert out is not None  # every accepted move kept the route feasible
-            seqs.append(out[0])
-            est.append(out[1])
+        seqs, est, passes = search_from(ctx, base.sequences, deadline=start + self.time_limit_s,
+                                        relocate=self.relocate)
         return Allocation(self.name, seqs, est, list(base.unassigned), dict(base.reasons),
                           info={"passes": passes, "greedy_cost": base.total_cost,
                                 "wall_s": time.perf_counter() - start})
+
+
+def search_from(ctx: RouteContext, sequences: list[list[int]], deadline: float, relocate: bool = True
+                ) -> tuple[list[list[int]], list[float], int]:
+    """`local_search` on the victim orders of `sequences` (stations dropped, then re-inserted): the improved
+    sequences, their costs and the passes made. Every start must be feasible (finite route costs)."""
+    orders = [[t for t in seq if t < ctx.v] for seq in sequences]
+    costs = [ctx.route_cost(r, o) for r, o in enumerate(orders)]
+    passes = local_search(ctx, orders, costs, deadline=deadline, relocate=relocate)
+    seqs, est = [], []
+    for r, o in enumerate(orders):
+        out = ctx.with_stations(r, o)
+        assert out is not None  # every accepted move kept the route feasible
+        seqs.append(out[0])
+        est.append(out[1])
+    return seqs, est, passes
 
 
 def local_search(ctx: RouteContext, orders: list[list[int]], costs: list[float], deadline: float,
