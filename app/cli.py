@@ -16,7 +16,7 @@ import sys
 import threading
 from pathlib import Path
 
-from app.launcher import collect_mission, run_mission
+from app.launcher import DEFAULT_SPAWNER, SPAWNERS, collect_mission, run_mission
 from app.report import load_report, print_report
 from app.roles import ROLES, RoleSpec
 from app.topology import DEFAULT_TOPOLOGY, TOPOLOGIES, edge_dial
@@ -224,7 +224,7 @@ def cmd_up(args: argparse.Namespace) -> int:
         topology = "star"
     report = run_mission(cfg, run_dir=Path(args.run_dir) if args.run_dir else None, live=not args.no_live,
                          netns=args.netns, port=args.port, topology=topology, secure=args.secure,
-                         view=not args.no_view, view_port=args.view_port)
+                         view=not args.no_view, view_port=args.view_port, spawner=args.spawn)
     return 0 if report["mission"]["completed"] else 1
 
 
@@ -312,6 +312,10 @@ def build_parser(roles: tuple[RoleSpec, ...] = ROLES) -> argparse.ArgumentParser
     p.add_argument("--secure", action="store_true",
                    help="a per-run CA, one user per process, access control: the whole mission over TLS + usrpwd "
                         "+ ACL, star topology (needs openssl)")
+    p.add_argument("--spawn", choices=SPAWNERS, default=DEFAULT_SPAWNER,
+                   help="fork (default): every role forked from one fork server that has imported torch and the "
+                        "roles once (a CCQ robot then shares ~200 MB of pages with the others); exec: each role "
+                        "a fresh interpreter")
     add_view_arguments(p)
     p.set_defaults(func=cmd_up)
 

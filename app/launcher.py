@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from app import netns
+from app.forkserver import ForkedProcess, ForkServer, ForkServerError
 from app.report import build_report, failover_section, print_report, write_run_outputs
 from app.roles import mission_roles, node_name, role_spec
 from app.topology import DEFAULT_TOPOLOGY, Topology, check_topology, edge_dial, servers
@@ -50,7 +51,7 @@ CONFIRM_GRACE_S = 1.0
 class Child:
     role: str
     id: int
-    proc: subprocess.Popen
+    proc: subprocess.Popen | ForkedProcess
     log_path: Path
 
 
@@ -81,8 +82,13 @@ def bjot_command() -> list[str]:
     return [sys.executable, "-m", "app.cli"]
 
 
-def _unwrapped(name: str, argv: list[str]) -> list[str]:
-    return argv
+def _no_netns(name: str) -> str | None:
+    return None
+
+
+#: How `bjot up` starts its roles: forked from a warm fork server (app.forkserver), or each a fresh interpreter.
+SPAWNERS = ("fork", "exec")
+DEFAULT_SPAWNER = "fork"
 
 
 @dataclass
@@ -99,10 +105,14 @@ class Spawn:
     """the mission config every role reads"""
     wait_listening: Callable[[str, int, subprocess.Popen], None]
     """returns once that server listens (raises if it exited)"""
-    wrap: Callable[[str, list[str]], list[str]] = _unwrapped
-    """the command line of a node, given its name (netns: run it inside the node's namespace)"""
+    netns_of: Callable[[str], str | None] = _no_netns
+    """the network namespace a node runs in, given its name (None: this process's own)"""
     router_args: tuple[str, ...] = ()
     """more `bjot router` flags (netns: --insecure, its veths being the namespaces' own network)"""
+
+    def wrap(self, name: str, argv: list[str]) -> list[str]:
+        """The command line that runs `argv` as node `name` (inside its namespace, if it has one)."""
+        return netns.exec_argv(self.netns_of(name), argv)
 
 
 def _free_ports(n: int) -> list[int]:
@@ -137,9 +147,14 @@ class Launcher:
 
     def __init__(self, cfg: MissionConfig, run_dir: Path, port: int = 0, live: bool = True,
                  spawn: Spawn | None = None, topology: str = DEFAULT_TOPOLOGY, secure: SecureRun | None = None,
-                 session_config: str | None = None) -> None:
+                 session_config: str | None = None, spawner: str = DEFAULT_SPAWNER) -> None:
         """`secure`: every process with its own user and config (`bjot up --secure`, star topology);
-        `session_config`: the Zenoh config of the launcher's own session (`bjot collect`, secured router)."""
+        `session_config`: the Zenoh config of the launcher's own session (`bjot collect`, secured router);
+        `spawner`: "fork" (every role forked from one warm fork server) or "exec" (each a fresh interpreter)."""
+        if spawner not in SPAWNERS:
+            raise BjotError(f"unknown spawner {spawner!r}: choose one of {', '.join(SPAWNERS)}")
+        self.spawner = spawner
+        self.fork_server: ForkServer | None = None
         self.cfg = cfg
         self.run_dir = run_dir
         self.port = port or free_port()  # star: the router's; edge: AP 0's (AP a: port + a)
@@ -177,14 +192,31 @@ class Launcher:
 
     # ----------------------------------------------------------------- processes
 
+    def _start_fork_server(self) -> None:
+        """With the fork spawner, the fork server every role is forked from; if it cannot start, every role
+        starts as a fresh interpreter instead (slower, more memory, same mission)."""
+        if self.spawner != "fork" or self.fork_server is not None:
+            return
+        server = ForkServer(role_env(), self.run_dir / "logs" / "forkserver.log")
+        try:
+            server.start()
+        except ForkServerError as e:
+            log.warning("%s: starting every role as a fresh interpreter instead", e)
+            self.spawner = "exec"
+            return
+        self.fork_server = server
+
     def _spawn(self, role: str, pid: int, args: list[str], suffix: str = "") -> Child:
         name = node_name(role, pid)
         log_path = self.run_dir / "logs" / f"{name}{suffix}.log"
         log_path.parent.mkdir(parents=True, exist_ok=True)
-        env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-        with open(log_path, "wb") as out:
-            proc = subprocess.Popen(self.spawn.wrap(name, [*bjot_command(), *args]), stdout=out,
-                                    stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        proc: subprocess.Popen | ForkedProcess
+        if self.fork_server is not None:
+            proc = self.fork_server.spawn(args, log_path, self.spawn.netns_of(name))
+        else:
+            with open(log_path, "wb") as out:
+                proc = subprocess.Popen(self.spawn.wrap(name, [*bjot_command(), *args]), stdout=out,
+                                        stderr=subprocess.STDOUT, env=role_env(), start_new_session=True)
         return Child(role, pid, proc, log_path)
 
     def _start_router(self, suffix: str = "") -> None:
@@ -206,6 +238,7 @@ class Launcher:
     def start(self) -> None:
         """The servers first (the router, or every AP with its router), each waited for until it listens,
         so that every client finds one; then every other role."""
+        self._start_fork_server()
         first = servers(self.topology, self.cfg.aps)
         if self.topology == "star":
             self._start_router()
@@ -294,6 +327,7 @@ class Launcher:
              for r, i in sorted(self.expected_roles())]
         report = build_report(self.cfg, world, self.metrics, launched, wall, started_mono=self.started,
                               extra={"stop_reason": self.stop_reason, "topology": self.topology,
+                                     "spawner": self.spawner,
                                      "router": ", ".join(self.endpoints), "router_cpu_s": self.router_cpu_s,
                                      "started_mono": round(self.started, 4),
                                      "faults": self.faults,
@@ -311,6 +345,9 @@ class Launcher:
             self.bus.close()
             self.bus = None
         self.stop_children()
+        if self.fork_server is not None:
+            self.fork_server.close()
+            self.fork_server = None
 
     def _connect(self, endpoints: list[str]) -> None:
         """The launcher's own session: metrics, control, status and events; it confirms final reports."""
@@ -497,6 +534,11 @@ class Launcher:
             log.warning("no metrics from %s", ", ".join(f"{r} {i}" for r, i in sorted(missing)))
 
 
+def role_env() -> dict[str, str]:
+    """The environment of every role process (and of the fork server they are forked from)."""
+    return dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+
+
 def _cpu_seconds(pid: int) -> float | None:
     """User + system CPU seconds of a running process (Linux /proc), None if it cannot be read."""
     try:
@@ -506,7 +548,7 @@ def _cpu_seconds(pid: int) -> float | None:
         return None
 
 
-def _signal_group(proc: subprocess.Popen, sig: int) -> None:
+def _signal_group(proc: subprocess.Popen | ForkedProcess, sig: int) -> None:
     try:
         os.killpg(proc.pid, sig)
     except (ProcessLookupError, PermissionError):
@@ -560,7 +602,8 @@ def prepare_run(cfg: MissionConfig, run_dir: Path | None = None) -> tuple[Missio
 
 
 def prepare_launcher(cfg: MissionConfig, run_dir: Path | None = None, port: int = 0,
-                     live: bool = False, topology: str = DEFAULT_TOPOLOGY, secure: bool = False) -> Launcher:
+                     live: bool = False, topology: str = DEFAULT_TOPOLOGY, secure: bool = False,
+                     spawner: str = DEFAULT_SPAWNER) -> Launcher:
     """`prepare_run`, then a launcher for that config and folder (`secure`: star topology, with
     `prepare_secure_run`'s per-run CA, users and ACL in RUN_DIR/secrets, removed when the mission is over)."""
     topo = check_topology(topology)
@@ -570,12 +613,13 @@ def prepare_launcher(cfg: MissionConfig, run_dir: Path | None = None, port: int 
     cfg, run_dir = prepare_run(cfg, run_dir)
     port = port or free_port()
     sec = prepare_secure_run(run_dir / "secrets", cfg.mission, cfg.robots, cfg.aps, port) if secure else None
-    return Launcher(cfg, run_dir, port=port, live=live and sys.stderr.isatty(), topology=topo, secure=sec)
+    return Launcher(cfg, run_dir, port=port, live=live and sys.stderr.isatty(), topology=topo, secure=sec,
+                    spawner=spawner)
 
 
 def run_mission(cfg: MissionConfig, run_dir: Path | None = None, live: bool = True, netns: bool = False,
                 port: int = 0, quiet: bool = False, topology: str = DEFAULT_TOPOLOGY, view: bool = False,
-                view_port: int | None = None, secure: bool = False) -> dict[str, Any]:
+                view_port: int | None = None, secure: bool = False, spawner: str = DEFAULT_SPAWNER) -> dict[str, Any]:
     """Run one whole mission; returns the report (also written to RUN_DIR/report.json).
 
     `view`: serve the live page (app/view) on `view_port` (None: 8765, or any free port if that is taken).
@@ -585,8 +629,10 @@ def run_mission(cfg: MissionConfig, run_dir: Path | None = None, live: bool = Tr
     sock = view_socket("127.0.0.1", view_port) if view else None  # a port in use fails before anything starts
     if netns:
         # It runs the same `prepare_run`; port 0 (any free port) becomes its default there.
-        return run_mission_netns(cfg, run_dir, live=live, port=port, quiet=quiet, topology=topology, view_sock=sock)
-    launcher = prepare_launcher(cfg, run_dir, port=port, live=live, topology=topology, secure=secure)
+        return run_mission_netns(cfg, run_dir, live=live, port=port, quiet=quiet, topology=topology, view_sock=sock,
+                                 spawner=spawner)
+    launcher = prepare_launcher(cfg, run_dir, port=port, live=live, topology=topology, secure=secure,
+                                spawner=spawner)
     try:
         with serve_live(launcher.timeline.log, sock):
             report = launcher.run()
@@ -601,7 +647,7 @@ def run_mission(cfg: MissionConfig, run_dir: Path | None = None, live: bool = Tr
 
 def run_mission_netns(cfg: MissionConfig, run_dir: Path | None = None, live: bool = False, port: int = 7447,
                       quiet: bool = False, topology: str = DEFAULT_TOPOLOGY,
-                      view_sock: socket.socket | None = None) -> dict[str, Any]:
+                      view_sock: socket.socket | None = None, spawner: str = DEFAULT_SPAWNER) -> dict[str, Any]:
     """`bjot up --netns`: one whole mission with every role (and the star's router) in its own namespace.
 
     Bandwidths of the wireless and cable profiles are enforced by tc tbf on the veths (the
@@ -629,7 +675,8 @@ def run_mission_netns(cfg: MissionConfig, run_dir: Path | None = None, live: boo
 
     with netns.run_in_netns(plan.nodes, home=plan.home) as net:
         spawn = _netns_spawn(net, topo, cfg.aps, port, child_config)
-        launcher = Launcher(plan.child_config, run_dir, port=port, live=live and sys.stderr.isatty(), spawn=spawn)
+        launcher = Launcher(plan.child_config, run_dir, port=port, live=live and sys.stderr.isatty(), spawn=spawn,
+                            spawner=spawner)
         with serve_live(launcher.timeline.log, view_sock):
             report = launcher.run()  # every child has exited when this returns
         counters = net.counters()
@@ -660,7 +707,7 @@ def _netns_spawn(net: netns.NetnsTopology, topology: Topology, aps: int, port: i
         return Spawn("star", listen=lambda role, pid: net.router_listen(port),
                      connect=lambda role, pid: [net.launcher_endpoint if role == "launcher"
                                                 else net.router_endpoint(port)],
-                     child_config=child_config, wrap=net.wrap, router_args=("--insecure",),
+                     child_config=child_config, netns_of=net.netns_of, router_args=("--insecure",),
                      wait_listening=lambda role, pid, proc: netns.wait_for_unix_socket(router_socket, 60.0, proc))
     assert isinstance(net, netns.EdgeNetnsTopology)
 
@@ -671,7 +718,7 @@ def _netns_spawn(net: netns.NetnsTopology, topology: Topology, aps: int, port: i
         return [net.ap_endpoint(node_name(role, pid), ap, port) for ap in order]
 
     return Spawn("edge", listen=lambda role, pid: net.ap_listen(node_name(role, pid), port), connect=connect,
-                 child_config=child_config, wrap=net.wrap,
+                 child_config=child_config, netns_of=net.netns_of,
                  wait_listening=lambda role, pid, proc: netns.wait_for_unix_socket(
                      net.ap_socket(node_name(role, pid)), 60.0, proc))
 

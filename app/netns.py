@@ -208,6 +208,11 @@ def _tbf(ns: str, dev: str, rate_kbit: float, burst_bytes: int, queue_ms: float)
     )  # fmt: skip
 
 
+
+def exec_argv(namespace: str | None, argv: Sequence[str]) -> list[str]:
+    """The command line that runs `argv` inside network namespace `namespace` (None: as it is)."""
+    return list(argv) if namespace is None else ["ip", "netns", "exec", namespace, *argv]
+
 class NetnsTopology:
     """A router namespace and one namespace per node; use it through `run_in_netns`."""
 
@@ -309,7 +314,7 @@ class NetnsTopology:
 
     def wrap(self, node: str, argv: Sequence[str]) -> list[str]:
         """`argv` prefixed so that it runs inside `node`'s namespace (``router`` for the router's)."""
-        return ["ip", "netns", "exec", self.netns_of(node), *argv]
+        return exec_argv(self.netns_of(node), argv)
 
     def popen(self, node: str, argv: Sequence[str], **kwargs: Any) -> subprocess.Popen[Any]:
         """Start `argv` inside `node`'s namespace; the process is stopped by `close` if still running."""

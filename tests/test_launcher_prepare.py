@@ -73,11 +73,11 @@ def test_up_netns_keeps_the_port_and_the_run_dir(tmp_path: Path, monkeypatch: py
     calls: list[tuple[Any, ...]] = []
 
     def fake(cfg: Any, run_dir: Any, live: bool = False, port: int = 7447, quiet: bool = False,
-             topology: str = "edge", view_sock: Any = None) -> dict[str, Any]:
-        calls.append((run_dir, port, topology))
+             topology: str = "edge", view_sock: Any = None, spawner: str = "fork") -> dict[str, Any]:
+        calls.append((run_dir, port, topology, spawner))
         return {}
 
     monkeypatch.setattr(launcher_mod, "run_mission_netns", fake)
     launcher_mod.run_mission(small_cfg(), run_dir=tmp_path / "r", live=False, netns=True, port=7555, quiet=True)
-    launcher_mod.run_mission(small_cfg(), live=False, netns=True, quiet=True, topology="star")
-    assert calls == [(tmp_path / "r", 7555, "edge"), (None, 0, "star")]
+    launcher_mod.run_mission(small_cfg(), live=False, netns=True, quiet=True, topology="star", spawner="exec")
+    assert calls == [(tmp_path / "r", 7555, "edge", "fork"), (None, 0, "star", "exec")]

@@ -88,6 +88,11 @@ def test_joint_training_mission_with_ccq_and_mhdqn(tmp_path):
     (cand,) = report["allocation"]["learned_candidates"]
     assert cand["algorithm"] == "mhdqn" and cand["why"] and cand["training"]["record"]["steps_done"] >= 16000
     assert any(p["algorithm"] == "mhdqn" for p in plans) == cand["taken"]
+    # Every role was forked from the warm fork server: a CCQ robot shares torch's pages instead of holding
+    # ~230 MB of its own (a fresh interpreter's), which is what lets 128 of them fit on one host.
+    assert report["spawner"] == "fork"
+    robots = [p for p in report["processes"] if p["role"] == "robot"]
+    assert all(p["private_mb"] is not None and p["private_mb"] < 120 for p in robots), robots
 
 
 def test_pretrain_first_mission_dispatches_the_papers_mhdqn_plan(tmp_path):
