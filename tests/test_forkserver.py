@@ -8,7 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from app.forkserver import ForkServer, ForkServerError, _fork_role
+from app.forkserver import ForkServer, ForkServerError
+from app.forkserver_process import _fork_role
 from app.launcher import free_port, role_env, wait_for_port
 
 
@@ -76,7 +77,7 @@ def test_forked_roles_get_their_own_unseeded_streams_and_seeded_ones_stay_exact(
     seeded draw after the warm-up is the number a fresh interpreter draws with that seed."""
     script = """
 import os, sys
-from app.forkserver import preload, reseed_after_fork
+from app.forkserver_process import preload, reseed_after_fork
 preload()
 import numpy as np, torch
 for _ in range(2):
