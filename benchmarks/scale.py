@@ -36,7 +36,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from app.launcher import prepare_launcher, run_mission_netns  # noqa: E402
+from app.launcher import DEFAULT_SPAWNER, SPAWNERS, prepare_launcher, run_mission_netns  # noqa: E402
 from common.config import load_config  # noqa: E402
 from common.errors import BjotError  # noqa: E402
 
@@ -96,7 +96,8 @@ def summarize(report: dict[str, Any], host: HostWatch, topology: str) -> dict[st
     timing = report.get("timing", {})
     first = timing.get("first_dispatch_mono")
     row: dict[str, Any] = {
-        "topology": topology, "robots": robots, "aps": ms["aps"], "victims": ms["victims_total"],
+        "topology": topology, "spawner": report.get("spawner"), "robots": robots, "aps": ms["aps"],
+        "victims": ms["victims_total"],
         "completed": ms["completed"], "victims_rescued": ms["victims_rescued"],
         "stop_reason": report.get("stop_reason", ""), "wall_s": ms["wall_s"],
         "processes_reported": sum(1 for p in procs if p["reported"]), "processes": len(procs),
@@ -135,7 +136,8 @@ def summarize(report: dict[str, Any], host: HostWatch, topology: str) -> dict[st
     return row
 
 
-COLUMNS = (("topology", "topology"), ("robots", "robots"), ("aps", "APs"), ("completed", "complete"),
+COLUMNS = (("topology", "topology"), ("spawner", "spawn"), ("robots", "robots"), ("aps", "APs"),
+           ("completed", "complete"),
            ("robots_moved", "robots that moved"),
            ("wall_s", "time to end s"), ("start_to_first_dispatch_s", "start to 1st dispatch s"),
            ("dispatch_to_first_move_s_median", "dispatch to 1st move s (median)"),
@@ -164,9 +166,9 @@ def run_one(robots: int, aps: int, topology: str, args: argparse.Namespace) -> d
     with HostWatch() as host:
         try:
             if args.netns:
-                report = run_mission_netns(cfg, run_dir, quiet=True, topology=topology)
+                report = run_mission_netns(cfg, run_dir, quiet=True, topology=topology, spawner=args.spawn)
             else:
-                report = prepare_launcher(cfg, run_dir, topology=topology).run()
+                report = prepare_launcher(cfg, run_dir, topology=topology, spawner=args.spawn).run()
         except BjotError as e:
             return {"topology": topology, "robots": robots, "aps": aps, "completed": False, "error": str(e),
                     "wall_s": round(time.monotonic() - started, 1), "min_mem_available_mb": host.min_available_mb}
@@ -185,6 +187,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--config", help="a mission TOML to start from (default: the default mission)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--netns", action="store_true", help="every role in its own network namespace (root)")
+    p.add_argument("--spawn", choices=SPAWNERS, default=DEFAULT_SPAWNER,
+                   help="fork (default): roles forked from the warm fork server; exec: each a fresh interpreter")
     p.add_argument("--runs", default="runs/scale", help="folder of the run folders")
     p.add_argument("--out", help="also write the JSON here")
     p.add_argument("--markdown", nargs="+", metavar="JSON", help="print the rows of these --out files as a "
