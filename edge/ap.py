@@ -36,8 +36,14 @@ log = logging.getLogger("bjot.ap")
 
 RESEND_AFTER_S = 1.5
 PLAN_REPEAT_S = 2.0
-#: Once every robot alive has reported, the first plan waits this long for robots still starting.
+#: Once every robot alive has reported, the first plan waits until no new robot has reported for this long
+#: (robots still starting; at most `join_timeout_s` from the first report).
 JOIN_GRACE_S = 10.0
+#: Robots that report after the plan they could have been in (a fleet still starting, a robot restarted fresh):
+#: the lead re-plans the open victims over every robot once no new one has reported for `JOINER_SETTLE_S`, or
+#: `JOINER_MAX_WAIT_S` after the first of them, and takes that plan if it ends the mission sooner.
+JOINER_SETTLE_S = 3.0
+JOINER_MAX_WAIT_S = 15.0
 #: Anytime mode: a safety cap on the first plan's local search (about 0.6 s for 48 victims on the idle dev machine;
 #: the search ends by itself, so the plan does not depend on speed unless the cap acts).
 FAST_PLAN_SECONDS = 20.0
@@ -136,6 +142,8 @@ class APProcess(RoleProcess):
         self.sent: dict[int, tuple[int, float]] = {}  # robot -> (version, time sent)
         self.first_dispatch_mono: dict[int, float] = {}  # robot -> time.monotonic() of its first tasks message
         self.first_status_at: float | None = None
+        self.heard_at: dict[int, float] = {}  # robot -> when its first status was accepted
+        self.planned_for: set[int] = set()  # robots some plan (made, adopted, or weighed) was made with
         self.all_done_since: float | None = None
         self.completed_at: float | None = None
         self._next_poi_query = 0.0
@@ -361,6 +369,7 @@ class APProcess(RoleProcess):
         self.status[rid] = msg
         if self.first_status_at is None:
             self.first_status_at = time.monotonic()
+        self.heard_at.setdefault(rid, time.monotonic())
         first_heard = prev is None  # an AP that (re)started mid-mission: nothing to check the claims against
         for v in msg.rescued.tolist():
             v = int(v)
@@ -470,15 +479,16 @@ class APProcess(RoleProcess):
             joined = len(self.status) >= self.cfg.robots
             waited = self.first_status_at is not None and now - self.first_status_at >= self.cfg.join_timeout_s
             # A robot that died before reporting need not cost the whole join timeout: once every robot alive has
-            # reported, a short grace for late starters is enough.
+            # reported and none has joined for a short grace, the robots still starting are folded in later.
             alive_reported = bool(self.alive_robots) and self.alive_robots <= set(self.status)
-            waited = waited or (alive_reported and self.first_status_at is not None
-                                and now - self.first_status_at >= min(self.cfg.join_timeout_s, JOIN_GRACE_S))
+            last_join = max(self.heard_at.values(), default=now)
+            waited = waited or (alive_reported and now - last_join >= min(self.cfg.join_timeout_s, JOIN_GRACE_S))
             if joined or waited:
                 self._make_plan(reason="first plan")
             return
         self._check_lost_aps(now)
         self._take_back(now)
+        self._fold_in_joiners(now)
         if self.background is not None and not self.background_done and self.background.done():
             self._consider_learned()
         if self.returned and self.state.remaining():
@@ -644,7 +654,6 @@ class APProcess(RoleProcess):
         """A new plan version: the allocator's (first plan, or every robot done), or, for victims that came back
         (refused, a robot lost or stalled), the plan in force with those victims inserted where they cost least."""
         assert self.poi is not None and self.knowledge is not None
-        n_v = len(self.poi.victims)
         robot_ids = self._planning_robots()
         if not robot_ids:
             now = time.monotonic()
@@ -666,17 +675,7 @@ class APProcess(RoleProcess):
             orders = self._remaining_orders(robot_ids)
             algorithm = "insertion"
         else:
-            visited = np.ones(n_v, dtype=bool)
-            visited[remaining] = False
-            problem = AllocationProblem(
-                robot_positions=np.array([[self.status[r].x, self.status[r].y] for r in robot_ids], dtype=np.float64),
-                robot_energy=np.array([self.status[r].battery for r in robot_ids], dtype=np.float64),
-                victims=self.poi.victims.astype(np.float64), stations=self.poi.stations.astype(np.float64),
-                visited=visited, robot_ids=robot_ids,
-                # Pre-training: Euclidean costs and the buffer b_re; after the models came back: their costs, no b_re.
-                b_re=0.0 if self.cost_model is not None else self.cfg.allocation.b_re,
-                **({"cost": self.cost_model} if self.cost_model is not None else {}),
-            )
+            problem = self._current_problem(robot_ids, remaining)
             if self.anytime:
                 allocation = self.fast_allocator.allocate(problem, seed=self.cfg.seed)
                 learn_from = problem
@@ -698,6 +697,74 @@ class APProcess(RoleProcess):
             self.background = BackgroundTraining(self.allocator, learn_from, self.cfg.seed)
             log.info("AP %d: %s training in the background on %d victims", self.pid, self.allocator.name,
                      len(remaining))
+
+    def _current_problem(self, robot_ids: list[int], remaining: list[int]) -> AllocationProblem:
+        """The allocation problem of these robots, where they are now, and the open victims."""
+        assert self.poi is not None
+        visited = np.ones(len(self.poi.victims), dtype=bool)
+        visited[remaining] = False
+        return AllocationProblem(
+            robot_positions=np.array([[self.status[r].x, self.status[r].y] for r in robot_ids], dtype=np.float64),
+            robot_energy=np.array([self.status[r].battery for r in robot_ids], dtype=np.float64),
+            victims=self.poi.victims.astype(np.float64), stations=self.poi.stations.astype(np.float64),
+            visited=visited, robot_ids=robot_ids,
+            # Pre-training: Euclidean costs and the buffer b_re; after the models came back: their costs, no b_re.
+            b_re=0.0 if self.cost_model is not None else self.cfg.allocation.b_re,
+            **({"cost": self.cost_model} if self.cost_model is not None else {}),
+        )
+
+    def _fold_in_joiners(self, now: float) -> None:
+        """Robots that reported after every plan so far was made get work: once they have settled, one re-plan of
+        the open victims over every robot (`_rebalance`)."""
+        joiners = [r for r in self._planning_robots() if r not in self.planned_for]
+        if not joiners:
+            return
+        heard = [self.heard_at.get(r, now) for r in joiners]
+        if now - max(heard) < JOINER_SETTLE_S and now - min(heard) < JOINER_MAX_WAIT_S:
+            return
+        self._rebalance(joiners)
+
+    def _rebalance(self, joiners: list[int]) -> None:
+        """The fast allocator's plan of the open victims over every robot able now, each robot's leg in progress
+        kept; taken when it ends the mission sooner (estimated makespan) without leaving more victims unplaced."""
+        assert self.plan is not None and self.poi is not None
+        robot_ids = self._planning_robots()
+        self.planned_for.update(robot_ids)
+        remaining = self.state.remaining()
+        if not remaining:
+            return
+        t0 = time.monotonic()
+        committed = {r: order[0] for r, order in self._remaining_orders(robot_ids).items() if order}
+        problem = commit_problem(self._current_problem(robot_ids, remaining),
+                                 {r: (self.status[r].x, self.status[r].y) for r in robot_ids},
+                                 {r: float(self.status[r].battery) for r in robot_ids}, remaining, committed)
+        allocation = self.fast_allocator.allocate(problem, seed=self.cfg.seed)
+        # The robots walked on while it planned: take in what they reported meanwhile, then weigh both plans from
+        # where they are now (victims rescued meanwhile dropped, each leg in progress first).
+        self._drain(0.0)
+        robot_ids = [r for r in self._planning_robots() if r in robot_ids]
+        remaining = self.state.remaining()
+        if not remaining:
+            return
+        in_force = self._remaining_orders(robot_ids)
+        committed = {r: order[0] for r, order in in_force.items() if order}
+        orders = learned_orders(allocation, [r for r in problem.robot_ids or []], len(self.poi.victims),
+                                set(remaining), committed)
+        orders = {r: orders.get(r, [committed[r]] if r in committed else []) for r in robot_ids}
+        route = self._route_planner(robot_ids)
+
+        def fleet_of(plan_orders: dict[int, list[int]]) -> FleetPlan:
+            placed = {v for order in plan_orders.values() for v in order}
+            return route(plan_orders, [v for v in remaining if v not in placed])
+
+        current, candidate = fleet_of(in_force), fleet_of(orders)
+        take, why = switch_decision(current.makespan, len(current.unplaced), candidate.makespan,
+                                    len(candidate.unplaced), self.cfg.allocation.switch_margin)
+        log.info("AP %d: robots %s joined after v%d; a re-plan over %d robots %s: makespan %s", self.pid, joiners,
+                 self.plan.allocation_version, len(robot_ids), "taken" if take else "not taken", why)
+        if take:
+            self._publish_plan(candidate, allocation.algorithm, f"robots {joiners} joined: makespan {why}"[:200],
+                               robot_ids, allocation, time.monotonic() - t0, len(remaining))
 
     def _route_planner(self, robot_ids: list[int]) -> Callable[[dict[int, list[int]], list[int]], FleetPlan]:
         """`plan_routes` from these robots' current states on the knowledge map (distances computed once), as a
@@ -770,6 +837,7 @@ class APProcess(RoleProcess):
             log.error("AP %d: allocation versions exhausted: no new plan", self.pid)
             return
         group_of = {r: ap_ids[g] for r, g in zip(robot_ids, groups, strict=True)}
+        self.planned_for.update(robot_ids)
         plan = self._plan_message(version, algorithm, fleet.sequences, group_of)
         record: dict[str, Any] = {
             "version": version, "algorithm": algorithm, "reason": reason,
@@ -777,7 +845,7 @@ class APProcess(RoleProcess):
             # The estimate of what the robots will walk: every leg on the AP's knowledge map, charging stops included.
             "total_travel": round(fleet.total_travel, 3), "charges_planned": fleet.charges,
             # The longest route from here: when the last of this plan's victims is reached (cells of travel).
-            "makespan": round(max(fleet.travel.values(), default=0.0), 3),
+            "makespan": round(fleet.makespan, 3),
             "robots": robot_ids, "tasks_per_robot": [fleet.tasks_per_robot(n_v).get(r, 0) for r in robot_ids],
             "sequences": {str(r): fleet.sequences.get(r, []) for r in robot_ids},
             "victims": n_remaining, "unplaced": sorted(fleet.unplaced), "given_up": sorted(fleet.beyond_reach),
@@ -886,6 +954,7 @@ class APProcess(RoleProcess):
     def _adopt_plan(self, plan: wire.PlanMessage) -> None:
         self.plan = plan
         self.sent = {}
+        self.planned_for.update(self._plan_robots(plan))
 
     @staticmethod
     def _plan_robots(plan: wire.PlanMessage) -> list[int]:

@@ -48,6 +48,11 @@ class FleetPlan:
     def total_travel(self) -> float:
         return float(sum(self.travel.values()))
 
+    @property
+    def makespan(self) -> float:
+        """The longest route: when the last of the plan's victims is reached (cells of travel)."""
+        return float(max(self.travel.values(), default=0.0))
+
     def tasks_per_robot(self, n_victims: int) -> dict[int, int]:
         return {r: sum(1 for t in s if t < n_victims) for r, s in self.sequences.items()}
 

@@ -8,11 +8,12 @@ import time
 import numpy as np
 import pytest
 
+import edge.ap as ap_mod
 from common import wire
 from common.config import load_config
 from edge.allocation import Allocation, AllocationProblem, NN2OptAllocator
 from edge.anytime import BackgroundTraining, commit_problem, learned_orders, switch_decision
-from edge.testing import lead_on_fake_bus
+from edge.testing import lead_on_fake_bus, robot_reports
 
 
 def _problem() -> AllocationProblem:
@@ -110,6 +111,56 @@ def test_anytime_takes_a_learned_plan_that_beats_the_one_in_force() -> None:
     assert [t for t in seqs["1"] if t < n_v][0] == before[1][0]
     placed = sorted(t for s in seqs.values() for t in s if t < n_v)
     assert placed == sorted(set(placed)) == sorted(ap.state.remaining())
+
+
+def _joiners_cfg():  # noqa: ANN202
+    return load_config(overrides=["robots=4", "aps=1", "victims=12", "world.size=16", "seed=4", "mission=t2",
+                                  'robot.pathfinder="astar-replan"', "model.upload=false",
+                                  "allocation.further_training=false", "allocation.algorithm=greedy",
+                                  "join_timeout_s=0.05"])
+
+
+def test_robots_that_report_after_the_first_plan_are_folded_in(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A fleet still starting: the first plan goes to the two robots heard; the two that report later get work
+    from one re-plan over all four, each leg in progress kept, every open victim in exactly one route."""
+    monkeypatch.setattr(ap_mod, "JOINER_SETTLE_S", 0.0)
+    ap, bus = lead_on_fake_bus(_joiners_cfg(), reporting=[0, 1])
+    time.sleep(0.1)  # the join timeout passes with robots 2 and 3 alive but silent
+    ap.tick()
+    assert len(ap.plans) == 1 and ap.plans[0]["robots"] == [0, 1]
+    before = ap._remaining_orders([0, 1])
+    robot_reports(bus, 2)
+    robot_reports(bus, 3)
+    ap._drain(0.0)
+    ap.tick()
+    assert len(ap.plans) == 2, ap.plans
+    new = ap.plans[1]
+    assert new["robots"] == [0, 1, 2, 3] and "robots [2, 3] joined" in new["reason"]
+    assert new["makespan"] < ap.plans[0]["makespan"]
+    n_v = len(ap.poi.victims)
+    seqs = {int(r): [t for t in seq if t < n_v] for r, seq in new["sequences"].items()}
+    assert seqs[2] or seqs[3], "a joiner got no victim"
+    for r in (0, 1):
+        assert seqs[r][:1] == before[r][:1], "a leg in progress was taken away"
+    placed = sorted(t for seq in seqs.values() for t in seq)
+    assert placed == sorted(set(placed)) == sorted(ap.state.remaining())
+    # Weighed once: the same joiners do not re-plan again and again.
+    ap.tick()
+    assert len(ap.plans) == 2
+
+
+def test_a_joiner_that_cannot_shorten_the_mission_is_weighed_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(ap_mod, "JOINER_SETTLE_S", 0.0)
+    ap, bus = lead_on_fake_bus(_joiners_cfg(), reporting=[0, 1, 2])
+    time.sleep(0.1)
+    ap.tick()
+    assert len(ap.plans) == 1
+    ap.cfg.allocation.switch_margin = 0.99  # nothing can be 99 % shorter
+    robot_reports(bus, 3)
+    ap._drain(0.0)
+    ap.tick()
+    ap.tick()
+    assert len(ap.plans) == 1 and 3 in ap.planned_for
 
 
 def test_pretrain_first_is_the_papers_order() -> None:
