@@ -33,7 +33,10 @@ def test_plain_router_forgeries_are_refused_and_counted(tmp_path: Path) -> None:
     refused = phase["refused"]
     assert refused["plan"]["version jump"] >= 1 and refused["plan"]["in this AP's name, never made by it"] == 1
     assert refused["tasks"]["ap id outside the mission"] == 1
-    assert refused["status"]["rescue claim off the robot's reported path"] >= 1
+    # The forged status is robot 1's latest one step on: refused for its claims, or, when robot 1 has walked on
+    # by the time it lands, because its steps went back (which one depends on the robot's pace, not on the AP).
+    assert sum(refused["status"].get(why, 0) for why in ("rescue claim off the robot's reported path",
+                                                          "steps went back")) >= 1, refused["status"]
     assert refused["liveliness"]["id outside the mission"] >= 1
     assert phase["attacks"][0]["messages_read"] > 0  # a plain router hides nothing: the reason for --secure
 
