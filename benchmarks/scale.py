@@ -113,6 +113,9 @@ def summarize(report: dict[str, Any], host: HostWatch, topology: str) -> dict[st
         "ap_cpu_s_mean": round(statistics.mean(ap_cpu), 2) if ap_cpu else None,
         "ap_cpu_s_max": max(ap_cpu) if ap_cpu else None,
         "ap_cpu_s_per_robot": round(sum(ap_cpu) / robots, 3) if ap_cpu else None,
+        "robot_cpu_s_mean": _mean(p["cpu_s"] for p in procs if p["role"] == "robot" and p.get("cpu_s") is not None),
+        "cpu_s_total": round(sum(p.get("cpu_s") or 0.0 for p in procs), 1),
+        "robots_in_first_plan": len((report.get("allocation", {}).get("plans") or [{}])[0].get("robots", [])),
         "router_cpu_s": report.get("router_cpu_s"),
         "dispatch_to_first_move_s_median": timing.get("median_dispatch_to_first_move_s"),
         "dispatch_to_first_move_s_max": timing.get("max_dispatch_to_first_move_s"),
@@ -138,12 +141,13 @@ def summarize(report: dict[str, Any], host: HostWatch, topology: str) -> dict[st
 
 COLUMNS = (("topology", "topology"), ("spawner", "spawn"), ("robots", "robots"), ("aps", "APs"),
            ("completed", "complete"),
-           ("robots_moved", "robots that moved"),
+           ("robots_in_first_plan", "robots in 1st plan"), ("robots_moved", "robots that moved"),
            ("wall_s", "time to end s"), ("start_to_first_dispatch_s", "start to 1st dispatch s"),
            ("dispatch_to_first_move_s_median", "dispatch to 1st move s (median)"),
            ("dispatch_to_first_move_s_max", "(max)"), ("robot_sent_bytes_mean", "radio B sent / robot"),
            ("robot_received_bytes_mean", "radio B received / robot"), ("ap_cpu_s_mean", "AP CPU s (mean)"),
            ("ap_cpu_s_max", "(max)"), ("router_cpu_s", "star router CPU s"),
+           ("robot_cpu_s_mean", "robot CPU s (mean)"), ("cpu_s_total", "CPU s, all processes"),
            ("private_mb_per_robot", "private MB / robot"), ("min_mem_available_mb", "host MemAvailable min MB"),
            ("load_max", "load max"))
 
