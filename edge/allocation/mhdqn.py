@@ -93,6 +93,7 @@ class QNet(nn.Module):
             nn.Linear(hidden, hidden), nn.ReLU(),
             nn.Linear(hidden, hidden), nn.ReLU(),
         )
+        self._stack_cache: tuple[tuple[int, ...], torch.Tensor, torch.Tensor] | None = None
         if multi_head:
             self.heads = nn.ModuleList(nn.Linear(hidden, n_actions) for _ in range(n_robots))
         else:
@@ -103,9 +104,22 @@ class QNet(nn.Module):
         h = self.trunk(x)
         if not self.multi_head:
             return self.out(h).reshape(*h.shape[:-1], self.n_robots, self.n_actions)
-        w = torch.stack([hd.weight for hd in self.heads])  # (N, m, H)
-        b = torch.stack([hd.bias for hd in self.heads])  # (N, m)
+        w, b = self._stacked_heads()
         return torch.einsum("...nk,nmk->...nm", h, w) + b
+
+    def _stacked_heads(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every head's weights (N, m, H) and biases (N, m). Without gradients (acting, rollouts, the target net)
+        the stack is kept until a head changes: at 128 robots and 512 targets it copies 67 MB, 18 ms a call,
+        which made up 40 % of an allocation."""
+        if torch.is_grad_enabled():
+            return (torch.stack([hd.weight for hd in self.heads]),  # (N, m, H)
+                    torch.stack([hd.bias for hd in self.heads]))  # (N, m)
+        versions = tuple(p._version for hd in self.heads for p in (hd.weight, hd.bias))
+        if self._stack_cache is None or self._stack_cache[0] != versions:
+            with torch.inference_mode(False), torch.no_grad():  # ordinary tensors, usable in and out of inference
+                self._stack_cache = (versions, torch.stack([hd.weight for hd in self.heads]),
+                                     torch.stack([hd.bias for hd in self.heads]))
+        return self._stack_cache[1], self._stack_cache[2]
 
     def head(self, x: torch.Tensor, robot: int) -> torch.Tensor:
         """Head `robot` only (multi-head): x (..., d) → (..., m)."""
