@@ -647,7 +647,8 @@ def run_mission(cfg: MissionConfig, run_dir: Path | None = None, live: bool = Tr
 
 def run_mission_netns(cfg: MissionConfig, run_dir: Path | None = None, live: bool = False, port: int = 7447,
                       quiet: bool = False, topology: str = DEFAULT_TOPOLOGY,
-                      view_sock: socket.socket | None = None, spawner: str = DEFAULT_SPAWNER) -> dict[str, Any]:
+                      view_sock: socket.socket | None = None, spawner: str = DEFAULT_SPAWNER,
+                      drive: Callable[[Launcher], None] | None = None) -> dict[str, Any]:
     """`bjot up --netns`: one whole mission with every role (and the star's router) in its own namespace.
 
     Bandwidths of the wireless and cable profiles are enforced by tc tbf on the veths (the
@@ -656,6 +657,8 @@ def run_mission_netns(cfg: MissionConfig, run_dir: Path | None = None, live: boo
     Edge: each robot's radio veth ends in its AP's namespace, the APs and the scanner are cabled together
     (`netns.EdgeNetnsTopology`); star: every node's veth ends in the router's namespace.
     `port`: the routers' port inside their namespaces (0 = the default 7447: every namespace has its own ports).
+    `drive`: called with the launcher once every process runs (tests inject faults with it), after which the
+    mission is followed to its end as usual.
     """
     topo = check_topology(topology)
     ok, why = netns.netns_available()
@@ -678,7 +681,15 @@ def run_mission_netns(cfg: MissionConfig, run_dir: Path | None = None, live: boo
         launcher = Launcher(plan.child_config, run_dir, port=port, live=live and sys.stderr.isatty(), spawn=spawn,
                             spawner=spawner)
         with serve_live(launcher.timeline.log, view_sock):
-            report = launcher.run()  # every child has exited when this returns
+            if drive is None:
+                report = launcher.run()  # every child has exited when this returns
+            else:
+                try:
+                    launcher.open()
+                    drive(launcher)
+                    report = launcher.finish(watch=True)
+                finally:
+                    launcher.shutdown()
         counters = net.counters()
         links = {name: asdict(link) for name, link in net.links.items()}
         endpoints = {node_name(role, pid): spawn.connect(role, pid) for role, pid in mission_roles(cfg)}

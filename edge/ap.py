@@ -47,9 +47,11 @@ JOINER_MAX_WAIT_S = 15.0
 #: Anytime mode: a safety cap on the first plan's local search (about 0.6 s for 48 victims on the idle dev machine;
 #: the search ends by itself, so the plan does not depend on speed unless the cap acts).
 FAST_PLAN_SECONDS = 20.0
-#: Anytime mode: every victim is rescued and the background pre-training still runs. The lead waits for it (it
-#: stops at `allocation.pretrain_seconds`), so that joint training (Algorithm 1) follows, plus this much slack;
-#: past that the mission completes without joint training, and says so.
+#: Anytime mode: every victim is rescued and the background pre-training still runs. The lead waits for it, so
+#: that joint training (Algorithm 1) follows: its training stops at `allocation.pretrain_seconds`, and the set-up
+#: before and the learned plan's rollout after it took as long again on a loaded host (128 robots, 384 victims:
+#: 13 s idle, > 90 s beside 137 processes), so the wait is twice that cap plus this slack; past it the mission
+#: completes without joint training, and says so.
 PRETRAIN_WAIT_SLACK_S = 30.0
 #: Refusal codes that carry a proof that no robot can do the victim (the robot's known map is a lower bound).
 PROOF_CODES = ("beyond_reach",)
@@ -505,7 +507,7 @@ class APProcess(RoleProcess):
                 # Algorithm 1 trains the pre-trained allocator further once the models are back: wait for the
                 # background pre-training, but not for ever (every victim is rescued already).
                 self._all_rescued_at = self._all_rescued_at or now
-                wait = self.cfg.allocation.pretrain_seconds + PRETRAIN_WAIT_SLACK_S  # training stops at its cap
+                wait = 2.0 * self.cfg.allocation.pretrain_seconds + PRETRAIN_WAIT_SLACK_S
                 if now - self._all_rescued_at < wait:
                     return
                 self.joint = {"skipped": f"the background pre-training had not finished {wait:.0f} s after the "

@@ -263,3 +263,33 @@ def test_ccq_model_upload_through_tbf_takes_bytes_over_rate() -> None:
     assert result["weight_bytes"] == 137_224 * 4
     assert abs(result["time_ratio"] - 1) < 0.10, result
     assert 1.0 < result["wire_over_app"] < 1.12, result
+
+
+@needs_netns
+@pytest.mark.integration
+def test_edge_netns_lead_ap_killed_robots_fail_over_across_namespaces(tmp_path: Path) -> None:
+    """kill -9 of the lead AP (and the router it hosts) with every role in its own namespace: robots 0 and 2,
+    whose radio ends in AP 0's namespace, reach AP 1's router over their second endpoint (through the cable
+    namespace), AP 1 takes over, and every victim is rescued exactly once."""
+    from app.launcher import run_mission_netns
+
+    cfg = load_config(None, ["robots=3", "aps=2", "victims=12", "world.size=32", "seed=5", "timeout_s=300",
+                             "robot.step_delay_s=0.08", "allocation.algorithm=greedy",
+                             "robot.pathfinder=astar-replan", "robot_lost_s=8", "ap_lost_s=3"])
+
+    def kill_the_lead(la: Any) -> None:
+        assert la.wait_until(lambda: len(la.status) == 3 and all(s.allocation_version >= 1
+                                                                 for s in la.status.values()), 120)
+        la.kill("ap", 0)
+
+    report = run_mission_netns(cfg, tmp_path / "run", quiet=True, topology="edge", drive=kill_the_lead)
+    ms = report["mission"]
+    assert ms["completed"] and ms["robots_out_of_energy"] == 0, (ms, report.get("stop_reason"))
+    rescued = [v for r in report["robots"] for v in r["rescued"]]
+    assert sorted(rescued) == list(range(12)), "a victim was rescued twice or not at all"
+    assert any(p["algorithm"] == "regroup" for p in report["allocation"]["plans"]), "AP 1 did not take over"
+    (failover,) = report["failover"]
+    moved = {(m["role"], m["id"]): m["reconnected_s"] for m in failover["failed_over"]}
+    print(f"[netns failover] kill -9 ap 0 -> reconnected after (s): {moved}")
+    assert {("robot", 0), ("robot", 2)} <= set(moved), failover
+    assert all(0 <= t < 60 for t in moved.values()), moved
