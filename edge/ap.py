@@ -50,7 +50,8 @@ FAST_PLAN_SECONDS = 20.0
 #: Anytime mode: every victim is rescued and the background pre-training still runs. The lead waits for it, so
 #: that joint training (Algorithm 1) follows: its training stops at `allocation.pretrain_seconds`, and the set-up
 #: before and the learned plan's rollout after it took as long again on a loaded host (128 robots, 384 victims:
-#: 13 s idle, > 90 s beside 137 processes), so the wait is twice that cap plus this slack; past it the mission
+#: 13 s idle; the whole training ran past 210 s beside 137 processes), so the wait is twice that cap plus this
+#: slack; past it the mission
 #: completes without joint training, and says so.
 PRETRAIN_WAIT_SLACK_S = 30.0
 #: Refusal codes that carry a proof that no robot can do the victim (the robot's known map is a lower bound).
