@@ -179,10 +179,11 @@ ChunkValueCheck = Callable[[ModelManifest, int, bytes], bool]
 
 def _f32_finite(manifest: ModelManifest, index: int, payload: bytes) -> bool:
     # A float32 is inf or NaN only when its exponent is all ones, so its top byte (little-endian: sign and
-    # the exponent's 7 high bits) is 0x7F or 0xFF. Two memchr scans clear almost every chunk; one that has
-    # such a byte (|weight| >= 2**127, or damage) gets the exact check.
+    # the exponent's 7 high bits) is 0x7F or 0xFF. Two memchr scans clear almost every chunk (an int operand:
+    # `b"\x7f" in top` takes the substring search, 3x slower); one that has such a byte (|weight| >= 2**127,
+    # or damage) gets the exact check.
     top = payload[3::4]
-    return (b"\x7f" not in top and b"\xff" not in top) or chunk_finite(manifest, index, payload)
+    return (0x7F not in top and 0xFF not in top) or chunk_finite(manifest, index, payload)
 
 
 def _f16_finite(manifest: ModelManifest, index: int, payload: bytes) -> bool:
@@ -345,6 +346,10 @@ class ModelAssembler:
         self._max_buffered_bytes = max_buffered_bytes
         self._value_ok: ChunkValueCheck = chunk_finite  # set from the manifest
         self._indices = 0  # data and parity chunks the manifest announces
+        # From the manifest, for add_chunk's fast path: data chunks, the full chunks' length, the last one's.
+        self._n_data = 0
+        self._chunk_size = 0
+        self._last_len = 0
         if manifest is not None:
             self.add_manifest(manifest)
 
@@ -371,6 +376,8 @@ class ModelAssembler:
         self.manifest = manifest
         self._value_ok = chunk_value_check(manifest)
         self._indices = manifest.chunk_count + manifest.parity_count
+        self._n_data, self._chunk_size = manifest.chunk_count, manifest.chunk_size
+        self._last_len = chunk_byte_length(manifest, manifest.chunk_count - 1)
         self.counts["manifest"] += 1
         buffered, self._buffer, self._buffered_bytes = self._buffer, {}, 0
         for chunk in buffered.values():
@@ -379,6 +386,19 @@ class ModelAssembler:
 
     def add_chunk(self, chunk: ModelChunk) -> ChunkOutcome:
         """Check one (CRC-valid, decoded) chunk against the manifest and keep it; returns what happened."""
+        # The usual case first, in one test: a new data chunk of this model, of its right length, whose weights
+        # are finite. Anything else takes the checks below, which count what went wrong.
+        index, payload = chunk.chunk_index, chunk.payload
+        if (index < self._n_data and chunk.robot_id == self.robot_id and chunk.model_version == self.model_version
+                and not chunk.is_parity and index not in self.data
+                and len(payload) == (self._chunk_size if index != self._n_data - 1 else self._last_len)
+                and self._value_ok(self.manifest, index, payload)):  # type: ignore[arg-type]  # _n_data > 0: it is set
+            self.data[index] = payload
+            self.counts["accepted"] += 1
+            return ChunkOutcome.accepted
+        return self._add_chunk_checked(chunk)
+
+    def _add_chunk_checked(self, chunk: ModelChunk) -> ChunkOutcome:
         wrong = self._identity(chunk.robot_id, chunk.model_version)
         if wrong is not None:
             return self._count(wrong)

@@ -46,8 +46,12 @@ class ByteMeter:
         self._lock = threading.Lock()
         # link -> type -> counter -> [messages, bytes]; dropped/recovered carry a reason/method level.
         self._send: dict[str, dict[str, dict[str, Any]]] = {}
-        # link (or UNKNOWN_LINK) -> type -> counter -> [messages, bytes]
+        # link (or UNKNOWN_LINK) -> type -> counter -> [messages, bytes]; "received" is kept in _cells instead
         self._recv: dict[str, dict[str, dict[str, list[int]]]] = {}
+        # count_received's cells: (link, type, [messages, bytes]), each written by one thread only (its own, in
+        # _local), summed by snapshot(): received messages are counted without a lock.
+        self._cells: list[tuple[str, str, list[int]]] = []
+        self._local = threading.local()
 
     # ------------------------------------------------------------------ sending side
 
@@ -116,11 +120,24 @@ class ByteMeter:
         return entry
 
     def count_received(self, msg_type: str, nbytes: int, link: str | None = None) -> None:
-        """A message arrived and decoded."""
+        """A message arrived and decoded. Counted once per message on Zenoh's callback threads, so without a
+        lock: into a cell of the calling thread's own (GIL: a thread's `+=` on its own list cannot race)."""
+        try:
+            cell = self._local.cells[link, msg_type]
+        except (AttributeError, KeyError):
+            cell = self._new_cell(link, msg_type)
+        cell[0] += 1
+        cell[1] += nbytes
+
+    def _new_cell(self, link: str | None, msg_type: str) -> list[int]:
+        cells = getattr(self._local, "cells", None)
+        if cells is None:
+            cells = self._local.cells = {}
+        cell = cells[link, msg_type] = [0, 0]
         with self._lock:
-            pair = self._recv_entry(link, msg_type)["received"]  # per model chunk: no helper calls
-            pair[0] += 1
-            pair[1] += nbytes
+            self._recv_entry(link, msg_type)  # the type shows in snapshots from now on
+            self._cells.append((link or UNKNOWN_LINK, msg_type, cell))
+        return cell
 
     def count_malformed(self, msg_type: str, nbytes: int, link: str | None = None) -> None:
         """A message arrived and was dropped because it did not decode (`msg_type` may be 'unknown')."""
@@ -136,8 +153,14 @@ class ByteMeter:
                 link: {t: _export_send(e) for t, e in sorted(by_type.items())}
                 for link, by_type in sorted(self._send.items())
             }
+            received: dict[tuple[str, str], list[int]] = {}
+            for link, t, cell in self._cells:  # a cell read while its thread counts is at most a message behind
+                pair = received.setdefault((link, t), [0, 0])
+                pair[0] += cell[0]
+                pair[1] += cell[1]
             recv = {
-                link: {t: {k: _export(v) for k, v in e.items()} for t, e in sorted(by_type.items())}
+                link: {t: {k: _export(received.get((link, t), v) if k == "received" else v) for k, v in e.items()}
+                       for t, e in sorted(by_type.items())}
                 for link, by_type in sorted(self._recv.items())
             }
         return {"format": SNAPSHOT_FORMAT, "process": self.process, "send": send, "recv": recv}

@@ -638,19 +638,18 @@ class LinkEmulator:
         if self._model is not None:
             return [self.submit(p, partial(deliver, i), msg_type, retransmit=retransmit)
                     for i, p in enumerate(payloads)]
-        sent = nbytes = 0
+        sent = 0  # payloads delivered; their bytes are summed once at the end
         try:
-            for i, payload in enumerate(payloads):
+            for payload in payloads:
                 if self._closing:  # read without the lock, as in _pass
                     break
-                deliver(i, payload)
+                deliver(sent, payload)
                 sent += 1
-                nbytes += len(payload)
         except Exception:
-            self._count_passed(msg_type, sent, nbytes, retransmit)
+            self._count_passed(msg_type, sent, sum(map(len, payloads[:sent])), retransmit)
             self._count_error(msg_type, len(payloads[sent]), retransmit)
             raise
-        self._count_passed(msg_type, sent, nbytes, retransmit)
+        self._count_passed(msg_type, sent, sum(map(len, payloads[:sent])), retransmit)
         for payload in payloads[sent:]:
             self._count_closed(msg_type, len(payload), retransmit)
         return [Verdict.ACCEPTED] * sent + [Verdict.CLOSED] * (len(payloads) - sent)

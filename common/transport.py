@@ -14,7 +14,6 @@ import time
 import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
-from functools import partial
 from typing import Any, Protocol
 
 import zenoh
@@ -76,7 +75,7 @@ class Bus(Protocol):
 
     def publish_direct(self, key: str, message: Any) -> None: ...
 
-    def subscribe(self, key_expr: str, handler: Callable[[Inbound], None] | None = None) -> None: ...
+    def subscribe(self, key_expr: str, handler: Callable[[str, Any], None] | None = None) -> None: ...
 
     def serve(self, key_expr: str, handler: Callable[[str, bytes | None], list[tuple[str, Any]]],
               receiver: str = "ap", retransmit_replies: bool = False) -> None: ...
@@ -175,28 +174,36 @@ class ZenohBus:
 
     # ----------------------------------------------------------------- receiving
 
-    def _on_sample(self, sample: zenoh.Sample, handler: Callable[[Inbound], None] | None = None) -> None:
-        key = str(sample.key_expr)
-        data = sample.payload.to_bytes()
-        try:
-            message: Any = wire.decode(data)
-        except wire.ChunkCrcError as e:
-            # a chunk damaged in transit: counted malformed, yet queued, since it says which chunk to ask again
-            self.meter.count_malformed(_type_from_key(key), len(data))
-            message = e
-        except wire.WireError as e:
-            self.meter.count_malformed(_type_from_key(key), len(data))
-            self._warn_malformed(f"dropped malformed message on {key} ({len(data)} bytes): {e}")
-            return
-        else:
-            self.meter.count_received(wire.message_type_name(message), len(data))
-        if handler is None:
-            self._enqueue(Inbound(key, message))
-            return
-        try:
-            handler(Inbound(key, message))
-        except Exception:  # a bug in a handler must not kill Zenoh's callback thread: logged, the message lost
-            log.exception("handler of %s failed on a %s", key, type(message).__name__)
+    def _to_inbox(self, key: str, message: Any) -> None:
+        self._enqueue(Inbound(key, message))
+
+    def _callback(self, handler: Callable[[str, Any], None]) -> Callable[[zenoh.Sample], None]:
+        """A subscription's callback: decode each sample, count it (received, or malformed: a chunk damaged in
+        transit is handed on as its `ChunkCrcError`, since it says which chunk to ask again; anything else
+        malformed is dropped and logged), and hand it to `handler(key, message)`. Written out, no helper calls:
+        it runs per model chunk, where each call counts."""
+        decode, meter, chunk_crc_error, wire_error = wire.decode, self.meter, wire.ChunkCrcError, wire.WireError
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            data = sample.payload.to_bytes()
+            try:
+                message: Any = decode(data)
+            except chunk_crc_error as e:
+                meter.count_malformed(_type_from_key(key), len(data))
+                message = e
+            except wire_error as e:
+                meter.count_malformed(_type_from_key(key), len(data))
+                self._warn_malformed(f"dropped malformed message on {key} ({len(data)} bytes): {e}")
+                return
+            else:
+                meter.count_received(message.TYPE_NAME, len(data))
+            try:
+                handler(key, message)
+            except Exception:  # a bug in a handler must not kill Zenoh's callback thread: logged, the message lost
+                log.exception("handler of %s failed on a %s", key, type(message).__name__)
+
+        return on_sample
 
     def _warn_malformed(self, text: str) -> None:
         """Log malformed input at most once a second (a flood must not flood the log); all are counted."""
@@ -214,12 +221,13 @@ class ZenohBus:
         except queue.Full:
             self.meter.count_malformed("inbox_overflow", 0)
 
-    def subscribe(self, key_expr: str, handler: Callable[[Inbound], None] | None = None) -> None:
-        """Decoded messages on `key_expr` go to the inbox, or with `handler`, to `handler(inbound)` on Zenoh's
-        callback thread (one thread per subscription). A handler must be quick and thread-safe: it is for
-        traffic where the hand-off to the role's thread costs more than the work itself (model chunks: a
-        queue hand-off per chunk doubled the AP's CPU time per chunk)."""
-        callback = self._on_sample if handler is None else partial(self._on_sample, handler=handler)
+    def subscribe(self, key_expr: str, handler: Callable[[str, Any], None] | None = None) -> None:
+        """Decoded messages on `key_expr` go to the inbox, or with `handler`, to `handler(key, message)` on
+        Zenoh's callback threads (a chunk that failed its CRC as its `ChunkCrcError`). A handler must be quick
+        and thread-safe (Zenoh may call it from more than one thread): it is for traffic
+        where the hand-off to the role's thread costs more than the work itself (model chunks: a queue hand-off
+        per chunk doubled the AP's CPU time per chunk)."""
+        callback = self._callback(self._to_inbox if handler is None else handler)
         self._handles.append(self.session.declare_subscriber(key_expr, callback))
 
     def serve(self, key_expr: str, handler: Callable[[str, bytes | None], list[tuple[str, Any]]],

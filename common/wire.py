@@ -923,6 +923,10 @@ _BY_CODE = {cls.TYPE_CODE: cls for cls in MESSAGE_TYPES}
 
 def encode(msg: Message) -> bytes:
     """The wire bytes of a message."""
+    if type(msg) is ModelChunk:  # fixed widths (docs/wire.md §2.8), so that a receiver reads them in one unpack
+        head = _CHUNK_HEAD.pack(*_CHUNK_START, msg.robot_id, 0xCE, msg.model_version, 0xCD, msg.chunk_index,
+                                _TRUE if msg.is_parity else _FALSE, 0xCE, msg.crc32, 0xC5, len(msg.payload))
+        return head + msg.payload
     if not isinstance(msg, Message) or type(msg) not in _BY_CODE.values():
         raise TypeError(f"not a bjot wire message: {type(msg).__name__}")
     n = 2 + len(msg._KINDS)
@@ -942,22 +946,28 @@ def decode(data: bytes | bytearray | memoryview, expected: type[M]) -> M: ...
 
 def decode(data: bytes | bytearray | memoryview, expected: type[Message] | None = None) -> Message:
     """Turn bytes from the network into a validated message, or raise WireError (and nothing else)."""
-    if not isinstance(data, bytes | bytearray | memoryview):
+    if type(data) is not bytes and not isinstance(data, bytes | bytearray | memoryview):
         raise WireError(f"expected bytes, got {type(data).__name__}")
     if len(data) > MAX_MESSAGE_BYTES:
         raise WireError(f"message of {len(data)} bytes exceeds {MAX_MESSAGE_BYTES}")
+    if type(data) is bytes and data[:4] == _CHUNK_START and (expected is None or expected is ModelChunk):
+        chunk = _decode_chunk_fixed(data)  # a chunk as bjot writes it: every field at its fixed offset
+        if chunk is not None:
+            return chunk
+    if len(data) <= _CHUNK_MAX_BYTES and data[:3] == _CHUNK_PREFIX and (expected is None or expected is ModelChunk):
+        # Looks like a model chunk (an array of 8 starting version 1, type 8): unpacked without the limits, which
+        # cost a third of the unpacking and bound nothing more in so few bytes; a chunk of any other shape is
+        # unpacked again below, with them, and its error is the generic path's.
+        try:
+            chunk = _decode_chunk_fast(_unpackb(data))
+        except ChunkCrcError:
+            raise
+        except Exception:  # not a well-formed chunk after all: the generic path says what is wrong
+            chunk = None
+        if chunk is not None:
+            return chunk
     try:
-        obj = msgpack.unpackb(
-            data,
-            raw=False,
-            strict_map_key=True,
-            use_list=True,
-            max_bin_len=MAX_BIN_BYTES,
-            max_str_len=MAX_STR_CHARS * 4,
-            max_array_len=MAX_ARRAY_LEN,
-            max_map_len=MAX_MAP_LEN,
-            max_ext_len=0,
-        )
+        obj = _unpackb(data, **_UNPACK_LIMITS)
     except Exception as exc:  # msgpack raises ValueError, FormatError, StackError, ExtraData, TypeError, ...
         raise WireError(f"not a valid msgpack message: {type(exc).__name__}: {exc}") from None
     try:
@@ -966,6 +976,13 @@ def decode(data: bytes | bytearray | memoryview, expected: type[Message] | None 
         raise
     except Exception as exc:  # a validation gap must still surface as WireError, never crash the receiver
         raise WireError(f"malformed message: {type(exc).__name__}: {exc}") from None
+
+
+_unpackb = msgpack.unpackb
+_UNPACK_LIMITS: dict[str, Any] = {
+    "raw": False, "strict_map_key": True, "use_list": True, "max_bin_len": MAX_BIN_BYTES,
+    "max_str_len": MAX_STR_CHARS * 4, "max_array_len": MAX_ARRAY_LEN, "max_map_len": MAX_MAP_LEN, "max_ext_len": 0,
+}
 
 
 def _decode_fields(obj: Any, expected: type[Message] | None) -> Message:
@@ -982,10 +999,6 @@ def _decode_fields(obj: Any, expected: type[Message] | None) -> Message:
     raw = obj[2:]
     if len(raw) != len(cls._KINDS):
         raise WireError(f"{cls.TYPE_NAME}: {len(raw)} fields, expected {len(cls._KINDS)}")
-    if cls is ModelChunk:
-        chunk = _decode_chunk_fast(raw)
-        if chunk is not None:
-            return chunk
     prior: dict[str, Any] = {}
     for (fname, kind, label), value in zip(_decode_plan(cls), raw, strict=True):
         prior[fname] = kind.wire(value, label, prior)
@@ -998,23 +1011,68 @@ def _decode_fields(obj: Any, expected: type[Message] | None) -> Message:
     return msg
 
 
+_CHUNK_ITEMS = 2 + len(ModelChunk._KINDS)
+#: How every model chunk starts: a fixarray of 8, format version 1 and type 8 (positive fixints).
+_CHUNK_PREFIX = bytes([0x90 | _CHUNK_ITEMS, FORMAT_VERSION, ModelChunk.TYPE_CODE])
+#: A chunk's largest encoding: the prefix, 4 uint fields (at most 5 bytes each), a bool, a bin32 header, payload.
+_CHUNK_MAX_BYTES = 3 + 4 * 5 + 1 + 5 + MAX_CHUNK_PAYLOAD
 _RID, _VER, _INDEX, _, _CRC, _PAYLOAD = ModelChunk._KINDS
+# The limits of ModelChunk's kinds, as plain ints (the fast path reads them per chunk).
+_RID_HI, _VER_HI, _INDEX_HI, _CRC_HI, _PAYLOAD_MIN, _PAYLOAD_MAX = (_RID.hi, _VER.hi, _INDEX.hi, _CRC.hi,
+                                                                    _PAYLOAD.min_len, _PAYLOAD.max_len)
+assert _RID.lo == _VER.lo == _INDEX.lo == _CRC.lo == 0  # the fast path tests `0 <= v` for each
+_crc_header = _CHUNK_CRC_HEADER.pack
+_new = object.__new__
+
+#: A model chunk as `encode` writes it: every integer in its full width (msgpack allows any width; decoders need
+#: no change), so its 23-byte head has one layout: fixarray 8, version 1 and type 8 (fixints), then uint16 robot_id
+#: (0xcd), uint32 model_version (0xce), uint16 chunk_index (0xcd), bool is_parity (0xc2 / 0xc3), uint32 crc32
+#: (0xce), bin16 payload (0xc5, its length), the payload.
+_CHUNK_HEAD = struct.Struct(">BBBBHBIBHBBIBH")
+_CHUNK_HEAD_SIZE = _CHUNK_HEAD.size
+_CHUNK_START = bytes([0x90 | 8, FORMAT_VERSION, ModelChunk.TYPE_CODE, 0xCD])  # then robot_id
+_FALSE, _TRUE = 0xC2, 0xC3
+_chunk_head = _CHUNK_HEAD.unpack_from
 
 
-def _decode_chunk_fast(raw: list[Any]) -> ModelChunk | None:
-    """A model chunk whose fields are all of the ordinary shape, checked in one expression against the limits of
-    ModelChunk's own kinds (the same tests their wire() make), or None: the generic per-field checks then run
-    and raise the precise WireError. The chunk is the message decoded thousands of times per model; this
-    halves its decoding time. The CRC check (`_check`) runs either way."""
-    rid, ver, index, parity, crc, payload = raw
-    if (type(rid) is int and _RID.lo <= rid <= _RID.hi and type(ver) is int and _VER.lo <= ver <= _VER.hi
-            and type(index) is int and _INDEX.lo <= index <= _INDEX.hi and type(parity) is bool
-            and type(crc) is int and _CRC.lo <= crc <= _CRC.hi
-            and type(payload) is bytes and _PAYLOAD.min_len <= len(payload) <= _PAYLOAD.max_len):
-        msg = object.__new__(ModelChunk)
+def _decode_chunk_fixed(data: bytes) -> ModelChunk | None:
+    """A chunk in encode's fixed layout (its first four bytes already checked), or None for anything else (then
+    the msgpack paths decide). Bytes that match the layout are exactly the msgpack array it describes, and each
+    width is its field's range (uint16 ids and index, uint32 version and CRC): what is left to check is the
+    markers, the bool, the payload's length (the rest of the message) and the CRC."""
+    if len(data) <= _CHUNK_HEAD_SIZE:
+        return None
+    _, _, _, _, rid, m_ver, ver, m_index, index, parity, m_crc, crc, m_bin, n = _chunk_head(data)
+    if (m_ver == 0xCE and m_index == 0xCD and m_crc == 0xCE and m_bin == 0xC5 and (parity == _FALSE or parity == _TRUE)
+            and len(data) - _CHUNK_HEAD_SIZE == n and _PAYLOAD_MIN <= n <= _PAYLOAD_MAX):
+        payload = data[_CHUNK_HEAD_SIZE:]
+        is_parity = parity == _TRUE
+        if crc32(payload, crc32(_crc_header(rid, ver, index, is_parity))) != crc:
+            raise ChunkCrcError(rid, ver, index, is_parity)
+        msg = _new(ModelChunk)
+        msg.__dict__.update(robot_id=rid, model_version=ver, chunk_index=index, is_parity=is_parity, crc32=crc,
+                            payload=payload)
+        return msg
+    return None
+
+
+def _decode_chunk_fast(obj: Any) -> ModelChunk | None:
+    """A model chunk in another encoding than encode's fixed layout (msgpack's smallest widths: another writer),
+    `obj` being what msgpack made of bytes that start as a chunk does, whose fields are all of the ordinary shape,
+    checked in one expression against the limits of ModelChunk's own kinds (the same tests their wire() make),
+    its CRC checked inline; or None: the generic per-field checks then run and raise the precise WireError."""
+    if type(obj) is not list or len(obj) != _CHUNK_ITEMS:
+        return None
+    _, _, rid, ver, index, parity, crc, payload = obj  # the prefix said: version 1, type 8
+    if (type(rid) is int and 0 <= rid <= _RID_HI and type(ver) is int and 0 <= ver <= _VER_HI
+            and type(index) is int and 0 <= index <= _INDEX_HI and type(parity) is bool
+            and type(crc) is int and 0 <= crc <= _CRC_HI
+            and type(payload) is bytes and _PAYLOAD_MIN <= len(payload) <= _PAYLOAD_MAX):
+        if crc32(payload, crc32(_crc_header(rid, ver, index, parity))) != crc:
+            raise ChunkCrcError(rid, ver, index, parity)
+        msg = _new(ModelChunk)
         msg.__dict__.update(robot_id=rid, model_version=ver, chunk_index=index, is_parity=parity, crc32=crc,
                             payload=payload)
-        msg._check()
         return msg
     return None
 

@@ -99,6 +99,7 @@ class _Slot:
     last_at: float | None = None
     superseded: bool = False
     announced: bool = False  # ModelReady was sent
+    key_tail: str = ""  # "/robot/<rid>/model/<ver>/": a chunk's key ends with it, then its index
 
 
 @dataclass
@@ -192,20 +193,19 @@ class ModelReceiver:
         (nothing to do: the caller polls); False for anything else."""
         if isinstance(item, ModelReady):
             return True
-        msg = item.message if isinstance(item, Inbound) else item
+        key, msg = (item.key, item.message) if isinstance(item, Inbound) else (None, item)
         if not isinstance(msg, _MODEL_MESSAGES):
             return False
         with self._lock:
-            self._take(item, msg, now)
+            self._take(key, msg, now)
         return True
 
-    def _file(self, item: Inbound) -> None:
+    def _file(self, key: str, msg: Any) -> None:
         """The subscription's handler, on Zenoh's callback thread: file the message; announce a complete model."""
-        msg = item.message
-        if not isinstance(msg, _MODEL_MESSAGES):
+        if type(msg) is not wire.ModelChunk and not isinstance(msg, _MODEL_MESSAGES):
             return
         with self._lock:
-            slot = self._take(item, msg, None)
+            slot = self._take(key, msg, None)
             ready = slot is not None and not slot.announced and slot.assembler.complete
             if ready:
                 slot.announced = True
@@ -215,20 +215,30 @@ class ModelReceiver:
             except queue.Full:  # the role loop is behind anyway: its next poll finds the model complete
                 pass
 
-    def _take(self, item: Any, msg: wire.ModelManifest | wire.ModelChunk | wire.ChunkCrcError,
+    def _take(self, key: str | None, msg: wire.ModelManifest | wire.ModelChunk | wire.ChunkCrcError,
               now: float | None) -> _Slot | None:
-        # The lock is held. Returns the open model the message was filed in, if any. Runs per chunk: type()
-        # tests, the open model looked up before the general _slot_for.
+        # The lock is held. Returns the open model the message was filed in, if any. `key`: the key it came on
+        # (None for a bare message, which has none to check).
         if type(msg) is wire.ChunkCrcError:
             self._on_crc(msg)
             return None
         now = self.clock() if now is None else now
-        if type(item) is Inbound and not _key_matches(item.key, msg):
+        rid, ver = msg.robot_id, msg.model_version
+        slot = self._slots.get((rid, ver))
+        if slot is not None and type(msg) is wire.ModelChunk and key is not None:
+            # Per chunk, the usual case: its model is open and its key is spelt as ours are (the check of
+            # _key_matches without building a string); anything else takes the general path below.
+            index = str(msg.chunk_index)
+            if key.endswith(index) and key.endswith(slot.key_tail, 0, len(key) - len(index)) and rid in self.robots:
+                slot.assembler.add_chunk(msg)
+                if slot.first_at is None:
+                    slot.first_at = now
+                slot.last_at = now
+                return slot
+        if key is not None and not _key_matches(key, msg):
             self.counts["key_mismatch"] += 1  # fields and key disagree: trust neither
             return None
-        rid, ver = msg.robot_id, msg.model_version
-        slot = self._slots.get((rid, ver)) if rid in self.robots else None
-        if slot is None:
+        if slot is None or rid not in self.robots:
             slot = self._slot_for(rid, ver, now)
             if slot is None:
                 return None
@@ -270,7 +280,7 @@ class ModelReceiver:
             if r == rid:
                 other.superseded = True  # finish it at the next poll: the robot moved on
         self._newest[rid] = ver
-        slot = _Slot(ModelAssembler(rid, ver), opened_at=now, last_at=now)
+        slot = _Slot(ModelAssembler(rid, ver), opened_at=now, last_at=now, key_tail=f"/robot/{rid}/model/{ver}/")
         self._slots[(rid, ver)] = slot
         return slot
 

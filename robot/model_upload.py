@@ -87,6 +87,7 @@ class _Upload:
     manifest_bytes: bytes
     chunks: list[wire.ModelChunk]
     encoded: list[bytes]
+    keys: list[str]  # each chunk's key
 
 
 class ModelUploader:
@@ -147,7 +148,9 @@ class ModelUploader:
         t0, cpu0 = time.monotonic(), time.thread_time()
         manifest, chunks = encode_model(tensors, self.cfg.codec, self.cfg.chunk_bytes, self.robot_id, version,
                                         self.cfg.fec_k, self.cfg.fec_m)
-        entry = _Upload(manifest, wire.encode(manifest), chunks, [wire.encode(c) for c in chunks])
+        chunk_key = self.keys.model_chunk
+        entry = _Upload(manifest, wire.encode(manifest), chunks, [wire.encode(c) for c in chunks],
+                        [chunk_key(self.robot_id, version, c.chunk_index) for c in chunks])
         t_send, cpu_send = time.monotonic(), time.thread_time()
         with self._lock:
             # Stored before the first send: a repair query may come while the rest is still going out.
@@ -159,14 +162,14 @@ class ModelUploader:
                                  "model_manifest") is Verdict.ACCEPTED
         # One burst: on a pass-through link the chunks are counted once, not one by one (the emulator's timing,
         # where it has any, still applies per chunk).
-        put = self.bus.session.put
-        keys = [self.keys.model_chunk(self.robot_id, version, c.chunk_index) for c in chunks]
+        put, keys = self.bus.session.put, entry.keys
 
         def deliver(i: int, data: bytes) -> None:
             put(keys[i], data, congestion_control=_BLOCK)
 
         verdicts = self.bus.emulator(self.link).submit_all(entry.encoded, deliver, "model_chunk")
-        dropped = [c.chunk_index for c, v in zip(chunks, verdicts, strict=True) if v is not Verdict.ACCEPTED]
+        dropped = [] if verdicts.count(Verdict.ACCEPTED) == len(verdicts) else [
+            c.chunk_index for c, v in zip(chunks, verdicts, strict=True) if v is not Verdict.ACCEPTED]
         drained = self.wait_drained(timeout) if wait else None
         summary: dict[str, Any] = {
             "robot": self.robot_id,
@@ -228,8 +231,7 @@ class ModelUploader:
                 self.counters["repair_queries"] += 1
                 wanted = [int(i) for i in req.missing if int(i) < len(entry.chunks)]
                 self.counters["repair_chunks"] += len(wanted)
-            ver = req.model_version
-            return [(self.keys.model_chunk(self.robot_id, ver, i), entry.encoded[i], "model_chunk") for i in wanted]
+            return [(entry.keys[i], entry.encoded[i], "model_chunk") for i in wanted]
         parts = key.split("/")
         if len(parts) < 2 or parts[-1] != "manifest":
             return []

@@ -423,7 +423,7 @@ def test_unflatten_and_rmse_helpers() -> None:
 
 
 @pytest.mark.parametrize(("codec", "chunks_expected", "max_wire_bytes"),
-                         [("fp32", 537, 560_000), ("fp16", 269, 280_000), ("int8", 135, 150_000)])
+                         [("fp32", 537, 565_000), ("fp16", 269, 285_000), ("int8", 135, 150_000)])
 def test_ccq_mlp_sizes(codec: str, chunks_expected: int, max_wire_bytes: int) -> None:
     t = model(0, MLP_SHAPES, scale=0.05)
     manifest, chunks = encode_model(t, codec, 1024, 1, 1)

@@ -157,3 +157,34 @@ def test_any_split_into_processes_merges_to_the_same_report(events: list, cut: i
     assert parts["by_link"] == whole["by_link"] and parts["by_type"] == whole["by_type"]
     assert check_balance(whole) == []
     assert sum(c["bytes"] for c in whole["by_type"].values()) == sum(c["offered"] for c in whole["by_link"].values())
+
+
+def test_received_counts_from_many_threads_add_up_exactly() -> None:
+    """count_received takes no lock (each thread counts into cells of its own): eight threads counting at once,
+    with snapshots taken meanwhile, end with every message and byte counted once, per link and type."""
+    meter = ByteMeter()
+    start = threading.Barrier(9)
+    per_thread = 5_000
+
+    def count(i: int) -> None:
+        start.wait()
+        for n in range(per_thread):
+            meter.count_received("model_chunk", 10 + i)
+            if n % 1000 == 0:
+                meter.count_received("status", 1, link="wireless")
+
+    threads = [threading.Thread(target=count, args=(i,)) for i in range(8)]
+    for t in threads:
+        t.start()
+    start.wait()
+    while any(t.is_alive() for t in threads):  # snapshots while the threads count: never an error
+        meter.snapshot()
+    for t in threads:
+        t.join()
+    meter.count_malformed("model_chunk", 3)
+    recv = meter.snapshot()["recv"]
+    assert recv["unknown"]["model_chunk"] == {"received": {"messages": 8 * per_thread,
+                                                           "bytes": per_thread * sum(10 + i for i in range(8))},
+                                              "malformed": {"messages": 1, "bytes": 3}}
+    assert recv["wireless"]["status"]["received"] == {"messages": 8 * 5, "bytes": 8 * 5}
+    assert merge([meter.snapshot()])["by_type"]["model_chunk"]["received_messages"] == 8 * per_thread

@@ -87,3 +87,25 @@ def test_filing_from_many_threads_while_the_role_thread_polls() -> None:
     assert all(np.array_equal(m.tensors["w"], _weights(10 * m.robot_id + m.version)["w"]) for m in finished)
     assert rx.counts["models"] == rx.counts["models_exact"] == 24
     assert sum(m.report["counts"]["accepted"] for m in finished) == sum(m.report["chunks"] for m in finished)
+
+
+def test_a_chunk_is_filed_only_under_the_key_that_names_it() -> None:
+    """The per-chunk key check (the open model's key tail, then the index) takes exactly the keys that name the
+    chunk's robot, version and index: a key that only ends in the same digits, names another index, robot or
+    version, or spells the index another way is a key_mismatch and the chunk is not filed."""
+    cfg = load_config(overrides=["mission='rx3'", "robots=2"])
+    net = FakeNetwork()
+    ap = net.bus(cfg, "ap")
+    rx = ModelReceiver(ap, cfg.model, settle_s=60.0)
+    manifest, chunks = encode_model(_weights(3), "fp32", 256, 1, 7)
+    rx._file(ap.keys.model_manifest(1, 7), manifest)
+    chunk = chunks[1]
+    right = ap.keys.model_chunk(1, 7, 1)
+    for key in (ap.keys.model_chunk(1, 7, 21), ap.keys.model_chunk(1, 7, 11), ap.keys.model_chunk(1, 7, 2),
+                ap.keys.model_chunk(0, 7, 1), ap.keys.model_chunk(1, 17, 1), ap.keys.model_chunk(1, 77, 1),
+                right[:-1] + "01", right.replace("/model/", "/models/"), "1"):
+        rx._file(key, chunk)
+    assert rx.counts["key_mismatch"] == 9
+    assert not rx._slots[(1, 7)].assembler.data, "no chunk was filed"
+    rx._file(right, chunk)
+    assert list(rx._slots[(1, 7)].assembler.data) == [1] and rx.counts["key_mismatch"] == 9

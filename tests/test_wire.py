@@ -75,7 +75,7 @@ GOLDEN: dict[str, tuple[wire.Message, str]] = {
     ),
     "model_chunk": (
         ModelChunk.make(robot_id=2, model_version=1, chunk_index=1, payload=b"\x01\x02\x03\x04"),
-        "980108020101c2ce9fa9036cc40401020304",
+        "980108cd0002ce00000001cd0001c2ce9fa9036cc5000401020304",
     ),
     "repair_request": (
         RepairRequest(robot_id=2, model_version=1, missing=[0, 2, 300]),
@@ -554,3 +554,48 @@ def test_mutated_fields_raise_only_wire_error(name: str, index: int, value: obje
     obj = raw(name)
     obj[index % len(obj)] = value
     _decode_only_wire_errors(repack(obj))
+
+
+def _generic_decode(data: bytes) -> object:
+    """What the generic path (msgpack with its limits, per-field checks) makes of `data`: a message, or the
+    WireError's type (the fixed-layout path must agree with it on every input)."""
+    try:
+        return wire._decode_fields(msgpack.unpackb(data, **wire._UNPACK_LIMITS), None)
+    except WireError as e:
+        return type(e)
+    except Exception:  # not msgpack: decode says WireError
+        return WireError
+
+
+def _decoded(data: bytes) -> object:
+    try:
+        return decode(data)
+    except WireError as e:
+        return type(e)
+
+
+def test_chunks_are_written_in_fixed_widths_and_read_in_any() -> None:
+    """docs/wire.md §2.8: encode writes every chunk in one 23-byte head layout, whatever its ids; the same chunk
+    in msgpack's smallest widths (another writer) decodes to the same message."""
+    for rid, ver, index, parity, payload in [(0, 0, 0, False, b"\x00"), (2, 1, 1, False, b"\x01\x02\x03\x04"),
+                                             (65_535, 2**32 - 1, 65_535, True, b"\xff" * wire.MAX_CHUNK_PAYLOAD)]:
+        chunk = ModelChunk.make(rid, ver, index, payload, parity)
+        data = encode(chunk)
+        assert len(data) == 23 + len(payload) and data[:4] == bytes.fromhex("980108cd")
+        assert data[6] == 0xCE and data[11] == 0xCD and data[15] == 0xCE and data[20] == 0xC5
+        assert msgpack.unpackb(data) == [1, 8, rid, ver, index, parity, chunk.crc32, payload]
+        smallest = msgpack.packb([1, 8, rid, ver, index, parity, chunk.crc32, payload], use_bin_type=True)
+        assert decode(smallest) == decode(data) == decode(bytearray(data)) == chunk
+
+
+def test_the_fixed_layout_path_agrees_with_the_generic_decoder_on_every_one_byte_change() -> None:
+    """Every byte of a fixed-layout chunk's head set to each of a spread of values (and the message cut or
+    extended): decode gives what the generic msgpack path gives, the same message or the same error type."""
+    data = encode(ModelChunk.make(300, 70_000, 513, b"\x10\x20\x30\x40\x50\x60\x70\x80"))
+    variants = [data[:n] for n in range(len(data))] + [data + b"\x00", data + data]
+    for pos in range(24):
+        for value in (0x00, 0x01, 0x08, 0x7F, 0x90, 0x98, 0xC2, 0xC3, 0xC4, 0xC5, 0xC6, 0xCC, 0xCD, 0xCE, 0xCF,
+                      0xFF, data[pos] ^ 0x01):
+            variants.append(data[:pos] + bytes([value]) + data[pos + 1:])
+    for v in variants:
+        assert _decoded(v) == _generic_decode(v), v.hex()

@@ -90,7 +90,7 @@ class FakeBus:
             matching = [handler for expr, handler in bus._subscriptions if key_matches(expr, key)]
             for handler in matching:
                 if handler is not None:
-                    handler(Inbound(key, wire.decode(data)))
+                    handler(key, wire.decode(data))
             if None in matching:
                 bus.inbox.put_nowait(Inbound(key, wire.decode(data)))
         return True
@@ -98,7 +98,7 @@ class FakeBus:
     def publish_direct(self, key: str, message: Any) -> None:
         self.publish(key, message)
 
-    def subscribe(self, key_expr: str, handler: Callable[[Inbound], None] | None = None) -> None:
+    def subscribe(self, key_expr: str, handler: Callable[[str, Any], None] | None = None) -> None:
         """As `ZenohBus.subscribe`; a handler is called in the publisher's thread, before `publish` returns."""
         self._subscriptions.append((key_expr, handler))
 
