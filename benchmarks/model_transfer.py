@@ -19,10 +19,10 @@ runs both paths back to back, in alternating order; medians over repeats, and th
 `chunk_transport` (the headline) has the AP in its own process, as in bjot; `chunk_transport_one_process`
 has both ends in this one. Reassembly after the last chunk (blob joined, hash checked, weights decoded)
 is timed apart (`finish_ms`) and done before the next path starts. `*_cpu_us_per_message`: CPU time per
-message of each process's threads (`thread_cpu_ns`: robot.main = the send loop, encoding taken out;
-ap.py = Zenoh's callback threads, where chunks are decoded and filed; *.zenoh = Zenoh's Rust threads, the
-router's among the robot's): on a loaded 2-core machine, where wall times swing from repeat to repeat,
-the steadier measure of where the time goes.
+message of each process's threads (`thread_cpu_ns`: robot.main = the send loop, encoding and storing for
+repair taken out; ap.py = Zenoh's callback threads, where chunks are decoded and filed; *.zenoh = Zenoh's Rust
+threads, the router's among the robot's): on a loaded 2-core machine, where wall times swing from repeat to
+repeat, the steadier measure of where the time goes.
 
     .venv/bin/python benchmarks/model_transfer.py --quick --loopback-only --loopback-repeats 9
 """

@@ -138,8 +138,9 @@ class ModelUploader:
         Returns once every message was handed to the link (the emulator queues them; with `wait`, once the
         link has delivered what it holds, up to `timeout` s). The summary: robot, version, codec, bytes (blob),
         wire_bytes (every message), manifest_bytes, chunks, parity_chunks, dropped (indices lost at
-        submit), manifest_dropped, encode_s, encode_cpu_s (this thread's CPU time for encoding), seconds
-        (encoding included)."""
+        submit), manifest_dropped, encode_s (encoding, and storing the version for repair: everything before the
+        first send; an old version's memory is freed there), encode_cpu_s (this thread's CPU time for that),
+        seconds (encoding included)."""
         version = int(version)
         with self._lock:
             if self._store and version <= next(reversed(self._store)):
@@ -151,13 +152,13 @@ class ModelUploader:
         chunk_key = self.keys.model_chunk
         entry = _Upload(manifest, wire.encode(manifest), chunks, [wire.encode(c) for c in chunks],
                         [chunk_key(self.robot_id, version, c.chunk_index) for c in chunks])
-        t_send, cpu_send = time.monotonic(), time.thread_time()
         with self._lock:
             # Stored before the first send: a repair query may come while the rest is still going out.
             self._store[version] = entry
             while len(self._store) > self.keep_versions:
                 self._store.popitem(last=False)
             self.counters["uploads"] += 1
+        t_send, cpu_send = time.monotonic(), time.thread_time()
         manifest_ok = self._send(self.keys.model_manifest(self.robot_id, version), entry.manifest_bytes,
                                  "model_manifest") is Verdict.ACCEPTED
         # One burst: on a pass-through link the chunks are counted once, not one by one (the emulator's timing,
