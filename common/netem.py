@@ -65,7 +65,7 @@ from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from functools import partial
-from typing import Protocol
+from typing import Any, Protocol
 
 from common.config import LinkProfile, LossConfig, OutageConfig
 from common.meter import ByteMeter
@@ -625,25 +625,32 @@ class LinkEmulator:
             self._count("error", nbytes)
 
     def submit_all(
-        self, payloads: Sequence[bytes], deliver: Callable[[int, bytes], object], msg_type: str, *,
-        retransmit: bool = False,
+        self, payloads: Sequence[bytes], deliver: Callable[[Any, bytes], object], msg_type: str, *,
+        tags: Sequence[Any] | None = None, retransmit: bool = False,
     ) -> list[Verdict]:
-        """`submit` each payload in order, with `deliver(i, payload)` for the i-th; returns their verdicts.
+        """`submit` each payload in order, with `deliver(tag, payload)` for the i-th, its tag being `tags[i]`
+        (default: i); returns their verdicts.
 
-        For a burst of messages (a model's chunks). A link that can delay or drop submits them one by one, as
-        `submit` does, timing and all. On a pass-through link the burst is delivered in this thread and counted
-        once at the end, so that a message costs its deliver call alone (a model of 1 KiB chunks: ~0.3 us a
-        chunk instead of ~1.5); messages left after a close() are CLOSED; a deliver that raises is counted
-        (reason error) after the ones before it, and re-raised (the ones after it are not offered)."""
+        For a burst of messages (a model's chunks, tagged with their keys: `deliver` can then be the put itself,
+        `partial(session.put, congestion_control=...)`, with no Python frame per message). A link that can delay
+        or drop submits them one by one, as `submit` does, timing and all. On a pass-through link the burst is
+        delivered in this thread and counted once at the end, so that a message costs its deliver call alone (a
+        model of 1 KiB chunks: ~0.3 us a chunk instead of ~1.5); messages left after a close() are CLOSED; a
+        deliver that raises is counted (reason error) after the ones before it, and re-raised (the ones after it
+        are not offered)."""
+        if tags is None:
+            tags = range(len(payloads))
+        elif len(tags) != len(payloads):
+            raise ValueError(f"{len(tags)} tags for {len(payloads)} payloads")
         if self._model is not None:
-            return [self.submit(p, partial(deliver, i), msg_type, retransmit=retransmit)
-                    for i, p in enumerate(payloads)]
+            return [self.submit(p, partial(deliver, t), msg_type, retransmit=retransmit)
+                    for t, p in zip(tags, payloads, strict=True)]
         sent = 0  # payloads delivered; their bytes are summed once at the end
         try:
-            for payload in payloads:
+            for tag, payload in zip(tags, payloads, strict=True):
                 if self._closing:  # read without the lock, as in _pass
                     break
-                deliver(sent, payload)
+                deliver(tag, payload)
                 sent += 1
         except Exception:
             self._count_passed(msg_type, sent, sum(map(len, payloads[:sent])), retransmit)

@@ -27,6 +27,7 @@ import time
 from collections import Counter, OrderedDict
 from collections.abc import Mapping
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -163,12 +164,8 @@ class ModelUploader:
                                  "model_manifest") is Verdict.ACCEPTED
         # One burst: on a pass-through link the chunks are counted once, not one by one (the emulator's timing,
         # where it has any, still applies per chunk).
-        put, keys = self.bus.session.put, entry.keys
-
-        def deliver(i: int, data: bytes) -> None:
-            put(keys[i], data, congestion_control=_BLOCK)
-
-        verdicts = self.bus.emulator(self.link).submit_all(entry.encoded, deliver, "model_chunk")
+        put = partial(self.bus.session.put, congestion_control=_BLOCK)
+        verdicts = self.bus.emulator(self.link).submit_all(entry.encoded, put, "model_chunk", tags=entry.keys)
         dropped = [] if verdicts.count(Verdict.ACCEPTED) == len(verdicts) else [
             c.chunk_index for c, v in zip(chunks, verdicts, strict=True) if v is not Verdict.ACCEPTED]
         drained = self.wait_drained(timeout) if wait else None

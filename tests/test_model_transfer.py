@@ -17,6 +17,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from functools import partial
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -139,9 +140,11 @@ def _messages(v: object) -> int:
 def _intercept(emu: LinkEmulator, submit_one: Callable[..., Verdict]) -> None:
     """Send every message through `submit_one` (a test's loss or damage), the uploader's chunk bursts too."""
 
-    def submit_all(payloads: list[bytes], deliver: Callable[[int, bytes], object], msg_type: str, *,
-                   retransmit: bool = False) -> list[Verdict]:
-        return [submit_one(p, partial(deliver, i), msg_type, retransmit=retransmit) for i, p in enumerate(payloads)]
+    def submit_all(payloads: list[bytes], deliver: Callable[[Any, bytes], object], msg_type: str, *,
+                   tags: list[Any] | None = None, retransmit: bool = False) -> list[Verdict]:
+        tags = list(range(len(payloads))) if tags is None else tags
+        return [submit_one(p, partial(deliver, t), msg_type, retransmit=retransmit)
+                for t, p in zip(tags, payloads, strict=True)]
 
     emu.submit = submit_one  # type: ignore[method-assign]
     emu.submit_all = submit_all  # type: ignore[method-assign]

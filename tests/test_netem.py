@@ -860,3 +860,18 @@ def test_link_model_invariants(
         else:
             assert d.deliver_at is None
         t = max(t, d.release_at) if policy == "block" else t  # a blocked sender submits its next one later
+
+
+def test_submit_all_hands_each_payload_its_tag() -> None:
+    """With tags (the uploader's chunk keys), deliver gets (tag, payload) on pass-through and timed links alike;
+    tags of another length than the payloads are refused before anything is offered."""
+    for profile in (LinkProfile(), LinkProfile(bandwidth_kbps=100_000, burst_bytes=1 << 20)):
+        emu = LinkEmulator(profile, seed=1, name="wireless")
+        got: list[tuple[str, bytes]] = []
+        payloads = [b"a", b"bb", b"ccc"]
+        assert emu.submit_all(payloads, lambda t, b: got.append((t, b)), "model_chunk",
+                              tags=["k0", "k1", "k2"]) == [Verdict.ACCEPTED] * 3
+        emu.close(flush=True, timeout=5.0)
+        assert got == [("k0", b"a"), ("k1", b"bb"), ("k2", b"ccc")]
+        with pytest.raises(ValueError, match="2 tags for 3 payloads"):
+            emu.submit_all(payloads, lambda t, b: None, "model_chunk", tags=["k0", "k1"])
