@@ -869,7 +869,7 @@ def test_submit_all_hands_each_payload_its_tag() -> None:
         emu = LinkEmulator(profile, seed=1, name="wireless")
         got: list[tuple[str, bytes]] = []
         payloads = [b"a", b"bb", b"ccc"]
-        assert emu.submit_all(payloads, lambda t, b: got.append((t, b)), "model_chunk",
+        assert emu.submit_all(payloads, lambda t, b, got=got: got.append((t, b)), "model_chunk",
                               tags=["k0", "k1", "k2"]) == [Verdict.ACCEPTED] * 3
         emu.close(flush=True, timeout=5.0)
         assert got == [("k0", b"a"), ("k1", b"bb"), ("k2", b"ccc")]
