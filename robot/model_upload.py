@@ -27,6 +27,7 @@ import time
 from collections import Counter, OrderedDict
 from collections.abc import Mapping
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -87,6 +88,7 @@ class _Upload:
     manifest_bytes: bytes
     chunks: list[wire.ModelChunk]
     encoded: list[bytes]
+    keys: list[str]  # each chunk's key
 
 
 class ModelUploader:
@@ -137,8 +139,9 @@ class ModelUploader:
         Returns once every message was handed to the link (the emulator queues them; with `wait`, once the
         link has delivered what it holds, up to `timeout` s). The summary: robot, version, codec, bytes (blob),
         wire_bytes (every message), manifest_bytes, chunks, parity_chunks, dropped (indices lost at
-        submit), manifest_dropped, encode_s, encode_cpu_s (this thread's CPU time for encoding), seconds
-        (encoding included)."""
+        submit), manifest_dropped, encode_s (encoding, and storing the version for repair: everything before the
+        first send; an old version's memory is freed there), encode_cpu_s (this thread's CPU time for that),
+        seconds (encoding included)."""
         version = int(version)
         with self._lock:
             if self._store and version <= next(reversed(self._store)):
@@ -147,26 +150,24 @@ class ModelUploader:
         t0, cpu0 = time.monotonic(), time.thread_time()
         manifest, chunks = encode_model(tensors, self.cfg.codec, self.cfg.chunk_bytes, self.robot_id, version,
                                         self.cfg.fec_k, self.cfg.fec_m)
-        entry = _Upload(manifest, wire.encode(manifest), chunks, [wire.encode(c) for c in chunks])
-        t_send, cpu_send = time.monotonic(), time.thread_time()
+        chunk_key = self.keys.model_chunk
+        entry = _Upload(manifest, wire.encode(manifest), chunks, [wire.encode(c) for c in chunks],
+                        [chunk_key(self.robot_id, version, c.chunk_index) for c in chunks])
         with self._lock:
             # Stored before the first send: a repair query may come while the rest is still going out.
             self._store[version] = entry
             while len(self._store) > self.keep_versions:
                 self._store.popitem(last=False)
             self.counters["uploads"] += 1
+        t_send, cpu_send = time.monotonic(), time.thread_time()
         manifest_ok = self._send(self.keys.model_manifest(self.robot_id, version), entry.manifest_bytes,
                                  "model_manifest") is Verdict.ACCEPTED
         # One burst: on a pass-through link the chunks are counted once, not one by one (the emulator's timing,
         # where it has any, still applies per chunk).
-        put = self.bus.session.put
-        keys = [self.keys.model_chunk(self.robot_id, version, c.chunk_index) for c in chunks]
-
-        def deliver(i: int, data: bytes) -> None:
-            put(keys[i], data, congestion_control=_BLOCK)
-
-        verdicts = self.bus.emulator(self.link).submit_all(entry.encoded, deliver, "model_chunk")
-        dropped = [c.chunk_index for c, v in zip(chunks, verdicts, strict=True) if v is not Verdict.ACCEPTED]
+        put = partial(self.bus.session.put, congestion_control=_BLOCK)
+        verdicts = self.bus.emulator(self.link).submit_all(entry.encoded, put, "model_chunk", tags=entry.keys)
+        dropped = [] if verdicts.count(Verdict.ACCEPTED) == len(verdicts) else [
+            c.chunk_index for c, v in zip(chunks, verdicts, strict=True) if v is not Verdict.ACCEPTED]
         drained = self.wait_drained(timeout) if wait else None
         summary: dict[str, Any] = {
             "robot": self.robot_id,
@@ -228,8 +229,7 @@ class ModelUploader:
                 self.counters["repair_queries"] += 1
                 wanted = [int(i) for i in req.missing if int(i) < len(entry.chunks)]
                 self.counters["repair_chunks"] += len(wanted)
-            ver = req.model_version
-            return [(self.keys.model_chunk(self.robot_id, ver, i), entry.encoded[i], "model_chunk") for i in wanted]
+            return [(entry.keys[i], entry.encoded[i], "model_chunk") for i in wanted]
         parts = key.split("/")
         if len(parts) < 2 or parts[-1] != "manifest":
             return []
