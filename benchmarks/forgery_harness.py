@@ -43,10 +43,13 @@ PHASES = ("plain", "plain-stop", "secure")
 
 
 def mission_config(seed: int = 1) -> MissionConfig:
-    """The issue's small mission: 3 robots, 1 AP, 8 victims."""
+    """The issue's small mission: 3 robots, 1 AP, 8 victims, paced at 0.1 s a move so that the attacks, made
+    once the first plan is out, land while it runs (at the default 5 ms a move the robots of forked roles are
+    done within seconds of the plan, before the attacker's sessions are even open)."""
     return load_config(overrides=[
         "robots=3", "aps=1", "victims=8", "world.size=24", f"seed={seed}", f"mission=forge{uuid.uuid4().hex[:8]}",
         'allocation.algorithm="greedy"', "timeout_s=600", "join_timeout_s=20", "stall_s=150",
+        "robot.step_delay_s=0.1",
     ])
 
 
