@@ -48,11 +48,10 @@ JOINER_MAX_WAIT_S = 15.0
 #: the search ends by itself, so the plan does not depend on speed unless the cap acts).
 FAST_PLAN_SECONDS = 20.0
 #: Anytime mode: every victim is rescued and the background pre-training still runs. The lead waits for it, so
-#: that joint training (Algorithm 1) follows: its training stops at `allocation.pretrain_seconds`, and the set-up
-#: before and the learned plan's rollout after it took as long again on a loaded host (128 robots, 384 victims:
-#: 13 s idle; the whole training ran past 210 s beside 137 processes), so the wait is twice that cap plus this
-#: slack; past it the mission
-#: completes without joint training, and says so.
+#: that joint training (Algorithm 1) follows: its training stops at `allocation.pretrain_seconds`, and set-up and
+#: the learned plan's rollout come on top (128 robots, 384 victims: 13 s idle; the whole training ran past 210 s
+#: beside 137 processes), so the wait is twice that cap plus this slack; past it the mission completes without
+#: joint training, and says so.
 PRETRAIN_WAIT_SLACK_S = 30.0
 #: Refusal codes that carry a proof that no robot can do the victim (the robot's known map is a lower bound).
 PROOF_CODES = ("beyond_reach",)
