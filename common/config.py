@@ -127,6 +127,9 @@ class RobotConfig(Strict):
     pathfinder: PathfinderName = "ccq-memory"
     step_delay_s: float = Field(0.005, ge=0.0, description="real time per move, to pace a mission")
     status_period_s: float = Field(0.5, gt=0.0)
+    idle_status_period_s: float = Field(
+        2.5, gt=0.0, description="status period of a robot with nothing to do (its plan walked, or none yet): every "
+                                 "AP takes in every status, so a fleet that is done costs a fifth of the traffic")
     max_steps_per_target: int = Field(2000, ge=1)
     max_charges_per_task: int = Field(8, ge=1, description="charging trips for one victim before the robot refuses it")
     fine_tune: bool = True

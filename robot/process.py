@@ -280,7 +280,9 @@ class RobotProcess(RoleProcess):
                 return
 
     def _publish_status(self) -> None:
-        self._next_status = time.monotonic() + self.cfg.robot.status_period_s
+        busy = self.executor is not None and self.executor.busy
+        self._next_status = time.monotonic() + (self.cfg.robot.status_period_s if busy
+                                                else self.cfg.robot.idle_status_period_s)
         self._save_body_state()
         ex = self.executor
         x, y = self.body.position
