@@ -180,7 +180,10 @@ class MissionConfig(Strict):
     model: ModelConfig = Field(default_factory=ModelConfig)
     zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
     timeout_s: float = Field(600.0, gt=0.0, description="the mission's wall-time limit")
-    join_timeout_s: float = Field(30.0, gt=0.0, description="how long APs wait for robots to announce")
+    join_timeout_s: float = Field(
+        120.0, gt=0.0, description="at most how long the lead AP waits for robots to announce before its first plan "
+                                   "(it plans at once when every robot has, or when every robot alive has and none "
+                                   "joined for 10 s); 137 processes starting on 2 cores took over 30 s")
     clock_origin_unix: float | None = Field(
         None, description="wall time the mission started; link outage schedules count from it in every process")
     model_wait_s: float = Field(20.0, gt=0.0, description="how long the lead AP waits for models before training")
