@@ -34,6 +34,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from app.netns import pid_alive
 from common.errors import BjotError
 
 __all__ = ["ForkServer", "ForkServerError", "ForkedProcess", "become_subreaper", "libc"]
@@ -76,7 +77,7 @@ class ForkedProcess:
             try:
                 done, status = os.waitpid(self.pid, os.WNOHANG)
             except ChildProcessError:  # not (or no longer) ours to reap: it is gone, its status unknown
-                self.returncode = -1 if not _alive(self.pid) else None
+                self.returncode = -1 if not pid_alive(self.pid) else None
                 return self.returncode
             if done == self.pid:
                 self.returncode = os.waitstatus_to_exitcode(status)
@@ -90,16 +91,6 @@ class ForkedProcess:
             time.sleep(0.02)
         assert self.returncode is not None
         return self.returncode
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 class ForkServer:

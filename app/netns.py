@@ -140,7 +140,8 @@ def _run(argv: Sequence[str], *, check: bool = True, timeout: float = 20.0) -> s
     return proc
 
 
-def _pid_alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
+    """Whether process `pid` exists (one of another user counts as alive)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -164,13 +165,13 @@ def list_namespaces() -> list[str]:
 def _kill_namespace_processes(ns: str, deadline_s: float = 3.0) -> None:
     pids = [int(p) for p in _run(["ip", "netns", "pids", ns], check=False).stdout.split() if p.isdigit()]
     for sig in (signal.SIGTERM, signal.SIGKILL):
-        pids = [p for p in pids if _pid_alive(p)]
+        pids = [p for p in pids if pid_alive(p)]
         for p in pids:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(p, sig)
         end = time.monotonic() + deadline_s
         while pids and time.monotonic() < end:
-            pids = [p for p in pids if _pid_alive(p)]
+            pids = [p for p in pids if pid_alive(p)]
             time.sleep(0.05)
         if not pids:
             return
@@ -188,7 +189,7 @@ def cleanup_stale(prefix: str = NS_PREFIX) -> list[str]:
     pattern = re.compile(rf"^{re.escape(prefix)}(\d+)-")
     for ns in list_namespaces():
         m = pattern.match(ns)
-        if m and not _pid_alive(int(m.group(1))):
+        if m and not pid_alive(int(m.group(1))):
             delete_namespace(ns)
             removed.append(ns)
     return removed

@@ -753,13 +753,7 @@ class APProcess(RoleProcess):
         orders = learned_orders(allocation, [r for r in problem.robot_ids or []], len(self.poi.victims),
                                 set(remaining), committed)
         orders = {r: orders.get(r, [committed[r]] if r in committed else []) for r in robot_ids}
-        route = self._route_planner(robot_ids)
-
-        def fleet_of(plan_orders: dict[int, list[int]]) -> FleetPlan:
-            placed = {v for order in plan_orders.values() for v in order}
-            return route(plan_orders, [v for v in remaining if v not in placed])
-
-        current, candidate = fleet_of(in_force), fleet_of(orders)
+        current, candidate = self._fleets(robot_ids, remaining, in_force, orders)
         take, why = switch_decision(current.makespan, len(current.unplaced), candidate.makespan,
                                     len(candidate.unplaced), self.cfg.allocation.switch_margin)
         log.info("AP %d: robots %s joined after v%d; a re-plan over %d robots %s: makespan %s", self.pid, joiners,
@@ -767,6 +761,16 @@ class APProcess(RoleProcess):
         if take:
             self._publish_plan(candidate, allocation.algorithm, f"robots {joiners} joined: makespan {why}"[:200],
                                robot_ids, allocation, time.monotonic() - t0, len(remaining))
+
+    def _fleets(self, robot_ids: list[int], remaining: list[int], *plans: dict[int, list[int]]) -> list[FleetPlan]:
+        """Each plan's victim orders as routes from these robots' current states, the open victims it leaves out
+        inserted where they cost least: plans weighed against each other on the same footing."""
+        route = self._route_planner(robot_ids)
+        fleets = []
+        for orders in plans:
+            placed = {v for order in orders.values() for v in order}
+            fleets.append(route(orders, [v for v in remaining if v not in placed]))
+        return fleets
 
     def _route_planner(self, robot_ids: list[int]) -> Callable[[dict[int, list[int]], list[int]], FleetPlan]:
         """`plan_routes` from these robots' current states on the knowledge map (distances computed once), as a
@@ -810,13 +814,7 @@ class APProcess(RoleProcess):
         allocation = self.allocator.replan(problem)  # type: ignore[attr-defined]
         open_ = set(remaining)
         orders = learned_orders(allocation, robot_ids, len(self.poi.victims), open_, committed)
-        route = self._route_planner(robot_ids)
-
-        def fleet_of(plan_orders: dict[int, list[int]]) -> FleetPlan:
-            placed = {v for order in plan_orders.values() for v in order}
-            return route(plan_orders, [v for v in remaining if v not in placed])
-
-        current, learned = fleet_of(in_force), fleet_of(orders)
+        current, learned = self._fleets(robot_ids, remaining, in_force, orders)
         take, why = switch_decision(current.total_travel, len(current.unplaced), learned.total_travel,
                                     len(learned.unplaced), self.cfg.allocation.switch_margin)
         record.update({"estimate": round(learned.total_travel, 3), "in_force_estimate": round(current.total_travel, 3),
