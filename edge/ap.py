@@ -747,6 +747,8 @@ class APProcess(RoleProcess):
         robot_ids = [r for r in self._planning_robots() if r in robot_ids]
         remaining = self.state.remaining()
         if not remaining:
+            log.info("AP %d: robots %s joined after v%d; no victim was left when their re-plan was ready (%.1f s)",
+                     self.pid, joiners, self.plan.allocation_version, time.monotonic() - t0)
             return
         in_force = self._remaining_orders(robot_ids)
         committed = {r: order[0] for r, order in in_force.items() if order}
