@@ -1045,15 +1045,18 @@ def _decode_chunk_fixed(data: bytes) -> ModelChunk | None:
     _, _, _, _, rid, m_ver, ver, m_index, index, parity, m_crc, crc, m_bin, n = _chunk_head(data)
     if (m_ver == 0xCE and m_index == 0xCD and m_crc == 0xCE and m_bin == 0xC5 and (parity == _FALSE or parity == _TRUE)
             and len(data) - _CHUNK_HEAD_SIZE == n and _PAYLOAD_MIN <= n <= _PAYLOAD_MAX):
-        payload = data[_CHUNK_HEAD_SIZE:]
-        is_parity = parity == _TRUE
-        if crc32(payload, crc32(_crc_header(rid, ver, index, is_parity))) != crc:
-            raise ChunkCrcError(rid, ver, index, is_parity)
-        msg = _new(ModelChunk)
-        msg.__dict__.update(robot_id=rid, model_version=ver, chunk_index=index, is_parity=is_parity, crc32=crc,
-                            payload=payload)
-        return msg
+        return _checked_chunk(rid, ver, index, parity == _TRUE, crc, data[_CHUNK_HEAD_SIZE:])
     return None
+
+
+def _checked_chunk(rid: int, ver: int, index: int, is_parity: bool, crc: int, payload: bytes) -> ModelChunk:
+    """The chunk of fields a fast path has range-checked, once its CRC matches (ChunkCrcError if not)."""
+    if crc32(payload, crc32(_crc_header(rid, ver, index, is_parity))) != crc:
+        raise ChunkCrcError(rid, ver, index, is_parity)
+    msg = _new(ModelChunk)
+    msg.__dict__.update(robot_id=rid, model_version=ver, chunk_index=index, is_parity=is_parity, crc32=crc,
+                        payload=payload)
+    return msg
 
 
 def _decode_chunk_fast(obj: Any) -> ModelChunk | None:
@@ -1068,12 +1071,7 @@ def _decode_chunk_fast(obj: Any) -> ModelChunk | None:
             and type(index) is int and 0 <= index <= _INDEX_HI and type(parity) is bool
             and type(crc) is int and 0 <= crc <= _CRC_HI
             and type(payload) is bytes and _PAYLOAD_MIN <= len(payload) <= _PAYLOAD_MAX):
-        if crc32(payload, crc32(_crc_header(rid, ver, index, parity))) != crc:
-            raise ChunkCrcError(rid, ver, index, parity)
-        msg = _new(ModelChunk)
-        msg.__dict__.update(robot_id=rid, model_version=ver, chunk_index=index, is_parity=parity, crc32=crc,
-                            payload=payload)
-        return msg
+        return _checked_chunk(rid, ver, index, parity, crc, payload)
     return None
 
 
