@@ -40,8 +40,6 @@ from common.errors import BjotError
 __all__ = ["ForkServer", "ForkServerError", "ForkedProcess", "become_subreaper", "libc"]
 
 PR_SET_CHILD_SUBREAPER = 36
-CLONE_NEWNET = 0x40000000
-NETNS_DIR = Path("/run/netns")
 READY_TIMEOUT_S = 180.0  # the server's imports and warm-up; a loaded 2-core machine takes tens of seconds
 
 

@@ -9,9 +9,13 @@ import json
 import os
 import socket
 import sys
+from pathlib import Path
 from typing import Any
 
-from app.forkserver import CLONE_NEWNET, NETNS_DIR, libc
+from app.forkserver import libc
+
+CLONE_NEWNET = 0x40000000
+NETNS_DIR = Path("/run/netns")
 
 
 def preload() -> None:

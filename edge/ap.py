@@ -143,7 +143,6 @@ class APProcess(RoleProcess):
         self.plans: list[dict[str, Any]] = []
         self.sent: dict[int, tuple[int, float]] = {}  # robot -> (version, time sent)
         self.first_dispatch_mono: dict[int, float] = {}  # robot -> time.monotonic() of its first tasks message
-        self.first_status_at: float | None = None
         self.heard_at: dict[int, float] = {}  # robot -> when its first status was accepted
         self.planned_for: set[int] = set()  # robots some plan (made, adopted, or weighed) was made with
         self.all_done_since: float | None = None
@@ -369,8 +368,6 @@ class APProcess(RoleProcess):
             return
         trail.add(int(msg.steps), xy)
         self.status[rid] = msg
-        if self.first_status_at is None:
-            self.first_status_at = time.monotonic()
         self.heard_at.setdefault(rid, time.monotonic())
         first_heard = prev is None  # an AP that (re)started mid-mission: nothing to check the claims against
         for v in msg.rescued.tolist():
@@ -479,7 +476,7 @@ class APProcess(RoleProcess):
     def _lead_tick(self, now: float) -> None:
         if self.plan is None:
             joined = len(self.status) >= self.cfg.robots
-            waited = self.first_status_at is not None and now - self.first_status_at >= self.cfg.join_timeout_s
+            waited = bool(self.heard_at) and now - min(self.heard_at.values()) >= self.cfg.join_timeout_s
             # A robot that died before reporting need not cost the whole join timeout: once every robot alive has
             # reported and none has joined for a short grace, the robots still starting are folded in later.
             alive_reported = bool(self.alive_robots) and self.alive_robots <= set(self.status)
@@ -752,7 +749,7 @@ class APProcess(RoleProcess):
             return
         in_force = self._remaining_orders(robot_ids)
         committed = {r: order[0] for r, order in in_force.items() if order}
-        orders = learned_orders(allocation, [r for r in problem.robot_ids or []], len(self.poi.victims),
+        orders = learned_orders(allocation, list(problem.robot_ids or []), len(self.poi.victims),
                                 set(remaining), committed)
         orders = {r: orders.get(r, [committed[r]] if r in committed else []) for r in robot_ids}
         current, candidate = self._fleets(robot_ids, remaining, in_force, orders)

@@ -267,21 +267,10 @@ def test_acl_only_aps_publish_tasks_only_scanner_publishes_poi(secured: dict[str
         ap = stack.enter_context(open_client(user_cfg(secured, "m1.ap-0")))
         scanner = stack.enter_context(open_client(user_cfg(secured, "m1.scanner")))
         robot0 = stack.enter_context(open_client(user_cfg(secured, "m1.robot-0")))
-        tasks = Inbox(robot1, "bjot/m1/robot/1/tasks")
-        fence_through(ap, tasks, "bjot/m1/robot/1/tasks")  # an AP sends tasks
-        tasks.seen.clear()
-        for who in (scanner, robot0):
-            who.put("bjot/m1/robot/1/tasks", b"forged tasks")
-        ap.put("bjot/m1/robot/1/tasks", b"real tasks")
-        assert [p for _, p in tasks.until("bjot/m1/robot/1/tasks", b"real tasks")] == [b"real tasks"]
-
-        poi = Inbox(ap, "bjot/m1/poi")
-        fence_through(scanner, poi, "bjot/m1/poi")  # the scanner publishes PoIs
-        poi.seen.clear()
-        for who in (robot0, robot1):
-            who.put("bjot/m1/poi", b"forged pois")
-        scanner.put("bjot/m1/poi", b"real pois")
-        assert [p for _, p in poi.until("bjot/m1/poi", b"real pois")] == [b"real pois"]
+        assert_only_writer(Inbox(robot1, "bjot/m1/robot/1/tasks"), "bjot/m1/robot/1/tasks", ap,
+                           (scanner, robot0))  # an AP sends tasks
+        assert_only_writer(Inbox(ap, "bjot/m1/poi"), "bjot/m1/poi", scanner,
+                           (robot0, robot1))  # the scanner publishes PoIs
 
 
 def test_two_missions_on_one_router_never_see_each_other(secured: dict[str, Any]) -> None:
@@ -307,6 +296,17 @@ def test_two_missions_on_one_router_never_see_each_other(secured: dict[str, Any]
         assert [p for _, p in in2.until("bjot/m2/robot/0/status", b"m2 end 2")] == [b"m2 end", b"m2 end 2"]
         leaked = [k for k, _ in greedy.seen + _drain(greedy) if k.startswith("bjot/m1/")]
         assert leaked == []
+
+
+def assert_only_writer(inbox: Inbox, key: str, writer: zenoh.Session, forgers: tuple[zenoh.Session, ...]) -> None:
+    """Once `writer`'s fence reaches `inbox`, the forgers' puts on `key` are dropped and the writer's next gets
+    through alone."""
+    fence_through(writer, inbox, key)
+    inbox.seen.clear()
+    for who in forgers:
+        who.put(key, b"forged")
+    writer.put(key, b"real")
+    assert [p for _, p in inbox.until(key, b"real")] == [b"real"]
 
 
 def _drain(inbox: Inbox) -> list[tuple[str, bytes]]:
@@ -370,18 +370,9 @@ def test_stop_is_the_launchers_alone_and_complete_the_aps(secured: dict[str, Any
         launcher = stack.enter_context(open_client(user_cfg(secured, "m1.launcher")))
         # a second launcher session listens: a session's own puts reach its own subscribers without the router
         watcher = stack.enter_context(open_client(user_cfg(secured, "m1.launcher")))
-        stops = Inbox(scanner, "bjot/m1/stop")
-        complete = Inbox(watcher, "bjot/m1/control")
-        fence_through(launcher, stops, "bjot/m1/stop")  # the launcher stops
-        fence_through(ap, complete, "bjot/m1/control")  # an AP declares the mission complete
-        stops.seen.clear()
-        complete.seen.clear()
-        ap.put("bjot/m1/stop", b"an AP stopping the mission")
-        launcher.put("bjot/m1/control", b"the launcher declaring it complete")
-        launcher.put("bjot/m1/stop", b"stop-end")
-        ap.put("bjot/m1/control", b"complete-end")
-        assert [p for _, p in stops.until("bjot/m1/stop", b"stop-end")] == [b"stop-end"]
-        assert [p for _, p in complete.until("bjot/m1/control", b"complete-end")] == [b"complete-end"]
+        assert_only_writer(Inbox(scanner, "bjot/m1/stop"), "bjot/m1/stop", launcher, (ap,))  # the launcher stops
+        # an AP declares the mission complete
+        assert_only_writer(Inbox(watcher, "bjot/m1/control"), "bjot/m1/control", ap, (launcher,))
 
 
 def test_router_refuses_to_listen_beyond_loopback_unsecured(tmp_path: Path, secured: dict[str, Any]) -> None:
