@@ -94,7 +94,7 @@ def switch_decision(in_force: float, unplaced_in_force: int, learned: float, unp
         return False, f"it leaves {unplaced_learned} victims unplaced against {unplaced_in_force}"
     if unplaced_learned < unplaced_in_force:
         return True, f"it places {unplaced_in_force - unplaced_learned} more victims"
-    if learned <= in_force * (1.0 - margin):
+    if learned < in_force * (1.0 - margin):  # strictly: a plan no better (0.0 against 0.0) is no new version
         return True, f"estimate {learned:.1f} < {in_force:.1f} of the plan in force (margin {margin:.0%})"
     return False, f"estimate {learned:.1f} not below {in_force:.1f} of the plan in force by {margin:.0%}"
 
