@@ -36,9 +36,11 @@ RESCUE_BUDGET = RESCUE_COST_MAX
 #: Energy kept beyond every need: the last move's cost and float slack.
 RESERVE = 4.0
 _EPS = 1e-9
-#: Stations reached over unknown cells are planned with this slack on their estimate: a hop whose unknown cells
-#: turn out blocked cannot be retried into new ground (the tether stops at the same place), so plan it with room.
+#: Stations reached over unknown cells are planned with this slack on their estimate where a choice allows it: an
+#: unknown way the true map makes longer costs a walk out and back.
 HOP_SLACK = 1.2
+#: The shortest last move onto a station: the station is sensed, and becomes a known way home, one move before it.
+HOP_LAST_MOVE = 1.0
 
 
 def victim_leg_need(to_victim: float, back: float) -> float:
@@ -105,10 +107,12 @@ def charge_stop(battery: float, back: float, to_station: np.ndarray, known_to_st
     return int(np.argmin(np.where(finite, known, np.inf))) if finite.any() else None
 
 
-def hop_fits(distance: float) -> bool:
-    """Whether a robot, full at a station, may set out for another one over unknown cells: the tether there and
-    back fits (the far station is only seen, and becomes a way home, once the robot stands next to it)."""
-    return math.isfinite(distance) and 2.0 * HOP_SLACK * distance + RESERVE <= FULL_ENERGY + _EPS
+def hop_fits(distance: float, slack: float = 1.0) -> bool:
+    """Whether a robot, full at a station, may set out for another one `distance` away (optimistic) over unknown
+    cells. The tether must hold until the far station is seen, which is from the cell next to it (at least one
+    move short); from there it is the way home. So the way there, less that last move, twice, plus the reserve.
+    `slack` scales the estimate (`station_hops` first looks for a chain with room for surprises)."""
+    return math.isfinite(distance) and 2.0 * max(slack * distance - HOP_LAST_MOVE, 0.0) + RESERVE <= FULL_ENERGY + _EPS
 
 
 def station_hops(station_dist: np.ndarray, station_to_victim: np.ndarray, start: int,
@@ -117,7 +121,21 @@ def station_hops(station_dist: np.ndarray, station_to_victim: np.ndarray, start:
     last one included and `start` excluded; [] if the victim fits from `start`; None if no chain of hops
     reaches such a station. A hop is allowed when `hop_fits` its optimistic length (`station_dist`), or when a
     way over cells already seen free (`known_dist`, inf where none) fits one battery: there the tether does
-    not apply. Shortest total: hops plus the final way to the victim."""
+    not apply. Shortest total: hops plus the final way to the victim.
+
+    Chains whose hops fit with `HOP_SLACK` on their estimates come first (an unknown hop the true map makes
+    longer costs a walk out and back); only without one are hops taken at their bare estimate. Such a hop
+    either succeeds or ends in a safe return that found obstacles, and is retried on the richer map (or the
+    station is dropped when the attempt found nothing), so the robot still makes progress."""
+    for slack in (HOP_SLACK, 1.0):
+        chain = _station_chain(station_dist, station_to_victim, start, known_dist, slack)
+        if chain is not None:
+            return chain
+    return None
+
+
+def _station_chain(station_dist: np.ndarray, station_to_victim: np.ndarray, start: int,
+                   known_dist: np.ndarray | None, slack: float) -> list[int] | None:
     n = len(station_to_victim)
     fits = 2.0 * np.asarray(station_to_victim, dtype=np.float64) + RESCUE_BUDGET + RESERVE <= FULL_ENERGY + _EPS
     if fits[start]:
@@ -135,7 +153,7 @@ def station_hops(station_dist: np.ndarray, station_to_victim: np.ndarray, start:
         for w in range(n):
             d = float(station_dist[u, w])
             k = float(known_dist[u, w]) if known_dist is not None else math.inf
-            if hop_fits(d):
+            if hop_fits(d, slack):
                 pass
             elif k + RESERVE <= FULL_ENERGY + _EPS:
                 d = k

@@ -487,6 +487,7 @@ class APProcess(RoleProcess):
             return
         self._check_lost_aps(now)
         self._take_back(now)
+        self._prune_rescued_elsewhere()
         self._fold_in_joiners(now)
         if self.background is not None and not self.background_done and self.background.done():
             self._consider_learned()
@@ -831,7 +832,7 @@ class APProcess(RoleProcess):
         positions = np.array([[self.status[r].x, self.status[r].y] for r in robot_ids], dtype=np.float64)
         groups = group_robots(positions, len(self.alive_aps))
         ap_ids = sorted(self.alive_aps)
-        version = next_version(self.plan.allocation_version if self.plan else None)
+        version = self._next_version()
         if version is None:
             log.error("AP %d: allocation versions exhausted: no new plan", self.pid)
             return
@@ -929,7 +930,7 @@ class APProcess(RoleProcess):
                               for r in robot_ids], dtype=np.float64)
         groups = group_robots(positions, len(self.alive_aps))
         ap_ids = sorted(self.alive_aps)
-        version = next_version(self.plan.allocation_version)
+        version = self._next_version()
         if version is None:
             log.error("AP %d: allocation versions exhausted: cannot regroup", self.pid)
             return
@@ -940,6 +941,48 @@ class APProcess(RoleProcess):
         self.plans.append({"version": plan.allocation_version, "algorithm": "regroup", "seconds": 0.0,
                            "total_travel": None, "robots": robot_ids, "groups": {str(r): int(plan.groups[r])
                                                                                  for r in robot_ids}})
+
+    def _next_version(self) -> int | None:
+        """The version of a new plan: after the plan in force, and after every version a robot reports holding. A
+        lead that took over may not have heard the last plans of the lead before it, and a version number both made
+        would split the fleet (a robot takes only a newer version). A version a robot reports beyond a plausible
+        step ahead is not followed (a forged status must not use the versions up)."""
+        known = self.plan.allocation_version if self.plan is not None else 0
+        held = [int(st.allocation_version) for st in self.status.values()
+                if known < st.allocation_version <= known + MAX_VERSION_STEP]
+        if self.plan is None and not held:
+            return next_version(None)
+        return next_version(max([known, *held]))
+
+    def _prune_rescued_elsewhere(self) -> None:
+        """A victim still ahead in one robot's sequence that another robot has rescued (a robot that came back
+        after it was given up for lost, or a rescue made before a re-plan reached it): a plan version without it,
+        so that the robot does not walk there for nothing (and the victim is not rescued twice)."""
+        assert self.plan is not None
+        sequences: dict[int, list[int]] = {}
+        pruned: dict[int, list[int]] = {}
+        for rid in self._plan_robots(self.plan):
+            st = self.status.get(rid)
+            seq = [int(t) for t in self.plan.sequence(rid)]
+            done = st.task_index if st is not None and st.allocation_version == self.plan.allocation_version else 0
+            ahead = seq[done:]
+            gone = [t for t in ahead if self.state.rescued.get(t, rid) != rid]
+            sequences[rid] = [t for t in ahead if t not in gone]
+            if gone:
+                pruned[rid] = gone
+        if not pruned:
+            return
+        version = self._next_version()
+        if version is None:
+            return
+        groups = {r: int(g) for r, g in enumerate(self.plan.groups)}
+        plan = self._plan_message(version, "prune", sequences, groups)
+        log.info("AP %d: allocation v%d drops victims rescued by another robot: %s", self.pid, version,
+                 {r: v for r, v in sorted(pruned.items())})
+        self._send_plan(plan)
+        self.plans.append({"version": version, "algorithm": "prune", "seconds": 0.0, "total_travel": None,
+                           "reason": "rescued by another robot", "pruned": {str(r): v for r, v in pruned.items()},
+                           "robots": sorted(sequences)})
 
     def _plan_message(self, version: int, algorithm: str, sequences: dict[int, list[int]],
                       groups: dict[int, int]) -> wire.PlanMessage:

@@ -174,6 +174,7 @@ class TaskExecutor:
         self.task_bad_stations: set[int] = set()  # stations the tether did not reach for this task
         self.task_steps = 0
         self._leg_budget = 0
+        self._leg_map_version = -1  # the known map's version when the leg began (did the attempt learn anything?)
         self._fallback_path: list[tuple[int, int]] = []
         self._pathfinder_chose = False
         self._walk_reason = "safe return"
@@ -325,6 +326,7 @@ class TaskExecutor:
         # A retry after a failed attempt walks the optimistic shortest path (A*): the progress argument needs it.
         self._leg_budget = 0 if self.task_failures else \
             int(LEG_STEP_FACTOR * (estimate if math.isfinite(estimate) else 0.0)) + LEG_STEP_SLACK
+        self._leg_map_version = self.known.version
         self._fallback_path = []
         self.pathfinder.set_goal(pos, self._xy(target), self.body.battery)
 
@@ -500,8 +502,10 @@ class TaskExecutor:
             self.legs.append(self.leg)
             self.leg = None
         self.stop = self.via = None  # the next attempt is decided afresh at the station it comes home to
-        if heading >= self.n_victims:
-            # A station out of the tether's reach: retrying would stop at the same place. Another way, or refuse.
+        if heading >= self.n_victims and self._retry_would_repeat(leg_was_astar=self.task_failures > 1):
+            # A station out of the tether's reach, and the attempt learned nothing: retrying would stop at the same
+            # place. Another way, or refuse. (An attempt that found obstacles is retried on the richer map: there
+            # are finitely many, and `max_charges_per_task` bounds the retries on top.)
             self.task_bad_stations.add(heading)
             if heading == task:
                 refusal = self._refuse(task, "no_path", "station beyond the tether from here")
@@ -513,6 +517,11 @@ class TaskExecutor:
         else:
             refusal = []
         return refusal + self._walk_home(refusal)
+
+    def _retry_would_repeat(self, leg_was_astar: bool) -> bool:
+        """Whether a failed attempt at a station would fail the same way again: it walked the optimistic shortest
+        path (A*) and found no obstacle on the way. An attempt by the learned pathfinder is retried by A* once."""
+        return leg_was_astar and self.known.version == self._leg_map_version
 
     def _walk_home(self, refusal: list[RobotEvent]) -> list[RobotEvent]:
         """Start walking the shortest way home over cells seen free."""

@@ -11,6 +11,7 @@ import pytest
 import edge.ap as ap_mod
 from common import wire
 from common.config import load_config
+from common.world import build_world
 from edge.allocation import Allocation, AllocationProblem, NN2OptAllocator
 from edge.anytime import BackgroundTraining, commit_problem, learned_orders, switch_decision
 from edge.testing import lead_on_fake_bus, robot_reports
@@ -221,3 +222,57 @@ def test_makespan_is_the_longest_robot_with_its_rescues() -> None:
     walks = robot_travel_on_map(paths, p, alloc)
     span = makespan_on_map(paths, p, alloc)
     assert span == pytest.approx(max(walks[0] + p.rescue_of(0), walks[1] + p.rescue_of(1) + p.rescue_of(2)))
+
+
+def test_a_victim_rescued_by_another_robot_leaves_the_sequence_it_was_still_in() -> None:
+    """Robot B reports a rescue of a victim still ahead in robot A's sequence (B came back after it was given up
+    for lost, or rescued it before a re-plan reached it): the lead publishes a plan version without it, and A's
+    next tasks do not list it, so it is not walked to (nor rescued) twice."""
+    ap, bus = lead_on_fake_bus(_joiners_cfg())
+    ap.tick()
+    assert len(ap.plans) == 1
+    plan = ap.plan
+    n_v = len(ap.poi.victims)
+    a = next(r for r in range(4) if any(t < n_v for t in plan.sequence(r)))
+    b = next(r for r in range(4) if r != a)
+    x = int(next(t for t in plan.sequence(a) if t < n_v))
+    vx, vy = (int(c) for c in ap.poi.victims[x])
+    robot_bus = bus.network.bus(bus.cfg, "robot", b)
+    robot_bus.publish(robot_bus.keys.status(b), wire.StatusMessage(
+        robot_id=b, seq=2, x=vx, y=vy, battery=60.0, state=wire.RobotState.moving, task_index=0,
+        allocation_version=plan.allocation_version, steps=500, energy_used=40.0,
+        rescued=np.array([x], dtype=np.uint16)))
+    ap._drain(0.0)
+    assert ap.state.rescued.get(x) == b
+    ap.tick()
+    pruned = ap.plans[-1]
+    assert pruned["algorithm"] == "prune" and pruned["pruned"] == {str(a): [x]}, ap.plans
+    assert ap.plan.allocation_version > plan.allocation_version and x not in ap.plan.sequence(a).tolist()
+    others = {r: plan.sequence(r).tolist() for r in range(4) if r != a}
+    assert {r: ap.plan.sequence(r).tolist() for r in range(4) if r != a} == others, "only A's sequence changes"
+    tasks = [m for _, m in bus.published if isinstance(m, wire.TasksMessage) and m.robot_id == a]
+    assert tasks[-1].allocation_version == ap.plan.allocation_version and x not in tasks[-1].targets.tolist()
+    ap.tick()
+    assert ap.plans[-1] is pruned, "pruned once"
+
+
+def test_a_new_plan_version_passes_every_version_a_robot_holds() -> None:
+    """A lead that took over without the last plan of the lead before it (robots report holding v3): its next
+    plan is v4, not a second v2 or v3 that the robots would ignore; a status claiming an implausible jump is
+    not followed."""
+    ap, bus = lead_on_fake_bus(_joiners_cfg())
+    ap.tick()
+    assert ap.plan.allocation_version == 1 and ap._next_version() == 2
+
+    def holding(rid: int, version: int) -> None:
+        x, y = (int(v) for v in build_world(bus.cfg).robot_starts[rid])
+        robot_bus = bus.network.bus(bus.cfg, "robot", rid)
+        robot_bus.publish(robot_bus.keys.status(rid), wire.StatusMessage(
+            robot_id=rid, seq=5, x=x, y=y, battery=100.0, state=wire.RobotState.moving, task_index=0,
+            allocation_version=version, steps=0, energy_used=0.0, rescued=np.zeros(0, dtype=np.uint16)))
+        ap._drain(0.0)
+
+    holding(0, 3)
+    assert ap.status[0].allocation_version == 3 and ap._next_version() == 4
+    holding(1, 60_000)
+    assert ap._next_version() == 4, "an implausible version is not followed"

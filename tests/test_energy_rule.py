@@ -8,6 +8,7 @@ import pytest
 
 from common.config import RobotConfig
 from common.energy import (
+    HOP_SLACK,
     RESCUE_BUDGET,
     RESERVE,
     charge_stop,
@@ -31,7 +32,8 @@ def test_the_tether_rule_in_numbers():
     assert math.isinf(victim_leg_need(10.0, math.inf)), "no known way home: go to a station first"
     assert reachable_from_full(38.0) and not reachable_from_full(38.1)  # 2 * 38 + 20 + 4 = 100
     assert full_battery_need(30.0) == 84.0
-    assert hop_fits(40.0) and not hop_fits(41.0)
+    assert hop_fits(49.0) and not hop_fits(49.1)  # 2 * (49 - 1) + 4 = 100: the station is seen one move ahead
+    assert hop_fits(40.0, HOP_SLACK) and not hop_fits(41.0, HOP_SLACK)
 
 
 def test_charge_stop_prefers_a_reachable_station_the_victim_fits_from():
@@ -69,19 +71,22 @@ def test_expand_route_starts_at_a_station_and_keeps_every_leg_within_the_tether(
     route = expand_route(list(range(v)), dist, len(targets), FULL_ENERGY, v)
     assert route.sequence[0] >= v, "a robot that never charged goes to a station first"
     assert sorted(t for t in route.sequence if t < v) == list(range(v))
-    # Replay the route: the battery never falls below the tether back to the last station.
-    b, back, row = FULL_ENERGY, math.inf, len(targets)
+    # Replay the route: the battery never falls below the tether back to the last station, and the estimate is
+    # the legs' lengths (a charging stop the tether over unknown cells does not fit is the known way back).
+    b, back, row, travel = FULL_ENERGY, math.inf, len(targets), 0.0
     for t in route.sequence:
         if t >= v:
+            opt = dist[row, t]
+            walks_back = math.isfinite(back) and back + 2.0 * HOP_SLACK * opt + RESERVE > b + 1e-9
+            travel += max(opt, back) if walks_back and row < v else opt
             b, back, row = FULL_ENERGY, 0.0, t
             continue
         assert b + 1e-9 >= victim_leg_need(dist[row, t], back)
         b -= dist[row, t] + RESCUE_BUDGET
         back += dist[row, t]
+        travel += dist[row, t]
         row = t
-    assert route.travel == pytest.approx(sum(dist[a if i else len(targets), b_]
-                                             for i, (a, b_) in enumerate(zip([len(targets), *route.sequence],
-                                                                             route.sequence, strict=False))))
+    assert route.travel == pytest.approx(travel)
 
 
 def test_plan_routes_gives_up_only_with_a_proof_and_never_offers_a_refuser():

@@ -275,7 +275,9 @@ def test_edge_netns_lead_ap_killed_robots_fail_over_across_namespaces(tmp_path: 
 
     cfg = load_config(None, ["robots=3", "aps=2", "victims=12", "world.size=32", "seed=5", "timeout_s=300",
                              "robot.step_delay_s=0.08", "allocation.algorithm=greedy",
-                             "robot.pathfinder=astar-replan", "robot_lost_s=8", "ap_lost_s=3"])
+                             "robot.pathfinder=astar-replan", "robot_lost_s=20", "ap_lost_s=3"])
+    # robot_lost_s well above a failover (~0.05 s here): a robot cut off for longer has its victims re-planned
+    # while it keeps working, and both may get there (docs/reliability.md). That is not what this test is about.
 
     def kill_the_lead(la: Any) -> None:
         assert la.wait_until(lambda: len(la.status) == 3 and all(s.allocation_version >= 1
@@ -286,8 +288,11 @@ def test_edge_netns_lead_ap_killed_robots_fail_over_across_namespaces(tmp_path: 
     ms = report["mission"]
     assert ms["completed"] and ms["robots_out_of_energy"] == 0, (ms, report.get("stop_reason"))
     rescued = [v for r in report["robots"] for v in r["rescued"]]
-    assert sorted(rescued) == list(range(12)), "a victim was rescued twice or not at all"
-    assert any(p["algorithm"] == "regroup" for p in report["allocation"]["plans"]), "AP 1 did not take over"
+    why = {"rescued": {r["id"]: r["rescued"] for r in report["robots"]}, "failover": report["failover"],
+           "plans": [(p["version"], p["algorithm"], p.get("reason"), p.get("sequences")) for p in
+                     report["allocation"]["plans"]]}
+    assert sorted(rescued) == list(range(12)), f"a victim was rescued twice or not at all: {why}"
+    assert any(p["algorithm"] == "regroup" for p in report["allocation"]["plans"]), f"AP 1 did not take over: {why}"
     (failover,) = report["failover"]
     moved = {(m["role"], m["id"]): m["reconnected_s"] for m in failover["failed_over"]}
     print(f"[netns failover] kill -9 ap 0 -> reconnected after (s): {moved}")
