@@ -179,3 +179,32 @@ def test_a_new_plan_with_the_same_first_task_keeps_the_walk_going():
     leg = ex.leg
     assert ex.assign([station, 1, 0], 2)
     assert ex.leg is leg and ex.queue == [station, 1, 0]
+
+
+def test_a_station_47_cells_away_is_hopped_to_at_its_bare_estimate():
+    """Seed 71's shape: the victim fits only from a station 47 cells from the robot's (too far with HOP_SLACK,
+    within the tether at the bare estimate, since the far station is seen one move before it)."""
+    grid = np.zeros((12, 60), dtype=np.uint8)
+    world = World(grid, victims=np.array([[55, 5]]), stations=np.array([[2, 5], [49, 5]]),
+                  robot_starts=np.array([[3, 5]]), seed=0)
+    assert not hop_fits(47.0, HOP_SLACK) and hop_fits(47.0)
+    ex = TaskExecutor(RobotBody(world, 0), AStarReplanPathfinder(60, 12), world.targets(), 1, RobotConfig())
+    ex.assign([1, 0], 1)  # charge at station (2, 5) first: then victim 0, 53 cells on
+    events = _walk(ex)
+    assert ex.rescued == [0] and not ex.out_of_energy, [e.kind for e in events]
+    assert not [e for e in events if e.kind == "unreachable"]
+
+
+def test_a_hop_the_true_map_makes_too_long_is_retried_then_refused_without_running_dry():
+    """The same stations, but a wall makes the true way ~70 cells: each failed attempt finds obstacles and is
+    retried on the richer map, until the estimate no longer fits; the robot refuses, never dry, within bounds."""
+    grid = np.zeros((40, 60), dtype=np.uint8)
+    grid[0:30, 25] = 1  # a wall from the top, open only below row 30
+    world = World(grid, victims=np.array([[55, 5]]), stations=np.array([[2, 5], [49, 5]]),
+                  robot_starts=np.array([[3, 5]]), seed=0)
+    ex = TaskExecutor(RobotBody(world, 0), AStarReplanPathfinder(60, 40), world.targets(), 1, RobotConfig())
+    ex.assign([1, 0], 1)
+    events = _walk(ex, limit=50_000)
+    refusal = [e for e in events if e.kind == "unreachable"]
+    assert len(refusal) == 1 and refusal[0].code in ("no_path", "charge_bound"), [(e.kind, e.code) for e in events]
+    assert ex.rescued == [] and not ex.out_of_energy and ex.safe_returns >= 1
