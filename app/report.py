@@ -13,13 +13,13 @@ import numpy as np
 
 from app.netns import format_netns_table
 from common.config import MissionConfig
-from common.energy import reach_proof
+from common.energy import reach_proof, tether_proof
 from common.errors import BjotError
 from common.meter import check_balance, merge, totals
 from common.pathfinding import astar
 from common.state import RobotState, robot_state_path
 from common.trust import merge_refusals
-from common.world import World, distance_field
+from common.world import World, distance_field, distance_fields
 
 
 def path_quality(world: World, robot_metrics: list[dict[str, Any]]) -> dict[str, Any]:
@@ -235,16 +235,26 @@ def mission_outcome(world: World, lead: dict[str, Any], robots: list[dict[str, A
                     allocation: dict[str, Any]) -> dict[str, Any]:
     """What the mission promised, checked on the true map: every victim within reach rescued, every give-up
     with a proof the true map confirms, walked travel against the plan's estimate, legs reached."""
-    station_field = distance_field(world.grid, [tuple(map(int, s)) for s in world.stations])
+    station_xy = [tuple(map(int, s)) for s in world.stations]
+    station_field = distance_field(world.grid, station_xy)
     given_up = {}
+    fields = None
     for key, reason in (lead.get("given_up") or {}).items():
         v = int(key)
         if v in rescued:
             continue
-        true = reach_proof(v, float(station_field[int(world.victims[v][1]), int(world.victims[v][0])]), None,
-                           "true map")
-        given_up[str(v)] = {"reason": reason, "proof": (lead.get("given_up_proofs") or {}).get(key),
-                            "true_map": true, "refuted": bool(true["reachable"])}
+        proof = (lead.get("given_up_proofs") or {}).get(key)
+        true: dict[str, Any] = reach_proof(
+            v, float(station_field[int(world.victims[v][1]), int(world.victims[v][0])]), None, "true map")
+        if isinstance(proof, dict) and proof.get("kind") == "tether" and true["reachable"]:
+            # Within a full battery of a station: the claim is that no robot may walk to those stations. The same
+            # closure from the same stations on the true map (its distances are never shorter).
+            fields = distance_fields(world.grid, station_xy) if fields is None else fields
+            stations = np.array([[f[y, x] for x, y in station_xy] for f in fields])
+            vx, vy = int(world.victims[v][0]), int(world.victims[v][1])
+            true = tether_proof(v, stations, fields[:, vy, vx], [int(s) for s in proof.get("stations_reachable", [])],
+                                "true map") or {"victim": v, "kind": "tether", "reachable": True, "on": "true map"}
+        given_up[str(v)] = {"reason": reason, "proof": proof, "true_map": true, "refuted": bool(true["reachable"])}
     lost = [v for v in range(len(world.victims)) if v not in set(rescued) and
             (str(v) not in given_up or given_up[str(v)]["refuted"])]
     legs = [g for m in robots for g in m["counters"].get("legs", [])]

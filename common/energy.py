@@ -25,6 +25,7 @@ Pure logic, no I/O.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -169,6 +170,51 @@ def _station_chain(station_dist: np.ndarray, station_to_victim: np.ndarray, star
     while parent[chain[-1]] != -1 and parent[chain[-1]] != start:
         chain.append(parent[chain[-1]])
     return chain[::-1]
+
+
+def tether_closure(station_dist: np.ndarray, entry: Iterable[int]) -> set[int]:
+    """The stations (indices) a robot can ever stand on, starting from the `entry` stations and hopping only where
+    `hop_fits` the bare estimate (`station_dist`, optimistic lengths, so never longer than the true ones)."""
+    reached = {int(s) for s in entry}
+    frontier = list(reached)
+    while frontier:
+        u = frontier.pop()
+        for w in range(len(station_dist)):
+            if w not in reached and hop_fits(float(station_dist[u, w])):
+                reached.add(w)
+                frontier.append(w)
+    return reached
+
+
+def tether_proof(victim: int, station_dist: np.ndarray, station_to_victim: np.ndarray, entry: Iterable[int],
+                 knowledge: str) -> dict[str, object] | None:
+    """Why no robot can ever get to a victim that does fit a full battery from some station: none of those
+    stations is within the tether closure of the stations the robots can reach (`entry`). None when one is.
+
+    A charged robot leaves a station over unknown cells only while it can walk back; so it never sees a cell
+    much more than 49 moves from the stations it can stand on, and never learns a way to a station beyond them.
+    The AP asks for this proof only once every robot alive has refused the victim (each with its own known ways)."""
+    to_v = np.asarray(station_to_victim, dtype=np.float64)
+    fits = [int(s) for s in np.flatnonzero(2.0 * to_v + RESCUE_BUDGET + RESERVE <= FULL_ENERGY + _EPS)]
+    if not fits:
+        return None  # beyond reach from full: `reach_proof` says so
+    closure = tether_closure(station_dist, entry)
+    if closure & set(fits):
+        return None
+    gap = min((float(station_dist[u, w]) for u in closure for w in fits), default=math.inf)
+    return {
+        "victim": int(victim),
+        "kind": "tether",
+        "rule": "no chain of station hops with 2 * (distance - 1) + reserve <= full reaches a station the victim "
+                "fits from",
+        "stations_reachable": sorted(closure),
+        "fits_from": fits,
+        "shortest_hop_needed": round(gap, 3) if math.isfinite(gap) else None,
+        "hop_limit": round((FULL_ENERGY - RESERVE) / 2.0 + HOP_LAST_MOVE, 3),
+        "full_energy": FULL_ENERGY,
+        "reachable": False,
+        "on": knowledge,
+    }
 
 
 @dataclass

@@ -173,6 +173,7 @@ class APProcess(RoleProcess):
         self._joint_wait_since: float | None = None
         self.started_at = time.monotonic()
         self.last_charge: dict[int, int] = {}  # robot -> target id of the station it last charged at
+        self.stations_charged: set[int] = set()  # target ids of every station a robot has charged at
         self.returned: dict[int, str] = {}  # victims to re-plan now -> why
         self.taken_back: set[int] = set()  # robots whose tasks were taken back (lost, dry, watchdog) in this plan
         self.progress: dict[int, tuple[float, tuple[int, int, int], float]] = {}  # robot -> (since, key, best dist)
@@ -422,6 +423,7 @@ class APProcess(RoleProcess):
                          len(self.state.rescued), self.state.n_victims)
         elif msg.kind.name == "charged" and self.poi is not None and msg.target_id >= len(self.poi.victims):
             self.last_charge[msg.robot_id] = msg.target_id
+            self.stations_charged.add(msg.target_id)
         elif msg.kind.name == "unreachable" and self.poi is not None and 0 <= msg.target_id < len(self.poi.victims):
             self._on_refusal(msg)
 
@@ -691,6 +693,9 @@ class APProcess(RoleProcess):
         fleet = self._route_planner(robot_ids)(orders, extra)
         for v, proof in fleet.beyond_reach.items():
             self.state.give_up(v, "beyond reach: no full battery gets there and home from its nearest station", proof)
+        for v, proof in fleet.beyond_tether.items():
+            self.state.give_up(v, "beyond the tether: every robot refused it, and no chain of station hops a robot "
+                                  "may walk reaches a station it fits from", proof)
         took = time.monotonic() - t0
         self._publish_plan(fleet, algorithm, reason, robot_ids, allocation, took, len(remaining))
         if learn_from is not None and self.background is None:  # after the plan is out: the thread takes CPU
@@ -780,8 +785,13 @@ class APProcess(RoleProcess):
         targets = np.concatenate([self.poi.victims, self.poi.stations]).astype(np.int64)
         dist = knowledge_distances(self.knowledge.grid, targets, states)
         forbidden = self.state.forbidden({r: (int(self.status[r].x), int(self.status[r].y)) for r in robot_ids})
+        # Those that refused it with a reason (the watchdog's take-backs are no refusal): a tether proof needs them.
+        refused = {v: {r for r in by if self.state.refused.get(v, {}).get(r) is not None}
+                   for v, by in forbidden.items()}
         n_v = len(self.poi.victims)
-        return lambda orders, extra: plan_routes(orders, extra, states, dist, n_v, forbidden)
+        reached = set(self.stations_charged)
+        return lambda orders, extra: plan_routes(orders, extra, states, dist, n_v, forbidden,
+                                                 reached_stations=reached, refused=refused)
 
     def _consider_learned(self) -> None:
         """The background training is done: re-plan with the trained net from the robots' current states and take
@@ -848,7 +858,8 @@ class APProcess(RoleProcess):
             "makespan": round(fleet.makespan, 3),
             "robots": robot_ids, "tasks_per_robot": [fleet.tasks_per_robot(n_v).get(r, 0) for r in robot_ids],
             "sequences": {str(r): fleet.sequences.get(r, []) for r in robot_ids},
-            "victims": n_remaining, "unplaced": sorted(fleet.unplaced), "given_up": sorted(fleet.beyond_reach),
+            "victims": n_remaining, "unplaced": sorted(fleet.unplaced),
+            "given_up": sorted({*fleet.beyond_reach, *fleet.beyond_tether}),
             "offered_unproven": sorted(fleet.offered_unproven),
             "groups": {str(r): int(g) for r, g in group_of.items()},
         }

@@ -18,7 +18,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.energy import expand_route, insert_cheapest, reach_proof, reachable_from_full
+from common.energy import (
+    HOP_LAST_MOVE,
+    RESERVE,
+    expand_route,
+    insert_cheapest,
+    reach_proof,
+    reachable_from_full,
+    tether_proof,
+)
 from edge.allocation.base import MatrixCost
 
 
@@ -41,6 +49,7 @@ class FleetPlan:
     travel: dict[int, float] = field(default_factory=dict)
     charges: int = 0
     beyond_reach: dict[int, dict] = field(default_factory=dict)  # victim -> proof
+    beyond_tether: dict[int, dict] = field(default_factory=dict)  # victim -> proof (every robot refused it)
     unplaced: list[int] = field(default_factory=list)  # victims no allowed robot may take now
     offered_unproven: list[int] = field(default_factory=list)  # offered without a route the AP can prove
 
@@ -67,14 +76,19 @@ def knowledge_distances(grid: np.ndarray, targets: np.ndarray, robots: list[Robo
 
 def plan_routes(orders: dict[int, list[int]], extra: list[int], robots: list[RobotPlanState], dist: np.ndarray,
                 n_victims: int, forbidden: dict[int, set[int]] | None = None,
-                knowledge: str = "AP knowledge map") -> FleetPlan:
+                knowledge: str = "AP knowledge map", reached_stations: set[int] | None = None,
+                refused: dict[int, set[int]] | None = None) -> FleetPlan:
     """Expand every robot's victim order into its route and place the victims that need a new robot.
 
     `orders` maps robot id to its victims in order (stations are ignored: the rule places them);
     `extra` are victims to insert where they cost least; `forbidden` maps a victim to the robots that
-    may not take it. `dist` comes from `knowledge_distances` with the same `robots` order.
+    may not take it; `refused` (default: `forbidden`) those of them that refused it with a reason where they
+    stand. `dist` comes from `knowledge_distances` with the same `robots` order. `reached_stations` (target
+    ids) are the stations robots have charged at: with the robots' own positions they are where the tether
+    closure of `tether_proof` starts, for a victim every robot refused.
     """
     forbidden = forbidden or {}
+    refused_by = forbidden if refused is None else refused
     n_targets = dist.shape[1]
     work: list[list[int]] = []
     pending = [v for v in dict.fromkeys(extra) if v < n_victims]
@@ -117,7 +131,11 @@ def plan_routes(orders: dict[int, list[int]], extra: list[int], robots: list[Rob
         # or refuses it with a reason; a victim nobody may take stays unplaced, never dropped.
         candidates = [k for k in range(len(robots)) if allowed[k]]
         if not candidates:
-            plan.unplaced.append(v)
+            proof = _tether_proof(v, robots, refused_by, dist, n_victims, rows, reached_stations or set(), knowledge)
+            if proof is not None:
+                plan.beyond_tether[v] = proof
+            else:
+                plan.unplaced.append(v)
             continue
         k = min(candidates, key=lambda k: float(dist[rows[k], v]))
         last_resort.setdefault(k, []).append(v)
@@ -129,6 +147,29 @@ def plan_routes(orders: dict[int, list[int]], extra: list[int], robots: list[Rob
         plan.travel[r.robot_id] = route.travel
         plan.charges += route.charges
     return plan
+
+
+def _tether_proof(victim: int, robots: list[RobotPlanState], refused_by: dict[int, set[int]], dist: np.ndarray,
+                  n_victims: int, rows: list[int], reached_stations: set[int], knowledge: str) -> dict | None:
+    """A victim every robot has refused, out of the tether closure of every station a robot can get to: where
+    any robot charged, and from where each robot stands: a robot that has not charged yet may walk anywhere its
+    battery goes; one that has, only while it can still walk home (at least its optimistic way to the nearest
+    station), so to a station `d` away when `2 * (d - 1) + home + reserve <= battery`. Optimistic distances
+    make both sets at least as large as the true ones."""
+    if not robots or not all(r.robot_id in refused_by.get(victim, set()) for r in robots):
+        return None
+    n_targets = dist.shape[1]
+    entry = {s - n_victims for s in reached_stations if n_victims <= s < n_targets}
+    for k, r in enumerate(robots):
+        to_station = dist[rows[k], n_victims:n_targets]
+        if r.last_station is None:
+            within = to_station + RESERVE <= r.battery
+        else:
+            entry.add(r.last_station - n_victims)
+            within = 2.0 * np.maximum(to_station - HOP_LAST_MOVE, 0.0) + float(to_station.min()) + RESERVE <= r.battery
+        entry.update(int(s) for s in np.flatnonzero(within))
+    return tether_proof(victim, dist[n_victims:n_targets, n_victims:n_targets], dist[victim, n_victims:n_targets],
+                        entry, f"{knowledge} (unknown cells free: a lower bound of the true distances)")
 
 
 def _proof(victim: int, dist: np.ndarray, n_victims: int, knowledge: str) -> dict:

@@ -208,3 +208,67 @@ def test_a_hop_the_true_map_makes_too_long_is_retried_then_refused_without_runni
     refusal = [e for e in events if e.kind == "unreachable"]
     assert len(refusal) == 1 and refusal[0].code in ("no_path", "charge_bound"), [(e.kind, e.code) for e in events]
     assert ex.rescued == [] and not ex.out_of_energy and ex.safe_returns >= 1
+
+
+def _island_world() -> World:
+    """Stations 0 and 1 side by side; station 2 on an island 60 cells on (out of every tether: 2 * 59 + 4 > 100);
+    victim 0 next to station 0, victim 1 next to station 2 (it fits from there, from nowhere else)."""
+    grid = np.zeros((10, 80), dtype=np.uint8)
+    return World(grid, victims=np.array([[4, 5], [72, 5]]), stations=np.array([[2, 5], [10, 5], [70, 5]]),
+                 robot_starts=np.array([[3, 5], [9, 5]]), seed=0)
+
+
+def test_the_tether_proof_names_the_stations_a_robot_can_reach_and_the_gap():
+    from common.energy import tether_proof
+
+    stations = np.array([[0, 8, 68], [8, 0, 60], [68, 60, 0]], dtype=float)
+    proof = tether_proof(1, stations, np.array([70.0, 62.0, 2.0]), {0}, "test map")
+    assert proof is not None and proof["kind"] == "tether" and not proof["reachable"]
+    assert proof["stations_reachable"] == [0, 1] and proof["fits_from"] == [2]
+    assert proof["shortest_hop_needed"] == 60.0 and proof["hop_limit"] == 49.0
+    assert tether_proof(1, stations, np.array([70.0, 62.0, 2.0]), {2}, "test map") is None, "a robot stands there"
+    stations[1, 2] = stations[2, 1] = 48.0
+    assert tether_proof(1, stations, np.array([70.0, 62.0, 2.0]), {0}, "test map") is None, "48 cells: hoppable"
+    assert tether_proof(1, stations, np.array([70.0, 62.0, 45.0]), {0}, "test map") is None, "no station fits"
+
+
+def test_plan_routes_gives_up_beyond_the_tether_only_once_every_robot_refused():
+    world = _island_world()
+    states = [RobotPlanState(0, (3, 5), 100.0, back=1.0, last_station=2),
+              RobotPlanState(1, (9, 5), 100.0, back=1.0, last_station=3)]
+    dist = knowledge_distances(world.grid, world.targets(), states)
+    plan = plan_routes({0: [0, 1]}, [], states, dist, 2, forbidden={1: {0}}, reached_stations={2, 3})
+    assert not plan.beyond_tether and 1 in plan.offered_unproven, "robot 1 has not refused it: offer it"
+    plan = plan_routes({0: [0, 1]}, [], states, dist, 2, forbidden={1: {0, 1}}, reached_stations={2, 3})
+    assert set(plan.beyond_tether) == {1} and not plan.unplaced and 0 in plan.sequences[0]
+    assert plan.beyond_tether[1]["stations_reachable"] == [0, 1]
+    # A robot that has not charged yet and stands within a battery of the island station: no proof.
+    near = [*states, RobotPlanState(2, (40, 5), 100.0)]
+    dist3 = knowledge_distances(world.grid, world.targets(), near)
+    plan = plan_routes({0: [0, 1]}, [], near, dist3, 2, forbidden={1: {0, 1, 2}}, reached_stations={2, 3})
+    assert not plan.beyond_tether and plan.unplaced == [1]
+    # Forbidden by the watchdog only (no refusal with a reason): unplaced, not given up.
+    plan = plan_routes({0: [0, 1]}, [], states, dist, 2, forbidden={1: {0, 1}}, reached_stations={2, 3},
+                       refused={1: {0}})
+    assert not plan.beyond_tether and plan.unplaced == [1]
+
+
+def test_the_report_checks_a_tether_proof_on_the_true_map():
+    from app.report import mission_outcome
+
+    world = _island_world()
+    states = [RobotPlanState(0, (3, 5), 100.0, back=1.0, last_station=2),
+              RobotPlanState(1, (9, 5), 100.0, back=1.0, last_station=3)]
+    dist = knowledge_distances(world.grid, world.targets(), states)
+    proof = plan_routes({0: [0, 1]}, [], states, dist, 2, forbidden={1: {0, 1}}, reached_stations={2, 3}
+                        ).beyond_tether[1]
+    lead = {"given_up": {"1": "beyond the tether"}, "given_up_proofs": {"1": proof}}
+    out = mission_outcome(world, lead, [], [0], {})
+    assert out["given_up"]["1"]["refuted"] is False and out["victims_lost"] == []
+    # A proof whose closure the true map contradicts (a station it left out is 20 cells away): refuted, lost.
+    wrong = {**proof, "stations_reachable": [0, 1]}
+    bridged = World(world.grid, victims=world.victims, stations=np.array([[2, 5], [10, 5], [30, 5]]),
+                    robot_starts=world.robot_starts, seed=0)
+    bridged.victims[1] = [32, 5]
+    out = mission_outcome(bridged, {"given_up": {"1": "x"}, "given_up_proofs": {"1": wrong}}, [], [0], {})
+    assert out["given_up"]["1"]["refuted"] is True and out["victims_lost"] == [1]
