@@ -58,7 +58,7 @@ class Mission:
         self.seq = [0] * self.cfg.robots
         for rid in range(self.cfg.robots):
             self.net.bus(self.cfg, "robot", rid).declare_alive()
-            self.report(rid, self.start(rid), 0)
+            self.report(rid, self.start(rid), 0, version=-1)  # no plan yet: a robot holds none
         self.ap._drain(0.0)
         self.ap.tick()
         assert self.ap.plan is not None and self.ap.plan.allocation_version == 1
@@ -66,9 +66,9 @@ class Mission:
     def start(self, rid: int) -> tuple[int, int]:
         return tuple(int(v) for v in self.world.robot_starts[rid])  # type: ignore[return-value]
 
-    def report(self, rid: int, xy: tuple[int, int], steps: int, rescued: list[int] = ()) -> None:
+    def report(self, rid: int, xy: tuple[int, int], steps: int, rescued: list[int] = (), version: int = 1) -> None:
         self.seq[rid] += 1
-        self.attacker.publish(self.attacker.keys.status(rid), status(rid, self.seq[rid], xy, steps, rescued, 1))
+        self.attacker.publish(self.attacker.keys.status(rid), status(rid, self.seq[rid], xy, steps, rescued, version))
 
     def send(self, key: str, msg: wire.Message) -> None:
         self.attacker.publish(key, msg)
