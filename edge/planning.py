@@ -20,13 +20,17 @@ import numpy as np
 
 from common.energy import (
     HOP_LAST_MOVE,
+    HOP_SLACK,
+    RESCUE_BUDGET,
     RESERVE,
     expand_route,
+    hop_fits,
     insert_cheapest,
     reach_proof,
     reachable_from_full,
     tether_proof,
 )
+from common.world import FULL_ENERGY
 from edge.allocation.base import MatrixCost
 
 
@@ -52,6 +56,7 @@ class FleetPlan:
     beyond_tether: dict[int, dict] = field(default_factory=dict)  # victim -> proof (every robot refused it)
     unplaced: list[int] = field(default_factory=list)  # victims no allowed robot may take now
     offered_unproven: list[int] = field(default_factory=list)  # offered without a route the AP can prove
+    seeded: dict[int, list[int]] = field(default_factory=dict)  # robot id -> the station group it was sent to
 
     @property
     def total_travel(self) -> float:
@@ -108,6 +113,7 @@ def plan_routes(orders: dict[int, list[int]], extra: list[int], robots: list[Rob
             pending.remove(v)
             plan.beyond_reach[v] = _proof(v, dist, n_victims, knowledge)
     rows = [n_targets + k for k in range(len(robots))]
+    plan.seeded = _seed_station_groups(work, pending, robots, dist, n_victims, rows, forbidden)
     batteries = [r.battery for r in robots]
     backs = [r.back for r in robots]
     lasts = [r.last_station for r in robots]
@@ -147,6 +153,86 @@ def plan_routes(orders: dict[int, list[int]], extra: list[int], robots: list[Rob
         plan.travel[r.robot_id] = route.travel
         plan.charges += route.charges
     return plan
+
+
+def station_groups(station_dist: np.ndarray) -> list[int]:
+    """A group label per station: stations linked by hops that fit the tether with `HOP_SLACK` on their estimate.
+    A charged robot reliably moves only within its group (a hop between groups may fit its bare estimate, and
+    fail on the true map)."""
+    n = len(station_dist)
+    label = [-1] * n
+    for s0 in range(n):
+        if label[s0] >= 0:
+            continue
+        label[s0], frontier = s0, [s0]
+        while frontier:
+            u = frontier.pop()
+            for w in range(n):
+                if label[w] < 0 and hop_fits(float(station_dist[u, w]), HOP_SLACK):
+                    label[w] = s0
+                    frontier.append(w)
+    return label
+
+
+def _seed_station_groups(work: list[list[int]], pending: list[int], robots: list[RobotPlanState], dist: np.ndarray,
+                         n_victims: int, rows: list[int], forbidden: dict[int, set[int]]) -> dict[int, list[int]]:
+    """Send a robot that has not charged yet to every station group with victims that no robot will be in.
+
+    A robot's first station is its free choice (it walks there over unknown cells, as far as its battery goes);
+    after it, the tether keeps it near the stations its hops reach. So victims that fit only from a group of
+    stations no charged robot stands in, and no robot's route starts in, are lost unless a robot starts its
+    route there. The nearest such robot that can reach the group (and is not the only one in its own) gets that
+    group's victims first; its other victims go back to be placed elsewhere. Returns robot id -> group stations."""
+    n_targets = dist.shape[1]
+    if n_targets <= n_victims or all(r.last_station is not None for r in robots):
+        return {}  # every robot has charged: nobody's first station is left to choose
+    group = station_groups(dist[n_victims:n_targets, n_victims:n_targets])
+    fits = 2.0 * dist[:n_victims, n_victims:n_targets] + RESCUE_BUDGET + RESERVE <= FULL_ENERGY + 1e-9
+    groups_of = {v: {group[s] for s in np.flatnonzero(fits[v])} for v in range(n_victims)}
+
+    def natural_group(k: int) -> int | None:
+        r = robots[k]
+        if r.last_station is not None:
+            return group[r.last_station - n_victims]
+        route = expand_route(work[k], dist, rows[k], r.battery, n_victims, r.back, r.last_station)
+        first = next((t for t in route.sequence if t >= n_victims), None)
+        return None if first is None else group[first - n_victims]
+
+    in_group: dict[int, list[int]] = {}
+    for k in range(len(robots)):
+        g = natural_group(k)
+        if g is not None:
+            in_group.setdefault(g, []).append(k)
+    planned = [v for order in work for v in order] + list(pending)
+    stranded: dict[int, list[int]] = {}
+    for v in planned:
+        if groups_of[v] and not groups_of[v] & set(in_group):
+            g = min(groups_of[v], key=lambda g: -sum(1 for u in planned if g in groups_of[u]))
+            stranded.setdefault(g, []).append(v)
+    seeded: dict[int, list[int]] = {}
+    for g, victims in sorted(stranded.items(), key=lambda kv: -len(kv[1])):
+        stations = [n_victims + s for s in range(n_targets - n_victims) if group[s] == g]
+        movable = [k for k, r in enumerate(robots)
+                   if r.last_station is None and robots[k].robot_id not in seeded
+                   and len(in_group.get(natural_group(k), [])) != 1
+                   and any(dist[rows[k], s] + RESERVE <= r.battery for s in stations)
+                   and not any(robots[k].robot_id in forbidden.get(v, set()) for v in victims)]
+        if not movable:
+            continue
+        k = min(movable, key=lambda k: min(float(dist[rows[k], s]) for s in stations))
+        old = natural_group(k)
+        for order in work:
+            order[:] = [v for v in order if v not in victims]
+        pending[:] = [v for v in pending if v not in victims]
+        keep = [v for v in work[k] if g in groups_of[v]]
+        pending.extend(v for v in work[k] if g not in groups_of[v])
+        entry = min(stations, key=lambda s: float(dist[rows[k], s]))
+        work[k] = sorted(victims, key=lambda v: float(dist[entry, v])) + keep
+        if old is not None:
+            in_group[old].remove(k)
+        in_group.setdefault(g, []).append(k)
+        seeded[robots[k].robot_id] = stations
+    return seeded
 
 
 def _tether_proof(victim: int, robots: list[RobotPlanState], refused_by: dict[int, set[int]], dist: np.ndarray,

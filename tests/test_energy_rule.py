@@ -272,3 +272,30 @@ def test_the_report_checks_a_tether_proof_on_the_true_map():
     bridged.victims[1] = [32, 5]
     out = mission_outcome(bridged, {"given_up": {"1": "x"}, "given_up_proofs": {"1": wrong}}, [], [0], {})
     assert out["given_up"]["1"]["refuted"] is True and out["victims_lost"] == [1]
+
+
+def test_a_robot_that_has_not_charged_is_sent_to_a_station_group_no_robot_would_be_in():
+    """Both robots would start at the stations on the left (robot 1 is nearer station (10, 5) than the island's);
+    the island station is 60 cells from them, out of every hop. Robot 1, the nearer one that can reach it on its
+    first battery, takes the island victims first; everything is placed, and walked, nobody dry."""
+    world = World(np.zeros((10, 80), dtype=np.uint8), victims=np.array([[4, 5], [12, 6], [72, 5], [68, 4]]),
+                  stations=np.array([[2, 5], [10, 5], [70, 5]]), robot_starts=np.array([[3, 5], [36, 5]]), seed=0)
+    states = [RobotPlanState(r, tuple(map(int, world.robot_starts[r])), FULL_ENERGY) for r in range(2)]
+    dist = knowledge_distances(world.grid, world.targets(), states)
+    plan = plan_routes({0: [0, 2, 3], 1: [1]}, [], states, dist, 4)
+    assert plan.seeded == {1: [6]} and not plan.unplaced and not plan.beyond_tether
+    assert plan.sequences[1][0] == 6 and {2, 3} <= set(plan.sequences[1]), plan.sequences
+    assert {0, 1} <= set(plan.sequences[0]), plan.sequences
+    rescued = []
+    for r in range(2):
+        ex = TaskExecutor(RobotBody(world, r), AStarReplanPathfinder(80, 10), world.targets(), 4, RobotConfig())
+        ex.assign(plan.sequences[r], 1)
+        _walk(ex)
+        assert not ex.out_of_energy
+        rescued += ex.rescued
+    assert sorted(rescued) == [0, 1, 2, 3]
+    # Once every robot has charged, nobody is moved (the tether keeps them where they are).
+    charged = [RobotPlanState(0, (3, 5), 100.0, back=1.0, last_station=4),
+               RobotPlanState(1, (9, 5), 100.0, back=1.0, last_station=5)]
+    assert plan_routes({0: [0, 2, 3], 1: [1]}, [], charged, knowledge_distances(world.grid, world.targets(), charged),
+                       4).seeded == {}
