@@ -693,6 +693,9 @@ class APProcess(RoleProcess):
         fleet = self._route_planner(robot_ids)(orders, extra)
         for v, proof in fleet.beyond_reach.items():
             self.state.give_up(v, "beyond reach: no full battery gets there and home from its nearest station", proof)
+        if fleet.seeded:
+            log.info("AP %d: robots sent first to a station group no robot would be in: %s", self.pid,
+                     {r: [t - len(self.poi.victims) for t in st] for r, st in sorted(fleet.seeded.items())})
         for v, proof in fleet.beyond_tether.items():
             self.state.give_up(v, "beyond the tether: every robot refused it, and no chain of station hops a robot "
                                   "may walk reaches a station it fits from", proof)
@@ -861,6 +864,7 @@ class APProcess(RoleProcess):
             "victims": n_remaining, "unplaced": sorted(fleet.unplaced),
             "given_up": sorted({*fleet.beyond_reach, *fleet.beyond_tether}),
             "offered_unproven": sorted(fleet.offered_unproven),
+            "seeded": {str(r): s for r, s in sorted(fleet.seeded.items())},
             "groups": {str(r): int(g) for r, g in group_of.items()},
         }
         if allocation is not None:
