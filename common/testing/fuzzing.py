@@ -398,7 +398,10 @@ def _check_manifest(m: ModelManifest) -> None:
     _require(m.chunk_count + parity <= MAX_CHUNKS, "model_manifest: more chunks than uint16 indices")
 
 
-_SINGLE_FLOATS = {StatusMessage: ("battery",), EventMessage: ("battery",)}
+#: Fields the wire rounds to float32 (their kind says so), per message type: read from the kinds, so it cannot drift.
+_SINGLE_FLOATS = {cls: tuple(f.name for f, kind in zip(fields(cls), cls._KINDS, strict=True)
+                             if isinstance(kind, wire._Float) and kind.single)
+                  for cls in wire.MESSAGE_TYPES}
 
 
 def _same_content(cls: type[Message], name: str, sent: Any, again: Any) -> bool:
