@@ -49,6 +49,8 @@ from robot.body import OutOfEnergy, RobotBody
 from robot.pathfinding import Pathfinder
 
 #: Refusal reason codes (on the wire in EventMessage.reason).
+#: Failed attempts at one station for one task before the robot gives that station up for the task.
+MAX_STATION_ATTEMPTS = 2
 REFUSAL_REASONS = ("none", "beyond_reach", "charge_bound", "step_bound", "no_path")
 #: A leg the learned pathfinder has not finished in this many times its estimate (plus a slack) is
 #: finished by A* on the known map: a bound on moves per leg.
@@ -172,6 +174,7 @@ class TaskExecutor:
         self.task_charges = 0
         self.task_failures = 0  # failed attempts (safe returns) at this task
         self.task_bad_stations: set[int] = set()  # stations the tether did not reach for this task
+        self.task_station_failures: dict[int, int] = {}  # failed attempts at each station, for this task
         self.task_steps = 0
         self._leg_budget = 0
         self._leg_map_version = -1  # the known map's version when the leg began (did the attempt learn anything?)
@@ -441,6 +444,7 @@ class TaskExecutor:
         self.stop = self.via = None
         self.task_charges = self.task_failures = self.task_steps = 0
         self.task_bad_stations = set()
+        self.task_station_failures = {}
         self.leg = None
         self.return_path = []
 
@@ -502,7 +506,9 @@ class TaskExecutor:
             self.legs.append(self.leg)
             self.leg = None
         self.stop = self.via = None  # the next attempt is decided afresh at the station it comes home to
-        if heading >= self.n_victims and self._retry_would_repeat(leg_was_astar=self.task_failures > 1):
+        if heading >= self.n_victims:
+            self.task_station_failures[heading] = self.task_station_failures.get(heading, 0) + 1
+        if heading >= self.n_victims and self._retry_would_repeat(heading, leg_was_astar=self.task_failures > 1):
             # A station out of the tether's reach, and the attempt learned nothing: retrying would stop at the same
             # place. Another way, or refuse. (An attempt that found obstacles is retried on the richer map: there
             # are finitely many, and `max_charges_per_task` bounds the retries on top.)
@@ -518,10 +524,12 @@ class TaskExecutor:
             refusal = []
         return refusal + self._walk_home(refusal)
 
-    def _retry_would_repeat(self, leg_was_astar: bool) -> bool:
-        """Whether a failed attempt at a station would fail the same way again: it walked the optimistic shortest
-        path (A*) and found no obstacle on the way. An attempt by the learned pathfinder is retried by A* once."""
-        return leg_was_astar and self.known.version == self._leg_map_version
+    def _retry_would_repeat(self, station: int, leg_was_astar: bool) -> bool:
+        """Whether a failed attempt at a station is not worth another: it walked the optimistic shortest path (A*)
+        and found no obstacle on the way (it would fail the same way), or it failed `MAX_STATION_ATTEMPTS` times
+        (each walk out and back costs up to a battery; the victim goes back to the AP with the refusal)."""
+        return (self.task_station_failures.get(station, 0) >= MAX_STATION_ATTEMPTS
+                or (leg_was_astar and self.known.version == self._leg_map_version))
 
     def _walk_home(self, refusal: list[RobotEvent]) -> list[RobotEvent]:
         """Start walking the shortest way home over cells seen free."""
