@@ -1013,6 +1013,16 @@ class APProcess(RoleProcess):
         self.sent = {}
         self.planned_for.update(self._plan_robots(plan))
 
+    def _dispatch_robots(self, plan: wire.PlanMessage) -> list[int]:
+        """Robots to send this plan's tasks to: those with targets in it, and those that hold an older plan's
+        targets and have none in this one (an empty task list stops them: left alone, a robot whose victims
+        went to others would walk on to them, and rescue them twice)."""
+        with_targets = set(self._plan_robots(plan))
+        emptied = {r for r, st in self.status.items()
+                   if r not in with_targets and 0 < st.allocation_version < plan.allocation_version
+                   and 0 <= r < len(plan.groups)}
+        return sorted(with_targets | emptied)
+
     @staticmethod
     def _plan_robots(plan: wire.PlanMessage) -> list[int]:
         """Robots with targets in the plan."""
@@ -1024,7 +1034,7 @@ class APProcess(RoleProcess):
         plan = self.plan
         if plan is None or self.poi is None:
             return
-        for rid in self._plan_robots(plan):
+        for rid in self._dispatch_robots(plan):
             if int(plan.groups[rid]) != self.pid:
                 continue
             st = self.status.get(rid)

@@ -276,3 +276,29 @@ def test_a_new_plan_version_passes_every_version_a_robot_holds() -> None:
     assert ap.status[0].allocation_version == 3 and ap._next_version() == 4
     holding(1, 60_000)
     assert ap._next_version() == 4, "an implausible version is not followed"
+
+
+def test_a_robot_left_without_targets_by_a_new_plan_is_told_so() -> None:
+    """Mission-matrix small seed 116: a refusal re-plan gave robot 0's last victim to robot 3 and robot 0 nothing;
+    a robot with no targets got no task message, walked on to its old victim, and it was rescued twice. Now an
+    empty task list goes to every robot that holds an older plan's targets."""
+    ap, bus = lead_on_fake_bus(_joiners_cfg())
+    ap.tick()
+    plan = ap.plan
+    a = next(r for r in range(4) if len(plan.sequence(r)))
+    x, y = (int(v) for v in build_world(bus.cfg).robot_starts[a])
+    robot_bus = bus.network.bus(bus.cfg, "robot", a)
+    robot_bus.publish(robot_bus.keys.status(a), wire.StatusMessage(
+        robot_id=a, seq=2, x=x, y=y, battery=100.0, state=wire.RobotState.moving, task_index=0,
+        allocation_version=plan.allocation_version, steps=0, energy_used=0.0, rescued=np.zeros(0, dtype=np.uint16)))
+    ap._drain(0.0)
+    others = {r: [int(t) for t in plan.sequence(r)] for r in range(4) if r != a}
+    others[next(iter(others))] += [int(t) for t in plan.sequence(a)]
+    new = ap._plan_message(ap._next_version(), "test", others, {r: 0 for r in range(4)})
+    ap._send_plan(new)
+    ap._dispatch(time.monotonic())
+    to_a = [m for _, m in bus.published if isinstance(m, wire.TasksMessage) and m.robot_id == a]
+    assert to_a[-1].allocation_version == new.allocation_version and len(to_a[-1].targets) == 0
+    idle = [r for r in range(4) if r != a and not others[r]]
+    assert not any(m.robot_id in idle and m.allocation_version == new.allocation_version
+                   for _, m in bus.published if isinstance(m, wire.TasksMessage)), "no plan held: nothing to stop"
