@@ -13,9 +13,10 @@ import dataclasses
 import hashlib
 import math
 import struct
+import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, MutableMapping, Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
 
@@ -24,6 +25,7 @@ import zfec
 
 from common.names import RECOVERY_METHODS
 from common.wire import (
+    CHUNK_HEAD_BYTES,
     TENSOR_DTYPES,
     ChunkCrcError,
     Codec,
@@ -31,6 +33,8 @@ from common.wire import (
     ModelManifest,
     TensorSpec,
     WireError,
+    chunk_crc_seeds,
+    crc32,
     decode,
 )
 
@@ -217,6 +221,35 @@ def chunk_value_check(manifest: ModelManifest) -> ChunkValueCheck:
     return check
 
 
+BlobCheck = Callable[[np.ndarray], bool]
+
+
+def blob_value_check(manifest: ModelManifest) -> BlobCheck | None:
+    """`check(buffer)` over a whole blob buffer (uint8) at once: True when every weight in it passes
+    `chunk_value_check`'s test, where that test depends on the bytes alone (fp32 without a float16 tensor, fp16,
+    int8 that is always finite); None where it does not (then each chunk is checked by itself)."""
+    dtypes = {t.dtype for t in manifest.tensors}
+    if manifest.codec == Codec.fp32 and "float16" not in dtypes:
+        return _all_finite_f4
+    if manifest.codec == Codec.fp16:
+        return _all_finite_f2
+    if manifest.codec == Codec.int8 and _int8_always_finite(manifest):
+        return _always_finite_blob
+    return None
+
+
+def _all_finite_f4(buffer: np.ndarray) -> bool:
+    return bool(np.isfinite(buffer.view(_WIRE_DTYPE[Codec.fp32])).all())
+
+
+def _all_finite_f2(buffer: np.ndarray) -> bool:
+    return bool(np.isfinite(buffer.view(_WIRE_DTYPE[Codec.fp16])).all())
+
+
+def _always_finite_blob(buffer: np.ndarray) -> bool:
+    return True
+
+
 def _int8_always_finite(manifest: ModelManifest) -> bool:
     with np.errstate(over="ignore"):
         peaks = np.float32(128) * manifest.scales.astype(np.float32)  # |int8| <= 128; the product is monotone
@@ -325,6 +358,123 @@ class ChunkOutcome(StrEnum):
     unexpected = "unexpected"  # a valid message that is neither a manifest nor a chunk
 
 
+class BufferPool:
+    """Blob buffers of finished models, handed to the next model of the same size. An AP rebuilds model after
+    model of a few sizes, and each page of a fresh buffer costs a page fault when the first chunk is written into
+    it (a 4 MB model: 1,024 of them, ~1 us a 16 KiB chunk, as much again as filing it). Thread-safe: models are
+    filed on Zenoh's threads and finished on the role's. Keeps at most `max_bytes` of spare buffers."""
+
+    def __init__(self, max_bytes: int = 32 << 20) -> None:
+        self.max_bytes = max_bytes
+        self._spare: dict[int, list[np.ndarray]] = {}
+        self._held = 0
+        self._lock = threading.Lock()
+
+    def take(self, nbytes: int) -> np.ndarray:
+        """A uint8 buffer of `nbytes`: a spare one (its old bytes still in it), else a new zeroed one."""
+        with self._lock:
+            spares = self._spare.get(nbytes)
+            if spares:
+                self._held -= nbytes
+                return spares.pop()
+        return np.zeros(nbytes, dtype=np.uint8)  # calloc: pages are not touched before they are written
+
+    def give(self, buffer: np.ndarray) -> None:
+        """Keep `buffer` for a later model (nothing may use it any more), or let it go when the pool is full."""
+        with self._lock:
+            if self._held + buffer.nbytes <= self.max_bytes:
+                self._spare.setdefault(buffer.nbytes, []).append(buffer)
+                self._held += buffer.nbytes
+
+
+
+
+class ChunkStore(MutableMapping[int, bytes]):
+    """A model's data chunks in one blob buffer, each at its place (chunk i at i * chunk_size): a mapping of chunk
+    index to payload (reading one gives a copy, bytes), as the dict of payloads it replaces was. What it saves is
+    a bytes object per chunk and the final join: the receiver's fast path writes each payload from the received
+    message straight into the buffer (`ModelAssembler.file_fixed`), and `recover` hashes and decodes the buffer
+    as it is (`blob()`). Empty until `allocate` (the manifest gives the layout).
+
+    Outside the chunks held the buffer holds zeros, or (a buffer from a `BufferPool`) weights of an earlier
+    model that passed their checks; a chunk deleted is zeroed."""
+
+    def __init__(self) -> None:
+        self.buffer = np.zeros(0, dtype=np.uint8)
+        self.view = memoryview(self.buffer)  # writable, format "B": payloads are assigned into slices of it
+        self.state = bytearray()  # per data chunk: 1 held, 0 not
+        self.held = 0
+        self._chunk_size = 1
+        self._total = 0
+
+    def allocate(self, manifest: ModelManifest, buffer: np.ndarray | None = None) -> None:
+        """Lay the store out for `manifest` in `buffer` (uint8, total_bytes long; default a new zeroed one)."""
+        if buffer is None:
+            buffer = np.zeros(manifest.total_bytes, dtype=np.uint8)
+        if buffer.shape != (manifest.total_bytes,) or buffer.dtype != np.uint8:
+            raise ValueError(f"a blob buffer of {buffer.nbytes} bytes for a {manifest.total_bytes}-byte model")
+        self.buffer, self.view = buffer, memoryview(buffer)
+        self.state = bytearray(manifest.chunk_count)
+        self.held = 0
+        self._chunk_size, self._total = manifest.chunk_size, manifest.total_bytes
+
+    def release(self) -> np.ndarray:
+        """Empty the store and hand back its buffer (for a `BufferPool`)."""
+        buffer = self.buffer
+        self.buffer = np.zeros(0, dtype=np.uint8)
+        self.view = memoryview(self.buffer)
+        self.state = bytearray()
+        self.held = 0
+        return buffer
+
+    def span(self, index: int) -> tuple[int, int]:
+        """The bytes [start, stop) of the blob that data chunk `index` holds."""
+        start = index * self._chunk_size
+        return start, min(start + self._chunk_size, self._total)
+
+    def __contains__(self, index: object) -> bool:
+        return type(index) is int and 0 <= index < len(self.state) and self.state[index] == 1
+
+    def __getitem__(self, index: int) -> bytes:
+        if index not in self:
+            raise KeyError(index)
+        start, stop = self.span(index)
+        return bytes(self.view[start:stop])
+
+    def __setitem__(self, index: int, payload: bytes) -> None:
+        if type(index) is not int or not 0 <= index < len(self.state):
+            raise KeyError(index)
+        start, stop = self.span(index)
+        if len(payload) != stop - start:
+            raise ValueError(f"chunk {index}: {len(payload)} bytes, its place in the blob holds {stop - start}")
+        self.view[start:stop] = payload
+        if not self.state[index]:
+            self.held += 1
+        self.state[index] = 1
+
+    def __delitem__(self, index: int) -> None:
+        if index not in self:
+            raise KeyError(index)
+        start, stop = self.span(index)
+        self.buffer[start:stop] = 0  # nothing of it shows in blob(), nor in a check over many chunks
+        self.state[index] = 0
+        self.held -= 1
+
+    def __len__(self) -> int:
+        return self.held
+
+    def __iter__(self) -> Iterator[int]:
+        return (i for i, s in enumerate(self.state) if s)
+
+    def blob(self) -> memoryview:
+        """The whole blob, zeros where a chunk is missing (valid until the store is released)."""
+        for i, s in enumerate(self.state):
+            if not s:
+                start, stop = self.span(i)
+                self.buffer[start:stop] = 0
+        return memoryview(self.buffer).toreadonly()
+
+
 class ModelAssembler:
     """Receiver side of one model upload (one robot, one version): collects, checks and counts chunks."""
 
@@ -334,11 +484,16 @@ class ModelAssembler:
         model_version: int,
         manifest: ModelManifest | None = None,
         max_buffered_bytes: int = 16 << 20,
+        pool: BufferPool | None = None,
     ) -> None:
         self.robot_id = robot_id
         self.model_version = model_version
         self.manifest: ModelManifest | None = None
-        self.data: dict[int, bytes] = {}
+        self._data = ChunkStore()
+        self._pool = pool
+        self._unchecked: list[int] = []  # chunks file_fixed filed whose weights are not checked yet
+        self._blob_ok: BlobCheck | None = None  # set from the manifest
+        self._crc_seeds: list[int] = []  # per data chunk, from the manifest: its CRC is crc32(payload, seed)
         self.parity: dict[int, bytes] = {}
         self.counts: Counter[str] = Counter()
         self._buffer: dict[int, ModelChunk] = {}
@@ -374,7 +529,10 @@ class ModelAssembler:
         if self.manifest is not None:
             return self._count(ChunkOutcome.duplicate if manifest == self.manifest else ChunkOutcome.conflict)
         self.manifest = manifest
+        self._data.allocate(manifest, self._pool.take(manifest.total_bytes) if self._pool is not None else None)
         self._value_ok = chunk_value_check(manifest)
+        self._blob_ok = blob_value_check(manifest)
+        self._crc_seeds = chunk_crc_seeds(self.robot_id, self.model_version, manifest.chunk_count)
         self._indices = manifest.chunk_count + manifest.parity_count
         self._n_data, self._chunk_size = manifest.chunk_count, manifest.chunk_size
         self._last_len = chunk_byte_length(manifest, manifest.chunk_count - 1)
@@ -384,19 +542,81 @@ class ModelAssembler:
             self.add_chunk(chunk)
         return ChunkOutcome.accepted
 
+    @property
+    def data(self) -> ChunkStore:
+        """The data chunks held, by index (every one's weights checked)."""
+        if self._unchecked:
+            self._check_unchecked()
+        return self._data
+
+    def release(self) -> None:
+        """Done with this model (it was rebuilt or given up): its blob buffer goes back to the pool. Nothing of
+        what it held may be read any more."""
+        buffer = self._data.release()
+        self._unchecked, self._n_data = [], 0  # the fast paths decline from now on
+        if self._pool is not None and buffer.nbytes:
+            self._pool.give(buffer)
+
     def add_chunk(self, chunk: ModelChunk) -> ChunkOutcome:
         """Check one (CRC-valid, decoded) chunk against the manifest and keep it; returns what happened."""
         # The usual case first, in one test: a new data chunk of this model, of its right length, whose weights
         # are finite. Anything else takes the checks below, which count what went wrong.
         index, payload = chunk.chunk_index, chunk.payload
         if (index < self._n_data and chunk.robot_id == self.robot_id and chunk.model_version == self.model_version
-                and not chunk.is_parity and index not in self.data
+                and not chunk.is_parity and not self._data.state[index]
                 and len(payload) == (self._chunk_size if index != self._n_data - 1 else self._last_len)
                 and self._value_ok(self.manifest, index, payload)):  # type: ignore[arg-type]  # _n_data > 0: it is set
-            self.data[index] = payload
+            self._data[index] = payload
             self.counts["accepted"] += 1
             return ChunkOutcome.accepted
         return self._add_chunk_checked(chunk)
+
+    def file_fixed(self, index: int, crc: int, message: bytes) -> int:
+        """File data chunk `index` straight from `message`, a chunk in wire's fixed layout whose head the caller
+        read and found to be a data chunk of this model, crc32 `crc`, the rest of the message its payload (the
+        receiver's fast path, `common.wire.FIXED_CHUNK_HEAD`). Returns 0 when it is not a new chunk of its right
+        length whose CRC matches: nothing was done or counted, and the caller takes the general path (decode,
+        then add_chunk, which says and counts what it is); 1 when it was filed; 2 when that made every data
+        chunk arrive (`complete`).
+
+        Its weights are checked later, with those of every chunk filed so, at once (a numpy pass over their part
+        of the blob, `_check_unchecked`): when the model is finished (`missing`, `data`: before recover reads
+        anything), or when add_chunk gets another copy of it. Only then is it counted: accepted, or bad_value and
+        dropped (the index is missing, and recovered as a lost chunk), as add_chunk would have counted it."""
+        store = self._data
+        if index >= self._n_data or store.state[index]:
+            return 0
+        n = len(message) - CHUNK_HEAD_BYTES
+        if n != (self._chunk_size if index != self._n_data - 1 else self._last_len):
+            return 0
+        payload = memoryview(message)[CHUNK_HEAD_BYTES:]
+        if crc32(payload, self._crc_seeds[index]) != crc:
+            return 0
+        start = index * self._chunk_size
+        store.view[start : start + n] = payload
+        store.state[index] = 1
+        store.held += 1
+        self._unchecked.append(index)
+        return 2 if store.held == self._n_data else 1
+
+    def _check_unchecked(self) -> None:
+        # The weights of the chunks file_fixed filed, at once over the part of the buffer from the first to the
+        # last of them (in between it holds checked weights, or zeros, or weights of an earlier model that passed
+        # this check: see ChunkStore); one by one where that finds a weight that fails, or where the codec's
+        # check depends on more than the bytes (blob_value_check).
+        indices, self._unchecked = self._unchecked, []
+        store = self._data
+        bad = 0
+        start, stop = store.span(min(indices))[0], store.span(max(indices))[1]
+        if self._blob_ok is None or not self._blob_ok(store.buffer[start:stop]):
+            for i in indices:
+                start, stop = store.span(i)
+                if not self._value_ok(self.manifest, i, bytes(store.view[start:stop])):  # type: ignore[arg-type]
+                    del store[i]  # the index is missing again: retransmitted or rebuilt like a lost chunk
+                    bad += 1
+        self.counts["accepted"] += len(indices) - bad
+        if bad:
+            self.counts[ChunkOutcome.bad_value._value_] += bad
 
     def _add_chunk_checked(self, chunk: ModelChunk) -> ChunkOutcome:
         wrong = self._identity(chunk.robot_id, chunk.model_version)
@@ -425,7 +645,9 @@ class ModelAssembler:
             # A forgery or a buggy sender (the CRC only catches accidents): a held copy is kept, the index is
             # otherwise still missing and is retransmitted or rebuilt like a lost one.
             return self._count(ChunkOutcome.bad_value)
-        store = self.parity if chunk.is_parity else self.data
+        if not chunk.is_parity and index in self._unchecked:
+            self._check_unchecked()  # a copy file_fixed holds unchecked is checked before it is compared
+        store = self.parity if chunk.is_parity else self._data
         if index in store:
             if store[index] == payload:
                 return self._count(ChunkOutcome.duplicate)
@@ -459,12 +681,14 @@ class ModelAssembler:
         """Data chunk indices not received yet (needs the manifest)."""
         if self.manifest is None:
             raise ModelRecoveryError(f"robot {self.robot_id} v{self.model_version}: no manifest yet")
-        return [i for i in range(self.manifest.chunk_count) if i not in self.data]
+        state = self.data.state
+        return [i for i in range(self.manifest.chunk_count) if not state[i]]
 
     @property
     def complete(self) -> bool:
-        """Every data chunk has arrived."""
-        return self.manifest is not None and len(self.data) == self.manifest.chunk_count
+        """Every data chunk has arrived: the model can be finished (`recover`). The weights of chunks that
+        file_fixed filed are checked then; one that fails makes its index missing again."""
+        return self.manifest is not None and self._data.held == self._n_data
 
 
 # --------------------------------------------------------------------------- recovery
@@ -640,7 +864,7 @@ def recover(
             f"by {list(order)}",
             report,
         )
-    blob = b"".join(assembler.data.get(i, bytes(chunk_byte_length(m, i))) for i in range(m.chunk_count))
+    blob = assembler.data.blob()  # the buffer itself: decode_blob copies the weights out of it
     if not approx:
         if blob_hash(m, blob) != m.blob_hash:
             raise ModelRecoveryError(f"robot {m.robot_id} v{m.model_version}: blob hash mismatch", report)

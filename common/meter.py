@@ -133,7 +133,15 @@ class ByteMeter:
         cells = getattr(self._local, "cells", None)
         if cells is None:
             cells = self._local.cells = {}
-        cell = cells[link, msg_type] = [0, 0]
+        cell = cells[link, msg_type] = self.received_counter(msg_type, link)  # this thread's own
+        return cell
+
+    def received_counter(self, msg_type: str, link: str | None = None) -> list[int]:
+        """A [messages, bytes] cell of received `msg_type` messages that the caller adds to itself, instead of a
+        `count_received` call per message: for a receiver that counts under a lock of its own (the model
+        receiver, the chunks it files under the lock it files them with), so that no two threads add to the cell
+        at once. Snapshots sum it in with the rest."""
+        cell = [0, 0]
         with self._lock:
             self._recv_entry(link, msg_type)  # the type shows in snapshots from now on
             self._cells.append((link or UNKNOWN_LINK, msg_type, cell))

@@ -75,7 +75,8 @@ class Bus(Protocol):
 
     def publish_direct(self, key: str, message: Any) -> None: ...
 
-    def subscribe(self, key_expr: str, handler: Callable[[str, Any], None] | None = None) -> None: ...
+    def subscribe(self, key_expr: str, handler: Callable[[str, Any], None] | None = None,
+                  fast: Callable[[str, bytes], bool] | None = None) -> None: ...
 
     def serve(self, key_expr: str, handler: Callable[[str, bytes | None], list[tuple[str, Any]]],
               receiver: str = "ap", retransmit_replies: bool = False) -> None: ...
@@ -177,16 +178,24 @@ class ZenohBus:
     def _to_inbox(self, key: str, message: Any) -> None:
         self._enqueue(Inbound(key, message))
 
-    def _callback(self, handler: Callable[[str, Any], None]) -> Callable[[zenoh.Sample], None]:
-        """A subscription's callback: decode each sample, count it (received, or malformed: a chunk damaged in
-        transit is handed on as its `ChunkCrcError`, since it says which chunk to ask again; anything else
-        malformed is dropped and logged), and hand it to `handler(key, message)`. Written out, no helper calls:
-        it runs per model chunk, where each call counts."""
+    def _callback(self, handler: Callable[[str, Any], None],
+                  fast: Callable[[str, bytes], bool] | None = None) -> Callable[[zenoh.Sample], None]:
+        """A subscription's callback: offer each sample's bytes to `fast(key, data)` first, if given (True: it
+        took, decoded and counted the message itself); otherwise decode it, count it (received, or malformed: a
+        chunk damaged in transit is handed on as its `ChunkCrcError`, since it says which chunk to ask again;
+        anything else malformed is dropped and logged), and hand it to `handler(key, message)`. Written out, no
+        helper calls: it runs per model chunk, where each call counts."""
         decode, meter, chunk_crc_error, wire_error = wire.decode, self.meter, wire.ChunkCrcError, wire.WireError
 
         def on_sample(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
             data = sample.payload.to_bytes()
+            if fast is not None:
+                try:
+                    if fast(key, data):
+                        return
+                except Exception:  # as for a handler below; the general path still gets the message
+                    log.exception("fast path of %s failed", key)
             try:
                 message: Any = decode(data)
             except chunk_crc_error as e:
@@ -221,13 +230,16 @@ class ZenohBus:
         except queue.Full:
             self.meter.count_malformed("inbox_overflow", 0)
 
-    def subscribe(self, key_expr: str, handler: Callable[[str, Any], None] | None = None) -> None:
+    def subscribe(self, key_expr: str, handler: Callable[[str, Any], None] | None = None,
+                  fast: Callable[[str, bytes], bool] | None = None) -> None:
         """Decoded messages on `key_expr` go to the inbox, or with `handler`, to `handler(key, message)` on
         Zenoh's callback threads (a chunk that failed its CRC as its `ChunkCrcError`). A handler must be quick
         and thread-safe (Zenoh may call it from more than one thread): it is for traffic
         where the hand-off to the role's thread costs more than the work itself (model chunks: a queue hand-off
-        per chunk doubled the AP's CPU time per chunk)."""
-        callback = self._callback(self._to_inbox if handler is None else handler)
+        per chunk doubled the AP's CPU time per chunk). `fast(key, data)`, on the same threads, sees each
+        message's bytes before they are decoded: True when it took the message, decoded and counted it in this
+        process's meter itself (the model receiver's chunks, filed from their bytes); False for the usual path."""
+        callback = self._callback(self._to_inbox if handler is None else handler, fast)
         self._handles.append(self.session.declare_subscriber(key_expr, callback))
 
     def serve(self, key_expr: str, handler: Callable[[str, bytes | None], list[tuple[str, Any]]],

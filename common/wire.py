@@ -828,6 +828,24 @@ def chunk_crc32(robot_id: int, model_version: int, chunk_index: int, is_parity: 
     return crc32(payload, crc32(header))
 
 
+def _crc_of_index_byte(shift: int) -> np.ndarray:
+    return np.array([crc32(_CHUNK_CRC_HEADER.pack(0, 0, b << shift, 0)) for b in range(256)], dtype=np.uint32)
+
+
+# chunk_crc_seeds' tables: the CRC of the id header with only the chunk index's low (high) byte set.
+_SEED_LO, _SEED_HI = _crc_of_index_byte(0), _crc_of_index_byte(8)
+
+
+def chunk_crc_seeds(robot_id: int, model_version: int, count: int) -> list[int]:
+    """The id-header part of `chunk_crc32` for data chunks 0..count-1 of one model: chunk i's CRC is
+    `crc32(payload, seeds[i])`. Worked out for all of them at once: for inputs of one length a CRC is affine
+    (crc(a ^ b ^ c) = crc(a) ^ crc(b) ^ crc(c)), and a header is the XOR of its ids part, its index's low byte
+    and its index's high byte; so a receiver computes no header CRC per chunk."""
+    index = np.arange(count, dtype=np.uint32)
+    base = np.uint32(crc32(_CHUNK_CRC_HEADER.pack(robot_id, model_version, 0, 0)))
+    return (base ^ _SEED_LO[index & 0xFF] ^ _SEED_HI[index >> 8]).tolist()
+
+
 @dataclass(frozen=True, eq=False)
 class ModelChunk(Message):
     """One chunk of a model blob (data, or FEC parity when is_parity); crc32 covers its ids and payload."""
@@ -1033,6 +1051,17 @@ _CHUNK_HEAD_SIZE = _CHUNK_HEAD.size
 _CHUNK_START = bytes([0x90 | 8, FORMAT_VERSION, ModelChunk.TYPE_CODE, 0xCD])  # then robot_id
 _FALSE, _TRUE = 0xC2, 0xC3
 _chunk_head = _CHUNK_HEAD.unpack_from
+
+#: The fixed layout's head as a receiver that files chunks from their bytes reads it, in one unpack (ten values):
+#: FIXED_CHUNK_START (its first four bytes), robot_id, 0xce, model_version, 0xcd, chunk_index, FIXED_DATA_FLAGS
+#: (is_parity false and crc32's marker, as one uint16), crc32, 0xc5, payload length; the payload follows at
+#: CHUNK_HEAD_BYTES. Bytes whose head reads so, whose length is CHUNK_HEAD_BYTES + that payload length, and
+#: whose CRC matches are the data chunk `decode` makes of them (docs/wire.md §2.8).
+FIXED_CHUNK_HEAD = struct.Struct(">IHBIBHHIBH")
+FIXED_CHUNK_START = int.from_bytes(_CHUNK_START, "big")
+FIXED_DATA_FLAGS = _FALSE << 8 | 0xCE
+CHUNK_HEAD_BYTES = _CHUNK_HEAD_SIZE
+assert FIXED_CHUNK_HEAD.size == CHUNK_HEAD_BYTES
 
 
 def _decode_chunk_fixed(data: bytes) -> ModelChunk | None:

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import struct
 import threading
 import time
 from collections import Counter
@@ -43,6 +44,7 @@ import numpy as np
 
 from common import wire
 from common.chunks import (
+    BufferPool,
     ModelAssembler,
     ModelRecoveryError,
     RecoveryReport,
@@ -62,6 +64,8 @@ DEFAULT_SETTLE_S = 2.0
 
 PeersOf = Callable[[int], Sequence[np.ndarray]]
 _MODEL_MESSAGES = (wire.ModelManifest, wire.ModelChunk, wire.ChunkCrcError)
+_head, _HEAD_BYTES = wire.FIXED_CHUNK_HEAD.unpack_from, wire.CHUNK_HEAD_BYTES
+_START, _DATA = wire.FIXED_CHUNK_START, wire.FIXED_DATA_FLAGS
 
 
 @dataclass
@@ -100,6 +104,7 @@ class _Slot:
     superseded: bool = False
     announced: bool = False  # ModelReady was sent
     key_tail: str = ""  # "/robot/<rid>/model/<ver>/": a chunk's key ends with it, then its index
+    key_prefix: str = ""  # "<root>/robot/<rid>/model/<ver>/": a chunk's key as ours are spelt, but its index
 
 
 @dataclass
@@ -154,9 +159,14 @@ class ModelReceiver:
         self.models: list[ReceivedModel] = []
         self.failures: list[dict[str, Any]] = []
         self._slots: dict[tuple[int, int], _Slot] = {}
+        # The open models _file_bytes may file into: those of the robots taken (set_robots may drop some).
+        self._fast_slots: dict[tuple[int, int], _Slot] = {}
         self._newest: dict[int, int] = {}  # robot -> newest version seen (open or finished)
         self._held: dict[int, _Held] = {}  # robot -> last finished model
         self._subscribed = False
+        self._buffers = BufferPool()  # the open models' blob buffers, reused from model to model
+        # [messages, bytes] of the chunks _file_bytes files (counted under the lock; the meter sums it in)
+        self._fast_received = bus.meter.received_counter(wire.ModelChunk.TYPE_NAME)
         # Guards robots, counts, _slots (and their assemblers while open) and _newest: Zenoh's callback thread
         # files chunks while the role thread polls. Never held while a model is finished.
         self._lock = threading.Lock()
@@ -167,6 +177,7 @@ class ModelReceiver:
         """The robots whose models this AP takes (its group); others count as unknown_robot."""
         with self._lock:
             self.robots = {int(r) for r in robots}
+            self._fast_slots = {k: s for k, s in self._slots.items() if k[0] in self.robots}
 
     def forget_versions(self, robot_id: int) -> None:
         """A robot restarted (its liveliness came back): its version numbers may start again, so the ones seen
@@ -175,7 +186,8 @@ class ModelReceiver:
         with self._lock:
             self._newest.pop(int(robot_id), None)
             for key in [k for k in self._slots if k[0] == int(robot_id)]:
-                del self._slots[key]
+                self._fast_slots.pop(key, None)
+                self._slots.pop(key).assembler.release()
                 self.counts["dropped_on_restart"] += 1
 
     def subscribe(self) -> None:
@@ -183,7 +195,7 @@ class ModelReceiver:
         are filed as they arrive, on Zenoh's callback thread; a `ModelReady` in the inbox tells of a complete
         model."""
         if not self._subscribed:
-            self.bus.subscribe(self.keys.models(), handler=self._file)
+            self.bus.subscribe(self.keys.models(), handler=self._file, fast=self._file_bytes)
             self._subscribed = True
 
     # ----------------------------------------------------------------- inbound
@@ -198,6 +210,47 @@ class ModelReceiver:
             return False
         with self._lock:
             self._take(key, msg, now)
+        return True
+
+    def _file_bytes(self, key: str, data: bytes) -> bool:
+        """The subscription's fast path, on Zenoh's callback thread, before anything is decoded: a data chunk in
+        wire's fixed layout (docs/wire.md §2.8), of a model open here with its manifest, on the key ours are spelt
+        with, new, of its right length and whose CRC matches, is filed straight from its bytes
+        (`ModelAssembler.file_fixed`: no message object, no payload copy but into the blob) and counted as
+        received; True then. Anything else, False, takes the general path: the transport decodes and counts it
+        and hands it to `_file`, which says what is wrong with it. Per chunk this is what the AP does most: at
+        1 KiB chunks, 4,000 times a 4 MB model."""
+        try:
+            start, rid, m_ver, ver, m_index, index, flags, crc, m_bin, n = _head(data)
+        except struct.error:  # shorter than a chunk's head
+            return False
+        if (start != _START or m_ver != 0xCE or m_index != 0xCD or flags != _DATA or m_bin != 0xC5
+                or n != len(data) - _HEAD_BYTES):
+            return False
+        lock = self._lock
+        lock.acquire()
+        try:
+            slot = self._fast_slots.get((rid, ver))
+            if slot is None or key != f"{slot.key_prefix}{index}":
+                return False
+            filed = slot.assembler.file_fixed(index, crc, data)
+            if not filed:
+                return False
+            slot.last_at = now = self.clock()
+            if slot.first_at is None:
+                slot.first_at = now
+            counter = self._fast_received
+            counter[0] += 1
+            counter[1] += len(data)
+            if filed == 1 or slot.announced:
+                return True
+            slot.announced = True
+        finally:
+            lock.release()
+        try:
+            self.bus.inbox.put_nowait(ModelReady(rid, ver, now))
+        except queue.Full:  # the role loop is behind anyway: its next poll finds the model complete
+            pass
         return True
 
     def _file(self, key: str, msg: Any) -> None:
@@ -280,8 +333,9 @@ class ModelReceiver:
             if r == rid:
                 other.superseded = True  # finish it at the next poll: the robot moved on
         self._newest[rid] = ver
-        slot = _Slot(ModelAssembler(rid, ver), opened_at=now, last_at=now, key_tail=f"/robot/{rid}/model/{ver}/")
-        self._slots[(rid, ver)] = slot
+        slot = _Slot(ModelAssembler(rid, ver, pool=self._buffers), opened_at=now, last_at=now,
+                     key_tail=f"/robot/{rid}/model/{ver}/", key_prefix=self.keys.model_chunk(rid, ver, ""))
+        self._slots[(rid, ver)] = self._fast_slots[(rid, ver)] = slot
         return slot
 
     def _bump(self, name: str, n: int = 1) -> None:
@@ -320,9 +374,14 @@ class ModelReceiver:
         with self._lock:  # taken out of _slots: from here on no filing touches them (a later chunk is "late")
             ready = [self._slots.pop(key) for key, s in sorted(self._slots.items())
                      if s.superseded or s.assembler.complete or now - (s.last_at or s.opened_at) >= self.settle_s]
+            for s in ready:
+                self._fast_slots.pop((s.assembler.robot_id, s.assembler.model_version), None)
         out = []
         for slot in ready:
-            model = self._finish(slot, peers_of)
+            try:
+                model = self._finish(slot, peers_of)
+            finally:
+                slot.assembler.release()  # its blob buffer, for a later model
             if model is not None:
                 out.append(model)
         return out

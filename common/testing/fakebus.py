@@ -71,7 +71,9 @@ class FakeBus:
         self.network = network or FakeNetwork()
         self.network.buses.append(self)
         self.published: list[tuple[str, Any]] = []
-        self._subscriptions: list[tuple[str, Callable[[Inbound], None] | None]] = []
+        # (key expression, handler or None for the inbox, fast path or None)
+        self._subscriptions: list[tuple[str, Callable[[str, Any], None] | None,
+                                        Callable[[str, bytes], bool] | None]] = []
         self._queryables: list[tuple[str, Callable[[str, bytes | None], list[tuple[str, Any]]]]] = []
         self._acknowledgers: list[tuple[str, Callable[[str], bool]]] = []
         self._presence_watches: list[str] = []
@@ -87,20 +89,26 @@ class FakeBus:
         for bus in list(self.network.buses):
             if bus.closed:
                 continue
-            matching = [handler for expr, handler in bus._subscriptions if key_matches(expr, key)]
-            for handler in matching:
+            to_inbox = False
+            for expr, handler, fast in bus._subscriptions:
+                if not key_matches(expr, key) or (fast is not None and fast(key, data)):
+                    continue
                 if handler is not None:
                     handler(key, wire.decode(data))
-            if None in matching:
+                else:
+                    to_inbox = True
+            if to_inbox:
                 bus.inbox.put_nowait(Inbound(key, wire.decode(data)))
         return True
 
     def publish_direct(self, key: str, message: Any) -> None:
         self.publish(key, message)
 
-    def subscribe(self, key_expr: str, handler: Callable[[str, Any], None] | None = None) -> None:
-        """As `ZenohBus.subscribe`; a handler is called in the publisher's thread, before `publish` returns."""
-        self._subscriptions.append((key_expr, handler))
+    def subscribe(self, key_expr: str, handler: Callable[[str, Any], None] | None = None,
+                  fast: Callable[[str, bytes], bool] | None = None) -> None:
+        """As `ZenohBus.subscribe`; `fast` and a handler are called in the publisher's thread, before `publish`
+        returns."""
+        self._subscriptions.append((key_expr, handler, fast))
 
     # ----------------------------------------------------------------- queries
 
