@@ -359,10 +359,10 @@ class ChunkOutcome(StrEnum):
 
 
 class BufferPool:
-    """Blob buffers of finished models, handed to the next model of the same size. An AP rebuilds model after
-    model of a few sizes, and each page of a fresh buffer costs a page fault when the first chunk is written into
-    it (a 4 MB model: 1,024 of them, ~1 us a 16 KiB chunk, as much again as filing it). Thread-safe: models are
-    filed on Zenoh's threads and finished on the role's. Keeps at most `max_bytes` of spare buffers."""
+    """Blob segments of finished models, handed to the next model: an AP rebuilds model after model of a few
+    sizes, and each page of a fresh buffer costs a page fault when the first chunk is written into it (a 4 MB
+    model: 1,024 of them, ~1 us a 16 KiB chunk, as much again as filing it). Thread-safe: models are filed on
+    Zenoh's threads and finished on the role's. Keeps at most `max_bytes` of spare buffers."""
 
     def __init__(self, max_bytes: int = 32 << 20) -> None:
         self.max_bytes = max_bytes
@@ -377,7 +377,7 @@ class BufferPool:
             if spares:
                 self._held -= nbytes
                 return spares.pop()
-        return np.zeros(nbytes, dtype=np.uint8)  # calloc: pages are not touched before they are written
+        return np.zeros(nbytes, dtype=np.uint8)
 
     def give(self, buffer: np.ndarray) -> None:
         """Keep `buffer` for a later model (nothing may use it any more), or let it go when the pool is full."""
@@ -387,50 +387,66 @@ class BufferPool:
                 self._held += buffer.nbytes
 
 
+#: A ChunkStore's blob is held in segments of about this size, each allocated when a chunk first lands in it, so
+#: that memory follows the chunks that arrived, not what a manifest declares (up to 4 GB).
+SEGMENT_BYTES = 1 << 20
 
 
 class ChunkStore(MutableMapping[int, bytes]):
-    """A model's data chunks in one blob buffer, each at its place (chunk i at i * chunk_size): a mapping of chunk
-    index to payload (reading one gives a copy, bytes), as the dict of payloads it replaces was. What it saves is
-    a bytes object per chunk and the final join: the receiver's fast path writes each payload from the received
-    message straight into the buffer (`ModelAssembler.file_fixed`), and `recover` hashes and decodes the buffer
-    as it is (`blob()`). Empty until `allocate` (the manifest gives the layout).
+    """A model's data chunks at their place in its blob: a mapping of chunk index to payload (reading one gives a
+    copy, bytes), as the dict of payloads it replaces was. What it saves is a bytes object per chunk and the join
+    of them all: the receiver's fast path writes each payload from the received message straight into place
+    (`ModelAssembler.file_fixed`). The blob is held in segments of `per_segment` whole chunks (SEGMENT_BYTES),
+    each allocated (from a `BufferPool` if given) when a chunk first lands in it. Empty until `allocate`.
 
-    Outside the chunks held the buffer holds zeros, or (a buffer from a `BufferPool`) weights of an earlier
-    model that passed their checks; a chunk deleted is zeroed."""
+    Outside the chunks held a segment holds zeros, or (a pooled one) weights of an earlier model that passed
+    their checks; a chunk deleted is zeroed."""
 
     def __init__(self) -> None:
-        self.buffer = np.zeros(0, dtype=np.uint8)
-        self.view = memoryview(self.buffer)  # writable, format "B": payloads are assigned into slices of it
+        self._reset()
+
+    def _reset(self) -> None:
         self.state = bytearray()  # per data chunk: 1 held, 0 not
         self.held = 0
+        self.per_segment = 1  # chunks per segment
+        self.segments: list[np.ndarray | None] = []
+        self.views: list[memoryview | None] = []  # writable, format "B": payloads are assigned into slices
         self._chunk_size = 1
         self._total = 0
+        self._pool: BufferPool | None = None
 
-    def allocate(self, manifest: ModelManifest, buffer: np.ndarray | None = None) -> None:
-        """Lay the store out for `manifest` in `buffer` (uint8, total_bytes long; default a new zeroed one)."""
-        if buffer is None:
-            buffer = np.zeros(manifest.total_bytes, dtype=np.uint8)
-        if buffer.shape != (manifest.total_bytes,) or buffer.dtype != np.uint8:
-            raise ValueError(f"a blob buffer of {buffer.nbytes} bytes for a {manifest.total_bytes}-byte model")
-        self.buffer, self.view = buffer, memoryview(buffer)
+    def allocate(self, manifest: ModelManifest, pool: BufferPool | None = None) -> None:
+        """Lay the store out for `manifest`; segments come from `pool` (default: new zeroed ones)."""
         self.state = bytearray(manifest.chunk_count)
         self.held = 0
-        self._chunk_size, self._total = manifest.chunk_size, manifest.total_bytes
+        self._chunk_size, self._total, self._pool = manifest.chunk_size, manifest.total_bytes, pool
+        self.per_segment = max(1, SEGMENT_BYTES // manifest.chunk_size)
+        n = -(-manifest.chunk_count // self.per_segment)
+        self.segments, self.views = [None] * n, [None] * n
 
-    def release(self) -> np.ndarray:
-        """Empty the store and hand back its buffer (for a `BufferPool`)."""
-        buffer = self.buffer
-        self.buffer = np.zeros(0, dtype=np.uint8)
-        self.view = memoryview(self.buffer)
-        self.state = bytearray()
-        self.held = 0
-        return buffer
+    def release(self) -> None:
+        """Empty the store; its segments go back to the pool."""
+        if self._pool is not None:
+            for segment in self.segments:
+                if segment is not None:
+                    self._pool.give(segment)
+        self._reset()
 
-    def span(self, index: int) -> tuple[int, int]:
-        """The bytes [start, stop) of the blob that data chunk `index` holds."""
-        start = index * self._chunk_size
-        return start, min(start + self._chunk_size, self._total)
+    def view_of(self, index: int) -> tuple[memoryview, int]:
+        """The writable segment data chunk `index` lies in (allocated now if it was not), and its offset there."""
+        j, k = divmod(index, self.per_segment)
+        view = self.views[j]
+        if view is None:
+            start = j * self.per_segment * self._chunk_size
+            size = min(self.per_segment * self._chunk_size, self._total - start)
+            segment = self._pool.take(size) if self._pool is not None else np.zeros(size, dtype=np.uint8)
+            self.segments[j], view = segment, memoryview(segment)
+            self.views[j] = view
+        return view, k * self._chunk_size
+
+    def chunk_length(self, index: int) -> int:
+        """Payload bytes of data chunk `index`."""
+        return min(self._chunk_size, self._total - index * self._chunk_size)
 
     def __contains__(self, index: object) -> bool:
         return type(index) is int and 0 <= index < len(self.state) and self.state[index] == 1
@@ -438,16 +454,17 @@ class ChunkStore(MutableMapping[int, bytes]):
     def __getitem__(self, index: int) -> bytes:
         if index not in self:
             raise KeyError(index)
-        start, stop = self.span(index)
-        return bytes(self.view[start:stop])
+        view, start = self.view_of(index)
+        return bytes(view[start : start + self.chunk_length(index)])
 
     def __setitem__(self, index: int, payload: bytes) -> None:
         if type(index) is not int or not 0 <= index < len(self.state):
             raise KeyError(index)
-        start, stop = self.span(index)
-        if len(payload) != stop - start:
-            raise ValueError(f"chunk {index}: {len(payload)} bytes, its place in the blob holds {stop - start}")
-        self.view[start:stop] = payload
+        n = self.chunk_length(index)
+        if len(payload) != n:
+            raise ValueError(f"chunk {index}: {len(payload)} bytes, its place in the blob holds {n}")
+        view, start = self.view_of(index)
+        view[start : start + n] = payload
         if not self.state[index]:
             self.held += 1
         self.state[index] = 1
@@ -455,8 +472,8 @@ class ChunkStore(MutableMapping[int, bytes]):
     def __delitem__(self, index: int) -> None:
         if index not in self:
             raise KeyError(index)
-        start, stop = self.span(index)
-        self.buffer[start:stop] = 0  # nothing of it shows in blob(), nor in a check over many chunks
+        view, start = self.view_of(index)
+        view[start : start + self.chunk_length(index)] = bytes(self.chunk_length(index))  # no trace of it left
         self.state[index] = 0
         self.held -= 1
 
@@ -466,13 +483,21 @@ class ChunkStore(MutableMapping[int, bytes]):
     def __iter__(self) -> Iterator[int]:
         return (i for i, s in enumerate(self.state) if s)
 
-    def blob(self) -> memoryview:
-        """The whole blob, zeros where a chunk is missing (valid until the store is released)."""
-        for i, s in enumerate(self.state):
-            if not s:
-                start, stop = self.span(i)
-                self.buffer[start:stop] = 0
-        return memoryview(self.buffer).toreadonly()
+    def blob(self) -> bytes:
+        """The whole blob, zeros where a chunk is missing."""
+        parts: list[bytes | memoryview] = []
+        for j, view in enumerate(self.views):
+            first = j * self.per_segment
+            last = min(first + self.per_segment, len(self.state))
+            if view is None:
+                parts.append(bytes(sum(self.chunk_length(i) for i in range(first, last))))
+                continue
+            for i in range(first, last):
+                if not self.state[i]:
+                    start = (i - first) * self._chunk_size
+                    view[start : start + self.chunk_length(i)] = bytes(self.chunk_length(i))
+            parts.append(view)
+        return b"".join(parts)
 
 
 class ModelAssembler:
@@ -529,7 +554,7 @@ class ModelAssembler:
         if self.manifest is not None:
             return self._count(ChunkOutcome.duplicate if manifest == self.manifest else ChunkOutcome.conflict)
         self.manifest = manifest
-        self._data.allocate(manifest, self._pool.take(manifest.total_bytes) if self._pool is not None else None)
+        self._data.allocate(manifest, self._pool)
         self._value_ok = chunk_value_check(manifest)
         self._blob_ok = blob_value_check(manifest)
         self._crc_seeds = chunk_crc_seeds(self.robot_id, self.model_version, manifest.chunk_count)
@@ -550,12 +575,10 @@ class ModelAssembler:
         return self._data
 
     def release(self) -> None:
-        """Done with this model (it was rebuilt or given up): its blob buffer goes back to the pool. Nothing of
+        """Done with this model (it was rebuilt or given up): its blob's segments go back to the pool. Nothing of
         what it held may be read any more."""
-        buffer = self._data.release()
+        self._data.release()
         self._unchecked, self._n_data = [], 0  # the fast paths decline from now on
-        if self._pool is not None and buffer.nbytes:
-            self._pool.give(buffer)
 
     def add_chunk(self, chunk: ModelChunk) -> ChunkOutcome:
         """Check one (CRC-valid, decoded) chunk against the manifest and keep it; returns what happened."""
@@ -571,47 +594,53 @@ class ModelAssembler:
             return ChunkOutcome.accepted
         return self._add_chunk_checked(chunk)
 
-    def file_fixed(self, index: int, crc: int, message: bytes) -> int:
+    def file_fixed(self, index: int, crc: int, message: bytes, n: int) -> int:
         """File data chunk `index` straight from `message`, a chunk in wire's fixed layout whose head the caller
-        read and found to be a data chunk of this model, crc32 `crc`, the rest of the message its payload (the
-        receiver's fast path, `common.wire.FIXED_CHUNK_HEAD`). Returns 0 when it is not a new chunk of its right
-        length whose CRC matches: nothing was done or counted, and the caller takes the general path (decode,
-        then add_chunk, which says and counts what it is); 1 when it was filed; 2 when that made every data
-        chunk arrive (`complete`).
+        read and found to be a data chunk of this model, crc32 `crc`, the rest of the message its payload of `n`
+        bytes (the receiver's fast path, `common.wire.FIXED_CHUNK_HEAD`). Returns 0 when it is not a new chunk of
+        its right length whose CRC matches: nothing was done or counted, and the caller takes the general path
+        (decode, then add_chunk, which says and counts what it is); 1 when it was filed; 2 when that made every
+        data chunk arrive (`complete`).
 
         Its weights are checked later, with those of every chunk filed so, at once (a numpy pass over their part
         of the blob, `_check_unchecked`): when the model is finished (`missing`, `data`: before recover reads
         anything), or when add_chunk gets another copy of it. Only then is it counted: accepted, or bad_value and
         dropped (the index is missing, and recovered as a lost chunk), as add_chunk would have counted it."""
         store = self._data
-        if index >= self._n_data or store.state[index]:
-            return 0
-        n = len(message) - CHUNK_HEAD_BYTES
-        if n != (self._chunk_size if index != self._n_data - 1 else self._last_len):
+        if index >= self._n_data or store.state[index] or n != (
+                self._chunk_size if index != self._n_data - 1 else self._last_len):
             return 0
         payload = memoryview(message)[CHUNK_HEAD_BYTES:]
         if crc32(payload, self._crc_seeds[index]) != crc:
             return 0
-        start = index * self._chunk_size
-        store.view[start : start + n] = payload
+        j, k = divmod(index, store.per_segment)
+        view = store.views[j]
+        if view is None:  # the first chunk in its segment
+            view = store.view_of(index)[0]
+        start = k * self._chunk_size
+        view[start : start + n] = payload
         store.state[index] = 1
         store.held += 1
         self._unchecked.append(index)
         return 2 if store.held == self._n_data else 1
 
     def _check_unchecked(self) -> None:
-        # The weights of the chunks file_fixed filed, at once over the part of the buffer from the first to the
-        # last of them (in between it holds checked weights, or zeros, or weights of an earlier model that passed
-        # this check: see ChunkStore); one by one where that finds a weight that fails, or where the codec's
-        # check depends on more than the bytes (blob_value_check).
+        # The weights of the chunks file_fixed filed, at once over each segment they lie in (outside them it holds
+        # checked weights, or zeros, or weights of an earlier model that passed this check: see ChunkStore); one
+        # by one in a segment where that finds a weight that fails, or where the codec's check depends on more
+        # than the bytes (blob_value_check).
         indices, self._unchecked = self._unchecked, []
         store = self._data
+        by_segment: dict[int, list[int]] = {}
+        for i in indices:
+            by_segment.setdefault(i // store.per_segment, []).append(i)
         bad = 0
-        start, stop = store.span(min(indices))[0], store.span(max(indices))[1]
-        if self._blob_ok is None or not self._blob_ok(store.buffer[start:stop]):
-            for i in indices:
-                start, stop = store.span(i)
-                if not self._value_ok(self.manifest, i, bytes(store.view[start:stop])):  # type: ignore[arg-type]
+        for j, members in by_segment.items():
+            segment = store.segments[j]
+            if self._blob_ok is not None and segment is not None and self._blob_ok(segment):
+                continue
+            for i in members:
+                if not self._value_ok(self.manifest, i, store[i]):  # type: ignore[arg-type]
                     del store[i]  # the index is missing again: retransmitted or rebuilt like a lost chunk
                     bad += 1
         self.counts["accepted"] += len(indices) - bad
@@ -864,7 +893,7 @@ def recover(
             f"by {list(order)}",
             report,
         )
-    blob = assembler.data.blob()  # the buffer itself: decode_blob copies the weights out of it
+    blob = assembler.data.blob()
     if not approx:
         if blob_hash(m, blob) != m.blob_hash:
             raise ModelRecoveryError(f"robot {m.robot_id} v{m.model_version}: blob hash mismatch", report)

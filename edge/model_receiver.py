@@ -224,16 +224,14 @@ class ModelReceiver:
             start, rid, m_ver, ver, m_index, index, flags, crc, m_bin, n = _head(data)
         except struct.error:  # shorter than a chunk's head
             return False
-        if (start != _START or m_ver != 0xCE or m_index != 0xCD or flags != _DATA or m_bin != 0xC5
+        if (start != _START or flags != _DATA or m_ver != 0xCE or m_index != 0xCD or m_bin != 0xC5
                 or n != len(data) - _HEAD_BYTES):
             return False
-        lock = self._lock
-        lock.acquire()
-        try:
+        with self._lock:
             slot = self._fast_slots.get((rid, ver))
             if slot is None or key != f"{slot.key_prefix}{index}":
                 return False
-            filed = slot.assembler.file_fixed(index, crc, data)
+            filed = slot.assembler.file_fixed(index, crc, data, n)
             if not filed:
                 return False
             slot.last_at = now = self.clock()
@@ -241,12 +239,10 @@ class ModelReceiver:
                 slot.first_at = now
             counter = self._fast_received
             counter[0] += 1
-            counter[1] += len(data)
+            counter[1] += n + _HEAD_BYTES
             if filed == 1 or slot.announced:
                 return True
             slot.announced = True
-        finally:
-            lock.release()
         try:
             self.bus.inbox.put_nowait(ModelReady(rid, ver, now))
         except queue.Full:  # the role loop is behind anyway: its next poll finds the model complete
