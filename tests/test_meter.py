@@ -188,3 +188,16 @@ def test_received_counts_from_many_threads_add_up_exactly() -> None:
                                               "malformed": {"messages": 1, "bytes": 3}}
     assert recv["wireless"]["status"]["received"] == {"messages": 8 * 5, "bytes": 8 * 5}
     assert merge([meter.snapshot()])["by_type"]["model_chunk"]["received_messages"] == 8 * per_thread
+
+
+def test_a_received_counter_is_summed_into_snapshots() -> None:
+    """received_counter hands out a cell its owner adds to (under a lock of its own): snapshots sum it with what
+    count_received counted, under the same link and type, and the type shows before anything is counted."""
+    meter = ByteMeter()
+    cell = meter.received_counter("model_chunk")
+    assert meter.snapshot()["recv"]["unknown"]["model_chunk"]["received"] == {"messages": 0, "bytes": 0}
+    cell[0] += 3
+    cell[1] += 300
+    meter.count_received("model_chunk", 7)
+    assert meter.snapshot()["recv"]["unknown"]["model_chunk"]["received"] == {"messages": 4, "bytes": 307}
+    assert merge([meter.snapshot()])["by_type"]["model_chunk"]["received_bytes"] == 307

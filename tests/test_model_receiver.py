@@ -14,8 +14,10 @@ import time
 
 import numpy as np
 
+from common import wire
 from common.chunks import encode_model
 from common.config import load_config
+from common.keys import Keys
 from common.testing.fakebus import FakeBus, FakeNetwork
 from edge.model_receiver import ModelReady, ModelReceiver, ReceivedModel
 
@@ -109,3 +111,120 @@ def test_a_chunk_is_filed_only_under_the_key_that_names_it() -> None:
     assert not rx._slots[(1, 7)].assembler.data, "no chunk was filed"
     rx._file(right, chunk)
     assert list(rx._slots[(1, 7)].assembler.data) == [1] and rx.counts["key_mismatch"] == 9
+
+
+# --------------------------------------------------------------------------- the fast path: chunks filed from bytes
+
+
+def _deliver(rx: ModelReceiver, key: str, data: bytes, fast: bool) -> None:
+    """What ZenohBus's callback does with a sample: the fast path first (when on), else decode, count and file."""
+    if fast and rx._file_bytes(key, data):
+        return
+    meter = rx.bus.meter
+    try:
+        msg = wire.decode(data)
+    except wire.ChunkCrcError as e:
+        meter.count_malformed("model_chunk", len(data))
+        msg = e
+    except wire.WireError:
+        meter.count_malformed("model_chunk", len(data))
+        return
+    else:
+        meter.count_received(msg.TYPE_NAME, len(data))
+    rx._file(key, msg)
+
+
+def _state(rx: ModelReceiver) -> tuple:
+    slots = {k: (dict(s.assembler.data), dict(s.assembler.counts), s.assembler.complete, dict(s.assembler.parity))
+             for k, s in rx._slots.items()}  # .data: chunks the fast path holds unchecked are checked first
+    return dict(rx.counts), slots, rx.bus.meter.snapshot()["recv"]
+
+
+def _nan(chunk: wire.ModelChunk) -> wire.ModelChunk:
+    payload = bytearray(chunk.payload)
+    payload[3] |= 0x7F  # the first fp32 weight's exponent all ones: NaN or inf, with a valid CRC below
+    payload[2] |= 0x80
+    return wire.ModelChunk.make(chunk.robot_id, chunk.model_version, chunk.chunk_index, bytes(payload))
+
+
+def test_the_fast_path_files_exactly_what_decoding_would() -> None:
+    """A chunk's bytes with each byte of its head changed (to a spread of values), cut short or extended, its
+    payload changed, on other keys, as another kind (parity), with NaN weights and a valid CRC, or twice: filed
+    from its bytes (the fast path, then the general path for what it declines) the receiver ends in the same
+    state as when every message is decoded first: the same counts, chunks held, parity and received bytes."""
+    cfg = load_config(overrides=["mission='rx4'", "robots=2", "model.codec='fp32'"])
+    manifest, chunks = encode_model(_weights(4), "fp32", 64, 1, 3, fec_k=4, fec_m=5)
+    keys = Keys("rx4")
+    data = wire.encode(chunks[5])
+    variants = [(keys.model_chunk(1, 3, 5), data[:n]) for n in range(len(data))]
+    variants += [(keys.model_chunk(1, 3, 5), data + b"\x00")]
+    for pos in range(24):
+        for value in (0x00, 0x01, 0x05, 0xC2, 0xC3, 0xC4, 0xC5, 0xCD, 0xCE, 0xFF, data[pos] ^ 0x01):
+            variants.append((keys.model_chunk(1, 3, 5), data[:pos] + bytes([value]) + data[pos + 1:]))
+    for key in (keys.model_chunk(1, 3, 6), keys.model_chunk(0, 3, 5), keys.model_chunk(1, 4, 5),
+                "x" + keys.model_chunk(1, 3, 5)):
+        variants.append((key, data))
+    last = chunks[manifest.chunk_count - 1]
+    parity = chunks[manifest.chunk_count]
+    variants += [(keys.model_chunk(1, 3, last.chunk_index), wire.encode(last)),
+                 (keys.model_chunk(1, 3, parity.chunk_index), wire.encode(parity)),
+                 (keys.model_chunk(1, 3, 5), wire.encode(_nan(chunks[5]))),
+                 (keys.model_chunk(1, 3, 5), wire.encode(wire.ModelChunk.make(1, 3, 5, chunks[6].payload)))]
+    for key, message in variants:
+        states = []
+        for fast in (True, False):
+            rx = ModelReceiver(FakeNetwork().bus(cfg, "ap"), cfg.model, settle_s=60.0)
+            rx._file(keys.model_manifest(1, 3), manifest)
+            for k, m in ((key, message), (key, message), (keys.model_chunk(1, 3, 5), data)):  # twice, then the real one
+                _deliver(rx, k, m, fast)
+            states.append(_state(rx))
+        assert states[0] == states[1], (key, message.hex())
+
+
+def test_a_nan_chunk_filed_from_its_bytes_is_dropped_when_the_model_is_finished() -> None:
+    """The fast path checks weights at once when the model is finished: a CRC-valid chunk with a NaN weight is
+    then counted bad_value (not accepted), lost and filled (here by the fallback), as when it is decoded first."""
+    cfg = load_config(overrides=["mission='rx5'", "robots=2", "model.codec='fp32'", "model.recovery=['fallback']"])
+    manifest, chunks = encode_model(_weights(5), "fp32", 256, 1, 2)
+    keys = Keys("rx5")
+    reports = []
+    for fast in (True, False):
+        rx = ModelReceiver(FakeNetwork().bus(cfg, "ap"), cfg.model, initial=_weights(6), settle_s=0.0)
+        _deliver(rx, keys.model_manifest(1, 2), wire.encode(manifest), fast)
+        for c in chunks:
+            _deliver(rx, keys.model_chunk(1, 2, c.chunk_index), wire.encode(_nan(c) if c.chunk_index == 2 else c), fast)
+        # Filed from bytes, every chunk is in: the model is finished at once, and its weights checked then.
+        # Decoded first, the NaN chunk was never kept: the model settles (at once here) with chunk 2 missing.
+        assert rx.is_complete(1, 2) == fast
+        [model] = rx.poll()
+        reports.append(model.report)
+        assert np.array_equal(model.flat[128:192], _weights(6)["w"].reshape(-1)[128:192].astype(np.float64))
+    assert reports[0] == reports[1]
+    assert reports[0]["lost"] == 1 and reports[0]["filled"]["fallback"] == 1 and not reports[0]["hash_verified"]
+    assert reports[0]["counts"]["bad_value"] == 1 and reports[0]["counts"]["accepted"] == manifest.chunk_count - 1
+
+
+def test_models_rebuilt_one_after_another_in_reused_buffers_hold_nothing_of_the_last() -> None:
+    """The blob buffers go back to the receiver's pool when a model is finished and the next model of the same
+    size is filed into them: a model rebuilt exactly there is the one sent; one with a chunk lost has that
+    range filled by the fallback, not the bytes the buffer held before."""
+    cfg = load_config(overrides=["mission='rx6'", "robots=2", "model.codec='fp32'", "model.recovery=['fallback']"])
+    keys = Keys("rx6")
+    ap = FakeNetwork().bus(cfg, "ap")
+    rx = ModelReceiver(ap, cfg.model, initial=_weights(0), settle_s=0.0)
+    for version, seed in ((1, 11), (2, 12), (3, 13)):
+        manifest, chunks = encode_model(_weights(seed), "fp32", 256, 1, version)
+        _deliver(rx, keys.model_manifest(1, version), wire.encode(manifest), True)
+        for c in chunks:
+            if version != 2 or c.chunk_index != 1:  # v2 loses chunk 1
+                _deliver(rx, keys.model_chunk(1, version, c.chunk_index), wire.encode(c), True)
+        [model] = rx.poll()
+        sent = np.concatenate([_weights(seed)[n].reshape(-1) for n in ("w", "b")]).astype(np.float64)
+        if version == 2:  # filled from the last model held (v1), never from the buffer's old bytes
+            assert model.report["filled"]["fallback"] == 1
+            v1 = np.concatenate([_weights(11)[n].reshape(-1) for n in ("w", "b")]).astype(np.float64)
+            assert np.array_equal(model.flat[64:128], v1[64:128])
+            assert np.array_equal(np.delete(model.flat, range(64, 128)), np.delete(sent, range(64, 128)))
+        else:
+            assert model.exact and np.array_equal(model.flat, sent)
+        assert rx._buffers._held > 0, "the model's buffer went back to the pool"

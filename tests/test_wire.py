@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import random
 import re
 import zlib
 from pathlib import Path
@@ -599,3 +600,27 @@ def test_the_fixed_layout_path_agrees_with_the_generic_decoder_on_every_one_byte
             variants.append(data[:pos] + bytes([value]) + data[pos + 1:])
     for v in variants:
         assert _decoded(v) == _generic_decode(v), v.hex()
+
+
+def test_chunk_crc_seeds_continue_to_each_chunks_crc() -> None:
+    """chunk_crc_seeds works the id headers' CRCs out at once (CRC linearity): crc32(payload, seed) is the chunk's
+    crc32 for every index of a model, ids at their limits included."""
+    rng = random.Random(3)
+    for rid, ver in ((0, 0), (65_535, 2**32 - 1), (300, 70_000), (rng.randrange(65_536), rng.randrange(2**32))):
+        seeds = wire.chunk_crc_seeds(rid, ver, 65_536)
+        for index in (0, 1, 255, 256, 257, 4095, 65_535, *rng.sample(range(65_536), 50)):
+            payload = rng.randbytes(rng.randrange(1, 40))
+            assert wire.crc32(payload, seeds[index]) == ModelChunk.make(rid, ver, index, payload).crc32
+
+
+def test_the_fixed_head_reads_a_data_chunk_as_encode_writes_it() -> None:
+    """FIXED_CHUNK_HEAD, the receivers' one-unpack reading of a chunk: the start word, the markers, the data flag
+    and the fields sit where encode puts them, the payload at CHUNK_HEAD_BYTES."""
+    chunk = ModelChunk.make(300, 70_000, 513, b"\x10\x20\x30")
+    data = encode(chunk)
+    start, rid, m_ver, ver, m_index, index, flags, crc, m_bin, n = wire.FIXED_CHUNK_HEAD.unpack_from(data)
+    assert (start, m_ver, m_index, flags, m_bin) == (wire.FIXED_CHUNK_START, 0xCE, 0xCD, wire.FIXED_DATA_FLAGS, 0xC5)
+    assert (rid, ver, index, crc, n) == (300, 70_000, 513, chunk.crc32, 3)
+    assert data[wire.CHUNK_HEAD_BYTES:] == chunk.payload
+    parity = encode(ModelChunk.make(300, 70_000, 513, b"\x10", True))
+    assert wire.FIXED_CHUNK_HEAD.unpack_from(parity)[6] != wire.FIXED_DATA_FLAGS
