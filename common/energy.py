@@ -25,6 +25,7 @@ Pure logic, no I/O.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,9 +37,11 @@ RESCUE_BUDGET = RESCUE_COST_MAX
 #: Energy kept beyond every need: the last move's cost and float slack.
 RESERVE = 4.0
 _EPS = 1e-9
-#: Stations reached over unknown cells are planned with this slack on their estimate: a hop whose unknown cells
-#: turn out blocked cannot be retried into new ground (the tether stops at the same place), so plan it with room.
+#: Stations reached over unknown cells are planned with this slack on their estimate where a choice allows it: an
+#: unknown way the true map makes longer costs a walk out and back.
 HOP_SLACK = 1.2
+#: The shortest last move onto a station: the station is sensed, and becomes a known way home, one move before it.
+HOP_LAST_MOVE = 1.0
 
 
 def victim_leg_need(to_victim: float, back: float) -> float:
@@ -105,10 +108,12 @@ def charge_stop(battery: float, back: float, to_station: np.ndarray, known_to_st
     return int(np.argmin(np.where(finite, known, np.inf))) if finite.any() else None
 
 
-def hop_fits(distance: float) -> bool:
-    """Whether a robot, full at a station, may set out for another one over unknown cells: the tether there and
-    back fits (the far station is only seen, and becomes a way home, once the robot stands next to it)."""
-    return math.isfinite(distance) and 2.0 * HOP_SLACK * distance + RESERVE <= FULL_ENERGY + _EPS
+def hop_fits(distance: float, slack: float = 1.0) -> bool:
+    """Whether a robot, full at a station, may set out for another one `distance` away (optimistic) over unknown
+    cells. The tether must hold until the far station is seen, which is from the cell next to it (at least one
+    move short); from there it is the way home. So the way there, less that last move, twice, plus the reserve.
+    `slack` scales the estimate (`station_hops` first looks for a chain with room for surprises)."""
+    return math.isfinite(distance) and 2.0 * max(slack * distance - HOP_LAST_MOVE, 0.0) + RESERVE <= FULL_ENERGY + _EPS
 
 
 def station_hops(station_dist: np.ndarray, station_to_victim: np.ndarray, start: int,
@@ -117,7 +122,21 @@ def station_hops(station_dist: np.ndarray, station_to_victim: np.ndarray, start:
     last one included and `start` excluded; [] if the victim fits from `start`; None if no chain of hops
     reaches such a station. A hop is allowed when `hop_fits` its optimistic length (`station_dist`), or when a
     way over cells already seen free (`known_dist`, inf where none) fits one battery: there the tether does
-    not apply. Shortest total: hops plus the final way to the victim."""
+    not apply. Shortest total: hops plus the final way to the victim.
+
+    Chains whose hops fit with `HOP_SLACK` on their estimates come first (an unknown hop the true map makes
+    longer costs a walk out and back); only without one are hops taken at their bare estimate. Such a hop
+    either succeeds or ends in a safe return that found obstacles, and is retried on the richer map (or the
+    station is dropped when the attempt found nothing), so the robot still makes progress."""
+    for slack in (HOP_SLACK, 1.0):
+        chain = _station_chain(station_dist, station_to_victim, start, known_dist, slack)
+        if chain is not None:
+            return chain
+    return None
+
+
+def _station_chain(station_dist: np.ndarray, station_to_victim: np.ndarray, start: int,
+                   known_dist: np.ndarray | None, slack: float) -> list[int] | None:
     n = len(station_to_victim)
     fits = 2.0 * np.asarray(station_to_victim, dtype=np.float64) + RESCUE_BUDGET + RESERVE <= FULL_ENERGY + _EPS
     if fits[start]:
@@ -135,7 +154,7 @@ def station_hops(station_dist: np.ndarray, station_to_victim: np.ndarray, start:
         for w in range(n):
             d = float(station_dist[u, w])
             k = float(known_dist[u, w]) if known_dist is not None else math.inf
-            if hop_fits(d):
+            if hop_fits(d, slack):
                 pass
             elif k + RESERVE <= FULL_ENERGY + _EPS:
                 d = k
@@ -151,6 +170,51 @@ def station_hops(station_dist: np.ndarray, station_to_victim: np.ndarray, start:
     while parent[chain[-1]] != -1 and parent[chain[-1]] != start:
         chain.append(parent[chain[-1]])
     return chain[::-1]
+
+
+def tether_closure(station_dist: np.ndarray, entry: Iterable[int]) -> set[int]:
+    """The stations (indices) a robot can ever stand on, starting from the `entry` stations and hopping only where
+    `hop_fits` the bare estimate (`station_dist`, optimistic lengths, so never longer than the true ones)."""
+    reached = {int(s) for s in entry}
+    frontier = list(reached)
+    while frontier:
+        u = frontier.pop()
+        for w in range(len(station_dist)):
+            if w not in reached and hop_fits(float(station_dist[u, w])):
+                reached.add(w)
+                frontier.append(w)
+    return reached
+
+
+def tether_proof(victim: int, station_dist: np.ndarray, station_to_victim: np.ndarray, entry: Iterable[int],
+                 knowledge: str) -> dict[str, object] | None:
+    """Why no robot can ever get to a victim that does fit a full battery from some station: none of those
+    stations is within the tether closure of the stations the robots can reach (`entry`). None when one is.
+
+    A charged robot leaves a station over unknown cells only while it can walk back; so it never sees a cell
+    much more than 49 moves from the stations it can stand on, and never learns a way to a station beyond them.
+    The AP asks for this proof only once every robot alive has refused the victim (each with its own known ways)."""
+    to_v = np.asarray(station_to_victim, dtype=np.float64)
+    fits = [int(s) for s in np.flatnonzero(2.0 * to_v + RESCUE_BUDGET + RESERVE <= FULL_ENERGY + _EPS)]
+    if not fits:
+        return None  # beyond reach from full: `reach_proof` says so
+    closure = tether_closure(station_dist, entry)
+    if closure & set(fits):
+        return None
+    gap = min((float(station_dist[u, w]) for u in closure for w in fits), default=math.inf)
+    return {
+        "victim": int(victim),
+        "kind": "tether",
+        "rule": "no chain of station hops with 2 * (distance - 1) + reserve <= full reaches a station the victim "
+                "fits from",
+        "stations_reachable": sorted(closure),
+        "fits_from": fits,
+        "shortest_hop_needed": round(gap, 3) if math.isfinite(gap) else None,
+        "hop_limit": round((FULL_ENERGY - RESERVE) / 2.0 + HOP_LAST_MOVE, 3),
+        "full_energy": FULL_ENERGY,
+        "reachable": False,
+        "on": knowledge,
+    }
 
 
 @dataclass

@@ -173,6 +173,7 @@ class APProcess(RoleProcess):
         self._joint_wait_since: float | None = None
         self.started_at = time.monotonic()
         self.last_charge: dict[int, int] = {}  # robot -> target id of the station it last charged at
+        self.stations_charged: set[int] = set()  # target ids of every station a robot has charged at
         self.returned: dict[int, str] = {}  # victims to re-plan now -> why
         self.taken_back: set[int] = set()  # robots whose tasks were taken back (lost, dry, watchdog) in this plan
         self.progress: dict[int, tuple[float, tuple[int, int, int], float]] = {}  # robot -> (since, key, best dist)
@@ -422,6 +423,7 @@ class APProcess(RoleProcess):
                          len(self.state.rescued), self.state.n_victims)
         elif msg.kind.name == "charged" and self.poi is not None and msg.target_id >= len(self.poi.victims):
             self.last_charge[msg.robot_id] = msg.target_id
+            self.stations_charged.add(msg.target_id)
         elif msg.kind.name == "unreachable" and self.poi is not None and 0 <= msg.target_id < len(self.poi.victims):
             self._on_refusal(msg)
 
@@ -487,6 +489,7 @@ class APProcess(RoleProcess):
             return
         self._check_lost_aps(now)
         self._take_back(now)
+        self._prune_rescued_elsewhere()
         self._fold_in_joiners(now)
         if self.background is not None and not self.background_done and self.background.done():
             self._consider_learned()
@@ -690,6 +693,12 @@ class APProcess(RoleProcess):
         fleet = self._route_planner(robot_ids)(orders, extra)
         for v, proof in fleet.beyond_reach.items():
             self.state.give_up(v, "beyond reach: no full battery gets there and home from its nearest station", proof)
+        if fleet.seeded:
+            log.info("AP %d: robots sent first to a station group no robot would be in: %s", self.pid,
+                     {r: [t - len(self.poi.victims) for t in st] for r, st in sorted(fleet.seeded.items())})
+        for v, proof in fleet.beyond_tether.items():
+            self.state.give_up(v, "beyond the tether: every robot refused it, and no chain of station hops a robot "
+                                  "may walk reaches a station it fits from", proof)
         took = time.monotonic() - t0
         self._publish_plan(fleet, algorithm, reason, robot_ids, allocation, took, len(remaining))
         if learn_from is not None and self.background is None:  # after the plan is out: the thread takes CPU
@@ -779,8 +788,13 @@ class APProcess(RoleProcess):
         targets = np.concatenate([self.poi.victims, self.poi.stations]).astype(np.int64)
         dist = knowledge_distances(self.knowledge.grid, targets, states)
         forbidden = self.state.forbidden({r: (int(self.status[r].x), int(self.status[r].y)) for r in robot_ids})
+        # Those that refused it with a reason (the watchdog's take-backs are no refusal): a tether proof needs them.
+        refused = {v: {r for r in by if self.state.refused.get(v, {}).get(r) is not None}
+                   for v, by in forbidden.items()}
         n_v = len(self.poi.victims)
-        return lambda orders, extra: plan_routes(orders, extra, states, dist, n_v, forbidden)
+        reached = set(self.stations_charged)
+        return lambda orders, extra: plan_routes(orders, extra, states, dist, n_v, forbidden,
+                                                 reached_stations=reached, refused=refused)
 
     def _consider_learned(self) -> None:
         """The background training is done: re-plan with the trained net from the robots' current states and take
@@ -831,7 +845,7 @@ class APProcess(RoleProcess):
         positions = np.array([[self.status[r].x, self.status[r].y] for r in robot_ids], dtype=np.float64)
         groups = group_robots(positions, len(self.alive_aps))
         ap_ids = sorted(self.alive_aps)
-        version = next_version(self.plan.allocation_version if self.plan else None)
+        version = self._next_version()
         if version is None:
             log.error("AP %d: allocation versions exhausted: no new plan", self.pid)
             return
@@ -847,8 +861,10 @@ class APProcess(RoleProcess):
             "makespan": round(fleet.makespan, 3),
             "robots": robot_ids, "tasks_per_robot": [fleet.tasks_per_robot(n_v).get(r, 0) for r in robot_ids],
             "sequences": {str(r): fleet.sequences.get(r, []) for r in robot_ids},
-            "victims": n_remaining, "unplaced": sorted(fleet.unplaced), "given_up": sorted(fleet.beyond_reach),
+            "victims": n_remaining, "unplaced": sorted(fleet.unplaced),
+            "given_up": sorted({*fleet.beyond_reach, *fleet.beyond_tether}),
             "offered_unproven": sorted(fleet.offered_unproven),
+            "seeded": {str(r): s for r, s in sorted(fleet.seeded.items())},
             "groups": {str(r): int(g) for r, g in group_of.items()},
         }
         if allocation is not None:
@@ -929,7 +945,7 @@ class APProcess(RoleProcess):
                               for r in robot_ids], dtype=np.float64)
         groups = group_robots(positions, len(self.alive_aps))
         ap_ids = sorted(self.alive_aps)
-        version = next_version(self.plan.allocation_version)
+        version = self._next_version()
         if version is None:
             log.error("AP %d: allocation versions exhausted: cannot regroup", self.pid)
             return
@@ -940,6 +956,48 @@ class APProcess(RoleProcess):
         self.plans.append({"version": plan.allocation_version, "algorithm": "regroup", "seconds": 0.0,
                            "total_travel": None, "robots": robot_ids, "groups": {str(r): int(plan.groups[r])
                                                                                  for r in robot_ids}})
+
+    def _next_version(self) -> int | None:
+        """The version of a new plan: after the plan in force, and after every version a robot reports holding. A
+        lead that took over may not have heard the last plans of the lead before it, and a version number both made
+        would split the fleet (a robot takes only a newer version). A version a robot reports beyond a plausible
+        step ahead is not followed (a forged status must not use the versions up)."""
+        known = self.plan.allocation_version if self.plan is not None else 0
+        held = [int(st.allocation_version) for st in self.status.values()
+                if known < st.allocation_version <= known + MAX_VERSION_STEP]
+        if self.plan is None and not held:
+            return next_version(None)
+        return next_version(max([known, *held]))
+
+    def _prune_rescued_elsewhere(self) -> None:
+        """A victim still ahead in one robot's sequence that another robot has rescued (a robot that came back
+        after it was given up for lost, or a rescue made before a re-plan reached it): a plan version without it,
+        so that the robot does not walk there for nothing (and the victim is not rescued twice)."""
+        assert self.plan is not None
+        sequences: dict[int, list[int]] = {}
+        pruned: dict[int, list[int]] = {}
+        for rid in self._plan_robots(self.plan):
+            st = self.status.get(rid)
+            seq = [int(t) for t in self.plan.sequence(rid)]
+            done = st.task_index if st is not None and st.allocation_version == self.plan.allocation_version else 0
+            ahead = seq[done:]
+            gone = [t for t in ahead if self.state.rescued.get(t, rid) != rid]
+            sequences[rid] = [t for t in ahead if t not in gone]
+            if gone:
+                pruned[rid] = gone
+        if not pruned:
+            return
+        version = self._next_version()
+        if version is None:
+            return
+        groups = {r: int(g) for r, g in enumerate(self.plan.groups)}
+        plan = self._plan_message(version, "prune", sequences, groups)
+        log.info("AP %d: allocation v%d drops victims rescued by another robot: %s", self.pid, version,
+                 {r: v for r, v in sorted(pruned.items())})
+        self._send_plan(plan)
+        self.plans.append({"version": version, "algorithm": "prune", "seconds": 0.0, "total_travel": None,
+                           "reason": "rescued by another robot", "pruned": {str(r): v for r, v in pruned.items()},
+                           "robots": sorted(sequences)})
 
     def _plan_message(self, version: int, algorithm: str, sequences: dict[int, list[int]],
                       groups: dict[int, int]) -> wire.PlanMessage:

@@ -18,7 +18,19 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.energy import expand_route, insert_cheapest, reach_proof, reachable_from_full
+from common.energy import (
+    HOP_LAST_MOVE,
+    HOP_SLACK,
+    RESCUE_BUDGET,
+    RESERVE,
+    expand_route,
+    hop_fits,
+    insert_cheapest,
+    reach_proof,
+    reachable_from_full,
+    tether_proof,
+)
+from common.world import FULL_ENERGY
 from edge.allocation.base import MatrixCost
 
 
@@ -41,8 +53,10 @@ class FleetPlan:
     travel: dict[int, float] = field(default_factory=dict)
     charges: int = 0
     beyond_reach: dict[int, dict] = field(default_factory=dict)  # victim -> proof
+    beyond_tether: dict[int, dict] = field(default_factory=dict)  # victim -> proof (every robot refused it)
     unplaced: list[int] = field(default_factory=list)  # victims no allowed robot may take now
     offered_unproven: list[int] = field(default_factory=list)  # offered without a route the AP can prove
+    seeded: dict[int, list[int]] = field(default_factory=dict)  # robot id -> the station group it was sent to
 
     @property
     def total_travel(self) -> float:
@@ -67,14 +81,19 @@ def knowledge_distances(grid: np.ndarray, targets: np.ndarray, robots: list[Robo
 
 def plan_routes(orders: dict[int, list[int]], extra: list[int], robots: list[RobotPlanState], dist: np.ndarray,
                 n_victims: int, forbidden: dict[int, set[int]] | None = None,
-                knowledge: str = "AP knowledge map") -> FleetPlan:
+                knowledge: str = "AP knowledge map", reached_stations: set[int] | None = None,
+                refused: dict[int, set[int]] | None = None) -> FleetPlan:
     """Expand every robot's victim order into its route and place the victims that need a new robot.
 
     `orders` maps robot id to its victims in order (stations are ignored: the rule places them);
     `extra` are victims to insert where they cost least; `forbidden` maps a victim to the robots that
-    may not take it. `dist` comes from `knowledge_distances` with the same `robots` order.
+    may not take it; `refused` (default: `forbidden`) those of them that refused it with a reason where they
+    stand. `dist` comes from `knowledge_distances` with the same `robots` order. `reached_stations` (target
+    ids) are the stations robots have charged at: with the robots' own positions they are where the tether
+    closure of `tether_proof` starts, for a victim every robot refused.
     """
     forbidden = forbidden or {}
+    refused_by = forbidden if refused is None else refused
     n_targets = dist.shape[1]
     work: list[list[int]] = []
     pending = [v for v in dict.fromkeys(extra) if v < n_victims]
@@ -94,6 +113,7 @@ def plan_routes(orders: dict[int, list[int]], extra: list[int], robots: list[Rob
             pending.remove(v)
             plan.beyond_reach[v] = _proof(v, dist, n_victims, knowledge)
     rows = [n_targets + k for k in range(len(robots))]
+    plan.seeded = _seed_station_groups(work, pending, robots, dist, n_victims, rows, forbidden)
     batteries = [r.battery for r in robots]
     backs = [r.back for r in robots]
     lasts = [r.last_station for r in robots]
@@ -117,7 +137,11 @@ def plan_routes(orders: dict[int, list[int]], extra: list[int], robots: list[Rob
         # or refuses it with a reason; a victim nobody may take stays unplaced, never dropped.
         candidates = [k for k in range(len(robots)) if allowed[k]]
         if not candidates:
-            plan.unplaced.append(v)
+            proof = _tether_proof(v, robots, refused_by, dist, n_victims, rows, reached_stations or set(), knowledge)
+            if proof is not None:
+                plan.beyond_tether[v] = proof
+            else:
+                plan.unplaced.append(v)
             continue
         k = min(candidates, key=lambda k: float(dist[rows[k], v]))
         last_resort.setdefault(k, []).append(v)
@@ -129,6 +153,109 @@ def plan_routes(orders: dict[int, list[int]], extra: list[int], robots: list[Rob
         plan.travel[r.robot_id] = route.travel
         plan.charges += route.charges
     return plan
+
+
+def station_groups(station_dist: np.ndarray) -> list[int]:
+    """A group label per station: stations linked by hops that fit the tether with `HOP_SLACK` on their estimate.
+    A charged robot reliably moves only within its group (a hop between groups may fit its bare estimate, and
+    fail on the true map)."""
+    n = len(station_dist)
+    label = [-1] * n
+    for s0 in range(n):
+        if label[s0] >= 0:
+            continue
+        label[s0], frontier = s0, [s0]
+        while frontier:
+            u = frontier.pop()
+            for w in range(n):
+                if label[w] < 0 and hop_fits(float(station_dist[u, w]), HOP_SLACK):
+                    label[w] = s0
+                    frontier.append(w)
+    return label
+
+
+def _seed_station_groups(work: list[list[int]], pending: list[int], robots: list[RobotPlanState], dist: np.ndarray,
+                         n_victims: int, rows: list[int], forbidden: dict[int, set[int]]) -> dict[int, list[int]]:
+    """Send a robot that has not charged yet to every station group with victims that no robot will be in.
+
+    A robot's first station is its free choice (it walks there over unknown cells, as far as its battery goes);
+    after it, the tether keeps it near the stations its hops reach. So victims that fit only from a group of
+    stations no charged robot stands in, and no robot's route starts in, are lost unless a robot starts its
+    route there. The nearest such robot that can reach the group (and is not the only one in its own) gets that
+    group's victims first; its other victims go back to be placed elsewhere. Returns robot id -> group stations."""
+    n_targets = dist.shape[1]
+    if n_targets <= n_victims or all(r.last_station is not None for r in robots):
+        return {}  # every robot has charged: nobody's first station is left to choose
+    group = station_groups(dist[n_victims:n_targets, n_victims:n_targets])
+    fits = 2.0 * dist[:n_victims, n_victims:n_targets] + RESCUE_BUDGET + RESERVE <= FULL_ENERGY + 1e-9
+    groups_of = {v: {group[s] for s in np.flatnonzero(fits[v])} for v in range(n_victims)}
+
+    def natural_group(k: int) -> int | None:
+        r = robots[k]
+        if r.last_station is not None:
+            return group[r.last_station - n_victims]
+        route = expand_route(work[k], dist, rows[k], r.battery, n_victims, r.back, r.last_station)
+        first = next((t for t in route.sequence if t >= n_victims), None)
+        return None if first is None else group[first - n_victims]
+
+    in_group: dict[int, list[int]] = {}
+    for k in range(len(robots)):
+        g = natural_group(k)
+        if g is not None:
+            in_group.setdefault(g, []).append(k)
+    planned = [v for order in work for v in order] + list(pending)
+    stranded: dict[int, list[int]] = {}
+    for v in planned:
+        if groups_of[v] and not groups_of[v] & set(in_group):
+            g = min(groups_of[v], key=lambda g: -sum(1 for u in planned if g in groups_of[u]))
+            stranded.setdefault(g, []).append(v)
+    seeded: dict[int, list[int]] = {}
+    for g, victims in sorted(stranded.items(), key=lambda kv: -len(kv[1])):
+        stations = [n_victims + s for s in range(n_targets - n_victims) if group[s] == g]
+        movable = [k for k, r in enumerate(robots)
+                   if r.last_station is None and robots[k].robot_id not in seeded
+                   and len(in_group.get(natural_group(k), [])) != 1
+                   and any(dist[rows[k], s] + RESERVE <= r.battery for s in stations)
+                   and not any(robots[k].robot_id in forbidden.get(v, set()) for v in victims)]
+        if not movable:
+            continue
+        k = min(movable, key=lambda k: min(float(dist[rows[k], s]) for s in stations))
+        old = natural_group(k)
+        for order in work:
+            order[:] = [v for v in order if v not in victims]
+        pending[:] = [v for v in pending if v not in victims]
+        keep = [v for v in work[k] if g in groups_of[v]]
+        pending.extend(v for v in work[k] if g not in groups_of[v])
+        entry = min(stations, key=lambda s: float(dist[rows[k], s]))
+        work[k] = sorted(victims, key=lambda v: float(dist[entry, v])) + keep
+        if old is not None:
+            in_group[old].remove(k)
+        in_group.setdefault(g, []).append(k)
+        seeded[robots[k].robot_id] = stations
+    return seeded
+
+
+def _tether_proof(victim: int, robots: list[RobotPlanState], refused_by: dict[int, set[int]], dist: np.ndarray,
+                  n_victims: int, rows: list[int], reached_stations: set[int], knowledge: str) -> dict | None:
+    """A victim every robot has refused, out of the tether closure of every station a robot can get to: where
+    any robot charged, and from where each robot stands: a robot that has not charged yet may walk anywhere its
+    battery goes; one that has, only while it can still walk home (at least its optimistic way to the nearest
+    station), so to a station `d` away when `2 * (d - 1) + home + reserve <= battery`. Optimistic distances
+    make both sets at least as large as the true ones."""
+    if not robots or not all(r.robot_id in refused_by.get(victim, set()) for r in robots):
+        return None
+    n_targets = dist.shape[1]
+    entry = {s - n_victims for s in reached_stations if n_victims <= s < n_targets}
+    for k, r in enumerate(robots):
+        to_station = dist[rows[k], n_victims:n_targets]
+        if r.last_station is None:
+            within = to_station + RESERVE <= r.battery
+        else:
+            entry.add(r.last_station - n_victims)
+            within = 2.0 * np.maximum(to_station - HOP_LAST_MOVE, 0.0) + float(to_station.min()) + RESERVE <= r.battery
+        entry.update(int(s) for s in np.flatnonzero(within))
+    return tether_proof(victim, dist[n_victims:n_targets, n_victims:n_targets], dist[victim, n_victims:n_targets],
+                        entry, f"{knowledge} (unknown cells free: a lower bound of the true distances)")
 
 
 def _proof(victim: int, dist: np.ndarray, n_victims: int, knowledge: str) -> dict:

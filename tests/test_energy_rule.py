@@ -8,6 +8,7 @@ import pytest
 
 from common.config import RobotConfig
 from common.energy import (
+    HOP_SLACK,
     RESCUE_BUDGET,
     RESERVE,
     charge_stop,
@@ -31,7 +32,8 @@ def test_the_tether_rule_in_numbers():
     assert math.isinf(victim_leg_need(10.0, math.inf)), "no known way home: go to a station first"
     assert reachable_from_full(38.0) and not reachable_from_full(38.1)  # 2 * 38 + 20 + 4 = 100
     assert full_battery_need(30.0) == 84.0
-    assert hop_fits(40.0) and not hop_fits(41.0)
+    assert hop_fits(49.0) and not hop_fits(49.1)  # 2 * (49 - 1) + 4 = 100: the station is seen one move ahead
+    assert hop_fits(40.0, HOP_SLACK) and not hop_fits(41.0, HOP_SLACK)
 
 
 def test_charge_stop_prefers_a_reachable_station_the_victim_fits_from():
@@ -69,19 +71,22 @@ def test_expand_route_starts_at_a_station_and_keeps_every_leg_within_the_tether(
     route = expand_route(list(range(v)), dist, len(targets), FULL_ENERGY, v)
     assert route.sequence[0] >= v, "a robot that never charged goes to a station first"
     assert sorted(t for t in route.sequence if t < v) == list(range(v))
-    # Replay the route: the battery never falls below the tether back to the last station.
-    b, back, row = FULL_ENERGY, math.inf, len(targets)
+    # Replay the route: the battery never falls below the tether back to the last station, and the estimate is
+    # the legs' lengths (a charging stop the tether over unknown cells does not fit is the known way back).
+    b, back, row, travel = FULL_ENERGY, math.inf, len(targets), 0.0
     for t in route.sequence:
         if t >= v:
+            opt = dist[row, t]
+            walks_back = math.isfinite(back) and back + 2.0 * HOP_SLACK * opt + RESERVE > b + 1e-9
+            travel += max(opt, back) if walks_back and row < v else opt
             b, back, row = FULL_ENERGY, 0.0, t
             continue
         assert b + 1e-9 >= victim_leg_need(dist[row, t], back)
         b -= dist[row, t] + RESCUE_BUDGET
         back += dist[row, t]
+        travel += dist[row, t]
         row = t
-    assert route.travel == pytest.approx(sum(dist[a if i else len(targets), b_]
-                                             for i, (a, b_) in enumerate(zip([len(targets), *route.sequence],
-                                                                             route.sequence, strict=False))))
+    assert route.travel == pytest.approx(travel)
 
 
 def test_plan_routes_gives_up_only_with_a_proof_and_never_offers_a_refuser():
@@ -174,3 +179,123 @@ def test_a_new_plan_with_the_same_first_task_keeps_the_walk_going():
     leg = ex.leg
     assert ex.assign([station, 1, 0], 2)
     assert ex.leg is leg and ex.queue == [station, 1, 0]
+
+
+def test_a_station_47_cells_away_is_hopped_to_at_its_bare_estimate():
+    """Seed 71's shape: the victim fits only from a station 47 cells from the robot's (too far with HOP_SLACK,
+    within the tether at the bare estimate, since the far station is seen one move before it)."""
+    grid = np.zeros((12, 60), dtype=np.uint8)
+    world = World(grid, victims=np.array([[55, 5]]), stations=np.array([[2, 5], [49, 5]]),
+                  robot_starts=np.array([[3, 5]]), seed=0)
+    assert not hop_fits(47.0, HOP_SLACK) and hop_fits(47.0)
+    ex = TaskExecutor(RobotBody(world, 0), AStarReplanPathfinder(60, 12), world.targets(), 1, RobotConfig())
+    ex.assign([1, 0], 1)  # charge at station (2, 5) first: then victim 0, 53 cells on
+    events = _walk(ex)
+    assert ex.rescued == [0] and not ex.out_of_energy, [e.kind for e in events]
+    assert not [e for e in events if e.kind == "unreachable"]
+
+
+def test_a_hop_the_true_map_makes_too_long_is_retried_then_refused_without_running_dry():
+    """The same stations, but a wall makes the true way ~70 cells: each failed attempt finds obstacles and is
+    retried on the richer map, until the estimate no longer fits; the robot refuses, never dry, within bounds."""
+    grid = np.zeros((40, 60), dtype=np.uint8)
+    grid[0:30, 25] = 1  # a wall from the top, open only below row 30
+    world = World(grid, victims=np.array([[55, 5]]), stations=np.array([[2, 5], [49, 5]]),
+                  robot_starts=np.array([[3, 5]]), seed=0)
+    ex = TaskExecutor(RobotBody(world, 0), AStarReplanPathfinder(60, 40), world.targets(), 1, RobotConfig())
+    ex.assign([1, 0], 1)
+    events = _walk(ex, limit=50_000)
+    refusal = [e for e in events if e.kind == "unreachable"]
+    assert len(refusal) == 1 and refusal[0].code in ("no_path", "charge_bound"), [(e.kind, e.code) for e in events]
+    assert ex.rescued == [] and not ex.out_of_energy and ex.safe_returns >= 1
+
+
+def _island_world() -> World:
+    """Stations 0 and 1 side by side; station 2 on an island 60 cells on (out of every tether: 2 * 59 + 4 > 100);
+    victim 0 next to station 0, victim 1 next to station 2 (it fits from there, from nowhere else)."""
+    grid = np.zeros((10, 80), dtype=np.uint8)
+    return World(grid, victims=np.array([[4, 5], [72, 5]]), stations=np.array([[2, 5], [10, 5], [70, 5]]),
+                 robot_starts=np.array([[3, 5], [9, 5]]), seed=0)
+
+
+def test_the_tether_proof_names_the_stations_a_robot_can_reach_and_the_gap():
+    from common.energy import tether_proof
+
+    stations = np.array([[0, 8, 68], [8, 0, 60], [68, 60, 0]], dtype=float)
+    proof = tether_proof(1, stations, np.array([70.0, 62.0, 2.0]), {0}, "test map")
+    assert proof is not None and proof["kind"] == "tether" and not proof["reachable"]
+    assert proof["stations_reachable"] == [0, 1] and proof["fits_from"] == [2]
+    assert proof["shortest_hop_needed"] == 60.0 and proof["hop_limit"] == 49.0
+    assert tether_proof(1, stations, np.array([70.0, 62.0, 2.0]), {2}, "test map") is None, "a robot stands there"
+    stations[1, 2] = stations[2, 1] = 48.0
+    assert tether_proof(1, stations, np.array([70.0, 62.0, 2.0]), {0}, "test map") is None, "48 cells: hoppable"
+    assert tether_proof(1, stations, np.array([70.0, 62.0, 45.0]), {0}, "test map") is None, "no station fits"
+
+
+def test_plan_routes_gives_up_beyond_the_tether_only_once_every_robot_refused():
+    world = _island_world()
+    states = [RobotPlanState(0, (3, 5), 100.0, back=1.0, last_station=2),
+              RobotPlanState(1, (9, 5), 100.0, back=1.0, last_station=3)]
+    dist = knowledge_distances(world.grid, world.targets(), states)
+    plan = plan_routes({0: [0, 1]}, [], states, dist, 2, forbidden={1: {0}}, reached_stations={2, 3})
+    assert not plan.beyond_tether and 1 in plan.offered_unproven, "robot 1 has not refused it: offer it"
+    plan = plan_routes({0: [0, 1]}, [], states, dist, 2, forbidden={1: {0, 1}}, reached_stations={2, 3})
+    assert set(plan.beyond_tether) == {1} and not plan.unplaced and 0 in plan.sequences[0]
+    assert plan.beyond_tether[1]["stations_reachable"] == [0, 1]
+    # A robot that has not charged yet and stands within a battery of the island station: no proof.
+    near = [*states, RobotPlanState(2, (40, 5), 100.0)]
+    dist3 = knowledge_distances(world.grid, world.targets(), near)
+    plan = plan_routes({0: [0, 1]}, [], near, dist3, 2, forbidden={1: {0, 1, 2}}, reached_stations={2, 3})
+    assert not plan.beyond_tether and plan.unplaced == [1]
+    # Forbidden by the watchdog only (no refusal with a reason): unplaced, not given up.
+    plan = plan_routes({0: [0, 1]}, [], states, dist, 2, forbidden={1: {0, 1}}, reached_stations={2, 3},
+                       refused={1: {0}})
+    assert not plan.beyond_tether and plan.unplaced == [1]
+
+
+def test_the_report_checks_a_tether_proof_on_the_true_map():
+    from app.report import mission_outcome
+
+    world = _island_world()
+    states = [RobotPlanState(0, (3, 5), 100.0, back=1.0, last_station=2),
+              RobotPlanState(1, (9, 5), 100.0, back=1.0, last_station=3)]
+    dist = knowledge_distances(world.grid, world.targets(), states)
+    proof = plan_routes({0: [0, 1]}, [], states, dist, 2, forbidden={1: {0, 1}}, reached_stations={2, 3}
+                        ).beyond_tether[1]
+    lead = {"given_up": {"1": "beyond the tether"}, "given_up_proofs": {"1": proof}}
+    out = mission_outcome(world, lead, [], [0], {})
+    assert out["given_up"]["1"]["refuted"] is False and out["victims_lost"] == []
+    # A proof whose closure the true map contradicts (a station it left out is 20 cells away): refuted, lost.
+    wrong = {**proof, "stations_reachable": [0, 1]}
+    bridged = World(world.grid, victims=world.victims, stations=np.array([[2, 5], [10, 5], [30, 5]]),
+                    robot_starts=world.robot_starts, seed=0)
+    bridged.victims[1] = [32, 5]
+    out = mission_outcome(bridged, {"given_up": {"1": "x"}, "given_up_proofs": {"1": wrong}}, [], [0], {})
+    assert out["given_up"]["1"]["refuted"] is True and out["victims_lost"] == [1]
+
+
+def test_a_robot_that_has_not_charged_is_sent_to_a_station_group_no_robot_would_be_in():
+    """Both robots would start at the stations on the left (robot 1 is nearer station (10, 5) than the island's);
+    the island station is 60 cells from them, out of every hop. Robot 1, the nearer one that can reach it on its
+    first battery, takes the island victims first; everything is placed, and walked, nobody dry."""
+    world = World(np.zeros((10, 80), dtype=np.uint8), victims=np.array([[4, 5], [12, 6], [72, 5], [68, 4]]),
+                  stations=np.array([[2, 5], [10, 5], [70, 5]]), robot_starts=np.array([[3, 5], [36, 5]]), seed=0)
+    states = [RobotPlanState(r, tuple(map(int, world.robot_starts[r])), FULL_ENERGY) for r in range(2)]
+    dist = knowledge_distances(world.grid, world.targets(), states)
+    plan = plan_routes({0: [0, 2, 3], 1: [1]}, [], states, dist, 4)
+    assert plan.seeded == {1: [6]} and not plan.unplaced and not plan.beyond_tether
+    assert plan.sequences[1][0] == 6 and {2, 3} <= set(plan.sequences[1]), plan.sequences
+    assert {0, 1} <= set(plan.sequences[0]), plan.sequences
+    rescued = []
+    for r in range(2):
+        ex = TaskExecutor(RobotBody(world, r), AStarReplanPathfinder(80, 10), world.targets(), 4, RobotConfig())
+        ex.assign(plan.sequences[r], 1)
+        _walk(ex)
+        assert not ex.out_of_energy
+        rescued += ex.rescued
+    assert sorted(rescued) == [0, 1, 2, 3]
+    # Once every robot has charged, nobody is moved (the tether keeps them where they are).
+    charged = [RobotPlanState(0, (3, 5), 100.0, back=1.0, last_station=4),
+               RobotPlanState(1, (9, 5), 100.0, back=1.0, last_station=5)]
+    assert plan_routes({0: [0, 2, 3], 1: [1]}, [], charged, knowledge_distances(world.grid, world.targets(), charged),
+                       4).seeded == {}
