@@ -492,10 +492,11 @@ class ChunkStore(MutableMapping[int, bytes]):
             if view is None:
                 parts.append(bytes(sum(self.chunk_length(i) for i in range(first, last))))
                 continue
-            for i in range(first, last):
-                if not self.state[i]:
-                    start = (i - first) * self._chunk_size
-                    view[start : start + self.chunk_length(i)] = bytes(self.chunk_length(i))
+            i = self.state.find(0, first, last)
+            while i >= 0:  # a missing chunk: zeros, not what the (pooled) segment held before
+                start = (i - first) * self._chunk_size
+                view[start : start + self.chunk_length(i)] = bytes(self.chunk_length(i))
+                i = self.state.find(0, i + 1, last)
             parts.append(view)
         return b"".join(parts)
 
@@ -631,15 +632,14 @@ class ModelAssembler:
         # than the bytes (blob_value_check).
         indices, self._unchecked = self._unchecked, []
         store = self._data
-        by_segment: dict[int, list[int]] = {}
-        for i in indices:
-            by_segment.setdefault(i // store.per_segment, []).append(i)
+        index = np.array(indices, dtype=np.int64)
+        segment_of = index // store.per_segment
         bad = 0
-        for j, members in by_segment.items():
+        for j in np.unique(segment_of).tolist():
             segment = store.segments[j]
             if self._blob_ok is not None and segment is not None and self._blob_ok(segment):
                 continue
-            for i in members:
+            for i in index[segment_of == j].tolist():
                 if not self._value_ok(self.manifest, i, store[i]):  # type: ignore[arg-type]
                     del store[i]  # the index is missing again: retransmitted or rebuilt like a lost chunk
                     bad += 1
@@ -710,8 +710,7 @@ class ModelAssembler:
         """Data chunk indices not received yet (needs the manifest)."""
         if self.manifest is None:
             raise ModelRecoveryError(f"robot {self.robot_id} v{self.model_version}: no manifest yet")
-        state = self.data.state
-        return [i for i in range(self.manifest.chunk_count) if not state[i]]
+        return np.flatnonzero(np.frombuffer(self.data.state, dtype=np.uint8) == 0).tolist()
 
     @property
     def complete(self) -> bool:
