@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import array
 import random
+import struct
 import tracemalloc
 from typing import Any
 
@@ -411,3 +412,52 @@ def test_a_subnormal_peak_gets_a_positive_int8_scale(peak: float) -> None:
     assert upload.manifest.scales[0] > 0
     result = fuzzing.check_upload(upload, upload.messages, order=())
     assert result.result == "exact" and np.all(np.abs(result.model["w"] - tensors["w"]) <= peak)
+
+
+def _file_from_bytes(asm: ModelAssembler, data: bytes) -> None:
+    """As the AP's fast path: a data chunk of this model in wire's fixed layout through file_fixed, anything it
+    declines (and everything else) through add_bytes."""
+    try:
+        start, rid, m_ver, ver, m_index, index, flags, crc, m_bin, n = wire.FIXED_CHUNK_HEAD.unpack_from(data)
+    except struct.error:
+        start = None
+    if (start == wire.FIXED_CHUNK_START and flags == wire.FIXED_DATA_FLAGS and m_ver == 0xCE and m_index == 0xCD
+            and m_bin == 0xC5 and n == len(data) - wire.CHUNK_HEAD_BYTES
+            and (rid, ver) == (asm.robot_id, asm.model_version) and asm.file_fixed(index, crc, data, n)):
+        return
+    asm.add_bytes(data)
+
+
+def _recovered(asm: ModelAssembler, order: list[str], repair: list[bytes], peers: list[np.ndarray]) -> tuple:
+    try:
+        model, report = recover(asm, order=order, repair=lambda missing: list(repair), peers=peers)
+    except ModelRecoveryError as e:
+        return "refused", e.report.to_dict() if e.report is not None else None, None
+    return "rebuilt", report.to_dict(), {k: v.tobytes() for k, v in model.items()}
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(RANDOMS, st.integers(1, 3), st.permutations(RECOVERY_METHODS))
+def test_chunks_filed_from_their_bytes_end_as_decoded_ones(rnd: random.Random, n: int, order: list[str]) -> None:
+    """Mutated, forged (NaN weights too), lost, repeated and reordered chunks: filed as the AP files them from
+    their bytes (file_fixed, then add_bytes for what it declines), the model is recovered to the same bytes with
+    the same report and counts as when every message goes through add_bytes."""
+    upload = fuzzing.random_upload(rnd)
+    received = _mutate_upload(upload, rnd, n, with_manifest=False)
+    if upload.manifest.codec == wire.Codec.fp32 and upload.manifest.chunk_count > 1 and rnd.random() < 0.5:
+        c = upload.chunks[rnd.randrange(upload.manifest.chunk_count)]
+        payload = bytearray(c.payload)
+        payload[3] |= 0x7F  # a NaN or inf weight under a valid CRC
+        payload[2] |= 0x80
+        received.insert(rnd.randrange(len(received) + 1), encode(ModelChunk.make(1, 1, c.chunk_index, bytes(payload))))
+    flat = flatten_tensors(upload.expected, upload.manifest)
+    results = []
+    for fast in (True, False):
+        asm = ModelAssembler(1, 1)
+        for data in received:
+            if fast:
+                _file_from_bytes(asm, data)
+            else:
+                asm.add_bytes(data)
+        results.append(_recovered(asm, order, upload.messages[1:], [flat + 0.01]))
+    assert results[0] == results[1]
