@@ -2,7 +2,10 @@
 
 `subscribe()` files every manifest and chunk as it arrives, on Zenoh's callback thread (`ZenohBus.subscribe`
 with a handler): a hand-off through the role's inbox per chunk cost more than filing the chunk, and a burst
-of models (16 robots' at once) would overflow the inbox. When a model's last data chunk is filed, a
+of models (16 robots' at once) would overflow the inbox. The data chunks of a model whose manifest is in are
+filed straight from their bytes (`_file_bytes`, the subscription's fast path: no decoding into messages, the
+payload copied once, into the model's blob); anything else is decoded first (`_file`). When a model's last data
+chunk is filed, a
 `ModelReady` notice goes to the inbox so the role loop wakes and finishes it. `handle` files one message
 from the role's own thread (an inbox, a test). Per (robot, version) a `common.chunks.ModelAssembler`
 collects them; one lock guards the open models, so filing and the role thread's calls may interleave, and
