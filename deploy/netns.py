@@ -112,7 +112,7 @@ def _model_sink(port: int, timeout: float) -> None:
             asm.add_bytes(data)
             state["bytes"] += len(data)
             state["messages"] += 1
-            if asm.manifest is not None and not asm.missing():
+            if asm.complete:  # O(1); missing() lists every index
                 state["t_end"] = time.monotonic()
                 done.set()
 
