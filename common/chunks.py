@@ -10,6 +10,7 @@ transport hands chunks in and gives a retransmission callback; docs/wire.md has 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import math
 import struct
@@ -229,21 +230,15 @@ def blob_value_check(manifest: ModelManifest) -> BlobCheck | None:
     `chunk_value_check`'s test, where that test depends on the bytes alone (fp32 without a float16 tensor, fp16,
     int8 that is always finite); None where it does not (then each chunk is checked by itself)."""
     dtypes = {t.dtype for t in manifest.tensors}
-    if manifest.codec == Codec.fp32 and "float16" not in dtypes:
-        return _all_finite_f4
-    if manifest.codec == Codec.fp16:
-        return _all_finite_f2
+    if (manifest.codec == Codec.fp32 and "float16" not in dtypes) or manifest.codec == Codec.fp16:
+        return functools.partial(_all_finite, _WIRE_DTYPE[manifest.codec])
     if manifest.codec == Codec.int8 and _int8_always_finite(manifest):
         return _always_finite_blob
     return None
 
 
-def _all_finite_f4(buffer: np.ndarray) -> bool:
-    return bool(np.isfinite(buffer.view(_WIRE_DTYPE[Codec.fp32])).all())
-
-
-def _all_finite_f2(buffer: np.ndarray) -> bool:
-    return bool(np.isfinite(buffer.view(_WIRE_DTYPE[Codec.fp16])).all())
+def _all_finite(dtype: np.dtype, buffer: np.ndarray) -> bool:
+    return bool(np.isfinite(buffer.view(dtype)).all())
 
 
 def _always_finite_blob(buffer: np.ndarray) -> bool:

@@ -62,6 +62,12 @@ def reachable_from_full(victim_home: float) -> bool:
     return math.isfinite(victim_home) and full_battery_need(victim_home) <= FULL_ENERGY + _EPS
 
 
+def fits_from_full(station_to_victim: np.ndarray) -> np.ndarray:
+    """`reachable_from_full` per station: whether the victim, at these distances from each station, fits a robot
+    starting full there (False where there is no path)."""
+    return full_battery_need(np.asarray(station_to_victim, dtype=np.float64)) <= FULL_ENERGY + _EPS
+
+
 def reach_proof(victim: int, victim_home: float, nearest_station: int | None, knowledge: str) -> dict[str, object]:
     """The numbers behind a verdict on a victim's reach (given-up victims carry it into the report)."""
     finite = math.isfinite(victim_home)
@@ -99,7 +105,7 @@ def charge_stop(battery: float, back: float, to_station: np.ndarray, known_to_st
             back + 2.0 * HOP_SLACK * to_station + RESERVE <= battery + _EPS)
     else:
         reach_now = np.isfinite(to_station)
-    fits_after = 2.0 * station_to_victim + RESCUE_BUDGET + RESERVE <= FULL_ENERGY + _EPS
+    fits_after = fits_from_full(station_to_victim)
     for mask in (reach_now & fits_after, reach_now):
         if mask.any():
             return int(np.argmin(np.where(mask, detour, np.inf)))
@@ -138,7 +144,7 @@ def station_hops(station_dist: np.ndarray, station_to_victim: np.ndarray, start:
 def _station_chain(station_dist: np.ndarray, station_to_victim: np.ndarray, start: int,
                    known_dist: np.ndarray | None, slack: float) -> list[int] | None:
     n = len(station_to_victim)
-    fits = 2.0 * np.asarray(station_to_victim, dtype=np.float64) + RESCUE_BUDGET + RESERVE <= FULL_ENERGY + _EPS
+    fits = fits_from_full(station_to_victim)
     if fits[start]:
         return []
     best = np.full(n, np.inf)
@@ -172,15 +178,16 @@ def _station_chain(station_dist: np.ndarray, station_to_victim: np.ndarray, star
     return chain[::-1]
 
 
-def tether_closure(station_dist: np.ndarray, entry: Iterable[int]) -> set[int]:
+def tether_closure(station_dist: np.ndarray, entry: Iterable[int], slack: float = 1.0) -> set[int]:
     """The stations (indices) a robot can ever stand on, starting from the `entry` stations and hopping only where
-    `hop_fits` the bare estimate (`station_dist`, optimistic lengths, so never longer than the true ones)."""
+    `hop_fits` the estimate (`station_dist`, optimistic lengths, so never longer than the true ones; with
+    `slack`, the stations it reliably gets to)."""
     reached = {int(s) for s in entry}
     frontier = list(reached)
     while frontier:
         u = frontier.pop()
         for w in range(len(station_dist)):
-            if w not in reached and hop_fits(float(station_dist[u, w])):
+            if w not in reached and hop_fits(float(station_dist[u, w]), slack):
                 reached.add(w)
                 frontier.append(w)
     return reached
@@ -194,8 +201,7 @@ def tether_proof(victim: int, station_dist: np.ndarray, station_to_victim: np.nd
     A charged robot leaves a station over unknown cells only while it can walk back; so it never sees a cell
     much more than 49 moves from the stations it can stand on, and never learns a way to a station beyond them.
     The AP asks for this proof only once every robot alive has refused the victim (each with its own known ways)."""
-    to_v = np.asarray(station_to_victim, dtype=np.float64)
-    fits = [int(s) for s in np.flatnonzero(2.0 * to_v + RESCUE_BUDGET + RESERVE <= FULL_ENERGY + _EPS)]
+    fits = [int(s) for s in np.flatnonzero(fits_from_full(station_to_victim))]
     if not fits:
         return None  # beyond reach from full: `reach_proof` says so
     closure = tether_closure(station_dist, entry)

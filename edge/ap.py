@@ -105,6 +105,12 @@ class MissionState:
         return {v: {r for r, at in by.items() if at is None or positions.get(r) == at}
                 for v, by in self.refused.items()}
 
+    def refusers(self, positions: dict[int, tuple[int, int]]) -> dict[int, set[int]]:
+        """Victim -> robots that refused it with a reason and stand where they refused it (`forbidden` without
+        the watchdog's take-backs): a tether proof needs every robot among them."""
+        return {v: {r for r, at in by.items() if at is not None and positions.get(r) == at}
+                for v, by in self.refused.items()}
+
     def remaining(self) -> list[int]:
         return [v for v in range(self.n_victims) if v not in self.rescued and v not in self.given_up]
 
@@ -632,13 +638,15 @@ class APProcess(RoleProcess):
         """Per robot, the victims it still has to do in the plan in force, in order."""
         assert self.plan is not None
         open_ = set(self.state.remaining())
-        orders = {}
-        for r in robot_ids:
-            st = self.status.get(r)
-            seq = [int(t) for t in self.plan.sequence(r)]
-            done = st.task_index if st is not None and st.allocation_version == self.plan.allocation_version else 0
-            orders[r] = [t for t in seq[done:] if t in open_]
-        return orders
+        return {r: [t for t in self._ahead(r) if t in open_] for r in robot_ids}
+
+    def _ahead(self, rid: int) -> list[int]:
+        """Robot `rid`'s targets in the plan in force that its status does not show done yet (all of them while
+        its status is of another version)."""
+        assert self.plan is not None
+        st = self.status.get(rid)
+        done = st.task_index if st is not None and st.allocation_version == self.plan.allocation_version else 0
+        return [int(t) for t in self.plan.sequence(rid)[done:]]
 
     def _robot_states(self, robot_ids: list[int]) -> list[RobotPlanState]:
         # A robot's known way home is at most what it walked since its last charge, which is at most the energy
@@ -787,10 +795,8 @@ class APProcess(RoleProcess):
         states = self._robot_states(robot_ids)
         targets = np.concatenate([self.poi.victims, self.poi.stations]).astype(np.int64)
         dist = knowledge_distances(self.knowledge.grid, targets, states)
-        forbidden = self.state.forbidden({r: (int(self.status[r].x), int(self.status[r].y)) for r in robot_ids})
-        # Those that refused it with a reason (the watchdog's take-backs are no refusal): a tether proof needs them.
-        refused = {v: {r for r in by if self.state.refused.get(v, {}).get(r) is not None}
-                   for v, by in forbidden.items()}
+        positions = {r: (int(self.status[r].x), int(self.status[r].y)) for r in robot_ids}
+        forbidden, refused = self.state.forbidden(positions), self.state.refusers(positions)
         n_v = len(self.poi.victims)
         reached = set(self.stations_charged)
         return lambda orders, extra: plan_routes(orders, extra, states, dist, n_v, forbidden,
@@ -936,10 +942,7 @@ class APProcess(RoleProcess):
         assert self.plan is not None and self.poi is not None
         sequences: dict[int, list[int]] = {}
         for rid in self._plan_robots(self.plan):
-            st = self.status.get(rid)
-            seq = [int(t) for t in self.plan.sequence(rid)]
-            done = st.task_index if st is not None and st.allocation_version == self.plan.allocation_version else 0
-            sequences[rid] = [t for t in seq[done:] if t >= len(self.poi.victims) or t not in self.state.rescued]
+            sequences[rid] = [t for t in self._ahead(rid) if t >= len(self.poi.victims) or t not in self.state.rescued]
         robot_ids = sorted(sequences)
         positions = np.array([[self.status[r].x, self.status[r].y] if r in self.status else [0, 0]
                               for r in robot_ids], dtype=np.float64)
@@ -974,19 +977,12 @@ class APProcess(RoleProcess):
         after it was given up for lost, or a rescue made before a re-plan reached it): a plan version without it,
         so that the robot does not walk there for nothing (and the victim is not rescued twice)."""
         assert self.plan is not None
-        sequences: dict[int, list[int]] = {}
-        pruned: dict[int, list[int]] = {}
-        for rid in self._plan_robots(self.plan):
-            st = self.status.get(rid)
-            seq = [int(t) for t in self.plan.sequence(rid)]
-            done = st.task_index if st is not None and st.allocation_version == self.plan.allocation_version else 0
-            ahead = seq[done:]
-            gone = [t for t in ahead if self.state.rescued.get(t, rid) != rid]
-            sequences[rid] = [t for t in ahead if t not in gone]
-            if gone:
-                pruned[rid] = gone
+        ahead = {rid: self._ahead(rid) for rid in self._plan_robots(self.plan)}
+        pruned = {rid: gone for rid, seq in ahead.items()
+                  if (gone := [t for t in seq if self.state.rescued.get(t, rid) != rid])}
         if not pruned:
             return
+        sequences = {rid: [t for t in seq if t not in pruned.get(rid, ())] for rid, seq in ahead.items()}
         version = self._next_version()
         if version is None:
             return
@@ -1019,8 +1015,7 @@ class APProcess(RoleProcess):
         went to others would walk on to them, and rescue them twice)."""
         with_targets = set(self._plan_robots(plan))
         emptied = {r for r, st in self.status.items()
-                   if r not in with_targets and 0 < st.allocation_version < plan.allocation_version
-                   and 0 <= r < len(plan.groups)}
+                   if r not in with_targets and 0 < st.allocation_version < plan.allocation_version}
         return sorted(with_targets | emptied)
 
     @staticmethod

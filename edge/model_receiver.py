@@ -246,10 +246,7 @@ class ModelReceiver:
             if filed == 1 or slot.announced:
                 return True
             slot.announced = True
-        try:
-            self.bus.inbox.put_nowait(ModelReady(rid, ver, now))
-        except queue.Full:  # the role loop is behind anyway: its next poll finds the model complete
-            pass
+        self._announce(rid, ver, now)
         return True
 
     def _file(self, key: str, msg: Any) -> None:
@@ -262,10 +259,14 @@ class ModelReceiver:
             if ready:
                 slot.announced = True
         if ready:
-            try:
-                self.bus.inbox.put_nowait(ModelReady(msg.robot_id, msg.model_version, self.clock()))
-            except queue.Full:  # the role loop is behind anyway: its next poll finds the model complete
-                pass
+            self._announce(msg.robot_id, msg.model_version, self.clock())
+
+    def _announce(self, robot_id: int, model_version: int, now: float) -> None:
+        """Wake the role loop: a model is complete (outside the lock)."""
+        try:
+            self.bus.inbox.put_nowait(ModelReady(robot_id, model_version, now))
+        except queue.Full:  # the role loop is behind anyway: its next poll finds the model complete
+            pass
 
     def _take(self, key: str | None, msg: wire.ModelManifest | wire.ModelChunk | wire.ChunkCrcError,
               now: float | None) -> _Slot | None:

@@ -21,16 +21,15 @@ import numpy as np
 from common.energy import (
     HOP_LAST_MOVE,
     HOP_SLACK,
-    RESCUE_BUDGET,
     RESERVE,
     expand_route,
-    hop_fits,
+    fits_from_full,
     insert_cheapest,
     reach_proof,
     reachable_from_full,
+    tether_closure,
     tether_proof,
 )
-from common.world import FULL_ENERGY
 from edge.allocation.base import MatrixCost
 
 
@@ -159,18 +158,11 @@ def station_groups(station_dist: np.ndarray) -> list[int]:
     """A group label per station: stations linked by hops that fit the tether with `HOP_SLACK` on their estimate.
     A charged robot reliably moves only within its group (a hop between groups may fit its bare estimate, and
     fail on the true map)."""
-    n = len(station_dist)
-    label = [-1] * n
-    for s0 in range(n):
-        if label[s0] >= 0:
-            continue
-        label[s0], frontier = s0, [s0]
-        while frontier:
-            u = frontier.pop()
-            for w in range(n):
-                if label[w] < 0 and hop_fits(float(station_dist[u, w]), HOP_SLACK):
-                    label[w] = s0
-                    frontier.append(w)
+    label = [-1] * len(station_dist)
+    for s0 in range(len(station_dist)):
+        if label[s0] < 0:
+            for s in tether_closure(station_dist, [s0], HOP_SLACK):
+                label[s] = s0
     return label
 
 
@@ -187,7 +179,7 @@ def _seed_station_groups(work: list[list[int]], pending: list[int], robots: list
     if n_targets <= n_victims or all(r.last_station is not None for r in robots):
         return {}  # every robot has charged: nobody's first station is left to choose
     group = station_groups(dist[n_victims:n_targets, n_victims:n_targets])
-    fits = 2.0 * dist[:n_victims, n_victims:n_targets] + RESCUE_BUDGET + RESERVE <= FULL_ENERGY + 1e-9
+    fits = fits_from_full(dist[:n_victims, n_victims:n_targets])
     groups_of = {v: {group[s] for s in np.flatnonzero(fits[v])} for v in range(n_victims)}
 
     def natural_group(k: int) -> int | None:
@@ -198,9 +190,9 @@ def _seed_station_groups(work: list[list[int]], pending: list[int], robots: list
         first = next((t for t in route.sequence if t >= n_victims), None)
         return None if first is None else group[first - n_victims]
 
+    natural = {k: natural_group(k) for k in range(len(robots))}  # the group each robot's route starts in
     in_group: dict[int, list[int]] = {}
-    for k in range(len(robots)):
-        g = natural_group(k)
+    for k, g in natural.items():
         if g is not None:
             in_group.setdefault(g, []).append(k)
     planned = [v for order in work for v in order] + list(pending)
@@ -213,14 +205,14 @@ def _seed_station_groups(work: list[list[int]], pending: list[int], robots: list
     for g, victims in sorted(stranded.items(), key=lambda kv: -len(kv[1])):
         stations = [n_victims + s for s in range(n_targets - n_victims) if group[s] == g]
         movable = [k for k, r in enumerate(robots)
-                   if r.last_station is None and robots[k].robot_id not in seeded
-                   and len(in_group.get(natural_group(k), [])) != 1
+                   if r.last_station is None and r.robot_id not in seeded
+                   and len(in_group.get(natural[k], [])) != 1
                    and any(dist[rows[k], s] + RESERVE <= r.battery for s in stations)
-                   and not any(robots[k].robot_id in forbidden.get(v, set()) for v in victims)]
+                   and not any(r.robot_id in forbidden.get(v, set()) for v in victims)]
         if not movable:
             continue
         k = min(movable, key=lambda k: min(float(dist[rows[k], s]) for s in stations))
-        old = natural_group(k)
+        old = natural[k]
         for order in work:
             order[:] = [v for v in order if v not in victims]
         pending[:] = [v for v in pending if v not in victims]
@@ -231,6 +223,7 @@ def _seed_station_groups(work: list[list[int]], pending: list[int], robots: list
         if old is not None:
             in_group[old].remove(k)
         in_group.setdefault(g, []).append(k)
+        natural[k] = g
         seeded[robots[k].robot_id] = stations
     return seeded
 

@@ -48,9 +48,9 @@ from common.world import FULL_ENERGY, MOVE_COSTS, MOVES, distance_field
 from robot.body import OutOfEnergy, RobotBody
 from robot.pathfinding import Pathfinder
 
-#: Refusal reason codes (on the wire in EventMessage.reason).
 #: Failed attempts at one station for one task before the robot gives that station up for the task.
 MAX_STATION_ATTEMPTS = 2
+#: Refusal reason codes (on the wire in EventMessage.reason).
 REFUSAL_REASONS = ("none", "beyond_reach", "charge_bound", "step_bound", "no_path")
 #: A leg the learned pathfinder has not finished in this many times its estimate (plus a slack) is
 #: finished by A* on the known map: a bound on moves per leg.
@@ -508,14 +508,14 @@ class TaskExecutor:
         self.stop = self.via = None  # the next attempt is decided afresh at the station it comes home to
         if heading >= self.n_victims:
             self.task_station_failures[heading] = self.task_station_failures.get(heading, 0) + 1
-        if heading >= self.n_victims and self._retry_would_repeat(heading, leg_was_astar=self.task_failures > 1):
-            # A station out of the tether's reach, and the attempt learned nothing: retrying would stop at the same
-            # place. Another way, or refuse. (An attempt that found obstacles is retried on the richer map: there
-            # are finitely many, and `max_charges_per_task` bounds the retries on top.)
-            self.task_bad_stations.add(heading)
-            if heading == task:
-                refusal = self._refuse(task, "no_path", "station beyond the tether from here")
-                return refusal + self._walk_home(refusal)
+            if self._retry_would_repeat(heading, leg_was_astar=self.task_failures > 1):
+                # A station out of the tether's reach, and another attempt would not do better: another way, or
+                # refuse. (An attempt that found obstacles is retried on the richer map: there are finitely many,
+                # and `MAX_STATION_ATTEMPTS` and `max_charges_per_task` bound the retries on top.)
+                self.task_bad_stations.add(heading)
+                if heading == task:
+                    refusal = self._refuse(task, "no_path", "station beyond the tether from here")
+                    return refusal + self._walk_home(refusal)
         if self._count_charge(task):
             refusal = self._refuse(task, "charge_bound", f"{self.task_charges - 1} charging trips spent",
                                    need=full_battery_need(self._opt_home(self._xy(task))),
