@@ -638,7 +638,8 @@ class ModelAssembler:
                 if not self._value_ok(self.manifest, i, store[i]):  # type: ignore[arg-type]
                     del store[i]  # the index is missing again: retransmitted or rebuilt like a lost chunk
                     bad += 1
-        self.counts["accepted"] += len(indices) - bad
+        if len(indices) > bad:  # no zero entry: the counts must be those add_chunk would have made
+            self.counts["accepted"] += len(indices) - bad
         if bad:
             self.counts[ChunkOutcome.bad_value._value_] += bad
 
