@@ -14,7 +14,6 @@ import functools
 import hashlib
 import math
 import struct
-import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator, Mapping, MutableMapping, Sequence
@@ -353,49 +352,13 @@ class ChunkOutcome(StrEnum):
     unexpected = "unexpected"  # a valid message that is neither a manifest nor a chunk
 
 
-class BufferPool:
-    """Blob segments of finished models, handed to the next model: an AP rebuilds model after model of a few
-    sizes, and each page of a fresh buffer costs a page fault when the first chunk is written into it (a 4 MB
-    model: 1,024 of them, ~1 us a 16 KiB chunk, as much again as filing it). Thread-safe: models are filed on
-    Zenoh's threads and finished on the role's. Keeps at most `max_bytes` of spare buffers."""
-
-    def __init__(self, max_bytes: int = 32 << 20) -> None:
-        self.max_bytes = max_bytes
-        self._spare: dict[int, list[np.ndarray]] = {}
-        self._held = 0
-        self._lock = threading.Lock()
-
-    def take(self, nbytes: int) -> np.ndarray:
-        """A uint8 buffer of `nbytes`: a spare one (its old bytes still in it), else a new zeroed one."""
-        with self._lock:
-            spares = self._spare.get(nbytes)
-            if spares:
-                self._held -= nbytes
-                return spares.pop()
-        return np.zeros(nbytes, dtype=np.uint8)
-
-    def give(self, buffer: np.ndarray) -> None:
-        """Keep `buffer` for a later model (nothing may use it any more), or let it go when the pool is full."""
-        with self._lock:
-            if self._held + buffer.nbytes <= self.max_bytes:
-                self._spare.setdefault(buffer.nbytes, []).append(buffer)
-                self._held += buffer.nbytes
-
-
-#: A ChunkStore's blob is held in segments of about this size, each allocated when a chunk first lands in it, so
-#: that memory follows the chunks that arrived, not what a manifest declares (up to 4 GB).
-SEGMENT_BYTES = 1 << 20
-
-
 class ChunkStore(MutableMapping[int, bytes]):
-    """A model's data chunks at their place in its blob: a mapping of chunk index to payload (reading one gives a
-    copy, bytes), as the dict of payloads it replaces was. What it saves is a bytes object per chunk and the join
-    of them all: the receiver's fast path writes each payload from the received message straight into place
-    (`ModelAssembler.file_fixed`). The blob is held in segments of `per_segment` whole chunks (SEGMENT_BYTES),
-    each allocated (from a `BufferPool` if given) when a chunk first lands in it. Empty until `allocate`.
-
-    Outside the chunks held a segment holds zeros, or (a pooled one) weights of an earlier model that passed
-    their checks; a chunk deleted is zeroed."""
+    """A model's data chunks by index: a mapping of chunk index to payload (reading one gives a copy, bytes),
+    each held as a read-only view of the bytes it came in. On the receiver's fast path that is the received
+    message itself (`ModelAssembler.file_fixed`): a chunk's payload is not copied when it arrives, only once,
+    when the blob is joined at the end (`blob`, kept until the store changes: the weights check and the hash
+    read the same join). Memory follows the chunks that arrived, not what a manifest declares (up to 4 GB).
+    Empty until `allocate`."""
 
     def __init__(self) -> None:
         self._reset()
@@ -403,41 +366,21 @@ class ChunkStore(MutableMapping[int, bytes]):
     def _reset(self) -> None:
         self.state = bytearray()  # per data chunk: 1 held, 0 not
         self.held = 0
-        self.per_segment = 1  # chunks per segment
-        self.segments: list[np.ndarray | None] = []
-        self.views: list[memoryview | None] = []  # writable, format "B": payloads are assigned into slices
+        self.parts: list[memoryview | None] = []  # per data chunk: its payload, where held
         self._chunk_size = 1
         self._total = 0
-        self._pool: BufferPool | None = None
+        self._blob: bytes | None = None  # the last join, while nothing changed
 
-    def allocate(self, manifest: ModelManifest, pool: BufferPool | None = None) -> None:
-        """Lay the store out for `manifest`; segments come from `pool` (default: new zeroed ones)."""
+    def allocate(self, manifest: ModelManifest) -> None:
+        """Lay the store out for `manifest`."""
+        self._reset()
         self.state = bytearray(manifest.chunk_count)
-        self.held = 0
-        self._chunk_size, self._total, self._pool = manifest.chunk_size, manifest.total_bytes, pool
-        self.per_segment = max(1, SEGMENT_BYTES // manifest.chunk_size)
-        n = -(-manifest.chunk_count // self.per_segment)
-        self.segments, self.views = [None] * n, [None] * n
+        self.parts = [None] * manifest.chunk_count
+        self._chunk_size, self._total = manifest.chunk_size, manifest.total_bytes
 
     def release(self) -> None:
-        """Empty the store; its segments go back to the pool."""
-        if self._pool is not None:
-            for segment in self.segments:
-                if segment is not None:
-                    self._pool.give(segment)
+        """Empty the store (what it held is let go)."""
         self._reset()
-
-    def view_of(self, index: int) -> tuple[memoryview, int]:
-        """The writable segment data chunk `index` lies in (allocated now if it was not), and its offset there."""
-        j, k = divmod(index, self.per_segment)
-        view = self.views[j]
-        if view is None:
-            start = j * self.per_segment * self._chunk_size
-            size = min(self.per_segment * self._chunk_size, self._total - start)
-            segment = self._pool.take(size) if self._pool is not None else np.zeros(size, dtype=np.uint8)
-            self.segments[j], view = segment, memoryview(segment)
-            self.views[j] = view
-        return view, k * self._chunk_size
 
     def chunk_length(self, index: int) -> int:
         """Payload bytes of data chunk `index`."""
@@ -449,8 +392,7 @@ class ChunkStore(MutableMapping[int, bytes]):
     def __getitem__(self, index: int) -> bytes:
         if index not in self:
             raise KeyError(index)
-        view, start = self.view_of(index)
-        return bytes(view[start : start + self.chunk_length(index)])
+        return bytes(self.parts[index])  # type: ignore[arg-type]  # held: not None
 
     def __setitem__(self, index: int, payload: bytes) -> None:
         if type(index) is not int or not 0 <= index < len(self.state):
@@ -458,19 +400,19 @@ class ChunkStore(MutableMapping[int, bytes]):
         n = self.chunk_length(index)
         if len(payload) != n:
             raise ValueError(f"chunk {index}: {len(payload)} bytes, its place in the blob holds {n}")
-        view, start = self.view_of(index)
-        view[start : start + n] = payload
+        self.parts[index] = memoryview(bytes(payload))  # bytes: nothing can change it under the view
         if not self.state[index]:
             self.held += 1
         self.state[index] = 1
+        self._blob = None
 
     def __delitem__(self, index: int) -> None:
         if index not in self:
             raise KeyError(index)
-        view, start = self.view_of(index)
-        view[start : start + self.chunk_length(index)] = bytes(self.chunk_length(index))  # no trace of it left
+        self.parts[index] = None
         self.state[index] = 0
         self.held -= 1
+        self._blob = None
 
     def __len__(self) -> int:
         return self.held
@@ -480,20 +422,13 @@ class ChunkStore(MutableMapping[int, bytes]):
 
     def blob(self) -> bytes:
         """The whole blob, zeros where a chunk is missing."""
-        parts: list[bytes | memoryview] = []
-        for j, view in enumerate(self.views):
-            first = j * self.per_segment
-            last = min(first + self.per_segment, len(self.state))
-            if view is None:
-                parts.append(bytes(sum(self.chunk_length(i) for i in range(first, last))))
-                continue
-            i = self.state.find(0, first, last)
-            while i >= 0:  # a missing chunk: zeros, not what the (pooled) segment held before
-                start = (i - first) * self._chunk_size
-                view[start : start + self.chunk_length(i)] = bytes(self.chunk_length(i))
-                i = self.state.find(0, i + 1, last)
-            parts.append(view)
-        return b"".join(parts)
+        if self._blob is None:
+            zeros = bytes(self._chunk_size)
+            last = len(self.parts) - 1
+            self._blob = b"".join(
+                p if p is not None else zeros if i != last else zeros[: self.chunk_length(i)]
+                for i, p in enumerate(self.parts))
+        return self._blob
 
 
 class ModelAssembler:
@@ -505,13 +440,11 @@ class ModelAssembler:
         model_version: int,
         manifest: ModelManifest | None = None,
         max_buffered_bytes: int = 16 << 20,
-        pool: BufferPool | None = None,
     ) -> None:
         self.robot_id = robot_id
         self.model_version = model_version
         self.manifest: ModelManifest | None = None
         self._data = ChunkStore()
-        self._pool = pool
         self._unchecked: list[int] = []  # chunks file_fixed filed whose weights are not checked yet
         self._blob_ok: BlobCheck | None = None  # set from the manifest
         self._crc_seeds: list[int] = []  # per data chunk, from the manifest: its CRC is crc32(payload, seed)
@@ -550,7 +483,7 @@ class ModelAssembler:
         if self.manifest is not None:
             return self._count(ChunkOutcome.duplicate if manifest == self.manifest else ChunkOutcome.conflict)
         self.manifest = manifest
-        self._data.allocate(manifest, self._pool)
+        self._data.allocate(manifest)
         self._value_ok = chunk_value_check(manifest)
         self._blob_ok = blob_value_check(manifest)
         self._crc_seeds = chunk_crc_seeds(self.robot_id, self.model_version, manifest.chunk_count)
@@ -571,7 +504,7 @@ class ModelAssembler:
         return self._data
 
     def release(self) -> None:
-        """Done with this model (it was rebuilt or given up): its blob's segments go back to the pool. Nothing of
+        """Done with this model (it was rebuilt or given up): what it holds is let go. Nothing of
         what it held may be read any more."""
         self._data.release()
         self._unchecked, self._n_data = [], 0  # the fast paths decline from now on
@@ -596,10 +529,10 @@ class ModelAssembler:
         bytes (the receiver's fast path, `common.wire.FIXED_CHUNK_HEAD`). Returns 0 when it is not a new chunk of
         its right length whose CRC matches: nothing was done or counted, and the caller takes the general path
         (decode, then add_chunk, which says and counts what it is); 1 when it was filed; 2 when that made every
-        data chunk arrive (`complete`).
+        data chunk arrive (`complete`). The store keeps a view of `message` (bytes): nothing is copied.
 
-        Its weights are checked later, with those of every chunk filed so, at once (a numpy pass over their part
-        of the blob, `_check_unchecked`): when the model is finished (`missing`, `data`: before recover reads
+        Its weights are checked later, with those of every chunk filed so, at once (a numpy pass over their
+        bytes, `_check_unchecked`): when the model is finished (`missing`, `data`: before recover reads
         anything), or when add_chunk gets another copy of it. Only then is it counted: accepted, or bad_value and
         dropped (the index is missing, and recovered as a lost chunk), as add_chunk would have counted it."""
         store = self._data
@@ -609,35 +542,32 @@ class ModelAssembler:
         payload = memoryview(message)[CHUNK_HEAD_BYTES:]
         if crc32(payload, self._crc_seeds[index]) != crc:
             return 0
-        j, k = divmod(index, store.per_segment)
-        view = store.views[j]
-        if view is None:  # the first chunk in its segment
-            view = store.view_of(index)[0]
-        start = k * self._chunk_size
-        view[start : start + n] = payload
+        store.parts[index] = payload
         store.state[index] = 1
         store.held += 1
+        store._blob = None
         self._unchecked.append(index)
         return 2 if store.held == self._n_data else 1
 
     def _check_unchecked(self) -> None:
-        # The weights of the chunks file_fixed filed, at once over each segment they lie in (outside them it holds
-        # checked weights, or zeros, or weights of an earlier model that passed this check: see ChunkStore); one
-        # by one in a segment where that finds a weight that fails, or where the codec's check depends on more
-        # than the bytes (blob_value_check).
+        # The weights of the chunks file_fixed filed, at once: over the whole blob when every chunk is in (the
+        # join is kept for recover's hash and decoding: no extra copy), else over a join of theirs alone; one by
+        # one where that finds a weight that fails, or where the codec's check depends on more than the bytes
+        # (blob_value_check). Every chunk size is a multiple of the weights' size, so any join is aligned.
         indices, self._unchecked = self._unchecked, []
         store = self._data
-        index = np.array(indices, dtype=np.int64)
-        segment_of = index // store.per_segment
+        blob_ok = self._blob_ok
+        if blob_ok is not None:
+            joined = store.blob() if store.held == self._n_data else b"".join(
+                store.parts[i] for i in indices)  # type: ignore[misc]  # held: not None
+            if blob_ok(np.frombuffer(joined, dtype=np.uint8)):
+                self.counts["accepted"] += len(indices)
+                return
         bad = 0
-        for j in np.unique(segment_of).tolist():
-            segment = store.segments[j]
-            if self._blob_ok is not None and segment is not None and self._blob_ok(segment):
-                continue
-            for i in index[segment_of == j].tolist():
-                if not self._value_ok(self.manifest, i, store[i]):  # type: ignore[arg-type]
-                    del store[i]  # the index is missing again: retransmitted or rebuilt like a lost chunk
-                    bad += 1
+        for i in indices:
+            if not self._value_ok(self.manifest, i, store[i]):  # type: ignore[arg-type]
+                del store[i]  # the index is missing again: retransmitted or rebuilt like a lost chunk
+                bad += 1
         if len(indices) > bad:  # no zero entry: the counts must be those add_chunk would have made
             self.counts["accepted"] += len(indices) - bad
         if bad:

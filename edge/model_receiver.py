@@ -47,7 +47,6 @@ import numpy as np
 
 from common import wire
 from common.chunks import (
-    BufferPool,
     ModelAssembler,
     ModelRecoveryError,
     RecoveryReport,
@@ -167,7 +166,6 @@ class ModelReceiver:
         self._newest: dict[int, int] = {}  # robot -> newest version seen (open or finished)
         self._held: dict[int, _Held] = {}  # robot -> last finished model
         self._subscribed = False
-        self._buffers = BufferPool()  # the open models' blob buffers, reused from model to model
         # [messages, bytes] of the chunks _file_bytes files (counted under the lock; the meter sums it in)
         self._fast_received = bus.meter.received_counter(wire.ModelChunk.TYPE_NAME)
         # Guards robots, counts, _slots (and their assemblers while open) and _newest: Zenoh's callback thread
@@ -333,7 +331,7 @@ class ModelReceiver:
             if r == rid:
                 other.superseded = True  # finish it at the next poll: the robot moved on
         self._newest[rid] = ver
-        slot = _Slot(ModelAssembler(rid, ver, pool=self._buffers), opened_at=now, last_at=now,
+        slot = _Slot(ModelAssembler(rid, ver), opened_at=now, last_at=now,
                      key_tail=f"/robot/{rid}/model/{ver}/", key_prefix=self.keys.model_chunk(rid, ver, ""))
         self._slots[(rid, ver)] = self._fast_slots[(rid, ver)] = slot
         return slot

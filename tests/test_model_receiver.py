@@ -204,10 +204,9 @@ def test_a_nan_chunk_filed_from_its_bytes_is_dropped_when_the_model_is_finished(
     assert reports[0]["counts"]["bad_value"] == 1 and reports[0]["counts"]["accepted"] == manifest.chunk_count - 1
 
 
-def test_models_rebuilt_one_after_another_in_reused_buffers_hold_nothing_of_the_last() -> None:
-    """The blob buffers go back to the receiver's pool when a model is finished and the next model of the same
-    size is filed into them: a model rebuilt exactly there is the one sent; one with a chunk lost has that
-    range filled by the fallback, not the bytes the buffer held before."""
+def test_models_rebuilt_one_after_another_hold_nothing_of_the_last() -> None:
+    """Models of the same size rebuilt one after another, filed from their bytes: a model rebuilt exactly is
+    the one sent; one with a chunk lost has that range filled by the fallback, not bytes of the model before."""
     cfg = load_config(overrides=["mission='rx6'", "robots=2", "model.codec='fp32'", "model.recovery=['fallback']"])
     keys = Keys("rx6")
     ap = FakeNetwork().bus(cfg, "ap")
@@ -227,4 +226,3 @@ def test_models_rebuilt_one_after_another_in_reused_buffers_hold_nothing_of_the_
             assert np.array_equal(np.delete(model.flat, range(64, 128)), np.delete(sent, range(64, 128)))
         else:
             assert model.exact and np.array_equal(model.flat, sent)
-        assert rx._buffers._held > 0, "the model's buffer went back to the pool"
