@@ -42,6 +42,10 @@ def _summary(runs: list[dict[str, Any]]) -> dict[str, Any]:
         out[str(size)] = {
             "ratio_median": round(statistics.median(r["ratio"] for r in rows), 3),
             "ratios": [r["ratio"] for r in rows],
+            # raw's CPU per message over the chunk path's, every thread of both processes: what the ratio tends to
+            # on a machine whose cores are all busy, and far steadier than the wall-time ratio between rounds
+            "cpu_ratio_median": round(statistics.median(r["raw_cpu_us_per_message"]["total"]
+                                                        / r["ours_cpu_us_per_message"]["total"] for r in rows), 3),
             "ours_MBps": round(statistics.median(r["ours_MBps"] for r in rows), 1),
             "raw_MBps": round(statistics.median(r["raw_MBps"] for r in rows), 1),
             "ours_cpu_us_per_message": {k: round(statistics.median(r["ours_cpu_us_per_message"].get(k, 0.0)

@@ -245,6 +245,10 @@ class APProcess(RoleProcess):
             if self.plan is None or (msg.allocation_version, -msg.ap_id) > (self.plan.allocation_version,
                                                                               -self.plan.ap_id):
                 self._adopt_plan(msg)
+                if msg.ap_id != self.pid and self.anytime and self.first_problem is None and self.poi is not None:
+                    # What the lead pre-trains on, as this AP sees it: if it takes over, Algorithm 1 goes on here.
+                    self.first_problem = self._current_problem(
+                        [r for r in self._plan_robots(msg) if r in self.status], self.state.remaining())
                 if msg.ap_id != self.pid and not any(p["version"] == msg.allocation_version for p in self.plans):
                     # Another AP's plan: kept here too, so the report has it whichever AP leads at the end.
                     self.adopted.append({"version": msg.allocation_version, "algorithm": msg.algorithm,
@@ -493,6 +497,12 @@ class APProcess(RoleProcess):
             if joined or waited:
                 self._make_plan(reason="first plan")
             return
+        if self.anytime and self.background is None and self.first_problem is not None:
+            # This AP took over from a lead that died with its background training: train here, from the first
+            # problem as this AP saw it, so that the learned plan and joint training still come (Algorithm 1).
+            self.background = BackgroundTraining(self.allocator, self.first_problem, self.cfg.seed)
+            log.info("AP %d: took over as lead: %s training in the background on the first problem (%d victims)",
+                     self.pid, self.allocator.name, int((~self.first_problem.visited).sum()))
         self._check_lost_aps(now)
         self._take_back(now)
         self._prune_rescued_elsewhere()
@@ -580,7 +590,10 @@ class APProcess(RoleProcess):
         """Path costs from the received CCQ models on the knowledge map; the allocator trained on them."""
         from robot.ccq_pathfinder import rollout_path  # torch-only, as in initial_model
 
-        assert self.first_problem is not None and self.first_allocation is not None and self.knowledge is not None
+        assert self.first_problem is not None and self.knowledge is not None
+        if self.first_allocation is None:  # a lead that took over, whose background training failed
+            self.joint = {"skipped": "no pre-trained plan of the first problem: its background training failed"}
+            return
         if not self.received:
             self.joint = {"skipped": "no CCQ model was received"}
             return

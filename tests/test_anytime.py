@@ -14,7 +14,9 @@ from common.config import load_config
 from common.world import build_world
 from edge.allocation import Allocation, AllocationProblem, NN2OptAllocator
 from edge.anytime import BackgroundTraining, commit_problem, learned_orders, switch_decision
+from edge.ap import APProcess
 from edge.testing import lead_on_fake_bus, robot_reports
+from scanner.process import scan_pois
 
 
 def _problem() -> AllocationProblem:
@@ -302,3 +304,38 @@ def test_a_robot_left_without_targets_by_a_new_plan_is_told_so() -> None:
     idle = [r for r in range(4) if r != a and not others[r]]
     assert not any(m.robot_id in idle and m.allocation_version == new.allocation_version
                    for _, m in bus.published if isinstance(m, wire.TasksMessage)), "no plan held: nothing to stop"
+
+
+def test_an_ap_that_takes_over_as_lead_trains_the_learned_allocator_on_the_first_problem() -> None:
+    """The lead's background pre-training dies with it: the AP that takes over trains its own, on the first
+    problem as it saw it when it adopted the first plan, so the learned plan is still weighed and joint training
+    (Algorithm 1) still follows."""
+    cfg = load_config(overrides=["robots=2", "aps=2", "victims=6", "world.size=16", "seed=2", "mission=t2",
+                                 'allocation.mode="anytime"', 'robot.pathfinder="astar-replan"', "ap_lost_s=0.05",
+                                 "model.upload=false", "allocation.further_training=false"])
+    lead, bus = lead_on_fake_bus(cfg)
+    lead.allocator = _Learned(delay=3.0)  # still training when its AP dies
+    other_bus = bus.network.bus(cfg, "ap", 1)
+    other = APProcess(cfg, 1, other_bus)
+    other.setup()
+    other_bus.declare_alive()
+    other.allocator = _Learned(delay=0.0)
+    other_bus.publish(other_bus.keys.poi(), scan_pois(build_world(cfg)))  # as the scanner answers its query
+    for rid in range(cfg.robots):
+        robot_reports(other_bus, rid)
+    other._drain(0.0)
+    lead.tick()
+    other._drain(0.0)
+    assert other.plan is not None and other.plan.ap_id == 0 and other.background is None
+    assert other.first_problem is not None and other.first_problem.robot_ids == [0, 1]
+    assert int((~other.first_problem.visited).sum()) == len(lead.poi.victims)
+    bus.close()  # the lead AP dies, its training with it
+    other._drain(0.0)
+    time.sleep(0.1)  # past ap_lost_s
+    assert other.is_lead
+    other.tick()
+    assert other.background is not None and other.background.problem is other.first_problem
+    assert other.background.wait(10.0)
+    other.tick()
+    assert [c["algorithm"] for c in other.candidates] == ["mhdqn"], "the learned plan was weighed after take-over"
+    assert other.first_allocation is other.background.result, "joint training compares against this plan"
