@@ -353,12 +353,13 @@ class ChunkOutcome(StrEnum):
 
 
 class ChunkStore(MutableMapping[int, bytes]):
-    """A model's data chunks by index: a mapping of chunk index to payload (reading one gives a copy, bytes),
-    each held as a read-only view of the bytes it came in. On the receiver's fast path that is the received
-    message itself (`ModelAssembler.file_fixed`): a chunk's payload is not copied when it arrives, only once,
-    when the blob is joined at the end (`blob`, kept until the store changes: the weights check and the hash
-    read the same join). Memory follows the chunks that arrived, not what a manifest declares (up to 4 GB).
-    Empty until `allocate`."""
+    """A model's data chunks by index: a mapping of chunk index to payload (bytes), each held in the bytes it
+    came in. On the receiver's fast path that is the received message itself, its payload after the chunk's
+    head (`ModelAssembler.file_fixed`): a chunk's payload is not copied when it arrives, only once, when the
+    blob is joined at the end (`blob`, kept until the store changes: the weights check and the hash read the
+    same join). Bytes, not a memoryview per chunk: bytes are not tracked by the garbage collector, and
+    thousands of views per model made it run. Memory follows the chunks that arrived, not what a manifest
+    declares (up to 4 GB). Empty until `allocate`."""
 
     def __init__(self) -> None:
         self._reset()
@@ -366,7 +367,8 @@ class ChunkStore(MutableMapping[int, bytes]):
     def _reset(self) -> None:
         self.state = bytearray()  # per data chunk: 1 held, 0 not
         self.held = 0
-        self.parts: list[memoryview | None] = []  # per data chunk: its payload, where held
+        self.parts: list[bytes | None] = []  # per data chunk: the bytes its payload is in, where held
+        self.heads = bytearray()  # per data chunk: where in parts[i] its payload starts (0, or a chunk's head)
         self._chunk_size = 1
         self._total = 0
         self._blob: bytes | None = None  # the last join, while nothing changed
@@ -376,6 +378,7 @@ class ChunkStore(MutableMapping[int, bytes]):
         self._reset()
         self.state = bytearray(manifest.chunk_count)
         self.parts = [None] * manifest.chunk_count
+        self.heads = bytearray(manifest.chunk_count)
         self._chunk_size, self._total = manifest.chunk_size, manifest.total_bytes
 
     def release(self) -> None:
@@ -392,7 +395,8 @@ class ChunkStore(MutableMapping[int, bytes]):
     def __getitem__(self, index: int) -> bytes:
         if index not in self:
             raise KeyError(index)
-        return bytes(self.parts[index])  # type: ignore[arg-type]  # held: not None
+        part, head = self.parts[index], self.heads[index]
+        return part[head:] if head else part  # type: ignore[index,return-value]  # held: not None
 
     def __setitem__(self, index: int, payload: bytes) -> None:
         if type(index) is not int or not 0 <= index < len(self.state):
@@ -400,7 +404,7 @@ class ChunkStore(MutableMapping[int, bytes]):
         n = self.chunk_length(index)
         if len(payload) != n:
             raise ValueError(f"chunk {index}: {len(payload)} bytes, its place in the blob holds {n}")
-        self.parts[index] = memoryview(bytes(payload))  # bytes: nothing can change it under the view
+        self.parts[index], self.heads[index] = bytes(payload), 0
         if not self.state[index]:
             self.held += 1
         self.state[index] = 1
@@ -420,14 +424,18 @@ class ChunkStore(MutableMapping[int, bytes]):
     def __iter__(self) -> Iterator[int]:
         return (i for i, s in enumerate(self.state) if s)
 
+    def view(self, index: int) -> memoryview:
+        """Held chunk `index`'s payload, without a copy."""
+        return memoryview(self.parts[index])[self.heads[index]:]  # type: ignore[arg-type]  # held: not None
+
     def blob(self) -> bytes:
         """The whole blob, zeros where a chunk is missing."""
         if self._blob is None:
             zeros = bytes(self._chunk_size)
             last = len(self.parts) - 1
             self._blob = b"".join(
-                p if p is not None else zeros if i != last else zeros[: self.chunk_length(i)]
-                for i, p in enumerate(self.parts))
+                (memoryview(p)[h:] if h else p) if p is not None else zeros if i != last else
+                zeros[: self.chunk_length(i)] for i, (p, h) in enumerate(zip(self.parts, self.heads, strict=True)))
         return self._blob
 
 
@@ -529,7 +537,7 @@ class ModelAssembler:
         bytes (the receiver's fast path, `common.wire.FIXED_CHUNK_HEAD`). Returns 0 when it is not a new chunk of
         its right length whose CRC matches: nothing was done or counted, and the caller takes the general path
         (decode, then add_chunk, which says and counts what it is); 1 when it was filed; 2 when that made every
-        data chunk arrive (`complete`). The store keeps a view of `message` (bytes): nothing is copied.
+        data chunk arrive (`complete`). The store keeps `message` itself (bytes): nothing is copied.
 
         Its weights are checked later, with those of every chunk filed so, at once (a numpy pass over their
         bytes, `_check_unchecked`): when the model is finished (`missing`, `data`: before recover reads
@@ -539,10 +547,9 @@ class ModelAssembler:
         if index >= self._n_data or store.state[index] or n != (
                 self._chunk_size if index != self._n_data - 1 else self._last_len):
             return 0
-        payload = memoryview(message)[CHUNK_HEAD_BYTES:]
-        if crc32(payload, self._crc_seeds[index]) != crc:
+        if crc32(memoryview(message)[CHUNK_HEAD_BYTES:], self._crc_seeds[index]) != crc:
             return 0
-        store.parts[index] = payload
+        store.parts[index], store.heads[index] = message, CHUNK_HEAD_BYTES
         store.state[index] = 1
         store.held += 1
         store._blob = None
@@ -558,8 +565,7 @@ class ModelAssembler:
         store = self._data
         blob_ok = self._blob_ok
         if blob_ok is not None:
-            joined = store.blob() if store.held == self._n_data else b"".join(
-                store.parts[i] for i in indices)  # type: ignore[misc]  # held: not None
+            joined = store.blob() if store.held == self._n_data else b"".join(store.view(i) for i in indices)
             if blob_ok(np.frombuffer(joined, dtype=np.uint8)):
                 self.counts["accepted"] += len(indices)
                 return
