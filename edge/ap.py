@@ -186,6 +186,7 @@ class APProcess(RoleProcess):
         self.watchdog_events: list[dict[str, Any]] = []
         self._next_no_robot_log = 0.0
         self.adopted: list[dict[str, Any]] = []  # plans other APs made, as this AP received them
+        self._to_estimate: list[tuple[dict[str, Any], wire.PlanMessage]] = []  # adopted plans not costed yet
         self._futile_key: tuple | None = None
         self.trails: dict[int, RobotTrail] = {}  # robot -> its reported (steps, position) points
         self.own_versions: set[int] = set()  # plan versions this AP made (its own plans come back to it)
@@ -255,6 +256,7 @@ class APProcess(RoleProcess):
                                          "by_ap": msg.ap_id, "adopted": True,
                                          "sequences": {str(r): [int(t) for t in msg.sequence(r)]
                                                        for r in range(len(msg.groups)) if len(msg.sequence(r))}})
+                    self._to_estimate.append((self.adopted[-1], msg))  # after its tasks are out: see tick
 
     def _presence(self, p: Presence) -> None:
         alive = self.alive_aps if p.role == "ap" else self.alive_robots if p.role == "robot" else None
@@ -469,6 +471,9 @@ class APProcess(RoleProcess):
         if self.is_lead:
             self._lead_tick(now)
         self._dispatch(now)
+        if self._to_estimate:  # one a tick, once the plan's tasks are out: the estimate costs a routing step
+            record, plan = self._to_estimate.pop(0)
+            record.update(self._estimate_adopted(plan))
         return False
 
     def _group_of(self, rid: int) -> list[int]:
@@ -800,6 +805,20 @@ class APProcess(RoleProcess):
             placed = {v for order in orders.values() for v in order}
             fleets.append(route(orders, [v for v in remaining if v not in placed]))
         return fleets
+
+    def _estimate_adopted(self, plan: wire.PlanMessage) -> dict[str, Any]:
+        """Another AP's plan costed here, from the robots' states as this AP has them: its maker's own estimate
+        dies with it if it is killed, and the report then still has the walked travel against a plan."""
+        if self.poi is None or self.knowledge is None:
+            return {}
+        n_v = len(self.poi.victims)
+        robot_ids = [r for r in self._plan_robots(plan) if r in self.status]
+        if not robot_ids:
+            return {}
+        fleet = self._route_planner(robot_ids)({r: [int(t) for t in plan.sequence(r) if int(t) < n_v]
+                                                for r in robot_ids}, [])
+        return {"total_travel": round(fleet.total_travel, 3), "makespan": round(fleet.makespan, 3),
+                "estimated_by_ap": self.pid}
 
     def _route_planner(self, robot_ids: list[int]) -> Callable[[dict[int, list[int]], list[int]], FleetPlan]:
         """`plan_routes` from these robots' current states on the knowledge map (distances computed once), as a

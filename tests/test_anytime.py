@@ -329,6 +329,10 @@ def test_an_ap_that_takes_over_as_lead_trains_the_learned_allocator_on_the_first
     assert other.plan is not None and other.plan.ap_id == 0 and other.background is None
     assert other.first_problem is not None and other.first_problem.robot_ids == [0, 1]
     assert int((~other.first_problem.visited).sum()) == len(lead.poi.victims)
+    [adopted] = other.adopted
+    assert "total_travel" not in adopted, "costed only once its tasks are out"
+    other.tick()  # costed here: the maker's own record dies with it
+    assert adopted["version"] == 1 and adopted["total_travel"] > 0 and adopted["estimated_by_ap"] == 1
     bus.close()  # the lead AP dies, its training with it
     other._drain(0.0)
     time.sleep(0.1)  # past ap_lost_s
