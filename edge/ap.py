@@ -473,7 +473,10 @@ class APProcess(RoleProcess):
         self._dispatch(now)
         if self._to_estimate:  # one a tick, once the plan's tasks are out: the estimate costs a routing step
             record, plan = self._to_estimate.pop(0)
-            record.update(self._estimate_adopted(plan))
+            try:
+                record.update(self._estimate_adopted(plan))
+            except Exception:  # for the report alone: a bug here must not stop the AP's work
+                log.exception("AP %d: could not cost the adopted plan v%d", self.pid, plan.allocation_version)
         return False
 
     def _group_of(self, rid: int) -> list[int]:
