@@ -202,6 +202,8 @@ def _run_role(args: argparse.Namespace, spec: RoleSpec) -> int:
     pid = args.id if spec.has_id else 0
     opts = role_options(args, cfg, spec.name, pid)
     spec.process.check_id(cfg, pid)  # a wrong id is a config error, before any session is opened
+    if opts.mode == "router":  # an AP of the edge topology hosts its site's router: the same rule as `bjot router`
+        opts.listen = router_listen_checked(opts, args.insecure)
     return spec.process(cfg, pid, ZenohBus(cfg, spec.name, pid, opts)).run()
 
 
@@ -217,13 +219,8 @@ def cmd_up(args: argparse.Namespace) -> int:
     cfg = unique_mission(mission_config(args))
     if args.secure and args.netns:
         raise ConfigError("--secure and --netns together are not supported yet")
-    topology = args.topology
-    if args.secure and topology != "star":
-        # one router enforces TLS, usrpwd and the ACL; the edge topology's AP routers are not secured yet
-        log.warning("--secure runs the star topology (one secured router), not %s", topology)
-        topology = "star"
     report = run_mission(cfg, run_dir=Path(args.run_dir) if args.run_dir else None, live=not args.no_live,
-                         netns=args.netns, port=args.port, topology=topology, secure=args.secure,
+                         netns=args.netns, port=args.port, topology=args.topology, secure=args.secure,
                          view=not args.no_view, view_port=args.view_port, spawner=args.spawn)
     return 0 if report["mission"]["completed"] else 1
 
@@ -295,6 +292,10 @@ def build_parser(roles: tuple[RoleSpec, ...] = ROLES) -> argparse.ArgumentParser
         p.add_argument("--edge", metavar="PATTERN",
                        help="the edge topology by its rule: AP I's router at PATTERN with {} = I (e.g. "
                             "tcp/ap-{}:7447); an AP hosts its router there, other roles dial their APs in order")
+        p.add_argument("--insecure", action="store_true",
+                       help="in router mode (an AP of the edge topology), listen beyond loopback without "
+                            "authentication and access control (anyone reaching the port reads and forges every "
+                            "message)")
         p.set_defaults(func=lambda a, s=spec: _run_role(a, s))
 
     p = sub.add_parser("up", help="run a whole mission: every role (and its routers) as separate processes")
@@ -303,7 +304,7 @@ def build_parser(roles: tuple[RoleSpec, ...] = ROLES) -> argparse.ArgumentParser
     p.add_argument("--run-dir", metavar="DIR", help="run folder (default runs/<time>-<mission>)")
     p.add_argument("--topology", choices=TOPOLOGIES, default=DEFAULT_TOPOLOGY,
                    help="edge (default): a Zenoh router in every AP, robots on their AP's router, the APs' routers "
-                        "peered; star (the default with --secure): one central router, every role its client")
+                        "peered; star: one central router, every role its client")
     p.add_argument("--port", type=int, default=0,
                    help="router port (edge: AP 0's, AP I listens on PORT+I; default: free ones; --netns: 7447)")
     p.add_argument("--no-live", action="store_true", help="no live status table (plain log lines)")
@@ -311,7 +312,7 @@ def build_parser(roles: tuple[RoleSpec, ...] = ROLES) -> argparse.ArgumentParser
                    help="put every role in its own network namespace, links shaped by tc tbf (root)")
     p.add_argument("--secure", action="store_true",
                    help="a per-run CA, one user per process, access control: the whole mission over TLS + usrpwd "
-                        "+ ACL, star topology (needs openssl)")
+                        "+ ACL, enforced by the star's router or by every AP's router (needs openssl)")
     p.add_argument("--spawn", choices=SPAWNERS, default=DEFAULT_SPAWNER,
                    help="fork (default): every role forked from one fork server that has imported torch and the "
                         "roles once (a CCQ robot then shares ~200 MB of pages with the others); exec: each role "

@@ -108,11 +108,30 @@ class Spawn:
     netns_of: Callable[[str], str | None] = _no_netns
     """the network namespace a node runs in, given its name (None: this process's own)"""
     router_args: tuple[str, ...] = ()
-    """more `bjot router` flags (netns: --insecure, its veths being the namespaces' own network)"""
+    """more flags of every server (`bjot router`, an edge AP in router mode); netns: --insecure, its veths
+    being the namespaces' own network"""
 
     def wrap(self, name: str, argv: list[str]) -> list[str]:
         """The command line that runs `argv` as node `name` (inside its namespace, if it has one)."""
         return netns.exec_argv(self.netns_of(name), argv)
+
+
+def _free_port_run(n: int, tries: int = 50) -> int:
+    """A port p with p .. p+n-1 all free on 127.0.0.1 now (the edge's AP routers listen on port + a)."""
+    for _ in range(tries):
+        p = free_port()
+        if p + n - 1 <= 65535 and all(_is_free(p + k) for k in range(1, n)):
+            return p
+    raise BjotError(f"found no {n} consecutive free ports on 127.0.0.1")
+
+
+def _is_free(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+        return True
 
 
 def _free_ports(n: int) -> list[int]:
@@ -124,18 +143,18 @@ def _free_ports(n: int) -> list[int]:
     return ports
 
 
-def local_spawn(topology: Topology, aps: int, config: Path, port: int = 0, endpoint: str | None = None) -> Spawn:
-    """Every process on this host. Star: the router on 127.0.0.1:`port` (`endpoint`: another protocol on that
-    port, `tls/127.0.0.1:port`); edge: AP `a` listens on 127.0.0.1:`port`+a (`port` 0: free ports)."""
+def local_spawn(topology: Topology, aps: int, config: Path, port: int = 0, proto: str = "tcp") -> Spawn:
+    """Every process on this host, over `proto` (tcp; tls when secured). Star: the router on 127.0.0.1:`port`;
+    edge: AP `a` listens on 127.0.0.1:`port`+a (`port` 0: free ports)."""
     if topology == "star":
         star_port = port or free_port()
-        ep = endpoint or f"tcp/127.0.0.1:{star_port}"
+        ep = f"{proto}/127.0.0.1:{star_port}"
         return Spawn("star", listen=lambda role, pid: [ep], connect=lambda role, pid: [ep], child_config=config,
                      wait_listening=lambda role, pid, proc: wait_for_port(star_port, 60.0, proc))
     ports = [port + a for a in range(aps)] if port else _free_ports(aps)
 
     def ap_ep(a: int) -> str:
-        return f"tcp/127.0.0.1:{ports[a]}"
+        return f"{proto}/127.0.0.1:{ports[a]}"
 
     return Spawn("edge", listen=lambda role, pid: [ap_ep(pid)],
                  connect=lambda role, pid: [ap_ep(a) for a in edge_dial(role, pid, aps)], child_config=config,
@@ -148,7 +167,7 @@ class Launcher:
     def __init__(self, cfg: MissionConfig, run_dir: Path, port: int = 0, live: bool = True,
                  spawn: Spawn | None = None, topology: str = DEFAULT_TOPOLOGY, secure: SecureRun | None = None,
                  session_config: str | None = None, spawner: str = DEFAULT_SPAWNER) -> None:
-        """`secure`: every process with its own user and config (`bjot up --secure`, star topology);
+        """`secure`: every process with its own user and config (`bjot up --secure`; its topology is this one's);
         `session_config`: the Zenoh config of the launcher's own session (`bjot collect`, secured router);
         `spawner`: "fork" (every role forked from one warm fork server) or "exec" (each a fresh interpreter)."""
         if spawner not in SPAWNERS:
@@ -169,12 +188,12 @@ class Launcher:
         self.stopping = False
         self.refusals = Refusals("launcher")
         self.stop_reason = ""
-        if secure is not None and check_topology(topology) != "star":
-            raise BjotError("a secured mission runs in the star topology (one router enforcing TLS, users, ACL)")
+        if secure is not None and secure.topology != check_topology(topology):
+            raise BjotError(f"the secured run was prepared for the {secure.topology} topology, not {topology}")
         self.secure = secure
         self.session_config = session_config or (str(secure.user_config("launcher", None)) if secure else None)
         self.spawn = spawn or local_spawn(check_topology(topology), cfg.aps, run_dir / "config.json", self.port,
-                                          endpoint=secure.endpoint if secure else None)
+                                          proto="tls" if secure else "tcp")
         self.topology: Topology = self.spawn.topology
         self.endpoints = self.spawn.connect("launcher", 0)  # the launcher's own session
         self.bus: ZenohBus | None = None
@@ -231,7 +250,8 @@ class Launcher:
         ident = ["--id", str(pid)] if role_spec(role).has_id else []
         args = [role, *ident, "--config", str(self.spawn.child_config)]
         if (role, pid) in servers(self.topology, self.cfg.aps):
-            args += ["--mode", "router", *(a for ep in self.spawn.listen(role, pid) for a in ("--listen", ep))]
+            args += ["--mode", "router", *(a for ep in self.spawn.listen(role, pid) for a in ("--listen", ep)),
+                     *self.spawn.router_args]
         secured = ["--zenoh-config", str(self.secure.user_config(role, pid))] if self.secure else []
         return [*args, *(a for ep in self.spawn.connect(role, pid) for a in ("--connect", ep)), *secured]
 
@@ -604,15 +624,14 @@ def prepare_run(cfg: MissionConfig, run_dir: Path | None = None) -> tuple[Missio
 def prepare_launcher(cfg: MissionConfig, run_dir: Path | None = None, port: int = 0,
                      live: bool = False, topology: str = DEFAULT_TOPOLOGY, secure: bool = False,
                      spawner: str = DEFAULT_SPAWNER) -> Launcher:
-    """`prepare_run`, then a launcher for that config and folder (`secure`: star topology, with
-    `prepare_secure_run`'s per-run CA, users and ACL in RUN_DIR/secrets, removed when the mission is over)."""
+    """`prepare_run`, then a launcher for that config and folder (`secure`: `prepare_secure_run`'s per-run CA,
+    users and ACL in RUN_DIR/secrets, for the star's router or every AP's router of the edge, removed when the
+    mission is over)."""
     topo = check_topology(topology)
-    if secure and topo != "star":
-        raise BjotError("--secure runs in the star topology (one router enforcing TLS, users and the ACL): "
-                        "pass --topology star")
     cfg, run_dir = prepare_run(cfg, run_dir)
-    port = port or free_port()
-    sec = prepare_secure_run(run_dir / "secrets", cfg.mission, cfg.robots, cfg.aps, port) if secure else None
+    # edge: AP a's router on port + a (local_spawn), so the certificates and configs name the ports it uses
+    port = port or (free_port() if topo == "star" else _free_port_run(cfg.aps))
+    sec = prepare_secure_run(run_dir / "secrets", cfg.mission, cfg.robots, cfg.aps, port, topo) if secure else None
     return Launcher(cfg, run_dir, port=port, live=live and sys.stderr.isatty(), topology=topo, secure=sec,
                     spawner=spawner)
 
@@ -623,7 +642,7 @@ def run_mission(cfg: MissionConfig, run_dir: Path | None = None, live: bool = Tr
     """Run one whole mission; returns the report (also written to RUN_DIR/report.json).
 
     `view`: serve the live page (app/view) on `view_port` (None: 8765, or any free port if that is taken).
-    `secure`: TLS + usrpwd + ACL with a per-run CA (star topology; `prepare_launcher`)."""
+    `secure`: TLS + usrpwd + ACL with a per-run CA, on the star's router or every AP's (`prepare_launcher`)."""
     from app.view.server import serve_live, view_socket  # not at the top: every role process imports this module
 
     sock = view_socket("127.0.0.1", view_port) if view else None  # a port in use fails before anything starts
@@ -729,7 +748,7 @@ def _netns_spawn(net: netns.NetnsTopology, topology: Topology, aps: int, port: i
         return [net.ap_endpoint(node_name(role, pid), ap, port) for ap in order]
 
     return Spawn("edge", listen=lambda role, pid: net.ap_listen(node_name(role, pid), port), connect=connect,
-                 child_config=child_config, netns_of=net.netns_of,
+                 child_config=child_config, netns_of=net.netns_of, router_args=("--insecure",),
                  wait_listening=lambda role, pid, proc: netns.wait_for_unix_socket(
                      net.ap_socket(node_name(role, pid)), 60.0, proc))
 

@@ -13,10 +13,22 @@ KEY_TABLE), default deny, per user:
   stop, the APs' tokens; the launcher metrics, mission_complete, status and events; and so on.
 So a robot cannot pose as another robot or read other robots' tasks and models, only APs send tasks and
 plans, only the launcher stops a mission, only an AP declares it complete, and two missions on one router
-never see each other. Which AP leads and which robots form its group change during a mission (k-means
-over positions, regrouping on an AP's loss), so those rules are the application's: robots take plans only
-from the lead (the lowest AP id whose liveliness token, pinned per AP by the ACL, is alive) and tasks only
-from the AP the lead's plan names for them (robot/process.py).
+never see each other.
+
+The edge topology (app/topology.py) has no central router: every AP process is its site's router. Each AP
+router gets the same users and rules (a robot may fail over to any AP), and a router identity of its own,
+``<mission>.router-<a>``, that it presents when it dials the APs below it. Zenoh applies a router's ACL to
+every link, router links included, with the link's authenticated identity as the subject: on the side that
+was dialled, the dialler's usrpwd user; on the side that dialled, which authenticates the other router by its
+TLS certificate only (usrpwd is one-way), the certificate's common name (``ROUTER_CN``). Both name the
+mission's routers, which forward every mission key both ways: each router checks its own clients at
+ingress, and what a router forwards was checked where it entered the mesh. An AP's own session is its
+router's local session, which no ACL filters: an AP is trusted with its mission as a whole.
+
+Which AP leads and which robots form its group change during a mission (k-means over positions, regrouping
+on an AP's loss), so those rules are the application's: robots take plans only from the lead (the lowest AP
+id whose liveliness token, pinned per AP by the ACL, is alive) and tasks only from the AP the lead's plan
+names for them (robot/process.py).
 """
 
 from __future__ import annotations
@@ -33,10 +45,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from app.topology import Topology, check_topology, edge_dial
 from common.errors import BjotError
 from common.keys import Keys
 
-__all__ = ["PORT", "SecureRun", "User", "acl_config", "client_config", "is_loopback", "make_certs",
+__all__ = ["PORT", "ROUTER_CN", "SecureRun", "User", "acl_config", "client_config", "is_loopback", "make_certs",
            "mission_users", "prepare_secure_run", "router_config", "router_is_secured", "write_json5",
            "write_secrets"]
 
@@ -52,6 +65,11 @@ OBSERVE = ["declare_subscriber", "query", "declare_liveliness_subscriber", "live
 DELIVER = ["put", "delete", "query", "reply", "liveliness_token"]
 #: declarations the router passes on (metadata: that a subscriber or queryable exists), mission-wide
 DECLARATIONS = ["declare_subscriber", "declare_queryable", "liveliness_query", "declare_liveliness_subscriber"]
+#: every kind: what one AP router forwards to another (edge topology)
+FORWARD = sorted(set(PUBLISH) | set(OBSERVE) | set(DELIVER))
+#: the common name of the router certificate deploy/tls/make_certs.sh signs; an AP router that dialled another
+#: knows it by this name (its TLS server certificate), not by a username
+ROUTER_CN = "bjot-router"
 
 
 class SecurityError(BjotError):
@@ -69,6 +87,11 @@ class User:
     @property
     def name(self) -> str:
         return f"{self.mission}.{self.role}" + ("" if self.id is None else f"-{self.id}")
+
+    @property
+    def is_router(self) -> bool:
+        """An AP's router of the edge topology (``router-<a>``): it forwards for everyone, so its rule is one."""
+        return self.role == "router"
 
     def _own(self) -> tuple[Keys, int]:
         return Keys(self.mission), 0 if self.id is None else self.id
@@ -104,25 +127,40 @@ class User:
         raise ValueError(f"unknown role {self.role!r}")
 
 
-def mission_users(mission: str, robots: int, aps: int) -> list[User]:
-    """Every user of one mission: scanner, APs, robots, launcher."""
-    return [User(mission, "scanner"), *(User(mission, "ap", i) for i in range(aps)),
+def mission_users(mission: str, robots: int, aps: int, topology: Topology = "star") -> list[User]:
+    """Every user of one mission: scanner, APs (star: each a client; edge: each AP's router), robots, launcher."""
+    ap_role = "router" if check_topology(topology) == "edge" else "ap"
+    return [User(mission, "scanner"), *(User(mission, ap_role, i) for i in range(aps)),
             *(User(mission, "robot", i) for i in range(robots)), User(mission, "launcher")]
 
 
-def acl_config(missions: Mapping[str, tuple[int, int]]) -> dict[str, Any]:
-    """The router's `access_control` section for missions {id: (robots, aps)}; default deny."""
+def acl_config(missions: Mapping[str, tuple[int, int]], topology: Topology = "star") -> dict[str, Any]:
+    """The `access_control` section of the router (star), or of every AP's router (edge), for missions
+    {id: (robots, aps)}; default deny."""
     rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
     for mission, (robots, aps) in missions.items():
-        users = mission_users(mission, robots, aps)
+        users = mission_users(mission, robots, aps, topology)
+        everything = Keys(mission).everything()
         rules.append({"id": f"{mission}/declarations", "messages": DECLARATIONS, "flows": ["egress"],
-                      "permission": "allow", "key_exprs": [Keys(mission).everything()]})
-        subjects.append({"id": f"{mission}/all", "usernames": [u.name for u in users]})
+                      "permission": "allow", "key_exprs": [everything]})
+        subjects.append({"id": f"{mission}/all", "usernames": [u.name for u in users if not u.is_router]})
         policies.append({"id": f"{mission}/members", "rules": [f"{mission}/declarations"],
                          "subjects": [f"{mission}/all"]})
+        routers = [u.name for u in users if u.is_router]
+        if routers:
+            # the link from another AP's router: by its user where it dialled us, by its certificate where we
+            # dialled it (module docstring)
+            rules.append({"id": f"{mission}/forward", "messages": FORWARD, "flows": ["ingress", "egress"],
+                          "permission": "allow", "key_exprs": [everything]})
+            subjects += [{"id": f"{mission}/routers", "usernames": routers},
+                         {"id": f"{mission}/router-certificates", "cert_common_names": [ROUTER_CN]}]
+            policies.append({"id": f"{mission}/mesh", "rules": [f"{mission}/forward"],
+                             "subjects": [f"{mission}/routers", f"{mission}/router-certificates"]})
         for u in users:
+            if u.is_router:
+                continue
             rules += [
                 {"id": f"{u.name}/publish", "messages": PUBLISH, "flows": ["ingress"], "permission": "allow",
                  "key_exprs": u.publish_keys()},
@@ -152,12 +190,12 @@ def router_config(
     tls_dir: str | None = None,
     mtls: bool = False,
     users_file: str | None = None,
-    router_password: str | None = None,
+    identity: tuple[str, str] | None = None,
     acl: Mapping[str, Any] | None = None,
     connect: Sequence[str] = (),
 ) -> dict[str, Any]:
     """A router: listens on `listen`; TLS with `tls_dir`/router.{pem,key}; usrpwd with `users_file`;
-    `acl` from `acl_config`; `connect` meshes it with other routers."""
+    `acl` from `acl_config`; `connect` meshes it with other routers, as `identity` (user, password)."""
     cfg = _base("router")
     cfg["listen"] = {"endpoints": list(listen)}
     if connect:
@@ -173,8 +211,8 @@ def router_config(
         }}
     if users_file is not None:
         usrpwd: dict[str, Any] = {"dictionary_file": users_file}
-        if router_password is not None:  # the router's own identity when it connects to another router
-            usrpwd.update(user="router", password=router_password)
+        if identity is not None:  # the router's own identity when it dials another router
+            usrpwd.update(user=identity[0], password=identity[1])
         cfg["transport"]["auth"] = {"usrpwd": usrpwd}
     if acl is not None:
         cfg["access_control"] = dict(acl)
@@ -229,25 +267,48 @@ def write_secrets(
     dir_in_container: str = CONTAINER_SECRETS_DIR,
     listen: Sequence[str] | None = None,
     passwords: Mapping[str, str] | None = None,
+    topology: Topology = "star",
 ) -> dict[str, str]:
-    """Random passwords for every user of the mission; users.txt, the router's config and one client config
-    per user in `out` (files 0600). Returns {username: password}."""
-    users = mission_users(mission, robots, aps)
+    """Random passwords for every user of the mission; users.txt, the router configs and one client config
+    per user in `out` (files 0600). Returns {username: password}.
+
+    Star: `connect` is the router's endpoints, `listen` the router's (default every address, port 7447);
+    writes router.json5. Edge: `connect[a]` is AP a's router as the others dial it, `listen[a]` what it
+    listens on (default every address, that port); writes one `<mission>.router-<a>.json5` per AP (the AP
+    process's config: its router, dialling the APs below it as `<mission>.router-<a>`), and each client's
+    endpoints are the APs in `edge_dial` order."""
+    topology = check_topology(topology)
+    users = mission_users(mission, robots, aps, topology)
     pw = {u.name: (passwords or {}).get(u.name) or secrets.token_urlsafe(18) for u in users}
     out.mkdir(parents=True, exist_ok=True)
     (out / "users.txt").write_text("".join(f"{name}:{p}\n" for name, p in pw.items()))
     (out / "users.txt").chmod(0o600)
     (out / ".gitignore").write_text("*\n")
     use_tls = any(ep.startswith("tls/") for ep in connect)
-    listen = list(listen or [f"{'tls' if use_tls else 'tcp'}/0.0.0.0:{PORT}"])
-    acl = acl_config({mission: (robots, aps)})
+    proto = "tls" if use_tls else "tcp"
+    tls = tls_dir if use_tls else None
+    acl = acl_config({mission: (robots, aps)}, topology)
     users_file = f"{dir_in_container}/users.txt"
-    write_json5(out / "router.json5", router_config(listen, tls_dir=tls_dir if use_tls else None,
-                                                    users_file=users_file, acl=acl),
-                f"bjot router for mission {mission!r}: usrpwd + access control{' + TLS' if use_tls else ''}.",
-                0o600)
+    what = f"usrpwd + access control{' + TLS' if use_tls else ''}"
+    if topology == "star":
+        router_listen = list(listen or [f"{proto}/0.0.0.0:{PORT}"])
+        write_json5(out / "router.json5", router_config(router_listen, tls_dir=tls, users_file=users_file, acl=acl),
+                    f"bjot router for mission {mission!r}: {what}.", 0o600)
+    elif len(connect) != aps or (listen is not None and len(listen) != aps):
+        raise SecurityError(f"the edge topology needs one endpoint per AP ({aps}): connect {list(connect)}, "
+                            f"listen {list(listen or [])}")
     for u in users:
-        cfg = client_config(connect, ca=f"{tls_dir}/ca.pem" if use_tls and tls_dir else None,
+        if u.is_router:
+            a = int(u.id or 0)
+            own = listen[a] if listen is not None else f"{proto}/0.0.0.0:{connect[a].rsplit(':', 1)[1]}"
+            cfg = router_config([own], tls_dir=tls, users_file=users_file, identity=(u.name, pw[u.name]), acl=acl,
+                                connect=[connect[b] for b in edge_dial("ap", a, aps)])
+            write_json5(out / f"{u.name}.json5", cfg, f"bjot AP {a}'s router for mission {mission!r}: {what}; it "
+                        f"dials the APs below it as {u.name}.", 0o600)
+            continue
+        endpoints = list(connect) if topology == "star" else \
+            [connect[b] for b in edge_dial(u.role, int(u.id or 0), aps)]
+        cfg = client_config(endpoints, ca=f"{tls_dir}/ca.pem" if use_tls and tls_dir else None,
                             user=u.name, password=pw[u.name])
         write_json5(out / f"{u.name}.json5", cfg, f"bjot {u.role} credentials: user {u.name}.", 0o600)
     return pw
@@ -277,29 +338,44 @@ class SecureRun:
 
     dir: Path
     mission: str
-    endpoint: str
+    endpoints: tuple[str, ...]
+    """star: the router's endpoint; edge: AP a's router at index a"""
+    topology: Topology = "star"
+
+    @property
+    def endpoint(self) -> str:
+        """The star's router (edge: AP 0's)."""
+        return self.endpoints[0]
 
     @property
     def router_config(self) -> Path:
+        """The star router's config (edge: each AP's is `user_config("ap", a)`)."""
         return self.dir / "router.json5"
 
     def user_config(self, role: str, pid: int | None) -> Path:
+        """The config a process runs with: its user's credentials; an AP of the edge topology its router's."""
+        if role == "ap" and self.topology == "edge":
+            role = "router"
         return self.dir / f"{User(self.mission, role, None if role in ('scanner', 'launcher') else pid).name}.json5"
 
 
-def prepare_secure_run(secrets_dir: Path, mission: str, robots: int, aps: int, port: int) -> SecureRun:
+def prepare_secure_run(secrets_dir: Path, mission: str, robots: int, aps: int, port: int,
+                       topology: Topology = "star") -> SecureRun:
     """A per-run CA (its key made in a private temporary folder and destroyed once the router's certificate is
     signed: no process of the run, and nothing left behind, holds it), the router's certificate for 127.0.0.1,
-    one user and password per process, the ACL, and every process's config, in `secrets_dir` (mode 0700)."""
+    one user and password per process, the ACL, and every process's config, in `secrets_dir` (mode 0700).
+    Star: the router on 127.0.0.1:`port`; edge: AP a's router on 127.0.0.1:`port`+a, every AP router with
+    the one router certificate (its SANs name 127.0.0.1, where every AP listens)."""
+    topology = check_topology(topology)
     secrets_dir.mkdir(parents=True, exist_ok=True)
     secrets_dir.chmod(0o700)
     tls = secrets_dir / "tls"
     with tempfile.TemporaryDirectory(prefix="bjot-ca-") as ca_dir:
         make_certs(tls, Path(ca_dir), sans="DNS:localhost,IP:127.0.0.1")
-    endpoint = f"tls/127.0.0.1:{port}"
-    write_secrets(secrets_dir, mission, robots, aps, connect=[endpoint], tls_dir=str(tls),
-                  dir_in_container=str(secrets_dir), listen=[endpoint])
-    return SecureRun(secrets_dir, mission, endpoint)
+    endpoints = [f"tls/127.0.0.1:{port + a}" for a in range(aps if topology == "edge" else 1)]
+    write_secrets(secrets_dir, mission, robots, aps, connect=endpoints, tls_dir=str(tls),
+                  dir_in_container=str(secrets_dir), listen=endpoints, topology=topology)
+    return SecureRun(secrets_dir, mission, tuple(endpoints), topology)
 
 
 # --------------------------------------------------------------------------- the router's own check

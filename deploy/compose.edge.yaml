@@ -4,7 +4,8 @@
 # `--edge PATTERN` applies that rule to each role: AP I's router is PATTERN with {} = I.
 #   docker compose -f deploy/compose.edge.yaml up --build        (from the repository root, or cd deploy)
 #   docker compose -f deploy/compose.edge.yaml kill ap-0         (robots 0, 2, 4 fail over to ap-1's router)
-# The star (one router, every role its client) is deploy/compose.yaml.
+# The APs' routers listen on plain TCP with `--insecure` (stated, not implied; ports on this host's loopback only);
+# secured: deploy/compose.edge.secure.yaml. The star (one router, every role its client) is deploy/compose.yaml.
 name: bjot-edge
 
 x-role: &role
@@ -38,13 +39,13 @@ services:
     build:
       context: ..
       dockerfile: deploy/Dockerfile
-    command: ["ap", "--id", "0", "--config", "/etc/bjot/mission.toml", "--edge", "tcp/ap-{}:7447"]
+    command: ["ap", "--id", "0", "--config", "/etc/bjot/mission.toml", "--edge", "tcp/ap-{}:7447", "--insecure"]
     ports:  # this host's loopback only: plain TCP reaches no one outside the machine
       - "127.0.0.1:7447:7447"
 
   ap-1:
     <<: *ap
-    command: ["ap", "--id", "1", "--config", "/etc/bjot/mission.toml", "--edge", "tcp/ap-{}:7447"]
+    command: ["ap", "--id", "1", "--config", "/etc/bjot/mission.toml", "--edge", "tcp/ap-{}:7447", "--insecure"]
     ports:
       - "127.0.0.1:7448:7447"
 

@@ -55,10 +55,13 @@ def free_port() -> int:
 
 
 @contextmanager
-def router(tmp: Path, cfg: dict[str, Any]) -> Iterator[None]:
-    """A real router process with `cfg`; stopped (then killed) on exit."""
-    path = tmp / f"router-{free_port()}.json5"
-    path.write_text(json.dumps(cfg))
+def router(tmp: Path, cfg: dict[str, Any] | Path) -> Iterator[None]:
+    """A real router process with `cfg` (or the config file `cfg`); stopped (then killed) on exit."""
+    if isinstance(cfg, Path):
+        path = cfg
+    else:
+        path = tmp / f"router-{free_port()}.json5"
+        path.write_text(json.dumps(cfg))
     proc = subprocess.Popen([sys.executable, str(PROBE), "router", "--config", str(path), "--seconds", "120"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -388,22 +391,119 @@ def test_router_refuses_to_listen_beyond_loopback_unsecured(tmp_path: Path, secu
     assert done.returncode == 2 and "access control" in done.stderr
 
 
+# --------------------------------------------------------------------------- the edge topology: a router per AP
+
+
+@pytest.fixture(scope="module")
+def edge(tmp_path_factory: pytest.TempPathFactory, certs: dict[str, Path]) -> Iterator[dict[str, Any]]:
+    """The edge topology's two AP routers for mission m1 (2 robots), each with its generated config (TLS,
+    usrpwd, the ACL, its own router user), AP 1 dialling AP 0 over TLS, as `bjot up --secure` runs them."""
+    tmp = tmp_path_factory.mktemp("edge")
+    endpoints = [f"tls/127.0.0.1:{free_port()}" for _ in range(2)]
+    pw = zc.write_secrets(tmp, "m1", robots=2, aps=2, connect=endpoints, listen=endpoints,
+                          tls_dir=str(certs["ours"]), dir_in_container=str(tmp), topology="edge")
+    with router(tmp, tmp / "m1.router-0.json5"), router(tmp, tmp / "m1.router-1.json5"):
+        yield {"endpoints": endpoints, "pw": pw, "dir": tmp, "ca": str(certs["ours"] / "ca.pem"),
+               "foreign_ca": str(certs["foreign"] / "ca.pem")}
+
+
+def at_ap(edge: dict[str, Any], ap: int, user: str | None, password: str | None = None,
+          timeout_ms: int = 3000, **tls: Any) -> dict[str, Any]:
+    """A client of AP `ap`'s router as `user` (None: no credentials), trusting the run's CA."""
+    tls = tls or {"ca": edge["ca"]}
+    if user is None:
+        return zc.client_config([edge["endpoints"][ap]], timeout_ms=timeout_ms, **tls)
+    return zc.client_config([edge["endpoints"][ap]], user=user, timeout_ms=timeout_ms, **tls,
+                            password=edge["pw"][user] if password is None else password)
+
+
+def test_edge_ap_routers_forward_between_them_and_each_enforces_the_acl(edge: dict[str, Any]) -> None:
+    """Robot 0 on AP 1's router (the one it fails over to), the launcher on AP 0's: robot 0's own status
+    crosses the AP routers' TLS link, its puts on robot 1's keys are dropped at AP 1; the launcher's stop
+    crosses the other way, robot 1's stop (on AP 0) is dropped."""
+    with ExitStack() as stack:
+        launcher = stack.enter_context(open_client(at_ap(edge, 0, "m1.launcher")))
+        robot0 = stack.enter_context(open_client(at_ap(edge, 1, "m1.robot-0")))
+        robot1 = stack.enter_context(open_client(at_ap(edge, 0, "m1.robot-1")))
+        inbox = Inbox(launcher, "bjot/m1/robot/*/status")
+        fence_through(robot0, inbox, "bjot/m1/robot/0/status")
+        inbox.seen.clear()
+        robot0.put("bjot/m1/robot/1/status", b"robot 0 posing as robot 1")
+        robot0.put("bjot/m1/robot/0/status", b"end")
+        assert inbox.until("bjot/m1/robot/0/status", b"end") == [("bjot/m1/robot/0/status", b"end")]
+        assert_only_writer(Inbox(robot0, "bjot/m1/stop"), "bjot/m1/stop", launcher, (robot1,))
+
+
+def test_edge_ap_router_refuses_clients_without_valid_credentials(edge: dict[str, Any]) -> None:
+    assert_refused(at_ap(edge, 1, None, timeout_ms=1000))
+    assert_refused(at_ap(edge, 1, "m1.robot-0", password="not-the-password", timeout_ms=1000))
+    assert_refused(zc.client_config([edge["endpoints"][1].replace("tls/", "tcp/")], user="m1.robot-0",
+                                    password=edge["pw"]["m1.robot-0"], timeout_ms=1000))  # plain TCP to TLS
+    assert_refused(at_ap(edge, 1, "m1.robot-0", timeout_ms=1000, ca=edge["foreign_ca"]))  # a router we don't trust
+    # the generated client config: robot 1 dials its home AP (1) first, then AP 0
+    path = edge["dir"] / "m1.robot-1.json5"
+    assert json.loads(zenoh.Config.from_file(str(path)).get_json("connect/endpoints")) == edge["endpoints"][::-1]
+    with zenoh.open(zenoh.Config.from_file(str(path))):
+        pass
+
+
+def test_edge_ap_refuses_to_listen_beyond_loopback_unsecured(edge: dict[str, Any]) -> None:
+    """`bjot ap` in router mode (the edge's AP) follows `bjot router`'s rule: beyond loopback only with usrpwd
+    and a deny-by-default ACL (its generated config), or with --insecure said out loud."""
+    mission = ["--mission", "m1", "--robots", "2", "--aps", "2", "--victims", "4", "--map-size", "16"]
+
+    def ap(*args: str) -> subprocess.Popen:
+        return subprocess.Popen([sys.executable, "-m", "app.cli", "ap", "--id", "0", *mission, *args],
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+
+    for args in (["--mode", "router", "--listen", f"tcp/0.0.0.0:{free_port()}"], ["--edge", "tcp/ap-{}:7447"]):
+        done = ap(*args)
+        out = done.communicate(timeout=60)[0]
+        assert done.returncode == 2 and "refusing to listen on tcp/0.0.0.0" in out and "--insecure" in out, out
+    port = free_port()
+    secured = ap("--mode", "router", "--listen", f"tls/0.0.0.0:{port}",
+                 "--zenoh-config", str(edge["dir"] / "m1.router-0.json5"))
+    try:
+        wait_for_listen(port, secured)
+    finally:
+        secured.terminate()
+        secured.communicate(timeout=30)
+
+
+def wait_for_listen(port: int, proc: subprocess.Popen, within_s: float = 60.0) -> None:
+    deadline = time.monotonic() + within_s
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, proc.communicate()[0][-2000:]
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.1)
+    raise AssertionError(f"nothing listened on {port} within {within_s} s")
+
+
 @pytest.mark.integration
-def test_bjot_up_secure_runs_the_whole_mission_over_tls_usrpwd_and_acl(tmp_path: Path) -> None:
-    """`bjot up --secure`: a per-run CA, one user per process, the ACL; every bjot process logs in as itself
-    over TLS, and the rules allow all the framework needs (a key they forgot would stall the mission or lose a
-    role's metrics). Nothing of the run's secrets is left behind, and the CA's key never was in the run."""
+@pytest.mark.parametrize("topology", ["edge", "star"])
+def test_bjot_up_secure_runs_the_whole_mission_over_tls_usrpwd_and_acl(tmp_path: Path, topology: str) -> None:
+    """`bjot up --secure`: a per-run CA, one user per process, the ACL, on the star's router or on every AP's
+    router (edge, the default); every bjot process logs in as itself over TLS, and the rules allow all the
+    framework needs (a key they forgot would stall the mission or lose a role's metrics; in the edge, a link
+    between AP routers that the ACL did not let through would too). Nothing of the run's secrets is left
+    behind, and the CA's key never was in the run."""
     run = tmp_path / "run"
-    done = subprocess.run([sys.executable, "-m", "app.cli", "up", "--secure", "--robots", "3", "--aps", "1",
-                           "--victims", "8", "--map-size", "24", "--seed", "1", "--allocator", "greedy",
-                           "--no-live", "--run-dir", str(run), "--set", "timeout_s=600", "--set", "join_timeout_s=20"],
+    aps = "2" if topology == "edge" else "1"
+    done = subprocess.run([sys.executable, "-m", "app.cli", "up", "--secure", "--topology", topology, "--robots", "3",
+                           "--aps", aps, "--victims", "8", "--map-size", "24", "--seed", "1", "--allocator", "greedy",
+                           "--no-live", "--no-view", "--run-dir", str(run), "--set", "timeout_s=600",
+                           "--set", "join_timeout_s=20"],
                           capture_output=True, text=True, timeout=900, cwd=ROOT)
     report = json.loads((run / "report.json").read_text())
     ms = report["mission"]
     assert done.returncode == 0 and ms["completed"] and ms["victims_rescued"] == 8, (ms, done.stderr[-3000:])
     assert all(p["reported"] for p in report["processes"]), report["processes"]
     assert report["security"] == {"tls": True, "per_process_users": True, "access_control": True}
-    assert report["router"].startswith("tls/127.0.0.1:")
+    assert report["topology"] == topology
+    routers = report["router"].split(", ")
+    assert len(routers) == int(aps) and all(r.startswith("tls/127.0.0.1:") for r in routers), routers
     assert ms["id"].startswith("m1-"), "a default mission id is unique per run"
     assert not (run / "secrets").exists()
     assert "ca.key" not in subprocess.run(["ls", "-R", str(run)], capture_output=True, text=True).stdout

@@ -29,7 +29,7 @@ patches:
       - op: replace
         path: /spec/template/spec/containers/0/args
         value: ["ap", "--id", "$(POD_INDEX)", "--config", "/etc/bjot/mission.toml",
-                "--edge", "tcp/bjot-ap-{}.bjot-ap:7447"]
+                "--edge", "tcp/bjot-ap-{}.bjot-ap:7447", "--insecure"]
       - op: add
         path: /spec/template/spec/containers/0/ports
         value: [{name: zenoh, containerPort: 7447}]
