@@ -6,6 +6,8 @@ the fault mid-mission, and checks that the mission still completes with every vi
 once and no robot out of energy.
 """
 
+import shutil
+
 import pytest
 
 from app.launcher import prepare_launcher
@@ -16,13 +18,13 @@ pytestmark = [pytest.mark.integration, pytest.mark.slow]
 VICTIMS = 16
 
 
-def launcher_for(tmp_path, *extra, topology="edge"):
+def launcher_for(tmp_path, *extra, topology="edge", secure=False):
     cfg = load_config(overrides=["robots=3", "aps=2", f"victims={VICTIMS}", "world.size=32", "seed=5",
                                  "robot.step_delay_s=0.03", "timeout_s=150",
                                  "allocation.algorithm=greedy", "robot.pathfinder=astar-replan", "robot_lost_s=8",
                                  "ap_lost_s=6",
                                  *extra])
-    return prepare_launcher(cfg, tmp_path / "run", topology=topology)
+    return prepare_launcher(cfg, tmp_path / "run", topology=topology, secure=secure)
 
 
 def assert_complete_once(report):
@@ -72,16 +74,20 @@ def test_robot_that_never_returns_has_its_tasks_reallocated(tmp_path):
     assert all(2 not in p["robots"] for p in report["allocation"]["plans"][1:]), "a dead robot was planned"
 
 
-def test_killed_lead_ap_and_its_router_robots_fail_over(tmp_path):
+@pytest.mark.parametrize("secure", [False, True], ids=["plain", "secure"])
+def test_killed_lead_ap_and_its_router_robots_fail_over(tmp_path, secure):
     """Edge topology: AP 0 is the lead and hosts the router robots 0 and 2 (home AP 0) are clients of.
     kill -9 takes the AP and its router at once: those robots' Zenoh clients reconnect to AP 1's router
-    (their next endpoint), AP 1 takes over the lead and AP 0's group, and the mission completes."""
+    (their next endpoint), AP 1 takes over the lead and AP 0's group, and the mission completes. Secured
+    (`bjot up --secure`): every client logs in to AP 1's TLS router with its own credentials, under its ACL."""
+    if secure and shutil.which("openssl") is None:
+        pytest.skip("openssl makes the run's CA")
     # The takeover comes ap_lost_s after the kill; the mission must still be running then, whatever the load.
     # Moves are paced by sleeps, so killing as soon as every robot has its plan leaves each robot its whole
     # walk (>= 100 moves in this world, >= 8 s at 80 ms/move) against 3 s + detection. (With 2 rescues done,
     # 30 ms/move and ap_lost_s=6 the robots often finished first and nothing was taken over.)
-    la = launcher_for(tmp_path, "robot.step_delay_s=0.08", "ap_lost_s=3")
-    assert la.topology == "edge"
+    la = launcher_for(tmp_path, "robot.step_delay_s=0.08", "ap_lost_s=3", secure=secure)
+    assert la.topology == "edge" and (la.secure is not None) == secure
     try:
         la.open()
         assert la.wait_until(lambda: len(la.status) == 3 and all(s.allocation_version >= 1
