@@ -2,11 +2,13 @@
 """Zenoh json5 configs for a bjot deployment: plain, TLS, usrpwd authentication, access control.
 
     python deploy/zenoh_configs.py                 rewrite the committed configs in deploy/zenoh/, and
-                                                   deploy/compose.secure.yaml, deploy/k8s/secure/ (least privilege)
+                                                   deploy/compose.secure.yaml, compose.edge.secure.yaml,
+                                                   deploy/k8s/secure/ (least privilege)
     python deploy/zenoh_configs.py secrets OUT     per-user credentials + configs for one deployment:
         [--mission m1 --robots 6 --aps 2]          OUT/users.txt (the router's dictionary), OUT/router-*.json5,
         [--connect tls/router:7447]                OUT/<mission>.<role>-<id>.json5 per user (mode 0600)
         [--tls-dir /etc/bjot/tls] [--dir-in-container /etc/bjot/secrets]
+        [--edge 'tls/ap-{}:7447']                  the edge topology: OUT/<mission>.router-<a>.json5 per AP
 
 The committed files hold no secret: the router configs name a dictionary file, and the client
 configs with credentials are made per deployment by `secrets`. The users, the access control rules and
@@ -40,7 +42,8 @@ from app.zenoh_security import (  # noqa: E402  re-exported: the tests and scrip
     write_secrets,
 )
 
-__all__ = ["PORT", "User", "acl_config", "client_config", "committed_configs", "compose_secure", "k8s_secure",
+__all__ = ["PORT", "User", "acl_config", "client_config", "committed_configs", "compose_edge_secure", "compose_secure",
+           "k8s_secure",
            "mission_users", "mounted_files", "router_config", "write_committed", "write_deploy", "write_json5",
            "write_secrets"]
 
@@ -86,27 +89,36 @@ ROUTER_SECURE_ARGS = ["router", "--config", f"{CONTAINER_SECRETS_DIR}/router.jso
 
 
 def mounted_files(user: User | None) -> dict[str, str]:
-    """Container path -> deploy-relative source of every secret file one process gets (None: the router): the
-    CA certificate, its own credentials; the router also its key, its config and the password list."""
+    """Container path -> deploy-relative source of every secret file one process gets (None: the star's
+    router): the CA certificate, its own credentials; a router (the star's, or an AP's of the edge) also the
+    router key, its config and the password list."""
     tls, sec = CONTAINER_TLS_DIR, CONTAINER_SECRETS_DIR
     files = {f"{tls}/ca.pem": f"{TLS_OUT}/ca.pem"}
-    if user is None:
-        files |= {f"{tls}/router.pem": f"{TLS_OUT}/router.pem", f"{tls}/router.key": f"{TLS_OUT}/router.key",
-                  f"{sec}/router.json5": f"{SECRETS_OUT}/router.json5", f"{sec}/users.txt": f"{SECRETS_OUT}/users.txt"}
-    else:
-        files[f"{sec}/{user.name}.json5"] = f"{SECRETS_OUT}/{user.name}.json5"
+    config = "router.json5" if user is None else f"{user.name}.json5"
+    if user is None or user.is_router:
+        files |= {f"{tls}/router.pem": f"{TLS_OUT}/router.pem", f"{tls}/router.key": f"{TLS_OUT}/router.key"}
+    files[f"{sec}/{config}"] = f"{SECRETS_OUT}/{config}"
+    if user is None or user.is_router:
+        files[f"{sec}/users.txt"] = f"{SECRETS_OUT}/users.txt"
     return files
 
 
-def _role_users(mission: str, robots: int, aps: int) -> list[tuple[str, User]]:
-    """(service name, user) of every role process (the launcher is not a service)."""
-    return [(u.role if u.id is None else f"{u.role}-{u.id}", u) for u in mission_users(mission, robots, aps)
-            if u.role != "launcher"]
+def _role_users(mission: str, robots: int, aps: int, topology: str = "star") -> list[tuple[str, User]]:
+    """(service name, user) of every role process (the launcher is not a service; an edge AP's user is its
+    router's, the service `ap-<a>`)."""
+    out = []
+    for u in mission_users(mission, robots, aps, topology):
+        role = "ap" if u.is_router else u.role
+        if role != "launcher":
+            out.append((role if u.id is None else f"{role}-{u.id}", u))
+    return out
 
 
-def _role_args(u: User, endpoint: str) -> list[str]:
+def _role_args(u: User, endpoint: str, edge: bool = False) -> list[str]:
+    """A role's command line: `--connect endpoint` (star), or `--edge endpoint` (a pattern with {} per AP)."""
     ident = [] if u.id is None else ["--id", str(u.id)]
-    return [u.role, *ident, "--config", "/etc/bjot/mission.toml", "--connect", endpoint,
+    role = "ap" if u.is_router else u.role
+    return [role, *ident, "--config", "/etc/bjot/mission.toml", "--edge" if edge else "--connect", endpoint,
             "--zenoh-config", f"{CONTAINER_SECRETS_DIR}/{u.name}.json5"]
 
 
@@ -137,6 +149,37 @@ def compose_secure(mission: str = "m1", robots: int = 6, aps: int = 2) -> str:
     service("router", ROUTER_SECURE_ARGS, mounted_files(None), False)
     for name, u in _role_users(mission, robots, aps):
         service(name, _role_args(u, f"tls/router:{PORT}"), mounted_files(u), True)
+    return "\n".join(lines).rstrip() + "\n"
+
+
+EDGE_PATTERN = f"tls/ap-{{}}:{PORT}"  # AP a's router, as compose names its service
+
+
+def compose_edge_secure(mission: str = "m1", robots: int = 6, aps: int = 2) -> str:
+    """deploy/compose.edge.secure.yaml, over compose.edge.yaml: every AP's router on TLS with usrpwd and the
+    ACL, each service mounting only its own secret files (`mounted_files`); an AP its router's."""
+    sans = ",".join(f"DNS:ap-{a}" for a in range(aps))
+    lines = [
+        "# Secured overlay of the edge topology: every AP's router on TLS, usrpwd per process (and per AP router),",
+        "# access control on every AP router (deploy/zenoh_configs.py, docs/security.md).",
+        f"#   ROUTER_SANS={sans},DNS:localhost,IP:127.0.0.1 deploy/tls/make_certs.sh deploy/tls/out",
+        f"#   python deploy/zenoh_configs.py secrets deploy/secrets --mission {mission} --robots {robots} --aps {aps} "
+        f"--edge '{EDGE_PATTERN}'",
+        "#   BJOT_UID=$(id -u) BJOT_GID=$(id -g) \\",
+        "#     docker compose -f deploy/compose.edge.yaml -f deploy/compose.edge.secure.yaml up --build",
+        "# Each AP mounts the CA certificate, the router certificate and key, its router's config (with its own",
+        "# router user) and the password list; every other service the CA certificate and its own credentials.",
+        "# Generated by deploy/zenoh_configs.py (`deploy`): edit that script, not this file.",
+        "x-user: &user",
+        '  user: "${BJOT_UID:-10001}:${BJOT_GID:-10001}"',
+        "",
+        "services:",
+    ]
+    for name, u in _role_users(mission, robots, aps, "edge"):
+        lines.extend([f"  {name}:", "    <<: *user", f"    command: {json.dumps(_role_args(u, EDGE_PATTERN, True))}",
+                      "    volumes:", "      - ./mission.toml:/etc/bjot/mission.toml:ro"])
+        lines.extend(f"      - {src}:{dst}:ro" for dst, src in mounted_files(u).items())
+        lines.append("")
     return "\n".join(lines).rstrip() + "\n"
 
 
@@ -251,9 +294,11 @@ def k8s_secure(mission: str = "m1", robots: int = 6, aps: int = 2) -> dict[str, 
 
 
 def write_deploy(deploy: Path = HERE, mission: str = "m1", robots: int = 6, aps: int = 2) -> list[Path]:
-    """Rewrite deploy/compose.secure.yaml and deploy/k8s/secure/ (for deploy/mission.toml's fleet)."""
-    out = [deploy / "compose.secure.yaml"]
+    """Rewrite deploy/compose.secure.yaml, deploy/compose.edge.secure.yaml and deploy/k8s/secure/ (for
+    deploy/mission.toml's fleet)."""
+    out = [deploy / "compose.secure.yaml", deploy / "compose.edge.secure.yaml"]
     out[0].write_text(compose_secure(mission, robots, aps))
+    out[1].write_text(compose_edge_secure(mission, robots, aps))
     for name, text in k8s_secure(mission, robots, aps).items():
         path = deploy / "k8s" / "secure" / name
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -273,15 +318,23 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--robots", type=int, default=6)
     p.add_argument("--aps", type=int, default=2)
     p.add_argument("--connect", action="append", help=f"router endpoint the roles dial (default tls/router:{PORT})")
+    p.add_argument("--edge", metavar="PATTERN",
+                   help=f"the edge topology: AP I's router at PATTERN with {{}} = I (e.g. {EDGE_PATTERN}); writes a "
+                        "router config per AP (<mission>.router-<I>.json5) instead of router.json5")
     p.add_argument("--tls-dir", default=CONTAINER_TLS_DIR, help="where ca.pem/router.pem/.key are, as seen by the"
                    " processes")
     p.add_argument("--dir-in-container", default=CONTAINER_SECRETS_DIR,
                    help="where OUT is mounted, as the router sees it (its users.txt path)")
     args = parser.parse_args(argv)
     if args.command == "secrets":
-        pw = write_secrets(args.out, args.mission, args.robots, args.aps,
-                           connect=args.connect or [f"tls/router:{PORT}"], tls_dir=args.tls_dir,
-                           dir_in_container=args.dir_in_container)
+        if args.edge and args.connect:
+            parser.error("--edge names every AP's router: drop --connect")
+        if args.edge and (args.edge.count("{}") != 1 or ":" not in args.edge.rsplit("{}", 1)[1]):
+            parser.error(f"--edge {args.edge!r}: expected an endpoint with {{}} for the AP id and a port")
+        connect = [args.edge.replace("{}", str(a)) for a in range(args.aps)] if args.edge else \
+            args.connect or [f"tls/router:{PORT}"]
+        pw = write_secrets(args.out, args.mission, args.robots, args.aps, connect=connect, tls_dir=args.tls_dir,
+                           dir_in_container=args.dir_in_container, topology="edge" if args.edge else "star")
         print(f"{len(pw)} users, configs in {args.out} (keep it secret; mount it at {args.dir_in_container})")
     else:
         for path in write_committed(getattr(args, "out", CONFIG_DIR)):

@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import importlib.util
 import io
+import json
 import re
 import shutil
 import subprocess
@@ -220,15 +221,34 @@ def test_committed_zenoh_configs_are_the_generators_output(tmp_path: Path) -> No
             f"deploy/zenoh/{path.name} is stale: run `python deploy/zenoh_configs.py`"
 
 
-def test_generated_secret_configs_load(tmp_path: Path) -> None:
+@pytest.mark.parametrize("edge", [False, True], ids=["star", "edge"])
+def test_generated_secret_configs_load(tmp_path: Path, edge: bool) -> None:
+    """`zenoh_configs.py secrets` (`--edge tls/ap-{}:7447` for the edge): one user per process (edge: an AP's
+    is its router's), every file private and loadable, every router config one the loopback rule accepts."""
+    from app.zenoh_security import router_is_secured
+
     zc = _load_generator()
-    pw = zc.write_secrets(tmp_path, "m1", robots=MISSION.robots, aps=MISSION.aps)
+    argv = ["--edge", "tls/ap-{}:7447"] if edge else []
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert zc.main(["secrets", str(tmp_path), "--robots", str(MISSION.robots), "--aps", str(MISSION.aps),
+                        *argv]) == 0
+    lines = (tmp_path / "users.txt").read_text().splitlines()
+    pw = dict(line.split(":", 1) for line in lines)
     assert len(pw) == MISSION.robots + MISSION.aps + 2 and len(set(pw.values())) == len(pw)
+    routers = [f"m1.router-{a}.json5" for a in range(MISSION.aps)] if edge else ["router.json5"]
+    assert {f"m1.router-{a}" in pw for a in range(MISSION.aps)} == {edge}
     for path in sorted(tmp_path.glob("*.json5")):
         assert path.stat().st_mode & 0o077 == 0
-        zenoh.Config.from_file(str(path))
-    lines = (tmp_path / "users.txt").read_text().splitlines()
-    assert sorted(line.split(":")[0] for line in lines) == sorted(pw)
+        conf = zenoh.Config.from_file(str(path))
+        if path.name in routers:
+            section = {k: json.loads(conf.get_json(k)) for k in ("transport", "access_control")}
+            assert router_is_secured(section) == (True, ""), path.name
+    if edge:  # AP 1's router dials AP 0's as its own user; robot 1 dials its home AP (1) first
+        ap1 = zenoh.Config.from_file(str(tmp_path / "m1.router-1.json5"))
+        assert json.loads(ap1.get_json("connect/endpoints")) == ["tls/ap-0:7447"]
+        assert json.loads(ap1.get_json("transport/auth/usrpwd/user")) == "m1.router-1"
+        robot1 = zenoh.Config.from_file(str(tmp_path / "m1.robot-1.json5"))
+        assert json.loads(robot1.get_json("connect/endpoints")) == ["tls/ap-1:7447", "tls/ap-0:7447"]
 
 
 def test_compose_secure_names_generated_files() -> None:
@@ -248,10 +268,11 @@ def secure_k8s_pods() -> dict[str, dict[str, Any]]:
     return {d["metadata"]["name"]: d for d in docs if d and d["kind"] == "Deployment"}
 
 
-def compose_secret_files() -> dict[str, set[str]]:
-    """Service -> every secret file (below tls/ or secrets/) its container can read, from both compose files."""
+def compose_secret_files(*names: str) -> dict[str, set[str]]:
+    """Service -> every secret file (below tls/ or secrets/) its container can read, from the compose files
+    `names` (a stack and its overlay)."""
     out: dict[str, set[str]] = {}
-    for path in compose_files():
+    for path in (DEPLOY / n for n in names):
         for name, svc in yaml.safe_load(path.read_text())["services"].items():
             for vol in svc.get("volumes", []):
                 src = vol.split(":")[0]
@@ -284,11 +305,25 @@ def k8s_secret_files() -> dict[str, set[str]]:
 
 def test_each_compose_service_mounts_only_its_own_secrets() -> None:
     zc = _load_generator()
-    files = compose_secret_files()
+    files = compose_secret_files("compose.yaml", "compose.secure.yaml")
     assert files["router"] == {"./tls/out/ca.pem", "./tls/out/router.pem", "./tls/out/router.key",
                                "./secrets/router.json5", "./secrets/users.txt"}
     for name, user in [(n, u) for n, u in zc._role_users(MISSION.mission, MISSION.robots, MISSION.aps)]:
         assert files[name] == {"./tls/out/ca.pem", f"./secrets/{user.name}.json5"}, name
+    assert not any("ca.key" in f or f in ("./tls/out", "./secrets") for fs in files.values() for f in fs)
+
+
+def test_each_compose_edge_service_mounts_only_its_own_secrets() -> None:
+    """The secured edge: an AP hosts its site's router, so it mounts the router's key, its router's config and
+    the password list; a robot or the scanner only the CA certificate and its own credentials."""
+    files = compose_secret_files("compose.edge.yaml", "compose.edge.secure.yaml")
+    assert set(files) == {"scanner", *(f"ap-{a}" for a in range(MISSION.aps)),
+                          *(f"robot-{i}" for i in range(MISSION.robots))}
+    for a in range(MISSION.aps):
+        assert files[f"ap-{a}"] == {"./tls/out/ca.pem", "./tls/out/router.pem", "./tls/out/router.key",
+                                    f"./secrets/m1.router-{a}.json5", "./secrets/users.txt"}
+    assert files["robot-3"] == {"./tls/out/ca.pem", "./secrets/m1.robot-3.json5"}
+    assert files["scanner"] == {"./tls/out/ca.pem", "./secrets/m1.scanner.json5"}
     assert not any("ca.key" in f or f in ("./tls/out", "./secrets") for fs in files.values() for f in fs)
 
 
@@ -308,7 +343,9 @@ def test_each_k8s_pod_mounts_only_its_own_secrets() -> None:
 def test_generated_deploy_files_are_the_generators_output(tmp_path: Path) -> None:
     zc = _load_generator()
     (tmp_path / "k8s" / "secure").mkdir(parents=True)
-    for path in zc.write_deploy(tmp_path, MISSION.mission, MISSION.robots, MISSION.aps):
+    paths = zc.write_deploy(tmp_path, MISSION.mission, MISSION.robots, MISSION.aps)
+    assert tmp_path / "compose.edge.secure.yaml" in paths
+    for path in paths:
         committed = DEPLOY / path.relative_to(tmp_path)
         assert committed.read_text() == path.read_text(), f"{committed} is stale: run `python deploy/zenoh_configs.py`"
 
@@ -316,6 +353,8 @@ def test_generated_deploy_files_are_the_generators_output(tmp_path: Path) -> Non
 def test_plain_deployments_expose_the_router_to_no_one_outside() -> None:
     base = yaml.safe_load((DEPLOY / "compose.yaml").read_text())["services"]["router"]
     assert "--insecure" in base["command"]  # plain TCP beyond loopback only when stated
+    edge = yaml.safe_load((DEPLOY / "compose.edge.yaml").read_text())["services"]
+    assert all("--insecure" in edge[f"ap-{a}"]["command"] for a in range(MISSION.aps))  # each AP's router, too
     for path in compose_files():  # no published port on all interfaces
         for name, svc in yaml.safe_load(path.read_text())["services"].items():
             assert all(str(p).startswith("127.0.0.1:") for p in svc.get("ports", [])), (path.name, name)
@@ -348,7 +387,8 @@ def _assert_follows_the_edge_rule(role: str, pid: int, opts: Any, ap_endpoint: s
 
     assert opts.connect == [ap_endpoint.format(a) for a in edge_dial(role, pid, MISSION.aps)], (role, pid)
     if role == "ap":
-        assert opts.mode == "router" and opts.listen == ["tcp/0.0.0.0:7447"], (role, pid, opts)
+        proto = ap_endpoint.split("/", 1)[0]
+        assert opts.mode == "router" and opts.listen == [f"{proto}/0.0.0.0:7447"], (role, pid, opts)
     else:
         assert opts.mode == "client" and not opts.listen, (role, pid, opts)
 
@@ -368,6 +408,21 @@ def test_compose_edge_has_a_router_in_every_ap_and_no_central_one() -> None:
     assert _edge_opts(services["robot-1"]["command"])[2].connect == ["tcp/ap-1:7447", "tcp/ap-0:7447"]
 
 
+def test_compose_edge_secure_overlay_runs_every_role_secured_by_the_edge_rule() -> None:
+    """Every service of the secured edge overlay dials (or, an AP, hosts) its AP routers over TLS with its own
+    generated config; no AP listens unsecured (the overlay's AP commands carry no --insecure)."""
+    from app.zenoh_security import User
+
+    services = yaml.safe_load((DEPLOY / "compose.edge.secure.yaml").read_text())["services"]
+    assert set(services) == set(yaml.safe_load((DEPLOY / "compose.edge.yaml").read_text())["services"])
+    for name, svc in services.items():
+        role, pid, opts = _edge_opts(svc["command"])
+        _assert_follows_the_edge_rule(role, pid, opts, "tls/ap-{}:7447")
+        user = User(MISSION.mission, "router" if role == "ap" else role, None if role == "scanner" else pid)
+        assert opts.config_file == f"/etc/bjot/secrets/{user.name}.json5", name
+        assert "--insecure" not in svc["command"], name
+
+
 def test_k8s_edge_overlay_drops_the_router_and_follows_the_edge_rule() -> None:
     overlay = yaml.safe_load((DEPLOY / "k8s" / "edge" / "kustomization.yaml").read_text())
     assert overlay["resources"] == ["../"]
@@ -383,6 +438,7 @@ def test_k8s_edge_overlay_drops_the_router_and_follows_the_edge_rule() -> None:
                 patched[patch["target"]["name"]] = op["value"]
     assert deleted == {("Deployment", "bjot-router"), ("Service", "bjot-router")}
     assert set(patched) == {"bjot-scanner", "bjot-ap", "bjot-robot"}
+    assert "--insecure" in patched["bjot-ap"]  # plain TCP beyond loopback (bjot pods only) when stated
     replicas = {"bjot-ap": MISSION.aps, "bjot-robot": MISSION.robots, "bjot-scanner": 1}
     for name, argv in patched.items():
         bjot_argv_ok(argv)
