@@ -1,6 +1,6 @@
 """What `bjot up --secure` costs: the same mission (same seed, each run with its own unique mission id) plain
-and secured (per-run CA, TLS + usrpwd + ACL, one user per process), both in the star topology (the secured
-one's), and plain in the default edge topology for reference, one after the other; prints JSON with
+and secured (per-run CA, TLS + usrpwd + ACL, one user per process), in the star topology (one secured
+router) and in the default edge topology (every AP's router secured), one after the other; prints JSON with
 each run's wall time, outcome, the bytes on the wire, and whether the first plans are identical (the
 mission id feeds no RNG, so a seed gives the same plan whatever the id).
 
@@ -54,14 +54,17 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out or Path(tempfile.mkdtemp(prefix="bjot-secure-overhead-"))
     overrides = [*(README if args.readme else SMALL), *args.set]
     runs = [one(overrides, secure, out, topo) for _ in range(args.repeat)
-            for secure, topo in ((False, "star"), (True, "star"), (False, "edge"))]
-    plain = [r for r in runs if not r["secure"] and r["topology"] == "star"]
-    sec = [r for r in runs if r["secure"]]
+            for secure, topo in ((False, "star"), (True, "star"), (False, "edge"), (True, "edge"))]
+
+    def walls(secure: bool, topo: str) -> list[float]:
+        return [r["wall_s"] for r in runs if r["secure"] == secure and r["topology"] == topo]
+
     result = {
         "mission": overrides, "runs": [{k: v for k, v in r.items() if k != "first_plan"} for r in runs],
-        "plain_star_wall_s": [r["wall_s"] for r in plain], "secure_star_wall_s": [r["wall_s"] for r in sec],
-        "plain_edge_wall_s": [r["wall_s"] for r in runs if r["topology"] == "edge"],
-        "secure_over_plain": round(sum(r["wall_s"] for r in sec) / sum(r["wall_s"] for r in plain), 3),
+        **{f"{'secure' if sec else 'plain'}_{topo}_wall_s": walls(sec, topo)
+           for topo in ("star", "edge") for sec in (False, True)},
+        **{f"secure_over_plain_{topo}": round(sum(walls(True, topo)) / sum(walls(False, topo)), 3)
+           for topo in ("star", "edge")},
         "same_first_plan": all(r["first_plan"] == runs[0]["first_plan"] for r in runs),
         "run_folders": str(out),
     }
