@@ -344,7 +344,7 @@ def test_generated_deploy_files_are_the_generators_output(tmp_path: Path) -> Non
     zc = _load_generator()
     (tmp_path / "k8s" / "secure").mkdir(parents=True)
     paths = zc.write_deploy(tmp_path, MISSION.mission, MISSION.robots, MISSION.aps)
-    assert tmp_path / "compose.edge.secure.yaml" in paths
+    assert {tmp_path / "compose.edge.secure.yaml", tmp_path / "k8s" / "edge-secure" / "roles.yaml"} <= set(paths)
     for path in paths:
         committed = DEPLOY / path.relative_to(tmp_path)
         assert committed.read_text() == path.read_text(), f"{committed} is stale: run `python deploy/zenoh_configs.py`"
@@ -421,6 +421,48 @@ def test_compose_edge_secure_overlay_runs_every_role_secured_by_the_edge_rule() 
         user = User(MISSION.mission, "router" if role == "ap" else role, None if role == "scanner" else pid)
         assert opts.config_file == f"/etc/bjot/secrets/{user.name}.json5", name
         assert "--insecure" not in svc["command"], name
+
+
+def test_k8s_edge_secure_overlay_runs_every_role_secured_and_mounts_only_its_own_secrets() -> None:
+    """deploy/k8s/edge-secure: a Deployment and a Service per AP (its site's router on TLS, its router's
+    config), a Deployment per robot and the scanner; every pod follows the edge rule over TLS with its own
+    config and mounts the CA certificate and its own Secret only; an AP also the router key and users.txt."""
+    from app.zenoh_security import User
+
+    folder = DEPLOY / "k8s" / "edge-secure"
+    overlay = yaml.safe_load((folder / "kustomization.yaml").read_text())
+    assert all((folder / res).exists() for res in overlay["resources"])
+    assert "../router.yaml" not in overlay["resources"] and "ca.key" not in (folder / "kustomization.yaml").read_text()
+    docs = {(d["kind"], d["metadata"]["name"]): d for d in yaml.safe_load_all((folder / "roles.yaml").read_text())
+            if d}
+    pods = {name: d for (kind, name), d in docs.items() if kind == "Deployment"}
+    assert set(pods) == {"bjot-scanner", *(f"bjot-ap-{a}" for a in range(MISSION.aps)),
+                         *(f"bjot-robot-{i}" for i in range(MISSION.robots))}
+    for name, doc in pods.items():
+        spec = doc["spec"]["template"]["spec"]
+        (c,) = spec["containers"]
+        bjot_argv_ok(c["args"])
+        role, pid, opts = _edge_opts(c["args"])
+        _assert_follows_the_edge_rule(role, pid, opts, "tls/bjot-ap-{}:7447")
+        user = User(MISSION.mission, "router" if role == "ap" else role, None if role == "scanner" else pid)
+        assert opts.config_file == f"/etc/bjot/secrets/{user.name}.json5" and "--insecure" not in c["args"], name
+        mounted = {m["name"] for m in c["volumeMounts"]}
+        secrets = set()
+        for v in spec["volumes"]:
+            if v["name"] not in mounted:
+                continue
+            sources = [x["secret"] for x in v["projected"]["sources"]] if "projected" in v else \
+                [{"name": v["secret"]["secretName"]}] if "secret" in v else []
+            for sec in sources:
+                secrets |= {f"{sec['name']}/{i['key']}" for i in sec["items"]} if "items" in sec else \
+                    {f"{sec['name']}/*"}
+        own = {"bjot-ca/*", f"bjot-user-{user.name}/*"}
+        if role == "ap":
+            own |= {"bjot-edge-router/router.pem", "bjot-edge-router/router.key", "bjot-edge-router/users.txt"}
+            svc = docs[("Service", name)]  # what the others dial: bjot-ap-<a>, on the pod's 7447
+            assert svc["spec"]["ports"][0]["port"] == 7447
+            assert svc["spec"]["selector"].items() <= doc["spec"]["template"]["metadata"]["labels"].items()
+        assert secrets == own, name
 
 
 def test_k8s_edge_overlay_drops_the_router_and_follows_the_edge_rule() -> None:
