@@ -34,6 +34,7 @@ from app.zenoh_security import SecureRun, prepare_secure_run
 from common import wire
 from common.config import MissionConfig, save_config
 from common.errors import BjotError
+from common.ports import free_port, free_port_run
 from common.transport import Inbound, ZenohBus
 from common.trust import Refusals
 from common.world import build_world
@@ -53,12 +54,6 @@ class Child:
     id: int
     proc: subprocess.Popen | ForkedProcess
     log_path: Path
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def wait_for_port(port: int, timeout: float, proc: subprocess.Popen | None = None) -> None:
@@ -116,33 +111,6 @@ class Spawn:
         return netns.exec_argv(self.netns_of(name), argv)
 
 
-def _free_port_run(n: int, tries: int = 50) -> int:
-    """A port p with p .. p+n-1 all free on 127.0.0.1 now (the edge's AP routers listen on port + a)."""
-    for _ in range(tries):
-        p = free_port()
-        if p + n - 1 <= 65535 and all(_is_free(p + k) for k in range(1, n)):
-            return p
-    raise BjotError(f"found no {n} consecutive free ports on 127.0.0.1")
-
-
-def _is_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-        return True
-
-
-def _free_ports(n: int) -> list[int]:
-    ports: list[int] = []
-    while len(ports) < n:
-        p = free_port()
-        if p not in ports:
-            ports.append(p)
-    return ports
-
-
 def local_spawn(topology: Topology, aps: int, config: Path, port: int = 0, proto: str = "tcp") -> Spawn:
     """Every process on this host, over `proto` (tcp; tls when secured). Star: the router on 127.0.0.1:`port`;
     edge: AP `a` listens on 127.0.0.1:`port`+a (`port` 0: free ports)."""
@@ -151,7 +119,8 @@ def local_spawn(topology: Topology, aps: int, config: Path, port: int = 0, proto
         ep = f"{proto}/127.0.0.1:{star_port}"
         return Spawn("star", listen=lambda role, pid: [ep], connect=lambda role, pid: [ep], child_config=config,
                      wait_listening=lambda role, pid, proc: wait_for_port(star_port, 60.0, proc))
-    ports = [port + a for a in range(aps)] if port else _free_ports(aps)
+    base = port or free_port_run(aps)
+    ports = [base + a for a in range(aps)]
 
     def ap_ep(a: int) -> str:
         return f"{proto}/127.0.0.1:{ports[a]}"
@@ -630,7 +599,7 @@ def prepare_launcher(cfg: MissionConfig, run_dir: Path | None = None, port: int 
     topo = check_topology(topology)
     cfg, run_dir = prepare_run(cfg, run_dir)
     # edge: AP a's router on port + a (local_spawn), so the certificates and configs name the ports it uses
-    port = port or (free_port() if topo == "star" else _free_port_run(cfg.aps))
+    port = port or free_port_run(1 if topo == "star" else cfg.aps)
     sec = prepare_secure_run(run_dir / "secrets", cfg.mission, cfg.robots, cfg.aps, port, topo) if secure else None
     return Launcher(cfg, run_dir, port=port, live=live and sys.stderr.isatty(), topology=topo, secure=sec,
                     spawner=spawner)

@@ -33,7 +33,6 @@ import argparse
 import json
 import os
 import queue
-import socket
 import statistics
 import subprocess
 import sys
@@ -51,6 +50,7 @@ import zenoh
 from common import wire
 from common.chunks import encode_model
 from common.config import MissionConfig, load_config
+from common.ports import free_port
 from common.transport import ZenohBus
 from common.zenoh_cli import ZenohOptions, open_session
 from edge.model_receiver import ModelReceiver
@@ -83,12 +83,6 @@ def thread_cpu_ns(pid: int | None = None) -> dict[str, int]:
 
 def _cpu_delta(after: dict[str, int], before: dict[str, int], prefix: str) -> dict[str, int]:
     return {f"{prefix}.{k}": after[k] - before.get(k, 0) for k in after}
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def ccq_shaped(n_in: int = 13, hidden: int = 256, layers: int = 3, seed: int = 0) -> dict[str, np.ndarray]:
@@ -496,7 +490,7 @@ def main(argv: list[str] | None = None) -> int:
     repeats = 1 if args.quick else args.repeats
     codecs = ["int8"] if args.quick else args.codecs.split(",")
     sizes = [1024, 16384] if args.quick else [int(s) for s in args.chunk_sizes.split(",")]
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = open_session(ZenohOptions(mode="router", connect=[], listen=[endpoint]))
     try:
         rows = [] if args.loopback_only else [goodput(endpoint, float(bw), codec, repeats)

@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from app.launcher import free_port
+from common.ports import free_port
 
 
 def bjot(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:

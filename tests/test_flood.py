@@ -28,8 +28,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from app.launcher import free_port, wait_for_port
+from app.launcher import wait_for_port
 from common import wire
+from common.ports import free_port
 from common.testing import fuzzing
 from common.zenoh_cli import ZenohOptions, open_session
 

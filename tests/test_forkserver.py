@@ -10,7 +10,8 @@ import pytest
 
 from app.forkserver import ForkServer, ForkServerError
 from app.forkserver_process import _fork_role
-from app.launcher import free_port, role_env, wait_for_port
+from app.launcher import role_env, wait_for_port
+from common.ports import free_port
 
 
 @pytest.fixture(scope="module")

@@ -9,8 +9,9 @@ import sys
 
 import pytest
 
-from app.launcher import free_port, wait_for_port
+from app.launcher import wait_for_port
 from app.zenoh_security import prepare_secure_run
+from common.ports import free_port
 
 pytestmark = pytest.mark.integration
 

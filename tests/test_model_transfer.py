@@ -9,7 +9,6 @@ order only), or, where a test needs an exact pattern, from a wrapper that drops 
 from __future__ import annotations
 
 import queue
-import socket
 import threading
 import time
 import uuid
@@ -27,6 +26,7 @@ from common.chunks import chunk_weight_range, encode_model, flatten_tensors
 from common.config import MissionConfig, load_config
 from common.meter import merge
 from common.netem import LinkEmulator, Verdict
+from common.ports import free_port
 from common.transport import ZenohBus
 from common.zenoh_cli import ZenohOptions, open_session
 from edge.model_receiver import ModelReady, ModelReceiver, ReceivedModel
@@ -37,15 +37,9 @@ pytestmark = pytest.mark.integration
 SETTLE_S = 1.0  # quiet time before repair: long enough that a loaded CI box never pauses that long
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.fixture(scope="module")
 def endpoint() -> Iterator[str]:
-    ep = f"tcp/127.0.0.1:{_free_port()}"
+    ep = f"tcp/127.0.0.1:{free_port()}"
     router = open_session(ZenohOptions(mode="router", connect=[], listen=[ep]))
     try:
         yield ep

@@ -31,6 +31,8 @@ from typing import Any
 import pytest
 import zenoh
 
+from common.ports import free_port
+
 ROOT = Path(__file__).resolve().parents[1]
 PROBE = ROOT / "deploy" / "probe.py"
 MAKE_CERTS = ROOT / "deploy" / "tls" / "make_certs.sh"
@@ -46,12 +48,6 @@ def _load_generator() -> Any:
 
 
 zc = _load_generator()
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @contextmanager
