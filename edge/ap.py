@@ -186,6 +186,7 @@ class APProcess(RoleProcess):
         self.watchdog_events: list[dict[str, Any]] = []
         self._next_no_robot_log = 0.0
         self.adopted: list[dict[str, Any]] = []  # plans other APs made, as this AP received them
+        self._to_estimate: list[tuple[dict[str, Any], wire.PlanMessage]] = []  # adopted plans not costed yet
         self._futile_key: tuple | None = None
         self.trails: dict[int, RobotTrail] = {}  # robot -> its reported (steps, position) points
         self.own_versions: set[int] = set()  # plan versions this AP made (its own plans come back to it)
@@ -245,12 +246,17 @@ class APProcess(RoleProcess):
             if self.plan is None or (msg.allocation_version, -msg.ap_id) > (self.plan.allocation_version,
                                                                               -self.plan.ap_id):
                 self._adopt_plan(msg)
+                if msg.ap_id != self.pid and self.anytime and self.first_problem is None and self.poi is not None:
+                    # What the lead pre-trains on, as this AP sees it: if it takes over, Algorithm 1 goes on here.
+                    self.first_problem = self._current_problem(
+                        [r for r in self._plan_robots(msg) if r in self.status], self.state.remaining())
                 if msg.ap_id != self.pid and not any(p["version"] == msg.allocation_version for p in self.plans):
                     # Another AP's plan: kept here too, so the report has it whichever AP leads at the end.
                     self.adopted.append({"version": msg.allocation_version, "algorithm": msg.algorithm,
                                          "by_ap": msg.ap_id, "adopted": True,
                                          "sequences": {str(r): [int(t) for t in msg.sequence(r)]
                                                        for r in range(len(msg.groups)) if len(msg.sequence(r))}})
+                    self._to_estimate.append((self.adopted[-1], msg))  # after its tasks are out: see tick
 
     def _presence(self, p: Presence) -> None:
         alive = self.alive_aps if p.role == "ap" else self.alive_robots if p.role == "robot" else None
@@ -465,6 +471,12 @@ class APProcess(RoleProcess):
         if self.is_lead:
             self._lead_tick(now)
         self._dispatch(now)
+        if self._to_estimate:  # one a tick, once the plan's tasks are out: the estimate costs a routing step
+            record, plan = self._to_estimate.pop(0)
+            try:
+                record.update(self._estimate_adopted(plan))
+            except Exception:  # for the report alone: a bug here must not stop the AP's work
+                log.exception("AP %d: could not cost the adopted plan v%d", self.pid, plan.allocation_version)
         return False
 
     def _group_of(self, rid: int) -> list[int]:
@@ -493,6 +505,12 @@ class APProcess(RoleProcess):
             if joined or waited:
                 self._make_plan(reason="first plan")
             return
+        if self.anytime and self.background is None and self.first_problem is not None:
+            # This AP took over from a lead that died with its background training: train here, from the first
+            # problem as this AP saw it, so that the learned plan and joint training still come (Algorithm 1).
+            self.background = BackgroundTraining(self.allocator, self.first_problem, self.cfg.seed)
+            log.info("AP %d: took over as lead: %s training in the background on the first problem (%d victims)",
+                     self.pid, self.allocator.name, int((~self.first_problem.visited).sum()))
         self._check_lost_aps(now)
         self._take_back(now)
         self._prune_rescued_elsewhere()
@@ -580,7 +598,10 @@ class APProcess(RoleProcess):
         """Path costs from the received CCQ models on the knowledge map; the allocator trained on them."""
         from robot.ccq_pathfinder import rollout_path  # torch-only, as in initial_model
 
-        assert self.first_problem is not None and self.first_allocation is not None and self.knowledge is not None
+        assert self.first_problem is not None and self.knowledge is not None
+        if self.first_allocation is None:  # a lead that took over, whose background training failed
+            self.joint = {"skipped": "no pre-trained plan of the first problem: its background training failed"}
+            return
         if not self.received:
             self.joint = {"skipped": "no CCQ model was received"}
             return
@@ -787,6 +808,20 @@ class APProcess(RoleProcess):
             placed = {v for order in orders.values() for v in order}
             fleets.append(route(orders, [v for v in remaining if v not in placed]))
         return fleets
+
+    def _estimate_adopted(self, plan: wire.PlanMessage) -> dict[str, Any]:
+        """Another AP's plan costed here, from the robots' states as this AP has them: its maker's own estimate
+        dies with it if it is killed, and the report then still has the walked travel against a plan."""
+        if self.poi is None or self.knowledge is None:
+            return {}
+        n_v = len(self.poi.victims)
+        robot_ids = [r for r in self._plan_robots(plan) if r in self.status]
+        if not robot_ids:
+            return {}
+        fleet = self._route_planner(robot_ids)({r: [int(t) for t in plan.sequence(r) if int(t) < n_v]
+                                                for r in robot_ids}, [])
+        return {"total_travel": round(fleet.total_travel, 3), "makespan": round(fleet.makespan, 3),
+                "estimated_by_ap": self.pid}
 
     def _route_planner(self, robot_ids: list[int]) -> Callable[[dict[int, list[int]], list[int]], FleetPlan]:
         """`plan_routes` from these robots' current states on the knowledge map (distances computed once), as a
