@@ -188,6 +188,16 @@ def k8s_secret_name(user: User | None) -> str:
     return "bjot-router" if user is None else f"bjot-user-{user.name}".lower()
 
 
+#: The part every pod of the overlays shares: its limits, and the mission config it reads.
+_K8S_LIMITS = """          resources:
+            requests: {{cpu: 250m, memory: 512Mi}}
+            limits: {{cpu: "1", memory: 2Gi}}
+          securityContext: {{allowPrivilegeEscalation: false, capabilities: {{drop: [ALL]}}}}
+      volumes:
+        - name: mission
+          configMap: {{name: bjot-mission}}
+"""
+
 K8S_POD = """---
 apiVersion: apps/v1
 kind: Deployment
@@ -213,14 +223,7 @@ spec:
             - {{name: mission, mountPath: /etc/bjot/mission.toml, subPath: mission.toml, readOnly: true}}
             - {{name: ca, mountPath: {tls}, readOnly: true}}
             - {{name: credentials, mountPath: {sec}, readOnly: true}}
-          resources:
-            requests: {{cpu: 250m, memory: 512Mi}}
-            limits: {{cpu: "1", memory: 2Gi}}
-          securityContext: {{allowPrivilegeEscalation: false, capabilities: {{drop: [ALL]}}}}
-      volumes:
-        - name: mission
-          configMap: {{name: bjot-mission}}
-        - name: ca
+""" + _K8S_LIMITS + """        - name: ca
           secret: {{secretName: bjot-ca, defaultMode: 288}}
         - name: credentials
           secret: {{secretName: {secret}, defaultMode: 288}}
@@ -332,14 +335,7 @@ spec:
             - {{name: mission, mountPath: /etc/bjot/mission.toml, subPath: mission.toml, readOnly: true}}
             - {{name: tls, mountPath: {tls}, readOnly: true}}
             - {{name: credentials, mountPath: {sec}, readOnly: true}}
-          resources:
-            requests: {{cpu: 250m, memory: 512Mi}}
-            limits: {{cpu: "1", memory: 2Gi}}
-          securityContext: {{allowPrivilegeEscalation: false, capabilities: {{drop: [ALL]}}}}
-      volumes:
-        - name: mission
-          configMap: {{name: bjot-mission}}
-        - name: tls
+""" + _K8S_LIMITS + """        - name: tls
           projected:
             defaultMode: 288
             sources:
