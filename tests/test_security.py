@@ -123,6 +123,18 @@ def fence_through(pub: zenoh.Session, inbox: Inbox, key: str, within_s: float = 
     raise AssertionError(f"fence on {key} never arrived; got {inbox.seen}")
 
 
+def assert_only_end_arrives(inbox: Inbox, by: zenoh.Session, key: str, end: bytes,
+                            dropped: list[tuple[zenoh.Session, str, bytes]]) -> None:
+    """Once a fence from `by` on `key` got through: the `dropped` puts, then `by`'s `end` on `key`; the inbox
+    gets `end` and nothing before it (the `dropped` ones were refused or kept apart on the way)."""
+    fence_through(by, inbox, key)
+    inbox.seen.clear()
+    for session, k, payload in dropped:
+        session.put(k, payload)
+    by.put(key, end)
+    assert inbox.until(key, end) == [(key, end)]
+
+
 @pytest.fixture(scope="module")
 def certs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     if shutil.which("openssl") is None:
@@ -330,12 +342,8 @@ def test_zenoh_namespace_isolates_same_mission_id(tmp_path: Path) -> None:
             a_sub = stack.enter_context(open_client(tenant("site-a")))
             a_pub = stack.enter_context(open_client(tenant("site-a")))
             b_pub = stack.enter_context(open_client(tenant("site-b")))
-            inbox = Inbox(a_sub, "bjot/m1/**")
-            fence_through(a_pub, inbox, "bjot/m1/robot/0/status")
-            inbox.seen.clear()
-            b_pub.put("bjot/m1/robot/0/status", b"site b")
-            a_pub.put("bjot/m1/robot/0/status", b"site a")
-            assert inbox.until("bjot/m1/robot/0/status", b"site a") == [("bjot/m1/robot/0/status", b"site a")]
+            assert_only_end_arrives(Inbox(a_sub, "bjot/m1/**"), a_pub, "bjot/m1/robot/0/status", b"site a",
+                                    [(b_pub, "bjot/m1/robot/0/status", b"site b")])
 
 
 def test_acl_reads_are_least_privilege(secured: dict[str, Any]) -> None:
@@ -421,12 +429,8 @@ def test_edge_ap_routers_forward_between_them_and_each_enforces_the_acl(edge: di
         launcher = stack.enter_context(open_client(at_ap(edge, 0, "m1.launcher")))
         robot0 = stack.enter_context(open_client(at_ap(edge, 1, "m1.robot-0")))
         robot1 = stack.enter_context(open_client(at_ap(edge, 0, "m1.robot-1")))
-        inbox = Inbox(launcher, "bjot/m1/robot/*/status")
-        fence_through(robot0, inbox, "bjot/m1/robot/0/status")
-        inbox.seen.clear()
-        robot0.put("bjot/m1/robot/1/status", b"robot 0 posing as robot 1")
-        robot0.put("bjot/m1/robot/0/status", b"end")
-        assert inbox.until("bjot/m1/robot/0/status", b"end") == [("bjot/m1/robot/0/status", b"end")]
+        assert_only_end_arrives(Inbox(launcher, "bjot/m1/robot/*/status"), robot0, "bjot/m1/robot/0/status", b"end",
+                                [(robot0, "bjot/m1/robot/1/status", b"robot 0 posing as robot 1")])
         assert_only_writer(Inbox(robot0, "bjot/m1/stop"), "bjot/m1/stop", launcher, (robot1,))
 
 
