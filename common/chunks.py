@@ -404,7 +404,12 @@ class ChunkStore(MutableMapping[int, bytes]):
         n = self.chunk_length(index)
         if len(payload) != n:
             raise ValueError(f"chunk {index}: {len(payload)} bytes, its place in the blob holds {n}")
-        self.parts[index], self.heads[index] = bytes(payload), 0
+        self.hold(index, bytes(payload), 0)
+
+    def hold(self, index: int, data: bytes, head: int) -> None:
+        """Hold data chunk `index` (in range, of its right length: the caller checked) as the payload that starts
+        at `head` in `data`, without a copy."""
+        self.parts[index], self.heads[index] = data, head
         if not self.state[index]:
             self.held += 1
         self.state[index] = 1
@@ -432,10 +437,8 @@ class ChunkStore(MutableMapping[int, bytes]):
         """The whole blob, zeros where a chunk is missing."""
         if self._blob is None:
             zeros = bytes(self._chunk_size)
-            last = len(self.parts) - 1
-            self._blob = b"".join(
-                (memoryview(p)[h:] if h else p) if p is not None else zeros if i != last else
-                zeros[: self.chunk_length(i)] for i, (p, h) in enumerate(zip(self.parts, self.heads, strict=True)))
+            self._blob = b"".join(self.view(i) if self.state[i] else zeros[: self.chunk_length(i)]
+                                  for i in range(len(self.parts)))
         return self._blob
 
 
@@ -549,10 +552,7 @@ class ModelAssembler:
             return 0
         if crc32(memoryview(message)[CHUNK_HEAD_BYTES:], self._crc_seeds[index]) != crc:
             return 0
-        store.parts[index], store.heads[index] = message, CHUNK_HEAD_BYTES
-        store.state[index] = 1
-        store.held += 1
-        store._blob = None
+        store.hold(index, message, CHUNK_HEAD_BYTES)
         self._unchecked.append(index)
         return 2 if store.held == self._n_data else 1
 

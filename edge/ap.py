@@ -246,17 +246,22 @@ class APProcess(RoleProcess):
             if self.plan is None or (msg.allocation_version, -msg.ap_id) > (self.plan.allocation_version,
                                                                               -self.plan.ap_id):
                 self._adopt_plan(msg)
-                if msg.ap_id != self.pid and self.anytime and self.first_problem is None and self.poi is not None:
-                    # What the lead pre-trains on, as this AP sees it: if it takes over, Algorithm 1 goes on here.
-                    self.first_problem = self._current_problem(
-                        [r for r in self._plan_robots(msg) if r in self.status], self.state.remaining())
-                if msg.ap_id != self.pid and not any(p["version"] == msg.allocation_version for p in self.plans):
-                    # Another AP's plan: kept here too, so the report has it whichever AP leads at the end.
-                    self.adopted.append({"version": msg.allocation_version, "algorithm": msg.algorithm,
-                                         "by_ap": msg.ap_id, "adopted": True,
-                                         "sequences": {str(r): [int(t) for t in msg.sequence(r)]
-                                                       for r in range(len(msg.groups)) if len(msg.sequence(r))}})
-                    self._to_estimate.append((self.adopted[-1], msg))  # after its tasks are out: see tick
+                if msg.ap_id != self.pid:
+                    self._keep_others_plan(msg)
+
+    def _keep_others_plan(self, msg: wire.PlanMessage) -> None:
+        """Another AP's plan, just adopted: what this AP needs if it takes over, and the plan for the report."""
+        if self.anytime and self.first_problem is None and self.poi is not None:
+            # What the lead pre-trains on, as this AP sees it: if it takes over, Algorithm 1 goes on here.
+            self.first_problem = self._current_problem(
+                [r for r in self._plan_robots(msg) if r in self.status], self.state.remaining())
+        if not any(p["version"] == msg.allocation_version for p in self.plans):
+            # Kept here too, so the report has it whichever AP leads at the end.
+            self.adopted.append({"version": msg.allocation_version, "algorithm": msg.algorithm,
+                                 "by_ap": msg.ap_id, "adopted": True,
+                                 "sequences": {str(r): [int(t) for t in msg.sequence(r)]
+                                               for r in range(len(msg.groups)) if len(msg.sequence(r))}})
+            self._to_estimate.append((self.adopted[-1], msg))  # after its tasks are out: see tick
 
     def _presence(self, p: Presence) -> None:
         alive = self.alive_aps if p.role == "ap" else self.alive_robots if p.role == "robot" else None

@@ -1,18 +1,17 @@
 """AP side of model transfer (DESIGN §5): reassemble robots' CCQ models, repair them, report how.
 
 `subscribe()` files every manifest and chunk as it arrives, on Zenoh's callback thread (`ZenohBus.subscribe`
-with a handler): a hand-off through the role's inbox per chunk cost more than filing the chunk, and a burst
-of models (16 robots' at once) would overflow the inbox. The data chunks of a model whose manifest is in are
-filed straight from their bytes (`_file_bytes`, the subscription's fast path: no decoding into messages, the
-payload copied once, into the model's blob); anything else is decoded first (`_file`). When a model's last data
-chunk is filed, a
-`ModelReady` notice goes to the inbox so the role loop wakes and finishes it. `handle` files one message
-from the role's own thread (an inbox, a test). Per (robot, version) a `common.chunks.ModelAssembler`
+with a handler): a hand-off through the role's inbox per chunk cost more than filing the chunk, and a burst of
+models (16 robots' at once) would overflow the inbox. The data chunks of a model whose manifest is in are filed
+straight from their bytes (`_file_bytes`, the subscription's fast path: no decoding into messages, the received
+bytes kept until the model's blob is joined); anything else is decoded first (`_file`). When a model's last data
+chunk is filed, a `ModelReady` notice goes to the inbox so the role loop wakes and finishes it. `handle` files
+one message from the role's own thread (an inbox, a test). Per (robot, version) a `common.chunks.ModelAssembler`
 collects them; one lock guards the open models, so filing and the role thread's calls may interleave, and
-finishing (recovery, queries) runs outside it. `poll(now, peers_of)` finishes a model when
-all its data chunks are in, when its chunks went quiet for `settle_s`, or when a newer version of
-the same robot started: first the manifest is fetched by query if it never came, then
-`common.chunks.recover` fills what is missing in the configured order:
+finishing (recovery, queries) runs outside it. `poll(now, peers_of)` finishes a model when all its data chunks
+are in, when its chunks went quiet for `settle_s`, or when a newer version of the same robot started: first the
+manifest is fetched by query if it never came, then `common.chunks.recover` fills what is missing in the
+configured order:
 
 - retransmit: a query on the chunk key with a `RepairRequest` (the missing indices), up to
   `retransmit_attempts` times and `retransmit_attempts * retransmit_timeout_s` in all, only while the
@@ -105,7 +104,6 @@ class _Slot:
     last_at: float | None = None
     superseded: bool = False
     announced: bool = False  # ModelReady was sent
-    key_tail: str = ""  # "/robot/<rid>/model/<ver>/": a chunk's key ends with it, then its index
     key_prefix: str = ""  # "<root>/robot/<rid>/model/<ver>/": a chunk's key as ours are spelt, but its index
 
 
@@ -161,8 +159,6 @@ class ModelReceiver:
         self.models: list[ReceivedModel] = []
         self.failures: list[dict[str, Any]] = []
         self._slots: dict[tuple[int, int], _Slot] = {}
-        # The open models _file_bytes may file into: those of the robots taken (set_robots may drop some).
-        self._fast_slots: dict[tuple[int, int], _Slot] = {}
         self._newest: dict[int, int] = {}  # robot -> newest version seen (open or finished)
         self._held: dict[int, _Held] = {}  # robot -> last finished model
         self._subscribed = False
@@ -178,7 +174,6 @@ class ModelReceiver:
         """The robots whose models this AP takes (its group); others count as unknown_robot."""
         with self._lock:
             self.robots = {int(r) for r in robots}
-            self._fast_slots = {k: s for k, s in self._slots.items() if k[0] in self.robots}
 
     def forget_versions(self, robot_id: int) -> None:
         """A robot restarted (its liveliness came back): its version numbers may start again, so the ones seen
@@ -187,7 +182,6 @@ class ModelReceiver:
         with self._lock:
             self._newest.pop(int(robot_id), None)
             for key in [k for k in self._slots if k[0] == int(robot_id)]:
-                self._fast_slots.pop(key, None)
                 self._slots.pop(key).assembler.release()
                 self.counts["dropped_on_restart"] += 1
 
@@ -217,7 +211,7 @@ class ModelReceiver:
         """The subscription's fast path, on Zenoh's callback thread, before anything is decoded: a data chunk in
         wire's fixed layout (docs/wire.md §2.8), of a model open here with its manifest, on the key ours are spelt
         with, new, of its right length and whose CRC matches, is filed straight from its bytes
-        (`ModelAssembler.file_fixed`: no message object, no payload copy but into the blob) and counted as
+        (`ModelAssembler.file_fixed`: no message object, no copy of the payload) and counted as
         received; True then. Anything else, False, takes the general path: the transport decodes and counts it
         and hands it to `_file`, which says what is wrong with it. Per chunk this is what the AP does most: at
         1 KiB chunks, 4,000 times a 4 MB model."""
@@ -229,8 +223,8 @@ class ModelReceiver:
                 or n != len(data) - _HEAD_BYTES):
             return False
         with self._lock:
-            slot = self._fast_slots.get((rid, ver))
-            if slot is None or key != f"{slot.key_prefix}{index}":
+            slot = self._slots.get((rid, ver))
+            if slot is None or rid not in self.robots or key != f"{slot.key_prefix}{index}":
                 return False
             filed = slot.assembler.file_fixed(index, crc, data, n)
             if not filed:
@@ -277,10 +271,9 @@ class ModelReceiver:
         rid, ver = msg.robot_id, msg.model_version
         slot = self._slots.get((rid, ver))
         if slot is not None and type(msg) is wire.ModelChunk and key is not None:
-            # Per chunk, the usual case: its model is open and its key is spelt as ours are (the check of
-            # _key_matches without building a string); anything else takes the general path below.
-            index = str(msg.chunk_index)
-            if key.endswith(index) and key.endswith(slot.key_tail, 0, len(key) - len(index)) and rid in self.robots:
+            # Per chunk, the usual case: its model is open and its key is spelt as ours are; anything else takes
+            # the general path below.
+            if key == f"{slot.key_prefix}{msg.chunk_index}" and rid in self.robots:
                 slot.assembler.add_chunk(msg)
                 if slot.first_at is None:
                     slot.first_at = now
@@ -332,8 +325,8 @@ class ModelReceiver:
                 other.superseded = True  # finish it at the next poll: the robot moved on
         self._newest[rid] = ver
         slot = _Slot(ModelAssembler(rid, ver), opened_at=now, last_at=now,
-                     key_tail=f"/robot/{rid}/model/{ver}/", key_prefix=self.keys.model_chunk(rid, ver, ""))
-        self._slots[(rid, ver)] = self._fast_slots[(rid, ver)] = slot
+                     key_prefix=self.keys.model_chunk(rid, ver, ""))
+        self._slots[(rid, ver)] = slot
         return slot
 
     def _bump(self, name: str, n: int = 1) -> None:
@@ -372,14 +365,12 @@ class ModelReceiver:
         with self._lock:  # taken out of _slots: from here on no filing touches them (a later chunk is "late")
             ready = [self._slots.pop(key) for key, s in sorted(self._slots.items())
                      if s.superseded or s.assembler.complete or now - (s.last_at or s.opened_at) >= self.settle_s]
-            for s in ready:
-                self._fast_slots.pop((s.assembler.robot_id, s.assembler.model_version), None)
         out = []
         for slot in ready:
             try:
                 model = self._finish(slot, peers_of)
             finally:
-                slot.assembler.release()  # its blob buffer, for a later model
+                slot.assembler.release()  # the chunks it held: let go now, not when the slot is
             if model is not None:
                 out.append(model)
         return out
