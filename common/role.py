@@ -13,6 +13,7 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -178,15 +179,18 @@ class RoleProcess:
 
     role = "role"
 
-    def __init__(self, cfg: MissionConfig, pid: int, bus: Bus) -> None:
-        """`bus`: the process's transport (a `ZenohBus` for `role` and `pid`; a fake one in unit tests)."""
+    def __init__(self, cfg: MissionConfig, pid: int, bus: Bus, clock: Callable[[], float] | None = None) -> None:
+        """`bus`: the process's transport (a `ZenohBus` for `role` and `pid`; a fake one in unit tests). `clock`: the
+        time the role's logic runs on (default `time.monotonic`, one clock for every process of a host; a fake one
+        in tests, which then drive `tick` and `_drain` themselves)."""
         self.check_id(cfg, pid)
         self.cfg = cfg
         self.pid = pid
         self.bus = bus
         self.keys = bus.keys
+        self.clock: Callable[[], float] = clock or time.monotonic
         self.stop_requested = threading.Event()
-        self.started = time.monotonic()
+        self.started = self.clock()
         self.stop_reason = ""
         self.idle_wait_s = 0.05
         self.error = ""
@@ -229,7 +233,7 @@ class RoleProcess:
             while not self.stop_requested.is_set():
                 busy = self.tick()
                 self._drain(0.0 if busy else self.idle_wait_s)
-                if time.monotonic() > give_up_at:
+                if self.clock() > give_up_at:
                     # No stop came long after the mission's time ran out (its launcher died): never run on forever.
                     self.request_stop("mission time over and no stop received")
         except Exception as e:  # a bug must still leave a report and a clean session behind
@@ -288,7 +292,7 @@ class RoleProcess:
     def request_stop(self, reason: str) -> None:
         if not self.stop_requested.is_set():
             self.stop_reason = reason
-            self.stop_at = time.monotonic()
+            self.stop_at = self.clock()
             self.stop_requested.set()
             # Whatever happens while finishing (a router gone, a session that will not close), the process ends.
             self.watchdog = threading.Timer(EXIT_DEADLINE_S, lambda: os._exit(3))
@@ -303,7 +307,7 @@ class RoleProcess:
             "id": self.pid,
             "pid": os.getpid(),
             "host": socket.gethostname(),
-            "wall_s": round(time.monotonic() - self.started, 3),
+            "wall_s": round(self.clock() - self.started, 3),
             # time.monotonic() is one clock for every process of a host: the report turns this process's own
             # times (an AP's plans, made_at_s) into seconds since launch with it
             "started_mono": round(self.started, 4),
@@ -325,6 +329,7 @@ class RoleProcess:
         attempts = 5 if self.stop_reason not in ("SIGTERM", "SIGINT", "launcher gone") else 1
         # The launcher answers "not yet" by not replying, which ends the get at once, and it closes its session once
         # it holds every report: ask often (every 0.1 s) and send the report again every 2 s, `attempts` times.
+        # (Real time here: these are waits on the network, not the role's logic.)
         confirmed, sent, next_send = False, 0, 0.0
         end = time.monotonic() + 2.0 * attempts
         while time.monotonic() < end:
@@ -341,6 +346,6 @@ class RoleProcess:
                      self.pid)
             time.sleep(0.2)
         # never past the exit watchdog (EXIT_DEADLINE_S after the stop)
-        left = EXIT_DEADLINE_S - (time.monotonic() - self.stop_at) - 3.0
+        left = EXIT_DEADLINE_S - (self.clock() - self.stop_at) - 3.0
         if self.bus.hosts_router and self.released.wait(max(0.0, min(ROUTER_LINGER_S, left))):
             log.info("%s %d: released, closing the router it hosts", self.role, self.pid)
