@@ -36,7 +36,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-import edge.ap as ap_module  # noqa: E402
 from common import wire  # noqa: E402
 from common.config import MissionConfig, load_config  # noqa: E402
 from common.meter import ByteMeter  # noqa: E402
@@ -142,77 +141,68 @@ def _control_counts(ap_bus: Any, since: int) -> dict[str, Any]:
 def run(robots: int, victims: int, seed: int, minutes: float, dt: float, silent: set[int],
         loss: float = 0.0) -> dict[str, Any]:
     clock = FakeClock(float(int(time.monotonic())))
-    real = ap_module.time
-    ap_module.time = clock  # type: ignore[assignment]  # the AP's only clock is the fake one
-    try:
-        cfg = mission(robots, victims, seed)
-        ap, bus = lead_on_fake_bus(cfg)
-        fleet = [FakeRobot(cfg, r, bus, clock, loss) for r in range(robots)]
-        start, steps = clock.now, round(minutes * 60.0 / dt)
-        t_end = start + steps * dt
-        next_status = clock.now
-        first_plan_at: float | None = None
-        after_first_minute: int | None = None  # bytes every robot had received one minute after the first plan
-        start_published = len(bus.published)
-        for k in range(steps):
-            clock.now = start + k * dt  # not a running sum: no drift over thousands of rounds
-            ap._drain(0.0)
-            ap.tick()
-            if first_plan_at is None and ap.plan is not None:
-                first_plan_at = clock.now
-            if after_first_minute is None and first_plan_at is not None and clock.now >= first_plan_at + 60.0:
-                after_first_minute = sum(_total(robot.received()) for robot in fleet if robot.rid not in silent)
-            if clock.now >= next_status:
-                next_status = clock.now + cfg.robot.status_period_s
-                for robot in fleet:
-                    if robot.rid not in silent:
-                        robot.report()
-        clock.now = t_end
-        window_min = (t_end - (first_plan_at or t_end)) / 60.0
-        per_robot = [robot.received() for robot in fleet]
-        by_type: dict[str, dict[str, int]] = {}
-        for got in per_robot:
-            for t, c in got.items():
-                e = by_type.setdefault(t, {"messages": 0, "bytes": 0})
-                e["messages"] += c["messages"]
-                e["bytes"] += c["bytes"]
-        listening = [r for r in range(robots) if r not in silent]
-        total = sum(_total(per_robot[r]) for r in listening)
-        steady_min = window_min - 1.0
-        return {
-            "robots": robots, "victims": victims, "seed": seed, "minutes": minutes, "dt_s": dt,
-            "silent_robots": sorted(silent), "loss": loss, "plan_versions": len(ap.plans),
-            "lost_on_receive": sum(r.lost for r in fleet),
-            # seconds from the first plan until each robot held its tasks (None: never)
-            "tasks_after_s": {str(r.rid): None if r.tasks_at is None or first_plan_at is None
-                              else round(r.tasks_at - first_plan_at, 2) for r in fleet},
-            "radio_by_type": by_type,
-            "per_robot": {str(r): per_robot[r] for r in range(robots)},
-            # over the whole window from the first plan, and from one minute after it (the steady state)
-            "bytes_per_robot_minute": round(total / len(listening) / window_min, 1) if window_min > 0 else None,
-            "steady_bytes_per_robot_minute": round((total - (after_first_minute or 0)) / len(listening) / steady_min, 1)
-            if steady_min > 0 and after_first_minute is not None else None,
-            "control_to_launcher": _control_counts(bus, start_published),
-        }
-    finally:
-        ap_module.time = real  # type: ignore[assignment]
+    cfg = mission(robots, victims, seed)
+    ap, bus = lead_on_fake_bus(cfg, clock=clock.monotonic)
+    fleet = [FakeRobot(cfg, r, bus, clock, loss) for r in range(robots)]
+    start, steps = clock.now, round(minutes * 60.0 / dt)
+    t_end = start + steps * dt
+    next_status = clock.now
+    first_plan_at: float | None = None
+    after_first_minute: int | None = None  # bytes every robot had received one minute after the first plan
+    start_published = len(bus.published)
+    for k in range(steps):
+        clock.now = start + k * dt  # not a running sum: no drift over thousands of rounds
+        ap._drain(0.0)
+        ap.tick()
+        if first_plan_at is None and ap.lead.view.plan is not None:
+            first_plan_at = clock.now
+        if after_first_minute is None and first_plan_at is not None and clock.now >= first_plan_at + 60.0:
+            after_first_minute = sum(_total(robot.received()) for robot in fleet if robot.rid not in silent)
+        if clock.now >= next_status:
+            next_status = clock.now + cfg.robot.status_period_s
+            for robot in fleet:
+                if robot.rid not in silent:
+                    robot.report()
+    clock.now = t_end
+    window_min = (t_end - (first_plan_at or t_end)) / 60.0
+    per_robot = [robot.received() for robot in fleet]
+    by_type: dict[str, dict[str, int]] = {}
+    for got in per_robot:
+        for t, c in got.items():
+            e = by_type.setdefault(t, {"messages": 0, "bytes": 0})
+            e["messages"] += c["messages"]
+            e["bytes"] += c["bytes"]
+    listening = [r for r in range(robots) if r not in silent]
+    total = sum(_total(per_robot[r]) for r in listening)
+    steady_min = window_min - 1.0
+    return {
+        "robots": robots, "victims": victims, "seed": seed, "minutes": minutes, "dt_s": dt,
+        "silent_robots": sorted(silent), "loss": loss, "plan_versions": len(ap.lead.planner.plans),
+        "lost_on_receive": sum(r.lost for r in fleet),
+        # seconds from the first plan until each robot held its tasks (None: never)
+        "tasks_after_s": {str(r.rid): None if r.tasks_at is None or first_plan_at is None
+                          else round(r.tasks_at - first_plan_at, 2) for r in fleet},
+        "radio_by_type": by_type,
+        "per_robot": {str(r): per_robot[r] for r in range(robots)},
+        # over the whole window from the first plan, and from one minute after it (the steady state)
+        "bytes_per_robot_minute": round(total / len(listening) / window_min, 1) if window_min > 0 else None,
+        "steady_bytes_per_robot_minute": round((total - (after_first_minute or 0)) / len(listening) / steady_min, 1)
+        if steady_min > 0 and after_first_minute is not None else None,
+        "control_to_launcher": _control_counts(bus, start_published),
+    }
 
 
 def complete_copies(seconds: float, dt: float) -> dict[str, Any]:
     """The lead's mission_complete over `seconds` with no stop coming: how many copies, how many new messages."""
     clock = FakeClock(time.monotonic())
-    real = ap_module.time
-    ap_module.time = clock  # type: ignore[assignment]
-    try:
-        ap, bus = lead_on_fake_bus(mission(2, 2, 1))
-        since = len(bus.published)
-        t_end = clock.now + seconds
-        while clock.now < t_end:
-            ap._declare_complete(clock.now)
-            clock.now += dt
-        return {"seconds": seconds, **_control_counts(bus, since).get("mission_complete", {})}
-    finally:
-        ap_module.time = real  # type: ignore[assignment]
+    ap, bus = lead_on_fake_bus(mission(2, 2, 1), clock=clock.monotonic)
+    since = len(bus.published)
+    t_end = clock.now + seconds
+    while clock.now < t_end:
+        ap.lead.dispatch.complete(clock.now)
+        ap.send_pending()
+        clock.now += dt
+    return {"seconds": seconds, **_control_counts(bus, since).get("mission_complete", {})}
 
 
 def main(argv: list[str] | None = None) -> int:

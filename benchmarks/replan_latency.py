@@ -38,7 +38,7 @@ def lead_with_first_plan(seed: int) -> APProcess:
                                  "allocation.further_training=false"])
     ap, _ = lead_on_fake_bus(cfg, robot_state=wire.RobotState.moving)
     ap.tick()
-    assert ap.plan is not None
+    assert ap.lead.view.plan is not None
     return ap
 
 
@@ -56,19 +56,19 @@ def main(argv: list[str] | None = None) -> int:
         insertion, full = [], []
         for _ in range(args.repeats):
             ap = lead_with_first_plan(args.seed)
-            victims = [int(v) for v in rng.choice(ap.state.remaining(), size=k, replace=False)]
-            ap.returned = {v: "benchmark: handed back" for v in victims}
+            victims = [int(v) for v in rng.choice(ap.lead.view.state.remaining(), size=k, replace=False)]
+            ap.lead.planner.returned = {v: "benchmark: handed back" for v in victims}
             t0 = time.perf_counter()
-            ap._make_plan(reason="benchmark", quick=True)
+            ap.lead.planner.make("benchmark", time.monotonic(), quick=True)
             insertion.append((time.perf_counter() - t0) * 1e3)
-            assert ap.plans[-1]["algorithm"] == "insertion"
-            placed = {t for s in ap.plans[-1]["sequences"].values() for t in s}
+            assert ap.lead.planner.plans[-1]["algorithm"] == "insertion"
+            placed = {t for s in ap.lead.planner.plans[-1]["sequences"].values() for t in s}
             assert set(victims) <= placed, "a returned victim was not re-planned"
             # The baseline in the same process: a full re-allocation of every remaining victim.
-            ap.returned = {v: "benchmark: handed back" for v in victims}
-            ap.plan = None  # forces the allocator's path
+            ap.lead.planner.returned = {v: "benchmark: handed back" for v in victims}
+            ap.lead.view.plan = None  # forces the allocator's path
             t0 = time.perf_counter()
-            ap._make_plan(reason="benchmark: full")
+            ap.lead.planner.make("benchmark: full", time.monotonic())
             full.append((time.perf_counter() - t0) * 1e3)
         row = {"insertion_ms_median": round(statistics.median(insertion), 2),
                "insertion_ms_max": round(max(insertion), 2), "full_nn2opt_ms_median": round(statistics.median(full), 2)}
@@ -76,12 +76,12 @@ def main(argv: list[str] | None = None) -> int:
         out["results"][str(k)] = row  # type: ignore[index]
     if args.mhdqn:
         ap = lead_with_first_plan(args.seed)
-        ap.allocator = make_allocator("mhdqn", seed=args.seed)
-        ap.plan = None
+        ap.lead.planner.allocator = make_allocator("mhdqn", seed=args.seed)
+        ap.lead.view.plan = None
         t0 = time.perf_counter()
         ap.cfg.allocation.mode = "pretrain-first"
-        ap.anytime = False
-        ap._make_plan(reason="benchmark: full mhdqn")
+        ap.lead.planner.anytime = False
+        ap.lead.planner.make("benchmark: full mhdqn", time.monotonic())
         out["full_mhdqn_ms"] = round((time.perf_counter() - t0) * 1e3, 1)
     print(json.dumps(out, indent=2))
     return 0

@@ -6,6 +6,8 @@ start with a full battery; nothing planned yet (call `ap.tick()`).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from common import wire
@@ -17,12 +19,13 @@ from scanner.process import scan_pois
 
 
 def lead_on_fake_bus(cfg: MissionConfig, robot_state: wire.RobotState = wire.RobotState.idle,
-                     reporting: list[int] | None = None) -> tuple[APProcess, FakeBus]:
+                     reporting: list[int] | None = None,
+                     clock: Callable[[], float] | None = None) -> tuple[APProcess, FakeBus]:
     """`reporting`: the robots that have reported (default: every one); the others are alive, silent so far
-    (`robot_reports` makes one report later)."""
+    (`robot_reports` makes one report later). `clock`: the AP's (default the real one)."""
     net = FakeNetwork()
     ap_bus, robot_bus = net.bus(cfg, "ap", 0), net.bus(cfg, "robot", 0)
-    ap = APProcess(cfg, 0, ap_bus)
+    ap = APProcess(cfg, 0, ap_bus, clock=clock)
     ap.setup()
     ap_bus.declare_alive()
     world = build_world(cfg)

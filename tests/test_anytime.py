@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-import edge.ap as ap_mod
+import edge.replanning as replanning
 from common import wire
 from common.config import load_config
 from common.world import build_world
@@ -77,43 +77,44 @@ def _cfg(mode: str):  # noqa: ANN202
 def test_anytime_dispatches_a_fast_plan_first_and_weighs_the_learned_one_later() -> None:
     ap, bus = lead_on_fake_bus(_cfg("anytime"))
     learned = _Learned(delay=0.3)
-    ap.allocator = learned
+    ap.lead.planner.allocator = learned
     ap.tick()
     first = [m for _, m in bus.published if isinstance(m, wire.PlanMessage)]
-    assert len(first) == 1 and ap.plans[0]["algorithm"] == "nn2opt"
-    assert ap.background is not None and ap.plans[0]["seconds"] < 2.0  # dispatched while the learned one trains
-    assert ap.background.wait(10.0)
+    assert len(first) == 1 and ap.lead.planner.plans[0]["algorithm"] == "nn2opt"
+    # dispatched while the learned one trains
+    assert ap.lead.planner.background is not None and ap.lead.planner.plans[0]["seconds"] < 2.0
+    assert ap.lead.planner.background.wait(10.0)
     ap.tick()
-    assert len(ap.candidates) == 1
-    cand = ap.candidates[0]
+    assert len(ap.lead.planner.candidates) == 1
+    cand = ap.lead.planner.candidates[0]
     assert cand["algorithm"] == "mhdqn" and cand["in_force"] == 1 and "estimate" in cand and cand["why"]
     # Robot 0 gets every victim: far worse than nn2opt's split, so the plan in force stays.
-    assert cand["taken"] is False and len(ap.plans) == 1
+    assert cand["taken"] is False and len(ap.lead.planner.plans) == 1
     assert learned.replanned_from is not None and learned.replanned_from.robot_ids == [0, 1]
 
 
 def test_anytime_takes_a_learned_plan_that_beats_the_one_in_force() -> None:
     ap, bus = lead_on_fake_bus(_cfg("anytime"))
-    ap.allocator = _Learned(delay=0.0, good=True)
+    ap.lead.planner.allocator = _Learned(delay=0.0, good=True)
     ap.tick()
-    ap.background.wait(10.0)
+    ap.lead.planner.background.wait(10.0)
     # The plan in force made artificially bad: every victim on robot 1, in reverse order.
-    n_v = len(ap.poi.victims)
-    ap.plan = ap._plan_message(1, "nn2opt", {0: [], 1: list(range(n_v))[::-1]}, {0: 0, 1: 0})
+    n_v = len(ap.lead.view.poi.victims)
+    ap.lead.view.plan = ap.lead.planner.plan_message(1, "nn2opt", {0: [], 1: list(range(n_v))[::-1]}, {0: 0, 1: 0})
     ap.cfg.allocation.switch_margin = 0.0
-    before = ap._remaining_orders([0, 1])
+    before = ap.lead.view.remaining_orders([0, 1])
     ap.tick()
-    cand = ap.candidates[0]
+    cand = ap.lead.planner.candidates[0]
     assert before[1] == list(range(n_v))[::-1]
     assert cand["taken"] and cand["estimate"] < cand["in_force_estimate"]
-    assert len(ap.plans) == 2 and ap.plans[1]["algorithm"] == "mhdqn"
-    assert "replaces v1" in ap.plans[1]["reason"] and ap.plan.allocation_version == 2
+    assert len(ap.lead.planner.plans) == 2 and ap.lead.planner.plans[1]["algorithm"] == "mhdqn"
+    assert "replaces v1" in ap.lead.planner.plans[1]["reason"] and ap.lead.view.plan.allocation_version == 2
     # Robot 1's leg in progress (the first victim of its old order) stays its first task; every open victim is
     # in exactly one route of the new plan.
-    seqs = ap.plans[1]["sequences"]
+    seqs = ap.lead.planner.plans[1]["sequences"]
     assert [t for t in seqs["1"] if t < n_v][0] == before[1][0]
     placed = sorted(t for s in seqs.values() for t in s if t < n_v)
-    assert placed == sorted(set(placed)) == sorted(ap.state.remaining())
+    assert placed == sorted(set(placed)) == sorted(ap.lead.view.state.remaining())
 
 
 def _joiners_cfg():  # noqa: ANN202
@@ -126,52 +127,52 @@ def _joiners_cfg():  # noqa: ANN202
 def test_robots_that_report_after_the_first_plan_are_folded_in(monkeypatch: pytest.MonkeyPatch) -> None:
     """A fleet still starting: the first plan goes to the two robots heard; the two that report later get work
     from one re-plan over all four, each leg in progress kept, every open victim in exactly one route."""
-    monkeypatch.setattr(ap_mod, "JOINER_SETTLE_S", 0.0)
+    monkeypatch.setattr(replanning, "JOINER_SETTLE_S", 0.0)
     ap, bus = lead_on_fake_bus(_joiners_cfg(), reporting=[0, 1])
     time.sleep(0.1)  # the join timeout passes with robots 2 and 3 alive but silent
     ap.tick()
-    assert len(ap.plans) == 1 and ap.plans[0]["robots"] == [0, 1]
-    before = ap._remaining_orders([0, 1])
+    assert len(ap.lead.planner.plans) == 1 and ap.lead.planner.plans[0]["robots"] == [0, 1]
+    before = ap.lead.view.remaining_orders([0, 1])
     robot_reports(bus, 2)
     robot_reports(bus, 3)
     ap._drain(0.0)
     ap.tick()
-    assert len(ap.plans) == 2, ap.plans
-    new = ap.plans[1]
+    assert len(ap.lead.planner.plans) == 2, ap.lead.planner.plans
+    new = ap.lead.planner.plans[1]
     assert new["robots"] == [0, 1, 2, 3] and "robots [2, 3] joined" in new["reason"]
-    assert new["makespan"] < ap.plans[0]["makespan"]
-    n_v = len(ap.poi.victims)
+    assert new["makespan"] < ap.lead.planner.plans[0]["makespan"]
+    n_v = len(ap.lead.view.poi.victims)
     seqs = {int(r): [t for t in seq if t < n_v] for r, seq in new["sequences"].items()}
     assert seqs[2] or seqs[3], "a joiner got no victim"
     for r in (0, 1):
         assert seqs[r][:1] == before[r][:1], "a leg in progress was taken away"
     placed = sorted(t for seq in seqs.values() for t in seq)
-    assert placed == sorted(set(placed)) == sorted(ap.state.remaining())
+    assert placed == sorted(set(placed)) == sorted(ap.lead.view.state.remaining())
     # Weighed once: the same joiners do not re-plan again and again.
     ap.tick()
-    assert len(ap.plans) == 2
+    assert len(ap.lead.planner.plans) == 2
 
 
 def test_a_joiner_that_cannot_shorten_the_mission_is_weighed_once(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(ap_mod, "JOINER_SETTLE_S", 0.0)
+    monkeypatch.setattr(replanning, "JOINER_SETTLE_S", 0.0)
     ap, bus = lead_on_fake_bus(_joiners_cfg(), reporting=[0, 1, 2])
     time.sleep(0.1)
     ap.tick()
-    assert len(ap.plans) == 1
+    assert len(ap.lead.planner.plans) == 1
     ap.cfg.allocation.switch_margin = 0.99  # nothing can be 99 % shorter
     robot_reports(bus, 3)
     ap._drain(0.0)
     ap.tick()
     ap.tick()
-    assert len(ap.plans) == 1 and 3 in ap.planned_for
+    assert len(ap.lead.planner.plans) == 1 and 3 in ap.lead.view.planned_for
 
 
 def test_pretrain_first_is_the_papers_order() -> None:
     ap, bus = lead_on_fake_bus(_cfg("pretrain-first"))
-    ap.allocator = _Learned(delay=0.0)
-    ap.anytime = False
+    ap.lead.planner.allocator = _Learned(delay=0.0)
+    ap.lead.planner.anytime = False
     ap.tick()
-    assert ap.plans[0]["algorithm"] == "mhdqn" and ap.background is None
+    assert ap.lead.planner.plans[0]["algorithm"] == "mhdqn" and ap.lead.planner.background is None
 
 
 def test_background_training_reports_a_failure_instead_of_raising() -> None:
@@ -232,33 +233,34 @@ def test_a_victim_rescued_by_another_robot_leaves_the_sequence_it_was_still_in()
     next tasks do not list it, so it is not walked to (nor rescued) twice."""
     ap, bus = lead_on_fake_bus(_joiners_cfg())
     ap.tick()
-    assert len(ap.plans) == 1
-    plan = ap.plan
-    n_v = len(ap.poi.victims)
+    assert len(ap.lead.planner.plans) == 1
+    plan = ap.lead.view.plan
+    n_v = len(ap.lead.view.poi.victims)
     a = next(r for r in range(4) if any(t < n_v for t in plan.sequence(r)))
     b = next(r for r in range(4) if r != a)
     x = int(next(t for t in plan.sequence(a) if t < n_v))
-    vx, vy = (int(c) for c in ap.poi.victims[x])
+    vx, vy = (int(c) for c in ap.lead.view.poi.victims[x])
     robot_bus = bus.network.bus(bus.cfg, "robot", b)
-    ap.assigned_ever[b].add(x)  # B held x in an earlier plan (a robot rescues only what a plan gave it)
-    was = ap.status[b]  # B walked there from its last report, within its top speed (edge/claims.py)
+    ap.lead.view.assigned_ever[b].add(x)  # B held x in an earlier plan (a robot rescues only what a plan gave it)
+    was = ap.lead.view.status[b]  # B walked there from its last report, within its top speed (edge/claims.py)
     steps = int(was.steps) + max(abs(vx - int(was.x)), abs(vy - int(was.y)))
     robot_bus.publish(robot_bus.keys.status(b), wire.StatusMessage(
         robot_id=b, seq=int(was.seq) + 1, x=vx, y=vy, battery=60.0, state=wire.RobotState.moving, task_index=0,
         allocation_version=plan.allocation_version, steps=steps, energy_used=float(steps),
         rescued=np.array([x], dtype=np.uint16)))
     ap._drain(0.0)
-    assert ap.state.rescued.get(x) == b
+    assert ap.lead.view.state.rescued.get(x) == b
     ap.tick()
-    pruned = ap.plans[-1]
-    assert pruned["algorithm"] == "prune" and pruned["pruned"] == {str(a): [x]}, ap.plans
-    assert ap.plan.allocation_version > plan.allocation_version and x not in ap.plan.sequence(a).tolist()
+    pruned = ap.lead.planner.plans[-1]
+    assert pruned["algorithm"] == "prune" and pruned["pruned"] == {str(a): [x]}, ap.lead.planner.plans
+    now = ap.lead.view.plan
+    assert now.allocation_version > plan.allocation_version and x not in now.sequence(a).tolist()
     others = {r: plan.sequence(r).tolist() for r in range(4) if r != a}
-    assert {r: ap.plan.sequence(r).tolist() for r in range(4) if r != a} == others, "only A's sequence changes"
+    assert {r: now.sequence(r).tolist() for r in range(4) if r != a} == others, "only A's sequence changes"
     tasks = [m for _, m in bus.published if isinstance(m, wire.TasksMessage) and m.robot_id == a]
-    assert tasks[-1].allocation_version == ap.plan.allocation_version and x not in tasks[-1].targets.tolist()
+    assert tasks[-1].allocation_version == now.allocation_version and x not in tasks[-1].targets.tolist()
     ap.tick()
-    assert ap.plans[-1] is pruned, "pruned once"
+    assert ap.lead.planner.plans[-1] is pruned, "pruned once"
 
 
 def test_a_new_plan_version_passes_every_version_a_robot_holds() -> None:
@@ -267,7 +269,7 @@ def test_a_new_plan_version_passes_every_version_a_robot_holds() -> None:
     not followed."""
     ap, bus = lead_on_fake_bus(_joiners_cfg())
     ap.tick()
-    assert ap.plan.allocation_version == 1 and ap._next_version() == 2
+    assert ap.lead.view.plan.allocation_version == 1 and ap.lead.planner.next_version() == 2
 
     def holding(rid: int, version: int) -> None:
         x, y = (int(v) for v in build_world(bus.cfg).robot_starts[rid])
@@ -278,9 +280,9 @@ def test_a_new_plan_version_passes_every_version_a_robot_holds() -> None:
         ap._drain(0.0)
 
     holding(0, 3)
-    assert ap.status[0].allocation_version == 3 and ap._next_version() == 4
+    assert ap.lead.view.status[0].allocation_version == 3 and ap.lead.planner.next_version() == 4
     holding(1, 60_000)
-    assert ap._next_version() == 4, "an implausible version is not followed"
+    assert ap.lead.planner.next_version() == 4, "an implausible version is not followed"
 
 
 def test_a_robot_left_without_targets_by_a_new_plan_is_told_so() -> None:
@@ -289,7 +291,7 @@ def test_a_robot_left_without_targets_by_a_new_plan_is_told_so() -> None:
     empty task list goes to every robot that holds an older plan's targets."""
     ap, bus = lead_on_fake_bus(_joiners_cfg())
     ap.tick()
-    plan = ap.plan
+    plan = ap.lead.view.plan
     a = next(r for r in range(4) if len(plan.sequence(r)))
     x, y = (int(v) for v in build_world(bus.cfg).robot_starts[a])
     robot_bus = bus.network.bus(bus.cfg, "robot", a)
@@ -299,9 +301,10 @@ def test_a_robot_left_without_targets_by_a_new_plan_is_told_so() -> None:
     ap._drain(0.0)
     others = {r: [int(t) for t in plan.sequence(r)] for r in range(4) if r != a}
     others[next(iter(others))] += [int(t) for t in plan.sequence(a)]
-    new = ap._plan_message(ap._next_version(), "test", others, {r: 0 for r in range(4)})
-    ap._send_plan(new)
-    ap._dispatch(time.monotonic())
+    new = ap.lead.planner.plan_message(ap.lead.planner.next_version(), "test", others, {r: 0 for r in range(4)})
+    ap.lead.planner.send(new, time.monotonic())
+    ap.lead.dispatch.tasks(time.monotonic())
+    ap.send_pending()
     to_a = [m for _, m in bus.published if isinstance(m, wire.TasksMessage) and m.robot_id == a]
     assert to_a[-1].allocation_version == new.allocation_version and len(to_a[-1].targets) == 0
     idle = [r for r in range(4) if r != a and not others[r]]
@@ -317,22 +320,23 @@ def test_an_ap_that_takes_over_as_lead_trains_the_learned_allocator_on_the_first
                                  'allocation.mode="anytime"', 'robot.pathfinder="astar-replan"', "ap_lost_s=0.05",
                                  "model.upload=false", "allocation.further_training=false"])
     lead, bus = lead_on_fake_bus(cfg)
-    lead.allocator = _Learned(delay=3.0)  # still training when its AP dies
+    lead.lead.planner.allocator = _Learned(delay=3.0)  # still training when its AP dies
     other_bus = bus.network.bus(cfg, "ap", 1)
     other = APProcess(cfg, 1, other_bus)
     other.setup()
     other_bus.declare_alive()
-    other.allocator = _Learned(delay=0.0)
+    other.lead.planner.allocator = _Learned(delay=0.0)
     other_bus.publish(other_bus.keys.poi(), scan_pois(build_world(cfg)))  # as the scanner answers its query
     for rid in range(cfg.robots):
         robot_reports(other_bus, rid)
     other._drain(0.0)
     lead.tick()
     other._drain(0.0)
-    assert other.plan is not None and other.plan.ap_id == 0 and other.background is None
-    assert other.first_problem is not None and other.first_problem.robot_ids == [0, 1]
-    assert int((~other.first_problem.visited).sum()) == len(lead.poi.victims)
-    [adopted] = other.adopted
+    planner = other.lead.planner
+    assert other.lead.view.plan is not None and other.lead.view.plan.ap_id == 0 and planner.background is None
+    assert planner.first_problem is not None and planner.first_problem.robot_ids == [0, 1]
+    assert int((~planner.first_problem.visited).sum()) == len(lead.lead.view.poi.victims)
+    [adopted] = planner.adopted
     assert "total_travel" not in adopted, "costed only once its tasks are out"
     other.tick()  # costed here: the maker's own record dies with it
     assert adopted["version"] == 1 and adopted["total_travel"] > 0 and adopted["estimated_by_ap"] == 1
@@ -341,8 +345,8 @@ def test_an_ap_that_takes_over_as_lead_trains_the_learned_allocator_on_the_first
     time.sleep(0.1)  # past ap_lost_s
     assert other.is_lead
     other.tick()
-    assert other.background is not None and other.background.problem is other.first_problem
-    assert other.background.wait(10.0)
+    assert planner.background is not None and planner.background.problem is planner.first_problem
+    assert planner.background.wait(10.0)
     other.tick()
-    assert [c["algorithm"] for c in other.candidates] == ["mhdqn"], "the learned plan was weighed after take-over"
-    assert other.first_allocation is other.background.result, "joint training compares against this plan"
+    assert [c["algorithm"] for c in planner.candidates] == ["mhdqn"], "the learned plan was weighed after take-over"
+    assert planner.first_allocation is planner.background.result, "joint training compares against this plan"

@@ -53,16 +53,16 @@ def test_the_lead_ap_publishes_its_phase_with_the_trainings_progress() -> None:
                                  'robot.pathfinder="astar-replan"', "model.upload=false",
                                  "allocation.further_training=false"])
     ap, bus = lead_on_fake_bus(cfg)
-    assert ap.phase(time.monotonic()) == ("joining", 2, 2)
-    ap.allocator = _SlowLearned()
+    assert ap.lead.phase_report(time.monotonic()) == ("joining", 2, 2)
+    ap.lead.planner.allocator = _SlowLearned()
     ap.tick()  # the first plan (nn2opt), the learned allocator trains in the background
-    name, done, total = ap.phase(time.monotonic())
+    name, done, total = ap.lead.phase_report(time.monotonic())
     assert name == "walking; mhdqn pre-training" and total == 1000 and 0 <= done <= total
     sent = _phases(bus)
     assert sent and sent[-1].reason == "walking; mhdqn pre-training" and sent[-1].victims_total == 1000
-    assert ap.background is not None and ap.background.wait(10.0)
+    assert ap.lead.planner.background is not None and ap.lead.planner.background.wait(10.0)
     ap.tick()
-    assert ap.phase(time.monotonic())[0] == "walking"
+    assert ap.lead.phase_report(time.monotonic())[0] == "walking"
     assert _phases(bus)[-1].reason == "walking", "a change of phase is sent at once"
     # a phase is a valid wire message, and round-trips
     assert wire.decode(wire.encode(_phases(bus)[-1])).reason == "walking"

@@ -12,7 +12,8 @@ from common import wire
 from common.config import load_config
 from common.resend import Backoff, ControlNumbers, Resend
 from common.world import build_world
-from edge.ap import COMPLETE_BACKOFF, PLAN_BACKOFF, TASKS_BACKOFF, APProcess
+from edge.ap import APProcess
+from edge.dispatch import COMPLETE_BACKOFF, PLAN_BACKOFF, TASKS_BACKOFF
 from edge.testing import lead_on_fake_bus
 
 # --------------------------------------------------------------------------- pure logic
@@ -122,17 +123,17 @@ def test_tasks_and_plan_go_out_once_when_every_robot_acknowledges() -> None:
     ap, bus = lead_on_fake_bus(_cfg())
     fleet = Fleet(ap, bus)
     _run(ap, fleet, time.monotonic(), 120.0, reporting={0, 1, 2})
-    v = ap.plan.allocation_version
+    v = ap.lead.view.plan.allocation_version
     assert {r: seq for r, seq in fleet.tasks.items()} == {0: [v], 1: [v], 2: [v]}  # robots with targets each once
     assert fleet.plans == [v]  # the plan once: every robot's status showed it before its first repeat was due
-    assert ap.plan_resend[1].done == "acked"
+    assert ap.lead.dispatch.plan_resend[1].done == "acked"
 
 
 def test_a_silent_robot_is_sent_its_tasks_a_bounded_number_of_times() -> None:
     ap, bus = lead_on_fake_bus(_cfg())
     fleet = Fleet(ap, bus)
     t = _run(ap, fleet, time.monotonic(), 300.0, reporting={1, 2})
-    v = ap.plan.allocation_version
+    v = ap.lead.view.plan.allocation_version
     assert fleet.tasks[0] == [v] * TASKS_BACKOFF.max_silent  # then nothing while it says nothing
     assert fleet.plans == [v] * PLAN_BACKOFF.max_silent  # the plan waits on robot 0 too, as boundedly
     sent = ap.counters()["small_sends"]
@@ -148,7 +149,7 @@ def test_a_robot_that_went_back_is_sent_its_tasks_again() -> None:
     ap, bus = lead_on_fake_bus(_cfg())
     fleet = Fleet(ap, bus)
     t = _run(ap, fleet, time.monotonic(), 30.0, reporting={0, 1, 2})
-    v = ap.plan.allocation_version
+    v = ap.lead.view.plan.allocation_version
     assert fleet.tasks[1] == [v]
     fleet.version[1] = -1  # robot 1 restarted fresh: it holds no allocation
     fleet.report(1)
@@ -163,11 +164,13 @@ def test_tasks_go_at_the_first_gap_while_the_robot_says_it_lacks_them_and_back_o
     fleet = Fleet(ap, bus)
     v_sent: list[float] = []
     bus_0 = fleet.buses[0]
-    bus_0.subscribe(bus_0.keys.tasks(0), lambda k, m: v_sent.append(ap._now))
     t0 = float(int(time.monotonic()))
+    now = [t0]
+    bus_0.subscribe(bus_0.keys.tasks(0), lambda k, m: v_sent.append(now[0]))
     for k in range(240):  # 120 s in steps of 0.5 s (exact in binary: the gaps come out exact)
         ap._drain(0.0)
-        ap.tick(t0 + k * 0.5)
+        now[0] = t0 + k * 0.5
+        ap.tick(now[0])
         if k < 60:
             fleet.report(0, version=-1)  # for 30 s it talks, never with the version; then it is silent
         fleet.report(1)
@@ -186,7 +189,7 @@ def test_a_new_ap_gets_the_plan_again() -> None:
     ap1 = bus.network.bus(ap.cfg, "ap", 1)
     ap1.subscribe(ap1.keys.plan(), lambda k, m: plans.append(m.allocation_version))
     t = _run(ap, fleet, time.monotonic(), 60.0, reporting={0, 1, 2})
-    assert ap.plan_resend is not None and ap.plan_resend[1].done == "acked"
+    assert ap.lead.dispatch.plan_resend is not None and ap.lead.dispatch.plan_resend[1].done == "acked"
     before = len(plans)
     ap1.declare_alive()  # AP 1 (re)started: it may have missed the plan
     _run(ap, fleet, t, 1.0, reporting={0, 1, 2})
@@ -197,7 +200,8 @@ def test_mission_complete_is_numbered_and_repeated_boundedly() -> None:
     ap, bus = lead_on_fake_bus(_cfg())
     t0 = time.monotonic()
     for k in range(600):  # 60 s with no stop coming
-        ap._declare_complete(t0 + k / 10)
+        ap.lead.dispatch.complete(t0 + k / 10)
+        ap.send_pending()
     done = [m for _, m in bus.published if isinstance(m, wire.ControlMessage) and m.kind.name == "mission_complete"]
     assert len(done) == COMPLETE_BACKOFF.max_silent
     assert {(m.sender_role, m.sender_id, m.seq) for m in done} == {("ap", 0, done[0].seq)}  # repeats of one
@@ -206,9 +210,10 @@ def test_mission_complete_is_numbered_and_repeated_boundedly() -> None:
 def test_phase_repeats_keep_their_seq_and_a_change_gets_a_new_one() -> None:
     ap, bus = lead_on_fake_bus(_cfg())
     t0 = time.monotonic()
-    ap._publish_phase(t0, ("walking", 1, 6))
-    ap._publish_phase(t0 + 2.5, ("walking", 1, 6))
-    ap._publish_phase(t0 + 5.0, ("walking", 2, 6))
+    ap.lead.dispatch.phase(t0, ("walking", 1, 6))
+    ap.lead.dispatch.phase(t0 + 2.5, ("walking", 1, 6))
+    ap.lead.dispatch.phase(t0 + 5.0, ("walking", 2, 6))
+    ap.send_pending()
     seqs = [m.seq for _, m in bus.published if isinstance(m, wire.ControlMessage) and m.kind.name == "phase"]
     assert len(seqs) == 3 and seqs[0] == seqs[1] < seqs[2]
 
@@ -219,14 +224,14 @@ def test_a_robot_outside_the_plan_does_not_keep_it_going() -> None:
     ap, bus = lead_on_fake_bus(_cfg(robots=4), reporting=[0, 1, 2])
     fleet = Fleet(ap, bus)
     t = _run(ap, fleet, time.monotonic(), 125.0, reporting={1, 2}, dt=0.5)  # join_timeout_s, then a plan over 0, 1, 2
-    assert ap.plan is not None and 3 not in ap._dispatch_robots(ap.plan)
+    assert ap.lead.view.plan is not None and 3 not in ap.lead.view.dispatch_robots(ap.lead.view.plan)
     t = _run(ap, fleet, t, 300.0, reporting={1, 2}, dt=0.5)
-    v = ap.plan.allocation_version
-    assert fleet.plans.count(v) == PLAN_BACKOFF.max_silent and ap.plan_resend[1].done == "silent"
-    ap._heard_robot(3, -1)  # what a status of robot 3 tells the re-sends
+    v = ap.lead.view.plan.allocation_version
+    assert fleet.plans.count(v) == PLAN_BACKOFF.max_silent and ap.lead.dispatch.plan_resend[1].done == "silent"
+    ap.lead.dispatch.heard_robot(3, -1)  # what a status of robot 3 tells the re-sends
     _run(ap, fleet, t, 1.0, reporting={1, 2})
     assert fleet.plans.count(v) == PLAN_BACKOFF.max_silent
-    ap._heard_robot(0, -1)  # robot 0 talks: the plan goes out again
+    ap.lead.dispatch.heard_robot(0, -1)  # robot 0 talks: the plan goes out again
     _run(ap, fleet, t + 1.0, 1.0, reporting={1, 2})
     assert fleet.plans.count(v) == PLAN_BACKOFF.max_silent + 1
 
@@ -246,4 +251,3 @@ def test_idle_radio_benchmark_counts_what_the_radio_carries() -> None:
     silent = bench.run(robots=3, victims=6, seed=1, minutes=3.0, dt=0.5, silent={0})
     assert silent["per_robot"]["0"]["tasks"]["messages"] == TASKS_BACKOFF.max_silent
     assert bench.complete_copies(60.0, 0.5)["messages"] == COMPLETE_BACKOFF.max_silent
-    assert time.monotonic is bench.ap_module.time.monotonic  # the AP's clock is given back

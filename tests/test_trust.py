@@ -61,7 +61,7 @@ class Mission:
             self.report(rid, self.start(rid), 0, version=-1)  # no plan yet: a robot holds none
         self.ap._drain(0.0)
         self.ap.tick()
-        assert self.ap.plan is not None and self.ap.plan.allocation_version == 1
+        assert self.ap.lead.view.plan is not None and self.ap.lead.view.plan.allocation_version == 1
 
     def start(self, rid: int) -> tuple[int, int]:
         return tuple(int(v) for v in self.world.robot_starts[rid])  # type: ignore[return-value]
@@ -133,7 +133,7 @@ def test_ap_refuses_a_forged_max_version_plan_and_never_overflows_its_own_versio
     keys = m.attacker.keys
     forged = wire.PlanMessage.from_sequences(0, U32_MAX, "x", np.zeros(3, dtype=np.uint8), [[0], [1], [2]])
     m.send(keys.plan(0), forged)
-    assert m.ap.plan.allocation_version == 1  # not taken, and no +1 of 2^32-1
+    assert m.ap.lead.view.plan.allocation_version == 1  # not taken, and no +1 of 2^32-1
     assert m.refused()["plan"] == {"in this AP's name, never made by it": 1}
     other = wire.PlanMessage.from_sequences(0, U32_MAX, "x", np.zeros(3, dtype=np.uint8), [[0], [1], [2]])
     m.send(keys.plan(3), other)  # an AP id outside the mission, on a key that is not its own
@@ -144,8 +144,9 @@ def test_ap_overtakes_a_plausible_plan_forged_in_its_name() -> None:
     m = Mission()
     forged = wire.PlanMessage.from_sequences(0, 5, "x", np.zeros(3, dtype=np.uint8), [[0], [1], [2]])
     m.send(m.attacker.keys.plan(0), forged)
-    assert m.ap.plan.allocation_version == 6 and m.ap.plan.ap_id == 0
-    assert [int(t) for t in m.ap.plan.targets] != [0, 1, 2] or len(m.ap.plan.targets) > 3  # its own plan again
+    assert m.ap.lead.view.plan.allocation_version == 6 and m.ap.lead.view.plan.ap_id == 0
+    targets = m.ap.lead.view.plan.targets
+    assert [int(t) for t in targets] != [0, 1, 2] or len(targets) > 3  # its own plan again
     assert m.refused()["plan"] == {"in this AP's name, never made by it": 1}
 
 
@@ -153,7 +154,7 @@ def test_ap_ignores_liveliness_outside_the_mission_and_stays_lead() -> None:
     m = Mission()
     m.ap.handle(Presence("ap", -1, True))
     m.ap.handle(Presence("robot", 9, True))
-    assert m.ap.is_lead and -1 not in m.ap.alive_aps and 9 not in m.ap.alive_robots
+    assert m.ap.is_lead and -1 not in m.ap.lead.members.alive_aps and 9 not in m.ap.lead.members.alive_robots
     assert m.refused() == {"liveliness": {"id outside the mission": 2}}
 
 
@@ -165,11 +166,11 @@ def test_ap_refuses_an_impossible_rescue_claim_and_keeps_a_possible_one() -> Non
     far = [v for v in range(8) if max(abs(int(m.poi.victims[v][0]) - start[0]),
                                       abs(int(m.poi.victims[v][1]) - start[1])) > 3]
     assert far, "the test needs victims beyond 3 steps of robot 1's start"
-    assert not set(far) & set(m.ap.state.rescued)
-    mine = m.ap.assigned_ever[1]  # what the plan gave robot 1: the others are refused whatever the trail says
+    assert not set(far) & set(m.ap.lead.view.state.rescued)
+    mine = m.ap.lead.view.assigned_ever[1]  # what the plan gave robot 1: the others are refused whatever the trail says
     off_path = [v for v in far if v in mine]
     not_given = [v for v in range(8) if v not in mine]
-    assert not set(not_given) & set(m.ap.state.rescued)
+    assert not set(not_given) & set(m.ap.lead.view.state.rescued)
     refused = m.refused()["status"]
     assert refused.get("rescue claim off the robot's reported path", 0) == len(off_path)
     assert refused["rescue claim of a victim no plan gave the robot"] == len(not_given)
@@ -186,7 +187,7 @@ def test_ap_refuses_an_impossible_rescue_claim_and_keeps_a_possible_one() -> Non
     far2 = max(abs(vx - m.start(2)[0]), abs(vy - m.start(2)[1])) > 1
     m.send(m.attacker.keys.event(2), dataclasses.replace(event, robot_id=2, steps=1))  # 1 step from its start
     m.send(m.attacker.keys.event(1), dataclasses.replace(event, robot_id=1))
-    assert m.ap.state.rescued.get(v) == (1 if far2 else 2)
+    assert m.ap.lead.view.state.rescued.get(v) == (1 if far2 else 2)
     assert m.refused()["event"] == {"position unreachable from its last reports": 1} or not far2
 
 
@@ -210,7 +211,7 @@ def test_ap_refuses_claims_in_a_forged_restart() -> None:
     v = 0
     vx, vy = int(m.poi.victims[v][0]), int(m.poi.victims[v][1])
     m.send(m.attacker.keys.status(1), status(1, 0, (vx, vy), 0, [v], -1))
-    assert v not in m.ap.state.rescued
+    assert v not in m.ap.lead.view.state.rescued
     assert m.refused()["status"] == {"steps went back": 1}
 
 
@@ -332,7 +333,7 @@ def test_handlers_never_crash_on_well_formed_messages(seed: int) -> None:
         if rnd.random() < 0.05:
             m.ap.handle(Presence(rnd.choice(["ap", "robot", "scanner", "x"]), rnd.randint(-3, 300),
                                  rnd.random() < 0.5))
-    assert m.ap.plan is not None and m.ap.plan.allocation_version <= MAX_VERSION
+    assert m.ap.lead.view.plan is not None and m.ap.lead.view.plan.allocation_version <= MAX_VERSION
     assert m.ap.refusals.total() > 0 and r.robot.refusals.total() > 0
 
 
@@ -348,7 +349,7 @@ def test_default_mission_ids_are_unique_and_plans_do_not_depend_on_them() -> Non
     chosen = load_config(overrides=["mission=site-a"])
     assert unique_mission(chosen).mission == "site-a"  # a chosen id is kept
     # same seed, other mission id: the same first plan (the id feeds no RNG)
-    plans = [Mission(mission=m).ap.plan for m in ("t1", "other-mission")]
+    plans = [Mission(mission=m).ap.lead.view.plan for m in ("t1", "other-mission")]
     assert [s.tolist() for s in plans[0].sequences()] == [s.tolist() for s in plans[1].sequences()]
 
 
@@ -412,11 +413,11 @@ def test_speed_bound_takes_time_as_an_input_and_the_loosest_anchor() -> None:
 
 def test_a_status_with_steps_2_to_the_32_is_refused_and_credits_nothing() -> None:
     m = Mission()
-    mine = sorted(m.ap.assigned_ever[1])
+    mine = sorted(m.ap.lead.view.assigned_ever[1])
     hear(m, m.attacker.keys.status(1), status_bytes(1, 5, m.start(1), 2**32 - 1, mine))
     assert m.refused()["status"] == {"steps beyond the robot's top speed": 1}
-    assert not m.ap.state.rescued
-    assert m.ap.status[1].steps == 0  # the last genuine status stands
+    assert not m.ap.lead.view.state.rescued
+    assert m.ap.lead.view.status[1].steps == 0  # the last genuine status stands
 
 
 def test_steps_beyond_top_speed_since_first_heard_are_refused() -> None:
@@ -428,32 +429,32 @@ def test_steps_beyond_top_speed_since_first_heard_are_refused() -> None:
 
 def test_a_claim_of_a_victim_no_plan_gave_the_robot_waits_for_one() -> None:
     m = Mission()
-    theirs = next(v for v in range(8) if v not in m.ap.assigned_ever[1])
+    theirs = next(v for v in range(8) if v not in m.ap.lead.view.assigned_ever[1])
     vx, vy = (int(c) for c in m.poi.victims[theirs])
     # robot 1 "walked" to robot X's victim and claims it, by event and by status, plausibly in steps
     steps = max(abs(vx - m.start(1)[0]), abs(vy - m.start(1)[1]))
     hear(m, m.attacker.keys.event(1), event_bytes(1, 1, 1, theirs, (vx, vy), steps))
     hear(m, m.attacker.keys.status(1), status_bytes(1, 5, (vx, vy), steps + 1, [theirs]))
-    assert theirs not in m.ap.state.rescued
+    assert theirs not in m.ap.lead.view.state.rescued
     assert m.refused()["event"] == {"rescue claim of a victim no plan gave the robot": 1}
     assert "status" not in m.refused()  # counted once per robot and victim, whichever message claimed it
     # once a plan gives it the victim, the status (which repeats every rescue) credits it
-    m.ap.assigned_ever[1].add(theirs)
+    m.ap.lead.view.assigned_ever[1].add(theirs)
     hear(m, m.attacker.keys.status(1), status_bytes(1, 6, (vx, vy), steps + 2, [theirs]))
-    assert m.ap.state.rescued.get(theirs) == 1
+    assert m.ap.lead.view.state.rescued.get(theirs) == 1
 
 
 def test_one_robots_beyond_reach_is_checked_on_the_aps_own_map() -> None:
     m = Mission()
-    v = sorted(m.ap.assigned_ever[1])[0]
+    v = sorted(m.ap.lead.view.assigned_ever[1])[0]
     vx, vy = (int(c) for c in m.poi.victims[v])
     # robot 1 says no full battery does victim v (beyond_reach, code 1): the AP's map has a short way
     hear(m, m.attacker.keys.event(1), event_bytes(1, 1, 4, v, m.start(1), 0, reason=1, need=500.0, home=300.0))
-    assert v not in m.ap.state.given_up
+    assert v not in m.ap.lead.view.state.given_up
     assert m.refused()["event"] == {"beyond_reach the AP's own map refutes": 1}
-    assert m.ap.refuted_proofs[0]["victim"] == v
-    assert v in m.ap.state.remaining()  # re-planned: another robot gets it
-    owners = [r for r in range(3) if v in [int(t) for t in m.ap.plan.sequence(r)]]
+    assert m.ap.lead.vetting.refuted_proofs[0]["victim"] == v
+    assert v in m.ap.lead.view.state.remaining()  # re-planned: another robot gets it
+    owners = [r for r in range(3) if v in [int(t) for t in m.ap.lead.view.plan.sequence(r)]]
     assert 1 not in owners  # not robot 1, where it stands
     # walled in on the AP's own map too (the robots' sensed obstacles): now it is given up
     ring = [(vx + dx, vy + dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1) if (dx, dy) != (0, 0)
@@ -462,7 +463,7 @@ def test_one_robots_beyond_reach_is_checked_on_the_aps_own_map() -> None:
     m.send(m.attacker.keys.knowledge(2), wire.KnowledgeMessage(2, 1, m.world.width, m.world.height, cells,
                                                                 np.zeros((0, 2), dtype=np.int64)))
     hear(m, m.attacker.keys.event(2), event_bytes(2, 1, 4, v, m.start(2), 0, reason=1, need=500.0, home=65535.0))
-    assert v in m.ap.state.given_up
+    assert v in m.ap.lead.view.state.given_up
 
 
 def test_knowledge_on_another_robots_key_is_refused() -> None:
@@ -478,17 +479,17 @@ def test_a_claim_refused_off_the_path_is_credited_once_the_robot_gets_there() ->
     and its status (its rescued event lost) claims it again: credited, so the lie does not cost the mission."""
     m = Mission()
     start = m.start(1)
-    far = [v for v in sorted(m.ap.assigned_ever[1])
+    far = [v for v in sorted(m.ap.lead.view.assigned_ever[1])
            if max(abs(int(m.poi.victims[v][0]) - start[0]), abs(int(m.poi.victims[v][1]) - start[1])) > 3]
     assert far, "the test needs a victim of robot 1's plan beyond 3 steps of its start"
     v = far[0]
     hear(m, m.attacker.keys.status(1), status_bytes(1, 2, start, 1, [v]))
-    assert v not in m.ap.state.rescued
+    assert v not in m.ap.lead.view.state.rescued
     assert m.refused()["status"] == {"rescue claim off the robot's reported path": 1}
     vx, vy = (int(c) for c in m.poi.victims[v])
     steps = 1 + max(abs(vx - start[0]), abs(vy - start[1]))
     hear(m, m.attacker.keys.status(1), status_bytes(1, 3, (vx, vy), steps, [v]))
-    assert m.ap.state.rescued.get(v) == 1
+    assert m.ap.lead.view.state.rescued.get(v) == 1
     assert m.refused()["status"] == {"rescue claim off the robot's reported path": 1}  # not counted again
 
 
@@ -504,4 +505,4 @@ def test_energy_beyond_what_the_steps_and_rescues_cost_is_refused() -> None:
         hear(m, m.attacker.keys.status(1), data)
     assert m.refused()["status"] == {"energy beyond what its steps and rescues cost": 2}
     hear(m, m.attacker.keys.status(1), status_bytes(1, m.seq[1] + 1, start, 5, []))  # energy 1.0 in 5 steps: fine
-    assert m.ap.status[1].steps == 5
+    assert m.ap.lead.view.status[1].steps == 5

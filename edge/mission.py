@@ -1,0 +1,84 @@
+"""What an AP knows of the mission's victims: rescued, given up (with a proof), refused by whom and where.
+
+Pure bookkeeping, no I/O; the lead (edge/lead.py) and its parts read and write it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+#: A robot that refused one victim this many times (from wherever it stood) is not offered it again in the mission.
+MAX_REFUSALS_PER_VICTIM = 3
+#: Refusal codes that carry a proof that no robot can do the victim (the robot's known map is a lower bound).
+PROOF_CODES = ("beyond_reach",)
+#: Robot states that take a robot out of every plan: run dry, or stranded before its first charge with no station
+#: within its battery (it stopped with energy left; optimistic distances only grow, so it stays so).
+OUT_OF_SERVICE = ("out_of_energy", "stuck")
+
+
+@dataclass
+class MissionState:
+    """What an AP knows of the mission (pure bookkeeping, no I/O).
+
+    A victim is given up only with a proof that no full battery can reach it (`give_up`); a refusal
+    without one only keeps that robot from being offered the victim again in the same state.
+    """
+
+    n_victims: int = 0
+    rescued: dict[int, int] = field(default_factory=dict)  # victim -> robot that rescued it first
+    duplicate_rescues: int = 0
+    given_up: dict[int, str] = field(default_factory=dict)
+    proofs: dict[int, dict[str, Any]] = field(default_factory=dict)
+    #: victim -> robot -> the robot's (x, y) when it refused or had the victim taken back
+    refused: dict[int, dict[int, tuple[int, int] | None]] = field(default_factory=dict)
+    refusals: list[dict[str, Any]] = field(default_factory=list)
+
+    def record_rescue(self, victim: int, robot: int) -> bool:
+        if not 0 <= victim < self.n_victims:
+            return False
+        if victim in self.rescued:
+            if self.rescued[victim] != robot:
+                self.duplicate_rescues += 1
+            return False
+        self.rescued[victim] = robot
+        self.given_up.pop(victim, None)
+        self.proofs.pop(victim, None)
+        return True
+
+    def record_refusal(self, victim: int, robot: int, where: tuple[int, int] | None, record: dict[str, Any]) -> bool:
+        """Note that `robot` will not take `victim` from `where`; False if the victim is not open any more."""
+        if not 0 <= victim < self.n_victims or victim in self.rescued or victim in self.given_up:
+            return False
+        by = self.refused.setdefault(victim, {})
+        times = 1 + sum(1 for r in self.refusals if r.get("robot") == robot and r.get("victim") == victim)
+        # Refused from where it stands, it may be offered again elsewhere; refused this often, not in this mission.
+        by[robot] = None if times >= MAX_REFUSALS_PER_VICTIM or by.get(robot, ()) is None else where
+        self.refusals.append(record)
+        return True
+
+    def give_up(self, victim: int, reason: str, proof: dict[str, Any]) -> None:
+        if victim not in self.rescued:
+            self.given_up[victim] = reason
+            self.proofs[victim] = proof
+
+    def forbidden(self, positions: dict[int, tuple[int, int]]) -> dict[int, set[int]]:
+        """Victim -> robots not to offer it to: those that refused it and stand where they refused it, and those
+        it was taken back from by the watchdog (position None: for good)."""
+        return {v: {r for r, at in by.items() if at is None or positions.get(r) == at}
+                for v, by in self.refused.items()}
+
+    def refusers(self, positions: dict[int, tuple[int, int]]) -> dict[int, set[int]]:
+        """Victim -> robots that refused it with a reason and stand where they refused it, and those the watchdog
+        took it back from (they tried, and made no progress for `watchdog_s`): a tether proof needs every robot
+        among them."""
+        return {v: {r for r, at in by.items() if at is None or positions.get(r) == at}
+                for v, by in self.refused.items()}
+
+    def tried(self) -> dict[int, set[int]]:
+        """Victim -> every robot that refused it or had it taken back, wherever it stood: a victim no robot can
+        prove a route for is offered first to a robot that has not tried it."""
+        return {v: set(by) for v, by in self.refused.items()}
+
+    def remaining(self) -> list[int]:
+        return [v for v in range(self.n_victims) if v not in self.rescued and v not in self.given_up]

@@ -1,0 +1,166 @@
+"""What one AP knows of the mission: the PoIs, every robot's last accepted status, the plan in force, the
+knowledge map; and the questions every part of the AP asks of it (whose targets are ahead, who can be planned).
+
+Pure (no I/O, no clock): the lead (edge/lead.py) writes it, its parts read it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common import wire
+from common.config import MissionConfig
+from common.world import FULL_ENERGY
+from edge.allocation import AllocationProblem, CostModel
+from edge.joint import KnowledgeMap
+from edge.membership import Membership
+from edge.mission import OUT_OF_SERVICE, MissionState
+from edge.planning import FleetPlan, RobotPlanState, knowledge_distances, plan_routes
+
+RoutePlanner = Callable[[dict[int, list[int]], list[int]], FleetPlan]
+
+
+@dataclass
+class APView:
+    """The facts; `members` says who is alive."""
+
+    cfg: MissionConfig
+    pid: int
+    members: Membership
+    poi: wire.PoiMessage | None = None
+    status: dict[int, wire.StatusMessage] = field(default_factory=dict)
+    state: MissionState = field(default_factory=MissionState)
+    plan: wire.PlanMessage | None = None
+    knowledge: KnowledgeMap | None = None
+    last_charge: dict[int, int] = field(default_factory=dict)  # robot -> target id of the station it last charged at
+    stations_charged: set[int] = field(default_factory=set)  # target ids of every station a robot has charged at
+    planned_for: set[int] = field(default_factory=set)  # robots some plan (made, adopted, or weighed) was made with
+    heard_at: dict[int, float] = field(default_factory=dict)  # robot -> when its first status was accepted
+    assigned_ever: dict[int, set[int]] = field(default_factory=dict)  # robot -> every victim a known plan gave it
+    taken_back: set[int] = field(default_factory=set)  # robots whose tasks were taken back (lost, dry, watchdog)
+
+    def adopt(self, plan: wire.PlanMessage) -> None:
+        """`plan` is the plan in force now."""
+        self.plan = plan
+        n_v = len(self.poi.victims) if self.poi is not None else 65_535
+        for r in range(len(plan.groups)):  # the victims each robot may claim (edge/claims.py: no plan, no rescue)
+            self.assigned_ever.setdefault(r, set()).update(int(t) for t in plan.sequence(r) if int(t) < n_v)
+        self.planned_for.update(self.plan_robots(plan))
+
+    @staticmethod
+    def plan_robots(plan: wire.PlanMessage) -> list[int]:
+        """Robots with targets in the plan."""
+        return [r for r in range(len(plan.groups)) if len(plan.sequence(r))]
+
+    def dispatch_robots(self, plan: wire.PlanMessage) -> list[int]:
+        """Robots to send this plan's tasks to: those with targets in it, and those that hold an older plan's
+        targets and have none in this one (an empty task list stops them: left alone, a robot whose victims
+        went to others would walk on to them, and rescue them twice)."""
+        with_targets = set(self.plan_robots(plan))
+        emptied = {r for r, st in self.status.items()
+                   if r not in with_targets and 0 < st.allocation_version < plan.allocation_version}
+        return sorted(with_targets | emptied)
+
+    def on_map(self, x: int, y: int) -> bool:
+        """Whether (x, y) is a cell of the mission's map (unknown before the PoIs: then every cell is)."""
+        k = self.knowledge
+        return k is None or (0 <= int(x) < k.width and 0 <= int(y) < k.height)
+
+    def group_of(self, rid: int) -> list[int]:
+        """The other robots of `rid`'s group in the current plan (the peers for peer-mean recovery)."""
+        if self.plan is None:
+            return [r for r in range(self.cfg.robots) if r != rid]
+        g = int(self.plan.groups[rid])
+        return [r for r in range(len(self.plan.groups)) if r != rid and int(self.plan.groups[r]) == g]
+
+    def ahead(self, rid: int) -> list[int]:
+        """Robot `rid`'s targets in the plan in force that its status does not show done yet (all of them while
+        its status is of another version)."""
+        assert self.plan is not None
+        st = self.status.get(rid)
+        done = st.task_index if st is not None and st.allocation_version == self.plan.allocation_version else 0
+        return [int(t) for t in self.plan.sequence(rid)[done:]]
+
+    def remaining_orders(self, robot_ids: list[int]) -> dict[int, list[int]]:
+        """Per robot, the victims it still has to do in the plan in force, in order."""
+        open_ = set(self.state.remaining())
+        return {r: [t for t in self.ahead(r) if t in open_] for r in robot_ids}
+
+    def planning_robots(self) -> list[int]:
+        """Robots a plan may use: alive now (liveliness token present), reporting, not dry, not taken back."""
+        return [r for r in sorted(self.status) if r in self.members.alive_robots and r not in self.taken_back
+                and self.status[r].state.name not in OUT_OF_SERVICE]
+
+    def all_robots_done(self, now: float) -> bool:
+        """Every robot of the plan in force that is still in service holds it and is done with it."""
+        assert self.plan is not None
+        for rid in self.plan_robots(self.plan):
+            st = self.status.get(rid)
+            if self.members.robot_lost(rid, now) or (st is not None and st.state.name in OUT_OF_SERVICE):
+                continue  # its victims go to the others at the next allocation
+            if st is None:
+                return False
+            if st.allocation_version < self.plan.allocation_version or st.state.name != "done":
+                return False
+        return True
+
+    def replan_key(self) -> tuple:
+        """What a re-plan depends on: the victims left, and where every robot is and what it refused."""
+        return (tuple(self.state.remaining()), tuple(sorted((r, s.x, s.y) for r, s in self.status.items())),
+                len(self.state.refusals), tuple(sorted(self.members.alive_robots)))
+
+    def robot_states(self, robot_ids: list[int]) -> list[RobotPlanState]:
+        # A robot's known way home is at most what it walked since its last charge, which is at most the energy
+        # it spent since (full - battery): the AP's upper bound; the robot knows its own exactly.
+        states = []
+        for r in robot_ids:
+            st = self.status[r]
+            charged = r in self.last_charge
+            states.append(RobotPlanState(r, (int(st.x), int(st.y)), float(st.battery),
+                                         back=max(0.0, FULL_ENERGY - float(st.battery)) if charged else float("inf"),
+                                         last_station=self.last_charge.get(r)))
+        return states
+
+    def current_problem(self, robot_ids: list[int], remaining: list[int],
+                        cost_model: CostModel | None = None) -> AllocationProblem:
+        """The allocation problem of these robots, where they are now, and the open victims."""
+        assert self.poi is not None
+        visited = np.ones(len(self.poi.victims), dtype=bool)
+        visited[remaining] = False
+        return AllocationProblem(
+            robot_positions=np.array([[self.status[r].x, self.status[r].y] for r in robot_ids], dtype=np.float64),
+            robot_energy=np.array([self.status[r].battery for r in robot_ids], dtype=np.float64),
+            victims=self.poi.victims.astype(np.float64), stations=self.poi.stations.astype(np.float64),
+            visited=visited, robot_ids=robot_ids,
+            # Pre-training: Euclidean costs and the buffer b_re; after the models came back: their costs, no b_re.
+            b_re=0.0 if cost_model is not None else self.cfg.allocation.b_re,
+            **({"cost": cost_model} if cost_model is not None else {}),
+        )
+
+    def route_planner(self, robot_ids: list[int]) -> RoutePlanner:
+        """`plan_routes` from these robots' current states on the knowledge map (distances computed once), as a
+        function of the victim orders and the victims still to insert."""
+        assert self.poi is not None and self.knowledge is not None
+        states = self.robot_states(robot_ids)
+        targets = np.concatenate([self.poi.victims, self.poi.stations]).astype(np.int64)
+        dist = knowledge_distances(self.knowledge.grid, targets, states, corner_cutting=self.cfg.world.corner_cutting)
+        positions = {r: (int(self.status[r].x), int(self.status[r].y)) for r in robot_ids}
+        forbidden, refused = self.state.forbidden(positions), self.state.refusers(positions)
+        n_v = len(self.poi.victims)
+        reached = set(self.stations_charged)
+        tried = self.state.tried()
+        return lambda orders, extra: plan_routes(orders, extra, states, dist, n_v, forbidden,
+                                                 reached_stations=reached, refused=refused, tried=tried)
+
+    def fleets(self, robot_ids: list[int], remaining: list[int], *plans: dict[int, list[int]]) -> list[FleetPlan]:
+        """Each plan's victim orders as routes from these robots' current states, the open victims it leaves out
+        inserted where they cost least: plans weighed against each other on the same footing."""
+        route = self.route_planner(robot_ids)
+        fleets = []
+        for orders in plans:
+            placed = {v for order in orders.values() for v in order}
+            fleets.append(route(orders, [v for v in remaining if v not in placed]))
+        return fleets
