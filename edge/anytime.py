@@ -13,6 +13,7 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
 
@@ -26,11 +27,13 @@ log = logging.getLogger("bjot.ap")
 class BackgroundTraining:
     """`allocator.allocate(problem, seed)` on a daemon thread. Read `result` / `error` once `done()`."""
 
-    def __init__(self, allocator: Allocator, problem: AllocationProblem, seed: int) -> None:
-        self.allocator, self.problem, self.seed = allocator, problem, seed
+    def __init__(self, allocator: Allocator, problem: AllocationProblem, seed: int,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        """`clock`: the AP's (how long the training ran, for the report)."""
+        self.allocator, self.problem, self.seed, self.clock = allocator, problem, seed, clock
         self.result: Allocation | None = None
         self.error: BaseException | None = None
-        self.started_at = time.monotonic()
+        self.started_at = clock()
         self.finished_at: float | None = None
         self._thread = threading.Thread(target=self._run, name="allocator-training", daemon=True)
         self._thread.start()
@@ -41,7 +44,7 @@ class BackgroundTraining:
         except Exception as exc:  # reported by the AP's loop; the plan in force stays
             self.error = exc
         finally:
-            self.finished_at = time.monotonic()
+            self.finished_at = self.clock()
 
     def done(self) -> bool:
         return not self._thread.is_alive()
@@ -101,5 +104,5 @@ def switch_decision(in_force: float, unplaced_in_force: int, learned: float, unp
 
 def training_summary(job: BackgroundTraining) -> dict[str, Any]:
     """For the plan record: how long the background training ran, on what."""
-    took = (job.finished_at or time.monotonic()) - job.started_at
+    took = (job.finished_at or job.clock()) - job.started_at
     return {"seconds": round(took, 2), "victims": int((~job.problem.visited).sum()), "robots": job.problem.n_robots}

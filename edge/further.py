@@ -82,7 +82,7 @@ class JointTraining:
         points = np.concatenate([first.robot_positions, first.targets()])
         rule = self.cfg.world.corner_cutting
         costs = ccq_cost_matrix(weights, grid, points, first.n_robots, partial(rollout_path, corner_cutting=rule),
-                                corner_cutting=rule)
+                                corner_cutting=rule, clock=self.clock)
         planner.cost_model = costs.cost_model()
         problem = replace(first, cost=planner.cost_model, b_re=0.0)  # further training: no b_re
         pre = evaluate_allocation(problem, planner.first_allocation)

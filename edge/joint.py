@@ -85,7 +85,7 @@ class CostMatrixResult:
 
 def ccq_cost_matrix(weights: Mapping[str, np.ndarray], grid: np.ndarray, points: np.ndarray, n_targets_from: int,
                     rollout: Rollout, k_nearest: int = 10, max_steps: int | None = None, *,
-                    corner_cutting: bool = False) -> CostMatrixResult:
+                    corner_cutting: bool = False, clock: Callable[[], float] | None = None) -> CostMatrixResult:
     """Path costs between `points` by CCQ rollouts on `grid`.
 
     `rollout` must roll out under the move rule `corner_cutting` (e.g. `functools.partial(rollout_path,
@@ -96,7 +96,8 @@ def ccq_cost_matrix(weights: Mapping[str, np.ndarray], grid: np.ndarray, points:
     """
     import time
 
-    t0 = time.monotonic()
+    clock = clock or time.monotonic  # the AP passes its own (how long the rollouts took, for the report)
+    t0 = clock()
     pts = np.asarray(points, dtype=np.int64).reshape(-1, 2)
     n = len(pts)
     h, w = grid.shape
@@ -127,7 +128,7 @@ def ccq_cost_matrix(weights: Mapping[str, np.ndarray], grid: np.ndarray, points:
                     ratios.append(length / straight)
     ratio = statistics.median(ratios) if ratios else 1.0
     return CostMatrixResult(pts.astype(np.float64), matrix, rollouts, reached, ratio,
-                            seconds=time.monotonic() - t0, estimates=estimates)
+                            seconds=clock() - t0, estimates=estimates)
 
 
 def evaluate_allocation(problem: AllocationProblem, allocation: Allocation) -> dict[str, Any]:

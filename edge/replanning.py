@@ -146,7 +146,7 @@ class Planner:
         took = self.clock() - t0
         self.publish(fleet, algorithm, reason, robot_ids, allocation, took, len(remaining), now)
         if learn_from is not None and self.background is None:  # after the plan is out: the thread takes CPU
-            self.background = BackgroundTraining(self.allocator, learn_from, self.cfg.seed)
+            self.background = BackgroundTraining(self.allocator, learn_from, self.cfg.seed, self.clock)
             log.info("AP %d: %s training in the background on %d victims", self.pid, self.allocator.name,
                      len(remaining))
 
@@ -356,7 +356,8 @@ class Planner:
         """This AP took over from a lead that died with its background training: train here, from the first
         problem as this AP saw it, so that the learned plan and joint training still come (Algorithm 1)."""
         if self.anytime and self.background is None and self.first_problem is not None:
-            self.background = BackgroundTraining(self.allocator, self.first_problem, self.cfg.seed)
+            self.background = BackgroundTraining(self.allocator, self.first_problem, self.cfg.seed,
+                                                 self.clock)
             log.info("AP %d: took over as lead: %s training in the background on the first problem (%d victims)",
                      self.pid, self.allocator.name, int((~self.first_problem.visited).sum()))
 

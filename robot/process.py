@@ -7,6 +7,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -50,14 +51,14 @@ class RobotProcess(RoleProcess):
         if not 0 <= pid < cfg.robots:
             raise ConfigError(f"robot id {pid} outside 0..{cfg.robots - 1}")
 
-    def __init__(self, cfg: MissionConfig, pid: int, bus: Bus) -> None:
-        super().__init__(cfg, pid, bus)
+    def __init__(self, cfg: MissionConfig, pid: int, bus: Bus, clock: Callable[[], float] | None = None) -> None:
+        super().__init__(cfg, pid, bus, clock=clock)
         world = build_world(cfg)
         self.body = RobotBody(world, pid)
         self.pathfinder = make_robot_pathfinder(cfg.robot.pathfinder, world.width, world.height, cfg.seed + pid,
                                                 corner_cutting=cfg.world.corner_cutting)
         self.executor: TaskExecutor | None = None
-        # time.monotonic() (one clock per host) of the first task sequence taken and the first move made:
+        # the role clock (time.monotonic: one per host) of the first task sequence taken and the first move made:
         # with the AP's first dispatch, the dispatch-to-first-move time of benchmarks/scale.py
         self.first_tasks_mono: float | None = None
         self.first_move_mono: float | None = None
@@ -105,7 +106,7 @@ class RobotProcess(RoleProcess):
                     self.ap_gone_since.pop(item.pid, None)
                 elif item.pid in self.alive_aps:
                     self.alive_aps.discard(item.pid)
-                    self.ap_gone_since[item.pid] = time.monotonic()
+                    self.ap_gone_since[item.pid] = self.clock()
             return
         msg = item.message
         if isinstance(msg, wire.KnowledgeMessage):
@@ -126,7 +127,7 @@ class RobotProcess(RoleProcess):
     def lead_ap(self) -> int | None:
         """The lowest AP id alive, or gone for less than its grace time (as the APs reckon it); None if no AP's
         liveliness was seen yet."""
-        now = time.monotonic()
+        now = self.clock()
         recent = {a for a, t in self.ap_gone_since.items() if now - t <= self.cfg.ap_lost_s}
         candidates = self.alive_aps | recent
         return min(candidates) if candidates else None
@@ -207,7 +208,7 @@ class RobotProcess(RoleProcess):
         if self.executor.assign([int(t) for t in msg.targets], msg.allocation_version):
             self.assigned_from = msg.ap_id
             if self.first_tasks_mono is None:
-                self.first_tasks_mono = time.monotonic()
+                self.first_tasks_mono = self.clock()
             log.info("robot %d: allocation v%d from AP %d: %d targets", self.pid, msg.allocation_version,
                      msg.ap_id, len(msg.targets))
             self._publish_status()
@@ -215,7 +216,7 @@ class RobotProcess(RoleProcess):
     # ----------------------------------------------------------------- periodic work
 
     def tick(self) -> bool:
-        now = time.monotonic()
+        now = self.clock()
         if self.executor is None:
             if now >= self._next_poi_query:
                 self._next_poi_query = now + 1.0
@@ -227,8 +228,8 @@ class RobotProcess(RoleProcess):
         if busy:
             events = self.executor.step()
             if self.first_move_mono is None and self.body.steps > 0:
-                self.first_move_mono = time.monotonic()
-            self.rescue_mono.extend(time.monotonic() for e in events if e.kind == "rescued")
+                self.first_move_mono = self.clock()
+            self.rescue_mono.extend(self.clock() for e in events if e.kind == "rescued")
             if events:
                 self._save_body_state()  # before telling anyone: a crash must not forget a rescue it reported
             for event in events:
@@ -284,7 +285,7 @@ class RobotProcess(RoleProcess):
 
     def _publish_status(self) -> None:
         busy = self.executor is not None and self.executor.busy
-        self._next_status = time.monotonic() + (self.cfg.robot.status_period_s if busy
+        self._next_status = self.clock() + (self.cfg.robot.status_period_s if busy
                                                 else self.cfg.robot.idle_status_period_s)
         self._save_body_state()
         ex = self.executor
@@ -303,7 +304,7 @@ class RobotProcess(RoleProcess):
         msg = wire.EventMessage(
             robot_id=self.pid, seq=self.event_seq, kind=event.kind, target_id=event.target_id,
             x=event.position[0], y=event.position[1], battery=event.battery, steps=event.steps,
-            path_length=event.path_length, time_s=time.monotonic() - self.started,
+            path_length=event.path_length, time_s=self.clock() - self.started,
             reason=event.code, need=event.need, home=event.home,
         )
         self.event_seq += 1

@@ -4,7 +4,7 @@ answers late joiners from a queryable on the same key."""
 from __future__ import annotations
 
 import logging
-import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -27,8 +27,9 @@ def scan_pois(world: World, version: int = 1) -> wire.PoiMessage:
 class ScannerProcess(RoleProcess):
     role = "scanner"
 
-    def __init__(self, cfg: MissionConfig, pid: int, bus: Bus, republish_s: float = 2.0) -> None:
-        super().__init__(cfg, pid, bus)
+    def __init__(self, cfg: MissionConfig, pid: int, bus: Bus, republish_s: float = 2.0,
+                 clock: Callable[[], float] | None = None) -> None:
+        super().__init__(cfg, pid, bus, clock=clock)
         self.world = build_world(cfg)
         self.poi = scan_pois(self.world)
         self.republish_s = republish_s
@@ -47,7 +48,7 @@ class ScannerProcess(RoleProcess):
 
     def tick(self) -> bool:
         # A few repeats cover a subscriber that joined a moment late; the queryable covers the rest.
-        now = time.monotonic()
+        now = self.clock()
         if self.published < 3 and now >= self._next_publish:
             self.bus.publish(self.keys.poi(), self.poi, receiver="ap")
             self.published += 1
