@@ -52,6 +52,9 @@ class FakeNetwork:
 
     buses: list[FakeBus] = field(default_factory=list)
     tokens: set[tuple[str, int]] = field(default_factory=set)
+    #: A test's link conditions: (sending bus, receiving bus, key) -> whether the put is lost (an outage, a router
+    #: down); None: nothing is lost.
+    drop: Callable[[FakeBus, FakeBus, str], bool] | None = None
 
     def bus(self, cfg: MissionConfig, role: str, pid: int = 0) -> FakeBus:
         """A new bus for one role process, joined to this network."""
@@ -86,8 +89,9 @@ class FakeBus:
         """Put `message` on `key`: every subscribed bus of the network (this one too) gets it decoded."""
         data = wire.encode(message)
         self.published.append((key, message))
+        drop = self.network.drop
         for bus in list(self.network.buses):
-            if bus.closed:
+            if bus.closed or (drop is not None and drop(self, bus, key)):
                 continue
             to_inbox = False
             for expr, handler, fast in bus._subscriptions:
