@@ -97,7 +97,7 @@ def router(tmp_path: Path) -> Iterator[str]:
         stop(proc)
 
 
-#: What the AP says of a rescue claim it will not credit (edge/ap.py): the fence status makes one of them.
+#: What the AP says of a rescue claim it will not credit (edge/vetting.py): the fence status makes one of them.
 FENCE_REFUSALS = ("rescue claim of a victim no plan gave the robot", "rescue claim off the robot's reported path")
 
 
