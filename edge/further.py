@@ -34,6 +34,11 @@ class JointTraining:
         self.result: dict[str, Any] | None = None  # report.json `joint`: None until trained or skipped
         self.wait_since: float | None = None
 
+    @property
+    def done(self) -> bool:
+        """Trained, or skipped (and why: `result`)."""
+        return self.result is not None
+
     def wanted(self) -> bool:
         cfg = self.cfg
         return (cfg.allocation.further_training and cfg.model.upload and self.planner.first_problem is not None

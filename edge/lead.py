@@ -263,7 +263,7 @@ class Lead:
         """The phase the facts put the lead in, once it has a plan."""
         remaining = self.view.state.remaining()
         all_done = self.view.all_robots_done(now)
-        if (all_done or not remaining) and self.joint.result is None and self.joint.wanted():
+        if (all_done or not remaining) and not self.joint.done and self.joint.wanted():
             if self.planner.training and not remaining:
                 # Algorithm 1 trains the pre-trained allocator further once the models are back: wait for the
                 # background pre-training, but not for ever (every victim is rescued already).
