@@ -25,7 +25,7 @@ def preload() -> None:
     import numpy as np
 
     import app.cli  # noqa: F401  (every role's process class and what it imports)
-    from robot.ccq import CCQLearner, LearnerConfig
+    from policy.ccq import CCQLearner, LearnerConfig
 
     dim = 13
     learner = CCQLearner(dim, LearnerConfig(batch_size=8, buffer_size=64, learning_starts=8))

@@ -18,7 +18,8 @@ from common.energy import reach_proof, reachable_at_start, tether_proof
 from common.errors import BjotError
 from common.meter import check_balance, merge, totals
 from common.pathfinding import astar
-from common.state import RobotState, robot_state_path
+from common.run_folder import robot_state_path
+from common.state import RobotState
 from common.trust import merge_refusals
 from common.world import FULL_ENERGY, World, distance_field, distance_fields
 

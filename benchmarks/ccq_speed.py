@@ -1,6 +1,6 @@
 """CCQ training speed: bjot's vectorised trainer against stable-baselines3's DQN, printed as JSON.
 
-Both learn the same task (robot/envs.py, the same training maps and features), with the same
+Both learn the same task (policy/envs.py, the same training maps and features), with the same
 network (3 x 256 ReLU -> 8), optimiser (Adam), loss (MSE, no gradient clipping), discount,
 reward scaling, ε schedule, target sync every 100 updates, the action mask in acting, in the
 ε branch and in the TD max. SB3 runs as designed: one batch-32 update per env step at the paper's
@@ -31,9 +31,9 @@ from stable_baselines3.common.callbacks import BaseCallback
 from torch import nn
 from torch.nn import functional as F
 
-from robot.ccq import LearnerConfig, feature_dim
-from robot.envs import CCQGymEnv, MapBank
-from robot.train_ccq import CCQTrainConfig, evaluate_greedy, make_eval_tasks, train
+from policy.ccq import LearnerConfig, feature_dim
+from policy.envs import CCQGymEnv, MapBank
+from policy.train_ccq import CCQTrainConfig, evaluate_greedy, make_eval_tasks, train
 
 
 class FlatMaskedObs(gym.ObservationWrapper):

@@ -54,7 +54,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from app.launcher import Launcher, prepare_launcher, run_mission_netns  # noqa: E402
 from common.config import MissionConfig, load_config  # noqa: E402
 from common.errors import BjotError  # noqa: E402
-from common.state import RobotState, robot_state_path  # noqa: E402
+from common.run_folder import robot_state_path  # noqa: E402
+from common.state import RobotState  # noqa: E402
 from common.wire import WireError  # noqa: E402
 from common.world import MAX_VICTIM_STATION_DISTANCE, build_world, distance_field  # noqa: E402
 

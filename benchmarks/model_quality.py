@@ -6,7 +6,7 @@
 A. int8 vs fp32 (issue 5: "path quality within 1 % of fp32"): each robot's model as it is sent (the shipped
    checkpoint fine-tuned online by one robot, `experiments.models.fine_tuned_copies`, fp32) and the same
    model int8-encoded in 1 KiB chunks and decoded as the AP does. Both are rolled out greedily
-   (`robot.ccq_pathfinder.rollout_path`) on the same held-out start/goal pairs (generated maps no training or
+   (`policy.ccq_pathfinder.rollout_path`) on the same held-out start/goal pairs (generated maps no training or
    fine-tuning used; 24 x 24 with goals <= 24 away and 48 x 48 with goals <= 40 away): success rate, mean
    CCQ/A* path ratio over reached tasks, the same ratio over the tasks both reached (paired), and the share of
    tasks whose walked path is identical. fp16 (about 100 x closer to fp32 than int8) is measured the same way:
@@ -35,8 +35,8 @@ import torch
 from common.chunks import decode_blob, encode_model, flatten_tensors, unflatten, weight_rmse
 from common.netem import BernoulliLoss
 from experiments.models import Task, fine_tuned_copies, make_tasks, simulate_transfer
-from robot.ccq import load_checkpoint
-from robot.ccq_pathfinder import DEFAULT_CHECKPOINTS, rollout_path
+from policy.ccq import load_checkpoint
+from policy.ccq_pathfinder import DEFAULT_CHECKPOINTS, rollout_path
 
 
 def roundtrip(weights: Mapping[str, np.ndarray], codec: str = "int8") -> dict[str, np.ndarray]:

@@ -1,4 +1,5 @@
-"""The robot's state file, RUN_DIR/state/robot-<id>.json: its simulated body, saved before every event.
+"""The robot's state file (where: `common.run_folder.robot_state_path`): its simulated body, saved before
+every event.
 
 One model for its writer (robot.process, which resumes a restarted robot from it) and its reader (the
 report, which stands it in for a robot killed for good that sent no metrics).
@@ -10,7 +11,7 @@ from pathlib import Path
 
 from pydantic import BaseModel
 
-__all__ = ["LegRecord", "RobotState", "robot_state_path"]
+__all__ = ["LegRecord", "RobotState"]
 
 
 class LegRecord(BaseModel):
@@ -48,8 +49,3 @@ class RobotState(BaseModel):
     def load(cls, path: Path) -> RobotState:
         """Read a state file; raises OSError (none) or ValueError (unreadable: pydantic's ValidationError is one)."""
         return cls.model_validate_json(path.read_text())
-
-
-def robot_state_path(output_dir: str | Path, robot_id: int) -> Path:
-    """Where robot `robot_id` of the run in `output_dir` keeps its state."""
-    return Path(output_dir) / "state" / f"robot-{int(robot_id)}.json"

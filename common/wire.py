@@ -1081,6 +1081,22 @@ FIXED_CHUNK_START = int.from_bytes(_CHUNK_START, "big")
 FIXED_DATA_FLAGS = _FALSE << 8 | 0xCE
 CHUNK_HEAD_BYTES = _CHUNK_HEAD_SIZE
 assert FIXED_CHUNK_HEAD.size == CHUNK_HEAD_BYTES
+_fixed_head = FIXED_CHUNK_HEAD.unpack_from
+
+
+def parse_fixed_data_chunk(data: bytes) -> tuple[int, int, int, int, int] | None:
+    """(robot_id, model_version, chunk_index, crc32, payload length) of a data chunk in encode's fixed layout, its
+    payload at CHUNK_HEAD_BYTES to the end; None for anything else (a parity chunk, another encoding, another
+    message). The CRC is not checked here: the caller checks it where the payload goes (ModelAssembler.file_fixed),
+    and a chunk it declines is decoded, which says what is wrong with it."""
+    try:
+        start, rid, m_ver, ver, m_index, index, flags, crc, m_bin, n = _fixed_head(data)
+    except struct.error:  # shorter than a chunk's head
+        return None
+    if (start != FIXED_CHUNK_START or flags != FIXED_DATA_FLAGS or m_ver != 0xCE or m_index != 0xCD or m_bin != 0xC5
+            or n != len(data) - _CHUNK_HEAD_SIZE or not _PAYLOAD_MIN <= n <= _PAYLOAD_MAX):
+        return None
+    return rid, ver, index, crc, n
 
 
 def _decode_chunk_fixed(data: bytes) -> ModelChunk | None:

@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from common import wire
 from common.errors import InfeasibleError, MapError
 from common.maps import crop_grid, downsample_grid, read_map
 from common.names import MAP_KINDS
@@ -495,6 +496,12 @@ def place_pois(
     as_array = lambda pts: np.array(pts, dtype=np.int64).reshape(-1, 2)  # noqa: E731
     return World(grid=grid, victims=as_array(victims), stations=as_array(stations),
                  robot_starts=as_array(robots), seed=int(seed), corner_cutting=bool(corner_cutting))
+
+
+def scan_pois(world: World, version: int = 1) -> wire.PoiMessage:
+    """The PoI message of a world (what the scanner publishes): victims then stations, as uint16 (x, y)."""
+    return wire.PoiMessage(version=version, width=world.width, height=world.height,
+                           victims=world.victims.astype(np.uint16), stations=world.stations.astype(np.uint16))
 
 
 def build_world(cfg: MissionConfig) -> World:

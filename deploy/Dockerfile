@@ -33,6 +33,7 @@ COPY app ./app
 COPY common ./common
 COPY edge ./edge
 COPY experiments ./experiments
+COPY policy ./policy
 COPY robot ./robot
 COPY scanner ./scanner
 RUN pip install ${PIP_EXTRA_INDEX_URL:+--extra-index-url "$PIP_EXTRA_INDEX_URL"} . && rm -rf /root/.cache

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("app", "common", "edge", "experiments", "robot", "scanner")
+PACKAGES = ("app", "common", "edge", "experiments", "policy", "robot", "scanner")
 
 
 def source_hash(root: Path = ROOT) -> str:

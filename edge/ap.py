@@ -152,8 +152,8 @@ def initial_model(cfg: MissionConfig) -> dict[str, np.ndarray] | None:
     if not cfg.robot.pathfinder.startswith("ccq"):
         return None
     # torch-only (CCQ robots): an AP of an A* mission never loads torch
-    from robot.ccq import load_checkpoint
-    from robot.ccq_pathfinder import DEFAULT_CHECKPOINTS
+    from policy.ccq import load_checkpoint
+    from policy.ccq_pathfinder import DEFAULT_CHECKPOINTS
 
     path = DEFAULT_CHECKPOINTS.get(cfg.robot.pathfinder)
     if path is None or not path.exists():
@@ -853,7 +853,7 @@ class APProcess(RoleProcess):
 
     def _further_train(self) -> None:
         """Path costs from the received CCQ models on the knowledge map; the allocator trained on them."""
-        from robot.ccq_pathfinder import rollout_path  # torch-only, as in initial_model
+        from policy.ccq_pathfinder import rollout_path  # torch-only, as in initial_model
 
         assert self.first_problem is not None and self.knowledge is not None
         if self.first_allocation is None:  # a lead that took over, whose background training failed

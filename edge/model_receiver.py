@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import logging
 import queue
-import struct
 import threading
 import time
 from collections import Counter
@@ -69,9 +68,9 @@ from common.chunks import (
 from common.config import ModelConfig
 from common.netem import link_rate_kbps
 from common.repair import RepairPlanner
+from common.run_folder import load_original
 from common.transport import MODEL_PRIORITY, Bus, Inbound
 from edge.model_checks import check_model_message, check_weights
-from robot.model_upload import load_original
 
 log = logging.getLogger("bjot.model_receiver")
 
@@ -83,8 +82,7 @@ REPAIR_FLOOR_S = 0.25
 
 PeersOf = Callable[[int], Sequence[np.ndarray]]
 _MODEL_MESSAGES = (wire.ModelManifest, wire.ModelChunk, wire.ChunkCrcError)
-_head, _HEAD_BYTES = wire.FIXED_CHUNK_HEAD.unpack_from, wire.CHUNK_HEAD_BYTES
-_START, _DATA = wire.FIXED_CHUNK_START, wire.FIXED_DATA_FLAGS
+_parse_fixed, _HEAD_BYTES = wire.parse_fixed_data_chunk, wire.CHUNK_HEAD_BYTES
 
 
 @dataclass
@@ -238,13 +236,10 @@ class ModelReceiver:
         received; True then. Anything else, False, takes the general path: the transport decodes and counts it
         and hands it to `_file`, which says what is wrong with it. Per chunk this is what the AP does most: at
         1 KiB chunks, 4,000 times a 4 MB model."""
-        try:
-            start, rid, m_ver, ver, m_index, index, flags, crc, m_bin, n = _head(data)
-        except struct.error:  # shorter than a chunk's head
+        head = _parse_fixed(data)
+        if head is None:
             return False
-        if (start != _START or flags != _DATA or m_ver != 0xCE or m_index != 0xCD or m_bin != 0xC5
-                or n != len(data) - _HEAD_BYTES):
-            return False
+        rid, ver, index, crc, n = head
         with self._lock:
             slot = self._slots.get((rid, ver))
             if slot is None or rid not in self.robots or key != f"{slot.key_prefix}{index}":

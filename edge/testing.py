@@ -11,9 +11,8 @@ import numpy as np
 from common import wire
 from common.config import MissionConfig
 from common.testing.fakebus import FakeBus, FakeNetwork
-from common.world import build_world
+from common.world import build_world, scan_pois
 from edge.ap import APProcess
-from scanner.process import scan_pois
 
 
 def lead_on_fake_bus(cfg: MissionConfig, robot_state: wire.RobotState = wire.RobotState.idle,

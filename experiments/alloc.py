@@ -14,7 +14,7 @@ Each `run_*(out_dir, quick=False, seeds=N)` writes ``DIR/NAME.csv``, ``DIR/NAME.
   reaching the PoIs and total steps (Fail when a PoI was not reached).
 
 Travel on the map comes from a pathfinder (`MapPaths`): A* on the true map by default; "ccq"
-rolls a CCQ checkpoint out instead (`robot.ccq_pathfinder.rollout_path`), the paper's setting.
+rolls a CCQ checkpoint out instead (`policy.ccq_pathfinder.rollout_path`), the paper's setting.
 Allocators that train on path lengths ("after further training", Fig. 4) get a `MatrixCost` of
 the same pathfinder's lengths. Computation is pure; only `_write_*` and `run_*` touch files.
 """
@@ -43,8 +43,8 @@ from edge.allocation import (
 from edge.allocation.env import AllocationEnv, EnvConfig
 from edge.allocation.mhdqn import DQNAllocator, MHDQNTrainConfig, Trainer, plateau, rollout, smooth
 from experiments.output import plt, save_figure, write_csv, write_json
-from robot.ccq import load_checkpoint
-from robot.ccq_pathfinder import DEFAULT_CHECKPOINTS, rollout_path
+from policy.ccq import load_checkpoint
+from policy.ccq_pathfinder import DEFAULT_CHECKPOINTS, rollout_path
 
 MAP_SIZE = 48
 MAP_KIND = "rubble"

@@ -41,9 +41,9 @@ from common.world import (
     place_pois,
 )
 from experiments.output import plt, save_figure, write_csv, write_json
-from robot.ccq_pathfinder import DEFAULT_CHECKPOINTS, Episode, default_step_budget, make_pathfinder, simulate
-from robot.envs import MapBank, sample_task
-from robot.train_ccq import EVAL_SEED_OFFSET, CCQTrainConfig, train
+from policy.ccq_pathfinder import DEFAULT_CHECKPOINTS, Episode, default_step_budget, make_pathfinder, simulate
+from policy.envs import MapBank, sample_task
+from policy.train_ccq import EVAL_SEED_OFFSET, CCQTrainConfig, train
 
 PATHFINDER_NAMES = PATHFINDERS
 #: fig5b's series: (pathfinder, fine-tuned online over the map's tasks); "+ft" in labels.

@@ -63,15 +63,15 @@ from edge.allocation import Allocation, AllocationProblem, Allocator, make_alloc
 from edge.grouping import group_robots
 from edge.joint import CostMatrixResult, KnowledgeMap, ccq_cost_matrix, evaluate_allocation, fleet_model
 from experiments.upload import LossyUpload
-from robot.body import RobotBody
-from robot.ccq import load_checkpoint
-from robot.ccq_pathfinder import (
+from policy.ccq import load_checkpoint
+from policy.ccq_pathfinder import (
     DEFAULT_CHECKPOINTS,
     CCQMemoryPathfinder,
     CCQPathfinder,
     default_step_budget,
     rollout_path,
 )
+from robot.body import RobotBody
 from robot.executor import TaskExecutor
 
 log = logging.getLogger("bjot.joint_sim")

@@ -51,8 +51,8 @@ from experiments.alloc import confidence_interval, make_world
 from experiments.joint_sim import close_loop, load_base_weights, pretrain_and_walk
 from experiments.output import plt, save_figure, write_csv, write_json
 from experiments.upload import LossyUpload
-from robot.ccq import HIDDEN, CCQNet, ccq_state_dict_numpy, check_weights, load_checkpoint
-from robot.ccq_pathfinder import DEFAULT_CHECKPOINTS, CCQPathfinder, rollout_path, simulate
+from policy.ccq import HIDDEN, CCQNet, ccq_state_dict_numpy, check_weights, load_checkpoint
+from policy.ccq_pathfinder import DEFAULT_CHECKPOINTS, CCQPathfinder, rollout_path, simulate
 
 log = logging.getLogger("bjot.model_experiments")
 
@@ -119,7 +119,7 @@ def perturbed_copies(weights: Mapping[str, np.ndarray], n: int, seed: int, rel: 
 
 def fine_tuned_copies(weights: Mapping[str, np.ndarray], n: int, seed: int, moves: int = 1000,
                       map_size: int = 24, *, corner_cutting: bool = False) -> list[Weights]:
-    """n copies of a CCQ model, each fine-tuned online (robot.ccq_pathfinder) on its own random maps, under the
+    """n copies of a CCQ model, each fine-tuned online (policy.ccq_pathfinder) on its own random maps, under the
     move rule `corner_cutting`."""
     out = []
     for r in range(n):
@@ -235,7 +235,7 @@ def run_recovery(out_dir: str | Path, quick: bool = False, seeds: int | Sequence
                  corner_cutting: bool = False) -> Path:
     """Weight RMSE, success rate and path ratio of a model rebuilt by each method, per loss setting.
 
-    `weights` (default: the shipped CCQ checkpoint) with `rollout` (default robot.ccq_pathfinder.rollout_path)
+    `weights` (default: the shipped CCQ checkpoint) with `rollout` (default policy.ccq_pathfinder.rollout_path)
     and `make_peers(weights, n, seed)` (default: fine-tuned copies for CCQ weights) make it work for any
     model. `corner_cutting` is the move rule of the tasks, the default rollout and the fine-tuning (a given
     `rollout` must obey it). Writes DIR/recovery.csv and DIR/recovery.png; returns the CSV path."""

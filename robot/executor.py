@@ -53,8 +53,8 @@ from common.errors import ConfigError
 from common.pathfinding import PathResult, action_between, astar, astar_nearest
 from common.state import RobotState
 from common.world import FULL_ENERGY, MOVE_COSTS, MOVES, distance_field, move_allowed
+from policy.pathfinding import Pathfinder
 from robot.body import OutOfEnergy, RobotBody
-from robot.pathfinding import Pathfinder
 
 #: Failed attempts at one station for one task before the robot gives that station up for the task.
 MAX_STATION_ATTEMPTS = 2

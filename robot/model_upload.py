@@ -21,14 +21,11 @@ queue stays short, so a status or a repair reply waits at most about two chunks 
 docs/deploy.md). Every model message goes at Zenoh priority DATA_LOW (`common.transport.MODEL_PRIORITY`),
 below status, events and tasks.
 
-`save_original` / `load_original` keep the robot's exact weights in the run folder (simulation only) so
-the AP can report the error of what it rebuilt. Both use `np.savez` / `np.load(allow_pickle=False)`.
 """
 
 from __future__ import annotations
 
 import logging
-import os
 import queue
 import threading
 import time
@@ -36,7 +33,6 @@ from collections import Counter, OrderedDict, deque
 from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import partial
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -65,37 +61,6 @@ PACE_QUEUE_BYTES = 2_200
 CLOSE_FLUSH_S = 10.0
 #: The pacer's token bucket depth: two 1 KiB chunks go back to back, no more.
 PACE_BURST_BYTES = 2_200
-
-
-def original_path(output_dir: str | Path, robot_id: int, version: int) -> Path:
-    """Where a robot's original weights of one model version are saved in the run folder."""
-    return Path(output_dir) / "models" / f"robot-{int(robot_id)}-v{int(version)}.npz"
-
-
-def save_original(output_dir: str | Path, robot_id: int, version: int, tensors: Mapping[str, np.ndarray]) -> Path:
-    """Save the exact weights a robot uploads (simulation only; the AP computes weight_rmse against them)."""
-    path = original_path(output_dir, robot_id, version)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        np.savez(f, **{name: np.asarray(value) for name, value in tensors.items()})
-    os.replace(tmp, path)  # the AP may read it at any moment: it sees the whole file or none
-    return path
-
-
-def load_original(output_dir: str | Path | None, robot_id: int, version: int) -> dict[str, np.ndarray] | None:
-    """The weights `save_original` wrote, or None when there is no such file (or it is unreadable)."""
-    if output_dir is None:
-        return None
-    path = original_path(output_dir, robot_id, version)
-    if not path.exists():
-        return None
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            return {name: npz[name] for name in npz.files}
-    except (OSError, ValueError) as e:
-        log.warning("cannot read original weights %s: %s", path, e)
-        return None
 
 
 @dataclass

@@ -15,14 +15,15 @@ from common import wire
 from common.config import MissionConfig
 from common.errors import ConfigError
 from common.role import RoleProcess
-from common.state import LegRecord, RobotState, robot_state_path
+from common.run_folder import robot_state_path, save_original
+from common.state import LegRecord, RobotState
 from common.transport import Bus, Inbound, Presence
 from common.trust import MAX_VERSION, MAX_VERSION_STEP, id_in_key
 from common.world import build_world
+from policy.pathfinding import AStarReplanPathfinder, Pathfinder
 from robot.body import RobotBody
 from robot.executor import RobotEvent, TaskExecutor
-from robot.model_upload import ModelUploader, save_original
-from robot.pathfinding import AStarReplanPathfinder, Pathfinder
+from robot.model_upload import ModelUploader
 
 log = logging.getLogger("bjot.robot")
 
@@ -37,7 +38,7 @@ def make_robot_pathfinder(name: str, width: int, height: int, seed: int, *, corn
     """The pathfinder a robot drives: 'astar-replan' or a CCQ variant, under the world's move rule."""
     if name == "astar-replan":
         return AStarReplanPathfinder(width, height, corner_cutting=corner_cutting)
-    from robot.ccq_pathfinder import make_pathfinder  # torch is only loaded for CCQ robots
+    from policy.ccq_pathfinder import make_pathfinder  # torch is only loaded for CCQ robots
 
     return make_pathfinder(name, width, height, seed, corner_cutting=corner_cutting)
 

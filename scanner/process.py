@@ -7,21 +7,13 @@ import logging
 import time
 from typing import Any
 
-import numpy as np
-
 from common import wire
 from common.config import MissionConfig
 from common.role import RoleProcess
 from common.transport import Bus
-from common.world import World, build_world
+from common.world import build_world, scan_pois
 
 log = logging.getLogger("bjot.scanner")
-
-
-def scan_pois(world: World, version: int = 1) -> wire.PoiMessage:
-    """The PoI message of a world: victims then stations, as uint16 (x, y)."""
-    return wire.PoiMessage(version=version, width=world.width, height=world.height,
-                           victims=world.victims.astype(np.uint16), stations=world.stations.astype(np.uint16))
 
 
 class ScannerProcess(RoleProcess):

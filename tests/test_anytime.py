@@ -11,12 +11,11 @@ import pytest
 import edge.ap as ap_mod
 from common import wire
 from common.config import load_config
-from common.world import build_world
+from common.world import build_world, scan_pois
 from edge.allocation import Allocation, AllocationProblem, NN2OptAllocator
 from edge.anytime import BackgroundTraining, commit_problem, learned_orders, switch_decision
 from edge.ap import APProcess
 from edge.testing import lead_on_fake_bus, robot_reports
-from scanner.process import scan_pois
 
 
 def _problem() -> AllocationProblem:

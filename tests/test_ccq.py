@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from common.errors import ConfigError
-from robot.ccq import (
+from policy.ccq import (
     PAPER_DIM,
     RELATIVE_DIM,
     TENSOR_NAMES,

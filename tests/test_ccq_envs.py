@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from common.world import MOVE_COSTS, MOVES, generate_map, move_allowed, sense
-from robot.ccq import ARRIVAL_REWARD, PAPER_DIM, RELATIVE_DIM
-from robot.envs import CCQGymEnv, CCQParallelEnv, MapBank, VecGridCore
+from policy.ccq import ARRIVAL_REWARD, PAPER_DIM, RELATIVE_DIM
+from policy.envs import CCQGymEnv, CCQParallelEnv, MapBank, VecGridCore
 
 
 @pytest.fixture(scope="module")

@@ -9,15 +9,15 @@ import torch
 from common.errors import ConfigError
 from common.pathfinding import astar
 from common.world import MOVES, MOVES_ARRAY, generate_map, largest_free_component
-from robot.ccq import PAPER_DIM, RELATIVE_DIM, CCQNet, LearnerConfig, ccq_state_dict_numpy, save_checkpoint
-from robot.ccq_pathfinder import (
+from policy.ccq import PAPER_DIM, RELATIVE_DIM, CCQNet, LearnerConfig, ccq_state_dict_numpy, save_checkpoint
+from policy.ccq_pathfinder import (
     CCQMemoryPathfinder,
     CCQPathfinder,
     make_pathfinder,
     rollout_path,
     simulate,
 )
-from robot.pathfinding import AStarReplanPathfinder
+from policy.pathfinding import AStarReplanPathfinder
 
 torch.set_num_threads(1)
 

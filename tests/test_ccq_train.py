@@ -11,9 +11,9 @@ import torch
 from common.pathfinding import astar
 from common.world import MOVES_ARRAY, generate_map
 from experiments.ccq import astar_walk, held_out_maps, make_tasks
-from robot.ccq import LearnerConfig, load_checkpoint
-from robot.envs import MapBank
-from robot.train_ccq import CCQTrainConfig, evaluate_greedy, linear_schedule, main, make_eval_tasks, train
+from policy.ccq import LearnerConfig, load_checkpoint
+from policy.envs import MapBank
+from policy.train_ccq import CCQTrainConfig, evaluate_greedy, linear_schedule, main, make_eval_tasks, train
 
 torch.set_num_threads(1)
 

@@ -173,7 +173,8 @@ def test_a_flood_of_new_robot_ids_is_refused_and_the_mcap_is_written(launcher: L
 
 def test_a_robot_report_claiming_more_than_its_state_file_is_an_anomaly(tmp_path: Path) -> None:
     from app.report import rescue_truth
-    from common.state import RobotState, robot_state_path
+    from common.run_folder import robot_state_path
+    from common.state import RobotState
 
     cfg = cfg_small().model_copy(update={"output_dir": str(tmp_path)})
     RobotState(position=(1, 1), battery=90.0, steps=10, distance=10.0, energy_used=10.0, rescued=[],

@@ -22,9 +22,9 @@ from common.energy import (
 from common.world import FULL_ENERGY, MAP_KINDS, World, generate_map, place_pois
 from edge.allocation import AllocationProblem, make_allocator
 from edge.planning import RobotPlanState, knowledge_distances, plan_routes
+from policy.pathfinding import AStarReplanPathfinder
 from robot.body import RobotBody
 from robot.executor import TaskExecutor
-from robot.pathfinding import AStarReplanPathfinder
 
 
 def test_the_tether_rule_in_numbers():

@@ -5,9 +5,9 @@ import pytest
 
 from common.config import RobotConfig
 from common.world import MAP_KINDS, World, generate_map, octile, place_pois
+from policy.pathfinding import AStarReplanPathfinder
 from robot.body import RobotBody
 from robot.executor import TaskExecutor
-from robot.pathfinding import AStarReplanPathfinder
 
 
 def run(ex: TaskExecutor, limit: int = 100_000) -> tuple[list, float]:

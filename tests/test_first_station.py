@@ -12,9 +12,9 @@ import pytest
 from common.config import RobotConfig
 from common.energy import RESERVE, reachable_at_start
 from common.world import FULL_ENERGY, World, distance_field, octile
+from policy.pathfinding import AStarReplanPathfinder
 from robot.body import RobotBody
 from robot.executor import TaskExecutor
-from robot.pathfinding import AStarReplanPathfinder
 
 
 def maze(cells: int, corridor: int, wall: int, seed: int) -> np.ndarray:

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import array
 import random
-import struct
 import tracemalloc
 from typing import Any
 
@@ -417,14 +416,11 @@ def test_a_subnormal_peak_gets_a_positive_int8_scale(peak: float) -> None:
 def _file_from_bytes(asm: ModelAssembler, data: bytes) -> None:
     """As the AP's fast path: a data chunk of this model in wire's fixed layout through file_fixed, anything it
     declines (and everything else) through add_bytes."""
-    try:
-        start, rid, m_ver, ver, m_index, index, flags, crc, m_bin, n = wire.FIXED_CHUNK_HEAD.unpack_from(data)
-    except struct.error:
-        start = None
-    if (start == wire.FIXED_CHUNK_START and flags == wire.FIXED_DATA_FLAGS and m_ver == 0xCE and m_index == 0xCD
-            and m_bin == 0xC5 and n == len(data) - wire.CHUNK_HEAD_BYTES
-            and (rid, ver) == (asm.robot_id, asm.model_version) and asm.file_fixed(index, crc, data, n)):
-        return
+    head = wire.parse_fixed_data_chunk(data)
+    if head is not None:
+        rid, ver, index, crc, n = head
+        if (rid, ver) == (asm.robot_id, asm.model_version) and asm.file_fixed(index, crc, data, n):
+            return
     asm.add_bytes(data)
 
 

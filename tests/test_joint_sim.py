@@ -12,7 +12,7 @@ from common.chunks import RECOVERY_METHODS, ModelRecoveryError, weight_rmse
 from common.config import LossConfig
 from common.world import generate_map, place_pois
 from experiments.joint_sim import close_loop, pretrain_and_walk, simulate_joint, upload_models
-from robot.ccq import CCQNet, ccq_state_dict_numpy
+from policy.ccq import CCQNet, ccq_state_dict_numpy
 
 torch.set_num_threads(1)
 

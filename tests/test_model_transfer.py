@@ -27,10 +27,11 @@ from common.config import MissionConfig, load_config
 from common.meter import merge
 from common.netem import LinkEmulator, Verdict
 from common.ports import free_port
+from common.run_folder import load_original, save_original
 from common.transport import ZenohBus
 from common.zenoh_cli import ZenohOptions, open_session
 from edge.model_receiver import ModelReady, ModelReceiver, ReceivedModel
-from robot.model_upload import ModelUploader, load_original, save_original
+from robot.model_upload import ModelUploader
 
 pytestmark = pytest.mark.integration
 

@@ -28,9 +28,9 @@ from common.world import (
     place_pois,
     sense,
 )
+from policy.pathfinding import AStarReplanPathfinder
 from robot.body import RobotBody
 from robot.executor import TaskExecutor
-from robot.pathfinding import AStarReplanPathfinder
 from robot.process import make_robot_pathfinder
 
 NE, SE = 1, 3
@@ -248,7 +248,7 @@ def test_robots_never_make_a_move_the_rule_forbids(pathfinder: str) -> None:
 
 def test_a_ccq_mask_refuses_the_squeeze_its_checkpoint_would_take() -> None:
     """The mask from the sensor bits, as the CCQ pathfinder applies it, under each rule."""
-    from robot.ccq_pathfinder import make_pathfinder
+    from policy.ccq_pathfinder import make_pathfinder
 
     grid = squeeze()
     bits = sense(grid, (1, 1))

@@ -11,7 +11,8 @@ from app.cli import build_parser
 from common.config import load_config
 from common.errors import ConfigError
 from common.names import ALLOCATORS, MAP_KINDS, PATHFINDERS, RECOVERY_METHODS
-from common.state import LegRecord, RobotState, robot_state_path
+from common.run_folder import robot_state_path
+from common.state import LegRecord, RobotState
 from edge.allocation import make_allocator
 
 

@@ -14,9 +14,8 @@ from common.config import load_config
 from common.role import RoleProcess
 from common.testing.fakebus import FakeNetwork, key_matches
 from common.transport import Inbound
-from common.world import build_world
+from common.world import build_world, scan_pois
 from edge.ap import APProcess
-from scanner.process import scan_pois
 
 
 def small_cfg():  # noqa: ANN201

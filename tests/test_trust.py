@@ -19,11 +19,10 @@ from common.testing import fuzzing
 from common.testing.fakebus import FakeNetwork
 from common.transport import Inbound, Presence
 from common.trust import MAX_VERSION, MAX_VERSION_STEP, Refusals, next_version, plausible_step
-from common.world import build_world
+from common.world import build_world, scan_pois
 from edge.ap import APProcess
 from edge.claims import RobotTrail
 from robot.process import RobotProcess
-from scanner.process import scan_pois
 
 U32_MAX = 2**32 - 1
 

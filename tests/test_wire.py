@@ -632,6 +632,23 @@ def test_the_fixed_head_reads_a_data_chunk_as_encode_writes_it() -> None:
     assert wire.FIXED_CHUNK_HEAD.unpack_from(parity)[6] != wire.FIXED_DATA_FLAGS
 
 
+def test_parse_fixed_data_chunk_reads_a_data_chunk_and_declines_the_rest() -> None:
+    """parse_fixed_data_chunk, what the AP files chunks from their bytes by: the fields of a data chunk as encode
+    writes it; None for a parity chunk, a short or cut message, another encoding of the same chunk, or another
+    message."""
+    chunk = ModelChunk.make(300, 70_000, 513, b"\x10\x20\x30")
+    data = encode(chunk)
+    assert wire.parse_fixed_data_chunk(data) == (300, 70_000, 513, chunk.crc32, 3)
+    assert wire.parse_fixed_data_chunk(encode(ModelChunk.make(300, 70_000, 513, b"\x10", True))) is None
+    assert wire.parse_fixed_data_chunk(data[:-1]) is None  # the payload length no longer matches
+    assert wire.parse_fixed_data_chunk(data + b"\x00") is None
+    assert wire.parse_fixed_data_chunk(data[:10]) is None  # shorter than the head
+    smallest = msgpack.packb([1, ModelChunk.TYPE_CODE, 300, 70_000, 513, False, chunk.crc32, chunk.payload])
+    assert decode(smallest) == chunk and wire.parse_fixed_data_chunk(smallest) is None
+    request = wire.RepairRequest(300, 70_000, np.array([1, 2], dtype=np.uint16))
+    assert wire.parse_fixed_data_chunk(encode(request)) is None
+
+
 def test_control_of_the_old_layout_is_a_typed_error() -> None:
     """A peer of the layout before sender and seq (4 fields) gets an OldFormatError that says so; any other field
     count is a plain WireError."""

@@ -423,7 +423,7 @@ def load_checkpoint(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, 
 
     p = Path(path)
     if not p.exists():
-        raise ConfigError(f"CCQ checkpoint {str(p)!r} does not exist (regenerate: python -m robot.train_ccq)")
+        raise ConfigError(f"CCQ checkpoint {str(p)!r} does not exist (regenerate: python -m policy.train_ccq)")
     try:
         with safe_open(str(p), framework="np") as f:
             meta = dict(f.metadata() or {})

@@ -7,8 +7,8 @@ held-out maps }. Speed comes from fewer, larger updates (docs/contract.md §8), 
 
 Regenerate the shipped checkpoints (each run <= 10 min on the shared 2-core machine, one torch thread):
 
-    python -m robot.train_ccq --features paper --out robot/checkpoints/ccq.safetensors --steps 350000
-    python -m robot.train_ccq --features relative --out robot/checkpoints/ccq_memory.safetensors \
+    python -m policy.train_ccq --features paper --out policy/checkpoints/ccq.safetensors --steps 350000
+    python -m policy.train_ccq --features relative --out policy/checkpoints/ccq_memory.safetensors \
         --steps 300000 --set learner.advantage_learning=0.9
 """
 
@@ -29,8 +29,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from common.errors import ConfigError
 from common.names import MAP_KINDS
 from common.world import distance_field
-from robot.ccq import CCQLearner, LearnerConfig, feature_dim, masked_argmax, parameter_count, save_checkpoint
-from robot.envs import MapBank, VecGridCore, sample_task
+from policy.ccq import CCQLearner, LearnerConfig, feature_dim, masked_argmax, parameter_count, save_checkpoint
+from policy.envs import MapBank, VecGridCore, sample_task
 
 #: Held-out maps are generated from seeds no training bank uses.
 EVAL_SEED_OFFSET = 1_000_003
@@ -278,7 +278,7 @@ def train(cfg: CCQTrainConfig, rng: np.random.Generator | None = None,
 
 def main(argv: list[str] | None = None) -> int:
     """Train and write a checkpoint (safetensors, float16) plus a JSON summary beside it."""
-    ap = argparse.ArgumentParser(prog="python -m robot.train_ccq", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m policy.train_ccq", description=__doc__.split("\n\n")[0])
     ap.add_argument("--features", choices=("paper", "relative"), default="paper")
     ap.add_argument("--out", type=Path, required=True, help="checkpoint path (.safetensors)")
     ap.add_argument("--seed", type=int, default=0)

@@ -35,7 +35,7 @@ import numpy as np
 from common.errors import ConfigError
 from common.names import PATHFINDERS
 from common.world import FULL_ENERGY, MOVE_COSTS, MOVES, allowed_actions, sense
-from robot.ccq import (
+from policy.ccq import (
     CCQLearner,
     LearnerConfig,
     ccq_reward,
@@ -46,7 +46,7 @@ from robot.ccq import (
     paper_features,
     relative_features,
 )
-from robot.pathfinding import AStarReplanner, AStarReplanPathfinder, Pathfinder
+from policy.pathfinding import AStarReplanner, AStarReplanPathfinder, Pathfinder
 
 CHECKPOINT_DIR = Path(__file__).parent / "checkpoints"
 DEFAULT_CHECKPOINTS = {

@@ -32,7 +32,7 @@ from common.world import (
     largest_free_component,
     validate_grid,
 )
-from robot.ccq import ccq_reward, feature_dim, paper_features, relative_features
+from policy.ccq import ccq_reward, feature_dim, paper_features, relative_features
 
 try:  # the wrappers need the optional 'envs' extra; the numpy core does not
     import gymnasium as gym
