@@ -1,12 +1,14 @@
-"""The Zenoh session wrapper every role uses: key expressions, the link emulator on every send,
-the byte meter, BLOCK congestion control, liveliness, and an inbox the role's loop reads.
+"""The transport every role uses: the `Bus` interface, and `ZenohBus`, its Zenoh session with the link emulator
+on every send, the byte meter, BLOCK congestion control, liveliness, and an inbox the role's loop reads.
 
-Callbacks only decode and queue (zenoh-python guidance); role logic runs in the role's thread.
-A malformed message is counted per type and dropped; the process carries on.
+Callbacks only decode and queue (zenoh-python guidance); role logic runs in the role's thread. A malformed message
+is counted per type and dropped; the process carries on. `common.testing.fakebus.FakeBus` is the in-memory `Bus`,
+and `common.testing.bus_conformance` checks both against Zenoh's own rules.
 """
 
 from __future__ import annotations
 
+import enum
 import logging
 import queue
 import threading
@@ -63,9 +65,55 @@ class Presence:
     alive: bool
 
 
+class Congestion(enum.Enum):
+    """What a put does when the session's queue is full: BLOCK waits (bjot's choice everywhere: the emulator, not
+    Zenoh, decides what is lost, docs/contract.md §11), DROP drops the message."""
+
+    BLOCK = "block"
+    DROP = "drop"
+
+
+class Priority(enum.Enum):
+    """Zenoh's priorities, highest first. bjot sends at DATA (Zenoh's default) and a model's messages at DATA_LOW:
+    in a session's queue a small message overtakes a model upload (docs/wire.md)."""
+
+    REAL_TIME = "real_time"
+    INTERACTIVE_HIGH = "interactive_high"
+    INTERACTIVE_LOW = "interactive_low"
+    DATA_HIGH = "data_high"
+    DATA = "data"
+    DATA_LOW = "data_low"
+    BACKGROUND = "background"
+
+
+#: The priority of every model message (robot.model_upload puts its chunks at it).
+MODEL_PRIORITY = Priority.DATA_LOW
+
+
+class Query(Protocol):
+    """One get, as a deferred queryable (`Bus.serve_deferred`) holds it: `reply` any number of times, from any
+    thread, then `drop` it; the querier's `query` returns then (or at its timeout). A reply after the drop raises."""
+
+    key: str
+    payload: bytes | None
+
+    def reply(self, key: str, data: bytes) -> None: ...
+
+    def drop(self) -> None: ...
+
+
+class Declared(Protocol):
+    """A declaration on a bus that can be taken back before the bus closes (a queryable)."""
+
+    def undeclare(self) -> None: ...
+
+
 class Bus(Protocol):
     """The transport interface role logic depends on: `ZenohBus` here, `common.testing.fakebus.FakeBus` in tests."""
 
+    cfg: MissionConfig
+    role: str
+    pid: int
     keys: Keys
     meter: ByteMeter
     inbox: queue.Queue
@@ -75,6 +123,18 @@ class Bus(Protocol):
     def publish(self, key: str, message: Any, receiver: str | None = None, retransmit: bool = False) -> bool: ...
 
     def publish_direct(self, key: str, message: Any) -> None: ...
+
+    def put(self, key: str, data: bytes, *, congestion: Congestion = Congestion.BLOCK, priority: Priority | None = None,
+            remote_only: bool = False) -> None:
+        """Bytes on `key` as they are, neither emulated nor counted: what an emulated link delivers at its delivery
+        time (`emulator(link).submit(data, partial(bus.put, key, ...), ...)`). `priority`: by default the key's
+        (`priority_of`); `remote_only`: never to this session's own subscribers."""
+        ...
+
+    def serve_deferred(self, key_expr: str, handler: Callable[[Query], None]) -> Declared:
+        """A queryable whose `handler(query)` may keep the query and reply later, from any thread (it must drop
+        it in the end); the handler itself runs on the transport's thread and must be quick."""
+        ...
 
     def subscribe(self, key_expr: str, handler: Callable[[str, Any], None] | None = None,
                   fast: Callable[[str, bytes], bool] | None = None) -> None: ...
@@ -99,15 +159,68 @@ class Bus(Protocol):
     def close(self) -> None: ...
 
 
-def priority_of(key: str) -> zenoh.Priority:
-    """The Zenoh priority of a message on `key`: a model's messages (manifest, chunks, repair queries and so their
+def priority_of(key: str) -> Priority:
+    """The priority of a message on `key`: a model's messages (manifest, chunks, repair queries and so their
     replies) at DATA_LOW, below status, events, tasks and plans (DATA), so that in a session's queue a small
     message overtakes a model upload (docs/wire.md)."""
-    return MODEL_PRIORITY if "/model/" in key else zenoh.Priority.DEFAULT
+    return MODEL_PRIORITY if "/model/" in key else Priority.DATA
 
 
-#: The priority of every model message (robot.model_upload puts its chunks at it).
-MODEL_PRIORITY = zenoh.Priority.DATA_LOW
+_ZENOH_PRIORITY = {p: getattr(zenoh.Priority, p.name) for p in Priority}
+_ZENOH_CONGESTION = {Congestion.BLOCK: zenoh.CongestionControl.BLOCK, Congestion.DROP: zenoh.CongestionControl.DROP}
+_LOCALITY = {False: zenoh.Locality.ANY, True: zenoh.Locality.REMOTE}
+
+
+def serve_replies(bus: Bus, key_expr: str, handler: Callable[[str, bytes | None], list[tuple[str, Any]]],
+                  receiver: str, retransmit_replies: bool) -> Declared:
+    """`Bus.serve` on top of `serve_deferred`, for every bus alike: the handler's (key, message) replies go through
+    the emulator of the link to `receiver`, and the query is dropped once each was delivered or dropped."""
+    link = bus.cfg.link_for(bus.role, receiver)
+
+    def on_query(query: Query) -> None:
+        try:
+            replies = handler(query.key, query.payload)
+        except wire.WireError as e:
+            bus.meter.count_malformed("query", len(query.payload or b""))
+            log.warning("bad query on %s: %s", query.key, e)
+            drop_query(query)
+            return
+        if not replies:
+            drop_query(query)
+            return
+        pending = QueryReplies(query, len(replies))
+        emulator = bus.emulator(link)
+        for key, message in replies:
+
+            def deliver(d: bytes, k: str = key) -> None:
+                try:
+                    query.reply(k, d)
+                finally:
+                    pending.one_done()
+
+            verdict = emulator.submit(wire.encode(message), deliver, wire.message_type_name(message),
+                                      retransmit=retransmit_replies)
+            if verdict is not Verdict.ACCEPTED:
+                pending.one_done()
+
+    return bus.serve_deferred(key_expr, on_query)
+
+
+class _ZenohQuery:
+    """A `Query` over a zenoh.Query."""
+
+    __slots__ = ("_query", "key", "payload")
+
+    def __init__(self, query: zenoh.Query) -> None:
+        self._query = query
+        self.key = str(query.key_expr)
+        self.payload = query.payload.to_bytes() if query.payload is not None else None
+
+    def reply(self, key: str, data: bytes) -> None:
+        self._query.reply(key, data)  # at the query's priority (the AP asks for a model's chunks at DATA_LOW)
+
+    def drop(self) -> None:
+        self._query.drop()
 
 
 class ZenohBus:
@@ -176,7 +289,7 @@ class ZenohBus:
             if pub is None:
                 # BLOCK: the emulator, not Zenoh, decides what is lost (docs/contract.md §11).
                 pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
-                                                     priority=priority_of(key))
+                                                     priority=_ZENOH_PRIORITY[priority_of(key)])
                 self._publishers[key] = pub
             return pub
 
@@ -192,6 +305,14 @@ class ZenohBus:
     def publish_direct(self, key: str, message: Any) -> None:
         """Send without emulation or counting: only for the final metrics report, taken after the last count."""
         self._publisher(key).put(wire.encode(message))
+
+    def put(self, key: str, data: bytes, *, congestion: Congestion = Congestion.BLOCK, priority: Priority | None = None,
+            remote_only: bool = False) -> None:
+        """As `Bus.put`: `session.put`, not a declared publisher (a model's chunk keys are many and one-off, and a
+        publisher costs ~0.2 ms to declare and stays in the session)."""
+        self.session.put(key, data, congestion_control=_ZENOH_CONGESTION[congestion],
+                         priority=_ZENOH_PRIORITY[priority or priority_of(key)],
+                         allowed_destination=_LOCALITY[remote_only])
 
     def publish_raw(self, key: str, payload: bytes, msg_type: str, receiver: str | None = None) -> bool:
         """Send bytes as they are (tests use it to put malformed messages on the wire)."""
@@ -269,38 +390,21 @@ class ZenohBus:
 
     def serve(self, key_expr: str, handler: Callable[[str, bytes | None], list[tuple[str, Any]]],
               receiver: str = "ap", retransmit_replies: bool = False) -> None:
-        """A queryable: `handler(key, payload)` returns (key, message) replies, sent through the emulator.
+        """A queryable: `handler(key, payload)` returns (key, message) replies, sent through the emulator; the
+        query ends (the querier's get returns) once every reply was delivered or dropped.
 
         `retransmit_replies` counts the replies as retransmissions (model chunk repair)."""
+        serve_replies(self, key_expr, handler, receiver, retransmit_replies)
+
+    def serve_deferred(self, key_expr: str, handler: Callable[[Query], None]) -> Declared:
+        """As `Bus.serve_deferred`; the queryable is undeclared with the bus, or before by its handle."""
 
         def on_query(query: zenoh.Query) -> None:
-            payload = query.payload.to_bytes() if query.payload is not None else None
-            try:
-                replies = handler(str(query.key_expr), payload)
-            except wire.WireError as e:
-                self.meter.count_malformed("query", len(payload or b""))
-                log.warning("bad query on %s: %s", query.key_expr, e)
-                return
-            link = self.cfg.link_for(self.role, receiver)
-            # The query ends (the querier's get returns) once every reply was delivered or dropped.
-            pending = QueryReplies(query, len(replies))
-            if not replies:
-                drop_query(query)
-            for key, message in replies:
-                data = wire.encode(message)
+            handler(_ZenohQuery(query))
 
-                def deliver(d: bytes, k: str = key) -> None:
-                    try:
-                        query.reply(k, d)
-                    finally:
-                        pending.one_done()
-
-                verdict = self.emulator(link).submit(data, deliver, wire.message_type_name(message),
-                                                     retransmit=retransmit_replies)
-                if verdict is not Verdict.ACCEPTED:
-                    pending.one_done()
-
-        self._handles.append(self.session.declare_queryable(key_expr, on_query))
+        queryable = self.session.declare_queryable(key_expr, on_query)
+        self._handles.append(queryable)
+        return queryable
 
     def query(self, key: str, payload: Any | None = None, timeout: float = 2.0) -> list[Inbound]:
         """A Zenoh get; decoded replies (malformed ones counted and dropped)."""
@@ -308,7 +412,7 @@ class ZenohBus:
         out: list[Inbound] = []
         # A model's repair query and so its replies (a reply goes at its query's priority) go below status,
         # events and tasks, as the model's own chunks do (robot.model_upload.CHUNK_PRIORITY).
-        priority = priority_of(key)
+        priority = _ZENOH_PRIORITY[priority_of(key)]
         replies = self.session.get(key, payload=data, timeout=timeout, priority=priority,
                                    consolidation=zenoh.ConsolidationMode.NONE)
         for reply in replies:
@@ -404,7 +508,7 @@ class ZenohBus:
 class QueryReplies:
     """Finalises one query once each of its replies was delivered or dropped."""
 
-    def __init__(self, query: zenoh.Query, n: int) -> None:
+    def __init__(self, query: Query, n: int) -> None:
         self.query = query
         self._left = n
         self._lock = threading.Lock()
@@ -417,7 +521,7 @@ class QueryReplies:
             drop_query(self.query)
 
 
-def drop_query(query: zenoh.Query) -> None:
+def drop_query(query: Query) -> None:
     try:
         query.drop()
     except Exception:  # already finalised, or the session is gone: nothing left to tell the querier

@@ -48,11 +48,11 @@ import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import zenoh
 
 from common import wire
 from common.chunks import (
@@ -69,7 +69,7 @@ from common.config import ModelConfig
 from common.netem import link_rate_kbps
 from common.repair import RepairPlanner
 from common.run_folder import load_original
-from common.transport import MODEL_PRIORITY, Bus, Inbound
+from common.transport import MODEL_PRIORITY, Bus, Congestion, Inbound
 from edge.model_checks import check_model_message, check_weights
 
 log = logging.getLogger("bjot.model_receiver")
@@ -462,19 +462,14 @@ class ModelReceiver:
     def _forward(self, chunks: list[wire.ModelChunk]) -> None:
         """The home AP's repaired chunks, published to the other APs on their keys, over the cable (never to this
         session's own subscription): they lost them too, and need not ask the robot's radio again."""
-        session = getattr(self.bus, "session", None)
         aps = int(self.bus.cfg.aps)
-        if session is None or aps <= 1 or not chunks:
+        if aps <= 1 or not chunks:
             return
         link = self.bus.cfg.link_for("ap", "ap")
         emu = self.bus.emulator(link)
         for c in chunks:
             key = self.keys.model_chunk(c.robot_id, c.model_version, c.chunk_index)
-
-            def put(data: bytes, k: str = key) -> None:
-                session.put(k, data, congestion_control=zenoh.CongestionControl.BLOCK, priority=MODEL_PRIORITY,
-                            allowed_destination=zenoh.Locality.REMOTE)
-
+            put = partial(self.bus.put, key, congestion=Congestion.BLOCK, priority=MODEL_PRIORITY, remote_only=True)
             try:
                 emu.submit(wire.encode(c), put, "model_chunk", retransmit=True)
             except Exception:  # the session closed under us (shutdown)

@@ -36,13 +36,12 @@ from functools import partial
 from typing import Any
 
 import numpy as np
-import zenoh
 
 from common import wire
 from common.chunks import encode_model
 from common.config import ModelConfig
 from common.netem import TokenBucket, Verdict, link_rate_kbps
-from common.transport import MODEL_PRIORITY, QueryReplies, ZenohBus, drop_query
+from common.transport import MODEL_PRIORITY, Bus, Congestion, Query, QueryReplies, drop_query
 
 log = logging.getLogger("bjot.model_upload")
 
@@ -50,7 +49,6 @@ log = logging.getLogger("bjot.model_upload")
 DEFAULT_KEEP_VERSIONS = 3
 #: Repair queries waiting for the worker; beyond this a query gets no replies (the AP asks again).
 REPAIR_QUEUE_LIMIT = 32
-_BLOCK = zenoh.CongestionControl.BLOCK
 #: Model chunks and repair replies go below status, events, tasks and plans (Zenoh's default, DATA): in the
 #: session's queue a small message overtakes a model.
 CHUNK_PRIORITY = MODEL_PRIORITY
@@ -80,7 +78,7 @@ class _Reply:
 
     __slots__ = ("query", "key", "tracker", "called")
 
-    def __init__(self, query: zenoh.Query, key: str, tracker: QueryReplies) -> None:
+    def __init__(self, query: Query, key: str, tracker: QueryReplies) -> None:
         self.query, self.key, self.tracker, self.called = query, key, tracker, False
 
     def __call__(self, data: bytes) -> None:
@@ -100,7 +98,7 @@ class _Reply:
 class ModelUploader:
     """Sends one robot's model versions to its AP and answers the AP's repair queries."""
 
-    def __init__(self, bus: ZenohBus, robot_id: int, cfg: ModelConfig, *, keep_versions: int = DEFAULT_KEEP_VERSIONS,
+    def __init__(self, bus: Bus, robot_id: int, cfg: ModelConfig, *, keep_versions: int = DEFAULT_KEEP_VERSIONS,
                  receiver: str = "ap") -> None:
         if keep_versions < 1:
             raise ValueError(f"keep_versions must be >= 1, got {keep_versions}")
@@ -114,7 +112,7 @@ class ModelUploader:
         self.summaries: list[dict[str, Any]] = []
         self._store: OrderedDict[int, _Upload] = OrderedDict()
         self._lock = threading.Lock()  # guards _store and counters: upload (role thread) vs queries (Zenoh)
-        self._jobs: queue.Queue[tuple[zenoh.Query, list[tuple[str, bytes, str]]] | None] = queue.Queue(
+        self._jobs: queue.Queue[tuple[Query, list[tuple[str, bytes, str]]] | None] = queue.Queue(
             REPAIR_QUEUE_LIMIT)
         self._worker: threading.Thread | None = None
         self._queryable: Any = None
@@ -141,13 +139,8 @@ class ModelUploader:
             return list(self._store)
 
     def _send(self, key: str, data: bytes, msg_type: str, deliver: Any = None, retransmit: bool = False) -> Verdict:
-        # session.put, not a declared publisher per key: chunk keys are many and one-off, and declaring a
-        # publisher costs ~0.2 ms and stays in the session forever. BLOCK: only the emulator loses chunks.
-        session = self.bus.session
-
-        def put(payload: bytes) -> None:
-            session.put(key, payload, congestion_control=_BLOCK, priority=CHUNK_PRIORITY)
-
+        # BLOCK: only the emulator loses chunks.
+        put = partial(self.bus.put, key, congestion=Congestion.BLOCK, priority=CHUNK_PRIORITY)
         return self.bus.emulator(self.link).submit(data, deliver or put, msg_type, retransmit=retransmit)
 
     # ----------------------------------------------------------------- pacing
@@ -267,7 +260,7 @@ class ModelUploader:
             manifest_ok = self._send(manifest_key, entry.manifest_bytes, "model_manifest") is Verdict.ACCEPTED
             # One burst: on a pass-through link the chunks are counted once, not one by one (the emulator's timing,
             # where it has any, still applies per chunk).
-            put = partial(self.bus.session.put, congestion_control=_BLOCK, priority=CHUNK_PRIORITY)
+            put = partial(self.bus.put, congestion=Congestion.BLOCK, priority=CHUNK_PRIORITY)
             verdicts = self.bus.emulator(self.link).submit_all(entry.encoded, put, "model_chunk", tags=entry.keys)
             dropped = [] if verdicts.count(Verdict.ACCEPTED) == len(verdicts) else [
                 c.chunk_index for c, v in zip(chunks, verdicts, strict=True) if v is not Verdict.ACCEPTED]
@@ -314,7 +307,7 @@ class ModelUploader:
         self._worker = threading.Thread(target=self._repair_loop, name=f"model-repair-{self.robot_id}", daemon=True)
         self._worker.start()
         expr = self.keys.models(self.robot_id)
-        self._queryable = self.bus.session.declare_queryable(expr, self._on_query)
+        self._queryable = self.bus.serve_deferred(expr, self._on_query)
 
     def answer(self, key: str, payload: bytes | None) -> list[tuple[str, wire.Message]]:
         """The (key, message) replies to one query; raises WireError on a malformed payload.
@@ -349,14 +342,14 @@ class ModelUploader:
         m = entry.manifest
         return [(self.keys.model_manifest(self.robot_id, m.model_version), entry.manifest_bytes, "model_manifest")]
 
-    def _on_query(self, query: zenoh.Query) -> None:
-        # Zenoh callback thread: decide the replies (cheap), hand the sending to the worker.
-        payload = query.payload.to_bytes() if query.payload is not None else None
+    def _on_query(self, query: Query) -> None:
+        # The transport's callback thread: decide the replies (cheap), hand the sending to the worker.
+        payload = query.payload
         try:
-            replies = self._replies(str(query.key_expr), payload)
+            replies = self._replies(query.key, payload)
         except wire.WireError as e:
             self.bus.meter.count_malformed("repair_request", len(payload or b""))
-            log.warning("robot %d: bad repair query on %s: %s", self.robot_id, query.key_expr, e)
+            log.warning("robot %d: bad repair query on %s: %s", self.robot_id, query.key, e)
             drop_query(query)
             return
         if not replies or self._closed:

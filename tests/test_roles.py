@@ -12,7 +12,7 @@ from app.cli import build_parser
 from common import wire
 from common.config import load_config
 from common.role import RoleProcess
-from common.testing.fakebus import FakeNetwork, key_matches
+from common.testing.fakebus import FakeNetwork, key_intersects
 from common.transport import Inbound
 from common.world import build_world, scan_pois
 from edge.ap import APProcess
@@ -25,10 +25,10 @@ def small_cfg():  # noqa: ANN201
 
 
 def test_key_matching_follows_zenoh() -> None:
-    assert key_matches("bjot/m/robot/*/status", "bjot/m/robot/3/status")
-    assert not key_matches("bjot/m/robot/*/status", "bjot/m/robot/3/event")
-    assert key_matches("bjot/m/robot/*/model/**", "bjot/m/robot/0/model/7/12")
-    assert not key_matches("bjot/m/alive/ap/*", "bjot/m/alive/robot/0")
+    assert key_intersects("bjot/m/robot/*/status", "bjot/m/robot/3/status")
+    assert not key_intersects("bjot/m/robot/*/status", "bjot/m/robot/3/event")
+    assert key_intersects("bjot/m/robot/*/model/**", "bjot/m/robot/0/model/7/12")
+    assert not key_intersects("bjot/m/alive/ap/*", "bjot/m/alive/robot/0")
 
 
 def test_ap_on_a_fake_bus_plans_and_sends_tasks() -> None:
