@@ -92,7 +92,8 @@ MODEL_PRIORITY = Priority.DATA_LOW
 
 class Query(Protocol):
     """One get, as a deferred queryable (`Bus.serve_deferred`) holds it: `reply` any number of times, from any
-    thread, then `drop` it; the querier's `query` returns then (or at its timeout). A reply after the drop raises."""
+    thread, then `drop` it; the querier's `query` returns then (or at its timeout). A reply raises after the drop
+    and on a key that does not intersect the query's (Zenoh's rule)."""
 
     key: str
     payload: bytes | None
@@ -198,8 +199,12 @@ def serve_replies(bus: Bus, key_expr: str, handler: Callable[[str, bytes | None]
                 finally:
                     pending.one_done()
 
-            verdict = emulator.submit(wire.encode(message), deliver, wire.message_type_name(message),
-                                      retransmit=retransmit_replies)
+            try:
+                verdict = emulator.submit(wire.encode(message), deliver, wire.message_type_name(message),
+                                          retransmit=retransmit_replies)
+            except Exception:  # a reply the transport refused (counted by the emulator); the query still ends
+                log.exception("reply on %s to the query on %s failed", key, query.key)
+                continue
             if verdict is not Verdict.ACCEPTED:
                 pending.one_done()
 

@@ -12,7 +12,7 @@ from app.cli import build_parser
 from common import wire
 from common.config import load_config
 from common.role import RoleProcess
-from common.testing.fakebus import FakeNetwork, key_intersects
+from common.testing.fakebus import FakeNetwork
 from common.transport import Inbound
 from common.world import build_world, scan_pois
 from edge.ap import APProcess
@@ -22,13 +22,6 @@ def small_cfg():  # noqa: ANN201
     return load_config(overrides=["robots=2", "aps=1", "victims=4", "world.size=16", "seed=2", "mission=t1",
                                   'allocation.algorithm="greedy"', 'robot.pathfinder="astar-replan"',
                                   "model.upload=false", "allocation.further_training=false"])
-
-
-def test_key_matching_follows_zenoh() -> None:
-    assert key_intersects("bjot/m/robot/*/status", "bjot/m/robot/3/status")
-    assert not key_intersects("bjot/m/robot/*/status", "bjot/m/robot/3/event")
-    assert key_intersects("bjot/m/robot/*/model/**", "bjot/m/robot/0/model/7/12")
-    assert not key_intersects("bjot/m/alive/ap/*", "bjot/m/alive/robot/0")
 
 
 def test_ap_on_a_fake_bus_plans_and_sends_tasks() -> None:

@@ -57,6 +57,8 @@ class _FakeQuery:
         with self._lock:
             if self._done.is_set():
                 raise RuntimeError(f"reply on {key} to a query that was dropped")
+            if not key_intersects(key, self.key):  # Zenoh refuses these too
+                raise ValueError(f"reply on {key}, which does not intersect the query {self.key}")
             if not self._waited:  # after the querier's timeout a reply goes nowhere, as in Zenoh
                 self._replies.append((key, bytes(data)))
 
