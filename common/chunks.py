@@ -201,8 +201,8 @@ def _always_finite(manifest: ModelManifest, index: int, payload: bytes) -> bool:
 
 def chunk_value_check(manifest: ModelManifest) -> ChunkValueCheck:
     """`check(manifest, index, payload)`, the same answer as `chunk_finite` for a data chunk of
-    the right length, worked out once per manifest so that the receiver's per-chunk cost stays small (a chunk
-    of 1 KiB is checked in well under a microsecond instead of ~9 µs of numpy calls):
+    the right length, worked out once per manifest so that the receiver's per-chunk cost stays small (a fraction
+    of the numpy calls' cost, docs/history.md):
 
     - fp32 with no float16 tensor: a scan of the payload's exponent bytes;
     - fp16: one isfinite (a finite fp16 is finite in every tensor dtype);
@@ -474,7 +474,7 @@ class ModelAssembler:
             self.add_manifest(manifest)
 
     def _count(self, outcome: ChunkOutcome) -> ChunkOutcome:
-        self.counts[outcome._value_] += 1  # not .value: an enum property costs ~0.5 us per chunk
+        self.counts[outcome._value_] += 1  # not .value: an enum property is slow per chunk (docs/history.md)
         return outcome
 
     def _identity(self, robot_id: int, model_version: int) -> ChunkOutcome | None:

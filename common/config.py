@@ -140,8 +140,8 @@ class AllocationConfig(Strict):
     b_re: float = Field(0.2, ge=0.0, lt=1.0, description="residual energy buffer, fraction of full energy")
     # Budgets are robot decisions, never seconds, so a seed gives the same plan on an idle or a loaded machine.
     pretrain_steps: int = Field(
-        120_000, ge=1, description="MHDQN pre-training budget in robot decisions (~30 s on the idle 2-core dev "
-                                   "machine); epsilon decays over the first 5/6 of it")
+        120_000, ge=1, description="MHDQN pre-training budget in robot decisions (its time: docs/history.md); "
+                                   "epsilon decays over the first 5/6 of it")
     pretrain_seconds: float = Field(
         120.0, gt=0.0, description="wall-clock cap on each MHDQN training (pre- and further training); hitting it "
                                    "stops training early, is recorded in the plan and makes the plan speed-dependent")

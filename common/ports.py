@@ -2,9 +2,9 @@
 
 A port the kernel hands out with `bind(0)` lies in the ephemeral range, the same range it takes the source port of
 every outgoing connection from: between the check and the router's own bind (a fork server, imports, seconds on a
-loaded machine) any process's connection can take it, and Zenoh's clients open many. Seen: an edge mission whose
-AP 1 could not bind port + 1 ("Address already in use"). A port below (or above) that range is never given to a
-connection, so only another explicit bind can take it; the ports are drawn at random there and checked free."""
+loaded machine) any process's connection can take it, and Zenoh's clients open many (what happened:
+docs/history.md). A port below (or above) that range is never given to a connection, so only another explicit bind
+can take it; the ports are drawn at random there and checked free."""
 
 from __future__ import annotations
 

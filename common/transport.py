@@ -314,7 +314,7 @@ class ZenohBus:
     def put(self, key: str, data: bytes, *, congestion: Congestion = Congestion.BLOCK, priority: Priority | None = None,
             remote_only: bool = False) -> None:
         """As `Bus.put`: `session.put`, not a declared publisher (a model's chunk keys are many and one-off, and a
-        publisher costs ~0.2 ms to declare and stays in the session)."""
+        declared publisher is costly to declare and stays in the session)."""
         self.session.put(key, data, congestion_control=_ZENOH_CONGESTION[congestion],
                          priority=_ZENOH_PRIORITY[priority or priority_of(key)],
                          allowed_destination=_LOCALITY[remote_only])

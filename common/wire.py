@@ -21,8 +21,8 @@ from typing import Any, ClassVar, NamedTuple, TypeVar, overload
 import msgpack
 import numpy as np
 
-# zlib-ng's crc32 is zlib's CRC-32 (the same values; tests check against the standard library's), 8-15x faster
-# on chunk payloads (16 KiB: 0.25 us against 3.6 us): it is computed per chunk on both ends.
+# zlib-ng's crc32 is zlib's CRC-32 (the same values; tests check against the standard library's), several times
+# faster (docs/history.md): it is computed per chunk on both ends.
 from zlib_ng.zlib_ng import crc32
 
 FORMAT_VERSION = 1
@@ -544,7 +544,8 @@ _DECODE_PLAN: dict[type, tuple[tuple[str, _Kind, str], ...]] = {}
 
 
 def _field_names(cls: type) -> tuple[str, ...]:
-    # dataclasses.fields() costs ~2 us a call; messages are encoded and decoded per model chunk.
+    # Cached: dataclasses.fields() is slow per call (docs/history.md), and messages are encoded and decoded per
+    # model chunk.
     names = _FIELD_NAMES.get(cls)
     if names is None:
         names = _FIELD_NAMES[cls] = tuple(f.name for f in fields(cls))

@@ -1,42 +1,8 @@
 """AP side of model transfer (docs/contract.md §5): reassemble robots' CCQ models, repair them, report how.
 
-`subscribe()` files every manifest and chunk as it arrives, on Zenoh's callback thread (`ZenohBus.subscribe`
-with a handler): a hand-off through the role's inbox per chunk cost more than filing the chunk, and a burst of
-models (16 robots' at once) would overflow the inbox. The data chunks of a model whose manifest is in are filed
-straight from their bytes (`_file_bytes`, the subscription's fast path: no decoding into messages, the received
-bytes kept until the model's blob is joined); anything else is decoded first (`_file`). When a model's last data
-chunk is filed, a `ModelReady` notice goes to the inbox so the role loop wakes and finishes it. `handle` files
-one message from the role's own thread (an inbox, a test). Per (robot, version) a `common.chunks.ModelAssembler`
-collects them; one lock guards the open models, so filing and the role thread's calls may interleave, and
-finishing (recovery, queries) runs outside it.
-
-Repair that tells late from lost (docs/deploy.md): once a model's manifest is in, a `common.repair.RepairPlanner`
-follows its upload (delivery rate, RTT, expected arrival of each chunk) and `poll(now, peers_of)` asks the robot
-again, by a query on a thread of its own (the role loop goes on), only for the chunks the planner says are lost,
-each at most `retransmit_attempts` times with a backed-off wait for its reply; the planner's waits are derived,
-within [REPAIR_FLOOR_S, settle_s], the reply's within retransmit_timeout_s. `poll` finishes a model when all its
-data chunks are in, when the planner has given up every missing one, when a newer version of the same robot
-started, or, without a manifest, when its chunks went quiet for `settle_s`: then the manifest is fetched by
-query and `common.chunks.recover` fills what is missing in the configured order:
-
-- retransmit: what the planner's queries brought (a model that never had a manifest is repaired then, by a
-  blocking query, up to `retransmit_attempts` times and `retransmit_attempts * retransmit_timeout_s` in all,
-  only while the link is up);
-- fec: zfec parity, when the robot sent it;
-- peer_mean: the mean of the same weight range over the other robots' received models (`peers_of`);
-- fallback: the last copy held of that robot's model, else the initial model the AP was given.
-
-A model's report.json entry has `repair`: chunks asked, asks, requests, probes, spurious (asked, then came on the
-stream: late, not lost), repaired, given up, and the estimates (rate, SRTT, RTTVAR, RTO, margin).
-
-Chunks that cannot belong to an open model are counted, never used: unknown robot, stale (a version
-older than the robot's newest), late (after the model was finished), CRC failure, key mismatch.
-
-CRC failures: the transport counts a chunk that fails its CRC as malformed and hands on the `ChunkCrcError`
-(it names the robot, version and chunk), so the failure is counted on its model.
-
-Finishing blocks the calling thread only for a model without a planner (its manifest fetched at the end), for at
-most the retransmission budget (the AP's loop).
+Chunks are filed as they arrive, on the transport's callback thread (from their bytes where they can be); a
+`ModelReady` in the inbox wakes the role loop when a model is complete, and `poll(now, peers_of)` repairs and
+finishes models. How it files, repairs, recovers and counts: docs/model-transfer.md.
 """
 
 from __future__ import annotations

@@ -1,17 +1,7 @@
-"""Condition-Constrained Q-learning (CCQ, paper §III-C): the robot's map-free pathfinding policy.
-
-What lives here, all pure logic (no I/O apart from the checkpoint helpers at the bottom):
-
-- the state features: the paper's (position, battery, target, 8 obstacle bits, normalised) and
-  the ``relative`` set of bjot's ``ccq-memory`` variant (target relative to the robot, d_0,
-  battery, 8 bits), which does not depend on absolute position or map size (docs/ccq.md says why);
-- the reward, eq. (6): ``100 * exp(-d_t / d_0)``, 100 on arrival;
-- `CCQNet`, the 3 x 256 -> 8 network, and a pure-numpy forward pass of the same weights;
-- masked action selection (eq. 8, ε-greedy included) and the masked TD target (eq. 9);
-- `CCQLearner`: replay buffer, Adam, MSE, target sync every 100 updates, batched updates;
-- ``ccq_state_dict_numpy`` / ``load_numpy_weights`` so a model travels as plain named arrays.
-
-Tensor names and order are fixed by `TENSOR_NAMES`; the input width tells the feature set.
+"""Condition-Constrained Q-learning (CCQ, paper §III-C), pure logic: the state features (the paper's and bjot's
+``relative`` set), the reward (eq. 6), `CCQNet` (3 x 256 -> 8) and its numpy forward pass, masked action selection
+and TD target (eqs. 8, 9), `CCQLearner`, and the checkpoint format (the only I/O, at the bottom). Tensor names and
+order are fixed by `TENSOR_NAMES`; the input width tells the feature set. Details: docs/ccq.md.
 """
 
 from __future__ import annotations

@@ -1,25 +1,7 @@
-"""CCQ behind the robot's `Pathfinder` interface, bjot's ``ccq-memory`` variant, and greedy rollouts.
-
-- `CCQPathfinder` ("ccq"): the paper's policy. Acts greedily with the masked argmax (eq. 8) on a
-  pure-numpy copy of its weights and, when fine-tuning, learns online from every step it walks
-  (batch-32 TD updates, the paper's settings), refreshing that copy after each update.
-- `CCQMemoryPathfinder` ("ccq-memory"): beyond the paper. A reactive policy loops in concave
-  obstacles on unseen maps; this variant keeps two kinds of memory that stay on the robot and
-  cost nothing on the wire: (1) how often it stood on each cell of this task, which penalises
-  moves back onto visited cells, and (2) the obstacle cells it sensed, on which it plans with A*
-  (unknown = free) once it detects a loop, until it stands closer to the target than ever before
-  (a Bug-like leave rule), then hands back to the policy. The model it uploads is a plain CCQ net.
-- `simulate` drives any pathfinder on a grid exactly as the robot process does (sense, act, move,
-  pay energy), and `rollout_path` is the AP's entry point: a CCQ model rolled out on its knowledge map.
-- `make_pathfinder(name, width, height, seed, checkpoint=None)` is what the robot process calls.
-
-Every pathfinder here ends a task: at the target, when no move is eligible, when the target is known
-to be unreachable, or after its step budget; a failure is never a hang.
-
-The action mask is the move rule on the 8 sensor bits (`common.world.allowed_actions`): without corner cutting
-(the default) a diagonal is masked when either orthogonal neighbour it passes is an obstacle. The shipped
-checkpoints were trained under the paper's rule (corner cutting); masking only removes moves, so the greedy
-masked argmax stays a valid policy under the stricter rule.
+"""CCQ behind the robot's `Pathfinder` interface: `CCQPathfinder` ("ccq", the paper's policy, fine-tuned online),
+`CCQMemoryPathfinder` ("ccq-memory", with visit memory and an A* fallback out of loops), `simulate` (a pathfinder
+driven on a grid as the robot process does), `rollout_path` (the AP's rollouts on its knowledge map) and
+`make_pathfinder` (what the robot process calls). Every pathfinder ends every task; how each works: docs/ccq.md.
 """
 
 from __future__ import annotations

@@ -1,17 +1,6 @@
-"""CCQ environments: a vectorised numpy core and thin Gymnasium / PettingZoo wrappers on top.
-
-- `MapBank`: many grids stacked into one padded array (a border of obstacles), so that sensing
-  and moving a whole batch of robots, each on its own map, is a handful of numpy fancy-index ops.
-- `VecGridCore`: N robots stepped together (one task each: start -> target, with battery), the
-  paper's reward and the mask of eligible moves; optional auto-reset for training.
-- `CCQGymEnv` (one robot) and `CCQParallelEnv` (all robots of one map, PettingZoo parallel API):
-  the observation is ``{"observation": float32 state, "action_mask": int8[8]}`` and the mask is
-  mirrored in ``info["action_mask"]``.
-
-The rules are those of `common.world`: a move needs its destination free and in bounds and, for a
-diagonal without corner cutting (the default; `MapBank.corner_cutting`), both orthogonal cells it
-passes too; it costs 1 or sqrt(2) energy; sensing is the 8 neighbour bits (out of bounds =
-obstacle), and the mask of eligible moves is `common.world.allowed_actions` of those bits.
+"""CCQ environments: `MapBank` (grids stacked and padded, so a batch of robots on their own maps moves in a few numpy
+ops), `VecGridCore` (N robots stepped together), and the Gymnasium (`CCQGymEnv`) and PettingZoo (`CCQParallelEnv`)
+wrappers, under the rules of `common.world`. Observations and masks: docs/ccq.md, "Environments".
 """
 
 from __future__ import annotations
