@@ -126,27 +126,32 @@ def distance_field(grid: np.ndarray, sources: Iterable[tuple[int, int]], *, corn
     The rule is symmetric (a diagonal passes the same two cells both ways), so this is also the length from every
     cell to its nearest source."""
     h, w = grid.shape
-    dist = np.full((h, w), np.inf)
+    # Plain Python lists, not numpy indexing, in the loop: the same Dijkstra and the same sums, several times faster
+    # (the robot's executor asks for fields at most steps).
+    free = (np.asarray(grid) == 0).tolist()
+    dist: list[list[float]] = np.full((h, w), np.inf).tolist()
     heap: list[tuple[float, int, int]] = []
     for x, y in sources:
-        if grid[y, x] == 0:
-            dist[y, x] = 0.0
+        if free[y][x]:
+            dist[y][x] = 0.0
             heap.append((0.0, int(x), int(y)))
     heapq.heapify(heap)
-    free = grid == 0
+    moves = [(int(dx), int(dy), float(MOVE_COSTS[k]), bool(dx and dy)) for k, (dx, dy) in enumerate(MOVES)]
+    pop, push = heapq.heappop, heapq.heappush
     while heap:
-        d, x, y = heapq.heappop(heap)
-        if d > dist[y, x]:
+        d, x, y = pop(heap)
+        if d > dist[y][x]:
             continue
-        for k, (dx, dy) in enumerate(MOVES):
+        row = free[y]
+        for dx, dy, cost, diagonal in moves:
             nx, ny = x + dx, y + dy
-            if 0 <= nx < w and 0 <= ny < h and free[ny, nx] and (
-                    corner_cutting or not (dx and dy) or (free[y, nx] and free[ny, x])):
-                nd = d + MOVE_COSTS[k]
-                if nd < dist[ny, nx]:
-                    dist[ny, nx] = nd
-                    heapq.heappush(heap, (nd, nx, ny))
-    return dist
+            if 0 <= nx < w and 0 <= ny < h and free[ny][nx] and (
+                    corner_cutting or not diagonal or (row[nx] and free[ny][x])):
+                nd = d + cost
+                if nd < dist[ny][nx]:
+                    dist[ny][nx] = nd
+                    push(heap, (nd, nx, ny))
+    return np.array(dist, dtype=np.float64).reshape(h, w)
 
 
 def distance_fields(grid: np.ndarray, points: Sequence[tuple[int, int]], *, corner_cutting: bool = False

@@ -1,17 +1,8 @@
 """Checks that any `common.transport.Bus` behaves as Zenoh does, in the style of PettingZoo's API tests:
-`bus_conformance(make_bus)` runs every check against buses that `make_bus(cfg, role, pid)` opens (all joined
-to one network: a `FakeNetwork`, or a Zenoh router), and raises AssertionError naming what differs.
-
-- key expressions: a put reaches a subscription exactly when `zenoh.KeyExpr.intersects` says so, over
-  `KEY_EXPRESSIONS` x `KEYS`; the same for a get and a queryable;
-- order: one sender's messages arrive in the order it sent them, over one key and over several;
-- query replies: every reply of every queryable the get intersects, none of the others, and a reply only on a
-  key within the get's; a deferred queryable replies from another thread, its drop ends the get before its
-  timeout, and a queryable undeclared answers no more;
-- liveliness: a watcher hears the tokens declared before it (history) and after it, and a bus that closes.
-
-Every wait is bounded by a deadline and ends as soon as what it waits for has arrived: nothing here sleeps a fixed
-time or depends on a machine being fast. Each check runs in a mission of its own, so checks never hear each other.
+`bus_conformance(make_bus)` runs every check in `CHECKS` (key expressions against zenoh.KeyExpr, order, query
+replies, deferred replies, liveliness history) on buses that `make_bus(cfg, role, pid)` opens on one network, and
+raises AssertionError naming what differs. What each check covers, and why no check depends on timing:
+docs/testing.md, "The bus conformance suite".
 """
 
 from __future__ import annotations
