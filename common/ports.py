@@ -8,6 +8,7 @@ can take it; the ports are drawn at random there and checked free."""
 
 from __future__ import annotations
 
+import os
 import random
 import socket
 from pathlib import Path
@@ -39,11 +40,37 @@ def is_free(port: int) -> bool:
         return True
 
 
+#: "k/n": this process draws only from the k-th of n equal slices of each range (0 <= k < n), so that n test
+#: workers running at once (pytest-xdist, tests/conftest.py sets it) never draw the same port; unset: all of it.
+SHARE_ENV = "BJOT_PORT_SHARE"
+
+
+def port_share() -> tuple[int, int]:
+    """(k, n) from BJOT_PORT_SHARE, (0, 1) when unset; ValueError on a malformed value."""
+    raw = os.environ.get(SHARE_ENV, "").strip()
+    if not raw:
+        return 0, 1
+    try:
+        k, n = (int(v) for v in raw.split("/"))
+    except ValueError:
+        raise ValueError(f"{SHARE_ENV}={raw!r}: expected k/n, e.g. 0/2") from None
+    if not 0 <= k < n:
+        raise ValueError(f"{SHARE_ENV}={raw!r}: expected 0 <= k < n")
+    return k, n
+
+
+def _slice(first: int, last: int, k: int, n: int) -> tuple[int, int]:
+    size = (last - first + 1) // n
+    return first + k * size, first + (k + 1) * size - 1
+
+
 def free_port_run(n: int = 1, tries: int = 200) -> int:
     """A port p with p .. p+n-1 all free on 127.0.0.1 now and outside the ephemeral range (the edge's AP routers
-    listen on port + a)."""
+    listen on port + a), within this process's share of it (BJOT_PORT_SHARE)."""
     lo, hi = ephemeral_range()
-    spans = [(a, b - n + 1) for a, b in ((LOWEST, lo - 1), (hi + 1, 65535)) if b - a + 1 >= n]
+    k, workers = port_share()
+    shares = [_slice(a, b, k, workers) for a, b in ((LOWEST, lo - 1), (hi + 1, 65535))]
+    spans = [(a, b - n + 1) for a, b in shares if b - a + 1 >= n]
     for _ in range(tries):
         if not spans:
             break

@@ -8,9 +8,12 @@ about the test, so only a run that asks for it (an idle machine's) fails on it.
 
 from __future__ import annotations
 
+import os
 from collections import defaultdict
 
 import pytest
+
+from common.ports import SHARE_ENV
 
 #: A test above this many seconds belongs in the slow tier (the ini option `slow_seconds` overrides it).
 SLOW_S = 20.0
@@ -30,6 +33,10 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 def pytest_configure(config: pytest.Config) -> None:
     global _limit
     _limit = float(config.getini("slow_seconds"))
+    # Under pytest-xdist each worker (and every process it starts) draws router ports from a share of its own.
+    worker, workers = os.environ.get("PYTEST_XDIST_WORKER"), os.environ.get("PYTEST_XDIST_WORKER_COUNT")
+    if worker and workers and worker.removeprefix("gw").isdigit():
+        os.environ[SHARE_ENV] = f"{int(worker.removeprefix('gw'))}/{int(workers)}"
 
 
 def pytest_runtest_logreport(report: pytest.TestReport) -> None:

@@ -174,6 +174,7 @@ class FakeFleet:
             h.undeclare()
 
 
+@pytest.mark.slow
 def test_ap_under_a_status_flood_keeps_bounded_memory_and_serves(router: str, tmp_path: Path) -> None:
     mission = f"flood{uuid.uuid4().hex[:8]}"
     # the fake PoI set is this mission's (an AP refuses one with other victim or station counts)

@@ -61,6 +61,7 @@ def test_random_valid_messages_of_every_type_round_trip(cls: type[wire.Message],
     fuzzing.check_accepted(data, decode(data))
 
 
+@pytest.mark.slow
 @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.sampled_from(TYPES), st.sampled_from(TYPES), RANDOMS)
 def test_byte_mutants_are_rejected_or_valid(cls: type[wire.Message], other: type[wire.Message],

@@ -13,7 +13,7 @@ from app.launcher import wait_for_port
 from app.zenoh_security import prepare_secure_run
 from common.ports import free_port
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.slow]  # whole missions
 
 MISSION = ["--robots", "2", "--aps", "1", "--victims", "6", "--map-size", "24", "--seed", "4", "--mission", "byhand",
            "--allocator", "greedy", "--pathfinder", "astar-replan"]

@@ -9,7 +9,7 @@ from app.launcher import run_mission
 from app.report_contract import check_run_dir
 from common.config import load_config
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.slow]  # whole missions
 
 
 def small_mission(tmp_path: Path, *extra: str):

@@ -258,6 +258,7 @@ def test_a_cell_bridges_its_robots_to_their_ap_through_one_tbf_per_direction() -
 
 @needs_netns
 @pytest.mark.integration
+@pytest.mark.slow
 def test_edge_netns_mission_completes_with_radio_and_cable_counters(tmp_path: Path) -> None:
     """`bjot up --netns` (edge): robots' radio veths end in their AP's namespace, APs cabled; veth counters of
     every radio link beside the robot's own counts, and the bytes between AP routers on the cable links."""
@@ -287,6 +288,7 @@ def test_edge_netns_mission_completes_with_radio_and_cable_counters(tmp_path: Pa
 
 @needs_netns
 @pytest.mark.integration
+@pytest.mark.slow
 def test_netns_mission_completes_and_reports_veth_counters(tmp_path: Path) -> None:
     """`bjot up --netns --topology star`: every role in its own namespace around the router's, wireless shaped
     by tbf, veth counters in report.json."""
@@ -335,6 +337,7 @@ def test_ccq_model_upload_through_tbf_takes_bytes_over_rate() -> None:
 
 @needs_netns
 @pytest.mark.integration
+@pytest.mark.slow
 def test_edge_netns_lead_ap_killed_robots_fail_over_across_namespaces(tmp_path: Path) -> None:
     """kill -9 of the lead AP (and the router it hosts) with every role in its own namespace: robots 0 and 2,
     whose radio ends in AP 0's namespace, reach AP 1's router over their second endpoint (through the cable

@@ -505,6 +505,7 @@ def wait_for_listen(port: int, proc: subprocess.Popen, within_s: float = 60.0) -
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 @pytest.mark.parametrize("topology", ["edge", "star"])
 def test_bjot_up_secure_runs_the_whole_mission_over_tls_usrpwd_and_acl(tmp_path: Path, topology: str) -> None:
     """`bjot up --secure`: a per-run CA, one user per process, the ACL, on the star's router or on every AP's

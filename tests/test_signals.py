@@ -18,7 +18,7 @@ import pytest
 from app.report import load_report
 from common.role import LAUNCHER_ENV, launcher_identity
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.slow]  # whole missions
 
 #: A mission that runs long enough to be stopped mid-way: many victims on a big map, no stall stop.
 LONG_MISSION = ["--robots", "3", "--aps", "2", "--victims", "150", "--map-size", "64", "--allocator", "greedy",
