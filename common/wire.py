@@ -21,8 +21,8 @@ from typing import Any, ClassVar, NamedTuple, TypeVar, overload
 import msgpack
 import numpy as np
 
-# zlib-ng's crc32 is zlib's CRC-32 (the same values; tests check against the standard library's), 8-15x faster
-# on chunk payloads (16 KiB: 0.25 us against 3.6 us): it is computed per chunk on both ends.
+# zlib-ng's crc32 is zlib's CRC-32 (the same values; tests check against the standard library's), several times
+# faster (docs/history.md): it is computed per chunk on both ends.
 from zlib_ng.zlib_ng import crc32
 
 FORMAT_VERSION = 1
@@ -544,7 +544,8 @@ _DECODE_PLAN: dict[type, tuple[tuple[str, _Kind, str], ...]] = {}
 
 
 def _field_names(cls: type) -> tuple[str, ...]:
-    # dataclasses.fields() costs ~2 us a call; messages are encoded and decoded per model chunk.
+    # Cached: dataclasses.fields() is slow per call (docs/history.md), and messages are encoded and decoded per
+    # model chunk.
     names = _FIELD_NAMES.get(cls)
     if names is None:
         names = _FIELD_NAMES[cls] = tuple(f.name for f in fields(cls))
@@ -1081,6 +1082,22 @@ FIXED_CHUNK_START = int.from_bytes(_CHUNK_START, "big")
 FIXED_DATA_FLAGS = _FALSE << 8 | 0xCE
 CHUNK_HEAD_BYTES = _CHUNK_HEAD_SIZE
 assert FIXED_CHUNK_HEAD.size == CHUNK_HEAD_BYTES
+_fixed_head = FIXED_CHUNK_HEAD.unpack_from
+
+
+def parse_fixed_data_chunk(data: bytes) -> tuple[int, int, int, int, int] | None:
+    """(robot_id, model_version, chunk_index, crc32, payload length) of a data chunk in encode's fixed layout, its
+    payload at CHUNK_HEAD_BYTES to the end; None for anything else (a parity chunk, another encoding, another
+    message). The CRC is not checked here: the caller checks it where the payload goes (ModelAssembler.file_fixed),
+    and a chunk it declines is decoded, which says what is wrong with it."""
+    try:
+        start, rid, m_ver, ver, m_index, index, flags, crc, m_bin, n = _fixed_head(data)
+    except struct.error:  # shorter than a chunk's head
+        return None
+    if (start != FIXED_CHUNK_START or flags != FIXED_DATA_FLAGS or m_ver != 0xCE or m_index != 0xCD or m_bin != 0xC5
+            or n != len(data) - _CHUNK_HEAD_SIZE or not _PAYLOAD_MIN <= n <= _PAYLOAD_MAX):
+        return None
+    return rid, ver, index, crc, n
 
 
 def _decode_chunk_fixed(data: bytes) -> ModelChunk | None:

@@ -39,8 +39,8 @@ def initial_model(cfg: MissionConfig) -> dict[str, np.ndarray] | None:
     if not cfg.robot.pathfinder.startswith("ccq"):
         return None
     # torch-only (CCQ robots): an AP of an A* mission never loads torch
-    from robot.ccq import load_checkpoint
-    from robot.ccq_pathfinder import DEFAULT_CHECKPOINTS
+    from policy.ccq import load_checkpoint
+    from policy.ccq_pathfinder import DEFAULT_CHECKPOINTS
 
     path = DEFAULT_CHECKPOINTS.get(cfg.robot.pathfinder)
     if path is None or not path.exists():

@@ -70,7 +70,7 @@ class JointTraining:
 
     def train(self) -> None:
         """Path costs from the received CCQ models on the knowledge map; the allocator trained on them."""
-        from robot.ccq_pathfinder import rollout_path  # torch-only, as in edge.ap.initial_model
+        from policy.ccq_pathfinder import rollout_path  # torch-only, as in edge.ap.initial_model
 
         planner, view = self.planner, self.view
         assert planner.first_problem is not None and view.knowledge is not None

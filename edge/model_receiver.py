@@ -1,59 +1,24 @@
 """AP side of model transfer (docs/contract.md §5): reassemble robots' CCQ models, repair them, report how.
 
-`subscribe()` files every manifest and chunk as it arrives, on Zenoh's callback thread (`ZenohBus.subscribe`
-with a handler): a hand-off through the role's inbox per chunk cost more than filing the chunk, and a burst of
-models (16 robots' at once) would overflow the inbox. The data chunks of a model whose manifest is in are filed
-straight from their bytes (`_file_bytes`, the subscription's fast path: no decoding into messages, the received
-bytes kept until the model's blob is joined); anything else is decoded first (`_file`). When a model's last data
-chunk is filed, a `ModelReady` notice goes to the inbox so the role loop wakes and finishes it. `handle` files
-one message from the role's own thread (an inbox, a test). Per (robot, version) a `common.chunks.ModelAssembler`
-collects them; one lock guards the open models, so filing and the role thread's calls may interleave, and
-finishing (recovery, queries) runs outside it.
-
-Repair that tells late from lost (docs/deploy.md): once a model's manifest is in, a `common.repair.RepairPlanner`
-follows its upload (delivery rate, RTT, expected arrival of each chunk) and `poll(now, peers_of)` asks the robot
-again, by a query on a thread of its own (the role loop goes on), only for the chunks the planner says are lost,
-each at most `retransmit_attempts` times with a backed-off wait for its reply; the planner's waits are derived,
-within [REPAIR_FLOOR_S, settle_s], the reply's within retransmit_timeout_s. `poll` finishes a model when all its
-data chunks are in, when the planner has given up every missing one, when a newer version of the same robot
-started, or, without a manifest, when its chunks went quiet for `settle_s`: then the manifest is fetched by
-query and `common.chunks.recover` fills what is missing in the configured order:
-
-- retransmit: what the planner's queries brought (a model that never had a manifest is repaired then, by a
-  blocking query, up to `retransmit_attempts` times and `retransmit_attempts * retransmit_timeout_s` in all,
-  only while the link is up);
-- fec: zfec parity, when the robot sent it;
-- peer_mean: the mean of the same weight range over the other robots' received models (`peers_of`);
-- fallback: the last copy held of that robot's model, else the initial model the AP was given.
-
-A model's report.json entry has `repair`: chunks asked, asks, requests, probes, spurious (asked, then came on the
-stream: late, not lost), repaired, given up, and the estimates (rate, SRTT, RTTVAR, RTO, margin).
-
-Chunks that cannot belong to an open model are counted, never used: unknown robot, stale (a version
-older than the robot's newest), late (after the model was finished), CRC failure, key mismatch.
-
-CRC failures: the transport counts a chunk that fails its CRC as malformed and hands on the `ChunkCrcError`
-(it names the robot, version and chunk), so the failure is counted on its model.
-
-Finishing blocks the calling thread only for a model without a planner (its manifest fetched at the end), for at
-most the retransmission budget (the AP's loop).
+Chunks are filed as they arrive, on the transport's callback thread (from their bytes where they can be); a
+`ModelReady` in the inbox wakes the role loop when a model is complete, and `poll(now, peers_of)` repairs and
+finishes models. How it files, repairs, recovers and counts: docs/model-transfer.md.
 """
 
 from __future__ import annotations
 
 import logging
 import queue
-import struct
 import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import zenoh
 
 from common import wire
 from common.chunks import (
@@ -69,9 +34,9 @@ from common.chunks import (
 from common.config import ModelConfig
 from common.netem import link_rate_kbps
 from common.repair import RepairPlanner
-from common.transport import MODEL_PRIORITY, Bus, Inbound
+from common.run_folder import load_original
+from common.transport import MODEL_PRIORITY, Bus, Congestion, Inbound
 from edge.model_checks import check_model_message, check_weights
-from robot.model_upload import load_original
 
 log = logging.getLogger("bjot.model_receiver")
 
@@ -83,8 +48,7 @@ REPAIR_FLOOR_S = 0.25
 
 PeersOf = Callable[[int], Sequence[np.ndarray]]
 _MODEL_MESSAGES = (wire.ModelManifest, wire.ModelChunk, wire.ChunkCrcError)
-_head, _HEAD_BYTES = wire.FIXED_CHUNK_HEAD.unpack_from, wire.CHUNK_HEAD_BYTES
-_START, _DATA = wire.FIXED_CHUNK_START, wire.FIXED_DATA_FLAGS
+_parse_fixed, _HEAD_BYTES = wire.parse_fixed_data_chunk, wire.CHUNK_HEAD_BYTES
 
 
 @dataclass
@@ -238,13 +202,10 @@ class ModelReceiver:
         received; True then. Anything else, False, takes the general path: the transport decodes and counts it
         and hands it to `_file`, which says what is wrong with it. Per chunk this is what the AP does most: at
         1 KiB chunks, 4,000 times a 4 MB model."""
-        try:
-            start, rid, m_ver, ver, m_index, index, flags, crc, m_bin, n = _head(data)
-        except struct.error:  # shorter than a chunk's head
+        head = _parse_fixed(data)
+        if head is None:
             return False
-        if (start != _START or flags != _DATA or m_ver != 0xCE or m_index != 0xCD or m_bin != 0xC5
-                or n != len(data) - _HEAD_BYTES):
-            return False
+        rid, ver, index, crc, n = head
         with self._lock:
             slot = self._slots.get((rid, ver))
             if slot is None or rid not in self.robots or key != f"{slot.key_prefix}{index}":
@@ -467,19 +428,14 @@ class ModelReceiver:
     def _forward(self, chunks: list[wire.ModelChunk]) -> None:
         """The home AP's repaired chunks, published to the other APs on their keys, over the cable (never to this
         session's own subscription): they lost them too, and need not ask the robot's radio again."""
-        session = getattr(self.bus, "session", None)
         aps = int(self.bus.cfg.aps)
-        if session is None or aps <= 1 or not chunks:
+        if aps <= 1 or not chunks:
             return
         link = self.bus.cfg.link_for("ap", "ap")
         emu = self.bus.emulator(link)
         for c in chunks:
             key = self.keys.model_chunk(c.robot_id, c.model_version, c.chunk_index)
-
-            def put(data: bytes, k: str = key) -> None:
-                session.put(k, data, congestion_control=zenoh.CongestionControl.BLOCK, priority=MODEL_PRIORITY,
-                            allowed_destination=zenoh.Locality.REMOTE)
-
+            put = partial(self.bus.put, key, congestion=Congestion.BLOCK, priority=MODEL_PRIORITY, remote_only=True)
             try:
                 emu.submit(wire.encode(c), put, "model_chunk", retransmit=True)
             except Exception:  # the session closed under us (shutdown)

@@ -1,5 +1,5 @@
 """The fault cases of tests/test_faults.py, fast and deterministic: a whole mission in one process on the fake bus
-and a fake clock (edge/testing.py `FakeMission`: the real APs, robots and the scanner's queryable). A kill is a bus
+and a fake clock (app/testing.py `FakeMission`: the real APs, robots and the scanner's queryable). A kill is a bus
 that closes, an outage is the clock moving on while puts are lost; nothing waits on real time.
 
 Each case of the table injects its fault mid-mission and checks that the mission still completes with every victim
@@ -14,8 +14,8 @@ from pathlib import Path
 
 import pytest
 
+from app.testing import FakeMission
 from common.config import MissionConfig, load_config
-from edge.testing import FakeMission
 
 VICTIMS = 10
 #: Fake seconds a round (a robot moves one cell a round); a mission of this world takes about 15 s of fake time.
