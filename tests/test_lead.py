@@ -9,10 +9,9 @@ from common.config import load_config
 from common.keys import Keys
 from common.transport import Inbound, Presence
 from common.trust import Refusals
-from common.world import build_world
+from common.world import build_world, scan_pois
 from edge.events import ForgetModelVersions, Publish, QueryPoi, Tick
 from edge.lead import Lead, LeadPhase
-from scanner.process import scan_pois
 
 CFG = load_config(overrides=["robots=2", "aps=1", "victims=4", "world.size=16", "seed=3", "mission=lead",
                              "allocation.algorithm=greedy", 'robot.pathfinder="astar-replan"', "model.upload=false"])
