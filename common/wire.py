@@ -560,6 +560,15 @@ def _decode_plan(cls: type[Message]) -> tuple[tuple[str, _Kind, str], ...]:
     return plan
 
 
+#: An Ed25519 signature's length; a signature field is empty (unsigned) or exactly this long.
+SIGNATURE_BYTES = 64
+
+
+def _check_signature(what: str, signature: bytes) -> None:
+    if len(signature) not in (0, SIGNATURE_BYTES):
+        raise WireError(f"{what}.signature: {len(signature)} bytes, expected 0 or {SIGNATURE_BYTES}")
+
+
 @dataclass(frozen=True, eq=False)
 class Message:
     """Base of every wire message; subclasses list their fields in wire order and one kind per field."""
@@ -771,6 +780,8 @@ class ModelManifest(Message):
     fec_k: int
     fec_m: int
     source_time: float
+    #: the robot's Ed25519 signature (common/signing.py; docs/wire.md §5), empty in a plain mission
+    signature: bytes = b""
     _KINDS: ClassVar = (
         ID,
         VERSION,
@@ -784,9 +795,13 @@ class ModelManifest(Message):
         U8,
         U8,
         SECONDS,
+        _Bytes(0, SIGNATURE_BYTES),
     )
+    _OLD_LAYOUTS: ClassVar[dict[int, str]] = {12: "a manifest without its signature field (bjot before signed "
+                                                  "manifests; upgrade the sender)"}
 
     def _check(self) -> None:
+        _check_signature("model_manifest", self.signature)
         esize = self.codec.element_size
         if self.total_bytes != self.n_elements * esize:
             raise WireError(f"model_manifest: total_bytes {self.total_bytes} != {self.n_elements} weights x {esize}")
@@ -926,12 +941,20 @@ class ControlMessage(Message):
     sender_role: str
     sender_id: int
     seq: int
-    _KINDS: ClassVar = (_Enum(ControlKind), U32, U32, _Str(256), _Str(16, r"[a-z_]{1,16}"), U16, _Int(1, U32_MAX))
+    #: a signed stop: the sender's wall time at signing (Unix seconds) and its Ed25519 signature (common/signing.py,
+    #: docs/wire.md §5); 0.0 and empty when unsigned (plain missions, and every kind but a secured mission's stop)
+    signed_at: float = 0.0
+    signature: bytes = b""
+    _KINDS: ClassVar = (_Enum(ControlKind), U32, U32, _Str(256), _Str(16, r"[a-z_]{1,16}"), U16, _Int(1, U32_MAX),
+                        SECONDS, _Bytes(0, SIGNATURE_BYTES))
     #: Field counts of earlier layouts of this message, and what changed since: a decoder names them (OldFormatError).
     _OLD_LAYOUTS: ClassVar[dict[int, str]] = {4: "a control message without sender_role, sender_id and seq "
-                                                 "(bjot before the control sequence; upgrade the sender)"}
+                                                 "(bjot before the control sequence; upgrade the sender)",
+                                              7: "a control message without signed_at and signature (bjot before "
+                                                 "signed stops; upgrade the sender)"}
 
     def _check(self) -> None:
+        _check_signature("control", self.signature)
         if self.victims_rescued > self.victims_total:
             raise WireError(f"control: victims_rescued {self.victims_rescued} > victims_total {self.victims_total}")
 

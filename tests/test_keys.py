@@ -78,7 +78,7 @@ def test_no_module_spells_a_key_itself() -> None:
 
 
 def test_documented_model_message_sizes() -> None:
-    """docs/wire.md §3: manifest 269 B (300 with int8 scales) with a wall-clock version, chunk envelope 23 B."""
+    """docs/wire.md §3: manifest 271 B (302 with int8 scales) with a wall-clock version, chunk envelope 23 B."""
     sys.path.insert(0, str(ROOT / "benchmarks"))
     from model_transfer import ccq_shaped
 
@@ -88,6 +88,6 @@ def test_documented_model_message_sizes() -> None:
         manifest, chunks = encode_model(tensors, codec, 1024, 3, version, source_time=float(version))
         envelopes = [len(wire.encode(c)) - len(c.payload) for c in chunks]
         sizes[codec] = (len(wire.encode(manifest)), min(envelopes), max(envelopes))
-    assert sizes == {"fp32": (269, 23, 23), "int8": (300, 23, 23)}
-    assert "manifest is 269 bytes (300 with int8 scales)" in " ".join(WIRE_MD.split())
+    assert sizes == {"fp32": (271, 23, 23), "int8": (302, 23, 23)}
+    assert "manifest is 271 bytes (302 with int8 scales)" in " ".join(WIRE_MD.split())
     assert "Each chunk costs 23 bytes of msgpack envelope" in " ".join(WIRE_MD.split())

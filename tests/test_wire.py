@@ -71,8 +71,8 @@ GOLDEN: dict[str, tuple[wire.Message, str]] = {
                       tensors=[("w", (2, 3), "float32"), ("b", (2,), "float32")], scales=[0.5, 0.25],
                       total_bytes=8, chunk_size=4, chunk_count=2, blob_hash=bytes(range(16)), fec_k=2, fec_m=3,
                       source_time=1700000000.5),
-        "9e01070201029293a177a7666c6f61743332c408020000000300000093a162a7666c6f61743332c40402000000c4080000003f"
-        "0000803e080402c410000102030405060708090a0b0c0d0e0f0203cb41d954fc40200000",
+        "9f01070201029293a177a7666c6f61743332c408020000000300000093a162a7666c6f61743332c40402000000c4080000003f"
+        "0000803e080402c410000102030405060708090a0b0c0d0e0f0203cb41d954fc40200000c400",
     ),
     "model_chunk": (
         ModelChunk.make(robot_id=2, model_version=1, chunk_index=1, payload=b"\x01\x02\x03\x04"),
@@ -91,7 +91,7 @@ GOLDEN: dict[str, tuple[wire.Message, str]] = {
     "control": (
         ControlMessage(kind="mission_complete", victims_rescued=48, victims_total=48, reason="all rescued",
                        sender_role="ap", sender_id=0, seq=1),
-        "99010b013030ab616c6c2072657363756564a261700001",
+        "9b010b013030ab616c6c2072657363756564a261700001cb0000000000000000c400",
     ),
 }
 NAMES = sorted(GOLDEN)
@@ -405,6 +405,10 @@ OUT_OF_RANGE = [
     ("control", "sender_id", 65_536, "outside"),
     ("control", "seq", 0, "outside"),
     ("control", "seq", 2**32, "outside"),
+    ("control", "signature", bytes(63), "expected 0 or 64"),
+    ("control", "signature", bytes(65), "0..64"),
+    ("control", "signed_at", -1.0, "outside"),
+    ("model_manifest", "signature", bytes(32), "expected 0 or 64"),
 ]
 
 
@@ -638,7 +642,16 @@ def test_control_of_the_old_layout_is_a_typed_error() -> None:
     old = bytes.fromhex("96010b013030ab616c6c2072657363756564")  # mission_complete, 48 of 48, "all rescued"
     with pytest.raises(wire.OldFormatError, match="without sender_role, sender_id and seq"):
         decode(old)
+    seven = raw("control")[:9]  # before signed stops: no signed_at, no signature
+    with pytest.raises(wire.OldFormatError, match="without signed_at and signature"):
+        decode(repack(seven))
     five = raw("control")[:7]
-    with pytest.raises(WireError, match="5 fields, expected 7") as info:
+    with pytest.raises(WireError, match="5 fields, expected 9") as info:
         decode(repack(five))
     assert not isinstance(info.value, wire.OldFormatError)
+
+
+def test_manifest_of_the_old_layout_is_a_typed_error() -> None:
+    """A manifest of the layout before signed manifests (12 fields) is named as such."""
+    with pytest.raises(wire.OldFormatError, match="without its signature"):
+        decode(repack(raw("model_manifest")[:-1]))

@@ -1,0 +1,234 @@
+"""End-to-end signatures where the ACL cannot see (issue 24): the operator's stop and each robot's model manifests.
+
+Zenoh's access control judges a message by the link it arrives on, never by where it entered the mesh: in the
+secured edge an AP router's identity (or an AP process, whose session is its router's own, unfiltered) may put on
+any key of its mission. So in the secured modes the two messages that must come from one party carry an Ed25519
+signature of that party, checked by whoever acts on them:
+
+- **the stop** (`wire.ControlMessage` kind stop): signed by the launcher with the mission's stop key, whose
+  private half only the launcher's credentials file holds (`bjot up --secure`, `bjot collect`); every role obeys a
+  stop only with a valid signature made no earlier than STOP_SKEW_S before the role started (and no later than
+  STOP_SKEW_S ahead of its clock): an old stop of an earlier run with the same key cannot end a new one.
+- **a model manifest** (`wire.ModelManifest`): signed by robot r with its own key (only robot r's credentials
+  file holds it); an AP takes a model for robot r only with robot r's valid signature. The manifest carries the
+  blob's hash, so a model accepted is byte for byte what robot r made (edge/model_receiver.py also requires that
+  hash to have been checked).
+
+What is signed (docs/wire.md §5): a domain tag, the mission id, a NUL, then the message's own wire bytes with an
+empty signature field. So the signature covers every field (mission, kind, sender, seq, signed_at for a stop;
+robot, version, codec, tensors, scales, sizes, blob hash, source time for a manifest) and cannot be moved to
+another mission or message kind.
+
+The keys travel in the roles' own Zenoh config files, under `metadata.bjot_signing` (Zenoh accepts any JSON
+there): every role gets the public keys; the launcher's file also holds the stop key's private half, robot i's
+its own model key's. `load_signing` reads them; `strip_private` is what the Zenoh session is given instead. A
+config without that section is a plain (unsigned) mission: nothing is checked, as before.
+"""
+
+from __future__ import annotations
+
+import base64
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from cryptography.exceptions import InvalidSignature
+from cryptography.hazmat.primitives import serialization
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
+
+from common import wire
+from common.errors import ConfigError
+
+__all__ = ["METADATA_KEY", "SIGNATURE_BYTES", "STOP_SKEW_S", "MissionKeys", "MissionSigning", "generate_keys",
+           "load_signing", "signing_metadata", "strip_private"]
+
+#: The Zenoh config's `metadata` entry that holds a role's keys.
+METADATA_KEY = "bjot_signing"
+SIGNATURE_BYTES = 64
+#: A stop signed more than this before the role started, or this far ahead of its clock, is refused (clock skew
+#: between hosts is allowed for; an older stop is one recorded from an earlier run with the same key).
+STOP_SKEW_S = 60.0
+_STOP_DOMAIN = b"bjot-stop-v1\x00"
+_MODEL_DOMAIN = b"bjot-model-v1\x00"
+
+
+def _b64(raw: bytes) -> str:
+    return base64.b64encode(raw).decode("ascii")
+
+
+def _raw_public(key: Ed25519PublicKey) -> bytes:
+    return key.public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
+
+
+def _raw_private(key: Ed25519PrivateKey) -> bytes:
+    return key.private_bytes(serialization.Encoding.Raw, serialization.PrivateFormat.Raw,
+                             serialization.NoEncryption())
+
+
+@dataclass(frozen=True)
+class MissionKeys:
+    """Every private key of one secured mission, as the launcher makes them (never handed out whole)."""
+
+    mission: str
+    stop: Ed25519PrivateKey
+    robots: tuple[Ed25519PrivateKey, ...]
+
+
+def generate_keys(mission: str, robots: int) -> MissionKeys:
+    """A fresh stop key and one model key per robot (Ed25519)."""
+    return MissionKeys(mission, Ed25519PrivateKey.generate(), tuple(Ed25519PrivateKey.generate()
+                                                                     for _ in range(robots)))
+
+
+def signing_metadata(keys: MissionKeys, role: str, pid: int | None) -> dict[str, Any]:
+    """The `metadata.bjot_signing` entry of one role's config: every public key, and the private key that is this
+    role's own (the launcher's: the stop key; robot i's: its model key; anyone else: none)."""
+    entry: dict[str, Any] = {
+        "version": 1,
+        "mission": keys.mission,
+        "stop_public": _b64(_raw_public(keys.stop.public_key())),
+        "robot_public": [_b64(_raw_public(k.public_key())) for k in keys.robots],
+    }
+    if role == "launcher":
+        entry["private"] = _b64(_raw_private(keys.stop))
+    elif role == "robot" and pid is not None and 0 <= pid < len(keys.robots):
+        entry["private"] = _b64(_raw_private(keys.robots[pid]))
+    return entry
+
+
+def _stop_bytes(mission: str, msg: wire.ControlMessage) -> bytes:
+    return _STOP_DOMAIN + mission.encode() + b"\x00" + wire.encode(dataclasses.replace(msg, signature=b""))
+
+
+def _manifest_bytes(mission: str, msg: wire.ModelManifest) -> bytes:
+    return _MODEL_DOMAIN + mission.encode() + b"\x00" + wire.encode(dataclasses.replace(msg, signature=b""))
+
+
+@dataclass(frozen=True)
+class MissionSigning:
+    """One role's view of a secured mission's keys: every public key, and its own private key if it has one."""
+
+    mission: str
+    stop_public: Ed25519PublicKey
+    robot_public: tuple[Ed25519PublicKey, ...]
+    private: Ed25519PrivateKey | None = None
+
+    @classmethod
+    def from_keys(cls, keys: MissionKeys, role: str, pid: int | None = None) -> MissionSigning:
+        """What a role of that name and id would load from its config (tests, in-process tools)."""
+        return _parse(signing_metadata(keys, role, pid), keys.mission, "(in memory)")
+
+    # ----------------------------------------------------------------- the stop
+
+    def sign_stop(self, msg: wire.ControlMessage, now_unix: float | None = None) -> wire.ControlMessage:
+        """`msg` (a stop) with `signed_at` = now and the stop key's signature; needs the launcher's private key."""
+        if self.private is None:
+            raise ConfigError("this role holds no signing key: only the launcher signs a stop")
+        unsigned = dataclasses.replace(msg, signed_at=time.time() if now_unix is None else now_unix, signature=b"")
+        return dataclasses.replace(unsigned, signature=self.private.sign(_stop_bytes(self.mission, unsigned)))
+
+    def stop_refusal(self, msg: wire.ControlMessage, started_unix: float, now_unix: float | None = None) -> str | None:
+        """Why a stop is not obeyed (a short reason), or None when its signature is the launcher's and it was
+        signed since this role started (STOP_SKEW_S of clock skew either way)."""
+        now_unix = time.time() if now_unix is None else now_unix
+        if not msg.signature:
+            return "unsigned stop"
+        try:
+            self.stop_public.verify(msg.signature, _stop_bytes(self.mission, msg))
+        except InvalidSignature:
+            return "stop signature invalid"
+        if msg.signed_at < started_unix - STOP_SKEW_S:
+            return "stop signed before this process started (a replay)"
+        if msg.signed_at > now_unix + STOP_SKEW_S:
+            return "stop signed in the future"
+        return None
+
+    # ----------------------------------------------------------------- model manifests
+
+    def sign_manifest(self, msg: wire.ModelManifest) -> wire.ModelManifest:
+        """`msg` with this robot's signature; needs the robot's private key (and its id's public key to match)."""
+        if self.private is None:
+            raise ConfigError("this role holds no signing key: only a robot signs its models")
+        rid = msg.robot_id
+        if not 0 <= rid < len(self.robot_public) or \
+                _raw_public(self.robot_public[rid]) != _raw_public(self.private.public_key()):
+            raise ConfigError(f"this key is not robot {rid}'s: a robot signs only its own models")
+        unsigned = dataclasses.replace(msg, signature=b"")
+        return dataclasses.replace(unsigned, signature=self.private.sign(_manifest_bytes(self.mission, unsigned)))
+
+    def manifest_refusal(self, msg: wire.ModelManifest) -> str | None:
+        """Why a manifest is refused (a counter name), or None when robot `msg.robot_id` signed it."""
+        if not msg.signature:
+            return "unsigned"
+        if not 0 <= msg.robot_id < len(self.robot_public):
+            return "no_robot_key"
+        try:
+            self.robot_public[msg.robot_id].verify(msg.signature, _manifest_bytes(self.mission, msg))
+        except InvalidSignature:
+            return "bad_signature"
+        return None
+
+
+def _key(text: Any, private: bool, what: str, where: str) -> Any:
+    try:
+        raw = base64.b64decode(str(text), validate=True)
+        if len(raw) != 32:
+            raise ValueError(f"{len(raw)} bytes, not 32")
+        return Ed25519PrivateKey.from_private_bytes(raw) if private else Ed25519PublicKey.from_public_bytes(raw)
+    except ValueError as e:
+        raise ConfigError(f"{where}: metadata.{METADATA_KEY}.{what} is not an Ed25519 key: {e}") from None
+
+
+def _parse(entry: Any, mission: str, where: str) -> MissionSigning:
+    if not isinstance(entry, dict) or entry.get("version") != 1:
+        raise ConfigError(f"{where}: metadata.{METADATA_KEY} must be an object with version 1")
+    if entry.get("mission") != mission:
+        raise ConfigError(f"{where}: its signing keys are mission {entry.get('mission')!r}'s, not {mission!r}'s")
+    robots = entry.get("robot_public")
+    if not isinstance(robots, list):
+        raise ConfigError(f"{where}: metadata.{METADATA_KEY}.robot_public must be a list")
+    private = entry.get("private")
+    return MissionSigning(
+        mission=mission,
+        stop_public=_key(entry.get("stop_public"), False, "stop_public", where),
+        robot_public=tuple(_key(k, False, f"robot_public[{i}]", where) for i, k in enumerate(robots)),
+        private=None if private is None else _key(private, True, "private", where),
+    )
+
+
+def _metadata(config_file: str | Path) -> dict[str, Any]:
+    import zenoh  # the config is json5: Zenoh's own parser reads it as the session will
+
+    try:
+        raw = zenoh.Config.from_file(str(config_file)).get_json("metadata")
+    except Exception as e:  # zenoh raises ZError with the parser's message
+        raise ConfigError(f"zenoh config file {str(config_file)!r} is invalid: {e}") from None
+    meta = json.loads(raw) if raw else None
+    return meta if isinstance(meta, dict) else {}
+
+
+def load_signing(config_file: str | Path | None, mission: str) -> MissionSigning | None:
+    """The signing keys in a role's Zenoh config file (`metadata.bjot_signing`), or None: no file, or a file without
+    them (a plain mission: nothing is signed or checked). ConfigError on keys that are malformed or another
+    mission's."""
+    if not config_file or not Path(config_file).exists():
+        return None
+    entry = _metadata(config_file).get(METADATA_KEY)
+    return None if entry is None else _parse(entry, mission, str(config_file))
+
+
+def strip_private(metadata_json: str) -> str | None:
+    """The config's `metadata` as JSON with every private key removed (what the Zenoh session is given), or None
+    when there is nothing to remove."""
+    try:
+        meta = json.loads(metadata_json) if metadata_json else None
+    except ValueError:
+        return None
+    entry = meta.get(METADATA_KEY) if isinstance(meta, dict) else None
+    if not isinstance(entry, dict) or "private" not in entry:
+        return None
+    meta[METADATA_KEY] = {k: v for k, v in entry.items() if k != "private"}
+    return json.dumps(meta)
