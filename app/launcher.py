@@ -42,6 +42,7 @@ from common.config import MissionConfig, save_config
 from common.errors import BjotError
 from common.ports import free_port, free_port_run
 from common.role import LAUNCHER_ENV, launcher_identity
+from common.signing import load_signing
 from common.transport import Inbound, ZenohBus
 from common.trust import Refusals
 from common.world import build_world
@@ -244,6 +245,10 @@ class Launcher:
             raise BjotError(f"the secured run was prepared for the {secure.topology} topology, not {topology}")
         self.secure = secure
         self.session_config = session_config or (str(secure.user_config("launcher", None)) if secure else None)
+        # A secured mission's keys (common/signing.py): the launcher signs its stop with the stop key, and refuses
+        # a stop it did not send unless that one is validly signed too (another collector with the key).
+        self.signing = load_signing(self.session_config, cfg.mission)
+        self.started_unix = time.time()
         self.spawn = spawn or local_spawn(check_topology(topology), cfg.aps, run_dir / "config.json", self.port,
                                           proto="tls" if secure else "tcp")
         self.topology: Topology = self.spawn.topology
@@ -655,12 +660,28 @@ class Launcher:
                     else:
                         self.refusals.refuse("control", "stop off the stop key")
                 elif isinstance(msg, wire.ControlMessage) and item.key == bus.keys.stop():
-                    if msg.kind.name == "stop" and not self.stopping:
+                    if msg.kind.name == "stop" and not self.stopping and self._stop_authentic(msg):
                         self.foreign_stop = msg
             try:
                 item = bus.inbox.get_nowait()
             except queue.Empty:
                 return
+
+    def _stop_authentic(self, msg: wire.ControlMessage) -> bool:
+        """Whether a stop it did not send ends the mission: any in a plain mission; in a secured one only with the
+        stop key's valid, fresh signature (refused and counted otherwise)."""
+        if self.signing is None:
+            return True
+        refused = self.signing.stop_refusal(msg, self.started_unix)
+        if refused is not None:
+            self.refusals.refuse("control", refused, f"{msg.sender_role} {msg.sender_id} seq {msg.seq}")
+        return refused is None
+
+    def _signed_stop(self, stop: wire.ControlMessage) -> wire.ControlMessage:
+        """The stop as sent: signed with the stop key in a secured mission (its repeats are the same bytes)."""
+        if self.signing is None or self.signing.private is None:
+            return stop
+        return self.signing.sign_stop(stop)
 
     def _refused(self, item: Inbound) -> bool:
         """Whether the launcher refuses what it heard (counted): ids that do not match the key or the mission, a
@@ -701,6 +722,7 @@ class Launcher:
         stop = wire.ControlMessage(kind="stop", victims_rescued=len(self.rescued), victims_total=self.cfg.victims,
                                    reason=(self.stop_reason or "stop")[:200], sender_role="launcher", sender_id=0,
                                    seq=self._stop_seq)
+        stop = self._signed_stop(stop)
         end = time.monotonic() + METRICS_DEADLINE_S
         next_stop = 0.0
         self.stopping = True

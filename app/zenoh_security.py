@@ -49,6 +49,7 @@ from typing import Any
 from app.topology import Topology, check_topology, edge_dial
 from common.errors import BjotError
 from common.keys import Keys
+from common.signing import METADATA_KEY, generate_keys, signing_metadata
 
 __all__ = ["PORT", "ROUTER_CN", "SecureRun", "User", "acl_config", "client_config", "is_loopback", "make_certs",
            "mission_users", "prepare_secure_run", "router_config", "router_dictionary", "router_is_secured",
@@ -274,7 +275,8 @@ def write_secrets(
     topology: Topology = "star",
 ) -> dict[str, str]:
     """Random passwords for every user of the mission; users.txt, the router configs and one client config
-    per user in `out` (files 0600). Returns {username: password}.
+    per user in `out` (files 0600), each with the mission's signing keys it may hold (`metadata.bjot_signing`:
+    every public key; the launcher's the stop key, robot i's its model key). Returns {username: password}.
 
     Star: `connect` is the router's endpoints, `listen` the router's (default every address, port 7447);
     writes router.json5. Edge: `connect[a]` is AP a's router as the others dial it, `listen[a]` what it
@@ -284,6 +286,9 @@ def write_secrets(
     topology = check_topology(topology)
     users = mission_users(mission, robots, aps, topology)
     pw = {u.name: (passwords or {}).get(u.name) or secrets.token_urlsafe(18) for u in users}
+    # The mission's signing keys (common/signing.py): the stop's and one per robot's models. Each role's config
+    # carries every public key and only its own private one; nothing else keeps them.
+    keys = generate_keys(mission, robots)
     out.mkdir(parents=True, exist_ok=True)
     (out / "users.txt").write_text("".join(f"{name}:{p}\n" for name, p in pw.items()))
     (out / "users.txt").chmod(0o600)
@@ -312,6 +317,7 @@ def write_secrets(
             cfg = router_config([own], tls_dir=tls, users_file=f"{dir_in_container}/{router_users_file(u.name)}",
                                 identity=(u.name, pw[u.name]), acl=acl,
                                 connect=[connect[b] for b in edge_dial("ap", a, aps)], cert=u.name)
+            cfg["metadata"] = {METADATA_KEY: signing_metadata(keys, "ap", a)}  # the AP process: public keys only
             write_json5(out / f"{u.name}.json5", cfg, f"bjot AP {a}'s router for mission {mission!r}: {what}; it "
                         f"dials the APs below it as {u.name}.", 0o600)
             continue
@@ -319,6 +325,7 @@ def write_secrets(
             [connect[b] for b in edge_dial(u.role, int(u.id or 0), aps)]
         cfg = client_config(endpoints, ca=f"{tls_dir}/ca.pem" if use_tls and tls_dir else None,
                             user=u.name, password=pw[u.name])
+        cfg["metadata"] = {METADATA_KEY: signing_metadata(keys, u.role, u.id)}  # its own private key, if any
         write_json5(out / f"{u.name}.json5", cfg, f"bjot {u.role} credentials: user {u.name}.", 0o600)
     return pw
 

@@ -19,6 +19,7 @@ from typing import Any
 from common import wire
 from common.config import MissionConfig
 from common.errors import BjotError
+from common.signing import MissionSigning
 from common.transport import Bus, Inbound, Presence
 from common.trust import Refusals
 
@@ -187,6 +188,9 @@ class RoleProcess:
         self.keys = bus.keys
         self.stop_requested = threading.Event()
         self.started = time.monotonic()
+        self.started_unix = time.time()  # a signed stop must be signed after this (common/signing.py STOP_SKEW_S)
+        #: a secured mission's signing keys (common/signing.py, from the role's Zenoh config); None: plain, unchecked
+        self.signing: MissionSigning | None = None
         self.stop_reason = ""
         self.idle_wait_s = 0.05
         self.error = ""
@@ -265,8 +269,26 @@ class RoleProcess:
                 self.refusals.refuse("control", f"{msg.kind.name} on {item.key.rsplit('/', 1)[-1]}")
         elif item.key != self.keys.stop():
             self.refusals.refuse("control", "stop off the stop key", item.key)
+        elif not self.stop_authentic(msg):
+            return
         else:
             self.request_stop(msg.reason or "stop")
+
+    def use_signing(self, signing: MissionSigning | None) -> None:
+        """A secured mission's keys: from now on only a stop signed by the launcher stops this role."""
+        self.signing = signing
+
+    def stop_authentic(self, msg: wire.ControlMessage) -> bool:
+        """Whether a stop on the stop key is to be obeyed: any in a plain mission; in a secured one only with the
+        launcher's valid, fresh signature (the ACL cannot tell who put it once a router forwarded it), else
+        refused and counted (`control: unsigned stop`, `stop signature invalid`, ...)."""
+        if self.signing is None:
+            return True
+        refused = self.signing.stop_refusal(msg, self.started_unix)
+        if refused is None:
+            return True
+        self.refusals.refuse("control", refused, f"{msg.sender_role} {msg.sender_id} seq {msg.seq}")
+        return False
 
     def presence_in_range(self, p: Presence) -> bool:
         """Whether a liveliness token names a process this mission has (`alive/ap/-1` does not); refused if not."""

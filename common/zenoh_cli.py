@@ -65,6 +65,7 @@ def build_zenoh_config(opts: ZenohOptions) -> zenoh.Config:
             conf = zenoh.Config.from_file(opts.config_file)
         except Exception as e:  # zenoh raises ZError with the parser message
             raise TransportError(f"zenoh config file {opts.config_file!r} is invalid: {e}") from None
+        _drop_private_keys(conf)
     else:
         conf = zenoh.Config()
     try:
@@ -86,6 +87,19 @@ def build_zenoh_config(opts: ZenohOptions) -> zenoh.Config:
     except Exception as e:
         raise TransportError(f"invalid zenoh option: {e}") from None
     return conf
+
+
+def _drop_private_keys(conf: zenoh.Config) -> None:
+    """The session never holds a role's signing key (common/signing.py): bjot reads it from the file itself, and
+    Zenoh is given the config's `metadata` without it."""
+    from common.signing import strip_private
+
+    try:
+        stripped = strip_private(conf.get_json("metadata"))
+        if stripped is not None:
+            conf.insert_json5("metadata", stripped)
+    except Exception as e:
+        raise TransportError(f"zenoh config metadata: {e}") from None
 
 
 def open_session(opts: ZenohOptions) -> zenoh.Session:

@@ -69,6 +69,7 @@ from common.chunks import (
 from common.config import ModelConfig
 from common.netem import link_rate_kbps
 from common.repair import RepairPlanner
+from common.signing import MissionSigning
 from common.transport import MODEL_PRIORITY, Bus, Inbound
 from edge.model_checks import check_model_message, check_weights
 from robot.model_upload import load_original
@@ -190,8 +191,29 @@ class ModelReceiver:
         # Guards robots, counts, _slots (and their assemblers while open) and _newest: Zenoh's callback thread
         # files chunks while the role thread polls. Never held while a model is finished.
         self._lock = threading.Lock()
+        #: a secured mission's keys: a manifest counts only with its robot's signature (require_signatures)
+        self._signing: MissionSigning | None = None
 
     # ----------------------------------------------------------------- configuration
+
+    def require_signatures(self, signing: MissionSigning) -> None:
+        """A secured mission: take a model for robot r only with a manifest robot r signed (common/signing.py),
+        and keep it only if its blob matched the signed hash byte for byte. Routers forward, but an AP's or a
+        router's credentials are not a robot's: what they publish on a robot's model keys is refused."""
+        self._signing = signing
+
+    def _manifest_refusal(self, msg: wire.ModelManifest) -> str | None:
+        """Why a manifest is refused in a secured mission (a counter name: `unsigned`, `bad_signature`,
+        `no_robot_key`), or None (a plain mission: nothing to check)."""
+        return None if self._signing is None else self._signing.manifest_refusal(msg)
+
+    def _unvouched(self, report: RecoveryReport) -> str | None:
+        """Why a secured mission's rebuilt model is quarantined although its manifest was signed: parts of it were
+        filled by peer mean or fallback, so its hash, the one thing the signature vouches for, was not checked."""
+        if self._signing is None or report.hash_verified:
+            return None
+        return "quarantined: blob hash not checked (chunks filled by approximation), so the robot's signature " \
+               "does not vouch for it"
 
     def set_robots(self, robots: Iterable[int]) -> None:
         """The robots whose models this AP takes (its group); others count as unknown_robot."""
@@ -310,6 +332,8 @@ class ModelReceiver:
             self.counts["key_mismatch"] += 1  # fields and key disagree: trust neither
             return None
         refused = check_model_message(msg, self.initial)  # edge/model_checks.py: before anything is allocated
+        if refused is None and type(msg) is wire.ModelManifest:
+            refused = self._manifest_refusal(msg)
         if refused is not None:
             self.counts[refused] += 1
             return None
@@ -523,6 +547,10 @@ class ModelReceiver:
                         if not _key_matches(reply.key, reply.message):
                             self.counts["key_mismatch"] += 1
                             continue
+                        refused = self._manifest_refusal(reply.message)  # a queryable on robot keys: anyone's
+                        if refused is not None:
+                            self.counts[refused] += 1
+                            continue
                         asm.add_manifest(reply.message)
                 if slot.planner is None and asm.manifest is not None:
                     slot.planner = self._planner(slot, self.clock())
@@ -620,6 +648,7 @@ class ModelReceiver:
         if planner is not None:
             self._count_early_repairs(report, planner)
         quarantined = check_weights(tensors, self.initial)  # edge/model_checks.py: never held nor trained with
+        quarantined = quarantined or self._unvouched(report)
         if quarantined is not None:
             with self._lock:  # nor does its version make the robot's next genuine upload stale
                 if self._newest.get(rid) == ver:
@@ -719,6 +748,10 @@ class ModelReceiver:
                 if isinstance(reply.message, wire.ModelManifest):
                     if not _key_matches(reply.key, reply.message):
                         self._bump("key_mismatch")
+                        continue
+                    refused = self._manifest_refusal(reply.message)  # a queryable on robot keys: anyone's
+                    if refused is not None:
+                        self._bump(refused)
                         continue
                     asm.add_manifest(reply.message)
             if asm.manifest is not None:

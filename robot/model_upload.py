@@ -45,7 +45,9 @@ import zenoh
 from common import wire
 from common.chunks import encode_model
 from common.config import ModelConfig
+from common.errors import ConfigError
 from common.netem import TokenBucket, Verdict, link_rate_kbps
+from common.signing import MissionSigning
 from common.transport import MODEL_PRIORITY, QueryReplies, ZenohBus, drop_query
 
 log = logging.getLogger("bjot.model_upload")
@@ -166,6 +168,19 @@ class ModelUploader:
         self._pacer: threading.Thread | None = None
         self._drops: dict[str, tuple[list[int], int]] = {}  # chunk key -> (its upload's summary "dropped", index)
         self._manifest_drops: dict[str, dict[str, Any]] = {}  # manifest key -> its upload's summary
+        self._signing: MissionSigning | None = None  # a secured mission: this robot signs its manifests
+
+    # ----------------------------------------------------------------- signing (secured missions)
+
+    def sign_manifests(self, signing: MissionSigning) -> None:
+        """Sign every manifest from now on with this robot's own key (common/signing.py): an AP of a secured
+        mission takes this robot's models only so signed. ConfigError if the key is not this robot's."""
+        if signing.private is None or not 0 <= self.robot_id < len(signing.robot_public):
+            raise ConfigError(f"robot {self.robot_id}: its config holds no model signing key of its own")
+        self._signing = signing
+
+    def _signed(self, manifest: wire.ModelManifest) -> wire.ModelManifest:
+        return manifest if self._signing is None else self._signing.sign_manifest(manifest)
 
     # ----------------------------------------------------------------- sending
 
@@ -275,6 +290,7 @@ class ModelUploader:
         t0, cpu0 = time.monotonic(), time.thread_time()
         manifest, chunks = encode_model(tensors, self.cfg.codec, self.cfg.chunk_bytes, self.robot_id, version,
                                         self.cfg.fec_k, self.cfg.fec_m)
+        manifest = self._signed(manifest)
         chunk_key = self.keys.model_chunk
         entry = _Upload(manifest, wire.encode(manifest), chunks, [wire.encode(c) for c in chunks],
                         [chunk_key(self.robot_id, version, c.chunk_index) for c in chunks])
