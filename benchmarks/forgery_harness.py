@@ -225,7 +225,7 @@ def _encode_manifest(rid: int, ver: int, tensors: list[tuple[str, str, list[int]
     """docs/wire.md §2.7 by hand: fp32, no FEC, a hash of zeros (it is checked only once the blob is whole)."""
     specs = [[n, d, struct.pack(f"<{len(sh)}I", *sh)] for n, d, sh in tensors]
     return msgpack.packb([1, 7, rid, ver, 0, specs, b"", total, chunk, -(-total // chunk), bytes(16), 0, 0,
-                          time.time()], use_bin_type=True)
+                          time.time(), b""], use_bin_type=True)
 
 
 def _raw_put(att: Attacker, key: str, data: bytes) -> None:

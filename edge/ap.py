@@ -32,7 +32,7 @@ from edge.anytime import BackgroundTraining, commit_problem, learned_orders, swi
 from edge.claims import RESCUE_REACH, RobotTrail, SpeedBound, beyond_reach_refuted, chebyshev, top_speed
 from edge.grouping import group_robots
 from edge.joint import KnowledgeMap, ccq_cost_matrix, evaluate_allocation, fleet_model
-from edge.model_checks import OffLoop
+from edge.model_checks import SIGNATURE_REFUSALS, OffLoop
 from edge.model_receiver import ModelReceiver, ReceivedModel
 from edge.planning import FleetPlan, RobotPlanState, knowledge_distances, plan_routes
 
@@ -72,7 +72,7 @@ PROOF_CODES = ("beyond_reach",)
 #: one per end of a walk, with room to spare.
 SEQ_PER_PERIOD = 4.0
 #: The model receiver's counts that are refusals of edge/model_checks.py (report.json `refused.by_type.model`).
-MODEL_REFUSALS = ("tensors_mismatch", "shape_mismatch", "too_large", "version_ahead")
+MODEL_REFUSALS = ("tensors_mismatch", "shape_mismatch", "too_large", "version_ahead", *SIGNATURE_REFUSALS)
 #: A robot that refused one victim this many times (from wherever it stood) is not offered it again in the mission.
 MAX_REFUSALS_PER_VICTIM = 3
 #: Robot states that take a robot out of every plan: run dry, or stranded before its first charge with no station

@@ -23,8 +23,8 @@ import numpy as np
 
 from common import wire
 
-__all__ = ["MAX_MODEL_BYTES", "MODEL_VERSION_AHEAD_S", "POLL_WAIT_S", "WEIGHT_HEADROOM", "OffLoop",
-           "check_model_message", "check_weights", "weight_limit"]
+__all__ = ["MAX_MODEL_BYTES", "MODEL_VERSION_AHEAD_S", "POLL_WAIT_S", "SIGNATURE_REFUSALS", "WEIGHT_HEADROOM",
+           "OffLoop", "check_model_message", "check_weights", "weight_limit"]
 
 #: A model version may be at most this many seconds ahead of the AP's wall clock (clock skew between machines).
 MODEL_VERSION_AHEAD_S = 3600
@@ -34,6 +34,8 @@ MAX_MODEL_BYTES = 16 * 2**20
 #: CCQ networks' largest |weight| is 0.54; fine-tuning on a robot moves weights by far less).
 WEIGHT_HEADROOM = 4.0
 WEIGHT_SLACK = 0.5
+#: Why a secured mission's AP refuses a manifest (common/signing.py `manifest_refusal`): not robot r's signature.
+SIGNATURE_REFUSALS = ("unsigned", "bad_signature", "no_robot_key")
 
 
 def _shape(shape: object) -> tuple[int, ...]:

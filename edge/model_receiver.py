@@ -338,9 +338,11 @@ class ModelReceiver:
             self.counts[refused] += 1
             return None
         if slot is None or rid not in self.robots:
-            slot = self._slot_for(rid, ver, now)
+            slot = self._slot_for(rid, ver, now, vouched=self._signing is None or type(msg) is wire.ModelManifest)
             if slot is None:
                 return None
+        elif type(msg) is wire.ModelManifest and self._signing is not None:
+            self._vouch(rid, ver)
         if type(msg) is wire.ModelChunk:
             slot.assembler.add_chunk(msg)
             if slot.first_at is None:
@@ -382,10 +384,23 @@ class ModelReceiver:
         every message was lost is fetched by query when it settles. False if it is not one to wait for."""
         with self._lock:
             return self._slot_for(int(robot_id), int(version), self.clock() if now is None else now,
-                                  quiet=True) is not None
+                                  quiet=True, vouched=self._signing is None) is not None
 
-    def _slot_for(self, rid: int, ver: int, now: float, quiet: bool = False) -> _Slot | None:
-        # The lock is held.
+    def _vouch(self, rid: int, ver: int) -> None:
+        """A signed manifest of (rid, ver) came (the lock is held): that version is the robot's own, so it now
+        supersedes the robot's older open models and makes older ones stale, as any model does in a plain
+        mission."""
+        if ver <= self._newest.get(rid, -1):
+            return
+        for (r, v), other in self._slots.items():
+            if r == rid and v != ver:
+                other.superseded = True
+        self._newest[rid] = ver
+
+    def _slot_for(self, rid: int, ver: int, now: float, quiet: bool = False, vouched: bool = True) -> _Slot | None:
+        # The lock is held. `vouched`: what opens it is the robot's own word (a plain mission, or a signed manifest
+        # in a secured one); chunks or a model_sent event alone in a secured mission open a model but do not make
+        # the robot's other models superseded or stale: anyone's credentials on the mesh can send those.
         if rid not in self.robots:
             if not quiet:
                 self.counts["unknown_robot"] += 1
@@ -402,10 +417,11 @@ class ModelReceiver:
             if not quiet:
                 self.counts["late"] += 1
             return None
-        for (r, _), other in self._slots.items():
-            if r == rid:
-                other.superseded = True  # finish it at the next poll: the robot moved on
-        self._newest[rid] = ver
+        if vouched:
+            for (r, _), other in self._slots.items():
+                if r == rid:
+                    other.superseded = True  # finish it at the next poll: the robot moved on
+            self._newest[rid] = ver
         slot = _Slot(ModelAssembler(rid, ver), opened_at=now, last_at=now,
                      key_prefix=self.keys.model_chunk(rid, ver, ""))
         self._slots[(rid, ver)] = slot
@@ -552,6 +568,8 @@ class ModelReceiver:
                             self.counts[refused] += 1
                             continue
                         asm.add_manifest(reply.message)
+                        if self._signing is not None:
+                            self._vouch(asm.robot_id, asm.model_version)
                 if slot.planner is None and asm.manifest is not None:
                     slot.planner = self._planner(slot, self.clock())
                 slot.asking = False

@@ -32,7 +32,7 @@ def manifest_bytes(rid: int, ver: int, tensors: list[tuple[str, str, list[int]]]
     chunk_size, chunk_count, blob_hash, fec_k, fec_m, source_time]."""
     specs = [[n, d, struct.pack(f"<{len(s)}I", *s)] for n, d, s in tensors]
     return msgpack.packb([1, 7, rid, ver, 0, specs, b"", total, chunk, -(-total // chunk), bytes(16), 0, 0,
-                          time.time()], use_bin_type=True)
+                          time.time(), b""], use_bin_type=True)
 
 
 def chunk_bytes(rid: int, ver: int, index: int, payload: bytes) -> bytes:
