@@ -232,11 +232,39 @@ def _raw_put(att: Attacker, key: str, data: bytes) -> None:
     att.session.put(f"{att.root}/{key}", data)
 
 
-def _publish_model(att: Attacker, rid: int, ver: int, tensors: dict[str, np.ndarray]) -> int:
-    """A model with a valid hash (common.chunks, which implements docs/wire.md §3) on robot `rid`'s keys."""
+def _signing_of(launcher: Launcher, role: str, pid: int | None) -> Any:
+    """The signing keys in that user's own config file (what holding its credentials gives an insider), or None
+    (a plain mission, or a bjot before signed messages: `common.signing` absent)."""
+    try:
+        from common.signing import load_signing
+    except ImportError:
+        return None
+    return load_signing(launcher.secure.user_config(role, pid), launcher.cfg.mission) if launcher.secure else None
+
+
+def _sign_with(signing: Any, msg: Any, payload: bytes) -> Any:
+    """`msg` with its signature field set to `signing`'s private key's signature over the documented bytes
+    (docs/wire.md §5) but of another party: what a stolen key of the wrong role makes."""
+    import dataclasses
+
+    return dataclasses.replace(msg, signature=signing.private.sign(payload))
+
+
+def _publish_model(att: Attacker, rid: int, ver: int, tensors: dict[str, np.ndarray], signer: Any = None,
+                   forge_as: Any = None) -> int:
+    """A model with a valid hash (common.chunks, which implements docs/wire.md §3) on robot `rid`'s keys; its
+    manifest signed with `signer` (robot `rid`'s own key, as its insider holds it), or, with `forge_as`, by that
+    (another robot's) key over robot `rid`'s manifest."""
+
     from common.chunks import encode_model
 
     manifest, chunks = encode_model(tensors, "fp32", 1024, rid, ver)
+    if signer is not None:
+        manifest = signer.sign_manifest(manifest)
+    elif forge_as is not None:
+        from common.signing import manifest_signed_bytes  # the documented bytes (docs/wire.md §5)
+
+        manifest = _sign_with(forge_as, manifest, manifest_signed_bytes(att.root.split("/", 1)[1], manifest))
     att.put(f"robot/{rid}/model/{ver}/manifest", manifest)
     for c in chunks:
         att.put(f"robot/{rid}/model/{ver}/{c.chunk_index}", c)
@@ -293,10 +321,13 @@ def insider_attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
         _raw_put(robot0, "metrics/robot/0", _encode_metrics("robot", 0, 1, {"role": "robot", "id": 0}))
         note("robot 0's own metrics without bytes or counters", "robot 0", ("metrics",))
         reference = initial_model(launcher.cfg)
+        robot0_keys = _signing_of(launcher, "robot", 0)  # robot 0's insider holds its file, its key with it
         if reference is not None:
             ver = int(time.time()) + 5
-            n = _publish_model(robot0, 0, ver, {k: np.full_like(v, 3.0) for k, v in reference.items()})
-            note(f"robot 0's own model, every weight 3.0, valid hash ({n} chunks)", "robot 0", ("model",))
+            n = _publish_model(robot0, 0, ver, {k: np.full_like(v, 3.0) for k, v in reference.items()},
+                               signer=robot0_keys)
+            note(f"robot 0's own model, every weight 3.0, valid hash ({n} chunks"
+                 f"{', signed with its own key' if robot0_keys else ''})", "robot 0", ("model",), version=ver)
         now_v = int(time.time())
         _raw_put(robot0, f"robot/0/model/{now_v}/manifest",
                  _encode_manifest(0, now_v, [("w", "float32", [2, 3])], 24, 24))
@@ -312,7 +343,34 @@ def insider_attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
             ver = int(time.time()) + 6
             n = _publish_model(ap_user, 2, ver, {k: np.full_like(v, 3.0) for k, v in reference.items()})
             note(f"a model for robot 2, every weight 3.0 ({n} chunks), by AP 1's router user at AP 0", "ap 1",
-                 ("model",))
+                 ("model",), version=ver, robot=2)
+            if robot0_keys is not None:
+                ver = int(time.time()) + 7
+                n = _publish_model(ap_user, 2, ver, {k: np.full_like(v, 3.0) for k, v in reference.items()},
+                                   forge_as=robot0_keys)
+                note(f"a model for robot 2, every weight 3.0 ({n} chunks), signed with robot 0's key, by AP 1's "
+                     "router user at AP 0", "ap 1", ("model",), version=ver, robot=2)
+        if ap_user is not None:
+            # The stop, last (on a bjot that obeys it the mission ends here): AP 1's router user at AP 0's router,
+            # which the mesh rule lets put on every key, the stop key included.
+            stop = wire.ControlMessage("stop", 0, n_v, "forged stop by AP 1's router user", "launcher", 0, 1)
+            if robot0_keys is not None:
+                import dataclasses
+
+                from common.signing import stop_signed_bytes  # the documented bytes (docs/wire.md §5)
+
+                dated = dataclasses.replace(stop, signed_at=time.time(), seq=2)
+                ap_user.put("stop", _sign_with(robot0_keys, dated, stop_signed_bytes(launcher.cfg.mission, dated)))
+                note("stop on the stop key signed with robot 0's key, by AP 1's router user", "ap 1", ("control",))
+                if launcher.signing is not None and launcher.signing.private is not None:
+                    # the launcher's genuine signature, made an hour ago: a stop recorded in an earlier run that
+                    # used the same key (compose and Kubernetes secrets outlive a run), replayed now
+                    old = launcher.signing.sign_stop(dataclasses.replace(stop, seq=3), now_unix=time.time() - 3600)
+                    ap_user.put("stop", old)
+                    note("a stop validly signed an hour ago (replayed), by AP 1's router user", "ap 1",
+                         ("control",))
+            ap_user.put("stop", stop)
+            note("stop on the stop key, unsigned, by AP 1's router user", "ap 1", ("control",))
         time.sleep(1.5)
         return tried
     finally:
@@ -368,6 +426,9 @@ def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
         "victims_total": ms["victims_total"], "anomalies": ms["anomalies"], "stop_reason": report["stop_reason"],
         "wall_s": round(time.monotonic() - t0, 1), "attacks": tried, "refused": refused,
         "refused_total": report["refused"]["total"], "role_crashes": len(crashes) + logs.count("Traceback"),
+        "error_exits": len(crashes), "tracebacks": logs.count("Traceback"),
+        "models_received": sorted([m.get("robot"), m.get("version")] for m in report.get("models", [])
+                                  if isinstance(m, dict)),
         "security": report.get("security"), "ap_max_rss_mb": ap_rss,
         "models_failed": [{k: f.get(k) for k in ("robot", "version", "error")}
                           for f in report.get("models_failed", [])],

@@ -43,7 +43,7 @@ from common import wire
 from common.errors import ConfigError
 
 __all__ = ["METADATA_KEY", "SIGNATURE_BYTES", "STOP_SKEW_S", "MissionKeys", "MissionSigning", "generate_keys",
-           "load_signing", "signing_metadata", "strip_private"]
+           "load_signing", "manifest_signed_bytes", "signing_metadata", "stop_signed_bytes", "strip_private"]
 
 #: The Zenoh config's `metadata` entry that holds a role's keys.
 METADATA_KEY = "bjot_signing"
@@ -99,11 +99,13 @@ def signing_metadata(keys: MissionKeys, role: str, pid: int | None) -> dict[str,
     return entry
 
 
-def _stop_bytes(mission: str, msg: wire.ControlMessage) -> bytes:
+def stop_signed_bytes(mission: str, msg: wire.ControlMessage) -> bytes:
+    """What a stop's signature covers (docs/wire.md §5): the domain tag, the mission, NUL, the unsigned message."""
     return _STOP_DOMAIN + mission.encode() + b"\x00" + wire.encode(dataclasses.replace(msg, signature=b""))
 
 
-def _manifest_bytes(mission: str, msg: wire.ModelManifest) -> bytes:
+def manifest_signed_bytes(mission: str, msg: wire.ModelManifest) -> bytes:
+    """What a manifest's signature covers (docs/wire.md §5)."""
     return _MODEL_DOMAIN + mission.encode() + b"\x00" + wire.encode(dataclasses.replace(msg, signature=b""))
 
 
@@ -128,7 +130,7 @@ class MissionSigning:
         if self.private is None:
             raise ConfigError("this role holds no signing key: only the launcher signs a stop")
         unsigned = dataclasses.replace(msg, signed_at=time.time() if now_unix is None else now_unix, signature=b"")
-        return dataclasses.replace(unsigned, signature=self.private.sign(_stop_bytes(self.mission, unsigned)))
+        return dataclasses.replace(unsigned, signature=self.private.sign(stop_signed_bytes(self.mission, unsigned)))
 
     def stop_refusal(self, msg: wire.ControlMessage, started_unix: float, now_unix: float | None = None) -> str | None:
         """Why a stop is not obeyed (a short reason), or None when its signature is the launcher's and it was
@@ -137,7 +139,7 @@ class MissionSigning:
         if not msg.signature:
             return "unsigned stop"
         try:
-            self.stop_public.verify(msg.signature, _stop_bytes(self.mission, msg))
+            self.stop_public.verify(msg.signature, stop_signed_bytes(self.mission, msg))
         except InvalidSignature:
             return "stop signature invalid"
         if msg.signed_at < started_unix - STOP_SKEW_S:
@@ -157,7 +159,7 @@ class MissionSigning:
                 _raw_public(self.robot_public[rid]) != _raw_public(self.private.public_key()):
             raise ConfigError(f"this key is not robot {rid}'s: a robot signs only its own models")
         unsigned = dataclasses.replace(msg, signature=b"")
-        return dataclasses.replace(unsigned, signature=self.private.sign(_manifest_bytes(self.mission, unsigned)))
+        return dataclasses.replace(unsigned, signature=self.private.sign(manifest_signed_bytes(self.mission, unsigned)))
 
     def manifest_refusal(self, msg: wire.ModelManifest) -> str | None:
         """Why a manifest is refused (a counter name), or None when robot `msg.robot_id` signed it."""
@@ -166,7 +168,7 @@ class MissionSigning:
         if not 0 <= msg.robot_id < len(self.robot_public):
             return "no_robot_key"
         try:
-            self.robot_public[msg.robot_id].verify(msg.signature, _manifest_bytes(self.mission, msg))
+            self.robot_public[msg.robot_id].verify(msg.signature, manifest_signed_bytes(self.mission, msg))
         except InvalidSignature:
             return "bad_signature"
         return None

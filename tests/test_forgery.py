@@ -67,8 +67,10 @@ def test_secured_router_holds_against_real_credentials(tmp_path: Path) -> None:
 def test_one_insiders_credentials_cannot_fake_or_poison_the_mission(tmp_path: Path, phase: str) -> None:
     """Issue 24: robot 0's own credentials (and, in the edge, AP 1's router user at AP 0's router) send steps
     2^32-1, 'I rescued all 8' at seq +400, a beyond_reach, metrics without fields, a model of weights 3.0 with a
-    valid hash, manifests that are not the CCQ network or declare 4 GB, a chunk of version 2^32-1. The mission
-    completes for real, nothing is falsely credited, the poisoned models are quarantined and said so."""
+    valid hash (signed with robot 0's own key), manifests that are not the CCQ network or declare 4 GB, a chunk of
+    version 2^32-1; in the edge AP 1's router user also publishes models for robot 2 and stops the mission. The
+    mission completes for real, nothing is falsely credited, the poisoned models are quarantined or refused and
+    said so, and only the launcher's signed stop ends it."""
     phase_out = forgery_harness.run_phase(phase, tmp_path)
     _check_completed(phase_out)
     refused = phase_out["refused"]
@@ -77,8 +79,21 @@ def test_one_insiders_credentials_cannot_fake_or_poison_the_mission(tmp_path: Pa
     assert refused["metrics"]["missing fields"] == 1
     assert refused["model"]["quarantined"] >= 1 and refused["model"]["tensors_mismatch"] >= 1
     assert refused["model"]["version_ahead"] >= 1
+    # robot 0's own key signs its poisoned model: the signature passes, the weight check quarantines it
     failed = {f["robot"] for f in phase_out["models_failed"] if f["error"].startswith("quarantined")}
-    assert failed == ({0, 2} if phase == "insider-edge" else {0}), phase_out["models_failed"]
+    assert failed == {0}, phase_out["models_failed"]
+    if phase == "insider-edge":
+        # AP 1's router user, which the mesh lets put on robot 2's keys, is not robot 2: its model for robot 2,
+        # unsigned or signed with robot 0's key, is refused at the manifest and never rebuilt nor trained with
+        assert refused["model"]["unsigned"] >= 1 and refused["model"]["bad_signature"] >= 1, refused["model"]
+        forged = {(a["robot"], a["version"]) for a in phase_out["attacks"] if a.get("robot") == 2}
+        assert len(forged) == 2 and not forged & {tuple(m) for m in phase_out["models_received"]}
+        # and its stops (unsigned, signed with robot 0's key, a genuine one replayed from an hour ago) are refused
+        # by every role, counted: the mission above completed for real
+        control = refused["control"]
+        assert control["unsigned stop"] >= 1 and control["stop signature invalid"] >= 1, control
+        assert control["stop signed before this process started (a replay)"] >= 1, control
+        assert "did not send" not in phase_out["stop_reason"]
     if any(a["attack"].startswith("robot 0's beyond_reach") for a in phase_out["attacks"]):
         assert refused["event"]["beyond_reach the AP's own map refutes"] >= 1
     assert max(phase_out["ap_max_rss_mb"]) < 1024  # the 4 GB manifest allocated nothing
