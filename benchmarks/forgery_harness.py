@@ -221,11 +221,15 @@ def _encode_metrics(role: str, rid: int, pid: int, counters: dict[str, Any]) -> 
     return msgpack.packb([1, 10, role, rid, pid, "forged", counters], use_bin_type=True)
 
 
+#: field 13 (docs/wire.md §2.7), empty: unsigned; absent on a bjot before signed manifests (to measure one)
+_SIGNATURE_FIELD = [b""] if len(wire.ModelManifest._KINDS) > 12 else []
+
+
 def _encode_manifest(rid: int, ver: int, tensors: list[tuple[str, str, list[int]]], total: int, chunk: int) -> bytes:
     """docs/wire.md §2.7 by hand: fp32, no FEC, a hash of zeros (it is checked only once the blob is whole)."""
     specs = [[n, d, struct.pack(f"<{len(sh)}I", *sh)] for n, d, sh in tensors]
     return msgpack.packb([1, 7, rid, ver, 0, specs, b"", total, chunk, -(-total // chunk), bytes(16), 0, 0,
-                          time.time(), b""], use_bin_type=True)
+                          time.time(), *_SIGNATURE_FIELD], use_bin_type=True)
 
 
 def _raw_put(att: Attacker, key: str, data: bytes) -> None:
@@ -350,6 +354,13 @@ def insider_attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
                                    forge_as=robot0_keys)
                 note(f"a model for robot 2, every weight 3.0 ({n} chunks), signed with robot 0's key, by AP 1's "
                      "router user at AP 0", "ap 1", ("model",), version=ver, robot=2)
+        if ap_user is not None and reference is not None:
+            # within every range the weight check allows (the reference network negated): only a signature tells
+            # it from robot 2's own
+            ver = int(time.time()) + 8
+            n = _publish_model(ap_user, 2, ver, {k: -v for k, v in reference.items()})
+            note(f"a model for robot 2 of plausible weights (the reference negated, {n} chunks), unsigned, by AP 1's "
+                 "router user at AP 0", "ap 1", ("model",), version=ver, robot=2)
         if ap_user is not None:
             # The stop, last (on a bjot that obeys it the mission ends here): AP 1's router user at AP 0's router,
             # which the mesh rule lets put on every key, the stop key included.
@@ -361,16 +372,17 @@ def insider_attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
 
                 dated = dataclasses.replace(stop, signed_at=time.time(), seq=2)
                 ap_user.put("stop", _sign_with(robot0_keys, dated, stop_signed_bytes(launcher.cfg.mission, dated)))
-                note("stop on the stop key signed with robot 0's key, by AP 1's router user", "ap 1", ("control",))
+                note("stop on the stop key signed with robot 0's key, by AP 1's router user", "ap 1", ("control",),
+                     stops=True)
                 if launcher.signing is not None and launcher.signing.private is not None:
                     # the launcher's genuine signature, made an hour ago: a stop recorded in an earlier run that
                     # used the same key (compose and Kubernetes secrets outlive a run), replayed now
                     old = launcher.signing.sign_stop(dataclasses.replace(stop, seq=3), now_unix=time.time() - 3600)
                     ap_user.put("stop", old)
                     note("a stop validly signed an hour ago (replayed), by AP 1's router user", "ap 1",
-                         ("control",))
+                         ("control",), stops=True)
             ap_user.put("stop", stop)
-            note("stop on the stop key, unsigned, by AP 1's router user", "ap 1", ("control",))
+            note("stop on the stop key, unsigned, by AP 1's router user", "ap 1", ("control",), stops=True)
         time.sleep(1.5)
         return tried
     finally:
@@ -409,6 +421,8 @@ def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
             t["outcome"] = "connected" if t["connected"] else "refused by the router (no session)"
         elif phase == "plain-stop":
             t["outcome"] = report["stop_reason"]
+        elif t.get("stops") and "did not send" in report["stop_reason"]:
+            t["outcome"] = f"OBEYED: {report['stop_reason']}"  # an insider's stop ended the mission
         elif counted:
             t["outcome"] = "refused by the roles, counted"
         elif phase == "secure":

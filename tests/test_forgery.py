@@ -83,11 +83,12 @@ def test_one_insiders_credentials_cannot_fake_or_poison_the_mission(tmp_path: Pa
     failed = {f["robot"] for f in phase_out["models_failed"] if f["error"].startswith("quarantined")}
     assert failed == {0}, phase_out["models_failed"]
     if phase == "insider-edge":
-        # AP 1's router user, which the mesh lets put on robot 2's keys, is not robot 2: its model for robot 2,
-        # unsigned or signed with robot 0's key, is refused at the manifest and never rebuilt nor trained with
+        # AP 1's router user, which the mesh lets put on robot 2's keys, is not robot 2: its models for robot 2,
+        # weights 3.0 or plausible ones (the reference negated, which the weight check would pass), unsigned or
+        # signed with robot 0's key, are refused at the manifest and never rebuilt nor trained with
         assert refused["model"]["unsigned"] >= 1 and refused["model"]["bad_signature"] >= 1, refused["model"]
         forged = {(a["robot"], a["version"]) for a in phase_out["attacks"] if a.get("robot") == 2}
-        assert len(forged) == 2 and not forged & {tuple(m) for m in phase_out["models_received"]}
+        assert len(forged) == 3 and not forged & {tuple(m) for m in phase_out["models_received"]}
         # and its stops (unsigned, signed with robot 0's key, a genuine one replayed from an hour ago) are refused
         # by every role, counted: the mission above completed for real
         control = refused["control"]
