@@ -210,3 +210,39 @@ def test_keys_of_another_mission_or_malformed_are_a_config_error(tmp_path: Path)
     with pytest.raises(ConfigError, match="not an Ed25519 key"):
         load_signing(path, "m1")
     assert load_signing(None, "m1") is None and load_signing(tmp_path / "absent.json5", "m1") is None
+
+
+def test_forged_chunks_of_a_version_far_ahead_do_not_lock_out_the_robots_genuine_model() -> None:
+    """Chunks alone (anyone's on the mesh) open a model but, unsigned, make no genuine upload stale."""
+    cfg = load_config(overrides=["mission='sig1'", "robots=3"])
+    net = FakeNetwork()
+    ap, insider, robot2 = net.bus(cfg, "ap"), net.bus(cfg, "ap", 1), net.bus(cfg, "robot", 2)
+    rx = ModelReceiver(ap, cfg.model, settle_s=60.0)
+    rx.require_signatures(AP)
+    rx.subscribe()
+    ahead = int(time.time()) + 3000
+    _, chunks = encode_model(_weights(3), "fp32", 256, 2, ahead)
+    for c in chunks[:3]:
+        insider.publish(insider.keys.model_chunk(2, ahead, c.chunk_index), c)
+    assert (2, ahead) in rx.open_models
+    _publish(robot2, 2, ahead - 10, ROBOT[2], seed=1)  # robot 2's own, numbered below the forged chunks
+    assert rx.counts["stale"] == 0 and rx.is_complete(2, ahead - 10)
+    done = [m for m in rx.poll() if m.robot_id == 2]
+    assert [m.version for m in done] == [ahead - 10] and done[0].exact
+
+
+def test_a_secured_ap_quarantines_a_signed_model_it_could_only_approximate() -> None:
+    """A lost chunk filled by fallback: the blob's hash, which robot 2's signature vouches for, is not checked."""
+    cfg = load_config(overrides=["mission='sig1'", "robots=3", "model.recovery=['fallback']"])
+    net = FakeNetwork()
+    ap, robot2 = net.bus(cfg, "ap"), net.bus(cfg, "robot", 2)
+    rx = ModelReceiver(ap, cfg.model, settle_s=0.0, initial=_weights(9))
+    rx.require_signatures(AP)
+    rx.subscribe()
+    manifest, chunks = encode_model(_weights(1), "fp32", 256, 2, 7)
+    robot2.publish(robot2.keys.model_manifest(2, 7), ROBOT[2].sign_manifest(manifest))
+    for c in chunks[1:]:  # chunk 0 lost on the way
+        robot2.publish(robot2.keys.model_chunk(2, 7, c.chunk_index), c)
+    assert rx.poll(now=1e9) == []
+    [failure] = rx.failures
+    assert failure["error"].startswith("quarantined: blob hash not checked"), failure
