@@ -772,6 +772,9 @@ class ModelReceiver:
                         self._bump(refused)
                         continue
                     asm.add_manifest(reply.message)
+                    if self._signing is not None:
+                        with self._lock:  # robot r's own version now: older ones stale, this one late
+                            self._vouch(asm.robot_id, asm.model_version)
             if asm.manifest is not None:
                 return
 
