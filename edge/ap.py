@@ -25,13 +25,13 @@ from common.role import RoleProcess
 from common.transport import Bus, Inbound, Presence
 from edge.events import Action, ForgetModelVersions, ModelIn, Publish, QueryPoi, Tick
 from edge.lead import Lead
-from edge.model_checks import OffLoop
+from edge.model_checks import SIGNATURE_REFUSALS, OffLoop
 from edge.model_receiver import ModelReceiver
 
 log = logging.getLogger("bjot.ap")
 
 #: The model receiver's counts that are refusals of edge/model_checks.py (report.json `refused.by_type.model`).
-MODEL_REFUSALS = ("tensors_mismatch", "shape_mismatch", "too_large", "version_ahead")
+MODEL_REFUSALS = ("tensors_mismatch", "shape_mismatch", "too_large", "version_ahead", *SIGNATURE_REFUSALS)
 
 
 def initial_model(cfg: MissionConfig) -> dict[str, np.ndarray] | None:

@@ -35,6 +35,7 @@ from common.config import ModelConfig
 from common.netem import link_rate_kbps
 from common.repair import RepairPlanner
 from common.run_folder import load_original
+from common.signing import MissionSigning
 from common.transport import MODEL_PRIORITY, Bus, Congestion, Inbound
 from edge.model_checks import check_model_message, check_weights
 
@@ -154,8 +155,29 @@ class ModelReceiver:
         # Guards robots, counts, _slots (and their assemblers while open) and _newest: Zenoh's callback thread
         # files chunks while the role thread polls. Never held while a model is finished.
         self._lock = threading.Lock()
+        #: a secured mission's keys: a manifest counts only with its robot's signature (require_signatures)
+        self._signing: MissionSigning | None = None
 
     # ----------------------------------------------------------------- configuration
+
+    def require_signatures(self, signing: MissionSigning) -> None:
+        """A secured mission: take a model for robot r only with a manifest robot r signed (common/signing.py),
+        and keep it only if its blob matched the signed hash byte for byte. Routers forward, but an AP's or a
+        router's credentials are not a robot's: what they publish on a robot's model keys is refused."""
+        self._signing = signing
+
+    def _manifest_refusal(self, msg: wire.ModelManifest) -> str | None:
+        """Why a manifest is refused in a secured mission (a counter name: `unsigned`, `bad_signature`,
+        `no_robot_key`), or None (a plain mission: nothing to check)."""
+        return None if self._signing is None else self._signing.manifest_refusal(msg)
+
+    def _unvouched(self, report: RecoveryReport) -> str | None:
+        """Why a secured mission's rebuilt model is quarantined although its manifest was signed: parts of it were
+        filled by peer mean or fallback, so its hash, the one thing the signature vouches for, was not checked."""
+        if self._signing is None or report.hash_verified:
+            return None
+        return "quarantined: blob hash not checked (chunks filled by approximation), so the robot's signature " \
+               "does not vouch for it"
 
     def set_robots(self, robots: Iterable[int]) -> None:
         """The robots whose models this AP takes (its group); others count as unknown_robot."""
@@ -271,13 +293,17 @@ class ModelReceiver:
             self.counts["key_mismatch"] += 1  # fields and key disagree: trust neither
             return None
         refused = check_model_message(msg, self.initial)  # edge/model_checks.py: before anything is allocated
+        if refused is None and type(msg) is wire.ModelManifest:
+            refused = self._manifest_refusal(msg)
         if refused is not None:
             self.counts[refused] += 1
             return None
         if slot is None or rid not in self.robots:
-            slot = self._slot_for(rid, ver, now)
+            slot = self._slot_for(rid, ver, now, vouched=self._signing is None or type(msg) is wire.ModelManifest)
             if slot is None:
                 return None
+        elif type(msg) is wire.ModelManifest and self._signing is not None:
+            self._vouch(rid, ver)
         if type(msg) is wire.ModelChunk:
             slot.assembler.add_chunk(msg)
             if slot.first_at is None:
@@ -319,10 +345,23 @@ class ModelReceiver:
         every message was lost is fetched by query when it settles. False if it is not one to wait for."""
         with self._lock:
             return self._slot_for(int(robot_id), int(version), self.clock() if now is None else now,
-                                  quiet=True) is not None
+                                  quiet=True, vouched=self._signing is None) is not None
 
-    def _slot_for(self, rid: int, ver: int, now: float, quiet: bool = False) -> _Slot | None:
-        # The lock is held.
+    def _vouch(self, rid: int, ver: int) -> None:
+        """A signed manifest of (rid, ver) came (the lock is held): that version is the robot's own, so it now
+        supersedes the robot's older open models and makes older ones stale, as any model does in a plain
+        mission."""
+        if ver <= self._newest.get(rid, -1):
+            return
+        for (r, v), other in self._slots.items():
+            if r == rid and v != ver:
+                other.superseded = True
+        self._newest[rid] = ver
+
+    def _slot_for(self, rid: int, ver: int, now: float, quiet: bool = False, vouched: bool = True) -> _Slot | None:
+        # The lock is held. `vouched`: what opens it is the robot's own word (a plain mission, or a signed manifest
+        # in a secured one); chunks or a model_sent event alone in a secured mission open a model but do not make
+        # the robot's other models superseded or stale: anyone's credentials on the mesh can send those.
         if rid not in self.robots:
             if not quiet:
                 self.counts["unknown_robot"] += 1
@@ -339,10 +378,11 @@ class ModelReceiver:
             if not quiet:
                 self.counts["late"] += 1
             return None
-        for (r, _), other in self._slots.items():
-            if r == rid:
-                other.superseded = True  # finish it at the next poll: the robot moved on
-        self._newest[rid] = ver
+        if vouched:
+            for (r, _), other in self._slots.items():
+                if r == rid:
+                    other.superseded = True  # finish it at the next poll: the robot moved on
+            self._newest[rid] = ver
         slot = _Slot(ModelAssembler(rid, ver), opened_at=now, last_at=now,
                      key_prefix=self.keys.model_chunk(rid, ver, ""))
         self._slots[(rid, ver)] = slot
@@ -479,7 +519,13 @@ class ModelReceiver:
                         if not _key_matches(reply.key, reply.message):
                             self.counts["key_mismatch"] += 1
                             continue
+                        refused = self._manifest_refusal(reply.message)  # a queryable on robot keys: anyone's
+                        if refused is not None:
+                            self.counts[refused] += 1
+                            continue
                         asm.add_manifest(reply.message)
+                        if self._signing is not None:
+                            self._vouch(asm.robot_id, asm.model_version)
                 if slot.planner is None and asm.manifest is not None:
                     slot.planner = self._planner(slot, self.clock())
                 slot.asking = False
@@ -576,6 +622,7 @@ class ModelReceiver:
         if planner is not None:
             self._count_early_repairs(report, planner)
         quarantined = check_weights(tensors, self.initial)  # edge/model_checks.py: never held nor trained with
+        quarantined = quarantined or self._unvouched(report)
         if quarantined is not None:
             with self._lock:  # nor does its version make the robot's next genuine upload stale
                 if self._newest.get(rid) == ver:
@@ -676,7 +723,14 @@ class ModelReceiver:
                     if not _key_matches(reply.key, reply.message):
                         self._bump("key_mismatch")
                         continue
+                    refused = self._manifest_refusal(reply.message)  # a queryable on robot keys: anyone's
+                    if refused is not None:
+                        self._bump(refused)
+                        continue
                     asm.add_manifest(reply.message)
+                    if self._signing is not None:
+                        with self._lock:  # robot r's own version now: older ones stale, this one late
+                            self._vouch(asm.robot_id, asm.model_version)
             if asm.manifest is not None:
                 return
 
