@@ -12,7 +12,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-import queue
 import shutil
 import signal
 import socket
@@ -29,7 +28,7 @@ from typing import Any
 import zenoh
 
 from app import netns
-from app.collector_checks import check_inbound
+from app.collector import Collector, Phase
 from app.forkserver import ForkedProcess, ForkServer, ForkServerError
 from app.ps import LauncherRecord
 from app.report import build_report, failover_section, print_report, write_run_outputs
@@ -43,17 +42,13 @@ from common.errors import BjotError
 from common.ports import free_port, free_port_run
 from common.role import LAUNCHER_ENV, launcher_identity
 from common.signing import load_signing
-from common.transport import Inbound, ZenohBus
-from common.trust import Refusals
+from common.transport import ZenohBus
 from common.world import build_world
 from common.zenoh_cli import ZenohOptions
 
 log = logging.getLogger("bjot.up")
 
 STOP_DEADLINE_S = 20.0
-METRICS_DEADLINE_S = 20.0
-#: Once every report is in, the launcher keeps its session this long: roles ask for a confirmation after sending.
-CONFIRM_GRACE_S = 1.0
 
 
 @dataclass
@@ -229,15 +224,6 @@ class Launcher:
         self.live = live
         self.children: list[Child] = []
         self.router: Child | None = None
-        self.metrics: dict[tuple[str, int], dict[str, Any]] = {}
-        self.status: dict[int, wire.StatusMessage] = {}
-        self.rescued: set[int] = set()
-        self.complete: wire.ControlMessage | None = None
-        self.foreign_stop: wire.ControlMessage | None = None  # a stop this launcher did not send
-        self._stop_seq = 0  # seq of this launcher's stop messages
-        self.stopping = False
-        self.refusals = Refusals("launcher")
-        self._roles_cache: set[tuple[str, int]] | None = None
         self.stop_reason = ""
         self.interrupted: KeyboardInterrupt | None = None  # Ctrl-C, or a StopSignal
         self.signals: _StopSignals | None = None  # SIGTERM/SIGHUP handling, set by `run_mission`
@@ -259,13 +245,14 @@ class Launcher:
         self.faults: list[dict[str, Any]] = []
         self.router_restarting = False
         self.router_cpu_s: float | None = None
-        # the stall watch: the last new rescue or new plan at a robot; it runs from the first plan on (before it,
-        # start-up, grouping and allocation take what they take: 137 processes starting and a greedy plan for
-        # 128 robots took > 150 s here, MHDQN pre-training longer; the mission's timeout_s bounds them)
-        self.last_progress = time.monotonic()
-        self.planned = False
         self.timeline = Timeline(cfg, run_dir, build_world(cfg))  # RUN_DIR/timeline.jsonl; the view reads it
         self.phase = Phase()
+        # What the launcher hears and collects (app/collector.py); the names below are its objects, never rebound.
+        self.collector = Collector(cfg, self.children, self.timeline, self.phase, self.signing, self.started_unix)
+        self.metrics = self.collector.metrics
+        self.status = self.collector.status
+        self.rescued = self.collector.rescued
+        self.refusals = self.collector.refusals
         self.record: LauncherRecord | None = None  # RUN_DIR/launcher.json, for `bjot ps` and `bjot stop` (app.ps)
         self._next_record = 0.0
 
@@ -369,7 +356,7 @@ class Launcher:
 
     def open(self) -> None:
         """Start the router and every role, and the launcher's own session."""
-        self.started = self.last_progress = time.monotonic()
+        self.started = self.collector.last_progress = time.monotonic()
         self.timeline.start(self.started)
         self.phase.set("starting the roles", 0, len(mission_roles(self.cfg)))
         self.record = LauncherRecord(self.run_dir, self.cfg.mission, "up")
@@ -414,7 +401,7 @@ class Launcher:
             self.phase.closing = True
             self.phase.set("collecting the reports")
             self.update_record()
-            self._collect(self.bus)
+            self.collector.collect(self.bus, self.stop_reason)
         own_routers = self.bus.router_history() if self.bus is not None else []
         self.phase.set("stopping the roles")
         self.shutdown()
@@ -425,7 +412,7 @@ class Launcher:
                      "exit_code": c.proc.returncode} for c in self.children] or \
             [{"role": r, "id": i, "pid": None, "host": "?", "exit_code": None}
              for r, i in sorted(self.expected_roles())]
-        self._drop_unusable_metrics(world, launched, wall)
+        self.collector.drop_unusable_metrics(world, launched, wall, self.started)
         report = build_report(self.cfg, world, self.metrics, launched, wall, started_mono=self.started,
                               extra={"stop_reason": self.stop_reason, "topology": self.topology,
                                      "spawner": self.spawner,
@@ -448,27 +435,6 @@ class Launcher:
             log.error("the timeline or mission.mcap could not be written: %s: %s", type(e).__name__, e)
         self.close_record()
         return report
-
-    def _drop_unusable_metrics(self, world: Any, launched: list[dict[str, Any]], wall: float) -> None:
-        """The checks of app/collector_checks.py refuse what they know to be wrong; this is the net under them:
-        a final report that still makes the report's builder fail is dropped (counted), so that no value a role
-        sends can stop report.json from being written."""
-        try:
-            build_report(self.cfg, world, self.metrics, launched, wall, started_mono=self.started)
-            return
-        except Exception:  # noqa: BLE001 - found and dropped below, one process at a time
-            pass
-        for at, m in list(self.metrics.items()):
-            try:
-                build_report(self.cfg, world, {at: m}, [], wall, started_mono=self.started)
-            except Exception as e:  # noqa: BLE001 - that process's report cannot be used: said and counted
-                del self.metrics[at]
-                self.refusals.refuse("metrics", "unusable in the report", f"{at[0]} {at[1]}: {type(e).__name__}")
-        try:
-            build_report(self.cfg, world, self.metrics, launched, wall, started_mono=self.started)
-        except Exception as e:  # noqa: BLE001 - only together do they fail: keep none rather than no report
-            self.refusals.refuse("metrics", "unusable in the report", f"all: {type(e).__name__}")
-            self.metrics.clear()
 
     def update_record(self) -> None:
         """Rewrite RUN_DIR/launcher.json (and its copy `bjot ps` lists): the phase, the rescues, the roles."""
@@ -509,14 +475,12 @@ class Launcher:
         keys = self.bus.keys
         for expr in (keys.all_metrics(), keys.control(), keys.stop(), keys.status(), keys.event(), *view_keys(keys)):
             self.bus.subscribe(expr)
-        self.bus.acknowledge(keys.collected(), self._has_metrics)
+        self.bus.acknowledge(keys.collected(), self.collector.has_metrics)
 
-    def _has_metrics(self, key: str) -> bool:
-        parts = key.split("/")
-        try:
-            return (parts[-2], int(parts[-1])) in self.metrics
-        except (ValueError, IndexError):
-            return False
+    @property
+    def complete(self) -> wire.ControlMessage | None:
+        """The lead AP's mission_complete, once heard."""
+        return self.collector.complete
 
     def expected_roles(self) -> set[tuple[str, int]]:
         """Every process a mission of this config has (for `bjot collect`, which started none of them)."""
@@ -525,7 +489,7 @@ class Launcher:
     def attach(self, endpoints: list[str]) -> None:
         """Follow a mission whose processes run elsewhere (started by hand, compose, Kubernetes): dial
         `endpoints` (a router, or one or more AP routers), the first that answers."""
-        self.started = self.last_progress = time.monotonic()
+        self.started = self.collector.last_progress = time.monotonic()
         self.timeline.start(self.started)
         self.record = LauncherRecord(self.run_dir, self.cfg.mission, "collect")
         self.update_record()
@@ -573,6 +537,7 @@ class Launcher:
         deadline = started + self.cfg.timeout_s
         display = _LiveStatus(self) if self.live else None
         next_log = 0.0
+        heard = self.collector
         try:
             while True:
                 now = time.monotonic()
@@ -585,16 +550,16 @@ class Launcher:
                     next_log = now + 5.0
                     log.info("t=%.0f s since launch: %s; rescued %d/%d, robots reporting %d/%d", now - started,
                              self.phase, len(self.rescued), self.cfg.victims, len(self.status), self.cfg.robots)
-                if self.complete is not None:
-                    self.stop_reason = f"mission complete: {self.complete.reason}"
+                if heard.complete is not None:
+                    self.stop_reason = f"mission complete: {heard.complete.reason}"
                     return
-                if self.foreign_stop is not None:  # the roles are stopping: say so now, not at the timeout
-                    self.stop_reason = f"stopped by a stop this launcher did not send ({self.foreign_stop.reason!r})"
+                if heard.foreign_stop is not None:  # the roles are stopping: say so now, not at the timeout
+                    self.stop_reason = f"stopped by a stop this launcher did not send ({heard.foreign_stop.reason!r})"
                     log.warning("mission %s", self.stop_reason)
                     return
-                if self.planned and now - self.last_progress > self.cfg.stall_s and \
+                if heard.planned and now - heard.last_progress > self.cfg.stall_s and \
                         len(self.rescued) < self.cfg.victims:
-                    self.stop_reason = self._stall_reason(now - self.last_progress)
+                    self.stop_reason = heard.stall_reason(now - heard.last_progress)
                     log.warning("mission %s", self.stop_reason)
                     return
                 if now >= deadline:
@@ -615,133 +580,9 @@ class Launcher:
             if display:
                 display.close()
 
-    def _stall_reason(self, quiet_s: float) -> str:
-        """'stalled: …' naming the victims left and every robot's last state."""
-        left = [v for v in range(self.cfg.victims) if v not in self.rescued]
-        robots = []
-        for rid in range(self.cfg.robots):
-            st = self.status.get(rid)
-            robots.append(f"robot {rid} never reported" if st is None else
-                          f"robot {rid} {st.state.name} at ({st.x},{st.y}) battery {st.battery:.0f} "
-                          f"plan v{st.allocation_version} task {st.task_index}")
-        return (f"stalled: no rescue for {quiet_s:.0f} s (stall_s {self.cfg.stall_s:.0f}); victims left "
-                f"{left[:20]}{' ...' if len(left) > 20 else ''}; " + "; ".join(robots))
-
     def _drain(self, bus: ZenohBus, wait: float) -> None:
-        self.timeline.tick()
-        try:
-            item = bus.inbox.get(timeout=wait)
-        except queue.Empty:
-            return
-        while True:
-            if isinstance(item, Inbound) and self._refused(item):
-                pass  # counted; it reaches neither the counters, the timeline nor the report
-            elif isinstance(item, Inbound):
-                msg = item.message
-                self.timeline.hear(msg)
-                if isinstance(msg, wire.MetricsMessage):
-                    self.metrics[(msg.role, int(msg.role_id))] = msg.counters
-                elif isinstance(msg, wire.StatusMessage):
-                    before = self.status.get(msg.robot_id)
-                    self.status[msg.robot_id] = msg
-                    if msg.allocation_version >= 0 and (before is None or msg.allocation_version >
-                                                         before.allocation_version):
-                        self.planned = True  # a plan reached a robot: progress, and the stall watch runs
-                        self.last_progress = time.monotonic()
-                    self._note_rescues(int(v) for v in msg.rescued)
-                elif isinstance(msg, wire.EventMessage) and msg.kind.name == "rescued":
-                    self._note_rescues([int(msg.target_id)])
-                elif isinstance(msg, wire.ControlMessage) and item.key == bus.keys.control():
-                    if msg.kind.name == "mission_complete":
-                        self.complete = msg
-                        self.phase.set("complete", msg.victims_rescued, msg.victims_total, from_ap=True)
-                    elif msg.kind.name == "phase":
-                        self.phase.set(msg.reason, msg.victims_rescued, msg.victims_total, from_ap=True)
-                    else:
-                        self.refusals.refuse("control", "stop off the stop key")
-                elif isinstance(msg, wire.ControlMessage) and item.key == bus.keys.stop():
-                    if msg.kind.name == "stop" and not self.stopping and self._stop_authentic(msg):
-                        self.foreign_stop = msg
-            try:
-                item = bus.inbox.get_nowait()
-            except queue.Empty:
-                return
-
-    def _stop_authentic(self, msg: wire.ControlMessage) -> bool:
-        """Whether a stop it did not send ends the mission: any in a plain mission; in a secured one only with the
-        stop key's valid, fresh signature (refused and counted otherwise)."""
-        if self.signing is None:
-            return True
-        refused = self.signing.stop_refusal(msg, self.started_unix)
-        if refused is not None:
-            self.refusals.refuse("control", refused, f"{msg.sender_role} {msg.sender_id} seq {msg.seq}")
-        return refused is None
-
-    def _signed_stop(self, stop: wire.ControlMessage) -> wire.ControlMessage:
-        """The stop as sent: signed with the stop key in a secured mission (its repeats are the same bytes)."""
-        if self.signing is None or self.signing.private is None:
-            return stop
-        return self.signing.sign_stop(stop)
-
-    def _refused(self, item: Inbound) -> bool:
-        """Whether the launcher refuses what it heard (counted): ids that do not match the key or the mission, a
-        final report that is malformed, absurd, from another process id than the one launched, or that differs
-        from the one already held (a role re-sends the same report until it is confirmed)."""
-        msg = item.message
-        if not isinstance(msg, wire.Message):
-            return False
-        reason = check_inbound(self.cfg, item.key, msg, self._metrics_roles())
-        if reason is None and isinstance(msg, wire.MetricsMessage):
-            at = (msg.role, int(msg.role_id))
-            launched = next((c.proc.pid for c in self.children if (c.role, c.id) == at), None)
-            if launched is not None and msg.pid != launched:
-                reason = "not from the process launched"
-            elif at in self.metrics and self.metrics[at] != msg.counters:
-                reason = "differs from the report already held"
-        if reason is None:
-            return False
-        self.refusals.refuse(msg.TYPE_NAME, reason, f"on {item.key}")
-        return True
-
-    def _metrics_roles(self) -> set[tuple[str, int]]:
-        if self._roles_cache is None:
-            self._roles_cache = self.expected_roles() | {(c.role, c.id) for c in self.children}
-        return self._roles_cache
-
-    def _note_rescues(self, victims: Any) -> None:
-        before = len(self.rescued)
-        self.rescued.update(v for v in victims if 0 <= v < self.cfg.victims)
-        if len(self.rescued) > before:
-            self.last_progress = time.monotonic()
-
-    def _collect(self, bus: ZenohBus) -> None:
-        """Ask every role to stop and wait for every role's metrics (or the deadline)."""
-        expected = {(c.role, c.id) for c in self.children} if self.children else self.expected_roles()
-        # One stop, repeated with the same seq (a listener tells the repeat); a second collect is a new stop.
-        self._stop_seq += 1
-        stop = wire.ControlMessage(kind="stop", victims_rescued=len(self.rescued), victims_total=self.cfg.victims,
-                                   reason=(self.stop_reason or "stop")[:200], sender_role="launcher", sender_id=0,
-                                   seq=self._stop_seq)
-        stop = self._signed_stop(stop)
-        end = time.monotonic() + METRICS_DEADLINE_S
-        next_stop = 0.0
-        self.stopping = True
-        while time.monotonic() < end:
-            now = time.monotonic()
-            if now >= next_stop:  # repeat: a role may still be starting its session
-                bus.publish_direct(bus.keys.stop(), stop)
-                next_stop = now + 1.0
-            self._drain(bus, 0.1)
-            running = {(c.role, c.id) for c in self.children if c.proc.poll() is None} if self.children else expected
-            if expected <= set(self.metrics) or not running - set(self.metrics):
-                # a moment more to answer the last roles' confirmation queries before this session closes
-                grace = time.monotonic() + CONFIRM_GRACE_S
-                while time.monotonic() < grace:
-                    self._drain(bus, 0.05)
-                break
-        missing = expected - set(self.metrics)
-        if missing:
-            log.warning("no metrics from %s", ", ".join(f"{r} {i}" for r, i in sorted(missing)))
+        """One step of the launcher's loop: take in what its session brought (app/collector.py)."""
+        self.collector.drain(bus, wait)
 
 
 def role_env() -> dict[str, str]:
@@ -765,49 +606,6 @@ def _signal_group(proc: subprocess.Popen | ForkedProcess, sig: int) -> None:
         os.killpg(proc.pid, sig)
     except (ProcessLookupError, PermissionError):
         pass
-
-
-class Phase:
-    """What the mission is doing now, for the terminal and the log: the launcher's own steps (starting the roles,
-    collecting the reports, writing the run folder) and, in between, the lead AP's phase (docs/wire.md, control
-    kind 2) with its progress and an ETA from the progress rate so far."""
-
-    def __init__(self) -> None:
-        self.name = "starting"
-        self.done = 0
-        self.total = 0
-        self.since = time.monotonic()
-        self._rate_from: tuple[float, int] | None = None  # (time, done) of the phase's first progress
-        self.closing = False
-
-    def set(self, name: str, done: int = 0, total: int = 0, from_ap: bool = False) -> None:
-        """`from_ap`: the lead AP's phase, ignored once the launcher is closing the mission (its own steps)."""
-        if from_ap and self.closing:
-            return
-        now = time.monotonic()
-        if name != self.name:
-            self.name, self.since, self._rate_from = name, now, None
-            log.info("phase: %s%s", name, f" ({done}/{total})" if total else "")
-        self.done, self.total = done, total
-        if self._rate_from is None and total:
-            self._rate_from = (now, done)
-
-    def eta_s(self) -> float | None:
-        """Seconds left at the rate since the phase's first progress report; None without a rate."""
-        if not self.total or self._rate_from is None:
-            return None
-        t0, d0 = self._rate_from
-        elapsed, gained = time.monotonic() - t0, self.done - d0
-        if gained <= 0 or elapsed <= 0:
-            return None
-        return max(0.0, (self.total - self.done) * elapsed / gained)
-
-    def __str__(self) -> str:
-        if not self.total:
-            return self.name
-        eta = self.eta_s()
-        return (f"{self.name} {self.done:,}/{self.total:,} ({100.0 * self.done / self.total:.0f} %"
-                f"{f', ETA {eta:.0f} s' if eta is not None else ''})")
 
 
 class _LiveStatus:
