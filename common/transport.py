@@ -228,6 +228,25 @@ class _ZenohQuery:
         self._query.drop()
 
 
+def send_cell(cfg: MissionConfig, role: str, pid: int, link: str) -> Path | None:
+    """The AP cell process (role, pid) sends in on `link`, when the link has a cell_kbps: a robot's is its home AP's
+    (robot mod aps, app.topology.home_ap), up; an AP's its own, down (docs/deploy.md)."""
+    if cfg.links[link].cell_kbps <= 0 or role not in ("robot", "ap"):
+        return None
+    peer = "ap" if role == "robot" else "robot"
+    if link != cfg.link_for(role, peer):
+        return None
+    ap = pid % max(1, cfg.aps) if role == "robot" else pid
+    return cell_file(cell_dir(cfg.output_dir, cfg.mission), ap, "up" if role == "robot" else "down", link)
+
+
+def clock_origin(cfg: MissionConfig) -> float | None:
+    """The mission start on this process's monotonic clock, so outage windows line up across processes."""
+    if cfg.clock_origin_unix is None:
+        return None
+    return time.monotonic() - (time.time() - cfg.clock_origin_unix)
+
+
 class ZenohBus:
     """A role's Zenoh session with emulated, metered sends and a decoding inbox."""
 
@@ -267,26 +286,9 @@ class ZenohBus:
                 profile = self.cfg.links[link]
                 seed = zlib.crc32(f"{self.cfg.seed}/{self.role}/{self.pid}/{link}".encode())
                 self._emulators[link] = LinkEmulator(profile, seed=seed, name=link, meter=self.meter,
-                                                     origin=self._clock_origin(), cell=self._cell(link))
+                                                     origin=clock_origin(self.cfg),
+                                                     cell=send_cell(self.cfg, self.role, self.pid, link))
             return self._emulators[link]
-
-    def _cell(self, link: str) -> Path | None:
-        """The AP cell this process sends in on `link`, when the link has a cell_kbps: a robot's is its home AP's
-        (robot mod aps, app.topology.home_ap), up; an AP's its own, down (docs/deploy.md)."""
-        if self.cfg.links[link].cell_kbps <= 0 or self.role not in ("robot", "ap"):
-            return None
-        peer = "ap" if self.role == "robot" else "robot"
-        if link != self.cfg.link_for(self.role, peer):
-            return None
-        ap = self.pid % max(1, self.cfg.aps) if self.role == "robot" else self.pid
-        return cell_file(cell_dir(self.cfg.output_dir, self.cfg.mission), ap,
-                         "up" if self.role == "robot" else "down", link)
-
-    def _clock_origin(self) -> float | None:
-        """The mission start on this process's monotonic clock, so outage windows line up across processes."""
-        if self.cfg.clock_origin_unix is None:
-            return None
-        return time.monotonic() - (time.time() - self.cfg.clock_origin_unix)
 
     def _publisher(self, key: str) -> zenoh.Publisher:
         with self._lock:

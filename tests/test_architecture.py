@@ -1,9 +1,11 @@
 """The layers point one way (app -> experiments -> edge | robot | scanner -> policy -> common), and the three
 roles never import each other: `lint-imports` checks the contracts of pyproject.toml's [tool.importlinter], so CI
-fails on an upward import, an import between roles, or a cycle."""
+fails on an upward import, an import between roles, or a cycle. And no class grows past `MAX_METHODS` methods
+(issue 25): a class that does, does more than one thing."""
 
 from __future__ import annotations
 
+import ast
 import shutil
 import subprocess
 import sys
@@ -11,6 +13,13 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("app", "common", "edge", "experiments", "policy", "robot", "scanner")
+
+#: The most methods (every `def` directly in a class body, properties included) a class may have.
+MAX_METHODS = 25
+#: Classes over MAX_METHODS for now, with the count they may not exceed. Only until its split lands; then it goes.
+OVER_MAX = {
+    ("robot/executor.py", "TaskExecutor"): 55,  # being split into parts while this is written; remove it then
+}
 
 
 def lint_imports(cwd: Path) -> subprocess.CompletedProcess[str]:
@@ -57,3 +66,41 @@ def test_the_roles_stay_independent_and_the_policy_below_them(tmp_path: Path) ->
     assert "the roles never import each other BROKEN" in result.stdout, result.stdout
     assert "edge.joint -> robot.body" in result.stdout, result.stdout
     assert "policy.ccq -> robot.executor" in result.stdout, result.stdout
+
+
+def method_counts(root: Path) -> dict[tuple[str, str], int]:
+    """(file relative to `root`, class name) -> how many methods it defines directly in its body, for every
+    class (nested ones too) in every Python file of the project (hidden folders, caches and virtualenvs skipped)."""
+    counts: dict[tuple[str, str], int] = {}
+    for path in sorted(root.rglob("*.py")):
+        rel = path.relative_to(root)
+        if any(part.startswith(".") or part in ("__pycache__", "node_modules") for part in rel.parts):
+            continue
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), filename=str(rel))):
+            if isinstance(node, ast.ClassDef):
+                defs = sum(isinstance(b, ast.FunctionDef | ast.AsyncFunctionDef) for b in node.body)
+                counts[(rel.as_posix(), node.name)] = defs
+    return counts
+
+
+def test_no_class_has_more_than_max_methods() -> None:
+    counts = method_counts(ROOT)
+    assert counts, "no classes found: the scan looked in the wrong place"
+    too_many = {k: n for k, n in counts.items() if n > OVER_MAX.get(k, MAX_METHODS)}
+    assert not too_many, f"classes over {MAX_METHODS} methods (split them): {too_many}"
+    stale = {k for k, n in OVER_MAX.items() if counts.get(k, 0) <= MAX_METHODS}
+    assert not stale, f"allowed over {MAX_METHODS} but no longer are: remove them from OVER_MAX: {stale}"
+
+
+def test_the_method_count_sees_methods_and_properties(tmp_path: Path) -> None:
+    """The scan counts a class's own defs (methods, properties, static methods), not nested functions."""
+    (tmp_path / "m.py").write_text(
+        "class A:\n"
+        "    def f(self):\n        def inner():\n            pass\n"
+        "    @property\n    def p(self):\n        return 1\n"
+        "    @staticmethod\n    async def s():\n        pass\n"
+        "    class B:\n        def g(self):\n            pass\n"
+        "    x = 1\n")
+    (tmp_path / ".hidden").mkdir()
+    (tmp_path / ".hidden" / "h.py").write_text("class H:\n    def f(self):\n        pass\n")
+    assert method_counts(tmp_path) == {("m.py", "A"): 3, ("m.py", "B"): 1}
