@@ -92,6 +92,7 @@ def finished_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.mark.integration
+@pytest.mark.slow  # a whole mission (finished_run)
 def test_report_json_and_full_width_when_piped(finished_run: Path) -> None:
     out = bjot("report", str(finished_run), "--json")
     assert out.returncode == 0
@@ -102,6 +103,7 @@ def test_report_json_and_full_width_when_piped(finished_run: Path) -> None:
 
 
 @pytest.mark.integration
+@pytest.mark.slow  # a whole mission (finished_run)
 def test_plan_times_are_seconds_since_launch(finished_run: Path) -> None:
     """The AP's own clock starts when its process does, after the launcher's: the report gives both, and the
     since-launch one is the page's (timeline.jsonl `t`) clock."""
