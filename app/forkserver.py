@@ -1,25 +1,7 @@
-"""A fork server for `bjot up`: the roles' heavy modules are imported once, and every role process is forked
-from that warm image instead of starting a fresh interpreter.
-
-Why: a CCQ robot that starts as its own interpreter holds about 230 MB of private memory (torch's Python
-modules and C++ registries, torch.optim's import of torch._dynamo), so 128 of them cannot fit on a 23 GB
-host, and each one spends seconds of CPU importing the same modules. Forked from a server that has imported
-and exercised them (`preload`), a role shares those pages copy-on-write (`gc.freeze` keeps the collector
-from touching them) and starts in a fraction of a second.
-
-Each role stays its own OS process with its own session (process group), log file and, under `--netns`, its
-own network namespace (entered with setns(2) before anything else runs, as `ip netns exec` would). The
-server double-forks, so a role is re-parented to the launcher, which has made itself a child subreaper
-(prctl PR_SET_CHILD_SUBREAPER): the launcher waits for, signals and reaps its roles exactly as it does
-processes it started itself (`ForkedProcess` has the `subprocess.Popen` methods the launcher uses).
-
-Roles started by hand on other hosts (`bjot ap`, `bjot robot`) are unaffected: this is only how one launcher
-starts the processes of its own host. `bjot up --spawn exec` starts every role as a fresh interpreter.
-
-This module is the launcher's side; the server process is `app.forkserver_process`.
-
-Protocol (the launcher's end of a socketpair, one JSON object per line): a request
-``{"argv": [...], "log": PATH, "netns": NAME | null}``; the answer ``{"pid": N}`` or ``{"error": TEXT}``.
+"""A fork server for `bjot up`: the roles' heavy modules are imported once, and every role process is forked from
+that warm image instead of starting a fresh interpreter (the launcher's side; the server is
+`app.forkserver_process`). Why, how a forked role stays its own process, and the protocol: docs/architecture.md,
+"The fork server".
 """
 
 from __future__ import annotations

@@ -1,22 +1,7 @@
 """The disaster area: grid maps, points of interest, the move rule, energy rules and the sensor.
 
-Conventions used everywhere in bjot:
-- a grid is a 2-D ``numpy.uint8`` array of shape (height, width); 0 = free, 1 = obstacle;
-- a position is ``(x, y)`` with ``x`` the column and ``y`` the row, so a cell is ``grid[y, x]``;
-- the 8 moves are indexed as in `MOVES` (N, NE, E, SE, S, SW, W, NW); the sensor returns one
-  obstacle bit per move in the same order (1 = obstacle or outside the map);
-- the move rule (`move_allowed`, `allowed_actions`): a straight move is allowed when its
-  destination is free and inside the map; a diagonal one also needs both orthogonal neighbours it
-  passes free and inside the map, so no robot squeezes between two obstacles or clips a corner
-  (the Moving AI benchmark rule). `world.corner_cutting = true` restores the paper's rule, where
-  the destination is the only constraint (for the paper's figures). Every A*, distance field,
-  action mask, energy bound and report re-check takes the rule as an explicit `corner_cutting`
-  argument (or from `World.corner_cutting`), never from global state; octile distance stays an
-  admissible heuristic under both;
-- a straight move costs 1 energy, a diagonal sqrt(2); a rescue costs U[10, 20]; a station
-  refills to `FULL_ENERGY`.
-
-Pure logic only: no I/O except `load_map` (its readers are common.maps').
+Pure logic only: no I/O except `load_map` (its readers are common.maps'). The conventions used everywhere in bjot
+(grids, positions, the 8 moves and sensor bits, the move rule, costs): docs/contract.md §8, "Conventions".
 """
 
 from __future__ import annotations

@@ -4,6 +4,9 @@ one that takes more than SLOW_S is marked `slow`, and `./dev test -m "not slow"`
 After every run the summary names each test that took more than SLOW_S (setup, call and teardown together) without
 the `slow` mark; `--check-slow` makes that fail the run. Time on a shared machine says as much about the machine as
 about the test, so only a run that asks for it (an idle machine's) fails on it.
+
+Under pytest-xdist (`-n 2`) each worker, and every process it starts, draws router ports from a share of the
+port range of its own (BJOT_PORT_SHARE, common.ports), so workers never draw the same port.
 """
 
 from __future__ import annotations

@@ -1,22 +1,7 @@
-"""Fuzzing support for the one network decoder (`common.wire.decode`) and the model-chunk paths
-(`common.chunks.ModelAssembler`, `recover`): random valid messages, mutators, and the checks that
-every *accepted* input must pass.
-
-Shared by the property tests (tests/test_fuzz_properties.py, hypothesis, in CI) and the long fuzz
-run (benchmarks/fuzz_wire.py, atheris or a seeded mutation loop). Every generator takes a
-`random.Random`, so hypothesis (`st.randoms()`) can drive and shrink it and a plain seeded Random
-reproduces a run.
-
-The contract under test (docs/contract.md §4, §10):
-- `decode(data)` returns a message or raises `WireError`, never anything else;
-- a message it returns satisfies every limit that docs/wire.md states (`check_message`, restated
-  here independently of the decoder's own validators), and re-encodes to the same msgpack content
-  (`check_accepted`: equal after the documented normalisations only: f32 rounding, int → float,
-  `status.rescued` sorted and unique);
-- `ModelAssembler.add_bytes` counts every input (a `ChunkOutcome`), never raises;
-- `recover` returns a model or raises `ModelRecoveryError`; a model it calls hash-verified is the
-  sent model, bit for bit (`check_upload`).
-A broken check raises `InvariantViolation` (an `AssertionError`) naming the invariant.
+"""Fuzzing support for the one network decoder (`common.wire.decode`) and the model-chunk paths: random valid
+messages, mutators, and the checks every accepted input must pass (`InvariantViolation` names a broken one). Shared
+by tests/test_fuzz_properties.py and benchmarks/fuzz_wire.py; the contract under test: docs/reliability.md,
+"Fuzzing support".
 """
 
 from __future__ import annotations
