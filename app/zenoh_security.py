@@ -1,35 +1,6 @@
-"""Zenoh security for bjot: per-process users, least-privilege access control, TLS certificates from a
-per-run CA, and the router's refusal to listen beyond loopback unsecured.
-
-Users (one per process): ``<mission>.scanner``, ``<mission>.ap-<i>``, ``<mission>.robot-<i>``,
-``<mission>.launcher`` (`bjot up`, `bjot collect`, an operator console). Access control (common/keys.py
-KEY_TABLE), default deny, per user:
-- publish (put, delete, reply, queryable, liveliness token; ingress) only its own keys: robot i its
-  ``robot/i/{status,event,knowledge,model/**}``; AP i ``robot/*/tasks``, ``ap/i/**`` (its plan) and
-  ``control`` (mission_complete); scanner ``poi``; launcher ``stop`` and ``collected/**``; each its own
-  ``alive/<role>/<id>`` token and ``metrics/<role>/<id>``;
-- read (subscribe, query, liveliness; ingress, and the router's egress of puts, replies, queries and
-  tokens) only what its role uses: a robot its own tasks, the plans, the fleet's knowledge, the PoIs, the
-  stop, the APs' tokens; the launcher metrics, mission_complete, status and events; and so on.
-So a robot cannot pose as another robot or read other robots' tasks and models, only APs send tasks and
-plans, only the launcher stops a mission, only an AP declares it complete, and two missions on one router
-never see each other.
-
-The edge topology (app/topology.py) has no central router: every AP process is its site's router. Each AP
-router gets the same users and rules (a robot may fail over to any AP), and a router identity of its own,
-``<mission>.router-<a>``, that it presents when it dials the APs below it. Zenoh applies a router's ACL to
-every link, router links included, with the link's authenticated identity as the subject: on the side that
-was dialled, the dialler's usrpwd user; on the side that dialled, which authenticates the other router by its
-TLS certificate only (usrpwd is one-way), the certificate's common name (each AP router has a certificate of its
-own, CN = its router user ``<mission>.router-<a>``; ``ROUTER_CN`` is the star's router's). Both name the
-mission's routers, which forward every mission key both ways: each router checks its own clients at
-ingress, and what a router forwards was checked where it entered the mesh. An AP's own session is its
-router's local session, which no ACL filters: an AP is trusted with its mission as a whole.
-
-Which AP leads and which robots form its group change during a mission (k-means over positions, regrouping
-on an AP's loss), so those rules are the application's: robots take plans only from the lead (the lowest AP
-id whose liveliness token, pinned per AP by the ACL, is alive) and tasks only from the AP the lead's plan
-names for them (robot/process.py).
+"""Zenoh security for bjot: per-process users, least-privilege access control, TLS certificates from a per-run CA,
+and the router's refusal to listen beyond loopback unsecured. Users, the ACL and the files it writes:
+docs/security.md, "The code: app/zenoh_security.py".
 """
 
 from __future__ import annotations

@@ -1,25 +1,7 @@
 """Map files people have: Moving AI `.map` and `.scen`, ROS map_server YAML + PGM, `.npy` and `.png`.
 
-Every reader returns a `LoadedMap`: a ``uint8`` grid (0 = free, 1 = obstacle, ``grid[y, x]``) and the notes a
-user should see (unknown cells counted as obstacles, defaults assumed). A bad file raises one `MapError` line
-that names the file and the problem. Size limits, crop and downsample are `common.world.load_map`'s; these
-readers only refuse sizes no file of a real map has (a header claiming a billion cells).
-
-Format notes (docs/maps.md):
-- Moving AI ``.map``: ``type octile``, ``height H``, ``width W``, ``map``, then H rows of W symbols. ``.`` and
-  ``G`` are passable; ``@ O T S W`` (out of bounds, trees, swamp, water) are blocked, since a ground robot
-  crosses none of them; any other symbol is an error.
-- Moving AI ``.scen``: ``version 1`` then ``bucket map width height sx sy gx gy optimal_length`` per line;
-  the optimal length is octile with sqrt 2 diagonals and no corner cutting.
-- ROS map_server: a YAML (``image``, ``resolution``, ``origin``, ``negate``, ``occupied_thresh``,
-  ``free_thresh``, ``mode``) and its image (PGM P5/P2, or any image PIL reads). A pixel's occupancy is
-  ``(max - v) / max`` (``v / max`` with ``negate: 1``); above ``occupied_thresh`` it is an obstacle, below
-  ``free_thresh`` free, in between unknown, and bjot treats unknown cells as obstacles (and says so).
-- ``.png``: dark pixels (< 128 after alpha compositing) are obstacles. Transparent pixels are composited onto
-  white, so a PNG whose free cells are transparent reads them as free.
-- ``.npy``: a 2-D array of 0/1 (or bool).
-
-Pure logic plus file reading; no other I/O.
+Every reader returns a `LoadedMap` (a ``uint8`` grid and the notes a user should see); a bad file raises one
+`MapError` line naming the file and the problem. Formats, notes and limits: docs/maps.md, "The readers".
 """
 
 from __future__ import annotations

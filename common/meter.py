@@ -1,21 +1,8 @@
 """Byte accounting (docs/contract.md §7): what each process offered, dropped, delivered, retransmitted, received.
 
-One `ByteMeter` per process, shared by all its links. The link emulator (`common.netem.LinkEmulator`) is
-handed the meter and counts every verdict itself, so a caller that sends through an emulator never counts
-sends by hand; the receiving side counts `count_received` / `count_malformed` / `count_recovered`.
-
-Counting rules (they make the per-link invariant `offered == delivered + dropped` hold once every
-emulator is closed):
-- every message given to an emulator is *offered*, retransmissions included: a retransmitted chunk goes
-  through the emulator again, so its bytes are offered (and lost or delivered) once more, and are also
-  counted under *retransmitted*;
-- every offered message ends exactly once as *delivered* or *dropped* (reason: loss, outage, queue,
-  closed = discarded at shutdown, error = the deliver callback raised);
-- a message still waiting in an emulator when `snapshot()` runs is neither: `merge` reports it as
-  `in_flight`, which is 0 after `LinkEmulator.close()`.
-
-`snapshot()` is plain JSON (dicts, str, int) so every process can publish it; `merge(snapshots)` sums
-any number of them into the `bytes` section of report.json (docs/contract.md §10).
+One `ByteMeter` per process, shared by all its links; the link emulator counts every verdict itself, the receiving
+side counts what it received, found malformed or recovered. Counter layout and who counts what: docs/contract.md,
+"The meter" (after §11).
 """
 
 from __future__ import annotations
