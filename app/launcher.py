@@ -239,6 +239,7 @@ class Launcher:
         self._roles_cache: set[tuple[str, int]] | None = None
         self.stop_reason = ""
         self.interrupted: KeyboardInterrupt | None = None  # Ctrl-C, or a StopSignal
+        self.cell_sampler: netns.CounterSampler | None = None  # the emulated cells' load over time, if any
         self.signals: _StopSignals | None = None  # SIGTERM/SIGHUP handling, set by `run_mission`
         if secure is not None and secure.topology != check_topology(topology):
             raise BjotError(f"the secured run was prepared for the {secure.topology} topology, not {topology}")
@@ -370,6 +371,9 @@ class Launcher:
         self.record = LauncherRecord(self.run_dir, self.cfg.mission, "up")
         self.update_record()
         self.start()
+        reader = netns.emulator_cell_reader(self.cfg)
+        if reader is not None:
+            self.cell_sampler = netns.CounterSampler(reader).start()
         self._connect(self.endpoints)
         self.phase.set("joining")  # until the lead AP says more
 
@@ -435,6 +439,9 @@ class Launcher:
         self.update_record()
         cells = netns.cells_section(self.cfg, report)  # the shared radio cells (links.wireless.cell_kbps)
         if cells is not None:
+            if self.cell_sampler is not None:
+                cells["samples"] = netns.write_cell_samples(self.run_dir, self.cell_sampler.stop(), "emulator")
+                self.cell_sampler = None
             report["cells"] = cells
         write_run_outputs(self.run_dir, report, world, self.metrics)
         try:  # the view's files are extras: whatever a role sent, they never cost the run its report
@@ -924,6 +931,9 @@ def run_mission_netns(cfg: MissionConfig, run_dir: Path | None = None, live: boo
 
     with _StopSignals() as signals, netns.run_in_netns(plan.nodes, home=plan.home, cell_kbit=plan.cell_kbit) as net:
         spawn = _netns_spawn(net, topo, cfg.aps, port, child_config)
+        cells_reader = netns.NetnsCellReader(net.cells) if isinstance(net, netns.EdgeNetnsTopology) and net.cells \
+            else None
+        sampler = netns.CounterSampler(cells_reader).start() if cells_reader is not None else None
         launcher = Launcher(plan.child_config, run_dir, port=port, live=live and sys.stderr.isatty(), spawn=spawn,
                             spawner=spawner)
         with serve_live(launcher.timeline.log, view_sock):
@@ -937,6 +947,9 @@ def run_mission_netns(cfg: MissionConfig, run_dir: Path | None = None, live: boo
                     report = launcher.finish(watch=True)
                 finally:
                     launcher.shutdown()
+        cell_samples = sampler.stop() if sampler is not None else {}
+        if cells_reader is not None:
+            cells_reader.close()
         counters = net.counters()
         cells = net.cell_counters() if isinstance(net, netns.EdgeNetnsTopology) else {}
         links = {name: asdict(link) for name, link in net.links.items()}
@@ -951,6 +964,7 @@ def run_mission_netns(cfg: MissionConfig, run_dir: Path | None = None, live: boo
     section["endpoints"] = endpoints
     if cells:
         section["cells"] = cells
+        section["cell_samples"] = netns.write_cell_samples(run_dir, cell_samples, "veth")
     report["netns"] = section
     write_run_outputs(run_dir, report, world, launcher.metrics)
     if not quiet:

@@ -38,8 +38,9 @@ import signal
 import socket
 import subprocess
 import tempfile
+import threading
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -49,7 +50,7 @@ from app.topology import DEFAULT_TOPOLOGY, home_ap
 from common.config import MissionConfig
 from common.errors import BjotError
 from common.meter import totals
-from common.netem import cell_dir, read_cells
+from common.netem import cell_dir, read_cell, read_cells
 
 NS_PREFIX = "bjot"
 ROUTER = "router"
@@ -661,6 +662,9 @@ def plan_netns(cfg: MissionConfig, topology: str = DEFAULT_TOPOLOGY) -> NetnsPla
         share = cell / max(1, per_cell)
         own = child.links[wireless].kernel_kbps
         child.links[wireless].kernel_kbps = min(own, share) if own > 0 else share
+        # ... unless it sees its own TCP send queue: then it paces up to the whole cell and keeps that queue to a
+        # few segments (robot.model_upload), so the robots that upload fill the cell between them.
+        child.links[wireless].kernel_cell_kbps = min(own, cell) if own > 0 else cell
         child.links[wireless].cell_kbps = 0.0
     child.zenoh.shared_memory = False
     home = None if topology == "star" else \
@@ -710,6 +714,124 @@ def cells_section(cfg: MissionConfig, report: Mapping[str, Any]) -> dict[str, An
     return {"link": link, "cells": cells,
             "note": "emulator: what each cell's shared bucket carried (bytes at the application level); "
                     "utilisation = busy seconds / span from the first message to the last one's end"}
+
+
+# --------------------------------------------------------------------------- cell load over time
+
+#: How often a cell's carried bytes are sampled while a mission runs (its utilisation while uploads overlap).
+CELL_SAMPLE_S = 0.1
+
+
+class CounterSampler:
+    """Samples byte counters every `period_s` on a thread of its own: per name a list of (monotonic time, bytes).
+
+    `read()` returns {name: bytes} (a counter that cannot be read now is left out of that sample). The times are
+    this host's monotonic clock, the clock the APs time their model streams on, so the two line up."""
+
+    def __init__(self, read: Callable[[], Mapping[str, int]], period_s: float = CELL_SAMPLE_S,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        if period_s <= 0:
+            raise ValueError(f"sample period must be > 0 s, got {period_s}")
+        self.read, self.period_s, self.clock = read, float(period_s), clock
+        self.samples: dict[str, list[tuple[float, int]]] = {}
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def sample(self) -> None:
+        """Take one sample now."""
+        try:
+            values = self.read()
+        except (OSError, ValueError, NetnsError):
+            return
+        t = self.clock()
+        for name, nbytes in values.items():
+            self.samples.setdefault(name, []).append((round(t, 4), int(nbytes)))
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period_s):
+            self.sample()
+
+    def start(self) -> CounterSampler:
+        self.sample()
+        self._thread = threading.Thread(target=self._run, name="cell-sampler", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> dict[str, list[tuple[float, int]]]:
+        """Stop (one last sample) and return the samples."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+            self.sample()
+        return self.samples
+
+
+def emulator_cell_reader(cfg: MissionConfig) -> Callable[[], dict[str, int]] | None:
+    """For a mission with emulated cells (links.wireless.cell_kbps > 0): a reader of the bytes each cell's
+    uplink has carried (its file's count, `ap-<A>`); None without cells. The count moves when a message takes
+    its turn on the channel, at most about a chunk per robot ahead of the channel itself."""
+    link = cfg.link_for("robot", "ap")
+    profile = cfg.links.get(link)
+    if profile is None or profile.cell_kbps <= 0 or not profile.enabled:
+        return None
+    folder = cell_dir(cfg.output_dir, cfg.mission)
+    files = {node_name("ap", a): folder / f"{link}-ap{a}-up.cell" for a in range(cfg.aps)}
+
+    def read() -> dict[str, int]:
+        out = {}
+        for name, path in files.items():
+            with contextlib.suppress(OSError, ValueError):
+                out[name] = read_cell(path)["bytes"]
+        return out
+
+    return read
+
+
+class NetnsCellReader:
+    """The bytes each kernel cell's uplink (``toap``, the robots to the AP) has sent: one long-lived shell in each
+    cell's namespace reads the veth's sysfs counter on request (no process started per sample)."""
+
+    def __init__(self, cells: Mapping[str, str]) -> None:
+        script = "while read _; do read b < /sys/class/net/toap/statistics/tx_bytes; echo \"$b\"; done"
+        self._procs = {ap: subprocess.Popen(["ip", "netns", "exec", ns, "sh", "-c", script], stdin=subprocess.PIPE,
+                                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, bufsize=1)
+                       for ap, ns in cells.items()}
+
+    def __call__(self) -> dict[str, int]:
+        out = {}
+        for ap, proc in self._procs.items():
+            if proc.poll() is not None or proc.stdin is None or proc.stdout is None:
+                continue
+            proc.stdin.write("\n")
+            proc.stdin.flush()
+            line = proc.stdout.readline().strip()
+            if line.isdigit():
+                out[ap] = int(line)
+        return out
+
+    def close(self) -> None:
+        for proc in self._procs.values():
+            with contextlib.suppress(OSError, ValueError):
+                if proc.stdin is not None:
+                    proc.stdin.close()
+            try:
+                proc.wait(timeout=2.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=2.0)
+
+
+def write_cell_samples(run_dir: Path, samples: Mapping[str, Sequence[tuple[float, int]]], source: str) -> list[str]:
+    """Write each cell's samples to ``RUN_DIR/cells/<ap>-up-<source>.csv`` (t_mono_s, bytes); the file names."""
+    folder = Path(run_dir) / "cells"
+    folder.mkdir(parents=True, exist_ok=True)
+    names = []
+    for ap, rows in samples.items():
+        path = folder / f"{ap}-up-{source}.csv"
+        path.write_text("t_mono_s,bytes\n" + "".join(f"{t:.4f},{b}\n" for t, b in rows))
+        names.append(path.name)
+    return names
 
 
 # --------------------------------------------------------------------------- `bjot up --netns`

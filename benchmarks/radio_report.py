@@ -41,7 +41,10 @@ def summarise(run_dir: str | Path) -> list[dict[str, Any]]:
 def cell_use(run_dir: str | Path) -> dict[str, Any]:
     """Per AP cell: the model bytes its robots' streams carried over the time at least one of them was coming
     in (the union of their first-to-last chunk spans, on the AP's clock), over the cell's capacity; and the
-    same while two or more overlapped (each stream taken as uniform over its span: a rough figure)."""
+    same while two or more overlapped (each stream taken as uniform over its span: a rough figure). Where the
+    run sampled the cell's uplink over time (``cells/ap-<A>-up-veth.csv`` under --netns: the bytes tc's veth
+    sent, framing included; ``-emulator.csv``: the emulator cell's bytes), also what it carried while two or
+    more streams overlapped over the capacity: `wire_use_overlap`, `emulator_use_overlap`."""
     run = Path(run_dir)
     report = json.loads((run / "report.json").read_text())
     cfg = json.loads((run / "config.json").read_text())
@@ -63,18 +66,49 @@ def cell_use(run_dir: str | Path) -> dict[str, Any]:
         mine = [v for r, v in streams.items() if r % aps == ap and v[1] > v[0]]
         edges = sorted({t for f, last, _ in mine for t in (f, last)})
         union_s, overlap_s, carried = 0.0, 0.0, 0.0
+        spans: list[tuple[float, float]] = []
         for a, b in zip(edges, edges[1:], strict=False):
             active = [(f, last, n) for f, last, n in mine if f <= a and last >= b]
             union_s += (b - a) if active else 0.0
             if len(active) >= 2:
                 overlap_s += b - a
+                spans.append((a, b))
                 carried += sum(n * (b - a) / (last - f) for f, last, n in active)
         total = sum(n for _, _, n in mine)
-        out[f"ap-{ap}"] = {"uploads": len(mine), "model_bytes": total, "upload_s": round(union_s, 3),
-                           "use": round(total / union_s / cap, 3) if union_s else None,
-                           "overlap_s": round(overlap_s, 3),
-                           "use_overlap": round(carried / overlap_s / cap, 3) if overlap_s else None}
+        row: dict[str, Any] = {"uploads": len(mine), "model_bytes": total, "upload_s": round(union_s, 3),
+                               "use": round(total / union_s / cap, 3) if union_s else None,
+                               "overlap_s": round(overlap_s, 3),
+                               "use_overlap": round(carried / overlap_s / cap, 3) if overlap_s else None}
+        for source, key in (("veth", "wire_use_overlap"), ("emulator", "emulator_use_overlap")):
+            samples = read_samples(run / "cells" / f"ap-{ap}-up-{source}.csv")
+            if samples and overlap_s:
+                row[key] = round(sum(bytes_between(samples, a, b) for a, b in spans) / overlap_s / cap, 3)
+        out[f"ap-{ap}"] = row
     return out
+
+
+def read_samples(path: Path) -> list[tuple[float, int]]:
+    """A cell's samples (app.netns.write_cell_samples): (monotonic time, bytes carried so far); [] if none."""
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text().splitlines()[1:]:
+        t, b = line.split(",")
+        rows.append((float(t), int(b)))
+    return rows
+
+
+def bytes_between(samples: list[tuple[float, int]], a: float, b: float) -> float:
+    """Bytes the counter moved between times a and b, linear between samples (0 outside what was sampled)."""
+    def at(t: float) -> float:
+        if not samples or t <= samples[0][0]:
+            return float(samples[0][1]) if samples else 0.0
+        for (t0, b0), (t1, b1) in zip(samples, samples[1:], strict=False):
+            if t0 <= t <= t1:
+                return b0 + (b1 - b0) * ((t - t0) / (t1 - t0) if t1 > t0 else 1.0)
+        return float(samples[-1][1])
+
+    return at(b) - at(a)
 
 
 def main(argv: list[str]) -> int:

@@ -79,6 +79,11 @@ class LinkProfile(Strict):
         0.0, ge=0.0, description="the rate the kernel (tc tbf, `bjot up --netns`) enforces on this link for one "
                                  "sender, kbit/s; set by the netns plan, not by hand: the emulator does not shape "
                                  "it, model uploads pace to it")
+    kernel_cell_kbps: float = Field(
+        0.0, ge=0.0, description="the capacity of the cell the kernel (tc tbf, `bjot up --netns`) shapes for every "
+                                 "robot of an AP together, kbit/s; set by the netns plan, not by hand: a robot that "
+                                 "can see its own TCP send queue paces up to it and keeps that queue short, else it "
+                                 "keeps to kernel_kbps (its share)")
     pace_fraction: float = Field(
         0.9, gt=0.0, le=1.0, description="a model upload is paced at this fraction of the link's rate, so that small "
                                          "messages and repair replies do not queue behind it")

@@ -424,6 +424,12 @@ class SharedBucket:
             st[5] += nbytes / self.rate
             return start, end
 
+    def backlog_s(self, t: float) -> float:
+        """Seconds of traffic the cell still has to carry at `t`, every sender's together (0: idle): what a
+        sender that keeps the cell's queue short waits on. The bucket's tokens are not counted as backlog."""
+        with self._locked() as st:
+            return max(0.0, st[1] - t)
+
     def close(self) -> None:
         with contextlib.suppress(OSError):
             os.close(self._fd)
@@ -892,6 +898,12 @@ class LinkEmulator:
             return 0
         with self._cond:
             return self._model.queue_bytes(self._clock())
+
+    def cell_backlog(self) -> tuple[float, float]:
+        """(seconds of backlog, rate in bytes/s) of the shared cell this link sends in; (0, 0) without one."""
+        if self.cell is None:
+            return 0.0, 0.0
+        return self.cell.backlog_s(self._clock()), self.cell.rate
 
     def pending(self) -> int:
         """Messages accepted and not yet delivered."""

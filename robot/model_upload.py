@@ -18,8 +18,11 @@ its cell's) the manifest, chunks and repair replies leave from a pacer thread at
 rate, repair replies first, and only while the emulated link holds at most PACE_QUEUE_BYTES: the link's
 queue stays short, so a status or a repair reply waits at most about two chunks behind a model, and under
 --netns tbf never overflows (a dropped segment stalled TCP for ~2 s, which the AP took for loss;
-docs/deploy.md). Every model message goes at Zenoh priority DATA_LOW (`common.transport.MODEL_PRIORITY`),
-below status, events and tasks.
+docs/deploy.md). In the emulator's shared cell it also waits while the cell's backlog (every robot's) exceeds
+about a chunk; in a kernel-shaped cell (--netns, `kernel_cell_kbps`) it paces up to the whole cell while its own
+TCP send queue (`common.sendq.TcpSendQueue`) holds at most a few segments, so the robots that upload fill the
+cell between them and its queue stays short. Every model message goes at Zenoh priority DATA_LOW
+(`common.transport.MODEL_PRIORITY`), below status, events and tasks.
 
 `save_original` / `load_original` keep the robot's exact weights in the run folder (simulation only) so
 the AP can report the error of what it rebuilt. Both use `np.savez` / `np.load(allow_pickle=False)`.
@@ -46,6 +49,7 @@ from common import wire
 from common.chunks import encode_model
 from common.config import ModelConfig
 from common.netem import TokenBucket, Verdict, link_rate_kbps
+from common.sendq import QueueLimits, TcpSendQueue, queue_wait
 from common.transport import MODEL_PRIORITY, QueryReplies, ZenohBus, drop_query
 
 log = logging.getLogger("bjot.model_upload")
@@ -159,6 +163,13 @@ class ModelUploader:
         profile = bus.cfg.links.get(self.link)
         kbps = link_rate_kbps(profile) if profile else 0.0
         self.pace_bytes_per_s = kbps * 125.0 * profile.pace_fraction if profile is not None and kbps > 0 else 0.0
+        # A kernel-shaped cell (--netns): the robot paces up to the whole cell while it can see its own TCP send
+        # queue and keeps that queue to a few segments, so whoever uploads fills the cell; without that view it
+        # keeps to its share (kernel_kbps). In the emulator's cell it waits on the cell's backlog instead.
+        cell_kbps = profile.kernel_cell_kbps if profile is not None and profile.enabled else 0.0
+        self.cell_pace_bytes_per_s = cell_kbps * 125.0 * profile.pace_fraction if cell_kbps > 0 else 0.0
+        self.tcp_queue: TcpSendQueue | None = TcpSendQueue() if self.cell_pace_bytes_per_s > 0 else None
+        self.queue_limits = QueueLimits(own_bytes=PACE_QUEUE_BYTES)
         self._pace_cond = threading.Condition()
         self._urgent: deque[tuple[str, bytes, str, Any]] = deque()  # (key, data, msg type, deliver) repair replies
         self._bulk: deque[tuple[str, bytes, str, Any]] = deque()  # an upload's manifest and chunks
@@ -207,8 +218,17 @@ class ModelUploader:
             (self._urgent if urgent else self._bulk).extend(items)
             self._pace_cond.notify_all()
 
+    def _queue_wait(self, emu: Any) -> tuple[float, bool]:
+        """(seconds to wait before the next message, whether the robot sees the kernel's TCP queue now)."""
+        backlog_s, cell_rate = emu.cell_backlog()
+        tcp = self.tcp_queue.bytes() if self.tcp_queue is not None else None
+        wait = queue_wait(self.queue_limits, own_bytes=emu.queue_bytes(), cell_backlog_s=backlog_s,
+                          cell_rate=cell_rate, tcp_bytes=tcp)
+        return wait, tcp is not None
+
     def _pace_loop(self) -> None:
         bucket = TokenBucket(self.pace_bytes_per_s, PACE_BURST_BYTES, time.monotonic())
+        cell_bucket = TokenBucket(self.cell_pace_bytes_per_s or 1.0, PACE_BURST_BYTES, time.monotonic())
         emu = self.bus.emulator(self.link)
         while True:
             with self._pace_cond:
@@ -219,12 +239,21 @@ class ModelUploader:
                 key, data, msg_type, deliver = (self._urgent or self._bulk).popleft()
                 self._sending += 1
             try:
-                # Its own queue short: wait while the emulated link still holds more than PACE_QUEUE_BYTES (a cell
-                # shared with other robots drains slower than the pace), then for the pace's token bucket.
+                # Its queues short: wait while the emulated link holds more than PACE_QUEUE_BYTES, the emulator's
+                # cell more than about a chunk of every robot's, or the TCP socket more than a few segments (a
+                # cell shared with other robots drains slower than the pace), then for the pace's token bucket.
                 deadline = time.monotonic() + 30.0
-                while emu.queue_bytes() > PACE_QUEUE_BYTES and time.monotonic() < deadline and not self._closed:
-                    time.sleep(0.002)
-                wait = bucket.consume(len(data), time.monotonic()) - time.monotonic()
+                while True:
+                    wait, sees_tcp = self._queue_wait(emu)
+                    if wait <= 0 or time.monotonic() >= deadline or self._closed:
+                        break
+                    time.sleep(min(wait, 0.05))
+                if sees_tcp:
+                    wait = cell_bucket.consume(len(data), time.monotonic()) - time.monotonic()
+                    with self._lock:
+                        self.counters["paced_on_tcp_queue"] += 1
+                else:
+                    wait = bucket.consume(len(data), time.monotonic()) - time.monotonic()
                 if wait > 0 and not self._closed:
                     time.sleep(wait)
                 retransmit = deliver is not None
@@ -322,6 +351,7 @@ class ModelUploader:
             "encode_cpu_s": round(cpu_send - cpu0, 6),
             "seconds": round(time.monotonic() - t0, 6),
             "paced_Bps": round(self.pace_bytes_per_s, 1),  # 0: not paced
+            "cell_paced_Bps": round(self.cell_pace_bytes_per_s, 1),  # 0: no kernel cell to fill
         })
         if drained is not None:
             summary["drained"] = drained

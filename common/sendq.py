@@ -1,0 +1,155 @@
+"""How much a sender's path still holds, so that a paced upload keeps the queues short (docs/deploy.md, "A shared
+cell per AP").
+
+A model upload fills a radio only if it keeps a little queued at the bottleneck, and keeps small messages fast
+only if that queue stays short. Where the bottleneck is decides what the sender can see of it:
+
+- the application emulator's own link: the bytes it holds (`LinkEmulator.queue_bytes`);
+- the emulator's shared cell: the cell's backlog, every robot's bytes together (`SharedBucket.backlog_s`);
+- the kernel (``bjot up --netns``, tc tbf on a cell's bridge): this process's TCP send queue, the bytes written
+  to the socket that its peer has not acknowledged yet (``SIOCOUTQ``), which is this robot's part of the cell's
+  queue plus what is in flight. `TcpSendQueue` reads it off the sockets Zenoh opened in this process.
+
+`queue_wait` is the pure decision: how long to wait before the next chunk, from those readings.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import os
+import socket
+import struct
+import termios
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+#: SIOCOUTQ (= TIOCOUTQ on Linux): bytes in a TCP socket's send queue not yet acknowledged by the peer.
+SIOCOUTQ = termios.TIOCOUTQ
+#: How often the socket list is re-read (Zenoh may reconnect: a new socket, a new fd).
+RESCAN_S = 1.0
+#: ... and while none was found, this often (the session may still be connecting).
+EMPTY_RESCAN_S = 0.2
+
+
+@dataclass(frozen=True, slots=True)
+class QueueLimits:
+    """How much each queue may hold before the next chunk waits."""
+
+    own_bytes: int = 2_200
+    """the emulated link's own queue (a private radio, or this robot's reservations in a cell)"""
+    cell_bytes: int = 1_100
+    """the emulator cell's backlog, every robot's together (about one chunk: a status waits at most about two)"""
+    tcp_bytes: int = 4_500
+    """this process's TCP send queue (about three segments: the peer acknowledges every second one)"""
+
+
+def queue_wait(limits: QueueLimits, *, own_bytes: int = 0, cell_backlog_s: float = 0.0, cell_rate: float = 0.0,
+               tcp_bytes: int | None = None, poll_s: float = 0.002) -> float:
+    """Seconds to wait before the next chunk goes (0: send now), from what each queue holds.
+
+    `cell_backlog_s` is the cell's backlog in seconds at its rate `cell_rate` (bytes/s): the wait is the time
+    until it has drained to `limits.cell_bytes`. The other two queues drain at a rate the sender does not know,
+    so a full one is polled again after `poll_s`. `tcp_bytes` None: no TCP queue seen."""
+    if own_bytes < 0 or cell_backlog_s < 0 or cell_rate < 0 or poll_s <= 0:
+        raise ValueError("queue readings must be >= 0 and poll_s > 0")
+    wait = 0.0
+    if own_bytes > limits.own_bytes:
+        wait = poll_s
+    if tcp_bytes is not None and tcp_bytes > limits.tcp_bytes:
+        wait = max(wait, poll_s)
+    if cell_rate > 0:
+        over = cell_backlog_s - limits.cell_bytes / cell_rate
+        if over > 0:
+            wait = max(wait, over)
+    return wait
+
+
+def _outq(fd: int) -> int | None:
+    """SIOCOUTQ of one socket fd, or None when it is not (or no longer) a TCP socket."""
+    try:
+        raw = fcntl.ioctl(fd, SIOCOUTQ, b"\0\0\0\0")
+    except OSError:
+        return None
+    return int(struct.unpack("i", raw)[0])
+
+
+def _tcp_peer(fd: int) -> tuple[str, int] | None:
+    """(peer address, port) of a connected TCP socket fd of this process, else None (without taking the fd)."""
+    try:
+        dup = os.dup(fd)
+    except OSError:  # closed meanwhile
+        return None
+    try:
+        s = socket.socket(fileno=dup)
+    except OSError:
+        os.close(dup)
+        return None
+    try:
+        if s.type != socket.SOCK_STREAM or s.family not in (socket.AF_INET, socket.AF_INET6):
+            return None
+        peer = s.getpeername()
+        return str(peer[0]), int(peer[1])
+    except OSError:
+        return None
+    finally:
+        s.detach()
+        os.close(dup)
+
+
+class TcpSendQueue:
+    """The bytes this process's TCP connections to `ports` hold unacknowledged (the most of any one of them).
+
+    Reads the kernel's own count (``SIOCOUTQ``) on the sockets the process has open, found in /proc/self/fd and
+    kept by fd number, re-checked every `RESCAN_S`; no fd is held between calls, so a socket Zenoh closes
+    closes. `ports`: the routers' ports (a robot's session dials them); empty: every connected TCP socket.
+    `available()` is False where no such socket exists (then a sender cannot see this queue)."""
+
+    def __init__(self, ports: set[int] | frozenset[int] = frozenset(), *, fd_dir: str = "/proc/self/fd",
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.ports = frozenset(int(p) for p in ports)
+        self.fd_dir = fd_dir
+        self.clock = clock
+        self._fds: list[tuple[int, str]] = []  # (fd, its /proc link: socket:[inode])
+        self._scanned = -float("inf")
+
+    def _scan(self) -> None:
+        found: list[tuple[int, str]] = []
+        with contextlib.suppress(OSError):
+            for name in os.listdir(self.fd_dir):
+                try:
+                    fd = int(name)
+                    link = os.readlink(f"{self.fd_dir}/{name}")
+                except (ValueError, OSError):
+                    continue
+                if not link.startswith("socket:"):
+                    continue
+                peer = _tcp_peer(fd)
+                if peer is not None and (not self.ports or peer[1] in self.ports):
+                    found.append((fd, link))
+        self._fds = found
+        self._scanned = self.clock()
+
+    def bytes(self) -> int | None:
+        """The largest unacknowledged send queue among the matching sockets, bytes; None: no such socket."""
+        age = self.clock() - self._scanned
+        if age >= RESCAN_S or (not self._fds and age >= EMPTY_RESCAN_S):
+            self._scan()
+        best: int | None = None
+        for fd, link in self._fds:
+            try:
+                if os.readlink(f"{self.fd_dir}/{fd}") != link:  # closed and reused: look again next time
+                    self._scanned = -float("inf")
+                    continue
+            except OSError:
+                self._scanned = -float("inf")
+                continue
+            n = _outq(fd)
+            if n is not None:
+                best = n if best is None else max(best, n)
+        return best
+
+    def available(self) -> bool:
+        """Whether a matching TCP socket is open now."""
+        return self.bytes() is not None
