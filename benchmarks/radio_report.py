@@ -3,6 +3,7 @@ filled, tbf drops (docs/deploy.md "Repair that tells late from lost"); with a ce
 how much of each cell's capacity the model streams used while two or more of them overlapped.
 
     python benchmarks/radio_report.py RUN_DIR [RUN_DIR ...]
+    python benchmarks/radio_report.py --lines RUN_DIR [RUN_DIR ...]     # one JSON line per run
 """
 
 from __future__ import annotations
@@ -111,12 +112,38 @@ def bytes_between(samples: list[tuple[float, int]], a: float, b: float) -> float
     return at(b) - at(a)
 
 
+def run_line(run_dir: str | Path) -> dict[str, Any]:
+    """One run in one line: completed, models, chunks re-asked and filled (every robot together), sent/model
+    (least, most), models exact, tbf drops, and per cell its use while two or more uploads overlapped."""
+    run = Path(run_dir)
+    report = json.loads((run / "report.json").read_text())
+    rows = summarise(run)
+    ratios = [r["sent_over_model"] for r in rows if r["sent_over_model"] is not None]
+    out: dict[str, Any] = {
+        "run": run.name, "completed": bool(report.get("mission", {}).get("completed")),
+        "models": sum(r["models"] for r in rows), "asked": sum(r["asked"] for r in rows),
+        "filled": {k: sum(r["filled"][k] for r in rows) for k in ("retransmit", "fec", "peer_mean", "fallback")},
+        "sent_over_model": [min(ratios), max(ratios)] if ratios else None,
+        "exact": all(r["exact"] for r in rows if r["exact"] is not None),
+        "tbf_drops": sum(r["tbf_drops"] or 0 for r in rows)}
+    cells = cell_use(run)
+    if cells:
+        out["cells"] = {ap: {k: c.get(k) for k in ("overlap_s", "use_overlap", "wire_use_overlap",
+                                                   "emulator_use_overlap") if k in c} for ap, c in cells.items()}
+    return out
+
+
 def main(argv: list[str]) -> int:
+    lines = "--lines" in argv
+    argv = [a for a in argv if a != "--lines"]
     if not argv:
         print(__doc__.strip(), file=sys.stderr)
         return 2
     for run in argv:
         try:
+            if lines:
+                print(json.dumps(run_line(run)))
+                continue
             rows = summarise(run)
         except (OSError, KeyError, ValueError) as e:
             print(f"{run}: cannot read report.json: {e}", file=sys.stderr)

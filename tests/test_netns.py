@@ -21,17 +21,20 @@ import pytest
 
 from app.netns import (
     NS_PREFIX,
+    CounterSampler,
     EdgeNetnsTopology,
     LinkCounters,
     NetnsError,
     NetnsTopology,
     NodeSpec,
     cells_section,
+    emulator_cell_reader,
     link_report,
     list_namespaces,
     netns_available,
     plan_netns,
     run_in_netns,
+    write_cell_samples,
 )
 from common.config import load_config
 from common.netem import SharedBucket, cell_dir, cell_file
@@ -89,9 +92,13 @@ def test_plan_moves_the_cell_to_the_kernel_and_paces_robots_to_their_share() -> 
     assert plan.cell_kbit == 1000
     child = plan.child_config.links["wireless"]
     assert child.cell_kbps == 0 and child.kernel_kbps == pytest.approx(1000 / 6) and child.loss.p == 0.1
+    assert child.kernel_cell_kbps == 1000  # the whole cell, for a robot that sees its own TCP queue
     both = plan_netns(load_config(None, ["robots=4", "aps=2", "links.wireless.cell_kbps=1000",
                                          "links.wireless.bandwidth_kbps=250"]))
     assert both.child_config.links["wireless"].kernel_kbps == 250  # its own radio is slower than its share
+    assert both.child_config.links["wireless"].kernel_cell_kbps == 250  # ... and than the cell
+    assert plan_netns(load_config(None, ["links.wireless.bandwidth_kbps=250"])).child_config.links[
+        "wireless"].kernel_cell_kbps == 0  # private radios: no cell to fill
     with pytest.raises(NetnsError, match="edge topology"):
         plan_netns(cfg, "star")
     with pytest.raises(NetnsError, match=">= 0"):
@@ -368,3 +375,27 @@ def test_edge_netns_lead_ap_killed_robots_fail_over_across_namespaces(tmp_path: 
     # loaded full suite: only the launcher's); the takeover and exactly-once rescues above are the property.
     assert failover["fault"] == "kill ap 0" and moved, failover
     assert all(0 <= t < 60 for t in moved.values()), moved
+
+
+def test_counter_sampler_and_emulator_cell_reader(tmp_path: Path) -> None:
+    cfg = load_config(None, ["robots=2", "aps=1", "links.wireless.cell_kbps=800", "mission='c2'",
+                             f"output_dir={str(tmp_path)!r}"])
+    read = emulator_cell_reader(cfg)
+    assert read is not None and read() == {}  # no robot has sent yet: no file, no sample
+    assert emulator_cell_reader(load_config(None, ["robots=2"])) is None
+    now = [10.0]
+    sampler = CounterSampler(read, period_s=0.05, clock=lambda: now[0])
+    cell = SharedBucket(cell_file(cell_dir(cfg.output_dir, cfg.mission), 0, "up", "wireless"), 100_000, 1000)
+    sampler.sample()  # the file exists but no message has taken the channel: nothing to read yet
+    cell.consume(3000, 0.0)
+    sampler.sample()
+    cell.consume(2000, 0.0)
+    now[0] = 10.5
+    sampler.sample()
+    assert sampler.samples == {"ap-0": [(10.0, 3000), (10.5, 5000)]}
+    names = write_cell_samples(tmp_path, sampler.samples, "emulator")
+    assert names == ["ap-0-up-emulator.csv"]
+    assert (tmp_path / "cells" / names[0]).read_text() == "t_mono_s,bytes\n10.0000,3000\n10.5000,5000\n"
+    cell.close()
+    with pytest.raises(ValueError):
+        CounterSampler(read, period_s=0)

@@ -92,3 +92,51 @@ def test_tcp_send_queue_reads_the_kernel() -> None:
         srv.close()
     q._scanned = -float("inf")
     assert q.bytes() is None  # closed: nothing held, no fd kept open by the probe
+
+
+def test_senders_that_wait_on_the_cell_fill_it_and_keep_its_queue_short(tmp_path) -> None:
+    """Six paced uploads on one emulated cell (the real SharedBucket, a fake clock): each sender waits as the
+    pacer does (`queue_wait` on the cell's backlog, then its own pace of 0.9 of the cell). While two or more
+    upload, the cell is busy >= 0.9 of the time, and no chunk is offered with more than ~2 chunks queued."""
+    from common.netem import TokenBucket
+
+    rate, chunk, chunks, n = 125_000.0, 1_045, 135, 6
+    cell = SharedBucket(tmp_path / "cell", rate, 16_384)
+    limits = QueueLimits()
+    t, step = 0.0, 0.0005
+    left = [chunks] * n
+    start = [0.3 * i for i in range(n)]  # staggered starts
+    pace = [TokenBucket(0.9 * rate, 2_200, 0.0) for _ in range(n)]
+    next_at = list(start)
+    busy: list[tuple[float, float]] = []
+    worst_backlog = 0.0
+    ends = [0.0] * n
+    paced = [False] * n  # the chunk has its pace token: it goes at next_at whatever the queue
+    while any(left):
+        for i in range(n):
+            if not left[i] or t < next_at[i]:
+                continue
+            backlog = cell.backlog_s(t)
+            if not paced[i]:  # as the pacer: first the queues, then the pace, then send
+                wait = queue_wait(limits, cell_backlog_s=backlog, cell_rate=rate)
+                if wait > 0:
+                    next_at[i] = t + wait
+                    continue
+                go = pace[i].consume(chunk, t)
+                if go > t:
+                    paced[i], next_at[i] = True, go
+                    continue
+            paced[i] = False
+            worst_backlog = max(worst_backlog, backlog)
+            s, e = cell.consume(chunk, t)
+            busy.append((s, e))
+            ends[i] = e
+            left[i] -= 1
+            next_at[i] = t
+        t += step
+    cell.close()
+    # the interval with two or more uploads: from the second start to the second-last end
+    a, b = sorted(start)[1], sorted(ends)[-2]
+    carried = sum(max(0.0, min(e, b) - max(s, a)) for s, e in busy)
+    assert carried / (b - a) >= 0.9
+    assert worst_backlog * rate <= limits.cell_bytes + 2 * chunk
