@@ -13,6 +13,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
+#: A 1 KiB model chunk's message on the wire (docs/wire.md §2.8: a full 1 KiB chunk with its envelope)
+CHUNK_WIRE_BYTES = 1_045
+
 
 def summarise(run_dir: str | Path) -> list[dict[str, Any]]:
     """One row per robot: sent/model, re-asked chunks (max over the APs that rebuilt its model), filled."""
@@ -126,6 +129,11 @@ def run_line(run_dir: str | Path) -> dict[str, Any]:
         "sent_over_model": [min(ratios), max(ratios)] if ratios else None,
         "exact": all(r["exact"] for r in rows if r["exact"] is not None),
         "tbf_drops": sum(r["tbf_drops"] or 0 for r in rows)}
+    chunk = report.get("bytes", {}).get("by_type", {}).get("model_chunk") or {}
+    if chunk.get("dropped"):  # the emulator's loss: chunk messages of CHUNK_WIRE_BYTES each (the last shorter)
+        out["chunks_dropped"] = round(chunk["dropped"] / CHUNK_WIRE_BYTES, 1)
+        out["chunks_resent"] = round(chunk.get("retransmitted", 0) / CHUNK_WIRE_BYTES, 1)
+        out["resent_over_dropped"] = round(chunk.get("retransmitted", 0) / chunk["dropped"], 3)
     cells = cell_use(run)
     if cells:
         out["cells"] = {ap: {k: c.get(k) for k in ("overlap_s", "use_overlap", "wire_use_overlap",

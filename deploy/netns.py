@@ -10,6 +10,10 @@
                                                a real CCQ model upload (137k weights, manifest + CRC'd
                                                chunks from common.chunks, BLOCK puts on the docs/contract.md §3 keys)
                                                through a tbf-limited veth, reassembled and hash-checked
+    deploy/netns.py cell [--robots 6 --cell-kbit 1000 --latency-ms 20]
+                                               robots of one AP cell (bridge + tbf) uploading at once, paced
+                                               as in a mission: status/task latency idle and during, the
+                                               cell's use from its veth
     deploy/netns.py list                       namespaces of bjot runs (bjot<pid>-*)
     deploy/netns.py cleanup                    delete those left by runs whose launcher died
 
@@ -194,6 +198,186 @@ def model_upload(rate_kbit: float, codec: str = "fp32", chunk: int = 1024, port:
             "veth_tx_bytes": wire, "wire_over_app": round(wire / sent["bytes"], 4), "tbf_drops": after.tx_dropped}
 
 
+def _cell_times(argv: list[str]) -> tuple[float, float, float]:
+    t0, t_up, t_end = (float(a) for a in argv)
+    return t0, t_up, t_end
+
+
+def _cell_ap(config: str, port: int, times: list[str]) -> None:
+    """AP-namespace side of `cell`: AP 0's router and bus; timestamps robot 0's statuses and every robot's
+    chunks on arrival, and sends robot 0 a tasks message every 50 ms (the host's monotonic clock is every
+    namespace's)."""
+    import numpy as np
+
+    from common import wire
+    from common.config import MissionConfig
+    from common.transport import ZenohBus
+    from common.zenoh_cli import ZenohOptions
+
+    cfg = MissionConfig.model_validate_json(Path(config).read_text())
+    t0, t_up, t_end = _cell_times(times)
+    bus = ZenohBus(cfg, "ap", 0, ZenohOptions(mode="router", connect=[], listen=[f"tcp/0.0.0.0:{port}"]))
+    got: dict[int, float] = {}
+    streams: dict[int, list[float]] = {}  # robot -> [first, last, bytes, chunks]
+
+    def on_status(key: str, msg: Any) -> None:
+        if isinstance(msg, wire.StatusMessage):
+            got.setdefault(msg.seq, time.monotonic())
+
+    def on_model(key: str, msg: Any) -> None:
+        if isinstance(msg, wire.ModelChunk):
+            now = time.monotonic()
+            st = streams.setdefault(msg.robot_id, [now, now, 0.0, 0.0])
+            st[1], st[2], st[3] = now, st[2] + len(wire.encode(msg)), st[3] + 1
+
+    bus.subscribe(bus.keys.status(0), handler=on_status)
+    bus.subscribe(f"{bus.keys.root}/robot/*/model/**", handler=on_model)
+    print(json.dumps({"event": "ready"}), flush=True)
+    sent: dict[int, float] = {}
+    seq = 0
+    while time.monotonic() < t0:
+        time.sleep(0.01)
+    while time.monotonic() < t_end:
+        seq += 1
+        sent[seq] = time.monotonic()
+        bus.publish(bus.keys.tasks(0), wire.TasksMessage(robot_id=0, ap_id=0, allocation_version=seq,
+                                                         targets=np.array([1, 2, 3], dtype=np.uint16)))
+        time.sleep(0.05)
+    time.sleep(1.0)
+    print(json.dumps({"event": "done", "tasks_sent": sent, "status_got": got,
+                      "streams": {str(r): v for r, v in streams.items()}}), flush=True)
+    bus.close()
+
+
+def _cell_robot(config: str, robot: int, endpoint: str, times: list[str]) -> None:
+    """Robot-namespace side of `cell`: uploads a CCQ-sized model at t_up (`ModelUploader`, paced as in a
+    mission); robot 0 also sends a status every 50 ms and timestamps the AP's tasks on arrival."""
+    from common import wire
+    from common.config import MissionConfig
+    from common.transport import ZenohBus
+    from common.zenoh_cli import ZenohOptions
+    from robot.model_upload import ModelUploader
+
+    cfg = MissionConfig.model_validate_json(Path(config).read_text())
+    t0, t_up, t_end = _cell_times(times)
+    bus = ZenohBus(cfg, "robot", robot, ZenohOptions(connect=[endpoint]))
+    got: dict[int, float] = {}
+
+    def on_tasks(key: str, msg: Any) -> None:
+        if isinstance(msg, wire.TasksMessage):
+            got.setdefault(msg.allocation_version, time.monotonic())
+
+    if robot == 0:
+        bus.subscribe(bus.keys.tasks(0), handler=on_tasks)
+    up = ModelUploader(bus, robot, cfg.model)
+    up.serve_repairs()
+    print(json.dumps({"event": "ready"}), flush=True)
+    sent: dict[int, float] = {}
+    seq, uploaded = 0, False
+    while time.monotonic() < t0:
+        time.sleep(0.01)
+    while time.monotonic() < t_end:
+        if not uploaded and time.monotonic() >= t_up:
+            up.upload(ccq_sized_model(robot), 1)  # in the mission's codec (int8)
+            uploaded = True
+        if robot == 0:
+            seq += 1
+            sent[seq] = time.monotonic()
+            bus.publish(bus.keys.status(0), wire.StatusMessage(
+                robot_id=0, seq=seq, x=1, y=1, battery=50.0, state=wire.RobotState.moving, task_index=0,
+                allocation_version=1, steps=seq, energy_used=0.0))
+        time.sleep(0.05 if robot == 0 else 0.01)
+    drained = up.wait_drained(30.0)
+    print(json.dumps({"event": "done", "status_sent": sent, "tasks_got": got, "drained": drained,
+                      "summary": up.summaries[-1] if up.summaries else None,
+                      "counters": dict(up.counters)}), flush=True)
+    up.close()
+    bus.close()
+
+
+def cell_latency(robots: int, cell_kbit: float, latency_ms: float, idle_s: float = 3.0,
+                 port: int = 7447) -> dict[str, Any]:
+    """`robots` robots in one AP cell of `cell_kbit` (the --netns cell: a bridge, one tbf per direction), every
+    robot uploading a CCQ-sized model at once, paced as in a mission; robot 0's status and the AP's tasks to it
+    every 50 ms, idle and during the uploads; the cell's load sampled off its veth."""
+    import statistics
+
+    from app.netns import CounterSampler, NetnsCellReader, NodeSpec, plan_netns
+    from common.config import load_config
+
+    py, me = sys.executable, str(Path(__file__).resolve())
+    cfg = load_config(overrides=[f"robots={robots}", "aps=1", f"links.wireless.cell_kbps={cell_kbit:g}",
+                                 f"links.wireless.latency_ms={latency_ms:g}", "mission='cellbench'"])
+    plan = plan_netns(cfg)
+    nodes = [NodeSpec("ap-0", 0.0, role="ap")] + [NodeSpec(f"robot-{r}", 0.0, role="robot") for r in range(robots)]
+    home = {f"robot-{r}": "ap-0" for r in range(robots)}
+    burst_s = 1.5 * robots * 141_000 / (cell_kbit * 125) + 3.0
+    with run_in_netns(nodes, home=home, cell_kbit=cell_kbit) as net:
+        conf = net.socket_dir / "cell-children.json"
+        conf.write_text(plan.child_config.model_dump_json())
+        reader = NetnsCellReader(net.cells)  # type: ignore[attr-defined]
+        sampler = CounterSampler(reader).start()
+        t0 = time.monotonic() + 20.0  # every process started and connected by then (a loaded machine)
+        times = [f"{t0:.4f}", f"{t0 + idle_s:.4f}", f"{t0 + idle_s + burst_s:.4f}"]
+        ap = net.popen("ap-0", [py, me, "_cell_ap", str(conf), str(port), *times], stdout=subprocess.PIPE, text=True)
+        _event(ap, "ready", 60)
+        procs = [net.popen(f"robot-{r}", [py, me, "_cell_robot", str(conf), str(r),
+                                          net.ap_endpoint(f"robot-{r}", "ap-0", port), *times],  # type: ignore
+                           stdout=subprocess.PIPE, text=True) for r in range(robots)]
+        for proc in procs:
+            _event(proc, "ready", 60)
+        if time.monotonic() > t0:
+            raise RuntimeError("the processes took more than 20 s to start; try again on a quieter machine")
+        budget = idle_s + burst_s + 60
+        results = [_event(proc, "done", budget) for proc in procs]
+        ap_done = _event(ap, "done", budget)
+        samples = sampler.stop().get("ap-0", [])
+        reader.close()
+        drops = net.cell_counters()["ap-0"]["up"]["tbf_drops"]  # type: ignore[attr-defined]
+    status_sent = {int(k): v for k, v in results[0]["status_sent"].items()}
+    status_got = {int(k): v for k, v in ap_done["status_got"].items()}
+    tasks_sent = {int(k): v for k, v in ap_done["tasks_sent"].items()}
+    tasks_got = {int(k): v for k, v in results[0]["tasks_got"].items()}
+    streams = {int(r): v for r, v in ap_done["streams"].items()}
+    first = min(v[0] for v in streams.values())
+    last = max(v[1] for v in streams.values())
+    # two or more streams coming in: from the second first arrival to the second-last last arrival
+    a, b = sorted(v[0] for v in streams.values())[1], sorted(v[1] for v in streams.values())[-2]
+
+    def between(t_a: float, t_b: float) -> float:
+        from benchmarks.radio_report import bytes_between
+
+        return bytes_between(samples, t_a, t_b)
+
+    cap = cell_kbit * 125.0
+    model_bytes = sum(v[2] for v in streams.values())
+
+    def lat(sent: dict[int, float], got: dict[int, float], lo: float, hi: float) -> list[float]:
+        return [(got[k] - t) * 1000 for k, t in sent.items() if k in got and lo <= t <= hi]
+
+    def stats(v: list[float]) -> dict[str, Any]:
+        if not v:
+            return {"n": 0}
+        v = sorted(v)
+        return {"median": round(statistics.median(v), 1), "p95": round(v[min(len(v) - 1, int(0.95 * len(v)))], 1),
+                "max": round(v[-1], 1), "n": len(v)}
+
+    out: dict[str, Any] = {"robots": robots, "cell_kbit": cell_kbit, "latency_ms": latency_ms,
+                           "uploads_complete": sum(1 for v in streams.values() if v[3] >= 135),
+                           "chunks_per_robot": sorted(int(v[3]) for v in streams.values()),
+                           "upload_s": round(last - first, 3), "overlap_s": round(b - a, 3),
+                           "wire_use_overlap": round(between(a, b) / (b - a) / cap, 3) if b > a else None,
+                           "model_use_upload": round(model_bytes / (last - first) / cap, 3),
+                           "tbf_drops": drops,
+                           "paced_on_tcp_queue": [r["counters"].get("paced_on_tcp_queue", 0) for r in results]}
+    for kind, sent, got in (("status", status_sent, status_got), ("tasks", tasks_sent, tasks_got)):
+        idle, burst = lat(sent, got, 0.0, first - 0.1), lat(sent, got, first, last)
+        out[kind] = {"idle_ms": stats(idle), "upload_ms": stats(burst)}
+        if idle and burst:
+            out[kind]["median_ratio"] = round(statistics.median(burst) / statistics.median(idle), 2)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="netns.py", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -214,6 +398,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("codec")
     p.add_argument("chunk", type=int)
     p.add_argument("timeout", type=float)
+    p = sub.add_parser("cell", help="status/task latency and cell use while robots of one cell upload at once")
+    p.add_argument("--robots", type=int, default=6)
+    p.add_argument("--cell-kbit", type=float, default=1000.0)
+    p.add_argument("--latency-ms", type=float, default=20.0, help="the emulator's radio latency (idle baseline)")
+    p = sub.add_parser("_cell_ap")
+    p.add_argument("config")
+    p.add_argument("port", type=int)
+    p.add_argument("times", nargs=3)
+    p = sub.add_parser("_cell_robot")
+    p.add_argument("config")
+    p.add_argument("robot", type=int)
+    p.add_argument("endpoint")
+    p.add_argument("times", nargs=3)
     sub.add_parser("list", help="namespaces of bjot runs")
     sub.add_parser("cleanup", help="delete namespaces of dead bjot runs")
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -230,6 +427,14 @@ def main(argv: list[str] | None = None) -> int:
         _model_sink(args.port, args.timeout)
     elif args.command == "_model_send":
         _model_send(args.endpoint, args.codec, args.chunk, args.timeout)
+    elif args.command == "cell":
+        if args.robots < 2 or args.cell_kbit <= 0 or args.latency_ms < 0:
+            parser.error("cell: --robots >= 2, --cell-kbit > 0, --latency-ms >= 0")
+        print(json.dumps(cell_latency(args.robots, args.cell_kbit, args.latency_ms), indent=2))
+    elif args.command == "_cell_ap":
+        _cell_ap(args.config, args.port, args.times)
+    elif args.command == "_cell_robot":
+        _cell_robot(args.config, args.robot, args.endpoint, args.times)
     elif args.command == "list":
         print("\n".join(ns for ns in list_namespaces() if ns.startswith(NS_PREFIX)))
     else:

@@ -1,0 +1,42 @@
+"""benchmarks/radio_report.py: a cell's use while uploads overlap, from the AP's streams and the sampled load."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("radio_report", ROOT / "benchmarks" / "radio_report.py")
+assert _spec is not None and _spec.loader is not None
+rr = importlib.util.module_from_spec(_spec)
+sys.modules["radio_report"] = rr
+_spec.loader.exec_module(rr)
+
+
+def test_bytes_between_interpolates_the_samples() -> None:
+    samples = [(0.0, 0), (1.0, 1000), (2.0, 1000), (3.0, 4000)]
+    assert rr.bytes_between(samples, 0.5, 1.0) == pytest.approx(500)
+    assert rr.bytes_between(samples, 1.0, 2.0) == 0
+    assert rr.bytes_between(samples, 0.0, 3.0) == pytest.approx(4000)
+    assert rr.bytes_between(samples, 2.5, 9.0) == pytest.approx(1500)  # past the last sample: flat
+    assert rr.bytes_between([], 0.0, 1.0) == 0
+
+
+def test_cell_use_over_the_overlap_from_the_sampled_load(tmp_path: Path) -> None:
+    # two robots of AP 0's cell of 1,000 kbit/s (125,000 B/s): streams over [0, 2] s and [1, 3] s
+    (tmp_path / "config.json").write_text(json.dumps({"aps": 1, "links": {"wireless": {"cell_kbps": 1000.0}}}))
+    models = [{"robot": 0, "repair": {"stream_first": 0.0, "stream_last": 2.0, "stream_bytes": 250_000}},
+              {"robot": 1, "repair": {"stream_first": 1.0, "stream_last": 3.0, "stream_bytes": 250_000}}]
+    (tmp_path / "report.json").write_text(json.dumps({"models": models}))
+    (tmp_path / "cells").mkdir()
+    # the veth carried 112,500 B in the overlap [1, 2] s: 0.9 of the cell
+    (tmp_path / "cells" / "ap-0-up-veth.csv").write_text("t_mono_s,bytes\n0.0,0\n1.0,125000\n2.0,237500\n")
+    cell = rr.cell_use(tmp_path)["ap-0"]
+    assert cell["overlap_s"] == pytest.approx(1.0) and cell["upload_s"] == pytest.approx(3.0)
+    assert cell["use_overlap"] == pytest.approx(2.0)  # each stream taken as uniform: 125,000 B/s each
+    assert cell["wire_use_overlap"] == pytest.approx(0.9)
+    assert "emulator_use_overlap" not in cell  # no emulator samples in this run
