@@ -130,10 +130,15 @@ def run_line(run_dir: str | Path) -> dict[str, Any]:
         "exact": all(r["exact"] for r in rows if r["exact"] is not None),
         "tbf_drops": sum(r["tbf_drops"] or 0 for r in rows)}
     chunk = report.get("bytes", {}).get("by_type", {}).get("model_chunk") or {}
-    if chunk.get("dropped"):  # the emulator's loss: chunk messages of CHUNK_WIRE_BYTES each (the last shorter)
-        out["chunks_dropped"] = round(chunk["dropped"] / CHUNK_WIRE_BYTES, 1)
-        out["chunks_resent"] = round(chunk.get("retransmitted", 0) / CHUNK_WIRE_BYTES, 1)
-        out["resent_over_dropped"] = round(chunk.get("retransmitted", 0) / chunk["dropped"], 3)
+    radio = report.get("bytes", {}).get("by_link", {}).get("wireless") or {}
+    if chunk.get("dropped"):
+        # dropped: the emulator's loss of chunk messages (CHUNK_WIRE_BYTES each, the last shorter; only the radio
+        # loses); re-sent: the repair replies the robots sent on the radio (the APs' forwards of what their
+        # queries brought go over the cable, and are not re-sends on the radio)
+        dropped = chunk["dropped"] / CHUNK_WIRE_BYTES
+        out["chunks_dropped"] = round(dropped, 1)
+        out["chunks_resent"] = radio.get("messages_retransmitted", 0)
+        out["resent_over_dropped"] = round(out["chunks_resent"] / dropped, 3)
     cells = cell_use(run)
     if cells:
         out["cells"] = {ap: {k: c.get(k) for k in ("overlap_s", "use_overlap", "wire_use_overlap",

@@ -24,6 +24,7 @@ from app.netns import (
     CounterSampler,
     EdgeNetnsTopology,
     LinkCounters,
+    NetnsCellReader,
     NetnsError,
     NetnsTopology,
     NodeSpec,
@@ -259,6 +260,13 @@ def test_a_cell_bridges_its_robots_to_their_ap_through_one_tbf_per_direction() -
         cells = net.cell_counters()
         assert set(cells) == {"ap-0", "ap-1"} and cells["ap-0"]["robots"] == ["robot-0", "robot-2"]
         assert cells["ap-0"]["up"]["bytes"] > 0
+        reader = NetnsCellReader(net.cells)  # the sampler's view of the same counter, off the cell's sysfs
+        try:
+            sampled = reader()
+            assert set(sampled) == {"ap-0", "ap-1"}
+            assert cells["ap-0"]["up"]["bytes"] <= sampled["ap-0"] <= net.cell_counters()["ap-0"]["up"]["bytes"]
+        finally:
+            reader.close()
         tag = net.tag
     assert _ours(tag) == []
 
