@@ -489,6 +489,11 @@ class EdgeNetnsTopology(NetnsTopology):
             _run(["ip", "-n", cell_ns, "link", "set", "toap", "up"])
             _run(["ip", "-n", ap_ns, "addr", "add", f"{net + 1}/24", "dev", "wc"])
             _run(["ip", "-n", ap_ns, "link", "set", "wc", "up"])
+            # The AP acknowledges every segment from the cell at once (no delayed ACK, as 802.11 acknowledges
+            # every frame): a robot that keeps about one chunk in flight (robot.model_upload) is not held
+            # 40 ms for an ACK, so the cell stays full with a short queue.
+            _run(["ip", "-n", ap_ns, "route", "replace", f"{net}/24", "dev", "wc", "proto", "kernel", "scope",
+                  "link", "src", str(net + 1), "quickack", "1"])
             # the cell's channel, one tbf per direction on its link to the AP
             _tbf(cell_ns, "toap", self.cell_kbit, 0, self.cell_queue_ms)
             _tbf(ap_ns, "wc", self.cell_kbit, 0, self.cell_queue_ms)

@@ -905,6 +905,11 @@ class LinkEmulator:
             return 0.0, 0.0
         return self.cell.backlog_s(self._clock()), self.cell.rate
 
+    def pending_bytes(self) -> int:
+        """Bytes accepted and not yet handed to the transport (serialising, or on their way: the link's latency)."""
+        with self._cond:
+            return sum(p.nbytes for p in self._pending)
+
     def pending(self) -> int:
         """Messages accepted and not yet delivered."""
         with self._cond:

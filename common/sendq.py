@@ -22,6 +22,7 @@ import socket
 import struct
 import termios
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -41,8 +42,9 @@ class QueueLimits:
     """the emulated link's own queue (a private radio, or this robot's reservations in a cell)"""
     cell_bytes: int = 1_100
     """the emulator cell's backlog, every robot's together (about one chunk: a status waits at most about two)"""
-    tcp_bytes: int = 4_500
-    """this process's TCP send queue (about three segments: the peer acknowledges every second one)"""
+    tcp_bytes: int = 3_000
+    """this process's TCP send queue and what its emulator still holds for it: a bound under `DelayPacer`,
+    which keeps the cell's queue shorter still"""
 
 
 def queue_wait(limits: QueueLimits, *, own_bytes: int = 0, cell_backlog_s: float = 0.0, cell_rate: float = 0.0,
@@ -64,6 +66,58 @@ def queue_wait(limits: QueueLimits, *, own_bytes: int = 0, cell_backlog_s: float
         if over > 0:
             wait = max(wait, over)
     return wait
+
+
+class DelayPacer:
+    """A delay-based pace for one sender of a shared FIFO (a kernel cell), LEDBAT's idea on what a FIFO gives
+    every flow alike: the delay of its queue.
+
+    Each chunk's sojourn runs from its send until the transport holds none of its bytes any more (the peer
+    acknowledged them: `held_bytes` = the TCP send queue + what the emulator still holds); the least sojourn
+    seen is the path's fixed part (latency, the chunk's own time on the channel), so sojourn - least is the
+    queue's delay ahead of it, the same for every robot of the cell. Below `target_s` the pace rises, above
+    it it falls, each step in proportion to how far off it is: n robots together settle where the queue holds
+    about `target_s`, the cell full and a status waiting about that long. Pure: times and byte counts given."""
+
+    def __init__(self, max_rate: float, start_rate: float, *, min_rate: float | None = None,
+                 target_s: float = 0.02, step: float = 0.02) -> None:
+        if max_rate <= 0 or start_rate <= 0 or target_s <= 0 or not 0 < step < 1:
+            raise ValueError("rates and target_s must be > 0, step in (0, 1)")
+        self.max_rate = float(max_rate)
+        self.min_rate = float(min_rate) if min_rate is not None else self.max_rate / 50
+        self.rate = min(self.max_rate, max(self.min_rate, float(start_rate)))
+        self.target_s, self.step = float(target_s), float(step)
+        self.least_s = float("inf")
+        self.queue_s = 0.0
+        self.samples = 0
+        self._sent = 0
+        self._flight: deque[tuple[int, float]] = deque()  # (bytes sent up to and with a chunk, its send time)
+
+    def sent(self, t: float, nbytes: int) -> None:
+        """A chunk of `nbytes` went at t."""
+        self._sent += int(nbytes)
+        self._flight.append((self._sent, t))
+
+    def observe(self, t: float, held_bytes: int) -> float:
+        """The transport holds `held_bytes` of what was sent at t: every chunk wholly delivered since the last
+        call adjusts the pace. Returns the pace, bytes/s."""
+        delivered = self._sent - max(0, int(held_bytes))
+        while self._flight and self._flight[0][0] <= delivered:
+            _, t_sent = self._flight.popleft()
+            sojourn = max(0.0, t - t_sent)
+            self.least_s = min(self.least_s, sojourn)
+            self.queue_s = sojourn - self.least_s
+            self.samples += 1
+            off = (self.target_s - self.queue_s) / self.target_s  # > 0: room in the queue; < 0: too long
+            # per acknowledged chunk, up by a step of the whole cell's rate, down by a fraction of its own (AIMD:
+            # the robots of a cell, which all see the same delay, converge to equal shares); down at half the
+            # step, as a busy CPU also stretches a sojourn
+            if off > 0:
+                self.rate += self.step * self.max_rate * min(1.0, off)
+            else:
+                self.rate *= max(0.5, 1.0 + 0.5 * self.step * off)
+            self.rate = min(self.max_rate, max(self.min_rate, self.rate))
+        return self.rate
 
 
 def _outq(fd: int) -> int | None:

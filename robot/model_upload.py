@@ -49,7 +49,7 @@ from common import wire
 from common.chunks import encode_model
 from common.config import ModelConfig
 from common.netem import TokenBucket, Verdict, link_rate_kbps
-from common.sendq import QueueLimits, TcpSendQueue, queue_wait
+from common.sendq import DelayPacer, QueueLimits, TcpSendQueue, queue_wait
 from common.transport import MODEL_PRIORITY, QueryReplies, ZenohBus, drop_query
 
 log = logging.getLogger("bjot.model_upload")
@@ -169,6 +169,9 @@ class ModelUploader:
         cell_kbps = profile.kernel_cell_kbps if profile is not None and profile.enabled else 0.0
         self.cell_pace_bytes_per_s = cell_kbps * 125.0 * profile.pace_fraction if cell_kbps > 0 else 0.0
         self.tcp_queue: TcpSendQueue | None = TcpSendQueue() if self.cell_pace_bytes_per_s > 0 else None
+        # the kernel cell: a pace from the cell's queue delay, up to the whole cell, from the share at first
+        self.delay_pacer = DelayPacer(self.cell_pace_bytes_per_s, self.pace_bytes_per_s) \
+            if self.cell_pace_bytes_per_s > 0 and self.pace_bytes_per_s > 0 else None
         self.queue_limits = QueueLimits(own_bytes=PACE_QUEUE_BYTES)
         self._pace_cond = threading.Condition()
         self._urgent: deque[tuple[str, bytes, str, Any]] = deque()  # (key, data, msg type, deliver) repair replies
@@ -221,10 +224,16 @@ class ModelUploader:
     def _queue_wait(self, emu: Any) -> tuple[float, bool]:
         """(seconds to wait before the next message, whether the robot sees the kernel's TCP queue now)."""
         backlog_s, cell_rate = emu.cell_backlog()
-        tcp = self.tcp_queue.bytes() if self.tcp_queue is not None else None
+        tcp = self._held(emu)  # the TCP send queue and what the emulator still holds (its latency) for it
         wait = queue_wait(self.queue_limits, own_bytes=emu.queue_bytes(), cell_backlog_s=backlog_s,
                           cell_rate=cell_rate, tcp_bytes=tcp)
+        if tcp is not None and self.delay_pacer is not None:
+            self.delay_pacer.observe(time.monotonic(), tcp)
         return wait, tcp is not None
+
+    def _held(self, emu: Any) -> int | None:
+        tcp = self.tcp_queue.bytes() if self.tcp_queue is not None else None
+        return None if tcp is None else tcp + emu.pending_bytes()
 
     def _pace_loop(self) -> None:
         bucket = TokenBucket(self.pace_bytes_per_s, PACE_BURST_BYTES, time.monotonic())
@@ -248,14 +257,24 @@ class ModelUploader:
                     if wait <= 0 or time.monotonic() >= deadline or self._closed:
                         break
                     time.sleep(min(wait, 0.05))
-                if sees_tcp:
-                    wait = cell_bucket.consume(len(data), time.monotonic()) - time.monotonic()
+                dp = self.delay_pacer if sees_tcp else None
+                if dp is not None:
+                    cell_bucket.rate = dp.rate
+                    go = cell_bucket.consume(len(data), time.monotonic())
                     with self._lock:
                         self.counters["paced_on_tcp_queue"] += 1
+                    # wait for the pace in short steps, timing the chunks as they are acknowledged
+                    while (now := time.monotonic()) < go and not self._closed:
+                        held = self._held(emu)
+                        if held is not None:
+                            dp.observe(now, held)
+                        time.sleep(min(0.003, go - now))
                 else:
                     wait = bucket.consume(len(data), time.monotonic()) - time.monotonic()
-                if wait > 0 and not self._closed:
-                    time.sleep(wait)
+                    if wait > 0 and not self._closed:
+                        time.sleep(wait)
+                if dp is not None:
+                    dp.sent(time.monotonic(), len(data))
                 retransmit = deliver is not None
                 try:
                     verdict = self._send(key, data, msg_type, deliver=deliver, retransmit=retransmit)

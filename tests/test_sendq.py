@@ -8,7 +8,7 @@ import time
 import pytest
 
 from common.netem import SharedBucket
-from common.sendq import QueueLimits, TcpSendQueue, queue_wait
+from common.sendq import DelayPacer, QueueLimits, TcpSendQueue, queue_wait
 
 LIMITS = QueueLimits(own_bytes=2_200, cell_bytes=1_100, tcp_bytes=4_500)
 
@@ -140,3 +140,62 @@ def test_senders_that_wait_on_the_cell_fill_it_and_keep_its_queue_short(tmp_path
     carried = sum(max(0.0, min(e, b) - max(s, a)) for s, e in busy)
     assert carried / (b - a) >= 0.9
     assert worst_backlog * rate <= limits.cell_bytes + 2 * chunk
+
+
+def test_delay_pacer_rises_while_the_queue_is_short_and_falls_when_it_grows() -> None:
+    dp = DelayPacer(max_rate=100_000.0, start_rate=10_000.0, target_s=0.02)
+    t = 0.0
+    for _ in range(5):  # each chunk acknowledged 10 ms after it went: the least sojourn, no queue
+        dp.sent(t, 1_000)
+        t += 0.010
+        dp.observe(t, 0)
+    assert dp.queue_s == pytest.approx(0.0) and dp.rate > 10_000.0
+    risen = dp.rate
+    dp.sent(t, 1_000)
+    dp.observe(t + 0.005, 1_000)  # still held: no sample
+    assert dp.rate == risen and dp.samples == 5
+    dp.observe(t + 0.110, 0)  # acknowledged 110 ms on: 100 ms of queue ahead of it
+    assert dp.queue_s == pytest.approx(0.100) and dp.rate < risen
+    for _ in range(200):  # never above the cell, never below its floor
+        dp.sent(t, 1_000)
+        t += 0.010
+        dp.observe(t, 0)
+    assert dp.rate == 100_000.0
+    for _ in range(200):
+        dp.sent(t, 1_000)
+        t += 1.0
+        dp.observe(t, 0)
+    assert dp.rate == pytest.approx(dp.min_rate)
+    with pytest.raises(ValueError):
+        DelayPacer(max_rate=0.0, start_rate=1.0)
+
+
+def test_delay_pacers_sharing_one_fifo_fill_it_with_a_short_queue() -> None:
+    """Six DelayPacers on one simulated FIFO of 125,000 B/s (a fake clock, acknowledgements at once): together
+    they keep it >= 0.9 busy, its queue within a few targets (each robot's TCP queue bounds it too), and their
+    rates within 2x of each other."""
+    rate, chunk, n, target = 125_000.0, 1_045, 6, 0.02
+    pacers = [DelayPacer(0.9 * rate, 0.9 * rate / n * (1 + i / 3), target_s=target) for i in range(n)]
+    next_send = [0.0] * n
+    fifo_free = 0.0  # when the channel has sent everything queued so far
+    acks: list[list[float]] = [[] for _ in range(n)]  # per pacer: when each of its chunks is acknowledged
+    t, step, busy, queue_seen = 0.0, 0.001, 0.0, []
+    while t < 20.0:
+        for i, dp in enumerate(pacers):
+            held = chunk * sum(1 for a in acks[i] if a > t)
+            dp.observe(t, held)
+            acks[i] = [a for a in acks[i] if a > t]
+            if t >= next_send[i] and held <= 3_000:
+                start = max(t, fifo_free)
+                queue_seen.append(start - t)
+                fifo_free = start + chunk / rate
+                busy += chunk / rate
+                acks[i].append(fifo_free)
+                dp.sent(t, chunk)
+                next_send[i] = t + chunk / dp.rate
+        t += step
+    assert busy / t >= 0.9
+    late = sorted(queue_seen[len(queue_seen) // 2:])  # once settled
+    assert late[len(late) // 2] <= 3 * target
+    rates = [dp.rate for dp in pacers]
+    assert max(rates) <= 2 * min(rates)
