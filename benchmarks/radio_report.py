@@ -141,7 +141,7 @@ def run_line(run_dir: str | Path) -> dict[str, Any]:
         out["resent_over_dropped"] = round(out["chunks_resent"] / dropped, 3)
     cells = cell_use(run)
     if cells:
-        out["cells"] = {ap: {k: c.get(k) for k in ("overlap_s", "use_overlap", "wire_use_overlap",
+        out["cells"] = {ap: {k: c.get(k) for k in ("use", "overlap_s", "use_overlap", "wire_use_overlap",
                                                    "emulator_use_overlap") if k in c} for ap, c in cells.items()}
     return out
 

@@ -296,10 +296,11 @@ def _cell_robot(config: str, robot: int, endpoint: str, times: list[str]) -> Non
 
 
 def cell_latency(robots: int, cell_kbit: float, latency_ms: float, idle_s: float = 3.0,
-                 port: int = 7447) -> dict[str, Any]:
+                 port: int = 7447, share_only: bool = False) -> dict[str, Any]:
     """`robots` robots in one AP cell of `cell_kbit` (the --netns cell: a bridge, one tbf per direction), every
     robot uploading a CCQ-sized model at once, paced as in a mission; robot 0's status and the AP's tasks to it
-    every 50 ms, idle and during the uploads; the cell's load sampled off its veth."""
+    every 50 ms, idle and during the uploads; the cell's load sampled off its veth. `share_only`: every robot
+    keeps to its fixed share of the cell (the pace before `common.sendq.DelayPacer`), for comparison."""
     import statistics
 
     from app.netns import CounterSampler, NetnsCellReader, NodeSpec, plan_netns
@@ -309,6 +310,8 @@ def cell_latency(robots: int, cell_kbit: float, latency_ms: float, idle_s: float
     cfg = load_config(overrides=[f"robots={robots}", "aps=1", f"links.wireless.cell_kbps={cell_kbit:g}",
                                  f"links.wireless.latency_ms={latency_ms:g}", "mission='cellbench'"])
     plan = plan_netns(cfg)
+    if share_only:
+        plan.child_config.links["wireless"].kernel_cell_kbps = 0.0
     nodes = [NodeSpec("ap-0", 0.0, role="ap")] + [NodeSpec(f"robot-{r}", 0.0, role="robot") for r in range(robots)]
     home = {f"robot-{r}": "ap-0" for r in range(robots)}
     burst_s = 1.5 * robots * 141_000 / (cell_kbit * 125) + 3.0
@@ -363,6 +366,7 @@ def cell_latency(robots: int, cell_kbit: float, latency_ms: float, idle_s: float
                 "max": round(v[-1], 1), "n": len(v)}
 
     out: dict[str, Any] = {"robots": robots, "cell_kbit": cell_kbit, "latency_ms": latency_ms,
+                           "pace": "fixed share" if share_only else "delay-based (DelayPacer)",
                            "uploads_complete": sum(1 for v in streams.values() if v[3] >= 135),
                            "chunks_per_robot": sorted(int(v[3]) for v in streams.values()),
                            "upload_s": round(last - first, 3), "overlap_s": round(b - a, 3),
@@ -402,6 +406,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--robots", type=int, default=6)
     p.add_argument("--cell-kbit", type=float, default=1000.0)
     p.add_argument("--latency-ms", type=float, default=20.0, help="the emulator's radio latency (idle baseline)")
+    p.add_argument("--share-only", action="store_true", help="robots keep to a fixed share (the pace before)")
     p = sub.add_parser("_cell_ap")
     p.add_argument("config")
     p.add_argument("port", type=int)
@@ -430,7 +435,8 @@ def main(argv: list[str] | None = None) -> int:
     elif args.command == "cell":
         if args.robots < 2 or args.cell_kbit <= 0 or args.latency_ms < 0:
             parser.error("cell: --robots >= 2, --cell-kbit > 0, --latency-ms >= 0")
-        print(json.dumps(cell_latency(args.robots, args.cell_kbit, args.latency_ms), indent=2))
+        print(json.dumps(cell_latency(args.robots, args.cell_kbit, args.latency_ms, share_only=args.share_only),
+                         indent=2))
     elif args.command == "_cell_ap":
         _cell_ap(args.config, args.port, args.times)
     elif args.command == "_cell_robot":
