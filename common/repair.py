@@ -31,11 +31,14 @@ The stream is FIFO (Zenoh over TCP; the emulator never reorders), so a missing c
 A chunk asked for is not asked again while its reply can still be on the way: until ask time + RTO *
 2^(asks-1) (back-off per chunk, RFC 6298 5.5) + the time the link needs to carry the chunks before it in
 the same request. After `attempts` asks, and that deadline, it is given up (the receiver fills it by FEC,
-peer mean or fallback).
+peer mean or fallback). A robot that answers some requests gets more asks (`ask_limit`): on a lossy radio a chunk
+whose request or reply was lost three times running is bad luck, not a dead robot (at 20 % loss each way, one lost
+chunk in 21).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
@@ -49,6 +52,11 @@ PROBE_CHUNKS = 2
 RATE_SAMPLES = 4
 #: The shortest span of stream arrivals a rate is measured over (s): a burst read at once says nothing.
 RATE_MIN_SPAN_S = 0.05
+#: While the robot answers repairs, a chunk may be asked up to this many times `attempts` before it is given up.
+PERSIST_FACTOR = 4
+#: ...as often as it takes for a live robot's chunk to be given up this rarely (failures in a row at the measured
+#: share of unanswered requests).
+GIVE_UP_ODDS = 1e-4
 
 
 @dataclass
@@ -132,6 +140,7 @@ class RepairPlanner:
         self.given_up: set[int] = set()
         self.repaired: set[int] = set()  # data chunks that came by a repair reply before the stream
         self.last_reply_at: float | None = None
+        self.answered = 0  # repair requests some reply came for
         self.lateness = 0.0  # mean deviation of stream arrivals from their expected time (s)
         self._stream_n = 0
         self._stream_bytes = 0
@@ -193,6 +202,7 @@ class RepairPlanner:
         if not items:
             return
         self.last_reply_at = now if self.last_reply_at is None else max(self.last_reply_at, now)
+        self.answered += 1
         first = items[0][0]
         for k, (t, indices, clean) in enumerate(self._requests):
             if first in indices:
@@ -240,6 +250,19 @@ class RepairPlanner:
     def missing(self) -> list[int]:
         return [i for i in range(self.n_data) if not self.have[i]]
 
+    def ask_limit(self) -> int:
+        """Asks per chunk before it is given up: `attempts`, and more while the robot answers (at most
+        `PERSIST_FACTOR` times as many): as many as it takes for that many failures in a row, at the share of
+        requests this model's replies answered, to be as unlikely as `GIVE_UP_ODDS`. A robot that never answered
+        gets `attempts`; one that answers every request, too."""
+        if self.attempts == 0 or self.counts["requests"] == 0 or self.answered == 0:
+            return self.attempts
+        unanswered = 1.0 - self.answered / self.counts["requests"]
+        if unanswered <= 0.0:
+            return self.attempts
+        needed = math.ceil(math.log(GIVE_UP_ODDS) / math.log(unanswered))
+        return max(self.attempts, min(self.attempts * PERSIST_FACTOR, needed))
+
     def due(self, now: float) -> list[int]:
         """The missing data chunks to ask for at `now` (none asked again while its reply can be on the way)."""
         if self.attempts == 0:
@@ -249,12 +272,13 @@ class RepairPlanner:
         probes = sum(1 for i, a in self.asks.items() if not self.have[i] and i > self.front and i not in self.passed_at
                      and i not in self.given_up)
         dead_at = self._dead_at()
+        limit = self.ask_limit()
         for i in self.missing():
             if i in self.given_up:
                 continue
             ask = self.asks.get(i)
             if ask is not None:
-                if ask.count < self.attempts and now >= ask.deadline:
+                if ask.count < limit and now >= ask.deadline:
                     out.append(i)
                 continue
             lost_at = self._lost_at(i)
@@ -300,13 +324,14 @@ class RepairPlanner:
         # In index order: once a chunk beyond the front is given up (asked `attempts` times, no reply), the link
         # delivers nothing, so the never-asked ones after it are given up too once they are overdue.
         dead = False
+        limit = self.ask_limit()
         for i in self.missing():
             if i in self.given_up:
                 dead = dead or i not in self.passed_at
                 continue
             ask = self.asks.get(i)
             if ask is not None:
-                if ask.count >= self.attempts and now >= ask.deadline:
+                if ask.count >= limit and now >= ask.deadline:
                     self.given_up.add(i)
                     dead = dead or i not in self.passed_at
             elif (self.attempts == 0 or dead) and now >= self._lost_at(i):

@@ -174,3 +174,44 @@ def test_bad_input_is_refused() -> None:
         RepairPlanner([SIZE] * 3, 3, opened_at=0.0, attempts=-1)
     with pytest.raises(ValueError, match="prior_rate"):
         RepairPlanner([SIZE] * 3, 3, opened_at=0.0, prior_rate=0.0)
+
+
+def _lossy_upload(seed: int, loss: float, n: int = 135, robot_dies_at: float | None = None) -> RepairPlanner:
+    """A paced upload with `loss` on the stream, on each repair request and on each reply (chunk), the AP's loop
+    polling every 50 ms and replies coming one RTT (0.1 s) after their request, until the planner settles."""
+    rng = random.Random(seed)
+    p = _planner(n)
+    t = 0.0
+    for i in range(n):
+        t += SIZE / RATE
+        if rng.random() >= loss:
+            p.arrived(i, SIZE, t)
+    pending: list[tuple[float, list[int]]] = []
+    while not p.settled(t):
+        t += 0.05
+        assert t < 600, "the upload never settled"
+        for at, items in [x for x in pending if x[0] <= t]:
+            pending.remove((at, items))
+            got = [(i, SIZE) for i in items if rng.random() >= loss]
+            if got:
+                p.replied(got, at)
+        due = p.due(t)
+        if due:
+            p.asked(due, t)
+            alive = robot_dies_at is None or t < robot_dies_at
+            if alive and rng.random() >= loss:
+                pending.append((t + 0.1, due))
+    return p
+
+
+def test_a_robot_that_answers_is_not_given_up_on_at_20_percent_loss() -> None:
+    """Three asks lost in a row is one lost chunk in 21 at 20 % loss each way: while the robot answers some of its
+    requests, the planner keeps asking (ask_limit), so no chunk of 60 lossy uploads is given up."""
+    given_up = [len(_lossy_upload(seed, 0.2).given_up) for seed in range(60)]
+    assert given_up == [0] * 60
+
+
+def test_a_robot_that_dies_mid_repair_is_given_up_on_within_bounded_asks() -> None:
+    p = _lossy_upload(7, 0.2, robot_dies_at=3.0)
+    assert p.given_up, "the dead robot's missing chunks are given up, so the model is finished by fallback"
+    assert max(a.count for a in p.asks.values()) <= p.attempts * 4
