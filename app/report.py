@@ -14,7 +14,7 @@ import numpy as np
 
 from app.netns import format_netns_table
 from common.config import MissionConfig
-from common.energy import reach_proof, reachable_at_start, tether_proof
+from common.energy import achievable_at_start, reach_proof, reachable_at_start, tether_proof
 from common.errors import BjotError
 from common.meter import check_balance, merge, totals
 from common.pathfinding import astar
@@ -334,6 +334,8 @@ def mission_outcome(world: World, lead: dict[str, Any], robots: list[dict[str, A
     lost = [v for v in range(len(world.victims)) if v not in set(rescued) and
             (str(v) not in given_up or given_up[str(v)]["refuted"])]
     at_start = _reachable_at_start(world, robots, fields)
+    joint = _achievable_at_start(world, robots, fields)
+    achievable = len(joint["victims"])
     for key, entry in given_up.items():
         entry["reachable_at_start"] = bool(at_start[int(key)])
     # A give-up proof holds for the fleet as it stood when it was made; the fleet's own choices can make it true.
@@ -348,7 +350,12 @@ def mission_outcome(world: World, lead: dict[str, Any], robots: list[dict[str, A
         "given_up": given_up,
         "victims_lost": lost,  # not rescued, and no proof (or the true map refutes it): the promise broken
         "victims_given_up_reachable": given_up_reachable,  # proven for the fleet it had become, reachable at start
-        "victims_reachable_at_start": int(at_start.sum()),
+        "victims_reachable_at_start": int(at_start.sum()),  # per victim: some robot alone could (information)
+        # The joint optimum: the most victims the robots that stayed could rescue together under the energy rule
+        # (each serves the one tether component of its first charge); rescued fewer: the fleet lost the rest.
+        "victims_achievable_at_start": achievable,
+        "victims_lost_by_fleet": max(0, achievable - len(set(rescued))),
+        "achievable_at_start": joint,
         "robots_stranded_ids": sorted(int(m["id"]) for m in robots if m["counters"].get("stranded")),
         "walked_over_planned": round(walked / estimate, 4) if estimate else None,
         # The same routes costed on the true map: what is left is execution, not the AP's blind estimate.
@@ -372,6 +379,23 @@ def _reachable_at_start(world: World, robots: list[dict[str, Any]], fields: np.n
     return reachable_at_start(at(np.asarray(world.stations, dtype=np.int64)), at(starts),
                               at(np.asarray(world.victims, dtype=np.int64).reshape(-1, 2)),
                               [FULL_ENERGY] * len(stayed))
+
+
+def _achievable_at_start(world: World, robots: list[dict[str, Any]], fields: np.ndarray) -> dict[str, Any]:
+    """`achievable_at_start` on the true map for the robots that stayed in the mission (as `_reachable_at_start`):
+    the victims of the best assignment of robots to tether components, whether it is exact, and the assignment."""
+    stayed = [int(m["id"]) for m in robots if not m["counters"].get("from_state_file")]
+    if not len(world.stations) or not stayed:
+        return {"victims": [], "exact": True, "assignment": {}, "components": []}
+    at = lambda pts: fields[:, pts[:, 1], pts[:, 0]].T  # noqa: E731  (points, stations)
+    starts = np.asarray(world.robot_starts, dtype=np.int64)[stayed]
+    joint = achievable_at_start(at(np.asarray(world.stations, dtype=np.int64)), at(starts),
+                                at(np.asarray(world.victims, dtype=np.int64).reshape(-1, 2)),
+                                [FULL_ENERGY] * len(stayed))
+    return {"victims": joint.victims, "exact": joint.exact,
+            # robot id -> the stations of the component it serves in the best assignment
+            "assignment": {str(stayed[r]): joint.components[c] for r, c in sorted(joint.assignment.items())},
+            "components": joint.components}
 
 
 def _first_plan_on_true_map(world: World, plans: list[dict[str, Any]]) -> float | None:

@@ -27,9 +27,11 @@ network namespace, tc tbf on the veths, TCP under Zenoh): tbf250 / tbf100 (each 
 
 A victim is *lost* when it was not rescued and not given up with a proof the true map confirms (report.json
 `mission.victims_lost`; a report without it: `mission.victims_missed` with no AP reason). A victim given up with
-a valid proof that was nevertheless *reachable at the start* (`mission.victims_given_up_reachable`: on the true map,
-from the robots' start cells under the fleet's energy rule) is a failure too: the fleet made it unreachable. So is
-a robot out of energy. Exit code 1 when any mission failed so, stalled (`stop_reason` mentions "stalled"), or
+a valid proof is a failure too when the fleet rescued fewer victims than it could have together from the start
+(`mission.victims_lost_by_fleet`: the joint optimum `mission.victims_achievable_at_start` on the true map, each robot
+serving the tether component of its first charge, less the rescued): the fleet made them unreachable. The per-victim
+count (`mission.victims_given_up_reachable`, some robot alone could) is shown but does not fail a mission: no fleet
+reaches all of it at once. So is a robot out of energy. Exit code 1 when any mission failed so, stalled (`stop_reason` mentions "stalled"), or
 raised.
 """
 
@@ -491,10 +493,14 @@ def netns_summary(report: dict[str, Any]) -> dict[str, Any]:
 
 
 def row_ok(row: dict[str, Any]) -> bool:
-    """The mission's promise: no victim lost, none given up that was reachable at the start, no robot out of
-    energy, no stall."""
-    return not (row["victims_lost"] or row["given_up_reachable_at_start"] or row["robots_out_of_energy"]
-                or row["stalled"])
+    """The mission's promise: no victim lost, at least as many rescued as the fleet as it started could rescue
+    together (`victims_lost_by_fleet`, the joint optimum on the true map), no robot out of energy, no stall.
+    A report without the joint optimum (older runs) falls back on the per-victim count
+    (`given_up_reachable_at_start`), which is otherwise information only: it counts outcomes no fleet reaches at
+    once (docs/energy.md)."""
+    by_fleet = row.get("victims_lost_by_fleet")
+    lost_by_fleet = row["given_up_reachable_at_start"] if by_fleet is None else by_fleet
+    return not (row["victims_lost"] or lost_by_fleet or row["robots_out_of_energy"] or row["stalled"])
 
 
 def _refuted(world: Any, victims: list[int]) -> list[int]:
@@ -542,6 +548,10 @@ def summarise(report: dict[str, Any], world: Any) -> dict[str, Any]:
         # Given up with a valid proof, but reachable from the robots' start cells on the true map (report.py).
         "given_up_reachable_at_start": sorted(map(int, ms.get("victims_given_up_reachable", []))),
         "victims_reachable_at_start": ms.get("victims_reachable_at_start"),
+        # The joint optimum (report.py): the most the fleet as it started could rescue together, and the shortfall.
+        "victims_achievable_at_start": ms.get("victims_achievable_at_start"),
+        "achievable_exact": (ms.get("achievable_at_start") or {}).get("exact"),
+        "victims_lost_by_fleet": ms.get("victims_lost_by_fleet"),
         "robots_stranded": ms.get("robots_stranded_ids", []),
         "victims_lost": lost,
         "duplicate_rescues": int(ms.get("duplicate_rescues", 0) or 0),
@@ -639,6 +649,8 @@ def aggregate(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "median_walked_over_planned_true_map": _median([r.get("walked_over_planned_true_map") for r in done]),
         "median_legs_reached": _median([r["legs_reached"] for r in done]),
         "victims_given_up_reachable_at_start": sum(len(r.get("given_up_reachable_at_start", [])) for r in done),
+        "victims_lost_by_fleet": sum(int(r.get("victims_lost_by_fleet") or 0) for r in done),
+        "joint_optimum_misses": sum(bool(r.get("victims_lost_by_fleet")) for r in done),
         "robots_stranded": sum(len(r.get("robots_stranded", [])) for r in done),
         "failed": sum(not r["ok"] for r in rows),
         "ok_fraction": round(sum(r["ok"] for r in rows) / len(rows), 4) if rows else None,
@@ -684,7 +696,9 @@ def notes_cell(r: dict[str, Any]) -> str:
 def _given_up_cell(r: dict[str, Any]) -> str:
     refuted = len(r["given_up_refuted_by_map"])
     at_start = len(r.get("given_up_reachable_at_start", []))
-    notes = [f"{refuted} reachable"] * bool(refuted) + [f"**{at_start} reachable at start**"] * bool(at_start)
+    by_fleet = int(r.get("victims_lost_by_fleet") or 0)
+    notes = ([f"{refuted} reachable"] * bool(refuted) + [f"{at_start} reachable at start"] * bool(at_start)
+             + [f"**{by_fleet} below the joint optimum**"] * bool(by_fleet))
     return f"{r['given_up']} ({', '.join(notes)})" if notes else str(r["given_up"])
 
 
@@ -711,7 +725,8 @@ def markdown(rows: list[dict[str, Any]]) -> str:
     lines += ["", f"{a['missions']} missions: {a['completed_fraction']:.0%} completed, "
               f"{a['victims_rescued']}/{a['victims_total']} rescued, {a['victims_given_up']} given up "
               f"({a['victims_given_up_reachable_on_map']} of them reachable on the true map), "
-              f"{a['victims_given_up_reachable_at_start']} given up though reachable at the start, "
+              f"{a['victims_given_up_reachable_at_start']} given up though reachable at the start (per victim), "
+              f"{a['victims_lost_by_fleet']} below the joint optimum in {a['joint_optimum_misses']} missions, "
               f"{a['victims_lost']} lost, {a['stalls']} stalled, {a['robots_out_of_energy']} robots out of energy, "
               f"{a['robots_stranded']} stranded, {a['ok_fraction']:.0%} kept the promise, "
               f"median walked/planned {_fmt(a['median_walked_over_planned'])}, "
@@ -727,6 +742,7 @@ CSV_FIELDS = ["map", "map_kind", "size", "condition", "seed", "ok", "completed",
               "walked_over_planned", "walked_over_planned_true_map", "plans", "first_plan_robots", "legs",
               "legs_reached", "charges", "charges_per_rescue", "given_up_reasons", "given_up_proofs",
               "given_up_refuted_by_map", "given_up_reachable_at_start", "victims_reachable_at_start",
+              "victims_achievable_at_start", "achievable_exact", "victims_lost_by_fleet",
               "robots_stranded", "crashed", "fault_notes", "error", "run_dir"]
 
 
@@ -745,7 +761,7 @@ def progress_line(row: dict[str, Any]) -> str:
     if "error" in row:
         return f"{head} ERROR {row['error']}"
     flags = [f for f, on in (("LOST", row["victims_lost"]), ("STALLED", row["stalled"]),
-                             ("GAVE-UP-REACHABLE", row.get("given_up_reachable_at_start")),
+                             ("BELOW-JOINT-OPTIMUM", row.get("victims_lost_by_fleet")),
                              ("OUT-OF-ENERGY", row["robots_out_of_energy"]),
                              ("not-exactly-once", not row["rescued_exactly_once"])) if on]
     word = "FAIL" if not row["ok"] else "done" if row["completed"] else "gave up"

@@ -27,6 +27,7 @@ Pure logic, no I/O.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -261,6 +262,99 @@ def reachable_at_start(station_dist: np.ndarray, start_to_station: np.ndarray, s
     closure = sorted(tether_closure(station_dist, entry))
     fits = fits_from_full(np.asarray(station_to_victim, dtype=np.float64).reshape(-1, len(station_dist)))
     return fits[:, closure].any(axis=1) if closure else np.zeros(len(fits), dtype=bool)
+
+
+#: Above this many candidate sets of station components, `achievable_at_start` gives the per-victim bound instead
+#: of the exact joint optimum (labelled `exact: False`).
+JOINT_OPTIMUM_MAX_SETS = 200_000
+
+
+def tether_components(station_dist: np.ndarray) -> list[list[int]]:
+    """The stations split into tether components: two stations share one when a chain of hops that `hop_fits`
+    (bare estimates on `station_dist`) joins them. A robot charged in one never stands in another by tethered
+    hops, so what it rescues is what fits from its own component's stations."""
+    comps: list[list[int]] = []
+    seen: set[int] = set()
+    for s in range(len(station_dist)):
+        if s not in seen:
+            c = tether_closure(station_dist, [s])
+            seen |= c
+            comps.append(sorted(c))
+    return comps
+
+
+@dataclass
+class JointBound:
+    """The most victims the fleet as it started could rescue together (`achievable_at_start`)."""
+
+    victims: list[int]  # the victims of the best assignment (exact), or every victim some robot reaches (bound)
+    exact: bool  # False: too many component sets to try; `victims` is the per-victim (independent) upper bound
+    assignment: dict[int, int]  # robot (index into the starts) -> component (index into `components`), exact only
+    components: list[list[int]]  # tether components of the stations
+    independent: list[int] = field(default_factory=list)  # per victim, some robot alone could (`reachable_at_start`)
+
+
+def _matching_exists(options: list[set[int]], comps: tuple[int, ...]) -> dict[int, int] | None:
+    """A robot for every component in `comps` (each robot at most one, from its `options`), or None (Kuhn's
+    augmenting paths; a few robots and components)."""
+    owner: dict[int, int] = {}  # component -> robot
+
+    def augment(c: int, tried: set[int]) -> bool:
+        for r, opts in enumerate(options):
+            if c in opts and r not in tried:
+                tried.add(r)
+                if r not in owner.values() or augment(next(k for k, v in owner.items() if v == r), tried):
+                    owner[c] = r
+                    return True
+        return False
+
+    for c in comps:
+        if not augment(c, set()):
+            return None
+    return {r: c for c, r in owner.items()}
+
+
+def achievable_at_start(station_dist: np.ndarray, start_to_station: np.ndarray, station_to_victim: np.ndarray,
+                        batteries: Iterable[float], max_sets: int = JOINT_OPTIMUM_MAX_SETS) -> JointBound:
+    """The joint optimum of the energy rule: the most victims the robots could rescue *together*, each entering one
+    tether component at its first charge (a station of it within its battery, `distance + RESERVE <= battery`) and
+    covering the victims that fit a full battery from that component's stations (`fits_from_full`).
+
+    `reachable_at_start` asks, per victim, whether some robot alone could; summed over victims that counts outcomes
+    no fleet reaches at once (two components, one robot able to enter either: it serves one). So this is a max
+    coverage over assignments: every set of components with victims, at most as many as robots, that a matching
+    gives each a distinct robot able to enter it, the union of their victims, the largest. With more than
+    `max_sets` sets to try it returns the per-victim union instead, labelled `exact=False` (an upper bound)."""
+    start_to_station = np.asarray(start_to_station, dtype=np.float64).reshape(-1, len(station_dist))
+    power = np.asarray(list(batteries), dtype=np.float64).reshape(-1, 1)
+    fits = fits_from_full(np.asarray(station_to_victim, dtype=np.float64).reshape(-1, len(station_dist)))
+    comps = tether_components(station_dist)
+    comp_victims = [frozenset(int(v) for v in np.flatnonzero(fits[:, c].any(axis=1))) for c in comps]
+    enter_ok = start_to_station + RESERVE <= power + _EPS if len(power) else np.zeros((0, len(station_dist)), bool)
+    options = [{i for i, c in enumerate(comps) if comp_victims[i] and enter_ok[r, c].any()}
+               for r in range(len(enter_ok))]
+    independent = sorted(set().union(*[comp_victims[i] for o in options for i in o]))
+    useful = sorted(set().union(*options)) if options else []
+    robots = sum(bool(o) for o in options)
+    size = min(robots, len(useful))
+    n_sets = sum(math.comb(len(useful), k) for k in range(1, size + 1))
+    if n_sets > max_sets:
+        return JointBound(independent, False, {}, comps, independent)
+    best_victims: frozenset[int] = frozenset()
+    best_match: dict[int, int] = {}
+    # Largest sets first: a subset of a feasible set covers no more, so once a set of size k is feasible and covers
+    # everything, nothing smaller can beat it.
+    for k in range(size, 0, -1):
+        for chosen in itertools.combinations(useful, k):
+            got = frozenset().union(*(comp_victims[i] for i in chosen))
+            if len(got) <= len(best_victims):
+                continue
+            match = _matching_exists(options, chosen)
+            if match is not None:
+                best_victims, best_match = got, match
+        if len(best_victims) == len(independent):
+            break
+    return JointBound(sorted(best_victims), True, best_match, comps, independent)
 
 
 @dataclass

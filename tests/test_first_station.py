@@ -291,8 +291,12 @@ def test_the_report_tells_a_victim_lost_by_the_fleet_from_one_out_of_reach():
     assert out["given_up"]["1"]["refuted"] is False and out["given_up"]["2"]["refuted"] is False
     assert out["given_up"]["1"]["reachable_at_start"] and not out["given_up"]["2"]["reachable_at_start"]
     assert out["victims_given_up_reachable"] == [1] and out["victims_lost"] == []
+    # The joint optimum: robot 0 serves station 0 (victim 0), robot 1 station 1 (victim 1); rescued 1 of those 2.
+    assert out["victims_achievable_at_start"] == 2 and out["victims_lost_by_fleet"] == 1
+    assert out["achievable_at_start"]["exact"] and out["achievable_at_start"]["assignment"] == {"0": [0], "1": [1]}
     killed = [both[0], {"id": 1, "counters": {"rescued": [], "from_state_file": True}}]
-    assert mission_outcome(world, lead, killed, [0], {})["victims_given_up_reachable"] == []
+    gone = mission_outcome(world, lead, killed, [0], {})
+    assert gone["victims_given_up_reachable"] == [] and gone["victims_lost_by_fleet"] == 0
 
 
 @pytest.mark.parametrize("gap_row", [9, 14, 19, 24])

@@ -70,6 +70,19 @@ def test_map_axis_parsing():
         mm.parse_maps("no-such-map")
 
 
+def test_a_mission_fails_below_the_joint_optimum_not_below_the_per_victim_count():
+    """warehouse-10-20-10-2-1 seed 1: 13 rescued, 3 given up that some robot alone could reach, 13 the most the
+    fleet could rescue together: the promise kept. One fewer rescued: broken. Older rows without the joint
+    optimum fall back on the per-victim count."""
+    row = {"victims_lost": [], "given_up_reachable_at_start": [2, 3, 15], "robots_out_of_energy": 0,
+           "stalled": False, "victims_lost_by_fleet": 0}
+    assert mm.row_ok(row)
+    assert not mm.row_ok({**row, "victims_lost_by_fleet": 1})
+    assert not mm.row_ok({**row, "robots_out_of_energy": 1})
+    assert not mm.row_ok({**row, "victims_lost_by_fleet": None})
+    assert mm.row_ok({**row, "victims_lost_by_fleet": None, "given_up_reachable_at_start": []})
+
+
 @pytest.mark.integration
 @pytest.mark.slow
 def test_two_public_maps_keep_the_promise(tmp_path):
@@ -82,7 +95,7 @@ def test_two_public_maps_keep_the_promise(tmp_path):
     assert [r["map"] for r in rows] == ["maze-32-32-4", "room-32-32-4"]
     for r in rows:
         assert "error" not in r, (r["map"], r.get("error"))
-        assert r["given_up_reachable_at_start"] == [], (r["map"], r["given_up_reasons"])
+        assert r["victims_lost_by_fleet"] == 0, (r["map"], r["victims_achievable_at_start"], r["given_up_reasons"])
         assert r["robots_out_of_energy"] == 0 and r["victims_lost"] == [] and not r["stalled"], r["map"]
         assert r["rescued_exactly_once"] and r["ok"], r["map"]
         assert r["victims_rescued"] + r["given_up"] == r["victims_total"]
