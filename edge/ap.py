@@ -219,6 +219,9 @@ class APProcess(RoleProcess):
         self.started_at = time.monotonic()
         self.last_charge: dict[int, int] = {}  # robot -> target id of the station it last charged at
         self.stations_charged: set[int] = set()  # target ids of every station a robot has charged at
+        # Pairs of stations (0-based among the stations) a robot charged at one after the other: the way is shown,
+        # so the first-station assignment groups them (edge/planning.py `seed_groups`).
+        self.stations_linked: set[tuple[int, int]] = set()
         self.returned: dict[int, str] = {}  # victims to re-plan now -> why
         self.taken_back: set[int] = set()  # robots whose tasks were taken back (lost, dry, watchdog) in this plan
         self.progress: dict[int, tuple[float, tuple[int, int, int], float]] = {}  # robot -> (since, key, best dist)
@@ -586,6 +589,7 @@ class APProcess(RoleProcess):
                 log.info("AP %d: victim %d rescued by robot %d (%d/%d)", self.pid, msg.target_id, msg.robot_id,
                          len(self.state.rescued), self.state.n_victims)
         elif msg.kind.name == "charged" and self.poi is not None and msg.target_id >= len(self.poi.victims):
+            self._note_station_link(self.last_charge.get(msg.robot_id), msg.target_id)
             self.last_charge[msg.robot_id] = msg.target_id
             self.stations_charged.add(msg.target_id)
         elif msg.kind.name == "unreachable" and self.poi is not None and 0 <= msg.target_id < len(self.poi.victims):
@@ -1085,6 +1089,13 @@ class APProcess(RoleProcess):
         return {"total_travel": round(fleet.total_travel, 3), "makespan": round(fleet.makespan, 3),
                 "estimated_by_ap": self.pid}
 
+    def _note_station_link(self, previous: int | None, station: int) -> None:
+        """A robot charged at `station` (a target id) after `previous`: it walked between them."""
+        assert self.poi is not None
+        if previous is not None and previous != station:
+            n_v = len(self.poi.victims)
+            self.stations_linked.add((min(previous, station) - n_v, max(previous, station) - n_v))
+
     def _route_planner(self, robot_ids: list[int]) -> Callable[[dict[int, list[int]], list[int]], FleetPlan]:
         """`plan_routes` from these robots' current states on the knowledge map (distances computed once), as a
         function of the victim orders and the victims still to insert."""
@@ -1097,8 +1108,10 @@ class APProcess(RoleProcess):
         n_v = len(self.poi.victims)
         reached = set(self.stations_charged)
         tried = self.state.tried()
+        linked = set(self.stations_linked)
         return lambda orders, extra: plan_routes(orders, extra, states, dist, n_v, forbidden,
-                                                 reached_stations=reached, refused=refused, tried=tried)
+                                                 reached_stations=reached, refused=refused, tried=tried,
+                                                 linked=linked)
 
     def _consider_learned(self) -> None:
         """The background training is done: re-plan with the trained net from the robots' current states and take
