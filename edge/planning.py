@@ -210,8 +210,7 @@ def _seed_station_groups(work: list[list[int]], pending: list[int], robots: list
     if n_targets <= n_victims or all(r.last_station is not None for r in robots):
         return {}  # every robot has charged: nobody's first station is left to choose
     group = seed_groups(dist[n_victims:n_targets, n_victims:n_targets], linked)
-    fits = fits_from_full(dist[:n_victims, n_victims:n_targets])
-    groups_of = {v: {group[s] for s in np.flatnonzero(fits[v])} for v in range(n_victims)}
+    groups_of = _seed_victim_groups(dist[:n_victims, n_victims:n_targets], group)
     planned = [v for order in work for v in order] + list(pending)
     labels = sorted(set(group))
     masks = {g: sum(1 << i for i, v in enumerate(planned) if g in groups_of[v]) for g in labels}
@@ -273,6 +272,24 @@ def _seed_station_groups(work: list[list[int]], pending: list[int], robots: list
         seeded[robots[k].robot_id] = members[g]
         firsts[k] = entry
     return seeded
+
+
+def _seed_victim_groups(station_to_victim: np.ndarray, group: list[int]) -> dict[int, set[int]]:
+    """Per victim, the groups it is counted as fitting from when first stations are assigned, pessimistically as
+    the groups are: the stations it fits a full battery from even at `SEED_GROUP_SLACK` times the estimate, and
+    its nearest station where it fits from that one at all (a victim 30 cells from two stations on the blind map
+    may be 30 from one and 100 from the other)."""
+    sure = fits_from_full(SEED_GROUP_SLACK * station_to_victim)
+    fits = fits_from_full(station_to_victim)
+    out: dict[int, set[int]] = {}
+    for v in range(len(station_to_victim)):
+        stations = set(np.flatnonzero(sure[v]).tolist())
+        if len(station_to_victim[v]):
+            nearest = int(np.argmin(station_to_victim[v]))
+            if fits[v, nearest]:
+                stations.add(nearest)
+        out[v] = {group[s] for s in stations}
+    return out
 
 
 def _best_cover(options: list[list[tuple[int | None, float, int | None]]], masks: dict[int, int],
