@@ -42,6 +42,7 @@ from common.energy import (
     RESCUE_BUDGET,
     RESERVE,
     charge_stop,
+    first_station_needed,
     first_walk_keeps,
     fits_from_full,
     full_battery_need,
@@ -708,7 +709,8 @@ class TaskExecutor:
         if self.expedition:
             return None  # its moves are checked one by one (`_expedition_move_is_safe`); the nearest is the one it left
         fits = to_heading + RESERVE <= self.body.battery + 1e-9
-        if fits and not over_budget and first_walk_keeps(to_heading, nearest.length):
+        if fits and not over_budget and (first_walk_keeps(to_heading, nearest.length)
+                                         or self._next_victim_needs(heading)):
             return None
         if fits and needed and self.body.battery - RESERVE >= FIRST_WALK_FALLBACK * nearest.length:
             return None  # the only station its next victim fits from: on, while the nearest stays a fallback
@@ -724,6 +726,14 @@ class TaskExecutor:
             return False
         fits = fits_from_full(self._target_field(victim)[self._station_rows()])
         return bool(fits[station - self.n_victims]) and int(fits.sum()) == 1
+
+    def _next_victim_needs(self, station: int) -> bool:
+        """Whether `station` is, on what the robot knows, the one its next victim needs (`first_station_needed`:
+        the only one it fits from, or its nearest that it fits from): the detour rule does not turn it away."""
+        victim = next((t for t in self.queue if t < self.n_victims), None)
+        if victim is None or station < self.n_victims:
+            return False
+        return first_station_needed(self._target_field(victim)[self._station_rows()], station - self.n_victims)
 
     def _begin_walk_budget(self, station: int, estimate: float) -> None:
         if station != self._walk_heading:
