@@ -42,7 +42,6 @@ from common.energy import (
     RESCUE_BUDGET,
     RESERVE,
     charge_stop,
-    first_station_needed,
     first_walk_keeps,
     fits_from_full,
     full_battery_need,
@@ -213,6 +212,8 @@ class TaskExecutor:
         self._walk_from = 0.0  # energy used when it turned to that station
         self._walk_budget = math.inf
         self._walk_dropped: set[int] = set()  # stations whose walk budget ran out
+        #: A first station the AP chose on purpose (`_sent_on_purpose`): kept to as the station a victim needs.
+        self._sent_station: int | None = None
         self.safe_returns = 0
         self.fallback_legs = 0  # legs finished by A* after the learned pathfinder spent its step bound
         self.refusals: list[dict] = []
@@ -253,6 +254,7 @@ class TaskExecutor:
         keep_leg = bool(self.queue) and bool(new_queue) and new_queue[0] == self.queue[0]
         self.queue = new_queue
         self.task_index = 0
+        self._sent_station = self._sent_on_purpose(new_queue[0]) if new_queue and not self.tethered else None
         if not keep_leg:  # the same first task: keep walking (and keep what this attempt learnt)
             returning = self.return_path
             self._reset_task()
@@ -679,7 +681,7 @@ class TaskExecutor:
         estimate when the robot turned to it, plus `FIRST_WALK_BUDGET_SLACK`; spent, the station is dropped for the
         rest of this walk, and the nearest of the others taken."""
         spent = self.body.energy_used - self._walk_from
-        needed = self._only_station_for_next_victim(heading)
+        needed = self._only_station_for_next_victim(heading) or heading == self._sent_station
         over_budget = heading == self._walk_heading and spent > self._walk_budget and not self.expedition \
             and not needed
         if self._steer_version == self.known.version and not over_budget and heading == self._walk_heading:
@@ -709,14 +711,25 @@ class TaskExecutor:
         if self.expedition:
             return None  # its moves are checked one by one (`_expedition_move_is_safe`); the nearest is the one it left
         fits = to_heading + RESERVE <= self.body.battery + 1e-9
-        if fits and not over_budget and (first_walk_keeps(to_heading, nearest.length)
-                                         or self._next_victim_needs(heading)):
+        if fits and not over_budget and first_walk_keeps(to_heading, nearest.length):
             return None
         if fits and needed and self.body.battery - RESERVE >= FIRST_WALK_FALLBACK * nearest.length:
             return None  # the only station its next victim fits from: on, while the nearest stays a fallback
         self._switch_first_station(task, heading, best)
         self._begin_walk_budget(best, nearest.length)
         return None
+
+    def _sent_on_purpose(self, first: int) -> int | None:
+        """`first` when it is a station the AP sent the robot to although another is nearer (on what the robot
+        knows when it gets the plan): the AP chose it on purpose, for the victims of its group that no other robot
+        will serve (edge/planning.py, the first-station assignment), so the walk keeps to it as to the station a
+        victim needs (while it fits, and the nearest stays a fallback: `_steer_first_walk`)."""
+        if first < self.n_victims:
+            return None
+        rows = self._station_rows()
+        here = self.body.position
+        to = np.array([self._target_field(self.n_victims + s)[here[1], here[0]] for s in range(len(rows[0]))])
+        return first if to[first - self.n_victims] > float(to.min()) + 1e-6 else None
 
     def _only_station_for_next_victim(self, station: int) -> bool:
         """Whether `station` is, on what the robot knows, the one station its next victim fits a full battery from
@@ -726,14 +739,6 @@ class TaskExecutor:
             return False
         fits = fits_from_full(self._target_field(victim)[self._station_rows()])
         return bool(fits[station - self.n_victims]) and int(fits.sum()) == 1
-
-    def _next_victim_needs(self, station: int) -> bool:
-        """Whether `station` is, on what the robot knows, the one its next victim needs (`first_station_needed`:
-        the only one it fits from, or its nearest that it fits from): the detour rule does not turn it away."""
-        victim = next((t for t in self.queue if t < self.n_victims), None)
-        if victim is None or station < self.n_victims:
-            return False
-        return first_station_needed(self._target_field(victim)[self._station_rows()], station - self.n_victims)
 
     def _begin_walk_budget(self, station: int, estimate: float) -> None:
         if station != self._walk_heading:
