@@ -21,6 +21,7 @@ import numpy as np
 
 from common.energy import (
     HOP_LAST_MOVE,
+    HOP_SLACK,
     RESERVE,
     expand_route,
     fits_from_full,
@@ -34,7 +35,10 @@ from edge.allocation.base import MatrixCost
 
 #: First stations are chosen on pessimistic station groups (`seed_groups`): two stations share one only when their
 #: hop fits the tether even at this factor over the estimate (so within 24.5 cells on a blind map).
-SEED_GROUP_SLACK = 2.0
+SEED_GROUP_SLACK = HOP_SLACK
+#: Victims count for the groups of the stations they fit from at this factor over the estimate, and of their
+#: nearest station (`_seed_victim_groups`).
+SEED_VICTIM_SLACK = 1.0
 #: The exact search over first-station assignments (`_best_cover`) tries at most this many; beyond, greedy.
 SEED_SEARCH_LIMIT = 200_000
 
@@ -279,7 +283,7 @@ def _seed_victim_groups(station_to_victim: np.ndarray, group: list[int]) -> dict
     the groups are: the stations it fits a full battery from even at `SEED_GROUP_SLACK` times the estimate, and
     its nearest station where it fits from that one at all (a victim 30 cells from two stations on the blind map
     may be 30 from one and 100 from the other)."""
-    sure = fits_from_full(SEED_GROUP_SLACK * station_to_victim)
+    sure = fits_from_full(SEED_VICTIM_SLACK * station_to_victim)
     fits = fits_from_full(station_to_victim)
     out: dict[int, set[int]] = {}
     for v in range(len(station_to_victim)):

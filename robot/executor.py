@@ -212,8 +212,6 @@ class TaskExecutor:
         self._walk_from = 0.0  # energy used when it turned to that station
         self._walk_budget = math.inf
         self._walk_dropped: set[int] = set()  # stations whose walk budget ran out
-        #: A first station the AP chose on purpose (`_sent_on_purpose`): kept to as the station a victim needs.
-        self._sent_station: int | None = None
         self.safe_returns = 0
         self.fallback_legs = 0  # legs finished by A* after the learned pathfinder spent its step bound
         self.refusals: list[dict] = []
@@ -254,7 +252,6 @@ class TaskExecutor:
         keep_leg = bool(self.queue) and bool(new_queue) and new_queue[0] == self.queue[0]
         self.queue = new_queue
         self.task_index = 0
-        self._sent_station = self._sent_on_purpose(new_queue[0]) if new_queue and not self.tethered else None
         if not keep_leg:  # the same first task: keep walking (and keep what this attempt learnt)
             returning = self.return_path
             self._reset_task()
@@ -681,7 +678,7 @@ class TaskExecutor:
         estimate when the robot turned to it, plus `FIRST_WALK_BUDGET_SLACK`; spent, the station is dropped for the
         rest of this walk, and the nearest of the others taken."""
         spent = self.body.energy_used - self._walk_from
-        needed = self._only_station_for_next_victim(heading) or heading == self._sent_station
+        needed = self._only_station_for_next_victim(heading)
         over_budget = heading == self._walk_heading and spent > self._walk_budget and not self.expedition \
             and not needed
         if self._steer_version == self.known.version and not over_budget and heading == self._walk_heading:
@@ -718,18 +715,6 @@ class TaskExecutor:
         self._switch_first_station(task, heading, best)
         self._begin_walk_budget(best, nearest.length)
         return None
-
-    def _sent_on_purpose(self, first: int) -> int | None:
-        """`first` when it is a station the AP sent the robot to although another is nearer (on what the robot
-        knows when it gets the plan): the AP chose it on purpose, for the victims of its group that no other robot
-        will serve (edge/planning.py, the first-station assignment), so the walk keeps to it as to the station a
-        victim needs (while it fits, and the nearest stays a fallback: `_steer_first_walk`)."""
-        if first < self.n_victims:
-            return None
-        rows = self._station_rows()
-        here = self.body.position
-        to = np.array([self._target_field(self.n_victims + s)[here[1], here[0]] for s in range(len(rows[0]))])
-        return first if to[first - self.n_victims] > float(to.min()) + 1e-6 else None
 
     def _only_station_for_next_victim(self, station: int) -> bool:
         """Whether `station` is, on what the robot knows, the one station its next victim fits a full battery from
