@@ -1,44 +1,45 @@
 """First charges as an assignment (edge/planning.py `_seed_station_groups`): while robots have not charged, the AP
-spreads their first stations over pessimistic station groups with victims, so that a wall the blind map does not
-show cannot leave a group with victims and no robot."""
+spreads their first stations over the station groups with victims (stations a robot walked between share one), so
+that no group with victims that fit only from it is left without a robot."""
 
 import numpy as np
 
 from common.world import FULL_ENERGY
 from edge.planning import RobotPlanState, _best_cover, knowledge_distances, plan_routes, seed_groups
 
-# Four stations 40 cells apart on a blank line: a tethered hop on the blind estimate (2 * 39 + 4 <= 100), and with
-# the old `HOP_SLACK` too (1.2 * 40 = 48), but not if the true way were twice as long (a wall between).
-STATIONS = np.array([[10, 5], [50, 5], [90, 5], [130, 5]])
-VICTIMS = np.array([[8, 5], [12, 4], [52, 5], [48, 6], [92, 5], [88, 4], [132, 5], [128, 6]])
+# Four stations 45 cells apart on a blank line: a tethered hop on the bare estimate (2 * 44 + 4 <= 100), not with
+# `HOP_SLACK` (1.2 * 45 = 54): separate groups for the first charges.
+STATIONS = np.array([[10, 5], [55, 5], [100, 5], [145, 5]])
+VICTIMS = np.array([[8, 5], [12, 4], [57, 5], [53, 6], [102, 5], [98, 4], [147, 5], [143, 6]])
 
 
 def line_plan(starts: list[int], orders: dict[int, list[int]], linked=()):
-    grid = np.zeros((10, 141), dtype=np.uint8)
+    grid = np.zeros((10, 156), dtype=np.uint8)
     targets = np.concatenate([VICTIMS, STATIONS])
     states = [RobotPlanState(r, (x, 5), FULL_ENERGY) for r, x in enumerate(starts)]
     dist = knowledge_distances(grid, targets, states)
     return plan_routes(orders, [], states, dist, len(VICTIMS), linked=linked)
 
 
-def test_groups_are_pessimistic_unless_a_robot_walked_the_way():
-    d = np.array([[0, 40, 80], [40, 0, 40], [80, 40, 0]], dtype=float)
-    assert seed_groups(d) == [0, 1, 2]  # 40 fits the tether on the estimate, not at twice it
-    assert seed_groups(d, [(1, 2)]) == [0, 1, 1]
-    assert seed_groups(np.array([[0, 20.0], [20.0, 0]])) == [0, 0]  # 2 * (2 * 20 - 1) + 4 <= 100
+def test_groups_follow_hops_with_slack_and_the_ways_robots_walked():
+    d = np.array([[0, 45, 90], [45, 0, 45], [90, 45, 0]], dtype=float)
+    assert seed_groups(d) == [0, 1, 2]  # 45 fits the tether on the bare estimate, not with HOP_SLACK
+    assert seed_groups(d, [(1, 2)]) == [0, 1, 1]  # a robot charged at 1, then at 2: the way is shown
+    assert seed_groups(np.array([[0, 40.0], [40.0, 0]])) == [0, 0]  # 2 * (1.2 * 40 - 1) + 4 <= 100
+    assert seed_groups(d, [(0, 7)]) == [0, 1, 2]  # a pair outside the stations is ignored
 
 
 def test_two_robots_at_one_station_spread_to_the_group_nobody_would_be_in():
-    """Robots 0 and 1 both start by station 0; robot 1's victims are by station 1, which its route reaches by a
-    hop from station 0 on the blind map. Should a wall make that hop long, station 1's victims are lost: so
-    robot 1 charges first at station 1. Robots 2 and 3 keep theirs."""
+    """Robots 0 and 1 both start by station 0; robot 1's victims are by station 1, 45 cells on (a hop on the bare
+    estimate, not with slack: a wall between would leave them to nobody). So robot 1 charges first at station 1;
+    robots 2 and 3 keep theirs."""
     n_v = len(VICTIMS)
-    plan = line_plan([12, 14, 88, 128], {0: [0, 1], 1: [2, 3], 2: [4, 5], 3: [6, 7]})
+    plan = line_plan([12, 14, 98, 143], {0: [0, 1], 1: [2, 3], 2: [4, 5], 3: [6, 7]})
     assert plan.seeded == {1: [n_v + 1]}, plan.seeded
     assert plan.sequences[1][0] == n_v + 1 and {2, 3} <= set(plan.sequences[1]), plan.sequences
     assert set(plan.seeded) == {1} and not plan.unplaced
     # A robot walked between stations 0 and 1 already: one group, robot 0 covers it, nobody moves.
-    assert line_plan([12, 14, 88, 128], {0: [0, 1], 1: [2, 3], 2: [4, 5], 3: [6, 7]}, linked=[(0, 1)]).seeded == {}
+    assert line_plan([12, 14, 98, 143], {0: [0, 1], 1: [2, 3], 2: [4, 5], 3: [6, 7]}, linked=[(0, 1)]).seeded == {}
 
 
 def test_the_assignment_moves_the_robot_that_only_it_can_move(monkeypatch):
@@ -62,7 +63,7 @@ def test_the_assignment_moves_the_robot_that_only_it_can_move(monkeypatch):
 
 def test_charged_robots_are_never_moved():
     n_v = len(VICTIMS)
-    grid = np.zeros((10, 141), dtype=np.uint8)
+    grid = np.zeros((10, 156), dtype=np.uint8)
     states = [RobotPlanState(0, (12, 5), 90.0, back=2.0, last_station=n_v),
               RobotPlanState(1, (14, 5), 90.0, back=4.0, last_station=n_v)]
     dist = knowledge_distances(grid, np.concatenate([VICTIMS, STATIONS]), states)
