@@ -33,8 +33,8 @@ from common.energy import (
 )
 from edge.allocation.base import MatrixCost
 
-#: First stations are chosen on pessimistic station groups (`seed_groups`): two stations share one only when their
-#: hop fits the tether even at this factor over the estimate (so within 24.5 cells on a blind map).
+#: First stations are chosen on station groups (`seed_groups`): stations whose hop fits the tether at this factor
+#: over the estimate. 2.0 (pessimistic: within 24.5 cells on a blind map) was tried; docs/energy.md says why not.
 SEED_GROUP_SLACK = HOP_SLACK
 #: Victims count for the groups of the stations they fit from at this factor over the estimate, and of their
 #: nearest station (`_seed_victim_groups`).
@@ -173,11 +173,9 @@ def plan_routes(orders: dict[int, list[int]], extra: list[int], robots: list[Rob
 
 
 def seed_groups(station_dist: np.ndarray, linked: Iterable[tuple[int, int]] = ()) -> list[int]:
-    """A group label per station for choosing first stations, pessimistically: two stations share a group only
-    when the hop between them fits the tether even if the true way is `SEED_GROUP_SLACK` times the estimate, or
-    when a robot has walked from one to the other (`linked`, station indices: the way is shown). A blind map's
-    estimate is octile: walls the fleet has not seen yet can make a 40-cell hop 110 long (room-64-64-8), and a
-    robot that first charges on the wrong side of them never serves the other side."""
+    """A group label per station for choosing first stations: two stations share a group when the hop between
+    them fits the tether with `SEED_GROUP_SLACK` on the estimate (a charged robot reliably moves only within its
+    group), or when a robot has walked from one to the other (`linked`, station indices: the way is shown)."""
     n = len(station_dist)
     label = list(range(n))
 
@@ -203,13 +201,14 @@ def _seed_station_groups(work: list[list[int]], pending: list[int], robots: list
 
     A robot's first station is its free choice (it walks there over unknown cells, as far as its battery goes);
     after it, the tether keeps it near the stations its hops reach. So the fleet must put a robot in every group
-    of stations with victims that fit only from it, and first charges are irreversible. Groups are pessimistic
-    (`seed_groups`). A charged robot covers its own group; each uncharged robot either keeps the group its route
-    starts in (its natural one) or is sent to another whose entry its battery covers. The choice: most victims
-    covered (each once), then fewest robots moved, then the shortest ways to the entries (`_best_cover`). A moved
-    robot gets the victims that fit only from its new group first (its own that fit from there kept after them),
-    and its first station is that group's entry nearest to it; its other victims go back to be placed elsewhere.
-    Returns robot id -> the stations (target ids) of the group it was sent to."""
+    of stations with victims that fit only from it, and first charges are irreversible. Groups: `seed_groups`
+    (hops with `SEED_GROUP_SLACK`, and the ways robots walked). A charged robot covers its own group; each
+    uncharged robot either keeps the group its route starts in (its natural one) or is sent to another whose
+    entry its battery covers. The choice: most victims covered (each once), then fewest robots moved, then the
+    shortest ways to the entries (`_best_cover`). A moved robot gets the victims that fit only from its new group
+    first (its own that fit from there kept after them), and its first station is that group's entry nearest to
+    it; its other victims go back to be placed elsewhere. Returns robot id -> the stations (target ids) of the
+    group it was sent to."""
     n_targets = dist.shape[1]
     if n_targets <= n_victims or all(r.last_station is not None for r in robots):
         return {}  # every robot has charged: nobody's first station is left to choose
@@ -250,9 +249,6 @@ def _seed_station_groups(work: list[list[int]], pending: list[int], robots: list
             opts.append((g, float(dist[rows[k], entry]), entry))
         options.append(opts)
     choice = _best_cover(options, masks, fixed)
-    covered = fixed
-    for (g, _, _) in (options[i][c] for i, c in enumerate(choice)):
-        covered |= masks[g] if g is not None else 0
     seeded: dict[int, list[int]] = {}
     for i, k in enumerate(free):
         g, _, entry = options[i][choice[i]]
@@ -279,10 +275,11 @@ def _seed_station_groups(work: list[list[int]], pending: list[int], robots: list
 
 
 def _seed_victim_groups(station_to_victim: np.ndarray, group: list[int]) -> dict[int, set[int]]:
-    """Per victim, the groups it is counted as fitting from when first stations are assigned, pessimistically as
-    the groups are: the stations it fits a full battery from even at `SEED_GROUP_SLACK` times the estimate, and
-    its nearest station where it fits from that one at all (a victim 30 cells from two stations on the blind map
-    may be 30 from one and 100 from the other)."""
+    """Per victim, the groups it is counted as fitting from when first stations are assigned: the stations it
+    fits a full battery from at `SEED_VICTIM_SLACK` times the estimate (1.0: every station it fits from on the
+    estimate), and its nearest station where it fits from that one at all. A slack above 1 counts a victim only
+    for the stations it surely fits from (a victim 30 cells from two stations on the blind map may be 100 from one
+    of them); docs/energy.md says why that is not the default."""
     sure = fits_from_full(SEED_VICTIM_SLACK * station_to_victim)
     fits = fits_from_full(station_to_victim)
     out: dict[int, set[int]] = {}
