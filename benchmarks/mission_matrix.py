@@ -31,8 +31,8 @@ a valid proof is a failure too when the fleet rescued fewer victims than it coul
 (`mission.victims_lost_by_fleet`: the joint optimum `mission.victims_achievable_at_start` on the true map, each robot
 serving the tether component of its first charge, less the rescued): the fleet made them unreachable. The per-victim
 count (`mission.victims_given_up_reachable`, some robot alone could) is shown but does not fail a mission: no fleet
-reaches all of it at once. So is a robot out of energy. Exit code 1 when any mission failed so, stalled (`stop_reason` mentions "stalled"), or
-raised.
+reaches all of it at once. A robot out of energy fails a mission too. Exit code 1 when any mission failed so, stalled
+(`stop_reason` mentions "stalled"), or raised.
 """
 
 from __future__ import annotations

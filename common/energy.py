@@ -140,16 +140,6 @@ def first_walk_keeps(to_station: float | np.ndarray, to_nearest: float,
     return np.asarray(to_station) <= detour * to_nearest + FIRST_WALK_SLACK + _EPS
 
 
-def first_station_needed(station_to_victim: np.ndarray, station: int) -> bool:
-    """Whether a first walk to `station` is one the victim needs: the victim fits a full battery from it, and it is
-    the only such station or the victim's nearest one. Pessimistic as the AP's first-station assignment
-    (edge/planning.py): on an unknown map a victim 30 cells from two stations may be 100 from one of them, so the
-    station it was sent to for that victim is not given up for another the blind estimate calls as good."""
-    st = np.asarray(station_to_victim, dtype=np.float64).reshape(-1)
-    fits = fits_from_full(st)
-    return bool(fits[station]) and (int(fits.sum()) == 1 or int(np.argmin(st)) == station)
-
-
 def hop_fits(distance: float, slack: float = 1.0) -> bool:
     """Whether a robot, full at a station, may set out for another one `distance` away (optimistic) over unknown
     cells. The tether must hold until the far station is seen, which is from the cell next to it (at least one
