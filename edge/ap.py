@@ -78,9 +78,6 @@ MAX_REFUSALS_PER_VICTIM = 3
 #: Robot states that take a robot out of every plan: run dry, or stranded before its first charge with no station
 #: within its battery (it stopped with energy left; optimistic distances only grow, so it stays so).
 OUT_OF_SERVICE = ("out_of_energy", "stuck")
-#: While some robot has not charged, the first-station assignment is checked again at most this often, when the
-#: fleet's map or its charges changed (`_reseed_first_stations`).
-RESEED_EVERY_S = 2.0
 
 
 @dataclass
@@ -222,9 +219,6 @@ class APProcess(RoleProcess):
         self.started_at = time.monotonic()
         self.last_charge: dict[int, int] = {}  # robot -> target id of the station it last charged at
         self.stations_charged: set[int] = set()  # target ids of every station a robot has charged at
-        # Pairs of stations (0-based among the stations) a robot charged at one after the other: the way is shown,
-        # so the first-station assignment groups them (edge/planning.py `seed_groups`).
-        self.stations_linked: set[tuple[int, int]] = set()
         self.returned: dict[int, str] = {}  # victims to re-plan now -> why
         self.taken_back: set[int] = set()  # robots whose tasks were taken back (lost, dry, watchdog) in this plan
         self.progress: dict[int, tuple[float, tuple[int, int, int], float]] = {}  # robot -> (since, key, best dist)
@@ -233,7 +227,6 @@ class APProcess(RoleProcess):
         self.adopted: list[dict[str, Any]] = []  # plans other APs made, as this AP received them
         self._to_estimate: list[tuple[dict[str, Any], wire.PlanMessage]] = []  # adopted plans not costed yet
         self._futile_key: tuple | None = None
-        self._next_reseed, self._reseed_key = 0.0, ()  # `_reseed_first_stations`
         self.trails: dict[int, RobotTrail] = {}  # robot -> its reported (steps, position) points
         self.own_versions: set[int] = set()  # plan versions this AP made (its own plans come back to it)
         self.refused_claims: set[tuple[int, int]] = set()  # (robot, victim) rescue claims refused
@@ -593,7 +586,6 @@ class APProcess(RoleProcess):
                 log.info("AP %d: victim %d rescued by robot %d (%d/%d)", self.pid, msg.target_id, msg.robot_id,
                          len(self.state.rescued), self.state.n_victims)
         elif msg.kind.name == "charged" and self.poi is not None and msg.target_id >= len(self.poi.victims):
-            self._note_station_link(self.last_charge.get(msg.robot_id), msg.target_id)
             self.last_charge[msg.robot_id] = msg.target_id
             self.stations_charged.add(msg.target_id)
         elif msg.kind.name == "unreachable" and self.poi is not None and 0 <= msg.target_id < len(self.poi.victims):
@@ -703,7 +695,6 @@ class APProcess(RoleProcess):
         self._take_back(now)
         self._prune_rescued_elsewhere()
         self._fold_in_joiners(now)
-        self._reseed_first_stations(now)
         if self.background is not None and not self.background_done and self.background.done():
             self._consider_learned()
         if self.returned and self.state.remaining():
@@ -1094,38 +1085,6 @@ class APProcess(RoleProcess):
         return {"total_travel": round(fleet.total_travel, 3), "makespan": round(fleet.makespan, 3),
                 "estimated_by_ap": self.pid}
 
-    def _reseed_first_stations(self, now: float) -> None:
-        """First charges decide which station group a robot serves, and the blind map groups stations that walls
-        part. So while some robot has not charged, each time the fleet's map grew or a robot charged, the
-        assignment of first stations (edge/planning.py `_seed_station_groups`) is made again on what the fleet
-        knows now; a new plan goes out only when it sends an uncharged robot to another first station than the
-        plan in force."""
-        if self.plan is None or self.poi is None or self.knowledge is None or now < self._next_reseed:
-            return
-        self._next_reseed = now + RESEED_EVERY_S
-        robot_ids = self._planning_robots()
-        uncharged = [r for r in robot_ids if r not in self.last_charge]
-        key = (self.knowledge.known_obstacles, tuple(sorted(self.last_charge.items())), tuple(robot_ids))
-        if not uncharged or key == self._reseed_key or not self.state.remaining():
-            return
-        self._reseed_key = key
-        n_v = len(self.poi.victims)
-        orders = self._remaining_orders(robot_ids)
-        placed = {v for order in orders.values() for v in order}
-        fleet = self._route_planner(robot_ids)(orders, [v for v in self.state.remaining() if v not in placed])
-        first = lambda seq: next((int(t) for t in seq if int(t) >= n_v), None)  # noqa: E731
-        moved = [r for r in uncharged if r in fleet.seeded
-                 and first(fleet.sequences.get(r, [])) != first(self._ahead(r))]
-        if moved:
-            self._make_plan(reason=f"first stations re-assigned for robots {moved} on the fleet's map", quick=True)
-
-    def _note_station_link(self, previous: int | None, station: int) -> None:
-        """A robot charged at `station` (a target id) after `previous`: it walked between them."""
-        assert self.poi is not None
-        if previous is not None and previous != station:
-            n_v = len(self.poi.victims)
-            self.stations_linked.add((min(previous, station) - n_v, max(previous, station) - n_v))
-
     def _route_planner(self, robot_ids: list[int]) -> Callable[[dict[int, list[int]], list[int]], FleetPlan]:
         """`plan_routes` from these robots' current states on the knowledge map (distances computed once), as a
         function of the victim orders and the victims still to insert."""
@@ -1138,10 +1097,8 @@ class APProcess(RoleProcess):
         n_v = len(self.poi.victims)
         reached = set(self.stations_charged)
         tried = self.state.tried()
-        linked = set(self.stations_linked)
         return lambda orders, extra: plan_routes(orders, extra, states, dist, n_v, forbidden,
-                                                 reached_stations=reached, refused=refused, tried=tried,
-                                                 linked=linked)
+                                                 reached_stations=reached, refused=refused, tried=tried)
 
     def _consider_learned(self) -> None:
         """The background training is done: re-plan with the trained net from the robots' current states and take
