@@ -45,6 +45,7 @@ from common.energy import (
     first_walk_keeps,
     fits_from_full,
     full_battery_need,
+    hop_fits,
     reachable_from_full,
     station_hops,
     victim_leg_need,
@@ -223,6 +224,10 @@ class TaskExecutor:
         self.task_failures = 0  # failed attempts (safe returns) at this task
         self.task_bad_stations: set[int] = set()  # stations the tether did not reach for this task
         self.task_station_failures: dict[int, int] = {}  # failed attempts at each station, for this task
+        #: The victim attempt under way: the station it set out from (None: not from a station), its optimistic way
+        #: to the victim then, and whether A* walked it (`_drop_station_if_repeat`).
+        self._attempt: tuple[int | None, float, bool] | None = None
+        self._retry_skip: set[int] = set()  # stations a victim attempt failed from twice alike (`_retry_from`)
         self.task_steps = 0
         self._leg_budget = 0
         self._leg_map_version = -1  # the known map's version when the leg began (did the attempt learn anything?)
@@ -354,7 +359,9 @@ class TaskExecutor:
                                     need=full_battery_need(home) if math.isfinite(home) else math.inf, home=home)
             back = self._safe_distance(pos, fresh=True)
             need = victim_leg_need(float(field_v[pos[1], pos[0]]), back)
-            if self.body.battery < need - 1e-9:
+            if self.task_failures:
+                self._retry_from(st_to_v)
+            if self.stop is None and self.via is None and self.body.battery < need - 1e-9:
                 here = self._at_station()
                 if here is not None and self.body.battery >= FULL_ENERGY - 1e-9:
                     # Not from this station: hop, station by station, to one the victim fits from.
@@ -393,6 +400,49 @@ class TaskExecutor:
         self._start_leg(goal_id)
         return None
 
+    def _retry_from(self, st_to_v: np.ndarray) -> None:
+        """After failed attempts at a victim, full at a station that an A* attempt failed it from with nothing learnt
+        (`_drop_station_if_repeat`: the same walk would fail the same way, since the rescue check counts the way home
+        it has seen, the way it came): start the next attempt from the victim's nearest other station it fits from,
+        hopping there first (`via`) when the hops fit with `HOP_SLACK` or over cells seen free. A city seed walked
+        three attempts of 80 cells from a station 36 away before trying the one 22 away. Otherwise (or with no such
+        hop) the ordinary rule decides."""
+        here = self._at_station()
+        if here is None or self.body.battery < FULL_ENERGY - 1e-9:
+            return None
+        candidates = self._without_bad(st_to_v)
+        for s in self._retry_skip:
+            candidates[s - self.n_victims] = np.inf
+        fits = fits_from_full(candidates)
+        if not fits.any():
+            return None
+        best = int(np.argmin(np.where(fits, candidates, np.inf)))
+        k = here - self.n_victims
+        if here not in self._retry_skip or best == k:
+            return None  # the attempt from here may still learn something: the ordinary rule decides
+        only = np.full_like(candidates, np.inf)
+        only[best] = candidates[best]
+        # Only over hops that fit with room for surprises (or over seen cells): a hop that fails costs more than the
+        # retry from here. Not counted as a charging trip: each failed attempt already counts one.
+        matrix, known = self._station_matrix(), self._known_station_matrix()
+        hops = station_hops(matrix, only, k, known_dist=known)
+        if hops and all(hop_fits(float(matrix[a, b]), HOP_SLACK) or known[a, b] + RESERVE <= FULL_ENERGY + 1e-9
+                        for a, b in zip([k, *hops], hops, strict=False)):
+            self.via = self.n_victims + hops[0]
+
+    def _drop_station_if_repeat(self, victim: int) -> None:
+        """A failed attempt at a victim that A* walked from a station, after which the optimistic way from that
+        station is no longer than before: another attempt from there would walk the same way and fail the same way
+        (the rescue check counts the way home it has seen). The next attempt starts from another station the victim
+        fits from, if any (`_retry_from`); the station stays open to hops."""
+        attempt, self._attempt = self._attempt, None
+        if attempt is None or attempt[0] is None or not attempt[2]:
+            return
+        station, estimate, _ = attempt
+        x, y = self._xy(station)
+        if self.body.position == self._xy(victim) and float(self._target_field(victim)[y, x]) <= estimate + 1e-9:
+            self._retry_skip.add(station)
+
     def _start_leg(self, target: int) -> None:
         pos = self.body.position
         self.leg = Leg(target, pos, self._xy(target), detour=target != (self.queue[0] if self.queue else -1))
@@ -401,6 +451,9 @@ class TaskExecutor:
         self._leg_budget = 0 if self.task_failures else \
             int(LEG_STEP_FACTOR * (estimate if math.isfinite(estimate) else 0.0)) + LEG_STEP_SLACK
         self._leg_map_version = self.known.version
+        if target < self.n_victims:
+            full = self.body.battery >= FULL_ENERGY - 1e-9
+            self._attempt = (self._at_station() if full else None, estimate, self._leg_budget == 0)
         self._fallback_path = []
         self.pathfinder.set_goal(pos, self._xy(target), self.body.battery)
 
@@ -530,6 +583,8 @@ class TaskExecutor:
         self.task_charges = self.task_failures = self.task_steps = 0
         self.task_bad_stations = set()
         self.task_station_failures = {}
+        self._attempt = None
+        self._retry_skip = set()
         self.leg = None
         self.return_path = []
 
@@ -638,6 +693,8 @@ class TaskExecutor:
             self.legs.append(self.leg)
             self.leg = None
         self.stop = self.via = None  # the next attempt is decided afresh at the station it comes home to
+        if heading < self.n_victims:
+            self._drop_station_if_repeat(heading)
         if heading >= self.n_victims:
             self.task_station_failures[heading] = self.task_station_failures.get(heading, 0) + 1
             if self._retry_would_repeat(heading, leg_was_astar=self.task_failures > 1):
