@@ -7,6 +7,13 @@ true map; then every robot walks its route with the chosen pathfinder, sensing o
 Counts robots out of energy (the rule says: never), refusals by reason, victims rescued, safe
 returns, legs reached, and walked travel against the plan's estimate (per robot; median and total).
 
+`walk_breakdown` splits the walked travel (totals, as shares of the blind plan's estimate, so that they add up to
+walked / planned): `plan_on_true_map` (the same routes costed on the true map: how optimistic the blind estimate is),
+`extra_stops` (the legs that ended at their target, at their true shortest length, less those routes: charging
+stops, hops and retries the plan did not have), `execution` (those legs as walked, less their true shortest length:
+the pathfinder's detours through what it had not seen) and `failed_attempts` (legs that did not end at their
+target, and the walks home after them).
+
     python benchmarks/energy_stress.py --seeds 6 [--pathfinder astar-replan|ccq|ccq-memory] [--ap-map world]
         [--corner-cutting]
 
@@ -24,7 +31,7 @@ from collections import Counter
 import numpy as np
 
 from common.config import RobotConfig
-from common.world import FULL_ENERGY, MAP_KINDS, generate_map, place_pois
+from common.world import FULL_ENERGY, MAP_KINDS, distance_field, generate_map, place_pois
 from edge.allocation import AllocationProblem, make_allocator
 from edge.planning import RobotPlanState, knowledge_distances, plan_routes
 from robot.body import RobotBody
@@ -62,6 +69,9 @@ def main() -> None:
             orders = {r: list(s) for r, s in enumerate(allocation.sequences)}
             missing = sorted(set(range(v)) - {t for s in orders.values() for t in s})  # as the AP: insert them
             plan = plan_routes(orders, missing, states, dist, v)
+            true_dist = knowledge_distances(world.grid, world.targets(), states, corner_cutting=world.corner_cutting)
+            true_fields = [distance_field(world.grid, [(int(x), int(y))], corner_cutting=world.corner_cutting)
+                           for x, y in world.targets()]
             n["given_up_by_plan"] += len(plan.beyond_reach)
             n["unplaced"] += len(plan.unplaced)
             for r in range(args.robots):
@@ -86,6 +96,13 @@ def main() -> None:
                 n["legs_reached"] += sum(g.reached for g in ex.legs)
                 n["walked"] += ex.body.distance
                 n["estimated"] += plan.travel[r]
+                row = len(world.targets()) + r  # the routes as planned, costed on the true map
+                for t in plan.sequences[r]:
+                    n["true_cost"] += float(true_dist[row, t])
+                    row = t
+                reached = [g for g in ex.legs if g.reached]
+                n["reached_walked"] += sum(g.length for g in reached)
+                n["reached_optimal"] += sum(float(true_fields[g.target_id][g.start[1], g.start[0]]) for g in reached)
                 n["unfinished"] += int(ex.busy)
                 if plan.travel[r]:
                     ratios.append(ex.body.distance / plan.travel[r])
@@ -99,7 +116,17 @@ def main() -> None:
         "legs_reached": round(n["legs_reached"] / max(1, n["legs"]), 4),
         "walked_over_planned_median": round(statistics.median(ratios), 4) if ratios else None,
         "walked_over_planned_total": round(n["walked"] / max(1e-9, n["estimated"]), 4),
-        "wall_s": round(time.monotonic() - t0, 1)}, indent=2))
+        "walk_breakdown": _breakdown(n), "wall_s": round(time.monotonic() - t0, 1)}, indent=2))
+
+
+def _breakdown(n: Counter) -> dict[str, float]:
+    """Walked travel as shares of the plan's estimate (they add up to walked / planned, totals)."""
+    planned = max(1e-9, n["estimated"])
+    failed = n["walked"] - n["reached_walked"]
+    return {"plan_on_true_map": round(n["true_cost"] / planned, 4),
+            "extra_stops": round((n["reached_optimal"] - n["true_cost"]) / planned, 4),
+            "execution": round((n["reached_walked"] - n["reached_optimal"]) / planned, 4),
+            "failed_attempts": round(failed / planned, 4)}
 
 
 if __name__ == "__main__":
