@@ -5,6 +5,8 @@ import pytest
 
 from common.config import RobotConfig
 from common.world import MAP_KINDS, World, generate_map, octile, place_pois
+from edge.allocation import AllocationProblem, make_allocator
+from edge.planning import RobotPlanState, knowledge_distances, plan_routes
 from robot.body import RobotBody
 from robot.executor import TaskExecutor
 from robot.pathfinding import AStarReplanPathfinder
@@ -78,3 +80,34 @@ def test_a_plan_listing_a_victim_already_rescued_does_not_rescue_it_twice():
     events, _ = run(ex)
     assert [e.target_id for e in events if e.kind == "rescued"] == [2, 3]
     assert sorted(ex.rescued) == [0, 1, 2, 3] and len(ex.rescued) == len(set(ex.rescued))
+
+
+def test_a_victim_attempt_that_learnt_nothing_is_not_repeated_from_the_same_station():
+    """City seed 52, robot 4 of 6, on the AP's blind plan: victim 44 lies 36.3 cells from the station the robot sets
+    out from by the optimistic estimate, 39.8 by the way it finds, so the rescue check (out and back over the way it
+    came, the worst-case rescue and the reserve: 103.6 > 100) fails at the victim. An A* attempt from there that
+    learnt nothing would fail the same way (it walked it three times before); the next attempt starts from the
+    victim's nearest other station, 21.7 away, and rescues it."""
+    world = place_pois(generate_map("city", 48, 52), 48, 6, 6, 52)
+    v, targets = len(world.victims), world.targets()
+    problem = AllocationProblem(world.robot_starts.astype(float), np.full(6, 100.0), world.victims, world.stations,
+                                np.zeros(v, bool))
+    states = [RobotPlanState(r, tuple(map(int, world.robot_starts[r])), 100.0) for r in range(6)]
+    dist = knowledge_distances(np.zeros_like(world.grid), targets, states)
+    orders = {r: list(s) for r, s in enumerate(make_allocator("greedy").allocate(problem).sequences)}
+    sequence = plan_routes(orders, [], states, dist, v).sequences[4]
+    assert 44 in sequence
+    ex = TaskExecutor(RobotBody(world, 4), AStarReplanPathfinder(world.width, world.height), targets, v,
+                      RobotConfig())
+    ex.assign(sequence, 1)
+    failed: dict[int, int] = {}
+    for _ in range(100_000):
+        if not ex.busy:
+            break
+        task, returns = (ex.queue[0] if ex.queue else None), ex.safe_returns
+        ex.step()
+        if ex.safe_returns != returns:
+            failed[task] = failed.get(task, 0) + 1
+    assert not ex.busy and not ex.out_of_energy
+    assert sorted(ex.rescued) == sorted(t for t in sequence if t < v)
+    assert failed.get(44, 0) <= 2, f"attempts at victim 44 failed {failed.get(44)} times"
