@@ -81,6 +81,9 @@ EXPEDITION_COMMIT = 1.8
 #: Stations (left from or set out for) a robot's expeditions for one victim may touch in a mission (a ping-pong
 #: between two stations the victim does not fit from cost one robot 381 expeditions on a warehouse map).
 MAX_EXPEDITIONS_PER_VICTIM = 3
+#: A victim attempt sets out full from a station the victim fits from with this factor on the estimate, when hops
+#: (that fit with `HOP_SLACK`) reach one (`_start_with_room`).
+START_ROOM = 1.35
 #: Before it has seen a station a robot knows no way home; only then does it budget on an estimate, this factor.
 BLIND_HOME_FACTOR = 2.0
 
@@ -228,6 +231,10 @@ class TaskExecutor:
         #: to the victim then, and whether A* walked it (`_drop_station_if_repeat`).
         self._attempt: tuple[int | None, float, bool] | None = None
         self._retry_skip: set[int] = set()  # stations a victim attempt failed from twice alike (`_retry_from`)
+        #: A hop the ordinary rule did not need (`_hop_towards`): where it heads, and the stations such hops failed to
+        #: reach for this task (not counted as failures at the station: the ordinary rule then decides, as without).
+        self._optional_via: int | None = None
+        self._optional_failed: set[int] = set()
         self.task_steps = 0
         self._leg_budget = 0
         self._leg_map_version = -1  # the known map's version when the leg began (did the attempt learn anything?)
@@ -361,6 +368,8 @@ class TaskExecutor:
             need = victim_leg_need(float(field_v[pos[1], pos[0]]), back)
             if self.task_failures:
                 self._retry_from(st_to_v)
+            elif self.body.battery >= need - 1e-9:
+                self._start_with_room(st_to_v)
             if self.stop is None and self.via is None and self.body.battery < need - 1e-9:
                 here = self._at_station()
                 if here is not None and self.body.battery >= FULL_ENERGY - 1e-9:
@@ -411,7 +420,7 @@ class TaskExecutor:
         if here is None or self.body.battery < FULL_ENERGY - 1e-9:
             return None
         candidates = self._without_bad(st_to_v)
-        for s in self._retry_skip:
+        for s in self._retry_skip | self._optional_failed:
             candidates[s - self.n_victims] = np.inf
         fits = fits_from_full(candidates)
         if not fits.any():
@@ -422,13 +431,39 @@ class TaskExecutor:
             return None  # the attempt from here may still learn something: the ordinary rule decides
         only = np.full_like(candidates, np.inf)
         only[best] = candidates[best]
-        # Only over hops that fit with room for surprises (or over seen cells): a hop that fails costs more than the
-        # retry from here. Not counted as a charging trip: each failed attempt already counts one.
+        self._hop_towards(k, only)  # not counted as a charging trip: each failed attempt already counted one
+
+    def _start_with_room(self, st_to_v: np.ndarray) -> None:
+        """Full at a station from which the victim fits only at its bare estimate (not with `START_ROOM` on it): hop
+        first to a station it fits from with that room, when the hops there fit with `HOP_SLACK` (or over cells seen
+        free). The rescue check counts the way it came as the way home, so a way out a little longer than its estimate
+        fails the attempt at the victim, after walking all of it: 19 of 48 failed attempts on the blind plan
+        (`benchmarks/energy_stress.py --robots 6 --victims 48 --seeds 3 --first-seed 50`) set out full from a station
+        31-40 cells from the victim, while its nearest station was 4-22 away (the tether had taken the robot back to
+        the station it knew)."""
+        here = self._at_station()
+        if here is None or self.body.battery < FULL_ENERGY - 1e-9:
+            return
+        k = here - self.n_victims
+        if fits_from_full(START_ROOM * st_to_v[k:k + 1])[0]:
+            return
+        roomy = self._without_bad(st_to_v)
+        roomy[~fits_from_full(START_ROOM * roomy)] = np.inf
+        for s in self._retry_skip | self._optional_failed:
+            roomy[s - self.n_victims] = np.inf
+        if not np.isfinite(roomy).any():
+            return
+        self._hop_towards(k, roomy)
+
+    def _hop_towards(self, k: int, station_to_victim: np.ndarray) -> None:
+        """`via` the first hop of the shortest chain from station `k` to a station where `station_to_victim` is
+        finite, when every hop of it fits with `HOP_SLACK` or over cells seen free (a hop that fails costs a walk out
+        and back: more than it saves); else nothing."""
         matrix, known = self._station_matrix(), self._known_station_matrix()
-        hops = station_hops(matrix, only, k, known_dist=known)
+        hops = station_hops(matrix, station_to_victim, k, known_dist=known)
         if hops and all(hop_fits(float(matrix[a, b]), HOP_SLACK) or known[a, b] + RESERVE <= FULL_ENERGY + 1e-9
                         for a, b in zip([k, *hops], hops, strict=False)):
-            self.via = self.n_victims + hops[0]
+            self.via = self._optional_via = self.n_victims + hops[0]
 
     def _drop_station_if_repeat(self, victim: int) -> None:
         """A failed attempt at a victim that A* walked from a station, after which the optimistic way from that
@@ -585,6 +620,8 @@ class TaskExecutor:
         self.task_station_failures = {}
         self._attempt = None
         self._retry_skip = set()
+        self._optional_via = None
+        self._optional_failed = set()
         self.leg = None
         self.return_path = []
 
@@ -605,6 +642,7 @@ class TaskExecutor:
         self.body.charge()
         self.charges += 1
         self.tethered = True
+        self._optional_via = None
         self.expedition = False
         self._expedition_committed = False
         self.state = "charging"
@@ -695,6 +733,12 @@ class TaskExecutor:
         self.stop = self.via = None  # the next attempt is decided afresh at the station it comes home to
         if heading < self.n_victims:
             self._drop_station_if_repeat(heading)
+        if heading >= self.n_victims and heading == self._optional_via:
+            # A hop for room that the tether did not allow: not a failure at that station, nor a charging trip of
+            # the ordinary rule's; not tried again for this task.
+            self._optional_via = None
+            self._optional_failed.add(heading)
+            return self._walk_home([])
         if heading >= self.n_victims:
             self.task_station_failures[heading] = self.task_station_failures.get(heading, 0) + 1
             if self._retry_would_repeat(heading, leg_was_astar=self.task_failures > 1):
