@@ -235,6 +235,7 @@ class TaskExecutor:
         #: reach for this task (not counted as failures at the station: the ordinary rule then decides, as without).
         self._optional_via: int | None = None
         self._optional_failed: set[int] = set()
+        self._optional_used = False
         self.task_steps = 0
         self._leg_budget = 0
         self._leg_map_version = -1  # the known map's version when the leg began (did the attempt learn anything?)
@@ -456,14 +457,18 @@ class TaskExecutor:
         self._hop_towards(k, roomy)
 
     def _hop_towards(self, k: int, station_to_victim: np.ndarray) -> None:
-        """`via` the first hop of the shortest chain from station `k` to a station where `station_to_victim` is
-        finite, when every hop of it fits with `HOP_SLACK` or over cells seen free (a hop that fails costs a walk out
-        and back: more than it saves); else nothing."""
+        """`via` a station where `station_to_victim` is finite, one hop from station `k` that fits with `HOP_SLACK`
+        or over cells seen free (a hop that fails costs a walk out and back: more than it saves); else nothing. Once
+        per task, and one hop only: on a longer chain the ordinary rule, at the station between, would take the robot
+        back (a city seed walked 8 such round trips)."""
+        if self._optional_used:
+            return
         matrix, known = self._station_matrix(), self._known_station_matrix()
         hops = station_hops(matrix, station_to_victim, k, known_dist=known)
-        if hops and all(hop_fits(float(matrix[a, b]), HOP_SLACK) or known[a, b] + RESERVE <= FULL_ENERGY + 1e-9
-                        for a, b in zip([k, *hops], hops, strict=False)):
+        if hops and len(hops) == 1 and (hop_fits(float(matrix[k, hops[0]]), HOP_SLACK)
+                                        or known[k, hops[0]] + RESERVE <= FULL_ENERGY + 1e-9):
             self.via = self._optional_via = self.n_victims + hops[0]
+            self._optional_used = True
 
     def _drop_station_if_repeat(self, victim: int) -> None:
         """A failed attempt at a victim that A* walked from a station, after which the optimistic way from that
@@ -622,6 +627,7 @@ class TaskExecutor:
         self._retry_skip = set()
         self._optional_via = None
         self._optional_failed = set()
+        self._optional_used = False
         self.leg = None
         self.return_path = []
 
