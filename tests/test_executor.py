@@ -111,3 +111,30 @@ def test_a_victim_attempt_that_learnt_nothing_is_not_repeated_from_the_same_stat
     assert not ex.busy and not ex.out_of_energy
     assert sorted(ex.rescued) == sorted(t for t in sequence if t < v)
     assert failed.get(44, 0) <= 2, f"attempts at victim 44 failed {failed.get(44)} times"
+
+
+def test_a_hop_for_room_does_not_ping_pong_between_stations():
+    """City seed 54, robot 0 of 4 (4 stations): victim 4 fits from the station the robot charges at only at the bare
+    estimate, and the station it fits from with room is two hops away. A two-hop chain for room once sent the robot to
+    the station between, where the ordinary rule sent it back: 8 round trips and a `charge_bound` refusal. One hop,
+    once per task: it rescues every victim of its route."""
+    world = place_pois(generate_map("city", 48, 54), 16, 4, 4, 54)
+    v, targets = len(world.victims), world.targets()
+    problem = AllocationProblem(world.robot_starts.astype(float), np.full(4, 100.0), world.victims, world.stations,
+                                np.zeros(v, bool))
+    states = [RobotPlanState(r, tuple(map(int, world.robot_starts[r])), 100.0) for r in range(4)]
+    dist = knowledge_distances(np.zeros_like(world.grid), targets, states)
+    orders = {r: list(s) for r, s in enumerate(make_allocator("greedy").allocate(problem).sequences)}
+    sequence = plan_routes(orders, [], states, dist, v).sequences[0]
+    ex = TaskExecutor(RobotBody(world, 0), AStarReplanPathfinder(world.width, world.height), targets, v,
+                      RobotConfig())
+    ex.assign(sequence, 1)
+    events = []
+    for _ in range(100_000):
+        if not ex.busy:
+            break
+        events += ex.step()
+    assert not ex.busy and not ex.out_of_energy
+    assert [e for e in events if e.kind == "unreachable" and e.target_id < v] == []
+    assert sorted(ex.rescued) == sorted(t for t in sequence if t < v)
+    assert ex.charges <= 10, f"{ex.charges} charges"
