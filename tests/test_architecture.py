@@ -17,9 +17,7 @@ PACKAGES = ("app", "common", "edge", "experiments", "policy", "robot", "scanner"
 #: The most methods (every `def` directly in a class body, properties included) a class may have.
 MAX_METHODS = 25
 #: Classes over MAX_METHODS for now, with the count they may not exceed. Only until its split lands; then it goes.
-OVER_MAX = {
-    ("robot/executor.py", "TaskExecutor"): 55,  # being split into parts while this is written; remove it then
-}
+OVER_MAX: dict[tuple[str, str], int] = {}
 
 
 def lint_imports(cwd: Path) -> subprocess.CompletedProcess[str]:

@@ -1,0 +1,118 @@
+"""Expeditions: one-way hops to a station beyond the tether, for a victim no chain of tethered hops reaches.
+
+On its way the robot follows the first walk's rule once it is past the point where it could still come back the way
+it came (`committed`); before that point the hard rule's way back holds."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from common.energy import RESERVE, fits_from_full, station_hops
+from robot.records import RobotEvent
+
+if TYPE_CHECKING:
+    from robot.executor import TaskExecutor
+
+#: An expedition goes on past the point where it could still come back only while its optimistic way fits the battery
+#: this many times over (or the rest of the way is over cells seen free).
+EXPEDITION_COMMIT = 1.8
+#: Stations (left from or set out for) a robot's expeditions for one victim may touch in a mission (a ping-pong
+#: between two stations the victim does not fit from cost one robot 381 expeditions on a warehouse map).
+MAX_EXPEDITIONS_PER_VICTIM = 3
+
+
+class Expeditions:
+    """Where an expedition goes, whether each of its moves may be made, and how it ends when its station does not
+    fit any more. The counts (`expeditions`, `expedition_turns`) and the flag (`expedition`) stay on the executor."""
+
+    def __init__(self, ex: TaskExecutor) -> None:
+        self.ex = ex
+        self._log: dict[int, set[int]] = {}  # victim -> stations expeditions for it left from or went to
+        self.committed = False  # past the point where it could come back: the first walk's rule
+        self._from_energy = 0.0  # energy used when the expedition set out
+        self._from_estimate = 1.0  # its optimistic way then
+
+    def set_out(self, task: int, here: int, st_to_v: np.ndarray) -> bool:
+        """For a victim no chain of tethered hops reaches from station `here` (a target id): set out on an
+        expedition to the station `_target` picks (the executor's `stop`). False when there is none."""
+        ex = self.ex
+        target = self._target(task, here - ex.n_victims, st_to_v)
+        if target is None:
+            return False
+        ex.stop = ex.n_victims + target
+        ex.expedition = True
+        ex.expeditions += 1
+        self._from_energy = ex.body.energy_used
+        self._from_estimate = float(ex.distances.station_matrix()[here - ex.n_victims, target])
+        self._log.setdefault(task, set()).update({here, ex.n_victims + target})
+        return True
+
+    def move_is_safe(self, pos: tuple[int, int], nxt: tuple[int, int], after: float, goal: int) -> bool:
+        """On an expedition: free to go on while it can still come back the way it came (the hard rule's bound);
+        past that point only where the rest of the way is over cells seen free, or the optimistic way fits the
+        battery `EXPEDITION_COMMIT` times over, times how much longer than expected the way has proved so far (room
+        for what the map hides: a map that hid long detours hides more)."""
+        back = min(self.ex.distances.safe_distance(nxt, fresh=True, raw=True),
+                   self.ex.distances.safe_distance(pos, fresh=False, raw=True) + self.ex.body.battery - after)
+        if after >= back + RESERVE - 1e-9:
+            return True
+        opt = float(self.ex.distances.target_field(goal)[nxt[1], nxt[0]])
+        if self.committed:  # past the point of no return: the first walk's rule
+            return after >= opt + RESERVE - 1e-9
+        # How far the map has already proved the estimate wrong on this expedition: what it walked plus what is left,
+        # over what it expected at the start. A map that hides long detours (rooms) will hide more.
+        walked = self.ex.body.energy_used - self._from_energy
+        inflation = max(1.0, (walked + opt) / max(self._from_estimate, 1.0))
+        commit = after >= EXPEDITION_COMMIT * inflation * opt + RESERVE - 1e-9
+        if not commit:
+            known = self.ex.distances.astar(self.ex.known.not_known_free(), nxt, self.ex.distances.xy(goal))
+            commit = known.found and after >= known.length + RESERVE - 1e-9
+        self.committed = commit
+        return commit
+
+    def end(self, task: int) -> list[RobotEvent]:
+        """The expedition's station no longer fits (or has no path): drop it for this task and come back the way it
+        came while that fits (a failed attempt, decided again at home); past that point, the first-walk rule."""
+        heading = self.ex._leg_target(task)
+        back = self.ex.distances.safe_distance(self.ex.body.position, fresh=True, raw=True)
+        if back + RESERVE <= self.ex.body.battery + 1e-9:
+            if heading >= self.ex.n_victims:
+                self.ex.task_bad_stations.add(heading)
+            self.ex.expedition_turns += 1
+            self.ex.expedition = False
+            return self.ex.guard.start_return(task)
+        self.committed = True  # no way back any more: on under the first walk's rule
+        events = self.ex.first_walk.retarget(task)
+        if heading >= self.ex.n_victims and self.ex._leg_target(task) != heading:
+            self.ex.task_bad_stations.add(heading)
+        return events
+
+    def _target(self, task: int, here: int, st_to_v: np.ndarray) -> int | None:
+        """A one-way hop (an expedition), for a victim no chain of tethered hops reaches from this station: a station
+        over unknown cells whose optimistic way fits the full battery one way (not there and back), and from which
+        the victim fits, or a tethered chain reaches a station it fits from. The nearest such station, or None.
+
+        The walk there follows the first-walk rule (nothing behind it to fall back on but what fits the battery):
+        it keeps to that station while it fits, else turns to the nearest one that does (most often the one it
+        left, the station then dropped for this task), else stops stranded; it never runs dry. A station it set out
+        from or for, for this victim, is never an expedition's target for it again in this mission (however often
+        the AP offers it), and after `MAX_EXPEDITIONS_PER_VICTIM` stations it refuses."""
+        went = self._log.get(task, set())
+        if len(went) > MAX_EXPEDITIONS_PER_VICTIM:  # it set out (from, to) this often for this victim: refuse
+            return None
+        matrix = self.ex.distances.station_matrix()
+        to = matrix[here]
+        candidates = [int(t) for t in np.flatnonzero(to + RESERVE <= self.ex.body.battery + 1e-9)
+                      if int(t) != here and self.ex.n_victims + int(t) not in went]
+        if not candidates:
+            return None
+        fits = fits_from_full(self.ex.distances.without_bad(st_to_v))
+        direct = [t for t in candidates if fits[t]]
+        if direct:
+            return min(direct, key=lambda t: float(to[t]))
+        chained = [t for t in candidates
+                   if station_hops(matrix, self.ex.distances.without_bad(st_to_v), t,
+                                   known_dist=self.ex.distances.known_station_matrix()) is not None]
+        return min(chained, key=lambda t: float(to[t])) if chained else None

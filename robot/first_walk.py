@@ -1,0 +1,142 @@
+"""The walk to a robot's first station: before its first charge no way home is known, so the station it heads for
+must stay within its battery on the sensed map (an optimistic distance: a lower bound), and the walk is decided again
+whenever an obstacle is learnt: on, to the nearest station that fits, or stop (`stranded`) with energy left."""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from common.energy import RESERVE, first_walk_keeps, fits_from_full
+from common.pathfinding import astar_nearest
+from robot.records import RobotEvent
+
+if TYPE_CHECKING:
+    from robot.executor import TaskExecutor
+
+#: A walk to a first station gives each station it heads for this many times its estimate then, plus a slack, of
+#: energy before it turns to another (`FirstWalk.steer`).
+FIRST_WALK_BUDGET = 2.0
+FIRST_WALK_BUDGET_SLACK = 8.0
+#: ... unless that station is the only one its next victim fits from: then it keeps to it while the battery (less the
+#: reserve) covers this many times the way to the nearest station, its fallback.
+FIRST_WALK_FALLBACK = 1.5
+
+
+class FirstWalk:
+    """The first-station walk's re-decisions, its walk budget per station, and the stop when none fits."""
+
+    def __init__(self, ex: TaskExecutor) -> None:
+        self.ex = ex
+        self._steer_version = -1  # the known map's version when the first walk was last decided
+        self._walk_heading: int | None = None  # the station the first walk's budget is for
+        self._walk_from = 0.0  # energy used when it turned to that station
+        self._walk_budget = math.inf
+        self._walk_dropped: set[int] = set()  # stations whose walk budget ran out
+
+    def steer(self, task: int, heading: int) -> list[RobotEvent] | None:
+        """The walk to a first station, decided again whenever an obstacle is learnt: on to the station it heads
+        for while that still fits the battery (optimistic distance + reserve), is not far worse than the nearest
+        station, and has not spent its walk budget; else to the nearest one that fits; with none, stop
+        (`stranded`). Events when it stops.
+
+        The budget: an optimistic distance through unknown cells can stay short while the robot circles a closed
+        room (the station behind a wall, the door far off), so each station gets `FIRST_WALK_BUDGET` times its
+        estimate when the robot turned to it, plus `FIRST_WALK_BUDGET_SLACK`; spent, the station is dropped for the
+        rest of this walk, and the nearest of the others taken."""
+        spent = self.ex.body.energy_used - self._walk_from
+        needed = self._only_station_for_next_victim(heading)
+        over_budget = heading == self._walk_heading and spent > self._walk_budget and not self.ex.expedition \
+            and not needed
+        if self._steer_version == self.ex.known.version and not over_budget and heading == self._walk_heading:
+            return None
+        self._steer_version = self.ex.known.version
+        pos = self.ex.body.position
+        blocked = self.ex.known.obstacles()
+        if over_budget:
+            self._walk_dropped.add(heading)
+        every = self.ex.distances.station_ids()
+        ids = [s for s in every if s not in self._walk_dropped] or list(every)
+        k, nearest = astar_nearest(blocked, pos, [self.ex.distances.xy(s) for s in ids],
+                                   corner_cutting=self.ex.corner_cutting)
+        if k < 0 or nearest.length + RESERVE > self.ex.body.battery + 1e-9:
+            if over_budget or len(ids) < len(self.ex.distances.station_ids()):
+                # Only the dropped stations are left within the battery: better one of them than stop.
+                k, nearest = astar_nearest(blocked, pos, [self.ex.distances.xy(s) for s in every],
+                                           corner_cutting=self.ex.corner_cutting)
+                ids = list(self.ex.distances.station_ids())
+            if k < 0 or nearest.length + RESERVE > self.ex.body.battery + 1e-9:
+                return self._strand(task, nearest.length)
+        best = ids[k]
+        if best == heading:
+            self._begin_walk_budget(heading, nearest.length)
+            return None
+        to_heading = self.ex.distances.astar(blocked, pos, self.ex.distances.xy(heading)).length
+        if heading != self._walk_heading:
+            self._begin_walk_budget(heading, to_heading)
+        if self.ex.expedition:
+            return None  # its moves are checked one by one (`_expedition_move_is_safe`); the nearest is the one it left
+        fits = to_heading + RESERVE <= self.ex.body.battery + 1e-9
+        if fits and not over_budget and first_walk_keeps(to_heading, nearest.length):
+            return None
+        if fits and needed and self.ex.body.battery - RESERVE >= FIRST_WALK_FALLBACK * nearest.length:
+            return None  # the only station its next victim fits from: on, while the nearest stays a fallback
+        self._switch_station(task, heading, best)
+        self._begin_walk_budget(best, nearest.length)
+        return None
+
+    def _only_station_for_next_victim(self, station: int) -> bool:
+        """Whether `station` is, on what the robot knows, the one station its next victim fits a full battery from
+        (the AP sent it there for that victim: turning elsewhere would give the victim up)."""
+        victim = next((t for t in self.ex.queue if t < self.ex.n_victims), None)
+        if victim is None or station < self.ex.n_victims:
+            return False
+        fits = fits_from_full(self.ex.distances.target_field(victim)[self.ex.distances.station_rows()])
+        return bool(fits[station - self.ex.n_victims]) and int(fits.sum()) == 1
+
+    def _begin_walk_budget(self, station: int, estimate: float) -> None:
+        if station != self._walk_heading:
+            self._walk_heading = station
+            self._walk_from = self.ex.body.energy_used
+            self._walk_budget = FIRST_WALK_BUDGET * estimate + FIRST_WALK_BUDGET_SLACK
+
+    def _switch_station(self, task: int, heading: int, station: int) -> None:
+        self.ex.first_station_changes += 1
+        if self.ex.leg is not None:
+            self.ex.legs.append(self.ex.leg)
+            self.ex.leg = None
+        self.ex.via = None
+        self.ex.stop = None if station == task else station
+
+    def _strand(self, task: int, nearest: float) -> list[RobotEvent]:
+        if self.ex.leg is not None:
+            self.ex.legs.append(self.ex.leg)
+            self.ex.leg = None
+        self.ex.stranded = True
+        self.ex.state = "stuck"
+        when = "on an expedition" if self.ex.expedition else "before a first charge"
+        why = (f"stranded {when}: no station within battery {self.ex.body.battery:.1f} on the sensed "
+               f"map (nearest {nearest:.1f} away)" if math.isfinite(nearest)
+               else f"stranded {when}: no station has a path on the sensed map")
+        return [self.ex._event("stuck", task, reason=why, need=nearest + RESERVE)]
+
+    def retarget(self, task: int) -> list[RobotEvent]:
+        """On the way to its first station, the station it heads for no longer fits the battery on the sensed map
+        (or has no path there). Change its mind while it still can: the nearest station that does fit (walked by
+        A*, the optimistic shortest path); with none, stop here with the energy left (`stranded`), never run dry.
+        No learned obstacle ever shortens an optimistic distance, so a station out of reach stays out of reach."""
+        pos = self.ex.body.position
+        rows = self.ex.distances.station_rows()
+        opt = self.ex.distances.field(self.ex.known.obstacles(), [pos])[rows]
+        heading = self.ex._leg_target(task)
+        if heading >= self.ex.n_victims and opt[heading - self.ex.n_victims] + RESERVE <= self.ex.body.battery + 1e-9:
+            # The station still fits: only the learned policy's move did not. A* walks the rest of this leg.
+            self.ex._leg_budget = 0
+            return []
+        fits = np.flatnonzero(opt + RESERVE <= self.ex.body.battery + 1e-9)
+        if len(fits) == 0:
+            return self._strand(task, float(opt.min()))
+        self._switch_station(task, heading, self.ex.n_victims + int(fits[np.argmin(opt[fits])]))
+        return []

@@ -1,0 +1,116 @@
+"""Distances on a robot's known map: optimistic ones (unknown cells taken as free), ones over cells seen free (the
+hard rule's way home), and the station matrices its hops are planned on, under the robot's move rule.
+
+Pure logic over the executor's known map; the fields are cached: `_safe_field` over cells seen free (stale values
+only overestimate: cells only ever become known free), the optimistic ones per known-obstacle version (recomputed
+when an obstacle is learnt)."""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from common.pathfinding import PathResult, astar
+from common.world import distance_field
+
+if TYPE_CHECKING:
+    from robot.executor import TaskExecutor
+
+
+class KnownDistances:
+    """The executor's distance questions on what it has sensed, and their caches."""
+
+    def __init__(self, ex: TaskExecutor) -> None:
+        self.ex = ex
+        self._safe_field: np.ndarray | None = None
+        self.safe_dirty = True  # cells were sensed free since `_safe_field` was computed
+        self._opt_field: np.ndarray | None = None
+        self._opt_version = -1
+        self._target_fields: dict[int, tuple[int, np.ndarray]] = {}
+
+    def field(self, blocked: np.ndarray, sources: list[tuple[int, int]]) -> np.ndarray:
+        """`distance_field` under this robot's move rule."""
+        return distance_field(blocked, sources, corner_cutting=self.ex.corner_cutting)
+
+    def astar(self, blocked: np.ndarray, start: tuple[int, int], goal: tuple[int, int]) -> PathResult:
+        """`astar` under this robot's move rule."""
+        return astar(blocked, start, goal, corner_cutting=self.ex.corner_cutting)
+
+    def station_ids(self) -> range:
+        return range(self.ex.n_victims, len(self.ex.targets_xy))
+
+    def station_rows(self) -> tuple[np.ndarray, np.ndarray]:
+        xy = self.ex.targets_xy[self.ex.n_victims:]
+        return xy[:, 1], xy[:, 0]
+
+    def target_field(self, target: int) -> np.ndarray:
+        """Optimistic path lengths from every cell to `target` (cached per known-obstacle version)."""
+        cached = self._target_fields.get(target)
+        if cached is None or cached[0] != self.ex.known.version:
+            if len(self._target_fields) > 64:
+                self._target_fields.clear()
+            cached = (self.ex.known.version, self.field(self.ex.known.obstacles(), [self.xy(target)]))
+            self._target_fields[target] = cached
+        return cached[1]
+
+    def without_bad(self, per_station: np.ndarray) -> np.ndarray:
+        out = np.array(per_station, dtype=np.float64)
+        for s in self.ex.task_bad_stations:
+            out[s - self.ex.n_victims] = np.inf
+        return out
+
+    def known_station_matrix(self) -> np.ndarray:
+        """Path lengths between stations over cells seen free (inf where no such way is known)."""
+        rows = self.station_rows()
+        blocked = self.ex.known.not_known_free()
+        matrix = np.stack([self.field(blocked, [self.xy(s)])[rows] for s in self.station_ids()])
+        for s in self.ex.task_bad_stations:
+            matrix[:, s - self.ex.n_victims] = np.inf
+        return matrix
+
+    def station_matrix(self) -> np.ndarray:
+        """Optimistic path lengths between every pair of stations on the known map."""
+        rows = self.station_rows()
+        matrix = np.stack([self.target_field(s)[rows] for s in self.station_ids()])
+        for s in self.ex.task_bad_stations:  # no hop into a station the tether did not reach
+            matrix[:, s - self.ex.n_victims] = np.inf
+        return matrix
+
+    def opt_home(self, pos: tuple[int, int]) -> float:
+        if self._opt_field is None or self._opt_version != self.ex.known.version:
+            stations = [self.xy(s) for s in self.station_ids()]
+            self._opt_field = self.field(self.ex.known.obstacles(), stations)
+            self._opt_version = self.ex.known.version
+        return float(self._opt_field[pos[1], pos[0]])
+
+    def nearest_station_by_estimate(self) -> int | None:
+        pos = self.ex.body.position
+        field_here = self.field(self.ex.known.obstacles(), [pos])[self.station_rows()]
+        return self.ex.n_victims + int(np.argmin(field_here)) if np.isfinite(field_here).any() else None
+
+    def safe_distance(self, pos: tuple[int, int], fresh: bool, raw: bool = False) -> float:
+        """The way home over cells seen free (the hard rule's), from this robot's first charge on. Before it, inf
+        even where other robots' cells already join it to a station: the rule's invariant (that much energy is
+        left) is made by a charge, and a robot that had walked farther than that way would run dry on it."""
+        if not self.ex.tethered or (self.ex.expedition and not raw):
+            return math.inf  # `raw`: the way back an expedition still has, though its rules are the first walk's
+        if self._safe_field is None or (fresh and self.safe_dirty):
+            stations = [self.xy(s) for s in self.station_ids()]
+            if not any(self.ex.known.cells[y, x] == 0 for x, y in stations):
+                return math.inf  # no station seen yet: no way home over seen cells (and no search to pay for)
+            self._safe_field = self.field(self.ex.known.not_known_free(), stations)
+            self.safe_dirty = False
+        return float(self._safe_field[pos[1], pos[0]])
+
+    def at_station(self) -> int | None:
+        pos = self.ex.body.position
+        for s in self.station_ids():
+            if self.xy(s) == pos:
+                return s
+        return None
+
+    def xy(self, target: int) -> tuple[int, int]:
+        x, y = self.ex.targets_xy[target]
+        return int(x), int(y)
