@@ -45,7 +45,7 @@ class AttemptStarts:
 
     def retry_from(self, st_to_v: np.ndarray) -> None:
         """After failed attempts at a victim, full at a station that an A* attempt failed it from with nothing learnt
-        (`_drop_station_if_repeat`: the same walk would fail the same way, since the rescue check counts the way home
+        (`drop_if_repeat`: the same walk would fail the same way, since the rescue check counts the way home
         it has seen, the way it came): start the next attempt from the victim's nearest other station it fits from,
         hopping there first (`via`) when the hops fit with `HOP_SLACK` or over cells seen free. A city seed walked
         three attempts of 80 cells from a station 36 away before trying the one 22 away. Otherwise (or with no such
@@ -107,7 +107,7 @@ class AttemptStarts:
         """A failed attempt at a victim that A* walked from a station, after which the optimistic way from that
         station is no longer than before: another attempt from there would walk the same way and fail the same way
         (the rescue check counts the way home it has seen). The next attempt starts from another station the victim
-        fits from, if any (`_retry_from`); the station stays open to hops."""
+        fits from, if any (`retry_from`); the station stays open to hops."""
         attempt, self.attempt = self.attempt, None
         if attempt is None or attempt[0] is None or not attempt[2]:
             return

@@ -67,7 +67,7 @@ class EnergyGuard:
         """A failed attempt: walk home over cells seen free; the next attempt starts from the victim's station."""
         self.ex.safe_returns += 1
         self.ex.task_failures += 1
-        heading = self.ex._leg_target(task)
+        heading = self.ex.leg_target(task)
         if self.ex.leg is not None:
             self.ex.legs.append(self.ex.leg)
             self.ex.leg = None
@@ -88,10 +88,10 @@ class EnergyGuard:
                 # and `MAX_STATION_ATTEMPTS` and `max_charges_per_task` bound the retries on top.)
                 self.ex.task_bad_stations.add(heading)
                 if heading == task:
-                    refusal = self.ex._refuse(task, "no_path", "station beyond the tether from here")
+                    refusal = self.ex.refuse(task, "no_path", "station beyond the tether from here")
                     return refusal + self.walk_home(refusal)
-        if self.ex._count_charge(task):
-            refusal = self.ex._refuse(task, "charge_bound", f"{self.ex.task_charges - 1} charging trips spent",
+        if self.ex.count_charge(task):
+            refusal = self.ex.refuse(task, "charge_bound", f"{self.ex.task_charges - 1} charging trips spent",
                                    need=full_battery_need(self.ex.distances.opt_home(self.ex.distances.xy(task))),
                                    home=self.ex.distances.safe_distance(self.ex.body.position, fresh=True))
         else:
@@ -103,7 +103,7 @@ class EnergyGuard:
         and found no obstacle on the way (it would fail the same way), or it failed `MAX_STATION_ATTEMPTS` times
         (each walk out and back costs up to a battery; the victim goes back to the AP with the refusal)."""
         return (self.ex.task_station_failures.get(station, 0) >= MAX_STATION_ATTEMPTS
-                or (leg_was_astar and self.ex.known.version == self.ex._leg_map_version))
+                or (leg_was_astar and self.ex.known.version == self.ex.leg_map_version))
 
     def knows_way_home(self) -> bool:
         """Whether a way home over cells seen free is known (from its first charge on, always)."""
@@ -124,7 +124,7 @@ class EnergyGuard:
             return []
         self.ex.return_path = best.path[1:]
         if not self.ex.return_path:  # standing on a station already
-            return [self.ex._charge(self.ex.distances.at_station() or 0, 0.0, reason="safe return")]
+            return [self.ex.charge(self.ex.distances.at_station() or 0, 0.0, reason="safe return")]
         return self.follow_return_path()
 
     def follow_return_path(self) -> list[RobotEvent]:
@@ -134,10 +134,10 @@ class EnergyGuard:
         except OutOfEnergy as e:
             self.ex.out_of_energy = True
             self.ex.state = "out_of_energy"
-            return [self.ex._event("stuck", -1, reason=str(e))]
+            return [self.ex.event("stuck", -1, reason=str(e))]
         self.ex.state = "moving"
         self.ex.task_steps += 1
-        self.ex._sense()
+        self.ex.sense()
         if self.ex.return_path:
             return []
         station = self.ex.distances.at_station()
@@ -147,9 +147,9 @@ class EnergyGuard:
         elif station == self.ex.via:
             self.ex.via = None
         elif self.ex.queue and self.ex.queue[0] == station:
-            self.ex._pop_task()
+            self.ex.pop_task()
         reason, self._walk_reason = self._walk_reason, "safe return"
-        return [self.ex._charge(station, 0.0, reason=reason)]
+        return [self.ex.charge(station, 0.0, reason=reason)]
 
     def walk_known_way(self, station: int) -> bool:
         """For a station the tether over unknown cells does not fit: walk there over cells seen free, if the

@@ -16,6 +16,12 @@ Two layers of energy rule:
    checks that rule; when the unknown turns out blocked and the rule bites, it walks home (a safe
    return) and tries again.
 
+`TaskExecutor` keeps the assignment and the stepping (legs, moves, the plan rule, charges, refusals) and the state
+they share; its parts read and write that state through it: `KnownDistances` (robot/known_distances.py: distances on
+the known map and their caches), `EnergyGuard` (robot/energy_guard.py: the hard rule and the way home), `FirstWalk`
+(robot/first_walk.py: the walk to a first station), `Expeditions` (robot/expedition.py: one-way hops beyond the
+tether) and `AttemptStarts` (robot/attempt_starts.py: room at the start, no repeat).
+
 The move rule (`corner_cutting`, the world's: `world.corner_cutting` in the mission config) is the
 same in every search here (A* and distance fields on the known map) and in the check of each move
 the pathfinder proposes: without corner cutting a diagonal needs both orthogonal cells it passes
@@ -123,6 +129,21 @@ class KnownMap:
     def not_known_free(self) -> np.ndarray:
         return (self.cells != 0).astype(np.uint8)
 
+    def allows(self, pos: tuple[int, int], action: int, corner_cutting: bool) -> bool:
+        """Whether the move rule allows the move on what the robot has seen: its destination (and, for a diagonal
+        without corner cutting, both cells it passes) seen free."""
+        return move_allowed(self.cells != 0, pos[0], pos[1], action, corner_cutting)
+
+    def blocks(self, path: list[tuple[int, int]], corner_cutting: bool) -> bool:
+        """A known obstacle on the path: on one of its cells or, without corner cutting, beside one of its
+        diagonals (a side sensed blocked since it was planned)."""
+        cells = self.cells
+        if any(cells[y, x] == 1 for x, y in path):
+            return True
+        return not corner_cutting and any(
+            a[0] != b[0] and a[1] != b[1] and (cells[a[1], b[0]] == 1 or cells[b[1], a[0]] == 1)
+            for a, b in zip(path, path[1:], strict=False))
+
 
 class TaskExecutor:
     """Walks a robot through its target sequence, one `step()` per move or action."""
@@ -156,7 +177,8 @@ class TaskExecutor:
         self.stranded = False
         self.first_station_changes = 0  # times the walk to a first station turned to another station
         self.tethered = False  # charged since this software started: from then on the hard rule holds
-        #: On a one-way hop to a station beyond the tether (`_expedition_target`): the first-walk rule until it charges.
+        #: On a one-way hop to a station beyond the tether (`Expeditions.set_out`): the first-walk rule until it charges
+        #: again.
         self.expedition = False
         self.expeditions = 0
         self.expedition_turns = 0  # expeditions that turned back the way they came
@@ -172,8 +194,8 @@ class TaskExecutor:
         self.task_bad_stations: set[int] = set()  # stations the tether did not reach for this task
         self.task_station_failures: dict[int, int] = {}  # failed attempts at each station, for this task
         self.task_steps = 0
-        self._leg_budget = 0
-        self._leg_map_version = -1  # the known map's version when the leg began (did the attempt learn anything?)
+        self.leg_budget = 0
+        self.leg_map_version = -1  # the known map's version when the leg began (did the attempt learn anything?)
         self._fallback_path: list[tuple[int, int]] = []
         self._pathfinder_chose = False
         self._sequence_reported = True
@@ -226,39 +248,39 @@ class TaskExecutor:
             self.state = "done"
             if not self._sequence_reported:
                 self._sequence_reported = True
-                return [self._event("sequence_done", -1)]
+                return [self.event("sequence_done", -1)]
             return []
         if self.return_path:
             return self.guard.follow_return_path()
         task = self.queue[0]
         if self.leg is None and self._planned_stop_not_needed():
-            self._pop_task()  # the rescues cost less than budgeted, or the way home is shorter than the AP knew
+            self.pop_task()  # the rescues cost less than budgeted, or the way home is shorter than the AP knew
             return []
-        goal_id = self._leg_target(task)
+        goal_id = self.leg_target(task)
         if self.leg is None or self.leg.target_id != goal_id:
             events = self._begin(task)
             if events is not None:
                 return events
-            goal_id = self._leg_target(task)
+            goal_id = self.leg_target(task)
         if goal_id >= self.n_victims and not self.guard.knows_way_home():
             events = self.first_walk.steer(task, goal_id)
             if events is not None:
                 return events
-            goal_id = self._leg_target(task)
+            goal_id = self.leg_target(task)
             if self.leg is None or self.leg.target_id != goal_id:
                 self._start_leg(goal_id)
         goal = self.distances.xy(goal_id)
         if self.body.position == goal:
             return self._at_goal(goal_id, task)
         if self.task_steps >= self.cfg.max_steps_per_target:
-            return self._refuse(task, "step_bound", f"{self.task_steps} moves spent on this target")
+            return self.refuse(task, "step_bound", f"{self.task_steps} moves spent on this target")
         action = self._next_action(goal)
         if action is None:
             if self.expedition:
                 return self.expedition_rules.end(task)
             if not self.guard.knows_way_home():
                 return self.first_walk.retarget(task)
-            return self._refuse(task, "no_path", "no path on the sensed map")
+            return self.refuse(task, "no_path", "no path on the sensed map")
         if not self.guard.move_is_safe(action, goal_id):
             if self.expedition:
                 return self.expedition_rules.end(task)
@@ -278,7 +300,7 @@ class TaskExecutor:
         to_v = float(self.distances.target_field(victim)[pos[1], pos[0]])
         return self.body.battery >= victim_leg_need(to_v, self.distances.safe_distance(pos, fresh=True)) + 1e-9
 
-    def _leg_target(self, task: int) -> int:
+    def leg_target(self, task: int) -> int:
         if self.stop is not None:
             return self.stop
         if self.via is not None:
@@ -296,7 +318,7 @@ class TaskExecutor:
             st_to_v = field_v[self.distances.station_rows()]
             home = float(st_to_v.min()) if len(st_to_v) else math.inf
             if not reachable_from_full(home):
-                return self._refuse(task, "beyond_reach", "no full battery can do it even from its nearest station",
+                return self.refuse(task, "beyond_reach", "no full battery can do it even from its nearest station",
                                     need=full_battery_need(home) if math.isfinite(home) else math.inf, home=home)
             back = self.distances.safe_distance(pos, fresh=True)
             need = victim_leg_need(float(field_v[pos[1], pos[0]]), back)
@@ -312,7 +334,7 @@ class TaskExecutor:
                                         here - self.n_victims, known_dist=self.distances.known_station_matrix())
                     if hops is None:
                         if not self.expedition_rules.set_out(task, here, st_to_v):
-                            return self._refuse(task, "no_path", "no chain of station hops reaches it", need=need,
+                            return self.refuse(task, "no_path", "no chain of station hops reaches it", need=need,
                                                 home=home)
                     if hops:  # [] would mean it fits from here after all: go
                         self.via = self.n_victims + hops[0]
@@ -322,13 +344,13 @@ class TaskExecutor:
                     known_to = self.distances.field(self.known.not_known_free(), [pos])[rows]
                     s = charge_stop(self.body.battery, back, self.distances.without_bad(opt_to), known_to, st_to_v)
                     if s is None:
-                        return self._refuse(task, "no_path", "no station reachable on the sensed map", need=need,
+                        return self.refuse(task, "no_path", "no station reachable on the sensed map", need=need,
                                             home=home)
                     self.stop = self.n_victims + s
-                if self._count_charge(task):
-                    return self._refuse(task, "charge_bound", f"{self.task_charges - 1} charging trips spent",
+                if self.count_charge(task):
+                    return self.refuse(task, "charge_bound", f"{self.task_charges - 1} charging trips spent",
                                         need=need, home=home)
-        goal_id = self._leg_target(task)
+        goal_id = self.leg_target(task)
         if self.body.position == self.distances.xy(goal_id):
             return self._at_goal(goal_id, task)
         if goal_id >= self.n_victims and self.guard.walk_known_way(goal_id):
@@ -341,12 +363,12 @@ class TaskExecutor:
         self.leg = Leg(target, pos, self.distances.xy(target), detour=target != (self.queue[0] if self.queue else -1))
         estimate = float(self.distances.target_field(target)[pos[1], pos[0]])
         # A retry after a failed attempt walks the optimistic shortest path (A*): the progress argument needs it.
-        self._leg_budget = 0 if self.task_failures else \
+        self.leg_budget = 0 if self.task_failures else \
             int(LEG_STEP_FACTOR * (estimate if math.isfinite(estimate) else 0.0)) + LEG_STEP_SLACK
-        self._leg_map_version = self.known.version
+        self.leg_map_version = self.known.version
         if target < self.n_victims:
             full = self.body.battery >= FULL_ENERGY - 1e-9
-            self.starts.attempt = (self.distances.at_station() if full else None, estimate, self._leg_budget == 0)
+            self.starts.attempt = (self.distances.at_station() if full else None, estimate, self.leg_budget == 0)
         self._fallback_path = []
         self.pathfinder.set_goal(pos, self.distances.xy(target), self.body.battery)
 
@@ -354,13 +376,14 @@ class TaskExecutor:
         assert self.leg is not None
         pos = self.body.position
         self._pathfinder_chose = False
-        if self.leg.steps < self._leg_budget and self._slack_for_policy():
+        if self.leg.steps < self.leg_budget and self._slack_for_policy():
             action = self.pathfinder.next_action(pos, self.body.sense(), self.body.battery)
-            if action is not None and self._free(pos, action):
+            if action is not None and self.known.allows(pos, action, self.corner_cutting):
                 self._pathfinder_chose = True
                 return action
         # The learned policy spent its bound (or gave up): A* on the known map finishes the leg.
-        if not self._fallback_path or self._fallback_path[0] != pos or self._path_blocked(self._fallback_path):
+        if (not self._fallback_path or self._fallback_path[0] != pos
+                or self.known.blocks(self._fallback_path, self.corner_cutting)):
             if not self._fallback_path:
                 self.fallback_legs += 1
             result = self.distances.astar(self.known.obstacles(), pos, goal)
@@ -370,16 +393,6 @@ class TaskExecutor:
         nxt = self._fallback_path[1]
         self._fallback_path = self._fallback_path[1:]
         return action_between(pos, nxt)
-
-    def _path_blocked(self, path: list[tuple[int, int]]) -> bool:
-        """A known obstacle on the path: on one of its cells or, without corner cutting, beside one of its
-        diagonals (a side sensed blocked since it was planned)."""
-        cells = self.known.cells
-        if any(cells[y, x] == 1 for x, y in path):
-            return True
-        return not self.corner_cutting and any(
-            a[0] != b[0] and a[1] != b[1] and (cells[a[1], b[0]] == 1 or cells[b[1], a[0]] == 1)
-            for a, b in zip(path, path[1:], strict=False))
 
     def _slack_for_policy(self) -> bool:
         """Whether the learned policy may still choose the next move of a victim leg: while the tether to the
@@ -400,11 +413,6 @@ class TaskExecutor:
         to_v = float(self.distances.target_field(target)[pos[1], pos[0]])
         return self.body.battery - victim_leg_need(to_v, back) >= 4.0 * math.sqrt(2.0)
 
-    def _free(self, pos: tuple[int, int], action: int) -> bool:
-        """Whether the rule allows the move on what the robot has seen: its destination (and, for a diagonal
-        without corner cutting, both cells it passes) seen free."""
-        return move_allowed(self.known.cells != 0, pos[0], pos[1], action, self.corner_cutting)
-
     def _move(self, action: int, goal: tuple[int, int]) -> list[RobotEvent]:
         assert self.leg is not None
         pos = self.body.position
@@ -413,7 +421,7 @@ class TaskExecutor:
         except OutOfEnergy as e:
             self.out_of_energy = True
             self.state = "out_of_energy"
-            return [self._event("stuck", self.queue[0], reason=str(e))]
+            return [self.event("stuck", self.queue[0], reason=str(e))]
         except ValueError:
             self._fallback_path = []  # cannot happen: only moves to cells sensed free are made
             return []
@@ -421,13 +429,13 @@ class TaskExecutor:
         self.leg.steps += 1
         self.leg.length += cost
         self.task_steps += 1
-        bits = self._sense()
+        bits = self.sense()
         if self._pathfinder_chose:
             self.pathfinder.record_step(pos, action, self.body.position, bits, self.body.battery,
                                         self.body.position == goal)
         return []
 
-    def _sense(self) -> np.ndarray:
+    def sense(self) -> np.ndarray:
         bits = self.body.sense()
         new = self.known.observe(self.body.position, bits)
         self.distances.safe_dirty = True
@@ -449,8 +457,8 @@ class TaskExecutor:
             elif goal_id == self.via:
                 self.via = None
             else:
-                self._pop_task()
-            return [self._charge(goal_id, length)]
+                self.pop_task()
+            return [self.charge(goal_id, length)]
         if not self.guard.rescue_is_safe(goal_id):
             # The hard rule forbids the rescue here: a failed attempt. Go home, come back from the victim's
             # nearest station (where the out-and-back fits the full-battery need).
@@ -460,13 +468,13 @@ class TaskExecutor:
         except OutOfEnergy as e:
             self.out_of_energy = True
             self.state = "out_of_energy"
-            return [self._event("stuck", goal_id, reason=str(e))]
-        self._pop_task()
+            return [self.event("stuck", goal_id, reason=str(e))]
+        self.pop_task()
         self.rescued.append(goal_id)
         self.state = "rescuing"
-        return [self._event("rescued", goal_id, path_length=length)]
+        return [self.event("rescued", goal_id, path_length=length)]
 
-    def _pop_task(self) -> None:
+    def pop_task(self) -> None:
         self.queue.pop(0)
         self.task_index += 1
         self._reset_task()
@@ -480,20 +488,20 @@ class TaskExecutor:
         self.leg = None
         self.return_path = []
 
-    def _count_charge(self, task: int) -> bool:
+    def count_charge(self, task: int) -> bool:
         """Count a charging trip for this task; True when the bound is spent."""
         self.task_charges += 1
         return self.task_charges > self.cfg.max_charges_per_task
 
-    def _refuse(self, task: int, code: str, why: str, need: float = 0.0, home: float = 0.0) -> list[RobotEvent]:
+    def refuse(self, task: int, code: str, why: str, need: float = 0.0, home: float = 0.0) -> list[RobotEvent]:
         if self.leg is not None:
             self.legs.append(self.leg)
-        self._pop_task()
+        self.pop_task()
         self.refusals.append({"target": task, "code": code, "why": why, "battery": round(self.body.battery, 3),
                               "position": list(self.body.position), "need": finite(need), "home": finite(home)})
-        return [self._event("unreachable", task, reason=why, code=code, need=need, home=home)]
+        return [self.event("unreachable", task, reason=why, code=code, need=need, home=home)]
 
-    def _charge(self, station: int, length: float, reason: str = "") -> RobotEvent:
+    def charge(self, station: int, length: float, reason: str = "") -> RobotEvent:
         self.body.charge()
         self.charges += 1
         self.tethered = True
@@ -501,7 +509,7 @@ class TaskExecutor:
         self.expedition = False
         self.expedition_rules.committed = False
         self.state = "charging"
-        return self._event("charged", station, path_length=length, reason=reason)
+        return self.event("charged", station, path_length=length, reason=reason)
 
     # ----------------------------------------------------------------- the hard rule
 
@@ -509,7 +517,7 @@ class TaskExecutor:
 
     # ----------------------------------------------------------------- helpers
 
-    def _event(self, kind: str, target: int, path_length: float = 0.0, reason: str = "", code: str = "none",
+    def event(self, kind: str, target: int, path_length: float = 0.0, reason: str = "", code: str = "none",
                need: float = 0.0, home: float = 0.0) -> RobotEvent:
         return RobotEvent(kind, target, self.body.position, self.body.battery, self.body.steps, path_length, reason,
                           code, finite(need), finite(home))

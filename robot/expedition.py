@@ -75,7 +75,7 @@ class Expeditions:
     def end(self, task: int) -> list[RobotEvent]:
         """The expedition's station no longer fits (or has no path): drop it for this task and come back the way it
         came while that fits (a failed attempt, decided again at home); past that point, the first-walk rule."""
-        heading = self.ex._leg_target(task)
+        heading = self.ex.leg_target(task)
         back = self.ex.distances.safe_distance(self.ex.body.position, fresh=True, raw=True)
         if back + RESERVE <= self.ex.body.battery + 1e-9:
             if heading >= self.ex.n_victims:
@@ -85,7 +85,7 @@ class Expeditions:
             return self.ex.guard.start_return(task)
         self.committed = True  # no way back any more: on under the first walk's rule
         events = self.ex.first_walk.retarget(task)
-        if heading >= self.ex.n_victims and self.ex._leg_target(task) != heading:
+        if heading >= self.ex.n_victims and self.ex.leg_target(task) != heading:
             self.ex.task_bad_stations.add(heading)
         return events
 

@@ -77,7 +77,7 @@ class FirstWalk:
         if heading != self._walk_heading:
             self._begin_walk_budget(heading, to_heading)
         if self.ex.expedition:
-            return None  # its moves are checked one by one (`_expedition_move_is_safe`); the nearest is the one it left
+            return None  # its moves are checked one by one (`Expeditions.move_is_safe`); the nearest is the one it left
         fits = to_heading + RESERVE <= self.ex.body.battery + 1e-9
         if fits and not over_budget and first_walk_keeps(to_heading, nearest.length):
             return None
@@ -120,7 +120,7 @@ class FirstWalk:
         why = (f"stranded {when}: no station within battery {self.ex.body.battery:.1f} on the sensed "
                f"map (nearest {nearest:.1f} away)" if math.isfinite(nearest)
                else f"stranded {when}: no station has a path on the sensed map")
-        return [self.ex._event("stuck", task, reason=why, need=nearest + RESERVE)]
+        return [self.ex.event("stuck", task, reason=why, need=nearest + RESERVE)]
 
     def retarget(self, task: int) -> list[RobotEvent]:
         """On the way to its first station, the station it heads for no longer fits the battery on the sensed map
@@ -130,10 +130,10 @@ class FirstWalk:
         pos = self.ex.body.position
         rows = self.ex.distances.station_rows()
         opt = self.ex.distances.field(self.ex.known.obstacles(), [pos])[rows]
-        heading = self.ex._leg_target(task)
+        heading = self.ex.leg_target(task)
         if heading >= self.ex.n_victims and opt[heading - self.ex.n_victims] + RESERVE <= self.ex.body.battery + 1e-9:
             # The station still fits: only the learned policy's move did not. A* walks the rest of this leg.
-            self.ex._leg_budget = 0
+            self.ex.leg_budget = 0
             return []
         fits = np.flatnonzero(opt + RESERVE <= self.ex.body.battery + 1e-9)
         if len(fits) == 0:
