@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from common.config import RobotConfig
-from common.world import MAP_KINDS, World, generate_map, octile, place_pois
+from common.world import MAP_KINDS, MOVES, World, generate_map, octile, place_pois
 from edge.allocation import AllocationProblem, make_allocator
 from edge.planning import RobotPlanState, knowledge_distances, plan_routes
 from policy.pathfinding import AStarReplanPathfinder
@@ -111,3 +111,32 @@ def test_a_victim_attempt_that_learnt_nothing_is_not_repeated_from_the_same_stat
     assert not ex.busy and not ex.out_of_energy
     assert sorted(ex.rescued) == sorted(t for t in sequence if t < v)
     assert failed.get(44, 0) <= 2, f"attempts at victim 44 failed {failed.get(44)} times"
+
+
+def test_the_known_map_checks_a_diagonal_by_the_move_rule():
+    """KnownMap.allows / .blocks: a diagonal with a side sensed blocked is refused and blocks a planned path only
+    without corner cutting; a cell sensed blocked blocks it under both rules; an unknown side refuses the move."""
+    from robot.executor import KnownMap
+
+    known = KnownMap(4, 4)
+    known.cells[:] = 0
+    known.cells[0, 1] = 1  # the side (1, 0) of the diagonal (0, 0) -> (1, 1)
+    path = [(0, 0), (1, 1), (2, 2)]
+    assert known.blocks(path, corner_cutting=False) and not known.blocks(path, corner_cutting=True)
+    known.cells[2, 2] = 1
+    assert known.blocks(path, corner_cutting=True)
+    known.cells[0, 1] = -1  # unknown: not seen free
+    down_right = next(a for a, (dx, dy) in enumerate(MOVES) if (dx, dy) == (1, 1))
+    assert not known.allows((0, 0), down_right, corner_cutting=False)
+    assert known.allows((0, 0), down_right, corner_cutting=True)
+
+
+def test_no_way_home_counts_before_the_first_charge():
+    """KnownDistances.safe_distance: before its first charge a robot has no way home (inf), even with its station
+    seen free beside it; after it, the way over cells seen free."""
+    grid = np.zeros((8, 8), dtype=np.uint8)
+    world = World(grid, np.array([[6, 6]]), np.array([[1, 1]]), np.array([[1, 2]]), seed=0)
+    ex = TaskExecutor(RobotBody(world, 0), AStarReplanPathfinder(8, 8), world.targets(), 1, RobotConfig())
+    assert ex.distances.safe_distance(ex.body.position, fresh=True) == float("inf")
+    ex.tethered = True  # what a charge sets
+    assert ex.distances.safe_distance(ex.body.position, fresh=True) == pytest.approx(1.0)
