@@ -196,6 +196,7 @@ class RoleProcess:
         #: a secured mission's signing keys (common/signing.py, from the role's Zenoh config); None: plain, unchecked
         self.signing: MissionSigning | None = None
         self.stop_reason = ""
+        self.owns_process = False  # set by `run`: this role is its process's main loop
         self.idle_wait_s = 0.05
         self.error = ""
         self.refusals = Refusals(f"{self.role} {pid}")
@@ -226,6 +227,7 @@ class RoleProcess:
     # ----------------------------------------------------------------- loop
 
     def run(self) -> int:
+        self.owns_process = True  # the role is this process: a stop that hangs ends it (`request_stop`)
         signal.signal(signal.SIGTERM, lambda *_: self._on_signal("SIGTERM"))
         signal.signal(signal.SIGINT, lambda *_: self._on_signal("SIGINT"))
         code = 0
@@ -316,10 +318,12 @@ class RoleProcess:
             self.stop_reason = reason
             self.stop_at = self.clock()
             self.stop_requested.set()
-            # Whatever happens while finishing (a router gone, a session that will not close), the process ends.
-            self.watchdog = threading.Timer(EXIT_DEADLINE_S, lambda: os._exit(3))
-            self.watchdog.daemon = True
-            self.watchdog.start()
+            # Whatever happens while finishing (a router gone, a session that will not close), the process ends;
+            # a role driven in-process (tests, the fake mission) is not the process, and never ends it.
+            if self.owns_process:
+                self.watchdog = threading.Timer(EXIT_DEADLINE_S, lambda: os._exit(3))
+                self.watchdog.daemon = True
+                self.watchdog.start()
 
     def finish(self) -> None:
         """Flush what is still on the emulated links, then report the counters (unemulated)."""

@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 
 from app.report import rescue_truth
-from common import role as role_module
 from common import wire
 from common.config import load_config
 from common.testing import fuzzing
@@ -214,17 +213,15 @@ def test_ap_refuses_claims_in_a_forged_restart() -> None:
     assert m.refused()["status"] == {"steps went back": 1}
 
 
-def test_stop_counts_only_on_the_stop_key(monkeypatch: pytest.MonkeyPatch) -> None:
-    # A stop arms the role's exit watchdog (os._exit(3) after EXIT_DEADLINE_S): in-process here, it would end
-    # the whole test session 30 s later, whatever test runs then.
-    monkeypatch.setattr(role_module, "EXIT_DEADLINE_S", 1e8)
+def test_stop_counts_only_on_the_stop_key() -> None:
     m = Mission()
     stop = wire.ControlMessage("stop", 0, 8, "forged", "launcher", 0, 1)
     m.ap._on_control(Inbound(m.ap.keys.control(), stop))
     assert not m.ap.stop_requested.is_set() and m.refused() == {"control": {"stop off the stop key": 1}}
     m.ap._on_control(Inbound(m.ap.keys.stop(), stop))
     assert m.ap.stop_requested.is_set()
-    m.ap.watchdog.cancel()  # in-process: its os._exit(3) 30 s on would end the whole test run
+    # In-process the role is not its process: no exit watchdog (its os._exit 30 s on would end the test run).
+    assert m.ap.watchdog is None
 
 
 # --------------------------------------------------------------------------- the robot
