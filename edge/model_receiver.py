@@ -9,6 +9,7 @@ counts: docs/model-transfer.md.
 
 from __future__ import annotations
 
+import logging
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping
@@ -36,6 +37,8 @@ from edge.model_slots import (
     Slot,
     key_matches,
 )
+
+log = logging.getLogger("bjot.model_receiver")
 
 __all__ = ["DEFAULT_SETTLE_S", "REPAIR_FLOOR_S", "ModelReady", "ModelReceiver", "PeersOf", "ReceivedModel"]
 
@@ -275,7 +278,8 @@ class ModelReceiver:
             return sorted(self._slots)
 
     def poll(self, now: float | None = None, peers_of: PeersOf | None = None) -> list[ReceivedModel]:
-        """Finish every model that is complete, quiet for settle_s, or superseded; returns those rebuilt.
+        """Finish every model that is complete, quiet for settle_s, or superseded (an incomplete superseded one is
+        dropped: the newer version counts); returns those rebuilt.
 
         `peers_of(robot)` gives the flattened weights of the same group's other robots' received models
         (default: the last model held of every other robot this receiver takes). Failures go to
@@ -298,6 +302,15 @@ class ModelReceiver:
             self.repairs.fetch_manifest(slot, now)
         out = []
         for slot in ready:
+            if slot.superseded and not slot.assembler.complete:
+                # The robot moved on to a newer version and stopped sending (and repairing) this one: rebuilt, it
+                # would be mostly filled without the robot's bytes, and taken for its model. The newer one counts.
+                asm = slot.assembler
+                self.counts["superseded"] += 1
+                log.info("model of robot %d v%d superseded by a newer version before it was complete: dropped",
+                         asm.robot_id, asm.model_version)
+                asm.release()
+                continue
             try:
                 model = self.finisher.finish(slot, peers_of or self.peers)
             finally:

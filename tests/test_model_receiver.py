@@ -226,3 +226,21 @@ def test_models_rebuilt_one_after_another_hold_nothing_of_the_last() -> None:
             assert np.array_equal(np.delete(model.flat, range(64, 128)), np.delete(sent, range(64, 128)))
         else:
             assert model.exact and np.array_equal(model.flat, sent)
+
+
+def test_a_version_superseded_before_it_was_complete_is_dropped_not_filled() -> None:
+    """A robot that starts a newer upload stops sending (and repairing) the older one: rebuilt, the older one would
+    be mostly fallback, taken for the robot's model. It is dropped, and the newer one is the robot's model."""
+    cfg = load_config(overrides=["mission='sup1'", "robots=3"])
+    net = FakeNetwork()
+    ap, robot = net.bus(cfg, "ap"), net.bus(cfg, "robot", 1)
+    rx = ModelReceiver(ap, cfg.model, settle_s=60.0)
+    rx.subscribe()
+    manifest, chunks = encode_model(_weights(1), "fp32", 256, 1, 7)
+    robot.publish(robot.keys.model_manifest(1, 7), manifest)
+    for c in chunks[: len(chunks) // 3]:  # a third of v7, then v8 whole
+        robot.publish(robot.keys.model_chunk(1, 7, c.chunk_index), c)
+    _publish(robot, 1, 8, seed=2)
+    models = rx.poll(now=1e9)
+    assert [(m.robot_id, m.version, m.exact) for m in models] == [(1, 8, True)]
+    assert rx.counts["superseded"] == 1 and rx.held(1).version == 8
