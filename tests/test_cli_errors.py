@@ -1,17 +1,15 @@
 """Bad input at the command line: one clear line naming the problem, exit code 2, no traceback."""
 
 import subprocess
-import sys
 
 import numpy as np
 import pytest
+from warm_cli import bjot, fresh_bjot
 
 from common.ports import free_port
 
-
-def bjot(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True, text=True,
-                          timeout=timeout)
+# Each call is a process of its own, forked from a warm interpreter (tests/warm_cli.py); the help test starts a
+# fresh one, so the entry point `python -m app.cli` stays covered too.
 
 
 def assert_one_line_error(out: subprocess.CompletedProcess, *needles: str) -> None:
@@ -50,6 +48,6 @@ def test_role_id_out_of_range():
 
 
 def test_help_lists_every_subcommand():
-    out = bjot("--help")
+    out = fresh_bjot("--help")
     for sub in ("router", "scanner", "ap", "robot", "up", "report", "experiment"):
         assert sub in out.stdout

@@ -4,21 +4,18 @@ one clock named in the report, refused input leaving no run folder, `bjot experi
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from warm_cli import bjot, fresh_bjot
 
 import app.cli as cli
 from app.report import model_rounds
 from experiments.output import save_figure, write_csv, write_json
 
-
-def bjot(*args: str, timeout: float = 120, cwd: Path | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True, text=True, timeout=timeout,
-                          cwd=cwd)
+# `bjot` forks each call from a warm interpreter (tests/warm_cli.py); the whole mission runs in a fresh one.
 
 
 def test_help_shows_defaults_and_exit_codes() -> None:
@@ -84,7 +81,7 @@ def test_experiment_lists_every_file_it_wrote(tmp_path: Path, monkeypatch: pytes
 @pytest.fixture(scope="module")
 def finished_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     run = tmp_path_factory.mktemp("ops") / "run"
-    out = bjot("up", "--robots", "2", "--aps", "1", "--victims", "6", "--map-size", "20", "--allocator", "greedy",
+    out = fresh_bjot("up", "--robots", "2", "--aps", "1", "--victims", "6", "--map-size", "20", "--allocator", "greedy",
                "--pathfinder", "astar-replan", "--set", "timeout_s=300", "--no-live", "--no-view",
                "--run-dir", str(run), timeout=400)
     assert out.returncode == 0, out.stderr[-3000:]

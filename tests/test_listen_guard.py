@@ -6,10 +6,10 @@ open (each refused with exit 2 before any session is opened)."""
 from __future__ import annotations
 
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+import warm_cli
 
 from app.cli import router_listen_checked
 from common.errors import ConfigError
@@ -54,8 +54,7 @@ def test_a_config_file_listen_is_checked(tmp_path: Path) -> None:
 
 
 def bjot(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True, text=True, timeout=90,
-                          cwd=ROOT)
+    return warm_cli.bjot(*args, timeout=90, cwd=ROOT)  # a process of its own, forked from a warm interpreter
 
 
 def test_the_issues_side_doors_are_shut_in_real_processes() -> None:

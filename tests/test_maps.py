@@ -3,14 +3,13 @@ Moving AI benchmark maps committed in benchmarks/maps/ and on broken files."""
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from collections import deque
 from pathlib import Path
 
 import numpy as np
 import pytest
 from PIL import Image
+from warm_cli import bjot
 
 from app.cli import main
 from common.config import load_config
@@ -430,8 +429,7 @@ def test_bjot_map_bad_files_exit_2_with_one_line(tmp_path: Path) -> None:
     walls = write(tmp_path, "walls.map", "type octile\nheight 4\nwidth 4\nmap\n" + "TTTT\n" * 4)
     for path, needle in ((bad, "unknown symbol '?'"), (walls, "the map has no free cell"),
                          (tmp_path / "none.map", "does not exist")):
-        out = subprocess.run([sys.executable, "-m", "app.cli", "map", str(path)], capture_output=True, text=True,
-                             timeout=120, cwd=ROOT)
+        out = bjot("map", str(path), timeout=120, cwd=ROOT)  # a process of its own (tests/warm_cli.py)
         assert out.returncode == 2, out.stderr
         assert "Traceback" not in out.stderr
         lines = [ln for ln in out.stderr.splitlines() if ln.strip()]

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import socket
 import subprocess
-import sys
 import threading
 import time
 import urllib.request
@@ -15,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+from warm_cli import bjot
 
 from app.view.mcap_log import MCAP_FILE
 from app.view.server import ViewServer, bind_socket, replay_log
@@ -206,8 +206,7 @@ def test_a_stalled_client_never_holds_up_the_collector():
         server.stop()
 
 
-def bjot(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True, text=True, timeout=timeout)
+# `bjot` (tests/warm_cli.py) runs each command in a process of its own, forked from a warm interpreter.
 
 
 def assert_one_line_error(out: subprocess.CompletedProcess, *needles: str) -> None:
