@@ -96,8 +96,11 @@ for _ in range(2):
     unseeded = [line for line in out if not line.startswith("seeded")]
     seeded = {line for line in out if line.startswith("seeded")}
     assert len(unseeded) == 2 and unseeded[0] != unseeded[1], out
-    fresh = subprocess.run([sys.executable, "-c", "import torch; torch.manual_seed(5); print('seeded', "
-                            "torch.rand(2).tolist())"], capture_output=True, text=True, check=True).stdout.strip()
+    # What a fresh interpreter draws after torch.manual_seed(5): its default generator is then a new CPU generator
+    # seeded 5, so a new generator seeded 5 here draws the same (no second interpreter and torch import needed).
+    import torch
+
+    fresh = f"seeded {torch.rand(2, generator=torch.Generator().manual_seed(5)).tolist()}"
     assert seeded == {fresh}, (seeded, fresh)
 
 

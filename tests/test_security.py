@@ -24,12 +24,14 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Any
 
 import pytest
 import zenoh
+from warm_cli import bjot
 
 from common.ports import free_port
 
@@ -80,10 +82,20 @@ def open_client(cfg: dict[str, Any]) -> zenoh.Session:
     return zenoh.open(zenoh.Config.from_json5(json.dumps(cfg)))
 
 
-def assert_refused(cfg: dict[str, Any]) -> None:
-    with pytest.raises(zenoh.ZError):
-        session = open_client(cfg)
+def assert_refused(*cfgs: dict[str, Any]) -> None:
+    """Every config's session is refused. A refusal ends at the client's open timeout, so the configs are tried at
+    once, each on a thread of its own: one timeout's wait for all of them."""
+    def refused(cfg: dict[str, Any]) -> bool:
+        try:
+            session = open_client(cfg)
+        except zenoh.ZError:
+            return True
         session.close()
+        return False
+
+    with ThreadPoolExecutor(len(cfgs)) as pool:
+        outcomes = list(pool.map(refused, cfgs))
+    assert all(outcomes), [cfg for cfg, ok in zip(cfgs, outcomes, strict=True) if not ok]
 
 
 class Inbox:
@@ -182,9 +194,9 @@ def test_tls_router_accepts_our_ca_and_refuses_others(tmp_path: Path, certs: dic
         with open_client(good) as sub_s, open_client(good) as pub_s:
             inbox = Inbox(sub_s, "bjot/m1/**")
             fence_through(pub_s, inbox, "bjot/m1/robot/0/status")
-        assert_refused(zc.client_config([f"tls/localhost:{port}"], timeout_ms=1000))  # no CA: system roots
-        assert_refused(zc.client_config([f"tls/localhost:{port}"], ca=str(foreign / "ca.pem"), timeout_ms=1000))
-        assert_refused(zc.client_config([f"tcp/127.0.0.1:{port}"], timeout_ms=1000))  # plain TCP to a TLS port
+        assert_refused(zc.client_config([f"tls/localhost:{port}"], timeout_ms=1000),  # no CA: system roots
+                       zc.client_config([f"tls/localhost:{port}"], ca=str(foreign / "ca.pem"), timeout_ms=1000),
+                       zc.client_config([f"tcp/127.0.0.1:{port}"], timeout_ms=1000))  # plain TCP to a TLS port
 
 
 def test_mtls_router_requires_a_client_certificate(tmp_path: Path, certs: dict[str, Path]) -> None:
@@ -232,9 +244,9 @@ def test_generated_client_configs_connect(secured: dict[str, Any]) -> None:
 
 def test_usrpwd_refuses_missing_wrong_or_unknown_credentials(secured: dict[str, Any]) -> None:
     ep = [secured["endpoint"]]
-    assert_refused(zc.client_config(ep, timeout_ms=1000))
-    assert_refused(user_cfg(secured, "m1.robot-0", password="not-the-password", timeout_ms=1000))
-    assert_refused(zc.client_config(ep, user="m1.robot-7", password=secured["pw"]["m1.robot-0"], timeout_ms=1000))
+    assert_refused(zc.client_config(ep, timeout_ms=1000),
+                   user_cfg(secured, "m1.robot-0", password="not-the-password", timeout_ms=1000),
+                   zc.client_config(ep, user="m1.robot-7", password=secured["pw"]["m1.robot-0"], timeout_ms=1000))
     with open_client(user_cfg(secured, "m1.robot-0")):
         pass
 
@@ -407,8 +419,7 @@ def test_stop_is_the_launchers_alone_and_complete_the_aps(secured: dict[str, Any
 
 def test_router_refuses_to_listen_beyond_loopback_unsecured(tmp_path: Path, secured: dict[str, Any]) -> None:
     def router_cli(*args: str) -> subprocess.CompletedProcess:
-        return subprocess.run([sys.executable, "-m", "app.cli", "router", *args], capture_output=True, text=True,
-                              timeout=60)
+        return bjot("router", *args, timeout=60)  # a process of its own, forked from a warm one (tests/warm_cli.py)
 
     done = router_cli("--listen", f"tcp/0.0.0.0:{free_port()}")
     assert done.returncode == 2 and "refusing to listen on tcp/0.0.0.0" in done.stderr and "--insecure" in done.stderr
@@ -458,11 +469,11 @@ def test_edge_ap_routers_forward_between_them_and_each_enforces_the_acl(edge: di
 
 
 def test_edge_ap_router_refuses_clients_without_valid_credentials(edge: dict[str, Any]) -> None:
-    assert_refused(at_ap(edge, 1, None, timeout_ms=1000))
-    assert_refused(at_ap(edge, 1, "m1.robot-0", password="not-the-password", timeout_ms=1000))
-    assert_refused(zc.client_config([edge["endpoints"][1].replace("tls/", "tcp/")], user="m1.robot-0",
-                                    password=edge["pw"]["m1.robot-0"], timeout_ms=1000))  # plain TCP to TLS
-    assert_refused(at_ap(edge, 1, "m1.robot-0", timeout_ms=1000, ca=edge["foreign_ca"]))  # a router we don't trust
+    assert_refused(at_ap(edge, 1, None, timeout_ms=1000),
+                   at_ap(edge, 1, "m1.robot-0", password="not-the-password", timeout_ms=1000),
+                   zc.client_config([edge["endpoints"][1].replace("tls/", "tcp/")], user="m1.robot-0",
+                                    password=edge["pw"]["m1.robot-0"], timeout_ms=1000),  # plain TCP to TLS
+                   at_ap(edge, 1, "m1.robot-0", timeout_ms=1000, ca=edge["foreign_ca"]))  # a router we don't trust
     # the generated client config: robot 1 dials its home AP (1) first, then AP 0
     path = edge["dir"] / "m1.robot-1.json5"
     assert json.loads(zenoh.Config.from_file(str(path)).get_json("connect/endpoints")) == edge["endpoints"][::-1]
@@ -480,8 +491,8 @@ def test_edge_ap_refuses_to_listen_beyond_loopback_unsecured(edge: dict[str, Any
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
 
     for args in (["--mode", "router", "--listen", f"tcp/0.0.0.0:{free_port()}"], ["--edge", "tcp/ap-{}:7447"]):
-        done = ap(*args)
-        out = done.communicate(timeout=60)[0]
+        done = bjot("ap", "--id", "0", *mission, *args, cwd=ROOT)  # forked from a warm interpreter
+        out = done.stdout + done.stderr
         assert done.returncode == 2 and "refusing to listen on tcp/0.0.0.0" in out and "--insecure" in out, out
     port = free_port()
     secured = ap("--mode", "router", "--listen", f"tls/0.0.0.0:{port}",
