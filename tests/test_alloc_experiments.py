@@ -56,7 +56,10 @@ def test_fig4b_rows_for_the_classical_baselines() -> None:
 
 
 @pytest.mark.slow
-def test_experiment_outputs(tmp_path) -> None:
+def test_experiment_outputs(tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # What is checked is the files each experiment writes, not how well MHDQN learns (test_alloc_mhdqn.py): each
+    # allocation trains its own net on 2,000 decisions instead of --quick's 16,000.
+    monkeypatch.setattr(E, "allocation_steps", lambda quick: 2_000)
     p = E.run_fig4b(tmp_path, quick=True, seeds=2, victim_counts=(24,))
     rows = list(csv.DictReader(p.open()))
     assert {r["algorithm"] for r in rows} == set(E.FIG4B_ALGORITHMS)
