@@ -56,8 +56,13 @@ def test_kill_9_reads_as_a_signal_exit(server: ForkServer, tmp_path: Path) -> No
     wait_for_port(port, 60.0)
     os.killpg(proc.pid, signal.SIGKILL)
     assert proc.wait(timeout=30) == -signal.SIGKILL
-    with pytest.raises(subprocess.TimeoutExpired):
-        server.spawn(["router", "--listen", f"tcp/127.0.0.1:{free_port()}"], tmp_path / "r2.log").wait(timeout=0.2)
+    running = server.spawn(["router", "--listen", f"tcp/127.0.0.1:{free_port()}"], tmp_path / "r2.log")
+    try:
+        with pytest.raises(subprocess.TimeoutExpired):
+            running.wait(timeout=0.2)
+    finally:  # not left running after the test (under xdist it outlived its worker)
+        os.killpg(running.pid, signal.SIGKILL)
+        running.wait(timeout=30)
 
 
 def test_malformed_requests_are_refused_by_name() -> None:
