@@ -56,8 +56,13 @@ def test_kill_9_reads_as_a_signal_exit(server: ForkServer, tmp_path: Path) -> No
     wait_for_port(port, 60.0)
     os.killpg(proc.pid, signal.SIGKILL)
     assert proc.wait(timeout=30) == -signal.SIGKILL
-    with pytest.raises(subprocess.TimeoutExpired):
-        server.spawn(["router", "--listen", f"tcp/127.0.0.1:{free_port()}"], tmp_path / "r2.log").wait(timeout=0.2)
+    running = server.spawn(["router", "--listen", f"tcp/127.0.0.1:{free_port()}"], tmp_path / "r2.log")
+    try:
+        with pytest.raises(subprocess.TimeoutExpired):
+            running.wait(timeout=0.2)
+    finally:  # not left running after the test (under xdist it outlived its worker)
+        os.killpg(running.pid, signal.SIGKILL)
+        running.wait(timeout=30)
 
 
 def test_malformed_requests_are_refused_by_name() -> None:
@@ -96,8 +101,11 @@ for _ in range(2):
     unseeded = [line for line in out if not line.startswith("seeded")]
     seeded = {line for line in out if line.startswith("seeded")}
     assert len(unseeded) == 2 and unseeded[0] != unseeded[1], out
-    fresh = subprocess.run([sys.executable, "-c", "import torch; torch.manual_seed(5); print('seeded', "
-                            "torch.rand(2).tolist())"], capture_output=True, text=True, check=True).stdout.strip()
+    # What a fresh interpreter draws after torch.manual_seed(5): its default generator is then a new CPU generator
+    # seeded 5, so a new generator seeded 5 here draws the same (no second interpreter and torch import needed).
+    import torch
+
+    fresh = f"seeded {torch.rand(2, generator=torch.Generator().manual_seed(5)).tolist()}"
     assert seeded == {fresh}, (seeded, fresh)
 
 
