@@ -39,7 +39,8 @@ def pytest_configure(config: pytest.Config) -> None:
     # Under pytest-xdist each worker (and every process it starts) draws router ports from a share of its own.
     worker, workers = os.environ.get("PYTEST_XDIST_WORKER"), os.environ.get("PYTEST_XDIST_WORKER_COUNT")
     if worker and workers and worker.removeprefix("gw").isdigit():
-        os.environ[SHARE_ENV] = f"{int(worker.removeprefix('gw'))}/{int(workers)}"
+        # modulo: a worker xdist starts in place of a crashed one is numbered past the count (gw2 of 2)
+        os.environ[SHARE_ENV] = f"{int(worker.removeprefix('gw')) % int(workers)}/{int(workers)}"
 
 
 def pytest_runtest_logreport(report: pytest.TestReport) -> None:

@@ -88,18 +88,16 @@ def test_a_secured_role_obeys_only_the_signed_stop_and_counts_the_others() -> No
     assert not proc.stop_requested.is_set()
     assert proc.refusals.snapshot()["control"] == {"unsigned stop": 1, "stop signature invalid": 1}
     proc._on_control(Inbound(key, LAUNCHER.sign_stop(_stop(reason="the operator's"))))
-    # A stop arms the role's exit watchdog (os._exit(3) EXIT_DEADLINE_S on): in-process here, it would end the
-    # whole test run 30 s later, in whatever test runs then.
-    assert proc.watchdog is not None
-    proc.watchdog.cancel()
+    # In-process the role is not its process: a stop arms no exit watchdog (its os._exit(3) 30 s on would end the
+    # test run in whatever test runs then).
+    assert proc.watchdog is None
     assert proc.stop_requested.is_set() and proc.stop_reason == "the operator's"
 
 
 def test_a_plain_role_still_obeys_an_unsigned_stop() -> None:
     proc, _ = _scanner(None)
     proc._on_control(Inbound(proc.keys.stop(), _stop(reason="plain")))
-    assert proc.watchdog is not None
-    proc.watchdog.cancel()  # in-process: its os._exit(3) would end the test run (above)
+    assert proc.watchdog is None  # in-process: no exit watchdog (above)
     assert proc.stop_requested.is_set() and proc.stop_reason == "plain"
 
 
