@@ -136,21 +136,30 @@ def _fence(sender: Bus, receiver: Bus, root: str) -> Callable[[], None]:
 
 def check_key_expressions(make_bus: BusMaker) -> None:
     """A put on each of KEYS reaches a subscription on each of KEY_EXPRESSIONS exactly when Zenoh's KeyExpr says
-    they intersect; a get on each of KEYS reaches a queryable on each expression likewise."""
+    they intersect; a get on each of KEYS reaches a queryable on each expression likewise.
+
+    The puts go in rounds until every pair Zenoh says intersects was heard (or TIMEOUT_S): a new subscription
+    reaches a sender's publishers in its own time (a loaded machine showed whole subscriptions missing the first
+    round after a fence), and this check is about which keys match, not about when a declaration arrives."""
     with _mission(make_bus, ("robot", 0), ("ap", 0)) as (sender, receiver):
         root = sender.keys.root
         heard = _Heard()
         for i, expr in enumerate(KEY_EXPRESSIONS):
             receiver.subscribe(f"{root}/{expr}", handler=lambda key, msg, i=i: heard.add((i, key)))
         fence = _fence(sender, receiver, f"{root}/zz")  # the fence's own messages are told apart by "/zz/"
-        for key in KEYS:
-            sender.publish(f"{root}/{key}", _message(1))
-        fence()
-        got = {(i, key) for i, key in heard.items if "/zz/" not in key}
         want = {(i, f"{root}/{key}") for i, expr in enumerate(KEY_EXPRESSIONS) for key in KEYS
                 if zenoh_intersects(f"{root}/{expr}", f"{root}/{key}")}
-        missing = sorted((KEY_EXPRESSIONS[i], k) for i, k in want - got)
-        extra = sorted((KEY_EXPRESSIONS[i], k) for i, k in got - want)
+
+        def got() -> set[tuple[int, str]]:
+            return {(i, key) for i, key in list(heard.items) if "/zz/" not in key}
+
+        deadline = time.monotonic() + TIMEOUT_S
+        while not want <= got() and time.monotonic() < deadline:
+            for key in KEYS:
+                sender.publish(f"{root}/{key}", _message(1))
+            fence()
+        missing = sorted((KEY_EXPRESSIONS[i], k) for i, k in want - got())
+        extra = sorted((KEY_EXPRESSIONS[i], k) for i, k in got() - want)
         assert not missing and not extra, f"subscriptions: missed (expr, key) {missing}; heard beyond Zenoh {extra}"
 
         for i, expr in enumerate(KEY_EXPRESSIONS):
