@@ -29,8 +29,8 @@ from app.zenoh_security import is_loopback, router_is_secured
 from common.config import MissionConfig, config_from_json, load_config
 from common.errors import BjotError, ConfigError, InfeasibleError
 from common.names import ALLOCATORS, MAP_KINDS, PATHFINDERS
-from common.role import RoleProcess, role_title, set_process_title, tie_to_launcher
-from common.signing import MissionSigning, load_signing
+from common.role import role_title, set_process_title, tie_to_launcher
+from common.signing import load_signing
 from common.transport import ZenohBus
 from common.zenoh_cli import (
     DEFAULT_PORT,
@@ -40,9 +40,7 @@ from common.zenoh_cli import (
     open_session,
     options_from_args,
 )
-from edge.model_receiver import ModelReceiver
 from experiments import EXPERIMENTS
-from robot.model_upload import ModelUploader
 
 log = logging.getLogger("bjot")
 
@@ -253,23 +251,9 @@ def _run_role(args: argparse.Namespace, spec: RoleSpec) -> int:
         opts.listen = router_listen_checked(opts, args.insecure)
     signing = load_signing(opts.config_file, cfg.mission)  # a secured mission's keys, before any session opens
     proc = spec.process(cfg, pid, ZenohBus(cfg, spec.name, pid, opts))
-    arm_signing(proc, signing)
+    if signing is not None:
+        proc.use_signing(signing)
     return proc.run()
-
-
-def arm_signing(proc: RoleProcess, signing: MissionSigning | None) -> None:
-    """Hand a role its secured mission's keys (common/signing.py): every role obeys only a signed stop, an AP
-    takes a robot's model only with that robot's signature, and a robot signs its manifests. Nothing in a plain
-    mission (`signing` None)."""
-    if signing is None:
-        return
-    proc.use_signing(signing)
-    receiver = getattr(proc, "models", None)
-    if isinstance(receiver, ModelReceiver):
-        receiver.require_signatures(signing)
-    uploader = getattr(proc, "uploader", None)
-    if isinstance(uploader, ModelUploader) and signing.private is not None:
-        uploader.sign_manifests(signing)
 
 
 def unique_mission(cfg: MissionConfig) -> MissionConfig:

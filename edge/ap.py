@@ -22,6 +22,7 @@ import numpy as np
 from common.config import MissionConfig
 from common.errors import ConfigError
 from common.role import RoleProcess
+from common.signing import MissionSigning
 from common.transport import Bus, Inbound, Presence
 from edge.events import Action, ForgetModelVersions, ModelIn, Publish, QueryPoi, Tick
 from edge.lead import Lead
@@ -70,6 +71,12 @@ class APProcess(RoleProcess):
     def is_lead(self) -> bool:
         """The lowest AP id alive, or gone for less than its grace time (a router restart is not a loss)."""
         return self.lead.is_lead(self.clock())
+
+    def use_signing(self, signing: MissionSigning | None) -> None:
+        """As a role, and the model receiver takes a robot's model only with that robot's signature."""
+        super().use_signing(signing)
+        if signing is not None:
+            self.models.require_signatures(signing)
 
     def setup(self) -> None:
         self.bus.subscribe(self.keys.poi())

@@ -17,6 +17,7 @@ from common.config import MissionConfig
 from common.errors import ConfigError
 from common.role import RoleProcess
 from common.run_folder import robot_state_path, save_original
+from common.signing import MissionSigning
 from common.state import LegRecord, RobotState
 from common.transport import Bus, Inbound, Presence
 from common.trust import MAX_VERSION, MAX_VERSION_STEP, id_in_key
@@ -83,6 +84,12 @@ class RobotProcess(RoleProcess):
         self.uploader = ModelUploader(self.bus, pid, cfg.model) if cfg.model.upload and learns else None
         self.model_version = 0
         self.uploads: list[dict[str, Any]] = []
+
+    def use_signing(self, signing: MissionSigning | None) -> None:
+        """As a role, and the uploader signs this robot's manifests with its own key."""
+        super().use_signing(signing)
+        if signing is not None and signing.private is not None and self.uploader is not None:
+            self.uploader.sign_manifests(signing)
 
     def setup(self) -> None:
         self.bus.subscribe(self.keys.tasks(self.pid))
