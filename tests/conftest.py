@@ -13,10 +13,12 @@ from __future__ import annotations
 
 import os
 from collections import defaultdict
+from collections.abc import Iterator
 
 import pytest
 
-from common.ports import SHARE_ENV
+from common.ports import SHARE_ENV, free_port
+from common.zenoh_cli import ZenohOptions, open_session
 
 #: A test above this many seconds belongs in the slow tier (the ini option `slow_seconds` overrides it).
 SLOW_S = 20.0
@@ -66,3 +68,14 @@ def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
     if session.config.getoption("--check-slow") and unmarked_slow_tests() and exitstatus == 0:
         session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
+
+@pytest.fixture(scope="module")
+def endpoint() -> Iterator[str]:
+    """A Zenoh router in the test process on 127.0.0.1 (scouting off), one per test module: its endpoint."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = open_session(ZenohOptions(mode="router", connect=[], listen=[ep]))
+    try:
+        yield ep
+    finally:
+        router.close()

@@ -4,29 +4,17 @@ zenoh.KeyExpr over every pair of the suite's key expressions and keys."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from typing import Any
 
 import pytest
 
 from common.config import MissionConfig
-from common.ports import free_port
 from common.testing import bus_conformance as conformance
 from common.testing.fakebus import FakeNetwork, key_intersects
 from common.transport import ZenohBus
-from common.zenoh_cli import ZenohOptions, open_session
+from common.zenoh_cli import ZenohOptions
 
 CHECKS = [pytest.param(check, id=check.__name__.removeprefix("check_")) for check in conformance.CHECKS]
-
-
-@pytest.fixture(scope="module")
-def endpoint() -> Iterator[str]:
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(ZenohOptions(mode="router", connect=[], listen=[ep]))
-    try:
-        yield ep
-    finally:
-        router.close()
 
 
 @pytest.mark.parametrize("check", CHECKS)

@@ -26,26 +26,15 @@ from common.chunks import chunk_weight_range, encode_model, flatten_tensors
 from common.config import MissionConfig, load_config
 from common.meter import merge
 from common.netem import LinkEmulator, Verdict
-from common.ports import free_port
 from common.run_folder import load_original, save_original
 from common.transport import ZenohBus
-from common.zenoh_cli import ZenohOptions, open_session
+from common.zenoh_cli import ZenohOptions
 from edge.model_receiver import ModelReady, ModelReceiver, ReceivedModel
 from robot.model_upload import ModelUploader
 
 pytestmark = pytest.mark.integration
 
 SETTLE_S = 1.0  # quiet time before repair: long enough that a loaded CI box never pauses that long
-
-
-@pytest.fixture(scope="module")
-def endpoint() -> Iterator[str]:
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = open_session(ZenohOptions(mode="router", connect=[], listen=[ep]))
-    try:
-        yield ep
-    finally:
-        router.close()
 
 
 def _tensors(seed: int, hidden: int = 48) -> dict[str, np.ndarray]:
