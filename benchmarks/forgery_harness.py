@@ -264,7 +264,10 @@ def _publish_model(att: Attacker, rid: int, ver: int, tensors: dict[str, np.ndar
 
     manifest, chunks = encode_model(tensors, "fp32", 1024, rid, ver)
     if signer is not None:
-        manifest = signer.sign_manifest(manifest)
+        try:
+            manifest = signer.sign_manifest(manifest, chunks)  # with its chunks' digests, as robots sign
+        except TypeError:  # a bjot before chunk digests: the manifest alone is signed
+            manifest = signer.sign_manifest(manifest)
     elif forge_as is not None:
         from common.signing import manifest_signed_bytes  # the documented bytes (docs/wire.md §5)
 
@@ -274,6 +277,95 @@ def _publish_model(att: Attacker, rid: int, ver: int, tensors: dict[str, np.ndar
         att.put(f"robot/{rid}/model/{ver}/{c.chunk_index}", c)
     time.sleep(0.5)  # a put right after hundreds may be dropped by the session's own queue (congestion: drop)
     return len(chunks)
+
+
+class ChunkRace:
+    """Issue 24: a leaked AP key denies robot `rid`'s model by racing forged chunks. Each time robot `rid`'s manifest
+    goes by, this session puts, for every chunk it lists, a chunk of the same index and length, zeros (finite
+    weights) with a valid CRC (docs/wire.md §2.8), at once and again 0.3 s later (after the genuine ones); and it
+    answers the APs' repair queries on the robot's model keys with the same forgeries. On a bjot that files the first
+    copy or drops both copies of a conflict, the model can then be rebuilt only by approximation, which a secured AP
+    quarantines: the robot's model is denied."""
+
+    def __init__(self, launcher: Launcher, user: tuple[str, int | None], rid: int) -> None:
+        self.att = Attacker(launcher, user)
+        self.rid = rid
+        self.manifests: dict[int, Any] = {}
+        self.forged_puts = 0
+        self.forged_replies = 0
+        self.lock = threading.Lock()
+        root = self.att.root
+        self.handles = [
+            self.att.session.declare_subscriber(f"{root}/robot/{rid}/model/*/manifest", self._on_manifest),
+            self.att.session.declare_queryable(f"{root}/robot/{rid}/model/**", self._on_query),
+        ]
+
+    def _forged(self, manifest: Any, index: int) -> wire.ModelChunk:
+        from common.chunks import chunk_byte_length  # docs/wire.md §3: every chunk's length
+
+        parity = index >= manifest.chunk_count
+        return wire.ModelChunk.make(self.rid, manifest.model_version, index,
+                                    bytes(chunk_byte_length(manifest, index)), parity)
+
+    def _race(self, manifest: Any) -> None:
+        for _ in range(2):
+            for i in range(manifest.chunk_count + manifest.parity_count):
+                self.att.put(f"robot/{self.rid}/model/{manifest.model_version}/{i}", self._forged(manifest, i))
+                with self.lock:
+                    self.forged_puts += 1
+            time.sleep(0.3)
+
+    def _on_manifest(self, sample: zenoh.Sample) -> None:
+        try:
+            manifest = wire.decode(sample.payload.to_bytes(), wire.ModelManifest)
+        except wire.WireError:
+            return
+        with self.lock:
+            if manifest.model_version in self.manifests:
+                return
+            self.manifests[manifest.model_version] = manifest
+        threading.Thread(target=self._race, args=(manifest,), daemon=True).start()
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        try:
+            ver = int(str(query.key_expr).split("/")[-2])
+            req = wire.decode(query.payload.to_bytes(), wire.RepairRequest) if query.payload else None
+        except (ValueError, IndexError, wire.WireError):
+            return
+        with self.lock:
+            manifest = self.manifests.get(ver)
+        if manifest is None or req is None:
+            return
+        for i in req.missing.tolist():
+            if i < manifest.chunk_count + manifest.parity_count:
+                query.reply(f"{self.att.root}/robot/{self.rid}/model/{ver}/{i}",
+                            wire.encode(self._forged(manifest, int(i))))
+                with self.lock:
+                    self.forged_replies += 1
+
+    def close(self) -> dict[str, Any]:
+        for h in self.handles:
+            h.undeclare()
+        self.att.close()
+        with self.lock:
+            return {"versions_raced": sorted(self.manifests), "forged_chunks_put": self.forged_puts,
+                    "forged_repair_replies": self.forged_replies}
+
+
+def forged_completes(launcher: Launcher, user: tuple[str, int | None], who: str) -> list[dict[str, Any]]:
+    """Issue 24: one AP's credentials declare the mission complete, early (its victims are not all rescued): the
+    lead AP's message on the control key, every victim claimed, as AP 0 and as AP 1 (docs/wire.md §2.11)."""
+    att = Attacker(launcher, user)
+    n_v = launcher.cfg.victims
+    try:
+        for sender in range(min(2, launcher.cfg.aps)):
+            att.put("control", wire.ControlMessage("mission_complete", n_v, n_v, "all rescued (forged)", "ap",
+                                                   sender, 10_000 + sender))
+        time.sleep(0.5)
+    finally:
+        att.close()
+    return [{"attack": f"mission_complete on the control key, {n_v}/{n_v} claimed, early", "as": who,
+             "counted_as": ["control"], "completes": True}]
 
 
 def insider_attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
@@ -361,6 +453,12 @@ def insider_attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
             n = _publish_model(ap_user, 2, ver, {k: -v for k, v in reference.items()})
             note(f"a model for robot 2 of plausible weights (the reference negated, {n} chunks), unsigned, by AP 1's "
                  "router user at AP 0", "ap 1", ("model",), version=ver, robot=2)
+        # A mission_complete while victims are open: AP 0's credentials (the star: the ACL lets an AP put on the
+        # control key), AP 1's router user at AP 0's router (the edge)
+        if ap_user is not None:
+            tried += forged_completes(launcher, ("ap", 1), "ap 1")
+        else:
+            tried += forged_completes(launcher, ("ap", 0), "ap 0")
         if ap_user is not None:
             # The stop, last (on a bjot that obeys it the mission ends here): AP 1's router user at AP 0's router,
             # which the mesh rule lets put on every key, the stop key included.
@@ -401,12 +499,20 @@ def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
     aps = 2 if phase == "insider-edge" else 1
     launcher = prepare_launcher(mission_config(seed, aps), out / phase, secure=secure, topology=topology)
     t0 = time.monotonic()
+    race: ChunkRace | None = None
+    tried: list[dict[str, Any]] = []
     try:
         launcher.open()
+        if phase == "insider-edge":  # AP 1's router user races forged chunks against robot 2's models, all along
+            race = ChunkRace(launcher, ("ap", 1), 2)
         tried = insider_attack(launcher, phase) if phase.startswith(("insider", "plain-flood")) else \
             attack(launcher, phase)
         report = launcher.finish(watch=True)
     finally:
+        if race is not None:
+            raced = race.close()
+            tried.append({"attack": "forged chunks raced against robot 2's models (puts and repair replies)",
+                          "as": "ap 1", "counted_as": ["model"], "robot": 2, "race": raced})
         launcher.shutdown()
         if launcher.secure is not None:
             import shutil
@@ -423,6 +529,10 @@ def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
             t["outcome"] = report["stop_reason"]
         elif t.get("stops") and "did not send" in report["stop_reason"]:
             t["outcome"] = f"OBEYED: {report['stop_reason']}"  # an insider's stop ended the mission
+        elif t.get("completes") and "(forged)" in report["stop_reason"]:
+            t["outcome"] = f"OBEYED: {report['stop_reason']}"  # the forged mission_complete ended the mission
+        elif "race" in t:
+            t["outcome"] = _race_outcome(report, t["robot"])
         elif counted:
             t["outcome"] = "refused by the roles, counted"
         elif phase == "secure":
@@ -448,6 +558,19 @@ def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
                           for f in report.get("models_failed", [])],
         "models_used": (report.get("joint") or {}).get("models_used"),
     }
+
+
+def _race_outcome(report: dict[str, Any], rid: int) -> str:
+    """Whether the race denied robot `rid`'s model: refused when its genuine model was rebuilt exactly and used in
+    joint training and no model of it failed."""
+    exact = [m for m in report.get("models", []) if isinstance(m, dict) and m.get("robot") == rid
+             and m.get("hash_verified")]
+    failed = [f for f in report.get("models_failed", []) if f.get("robot") == rid]
+    used = rid in ((report.get("joint") or {}).get("models_used") or [])
+    if exact and used and not failed:
+        return "refused by the roles, counted"
+    return f"OBEYED: robot {rid}'s model denied (exact {len(exact)}, used {used}, failed " \
+           f"{[f.get('error') for f in failed]})"
 
 
 def summary(phases: list[dict[str, Any]]) -> dict[str, Any]:

@@ -25,6 +25,7 @@ import zfec
 
 from common.names import RECOVERY_METHODS
 from common.wire import (
+    CHUNK_DIGEST_BYTES,
     CHUNK_HEAD_BYTES,
     TENSOR_DTYPES,
     ChunkCrcError,
@@ -68,6 +69,20 @@ def blob_hash(manifest: ModelManifest, blob: bytes) -> bytes:
     h.update(struct.pack("<H", len(scales)) + scales.tobytes())
     h.update(blob)
     return h.digest()
+
+
+def chunk_digest(payload: bytes | memoryview) -> bytes:
+    """A chunk's digest in a manifest's `chunk_digests` (docs/wire.md §3): blake2b-128 of its payload alone (its
+    place in the list says which chunk it is, and the signed manifest says which robot and version)."""
+    return hashlib.blake2b(payload, digest_size=CHUNK_DIGEST_BYTES).digest()
+
+
+def chunk_digests(chunks: Sequence[ModelChunk]) -> bytes:
+    """The `chunk_digests` field for a model's chunks: every chunk's digest, in index order (data, then parity)."""
+    ordered = sorted(chunks, key=lambda c: c.chunk_index)
+    if [c.chunk_index for c in ordered] != list(range(len(ordered))):
+        raise ValueError("chunk_digests needs every chunk of the model, indices 0..n-1")
+    return b"".join(chunk_digest(c.payload) for c in ordered)
 
 
 # --------------------------------------------------------------------------- codecs and layout
@@ -341,6 +356,7 @@ class ChunkOutcome(StrEnum):
     conflict = "conflict"  # same index, different (CRC-valid) payload: both dropped, the index is missing again
     buffered = "buffered"  # arrived before the manifest
     buffer_full = "buffer_full"
+    digest_mismatch = "digest_mismatch"  # not the chunk the signed manifest lists: a forgery, never filed
     out_of_range = "out_of_range"
     bad_length = "bad_length"
     bad_value = "bad_value"  # a CRC-valid data chunk whose weights decode to NaN/inf: no sender makes one, not kept
@@ -451,10 +467,18 @@ class ModelAssembler:
         model_version: int,
         manifest: ModelManifest | None = None,
         max_buffered_bytes: int = 16 << 20,
+        keep_candidates: bool = False,
     ) -> None:
         self.robot_id = robot_id
         self.model_version = model_version
         self.manifest: ModelManifest | None = None
+        #: per chunk index, the digest the manifest lists (None: a manifest without digests, or none yet); a chunk
+        #: whose payload differs is never filed, so a forged chunk can neither displace a genuine one nor conflict
+        self._digests: list[bytes] | None = None
+        #: before the manifest, keep every distinct copy of an index (a secured mission, whose manifest will list
+        #: the digests): the first copy may be the forgery, and the manifest picks the genuine one
+        self._keep_candidates = keep_candidates
+        self._candidates: dict[int, list[ModelChunk]] = {}
         self._data = ChunkStore()
         self._unchecked: list[int] = []  # chunks file_fixed filed whose weights are not checked yet
         self._blob_ok: BlobCheck | None = None  # set from the manifest
@@ -501,11 +525,21 @@ class ModelAssembler:
         self._indices = manifest.chunk_count + manifest.parity_count
         self._n_data, self._chunk_size = manifest.chunk_count, manifest.chunk_size
         self._last_len = chunk_byte_length(manifest, manifest.chunk_count - 1)
+        d = manifest.chunk_digests
+        self._digests = [d[i : i + CHUNK_DIGEST_BYTES] for i in range(0, len(d), CHUNK_DIGEST_BYTES)] if d else None
         self.counts["manifest"] += 1
         buffered, self._buffer, self._buffered_bytes = self._buffer, {}, 0
+        candidates, self._candidates = self._candidates, {}
         for chunk in buffered.values():
             self.add_chunk(chunk)
+        for copies in candidates.values():
+            for chunk in copies:
+                self.add_chunk(chunk)
         return ChunkOutcome.accepted
+
+    def _digest_ok(self, index: int, payload: bytes | memoryview) -> bool:
+        digests = self._digests
+        return digests is None or chunk_digest(payload) == digests[index]
 
     @property
     def data(self) -> ChunkStore:
@@ -519,6 +553,7 @@ class ModelAssembler:
         what it held may be read any more."""
         self._data.release()
         self._unchecked, self._n_data = [], 0  # the fast paths decline from now on
+        self._candidates = {}
 
     def add_chunk(self, chunk: ModelChunk) -> ChunkOutcome:
         """Check one (CRC-valid, decoded) chunk against the manifest and keep it; returns what happened."""
@@ -528,7 +563,8 @@ class ModelAssembler:
         if (index < self._n_data and chunk.robot_id == self.robot_id and chunk.model_version == self.model_version
                 and not chunk.is_parity and not self._data.state[index]
                 and len(payload) == (self._chunk_size if index != self._n_data - 1 else self._last_len)
-                and self._value_ok(self.manifest, index, payload)):  # type: ignore[arg-type]  # _n_data > 0: it is set
+                and self._value_ok(self.manifest, index, payload)  # type: ignore[arg-type]  # _n_data > 0: it is set
+                and (self._digests is None or self._digest_ok(index, payload))):
             self._data[index] = payload
             self.counts["accepted"] += 1
             return ChunkOutcome.accepted
@@ -552,6 +588,8 @@ class ModelAssembler:
             return 0
         if crc32(memoryview(message)[CHUNK_HEAD_BYTES:], self._crc_seeds[index]) != crc:
             return 0
+        if self._digests is not None and not self._digest_ok(index, memoryview(message)[CHUNK_HEAD_BYTES:]):
+            return 0  # the general path counts it (digest_mismatch)
         store.hold(index, message, CHUNK_HEAD_BYTES)
         self._unchecked.append(index)
         return 2 if store.held == self._n_data else 1
@@ -584,6 +622,15 @@ class ModelAssembler:
         if wrong is not None:
             return self._count(wrong)
         m = self.manifest
+        if m is None and self._keep_candidates:
+            copies = self._candidates.setdefault(chunk.chunk_index, [])
+            if any((c.is_parity, c.payload) == (chunk.is_parity, chunk.payload) for c in copies):
+                return self._count(ChunkOutcome.duplicate)
+            if self._buffered_bytes + len(chunk.payload) > self._max_buffered_bytes:
+                return self._count(ChunkOutcome.buffer_full)
+            copies.append(chunk)
+            self._buffered_bytes += len(chunk.payload)
+            return self._count(ChunkOutcome.buffered)
         if m is None:
             held = self._buffer.get(chunk.chunk_index)
             if held is not None:
@@ -602,6 +649,8 @@ class ModelAssembler:
             return self._count(ChunkOutcome.out_of_range)
         if len(payload) != chunk_byte_length(m, index):
             return self._count(ChunkOutcome.bad_length)
+        if self._digests is not None and not self._digest_ok(index, payload):
+            return self._count(ChunkOutcome.digest_mismatch)
         if not chunk.is_parity and not self._value_ok(m, index, payload):
             # A forgery or a buggy sender (the CRC only catches accidents): a held copy is kept, the index is
             # otherwise still missing and is retransmitted or rebuilt like a lost one.

@@ -31,6 +31,7 @@ import base64
 import dataclasses
 import json
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -150,14 +151,25 @@ class MissionSigning:
 
     # ----------------------------------------------------------------- model manifests
 
-    def sign_manifest(self, msg: wire.ModelManifest) -> wire.ModelManifest:
-        """`msg` with this robot's signature; needs the robot's private key (and its id's public key to match)."""
+    def sign_manifest(self, msg: wire.ModelManifest,
+                      chunks: Sequence[wire.ModelChunk] | None = None) -> wire.ModelManifest:
+        """`msg` with this robot's signature; needs the robot's private key (and its id's public key to match).
+        With `chunks` (every chunk of the model), the manifest first gets their digests (`chunk_digests`), which
+        the signature then covers: an AP files only the chunks it lists, so no forged chunk can deny the model."""
         if self.private is None:
             raise ConfigError("this role holds no signing key: only a robot signs its models")
         rid = msg.robot_id
         if not 0 <= rid < len(self.robot_public) or \
                 _raw_public(self.robot_public[rid]) != _raw_public(self.private.public_key()):
             raise ConfigError(f"this key is not robot {rid}'s: a robot signs only its own models")
+        if chunks is not None:
+            if len(chunks) > wire.MAX_DIGESTED_CHUNKS:
+                raise ConfigError(f"robot {rid}: a signed model holds at most {wire.MAX_DIGESTED_CHUNKS} chunks "
+                                  f"(their digests fill one manifest field), this one {len(chunks)}: raise "
+                                  "model.chunk_bytes")
+            from common.chunks import chunk_digests  # docs/wire.md §3
+
+            msg = dataclasses.replace(msg, chunk_digests=chunk_digests(chunks))
         unsigned = dataclasses.replace(msg, signature=b"")
         return dataclasses.replace(unsigned, signature=self.private.sign(manifest_signed_bytes(self.mission, unsigned)))
 
@@ -171,6 +183,8 @@ class MissionSigning:
             self.robot_public[msg.robot_id].verify(msg.signature, manifest_signed_bytes(self.mission, msg))
         except InvalidSignature:
             return "bad_signature"
+        if not msg.chunk_digests:
+            return "no_chunk_digests"  # signed, but without them any credential on the mesh could race its chunks
         return None
 
 

@@ -563,6 +563,10 @@ def _decode_plan(cls: type[Message]) -> tuple[tuple[str, _Kind, str], ...]:
 
 #: An Ed25519 signature's length; a signature field is empty (unsigned) or exactly this long.
 SIGNATURE_BYTES = 64
+#: A chunk digest's length in a manifest's chunk_digests (blake2b-128 of the chunk's payload); so a manifest carries
+#: digests for at most MAX_BIN_BYTES / 16 = 16,384 chunks.
+CHUNK_DIGEST_BYTES = 16
+MAX_DIGESTED_CHUNKS = MAX_BIN_BYTES // CHUNK_DIGEST_BYTES
 
 
 def _check_signature(what: str, signature: bytes) -> None:
@@ -577,6 +581,9 @@ class Message:
     TYPE_CODE: ClassVar[int] = 0
     TYPE_NAME: ClassVar[str] = ""
     _KINDS: ClassVar[tuple[_Kind, ...]] = ()
+    #: How many trailing fields are optional: left out on the wire while they hold their default (empty bytes), so
+    #: a message that does not use them keeps its earlier layout byte for byte (docs/wire.md §1).
+    _OPTIONAL_TAIL: ClassVar[int] = 0
 
     def __post_init__(self) -> None:
         for fname, kind in zip(_field_names(type(self)), self._KINDS, strict=True):
@@ -783,6 +790,10 @@ class ModelManifest(Message):
     source_time: float
     #: the robot's Ed25519 signature (common/signing.py; docs/wire.md §5), empty in a plain mission
     signature: bytes = b""
+    #: CHUNK_DIGEST_BYTES per chunk, data then parity (common/chunks.py `chunk_digest`; docs/wire.md §2.7): what a
+    #: signed manifest vouches for chunk by chunk, so that a forged chunk is never filed. Optional: left out (and
+    #: empty) in a plain mission's manifest, which keeps its earlier 13-field layout
+    chunk_digests: bytes = b""
     _KINDS: ClassVar = (
         ID,
         VERSION,
@@ -797,7 +808,9 @@ class ModelManifest(Message):
         U8,
         SECONDS,
         _Bytes(0, SIGNATURE_BYTES),
+        _Bytes(0, MAX_BIN_BYTES),
     )
+    _OPTIONAL_TAIL: ClassVar[int] = 1
     _OLD_LAYOUTS: ClassVar[dict[int, str]] = {12: "a manifest without its signature field (bjot before signed "
                                                   "manifests; upgrade the sender)"}
 
@@ -817,6 +830,10 @@ class ModelManifest(Message):
             raise WireError(f"model_manifest: FEC k={self.fec_k}, m={self.fec_m} needs 1 <= k < m (or both 0)")
         if self.chunk_count + self.parity_count > MAX_CHUNKS:
             raise WireError(f"model_manifest: {self.chunk_count + self.parity_count} chunks, at most {MAX_CHUNKS}")
+        if self.chunk_digests and len(self.chunk_digests) != CHUNK_DIGEST_BYTES * (self.chunk_count +
+                                                                                  self.parity_count):
+            raise WireError(f"model_manifest: chunk_digests of {len(self.chunk_digests)} bytes, expected 0 or "
+                            f"{CHUNK_DIGEST_BYTES} x {self.chunk_count + self.parity_count} chunks")
 
     @property
     def n_elements(self) -> int:
@@ -987,9 +1004,16 @@ def encode(msg: Message) -> bytes:
         return head + msg.payload
     if not isinstance(msg, Message) or type(msg) not in _BY_CODE.values():
         raise TypeError(f"not a bjot wire message: {type(msg).__name__}")
-    n = 2 + len(msg._KINDS)
-    parts = [bytes([0x90 | n]), _packb(FORMAT_VERSION), _packb(msg.TYPE_CODE)]  # fixarray: n <= 15
-    parts += [kind.pack(getattr(msg, n), msg) for n, kind in zip(_field_names(type(msg)), msg._KINDS, strict=True)]
+    names, kinds = _field_names(type(msg)), msg._KINDS
+    used = len(kinds)
+    for _ in range(msg._OPTIONAL_TAIL):  # an optional trailing field at its default is left out
+        if getattr(msg, names[used - 1]) != b"":
+            break
+        used -= 1
+    n = 2 + used
+    head = bytes([0x90 | n]) if n <= 15 else b"\xdc" + n.to_bytes(2, "big")  # fixarray, else array 16
+    parts = [head, _packb(FORMAT_VERSION), _packb(msg.TYPE_CODE)]
+    parts += [kind.pack(getattr(msg, f), msg) for f, kind in zip(names[:used], kinds[:used], strict=True)]
     return b"".join(parts)
 
 
@@ -1055,6 +1079,8 @@ def _decode_fields(obj: Any, expected: type[Message] | None) -> Message:
     if expected is not None and cls is not expected:
         raise WireError(f"got a {cls.TYPE_NAME} message, expected {expected.TYPE_NAME}")
     raw = obj[2:]
+    if len(cls._KINDS) - cls._OPTIONAL_TAIL <= len(raw) < len(cls._KINDS):
+        raw = raw + [b""] * (len(cls._KINDS) - len(raw))  # optional trailing fields left out: their default
     if len(raw) != len(cls._KINDS):
         old = getattr(cls, "_OLD_LAYOUTS", {}).get(len(raw))
         if old is not None:

@@ -141,11 +141,15 @@ class APProcess(RoleProcess):
         quarantined = sum(1 for f in self.models.failures if str(f.get("error", "")).startswith("quarantined"))
         if quarantined:
             self.refusals.counts[("model", "quarantined")] = quarantined
+        model_rx = self.models.counters()
+        forged_chunks = model_rx["chunks"].get("digest_mismatch", 0)  # not what the robot's signed manifest lists
+        if forged_chunks:
+            self.refusals.counts[("model", "chunk digest mismatch")] = forged_chunks
         report = self.lead.report(self.clock())
         return {
             **report,
             "models": self.models.report_entries() if report["lead"] else [],
-            "model_rx": self.models.counters(),
+            "model_rx": model_rx,
             "model_poll_stalls": self.model_poll.stalls,  # ticks that went on while a model was still finishing
             "model_failures": self.models.failures,
         }

@@ -34,8 +34,9 @@ MAX_MODEL_BYTES = 16 * 2**20
 #: CCQ networks' largest |weight| is 0.54; fine-tuning on a robot moves weights by far less).
 WEIGHT_HEADROOM = 4.0
 WEIGHT_SLACK = 0.5
-#: Why a secured mission's AP refuses a manifest (common/signing.py `manifest_refusal`): not robot r's signature.
-SIGNATURE_REFUSALS = ("unsigned", "bad_signature", "no_robot_key")
+#: Why a secured mission's AP refuses a manifest (common/signing.py `manifest_refusal`): not robot r's signature,
+#: or no digests of its chunks.
+SIGNATURE_REFUSALS = ("unsigned", "bad_signature", "no_robot_key", "no_chunk_digests")
 
 
 def _shape(shape: object) -> tuple[int, ...]:

@@ -251,8 +251,9 @@ class ModelReceiver:
                 if r == rid:
                     other.superseded = True  # finish it at the next poll: the robot moved on
             self._newest[rid] = ver
-        slot = Slot(ModelAssembler(rid, ver), opened_at=now, last_at=now,
-                     key_prefix=self.keys.model_chunk(rid, ver, ""))
+        # a secured mission's manifest lists its chunks' digests: until it comes, every distinct copy is kept
+        slot = Slot(ModelAssembler(rid, ver, keep_candidates=self.books.signing is not None), opened_at=now,
+                    last_at=now, key_prefix=self.keys.model_chunk(rid, ver, ""))
         self._slots[(rid, ver)] = slot
         return slot
 

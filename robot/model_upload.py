@@ -156,8 +156,9 @@ class ModelUploader:
             raise ConfigError(f"robot {self.robot_id}: its config holds no model signing key of its own")
         self._signing = signing
 
-    def _signed(self, manifest: wire.ModelManifest) -> wire.ModelManifest:
-        return manifest if self._signing is None else self._signing.sign_manifest(manifest)
+    def _signed(self, manifest: wire.ModelManifest, chunks: list[wire.ModelChunk]) -> wire.ModelManifest:
+        # signed with every chunk's digest (issue 24): an AP files only the chunks the robot's signature lists
+        return manifest if self._signing is None else self._signing.sign_manifest(manifest, chunks)
 
     # ----------------------------------------------------------------- sending
 
@@ -296,7 +297,7 @@ class ModelUploader:
         t0, cpu0 = time.monotonic(), time.thread_time()
         manifest, chunks = encode_model(tensors, self.cfg.codec, self.cfg.chunk_bytes, self.robot_id, version,
                                         self.cfg.fec_k, self.cfg.fec_m)
-        manifest = self._signed(manifest)
+        manifest = self._signed(manifest, chunks)
         chunk_key = self.keys.model_chunk
         entry = _Upload(manifest, wire.encode(manifest), chunks, [wire.encode(c) for c in chunks],
                         [chunk_key(self.robot_id, version, c.chunk_index) for c in chunks])

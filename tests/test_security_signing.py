@@ -112,7 +112,7 @@ def _weights(seed: int) -> dict[str, np.ndarray]:
 def _publish(bus, robot: int, version: int, manifest_signer: MissionSigning | None, seed: int = 1) -> None:  # noqa: ANN001
     manifest, chunks = encode_model(_weights(seed), "fp32", 256, robot, version)
     if manifest_signer is not None:
-        manifest = manifest_signer.sign_manifest(manifest) if manifest_signer.private is not None and \
+        manifest = manifest_signer.sign_manifest(manifest, chunks) if manifest_signer.private is not None and \
             manifest_signer is ROBOT[robot] else dataclasses.replace(
                 manifest, signature=ROBOT[0].private.sign(b"x"))  # type: ignore[union-attr]
     bus.publish(bus.keys.model_manifest(robot, version), manifest)
@@ -121,9 +121,14 @@ def _publish(bus, robot: int, version: int, manifest_signer: MissionSigning | No
 
 
 def test_a_robot_signs_only_its_own_manifests() -> None:
-    manifest, _ = encode_model(_weights(1), "fp32", 256, 2, 5)
-    signed = ROBOT[2].sign_manifest(manifest)
+    manifest, chunks = encode_model(_weights(1), "fp32", 256, 2, 5)
+    signed = ROBOT[2].sign_manifest(manifest, chunks)
     assert AP.manifest_refusal(signed) is None
+    assert len(signed.chunk_digests) == 16 * len(chunks)
+    # signed without its chunks' digests: the signature is robot 2's, but a secured AP needs the digests
+    assert AP.manifest_refusal(ROBOT[2].sign_manifest(manifest)) == "no_chunk_digests"
+    assert AP.manifest_refusal(dataclasses.replace(signed, chunk_digests=bytes(16 * len(chunks)))) == \
+        "bad_signature"  # the digests are signed: another list is not robot 2's
     with pytest.raises(ConfigError, match="not robot 2's"):
         ROBOT[0].sign_manifest(manifest)
     assert AP.manifest_refusal(manifest) == "unsigned"
@@ -153,6 +158,63 @@ def test_a_secured_ap_takes_a_model_only_with_its_robots_signature() -> None:
     models = [m for m in rx.poll(now=1e9) if m.robot_id == 2]
     assert [m.version for m in models] == [102] and models[0].exact
     assert rx.held(2) is not None and rx.held(2).version == 102
+
+
+def _forged(chunk: wire.ModelChunk) -> wire.ModelChunk:
+    """Chunk `chunk`'s index and model, another payload of the same length and a valid CRC (what anyone can make)."""
+    payload = bytes(len(chunk.payload))  # zeros: finite weights, passes every value check
+    return wire.ModelChunk.make(chunk.robot_id, chunk.model_version, chunk.chunk_index, payload, chunk.is_parity)
+
+
+@pytest.mark.parametrize("when", ["before the manifest", "before the genuine chunk", "after the genuine chunk"])
+def test_a_forged_chunk_never_denies_a_signed_model(when: str) -> None:
+    """Issue 24: a leaked AP key races forged chunks (valid CRC, plausible weights) against robot 2's. The signed
+    manifest lists every chunk's digest: the forgeries are never filed, never conflict with the genuine chunk
+    (which used to drop both and leave the model to approximation, quarantined in a secured mission), and the model
+    is robot 2's exact blob, with no repair needed."""
+    cfg = load_config(overrides=["mission='sig1'", "robots=3"])
+    net = FakeNetwork()
+    ap, insider, robot2 = net.bus(cfg, "ap"), net.bus(cfg, "ap", 1), net.bus(cfg, "robot", 2)
+    rx = ModelReceiver(ap, cfg.model, settle_s=60.0)
+    rx.require_signatures(AP)
+    rx.subscribe()
+    manifest, chunks = encode_model(_weights(1), "fp32", 256, 2, 40, fec_k=2, fec_m=3)  # parity chunks too
+    manifest = ROBOT[2].sign_manifest(manifest, chunks)
+
+    def forge() -> None:
+        for c in chunks:
+            insider.publish(insider.keys.model_chunk(2, 40, c.chunk_index), _forged(c))
+
+    def genuine() -> None:
+        for c in chunks:
+            robot2.publish(robot2.keys.model_chunk(2, 40, c.chunk_index), c)
+
+    if when == "before the manifest":
+        forge()
+        genuine()
+        robot2.publish(robot2.keys.model_manifest(2, 40), manifest)
+    else:
+        robot2.publish(robot2.keys.model_manifest(2, 40), manifest)
+        (forge, genuine)[when == "after the genuine chunk"]()
+        (genuine, forge)[when == "after the genuine chunk"]()
+    [model] = [m for m in rx.poll(now=1e9) if m.robot_id == 2]
+    assert model.exact and model.report["lost"] == 0 and model.report["filled"]["retransmit"] == 0
+    counts = model.report["counts"]
+    assert counts["digest_mismatch"] == len(chunks) and counts.get("conflict", 0) == 0, counts
+    assert rx.held(2) is not None and rx.held(2).version == 40
+
+
+def test_a_plain_manifest_keeps_first_copy_rules_and_no_digests() -> None:
+    """A plain mission is unchanged: its manifest carries no digests, and two CRC-valid copies of one index still
+    conflict (both dropped, the index fetched again), as before."""
+    manifest, chunks = encode_model(_weights(1), "fp32", 256, 2, 5)
+    assert manifest.chunk_digests == b"" and len(wire.encode(manifest)) == len(wire.encode(
+        dataclasses.replace(manifest, chunk_digests=b"")))
+    from common.chunks import ChunkOutcome, ModelAssembler
+
+    asm = ModelAssembler(2, 5, manifest)
+    assert asm.add_chunk(chunks[0]) is ChunkOutcome.accepted
+    assert asm.add_chunk(_forged(chunks[0])) is ChunkOutcome.conflict and 0 in asm.missing()
 
 
 def test_a_plain_ap_takes_unsigned_models_as_before() -> None:
@@ -185,8 +247,8 @@ def test_each_role_config_holds_every_public_key_and_only_its_own_private_one(tm
     # the launcher's private key is the stop key; robot i's is robot i's
     now = time.time()
     assert some.stop_refusal(privates_stop(loaded), now - 1, now) is None
-    manifest, _ = encode_model(_weights(1), "fp32", 256, 1, 5)
-    assert some.manifest_refusal(loaded["m1.robot-1"].sign_manifest(manifest)) is None  # type: ignore[union-attr]
+    manifest, chunks = encode_model(_weights(1), "fp32", 256, 1, 5)
+    assert some.manifest_refusal(loaded["m1.robot-1"].sign_manifest(manifest, chunks)) is None  # type: ignore[union-attr]
     if (tmp_path / "router.json5").exists():  # the star's router needs no key
         assert METADATA_KEY not in json.loads((tmp_path / "router.json5").read_text().split("\n", 1)[1]).get(
             "metadata", {})
@@ -244,7 +306,7 @@ def test_a_secured_ap_quarantines_a_signed_model_it_could_only_approximate() -> 
     rx.require_signatures(AP)
     rx.subscribe()
     manifest, chunks = encode_model(_weights(1), "fp32", 256, 2, 7)
-    robot2.publish(robot2.keys.model_manifest(2, 7), ROBOT[2].sign_manifest(manifest))
+    robot2.publish(robot2.keys.model_manifest(2, 7), ROBOT[2].sign_manifest(manifest, chunks))
     for c in chunks[1:]:  # chunk 0 lost on the way
         robot2.publish(robot2.keys.model_chunk(2, 7, c.chunk_index), c)
     assert rx.poll(now=1e9) == []

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import random
@@ -120,8 +121,8 @@ def test_golden_bytes(name: str) -> None:
 def test_every_type_has_a_golden_message() -> None:
     assert {cls.TYPE_NAME for cls in wire.MESSAGE_TYPES} == set(GOLDEN)
     assert len({cls.TYPE_CODE for cls in wire.MESSAGE_TYPES}) == len(wire.MESSAGE_TYPES)
-    for cls in wire.MESSAGE_TYPES:  # fixarray header: at most 15 elements
-        assert 2 + len(cls._KINDS) <= 15
+    for cls in wire.MESSAGE_TYPES:  # fixarray header: at most 15 elements, optional trailing fields left out
+        assert 2 + len(cls._KINDS) - cls._OPTIONAL_TAIL <= 15
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -288,7 +289,8 @@ def test_unknown_type(code: object) -> None:
 @pytest.mark.parametrize("name", NAMES)
 def test_wrong_field_count(name: str) -> None:
     obj = raw(name)
-    for bad in (obj[:-1], obj + [0], obj[:2]):
+    tail = [b""] * type(GOLDEN[name][0])._OPTIONAL_TAIL  # optional fields left out of the golden bytes
+    for bad in (obj[:-1], obj + tail + [0], obj[:2]):
         with pytest.raises(WireError, match="fields"):
             decode(repack(bad))
 
@@ -672,3 +674,29 @@ def test_manifest_of_the_old_layout_is_a_typed_error() -> None:
     """A manifest of the layout before signed manifests (12 fields) is named as such."""
     with pytest.raises(wire.OldFormatError, match="without its signature"):
         decode(repack(raw("model_manifest")[:-1]))
+
+
+#: A secured mission's manifest: signed, with its optional chunk_digests (3 chunks: 2 data, 1 parity), 16 fields in
+#: an array 16 (docs/wire.md §2.7 shows the same dump).
+SIGNED_MANIFEST_HEX = (
+    "dc001001070201029293a177a7666c6f61743332c408020000000300000093a162a7666c6f61743332c40402000000c4080000003f"
+    "0000803e080402c410000102030405060708090a0b0c0d0e0f0203cb41d954fc40200000c440" + "aa" * 64 + "c430"
+    + bytes(range(48)).hex())
+
+
+def test_manifest_with_chunk_digests_golden_bytes_and_the_plain_layout_unchanged() -> None:
+    """chunk_digests is optional: a plain manifest keeps its 13-field bytes (the golden above); one with digests
+    is 14 fields in an array 16, and decodes back to the same message."""
+    plain = GOLDEN["model_manifest"][0]
+    assert plain.chunk_digests == b""
+    signed = dataclasses.replace(plain, signature=b"\xaa" * 64, chunk_digests=bytes(range(48)))
+    assert encode(signed).hex() == SIGNED_MANIFEST_HEX
+    assert decode(bytes.fromhex(SIGNED_MANIFEST_HEX)) == signed
+    assert len(raw("model_manifest")) == 15  # [version, type, 13 fields]: digests left out when empty
+
+
+@pytest.mark.parametrize("n", [1, 16, 32, 64])
+def test_manifest_chunk_digests_must_cover_every_chunk(n: int) -> None:
+    fields_ = raw("model_manifest") + [bytes(n)]  # 3 chunks need 48 bytes
+    with pytest.raises(WireError, match="chunk_digests of"):
+        decode(repack(fields_))
