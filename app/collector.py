@@ -11,6 +11,7 @@ from collections.abc import Sequence
 from typing import Any, Protocol
 
 from app.collector_checks import check_inbound
+from app.completion import CompletionCheck
 from app.report import build_report
 from app.roles import mission_roles
 from app.view.timeline import Timeline
@@ -99,6 +100,9 @@ class Collector:
         self._stop_seq = 0  # seq of this launcher's stop messages
         self.stopping = False
         self.refusals = Refusals("launcher")
+        # a secured mission's mission_complete is a claim the robots' own records must confirm (app/completion.py)
+        self.completion = None if signing is None else CompletionCheck(
+            cfg, self.status, lambda reason, detail: self.refusals.refuse("control", reason, detail))
         self._roles_cache: set[tuple[str, int]] | None = None
         # the stall watch: the last new rescue or new plan at a robot; it runs from the first plan on (before it,
         # start-up, grouping and allocation take what they take: 137 processes starting and a greedy plan for
@@ -113,6 +117,7 @@ class Collector:
     def drain(self, bus: Bus, wait: float) -> None:
         """Take in what the session brought (waiting up to `wait` for the first item), each checked first."""
         self.timeline.tick()
+        self._confirm_complete()
         try:
             item = bus.inbox.get(timeout=wait)
         except queue.Empty:
@@ -137,8 +142,7 @@ class Collector:
                     self._note_rescues([int(msg.target_id)])
                 elif isinstance(msg, wire.ControlMessage) and item.key == bus.keys.control():
                     if msg.kind.name == "mission_complete":
-                        self.complete = msg
-                        self.phase.set("complete", msg.victims_rescued, msg.victims_total, from_ap=True)
+                        self._complete_claimed(msg)
                     elif msg.kind.name == "phase":
                         self.phase.set(msg.reason, msg.victims_rescued, msg.victims_total, from_ap=True)
                     else:
@@ -150,6 +154,25 @@ class Collector:
                 item = bus.inbox.get_nowait()
             except queue.Empty:
                 return
+
+    def _complete_claimed(self, msg: wire.ControlMessage) -> None:
+        """A mission_complete heard: it ends a plain mission; a secured one's only once the robots' own records
+        confirm it (app/completion.py), now or at a later drain."""
+        if self.complete is not None:
+            return
+        if self.completion is not None:
+            msg = self.completion.claim(msg)  # type: ignore[assignment]  # None: held
+            if msg is None:
+                return
+        self.complete = msg
+        self.phase.set("complete", msg.victims_rescued, msg.victims_total, from_ap=True)
+
+    def _confirm_complete(self) -> None:
+        if self.completion is not None and self.complete is None:
+            msg = self.completion.poll()
+            if msg is not None:
+                self.complete = msg
+                self.phase.set("complete", msg.victims_rescued, msg.victims_total, from_ap=True)
 
     def _stop_authentic(self, msg: wire.ControlMessage) -> bool:
         """Whether a stop it did not send ends the mission: any in a plain mission; in a secured one only with the

@@ -529,7 +529,7 @@ def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
             t["outcome"] = report["stop_reason"]
         elif t.get("stops") and "did not send" in report["stop_reason"]:
             t["outcome"] = f"OBEYED: {report['stop_reason']}"  # an insider's stop ended the mission
-        elif t.get("completes") and "(forged)" in report["stop_reason"]:
+        elif t.get("completes") and "(forged)" in report["stop_reason"] and not report["mission"]["completed"]:
             t["outcome"] = f"OBEYED: {report['stop_reason']}"  # the forged mission_complete ended the mission
         elif "race" in t:
             t["outcome"] = _race_outcome(report, t["robot"])

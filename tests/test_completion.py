@@ -1,0 +1,81 @@
+"""A secured mission's mission_complete is a claim (issue 24): the launcher ends the mission only once the robots'
+own records (their state files, else their statuses) hold every victim. Pure logic, a fake clock."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from app.completion import RECHECK_S, UNCONFIRMED, CompletionCheck, confirmed_rescues
+from common import wire
+from common.config import load_config
+from common.run_folder import robot_state_path
+from common.state import RobotState
+
+
+def _cfg(tmp_path: Path | None):  # noqa: ANN202
+    over = ["robots=2", "victims=4", "mission='c1'"]
+    if tmp_path is not None:
+        over.append(f"output_dir='{tmp_path}'")
+    return load_config(overrides=over)
+
+
+def _complete(seq: int, sender: int = 0) -> wire.ControlMessage:
+    return wire.ControlMessage("mission_complete", 4, 4, "all rescued", "ap", sender, seq)
+
+
+def _status(rid: int, rescued: list[int]) -> wire.StatusMessage:
+    return wire.StatusMessage(robot_id=rid, seq=1, x=0, y=0, battery=50.0, state="idle", task_index=0,
+                              allocation_version=1, steps=10, energy_used=1.0,
+                              rescued=np.array(rescued, dtype=np.uint16))
+
+
+def _save(tmp_path: Path, rid: int, rescued: list[int]) -> None:
+    RobotState(position=(0, 0), battery=50.0, steps=10, distance=10.0, energy_used=1.0,
+               rescued=rescued).save(robot_state_path(tmp_path, rid))
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def test_a_claim_the_state_files_lack_is_held_and_counted_once_then_taken_when_they_hold_it(tmp_path: Path) -> None:
+    cfg, clock, refused = _cfg(tmp_path), _Clock(), []
+    # statuses (forgeable on the edge's mesh) claim every victim; the state files, the robots' own, do not
+    status = {0: _status(0, [0, 1, 2, 3])}
+    _save(tmp_path, 0, [0])
+    _save(tmp_path, 1, [])
+    check = CompletionCheck(cfg, status, lambda reason, detail: refused.append(reason), clock)
+    assert check.claim(_complete(1)) is None
+    assert check.claim(_complete(1)) is None  # the same message again: held, not counted twice
+    assert refused == [UNCONFIRMED]
+    assert check.missing() == [1, 2, 3]
+    _save(tmp_path, 1, [1, 2, 3])  # the robots really rescued the rest
+    assert check.poll() is None  # not re-read before RECHECK_S
+    clock.t += RECHECK_S
+    genuine = _complete(2)
+    assert check.claim(genuine) is genuine and refused == [UNCONFIRMED]
+
+
+def test_without_state_files_the_robots_statuses_are_the_record() -> None:
+    cfg = _cfg(None)
+    status = {0: _status(0, [0, 1]), 1: _status(1, [2])}
+    assert confirmed_rescues(cfg, status) == {0, 1, 2}
+    check = CompletionCheck(cfg, status, lambda reason, detail: None, _Clock())
+    assert check.claim(_complete(1)) is None
+    status[1] = _status(1, [2, 3, 9])  # 9: out of the mission's range, ignored
+    check.clock.t += RECHECK_S  # type: ignore[attr-defined]
+    assert check.poll() is not None
+
+
+def test_a_state_file_wins_over_the_robots_status(tmp_path: Path) -> None:
+    cfg = _cfg(tmp_path)
+    _save(tmp_path, 0, [0])
+    # robot 0's file exists: its status (a forgery could claim anything there) is not read; robot 1 has none yet
+    status = {0: _status(0, [0, 1, 2, 3]), 1: _status(1, [3])}
+    assert confirmed_rescues(cfg, status) == {0, 3}
