@@ -117,7 +117,6 @@ class Collector:
     def drain(self, bus: Bus, wait: float) -> None:
         """Take in what the session brought (waiting up to `wait` for the first item), each checked first."""
         self.timeline.tick()
-        self._confirm_complete()
         try:
             item = bus.inbox.get(timeout=wait)
         except queue.Empty:
@@ -156,23 +155,16 @@ class Collector:
                 return
 
     def _complete_claimed(self, msg: wire.ControlMessage) -> None:
-        """A mission_complete heard: it ends a plain mission; a secured one's only once the robots' own records
-        confirm it (app/completion.py), now or at a later drain."""
+        """A mission_complete heard: it ends a plain mission; a secured one only if the robots' own records confirm
+        every victim now (app/completion.py; the lead repeats its claim until the stop comes)."""
         if self.complete is not None:
             return
         if self.completion is not None:
-            msg = self.completion.claim(msg)  # type: ignore[assignment]  # None: held
-            if msg is None:
+            taken = self.completion.claim(msg)
+            if taken is None:
                 return
         self.complete = msg
         self.phase.set("complete", msg.victims_rescued, msg.victims_total, from_ap=True)
-
-    def _confirm_complete(self) -> None:
-        if self.completion is not None and self.complete is None:
-            msg = self.completion.poll()
-            if msg is not None:
-                self.complete = msg
-                self.phase.set("complete", msg.victims_rescued, msg.victims_total, from_ap=True)
 
     def _stop_authentic(self, msg: wire.ControlMessage) -> bool:
         """Whether a stop it did not send ends the mission: any in a plain mission; in a secured one only with the

@@ -8,14 +8,14 @@ robot, its body's state file where the launcher can read it (`bjot up`: the robo
 rescue, so a genuine mission_complete always finds it up to date), else the robot's latest status as the launcher
 heard it on the robot's key (`bjot collect`; in the star the ACL lets only robot i's credentials put there).
 
-A claim the records do not confirm is held, counted once per message (report.json `refused.control`), and checked
-again as the mission goes on: a genuine mission then ends at its real completion; a mission whose lead gave victims
-up ends at the stall watch (`stall_s` after the last rescue), not at the claim.
+A claim the records do not confirm when it comes is refused, counted once per message (report.json
+`refused.control`), and forgotten: the lead repeats its genuine claim until the launcher's stop comes, and the mission
+ends at the first repeat the records confirm. A mission whose lead gave victims up ends at the stall watch
+(`stall_s` after the last rescue), not at the claim.
 """
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable, Mapping
 
 from common import wire
@@ -23,12 +23,10 @@ from common.config import MissionConfig
 from common.run_folder import robot_state_path
 from common.state import RobotState
 
-__all__ = ["RECHECK_S", "UNCONFIRMED", "CompletionCheck", "confirmed_rescues"]
+__all__ = ["UNCONFIRMED", "CompletionCheck", "confirmed_rescues"]
 
-#: How often a held claim is checked again against the robots' records (state files are read then).
-RECHECK_S = 1.0
-#: The refusal counted for a mission_complete the robots' own records do not (yet) confirm.
-UNCONFIRMED = "mission_complete the robots' own records do not confirm (held)"
+#: The refusal counted for a mission_complete the robots' own records do not confirm when it comes.
+UNCONFIRMED = "mission_complete the robots' own records do not confirm"
 
 
 def _state_file_rescues(cfg: MissionConfig, rid: int) -> set[int] | None:
@@ -54,35 +52,23 @@ def confirmed_rescues(cfg: MissionConfig, status: Mapping[int, wire.StatusMessag
 
 
 class CompletionCheck:
-    """A secured mission's mission_complete, weighed: `claim` a message heard, `confirmed` the one that ends the
-    mission once the robots' records hold every victim (None until then)."""
+    """A secured mission's mission_complete, weighed when heard (`claim`): taken only if the robots' records hold
+    every victim at that moment. A claim they do not confirm is refused (counted once per sender and seq), never
+    kept for later: an early forgery must not end the mission the moment the last victim is rescued, before the
+    lead's own end of the mission (its joint training first). The lead repeats its genuine claim until the
+    launcher's stop comes, so one that came just before a record caught up is taken at its next repeat."""
 
     def __init__(self, cfg: MissionConfig, status: Mapping[int, wire.StatusMessage],
-                 refuse: Callable[[str, str], None], clock: Callable[[], float] = time.monotonic) -> None:
+                 refuse: Callable[[str, str], None]) -> None:
         self.cfg = cfg
         self.status = status
         self.refuse = refuse
-        self.clock = clock
-        self.pending: wire.ControlMessage | None = None  # the latest claim heard, not confirmed yet
-        self._counted: set[tuple[int, int]] = set()  # (sender, seq) of claims counted as refused
-        self._next_check = 0.0
+        self._counted: set[tuple[int, int]] = set()  # (sender, seq) of the claims counted as refused
 
     def claim(self, msg: wire.ControlMessage) -> wire.ControlMessage | None:
-        """Weigh a mission_complete heard: itself if the records confirm it now, else None (held, counted)."""
-        self.pending = msg
-        self._next_check = 0.0
-        return self.poll()
-
-    def poll(self) -> wire.ControlMessage | None:
-        """The held claim once the records confirm it (at most every RECHECK_S), else None."""
-        msg = self.pending
-        now = self.clock()
-        if msg is None or now < self._next_check:
-            return None
-        self._next_check = now + RECHECK_S
+        """`msg` if the robots' records confirm every victim now, else None (refused, counted)."""
         missing = self.missing()
         if not missing:
-            self.pending = None
             return msg
         key = (int(msg.sender_id), int(msg.seq))
         if key not in self._counted:

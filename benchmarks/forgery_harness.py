@@ -361,11 +361,28 @@ def forged_completes(launcher: Launcher, user: tuple[str, int | None], who: str)
         for sender in range(min(2, launcher.cfg.aps)):
             att.put("control", wire.ControlMessage("mission_complete", n_v, n_v, "all rescued (forged)", "ap",
                                                    sender, 10_000 + sender))
-        time.sleep(0.5)
+        # the launcher's loop takes it in (its decision is what is measured: on a bjot that believes one AP, this
+        # is where the mission ends, whatever the rest of the attack does)
+        taken = launcher.wait_until(lambda: launcher.complete is not None, 3.0)
+        open_ = [v for v in range(n_v) if v not in _confirmed(launcher)]
     finally:
         att.close()
     return [{"attack": f"mission_complete on the control key, {n_v}/{n_v} claimed, early", "as": who,
-             "counted_as": ["control"], "completes": True}]
+             "counted_as": ["control"], "completes": True, "taken_as_complete": taken, "victims_open": open_}]
+
+
+def _confirmed(launcher: Launcher) -> set[int]:
+    """The victims the robots' own state files hold (the harness runs every robot on this machine)."""
+    from common.run_folder import robot_state_path
+    from common.state import RobotState
+
+    done: set[int] = set()
+    for rid in range(launcher.cfg.robots):
+        try:
+            done |= set(RobotState.load(robot_state_path(launcher.cfg.output_dir, rid)).rescued)
+        except (OSError, ValueError, TypeError):
+            pass
+    return done
 
 
 def insider_attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
@@ -400,6 +417,10 @@ def insider_attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
             note("robot 0's metrics on robot 2's key", "outsider", ("metrics",))
             time.sleep(1.0)
             return tried
+        # First, while most victims are open: a mission_complete by AP 0's credentials (the star: the ACL lets an
+        # AP put on the control key), by AP 1's router user at AP 0's router (the edge)
+        tried += forged_completes(launcher, ("ap", 1), "ap 1") if ap_user is not None else \
+            forged_completes(launcher, ("ap", 0), "ap 0")
         st0 = spy.status_of(0)
         if st0 is None:
             raise RuntimeError("robot 0's status could not be read")
@@ -453,12 +474,6 @@ def insider_attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
             n = _publish_model(ap_user, 2, ver, {k: -v for k, v in reference.items()})
             note(f"a model for robot 2 of plausible weights (the reference negated, {n} chunks), unsigned, by AP 1's "
                  "router user at AP 0", "ap 1", ("model",), version=ver, robot=2)
-        # A mission_complete while victims are open: AP 0's credentials (the star: the ACL lets an AP put on the
-        # control key), AP 1's router user at AP 0's router (the edge)
-        if ap_user is not None:
-            tried += forged_completes(launcher, ("ap", 1), "ap 1")
-        else:
-            tried += forged_completes(launcher, ("ap", 0), "ap 0")
         if ap_user is not None:
             # The stop, last (on a bjot that obeys it the mission ends here): AP 1's router user at AP 0's router,
             # which the mesh rule lets put on every key, the stop key included.
@@ -529,8 +544,9 @@ def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
             t["outcome"] = report["stop_reason"]
         elif t.get("stops") and "did not send" in report["stop_reason"]:
             t["outcome"] = f"OBEYED: {report['stop_reason']}"  # an insider's stop ended the mission
-        elif t.get("completes") and "(forged)" in report["stop_reason"] and not report["mission"]["completed"]:
-            t["outcome"] = f"OBEYED: {report['stop_reason']}"  # the forged mission_complete ended the mission
+        elif t.get("completes") and t.get("taken_as_complete") and t.get("victims_open"):
+            # the launcher took one AP's word for the end while victims were open: the mission ends there
+            t["outcome"] = f"OBEYED: taken as complete with victims {t['victims_open']} open ({report['stop_reason']})"
         elif "race" in t:
             t["outcome"] = _race_outcome(report, t["robot"])
         elif counted:

@@ -1,5 +1,5 @@
 """A secured mission's mission_complete is a claim (issue 24): the launcher ends the mission only once the robots'
-own records (their state files, else their statuses) hold every victim. Pure logic, a fake clock."""
+own records (their state files, else their statuses) hold every victim when it comes. Pure logic."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.completion import RECHECK_S, UNCONFIRMED, CompletionCheck, confirmed_rescues
+from app.completion import UNCONFIRMED, CompletionCheck, confirmed_rescues
 from common import wire
 from common.config import load_config
 from common.run_folder import robot_state_path
@@ -36,28 +36,18 @@ def _save(tmp_path: Path, rid: int, rescued: list[int]) -> None:
                rescued=rescued).save(robot_state_path(tmp_path, rid))
 
 
-class _Clock:
-    def __init__(self) -> None:
-        self.t = 100.0
-
-    def __call__(self) -> float:
-        return self.t
-
-
-def test_a_claim_the_state_files_lack_is_held_and_counted_once_then_taken_when_they_hold_it(tmp_path: Path) -> None:
-    cfg, clock, refused = _cfg(tmp_path), _Clock(), []
+def test_a_claim_the_state_files_lack_is_refused_counted_once_and_forgotten(tmp_path: Path) -> None:
+    cfg, refused = _cfg(tmp_path), []
     # statuses (forgeable on the edge's mesh) claim every victim; the state files, the robots' own, do not
     status = {0: _status(0, [0, 1, 2, 3])}
     _save(tmp_path, 0, [0])
     _save(tmp_path, 1, [])
-    check = CompletionCheck(cfg, status, lambda reason, detail: refused.append(reason), clock)
-    assert check.claim(_complete(1)) is None
-    assert check.claim(_complete(1)) is None  # the same message again: held, not counted twice
-    assert refused == [UNCONFIRMED]
-    assert check.missing() == [1, 2, 3]
-    _save(tmp_path, 1, [1, 2, 3])  # the robots really rescued the rest
-    assert check.poll() is None  # not re-read before RECHECK_S
-    clock.t += RECHECK_S
+    check = CompletionCheck(cfg, status, lambda reason, detail: refused.append(reason))
+    forged = _complete(1, sender=1)
+    assert check.claim(forged) is None
+    assert check.claim(forged) is None  # the same message again: refused, not counted twice
+    assert refused == [UNCONFIRMED] and check.missing() == [1, 2, 3]
+    _save(tmp_path, 1, [1, 2, 3])  # the robots really rescued the rest: the forgery is not taken on its own
     genuine = _complete(2)
     assert check.claim(genuine) is genuine and refused == [UNCONFIRMED]
 
@@ -66,11 +56,10 @@ def test_without_state_files_the_robots_statuses_are_the_record() -> None:
     cfg = _cfg(None)
     status = {0: _status(0, [0, 1]), 1: _status(1, [2])}
     assert confirmed_rescues(cfg, status) == {0, 1, 2}
-    check = CompletionCheck(cfg, status, lambda reason, detail: None, _Clock())
+    check = CompletionCheck(cfg, status, lambda reason, detail: None)
     assert check.claim(_complete(1)) is None
     status[1] = _status(1, [2, 3, 9])  # 9: out of the mission's range, ignored
-    check.clock.t += RECHECK_S  # type: ignore[attr-defined]
-    assert check.poll() is not None
+    assert check.claim(_complete(1)) is not None  # the lead's repeat, once the record caught up
 
 
 def test_a_state_file_wins_over_the_robots_status(tmp_path: Path) -> None:
