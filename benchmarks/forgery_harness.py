@@ -371,18 +371,20 @@ def forged_completes(launcher: Launcher, user: tuple[str, int | None], who: str)
              "counted_as": ["control"], "completes": True, "taken_as_complete": taken, "victims_open": open_}]
 
 
-def _confirmed(launcher: Launcher) -> set[int]:
-    """The victims the robots' own state files hold (the harness runs every robot on this machine)."""
+def _confirmed_of(launcher: Launcher, rid: int) -> set[int]:
+    """The victims robot `rid`'s own body state file holds (the harness runs every robot on this machine)."""
     from common.run_folder import robot_state_path
     from common.state import RobotState
 
-    done: set[int] = set()
-    for rid in range(launcher.cfg.robots):
-        try:
-            done |= set(RobotState.load(robot_state_path(launcher.cfg.output_dir, rid)).rescued)
-        except (OSError, ValueError, TypeError):
-            pass
-    return done
+    try:
+        return {int(v) for v in RobotState.load(robot_state_path(launcher.cfg.output_dir, rid)).rescued}
+    except (OSError, ValueError, TypeError):
+        return set()
+
+
+def _confirmed(launcher: Launcher) -> set[int]:
+    """The victims the robots' own state files hold."""
+    return {v for rid in range(launcher.cfg.robots) for v in _confirmed_of(launcher, rid)}
 
 
 def insider_attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
@@ -561,6 +563,7 @@ def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
     ap_rss = [p.get("max_rss_mb") for p in report["processes"] if p["role"] == "ap"]
     logs = "".join(p.read_text(errors="replace") for p in (out / phase / "logs").glob("*.log"))
     ms = report["mission"]
+    state_files = {rid: sorted(_confirmed_of(launcher, rid)) for rid in range(launcher.cfg.robots)}
     return {
         "phase": phase, "completed": ms["completed"], "victims_rescued": ms["victims_rescued"],
         "victims_total": ms["victims_total"], "anomalies": ms["anomalies"], "stop_reason": report["stop_reason"],
@@ -570,6 +573,8 @@ def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
         "models_received": sorted([m.get("robot"), m.get("version")] for m in report.get("models", [])
                                   if isinstance(m, dict)),
         "security": report.get("security"), "ap_max_rss_mb": ap_rss,
+        # every robot's own body state file: what it rescued, as the robot itself recorded it
+        "state_files": state_files, "state_file_victims": sorted({v for vs in state_files.values() for v in vs}),
         "models_failed": [{k: f.get(k) for k in ("robot", "version", "error")}
                           for f in report.get("models_failed", [])],
         "models_used": (report.get("joint") or {}).get("models_used"),

@@ -23,6 +23,7 @@ pytestmark = [pytest.mark.integration, pytest.mark.slow]  # whole missions
 def _check_completed(phase: dict) -> None:
     assert phase["completed"] and phase["victims_rescued"] == phase["victims_total"] == 8, phase
     assert phase["anomalies"] == [] and phase["role_crashes"] == 0, phase
+    assert phase["state_file_victims"] == list(range(8)), phase["state_files"]  # the robots' own records
     tried = [a for a in phase["attacks"] if "messages_read" not in a]
     assert tried and all(a["outcome"].startswith(("refused", "dropped", "ignored")) for a in tried), tried
 
@@ -68,9 +69,10 @@ def test_one_insiders_credentials_cannot_fake_or_poison_the_mission(tmp_path: Pa
     """Issue 24: robot 0's own credentials (and, in the edge, AP 1's router user at AP 0's router) send steps
     2^32-1, 'I rescued all 8' at seq +400, a beyond_reach, metrics without fields, a model of weights 3.0 with a
     valid hash (signed with robot 0's own key), manifests that are not the CCQ network or declare 4 GB, a chunk of
-    version 2^32-1; in the edge AP 1's router user also publishes models for robot 2 and stops the mission. The
+    version 2^32-1; an AP's credentials declare the mission complete at once; in the edge AP 1's router user also
+    publishes models for robot 2, races forged chunks against robot 2's genuine ones and stops the mission. The
     mission completes for real, nothing is falsely credited, the poisoned models are quarantined or refused and
-    said so, and only the launcher's signed stop ends it."""
+    said so, and only the launcher's signed stop, once the robots' own records hold every victim, ends it."""
     phase_out = forgery_harness.run_phase(phase, tmp_path)
     _check_completed(phase_out)
     refused = phase_out["refused"]
@@ -95,6 +97,16 @@ def test_one_insiders_credentials_cannot_fake_or_poison_the_mission(tmp_path: Pa
         assert control["unsigned stop"] >= 1 and control["stop signature invalid"] >= 1, control
         assert control["stop signed before this process started (a replay)"] >= 1, control
         assert "did not send" not in phase_out["stop_reason"]
+    # one AP's mission_complete, sent while victims were open, is refused: only the robots' records end it
+    assert refused["control"]["mission_complete the robots' own records do not confirm"] >= 1, refused["control"]
+    [claim] = [a for a in phase_out["attacks"] if a.get("completes")]
+    assert not claim["taken_as_complete"] and claim["victims_open"], claim
+    assert "(forged)" not in phase_out["stop_reason"]
+    if phase == "insider-edge":
+        # AP 1's router user raced forged chunks (valid CRC, finite weights) against every model of robot 2, and
+        # answered repair queries with them: robot 2's genuine model was rebuilt exactly and trained with
+        [race] = [a for a in phase_out["attacks"] if "race" in a]
+        assert race["race"]["forged_chunks_put"] > 0 and race["outcome"] == "refused by the roles, counted", race
     if any(a["attack"].startswith("robot 0's beyond_reach") for a in phase_out["attacks"]):
         assert refused["event"]["beyond_reach the AP's own map refutes"] >= 1
     assert max(phase_out["ap_max_rss_mb"]) < 1024  # the 4 GB manifest allocated nothing
