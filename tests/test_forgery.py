@@ -89,7 +89,7 @@ def test_one_insiders_credentials_cannot_fake_or_poison_the_mission(tmp_path: Pa
         # weights 3.0 or plausible ones (the reference negated, which the weight check would pass), unsigned or
         # signed with robot 0's key, are refused at the manifest and never rebuilt nor trained with
         assert refused["model"]["unsigned"] >= 1 and refused["model"]["bad_signature"] >= 1, refused["model"]
-        forged = {(a["robot"], a["version"]) for a in phase_out["attacks"] if a.get("robot") == 2}
+        forged = {(a["robot"], a["version"]) for a in phase_out["attacks"] if a.get("robot") == 2 and "race" not in a}
         assert len(forged) == 3 and not forged & {tuple(m) for m in phase_out["models_received"]}
         # and its stops (unsigned, signed with robot 0's key, a genuine one replayed from an hour ago) are refused
         # by every role, counted: the mission above completed for real
