@@ -1079,8 +1079,12 @@ def _decode_fields(obj: Any, expected: type[Message] | None) -> Message:
     if expected is not None and cls is not expected:
         raise WireError(f"got a {cls.TYPE_NAME} message, expected {expected.TYPE_NAME}")
     raw = obj[2:]
-    if len(cls._KINDS) - cls._OPTIONAL_TAIL <= len(raw) < len(cls._KINDS):
-        raw = raw + [b""] * (len(cls._KINDS) - len(raw))  # optional trailing fields left out: their default
+    if cls._OPTIONAL_TAIL:
+        if len(cls._KINDS) - cls._OPTIONAL_TAIL <= len(raw) < len(cls._KINDS):
+            raw = raw + [b""] * (len(cls._KINDS) - len(raw))  # optional trailing fields left out: their default
+        elif len(raw) == len(cls._KINDS) and raw[-1] == b"":
+            # one message, one encoding: an optional field at its default is left out, never sent empty
+            raise WireError(f"{cls.TYPE_NAME}: its last field is empty; an empty optional field is left out")
     if len(raw) != len(cls._KINDS):
         old = getattr(cls, "_OLD_LAYOUTS", {}).get(len(raw))
         if old is not None:

@@ -700,3 +700,8 @@ def test_manifest_chunk_digests_must_cover_every_chunk(n: int) -> None:
     fields_ = raw("model_manifest") + [bytes(n)]  # 3 chunks need 48 bytes
     with pytest.raises(WireError, match="chunk_digests of"):
         decode(repack(fields_))
+
+
+def test_an_empty_optional_field_sent_is_refused_one_message_one_encoding() -> None:
+    with pytest.raises(WireError, match="empty optional field is left out"):
+        decode(repack(raw("model_manifest") + [b""]))

@@ -414,7 +414,7 @@ def check_accepted(data: bytes, msg: Message) -> None:
     _require(type(msg)(**values) == msg, f"{msg.TYPE_NAME}: the Python-side constructor disagrees with decode")
     sent, back = msgpack.unpackb(bytes(data), raw=False), msgpack.unpackb(again, raw=False)
     _require(sent[:2] == back[:2] and len(sent) == len(back), f"{msg.TYPE_NAME}: envelope changed on re-encode")
-    for f, a, b in zip(fields(msg), sent[2:], back[2:], strict=True):
+    for f, a, b in zip(fields(msg)[: len(sent) - 2], sent[2:], back[2:], strict=True):  # optional tail left out
         _require(_same_content(type(msg), f.name, a, b), f"{msg.TYPE_NAME}.{f.name}: decoded {a!r} re-encodes as {b!r}")
 
 
