@@ -312,3 +312,17 @@ def test_a_secured_ap_quarantines_a_signed_model_it_could_only_approximate() -> 
     assert rx.poll(now=1e9) == []
     [failure] = rx.failures
     assert failure["error"].startswith("quarantined: blob hash not checked"), failure
+
+
+def test_chunk_digests_are_blake2b_128_of_each_payload_in_index_order() -> None:
+    """docs/wire.md §3, as a third party would compute them: data chunks, then parity, 16 bytes each."""
+    import hashlib
+
+    from common.chunks import chunk_digests
+
+    _, chunks = encode_model(_weights(2), "fp32", 256, 1, 3, fec_k=2, fec_m=3)
+    assert any(c.is_parity for c in chunks)
+    want = b"".join(hashlib.blake2b(c.payload, digest_size=16).digest() for c in chunks)
+    assert chunk_digests(list(reversed(chunks))) == want
+    with pytest.raises(ValueError, match="every chunk"):
+        chunk_digests(chunks[1:])
