@@ -427,6 +427,8 @@ class Launcher:
                                      "launcher_refused": self.refusals.snapshot(),
                                      "security": {"tls": all(e.startswith("tls/") for e in self.endpoints),
                                                   "per_process_users": self.secure is not None,
+                                                  # a certificate per process (its CN the ACL's subject), no password
+                                                  "mtls": self.secure is not None,
                                                   "access_control": self.secure is not None}})
         self.update_record()
         cells = netns.cells_section(self.cfg, report)  # the shared radio cells (links.wireless.cell_kbps)

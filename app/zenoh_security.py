@@ -22,7 +22,8 @@ from common.errors import BjotError
 from common.keys import Keys
 from common.signing import METADATA_KEY, generate_keys, signing_metadata
 
-__all__ = ["PORT", "ROUTER_CN", "SecureRun", "User", "acl_config", "client_config", "is_loopback", "make_certs",
+__all__ = ["AUTH_MODES", "PORT", "ROUTER_CN", "SecureRun", "User", "acl_config", "client_cert_names", "client_config",
+           "is_loopback", "make_certs",
            "mission_users", "prepare_secure_run", "router_config", "router_dictionary", "router_is_secured",
            "router_users_file", "write_json5", "write_secrets"]
 
@@ -107,9 +108,24 @@ def mission_users(mission: str, robots: int, aps: int, topology: Topology = "sta
             *(User(mission, "robot", i) for i in range(robots)), User(mission, "launcher")]
 
 
-def acl_config(missions: Mapping[str, tuple[int, int]], topology: Topology = "star") -> dict[str, Any]:
+#: How a secured deployment authenticates each process: `mtls`, a certificate per process whose common name is its
+#: user name (no passwords anywhere: every TLS deployment, `bjot up --secure`), or `usrpwd`, a password per process
+#: (a router without TLS).
+Auth = str
+AUTH_MODES = ("mtls", "usrpwd")
+
+
+def _subject(names: Sequence[str], auth: Auth) -> dict[str, Any]:
+    return {"cert_common_names" if auth == "mtls" else "usernames": list(names)}
+
+
+def acl_config(missions: Mapping[str, tuple[int, int]], topology: Topology = "star",
+               auth: Auth = "usrpwd") -> dict[str, Any]:
     """The `access_control` section of the router (star), or of every AP's router (edge), for missions
-    {id: (robots, aps)}; default deny."""
+    {id: (robots, aps)}; default deny. Subjects by user name (`usrpwd`) or by the certificate's common name, which
+    is the same name (`mtls`)."""
+    if auth not in AUTH_MODES:
+        raise SecurityError(f"auth {auth!r}: one of {AUTH_MODES}")
     rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
@@ -118,7 +134,7 @@ def acl_config(missions: Mapping[str, tuple[int, int]], topology: Topology = "st
         everything = Keys(mission).everything()
         rules.append({"id": f"{mission}/declarations", "messages": DECLARATIONS, "flows": ["egress"],
                       "permission": "allow", "key_exprs": [everything]})
-        subjects.append({"id": f"{mission}/all", "usernames": [u.name for u in users if not u.is_router]})
+        subjects.append({"id": f"{mission}/all", **_subject([u.name for u in users if not u.is_router], auth)})
         policies.append({"id": f"{mission}/members", "rules": [f"{mission}/declarations"],
                          "subjects": [f"{mission}/all"]})
         routers = [u.name for u in users if u.is_router]
@@ -127,11 +143,14 @@ def acl_config(missions: Mapping[str, tuple[int, int]], topology: Topology = "st
             # dialled it (module docstring)
             rules.append({"id": f"{mission}/forward", "messages": FORWARD, "flows": ["ingress", "egress"],
                           "permission": "allow", "key_exprs": [everything]})
-            # each AP router's certificate names it alone (CN = its user name): one AP's key is not every AP's
-            subjects += [{"id": f"{mission}/routers", "usernames": routers},
-                         {"id": f"{mission}/router-certificates", "cert_common_names": routers}]
+            # each AP router's certificate names it alone (CN = its user name): one AP's key is not every AP's.
+            # With mTLS both ends of a router link see the other's certificate: the common names alone.
+            mesh = [{"id": f"{mission}/router-certificates", "cert_common_names": routers}]
+            if auth == "usrpwd":
+                mesh.insert(0, {"id": f"{mission}/routers", "usernames": routers})
+            subjects += mesh
             policies.append({"id": f"{mission}/mesh", "rules": [f"{mission}/forward"],
-                             "subjects": [f"{mission}/routers", f"{mission}/router-certificates"]})
+                             "subjects": [m["id"] for m in mesh]})
         for u in users:
             if u.is_router:
                 continue
@@ -143,7 +162,7 @@ def acl_config(missions: Mapping[str, tuple[int, int]], topology: Topology = "st
                 {"id": f"{u.name}/deliver", "messages": DELIVER, "flows": ["egress"], "permission": "allow",
                  "key_exprs": sorted(set(u.read_keys()) | set(u.publish_keys()))},
             ]
-            subjects.append({"id": u.name, "usernames": [u.name]})
+            subjects.append({"id": u.name, **_subject([u.name], auth)})
             policies.append({"id": f"{u.name}/own", "rules": [f"{u.name}/{r}" for r in ("publish", "observe",
                                                                                          "deliver")],
                              "subjects": [u.name]})
@@ -244,6 +263,7 @@ def write_secrets(
     listen: Sequence[str] | None = None,
     passwords: Mapping[str, str] | None = None,
     topology: Topology = "star",
+    auth: Auth | None = None,
 ) -> dict[str, str]:
     """Random passwords for every user of the mission; users.txt, the router configs and one client config
     per user in `out` (files 0600), each with the mission's signing keys it may hold (`metadata.bjot_signing`:
@@ -253,26 +273,38 @@ def write_secrets(
     writes router.json5. Edge: `connect[a]` is AP a's router as the others dial it, `listen[a]` what it
     listens on (default every address, that port); writes one `<mission>.router-<a>.json5` per AP (the AP
     process's config: its router, dialling the APs below it as `<mission>.router-<a>`), and each client's
-    endpoints are the APs in `edge_dial` order."""
+    endpoints are the APs in `edge_dial` order.
+
+    `auth` (default: `mtls` over TLS, `usrpwd` without): with `mtls` every process authenticates with a certificate
+    of its own, `<tls_dir>/<user>.pem` and `.key` (CN = its user name; `client_cert_names` lists them for
+    make_certs.sh), the ACL names certificates, and no password exists anywhere: no users.txt, no router
+    dictionary, no process holding another's secret. Returns {} then."""
     topology = check_topology(topology)
     users = mission_users(mission, robots, aps, topology)
-    pw = {u.name: (passwords or {}).get(u.name) or secrets.token_urlsafe(18) for u in users}
+    use_tls = any(ep.startswith("tls/") for ep in connect)
+    auth = auth or ("mtls" if use_tls else "usrpwd")
+    if auth == "mtls" and (not use_tls or tls_dir is None):
+        raise SecurityError("mTLS needs TLS endpoints (tls/...) and a tls_dir holding each process's certificate")
+    mtls = auth == "mtls"
+    pw = {} if mtls else {u.name: (passwords or {}).get(u.name) or secrets.token_urlsafe(18) for u in users}
     # The mission's signing keys (common/signing.py): the stop's and one per robot's models. Each role's config
     # carries every public key and only its own private one; nothing else keeps them.
     keys = generate_keys(mission, robots)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "users.txt").write_text("".join(f"{name}:{p}\n" for name, p in pw.items()))
-    (out / "users.txt").chmod(0o600)
+    if not mtls:
+        (out / "users.txt").write_text("".join(f"{name}:{p}\n" for name, p in pw.items()))
+        (out / "users.txt").chmod(0o600)
     (out / ".gitignore").write_text("*\n")
-    use_tls = any(ep.startswith("tls/") for ep in connect)
     proto = "tls" if use_tls else "tcp"
     tls = tls_dir if use_tls else None
-    acl = acl_config({mission: (robots, aps)}, topology)
-    users_file = f"{dir_in_container}/users.txt"
-    what = f"usrpwd + access control{' + TLS' if use_tls else ''}"
+    acl = acl_config({mission: (robots, aps)}, topology, auth)
+    users_file = None if mtls else f"{dir_in_container}/users.txt"
+    what = (f"{'mTLS (a certificate per process)' if mtls else 'usrpwd'} + access control"
+            f"{' + TLS' if use_tls and not mtls else ''}")
     if topology == "star":
         router_listen = list(listen or [f"{proto}/0.0.0.0:{PORT}"])
-        write_json5(out / "router.json5", router_config(router_listen, tls_dir=tls, users_file=users_file, acl=acl),
+        write_json5(out / "router.json5", router_config(router_listen, tls_dir=tls, mtls=mtls, users_file=users_file,
+                                                        acl=acl),
                     f"bjot router for mission {mission!r}: {what}.", 0o600)
     elif len(connect) != aps or (listen is not None and len(listen) != aps):
         raise SecurityError(f"the edge topology needs one endpoint per AP ({aps}): connect {list(connect)}, "
@@ -281,24 +313,38 @@ def write_secrets(
         if u.is_router:
             a = int(u.id or 0)
             own = listen[a] if listen is not None else f"{proto}/0.0.0.0:{connect[a].rsplit(':', 1)[1]}"
-            # Its own dictionary: the users that log in to it, no other router's password it does not need.
-            dictionary = out / router_users_file(u.name)
-            dictionary.write_text("".join(f"{n}:{pw[n]}\n" for n in router_dictionary(users, a, aps)))
-            dictionary.chmod(0o600)
-            cfg = router_config([own], tls_dir=tls, users_file=f"{dir_in_container}/{router_users_file(u.name)}",
-                                identity=(u.name, pw[u.name]), acl=acl,
-                                connect=[connect[b] for b in edge_dial("ap", a, aps)], cert=u.name)
+            dial = [connect[b] for b in edge_dial("ap", a, aps)]
+            if mtls:  # its certificate is its identity both ways: no dictionary, no password of anyone's
+                cfg = router_config([own], tls_dir=tls, mtls=True, acl=acl, connect=dial, cert=u.name)
+            else:
+                # Its own dictionary: the users that log in to it, no other router's password it does not need.
+                dictionary = out / router_users_file(u.name)
+                dictionary.write_text("".join(f"{n}:{pw[n]}\n" for n in router_dictionary(users, a, aps)))
+                dictionary.chmod(0o600)
+                cfg = router_config([own], tls_dir=tls, users_file=f"{dir_in_container}/{router_users_file(u.name)}",
+                                    identity=(u.name, pw[u.name]), acl=acl, connect=dial, cert=u.name)
             cfg["metadata"] = {METADATA_KEY: signing_metadata(keys, "ap", a)}  # the AP process: public keys only
             write_json5(out / f"{u.name}.json5", cfg, f"bjot AP {a}'s router for mission {mission!r}: {what}; it "
                         f"dials the APs below it as {u.name}.", 0o600)
             continue
         endpoints = list(connect) if topology == "star" else \
             [connect[b] for b in edge_dial(u.role, int(u.id or 0), aps)]
-        cfg = client_config(endpoints, ca=f"{tls_dir}/ca.pem" if use_tls and tls_dir else None,
-                            user=u.name, password=pw[u.name])
+        if mtls:
+            cfg = client_config(endpoints, ca=f"{tls_dir}/ca.pem", cert=f"{tls_dir}/{u.name}.pem",
+                                key=f"{tls_dir}/{u.name}.key")
+        else:
+            cfg = client_config(endpoints, ca=f"{tls_dir}/ca.pem" if use_tls and tls_dir else None,
+                                user=u.name, password=pw[u.name])
         cfg["metadata"] = {METADATA_KEY: signing_metadata(keys, u.role, u.id)}  # its own private key, if any
-        write_json5(out / f"{u.name}.json5", cfg, f"bjot {u.role} credentials: user {u.name}.", 0o600)
+        write_json5(out / f"{u.name}.json5", cfg, f"bjot {u.role} credentials: "
+                    f"{'its certificate, CN' if mtls else 'user'} {u.name}.", 0o600)
     return pw
+
+
+def client_cert_names(mission: str, robots: int, aps: int, topology: Topology = "star") -> list[str]:
+    """The client certificates an mTLS deployment needs (make_certs.sh's CLIENT_NAME arguments): one per process
+    that is not an AP's router (those are AP_ROUTERS), CN = its user name."""
+    return [u.name for u in mission_users(mission, robots, aps, topology) if not u.is_router]
 
 
 def router_users_file(router_user: str) -> str:
@@ -378,8 +424,9 @@ def prepare_secure_run(secrets_dir: Path, mission: str, robots: int, aps: int, p
     # the SANs; in compose and Kubernetes each names its own AP's host alone)
     routers = {u.name: "DNS:localhost,IP:127.0.0.1" for u in mission_users(mission, robots, aps, topology)
                if u.is_router}
-    with tempfile.TemporaryDirectory(prefix="bjot-ca-") as ca_dir:
-        make_certs(tls, Path(ca_dir), sans="DNS:localhost,IP:127.0.0.1", routers=routers)
+    with tempfile.TemporaryDirectory(prefix="bjot-ca-") as ca_dir:  # and a client certificate per process (mTLS)
+        make_certs(tls, Path(ca_dir), sans="DNS:localhost,IP:127.0.0.1", routers=routers,
+                   clients=client_cert_names(mission, robots, aps, topology))
     endpoints = [f"tls/127.0.0.1:{port + a}" for a in range(aps if topology == "edge" else 1)]
     write_secrets(secrets_dir, mission, robots, aps, connect=endpoints, tls_dir=str(tls),
                   dir_in_container=str(secrets_dir), listen=endpoints, topology=topology)

@@ -5,7 +5,7 @@
                                                    deploy/compose.secure.yaml, compose.edge.secure.yaml,
                                                    deploy/k8s/secure/, deploy/k8s/edge-secure/ (least privilege)
     python deploy/zenoh_configs.py secrets OUT     per-user credentials + configs for one deployment:
-        [--mission m1 --robots 6 --aps 2]          OUT/users.txt (the router's dictionary), OUT/router-*.json5,
+        [--mission m1 --robots 6 --aps 2]          OUT/router.json5 (TLS: mTLS, no passwords; TCP: + users.txt),
         [--connect tls/router:7447]                OUT/<mission>.<role>-<id>.json5 per user (mode 0600)
         [--tls-dir /etc/bjot/tls] [--dir-in-container /etc/bjot/secrets]
         [--edge 'tls/ap-{}:7447']                  the edge topology: OUT/<mission>.router-<a>.json5 per AP
@@ -35,15 +35,16 @@ from app.zenoh_security import (  # noqa: E402  re-exported: the tests and scrip
     PORT,
     User,
     acl_config,
+    client_cert_names,
     client_config,
     mission_users,
     router_config,
-    router_users_file,
     write_json5,
     write_secrets,
 )
 
-__all__ = ["PORT", "User", "acl_config", "client_config", "committed_configs", "compose_edge_secure", "compose_secure",
+__all__ = ["PORT", "User", "acl_config", "client_cert_names", "client_config", "committed_configs",
+           "compose_edge_secure", "compose_secure",
            "k8s_edge_secure", "k8s_secure",
            "mission_users", "mounted_files", "router_config", "write_committed", "write_deploy", "write_json5",
            "write_secrets"]
@@ -69,9 +70,11 @@ def committed_configs(mission: str = "m1", robots: int = 6, aps: int = 2) -> dic
         "router-acl.json5": (router_config(users_file=users, acl=acl),
                              f"bjot router, TCP + usrpwd + access control for mission {mission!r} "
                              f"({robots} robots, {aps} APs).\n{gen}"),
-        "router-secure.json5": (router_config([f"tls/0.0.0.0:{PORT}"], tls_dir=tls, users_file=users, acl=acl),
-                                f"bjot router, TLS + usrpwd + access control for mission {mission!r} "
-                                f"({robots} robots, {aps} APs).\n{gen}"),
+        "router-secure.json5": (router_config([f"tls/0.0.0.0:{PORT}"], tls_dir=tls, mtls=True,
+                                              acl=acl_config({mission: (robots, aps)}, auth="mtls")),
+                                f"bjot router, TLS + mTLS (a certificate per process, CN = its user) + access "
+                                f"control by certificate\ncommon name for mission {mission!r} ({robots} robots, "
+                                f"{aps} APs): no password anywhere.\n{gen}"),
         "client.json5": (client_config(), f"Any bjot role (scanner, ap, robot), plain TCP to host `router`.\n{gen}"),
         "client-tls.json5": (client_config([f"tls/router:{PORT}"], ca=f"{tls}/ca.pem"),
                              f"Any bjot role over TLS, trusting only the bjot CA ({tls}/ca.pem).\n{gen}"),
@@ -93,21 +96,24 @@ ROUTER_SECURE_ARGS = ["router", "--config", f"{CONTAINER_SECRETS_DIR}/router.jso
 
 def mounted_files(user: User | None) -> dict[str, str]:
     """Container path -> deploy-relative source of every secret file one process gets (None: the star's
-    router): the CA certificate, its own credentials; a router (the star's, or an AP's of the edge) also the
-    router key, its config and the password list."""
+    router): the CA certificate, its own certificate and key (mTLS: CN = its user; an edge AP's router's names
+    that AP alone) and its own config. No password exists: no users.txt, no router dictionary."""
     tls, sec = CONTAINER_TLS_DIR, CONTAINER_SECRETS_DIR
     files = {f"{tls}/ca.pem": f"{TLS_OUT}/ca.pem"}
+    cert = "router" if user is None else user.name
     config = "router.json5" if user is None else f"{user.name}.json5"
-    if user is None:
-        files |= {f"{tls}/router.pem": f"{TLS_OUT}/router.pem", f"{tls}/router.key": f"{TLS_OUT}/router.key"}
-    elif user.is_router:  # an edge AP's router: its own certificate, naming that AP alone
-        files |= {f"{tls}/{user.name}.{ext}": f"{TLS_OUT}/{user.name}.{ext}" for ext in ("pem", "key")}
+    files |= {f"{tls}/{cert}.{ext}": f"{TLS_OUT}/{cert}.{ext}" for ext in ("pem", "key")}
     files[f"{sec}/{config}"] = f"{SECRETS_OUT}/{config}"
-    if user is None:
-        files[f"{sec}/users.txt"] = f"{SECRETS_OUT}/users.txt"
-    elif user.is_router:  # an edge AP's router: its own dictionary, the users that log in to it (not users.txt)
-        files[f"{sec}/{router_users_file(user.name)}"] = f"{SECRETS_OUT}/{router_users_file(user.name)}"
     return files
+
+
+def make_certs_command(mission: str, robots: int, aps: int, topology: str = "star", sans: str = "",
+                       routers: str = "") -> str:
+    """The make_certs.sh line a deployment's header gives: the CA, the router's (or every AP router's)
+    certificate, and a client certificate per other process (mTLS)."""
+    env = (f"ROUTER_SANS={sans} " if sans else "") + (f"AP_ROUTERS='{routers}' " if routers else "")
+    names = " ".join(client_cert_names(mission, robots, aps, topology))  # type: ignore[arg-type]
+    return f"{env}deploy/tls/make_certs.sh deploy/tls/out {names}"
 
 
 def _role_users(mission: str, robots: int, aps: int, topology: str = "star") -> list[tuple[str, User]]:
@@ -132,13 +138,14 @@ def _role_args(u: User, endpoint: str, edge: bool = False) -> list[str]:
 def compose_secure(mission: str = "m1", robots: int = 6, aps: int = 2) -> str:
     """deploy/compose.secure.yaml: each service mounts only its own secret files (`mounted_files`)."""
     lines = [
-        "# Secured overlay: TLS on the router, usrpwd per process, access control (deploy/zenoh_configs.py).",
-        "#   deploy/tls/make_certs.sh deploy/tls/out          (the CA's key goes to deploy/tls/ca: never mounted)",
+        "# Secured overlay: TLS on the router, mTLS (a certificate per process), access control by certificate",
+        "# common name (deploy/zenoh_configs.py). The CA's key goes to deploy/tls/ca: never mounted.",
+        f"#   {make_certs_command(mission, robots, aps)}",
         f"#   python deploy/zenoh_configs.py secrets deploy/secrets --mission {mission} --robots {robots} --aps {aps}",
         "#   BJOT_UID=$(id -u) BJOT_GID=$(id -g) \\",
         "#     docker compose -f deploy/compose.yaml -f deploy/compose.secure.yaml up --build",
-        "# Each service mounts the CA certificate and its own credentials only; the router also its key, its",
-        "# config and the password list. Keys and credential files are 0600 and yours: containers run as your uid.",
+        "# Each service mounts the CA certificate, its own certificate and key and its own config only; no password",
+        "# exists. Keys and credential files are 0600 and yours: containers run as your uid.",
         "# Generated by deploy/zenoh_configs.py (`deploy`): edit that script, not this file.",
         "x-user: &user",
         '  user: "${BJOT_UID:-10001}:${BJOT_GID:-10001}"',
@@ -179,20 +186,21 @@ EDGE_PATTERN = f"tls/ap-{{}}:{PORT}"  # AP a's router, as compose names its serv
 
 
 def compose_edge_secure(mission: str = "m1", robots: int = 6, aps: int = 2) -> str:
-    """deploy/compose.edge.secure.yaml, over compose.edge.yaml: every AP's router on TLS with usrpwd and the
+    """deploy/compose.edge.secure.yaml, over compose.edge.yaml: every AP's router on TLS with mTLS and the
     ACL, each service mounting only its own secret files (`mounted_files`); an AP its router's."""
     routers = " ".join(f"{mission}.router-{a}=DNS:ap-{a}" for a in range(aps))
     lines = [
-        "# Secured overlay of the edge topology: every AP's router on TLS, usrpwd per process (and per AP router),",
-        "# access control on every AP router (deploy/zenoh_configs.py, docs/security.md).",
-        f"#   AP_ROUTERS='{routers}' deploy/tls/make_certs.sh deploy/tls/out",
+        "# Secured overlay of the edge topology: every AP's router on TLS with mTLS (a certificate per process and",
+        "# per AP router), access control by certificate common name on every AP router (deploy/zenoh_configs.py,",
+        "# docs/security.md).",
+        f"#   {make_certs_command(mission, robots, aps, 'edge', routers=routers)}",
         f"#   python deploy/zenoh_configs.py secrets deploy/secrets --mission {mission} --robots {robots} --aps {aps} "
         f"--edge '{EDGE_PATTERN}'",
         "#   BJOT_UID=$(id -u) BJOT_GID=$(id -g) \\",
         "#     docker compose -f deploy/compose.edge.yaml -f deploy/compose.edge.secure.yaml up --build",
-        "# Each AP mounts the CA certificate, its own router certificate and key, its router's config (its own",
-        "# router user) and its router's own dictionary (the users that log in to it); every other service the CA",
-        "# certificate and its own credentials.",
+        "# Each AP mounts the CA certificate, its own router certificate and key (naming that AP alone) and its",
+        "# router's config; every other service the CA certificate, its own certificate and key and its own",
+        "# config. No password exists anywhere.",
         "# Generated by deploy/zenoh_configs.py (`deploy`): edit that script, not this file.",
         "x-user: &user",
         '  user: "${BJOT_UID:-10001}:${BJOT_GID:-10001}"',
@@ -246,13 +254,22 @@ spec:
           args: {args}
           volumeMounts:
             - {{name: mission, mountPath: /etc/bjot/mission.toml, subPath: mission.toml, readOnly: true}}
-            - {{name: ca, mountPath: {tls}, readOnly: true}}
+            - {{name: tls, mountPath: {tls}, readOnly: true}}
             - {{name: credentials, mountPath: {sec}, readOnly: true}}
-""" + _K8S_LIMITS + """        - name: ca
-          secret: {{secretName: bjot-ca, defaultMode: 288}}
+""" + _K8S_LIMITS + """        - name: tls
+          projected:
+            defaultMode: 288
+            sources:
+              - secret: {{name: bjot-ca}}
+              - secret:
+                  name: {secret}
+                  items: [{{key: {user}.pem, path: {user}.pem}}, {{key: {user}.key, path: {user}.key}}]
         - name: credentials
-          secret: {{secretName: {secret}, defaultMode: 288}}
+          secret: {{secretName: {secret}, defaultMode: 288, items: [{{key: {user}.json5, path: {user}.json5}}]}}
 """
+
+
+K8S_ROUTER_SANS = "DNS:bjot-router,DNS:bjot-router.default.svc.cluster.local"
 
 
 def k8s_secure(mission: str = "m1", robots: int = 6, aps: int = 2) -> dict[str, str]:
@@ -262,22 +279,22 @@ def k8s_secure(mission: str = "m1", robots: int = 6, aps: int = 2) -> dict[str, 
     gen = "# Generated by deploy/zenoh_configs.py (`deploy`): edit that script, not this file."
     users = _role_users(mission, robots, aps)
     creates = [
-        "#   ROUTER_SANS=DNS:bjot-router,DNS:bjot-router.default.svc.cluster.local deploy/tls/make_certs.sh "
-        "deploy/tls/out",
+        f"#   {make_certs_command(mission, robots, aps, sans=K8S_ROUTER_SANS)}",
         f"#   python deploy/zenoh_configs.py secrets deploy/secrets --mission {mission} --robots {robots} "
         f"--aps {aps} --connect tls/bjot-router:{PORT}",
         "#   kubectl create secret generic bjot-ca --from-file=deploy/tls/out/ca.pem",
         "#   kubectl create secret generic bjot-router --from-file=deploy/tls/out/router.pem "
         "--from-file=deploy/tls/out/router.key \\",
-        "#       --from-file=deploy/secrets/router.json5 --from-file=deploy/secrets/users.txt",
+        "#       --from-file=deploy/secrets/router.json5",
         f"#   for u in {' '.join(u.name for _, u in users)}; do",
-        '#     kubectl create secret generic "bjot-user-$u" --from-file="deploy/secrets/$u.json5"; done',
+        '#     kubectl create secret generic "bjot-user-$u" --from-file="deploy/secrets/$u.json5" \\',
+        '#       --from-file="deploy/tls/out/$u.pem" --from-file="deploy/tls/out/$u.key"; done',
     ]
     kustomization = "\n".join([
-        "# Secured deployment: TLS on the router, usrpwd per process, access control (docs/security.md).",
-        "# Every pod mounts the CA certificate and its own credentials only (its own Secret); the router also",
-        "# its key, its config and the password list. The CA's key is in deploy/tls/ca: it never enters the",
-        "# cluster. Before `kubectl apply -k deploy/k8s/secure`:",
+        "# Secured deployment: TLS on the router, mTLS (a certificate per process), access control by certificate",
+        "# common name (docs/security.md). Every pod mounts the CA certificate, its own certificate and key and its",
+        "# own config only (its own Secret); the router its key and its config. No password exists. The CA's key",
+        "# is in deploy/tls/ca: it never enters the cluster. Before `kubectl apply -k deploy/k8s/secure`:",
         *creates,
         gen,
         "apiVersion: kustomize.config.k8s.io/v1beta1",
@@ -296,7 +313,7 @@ def k8s_secure(mission: str = "m1", robots: int = 6, aps: int = 2) -> dict[str, 
         "          - {name: ca, secret: {secretName: bjot-ca, defaultMode: 288}}",
         f"          - {{name: router, secret: {{secretName: {k8s_secret_name(None)}, defaultMode: 288, items: "
         "[{key: router.pem, path: tls/router.pem}, {key: router.key, path: tls/router.key}, "
-        "{key: router.json5, path: secrets/router.json5}, {key: users.txt, path: secrets/users.txt}]}}",
+        "{key: router.json5, path: secrets/router.json5}]}}",
         "      - op: add",
         "        path: /spec/template/spec/containers/0/volumeMounts",
         "        value:",
@@ -307,8 +324,6 @@ def k8s_secure(mission: str = "m1", robots: int = 6, aps: int = 2) -> dict[str, 
         "readOnly: true}",
         f"          - {{name: router, mountPath: {CONTAINER_SECRETS_DIR}/router.json5, subPath: secrets/router.json5, "
         "readOnly: true}",
-        f"          - {{name: router, mountPath: {CONTAINER_SECRETS_DIR}/users.txt, subPath: secrets/users.txt, "
-        "readOnly: true}",
         "      - op: replace",
         "        path: /spec/template/spec/containers/0/args",
         f"        value: {json.dumps(ROUTER_SECURE_ARGS)}",
@@ -317,7 +332,8 @@ def k8s_secure(mission: str = "m1", robots: int = 6, aps: int = 2) -> dict[str, 
     for name, u in users:
         pods.append(K8S_POD.format(name=name, role=u.role, id=0 if u.id is None else u.id,
                                    args=json.dumps(_role_args(u, f"tls/bjot-router:{PORT}")),
-                                   tls=CONTAINER_TLS_DIR, sec=CONTAINER_SECRETS_DIR, secret=k8s_secret_name(u)))
+                                   tls=CONTAINER_TLS_DIR, sec=CONTAINER_SECRETS_DIR, secret=k8s_secret_name(u),
+                                   user=u.name))
     return {"kustomization.yaml": kustomization, "roles.yaml": "".join(pods)}
 
 
@@ -378,20 +394,20 @@ spec:
 
 def k8s_edge_secure(mission: str = "m1", robots: int = 6, aps: int = 2) -> dict[str, str]:
     """deploy/k8s/edge-secure/: the edge secured. One Deployment and Service per AP (`bjot-ap-<a>`, its site's
-    router on TLS with usrpwd and the ACL), mounting the CA certificate, the router certificate and key, the
-    password list and its router's config; one Deployment per robot and the scanner, each with its own Secret."""
+    router on TLS with mTLS and the ACL), mounting the CA certificate, its router's certificate and key and its
+    router's config; one Deployment per robot and the scanner, each with its own Secret (its config, certificate
+    and key)."""
     gen = "# Generated by deploy/zenoh_configs.py (`deploy`): edit that script, not this file."
     users = _role_users(mission, robots, aps, "edge")
     routers = " ".join(f"{mission}.router-{a}=DNS:bjot-ap-{a},DNS:bjot-ap-{a}.default.svc.cluster.local"
                        for a in range(aps))
     kustomization = "\n".join([
         "# The edge topology secured (docs/security.md): each AP pod hosts its site's Zenoh router on TLS only,",
-        "# with usrpwd for every client and peer router and the access control rules; robots dial their home AP's",
-        "# Service (bjot-ap-(i mod aps)) first, then the others. Every pod mounts the CA certificate and its own",
-        "# credentials only; an AP also the router key and its router's own dictionary. Before",
-        "# `kubectl apply -k deploy/k8s/edge-secure`:",
-        f"#   AP_ROUTERS='{routers}' \\",
-        "#     deploy/tls/make_certs.sh deploy/tls/out",
+        "# with mTLS for every client and peer router (a certificate each) and the access control rules by",
+        "# certificate common name; robots dial their home AP's Service (bjot-ap-(i mod aps)) first, then the",
+        "# others. Every pod mounts the CA certificate, its own certificate and key and its own config only; no",
+        "# password exists. Before `kubectl apply -k deploy/k8s/edge-secure`:",
+        f"#   {make_certs_command(mission, robots, aps, 'edge', routers=routers)}",
         f"#   python deploy/zenoh_configs.py secrets deploy/secrets --mission {mission} --robots {robots} "
         f"--aps {aps} --edge '{K8S_EDGE_PATTERN}'",
         "#   kubectl create secret generic bjot-ca --from-file=deploy/tls/out/ca.pem",
@@ -401,7 +417,9 @@ def k8s_edge_secure(mission: str = "m1", robots: int = 6, aps: int = 2) -> dict[
         "#   (one Secret for the AP routers' certificates: each AP pod projects its own two files only)",
         f"#   for u in {' '.join(u.name for _, u in users)}; do",
         '#     kubectl create secret generic "bjot-user-$u" --from-file="deploy/secrets/$u.json5" \\',
-        '#       $([[ $u == *.router-* ]] && echo --from-file="deploy/secrets/$u.users.txt"); done',
+        '#       $([[ $u == *.router-* ]] || echo --from-file="deploy/tls/out/$u.pem" '
+        '--from-file="deploy/tls/out/$u.key"); done',
+        "#   (an AP router's certificate is in the routers' Secret above)",
         gen,
         "apiVersion: kustomize.config.k8s.io/v1beta1",
         "kind: Kustomization",
@@ -421,7 +439,8 @@ def k8s_edge_secure(mission: str = "m1", robots: int = 6, aps: int = 2) -> dict[
         else:
             role = u.role
             pods.append(K8S_POD.format(name=name, role=role, id=0 if u.id is None else u.id, args=args,
-                                       tls=CONTAINER_TLS_DIR, sec=CONTAINER_SECRETS_DIR, secret=k8s_secret_name(u)))
+                                       tls=CONTAINER_TLS_DIR, sec=CONTAINER_SECRETS_DIR, secret=k8s_secret_name(u),
+                                       user=u.name))
     return {"kustomization.yaml": kustomization, "roles.yaml": "".join(pods)}
 
 
@@ -455,8 +474,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--edge", metavar="PATTERN",
                    help=f"the edge topology: AP I's router at PATTERN with {{}} = I (e.g. {EDGE_PATTERN}); writes a "
                         "router config per AP (<mission>.router-<I>.json5) instead of router.json5")
-    p.add_argument("--tls-dir", default=CONTAINER_TLS_DIR, help="where ca.pem/router.pem/.key are, as seen by the"
-                   " processes")
+    p.add_argument("--tls-dir", default=CONTAINER_TLS_DIR, help="where ca.pem and each process's certificate and key"
+                   " are, as seen by the processes")
     p.add_argument("--dir-in-container", default=CONTAINER_SECRETS_DIR,
                    help="where OUT is mounted, as the router sees it (its users.txt path)")
     args = parser.parse_args(argv)
@@ -469,7 +488,12 @@ def main(argv: list[str] | None = None) -> int:
             args.connect or [f"tls/router:{PORT}"]
         pw = write_secrets(args.out, args.mission, args.robots, args.aps, connect=connect, tls_dir=args.tls_dir,
                            dir_in_container=args.dir_in_container, topology="edge" if args.edge else "star")
-        print(f"{len(pw)} users, configs in {args.out} (keep it secret; mount it at {args.dir_in_container})")
+        if pw:
+            print(f"{len(pw)} users, configs in {args.out} (keep it secret; mount it at {args.dir_in_container})")
+        else:  # mTLS: the configs name each process's certificate, which make_certs.sh makes
+            names = client_cert_names(args.mission, args.robots, args.aps, "edge" if args.edge else "star")
+            print(f"configs in {args.out} (mTLS: mount each at {args.dir_in_container}); each process's certificate "
+                  f"from `deploy/tls/make_certs.sh deploy/tls/out {' '.join(names)}` in {args.tls_dir}")
     else:
         for path in write_committed(getattr(args, "out", CONFIG_DIR)):
             print(path)

@@ -229,8 +229,10 @@ def test_committed_zenoh_configs_are_the_generators_output(tmp_path: Path) -> No
 
 @pytest.mark.parametrize("edge", [False, True], ids=["star", "edge"])
 def test_generated_secret_configs_load(tmp_path: Path, edge: bool) -> None:
-    """`zenoh_configs.py secrets` (`--edge tls/ap-{}:7447` for the edge): one user per process (edge: an AP's
-    is its router's), every file private and loadable, every router config one the loopback rule accepts."""
+    """`zenoh_configs.py secrets` (`--edge tls/ap-{}:7447` for the edge): a config per process (edge: an AP's
+    is its router's), every file private and loadable, every router config one the loopback rule accepts. Over TLS
+    every process authenticates with a certificate of its own (mTLS, CN = its user, the ACL's subject): no
+    password exists, no users.txt, no router dictionary, so no process holds another's secret."""
     from app.zenoh_security import router_is_secured
 
     zc = _load_generator()
@@ -238,33 +240,33 @@ def test_generated_secret_configs_load(tmp_path: Path, edge: bool) -> None:
     with contextlib.redirect_stdout(io.StringIO()):
         assert zc.main(["secrets", str(tmp_path), "--robots", str(MISSION.robots), "--aps", str(MISSION.aps),
                         *argv]) == 0
-    lines = (tmp_path / "users.txt").read_text().splitlines()
-    pw = dict(line.split(":", 1) for line in lines)
-    assert len(pw) == MISSION.robots + MISSION.aps + 2 and len(set(pw.values())) == len(pw)
+    assert not list(tmp_path.glob("*.txt"))  # no password list of any kind
     routers = [f"m1.router-{a}.json5" for a in range(MISSION.aps)] if edge else ["router.json5"]
-    assert {f"m1.router-{a}" in pw for a in range(MISSION.aps)} == {edge}
+    users = {p.name.removesuffix(".json5") for p in tmp_path.glob("m1.*.json5")}
+    assert len(users) == MISSION.robots + MISSION.aps + 2
+    assert {f"m1.router-{a}" in users for a in range(MISSION.aps)} == {edge}
     for path in sorted(tmp_path.glob("*.json5")):
         assert path.stat().st_mode & 0o077 == 0
+        text = path.read_text()
+        assert "password" not in text and "dictionary_file" not in text, path.name
         conf = zenoh.Config.from_file(str(path))
+        tls = json.loads(conf.get_json("transport/link/tls"))
+        assert tls["enable_mtls"] is True, path.name
         if path.name in routers:
             section = {k: json.loads(conf.get_json(k)) for k in ("transport", "access_control")}
             assert router_is_secured(section) == (True, ""), path.name
-    if edge:  # AP 1's router dials AP 0's as its own user; robot 1 dials its home AP (1) first
+            subjects = json.loads(conf.get_json("access_control/subjects"))
+            assert all(not s.get("usernames") and s.get("cert_common_names") for s in subjects), subjects
+        else:  # its own certificate and key, the CN its user name
+            name = path.name.removesuffix(".json5")
+            assert tls["connect_certificate"] == f"/etc/bjot/tls/{name}.pem", name
+            assert tls["connect_private_key"] == f"/etc/bjot/tls/{name}.key", name
+    if edge:  # AP 1's router dials AP 0's with its own certificate; robot 1 dials its home AP (1) first
         ap1 = zenoh.Config.from_file(str(tmp_path / "m1.router-1.json5"))
         assert json.loads(ap1.get_json("connect/endpoints")) == ["tls/ap-0:7447"]
-        assert json.loads(ap1.get_json("transport/auth/usrpwd/user")) == "m1.router-1"
+        assert json.loads(ap1.get_json("transport/link/tls/connect_certificate")) == "/etc/bjot/tls/m1.router-1.pem"
         robot1 = zenoh.Config.from_file(str(tmp_path / "m1.robot-1.json5"))
         assert json.loads(robot1.get_json("connect/endpoints")) == ["tls/ap-1:7447", "tls/ap-0:7447"]
-        # each AP router's own dictionary: every client, and the routers that dial it; no other router's password
-        for a in range(MISSION.aps):
-            conf = zenoh.Config.from_file(str(tmp_path / f"m1.router-{a}.json5"))
-            path = json.loads(conf.get_json("transport/auth/usrpwd/dictionary_file"))
-            assert path == f"/etc/bjot/secrets/m1.router-{a}.users.txt"
-            own = tmp_path / f"m1.router-{a}.users.txt"
-            assert own.stat().st_mode & 0o077 == 0
-            names = {line.split(":", 1)[0] for line in own.read_text().splitlines()}
-            diallers = {f"m1.router-{b}" for b in range(a + 1, MISSION.aps)}  # AP b dials the APs below it
-            assert names == {n for n in pw if ".router-" not in n} | diallers, a
 
 
 def test_compose_secure_names_generated_files() -> None:
@@ -297,14 +299,30 @@ def compose_secret_files(*names: str) -> dict[str, set[str]]:
     return out
 
 
+def pod_secret_files(spec: dict[str, Any]) -> set[str]:
+    """(Secret, key or '*' for all of it) of every Secret a pod spec mounts, projected volumes included."""
+    mounted = {m["name"] for c in spec["containers"] for m in c["volumeMounts"]}
+    out: set[str] = set()
+    for v in spec["volumes"]:
+        if v["name"] not in mounted:
+            continue
+        if "projected" in v:
+            sources = [x["secret"] for x in v["projected"]["sources"]]
+        elif "secret" in v:
+            sec = v["secret"]
+            sources = [{"name": sec["secretName"], **({"items": sec["items"]} if "items" in sec else {})}]
+        else:
+            sources = []
+        for sec in sources:
+            out |= {f"{sec['name']}/{i['key']}" for i in sec["items"]} if "items" in sec else {f"{sec['name']}/*"}
+    return out
+
+
 def k8s_secret_files() -> dict[str, set[str]]:
     """Pod -> (Secret, key or '*' for all of it) it mounts, in the secured overlay (router from the patch)."""
     out: dict[str, set[str]] = {}
     for name, doc in secure_k8s_pods().items():
-        spec = doc["spec"]["template"]["spec"]
-        mounted = {m["name"] for c in spec["containers"] for m in c["volumeMounts"]}
-        out[name] = {f"{v['secret']['secretName']}/*" for v in spec["volumes"]
-                     if "secret" in v and v["name"] in mounted}
+        out[name] = pod_secret_files(doc["spec"]["template"]["spec"])
     secure = yaml.safe_load((DEPLOY / "k8s" / "secure" / "kustomization.yaml").read_text())
     ops = [op for p in secure["patches"] for op in yaml.safe_load(p["patch"])]
     volumes = {v["name"]: v for op in ops if op["path"].endswith("/volumes") for v in op["value"]}
@@ -319,40 +337,44 @@ def k8s_secret_files() -> dict[str, set[str]]:
     return out
 
 
+def _own(name: str) -> set[str]:
+    """What one process mounts in the secured compose files: the CA certificate, its own certificate and key
+    (mTLS) and its own config."""
+    return {"./tls/out/ca.pem", f"./tls/out/{name}.pem", f"./tls/out/{name}.key", f"./secrets/{name}.json5"}
+
+
 def test_each_compose_service_mounts_only_its_own_secrets() -> None:
     zc = _load_generator()
     files = compose_secret_files("compose.yaml", "compose.secure.yaml")
     assert files["router"] == {"./tls/out/ca.pem", "./tls/out/router.pem", "./tls/out/router.key",
-                               "./secrets/router.json5", "./secrets/users.txt"}
+                               "./secrets/router.json5"}
     for name, user in [(n, u) for n, u in zc._role_users(MISSION.mission, MISSION.robots, MISSION.aps)]:
-        assert files[name] == {"./tls/out/ca.pem", f"./secrets/{user.name}.json5"}, name
-    assert files["collector"] == {"./tls/out/ca.pem", "./secrets/m1.launcher.json5"}  # the launcher user's
+        assert files[name] == _own(user.name), name
+    assert files["collector"] == _own("m1.launcher")  # the launcher user's
     assert not any("ca.key" in f or f in ("./tls/out", "./secrets") for fs in files.values() for f in fs)
 
 
 def test_each_compose_edge_service_mounts_only_its_own_secrets() -> None:
-    """The secured edge: an AP hosts its site's router, so it mounts the router's key, its router's config and
-    its router's own dictionary (not the whole password list); a robot or the scanner only the CA certificate and
-    its own credentials."""
+    """The secured edge: an AP hosts its site's router, so it mounts its router's certificate and key (naming that
+    AP alone) and its router's config; a robot or the scanner the CA certificate, its own certificate and key and
+    its own config. No password list anywhere."""
     files = compose_secret_files("compose.edge.yaml", "compose.edge.secure.yaml")
     assert set(files) == {"scanner", *(f"ap-{a}" for a in range(MISSION.aps)),
                           *(f"robot-{i}" for i in range(MISSION.robots)), "collector"}
-    assert files["collector"] == {"./tls/out/ca.pem", "./secrets/m1.launcher.json5"}
+    assert files["collector"] == _own("m1.launcher")
     for a in range(MISSION.aps):
-        assert files[f"ap-{a}"] == {"./tls/out/ca.pem", f"./tls/out/m1.router-{a}.pem", f"./tls/out/m1.router-{a}.key",
-                                    f"./secrets/m1.router-{a}.json5", f"./secrets/m1.router-{a}.users.txt"}
-    assert files["robot-3"] == {"./tls/out/ca.pem", "./secrets/m1.robot-3.json5"}
-    assert files["scanner"] == {"./tls/out/ca.pem", "./secrets/m1.scanner.json5"}
+        assert files[f"ap-{a}"] == _own(f"m1.router-{a}")
+    assert files["robot-3"] == _own("m1.robot-3")
+    assert files["scanner"] == _own("m1.scanner")
     assert not any("ca.key" in f or f in ("./tls/out", "./secrets") for fs in files.values() for f in fs)
 
 
 def test_each_k8s_pod_mounts_only_its_own_secrets() -> None:
     files = k8s_secret_files()
     assert files["bjot-router"] == {"bjot-ca/ca.pem", "bjot-router/router.pem", "bjot-router/router.key",
-                                    "bjot-router/router.json5", "bjot-router/users.txt"}
-    assert files["bjot-robot-3"] == {"bjot-ca/*", "bjot-user-m1.robot-3/*"}
-    assert files["bjot-ap-1"] == {"bjot-ca/*", "bjot-user-m1.ap-1/*"}
-    assert files["bjot-scanner"] == {"bjot-ca/*", "bjot-user-m1.scanner/*"}
+                                    "bjot-router/router.json5"}
+    for pod, user in (("bjot-robot-3", "m1.robot-3"), ("bjot-ap-1", "m1.ap-1"), ("bjot-scanner", "m1.scanner")):
+        assert files[pod] == {"bjot-ca/*", *(f"bjot-user-{user}/{user}.{ext}" for ext in ("pem", "key", "json5"))}
     # what goes into each Secret (the kustomization's kubectl commands): bjot-ca only the CA certificate
     text = (DEPLOY / "k8s" / "secure" / "kustomization.yaml").read_text()
     assert "create secret generic bjot-ca --from-file=deploy/tls/out/ca.pem\n" in text
@@ -459,7 +481,7 @@ def test_compose_edge_secure_overlay_runs_every_role_secured_by_the_edge_rule() 
 def test_k8s_edge_secure_overlay_runs_every_role_secured_and_mounts_only_its_own_secrets() -> None:
     """deploy/k8s/edge-secure: a Deployment and a Service per AP (its site's router on TLS, its router's
     config), a Deployment per robot and the scanner; every pod follows the edge rule over TLS with its own
-    config and mounts the CA certificate and its own Secret only; an AP also the router key and users.txt."""
+    config and mounts the CA certificate and its own Secret only; an AP also its router's key (no password)."""
     from app.zenoh_security import User
 
     folder = DEPLOY / "k8s" / "edge-secure"
@@ -479,23 +501,15 @@ def test_k8s_edge_secure_overlay_runs_every_role_secured_and_mounts_only_its_own
         _assert_follows_the_edge_rule(role, pid, opts, "tls/bjot-ap-{}:7447")
         user = User(MISSION.mission, "router" if role == "ap" else role, None if role == "scanner" else pid)
         assert opts.config_file == f"/etc/bjot/secrets/{user.name}.json5" and "--insecure" not in c["args"], name
-        mounted = {m["name"] for m in c["volumeMounts"]}
-        secrets = set()
-        for v in spec["volumes"]:
-            if v["name"] not in mounted:
-                continue
-            sources = [x["secret"] for x in v["projected"]["sources"]] if "projected" in v else \
-                [{"name": v["secret"]["secretName"]}] if "secret" in v else []
-            for sec in sources:
-                secrets |= {f"{sec['name']}/{i['key']}" for i in sec["items"]} if "items" in sec else \
-                    {f"{sec['name']}/*"}
-        own = {"bjot-ca/*", f"bjot-user-{user.name}/*"}
-        if role == "ap":
-            # its own certificate only (its dictionary: in its own Secret)
-            own |= {f"bjot-edge-router/{user.name}.pem", f"bjot-edge-router/{user.name}.key"}
+        secrets = pod_secret_files(spec)
+        if role == "ap":  # its router's certificate only (of the routers' Secret), its config in its own Secret
+            own = {"bjot-ca/*", f"bjot-user-{user.name}/*", f"bjot-edge-router/{user.name}.pem",
+                   f"bjot-edge-router/{user.name}.key"}
             svc = docs[("Service", name)]  # what the others dial: bjot-ap-<a>, on the pod's 7447
             assert svc["spec"]["ports"][0]["port"] == 7447
             assert svc["spec"]["selector"].items() <= doc["spec"]["template"]["metadata"]["labels"].items()
+        else:  # its own certificate, key and config, from its own Secret
+            own = {"bjot-ca/*", *(f"bjot-user-{user.name}/{user.name}.{ext}" for ext in ("pem", "key", "json5"))}
         assert secrets == own, name
 
 

@@ -152,7 +152,10 @@ def certs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     if shutil.which("openssl") is None:
         pytest.skip("openssl not installed: cannot make certificates")
     out: dict[str, Path] = {}
-    for name, clients in (("ours", ["m1.robot-0"]), ("foreign", [])):
+    # ours: a client certificate per process of the edge fixture's mission (mTLS: CN = its user name); foreign: a
+    # CA of someone else's, with a robot 0 certificate of its own
+    ours = zc.client_cert_names("m1", 2, 2, "edge")
+    for name, clients in (("ours", ours), ("foreign", ["m1.robot-0"])):
         d = tmp_path_factory.mktemp(f"certs-{name}")
         # the edge's AP routers: a certificate each, CN its router user (every AP here on 127.0.0.1)
         env = dict(os.environ, CA_DIR=str(d / "ca"),
@@ -434,25 +437,29 @@ def test_router_refuses_to_listen_beyond_loopback_unsecured(tmp_path: Path, secu
 
 @pytest.fixture(scope="module")
 def edge(tmp_path_factory: pytest.TempPathFactory, certs: dict[str, Path]) -> Iterator[dict[str, Any]]:
-    """The edge topology's two AP routers for mission m1 (2 robots), each with its generated config (TLS,
-    usrpwd, the ACL, its own router user), AP 1 dialling AP 0 over TLS, as `bjot up --secure` runs them."""
+    """The edge topology's two AP routers for mission m1 (2 robots), each with its generated config (TLS with mTLS:
+    a certificate per process, the ACL by certificate common name), AP 1 dialling AP 0 over mTLS, as `bjot up
+    --secure` runs them."""
     tmp = tmp_path_factory.mktemp("edge")
     endpoints = [f"tls/127.0.0.1:{free_port()}" for _ in range(2)]
     pw = zc.write_secrets(tmp, "m1", robots=2, aps=2, connect=endpoints, listen=endpoints,
                           tls_dir=str(certs["ours"]), dir_in_container=str(tmp), topology="edge")
+    assert pw == {} and not list(tmp.glob("*users.txt"))  # mTLS: no password exists
     with router(tmp, tmp / "m1.router-0.json5"), router(tmp, tmp / "m1.router-1.json5"):
-        yield {"endpoints": endpoints, "pw": pw, "dir": tmp, "ca": str(certs["ours"] / "ca.pem"),
-               "foreign_ca": str(certs["foreign"] / "ca.pem")}
+        yield {"endpoints": endpoints, "dir": tmp, "certs": certs["ours"], "ca": str(certs["ours"] / "ca.pem"),
+               "foreign": certs["foreign"], "foreign_ca": str(certs["foreign"] / "ca.pem")}
 
 
-def at_ap(edge: dict[str, Any], ap: int, user: str | None, password: str | None = None,
-          timeout_ms: int = 3000, **tls: Any) -> dict[str, Any]:
-    """A client of AP `ap`'s router as `user` (None: no credentials), trusting the run's CA."""
+def at_ap(edge: dict[str, Any], ap: int, user: str | None, timeout_ms: int = 3000, certs: Path | None = None,
+          **tls: Any) -> dict[str, Any]:
+    """A client of AP `ap`'s router with `user`'s certificate (from `certs`, default the run's; None: no
+    certificate), trusting the run's CA."""
     tls = tls or {"ca": edge["ca"]}
     if user is None:
         return zc.client_config([edge["endpoints"][ap]], timeout_ms=timeout_ms, **tls)
-    return zc.client_config([edge["endpoints"][ap]], user=user, timeout_ms=timeout_ms, **tls,
-                            password=edge["pw"][user] if password is None else password)
+    d = certs or edge["certs"]
+    return zc.client_config([edge["endpoints"][ap]], timeout_ms=timeout_ms, cert=str(d / f"{user}.pem"),
+                            key=str(d / f"{user}.key"), **tls)
 
 
 def test_edge_ap_routers_forward_between_them_and_each_enforces_the_acl(edge: dict[str, Any]) -> None:
@@ -469,10 +476,10 @@ def test_edge_ap_routers_forward_between_them_and_each_enforces_the_acl(edge: di
 
 
 def test_edge_ap_router_refuses_clients_without_valid_credentials(edge: dict[str, Any]) -> None:
+    """mTLS: no certificate, a certificate of another CA (same CN), plain TCP, or a router we do not trust."""
     assert_refused(at_ap(edge, 1, None, timeout_ms=1000),
-                   at_ap(edge, 1, "m1.robot-0", password="not-the-password", timeout_ms=1000),
-                   zc.client_config([edge["endpoints"][1].replace("tls/", "tcp/")], user="m1.robot-0",
-                                    password=edge["pw"]["m1.robot-0"], timeout_ms=1000),  # plain TCP to TLS
+                   at_ap(edge, 1, "m1.robot-0", timeout_ms=1000, certs=edge["foreign"]),  # CN right, CA not ours
+                   zc.client_config([edge["endpoints"][1].replace("tls/", "tcp/")], timeout_ms=1000),  # TCP to TLS
                    at_ap(edge, 1, "m1.robot-0", timeout_ms=1000, ca=edge["foreign_ca"]))  # a router we don't trust
     # the generated client config: robot 1 dials its home AP (1) first, then AP 0
     path = edge["dir"] / "m1.robot-1.json5"
@@ -535,7 +542,7 @@ def test_bjot_up_secure_runs_the_whole_mission_over_tls_usrpwd_and_acl(tmp_path:
     ms = report["mission"]
     assert done.returncode == 0 and ms["completed"] and ms["victims_rescued"] == 8, (ms, done.stderr[-3000:])
     assert all(p["reported"] for p in report["processes"]), report["processes"]
-    assert report["security"] == {"tls": True, "per_process_users": True, "access_control": True}
+    assert report["security"] == {"tls": True, "per_process_users": True, "mtls": True, "access_control": True}
     assert report["topology"] == topology
     routers = report["router"].split(", ")
     assert len(routers) == int(aps) and all(r.startswith("tls/127.0.0.1:") for r in routers), routers
@@ -545,3 +552,25 @@ def test_bjot_up_secure_runs_the_whole_mission_over_tls_usrpwd_and_acl(tmp_path:
     logs = "".join(p.read_text() for p in (run / "logs").glob("*.log"))
     assert "refused" not in logs and "Traceback" not in logs
     assert "final report confirmed" in logs  # the launcher's answers on collected/* pass the ACL
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl makes the per-run CA")
+@pytest.mark.parametrize("topology", ["edge", "star"])
+def test_secure_run_gives_every_process_its_own_certificate_and_no_password(tmp_path: Path, topology: str) -> None:
+    """Issue 24: `bjot up --secure`'s secrets hold no password at all (no users.txt, no router dictionary): each
+    process's config names its own certificate and key, whose CN is its user name (the ACL's subject), and an AP's
+    router certificate names that AP alone."""
+    import app.zenoh_security as zs
+
+    run = zs.prepare_secure_run(tmp_path / "secrets", "m1", 3, 2, free_port(), topology)
+    assert not list(run.dir.rglob("*.txt")) and not list(run.dir.rglob("ca.key"))
+    for user in zs.mission_users("m1", 3, 2, topology):
+        path = run.dir / f"{user.name}.json5"
+        text = path.read_text()
+        assert "password" not in text and "usrpwd" not in text, user.name
+        tls = json.loads(zenoh.Config.from_file(str(path)).get_json("transport/link/tls"))
+        cert = Path(tls["connect_certificate"])
+        assert tls["enable_mtls"] is True and cert.name == f"{user.name}.pem", user.name
+        subject = subprocess.run(["openssl", "x509", "-in", str(cert), "-noout", "-subject"], capture_output=True,
+                                 text=True, check=True).stdout
+        assert subject.strip().endswith(f"CN = {user.name}"), (user.name, subject)

@@ -23,7 +23,7 @@ spec:
           args: ["scanner", "--config", "/etc/bjot/mission.toml", "--edge", "tls/bjot-ap-{}:7447", "--zenoh-config", "/etc/bjot/secrets/m1.scanner.json5"]
           volumeMounts:
             - {name: mission, mountPath: /etc/bjot/mission.toml, subPath: mission.toml, readOnly: true}
-            - {name: ca, mountPath: /etc/bjot/tls, readOnly: true}
+            - {name: tls, mountPath: /etc/bjot/tls, readOnly: true}
             - {name: credentials, mountPath: /etc/bjot/secrets, readOnly: true}
           resources:
             requests: {cpu: 250m, memory: 512Mi}
@@ -32,10 +32,16 @@ spec:
       volumes:
         - name: mission
           configMap: {name: bjot-mission}
-        - name: ca
-          secret: {secretName: bjot-ca, defaultMode: 288}
+        - name: tls
+          projected:
+            defaultMode: 288
+            sources:
+              - secret: {name: bjot-ca}
+              - secret:
+                  name: bjot-user-m1.scanner
+                  items: [{key: m1.scanner.pem, path: m1.scanner.pem}, {key: m1.scanner.key, path: m1.scanner.key}]
         - name: credentials
-          secret: {secretName: bjot-user-m1.scanner, defaultMode: 288}
+          secret: {secretName: bjot-user-m1.scanner, defaultMode: 288, items: [{key: m1.scanner.json5, path: m1.scanner.json5}]}
 ---
 apiVersion: v1
 kind: Service
@@ -171,7 +177,7 @@ spec:
           args: ["robot", "--id", "0", "--config", "/etc/bjot/mission.toml", "--edge", "tls/bjot-ap-{}:7447", "--zenoh-config", "/etc/bjot/secrets/m1.robot-0.json5"]
           volumeMounts:
             - {name: mission, mountPath: /etc/bjot/mission.toml, subPath: mission.toml, readOnly: true}
-            - {name: ca, mountPath: /etc/bjot/tls, readOnly: true}
+            - {name: tls, mountPath: /etc/bjot/tls, readOnly: true}
             - {name: credentials, mountPath: /etc/bjot/secrets, readOnly: true}
           resources:
             requests: {cpu: 250m, memory: 512Mi}
@@ -180,10 +186,16 @@ spec:
       volumes:
         - name: mission
           configMap: {name: bjot-mission}
-        - name: ca
-          secret: {secretName: bjot-ca, defaultMode: 288}
+        - name: tls
+          projected:
+            defaultMode: 288
+            sources:
+              - secret: {name: bjot-ca}
+              - secret:
+                  name: bjot-user-m1.robot-0
+                  items: [{key: m1.robot-0.pem, path: m1.robot-0.pem}, {key: m1.robot-0.key, path: m1.robot-0.key}]
         - name: credentials
-          secret: {secretName: bjot-user-m1.robot-0, defaultMode: 288}
+          secret: {secretName: bjot-user-m1.robot-0, defaultMode: 288, items: [{key: m1.robot-0.json5, path: m1.robot-0.json5}]}
 ---
 apiVersion: apps/v1
 kind: Deployment
@@ -207,7 +219,7 @@ spec:
           args: ["robot", "--id", "1", "--config", "/etc/bjot/mission.toml", "--edge", "tls/bjot-ap-{}:7447", "--zenoh-config", "/etc/bjot/secrets/m1.robot-1.json5"]
           volumeMounts:
             - {name: mission, mountPath: /etc/bjot/mission.toml, subPath: mission.toml, readOnly: true}
-            - {name: ca, mountPath: /etc/bjot/tls, readOnly: true}
+            - {name: tls, mountPath: /etc/bjot/tls, readOnly: true}
             - {name: credentials, mountPath: /etc/bjot/secrets, readOnly: true}
           resources:
             requests: {cpu: 250m, memory: 512Mi}
@@ -216,10 +228,16 @@ spec:
       volumes:
         - name: mission
           configMap: {name: bjot-mission}
-        - name: ca
-          secret: {secretName: bjot-ca, defaultMode: 288}
+        - name: tls
+          projected:
+            defaultMode: 288
+            sources:
+              - secret: {name: bjot-ca}
+              - secret:
+                  name: bjot-user-m1.robot-1
+                  items: [{key: m1.robot-1.pem, path: m1.robot-1.pem}, {key: m1.robot-1.key, path: m1.robot-1.key}]
         - name: credentials
-          secret: {secretName: bjot-user-m1.robot-1, defaultMode: 288}
+          secret: {secretName: bjot-user-m1.robot-1, defaultMode: 288, items: [{key: m1.robot-1.json5, path: m1.robot-1.json5}]}
 ---
 apiVersion: apps/v1
 kind: Deployment
@@ -243,7 +261,7 @@ spec:
           args: ["robot", "--id", "2", "--config", "/etc/bjot/mission.toml", "--edge", "tls/bjot-ap-{}:7447", "--zenoh-config", "/etc/bjot/secrets/m1.robot-2.json5"]
           volumeMounts:
             - {name: mission, mountPath: /etc/bjot/mission.toml, subPath: mission.toml, readOnly: true}
-            - {name: ca, mountPath: /etc/bjot/tls, readOnly: true}
+            - {name: tls, mountPath: /etc/bjot/tls, readOnly: true}
             - {name: credentials, mountPath: /etc/bjot/secrets, readOnly: true}
           resources:
             requests: {cpu: 250m, memory: 512Mi}
@@ -252,10 +270,16 @@ spec:
       volumes:
         - name: mission
           configMap: {name: bjot-mission}
-        - name: ca
-          secret: {secretName: bjot-ca, defaultMode: 288}
+        - name: tls
+          projected:
+            defaultMode: 288
+            sources:
+              - secret: {name: bjot-ca}
+              - secret:
+                  name: bjot-user-m1.robot-2
+                  items: [{key: m1.robot-2.pem, path: m1.robot-2.pem}, {key: m1.robot-2.key, path: m1.robot-2.key}]
         - name: credentials
-          secret: {secretName: bjot-user-m1.robot-2, defaultMode: 288}
+          secret: {secretName: bjot-user-m1.robot-2, defaultMode: 288, items: [{key: m1.robot-2.json5, path: m1.robot-2.json5}]}
 ---
 apiVersion: apps/v1
 kind: Deployment
@@ -279,7 +303,7 @@ spec:
           args: ["robot", "--id", "3", "--config", "/etc/bjot/mission.toml", "--edge", "tls/bjot-ap-{}:7447", "--zenoh-config", "/etc/bjot/secrets/m1.robot-3.json5"]
           volumeMounts:
             - {name: mission, mountPath: /etc/bjot/mission.toml, subPath: mission.toml, readOnly: true}
-            - {name: ca, mountPath: /etc/bjot/tls, readOnly: true}
+            - {name: tls, mountPath: /etc/bjot/tls, readOnly: true}
             - {name: credentials, mountPath: /etc/bjot/secrets, readOnly: true}
           resources:
             requests: {cpu: 250m, memory: 512Mi}
@@ -288,10 +312,16 @@ spec:
       volumes:
         - name: mission
           configMap: {name: bjot-mission}
-        - name: ca
-          secret: {secretName: bjot-ca, defaultMode: 288}
+        - name: tls
+          projected:
+            defaultMode: 288
+            sources:
+              - secret: {name: bjot-ca}
+              - secret:
+                  name: bjot-user-m1.robot-3
+                  items: [{key: m1.robot-3.pem, path: m1.robot-3.pem}, {key: m1.robot-3.key, path: m1.robot-3.key}]
         - name: credentials
-          secret: {secretName: bjot-user-m1.robot-3, defaultMode: 288}
+          secret: {secretName: bjot-user-m1.robot-3, defaultMode: 288, items: [{key: m1.robot-3.json5, path: m1.robot-3.json5}]}
 ---
 apiVersion: apps/v1
 kind: Deployment
@@ -315,7 +345,7 @@ spec:
           args: ["robot", "--id", "4", "--config", "/etc/bjot/mission.toml", "--edge", "tls/bjot-ap-{}:7447", "--zenoh-config", "/etc/bjot/secrets/m1.robot-4.json5"]
           volumeMounts:
             - {name: mission, mountPath: /etc/bjot/mission.toml, subPath: mission.toml, readOnly: true}
-            - {name: ca, mountPath: /etc/bjot/tls, readOnly: true}
+            - {name: tls, mountPath: /etc/bjot/tls, readOnly: true}
             - {name: credentials, mountPath: /etc/bjot/secrets, readOnly: true}
           resources:
             requests: {cpu: 250m, memory: 512Mi}
@@ -324,10 +354,16 @@ spec:
       volumes:
         - name: mission
           configMap: {name: bjot-mission}
-        - name: ca
-          secret: {secretName: bjot-ca, defaultMode: 288}
+        - name: tls
+          projected:
+            defaultMode: 288
+            sources:
+              - secret: {name: bjot-ca}
+              - secret:
+                  name: bjot-user-m1.robot-4
+                  items: [{key: m1.robot-4.pem, path: m1.robot-4.pem}, {key: m1.robot-4.key, path: m1.robot-4.key}]
         - name: credentials
-          secret: {secretName: bjot-user-m1.robot-4, defaultMode: 288}
+          secret: {secretName: bjot-user-m1.robot-4, defaultMode: 288, items: [{key: m1.robot-4.json5, path: m1.robot-4.json5}]}
 ---
 apiVersion: apps/v1
 kind: Deployment
@@ -351,7 +387,7 @@ spec:
           args: ["robot", "--id", "5", "--config", "/etc/bjot/mission.toml", "--edge", "tls/bjot-ap-{}:7447", "--zenoh-config", "/etc/bjot/secrets/m1.robot-5.json5"]
           volumeMounts:
             - {name: mission, mountPath: /etc/bjot/mission.toml, subPath: mission.toml, readOnly: true}
-            - {name: ca, mountPath: /etc/bjot/tls, readOnly: true}
+            - {name: tls, mountPath: /etc/bjot/tls, readOnly: true}
             - {name: credentials, mountPath: /etc/bjot/secrets, readOnly: true}
           resources:
             requests: {cpu: 250m, memory: 512Mi}
@@ -360,7 +396,13 @@ spec:
       volumes:
         - name: mission
           configMap: {name: bjot-mission}
-        - name: ca
-          secret: {secretName: bjot-ca, defaultMode: 288}
+        - name: tls
+          projected:
+            defaultMode: 288
+            sources:
+              - secret: {name: bjot-ca}
+              - secret:
+                  name: bjot-user-m1.robot-5
+                  items: [{key: m1.robot-5.pem, path: m1.robot-5.pem}, {key: m1.robot-5.key, path: m1.robot-5.key}]
         - name: credentials
-          secret: {secretName: bjot-user-m1.robot-5, defaultMode: 288}
+          secret: {secretName: bjot-user-m1.robot-5, defaultMode: 288, items: [{key: m1.robot-5.json5, path: m1.robot-5.json5}]}

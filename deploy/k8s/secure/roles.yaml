@@ -23,7 +23,7 @@ spec:
           args: ["scanner", "--config", "/etc/bjot/mission.toml", "--connect", "tls/bjot-router:7447", "--zenoh-config", "/etc/bjot/secrets/m1.scanner.json5"]
           volumeMounts:
             - {name: mission, mountPath: /etc/bjot/mission.toml, subPath: mission.toml, readOnly: true}
-            - {name: ca, mountPath: /etc/bjot/tls, readOnly: true}
+            - {name: tls, mountPath: /etc/bjot/tls, readOnly: true}
             - {name: credentials, mountPath: /etc/bjot/secrets, readOnly: true}
           resources:
             requests: {cpu: 250m, memory: 512Mi}
@@ -32,10 +32,16 @@ spec:
       volumes:
         - name: mission
           configMap: {name: bjot-mission}
-        - name: ca
-          secret: {secretName: bjot-ca, defaultMode: 288}
+        - name: tls
+          projected:
+            defaultMode: 288
+            sources:
+              - secret: {name: bjot-ca}
+              - secret:
+                  name: bjot-user-m1.scanner
+                  items: [{key: m1.scanner.pem, path: m1.scanner.pem}, {key: m1.scanner.key, path: m1.scanner.key}]
         - name: credentials
-          secret: {secretName: bjot-user-m1.scanner, defaultMode: 288}
+          secret: {secretName: bjot-user-m1.scanner, defaultMode: 288, items: [{key: m1.scanner.json5, path: m1.scanner.json5}]}
 ---
 apiVersion: apps/v1
 kind: Deployment
@@ -59,7 +65,7 @@ spec:
           args: ["ap", "--id", "0", "--config", "/etc/bjot/mission.toml", "--connect", "tls/bjot-router:7447", "--zenoh-config", "/etc/bjot/secrets/m1.ap-0.json5"]
           volumeMounts:
             - {name: mission, mountPath: /etc/bjot/mission.toml, subPath: mission.toml, readOnly: true}
-            - {name: ca, mountPath: /etc/bjot/tls, readOnly: true}
+            - {name: tls, mountPath: /etc/bjot/tls, readOnly: true}
             - {name: credentials, mountPath: /etc/bjot/secrets, readOnly: true}
           resources:
             requests: {cpu: 250m, memory: 512Mi}
@@ -68,10 +74,16 @@ spec:
       volumes:
         - name: mission
           configMap: {name: bjot-mission}
-        - name: ca
-          secret: {secretName: bjot-ca, defaultMode: 288}
+        - name: tls
+          projected:
+            defaultMode: 288
+            sources:
+              - secret: {name: bjot-ca}
+              - secret:
+                  name: bjot-user-m1.ap-0
+                  items: [{key: m1.ap-0.pem, path: m1.ap-0.pem}, {key: m1.ap-0.key, path: m1.ap-0.key}]
         - name: credentials
-          secret: {secretName: bjot-user-m1.ap-0, defaultMode: 288}
+          secret: {secretName: bjot-user-m1.ap-0, defaultMode: 288, items: [{key: m1.ap-0.json5, path: m1.ap-0.json5}]}
 ---
 apiVersion: apps/v1
 kind: Deployment
@@ -95,7 +107,7 @@ spec:
           args: ["ap", "--id", "1", "--config", "/etc/bjot/mission.toml", "--connect", "tls/bjot-router:7447", "--zenoh-config", "/etc/bjot/secrets/m1.ap-1.json5"]
           volumeMounts:
             - {name: mission, mountPath: /etc/bjot/mission.toml, subPath: mission.toml, readOnly: true}
-            - {name: ca, mountPath: /etc/bjot/tls, readOnly: true}
+            - {name: tls, mountPath: /etc/bjot/tls, readOnly: true}
             - {name: credentials, mountPath: /etc/bjot/secrets, readOnly: true}
           resources:
             requests: {cpu: 250m, memory: 512Mi}
@@ -104,10 +116,16 @@ spec:
       volumes:
         - name: mission
           configMap: {name: bjot-mission}
-        - name: ca
-          secret: {secretName: bjot-ca, defaultMode: 288}
+        - name: tls
+          projected:
+            defaultMode: 288
+            sources:
+              - secret: {name: bjot-ca}
+              - secret:
+                  name: bjot-user-m1.ap-1
+                  items: [{key: m1.ap-1.pem, path: m1.ap-1.pem}, {key: m1.ap-1.key, path: m1.ap-1.key}]
         - name: credentials
-          secret: {secretName: bjot-user-m1.ap-1, defaultMode: 288}
+          secret: {secretName: bjot-user-m1.ap-1, defaultMode: 288, items: [{key: m1.ap-1.json5, path: m1.ap-1.json5}]}
 ---
 apiVersion: apps/v1
 kind: Deployment
@@ -131,7 +149,7 @@ spec:
           args: ["robot", "--id", "0", "--config", "/etc/bjot/mission.toml", "--connect", "tls/bjot-router:7447", "--zenoh-config", "/etc/bjot/secrets/m1.robot-0.json5"]
           volumeMounts:
             - {name: mission, mountPath: /etc/bjot/mission.toml, subPath: mission.toml, readOnly: true}
-            - {name: ca, mountPath: /etc/bjot/tls, readOnly: true}
+            - {name: tls, mountPath: /etc/bjot/tls, readOnly: true}
             - {name: credentials, mountPath: /etc/bjot/secrets, readOnly: true}
           resources:
             requests: {cpu: 250m, memory: 512Mi}
@@ -140,10 +158,16 @@ spec:
       volumes:
         - name: mission
           configMap: {name: bjot-mission}
-        - name: ca
-          secret: {secretName: bjot-ca, defaultMode: 288}
+        - name: tls
+          projected:
+            defaultMode: 288
+            sources:
+              - secret: {name: bjot-ca}
+              - secret:
+                  name: bjot-user-m1.robot-0
+                  items: [{key: m1.robot-0.pem, path: m1.robot-0.pem}, {key: m1.robot-0.key, path: m1.robot-0.key}]
         - name: credentials
-          secret: {secretName: bjot-user-m1.robot-0, defaultMode: 288}
+          secret: {secretName: bjot-user-m1.robot-0, defaultMode: 288, items: [{key: m1.robot-0.json5, path: m1.robot-0.json5}]}
 ---
 apiVersion: apps/v1
 kind: Deployment
@@ -167,7 +191,7 @@ spec:
           args: ["robot", "--id", "1", "--config", "/etc/bjot/mission.toml", "--connect", "tls/bjot-router:7447", "--zenoh-config", "/etc/bjot/secrets/m1.robot-1.json5"]
           volumeMounts:
             - {name: mission, mountPath: /etc/bjot/mission.toml, subPath: mission.toml, readOnly: true}
-            - {name: ca, mountPath: /etc/bjot/tls, readOnly: true}
+            - {name: tls, mountPath: /etc/bjot/tls, readOnly: true}
             - {name: credentials, mountPath: /etc/bjot/secrets, readOnly: true}
           resources:
             requests: {cpu: 250m, memory: 512Mi}
@@ -176,10 +200,16 @@ spec:
       volumes:
         - name: mission
           configMap: {name: bjot-mission}
-        - name: ca
-          secret: {secretName: bjot-ca, defaultMode: 288}
+        - name: tls
+          projected:
+            defaultMode: 288
+            sources:
+              - secret: {name: bjot-ca}
+              - secret:
+                  name: bjot-user-m1.robot-1
+                  items: [{key: m1.robot-1.pem, path: m1.robot-1.pem}, {key: m1.robot-1.key, path: m1.robot-1.key}]
         - name: credentials
-          secret: {secretName: bjot-user-m1.robot-1, defaultMode: 288}
+          secret: {secretName: bjot-user-m1.robot-1, defaultMode: 288, items: [{key: m1.robot-1.json5, path: m1.robot-1.json5}]}
 ---
 apiVersion: apps/v1
 kind: Deployment
@@ -203,7 +233,7 @@ spec:
           args: ["robot", "--id", "2", "--config", "/etc/bjot/mission.toml", "--connect", "tls/bjot-router:7447", "--zenoh-config", "/etc/bjot/secrets/m1.robot-2.json5"]
           volumeMounts:
             - {name: mission, mountPath: /etc/bjot/mission.toml, subPath: mission.toml, readOnly: true}
-            - {name: ca, mountPath: /etc/bjot/tls, readOnly: true}
+            - {name: tls, mountPath: /etc/bjot/tls, readOnly: true}
             - {name: credentials, mountPath: /etc/bjot/secrets, readOnly: true}
           resources:
             requests: {cpu: 250m, memory: 512Mi}
@@ -212,10 +242,16 @@ spec:
       volumes:
         - name: mission
           configMap: {name: bjot-mission}
-        - name: ca
-          secret: {secretName: bjot-ca, defaultMode: 288}
+        - name: tls
+          projected:
+            defaultMode: 288
+            sources:
+              - secret: {name: bjot-ca}
+              - secret:
+                  name: bjot-user-m1.robot-2
+                  items: [{key: m1.robot-2.pem, path: m1.robot-2.pem}, {key: m1.robot-2.key, path: m1.robot-2.key}]
         - name: credentials
-          secret: {secretName: bjot-user-m1.robot-2, defaultMode: 288}
+          secret: {secretName: bjot-user-m1.robot-2, defaultMode: 288, items: [{key: m1.robot-2.json5, path: m1.robot-2.json5}]}
 ---
 apiVersion: apps/v1
 kind: Deployment
@@ -239,7 +275,7 @@ spec:
           args: ["robot", "--id", "3", "--config", "/etc/bjot/mission.toml", "--connect", "tls/bjot-router:7447", "--zenoh-config", "/etc/bjot/secrets/m1.robot-3.json5"]
           volumeMounts:
             - {name: mission, mountPath: /etc/bjot/mission.toml, subPath: mission.toml, readOnly: true}
-            - {name: ca, mountPath: /etc/bjot/tls, readOnly: true}
+            - {name: tls, mountPath: /etc/bjot/tls, readOnly: true}
             - {name: credentials, mountPath: /etc/bjot/secrets, readOnly: true}
           resources:
             requests: {cpu: 250m, memory: 512Mi}
@@ -248,10 +284,16 @@ spec:
       volumes:
         - name: mission
           configMap: {name: bjot-mission}
-        - name: ca
-          secret: {secretName: bjot-ca, defaultMode: 288}
+        - name: tls
+          projected:
+            defaultMode: 288
+            sources:
+              - secret: {name: bjot-ca}
+              - secret:
+                  name: bjot-user-m1.robot-3
+                  items: [{key: m1.robot-3.pem, path: m1.robot-3.pem}, {key: m1.robot-3.key, path: m1.robot-3.key}]
         - name: credentials
-          secret: {secretName: bjot-user-m1.robot-3, defaultMode: 288}
+          secret: {secretName: bjot-user-m1.robot-3, defaultMode: 288, items: [{key: m1.robot-3.json5, path: m1.robot-3.json5}]}
 ---
 apiVersion: apps/v1
 kind: Deployment
@@ -275,7 +317,7 @@ spec:
           args: ["robot", "--id", "4", "--config", "/etc/bjot/mission.toml", "--connect", "tls/bjot-router:7447", "--zenoh-config", "/etc/bjot/secrets/m1.robot-4.json5"]
           volumeMounts:
             - {name: mission, mountPath: /etc/bjot/mission.toml, subPath: mission.toml, readOnly: true}
-            - {name: ca, mountPath: /etc/bjot/tls, readOnly: true}
+            - {name: tls, mountPath: /etc/bjot/tls, readOnly: true}
             - {name: credentials, mountPath: /etc/bjot/secrets, readOnly: true}
           resources:
             requests: {cpu: 250m, memory: 512Mi}
@@ -284,10 +326,16 @@ spec:
       volumes:
         - name: mission
           configMap: {name: bjot-mission}
-        - name: ca
-          secret: {secretName: bjot-ca, defaultMode: 288}
+        - name: tls
+          projected:
+            defaultMode: 288
+            sources:
+              - secret: {name: bjot-ca}
+              - secret:
+                  name: bjot-user-m1.robot-4
+                  items: [{key: m1.robot-4.pem, path: m1.robot-4.pem}, {key: m1.robot-4.key, path: m1.robot-4.key}]
         - name: credentials
-          secret: {secretName: bjot-user-m1.robot-4, defaultMode: 288}
+          secret: {secretName: bjot-user-m1.robot-4, defaultMode: 288, items: [{key: m1.robot-4.json5, path: m1.robot-4.json5}]}
 ---
 apiVersion: apps/v1
 kind: Deployment
@@ -311,7 +359,7 @@ spec:
           args: ["robot", "--id", "5", "--config", "/etc/bjot/mission.toml", "--connect", "tls/bjot-router:7447", "--zenoh-config", "/etc/bjot/secrets/m1.robot-5.json5"]
           volumeMounts:
             - {name: mission, mountPath: /etc/bjot/mission.toml, subPath: mission.toml, readOnly: true}
-            - {name: ca, mountPath: /etc/bjot/tls, readOnly: true}
+            - {name: tls, mountPath: /etc/bjot/tls, readOnly: true}
             - {name: credentials, mountPath: /etc/bjot/secrets, readOnly: true}
           resources:
             requests: {cpu: 250m, memory: 512Mi}
@@ -320,7 +368,13 @@ spec:
       volumes:
         - name: mission
           configMap: {name: bjot-mission}
-        - name: ca
-          secret: {secretName: bjot-ca, defaultMode: 288}
+        - name: tls
+          projected:
+            defaultMode: 288
+            sources:
+              - secret: {name: bjot-ca}
+              - secret:
+                  name: bjot-user-m1.robot-5
+                  items: [{key: m1.robot-5.pem, path: m1.robot-5.pem}, {key: m1.robot-5.key, path: m1.robot-5.key}]
         - name: credentials
-          secret: {secretName: bjot-user-m1.robot-5, defaultMode: 288}
+          secret: {secretName: bjot-user-m1.robot-5, defaultMode: 288, items: [{key: m1.robot-5.json5, path: m1.robot-5.json5}]}
