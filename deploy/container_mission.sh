@@ -118,10 +118,14 @@ if [ "$SECURE" = 1 ]; then
     # One router certificate for every name a client dials (the star's router, every AP of the edge);
     # fresh credentials for this run, made by the image's own generator.
     SANS="DNS:localhost,IP:127.0.0.1,DNS:router,DNS:bjot-router$(for a in $(seq 0 $((APS - 1))); do printf ',DNS:ap-%s' "$a"; done)"
-    if [ ! -f "$HERE/tls/out/router.pem" ] || ! openssl x509 -in "$HERE/tls/out/router.pem" -noout -ext subjectAltName \
-            2>/dev/null | grep -q "DNS:ap-$((APS - 1))"; then
-        ROUTER_SANS=$SANS "$HERE/tls/make_certs.sh" "$HERE/tls/out" >/dev/null
-    fi
+    # mTLS: a client certificate per process (CN = its user), and in the edge one per AP router naming that AP
+    # alone; made afresh each run (the CA in tls/ca is reused)
+    CERTS=("$MID.scanner" "$MID.launcher")
+    for i in $(seq 0 5); do CERTS+=("$MID.robot-$i"); done
+    AP_CERTS=""
+    if [ "$EDGE" = 1 ]; then for a in $(seq 0 $((APS - 1))); do AP_CERTS+="$MID.router-$a=DNS:ap-$a "; done
+    else for a in $(seq 0 $((APS - 1))); do CERTS+=("$MID.ap-$a"); done; fi
+    ROUTER_SANS=$SANS AP_ROUTERS="$AP_CERTS" "$HERE/tls/make_certs.sh" "$HERE/tls/out" "${CERTS[@]}" >/dev/null
     EDGE_ARGS=()
     [ "$EDGE" = 0 ] || EDGE_ARGS=(--edge 'tls/ap-{}:7447')
     rm -rf "$HERE/secrets"
@@ -181,6 +185,8 @@ if [ "$OUTSIDER" = 1 ]; then
     OUT_RC=$?
     podman run --rm --network "$NET" --user "$BJOT_UID:$BJOT_GID" -v "$HERE/outsider.py:/outsider.py:ro" \
         -v "$HERE/tls/out/ca.pem:/etc/bjot/tls/ca.pem:ro" -v "$HERE/secrets/$MID.scanner.json5:/member.json5:ro" \
+        -v "$HERE/tls/out/$MID.scanner.pem:/etc/bjot/tls/$MID.scanner.pem:ro" \
+        -v "$HERE/tls/out/$MID.scanner.key:/etc/bjot/tls/$MID.scanner.key:ro" \
         --entrypoint python "$IMAGE" /outsider.py "${HOSTS[@]}" --ca /etc/bjot/tls/ca.pem --config /member.json5 \
         --expect-session --seconds 1 > "$RUNS/containers/member.jsonl"
     MEMBER_RC=$?

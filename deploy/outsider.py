@@ -81,6 +81,9 @@ def main(argv: list[str] | None = None) -> int:
             results.append(attempt(f"tls, made-up user {host}", {
                 "connect/endpoints": tls_ep, **tls, "transport/auth/usrpwd/user": "m1.robot-0",
                 "transport/auth/usrpwd/password": "not-the-password"}, args.seconds))
+            # mTLS (the secured deployments): a session needs a certificate of the deployment's CA; none here
+            results.append(attempt(f"tls with mtls, no certificate {host}", {
+                "connect/endpoints": tls_ep, **tls, "transport/link/tls/enable_mtls": True}, args.seconds))
     for r in results:
         print(json.dumps(r), flush=True)
     opened = [r["attempt"] for r in results if r["session"]]
