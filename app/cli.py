@@ -212,8 +212,8 @@ def router_listen_checked(opts: ZenohOptions, insecure: bool) -> list[str]:
         return listen
     if not insecure:
         raise ConfigError(f"refusing to listen on {', '.join(exposed)} without {missing}: any client that reaches "
-                          f"it could read and forge every message. Give a --config with usrpwd and access control "
-                          f"(deploy/zenoh_configs.py secrets, docs/security.md), listen on 127.0.0.1, or pass "
+                          f"it could read and forge every message. Give a --config with mTLS (or usrpwd) and access "
+                          f"control (deploy/zenoh_configs.py secrets, docs/security.md), listen on 127.0.0.1, or pass "
                           f"--insecure to accept it")
     log.warning("INSECURE: %s listening on %s without %s (--insecure)", opts.mode, ", ".join(exposed), missing)
     return listen
@@ -496,8 +496,8 @@ def build_parser(roles: tuple[RoleSpec, ...] = ROLES) -> argparse.ArgumentParser
     p.add_argument("--netns", action="store_true",
                    help="put every role in its own network namespace, links shaped by tc tbf (root)")
     p.add_argument("--secure", action="store_true",
-                   help="a per-run CA, one user per process, access control: the whole mission over TLS + usrpwd "
-                        "+ ACL, enforced by the star's router or by every AP's router (needs openssl)")
+                   help="a per-run CA, a certificate per process, access control: the whole mission over TLS + "
+                        "mTLS + ACL, enforced by the star's router or by every AP's router (needs openssl)")
     p.add_argument("--spawn", choices=SPAWNERS, default=DEFAULT_SPAWNER,
                    help="fork (default): every role forked from one fork server that has imported torch and the "
                         "roles once (a CCQ robot then shares ~200 MB of pages with the others); exec: each role "

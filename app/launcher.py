@@ -694,7 +694,7 @@ def run_mission(cfg: MissionConfig, run_dir: Path | None = None, live: bool = Tr
     """Run one whole mission; returns the report (also written to RUN_DIR/report.json).
 
     `view`: serve the live page (app/view) on `view_port` (None: 8765, or any free port if that is taken).
-    `secure`: TLS + usrpwd + ACL with a per-run CA, on the star's router or every AP's (`prepare_launcher`)."""
+    `secure`: TLS + mTLS + ACL with a per-run CA, on the star's router or every AP's (`prepare_launcher`)."""
     from app.view.server import serve_live, view_socket  # not at the top: every role process imports this module
 
     sock = view_socket("127.0.0.1", view_port) if view else None  # a port in use fails before anything starts
