@@ -117,6 +117,8 @@ class Collector:
     def drain(self, bus: Bus, wait: float) -> None:
         """Take in what the session brought (waiting up to `wait` for the first item), each checked first."""
         self.timeline.tick()
+        if self.completion is not None:
+            self.completion.poll()  # counts the mission_complete claims that were never taken
         try:
             item = bus.inbox.get(timeout=wait)
         except queue.Empty:

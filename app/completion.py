@@ -8,14 +8,15 @@ robot, its body's state file where the launcher can read it (`bjot up`: the robo
 rescue, so a genuine mission_complete always finds it up to date), else the robot's latest status as the launcher
 heard it on the robot's key (`bjot collect`; in the star the ACL lets only robot i's credentials put there).
 
-A claim the records do not confirm when it comes is refused, counted once per message (report.json
-`refused.control`), and forgotten: the lead repeats its genuine claim until the launcher's stop comes, and the mission
-ends at the first repeat the records confirm. A mission whose lead gave victims up ends at the stall watch
-(`stall_s` after the last rescue), not at the claim.
+A claim the records do not confirm when it comes is refused (counted once per message in report.json
+`refused.control` if no repeat of it is taken within GRACE_S), and never taken later on its own: the lead repeats
+its genuine claim until the launcher's stop comes, and the mission ends at the first repeat the records confirm. A
+mission whose lead gave victims up ends at the stall watch (`stall_s` after the last rescue), not at the claim.
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Mapping
 
 from common import wire
@@ -23,8 +24,11 @@ from common.config import MissionConfig
 from common.run_folder import robot_state_path
 from common.state import RobotState
 
-__all__ = ["UNCONFIRMED", "CompletionCheck", "confirmed_rescues"]
+__all__ = ["GRACE_S", "UNCONFIRMED", "CompletionCheck", "confirmed_rescues"]
 
+#: A claim not taken this long after it was first heard is counted as refused (the lead repeats a genuine one at a
+#: back-off starting near 1 s, so a genuine claim heard a moment early is taken well within it).
+GRACE_S = 10.0
 #: The refusal counted for a mission_complete the robots' own records do not confirm when it comes.
 UNCONFIRMED = "mission_complete the robots' own records do not confirm"
 
@@ -53,29 +57,43 @@ def confirmed_rescues(cfg: MissionConfig, status: Mapping[int, wire.StatusMessag
 
 class CompletionCheck:
     """A secured mission's mission_complete, weighed when heard (`claim`): taken only if the robots' records hold
-    every victim at that moment. A claim they do not confirm is refused (counted once per sender and seq), never
-    kept for later: an early forgery must not end the mission the moment the last victim is rescued, before the
-    lead's own end of the mission (its joint training first). The lead repeats its genuine claim until the
-    launcher's stop comes, so one that came just before a record caught up is taken at its next repeat."""
+    every victim at that moment, never kept to be taken later (an early forgery must not end the mission the
+    moment the last victim is rescued, before the lead's own end of the mission: its joint training first). The
+    lead repeats its genuine claim until the launcher's stop comes, so one that came just before a record caught
+    up (the launcher's view of the statuses lags the lead's by up to a status period) is taken at a repeat. A
+    claim (sender, seq) still not taken GRACE_S after it was first heard is counted as refused (`poll`), once: a
+    genuine claim that was early by a moment is not."""
 
     def __init__(self, cfg: MissionConfig, status: Mapping[int, wire.StatusMessage],
-                 refuse: Callable[[str, str], None]) -> None:
+                 refuse: Callable[[str, str], None], clock: Callable[[], float] = time.monotonic) -> None:
         self.cfg = cfg
         self.status = status
         self.refuse = refuse
-        self._counted: set[tuple[int, int]] = set()  # (sender, seq) of the claims counted as refused
+        self.clock = clock
+        self._pending: dict[tuple[int, int], tuple[float, str]] = {}  # (sender, seq) -> (first heard, detail)
+        self._counted: set[tuple[int, int]] = set()
 
     def claim(self, msg: wire.ControlMessage) -> wire.ControlMessage | None:
-        """`msg` if the robots' records confirm every victim now, else None (refused, counted)."""
+        """`msg` if the robots' records confirm every victim now, else None (refused; counted by `poll` if it
+        is not taken within GRACE_S)."""
+        key = (int(msg.sender_id), int(msg.seq))
         missing = self.missing()
         if not missing:
+            self._pending.pop(key, None)
             return msg
-        key = (int(msg.sender_id), int(msg.seq))
-        if key not in self._counted:
-            self._counted.add(key)
-            self.refuse(UNCONFIRMED, f"{msg.sender_role} {msg.sender_id} seq {msg.seq}: victims {missing[:10]} "
-                                     "not in the robots' records")
+        if key not in self._pending and key not in self._counted:
+            self._pending[key] = (self.clock(), f"{msg.sender_role} {msg.sender_id} seq {msg.seq}: victims "
+                                                f"{missing[:10]} not in the robots' records")
         return None
+
+    def poll(self) -> None:
+        """Count every claim not taken GRACE_S after it was first heard (once)."""
+        now = self.clock()
+        for key, (first, detail) in list(self._pending.items()):
+            if now - first >= GRACE_S:
+                del self._pending[key]
+                self._counted.add(key)
+                self.refuse(UNCONFIRMED, detail)
 
     def missing(self) -> list[int]:
         """The victims the robots' own records do not hold yet."""

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.completion import UNCONFIRMED, CompletionCheck, confirmed_rescues
+from app.completion import GRACE_S, UNCONFIRMED, CompletionCheck, confirmed_rescues
 from common import wire
 from common.config import load_config
 from common.run_folder import robot_state_path
@@ -36,20 +36,47 @@ def _save(tmp_path: Path, rid: int, rescued: list[int]) -> None:
                rescued=rescued).save(robot_state_path(tmp_path, rid))
 
 
+class _Clock:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
 def test_a_claim_the_state_files_lack_is_refused_counted_once_and_forgotten(tmp_path: Path) -> None:
-    cfg, refused = _cfg(tmp_path), []
+    cfg, refused, clock = _cfg(tmp_path), [], _Clock()
     # statuses (forgeable on the edge's mesh) claim every victim; the state files, the robots' own, do not
     status = {0: _status(0, [0, 1, 2, 3])}
     _save(tmp_path, 0, [0])
     _save(tmp_path, 1, [])
-    check = CompletionCheck(cfg, status, lambda reason, detail: refused.append(reason))
+    check = CompletionCheck(cfg, status, lambda reason, detail: refused.append(reason), clock)
     forged = _complete(1, sender=1)
     assert check.claim(forged) is None
-    assert check.claim(forged) is None  # the same message again: refused, not counted twice
-    assert refused == [UNCONFIRMED] and check.missing() == [1, 2, 3]
+    check.poll()
+    assert refused == [] and check.missing() == [1, 2, 3]  # not counted yet: a genuine claim may be a moment early
+    clock.t += GRACE_S
+    assert check.claim(forged) is None  # the same message again: refused
+    check.poll()
+    check.poll()
+    assert refused == [UNCONFIRMED]  # counted once
     _save(tmp_path, 1, [1, 2, 3])  # the robots really rescued the rest: the forgery is not taken on its own
     genuine = _complete(2)
     assert check.claim(genuine) is genuine and refused == [UNCONFIRMED]
+
+
+def test_a_genuine_claim_a_moment_early_is_taken_at_its_repeat_and_never_counted() -> None:
+    cfg, refused, clock = _cfg(None), [], _Clock()
+    status = {0: _status(0, [0, 1]), 1: _status(1, [2])}  # robot 1's last status lags its rescue of victim 3
+    check = CompletionCheck(cfg, status, lambda reason, detail: refused.append(reason), clock)
+    lead = _complete(7)
+    assert check.claim(lead) is None
+    status[1] = _status(1, [2, 3])
+    clock.t += 1.0
+    assert check.claim(lead) is lead  # the lead's repeat (same seq)
+    clock.t += GRACE_S
+    check.poll()
+    assert refused == []
 
 
 def test_without_state_files_the_robots_statuses_are_the_record() -> None:
