@@ -167,6 +167,12 @@ class Collector:
                 return
         self.complete = msg
         self.phase.set("complete", msg.victims_rescued, msg.victims_total, from_ap=True)
+        self.settle_claims()
+
+    def settle_claims(self) -> None:
+        """The mission is ending: every mission_complete claim never taken is counted as refused now."""
+        if self.completion is not None:
+            self.completion.poll(settle=True)
 
     def _stop_authentic(self, msg: wire.ControlMessage) -> bool:
         """Whether a stop it did not send ends the mission: any in a plain mission; in a secured one only with the

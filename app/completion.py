@@ -86,11 +86,12 @@ class CompletionCheck:
                                                 f"{missing[:10]} not in the robots' records")
         return None
 
-    def poll(self) -> None:
-        """Count every claim not taken GRACE_S after it was first heard (once)."""
+    def poll(self, settle: bool = False) -> None:
+        """Count every claim not taken GRACE_S after it was first heard (once); with `settle` (the mission is
+        ending) every claim still not taken, whatever its age."""
         now = self.clock()
         for key, (first, detail) in list(self._pending.items()):
-            if now - first >= GRACE_S:
+            if settle or now - first >= GRACE_S:
                 del self._pending[key]
                 self._counted.add(key)
                 self.refuse(UNCONFIRMED, detail)

@@ -424,7 +424,7 @@ class Launcher:
                                      "started_mono": round(self.started, 4),
                                      "faults": self.faults,
                                      "failover": failover_section(self.metrics, self.faults, own_routers),
-                                     "launcher_refused": self.refusals.snapshot(),
+                                     "launcher_refused": self._refusals_at_the_end(),
                                      "security": {"tls": all(e.startswith("tls/") for e in self.endpoints),
                                                   "per_process_users": self.secure is not None,
                                                   # a certificate per process (its CN the ACL's subject), no password
@@ -475,6 +475,11 @@ class Launcher:
         if self.fork_server is not None:
             self.fork_server.close()
             self.fork_server = None
+
+    def _refusals_at_the_end(self) -> dict[str, Any]:
+        """The launcher's refusals for the report, every mission_complete claim never taken counted in."""
+        self.collector.settle_claims()
+        return self.refusals.snapshot()
 
     def _connect(self, endpoints: list[str]) -> None:
         """The launcher's own session: metrics, control, status and events; it confirms final reports."""

@@ -95,3 +95,13 @@ def test_a_state_file_wins_over_the_robots_status(tmp_path: Path) -> None:
     # robot 0's file exists: its status (a forgery could claim anything there) is not read; robot 1 has none yet
     status = {0: _status(0, [0, 1, 2, 3]), 1: _status(1, [3])}
     assert confirmed_rescues(cfg, status) == {0, 3}
+
+
+def test_a_claim_never_taken_is_counted_when_the_mission_ends() -> None:
+    cfg, refused = _cfg(None), []
+    check = CompletionCheck(cfg, {}, lambda reason, detail: refused.append(reason), _Clock())
+    assert check.claim(_complete(1, sender=1)) is None
+    check.poll()
+    assert refused == []
+    check.poll(settle=True)  # before GRACE_S: the mission ended (a short one)
+    assert refused == [UNCONFIRMED]
