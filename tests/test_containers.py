@@ -182,14 +182,14 @@ def test_star_compose_mission_in_containers(tmp_path: Path) -> None:
 
 @real
 def test_secured_edge_compose_mission_and_an_outsider_gets_no_session(tmp_path: Path) -> None:
-    """compose.edge.yaml + compose.edge.secure.yaml: every AP's router on TLS + usrpwd + ACL; an outsider
-    container on the same network, with the CA certificate and no (or made-up) credentials, gets no session;
-    the control with a member's credentials gets one."""
+    """compose.edge.yaml + compose.edge.secure.yaml: every AP's router on TLS + mTLS + ACL; an outsider
+    container on the same network, with the CA certificate and no certificate of its own (or made-up
+    credentials), gets no session; the control with a member's certificate and config gets one."""
     report, runs = mission(tmp_path, "--edge", "--secure", "--outsider", seed=2)
     assert_completed_in_containers(report, runs)
     assert report["router"] == "tls/ap-0:7447, tls/ap-1:7447" and report["refused"]["total"] == 0
     outsider = [json.loads(line) for line in (runs / "containers" / "outsider.jsonl").read_text().splitlines()]
-    assert len(outsider) == 2 * 3 + 1 and outsider[-1] == {"summary": "ok", "attempts": 6, "sessions": []}
+    assert len(outsider) == 2 * 4 + 1 and outsider[-1] == {"summary": "ok", "attempts": 8, "sessions": []}
     member = [json.loads(line) for line in (runs / "containers" / "member.jsonl").read_text().splitlines()]
     assert member[-1]["summary"] == "ok" and len(member[-1]["sessions"]) == 2
 
