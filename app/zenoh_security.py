@@ -39,8 +39,9 @@ OBSERVE = ["declare_subscriber", "query", "declare_liveliness_subscriber", "live
 DELIVER = ["put", "delete", "query", "reply", "liveliness_token"]
 #: declarations the router passes on (metadata: that a subscriber or queryable exists), mission-wide
 DECLARATIONS = ["declare_subscriber", "declare_queryable", "liveliness_query", "declare_liveliness_subscriber"]
-#: every kind: what one AP router forwards to another (edge topology)
-FORWARD = sorted(set(PUBLISH) | set(OBSERVE) | set(DELIVER))
+#: what one AP router forwards to another (edge topology): every kind bjot's roles use; no role ever deletes a key,
+#: so `delete` does not cross the mesh
+FORWARD = sorted((set(PUBLISH) | set(OBSERVE) | set(DELIVER)) - {"delete"})
 #: the common name of the router certificate deploy/tls/make_certs.sh signs; an AP router that dialled another
 #: knows it by this name (its TLS server certificate), not by a username
 ROUTER_CN = "bjot-router"

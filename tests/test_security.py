@@ -574,3 +574,19 @@ def test_secure_run_gives_every_process_its_own_certificate_and_no_password(tmp_
         subject = subprocess.run(["openssl", "x509", "-in", str(cert), "-noout", "-subject"], capture_output=True,
                                  text=True, check=True).stdout
         assert subject.strip().endswith(f"CN = {user.name}"), (user.name, subject)
+
+
+@pytest.mark.parametrize("auth", ["mtls", "usrpwd"])
+def test_edge_mesh_rule_names_the_routers_and_forwards_no_delete(auth: str) -> None:
+    """The mesh rule's subjects are the AP routers alone (by certificate; with usrpwd also by user), and it grants
+    the kinds bjot's roles use: no role ever deletes a key, so no delete crosses the mesh."""
+    acl = zc.acl_config({"m1": (3, 2)}, "edge", auth)
+    [mesh] = [p for p in acl["policies"] if p["id"] == "m1/mesh"]
+    subjects = {s["id"]: s for s in acl["subjects"]}
+    names = {n for sid in mesh["subjects"] for key in ("cert_common_names", "usernames")
+             for n in subjects[sid].get(key, [])}
+    assert names == {"m1.router-0", "m1.router-1"}
+    assert ("usernames" in str([subjects[sid] for sid in mesh["subjects"]])) == (auth == "usrpwd")
+    [forward] = [r for r in acl["rules"] if r["id"] == "m1/forward"]
+    assert "delete" not in forward["messages"] and {"put", "query", "reply", "liveliness_token"} <= set(
+        forward["messages"])
