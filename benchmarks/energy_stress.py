@@ -15,9 +15,11 @@ the pathfinder's detours through what it had not seen) and `failed_attempts` (le
 target, and the walks home after them).
 
     python benchmarks/energy_stress.py --seeds 6 [--pathfinder astar-replan|ccq|ccq-memory] [--ap-map world]
-        [--corner-cutting]
+        [--corner-cutting] [--share]
 
 `--corner-cutting`: the paper's move rule (a diagonal may pass between two obstacles) instead of the default.
+`--share`: the robots of a map walk together and share what they sense, as in a mission (each robot's known map
+takes the others' cells after every round of moves); without it each robot walks alone.
 """
 
 from __future__ import annotations
@@ -49,6 +51,9 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=48)
     ap.add_argument("--ap-map", choices=("blind", "world"), default="blind")
     ap.add_argument("--corner-cutting", action="store_true", help="the paper's move rule")
+    ap.add_argument("--share", action="store_true",
+                    help="the robots of a map walk together, one move each in turn, and share what they sense "
+                         "(as the knowledge messages of a mission do)")
     args = ap.parse_args()
     t0 = time.monotonic()
     n = Counter()
@@ -74,18 +79,16 @@ def main() -> None:
                            for x, y in world.targets()]
             n["given_up_by_plan"] += len(plan.beyond_reach)
             n["unplaced"] += len(plan.unplaced)
+            executors = []
             for r in range(args.robots):
                 pf = make_robot_pathfinder(args.pathfinder, args.size, args.size, seed * 100 + r,
                                            corner_cutting=world.corner_cutting)
                 ex = TaskExecutor(RobotBody(world, r), pf, world.targets(), v, RobotConfig(),
                                   corner_cutting=world.corner_cutting)
                 ex.assign(plan.sequences[r], 1)
-                for _ in range(200_000):
-                    if not ex.busy:
-                        break
-                    for event in ex.step():
-                        if event.kind == "unreachable" and event.target_id < v:
-                            codes[event.code] += 1
+                executors.append(ex)
+            _walk(executors, v, codes, share=args.share)
+            for r, ex in enumerate(executors):
                 n["tours"] += 1
                 n["planned"] += sum(1 for t in plan.sequences[r] if t < v)
                 n["rescued"] += len(ex.rescued)
@@ -107,7 +110,7 @@ def main() -> None:
                 if plan.travel[r]:
                     ratios.append(ex.body.distance / plan.travel[r])
     print(json.dumps({
-        "pathfinder": args.pathfinder, "ap_map": args.ap_map, "corner_cutting": args.corner_cutting,
+        "pathfinder": args.pathfinder, "ap_map": args.ap_map, "share": args.share, "corner_cutting": args.corner_cutting,
         "tours": n["tours"],
         "robots_out_of_energy": n["out_of_energy"], "victims_planned": n["planned"],
         "victims_rescued": n["rescued"], "given_up_by_plan": n["given_up_by_plan"], "unplaced": n["unplaced"],
@@ -117,6 +120,37 @@ def main() -> None:
         "walked_over_planned_median": round(statistics.median(ratios), 4) if ratios else None,
         "walked_over_planned_total": round(n["walked"] / max(1e-9, n["estimated"]), 4),
         "walk_breakdown": _breakdown(n), "wall_s": round(time.monotonic() - t0, 1)}, indent=2))
+
+
+def _walk(executors: list[TaskExecutor], n_victims: int, codes: Counter[str], *, share: bool) -> None:
+    """Walk every robot to the end of its route: one after the other, or (`share`) together, one step each in turn,
+    each robot's newly sensed cells merged into every other robot's known map after every round."""
+    if not share:
+        for ex in executors:
+            for _ in range(200_000):
+                if not ex.busy:
+                    break
+                _count_refusals(ex.step(), n_victims, codes)
+        return
+    for _ in range(200_000):
+        busy = [ex for ex in executors if ex.busy]
+        if not busy:
+            return
+        for ex in busy:
+            _count_refusals(ex.step(), n_victims, codes)
+        news = [(ex, np.array(ex.take_new_obstacles(), dtype=np.int64).reshape(-1, 2),
+                 np.array(ex.take_new_free(), dtype=np.int64).reshape(-1, 2)) for ex in executors]
+        for ex, obstacles, free in news:
+            if len(obstacles) or len(free):
+                for other in executors:
+                    if other is not ex:
+                        other.merge_knowledge(obstacles, free)
+
+
+def _count_refusals(events: list, n_victims: int, codes: Counter[str]) -> None:
+    for event in events:
+        if event.kind == "unreachable" and event.target_id < n_victims:
+            codes[event.code] += 1
 
 
 def _breakdown(n: Counter) -> dict[str, float]:
