@@ -110,7 +110,8 @@ def main() -> None:
                 if plan.travel[r]:
                     ratios.append(ex.body.distance / plan.travel[r])
     print(json.dumps({
-        "pathfinder": args.pathfinder, "ap_map": args.ap_map, "share": args.share, "corner_cutting": args.corner_cutting,
+        "pathfinder": args.pathfinder, "ap_map": args.ap_map, "share": args.share,
+        "corner_cutting": args.corner_cutting,
         "tours": n["tours"],
         "robots_out_of_energy": n["out_of_energy"], "victims_planned": n["planned"],
         "victims_rescued": n["rescued"], "given_up_by_plan": n["given_up_by_plan"], "unplaced": n["unplaced"],

@@ -77,6 +77,7 @@ LEG_STEP_SLACK = 20
 #: short moves, and does not wander off what the robot and the fleet already know (docs/energy.md, "Walked against
 #: planned"). Otherwise the robot takes the known map's best move.
 POLICY_DETOUR_TOLERANCE = 0.0
+UNKNOWN_STEER_COST = 1.2
 #: On a walk to a first station the learned policy chooses the moves only while the battery covers this many times the
 #: optimistic way there (below, A* walks it).
 FIRST_WALK_POLICY_FACTOR = 2.0
@@ -411,10 +412,14 @@ class TaskExecutor:
         return action_between(pos, nxt)
 
     def _move_cost_to_go(self, pos: tuple[int, int], action: int) -> float:
-        """The move's cost plus the optimistic way on from where it leads to the leg's target (the known map)."""
+        """The move's cost plus the way on from where it leads to the leg's target (the known map; cells not seen
+        free at `UNKNOWN_STEER_COST`)."""
         assert self.leg is not None
         dx, dy = MOVES[action]
-        to_go = self.distances.target_field(self.leg.target_id)[pos[1] + dy, pos[0] + dx]
+        if UNKNOWN_STEER_COST == 1.0:
+            to_go = self.distances.target_field(self.leg.target_id)[pos[1] + dy, pos[0] + dx]
+            return float(MOVE_COSTS[action]) + float(to_go)
+        to_go = self.distances.steer_field(self.leg.target_id, UNKNOWN_STEER_COST)[pos[1] + dy, pos[0] + dx]
         return float(MOVE_COSTS[action]) + float(to_go)
 
     def _known_shortest_move(self, pos: tuple[int, int]) -> tuple[int, float] | None:

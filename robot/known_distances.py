@@ -7,16 +7,54 @@ when an obstacle is learnt)."""
 
 from __future__ import annotations
 
+import heapq
 import math
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from common.pathfinding import PathResult, astar
-from common.world import distance_field
+from common.world import MOVE_COSTS, MOVES, distance_field
 
 if TYPE_CHECKING:
     from robot.executor import TaskExecutor
+
+
+#: `KnownDistances.steer_field` is recomputed at least every this many moves (cells seen free since make it stale).
+STEER_REFRESH = 4
+
+
+def weighted_field(cells: np.ndarray, source: tuple[int, int], unknown_cost: float, corner_cutting: bool
+                   ) -> np.ndarray:
+    """Dijkstra from `source` on a known map (-1 unknown, 0 free, 1 obstacle) under the move rule (a diagonal's two
+    sides not obstacles unless `corner_cutting`), a move into an unknown cell costing `unknown_cost` times its length.
+    The rule is symmetric and so are the costs of a cell pair's two ends only up to the weight: the value at a cell is
+    the cost of the way from it to `source`, counting each cell entered on the way there."""
+    h, w = cells.shape
+    grid = cells.tolist()
+    dist: list[list[float]] = np.full((h, w), np.inf).tolist()
+    sx, sy = int(source[0]), int(source[1])
+    if grid[sy][sx] == 1:
+        return np.asarray(dist)
+    dist[sy][sx] = 0.0
+    heap = [(0.0, sx, sy)]
+    moves = [(int(dx), int(dy), float(MOVE_COSTS[k]), bool(dx and dy)) for k, (dx, dy) in enumerate(MOVES)]
+    pop, push = heapq.heappop, heapq.heappush
+    while heap:
+        d, x, y = pop(heap)
+        if d > dist[y][x]:
+            continue
+        # Walking from a neighbour into (x, y): it pays for entering (x, y).
+        enter = unknown_cost if grid[y][x] == -1 else 1.0
+        for dx, dy, cost, diagonal in moves:
+            nx, ny = x + dx, y + dy
+            if 0 <= nx < w and 0 <= ny < h and grid[ny][nx] != 1 and (
+                    corner_cutting or not diagonal or (grid[y][nx] != 1 and grid[ny][x] != 1)):
+                nd = d + cost * enter
+                if nd < dist[ny][nx]:
+                    dist[ny][nx] = nd
+                    push(heap, (nd, nx, ny))
+    return np.asarray(dist)
 
 
 class KnownDistances:
@@ -29,6 +67,7 @@ class KnownDistances:
         self._opt_field: np.ndarray | None = None
         self._opt_version = -1
         self._target_fields: dict[int, tuple[int, np.ndarray]] = {}
+        self._steer: tuple[tuple, np.ndarray] | None = None
 
     def field(self, blocked: np.ndarray, sources: list[tuple[int, int]]) -> np.ndarray:
         """`distance_field` under this robot's move rule."""
@@ -54,6 +93,17 @@ class KnownDistances:
             cached = (self.ex.known.version, self.field(self.ex.known.obstacles(), [self.xy(target)]))
             self._target_fields[target] = cached
         return cached[1]
+
+    def steer_field(self, target: int, unknown_cost: float) -> np.ndarray:
+        """Path lengths to `target` on the known map where a move into a cell not yet seen free costs `unknown_cost`
+        times its length (obstacles blocked): what the robot steers by, preferring ways the robot or the fleet has
+        seen over the unknown at equal length. Cached per known-obstacle version and leg; refreshed every
+        `STEER_REFRESH` moves for the cells seen free since."""
+        key = (target, self.ex.known.version, self.ex.body.steps // STEER_REFRESH, unknown_cost)
+        if self._steer is None or self._steer[0] != key:
+            self._steer = (key, weighted_field(self.ex.known.cells, self.xy(target), unknown_cost,
+                                               self.ex.corner_cutting))
+        return self._steer[1]
 
     def without_bad(self, per_station: np.ndarray) -> np.ndarray:
         out = np.array(per_station, dtype=np.float64)
