@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING
 
-from common.energy import HOP_SLACK, RESCUE_BUDGET, RESERVE, full_battery_need
+from common.energy import HOP_SLACK, RESCUE_BUDGET, RESERVE, full_battery_need, reachable_from_full
 from common.pathfinding import action_between
 from common.world import MOVE_COSTS, MOVES
 from robot.body import OutOfEnergy
@@ -96,7 +96,7 @@ class EnergyGuard:
                                    home=self.ex.distances.safe_distance(self.ex.body.position, fresh=True))
         else:
             refusal = []
-        return refusal + self.walk_home(refusal)
+        return refusal + self.walk_home(refusal, toward=task if not refusal and task < self.ex.n_victims else None)
 
     def _retry_would_repeat(self, station: int, leg_was_astar: bool) -> bool:
         """Whether a failed attempt at a station is not worth another: it walked the optimistic shortest path (A*)
@@ -109,14 +109,29 @@ class EnergyGuard:
         """Whether a way home over cells seen free is known (from its first charge on, always)."""
         return math.isfinite(self.ex.distances.safe_distance(self.ex.body.position, fresh=True))
 
-    def walk_home(self, refusal: list[RobotEvent]) -> list[RobotEvent]:
-        """Start walking the shortest way home over cells seen free."""
+    def walk_home(self, refusal: list[RobotEvent], toward: int | None = None) -> list[RobotEvent]:
+        """Start walking home over cells seen free: the shortest way or, after a failed attempt at victim `toward`,
+        the way to the station that the battery covers (with the reserve) with the shortest way home plus the
+        optimistic way on from there to the victim, among those the victim fits a full battery from: the next attempt
+        sets out from where it charges (mission seed 201: a robot walked home to the nearest station, 30 cells from
+        the victim, failed from there at the victim by 0.4, and rescued it from the station 23 away)."""
         blocked = self.ex.known.not_known_free()
         best = None
+        best_cost = math.inf
+        to_victim = self.ex.distances.target_field(toward) if toward is not None else None
         for s in self.ex.distances.station_ids():
             r = self.ex.distances.astar(blocked, self.ex.body.position, self.ex.distances.xy(s))
-            if r.found and (best is None or r.length < best.length):
-                best = r
+            if not r.found:
+                continue
+            cost = r.length
+            if to_victim is not None:  # the battery first, then the victim fitting from there, then the sum
+                x, y = self.ex.distances.xy(s)
+                on = float(to_victim[y, x])
+                cost += on if reachable_from_full(on) else 1e6
+                if r.length + RESERVE > self.ex.body.battery + 1e-9:
+                    cost += 2e6
+            if best is None or cost < best_cost:
+                best, best_cost = r, cost
         if best is None:
             # No way home over seen cells (only before the first station): head for the nearest one by estimate.
             if self.ex.queue and not refusal:
