@@ -44,8 +44,10 @@ import numpy as np
 
 from common.config import RobotConfig
 from common.energy import (
+    HOP_SLACK,
     RESERVE,
     charge_stop,
+    fits_from_full,
     full_battery_need,
     reachable_from_full,
     station_hops,
@@ -78,6 +80,9 @@ LEG_STEP_SLACK = 20
 #: planned"). Otherwise the robot takes the known map's best move.
 POLICY_DETOUR_TOLERANCE = 0.0
 UNKNOWN_STEER_COST = 1.2
+#: A planned charging stop is swapped for the robot's own choice when that is a shorter detour by this much
+#: (`TaskExecutor._choose_planned_stop`).
+STOP_SWITCH_MARGIN = 2.0
 #: On a walk to a first station the learned policy chooses the moves only while the battery covers this many times the
 #: optimistic way there (below, A* walks it).
 FIRST_WALK_POLICY_FACTOR = 2.0
@@ -213,6 +218,8 @@ class TaskExecutor:
         self._fallback_path: list[tuple[int, int]] = []
         self._pathfinder_chose = False
         self._sequence_reported = True
+        self._planned_stop_check = -1  # the task index whose planned stop `_choose_planned_stop` looked at
+        self.planned_stops_changed = 0
         # The parts (each reads and writes this executor's state; see docs/architecture.md, "The robot").
         self.distances = KnownDistances(self)
         self.guard = EnergyGuard(self)
@@ -234,6 +241,7 @@ class TaskExecutor:
         keep_leg = bool(self.queue) and bool(new_queue) and new_queue[0] == self.queue[0]
         self.queue = new_queue
         self.task_index = 0
+        self._planned_stop_check = -1
         if not keep_leg:  # the same first task: keep walking (and keep what this attempt learnt)
             returning = self.return_path
             self._reset_task()
@@ -270,6 +278,10 @@ class TaskExecutor:
         if self.leg is None and self._planned_stop_not_needed():
             self.pop_task()  # the rescues cost less than budgeted, or the way home is shorter than the AP knew
             return []
+        if self.leg is None and self._planned_stop_check != self.task_index:
+            self._planned_stop_check = self.task_index
+            self._choose_planned_stop()
+            task = self.queue[0]
         goal_id = self.leg_target(task)
         if self.leg is None or self.leg.target_id != goal_id:
             events = self._begin(task)
@@ -302,6 +314,38 @@ class TaskExecutor:
                 return self.first_walk.retarget(task)
             return self.guard.start_return(task)
         return self._move(action, goal)
+
+    def _choose_planned_stop(self) -> None:
+        """A station in the plan before a victim: charge at the station the robot's own plan rule (`charge_stop`, on
+        what it knows, the fleet's cells included) picks instead when the planned one is out of the tether's reach
+        from here, or the victim does not fit a full battery from it while it fits from the other, or the other is
+        the shorter detour by `STOP_SWITCH_MARGIN`. The AP plans on an upper bound of the robot's way home and on the
+        knowledge it had then (mission seed 201: a robot sent from a victim back to a station 33 cells away, from
+        which the next victim needed a hop to a station 30 cells on, while that station was as near; another sent
+        to a station the tether turned it back from after 5.8 cells)."""
+        if len(self.queue) < 2 or self.queue[0] < self.n_victims or self.queue[1] >= self.n_victims:
+            return
+        if self.stop is not None or self.via is not None or self.task_failures or self.expedition:
+            return
+        if not self.guard.knows_way_home() or self.distances.at_station() is not None:
+            return
+        pos = self.body.position
+        rows = self.distances.station_rows()
+        back = self.distances.safe_distance(pos, fresh=True)
+        opt_to = self.distances.field(self.known.obstacles(), [pos])[rows]
+        known_to = self.distances.field(self.known.not_known_free(), [pos])[rows]
+        st_to_v = self.distances.target_field(self.queue[1])[rows]
+        pick = charge_stop(self.body.battery, back, opt_to, known_to, st_to_v)
+        planned = self.queue[0] - self.n_victims
+        if pick is None or pick == planned:
+            return
+        battery = self.body.battery + 1e-9
+        reach = known_to[planned] + RESERVE <= battery or back + 2.0 * HOP_SLACK * opt_to[planned] + RESERVE <= battery
+        fits = fits_from_full(st_to_v)
+        detour = opt_to + st_to_v
+        if not reach or (fits[pick] and not fits[planned]) or detour[pick] < detour[planned] - STOP_SWITCH_MARGIN:
+            self.queue[0] = self.n_victims + pick
+            self.planned_stops_changed += 1
 
     def _planned_stop_not_needed(self) -> bool:
         """A station in the plan before a victim that the robot can set out for from here without it."""
