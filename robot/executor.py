@@ -56,7 +56,7 @@ from common.energy import (
 from common.errors import ConfigError
 from common.pathfinding import action_between
 from common.state import RobotState
-from common.world import FULL_ENERGY, MOVE_COSTS, MOVES, move_allowed
+from common.world import FULL_ENERGY, MOVES, move_allowed
 from policy.pathfinding import Pathfinder
 from robot.attempt_starts import AttemptStarts
 from robot.body import OutOfEnergy, RobotBody
@@ -74,12 +74,6 @@ REFUSAL_REASONS = ("none", "beyond_reach", "charge_bound", "step_bound", "no_pat
 #: finished by A* on the known map: a bound on moves per leg.
 LEG_STEP_FACTOR = 2.0
 LEG_STEP_SLACK = 20
-#: A move the learned pathfinder proposes is taken only when it lies on a shortest way to the leg's target on the known
-#: map (unknown cells free; the fleet's cells included), to within this much: the policy chooses among the equally
-#: short moves, and does not wander off what the robot and the fleet already know (docs/energy.md, "Walked against
-#: planned"). Otherwise the robot takes the known map's best move.
-POLICY_DETOUR_TOLERANCE = 0.0
-UNKNOWN_STEER_COST = 1.2
 #: A planned charging stop is swapped for the robot's own choice when that is a shorter detour by this much
 #: (`TaskExecutor._choose_planned_stop`).
 STOP_SWITCH_MARGIN = 2.0
@@ -437,11 +431,10 @@ class TaskExecutor:
         if self.leg.steps < self.leg_budget and self._slack_for_policy():
             action = self.pathfinder.next_action(pos, self.body.sense(), self.body.battery)
             if action is not None and self.known.allows(pos, action, self.corner_cutting):
-                best = self._known_shortest_move(pos)
-                if best is None or self._move_cost_to_go(pos, action) <= best[1] + POLICY_DETOUR_TOLERANCE + 1e-9:
-                    self._pathfinder_chose = True
-                    return action
-                return best[0]
+                # Only on a shortest way on the known map (the fleet's cells first): else that way's first move.
+                move = self.distances.steered_move(pos, self.leg.target_id, action)
+                self._pathfinder_chose = move == action
+                return move
         # The learned policy spent its bound (or gave up): A* on the known map finishes the leg.
         if (not self._fallback_path or self._fallback_path[0] != pos
                 or self.known.blocks(self._fallback_path, self.corner_cutting)):
@@ -454,28 +447,6 @@ class TaskExecutor:
         nxt = self._fallback_path[1]
         self._fallback_path = self._fallback_path[1:]
         return action_between(pos, nxt)
-
-    def _move_cost_to_go(self, pos: tuple[int, int], action: int) -> float:
-        """The move's cost plus the way on from where it leads to the leg's target (the known map; cells not seen
-        free at `UNKNOWN_STEER_COST`)."""
-        assert self.leg is not None
-        dx, dy = MOVES[action]
-        if UNKNOWN_STEER_COST == 1.0:
-            to_go = self.distances.target_field(self.leg.target_id)[pos[1] + dy, pos[0] + dx]
-            return float(MOVE_COSTS[action]) + float(to_go)
-        to_go = self.distances.steer_field(self.leg.target_id, UNKNOWN_STEER_COST)[pos[1] + dy, pos[0] + dx]
-        return float(MOVE_COSTS[action]) + float(to_go)
-
-    def _known_shortest_move(self, pos: tuple[int, int]) -> tuple[int, float] | None:
-        """The allowed move that starts a shortest way to the leg's target on the known map, with that way's length
-        (None when no allowed move leads anywhere)."""
-        best: tuple[int, float] | None = None
-        for action in range(len(MOVES)):
-            if self.known.allows(pos, action, self.corner_cutting):
-                cost = self._move_cost_to_go(pos, action)
-                if math.isfinite(cost) and (best is None or cost < best[1] - 1e-12):
-                    best = (action, cost)
-        return best
 
     def _slack_for_policy(self) -> bool:
         """Whether the learned policy may still choose the next move of a victim leg: while the tether to the

@@ -20,6 +20,14 @@ if TYPE_CHECKING:
     from robot.executor import TaskExecutor
 
 
+#: A move the learned pathfinder proposes is taken only when it starts a shortest way to the leg's target on the known
+#: map (`KnownDistances.steered_move`), to within this much: the policy chooses among the equally short moves and does
+#: not wander off what the robot and the fleet already know (docs/energy.md, "The robot's side"). Otherwise the robot
+#: takes the known map's best move.
+POLICY_DETOUR_TOLERANCE = 0.0
+#: On that known map a move into a cell nobody has seen free costs this many times its length: at equal or nearly
+#: equal length the robot walks where the fleet has been.
+UNKNOWN_STEER_COST = 1.2
 #: `KnownDistances.steer_field` is recomputed at least every this many moves (cells seen free since make it stale).
 STEER_REFRESH = 4
 
@@ -104,6 +112,27 @@ class KnownDistances:
             self._steer = (key, weighted_field(self.ex.known.cells, self.xy(target), unknown_cost,
                                                self.ex.corner_cutting))
         return self._steer[1]
+
+    def steered_move(self, pos: tuple[int, int], target: int, proposed: int) -> int:
+        """`proposed` (an allowed move) when it starts a way to `target` within `POLICY_DETOUR_TOLERANCE` of the
+        shortest on the known map with cells not seen free at `UNKNOWN_STEER_COST`; else the first move of the
+        shortest (`proposed` when no allowed move leads anywhere)."""
+        field = self.steer_field(target, UNKNOWN_STEER_COST)
+        known = self.ex.known
+
+        def cost_to_go(action: int) -> float:
+            dx, dy = MOVES[action]
+            return float(MOVE_COSTS[action]) + float(field[pos[1] + dy, pos[0] + dx])
+
+        best, best_cost = proposed, math.inf
+        for action in range(len(MOVES)):
+            if known.allows(pos, action, self.ex.corner_cutting):
+                cost = cost_to_go(action)
+                if cost < best_cost - 1e-12:
+                    best, best_cost = action, cost
+        if not math.isfinite(best_cost) or cost_to_go(proposed) <= best_cost + POLICY_DETOUR_TOLERANCE + 1e-9:
+            return proposed
+        return best
 
     def without_bad(self, per_station: np.ndarray) -> np.ndarray:
         out = np.array(per_station, dtype=np.float64)
