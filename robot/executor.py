@@ -137,15 +137,11 @@ class KnownMap:
     def allows(self, pos: tuple[int, int], action: int, corner_cutting: bool) -> bool:
         """Whether the move rule allows the move on what the robot has seen: its destination (and, for a diagonal
         without corner cutting, both cells it passes) seen free."""
-        if not 0 <= int(action) < 8:
-            return move_allowed(self.cells, pos[0], pos[1], action, corner_cutting)  # its error for a bad action
-        dx, dy = MOVES[action]
+        # The one predicate, on the 3×3 window around the robot (no copy of the whole map per question; a window
+        # clipped at the map's edge leaves a move off the map off the window too).
         x, y = int(pos[0]), int(pos[1])
-        nx, ny = x + dx, y + dy
-        cells = self.cells  # the rule of `move_allowed` on "seen free", without a copy of the map per question
-        if not (0 <= nx < self.width and 0 <= ny < self.height) or cells[ny, nx] != 0:
-            return False
-        return corner_cutting or not (dx and dy) or (cells[y, nx] == 0 and cells[ny, x] == 0)
+        x0, y0 = max(0, x - 1), max(0, y - 1)
+        return move_allowed(self.cells[y0:y + 2, x0:x + 2] != 0, x - x0, y - y0, action, corner_cutting)
 
     def blocks(self, path: list[tuple[int, int]], corner_cutting: bool) -> bool:
         """A known obstacle on the path: on one of its cells or, without corner cutting, beside one of its

@@ -34,10 +34,10 @@ STEER_REFRESH = 4
 
 def weighted_field(cells: np.ndarray, source: tuple[int, int], unknown_cost: float, corner_cutting: bool
                    ) -> np.ndarray:
-    """Dijkstra from `source` on a known map (-1 unknown, 0 free, 1 obstacle) under the move rule (a diagonal's two
-    sides not obstacles unless `corner_cutting`), a move into an unknown cell costing `unknown_cost` times its length.
-    The rule is symmetric and so are the costs of a cell pair's two ends only up to the weight: the value at a cell is
-    the cost of the way from it to `source`, counting each cell entered on the way there."""
+    """Dijkstra from `source` on a known map (-1 unknown, 0 free, 1 obstacle) under the move rule (unknown cells taken
+    as free; a diagonal's two sides not obstacles unless `corner_cutting`), a move into an unknown cell costing
+    `unknown_cost` times its length. The value at a cell is the cost of the way from it to `source`: each move on the
+    way pays for the cell it enters, the way a robot walking there pays."""
     h, w = cells.shape
     grid = cells.tolist()
     dist: list[list[float]] = np.full((h, w), np.inf).tolist()
