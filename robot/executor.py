@@ -44,8 +44,10 @@ import numpy as np
 
 from common.config import RobotConfig
 from common.energy import (
+    HOP_SLACK,
     RESERVE,
     charge_stop,
+    fits_from_full,
     full_battery_need,
     reachable_from_full,
     station_hops,
@@ -72,6 +74,9 @@ REFUSAL_REASONS = ("none", "beyond_reach", "charge_bound", "step_bound", "no_pat
 #: finished by A* on the known map: a bound on moves per leg.
 LEG_STEP_FACTOR = 2.0
 LEG_STEP_SLACK = 20
+#: A planned charging stop is swapped for the robot's own choice when that is a shorter detour by this much
+#: (`TaskExecutor._choose_planned_stop`).
+STOP_SWITCH_MARGIN = 2.0
 #: On a walk to a first station the learned policy chooses the moves only while the battery covers this many times the
 #: optimistic way there (below, A* walks it).
 FIRST_WALK_POLICY_FACTOR = 2.0
@@ -132,7 +137,11 @@ class KnownMap:
     def allows(self, pos: tuple[int, int], action: int, corner_cutting: bool) -> bool:
         """Whether the move rule allows the move on what the robot has seen: its destination (and, for a diagonal
         without corner cutting, both cells it passes) seen free."""
-        return move_allowed(self.cells != 0, pos[0], pos[1], action, corner_cutting)
+        # The one predicate, on the 3×3 window around the robot (no copy of the whole map per question; a window
+        # clipped at the map's edge leaves a move off the map off the window too).
+        x, y = int(pos[0]), int(pos[1])
+        x0, y0 = max(0, x - 1), max(0, y - 1)
+        return move_allowed(self.cells[y0:y + 2, x0:x + 2] != 0, x - x0, y - y0, action, corner_cutting)
 
     def blocks(self, path: list[tuple[int, int]], corner_cutting: bool) -> bool:
         """A known obstacle on the path: on one of its cells or, without corner cutting, beside one of its
@@ -199,6 +208,8 @@ class TaskExecutor:
         self._fallback_path: list[tuple[int, int]] = []
         self._pathfinder_chose = False
         self._sequence_reported = True
+        self._planned_stop_check = -1  # the task index whose planned stop `_choose_planned_stop` looked at
+        self.planned_stops_changed = 0
         # The parts (each reads and writes this executor's state; see docs/architecture.md, "The robot").
         self.distances = KnownDistances(self)
         self.guard = EnergyGuard(self)
@@ -220,6 +231,7 @@ class TaskExecutor:
         keep_leg = bool(self.queue) and bool(new_queue) and new_queue[0] == self.queue[0]
         self.queue = new_queue
         self.task_index = 0
+        self._planned_stop_check = -1
         if not keep_leg:  # the same first task: keep walking (and keep what this attempt learnt)
             returning = self.return_path
             self._reset_task()
@@ -256,6 +268,10 @@ class TaskExecutor:
         if self.leg is None and self._planned_stop_not_needed():
             self.pop_task()  # the rescues cost less than budgeted, or the way home is shorter than the AP knew
             return []
+        if self.leg is None and self._planned_stop_check != self.task_index:
+            self._planned_stop_check = self.task_index
+            self._choose_planned_stop()
+            task = self.queue[0]
         goal_id = self.leg_target(task)
         if self.leg is None or self.leg.target_id != goal_id:
             events = self._begin(task)
@@ -288,6 +304,38 @@ class TaskExecutor:
                 return self.first_walk.retarget(task)
             return self.guard.start_return(task)
         return self._move(action, goal)
+
+    def _choose_planned_stop(self) -> None:
+        """A station in the plan before a victim: charge at the station the robot's own plan rule (`charge_stop`, on
+        what it knows, the fleet's cells included) picks instead when the planned one is out of the tether's reach
+        from here, or the victim does not fit a full battery from it while it fits from the other, or the other is
+        the shorter detour by `STOP_SWITCH_MARGIN`. The AP plans on an upper bound of the robot's way home and on the
+        knowledge it had then (mission seed 201: a robot sent from a victim back to a station 33 cells away, from
+        which the next victim needed a hop to a station 30 cells on, while that station was as near; another sent
+        to a station the tether turned it back from after 5.8 cells)."""
+        if len(self.queue) < 2 or self.queue[0] < self.n_victims or self.queue[1] >= self.n_victims:
+            return
+        if self.stop is not None or self.via is not None or self.task_failures or self.expedition:
+            return
+        if not self.guard.knows_way_home() or self.distances.at_station() is not None:
+            return
+        pos = self.body.position
+        rows = self.distances.station_rows()
+        back = self.distances.safe_distance(pos, fresh=True)
+        opt_to = self.distances.field(self.known.obstacles(), [pos])[rows]
+        known_to = self.distances.field(self.known.not_known_free(), [pos])[rows]
+        st_to_v = self.distances.target_field(self.queue[1])[rows]
+        pick = charge_stop(self.body.battery, back, opt_to, known_to, st_to_v)
+        planned = self.queue[0] - self.n_victims
+        if pick is None or pick == planned:
+            return
+        battery = self.body.battery + 1e-9
+        reach = known_to[planned] + RESERVE <= battery or back + 2.0 * HOP_SLACK * opt_to[planned] + RESERVE <= battery
+        fits = fits_from_full(st_to_v)
+        detour = opt_to + st_to_v
+        if not reach or (fits[pick] and not fits[planned]) or detour[pick] < detour[planned] - STOP_SWITCH_MARGIN:
+            self.queue[0] = self.n_victims + pick
+            self.planned_stops_changed += 1
 
     def _planned_stop_not_needed(self) -> bool:
         """A station in the plan before a victim that the robot can set out for from here without it."""
@@ -379,8 +427,10 @@ class TaskExecutor:
         if self.leg.steps < self.leg_budget and self._slack_for_policy():
             action = self.pathfinder.next_action(pos, self.body.sense(), self.body.battery)
             if action is not None and self.known.allows(pos, action, self.corner_cutting):
-                self._pathfinder_chose = True
-                return action
+                # Only on a shortest way on the known map (the fleet's cells first): else that way's first move.
+                move = self.distances.steered_move(pos, self.leg.target_id, action)
+                self._pathfinder_chose = move == action
+                return move
         # The learned policy spent its bound (or gave up): A* on the known map finishes the leg.
         if (not self._fallback_path or self._fallback_path[0] != pos
                 or self.known.blocks(self._fallback_path, self.corner_cutting)):

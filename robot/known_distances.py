@@ -7,16 +7,62 @@ when an obstacle is learnt)."""
 
 from __future__ import annotations
 
+import heapq
 import math
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from common.pathfinding import PathResult, astar
-from common.world import distance_field
+from common.world import MOVE_COSTS, MOVES, distance_field
 
 if TYPE_CHECKING:
     from robot.executor import TaskExecutor
+
+
+#: A move the learned pathfinder proposes is taken only when it starts a shortest way to the leg's target on the known
+#: map (`KnownDistances.steered_move`), to within this much: the policy chooses among the equally short moves and does
+#: not wander off what the robot and the fleet already know (docs/energy.md, "The robot's side"). Otherwise the robot
+#: takes the known map's best move.
+POLICY_DETOUR_TOLERANCE = 0.0
+#: On that known map a move into a cell nobody has seen free costs this many times its length: at equal or nearly
+#: equal length the robot walks where the fleet has been.
+UNKNOWN_STEER_COST = 1.2
+#: `KnownDistances.steer_field` is recomputed at least every this many moves (cells seen free since make it stale).
+STEER_REFRESH = 4
+
+
+def weighted_field(cells: np.ndarray, source: tuple[int, int], unknown_cost: float, corner_cutting: bool
+                   ) -> np.ndarray:
+    """Dijkstra from `source` on a known map (-1 unknown, 0 free, 1 obstacle) under the move rule (unknown cells taken
+    as free; a diagonal's two sides not obstacles unless `corner_cutting`), a move into an unknown cell costing
+    `unknown_cost` times its length. The value at a cell is the cost of the way from it to `source`: each move on the
+    way pays for the cell it enters, the way a robot walking there pays."""
+    h, w = cells.shape
+    grid = cells.tolist()
+    dist: list[list[float]] = np.full((h, w), np.inf).tolist()
+    sx, sy = int(source[0]), int(source[1])
+    if grid[sy][sx] == 1:
+        return np.asarray(dist)
+    dist[sy][sx] = 0.0
+    heap = [(0.0, sx, sy)]
+    moves = [(int(dx), int(dy), float(MOVE_COSTS[k]), bool(dx and dy)) for k, (dx, dy) in enumerate(MOVES)]
+    pop, push = heapq.heappop, heapq.heappush
+    while heap:
+        d, x, y = pop(heap)
+        if d > dist[y][x]:
+            continue
+        # Walking from a neighbour into (x, y): it pays for entering (x, y).
+        enter = unknown_cost if grid[y][x] == -1 else 1.0
+        for dx, dy, cost, diagonal in moves:
+            nx, ny = x + dx, y + dy
+            if 0 <= nx < w and 0 <= ny < h and grid[ny][nx] != 1 and (
+                    corner_cutting or not diagonal or (grid[y][nx] != 1 and grid[ny][x] != 1)):
+                nd = d + cost * enter
+                if nd < dist[ny][nx]:
+                    dist[ny][nx] = nd
+                    push(heap, (nd, nx, ny))
+    return np.asarray(dist)
 
 
 class KnownDistances:
@@ -29,6 +75,7 @@ class KnownDistances:
         self._opt_field: np.ndarray | None = None
         self._opt_version = -1
         self._target_fields: dict[int, tuple[int, np.ndarray]] = {}
+        self._steer: tuple[tuple, np.ndarray] | None = None
 
     def field(self, blocked: np.ndarray, sources: list[tuple[int, int]]) -> np.ndarray:
         """`distance_field` under this robot's move rule."""
@@ -54,6 +101,38 @@ class KnownDistances:
             cached = (self.ex.known.version, self.field(self.ex.known.obstacles(), [self.xy(target)]))
             self._target_fields[target] = cached
         return cached[1]
+
+    def steer_field(self, target: int, unknown_cost: float) -> np.ndarray:
+        """Path lengths to `target` on the known map where a move into a cell not yet seen free costs `unknown_cost`
+        times its length (obstacles blocked): what the robot steers by, preferring ways the robot or the fleet has
+        seen over the unknown at equal length. Cached per known-obstacle version and leg; refreshed every
+        `STEER_REFRESH` moves for the cells seen free since."""
+        key = (target, self.ex.known.version, self.ex.body.steps // STEER_REFRESH, unknown_cost)
+        if self._steer is None or self._steer[0] != key:
+            self._steer = (key, weighted_field(self.ex.known.cells, self.xy(target), unknown_cost,
+                                               self.ex.corner_cutting))
+        return self._steer[1]
+
+    def steered_move(self, pos: tuple[int, int], target: int, proposed: int) -> int:
+        """`proposed` (an allowed move) when it starts a way to `target` within `POLICY_DETOUR_TOLERANCE` of the
+        shortest on the known map with cells not seen free at `UNKNOWN_STEER_COST`; else the first move of the
+        shortest (`proposed` when no allowed move leads anywhere)."""
+        field = self.steer_field(target, UNKNOWN_STEER_COST)
+        known = self.ex.known
+
+        def cost_to_go(action: int) -> float:
+            dx, dy = MOVES[action]
+            return float(MOVE_COSTS[action]) + float(field[pos[1] + dy, pos[0] + dx])
+
+        best, best_cost = proposed, math.inf
+        for action in range(len(MOVES)):
+            if known.allows(pos, action, self.ex.corner_cutting):
+                cost = cost_to_go(action)
+                if cost < best_cost - 1e-12:
+                    best, best_cost = action, cost
+        if not math.isfinite(best_cost) or cost_to_go(proposed) <= best_cost + POLICY_DETOUR_TOLERANCE + 1e-9:
+            return proposed
+        return best
 
     def without_bad(self, per_station: np.ndarray) -> np.ndarray:
         out = np.array(per_station, dtype=np.float64)
