@@ -168,6 +168,7 @@ def role_options(args: argparse.Namespace, cfg: MissionConfig, role: str = "", p
     if not args.zenoh_config:
         opts.config_file = cfg.zenoh.config_file
     opts.shared_memory = opts.shared_memory or cfg.zenoh.shared_memory
+    opts.bulk_tos = opts.bulk_tos or cfg.zenoh.bulk_tos
     return opts
 
 

@@ -197,6 +197,12 @@ def cleanup_stale(prefix: str = NS_PREFIX) -> list[str]:
     return removed
 
 
+#: The IP TOS byte of bulk traffic: DSCP CS1 ("lower effort", RFC 8622; 802.11's WMM puts it in AC_BK, the
+#: background access category). A robot's model uploads leave on a Zenoh link of their own marked so
+#: (`common.zenoh_cli.ZenohOptions.bulk_tos`), and every shaped veth queues them behind everything else.
+BULK_TOS = 0x20
+
+
 def _tbf(ns: str, dev: str, rate_kbit: float, burst_bytes: int, queue_ms: float) -> None:
     # One MTU per packet on a shaped veth: with GSO the stack hands tbf 64 KB super-packets, far more than its
     # bucket and most of its queue, and tbf drops dozens of segments at once (seen: 290 drops, TCP backing off
@@ -206,10 +212,29 @@ def _tbf(ns: str, dev: str, rate_kbit: float, burst_bytes: int, queue_ms: float)
     burst = burst_bytes or max(int(rate_bps * 0.010), 2 * (_MTU + 14))
     limit = max(int(rate_bps * queue_ms / 1000.0), 4 * (_MTU + 14)) + burst
     _run(
-        ["tc", "-n", ns, "qdisc", "replace", "dev", dev, "root", "tbf",
+        ["tc", "-n", ns, "qdisc", "replace", "dev", dev, "root", "handle", "1:", "tbf",
          "rate", f"{rate_kbit:g}kbit", "burst", str(burst), "limit", str(limit)]
     )  # fmt: skip
+    _strict_priority(ns, dev, limit)
 
+
+def _strict_priority(ns: str, dev: str, limit: int) -> None:
+    """Inside tbf (classful: one class, 1:1) a strict priority of two classes: packets marked `BULK_TOS` (model
+    uploads, on their own TCP connection) wait in class 10:2 while class 10:1 (everything else: status, events,
+    tasks, ACKs, Zenoh's control) has a packet; each a byte FIFO of tbf's own limit. 802.11e/WMM does the same
+    on the air with its access categories: a small message waits for no queued model byte, only for the frame
+    tbf holds next (tbf takes its child's next packet before it has the tokens for it: at most one MTU).
+
+    This kernel has HTB but not `prio`: two HTB classes of a rate tbf never lets them reach, so HTB never holds
+    one back and serves them by `prio` alone."""
+    _run(["tc", "-n", ns, "qdisc", "add", "dev", dev, "parent", "1:1", "handle", "10:", "htb", "default", "1"])
+    for cls, prio in ((1, 0), (2, 1)):
+        _run(["tc", "-n", ns, "class", "add", "dev", dev, "parent", "10:", "classid", f"10:{cls}", "htb",
+              "rate", "10gbit", "burst", "64k", "cburst", "64k", "quantum", "1514", "prio", str(prio)])
+        _run(["tc", "-n", ns, "qdisc", "add", "dev", dev, "parent", f"10:{cls}", "handle", f"1{cls}:", "bfifo",
+              "limit", str(limit)])
+    _run(["tc", "-n", ns, "filter", "add", "dev", dev, "parent", "10:", "protocol", "ip", "prio", "1", "u32",
+          "match", "ip", "tos", f"{BULK_TOS:#04x}", "0xfc", "flowid", "10:2"])
 
 
 def exec_argv(namespace: str | None, argv: Sequence[str]) -> list[str]:
@@ -672,6 +697,10 @@ def plan_netns(cfg: MissionConfig, topology: str = DEFAULT_TOPOLOGY) -> NetnsPla
         child.links[wireless].kernel_cell_kbps = min(own, cell) if own > 0 else cell
         child.links[wireless].cell_kbps = 0.0
     child.zenoh.shared_memory = False
+    if topology != "star":
+        # Model transfers on a link of their own, marked BULK_TOS, which every shaped veth queues behind the rest
+        # (`_strict_priority`); the edge's routers are APs, which read this config and accept the second link.
+        child.zenoh.bulk_tos = BULK_TOS
     home = None if topology == "star" else \
         {node_name("robot", r): node_name("ap", home_ap(r, cfg.aps)) for r in range(cfg.robots)}
     return NetnsPlan(nodes=nodes, child_config=child, kernel_links={k: v for k, v in rates.items() if v > 0},

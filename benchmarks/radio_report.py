@@ -68,16 +68,7 @@ def cell_use(run_dir: str | Path) -> dict[str, Any]:
     cap = cell_kbps * 125.0
     for ap in range(aps):
         mine = [v for r, v in streams.items() if r % aps == ap and v[1] > v[0]]
-        edges = sorted({t for f, last, _ in mine for t in (f, last)})
-        union_s, overlap_s, carried = 0.0, 0.0, 0.0
-        spans: list[tuple[float, float]] = []
-        for a, b in zip(edges, edges[1:], strict=False):
-            active = [(f, last, n) for f, last, n in mine if f <= a and last >= b]
-            union_s += (b - a) if active else 0.0
-            if len(active) >= 2:
-                overlap_s += b - a
-                spans.append((a, b))
-                carried += sum(n * (b - a) / (last - f) for f, last, n in active)
+        union_s, overlap_s, carried, spans = overlap(mine)
         total = sum(n for _, _, n in mine)
         row: dict[str, Any] = {"uploads": len(mine), "model_bytes": total, "upload_s": round(union_s, 3),
                                "use": round(total / union_s / cap, 3) if union_s else None,
@@ -89,6 +80,22 @@ def cell_use(run_dir: str | Path) -> dict[str, Any]:
                 row[key] = round(sum(bytes_between(samples, a, b) for a, b in spans) / overlap_s / cap, 3)
         out[f"ap-{ap}"] = row
     return out
+
+
+def overlap(streams: list[tuple[float, float, int]]) -> tuple[float, float, float, list[tuple[float, float]]]:
+    """Of streams (first arrival, last arrival, bytes): (seconds at least one was coming in, seconds two or more
+    were, the bytes they carried in those seconds taken each stream as uniform over its span, those spans)."""
+    edges = sorted({t for f, last, _ in streams for t in (f, last)})
+    union_s, overlap_s, carried = 0.0, 0.0, 0.0
+    spans: list[tuple[float, float]] = []
+    for a, b in zip(edges, edges[1:], strict=False):
+        active = [(f, last, n) for f, last, n in streams if f <= a and last >= b]
+        union_s += (b - a) if active else 0.0
+        if len(active) >= 2:
+            overlap_s += b - a
+            spans.append((a, b))
+            carried += sum(n * (b - a) / (last - f) for f, last, n in active)
+    return union_s, overlap_s, carried, spans
 
 
 def read_samples(path: Path) -> list[tuple[float, int]]:

@@ -194,6 +194,9 @@ class ZenohConfig(Strict):
     mode: Literal["client", "peer"] = "client"
     config_file: str | None = None
     shared_memory: bool = False
+    bulk_tos: int = Field(0, ge=0, le=255, description="> 0: a client's model transfers go on a TCP link of their "
+                          "own to each router it dials, marked with this IP TOS byte (bjot up --netns: 0x20, "
+                          "DSCP CS1), and routers accept two links per session; 0: one link")
 
 
 class MissionConfig(Strict):

@@ -25,6 +25,11 @@ class ZenohOptions:
     config_file: str | None = None
     shared_memory: bool = False
     extra: list[str] = field(default_factory=list)  # --cfg KEY:JSON5 pairs
+    bulk_tos: int = 0
+    """> 0: model transfers get a TCP link of their own to each router dialled (Zenoh priorities data_low and
+    background; everything else on the first link), its packets marked with this IP TOS byte, so that a
+    radio's queue can hold them behind small messages (`bulk_link_endpoints`); a router accepts two links
+    per session. 0: one link."""
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser, with_mission: bool = True) -> None:
@@ -56,6 +61,39 @@ def options_from_args(args: argparse.Namespace, default_mode: str = "client") ->
     return opts
 
 
+#: Zenoh priorities (0 control .. 7 background) of the first link and of the bulk link: model chunks, their
+#: manifests and repair queries go at DATA_LOW (6, `common.transport.MODEL_PRIORITY`).
+MAIN_PRIORITIES, BULK_PRIORITIES = "0-5", "6-7"
+_MULTILINK_PROTOS = ("tcp", "tls")
+
+
+def bulk_link_endpoints(endpoints: list[str], tos: int) -> list[str | dict[str, object]]:
+    """Zenoh's connect list for `endpoints` (first preferred) with a bulk link to each router: every TCP or TLS
+    endpoint becomes a group of two links to it that Zenoh opens together (``allOf``), one for priorities
+    0-5 and one for 6-7 whose socket sets IP_TOS `tos` (Zenoh's endpoint config ``dscp`` takes the TOS byte).
+    Other endpoints (a Unix socket) stay single. Zenoh's transport sends each message on the link of its
+    priority, or on any link it has when none matches (after a reconnection a client holds only one)."""
+    if not 0 < tos < 256:
+        raise TransportError(f"bulk link TOS must be 1..255, got {tos}")
+    out: list[str | dict[str, object]] = []
+    for ep in endpoints:
+        if ep.split("/", 1)[0] not in _MULTILINK_PROTOS:
+            out.append(ep)
+            continue
+        locator, _, config = ep.partition("#")
+        address, _, metadata = locator.partition("?")
+        if "prio=" in metadata or "dscp=" in config:
+            raise TransportError(f"endpoint {ep!r} already sets its priorities or DSCP: no bulk link added")
+
+        def with_(extra: str, base: str) -> str:
+            return f"{base};{extra}" if base else extra
+
+        main = f"{address}?{with_('prio=' + MAIN_PRIORITIES, metadata)}" + (f"#{config}" if config else "")
+        bulk = f"{address}?{with_('prio=' + BULK_PRIORITIES, metadata)}#{with_(f'dscp={tos:#04x}', config)}"
+        out.append({"strategy": "allOf", "locators": [main, bulk]})
+    return out
+
+
 def build_zenoh_config(opts: ZenohOptions) -> zenoh.Config:
     """A Zenoh config with multicast scouting off and explicit endpoints (containers have no multicast)."""
     if opts.config_file:
@@ -72,7 +110,12 @@ def build_zenoh_config(opts: ZenohOptions) -> zenoh.Config:
         conf.insert_json5("mode", json.dumps(opts.mode))
         conf.insert_json5("scouting/multicast/enabled", "false")
         if opts.connect:
-            conf.insert_json5("connect/endpoints", json.dumps(opts.connect))
+            connect: list[str | dict[str, object]] = list(opts.connect)
+            if opts.bulk_tos and opts.mode == "client":
+                connect = bulk_link_endpoints(opts.connect, opts.bulk_tos)
+            conf.insert_json5("connect/endpoints", json.dumps(connect))
+        if opts.bulk_tos:
+            conf.insert_json5("transport/unicast/max_links", "2")  # a client's two links to this router
         if opts.listen:
             conf.insert_json5("listen/endpoints", json.dumps(opts.listen))
         if not opts.shared_memory:

@@ -216,7 +216,8 @@ def _cell_ap(config: str, port: int, times: list[str]) -> None:
 
     cfg = MissionConfig.model_validate_json(Path(config).read_text())
     t0, t_up, t_end = _cell_times(times)
-    bus = ZenohBus(cfg, "ap", 0, ZenohOptions(mode="router", connect=[], listen=[f"tcp/0.0.0.0:{port}"]))
+    bus = ZenohBus(cfg, "ap", 0, ZenohOptions(mode="router", connect=[], listen=[f"tcp/0.0.0.0:{port}"],
+                                              bulk_tos=cfg.zenoh.bulk_tos))
     got: dict[int, float] = {}
     streams: dict[int, list[float]] = {}  # robot -> [first, last, bytes, chunks]
 
@@ -260,7 +261,7 @@ def _cell_robot(config: str, robot: int, endpoint: str, times: list[str]) -> Non
 
     cfg = MissionConfig.model_validate_json(Path(config).read_text())
     t0, t_up, t_end = _cell_times(times)
-    bus = ZenohBus(cfg, "robot", robot, ZenohOptions(connect=[endpoint]))
+    bus = ZenohBus(cfg, "robot", robot, ZenohOptions(connect=[endpoint], bulk_tos=cfg.zenoh.bulk_tos))
     got: dict[int, float] = {}
 
     def on_tasks(key: str, msg: Any) -> None:
@@ -296,11 +297,12 @@ def _cell_robot(config: str, robot: int, endpoint: str, times: list[str]) -> Non
 
 
 def cell_latency(robots: int, cell_kbit: float, latency_ms: float, idle_s: float = 3.0,
-                 port: int = 7447, share_only: bool = False) -> dict[str, Any]:
+                 port: int = 7447, share_only: bool = False, one_link: bool = False) -> dict[str, Any]:
     """`robots` robots in one AP cell of `cell_kbit` (the --netns cell: a bridge, one tbf per direction), every
     robot uploading a CCQ-sized model at once, paced as in a mission; robot 0's status and the AP's tasks to it
     every 50 ms, idle and during the uploads; the cell's load sampled off its veth. `share_only`: every robot
-    keeps to its fixed share of the cell (the pace before `common.sendq.DelayPacer`), for comparison."""
+    keeps to its fixed share of the cell (the pace before `common.sendq.DelayPacer`), for comparison; `one_link`:
+    every message on one Zenoh link per robot (no bulk link, so nothing for the cell's priority to tell apart)."""
     import statistics
 
     from app.netns import CounterSampler, NetnsCellReader, NodeSpec, plan_netns
@@ -312,6 +314,8 @@ def cell_latency(robots: int, cell_kbit: float, latency_ms: float, idle_s: float
     plan = plan_netns(cfg)
     if share_only:
         plan.child_config.links["wireless"].kernel_cell_kbps = 0.0
+    if one_link:
+        plan.child_config.zenoh.bulk_tos = 0
     nodes = [NodeSpec("ap-0", 0.0, role="ap")] + [NodeSpec(f"robot-{r}", 0.0, role="robot") for r in range(robots)]
     home = {f"robot-{r}": "ap-0" for r in range(robots)}
     burst_s = 1.5 * robots * 141_000 / (cell_kbit * 125) + 3.0
@@ -344,16 +348,15 @@ def cell_latency(robots: int, cell_kbit: float, latency_ms: float, idle_s: float
     streams = {int(r): v for r, v in ap_done["streams"].items()}
     first = min(v[0] for v in streams.values())
     last = max(v[1] for v in streams.values())
-    # two or more streams coming in: from the second first arrival to the second-last last arrival
-    a, b = sorted(v[0] for v in streams.values())[1], sorted(v[1] for v in streams.values())[-2]
+    from benchmarks.radio_report import bytes_between, overlap
 
-    def between(t_a: float, t_b: float) -> float:
-        from benchmarks.radio_report import bytes_between
-
-        return bytes_between(samples, t_a, t_b)
-
+    # two or more streams coming in (as benchmarks/radio_report.py counts a mission's cell): the wire's bytes then
+    # (the cell's veth, framing included) and the model bytes, each stream taken as uniform over its span
+    _, overlap_s, carried, spans = overlap([(v[0], v[1], int(v[2])) for v in streams.values()])
+    wire = sum(bytes_between(samples, a, b) for a, b in spans)
     cap = cell_kbit * 125.0
     model_bytes = sum(v[2] for v in streams.values())
+    expected = {r: (res["summary"] or {}).get("chunks", 0) for r, res in enumerate(results)}
 
     def lat(sent: dict[int, float], got: dict[int, float], lo: float, hi: float) -> list[float]:
         return [(got[k] - t) * 1000 for k, t in sent.items() if k in got and lo <= t <= hi]
@@ -367,10 +370,14 @@ def cell_latency(robots: int, cell_kbit: float, latency_ms: float, idle_s: float
 
     out: dict[str, Any] = {"robots": robots, "cell_kbit": cell_kbit, "latency_ms": latency_ms,
                            "pace": "fixed share" if share_only else "delay-based (DelayPacer)",
-                           "uploads_complete": sum(1 for v in streams.values() if v[3] >= 135),
+                           "links": "one" if one_link else "two (model transfers on a bulk link, CS1)",
+                           "uploads_complete": sum(1 for r, v in streams.items() if v[3] >= expected.get(r, 1)),
                            "chunks_per_robot": sorted(int(v[3]) for v in streams.values()),
-                           "upload_s": round(last - first, 3), "overlap_s": round(b - a, 3),
-                           "wire_use_overlap": round(between(a, b) / (b - a) / cap, 3) if b > a else None,
+                           "chunk_bytes": sorted({(res["summary"] or {}).get("chunk_bytes") for res in results}),
+                           "upload_s": round(last - first, 3), "overlap_s": round(overlap_s, 3),
+                           "wire_use_overlap": round(wire / overlap_s / cap, 3) if overlap_s else None,
+                           "model_use_overlap": round(carried / overlap_s / cap, 3) if overlap_s else None,
+                           "wire_over_model": round(wire / carried, 4) if carried else None,
                            "model_use_upload": round(model_bytes / (last - first) / cap, 3),
                            "tbf_drops": drops,
                            "paced_on_tcp_queue": [r["counters"].get("paced_on_tcp_queue", 0) for r in results]}
@@ -379,6 +386,7 @@ def cell_latency(robots: int, cell_kbit: float, latency_ms: float, idle_s: float
         out[kind] = {"idle_ms": stats(idle), "upload_ms": stats(burst)}
         if idle and burst:
             out[kind]["median_ratio"] = round(statistics.median(burst) / statistics.median(idle), 2)
+            out[kind]["p95_ratio"] = round(out[kind]["upload_ms"]["p95"] / out[kind]["idle_ms"]["p95"], 2)
     return out
 
 
@@ -407,6 +415,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cell-kbit", type=float, default=1000.0)
     p.add_argument("--latency-ms", type=float, default=20.0, help="the emulator's radio latency (idle baseline)")
     p.add_argument("--share-only", action="store_true", help="robots keep to a fixed share (the pace before)")
+    p.add_argument("--one-link", action="store_true", help="one Zenoh link per robot: no bulk link (as before)")
     p = sub.add_parser("_cell_ap")
     p.add_argument("config")
     p.add_argument("port", type=int)
@@ -435,7 +444,8 @@ def main(argv: list[str] | None = None) -> int:
     elif args.command == "cell":
         if args.robots < 2 or args.cell_kbit <= 0 or args.latency_ms < 0:
             parser.error("cell: --robots >= 2, --cell-kbit > 0, --latency-ms >= 0")
-        print(json.dumps(cell_latency(args.robots, args.cell_kbit, args.latency_ms, share_only=args.share_only),
+        print(json.dumps(cell_latency(args.robots, args.cell_kbit, args.latency_ms, share_only=args.share_only,
+                                      one_link=args.one_link),
                          indent=2))
     elif args.command == "_cell_ap":
         _cell_ap(args.config, args.port, args.times)

@@ -337,6 +337,7 @@ class ModelUploader:
             "wire_bytes": len(entry.manifest_bytes) + sum(len(d) for d in entry.encoded),
             "manifest_bytes": len(entry.manifest_bytes),
             "chunks": manifest.chunk_count,
+            "chunk_bytes": manifest.chunk_size,
             "parity_chunks": manifest.parity_count,
             "dropped": dropped,
             "manifest_dropped": summary.get("manifest_dropped", False) or not manifest_ok,
