@@ -290,6 +290,11 @@ class NetnsTopology:
         # up on its chunks). CUBIC, Linux's default, backs off on loss, as TCP over a real radio would.
         _run(["ip", "netns", "exec", ns, "sysctl", "-q", "-w", f"net.ipv4.tcp_congestion_control={TCP_CC}"],
              check=False)
+        # No tail loss probe (RFC 8985's TLP: the last segment sent again when no ACK came within 2 SRTT): a radio
+        # shared by several uploads varies its queue's delay by more than that, and a paced chunk is always a
+        # tail, so every probe was spurious (measured in the 1 Mbit/s cell: 22 probes, 22 DSACKed, 3 % of the
+        # model's bytes sent twice). Real losses are still recovered by RACK and the RTO; Linux: 0 = no TLP.
+        _run(["ip", "netns", "exec", ns, "sysctl", "-q", "-w", "net.ipv4.tcp_early_retrans=0"], check=False)
 
     def build(self) -> NetnsTopology:
         """Create the namespaces, veths, addresses, routes and qdiscs (undone by `close`)."""

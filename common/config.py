@@ -171,6 +171,10 @@ class RobotConfig(Strict):
 class ModelConfig(Strict):
     codec: Literal["fp32", "fp16", "int8"] = "int8"
     chunk_bytes: int = Field(1024, ge=64, le=60_000)
+    kernel_chunk_bytes: int = Field(4096, ge=0, le=60_000, description=(
+        "data chunk size on a link the kernel shapes (bjot up --netns) where model transfers have a link of their "
+        "own (zenoh.bulk_tos): the kernel cuts a chunk into frames and small messages do not wait behind it, so a "
+        "bigger chunk only saves framing; the larger of this and chunk_bytes is used; 0: chunk_bytes"))
     fec_k: int = Field(0, ge=0, le=255, description="data chunks per FEC group (0 = no FEC)")
     fec_m: int = Field(0, ge=0, le=255, description="data + parity chunks per FEC group")
     recovery: list[RecoveryMethod] = Field(default_factory=lambda: list(RECOVERY_METHODS))
@@ -185,6 +189,8 @@ class ModelConfig(Strict):
         # A chunk must hold whole weights of every codec (fp32 is 4 bytes), so a lost chunk is a weight range.
         if self.chunk_bytes % 4:
             raise ValueError(f"chunk_bytes ({self.chunk_bytes}) must be a multiple of 4")
+        if self.kernel_chunk_bytes % 4 or 0 < self.kernel_chunk_bytes < 64:
+            raise ValueError(f"kernel_chunk_bytes ({self.kernel_chunk_bytes}) must be 0 or a multiple of 4 >= 64")
         return self
 
 

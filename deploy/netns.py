@@ -27,6 +27,7 @@ import json
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -250,6 +251,44 @@ def _cell_ap(config: str, port: int, times: list[str]) -> None:
     bus.close()
 
 
+_SS_FIELDS = ("bytes_sent", "bytes_retrans", "segs_out", "data_segs_out")
+
+
+def tcp_sockets() -> dict[str, dict[str, int]]:
+    """This namespace's established TCP connections, by "local>peer": the kernel's own counts (`ss -ti`) of
+    payload bytes sent and retransmitted and of segments sent (with data, and all), and the socket's TOS."""
+    out = subprocess.run(["ss", "-tinH", "--tos", "state", "established"], capture_output=True, text=True,
+                         timeout=10).stdout
+    socks: dict[str, dict[str, int]] = {}
+    name = ""
+    for line in out.splitlines():
+        if not line.startswith((" ", "\t")):
+            cols = line.split()
+            name = f"{cols[2]}>{cols[3]}" if len(cols) >= 4 else ""
+            tos = next((c.split(":", 1)[1] for c in cols if c.startswith("tos:")), "0")
+            socks[name] = {"tos": int(tos, 0)}
+            continue
+        if name:
+            for item in line.split():
+                key, _, value = item.partition(":")
+                if key in _SS_FIELDS and value.isdigit():
+                    socks[name][key] = int(value)
+    return socks
+
+
+_TCP_EXT = ("TCPLossProbes", "TCPTimeouts", "TCPSpuriousRTOs", "TCPFastRetrans", "TCPSlowStartRetrans",
+            "TCPDSACKRecv", "TCPLostRetransmit")
+
+
+def tcp_ext() -> dict[str, int]:
+    """This namespace's TCP recovery counters (/proc/net/netstat TcpExt): why segments were sent again."""
+    lines = [line.split() for line in Path("/proc/net/netstat").read_text().splitlines() if line.startswith("TcpExt:")]
+    if len(lines) < 2:
+        return {}
+    values = dict(zip(lines[0][1:], lines[1][1:], strict=False))
+    return {k: int(values[k]) for k in _TCP_EXT if k in values}
+
+
 def _cell_robot(config: str, robot: int, endpoint: str, times: list[str]) -> None:
     """Robot-namespace side of `cell`: uploads a CCQ-sized model at t_up (`ModelUploader`, paced as in a
     mission); robot 0 also sends a status every 50 ms and timestamps the AP's tasks on arrival."""
@@ -279,6 +318,7 @@ def _cell_robot(config: str, robot: int, endpoint: str, times: list[str]) -> Non
         time.sleep(0.01)
     while time.monotonic() < t_end:
         if not uploaded and time.monotonic() >= t_up:
+            tcp_before = tcp_sockets()
             up.upload(ccq_sized_model(robot), 1)  # in the mission's codec (int8)
             uploaded = True
         if robot == 0:
@@ -289,20 +329,64 @@ def _cell_robot(config: str, robot: int, endpoint: str, times: list[str]) -> Non
                 allocation_version=1, steps=seq, energy_used=0.0))
         time.sleep(0.05 if robot == 0 else 0.01)
     drained = up.wait_drained(30.0)
-    print(json.dumps({"event": "done", "status_sent": sent, "tasks_got": got, "drained": drained,
+    time.sleep(0.5)  # the last chunk acknowledged
+    tcp_after = tcp_sockets()
+    tcp = {k: {f: v - tcp_before.get(k, {}).get(f, 0) if f != "tos" else v for f, v in c.items()}
+           for k, c in tcp_after.items()} if uploaded else {}
+    print(json.dumps({"event": "done", "status_sent": sent, "tasks_got": got, "drained": drained, "tcp": tcp,
+                      "tcp_ext": tcp_ext(),
                       "summary": up.summaries[-1] if up.summaries else None,
                       "counters": dict(up.counters)}), flush=True)
     up.close()
     bus.close()
 
 
+#: Ethernet (14) + IPv4 (20) + TCP (20, and 12 of timestamps) in front of every segment on a veth
+FRAME_HEADER_BYTES = 66
+
+
+def _upload_bytes(results: list[dict[str, Any]]) -> dict[str, Any]:
+    """Where the uplink's bytes went during the uploads, every robot together, from each robot's own sockets
+    (`tcp_sockets`, before the upload and once it was acknowledged): the model's messages as the application
+    sent them, Zenoh's framing on top (its link's TCP payload less those), the frames' headers (per segment),
+    and the same for everything else the robots sent meanwhile (statuses, ACKs of what they received)."""
+    from app.netns import BULK_TOS
+
+    model = sum((r["summary"] or {}).get("wire_bytes", 0) for r in results)
+    chunks = sum((r["summary"] or {}).get("chunks", 0) for r in results)
+    bulk = {f: 0 for f in _SS_FIELDS}
+    other = {f: 0 for f in _SS_FIELDS}
+    for r in results:
+        for sock in (r.get("tcp") or {}).values():
+            into = bulk if sock.get("tos") == BULK_TOS else other
+            for f in _SS_FIELDS:
+                into[f] += sock.get(f, 0)
+    if not bulk["segs_out"]:  # one link: the model shares it with everything else
+        bulk, other = other, {f: 0 for f in _SS_FIELDS}
+    headers = bulk["segs_out"] * FRAME_HEADER_BYTES
+    wire = bulk["bytes_sent"] + headers
+    out: dict[str, Any] = {"model_app": model, "chunks": chunks, "zenoh_framing": bulk["bytes_sent"] - model,
+                           "frame_headers": headers, "segments": bulk["segs_out"],
+                           "data_segments": bulk["data_segs_out"], "retransmitted": bulk["bytes_retrans"],
+                           "wire": wire, "wire_over_model": round(wire / model, 4) if model else None,
+                           "other_wire": other["bytes_sent"] + other["segs_out"] * FRAME_HEADER_BYTES,
+                           "tcp_ext": {k: sum(r.get("tcp_ext", {}).get(k, 0) for r in results) for k in _TCP_EXT}}
+    if chunks:
+        out["per_chunk"] = {"model_app": round(model / chunks, 1),
+                            "zenoh_framing": round((bulk["bytes_sent"] - model) / chunks, 1),
+                            "frame_headers": round(headers / chunks, 1)}
+    return out
+
+
 def cell_latency(robots: int, cell_kbit: float, latency_ms: float, idle_s: float = 3.0,
-                 port: int = 7447, share_only: bool = False, one_link: bool = False) -> dict[str, Any]:
+                 port: int = 7447, share_only: bool = False, one_link: bool = False,
+                 overrides: Sequence[str] = ()) -> dict[str, Any]:
     """`robots` robots in one AP cell of `cell_kbit` (the --netns cell: a bridge, one tbf per direction), every
     robot uploading a CCQ-sized model at once, paced as in a mission; robot 0's status and the AP's tasks to it
     every 50 ms, idle and during the uploads; the cell's load sampled off its veth. `share_only`: every robot
     keeps to its fixed share of the cell (the pace before `common.sendq.DelayPacer`), for comparison; `one_link`:
-    every message on one Zenoh link per robot (no bulk link, so nothing for the cell's priority to tell apart)."""
+    every message on one Zenoh link per robot (no bulk link, so nothing for the cell's priority to tell apart);
+    `overrides`: more KEY=VALUE settings of the mission config (`bjot up --set`)."""
     import statistics
 
     from app.netns import CounterSampler, NetnsCellReader, NodeSpec, plan_netns
@@ -310,7 +394,7 @@ def cell_latency(robots: int, cell_kbit: float, latency_ms: float, idle_s: float
 
     py, me = sys.executable, str(Path(__file__).resolve())
     cfg = load_config(overrides=[f"robots={robots}", "aps=1", f"links.wireless.cell_kbps={cell_kbit:g}",
-                                 f"links.wireless.latency_ms={latency_ms:g}", "mission='cellbench'"])
+                                 f"links.wireless.latency_ms={latency_ms:g}", "mission='cellbench'", *overrides])
     plan = plan_netns(cfg)
     if share_only:
         plan.child_config.links["wireless"].kernel_cell_kbps = 0.0
@@ -380,6 +464,7 @@ def cell_latency(robots: int, cell_kbit: float, latency_ms: float, idle_s: float
                            "wire_over_model": round(wire / carried, 4) if carried else None,
                            "model_use_upload": round(model_bytes / (last - first) / cap, 3),
                            "tbf_drops": drops,
+                           "bytes": _upload_bytes(results),
                            "paced_on_tcp_queue": [r["counters"].get("paced_on_tcp_queue", 0) for r in results]}
     for kind, sent, got in (("status", status_sent, status_got), ("tasks", tasks_sent, tasks_got)):
         idle, burst = lat(sent, got, 0.0, first - 0.1), lat(sent, got, first, last)
@@ -416,6 +501,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--latency-ms", type=float, default=20.0, help="the emulator's radio latency (idle baseline)")
     p.add_argument("--share-only", action="store_true", help="robots keep to a fixed share (the pace before)")
     p.add_argument("--one-link", action="store_true", help="one Zenoh link per robot: no bulk link (as before)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a mission config setting")
     p = sub.add_parser("_cell_ap")
     p.add_argument("config")
     p.add_argument("port", type=int)
@@ -445,7 +531,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.robots < 2 or args.cell_kbit <= 0 or args.latency_ms < 0:
             parser.error("cell: --robots >= 2, --cell-kbit > 0, --latency-ms >= 0")
         print(json.dumps(cell_latency(args.robots, args.cell_kbit, args.latency_ms, share_only=args.share_only,
-                                      one_link=args.one_link),
+                                      one_link=args.one_link, overrides=args.set),
                          indent=2))
     elif args.command == "_cell_ap":
         _cell_ap(args.config, args.port, args.times)

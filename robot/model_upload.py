@@ -65,6 +65,13 @@ PACE_QUEUE_BYTES = 2_200
 CLOSE_FLUSH_S = 10.0
 #: The pacer's token bucket depth: two 1 KiB chunks go back to back, no more.
 PACE_BURST_BYTES = 2_200
+#: The delay a kernel cell's queue may hold ahead of a chunk (`common.sendq.DelayPacer`'s target) when the model
+#: shares its TCP link with small messages: they wait as long.
+SHARED_QUEUE_TARGET_S = 0.02
+#: ... and when it has a bulk link of its own, which the cell's queue holds behind small messages: only repair
+#: replies and other robots' chunks wait that long, and a longer queue keeps the cell busy (measured in
+#: docs/deploy.md: 20 ms left the cell's wire 0.94 busy, 80 ms 0.998, with status latency 1.2-1.5x idle both).
+BULK_QUEUE_TARGET_S = 0.08
 
 
 @dataclass
@@ -132,11 +139,25 @@ class ModelUploader:
         # queue and keeps that queue to a few segments, so whoever uploads fills the cell; without that view it
         # keeps to its share (kernel_kbps). In the emulator's cell it waits on the cell's backlog instead.
         cell_kbps = profile.kernel_cell_kbps if profile is not None and profile.enabled else 0.0
-        self.cell_pace_bytes_per_s = cell_kbps * 125.0 * profile.pace_fraction if cell_kbps > 0 else 0.0
+        # A bulk link of its own (bjot up --netns: `ZenohConfig.bulk_tos`), which the kernel's queues hold behind
+        # every small message (app.netns): then a model may keep more queued in the cell, so the cell never idles
+        # while someone uploads, and bigger chunks cost no small message a wait (the kernel cuts a chunk into
+        # frames; a status does not wait for the rest of a chunk) but carry less framing per model byte.
+        self.bulk_link = bool(bus.cfg.zenoh.bulk_tos)
+        kernel_shaped = profile is not None and profile.enabled and (profile.kernel_kbps > 0 or cell_kbps > 0)
+        self.chunk_bytes = max(cfg.chunk_bytes, cfg.kernel_chunk_bytes) \
+            if kernel_shaped and self.bulk_link and cfg.kernel_chunk_bytes else cfg.chunk_bytes
+        """the data chunk size of this robot's uploads (the manifest says it: docs/wire.md §2.7)"""
+        cell_fraction = 1.0 if self.bulk_link else (profile.pace_fraction if profile is not None else 1.0)
+        self.cell_pace_bytes_per_s = cell_kbps * 125.0 * cell_fraction if cell_kbps > 0 else 0.0
         self.tcp_queue: TcpSendQueue | None = TcpSendQueue() if self.cell_pace_bytes_per_s > 0 else None
         # the kernel cell: a pace from the cell's queue delay, up to the whole cell, from the share at first
-        self.delay_pacer = DelayPacer(self.cell_pace_bytes_per_s, self.pace_bytes_per_s) \
+        target = BULK_QUEUE_TARGET_S if self.bulk_link else SHARED_QUEUE_TARGET_S
+        self.delay_pacer = DelayPacer(self.cell_pace_bytes_per_s, self.pace_bytes_per_s, target_s=target) \
             if self.cell_pace_bytes_per_s > 0 and self.pace_bytes_per_s > 0 else None
+        # the TCP queue bound (a few segments) stays as it is with a bulk link: measured in the 1 Mbit/s cell, two
+        # 4 KiB chunks let the cell's wire idle more (0.92-0.96 busy against 0.998), the delay pace reading a queue
+        # of the robot's own as the cell's
         self.queue_limits = QueueLimits(own_bytes=PACE_QUEUE_BYTES)
         self._pace_cond = threading.Condition()
         self._urgent: deque[tuple[str, bytes, str, Any]] = deque()  # (key, data, msg type, deliver) repair replies
@@ -294,7 +315,7 @@ class ModelUploader:
                 raise ValueError(f"robot {self.robot_id}: model version {version} is not above the last one sent "
                                  f"({next(reversed(self._store))}); the AP would take it as stale")
         t0, cpu0 = time.monotonic(), time.thread_time()
-        manifest, chunks = encode_model(tensors, self.cfg.codec, self.cfg.chunk_bytes, self.robot_id, version,
+        manifest, chunks = encode_model(tensors, self.cfg.codec, self.chunk_bytes, self.robot_id, version,
                                         self.cfg.fec_k, self.cfg.fec_m)
         manifest = self._signed(manifest)
         chunk_key = self.keys.model_chunk
