@@ -20,6 +20,7 @@ from typing import Any
 import pytest
 
 from app.netns import (
+    BULK_TOS,
     NS_PREFIX,
     CounterSampler,
     EdgeNetnsTopology,
@@ -80,6 +81,10 @@ def test_plan_moves_bandwidth_from_emulator_to_tbf() -> None:
 def test_edge_plan_puts_each_robot_radio_on_its_home_ap() -> None:
     cfg = load_config(None, ["robots=5", "aps=2", "links.wireless.bandwidth_kbps=250"])
     assert plan_netns(cfg, "star").home is None
+    # model transfers on a marked link of their own where the routers are APs (they read the config); the star's
+    # `bjot router` does not, so there every role keeps one link
+    assert plan_netns(cfg, "edge").child_config.zenoh.bulk_tos == BULK_TOS and cfg.zenoh.bulk_tos == 0
+    assert plan_netns(cfg, "star").child_config.zenoh.bulk_tos == 0
     home = plan_netns(cfg, "edge").home
     assert home == {"robot-0": "ap-0", "robot-1": "ap-1", "robot-2": "ap-0", "robot-3": "ap-1", "robot-4": "ap-0"}
     with pytest.raises(NetnsError, match="on the cable"):
@@ -269,6 +274,55 @@ def test_a_cell_bridges_its_robots_to_their_ap_through_one_tbf_per_direction() -
             reader.close()
         tag = net.tag
     assert _ours(tag) == []
+
+
+_RECEIVE = """
+import socket, sys
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+s.bind((sys.argv[1], 9999))
+s.settimeout(10)
+print("ready", flush=True)
+order = []
+try:
+    while len(order) < int(sys.argv[2]):
+        order.append(s.recv(2048)[:1].decode())
+except socket.timeout:
+    pass
+print("".join(order), flush=True)
+"""
+_SEND = """
+import socket, sys
+bulk, small = socket.socket(socket.AF_INET, socket.SOCK_DGRAM), socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+bulk.setsockopt(socket.IPPROTO_IP, socket.IP_TOS, int(sys.argv[2]))
+for _ in range(int(sys.argv[3])):
+    bulk.sendto(b"b" * 1400, (sys.argv[1], 9999))
+for _ in range(5):
+    small.sendto(b"s" * 100, (sys.argv[1], 9999))
+"""
+
+
+@needs_netns
+def test_a_cells_queue_holds_marked_bulk_behind_everything_else() -> None:
+    """Strict priority inside the cell's tbf (app.netns._strict_priority): 70 marked datagrams (98 KB, 0.8 s of a
+    1 Mbit/s cell) queued first, then 5 unmarked ones: the unmarked overtake the queue and arrive while most of the
+    bulk still waits; every datagram arrives (the queue holds them all)."""
+    nodes = [NodeSpec("ap-0", role="ap"), NodeSpec("robot-0", role="robot")]
+    n_bulk = 70
+    with run_in_netns(nodes, home={"robot-0": "ap-0"}, cell_kbit=1000) as net:
+        assert isinstance(net, EdgeNetnsTopology)
+        ap_addr = net.links["robot-0"].router_addr
+        rx = net.popen("ap-0", [sys.executable, "-c", _RECEIVE, ap_addr, str(n_bulk + 5)], stdout=subprocess.PIPE,
+                       text=True)
+        assert rx.stdout is not None and rx.stdout.readline().strip() == "ready"
+        subprocess.run(net.wrap("robot-0", [sys.executable, "-c", _SEND, ap_addr, str(BULK_TOS), str(n_bulk)]),
+                       check=True, timeout=20)
+        order = rx.stdout.readline().strip()
+        rx.wait(timeout=20)
+        classes = subprocess.run(["tc", "-n", net.cells["ap-0"], "-s", "class", "show", "dev", "toap"],
+                                 capture_output=True, text=True, check=True).stdout
+    assert sorted(order) == ["b"] * n_bulk + ["s"] * 5, order
+    assert order.rindex("s") < 20, f"the small datagrams waited behind the bulk queue: {order}"
+    assert "class htb 10:2" in classes and "class htb 10:1" in classes
 
 
 @needs_netns

@@ -66,3 +66,38 @@ def test_repairs_are_answered_from_the_deferred_queryable() -> None:
     finally:
         uploader.close()
     assert ap.query(ap.keys.model_manifest(1, "*"), timeout=1.0) == [], "closed: the queryable is undeclared"
+
+
+def test_a_kernel_shaped_link_with_a_bulk_link_sends_bigger_chunks_and_paces_to_the_whole_cell() -> None:
+    """The chunk size is the upload's (the manifest says it): model.chunk_bytes on an emulated link, where a chunk is
+    one message on the air and a status waits behind all of it; model.kernel_chunk_bytes where the kernel shapes the
+    link and model transfers have a bulk link of their own (bjot up --netns), which carry less framing per byte. The
+    AP rebuilds either exactly. With the bulk link a kernel cell's delay pace targets a longer queue, up to the whole
+    cell."""
+    weights = {"w": np.random.default_rng(5).normal(0, 0.1, (100, 130)).astype(np.float32)}  # 13 KB in int8
+    cases = [(["links.wireless.kernel_kbps=2000"], 1024),
+             (["links.wireless.kernel_kbps=2000", "zenoh.bulk_tos=32"], 4096),
+             (["links.wireless.kernel_kbps=2000", "zenoh.bulk_tos=32", "model.kernel_chunk_bytes=0"], 1024),
+             (["links.wireless.bandwidth_kbps=2000", "zenoh.bulk_tos=32"], 1024)]  # the emulator shapes: 1 KiB
+    for i, (extra, want) in enumerate(cases):
+        cfg = load_config(overrides=[f"mission='big{i}'", "robots=2", "model.codec='int8'", *extra])
+        net = FakeNetwork()
+        ap, robot = net.bus(cfg, "ap"), net.bus(cfg, "robot", 1)
+        rx = ModelReceiver(ap, cfg.model, settle_s=60.0)
+        rx.subscribe()
+        uploader = ModelUploader(robot, 1, cfg.model)
+        try:
+            summary = uploader.upload(weights, 1, wait=True, timeout=30.0)
+            assert uploader.paced and summary["chunk_bytes"] == want, (extra, summary)
+            assert summary["chunks"] == -(-13_000 // want)
+            [model] = rx.poll()
+            assert model.exact, extra
+        finally:
+            uploader.close()
+    cell = ["robots=6", "links.wireless.kernel_kbps=166", "links.wireless.kernel_cell_kbps=1000"]
+    shared = ModelUploader(FakeNetwork().bus(load_config(overrides=cell), "robot", 0), 0, load_config().model)
+    bulk = ModelUploader(FakeNetwork().bus(load_config(overrides=[*cell, "zenoh.bulk_tos=32"]), "robot", 0), 0,
+                         load_config().model)
+    assert shared.delay_pacer is not None and bulk.delay_pacer is not None
+    assert shared.delay_pacer.max_rate == 0.9 * 125_000 and bulk.delay_pacer.max_rate == 125_000
+    assert shared.delay_pacer.target_s < bulk.delay_pacer.target_s
