@@ -24,6 +24,11 @@ TCP send queue (`common.sendq.TcpSendQueue`) holds at most a few segments, so th
 cell between them and its queue stays short. Every model message goes at Zenoh priority DATA_LOW
 (`common.transport.MODEL_PRIORITY`), below status, events and tasks.
 
+With a bulk link (`ZenohConfig.bulk_tos`, the edge under --netns) those priorities travel on a TCP link of their own
+that the kernel's queues hold behind every small message (docs/deploy.md, "Small messages ahead of models"): there
+the cell's delay pace targets a longer queue up to the whole cell, and on a kernel-shaped link an upload's chunks
+are `model.kernel_chunk_bytes` (4 KiB) instead of `model.chunk_bytes`, as the manifest of each upload says.
+
 """
 
 from __future__ import annotations
