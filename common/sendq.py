@@ -28,6 +28,10 @@ from dataclasses import dataclass
 
 #: SIOCOUTQ (= TIOCOUTQ on Linux): bytes in a TCP socket's send queue not yet acknowledged by the peer.
 SIOCOUTQ = termios.TIOCOUTQ
+#: `DelayPacer` steps once per this many bytes acknowledged (a 1 KiB chunk on the wire): a 4 KiB chunk counts four
+#: steps, so the pace moves as fast per second whatever the chunk size (an upload of 4 KiB chunks has a quarter of
+#: the acknowledgements).
+STEP_UNIT_BYTES = 1_045
 #: How often the socket list is re-read (Zenoh may reconnect: a new socket, a new fd).
 RESCAN_S = 1.0
 #: ... and while none was found, this often (the session may still be connecting).
@@ -80,42 +84,45 @@ class DelayPacer:
     about `target_s`, the cell full and a status waiting about that long. Pure: times and byte counts given."""
 
     def __init__(self, max_rate: float, start_rate: float, *, min_rate: float | None = None,
-                 target_s: float = 0.02, step: float = 0.02) -> None:
-        if max_rate <= 0 or start_rate <= 0 or target_s <= 0 or not 0 < step < 1:
-            raise ValueError("rates and target_s must be > 0, step in (0, 1)")
+                 target_s: float = 0.02, step: float = 0.02, unit_bytes: int = STEP_UNIT_BYTES) -> None:
+        if max_rate <= 0 or start_rate <= 0 or target_s <= 0 or not 0 < step < 1 or unit_bytes <= 0:
+            raise ValueError("rates, target_s and unit_bytes must be > 0, step in (0, 1)")
         self.max_rate = float(max_rate)
         self.min_rate = float(min_rate) if min_rate is not None else self.max_rate / 50
         self.rate = min(self.max_rate, max(self.min_rate, float(start_rate)))
         self.target_s, self.step = float(target_s), float(step)
+        self.unit_bytes = int(unit_bytes)
         self.least_s = float("inf")
         self.queue_s = 0.0
         self.samples = 0
         self._sent = 0
-        self._flight: deque[tuple[int, float]] = deque()  # (bytes sent up to and with a chunk, its send time)
+        self._flight: deque[tuple[int, float, int]] = deque()  # (bytes sent up to and with a chunk, its send time,
+        # its bytes)
 
     def sent(self, t: float, nbytes: int) -> None:
         """A chunk of `nbytes` went at t."""
         self._sent += int(nbytes)
-        self._flight.append((self._sent, t))
+        self._flight.append((self._sent, t, int(nbytes)))
 
     def observe(self, t: float, held_bytes: int) -> float:
         """The transport holds `held_bytes` of what was sent at t: every chunk wholly delivered since the last
         call adjusts the pace. Returns the pace, bytes/s."""
         delivered = self._sent - max(0, int(held_bytes))
         while self._flight and self._flight[0][0] <= delivered:
-            _, t_sent = self._flight.popleft()
+            _, t_sent, nbytes = self._flight.popleft()
+            units = max(nbytes, 1) / self.unit_bytes  # the steps are per `unit_bytes` acknowledged, whatever the chunk
             sojourn = max(0.0, t - t_sent)
             self.least_s = min(self.least_s, sojourn)
             self.queue_s = sojourn - self.least_s
             self.samples += 1
             off = (self.target_s - self.queue_s) / self.target_s  # > 0: room in the queue; < 0: too long
-            # per acknowledged chunk, up by a step of the whole cell's rate, down by a fraction of its own (AIMD:
+            # per unit_bytes acknowledged, up by a step of the whole cell's rate, down by a fraction of its own (AIMD:
             # the robots of a cell, which all see the same delay, converge to equal shares); down at half the
             # step, as a busy CPU also stretches a sojourn
             if off > 0:
-                self.rate += self.step * self.max_rate * min(1.0, off)
+                self.rate += self.step * self.max_rate * min(1.0, off) * units
             else:
-                self.rate *= max(0.5, 1.0 + 0.5 * self.step * off)
+                self.rate *= max(0.5, 1.0 + 0.5 * self.step * off) ** units
             self.rate = min(self.max_rate, max(self.min_rate, self.rate))
         return self.rate
 

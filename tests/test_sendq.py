@@ -8,7 +8,7 @@ import time
 import pytest
 
 from common.netem import SharedBucket
-from common.sendq import DelayPacer, QueueLimits, TcpSendQueue, queue_wait
+from common.sendq import STEP_UNIT_BYTES, DelayPacer, QueueLimits, TcpSendQueue, queue_wait
 
 LIMITS = QueueLimits(own_bytes=2_200, cell_bytes=1_100, tcp_bytes=4_500)
 
@@ -168,6 +168,28 @@ def test_delay_pacer_rises_while_the_queue_is_short_and_falls_when_it_grows() ->
     assert dp.rate == pytest.approx(dp.min_rate)
     with pytest.raises(ValueError):
         DelayPacer(max_rate=0.0, start_rate=1.0)
+
+
+def test_delay_pacer_steps_per_byte_so_bigger_chunks_move_it_as_fast() -> None:
+    """The same bytes acknowledged in 4 KiB chunks or in 1 KiB chunks move the pace alike, up while the queue is
+    short and down while it is long: an upload of 4 KiB chunks, a quarter of the acknowledgements, ramps as fast."""
+    def run(chunk: int, n: int, queue_s: float) -> float:
+        dp = DelayPacer(max_rate=125_000.0, start_rate=20_000.0, target_s=0.08)
+        t = 0.0
+        dp.sent(t, STEP_UNIT_BYTES)
+        dp.observe(t + 0.01, 0)  # the least sojourn: 10 ms
+        for _ in range(n):
+            t += 0.1
+            dp.sent(t, chunk)
+            dp.observe(t + 0.01 + queue_s, 0)
+        return dp.rate
+
+    for queue_s in (0.0, 0.04, 0.2):  # room, half the target, far above it
+        small, big = run(STEP_UNIT_BYTES, 40, queue_s), run(4 * STEP_UNIT_BYTES, 10, queue_s)
+        assert big == pytest.approx(small, rel=0.02), queue_s
+    assert run(4 * STEP_UNIT_BYTES, 10, 0.0) > 20_000.0 + 0.5 * (125_000.0 - 20_000.0)
+    with pytest.raises(ValueError):
+        DelayPacer(max_rate=1.0, start_rate=1.0, unit_bytes=0)
 
 
 def test_delay_pacers_sharing_one_fifo_fill_it_with_a_short_queue() -> None:
