@@ -140,14 +140,17 @@ def run_line(run_dir: str | Path) -> dict[str, Any]:
     radio = report.get("bytes", {}).get("by_link", {}).get("wireless") or {}
     if chunk.get("dropped"):
         # dropped: the emulator's loss of chunk messages (of their mean size; only the radio
-        # loses); re-sent: the repair replies the robots sent on the radio (the APs' forwards of what their
-        # queries brought go over the cable, and are not re-sends on the radio)
+        # loses)
         # the chunks' mean message size: 1 KiB chunks in the emulator, bigger on a kernel-shaped link with a bulk
         # link (robot.model_upload, model.kernel_chunk_bytes)
         size = chunk["bytes"] / chunk["messages"] if chunk.get("messages") else CHUNK_WIRE_BYTES
         dropped = chunk["dropped"] / size
         out["chunks_dropped"] = round(dropped, 1)
-        out["chunks_resent"] = radio.get("messages_retransmitted", 0)
+        # re-sent: the bytes the robots sent again on the radio (repair replies), at the same mean size; not a count
+        # of messages, which also holds the manifests a lost manifest's query brought back (a few hundred bytes each:
+        # messages_resent counts them all). The APs' forwards of what their queries brought go over the cable.
+        out["chunks_resent"] = round(radio.get("retransmitted", 0) / size, 1)
+        out["messages_resent"] = radio.get("messages_retransmitted", 0)
         out["resent_over_dropped"] = round(out["chunks_resent"] / dropped, 3)
     cells = cell_use(run)
     if cells:

@@ -44,12 +44,13 @@ def test_cell_use_over_the_overlap_from_the_sampled_load(tmp_path: Path) -> None
 
 def test_dropped_chunks_are_counted_at_their_own_mean_size(tmp_path: Path) -> None:
     """Chunks of 4 KiB (a kernel-shaped link with a bulk link) lost by the emulator count as chunks, not as bytes
-    over a 1 KiB chunk: 5 of 40 dropped, 5 re-sent."""
+    over a 1 KiB chunk: 5 of 40 dropped, 5 re-sent, and a lost manifest's 301 B re-sent is not a sixth chunk."""
     (tmp_path / "config.json").write_text(json.dumps({"aps": 1, "links": {"wireless": {}}}))
     size = 4119  # a 4 KiB chunk with its envelope
     report = {"mission": {"completed": True}, "processes": [], "robots": [], "models": [],
               "bytes": {"by_type": {"model_chunk": {"messages": 40, "bytes": 40 * size, "dropped": 5 * size}},
-                        "by_link": {"wireless": {"messages_retransmitted": 5}}}}
+                        "by_link": {"wireless": {"messages_retransmitted": 6, "retransmitted": 5 * size + 301}}}}
     (tmp_path / "report.json").write_text(json.dumps(report))
     line = rr.run_line(tmp_path)
-    assert line["chunks_dropped"] == pytest.approx(5.0) and line["resent_over_dropped"] == pytest.approx(1.0)
+    assert line["chunks_dropped"] == pytest.approx(5.0) and line["chunks_resent"] == pytest.approx(5.1)
+    assert line["resent_over_dropped"] == pytest.approx(1.02, abs=0.01) and line["messages_resent"] == 6
