@@ -32,6 +32,11 @@ from common.energy import (
 )
 from edge.allocation.base import MatrixCost
 
+#: A robot is sent first to a station group no robot would be in only when its battery covers this many times the
+#: optimistic way there (plus the reserve): the walk is through unknown cells with no way home behind it, and one at
+#: the battery's edge strands (warehouse-10-20-10-2-1 seed 2: sent 93.8 cells by estimate, 100.8 by path, stranded).
+SEED_WALK_FACTOR = 1.5
+
 
 @dataclass(frozen=True)
 class RobotPlanState:
@@ -213,7 +218,7 @@ def _seed_station_groups(work: list[list[int]], pending: list[int], robots: list
         movable = [k for k, r in enumerate(robots)
                    if r.last_station is None and r.robot_id not in seeded
                    and len(in_group.get(natural[k], [])) != 1
-                   and any(dist[rows[k], s] + RESERVE <= r.battery for s in stations)
+                   and any(SEED_WALK_FACTOR * dist[rows[k], s] + RESERVE <= r.battery for s in stations)
                    and not any(r.robot_id in forbidden.get(v, set()) for v in victims)]
         if not movable:
             continue
@@ -224,7 +229,8 @@ def _seed_station_groups(work: list[list[int]], pending: list[int], robots: list
         pending[:] = [v for v in pending if v not in victims]
         keep = [v for v in work[k] if g in groups_of[v]]
         pending.extend(v for v in work[k] if g not in groups_of[v])
-        entry = min(stations, key=lambda s: float(dist[rows[k], s]))
+        entry = min((s for s in stations if SEED_WALK_FACTOR * dist[rows[k], s] + RESERVE <= robots[k].battery),
+                    key=lambda s: float(dist[rows[k], s]))
         work[k] = sorted(victims, key=lambda v: float(dist[entry, v])) + keep
         if old is not None:
             in_group[old].remove(k)

@@ -21,6 +21,12 @@ EXPEDITION_COMMIT = 1.8
 #: Stations (left from or set out for) a robot's expeditions for one victim may touch in a mission (a ping-pong
 #: between two stations the victim does not fit from cost one robot 381 expeditions on a warehouse map).
 MAX_EXPEDITIONS_PER_VICTIM = 3
+#: Expeditions to one station for one victim: one that turned back at its point of no return has mapped the way up to
+#: there, so the next sets out on a richer map (its estimate is the known way plus the unknown rest, and the commit
+#: rule then weighs only what is still unknown): scouting, bounded.
+MAX_TRIES_PER_STATION = 3
+#: A retry's commit factor: the way up to the last turning point is mapped, so only the rest is unknown.
+RETRY_COMMIT = 1.4
 
 
 class Expeditions:
@@ -30,9 +36,12 @@ class Expeditions:
     def __init__(self, ex: TaskExecutor) -> None:
         self.ex = ex
         self._log: dict[int, set[int]] = {}  # victim -> stations expeditions for it left from or went to
+        self._left: dict[int, set[int]] = {}  # victim -> stations expeditions for it left from (never targets again)
+        self._tries: dict[tuple[int, int], tuple[int, int]] = {}  # (victim, station) -> (tries, known map version)
         self.committed = False  # past the point where it could come back: the first walk's rule
         self._from_energy = 0.0  # energy used when the expedition set out
         self._from_estimate = 1.0  # its optimistic way then
+        self._commit_factor = EXPEDITION_COMMIT  # this expedition's commit rule (`RETRY_COMMIT` on a retry)
 
     def set_out(self, task: int, here: int, st_to_v: np.ndarray) -> bool:
         """For a victim no chain of tethered hops reaches from station `here` (a target id): set out on an
@@ -46,7 +55,15 @@ class Expeditions:
         ex.expeditions += 1
         self._from_energy = ex.body.energy_used
         self._from_estimate = float(ex.distances.station_matrix()[here - ex.n_victims, target])
+        # A retry commits on `RETRY_COMMIT` only when this victim is the last in its queue: a robot that strands
+        # past its point of no return loses what it would still have done, so only one with nothing else to do risks it.
+        tries_before = self._tries.get((task, ex.n_victims + target), (0, -1))[0]
+        last = not any(t < ex.n_victims for t in ex.queue[1:])
+        self._commit_factor = RETRY_COMMIT if tries_before and last else EXPEDITION_COMMIT
         self._log.setdefault(task, set()).update({here, ex.n_victims + target})
+        self._left.setdefault(task, set()).add(here)
+        tries, _ = self._tries.get((task, ex.n_victims + target), (0, -1))
+        self._tries[(task, ex.n_victims + target)] = (tries + 1, ex.known.version)
         return True
 
     def move_is_safe(self, pos: tuple[int, int], nxt: tuple[int, int], after: float, goal: int) -> bool:
@@ -65,7 +82,7 @@ class Expeditions:
         # over what it expected at the start. A map that hides long detours (rooms) will hide more.
         walked = self.ex.body.energy_used - self._from_energy
         inflation = max(1.0, (walked + opt) / max(self._from_estimate, 1.0))
-        commit = after >= EXPEDITION_COMMIT * inflation * opt + RESERVE - 1e-9
+        commit = after >= self._commit_factor * inflation * opt + RESERVE - 1e-9
         if not commit:
             known = self.ex.distances.astar(self.ex.known.not_known_free(), nxt, self.ex.distances.xy(goal))
             commit = known.found and after >= known.length + RESERVE - 1e-9
@@ -78,7 +95,7 @@ class Expeditions:
         heading = self.ex.leg_target(task)
         back = self.ex.distances.safe_distance(self.ex.body.position, fresh=True, raw=True)
         if back + RESERVE <= self.ex.body.battery + 1e-9:
-            if heading >= self.ex.n_victims:
+            if heading >= self.ex.n_victims and not self._may_retry(task, heading):
                 self.ex.task_bad_stations.add(heading)
             self.ex.expedition_turns += 1
             self.ex.expedition = False
@@ -88,6 +105,15 @@ class Expeditions:
         if heading >= self.ex.n_victims and self.ex.leg_target(task) != heading:
             self.ex.task_bad_stations.add(heading)
         return events
+
+    def _may_retry(self, task: int, station: int) -> bool:
+        """Whether an expedition for `task` may set out for `station` again: it never left from there, it tried it
+        fewer than `MAX_TRIES_PER_STATION` times, and the known map has grown since the last try (else it would
+        walk the same way and turn at the same point)."""
+        if station in self._left.get(task, set()):
+            return False
+        tries, version = self._tries.get((task, station), (0, -1))
+        return tries < MAX_TRIES_PER_STATION and self.ex.known.version != version
 
     def _target(self, task: int, here: int, st_to_v: np.ndarray) -> int | None:
         """A one-way hop (an expedition), for a victim no chain of tethered hops reaches from this station: a station
@@ -105,7 +131,8 @@ class Expeditions:
         matrix = self.ex.distances.station_matrix()
         to = matrix[here]
         candidates = [int(t) for t in np.flatnonzero(to + RESERVE <= self.ex.body.battery + 1e-9)
-                      if int(t) != here and self.ex.n_victims + int(t) not in went]
+                      if int(t) != here and (self.ex.n_victims + int(t) not in went
+                                             or self._may_retry(task, self.ex.n_victims + int(t)))]
         if not candidates:
             return None
         fits = fits_from_full(self.ex.distances.without_bad(st_to_v))

@@ -1,0 +1,161 @@
+"""Why each victim of a mission's joint optimum was not rescued: one run folder (or a matrix's runs/) in, one line per
+lost victim out, on the true map rebuilt from the run's config.
+
+For every mission it prints the station-to-station distances on the true map, the tether components, which robots
+could enter which component at the start (`distance + RESERVE <= battery`), where each robot was first sent by the
+first plan and where it first charged, where it charged at all, and whether it ended stranded; then, for each victim
+of the joint optimum that was not rescued, the stations it fits from, the robots the optimum had there, which robots
+could have got there by a one-way hop (an expedition: `d + RESERVE <= full` from a station they charged at) and every
+event that names it (refusals with their code, stuck, given up).
+
+    python benchmarks/lost_victims.py /tmp/maps-base/runs            # every run folder below
+    python benchmarks/lost_victims.py RUN_DIR --json out.json        # also as JSON
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.config import MissionConfig
+from common.energy import RESERVE, fits_from_full, hop_fits, tether_components
+from common.world import FULL_ENERGY, build_world, distance_fields
+
+
+def _events(run: Path) -> list[dict[str, Any]]:
+    out = []
+    with (run / "timeline.jsonl").open() as f:
+        for line in f:
+            e = json.loads(line)
+            if e.get("k") in ("event", "plan", "tasks"):
+                out.append(e)
+    return out
+
+
+def analyse(run: Path) -> dict[str, Any]:
+    """The analysis of one run folder (report.json, config.json, timeline.jsonl)."""
+    report = json.loads((run / "report.json").read_text())
+    cfg = MissionConfig.model_validate(json.loads((run / "config.json").read_text()))
+    world = build_world(cfg)
+    m = report["mission"]
+    n_v = len(world.victims)
+    st_xy = [tuple(map(int, s)) for s in world.stations]
+    fields = distance_fields(world.grid, st_xy, corner_cutting=world.corner_cutting)
+    at = lambda pts: fields[:, pts[:, 1], pts[:, 0]].T  # noqa: E731  (points, stations)
+    station_dist = at(np.asarray(world.stations, dtype=np.int64))
+    start_dist = at(np.asarray(world.robot_starts, dtype=np.int64))
+    st_to_v = at(np.asarray(world.victims, dtype=np.int64).reshape(-1, 2))
+    fits = fits_from_full(st_to_v)
+    comps = tether_components(station_dist)
+    comp_of = {s: i for i, c in enumerate(comps) for s in c}
+    events = _events(run)
+    rescued = {int(v) for r in report["robots"] for v in r.get("rescued", [])}
+    robots: dict[int, dict[str, Any]] = {}
+    for r in report["robots"]:
+        rid = int(r["id"])
+        enter = [i for i, c in enumerate(comps) if any(start_dist[rid, s] + RESERVE <= FULL_ENERGY for s in c)]
+        charged = [int(e["target"]) - n_v for e in events
+                   if e["k"] == "event" and e.get("r") == rid and e.get("kind") == "charged"]
+        first_plan = next((e for e in events if e["k"] == "plan"), None)
+        planned_first = None
+        if first_plan is not None and rid < len(first_plan["seqs"]):
+            planned_first = next((t - n_v for t in first_plan["seqs"][rid] if t >= n_v), None)
+        robots[rid] = {
+            "start": [int(v) for v in world.robot_starts[rid]],
+            "start_to_stations": [round(float(d), 1) for d in start_dist[rid]],
+            "can_enter_components": enter,
+            "planned_first_station": planned_first,
+            "first_charge": charged[0] if charged else None,
+            "charged_at": sorted(set(charged)),
+            "stranded": bool(r.get("stranded")), "out_of_energy": bool(r.get("out_of_energy")),
+            "expeditions": r.get("expeditions"), "expedition_turns": r.get("expedition_turns"),
+            "from_state_file": bool(r.get("from_state_file")),
+            "rescued": r.get("rescued", []),
+        }
+    joint = m.get("achievable_at_start") or {}
+    lost = []
+    for v in sorted(set(joint.get("victims", [])) - rescued):
+        from_st = [int(s) for s in np.flatnonzero(fits[v])]
+        c = sorted({comp_of[s] for s in from_st})
+        one_way = sorted(rid for rid, info in robots.items()
+                         if any(station_dist[a, s] + RESERVE <= FULL_ENERGY
+                                for a in info["charged_at"] for s in from_st))
+        about = [f"r{e['r']} {e['kind']} {e.get('reason', '')} at ({e['x']},{e['y']}) b={e['b']:.0f} t={e['t']:.1f}"
+                 for e in events if e["k"] == "event" and e.get("target") == v and e.get("kind") != "rescued"]
+        gu = (m.get("given_up") or {}).get(str(v))
+        lost.append({
+            "victim": v, "fits_from": from_st, "components": c,
+            "station_to_victim": [round(float(st_to_v[v, s]), 1) for s in from_st],
+            "optimum_robot": [int(r) for r, st in (joint.get("assignment") or {}).items() if set(st) & set(from_st)],
+            "could_enter_at_start": sorted(rid for rid, info in robots.items()
+                                           if set(info["can_enter_components"]) & set(c)),
+            "one_way_from_a_charged_station": one_way,
+            "events": about,
+            "given_up": None if gu is None else gu.get("reason", "")[:80],
+        })
+    hops = [[round(float(d), 1) for d in row] for row in station_dist]
+    return {
+        "run": run.name, "rescued": len(rescued), "achievable": m.get("victims_achievable_at_start"),
+        "lost_by_fleet": m.get("victims_lost_by_fleet"), "stations": [list(s) for s in st_xy],
+        "station_dist": hops, "components": comps,
+        "tethered_hops": [[j for j in range(len(st_xy)) if j != i and hop_fits(station_dist[i, j])]
+                          for i in range(len(st_xy))],
+        "victims_per_station": [int(fits[:, s].sum()) for s in range(len(st_xy))],
+        "robots": robots, "lost": lost,
+    }
+
+
+def _print(a: dict[str, Any]) -> None:
+    print(f"== {a['run']}: rescued {a['rescued']}, joint optimum {a['achievable']}, lost by fleet {a['lost_by_fleet']}")
+    print(f"   stations {a['stations']} victims fitting each {a['victims_per_station']} components {a['components']}")
+    for i, row in enumerate(a["station_dist"]):
+        print(f"   station {i} -> {row}")
+    for rid, r in a["robots"].items():
+        print(f"   robot {rid} start {r['start']} to stations {r['start_to_stations']}"
+              f" enters {r['can_enter_components']}"
+              f" planned first {r['planned_first_station']} first charge {r['first_charge']} charged at"
+              f" {r['charged_at']} exp {r['expeditions']}/{r['expedition_turns']}"
+              f"{' STRANDED' if r['stranded'] else ''}{' DRY' if r['out_of_energy'] else ''}"
+              f"{' (killed)' if r['from_state_file'] else ''}")
+    for v in a["lost"]:
+        print(f"   LOST v{v['victim']} fits from {v['fits_from']} ({v['station_to_victim']}) optimum robot"
+              f" {v['optimum_robot']} could enter {v['could_enter_at_start']}"
+              f" one-way {v['one_way_from_a_charged_station']}"
+              f" given up: {v['given_up']}")
+        for e in v["events"]:
+            print(f"        {e}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("runs", nargs="+", type=Path, help="run folders, or folders holding them (a matrix's runs/)")
+    p.add_argument("--json", type=Path, help="write the analyses here too")
+    p.add_argument("--all", action="store_true", help="also missions that lost nothing")
+    args = p.parse_args(argv)
+    folders: list[Path] = []
+    for r in args.runs:
+        if (r / "report.json").exists():
+            folders.append(r)
+        elif r.is_dir():
+            folders.extend(sorted(d for d in r.iterdir() if (d / "report.json").exists()))
+        else:
+            print(f"lost_victims: {r}: not a run folder", file=sys.stderr)
+            return 2
+    out = []
+    for run in folders:
+        a = analyse(run)
+        out.append(a)
+        if a["lost"] or args.all or any(r["stranded"] for r in a["robots"].values()):
+            _print(a)
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
