@@ -32,10 +32,11 @@ from common.energy import (
 )
 from edge.allocation.base import MatrixCost
 
-#: A robot is sent first to a station group no robot would be in only when its battery covers this many times the
-#: optimistic way there (plus the reserve): the walk is through unknown cells with no way home behind it, and one at
-#: the battery's edge strands (warehouse-10-20-10-2-1 seed 2: sent 93.8 cells by estimate, 100.8 by path, stranded).
-SEED_WALK_FACTOR = 1.5
+#: A robot is sent first to a station group no robot would be in only when its battery covers the optimistic way there
+#: with `HOP_SLACK` on it (plus the reserve): the walk is through unknown cells with no way home behind it, and one at
+#: the battery's edge strands (warehouse-10-20-10-2-1 seed 2: sent 93.8 cells by estimate, 100.8 by path, stranded;
+#: at 1.5 times the same map lost the seed that worked, 73.2 cells by estimate and by path).
+SEED_WALK_FACTOR = HOP_SLACK
 
 
 @dataclass(frozen=True)

@@ -95,11 +95,17 @@ class Expeditions:
         heading = self.ex.leg_target(task)
         back = self.ex.distances.safe_distance(self.ex.body.position, fresh=True, raw=True)
         if back + RESERVE <= self.ex.body.battery + 1e-9:
-            if heading >= self.ex.n_victims and not self._may_retry(task, heading):
+            retry = heading >= self.ex.n_victims and self._may_retry(task, heading)
+            if heading >= self.ex.n_victims and not retry:
                 self.ex.task_bad_stations.add(heading)
             self.ex.expedition_turns += 1
             self.ex.expedition = False
-            return self.ex.guard.start_return(task)
+            events = self.ex.guard.start_return(task)
+            if retry:
+                # The safe return counts it as a failed attempt at that station, and after `MAX_STATION_ATTEMPTS`
+                # drops it; an expedition's retries are bounded by `MAX_TRIES_PER_STATION` instead.
+                self.ex.task_bad_stations.discard(heading)
+            return events
         self.committed = True  # no way back any more: on under the first walk's rule
         events = self.ex.first_walk.retarget(task)
         if heading >= self.ex.n_victims and self.ex.leg_target(task) != heading:

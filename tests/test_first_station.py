@@ -256,7 +256,10 @@ def test_a_station_in_a_closed_room_costs_the_walk_a_budget_not_the_battery():
 
 def test_expeditions_for_one_victim_are_bounded_however_often_it_is_offered():
     """The AP may offer a victim again after each refusal (the robot stands elsewhere). Expeditions for it never
-    go back to a station they left from or went to, and stop after a few: no ping-pong between two stations."""
+    go back to a station they left from, retry a station they turned back from only on a richer map and at most
+    `MAX_TRIES_PER_STATION` times, and stop after a few: no ping-pong between two stations."""
+    from robot.expedition import MAX_TRIES_PER_STATION
+
     grid = np.zeros((40, 80), dtype=np.uint8)
     grid[0:37, 40] = 1
     world = World(grid, victims=np.array([[72, 5]]), stations=np.array([[2, 5], [10, 5], [70, 5]]),
@@ -270,7 +273,7 @@ def test_expeditions_for_one_victim_are_bounded_however_often_it_is_offered():
                 break
             refusals += sum(e.kind == "unreachable" for e in ex.step())
     assert refusals == 6 and not ex.out_of_energy and not ex.stranded
-    assert 1 <= ex.expeditions <= 2, ex.expeditions
+    assert 1 <= ex.expeditions <= MAX_TRIES_PER_STATION, ex.expeditions
 
 
 def test_the_report_tells_a_victim_lost_by_the_fleet_from_one_out_of_reach():
