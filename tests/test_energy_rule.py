@@ -213,6 +213,23 @@ def test_a_hop_the_true_map_makes_too_long_is_retried_then_made_one_way():
     assert ex.rescued == [0] and not ex.out_of_energy and ex.expeditions >= 1, [(e.kind, e.code) for e in events]
 
 
+def test_an_expedition_that_turned_back_is_retried_on_the_map_it_made():
+    """A wall makes the true way ~79 cells: one way within a battery, but the first expedition meets the wall late,
+    its estimate proves 1.3 times too short, and it turns back at its point of no return. The way there is then
+    mapped; the retry (its victim the last one queued) commits on what is still unknown and rescues, never dry."""
+    from robot.expedition import MAX_TRIES_PER_STATION
+
+    grid = np.zeros((50, 60), dtype=np.uint8)
+    grid[0:34, 25] = 1  # open only below row 34
+    world = World(grid, victims=np.array([[55, 5]]), stations=np.array([[2, 5], [49, 5]]),
+                  robot_starts=np.array([[3, 5]]), seed=0)
+    ex = TaskExecutor(RobotBody(world, 0), AStarReplanPathfinder(60, 50), world.targets(), 1, RobotConfig())
+    ex.assign([1, 0], 1)
+    events = _walk(ex, limit=50_000)
+    assert ex.rescued == [0] and not ex.out_of_energy and not ex.stranded, [(e.kind, e.code) for e in events]
+    assert ex.expedition_turns >= 1 and 2 <= ex.expeditions <= MAX_TRIES_PER_STATION
+
+
 def test_a_hop_beyond_one_battery_is_retried_then_refused_without_running_dry():
     """A wall that makes the true way ~115 cells: not even one way fits a battery. Each failed attempt finds
     obstacles and is retried on the richer map, until the estimate no longer fits; the robot refuses, never dry."""
