@@ -1,6 +1,10 @@
 """Why each victim of a mission's joint optimum was not rescued: one run folder (or a matrix's runs/) in, one line per
 lost victim out, on the true map rebuilt from the run's config.
 
+Which robot could have done it: for each robot that could (on the true map) it also tries, alone and knowing
+nothing but what it senses, with the robot's own rules (A* on its sensed map): the first walk from its start to the
+nearest station the victim fits from, and an expedition from each station it charged at.
+
 For every mission it prints the station-to-station distances on the true map, the tether components, which robots
 could enter which component at the start (`distance + RESERVE <= battery`), where each robot was first sent by the
 first plan and where it first charged, where it charged at all, and whether it ended stranded; then, for each victim
@@ -22,9 +26,33 @@ from typing import Any
 
 import numpy as np
 
-from common.config import MissionConfig
+from common.config import MissionConfig, RobotConfig
 from common.energy import RESERVE, fits_from_full, hop_fits, tether_components
-from common.world import FULL_ENERGY, build_world, distance_fields
+from common.world import FULL_ENERGY, World, build_world, distance_fields
+from policy.pathfinding import AStarReplanPathfinder
+from robot.body import RobotBody
+from robot.executor import TaskExecutor
+
+
+def blind_try(world: World, start: tuple[int, int], station: int, victim: int, first_walk: bool) -> str:
+    """One robot alone, knowing nothing of the map, from `start` (its start cell for a first walk; a station's cell,
+    charged there, for an expedition): sent to `station` for `victim`, with the robot's own rules (A* on what it has
+    sensed). What came of it: 'rescued', 'stranded', 'refused' or 'other'."""
+    n_v = len(world.victims)
+    w = World(world.grid, victims=world.victims, stations=world.stations, robot_starts=np.array([start]), seed=0,
+              corner_cutting=world.corner_cutting)
+    ex = TaskExecutor(RobotBody(w, 0), AStarReplanPathfinder(w.width, w.height, corner_cutting=w.corner_cutting),
+                      w.targets(), n_v, RobotConfig(), corner_cutting=w.corner_cutting)
+    here = next((s for s, xy in enumerate(world.stations) if tuple(map(int, xy)) == start), None)
+    ex.assign(([n_v + station] if first_walk else [n_v + int(here)]) + [victim], 1)
+    refused = False
+    for _ in range(100_000):
+        if not ex.busy or ex.stranded or ex.out_of_energy:
+            break
+        refused |= any(e.kind == "unreachable" and e.target_id == victim for e in ex.step())
+    if victim in ex.rescued:
+        return "rescued"
+    return "dry" if ex.out_of_energy else "stranded" if ex.stranded else "refused" if refused else "other"
 
 
 def _events(run: Path) -> list[dict[str, Any]]:
@@ -88,6 +116,19 @@ def analyse(run: Path) -> dict[str, Any]:
         about = [f"r{e['r']} {e['kind']} {e.get('reason', '')} at ({e['x']},{e['y']}) b={e['b']:.0f} t={e['t']:.1f}"
                  for e in events if e["k"] == "event" and e.get("target") == v and e.get("kind") != "rescued"]
         gu = (m.get("given_up") or {}).get(str(v))
+        # Which robot could have done it, had it known nothing more than it sensed: its first walk from its start to
+        # the nearest station the victim fits from, and an expedition from each station it charged at.
+        tries: dict[str, str] = {}
+        for rid, info in robots.items():
+            if info["from_state_file"]:
+                continue
+            ok = [s for s in from_st if start_dist[rid, s] + RESERVE <= FULL_ENERGY]
+            if ok:
+                s = min(ok, key=lambda s: float(start_dist[rid, s]))
+                tries[f"r{rid} first walk to {s}"] = blind_try(world, tuple(info["start"]), s, v, True)
+            for a in info["charged_at"]:
+                if a not in from_st and any(station_dist[a, s] + RESERVE <= FULL_ENERGY for s in from_st):
+                    tries[f"r{rid} expedition from {a}"] = blind_try(world, st_xy[a], a, v, False)
         lost.append({
             "victim": v, "fits_from": from_st, "components": c,
             "station_to_victim": [round(float(st_to_v[v, s]), 1) for s in from_st],
@@ -96,6 +137,7 @@ def analyse(run: Path) -> dict[str, Any]:
                                            if set(info["can_enter_components"]) & set(c)),
             "one_way_from_a_charged_station": one_way,
             "events": about,
+            "blind_tries": tries,
             "given_up": None if gu is None else gu.get("reason", "")[:80],
         })
     hops = [[round(float(d), 1) for d in row] for row in station_dist]
@@ -127,6 +169,7 @@ def _print(a: dict[str, Any]) -> None:
               f" {v['optimum_robot']} could enter {v['could_enter_at_start']}"
               f" one-way {v['one_way_from_a_charged_station']}"
               f" given up: {v['given_up']}")
+        print(f"        alone and blind: {v['blind_tries']}")
         for e in v["events"]:
             print(f"        {e}")
 

@@ -55,11 +55,11 @@ class Expeditions:
         ex.expeditions += 1
         self._from_energy = ex.body.energy_used
         self._from_estimate = float(ex.distances.station_matrix()[here - ex.n_victims, target])
-        # A retry commits on `RETRY_COMMIT` only when this victim is the last in its queue: a robot that strands
-        # past its point of no return loses what it would still have done, so only one with nothing else to do risks it.
+        # A retry commits on `RETRY_COMMIT` only when nothing else in its queue can be done from here: a robot that
+        # strands past its point of no return loses what it would still have done, so only one with nothing else to do
+        # where it stands risks it.
         tries_before = self._tries.get((task, ex.n_victims + target), (0, -1))[0]
-        last = not any(t < ex.n_victims for t in ex.queue[1:])
-        self._commit_factor = RETRY_COMMIT if tries_before and last else EXPEDITION_COMMIT
+        self._commit_factor = RETRY_COMMIT if tries_before and self._nothing_else_here(here) else EXPEDITION_COMMIT
         self._log.setdefault(task, set()).update({here, ex.n_victims + target})
         self._left.setdefault(task, set()).add(here)
         tries, _ = self._tries.get((task, ex.n_victims + target), (0, -1))
@@ -111,6 +111,18 @@ class Expeditions:
         if heading >= self.ex.n_victims and self.ex.leg_target(task) != heading:
             self.ex.task_bad_stations.add(heading)
         return events
+
+    def _nothing_else_here(self, here: int) -> bool:
+        """Whether no victim queued after the one in hand can be done from station `here` (a target id) by tethered
+        hops on what the robot knows: each of them needs an expedition too, or there is none."""
+        ex = self.ex
+        matrix, known = ex.distances.station_matrix(), ex.distances.known_station_matrix()
+        for v in ex.queue[1:]:
+            if v < ex.n_victims:
+                st_to_v = ex.distances.without_bad(ex.distances.target_field(v)[ex.distances.station_rows()])
+                if station_hops(matrix, st_to_v, here - ex.n_victims, known_dist=known) is not None:
+                    return False
+        return True
 
     def _may_retry(self, task: int, station: int) -> bool:
         """Whether an expedition for `task` may set out for `station` again: it never left from there, it tried it
