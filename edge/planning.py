@@ -265,6 +265,22 @@ def _tether_proof(victim: int, robots: list[RobotPlanState], refused_by: dict[in
                         entry, f"{knowledge} (unknown cells free: a lower bound of the true distances)")
 
 
+def out_of_service_proofs(victims: list[int], grid: np.ndarray, targets: np.ndarray, n_victims: int, *,
+                          corner_cutting: bool = False, knowledge: str = "AP knowledge map") -> dict[int, dict]:
+    """Proofs for the victims left when every robot is out of service (run dry, or stranded: a stranded robot stops
+    where it stands and never moves again): no robot can stand on any station any more, so the tether closure of the
+    stations robots can get to is empty (`tether_proof` with no entry), or the victim is beyond reach even from full
+    (`reach_proof`). The report checks the same closure on the true map. Without these, such a mission stalls."""
+    n_targets = len(targets)
+    dist = knowledge_distances(grid, targets, [], corner_cutting=corner_cutting)
+    note = f"{knowledge} (unknown cells free: a lower bound of the true distances); every robot out of service"
+    proofs: dict[int, dict] = {}
+    for v in victims:
+        proof = tether_proof(v, dist[n_victims:n_targets, n_victims:n_targets], dist[v, n_victims:n_targets], [], note)
+        proofs[v] = proof if proof is not None else _proof(v, dist, n_victims, knowledge)
+    return proofs
+
+
 def _proof(victim: int, dist: np.ndarray, n_victims: int, knowledge: str) -> dict:
     n_targets = dist.shape[1]
     st = dist[victim, n_victims:n_targets]

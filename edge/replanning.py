@@ -22,7 +22,8 @@ from edge.allocation import Allocation, AllocationProblem, CostModel, allocator_
 from edge.anytime import BackgroundTraining, commit_problem, learned_orders, switch_decision, training_summary
 from edge.dispatch import Dispatch
 from edge.grouping import group_robots
-from edge.planning import FleetPlan
+from edge.mission import OUT_OF_SERVICE
+from edge.planning import FleetPlan, out_of_service_proofs
 from edge.view import APView
 
 log = logging.getLogger("bjot.ap")
@@ -102,6 +103,8 @@ class Planner:
         view = self.view
         assert view.poi is not None and view.knowledge is not None
         robot_ids = view.planning_robots()
+        if not robot_ids and self.give_up_out_of_service():
+            return
         if not robot_ids:
             if now >= self.next_no_robot_log:  # asked again every tick: say it now and then
                 self.next_no_robot_log = now + 5.0
@@ -149,6 +152,26 @@ class Planner:
             self.background = BackgroundTraining(self.allocator, learn_from, self.cfg.seed, self.clock)
             log.info("AP %d: %s training in the background on %d victims", self.pid, self.allocator.name,
                      len(remaining))
+
+    def give_up_out_of_service(self) -> bool:
+        """Every robot that has reported is out of service (dry, or stranded: it never moves again): the victims left
+        are given up with a proof that no robot can stand on a station any more (`out_of_service_proofs`). True when
+        that happened. A robot whose last status is anything else (killed, and perhaps restarting) keeps them open."""
+        view = self.view
+        if view.plan is None or view.poi is None or view.knowledge is None or not view.status:
+            return False
+        if any(st.state.name not in OUT_OF_SERVICE for st in view.status.values()):
+            return False
+        remaining = [v for v in view.state.remaining() if v not in view.state.given_up]
+        if not remaining:
+            return False
+        targets = np.concatenate([view.poi.victims, view.poi.stations]).astype(np.int64)
+        proofs = out_of_service_proofs(remaining, view.knowledge.grid, targets, len(view.poi.victims),
+                                       corner_cutting=self.cfg.world.corner_cutting)
+        for v, proof in proofs.items():
+            view.state.give_up(v, "no robot in service: every robot is out of energy or stranded", proof)
+        log.warning("AP %d: every robot is out of service: victims %s given up", self.pid, remaining)
+        return True
 
     def publish(self, fleet: FleetPlan, algorithm: str, reason: str, robot_ids: list[int],
                 allocation: Allocation | None, took: float, n_remaining: int, now: float) -> None:

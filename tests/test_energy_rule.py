@@ -309,6 +309,24 @@ def test_the_report_checks_a_tether_proof_on_the_true_map():
     assert out["given_up"]["1"]["refuted"] is True and out["victims_lost"] == [1]
 
 
+def test_with_every_robot_out_of_service_the_victims_left_are_given_up_with_a_proof_the_report_keeps():
+    """Every robot stranded (it never moves again) or dry: no robot can stand on a station any more, so the victims
+    left get a tether proof with no station reachable (not a stall), and the report's re-check on the true map keeps
+    it (given up, not lost; the joint optimum still counts them against the fleet)."""
+    from app.report import mission_outcome
+    from edge.planning import out_of_service_proofs
+
+    world = _island_world()
+    proofs = out_of_service_proofs([0, 1], world.grid, world.targets(), 2)
+    assert all(p["kind"] == "tether" and p["stations_reachable"] == [] and not p["reachable"]
+               for p in proofs.values())
+    assert proofs[1]["fits_from"] == [2] and proofs[0]["fits_from"] == [0, 1]
+    lead = {"given_up": {"0": "no robot in service", "1": "no robot in service"},
+            "given_up_proofs": {str(v): p for v, p in proofs.items()}}
+    out = mission_outcome(world, lead, [], [], {})
+    assert out["victims_lost"] == [] and not any(e["refuted"] for e in out["given_up"].values())
+
+
 def test_a_robot_that_has_not_charged_is_sent_to_a_station_group_no_robot_would_be_in():
     """Both robots would start at the stations on the left (robot 1 is nearer station (10, 5) than the island's);
     the island station is 60 cells from them, out of every hop. Robot 1, the nearer one that can reach it on its
