@@ -103,7 +103,7 @@ class Planner:
         view = self.view
         assert view.poi is not None and view.knowledge is not None
         robot_ids = view.planning_robots()
-        if not robot_ids and self.give_up_out_of_service():
+        if not robot_ids and self.give_up_out_of_service(now):
             return
         if not robot_ids:
             if now >= self.next_no_robot_log:  # asked again every tick: say it now and then
@@ -153,14 +153,16 @@ class Planner:
             log.info("AP %d: %s training in the background on %d victims", self.pid, self.allocator.name,
                      len(remaining))
 
-    def give_up_out_of_service(self) -> bool:
-        """Every robot that has reported is out of service (dry, or stranded: it never moves again): the victims left
-        are given up with a proof that no robot can stand on a station any more (`out_of_service_proofs`). True when
-        that happened. A robot whose last status is anything else (killed, and perhaps restarting) keeps them open."""
+    def give_up_out_of_service(self, now: float) -> bool:
+        """Every robot that has reported is out of service (dry, or stranded: it never moves again) or lost (gone for
+        `robot_lost_s`, its victims taken back): the victims left are given up with a proof that no robot can stand on
+        a station any more (`out_of_service_proofs`). True when that happened. A robot alive in any other state, or
+        gone for less than `robot_lost_s`, keeps them open."""
         view = self.view
         if view.plan is None or view.poi is None or view.knowledge is None or not view.status:
             return False
-        if any(st.state.name not in OUT_OF_SERVICE for st in view.status.values()):
+        if any(st.state.name not in OUT_OF_SERVICE and not view.members.robot_lost(r, now)
+               for r, st in view.status.items()):
             return False
         remaining = [v for v in view.state.remaining() if v not in view.state.given_up]
         if not remaining:
