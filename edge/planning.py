@@ -32,6 +32,12 @@ from common.energy import (
 )
 from edge.allocation.base import MatrixCost
 
+#: A robot is sent first to a station group no robot would be in only when its battery covers the optimistic way there
+#: with `HOP_SLACK` on it (plus the reserve): the walk is through unknown cells with no way home behind it, and one at
+#: the battery's edge strands (warehouse-10-20-10-2-1 seed 2: sent 93.8 cells by estimate, 100.8 by path, stranded;
+#: at 1.5 times the same map lost the seed that worked, 73.2 cells by estimate and by path).
+SEED_WALK_FACTOR = HOP_SLACK
+
 
 @dataclass(frozen=True)
 class RobotPlanState:
@@ -213,7 +219,7 @@ def _seed_station_groups(work: list[list[int]], pending: list[int], robots: list
         movable = [k for k, r in enumerate(robots)
                    if r.last_station is None and r.robot_id not in seeded
                    and len(in_group.get(natural[k], [])) != 1
-                   and any(dist[rows[k], s] + RESERVE <= r.battery for s in stations)
+                   and any(SEED_WALK_FACTOR * dist[rows[k], s] + RESERVE <= r.battery for s in stations)
                    and not any(r.robot_id in forbidden.get(v, set()) for v in victims)]
         if not movable:
             continue
@@ -224,7 +230,8 @@ def _seed_station_groups(work: list[list[int]], pending: list[int], robots: list
         pending[:] = [v for v in pending if v not in victims]
         keep = [v for v in work[k] if g in groups_of[v]]
         pending.extend(v for v in work[k] if g not in groups_of[v])
-        entry = min(stations, key=lambda s: float(dist[rows[k], s]))
+        entry = min((s for s in stations if SEED_WALK_FACTOR * dist[rows[k], s] + RESERVE <= robots[k].battery),
+                    key=lambda s: float(dist[rows[k], s]))
         work[k] = sorted(victims, key=lambda v: float(dist[entry, v])) + keep
         if old is not None:
             in_group[old].remove(k)
@@ -256,6 +263,22 @@ def _tether_proof(victim: int, robots: list[RobotPlanState], refused_by: dict[in
         entry.update(int(s) for s in np.flatnonzero(within))
     return tether_proof(victim, dist[n_victims:n_targets, n_victims:n_targets], dist[victim, n_victims:n_targets],
                         entry, f"{knowledge} (unknown cells free: a lower bound of the true distances)")
+
+
+def out_of_service_proofs(victims: list[int], grid: np.ndarray, targets: np.ndarray, n_victims: int, *,
+                          corner_cutting: bool = False, knowledge: str = "AP knowledge map") -> dict[int, dict]:
+    """Proofs for the victims left when every robot is out of service (run dry, or stranded: a stranded robot stops
+    where it stands and never moves again): no robot can stand on any station any more, so the tether closure of the
+    stations robots can get to is empty (`tether_proof` with no entry), or the victim is beyond reach even from full
+    (`reach_proof`). The report checks the same closure on the true map. Without these, such a mission stalls."""
+    n_targets = len(targets)
+    dist = knowledge_distances(grid, targets, [], corner_cutting=corner_cutting)
+    note = f"{knowledge} (unknown cells free: a lower bound of the true distances); every robot out of service"
+    proofs: dict[int, dict] = {}
+    for v in victims:
+        proof = tether_proof(v, dist[n_victims:n_targets, n_victims:n_targets], dist[v, n_victims:n_targets], [], note)
+        proofs[v] = proof if proof is not None else _proof(v, dist, n_victims, knowledge)
+    return proofs
 
 
 def _proof(victim: int, dist: np.ndarray, n_victims: int, knowledge: str) -> dict:

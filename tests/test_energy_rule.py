@@ -213,6 +213,23 @@ def test_a_hop_the_true_map_makes_too_long_is_retried_then_made_one_way():
     assert ex.rescued == [0] and not ex.out_of_energy and ex.expeditions >= 1, [(e.kind, e.code) for e in events]
 
 
+def test_an_expedition_that_turned_back_is_retried_on_the_map_it_made():
+    """A wall makes the true way ~79 cells: one way within a battery, but the first expedition meets the wall late,
+    its estimate proves 1.3 times too short, and it turns back at its point of no return. The way there is then
+    mapped; the retry (its victim the last one queued) commits on what is still unknown and rescues, never dry."""
+    from robot.expedition import MAX_TRIES_PER_STATION
+
+    grid = np.zeros((50, 60), dtype=np.uint8)
+    grid[0:34, 25] = 1  # open only below row 34
+    world = World(grid, victims=np.array([[55, 5]]), stations=np.array([[2, 5], [49, 5]]),
+                  robot_starts=np.array([[3, 5]]), seed=0)
+    ex = TaskExecutor(RobotBody(world, 0), AStarReplanPathfinder(60, 50), world.targets(), 1, RobotConfig())
+    ex.assign([1, 0], 1)
+    events = _walk(ex, limit=50_000)
+    assert ex.rescued == [0] and not ex.out_of_energy and not ex.stranded, [(e.kind, e.code) for e in events]
+    assert ex.expedition_turns >= 1 and 2 <= ex.expeditions <= MAX_TRIES_PER_STATION
+
+
 def test_a_hop_beyond_one_battery_is_retried_then_refused_without_running_dry():
     """A wall that makes the true way ~115 cells: not even one way fits a battery. Each failed attempt finds
     obstacles and is retried on the richer map, until the estimate no longer fits; the robot refuses, never dry."""
@@ -290,6 +307,24 @@ def test_the_report_checks_a_tether_proof_on_the_true_map():
     bridged.victims[1] = [32, 5]
     out = mission_outcome(bridged, {"given_up": {"1": "x"}, "given_up_proofs": {"1": wrong}}, [], [0], {})
     assert out["given_up"]["1"]["refuted"] is True and out["victims_lost"] == [1]
+
+
+def test_with_every_robot_out_of_service_the_victims_left_are_given_up_with_a_proof_the_report_keeps():
+    """Every robot stranded (it never moves again) or dry: no robot can stand on a station any more, so the victims
+    left get a tether proof with no station reachable (not a stall), and the report's re-check on the true map keeps
+    it (given up, not lost; the joint optimum still counts them against the fleet)."""
+    from app.report import mission_outcome
+    from edge.planning import out_of_service_proofs
+
+    world = _island_world()
+    proofs = out_of_service_proofs([0, 1], world.grid, world.targets(), 2)
+    assert all(p["kind"] == "tether" and p["stations_reachable"] == [] and not p["reachable"]
+               for p in proofs.values())
+    assert proofs[1]["fits_from"] == [2] and proofs[0]["fits_from"] == [0, 1]
+    lead = {"given_up": {"0": "no robot in service", "1": "no robot in service"},
+            "given_up_proofs": {str(v): p for v, p in proofs.items()}}
+    out = mission_outcome(world, lead, [], [], {})
+    assert out["victims_lost"] == [] and not any(e["refuted"] for e in out["given_up"].values())
 
 
 def test_a_robot_that_has_not_charged_is_sent_to_a_station_group_no_robot_would_be_in():
