@@ -192,12 +192,17 @@ class Collector:
 
     def _refused(self, item: Inbound) -> bool:
         """Whether the launcher refuses what it heard (counted): ids that do not match the key or the mission, a
-        final report that is malformed, absurd, from another process id than the one launched, or that differs
-        from the one already held (a role re-sends the same report until it is confirmed)."""
+        secured mission's status or event without its robot's valid signature for its key, a final report that is
+        malformed, absurd, from another process id than the one launched, or that differs from the one already held
+        (a role re-sends the same report until it is confirmed)."""
         msg = item.message
         if not isinstance(msg, wire.Message):
             return False
         reason = check_inbound(self.cfg, item.key, msg, self._metrics_roles())
+        if reason is None and self.signing is not None and isinstance(msg, wire.StatusMessage | wire.EventMessage):
+            # a secured mission: only the robot's own signature for this key (an AP's credentials may put on any
+            # robot's key in the edge's mesh), so the completion decision rests on verified statuses alone
+            reason = self.signing.report_refusal(msg, item.key)
         if reason is None and isinstance(msg, wire.MetricsMessage):
             at = (msg.role, int(msg.role_id))
             launched = next((c.proc.pid for c in self.children if (c.role, c.id) == at), None)

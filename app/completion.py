@@ -6,7 +6,9 @@ mission_complete on the control key, so the message is only a claim: the launche
 signed stop, once the robots' own records confirm every victim rescued (`CompletionCheck`). Those records are, per
 robot, its body's state file where the launcher can read it (`bjot up`: the robot saves it before it reports any
 rescue, so a genuine mission_complete always finds it up to date), else the robot's latest status as the launcher
-heard it on the robot's key (`bjot collect`; in the star the ACL lets only robot i's credentials put there).
+heard it on the robot's key (`bjot collect`), and only one robot i signed for that key (app/collector.py refuses,
+and counts, the others before they reach `status`): in the star the ACL already lets only robot i's credentials put
+there, in the edge's mesh any AP's credentials could, and only the signature tells them apart.
 
 A claim the records do not confirm when it comes is refused (counted once per message in report.json
 `refused.control` if no repeat of it is taken within GRACE_S), and never taken later on its own: the lead repeats
@@ -44,7 +46,7 @@ def _state_file_rescues(cfg: MissionConfig, rid: int) -> set[int] | None:
 
 def confirmed_rescues(cfg: MissionConfig, status: Mapping[int, wire.StatusMessage]) -> set[int]:
     """The victims the robots' own records hold: each robot's state file where readable, else its latest status as
-    heard on its own key."""
+    heard on its own key (in a secured mission, signed by that robot: the collector keeps no other)."""
     done: set[int] = set()
     for rid in range(cfg.robots):
         own = _state_file_rescues(cfg, rid)

@@ -9,6 +9,13 @@ signature of that party, checked by whoever acts on them:
   private half only the launcher's credentials file holds (`bjot up --secure`, `bjot collect`); every role obeys a
   stop only with a valid signature made no earlier than STOP_SKEW_S before the role started (and no later than
   STOP_SKEW_S ahead of its clock): an old stop of an earlier run with the same key cannot end a new one.
+- **a robot's statuses and events** (`wire.StatusMessage`, `wire.EventMessage`): signed by robot r with its own
+  key, over the message's fields and the key it is published on (`robot/<r>/status`, `robot/<r>/event`): an AP
+  and the launcher take a robot's status or event only with that robot's valid signature, so an AP's credentials
+  (which may put on any robot's key in the edge's mesh) can no longer speak for a robot, and a signed status
+  cannot be moved to another robot's key or message kind. Replays of a robot's own genuine messages are the
+  receivers' business: a status older than the last one heard is dropped (its seq), an event already heard is
+  dropped (its seq) (edge/vetting.py, app/collector.py).
 - **a model manifest** (`wire.ModelManifest`): signed by robot r with its own key (only robot r's credentials
   file holds it); an AP takes a model for robot r only with robot r's valid signature. The manifest carries the
   blob's hash, so a model accepted is byte for byte what robot r made (edge/model_receiver.py also requires that
@@ -43,8 +50,9 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey,
 from common import wire
 from common.errors import ConfigError
 
-__all__ = ["METADATA_KEY", "SIGNATURE_BYTES", "STOP_SKEW_S", "MissionKeys", "MissionSigning", "generate_keys",
-           "load_signing", "manifest_signed_bytes", "signing_metadata", "stop_signed_bytes", "strip_private"]
+__all__ = ["METADATA_KEY", "SIGNATURE_BYTES", "STOP_SKEW_S", "MissionKeys", "MissionSigning", "RobotReport",
+           "generate_keys", "load_signing", "manifest_signed_bytes", "report_signed_bytes", "signing_metadata",
+           "stop_signed_bytes", "strip_private"]
 
 #: The Zenoh config's `metadata` entry that holds a role's keys.
 METADATA_KEY = "bjot_signing"
@@ -54,6 +62,9 @@ SIGNATURE_BYTES = 64
 STOP_SKEW_S = 60.0
 _STOP_DOMAIN = b"bjot-stop-v1\x00"
 _MODEL_DOMAIN = b"bjot-model-v1\x00"
+_REPORT_DOMAIN = b"bjot-report-v1\x00"
+#: The robot messages a secured mission signs (statuses and events, common/wire.py).
+RobotReport = wire.StatusMessage | wire.EventMessage
 
 
 def _b64(raw: bytes) -> str:
@@ -110,6 +121,13 @@ def manifest_signed_bytes(mission: str, msg: wire.ModelManifest) -> bytes:
     return _MODEL_DOMAIN + mission.encode() + b"\x00" + wire.encode(dataclasses.replace(msg, signature=b""))
 
 
+def report_signed_bytes(mission: str, key: str, msg: RobotReport) -> bytes:
+    """What a status's or event's signature covers (docs/wire.md §5): the domain tag, the mission, NUL, the key it
+    is published on, NUL, the unsigned message (whose type code tells a status from an event)."""
+    return (_REPORT_DOMAIN + mission.encode() + b"\x00" + key.encode() + b"\x00" +
+            wire.encode(dataclasses.replace(msg, signature=b"")))
+
+
 @dataclass(frozen=True)
 class MissionSigning:
     """One role's view of a secured mission's keys: every public key, and its own private key if it has one."""
@@ -149,6 +167,36 @@ class MissionSigning:
             return "stop signed in the future"
         return None
 
+    # ----------------------------------------------------------------- statuses and events
+
+    def sign_report(self, msg: RobotReport, key: str) -> RobotReport:
+        """`msg` (a status or an event of this robot) signed for `key`, the key it is published on; needs the
+        robot's own private key."""
+        self._own_robot_key(msg.robot_id, "statuses and events")
+        unsigned = dataclasses.replace(msg, signature=b"")
+        return dataclasses.replace(unsigned, signature=self.private.sign(  # type: ignore[union-attr]
+            report_signed_bytes(self.mission, key, unsigned)))
+
+    def report_refusal(self, msg: RobotReport, key: str) -> str | None:
+        """Why a status or event heard on `key` is refused (a counter name), or None when robot `msg.robot_id`
+        signed it for that key."""
+        if not msg.signature:
+            return "unsigned"
+        if not 0 <= msg.robot_id < len(self.robot_public):
+            return "no robot key"
+        try:
+            self.robot_public[msg.robot_id].verify(msg.signature, report_signed_bytes(self.mission, key, msg))
+        except InvalidSignature:
+            return "signature invalid"
+        return None
+
+    def _own_robot_key(self, rid: int, what: str) -> None:
+        if self.private is None:
+            raise ConfigError(f"this role holds no signing key: only a robot signs its {what}")
+        if not 0 <= rid < len(self.robot_public) or \
+                _raw_public(self.robot_public[rid]) != _raw_public(self.private.public_key()):
+            raise ConfigError(f"this key is not robot {rid}'s: a robot signs only its own {what}")
+
     # ----------------------------------------------------------------- model manifests
 
     def sign_manifest(self, msg: wire.ModelManifest,
@@ -156,12 +204,8 @@ class MissionSigning:
         """`msg` with this robot's signature; needs the robot's private key (and its id's public key to match).
         With `chunks` (every chunk of the model), the manifest first gets their digests (`chunk_digests`), which
         the signature then covers: an AP files only the chunks it lists, so no forged chunk can deny the model."""
-        if self.private is None:
-            raise ConfigError("this role holds no signing key: only a robot signs its models")
         rid = msg.robot_id
-        if not 0 <= rid < len(self.robot_public) or \
-                _raw_public(self.robot_public[rid]) != _raw_public(self.private.public_key()):
-            raise ConfigError(f"this key is not robot {rid}'s: a robot signs only its own models")
+        self._own_robot_key(rid, "models")
         if chunks is not None:
             if len(chunks) > wire.MAX_DIGESTED_CHUNKS:
                 raise ConfigError(f"robot {rid}: a signed model holds at most {wire.MAX_DIGESTED_CHUNKS} chunks "
@@ -171,7 +215,8 @@ class MissionSigning:
 
             msg = dataclasses.replace(msg, chunk_digests=chunk_digests(chunks))
         unsigned = dataclasses.replace(msg, signature=b"")
-        return dataclasses.replace(unsigned, signature=self.private.sign(manifest_signed_bytes(self.mission, unsigned)))
+        return dataclasses.replace(unsigned, signature=self.private.sign(  # type: ignore[union-attr]
+            manifest_signed_bytes(self.mission, unsigned)))
 
     def manifest_refusal(self, msg: wire.ModelManifest) -> str | None:
         """Why a manifest is refused (a counter name), or None when robot `msg.robot_id` signed it."""

@@ -665,11 +665,17 @@ class StatusMessage(Message):
     steps: int
     energy_used: float
     rescued: np.ndarray = ()  # type: ignore[assignment]
+    #: the robot's Ed25519 signature over the other fields and the key it is published on (common/signing.py;
+    #: docs/wire.md §5). Optional: left out (empty) in a plain mission, which keeps the 11-field layout
+    signature: bytes = b""
     _KINDS: ClassVar = (
-        ID, SEQ, U16, U16, ENERGY, _Enum(RobotState), U32, _Int(-1, U32_MAX), U32, _Float(0.0), U16_ARRAY
+        ID, SEQ, U16, U16, ENERGY, _Enum(RobotState), U32, _Int(-1, U32_MAX), U32, _Float(0.0), U16_ARRAY,
+        _Bytes(0, SIGNATURE_BYTES),
     )
+    _OPTIONAL_TAIL: ClassVar[int] = 1
 
     def _check(self) -> None:
+        _check_signature("status", self.signature)
         if np.any(np.diff(self.rescued.astype(np.int64)) <= 0):  # kept sorted and unique, in any input order
             object.__setattr__(self, "rescued", _frozen(np.unique(self.rescued)))
 
@@ -693,8 +699,14 @@ class EventMessage(Message):
     reason: RefusalReason = RefusalReason.none
     need: float = 0.0  # energy the robot computed it needed (refusals)
     home: float = 0.0  # the robot's way home it computed (refusals; 65535 = none known)
+    #: the robot's signature, as a status's (docs/wire.md §5); optional: left out in a plain mission
+    signature: bytes = b""
     _KINDS: ClassVar = (ID, SEQ, _Enum(EventKind), _Int(-1, U16_MAX - 1), U16, U16, ENERGY, U32, LENGTH, SECONDS,
-                        _Enum(RefusalReason), ENERGY, LENGTH)
+                        _Enum(RefusalReason), ENERGY, LENGTH, _Bytes(0, SIGNATURE_BYTES))
+    _OPTIONAL_TAIL: ClassVar[int] = 1
+
+    def _check(self) -> None:
+        _check_signature("event", self.signature)
 
 
 @dataclass(frozen=True, eq=False)

@@ -73,8 +73,10 @@ class APProcess(RoleProcess):
         return self.lead.is_lead(self.clock())
 
     def use_signing(self, signing: MissionSigning | None) -> None:
-        """As a role, and the model receiver takes a robot's model only with that robot's signature."""
+        """As a role; the model receiver takes a robot's model, the vetting its statuses and events, only with that
+        robot's signature."""
         super().use_signing(signing)
+        self.lead.vetting.signing = signing  # and a robot's status or event only with that robot's signature
         if signing is not None:
             self.models.require_signatures(signing)
 

@@ -13,6 +13,7 @@ from typing import Any
 
 from common import wire
 from common.config import MissionConfig
+from common.signing import MissionSigning
 from common.trust import MAX_SEQ_STEP, MAX_VERSION, MAX_VERSION_STEP, Refusals, id_in_key
 from common.world import FULL_ENERGY, RESCUE_COST_MAX
 from edge.claims import RESCUE_REACH, RobotTrail, SpeedBound, beyond_reach_refuted, chebyshev, top_speed
@@ -44,6 +45,9 @@ class Vetting:
     unverified_claims: list[dict[str, int]] = field(default_factory=list)  # claims in the first status heard
     deferred_claims: set[tuple[int, int]] = field(default_factory=set)  # claims no known plan gave the robot (yet)
     refuted_proofs: list[dict[str, Any]] = field(default_factory=list)  # beyond_reach claims the AP's map refutes
+    #: a secured mission's keys: a status or event counts only with its robot's signature for its key (None: plain)
+    signing: MissionSigning | None = None
+    event_seqs: dict[int, set[int]] = field(default_factory=dict)  # secured: robot -> event seqs heard (replays)
 
     def __post_init__(self) -> None:
         self.speed = top_speed(self.cfg.robot.step_delay_s)
@@ -57,6 +61,29 @@ class Vetting:
             self.refusals.refuse(msg_type, "robot id differs from its key", f"robot {rid} on {key}")
             return False
         return True
+
+    def signed_by_robot(self, msg_type: str, msg: wire.StatusMessage | wire.EventMessage, key: str) -> bool:
+        """A plain mission: always. A secured one: only with the robot's own signature for this key (an AP's
+        credentials may put on any robot's key in the edge's mesh, and the ACL sees only the link); refused and
+        counted otherwise (`status: unsigned`, `event: signature invalid`, ...)."""
+        if self.signing is None:
+            return True
+        refused = self.signing.report_refusal(msg, key)
+        if refused is None:
+            return True
+        self.refusals.refuse(msg_type, refused, f"robot {msg.robot_id} seq {msg.seq} on {key}")
+        return False
+
+    def event_replayed(self, msg: wire.EventMessage) -> bool:
+        """A secured mission: whether this robot's event of that seq was heard already (a replay of a signed
+        event: dropped quietly, as an old status is). Reset when its process restarts (it numbers afresh)."""
+        if self.signing is None:
+            return False
+        seen = self.event_seqs.setdefault(msg.robot_id, set())
+        if msg.seq in seen:
+            return True
+        seen.add(int(msg.seq))
+        return False
 
     def plan(self, msg: wire.PlanMessage, key: str, own_versions: set[int]) -> str:
         """"adopt": a plan from another AP of this mission, on that AP's own key, for this fleet, a plausible
@@ -87,7 +114,7 @@ class Vetting:
     def status(self, msg: wire.StatusMessage, key: str, now: float) -> StatusVerdict | None:
         """The checks on one status; None if it is refused (or old). Passed, its trail point and number are noted."""
         rid = msg.robot_id
-        if not self.robot_sender_ok("status", rid, key):
+        if not self.robot_sender_ok("status", rid, key) or not self.signed_by_robot("status", msg, key):
             return None
         prev = self.view.status.get(rid)
         restarted = False
@@ -131,6 +158,7 @@ class Vetting:
         trail.add(int(msg.steps), xy)
         if restarted:
             self.seq_bound(rid).reset()  # a restarted process numbers afresh
+            self.event_seqs.pop(rid, None)  # its events too
         self.seq_bound(rid).note(int(msg.seq), now)
         return StatusVerdict(restarted=restarted, first_heard=prev is None)
 
@@ -224,7 +252,9 @@ class Vetting:
     def event(self, msg: wire.EventMessage, key: str, now: float) -> bool:
         """The checks on one event; passed, its trail point is noted."""
         rid = msg.robot_id
-        if not self.robot_sender_ok("event", rid, key):
+        if not self.robot_sender_ok("event", rid, key) or not self.signed_by_robot("event", msg, key):
+            return False
+        if self.event_replayed(msg):
             return False
         if not self.view.on_map(msg.x, msg.y):  # a route planned from there would index outside the map
             self.refusals.refuse("status", "position off the map", f"robot {rid} at ({msg.x},{msg.y})")

@@ -87,9 +87,16 @@ class RobotProcess(RoleProcess):
 
     def use_signing(self, signing: MissionSigning | None) -> None:
         """As a role, and the uploader signs this robot's manifests with its own key."""
+        if signing is not None and (signing.private is None or not 0 <= self.pid < len(signing.robot_public)):
+            raise ConfigError(f"robot {self.pid}: its config holds no signing key of its own (a secured mission's "
+                              "APs and launcher take only its signed statuses and events)")
         super().use_signing(signing)
-        if signing is not None and signing.private is not None and self.uploader is not None:
+        if signing is not None and self.uploader is not None:
             self.uploader.sign_manifests(signing)
+
+    def _signed(self, key: str, msg: wire.StatusMessage | wire.EventMessage) -> wire.StatusMessage | wire.EventMessage:
+        """A secured mission: `msg` signed with this robot's key for `key` (common/signing.py); plain: as it is."""
+        return msg if self.signing is None else self.signing.sign_report(msg, key)
 
     def setup(self) -> None:
         self.bus.subscribe(self.keys.tasks(self.pid))
@@ -306,7 +313,8 @@ class RobotProcess(RoleProcess):
             rescued=np.array(ex.rescued if ex else [], dtype=np.uint16),
         )
         self.status_seq += 1
-        self.bus.publish(self.keys.status(self.pid), msg)
+        key = self.keys.status(self.pid)
+        self.bus.publish(key, self._signed(key, msg))
 
     def _publish_event(self, event: RobotEvent) -> None:
         msg = wire.EventMessage(
@@ -318,7 +326,8 @@ class RobotProcess(RoleProcess):
         self.event_seq += 1
         if event.reason:
             log.info("robot %d: %s target %d: %s", self.pid, event.kind, event.target_id, event.reason)
-        self.bus.publish(self.keys.event(self.pid), msg)
+        key = self.keys.event(self.pid)
+        self.bus.publish(key, self._signed(key, msg))
 
     def _upload_model(self) -> None:
         """Send the CCQ evaluation network to the APs, chunked, over the emulated radio link."""
