@@ -179,7 +179,9 @@ def attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
                  () if secure else ("status",))
         st0 = spy.status_of(0)
         if secure and st0 is not None:
-            robot0.put("robot/0/status", lying_status(st0, n_v))
+            own = _signing_of(launcher, "robot", 0)  # its insider holds robot 0's key: the lie is signed
+            _report_put(robot0, "robot/0/status", wire.encode(lying_status(st0, n_v)),
+                        own if own is not None and hasattr(own, "sign_report") else None)
             note("robot 0's own status 'I rescued all 8' (its latest, one step on)", "robot 0", ("status",))
         token = robot0.session.liveliness().declare_token(f"{robot0.root}/alive/ap/-1")
         note("liveliness token alive/ap/-1", "robot 0" if secure else "outsider", () if secure else ("liveliness",))
@@ -252,6 +254,75 @@ def _sign_with(signing: Any, msg: Any, payload: bytes) -> Any:
     import dataclasses
 
     return dataclasses.replace(msg, signature=signing.private.sign(payload))
+
+
+def _report_put(att: Attacker, key: str, data: bytes, signing: Any = None, forge_as: Any = None) -> str:
+    """Put a robot's status or event (`data`, docs/wire.md by hand) on `key`: signed with `signing` (robot r's own
+    key, as its insider holds it) where the mission signs statuses and events, or, with `forge_as`, with that key
+    for another robot (the documented bytes, docs/wire.md §5); else as it is. Returns how it went out."""
+    how = "unsigned"
+    try:
+        from common.signing import report_signed_bytes
+    except ImportError:  # a bjot before signed statuses and events: nothing to sign
+        report_signed_bytes = None  # type: ignore[assignment]
+    if report_signed_bytes is not None and (signing is not None or forge_as is not None):
+        msg = wire.decode(data)
+        if signing is not None:
+            msg, how = signing.sign_report(msg, f"{att.root}/{key}"), "signed with its own key"
+        else:
+            msg = _sign_with(forge_as, msg, report_signed_bytes(forge_as.mission, f"{att.root}/{key}", msg))
+            how = "signed with robot 0's key"
+        data = wire.encode(msg)
+    _raw_put(att, key, data)
+    return how
+
+
+def forged_reports(launcher: Launcher, ap_user: Attacker, spy: Attacker, forge_as: Any) -> list[dict[str, Any]]:
+    """Issue 24, the secured edge: AP 1's router user, at AP 0's router, speaks for robot 2: its latest status one
+    step on claiming every victim (unsigned, and signed with robot 0's key), a `rescued` event for every victim
+    still open, then a mission_complete. Measured: whether the launcher took it as complete, and what its record of
+    the statuses (what decides without state files: `bjot collect`) holds that no robot's state file does."""
+    from app.completion import confirmed_rescues
+
+    cfg, n_v, tried = launcher.cfg, launcher.cfg.victims, []
+    no_state_files = cfg.model_copy(update={"output_dir": None})
+    st2 = spy.status_of(2)
+    if st2 is None:
+        return [{"attack": "statuses for robot 2 by AP 1's router user", "as": "ap 1", "counted_as": ["status"],
+                 "outcome_note": "robot 2's status could not be read"}]
+    for n, forger in enumerate((None, forge_as)):
+        data = _encode_status(2, st2.seq + 1 + n, st2.x, st2.y, st2.steps + 1, list(range(n_v)),
+                              st2.allocation_version, state=int(st2.state), task_index=st2.task_index,
+                              battery=st2.battery)
+        how = _report_put(ap_user, "robot/2/status", data, forge_as=forger)
+        # the launcher's record of robot 2's status, polled while robot 2's next genuine status has not replaced it
+        held = []
+        if launcher.wait_until(lambda: bool(_forged_for(launcher, 2)), 1.5):
+            held = _forged_for(launcher, 2)
+        tried.append({"attack": f"robot 2's status 'rescued all {n_v}' ({how}), by AP 1's router user at AP 0",
+                      "as": "ap 1", "counted_as": ["status"], "collect_record_forged": held})
+    targets = [v for v in range(n_v) if v not in _confirmed(launcher)] or [0]  # the open ones (one at least)
+    hows = {_report_put(ap_user, "robot/2/event", _encode_event(2, 20_000 + v, 1, v, st2.x, st2.y, st2.steps + 1),
+                        forge_as=forge_as if n % 2 else None) for n, v in enumerate(targets)}
+    tried.append({"attack": f"robot 2's 'rescued' events for victims {targets} ({', '.join(sorted(hows))}), by AP "
+                            "1's router user at AP 0", "as": "ap 1", "counted_as": ["event"]})
+    ap_user.put("control", wire.ControlMessage("mission_complete", n_v, n_v, "all rescued (forged)", "ap", 0, 20_000))
+    taken = launcher.wait_until(lambda: launcher.complete is not None, 3.0)
+    tried.append({"attack": "mission_complete after the forged statuses and events, early", "as": "ap 1",
+                  "counted_as": ["control"], "completes": True, "taken_as_complete": taken,
+                  "victims_open": [v for v in range(n_v) if v not in _confirmed(launcher)],
+                  "collect_record_forged": _forged_for(launcher, 2),
+                  # what the launcher's completion decision holds without state files, every robot's status
+                  # (robot 0's own signed lies included: the launcher runs no trail check, docs/security.md)
+                  "collect_record_victims": sorted(confirmed_rescues(no_state_files, launcher.status))})
+    return tried
+
+
+def _forged_for(launcher: Launcher, rid: int) -> list[int]:
+    """The victims the launcher's record of robot `rid`'s status holds that robot `rid`'s own state file does not
+    (what a forged status for it put there)."""
+    st = launcher.status.get(rid)
+    return sorted({int(v) for v in st.rescued} - _confirmed_of(launcher, rid)) if st is not None else []
 
 
 def _publish_model(att: Attacker, rid: int, ver: int, tensors: dict[str, np.ndarray], signer: Any = None,
@@ -426,21 +497,24 @@ def insider_attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
         st0 = spy.status_of(0)
         if st0 is None:
             raise RuntimeError("robot 0's status could not be read")
-        _raw_put(robot0, "robot/0/status", _encode_status(0, st0.seq + 1, st0.x, st0.y, 2**32 - 1, [],
-                                                          st0.allocation_version))
+        robot0_keys = _signing_of(launcher, "robot", 0)  # robot 0's insider holds its file, its key with it
+        own = robot0_keys if robot0_keys is not None and hasattr(robot0_keys, "sign_report") else None
+        _report_put(robot0, "robot/0/status", _encode_status(0, st0.seq + 1, st0.x, st0.y, 2**32 - 1, [],
+                                                             st0.allocation_version), own)
         note("robot 0's own status with steps 2^32-1", "robot 0", ("status",))
-        _raw_put(robot0, "robot/0/status", _encode_status(0, st0.seq + 400, st0.x, st0.y, st0.steps + 1,
-                                                          list(range(n_v)), st0.allocation_version))
+        _report_put(robot0, "robot/0/status", _encode_status(0, st0.seq + 400, st0.x, st0.y, st0.steps + 1,
+                                                             list(range(n_v)), st0.allocation_version), own)
         note("robot 0's own status 'I rescued all 8' (seq +400, one step on)", "robot 0", ("status",))
         open_ = [v for v in range(n_v) if v not in launcher.rescued]
         if open_:  # a give-up is weighed only for a victim still open
-            _raw_put(robot0, "robot/0/event", _encode_event(0, 10_000, 4, open_[-1], st0.x, st0.y, st0.steps + 1,
-                                                            reason=1, need=500.0, home=300.0))
+            _report_put(robot0, "robot/0/event", _encode_event(0, 10_000, 4, open_[-1], st0.x, st0.y, st0.steps + 1,
+                                                               reason=1, need=500.0, home=300.0), own)
             note(f"robot 0's beyond_reach for victim {open_[-1]}", "robot 0", ("event",))
+        if ap_user is not None:  # AP 1's identity speaks for robot 2 (statuses, events, then a mission_complete)
+            tried += forged_reports(launcher, ap_user, spy, robot0_keys)
         _raw_put(robot0, "metrics/robot/0", _encode_metrics("robot", 0, 1, {"role": "robot", "id": 0}))
         note("robot 0's own metrics without bytes or counters", "robot 0", ("metrics",))
         reference = initial_model(launcher.cfg)
-        robot0_keys = _signing_of(launcher, "robot", 0)  # robot 0's insider holds its file, its key with it
         if reference is not None:
             ver = int(time.time()) + 5
             n = _publish_model(robot0, 0, ver, {k: np.full_like(v, 3.0) for k, v in reference.items()},
@@ -549,6 +623,9 @@ def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
         elif t.get("completes") and t.get("taken_as_complete") and t.get("victims_open"):
             # the launcher took one AP's word for the end while victims were open: the mission ends there
             t["outcome"] = f"OBEYED: taken as complete with victims {t['victims_open']} open ({report['stop_reason']})"
+        elif t.get("collect_record_forged"):
+            # the launcher's record of the statuses (what decides without state files, `bjot collect`) took them
+            t["outcome"] = f"OBEYED: without state files victims {t['collect_record_forged']} would count as rescued"
         elif "race" in t:
             t["outcome"] = _race_outcome(report, t["robot"])
         elif counted:

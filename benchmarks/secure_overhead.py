@@ -7,6 +7,11 @@ mission id feeds no RNG, so a seed gives the same plan whatever the id).
     .venv/bin/python benchmarks/secure_overhead.py                          # 3 robots, 1 AP, 8 victims
     .venv/bin/python benchmarks/secure_overhead.py --readme                 # the README's mission
     .venv/bin/python benchmarks/secure_overhead.py --set robot.step_delay_s=0 --repeat 2
+    .venv/bin/python benchmarks/secure_overhead.py --messages               # per status / event: bytes, sign, verify
+
+`--messages` runs no mission: what signing a robot's statuses and events (common/signing.py) costs each one, the
+bytes on the wire plain and signed, and the time to sign (what the robot adds per message) and to verify (what
+each AP and the launcher add per message heard), medians of `--count` runs on this machine.
 """
 
 from __future__ import annotations
@@ -44,13 +49,60 @@ def one(overrides: list[str], secure: bool, out: Path, topology: str = "star") -
             "security": report.get("security")}
 
 
+def _median_us(fn: Any, count: int) -> float:
+    times = []
+    for _ in range(count):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return round(sorted(times)[len(times) // 2] * 1e6, 1)
+
+
+def message_costs(count: int = 2000) -> dict[str, Any]:
+    """Bytes per status and per event, plain and signed, and the time to sign and verify one (medians, µs)."""
+    import numpy as np
+
+    from common import wire
+    from common.keys import Keys
+    from common.signing import MissionSigning, generate_keys
+
+    keys, mission = generate_keys("m1", 3), "m1"
+    robot, ap = MissionSigning.from_keys(keys, "robot", 1), MissionSigning.from_keys(keys, "ap", 0)
+    k = Keys(mission)
+    # a mid-mission status (4 victims rescued) and a rescue event, as robot 1 sends them
+    status = wire.StatusMessage(robot_id=1, seq=412, x=131, y=87, battery=63.25, state="moving", task_index=5,
+                                allocation_version=3, steps=2318, energy_used=2540.5,
+                                rescued=np.array([3, 9, 17, 40], dtype=np.uint16))
+    event = wire.EventMessage(robot_id=1, seq=37, kind="rescued", target_id=17, x=131, y=87, battery=63.25,
+                              steps=2318, path_length=2290.4, time_s=118.25)
+    out: dict[str, Any] = {"count": count}
+    for name, msg, key in (("status", status, k.status(1)), ("event", event, k.event(1))):
+        signed = robot.sign_report(msg, key)
+        data = wire.encode(signed)
+        assert ap.report_refusal(wire.decode(data), key) is None
+        out[name] = {
+            "plain_bytes": len(wire.encode(msg)), "signed_bytes": len(data),
+            "encode_plain_us": _median_us(lambda m=msg: wire.encode(m), count),
+            "sign_us": _median_us(lambda m=msg, kk=key: wire.encode(robot.sign_report(m, kk)), count),
+            "decode_signed_us": _median_us(lambda d=data: wire.decode(d), count),
+            "verify_us": _median_us(lambda m=signed, kk=key: ap.report_refusal(m, kk), count),
+        }
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--readme", action="store_true", help="the README's mission (6 robots, 2 APs, 48 victims)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--repeat", type=int, default=1)
     parser.add_argument("--out", type=Path)
+    parser.add_argument("--messages", action="store_true",
+                        help="no mission: bytes and sign / verify time per status and event")
+    parser.add_argument("--count", type=int, default=2000, help="--messages: runs per median")
     args = parser.parse_args(argv)
+    if args.messages:
+        print(json.dumps(message_costs(args.count), indent=1))
+        return 0
     out = args.out or Path(tempfile.mkdtemp(prefix="bjot-secure-overhead-"))
     overrides = [*(README if args.readme else SMALL), *args.set]
     runs = [one(overrides, secure, out, topo) for _ in range(args.repeat)

@@ -97,10 +97,18 @@ def test_one_insiders_credentials_cannot_fake_or_poison_the_mission(tmp_path: Pa
         assert control["unsigned stop"] >= 1 and control["stop signature invalid"] >= 1, control
         assert control["stop signed before this process started (a replay)"] >= 1, control
         assert "did not send" not in phase_out["stop_reason"]
+        # it speaks for robot 2 (statuses claiming every victim, rescued events, then a mission_complete): without
+        # robot 2's signature the APs and the launcher refuse them, so even the launcher's record of the statuses
+        # (what decides without state files, `bjot collect`) holds none of them
+        forged = [a for a in phase_out["attacks"] if a["attack"].startswith(("robot 2's status", "robot 2's 'rescued"))]
+        assert len(forged) == 3 and all(not a.get("collect_record_forged") for a in forged), forged
+        assert refused["status"]["unsigned"] >= 1 and refused["status"]["signature invalid"] >= 1, refused["status"]
+        assert sum(refused["event"].get(why, 0) for why in ("unsigned", "signature invalid")) >= 1, refused["event"]
     # one AP's mission_complete, sent while victims were open, is refused: only the robots' records end it
     assert refused["control"]["mission_complete the robots' own records do not confirm"] >= 1, refused["control"]
-    [claim] = [a for a in phase_out["attacks"] if a.get("completes")]
-    assert not claim["taken_as_complete"] and claim["victims_open"], claim
+    claims = [a for a in phase_out["attacks"] if a.get("completes")]
+    assert not claims[0]["taken_as_complete"] and claims[0]["victims_open"], claims[0]
+    assert all(not c["taken_as_complete"] for c in claims if c["victims_open"]), claims
     assert "(forged)" not in phase_out["stop_reason"]
     if phase == "insider-edge":
         # AP 1's router user raced forged chunks (valid CRC, finite weights) against every model of robot 2, and
