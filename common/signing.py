@@ -16,6 +16,9 @@ signature of that party, checked by whoever acts on them:
   cannot be moved to another robot's key or message kind. Replays of a robot's own genuine messages are the
   receivers' business: a status older than the last one heard is dropped (its seq), an event already heard is
   dropped (its seq) (edge/vetting.py, app/collector.py).
+- **the PoI set** (`wire.PoiMessage`): signed by the scanner with its own key, over the set and its key, and taken
+  by an AP or a robot of a secured mission only with that signature (the edge's mesh lets an AP's credentials put
+  on the PoI key too, and a first forged set would be the one in force).
 - **a model manifest** (`wire.ModelManifest`): signed by robot r with its own key (only robot r's credentials
   file holds it); an AP takes a model for robot r only with robot r's valid signature. The manifest carries the
   blob's hash, so a model accepted is byte for byte what robot r made (edge/model_receiver.py also requires that
@@ -51,8 +54,8 @@ from common import wire
 from common.errors import ConfigError
 
 __all__ = ["METADATA_KEY", "SIGNATURE_BYTES", "STOP_SKEW_S", "MissionKeys", "MissionSigning", "RobotReport",
-           "generate_keys", "load_signing", "manifest_signed_bytes", "report_signed_bytes", "signing_metadata",
-           "stop_signed_bytes", "strip_private"]
+           "generate_keys", "load_signing", "manifest_signed_bytes", "poi_signed_bytes", "report_signed_bytes",
+           "signing_metadata", "stop_signed_bytes", "strip_private"]
 
 #: The Zenoh config's `metadata` entry that holds a role's keys.
 METADATA_KEY = "bjot_signing"
@@ -63,6 +66,7 @@ STOP_SKEW_S = 60.0
 _STOP_DOMAIN = b"bjot-stop-v1\x00"
 _MODEL_DOMAIN = b"bjot-model-v1\x00"
 _REPORT_DOMAIN = b"bjot-report-v1\x00"
+_POI_DOMAIN = b"bjot-poi-v1\x00"
 #: The robot messages a secured mission signs (statuses and events, common/wire.py).
 RobotReport = wire.StatusMessage | wire.EventMessage
 
@@ -87,12 +91,14 @@ class MissionKeys:
     mission: str
     stop: Ed25519PrivateKey
     robots: tuple[Ed25519PrivateKey, ...]
+    scanner: Ed25519PrivateKey | None = None  # signs the PoI set
 
 
 def generate_keys(mission: str, robots: int) -> MissionKeys:
-    """A fresh stop key and one model key per robot (Ed25519)."""
+    """A fresh stop key, one key per robot (its models, statuses and events) and the scanner's (Ed25519)."""
     return MissionKeys(mission, Ed25519PrivateKey.generate(), tuple(Ed25519PrivateKey.generate()
-                                                                     for _ in range(robots)))
+                                                                     for _ in range(robots)),
+                       Ed25519PrivateKey.generate())
 
 
 def signing_metadata(keys: MissionKeys, role: str, pid: int | None) -> dict[str, Any]:
@@ -104,8 +110,12 @@ def signing_metadata(keys: MissionKeys, role: str, pid: int | None) -> dict[str,
         "stop_public": _b64(_raw_public(keys.stop.public_key())),
         "robot_public": [_b64(_raw_public(k.public_key())) for k in keys.robots],
     }
+    if keys.scanner is not None:
+        entry["scanner_public"] = _b64(_raw_public(keys.scanner.public_key()))
     if role == "launcher":
         entry["private"] = _b64(_raw_private(keys.stop))
+    elif role == "scanner" and keys.scanner is not None:
+        entry["private"] = _b64(_raw_private(keys.scanner))
     elif role == "robot" and pid is not None and 0 <= pid < len(keys.robots):
         entry["private"] = _b64(_raw_private(keys.robots[pid]))
     return entry
@@ -128,6 +138,12 @@ def report_signed_bytes(mission: str, key: str, msg: RobotReport) -> bytes:
             wire.encode(dataclasses.replace(msg, signature=b"")))
 
 
+def poi_signed_bytes(mission: str, key: str, msg: wire.PoiMessage) -> bytes:
+    """What the PoI set's signature covers (docs/wire.md §5): as a status's, under its own domain tag."""
+    return (_POI_DOMAIN + mission.encode() + b"\x00" + key.encode() + b"\x00" +
+            wire.encode(dataclasses.replace(msg, signature=b"")))
+
+
 @dataclass(frozen=True)
 class MissionSigning:
     """One role's view of a secured mission's keys: every public key, and its own private key if it has one."""
@@ -136,6 +152,8 @@ class MissionSigning:
     stop_public: Ed25519PublicKey
     robot_public: tuple[Ed25519PublicKey, ...]
     private: Ed25519PrivateKey | None = None
+    #: the scanner's public key; None in a config written before the PoI set was signed (it is then not checked)
+    scanner_public: Ed25519PublicKey | None = None
 
     @classmethod
     def from_keys(cls, keys: MissionKeys, role: str, pid: int | None = None) -> MissionSigning:
@@ -197,6 +215,29 @@ class MissionSigning:
                 _raw_public(self.robot_public[rid]) != _raw_public(self.private.public_key()):
             raise ConfigError(f"this key is not robot {rid}'s: a robot signs only its own {what}")
 
+    # ----------------------------------------------------------------- the PoI set
+
+    def sign_poi(self, msg: wire.PoiMessage, key: str) -> wire.PoiMessage:
+        """`msg` signed for `key` with the scanner's key (this role's own private key must be the scanner's)."""
+        if self.private is None or self.scanner_public is None or \
+                _raw_public(self.scanner_public) != _raw_public(self.private.public_key()):
+            raise ConfigError("this role holds no scanner key: only the scanner signs the PoI set")
+        unsigned = dataclasses.replace(msg, signature=b"")
+        return dataclasses.replace(unsigned, signature=self.private.sign(poi_signed_bytes(self.mission, key, unsigned)))
+
+    def poi_refusal(self, msg: wire.PoiMessage, key: str) -> str | None:
+        """Why a PoI set heard on `key` is refused (a counter name), or None when the scanner signed it for that
+        key (or this config names no scanner key: written before the PoI set was signed)."""
+        if self.scanner_public is None:
+            return None
+        if not msg.signature:
+            return "unsigned"
+        try:
+            self.scanner_public.verify(msg.signature, poi_signed_bytes(self.mission, key, msg))
+        except InvalidSignature:
+            return "signature invalid"
+        return None
+
     # ----------------------------------------------------------------- model manifests
 
     def sign_manifest(self, msg: wire.ModelManifest,
@@ -251,12 +292,13 @@ def _parse(entry: Any, mission: str, where: str) -> MissionSigning:
     robots = entry.get("robot_public")
     if not isinstance(robots, list):
         raise ConfigError(f"{where}: metadata.{METADATA_KEY}.robot_public must be a list")
-    private = entry.get("private")
+    private, scanner = entry.get("private"), entry.get("scanner_public")
     return MissionSigning(
         mission=mission,
         stop_public=_key(entry.get("stop_public"), False, "stop_public", where),
         robot_public=tuple(_key(k, False, f"robot_public[{i}]", where) for i, k in enumerate(robots)),
         private=None if private is None else _key(private, True, "private", where),
+        scanner_public=None if scanner is None else _key(scanner, False, "scanner_public", where),
     )
 
 

@@ -619,9 +619,14 @@ class PoiMessage(Message):
     height: int
     victims: np.ndarray
     stations: np.ndarray
-    _KINDS: ClassVar = (VERSION, _Int(1, U16_MAX), _Int(1, U16_MAX), POINTS, POINTS)
+    #: the scanner's Ed25519 signature over the set and its key (common/signing.py; docs/wire.md §5). Optional: left
+    #: out (empty) in a plain mission, which keeps the 5-field layout
+    signature: bytes = b""
+    _KINDS: ClassVar = (VERSION, _Int(1, U16_MAX), _Int(1, U16_MAX), POINTS, POINTS, _Bytes(0, SIGNATURE_BYTES))
+    _OPTIONAL_TAIL: ClassVar[int] = 1
 
     def _check(self) -> None:
+        _check_signature("poi", self.signature)
         if len(self.victims) + len(self.stations) > U16_MAX:
             raise WireError(f"poi: {len(self.victims) + len(self.stations)} PoIs, at most {U16_MAX}")
         for name in ("victims", "stations"):

@@ -106,7 +106,8 @@ class Lead:
     def _on_message(self, item: Inbound, now: float) -> None:
         msg, view = item.message, self.view
         if isinstance(msg, wire.PoiMessage):
-            self._on_poi(msg, now)
+            if self.vetting.poi_signed(msg, item.key):
+                self._on_poi(msg, now)
         elif isinstance(msg, wire.KnowledgeMessage):
             if view.knowledge is not None and self.vetting.robot_sender_ok("knowledge", msg.robot_id, item.key):
                 view.knowledge.add(msg.obstacles)

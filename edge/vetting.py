@@ -74,6 +74,14 @@ class Vetting:
         self.refusals.refuse(msg_type, refused, f"robot {msg.robot_id} seq {msg.seq} on {key}")
         return False
 
+    def poi_signed(self, msg: wire.PoiMessage, key: str) -> bool:
+        """A plain mission: always. A secured one: only the scanner's signed set for this key (else the first
+        forged set an AP's credentials put on the PoI key would be the one in force); refused and counted."""
+        refused = None if self.signing is None else self.signing.poi_refusal(msg, key)
+        if refused is not None:
+            self.refusals.refuse("poi", refused, f"v{msg.version} on {key}")
+        return refused is None
+
     def event_replayed(self, msg: wire.EventMessage) -> bool:
         """A secured mission: whether this robot's event of that seq was heard already (a replay of a signed
         event: dropped quietly, as an old status is). Reset when its process restarts (it numbers afresh)."""

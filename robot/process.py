@@ -94,6 +94,13 @@ class RobotProcess(RoleProcess):
         if signing is not None and self.uploader is not None:
             self.uploader.sign_manifests(signing)
 
+    def _poi_signed(self, reply: Inbound) -> bool:
+        """A secured mission: only the scanner's signed PoI set for its key (refused and counted otherwise)."""
+        refused = None if self.signing is None else self.signing.poi_refusal(reply.message, reply.key)
+        if refused is not None:
+            self.refusals.refuse("poi", refused, f"on {reply.key}")
+        return refused is None
+
     def _signed(self, key: str, msg: wire.StatusMessage | wire.EventMessage) -> wire.StatusMessage | wire.EventMessage:
         """A secured mission: `msg` signed with this robot's key for `key` (common/signing.py); plain: as it is."""
         return msg if self.signing is None else self.signing.sign_report(msg, key)
@@ -285,7 +292,7 @@ class RobotProcess(RoleProcess):
 
     def _fetch_pois(self) -> None:
         for reply in self.bus.query(self.keys.poi(), timeout=1.0):
-            if isinstance(reply.message, wire.PoiMessage):
+            if isinstance(reply.message, wire.PoiMessage) and self._poi_signed(reply):
                 poi = reply.message
                 targets = np.concatenate([poi.victims, poi.stations]).astype(np.int64)
                 self.executor = TaskExecutor(self.body, self.pathfinder, targets, len(poi.victims), self.cfg.robot,

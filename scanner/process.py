@@ -9,7 +9,9 @@ from typing import Any
 
 from common import wire
 from common.config import MissionConfig
+from common.errors import ConfigError
 from common.role import RoleProcess
+from common.signing import MissionSigning
 from common.transport import Bus
 from common.world import build_world, scan_pois
 
@@ -28,6 +30,17 @@ class ScannerProcess(RoleProcess):
         self.published = 0
         self.queries_answered = 0
         self._next_publish = 0.0
+
+    def use_signing(self, signing: MissionSigning | None) -> None:
+        """As a role, and in a secured mission the PoI set goes out signed with the scanner's key (published and
+        served alike): the APs and robots take no other."""
+        super().use_signing(signing)
+        if signing is None or signing.scanner_public is None:
+            return  # plain, or a config written before the PoI set was signed
+        if signing.private is None:
+            raise ConfigError("the scanner's config holds no signing key of its own (a secured mission's APs and "
+                              "robots take only its signed PoI set)")
+        self.poi = signing.sign_poi(self.poi, self.keys.poi())
 
     def setup(self) -> None:
         self.bus.serve(self.keys.poi(), self._answer, receiver="robot")

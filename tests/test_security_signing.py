@@ -81,7 +81,7 @@ def _scanner(signing: MissionSigning | None) -> tuple[ScannerProcess, object]:
 
 
 def test_a_secured_role_obeys_only_the_signed_stop_and_counts_the_others() -> None:
-    proc, _ = _scanner(AP)
+    proc, _ = _scanner(MissionSigning.from_keys(KEYS, "scanner"))
     key = proc.keys.stop()
     proc._on_control(Inbound(key, _stop(reason="forged by a router user")))
     proc._on_control(Inbound(key, dataclasses.replace(LAUNCHER.sign_stop(_stop()), seq=9)))
@@ -238,7 +238,7 @@ def test_each_role_config_holds_every_public_key_and_only_its_own_private_one(tm
     loaded = {p.name.removesuffix(".json5"): load_signing(p, "m1") for p in tmp_path.glob("m1.*.json5")}
     assert loaded and all(s is not None for s in loaded.values())
     privates = {name: s.private for name, s in loaded.items() if s is not None and s.private is not None}
-    assert sorted(privates) == ["m1.launcher", "m1.robot-0", "m1.robot-1", "m1.robot-2"]
+    assert sorted(privates) == ["m1.launcher", "m1.robot-0", "m1.robot-1", "m1.robot-2", "m1.scanner"]
     some = next(iter(loaded.values()))
     assert some is not None
     for s in loaded.values():
@@ -249,6 +249,10 @@ def test_each_role_config_holds_every_public_key_and_only_its_own_private_one(tm
     assert some.stop_refusal(privates_stop(loaded), now - 1, now) is None
     manifest, chunks = encode_model(_weights(1), "fp32", 256, 1, 5)
     assert some.manifest_refusal(loaded["m1.robot-1"].sign_manifest(manifest, chunks)) is None  # type: ignore[union-attr]
+    # the scanner's private key signs the PoI set, which every role can check
+    poi = wire.PoiMessage(1, 8, 8, np.array([[1, 1]], dtype=np.uint16), np.array([[2, 2]], dtype=np.uint16))
+    signed_poi = loaded["m1.scanner"].sign_poi(poi, "bjot/m1/poi")  # type: ignore[union-attr]
+    assert all(s.poi_refusal(signed_poi, "bjot/m1/poi") is None for s in loaded.values() if s is not None)
     if (tmp_path / "router.json5").exists():  # the star's router needs no key
         assert METADATA_KEY not in json.loads((tmp_path / "router.json5").read_text().split("\n", 1)[1]).get(
             "metadata", {})

@@ -29,6 +29,7 @@ from common.trust import Refusals
 from common.world import build_world, scan_pois
 from edge.lead import Lead
 from robot.process import RobotProcess
+from scanner.process import ScannerProcess
 
 CFG = load_config(overrides=["robots=3", "aps=2", "victims=4", "world.size=16", "seed=3", "mission='sr1'",
                              "allocation.algorithm=greedy", 'robot.pathfinder="astar-replan"', "model.upload=false"])
@@ -194,3 +195,46 @@ def test_a_plain_launcher_takes_unsigned_statuses(tmp_path: Path) -> None:
     bus.inbox.put(Inbound(KEYS.status(2), _status(2, 9, [1, 2], steps=30, version=1)))
     collector.drain(bus, 0.0)
     assert collector.rescued == {1, 2} and not collector.refusals.snapshot()
+
+
+# --------------------------------------------------------------------------- the PoI set (the scanner's)
+
+SCANNER = MissionSigning.from_keys(MISSION_KEYS, "scanner")
+
+
+def test_the_scanner_signs_the_poi_set_and_a_secured_ap_takes_no_other() -> None:
+    poi = scan_pois(build_world(CFG))
+    assert wire.encode(poi)[0] == 0x90 | 7  # plain: [version, type, 5 fields], as before
+    net = FakeNetwork()
+    scanner = ScannerProcess(CFG, 0, net.bus(CFG, "scanner"))
+    scanner.use_signing(SCANNER)
+    signed = scanner.poi
+    assert signed.signature and AP.poi_refusal(signed, KEYS.poi()) is None
+    assert AP.poi_refusal(signed, "bjot/other/poi") == "signature invalid"
+    with pytest.raises(ConfigError, match="no signing key of its own"):
+        ScannerProcess(CFG, 0, net.bus(CFG, "scanner")).use_signing(AP)
+    with pytest.raises(ConfigError, match="only the scanner"):
+        ROBOT[0].sign_poi(poi, KEYS.poi())
+    lead = Lead(CFG, 1, KEYS, Refusals("ap 1"), clock=lambda: 100.0, started_at=100.0)
+    lead.vetting.signing = AP
+    # AP 1's identity puts a PoI set first: unsigned, then one signed with robot 0's key; neither is taken
+    forged = dataclasses.replace(poi, victims=poi.victims[::-1].copy())
+    lying = dataclasses.replace(forged, signature=ROBOT[0].private.sign(b"x"))  # type: ignore[union-attr]
+    lead.step(100.0, [Inbound(KEYS.poi(), forged), Inbound(KEYS.poi(), lying)])
+    assert lead.view.poi is None
+    assert lead.refusals.snapshot()["poi"] == {"unsigned": 1, "signature invalid": 1}
+    lead.step(100.5, [Inbound(KEYS.poi(), signed)])
+    assert lead.view.poi == signed
+    plain = Lead(CFG, 1, KEYS, Refusals("ap 1"), clock=lambda: 100.0, started_at=100.0)
+    plain.step(100.0, [Inbound(KEYS.poi(), poi)])
+    assert plain.view.poi == poi
+
+
+def test_a_secured_robot_takes_only_the_signed_poi_set() -> None:
+    net = FakeNetwork()
+    proc = RobotProcess(CFG, 1, net.bus(CFG, "robot", 1))
+    proc.use_signing(ROBOT[1])
+    poi = scan_pois(build_world(CFG))
+    assert not proc._poi_signed(Inbound(KEYS.poi(), poi))
+    assert proc.refusals.snapshot()["poi"] == {"unsigned": 1}
+    assert proc._poi_signed(Inbound(KEYS.poi(), SCANNER.sign_poi(poi, KEYS.poi())))
