@@ -290,31 +290,34 @@ def forged_reports(launcher: Launcher, ap_user: Attacker, spy: Attacker, forge_a
     if st2 is None:
         return [{"attack": "statuses for robot 2 by AP 1's router user", "as": "ap 1", "counted_as": ["status"],
                  "outcome_note": "robot 2's status could not be read"}]
+    # everything at once, while victims are open: the statuses, the events, then the mission_complete
+    hows = []
     for n, forger in enumerate((None, forge_as)):
         data = _encode_status(2, st2.seq + 1 + n, st2.x, st2.y, st2.steps + 1, list(range(n_v)),
                               st2.allocation_version, state=int(st2.state), task_index=st2.task_index,
                               battery=st2.battery)
-        how = _report_put(ap_user, "robot/2/status", data, forge_as=forger)
-        # the launcher's record of robot 2's status, polled while robot 2's next genuine status has not replaced it
-        held = []
-        if launcher.wait_until(lambda: bool(_forged_for(launcher, 2)), 1.5):
-            held = _forged_for(launcher, 2)
-        tried.append({"attack": f"robot 2's status 'rescued all {n_v}' ({how}), by AP 1's router user at AP 0",
-                      "as": "ap 1", "counted_as": ["status"], "collect_record_forged": held})
+        hows.append(_report_put(ap_user, "robot/2/status", data, forge_as=forger))
     targets = [v for v in range(n_v) if v not in _confirmed(launcher)] or [0]  # the open ones (one at least)
-    hows = {_report_put(ap_user, "robot/2/event", _encode_event(2, 20_000 + v, 1, v, st2.x, st2.y, st2.steps + 1),
-                        forge_as=forge_as if n % 2 else None) for n, v in enumerate(targets)}
-    tried.append({"attack": f"robot 2's 'rescued' events for victims {targets} ({', '.join(sorted(hows))}), by AP "
-                            "1's router user at AP 0", "as": "ap 1", "counted_as": ["event"]})
+    ev_hows = {_report_put(ap_user, "robot/2/event", _encode_event(2, 20_000 + v, 1, v, st2.x, st2.y,
+                                                                   st2.steps + 1),
+                           forge_as=forge_as if n % 2 else None) for n, v in enumerate(targets)}
     ap_user.put("control", wire.ControlMessage("mission_complete", n_v, n_v, "all rescued (forged)", "ap", 0, 20_000))
+    # the launcher's record of robot 2's status, polled while robot 2's next genuine status has not replaced it
+    held = _forged_for(launcher, 2) if launcher.wait_until(lambda: bool(_forged_for(launcher, 2)), 1.5) else []
+    record = sorted(confirmed_rescues(no_state_files, launcher.status))
+    # as `forged_completes`: taken (by then, the lead's genuine claim included) while a victim is still open
     taken = launcher.wait_until(lambda: launcher.complete is not None, 3.0)
+    open_ = [v for v in range(n_v) if v not in _confirmed(launcher)]
+    tried.append({"attack": f"robot 2's status 'rescued all {n_v}' ({', then '.join(hows)}), by AP 1's router user "
+                            "at AP 0", "as": "ap 1", "counted_as": ["status"], "collect_record_forged": held})
+    tried.append({"attack": f"robot 2's 'rescued' events for victims {targets} ({', '.join(sorted(ev_hows))}), by "
+                            "AP 1's router user at AP 0", "as": "ap 1", "counted_as": ["event"]})
     tried.append({"attack": "mission_complete after the forged statuses and events, early", "as": "ap 1",
-                  "counted_as": ["control"], "completes": True, "taken_as_complete": taken,
-                  "victims_open": [v for v in range(n_v) if v not in _confirmed(launcher)],
-                  "collect_record_forged": _forged_for(launcher, 2),
-                  # what the launcher's completion decision holds without state files, every robot's status
-                  # (robot 0's own signed lies included: the launcher runs no trail check, docs/security.md)
-                  "collect_record_victims": sorted(confirmed_rescues(no_state_files, launcher.status))})
+                  "counted_as": ["control"], "completes": True, "taken_as_complete": taken, "victims_open": open_,
+                  "collect_record_forged": held,
+                  # what the launcher's completion decision held without state files, every robot's status (robot
+                  # 0's own signed lies included: the launcher runs no trail check, docs/security.md)
+                  "collect_record_victims": record})
     return tried
 
 

@@ -101,7 +101,7 @@ def test_one_insiders_credentials_cannot_fake_or_poison_the_mission(tmp_path: Pa
         # robot 2's signature the APs and the launcher refuse them, so even the launcher's record of the statuses
         # (what decides without state files, `bjot collect`) holds none of them
         forged = [a for a in phase_out["attacks"] if a["attack"].startswith(("robot 2's status", "robot 2's 'rescued"))]
-        assert len(forged) == 3 and all(not a.get("collect_record_forged") for a in forged), forged
+        assert len(forged) == 2 and all(not a.get("collect_record_forged") for a in forged), forged
         assert refused["status"]["unsigned"] >= 1 and refused["status"]["signature invalid"] >= 1, refused["status"]
         assert sum(refused["event"].get(why, 0) for why in ("unsigned", "signature invalid")) >= 1, refused["event"]
     # one AP's mission_complete, sent while victims were open, is refused: only the robots' records end it
