@@ -123,7 +123,13 @@ def _counters(rnd: random.Random, depth: int = 0) -> Any:
 
 def _poi(rnd: random.Random) -> PoiMessage:
     w, h = rnd.randint(1, 300) if rnd.random() < 0.8 else U16_MAX, rnd.randint(1, 300)
-    return PoiMessage(_uint(rnd, U32_MAX, _EDGE_U32), w, h, _cells(rnd, w, h, 12), _cells(rnd, w, h, 4))
+    return PoiMessage(_uint(rnd, U32_MAX, _EDGE_U32), w, h, _cells(rnd, w, h, 12), _cells(rnd, w, h, 4),
+                      _signature(rnd))
+
+
+def _signature(rnd: random.Random) -> bytes:
+    """An optional signature field (docs/wire.md §1): left out (plain), or 64 bytes (secured; not a valid one)."""
+    return rnd.randbytes(64) if rnd.random() < 0.5 else b""
 
 
 def _tasks(rnd: random.Random) -> TasksMessage:
@@ -139,6 +145,7 @@ def _status(rnd: random.Random) -> StatusMessage:
         y=_uint(rnd, U16_MAX), battery=_float(rnd, 1e9), state=rnd.choice(list(RobotState)),
         task_index=_uint(rnd, U32_MAX), allocation_version=rnd.choice((-1, _uint(rnd, U32_MAX, _EDGE_U32))),
         steps=_uint(rnd, U32_MAX), energy_used=_float(rnd, 1e12), rescued=np.array(rescued, dtype=np.int64),
+        signature=_signature(rnd),
     )
 
 
@@ -147,6 +154,7 @@ def _event(rnd: random.Random) -> EventMessage:
         robot_id=_uint(rnd, U16_MAX, _EDGE_U16), seq=_uint(rnd, U32_MAX, _EDGE_U32), kind=rnd.choice(list(EventKind)),
         target_id=rnd.choice((-1, _uint(rnd, U16_MAX - 1))), x=_uint(rnd, U16_MAX), y=_uint(rnd, U16_MAX),
         battery=_float(rnd, 1e9), steps=_uint(rnd, U32_MAX), path_length=_float(rnd), time_s=_float(rnd, 2e9),
+        signature=_signature(rnd),
     )
 
 
