@@ -35,7 +35,8 @@ GRACE_S = 10.0
 UNCONFIRMED = "mission_complete the robots' own records do not confirm"
 
 
-def _state_file_rescues(cfg: MissionConfig, rid: int) -> set[int] | None:
+def body_rescues(cfg: MissionConfig, rid: int) -> set[int] | None:
+    """The victims robot `rid`'s body state file lists, or None where there is none (another machine's robot)."""
     if not cfg.output_dir:
         return None
     try:
@@ -49,7 +50,7 @@ def confirmed_rescues(cfg: MissionConfig, status: Mapping[int, wire.StatusMessag
     heard on its own key (in a secured mission, signed by that robot: the collector keeps no other)."""
     done: set[int] = set()
     for rid in range(cfg.robots):
-        own = _state_file_rescues(cfg, rid)
+        own = body_rescues(cfg, rid)
         if own is None:
             st = status.get(rid)
             own = {int(v) for v in st.rescued} if st is not None else set()

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from app.completion import body_rescues
 from app.netns import format_netns_table
 from common.config import MissionConfig
 from common.energy import achievable_at_start, reach_proof, reachable_at_start, tether_proof
@@ -195,7 +196,7 @@ def rescue_truth(cfg: MissionConfig, robots: list[dict[str, Any]],
     for r, done in list(own.items()):
         # The body's state file (written before any rescue is reported) is the robot's own record on its own
         # machine: a final report that claims more than it is a forgery on the robot's key, not the robot.
-        body = _body_rescues(cfg, r)
+        body = body_rescues(cfg, r)
         if body is not None and done - body:
             anomalies.append({"kind": "robot_report_claims_rescues_its_state_file_lacks", "robot": r,
                               "victims": sorted(done - body)})
@@ -233,16 +234,6 @@ def rescue_ledger(confirmed: list[int], aps: list[dict[str, Any]]) -> dict[str, 
             "claimed_not_confirmed": sorted(set(claimed) - set(confirmed)),
             "refused": [{"robot": r, "victim": v} for r, v in refused],
             "unverified": [{"robot": r, "victim": v} for r, v in unverified]}
-
-
-def _body_rescues(cfg: MissionConfig, rid: int) -> set[int] | None:
-    """The victims robot `rid`'s body state file lists, or None where there is none (another machine's robot)."""
-    if not cfg.output_dir:
-        return None
-    try:
-        return {int(v) for v in RobotState.load(robot_state_path(cfg.output_dir, rid)).rescued}
-    except (OSError, ValueError, TypeError):
-        return None
 
 
 def refused_section(metrics: dict[tuple[str, int], dict[str, Any]], extra: dict[str, Any] | None) -> dict[str, Any]:
