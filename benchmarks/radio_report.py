@@ -34,11 +34,17 @@ def summarise(run_dir: str | Path) -> list[dict[str, Any]]:
         filled = {k: max((m["filled"].get(k, 0) for m in entries), default=0)
                   for k in ("retransmit", "fec", "peer_mean", "fallback")}
         link = links.get(f"robot-{rid}", {})
+        radio = robot.get("model_radio") or {}
         rows.append({"robot": rid, "models": len(uploads), "model_B": model, "sent_B": sent.get(rid, 0),
                      "sent_over_model": round(sent.get(rid, 0) / model, 3) if model else None,
                      "asked": asked, "spurious": spurious, "lost": lost, "filled": filled,
                      "exact": all(m.get("hash_verified") for m in entries) if entries else None,
-                     "tbf_drops": link.get("tx_dropped")})
+                     "tbf_drops": link.get("tx_dropped"),
+                     # what this robot handed its radio and the link dropped at once, by message type
+                     "chunks_dropped": radio.get("sent_model_chunk_dropped", 0)
+                     + radio.get("resent_model_chunk_dropped", 0) if radio else None,
+                     "chunks_resent": radio.get("resent_model_chunk") if radio else None,
+                     "manifests_resent": radio.get("resent_model_manifest") if radio else None})
     return rows
 
 
@@ -123,8 +129,10 @@ def bytes_between(samples: list[tuple[float, int]], a: float, b: float) -> float
 
 
 def run_line(run_dir: str | Path) -> dict[str, Any]:
-    """One run in one line: completed, models, chunks re-asked and filled (every robot together), sent/model
-    (least, most), models exact, tbf drops, and per cell its use while two or more uploads overlapped."""
+    """One run in one line: completed, models, chunks re-asked and filled (every robot together; filled without
+    the robot's own bytes: by peer mean or fallback), sent/model (least, most), models exact, tbf drops, the
+    radio's chunks dropped and re-sent and manifests re-sent (`resent_counts`), and per cell its use while two or
+    more uploads overlapped."""
     run = Path(run_dir)
     report = json.loads((run / "report.json").read_text())
     rows = summarise(run)
@@ -136,27 +144,54 @@ def run_line(run_dir: str | Path) -> dict[str, Any]:
         "sent_over_model": [min(ratios), max(ratios)] if ratios else None,
         "exact": all(r["exact"] for r in rows if r["exact"] is not None),
         "tbf_drops": sum(r["tbf_drops"] or 0 for r in rows)}
-    chunk = report.get("bytes", {}).get("by_type", {}).get("model_chunk") or {}
-    radio = report.get("bytes", {}).get("by_link", {}).get("wireless") or {}
-    if chunk.get("dropped"):
-        # dropped: the emulator's loss of chunk messages (of their mean size; only the radio
-        # loses)
-        # the chunks' mean message size: 1 KiB chunks in the emulator, bigger on a kernel-shaped link with a bulk
-        # link (robot.model_upload, model.kernel_chunk_bytes)
-        size = chunk["bytes"] / chunk["messages"] if chunk.get("messages") else CHUNK_WIRE_BYTES
-        dropped = chunk["dropped"] / size
-        out["chunks_dropped"] = round(dropped, 1)
-        # re-sent: the bytes the robots sent again on the radio (repair replies), at the same mean size; not a count
-        # of messages, which also holds the manifests a lost manifest's query brought back (a few hundred bytes each:
-        # messages_resent counts them all). The APs' forwards of what their queries brought go over the cable.
-        out["chunks_resent"] = round(radio.get("retransmitted", 0) / size, 1)
-        out["messages_resent"] = radio.get("messages_retransmitted", 0)
-        out["resent_over_dropped"] = round(out["chunks_resent"] / dropped, 3)
+    out.update(resent_counts(report))
+    out["filled_without_own_bytes"] = sum(out["filled"][k] for k in ("peer_mean", "fallback"))
     cells = cell_use(run)
     if cells:
         out["cells"] = {ap: {k: c.get(k) for k in ("use", "overlap_s", "use_overlap", "wire_use_overlap",
                                                    "emulator_use_overlap") if k in c} for ap, c in cells.items()}
     return out
+
+
+def resent_counts(report: dict[str, Any]) -> dict[str, Any]:
+    """The radio's model chunks dropped and re-sent, counted by message type (exact): of the radio link's
+    ``bytes.by_link_type.wireless`` (common.meter.merge), the model_chunk messages the emulator dropped (any
+    reason, re-sent copies included) and re-sent (repair replies: a dropped re-sent copy is re-sent again), and
+    apart from them the manifests re-sent (a lost manifest's query brings one back). Only the robots send chunks
+    on the radio; the APs' forwards of repaired chunks go over the cable. The robots' own counts of what they
+    handed the radio (report.json robots[].model_radio: dropped at submit only) go beside them as a check.
+
+    A report from before the per-type counts has no ``by_link_type``: then the old estimate, bytes
+    re-sent over the chunks' mean message size, marked ``"counted": "bytes"``. {} when no chunk was dropped."""
+    link = report.get("bytes", {}).get("by_link", {}).get("wireless") or {}
+    types = (report.get("bytes", {}).get("by_link_type") or {}).get("wireless")
+    radio = [r.get("model_radio") or {} for r in report.get("robots", [])]
+    robots = {"sent": sum(r.get("sent_model_chunk", 0) for r in radio),
+              "dropped": sum(r.get("sent_model_chunk_dropped", 0) + r.get("resent_model_chunk_dropped", 0)
+                             for r in radio),
+              "resent": sum(r.get("resent_model_chunk", 0) for r in radio),
+              "manifests_resent": sum(r.get("resent_model_manifest", 0) for r in radio)}
+    if types is not None:
+        chunk, manifest = types.get("model_chunk") or {}, types.get("model_manifest") or {}
+        dropped, resent = chunk.get("messages_dropped", 0), chunk.get("messages_retransmitted", 0)
+        out: dict[str, Any] = {
+            "counted": "messages", "chunks_dropped": dropped, "chunks_resent": resent,
+            "resent_over_dropped": round(resent / dropped, 3) if dropped else None,
+            "manifests_dropped": manifest.get("messages_dropped", 0),
+            "manifests_resent": manifest.get("messages_retransmitted", 0)}
+        if any(radio):
+            out["robots_counted"] = robots
+        return out
+    chunk = report.get("bytes", {}).get("by_type", {}).get("model_chunk") or {}
+    if not chunk.get("dropped"):
+        return {}
+    # the chunks' mean message size: 1 KiB chunks in the emulator, bigger on a kernel-shaped link with a bulk link
+    size = chunk["bytes"] / chunk["messages"] if chunk.get("messages") else CHUNK_WIRE_BYTES
+    dropped_est = chunk["dropped"] / size
+    resent_est = link.get("retransmitted", 0) / size
+    return {"counted": "bytes", "chunks_dropped": round(dropped_est, 1), "chunks_resent": round(resent_est, 1),
+            "messages_resent": link.get("messages_retransmitted", 0),
+            "resent_over_dropped": round(resent_est / dropped_est, 3)}
 
 
 def main(argv: list[str]) -> int:

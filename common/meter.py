@@ -238,18 +238,23 @@ def merge(snapshots: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
 
     `by_link.{LINK}`: messages (= messages offered), offered, dropped, delivered, retransmitted, recovered,
     in_flight (bytes), `messages_*` counts of each, and `dropped_by_reason` (bytes per reason).
-    `by_type.{TYPE}`: messages, bytes (offered), the same byte fields, and what receivers counted
+    `by_link_type.{LINK}.{TYPE}`: that link's messages and bytes offered, messages_delivered, messages_dropped and
+    dropped (bytes), messages_retransmitted and retransmitted (bytes) of each message type.
+    `by_type.{TYPE}`: messages, bytes (offered), the same byte fields, messages_dropped, messages_retransmitted
+    (over every link), and what receivers counted
     (received_messages, received_bytes, malformed_messages, malformed_bytes).
     Invariant once every emulator is closed: per link, offered == delivered + dropped (in_flight == 0).
     """
     total = combine(snapshots)
     by_link: dict[str, dict[str, Any]] = {}
     by_type: dict[str, dict[str, Any]] = {}
+    by_link_type: dict[str, dict[str, dict[str, int]]] = {}
 
     def type_entry(t: str) -> dict[str, Any]:
         if t not in by_type:
             by_type[t] = {
                 "messages": 0, "bytes": 0, "delivered": 0, "dropped": 0, "retransmitted": 0, "recovered": 0,
+                "messages_dropped": 0, "messages_retransmitted": 0,
                 "received_messages": 0, "received_bytes": 0, "malformed_messages": 0, "malformed_bytes": 0,
             }  # fmt: skip
         return by_type[t]
@@ -257,6 +262,7 @@ def merge(snapshots: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
     for link, types in sorted(total["send"].items()):
         agg = {name: _zero() for name in ("offered", "delivered", "dropped", "retransmitted", "recovered")}
         reasons = {r: _zero() for r in DROP_REASONS}
+        link_types: dict[str, dict[str, int]] = {}
         for t, e in types.items():
             dropped = _sum_levels(e["dropped"])
             recovered = _sum_levels(e["recovered"])
@@ -267,8 +273,18 @@ def merge(snapshots: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
                 _acc(agg[name], pair)
             for r, pair in e["dropped"].items():
                 _acc(reasons.setdefault(r, _zero()), pair)
+            # per link and type, in messages too: e.g. the model chunks the radio lost and re-sent, apart from
+            # the manifests re-sent with them and the chunks the APs forwarded over the cable
+            link_types[t] = {
+                "messages": e["offered"]["messages"], "bytes": e["offered"]["bytes"],
+                "messages_delivered": e["delivered"]["messages"], "messages_dropped": dropped["messages"],
+                "messages_retransmitted": e["retransmitted"]["messages"], "dropped": dropped["bytes"],
+                "retransmitted": e["retransmitted"]["bytes"],
+            }  # fmt: skip
             te = type_entry(t)
             te["messages"] += e["offered"]["messages"]
+            te["messages_dropped"] += dropped["messages"]
+            te["messages_retransmitted"] += e["retransmitted"]["messages"]
             te["bytes"] += e["offered"]["bytes"]
             te["delivered"] += e["delivered"]["bytes"]
             te["dropped"] += dropped["bytes"]
@@ -291,6 +307,7 @@ def merge(snapshots: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
             "dropped_by_reason": {r: p["bytes"] for r, p in reasons.items()},
             "messages_dropped_by_reason": {r: p["messages"] for r, p in reasons.items()},
         }
+        by_link_type[link] = dict(sorted(link_types.items()))
     for _link, types in total["recv"].items():
         for t, e in types.items():
             te = type_entry(t)
@@ -301,6 +318,7 @@ def merge(snapshots: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
     return {
         "by_link": by_link,
         "by_type": dict(sorted(by_type.items())),
+        "by_link_type": by_link_type,
         "snapshots": len(total["processes"]),
     }
 

@@ -281,6 +281,7 @@ class ModelUploader:
                 except Exception:  # the session closed under us
                     log.debug("robot %d: paced send on %s failed", self.robot_id, key, exc_info=True)
                     verdict = Verdict.CLOSED
+                self._count_sent(msg_type, deliver is not None, verdict)
                 if deliver is not None:
                     deliver.verdict(verdict)
                 elif verdict is not Verdict.ACCEPTED:
@@ -289,6 +290,16 @@ class ModelUploader:
                 with self._pace_cond:
                     self._sending -= 1
                     self._pace_cond.notify_all()
+
+    def _count_sent(self, msg_type: str, resent: bool, verdict: Verdict) -> None:
+        """Per message type, what this robot handed its radio: first copies (`sent_*`) and repair replies
+        (`resent_*`), and of each how many the link dropped at once (`*_dropped`): e.g. resent_model_chunk
+        apart from resent_model_manifest (a lost manifest's query brings one back)."""
+        name = f"{'resent' if resent else 'sent'}_{msg_type}"
+        with self._lock:
+            self.counters[name] += 1
+            if verdict is not Verdict.ACCEPTED:
+                self.counters[f"{name}_dropped"] += 1
 
     def _dropped(self, key: str) -> None:
         # A paced message the link dropped: recorded in its upload's summary, which is filled in as they go.
@@ -355,6 +366,11 @@ class ModelUploader:
             verdicts = self.bus.emulator(self.link).submit_all(entry.encoded, put, "model_chunk", tags=entry.keys)
             dropped = [] if verdicts.count(Verdict.ACCEPTED) == len(verdicts) else [
                 c.chunk_index for c, v in zip(chunks, verdicts, strict=True) if v is not Verdict.ACCEPTED]
+            with self._lock:
+                self.counters["sent_model_manifest"] += 1
+                self.counters["sent_model_manifest_dropped"] += 0 if manifest_ok else 1
+                self.counters["sent_model_chunk"] += len(verdicts)
+                self.counters["sent_model_chunk_dropped"] += len(dropped)
         drained = self.wait_drained(timeout) if wait else None
         summary.update({
             "robot": self.robot_id,
@@ -473,6 +489,7 @@ class ModelUploader:
                 except Exception:  # the session closed under us: the reply is lost, the query must still end
                     log.debug("robot %d: repair reply on %s failed", self.robot_id, key, exc_info=True)
                     verdict = Verdict.CLOSED
+                self._count_sent(msg_type, True, verdict)
                 deliver.verdict(verdict)
 
     def close(self, flush_s: float = CLOSE_FLUSH_S) -> None:

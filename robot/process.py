@@ -348,8 +348,7 @@ class RobotProcess(RoleProcess):
         self._publish_status()
         self._publish_knowledge()  # the AP rolls the model out on what robots sensed: send that first
         summary = self.uploader.upload(weights, self.model_version)
-        self.uploads.append({k: v for k, v in summary.items() if k != "dropped"} |
-                            {"dropped": len(summary.get("dropped", []))})
+        self.uploads.append(summary)  # on a paced link its "dropped" fills in as the pacer sends: counted at the end
         self._publish_event(RobotEvent("model_sent", -1, self.body.position, self.body.battery, self.body.steps))
         log.info("robot %d: model v%d sent: %d bytes in %d chunks", self.pid, self.model_version,
                  summary.get("wire_bytes", 0), summary.get("chunks", 0))
@@ -404,7 +403,11 @@ class RobotProcess(RoleProcess):
             "planned_stops_changed": ex.planned_stops_changed if ex else 0,
             "allocation_version": ex.allocation_version if ex else -1,
             "expanded_cells": self.pathfinder.expanded_cells(),
-            "model_uploads": self.uploads,
+            "model_uploads": [{k: v for k, v in u.items() if k != "dropped"} | {"dropped": len(u.get("dropped", []))}
+                              for u in self.uploads],
+            # per message type, first copies and repair replies handed to the radio, and those it dropped at once
+            # (robot.model_upload.ModelUploader._count_sent)
+            "model_radio": dict(sorted(self.uploader.counters.items())) if self.uploader is not None else {},
             "ccq_updates": int(getattr(self.pathfinder, "updates", 0) or 0),
             "legs": legs,
             "first_tasks_mono": self.first_tasks_mono,
