@@ -53,6 +53,26 @@ def test_merge_report_fields_and_invariant() -> None:
     assert check_balance(merged) == []
 
 
+def test_merge_counts_each_links_types_in_messages() -> None:
+    """bytes.by_link_type: per link and message type, messages dropped and re-sent (a dropped re-sent copy counts
+    in both), so a report tells the radio's re-sent chunks from its re-sent manifests and the cable's forwards."""
+    m = _sender_meter("robot/1", 10, 3)
+    m.count_offered("wireless", "model_chunk", 1000, retransmit=True)  # a re-sent copy, lost again
+    m.count_dropped("wireless", "model_chunk", 1000, "loss")
+    m.count_offered("wireless", "model_manifest", 301, retransmit=True)  # a manifest re-sent
+    m.count_delivered("wireless", "model_manifest", 301)
+    m.count_passed("cable", "model_chunk", 2000, messages=2, retransmit=True)  # an AP's forwards
+    merged = merge([m.snapshot(), _sender_meter("robot/2", 5, 1).snapshot()])
+    chunk = merged["by_link_type"]["wireless"]["model_chunk"]
+    assert (chunk["messages"], chunk["messages_dropped"], chunk["messages_retransmitted"]) == (14 + 6, 4 + 1, 4 + 1)
+    assert chunk["dropped"] == 5000 and chunk["retransmitted"] == 5000 and chunk["messages_delivered"] == 15
+    assert merged["by_link_type"]["wireless"]["model_manifest"]["messages_retransmitted"] == 1
+    assert merged["by_link_type"]["cable"]["model_chunk"]["messages_retransmitted"] == 2
+    # by_type sums every link: the cable's forwards are in it, which is why the radio's count is per link
+    assert merged["by_type"]["model_chunk"]["messages_retransmitted"] == 5 + 2
+    assert merged["by_type"]["model_chunk"]["messages_dropped"] == 5
+
+
 def test_merge_of_two_snapshots_adds_up() -> None:
     a = _sender_meter("robot/1", 10, 3).snapshot()
     b = _sender_meter("robot/2", 20, 5).snapshot()

@@ -54,3 +54,35 @@ def test_dropped_chunks_are_counted_at_their_own_mean_size(tmp_path: Path) -> No
     line = rr.run_line(tmp_path)
     assert line["chunks_dropped"] == pytest.approx(5.0) and line["chunks_resent"] == pytest.approx(5.1)
     assert line["resent_over_dropped"] == pytest.approx(1.02, abs=0.01) and line["messages_resent"] == 6
+    assert line["counted"] == "bytes", "a report without per-type counts: the estimate, marked so"
+
+
+def test_resent_chunks_are_counted_by_message_type_where_the_report_has_them(tmp_path: Path) -> None:
+    """With bytes.by_link_type (common.meter.merge) the radio's chunks dropped and re-sent are exact message
+    counts: the manifests re-sent go apart, the cable's forwards of repaired chunks are not the radio's, and a
+    chunk filled by peer mean or fallback counts as filled without the robot's own bytes."""
+    (tmp_path / "config.json").write_text(json.dumps({"aps": 1, "links": {"wireless": {}}}))
+    size = 4119
+    by_link_type = {"wireless": {
+        "model_chunk": {"messages": 140, "messages_dropped": 14, "messages_retransmitted": 15},
+        "model_manifest": {"messages": 5, "messages_dropped": 2, "messages_retransmitted": 3}},
+        "cable": {"model_chunk": {"messages": 30, "messages_dropped": 0, "messages_retransmitted": 30}}}
+    models = [{"robot": 0, "hash_verified": True, "lost": 1,
+               "filled": {"retransmit": 0, "fec": 0, "peer_mean": 0, "fallback": 1}}]
+    report = {"mission": {"completed": True}, "processes": [], "models": models,
+              "robots": [{"id": 0, "model_uploads": [{"wire_bytes": 140 * size}],
+                          "model_radio": {"sent_model_chunk": 125, "sent_model_chunk_dropped": 12,
+                                          "resent_model_chunk": 15, "resent_model_chunk_dropped": 2,
+                                          "resent_model_manifest": 3}}],
+              "bytes": {"by_type": {"model_chunk": {"messages": 170, "bytes": 170 * size, "dropped": 14 * size}},
+                        "by_link": {"wireless": {"messages_retransmitted": 18, "retransmitted": 15 * size + 903}},
+                        "by_link_type": by_link_type}}
+    (tmp_path / "report.json").write_text(json.dumps(report))
+    line = rr.run_line(tmp_path)
+    assert line["counted"] == "messages"
+    assert (line["chunks_dropped"], line["chunks_resent"], line["manifests_resent"]) == (14, 15, 3)
+    assert line["resent_over_dropped"] == pytest.approx(15 / 14, abs=1e-3)
+    assert line["robots_counted"] == {"sent": 125, "dropped": 14, "resent": 15, "manifests_resent": 3}
+    assert line["filled_without_own_bytes"] == 1
+    [row] = rr.summarise(tmp_path)
+    assert (row["chunks_dropped"], row["chunks_resent"], row["manifests_resent"]) == (14, 15, 3)

@@ -4,10 +4,15 @@ run without Zenoh. The same paths over a real router: tests/test_model_transfer.
 
 from __future__ import annotations
 
+import importlib.util
+from pathlib import Path
+
 import numpy as np
 
 from common import wire
-from common.config import load_config
+from common.config import LinkProfile, LossConfig, load_config
+from common.meter import ByteMeter, merge
+from common.netem import LinkEmulator
 from common.testing.fakebus import FakeNetwork
 from edge.model_receiver import ModelReady, ModelReceiver
 from robot.model_upload import ModelUploader
@@ -101,3 +106,63 @@ def test_a_kernel_shaped_link_with_a_bulk_link_sends_bigger_chunks_and_paces_to_
     assert shared.delay_pacer is not None and bulk.delay_pacer is not None
     assert shared.delay_pacer.max_rate == 0.9 * 125_000 and bulk.delay_pacer.max_rate == 125_000
     assert shared.delay_pacer.target_s < bulk.delay_pacer.target_s
+
+
+def test_chunks_and_manifests_dropped_and_resent_are_counted_by_type_exactly() -> None:
+    """On a lossy radio (a real LinkEmulator, Bernoulli 30 %), the AP asks again for every chunk it lacks and for the
+    manifest until it holds them: the meter's per-link, per-type counts (report.json bytes.by_link_type) and the
+    robot's own (robots[].model_radio) agree, chunk by chunk, and benchmarks/radio_report.py reads them back as
+    chunks re-sent and dropped, apart from the manifests re-sent."""
+    spec = importlib.util.spec_from_file_location(
+        "radio_report", Path(__file__).resolve().parents[1] / "benchmarks" / "radio_report.py")
+    assert spec is not None and spec.loader is not None
+    rr = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(rr)
+
+    cfg, ap, robot = _setup("up4")
+    uploader = ModelUploader(robot, 1, cfg.model)
+    meter = ByteMeter("robot/1")
+    robot._links[uploader.link] = LinkEmulator(LinkProfile(loss=LossConfig(p=0.3)), seed=11, name="wireless",
+                                               meter=meter)
+    uploader.serve_repairs()
+    try:
+        summary = uploader.upload(_weights(4), 4)
+        assert not uploader.paced
+        missing = set(summary["dropped"])
+        asked, manifest_asks, manifests = 0, 0, 0
+        for _ in range(50):  # each round: ask for what has not come yet (at 30 % loss, 50 rounds are plenty)
+            if not missing and manifests:
+                break
+            if missing:
+                req = wire.RepairRequest(robot_id=1, model_version=4,
+                                         missing=np.array(sorted(missing), dtype=np.uint16))
+                asked += len(missing)
+                for r in ap.query(ap.keys.model_chunk(1, 4, "*"), req, timeout=5.0):
+                    missing.discard(r.message.chunk_index)
+            if not manifests:
+                manifest_asks += 1
+                manifests += len(ap.query(ap.keys.model_manifest(1, 4), timeout=5.0))
+        assert not missing and manifests == 1
+        assert summary["dropped"], "at 30 % loss some first copies were lost (seeded)"
+    finally:
+        uploader.close()
+    c = uploader.counters
+    assert c["sent_model_chunk"] == summary["chunks"] + summary["parity_chunks"]
+    assert c["sent_model_chunk_dropped"] == len(summary["dropped"])
+    assert c["resent_model_chunk"] == asked, "every chunk asked for was re-sent once per ask"
+    assert c["resent_model_manifest"] == manifest_asks
+    per_type = merge([meter.snapshot()])["by_link_type"]["wireless"]
+    chunk, manifest = per_type["model_chunk"], per_type["model_manifest"]
+    assert chunk["messages_retransmitted"] == c["resent_model_chunk"]
+    assert chunk["messages_dropped"] == c["sent_model_chunk_dropped"] + c["resent_model_chunk_dropped"]
+    assert manifest["messages_retransmitted"] == manifest_asks
+    assert manifest["messages_dropped"] == c["sent_model_manifest_dropped"] + c["resent_model_manifest_dropped"]
+    # every dropped chunk copy was re-sent once and nothing else: re-sent == dropped exactly
+    assert chunk["messages_retransmitted"] == chunk["messages_dropped"]
+    report = {"bytes": merge([meter.snapshot()]), "robots": [{"id": 1, "model_radio": dict(c)}]}
+    counts = rr.resent_counts(report)
+    assert counts["counted"] == "messages"
+    assert (counts["chunks_dropped"], counts["chunks_resent"]) == (chunk["messages_dropped"], asked)
+    assert counts["resent_over_dropped"] == 1.0 and counts["manifests_resent"] == manifest_asks
+    assert counts["robots_counted"]["resent"] == asked
+    assert counts["robots_counted"]["dropped"] == counts["chunks_dropped"]
