@@ -170,7 +170,11 @@ def resent_counts(report: dict[str, Any]) -> dict[str, Any]:
               "dropped": sum(r.get("sent_model_chunk_dropped", 0) + r.get("resent_model_chunk_dropped", 0)
                              for r in radio),
               "resent": sum(r.get("resent_model_chunk", 0) for r in radio),
-              "manifests_resent": sum(r.get("resent_model_manifest", 0) for r in radio)}
+              "manifests_resent": sum(r.get("resent_model_manifest", 0) for r in radio),
+              # re-sent though the radio had delivered the last copy (late, or lost past the emulator), and
+              # re-sent more than once
+              "resent_after_delivered": sum(r.get("resent_model_chunk_after_delivered", 0) for r in radio),
+              "resent_again": sum(r.get("resent_model_chunk_again", 0) for r in radio)}
     if types is not None:
         chunk, manifest = types.get("model_chunk") or {}, types.get("model_manifest") or {}
         dropped, resent = chunk.get("messages_dropped", 0), chunk.get("messages_retransmitted", 0)

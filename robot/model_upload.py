@@ -171,6 +171,10 @@ class ModelUploader:
         self._pacer: threading.Thread | None = None
         self._drops: dict[str, tuple[list[int], int]] = {}  # chunk key -> (its upload's summary "dropped", index)
         self._manifest_drops: dict[str, dict[str, Any]] = {}  # manifest key -> its upload's summary
+        # Keys whose last copy the link dropped, and how often each key was re-sent: whether a re-sent chunk's
+        # earlier copy was really lost here (`_count_sent`). Only lost or re-sent keys are held: a few hundred.
+        self._last_dropped: set[str] = set()
+        self._resends: Counter[str] = Counter()
         self._signing: MissionSigning | None = None  # a secured mission: this robot signs its manifests
 
     # ----------------------------------------------------------------- signing (secured missions)
@@ -281,7 +285,7 @@ class ModelUploader:
                 except Exception:  # the session closed under us
                     log.debug("robot %d: paced send on %s failed", self.robot_id, key, exc_info=True)
                     verdict = Verdict.CLOSED
-                self._count_sent(msg_type, deliver is not None, verdict)
+                self._count_sent(msg_type, deliver is not None, verdict, key)
                 if deliver is not None:
                     deliver.verdict(verdict)
                 elif verdict is not Verdict.ACCEPTED:
@@ -291,15 +295,28 @@ class ModelUploader:
                     self._sending -= 1
                     self._pace_cond.notify_all()
 
-    def _count_sent(self, msg_type: str, resent: bool, verdict: Verdict) -> None:
+    def _count_sent(self, msg_type: str, resent: bool, verdict: Verdict, key: str) -> None:
         """Per message type, what this robot handed its radio: first copies (`sent_*`) and repair replies
         (`resent_*`), and of each how many the link dropped at once (`*_dropped`): e.g. resent_model_chunk
-        apart from resent_model_manifest (a lost manifest's query brings one back)."""
+        apart from resent_model_manifest (a lost manifest's query brings one back). Of the re-sent, those whose
+        last copy the link had delivered (`*_after_delivered`: the AP asked for one that was late, or lost past
+        the emulator) and those re-sent more than once (`*_again`)."""
         name = f"{'resent' if resent else 'sent'}_{msg_type}"
+        dropped = verdict is not Verdict.ACCEPTED
         with self._lock:
             self.counters[name] += 1
-            if verdict is not Verdict.ACCEPTED:
+            if dropped:
                 self.counters[f"{name}_dropped"] += 1
+            if resent:
+                self._resends[key] += 1
+                if self._resends[key] > 1:
+                    self.counters[f"{name}_again"] += 1
+                if key not in self._last_dropped:
+                    self.counters[f"{name}_after_delivered"] += 1
+            if dropped:
+                self._last_dropped.add(key)
+            else:
+                self._last_dropped.discard(key)
 
     def _dropped(self, key: str) -> None:
         # A paced message the link dropped: recorded in its upload's summary, which is filled in as they go.
@@ -366,11 +383,11 @@ class ModelUploader:
             verdicts = self.bus.emulator(self.link).submit_all(entry.encoded, put, "model_chunk", tags=entry.keys)
             dropped = [] if verdicts.count(Verdict.ACCEPTED) == len(verdicts) else [
                 c.chunk_index for c, v in zip(chunks, verdicts, strict=True) if v is not Verdict.ACCEPTED]
+            self._count_sent("model_manifest", False, Verdict.ACCEPTED if manifest_ok else Verdict.LOSS, manifest_key)
             with self._lock:
-                self.counters["sent_model_manifest"] += 1
-                self.counters["sent_model_manifest_dropped"] += 0 if manifest_ok else 1
                 self.counters["sent_model_chunk"] += len(verdicts)
                 self.counters["sent_model_chunk_dropped"] += len(dropped)
+                self._last_dropped.update(entry.keys[i] for i in dropped)
         drained = self.wait_drained(timeout) if wait else None
         summary.update({
             "robot": self.robot_id,
@@ -489,7 +506,7 @@ class ModelUploader:
                 except Exception:  # the session closed under us: the reply is lost, the query must still end
                     log.debug("robot %d: repair reply on %s failed", self.robot_id, key, exc_info=True)
                     verdict = Verdict.CLOSED
-                self._count_sent(msg_type, True, verdict)
+                self._count_sent(msg_type, True, verdict, key)
                 deliver.verdict(verdict)
 
     def close(self, flush_s: float = CLOSE_FLUSH_S) -> None:

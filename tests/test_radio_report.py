@@ -82,7 +82,8 @@ def test_resent_chunks_are_counted_by_message_type_where_the_report_has_them(tmp
     assert line["counted"] == "messages"
     assert (line["chunks_dropped"], line["chunks_resent"], line["manifests_resent"]) == (14, 15, 3)
     assert line["resent_over_dropped"] == pytest.approx(15 / 14, abs=1e-3)
-    assert line["robots_counted"] == {"sent": 125, "dropped": 14, "resent": 15, "manifests_resent": 3}
+    assert line["robots_counted"] == {"sent": 125, "dropped": 14, "resent": 15, "manifests_resent": 3,
+                                     "resent_after_delivered": 0, "resent_again": 0}
     assert line["filled_without_own_bytes"] == 1
     [row] = rr.summarise(tmp_path)
     assert (row["chunks_dropped"], row["chunks_resent"], row["manifests_resent"]) == (14, 15, 3)

@@ -129,7 +129,7 @@ def test_chunks_and_manifests_dropped_and_resent_are_counted_by_type_exactly() -
         summary = uploader.upload(_weights(4), 4)
         assert not uploader.paced
         missing = set(summary["dropped"])
-        asked, manifest_asks, manifests = 0, 0, 0
+        asked, manifest_asks, manifests, distinct = 0, 0, 0, set()
         for _ in range(50):  # each round: ask for what has not come yet (at 30 % loss, 50 rounds are plenty)
             if not missing and manifests:
                 break
@@ -137,6 +137,7 @@ def test_chunks_and_manifests_dropped_and_resent_are_counted_by_type_exactly() -
                 req = wire.RepairRequest(robot_id=1, model_version=4,
                                          missing=np.array(sorted(missing), dtype=np.uint16))
                 asked += len(missing)
+                distinct |= missing
                 for r in ap.query(ap.keys.model_chunk(1, 4, "*"), req, timeout=5.0):
                     missing.discard(r.message.chunk_index)
             if not manifests:
@@ -151,6 +152,8 @@ def test_chunks_and_manifests_dropped_and_resent_are_counted_by_type_exactly() -
     assert c["sent_model_chunk_dropped"] == len(summary["dropped"])
     assert c["resent_model_chunk"] == asked, "every chunk asked for was re-sent once per ask"
     assert c["resent_model_manifest"] == manifest_asks
+    assert c["resent_model_chunk_after_delivered"] == 0, "only chunks whose last copy was lost were asked for"
+    assert c["resent_model_chunk_again"] == asked - len(distinct) == c["resent_model_chunk_dropped"]
     per_type = merge([meter.snapshot()])["by_link_type"]["wireless"]
     chunk, manifest = per_type["model_chunk"], per_type["model_manifest"]
     assert chunk["messages_retransmitted"] == c["resent_model_chunk"]
@@ -166,3 +169,23 @@ def test_chunks_and_manifests_dropped_and_resent_are_counted_by_type_exactly() -
     assert counts["resent_over_dropped"] == 1.0 and counts["manifests_resent"] == manifest_asks
     assert counts["robots_counted"]["resent"] == asked
     assert counts["robots_counted"]["dropped"] == counts["chunks_dropped"]
+
+
+def test_a_chunk_asked_for_though_the_radio_delivered_it_is_counted_apart() -> None:
+    """A chunk the link delivered and the AP still asked for (late, not lost) is re-sent and counted as such:
+    resent_model_chunk_after_delivered, and resent_model_chunk_again for the second ask of the same chunk."""
+    cfg, ap, robot = _setup("up5")
+    uploader = ModelUploader(robot, 1, cfg.model)
+    uploader.serve_repairs()
+    try:
+        summary = uploader.upload(_weights(5), 5)
+        assert summary["dropped"] == []
+        req = wire.RepairRequest(robot_id=1, model_version=5, missing=np.array([0], dtype=np.uint16))
+        for _ in range(2):
+            assert len(ap.query(ap.keys.model_chunk(1, 5, "*"), req, timeout=5.0)) == 1
+    finally:
+        uploader.close()
+    c = uploader.counters
+    assert c["resent_model_chunk"] == 2 and c["resent_model_chunk_after_delivered"] == 2
+    assert c["resent_model_chunk_again"] == 1
+    assert c["sent_model_chunk_dropped"] == 0 and c["resent_model_chunk_dropped"] == 0
