@@ -56,9 +56,17 @@ class OpenRepairs:
         after the reply timeout, up to retransmit_attempts times."""
         if s.planner is not None or s.asking or s.first_at is None or s.assembler.manifest is not None:
             return False
-        attempts = max(1, self.books.cfg.retransmit_attempts)
-        return s.manifest_asks < attempts and now >= max(s.manifest_next, s.first_at + min(REPAIR_FLOOR_S,
-                                                                                           self.books.settle_s))
+        b = self.books
+        attempts = max(1, b.cfg.retransmit_attempts)
+        return s.manifest_asks < attempts and now >= max(s.manifest_next, s.first_at + min(REPAIR_FLOOR_S, b.settle_s)
+                                                         + self.manifest_defer(s.assembler.robot_id))
+
+    def manifest_defer(self, robot_id: int) -> float:
+        """How much later than the robot's home AP another AP asks for a lost manifest: the home AP forwards the one
+        it fetched over the cable (`fetch_manifest`), so one re-send on the radio serves every AP, as for chunks.
+        Half the quiet time at most: a model whose chunks stopped is finished after settle_s without a manifest."""
+        b = self.books
+        return 0.0 if b.is_home(robot_id) else min(2.0 * b.cfg.retransmit_timeout_s, 0.5 * b.settle_s)
 
     def fetch_manifest(self, slot: Slot, now: float) -> None:
         """Ask for a lost manifest on a thread of its own; once it is in, the model has a planner like any other."""
@@ -82,12 +90,16 @@ class OpenRepairs:
                 log.debug("manifest query on %s failed", key, exc_info=True)
                 replies = []
             with b.lock:
+                fetched = asm.manifest is None
                 for reply in replies:
                     if isinstance(reply.message, wire.ModelManifest):
                         b.take_manifest(reply.key, reply.message, asm)
+                fetched = fetched and asm.manifest is not None
                 if slot.planner is None and asm.manifest is not None:
                     slot.planner = self.planner(slot, b.clock())
                 slot.asking = False
+            if fetched and b.is_home(asm.robot_id) and asm.manifest is not None:
+                self._forward_manifest(key, asm.manifest)
 
         threading.Thread(target=fetch, name=f"manifest-{asm.robot_id}", daemon=True).start()
 
@@ -146,6 +158,22 @@ class OpenRepairs:
             self._forward(forward)
         if complete:
             b.announce(slot.assembler.robot_id, slot.assembler.model_version, now)
+
+    def _forward_manifest(self, key: str, manifest: wire.ModelManifest) -> None:
+        """The home AP's fetched manifest, published to the other APs on its key over the cable (never to this
+        session's own subscription): the radio lost it for them too. They take it as any manifest (a secured
+        mission's is the robot's signed one, checked again there)."""
+        b = self.books
+        if int(b.bus.cfg.aps) <= 1:
+            return
+        emu = b.bus.emulator(b.bus.cfg.link_for("ap", "ap"))
+        put = partial(b.bus.put, key, congestion=Congestion.BLOCK, priority=MODEL_PRIORITY, remote_only=True)
+        try:
+            emu.submit(wire.encode(manifest), put, "model_manifest", retransmit=True)
+        except Exception:  # the session closed under us (shutdown)
+            log.debug("forwarding manifest %s failed", key, exc_info=True)
+            return
+        b.bump("manifests_forwarded", 1)
 
     def _forward(self, chunks: list[wire.ModelChunk]) -> None:
         """The home AP's repaired chunks, published to the other APs on their keys, over the cable (never to this

@@ -65,9 +65,10 @@ def buses(endpoint: str, *overrides: str) -> Iterator[tuple[MissionConfig, Zenoh
             ap.close()
 
 
-def _receiver(cfg: MissionConfig, ap: ZenohBus, robot: ZenohBus, **kw: object) -> ModelReceiver:
+def _receiver(cfg: MissionConfig, ap: ZenohBus, robot: ZenohBus, settle_s: float = SETTLE_S,
+              **kw: object) -> ModelReceiver:
     """A subscribed receiver, returned once the robot's puts are known to reach it."""
-    rx = ModelReceiver(ap, cfg.model, settle_s=SETTLE_S, **kw)  # type: ignore[arg-type]
+    rx = ModelReceiver(ap, cfg.model, settle_s=settle_s, **kw)  # type: ignore[arg-type]
     rx.subscribe()
     # Declared after the model subscriber on the same session, so once it hears the probe, so does that one.
     heard: queue.Queue[bytes] = queue.Queue()
@@ -456,6 +457,50 @@ def test_the_home_ap_repairs_once_and_forwards_to_the_other_ap(endpoint: str) ->
         assert rx0.counts["repairs_forwarded"] == len(lost)
         assert rx1.counts["repair_queries"] == 0, "the other AP had them forwarded: it asked the robot nothing"
         assert up.counters["repair_chunks"] == len(lost), "one re-send on the radio per lost chunk"
+        for name, value in tensors.items():
+            assert np.array_equal(m1.tensors[name], value), name
+        up.close()
+    finally:
+        for bus in (robot, ap0, ap1):
+            bus.close()
+
+
+def test_the_home_ap_fetches_a_lost_manifest_once_and_forwards_it_to_the_other_ap(endpoint: str) -> None:
+    """Robot 0's manifest is lost on the radio (its first copy): its home AP (AP 0) asks the robot for it and
+    forwards it to AP 1 over the cable; AP 1, which asks later than the home AP, asks nothing, and the robot re-sends
+    the manifest once (before, both APs asked and the radio carried it twice)."""
+    mission = f"t{uuid.uuid4().hex[:10]}"
+    cfg = load_config(overrides=[f"mission={mission!r}", "robots=2", "aps=2", "model.codec='fp32'",
+                                 "model.retransmit_timeout_s=2.0"])
+    opts = ZenohOptions(connect=[endpoint])
+    robot, ap0, ap1 = ZenohBus(cfg, "robot", 0, opts), ZenohBus(cfg, "ap", 0, opts), ZenohBus(cfg, "ap", 1, opts)
+    try:
+        # settle 4 s: AP 1 asks 2 s after the home AP would (OpenRepairs.manifest_defer): time on a loaded box
+        rx1 = _receiver(cfg, ap1, robot, settle_s=4.0)
+        rx0 = _receiver(cfg, ap0, robot, settle_s=4.0)
+        up = ModelUploader(robot, 0, cfg.model)
+        up.serve_repairs()
+        emu = robot.emulator(up.link)
+        submit = emu.submit
+
+        def no_manifest(payload: bytes, deliver: Callable[[bytes], object], msg_type: str, *,
+                        retransmit: bool = False) -> Verdict:
+            if msg_type == "model_manifest" and not retransmit:
+                return Verdict.LOSS
+            return submit(payload, deliver, msg_type, retransmit=retransmit)
+
+        _intercept(emu, no_manifest)
+        tensors = _tensors(11)
+        assert up.upload(tensors, 1)["manifest_dropped"]
+        [m0] = _pump(rx0, ap0, lambda d: len(d) == 1)
+        deadline = time.monotonic() + 10
+        while rx0.counts["manifests_forwarded"] < 1:  # the fetch thread forwards once it filed the manifest
+            assert time.monotonic() < deadline, "the home AP never forwarded the manifest"
+            time.sleep(0.01)
+        [m1] = _pump(rx1, ap1, lambda d: len(d) == 1)
+        assert m0.exact and m1.exact, (m0.report, m1.report)
+        assert rx0.counts["manifest_queries"] == 1 and rx1.counts["manifest_queries"] == 0
+        assert up.counters["resent_model_manifest"] == 1, "one re-send on the radio for both APs"
         for name, value in tensors.items():
             assert np.array_equal(m1.tensors[name], value), name
         up.close()
