@@ -1,5 +1,6 @@
 """Per-robot model-upload waste from a run's report.json: application bytes sent per model, chunks re-asked,
-filled, tbf drops (docs/deploy.md "Repair that tells late from lost"); with a cell (links.wireless.cell_kbps),
+filled, tbf drops (docs/deploy.md "Repair that tells late from lost"); the radio's model chunks dropped and re-sent
+and the manifests re-sent, counted by message type (`resent_counts`); with a cell (links.wireless.cell_kbps),
 how much of each cell's capacity the model streams used while two or more of them overlapped.
 
     python benchmarks/radio_report.py RUN_DIR [RUN_DIR ...]
