@@ -184,10 +184,6 @@ class TaskExecutor:
         #: Before its first charge, no station was left within its battery on the sensed map: it stopped where it
         #: stands, with energy left, rather than walk on and run dry (distances only grow as it learns obstacles).
         self.stranded = False
-        #: About to strand, it walks to the nearest station on `LAST_WALK_RESERVE` (robot/first_walk.py) until it
-        #: charges; `last_walks` counts them.
-        self.last_walk = False
-        self.last_walks = 0
         self.first_station_changes = 0  # times the walk to a first station turned to another station
         self.tethered = False  # charged since this software started: from then on the hard rule holds
         #: On a one-way hop to a station beyond the tether (`Expeditions.set_out`): the first-walk rule until it charges
@@ -562,7 +558,6 @@ class TaskExecutor:
         self.starts.optional_via = None
         self.expedition = False
         self.expedition_rules.committed = False
-        self.last_walk = False
         self.state = "charging"
         return self.event("charged", station, path_length=length, reason=reason)
 

@@ -23,12 +23,6 @@ FIRST_WALK_BUDGET_SLACK = 8.0
 #: ... unless that station is the only one its next victim fits from: then it keeps to it while the battery (less the
 #: reserve) covers this many times the way to the nearest station, its fallback.
 FIRST_WALK_FALLBACK = 1.5
-#: A robot about to strand (no station within its battery less `RESERVE`) that still has this much beyond the
-#: optimistic way to its nearest station walks there on it (`FirstWalk.last_walk`): stranded it is of no more use, and
-#: every move of the walk keeps the optimistic rest (a lower bound of the true one) plus this much, so it never runs
-#: dry. 27 of 33 robots stranded on the public maps (docs/reliability.md §5) stopped with the nearest station's
-#: optimistic way plus 1 to 4 left.
-LAST_WALK_RESERVE = 1.0
 
 
 class FirstWalk:
@@ -67,14 +61,14 @@ class FirstWalk:
         ids = [s for s in every if s not in self._walk_dropped] or list(every)
         k, nearest = astar_nearest(blocked, pos, [self.ex.distances.xy(s) for s in ids],
                                    corner_cutting=self.ex.corner_cutting)
-        if k < 0 or nearest.length + self.reserve() > self.ex.body.battery + 1e-9:
+        if k < 0 or nearest.length + RESERVE > self.ex.body.battery + 1e-9:
             if over_budget or len(ids) < len(self.ex.distances.station_ids()):
                 # Only the dropped stations are left within the battery: better one of them than stop.
                 k, nearest = astar_nearest(blocked, pos, [self.ex.distances.xy(s) for s in every],
                                            corner_cutting=self.ex.corner_cutting)
                 ids = list(self.ex.distances.station_ids())
-            if k < 0 or nearest.length + self.reserve() > self.ex.body.battery + 1e-9:
-                return self._strand(task, nearest.length, ids[k] if k >= 0 else None, heading)
+            if k < 0 or nearest.length + RESERVE > self.ex.body.battery + 1e-9:
+                return self._strand(task, nearest.length)
         best = ids[k]
         if best == heading:
             self._begin_walk_budget(heading, nearest.length)
@@ -84,7 +78,7 @@ class FirstWalk:
             self._begin_walk_budget(heading, to_heading)
         if self.ex.expedition:
             return None  # its moves are checked one by one (`Expeditions.move_is_safe`); the nearest is the one it left
-        fits = to_heading + self.reserve() <= self.ex.body.battery + 1e-9
+        fits = to_heading + RESERVE <= self.ex.body.battery + 1e-9
         if fits and not over_budget and first_walk_keeps(to_heading, nearest.length):
             return None
         if fits and needed and self.ex.body.battery - RESERVE >= FIRST_WALK_FALLBACK * nearest.length:
@@ -116,25 +110,7 @@ class FirstWalk:
         self.ex.via = None
         self.ex.stop = None if station == task else station
 
-    def reserve(self) -> float:
-        """What the walk to a station keeps beyond its optimistic rest: `RESERVE`, or on a last walk
-        `LAST_WALK_RESERVE`."""
-        return LAST_WALK_RESERVE if self.ex.last_walk else RESERVE
-
-    def _strand(self, task: int, nearest: float, station: int | None = None,
-                heading: int | None = None) -> list[RobotEvent]:
-        """Stop here with the energy left (`stranded`), unless a last walk to `station` (the nearest, `nearest` away
-        on the sensed map) fits on `LAST_WALK_RESERVE`: then that walk, once (it ends at a charge)."""
-        if (station is not None and heading is not None and not self.ex.last_walk and math.isfinite(nearest)
-                and nearest + LAST_WALK_RESERVE <= self.ex.body.battery + 1e-9):
-            self.ex.last_walk = True
-            self.ex.last_walks += 1
-            if self.ex.expedition:
-                self.ex.expedition_rules.committed = True  # its rule past the point of no return, on this reserve
-            if station != heading:
-                self._switch_station(task, heading, station)
-            self.ex.leg_budget = 0  # A* walks it (the optimistic shortest path the rule measures)
-            return []
+    def _strand(self, task: int, nearest: float) -> list[RobotEvent]:
         if self.ex.leg is not None:
             self.ex.legs.append(self.ex.leg)
             self.ex.leg = None
@@ -155,15 +131,12 @@ class FirstWalk:
         rows = self.ex.distances.station_rows()
         opt = self.ex.distances.field(self.ex.known.obstacles(), [pos])[rows]
         heading = self.ex.leg_target(task)
-        reserve = self.reserve()
-        if heading >= self.ex.n_victims and opt[heading - self.ex.n_victims] + reserve <= self.ex.body.battery + 1e-9:
+        if heading >= self.ex.n_victims and opt[heading - self.ex.n_victims] + RESERVE <= self.ex.body.battery + 1e-9:
             # The station still fits: only the learned policy's move did not. A* walks the rest of this leg.
             self.ex.leg_budget = 0
             return []
-        fits = np.flatnonzero(opt + reserve <= self.ex.body.battery + 1e-9)
+        fits = np.flatnonzero(opt + RESERVE <= self.ex.body.battery + 1e-9)
         if len(fits) == 0:
-            k = int(np.argmin(opt)) if len(opt) else -1
-            return self._strand(task, float(opt[k]) if k >= 0 else math.inf,
-                                self.ex.n_victims + k if k >= 0 else None, heading)
+            return self._strand(task, float(opt.min()))
         self._switch_station(task, heading, self.ex.n_victims + int(fits[np.argmin(opt[fits])]))
         return []

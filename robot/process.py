@@ -385,7 +385,6 @@ class RobotProcess(RoleProcess):
             "first_station_changes": ex.first_station_changes if ex else 0,
             "expeditions": ex.expeditions if ex else 0,
             "expedition_turns": ex.expedition_turns if ex else 0,
-            "last_walks": ex.last_walks if ex else 0,
             "planned_stops_changed": ex.planned_stops_changed if ex else 0,
             "allocation_version": ex.allocation_version if ex else -1,
             "expanded_cells": self.pathfinder.expanded_cells(),
