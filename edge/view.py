@@ -36,7 +36,9 @@ class APView:
     plan: wire.PlanMessage | None = None
     knowledge: KnowledgeMap | None = None
     last_charge: dict[int, int] = field(default_factory=dict)  # robot -> target id of the station it last charged at
-    stations_charged: set[int] = field(default_factory=set)  # target ids of every station a robot has charged at
+    # robot -> target ids of every station it has charged at: a tether proof enters from the stations of robots
+    # not out of service (a stranded robot's stations are no way in for anyone else).
+    stations_charged: dict[int, set[int]] = field(default_factory=dict)
     planned_for: set[int] = field(default_factory=set)  # robots some plan (made, adopted, or weighed) was made with
     heard_at: dict[int, float] = field(default_factory=dict)  # robot -> when its first status was accepted
     assigned_ever: dict[int, set[int]] = field(default_factory=dict)  # robot -> every victim a known plan gave it
@@ -94,6 +96,11 @@ class APView:
         return [r for r in sorted(self.status) if r in self.members.alive_robots and r not in self.taken_back
                 and self.status[r].state.name not in OUT_OF_SERVICE]
 
+    def out_of_service(self, rid: int) -> bool:
+        """The robot's last status says it will never move again (dry, or stranded)."""
+        st = self.status.get(rid)
+        return st is not None and st.state.name in OUT_OF_SERVICE
+
     def all_robots_done(self, now: float) -> bool:
         """Every robot of the plan in force that is still in service holds it and is done with it."""
         assert self.plan is not None
@@ -150,7 +157,7 @@ class APView:
         positions = {r: (int(self.status[r].x), int(self.status[r].y)) for r in robot_ids}
         forbidden, refused = self.state.forbidden(positions), self.state.refusers(positions)
         n_v = len(self.poi.victims)
-        reached = set(self.stations_charged)
+        reached = {s for r, charged in self.stations_charged.items() if not self.out_of_service(r) for s in charged}
         tried = self.state.tried()
         return lambda orders, extra: plan_routes(orders, extra, states, dist, n_v, forbidden,
                                                  reached_stations=reached, refused=refused, tried=tried)

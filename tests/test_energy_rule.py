@@ -352,3 +352,36 @@ def test_a_robot_that_has_not_charged_is_sent_to_a_station_group_no_robot_would_
                RobotPlanState(1, (9, 5), 100.0, back=1.0, last_station=5)]
     assert plan_routes({0: [0, 2, 3], 1: [1]}, [], charged, knowledge_distances(world.grid, world.targets(), charged),
                        4).seeded == {}
+
+
+def test_a_stranded_robots_stations_are_no_way_in_for_a_tether_proof():
+    """A station only a now-stranded robot charged at is no entry for the robots still in service: without this, a
+    victim every working robot refused stayed unplaced (re-dispatched each round) until the mission timed out
+    (room-64-64-8 seed 3, the other three robots stranded)."""
+    from common import wire
+    from common.config import load_config
+    from edge.joint import KnowledgeMap
+    from edge.membership import Membership
+    from edge.view import APView
+
+    world = _island_world()
+    cfg = load_config(overrides=["robots=2", "victims=2"])
+    view = APView(cfg, 0, Membership(cfg, 0, 0.0, alive_robots={0, 1}))
+    h, w = world.grid.shape
+    view.poi = wire.PoiMessage(version=1, width=w, height=h, victims=world.victims.astype(np.uint16),
+                               stations=world.stations.astype(np.uint16))
+    view.knowledge = KnowledgeMap(w, h)
+
+    def status(rid: int, x: int, state: str) -> wire.StatusMessage:
+        return wire.StatusMessage(robot_id=rid, seq=1, x=x, y=5, battery=100.0, state=state, task_index=0,
+                                  allocation_version=1, steps=10, energy_used=1.0, rescued=np.array([], np.uint16))
+
+    view.status = {0: status(0, 3, "idle"), 1: status(1, 66, "stuck")}
+    view.last_charge = {0: 2, 1: 4}
+    view.stations_charged = {0: {2}, 1: {4}}  # robot 1 charged on the island, then stranded on its way back
+    view.state.refused = {1: {0: (3, 5)}}  # robot 0 refused victim 1 from where it stands
+    plan = view.route_planner([0])({0: [0, 1]}, [])
+    assert set(plan.beyond_tether) == {1} and not plan.unplaced, "robot 1 is out of service: its station is no way in"
+    view.status[1] = status(1, 66, "moving")  # in service again: the island is a way in, no proof
+    plan = view.route_planner([0])({0: [0, 1]}, [])
+    assert not plan.beyond_tether and plan.unplaced == [1]
