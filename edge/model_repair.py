@@ -164,32 +164,28 @@ class OpenRepairs:
         session's own subscription): the radio lost it for them too. They take it as any manifest (a secured
         mission's is the robot's signed one, checked again there)."""
         b = self.books
-        if int(b.bus.cfg.aps) <= 1:
-            return
+        if int(b.bus.cfg.aps) > 1 and self._forward_one(key, manifest, "model_manifest"):
+            b.bump("manifests_forwarded", 1)
+
+    def _forward_one(self, key: str, msg: wire.ModelManifest | wire.ModelChunk, kind: str) -> bool:
+        """One message to the other APs on `key`, over the cable; False when the session closed under us."""
+        b = self.books
         emu = b.bus.emulator(b.bus.cfg.link_for("ap", "ap"))
         put = partial(b.bus.put, key, congestion=Congestion.BLOCK, priority=MODEL_PRIORITY, remote_only=True)
         try:
-            emu.submit(wire.encode(manifest), put, "model_manifest", retransmit=True)
+            emu.submit(wire.encode(msg), put, kind, retransmit=True)
         except Exception:  # the session closed under us (shutdown)
-            log.debug("forwarding manifest %s failed", key, exc_info=True)
-            return
-        b.bump("manifests_forwarded", 1)
+            log.debug("forwarding %s %s failed", kind, key, exc_info=True)
+            return False
+        return True
 
     def _forward(self, chunks: list[wire.ModelChunk]) -> None:
         """The home AP's repaired chunks, published to the other APs on their keys, over the cable (never to this
         session's own subscription): they lost them too, and need not ask the robot's radio again."""
         b = self.books
-        aps = int(b.bus.cfg.aps)
-        if aps <= 1 or not chunks:
+        if int(b.bus.cfg.aps) <= 1 or not chunks:
             return
-        link = b.bus.cfg.link_for("ap", "ap")
-        emu = b.bus.emulator(link)
         for c in chunks:
-            key = b.keys.model_chunk(c.robot_id, c.model_version, c.chunk_index)
-            put = partial(b.bus.put, key, congestion=Congestion.BLOCK, priority=MODEL_PRIORITY, remote_only=True)
-            try:
-                emu.submit(wire.encode(c), put, "model_chunk", retransmit=True)
-            except Exception:  # the session closed under us (shutdown)
-                log.debug("forwarding chunk %s failed", key, exc_info=True)
+            if not self._forward_one(b.keys.model_chunk(c.robot_id, c.model_version, c.chunk_index), c, "model_chunk"):
                 return
         b.bump("repairs_forwarded", len(chunks))
