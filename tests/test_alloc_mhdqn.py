@@ -22,7 +22,8 @@ def test_qnet_shapes() -> None:
     mh = QNet(20, 7, 3, multi_head=True)
     assert mh(torch.zeros(5, 3, 20)).shape == (5, 3, 7)
     assert mh.head(torch.zeros(5, 20), 1).shape == (5, 7)
-    assert torch.allclose(mh(torch.ones(1, 3, 20))[0, 2], mh.head(torch.ones(1, 20), 2)[0])
+    # a batched and a single matmul may round differently (CPU kernels differ by machine)
+    assert torch.allclose(mh(torch.ones(1, 3, 20))[0, 2], mh.head(torch.ones(1, 20), 2)[0], atol=1e-6)
     single = QNet(20, 7, 3, multi_head=False)
     assert single(torch.zeros(5, 20)).shape == (5, 3, 7)
     assert single.out.out_features == 21  # one m × N_r output layer
