@@ -2,7 +2,9 @@
 then the run folder (config, logs, report.json, CSVs, plots).
 
 The children talk only through Zenoh on 127.0.0.1: in the edge topology (the default) each AP hosts a
-Zenoh router the others dial (app.topology); in the star topology one `bjot router` serves them all.
+Zenoh router the others dial (app.topology), and with `--secure` each site's router is a `bjot router` process of
+its own, its AP a client of it (no AP holds a router's credentials); in the star topology one `bjot router` serves
+them all.
 On completion (or timeout, or Ctrl-C) the launcher asks every role to stop, collects each one's counters,
 and stops any child that does not exit by a deadline.
 """
@@ -33,7 +35,7 @@ from app.forkserver import ForkedProcess, ForkServer, ForkServerError
 from app.ps import LauncherRecord
 from app.report import build_report, failover_section, print_report, write_run_outputs
 from app.roles import mission_roles, node_name, role_spec
-from app.topology import DEFAULT_TOPOLOGY, Topology, check_topology, edge_dial, servers
+from app.topology import DEFAULT_TOPOLOGY, Topology, ap_client_dial, check_topology, edge_dial, servers
 from app.view.timeline import Timeline, view_keys
 from app.zenoh_security import SecureRun, prepare_secure_run
 from common import wire
@@ -223,7 +225,8 @@ class Launcher:
         self.port = port or free_port()  # star: the router's; edge: AP 0's (AP a: port + a)
         self.live = live
         self.children: list[Child] = []
-        self.router: Child | None = None
+        self.router: Child | None = None  # the star's router
+        self.site_routers: list[Child] = []  # the secured edge's: site a's router at index a
         self.stop_reason = ""
         self.interrupted: KeyboardInterrupt | None = None  # Ctrl-C, or a StopSignal
         self.cell_sampler: netns.CounterSampler | None = None  # the emulated cells' load over time, if any
@@ -239,6 +242,9 @@ class Launcher:
         self.spawn = spawn or local_spawn(check_topology(topology), cfg.aps, run_dir / "config.json", self.port,
                                           proto="tls" if secure else "tcp")
         self.topology: Topology = self.spawn.topology
+        # The secured edge: every site's router a process of its own (`bjot router` with that site's router
+        # certificate), every AP a client of it with its AP certificate (docs/security.md, least privilege).
+        self.split_sites = self.topology == "edge" and secure is not None
         self.endpoints = self.spawn.connect("launcher", 0)  # the launcher's own session
         self.bus: ZenohBus | None = None
         self.collector_meter: Any = None
@@ -246,6 +252,7 @@ class Launcher:
         self.faults: list[dict[str, Any]] = []
         self.router_restarting = False
         self.router_cpu_s: float | None = None
+        self.site_router_cpu_s: dict[int, float | None] = {}
         self.timeline = Timeline(cfg, run_dir, build_world(cfg))  # RUN_DIR/timeline.jsonl; the view reads it
         self.phase = Phase()
         # What the launcher hears and collects (app/collector.py); the names below are its objects, never rebound.
@@ -288,7 +295,9 @@ class Launcher:
                     proc = subprocess.Popen(self.spawn.wrap(name, [*bjot_command(), *args]), stdout=out,
                                             stderr=subprocess.STDOUT, env=role_env(), start_new_session=True)
             child = Child(role, pid, proc, log_path)
-            if role == "router":
+            if role == "router" and self.split_sites:
+                self.site_routers.append(child)
+            elif role == "router":
                 self.router = child
             else:
                 self.children.append(child)
@@ -301,16 +310,28 @@ class Launcher:
         assert self.router is not None
         self.spawn.wait_listening("router", 0, self.router.proc)
 
+    def _start_site_router(self, a: int) -> Child:
+        """Site `a`'s router of the secured edge: `bjot router` on AP a's endpoint with its own config (its
+        certificate, the ACL, the site routers below it to dial); log `router-<a>.log`."""
+        assert self.secure is not None
+        listen = [x for ep in self.spawn.listen("ap", a) for x in ("--listen", ep)]
+        args = ["router", *listen, "--config", str(self.secure.user_config("router", a)), *self.spawn.router_args]
+        return self._spawn("router", a, args, suffix=f"-{a}")
+
     def _role_args(self, role: str, pid: int) -> list[str]:
         """The command line of one role: `bjot ROLE [--id I] --config C [--mode router --listen L] --connect E...`
-        (an AP of the edge topology hosts its router: router mode, listening)."""
+        (an AP of the edge topology hosts its router: router mode, listening; in the secured edge it is a client
+        of its site's router, then of the others in ring order)."""
         ident = ["--id", str(pid)] if role_spec(role).has_id else []
         args = [role, *ident, "--config", str(self.spawn.child_config)]
-        if (role, pid) in servers(self.topology, self.cfg.aps):
+        connect = self.spawn.connect(role, pid)
+        if role == "ap" and self.split_sites:
+            connect = [ep for b in ap_client_dial(pid, self.cfg.aps) for ep in self.spawn.listen("ap", b)]
+        elif (role, pid) in servers(self.topology, self.cfg.aps):
             args += ["--mode", "router", *(a for ep in self.spawn.listen(role, pid) for a in ("--listen", ep)),
                      *self.spawn.router_args]
         secured = ["--zenoh-config", str(self.secure.user_config(role, pid))] if self.secure else []
-        return [*args, *(a for ep in self.spawn.connect(role, pid) for a in ("--connect", ep)), *secured]
+        return [*args, *(a for ep in connect for a in ("--connect", ep)), *secured]
 
     def start(self) -> None:
         """The servers first (the router, or every AP with its router), each waited for until it listens,
@@ -319,6 +340,12 @@ class Launcher:
         first = servers(self.topology, self.cfg.aps)
         if self.topology == "star":
             self._start_router()
+        elif self.split_sites:  # every site's router first (each dials those below it), then every role
+            for a in range(self.cfg.aps):
+                self._start_site_router(a)
+            for a, c in enumerate(self.site_routers):
+                self.spawn.wait_listening("ap", a, c.proc)
+            first = []
         else:
             for role, pid in first:
                 self._spawn(role, pid, self._role_args(role, pid))
@@ -333,14 +360,18 @@ class Launcher:
         the edge's APs, which keep their routers up after their own report until this SIGTERM (so that every
         client's final report can still pass through them); then anything left."""
         end = time.monotonic() + deadline_s
-        hosts = servers(self.topology, self.cfg.aps)
+        hosts = [] if self.split_sites else servers(self.topology, self.cfg.aps)
         clients = [c for c in self.children if (c.role, c.id) not in hosts]
-        routers = [c for c in self.children if (c.role, c.id) in hosts] + ([self.router] if self.router else [])
+        routers = [c for c in self.children if (c.role, c.id) in hosts] + ([self.router] if self.router else []) + \
+            self.site_routers
         for c in clients:
             while c.proc.poll() is None and time.monotonic() < end:
                 time.sleep(0.05)
         if self.router is not None and self.router.proc.poll() is None:
             self.router_cpu_s = _cpu_seconds(self.router.proc.pid)  # the star's router reports no counters
+        for c in self.site_routers:  # nor do the secured edge's site routers
+            if c.proc.poll() is None:
+                self.site_router_cpu_s[c.id] = _cpu_seconds(c.proc.pid)
         for c in [*clients, *routers]:
             if c.proc.poll() is None:
                 if c in clients:
@@ -421,6 +452,10 @@ class Launcher:
                               extra={"stop_reason": self.stop_reason, "topology": self.topology,
                                      "spawner": self.spawner,
                                      "router": ", ".join(self.endpoints), "router_cpu_s": self.router_cpu_s,
+                                     # the secured edge: each site's router, a process of its own
+                                     "site_routers": [{"id": c.id, "pid": c.proc.pid, "exit_code": c.proc.returncode,
+                                                       "cpu_s": self.site_router_cpu_s.get(c.id)}
+                                                      for c in self.site_routers],
                                      "started_mono": round(self.started, 4),
                                      "faults": self.faults,
                                      "failover": failover_section(self.metrics, self.faults, own_routers),
@@ -453,6 +488,7 @@ class Launcher:
         roles = [{"role": c.role, "id": c.id, "pid": c.proc.pid} for c in self.children]
         if self.router is not None:
             roles.append({"role": "router", "id": 0, "pid": self.router.proc.pid})
+        roles += [{"role": "router", "id": c.id, "pid": c.proc.pid} for c in self.site_routers]
         if self.fork_server is not None and self.fork_server.proc is not None:
             roles.append({"role": "forkserver", "id": 0, "pid": self.fork_server.proc.pid})
         self.record.update(phase=str(self.phase), rescued=len(self.rescued), victims=self.cfg.victims,

@@ -9,6 +9,11 @@ Robots learn their group only after grouping, so the home AP is a fixed rule of 
 any process starts; the group a robot gets may be another AP's, and Zenoh's routing between the AP
 routers carries that traffic (one cable hop). There is no central router.
 
+Secured (``bjot up --secure``, the secured compose and Kubernetes files): each site's router is a process of
+its own (``bjot router``, with that site's router certificate), and the AP is a client of it, dialling its own
+site's router first and the others after it in ring order (`ap_client_dial`), under the AP's access rules: an
+AP's credentials are an AP client's, never a router's (docs/security.md).
+
 ``star``: one router (``bjot router``), every role a client of it (simple; a single point of failure).
 """
 
@@ -46,6 +51,14 @@ def edge_dial(role: str, pid: int, aps: int) -> list[int]:
         return list(range(pid))
     first = home_ap(pid, aps) if role == "robot" else 0
     return [(first + k) % aps for k in range(aps)]
+
+
+def ap_client_dial(ap: int, aps: int) -> list[int]:
+    """The site routers an AP dials where its site's router is a process of its own (the secured edge): its own
+    site's first, then the rest in ring order."""
+    if aps < 1:
+        raise ConfigError(f"the edge topology needs at least one AP, got {aps}")
+    return [(ap + k) % aps for k in range(aps)]
 
 
 def servers(topology: Topology, aps: int) -> list[tuple[str, int]]:

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from app.topology import Topology, check_topology, edge_dial
+from app.topology import Topology, ap_client_dial, check_topology, edge_dial
 from common.errors import BjotError
 from common.keys import Keys
 from common.signing import METADATA_KEY, generate_keys, signing_metadata
@@ -39,8 +39,8 @@ OBSERVE = ["declare_subscriber", "query", "declare_liveliness_subscriber", "live
 DELIVER = ["put", "delete", "query", "reply", "liveliness_token"]
 #: declarations the router passes on (metadata: that a subscriber or queryable exists), mission-wide
 DECLARATIONS = ["declare_subscriber", "declare_queryable", "liveliness_query", "declare_liveliness_subscriber"]
-#: what one AP router forwards to another (edge topology): every kind bjot's roles use; no role ever deletes a key,
-#: so `delete` does not cross the mesh
+#: what one site router forwards to another (edge topology): every kind bjot's roles use; no role ever deletes a
+#: key, so `delete` does not cross the mesh
 FORWARD = sorted((set(PUBLISH) | set(OBSERVE) | set(DELIVER)) - {"delete"})
 #: the common name of the router certificate deploy/tls/make_certs.sh signs; an AP router that dialled another
 #: knows it by this name (its TLS server certificate), not by a username
@@ -65,7 +65,8 @@ class User:
 
     @property
     def is_router(self) -> bool:
-        """An AP's router of the edge topology (``router-<a>``): it forwards for everyone, so its rule is one."""
+        """A site router of the edge topology (``router-<a>``, a process of its own): it forwards for everyone, so
+        its rule is one, the mesh's; it is no client and runs no role."""
         return self.role == "router"
 
     def _own(self) -> tuple[Keys, int]:
@@ -103,10 +104,16 @@ class User:
 
 
 def mission_users(mission: str, robots: int, aps: int, topology: Topology = "star") -> list[User]:
-    """Every user of one mission: scanner, APs (star: each a client; edge: each AP's router), robots, launcher."""
-    ap_role = "router" if check_topology(topology) == "edge" else "ap"
-    return [User(mission, "scanner"), *(User(mission, ap_role, i) for i in range(aps)),
+    """Every user of one mission: scanner, APs (each a client, in both topologies), in the edge each site's router
+    (`router-<a>`, the site router process's identity, no AP's), robots, launcher."""
+    routers = [User(mission, "router", a) for a in range(aps)] if check_topology(topology) == "edge" else []
+    return [User(mission, "scanner"), *(User(mission, "ap", i) for i in range(aps)), *routers,
             *(User(mission, "robot", i) for i in range(robots)), User(mission, "launcher")]
+
+
+def mission_keys(users: Sequence[User]) -> list[str]:
+    """Every key expression some client of the mission may publish or read: all the mesh ever has to carry."""
+    return sorted({k for u in users if not u.is_router for k in (*u.publish_keys(), *u.read_keys())})
 
 
 #: How a secured deployment authenticates each process: `mtls`, a certificate per process whose common name is its
@@ -133,28 +140,29 @@ def acl_config(missions: Mapping[str, tuple[int, int]], topology: Topology = "st
     for mission, (robots, aps) in missions.items():
         users = mission_users(mission, robots, aps, topology)
         everything = Keys(mission).everything()
+        clients = [u for u in users if not u.is_router]
         rules.append({"id": f"{mission}/declarations", "messages": DECLARATIONS, "flows": ["egress"],
                       "permission": "allow", "key_exprs": [everything]})
-        subjects.append({"id": f"{mission}/all", **_subject([u.name for u in users if not u.is_router], auth)})
+        subjects.append({"id": f"{mission}/all", **_subject([u.name for u in clients], auth)})
         policies.append({"id": f"{mission}/members", "rules": [f"{mission}/declarations"],
                          "subjects": [f"{mission}/all"]})
         routers = [u.name for u in users if u.is_router]
         if routers:
-            # the link from another AP's router: by its user where it dialled us, by its certificate where we
-            # dialled it (module docstring)
+            # The link from another site's router: by its user where it dialled us, by its certificate where we
+            # dialled it (module docstring). Only what routing needs: the kinds the roles use, on the keys some
+            # client of the mission may publish or read (every client was held to its own rules where it entered
+            # the mesh), never delete; the router processes hold no role's credentials and run no role.
             rules.append({"id": f"{mission}/forward", "messages": FORWARD, "flows": ["ingress", "egress"],
-                          "permission": "allow", "key_exprs": [everything]})
-            # each AP router's certificate names it alone (CN = its user name): one AP's key is not every AP's.
-            # With mTLS both ends of a router link see the other's certificate: the common names alone.
+                          "permission": "allow", "key_exprs": mission_keys(clients)})
+            # each site router's certificate names it alone (CN = its user name): one site's key is not every
+            # site's. With mTLS both ends of a router link see the other's certificate: the common names alone.
             mesh = [{"id": f"{mission}/router-certificates", "cert_common_names": routers}]
             if auth == "usrpwd":
                 mesh.insert(0, {"id": f"{mission}/routers", "usernames": routers})
             subjects += mesh
             policies.append({"id": f"{mission}/mesh", "rules": [f"{mission}/forward"],
                              "subjects": [m["id"] for m in mesh]})
-        for u in users:
-            if u.is_router:
-                continue
+        for u in clients:
             rules += [
                 {"id": f"{u.name}/publish", "messages": PUBLISH, "flows": ["ingress"], "permission": "allow",
                  "key_exprs": u.publish_keys()},
@@ -271,10 +279,12 @@ def write_secrets(
     every public key; the launcher's the stop key, robot i's its model key). Returns {username: password}.
 
     Star: `connect` is the router's endpoints, `listen` the router's (default every address, port 7447);
-    writes router.json5. Edge: `connect[a]` is AP a's router as the others dial it, `listen[a]` what it
-    listens on (default every address, that port); writes one `<mission>.router-<a>.json5` per AP (the AP
-    process's config: its router, dialling the APs below it as `<mission>.router-<a>`), and each client's
-    endpoints are the APs in `edge_dial` order.
+    writes router.json5. Edge: `connect[a]` is site a's router as the others dial it, `listen[a]` what it
+    listens on (default every address, that port); writes one `<mission>.router-<a>.json5` per site (the site
+    router process's config, `bjot router --config`: it dials the site routers below it as
+    `<mission>.router-<a>` and holds no signing key), one `<mission>.ap-<a>.json5` per AP (a client of its site's
+    router first, then the others in ring order, `ap_client_dial`, under the AP's rules), and each other client's
+    endpoints are the sites in `edge_dial` order.
 
     `auth` (default: `mtls` over TLS, `usrpwd` without): with `mtls` every process authenticates with a certificate
     of its own, `<tls_dir>/<user>.pem` and `.key` (CN = its user name; `client_cert_names` lists them for
@@ -314,7 +324,7 @@ def write_secrets(
         if u.is_router:
             a = int(u.id or 0)
             own = listen[a] if listen is not None else f"{proto}/0.0.0.0:{connect[a].rsplit(':', 1)[1]}"
-            dial = [connect[b] for b in edge_dial("ap", a, aps)]
+            dial = [connect[b] for b in edge_dial("ap", a, aps)]  # the site routers below it
             if mtls:  # its certificate is its identity both ways: no dictionary, no password of anyone's
                 cfg = router_config([own], tls_dir=tls, mtls=True, acl=acl, connect=dial, cert=u.name)
             else:
@@ -324,12 +334,15 @@ def write_secrets(
                 dictionary.chmod(0o600)
                 cfg = router_config([own], tls_dir=tls, users_file=f"{dir_in_container}/{router_users_file(u.name)}",
                                     identity=(u.name, pw[u.name]), acl=acl, connect=dial, cert=u.name)
-            cfg["metadata"] = {METADATA_KEY: signing_metadata(keys, "ap", a)}  # the AP process: public keys only
-            write_json5(out / f"{u.name}.json5", cfg, f"bjot AP {a}'s router for mission {mission!r}: {what}; it "
-                        f"dials the APs below it as {u.name}.", 0o600)
+            # no signing metadata: a router only forwards, it checks and signs nothing
+            write_json5(out / f"{u.name}.json5", cfg, f"bjot site {a}'s router (`bjot router --config`) for mission "
+                        f"{mission!r}: {what}; it dials the site routers below it as {u.name}.", 0o600)
             continue
-        endpoints = list(connect) if topology == "star" else \
-            [connect[b] for b in edge_dial(u.role, int(u.id or 0), aps)]
+        if topology == "star":
+            endpoints = list(connect)
+        else:  # an AP: its own site's router first; any other client: its home site first (app/topology.py)
+            order = ap_client_dial(int(u.id or 0), aps) if u.role == "ap" else edge_dial(u.role, int(u.id or 0), aps)
+            endpoints = [connect[b] for b in order]
         if mtls:
             cfg = client_config(endpoints, ca=f"{tls_dir}/ca.pem", cert=f"{tls_dir}/{u.name}.pem",
                                 key=f"{tls_dir}/{u.name}.key")
@@ -344,7 +357,7 @@ def write_secrets(
 
 def client_cert_names(mission: str, robots: int, aps: int, topology: Topology = "star") -> list[str]:
     """The client certificates an mTLS deployment needs (make_certs.sh's CLIENT_NAME arguments): one per process
-    that is not an AP's router (those are AP_ROUTERS), CN = its user name."""
+    that is not a site router (those are AP_ROUTERS), APs included, CN = its user name."""
     return [u.name for u in mission_users(mission, robots, aps, topology) if not u.is_router]
 
 
@@ -404,9 +417,10 @@ class SecureRun:
         return self.dir / "router.json5"
 
     def user_config(self, role: str, pid: int | None) -> Path:
-        """The config a process runs with: its user's credentials; an AP of the edge topology its router's."""
-        if role == "ap" and self.topology == "edge":
-            role = "router"
+        """The config a process runs with: its user's credentials (an AP's are an AP client's in both topologies;
+        ("router", a): site a's router process's, edge only)."""
+        if role == "router" and self.topology != "edge":
+            raise SecurityError("the star's router has no user: its config is `router_config`")
         return self.dir / f"{User(self.mission, role, None if role in ('scanner', 'launcher') else pid).name}.json5"
 
 
@@ -415,14 +429,15 @@ def prepare_secure_run(secrets_dir: Path, mission: str, robots: int, aps: int, p
     """A per-run CA (its key made in a private temporary folder and destroyed once the router's certificate is
     signed: no process of the run, and nothing left behind, holds it), the router's certificate for 127.0.0.1,
     one user and password per process, the ACL, and every process's config, in `secrets_dir` (mode 0700).
-    Star: the router on 127.0.0.1:`port`; edge: AP a's router on 127.0.0.1:`port`+a, every AP router with
-    the one router certificate (its SANs name 127.0.0.1, where every AP listens)."""
+    Star: the router on 127.0.0.1:`port`; edge: site a's router (a process of its own) on 127.0.0.1:`port`+a,
+    each with a certificate of its own (CN `<mission>.router-<a>`; its SANs name 127.0.0.1, where every site
+    router listens here), and each AP a client with its AP certificate."""
     topology = check_topology(topology)
     secrets_dir.mkdir(parents=True, exist_ok=True)
     secrets_dir.chmod(0o700)
     tls = secrets_dir / "tls"
-    # edge: a certificate per AP router, CN its router user (every AP listens on 127.0.0.1 here, so they share
-    # the SANs; in compose and Kubernetes each names its own AP's host alone)
+    # edge: a certificate per site router, CN its router user (every site router listens on 127.0.0.1 here, so
+    # they share the SANs; in compose and Kubernetes each names its own site's host alone)
     routers = {u.name: "DNS:localhost,IP:127.0.0.1" for u in mission_users(mission, robots, aps, topology)
                if u.is_router}
     with tempfile.TemporaryDirectory(prefix="bjot-ca-") as ca_dir:  # and a client certificate per process (mTLS)
