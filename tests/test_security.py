@@ -475,6 +475,41 @@ def test_edge_ap_routers_forward_between_them_and_each_enforces_the_acl(edge: di
         assert_only_writer(Inbox(robot0, "bjot/m1/stop"), "bjot/m1/stop", launcher, (robot1,))
 
 
+def test_edge_ap_credentials_are_an_ap_clients_not_a_routers(edge: dict[str, Any]) -> None:
+    """Issue 24, least privilege in the secured edge: each site's router is a process of its own, and AP 0's own
+    certificate at its site's router is an AP client's. Its puts on robot 1's status and model keys and on the
+    stop key are dropped at that router's ingress (the launcher, on the other site's router, gets none of them,
+    only AP 0's own mission_complete after them and the genuine writers' fences after that), and its
+    subscription to `bjot/m1/**` is refused whole, while robot 1's status, which an AP reads, reaches AP 0's own
+    subscription across the mesh."""
+    with ExitStack() as stack:
+        ap0 = stack.enter_context(open_client(at_ap(edge, 0, "m1.ap-0")))
+        launcher = stack.enter_context(open_client(at_ap(edge, 1, "m1.launcher")))
+        # the genuine writers of those keys, at AP 0's site (so their fences take the forgeries' path, after them)
+        robot1 = stack.enter_context(open_client(at_ap(edge, 0, "m1.robot-1")))
+        stopper = stack.enter_context(open_client(at_ap(edge, 0, "m1.launcher")))
+        watched = {"bjot/m1/robot/1/status": robot1, "bjot/m1/robot/1/model/5/manifest": robot1,
+                   "bjot/m1/robot/1/model/5/0": robot1, "bjot/m1/stop": stopper, "bjot/m1/control": ap0}
+        inboxes = {key: Inbox(launcher, key) for key in watched}
+        for key, writer in watched.items():  # every subscription has reached AP 0's router
+            fence_through(writer, inboxes[key], key)
+            inboxes[key].seen.clear()
+        for key in watched:
+            if key != "bjot/m1/control":
+                ap0.put(key, b"forged by AP 0's credentials")
+        ap0.put("bjot/m1/control", b"end")
+        assert inboxes["bjot/m1/control"].until("bjot/m1/control", b"end") == [("bjot/m1/control", b"end")]
+        for key, writer in watched.items():
+            if key != "bjot/m1/control":  # put after the forgery arrived or not: it comes after it either way
+                writer.put(key, b"after")
+                assert inboxes[key].until(key, b"after") == [(key, b"after")], key
+        greedy = Inbox(ap0, "bjot/m1/**")
+        own = Inbox(ap0, "bjot/m1/robot/*/status")
+        robot1_far = stack.enter_context(open_client(at_ap(edge, 1, "m1.robot-1")))
+        fence_through(robot1_far, own, "bjot/m1/robot/1/status")
+        assert greedy.seen + _drain(greedy) == []
+
+
 def test_edge_ap_router_refuses_clients_without_valid_credentials(edge: dict[str, Any]) -> None:
     """mTLS: no certificate, a certificate of another CA (same CN), plain TCP, or a router we do not trust."""
     assert_refused(at_ap(edge, 1, None, timeout_ms=1000),
@@ -590,3 +625,33 @@ def test_edge_mesh_rule_names_the_routers_and_forwards_no_delete(auth: str) -> N
     [forward] = [r for r in acl["rules"] if r["id"] == "m1/forward"]
     assert "delete" not in forward["messages"] and {"put", "query", "reply", "liveliness_token"} <= set(
         forward["messages"])
+    # only what routing needs: the keys some client may publish or read (not `bjot/m1/**`), and no router is a
+    # client: every AP has a rule of its own, the star's
+    assert "bjot/m1/**" not in forward["key_exprs"] and "bjot/m1/robot/2/status" in forward["key_exprs"]
+    clients = {n for s in acl["subjects"] if s["id"] == "m1/all" for key in ("cert_common_names", "usernames")
+               for n in s.get(key, [])}
+    assert {"m1.ap-0", "m1.ap-1"} <= clients and not {"m1.router-0", "m1.router-1"} & clients
+
+
+def test_secured_edge_configs_give_each_ap_a_client_and_each_site_router_its_own(tmp_path: Path) -> None:
+    """Issue 24: the secured edge's secrets: AP a's config is a client's, with its own certificate (CN m1.ap-a),
+    dialling its own site's router first; site a's router config listens, holds site a's router certificate and
+    no signing key at all; no AP config names a router certificate."""
+    ends = [f"tls/127.0.0.1:{7000 + a}" for a in range(3)]
+    zc.write_secrets(tmp_path, "m1", robots=3, aps=3, connect=ends, listen=ends, tls_dir="/t", topology="edge")
+    for a in range(3):
+        ap = _json5(tmp_path / f"m1.ap-{a}.json5")
+        assert ap["mode"] == "client" and "listen" not in ap
+        assert ap["connect"]["endpoints"] == [ends[(a + k) % 3] for k in range(3)]
+        assert ap["transport"]["link"]["tls"]["connect_certificate"] == f"/t/m1.ap-{a}.pem"
+        assert "router" not in json.dumps(ap["transport"])
+        site = _json5(tmp_path / f"m1.router-{a}.json5")
+        assert site["mode"] == "router" and site["listen"]["endpoints"] == [ends[a]]
+        assert site["transport"]["link"]["tls"]["listen_certificate"] == f"/t/m1.router-{a}.pem"
+        assert site.get("connect", {}).get("endpoints", []) == ends[:a]  # the site routers below it
+        assert "metadata" not in site  # a router signs and checks nothing: no key, not even a public one
+
+
+def _json5(path: Path) -> dict[str, Any]:
+    """A generated config (JSON under a `//` comment header)."""
+    return json.loads("".join(line for line in path.read_text().splitlines(True) if not line.startswith("//")))
