@@ -5,7 +5,8 @@
 #   docker compose -f deploy/compose.edge.yaml up --build        (from the repository root, or cd deploy)
 #   docker compose -f deploy/compose.edge.yaml kill ap-0         (robots 0, 2, 4 fail over to ap-1's router)
 # The APs' routers listen on plain TCP with `--insecure` (stated, not implied; ports on this host's loopback only);
-# secured: deploy/compose.edge.secure.yaml. The star (one router, every role its client) is deploy/compose.yaml.
+# secured: deploy/compose.edge.secure.yaml (each site's router a service of its own, every AP its client).
+# The star (one router, every role its client) is deploy/compose.yaml.
 # The collector writes the run folder into ${BJOT_RUNS:-./runs}; ${BJOT_MISSION:-./mission.toml} is the mission.
 # deploy/container_mission.sh --edge runs it all end to end (podman-compose; start order for podman < 4.6).
 name: bjot-edge
@@ -22,7 +23,9 @@ x-role: &role
 x-ap: &ap
   <<: *role
   healthcheck:
-    test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', 7447), 2)"]
+    # its router answers: here the AP's own; the secured overlay's AP is a client of its site's router service,
+    # which it names in BJOT_ZENOH_HOST
+    test: ["CMD", "python", "-c", "import os, socket; socket.create_connection((os.environ.get('BJOT_ZENOH_HOST', '127.0.0.1'), 7447), 2)"]
     interval: 2s
     timeout: 3s
     retries: 30

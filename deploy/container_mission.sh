@@ -8,7 +8,8 @@
 #                               [--kill SERVICE@SECONDS]... [--shape-kbit RATE] [--outsider]
 #                               [--stop-at SECONDS] [--keep]
 #
-#   --edge            deploy/compose.edge.yaml (every AP hosts its router); default deploy/compose.yaml (star)
+#   --edge            deploy/compose.edge.yaml (every AP hosts its router; with --secure each site's router is a
+#                     container of its own, router-<a>, and each AP its client); default deploy/compose.yaml (star)
 #   --secure          add the secured overlay: certificates (deploy/tls/out) and per-user credentials
 #                     (deploy/secrets) are made first; every container mounts only its own
 #   --mission FILE    the mission (default deploy/mission.toml); robots <= 6 and aps == 2, as the compose files
@@ -118,16 +119,16 @@ if [ "$SECURE" = 1 ]; then
     # One router certificate for every name a client dials (the star's router, every AP of the edge);
     # fresh credentials for this run, made by the image's own generator.
     SANS="DNS:localhost,IP:127.0.0.1,DNS:router,DNS:bjot-router$(for a in $(seq 0 $((APS - 1))); do printf ',DNS:ap-%s' "$a"; done)"
-    # mTLS: a client certificate per process (CN = its user), and in the edge one per AP router naming that AP
-    # alone; made afresh each run (the CA in tls/ca is reused)
+    # mTLS: a client certificate per process (CN = its user), APs included, and in the edge one per site router
+    # naming that site alone; made afresh each run (the CA in tls/ca is reused)
     CERTS=("$MID.scanner" "$MID.launcher")
     for i in $(seq 0 5); do CERTS+=("$MID.robot-$i"); done
+    for a in $(seq 0 $((APS - 1))); do CERTS+=("$MID.ap-$a"); done
     AP_CERTS=""
-    if [ "$EDGE" = 1 ]; then for a in $(seq 0 $((APS - 1))); do AP_CERTS+="$MID.router-$a=DNS:ap-$a "; done
-    else for a in $(seq 0 $((APS - 1))); do CERTS+=("$MID.ap-$a"); done; fi
+    if [ "$EDGE" = 1 ]; then for a in $(seq 0 $((APS - 1))); do AP_CERTS+="$MID.router-$a=DNS:router-$a "; done; fi
     ROUTER_SANS=$SANS AP_ROUTERS="$AP_CERTS" "$HERE/tls/make_certs.sh" "$HERE/tls/out" "${CERTS[@]}" >/dev/null
     EDGE_ARGS=()
-    [ "$EDGE" = 0 ] || EDGE_ARGS=(--edge 'tls/ap-{}:7447')
+    [ "$EDGE" = 0 ] || EDGE_ARGS=(--edge 'tls/router-{}:7447')
     rm -rf "$HERE/secrets"
     mkdir -p "$HERE/secrets"
     podman run --rm --network=none --user 0 -v "$HERE:/deploy" --entrypoint python "$IMAGE" \
@@ -144,10 +145,14 @@ PROJECT=$(compose config | awk '/^name:/ && !n {print $2; n = 1}') || true
 [ -n "$PROJECT" ] || die "podman-compose cannot read ${FILES[*]}"
 container() { echo "${PROJECT}_$1_1"; }  # podman-compose's container name for a service
 
-if [ "$EDGE" = 1 ]; then SERVERS=(); for a in $(seq 0 $((APS - 1))); do SERVERS+=("ap-$a"); done
+# The Zenoh servers: the star's router; the plain edge's APs (each hosts its router); the secured edge's site
+# routers (router-<a>, each AP then a client of its own)
+SERVER=ap
+[ "$SECURE" = 0 ] || SERVER=router
+if [ "$EDGE" = 1 ]; then SERVERS=(); for a in $(seq 0 $((APS - 1))); do SERVERS+=("$SERVER-$a"); done
 else SERVERS=(router); fi
 CLIENTS=()
-[ "$EDGE" = 1 ] || for a in $(seq 0 $((APS - 1))); do CLIENTS+=("ap-$a"); done
+[ "$EDGE" = 1 ] && [ "$SECURE" = 0 ] || for a in $(seq 0 $((APS - 1))); do CLIENTS+=("ap-$a"); done
 CLIENTS+=(scanner)
 for i in $(seq 0 $((ROBOTS - 1))); do CLIENTS+=("robot-$i"); done
 CLIENTS+=(collector)
@@ -176,7 +181,7 @@ if [ "$OUTSIDER" = 1 ]; then
     # An outsider container on the mission's network, with the CA certificate (public) and no credentials:
     # it must get no session; the control, with the scanner's own config, must get one. Before the roles
     # start: the servers listen until the mission's end, which a short mission reaches in seconds.
-    if [ "$EDGE" = 1 ]; then HOSTS=(); for a in $(seq 0 $((APS - 1))); do HOSTS+=(--host "ap-$a"); done
+    if [ "$EDGE" = 1 ]; then HOSTS=(); for a in $(seq 0 $((APS - 1))); do HOSTS+=(--host "$SERVER-$a"); done
     else HOSTS=(--host router); fi
     NET=$(podman inspect -f '{{range $k, $v := .NetworkSettings.Networks}}{{$k}} {{end}}' "$(container "${SERVERS[0]}")" | awk '{print $1}')
     set +e

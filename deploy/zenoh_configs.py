@@ -8,7 +8,8 @@
         [--mission m1 --robots 6 --aps 2]          OUT/router.json5 (TLS: mTLS, no passwords; TCP: + users.txt),
         [--connect tls/router:7447]                OUT/<mission>.<role>-<id>.json5 per user (mode 0600)
         [--tls-dir /etc/bjot/tls] [--dir-in-container /etc/bjot/secrets]
-        [--edge 'tls/ap-{}:7447']                  the edge topology: OUT/<mission>.router-<a>.json5 per AP
+        [--edge 'tls/router-{}:7447']              the edge topology: OUT/<mission>.router-<a>.json5 per site
+                                                   router, OUT/<mission>.ap-<a>.json5 per AP (its client)
 
 The committed files hold no secret: the router configs name a dictionary file, and the client
 configs with credentials are made per deployment by `secrets`. The users, the access control rules and
@@ -29,6 +30,7 @@ try:
 except ImportError:  # run from a checkout without installing
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from app.topology import ap_client_dial  # noqa: E402
 from app.zenoh_security import (  # noqa: E402  re-exported: the tests and scripts use them from here
     CONTAINER_SECRETS_DIR,
     CONTAINER_TLS_DIR,
@@ -96,8 +98,8 @@ ROUTER_SECURE_ARGS = ["router", "--config", f"{CONTAINER_SECRETS_DIR}/router.jso
 
 def mounted_files(user: User | None) -> dict[str, str]:
     """Container path -> deploy-relative source of every secret file one process gets (None: the star's
-    router): the CA certificate, its own certificate and key (mTLS: CN = its user; an edge AP's router's names
-    that AP alone) and its own config. No password exists: no users.txt, no router dictionary."""
+    router): the CA certificate, its own certificate and key (mTLS: CN = its user; an edge site router's names
+    that site alone) and its own config. No password exists: no users.txt, no router dictionary."""
     tls, sec = CONTAINER_TLS_DIR, CONTAINER_SECRETS_DIR
     files = {f"{tls}/ca.pem": f"{TLS_OUT}/ca.pem"}
     cert = "router" if user is None else user.name
@@ -117,22 +119,25 @@ def make_certs_command(mission: str, robots: int, aps: int, topology: str = "sta
 
 
 def _role_users(mission: str, robots: int, aps: int, topology: str = "star") -> list[tuple[str, User]]:
-    """(service name, user) of every role process (the launcher is not a service; an edge AP's user is its
-    router's, the service `ap-<a>`)."""
-    out = []
-    for u in mission_users(mission, robots, aps, topology):
-        role = "ap" if u.is_router else u.role
-        if role != "launcher":
-            out.append((role if u.id is None else f"{role}-{u.id}", u))
-    return out
+    """(service name, user) of every process but the launcher (not a service): `ap-<a>`, `robot-<i>`, `scanner`;
+    in the edge also each site's router, `router-<a>`."""
+    return [(u.role if u.id is None else f"{u.role}-{u.id}", u)
+            for u in mission_users(mission, robots, aps, topology) if u.role != "launcher"]
 
 
-def _role_args(u: User, endpoint: str, edge: bool = False) -> list[str]:
-    """A role's command line: `--connect endpoint` (star), or `--edge endpoint` (a pattern with {} per AP)."""
+def _role_args(u: User, endpoint: str, edge: bool = False, aps: int = 0) -> list[str]:
+    """A process's command line: `--connect endpoint` (star), or in the edge `endpoint` a pattern with {} per
+    site: `--edge` for the robots and the scanner, an AP `--connect` its own site's router first, then the others
+    (`ap_client_dial`); a site router `bjot router` with its own config (its listen and dial endpoints)."""
+    config = f"{CONTAINER_SECRETS_DIR}/{u.name}.json5"
+    if u.is_router:
+        return ["router", "--config", config]
     ident = [] if u.id is None else ["--id", str(u.id)]
-    role = "ap" if u.is_router else u.role
-    return [role, *ident, "--config", "/etc/bjot/mission.toml", "--edge" if edge else "--connect", endpoint,
-            "--zenoh-config", f"{CONTAINER_SECRETS_DIR}/{u.name}.json5"]
+    if edge and u.role == "ap":
+        dial = [x for b in ap_client_dial(int(u.id or 0), aps) for x in ("--connect", endpoint.format(b))]
+    else:
+        dial = ["--edge" if edge else "--connect", endpoint]
+    return [u.role, *ident, "--config", "/etc/bjot/mission.toml", *dial, "--zenoh-config", config]
 
 
 def compose_secure(mission: str = "m1", robots: int = 6, aps: int = 2) -> str:
@@ -182,25 +187,44 @@ def _collector_service(mission: str, endpoints: list[str]) -> list[str]:
             *(f"      - {src}:{dst}:ro" for dst, src in mounted_files(u).items()), ""]
 
 
-EDGE_PATTERN = f"tls/ap-{{}}:{PORT}"  # AP a's router, as compose names its service
+EDGE_PATTERN = f"tls/router-{{}}:{PORT}"  # site a's router, as compose names its service
+
+#: Site a's router in the secured edge overlay: a service of its own (compose.edge.yaml has none), healthy once it
+#: listens; the AP of its site (and every client) starts after it.
+EDGE_ROUTER_SERVICE = """  {name}:
+    <<: *user
+    image: bjot:latest
+    restart: "no"
+    stop_grace_period: 30s
+    command: {command}
+    healthcheck:
+      test: ["CMD", "python", "-c", "import socket; socket.create_connection(('127.0.0.1', {port}), 2)"]
+      interval: 2s
+      timeout: 3s
+      retries: 30
+    volumes:
+"""
 
 
 def compose_edge_secure(mission: str = "m1", robots: int = 6, aps: int = 2) -> str:
-    """deploy/compose.edge.secure.yaml, over compose.edge.yaml: every AP's router on TLS with mTLS and the
-    ACL, each service mounting only its own secret files (`mounted_files`); an AP its router's."""
-    routers = " ".join(f"{mission}.router-{a}=DNS:ap-{a}" for a in range(aps))
+    """deploy/compose.edge.secure.yaml, over compose.edge.yaml: each site's router a service of its own
+    (`router-<a>`, TLS with mTLS and the ACL, its own router certificate), every AP a client of it with its AP
+    certificate and the AP's rules, each service mounting only its own secret files (`mounted_files`)."""
+    routers = " ".join(f"{mission}.router-{a}=DNS:router-{a}" for a in range(aps))
     lines = [
-        "# Secured overlay of the edge topology: every AP's router on TLS with mTLS (a certificate per process and",
-        "# per AP router), access control by certificate common name on every AP router (deploy/zenoh_configs.py,",
+        "# Secured overlay of the edge topology: each site's Zenoh router a service of its own (router-<a>), on TLS",
+        "# with mTLS (a certificate per process and per site router) and access control by certificate common",
+        "# name; each AP a client of its site's router with its own AP certificate, under the AP's rules: an AP's",
+        "# credentials can neither stop the mission nor publish on robot or scanner keys (deploy/zenoh_configs.py,",
         "# docs/security.md).",
         f"#   {make_certs_command(mission, robots, aps, 'edge', routers=routers)}",
         f"#   python deploy/zenoh_configs.py secrets deploy/secrets --mission {mission} --robots {robots} --aps {aps} "
         f"--edge '{EDGE_PATTERN}'",
         "#   BJOT_UID=$(id -u) BJOT_GID=$(id -g) \\",
         "#     docker compose -f deploy/compose.edge.yaml -f deploy/compose.edge.secure.yaml up --build",
-        "# Each AP mounts the CA certificate, its own router certificate and key (naming that AP alone) and its",
-        "# router's config; every other service the CA certificate, its own certificate and key and its own",
-        "# config. No password exists anywhere.",
+        "# Each site router mounts the CA certificate, its own router certificate and key (naming that site alone)",
+        "# and its config; every other service the CA certificate, its own certificate and key and its own config.",
+        "# No password exists anywhere. An AP is healthy once its site's router answers (BJOT_ZENOH_HOST).",
         "# Generated by deploy/zenoh_configs.py (`deploy`): edit that script, not this file.",
         "x-user: &user",
         '  user: "${BJOT_UID:-10001}:${BJOT_GID:-10001}"',
@@ -208,8 +232,15 @@ def compose_edge_secure(mission: str = "m1", robots: int = 6, aps: int = 2) -> s
         "services:",
     ]
     for name, u in _role_users(mission, robots, aps, "edge"):
-        lines.extend([f"  {name}:", "    <<: *user", f"    command: {json.dumps(_role_args(u, EDGE_PATTERN, True))}",
-                      "    volumes:", f"      - {MISSION_MOUNT}"])
+        command = json.dumps(_role_args(u, EDGE_PATTERN, True, aps))
+        if u.is_router:
+            lines.append(EDGE_ROUTER_SERVICE.format(name=name, command=command, port=PORT).rstrip("\n"))
+        else:
+            lines.extend([f"  {name}:", "    <<: *user", f"    command: {command}"])
+            if u.role == "ap":  # the base's AP healthcheck dials BJOT_ZENOH_HOST: here its site's router
+                lines.extend(["    environment:", f"      BJOT_ZENOH_HOST: router-{u.id}", "    depends_on:",
+                              f"      router-{u.id}:", "        condition: service_healthy"])
+            lines.extend(["    volumes:", f"      - {MISSION_MOUNT}"])
         lines.extend(f"      - {src}:{dst}:ro" for dst, src in mounted_files(u).items())
         lines.append("")
     lines.extend(_collector_service(mission, [EDGE_PATTERN.format(a) for a in range(aps)]))
@@ -252,7 +283,7 @@ spec:
           image: bjot:latest
           imagePullPolicy: IfNotPresent
           args: {args}
-          volumeMounts:
+{listens}          volumeMounts:
             - {{name: mission, mountPath: /etc/bjot/mission.toml, subPath: mission.toml, readOnly: true}}
             - {{name: tls, mountPath: {tls}, readOnly: true}}
             - {{name: credentials, mountPath: {sec}, readOnly: true}}
@@ -333,93 +364,52 @@ def k8s_secure(mission: str = "m1", robots: int = 6, aps: int = 2) -> dict[str, 
         pods.append(K8S_POD.format(name=name, role=u.role, id=0 if u.id is None else u.id,
                                    args=json.dumps(_role_args(u, f"tls/bjot-router:{PORT}")),
                                    tls=CONTAINER_TLS_DIR, sec=CONTAINER_SECRETS_DIR, secret=k8s_secret_name(u),
-                                   user=u.name))
+                                   user=u.name, listens=""))
     return {"kustomization.yaml": kustomization, "roles.yaml": "".join(pods)}
 
 
-K8S_EDGE_PATTERN = f"tls/bjot-ap-{{}}:{PORT}"  # AP a's router: its Service bjot-ap-<a>
-K8S_EDGE_ROUTER_SECRET = "bjot-edge-router"  # the AP routers' certificates and keys: each AP pod its own only
+K8S_EDGE_PATTERN = f"tls/bjot-router-{{}}:{PORT}"  # site a's router: its Service bjot-router-<a>
 
-K8S_EDGE_AP = """---
+#: Site a's router: a Service (what the others dial) in front of its pod, ready once it listens.
+K8S_EDGE_ROUTER_SERVICE = """---
 apiVersion: v1
 kind: Service
 metadata:
-  name: bjot-ap-{id}
-  labels: {{app.kubernetes.io/name: bjot, app.kubernetes.io/component: ap, bjot/id: "{id}"}}
+  name: bjot-router-{id}
+  labels: {{app.kubernetes.io/name: bjot, app.kubernetes.io/component: router, bjot/id: "{id}"}}
 spec:
-  selector: {{app.kubernetes.io/name: bjot, app.kubernetes.io/component: ap, bjot/id: "{id}"}}
+  selector: {{app.kubernetes.io/name: bjot, app.kubernetes.io/component: router, bjot/id: "{id}"}}
   ports: [{{name: zenoh, port: {port}, targetPort: {port}}}]
----
-apiVersion: apps/v1
-kind: Deployment
-metadata:
-  name: bjot-ap-{id}
-  labels: {{app.kubernetes.io/name: bjot, app.kubernetes.io/component: ap, bjot/id: "{id}"}}
-spec:
-  replicas: 1
-  selector:
-    matchLabels: {{app.kubernetes.io/name: bjot, app.kubernetes.io/component: ap, bjot/id: "{id}"}}
-  template:
-    metadata:
-      labels: {{app.kubernetes.io/name: bjot, app.kubernetes.io/component: ap, bjot/id: "{id}"}}
-    spec:
-      terminationGracePeriodSeconds: 30
-      securityContext: {{runAsNonRoot: true, runAsUser: 10001, runAsGroup: 10001, fsGroup: 10001}}
-      containers:
-        - name: ap
-          image: bjot:latest
-          imagePullPolicy: IfNotPresent
-          args: {args}
-          ports: [{{name: zenoh, containerPort: {port}}}]
+"""
+K8S_LISTENS = """          ports: [{{name: zenoh, containerPort: {port}}}]
           readinessProbe: {{tcpSocket: {{port: {port}}}, periodSeconds: 2}}
-          volumeMounts:
-            - {{name: mission, mountPath: /etc/bjot/mission.toml, subPath: mission.toml, readOnly: true}}
-            - {{name: tls, mountPath: {tls}, readOnly: true}}
-            - {{name: credentials, mountPath: {sec}, readOnly: true}}
-""" + _K8S_LIMITS + """        - name: tls
-          projected:
-            defaultMode: 288
-            sources:
-              - secret: {{name: bjot-ca}}
-              - secret:
-                  name: {router}
-                  items: [{{key: {cert}.pem, path: {cert}.pem}}, {{key: {cert}.key, path: {cert}.key}}]
-        - name: credentials
-          projected:
-            defaultMode: 288
-            sources:
-              - secret: {{name: {secret}}}
 """
 
 
 def k8s_edge_secure(mission: str = "m1", robots: int = 6, aps: int = 2) -> dict[str, str]:
-    """deploy/k8s/edge-secure/: the edge secured. One Deployment and Service per AP (`bjot-ap-<a>`, its site's
-    router on TLS with mTLS and the ACL), mounting the CA certificate, its router's certificate and key and its
-    router's config; one Deployment per robot and the scanner, each with its own Secret (its config, certificate
-    and key)."""
+    """deploy/k8s/edge-secure/: the edge secured. One Deployment and Service per site router (`bjot-router-<a>`,
+    TLS with mTLS and the ACL, its own router certificate), one Deployment per AP (a client of its site's router,
+    its AP certificate), robot and the scanner; every pod mounts the CA certificate and its own Secret (its
+    config, certificate and key) only."""
     gen = "# Generated by deploy/zenoh_configs.py (`deploy`): edit that script, not this file."
     users = _role_users(mission, robots, aps, "edge")
-    routers = " ".join(f"{mission}.router-{a}=DNS:bjot-ap-{a},DNS:bjot-ap-{a}.default.svc.cluster.local"
+    routers = " ".join(f"{mission}.router-{a}=DNS:bjot-router-{a},DNS:bjot-router-{a}.default.svc.cluster.local"
                        for a in range(aps))
     kustomization = "\n".join([
-        "# The edge topology secured (docs/security.md): each AP pod hosts its site's Zenoh router on TLS only,",
-        "# with mTLS for every client and peer router (a certificate each) and the access control rules by",
-        "# certificate common name; robots dial their home AP's Service (bjot-ap-(i mod aps)) first, then the",
-        "# others. Every pod mounts the CA certificate, its own certificate and key and its own config only; no",
-        "# password exists. Before `kubectl apply -k deploy/k8s/edge-secure`:",
+        "# The edge topology secured (docs/security.md): each site's Zenoh router a pod of its own (bjot-router-<a>)",
+        "# on TLS only, with mTLS for every client and peer router (a certificate each) and the access control",
+        "# rules by certificate common name; each AP a client of its site's router with its AP certificate, under",
+        "# the AP's rules (no AP holds a router's key); robots dial their home site's Service",
+        "# (bjot-router-(i mod aps)) first, then the others. Every pod mounts the CA certificate, its own",
+        "# certificate and key and its own config only; no password exists. Before",
+        "# `kubectl apply -k deploy/k8s/edge-secure`:",
         f"#   {make_certs_command(mission, robots, aps, 'edge', routers=routers)}",
         f"#   python deploy/zenoh_configs.py secrets deploy/secrets --mission {mission} --robots {robots} "
         f"--aps {aps} --edge '{K8S_EDGE_PATTERN}'",
         "#   kubectl create secret generic bjot-ca --from-file=deploy/tls/out/ca.pem",
-        f"#   kubectl create secret generic {K8S_EDGE_ROUTER_SECRET} "
-        + " ".join(f"--from-file=deploy/tls/out/{mission}.router-{a}.{ext}"
-                   for a in range(aps) for ext in ("pem", "key")),
-        "#   (one Secret for the AP routers' certificates: each AP pod projects its own two files only)",
         f"#   for u in {' '.join(u.name for _, u in users)}; do",
         '#     kubectl create secret generic "bjot-user-$u" --from-file="deploy/secrets/$u.json5" \\',
-        '#       $([[ $u == *.router-* ]] || echo --from-file="deploy/tls/out/$u.pem" '
-        '--from-file="deploy/tls/out/$u.key"); done',
-        "#   (an AP router's certificate is in the routers' Secret above)",
+        '#       --from-file="deploy/tls/out/$u.pem" --from-file="deploy/tls/out/$u.key"; done',
         gen,
         "apiVersion: kustomize.config.k8s.io/v1beta1",
         "kind: Kustomization",
@@ -428,19 +418,15 @@ def k8s_edge_secure(mission: str = "m1", robots: int = 6, aps: int = 2) -> dict[
         "  - ../networkpolicy.yaml",
         "  - roles.yaml",
     ]) + "\n"
-    pods = [f"# One Deployment per role process, each with its own Secret (`bjot-user-<user>`); a Service per AP.\n"
-            f"{gen}\n"]
+    pods = [f"# One Deployment per process, each with its own Secret (`bjot-user-<user>`); a Service per site router."
+            f"\n{gen}\n"]
     for name, u in users:
-        args = json.dumps(_role_args(u, K8S_EDGE_PATTERN, True))
+        args = json.dumps(_role_args(u, K8S_EDGE_PATTERN, True, aps))
         if u.is_router:
-            pods.append(K8S_EDGE_AP.format(id=u.id, args=args, port=PORT, tls=CONTAINER_TLS_DIR,
-                                           sec=CONTAINER_SECRETS_DIR, secret=k8s_secret_name(u),
-                                           router=K8S_EDGE_ROUTER_SECRET, cert=u.name))
-        else:
-            role = u.role
-            pods.append(K8S_POD.format(name=name, role=role, id=0 if u.id is None else u.id, args=args,
-                                       tls=CONTAINER_TLS_DIR, sec=CONTAINER_SECRETS_DIR, secret=k8s_secret_name(u),
-                                       user=u.name))
+            pods.append(K8S_EDGE_ROUTER_SERVICE.format(id=u.id, port=PORT))
+        pods.append(K8S_POD.format(name=name, role=u.role, id=0 if u.id is None else u.id, args=args,
+                                   tls=CONTAINER_TLS_DIR, sec=CONTAINER_SECRETS_DIR, secret=k8s_secret_name(u),
+                                   user=u.name, listens=K8S_LISTENS.format(port=PORT) if u.is_router else ""))
     return {"kustomization.yaml": kustomization, "roles.yaml": "".join(pods)}
 
 
@@ -472,8 +458,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--aps", type=int, default=2)
     p.add_argument("--connect", action="append", help=f"router endpoint the roles dial (default tls/router:{PORT})")
     p.add_argument("--edge", metavar="PATTERN",
-                   help=f"the edge topology: AP I's router at PATTERN with {{}} = I (e.g. {EDGE_PATTERN}); writes a "
-                        "router config per AP (<mission>.router-<I>.json5) instead of router.json5")
+                   help=f"the edge topology: site I's router at PATTERN with {{}} = I (e.g. {EDGE_PATTERN}); writes a "
+                        "config per site router (<mission>.router-<I>.json5, for `bjot router --config`) and per AP "
+                        "(<mission>.ap-<I>.json5, its client) instead of router.json5")
     p.add_argument("--tls-dir", default=CONTAINER_TLS_DIR, help="where ca.pem and each process's certificate and key"
                    " are, as seen by the processes")
     p.add_argument("--dir-in-container", default=CONTAINER_SECRETS_DIR,

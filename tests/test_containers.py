@@ -182,12 +182,15 @@ def test_star_compose_mission_in_containers(tmp_path: Path) -> None:
 
 @real
 def test_secured_edge_compose_mission_and_an_outsider_gets_no_session(tmp_path: Path) -> None:
-    """compose.edge.yaml + compose.edge.secure.yaml: every AP's router on TLS + mTLS + ACL; an outsider
+    """compose.edge.yaml + compose.edge.secure.yaml: every site's router a container of its own on TLS + mTLS +
+    ACL, every AP its client with its own AP certificate; an outsider
     container on the same network, with the CA certificate and no certificate of its own (or made-up
     credentials), gets no session; the control with a member's certificate and config gets one."""
     report, runs = mission(tmp_path, "--edge", "--secure", "--outsider", seed=2)
     assert_completed_in_containers(report, runs)
-    assert report["router"] == "tls/ap-0:7447, tls/ap-1:7447" and report["refused"]["total"] == 0
+    assert report["router"] == "tls/router-0:7447, tls/router-1:7447" and report["refused"]["total"] == 0
+    codes = json.loads((runs / "containers" / "timing.json").read_text())["containers"]
+    assert {"router-0", "router-1", "ap-0", "ap-1"} <= set(codes), codes  # the site routers apart from the APs
     outsider = [json.loads(line) for line in (runs / "containers" / "outsider.jsonl").read_text().splitlines()]
     assert len(outsider) == 2 * 4 + 1 and outsider[-1] == {"summary": "ok", "attempts": 8, "sessions": []}
     member = [json.loads(line) for line in (runs / "containers" / "member.jsonl").read_text().splitlines()]

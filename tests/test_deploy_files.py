@@ -91,8 +91,10 @@ def test_compose_has_every_role_and_valid_commands() -> None:
             role = svc["command"][0]
             assert {"collector": "collect"}.get(name, name.split("-")[0]) == role, \
                 f"{path.name}: service {name} runs {role}"
-            if "-" in name:
+            if "-" in name and role != "router":  # a site router's id is in its config's name (its own)
                 assert svc["command"][svc["command"].index("--id") + 1] == name.split("-")[1]
+            elif "-" in name:
+                assert svc["command"][-1].endswith(f".router-{name.split('-')[1]}.json5"), svc["command"]
             if role != "router":
                 assert "/etc/bjot/mission.toml" in svc["command"]
                 assert any(v.endswith(":/etc/bjot/mission.toml:ro") for v in svc.get("volumes", []))
@@ -229,22 +231,24 @@ def test_committed_zenoh_configs_are_the_generators_output(tmp_path: Path) -> No
 
 @pytest.mark.parametrize("edge", [False, True], ids=["star", "edge"])
 def test_generated_secret_configs_load(tmp_path: Path, edge: bool) -> None:
-    """`zenoh_configs.py secrets` (`--edge tls/ap-{}:7447` for the edge): a config per process (edge: an AP's
-    is its router's), every file private and loadable, every router config one the loopback rule accepts. Over TLS
-    every process authenticates with a certificate of its own (mTLS, CN = its user, the ACL's subject): no
-    password exists, no users.txt, no router dictionary, so no process holds another's secret."""
+    """`zenoh_configs.py secrets` (`--edge tls/router-{}:7447` for the edge): a config per process (edge: each
+    site's router one of its own, each AP a client's), every file private and loadable, every router config one
+    the loopback rule accepts. Over TLS every process authenticates with a certificate of its own (mTLS, CN = its
+    user, the ACL's subject): no password exists, no users.txt, no router dictionary, so no process holds
+    another's secret."""
     from app.zenoh_security import router_is_secured
 
     zc = _load_generator()
-    argv = ["--edge", "tls/ap-{}:7447"] if edge else []
+    argv = ["--edge", "tls/router-{}:7447"] if edge else []
     with contextlib.redirect_stdout(io.StringIO()):
         assert zc.main(["secrets", str(tmp_path), "--robots", str(MISSION.robots), "--aps", str(MISSION.aps),
                         *argv]) == 0
     assert not list(tmp_path.glob("*.txt"))  # no password list of any kind
     routers = [f"m1.router-{a}.json5" for a in range(MISSION.aps)] if edge else ["router.json5"]
     users = {p.name.removesuffix(".json5") for p in tmp_path.glob("m1.*.json5")}
-    assert len(users) == MISSION.robots + MISSION.aps + 2
+    assert len(users) == MISSION.robots + MISSION.aps * (2 if edge else 1) + 2
     assert {f"m1.router-{a}" in users for a in range(MISSION.aps)} == {edge}
+    assert all(f"m1.ap-{a}" in users for a in range(MISSION.aps))  # an AP is a client of its own, in both
     for path in sorted(tmp_path.glob("*.json5")):
         assert path.stat().st_mode & 0o077 == 0
         text = path.read_text()
@@ -261,12 +265,15 @@ def test_generated_secret_configs_load(tmp_path: Path, edge: bool) -> None:
             name = path.name.removesuffix(".json5")
             assert tls["connect_certificate"] == f"/etc/bjot/tls/{name}.pem", name
             assert tls["connect_private_key"] == f"/etc/bjot/tls/{name}.key", name
-    if edge:  # AP 1's router dials AP 0's with its own certificate; robot 1 dials its home AP (1) first
-        ap1 = zenoh.Config.from_file(str(tmp_path / "m1.router-1.json5"))
-        assert json.loads(ap1.get_json("connect/endpoints")) == ["tls/ap-0:7447"]
-        assert json.loads(ap1.get_json("transport/link/tls/connect_certificate")) == "/etc/bjot/tls/m1.router-1.pem"
-        robot1 = zenoh.Config.from_file(str(tmp_path / "m1.robot-1.json5"))
-        assert json.loads(robot1.get_json("connect/endpoints")) == ["tls/ap-1:7447", "tls/ap-0:7447"]
+    if edge:  # site 1's router dials site 0's with its own certificate; robot 1 and AP 1 dial site 1 first
+        site1 = zenoh.Config.from_file(str(tmp_path / "m1.router-1.json5"))
+        assert json.loads(site1.get_json("connect/endpoints")) == ["tls/router-0:7447"]
+        assert json.loads(site1.get_json("transport/link/tls/connect_certificate")) == \
+            "/etc/bjot/tls/m1.router-1.pem"
+        for client in ("m1.robot-1", "m1.ap-1"):
+            conf = zenoh.Config.from_file(str(tmp_path / f"{client}.json5"))
+            assert json.loads(conf.get_json("connect/endpoints")) == ["tls/router-1:7447", "tls/router-0:7447"]
+            assert json.loads(conf.get_json("mode")) == "client", client
 
 
 def test_compose_secure_names_generated_files() -> None:
@@ -355,15 +362,17 @@ def test_each_compose_service_mounts_only_its_own_secrets() -> None:
 
 
 def test_each_compose_edge_service_mounts_only_its_own_secrets() -> None:
-    """The secured edge: an AP hosts its site's router, so it mounts its router's certificate and key (naming that
-    AP alone) and its router's config; a robot or the scanner the CA certificate, its own certificate and key and
-    its own config. No password list anywhere."""
+    """The secured edge: each site's router is a service of its own and mounts its router certificate and key
+    (naming that site alone) and its config; an AP, a robot or the scanner the CA certificate, its own
+    certificate and key and its own config: no AP holds a router's key. No password list anywhere."""
     files = compose_secret_files("compose.edge.yaml", "compose.edge.secure.yaml")
     assert set(files) == {"scanner", *(f"ap-{a}" for a in range(MISSION.aps)),
+                          *(f"router-{a}" for a in range(MISSION.aps)),
                           *(f"robot-{i}" for i in range(MISSION.robots)), "collector"}
     assert files["collector"] == _own("m1.launcher")
     for a in range(MISSION.aps):
-        assert files[f"ap-{a}"] == _own(f"m1.router-{a}")
+        assert files[f"router-{a}"] == _own(f"m1.router-{a}")
+        assert files[f"ap-{a}"] == _own(f"m1.ap-{a}")
     assert files["robot-3"] == _own("m1.robot-3")
     assert files["scanner"] == _own("m1.scanner")
     assert not any("ca.key" in f or f in ("./tls/out", "./secrets") for fs in files.values() for f in fs)
@@ -459,29 +468,74 @@ def test_compose_edge_has_a_router_in_every_ap_and_no_central_one() -> None:
     assert _edge_opts(services["robot-1"]["command"])[2].connect == ["tcp/ap-1:7447", "tcp/ap-0:7447"]
 
 
+def _assert_site_router(argv: list[str], a: int, pattern: str) -> None:
+    """Site a's router of the secured edge: `bjot router` with its own config, which listens on TLS with mTLS
+    and the ACL (the loopback guard passes it) and dials the site routers below it with site a's certificate."""
+    from app.zenoh_security import router_is_secured
+
+    bjot_argv_ok(argv)
+    assert argv == ["router", "--config", f"/etc/bjot/secrets/m1.router-{a}.json5"], argv
+    import tempfile
+
+    zc = _load_generator()
+    with tempfile.TemporaryDirectory() as tmp:
+        zc.write_secrets(Path(tmp), MISSION.mission, MISSION.robots, MISSION.aps,
+                         connect=[pattern.format(b) for b in range(MISSION.aps)], topology="edge")
+        conf = zenoh.Config.from_file(str(Path(tmp) / f"m1.router-{a}.json5"))
+    section = {k: json.loads(conf.get_json(k)) for k in ("transport", "access_control")}
+    assert router_is_secured(section) == (True, "") and json.loads(conf.get_json("mode")) == "router"
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tls/0.0.0.0:7447"]
+    assert json.loads(conf.get_json("connect/endpoints")) == [pattern.format(b) for b in range(a)]
+    assert json.loads(conf.get_json("transport/link/tls/listen_certificate")) == f"/etc/bjot/tls/m1.router-{a}.pem"
+
+
+def _assert_ap_is_its_sites_client(opts: Any, a: int, pattern: str) -> None:
+    """AP a of the secured edge: a client (it listens on nothing) of its own site's router first, then the rest
+    in ring order, with its own AP credentials."""
+    from app.topology import ap_client_dial
+
+    assert opts.mode == "client" and not opts.listen, opts
+    assert opts.connect == [pattern.format(b) for b in ap_client_dial(a, MISSION.aps)], opts.connect
+    assert opts.config_file == f"/etc/bjot/secrets/m1.ap-{a}.json5"
+
+
 def test_compose_edge_secure_overlay_runs_every_role_secured_by_the_edge_rule() -> None:
-    """Every service of the secured edge overlay dials (or, an AP, hosts) its AP routers over TLS with its own
-    generated config; no AP listens unsecured (the overlay's AP commands carry no --insecure)."""
+    """The secured edge overlay: each site's router a service of its own (`bjot router`, its own config), every AP
+    a client of its site's router (no AP listens, none holds a router's config), every other service dials the
+    site routers by the edge rule over TLS with its own generated config; nothing carries --insecure."""
     from app.zenoh_security import User
 
     services = yaml.safe_load((DEPLOY / "compose.edge.secure.yaml").read_text())["services"]
-    assert set(services) == set(yaml.safe_load((DEPLOY / "compose.edge.yaml").read_text())["services"])
+    base = yaml.safe_load((DEPLOY / "compose.edge.yaml").read_text())["services"]
+    assert set(services) == set(base) | {f"router-{a}" for a in range(MISSION.aps)}
     collector = services.pop("collector")
-    _assert_collector_dials_every_ap(collector, "tls/ap-{}:7447")
+    _assert_collector_dials_every_ap(collector, "tls/router-{}:7447")
     assert collector["command"][collector["command"].index("--zenoh-config") + 1] == \
         "/etc/bjot/secrets/m1.launcher.json5"
+    for a in range(MISSION.aps):
+        router = services.pop(f"router-{a}")
+        _assert_site_router(router["command"], a, "tls/router-{}:7447")
+        assert "7447" in " ".join(router["healthcheck"]["test"]) and "ports" not in router
     for name, svc in services.items():
-        role, pid, opts = _edge_opts(svc["command"])
-        _assert_follows_the_edge_rule(role, pid, opts, "tls/ap-{}:7447")
-        user = User(MISSION.mission, "router" if role == "ap" else role, None if role == "scanner" else pid)
-        assert opts.config_file == f"/etc/bjot/secrets/{user.name}.json5", name
         assert "--insecure" not in svc["command"], name
+        role, pid, opts = _edge_opts(svc["command"])
+        if role == "ap":
+            _assert_ap_is_its_sites_client(opts, pid, "tls/router-{}:7447")
+            # healthy once its site's router answers (the base's healthcheck dials BJOT_ZENOH_HOST), after it
+            assert svc["environment"] == {"BJOT_ZENOH_HOST": f"router-{pid}"}
+            assert "BJOT_ZENOH_HOST" in " ".join(base[name]["healthcheck"]["test"])
+            assert svc["depends_on"] == {f"router-{pid}": {"condition": "service_healthy"}}
+            continue
+        _assert_follows_the_edge_rule(role, pid, opts, "tls/router-{}:7447")
+        user = User(MISSION.mission, role, None if role == "scanner" else pid)
+        assert opts.config_file == f"/etc/bjot/secrets/{user.name}.json5", name
 
 
 def test_k8s_edge_secure_overlay_runs_every_role_secured_and_mounts_only_its_own_secrets() -> None:
-    """deploy/k8s/edge-secure: a Deployment and a Service per AP (its site's router on TLS, its router's
-    config), a Deployment per robot and the scanner; every pod follows the edge rule over TLS with its own
-    config and mounts the CA certificate and its own Secret only; an AP also its router's key (no password)."""
+    """deploy/k8s/edge-secure: a Deployment and a Service per site router (`bjot-router-<a>`, TLS, its own
+    router config), a Deployment per AP (its site router's client), robot and the scanner; every pod follows the
+    edge rule over TLS with its own config and mounts the CA certificate and its own Secret only (no password,
+    no Secret shared by two processes, no AP holding a router's key)."""
     from app.zenoh_security import User
 
     folder = DEPLOY / "k8s" / "edge-secure"
@@ -492,25 +546,34 @@ def test_k8s_edge_secure_overlay_runs_every_role_secured_and_mounts_only_its_own
             if d}
     pods = {name: d for (kind, name), d in docs.items() if kind == "Deployment"}
     assert set(pods) == {"bjot-scanner", *(f"bjot-ap-{a}" for a in range(MISSION.aps)),
+                         *(f"bjot-router-{a}" for a in range(MISSION.aps)),
                          *(f"bjot-robot-{i}" for i in range(MISSION.robots))}
+    assert {name for kind, name in docs if kind == "Service"} == {f"bjot-router-{a}" for a in range(MISSION.aps)}
+    pattern = "tls/bjot-router-{}:7447"
     for name, doc in pods.items():
         spec = doc["spec"]["template"]["spec"]
         (c,) = spec["containers"]
-        bjot_argv_ok(c["args"])
-        role, pid, opts = _edge_opts(c["args"])
-        _assert_follows_the_edge_rule(role, pid, opts, "tls/bjot-ap-{}:7447")
-        user = User(MISSION.mission, "router" if role == "ap" else role, None if role == "scanner" else pid)
-        assert opts.config_file == f"/etc/bjot/secrets/{user.name}.json5" and "--insecure" not in c["args"], name
-        secrets = pod_secret_files(spec)
-        if role == "ap":  # its router's certificate only (of the routers' Secret), its config in its own Secret
-            own = {"bjot-ca/*", f"bjot-user-{user.name}/*", f"bjot-edge-router/{user.name}.pem",
-                   f"bjot-edge-router/{user.name}.key"}
-            svc = docs[("Service", name)]  # what the others dial: bjot-ap-<a>, on the pod's 7447
-            assert svc["spec"]["ports"][0]["port"] == 7447
+        assert "--insecure" not in c["args"], name
+        role = doc["metadata"]["labels"]["app.kubernetes.io/component"]
+        if role == "router":
+            a = int(doc["metadata"]["labels"]["bjot/id"])
+            _assert_site_router(c["args"], a, pattern)
+            user = User(MISSION.mission, "router", a)
+            svc = docs[("Service", name)]  # what the others dial: bjot-router-<a>, on the pod's 7447
+            assert svc["spec"]["ports"][0]["port"] == 7447 and c["readinessProbe"]["tcpSocket"]["port"] == 7447
             assert svc["spec"]["selector"].items() <= doc["spec"]["template"]["metadata"]["labels"].items()
-        else:  # its own certificate, key and config, from its own Secret
-            own = {"bjot-ca/*", *(f"bjot-user-{user.name}/{user.name}.{ext}" for ext in ("pem", "key", "json5"))}
-        assert secrets == own, name
+        else:
+            bjot_argv_ok(c["args"])
+            role, pid, opts = _edge_opts(c["args"])
+            if role == "ap":
+                _assert_ap_is_its_sites_client(opts, pid, pattern)
+            else:
+                _assert_follows_the_edge_rule(role, pid, opts, pattern)
+            user = User(MISSION.mission, role, None if role == "scanner" else pid)
+            assert opts.config_file == f"/etc/bjot/secrets/{user.name}.json5", name
+        # its own certificate, key and config, from its own Secret
+        own = {"bjot-ca/*", *(f"bjot-user-{user.name}/{user.name}.{ext}" for ext in ("pem", "key", "json5"))}
+        assert pod_secret_files(spec) == own, name
 
 
 def test_k8s_edge_overlay_drops_the_router_and_follows_the_edge_rule() -> None:
