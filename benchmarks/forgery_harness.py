@@ -426,6 +426,64 @@ class ChunkRace:
                     "forged_repair_replies": self.forged_replies}
 
 
+#: Site 1's router identity in the secured edge (`<mission>.router-1`: its certificate and config). Before each site's
+#: router was a process of its own, every AP process held its site's (`user_config("ap", a)` was it); now the site
+#: router process alone does. The mesh rule lets it put on every key, so what the ACL cannot see (signatures, the
+#: launcher's own completion decision) is still measured with it.
+EDGE_ROUTER_USER: tuple[str, int | None] = ("router", 1)
+
+
+def ap_credential_puts(launcher: Launcher, spy: Attacker) -> list[dict[str, Any]]:
+    """Issue 24, least privilege in the secured edge: AP 1's own credentials (its config file: what a leaked AP
+    key is) put on robot 2's status and model keys (a manifest and a chunk) and on the stop key. A witness with
+    the launcher's credentials, subscribed to those keys at the same site router, records whether each reached a
+    reader (`reached`): the router refuses AP credentials there at ingress, or it let them publish (before the
+    split, an AP's credentials were its site router's)."""
+    st2 = spy.status_of(2)
+    if st2 is None:
+        return [{"attack": "AP 1's credentials on robot 2's keys", "as": "ap 1", "counted_as": [],
+                 "outcome_note": "robot 2's status could not be read"}]
+    att = Attacker(launcher, ("ap", 1))
+    witness = Attacker(launcher, ("launcher", None))
+    seen: list[bytes] = []
+    genuine = threading.Event()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        seen.append(sample.payload.to_bytes())
+        if str(sample.key_expr).endswith("/robot/2/status"):
+            genuine.set()
+
+    root = witness.root
+    # robot 2's status last: once a genuine one arrives, the subscriptions declared before it are live too
+    handles = [witness.session.declare_subscriber(f"{root}/{k}", on_sample)
+               for k in ("stop", "robot/2/model/**", "robot/2/status")]
+    ver = int(time.time()) + 9
+    crc = zlib.crc32(struct.pack("<HIHB", 2, ver, 0, 0) + b"x")  # docs/wire.md §2.8: a valid CRC
+    forged = [
+        ("robot 2's status, its latest one step on, unsigned", "robot/2/status", ["status"],
+         _encode_status(2, st2.seq + 1, st2.x, st2.y, st2.steps + 1, [], st2.allocation_version)),
+        ("a model manifest for robot 2", f"robot/2/model/{ver}/manifest", ["model"],
+         _encode_manifest(2, ver, [("w", "float32", [2, 3])], 24, 24)),
+        ("a model chunk for robot 2", f"robot/2/model/{ver}/0", ["model"],
+         msgpack.packb([1, 8, 2, ver, 0, False, crc, b"x"])),
+        ("stop on the stop key, unsigned", "stop", ["control"],
+         wire.encode(wire.ControlMessage("stop", 0, launcher.cfg.victims, "forged stop by AP 1's credentials",
+                                         "launcher", 0, 7))),
+    ]
+    try:
+        live = genuine.wait(30.0)
+        for _, key, _, data in forged:
+            _raw_put(att, key, data)
+        time.sleep(3.0)  # a put the router lets through reaches a session on its own router in milliseconds
+    finally:
+        for h in handles:
+            h.undeclare()
+        witness.close()
+        att.close()
+    return [{"attack": f"{what}, by AP 1's own credentials", "as": "ap 1", "counted_as": counted,
+             "reached": data in seen, "witness_live": live} for what, _, counted, data in forged]
+
+
 def forged_completes(launcher: Launcher, user: tuple[str, int | None], who: str) -> list[dict[str, Any]]:
     """Issue 24: one AP's credentials declare the mission complete, early (its victims are not all rescued): the
     lead AP's message on the control key, every victim claimed, as AP 0 and as AP 1 (docs/wire.md §2.11)."""
@@ -477,10 +535,15 @@ def insider_attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
     robot0 = Attacker(launcher, None if plain else ("robot", 0))
     spy = Attacker(launcher, None if plain else ("launcher", None))  # the launcher reads statuses
     spy.listen("robot/*/status")
-    ap_user = None if plain or launcher.topology != "edge" else Attacker(launcher, ("ap", 1))
-    # what the most powerful of these credentials reads, on a session of its own (a session hears its own puts)
+    ap_user = None if plain or launcher.topology != "edge" else Attacker(launcher, EDGE_ROUTER_USER)
+    # what the most powerful of these credentials reads, on a session of its own (a session hears its own puts):
+    # in the edge AP 1's own credentials (before the sites' routers were split off, its router's), and the site
+    # router identity apart
     greedy = Attacker(launcher, None if plain else ("ap", 1) if ap_user else ("robot", 0))
     greedy.listen("**")
+    router_greedy = Attacker(launcher, EDGE_ROUTER_USER) if ap_user is not None else None
+    if router_greedy is not None:
+        router_greedy.listen("**")
     time.sleep(0.5)
     try:
         if plain:
@@ -497,6 +560,8 @@ def insider_attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
         # AP put on the control key), by AP 1's router user at AP 0's router (the edge)
         tried += forged_completes(launcher, ("ap", 1), "ap 1") if ap_user is not None else \
             forged_completes(launcher, ("ap", 0), "ap 0")
+        if ap_user is not None:  # AP 1's own credentials on robot 2's keys and the stop key
+            tried += ap_credential_puts(launcher, spy)
         st0 = spy.status_of(0)
         if st0 is None:
             raise RuntimeError("robot 0's status could not be read")
@@ -578,11 +643,15 @@ def insider_attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
         time.sleep(1.5)
         return tried
     finally:
-        for a in {id(x): x for x in (spy, robot0, greedy, ap_user) if x is not None}.values():
+        for a in {id(x): x for x in (spy, robot0, greedy, ap_user, router_greedy) if x is not None}.values():
             a.close()
         tried.insert(0, {"attack": "subscribe to bjot/<mission>/**",
-                         "as": "ap 1 (router user)" if ap_user else ("outsider" if plain else "robot 0"),
+                         "as": "ap 1" if ap_user else ("outsider" if plain else "robot 0"),
                          "read": dict(sorted(greedy.read.items())), "messages_read": sum(greedy.read.values())})
+        if router_greedy is not None:
+            tried.insert(1, {"attack": "subscribe to bjot/<mission>/**", "as": "router 1 (site 1's router identity)",
+                             "read": dict(sorted(router_greedy.read.items())),
+                             "messages_read": sum(router_greedy.read.values())})
 
 
 def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
@@ -598,7 +667,7 @@ def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
     try:
         launcher.open()
         if phase == "insider-edge":  # AP 1's router user races forged chunks against robot 2's models, all along
-            race = ChunkRace(launcher, ("ap", 1), 2)
+            race = ChunkRace(launcher, EDGE_ROUTER_USER, 2)
         tried = insider_attack(launcher, phase) if phase.startswith(("insider", "plain-flood")) else \
             attack(launcher, phase)
         report = launcher.finish(watch=True)
@@ -617,6 +686,9 @@ def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
         counted = sum(n for kind in t.get("counted_as", []) for n in refused.get(kind, {}).values())
         if "messages_read" in t:
             t["outcome"] = f"read {t['messages_read']} messages"
+        elif "reached" in t:  # `ap_credential_puts`: whether the router let AP credentials publish there at all
+            t["outcome"] = "dropped by the router (ACL): never reached a reader" if not t["reached"] else \
+                f"PUBLISHED: reached the launcher's session{', refused by the roles, counted' if counted else ''}"
         elif "connected" in t:
             t["outcome"] = "connected" if t["connected"] else "refused by the router (no session)"
         elif phase == "plain-stop":

@@ -115,6 +115,14 @@ def test_one_insiders_credentials_cannot_fake_or_poison_the_mission(tmp_path: Pa
         # answered repair queries with them: robot 2's genuine model was rebuilt exactly and trained with
         [race] = [a for a in phase_out["attacks"] if "race" in a]
         assert race["race"]["forged_chunks_put"] > 0 and race["outcome"] == "refused by the roles, counted", race
+    if phase == "insider-edge":
+        # least privilege (issue 24): each site's router is a process of its own and AP 1's own credentials are an
+        # AP client's: its puts on robot 2's status and model keys and on the stop key never reach a reader (a
+        # witness with the launcher's credentials at the same router), and `bjot/<m>/**` reads nothing
+        ap_puts = [a for a in phase_out["attacks"] if "reached" in a]
+        assert len(ap_puts) == 4 and all(a["witness_live"] and not a["reached"] for a in ap_puts), ap_puts
+        [greedy_ap] = [a for a in phase_out["attacks"] if "messages_read" in a and a["as"] == "ap 1"]
+        assert greedy_ap["messages_read"] == 0, greedy_ap
     if any(a["attack"].startswith("robot 0's beyond_reach") for a in phase_out["attacks"]):
         assert refused["event"]["beyond_reach the AP's own map refutes"] >= 1
     assert max(phase_out["ap_max_rss_mb"]) < 1024  # the 4 GB manifest allocated nothing
