@@ -310,14 +310,6 @@ class Launcher:
         assert self.router is not None
         self.spawn.wait_listening("router", 0, self.router.proc)
 
-    def _start_site_router(self, a: int) -> Child:
-        """Site `a`'s router of the secured edge: `bjot router` on AP a's endpoint with its own config (its
-        certificate, the ACL, the site routers below it to dial); log `router-<a>.log`."""
-        assert self.secure is not None
-        listen = [x for ep in self.spawn.listen("ap", a) for x in ("--listen", ep)]
-        args = ["router", *listen, "--config", str(self.secure.user_config("router", a)), *self.spawn.router_args]
-        return self._spawn("router", a, args, suffix=f"-{a}")
-
     def _role_args(self, role: str, pid: int) -> list[str]:
         """The command line of one role: `bjot ROLE [--id I] --config C [--mode router --listen L] --connect E...`
         (an AP of the edge topology hosts its router: router mode, listening; in the secured edge it is a client
@@ -341,8 +333,9 @@ class Launcher:
         if self.topology == "star":
             self._start_router()
         elif self.split_sites:  # every site's router first (each dials those below it), then every role
-            for a in range(self.cfg.aps):
-                self._start_site_router(a)
+            assert self.secure is not None
+            for a in range(self.cfg.aps):  # logs router-<a>.log
+                self._spawn("router", a, site_router_args(self.spawn, self.secure, a), suffix=f"-{a}")
             for a, c in enumerate(self.site_routers):
                 self.spawn.wait_listening("ap", a, c.proc)
             first = []
@@ -633,6 +626,13 @@ class Launcher:
     def _drain(self, bus: ZenohBus, wait: float) -> None:
         """One step of the launcher's loop: take in what its session brought (app/collector.py)."""
         self.collector.drain(bus, wait)
+
+
+def site_router_args(spawn: Spawn, secure: SecureRun, a: int) -> list[str]:
+    """Site `a`'s router of the secured edge: `bjot router` on AP a's endpoint with its own config (its
+    certificate, the ACL, the site routers below it to dial)."""
+    listen = [x for ep in spawn.listen("ap", a) for x in ("--listen", ep)]
+    return ["router", *listen, "--config", str(secure.user_config("router", a)), *spawn.router_args]
 
 
 def role_env() -> dict[str, str]:

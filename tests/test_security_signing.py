@@ -235,7 +235,12 @@ def test_a_plain_ap_takes_unsigned_models_as_before() -> None:
 def test_each_role_config_holds_every_public_key_and_only_its_own_private_one(tmp_path: Path, topology: str) -> None:
     connect = ["tls/ap-0:7447", "tls/ap-1:7447"] if topology == "edge" else ["tls/router:7447"]
     write_secrets(tmp_path, "m1", 3, 2, connect=connect, topology=topology)
-    loaded = {p.name.removesuffix(".json5"): load_signing(p, "m1") for p in tmp_path.glob("m1.*.json5")}
+    # the edge's site routers (processes of their own) only forward: they hold no key, as the star's router
+    routers = sorted(tmp_path.glob("m1.router-*.json5"))
+    assert len(routers) == (2 if topology == "edge" else 0)
+    assert all(load_signing(p, "m1") is None and "metadata" not in p.read_text() for p in routers)
+    loaded = {p.name.removesuffix(".json5"): load_signing(p, "m1") for p in tmp_path.glob("m1.*.json5")
+              if p not in routers}
     assert loaded and all(s is not None for s in loaded.values())
     privates = {name: s.private for name, s in loaded.items() if s is not None and s.private is not None}
     assert sorted(privates) == ["m1.launcher", "m1.robot-0", "m1.robot-1", "m1.robot-2", "m1.scanner"]
