@@ -543,7 +543,8 @@ class Launcher:
     # ----------------------------------------------------------------- fault injection
 
     def child(self, role: str, pid: int) -> Child:
-        return next(c for c in self.children if (c.role, c.id) == (role, pid))
+        """A role's process, or ("router", a) the secured edge's site router a."""
+        return next(c for c in [*self.children, *self.site_routers] if (c.role, c.id) == (role, pid))
 
     def kill(self, role: str, pid: int, sig: int = signal.SIGKILL) -> None:
         """Kill a role's process (kill -9 by default), as a crash would."""
@@ -565,7 +566,8 @@ class Launcher:
 
     def restart_router(self, down_s: float = 1.0) -> None:
         """Kill the router, wait, start a new one on the same port: every process must reconnect (star only;
-        in the edge topology a router dies with its AP: `kill("ap", a)`)."""
+        in the edge topology a router dies with its AP: `kill("ap", a)`; in the secured edge a site's router is a
+        process of its own: `kill("router", a)`)."""
         if self.router is None:
             raise BjotError(f"no central router to restart in the {self.topology} topology")
         self.router_restarting = True

@@ -480,7 +480,7 @@ def ap_credential_puts(launcher: Launcher, spy: Attacker) -> list[dict[str, Any]
             h.undeclare()
         witness.close()
         att.close()
-    return [{"attack": f"{what}, by AP 1's own credentials", "as": "ap 1", "counted_as": counted,
+    return [{"attack": f"by AP 1's own credentials: {what}", "as": "ap 1", "counted_as": counted,
              "reached": data in seen, "witness_live": live} for what, _, counted, data in forged]
 
 

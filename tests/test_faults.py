@@ -79,7 +79,9 @@ def test_killed_lead_ap_and_its_router_robots_fail_over(tmp_path, secure):
     """Edge topology: AP 0 is the lead and hosts the router robots 0 and 2 (home AP 0) are clients of.
     kill -9 takes the AP and its router at once: those robots' Zenoh clients reconnect to AP 1's router
     (their next endpoint), AP 1 takes over the lead and AP 0's group, and the mission completes. Secured
-    (`bjot up --secure`): every client logs in to AP 1's TLS router with its own credentials, under its ACL."""
+    (`bjot up --secure`, where each site's router is a process of its own and the AP its client): the site is
+    lost, AP 0 and site 0's router killed together; every client logs in to site 1's TLS router with its own
+    credentials, under its ACL."""
     if secure and shutil.which("openssl") is None:
         pytest.skip("openssl makes the run's CA")
     # The takeover comes ap_lost_s after the kill; the mission must still be running then, whatever the load.
@@ -92,13 +94,17 @@ def test_killed_lead_ap_and_its_router_robots_fail_over(tmp_path, secure):
         la.open()
         assert la.wait_until(lambda: len(la.status) == 3 and all(s.allocation_version >= 1
                                                                  for s in la.status.values()), 60)
+        if secure:  # site 0's router, a process of its own there, dies with its AP
+            la.kill("router", 0)
         la.kill("ap", 0)  # the lead and its router: AP 1 must take over its robots and the lead role
         report = la.finish(watch=True)
     finally:
         la.shutdown()
     assert_complete_once(report)
     assert any(p["algorithm"] == "regroup" for p in report["allocation"]["plans"]), "AP 1 did not take over"
-    (failover,) = report["failover"]
+    # one entry per kill: the first is the router's (secured: site 0's router, then AP 0; plain: AP 0 with its router)
+    assert [f["fault"] for f in report["failover"]] == (["kill router 0", "kill ap 0"] if secure else ["kill ap 0"])
+    failover = report["failover"][0]
     moved = {(m["role"], m["id"]): m["reconnected_s"] for m in failover["failed_over"]}
     print(f"[failover] kill -9 ap 0 -> reconnected after (s): {moved}")
     # robots 0 and 2 had AP 0's router only; the scanner and the launcher dial AP 0 first
