@@ -560,8 +560,12 @@ def insider_attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
         # AP put on the control key), by AP 1's router user at AP 0's router (the edge)
         tried += forged_completes(launcher, ("ap", 1), "ap 1") if ap_user is not None else \
             forged_completes(launcher, ("ap", 0), "ap 0")
-        if ap_user is not None:  # AP 1's own credentials on robot 2's keys and the stop key
-            tried += ap_credential_puts(launcher, spy)
+        # AP 1's own credentials on robot 2's keys and the stop key, beside the rest (its witness waits seconds,
+        # which the attacks below, some of which need victims still open, must not)
+        ap_puts: list[dict[str, Any]] = []
+        ap_thread = threading.Thread(target=lambda: ap_puts.extend(ap_credential_puts(launcher, spy)), daemon=True)
+        if ap_user is not None:
+            ap_thread.start()
         st0 = spy.status_of(0)
         if st0 is None:
             raise RuntimeError("robot 0's status could not be read")
@@ -640,6 +644,9 @@ def insider_attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
                          ("control",), stops=True)
             ap_user.put("stop", stop)
             note("stop on the stop key, unsigned, by AP 1's router user", "ap 1", ("control",), stops=True)
+        if ap_user is not None:
+            ap_thread.join(60.0)
+            tried += ap_puts
         time.sleep(1.5)
         return tried
     finally:
