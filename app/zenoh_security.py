@@ -23,7 +23,7 @@ from common.keys import Keys
 from common.signing import METADATA_KEY, generate_keys, signing_metadata
 
 __all__ = ["AUTH_MODES", "PORT", "ROUTER_CN", "SecureRun", "User", "acl_config", "client_cert_names", "client_config",
-           "is_loopback", "make_certs",
+           "is_loopback", "make_certs", "mission_keys",
            "mission_users", "prepare_secure_run", "router_config", "router_dictionary", "router_is_secured",
            "router_users_file", "write_json5", "write_secrets"]
 
@@ -42,7 +42,7 @@ DECLARATIONS = ["declare_subscriber", "declare_queryable", "liveliness_query", "
 #: what one site router forwards to another (edge topology): every kind bjot's roles use; no role ever deletes a
 #: key, so `delete` does not cross the mesh
 FORWARD = sorted((set(PUBLISH) | set(OBSERVE) | set(DELIVER)) - {"delete"})
-#: the common name of the router certificate deploy/tls/make_certs.sh signs; an AP router that dialled another
+#: the common name of the router certificate deploy/tls/make_certs.sh signs; a site router that dialled another
 #: knows it by this name (its TLS server certificate), not by a username
 ROUTER_CN = "bjot-router"
 
@@ -129,7 +129,7 @@ def _subject(names: Sequence[str], auth: Auth) -> dict[str, Any]:
 
 def acl_config(missions: Mapping[str, tuple[int, int]], topology: Topology = "star",
                auth: Auth = "usrpwd") -> dict[str, Any]:
-    """The `access_control` section of the router (star), or of every AP's router (edge), for missions
+    """The `access_control` section of the router (star), or of every site's router (edge), for missions
     {id: (robots, aps)}; default deny. Subjects by user name (`usrpwd`) or by the certificate's common name, which
     is the same name (`mtls`)."""
     if auth not in AUTH_MODES:
@@ -197,7 +197,7 @@ def router_config(
     connect: Sequence[str] = (),
     cert: str = "router",
 ) -> dict[str, Any]:
-    """A router: listens on `listen`; TLS with `tls_dir`/`cert`.{pem,key} (an edge AP router: its own,
+    """A router: listens on `listen`; TLS with `tls_dir`/`cert`.{pem,key} (an edge site router: its own,
     `<mission>.router-<a>`); usrpwd with `users_file`; `acl` from `acl_config`; `connect` meshes it with other
     routers, as `identity` (user, password)."""
     cfg = _base("router")
@@ -362,14 +362,14 @@ def client_cert_names(mission: str, robots: int, aps: int, topology: Topology = 
 
 
 def router_users_file(router_user: str) -> str:
-    """The file name of an edge AP router's own usrpwd dictionary (`m1.router-0.users.txt`)."""
+    """The file name of an edge site router's own usrpwd dictionary (`m1.router-0.users.txt`)."""
     return f"{router_user}.users.txt"
 
 
 def router_dictionary(users: Sequence[User], a: int, aps: int) -> list[str]:
-    """The users AP `a`'s router must know (edge topology): every client (robots, the scanner and the launcher
-    dial every AP, their home one first: any may fail over to it) and the routers that dial it (those above it),
-    never its own or another router's identity that never logs in to it."""
+    """The users site `a`'s router must know (edge topology): every client (APs, robots, the scanner and the
+    launcher dial every site, their home one first: any may fail over to it) and the routers that dial it (those
+    above it), never its own or another router's identity that never logs in to it."""
     diallers = {f"{users[0].mission}.router-{b}" for b in range(aps) if a in edge_dial("ap", b, aps)}
     return [u.name for u in users if not u.is_router or u.name in diallers]
 
@@ -380,7 +380,7 @@ def router_dictionary(users: Sequence[User], a: int, aps: int) -> list[str]:
 def make_certs(out: Path, ca_dir: Path, sans: str | None = None, clients: Sequence[str] = (),
                routers: Mapping[str, str] | None = None) -> None:
     """deploy/tls/make_certs.sh: the CA's key in `ca_dir`, the CA certificate and the router's in `out`;
-    `routers`: {router user: SANS} for one certificate per AP router (the edge topology)."""
+    `routers`: {router user: SANS} for one certificate per site router (the edge topology)."""
     if shutil.which("openssl") is None:
         raise SecurityError("openssl is not installed: it makes the TLS certificates")
     if not MAKE_CERTS.exists():
