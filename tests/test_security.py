@@ -503,7 +503,8 @@ def test_edge_ap_credentials_are_an_ap_clients_not_a_routers(edge: dict[str, Any
             if key != "bjot/m1/control":  # put after the forgery arrived or not: it comes after it either way
                 writer.put(key, b"after")
                 assert inboxes[key].until(key, b"after") == [(key, b"after")], key
-        greedy = Inbox(ap0, "bjot/m1/**")
+        # a session of its own: a session hands what it receives for one subscription to its every matching one
+        greedy = Inbox(stack.enter_context(open_client(at_ap(edge, 0, "m1.ap-0"))), "bjot/m1/**")
         own = Inbox(ap0, "bjot/m1/robot/*/status")
         robot1_far = stack.enter_context(open_client(at_ap(edge, 1, "m1.robot-1")))
         fence_through(robot1_far, own, "bjot/m1/robot/1/status")
