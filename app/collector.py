@@ -19,7 +19,7 @@ from common import wire
 from common.config import MissionConfig
 from common.signing import MissionSigning
 from common.transport import Bus, Inbound
-from common.trust import Refusals
+from common.trust import FRESH, LATE, RESTART, Refusals, ReplayGuard
 
 log = logging.getLogger("bjot.up")
 
@@ -104,6 +104,8 @@ class Collector:
         self.completion = None if signing is None else CompletionCheck(
             cfg, self.status, lambda reason, detail: self.refusals.refuse("control", reason, detail))
         self._roles_cache: set[tuple[str, int]] | None = None
+        # a secured mission: each robot's signed report numbers and signing times (replays refused, bounded)
+        self.status_replays, self.event_replays = ReplayGuard(window=0), ReplayGuard()
         # the stall watch: the last new rescue or new plan at a robot; it runs from the first plan on (before it,
         # start-up, grouping and allocation take what they take: 137 processes starting and a greedy plan for
         # 128 robots took > 150 s here, MHDQN pre-training longer; the mission's timeout_s bounds them)
@@ -202,7 +204,7 @@ class Collector:
         if reason is None and self.signing is not None and isinstance(msg, wire.StatusMessage | wire.EventMessage):
             # a secured mission: only the robot's own signature for this key (an AP's credentials may put on any
             # robot's key in the edge's mesh), so the completion decision rests on verified statuses alone
-            reason = self.signing.report_refusal(msg, item.key)
+            reason = self.signing.report_refusal(msg, item.key) or self._replay_refusal(msg)
         if reason is None and isinstance(msg, wire.MetricsMessage):
             at = (msg.role, int(msg.role_id))
             launched = next((c.proc.pid for c in self.children if (c.role, c.id) == at), None)
@@ -214,6 +216,19 @@ class Collector:
             return False
         self.refusals.refuse(msg.TYPE_NAME, reason, f"on {item.key}")
         return True
+
+    def _replay_refusal(self, msg: wire.StatusMessage | wire.EventMessage) -> str | None:
+        """A secured mission's robot report, its signature checked: why it is refused as a replay or for its
+        signing time (common/signing.py `report_time_refusal`, common/trust.py `ReplayGuard`), or None. An old
+        status taken would replace the robot's latest in the record the completion decision reads."""
+        assert self.signing is not None
+        refused = self.signing.report_time_refusal(msg)
+        if refused is not None:
+            return refused
+        stream = "status" if isinstance(msg, wire.StatusMessage) else "event"
+        guard = self.status_replays if stream == "status" else self.event_replays
+        verdict = guard.check(msg.robot_id, stream, int(msg.seq), msg.signed_at)
+        return None if verdict in (FRESH, LATE, RESTART) else verdict
 
     def _metrics_roles(self) -> set[tuple[str, int]]:
         if self._roles_cache is None:

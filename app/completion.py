@@ -19,6 +19,7 @@ mission whose lead gave victims up ends at the stall watch (`stall_s` after the 
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Mapping
 
 from common import wire
@@ -26,11 +27,15 @@ from common.config import MissionConfig
 from common.run_folder import robot_state_path
 from common.state import RobotState
 
-__all__ = ["GRACE_S", "UNCONFIRMED", "CompletionCheck", "confirmed_rescues"]
+__all__ = ["GRACE_S", "MAX_COUNTED", "MAX_PENDING", "UNCONFIRMED", "CompletionCheck", "confirmed_rescues"]
 
 #: A claim not taken this long after it was first heard is counted as refused (the lead repeats a genuine one at a
 #: back-off starting near 1 s, so a genuine claim heard a moment early is taken well within it).
 GRACE_S = 10.0
+#: Claims waiting for their grace, and claims already counted, kept at most (the oldest go first): the sender and
+#: seq of a mission_complete are any AP credential's word, so 10^5 forged claims must not grow the launcher.
+MAX_PENDING = 64
+MAX_COUNTED = 1024
 #: The refusal counted for a mission_complete the robots' own records do not confirm when it comes.
 UNCONFIRMED = "mission_complete the robots' own records do not confirm"
 
@@ -73,8 +78,9 @@ class CompletionCheck:
         self.status = status
         self.refuse = refuse
         self.clock = clock
-        self._pending: dict[tuple[int, int], tuple[float, str]] = {}  # (sender, seq) -> (first heard, detail)
-        self._counted: set[tuple[int, int]] = set()
+        # (sender, seq) -> (first heard, detail); both bounded (sender and seq are anyone's word on the control key)
+        self._pending: dict[tuple[int, int], tuple[float, str]] = {}
+        self._counted: OrderedDict[tuple[int, int], None] = OrderedDict()
 
     def claim(self, msg: wire.ControlMessage) -> wire.ControlMessage | None:
         """`msg` if the robots' records confirm every victim now, else None (refused; counted by `poll` if it
@@ -85,9 +91,18 @@ class CompletionCheck:
             self._pending.pop(key, None)
             return msg
         if key not in self._pending and key not in self._counted:
+            if len(self._pending) >= MAX_PENDING:  # a flood of claims: the oldest is counted now, not kept
+                oldest = next(iter(self._pending))
+                self._count(oldest, self._pending.pop(oldest)[1])
             self._pending[key] = (self.clock(), f"{msg.sender_role} {msg.sender_id} seq {msg.seq}: victims "
                                                 f"{missing[:10]} not in the robots' records")
         return None
+
+    def _count(self, key: tuple[int, int], detail: str) -> None:
+        self._counted[key] = None
+        if len(self._counted) > MAX_COUNTED:  # forgotten: a repeat of it much later is counted once more
+            self._counted.popitem(last=False)
+        self.refuse(UNCONFIRMED, detail)
 
     def poll(self, settle: bool = False) -> None:
         """Count every claim not taken GRACE_S after it was first heard (once); with `settle` (the mission is
@@ -96,8 +111,7 @@ class CompletionCheck:
         for key, (first, detail) in list(self._pending.items()):
             if settle or now - first >= GRACE_S:
                 del self._pending[key]
-                self._counted.add(key)
-                self.refuse(UNCONFIRMED, detail)
+                self._count(key, detail)
 
     def missing(self) -> list[int]:
         """The victims the robots' own records do not hold yet."""

@@ -40,6 +40,7 @@ from __future__ import annotations
 import base64
 import dataclasses
 import json
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -53,7 +54,8 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey,
 from common import wire
 from common.errors import ConfigError
 
-__all__ = ["METADATA_KEY", "SIGNATURE_BYTES", "STOP_SKEW_S", "MissionKeys", "MissionSigning", "RobotReport",
+__all__ = ["METADATA_KEY", "REPORT_MAX_AGE_S", "SIGNATURE_BYTES", "STOP_SKEW_S", "MissionKeys", "MissionSigning",
+           "RobotReport",
            "generate_keys", "load_signing", "manifest_signed_bytes", "poi_signed_bytes", "report_signed_bytes",
            "signing_metadata", "stop_signed_bytes", "strip_private"]
 
@@ -69,6 +71,14 @@ _REPORT_DOMAIN = b"bjot-report-v1\x00"
 _POI_DOMAIN = b"bjot-poi-v1\x00"
 #: The robot messages a secured mission signs (statuses and events, common/wire.py).
 RobotReport = wire.StatusMessage | wire.EventMessage
+#: A status or event signed longer than this ago is refused (`report_time_refusal`): a report recorded earlier (in
+#: this run, or in an earlier one that used the same keys) cannot be played back later. It covers delivery on a
+#: congested radio and clock skew between hosts; within that window the receivers' sequence check
+#: (common/trust.py `ReplayGuard`) refuses a report already heard or from an earlier process of the robot.
+REPORT_MAX_AGE_S = 120.0
+#: The least step between two signing times of one signer (a float64 Unix time resolves ~0.24 µs today).
+SIGNED_AT_TICK_S = 1e-6
+_CLOCK_LOCK = threading.Lock()
 
 
 def _b64(raw: bytes) -> str:
@@ -154,6 +164,8 @@ class MissionSigning:
     private: Ed25519PrivateKey | None = None
     #: the scanner's public key; None in a config written before the PoI set was signed (it is then not checked)
     scanner_public: Ed25519PublicKey | None = None
+    #: the last `signed_at` this signer gave a status or event (a robot's reports get strictly rising times)
+    _last_signed: list[float] = dataclasses.field(default_factory=lambda: [0.0], compare=False, repr=False)
 
     @classmethod
     def from_keys(cls, keys: MissionKeys, role: str, pid: int | None = None) -> MissionSigning:
@@ -187,13 +199,31 @@ class MissionSigning:
 
     # ----------------------------------------------------------------- statuses and events
 
-    def sign_report(self, msg: RobotReport, key: str) -> RobotReport:
-        """`msg` (a status or an event of this robot) signed for `key`, the key it is published on; needs the
-        robot's own private key."""
+    def sign_report(self, msg: RobotReport, key: str, now_unix: float | None = None) -> RobotReport:
+        """`msg` (a status or an event of this robot) signed for `key`, the key it is published on, with
+        `signed_at` = now (strictly later than this signer's previous report: receivers order a robot process's
+        reports by it, docs/wire.md §5); needs the robot's own private key."""
         self._own_robot_key(msg.robot_id, "statuses and events")
-        unsigned = dataclasses.replace(msg, signature=b"")
+        at = time.time() if now_unix is None else now_unix
+        with _CLOCK_LOCK:  # two reports signed in one clock tick still get distinct, ordered times
+            at = max(at, self._last_signed[0] + SIGNED_AT_TICK_S)
+            self._last_signed[0] = at
+        unsigned = dataclasses.replace(msg, signature=b"", signed_at=at)
         return dataclasses.replace(unsigned, signature=self.private.sign(  # type: ignore[union-attr]
             report_signed_bytes(self.mission, key, unsigned)))
+
+    def report_time_refusal(self, msg: RobotReport, now_unix: float | None = None) -> str | None:
+        """Why a signed status or event is refused for its signing time (a counter name), or None when it was
+        signed within REPORT_MAX_AGE_S before now and at most STOP_SKEW_S ahead of this clock. Check the
+        signature first (`report_refusal`): the time is the robot's word only once the signature is its."""
+        now_unix = time.time() if now_unix is None else now_unix
+        if msg.signed_at <= 0.0:
+            return "no signing time"
+        if msg.signed_at < now_unix - REPORT_MAX_AGE_S:
+            return "signed too long ago (a replay)"
+        if msg.signed_at > now_unix + STOP_SKEW_S:
+            return "signed in the future"
+        return None
 
     def report_refusal(self, msg: RobotReport, key: str) -> str | None:
         """Why a status or event heard on `key` is refused (a counter name), or None when robot `msg.robot_id`

@@ -10,12 +10,13 @@ most once a second per reason so that a flood cannot flood the log. Pure logic, 
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections import defaultdict
 from typing import Any
 
-__all__ = ["MAX_SEQ_STEP", "MAX_VERSION", "MAX_VERSION_STEP", "Refusals", "id_in_key", "merge_refusals", "next_version",
-           "plausible_step"]
+__all__ = ["FRESH", "LATE", "MAX_SEQ_STEP", "MAX_VERSION", "MAX_VERSION_STEP", "REPLAY_WINDOW", "RESTART", "Refusals",
+           "ReplayGuard", "id_in_key", "merge_refusals", "next_version", "plausible_step"]
 
 #: A new allocation version may be at most this far ahead of the highest one known (versions rise by one per
 #: plan; a receiver may have missed a few). A forged 2^32-1 never takes over.
@@ -100,3 +101,74 @@ def merge_refusals(snapshots: list[dict[str, Any]]) -> dict[str, dict[str, int]]
             for reason, n in reasons.items():
                 out.setdefault(msg_type, {})[reason] = out.get(msg_type, {}).get(reason, 0) + int(n)
     return out
+
+
+#: How many sequence numbers below the highest one heard a `ReplayGuard` still takes (once each): events that
+#: came out of order; older ones are refused. One bit each: a robot's stream costs a few machine words.
+REPLAY_WINDOW = 256
+#: `ReplayGuard.check` verdicts that take the report (anything else is a refusal's counter name).
+FRESH, LATE, RESTART = "fresh", "late", "restart"
+
+
+class ReplayGuard:
+    """A secured mission's check that a robot's signed report (status or event) was not heard before, in bounded
+    memory: per (sender, stream) the highest `seq` heard with its signing time, the signing time of the first
+    report of the robot's current process, and a bitmask of the `window` numbers below the highest.
+
+    A robot process numbers its reports 0, 1, ... and signs each with a strictly rising `signed_at`
+    (common/signing.py), so, for a report whose signature is already checked:
+    - seq above the highest, signed later: new (`FRESH`);
+    - seq at or below the highest, signed later than everything heard: the robot's process restarted and numbers
+      afresh (`RESTART`; the stream starts over);
+    - seq below the highest, signed earlier, within the window and not heard, by the current process: a report
+      that came out of order (`LATE`, taken once; with `window` 0, as for statuses, none is);
+    - otherwise a replay, refused: heard already (`"replayed"`), older than the window (`"older than the last
+      heard"`), signed before the first report of a process heard to restart (`"from an earlier robot process"`),
+      or a number above the highest signed earlier than it (`"sequence and signing time disagree"`: an earlier
+      process's). Where the receiver joined a process mid-stream (its first report heard was not a restart),
+      where that process began is unknown: a report of an earlier process, still within REPORT_MAX_AGE_S and
+      the window and never heard here, is taken as late (it is genuine, only old; the content checks follow).
+
+    Memory: one small record per (sender, stream); the caller checks the sender is one of the mission's before
+    (`robot id outside the mission`), so network input cannot add entries beyond robots x streams."""
+
+    def __init__(self, window: int = REPLAY_WINDOW) -> None:
+        self.window = window
+        self._streams: dict[tuple[int, str], list[Any]] = {}  # -> [first_at, top_seq, top_at, seen bits]
+
+    def check(self, sender: int, stream: str, seq: int, signed_at: float) -> str:
+        """The verdict on one report (FRESH, LATE or RESTART: taken and noted; else the refusal's reason)."""
+        key = (int(sender), stream)
+        rec = self._streams.get(key)
+        seq = int(seq)
+        if rec is None:
+            # joined mid-stream: where this process began is unknown, so an earlier report of it may still come
+            self._streams[key] = [-math.inf, seq, signed_at, 1]
+            return FRESH
+        first_at, top_seq, top_at, seen = rec
+        if seq > top_seq:
+            if signed_at <= top_at:
+                return "sequence and signing time disagree"
+            shift = seq - top_seq
+            rec[1], rec[2], rec[3] = seq, signed_at, ((seen << shift) | 1) & ((1 << (self.window + 1)) - 1)
+            return FRESH
+        if signed_at > top_at:
+            self._streams[key] = [signed_at, seq, signed_at, 1]
+            return RESTART
+        if signed_at < first_at:
+            return "from an earlier robot process"
+        back = top_seq - seq
+        if back > self.window:
+            return "older than the last heard"
+        if seen >> back & 1:
+            return "replayed"
+        rec[3] = seen | (1 << back)
+        return LATE
+
+    def forget(self, sender: int) -> None:
+        """Drop what is known of `sender` (every stream)."""
+        for key in [k for k in self._streams if k[0] == sender]:
+            del self._streams[key]
+
+    def __len__(self) -> int:
+        return len(self._streams)

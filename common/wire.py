@@ -531,6 +531,8 @@ VERSION = U32
 SEQ = U32
 ENERGY = _Float(0.0, 1e9, single=True)
 SECONDS = _Float(0.0)
+#: a signing time, Unix seconds (f64): 0.0 (unset) up to the year 2286
+SIGNED_AT = _Float(0.0, 1e10)
 LENGTH = _Float(0.0)
 U16_ARRAY = _Array("uint16")
 POINTS = _Array("uint16", cols=2)
@@ -550,6 +552,29 @@ def _field_names(cls: type) -> tuple[str, ...]:
     if names is None:
         names = _FIELD_NAMES[cls] = tuple(f.name for f in fields(cls))
     return names
+
+
+_TAIL_DEFAULTS: dict[type, tuple[Any, ...]] = {}
+
+
+def _tail_defaults(cls: type[Message]) -> tuple[Any, ...]:
+    """The defaults of a class's optional trailing fields, in wire order (docs/wire.md §1): what a field left out
+    decodes to, and the value at which the encoder leaves it out."""
+    out = _TAIL_DEFAULTS.get(cls)
+    if out is None:
+        tail = fields(cls)[len(cls._KINDS) - cls._OPTIONAL_TAIL:] if cls._OPTIONAL_TAIL else ()
+        out = _TAIL_DEFAULTS[cls] = tuple(f.default for f in tail)
+    return out
+
+
+def _at_default(value: Any, default: Any) -> bool:
+    """Whether an optional field holds its default (a float 0.0 is not the bytes b"", nor True 1.0)."""
+    return type(value) is type(default) and value == default
+
+
+def _empty_on_wire(raw: Any, default: Any) -> bool:
+    """Whether a decoded trailing value is its field's default (a float field's 0 sent as an int too)."""
+    return type(raw) in (bytes, int, float) and raw == default
 
 
 def _decode_plan(cls: type[Message]) -> tuple[tuple[str, _Kind, str], ...]:
@@ -673,11 +698,14 @@ class StatusMessage(Message):
     #: the robot's Ed25519 signature over the other fields and the key it is published on (common/signing.py;
     #: docs/wire.md §5). Optional: left out (empty) in a plain mission, which keeps the 11-field layout
     signature: bytes = b""
+    #: when the robot signed it (its wall clock, Unix seconds; docs/wire.md §5): receivers of a secured mission
+    #: refuse a report signed too long ago or from an earlier robot process (a replay). Optional: 0.0 is left out
+    signed_at: float = 0.0
     _KINDS: ClassVar = (
         ID, SEQ, U16, U16, ENERGY, _Enum(RobotState), U32, _Int(-1, U32_MAX), U32, _Float(0.0), U16_ARRAY,
-        _Bytes(0, SIGNATURE_BYTES),
+        _Bytes(0, SIGNATURE_BYTES), SIGNED_AT,
     )
-    _OPTIONAL_TAIL: ClassVar[int] = 1
+    _OPTIONAL_TAIL: ClassVar[int] = 2
 
     def _check(self) -> None:
         _check_signature("status", self.signature)
@@ -706,9 +734,11 @@ class EventMessage(Message):
     home: float = 0.0  # the robot's way home it computed (refusals; 65535 = none known)
     #: the robot's signature, as a status's (docs/wire.md §5); optional: left out in a plain mission
     signature: bytes = b""
+    #: when the robot signed it, as a status's (docs/wire.md §5); optional: 0.0 is left out
+    signed_at: float = 0.0
     _KINDS: ClassVar = (ID, SEQ, _Enum(EventKind), _Int(-1, U16_MAX - 1), U16, U16, ENERGY, U32, LENGTH, SECONDS,
-                        _Enum(RefusalReason), ENERGY, LENGTH, _Bytes(0, SIGNATURE_BYTES))
-    _OPTIONAL_TAIL: ClassVar[int] = 1
+                        _Enum(RefusalReason), ENERGY, LENGTH, _Bytes(0, SIGNATURE_BYTES), SIGNED_AT)
+    _OPTIONAL_TAIL: ClassVar[int] = 2
 
     def _check(self) -> None:
         _check_signature("event", self.signature)
@@ -1023,8 +1053,9 @@ def encode(msg: Message) -> bytes:
         raise TypeError(f"not a bjot wire message: {type(msg).__name__}")
     names, kinds = _field_names(type(msg)), msg._KINDS
     used = len(kinds)
-    for _ in range(msg._OPTIONAL_TAIL):  # an optional trailing field at its default is left out
-        if getattr(msg, names[used - 1]) != b"":
+    defaults = _tail_defaults(type(msg)) if msg._OPTIONAL_TAIL else ()
+    for default in reversed(defaults):  # optional trailing fields at their defaults are left out, from the end
+        if not _at_default(getattr(msg, names[used - 1]), default):
             break
         used -= 1
     n = 2 + used
@@ -1097,11 +1128,13 @@ def _decode_fields(obj: Any, expected: type[Message] | None) -> Message:
         raise WireError(f"got a {cls.TYPE_NAME} message, expected {expected.TYPE_NAME}")
     raw = obj[2:]
     if cls._OPTIONAL_TAIL:
-        if len(cls._KINDS) - cls._OPTIONAL_TAIL <= len(raw) < len(cls._KINDS):
-            raw = raw + [b""] * (len(cls._KINDS) - len(raw))  # optional trailing fields left out: their default
-        elif len(raw) == len(cls._KINDS) and raw[-1] == b"":
+        first = len(cls._KINDS) - cls._OPTIONAL_TAIL
+        if first < len(raw) <= len(cls._KINDS) and _empty_on_wire(raw[-1], _tail_defaults(cls)[len(raw) - 1 - first]):
             # one message, one encoding: an optional field at its default is left out, never sent empty
             raise WireError(f"{cls.TYPE_NAME}: its last field is empty; an empty optional field is left out")
+        if first <= len(raw) < len(cls._KINDS):
+            # optional trailing fields left out: their defaults
+            raw = raw + list(_tail_defaults(cls)[len(raw) - first:])
     if len(raw) != len(cls._KINDS):
         old = getattr(cls, "_OLD_LAYOUTS", {}).get(len(raw))
         if old is not None:

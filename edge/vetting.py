@@ -8,13 +8,25 @@ Pure: the time a check runs at is an argument.
 from __future__ import annotations
 
 import math
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 from common import wire
 from common.config import MissionConfig
 from common.signing import MissionSigning
-from common.trust import MAX_SEQ_STEP, MAX_VERSION, MAX_VERSION_STEP, Refusals, id_in_key
+from common.trust import (
+    FRESH,
+    LATE,
+    MAX_SEQ_STEP,
+    MAX_VERSION,
+    MAX_VERSION_STEP,
+    RESTART,
+    Refusals,
+    ReplayGuard,
+    id_in_key,
+)
 from common.world import FULL_ENERGY, RESCUE_COST_MAX
 from edge.claims import RESCUE_REACH, RobotTrail, SpeedBound, beyond_reach_refuted, chebyshev, top_speed
 from edge.view import APView
@@ -22,6 +34,8 @@ from edge.view import APView
 #: The most statuses a robot sends per status period (`Vetting.seq_bound`): one per period, one per new plan,
 #: one per end of a walk, with room to spare.
 SEQ_PER_PERIOD = 4.0
+#: The refuted beyond_reach proofs an AP keeps for its report (each is counted in `refused.event` regardless).
+REFUTED_KEPT = 256
 
 
 @dataclass
@@ -44,10 +58,14 @@ class Vetting:
     refused_claims: set[tuple[int, int]] = field(default_factory=set)  # (robot, victim) rescue claims refused
     unverified_claims: list[dict[str, int]] = field(default_factory=list)  # claims in the first status heard
     deferred_claims: set[tuple[int, int]] = field(default_factory=set)  # claims no known plan gave the robot (yet)
-    refuted_proofs: list[dict[str, Any]] = field(default_factory=list)  # beyond_reach claims the AP's map refutes
+    #: beyond_reach proofs the AP's map refutes, for the report: the first REFUTED_KEPT (the refusals count all)
+    refuted_proofs: list[dict[str, Any]] = field(default_factory=list)
     #: a secured mission's keys: a status or event counts only with its robot's signature for its key (None: plain)
     signing: MissionSigning | None = None
-    event_seqs: dict[int, set[int]] = field(default_factory=dict)  # secured: robot -> event seqs heard (replays)
+    #: secured: each robot's signed report numbers and signing times heard (replays refused; bounded per robot)
+    status_replays: ReplayGuard = field(default_factory=lambda: ReplayGuard(window=0))  # an old status: overtaken
+    event_replays: ReplayGuard = field(default_factory=ReplayGuard)  # events out of order are taken, once each
+    wall_clock: Callable[[], float] = time.time  # the signing-time window is on the wall clock (the robots' too)
 
     def __post_init__(self) -> None:
         self.speed = top_speed(self.cfg.robot.step_delay_s)
@@ -82,16 +100,23 @@ class Vetting:
             self.refusals.refuse("poi", refused, f"v{msg.version} on {key}")
         return refused is None
 
-    def event_replayed(self, msg: wire.EventMessage) -> bool:
-        """A secured mission: whether this robot's event of that seq was heard already (a replay of a signed
-        event: dropped quietly, as an old status is). Reset when its process restarts (it numbers afresh)."""
+    def replay_verdict(self, msg_type: str, msg: wire.StatusMessage | wire.EventMessage) -> str | None:
+        """A secured mission, once the signature is the robot's: None if the report is a replay or signed outside
+        the time window (refused and counted: `status: signed too long ago (a replay)`, `event: replayed`, ...),
+        else the verdict of common/trust.py `ReplayGuard` (FRESH, LATE, RESTART). A plain mission: FRESH."""
         if self.signing is None:
-            return False
-        seen = self.event_seqs.setdefault(msg.robot_id, set())
-        if msg.seq in seen:
-            return True
-        seen.add(int(msg.seq))
-        return False
+            return FRESH
+        refused = self.signing.report_time_refusal(msg, self.wall_clock())
+        guard = self.status_replays if msg_type == "status" else self.event_replays
+        verdict = guard.check(msg.robot_id, msg_type, int(msg.seq), msg.signed_at) if refused is None else refused
+        if verdict in (FRESH, LATE, RESTART):
+            return verdict
+        self.refusals.refuse(msg_type, verdict, f"robot {msg.robot_id} seq {msg.seq} signed at {msg.signed_at:.3f}")
+        return None
+
+    def event_replayed(self, msg: wire.EventMessage) -> bool:
+        """Whether a (signed, secured) event is refused as a replay or for its signing time (counted)."""
+        return self.replay_verdict("event", msg) is None
 
     def plan(self, msg: wire.PlanMessage, key: str, own_versions: set[int]) -> str:
         """"adopt": a plan from another AP of this mission, on that AP's own key, for this fleet, a plausible
@@ -124,11 +149,15 @@ class Vetting:
         rid = msg.robot_id
         if not self.robot_sender_ok("status", rid, key) or not self.signed_by_robot("status", msg, key):
             return None
+        verdict = self.replay_verdict("status", msg)
+        if verdict is None:
+            return None
         prev = self.view.status.get(rid)
         restarted = False
         if prev is not None:
-            # A robot process that restarted numbers its statuses afresh (lower) and holds no allocation yet.
-            restarted = msg.allocation_version < 0 and msg.seq <= prev.seq
+            # A robot process that restarted numbers its statuses afresh (lower) and holds no allocation yet; in a
+            # secured mission it also signs later than every status heard (a replay of its first ones does not)
+            restarted = msg.allocation_version < 0 and msg.seq <= prev.seq and verdict in (FRESH, RESTART)
             if msg.seq <= prev.seq and not restarted:
                 return None  # an old one, overtaken on the way
             if msg.seq > prev.seq + MAX_SEQ_STEP:
@@ -165,8 +194,7 @@ class Vetting:
             return None
         trail.add(int(msg.steps), xy)
         if restarted:
-            self.seq_bound(rid).reset()  # a restarted process numbers afresh
-            self.event_seqs.pop(rid, None)  # its events too
+            self.seq_bound(rid).reset()  # a restarted process numbers afresh (its events' guard sees it itself)
         self.seq_bound(rid).note(int(msg.seq), now)
         return StatusVerdict(restarted=restarted, first_heard=prev is None)
 
@@ -176,7 +204,13 @@ class Vetting:
         rid, out = msg.robot_id, []
         trail = self.trails[rid]
         rescued = self.view.state.rescued
-        for v in msg.rescued.tolist():
+        ids, poi = msg.rescued, self.view.poi
+        if poi is not None and len(ids) and int(ids[-1]) >= len(poi.victims):  # sorted: the last is the largest
+            # counted once per status, not per id (a status may list 65,535 of them), and never remembered
+            bad = int((ids >= len(poi.victims)).sum())
+            self.refusals.refuse("status", "victim id outside the PoI set", f"robot {rid}: {bad} ids")
+            ids = ids[ids < len(poi.victims)]
+        for v in ids.tolist():
             v = int(v)
             if v in rescued or v in out:
                 continue
@@ -204,8 +238,8 @@ class Vetting:
         if poi is None:
             return False  # the status repeats every rescue: checked once the PoIs are known
         if not 0 <= v < len(poi.victims):
+            # counted, not remembered per id: a status may list 65,535 of them, and the memory is per victim
             self.refusals.refuse(msg_type, "victim id outside the PoI set", f"robot {rid} victim {v}")
-            self.refused_claims.add((rid, v))
             return False
         if first_heard:
             self.unverified_claims.append({"robot": rid, "victim": v})
@@ -300,8 +334,10 @@ class Vetting:
         stations = [(int(x), int(y)) for x, y in poi.stations]
         refuted, home = beyond_reach_refuted(knowledge.grid, xy, stations, corner_cutting=self.cfg.world.corner_cutting)
         if refuted:
-            self.refuted_proofs.append({"robot": msg.robot_id, "victim": v, "ap_distance_to_station": round(home, 3),
-                                        "robot_distance_to_station": round(msg.home, 3)})
+            if len(self.refuted_proofs) < REFUTED_KEPT:  # a robot's own key may send any number of them
+                self.refuted_proofs.append({"robot": msg.robot_id, "victim": v,
+                                            "ap_distance_to_station": round(home, 3),
+                                            "robot_distance_to_station": round(msg.home, 3)})
             self.refusals.refuse("event", "beyond_reach the AP's own map refutes",
                                  f"robot {msg.robot_id} victim {v}: {home:.1f} to a station on the AP's map")
         return refuted

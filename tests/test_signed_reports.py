@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import queue
+import struct
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -61,16 +62,25 @@ def _signed_status(rid: int, seq: int, rescued: list[int] = (), steps: int = 0, 
 # --------------------------------------------------------------------------- the wire
 
 
-def test_a_plain_status_and_event_keep_their_layout_and_a_signed_one_adds_one_field() -> None:
+def test_a_plain_status_and_event_keep_their_layout_and_a_signed_one_adds_two_fields() -> None:
     st, ev = _status(1, 3, [0, 2]), _event(1, 4)
     plain_st, plain_ev = wire.encode(st), wire.encode(ev)
     assert plain_st[0] == 0x90 | 13 and plain_ev[0] == 0x90 | 15  # [version, type, 11 / 13 fields]: as before
     assert msgpack.unpackb(plain_st)[-1] == np.array([0, 2], "<u2").tobytes()  # still the rescue list, last
-    signed_st = ROBOT[1].sign_report(st, KEYS.status(1))
-    signed_ev = ROBOT[1].sign_report(ev, KEYS.event(1))
-    # the same fields, byte for byte, then the signature (bin 8 of 64 bytes)
-    assert wire.encode(signed_st) == bytes([0x90 | 14]) + plain_st[1:] + b"\xc4\x40" + signed_st.signature
-    assert wire.encode(signed_ev) == b"\xdc\x00\x10" + plain_ev[1:] + b"\xc4\x40" + signed_ev.signature
+    signed_st = ROBOT[1].sign_report(st, KEYS.status(1), now_unix=1_800_000_000.5)
+    signed_ev = ROBOT[1].sign_report(ev, KEYS.event(1), now_unix=1_800_000_001.25)
+    assert signed_st.signed_at == 1_800_000_000.5 and signed_ev.signed_at == 1_800_000_001.25
+    # the same fields, byte for byte, then the signature (bin 8 of 64 bytes) and the signing time (f64)
+    assert wire.encode(signed_st) == bytes([0x90 | 15]) + plain_st[1:] + b"\xc4\x40" + signed_st.signature + \
+        b"\xcb" + struct.pack(">d", 1_800_000_000.5)
+    assert wire.encode(signed_ev) == b"\xdc\x00\x11" + plain_ev[1:] + b"\xc4\x40" + signed_ev.signature + \
+        b"\xcb" + struct.pack(">d", 1_800_000_001.25)
+    # what the signature covers: the message with an empty signature and its signing time (docs/wire.md §5)
+    covered = report_signed_bytes(CFG.mission, KEYS.status(1), signed_st)
+    assert covered.endswith(plain_st[1:] + b"\xc4\x00\xcb" + struct.pack(">d", 1_800_000_000.5))
+    # a signer's times rise strictly, even within one clock tick
+    again = ROBOT[1].sign_report(st, KEYS.status(1), now_unix=1_800_000_000.5)
+    assert again.signed_at > signed_ev.signed_at
     assert wire.decode(wire.encode(signed_st)) == signed_st and wire.decode(wire.encode(signed_ev)) == signed_ev
     with pytest.raises(wire.WireError, match="expected 0 or 64"):
         dataclasses.replace(st, signature=b"x" * 10)
@@ -142,11 +152,11 @@ def test_a_secured_ap_takes_only_the_robots_own_statuses_and_events_and_counts_t
     assert lead.view.status[2] == genuine and not lead.view.state.rescued
     assert lead.refusals.snapshot()["status"] == {"unsigned": 1, "signature invalid": 1}
     assert lead.refusals.snapshot()["event"] == {"unsigned": 1}
-    # a genuine event counts once: its replay (the same signed bytes) is dropped quietly
+    # a genuine event counts once: its replay (the same signed bytes) is refused and counted
     charged = ROBOT[2].sign_report(_event(2, 1), KEYS.event(2))
     assert lead.vetting.event(charged, KEYS.event(2), 101.5)
     assert not lead.vetting.event(charged, KEYS.event(2), 102.0)
-    assert "replay" not in str(lead.refusals.snapshot())
+    assert lead.refusals.snapshot()["event"] == {"unsigned": 1, "replayed": 1}
 
 
 def test_a_plain_ap_still_takes_unsigned_statuses() -> None:
