@@ -35,6 +35,8 @@ GRACE_S = 10.0
 #: Claims waiting for their grace, and claims already counted, kept at most (the oldest go first): the sender and
 #: seq of a mission_complete are any AP credential's word, so 10^5 forged claims must not grow the launcher.
 MAX_PENDING = 64
+#: The robots' records are read again at most this often while claims come (`CompletionCheck.missing`).
+REREAD_S = 0.25
 MAX_COUNTED = 1024
 #: The refusal counted for a mission_complete the robots' own records do not confirm when it comes.
 UNCONFIRMED = "mission_complete the robots' own records do not confirm"
@@ -81,6 +83,8 @@ class CompletionCheck:
         # (sender, seq) -> (first heard, detail); both bounded (sender and seq are anyone's word on the control key)
         self._pending: dict[tuple[int, int], tuple[float, str]] = {}
         self._counted: OrderedDict[tuple[int, int], None] = OrderedDict()
+        # (when read, the statuses then held, the victims the records lacked)
+        self._missing: tuple[float, tuple[tuple[int, int, float], ...], list[int]] | None = None
 
     def claim(self, msg: wire.ControlMessage) -> wire.ControlMessage | None:
         """`msg` if the robots' records confirm every victim now, else None (refused; counted by `poll` if it
@@ -114,6 +118,12 @@ class CompletionCheck:
                 self._count(key, detail)
 
     def missing(self) -> list[int]:
-        """The victims the robots' own records do not hold yet."""
-        done = confirmed_rescues(self.cfg, self.status)
-        return [v for v in range(self.cfg.victims) if v not in done]
+        """The victims the robots' own records do not hold yet: read again on a new status, else at most every
+        REREAD_S (a flood of claims must not read every robot's state file per message; records only grow, so a
+        view that old can only delay a genuine claim to the lead's next repeat, never take an early one)."""
+        now = self.clock()
+        heard = tuple((rid, int(st.seq), float(st.signed_at)) for rid, st in self.status.items())  # a new status
+        if self._missing is None or now - self._missing[0] >= REREAD_S or heard != self._missing[1]:
+            done = confirmed_rescues(self.cfg, self.status)
+            self._missing = (now, heard, [v for v in range(self.cfg.victims) if v not in done])
+        return self._missing[2]

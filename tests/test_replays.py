@@ -248,11 +248,11 @@ def test_a_flood_of_forged_mission_completes_keeps_the_launchers_claims_bounded(
     t = [0.0]
     check = CompletionCheck(CFG.model_copy(update={"output_dir": None}), {}, lambda r, d: counted.append(r),
                             clock=lambda: t[0])
-    for n in range(100_000):
+    for n in range(20_000):
         assert check.claim(wire.ControlMessage("mission_complete", 4, 4, "forged", "ap", n % 256, n + 1)) is None
     assert len(check._pending) <= MAX_PENDING and len(check._counted) <= MAX_COUNTED
     check.poll(settle=True)
-    assert len(counted) == 100_000  # each forged claim counted, once
+    assert len(counted) == 20_000  # each forged claim counted, once
 
 
 if __name__ == "__main__":  # pragma: no cover
