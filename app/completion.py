@@ -19,7 +19,7 @@ mission whose lead gave victims up ends at the stall watch (`stall_s` after the 
 from __future__ import annotations
 
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from collections.abc import Callable, Mapping
 
 from common import wire
@@ -35,8 +35,10 @@ GRACE_S = 10.0
 #: Claims waiting for their grace, and claims already counted, kept at most (the oldest go first): the sender and
 #: seq of a mission_complete are any AP credential's word, so 10^5 forged claims must not grow the launcher.
 MAX_PENDING = 64
-#: The robots' records are read again at most this often while claims come (`CompletionCheck.missing`).
+#: Beyond REREADS_PER_S claims a second, the robots' records are read again on a new status or this often
+#: (`CompletionCheck.missing`).
 REREAD_S = 0.25
+REREADS_PER_S = 16
 MAX_COUNTED = 1024
 #: The refusal counted for a mission_complete the robots' own records do not confirm when it comes.
 UNCONFIRMED = "mission_complete the robots' own records do not confirm"
@@ -85,6 +87,7 @@ class CompletionCheck:
         self._counted: OrderedDict[tuple[int, int], None] = OrderedDict()
         # (when read, the statuses then held, the victims the records lacked)
         self._missing: tuple[float, tuple[tuple[int, int, float], ...], list[int]] | None = None
+        self._reads: deque[float] = deque(maxlen=REREADS_PER_S)  # when the records were last read
 
     def claim(self, msg: wire.ControlMessage) -> wire.ControlMessage | None:
         """`msg` if the robots' records confirm every victim now, else None (refused; counted by `poll` if it
@@ -118,12 +121,16 @@ class CompletionCheck:
                 self._count(key, detail)
 
     def missing(self) -> list[int]:
-        """The victims the robots' own records do not hold yet: read again on a new status, else at most every
-        REREAD_S (a flood of claims must not read every robot's state file per message; records only grow, so a
-        view that old can only delay a genuine claim to the lead's next repeat, never take an early one)."""
+        """The victims the robots' own records do not hold yet: read afresh for every claim up to REREADS_PER_S
+        claims a second (a lead repeats its claim every few seconds), and beyond that (a flood of claims, which
+        must not read every robot's state file per message) on a new status or every REREAD_S. Records only grow,
+        so a view that old can only delay a genuine claim to the lead's next repeat, never take an early one."""
         now = self.clock()
         heard = tuple((rid, int(st.seq), float(st.signed_at)) for rid, st in self.status.items())  # a new status
-        if self._missing is None or now - self._missing[0] >= REREAD_S or heard != self._missing[1]:
+        reads = self._reads
+        if self._missing is None or heard != self._missing[1] or now - self._missing[0] >= REREAD_S or \
+                len(reads) < reads.maxlen or now - reads[0] >= 1.0:  # type: ignore[operator]
+            reads.append(now)
             done = confirmed_rescues(self.cfg, self.status)
             self._missing = (now, heard, [v for v in range(self.cfg.victims) if v not in done])
         return self._missing[2]
