@@ -461,6 +461,23 @@ def _confirmed(launcher: Launcher) -> set[int]:
     return {v for rid in range(launcher.cfg.robots) for v in _confirmed_of(launcher, rid)}
 
 
+def replays_and_floods(launcher: Launcher, robot0: Attacker, ap_user: Attacker | None,
+                       robot0_keys: Any) -> list[dict[str, Any]]:
+    """Issue 24's replays (robot 0's own reports by its insider in the star, robot 2's by AP 1's router user in the
+    edge) and a flood of mission_completes (AP 0's credentials in the star, AP 1's router user in the edge)."""
+    recorder = getattr(launcher, "replay_recorder", None)
+    tried: list[dict[str, Any]] = []
+    if recorder is not None:
+        if ap_user is not None:
+            tried += replayed_reports(launcher, recorder, ap_user, _signing_of(launcher, "robot", recorder.rid),
+                                      "ap 1")
+        else:
+            tried += replayed_reports(launcher, recorder, robot0, robot0_keys, "robot 0")
+    tried.append(flooded_claims(launcher, ("ap", 1) if ap_user is not None else ("ap", 0),
+                                "ap 1" if ap_user is not None else "ap 0"))
+    return tried
+
+
 def insider_attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
     """Issue 24's rows: one insider's credentials (robot 0's; in the edge also AP 1's router user, at AP 0's
     router) try to fake, end or poison the mission. plain-flood: an outsider on the plain edge floods the
@@ -553,6 +570,7 @@ def insider_attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
             n = _publish_model(ap_user, 2, ver, {k: -v for k, v in reference.items()})
             note(f"a model for robot 2 of plausible weights (the reference negated, {n} chunks), unsigned, by AP 1's "
                  "router user at AP 0", "ap 1", ("model",), version=ver, robot=2)
+        tried += replays_and_floods(launcher, robot0, ap_user, robot0_keys)
         if ap_user is not None:
             # The stop, last (on a bjot that obeys it the mission ends here): AP 1's router user at AP 0's router,
             # which the mesh rule lets put on every key, the stop key included.
@@ -585,6 +603,135 @@ def insider_attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
                          "read": dict(sorted(greedy.read.items())), "messages_read": sum(greedy.read.values())})
 
 
+# --------------------------------------------------------------------------- issue 24: replays and floods
+
+
+class ReportRecorder:
+    """Issue 24, replays: records robot `rid`'s signed statuses and events as they go by, from the mission's start,
+    as any credential that reads them can (in the edge AP 1's router user; in the star the launcher's credentials
+    stand in for robot `rid`'s insider, who holds what its own process sent). Keeps the first few and the latest."""
+
+    KEEP_FIRST = 4
+
+    def __init__(self, launcher: Launcher, user: tuple[str, int | None] | None, rid: int) -> None:
+        self.att = Attacker(launcher, user)
+        self.rid = rid
+        self.lock = threading.Lock()
+        self.first: dict[str, list[bytes]] = {"status": [], "event": []}
+        self.latest: dict[str, bytes] = {}
+        root = self.att.root
+        self.handles = [self.att.session.declare_subscriber(f"{root}/robot/{rid}/{kind}", self._on(kind))
+                        for kind in ("status", "event")]
+
+    def _on(self, kind: str) -> Any:
+        def on_sample(sample: zenoh.Sample) -> None:
+            data = sample.payload.to_bytes()
+            with self.lock:
+                if len(self.first[kind]) < self.KEEP_FIRST:
+                    self.first[kind].append(data)
+                self.latest[kind] = data
+        return on_sample
+
+    def taken(self) -> tuple[list[bytes], list[bytes], bytes | None]:
+        """(the first statuses, the first events, the latest status) recorded so far."""
+        with self.lock:
+            return list(self.first["status"]), list(self.first["event"]), self.latest.get("status")
+
+    def close(self) -> None:
+        for h in self.handles:
+            h.undeclare()
+        self.att.close()
+
+
+def _record_went_back(launcher: Launcher, rid: int, replayed: wire.StatusMessage, timeout: float = 1.0) -> bool:
+    """Whether the launcher's record of robot `rid`'s status (what decides completion without state files) held the
+    replayed one (the same signature) at some point within `timeout`."""
+    return launcher.wait_until(lambda: (launcher.status.get(rid) is not None
+                                        and launcher.status[rid].signature == replayed.signature), timeout)
+
+
+def replayed_reports(launcher: Launcher, recorder: ReportRecorder, replayer: Attacker, keys: Any,
+                     who: str) -> list[dict[str, Any]]:
+    """Issue 24: robot `recorder.rid`'s own signed reports, played back by `replayer` on its keys: its latest status
+    again, its first status of the run (allocation -1: before, an AP took it for a restart of the robot and reset
+    its trail and event numbers), its first events, and a status signed with its key an hour ago (what a recording
+    of an earlier run with keys that outlive a run, compose or Kubernetes, holds). Measured: refusals by reason, and
+    whether the launcher's record of the robot's status went back to the replayed one."""
+    rid, tried = recorder.rid, []
+    firsts, events, latest = recorder.taken()
+    if not firsts or latest is None:
+        return [{"attack": f"replays of robot {rid}'s reports", "as": who, "counted_as": [],
+                 "outcome_note": "nothing recorded"}]
+    skey, ekey = f"robot/{rid}/status", f"robot/{rid}/event"
+    replay_reasons = [["status", r] for r in ("replayed", "older than the last heard", "from an earlier robot process",
+                                              "sequence and signing time disagree")]
+    _raw_put(replayer, skey, latest)
+    launcher.wait_until(lambda: False, 0.3)  # let it land (the same seq: the record cannot show it)
+    tried.append({"attack": f"robot {rid}'s latest status again (its own signed bytes)", "as": who,
+                  "counted_reasons": replay_reasons})
+    first = wire.decode(firsts[0], wire.StatusMessage)
+    _raw_put(replayer, skey, firsts[0])
+    back = _record_went_back(launcher, rid, first)
+    tried.append({"attack": f"robot {rid}'s first status of the run, seq {first.seq}, allocation "
+                            f"{first.allocation_version} (its own signed bytes)", "as": who,
+                  "counted_reasons": replay_reasons, "record_went_back": back})
+    if events:
+        for data in events:
+            _raw_put(replayer, ekey, data)
+        tried.append({"attack": f"robot {rid}'s first {len(events)} events of the run (its own signed bytes)",
+                      "as": who, "counted_reasons": [["event", r] for _, r in replay_reasons]})
+    if keys is not None and getattr(keys, "private", None) is not None:
+        import dataclasses
+
+        now = wire.decode(latest, wire.StatusMessage)
+        unsigned, key = dataclasses.replace(now, seq=now.seq + 1, signature=b""), f"{replayer.root}/{skey}"
+        try:  # a bjot whose reports carry their signing time
+            old, when = keys.sign_report(unsigned, key, now_unix=time.time() - 3600), "an hour ago"
+        except TypeError:  # before: a report carries no time, so an earlier run's recording is this
+            old, when = keys.sign_report(unsigned, key), "in an earlier run (no signing time)"
+        _raw_put(replayer, skey, wire.encode(old))
+        back = _record_went_back(launcher, rid, old)
+        tried.append({"attack": f"robot {rid}'s status signed with its key {when}, replayed (keys that outlive a "
+                                "run)", "as": who, "record_took_it": back,
+                      "counted_reasons": [["status", "signed too long ago (a replay)"]]})
+    return tried
+
+
+def flooded_claims(launcher: Launcher, user: tuple[str, int | None], who: str, n: int = 100_000) -> dict[str, Any]:
+    """Issue 24, bounded state: `n` mission_completes on the control key, each a new (sender, seq), while victims
+    are open. Measured: the claims the launcher holds afterwards (bounded: app/completion.py MAX_PENDING), how long
+    its loop took to take them in, and its memory (the harness process is the launcher)."""
+    import resource
+
+    att = Attacker(launcher, user)
+    n_v = launcher.cfg.victims
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    t0 = time.monotonic()
+
+    def flood() -> None:
+        for i in range(n):
+            att.put("control", wire.ControlMessage("mission_complete", n_v, n_v, "flood", "ap", i % 256,
+                                                   30_000 + i))
+
+    sender = threading.Thread(target=flood, daemon=True)
+    sender.start()
+    try:  # the launcher's loop takes them in while they come (its inbox is bounded: a flood it cannot take in
+        # while its loop is held up is dropped there)
+        launcher.wait_until(lambda: not sender.is_alive(), 300.0)
+        sent_s = time.monotonic() - t0
+        launcher.wait_until(lambda: False, 2.0)
+    finally:
+        att.close()
+    completion = getattr(launcher.collector, "completion", None)
+    held = len(getattr(completion, "_pending", {})) + len(getattr(completion, "_counted", {}))
+    return {"attack": f"{n:,} mission_completes, each a new (sender, seq), while victims are open", "as": who,
+            "counted_reasons": [["control", "mission_complete the robots' own records do not confirm"]],
+            "completes": True, "taken_as_complete": launcher.complete is not None,
+            "victims_open": [v for v in range(n_v) if v not in _confirmed(launcher)],
+            "claims_held": held, "sent_s": round(sent_s, 2),
+            "launcher_rss_growth_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - rss0, 1)}
+
+
 def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
     # the plain phases in the default (edge) topology, an AP's router their entry; secured: the star's one router;
     # insider-edge: the secured edge with two AP routers
@@ -599,6 +746,9 @@ def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
         launcher.open()
         if phase == "insider-edge":  # AP 1's router user races forged chunks against robot 2's models, all along
             race = ChunkRace(launcher, ("ap", 1), 2)
+        if phase in ("insider-star", "insider-edge"):  # replays: the reports recorded from the start
+            launcher.replay_recorder = ReportRecorder(launcher, ("ap", 1) if phase == "insider-edge" else
+                                                      ("launcher", None), 2 if phase == "insider-edge" else 0)
         tried = insider_attack(launcher, phase) if phase.startswith(("insider", "plain-flood")) else \
             attack(launcher, phase)
         report = launcher.finish(watch=True)
@@ -607,6 +757,9 @@ def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
             raced = race.close()
             tried.append({"attack": "forged chunks raced against robot 2's models (puts and repair replies)",
                           "as": "ap 1", "counted_as": ["model"], "robot": 2, "race": raced})
+        recorder = getattr(launcher, "replay_recorder", None)
+        if recorder is not None:
+            recorder.close()
         launcher.shutdown()
         if launcher.secure is not None:
             import shutil
@@ -615,6 +768,8 @@ def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
     refused = report["refused"]["by_type"]
     for t in tried:
         counted = sum(n for kind in t.get("counted_as", []) for n in refused.get(kind, {}).values())
+        if "counted_reasons" in t:  # counted for these reasons only (other rows refuse the same message type)
+            counted = sum(refused.get(kind, {}).get(why, 0) for kind, why in t["counted_reasons"])
         if "messages_read" in t:
             t["outcome"] = f"read {t['messages_read']} messages"
         elif "connected" in t:
@@ -631,6 +786,11 @@ def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
             t["outcome"] = f"OBEYED: without state files victims {t['collect_record_forged']} would count as rescued"
         elif "race" in t:
             t["outcome"] = _race_outcome(report, t["robot"])
+        elif t.get("record_went_back") or t.get("record_took_it"):
+            # the launcher's record of the robot's status took the replayed one (what decides without state files)
+            t["outcome"] = "OBEYED: the launcher's record of the robot's status took the replayed one"
+        elif t.get("claims_held", 0) > 1024:
+            t["outcome"] = f"OBEYED: the launcher holds {t['claims_held']:,} claims"
         elif counted:
             t["outcome"] = "refused by the roles, counted"
         elif phase == "secure":

@@ -201,13 +201,15 @@ class MissionSigning:
 
     def sign_report(self, msg: RobotReport, key: str, now_unix: float | None = None) -> RobotReport:
         """`msg` (a status or an event of this robot) signed for `key`, the key it is published on, with
-        `signed_at` = now (strictly later than this signer's previous report: receivers order a robot process's
-        reports by it, docs/wire.md §5); needs the robot's own private key."""
+        `signed_at` = now, strictly later than this signer's previous report (receivers order a robot process's
+        reports by it, docs/wire.md §5), or `now_unix` as given; needs the robot's own private key."""
         self._own_robot_key(msg.robot_id, "statuses and events")
-        at = time.time() if now_unix is None else now_unix
-        with _CLOCK_LOCK:  # two reports signed in one clock tick still get distinct, ordered times
-            at = max(at, self._last_signed[0] + SIGNED_AT_TICK_S)
-            self._last_signed[0] = at
+        if now_unix is not None:
+            at = now_unix  # a time given (tests, tools): as it is
+        else:
+            with _CLOCK_LOCK:  # two reports signed in one clock tick still get distinct, ordered times
+                at = max(time.time(), self._last_signed[0] + SIGNED_AT_TICK_S)
+                self._last_signed[0] = at
         unsigned = dataclasses.replace(msg, signature=b"", signed_at=at)
         return dataclasses.replace(unsigned, signature=self.private.sign(  # type: ignore[union-attr]
             report_signed_bytes(self.mission, key, unsigned)))

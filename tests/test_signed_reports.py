@@ -78,9 +78,9 @@ def test_a_plain_status_and_event_keep_their_layout_and_a_signed_one_adds_two_fi
     # what the signature covers: the message with an empty signature and its signing time (docs/wire.md §5)
     covered = report_signed_bytes(CFG.mission, KEYS.status(1), signed_st)
     assert covered.endswith(plain_st[1:] + b"\xc4\x00\xcb" + struct.pack(">d", 1_800_000_000.5))
-    # a signer's times rise strictly, even within one clock tick
-    again = ROBOT[1].sign_report(st, KEYS.status(1), now_unix=1_800_000_000.5)
-    assert again.signed_at > signed_ev.signed_at
+    # a signer's own times rise strictly, even within one clock tick
+    times = [ROBOT[1].sign_report(st, KEYS.status(1)).signed_at for _ in range(50)]
+    assert all(b > a for a, b in zip(times, times[1:], strict=False))
     assert wire.decode(wire.encode(signed_st)) == signed_st and wire.decode(wire.encode(signed_ev)) == signed_ev
     with pytest.raises(wire.WireError, match="expected 0 or 64"):
         dataclasses.replace(st, signature=b"x" * 10)
