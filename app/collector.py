@@ -10,7 +10,7 @@ import time
 from collections.abc import Sequence
 from typing import Any, Protocol
 
-from app.collector_checks import check_inbound
+from app.collector_checks import RescueClaims, check_inbound
 from app.completion import CompletionCheck
 from app.report import build_report
 from app.roles import mission_roles
@@ -101,11 +101,16 @@ class Collector:
         self.stopping = False
         self.refusals = Refusals("launcher")
         # a secured mission's mission_complete is a claim the robots' own records must confirm (app/completion.py)
-        self.completion = None if signing is None else CompletionCheck(
-            cfg, self.status, lambda reason, detail: self.refusals.refuse("control", reason, detail))
+        self.completion: CompletionCheck | None = None  # set below, once the rescue claims are
         self._roles_cache: set[tuple[str, int]] | None = None
+        # every robot's trail and rescue claims, checked as the APs do: claimed, confirmed and refused rescues
+        self.claims = RescueClaims(cfg, timeline.world, self.refusals.refuse)
         # a secured mission: each robot's signed report numbers and signing times (replays refused, bounded)
         self.status_replays, self.event_replays = ReplayGuard(window=0), ReplayGuard()
+        if signing is not None:
+            self.completion = CompletionCheck(
+                cfg, self.status, lambda reason, detail: self.refusals.refuse("control", reason, detail),
+                confirmed=self.claims.confirmed)
         # the stall watch: the last new rescue or new plan at a robot; it runs from the first plan on (before it,
         # start-up, grouping and allocation take what they take: 137 processes starting and a greedy plan for
         # 128 robots took > 150 s here, MHDQN pre-training longer; the mission's timeout_s bounds them)
@@ -140,9 +145,9 @@ class Collector:
                                                          before.allocation_version):
                         self.planned = True  # a plan reached a robot: progress, and the stall watch runs
                         self.last_progress = time.monotonic()
-                    self._note_rescues(int(v) for v in msg.rescued)
+                    self._note_rescues(self.claims.confirmed.get(int(msg.robot_id), ()))  # claimed, confirmed
                 elif isinstance(msg, wire.EventMessage) and msg.kind.name == "rescued":
-                    self._note_rescues([int(msg.target_id)])
+                    self._note_rescues(self.claims.confirmed.get(int(msg.robot_id), ()))
                 elif isinstance(msg, wire.ControlMessage) and item.key == bus.keys.control():
                     if msg.kind.name == "mission_complete":
                         self._complete_claimed(msg)
@@ -205,6 +210,10 @@ class Collector:
             # a secured mission: only the robot's own signature for this key (an AP's credentials may put on any
             # robot's key in the edge's mesh), so the completion decision rests on verified statuses alone
             reason = self.signing.report_refusal(msg, item.key) or self._replay_refusal(msg)
+        if reason is None and isinstance(msg, wire.StatusMessage | wire.EventMessage):
+            # what a robot's own key says about that robot must still be physically possible (the APs' checks)
+            reason = self.claims.status(msg, time.monotonic()) if isinstance(msg, wire.StatusMessage) else \
+                self.claims.event(msg, time.monotonic())
         if reason is None and isinstance(msg, wire.MetricsMessage):
             at = (msg.role, int(msg.role_id))
             launched = next((c.proc.pid for c in self.children if (c.role, c.id) == at), None)

@@ -14,12 +14,15 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
+import numpy as np
+
 from common import wire
 from common.config import MissionConfig
 from common.meter import merge
 from common.trust import id_in_key
+from common.world import FULL_ENERGY, RESCUE_COST_MAX
 
-__all__ = ["MAX_COUNT", "MAX_QUANTITY", "check_inbound", "check_metrics"]
+__all__ = ["MAX_COUNT", "MAX_QUANTITY", "RescueClaims", "check_inbound", "check_metrics"]
 
 #: The largest count (steps, messages, charges) a counter may hold: the wire's uint32 steps field.
 MAX_COUNT = 2**32 - 1
@@ -158,3 +161,151 @@ def check_metrics(cfg: MissionConfig, role: str, role_id: int, report: Any) -> s
     if role == "ap":
         return _ap_counters(cfg, report["counters"])
     return None
+
+
+# --------------------------------------------------------------------------- rescue claims (issue 24)
+
+#: The reasons a robot's report or rescue claim is refused at the launcher (the same phrases as the APs'
+#: edge/vetting.py, so report.json `refused` reads alike at every role).
+OFF_MAP = "position off the map"
+UNREACHABLE = "position unreachable from its last reports"
+TOO_FAST = "steps beyond the robot's top speed"
+ENERGY = "energy beyond what its steps and rescues cost"
+STEPS_BACK = "steps went back"
+OFF_PATH = "rescue claim off the robot's reported path"
+AWAY = "rescue away from the victim"
+NO_VICTIM = "victim id outside the PoI set"
+
+
+class RescueClaims:
+    """The launcher's own physical checks on what a robot says (issue 24): the APs' checks (edge/vetting.py,
+    edge/claims.py) run here too, so that a robot's own key, signing lies about that robot, cannot put them in the
+    launcher's record, on which the completion decision rests without state files (`bjot collect`).
+
+    Per robot, a trail of its reported (steps, position) points, seeded with (0, its start cell): a report must
+    be on the map, reachable from the points around it at one cell a step, its steps within the robot's top speed
+    times the time since the launcher first heard it (its own monotonic clock, never the robot's word), its energy
+    within what its steps and rescues can cost, its battery at most full. A rescue counts (`confirmed`) only where
+    the trail came within reach of the victim's cell (a status) or the robot was at it (a `rescued` event); any
+    other is `refused`, and re-weighed when later reports bring the trail near. Every victim a robot claimed is in
+    `claimed`. Pure: the time a check runs at is an argument."""
+
+    def __init__(self, cfg: MissionConfig, world: Any, refuse: Any = None) -> None:
+        """`refuse(msg_type, reason, detail)`: counts a rescue claim refused (once per robot and victim)."""
+        from edge.claims import SpeedBound, top_speed  # app may use edge (the layers); kept lazy for import time
+
+        self.cfg = cfg
+        self.refuse = refuse or (lambda msg_type, reason, detail: None)
+        self.victims = [(int(x), int(y)) for x, y in np.asarray(world.victims)]
+        self.starts = [(int(x), int(y)) for x, y in np.asarray(world.robot_starts)]
+        self.width, self.height = int(world.width), int(world.height)
+        self.speed = top_speed(cfg.robot.step_delay_s)
+        self._bound = lambda: SpeedBound(self.speed, self.speed * (cfg.timeout_s + 60.0))
+        self.trails: dict[int, Any] = {}
+        self.bounds: dict[int, Any] = {}
+        self.last: dict[int, tuple[int, bool]] = {}  # robot -> (steps, held a plan or a rescue) of its last report
+        self.claimed: dict[int, set[int]] = {}
+        self.confirmed: dict[int, set[int]] = {}
+        self.refused: dict[tuple[int, int], str] = {}  # (robot, victim) -> why (in range: bounded)
+
+    def _trail(self, rid: int) -> Any:
+        from edge.claims import RobotTrail
+
+        if rid not in self.trails:
+            self.trails[rid] = RobotTrail()
+            if rid < len(self.starts):
+                self.trails[rid].add(0, self.starts[rid])
+            self.bounds[rid] = self._bound()
+        return self.trails[rid]
+
+    def _point(self, rid: int, steps: int, xy: tuple[int, int], now: float, resets: bool | None) -> str | None:
+        """Why a report at `xy` after `steps` steps is refused, or None (its point then added to the trail).
+        `resets`: a status that may start the trail afresh (a robot body that restarted without a state file: its
+        steps back at 0, no plan, no rescue); None: an event, which may come after a later status (another key),
+        so its steps are not compared with the last status's."""
+        if not (0 <= xy[0] < self.width and 0 <= xy[1] < self.height):
+            return OFF_MAP
+        trail, bound = self._trail(rid), self.bounds[rid]
+        last = self.last.get(rid)
+        if resets is not None and last is not None and steps < last[0]:
+            if not resets:
+                return STEPS_BACK
+            trail.reset()
+            if rid < len(self.starts):
+                trail.add(0, self.starts[rid])
+            bound.reset()
+        if not trail.consistent(steps, xy):
+            return UNREACHABLE
+        if not bound.allows(steps, now):
+            return TOO_FAST
+        bound.note(steps, now)
+        trail.add(steps, xy)
+        return None
+
+    def status(self, msg: wire.StatusMessage, now: float) -> str | None:
+        """Why a robot's status is refused (its counter's name), or None: then its rescue list is weighed."""
+        rid, steps = int(msg.robot_id), int(msg.steps)
+        if msg.battery > FULL_ENERGY + 1e-3 or \
+                msg.energy_used > steps * math.sqrt(2.0) + len(msg.rescued) * RESCUE_COST_MAX + 1e-3:
+            return ENERGY
+        fresh = msg.allocation_version < 0 and not len(msg.rescued)
+        why = self._point(rid, steps, (int(msg.x), int(msg.y)), now, resets=fresh)
+        if why is not None:
+            return why
+        self.last[rid] = (steps, not fresh)
+        ids = msg.rescued
+        if len(ids) and int(ids[-1]) >= len(self.victims):  # sorted: counted once per status, never kept per id
+            self.refuse("status", NO_VICTIM, f"robot {rid}: {int((ids >= len(self.victims)).sum())} ids")
+            ids = ids[ids < len(self.victims)]
+        for v in ids.tolist():
+            self._weigh(rid, int(v), steps, None, "status")
+        return None
+
+    def event(self, msg: wire.EventMessage, now: float) -> str | None:
+        """Why a robot's event is refused, or None: a `rescued` event then claims its victim at its position."""
+        rid, steps = int(msg.robot_id), int(msg.steps)
+        xy = (int(msg.x), int(msg.y))
+        why = self._point(rid, steps, xy, now, resets=None)
+        if why is not None:
+            return why
+        if msg.kind.name == "rescued":
+            self._weigh(rid, int(msg.target_id), steps, xy, "event")
+        return None
+
+    def _weigh(self, rid: int, v: int, steps: int, at: tuple[int, int] | None, msg_type: str) -> None:
+        from edge.claims import RESCUE_REACH, chebyshev
+
+        if not 0 <= v < len(self.victims):
+            return  # counted by the caller's id check, never remembered per id
+        claimed = self.claimed.setdefault(rid, set())
+        confirmed = self.confirmed.setdefault(rid, set())
+        claimed.add(v)
+        if v in confirmed:
+            return
+        trail, xy = self.trails[rid], self.victims[v]
+        if at is not None:  # a rescued event: at the victim's cell
+            ok = chebyshev(at, xy) <= RESCUE_REACH
+            why = AWAY
+        elif (rid, v) in self.refused:  # refused before: only the newest point's segments can change that
+            ok = trail.passed_near_around(steps, xy)
+            why = OFF_PATH
+        else:
+            ok = trail.passed_near(xy)
+            why = OFF_PATH
+        if ok:
+            confirmed.add(v)
+            self.refused.pop((rid, v), None)
+        elif (rid, v) not in self.refused:  # counted once per robot and victim; re-weighed as the trail grows
+            self.refused[(rid, v)] = why
+            self.refuse(msg_type, why, f"robot {rid} victim {v} at {xy}")
+
+    def summary(self) -> dict[str, Any]:
+        """report.json `rescue_claims`: per robot the victims claimed, confirmed and refused (with why)."""
+        robots = sorted(set(self.claimed) | set(self.confirmed))
+        return {
+            "claimed": sum(len(self.claimed.get(r, ())) for r in robots),
+            "confirmed": len({v for r in robots for v in self.confirmed.get(r, ())}),
+            "refused": [{"robot": r, "victim": v, "why": why} for (r, v), why in sorted(self.refused.items())],
+            "by_robot": {str(r): {"claimed": sorted(self.claimed.get(r, ())),
+                                  "confirmed": sorted(self.confirmed.get(r, ()))} for r in robots},
+        }

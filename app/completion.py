@@ -54,13 +54,17 @@ def body_rescues(cfg: MissionConfig, rid: int) -> set[int] | None:
         return None
 
 
-def confirmed_rescues(cfg: MissionConfig, status: Mapping[int, wire.StatusMessage]) -> set[int]:
-    """The victims the robots' own records hold: each robot's state file where readable, else its latest status as
-    heard on its own key (in a secured mission, signed by that robot: the collector keeps no other)."""
+def confirmed_rescues(cfg: MissionConfig, status: Mapping[int, wire.StatusMessage],
+                      confirmed: Mapping[int, set[int]] | None = None) -> set[int]:
+    """The victims the robots' own records hold: each robot's state file where readable, else what its reports as
+    heard on its own key hold (in a secured mission, signed by that robot: the collector keeps no other): with
+    `confirmed` (the collector's RescueClaims), only the rescues its trail confirms; else its latest status's."""
     done: set[int] = set()
     for rid in range(cfg.robots):
         own = body_rescues(cfg, rid)
-        if own is None:
+        if own is None and confirmed is not None:
+            own = set(confirmed.get(rid, ()))
+        elif own is None:
             st = status.get(rid)
             own = {int(v) for v in st.rescued} if st is not None else set()
         done |= own
@@ -77,9 +81,13 @@ class CompletionCheck:
     genuine claim that was early by a moment is not."""
 
     def __init__(self, cfg: MissionConfig, status: Mapping[int, wire.StatusMessage],
-                 refuse: Callable[[str, str], None], clock: Callable[[], float] = time.monotonic) -> None:
+                 refuse: Callable[[str, str], None], clock: Callable[[], float] = time.monotonic,
+                 confirmed: Mapping[int, set[int]] | None = None) -> None:
+        """`confirmed`: per robot the rescues the launcher's own checks confirm (app/collector_checks.py
+        RescueClaims), the record without state files; None: the robots' latest statuses."""
         self.cfg = cfg
         self.status = status
+        self.confirmed = confirmed
         self.refuse = refuse
         self.clock = clock
         # (sender, seq) -> (first heard, detail); both bounded (sender and seq are anyone's word on the control key)
@@ -131,6 +139,6 @@ class CompletionCheck:
         if self._missing is None or heard != self._missing[1] or now - self._missing[0] >= REREAD_S or \
                 len(reads) < reads.maxlen or now - reads[0] >= 1.0:  # type: ignore[operator]
             reads.append(now)
-            done = confirmed_rescues(self.cfg, self.status)
+            done = confirmed_rescues(self.cfg, self.status, self.confirmed)
             self._missing = (now, heard, [v for v in range(self.cfg.victims) if v not in done])
         return self._missing[2]

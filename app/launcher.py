@@ -425,6 +425,8 @@ class Launcher:
                                      "faults": self.faults,
                                      "failover": failover_section(self.metrics, self.faults, own_routers),
                                      "launcher_refused": self._refusals_at_the_end(),
+                                     # the robots' rescue claims as the launcher's own checks weighed them
+                                     "rescue_claims": self.collector.claims.summary(),
                                      "security": {"tls": all(e.startswith("tls/") for e in self.endpoints),
                                                   "per_process_users": self.secure is not None,
                                                   # a certificate per process (its CN the ACL's subject), no password

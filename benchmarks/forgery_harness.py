@@ -818,6 +818,8 @@ def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
         "models_failed": [{k: f.get(k) for k in ("robot", "version", "error")}
                           for f in report.get("models_failed", [])],
         "models_used": (report.get("joint") or {}).get("models_used"),
+        # the launcher's own weighing of the robots' rescue claims (absent on a bjot before it)
+        "rescue_claims": {k: v for k, v in (report.get("rescue_claims") or {}).items() if k != "by_robot"} or None,
     }
 
 

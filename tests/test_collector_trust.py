@@ -160,7 +160,8 @@ def test_a_flood_of_new_robot_ids_is_refused_and_the_mcap_is_written(launcher: L
     for rid in range(3, 3000):
         bus.hear(f"{ROOT}/robot/{rid}/status", status_bytes(rid, 1, 1, 1, 1, []))
     bus.hear(f"{ROOT}/robot/1/status", status_bytes(0, 1, 1, 1, 1, [0, 1, 2, 3]))  # robot 0 on robot 1's key
-    bus.hear(f"{ROOT}/robot/0/status", status_bytes(0, 1, 1, 1, 1, []))
+    x0, y0 = (int(v) for v in launcher.timeline.world.robot_starts[0])  # robot 0 where it starts: plausible
+    bus.hear(f"{ROOT}/robot/0/status", status_bytes(0, 1, x0, y0, 1, []))
     drain(launcher, bus)
     assert set(launcher.status) == {0}
     assert launcher.rescued == set()

@@ -230,9 +230,13 @@ def test_the_launcher_refuses_replays_so_its_record_keeps_each_robots_latest(tmp
     collector, bus = _collector(tmp_path)
     robot = _robot(2)
     early = robot.sign_report(_status(2, 0, steps=0), KEYS.status(2))
-    latest = robot.sign_report(_status(2, 1, steps=5, version=1, rescued=(1,)), KEYS.status(2))
+    vx, vy = (int(c) for c in build_world(CFG).victims[1])  # robot 2 walked to victim 1 and rescued it
+    walk = max(abs(vx - STARTS[2][0]), abs(vy - STARTS[2][1]))
+    latest = robot.sign_report(dataclasses.replace(_status(2, 1, steps=walk, version=1, rescued=(1,)), x=vx, y=vy),
+                               KEYS.status(2))
     ev = robot.sign_report(_event(2, 0), KEYS.event(2))
-    hour_old = _robot(2).sign_report(_status(2, 9, steps=9, version=1), KEYS.status(2), now_unix=time.time() - 3600)
+    hour_old = _robot(2).sign_report(dataclasses.replace(latest, seq=9, signature=b""), KEYS.status(2),
+                                     now_unix=time.time() - 3600)
     for msg, key in ((early, KEYS.status(2)), (latest, KEYS.status(2)), (ev, KEYS.event(2)), (early, KEYS.status(2)),
                      (latest, KEYS.status(2)), (ev, KEYS.event(2)), (hour_old, KEYS.status(2))):
         bus.inbox.put(Inbound(key, msg))

@@ -181,10 +181,23 @@ def _complete(seq: int) -> wire.ControlMessage:
     return wire.ControlMessage("mission_complete", 4, 4, "all rescued", "ap", 0, seq)
 
 
+def _walked(rid: int, victims: list[int], seq: int) -> wire.StatusMessage:
+    """Robot `rid`'s signed status after walking from its start to each of `victims` in turn (a step a cell), at
+    the last one, claiming them: what the launcher's own trail check (app/collector_checks.py) finds possible."""
+    world = build_world(CFG)
+    at, steps = tuple(int(v) for v in world.robot_starts[rid]), 0
+    for v in victims:
+        nxt = tuple(int(c) for c in world.victims[v])
+        steps += max(abs(nxt[0] - at[0]), abs(nxt[1] - at[1]))
+        at = nxt
+    st = dataclasses.replace(_status(rid, seq, victims, steps=steps, version=1), x=at[0], y=at[1])
+    return ROBOT[rid].sign_report(st, KEYS.status(rid))  # type: ignore[return-value]
+
+
 def test_forged_statuses_and_a_forged_complete_do_not_end_a_secured_mission_without_state_files(
         tmp_path: Path) -> None:
     collector, bus = _collector(tmp_path, LAUNCHER)
-    for item in (Inbound(KEYS.status(0), _signed_status(0, 1, [0], steps=5, version=1)),
+    for item in (Inbound(KEYS.status(0), _walked(0, [0], 1)),
                  Inbound(KEYS.status(2), _status(2, 9, [1, 2, 3], steps=30, version=1)),  # AP 1 as robot 2
                  Inbound(KEYS.event(2), _event(2, 3, "rescued", 3)),
                  Inbound(KEYS.control(), _complete(1))):
@@ -194,7 +207,12 @@ def test_forged_statuses_and_a_forged_complete_do_not_end_a_secured_mission_with
     refused = collector.refusals.snapshot()
     assert refused["status"] == {"unsigned": 1} and refused["event"] == {"unsigned": 1}
     # robot 2 really rescues the rest: its own signed status confirms the lead's repeat
-    bus.inbox.put(Inbound(KEYS.status(2), _signed_status(2, 2, [1, 2, 3], steps=30, version=1)))
+    for v in (1, 2, 3):  # its rescued events on the way, then its status: its trail passes every victim
+        x, y = (int(c) for c in build_world(CFG).victims[v])
+        bus.inbox.put(Inbound(KEYS.event(2), ROBOT[2].sign_report(dataclasses.replace(
+            _event(2, 10 + v, "rescued", v), x=x, y=y, steps=_walked(2, list(range(1, v + 1)), 1).steps),
+            KEYS.event(2))))
+    bus.inbox.put(Inbound(KEYS.status(2), _walked(2, [1, 2, 3], 2)))
     bus.inbox.put(Inbound(KEYS.control(), _complete(1)))
     collector.drain(bus, 0.0)
     assert collector.complete is not None and collector.rescued == {0, 1, 2, 3}
