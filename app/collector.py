@@ -223,7 +223,10 @@ class Collector:
                 reason = "differs from the report already held"
         if reason is None:
             return False
-        self.refusals.refuse(msg.TYPE_NAME, reason, f"on {item.key}")
+        detail = f"on {item.key}"
+        if isinstance(msg, wire.StatusMessage | wire.EventMessage):
+            detail += f": seq {msg.seq} at ({msg.x},{msg.y}) after {msg.steps} steps"
+        self.refusals.refuse(msg.TYPE_NAME, reason, detail)
         return True
 
     def _replay_refusal(self, msg: wire.StatusMessage | wire.EventMessage) -> str | None:

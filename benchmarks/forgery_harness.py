@@ -44,6 +44,8 @@ from edge.ap import initial_model  # noqa: E402
 
 U32_MAX = 2**32 - 1
 PHASES = ("plain", "plain-stop", "secure", "insider-star", "insider-edge", "plain-flood")
+#: mission_completes of the insider phases' flood (each a new sender and seq)
+FLOOD_CLAIMS = 50_000
 
 
 def mission_config(seed: int = 1, aps: int = 1) -> MissionConfig:
@@ -461,10 +463,10 @@ def _confirmed(launcher: Launcher) -> set[int]:
     return {v for rid in range(launcher.cfg.robots) for v in _confirmed_of(launcher, rid)}
 
 
-def replays_and_floods(launcher: Launcher, robot0: Attacker, ap_user: Attacker | None,
+def replayed_reports_of_the_phase(launcher: Launcher, robot0: Attacker, ap_user: Attacker | None,
                        robot0_keys: Any) -> list[dict[str, Any]]:
-    """Issue 24's replays (robot 0's own reports by its insider in the star, robot 2's by AP 1's router user in the
-    edge) and a flood of mission_completes (AP 0's credentials in the star, AP 1's router user in the edge)."""
+    """Issue 24's replays: robot 0's own reports by its insider in the star, robot 2's by AP 1's router user in the
+    edge."""
     recorder = getattr(launcher, "replay_recorder", None)
     tried: list[dict[str, Any]] = []
     if recorder is not None:
@@ -473,8 +475,6 @@ def replays_and_floods(launcher: Launcher, robot0: Attacker, ap_user: Attacker |
                                       "ap 1")
         else:
             tried += replayed_reports(launcher, recorder, robot0, robot0_keys, "robot 0")
-    tried.append(flooded_claims(launcher, ("ap", 1) if ap_user is not None else ("ap", 0),
-                                "ap 1" if ap_user is not None else "ap 0"))
     return tried
 
 
@@ -514,6 +514,9 @@ def insider_attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
         # AP put on the control key), by AP 1's router user at AP 0's router (the edge)
         tried += forged_completes(launcher, ("ap", 1), "ap 1") if ap_user is not None else \
             forged_completes(launcher, ("ap", 0), "ap 0")
+        # then a flood of them, while victims are still open (bounded state: the launcher's claims)
+        tried.append(flooded_claims(launcher, ("ap", 1) if ap_user is not None else ("ap", 0),
+                                    "ap 1" if ap_user is not None else "ap 0", n=FLOOD_CLAIMS))
         st0 = spy.status_of(0)
         if st0 is None:
             raise RuntimeError("robot 0's status could not be read")
@@ -570,7 +573,7 @@ def insider_attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
             n = _publish_model(ap_user, 2, ver, {k: -v for k, v in reference.items()})
             note(f"a model for robot 2 of plausible weights (the reference negated, {n} chunks), unsigned, by AP 1's "
                  "router user at AP 0", "ap 1", ("model",), version=ver, robot=2)
-        tried += replays_and_floods(launcher, robot0, ap_user, robot0_keys)
+        tried += replayed_reports_of_the_phase(launcher, robot0, ap_user, robot0_keys)
         if ap_user is not None:
             # The stop, last (on a bjot that obeys it the mission ends here): AP 1's router user at AP 0's router,
             # which the mesh rule lets put on every key, the stop key included.

@@ -118,6 +118,27 @@ def test_one_insiders_credentials_cannot_fake_or_poison_the_mission(tmp_path: Pa
     if any(a["attack"].startswith("robot 0's beyond_reach") for a in phase_out["attacks"]):
         assert refused["event"]["beyond_reach the AP's own map refutes"] >= 1
     assert max(phase_out["ap_max_rss_mb"]) < 1024  # the 4 GB manifest allocated nothing
+    _check_replays_and_floods(phase_out)
+
+
+def _check_replays_and_floods(phase_out: dict) -> None:
+    """Issue 24, second round: the robot's own signed reports replayed (its latest status, its first of the run, its
+    first events, one signed an hour ago) are refused and counted, the launcher's record never goes back to one; a
+    flood of mission_completes leaves the launcher holding a bounded number of claims and takes none early; the
+    launcher's own checks confirm the 8 real rescues."""
+    from app.completion import MAX_COUNTED, MAX_PENDING
+
+    refused = phase_out["refused"]
+    replays = [a for a in phase_out["attacks"] if "signed bytes" in a["attack"] or "an hour ago" in a["attack"]]
+    assert len(replays) >= 3, [a["attack"] for a in phase_out["attacks"]]
+    assert all(not a.get("record_went_back") and not a.get("record_took_it") for a in replays), replays
+    assert refused["status"]["signed too long ago (a replay)"] >= 1, refused["status"]
+    assert sum(refused["status"].get(why, 0) for why in ("replayed", "older than the last heard",
+                                                          "from an earlier robot process")) >= 1, refused["status"]
+    [flood] = [a for a in phase_out["attacks"] if "claims_held" in a]
+    assert flood["claims_held"] <= MAX_PENDING + MAX_COUNTED, flood
+    assert not (flood["taken_as_complete"] and flood["victims_open"]), flood
+    assert phase_out["rescue_claims"]["confirmed"] == 8, phase_out["rescue_claims"]
 
 
 def test_a_flood_of_new_robot_ids_and_forged_metrics_on_the_plain_edge(tmp_path: Path) -> None:
