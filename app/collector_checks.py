@@ -175,6 +175,7 @@ STEPS_BACK = "steps went back"
 OFF_PATH = "rescue claim off the robot's reported path"
 AWAY = "rescue away from the victim"
 NO_VICTIM = "victim id outside the PoI set"
+SEQ_AHEAD = "sequence ahead of the robot's pace"
 
 
 class RescueClaims:
@@ -204,9 +205,21 @@ class RescueClaims:
         self.trails: dict[int, Any] = {}
         self.bounds: dict[int, Any] = {}
         self.last: dict[int, tuple[int, bool]] = {}  # robot -> (steps, held a plan or a rescue) of its last report
+        self.last_seq: dict[int, int] = {}
+        self.seq_bounds: dict[int, Any] = {}
         self.claimed: dict[int, set[int]] = {}
         self.confirmed: dict[int, set[int]] = {}
         self.refused: dict[tuple[int, int], str] = {}  # (robot, victim) -> why (in range: bounded)
+
+    def _seq_bound(self, rid: int) -> Any:
+        """Status numbers bounded by time like steps (edge/vetting.py `seq_bound`)."""
+        from edge.claims import SpeedBound
+        from edge.vetting import SEQ_PER_PERIOD
+
+        if rid not in self.seq_bounds:
+            period = min(self.cfg.robot.status_period_s, self.cfg.robot.idle_status_period_s)
+            self.seq_bounds[rid] = SpeedBound(SEQ_PER_PERIOD / period, float("inf"))
+        return self.seq_bounds[rid]
 
     def _trail(self, rid: int) -> Any:
         from edge.claims import RobotTrail
@@ -249,9 +262,17 @@ class RescueClaims:
                 msg.energy_used > steps * math.sqrt(2.0) + len(msg.rescued) * RESCUE_COST_MAX + 1e-3:
             return ENERGY
         fresh = msg.allocation_version < 0 and not len(msg.rescued)
+        seqs = self._seq_bound(rid)
+        if not fresh and not seqs.allows(int(msg.seq), now):
+            # far ahead of the robot's pace (a lie at seq +400): taken, its steps would lock its genuine ones out
+            return SEQ_AHEAD
         why = self._point(rid, steps, (int(msg.x), int(msg.y)), now, resets=fresh)
         if why is not None:
             return why
+        if fresh and rid in self.last and int(msg.seq) <= self.last_seq.get(rid, -1):
+            seqs.reset()  # a restarted process numbers afresh
+        seqs.note(int(msg.seq), now)
+        self.last_seq[rid] = int(msg.seq)
         self.last[rid] = (steps, not fresh)
         ids = msg.rescued
         if len(ids) and int(ids[-1]) >= len(self.victims):  # sorted: counted once per status, never kept per id

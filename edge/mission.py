@@ -10,6 +10,8 @@ from typing import Any
 
 #: A robot that refused one victim this many times (from wherever it stood) is not offered it again in the mission.
 MAX_REFUSALS_PER_VICTIM = 3
+#: The refusal records an AP keeps for its report (each refusal still counts: `refusal_count`, `times_refused`).
+MAX_REFUSAL_RECORDS = 1024
 #: Refusal codes that carry a proof that no robot can do the victim (the robot's known map is a lower bound).
 PROOF_CODES = ("beyond_reach",)
 #: Robot states that take a robot out of every plan: run dry, or stranded before its first charge with no station
@@ -32,7 +34,10 @@ class MissionState:
     proofs: dict[int, dict[str, Any]] = field(default_factory=dict)
     #: victim -> robot -> the robot's (x, y) when it refused or had the victim taken back
     refused: dict[int, dict[int, tuple[int, int] | None]] = field(default_factory=dict)
+    #: the refusals' records for the report: the first MAX_REFUSAL_RECORDS (a robot's own key may send any number)
     refusals: list[dict[str, Any]] = field(default_factory=list)
+    refusal_count: int = 0  # every refusal recorded (what a re-plan keys on)
+    times_refused: dict[tuple[int, int], int] = field(default_factory=dict)  # (robot, victim) -> refusals
 
     def record_rescue(self, victim: int, robot: int) -> bool:
         if not 0 <= victim < self.n_victims:
@@ -51,10 +56,14 @@ class MissionState:
         if not 0 <= victim < self.n_victims or victim in self.rescued or victim in self.given_up:
             return False
         by = self.refused.setdefault(victim, {})
-        times = 1 + sum(1 for r in self.refusals if r.get("robot") == robot and r.get("victim") == victim)
+        # counted per (robot, victim), both ids of the mission: constant time and memory per refusal (before, a
+        # scan of every refusal so far: a robot's key sending 10^5 of them made the AP's loop quadratic)
+        times = self.times_refused[(robot, victim)] = self.times_refused.get((robot, victim), 0) + 1
         # Refused from where it stands, it may be offered again elsewhere; refused this often, not in this mission.
         by[robot] = None if times >= MAX_REFUSALS_PER_VICTIM or by.get(robot, ()) is None else where
-        self.refusals.append(record)
+        self.refusal_count += 1
+        if len(self.refusals) < MAX_REFUSAL_RECORDS:
+            self.refusals.append(record)
         return True
 
     def give_up(self, victim: int, reason: str, proof: dict[str, Any]) -> None:

@@ -117,7 +117,7 @@ class APView:
     def replan_key(self) -> tuple:
         """What a re-plan depends on: the victims left, and where every robot is and what it refused."""
         return (tuple(self.state.remaining()), tuple(sorted((r, s.x, s.y) for r, s in self.status.items())),
-                len(self.state.refusals), tuple(sorted(self.members.alive_robots)))
+                self.state.refusal_count, tuple(sorted(self.members.alive_robots)))
 
     def robot_states(self, robot_ids: list[int]) -> list[RobotPlanState]:
         # A robot's known way home is at most what it walked since its last charge, which is at most the energy

@@ -137,3 +137,12 @@ def test_a_plain_launcher_checks_the_claims_too(tmp_path: Path) -> None:
     bus.inbox.put(Inbound(KEYS.status(2), ok))
     collector.drain(bus, 0.0)
     assert collector.status[2] == ok
+
+
+def test_a_status_far_ahead_of_the_robots_pace_is_refused() -> None:
+    """Robot 0's own key at seq +400, one step on: taken, its steps would make the robot's genuine next statuses
+    (the robot standing still, rescuing) look like steps going back."""
+    claims = RescueClaims(CFG, WORLD)
+    assert claims.status(_status(0, 1, START[0], 3), now=1.0) is None
+    assert claims.status(_status(0, 401, START[0], 4, [0, 1, 2, 3]), now=1.5) == "sequence ahead of the robot's pace"
+    assert claims.status(_status(0, 2, START[0], 3), now=2.0) is None  # the genuine next one, standing still
