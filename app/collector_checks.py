@@ -266,20 +266,31 @@ class RescueClaims:
         if not fresh and not seqs.allows(int(msg.seq), now):
             # far ahead of the robot's pace (a lie at seq +400): taken, its steps would lock its genuine ones out
             return SEQ_AHEAD
-        why = self._point(rid, steps, (int(msg.x), int(msg.y)), now, resets=fresh)
+        xy = (int(msg.x), int(msg.y))
+        had = rid in self.trails and steps in self.trails[rid].steps  # a point of these steps kept already
+        why = self._point(rid, steps, xy, now, resets=fresh)
         if why is not None:
             return why
+        ids = msg.rescued
+        if len(ids) and int(ids[-1]) >= len(self.victims):  # sorted: counted once per status, never kept per id
+            self.refuse("status", NO_VICTIM, f"robot {rid}: {int((ids >= len(self.victims)).sum())} ids")
+            ids = ids[ids < len(self.victims)]
+        lied = False
+        for v in ids.tolist():
+            lied |= self._weigh(rid, int(v), steps, None, "status")
+        if lied:
+            # a status with a claim its trail rules out is a lie (a forger's "one step on"): its claims stay
+            # refused, and its point and steps are not kept, or a genuine report next to them would look impossible
+            trail = self.trails[rid]
+            if not had and steps in trail.steps:
+                i = trail.steps.index(steps)
+                del trail.steps[i], trail.points[i]
+            return None
         if fresh and rid in self.last and int(msg.seq) <= self.last_seq.get(rid, -1):
             seqs.reset()  # a restarted process numbers afresh
         seqs.note(int(msg.seq), now)
         self.last_seq[rid] = int(msg.seq)
         self.last[rid] = (steps, not fresh)
-        ids = msg.rescued
-        if len(ids) and int(ids[-1]) >= len(self.victims):  # sorted: counted once per status, never kept per id
-            self.refuse("status", NO_VICTIM, f"robot {rid}: {int((ids >= len(self.victims)).sum())} ids")
-            ids = ids[ids < len(self.victims)]
-        for v in ids.tolist():
-            self._weigh(rid, int(v), steps, None, "status")
         return None
 
     def event(self, msg: wire.EventMessage, now: float) -> str | None:
@@ -293,16 +304,17 @@ class RescueClaims:
             self._weigh(rid, int(msg.target_id), steps, xy, "event")
         return None
 
-    def _weigh(self, rid: int, v: int, steps: int, at: tuple[int, int] | None, msg_type: str) -> None:
+    def _weigh(self, rid: int, v: int, steps: int, at: tuple[int, int] | None, msg_type: str) -> bool:
+        """Weigh one rescue claim; True if it is refused now for the first time."""
         from edge.claims import RESCUE_REACH, chebyshev
 
         if not 0 <= v < len(self.victims):
-            return  # counted by the caller's id check, never remembered per id
+            return False  # counted by the caller's id check, never remembered per id
         claimed = self.claimed.setdefault(rid, set())
         confirmed = self.confirmed.setdefault(rid, set())
         claimed.add(v)
         if v in confirmed:
-            return
+            return False
         trail, xy = self.trails[rid], self.victims[v]
         if at is not None:  # a rescued event: at the victim's cell
             ok = chebyshev(at, xy) <= RESCUE_REACH
@@ -319,6 +331,8 @@ class RescueClaims:
         elif (rid, v) not in self.refused:  # counted once per robot and victim; re-weighed as the trail grows
             self.refused[(rid, v)] = why
             self.refuse(msg_type, why, f"robot {rid} victim {v} at {xy}")
+            return True
+        return False
 
     def summary(self) -> dict[str, Any]:
         """report.json `rescue_claims`: per robot the victims claimed, confirmed and refused (with why)."""

@@ -146,3 +146,18 @@ def test_a_status_far_ahead_of_the_robots_pace_is_refused() -> None:
     assert claims.status(_status(0, 1, START[0], 3), now=1.0) is None
     assert claims.status(_status(0, 401, START[0], 4, [0, 1, 2, 3]), now=1.5) == "sequence ahead of the robot's pace"
     assert claims.status(_status(0, 2, START[0], 3), now=2.0) is None  # the genuine next one, standing still
+
+
+def test_a_lying_status_leaves_no_point_that_would_refuse_the_robots_genuine_reports() -> None:
+    """A forger's 'robot 1 rescued all 4', its latest position one step on: its claims are refused, and its point
+    is not kept, so the genuine report that follows (which the forged point would have ruled out) is taken."""
+    claims = RescueClaims(CFG, WORLD)
+    s0 = START[1]
+    step = (s0[0] + (1 if s0[0] < 8 else -1), s0[1])  # one cell towards the middle
+    assert claims.status(_status(1, 1, s0, 0), now=1.0) is None
+    assert claims.status(_status(1, 2, s0, 1, [0, 1, 2, 3]), now=1.2) is None  # the lie: at s0 after 1 step
+    assert claims.refused and not claims.confirmed[1] - {v for v in range(4) if _cheb(s0, VICTIM[v]) <= 1}
+    # the genuine robot was one cell on after 1 step, two after 2: the lie's point would rule out neither, but its
+    # steps would make the robot's next status (1 step, standing) look like steps going back
+    assert claims.status(_status(1, 2, step, 1), now=1.4) is None
+    assert 1 not in claims.trails[1].steps or claims.trails[1].points[claims.trails[1].steps.index(1)] == step
