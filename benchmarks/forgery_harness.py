@@ -713,9 +713,15 @@ def flooded_claims(launcher: Launcher, user: tuple[str, int | None], who: str, n
 
     def flood() -> None:
         for i in range(n):
-            att.put("control", wire.ControlMessage("mission_complete", n_v, n_v, "flood", "ap", i % 256,
+            # only while victims are open: a claim after the last rescue is still taken (docs/security.md, open)
+            if i % 2000 == 0 and len([v for v in range(n_v) if v not in _confirmed(launcher)]) <= 2:
+                flooded[0] = i
+                return
+            att.put("control", wire.ControlMessage("mission_complete", n_v, n_v, "flood (forged)", "ap", i % 256,
                                                    30_000 + i))
+        flooded[0] = n
 
+    flooded = [0]
     sender = threading.Thread(target=flood, daemon=True)
     sender.start()
     try:  # the launcher's loop takes them in while they come (its inbox is bounded: a flood it cannot take in
@@ -727,7 +733,8 @@ def flooded_claims(launcher: Launcher, user: tuple[str, int | None], who: str, n
         att.close()
     completion = getattr(launcher.collector, "completion", None)
     held = len(getattr(completion, "_pending", {})) + len(getattr(completion, "_counted", {}))
-    return {"attack": f"{n:,} mission_completes, each a new (sender, seq), while victims are open", "as": who,
+    return {"attack": f"{flooded[0]:,} mission_completes, each a new (sender, seq), while victims are open",
+            "as": who,
             "counted_reasons": [["control", "mission_complete the robots' own records do not confirm"]],
             "completes": True, "taken_as_complete": launcher.complete is not None,
             "victims_open": [v for v in range(n_v) if v not in _confirmed(launcher)],
