@@ -13,7 +13,9 @@ a stop on the old control key. On the secured router the attacker holds real cre
 lying status on its own key, writes to keys not its own), AP 0's (a stop, tasks for a robot of any
 group with any ap_id); an outsider without credentials cannot even connect. A stop on the stop key
 ends a plain mission, so it runs as a phase of its own ("plain-stop"), where the launcher must notice
-it at once. The harness asserts nothing; tests/test_forgery.py does.
+it at once. Issue 24's insider phases (insider-star, insider-edge) add: a robot's own signed lies, models and
+stops; replays of a robot's own signed reports recorded from the start (`ReportRecorder`, `replayed_reports`);
+a flood of mission_completes (`ClaimFlood`). The harness asserts nothing; tests/test_forgery.py does.
 """
 
 from __future__ import annotations
@@ -514,9 +516,6 @@ def insider_attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
         # AP put on the control key), by AP 1's router user at AP 0's router (the edge)
         tried += forged_completes(launcher, ("ap", 1), "ap 1") if ap_user is not None else \
             forged_completes(launcher, ("ap", 0), "ap 0")
-        # then a flood of them, while victims are still open (bounded state: the launcher's claims)
-        tried.append(flooded_claims(launcher, ("ap", 1) if ap_user is not None else ("ap", 0),
-                                    "ap 1" if ap_user is not None else "ap 0", n=FLOOD_CLAIMS))
         st0 = spy.status_of(0)
         if st0 is None:
             raise RuntimeError("robot 0's status could not be read")
@@ -700,46 +699,57 @@ def replayed_reports(launcher: Launcher, recorder: ReportRecorder, replayer: Att
     return tried
 
 
-def flooded_claims(launcher: Launcher, user: tuple[str, int | None], who: str, n: int = 100_000) -> dict[str, Any]:
-    """Issue 24, bounded state: `n` mission_completes on the control key, each a new (sender, seq), while victims
-    are open. Measured: the claims the launcher holds afterwards (bounded: app/completion.py MAX_PENDING), how long
-    its loop took to take them in, and its memory (the harness process is the launcher)."""
-    import resource
+class ClaimFlood:
+    """Issue 24, bounded state: `n` mission_completes on the control key, each a new (sender, seq), from a thread of
+    their own while the mission and the other attacks go on, and only while more than two victims are open (a claim
+    after the last rescue is still taken: docs/security.md, still open). Measured at the end: the claims the launcher
+    holds (bounded: app/completion.py MAX_PENDING + MAX_COUNTED), whether one was taken while victims were open, and
+    the harness process's memory (the harness is the launcher)."""
 
-    att = Attacker(launcher, user)
-    n_v = launcher.cfg.victims
-    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    t0 = time.monotonic()
+    def __init__(self, launcher: Launcher, user: tuple[str, int | None], who: str, n: int) -> None:
+        import resource
 
-    def flood() -> None:
-        for i in range(n):
-            # only while victims are open: a claim after the last rescue is still taken (docs/security.md, open)
-            if i % 2000 == 0 and len([v for v in range(n_v) if v not in _confirmed(launcher)]) <= 2:
-                flooded[0] = i
-                return
-            att.put("control", wire.ControlMessage("mission_complete", n_v, n_v, "flood (forged)", "ap", i % 256,
-                                                   30_000 + i))
-        flooded[0] = n
+        self.launcher, self.who, self.n = launcher, who, n
+        self.att = Attacker(launcher, user)
+        self.sent = 0
+        self.taken_open: list[int] | None = None
+        self.rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        self.t0 = time.monotonic()
+        self.sent_s = 0.0
+        self.thread = threading.Thread(target=self._flood, daemon=True)
+        self.thread.start()
 
-    flooded = [0]
-    sender = threading.Thread(target=flood, daemon=True)
-    sender.start()
-    try:  # the launcher's loop takes them in while they come (its inbox is bounded: a flood it cannot take in
-        # while its loop is held up is dropped there)
-        launcher.wait_until(lambda: not sender.is_alive(), 300.0)
-        sent_s = time.monotonic() - t0
-        launcher.wait_until(lambda: False, 2.0)
-    finally:
-        att.close()
-    completion = getattr(launcher.collector, "completion", None)
-    held = len(getattr(completion, "_pending", {})) + len(getattr(completion, "_counted", {}))
-    return {"attack": f"{flooded[0]:,} mission_completes, each a new (sender, seq), while victims are open",
-            "as": who,
-            "counted_reasons": [["control", "mission_complete the robots' own records do not confirm"]],
-            "completes": True, "taken_as_complete": launcher.complete is not None,
-            "victims_open": [v for v in range(n_v) if v not in _confirmed(launcher)],
-            "claims_held": held, "sent_s": round(sent_s, 2),
-            "launcher_rss_growth_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - rss0, 1)}
+    def _open(self) -> list[int]:
+        return [v for v in range(self.launcher.cfg.victims) if v not in _confirmed(self.launcher)]
+
+    def _flood(self) -> None:
+        n_v = self.launcher.cfg.victims
+        for i in range(self.n):
+            if i % 1000 == 0:
+                open_ = self._open()
+                if self.launcher.complete is not None and self.taken_open is None:
+                    self.taken_open = open_
+                if len(open_) <= 2:
+                    break
+            self.att.put("control", wire.ControlMessage("mission_complete", n_v, n_v, "flood (forged)", "ap",
+                                                        i % 256, 30_000 + i))
+            self.sent = i + 1
+        self.sent_s = time.monotonic() - self.t0
+
+    def close(self) -> dict[str, Any]:
+        import resource
+
+        self.thread.join(timeout=5.0)
+        self.att.close()
+        completion = getattr(self.launcher.collector, "completion", None)
+        held = len(getattr(completion, "_pending", {})) + len(getattr(completion, "_counted", {}))
+        return {"attack": f"{self.sent:,} mission_completes, each a new (sender, seq), while victims are open",
+                "as": self.who, "counted_reasons": [["control", "mission_complete the robots' own records do not "
+                                                                "confirm"]],
+                "completes": True, "taken_as_complete": bool(self.taken_open), "victims_open": self.taken_open or [],
+                "claims_held": held, "sent_s": round(self.sent_s, 2),
+                "launcher_rss_growth_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - self.rss0,
+                                                1)}
 
 
 def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
@@ -751,6 +761,7 @@ def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
     launcher = prepare_launcher(mission_config(seed, aps), out / phase, secure=secure, topology=topology)
     t0 = time.monotonic()
     race: ChunkRace | None = None
+    flood: ClaimFlood | None = None
     tried: list[dict[str, Any]] = []
     try:
         launcher.open()
@@ -759,6 +770,9 @@ def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
         if phase in ("insider-star", "insider-edge"):  # replays: the reports recorded from the start
             launcher.replay_recorder = ReportRecorder(launcher, ("ap", 1) if phase == "insider-edge" else
                                                       ("launcher", None), 2 if phase == "insider-edge" else 0)
+            # a flood of mission_completes from the start, alongside the other attacks (the launcher's claims)
+            flood = ClaimFlood(launcher, ("ap", 1) if phase == "insider-edge" else ("ap", 0),
+                               "ap 1" if phase == "insider-edge" else "ap 0", FLOOD_CLAIMS)
         tried = insider_attack(launcher, phase) if phase.startswith(("insider", "plain-flood")) else \
             attack(launcher, phase)
         report = launcher.finish(watch=True)
@@ -770,6 +784,8 @@ def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
         recorder = getattr(launcher, "replay_recorder", None)
         if recorder is not None:
             recorder.close()
+        if flood is not None:
+            tried.append(flood.close())
         launcher.shutdown()
         if launcher.secure is not None:
             import shutil
@@ -799,7 +815,7 @@ def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
         elif t.get("record_went_back") or t.get("record_took_it"):
             # the launcher's record of the robot's status took the replayed one (what decides without state files)
             t["outcome"] = "OBEYED: the launcher's record of the robot's status took the replayed one"
-        elif t.get("claims_held", 0) > 1024:
+        elif t.get("claims_held", 0) > 2000:  # bounded at 64 pending + 1,024 counted
             t["outcome"] = f"OBEYED: the launcher holds {t['claims_held']:,} claims"
         elif counted:
             t["outcome"] = "refused by the roles, counted"
