@@ -705,3 +705,26 @@ def test_manifest_chunk_digests_must_cover_every_chunk(n: int) -> None:
 def test_an_empty_optional_field_sent_is_refused_one_message_one_encoding() -> None:
     with pytest.raises(WireError, match="empty optional field is left out"):
         decode(repack(raw("model_manifest") + [b""]))
+
+
+# A signed status and event (docs/wire.md §2.3, §2.4, §5): the plain golden bytes, a bin 8 of 64 bytes (here 0xaa,
+# a stand-in signature) and the f64 signing time 1800000000.5; the event's array header becomes array 16.
+SIGNED_STATUS_HEX = ("9f010302290a14ca42af00000101077bcb4029000000000000c40403000900c440" + "aa" * 64 +
+                     "cb41dad27480200000")
+SIGNED_EVENT_HEX = ("dc00110104022a01050b14ca428c8000cc82cb4022000000000000cb402980000000000000ca00000000cb00000000"
+                    "00000000c440" + "aa" * 64 + "cb41dad27480200000")
+
+
+@pytest.mark.parametrize(("name", "hexstr"), [("status", SIGNED_STATUS_HEX), ("event", SIGNED_EVENT_HEX)])
+def test_golden_bytes_of_a_signed_status_and_event(name: str, hexstr: str) -> None:
+    import dataclasses
+
+    plain = GOLDEN[name][0]
+    signed = dataclasses.replace(plain, signature=b"\xaa" * 64, signed_at=1800000000.5)
+    assert encode(signed).hex() == hexstr and decode(bytes.fromhex(hexstr)) == signed
+    assert encode(plain).hex() == GOLDEN[name][1]  # left out at their defaults: the plain bytes, as before
+    # one message, one encoding: a signing time of 0 sent is refused, an empty signature before a time is not
+    with pytest.raises(WireError, match="empty optional field is left out"):
+        decode(repack(raw(name) + [b"\xaa" * 64, 0.0]))
+    timed = dataclasses.replace(plain, signed_at=1800000000.5)
+    assert decode(encode(timed)) == timed and len(msgpack.unpackb(encode(timed))) == len(raw(name)) + 2
