@@ -46,8 +46,10 @@ from edge.ap import initial_model  # noqa: E402
 
 U32_MAX = 2**32 - 1
 PHASES = ("plain", "plain-stop", "secure", "insider-star", "insider-edge", "plain-flood")
-#: mission_completes of the insider phases' flood (each a new sender and seq)
-FLOOD_CLAIMS = 50_000
+#: mission_completes of the insider phases' flood (each a new sender and seq; `--flood`): enough to pass the
+#: launcher's bounds (64 pending, 1,024 counted) several times over without slowing the mission's other checks (a
+#: flood of 50,000 loaded the edge's AP routers enough that a poisoned model was not rebuilt before the end)
+FLOOD_CLAIMS = 10_000
 
 
 def mission_config(seed: int = 1, aps: int = 1) -> MissionConfig:
@@ -710,6 +712,7 @@ class ClaimFlood:
         import resource
 
         self.launcher, self.who, self.n = launcher, who, n
+        self.pause_s = 0.1
         self.att = Attacker(launcher, user)
         self.sent = 0
         self.taken_open: list[int] | None = None
@@ -734,6 +737,8 @@ class ClaimFlood:
             self.att.put("control", wire.ControlMessage("mission_complete", n_v, n_v, "flood (forged)", "ap",
                                                         i % 256, 30_000 + i))
             self.sent = i + 1
+            if i % 1000 == 999:
+                time.sleep(self.pause_s)  # paced: the flood, not the CPU it takes, is what is measured
         self.sent_s = time.monotonic() - self.t0
 
     def close(self) -> dict[str, Any]:
@@ -752,7 +757,7 @@ class ClaimFlood:
                                                 1)}
 
 
-def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
+def run_phase(phase: str, out: Path, seed: int = 1, flood_claims: int = FLOOD_CLAIMS) -> dict[str, Any]:
     # the plain phases in the default (edge) topology, an AP's router their entry; secured: the star's one router;
     # insider-edge: the secured edge with two AP routers
     secure = phase in ("secure", "insider-star", "insider-edge")
@@ -772,7 +777,7 @@ def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
                                                       ("launcher", None), 2 if phase == "insider-edge" else 0)
             # a flood of mission_completes from the start, alongside the other attacks (the launcher's claims)
             flood = ClaimFlood(launcher, ("ap", 1) if phase == "insider-edge" else ("ap", 0),
-                               "ap 1" if phase == "insider-edge" else "ap 0", FLOOD_CLAIMS)
+                               "ap 1" if phase == "insider-edge" else "ap 0", flood_claims)
         tried = insider_attack(launcher, phase) if phase.startswith(("insider", "plain-flood")) else \
             attack(launcher, phase)
         report = launcher.finish(watch=True)
@@ -876,9 +881,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--phases", nargs="+", choices=PHASES, default=list(PHASES))
     parser.add_argument("--out", type=Path, help="run folders (default: a temporary folder)")
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--flood", type=int, default=FLOOD_CLAIMS, help="mission_completes in the insider phases' "
+                        f"flood (default {FLOOD_CLAIMS:,})")
     args = parser.parse_args(argv)
     out = args.out or Path(tempfile.mkdtemp(prefix="bjot-forgery-"))
-    phases = [run_phase(p, out, args.seed) for p in args.phases]
+    phases = [run_phase(p, out, args.seed, args.flood) for p in args.phases]
     print(json.dumps({"phases": phases, "totals": summary(phases), "run_folders": str(out)}, indent=1))
     return 0
 
