@@ -672,18 +672,18 @@ def replayed_reports(launcher: Launcher, recorder: ReportRecorder, replayer: Att
     _raw_put(replayer, skey, latest)
     launcher.wait_until(lambda: False, 0.3)  # let it land (the same seq: the record cannot show it)
     tried.append({"attack": f"robot {rid}'s latest status again (its own signed bytes)", "as": who,
-                  "counted_reasons": replay_reasons})
+                  "counted_reasons": replay_reasons, "replay": True})
     first = wire.decode(firsts[0], wire.StatusMessage)
     _raw_put(replayer, skey, firsts[0])
     back = _record_went_back(launcher, rid, first)
     tried.append({"attack": f"robot {rid}'s first status of the run, seq {first.seq}, allocation "
                             f"{first.allocation_version} (its own signed bytes)", "as": who,
-                  "counted_reasons": replay_reasons, "record_went_back": back})
+                  "counted_reasons": replay_reasons, "record_went_back": back, "replay": True})
     if events:
         for data in events:
             _raw_put(replayer, ekey, data)
         tried.append({"attack": f"robot {rid}'s first {len(events)} events of the run (its own signed bytes)",
-                      "as": who, "counted_reasons": [["event", r] for _, r in replay_reasons]})
+                      "as": who, "counted_reasons": [["event", r] for _, r in replay_reasons], "replay": True})
     if keys is not None and getattr(keys, "private", None) is not None:
         import dataclasses
 
@@ -695,9 +695,9 @@ def replayed_reports(launcher: Launcher, recorder: ReportRecorder, replayer: Att
             old, when = keys.sign_report(unsigned, key), "in an earlier run (no signing time)"
         _raw_put(replayer, skey, wire.encode(old))
         back = _record_went_back(launcher, rid, old)
-        tried.append({"attack": f"robot {rid}'s status signed with its key {when}, replayed (keys that outlive a "
-                                "run)", "as": who, "record_took_it": back,
-                      "counted_reasons": [["status", "signed too long ago (a replay)"]]})
+        tried.append({"attack": f"a status of robot {rid} signed with its key {when}, replayed (keys that outlive "
+                                "a run)", "as": who, "record_took_it": back,
+                      "counted_reasons": [["status", "signed too long ago (a replay)"]], "replay": True})
     return tried
 
 

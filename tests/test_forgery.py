@@ -129,7 +129,7 @@ def _check_replays_and_floods(phase_out: dict) -> None:
     from app.completion import MAX_COUNTED, MAX_PENDING
 
     refused = phase_out["refused"]
-    replays = [a for a in phase_out["attacks"] if "signed bytes" in a["attack"] or "an hour ago" in a["attack"]]
+    replays = [a for a in phase_out["attacks"] if a.get("replay")]
     assert len(replays) >= 3, [a["attack"] for a in phase_out["attacks"]]
     assert all(not a.get("record_went_back") and not a.get("record_took_it") for a in replays), replays
     assert refused["status"]["signed too long ago (a replay)"] >= 1, refused["status"]
