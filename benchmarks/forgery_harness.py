@@ -46,20 +46,22 @@ from edge.ap import initial_model  # noqa: E402
 
 U32_MAX = 2**32 - 1
 PHASES = ("plain", "plain-stop", "secure", "insider-star", "insider-edge", "plain-flood")
+#: seconds a move in the insider phases (the others: 0.1)
+INSIDER_STEP_DELAY_S = 0.25
 #: mission_completes of the insider phases' flood (each a new sender and seq; `--flood`): enough to pass the
 #: launcher's bounds (64 pending, 1,024 counted) several times over without slowing the mission's other checks (a
 #: flood of 50,000 loaded the edge's AP routers enough that a poisoned model was not rebuilt before the end)
 FLOOD_CLAIMS = 10_000
 
 
-def mission_config(seed: int = 1, aps: int = 1) -> MissionConfig:
+def mission_config(seed: int = 1, aps: int = 1, step_delay_s: float = 0.1) -> MissionConfig:
     """The issue's small mission: 3 robots, 1 AP, 8 victims, paced at 0.1 s a move so that the attacks, made
     once the first plan is out, land while it runs (at the default 5 ms a move the robots of forked roles are
     done within seconds of the plan, before the attacker's sessions are even open)."""
     return load_config(overrides=[
         "robots=3", f"aps={aps}", "victims=8", "world.size=24", f"seed={seed}", f"mission=forge{uuid.uuid4().hex[:8]}",
         'allocation.algorithm="greedy"', "timeout_s=600", "join_timeout_s=20", "stall_s=150",
-        "robot.step_delay_s=0.1",
+        f"robot.step_delay_s={step_delay_s}",
     ])
 
 
@@ -514,14 +516,23 @@ def insider_attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
             note("robot 0's metrics on robot 2's key", "outsider", ("metrics",))
             time.sleep(1.0)
             return tried
-        # First, while most victims are open: a mission_complete by AP 0's credentials (the star: the ACL lets an
+        robot0_keys = _signing_of(launcher, "robot", 0)  # robot 0's insider holds its file, its key with it
+        reference = initial_model(launcher.cfg)
+        if reference is not None:
+            # first: an AP rebuilds (and so quarantines) a model only until its mission is complete, and at 0.1 s a
+            # move the robots may be done within seconds of the first plan
+            ver = int(time.time()) + 5
+            n = _publish_model(robot0, 0, ver, {k: np.full_like(v, 3.0) for k, v in reference.items()},
+                               signer=robot0_keys)
+            note(f"robot 0's own model, every weight 3.0, valid hash ({n} chunks"
+                 f"{', signed with its own key' if robot0_keys else ''})", "robot 0", ("model",), version=ver)
+        # Then, while most victims are open: a mission_complete by AP 0's credentials (the star: the ACL lets an
         # AP put on the control key), by AP 1's router user at AP 0's router (the edge)
         tried += forged_completes(launcher, ("ap", 1), "ap 1") if ap_user is not None else \
             forged_completes(launcher, ("ap", 0), "ap 0")
         st0 = spy.status_of(0)
         if st0 is None:
             raise RuntimeError("robot 0's status could not be read")
-        robot0_keys = _signing_of(launcher, "robot", 0)  # robot 0's insider holds its file, its key with it
         own = robot0_keys if robot0_keys is not None and hasattr(robot0_keys, "sign_report") else None
         _report_put(robot0, "robot/0/status", _encode_status(0, st0.seq + 1, st0.x, st0.y, 2**32 - 1, [],
                                                              st0.allocation_version), own)
@@ -539,12 +550,6 @@ def insider_attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
         _raw_put(robot0, "metrics/robot/0", _encode_metrics("robot", 0, 1, {"role": "robot", "id": 0}))
         note("robot 0's own metrics without bytes or counters", "robot 0", ("metrics",))
         reference = initial_model(launcher.cfg)
-        if reference is not None:
-            ver = int(time.time()) + 5
-            n = _publish_model(robot0, 0, ver, {k: np.full_like(v, 3.0) for k, v in reference.items()},
-                               signer=robot0_keys)
-            note(f"robot 0's own model, every weight 3.0, valid hash ({n} chunks"
-                 f"{', signed with its own key' if robot0_keys else ''})", "robot 0", ("model",), version=ver)
         now_v = int(time.time())
         _raw_put(robot0, f"robot/0/model/{now_v}/manifest",
                  _encode_manifest(0, now_v, [("w", "float32", [2, 3])], 24, 24))
@@ -763,7 +768,10 @@ def run_phase(phase: str, out: Path, seed: int = 1, flood_claims: int = FLOOD_CL
     secure = phase in ("secure", "insider-star", "insider-edge")
     topology = "edge" if phase in ("plain", "plain-stop", "plain-flood", "insider-edge") else "star"
     aps = 2 if phase == "insider-edge" else 1
-    launcher = prepare_launcher(mission_config(seed, aps), out / phase, secure=secure, topology=topology)
+    # the insider phases' attacks (models, replays, a flood, stops) take longer than the others': their robots are
+    # paced slower, so that every attack lands while the mission runs (an AP stops rebuilding models once complete)
+    pace = INSIDER_STEP_DELAY_S if phase.startswith("insider") else 0.1
+    launcher = prepare_launcher(mission_config(seed, aps, pace), out / phase, secure=secure, topology=topology)
     t0 = time.monotonic()
     race: ChunkRace | None = None
     flood: ClaimFlood | None = None
