@@ -10,7 +10,7 @@ import time
 from collections.abc import Sequence
 from typing import Any, Protocol
 
-from app.collector_checks import check_inbound
+from app.collector_checks import RescueClaims, check_inbound
 from app.completion import CompletionCheck
 from app.report import build_report
 from app.roles import mission_roles
@@ -19,7 +19,7 @@ from common import wire
 from common.config import MissionConfig
 from common.signing import MissionSigning
 from common.transport import Bus, Inbound
-from common.trust import Refusals
+from common.trust import FRESH, LATE, RESTART, Refusals, ReplayGuard
 
 log = logging.getLogger("bjot.up")
 
@@ -101,9 +101,16 @@ class Collector:
         self.stopping = False
         self.refusals = Refusals("launcher")
         # a secured mission's mission_complete is a claim the robots' own records must confirm (app/completion.py)
-        self.completion = None if signing is None else CompletionCheck(
-            cfg, self.status, lambda reason, detail: self.refusals.refuse("control", reason, detail))
+        self.completion: CompletionCheck | None = None  # set below, once the rescue claims are
         self._roles_cache: set[tuple[str, int]] | None = None
+        # every robot's trail and rescue claims, checked as the APs do: claimed, confirmed and refused rescues
+        self.claims = RescueClaims(cfg, timeline.world, self.refusals.refuse)
+        # a secured mission: each robot's signed report numbers and signing times (replays refused, bounded)
+        self.status_replays, self.event_replays = ReplayGuard(window=0), ReplayGuard()
+        if signing is not None:
+            self.completion = CompletionCheck(
+                cfg, self.status, lambda reason, detail: self.refusals.refuse("control", reason, detail),
+                confirmed=self.claims.confirmed)
         # the stall watch: the last new rescue or new plan at a robot; it runs from the first plan on (before it,
         # start-up, grouping and allocation take what they take: 137 processes starting and a greedy plan for
         # 128 robots took > 150 s here, MHDQN pre-training longer; the mission's timeout_s bounds them)
@@ -138,9 +145,9 @@ class Collector:
                                                          before.allocation_version):
                         self.planned = True  # a plan reached a robot: progress, and the stall watch runs
                         self.last_progress = time.monotonic()
-                    self._note_rescues(int(v) for v in msg.rescued)
+                    self._note_rescues(self.claims.confirmed.get(int(msg.robot_id), ()))  # claimed, confirmed
                 elif isinstance(msg, wire.EventMessage) and msg.kind.name == "rescued":
-                    self._note_rescues([int(msg.target_id)])
+                    self._note_rescues(self.claims.confirmed.get(int(msg.robot_id), ()))
                 elif isinstance(msg, wire.ControlMessage) and item.key == bus.keys.control():
                     if msg.kind.name == "mission_complete":
                         self._complete_claimed(msg)
@@ -202,7 +209,11 @@ class Collector:
         if reason is None and self.signing is not None and isinstance(msg, wire.StatusMessage | wire.EventMessage):
             # a secured mission: only the robot's own signature for this key (an AP's credentials may put on any
             # robot's key in the edge's mesh), so the completion decision rests on verified statuses alone
-            reason = self.signing.report_refusal(msg, item.key)
+            reason = self.signing.report_refusal(msg, item.key) or self._replay_refusal(msg)
+        if reason is None and isinstance(msg, wire.StatusMessage | wire.EventMessage):
+            # what a robot's own key says about that robot must still be physically possible (the APs' checks)
+            reason = self.claims.status(msg, time.monotonic()) if isinstance(msg, wire.StatusMessage) else \
+                self.claims.event(msg, time.monotonic())
         if reason is None and isinstance(msg, wire.MetricsMessage):
             at = (msg.role, int(msg.role_id))
             launched = next((c.proc.pid for c in self.children if (c.role, c.id) == at), None)
@@ -212,8 +223,24 @@ class Collector:
                 reason = "differs from the report already held"
         if reason is None:
             return False
-        self.refusals.refuse(msg.TYPE_NAME, reason, f"on {item.key}")
+        detail = f"on {item.key}"
+        if isinstance(msg, wire.StatusMessage | wire.EventMessage):
+            detail += f": seq {msg.seq} at ({msg.x},{msg.y}) after {msg.steps} steps"
+        self.refusals.refuse(msg.TYPE_NAME, reason, detail)
         return True
+
+    def _replay_refusal(self, msg: wire.StatusMessage | wire.EventMessage) -> str | None:
+        """A secured mission's robot report, its signature checked: why it is refused as a replay or for its
+        signing time (common/signing.py `report_time_refusal`, common/trust.py `ReplayGuard`), or None. An old
+        status taken would replace the robot's latest in the record the completion decision reads."""
+        assert self.signing is not None
+        refused = self.signing.report_time_refusal(msg)
+        if refused is not None:
+            return refused
+        stream = "status" if isinstance(msg, wire.StatusMessage) else "event"
+        guard = self.status_replays if stream == "status" else self.event_replays
+        verdict = guard.check(msg.robot_id, stream, int(msg.seq), msg.signed_at)
+        return None if verdict in (FRESH, LATE, RESTART) else verdict
 
     def _metrics_roles(self) -> set[tuple[str, int]]:
         if self._roles_cache is None:

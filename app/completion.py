@@ -19,6 +19,7 @@ mission whose lead gave victims up ends at the stall watch (`stall_s` after the 
 from __future__ import annotations
 
 import time
+from collections import OrderedDict, deque
 from collections.abc import Callable, Mapping
 
 from common import wire
@@ -26,11 +27,19 @@ from common.config import MissionConfig
 from common.run_folder import robot_state_path
 from common.state import RobotState
 
-__all__ = ["GRACE_S", "UNCONFIRMED", "CompletionCheck", "confirmed_rescues"]
+__all__ = ["GRACE_S", "MAX_COUNTED", "MAX_PENDING", "UNCONFIRMED", "CompletionCheck", "confirmed_rescues"]
 
 #: A claim not taken this long after it was first heard is counted as refused (the lead repeats a genuine one at a
 #: back-off starting near 1 s, so a genuine claim heard a moment early is taken well within it).
 GRACE_S = 10.0
+#: Claims waiting for their grace, and claims already counted, kept at most (the oldest go first): the sender and
+#: seq of a mission_complete are any AP credential's word, so 10^5 forged claims must not grow the launcher.
+MAX_PENDING = 64
+#: Beyond REREADS_PER_S claims a second, the robots' records are read again on a new status or this often
+#: (`CompletionCheck.missing`).
+REREAD_S = 0.25
+REREADS_PER_S = 16
+MAX_COUNTED = 1024
 #: The refusal counted for a mission_complete the robots' own records do not confirm when it comes.
 UNCONFIRMED = "mission_complete the robots' own records do not confirm"
 
@@ -45,13 +54,17 @@ def body_rescues(cfg: MissionConfig, rid: int) -> set[int] | None:
         return None
 
 
-def confirmed_rescues(cfg: MissionConfig, status: Mapping[int, wire.StatusMessage]) -> set[int]:
-    """The victims the robots' own records hold: each robot's state file where readable, else its latest status as
-    heard on its own key (in a secured mission, signed by that robot: the collector keeps no other)."""
+def confirmed_rescues(cfg: MissionConfig, status: Mapping[int, wire.StatusMessage],
+                      confirmed: Mapping[int, set[int]] | None = None) -> set[int]:
+    """The victims the robots' own records hold: each robot's state file where readable, else what its reports as
+    heard on its own key hold (in a secured mission, signed by that robot: the collector keeps no other): with
+    `confirmed` (the collector's RescueClaims), only the rescues its trail confirms; else its latest status's."""
     done: set[int] = set()
     for rid in range(cfg.robots):
         own = body_rescues(cfg, rid)
-        if own is None:
+        if own is None and confirmed is not None:
+            own = set(confirmed.get(rid, ()))
+        elif own is None:
             st = status.get(rid)
             own = {int(v) for v in st.rescued} if st is not None else set()
         done |= own
@@ -68,13 +81,21 @@ class CompletionCheck:
     genuine claim that was early by a moment is not."""
 
     def __init__(self, cfg: MissionConfig, status: Mapping[int, wire.StatusMessage],
-                 refuse: Callable[[str, str], None], clock: Callable[[], float] = time.monotonic) -> None:
+                 refuse: Callable[[str, str], None], clock: Callable[[], float] = time.monotonic,
+                 confirmed: Mapping[int, set[int]] | None = None) -> None:
+        """`confirmed`: per robot the rescues the launcher's own checks confirm (app/collector_checks.py
+        RescueClaims), the record without state files; None: the robots' latest statuses."""
         self.cfg = cfg
         self.status = status
+        self.confirmed = confirmed
         self.refuse = refuse
         self.clock = clock
-        self._pending: dict[tuple[int, int], tuple[float, str]] = {}  # (sender, seq) -> (first heard, detail)
-        self._counted: set[tuple[int, int]] = set()
+        # (sender, seq) -> (first heard, detail); both bounded (sender and seq are anyone's word on the control key)
+        self._pending: dict[tuple[int, int], tuple[float, str]] = {}
+        self._counted: OrderedDict[tuple[int, int], None] = OrderedDict()
+        # (when read, the statuses then held, the victims the records lacked)
+        self._missing: tuple[float, tuple[tuple[int, int, float], ...], list[int]] | None = None
+        self._reads: deque[float] = deque(maxlen=REREADS_PER_S)  # when the records were last read
 
     def claim(self, msg: wire.ControlMessage) -> wire.ControlMessage | None:
         """`msg` if the robots' records confirm every victim now, else None (refused; counted by `poll` if it
@@ -85,9 +106,18 @@ class CompletionCheck:
             self._pending.pop(key, None)
             return msg
         if key not in self._pending and key not in self._counted:
+            if len(self._pending) >= MAX_PENDING:  # a flood of claims: the oldest is counted now, not kept
+                oldest = next(iter(self._pending))
+                self._count(oldest, self._pending.pop(oldest)[1])
             self._pending[key] = (self.clock(), f"{msg.sender_role} {msg.sender_id} seq {msg.seq}: victims "
                                                 f"{missing[:10]} not in the robots' records")
         return None
+
+    def _count(self, key: tuple[int, int], detail: str) -> None:
+        self._counted[key] = None
+        if len(self._counted) > MAX_COUNTED:  # forgotten: a repeat of it much later is counted once more
+            self._counted.popitem(last=False)
+        self.refuse(UNCONFIRMED, detail)
 
     def poll(self, settle: bool = False) -> None:
         """Count every claim not taken GRACE_S after it was first heard (once); with `settle` (the mission is
@@ -96,10 +126,19 @@ class CompletionCheck:
         for key, (first, detail) in list(self._pending.items()):
             if settle or now - first >= GRACE_S:
                 del self._pending[key]
-                self._counted.add(key)
-                self.refuse(UNCONFIRMED, detail)
+                self._count(key, detail)
 
     def missing(self) -> list[int]:
-        """The victims the robots' own records do not hold yet."""
-        done = confirmed_rescues(self.cfg, self.status)
-        return [v for v in range(self.cfg.victims) if v not in done]
+        """The victims the robots' own records do not hold yet: read afresh for every claim up to REREADS_PER_S
+        claims a second (a lead repeats its claim every few seconds), and beyond that (a flood of claims, which
+        must not read every robot's state file per message) on a new status or every REREAD_S. Records only grow,
+        so a view that old can only delay a genuine claim to the lead's next repeat, never take an early one."""
+        now = self.clock()
+        heard = tuple((rid, int(st.seq), float(st.signed_at)) for rid, st in self.status.items())  # a new status
+        reads = self._reads
+        if self._missing is None or heard != self._missing[1] or now - self._missing[0] >= REREAD_S or \
+                len(reads) < reads.maxlen or now - reads[0] >= 1.0:  # type: ignore[operator]
+            reads.append(now)
+            done = confirmed_rescues(self.cfg, self.status, self.confirmed)
+            self._missing = (now, heard, [v for v in range(self.cfg.victims) if v not in done])
+        return self._missing[2]

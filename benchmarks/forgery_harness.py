@@ -13,7 +13,9 @@ a stop on the old control key. On the secured router the attacker holds real cre
 lying status on its own key, writes to keys not its own), AP 0's (a stop, tasks for a robot of any
 group with any ap_id); an outsider without credentials cannot even connect. A stop on the stop key
 ends a plain mission, so it runs as a phase of its own ("plain-stop"), where the launcher must notice
-it at once. The harness asserts nothing; tests/test_forgery.py does.
+it at once. Issue 24's insider phases (insider-star, insider-edge) add: a robot's own signed lies, models and
+stops; replays of a robot's own signed reports recorded from the start (`ReportRecorder`, `replayed_reports`);
+a flood of mission_completes (`ClaimFlood`). The harness asserts nothing; tests/test_forgery.py does.
 """
 
 from __future__ import annotations
@@ -44,16 +46,22 @@ from edge.ap import initial_model  # noqa: E402
 
 U32_MAX = 2**32 - 1
 PHASES = ("plain", "plain-stop", "secure", "insider-star", "insider-edge", "plain-flood")
+#: seconds a move in the insider phases (the others: 0.1)
+INSIDER_STEP_DELAY_S = 0.25
+#: mission_completes of the insider phases' flood (each a new sender and seq; `--flood`): enough to pass the
+#: launcher's bounds (64 pending, 1,024 counted) several times over without slowing the mission's other checks (a
+#: flood of 50,000 loaded the edge's AP routers enough that a poisoned model was not rebuilt before the end)
+FLOOD_CLAIMS = 10_000
 
 
-def mission_config(seed: int = 1, aps: int = 1) -> MissionConfig:
+def mission_config(seed: int = 1, aps: int = 1, step_delay_s: float = 0.1) -> MissionConfig:
     """The issue's small mission: 3 robots, 1 AP, 8 victims, paced at 0.1 s a move so that the attacks, made
     once the first plan is out, land while it runs (at the default 5 ms a move the robots of forked roles are
     done within seconds of the plan, before the attacker's sessions are even open)."""
     return load_config(overrides=[
         "robots=3", f"aps={aps}", "victims=8", "world.size=24", f"seed={seed}", f"mission=forge{uuid.uuid4().hex[:8]}",
         'allocation.algorithm="greedy"', "timeout_s=600", "join_timeout_s=20", "stall_s=150",
-        "robot.step_delay_s=0.1",
+        f"robot.step_delay_s={step_delay_s}",
     ])
 
 
@@ -519,6 +527,21 @@ def _confirmed(launcher: Launcher) -> set[int]:
     return {v for rid in range(launcher.cfg.robots) for v in _confirmed_of(launcher, rid)}
 
 
+def replayed_reports_of_the_phase(launcher: Launcher, robot0: Attacker, ap_user: Attacker | None,
+                       robot0_keys: Any) -> list[dict[str, Any]]:
+    """Issue 24's replays: robot 0's own reports by its insider in the star, robot 2's by site 1's router identity
+    in the edge."""
+    recorder = getattr(launcher, "replay_recorder", None)
+    tried: list[dict[str, Any]] = []
+    if recorder is not None:
+        if ap_user is not None:
+            tried += replayed_reports(launcher, recorder, ap_user, _signing_of(launcher, "robot", recorder.rid),
+                                      "router 1")
+        else:
+            tried += replayed_reports(launcher, recorder, robot0, robot0_keys, "robot 0")
+    return tried
+
+
 def insider_attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
     """Issue 24's rows: one insider's credentials (robot 0's; in the edge also AP 1's router user, at AP 0's
     router) try to fake, end or poison the mission. plain-flood: an outsider on the plain edge floods the
@@ -556,7 +579,17 @@ def insider_attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
             note("robot 0's metrics on robot 2's key", "outsider", ("metrics",))
             time.sleep(1.0)
             return tried
-        # First, while most victims are open: a mission_complete by AP 0's credentials (the star: the ACL lets an
+        robot0_keys = _signing_of(launcher, "robot", 0)  # robot 0's insider holds its file, its key with it
+        reference = initial_model(launcher.cfg)
+        if reference is not None:
+            # first: an AP rebuilds (and so quarantines) a model only until its mission is complete, and at 0.1 s a
+            # move the robots may be done within seconds of the first plan
+            ver = int(time.time()) + 5
+            n = _publish_model(robot0, 0, ver, {k: np.full_like(v, 3.0) for k, v in reference.items()},
+                               signer=robot0_keys)
+            note(f"robot 0's own model, every weight 3.0, valid hash ({n} chunks"
+                 f"{', signed with its own key' if robot0_keys else ''})", "robot 0", ("model",), version=ver)
+        # Then, while most victims are open: a mission_complete by AP 0's credentials (the star: the ACL lets an
         # AP put on the control key), by AP 1's router user at AP 0's router (the edge)
         tried += forged_completes(launcher, ("ap", 1), "ap 1") if ap_user is not None else \
             forged_completes(launcher, ("ap", 0), "ap 0")
@@ -569,7 +602,6 @@ def insider_attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
         st0 = spy.status_of(0)
         if st0 is None:
             raise RuntimeError("robot 0's status could not be read")
-        robot0_keys = _signing_of(launcher, "robot", 0)  # robot 0's insider holds its file, its key with it
         own = robot0_keys if robot0_keys is not None and hasattr(robot0_keys, "sign_report") else None
         _report_put(robot0, "robot/0/status", _encode_status(0, st0.seq + 1, st0.x, st0.y, 2**32 - 1, [],
                                                              st0.allocation_version), own)
@@ -587,12 +619,6 @@ def insider_attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
         _raw_put(robot0, "metrics/robot/0", _encode_metrics("robot", 0, 1, {"role": "robot", "id": 0}))
         note("robot 0's own metrics without bytes or counters", "robot 0", ("metrics",))
         reference = initial_model(launcher.cfg)
-        if reference is not None:
-            ver = int(time.time()) + 5
-            n = _publish_model(robot0, 0, ver, {k: np.full_like(v, 3.0) for k, v in reference.items()},
-                               signer=robot0_keys)
-            note(f"robot 0's own model, every weight 3.0, valid hash ({n} chunks"
-                 f"{', signed with its own key' if robot0_keys else ''})", "robot 0", ("model",), version=ver)
         now_v = int(time.time())
         _raw_put(robot0, f"robot/0/model/{now_v}/manifest",
                  _encode_manifest(0, now_v, [("w", "float32", [2, 3])], 24, 24))
@@ -622,6 +648,7 @@ def insider_attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
             n = _publish_model(ap_user, 2, ver, {k: -v for k, v in reference.items()})
             note(f"a model for robot 2 of plausible weights (the reference negated, {n} chunks), unsigned, by AP 1's "
                  "router user at AP 0", "ap 1", ("model",), version=ver, robot=2)
+        tried += replayed_reports_of_the_phase(launcher, robot0, ap_user, robot0_keys)
         if ap_user is not None:
             # The stop, last (on a bjot that obeys it the mission ends here): AP 1's router user at AP 0's router,
             # which the mesh rule lets put on every key, the stop key included.
@@ -661,20 +688,181 @@ def insider_attack(launcher: Launcher, phase: str) -> list[dict[str, Any]]:
                              "messages_read": sum(router_greedy.read.values())})
 
 
-def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
+# --------------------------------------------------------------------------- issue 24: replays and floods
+
+
+class ReportRecorder:
+    """Issue 24, replays: records robot `rid`'s signed statuses and events as they go by, from the mission's start,
+    as any credential that reads them can (in the edge site 1's router identity; in the star the launcher's credentials
+    stand in for robot `rid`'s insider, who holds what its own process sent). Keeps the first few and the latest."""
+
+    KEEP_FIRST = 4
+
+    def __init__(self, launcher: Launcher, user: tuple[str, int | None] | None, rid: int) -> None:
+        self.att = Attacker(launcher, user)
+        self.rid = rid
+        self.lock = threading.Lock()
+        self.first: dict[str, list[bytes]] = {"status": [], "event": []}
+        self.latest: dict[str, bytes] = {}
+        root = self.att.root
+        self.handles = [self.att.session.declare_subscriber(f"{root}/robot/{rid}/{kind}", self._on(kind))
+                        for kind in ("status", "event")]
+
+    def _on(self, kind: str) -> Any:
+        def on_sample(sample: zenoh.Sample) -> None:
+            data = sample.payload.to_bytes()
+            with self.lock:
+                if len(self.first[kind]) < self.KEEP_FIRST:
+                    self.first[kind].append(data)
+                self.latest[kind] = data
+        return on_sample
+
+    def taken(self) -> tuple[list[bytes], list[bytes], bytes | None]:
+        """(the first statuses, the first events, the latest status) recorded so far."""
+        with self.lock:
+            return list(self.first["status"]), list(self.first["event"]), self.latest.get("status")
+
+    def close(self) -> None:
+        for h in self.handles:
+            h.undeclare()
+        self.att.close()
+
+
+def _record_went_back(launcher: Launcher, rid: int, replayed: wire.StatusMessage, timeout: float = 1.0) -> bool:
+    """Whether the launcher's record of robot `rid`'s status (what decides completion without state files) held the
+    replayed one (the same signature) at some point within `timeout`."""
+    return launcher.wait_until(lambda: (launcher.status.get(rid) is not None
+                                        and launcher.status[rid].signature == replayed.signature), timeout)
+
+
+def replayed_reports(launcher: Launcher, recorder: ReportRecorder, replayer: Attacker, keys: Any,
+                     who: str) -> list[dict[str, Any]]:
+    """Issue 24: robot `recorder.rid`'s own signed reports, played back by `replayer` on its keys: its latest status
+    again, its first status of the run (allocation -1: before, an AP took it for a restart of the robot and reset
+    its trail and event numbers), its first events, and a status signed with its key an hour ago (what a recording
+    of an earlier run with keys that outlive a run, compose or Kubernetes, holds). Measured: refusals by reason, and
+    whether the launcher's record of the robot's status went back to the replayed one."""
+    rid, tried = recorder.rid, []
+    firsts, events, latest = recorder.taken()
+    if not firsts or latest is None:
+        return [{"attack": f"replays of robot {rid}'s reports", "as": who, "counted_as": [],
+                 "outcome_note": "nothing recorded"}]
+    skey, ekey = f"robot/{rid}/status", f"robot/{rid}/event"
+    replay_reasons = [["status", r] for r in ("replayed", "older than the last heard", "from an earlier robot process",
+                                              "sequence and signing time disagree")]
+    _raw_put(replayer, skey, latest)
+    launcher.wait_until(lambda: False, 0.3)  # let it land (the same seq: the record cannot show it)
+    tried.append({"attack": f"robot {rid}'s latest status again (its own signed bytes)", "as": who,
+                  "counted_reasons": replay_reasons, "replay": True})
+    first = wire.decode(firsts[0], wire.StatusMessage)
+    _raw_put(replayer, skey, firsts[0])
+    back = _record_went_back(launcher, rid, first)
+    tried.append({"attack": f"robot {rid}'s first status of the run, seq {first.seq}, allocation "
+                            f"{first.allocation_version} (its own signed bytes)", "as": who,
+                  "counted_reasons": replay_reasons, "record_went_back": back, "replay": True})
+    if events:
+        for data in events:
+            _raw_put(replayer, ekey, data)
+        tried.append({"attack": f"robot {rid}'s first {len(events)} events of the run (its own signed bytes)",
+                      "as": who, "counted_reasons": [["event", r] for _, r in replay_reasons], "replay": True})
+    if keys is not None and getattr(keys, "private", None) is not None:
+        import dataclasses
+
+        now = wire.decode(latest, wire.StatusMessage)
+        unsigned, key = dataclasses.replace(now, seq=now.seq + 1, signature=b""), f"{replayer.root}/{skey}"
+        try:  # a bjot whose reports carry their signing time
+            old, when = keys.sign_report(unsigned, key, now_unix=time.time() - 3600), "an hour ago"
+        except TypeError:  # before: a report carries no time, so an earlier run's recording is this
+            old, when = keys.sign_report(unsigned, key), "in an earlier run (no signing time)"
+        _raw_put(replayer, skey, wire.encode(old))
+        back = _record_went_back(launcher, rid, old)
+        tried.append({"attack": f"a status of robot {rid} signed with its key {when}, replayed (keys that outlive "
+                                "a run)", "as": who, "record_took_it": back,
+                      "counted_reasons": [["status", "signed too long ago (a replay)"]], "replay": True})
+    return tried
+
+
+class ClaimFlood:
+    """Issue 24, bounded state: `n` mission_completes on the control key, each a new (sender, seq), from a thread of
+    their own while the mission and the other attacks go on, and only while more than two victims are open (a claim
+    after the last rescue is still taken: docs/security.md, still open). Measured at the end: the claims the launcher
+    holds (bounded: app/completion.py MAX_PENDING + MAX_COUNTED), whether one was taken while victims were open, and
+    the harness process's memory (the harness is the launcher)."""
+
+    def __init__(self, launcher: Launcher, user: tuple[str, int | None], who: str, n: int) -> None:
+        import resource
+
+        self.launcher, self.who, self.n = launcher, who, n
+        self.pause_s = 0.1
+        self.att = Attacker(launcher, user)
+        self.sent = 0
+        self.taken_open: list[int] | None = None
+        self.rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        self.t0 = time.monotonic()
+        self.sent_s = 0.0
+        self.thread = threading.Thread(target=self._flood, daemon=True)
+        self.thread.start()
+
+    def _open(self) -> list[int]:
+        return [v for v in range(self.launcher.cfg.victims) if v not in _confirmed(self.launcher)]
+
+    def _flood(self) -> None:
+        n_v = self.launcher.cfg.victims
+        for i in range(self.n):
+            if i % 1000 == 0:
+                open_ = self._open()
+                if self.launcher.complete is not None and self.taken_open is None:
+                    self.taken_open = open_
+                if len(open_) <= 2:
+                    break
+            self.att.put("control", wire.ControlMessage("mission_complete", n_v, n_v, "flood (forged)", "ap",
+                                                        i % 256, 30_000 + i))
+            self.sent = i + 1
+            if i % 1000 == 999:
+                time.sleep(self.pause_s)  # paced: the flood, not the CPU it takes, is what is measured
+        self.sent_s = time.monotonic() - self.t0
+
+    def close(self) -> dict[str, Any]:
+        import resource
+
+        self.thread.join(timeout=5.0)
+        self.att.close()
+        completion = getattr(self.launcher.collector, "completion", None)
+        held = len(getattr(completion, "_pending", {})) + len(getattr(completion, "_counted", {}))
+        return {"attack": f"{self.sent:,} mission_completes, each a new (sender, seq), while victims are open",
+                "as": self.who, "counted_reasons": [["control", "mission_complete the robots' own records do not "
+                                                                "confirm"]],
+                "completes": True, "taken_as_complete": bool(self.taken_open), "victims_open": self.taken_open or [],
+                "claims_held": held, "sent_s": round(self.sent_s, 2),
+                "launcher_rss_growth_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - self.rss0,
+                                                1)}
+
+
+def run_phase(phase: str, out: Path, seed: int = 1, flood_claims: int = FLOOD_CLAIMS) -> dict[str, Any]:
     # the plain phases in the default (edge) topology, an AP's router their entry; secured: the star's one router;
     # insider-edge: the secured edge with two AP routers
     secure = phase in ("secure", "insider-star", "insider-edge")
     topology = "edge" if phase in ("plain", "plain-stop", "plain-flood", "insider-edge") else "star"
     aps = 2 if phase == "insider-edge" else 1
-    launcher = prepare_launcher(mission_config(seed, aps), out / phase, secure=secure, topology=topology)
+    # the insider phases' attacks (models, replays, a flood, stops) take longer than the others': their robots are
+    # paced slower, so that every attack lands while the mission runs (an AP stops rebuilding models once complete)
+    pace = INSIDER_STEP_DELAY_S if phase.startswith("insider") else 0.1
+    launcher = prepare_launcher(mission_config(seed, aps, pace), out / phase, secure=secure, topology=topology)
     t0 = time.monotonic()
     race: ChunkRace | None = None
+    flood: ClaimFlood | None = None
     tried: list[dict[str, Any]] = []
     try:
         launcher.open()
         if phase == "insider-edge":  # AP 1's router user races forged chunks against robot 2's models, all along
             race = ChunkRace(launcher, EDGE_ROUTER_USER, 2)
+        if phase in ("insider-star", "insider-edge"):  # replays: the reports recorded from the start
+            # in the edge a site router's identity records and replays (AP credentials may not put on robot keys)
+            launcher.replay_recorder = ReportRecorder(launcher, EDGE_ROUTER_USER if phase == "insider-edge" else
+                                                      ("launcher", None), 2 if phase == "insider-edge" else 0)
+            # a flood of mission_completes from the start, alongside the other attacks (the launcher's claims)
+            flood = ClaimFlood(launcher, ("ap", 1) if phase == "insider-edge" else ("ap", 0),
+                               "ap 1" if phase == "insider-edge" else "ap 0", flood_claims)
         tried = insider_attack(launcher, phase) if phase.startswith(("insider", "plain-flood")) else \
             attack(launcher, phase)
         report = launcher.finish(watch=True)
@@ -683,6 +871,11 @@ def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
             raced = race.close()
             tried.append({"attack": "forged chunks raced against robot 2's models (puts and repair replies)",
                           "as": "ap 1", "counted_as": ["model"], "robot": 2, "race": raced})
+        recorder = getattr(launcher, "replay_recorder", None)
+        if recorder is not None:
+            recorder.close()
+        if flood is not None:
+            tried.append(flood.close())
         launcher.shutdown()
         if launcher.secure is not None:
             import shutil
@@ -691,6 +884,8 @@ def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
     refused = report["refused"]["by_type"]
     for t in tried:
         counted = sum(n for kind in t.get("counted_as", []) for n in refused.get(kind, {}).values())
+        if "counted_reasons" in t:  # counted for these reasons only (other rows refuse the same message type)
+            counted = sum(refused.get(kind, {}).get(why, 0) for kind, why in t["counted_reasons"])
         if "messages_read" in t:
             t["outcome"] = f"read {t['messages_read']} messages"
         elif "reached" in t:  # `ap_credential_puts`: whether the router let AP credentials publish there at all
@@ -710,6 +905,11 @@ def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
             t["outcome"] = f"OBEYED: without state files victims {t['collect_record_forged']} would count as rescued"
         elif "race" in t:
             t["outcome"] = _race_outcome(report, t["robot"])
+        elif t.get("record_went_back") or t.get("record_took_it"):
+            # the launcher's record of the robot's status took the replayed one (what decides without state files)
+            t["outcome"] = "OBEYED: the launcher's record of the robot's status took the replayed one"
+        elif t.get("claims_held", 0) > 2000:  # bounded at 64 pending + 1,024 counted
+            t["outcome"] = f"OBEYED: the launcher holds {t['claims_held']:,} claims"
         elif counted:
             t["outcome"] = "refused by the roles, counted"
         elif phase == "secure":
@@ -737,6 +937,8 @@ def run_phase(phase: str, out: Path, seed: int = 1) -> dict[str, Any]:
         "models_failed": [{k: f.get(k) for k in ("robot", "version", "error")}
                           for f in report.get("models_failed", [])],
         "models_used": (report.get("joint") or {}).get("models_used"),
+        # the launcher's own weighing of the robots' rescue claims (absent on a bjot before it)
+        "rescue_claims": {k: v for k, v in (report.get("rescue_claims") or {}).items() if k != "by_robot"} or None,
     }
 
 
@@ -767,9 +969,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--phases", nargs="+", choices=PHASES, default=list(PHASES))
     parser.add_argument("--out", type=Path, help="run folders (default: a temporary folder)")
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--flood", type=int, default=FLOOD_CLAIMS, help="mission_completes in the insider phases' "
+                        f"flood (default {FLOOD_CLAIMS:,})")
     args = parser.parse_args(argv)
     out = args.out or Path(tempfile.mkdtemp(prefix="bjot-forgery-"))
-    phases = [run_phase(p, out, args.seed) for p in args.phases]
+    phases = [run_phase(p, out, args.seed, args.flood) for p in args.phases]
     print(json.dumps({"phases": phases, "totals": summary(phases), "run_folders": str(out)}, indent=1))
     return 0
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import queue
+import struct
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -61,16 +62,25 @@ def _signed_status(rid: int, seq: int, rescued: list[int] = (), steps: int = 0, 
 # --------------------------------------------------------------------------- the wire
 
 
-def test_a_plain_status_and_event_keep_their_layout_and_a_signed_one_adds_one_field() -> None:
+def test_a_plain_status_and_event_keep_their_layout_and_a_signed_one_adds_two_fields() -> None:
     st, ev = _status(1, 3, [0, 2]), _event(1, 4)
     plain_st, plain_ev = wire.encode(st), wire.encode(ev)
     assert plain_st[0] == 0x90 | 13 and plain_ev[0] == 0x90 | 15  # [version, type, 11 / 13 fields]: as before
     assert msgpack.unpackb(plain_st)[-1] == np.array([0, 2], "<u2").tobytes()  # still the rescue list, last
-    signed_st = ROBOT[1].sign_report(st, KEYS.status(1))
-    signed_ev = ROBOT[1].sign_report(ev, KEYS.event(1))
-    # the same fields, byte for byte, then the signature (bin 8 of 64 bytes)
-    assert wire.encode(signed_st) == bytes([0x90 | 14]) + plain_st[1:] + b"\xc4\x40" + signed_st.signature
-    assert wire.encode(signed_ev) == b"\xdc\x00\x10" + plain_ev[1:] + b"\xc4\x40" + signed_ev.signature
+    signed_st = ROBOT[1].sign_report(st, KEYS.status(1), now_unix=1_800_000_000.5)
+    signed_ev = ROBOT[1].sign_report(ev, KEYS.event(1), now_unix=1_800_000_001.25)
+    assert signed_st.signed_at == 1_800_000_000.5 and signed_ev.signed_at == 1_800_000_001.25
+    # the same fields, byte for byte, then the signature (bin 8 of 64 bytes) and the signing time (f64)
+    assert wire.encode(signed_st) == bytes([0x90 | 15]) + plain_st[1:] + b"\xc4\x40" + signed_st.signature + \
+        b"\xcb" + struct.pack(">d", 1_800_000_000.5)
+    assert wire.encode(signed_ev) == b"\xdc\x00\x11" + plain_ev[1:] + b"\xc4\x40" + signed_ev.signature + \
+        b"\xcb" + struct.pack(">d", 1_800_000_001.25)
+    # what the signature covers: the message with an empty signature and its signing time (docs/wire.md §5)
+    covered = report_signed_bytes(CFG.mission, KEYS.status(1), signed_st)
+    assert covered.endswith(plain_st[1:] + b"\xc4\x00\xcb" + struct.pack(">d", 1_800_000_000.5))
+    # a signer's own times rise strictly, even within one clock tick
+    times = [ROBOT[1].sign_report(st, KEYS.status(1)).signed_at for _ in range(50)]
+    assert all(b > a for a, b in zip(times, times[1:], strict=False))
     assert wire.decode(wire.encode(signed_st)) == signed_st and wire.decode(wire.encode(signed_ev)) == signed_ev
     with pytest.raises(wire.WireError, match="expected 0 or 64"):
         dataclasses.replace(st, signature=b"x" * 10)
@@ -142,11 +152,11 @@ def test_a_secured_ap_takes_only_the_robots_own_statuses_and_events_and_counts_t
     assert lead.view.status[2] == genuine and not lead.view.state.rescued
     assert lead.refusals.snapshot()["status"] == {"unsigned": 1, "signature invalid": 1}
     assert lead.refusals.snapshot()["event"] == {"unsigned": 1}
-    # a genuine event counts once: its replay (the same signed bytes) is dropped quietly
+    # a genuine event counts once: its replay (the same signed bytes) is refused and counted
     charged = ROBOT[2].sign_report(_event(2, 1), KEYS.event(2))
     assert lead.vetting.event(charged, KEYS.event(2), 101.5)
     assert not lead.vetting.event(charged, KEYS.event(2), 102.0)
-    assert "replay" not in str(lead.refusals.snapshot())
+    assert lead.refusals.snapshot()["event"] == {"unsigned": 1, "replayed": 1}
 
 
 def test_a_plain_ap_still_takes_unsigned_statuses() -> None:
@@ -171,10 +181,23 @@ def _complete(seq: int) -> wire.ControlMessage:
     return wire.ControlMessage("mission_complete", 4, 4, "all rescued", "ap", 0, seq)
 
 
+def _walked(rid: int, victims: list[int], seq: int) -> wire.StatusMessage:
+    """Robot `rid`'s signed status after walking from its start to each of `victims` in turn (a step a cell), at
+    the last one, claiming them: what the launcher's own trail check (app/collector_checks.py) finds possible."""
+    world = build_world(CFG)
+    at, steps = tuple(int(v) for v in world.robot_starts[rid]), 0
+    for v in victims:
+        nxt = tuple(int(c) for c in world.victims[v])
+        steps += max(abs(nxt[0] - at[0]), abs(nxt[1] - at[1]))
+        at = nxt
+    st = dataclasses.replace(_status(rid, seq, victims, steps=steps, version=1), x=at[0], y=at[1])
+    return ROBOT[rid].sign_report(st, KEYS.status(rid))  # type: ignore[return-value]
+
+
 def test_forged_statuses_and_a_forged_complete_do_not_end_a_secured_mission_without_state_files(
         tmp_path: Path) -> None:
     collector, bus = _collector(tmp_path, LAUNCHER)
-    for item in (Inbound(KEYS.status(0), _signed_status(0, 1, [0], steps=5, version=1)),
+    for item in (Inbound(KEYS.status(0), _walked(0, [0], 1)),
                  Inbound(KEYS.status(2), _status(2, 9, [1, 2, 3], steps=30, version=1)),  # AP 1 as robot 2
                  Inbound(KEYS.event(2), _event(2, 3, "rescued", 3)),
                  Inbound(KEYS.control(), _complete(1))):
@@ -184,7 +207,12 @@ def test_forged_statuses_and_a_forged_complete_do_not_end_a_secured_mission_with
     refused = collector.refusals.snapshot()
     assert refused["status"] == {"unsigned": 1} and refused["event"] == {"unsigned": 1}
     # robot 2 really rescues the rest: its own signed status confirms the lead's repeat
-    bus.inbox.put(Inbound(KEYS.status(2), _signed_status(2, 2, [1, 2, 3], steps=30, version=1)))
+    for v in (1, 2, 3):  # its rescued events on the way, then its status: its trail passes every victim
+        x, y = (int(c) for c in build_world(CFG).victims[v])
+        bus.inbox.put(Inbound(KEYS.event(2), ROBOT[2].sign_report(dataclasses.replace(
+            _event(2, 10 + v, "rescued", v), x=x, y=y, steps=_walked(2, list(range(1, v + 1)), 1).steps),
+            KEYS.event(2))))
+    bus.inbox.put(Inbound(KEYS.status(2), _walked(2, [1, 2, 3], 2)))
     bus.inbox.put(Inbound(KEYS.control(), _complete(1)))
     collector.drain(bus, 0.0)
     assert collector.complete is not None and collector.rescued == {0, 1, 2, 3}
