@@ -103,6 +103,11 @@ class RefusalReason(IntEnum):
     no_path = 4  # no path on the robot's sensed map, or no chain of station hops to it
 
 
+#: KnowledgeMessage.expedition's states, by code: set out (before its point of no return), committed (past it: the
+#: fleet's other expeditions to that station wait for its outcome), stranded on it (robot/expedition.py).
+EXPEDITION_STATES = ("out", "committed", "stranded")
+
+
 class ControlKind(IntEnum):
     stop = 0
     mission_complete = 1
@@ -726,9 +731,19 @@ class KnowledgeMessage(Message):
     height: int
     obstacles: np.ndarray
     free: np.ndarray = None  # type: ignore[assignment]  # None means no free cells
-    _KINDS: ClassVar = (ID, SEQ, _Int(1, U16_MAX), _Int(1, U16_MAX), _Cells(), _Cells())
+    #: the robot's expedition (a one-way hop to a far station), for the fleet: [station target id, state]
+    #: (`EXPEDITION_STATES`: 0 set out, 1 committed past its point of no return, 2 stranded on it), or empty (none).
+    #: Optional: left out while empty, which keeps the 6-field layout (docs/wire.md §2, `knowledge`)
+    expedition: np.ndarray = ()  # type: ignore[assignment]
+    _KINDS: ClassVar = (ID, SEQ, _Int(1, U16_MAX), _Int(1, U16_MAX), _Cells(), _Cells(), _Array("uint16", max_items=2))
+    _OPTIONAL_TAIL: ClassVar[int] = 1
 
     def _check(self) -> None:
+        if len(self.expedition) not in (0, 2):
+            raise WireError(f"knowledge.expedition: {len(self.expedition)} values, expected 0 or 2 (station, state)")
+        if len(self.expedition) and int(self.expedition[1]) >= len(EXPEDITION_STATES):
+            raise WireError(f"knowledge.expedition: state {int(self.expedition[1])}, expected 0.."
+                            f"{len(EXPEDITION_STATES) - 1} ({', '.join(EXPEDITION_STATES)})")
         for name in ("obstacles", "free"):
             cells = getattr(self, name)
             if not len(cells):
@@ -1013,6 +1028,11 @@ _BY_CODE = {cls.TYPE_CODE: cls for cls in MESSAGE_TYPES}
 # --------------------------------------------------------------------------- entry points
 
 
+def _empty(value: Any) -> bool:
+    """An optional trailing field at its default: empty bytes, or an empty array (both an empty bin on the wire)."""
+    return value.size == 0 if isinstance(value, np.ndarray) else value == b""
+
+
 def encode(msg: Message) -> bytes:
     """The wire bytes of a message."""
     if type(msg) is ModelChunk:  # fixed widths (docs/wire.md §2.8), so that a receiver reads them in one unpack
@@ -1023,8 +1043,8 @@ def encode(msg: Message) -> bytes:
         raise TypeError(f"not a bjot wire message: {type(msg).__name__}")
     names, kinds = _field_names(type(msg)), msg._KINDS
     used = len(kinds)
-    for _ in range(msg._OPTIONAL_TAIL):  # an optional trailing field at its default is left out
-        if getattr(msg, names[used - 1]) != b"":
+    for _ in range(msg._OPTIONAL_TAIL):  # an optional trailing field at its default (empty) is left out
+        if not _empty(getattr(msg, names[used - 1])):
             break
         used -= 1
     n = 2 + used

@@ -290,6 +290,8 @@ class TaskExecutor:
             return self._at_goal(goal_id, task)
         if self.task_steps >= self.cfg.max_steps_per_target:
             return self.refuse(task, "step_bound", f"{self.task_steps} moves spent on this target")
+        if self.expedition and self.expedition_rules.waits_for_the_fleet():
+            return []  # at its point of no return while another robot is committed to that station: its outcome first
         action = self._next_action(goal)
         if action is None:
             if self.expedition:

@@ -1,10 +1,18 @@
 """Expeditions: one-way hops to a station beyond the tether, for a victim no chain of tethered hops reaches.
 
 On its way the robot follows the first walk's rule once it is past the point where it could still come back the way
-it came (`committed`); before that point the hard rule's way back holds."""
+it came (`committed`); before that point the hard rule's way back holds.
+
+One committed expedition per station at a time, across the fleet (`FleetExpeditions`): each robot tells the others
+(its knowledge messages' `expedition` field) where its expedition goes and whether it is committed or stranded. A robot
+that reaches its point of no return while another robot is committed to the same station waits there (it can still
+come back) for that outcome, which the fleet's map then shows; and a station an expedition stranded on the way to is
+committed to again only over cells seen free."""
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -27,6 +35,54 @@ MAX_EXPEDITIONS_PER_VICTIM = 3
 MAX_TRIES_PER_STATION = 3
 #: A retry's commit factor: the way up to the last turning point is mapped, so only the rest is unknown.
 RETRY_COMMIT = 1.4
+#: An expedition's states as the fleet sees them (KnowledgeMessage.expedition: [station target id, state]).
+OUT, COMMITTED, STRANDED = 0, 1, 2
+#: A receiver forgets another robot's commitment not heard again for this long (it is repeated with every status,
+#: 0.5 s): a robot killed on its way holds no station for ever.
+COMMIT_CLAIM_TTL_S = 3.0
+#: A robot waits at its point of no return for another robot's commitment this many of its steps at most (a bound on
+#: top of the claim's time to live; a committed expedition ends within one battery's moves).
+MAX_WAIT_STEPS = 5000
+#: After an expedition of the fleet's stranded on its way to a station, one to it commits only while the known part of
+#: its optimistic rest plus this many times the unknown part (times the inflation so far) fits the battery.
+STRANDED_COMMIT = 2.5
+
+
+@dataclass
+class FleetExpeditions:
+    """What a robot knows of the other robots' expeditions, from their knowledge messages: which robot is committed to
+    which station now (`committed`, forgotten when not heard for `COMMIT_CLAIM_TTL_S`) and which stations an
+    expedition stranded on the way to (`stranded`: final, a stranded robot never moves again). Pure: the caller passes
+    the time."""
+
+    committed: dict[int, int] = field(default_factory=dict)  # robot -> station target id it is committed to
+    stranded: dict[int, int] = field(default_factory=dict)  # robot -> station its expedition stranded on the way to
+    heard: dict[int, float] = field(default_factory=dict)  # robot -> when its commitment was last heard
+
+    def note(self, robot: int, claim: tuple[int, int] | None, now: float) -> None:
+        """Robot `robot`'s expedition as its latest knowledge message says: (station, state), or None (on none)."""
+        if claim is not None and claim[1] == STRANDED:
+            self.stranded[robot] = int(claim[0])
+        if claim is not None and claim[1] == COMMITTED:
+            self.committed[robot] = int(claim[0])
+            self.heard[robot] = now
+        else:
+            self.committed.pop(robot, None)
+            self.heard.pop(robot, None)
+
+    def expire(self, now: float, ttl: float = COMMIT_CLAIM_TTL_S) -> None:
+        """Forget the commitments not heard for `ttl` seconds (the robot was killed, or its messages are lost)."""
+        for robot in [r for r, t in self.heard.items() if now - t > ttl]:
+            self.committed.pop(robot, None)
+            self.heard.pop(robot, None)
+
+    def committed_to(self, station: int) -> bool:
+        """Whether another robot is committed to station `station` (a target id) now."""
+        return station in self.committed.values()
+
+    def stranded_toward(self, station: int) -> bool:
+        """Whether an expedition of another robot stranded on its way to station `station`."""
+        return station in self.stranded.values()
 
 
 class Expeditions:
@@ -42,6 +98,10 @@ class Expeditions:
         self._from_energy = 0.0  # energy used when the expedition set out
         self._from_estimate = 1.0  # its optimistic way then
         self._commit_factor = EXPEDITION_COMMIT  # this expedition's commit rule (`RETRY_COMMIT` on a retry)
+        self.station: int | None = None  # the station (a target id) this expedition set out for
+        self.fleet = FleetExpeditions()  # the other robots' expeditions (the robot process keeps it up to date)
+        self._waited = 0  # steps waited at this expedition's point of no return for another robot's outcome
+        self.waits = 0  # times it waited there (a metric)
 
     def set_out(self, task: int, here: int, st_to_v: np.ndarray) -> bool:
         """For a victim no chain of tethered hops reaches from station `here` (a target id): set out on an
@@ -53,6 +113,8 @@ class Expeditions:
         ex.stop = ex.n_victims + target
         ex.expedition = True
         ex.expeditions += 1
+        self.station = ex.n_victims + target
+        self._waited = 0
         self._from_energy = ex.body.energy_used
         self._from_estimate = float(ex.distances.station_matrix()[here - ex.n_victims, target])
         # A retry commits on `RETRY_COMMIT` only when nothing else in its queue can be done from here: a robot that
@@ -64,6 +126,29 @@ class Expeditions:
         self._left.setdefault(task, set()).add(here)
         tries, _ = self._tries.get((task, ex.n_victims + target), (0, -1))
         self._tries[(task, ex.n_victims + target)] = (tries + 1, ex.known.version)
+        return True
+
+    def claim(self) -> tuple[int, int] | None:
+        """This robot's expedition for the fleet (KnowledgeMessage.expedition): (station, state), or None."""
+        if not self.ex.expedition or self.station is None:
+            return None
+        return self.station, STRANDED if self.ex.stranded else COMMITTED if self.committed else OUT
+
+    def waits_for_the_fleet(self) -> bool:
+        """At its point of no return (one more move may leave the way back), not yet committed, while another robot
+        is committed to the same station: wait here, where it can still come back, for that outcome (the fleet's map
+        then shows it: the way there seen free, or the walls that stranded it). At most `MAX_WAIT_STEPS` steps."""
+        ex = self.ex
+        if (not ex.expedition or self.committed or self.station is None or ex.leg_target(ex.queue[0]) != self.station
+                or not self.fleet.committed_to(self.station) or self._waited >= MAX_WAIT_STEPS):
+            return False
+        back = ex.distances.safe_distance(ex.body.position, fresh=True, raw=True)
+        # A move costs at most √2 and adds at most √2 to the way back: while this holds the next move is still free.
+        if ex.body.battery - 2.0 * math.sqrt(2.0) >= back + RESERVE - 1e-9:
+            return False
+        if self._waited == 0:
+            self.waits += 1
+        self._waited += 1
         return True
 
     def move_is_safe(self, pos: tuple[int, int], nxt: tuple[int, int], after: float, goal: int) -> bool:
@@ -82,12 +167,34 @@ class Expeditions:
         # over what it expected at the start. A map that hides long detours (rooms) will hide more.
         walked = self.ex.body.energy_used - self._from_energy
         inflation = max(1.0, (walked + opt) / max(self._from_estimate, 1.0))
-        commit = after >= self._commit_factor * inflation * opt + RESERVE - 1e-9
+        if self.station is not None and self.fleet.stranded_toward(self.station):
+            # An expedition of the fleet's stranded on its way to this station: the unknown there hid more than its
+            # commit factor allowed for. The cells it saw are known now; what is still unknown gets `STRANDED_COMMIT`.
+            known_part, unknown_part = self._split_rest(nxt, goal)
+            commit = after >= known_part + STRANDED_COMMIT * inflation * unknown_part + RESERVE - 1e-9
+        else:
+            commit = after >= self._commit_factor * inflation * opt + RESERVE - 1e-9
         if not commit:
             known = self.ex.distances.astar(self.ex.known.not_known_free(), nxt, self.ex.distances.xy(goal))
             commit = known.found and after >= known.length + RESERVE - 1e-9
         self.committed = commit
         return commit
+
+    def _split_rest(self, nxt: tuple[int, int], goal: int) -> tuple[float, float]:
+        """The optimistic shortest way from `nxt` to station `goal`, split into what it walks over cells seen free
+        and over unknown cells (each move counted in the cell it enters)."""
+        ex = self.ex
+        way = ex.distances.astar(ex.known.obstacles(), nxt, ex.distances.xy(goal))
+        if not way.found:
+            return math.inf, math.inf
+        known = unknown = 0.0
+        for a, b in zip(way.path, way.path[1:], strict=False):
+            step = math.sqrt(2.0) if a[0] != b[0] and a[1] != b[1] else 1.0
+            if ex.known.cells[b[1], b[0]] == 0:
+                known += step
+            else:
+                unknown += step
+        return known, unknown
 
     def end(self, task: int) -> list[RobotEvent]:
         """The expedition's station no longer fits (or has no path): drop it for this task and come back the way it

@@ -69,6 +69,7 @@ class RobotProcess(RoleProcess):
         self.rescue_mono: list[float] = []
         self.event_seq = 0
         self.knowledge_seq = 0
+        self._claim_sent: tuple[int, int] | None = None  # the expedition its last knowledge message carried
         self._next_status = 0.0
         self._next_poi_query = 0.0
         self.assigned_from: int = -1
@@ -138,6 +139,9 @@ class RobotProcess(RoleProcess):
                     and (msg.width, msg.height) == (self.body.width, self.body.height)):
                 free = msg.free if msg.free is not None else np.zeros((0, 2), dtype=np.uint16)
                 self.executor.merge_knowledge(msg.obstacles, free)
+                # Its expedition: one committed expedition per station at a time (robot/expedition.py).
+                claim = (int(msg.expedition[0]), int(msg.expedition[1])) if len(msg.expedition) else None
+                self.executor.expedition_rules.fleet.note(msg.robot_id, claim, self.clock())
             return
         if isinstance(msg, wire.PlanMessage):
             self._on_plan(msg, item.key)
@@ -248,6 +252,7 @@ class RobotProcess(RoleProcess):
             return False
         busy = self.executor.busy
         if busy:
+            self.executor.expedition_rules.fleet.expire(now)
             events = self.executor.step()
             if self.first_move_mono is None and self.body.steps > 0:
                 self.first_move_mono = self.clock()
@@ -258,6 +263,8 @@ class RobotProcess(RoleProcess):
                 self._publish_event(event)
                 if event.kind == "sequence_done":
                     self._upload_model()
+            if self.executor.expedition_rules.claim() != self._claim_sent:
+                self._publish_knowledge()  # the other robots wait on a commitment and learn of a stranding: at once
             if self.cfg.robot.step_delay_s:
                 time.sleep(self.cfg.robot.step_delay_s)
         if now >= self._next_status or not self.executor.busy and busy:
@@ -364,15 +371,22 @@ class RobotProcess(RoleProcess):
             return
         cells = self.executor.take_new_obstacles()
         free = self.executor.take_new_free()
-        if not cells and not free:
+        # Its expedition goes with every knowledge message while it lasts (and once more, empty, when it ends): the
+        # others forget a commitment they stop hearing.
+        claim = self.executor.expedition_rules.claim()
+        if not cells and not free and claim is None and self._claim_sent is None:
             return
         msg = wire.KnowledgeMessage(robot_id=self.pid, seq=self.knowledge_seq, width=self.body.width,
                                     height=self.body.height, obstacles=np.array(cells, dtype=np.uint16).reshape(-1, 2),
-                                    free=np.array(free, dtype=np.uint16).reshape(-1, 2))
+                                    free=np.array(free, dtype=np.uint16).reshape(-1, 2),
+                                    expedition=np.array(claim if claim is not None else (), dtype=np.uint16))
         self.knowledge_seq += 1
         if not self.bus.publish(self.keys.knowledge(self.pid), msg):
             self.executor.new_obstacles[:0] = cells  # lost on the link: send again with the next batch
             self.executor.known.new_free[:0] = free
+            self._claim_sent = (-1, -1)  # and the expedition with it (a value no claim has)
+        else:
+            self._claim_sent = claim
 
     # ----------------------------------------------------------------- report
 
@@ -400,6 +414,7 @@ class RobotProcess(RoleProcess):
             "first_station_changes": ex.first_station_changes if ex else 0,
             "expeditions": ex.expeditions if ex else 0,
             "expedition_turns": ex.expedition_turns if ex else 0,
+            "expedition_waits": ex.expedition_rules.waits if ex else 0,
             "planned_stops_changed": ex.planned_stops_changed if ex else 0,
             "allocation_version": ex.allocation_version if ex else -1,
             "expanded_cells": self.pathfinder.expanded_cells(),

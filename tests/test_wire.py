@@ -702,6 +702,32 @@ def test_manifest_chunk_digests_must_cover_every_chunk(n: int) -> None:
         decode(repack(fields_))
 
 
+#: A knowledge message with its optional expedition (robot 2 committed to station target 20; docs/wire.md §2).
+KNOWLEDGE_EXPEDITION_HEX = "990105022b3028c404c3010060c402f301c40414000100"
+
+
+def test_knowledge_with_an_expedition_golden_bytes_and_the_plain_layout_unchanged() -> None:
+    """expedition is optional: a knowledge message without one keeps its 6-field bytes (the golden above); one with
+    it is 7 fields, and decodes back to the same message."""
+    plain = GOLDEN["knowledge"][0]
+    assert len(plain.expedition) == 0 and len(raw("knowledge")) == 8
+    with_it = dataclasses.replace(plain, expedition=[20, 1])
+    assert encode(with_it).hex() == KNOWLEDGE_EXPEDITION_HEX
+    back = decode(bytes.fromhex(KNOWLEDGE_EXPEDITION_HEX))
+    assert back == with_it and back.expedition.tolist() == [20, 1]
+
+
+@pytest.mark.parametrize(("value", "match"), [([20], "0 or 2"), ([20, 1, 0], "0 or 2|at most 2"),
+                                              ([20, 3], "state 3"), ([-1, 0], "range|negative|out of")])
+def test_knowledge_expedition_must_be_a_station_and_a_state(value: list[int], match: str) -> None:
+    fields_ = raw("knowledge") + [np.asarray(value, dtype=np.int64).astype("<u2").tobytes()
+                                  if min(value) >= 0 else b"\xff\xff\xff"]
+    with pytest.raises(WireError):
+        decode(repack(fields_))
+    with pytest.raises(WireError, match=match):
+        dataclasses.replace(GOLDEN["knowledge"][0], expedition=value)
+
+
 def test_an_empty_optional_field_sent_is_refused_one_message_one_encoding() -> None:
     with pytest.raises(WireError, match="empty optional field is left out"):
         decode(repack(raw("model_manifest") + [b""]))

@@ -161,8 +161,9 @@ def _event(rnd: random.Random) -> EventMessage:
 def _knowledge(rnd: random.Random) -> KnowledgeMessage:
     w = rnd.choice((1, 2, 48, 300, U16_MAX))
     h = rnd.choice((1, 3, 48, 300, U16_MAX))
+    expedition = rnd.choice(((), (_uint(rnd, U16_MAX), rnd.randrange(len(wire.EXPEDITION_STATES)))))
     return KnowledgeMessage(_uint(rnd, U16_MAX), _uint(rnd, U32_MAX), w, h, _cells(rnd, w, h, 16),
-                            _cells(rnd, w, h, 8))
+                            _cells(rnd, w, h, 8), expedition=expedition)
 
 
 def _plan(rnd: random.Random) -> PlanMessage:
@@ -334,6 +335,9 @@ def check_message(msg: Message) -> None:
             _require(_in_grid(cells, msg.width, msg.height), f"knowledge.{name}: cell off the grid")
             idx = cells[:, 1].astype(np.int64) * msg.width + cells[:, 0]
             _require(_strictly_increasing(idx), f"knowledge.{name} is not row-major sorted and unique")
+        expedition = _array(msg, "expedition", "uint16")
+        _require(len(expedition) in (0, 2) and (not len(expedition) or expedition[1] < len(wire.EXPEDITION_STATES)),
+                 "knowledge.expedition is neither empty nor (station, state)")
     elif isinstance(msg, PlanMessage):
         _ints(msg, ap_id=(0, 255), allocation_version=(0, U32_MAX))
         _require(type(msg.algorithm) is str and bool(_ALGORITHM.fullmatch(msg.algorithm)), "plan.algorithm")
