@@ -1,0 +1,179 @@
+"""One committed expedition per station at a time, across the fleet (robot/expedition.py, `FleetExpeditions`).
+
+Pure logic: several executors walk one world together, one step each in turn; after each step the robot's sensed cells
+and its expedition (what its knowledge message carries) reach the others at once, as a mission's knowledge messages
+do a few milliseconds later."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from common.config import RobotConfig
+from common.world import World, distance_fields
+from policy.pathfinding import AStarReplanPathfinder
+from robot.body import RobotBody
+from robot.executor import TaskExecutor
+from robot.expedition import COMMIT_CLAIM_TTL_S, COMMITTED, OUT, STRANDED, FleetExpeditions
+
+
+def test_the_fleet_record_of_commitments_and_strandings() -> None:
+    fleet = FleetExpeditions()
+    fleet.note(1, (20, OUT), 0.0)
+    assert not fleet.committed_to(20), "set out is no commitment"
+    fleet.note(1, (20, COMMITTED), 1.0)
+    assert fleet.committed_to(20) and not fleet.committed_to(21)
+    fleet.expire(1.0 + COMMIT_CLAIM_TTL_S)
+    assert fleet.committed_to(20), "heard within its time to live"
+    fleet.expire(1.1 + COMMIT_CLAIM_TTL_S)
+    assert not fleet.committed_to(20), "a robot killed on its way holds no station"
+    fleet.note(2, (21, COMMITTED), 5.0)
+    fleet.note(2, None, 5.5)
+    assert not fleet.committed_to(21), "its expedition ended (charged, or turned back)"
+    fleet.note(3, (22, STRANDED), 6.0)
+    fleet.note(3, None, 7.0)
+    assert fleet.stranded_toward(22) and not fleet.committed_to(22), "a stranding is final"
+
+
+def _fleet_walk(world: World, queues: list[list[int]], delays: list[int], share: bool = True,
+                limit: int = 60_000) -> tuple[list[TaskExecutor], int]:
+    """Walk the robots together; returns them and the most robots committed to one station at any time."""
+    n_v = len(world.victims)
+    robots = []
+    for r, queue in enumerate(queues):
+        ex = TaskExecutor(RobotBody(world, r), AStarReplanPathfinder(world.width, world.height), world.targets(), n_v,
+                          RobotConfig())
+        ex.assign(queue, 1)
+        robots.append(ex)
+    most = 0
+    for t in range(limit):
+        if not any(ex.busy and not ex.stranded for ex in robots):
+            return robots, most
+        for i, ex in enumerate(robots):
+            if not ex.busy or t < delays[i]:
+                continue
+            ex.step()
+            assert ex.body.battery >= 0 and not ex.out_of_energy
+            # What its next knowledge message would carry: the cells sensed since the last one.
+            obstacles = np.array(ex.take_new_obstacles(), dtype=np.int64).reshape(-1, 2)
+            free = np.array(ex.take_new_free(), dtype=np.int64).reshape(-1, 2)
+            for j, other in enumerate(robots):
+                if j != i:
+                    other.merge_knowledge(obstacles, free)
+                    if share:
+                        other.expedition_rules.fleet.note(i, ex.expedition_rules.claim(), float(t))
+            per_station: dict[int, int] = {}
+            for other in robots:
+                claim = other.expedition_rules.claim()
+                if claim is not None and claim[1] == COMMITTED:
+                    per_station[claim[0]] = per_station.get(claim[0], 0) + 1
+            most = max([most, *per_station.values()])
+    raise AssertionError("the fleet did not finish")
+
+
+def _rooms(seed: int, size: int = 64, room: int = 8) -> np.ndarray:
+    """Rooms of `room` cells with walls between them, each wall with a one-cell door more often than not."""
+    rng = np.random.default_rng(seed)
+    grid = np.zeros((size, size), np.uint8)
+    grid[::room, :] = 1
+    grid[:, ::room] = 1
+    for ry in range(0, size, room):
+        for rx in range(0, size, room):
+            if rng.random() < 0.55 and rx > 0:
+                grid[min(ry + int(rng.integers(1, room)), size - 1), rx] = 0
+            if rng.random() < 0.55 and ry > 0:
+                grid[ry, min(rx + int(rng.integers(1, room)), size - 1)] = 0
+    return grid
+
+
+def _far_station_world(seed: int, robots: int = 3) -> World | None:
+    """Two stations 60-96 cells apart by the true path (beyond every tether, within one battery one way) on a rooms
+    map, the robots on the first, one victim 3-20 cells from the second: only an expedition reaches it."""
+    grid = _rooms(seed)
+    free = np.argwhere(grid == 0)[:, ::-1]
+    cells = free[np.random.default_rng(1000 + seed).permutation(len(free))[:40]]
+    fields = distance_fields(grid, [tuple(map(int, p)) for p in cells])
+    pair = next(((a, b) for a in range(len(cells)) for b in range(len(cells))
+                 if 60 <= fields[a][cells[b][1], cells[b][0]] <= 96), None)
+    if pair is None:
+        return None
+    home, far = cells[pair[0]], cells[pair[1]]
+    to_far = distance_fields(grid, [tuple(map(int, far))])[0]
+    near = [p for p in free if 3 <= to_far[p[1], p[0]] <= 20]
+    if not near:
+        return None
+    return World(grid, victims=np.array([near[0]]), stations=np.array([home, far]),
+                 robot_starts=np.array([home] * robots), seed=0)
+
+
+def test_a_robot_at_its_point_of_no_return_waits_for_the_one_committed_and_never_runs_dry() -> None:
+    """Three robots set out a few steps apart for the same far station (rooms map seed 1: 91 cells by path, the first
+    expedition strands by the station's walls). Without the fleet's record all three commit and strand; with it one
+    is committed at a time, the others wait at their point of no return, see where the first stranded, and turn back."""
+    world = _far_station_world(1)
+    assert world is not None
+    alone, most_alone = _fleet_walk(world, [[1, 0]] * 3, [0, 7, 15], share=False)
+    together, most = _fleet_walk(world, [[1, 0]] * 3, [0, 7, 15])
+    assert most_alone >= 2 and sum(ex.stranded for ex in alone) == 3
+    assert most == 1, "never two robots committed to one station at a time"
+    assert sum(ex.stranded for ex in together) == 1
+    assert sum(ex.expedition_rules.waits for ex in together) >= 1
+    assert not any(ex.out_of_energy for ex in alone + together)
+
+
+@pytest.mark.parametrize("seed", [2, 3, 6, 9])
+def test_over_rooms_maps_one_commitment_per_station_and_never_dry(seed: int) -> None:
+    """The property over rooms maps: with the fleet's record never two robots committed to one station at once, no
+    robot ever runs dry, and no more robots strand than without it."""
+    world = _far_station_world(seed)
+    assert world is not None
+    alone, _ = _fleet_walk(world, [[1, 0]] * 3, [0, 7, 15], share=False)
+    together, most = _fleet_walk(world, [[1, 0]] * 3, [0, 7, 15])
+    assert most <= 1
+    assert not any(ex.out_of_energy for ex in alone + together)
+    assert sum(ex.stranded for ex in together) <= sum(ex.stranded for ex in alone)
+
+
+def test_the_claim_follows_the_expedition_out_committed_and_ended_at_the_charge() -> None:
+    """What the knowledge message carries: set out, committed past its point of no return, none once it charged."""
+    grid = np.zeros((12, 60), dtype=np.uint8)
+    world = World(grid, victims=np.array([[57, 5]]), stations=np.array([[2, 5], [55, 5]]),
+                  robot_starts=np.array([[2, 5]]), seed=0)
+    ex = TaskExecutor(RobotBody(world, 0), AStarReplanPathfinder(60, 12), world.targets(), 1, RobotConfig())
+    ex.assign([1, 0], 1)
+    seen = []
+    for _ in range(2_000):
+        if not ex.busy:
+            break
+        ex.step()
+        claim = ex.expedition_rules.claim()
+        if not seen or seen[-1] != claim:
+            seen.append(claim)
+    assert ex.rescued == [0] and ex.expeditions == 1
+    assert seen[0] is None and (2, OUT) in seen and (2, COMMITTED) in seen and seen[-1] is None
+    assert seen.index((2, OUT)) < seen.index((2, COMMITTED))
+
+
+def test_a_waiting_robot_goes_on_once_the_commitment_is_gone() -> None:
+    """A robot at its point of no return does not move while another robot is committed to its station, and goes on
+    (on its own commit rule) once that commitment ends: waiting costs no energy."""
+    grid = np.zeros((12, 60), dtype=np.uint8)
+    world = World(grid, victims=np.array([[57, 5]]), stations=np.array([[2, 5], [55, 5]]),
+                  robot_starts=np.array([[2, 5]]), seed=0)
+    ex = TaskExecutor(RobotBody(world, 0), AStarReplanPathfinder(60, 12), world.targets(), 1, RobotConfig())
+    ex.assign([1, 0], 1)
+    ex.expedition_rules.fleet.note(7, (2, COMMITTED), 0.0)
+    for _ in range(2_000):
+        ex.step()
+        if ex.expedition_rules.waits:
+            break
+    position, battery = ex.body.position, ex.body.battery
+    for _ in range(50):
+        assert ex.step() == []
+    assert ex.body.position == position and ex.body.battery == battery and not ex.expedition_rules.committed
+    ex.expedition_rules.fleet.note(7, None, 1.0)
+    for _ in range(2_000):
+        if not ex.busy:
+            break
+        ex.step()
+    assert ex.rescued == [0] and not ex.out_of_energy
