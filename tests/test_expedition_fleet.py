@@ -177,3 +177,52 @@ def test_a_waiting_robot_goes_on_once_the_commitment_is_gone() -> None:
             break
         ex.step()
     assert ex.rescued == [0] and not ex.out_of_energy
+
+
+def test_the_robot_process_hears_the_fleets_expeditions_and_tells_its_own() -> None:
+    """Over the (fake) bus: another robot's knowledge message with an expedition reaches this robot's fleet record (a
+    commitment forgotten once not heard for its time to live), and this robot's own expedition goes out in its
+    knowledge messages: with every one while it lasts, once more empty when it ends."""
+    from common import wire
+    from common.config import load_config
+    from common.testing.fakebus import FakeNetwork
+    from common.world import build_world, scan_pois
+    from robot.process import RobotProcess
+
+    sets = {"robots": "3", "aps": "1", "victims": "8", "world.size": "16", "seed": "2", "mission": "t1",
+            "allocation.algorithm": '"greedy"', "robot.pathfinder": '"astar-replan"', "model.upload": "false"}
+    cfg = load_config(overrides=[f"{k}={v}" for k, v in sets.items()])
+    net = FakeNetwork()
+    scanner = net.bus(cfg, "scanner", 0)
+    poi = scan_pois(build_world(cfg))
+    scanner.serve(scanner.keys.poi(), lambda key, payload: [(key, poi)])
+    net.bus(cfg, "ap", 0).declare_alive()
+    robot = RobotProcess(cfg, 0, net.bus(cfg, "robot", 0))
+    robot.setup()
+    robot._drain(0.0)
+    robot.tick()
+    assert robot.executor is not None
+    other = net.bus(cfg, "robot", 1)
+    heard: list[wire.KnowledgeMessage] = []
+    other.subscribe(other.keys.knowledge())
+    station = 8 + 1
+    other.publish(other.keys.knowledge(1), wire.KnowledgeMessage(1, 0, 16, 16, np.zeros((0, 2), np.int64),
+                                                                 expedition=[station, COMMITTED]))
+    robot._drain(0.0)
+    fleet = robot.executor.expedition_rules.fleet
+    assert fleet.committed_to(station)
+    fleet.expire(robot.clock() + COMMIT_CLAIM_TTL_S + 1.0)
+    assert not fleet.committed_to(station)
+    # Its own: on an expedition to station 10, committed; then charged (none).
+    robot.executor.expedition = True
+    robot.executor.expedition_rules.station = 10
+    robot.executor.expedition_rules.committed = True
+    robot._publish_knowledge()
+    robot.executor.expedition = False
+    robot._publish_knowledge()
+    robot._publish_knowledge()  # nothing new, no expedition: nothing sent
+    while not other.inbox.empty():
+        item = other.inbox.get_nowait()
+        if isinstance(item.message, wire.KnowledgeMessage) and item.message.robot_id == 0:
+            heard.append(item.message)
+    assert [m.expedition.tolist() for m in heard][-2:] == [[10, COMMITTED], []]
