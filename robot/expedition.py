@@ -6,8 +6,8 @@ it came (`committed`); before that point the hard rule's way back holds.
 One committed expedition per station at a time, across the fleet (`FleetExpeditions`): each robot tells the others
 (its knowledge messages' `expedition` field) where its expedition goes and whether it is committed or stranded. A robot
 that reaches its point of no return while another robot is committed to the same station waits there (it can still
-come back) for that outcome, which the fleet's map then shows; and a station an expedition stranded on the way to is
-committed to again only over cells seen free."""
+come back) for that outcome, which the fleet's map then shows; and to a station an expedition stranded on the way to,
+a robot commits again only on the known part of its optimistic rest plus `STRANDED_COMMIT` times the unknown part."""
 
 from __future__ import annotations
 
@@ -101,7 +101,7 @@ class Expeditions:
         self.station: int | None = None  # the station (a target id) this expedition set out for
         self.fleet = FleetExpeditions()  # the other robots' expeditions (the robot process keeps it up to date)
         self._waited = 0  # steps waited at this expedition's point of no return for another robot's outcome
-        self.waits = 0  # times it waited there (a metric)
+        self.waits = 0  # expeditions that waited there (a metric: `expedition_waits`)
 
     def set_out(self, task: int, here: int, st_to_v: np.ndarray) -> bool:
         """For a victim no chain of tethered hops reaches from station `here` (a target id): set out on an
