@@ -715,6 +715,9 @@ def test_knowledge_with_an_expedition_golden_bytes_and_the_plain_layout_unchange
     assert encode(with_it).hex() == KNOWLEDGE_EXPEDITION_HEX
     back = decode(bytes.fromhex(KNOWLEDGE_EXPEDITION_HEX))
     assert back == with_it and back.expedition.tolist() == [20, 1]
+    docs = (Path(__file__).resolve().parent.parent / "docs" / "wire.md").read_text()
+    spaced = " ".join(KNOWLEDGE_EXPEDITION_HEX[i:i + 2] for i in range(0, len(KNOWLEDGE_EXPEDITION_HEX), 2))
+    assert spaced in docs, "docs/wire.md shows the same dump"
 
 
 @pytest.mark.parametrize(("value", "match"), [([20], "0 or 2"), ([20, 1, 0], "0 or 2|at most 2"),
