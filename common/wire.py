@@ -103,6 +103,11 @@ class RefusalReason(IntEnum):
     no_path = 4  # no path on the robot's sensed map, or no chain of station hops to it
 
 
+#: KnowledgeMessage.expedition's states, by code: set out (before its point of no return), committed (past it: the
+#: fleet's other expeditions to that station wait for its outcome), stranded on it (robot/expedition.py).
+EXPEDITION_STATES = ("out", "committed", "stranded")
+
+
 class ControlKind(IntEnum):
     stop = 0
     mission_complete = 1
@@ -563,12 +568,16 @@ def _tail_defaults(cls: type[Message]) -> tuple[Any, ...]:
     out = _TAIL_DEFAULTS.get(cls)
     if out is None:
         tail = fields(cls)[len(cls._KINDS) - cls._OPTIONAL_TAIL:] if cls._OPTIONAL_TAIL else ()
-        out = _TAIL_DEFAULTS[cls] = tuple(f.default for f in tail)
+        # an array field's default (empty) is an empty bin on the wire
+        out = _TAIL_DEFAULTS[cls] = tuple(b"" if f.default == () else f.default for f in tail)
     return out
 
 
 def _at_default(value: Any, default: Any) -> bool:
-    """Whether an optional field holds its default (a float 0.0 is not the bytes b"", nor True 1.0)."""
+    """Whether an optional field holds its default (a float 0.0 is not the bytes b"", nor True 1.0; an array's
+    default is empty)."""
+    if isinstance(value, np.ndarray):
+        return value.size == 0
     return type(value) is type(default) and value == default
 
 
@@ -756,9 +765,19 @@ class KnowledgeMessage(Message):
     height: int
     obstacles: np.ndarray
     free: np.ndarray = None  # type: ignore[assignment]  # None means no free cells
-    _KINDS: ClassVar = (ID, SEQ, _Int(1, U16_MAX), _Int(1, U16_MAX), _Cells(), _Cells())
+    #: the robot's expedition (a one-way hop to a far station), for the fleet: [station target id, state]
+    #: (`EXPEDITION_STATES`: 0 set out, 1 committed past its point of no return, 2 stranded on it), or empty (none).
+    #: Optional: left out while empty, which keeps the 6-field layout (docs/wire.md §2, `knowledge`)
+    expedition: np.ndarray = ()  # type: ignore[assignment]
+    _KINDS: ClassVar = (ID, SEQ, _Int(1, U16_MAX), _Int(1, U16_MAX), _Cells(), _Cells(), _Array("uint16", max_items=2))
+    _OPTIONAL_TAIL: ClassVar[int] = 1
 
     def _check(self) -> None:
+        if len(self.expedition) not in (0, 2):
+            raise WireError(f"knowledge.expedition: {len(self.expedition)} values, expected 0 or 2 (station, state)")
+        if len(self.expedition) and int(self.expedition[1]) >= len(EXPEDITION_STATES):
+            raise WireError(f"knowledge.expedition: state {int(self.expedition[1])}, expected 0.."
+                            f"{len(EXPEDITION_STATES) - 1} ({', '.join(EXPEDITION_STATES)})")
         for name in ("obstacles", "free"):
             cells = getattr(self, name)
             if not len(cells):
