@@ -42,9 +42,25 @@ class KnowledgeMap:
     height: int
     grid: np.ndarray = field(init=False)
     reports: int = field(default=0, init=False)
+    #: cells robots reported seen free (a way over them is known: relocations, `edge/relocation.py`)
+    seen_free: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
         self.grid = np.zeros((self.height, self.width), dtype=np.uint8)
+        self.seen_free = np.zeros((self.height, self.width), dtype=bool)
+
+    def add_free(self, free: np.ndarray) -> int:
+        """Mark cells (x, y) robots reported seen free; returns how many were new. Off-map cells are ignored."""
+        cells = np.asarray(free, dtype=np.int64).reshape(-1, 2)
+        ok = (cells[:, 0] < self.width) & (cells[:, 1] < self.height) & (cells >= 0).all(axis=1)
+        cells = cells[ok]
+        before = int(self.seen_free.sum())
+        self.seen_free[cells[:, 1], cells[:, 0]] = True
+        return int(self.seen_free.sum()) - before
+
+    def known_blocked(self) -> np.ndarray:
+        """1 where no robot has reported the cell seen free (or one reported it blocked): ways on the rest are known."""
+        return ((~self.seen_free) | (self.grid == 1)).astype(np.uint8)
 
     def add(self, obstacles: np.ndarray) -> int:
         """Mark reported obstacle cells (x, y); returns how many were new."""

@@ -111,6 +111,7 @@ class Lead:
         elif isinstance(msg, wire.KnowledgeMessage):
             if view.knowledge is not None and self.vetting.robot_sender_ok("knowledge", msg.robot_id, item.key):
                 view.knowledge.add(msg.obstacles)
+                view.knowledge.add_free(msg.free)  # known ways between stations (relocations)
         elif isinstance(msg, wire.StatusMessage):
             verdict = self.vetting.status(msg, item.key, now)
             if verdict is None:

@@ -14,6 +14,7 @@ Pure logic, no I/O.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -30,7 +31,9 @@ from common.energy import (
     tether_closure,
     tether_proof,
 )
+from common.world import FULL_ENERGY
 from edge.allocation.base import MatrixCost
+from edge.relocation import Move, Mover, plan_relocation
 
 #: A robot is sent first to a station group no robot would be in only when its battery covers the optimistic way there
 #: with `HOP_SLACK` on it (plus the reserve): the walk is through unknown cells with no way home behind it, and one at
@@ -62,6 +65,8 @@ class FleetPlan:
     unplaced: list[int] = field(default_factory=list)  # victims no allowed robot may take now
     offered_unproven: list[int] = field(default_factory=list)  # offered without a route the AP can prove
     seeded: dict[int, list[int]] = field(default_factory=dict)  # robot id -> the station group it was sent to
+    moves: list[Move] = field(default_factory=list)  # relocations asked in this plan (`edge/relocation.py`)
+    kept_for_moves: list[int] = field(default_factory=list)  # victims not given up: a robot's move can reach them
 
     @property
     def total_travel(self) -> float:
@@ -89,7 +94,10 @@ def knowledge_distances(grid: np.ndarray, targets: np.ndarray, robots: list[Robo
 def plan_routes(orders: dict[int, list[int]], extra: list[int], robots: list[RobotPlanState], dist: np.ndarray,
                 n_victims: int, forbidden: dict[int, set[int]] | None = None,
                 knowledge: str = "AP knowledge map", reached_stations: set[int] | None = None,
-                refused: dict[int, set[int]] | None = None, tried: dict[int, set[int]] | None = None) -> FleetPlan:
+                refused: dict[int, set[int]] | None = None, tried: dict[int, set[int]] | None = None,
+                station_known: np.ndarray | Callable[[], np.ndarray] | None = None,
+                moving: dict[int, list[int]] | None = None,
+                banned_moves: set[tuple[int, int]] | None = None) -> FleetPlan:
     """Expand every robot's victim order into its route and place the victims that need a new robot.
 
     `orders` maps robot id to its victims in order (stations are ignored: the rule places them);
@@ -99,6 +107,13 @@ def plan_routes(orders: dict[int, list[int]], extra: list[int], robots: list[Rob
     ids) are the stations robots have charged at: with the robots' own positions they are where the tether
     closure of `tether_proof` starts, for a victim every robot refused. `tried` (victim -> robots that refused
     it anywhere): a victim offered without a proven route goes first to a robot that has not tried it.
+
+    Relocations (`edge/relocation.py`): with `station_known` (station-to-station ways over cells seen free, inf where
+    none), victims no robot has a proven route to are first brought in reach by moving idle charged robots to
+    another station component (`FleetPlan.moves`; the move's stations, then its victims, end the robot's sequence),
+    and a victim a move of any charged robot could reach is not given up (`kept_for_moves`, unplaced until a robot is
+    idle). `moving` (robot id -> the targets ahead of a move in progress) keeps such a move as it is; `banned_moves`
+    (robot id, station index) are moves not to ask again. `station_known` may be a function (computed only when needed).
     """
     forbidden = forbidden or {}
     refused_by = forbidden if refused is None else refused
@@ -136,18 +151,41 @@ def plan_routes(orders: dict[int, list[int]], extra: list[int], robots: list[Rob
             order.remove(v)
             pending.append(v)
             forbidden = {**forbidden, v: forbidden.get(v, set()) | {robots[k].robot_id}}
+    moving = {r: list(t) for r, t in (moving or {}).items() if any(x.robot_id == r for x in robots)}
+    in_move = {int(t) for ts in moving.values() for t in ts if t < n_victims}
+    for k, r in enumerate(robots):
+        if r.robot_id in moving:  # on its way: its move stays as it is, its victims with it
+            work[k] = []
+    pending = [v for v in pending if v not in in_move]
+    for order in work:
+        order[:] = [v for v in order if v not in in_move]
     last_resort: dict[int, list[int]] = {}
+    unproven: list[int] = []
     for v in pending:
-        allowed = [robots[k].robot_id not in forbidden.get(v, set()) for k in range(len(robots))]
+        allowed = [robots[k].robot_id not in forbidden.get(v, set()) and robots[k].robot_id not in moving
+                   for k in range(len(robots))]
         if insert_cheapest(work, v, dist, rows, batteries, n_victims, backs, lasts, allowed, firsts) is not None:
             continue
+        unproven.append(v)
+    movers_now: set[int] = set()
+    if station_known is not None and unproven:
+        known = station_known() if callable(station_known) else station_known
+        plan.moves, plan.kept_for_moves = _relocations(unproven, work, robots, dist, n_victims, rows, known,
+                                                       set(moving), banned_moves or set())
+        movers_now = {m.robot_id for m in plan.moves}
+    moved = {v for m in plan.moves for v in m.victims}
+    for v in unproven:
+        if v in moved:
+            continue
+        allowed = [robots[k].robot_id not in forbidden.get(v, set()) and robots[k].robot_id not in moving
+                   and robots[k].robot_id not in movers_now for k in range(len(robots))]
         # No route the AP can prove (it knows the robots' obstacles, not the ways they have seen free): offer it
         # to the allowed robot nearest to it, at the end of its route. The robot knows its own ways, and takes it
         # or refuses it with a reason; a victim nobody may take stays unplaced, never dropped.
         candidates = [k for k in range(len(robots)) if allowed[k]]
         if not candidates:
             proof = _tether_proof(v, robots, refused_by, dist, n_victims, rows, reached_stations or set(), knowledge)
-            if proof is not None:
+            if proof is not None and v not in plan.kept_for_moves:
                 plan.beyond_tether[v] = proof
             else:
                 plan.unplaced.append(v)
@@ -155,14 +193,56 @@ def plan_routes(orders: dict[int, list[int]], extra: list[int], robots: list[Rob
         tried_v = (tried or {}).get(v, set())
         k = min(candidates, key=lambda k: (robots[k].robot_id in tried_v, float(dist[rows[k], v])))
         last_resort.setdefault(k, []).append(v)
+    move_of = {m.robot_id: m for m in plan.moves}
     for k, r in enumerate(robots):
+        if r.robot_id in moving:
+            plan.sequences[r.robot_id] = moving[r.robot_id]
+            plan.travel[r.robot_id] = 0.0
+            continue
         route = expand_route(work[k], dist, rows[k], batteries[k], n_victims, backs[k], lasts[k], firsts[k])
         plan.unplaced.extend(route.out_of_hops)  # never dropped in silence
         plan.sequences[r.robot_id] = route.sequence + last_resort.get(k, [])
+        if r.robot_id in move_of:  # idle: its move's stations, then the victims it is moved for
+            m = move_of[r.robot_id]
+            home = n_victims + m.start
+            first = [home] if float(dist[rows[k], home]) >= 0.5 else []  # back to its station first, to charge
+            plan.sequences[r.robot_id] += first + [n_victims + h.to for h in m.hops] + list(m.victims)
+            route.travel += (float(dist[rows[k], home]) if first else 0.0) + m.length + sum(
+                float(dist[n_victims + m.station, v]) for v in m.victims[:1])
         plan.offered_unproven.extend(last_resort.get(k, []))
         plan.travel[r.robot_id] = route.travel
         plan.charges += route.charges
     return plan
+
+
+def _relocations(unproven: list[int], work: list[list[int]], robots: list[RobotPlanState], dist: np.ndarray,
+                 n_victims: int, rows: list[int], station_known: np.ndarray, moving: set[int],
+                 banned: set[tuple[int, int]]) -> tuple[list[Move], list[int]]:
+    """The moves of idle robots that bring victims no robot has a proven route to in reach, and the victims that a
+    move of any charged robot in service could reach (not to be given up yet: unplaced until a robot is idle).
+
+    A robot is idle when its route is empty; one that does not stand on the station it last charged at walks back
+    there first (`plan_routes` puts that station first). A robot moving already is left as it is. The other charged
+    robots count as movers from their last station, full, for the second answer only. Robots that have not charged
+    yet choose their first station freely (`_seed_station_groups`)."""
+    n_targets = dist.shape[1]
+    st = slice(n_victims, n_targets)
+    station_opt = dist[st, st]
+    station_to_victim = dist[:n_victims, st]
+    idle, others, served = [], [], []
+    for k, r in enumerate(robots):
+        if r.last_station is None or r.robot_id in moving:
+            continue
+        s = r.last_station - n_victims
+        at_station = float(dist[rows[k], r.last_station]) < 0.5
+        if work[k]:
+            served.append(s)
+        else:  # idle: one not on its station walks home first (its known way) and sets out full
+            idle.append(Mover(r.robot_id, s, min(float(r.battery), FULL_ENERGY) if at_station else FULL_ENERGY))
+        others.append(Mover(r.robot_id, s, FULL_ENERGY))
+    now = plan_relocation(station_opt, station_known, station_to_victim, unproven, idle, served, banned=banned)
+    later = plan_relocation(station_opt, station_known, station_to_victim, unproven, others, [], banned=banned)
+    return now.moves, sorted(set(now.covered) | set(later.covered))
 
 
 def station_groups(station_dist: np.ndarray) -> list[int]:

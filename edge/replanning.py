@@ -190,6 +190,12 @@ class Planner:
             return
         group_of = {r: ap_ids[g] for r, g in zip(robot_ids, groups, strict=True)}
         view.planned_for.update(robot_ids)
+        view.record_moves(fleet)
+        if fleet.moves:
+            log.info("AP %d: relocations: %s", self.pid, "; ".join(
+                f"robot {m.robot_id} from station {m.start} via {[h.to for h in m.hops]} "
+                f"({'known' if m.safe else f'{m.unknown_hops} unknown'} hops, {m.length:.1f}) for victims "
+                f"{list(m.victims)}" for m in fleet.moves))
         plan = self.plan_message(version, algorithm, fleet.sequences, group_of)
         record: dict[str, Any] = {
             "version": version, "algorithm": algorithm, "reason": reason,
@@ -204,6 +210,10 @@ class Planner:
             "given_up": sorted({*fleet.beyond_reach, *fleet.beyond_tether}),
             "offered_unproven": sorted(fleet.offered_unproven),
             "seeded": {str(r): s for r, s in sorted(fleet.seeded.items())},
+            "moves": [{"robot": m.robot_id, "from": m.start, "stations": [h.to for h in m.hops],
+                       "known": [h.known for h in m.hops], "length": round(m.length, 3), "victims": list(m.victims)}
+                      for m in fleet.moves],
+            "kept_for_moves": sorted(fleet.kept_for_moves),
             "groups": {str(r): int(g) for r, g in group_of.items()},
         }
         if allocation is not None:

@@ -13,7 +13,7 @@ import numpy as np
 
 from common import wire
 from common.config import MissionConfig
-from common.world import FULL_ENERGY
+from common.world import FULL_ENERGY, distance_fields
 from edge.allocation import AllocationProblem, CostModel
 from edge.joint import KnowledgeMap
 from edge.membership import Membership
@@ -43,6 +43,9 @@ class APView:
     heard_at: dict[int, float] = field(default_factory=dict)  # robot -> when its first status was accepted
     assigned_ever: dict[int, set[int]] = field(default_factory=dict)  # robot -> every victim a known plan gave it
     taken_back: set[int] = field(default_factory=set)  # robots whose tasks were taken back (lost, dry, watchdog)
+    #: relocations asked (edge/relocation.py): robot -> target ids of the move's stations, the last its new home
+    moves: dict[int, list[int]] = field(default_factory=dict)
+    banned_moves: set[tuple[int, int]] = field(default_factory=set)  # (robot, station index): tried, not got there
 
     def adopt(self, plan: wire.PlanMessage) -> None:
         """`plan` is the plan in force now."""
@@ -131,6 +134,49 @@ class APView:
                                          last_station=self.last_charge.get(r)))
         return states
 
+    def record_moves(self, fleet: FleetPlan) -> None:
+        """The relocations of a plan just published: followed until the robot charges at the move's last station."""
+        assert self.poi is not None
+        n_v = len(self.poi.victims)
+        for m in fleet.moves:
+            self.moves[m.robot_id] = [n_v + h.to for h in m.hops]
+
+    def moves_in_progress(self, robot_ids: list[int]) -> dict[int, list[int]]:
+        """Robot -> the targets ahead of its move in progress (its stations and the open victims it was moved for). A
+        move ends when the robot charges at its last station (done), or when that station is no longer ahead of it in
+        the plan in force without it having charged there (it refused it, or it left the mission): then that robot is
+        not asked that move again (`banned_moves`)."""
+        if self.plan is None or self.poi is None:
+            return {}
+        n_v = len(self.poi.victims)
+        open_ = set(self.state.remaining())
+        out: dict[int, list[int]] = {}
+        for rid, stations in list(self.moves.items()):
+            final = stations[-1]
+            if self.last_charge.get(rid) == final:
+                del self.moves[rid]
+                continue
+            if rid not in robot_ids:
+                if rid not in self.planning_robots():  # out of the mission (lost, out of service): the move ends
+                    del self.moves[rid]
+                continue
+            ahead = self.ahead(rid)
+            if final not in ahead:
+                self.banned_moves.add((rid, final - n_v))
+                del self.moves[rid]
+                continue
+            out[rid] = [t for t in ahead if t >= n_v or t in open_]
+        return out
+
+    def station_known(self) -> np.ndarray:
+        """Station-to-station ways over cells robots reported seen free (inf where none is known)."""
+        assert self.poi is not None and self.knowledge is not None
+        stations = [(int(x), int(y)) for x, y in np.asarray(self.poi.stations, dtype=np.int64).reshape(-1, 2)]
+        fields = distance_fields(self.knowledge.known_blocked(), stations,
+                                 corner_cutting=self.cfg.world.corner_cutting)
+        return np.array([[float(f[y, x]) for x, y in stations] for f in fields], dtype=np.float64).reshape(
+            len(stations), len(stations))
+
     def current_problem(self, robot_ids: list[int], remaining: list[int],
                         cost_model: CostModel | None = None) -> AllocationProblem:
         """The allocation problem of these robots, where they are now, and the open victims."""
@@ -159,8 +205,18 @@ class APView:
         n_v = len(self.poi.victims)
         reached = {s for r, charged in self.stations_charged.items() if not self.out_of_service(r) for s in charged}
         tried = self.state.tried()
+        moving = self.moves_in_progress(robot_ids)
+        banned = set(self.banned_moves)
+        known: list[np.ndarray] = []
+
+        def station_known() -> np.ndarray:  # computed once, and only when a victim has no proven route
+            if not known:
+                known.append(self.station_known())
+            return known[0]
+
         return lambda orders, extra: plan_routes(orders, extra, states, dist, n_v, forbidden,
-                                                 reached_stations=reached, refused=refused, tried=tried)
+                                                 reached_stations=reached, refused=refused, tried=tried,
+                                                 station_known=station_known, moving=moving, banned_moves=banned)
 
     def fleets(self, robot_ids: list[int], remaining: list[int], *plans: dict[int, list[int]]) -> list[FleetPlan]:
         """Each plan's victim orders as routes from these robots' current states, the open victims it leaves out

@@ -398,10 +398,12 @@ class TaskExecutor:
                 if self.count_charge(task):
                     return self.refuse(task, "charge_bound", f"{self.task_charges - 1} charging trips spent",
                                         need=need, home=home)
+        if task >= self.n_victims and self.stop is None and self.via is None and self.tethered:
+            self.expedition_rules.relocate(task)  # a station the AP planned beyond the tether: a relocation
         goal_id = self.leg_target(task)
         if self.body.position == self.distances.xy(goal_id):
             return self._at_goal(goal_id, task)
-        if goal_id >= self.n_victims and self.guard.walk_known_way(goal_id):
+        if goal_id >= self.n_victims and not self.expedition and self.guard.walk_known_way(goal_id):
             return self.guard.follow_return_path()
         self._start_leg(goal_id)
         return None

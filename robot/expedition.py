@@ -9,7 +9,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from common.energy import RESERVE, fits_from_full, station_hops
+from common.energy import RESERVE, fits_from_full, hop_fits, station_hops
+from common.world import FULL_ENERGY
 from robot.records import RobotEvent
 
 if TYPE_CHECKING:
@@ -27,6 +28,10 @@ MAX_EXPEDITIONS_PER_VICTIM = 3
 MAX_TRIES_PER_STATION = 3
 #: A retry's commit factor: the way up to the last turning point is mapped, so only the rest is unknown.
 RETRY_COMMIT = 1.4
+#: A relocation's commit factor (a station the AP put in the plan beyond the tether, `relocate`): the AP asks it only
+#: of a robot with nothing else to do, so past its point of no return it goes on under the first-walk rule itself (the
+#: optimistic rest, times the way's inflation so far, fits the battery with the reserve): never dry, it may strand.
+RELOCATION_COMMIT = 1.0
 
 
 class Expeditions:
@@ -64,6 +69,31 @@ class Expeditions:
         self._left.setdefault(task, set()).add(here)
         tries, _ = self._tries.get((task, ex.n_victims + target), (0, -1))
         self._tries[(task, ex.n_victims + target)] = (tries + 1, ex.known.version)
+        return True
+
+    def relocate(self, station: int) -> bool:
+        """A station task (target id) the AP planned beyond the tether (a relocation, edge/relocation.py): when the
+        robot stands full on another station, no way over cells seen free fits (`EnergyGuard.walk_known_way` walks
+        that one) and the optimistic way fits the battery one way, it sets out on an expedition to it, committing on
+        `RELOCATION_COMMIT`. At most `MAX_TRIES_PER_STATION` times per station (and only on a grown map: `_may_retry`);
+        True when it set out."""
+        ex = self.ex
+        here = ex.distances.at_station()
+        if ex.expedition or here is None or here == station or ex.body.battery < FULL_ENERGY - 1e-9:
+            return False
+        opt = float(ex.distances.station_matrix()[here - ex.n_victims, station - ex.n_victims])
+        if hop_fits(opt) or not opt + RESERVE <= ex.body.battery + 1e-9:
+            return False  # within the tether (the hard rule walks it), or not even one way
+        known = float(ex.distances.known_station_matrix()[here - ex.n_victims, station - ex.n_victims])
+        if known + RESERVE <= ex.body.battery + 1e-9 or not self._may_retry(station, station):
+            return False
+        ex.expedition = True
+        ex.expeditions += 1
+        self._from_energy = ex.body.energy_used
+        self._from_estimate = opt
+        self._commit_factor = RELOCATION_COMMIT
+        tries, _ = self._tries.get((station, station), (0, -1))
+        self._tries[(station, station)] = (tries + 1, ex.known.version)
         return True
 
     def move_is_safe(self, pos: tuple[int, int], nxt: tuple[int, int], after: float, goal: int) -> bool:

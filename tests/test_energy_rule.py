@@ -380,6 +380,7 @@ def test_a_stranded_robots_stations_are_no_way_in_for_a_tether_proof():
     view.last_charge = {0: 2, 1: 4}
     view.stations_charged = {0: {2}, 1: {4}}  # robot 1 charged on the island, then stranded on its way back
     view.state.refused = {1: {0: (3, 5)}}  # robot 0 refused victim 1 from where it stands
+    view.banned_moves = {(0, 2)}  # and its move to the island (a relocation, 60 cells one way) did not get there
     plan = view.route_planner([0])({0: [0, 1]}, [])
     assert set(plan.beyond_tether) == {1} and not plan.unplaced, "robot 1 is out of service: its station is no way in"
     view.status[1] = status(1, 66, "moving")  # in service again: the island is a way in, no proof
