@@ -554,6 +554,8 @@ def summarise(report: dict[str, Any], world: Any) -> dict[str, Any]:
         "achievable_exact": (ms.get("achievable_at_start") or {}).get("exact"),
         "victims_lost_by_fleet": ms.get("victims_lost_by_fleet"),
         "robots_stranded": ms.get("robots_stranded_ids", []),
+        # Relocations the AP asked (edge/relocation.py): robots moved between station components, over all plans.
+        "relocations": sum(len(p.get("moves") or []) for p in al.get("plans", [])),
         "victims_lost": lost,
         "duplicate_rescues": int(ms.get("duplicate_rescues", 0) or 0),
         "duplicates_in_robot_lists": len(lists) - len(set(lists)),

@@ -230,6 +230,7 @@ class Lead:
             self.joint.train()
         planner.train_after_takeover()
         planner.regroup_lost_aps(now)
+        planner.follow_moves(now)  # relocations (edge/relocation.py): a re-plan when one reached a station
         self.takeback.sweep(now, planner.returned)
         planner.prune_rescued_elsewhere(now)
         planner.fold_in_joiners(now)

@@ -122,7 +122,7 @@ def _validate(station_opt: np.ndarray, station_known: np.ndarray, station_to_vic
 
 
 def _chains(start: int, battery: float, station_opt: np.ndarray, station_known: np.ndarray,
-            max_hops: int) -> dict[int, tuple[Hop, ...]]:
+            max_hops: int, banned_hops: set[tuple[int, int]]) -> dict[int, tuple[Hop, ...]]:
     """The best chain of one-way hops from station `start` to every station it reaches in at most `max_hops` hops:
     fewest unknown hops, then shortest. The first hop is made on `battery`, the next ones full (after a charge)."""
     n = len(station_opt)
@@ -137,7 +137,7 @@ def _chains(start: int, battery: float, station_opt: np.ndarray, station_known: 
             continue
         power = battery if not hops else FULL_ENERGY
         for to in range(n):
-            if to == at or any(h.to == to for h in hops) or to == start:
+            if to == at or any(h.to == to for h in hops) or to == start or (at, to) in banned_hops:
                 continue
             kind = hop_kind(float(station_opt[at, to]), float(station_known[at, to]), power)
             if kind is None:
@@ -150,7 +150,9 @@ def _chains(start: int, battery: float, station_opt: np.ndarray, station_known: 
 def plan_relocation(station_opt: np.ndarray, station_known: np.ndarray, station_to_victim: np.ndarray,
                     victims: list[int], movers: list[Mover], served: list[int] | None = None,
                     max_hops: int = MAX_MOVE_HOPS, max_assignments: int = MAX_ASSIGNMENTS,
-                    banned: set[tuple[int, int]] | None = None) -> Relocation:
+                    banned: set[tuple[int, int]] | None = None,
+                    banned_hops: set[tuple[int, int]] | None = None,
+                    max_unknown_moves: int | None = None) -> Relocation:
     """Which idle robots to move where, so that the most of `victims` (ids: rows of `station_to_victim`, victims no
     robot can do where the robots stand) get a robot.
 
@@ -158,8 +160,11 @@ def plan_relocation(station_opt: np.ndarray, station_known: np.ndarray, station_
     free, inf where none), `station_to_victim` (victims, stations) the optimistic ways to every victim. A victim is
     covered by a robot standing in the tether component (`tether_components` on `station_opt`) of a station it fits a
     full battery from. `served` are stations where robots that stay stand: their components need no one. `banned`
-    holds (robot id, station index) moves not to ask again (tried, and it did not get there). Raises ValueError on
-    malformed input."""
+    holds (robot id, station index) moves not to ask again (tried, and it did not get there); `banned_hops` (station,
+    station) hops no robot is asked again (one did not get across: it turned back or stranded there, both ways
+    banned). `max_unknown_moves` keeps at most that many moves with an unknown hop (the best: most victims, fewest
+    unknown hops, shortest); the AP asks one at a time, so that what one finds on the way (or where it strands) is on
+    the map before the next sets out. Raises ValueError on malformed input."""
     station_opt = np.asarray(station_opt, dtype=np.float64)
     station_known = np.asarray(station_known, dtype=np.float64)
     station_to_victim = np.asarray(station_to_victim, dtype=np.float64)
@@ -173,6 +178,8 @@ def plan_relocation(station_opt: np.ndarray, station_known: np.ndarray, station_
     if len({m.robot_id for m in movers}) != len(movers):
         raise ValueError("a robot listed twice among the movers")
     banned = banned or set()
+    hops_out = {(int(a), int(b)) for a, b in (banned_hops or set())}
+    hops_out |= {(b, a) for a, b in hops_out}
     comps = tether_components(station_opt)
     comp_of = {s: i for i, c in enumerate(comps) for s in c}
     fits = fits_from_full(station_to_victim)
@@ -194,7 +201,7 @@ def plan_relocation(station_opt: np.ndarray, station_known: np.ndarray, station_
     options: list[dict[int, tuple[Hop, ...]]] = []
     for m in movers:
         own = comp_of[m.station]
-        chains = _chains(m.station, m.battery, station_opt, station_known, max_hops)
+        chains = _chains(m.station, m.battery, station_opt, station_known, max_hops, hops_out)
         per_comp: dict[int, tuple[Hop, ...]] = {}
         for s, hops in chains.items():
             c = comp_of[s]
@@ -208,6 +215,12 @@ def plan_relocation(station_opt: np.ndarray, station_known: np.ndarray, station_
                 per_comp[c] = hops
         options.append(per_comp)
     best = _assign(options, need, max_assignments)
+    if max_unknown_moves is not None:
+        risky = sorted((k for k, c in best.items() if any(not h.known for h in options[k][c])),
+                       key=lambda k: (-len(need[best[k]]), sum(not h.known for h in options[k][best[k]]),
+                                      sum(h.length for h in options[k][best[k]]), k))
+        for k in risky[max(0, max_unknown_moves):]:
+            del best[k]
     moves: list[Move] = []
     got: set[int] = set(covered_anyway)
     for k, c in sorted(best.items()):

@@ -227,6 +227,17 @@ class Planner:
                  f", unplaced {sorted(fleet.unplaced)}" if fleet.unplaced else "")
         self.send(plan, now)
 
+    def follow_moves(self, now: float) -> None:
+        """A robot on a relocation charged at one of its stations, or is out of the mission: re-plan at once (the
+        victims of the component it reached are its own now; an unknown hop that failed is not asked again)."""
+        view = self.view
+        if view.plan is None or not view.moves or not view.state.remaining():
+            return
+        able = set(view.planning_robots())
+        if any(view.last_charge.get(r) in chain[1:] or r not in able for r, (chain, _) in view.moves.items()):
+            self.make("a relocation reached a station or ended", now, quick=True)
+            view.moves_in_progress(view.planning_robots())  # ends what made no plan (no robot able)
+
     def regroup_lost_aps(self, now: float) -> None:
         """Hand the robots of an AP gone past its grace time to the APs still alive: same sequences minus what is
         done."""

@@ -43,9 +43,11 @@ class APView:
     heard_at: dict[int, float] = field(default_factory=dict)  # robot -> when its first status was accepted
     assigned_ever: dict[int, set[int]] = field(default_factory=dict)  # robot -> every victim a known plan gave it
     taken_back: set[int] = field(default_factory=set)  # robots whose tasks were taken back (lost, dry, watchdog)
-    #: relocations asked (edge/relocation.py): robot -> target ids of the move's stations, the last its new home
-    moves: dict[int, list[int]] = field(default_factory=dict)
+    #: relocations asked (edge/relocation.py): robot -> (target ids of its start and of the move's stations, the last
+    #: its new home; whether a hop is over unknown cells)
+    moves: dict[int, tuple[list[int], bool]] = field(default_factory=dict)
     banned_moves: set[tuple[int, int]] = field(default_factory=set)  # (robot, station index): tried, not got there
+    banned_hops: set[tuple[int, int]] = field(default_factory=set)  # (station, station): a robot did not get across
 
     def adopt(self, plan: wire.PlanMessage) -> None:
         """`plan` is the plan in force now."""
@@ -139,34 +141,50 @@ class APView:
         assert self.poi is not None
         n_v = len(self.poi.victims)
         for m in fleet.moves:
-            self.moves[m.robot_id] = [n_v + h.to for h in m.hops]
+            self.moves[m.robot_id] = ([n_v + m.start] + [n_v + h.to for h in m.hops], not m.safe)
 
     def moves_in_progress(self, robot_ids: list[int]) -> dict[int, list[int]]:
         """Robot -> the targets ahead of its move in progress (its stations and the open victims it was moved for). A
-        move ends when the robot charges at its last station (done), or when that station is no longer ahead of it in
-        the plan in force without it having charged there (it refused it, or it left the mission): then that robot is
-        not asked that move again (`banned_moves`)."""
+        move ends when the robot charges at one of its stations (the next plan decides again from there: the victims
+        of that station's component first), or when its last station is no longer ahead of it in the plan in force
+        without it having charged there (it refused it) or it is out of service (it stranded): then that robot is not
+        asked that move again (`banned_moves`), and no robot the hop it was on (`banned_hops`)."""
         if self.plan is None or self.poi is None:
             return {}
         n_v = len(self.poi.victims)
         open_ = set(self.state.remaining())
         out: dict[int, list[int]] = {}
-        for rid, stations in list(self.moves.items()):
-            final = stations[-1]
-            if self.last_charge.get(rid) == final:
+        for rid, (chain, _) in list(self.moves.items()):
+            final, charged = chain[-1], self.last_charge.get(rid)
+            if charged in chain[1:]:
                 del self.moves[rid]
                 continue
             if rid not in robot_ids:
-                if rid not in self.planning_robots():  # out of the mission (lost, out of service): the move ends
+                if rid not in self.planning_robots():  # out of the mission: the move ends
                     del self.moves[rid]
+                    if self.out_of_service(rid):  # stranded on it: no robot is asked that hop again
+                        self._ban_hop(chain, charged)
                 continue
             ahead = self.ahead(rid)
             if final not in ahead:
                 self.banned_moves.add((rid, final - n_v))
+                self._ban_hop(chain, charged)
                 del self.moves[rid]
                 continue
             out[rid] = [t for t in ahead if t >= n_v or t in open_]
         return out
+
+    def unknown_move_in_flight(self) -> bool:
+        """A move with a hop over unknown cells is under way (the AP asks one at a time)."""
+        return any(unknown for _, unknown in self.moves.values())
+
+    def _ban_hop(self, chain: list[int], charged: int | None) -> None:
+        """The hop of a move the robot did not get across: from the last station of the chain it charged at."""
+        assert self.poi is not None
+        n_v = len(self.poi.victims)
+        i = chain.index(charged) if charged in chain else 0
+        if i + 1 < len(chain):
+            self.banned_hops.add((chain[i] - n_v, chain[i + 1] - n_v))
 
     def station_known(self) -> np.ndarray:
         """Station-to-station ways over cells robots reported seen free (inf where none is known)."""
@@ -206,7 +224,7 @@ class APView:
         reached = {s for r, charged in self.stations_charged.items() if not self.out_of_service(r) for s in charged}
         tried = self.state.tried()
         moving = self.moves_in_progress(robot_ids)
-        banned = set(self.banned_moves)
+        banned, banned_hops, in_flight = set(self.banned_moves), set(self.banned_hops), self.unknown_move_in_flight()
         known: list[np.ndarray] = []
 
         def station_known() -> np.ndarray:  # computed once, and only when a victim has no proven route
@@ -216,7 +234,8 @@ class APView:
 
         return lambda orders, extra: plan_routes(orders, extra, states, dist, n_v, forbidden,
                                                  reached_stations=reached, refused=refused, tried=tried,
-                                                 station_known=station_known, moving=moving, banned_moves=banned)
+                                                 station_known=station_known, moving=moving, banned_moves=banned,
+                                                 banned_hops=banned_hops, unknown_in_flight=in_flight)
 
     def fleets(self, robot_ids: list[int], remaining: list[int], *plans: dict[int, list[int]]) -> list[FleetPlan]:
         """Each plan's victim orders as routes from these robots' current states, the open victims it leaves out

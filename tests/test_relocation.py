@@ -238,3 +238,59 @@ def test_a_relocation_blocked_on_the_way_never_runs_dry():
     ex.assign([1, 2, 0], 1)
     events = _walk(ex)
     assert ex.rescued == [] and not ex.out_of_energy and all(e.battery >= 0 for e in events)
+
+
+def test_one_unknown_move_at_a_time_and_failed_hops_banned_for_every_robot() -> None:
+    opt = _line(4, 70.0)
+    known = np.full((4, 4), INF)
+    np.fill_diagonal(known, 0.0)
+    st_to_v = np.array([[100.0, 5.0, 100.0, 100.0], [100.0, 100.0, 5.0, 100.0], [100.0, 100.0, 6.0, 100.0]])
+    movers = [Mover(0, 0), Mover(1, 3)]
+    one = plan_relocation(opt, known, st_to_v, [0, 1, 2], movers, max_unknown_moves=1)
+    assert [(m.robot_id, m.station) for m in one.moves] == [(1, 2)]  # the move covering most goes first
+    assert plan_relocation(opt, known, st_to_v, [0, 1, 2], movers, max_unknown_moves=0).moves == []
+    # A robot did not get across 3 -> 2: neither robot is asked that hop (either way), so station 2 is out of reach
+    # for robot 1 (3 -> 2 is its only way), and robot 0 goes through 1 -> 2 instead.
+    banned = plan_relocation(opt, known, st_to_v, [0, 1, 2], movers, banned_hops={(2, 3)})
+    assert all((m.start, m.hops[0].to) not in {(3, 2), (2, 3)} for m in banned.moves)
+    assert any(m.robot_id == 0 and m.station == 2 for m in banned.moves)
+
+
+def test_the_ap_follows_a_move_until_a_charge_on_its_stations_and_bans_a_hop_a_robot_stranded_on() -> None:
+    from common import wire
+    from common.config import load_config
+    from edge.joint import KnowledgeMap
+    from edge.membership import Membership
+    from edge.view import APView
+
+    cfg = load_config(overrides=["robots=2", "victims=1"])
+    view = APView(cfg, 0, Membership(cfg, 0, 0.0, alive_robots={0, 1}))
+    view.poi = wire.PoiMessage(version=1, width=200, height=3, victims=np.array([[196, 1]], np.uint16),
+                               stations=np.array([[0, 1], [100, 1], [191, 1]], np.uint16))
+    view.knowledge = KnowledgeMap(200, 3)
+
+    def status(rid: int, x: int, state: str = "moving") -> wire.StatusMessage:
+        return wire.StatusMessage(robot_id=rid, seq=1, x=x, y=1, battery=100.0, state=state, task_index=0,
+                                  allocation_version=1, steps=10, energy_used=1.0, rescued=np.array([], np.uint16))
+
+    view.status = {0: status(0, 0), 1: status(1, 100)}
+    view.last_charge = {0: 1, 1: 2}
+    view.state.n_victims = 1
+    view.state.refused = {0: {0: (0, 1), 1: (100, 1)}}
+    plan = view.route_planner([0, 1])({}, [0])
+    assert [(m.robot_id, m.station) for m in plan.moves] == [(1, 2)] and plan.sequences[1] == [3, 0]
+    view.record_moves(plan)
+    view.adopt(wire.PlanMessage.from_sequences(0, 2, "test", np.zeros(2, np.uint8),
+                                               [np.array(plan.sequences.get(r, []), np.int64) for r in (0, 1)]))
+    assert view.unknown_move_in_flight() and view.moves_in_progress([0, 1]) == {1: [3, 0]}
+    # While it is under way, no other move with an unknown hop is asked, and its own is kept.
+    again = view.route_planner([0, 1])({}, [0])
+    assert again.sequences[1] == [3, 0] and not again.moves
+    # It strands on the way: the move ends, and no robot is asked the hop 1 -> 2 again (the victim is then given up).
+    view.status[1] = status(1, 150, "stuck")
+    assert view.moves_in_progress([0]) == {} and (1, 2) in view.banned_hops and not view.moves
+    # Charged at the move's station: the move is done (the next plan decides from there).
+    view.status[1] = status(1, 100)
+    view.record_moves(plan)
+    view.last_charge[1] = 3
+    assert view.moves_in_progress([0, 1]) == {} and not view.moves
