@@ -209,9 +209,11 @@ def plan_routes(orders: dict[int, list[int]], extra: list[int], robots: list[Rob
         if r.robot_id in move_of:  # idle: its move's stations, then the victims it is moved for
             m = move_of[r.robot_id]
             home = n_victims + m.start
-            first = [home] if float(dist[rows[k], home]) >= 0.5 else []  # back to its station first, to charge
+            # Back to its station first, to charge (a robot standing on it with less than a full battery charges
+            # there at once: the station is its first target).
+            first = [home] if float(dist[rows[k], home]) >= 0.5 or r.battery < FULL_ENERGY - 1e-6 else []
             plan.sequences[r.robot_id] += first + [n_victims + h.to for h in m.hops] + list(m.victims)
-            route.travel += (float(dist[rows[k], home]) if first else 0.0) + m.length + sum(
+            route.travel += float(dist[rows[k], home]) + m.length + sum(
                 float(dist[n_victims + m.station, v]) for v in m.victims[:1])
         plan.offered_unproven.extend(last_resort.get(k, []))
         plan.travel[r.robot_id] = route.travel
@@ -226,9 +228,10 @@ def _relocations(unproven: list[int], work: list[list[int]], robots: list[RobotP
     """The moves of idle robots that bring victims no robot has a proven route to in reach, and the victims that a
     move of any charged robot in service could reach (not to be given up yet: unplaced until a robot is idle).
 
-    A robot is idle when its route is empty; one that does not stand on the station it last charged at walks back
-    there first (`plan_routes` puts that station first). A robot moving already is left as it is. The other charged
-    robots count as movers from their last station, full, for the second answer only. Robots that have not charged
+    A robot is idle when its route is empty; one that does not stand, full, on the station it last charged at walks
+    back there first and charges (`plan_routes` puts that station first). A robot moving already is left as it is.
+    The other charged robots count as movers from their last station, full, for the second answer only, and only
+    while some robot is busy or moving (else no later plan has a mover this one lacks). Robots that have not charged
     yet choose their first station freely (`_seed_station_groups`)."""
     n_targets = dist.shape[1]
     st = slice(n_victims, n_targets)
@@ -239,14 +242,17 @@ def _relocations(unproven: list[int], work: list[list[int]], robots: list[RobotP
         if r.last_station is None or r.robot_id in moving:
             continue
         s = r.last_station - n_victims
-        at_station = float(dist[rows[k], r.last_station]) < 0.5
         if work[k]:
             served.append(s)
-        else:  # idle: one not on its station walks home first (its known way) and sets out full
-            idle.append(Mover(r.robot_id, s, min(float(r.battery), FULL_ENERGY) if at_station else FULL_ENERGY))
+        else:  # idle: it sets out full from its station (`plan_routes` sends it there first to charge)
+            idle.append(Mover(r.robot_id, s, FULL_ENERGY))
         others.append(Mover(r.robot_id, s, FULL_ENERGY))
     now = plan_relocation(station_opt, station_known, station_to_victim, unproven, idle, served, banned=banned,
                           banned_hops=banned_hops, max_unknown_moves=max_unknown_moves)
+    if not served and not moving:
+        # Nobody busy and nothing under way: no later plan will have a mover this one has not (a victim kept for
+        # one would stay unplaced until the mission stalls).
+        return now.moves, list(now.covered)
     later = plan_relocation(station_opt, station_known, station_to_victim, unproven, others, [], banned=banned,
                             banned_hops=banned_hops)
     return now.moves, sorted(set(now.covered) | set(later.covered))
