@@ -98,7 +98,7 @@ def plan_routes(orders: dict[int, list[int]], extra: list[int], robots: list[Rob
                 station_known: np.ndarray | Callable[[], np.ndarray] | None = None,
                 moving: dict[int, list[int]] | None = None,
                 banned_moves: set[tuple[int, int]] | None = None, banned_hops: set[tuple[int, int]] | None = None,
-                unknown_in_flight: bool = False) -> FleetPlan:
+                unknown_in_flight: bool = False, wait_for_moves: bool = True) -> FleetPlan:
     """Expand every robot's victim order into its route and place the victims that need a new robot.
 
     `orders` maps robot id to its victims in order (stations are ignored: the rule places them);
@@ -115,7 +115,8 @@ def plan_routes(orders: dict[int, list[int]], extra: list[int], robots: list[Rob
     and a victim a move of any charged robot could reach is not given up (`kept_for_moves`, unplaced until a robot is
     idle). `moving` (robot id -> the targets ahead of a move in progress) keeps such a move as it is; `banned_moves`
     (robot id, station index) are moves not to ask again, `banned_hops` (station, station) hops no robot is asked again;
-    with `unknown_in_flight` (a move with an unknown hop is under way) no other such move is asked. `station_known`
+    with `unknown_in_flight` (a move with an unknown hop is under way) no other such move is asked; without
+    `wait_for_moves` (every robot is done) no victim is kept for a later move. `station_known`
     may be a function (computed only when needed).
     """
     forbidden = forbidden or {}
@@ -175,7 +176,7 @@ def plan_routes(orders: dict[int, list[int]], extra: list[int], robots: list[Rob
         known = station_known() if callable(station_known) else station_known
         plan.moves, plan.kept_for_moves = _relocations(unproven, work, robots, dist, n_victims, rows, known,
                                                        set(moving), banned_moves or set(), banned_hops or set(),
-                                                       0 if unknown_in_flight else 1)
+                                                       0 if unknown_in_flight else 1, wait_for_moves)
         movers_now = {m.robot_id for m in plan.moves}
     moved = {v for m in plan.moves for v in m.victims}
     for v in unproven:
@@ -224,7 +225,7 @@ def plan_routes(orders: dict[int, list[int]], extra: list[int], robots: list[Rob
 def _relocations(unproven: list[int], work: list[list[int]], robots: list[RobotPlanState], dist: np.ndarray,
                  n_victims: int, rows: list[int], station_known: np.ndarray, moving: set[int],
                  banned: set[tuple[int, int]], banned_hops: set[tuple[int, int]],
-                 max_unknown_moves: int) -> tuple[list[Move], list[int]]:
+                 max_unknown_moves: int, wait: bool = True) -> tuple[list[Move], list[int]]:
     """The moves of idle robots that bring victims no robot has a proven route to in reach, and the victims that a
     move of any charged robot in service could reach (not to be given up yet: unplaced until a robot is idle).
 
@@ -249,7 +250,7 @@ def _relocations(unproven: list[int], work: list[list[int]], robots: list[RobotP
         others.append(Mover(r.robot_id, s, FULL_ENERGY))
     now = plan_relocation(station_opt, station_known, station_to_victim, unproven, idle, served, banned=banned,
                           banned_hops=banned_hops, max_unknown_moves=max_unknown_moves)
-    if not served and not moving:
+    if not wait or (not served and not moving):
         # Nobody busy and nothing under way: no later plan will have a mover this one has not (a victim kept for
         # one would stay unplaced until the mission stalls).
         return now.moves, list(now.covered)

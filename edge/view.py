@@ -225,6 +225,8 @@ class APView:
         tried = self.state.tried()
         moving = self.moves_in_progress(robot_ids)
         banned, banned_hops, in_flight = set(self.banned_moves), set(self.banned_hops), self.unknown_move_in_flight()
+        # With every robot done, a victim kept for a later move would wait for ever (the mission stalls): no wait.
+        wait = not all(self.status[r].state.name in ("done", "idle") for r in robot_ids)
         known: list[np.ndarray] = []
 
         def station_known() -> np.ndarray:  # computed once, and only when a victim has no proven route
@@ -235,7 +237,8 @@ class APView:
         return lambda orders, extra: plan_routes(orders, extra, states, dist, n_v, forbidden,
                                                  reached_stations=reached, refused=refused, tried=tried,
                                                  station_known=station_known, moving=moving, banned_moves=banned,
-                                                 banned_hops=banned_hops, unknown_in_flight=in_flight)
+                                                 banned_hops=banned_hops, unknown_in_flight=in_flight,
+                                                 wait_for_moves=wait)
 
     def fleets(self, robot_ids: list[int], remaining: list[int], *plans: dict[int, list[int]]) -> list[FleetPlan]:
         """Each plan's victim orders as routes from these robots' current states, the open victims it leaves out

@@ -294,3 +294,24 @@ def test_the_ap_follows_a_move_until_a_charge_on_its_stations_and_bans_a_hop_a_r
     view.record_moves(plan)
     view.last_charge[1] = 3
     assert view.moves_in_progress([0, 1]) == {} and not view.moves
+
+
+def test_with_every_robot_done_no_victim_waits_for_a_later_move() -> None:
+    """Robot 0 is busy (a victim of its own), robot 1 idle but banned from the one move: the victim waits for robot
+    0's later move. With no robot busy (nothing to wait for), the tether proof stands: no stall."""
+    stations = np.array([[10, 0], [100, 0], [191, 0]])
+    victims = np.array([[196, 0], [13, 0]])
+    targets = np.concatenate([victims, stations]).astype(float)
+    robots = [RobotPlanState(0, (10, 0), FULL_ENERGY, back=0.0, last_station=2),
+              RobotPlanState(1, (100, 0), FULL_ENERGY, back=0.0, last_station=3)]
+    pts = np.concatenate([targets, np.array([r.position for r in robots], dtype=float)])
+    dist = np.abs(pts[:, None, 0] - targets[None, :, 0])
+    known = np.full((3, 3), INF)
+    np.fill_diagonal(known, 0.0)
+    refused = {0: {0, 1}}
+    kw = dict(forbidden=refused, refused=refused, reached_stations={2, 3}, station_known=known,
+              banned_moves={(1, 2)})
+    busy = plan_routes({0: [1]}, [0], robots, dist, 2, **kw)
+    assert 0 in busy.kept_for_moves and 0 in busy.unplaced and 0 not in busy.beyond_tether
+    done = plan_routes({0: [1]}, [0], robots, dist, 2, wait_for_moves=False, **kw)
+    assert 0 in done.beyond_tether and not done.kept_for_moves
