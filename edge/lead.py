@@ -111,6 +111,7 @@ class Lead:
         elif isinstance(msg, wire.KnowledgeMessage):
             if view.knowledge is not None and self.vetting.robot_sender_ok("knowledge", msg.robot_id, item.key):
                 view.knowledge.add(msg.obstacles)
+                view.knowledge.add_free(msg.free)  # known ways between stations (relocations)
         elif isinstance(msg, wire.StatusMessage):
             verdict = self.vetting.status(msg, item.key, now)
             if verdict is None:
@@ -229,6 +230,7 @@ class Lead:
             self.joint.train()
         planner.train_after_takeover()
         planner.regroup_lost_aps(now)
+        planner.follow_moves(now)  # relocations (edge/relocation.py): a re-plan when one reached a station
         self.takeback.sweep(now, planner.returned)
         planner.prune_rescued_elsewhere(now)
         planner.fold_in_joiners(now)

@@ -190,6 +190,12 @@ class Planner:
             return
         group_of = {r: ap_ids[g] for r, g in zip(robot_ids, groups, strict=True)}
         view.planned_for.update(robot_ids)
+        view.record_moves(fleet)
+        if fleet.moves:
+            log.info("AP %d: relocations: %s", self.pid, "; ".join(
+                f"robot {m.robot_id} from station {m.start} via {[h.to for h in m.hops]} "
+                f"({'known' if m.safe else f'{m.unknown_hops} unknown'} hops, {m.length:.1f}) for victims "
+                f"{list(m.victims)}" for m in fleet.moves))
         plan = self.plan_message(version, algorithm, fleet.sequences, group_of)
         record: dict[str, Any] = {
             "version": version, "algorithm": algorithm, "reason": reason,
@@ -204,6 +210,10 @@ class Planner:
             "given_up": sorted({*fleet.beyond_reach, *fleet.beyond_tether}),
             "offered_unproven": sorted(fleet.offered_unproven),
             "seeded": {str(r): s for r, s in sorted(fleet.seeded.items())},
+            "moves": [{"robot": m.robot_id, "from": m.start, "stations": [h.to for h in m.hops],
+                       "known": [h.known for h in m.hops], "length": round(m.length, 3), "victims": list(m.victims)}
+                      for m in fleet.moves],
+            "kept_for_moves": sorted(fleet.kept_for_moves),
             "groups": {str(r): int(g) for r, g in group_of.items()},
         }
         if allocation is not None:
@@ -216,6 +226,17 @@ class Planner:
                  version, algorithm, took, reason, record["tasks_per_robot"], fleet.total_travel, fleet.charges,
                  f", unplaced {sorted(fleet.unplaced)}" if fleet.unplaced else "")
         self.send(plan, now)
+
+    def follow_moves(self, now: float) -> None:
+        """A robot on a relocation charged at one of its stations, or is out of the mission: re-plan at once (the
+        victims of the component it reached are its own now; an unknown hop that failed is not asked again)."""
+        view = self.view
+        if view.plan is None or not view.moves or not view.state.remaining():
+            return
+        able = set(view.planning_robots())
+        if any(view.last_charge.get(r) in chain[1:] or r not in able for r, (chain, _) in view.moves.items()):
+            self.make("a relocation reached a station or ended", now, quick=True)
+            view.moves_in_progress(view.planning_robots())  # ends what made no plan (no robot able)
 
     def regroup_lost_aps(self, now: float) -> None:
         """Hand the robots of an AP gone past its grace time to the APs still alive: same sequences minus what is
