@@ -154,6 +154,15 @@ def poi_signed_bytes(mission: str, key: str, msg: wire.PoiMessage) -> bytes:
             wire.encode(dataclasses.replace(msg, signature=b"")))
 
 
+def _signing_time_refusal(signed_at: float, earliest: float, now_unix: float, too_old: str, future: str) -> str | None:
+    """`too_old` when a message was signed before `earliest`, `future` when over STOP_SKEW_S ahead of `now_unix`."""
+    if signed_at < earliest:
+        return too_old
+    if signed_at > now_unix + STOP_SKEW_S:
+        return future
+    return None
+
+
 @dataclass(frozen=True)
 class MissionSigning:
     """One role's view of a secured mission's keys: every public key, and its own private key if it has one."""
@@ -191,11 +200,8 @@ class MissionSigning:
             self.stop_public.verify(msg.signature, stop_signed_bytes(self.mission, msg))
         except InvalidSignature:
             return "stop signature invalid"
-        if msg.signed_at < started_unix - STOP_SKEW_S:
-            return "stop signed before this process started (a replay)"
-        if msg.signed_at > now_unix + STOP_SKEW_S:
-            return "stop signed in the future"
-        return None
+        return _signing_time_refusal(msg.signed_at, started_unix - STOP_SKEW_S, now_unix,
+                                     "stop signed before this process started (a replay)", "stop signed in the future")
 
     # ----------------------------------------------------------------- statuses and events
 
@@ -221,11 +227,8 @@ class MissionSigning:
         now_unix = time.time() if now_unix is None else now_unix
         if msg.signed_at <= 0.0:
             return "no signing time"
-        if msg.signed_at < now_unix - REPORT_MAX_AGE_S:
-            return "signed too long ago (a replay)"
-        if msg.signed_at > now_unix + STOP_SKEW_S:
-            return "signed in the future"
-        return None
+        return _signing_time_refusal(msg.signed_at, now_unix - REPORT_MAX_AGE_S, now_unix,
+                                     "signed too long ago (a replay)", "signed in the future")
 
     def report_refusal(self, msg: RobotReport, key: str) -> str | None:
         """Why a status or event heard on `key` is refused (a counter name), or None when robot `msg.robot_id`
