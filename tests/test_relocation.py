@@ -315,3 +315,33 @@ def test_with_every_robot_done_no_victim_waits_for_a_later_move() -> None:
     assert 0 in busy.kept_for_moves and 0 in busy.unplaced and 0 not in busy.beyond_tether
     done = plan_routes({0: [1]}, [0], robots, dist, 2, wait_for_moves=False, **kw)
     assert 0 in done.beyond_tether and not done.kept_for_moves
+
+
+def test_a_victim_every_robot_refused_in_its_own_component_is_given_up_when_all_are_done() -> None:
+    """The stall of warehouse-10-20-10-2-1 seed 2 (robot 0 killed early): the victim fits from station 0, where both
+    robots in service charged (so no tether proof holds), both refused it standing there, and no move is possible (the
+    victim's component is their own). Before: unplaced, never offered again, never given up: the mission stalled until
+    its timeout. Now, with every robot done, it is given up with a proof of the AP's own records; while a robot is
+    busy (its answer may change elsewhere) it still waits."""
+    stations = np.array([[0, 0], [100, 0]])
+    victims = np.array([[10, 0], [60, 0]])
+    targets = np.concatenate([victims, stations]).astype(float)
+    robots = [RobotPlanState(0, (0, 0), FULL_ENERGY, back=0.0, last_station=2),
+              RobotPlanState(1, (0, 0), FULL_ENERGY, back=0.0, last_station=2)]
+    pts = np.concatenate([targets, np.array([r.position for r in robots], dtype=float)])
+    dist = np.abs(pts[:, None, 0] - targets[None, :, 0])
+    known = np.full((2, 2), INF)
+    np.fill_diagonal(known, 0.0)
+    refused = {0: {0, 1}}
+    kw = dict(forbidden=refused, refused=refused, reached_stations={2}, station_known=known,
+              banned_hops={(0, 1)})
+    done = plan_routes({}, [0], robots, dist, 2, wait_for_moves=False, **kw)
+    assert not done.moves and not done.kept_for_moves and 0 not in done.beyond_tether
+    assert 0 not in done.unplaced and set(done.exhausted) == {0}  # before the fix: unplaced [0], nothing given up
+    proof = done.exhausted[0]
+    assert proof["kind"] == "exhausted" and proof["refused_by"] == [0, 1] and proof["fits_from"] == [0]
+    assert 0 in proof["stations_reachable"] and proof["banned_hops"] == [[0, 1]]
+    busy = plan_routes({0: [1]}, [0], robots, dist, 2, **kw)  # robot 0 busy with victim 1: the victim waits
+    assert 0 in busy.unplaced and not busy.exhausted
+    moving = plan_routes({}, [0], robots, dist, 2, wait_for_moves=False, moving={1: [3]}, **kw)
+    assert 0 in moving.unplaced and not moving.exhausted  # a move under way may change the answer
