@@ -345,3 +345,48 @@ def test_a_victim_every_robot_refused_in_its_own_component_is_given_up_when_all_
     assert 0 in busy.unplaced and not busy.exhausted
     moving = plan_routes({}, [0], robots, dist, 2, wait_for_moves=False, moving={1: [3]}, **kw)
     assert 0 in moving.unplaced and not moving.exhausted  # a move under way may change the answer
+
+
+def test_refusals_for_good_made_elsewhere_are_forgotten_at_a_new_station() -> None:
+    """The stuck state of warehouse-10-20-10-2-1 seed 2, on the AP's view: both robots in service refused the victim
+    three times at station 0 (for good), then moved to station 2, which it fits from, and stand there done. Before:
+    never offered it again, no tether proof (it fits from a station they charged at), no move (it is their own
+    component): the mission stalled. Now their first charge at station 2 forgets those refusals: it is offered."""
+    from common import wire
+    from common.config import load_config
+    from edge.joint import KnowledgeMap
+    from edge.membership import Membership
+    from edge.mission import MAX_REFUSALS_PER_VICTIM
+    from edge.view import APView
+
+    cfg = load_config(overrides=["robots=2", "victims=1"])
+    view = APView(cfg, 0, Membership(cfg, 0, 0.0, alive_robots={0, 1}))
+    view.poi = wire.PoiMessage(version=1, width=200, height=3, victims=np.array([[196, 1]], np.uint16),
+                               stations=np.array([[0, 1], [100, 1], [191, 1]], np.uint16))
+    view.knowledge = KnowledgeMap(200, 3)
+    view.state.n_victims = 1
+
+    def status(rid: int, x: int, state: str) -> wire.StatusMessage:
+        return wire.StatusMessage(robot_id=rid, seq=1, x=x, y=1, battery=100.0, state=state, task_index=0,
+                                  allocation_version=1, steps=10, energy_used=1.0, rescued=np.array([], np.uint16))
+
+    for rid in (0, 1):
+        view.record_charge(rid, 1)  # station 0
+        for _ in range(MAX_REFUSALS_PER_VICTIM):
+            assert view.state.record_refusal(0, rid, (0, 1), {"robot": rid, "victim": 0})
+    assert view.state.refused[0] == {0: None, 1: None}  # for good
+    for rid in (0, 1):
+        view.record_charge(rid, 3)  # station 2, the victim's: a station new to each
+    view.status = {0: status(0, 191, "done"), 1: status(1, 191, "done")}
+    view.adopt(wire.PlanMessage.from_sequences(0, 1, "test", np.zeros(2, np.uint8), [np.array([], np.int64)] * 2))
+    plan = view.route_planner([0, 1])({}, [0])
+    assert 0 in plan.sequences[0] + plan.sequences[1] and not plan.unplaced and not plan.exhausted
+    # Charging again where it charged before forgets nothing: refused there, for good, it stays refused (and, every
+    # robot done with nothing to move for, the victim is then given up, not left to stall the mission).
+    for rid in (0, 1):
+        for _ in range(MAX_REFUSALS_PER_VICTIM):
+            view.state.record_refusal(0, rid, (191, 1), {"robot": rid, "victim": 0})
+        view.record_charge(rid, 3)
+    assert view.state.refused[0] == {0: None, 1: None}
+    plan = view.route_planner([0, 1])({}, [0])
+    assert not plan.unplaced and 0 in plan.exhausted and not plan.beyond_tether
