@@ -137,15 +137,17 @@ class APView:
         return states
 
     def record_charge(self, rid: int, target: int) -> None:
-        """Robot `rid` charged at station target `target`. At a station it never charged at (a relocation's, or its
-        first), its refusals are forgotten, those for good too: made from elsewhere, they would keep it from ever being
-        offered a victim it can do from here (warehouse-10-20-10-2-1 seed 2: two robots refused victim 2 three times
-        at station 0, moved to station 3 that it fits from, and were never offered it again: the mission stalled)."""
+        """Robot `rid` charged at station target `target`. At a station of its relocation in progress that it never
+        charged at, its refusals are forgotten, those for good too: made in another component, they would keep it from
+        ever being offered a victim it can do from here (warehouse-10-20-10-2-1 seed 2: two robots refused victim 2
+        three times at station 0, moved to station 3 that it fits from, and were never offered it again: the mission
+        stalled). At most once per station a robot reaches."""
         self.last_charge[rid] = target
         charged = self.stations_charged.setdefault(rid, set())
-        if target not in charged:
-            charged.add(target)
+        move = self.moves.get(rid)
+        if target not in charged and move is not None and target in move[0][1:]:
             self.state.forget_refusals(rid)
+        charged.add(target)
 
     def record_moves(self, fleet: FleetPlan) -> None:
         """The relocations of a plan just published: followed until the robot charges at the move's last station."""

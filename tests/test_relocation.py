@@ -351,7 +351,8 @@ def test_refusals_for_good_made_elsewhere_are_forgotten_at_a_new_station() -> No
     """The stuck state of warehouse-10-20-10-2-1 seed 2, on the AP's view: both robots in service refused the victim
     three times at station 0 (for good), then moved to station 2, which it fits from, and stand there done. Before:
     never offered it again, no tether proof (it fits from a station they charged at), no move (it is their own
-    component): the mission stalled. Now their first charge at station 2 forgets those refusals: it is offered."""
+    component): the mission stalled. Now their first charge at station 2, ending their move, forgets those refusals:
+    it is offered."""
     from common import wire
     from common.config import load_config
     from edge.joint import KnowledgeMap
@@ -375,8 +376,14 @@ def test_refusals_for_good_made_elsewhere_are_forgotten_at_a_new_station() -> No
         for _ in range(MAX_REFUSALS_PER_VICTIM):
             assert view.state.record_refusal(0, rid, (0, 1), {"robot": rid, "victim": 0})
     assert view.state.refused[0] == {0: None, 1: None}  # for good
+    view.record_charge(0, 3)  # station 2 without a move (its own walk): nothing forgotten
+    assert view.state.refused[0] == {0: None, 1: None}
     for rid in (0, 1):
-        view.record_charge(rid, 3)  # station 2, the victim's: a station new to each
+        view.moves[rid] = ([1, 3], False)  # relocated from station 0 to station 2, the victim's
+        view.record_charge(rid, 3)
+    assert view.state.refused[0] == {0: None}  # robot 0 had charged there before: its refusal stands
+    view.stations_charged[0].discard(3)
+    view.record_charge(0, 3)
     view.status = {0: status(0, 191, "done"), 1: status(1, 191, "done")}
     view.adopt(wire.PlanMessage.from_sequences(0, 1, "test", np.zeros(2, np.uint8), [np.array([], np.int64)] * 2))
     plan = view.route_planner([0, 1])({}, [0])
