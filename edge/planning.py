@@ -199,7 +199,7 @@ def plan_routes(orders: dict[int, list[int]], extra: list[int], robots: list[Rob
                 plan.beyond_tether[v] = proof
             elif not wait_for_moves and not moving and not plan.moves and v not in plan.kept_for_moves:
                 # Nothing left that could change a robot's answer: no robot busy, none on a move, none asked one now.
-                plan.exhausted[v] = _exhausted_proof(v, robots, refused_by, dist, n_victims, rows,
+                plan.exhausted[v] = _exhausted_proof(v, robots, refused_by, forbidden, dist, n_victims, rows,
                                                      reached_stations or set(), banned_moves or set(),
                                                      banned_hops or set(), knowledge)
             else:
@@ -369,11 +369,13 @@ def _tether_proof(victim: int, robots: list[RobotPlanState], refused_by: dict[in
                         entry, f"{knowledge} (unknown cells free: a lower bound of the true distances)")
 
 
-def _exhausted_proof(victim: int, robots: list[RobotPlanState], refused_by: dict[int, set[int]], dist: np.ndarray,
-                     n_victims: int, rows: list[int], reached_stations: set[int], banned_moves: set[tuple[int, int]],
+def _exhausted_proof(victim: int, robots: list[RobotPlanState], refused_by: dict[int, set[int]],
+                     forbidden: dict[int, set[int]], dist: np.ndarray, n_victims: int, rows: list[int],
+                     reached_stations: set[int], banned_moves: set[tuple[int, int]],
                      banned_hops: set[tuple[int, int]], knowledge: str) -> dict:
     """Why the AP gives up a victim no tether proof covers (it fits from a station a robot in service can get to):
-    every robot in service refused it where it stands (or for good), every one is done, and no relocation the AP
+    every robot in service refused it where it stands (or for good) or has no chain of station hops to it on the
+    AP's map (`out_of_hops`), every one is done, and no relocation the AP
     may ask brings a robot to it (the moves and hops robots failed at are not asked again). Each fact is the AP's
     own record, so it can check them; the report re-checks the victim on the true map (reachable there: counted
     lost, not proven)."""
@@ -383,9 +385,12 @@ def _exhausted_proof(victim: int, robots: list[RobotPlanState], refused_by: dict
     return {
         "victim": int(victim),
         "kind": "exhausted",
-        "rule": "every robot in service refused it where it stands and is done; no move is planned or under way, and "
-                "none the AP may ask (moves and hops that failed are not asked again) reaches a station it fits from",
+        "rule": "every robot in service refused it where it stands, or has no chain of station hops to it, and is "
+                "done; no move is planned or under way, and none the AP may ask (moves and hops that failed are not "
+                "asked again) reaches a station it fits from",
         "refused_by": sorted(r.robot_id for r in robots if r.robot_id in refused_by.get(victim, set())),
+        "no_chain": sorted(r.robot_id for r in robots if r.robot_id in forbidden.get(victim, set())
+                           and r.robot_id not in refused_by.get(victim, set())),
         "positions": {str(r.robot_id): [int(r.position[0]), int(r.position[1])] for r in robots},
         "fits_from": [int(s) for s in np.flatnonzero(fits_from_full(dist[victim, n_victims:n_targets]))],
         "stations_reachable": sorted(tether_closure(dist[n_victims:n_targets, n_victims:n_targets], entry)),

@@ -339,7 +339,8 @@ def test_a_victim_every_robot_refused_in_its_own_component_is_given_up_when_all_
     assert not done.moves and not done.kept_for_moves and 0 not in done.beyond_tether
     assert 0 not in done.unplaced and set(done.exhausted) == {0}  # before the fix: unplaced [0], nothing given up
     proof = done.exhausted[0]
-    assert proof["kind"] == "exhausted" and proof["refused_by"] == [0, 1] and proof["fits_from"] == [0]
+    assert proof["kind"] == "exhausted" and proof["refused_by"] == [0, 1] and proof["no_chain"] == []
+    assert proof["fits_from"] == [0]
     assert 0 in proof["stations_reachable"] and proof["banned_hops"] == [[0, 1]]
     busy = plan_routes({0: [1]}, [0], robots, dist, 2, **kw)  # robot 0 busy with victim 1: the victim waits
     assert 0 in busy.unplaced and not busy.exhausted
