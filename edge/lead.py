@@ -166,7 +166,8 @@ class Lead:
                 log.info("AP %d: victim %d rescued by robot %d (%d/%d)", self.pid, msg.target_id, msg.robot_id,
                          len(view.state.rescued), view.state.n_victims)
         elif msg.kind.name == "charged" and view.poi is not None and msg.target_id >= len(view.poi.victims):
-            view.record_charge(msg.robot_id, msg.target_id)
+            view.last_charge[msg.robot_id] = msg.target_id
+            view.stations_charged.setdefault(msg.robot_id, set()).add(msg.target_id)
         elif msg.kind.name == "unreachable" and view.poi is not None and 0 <= msg.target_id < len(view.poi.victims):
             self._on_refusal(msg, now)
 

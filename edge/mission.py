@@ -66,14 +66,6 @@ class MissionState:
             self.refusals.append(record)
         return True
 
-    def forget_refusals(self, robot: int) -> None:
-        """`robot`'s refusals no longer hold (it charged at a station new to it: from there its answers may differ),
-        those for good included; its counts start again. Once per station a robot reaches: finitely often."""
-        for by in self.refused.values():
-            by.pop(robot, None)
-        for key in [k for k in self.times_refused if k[0] == robot]:
-            del self.times_refused[key]
-
     def give_up(self, victim: int, reason: str, proof: dict[str, Any]) -> None:
         if victim not in self.rescued:
             self.given_up[victim] = reason

@@ -67,9 +67,6 @@ class FleetPlan:
     seeded: dict[int, list[int]] = field(default_factory=dict)  # robot id -> the station group it was sent to
     moves: list[Move] = field(default_factory=list)  # relocations asked in this plan (`edge/relocation.py`)
     kept_for_moves: list[int] = field(default_factory=list)  # victims not given up: a robot's move can reach them
-    #: victim -> proof: every robot in service refused it where it stands, every robot is done, and no move is planned
-    #: or under way for it (`_exhausted_proof`); left unplaced, nothing would ever happen again (the mission stalls)
-    exhausted: dict[int, dict] = field(default_factory=dict)
 
     @property
     def total_travel(self) -> float:
@@ -119,9 +116,7 @@ def plan_routes(orders: dict[int, list[int]], extra: list[int], robots: list[Rob
     idle). `moving` (robot id -> the targets ahead of a move in progress) keeps such a move as it is; `banned_moves`
     (robot id, station index) are moves not to ask again, `banned_hops` (station, station) hops no robot is asked again;
     with `unknown_in_flight` (a move with an unknown hop is under way) no other such move is asked; without
-    `wait_for_moves` (every robot is done) no victim is kept for a later move, and a victim every robot refused where
-    it stands that no proof, move or move under way covers is given up as `exhausted` (unplaced, it would stall the
-    mission: nothing would ever change a robot's answer). `station_known`
+    `wait_for_moves` (every robot is done) no victim is kept for a later move. `station_known`
     may be a function (computed only when needed).
     """
     forbidden = forbidden or {}
@@ -197,11 +192,6 @@ def plan_routes(orders: dict[int, list[int]], extra: list[int], robots: list[Rob
             proof = _tether_proof(v, robots, refused_by, dist, n_victims, rows, reached_stations or set(), knowledge)
             if proof is not None and v not in plan.kept_for_moves:
                 plan.beyond_tether[v] = proof
-            elif not wait_for_moves and not moving and not plan.moves and v not in plan.kept_for_moves:
-                # Nothing left that could change a robot's answer: no robot busy, none on a move, none asked one now.
-                plan.exhausted[v] = _exhausted_proof(v, robots, refused_by, forbidden, dist, n_victims, rows,
-                                                     reached_stations or set(), banned_moves or set(),
-                                                     banned_hops or set(), knowledge)
             else:
                 plan.unplaced.append(v)
             continue
@@ -367,39 +357,6 @@ def _tether_proof(victim: int, robots: list[RobotPlanState], refused_by: dict[in
         entry.update(int(s) for s in np.flatnonzero(within))
     return tether_proof(victim, dist[n_victims:n_targets, n_victims:n_targets], dist[victim, n_victims:n_targets],
                         entry, f"{knowledge} (unknown cells free: a lower bound of the true distances)")
-
-
-def _exhausted_proof(victim: int, robots: list[RobotPlanState], refused_by: dict[int, set[int]],
-                     forbidden: dict[int, set[int]], dist: np.ndarray, n_victims: int, rows: list[int],
-                     reached_stations: set[int], banned_moves: set[tuple[int, int]],
-                     banned_hops: set[tuple[int, int]], knowledge: str) -> dict:
-    """Why the AP gives up a victim no tether proof covers (it fits from a station a robot in service can get to):
-    every robot in service refused it where it stands (or for good) or has no chain of station hops to it on the
-    AP's map (`out_of_hops`), every one is done, and no relocation the AP
-    may ask brings a robot to it (the moves and hops robots failed at are not asked again). Each fact is the AP's
-    own record, so it can check them; the report re-checks the victim on the true map (reachable there: counted
-    lost, not proven)."""
-    n_targets = dist.shape[1]
-    entry = {s - n_victims for s in reached_stations if n_victims <= s < n_targets}
-    entry |= {r.last_station - n_victims for r in robots if r.last_station is not None}
-    return {
-        "victim": int(victim),
-        "kind": "exhausted",
-        "rule": "every robot in service refused it where it stands, or has no chain of station hops to it, and is "
-                "done; no move is planned or under way, and none the AP may ask (moves and hops that failed are not "
-                "asked again) reaches a station it fits from",
-        "refused_by": sorted(r.robot_id for r in robots if r.robot_id in refused_by.get(victim, set())),
-        "no_chain": sorted(r.robot_id for r in robots if r.robot_id in forbidden.get(victim, set())
-                           and r.robot_id not in refused_by.get(victim, set())),
-        "positions": {str(r.robot_id): [int(r.position[0]), int(r.position[1])] for r in robots},
-        "fits_from": [int(s) for s in np.flatnonzero(fits_from_full(dist[victim, n_victims:n_targets]))],
-        "stations_reachable": sorted(tether_closure(dist[n_victims:n_targets, n_victims:n_targets], entry)),
-        "banned_moves": sorted([int(r), int(s)] for r, s in banned_moves),
-        "banned_hops": sorted([int(a), int(b)] for a, b in banned_hops),
-        "full_energy": FULL_ENERGY,
-        "reachable": False,
-        "on": f"{knowledge} (unknown cells free: a lower bound of the true distances)",
-    }
 
 
 def out_of_service_proofs(victims: list[int], grid: np.ndarray, targets: np.ndarray, n_victims: int, *,

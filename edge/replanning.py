@@ -146,9 +146,6 @@ class Planner:
         for v, proof in fleet.beyond_tether.items():
             view.state.give_up(v, "beyond the tether: every robot refused it, and no chain of station hops a robot "
                                   "may walk reaches a station it fits from", proof)
-        for v, proof in fleet.exhausted.items():
-            view.state.give_up(v, "no robot left to ask: every robot in service refused it where it stands and is "
-                                  "done, and no relocation the AP may ask reaches it", proof)
         took = self.clock() - t0
         self.publish(fleet, algorithm, reason, robot_ids, allocation, took, len(remaining), now)
         if learn_from is not None and self.background is None:  # after the plan is out: the thread takes CPU
@@ -210,7 +207,7 @@ class Planner:
             "robots": robot_ids, "tasks_per_robot": [fleet.tasks_per_robot(n_v).get(r, 0) for r in robot_ids],
             "sequences": {str(r): fleet.sequences.get(r, []) for r in robot_ids},
             "victims": n_remaining, "unplaced": sorted(fleet.unplaced),
-            "given_up": sorted({*fleet.beyond_reach, *fleet.beyond_tether, *fleet.exhausted}),
+            "given_up": sorted({*fleet.beyond_reach, *fleet.beyond_tether}),
             "offered_unproven": sorted(fleet.offered_unproven),
             "seeded": {str(r): s for r, s in sorted(fleet.seeded.items())},
             "moves": [{"robot": m.robot_id, "from": m.start, "stations": [h.to for h in m.hops],

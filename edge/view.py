@@ -136,19 +136,6 @@ class APView:
                                          last_station=self.last_charge.get(r)))
         return states
 
-    def record_charge(self, rid: int, target: int) -> None:
-        """Robot `rid` charged at station target `target`. At a station of its relocation in progress that it never
-        charged at, its refusals are forgotten, those for good too: made in another component, they would keep it from
-        ever being offered a victim it can do from here (warehouse-10-20-10-2-1 seed 2: two robots refused victim 2
-        three times at station 0, moved to station 3 that it fits from, and were never offered it again: the mission
-        stalled). At most once per station a robot reaches."""
-        self.last_charge[rid] = target
-        charged = self.stations_charged.setdefault(rid, set())
-        move = self.moves.get(rid)
-        if target not in charged and move is not None and target in move[0][1:]:
-            self.state.forget_refusals(rid)
-        charged.add(target)
-
     def record_moves(self, fleet: FleetPlan) -> None:
         """The relocations of a plan just published: followed until the robot charges at the move's last station."""
         assert self.poi is not None
@@ -239,9 +226,7 @@ class APView:
         moving = self.moves_in_progress(robot_ids)
         banned, banned_hops, in_flight = set(self.banned_moves), set(self.banned_hops), self.unknown_move_in_flight()
         # With every robot done, a victim kept for a later move would wait for ever (the mission stalls): no wait.
-        # A robot in service left out of this plan may still change things: then nothing is given up as exhausted.
-        others = set(self.planning_robots()) - set(robot_ids)
-        wait = bool(others) or not all(self.status[r].state.name in ("done", "idle") for r in robot_ids)
+        wait = not all(self.status[r].state.name in ("done", "idle") for r in robot_ids)
         known: list[np.ndarray] = []
 
         def station_known() -> np.ndarray:  # computed once, and only when a victim has no proven route
