@@ -213,18 +213,25 @@ def test_a_hop_the_true_map_makes_too_long_is_retried_then_made_one_way():
     assert ex.rescued == [0] and not ex.out_of_energy and ex.expeditions >= 1, [(e.kind, e.code) for e in events]
 
 
+def _behind_a_wall(height: int, open_below: int) -> TaskExecutor:
+    """A robot at (3, 5), by station 0 (2, 5), sent to station 1 (49, 5) for the victim at (55, 5), a wall at x = 25 open only
+    from row `open_below` down: the true way grows with it while the blind estimate stays ~47 cells."""
+    grid = np.zeros((height, 60), dtype=np.uint8)
+    grid[0:open_below, 25] = 1
+    world = World(grid, victims=np.array([[55, 5]]), stations=np.array([[2, 5], [49, 5]]),
+                  robot_starts=np.array([[3, 5]]), seed=0)
+    ex = TaskExecutor(RobotBody(world, 0), AStarReplanPathfinder(60, height), world.targets(), 1, RobotConfig())
+    ex.assign([1, 0], 1)
+    return ex
+
+
 def test_an_expedition_that_turned_back_is_retried_on_the_map_it_made():
     """A wall makes the true way ~79 cells: one way within a battery, but the first expedition meets the wall late,
     its estimate proves 1.3 times too short, and it turns back at its point of no return. The way there is then
     mapped; the retry (its victim the last one queued) commits on what is still unknown and rescues, never dry."""
     from robot.expedition import MAX_TRIES_PER_STATION
 
-    grid = np.zeros((50, 60), dtype=np.uint8)
-    grid[0:34, 25] = 1  # open only below row 34
-    world = World(grid, victims=np.array([[55, 5]]), stations=np.array([[2, 5], [49, 5]]),
-                  robot_starts=np.array([[3, 5]]), seed=0)
-    ex = TaskExecutor(RobotBody(world, 0), AStarReplanPathfinder(60, 50), world.targets(), 1, RobotConfig())
-    ex.assign([1, 0], 1)
+    ex = _behind_a_wall(height=50, open_below=34)
     events = _walk(ex, limit=50_000)
     assert ex.rescued == [0] and not ex.out_of_energy and not ex.stranded, [(e.kind, e.code) for e in events]
     assert ex.expedition_turns >= 1 and 2 <= ex.expeditions <= MAX_TRIES_PER_STATION
@@ -233,12 +240,7 @@ def test_an_expedition_that_turned_back_is_retried_on_the_map_it_made():
 def test_a_hop_beyond_one_battery_is_retried_then_refused_without_running_dry():
     """A wall that makes the true way ~115 cells: not even one way fits a battery. Each failed attempt finds
     obstacles and is retried on the richer map, until the estimate no longer fits; the robot refuses, never dry."""
-    grid = np.zeros((46, 60), dtype=np.uint8)
-    grid[0:43, 25] = 1  # open only below row 43
-    world = World(grid, victims=np.array([[55, 5]]), stations=np.array([[2, 5], [49, 5]]),
-                  robot_starts=np.array([[3, 5]]), seed=0)
-    ex = TaskExecutor(RobotBody(world, 0), AStarReplanPathfinder(60, 46), world.targets(), 1, RobotConfig())
-    ex.assign([1, 0], 1)
+    ex = _behind_a_wall(height=46, open_below=43)
     events = _walk(ex, limit=50_000)
     refusal = [e for e in events if e.kind == "unreachable"]
     assert len(refusal) == 1 and refusal[0].code in ("no_path", "charge_bound"), [(e.kind, e.code) for e in events]

@@ -134,6 +134,19 @@ def _intercept(emu: LinkEmulator, submit_one: Callable[..., Verdict]) -> None:
     emu.submit = submit_one  # type: ignore[method-assign]
     emu.submit_all = submit_all  # type: ignore[method-assign]
 
+def _lose_first_manifests(emu: LinkEmulator) -> None:
+    """The link loses every manifest's first copy (its re-sends pass) and emulates everything else as it would."""
+    submit = emu.submit
+
+    def no_manifest(payload: bytes, deliver: Callable[[bytes], object], msg_type: str, *,
+                    retransmit: bool = False) -> Verdict:
+        if msg_type == "model_manifest" and not retransmit:
+            return Verdict.LOSS
+        return submit(payload, deliver, msg_type, retransmit=retransmit)
+
+    _intercept(emu, no_manifest)
+
+
 
 def _drop_chunks(bus: ZenohBus, link: str, drop: Callable[[wire.ModelChunk], bool]) -> None:
     """Make the robot's link lose exactly the first copy of each chunk `drop` picks (repairs pass)."""
@@ -375,16 +388,7 @@ def test_lost_manifest_is_fetched_by_query(endpoint: str) -> None:
         rx = _receiver(cfg, ap, robot)
         up = ModelUploader(robot, 0, cfg.model)
         up.serve_repairs()
-        emu = robot.emulator(up.link)
-        submit = emu.submit
-
-        def no_manifest(payload: bytes, deliver: Callable[[bytes], object], msg_type: str, *,
-                        retransmit: bool = False) -> Verdict:
-            if msg_type == "model_manifest" and not retransmit:
-                return Verdict.LOSS
-            return submit(payload, deliver, msg_type, retransmit=retransmit)
-
-        _intercept(emu, no_manifest)
+        _lose_first_manifests(robot.emulator(up.link))
         summary = up.upload(_tensors(30), 1)
         assert summary["manifest_dropped"]
         [model] = _pump(rx, ap, lambda d: len(d) == 1)
@@ -480,16 +484,7 @@ def test_the_home_ap_fetches_a_lost_manifest_once_and_forwards_it_to_the_other_a
         rx0 = _receiver(cfg, ap0, robot, settle_s=4.0)
         up = ModelUploader(robot, 0, cfg.model)
         up.serve_repairs()
-        emu = robot.emulator(up.link)
-        submit = emu.submit
-
-        def no_manifest(payload: bytes, deliver: Callable[[bytes], object], msg_type: str, *,
-                        retransmit: bool = False) -> Verdict:
-            if msg_type == "model_manifest" and not retransmit:
-                return Verdict.LOSS
-            return submit(payload, deliver, msg_type, retransmit=retransmit)
-
-        _intercept(emu, no_manifest)
+        _lose_first_manifests(robot.emulator(up.link))
         tensors = _tensors(11)
         assert up.upload(tensors, 1)["manifest_dropped"]
         [m0] = _pump(rx0, ap0, lambda d: len(d) == 1)
