@@ -214,8 +214,8 @@ def test_a_hop_the_true_map_makes_too_long_is_retried_then_made_one_way():
 
 
 def _behind_a_wall(height: int, open_below: int) -> TaskExecutor:
-    """A robot at (3, 5), by station 0 (2, 5), sent to station 1 (49, 5) for the victim at (55, 5), a wall at x = 25 open only
-    from row `open_below` down: the true way grows with it while the blind estimate stays ~47 cells."""
+    """A robot at (3, 5), by station 0 (2, 5), sent to station 1 (49, 5) for the victim at (55, 5), a wall at x = 25
+    open only from row `open_below` down: the true way grows with it while the blind estimate stays ~47 cells."""
     grid = np.zeros((height, 60), dtype=np.uint8)
     grid[0:open_below, 25] = 1
     world = World(grid, victims=np.array([[55, 5]]), stations=np.array([[2, 5], [49, 5]]),
