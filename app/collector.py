@@ -11,14 +11,14 @@ from collections.abc import Sequence
 from typing import Any, Protocol
 
 from app.collector_checks import RescueClaims, check_inbound
-from app.completion import CompletionCheck
+from app.completion import CompletionCheck, LeadWatch
 from app.report import build_report
 from app.roles import mission_roles
 from app.view.timeline import Timeline
 from common import wire
 from common.config import MissionConfig
 from common.signing import MissionSigning
-from common.transport import Bus, Inbound
+from common.transport import Bus, Inbound, Presence
 from common.trust import FRESH, LATE, RESTART, Refusals, ReplayGuard
 
 log = logging.getLogger("bjot.up")
@@ -107,6 +107,8 @@ class Collector:
         self.claims = RescueClaims(cfg, timeline.world, self.refusals.refuse)
         # a secured mission: each robot's signed report numbers and signing times (replays refused, bounded)
         self.status_replays, self.event_replays = ReplayGuard(window=0), ReplayGuard()
+        # which AP leads (its liveliness token): the end of the mission and the phase are taken from it alone
+        self.leads = LeadWatch(cfg, lambda reason, detail: self.refusals.refuse("control", reason, detail))
         if signing is not None:
             self.completion = CompletionCheck(
                 cfg, self.status, lambda reason, detail: self.refusals.refuse("control", reason, detail),
@@ -131,7 +133,9 @@ class Collector:
         except queue.Empty:
             return
         while True:
-            if isinstance(item, Inbound) and self._refused(item):
+            if isinstance(item, Presence):
+                self.leads.presence(item)  # the APs' tokens (the launcher watches alive/ap/*): who leads
+            elif isinstance(item, Inbound) and self._refused(item):
                 pass  # counted; it reaches neither the counters, the timeline nor the report
             elif isinstance(item, Inbound):
                 msg = item.message
@@ -148,11 +152,13 @@ class Collector:
                     self._note_rescues(self.claims.confirmed.get(int(msg.robot_id), ()))  # claimed, confirmed
                 elif isinstance(msg, wire.EventMessage) and msg.kind.name == "rescued":
                     self._note_rescues(self.claims.confirmed.get(int(msg.robot_id), ()))
-                elif isinstance(msg, wire.ControlMessage) and item.key == bus.keys.control():
+                elif isinstance(msg, wire.ControlMessage) and (aid := bus.keys.control_ap(item.key)) is not None:
+                    # on AP aid's own control key, its sender that AP (app/collector_checks.py)
                     if msg.kind.name == "mission_complete":
-                        self._complete_claimed(msg)
+                        self._complete_claimed(aid, msg)
                     elif msg.kind.name == "phase":
-                        self.phase.set(msg.reason, msg.victims_rescued, msg.victims_total, from_ap=True)
+                        if aid in self.leads.leads():  # an AP starting alone thinks it leads: not the lead's phase
+                            self.phase.set(msg.reason, msg.victims_rescued, msg.victims_total, from_ap=True)
                     else:
                         self.refusals.refuse("control", "stop off the stop key")
                 elif isinstance(msg, wire.ControlMessage) and item.key == bus.keys.stop():
@@ -163,10 +169,13 @@ class Collector:
             except queue.Empty:
                 return
 
-    def _complete_claimed(self, msg: wire.ControlMessage) -> None:
-        """A mission_complete heard: it ends a plain mission; a secured one only if the robots' own records confirm
-        every victim now (app/completion.py; the lead repeats its claim until the stop comes)."""
+    def _complete_claimed(self, aid: int, msg: wire.ControlMessage) -> None:
+        """AP `aid`'s mission_complete heard: taken only from the AP that leads now (else refused, counted); it ends a
+        plain mission; a secured one only if the robots' own records confirm every victim now (app/completion.py;
+        the lead repeats its claim until the stop comes)."""
         if self.complete is not None:
+            return
+        if not self.leads.claim(aid, msg):
             return
         if self.completion is not None:
             taken = self.completion.claim(msg)

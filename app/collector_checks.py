@@ -18,6 +18,7 @@ import numpy as np
 
 from common import wire
 from common.config import MissionConfig
+from common.keys import Keys
 from common.meter import merge
 from common.trust import id_in_key
 from common.world import FULL_ENERGY, RESCUE_COST_MAX
@@ -60,6 +61,12 @@ def check_inbound(cfg: MissionConfig, key: str, msg: Any, roles: set[tuple[str, 
             return "ap id differs from its key"
         if len(msg.groups) != cfg.robots:
             return "groups do not fit the mission"
+    elif isinstance(msg, wire.ControlMessage) and (aid := Keys(cfg.mission).control_ap(key)) is not None:
+        # an AP's own control key (common/keys.py): its mission_complete and phase speak for that AP alone
+        if not 0 <= aid < cfg.aps:
+            return "ap id outside the mission"
+        if (msg.sender_role, int(msg.sender_id)) != ("ap", aid):
+            return "sender differs from its key"
     elif isinstance(msg, wire.MetricsMessage):
         at = _metrics_key(key)
         if at is None or at != (msg.role, int(msg.role_id)):

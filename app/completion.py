@@ -26,8 +26,10 @@ from common import wire
 from common.config import MissionConfig
 from common.run_folder import robot_state_path
 from common.state import RobotState
+from common.transport import Presence
 
-__all__ = ["GRACE_S", "MAX_COUNTED", "MAX_PENDING", "UNCONFIRMED", "CompletionCheck", "confirmed_rescues"]
+__all__ = ["GRACE_S", "MAX_COUNTED", "MAX_PENDING", "NOT_THE_LEAD", "UNCONFIRMED", "CompletionCheck", "LeadWatch",
+           "confirmed_rescues"]
 
 #: A claim not taken this long after it was first heard is counted as refused (the lead repeats a genuine one at a
 #: back-off starting near 1 s, so a genuine claim heard a moment early is taken well within it).
@@ -42,6 +44,8 @@ REREADS_PER_S = 16
 MAX_COUNTED = 1024
 #: The refusal counted for a mission_complete the robots' own records do not confirm when it comes.
 UNCONFIRMED = "mission_complete the robots' own records do not confirm"
+#: The refusal counted for a mission_complete from an AP that does not lead when it comes.
+NOT_THE_LEAD = "mission_complete from an AP that is not the lead"
 
 
 def body_rescues(cfg: MissionConfig, rid: int) -> set[int] | None:
@@ -142,3 +146,58 @@ class CompletionCheck:
             done = confirmed_rescues(self.cfg, self.status, self.confirmed)
             self._missing = (now, heard, [v for v in range(self.cfg.victims) if v not in done])
         return self._missing[2]
+
+
+class LeadWatch:
+    """Which AP leads, as the launcher sees it from the APs' liveliness tokens (`alive/ap/<aid>`, which the secured
+    ACL lets AP a declare for itself alone), by the APs' own rule (edge/membership.py `is_lead`): the lowest AP id
+    whose token is up, an AP whose token vanished less than `ap_lost_s` ago still counted (a router restart is no
+    loss). The launcher takes the end of the mission from either AP the two views can make lead: the lowest whose
+    token is up (the AP that took over from a dead lead, which the launcher may have seen go a moment before that
+    AP did), and the lowest counting the recently gone (a lead whose token a router restart hid for a moment).
+    While AP 0's token is up, AP 1 is neither."""
+
+    def __init__(self, cfg: MissionConfig, refuse: Callable[[str, str], None],
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        """`refuse(reason, detail)`: counts a claim refused (report.json `refused.control`)."""
+        self.aps = cfg.aps
+        self.grace_s = cfg.ap_lost_s
+        self.refuse = refuse
+        self.clock = clock
+        self.alive: set[int] = set()
+        self.gone_since: dict[int, float] = {}  # AP id -> when its token vanished (ids in the mission only)
+        self._counted: OrderedDict[tuple[int, int], None] = OrderedDict()  # refused claims, counted once each
+
+    def presence(self, p: Presence) -> None:
+        """One liveliness change; tokens of other roles, or of AP ids outside the mission (`alive/ap/-1`), are
+        ignored: they cannot unseat the lead."""
+        if p.role != "ap" or not 0 <= p.pid < self.aps:
+            return
+        if p.alive:
+            self.alive.add(p.pid)
+            self.gone_since.pop(p.pid, None)
+        elif p.pid in self.alive:
+            self.alive.discard(p.pid)
+            self.gone_since[p.pid] = self.clock()
+
+    def leads(self) -> set[int]:
+        """The AP ids the launcher takes as lead now (at most two, during a hand-over; none before any AP's token
+        came)."""
+        now = self.clock()
+        recent = {a for a, t in self.gone_since.items() if now - t <= self.grace_s}
+        return {min(ids) for ids in (self.alive, self.alive | recent) if ids}
+
+    def claim(self, aid: int, msg: wire.ControlMessage) -> bool:
+        """Whether AP `aid`'s mission_complete (heard on its own control key, its sender checked against the key)
+        may be weighed: True from a lead; else refused, counted once per (sender, seq), never kept."""
+        leads = self.leads()
+        if aid in leads:
+            return True
+        key = (int(msg.sender_id), int(msg.seq))
+        if key not in self._counted:
+            self._counted[key] = None
+            if len(self._counted) > MAX_COUNTED:  # bounded: a flood's claims are each counted, a repeat much later
+                self._counted.popitem(last=False)  # once more
+            lead = f"AP {min(leads)} leads" if leads else "no AP's liveliness token is up"
+            self.refuse(NOT_THE_LEAD, f"AP {aid} seq {msg.seq}: {lead}")
+        return False

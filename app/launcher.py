@@ -513,13 +513,16 @@ class Launcher:
         return self.refusals.snapshot()
 
     def _connect(self, endpoints: list[str]) -> None:
-        """The launcher's own session: metrics, control, status and events; it confirms final reports."""
+        """The launcher's own session: metrics, every AP's control key, the APs' liveliness, status and events; it
+        confirms final reports."""
         self.bus = ZenohBus(self.cfg, "launcher", 0, ZenohOptions(mode="client", connect=list(endpoints),
                                                                   config_file=self.session_config))
         self.collector_meter = self.bus.meter  # what the launcher itself sent: nothing emulated (docs/view.md)
         keys = self.bus.keys
-        for expr in (keys.all_metrics(), keys.control(), keys.stop(), keys.status(), keys.event(), *view_keys(keys)):
+        for expr in (keys.all_metrics(), keys.control("*"), keys.stop(), keys.status(), keys.event(),
+                     *view_keys(keys)):
             self.bus.subscribe(expr)
+        self.bus.watch_presence("ap")  # the APs' tokens: the end of the mission is taken from the lead alone
         self.bus.acknowledge(keys.collected(), self.collector.has_metrics)
 
     @property

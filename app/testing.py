@@ -40,7 +40,7 @@ class FakeMission:
         self.rounds = 0
         self.launcher = self.net.bus(cfg, "launcher", 0)
         self.completes: list[wire.ControlMessage] = []
-        self.launcher.subscribe(self.launcher.keys.control(), lambda k, m: self._control(m))
+        self.launcher.subscribe(self.launcher.keys.control("*"), lambda k, m: self._control(m))
         self.launcher.declare_alive()
         scanner = ScannerProcess(cfg, 0, self.net.bus(cfg, "scanner", 0), clock=self.clock)
         scanner.setup()

@@ -78,7 +78,7 @@ class User:
         if self.role == "robot":
             return [k.status(i), k.event(i), k.knowledge(i), k.models(i), *own]
         if self.role == "ap":
-            return [k.tasks("*"), k.ap(i, "**"), k.control(), *own]
+            return [k.tasks("*"), k.ap(i, "**"), *own]  # ap/i/**: its plan and its own control key
         if self.role == "scanner":
             return [k.poi(), *own]
         if self.role == "launcher":
@@ -98,8 +98,9 @@ class User:
             return [k.poi(), k.stop(), k.collected("scanner", i)]
         if self.role == "launcher":
             # the live view (app/view) also follows the plans, tasks, the fleet map and the model uploads
-            return [k.all_metrics(), k.control(), k.status("*"), k.event("*"), k.collected(), k.stop(), k.plan("*"),
-                    k.tasks("*"), k.knowledge("*"), k.models("*")]
+            # every AP's control key, and the APs' tokens: the launcher takes the end of the mission from the lead
+            return [k.all_metrics(), k.control("*"), k.alive("ap", "*"), k.status("*"), k.event("*"), k.collected(),
+                    k.stop(), k.plan("*"), k.tasks("*"), k.knowledge("*"), k.models("*")]
         raise ValueError(f"unknown role {self.role!r}")
 
 

@@ -50,17 +50,18 @@ KEY_TABLE: tuple[KeySpec, ...] = (
     KeySpec("plan", "ap/<aid>/plan", "plan", publishers=("ap",), subscribers=("ap", "robot", "launcher"),
             note="the lead AP's plan (only the lead publishes, on its own <aid>), to the other APs and to the "
                  "robots, which take tasks only from the AP the plan names for them"),
-    KeySpec("control", "control", "control", publishers=("ap",), subscribers=("launcher",),
-            note="mission_complete from the lead AP (a stop here is refused)"),
+    KeySpec("control", "ap/<aid>/control", "control", publishers=("ap",), subscribers=("launcher",),
+            note="mission_complete and the phase from the lead AP, each AP on its own <aid> alone: the launcher takes "
+                 "them only from the AP that leads when they come (a stop here is refused)"),
     KeySpec("stop", "stop", "control", publishers=("launcher",), subscribers=(*EVERY_ROLE, "launcher"),
             note="stop from the launcher or an operator only (a mission_complete here is refused)"),
     KeySpec("metrics", "metrics/<role>/<id>", "metrics", publishers=EVERY_ROLE, subscribers=("launcher",),
             note="re-sent until collected/<role>/<id> confirms it: a subscriber must keep one per (role, id)"),
     KeySpec("collected", "collected/<role>/<id>", "-", queriers=EVERY_ROLE, declarers=("launcher",),
             note="the launcher answers once it holds that process's metrics"),
-    KeySpec("alive", "alive/<role>/<id>", "-", subscribers=("ap", "robot"), declarers=EVERY_ROLE,
-            note="liveliness tokens; the AP watches alive/*/* for lost robots and APs, a robot alive/ap/* for "
-                 "the lead; ids outside the mission are refused"),
+    KeySpec("alive", "alive/<role>/<id>", "-", subscribers=("ap", "robot", "launcher"), declarers=EVERY_ROLE,
+            note="liveliness tokens; the AP watches alive/*/* for lost robots and APs, a robot and the launcher "
+                 "alive/ap/* for the lead; ids outside the mission are refused"),
 )
 
 
@@ -123,9 +124,22 @@ class Keys:
         """Every key of the mission (access control rules scope a mission with it)."""
         return f"{self.root}/**"
 
-    def control(self) -> str:
-        """mission_complete, from the lead AP to the launcher."""
-        return f"{self.root}/control"
+    def control(self, aid: int | str) -> str:
+        """AP `aid`'s own control key: its mission_complete and phase, to the launcher (`"*"`: every AP's, the
+        launcher's subscription). One key per AP, so that the ACL lets AP a speak only for itself and the launcher
+        can take the end of the mission from the lead alone (app/completion.py `LeadWatch`)."""
+        return self.ap(aid, "control")
+
+    def control_ap(self, key: str) -> int | None:
+        """The AP id a concrete control key names (`bjot/<mission>/ap/<aid>/control`), or None for any other key
+        (another mission's, another leaf, a wildcard, an id that is no number)."""
+        head, sep, rest = key.partition(f"{self.root}/ap/")
+        if head or not sep:
+            return None
+        aid, sep, leaf = rest.partition("/")
+        if not sep or leaf != "control" or not (aid.isascii() and aid.isdigit()) or str(int(aid)) != aid:
+            return None  # only the id as Keys spells it ("00" is no AP's key under the ACL)
+        return int(aid)
 
     def stop(self) -> str:
         """stop, from the launcher (or an operator) to every role: a key of its own, so that the ACL can keep

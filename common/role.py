@@ -271,7 +271,7 @@ class RoleProcess:
         """A stop counts only on the stop key (the launcher's alone under the ACL); nothing else stops a role."""
         msg = item.message
         if msg.kind.name != "stop":
-            if item.key != self.keys.control():  # mission_complete is the launcher's business, on its own key
+            if self.keys.control_ap(item.key) is None:  # mission_complete: the launcher's business, on an AP's key
                 self.refusals.refuse("control", f"{msg.kind.name} on {item.key.rsplit('/', 1)[-1]}")
         elif item.key != self.keys.stop():
             self.refusals.refuse("control", "stop off the stop key", item.key)

@@ -163,7 +163,7 @@ class Dispatch:
         seq = self.control_numbers.number(kind, (done, total, reason))
         msg = wire.ControlMessage(kind=kind, victims_rescued=done, victims_total=total, reason=reason,
                                   sender_role="ap", sender_id=self.pid, seq=seq)
-        self.out.publish(self.keys.control(), msg, "launcher")
+        self.out.publish(self.keys.control(self.pid), msg, "launcher")  # its own control key (common/keys.py)
 
     def phase(self, now: float, phase: tuple[str, int, int]) -> None:
         """The lead's phase to the launcher on the control key, on a change and every PHASE_EVERY_S; logged on a

@@ -20,7 +20,7 @@ from common import wire
 from common.config import load_config
 from common.keys import Keys
 from common.signing import MissionSigning, generate_keys
-from common.transport import Inbound
+from common.transport import Inbound, Presence
 from common.world import build_world
 
 CFG = load_config(overrides=["robots=3", "aps=1", "victims=4", "world.size=16", "seed=3", "mission='cc1'",
@@ -108,7 +108,8 @@ def test_without_state_files_a_robots_own_signed_lie_cannot_complete_the_mission
     first = robot0.sign_report(_status(0, 1, START[0], 0), KEYS.status(0))
     lie = robot0.sign_report(_status(0, 2, START[0], 1, [0, 1, 2, 3]), KEYS.status(0))
     complete = wire.ControlMessage("mission_complete", 4, 4, "all rescued (forged)", "ap", 0, 7)
-    for key, msg in ((KEYS.status(0), first), (KEYS.status(0), lie), (KEYS.control(), complete)):
+    bus.inbox.put(Presence("ap", 0, True))  # AP 0 leads: its claim is weighed on the records
+    for key, msg in ((KEYS.status(0), first), (KEYS.status(0), lie), (KEYS.control(0), complete)):
         bus.inbox.put(Inbound(key, msg))
     collector.drain(bus, 0.0)
     assert collector.complete is None

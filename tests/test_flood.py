@@ -123,7 +123,7 @@ class FakeFleet:
             session.declare_queryable(f"{self.root}/poi", lambda q: q.reply(f"{self.root}/poi", wire.encode(self.poi))),
             session.declare_subscriber(f"{self.root}/robot/*/tasks", self._on_tasks),
             session.declare_subscriber(f"{self.root}/metrics/ap/0", self._on_metrics),
-            session.declare_subscriber(f"{self.root}/control", self._on_control),
+            session.declare_subscriber(f"{self.root}/ap/*/control", self._on_control),
             session.liveliness().declare_subscriber(f"{self.root}/alive/**", self._on_presence),
             # Robots are alive as real ones are (liveliness tokens): the AP plans only for robots alive.
             *(session.liveliness().declare_token(f"{self.root}/alive/robot/{r}") for r in range(ROBOTS)),

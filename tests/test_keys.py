@@ -57,7 +57,8 @@ def test_keys_builds_the_table_patterns(spec) -> None:  # noqa: ANN001
     built = {
         "poi": keys.poi(), "status": keys.status(3), "tasks": keys.tasks(3), "event": keys.event(3),
         "knowledge": keys.knowledge(3), "model_manifest": keys.model_manifest(3, 17),
-        "model_chunk": keys.model_chunk(3, 17, 5), "plan": keys.plan(1), "control": keys.control(), "stop": keys.stop(),
+        "model_chunk": keys.model_chunk(3, 17, 5), "plan": keys.plan(1), "control": keys.control(1),
+        "stop": keys.stop(),
         "metrics": keys.metrics("robot", 3), "collected": keys.collected("robot", 3), "alive": keys.alive("robot", 3),
     }[spec.name]
     assert built == expected

@@ -45,7 +45,7 @@ class _SlowLearned:
 
 def _phases(bus) -> list[wire.ControlMessage]:  # noqa: ANN001
     return [m for key, m in bus.published if isinstance(m, wire.ControlMessage) and m.kind.name == "phase"
-            and key == bus.keys.control()]
+            and key == bus.keys.control(0)]
 
 
 def test_the_lead_ap_publishes_its_phase_with_the_trainings_progress() -> None:

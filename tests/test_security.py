@@ -265,18 +265,18 @@ def test_acl_robot_publishes_only_its_own_keys(secured: dict[str, Any]) -> None:
         launcher = stack.enter_context(open_client(user_cfg(secured, "m1.launcher")))
         robot0 = stack.enter_context(open_client(user_cfg(secured, "m1.robot-0")))
         inbox = Inbox(ap, *AP_READS)
-        control = Inbox(launcher, "bjot/m1/control")
+        control = Inbox(launcher, "bjot/m1/ap/*/control")
         # every subscription live (each propagates on its own); robot 0's own keys pass
         for key in ("bjot/m1/robot/0/status", "bjot/m1/robot/0/event", "bjot/m1/robot/0/model/0/manifest"):
             fence_through(robot0, inbox, key)
-        fence_through(ap, control, "bjot/m1/control")
+        fence_through(ap, control, "bjot/m1/ap/0/control")
         inbox.seen.clear()
         control.seen.clear()
         robot0.put("bjot/m1/robot/1/status", b"spoofed status of robot 1")
         robot0.put("bjot/m1/robot/1/model/1/0", b"spoofed chunk")
         robot0.put("bjot/m1/poi", b"robot posing as the scanner")
         robot0.put("bjot/m1/ap/0/plan", b"robot posing as the lead AP")
-        robot0.put("bjot/m1/control", b"robot declaring the mission complete")
+        robot0.put("bjot/m1/ap/0/control", b"robot declaring the mission complete")
         robot0.put("bjot/m1/stop", b"robot stopping the mission")
         robot0.put("bjot/m1/robot/0/event", b"own event")
         robot0.put("bjot/m1/robot/0/model/1/manifest", b"own manifest")
@@ -289,8 +289,8 @@ def test_acl_robot_publishes_only_its_own_keys(secured: dict[str, Any]) -> None:
             inbox.until(key, payload)
         keys = sorted({k for k, p in inbox.seen if p != b"end"})
         assert keys == ["bjot/m1/robot/0/event", "bjot/m1/robot/0/model/1/manifest"]
-        ap.put("bjot/m1/control", b"control-end")
-        assert [p for _, p in control.until("bjot/m1/control", b"control-end")] == [b"control-end"]
+        ap.put("bjot/m1/ap/0/control", b"control-end")
+        assert [p for _, p in control.until("bjot/m1/ap/0/control", b"control-end")] == [b"control-end"]
 
 
 def test_acl_only_aps_publish_tasks_only_scanner_publishes_poi(secured: dict[str, Any]) -> None:
@@ -416,8 +416,8 @@ def test_stop_is_the_launchers_alone_and_complete_the_aps(secured: dict[str, Any
         # a second launcher session listens: a session's own puts reach its own subscribers without the router
         watcher = stack.enter_context(open_client(user_cfg(secured, "m1.launcher")))
         assert_only_writer(Inbox(scanner, "bjot/m1/stop"), "bjot/m1/stop", launcher, (ap,))  # the launcher stops
-        # an AP declares the mission complete
-        assert_only_writer(Inbox(watcher, "bjot/m1/control"), "bjot/m1/control", ap, (launcher,))
+        # an AP declares the mission complete, on its own control key
+        assert_only_writer(Inbox(watcher, "bjot/m1/ap/0/control"), "bjot/m1/ap/0/control", ap, (launcher,))
 
 
 def test_router_refuses_to_listen_beyond_loopback_unsecured(tmp_path: Path, secured: dict[str, Any]) -> None:
@@ -489,18 +489,19 @@ def test_edge_ap_credentials_are_an_ap_clients_not_a_routers(edge: dict[str, Any
         robot1 = stack.enter_context(open_client(at_ap(edge, 0, "m1.robot-1")))
         stopper = stack.enter_context(open_client(at_ap(edge, 0, "m1.launcher")))
         watched = {"bjot/m1/robot/1/status": robot1, "bjot/m1/robot/1/model/5/manifest": robot1,
-                   "bjot/m1/robot/1/model/5/0": robot1, "bjot/m1/stop": stopper, "bjot/m1/control": ap0}
+                   "bjot/m1/robot/1/model/5/0": robot1, "bjot/m1/stop": stopper, "bjot/m1/ap/0/control": ap0}
         inboxes = {key: Inbox(launcher, key) for key in watched}
         for key, writer in watched.items():  # every subscription has reached AP 0's router
             fence_through(writer, inboxes[key], key)
             inboxes[key].seen.clear()
         for key in watched:
-            if key != "bjot/m1/control":
+            if key != "bjot/m1/ap/0/control":
                 ap0.put(key, b"forged by AP 0's credentials")
-        ap0.put("bjot/m1/control", b"end")
-        assert inboxes["bjot/m1/control"].until("bjot/m1/control", b"end") == [("bjot/m1/control", b"end")]
+        control = "bjot/m1/ap/0/control"
+        ap0.put(control, b"end")
+        assert inboxes[control].until(control, b"end") == [(control, b"end")]
         for key, writer in watched.items():
-            if key != "bjot/m1/control":  # put after the forgery arrived or not: it comes after it either way
+            if key != "bjot/m1/ap/0/control":  # put after the forgery arrived or not: it comes after it either way
                 writer.put(key, b"after")
                 assert inboxes[key].until(key, b"after") == [(key, b"after")], key
         # a session of its own: a session hands what it receives for one subscription to its every matching one
@@ -509,6 +510,24 @@ def test_edge_ap_credentials_are_an_ap_clients_not_a_routers(edge: dict[str, Any
         robot1_far = stack.enter_context(open_client(at_ap(edge, 1, "m1.robot-1")))
         fence_through(robot1_far, own, "bjot/m1/robot/1/status")
         assert greedy.seen + _drain(greedy) == []
+
+
+def test_edge_an_ap_puts_only_on_its_own_control_key(edge: dict[str, Any]) -> None:
+    """Issue 24, the end of the mission from the lead alone: AP 1's own certificate, at either site's router, cannot
+    put on AP 0's control key (dropped at ingress: the launcher, on the other site, gets only AP 0's own put after
+    them), while AP 1's put on its own key crosses the mesh to the launcher (which then weighs who leads:
+    app/completion.py LeadWatch). AP 0 likewise cannot speak on AP 1's key."""
+    with ExitStack() as stack:
+        launcher = stack.enter_context(open_client(at_ap(edge, 1, "m1.launcher")))
+        ap0 = stack.enter_context(open_client(at_ap(edge, 0, "m1.ap-0")))
+        ap1_at_0 = stack.enter_context(open_client(at_ap(edge, 0, "m1.ap-1")))
+        ap1 = stack.enter_context(open_client(at_ap(edge, 1, "m1.ap-1")))
+        ap0_at_1 = stack.enter_context(open_client(at_ap(edge, 1, "m1.ap-0")))
+        lead_key, own_key = "bjot/m1/ap/0/control", "bjot/m1/ap/1/control"
+        # each forger beside the genuine writer at one router: the writer's put takes the forgery's path, after it
+        for writer, forger, key in ((ap0, ap1_at_0, lead_key), (ap0_at_1, ap1, lead_key), (ap1, ap0_at_1, own_key),
+                                    (ap1_at_0, ap0, own_key)):  # the last: AP 1's own claim across the mesh
+            assert_only_writer(Inbox(launcher, key), key, writer, (forger,))
 
 
 def test_edge_ap_router_refuses_clients_without_valid_credentials(edge: dict[str, Any]) -> None:
@@ -632,6 +651,27 @@ def test_edge_mesh_rule_names_the_routers_and_forwards_no_delete(auth: str) -> N
     clients = {n for s in acl["subjects"] if s["id"] == "m1/all" for key in ("cert_common_names", "usernames")
                for n in s.get(key, [])}
     assert {"m1.ap-0", "m1.ap-1"} <= clients and not {"m1.router-0", "m1.router-1"} & clients
+
+
+@pytest.mark.parametrize("topology", ["star", "edge"])
+def test_acl_gives_each_ap_its_own_control_key_and_the_launcher_the_aps_tokens(topology: str) -> None:
+    """Issue 24: AP a publishes on `ap/a/**` (its plan and its own control key), no AP on the old shared `control`
+    key or another AP's; the launcher reads every AP's control key and the APs' liveliness tokens (who leads), and
+    the edge's mesh carries both."""
+    acl = zc.acl_config({"m1": (3, 3)}, topology, "mtls")
+    rules = {r["id"]: r for r in acl["rules"]}
+    for a in range(3):
+        published = rules[f"m1.ap-{a}/publish"]["key_exprs"]
+        assert f"bjot/m1/ap/{a}/**" in published and "bjot/m1/control" not in published
+        assert not [k for k in published if k.startswith("bjot/m1/ap/") and not k.startswith(f"bjot/m1/ap/{a}/")]
+    for user in ("robot-0", "scanner", "launcher"):
+        assert not [k for k in rules[f"m1.{user}/publish"]["key_exprs"] if k.endswith("/control")], user
+    reads = rules["m1.launcher/observe"]["key_exprs"]
+    assert {"bjot/m1/ap/*/control", "bjot/m1/alive/ap/*"} <= set(reads) and "bjot/m1/control" not in reads
+    assert "declare_liveliness_subscriber" in rules["m1.launcher/observe"]["messages"]
+    assert "liveliness_token" in rules["m1.launcher/deliver"]["messages"]
+    if topology == "edge":
+        assert {"bjot/m1/ap/*/control", "bjot/m1/alive/ap/*"} <= set(rules["m1/forward"]["key_exprs"])
 
 
 def test_secured_edge_configs_give_each_ap_a_client_and_each_site_router_its_own(tmp_path: Path) -> None:

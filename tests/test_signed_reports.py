@@ -25,7 +25,7 @@ from common.errors import ConfigError
 from common.keys import Keys
 from common.signing import MissionSigning, generate_keys, report_signed_bytes
 from common.testing.fakebus import FakeNetwork
-from common.transport import Inbound
+from common.transport import Inbound, Presence
 from common.trust import Refusals
 from common.world import build_world, scan_pois
 from edge.lead import Lead
@@ -197,10 +197,11 @@ def _walked(rid: int, victims: list[int], seq: int) -> wire.StatusMessage:
 def test_forged_statuses_and_a_forged_complete_do_not_end_a_secured_mission_without_state_files(
         tmp_path: Path) -> None:
     collector, bus = _collector(tmp_path, LAUNCHER)
-    for item in (Inbound(KEYS.status(0), _walked(0, [0], 1)),
+    for item in (Presence("ap", 0, True),  # AP 0 leads: its claims are weighed on the records
+                 Inbound(KEYS.status(0), _walked(0, [0], 1)),
                  Inbound(KEYS.status(2), _status(2, 9, [1, 2, 3], steps=30, version=1)),  # AP 1 as robot 2
                  Inbound(KEYS.event(2), _event(2, 3, "rescued", 3)),
-                 Inbound(KEYS.control(), _complete(1))):
+                 Inbound(KEYS.control(0), _complete(1))):
         bus.inbox.put(item)
     collector.drain(bus, 0.0)
     assert collector.complete is None and collector.rescued == {0} and 2 not in collector.status
@@ -213,7 +214,7 @@ def test_forged_statuses_and_a_forged_complete_do_not_end_a_secured_mission_with
             _event(2, 10 + v, "rescued", v), x=x, y=y, steps=_walked(2, list(range(1, v + 1)), 1).steps),
             KEYS.event(2))))
     bus.inbox.put(Inbound(KEYS.status(2), _walked(2, [1, 2, 3], 2)))
-    bus.inbox.put(Inbound(KEYS.control(), _complete(1)))
+    bus.inbox.put(Inbound(KEYS.control(0), _complete(1)))
     collector.drain(bus, 0.0)
     assert collector.complete is not None and collector.rescued == {0, 1, 2, 3}
 

@@ -216,7 +216,7 @@ def test_ap_refuses_claims_in_a_forged_restart() -> None:
 def test_stop_counts_only_on_the_stop_key() -> None:
     m = Mission()
     stop = wire.ControlMessage("stop", 0, 8, "forged", "launcher", 0, 1)
-    m.ap._on_control(Inbound(m.ap.keys.control(), stop))
+    m.ap._on_control(Inbound(m.ap.keys.control(0), stop))
     assert not m.ap.stop_requested.is_set() and m.refused() == {"control": {"stop off the stop key": 1}}
     m.ap._on_control(Inbound(m.ap.keys.stop(), stop))
     assert m.ap.stop_requested.is_set()
@@ -311,7 +311,7 @@ def _aimed(rnd: random.Random, msg: wire.Message, cfg) -> wire.Message:  # noqa:
 def _keys_for(keys, msg: wire.Message, rnd: random.Random) -> str:  # noqa: ANN001
     rid = getattr(msg, "robot_id", rnd.randrange(3))
     return rnd.choice([keys.status(rid), keys.event(rid), keys.tasks(rid), keys.knowledge(rid), keys.plan(0),
-                       keys.plan(1), keys.control(), keys.stop(), keys.poi(), keys.status(rnd.randrange(9))])
+                       keys.plan(1), keys.control(1), keys.stop(), keys.poi(), keys.status(rnd.randrange(9))])
 
 
 @pytest.mark.parametrize("seed", [1, 2])
