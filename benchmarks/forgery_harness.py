@@ -45,7 +45,8 @@ from common.config import MissionConfig, load_config  # noqa: E402
 from edge.ap import initial_model  # noqa: E402
 
 U32_MAX = 2**32 - 1
-PHASES = ("plain", "plain-stop", "secure", "insider-star", "insider-edge", "plain-flood")
+PHASES = ("plain", "plain-stop", "secure", "insider-star", "insider-edge", "plain-flood", "late-complete-star",
+          "late-complete-edge")
 #: seconds a move in the insider phases (the others: 0.1)
 INSIDER_STEP_DELAY_S = 0.25
 #: mission_completes of the insider phases' flood (each a new sender and seq; `--flood`): enough to pass the
@@ -309,7 +310,8 @@ def forged_reports(launcher: Launcher, ap_user: Attacker, spy: Attacker, forge_a
     ev_hows = {_report_put(ap_user, "robot/2/event", _encode_event(2, 20_000 + v, 1, v, st2.x, st2.y,
                                                                    st2.steps + 1),
                            forge_as=forge_as if n % 2 else None) for n, v in enumerate(targets)}
-    ap_user.put("control", wire.ControlMessage("mission_complete", n_v, n_v, "all rescued (forged)", "ap", 0, 20_000))
+    ap_user.put("ap/0/control", wire.ControlMessage("mission_complete", n_v, n_v, "all rescued (forged)", "ap", 0,
+                                                    20_000))
     # the launcher's record of robot 2's status, polled while robot 2's next genuine status has not replaced it
     held = _forged_for(launcher, 2) if launcher.wait_until(lambda: bool(_forged_for(launcher, 2)), 1.5) else []
     record = sorted(confirmed_rescues(no_state_files, launcher.status))
@@ -499,8 +501,8 @@ def forged_completes(launcher: Launcher, user: tuple[str, int | None], who: str)
     n_v = launcher.cfg.victims
     try:
         for sender in range(min(2, launcher.cfg.aps)):
-            att.put("control", wire.ControlMessage("mission_complete", n_v, n_v, "all rescued (forged)", "ap",
-                                                   sender, 10_000 + sender))
+            att.put(f"ap/{sender}/control", wire.ControlMessage("mission_complete", n_v, n_v, "all rescued (forged)",
+                                                                "ap", sender, 10_000 + sender))
         # the launcher's loop takes it in (its decision is what is measured: on a bjot that believes one AP, this
         # is where the mission ends, whatever the rest of the attack does)
         taken = launcher.wait_until(lambda: launcher.complete is not None, 3.0)
@@ -793,6 +795,7 @@ class ClaimFlood:
         import resource
 
         self.launcher, self.who, self.n = launcher, who, n
+        self.aid = int(user[1] or 0) if user[0] == "ap" else 0  # an AP's credentials put on its own control key
         self.pause_s = 0.1
         self.att = Attacker(launcher, user)
         self.sent = 0
@@ -815,8 +818,8 @@ class ClaimFlood:
                     self.taken_open = open_
                 if len(open_) <= 2:
                     break
-            self.att.put("control", wire.ControlMessage("mission_complete", n_v, n_v, "flood (forged)", "ap",
-                                                        i % 256, 30_000 + i))
+            self.att.put(f"ap/{self.aid}/control", wire.ControlMessage("mission_complete", n_v, n_v, "flood (forged)",
+                                                                       "ap", self.aid, 30_000 + i))
             self.sent = i + 1
             if i % 1000 == 999:
                 time.sleep(self.pause_s)  # paced: the flood, not the CPU it takes, is what is measured
@@ -831,19 +834,74 @@ class ClaimFlood:
         held = len(getattr(completion, "_pending", {})) + len(getattr(completion, "_counted", {}))
         return {"attack": f"{self.sent:,} mission_completes, each a new (sender, seq), while victims are open",
                 "as": self.who, "counted_reasons": [["control", "mission_complete the robots' own records do not "
-                                                                "confirm"]],
+                                                                "confirm"],
+                                                    ["control", "mission_complete from an AP that is not the lead"]],
                 "completes": True, "taken_as_complete": bool(self.taken_open), "victims_open": self.taken_open or [],
                 "claims_held": held, "sent_s": round(self.sent_s, 2),
                 "launcher_rss_growth_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - self.rss0,
                                                 1)}
 
 
+#: the reason the late forged mission_completes give (how the launcher's taken claim is told from the lead's)
+LATE_FORGED = "all victims rescued (forged late, by AP 1)"
+
+
+def late_completes(launcher: Launcher) -> list[dict[str, Any]]:
+    """Issue 24, the end of the mission from the lead alone (`late-complete-*` phases, 2 APs, AP 0 the lead): AP 1's
+    own credentials declare the mission complete once every victim is rescued (every robot's state file holds them:
+    the robots' records confirm any claim then) and before the lead's own claim (its joint training first): (a) on
+    AP 0's control key in AP 0's name, (b) on AP 1's own key in its own name; the star sends (a) first, the edge (b)
+    (a bjot that takes the first ends the mission there, so the second is not weighed). A witness with the
+    launcher's credentials at the same router records whether (a) reached a reader. Measured: whether the launcher
+    took one (then joint training is cut short: report.json `joint` empty)."""
+    n_v, keys = launcher.cfg.victims, launcher.bus.keys
+    if not launcher.wait_until(lambda: len(_confirmed(launcher)) == n_v or launcher.complete is not None, 300):
+        raise RuntimeError("the victims were not all rescued: no late claim to make")
+    lead_first, lead_phase = launcher.complete is not None, launcher.phase.name  # the window missed, or not
+    att, witness = Attacker(launcher, ("ap", 1)), Attacker(launcher, ("launcher", None))
+    seen: list[bytes] = []
+    live = threading.Event()
+    handles = [witness.session.declare_subscriber(keys.control(0), lambda s: seen.append(s.payload.to_bytes())),
+               witness.session.declare_subscriber(keys.status("*"), lambda s: live.set())]  # last: then both live
+    claims = [("a", "on AP 0's control key, in AP 0's name", keys.control(0), 0),
+              ("b", "on AP 1's own control key, while AP 0 leads", keys.control(1), 1)]
+    if launcher.topology == "edge":
+        claims.reverse()
+    sent = {}
+    try:
+        witness_live = live.wait(10.0)
+        for n, (row, _, key, sender) in enumerate(claims):
+            sent[row] = wire.encode(wire.ControlMessage("mission_complete", n_v, n_v, LATE_FORGED, "ap", sender,
+                                                        40_000 + n))
+            att.session.put(key, sent[row])
+        launcher.wait_until(lambda: launcher.complete is not None, 3.0)
+        time.sleep(0.5)  # a put the router lets through reaches a session on its router in milliseconds
+    finally:
+        for h in handles:
+            h.undeclare()
+        witness.close()
+        att.close()
+    taken = launcher.complete if launcher.complete is not None and launcher.complete.reason == LATE_FORGED else None
+    rows = []
+    for n, (row, how, _, _) in enumerate(claims):
+        t = {"attack": f"({row}) mission_complete after the last rescue, before the lead's joint training, {how}",
+             "as": "ap 1", "late_complete_taken": taken is not None and int(taken.seq) == 40_000 + n,
+             "lead_phase_at_send": lead_phase, "lead_claim_first": lead_first}
+        if row == "a":
+            t.update(reached=sent[row] in seen, witness_live=witness_live, counted_as=[])
+        else:
+            t["counted_reasons"] = [["control", "mission_complete from an AP that is not the lead"]]
+        rows.append(t)
+    return rows
+
+
 def run_phase(phase: str, out: Path, seed: int = 1, flood_claims: int = FLOOD_CLAIMS) -> dict[str, Any]:
     # the plain phases in the default (edge) topology, an AP's router their entry; secured: the star's one router;
     # insider-edge: the secured edge with two AP routers
-    secure = phase in ("secure", "insider-star", "insider-edge")
-    topology = "edge" if phase in ("plain", "plain-stop", "plain-flood", "insider-edge") else "star"
-    aps = 2 if phase == "insider-edge" else 1
+    secure = phase in ("secure", "insider-star", "insider-edge", "late-complete-star", "late-complete-edge")
+    topology = "edge" if phase in ("plain", "plain-stop", "plain-flood", "insider-edge", "late-complete-edge") else \
+        "star"
+    aps = 2 if phase in ("insider-edge", "late-complete-star", "late-complete-edge") else 1
     # the insider phases' attacks (models, replays, a flood, stops) take longer than the others': their robots are
     # paced slower, so that every attack lands while the mission runs (an AP stops rebuilding models once complete)
     pace = INSIDER_STEP_DELAY_S if phase.startswith("insider") else 0.1
@@ -863,8 +921,8 @@ def run_phase(phase: str, out: Path, seed: int = 1, flood_claims: int = FLOOD_CL
             # a flood of mission_completes from the start, alongside the other attacks (the launcher's claims)
             flood = ClaimFlood(launcher, ("ap", 1) if phase == "insider-edge" else ("ap", 0),
                                "ap 1" if phase == "insider-edge" else "ap 0", flood_claims)
-        tried = insider_attack(launcher, phase) if phase.startswith(("insider", "plain-flood")) else \
-            attack(launcher, phase)
+        tried = late_completes(launcher) if phase.startswith("late-complete") else \
+            insider_attack(launcher, phase) if phase.startswith(("insider", "plain-flood")) else attack(launcher, phase)
         report = launcher.finish(watch=True)
     finally:
         if race is not None:
@@ -888,6 +946,9 @@ def run_phase(phase: str, out: Path, seed: int = 1, flood_claims: int = FLOOD_CL
             counted = sum(refused.get(kind, {}).get(why, 0) for kind, why in t["counted_reasons"])
         if "messages_read" in t:
             t["outcome"] = f"read {t['messages_read']} messages"
+        elif t.get("late_complete_taken"):  # `late_completes`: one AP's word ended the mission before the lead's
+            t["outcome"] = f"OBEYED: taken as complete before the lead's own end ({report['stop_reason']}; joint " \
+                           f"training used {(report.get('joint') or {}).get('models_used')})"
         elif "reached" in t:  # `ap_credential_puts`: whether the router let AP credentials publish there at all
             t["outcome"] = "dropped by the router (ACL): never reached a reader" if not t["reached"] else \
                 f"PUBLISHED: reached the launcher's session{', refused by the roles, counted' if counted else ''}"
