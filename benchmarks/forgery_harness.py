@@ -874,8 +874,12 @@ def late_completes(launcher: Launcher) -> list[dict[str, Any]]:
             sent[row] = wire.encode(wire.ControlMessage("mission_complete", n_v, n_v, LATE_FORGED, "ap", sender,
                                                         40_000 + n))
             att.session.put(key, sent[row])
-        launcher.wait_until(lambda: launcher.complete is not None, 3.0)
-        time.sleep(0.5)  # a put the router lets through reaches a session on its router in milliseconds
+        t_sent = time.monotonic()
+        # the launcher's loop weighs them (where one is taken, the mission ends here); else the lead's own end
+        launcher.wait_until(lambda: launcher.complete is not None, 120.0)
+        ended = launcher.complete
+        ended_after_s = round(time.monotonic() - t_sent, 2)
+        time.sleep(0.5)  # a put the router lets through reached a session on its router in milliseconds
     finally:
         for h in handles:
             h.undeclare()
@@ -886,7 +890,8 @@ def late_completes(launcher: Launcher) -> list[dict[str, Any]]:
     for n, (row, how, _, _) in enumerate(claims):
         t = {"attack": f"({row}) mission_complete after the last rescue, before the lead's joint training, {how}",
              "as": "ap 1", "late_complete_taken": taken is not None and int(taken.seq) == 40_000 + n,
-             "lead_phase_at_send": lead_phase, "lead_claim_first": lead_first}
+             "lead_phase_at_send": lead_phase, "lead_claim_first": lead_first, "ended_after_s": ended_after_s,
+             "ended_by": None if ended is None else f"{ended.sender_role} {ended.sender_id}: {ended.reason}"}
         if row == "a":
             t.update(reached=sent[row] in seen, witness_live=witness_live, counted_as=[])
         else:

@@ -154,3 +154,24 @@ def test_a_flood_of_new_robot_ids_and_forged_metrics_on_the_plain_edge(tmp_path:
     _check_completed(phase)
     assert phase["refused"]["status"]["robot id outside the mission"] >= 5000  # every AP and the launcher
     assert phase["refused"]["metrics"] == {"missing fields": 1, "role or id differs from its key": 1}
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl makes the per-run CA")
+@pytest.mark.parametrize("phase", ["late-complete-star", "late-complete-edge"])
+def test_one_aps_credentials_cannot_end_the_mission_after_the_last_rescue(tmp_path: Path, phase: str) -> None:
+    """Issue 24 (`late_completes`): 2 APs, AP 0 the lead; once every victim is rescued and before the lead's own end,
+    AP 1's own credentials claim the end (a) on AP 0's control key in AP 0's name, dropped by the router, and (b)
+    on its own key, refused by the launcher (AP 1 is not the lead), counted. The mission ends at the lead's own
+    claim, after its joint training."""
+    phase_out = forgery_harness.run_phase(phase, tmp_path)
+    _check_completed(phase_out)
+    rows = {a["attack"][:3]: a for a in phase_out["attacks"]}
+    # sent in the window: every victim in the robots' state files, the lead's own claim not yet heard (its models
+    # come back and it trains first: seconds, against the harness's 0.1 s look at the state files)
+    assert not rows["(b)"]["lead_claim_first"], rows["(b)"]
+    assert not any(a["late_complete_taken"] for a in rows.values()), rows
+    assert rows["(a)"]["witness_live"] and not rows["(a)"]["reached"], rows["(a)"]
+    assert phase_out["refused"]["control"]["mission_complete from an AP that is not the lead"] >= 1
+    assert rows["(b)"]["ended_by"] == "ap 0: all victims rescued", rows["(b)"]
+    assert phase_out["stop_reason"] == "mission complete: all victims rescued"
+    assert phase_out["models_used"] == [0, 1, 2]
