@@ -135,6 +135,15 @@ def _ap_counters(cfg: MissionConfig, c: Mapping[str, Any]) -> str | None:
     return None
 
 
+def _loop_timing(v: Any) -> bool:
+    """A role's `loop` (common/loop_timing.py snapshot): numbers, a flag, and `worst`, a mapping of numbers."""
+    if not isinstance(v, dict) or len(v) > 16:
+        return False
+    worst = v.get("worst", {})
+    return isinstance(worst, dict) and len(worst) <= 8 and all(_num(x) for x in worst.values()) and \
+        all(_num(x) or isinstance(x, bool) for k, x in v.items() if k != "worst")
+
+
 def check_metrics(cfg: MissionConfig, role: str, role_id: int, report: Any) -> str | None:
     """Why a process's final report (the metrics message's `counters`, common/role.py `finish`) is refused, or
     None: it must name the process it came from and carry every field the report reads, with values in range."""
@@ -152,6 +161,8 @@ def check_metrics(cfg: MissionConfig, role: str, role_id: int, report: Any) -> s
     for name in ("cpu_s", "max_rss_mb", "private_mb", "wall_s", "started_mono"):
         if not _optional(report, name, _num):
             return f"{name} out of range"
+    if not _optional(report, "loop", _loop_timing):
+        return "loop malformed"
     refused = report.get("refused") or {}
     if not isinstance(refused, dict) or not all(
             isinstance(r, dict) and all(_count(n) for n in r.values()) for r in refused.values()):

@@ -94,6 +94,8 @@ def build_report(cfg: MissionConfig, world: World, metrics: dict[tuple[str, int]
                           "exit_code": p.get("exit_code"), "cpu_s": m.get("cpu_s") if m else None,
                           "max_rss_mb": m.get("max_rss_mb") if m else None,
                           "private_mb": m.get("private_mb") if m else None,
+                          # the main loop's longest stall (common/loop_timing.py; vetted by app/collector_checks.py)
+                          **({"loop": m["loop"]} if m and isinstance(m.get("loop"), dict) else {}),
                           **({"app_bytes": totals(m.get("bytes", {}))} if m else {})})
     bytes_section = merge([m["bytes"] for m in metrics.values()])
     _since_launch(aps, started_mono)

@@ -939,7 +939,23 @@ def run_phase(phase: str, out: Path, seed: int = 1, flood_claims: int = FLOOD_CL
         "models_used": (report.get("joint") or {}).get("models_used"),
         # the launcher's own weighing of the robots' rescue claims (absent on a bjot before it)
         "rescue_claims": {k: v for k, v in (report.get("rescue_claims") or {}).items() if k != "by_robot"} or None,
+        **ap_loop_stalls(report),
     }
+
+
+def ap_loop_stalls(report: dict[str, Any]) -> dict[str, Any]:
+    """Issue 24, no AP loop stall over 1 s: each AP's own measure of its main loop (report.json `processes[].loop`,
+    common/loop_timing.py): the worst wall gap between two turns, the worst of the loop's own part of a gap (the gap
+    less the time the kernel ran other processes: what an attack can cause), gaps over 0.25 s and 1 s, and when the
+    worst came (seconds since that AP started). Empty on a bjot before the measure."""
+    loops = {int(p["id"]): p["loop"] for p in report["processes"] if p["role"] == "ap" and "loop" in p}
+    if not loops:
+        return {}
+    return {"ap_loop": {str(a): {k: lp.get(k) for k in ("max_gap_s", "max_own_s", "max_turn_cpu_s", "gaps_over_0_25_s",
+                                                        "gaps_over_1_s", "own_over_1_s", "worst")}
+                        for a, lp in sorted(loops.items())},
+            "ap_worst_gap_s": max(float(lp["max_gap_s"]) for lp in loops.values()),
+            "ap_worst_own_stall_s": max(float(lp["max_own_s"]) for lp in loops.values())}
 
 
 def _race_outcome(report: dict[str, Any], rid: int) -> str:
@@ -974,6 +990,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     out = args.out or Path(tempfile.mkdtemp(prefix="bjot-forgery-"))
     phases = [run_phase(p, out, args.seed, args.flood) for p in args.phases]
+    for p in phases:  # the worst AP loop stall per phase, on stderr (the JSON below has it too)
+        print(f"{p['phase']}: AP loop worst gap {p.get('ap_worst_gap_s')} s, own {p.get('ap_worst_own_stall_s')} s",
+              file=sys.stderr)
     print(json.dumps({"phases": phases, "totals": summary(phases), "run_folders": str(out)}, indent=1))
     return 0
 

@@ -20,6 +20,7 @@ from typing import Any
 from common import wire
 from common.config import MissionConfig
 from common.errors import BjotError
+from common.loop_timing import LoopTiming
 from common.signing import MissionSigning
 from common.transport import Bus, Inbound, Presence
 from common.trust import Refusals
@@ -203,6 +204,7 @@ class RoleProcess:
         self.released = threading.Event()  # a signal: no reason to linger any more
         self.stop_at = 0.0
         self.watchdog: threading.Timer | None = None  # ends the process EXIT_DEADLINE_S after a stop, whatever
+        self.loop = LoopTiming()  # the gaps between the main loop's turns (`run`): report `loop`
 
     @classmethod
     def check_id(cls, cfg: MissionConfig, pid: int) -> None:
@@ -237,6 +239,7 @@ class RoleProcess:
             self.bus.declare_alive()
             give_up_at = self.started + self.cfg.timeout_s + ORPHAN_GRACE_S
             while not self.stop_requested.is_set():
+                self.loop.turn()
                 busy = self.tick()
                 self._drain(0.0 if busy else self.idle_wait_s)
                 if self.clock() > give_up_at:
@@ -340,6 +343,7 @@ class RoleProcess:
             # the whole process: every thread, Zenoh's included (an AP of the edge topology routes in them)
             "cpu_s": round(time.process_time(), 3),
             "max_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1),
+            "loop": self.loop.snapshot(),  # the main loop's longest stall (common/loop_timing.py)
             **_memory_now(),
             "stop_reason": self.stop_reason,
             "error": self.error,
