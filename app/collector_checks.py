@@ -92,9 +92,12 @@ def _robot_counters(cfg: MissionConfig, c: Mapping[str, Any]) -> str | None:
     if not isinstance(rescued, list) or len(rescued) > cfg.victims or \
             not all(_count(v, cfg.victims - 1) for v in rescued) or len(set(rescued)) != len(rescued):
         return "rescued list does not fit the mission"
-    for name in ("steps", "charges"):
+    for name in ("steps", "charges", "expedition_waits", "expedition_wait_steps"):
         if not _optional(c, name, _count):
             return f"{name} out of range"
+    if not _optional(c, "expedition_claims_disbelieved", lambda v: isinstance(v, list) and len(v) <= cfg.robots
+                     and all(_count(r, cfg.robots - 1) for r in v)):
+        return "expedition_claims_disbelieved out of range"
     for name in ("distance", "energy_used", "battery", "first_move_mono"):
         if not _optional(c, name, _num):
             return f"{name} out of range"

@@ -41,12 +41,26 @@ OUT, COMMITTED, STRANDED = 0, 1, 2
 #: A receiver forgets another robot's commitment not heard again for this long (it is repeated with every status,
 #: 0.5 s): a robot killed on its way holds no station for ever.
 COMMIT_CLAIM_TTL_S = 3.0
-#: A robot waits at its point of no return for another robot's commitment this many of its steps at most (a bound on
-#: top of the claim's time to live; a committed expedition ends within one battery's moves).
+#: A robot waits at its points of no return for other robots' commitments to one station this many of its steps at
+#: most, over the whole mission (a bound on top of the claims' own bound below: whoever claims, and however often).
 MAX_WAIT_STEPS = 5000
+#: A committed expedition ends within one battery's moves: past its point of no return it charges or strands, and
+#: every move costs at least 1 of the battery's `FULL_ENERGY`.
+COMMIT_MOVES = int(FULL_ENERGY)
+#: A move's own time on a slow, loaded machine (the pathfinder's), on top of the mission's pacing (`step_delay_s`).
+SLOW_MOVE_S = 0.05
+#: How many times over its plausible length a robot's commitments to one station may be believed, in all, in a mission
+#: (room for a slow machine, and for a robot committing to the same station again).
+COMMIT_MARGIN = 3.0
 #: After an expedition of the fleet's stranded on its way to a station, one to it commits only while the known part of
 #: its optimistic rest plus this many times the unknown part (times the inflation so far) fits the battery.
 STRANDED_COMMIT = 2.5
+
+
+def plausible_commit_s(step_delay_s: float) -> float:
+    """How long one committed expedition can last, at most, on a mission paced at `step_delay_s` a move, on a slow
+    machine: `COMMIT_MOVES` moves of `step_delay_s` + `SLOW_MOVE_S` each."""
+    return COMMIT_MOVES * (max(0.0, step_delay_s) + SLOW_MOVE_S)
 
 
 @dataclass
@@ -54,28 +68,47 @@ class FleetExpeditions:
     """What a robot knows of the other robots' expeditions, from their knowledge messages: which robot is committed to
     which station now (`committed`, forgotten when not heard for `COMMIT_CLAIM_TTL_S`) and which stations an
     expedition stranded on the way to (`stranded`: final, a stranded robot never moves again). Pure: the caller passes
-    the time."""
+    the time.
+
+    A claim is believed only as long as it is physically possible (issue 24: a robot's own key could claim a
+    commitment for ever, re-sending it within its time to live, and keep every other robot waiting at every point of
+    no return): the time each robot's commitments to each station were believed adds up (`held`, each stretch at
+    most the time to live), and once one passes `max_held` (`COMMIT_MARGIN` times a committed expedition's plausible
+    length, on the caller's clock) that robot's commitments are not believed again, to any station (`disbelieved`:
+    a robot whose claim outlived its battery lies, or is broken; the waiting rule is an optimisation, never safety)."""
 
     committed: dict[int, int] = field(default_factory=dict)  # robot -> station target id it is committed to
     stranded: dict[int, int] = field(default_factory=dict)  # robot -> station its expedition stranded on the way to
     heard: dict[int, float] = field(default_factory=dict)  # robot -> when its commitment was last heard
+    #: the most time one robot's commitments to one station are believed in a mission (the caller's clock's unit)
+    max_held: float = COMMIT_MARGIN * plausible_commit_s(0.005)
+    held: dict[tuple[int, int], float] = field(default_factory=dict)  # (robot, station) -> time believed so far
+    disbelieved: set[int] = field(default_factory=set)  # robots whose commitments are not believed any more
 
     def note(self, robot: int, claim: tuple[int, int] | None, now: float) -> None:
         """Robot `robot`'s expedition as its latest knowledge message says: (station, state), or None (on none)."""
+        self._close(robot, now)
         if claim is not None and claim[1] == STRANDED:
             self.stranded[robot] = int(claim[0])
-        if claim is not None and claim[1] == COMMITTED:
+        if claim is not None and claim[1] == COMMITTED and robot not in self.disbelieved:
             self.committed[robot] = int(claim[0])
             self.heard[robot] = now
-        else:
-            self.committed.pop(robot, None)
-            self.heard.pop(robot, None)
 
     def expire(self, now: float, ttl: float = COMMIT_CLAIM_TTL_S) -> None:
         """Forget the commitments not heard for `ttl` seconds (the robot was killed, or its messages are lost)."""
         for robot in [r for r, t in self.heard.items() if now - t > ttl]:
-            self.committed.pop(robot, None)
-            self.heard.pop(robot, None)
+            self._close(robot, now, ttl)
+
+    def _close(self, robot: int, now: float, ttl: float = COMMIT_CLAIM_TTL_S) -> None:
+        """The stretch robot `robot`'s commitment was believed since it was last heard ends at `now` (at most `ttl`
+        of it): added to `held`; past `max_held`, the robot is disbelieved."""
+        station, since = self.committed.pop(robot, None), self.heard.pop(robot, None)
+        if station is None or since is None:
+            return
+        key = (robot, station)
+        self.held[key] = self.held.get(key, 0.0) + min(max(0.0, now - since), ttl)
+        if self.held[key] > self.max_held:
+            self.disbelieved.add(robot)
 
     def committed_to(self, station: int) -> bool:
         """Whether another robot is committed to station `station` (a target id) now."""
@@ -104,8 +137,10 @@ class Expeditions:
         self._from_estimate = 1.0  # its optimistic way then
         self._commit_factor = EXPEDITION_COMMIT  # this expedition's commit rule (`RETRY_COMMIT` on a retry)
         self.station: int | None = None  # the station (a target id) this expedition set out for
-        self.fleet = FleetExpeditions()  # the other robots' expeditions (the robot process keeps it up to date)
-        self._waited = 0  # steps waited at this expedition's point of no return for another robot's outcome
+        # the other robots' expeditions (the robot process keeps it up to date, on its clock: seconds)
+        self.fleet = FleetExpeditions(max_held=COMMIT_MARGIN * plausible_commit_s(ex.cfg.step_delay_s))
+        self._waited: dict[int, int] = {}  # station -> steps waited at points of no return for it (whole mission)
+        self._has_waited = False  # this expedition waited already (counted in `waits`)
         self.waits = 0  # expeditions that waited there (a metric: `expedition_waits`)
 
     def set_out(self, task: int, here: int, st_to_v: np.ndarray) -> bool:
@@ -119,7 +154,7 @@ class Expeditions:
         ex.expedition = True
         ex.expeditions += 1
         self.station = ex.n_victims + target
-        self._waited = 0
+        self._has_waited = False
         self._from_energy = ex.body.energy_used
         self._from_estimate = float(ex.distances.station_matrix()[here - ex.n_victims, target])
         # A retry commits on `RETRY_COMMIT` only when nothing else in its queue can be done from here: a robot that
@@ -142,19 +177,25 @@ class Expeditions:
     def waits_for_the_fleet(self) -> bool:
         """At its point of no return (one more move may leave the way back), not yet committed, while another robot
         is committed to the same station: wait here, where it can still come back, for that outcome (the fleet's map
-        then shows it: the way there seen free, or the walls that stranded it). At most `MAX_WAIT_STEPS` steps."""
+        then shows it: the way there seen free, or the walls that stranded it). At most `MAX_WAIT_STEPS` steps per
+        station over the mission (and each claim only as long as the fleet's record believes it: `FleetExpeditions`)."""
         ex = self.ex
         if (not ex.expedition or self.committed or self.station is None or ex.leg_target(ex.queue[0]) != self.station
-                or not self.fleet.committed_to(self.station) or self._waited >= MAX_WAIT_STEPS):
+                or not self.fleet.committed_to(self.station) or self.waited(self.station) >= MAX_WAIT_STEPS):
             return False
         back = ex.distances.safe_distance(ex.body.position, fresh=True, raw=True)
         # A move costs at most √2 and adds at most √2 to the way back: while this holds the next move is still free.
         if ex.body.battery - 2.0 * math.sqrt(2.0) >= back + RESERVE - 1e-9:
             return False
-        if self._waited == 0:
+        if not self._has_waited:
             self.waits += 1
-        self._waited += 1
+            self._has_waited = True
+        self._waited[self.station] = self.waited(self.station) + 1
         return True
+
+    def waited(self, station: int | None = None) -> int:
+        """Steps waited at points of no return for station `station` (a target id), or for all, in this mission."""
+        return sum(self._waited.values()) if station is None else self._waited.get(station, 0)
 
     def relocate(self, station: int) -> bool:
         """A station task (target id) the AP planned beyond the tether (a relocation, edge/relocation.py): when the
@@ -175,7 +216,7 @@ class Expeditions:
         ex.expedition = True
         ex.expeditions += 1
         self.station = station  # the fleet sees this expedition too (`claim`)
-        self._waited = 0
+        self._has_waited = False
         self._from_energy = ex.body.energy_used
         self._from_estimate = opt
         self._commit_factor = RELOCATION_COMMIT

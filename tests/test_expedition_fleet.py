@@ -14,7 +14,16 @@ from common.world import World, distance_fields
 from policy.pathfinding import AStarReplanPathfinder
 from robot.body import RobotBody
 from robot.executor import TaskExecutor
-from robot.expedition import COMMIT_CLAIM_TTL_S, COMMITTED, OUT, STRANDED, FleetExpeditions
+from robot.expedition import (
+    COMMIT_CLAIM_TTL_S,
+    COMMIT_MARGIN,
+    COMMIT_MOVES,
+    COMMITTED,
+    MAX_WAIT_STEPS,
+    OUT,
+    STRANDED,
+    FleetExpeditions,
+)
 
 
 def test_the_fleet_record_of_commitments_and_strandings() -> None:
@@ -44,6 +53,8 @@ def _fleet_walk(world: World, queues: list[list[int]], delays: list[int], share:
         ex = TaskExecutor(RobotBody(world, r), AStarReplanPathfinder(world.width, world.height), world.targets(), n_v,
                           RobotConfig())
         ex.assign(queue, 1)
+        # the walk's clock is its turn, one move of every robot: a commitment is believed for as many moves
+        ex.expedition_rules.fleet.max_held = COMMIT_MARGIN * COMMIT_MOVES
         robots.append(ex)
     most = 0
     for t in range(limit):
@@ -130,6 +141,7 @@ def test_over_rooms_maps_one_commitment_per_station_and_never_dry(seed: int) -> 
     alone, _ = _fleet_walk(world, [[1, 0]] * 3, [0, 7, 15], share=False)
     together, most = _fleet_walk(world, [[1, 0]] * 3, [0, 7, 15])
     assert most <= 1
+    assert not any(ex.expedition_rules.fleet.disbelieved for ex in together), "an honest claim is always believed"
     assert not any(ex.out_of_energy for ex in alone + together)
     assert sum(ex.stranded for ex in together) <= sum(ex.stranded for ex in alone)
 
@@ -226,3 +238,73 @@ def test_the_robot_process_hears_the_fleets_expeditions_and_tells_its_own() -> N
         if isinstance(item.message, wire.KnowledgeMessage) and item.message.robot_id == 0:
             heard.append(item.message)
     assert [m.expedition.tolist() for m in heard][-2:] == [[10, COMMITTED], []]
+
+
+def test_a_commitment_is_believed_only_as_long_as_a_battery_allows() -> None:
+    """Issue 24: a robot's own key could claim a commitment for ever, re-sending it within its time to live. The
+    record believes a robot's commitments to a station `max_held` in all (however the claim comes and goes), then
+    none of that robot's again, to any station; an honest commitment (one battery of moves at most) stays believed."""
+    fleet = FleetExpeditions(max_held=10.0)
+    fleet.note(1, (20, COMMITTED), 0.0)
+    fleet.note(1, None, 4.0)  # honest: committed, then charged
+    fleet.note(1, (20, COMMITTED), 5.0)
+    assert fleet.committed_to(20) and not fleet.disbelieved
+    t = 5.0
+    while fleet.committed_to(20):  # a liar, re-sending its claim every half second (an off-and-on claim adds up too)
+        t += 0.5
+        fleet.note(1, None if t % 2 == 0 else (20, COMMITTED), t)
+        fleet.note(1, (20, COMMITTED), t)
+        assert t < 20.0, "believed past its bound"
+    assert fleet.disbelieved == {1} and sum(fleet.held.values()) == pytest.approx(10.0, abs=0.6)
+    fleet.note(1, (21, COMMITTED), t + 1.0)
+    assert not fleet.committed_to(21), "not believed again, to any station"
+    fleet.note(1, (22, STRANDED), t + 2.0)
+    assert fleet.stranded_toward(22), "a stranding still counts (it only makes others more careful)"
+    fleet.note(2, (21, COMMITTED), t + 3.0)
+    assert fleet.committed_to(21), "another robot's commitment is its own"
+    fleet.expire(t + 3.0 + COMMIT_CLAIM_TTL_S + 1.0)  # a claim that expires counts its time to live, no more
+    assert fleet.held[(2, 21)] == pytest.approx(COMMIT_CLAIM_TTL_S) and 2 not in fleet.disbelieved
+
+
+def _waiter_on_a_corridor() -> TaskExecutor:
+    """A robot on an expedition along an open corridor (station 1 at x 2, station 2 at x 55, the victim at x 57)."""
+    grid = np.zeros((12, 60), dtype=np.uint8)
+    world = World(grid, victims=np.array([[57, 5]]), stations=np.array([[2, 5], [55, 5]]),
+                  robot_starts=np.array([[2, 5]]), seed=0)
+    ex = TaskExecutor(RobotBody(world, 0), AStarReplanPathfinder(60, 12), world.targets(), 1, RobotConfig())
+    ex.assign([1, 0], 1)
+    return ex
+
+
+def test_a_robot_that_keeps_claiming_makes_another_wait_at_most_the_bound_once() -> None:
+    """Robot 7 claims a commitment to the waiter's station for ever (re-sent at every step; the clock is the
+    waiter's steps). The waiter waits at its point of no return at most `max_held` steps, once, then goes on on its
+    own commit rule and rescues the victim; robot 7's claim is not believed again."""
+    ex = _waiter_on_a_corridor()
+    fleet = ex.expedition_rules.fleet
+    fleet.max_held = 200.0
+    steps = 0
+    while ex.busy and steps < 5_000:
+        if ex.expedition:  # from the moment it sets out (its knowledge message says so), as an insider would
+            fleet.note(7, (2, COMMITTED), float(steps))
+        ex.step()
+        steps += 1
+    assert ex.rescued == [0] and not ex.out_of_energy
+    assert ex.expedition_rules.waits == 1 and 1 <= ex.expedition_rules.waited(2) <= 201
+    assert fleet.disbelieved == {7} and not fleet.committed_to(2)
+
+
+def test_a_waiters_waiting_per_station_is_bounded_whoever_claims() -> None:
+    """However many robots claim the station in turn (each believed its own bound), the waiter waits at most
+    `MAX_WAIT_STEPS` of its steps for that station in the mission."""
+    ex = _waiter_on_a_corridor()
+    fleet = ex.expedition_rules.fleet
+    fleet.max_held = 40.0
+    steps = 0
+    while ex.busy and steps < 3 * MAX_WAIT_STEPS:
+        liar = 10 + steps // 40  # a new claimer every 40 steps: none of them passes its own bound
+        fleet.note(liar, (2, COMMITTED), float(steps))
+        ex.step()
+        steps += 1
+    assert ex.rescued == [0] and not ex.out_of_energy
+    assert ex.expedition_rules.waited(2) == MAX_WAIT_STEPS and not fleet.disbelieved
