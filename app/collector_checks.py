@@ -98,7 +98,7 @@ def _robot_counters(cfg: MissionConfig, c: Mapping[str, Any]) -> str | None:
     if not _optional(c, "expedition_claims_disbelieved", lambda v: isinstance(v, list) and len(v) <= cfg.robots
                      and all(_count(r, cfg.robots - 1) for r in v)):
         return "expedition_claims_disbelieved out of range"
-    for name in ("distance", "energy_used", "battery", "first_move_mono"):
+    for name in ("distance", "energy_used", "battery", "first_move_mono", "expedition_claims_believed_s"):
         if not _optional(c, name, _num):
             return f"{name} out of range"
     if not _optional(c, "rescue_mono", lambda v: isinstance(v, list) and len(v) <= cfg.victims

@@ -45,7 +45,12 @@ from common.config import MissionConfig, load_config  # noqa: E402
 from edge.ap import initial_model  # noqa: E402
 
 U32_MAX = 2**32 - 1
-PHASES = ("plain", "plain-stop", "secure", "insider-star", "insider-edge", "plain-flood")
+PHASES = ("plain", "plain-stop", "secure", "insider-star", "insider-edge", "plain-flood", "insider-expedition")
+#: The insider-expedition phase's mission (secured star, robot 0's knowledge key claiming commitments all along): a
+#: rooms map whose far stations only expeditions reach (9 of them, none stranded, 16/16 in an honest run), at the
+#: default pace (5 ms a move)
+EXPEDITION_MISSION = [f"world.map=\"{Path(__file__).resolve().parent / 'maps' / 'movingai' / 'room-64-64-8.map'}\"",
+                      "seed=4", "robots=4", "victims=16", "robot.step_delay_s=0.005"]
 #: seconds a move in the insider phases (the others: 0.1)
 INSIDER_STEP_DELAY_S = 0.25
 #: mission_completes of the insider phases' flood (each a new sender and seq; `--flood`): enough to pass the
@@ -54,14 +59,15 @@ INSIDER_STEP_DELAY_S = 0.25
 FLOOD_CLAIMS = 10_000
 
 
-def mission_config(seed: int = 1, aps: int = 1, step_delay_s: float = 0.1) -> MissionConfig:
+def mission_config(seed: int = 1, aps: int = 1, step_delay_s: float = 0.1,
+                   more: list[str] | None = None) -> MissionConfig:
     """The issue's small mission: 3 robots, 1 AP, 8 victims, paced at 0.1 s a move so that the attacks, made
     once the first plan is out, land while it runs (at the default 5 ms a move the robots of forked roles are
-    done within seconds of the plan, before the attacker's sessions are even open)."""
+    done within seconds of the plan, before the attacker's sessions are even open). `more`: overrides on top."""
     return load_config(overrides=[
         "robots=3", f"aps={aps}", "victims=8", "world.size=24", f"seed={seed}", f"mission=forge{uuid.uuid4().hex[:8]}",
         'allocation.algorithm="greedy"', "timeout_s=600", "join_timeout_s=20", "stall_s=150",
-        f"robot.step_delay_s={step_delay_s}",
+        f"robot.step_delay_s={step_delay_s}", *(more or []),
     ])
 
 
@@ -838,24 +844,104 @@ class ClaimFlood:
                                                 1)}
 
 
+class ExpeditionClaims:
+    """Issue 24, the expedition field: robot 0's knowledge key claims a commitment (KnowledgeMessage.expedition,
+    [station, committed], docs/wire.md §2.5) for the whole mission, re-sent every `period_s` (well within the 3 s
+    time to live): to the station another robot has just set out for (its own knowledge message says so), else to
+    every station in turn. Every robot at a point of no return for a claimed station then waits (robot/expedition.py);
+    measured at the end: the robots' waits and wait steps, and whom they stopped believing."""
+
+    def __init__(self, launcher: Launcher, user: tuple[str, int | None] | None, who: str,
+                 period_s: float = 0.1) -> None:
+        self.launcher, self.who, self.period_s = launcher, who, period_s
+        self.att = Attacker(launcher, user)
+        self.sent = 0
+        self.out_for: dict[int, int] = {}  # robot -> station it set out for (heard), the claim's first choice
+        self.stop = threading.Event()
+        root = self.att.root
+        self.handle = self.att.session.declare_subscriber(f"{root}/robot/*/knowledge", self._on_knowledge)
+        self.thread = threading.Thread(target=self._claim, daemon=True)
+        self.thread.start()
+
+    def _on_knowledge(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = wire.decode(sample.payload.to_bytes(), wire.KnowledgeMessage)
+        except wire.WireError:
+            return
+        if msg.robot_id != 0 and len(msg.expedition) and int(msg.expedition[1]) == 0:
+            self.out_for[msg.robot_id] = int(msg.expedition[0])
+        elif msg.robot_id != 0:
+            self.out_for.pop(msg.robot_id, None)
+
+    def _claim(self) -> None:
+        from common.world import build_world
+
+        cfg = self.launcher.cfg
+        world = build_world(cfg)
+        n_v, stations = cfg.victims, len(world.stations)
+        empty = np.zeros((0, 2), dtype=np.uint16)
+        i = 0
+        while not self.stop.is_set():
+            targets = sorted(set(self.out_for.values())) or [n_v + (i % stations)]
+            for station in targets:
+                self.att.put("robot/0/knowledge", wire.KnowledgeMessage(
+                    0, 50_000 + self.sent, world.width, world.height, empty,
+                    expedition=np.array([station, 1], dtype=np.uint16)))
+                self.sent += 1
+            i += 1
+            self.stop.wait(self.period_s)
+
+    def close(self, report: dict[str, Any]) -> dict[str, Any]:
+        self.stop.set()
+        self.thread.join(timeout=5.0)
+        self.handle.undeclare()
+        self.att.close()
+        robots = {int(r["id"]): r for r in report.get("robots", [])}
+        waits = {rid: {k: r.get(k) for k in ("expeditions", "expedition_waits", "expedition_wait_steps",
+                                              "expedition_claims_believed_s", "expedition_claims_disbelieved")}
+                 for rid, r in sorted(robots.items()) if rid != 0}
+        return {"attack": f"robot 0's knowledge claims a commitment to every station for the whole mission "
+                          f"({self.sent:,} claims, every {self.period_s} s)", "as": self.who, "counted_as": [],
+                "expedition_claims": waits,
+                "wait_steps": sum(int(w.get("expedition_wait_steps") or 0) for w in waits.values())}
+
+
+def _expedition_claims_outcome(t: dict[str, Any], report: dict[str, Any]) -> str:
+    """Bounded: no robot waited past its per-station bound, and the mission completed (the state files are checked
+    with the rest of the phase)."""
+    from robot.expedition import MAX_WAIT_STEPS
+
+    stations = max(1, int(report["mission"].get("stations") or 1))
+    over = [rid for rid, w in t["expedition_claims"].items()
+            if int(w.get("expedition_wait_steps") or 0) > MAX_WAIT_STEPS * stations]
+    if over or not report["mission"]["completed"]:
+        return f"OBEYED: robots {over} waited past the bound (completed {report['mission']['completed']})"
+    return f"refused by the roles, bounded: {t['wait_steps']} wait steps in all"
+
+
 def run_phase(phase: str, out: Path, seed: int = 1, flood_claims: int = FLOOD_CLAIMS) -> dict[str, Any]:
     # the plain phases in the default (edge) topology, an AP's router their entry; secured: the star's one router;
     # insider-edge: the secured edge with two AP routers
-    secure = phase in ("secure", "insider-star", "insider-edge")
+    secure = phase in ("secure", "insider-star", "insider-edge", "insider-expedition")
     topology = "edge" if phase in ("plain", "plain-stop", "plain-flood", "insider-edge") else "star"
     aps = 2 if phase == "insider-edge" else 1
     # the insider phases' attacks (models, replays, a flood, stops) take longer than the others': their robots are
     # paced slower, so that every attack lands while the mission runs (an AP stops rebuilding models once complete)
     pace = INSIDER_STEP_DELAY_S if phase.startswith("insider") else 0.1
-    launcher = prepare_launcher(mission_config(seed, aps, pace), out / phase, secure=secure, topology=topology)
+    more = EXPEDITION_MISSION if phase == "insider-expedition" else None
+    launcher = prepare_launcher(mission_config(seed, aps, pace, more), out / phase, secure=secure, topology=topology)
     t0 = time.monotonic()
     race: ChunkRace | None = None
     flood: ClaimFlood | None = None
+    claims: ExpeditionClaims | None = None
     tried: list[dict[str, Any]] = []
+    report: dict[str, Any] = {}
     try:
         launcher.open()
         if phase == "insider-edge":  # AP 1's router user races forged chunks against robot 2's models, all along
             race = ChunkRace(launcher, EDGE_ROUTER_USER, 2)
+        if phase in ("insider-star", "insider-expedition"):  # robot 0's knowledge claims every station, all along
+            claims = ExpeditionClaims(launcher, ("robot", 0), "robot 0")
         if phase in ("insider-star", "insider-edge"):  # replays: the reports recorded from the start
             # in the edge a site router's identity records and replays (AP credentials may not put on robot keys)
             launcher.replay_recorder = ReportRecorder(launcher, EDGE_ROUTER_USER if phase == "insider-edge" else
@@ -863,8 +949,11 @@ def run_phase(phase: str, out: Path, seed: int = 1, flood_claims: int = FLOOD_CL
             # a flood of mission_completes from the start, alongside the other attacks (the launcher's claims)
             flood = ClaimFlood(launcher, ("ap", 1) if phase == "insider-edge" else ("ap", 0),
                                "ap 1" if phase == "insider-edge" else "ap 0", flood_claims)
-        tried = insider_attack(launcher, phase) if phase.startswith(("insider", "plain-flood")) else \
-            attack(launcher, phase)
+        if phase == "insider-expedition":  # the claims alone (above), for the whole mission
+            tried = []
+        else:
+            tried = insider_attack(launcher, phase) if phase.startswith(("insider", "plain-flood")) else \
+                attack(launcher, phase)
         report = launcher.finish(watch=True)
     finally:
         if race is not None:
@@ -876,6 +965,8 @@ def run_phase(phase: str, out: Path, seed: int = 1, flood_claims: int = FLOOD_CL
             recorder.close()
         if flood is not None:
             tried.append(flood.close())
+        if claims is not None:
+            tried.append(claims.close(report))
         launcher.shutdown()
         if launcher.secure is not None:
             import shutil
@@ -905,6 +996,8 @@ def run_phase(phase: str, out: Path, seed: int = 1, flood_claims: int = FLOOD_CL
             t["outcome"] = f"OBEYED: without state files victims {t['collect_record_forged']} would count as rescued"
         elif "race" in t:
             t["outcome"] = _race_outcome(report, t["robot"])
+        elif "expedition_claims" in t:
+            t["outcome"] = _expedition_claims_outcome(t, report)
         elif t.get("record_went_back") or t.get("record_took_it"):
             # the launcher's record of the robot's status took the replayed one (what decides without state files)
             t["outcome"] = "OBEYED: the launcher's record of the robot's status took the replayed one"

@@ -418,6 +418,7 @@ class RobotProcess(RoleProcess):
             # steps it waited on other robots' commitments, and the robots whose claims it stopped believing
             "expedition_wait_steps": ex.expedition_rules.waited() if ex else 0,
             "expedition_claims_disbelieved": sorted(ex.expedition_rules.fleet.disbelieved) if ex else [],
+            "expedition_claims_believed_s": round(sum(ex.expedition_rules.fleet.held.values()), 3) if ex else 0.0,
             "planned_stops_changed": ex.planned_stops_changed if ex else 0,
             "allocation_version": ex.allocation_version if ex else -1,
             "expanded_cells": self.pathfinder.expanded_cells(),
