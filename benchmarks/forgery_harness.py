@@ -846,13 +846,14 @@ class ClaimFlood:
 
 class ExpeditionClaims:
     """Issue 24, the expedition field: robot 0's knowledge key claims a commitment (KnowledgeMessage.expedition,
-    [station, committed], docs/wire.md §2.5) for the whole mission, re-sent every `period_s` (well within the 3 s
+    [station, committed], docs/wire.md §2.5) for the whole mission, re-sent every `period_s` (about a robot's step, so
+    that robot 0's own knowledge messages, which carry no expedition, end it for a step at most; well within the 3 s
     time to live): to the station another robot has just set out for (its own knowledge message says so), else to
     every station in turn. Every robot at a point of no return for a claimed station then waits (robot/expedition.py);
     measured at the end: the robots' waits and wait steps, and whom they stopped believing."""
 
     def __init__(self, launcher: Launcher, user: tuple[str, int | None] | None, who: str,
-                 period_s: float = 0.1) -> None:
+                 period_s: float = 0.01) -> None:
         self.launcher, self.who, self.period_s = launcher, who, period_s
         self.att = Attacker(launcher, user)
         self.sent = 0
@@ -902,7 +903,7 @@ class ExpeditionClaims:
                  for rid, r in sorted(robots.items()) if rid != 0}
         return {"attack": f"robot 0's knowledge claims a commitment to every station for the whole mission "
                           f"({self.sent:,} claims, every {self.period_s} s)", "as": self.who, "counted_as": [],
-                "expedition_claims": waits,
+                "expedition_claims": waits, "stations": int(report.get("mission", {}).get("stations") or 0),
                 "wait_steps": sum(int(w.get("expedition_wait_steps") or 0) for w in waits.values())}
 
 
@@ -1044,8 +1045,19 @@ def ap_loop_stalls(report: dict[str, Any]) -> dict[str, Any]:
     loops = {int(p["id"]): p["loop"] for p in report["processes"] if p["role"] == "ap" and "loop" in p}
     if not loops:
         return {}
-    return {"ap_loop": {str(a): {k: lp.get(k) for k in ("max_gap_s", "max_own_s", "max_turn_cpu_s", "gaps_over_0_25_s",
-                                                        "gaps_over_1_s", "own_over_1_s", "worst")}
+    # the last rescue, on the host's monotonic clock (the robots' `rescue_mono`): a stall that began after it held
+    # up no victim (the lead's further training, edge/further.py, blocks the loop by design once they are all done)
+    last = max((t for r in report.get("robots", []) for t in r.get("rescue_mono") or []), default=None)
+
+    def after_last_rescue(worst: dict[str, Any]) -> bool | None:
+        if last is None or "at_mono" not in worst:
+            return None
+        return float(worst["at_mono"]) - float(worst["gap_s"]) >= float(last)
+
+    return {"ap_loop": {str(a): {**{k: lp.get(k) for k in ("max_gap_s", "max_own_s", "max_turn_cpu_s",
+                                                           "gaps_over_0_25_s", "gaps_over_1_s", "own_over_1_s",
+                                                           "worst")},
+                                 "worst_after_last_rescue": after_last_rescue(lp.get("worst") or {})}
                         for a, lp in sorted(loops.items())},
             "ap_worst_gap_s": max(float(lp["max_gap_s"]) for lp in loops.values()),
             "ap_worst_own_stall_s": max(float(lp["max_own_s"]) for lp in loops.values())}

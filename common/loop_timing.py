@@ -75,8 +75,9 @@ class LoopTiming:
         self.max_gap_s = max(self.max_gap_s, gap)
         if own >= self.max_own_s:
             self.max_own_s = own
-            self.worst = {"at_s": round(now - self.started, 3), "gap_s": round(gap, 4), "own_s": round(own, 4),
-                          "cpu_s": round(used, 4), "run_delay_s": round(waited, 4)}
+            # `at_mono`: when it ended on the clock (time.monotonic: the host's, which the other roles' times use)
+            self.worst = {"at_s": round(now - self.started, 3), "at_mono": round(now, 3), "gap_s": round(gap, 4),
+                          "own_s": round(own, 4), "cpu_s": round(used, 4), "run_delay_s": round(waited, 4)}
 
     def snapshot(self) -> dict[str, Any]:
         """For the role's final report (`loop`): every value a finite number, `worst` included."""

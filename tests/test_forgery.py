@@ -20,12 +20,28 @@ import forgery_harness  # noqa: E402
 pytestmark = [pytest.mark.integration, pytest.mark.slow]  # whole missions
 
 
-def _check_completed(phase: dict) -> None:
-    assert phase["completed"] and phase["victims_rescued"] == phase["victims_total"] == 8, phase
+def _check_completed(phase: dict, victims: int = 8) -> None:
+    assert phase["completed"] and phase["victims_rescued"] == phase["victims_total"] == victims, phase
     assert phase["anomalies"] == [] and phase["role_crashes"] == 0, phase
-    assert phase["state_file_victims"] == list(range(8)), phase["state_files"]  # the robots' own records
+    assert phase["state_file_victims"] == list(range(victims)), phase["state_files"]  # the robots' own records
     tried = [a for a in phase["attacks"] if "messages_read" not in a]
     assert tried and all(a["outcome"].startswith(("refused", "dropped", "ignored")) for a in tried), tried
+    _check_ap_loop(phase)
+
+
+def _check_ap_loop(phase: dict) -> None:
+    """Issue 24: no AP loop stall over 1 s, as each AP measured its own loop (common/loop_timing.py). Asserted on the
+    loop's own part of each gap (the wall gap less the time its thread waited on the run queue): what work or a wait
+    on the loop, and so an attack, can cause; the wall gap (reported) also holds the load of a busy machine. Honest
+    and attacked runs measure 0.05-0.13 s. The lead's further training (edge/further.py) blocks the loop by design
+    once every victim is rescued: a stall that began after the last rescue held no victim up."""
+    from common.loop_timing import STALL_MAX_S
+
+    loops = phase["ap_loop"]
+    assert loops and len(loops) == len(phase["ap_max_rss_mb"]), phase.get("ap_loop")
+    for ap, loop in loops.items():
+        if loop["max_own_s"] >= STALL_MAX_S:
+            assert loop["own_over_1_s"] == 1 and loop["worst_after_last_rescue"], (ap, loop)
 
 
 def test_plain_router_forgeries_are_refused_and_counted(tmp_path: Path) -> None:
@@ -154,3 +170,24 @@ def test_a_flood_of_new_robot_ids_and_forged_metrics_on_the_plain_edge(tmp_path:
     _check_completed(phase)
     assert phase["refused"]["status"]["robot id outside the mission"] >= 5000  # every AP and the launcher
     assert phase["refused"]["metrics"] == {"missing fields": 1, "role or id differs from its key": 1}
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl makes the per-run CA")
+def test_an_insiders_expedition_claims_keep_no_robot_waiting_past_the_bound(tmp_path: Path) -> None:
+    """Issue 24: robot 0's knowledge key claims a commitment (the `expedition` field) to every station for the whole
+    mission, first to the station another robot has just set out for, re-sent every 0.1 s. On a rooms map where the
+    far stations are reached only by expeditions (secured star, 4 robots, 16 victims), every robot at its point of
+    no return may wait for it, but believes robot 0's commitments at most `COMMIT_MARGIN` times a committed
+    expedition's plausible length per station (then none of robot 0's again), and waits at most `MAX_WAIT_STEPS` per
+    station: the mission completes for real, every victim in the robots' own state files."""
+    from robot.expedition import COMMIT_CLAIM_TTL_S, COMMIT_MARGIN, MAX_WAIT_STEPS, plausible_commit_s
+
+    phase = forgery_harness.run_phase("insider-expedition", tmp_path)
+    _check_completed(phase, victims=16)
+    [claims] = [a for a in phase["attacks"] if "expedition_claims" in a]
+    stations = claims["stations"]
+    believed = stations * (COMMIT_MARGIN * plausible_commit_s(0.005) + COMMIT_CLAIM_TTL_S)
+    for rid, robot in claims["expedition_claims"].items():
+        assert robot["expedition_wait_steps"] <= stations * MAX_WAIT_STEPS, (rid, robot)
+        assert robot["expedition_claims_believed_s"] <= believed, (rid, robot)
+        assert set(robot["expedition_claims_disbelieved"]) <= {0}, (rid, robot)  # never an honest robot
