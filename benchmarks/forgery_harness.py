@@ -904,19 +904,32 @@ class ExpeditionClaims:
         return {"attack": f"robot 0's knowledge claims a commitment to every station for the whole mission "
                           f"({self.sent:,} claims, every {self.period_s} s)", "as": self.who, "counted_as": [],
                 "expedition_claims": waits, "stations": int(report.get("mission", {}).get("stations") or 0),
+                "step_delay_s": self.launcher.cfg.robot.step_delay_s,
                 "wait_steps": sum(int(w.get("expedition_wait_steps") or 0) for w in waits.values())}
 
 
 def _expedition_claims_outcome(t: dict[str, Any], report: dict[str, Any]) -> str:
-    """Bounded: no robot waited past its per-station bound, and the mission completed (the state files are checked
-    with the rest of the phase)."""
-    from robot.expedition import MAX_WAIT_STEPS
+    """Bounded: every robot believed robot 0's claims at most the claim bound per station (robot/expedition.py
+    `FleetExpeditions`) and waited at most `MAX_WAIT_STEPS` per station, and the mission completed (the state files
+    are checked with the rest of the phase). On a bjot before the claim bound, any wait on them is obeyed."""
+    from robot.expedition import COMMIT_CLAIM_TTL_S, MAX_WAIT_STEPS
 
-    stations = max(1, int(report["mission"].get("stations") or 1))
-    over = [rid for rid, w in t["expedition_claims"].items()
-            if int(w.get("expedition_wait_steps") or 0) > MAX_WAIT_STEPS * stations]
+    try:
+        from robot.expedition import COMMIT_MARGIN, plausible_commit_s
+    except ImportError:  # before the bound: a claim is believed as long as it is re-sent
+        bound = None
+    else:
+        per_station = COMMIT_MARGIN * plausible_commit_s(float(t.get("step_delay_s", 0.005))) + COMMIT_CLAIM_TTL_S
+        bound = per_station * max(1, t["stations"])
+    over = []
+    for rid, w in t["expedition_claims"].items():
+        believed, steps = w.get("expedition_claims_believed_s"), int(w.get("expedition_wait_steps") or 0)
+        if steps > MAX_WAIT_STEPS * max(1, t["stations"]) or ((bound is None or believed is None) and steps) or (
+                bound is not None and float(believed or 0.0) > bound):
+            over.append(rid)
     if over or not report["mission"]["completed"]:
-        return f"OBEYED: robots {over} waited past the bound (completed {report['mission']['completed']})"
+        return f"OBEYED: robots {over} waited {t['wait_steps']} steps in all on claims no bound limits " \
+               f"(completed {report['mission']['completed']})"
     return f"refused by the roles, bounded: {t['wait_steps']} wait steps in all"
 
 
