@@ -1063,9 +1063,10 @@ def ap_loop_stalls(report: dict[str, Any]) -> dict[str, Any]:
     last = max((t for r in report.get("robots", []) for t in r.get("rescue_mono") or []), default=None)
 
     def after_last_rescue(worst: dict[str, Any]) -> bool | None:
+        # a turn begins with its wait for the inbox (at most 0.05 s), in which the last rescue's report may come
         if last is None or "at_mono" not in worst:
             return None
-        return float(worst["at_mono"]) - float(worst["gap_s"]) >= float(last)
+        return float(worst["at_mono"]) - float(worst["gap_s"]) >= float(last) - 0.1
 
     return {"ap_loop": {str(a): {**{k: lp.get(k) for k in ("max_gap_s", "max_own_s", "max_turn_cpu_s",
                                                            "gaps_over_0_25_s", "gaps_over_1_s", "own_over_1_s",
