@@ -245,6 +245,7 @@ class RoleProcess:
                 if self.clock() > give_up_at:
                     # No stop came long after the mission's time ran out (its launcher died): never run on forever.
                     self.request_stop("mission time over and no stop received")
+            self.loop.turn()  # the last turn's gap too (the stop often comes in the turn that did the last work)
         except Exception as e:  # a bug must still leave a report and a clean session behind
             log.exception("%s %d failed", self.role, self.pid)
             self.error = f"{type(e).__name__}: {e}"
