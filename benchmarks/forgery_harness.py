@@ -15,7 +15,10 @@ group with any ap_id); an outsider without credentials cannot even connect. A st
 ends a plain mission, so it runs as a phase of its own ("plain-stop"), where the launcher must notice
 it at once. Issue 24's insider phases (insider-star, insider-edge) add: a robot's own signed lies, models and
 stops; replays of a robot's own signed reports recorded from the start (`ReportRecorder`, `replayed_reports`);
-a flood of mission_completes (`ClaimFlood`). The harness asserts nothing; tests/test_forgery.py does.
+a flood of mission_completes (`ClaimFlood`); robot 0's knowledge claiming an expedition's commitment to every
+station all along (`ExpeditionClaims`; also alone in insider-expedition, on a map where expeditions happen). Per
+phase it reports each AP's own measure of its loop's stalls (`ap_loop_stalls`). The harness asserts nothing;
+tests/test_forgery.py does.
 """
 
 from __future__ import annotations
