@@ -140,7 +140,11 @@ def test_one_insiders_credentials_cannot_fake_or_poison_the_mission(tmp_path: Pa
         [greedy_ap] = [a for a in phase_out["attacks"] if "messages_read" in a and a["as"] == "ap 1"]
         assert greedy_ap["messages_read"] == 0, greedy_ap
     if any(a["attack"].startswith("robot 0's beyond_reach") for a in phase_out["attacks"]):
-        assert refused["event"]["beyond_reach the AP's own map refutes"] >= 1
+        # refuted on the AP's own map; or, when robot 0 walked on between the status the attacker read and the event
+        # (the robot's pace, not the AP), refused first by the trail check: either way no victim is given up on it
+        assert sum(refused["event"].get(why, 0) for why in ("beyond_reach the AP's own map refutes",
+                                                             "position unreachable from its last reports")) >= 1, \
+            refused["event"]
     assert max(phase_out["ap_max_rss_mb"]) < 1024  # the 4 GB manifest allocated nothing
     _check_replays_and_floods(phase_out)
 
