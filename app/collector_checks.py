@@ -99,10 +99,13 @@ def _robot_counters(cfg: MissionConfig, c: Mapping[str, Any]) -> str | None:
     if not isinstance(rescued, list) or len(rescued) > cfg.victims or \
             not all(_count(v, cfg.victims - 1) for v in rescued) or len(set(rescued)) != len(rescued):
         return "rescued list does not fit the mission"
-    for name in ("steps", "charges"):
+    for name in ("steps", "charges", "expedition_waits", "expedition_wait_steps"):
         if not _optional(c, name, _count):
             return f"{name} out of range"
-    for name in ("distance", "energy_used", "battery", "first_move_mono"):
+    if not _optional(c, "expedition_claims_disbelieved", lambda v: isinstance(v, list) and len(v) <= cfg.robots
+                     and all(_count(r, cfg.robots - 1) for r in v)):
+        return "expedition_claims_disbelieved out of range"
+    for name in ("distance", "energy_used", "battery", "first_move_mono", "expedition_claims_believed_s"):
         if not _optional(c, name, _num):
             return f"{name} out of range"
     if not _optional(c, "rescue_mono", lambda v: isinstance(v, list) and len(v) <= cfg.victims
@@ -142,6 +145,15 @@ def _ap_counters(cfg: MissionConfig, c: Mapping[str, Any]) -> str | None:
     return None
 
 
+def _loop_timing(v: Any) -> bool:
+    """A role's `loop` (common/loop_timing.py snapshot): numbers, a flag, and `worst`, a mapping of numbers."""
+    if not isinstance(v, dict) or len(v) > 16:
+        return False
+    worst = v.get("worst", {})
+    return isinstance(worst, dict) and len(worst) <= 8 and all(_num(x) for x in worst.values()) and \
+        all(_num(x) or isinstance(x, bool) for k, x in v.items() if k != "worst")
+
+
 def check_metrics(cfg: MissionConfig, role: str, role_id: int, report: Any) -> str | None:
     """Why a process's final report (the metrics message's `counters`, common/role.py `finish`) is refused, or
     None: it must name the process it came from and carry every field the report reads, with values in range."""
@@ -159,6 +171,8 @@ def check_metrics(cfg: MissionConfig, role: str, role_id: int, report: Any) -> s
     for name in ("cpu_s", "max_rss_mb", "private_mb", "wall_s", "started_mono"):
         if not _optional(report, name, _num):
             return f"{name} out of range"
+    if not _optional(report, "loop", _loop_timing):
+        return "loop malformed"
     refused = report.get("refused") or {}
     if not isinstance(refused, dict) or not all(
             isinstance(r, dict) and all(_count(n) for n in r.values()) for r in refused.values()):

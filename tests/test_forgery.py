@@ -20,12 +20,28 @@ import forgery_harness  # noqa: E402
 pytestmark = [pytest.mark.integration, pytest.mark.slow]  # whole missions
 
 
-def _check_completed(phase: dict) -> None:
-    assert phase["completed"] and phase["victims_rescued"] == phase["victims_total"] == 8, phase
+def _check_completed(phase: dict, victims: int = 8) -> None:
+    assert phase["completed"] and phase["victims_rescued"] == phase["victims_total"] == victims, phase
     assert phase["anomalies"] == [] and phase["role_crashes"] == 0, phase
-    assert phase["state_file_victims"] == list(range(8)), phase["state_files"]  # the robots' own records
+    assert phase["state_file_victims"] == list(range(victims)), phase["state_files"]  # the robots' own records
     tried = [a for a in phase["attacks"] if "messages_read" not in a]
     assert tried and all(a["outcome"].startswith(("refused", "dropped", "ignored")) for a in tried), tried
+    _check_ap_loop(phase)
+
+
+def _check_ap_loop(phase: dict) -> None:
+    """Issue 24: no AP loop stall over 1 s, as each AP measured its own loop (common/loop_timing.py). Asserted on the
+    loop's own part of each gap (the wall gap less the time its thread waited on the run queue): what work or a wait
+    on the loop, and so an attack, can cause; the wall gap (reported) also holds the load of a busy machine. Honest
+    and attacked runs measure 0.05-0.13 s. The lead's further training (edge/further.py) blocks the loop by design
+    once every victim is rescued: a stall that began after the last rescue held no victim up."""
+    from common.loop_timing import STALL_MAX_S
+
+    loops = phase["ap_loop"]
+    assert loops and len(loops) == len(phase["ap_max_rss_mb"]), phase.get("ap_loop")
+    for ap, loop in loops.items():
+        if loop["max_own_s"] >= STALL_MAX_S:
+            assert loop["own_over_1_s"] == 1 and loop["worst_after_last_rescue"], (ap, loop)
 
 
 def test_plain_router_forgeries_are_refused_and_counted(tmp_path: Path) -> None:
@@ -124,7 +140,11 @@ def test_one_insiders_credentials_cannot_fake_or_poison_the_mission(tmp_path: Pa
         [greedy_ap] = [a for a in phase_out["attacks"] if "messages_read" in a and a["as"] == "ap 1"]
         assert greedy_ap["messages_read"] == 0, greedy_ap
     if any(a["attack"].startswith("robot 0's beyond_reach") for a in phase_out["attacks"]):
-        assert refused["event"]["beyond_reach the AP's own map refutes"] >= 1
+        # refuted on the AP's own map; or, when robot 0 walked on between the status the attacker read and the event
+        # (the robot's pace, not the AP), refused first by the trail check: either way no victim is given up on it
+        assert sum(refused["event"].get(why, 0) for why in ("beyond_reach the AP's own map refutes",
+                                                             "position unreachable from its last reports")) >= 1, \
+            refused["event"]
     assert max(phase_out["ap_max_rss_mb"]) < 1024  # the 4 GB manifest allocated nothing
     _check_replays_and_floods(phase_out)
 
@@ -175,3 +195,24 @@ def test_one_aps_credentials_cannot_end_the_mission_after_the_last_rescue(tmp_pa
     assert rows["(b)"]["ended_by"] == "ap 0: all victims rescued", rows["(b)"]
     assert phase_out["stop_reason"] == "mission complete: all victims rescued"
     assert phase_out["models_used"] == [0, 1, 2]
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl makes the per-run CA")
+def test_an_insiders_expedition_claims_keep_no_robot_waiting_past_the_bound(tmp_path: Path) -> None:
+    """Issue 24: robot 0's knowledge key claims a commitment (the `expedition` field) to every station for the whole
+    mission, first to the station another robot has just set out for, re-sent every 0.1 s. On a rooms map where the
+    far stations are reached only by expeditions (secured star, 4 robots, 16 victims), every robot at its point of
+    no return may wait for it, but believes robot 0's commitments at most `COMMIT_MARGIN` times a committed
+    expedition's plausible length per station (then none of robot 0's again), and waits at most `MAX_WAIT_STEPS` per
+    station: the mission completes for real, every victim in the robots' own state files."""
+    from robot.expedition import COMMIT_CLAIM_TTL_S, COMMIT_MARGIN, MAX_WAIT_STEPS, plausible_commit_s
+
+    phase = forgery_harness.run_phase("insider-expedition", tmp_path)
+    _check_completed(phase, victims=16)
+    [claims] = [a for a in phase["attacks"] if "expedition_claims" in a]
+    stations = claims["stations"]
+    believed = stations * (COMMIT_MARGIN * plausible_commit_s(0.005) + COMMIT_CLAIM_TTL_S)
+    for rid, robot in claims["expedition_claims"].items():
+        assert robot["expedition_wait_steps"] <= stations * MAX_WAIT_STEPS, (rid, robot)
+        assert robot["expedition_claims_believed_s"] <= believed, (rid, robot)
+        assert set(robot["expedition_claims_disbelieved"]) <= {0}, (rid, robot)  # never an honest robot
