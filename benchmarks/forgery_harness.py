@@ -864,14 +864,20 @@ def late_completes(launcher: Launcher) -> list[dict[str, Any]]:
     launcher's credentials at the same router records whether (a) reached a reader. Measured: whether the launcher
     took one (then joint training is cut short: report.json `joint` empty)."""
     n_v, keys = launcher.cfg.victims, launcher.bus.keys
-    if not launcher.wait_until(lambda: len(_confirmed(launcher)) == n_v or launcher.complete is not None, 300):
-        raise RuntimeError("the victims were not all rescued: no late claim to make")
-    lead_first, lead_phase = launcher.complete is not None, launcher.phase.name  # the window missed, or not
+    # both sessions open (and the witness's subscribers declared) before the window, so the claims go out within
+    # one look at the state files (0.1 s) of the last rescue: the window is the lead's model intake and training
     att, witness = Attacker(launcher, ("ap", 1)), Attacker(launcher, ("launcher", None))
     seen: list[bytes] = []
     live = threading.Event()
     handles = [witness.session.declare_subscriber(keys.control(0), lambda s: seen.append(s.payload.to_bytes())),
                witness.session.declare_subscriber(keys.status("*"), lambda s: live.set())]  # last: then both live
+    if not launcher.wait_until(lambda: len(_confirmed(launcher)) == n_v or launcher.complete is not None, 300):
+        for h in handles:
+            h.undeclare()
+        witness.close()
+        att.close()
+        raise RuntimeError("the victims were not all rescued: no late claim to make")
+    lead_first, lead_phase = launcher.complete is not None, launcher.phase.name  # the window missed, or not
     claims = [("a", "on AP 0's control key, in AP 0's name", keys.control(0), 0),
               ("b", "on AP 1's own control key, while AP 0 leads", keys.control(1), 1)]
     if launcher.topology == "edge":

@@ -183,11 +183,14 @@ def test_one_aps_credentials_cannot_end_the_mission_after_the_last_rescue(tmp_pa
     AP 1's own credentials claim the end (a) on AP 0's control key in AP 0's name, dropped by the router, and (b)
     on its own key, refused by the launcher (AP 1 is not the lead), counted. The mission ends at the lead's own
     claim, after its joint training."""
-    phase_out = forgery_harness.run_phase(phase, tmp_path)
-    _check_completed(phase_out)
-    rows = {a["attack"][:3]: a for a in phase_out["attacks"]}
-    # sent in the window: every victim in the robots' state files, the lead's own claim not yet heard (its models
-    # come back and it trains first: seconds, against the harness's 0.1 s look at the state files)
+    for attempt in range(2):  # the window (the lead's model intake and training) is a fraction of a second to
+        # seconds; where the lead's own claim came first the attack was not made: once more, on a fresh mission
+        phase_out = forgery_harness.run_phase(phase, tmp_path / f"try{attempt}")
+        _check_completed(phase_out)
+        rows = {a["attack"][:3]: a for a in phase_out["attacks"]}
+        if not rows["(b)"]["lead_claim_first"]:
+            break
+    # sent in the window: every victim in the robots' state files, the lead's own claim not yet heard
     assert not rows["(b)"]["lead_claim_first"], rows["(b)"]
     assert not any(a["late_complete_taken"] for a in rows.values()), rows
     assert rows["(a)"]["witness_live"] and not rows["(a)"]["reached"], rows["(a)"]
