@@ -302,7 +302,8 @@ def merged_plans(aps: list[dict[str, Any]]) -> list[dict[str, Any]]:
 def mission_outcome(world: World, lead: dict[str, Any], robots: list[dict[str, Any]], rescued: list[int],
                     allocation: dict[str, Any]) -> dict[str, Any]:
     """What the mission promised, checked on the true map: every victim within reach rescued, every give-up
-    with a proof the true map confirms, walked travel against the plan's estimate, legs reached."""
+    with a proof the true map confirms (an `exhausted` give-up claims nothing of the map: the joint optimum judges
+    it), walked travel against the plan's estimate, legs reached."""
     station_xy = [tuple(map(int, s)) for s in world.stations]
     # One field per station, computed once: the nearest-station field, the tether re-checks and the start check.
     fields = distance_fields(world.grid, station_xy, corner_cutting=world.corner_cutting)
@@ -322,9 +323,17 @@ def mission_outcome(world: World, lead: dict[str, Any], robots: list[dict[str, A
             vx, vy = int(world.victims[v][0]), int(world.victims[v][1])
             true = tether_proof(v, stations, fields[:, vy, vx], [int(s) for s in proof.get("stations_reachable", [])],
                                 "true map") or {"victim": v, "kind": "tether", "reachable": True, "on": "true map"}
+        if isinstance(proof, dict) and proof.get("kind") == "exhausted":
+            # The fleet, on what it knew, had no way left: no claim about the map, so nothing the true map could
+            # refute. Judged by the joint optimum instead (`victims_lost_by_fleet`), and per victim by the start
+            # (`victims_given_up_reachable`); `true_map` is the reach check, as information.
+            given_up[str(v)] = {"reason": reason, "proof": proof, "true_map": true, "refuted": False,
+                                "judged_by": "joint optimum"}
+            continue
         given_up[str(v)] = {"reason": reason, "proof": proof, "true_map": true, "refuted": bool(true["reachable"])}
     lost = [v for v in range(len(world.victims)) if v not in set(rescued) and
             (str(v) not in given_up or given_up[str(v)]["refuted"])]
+    exhausted = sorted(int(k) for k, e in given_up.items() if e.get("judged_by") == "joint optimum")
     at_start = _reachable_at_start(world, robots, fields)
     joint = _achievable_at_start(world, robots, fields)
     achievable = len(joint["victims"])
@@ -342,6 +351,8 @@ def mission_outcome(world: World, lead: dict[str, Any], robots: list[dict[str, A
         "given_up": given_up,
         "victims_lost": lost,  # not rescued, and no proof (or the true map refutes it): the promise broken
         "victims_given_up_reachable": given_up_reachable,  # proven for the fleet it had become, reachable at start
+        # Given up with an `exhausted` proof (no robot left to ask; no reach claim): judged by the joint optimum.
+        "victims_given_up_exhausted": exhausted,
         "victims_reachable_at_start": int(at_start.sum()),  # per victim: some robot alone could (information)
         # The joint optimum: the most victims the robots that stayed could rescue together under the energy rule
         # (each serves the one tether component of its first charge); rescued fewer: the fleet lost the rest.

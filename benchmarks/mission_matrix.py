@@ -548,6 +548,9 @@ def summarise(report: dict[str, Any], world: Any) -> dict[str, Any]:
         "given_up_refuted_by_map": refuted,
         # Given up with a valid proof, but reachable from the robots' start cells on the true map (report.py).
         "given_up_reachable_at_start": sorted(map(int, ms.get("victims_given_up_reachable", []))),
+        # Given up with an `exhausted` proof (every robot in service refused it and was done, nothing left to ask):
+        # no reach claim, so the joint optimum judges them (report.py); absent in older reports.
+        "given_up_exhausted": sorted(map(int, ms.get("victims_given_up_exhausted", []))),
         "victims_reachable_at_start": ms.get("victims_reachable_at_start"),
         # The joint optimum (report.py): the most the fleet as it started could rescue together, and the shortfall.
         "victims_achievable_at_start": ms.get("victims_achievable_at_start"),
@@ -652,6 +655,7 @@ def aggregate(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "median_walked_over_planned_true_map": _median([r.get("walked_over_planned_true_map") for r in done]),
         "median_legs_reached": _median([r["legs_reached"] for r in done]),
         "victims_given_up_reachable_at_start": sum(len(r.get("given_up_reachable_at_start", [])) for r in done),
+        "victims_given_up_exhausted": sum(len(r.get("given_up_exhausted", [])) for r in done),
         "victims_lost_by_fleet": sum(int(r.get("victims_lost_by_fleet") or 0) for r in done),
         "joint_optimum_misses": sum(bool(r.get("victims_lost_by_fleet")) for r in done),
         "robots_stranded": sum(len(r.get("robots_stranded", [])) for r in done),
@@ -706,7 +710,8 @@ def _given_up_cell(r: dict[str, Any]) -> str:
 
 
 def markdown(rows: list[dict[str, Any]]) -> str:
-    head = ["map", "size", "condition", "seed", "completed", "rescued", "given up", "lost", "once", "dup", "stop",
+    head = ["map", "size", "condition", "seed", "completed", "rescued", "given up", "exhausted", "lost", "once", "dup",
+            "stop",
             "out of E", "wall s", "first move s", "walked/planned", "legs ok", "charges/rescue", "notes"]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * 4 + ["---:"] * (len(head) - 5) + ["---"]) + "|"]
     for r in rows:
@@ -719,6 +724,7 @@ def markdown(rows: list[dict[str, Any]]) -> str:
         lines.append("| " + " | ".join([
             where, r["size"], r["condition"], str(r["seed"]), "yes" if r["completed"] else "**NO**",
             f"{r['victims_rescued']}/{r['victims_total']}", _given_up_cell(r),
+            str(len(r.get("given_up_exhausted", []))),
             f"**{len(r['victims_lost'])}**" if r["victims_lost"] else "0",
             "yes" if r["rescued_exactly_once"] else "**no**", str(r["duplicate_rescues"]),
             f"**{stop}**" if r["stalled"] else stop, str(r["robots_out_of_energy"]), _fmt(r["wall_s"], ".1f"),
@@ -729,6 +735,7 @@ def markdown(rows: list[dict[str, Any]]) -> str:
               f"{a['victims_rescued']}/{a['victims_total']} rescued, {a['victims_given_up']} given up "
               f"({a['victims_given_up_reachable_on_map']} of them reachable on the true map), "
               f"{a['victims_given_up_reachable_at_start']} given up though reachable at the start (per victim), "
+              f"{a['victims_given_up_exhausted']} given up as exhausted, "
               f"{a['victims_lost_by_fleet']} below the joint optimum in {a['joint_optimum_misses']} missions, "
               f"{a['victims_lost']} lost, {a['stalls']} stalled, {a['robots_out_of_energy']} robots out of energy, "
               f"{a['robots_stranded']} stranded, {a['ok_fraction']:.0%} kept the promise, "
@@ -744,8 +751,8 @@ CSV_FIELDS = ["map", "map_kind", "size", "condition", "seed", "ok", "completed",
               "first_move_s", "complete_s", "walked_travel", "planned_travel", "planned_travel_all_plans",
               "walked_over_planned", "walked_over_planned_true_map", "plans", "first_plan_robots", "legs",
               "legs_reached", "charges", "charges_per_rescue", "given_up_reasons", "given_up_proofs",
-              "given_up_refuted_by_map", "given_up_reachable_at_start", "victims_reachable_at_start",
-              "victims_achievable_at_start", "achievable_exact", "victims_lost_by_fleet",
+              "given_up_refuted_by_map", "given_up_reachable_at_start", "given_up_exhausted",
+              "victims_reachable_at_start", "victims_achievable_at_start", "achievable_exact", "victims_lost_by_fleet",
               "robots_stranded", "crashed", "fault_notes", "error", "run_dir"]
 
 

@@ -166,8 +166,8 @@ class Lead:
                 log.info("AP %d: victim %d rescued by robot %d (%d/%d)", self.pid, msg.target_id, msg.robot_id,
                          len(view.state.rescued), view.state.n_victims)
         elif msg.kind.name == "charged" and view.poi is not None and msg.target_id >= len(view.poi.victims):
-            view.last_charge[msg.robot_id] = msg.target_id
-            view.stations_charged.setdefault(msg.robot_id, set()).add(msg.target_id)
+            for v in view.record_charge(msg.robot_id, msg.target_id):  # refused elsewhere: asked again from here
+                self.planner.returned[v] = f"re-offered to robot {msg.robot_id} at a station new to it"
         elif msg.kind.name == "unreachable" and view.poi is not None and 0 <= msg.target_id < len(view.poi.victims):
             self._on_refusal(msg, now)
 
@@ -299,7 +299,11 @@ class Lead:
         if self.all_done_since is None:
             self.all_done_since = now
             return
-        if now - self.all_done_since <= ALL_DONE_SETTLE_S or view.replan_key() == self.futile_key:
+        if now - self.all_done_since <= ALL_DONE_SETTLE_S:
+            return
+        if self.planner.give_up_exhausted(now):  # nothing left could change a robot's answer (docs/energy.md)
+            return
+        if view.replan_key() == self.futile_key:
             return
         assert view.plan is not None
         remaining = view.state.remaining()

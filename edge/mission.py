@@ -8,7 +8,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-#: A robot that refused one victim this many times (from wherever it stood) is not offered it again in the mission.
+#: A robot that refused one victim this many times (from wherever it stood) is not offered it again while it is based
+#: at the same station: only a first charge at a station new to it asks it again there (`reoffer`), once per station.
 MAX_REFUSALS_PER_VICTIM = 3
 #: The refusal records an AP keeps for its report (each refusal still counts: `refusal_count`, `times_refused`).
 MAX_REFUSAL_RECORDS = 1024
@@ -38,6 +39,8 @@ class MissionState:
     refusals: list[dict[str, Any]] = field(default_factory=list)
     refusal_count: int = 0  # every refusal recorded (what a re-plan keys on)
     times_refused: dict[tuple[int, int], int] = field(default_factory=dict)  # (robot, victim) -> refusals
+    #: (robot, victim, station target id): asked again there after refusing it elsewhere (`reoffer`): once each
+    reoffered: set[tuple[int, int, int]] = field(default_factory=set)
 
     def record_rescue(self, victim: int, robot: int) -> bool:
         if not 0 <= victim < self.n_victims:
@@ -66,6 +69,27 @@ class MissionState:
             self.refusals.append(record)
         return True
 
+    def reoffer(self, robot: int, station: int) -> list[int]:
+        """`robot` charged for the first time at `station` (target id): every open victim it refused from elsewhere,
+        however often (those refused `MAX_REFUSALS_PER_VICTIM` times included), may be offered to it again from here,
+        with its count starting again. Its answers were given where it stood then; from a station new to it they may
+        differ (warehouse-10-20-10-2-1 seed 2, robot 0 killed: two robots refused victim 2 three times at station 0,
+        were moved to station 3 that it fits from, and were never offered it again: the mission stalled). Once per
+        (robot, victim, station): a robot has finitely many stations to be new to, so no ping-pong. A victim taken
+        back by the watchdog (no progress for `watchdog_s`, not a refusal) stays so. Returns the victims re-offered."""
+        again = []
+        for v, by in self.refused.items():
+            if robot not in by or v in self.rescued or v in self.given_up or (robot, v, station) in self.reoffered:
+                continue
+            times = self.times_refused.get((robot, v), 0)
+            if by[robot] is None and times < MAX_REFUSALS_PER_VICTIM:
+                continue  # for good without that many refusals: the watchdog took it back
+            self.reoffered.add((robot, v, station))
+            del by[robot]
+            self.times_refused.pop((robot, v), None)
+            again.append(v)
+        return sorted(again)
+
     def give_up(self, victim: int, reason: str, proof: dict[str, Any]) -> None:
         if victim not in self.rescued:
             self.given_up[victim] = reason
@@ -86,8 +110,11 @@ class MissionState:
 
     def tried(self) -> dict[int, set[int]]:
         """Victim -> every robot that refused it or had it taken back, wherever it stood: a victim no robot can
-        prove a route for is offered first to a robot that has not tried it."""
-        return {v: set(by) for v, by in self.refused.items()}
+        prove a route for is offered first to a robot that has not tried it (one asked again at a new station has)."""
+        tried = {v: set(by) for v, by in self.refused.items()}
+        for r, v, _ in self.reoffered:
+            tried.setdefault(v, set()).add(r)
+        return tried
 
     def remaining(self) -> list[int]:
         return [v for v in range(self.n_victims) if v not in self.rescued and v not in self.given_up]

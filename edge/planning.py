@@ -67,6 +67,11 @@ class FleetPlan:
     seeded: dict[int, list[int]] = field(default_factory=dict)  # robot id -> the station group it was sent to
     moves: list[Move] = field(default_factory=list)  # relocations asked in this plan (`edge/relocation.py`)
     kept_for_moves: list[int] = field(default_factory=list)  # victims not given up: a robot's move can reach them
+    #: victim -> proof (`kind: "exhausted"`): with `exhaust` (the fleet settled), a victim every robot in service
+    #: refused where it stands (or has no chain of station hops to), no move planned or under way, and no reach or
+    #: tether proof: unplaced, nothing would ever change a robot's answer (the mission would stall). Not a claim that
+    #: no robot can reach it: the report judges it by the joint optimum (`app/report.py`).
+    exhausted: dict[int, dict] = field(default_factory=dict)
 
     @property
     def total_travel(self) -> float:
@@ -98,7 +103,7 @@ def plan_routes(orders: dict[int, list[int]], extra: list[int], robots: list[Rob
                 station_known: np.ndarray | Callable[[], np.ndarray] | None = None,
                 moving: dict[int, list[int]] | None = None,
                 banned_moves: set[tuple[int, int]] | None = None, banned_hops: set[tuple[int, int]] | None = None,
-                unknown_in_flight: bool = False, wait_for_moves: bool = True) -> FleetPlan:
+                unknown_in_flight: bool = False, wait_for_moves: bool = True, exhaust: bool = False) -> FleetPlan:
     """Expand every robot's victim order into its route and place the victims that need a new robot.
 
     `orders` maps robot id to its victims in order (stations are ignored: the rule places them);
@@ -118,6 +123,10 @@ def plan_routes(orders: dict[int, list[int]], extra: list[int], robots: list[Rob
     with `unknown_in_flight` (a move with an unknown hop is under way) no other such move is asked; without
     `wait_for_moves` (every robot is done) no victim is kept for a later move. `station_known`
     may be a function (computed only when needed).
+
+    `exhaust` (the caller's word that the fleet has settled: every robot of the mission in service is done with the
+    plan in force or out of it for good): with no move under way and none asked now, a victim no robot may be offered
+    and no proof covers is given up as `exhausted` (`FleetPlan.exhausted`) instead of left unplaced for ever.
     """
     forbidden = forbidden or {}
     refused_by = forbidden if refused is None else refused
@@ -192,6 +201,11 @@ def plan_routes(orders: dict[int, list[int]], extra: list[int], robots: list[Rob
             proof = _tether_proof(v, robots, refused_by, dist, n_victims, rows, reached_stations or set(), knowledge)
             if proof is not None and v not in plan.kept_for_moves:
                 plan.beyond_tether[v] = proof
+            elif exhaust and not moving and not plan.moves and v not in plan.kept_for_moves:
+                # Nothing left that could change a robot's answer: every robot done, none on a move, none asked one.
+                plan.exhausted[v] = _exhausted_proof(v, robots, refused_by, forbidden, dist, n_victims, rows,
+                                                     reached_stations or set(), banned_moves or set(),
+                                                     banned_hops or set(), knowledge)
             else:
                 plan.unplaced.append(v)
             continue
@@ -219,6 +233,10 @@ def plan_routes(orders: dict[int, list[int]], extra: list[int], robots: list[Rob
         plan.offered_unproven.extend(last_resort.get(k, []))
         plan.travel[r.robot_id] = route.travel
         plan.charges += route.charges
+    if plan.exhausted and any(plan.sequences.values()):
+        # A robot given work may yet change what the others can do (a charge at a station new to it): not settled.
+        plan.unplaced.extend(plan.exhausted)
+        plan.exhausted = {}
     return plan
 
 
@@ -357,6 +375,41 @@ def _tether_proof(victim: int, robots: list[RobotPlanState], refused_by: dict[in
         entry.update(int(s) for s in np.flatnonzero(within))
     return tether_proof(victim, dist[n_victims:n_targets, n_victims:n_targets], dist[victim, n_victims:n_targets],
                         entry, f"{knowledge} (unknown cells free: a lower bound of the true distances)")
+
+
+def _exhausted_proof(victim: int, robots: list[RobotPlanState], refused_by: dict[int, set[int]],
+                     forbidden: dict[int, set[int]], dist: np.ndarray, n_victims: int, rows: list[int],
+                     reached_stations: set[int], banned_moves: set[tuple[int, int]],
+                     banned_hops: set[tuple[int, int]], knowledge: str) -> dict:
+    """Why the AP gives up a victim no reach or tether proof covers: the fleet, on what it knows, has no way left.
+    Every robot in service refused it where it stands (or for good) or has no chain of station hops to it on the
+    AP's map (`no_chain`), every one is done, and no relocation the AP may ask brings a robot to it (moves and hops
+    robots failed at are not asked again). Each fact is the AP's own record. It claims nothing about the map
+    (`reach_claim: false`): the report judges such a give-up by the joint optimum, not by a reach re-check."""
+    n_targets = dist.shape[1]
+    entry = {s - n_victims for s in reached_stations if n_victims <= s < n_targets}
+    entry |= {r.last_station - n_victims for r in robots if r.last_station is not None}
+    refused = refused_by.get(victim, set())
+    return {
+        "victim": int(victim),
+        "kind": "exhausted",
+        "reach_claim": False,
+        "rule": "every robot in service refused it where it stands, or has no chain of station hops to it, and is "
+                "done; no move is planned or under way, and none the AP may ask reaches a station it fits from",
+        "refused_by": sorted(r.robot_id for r in robots if r.robot_id in refused),
+        "no_chain": sorted(r.robot_id for r in robots if r.robot_id in forbidden.get(victim, set())
+                           and r.robot_id not in refused),
+        "positions": {str(r.robot_id): [int(r.position[0]), int(r.position[1])] for r in robots},
+        "last_stations": {str(r.robot_id): None if r.last_station is None else int(r.last_station - n_victims)
+                          for r in robots},
+        "fits_from": [int(s) for s in np.flatnonzero(fits_from_full(dist[victim, n_victims:n_targets]))],
+        "stations_reachable": sorted(int(s) for s in tether_closure(dist[n_victims:n_targets, n_victims:n_targets],
+                                                                    entry)),
+        "banned_moves": sorted([int(r), int(s)] for r, s in banned_moves),
+        "banned_hops": sorted([int(a), int(b)] for a, b in banned_hops),
+        "full_energy": FULL_ENERGY,
+        "on": f"the AP's records: refusals, charges, moves, and {knowledge}",
+    }
 
 
 def out_of_service_proofs(victims: list[int], grid: np.ndarray, targets: np.ndarray, n_victims: int, *,

@@ -63,6 +63,7 @@ class Planner:
         self.to_estimate: list[tuple[dict[str, Any], wire.PlanMessage]] = []  # adopted plans not costed yet
         self.own_versions: set[int] = set()  # plan versions this AP made (its own plans come back to it)
         self.next_no_robot_log = 0.0
+        self.exhaust_key: tuple | None = None  # what `give_up_exhausted` last looked at (it looks again on a change)
 
     @property
     def training(self) -> bool:
@@ -174,6 +175,36 @@ class Planner:
             view.state.give_up(v, "no robot in service: every robot is out of energy or stranded", proof)
         log.warning("AP %d: every robot is out of service: victims %s given up", self.pid, remaining)
         return True
+
+    def give_up_exhausted(self, now: float) -> bool:
+        """The stuck state: every robot of the mission in service is done (or idle), none is on a move, and no plan
+        asks one or gives a robot work, while victims are left that every robot in service refused where it stands
+        (or has no chain of station hops to) and no proof covers. Nothing would ever change a robot's answer, so,
+        rather than wait for the mission's timeout, they are given up with an `exhausted` proof (`plan_routes`): the
+        fleet, on what it knows, has no way left. That is no claim that no robot can reach them: the report judges
+        such a give-up by the joint optimum. True when a victim was given up so. Looks again only when what a plan
+        depends on changed."""
+        view = self.view
+        if view.plan is None or view.poi is None or view.knowledge is None or not view.state.remaining():
+            return False
+        robot_ids = view.planning_robots()
+        settled = view.fleet_settled(robot_ids, now)
+        key = (view.replan_key(), tuple(robot_ids), settled)
+        if not settled or key == self.exhaust_key:
+            return False
+        self.exhaust_key = key
+        remaining = view.state.remaining()
+        orders = view.remaining_orders(robot_ids)
+        in_orders = {v for order in orders.values() for v in order}
+        fleet = view.route_planner(robot_ids, exhaust=True)(orders, [v for v in remaining if v not in in_orders])
+        for v, proof in fleet.exhausted.items():
+            view.state.give_up(v, "exhausted: every robot in service refused it where it stands (or has no chain of "
+                                  "station hops to it) and is done, and no relocation the AP may ask reaches it",
+                               proof)
+        if fleet.exhausted:
+            log.warning("AP %d: no robot left to ask: victims %s given up (exhausted)", self.pid,
+                        sorted(fleet.exhausted))
+        return bool(fleet.exhausted)
 
     def publish(self, fleet: FleetPlan, algorithm: str, reason: str, robot_ids: list[int],
                 allocation: Allocation | None, took: float, n_remaining: int, now: float) -> None:

@@ -136,6 +136,16 @@ class APView:
                                          last_station=self.last_charge.get(r)))
         return states
 
+    def record_charge(self, rid: int, target: int) -> list[int]:
+        """Robot `rid` charged at station target `target`. At a station it never charged at before (a relocation's,
+        or any first charge there), the victims it refused from elsewhere are asked of it again
+        (`MissionState.reoffer`: once per robot, victim and station). Returns those victims (to re-plan now)."""
+        self.last_charge[rid] = target
+        charged = self.stations_charged.setdefault(rid, set())
+        new = target not in charged
+        charged.add(target)
+        return self.state.reoffer(rid, target) if new else []
+
     def record_moves(self, fleet: FleetPlan) -> None:
         """The relocations of a plan just published: followed until the robot charges at the move's last station."""
         assert self.poi is not None
@@ -211,9 +221,24 @@ class APView:
             **({"cost": cost_model} if cost_model is not None else {}),
         )
 
-    def route_planner(self, robot_ids: list[int]) -> RoutePlanner:
+    def fleet_settled(self, robot_ids: list[int], now: float) -> bool:
+        """Nothing left could change a robot's answer: these robots (the planning ones) are all done with the plan in
+        force (or idle), none is on a relocation, and every other robot of the mission is out of service or lost
+        (gone for `robot_lost_s`). A robot killed a moment ago, perhaps restarting, keeps the fleet unsettled."""
+        if self.plan is None or not robot_ids or not self.all_robots_done(now):
+            return False
+        if any(self.status[r].state.name not in ("done", "idle") for r in robot_ids):
+            return False
+        self.moves_in_progress(robot_ids)  # ends the moves that are over
+        if self.moves:
+            return False
+        return all(r in robot_ids or self.out_of_service(r) or self.members.robot_lost(r, now)
+                   for r in range(self.cfg.robots))
+
+    def route_planner(self, robot_ids: list[int], exhaust: bool = False) -> RoutePlanner:
         """`plan_routes` from these robots' current states on the knowledge map (distances computed once), as a
-        function of the victim orders and the victims still to insert."""
+        function of the victim orders and the victims still to insert. `exhaust`: the fleet has settled
+        (`fleet_settled`), so a victim nobody may be offered is given up as `exhausted` (`plan_routes`)."""
         assert self.poi is not None and self.knowledge is not None
         states = self.robot_states(robot_ids)
         targets = np.concatenate([self.poi.victims, self.poi.stations]).astype(np.int64)
@@ -238,7 +263,7 @@ class APView:
                                                  reached_stations=reached, refused=refused, tried=tried,
                                                  station_known=station_known, moving=moving, banned_moves=banned,
                                                  banned_hops=banned_hops, unknown_in_flight=in_flight,
-                                                 wait_for_moves=wait)
+                                                 wait_for_moves=wait and not exhaust, exhaust=exhaust)
 
     def fleets(self, robot_ids: list[int], remaining: list[int], *plans: dict[int, list[int]]) -> list[FleetPlan]:
         """Each plan's victim orders as routes from these robots' current states, the open victims it leaves out

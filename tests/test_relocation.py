@@ -315,3 +315,127 @@ def test_with_every_robot_done_no_victim_waits_for_a_later_move() -> None:
     assert 0 in busy.kept_for_moves and 0 in busy.unplaced and 0 not in busy.beyond_tether
     done = plan_routes({0: [1]}, [0], robots, dist, 2, wait_for_moves=False, **kw)
     assert 0 in done.beyond_tether and not done.kept_for_moves
+
+
+def _stuck_view():  # noqa: ANN202  (a view and its status maker)
+    """The stuck state of warehouse-10-20-10-2-1 seed 2 (robot 0 killed early), on an AP's view: a corridor with
+    stations 0, 1, 2 at x = 0, 100, 191 (target ids 1, 2, 3) and one victim by station 2."""
+    from common import wire
+    from common.config import load_config
+    from edge.joint import KnowledgeMap
+    from edge.membership import Membership
+    from edge.view import APView
+
+    cfg = load_config(overrides=["robots=2", "victims=1"])
+    view = APView(cfg, 0, Membership(cfg, 0, 0.0, alive_robots={0, 1}))
+    view.poi = wire.PoiMessage(version=1, width=200, height=3, victims=np.array([[196, 1]], np.uint16),
+                               stations=np.array([[0, 1], [100, 1], [191, 1]], np.uint16))
+    view.knowledge = KnowledgeMap(200, 3)
+    view.state.n_victims = 1
+
+    def status(rid: int, x: int, state: str, version: int = 1) -> wire.StatusMessage:
+        return wire.StatusMessage(robot_id=rid, seq=1, x=x, y=1, battery=100.0, state=state, task_index=0,
+                                  allocation_version=version, steps=10, energy_used=1.0,
+                                  rescued=np.array([], np.uint16))
+
+    return view, status
+
+
+def test_a_victim_refused_for_good_elsewhere_is_offered_again_at_a_station_new_to_the_robot() -> None:
+    """Both robots refused victim 0 three times standing at station 0 (for good there), then charged at station 2,
+    which it fits from and where neither had charged. Before: never offered it again (no tether proof: it fits from
+    a station they charged at; no move: it is their own component), and the mission stalled. Now a first charge at
+    a station new to a robot asks it again from there, once per (robot, victim, station): no ping-pong."""
+    from common import wire
+    from edge.mission import MAX_REFUSALS_PER_VICTIM
+
+    view, status = _stuck_view()
+    for rid in (0, 1):
+        assert view.record_charge(rid, 1) == []  # station 0: nothing refused yet
+        for _ in range(MAX_REFUSALS_PER_VICTIM):
+            assert view.state.record_refusal(0, rid, (0, 1), {"robot": rid, "victim": 0})
+    assert view.state.refused[0] == {0: None, 1: None}  # for good
+    assert view.record_charge(0, 1) == []  # again where it refused: nothing asked again
+    assert view.record_charge(0, 3) == [0] and view.record_charge(1, 3) == [0]  # station 2, new to both
+    assert view.state.refused[0] == {} and view.state.tried()[0] == {0, 1}  # tried still says who tried
+    view.status = {0: status(0, 191, "done"), 1: status(1, 191, "done")}
+    view.adopt(wire.PlanMessage.from_sequences(0, 1, "test", np.zeros(2, np.uint8), [np.array([], np.int64)] * 2))
+    plan = view.route_planner([0, 1])({}, [0])
+    assert 0 in plan.sequences[0] + plan.sequences[1] and not plan.unplaced and not plan.exhausted
+    # Refused again there, for good: a charge at a station it has charged at asks nothing, and a robot is asked
+    # again at most once per station (even if its view of where it charged were lost).
+    for rid in (0, 1):
+        for _ in range(MAX_REFUSALS_PER_VICTIM):
+            view.state.record_refusal(0, rid, (191, 1), {"robot": rid, "victim": 0})
+        assert view.record_charge(rid, 3) == []
+    view.stations_charged[0].discard(3)
+    assert view.record_charge(0, 3) == [] and view.state.refused[0] == {0: None, 1: None}
+    # A victim the watchdog took back (for good, not refused three times) is not asked again at a new station.
+    view.state.refused[0][1] = None
+    view.state.times_refused[(1, 0)] = 0
+    assert view.record_charge(1, 2) == [] and view.state.refused[0][1] is None
+
+
+def test_the_stuck_state_ends_with_an_exhausted_give_up_only_when_the_fleet_has_settled() -> None:
+    """The victim fits from station 0, where both robots in service charged (so no tether proof holds), both refused
+    it standing there, and no move is possible (the victim's component is their own). With every robot done, none
+    on a move, none asked one, it is given up with an `exhausted` proof of the AP's own records (not a reach claim);
+    while a robot is busy, on a move, or given other work, it waits."""
+    stations = np.array([[0, 0], [100, 0]])
+    victims = np.array([[10, 0], [30, 0]])
+    targets = np.concatenate([victims, stations]).astype(float)
+    robots = [RobotPlanState(0, (0, 0), FULL_ENERGY, back=0.0, last_station=2),
+              RobotPlanState(1, (0, 0), FULL_ENERGY, back=0.0, last_station=2)]
+    pts = np.concatenate([targets, np.array([r.position for r in robots], dtype=float)])
+    dist = np.abs(pts[:, None, 0] - targets[None, :, 0])
+    known = np.full((2, 2), INF)
+    np.fill_diagonal(known, 0.0)
+    refused = {0: {0, 1}}
+    kw = dict(forbidden=refused, refused=refused, reached_stations={2}, station_known=known, banned_hops={(0, 1)})
+    unsettled = plan_routes({}, [0], robots, dist, 2, wait_for_moves=False, **kw)
+    assert unsettled.unplaced == [0] and not unsettled.exhausted and not unsettled.beyond_tether  # the old stall
+    done = plan_routes({}, [0], robots, dist, 2, wait_for_moves=False, exhaust=True, **kw)
+    assert not done.moves and not done.unplaced and not done.beyond_tether and set(done.exhausted) == {0}
+    proof = done.exhausted[0]
+    assert proof["kind"] == "exhausted" and proof["reach_claim"] is False and "reachable" not in proof
+    assert proof["refused_by"] == [0, 1] and proof["no_chain"] == [] and proof["fits_from"] == [0]
+    assert 0 in proof["stations_reachable"] and proof["banned_hops"] == [[0, 1]]
+    assert proof["last_stations"] == {"0": 0, "1": 0}
+    # Another victim given to robot 0 now: it may charge somewhere new and be asked again there. Not settled.
+    busy = plan_routes({0: [1]}, [0], robots, dist, 2, exhaust=True, **kw)
+    assert busy.unplaced == [0] and not busy.exhausted and busy.sequences[0]
+    moving = plan_routes({}, [0], robots, dist, 2, wait_for_moves=False, exhaust=True, moving={1: [3]}, **kw)
+    assert moving.unplaced == [0] and not moving.exhausted  # a move under way may change the answer
+
+
+def test_the_view_calls_the_fleet_settled_only_when_every_robot_is_done_and_none_can_come_back() -> None:
+    """`APView.fleet_settled` (what `Planner.give_up_exhausted` waits for): every planning robot done with the plan
+    in force, no move under way, and every other robot of the mission out of service or lost for `robot_lost_s`. A
+    robot killed a moment ago (perhaps restarting) keeps it unsettled; so does a status of an older plan."""
+    from common import wire
+
+    view, status = _stuck_view()
+    view.adopt(wire.PlanMessage.from_sequences(0, 1, "test", np.zeros(2, np.uint8),
+                                               [np.array([0], np.int64), np.array([], np.int64)]))
+    view.last_charge = {0: 3, 1: 3}
+    view.state.refused = {0: {0: None, 1: None}}
+    view.state.times_refused = {(0, 0): 3, (1, 0): 3}
+    view.status = {0: status(0, 191, "moving"), 1: status(1, 191, "done")}
+    assert not view.fleet_settled([0, 1], 10.0)  # robot 0 is busy
+    view.status[0] = status(0, 191, "done", version=0)
+    assert not view.fleet_settled([0, 1], 10.0)  # done with an older plan: the plan in force may not be out yet
+    view.status[0] = status(0, 191, "done")
+    assert view.fleet_settled([0, 1], 10.0)
+    plan = view.route_planner([0, 1], exhaust=True)({}, [0])
+    assert set(plan.exhausted) == {0} and not plan.unplaced
+    view.moves[1] = ([3, 1], True)  # robot 1 on a move back to station 0: under way
+    view.adopt(wire.PlanMessage.from_sequences(0, 1, "test", np.zeros(2, np.uint8),
+                                               [np.array([0], np.int64), np.array([1], np.int64)]))
+    view.status[1] = status(1, 191, "done")
+    assert not view.fleet_settled([0, 1], 10.0)
+    view.moves.clear()
+    # Robot 1 killed: its token gone; unsettled until it is lost for robot_lost_s.
+    view.members.alive_robots.discard(1)
+    view.members.gone_since[("robot", 1)] = 10.0
+    assert not view.fleet_settled([0], 10.0 + view.cfg.robot_lost_s / 2)
+    assert view.fleet_settled([0], 11.0 + view.cfg.robot_lost_s)
