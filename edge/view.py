@@ -139,12 +139,17 @@ class APView:
     def record_charge(self, rid: int, target: int) -> list[int]:
         """Robot `rid` charged at station target `target`. At a station it never charged at before (a relocation's,
         or any first charge there), the victims it refused from elsewhere are asked of it again
-        (`MissionState.reoffer`: once per robot, victim and station). Returns those victims (to re-plan now)."""
+        (`MissionState.reoffer`: once per robot, victim and station). Returns those of them no robot has ahead in the
+        plan in force (to re-plan now; one another robot is doing stays with it)."""
         self.last_charge[rid] = target
         charged = self.stations_charged.setdefault(rid, set())
         new = target not in charged
         charged.add(target)
-        return self.state.reoffer(rid, target) if new else []
+        again = self.state.reoffer(rid, target) if new else []
+        if not again or self.plan is None:
+            return again
+        ahead = {t for r in self.plan_robots(self.plan) for t in self.ahead(r)}
+        return [v for v in again if v not in ahead]
 
     def record_moves(self, fleet: FleetPlan) -> None:
         """The relocations of a plan just published: followed until the robot charges at the move's last station."""
