@@ -166,7 +166,11 @@ class Lead:
                 log.info("AP %d: victim %d rescued by robot %d (%d/%d)", self.pid, msg.target_id, msg.robot_id,
                          len(view.state.rescued), view.state.n_victims)
         elif msg.kind.name == "charged" and view.poi is not None and msg.target_id >= len(view.poi.victims):
-            for v in view.record_charge(msg.robot_id, msg.target_id):  # refused elsewhere: asked again from here
+            again = view.record_charge(msg.robot_id, msg.target_id)  # refused elsewhere: asked again from here
+            if again:
+                log.info("AP %d: robot %d charged at station %d, new to it: victims %s asked of it again", self.pid,
+                         msg.robot_id, msg.target_id - len(view.poi.victims), again)
+            for v in again:
                 self.planner.returned[v] = f"re-offered to robot {msg.robot_id} at a station new to it"
         elif msg.kind.name == "unreachable" and view.poi is not None and 0 <= msg.target_id < len(view.poi.victims):
             self._on_refusal(msg, now)

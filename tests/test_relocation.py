@@ -326,7 +326,7 @@ def _stuck_view():  # noqa: ANN202  (a view and its status maker)
     from edge.membership import Membership
     from edge.view import APView
 
-    cfg = load_config(overrides=["robots=2", "victims=1"])
+    cfg = load_config(overrides=["robots=2", "victims=1", "allocation.algorithm=greedy"])
     view = APView(cfg, 0, Membership(cfg, 0, 0.0, alive_robots={0, 1}))
     view.poi = wire.PoiMessage(version=1, width=200, height=3, victims=np.array([[196, 1]], np.uint16),
                                stations=np.array([[0, 1], [100, 1], [191, 1]], np.uint16))
@@ -439,3 +439,28 @@ def test_the_view_calls_the_fleet_settled_only_when_every_robot_is_done_and_none
     view.members.gone_since[("robot", 1)] = 10.0
     assert not view.fleet_settled([0], 10.0 + view.cfg.robot_lost_s / 2)
     assert view.fleet_settled([0], 11.0 + view.cfg.robot_lost_s)
+
+
+def test_the_lead_gives_the_victim_up_as_exhausted_once_the_fleet_has_settled() -> None:
+    """`Planner.give_up_exhausted` (what `Lead._all_done` calls before it would stop re-planning a futile state): a
+    victim both robots refused for good at station 2, which it fits from and where both stand done: given up with
+    an `exhausted` proof, once; not while a robot is busy; and the state is looked at again only when it changed."""
+    from common import wire
+    from edge.replanning import Planner
+
+    view, status = _stuck_view()
+    view.knowledge.grid[:] = 0  # every cell seen
+    view.adopt(wire.PlanMessage.from_sequences(0, 1, "test", np.zeros(2, np.uint8),
+                                               [np.array([0], np.int64), np.array([], np.int64)]))
+    view.last_charge = {0: 3, 1: 3}
+    view.stations_charged = {0: {3}, 1: {3}}
+    view.state.refused = {0: {0: None, 1: None}}
+    view.state.times_refused = {(0, 0): 3, (1, 0): 3}
+    view.status = {0: status(0, 191, "moving"), 1: status(1, 191, "done")}
+    planner = Planner(view.cfg, 0, view, None, clock=lambda: 0.0, started_at=0.0,  # type: ignore[arg-type]
+                      take_in=lambda: None)
+    assert not planner.give_up_exhausted(10.0) and view.state.remaining() == [0]  # robot 0 busy
+    view.status[0] = status(0, 191, "done")
+    assert planner.give_up_exhausted(10.0) and view.state.remaining() == []
+    assert view.state.proofs[0]["kind"] == "exhausted" and view.state.given_up[0].startswith("exhausted")
+    assert not planner.give_up_exhausted(11.0)  # nothing left
