@@ -99,3 +99,26 @@ def test_two_public_maps_keep_the_promise(tmp_path):
         assert r["robots_out_of_energy"] == 0 and r["victims_lost"] == [] and not r["stalled"], r["map"]
         assert r["rescued_exactly_once"] and r["ok"], r["map"]
         assert r["victims_rescued"] + r["given_up"] == r["victims_total"]
+
+
+def test_a_row_counts_exhausted_give_ups_and_judges_them_by_the_joint_optimum():
+    """A report with one victim given up as `exhausted` (report.py: no reach claim, not refuted, not lost): the row
+    lists it in `given_up_exhausted` (the table's `exhausted` column, the csv, the aggregate), and the promise is the
+    joint optimum's: kept at the optimum, broken one below it."""
+    proof = {"kind": "exhausted", "reach_claim": False}
+    mission = {"victims_total": 3, "victims_rescued": 2, "completed": False, "robots_out_of_energy": 0, "wall_s": 9.0,
+               "given_up": {"2": {"reason": "exhausted: ...", "proof": proof, "refuted": False,
+                                  "judged_by": "joint optimum"}},
+               "victims_lost": [], "victims_given_up_reachable": [], "victims_given_up_exhausted": [2],
+               "victims_achievable_at_start": 2, "victims_lost_by_fleet": 0}
+    report = {"mission": mission, "allocation": {"plans": []}, "paths": {}, "bytes": {"by_link": {}},
+              "robots": [{"rescued": [0]}, {"rescued": [1]}], "stop_reason": "mission complete: 1 victims given up"}
+    row = {"map": "m", "size": "small", "condition": "default", "seed": 1, "first_move_s": None,
+           **mm.summarise(report, None)}
+    assert row["given_up_exhausted"] == [2] and row["given_up_refuted_by_map"] == [] and row["victims_lost"] == []
+    assert mm.row_ok(row) and not mm.row_ok({**row, "victims_lost_by_fleet": 1})
+    row["ok"] = True
+    table = mm.markdown([row])
+    head, _, line = table.splitlines()[:3]
+    assert "exhausted" in head.split(" | ") and line.split(" | ")[head.split(" | ").index("exhausted")] == "1"
+    assert mm.aggregate([row])["victims_given_up_exhausted"] == 1 and "given_up_exhausted" in mm.CSV_FIELDS
