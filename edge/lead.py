@@ -50,7 +50,7 @@ class LeadPhase(Enum):
     work) and ALL_DONE (every robot done, victims open: a re-plan after `ALL_DONE_SETTLE_S`) alternate; once the
     first round is done (every robot done, or every victim rescued) with joint training wanted, PRETRAINING (every
     victim rescued, the background pre-training still runs), WAITING_FOR_MODELS and JOINT_TRAINING (announced in
-    one step, trained in the next) come before WALKING again or COMPLETE (no victim open)."""
+    one step, trained on a thread from the next on) come before WALKING again or COMPLETE (no victim open)."""
 
     JOINING = "joining"
     WALKING = "walking"
@@ -230,8 +230,8 @@ class Lead:
             if self.view.plan is not None:
                 self.phase = LeadPhase.WALKING
             return
-        if self.phase is LeadPhase.JOINT_TRAINING:  # announced in the step before: the training blocks this one
-            self.joint.train()
+        if self.phase is LeadPhase.JOINT_TRAINING and self._training_further(now):
+            return
         planner.train_after_takeover()
         planner.regroup_lost_aps(now)
         planner.follow_moves(now)  # relocations (edge/relocation.py): a re-plan when one reached a station
@@ -252,6 +252,16 @@ class Lead:
             self._all_done(now)
         elif self.phase is LeadPhase.WALKING:
             self.all_done_since = None
+
+    def _training_further(self, now: float) -> bool:
+        """Joint training (announced in the step before) runs on a thread of its own while the loop keeps turning;
+        nothing is planned meanwhile (it trains the planner's allocator), the plan in force is repeated. True while
+        it runs."""
+        self.joint.start()
+        if not self.joint.running():
+            return False
+        self.dispatch.repeat_plan(now)
+        return True
 
     def _joined(self, now: float) -> bool:
         """Time for the first plan: every robot has reported, or the join timeout has passed since the first

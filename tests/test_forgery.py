@@ -33,15 +33,14 @@ def _check_ap_loop(phase: dict) -> None:
     """Issue 24: no AP loop stall over 1 s, as each AP measured its own loop (common/loop_timing.py). Asserted on the
     loop's own part of each gap (the wall gap less the time its thread waited on the run queue): what work or a wait
     on the loop, and so an attack, can cause; the wall gap (reported) also holds the load of a busy machine. Honest
-    and attacked runs measure 0.05-0.13 s. The lead's further training (edge/further.py) blocks the loop by design
-    once every victim is rescued: a stall that began after the last rescue held no victim up."""
+    and attacked runs measure 0.05-0.15 s. The lead's further training runs on a thread of its own (edge/further.py;
+    on the loop it had stalled it 6-11 s on the 16-victim phase)."""
     from common.loop_timing import STALL_MAX_S
 
     loops = phase["ap_loop"]
     assert loops and len(loops) == len(phase["ap_max_rss_mb"]), phase.get("ap_loop")
     for ap, loop in loops.items():
-        if loop["max_own_s"] >= STALL_MAX_S:
-            assert loop["own_over_1_s"] == 1 and loop["worst_after_last_rescue"], (ap, loop)
+        assert loop["max_own_s"] < STALL_MAX_S and loop["own_over_1_s"] == 0, (ap, loop)
 
 
 def test_plain_router_forgeries_are_refused_and_counted(tmp_path: Path) -> None:
