@@ -55,6 +55,34 @@ def blind_try(world: World, start: tuple[int, int], station: int, victim: int, f
     return "dry" if ex.out_of_energy else "stranded" if ex.stranded else "refused" if refused else "other"
 
 
+def blind_tries(world: World, robots: dict[int, dict[str, Any]], from_st: list[int], start_dist: np.ndarray,
+                station_dist: np.ndarray, victim: int) -> dict[str, str]:
+    """Every way one robot alone and blind could have rescued `victim` (which fits a full battery from the stations
+    `from_st`): for each robot that stayed in the mission, its first walk from its start to each of those stations its
+    start battery covers on the true map (nearest first), and an expedition from each station it charged at to them.
+    The outcome of each (`blind_try`), by a readable name."""
+    tries: dict[str, str] = {}
+    for rid, info in robots.items():
+        if info["from_state_file"]:
+            continue
+        for s in sorted((s for s in from_st if start_dist[rid, s] + RESERVE <= FULL_ENERGY),
+                        key=lambda s: float(start_dist[rid, s])):
+            tries[f"r{rid} first walk to {s}"] = blind_try(world, tuple(info["start"]), s, victim, True)
+        for a in info["charged_at"]:
+            if a not in from_st and any(station_dist[a, s] + RESERVE <= FULL_ENERGY for s in from_st):
+                tries[f"r{rid} expedition from {a}"] = blind_try(world, tuple(map(int, world.stations[a])), a,
+                                                                  victim, False)
+    return tries
+
+
+def classify(rescued: set[int], joint_victims: list[int], tries_of: dict[int, dict[str, str]]) -> dict[str, Any]:
+    """The joint optimum's victims not rescued, each a fleet loss (`reachable`: some blind try of `tries_of[v]`
+    rescued it, so a robot alone with its own rules would have) or `unreachable` (no robot alone and blind could)."""
+    lost = sorted(set(joint_victims) - rescued)
+    reach = [v for v in lost if "rescued" in tries_of.get(v, {}).values()]
+    return {"lost": lost, "blind_reachable": reach, "blind_unreachable": [v for v in lost if v not in reach]}
+
+
 def _events(run: Path) -> list[dict[str, Any]]:
     out = []
     with (run / "timeline.jsonl").open() as f:
@@ -118,17 +146,7 @@ def analyse(run: Path) -> dict[str, Any]:
         gu = (m.get("given_up") or {}).get(str(v))
         # Which robot could have done it, had it known nothing more than it sensed: its first walk from its start to
         # the nearest station the victim fits from, and an expedition from each station it charged at.
-        tries: dict[str, str] = {}
-        for rid, info in robots.items():
-            if info["from_state_file"]:
-                continue
-            ok = [s for s in from_st if start_dist[rid, s] + RESERVE <= FULL_ENERGY]
-            if ok:
-                s = min(ok, key=lambda s: float(start_dist[rid, s]))
-                tries[f"r{rid} first walk to {s}"] = blind_try(world, tuple(info["start"]), s, v, True)
-            for a in info["charged_at"]:
-                if a not in from_st and any(station_dist[a, s] + RESERVE <= FULL_ENERGY for s in from_st):
-                    tries[f"r{rid} expedition from {a}"] = blind_try(world, st_xy[a], a, v, False)
+        tries = blind_tries(world, robots, from_st, start_dist, station_dist, v)
         lost.append({
             "victim": v, "fits_from": from_st, "components": c,
             "station_to_victim": [round(float(st_to_v[v, s]), 1) for s in from_st],
@@ -138,6 +156,8 @@ def analyse(run: Path) -> dict[str, Any]:
             "one_way_from_a_charged_station": one_way,
             "events": about,
             "blind_tries": tries,
+            # A fleet loss when some robot alone and blind rescues it; else no blind robot alone could.
+            "blind": "reachable" if v in classify(rescued, [v], {v: tries})["blind_reachable"] else "unreachable",
             "given_up": None if gu is None else gu.get("reason", "")[:80],
         })
     hops = [[round(float(d), 1) for d in row] for row in station_dist]
@@ -149,11 +169,14 @@ def analyse(run: Path) -> dict[str, Any]:
                           for i in range(len(st_xy))],
         "victims_per_station": [int(fits[:, s].sum()) for s in range(len(st_xy))],
         "robots": robots, "lost": lost,
+        "lost_blind_reachable": sum(v["blind"] == "reachable" for v in lost),
+        "lost_blind_unreachable": sum(v["blind"] == "unreachable" for v in lost),
     }
 
 
 def _print(a: dict[str, Any]) -> None:
-    print(f"== {a['run']}: rescued {a['rescued']}, joint optimum {a['achievable']}, lost by fleet {a['lost_by_fleet']}")
+    print(f"== {a['run']}: rescued {a['rescued']}, joint optimum {a['achievable']}, lost by fleet {a['lost_by_fleet']}"
+          f" (alone and blind: {a['lost_blind_reachable']} reachable, {a['lost_blind_unreachable']} not)")
     print(f"   stations {a['stations']} victims fitting each {a['victims_per_station']} components {a['components']}")
     for i, row in enumerate(a["station_dist"]):
         print(f"   station {i} -> {row}")
@@ -165,7 +188,8 @@ def _print(a: dict[str, Any]) -> None:
               f"{' STRANDED' if r['stranded'] else ''}{' DRY' if r['out_of_energy'] else ''}"
               f"{' (killed)' if r['from_state_file'] else ''}")
     for v in a["lost"]:
-        print(f"   LOST v{v['victim']} fits from {v['fits_from']} ({v['station_to_victim']}) optimum robot"
+        print(f"   LOST v{v['victim']} (blind-{v['blind']}) fits from {v['fits_from']} ({v['station_to_victim']})"
+              f" optimum robot"
               f" {v['optimum_robot']} could enter {v['could_enter_at_start']}"
               f" one-way {v['one_way_from_a_charged_station']}"
               f" given up: {v['given_up']}")
