@@ -80,6 +80,10 @@ STOP_SWITCH_MARGIN = 2.0
 #: On a walk to a first station the learned policy chooses the moves only while the battery covers this many times the
 #: optimistic way there (below, A* walks it).
 FIRST_WALK_POLICY_FACTOR = 2.0
+#: Where A* walks a one-way walk to a station (a first walk, an expedition), a move into a cell nobody has seen free
+#: costs this many times its length in the choice of the way (1.0: the plain optimistic shortest path). The energy
+#: checks stay on the optimistic distance either way (`EnergyGuard.move_is_safe`, `FirstWalk.steer`).
+ONE_WAY_UNKNOWN_COST = 1.0
 
 
 @dataclass
@@ -436,6 +440,11 @@ class TaskExecutor:
                 self._pathfinder_chose = move == action
                 return move
         # The learned policy spent its bound (or gave up): A* on the known map finishes the leg.
+        if ONE_WAY_UNKNOWN_COST > 1.0 and self.leg.target_id >= self.n_victims \
+                and (self.expedition or not self.guard.knows_way_home()):
+            move = self.distances.cheapest_move(pos, self.leg.target_id, ONE_WAY_UNKNOWN_COST)
+            if move is not None:
+                return move
         if (not self._fallback_path or self._fallback_path[0] != pos
                 or self.known.blocks(self._fallback_path, self.corner_cutting)):
             if not self._fallback_path:

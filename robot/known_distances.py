@@ -134,6 +134,19 @@ class KnownDistances:
             return proposed
         return best
 
+    def cheapest_move(self, pos: tuple[int, int], target: int, unknown_cost: float) -> int | None:
+        """The allowed move that starts the cheapest way to `target` when a move into a cell not seen free costs
+        `unknown_cost` times its length (`steer_field`); None when no allowed move leads anywhere."""
+        field = self.steer_field(target, unknown_cost)
+        best, best_cost = None, math.inf
+        for action in range(len(MOVES)):
+            if self.ex.known.allows(pos, action, self.ex.corner_cutting):
+                dx, dy = MOVES[action]
+                cost = float(MOVE_COSTS[action]) + float(field[pos[1] + dy, pos[0] + dx])
+                if cost < best_cost - 1e-12:
+                    best, best_cost = action, cost
+        return best if math.isfinite(best_cost) else None
+
     def without_bad(self, per_station: np.ndarray) -> np.ndarray:
         out = np.array(per_station, dtype=np.float64)
         for s in self.ex.task_bad_stations:

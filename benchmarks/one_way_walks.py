@@ -1,0 +1,125 @@
+"""One-way walks alone and blind, on mission worlds: every robot start (first walks) or station (expeditions) paired
+with a station that only a long one-way walk reaches (true path `--min`..96 cells: a battery of 100 less the
+reserve), walked by one robot that knows nothing but what it senses, with the robot's own rules (A* on its sensed
+map, `robot/executor.py`). A cheap offline measure of the walk rules, no Zenoh: reached, stranded, dry (must be 0),
+energy walked over the true path.
+
+    python benchmarks/one_way_walks.py --maps warehouse-10-20-10-2-2,room-64-64-16 --seeds 3,4
+    python benchmarks/one_way_walks.py --maps generated --seeds 20 --unknown-cost 1.2   # a variant, same worlds
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import robot.executor as executor_module
+from benchmarks.mission_matrix import mission_config, parse_maps, parse_seeds
+from common.config import RobotConfig
+from common.energy import RESERVE, fits_from_full
+from common.world import FULL_ENERGY, World, build_world, distance_fields
+from policy.pathfinding import AStarReplanPathfinder
+from robot.body import RobotBody
+from robot.executor import TaskExecutor
+
+
+def walk(world: World, start: tuple[int, int], station: int, victim: int | None, first_walk: bool) -> dict[str, Any]:
+    """One robot alone and blind from `start` sent to `station` (a first walk) or, charged on the station at `start`,
+    for `victim` (its own rules choose the expedition). What came of it."""
+    n_v = len(world.victims)
+    w = World(world.grid, victims=world.victims, stations=world.stations, robot_starts=np.array([start]), seed=0,
+              corner_cutting=world.corner_cutting)
+    ex = TaskExecutor(RobotBody(w, 0), AStarReplanPathfinder(w.width, w.height, corner_cutting=w.corner_cutting),
+                      w.targets(), n_v, RobotConfig(), corner_cutting=w.corner_cutting)
+    here = next((s for s, xy in enumerate(world.stations) if tuple(map(int, xy)) == start), None)
+    tasks = [n_v + station] if first_walk else [n_v + int(here)]
+    ex.assign(tasks + ([] if victim is None else [victim]), 1)
+    charged: list[int] = []
+    for _ in range(100_000):
+        if not ex.busy or ex.stranded or ex.out_of_energy:
+            break
+        charged += [e.target_id - n_v for e in ex.step() if e.kind == "charged"]
+    return {"reached": station in charged if first_walk else bool(set(charged) - {here}),
+            "rescued": victim is not None and victim in ex.rescued, "stranded": bool(ex.stranded),
+            "dry": bool(ex.out_of_energy), "used": float(ex.body.energy_used), "charged": charged,
+            "first_charge": charged[0] if charged else None}
+
+
+def cases(world: World, lo: float, expeditions: bool) -> list[tuple[tuple[int, int], int, int | None, float]]:
+    """(start, station, victim, true length): long one-way walks of this world. A first walk's victim is one that
+    fits only from that station (the mission sent it there for it), when there is one."""
+    st_xy = [tuple(map(int, s)) for s in world.stations]
+    fields = distance_fields(world.grid, st_xy, corner_cutting=world.corner_cutting)
+    at = lambda pts: fields[:, pts[:, 1], pts[:, 0]].T  # noqa: E731
+    fits = fits_from_full(at(np.asarray(world.victims, dtype=np.int64).reshape(-1, 2)))
+    only = {s: next((int(v) for v in np.flatnonzero(fits[:, s]) if fits[v].sum() == 1), None)
+            for s in range(len(st_xy))}
+    out = []
+    if expeditions:
+        d = at(np.asarray(world.stations, dtype=np.int64))
+        for a in range(len(st_xy)):
+            for b in range(len(st_xy)):
+                if a != b and lo <= d[a, b] <= FULL_ENERGY - RESERVE and only[b] is not None \
+                        and not fits[only[b], a]:
+                    out.append((st_xy[a], b, only[b], float(d[a, b])))
+        return out
+    d = at(np.asarray(world.robot_starts, dtype=np.int64))
+    for r, xy in enumerate(world.robot_starts):
+        for s in range(len(st_xy)):
+            if lo <= d[r, s] <= FULL_ENERGY - RESERVE:
+                out.append(((int(xy[0]), int(xy[1])), s, only[s], float(d[r, s])))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--maps", default="generated", help="as mission_matrix.py --maps")
+    p.add_argument("--seeds", default="1,2", help="as mission_matrix.py --seeds")
+    p.add_argument("--size", default="small")
+    p.add_argument("--min", type=float, default=60.0, help="shortest true path of a walk kept (cells)")
+    p.add_argument("--expeditions", action="store_true", help="station-to-station expeditions, not first walks")
+    p.add_argument("--unknown-cost", type=float, default=1.0, help="executor.ONE_WAY_UNKNOWN_COST for this run")
+    p.add_argument("--json", type=Path)
+    args = p.parse_args(argv)
+    if args.unknown_cost < 1.0:
+        print("one_way_walks: --unknown-cost must be at least 1", file=sys.stderr)
+        return 2
+    try:
+        seeds = parse_seeds(args.seeds)
+    except ValueError:
+        print(f"one_way_walks: --seeds {args.seeds!r}: a count N (1..N) or a comma list", file=sys.stderr)
+        return 2
+    executor_module.ONE_WAY_UNKNOWN_COST = args.unknown_cost
+    rows = []
+    for m in parse_maps(args.maps):
+        for seed in seeds:
+            world = build_world(mission_config(args.size, "default", seed, [], 300.0, map_choice=m))
+            for start, station, victim, true in cases(world, args.min, args.expeditions):
+                r = walk(world, start, station, victim, not args.expeditions)
+                rows.append({"map": m.name, "seed": seed, "start": list(start), "station": station,
+                             "victim": victim, "true": round(true, 2), **r})
+    n = len(rows)
+    if not n:
+        print("no walks")
+        return 0
+    reached = [r for r in rows if r["reached"]]
+    ratio = [r["used"] / r["true"] for r in reached]
+    direct = sum(r["first_charge"] == r["station"] for r in rows) if not args.expeditions else len(reached)
+    print(f"unknown cost {args.unknown_cost}: {n} walks, reached {len(reached)} ({len(reached) / n:.1%}; "
+          f"as the first charge {direct}), "
+          f"rescued {sum(r['rescued'] for r in rows)}, stranded {sum(r['stranded'] for r in rows)}, "
+          f"dry {sum(r['dry'] for r in rows)}, walked/true median "
+          f"{statistics.median(ratio) if ratio else float('nan'):.3f}")
+    if args.json:
+        args.json.write_text(json.dumps(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
