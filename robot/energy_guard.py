@@ -46,7 +46,8 @@ class EnergyGuard:
             here = self.ex.distances.safe_distance(pos, fresh=True)
         if not math.isfinite(here):
             if goal_id >= self.ex.n_victims:
-                return after >= float(self.ex.distances.target_field(goal_id)[nxt[1], nxt[0]]) + RESERVE - 1e-9
+                return after >= float(self.ex.distances.target_field(goal_id)[nxt[1], nxt[0]]) + \
+                    self.ex.first_walk_reserve - 1e-9
             return after >= BLIND_HOME_FACTOR * self.ex.distances.opt_home(nxt) + RESERVE
         # Both bounds only overestimate the way home from `nxt`: a stale field, and the way back through `pos`.
         bound = min(self.ex.distances.safe_distance(nxt, fresh=False), here + float(MOVE_COSTS[action]))

@@ -62,7 +62,7 @@ from robot.attempt_starts import AttemptStarts
 from robot.body import OutOfEnergy, RobotBody
 from robot.energy_guard import EnergyGuard
 from robot.expedition import Expeditions
-from robot.first_walk import FirstWalk
+from robot.first_walk import LAST_DITCH_RESERVE, FirstWalk
 from robot.known_distances import KnownDistances
 from robot.records import Leg, RobotEvent, finite
 
@@ -188,6 +188,8 @@ class TaskExecutor:
         #: Before its first charge, no station was left within its battery on the sensed map: it stopped where it
         #: stands, with energy left, rather than walk on and run dry (distances only grow as it learns obstacles).
         self.stranded = False
+        self.last_ditch = False  # on to the nearest station under LAST_DITCH_RESERVE (first_walk.py) until a charge
+        self.last_ditches = 0
         self.first_station_changes = 0  # times the walk to a first station turned to another station
         self.tethered = False  # charged since this software started: from then on the hard rule holds
         #: On a one-way hop to a station beyond the tether (`Expeditions.set_out`): the first-walk rule until it charges
@@ -571,6 +573,7 @@ class TaskExecutor:
         self.starts.optional_via = None
         self.expedition = False
         self.expedition_rules.committed = False
+        self.last_ditch = False
         self.state = "charging"
         return self.event("charged", station, path_length=length, reason=reason)
 
@@ -579,6 +582,12 @@ class TaskExecutor:
     # ----------------------------------------------------------------- distances on the known map
 
     # ----------------------------------------------------------------- helpers
+
+    @property
+    def first_walk_reserve(self) -> float:
+        """The energy a walk with no way home (a first walk, an expedition past its point of no return) keeps above
+        the optimistic way to its station: `RESERVE`, or `LAST_DITCH_RESERVE` on a last-ditch walk."""
+        return LAST_DITCH_RESERVE if self.last_ditch else RESERVE
 
     def event(self, kind: str, target: int, path_length: float = 0.0, reason: str = "", code: str = "none",
                need: float = 0.0, home: float = 0.0) -> RobotEvent:

@@ -235,7 +235,7 @@ class Expeditions:
             return True
         opt = float(self.ex.distances.target_field(goal)[nxt[1], nxt[0]])
         if self.committed:  # past the point of no return: the first walk's rule
-            return after >= opt + RESERVE - 1e-9
+            return after >= opt + self.ex.first_walk_reserve - 1e-9
         # How far the map has already proved the estimate wrong on this expedition: what it walked plus what is left,
         # over what it expected at the start. A map that hides long detours (rooms) will hide more.
         walked = self.ex.body.energy_used - self._from_energy

@@ -23,6 +23,12 @@ FIRST_WALK_BUDGET_SLACK = 8.0
 #: ... unless that station is the only one its next victim fits from: then it keeps to it while the battery (less the
 #: reserve) covers this many times the way to the nearest station, its fallback.
 FIRST_WALK_FALLBACK = 1.5
+#: A robot about to stop stranded (no station within its battery less `RESERVE` on the sensed map) walks on to the
+#: nearest station while its optimistic way stays within the battery less this much instead: stopped, the reserve
+#: is of no use to it; walking, each move still keeps the optimistic way (a lower bound) within what is left, so
+#: it can never run dry, and where the map holds no more surprise it charges (room-64-64-8 seed 6: a robot stopped
+#: 6.0 cells from a station with 7.1 left). Once per walk to a station: its next charge ends it.
+LAST_DITCH_RESERVE = 0.5
 
 
 class FirstWalk:
@@ -61,13 +67,15 @@ class FirstWalk:
         ids = [s for s in every if s not in self._walk_dropped] or list(every)
         k, nearest = astar_nearest(blocked, pos, [self.ex.distances.xy(s) for s in ids],
                                    corner_cutting=self.ex.corner_cutting)
-        if k < 0 or nearest.length + RESERVE > self.ex.body.battery + 1e-9:
+        if k < 0 or nearest.length + self.ex.first_walk_reserve > self.ex.body.battery + 1e-9:
             if over_budget or len(ids) < len(self.ex.distances.station_ids()):
                 # Only the dropped stations are left within the battery: better one of them than stop.
                 k, nearest = astar_nearest(blocked, pos, [self.ex.distances.xy(s) for s in every],
                                            corner_cutting=self.ex.corner_cutting)
                 ids = list(self.ex.distances.station_ids())
-            if k < 0 or nearest.length + RESERVE > self.ex.body.battery + 1e-9:
+            if k < 0 or nearest.length + self.ex.first_walk_reserve > self.ex.body.battery + 1e-9:
+                if k >= 0 and self._last_ditch(task, heading, ids[k], nearest.length):
+                    return None
                 return self._strand(task, nearest.length)
         best = ids[k]
         if best == heading:
@@ -78,10 +86,11 @@ class FirstWalk:
             self._begin_walk_budget(heading, to_heading)
         if self.ex.expedition:
             return None  # its moves are checked one by one (`Expeditions.move_is_safe`); the nearest is the one it left
-        fits = to_heading + RESERVE <= self.ex.body.battery + 1e-9
+        fits = to_heading + self.ex.first_walk_reserve <= self.ex.body.battery + 1e-9
         if fits and not over_budget and first_walk_keeps(to_heading, nearest.length):
             return None
-        if fits and needed and self.ex.body.battery - RESERVE >= FIRST_WALK_FALLBACK * nearest.length:
+        spare = self.ex.body.battery - self.ex.first_walk_reserve
+        if fits and needed and spare >= FIRST_WALK_FALLBACK * nearest.length:
             return None  # the only station its next victim fits from: on, while the nearest stays a fallback
         self._switch_station(task, heading, best)
         self._begin_walk_budget(best, nearest.length)
@@ -110,6 +119,20 @@ class FirstWalk:
         self.ex.via = None
         self.ex.stop = None if station == task else station
 
+    def _last_ditch(self, task: int, heading: int, station: int, distance: float) -> bool:
+        """About to strand: on to the nearest station `station` (optimistic `distance`) under `LAST_DITCH_RESERVE`
+        where that fits, once (until the next charge). Whether it goes on."""
+        if self.ex.last_ditch or distance + LAST_DITCH_RESERVE > self.ex.body.battery + 1e-9:
+            return False
+        self.ex.last_ditch = True
+        self.ex.last_ditches += 1
+        if self.ex.expedition:
+            self.ex.expedition_rules.committed = True  # no way back: the first walk's rule, to the nearest station
+        if station != heading:
+            self._switch_station(task, heading, station)
+        self._begin_walk_budget(station, distance)
+        return True
+
     def _strand(self, task: int, nearest: float) -> list[RobotEvent]:
         if self.ex.leg is not None:
             self.ex.legs.append(self.ex.leg)
@@ -131,12 +154,17 @@ class FirstWalk:
         rows = self.ex.distances.station_rows()
         opt = self.ex.distances.field(self.ex.known.obstacles(), [pos])[rows]
         heading = self.ex.leg_target(task)
-        if heading >= self.ex.n_victims and opt[heading - self.ex.n_victims] + RESERVE <= self.ex.body.battery + 1e-9:
+        reserve = self.ex.first_walk_reserve
+        if heading >= self.ex.n_victims and opt[heading - self.ex.n_victims] + reserve <= self.ex.body.battery + 1e-9:
             # The station still fits: only the learned policy's move did not. A* walks the rest of this leg.
             self.ex.leg_budget = 0
             return []
-        fits = np.flatnonzero(opt + RESERVE <= self.ex.body.battery + 1e-9)
+        fits = np.flatnonzero(opt + reserve <= self.ex.body.battery + 1e-9)
         if len(fits) == 0:
+            nearest = int(np.argmin(opt))
+            if math.isfinite(float(opt[nearest])) and self._last_ditch(task, heading, self.ex.n_victims + nearest,
+                                                                       float(opt[nearest])):
+                return []
             return self._strand(task, float(opt.min()))
         self._switch_station(task, heading, self.ex.n_victims + int(fits[np.argmin(opt[fits])]))
         return []

@@ -412,6 +412,7 @@ class RobotProcess(RoleProcess):
             "out_of_energy": bool(ex.out_of_energy) if ex else False,
             "stranded": bool(ex.stranded) if ex else False,
             "first_station_changes": ex.first_station_changes if ex else 0,
+            "last_ditches": ex.last_ditches if ex else 0,
             "expeditions": ex.expeditions if ex else 0,
             "expedition_turns": ex.expedition_turns if ex else 0,
             "expedition_waits": ex.expedition_rules.waits if ex else 0,

@@ -15,6 +15,7 @@ from common.world import FULL_ENERGY, World, distance_field, octile
 from policy.pathfinding import AStarReplanPathfinder
 from robot.body import RobotBody
 from robot.executor import TaskExecutor
+from robot.first_walk import LAST_DITCH_RESERVE
 
 
 def maze(cells: int, corridor: int, wall: int, seed: int) -> np.ndarray:
@@ -89,7 +90,8 @@ def test_a_robot_with_a_station_within_its_battery_never_runs_dry():
         assert not ex.out_of_energy and low > 0, f"seed {world.seed}: ran dry on the way to a first station"
         assert ex.charges >= 1 or ex.stranded, f"seed {world.seed}: neither charged nor stopped"
         if ex.stranded:
-            assert ex.body.battery >= RESERVE - 1e-9  # it stopped with the reserve left, and says why
+            # it stopped with the reserve left (the last-ditch one, where it went on for the nearest), and says why
+            assert ex.body.battery >= (LAST_DITCH_RESERVE if ex.last_ditches else RESERVE) - 1e-9
             assert any(e.kind == "stuck" and "stranded" in e.reason for e in events)
         start = tuple(int(v) for v in world.robot_starts[0])
         nearest = min(float(distance_field(world.grid, [tuple(map(int, s))])[start[1], start[0]])
@@ -322,3 +324,25 @@ def test_an_expedition_past_its_point_of_no_return_keeps_moving(gap_row):
         assert idle < 20, "the robot stood still deciding"
     assert not ex.out_of_energy and ex.expeditions >= 1
     assert ex.rescued == [0] or ex.stranded or ex.refusals
+
+
+def test_a_robot_about_to_strand_walks_on_to_the_nearest_station_under_the_last_ditch_reserve():
+    """Stopped, the reserve is of no use: a robot whose nearest station is within its battery but not with
+    `RESERVE` to spare walks on under `LAST_DITCH_RESERVE` and charges, never below it on the way; where even that
+    does not fit it stops as before."""
+    grid = np.zeros((20, 20), dtype=np.uint8)
+    world = World(grid, np.zeros((0, 2), dtype=np.int64), np.array([[12, 1]]), np.array([[2, 1]]), seed=0)
+    for battery, charges in ((12.0, 1), (10.2, 0)):  # 10 cells away: 10 + 0.5 <= 12, 10 + 0.5 > 10.2
+        body = RobotBody(world, 0)
+        body.battery = battery
+        ex = TaskExecutor(body, AStarReplanPathfinder(20, 20), world.targets(), 0, RobotConfig())
+        ex.assign([0], 1)
+        low = body.battery
+        for _ in range(200):
+            if ex.stranded or ex.charges:
+                break
+            ex.step()
+            low = min(low, body.battery)
+        assert ex.charges == charges and ex.stranded == (charges == 0) and not ex.out_of_energy, battery
+        assert low >= LAST_DITCH_RESERVE - 1e-9
+        assert ex.last_ditches == charges  # it went on only where that fitted
