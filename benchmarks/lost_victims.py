@@ -34,16 +34,22 @@ from robot.body import RobotBody
 from robot.executor import TaskExecutor
 
 
+def lone_blind_robot(world: World, start: tuple[int, int]) -> tuple[TaskExecutor, int | None]:
+    """One robot alone at `start` on `world`, knowing nothing of the map, with the robot's own rules (A* on what it
+    senses); and the station `start` is on, if any (an expedition's start)."""
+    w = World(world.grid, victims=world.victims, stations=world.stations, robot_starts=np.array([start]), seed=0,
+              corner_cutting=world.corner_cutting)
+    ex = TaskExecutor(RobotBody(w, 0), AStarReplanPathfinder(w.width, w.height, corner_cutting=w.corner_cutting),
+                      w.targets(), len(world.victims), RobotConfig(), corner_cutting=w.corner_cutting)
+    return ex, next((s for s, xy in enumerate(world.stations) if tuple(map(int, xy)) == start), None)
+
+
 def blind_try(world: World, start: tuple[int, int], station: int, victim: int, first_walk: bool) -> str:
     """One robot alone, knowing nothing of the map, from `start` (its start cell for a first walk; a station's cell,
     charged there, for an expedition): sent to `station` for `victim`, with the robot's own rules (A* on what it has
     sensed). What came of it: 'rescued', 'stranded', 'refused' or 'other'."""
     n_v = len(world.victims)
-    w = World(world.grid, victims=world.victims, stations=world.stations, robot_starts=np.array([start]), seed=0,
-              corner_cutting=world.corner_cutting)
-    ex = TaskExecutor(RobotBody(w, 0), AStarReplanPathfinder(w.width, w.height, corner_cutting=w.corner_cutting),
-                      w.targets(), n_v, RobotConfig(), corner_cutting=w.corner_cutting)
-    here = next((s for s, xy in enumerate(world.stations) if tuple(map(int, xy)) == start), None)
+    ex, here = lone_blind_robot(world, start)
     ex.assign(([n_v + station] if first_walk else [n_v + int(here)]) + [victim], 1)
     refused = False
     for _ in range(100_000):

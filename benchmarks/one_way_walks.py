@@ -20,24 +20,17 @@ from typing import Any
 import numpy as np
 
 import robot.executor as executor_module
+from benchmarks.lost_victims import lone_blind_robot
 from benchmarks.mission_matrix import mission_config, parse_maps, parse_seeds
-from common.config import RobotConfig
 from common.energy import RESERVE, fits_from_full
 from common.world import FULL_ENERGY, World, build_world, distance_fields
-from policy.pathfinding import AStarReplanPathfinder
-from robot.body import RobotBody
-from robot.executor import TaskExecutor
 
 
 def walk(world: World, start: tuple[int, int], station: int, victim: int | None, first_walk: bool) -> dict[str, Any]:
     """One robot alone and blind from `start` sent to `station` (a first walk) or, charged on the station at `start`,
     for `victim` (its own rules choose the expedition). What came of it."""
     n_v = len(world.victims)
-    w = World(world.grid, victims=world.victims, stations=world.stations, robot_starts=np.array([start]), seed=0,
-              corner_cutting=world.corner_cutting)
-    ex = TaskExecutor(RobotBody(w, 0), AStarReplanPathfinder(w.width, w.height, corner_cutting=w.corner_cutting),
-                      w.targets(), n_v, RobotConfig(), corner_cutting=w.corner_cutting)
-    here = next((s for s, xy in enumerate(world.stations) if tuple(map(int, xy)) == start), None)
+    ex, here = lone_blind_robot(world, start)
     tasks = [n_v + station] if first_walk else [n_v + int(here)]
     ex.assign(tasks + ([] if victim is None else [victim]), 1)
     charged: list[int] = []
