@@ -65,6 +65,12 @@ def weighted_field(cells: np.ndarray, source: tuple[int, int], unknown_cost: flo
     return np.asarray(dist)
 
 
+def _cost_to_go(field: np.ndarray, pos: tuple[int, int], action: int) -> float:
+    """A move's length plus the way on from the cell it enters, on `field`."""
+    dx, dy = MOVES[action]
+    return float(MOVE_COSTS[action]) + float(field[pos[1] + dy, pos[0] + dx])
+
+
 class KnownDistances:
     """The executor's distance questions on what it has sensed, and their caches."""
 
@@ -118,34 +124,26 @@ class KnownDistances:
         shortest on the known map with cells not seen free at `UNKNOWN_STEER_COST`; else the first move of the
         shortest (`proposed` when no allowed move leads anywhere)."""
         field = self.steer_field(target, UNKNOWN_STEER_COST)
-        known = self.ex.known
-
-        def cost_to_go(action: int) -> float:
-            dx, dy = MOVES[action]
-            return float(MOVE_COSTS[action]) + float(field[pos[1] + dy, pos[0] + dx])
-
-        best, best_cost = proposed, math.inf
-        for action in range(len(MOVES)):
-            if known.allows(pos, action, self.ex.corner_cutting):
-                cost = cost_to_go(action)
-                if cost < best_cost - 1e-12:
-                    best, best_cost = action, cost
-        if not math.isfinite(best_cost) or cost_to_go(proposed) <= best_cost + POLICY_DETOUR_TOLERANCE + 1e-9:
+        best, best_cost = self._cheapest(pos, field)
+        if best is None or _cost_to_go(field, pos, proposed) <= best_cost + POLICY_DETOUR_TOLERANCE + 1e-9:
             return proposed
         return best
 
     def cheapest_move(self, pos: tuple[int, int], target: int, unknown_cost: float) -> int | None:
         """The allowed move that starts the cheapest way to `target` when a move into a cell not seen free costs
         `unknown_cost` times its length (`steer_field`); None when no allowed move leads anywhere."""
-        field = self.steer_field(target, unknown_cost)
+        return self._cheapest(pos, self.steer_field(target, unknown_cost))[0]
+
+    def _cheapest(self, pos: tuple[int, int], field: np.ndarray) -> tuple[int | None, float]:
+        """The allowed move from `pos` that starts the cheapest way on `field`, and that way's cost; (None, inf) when
+        no allowed move leads anywhere."""
         best, best_cost = None, math.inf
         for action in range(len(MOVES)):
             if self.ex.known.allows(pos, action, self.ex.corner_cutting):
-                dx, dy = MOVES[action]
-                cost = float(MOVE_COSTS[action]) + float(field[pos[1] + dy, pos[0] + dx])
+                cost = _cost_to_go(field, pos, action)
                 if cost < best_cost - 1e-12:
                     best, best_cost = action, cost
-        return best if math.isfinite(best_cost) else None
+        return (best, best_cost) if math.isfinite(best_cost) else (None, math.inf)
 
     def without_bad(self, per_station: np.ndarray) -> np.ndarray:
         out = np.array(per_station, dtype=np.float64)
