@@ -99,7 +99,7 @@ def _robot_counters(cfg: MissionConfig, c: Mapping[str, Any]) -> str | None:
     if not isinstance(rescued, list) or len(rescued) > cfg.victims or \
             not all(_count(v, cfg.victims - 1) for v in rescued) or len(set(rescued)) != len(rescued):
         return "rescued list does not fit the mission"
-    for name in ("steps", "charges", "expedition_waits", "expedition_wait_steps"):
+    for name in ("steps", "charges", "expedition_waits", "expedition_wait_steps", "expedition_deferrals"):
         if not _optional(c, name, _count):
             return f"{name} out of range"
     if not _optional(c, "expedition_claims_disbelieved", lambda v: isinstance(v, list) and len(v) <= cfg.robots

@@ -235,12 +235,16 @@ class TaskExecutor:
         done = set(self.rescued)
         new_queue = [t for t in targets if 0 <= t < len(self.targets_xy) and t not in done]
         keep_leg = bool(self.queue) and bool(new_queue) and new_queue[0] == self.queue[0]
-        self.queue = new_queue
+        old_queue, self.queue = self.queue, new_queue
         self.task_index = 0
         self._planned_stop_check = -1
         if not keep_leg:  # the same first task: keep walking (and keep what this attempt learnt)
             returning = self.return_path
-            self._reset_task()
+            # Out on an expedition: past its point of no return it walks on to its station first, else it ends here.
+            on_to = self.expedition_rules.replanned(old_queue[0]) if self.expedition and old_queue else None
+            if on_to is not None and self.queue[:1] != [on_to]:
+                self.queue.insert(0, on_to)
+            self.reset_task()
             self.return_path = returning  # a safe return in progress is finished whatever the plan says
         self._sequence_reported = False
         if self.state in ("idle", "done"):
@@ -389,6 +393,8 @@ class TaskExecutor:
                     hops = station_hops(self.distances.station_matrix(), self.distances.without_bad(st_to_v),
                                         here - self.n_victims, known_dist=self.distances.known_station_matrix())
                     if hops is None:
+                        if self.expedition_rules.defer(task, here):
+                            return []  # the victims queued after it that it can do from here go first
                         if not self.expedition_rules.set_out(task, here, st_to_v):
                             return self.refuse(task, "no_path", "no chain of station hops reaches it", need=need,
                                                 home=home)
@@ -542,9 +548,9 @@ class TaskExecutor:
     def pop_task(self) -> None:
         self.queue.pop(0)
         self.task_index += 1
-        self._reset_task()
+        self.reset_task()
 
-    def _reset_task(self) -> None:
+    def reset_task(self) -> None:
         self.stop = self.via = None
         self.task_charges = self.task_failures = self.task_steps = 0
         self.task_bad_stations = set()

@@ -117,6 +117,11 @@ class FleetExpeditions:
     def stranded_toward(self, station: int) -> bool:
         """Whether an expedition of another robot stranded on its way to station `station`."""
         return station in self.stranded.values()
+#: A robot puts off an expedition for a victim (to the end of its queue) at most once per victim, station and plan: a
+#: robot that strands past its point of no return loses what it would still have done, so while victims queued after
+#: it can be done from where it stands, those go first (room-64-64-8 seed 6: a robot stranded on its third try for
+#: one station's victim while the six victims of its own station waited, and no robot was left to do them).
+DEFER_PER_PLAN = 1
 #: A relocation's commit factor (a station the AP put in the plan beyond the tether, `relocate`): the AP asks it only
 #: of a robot with nothing else to do, so past its point of no return it goes on under the first-walk rule itself (the
 #: optimistic rest, times the way's inflation so far, fits the battery with the reserve): never dry, it may strand.
@@ -142,6 +147,36 @@ class Expeditions:
         self._waited: dict[int, int] = {}  # station -> steps waited at points of no return for it (whole mission)
         self._has_waited = False  # this expedition waited already (counted in `waits`)
         self.waits = 0  # expeditions that waited there (a metric: `expedition_waits`)
+        self._deferred: dict[tuple[int, int, int], int] = {}  # (victim, station, plan version) -> times put off
+        self.deferrals = 0  # victims put off to the end of the queue (a metric: `expedition_deferrals`)
+
+    def defer(self, task: int, here: int) -> bool:
+        """For a victim that needs an expedition from station `here` (a target id): while a victim queued after it fits
+        a full battery from here (its own station's work, no hop), put it at the end of the queue, those first (at
+        most `DEFER_PER_PLAN` times per victim, station and plan). Whether it did."""
+        ex = self.ex
+        key = (task, here, ex.allocation_version)
+        if self._deferred.get(key, 0) >= DEFER_PER_PLAN or not self._fits_here(here):
+            return False
+        self._deferred[key] = self._deferred.get(key, 0) + 1
+        self.deferrals += 1
+        ex.queue.append(ex.queue.pop(0))
+        ex.task_index += 1
+        ex.reset_task()
+        return True
+
+    def replanned(self, old_task: int) -> int | None:
+        """A new plan with another first task than `old_task` came while the robot is out on an expedition. Not yet
+        committed (it can still come back the way it came), the expedition ends where it stands, and the hard rule
+        takes the robot on to its new task or home: None. Committed (no way back any more), it walks on, under the
+        first walk's rule, to the station it heads for, which the caller puts at the head of the new queue: returned."""
+        ex = self.ex
+        if self.committed and self.station is not None:
+            heading = ex.leg_target(old_task)
+            return heading if heading >= ex.n_victims else self.station
+        ex.expedition = False
+        self.committed = False
+        return None
 
     def set_out(self, task: int, here: int, st_to_v: np.ndarray) -> bool:
         """For a victim no chain of tethered hops reaches from station `here` (a target id): set out on an
@@ -201,7 +236,9 @@ class Expeditions:
         """A station task (target id) the AP planned beyond the tether (a relocation, edge/relocation.py): when the
         robot stands full on another station, no way over cells seen free fits (`EnergyGuard.walk_known_way` walks
         that one) and the optimistic way fits the battery one way, it sets out on an expedition to it, committing on
-        `RELOCATION_COMMIT`. At most `MAX_TRIES_PER_STATION` times per station (and only on a grown map: `_may_retry`);
+        `RELOCATION_COMMIT`, unless a victim queued after it can be done from here by tethered hops (a first plan's
+        station, which the robot's first walk turned from, is no relocation). At most `MAX_TRIES_PER_STATION` times
+        per station (and only on a grown map: `_may_retry`);
         True when it set out."""
         ex = self.ex
         here = ex.distances.at_station()
@@ -213,6 +250,8 @@ class Expeditions:
         known = float(ex.distances.known_station_matrix()[here - ex.n_victims, station - ex.n_victims])
         if known + RESERVE <= ex.body.battery + 1e-9 or not self._may_retry(station, station):
             return False
+        if not self._nothing_else_here(here):
+            return False  # victims queued after it can be done from here: not a robot with nothing else to do
         ex.expedition = True
         ex.expeditions += 1
         self.station = station  # the fleet sees this expedition too (`claim`)
@@ -291,6 +330,14 @@ class Expeditions:
         if heading >= self.ex.n_victims and self.ex.leg_target(task) != heading:
             self.ex.task_bad_stations.add(heading)
         return events
+
+    def _fits_here(self, here: int) -> bool:
+        """Whether a victim queued after the one in hand fits a full battery from station `here` (a target id), on
+        what the robot knows."""
+        ex = self.ex
+        rows = ex.distances.station_rows()
+        return any(bool(fits_from_full(ex.distances.target_field(v)[rows])[here - ex.n_victims])
+                   for v in ex.queue[1:] if v < ex.n_victims)
 
     def _nothing_else_here(self, here: int) -> bool:
         """Whether no victim queued after the one in hand can be done from station `here` (a target id) by tethered

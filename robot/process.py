@@ -416,6 +416,7 @@ class RobotProcess(RoleProcess):
             "expeditions": ex.expeditions if ex else 0,
             "expedition_turns": ex.expedition_turns if ex else 0,
             "expedition_waits": ex.expedition_rules.waits if ex else 0,
+            "expedition_deferrals": ex.expedition_rules.deferrals if ex else 0,
             # steps it waited on other robots' commitments, and the robots whose claims it stopped believing
             "expedition_wait_steps": ex.expedition_rules.waited() if ex else 0,
             "expedition_claims_disbelieved": sorted(ex.expedition_rules.fleet.disbelieved) if ex else [],
