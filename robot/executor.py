@@ -176,8 +176,14 @@ class TaskExecutor:
         self.cfg = cfg
         self.known = KnownMap(body.width, body.height)
         self.queue: list[int] = []
+        #: Where each queue entry stands in the plan the AP sent (its `targets`), -1 for an entry the robot put in
+        #: itself: the robot may do its plan out of order (an expedition put off, a station walked on to), and the AP
+        #: reads what is still ahead from `task_index`.
+        self.queue_positions: list[int] = []
+        self._plan_length = 0
         self.allocation_version = -1
-        self.task_index = 0
+        self.task_index = 0  # every plan entry before this one is done (status.task_index: the AP's `ahead`)
+        self._heads = 0  # a new head of the queue each time (the planned stop is chosen once per head)
         self.state = "idle"
         self.rescued: list[int] = []
         self.charges = 0
@@ -233,10 +239,12 @@ class TaskExecutor:
         self.allocation_version = allocation_version
         # A plan made before the AP heard of a rescue may list that victim again: never rescue it twice.
         done = set(self.rescued)
-        new_queue = [t for t in targets if 0 <= t < len(self.targets_xy) and t not in done]
+        kept = [(i, t) for i, t in enumerate(targets) if 0 <= t < len(self.targets_xy) and t not in done]
+        new_queue = [t for _, t in kept]
         keep_leg = bool(self.queue) and bool(new_queue) and new_queue[0] == self.queue[0]
         old_queue, self.queue = self.queue, new_queue
-        self.task_index = 0
+        self.queue_positions = [i for i, _ in kept]
+        self._plan_length = len(targets)
         self._planned_stop_check = -1
         if not keep_leg:  # the same first task: keep walking (and keep what this attempt learnt)
             returning = self.return_path
@@ -244,8 +252,10 @@ class TaskExecutor:
             on_to = self.expedition_rules.replanned(old_queue[0]) if self.expedition and old_queue else None
             if on_to is not None and self.queue[:1] != [on_to]:
                 self.queue.insert(0, on_to)
+                self.queue_positions.insert(0, -1)
             self.reset_task()
             self.return_path = returning  # a safe return in progress is finished whatever the plan says
+        self._plan_progress()
         self._sequence_reported = False
         if self.state in ("idle", "done"):
             self.state = "moving"
@@ -278,8 +288,8 @@ class TaskExecutor:
         if self.leg is None and self._planned_stop_not_needed():
             self.pop_task()  # the rescues cost less than budgeted, or the way home is shorter than the AP knew
             return []
-        if self.leg is None and self._planned_stop_check != self.task_index:
-            self._planned_stop_check = self.task_index
+        if self.leg is None and self._planned_stop_check != self._heads:
+            self._planned_stop_check = self._heads
             self._choose_planned_stop()
             task = self.queue[0]
         goal_id = self.leg_target(task)
@@ -547,8 +557,23 @@ class TaskExecutor:
 
     def pop_task(self) -> None:
         self.queue.pop(0)
-        self.task_index += 1
+        self.queue_positions.pop(0)
+        self.next_head()
+
+    def put_off(self) -> None:
+        """The task in hand goes to the end of the queue (it is still ahead in the AP's plan)."""
+        self.queue.append(self.queue.pop(0))
+        self.queue_positions.append(self.queue_positions.pop(0))
+        self.next_head()
+
+    def next_head(self) -> None:
+        self._heads += 1
         self.reset_task()
+        self._plan_progress()
+
+    def _plan_progress(self) -> None:
+        """`task_index`: the first entry of the AP's plan not done yet (its length when every one is)."""
+        self.task_index = min((p for p in self.queue_positions if p >= 0), default=self._plan_length)
 
     def reset_task(self) -> None:
         self.stop = self.via = None

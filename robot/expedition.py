@@ -160,9 +160,7 @@ class Expeditions:
             return False
         self._deferred[key] = self._deferred.get(key, 0) + 1
         self.deferrals += 1
-        ex.queue.append(ex.queue.pop(0))
-        ex.task_index += 1
-        ex.reset_task()
+        ex.put_off()
         return True
 
     def replanned(self, old_task: int) -> int | None:

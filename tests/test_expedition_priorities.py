@@ -92,3 +92,28 @@ def test_a_first_plans_station_beyond_the_tether_is_no_relocation_while_work_wai
     assert [t for k, t in kinds if k == "rescued"] == [V_HOME, V_FAR], kinds
     assert ("unreachable", FAR) in kinds and ex.expeditions == 1
     assert not ex.stranded and not ex.out_of_energy
+
+
+def test_the_aps_view_of_what_is_ahead_holds_through_a_put_off():
+    """`task_index` is what the AP reads as done (`APView.ahead`: the plan from there on): a victim put off is still
+    ahead, and only when every entry before one is done does it move past it."""
+    ex = _two_islands()
+    ex.assign([HOME, V_FAR, V_HOME], 1)
+    _walk(ex, until=lambda ex: ex.expedition_rules.deferrals == 1)
+    assert ex.queue == [V_HOME, V_FAR] and ex.task_index == 1, "HOME done, V_FAR put off: the plan from V_FAR on"
+    _walk(ex, until=lambda ex: V_HOME in ex.rescued)
+    assert ex.queue == [V_FAR] and ex.task_index == 1
+    _walk(ex)
+    assert ex.rescued == [V_HOME, V_FAR] and ex.task_index == 3
+
+
+def test_the_station_walked_on_to_is_not_in_the_aps_plan():
+    ex = _two_islands()
+    ex.assign([HOME, V_FAR], 1)
+    _walk(ex, until=lambda ex: ex.expedition_rules.committed)
+    ex.assign([V_HOME], 2)
+    assert ex.queue == [FAR, V_HOME] and ex.task_index == 0, "FAR is the robot's own: V_HOME is the plan's first"
+    _walk(ex, until=lambda ex: ex.queue == [V_HOME])
+    assert ex.task_index == 0
+    _walk(ex)
+    assert ex.task_index == 1
