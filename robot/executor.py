@@ -86,6 +86,12 @@ FIRST_WALK_POLICY_FACTOR = 2.0
 ONE_WAY_UNKNOWN_COST = 1.0
 
 
+def first_pending(positions: list[int], plan_length: int) -> int:
+    """The first entry of the AP's plan not done yet, from where the queue's entries stand in it (-1: the robot's own
+    entry); the plan's length when every one is done."""
+    return min((p for p in positions if p >= 0), default=plan_length)
+
+
 @dataclass
 class KnownMap:
     """What the robot has sensed: -1 unknown, 0 free, 1 obstacle."""
@@ -255,7 +261,7 @@ class TaskExecutor:
                 self.queue_positions.insert(0, -1)
             self.reset_task()
             self.return_path = returning  # a safe return in progress is finished whatever the plan says
-        self._plan_progress()
+        self.task_index = first_pending(self.queue_positions, self._plan_length)
         self._sequence_reported = False
         if self.state in ("idle", "done"):
             self.state = "moving"
@@ -555,25 +561,15 @@ class TaskExecutor:
         self.state = "rescuing"
         return [self.event("rescued", goal_id, path_length=length)]
 
-    def pop_task(self) -> None:
-        self.queue.pop(0)
-        self.queue_positions.pop(0)
-        self.next_head()
-
-    def put_off(self) -> None:
-        """The task in hand goes to the end of the queue (it is still ahead in the AP's plan)."""
-        self.queue.append(self.queue.pop(0))
-        self.queue_positions.append(self.queue_positions.pop(0))
-        self.next_head()
-
-    def next_head(self) -> None:
+    def pop_task(self, put_off: bool = False) -> None:
+        """The task in hand is done with (or, `put_off`, goes to the end of the queue: still ahead in the AP's plan)."""
+        task, position = self.queue.pop(0), self.queue_positions.pop(0)
+        if put_off:
+            self.queue.append(task)
+            self.queue_positions.append(position)
         self._heads += 1
         self.reset_task()
-        self._plan_progress()
-
-    def _plan_progress(self) -> None:
-        """`task_index`: the first entry of the AP's plan not done yet (its length when every one is)."""
-        self.task_index = min((p for p in self.queue_positions if p >= 0), default=self._plan_length)
+        self.task_index = first_pending(self.queue_positions, self._plan_length)
 
     def reset_task(self) -> None:
         self.stop = self.via = None

@@ -160,7 +160,7 @@ class Expeditions:
             return False
         self._deferred[key] = self._deferred.get(key, 0) + 1
         self.deferrals += 1
-        ex.put_off()
+        ex.pop_task(put_off=True)
         return True
 
     def replanned(self, old_task: int) -> int | None:
