@@ -12,6 +12,7 @@ a robot commits again only on the known part of its optimistic rest plus `STRAND
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -117,11 +118,6 @@ class FleetExpeditions:
     def stranded_toward(self, station: int) -> bool:
         """Whether an expedition of another robot stranded on its way to station `station`."""
         return station in self.stranded.values()
-#: A robot puts off an expedition for a victim (to the end of its queue) at most once per victim, station and plan: a
-#: robot that strands past its point of no return loses what it would still have done, so while victims queued after
-#: it can be done from where it stands, those go first (room-64-64-8 seed 6: a robot stranded on its third try for
-#: one station's victim while the six victims of its own station waited, and no robot was left to do them).
-DEFER_PER_PLAN = 1
 #: A relocation's commit factor (a station the AP put in the plan beyond the tether, `relocate`): the AP asks it only
 #: of a robot with nothing else to do, so past its point of no return it goes on under the first-walk rule itself (the
 #: optimistic rest, times the way's inflation so far, fits the battery with the reserve): never dry, it may strand.
@@ -147,18 +143,21 @@ class Expeditions:
         self._waited: dict[int, int] = {}  # station -> steps waited at points of no return for it (whole mission)
         self._has_waited = False  # this expedition waited already (counted in `waits`)
         self.waits = 0  # expeditions that waited there (a metric: `expedition_waits`)
-        self._deferred: dict[tuple[int, int, int], int] = {}  # (victim, station, plan version) -> times put off
+        # (victim, station, plan version) put off once already: a robot that strands past its point of no return loses
+        # what it would still have done, so its own station's victims go first (room-64-64-8 seed 6: a robot stranded
+        # on its third try for one station's victim while the six victims of its own station waited)
+        self._deferred: set[tuple[int, int, int]] = set()
         self.deferrals = 0  # victims put off to the end of the queue (a metric: `expedition_deferrals`)
 
     def defer(self, task: int, here: int) -> bool:
         """For a victim that needs an expedition from station `here` (a target id): while a victim queued after it fits
-        a full battery from here (its own station's work, no hop), put it at the end of the queue, those first (at
-        most `DEFER_PER_PLAN` times per victim, station and plan). Whether it did."""
+        a full battery from here (its own station's work, no hop), put it at the end of the queue, those first (once
+        per victim, station and plan: a plan that puts it first again is obeyed after that). Whether it did."""
         ex = self.ex
         key = (task, here, ex.allocation_version)
-        if self._deferred.get(key, 0) >= DEFER_PER_PLAN or not self._fits_here(here):
+        if key in self._deferred or not self._fits_here(here):
             return False
-        self._deferred[key] = self._deferred.get(key, 0) + 1
+        self._deferred.add(key)
         self.deferrals += 1
         ex.pop_task(put_off=True)
         return True
@@ -329,25 +328,25 @@ class Expeditions:
             self.ex.task_bad_stations.add(heading)
         return events
 
-    def _fits_here(self, here: int) -> bool:
-        """Whether a victim queued after the one in hand fits a full battery from station `here` (a target id), on
-        what the robot knows."""
+    def _later_victims(self) -> Iterator[np.ndarray]:
+        """For each victim queued after the one in hand, in turn: its distance from every station, on what the robot
+        knows."""
         ex = self.ex
         rows = ex.distances.station_rows()
-        return any(bool(fits_from_full(ex.distances.target_field(v)[rows])[here - ex.n_victims])
-                   for v in ex.queue[1:] if v < ex.n_victims)
+        return (ex.distances.target_field(v)[rows] for v in ex.queue[1:] if v < ex.n_victims)
+
+    def _fits_here(self, here: int) -> bool:
+        """Whether a victim queued after the one in hand fits a full battery from station `here` (a target id)."""
+        return any(bool(fits_from_full(st_to_v)[here - self.ex.n_victims]) for st_to_v in self._later_victims())
 
     def _nothing_else_here(self, here: int) -> bool:
         """Whether no victim queued after the one in hand can be done from station `here` (a target id) by tethered
         hops on what the robot knows: each of them needs an expedition too, or there is none."""
         ex = self.ex
         matrix, known = ex.distances.station_matrix(), ex.distances.known_station_matrix()
-        for v in ex.queue[1:]:
-            if v < ex.n_victims:
-                st_to_v = ex.distances.without_bad(ex.distances.target_field(v)[ex.distances.station_rows()])
-                if station_hops(matrix, st_to_v, here - ex.n_victims, known_dist=known) is not None:
-                    return False
-        return True
+        here_row = here - ex.n_victims
+        return all(station_hops(matrix, ex.distances.without_bad(st_to_v), here_row, known_dist=known) is None
+                   for st_to_v in self._later_victims())
 
     def _may_retry(self, task: int, station: int) -> bool:
         """Whether an expedition for `task` may set out for `station` again: it never left from there, it tried it
