@@ -304,7 +304,11 @@ class TaskExecutor:
             if events is not None:
                 return events
             goal_id = self.leg_target(task)
-        if goal_id >= self.n_victims and not self.guard.knows_way_home():
+        # Arrived, it charges whatever the walk cost: steering first let a walk budget spent on the arriving move drop
+        # the station it stood on (maze-128-128-2 crop seed 9: a robot turned from its station for one 203 cells off by
+        # path, and stranded).
+        arrived = self.body.position == self.distances.xy(goal_id)
+        if goal_id >= self.n_victims and not arrived and not self.guard.knows_way_home():
             events = self.first_walk.steer(task, goal_id)
             if events is not None:
                 return events

@@ -346,3 +346,44 @@ def test_a_robot_about_to_strand_walks_on_to_the_nearest_station_under_the_last_
         assert ex.charges == charges and ex.stranded == (charges == 0) and not ex.out_of_energy, battery
         assert low >= LAST_DITCH_RESERVE - 1e-9
         assert ex.last_ditches == charges  # it went on only where that fitted
+
+
+def test_a_robot_standing_on_its_station_charges_there_whatever_its_walk_budget():
+    """The walk budget is checked before the arrival is: spent on the very move that arrives, it used to drop the
+    station the robot stood on and send it to another one. Here the budget is spent as it stands on station 0: it
+    charges there, and heads for no other station."""
+    world = World(np.zeros((10, 60), dtype=np.uint8), np.zeros((0, 2), dtype=np.int64),
+                  np.array([[5, 5], [50, 5]]), np.array([[4, 5]]), seed=0)
+    ex = TaskExecutor(RobotBody(world, 0), AStarReplanPathfinder(60, 10), world.targets(), 0, RobotConfig())
+    ex.assign([0], 1)
+    ex.step()  # the one move onto station 0
+    assert ex.body.position == (5, 5) and ex.charges == 0
+    walk = ex.first_walk
+    walk._walk_from, walk._steer_version = walk._walk_from - 50.0, -1  # its budget for station 0 spent meanwhile
+    ex.step()
+    assert ex.charges == 1 and ex.body.position == (5, 5) and ex.first_station_changes == 0
+
+
+def test_a_first_walk_through_a_public_maze_charges_at_the_station_it_reaches():
+    """maze-128-128-2 (its 64x64 crop at 64,64), mission seed 9: robot 2 starts 17.2 cells by path from station 2.
+    Walking there blind, its budget for that station ran out on the move that arrived, and it turned for station 1
+    (29.9 by estimate, 203 by path) and stranded; it charges at station 2 now, and rescues the victim sent with it."""
+    from common.config import MissionConfig
+    from common.maps import BENCHMARK_DIR
+    from common.world import build_world
+
+    maze_map = BENCHMARK_DIR / "maze-128-128-2.map"
+    cfg = MissionConfig.model_validate({"seed": 9, "robots": 4, "aps": 2, "victims": 16,
+                                        "world": {"map": str(maze_map), "crop": [64, 64, 64, 64]}})
+    world = build_world(cfg)
+    n_v = len(world.victims)
+    lone = World(world.grid, victims=world.victims, stations=world.stations, robot_starts=world.robot_starts[2:3],
+                 seed=0)
+    ex = TaskExecutor(RobotBody(lone, 0), AStarReplanPathfinder(64, 64), lone.targets(), n_v, RobotConfig())
+    ex.assign([n_v + 2, 0], 1)
+    charged = []
+    for _ in range(5000):
+        if not ex.busy or ex.stranded or ex.out_of_energy:
+            break
+        charged += [e.target_id - n_v for e in ex.step() if e.kind == "charged"]
+    assert charged[:1] == [2] and 0 in ex.rescued and not ex.stranded and not ex.out_of_energy, (charged, ex.rescued)
