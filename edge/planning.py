@@ -297,8 +297,10 @@ def _seed_station_groups(work: list[list[int]], pending: list[int], robots: list
     A robot's first station is its free choice (it walks there over unknown cells, as far as its battery goes);
     after it, the tether keeps it near the stations its hops reach. So victims that fit only from a group of
     stations no charged robot stands in, and no robot's route starts in, are lost unless a robot starts its
-    route there. The nearest such robot that can reach the group (and is not the only one in its own) gets that
-    group's victims first; its other victims go back to be placed elsewhere. Returns robot id -> group stations."""
+    route there. The nearest such robot that can reach the group gets that group's victims first, one its own group
+    can spare before one that is the only robot there; the only one moves only where the group it goes to holds
+    more victims than fit only from its own (those are lost instead: the joint optimum's trade). Its other victims
+    go back to be placed elsewhere. Returns robot id -> group stations."""
     n_targets = dist.shape[1]
     if n_targets <= n_victims or all(r.last_station is not None for r in robots):
         return {}  # every robot has charged: nobody's first station is left to choose
@@ -326,16 +328,29 @@ def _seed_station_groups(work: list[list[int]], pending: list[int], robots: list
             g = min(groups_of[v], key=lambda g: -sum(1 for u in planned if g in groups_of[u]))
             stranded.setdefault(g, []).append(v)
     seeded: dict[int, list[int]] = {}
+
+    def only_from(g: int | None) -> int:
+        """How many planned victims fit only from group `g`'s stations (lost if its one robot leaves)."""
+        return sum(1 for u in planned if groups_of[u] == {g})
+
+    def alone(k: int) -> bool:
+        """Whether robot `k` is the only one whose route starts in its group."""
+        return len(in_group.get(natural[k], [])) == 1
+
     for g, victims in sorted(stranded.items(), key=lambda kv: -len(kv[1])):
         stations = [n_victims + s for s in range(n_targets - n_victims) if group[s] == g]
+        # The only robot of its own group moves too where the group it goes to holds more victims than its own
+        # would lose (the joint optimum's trade: warehouse-10-20-10-2-2 seed 10, robot 0 killed before the first
+        # plan: the one robot able to reach station 1's six victims stayed with station 3's three).
         movable = [k for k, r in enumerate(robots)
                    if r.last_station is None and r.robot_id not in seeded
-                   and len(in_group.get(natural[k], [])) != 1
+                   and (not alone(k) or only_from(natural[k]) < len(victims))
                    and any(SEED_WALK_FACTOR * dist[rows[k], s] + RESERVE <= r.battery for s in stations)
                    and not any(r.robot_id in forbidden.get(v, set()) for v in victims)]
         if not movable:
             continue
-        k = min(movable, key=lambda k: min(float(dist[rows[k], s]) for s in stations))
+        # A robot its own group can spare first (nothing lost there), then the nearest.
+        k = min(movable, key=lambda k: (alone(k), min(float(dist[rows[k], s]) for s in stations)))
         old = natural[k]
         for order in work:
             order[:] = [v for v in order if v not in victims]

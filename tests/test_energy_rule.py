@@ -388,3 +388,33 @@ def test_a_stranded_robots_stations_are_no_way_in_for_a_tether_proof():
     view.status[1] = status(1, 66, "moving")  # in service again: the island is a way in, no proof
     plan = view.route_planner([0])({0: [0, 1]}, [])
     assert not plan.beyond_tether and plan.unplaced == [1]
+
+
+def _lone_robot_world(far_victims: int) -> World:
+    """Stations A (2, 5), B (50, 5) and C (110, 5) on an open 120x10 floor, each out of the others' tether. Robot 1
+    starts by A, robot 0 by B, 55 cells from C: the only robot that can reach C, and the only one in B's group. One
+    victim fits only from A, one only from B, `far_victims` only from C."""
+    victims = [[4, 6], [52, 5]] + [[112, 5], [108, 4], [111, 6]][:far_victims]
+    return World(np.zeros((10, 120), dtype=np.uint8), victims=np.array(victims),
+                 stations=np.array([[2, 5], [50, 5], [110, 5]]), robot_starts=np.array([[55, 5], [5, 5]]), seed=0)
+
+
+def test_the_only_robot_of_a_group_goes_where_more_victims_need_it():
+    """Station C's two victims have no robot but robot 0, which is also station B's only robot (one victim): the
+    first plan sends it to C (two victims kept, one given up, the joint optimum's trade), and it rescues both there;
+    nobody runs dry. With one victim at C the trade gains nothing, and robot 0 stays with B."""
+    world = _lone_robot_world(2)
+    states = [RobotPlanState(r, tuple(map(int, world.robot_starts[r])), FULL_ENERGY) for r in range(2)]
+    dist = knowledge_distances(world.grid, world.targets(), states)
+    station_c = 4 + 2
+    plan = plan_routes({0: [1, 2, 3], 1: [0]}, [], states, dist, 4)
+    assert plan.seeded == {0: [station_c]}, plan.seeded
+    assert plan.sequences[0][0] == station_c and {2, 3} <= set(plan.sequences[0]), plan.sequences
+    ex = TaskExecutor(RobotBody(world, 0), AStarReplanPathfinder(120, 10), world.targets(), 4, RobotConfig())
+    ex.assign(plan.sequences[0], 1)
+    _walk(ex)
+    assert not ex.out_of_energy and sorted(ex.rescued) == [2, 3], ex.rescued
+    even = _lone_robot_world(1)
+    states = [RobotPlanState(r, tuple(map(int, even.robot_starts[r])), FULL_ENERGY) for r in range(2)]
+    plan = plan_routes({0: [1, 2], 1: [0]}, [], states, knowledge_distances(even.grid, even.targets(), states), 3)
+    assert plan.seeded == {}, plan.seeded
