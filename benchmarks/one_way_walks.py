@@ -6,6 +6,10 @@ energy walked over the true path.
 
     python benchmarks/one_way_walks.py --maps warehouse-10-20-10-2-2,room-64-64-16 --seeds 3,4
     python benchmarks/one_way_walks.py --maps generated --seeds 20 --unknown-cost 1.2   # a variant, same worlds
+    python benchmarks/one_way_walks.py --expeditions --rule MAX_TRIES_PER_STATION=6 --rule RETRY_COMMIT=1.8
+
+`--rule NAME=VALUE` sets one of the walk rules' constants (robot/expedition.py, robot/first_walk.py) for this run:
+a variant of the rules on the same worlds, to set beside a run without it.
 """
 
 from __future__ import annotations
@@ -20,6 +24,8 @@ from typing import Any
 import numpy as np
 
 import robot.executor as executor_module
+import robot.expedition as expedition_module
+import robot.first_walk as first_walk_module
 from benchmarks.lost_victims import lone_blind_robot
 from benchmarks.mission_matrix import mission_config, parse_maps, parse_seeds
 from common.energy import RESERVE, fits_from_full
@@ -70,6 +76,34 @@ def cases(world: World, lo: float, expeditions: bool) -> list[tuple[tuple[int, i
     return out
 
 
+#: The walk rules' constants `--rule` may set, and the modules that read them (imported names such as `RESERVE` are
+#: left out: setting a module's copy of one would change only part of the rule).
+RULES = {name: expedition_module for name in ("EXPEDITION_COMMIT", "RETRY_COMMIT", "STRANDED_COMMIT",
+                                              "RELOCATION_COMMIT", "MAX_TRIES_PER_STATION",
+                                              "MAX_EXPEDITIONS_PER_VICTIM", "MAX_WAIT_STEPS")}
+RULES.update({name: first_walk_module for name in ("FIRST_WALK_BUDGET", "FIRST_WALK_BUDGET_SLACK",
+                                                   "FIRST_WALK_FALLBACK", "LAST_DITCH_RESERVE")})
+
+
+def set_rule(assignment: str) -> str:
+    """Set one walk-rule constant (`RULES`) from `NAME=VALUE`, the value cast to the constant's type; returns the
+    assignment as applied. ValueError naming what was wrong."""
+    name, sep, text = assignment.partition("=")
+    module = RULES.get(name.strip())
+    if not sep or module is None:
+        raise ValueError(f"--rule {assignment!r}: NAME=VALUE with NAME one of {', '.join(sorted(RULES))}")
+    name = name.strip()
+    old = getattr(module, name)
+    try:
+        value = type(old)(text) if isinstance(old, int) else float(text)
+    except ValueError:
+        raise ValueError(f"--rule {assignment!r}: {text!r} is not of type {type(old).__name__}") from None
+    if not value >= 0:
+        raise ValueError(f"--rule {assignment!r}: must not be negative")
+    setattr(module, name, value)
+    return f"{name}={value}"
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--maps", default="generated", help="as mission_matrix.py --maps")
@@ -78,6 +112,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--min", type=float, default=60.0, help="shortest true path of a walk kept (cells)")
     p.add_argument("--expeditions", action="store_true", help="station-to-station expeditions, not first walks")
     p.add_argument("--unknown-cost", type=float, default=1.0, help="executor.ONE_WAY_UNKNOWN_COST for this run")
+    p.add_argument("--rule", action="append", default=[], metavar="NAME=VALUE",
+                   help="set a walk-rule constant of robot/expedition.py or robot/first_walk.py (repeatable)")
     p.add_argument("--json", type=Path)
     args = p.parse_args(argv)
     if args.unknown_cost < 1.0:
@@ -89,6 +125,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"one_way_walks: --seeds {args.seeds!r}: a count N (1..N) or a comma list", file=sys.stderr)
         return 2
     executor_module.ONE_WAY_UNKNOWN_COST = args.unknown_cost
+    try:
+        rules = [set_rule(a) for a in args.rule]
+    except ValueError as e:
+        print(f"one_way_walks: {e}", file=sys.stderr)
+        return 2
     rows = []
     for m in parse_maps(args.maps):
         for seed in seeds:
@@ -104,7 +145,8 @@ def main(argv: list[str] | None = None) -> int:
     reached = [r for r in rows if r["reached"]]
     ratio = [r["used"] / r["true"] for r in reached]
     direct = sum(r["first_charge"] == r["station"] for r in rows) if not args.expeditions else len(reached)
-    print(f"unknown cost {args.unknown_cost}: {n} walks, reached {len(reached)} ({len(reached) / n:.1%}; "
+    variant = "".join(", " + r for r in rules)
+    print(f"unknown cost {args.unknown_cost}{variant}: {n} walks, reached {len(reached)} ({len(reached) / n:.1%}; "
           f"as the first charge {direct}), "
           f"rescued {sum(r['rescued'] for r in rows)}, stranded {sum(r['stranded'] for r in rows)}, "
           f"dry {sum(r['dry'] for r in rows)}, walked/true median "
