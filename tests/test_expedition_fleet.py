@@ -117,6 +117,7 @@ def _far_station_world(seed: int, robots: int = 3) -> World | None:
                  robot_starts=np.array([home] * robots), seed=0)
 
 
+@pytest.mark.slow  # three robots' blind walks on a 64x64 rooms map, ~25 s
 def test_a_robot_at_its_point_of_no_return_waits_for_the_one_committed_and_never_runs_dry() -> None:
     """Three robots set out a few steps apart for the same far station (rooms map seed 1: 91 cells by path, the first
     expedition strands by the station's walls). Without the fleet's record all three commit and strand; with it one

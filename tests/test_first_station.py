@@ -81,6 +81,7 @@ def walk_to_first_station(world: World, station: int) -> tuple[TaskExecutor, lis
     return ex, events, low
 
 
+@pytest.mark.slow  # 58 walks through seeded mazes, ~30 s
 def test_a_robot_with_a_station_within_its_battery_never_runs_dry():
     cases = [c for c in (trap_case(seed) for seed in range(160)) if c is not None]
     assert len(cases) >= 50, "the generator should give many traps"
