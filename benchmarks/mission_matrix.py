@@ -56,6 +56,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from app.launcher import Launcher, prepare_launcher, run_mission_netns  # noqa: E402
 from common.config import MissionConfig, load_config  # noqa: E402
 from common.errors import BjotError  # noqa: E402
+from common.maps import benchmark_kind  # noqa: E402
 from common.run_folder import robot_state_path  # noqa: E402
 from common.state import RobotState  # noqa: E402
 from common.wire import WireError  # noqa: E402
@@ -116,7 +117,9 @@ def parse_maps(text: str | None) -> list[MapChoice]:
             out.extend(chosen)
             continue
         path = Path(item)
-        out.append(MapChoice(path.stem, "file", (f"world.map={path.resolve()}",)))
+        # A user's own copy of a benchmark map (or one named like one) keeps its kind in the by-kind tables.
+        kind = benchmark_kind(path.stem)
+        out.append(MapChoice(path.stem, "file" if kind == "other" else kind, (f"world.map={path.resolve()}",)))
     return list(dict.fromkeys(out))
 
 

@@ -70,6 +70,16 @@ def test_map_axis_parsing():
         mm.parse_maps("no-such-map")
 
 
+def test_a_map_file_named_like_a_benchmark_map_keeps_its_kind(tmp_path):
+    text = "type octile\nheight 2\nwidth 3\nmap\n...\n.@.\n"
+    for name in ("ht_mansion_n.map", "maze-128-128-1.map", "my_site.map"):
+        (tmp_path / name).write_text(text)
+    maps = mm.parse_maps(",".join(str(tmp_path / n) for n in ("ht_mansion_n.map", "maze-128-128-1.map", "my_site.map"))
+                         + f",{tmp_path / 'maze-128-128-1.map'}@0:0:2:2")
+    assert [(m.name, m.kind) for m in maps] == [("ht_mansion_n", "game"), ("maze-128-128-1", "maze"),
+                                                ("my_site", "file"), ("maze-128-128-1@0:0:2:2", "maze")]
+
+
 def test_a_mission_fails_below_the_joint_optimum_not_below_the_per_victim_count():
     """warehouse-10-20-10-2-1 seed 1: 13 rescued, 3 given up that some robot alone could reach, 13 the most the
     fleet could rescue together: the promise kept. One fewer rescued: broken. Older rows without the joint
