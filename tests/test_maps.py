@@ -116,7 +116,8 @@ def test_every_committed_benchmark_map_reads() -> None:
     ("maze-32-32-2", "maze"), ("maze512-1-0.map", "maze"), ("room-64-64-8", "room"),
     ("warehouse-10-20-10-2-1.map", "warehouse"), ("random-32-32-20", "random"), ("empty-48-48", "empty"),
     ("Berlin_1_256.map", "city"), ("Paris_1_256", "city"), ("den312d", "game"), ("lak303d.map", "game"),
-    ("brc202d", "game"), ("ost003d", "game"), ("ht_chantry", "game"), ("AR0011SR.map", "game"),
+    ("brc202d", "game"), ("ost003d", "game"), ("ht_chantry", "game"), ("ht_mansion_n", "game"),
+    ("lt_gallowstemplar_n.map", "game"), ("maze-128-128-1", "maze"), ("AR0011SR.map", "game"),
     ("my_floor_plan.png", "other"),
 ])
 def test_benchmark_kind(name: str, kind: str) -> None:
