@@ -28,7 +28,7 @@ import robot.expedition as expedition_module
 import robot.first_walk as first_walk_module
 from benchmarks.lost_victims import lone_blind_robot
 from benchmarks.mission_matrix import mission_config, parse_maps, parse_seeds
-from common.energy import RESERVE, fits_from_full
+from common.energy import FIRST_CHOICE_DETOUR, RESERVE, first_walk_keeps, fits_from_full
 from common.world import FULL_ENERGY, World, build_world, distance_fields
 
 
@@ -50,9 +50,12 @@ def walk(world: World, start: tuple[int, int], station: int, victim: int | None,
             "first_charge": charged[0] if charged else None}
 
 
-def cases(world: World, lo: float, expeditions: bool) -> list[tuple[tuple[int, int], int, int | None, float]]:
+def cases(world: World, lo: float, expeditions: bool,
+          near: bool = False) -> list[tuple[tuple[int, int], int, int | None, float]]:
     """(start, station, victim, true length): long one-way walks of this world. A first walk's victim is one that
-    fits only from that station (the mission sent it there for it), when there is one."""
+    fits only from that station (the mission sent it there for it), when there is one. `near`: only first walks to
+    a station the AP's first choice could give the robot (on the blank map within `FIRST_CHOICE_DETOUR` times, plus
+    `FIRST_WALK_SLACK`, the way to the nearest)."""
     st_xy = [tuple(map(int, s)) for s in world.stations]
     fields = distance_fields(world.grid, st_xy, corner_cutting=world.corner_cutting)
     at = lambda pts: fields[:, pts[:, 1], pts[:, 0]].T  # noqa: E731
@@ -69,9 +72,14 @@ def cases(world: World, lo: float, expeditions: bool) -> list[tuple[tuple[int, i
                     out.append((st_xy[a], b, only[b], float(d[a, b])))
         return out
     d = at(np.asarray(world.robot_starts, dtype=np.int64))
+    blank = distance_fields(np.zeros_like(world.grid), st_xy, corner_cutting=world.corner_cutting)
+    starts = np.asarray(world.robot_starts, dtype=np.int64).reshape(-1, 2)
+    d_blank = blank[:, starts[:, 1], starts[:, 0]].T
     for r, xy in enumerate(world.robot_starts):
         for s in range(len(st_xy)):
-            if lo <= d[r, s] <= FULL_ENERGY - RESERVE:
+            if near and not first_walk_keeps(d_blank[r, s], float(d_blank[r].min()), FIRST_CHOICE_DETOUR):
+                continue
+            if lo <= d[r, s] and (near or d[r, s] <= FULL_ENERGY - RESERVE):  # a plan may send it beyond reach
                 out.append(((int(xy[0]), int(xy[1])), s, only[s], float(d[r, s])))
     return out
 
@@ -82,7 +90,8 @@ RULES = {name: expedition_module for name in ("EXPEDITION_COMMIT", "RETRY_COMMIT
                                               "RELOCATION_COMMIT", "MAX_TRIES_PER_STATION",
                                               "MAX_EXPEDITIONS_PER_VICTIM", "MAX_WAIT_STEPS")}
 RULES.update({name: first_walk_module for name in ("FIRST_WALK_BUDGET", "FIRST_WALK_BUDGET_SLACK",
-                                                   "FIRST_WALK_FALLBACK", "LAST_DITCH_RESERVE")})
+                                                   "FIRST_WALK_FALLBACK", "FIRST_WALK_KEEP_FALLBACK",
+                                                   "LAST_DITCH_RESERVE")})
 
 
 def set_rule(assignment: str) -> str:
@@ -111,6 +120,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--size", default="small")
     p.add_argument("--min", type=float, default=60.0, help="shortest true path of a walk kept (cells)")
     p.add_argument("--expeditions", action="store_true", help="station-to-station expeditions, not first walks")
+    p.add_argument("--near", action="store_true",
+                   help="first walks only to the stations a plan's first choice could give (within the slack of the "
+                        "nearest on the blank map), any length from --min")
     p.add_argument("--unknown-cost", type=float, default=1.0, help="executor.ONE_WAY_UNKNOWN_COST for this run")
     p.add_argument("--rule", action="append", default=[], metavar="NAME=VALUE",
                    help="set a walk-rule constant of robot/expedition.py or robot/first_walk.py (repeatable)")
@@ -134,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     for m in parse_maps(args.maps):
         for seed in seeds:
             world = build_world(mission_config(args.size, "default", seed, [], 300.0, map_choice=m))
-            for start, station, victim, true in cases(world, args.min, args.expeditions):
+            for start, station, victim, true in cases(world, args.min, args.expeditions, args.near):
                 r = walk(world, start, station, victim, not args.expeditions)
                 rows.append({"map": m.name, "seed": seed, "start": list(start), "station": station,
                              "victim": victim, "true": round(true, 2), **r})
@@ -147,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     direct = sum(r["first_charge"] == r["station"] for r in rows) if not args.expeditions else len(reached)
     variant = "".join(", " + r for r in rules)
     print(f"unknown cost {args.unknown_cost}{variant}: {n} walks, reached {len(reached)} ({len(reached) / n:.1%}; "
-          f"as the first charge {direct}), "
+          f"as the first charge {direct}; charged somewhere {sum(bool(r['charged']) for r in rows)}), "
           f"rescued {sum(r['rescued'] for r in rows)}, stranded {sum(r['stranded'] for r in rows)}, "
           f"dry {sum(r['dry'] for r in rows)}, walked/true median "
           f"{statistics.median(ratio) if ratio else float('nan'):.3f}")

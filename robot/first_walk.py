@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from common.energy import RESERVE, first_walk_keeps, fits_from_full
+from common.energy import FIRST_WALK_SLACK, RESERVE, first_walk_keeps, fits_from_full
 from common.pathfinding import astar_nearest
 from robot.records import RobotEvent
 
@@ -23,6 +23,15 @@ FIRST_WALK_BUDGET_SLACK = 8.0
 #: ... unless that station is the only one its next victim fits from: then it keeps to it while the battery (less the
 #: reserve) covers this many times the way to the nearest station, its fallback.
 FIRST_WALK_FALLBACK = 1.5
+#: A walk whose way to its station has grown past this factor of the estimate it set out with (what it walked plus
+#: what is left, optimistic) keeps the nearest other station in reach: one more move that could leave that station
+#: beyond the battery (less the reserve) turns it there instead, the station it headed for dropped for this walk. The
+#: unknown between has already proved longer than it looked, and with the alternative lost the walk has no second
+#: chance (Boston_0_256 crop seed 13: a robot sent to a station 28.1 cells off in a straight line, 143 by path, walked
+#: its budget of 64 towards it and stranded, the station 26.4 off, 28.4 by path, left behind). Measured and left off
+#: (0): on 470 first walks to the stations a first plan can choose, it charged 436 against 440 and stranded 42
+#: against 37 (docs/energy.md, "The first walk"); the fallback is no surer than the station it replaces.
+FIRST_WALK_KEEP_FALLBACK = 0.0
 #: A robot about to stop stranded (no station within its battery less `RESERVE` on the sensed map) walks on to the
 #: nearest station while its optimistic way stays within the battery less this much instead: stopped, the reserve
 #: is of no use to it; walking, each move still keeps the optimistic way (a lower bound) within what is left, so
@@ -40,6 +49,9 @@ class FirstWalk:
         self._walk_heading: int | None = None  # the station the first walk's budget is for
         self._walk_from = 0.0  # energy used when it turned to that station
         self._walk_budget = math.inf
+        self._walk_estimate = math.inf  # the estimate of the way to that station when it turned to it
+        self._walk_inflated = False  # that way has grown past FIRST_WALK_KEEP_FALLBACK times the estimate
+        self._walk_fallback: int | None = None  # the nearest other station when it turned to that one
         self._walk_dropped: set[int] = set()  # stations whose walk budget ran out
 
     def steer(self, task: int, heading: int) -> list[RobotEvent] | None:
@@ -56,6 +68,11 @@ class FirstWalk:
         needed = self._only_station_for_next_victim(heading)
         over_budget = heading == self._walk_heading and spent > self._walk_budget and not self.ex.expedition \
             and not needed
+        if not over_budget and heading == self._walk_heading and self._walk_inflated and not needed \
+                and not self.ex.expedition:
+            switched = self._keep_fallback(task, heading)
+            if switched:
+                return None
         if self._steer_version == self.ex.known.version and not over_budget and heading == self._walk_heading:
             return None
         self._steer_version = self.ex.known.version
@@ -80,10 +97,12 @@ class FirstWalk:
         best = ids[k]
         if best == heading:
             self._begin_walk_budget(heading, nearest.length)
+            self._note_inflation(heading, spent, nearest.length)
             return None
         to_heading = self.ex.distances.astar(blocked, pos, self.ex.distances.xy(heading)).length
         if heading != self._walk_heading:
             self._begin_walk_budget(heading, to_heading)
+        self._note_inflation(heading, self.ex.body.energy_used - self._walk_from, to_heading)
         if self.ex.expedition:
             return None  # its moves are checked one by one (`Expeditions.move_is_safe`); the nearest is the one it left
         fits = to_heading + self.ex.first_walk_reserve <= self.ex.body.battery + 1e-9
@@ -110,6 +129,46 @@ class FirstWalk:
             self._walk_heading = station
             self._walk_from = self.ex.body.energy_used
             self._walk_budget = FIRST_WALK_BUDGET * estimate + FIRST_WALK_BUDGET_SLACK
+            self._walk_estimate = estimate
+            self._walk_inflated = False
+            self._walk_fallback = None  # the nearest other station when it turned there (`_keep_fallback`)
+            if FIRST_WALK_KEEP_FALLBACK > 0:
+                others = [s for s in self.ex.distances.station_ids() if s != station and s not in self._walk_dropped]
+                k, _ = astar_nearest(self.ex.known.obstacles(), self.ex.body.position,
+                                     [self.ex.distances.xy(s) for s in others], corner_cutting=self.ex.corner_cutting)
+                self._walk_fallback = others[k] if k >= 0 else None
+
+    def _note_inflation(self, heading: int, spent: float, to_heading: float) -> None:
+        """After a re-decision: whether the way to `heading` (walked since it turned there, plus the optimistic rest)
+        has grown past `FIRST_WALK_KEEP_FALLBACK` times its estimate then (`_keep_fallback` acts from then on)."""
+        if heading == self._walk_heading and FIRST_WALK_KEEP_FALLBACK > 0 and math.isfinite(self._walk_estimate):
+            self._walk_inflated = spent + to_heading > FIRST_WALK_KEEP_FALLBACK * self._walk_estimate + 1e-9
+
+    def _keep_fallback(self, task: int, heading: int) -> bool:
+        """On an inflated walk to `heading`: when one more move could leave its fallback (the nearest other station
+        when it turned to `heading`: the best bet then, not the one the walk happens to pass) beyond the battery less
+        the reserve on what it knows, turn to it now, `heading` dropped for this walk, unless the rest of the way to
+        `heading` is over cells seen free and fits. Whether it turned."""
+        ex = self.ex
+        fallback = self._walk_fallback
+        if fallback is None or fallback in self._walk_dropped:
+            return False
+        pos = ex.body.position
+        alt = ex.distances.astar(ex.known.obstacles(), pos, ex.distances.xy(fallback))
+        spare = ex.body.battery - ex.first_walk_reserve
+        # A move costs at most √2 and takes the robot at most √2 further from the other station; the way there is
+        # optimistic too, so it keeps the margin the fallback of the station a victim needs keeps.
+        if alt.length > spare + 1e-9 or spare - 2.0 * math.sqrt(2.0) >= FIRST_WALK_FALLBACK * alt.length:
+            return False
+        if ex.distances.astar(ex.known.obstacles(), pos, ex.distances.xy(heading)).length <= FIRST_WALK_SLACK:
+            return False  # all but there: a station a few cells off is the better bet (a maze seed: 2.2 cells off)
+        known_way = ex.distances.astar(ex.known.not_known_free(), pos, ex.distances.xy(heading)).length
+        if known_way + ex.first_walk_reserve <= ex.body.battery + 1e-9:
+            return False  # the rest of the way is seen free and fits: no surprise left to fear
+        self._walk_dropped.add(heading)
+        self._switch_station(task, heading, fallback)
+        self._begin_walk_budget(fallback, alt.length)
+        return True
 
     def _switch_station(self, task: int, heading: int, station: int) -> None:
         self.ex.first_station_changes += 1

@@ -388,3 +388,41 @@ def test_a_first_walk_through_a_public_maze_charges_at_the_station_it_reaches():
             break
         charged += [e.target_id - n_v for e in ex.step() if e.kind == "charged"]
     assert charged[:1] == [2] and 0 in ex.rescued and not ex.stranded and not ex.out_of_energy, (charged, ex.rescued)
+
+
+def test_an_inflated_first_walk_can_keep_its_fallback_station_in_reach(monkeypatch):
+    """Boston_0_256 (its 128x128 crop at 128,0), mission seed 13: robot 3 starts 28.1 cells from station 0 in a
+    straight line (143 by path) and 26.4 from station 2 (28.4 by path), the one station victim 14 fits from. Sent to
+    station 0 it walks its budget there and strands (the default: a blind walk's limit). With
+    `FIRST_WALK_KEEP_FALLBACK` on (measured and left off, docs/energy.md), once the way to station 0 has grown past
+    1.5 times its estimate the walk keeps station 2 in reach and turns there in time: it charges there and rescues
+    the victim. Never dry either way."""
+    import robot.first_walk as first_walk
+    from common.config import MissionConfig
+    from common.maps import BENCHMARK_DIR
+    from common.world import build_world
+
+    cfg = MissionConfig.model_validate({"seed": 13, "robots": 4, "aps": 2, "victims": 16,
+                                        "world": {"map": str(BENCHMARK_DIR / "Boston_0_256.map"),
+                                                  "crop": [128, 0, 128, 128]}})
+    world = build_world(cfg)
+    n_v = len(world.victims)
+    assert tuple(int(v) for v in world.robot_starts[3]) == (61, 13)
+
+    def walk() -> tuple[TaskExecutor, list[int]]:
+        lone = World(world.grid, victims=world.victims, stations=world.stations,
+                     robot_starts=world.robot_starts[3:4], seed=0)
+        ex = TaskExecutor(RobotBody(lone, 0), AStarReplanPathfinder(128, 128), lone.targets(), n_v, RobotConfig())
+        ex.assign([n_v + 0, 14], 1)
+        charged = []
+        for _ in range(5000):
+            if not ex.busy or ex.stranded or ex.out_of_energy:
+                break
+            charged += [e.target_id - n_v for e in ex.step() if e.kind == "charged"]
+        return ex, charged
+
+    ex, charged = walk()
+    assert ex.stranded and not charged and not ex.out_of_energy
+    monkeypatch.setattr(first_walk, "FIRST_WALK_KEEP_FALLBACK", 1.5)
+    ex, charged = walk()
+    assert charged[:1] == [2] and 14 in ex.rescued and not ex.stranded and not ex.out_of_energy, (charged, ex.rescued)
