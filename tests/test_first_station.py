@@ -365,28 +365,40 @@ def test_a_robot_standing_on_its_station_charges_there_whatever_its_walk_budget(
     assert ex.charges == 1 and ex.body.position == (5, 5) and ex.first_station_changes == 0
 
 
-def test_a_first_walk_through_a_public_maze_charges_at_the_station_it_reaches():
-    """maze-128-128-2 (its 64x64 crop at 64,64), mission seed 9: robot 2 starts 17.2 cells by path from station 2.
-    Walking there blind, its budget for that station ran out on the move that arrived, and it turned for station 1
-    (29.9 by estimate, 203 by path) and stranded; it charges at station 2 now, and rescues the victim sent with it."""
+def public_mission_world(name: str, seed: int, crop: list[int]) -> World:
+    """The world of a small mission (4 robots, 2 APs, 16 victims) on a committed public map's crop."""
     from common.config import MissionConfig
     from common.maps import BENCHMARK_DIR
     from common.world import build_world
 
-    maze_map = BENCHMARK_DIR / "maze-128-128-2.map"
-    cfg = MissionConfig.model_validate({"seed": 9, "robots": 4, "aps": 2, "victims": 16,
-                                        "world": {"map": str(maze_map), "crop": [64, 64, 64, 64]}})
-    world = build_world(cfg)
+    cfg = MissionConfig.model_validate({"seed": seed, "robots": 4, "aps": 2, "victims": 16,
+                                        "world": {"map": str(BENCHMARK_DIR / f"{name}.map"), "crop": crop}})
+    return build_world(cfg)
+
+
+def lone_first_walk(world: World, robot: int, tasks: list[int]) -> tuple[TaskExecutor, list[int]]:
+    """Robot `robot` of `world` alone and blind, given `tasks` (target ids): its executor when it is done, stranded
+    or dry, and the stations it charged at in turn."""
     n_v = len(world.victims)
-    lone = World(world.grid, victims=world.victims, stations=world.stations, robot_starts=world.robot_starts[2:3],
-                 seed=0)
-    ex = TaskExecutor(RobotBody(lone, 0), AStarReplanPathfinder(64, 64), lone.targets(), n_v, RobotConfig())
-    ex.assign([n_v + 2, 0], 1)
+    lone = World(world.grid, victims=world.victims, stations=world.stations,
+                 robot_starts=world.robot_starts[robot:robot + 1], seed=0)
+    h, w = world.grid.shape
+    ex = TaskExecutor(RobotBody(lone, 0), AStarReplanPathfinder(w, h), lone.targets(), n_v, RobotConfig())
+    ex.assign(tasks, 1)
     charged = []
     for _ in range(5000):
         if not ex.busy or ex.stranded or ex.out_of_energy:
             break
         charged += [e.target_id - n_v for e in ex.step() if e.kind == "charged"]
+    return ex, charged
+
+
+def test_a_first_walk_through_a_public_maze_charges_at_the_station_it_reaches():
+    """maze-128-128-2 (its 64x64 crop at 64,64), mission seed 9: robot 2 starts 17.2 cells by path from station 2.
+    Walking there blind, its budget for that station ran out on the move that arrived, and it turned for station 1
+    (29.9 by estimate, 203 by path) and stranded; it charges at station 2 now, and rescues the victim sent with it."""
+    world = public_mission_world("maze-128-128-2", 9, [64, 64, 64, 64])
+    ex, charged = lone_first_walk(world, 2, [len(world.victims) + 2, 0])
     assert charged[:1] == [2] and 0 in ex.rescued and not ex.stranded and not ex.out_of_energy, (charged, ex.rescued)
 
 
@@ -398,31 +410,12 @@ def test_an_inflated_first_walk_can_keep_its_fallback_station_in_reach(monkeypat
     1.5 times its estimate the walk keeps station 2 in reach and turns there in time: it charges there and rescues
     the victim. Never dry either way."""
     import robot.first_walk as first_walk
-    from common.config import MissionConfig
-    from common.maps import BENCHMARK_DIR
-    from common.world import build_world
 
-    cfg = MissionConfig.model_validate({"seed": 13, "robots": 4, "aps": 2, "victims": 16,
-                                        "world": {"map": str(BENCHMARK_DIR / "Boston_0_256.map"),
-                                                  "crop": [128, 0, 128, 128]}})
-    world = build_world(cfg)
-    n_v = len(world.victims)
+    world = public_mission_world("Boston_0_256", 13, [128, 0, 128, 128])
     assert tuple(int(v) for v in world.robot_starts[3]) == (61, 13)
-
-    def walk() -> tuple[TaskExecutor, list[int]]:
-        lone = World(world.grid, victims=world.victims, stations=world.stations,
-                     robot_starts=world.robot_starts[3:4], seed=0)
-        ex = TaskExecutor(RobotBody(lone, 0), AStarReplanPathfinder(128, 128), lone.targets(), n_v, RobotConfig())
-        ex.assign([n_v + 0, 14], 1)
-        charged = []
-        for _ in range(5000):
-            if not ex.busy or ex.stranded or ex.out_of_energy:
-                break
-            charged += [e.target_id - n_v for e in ex.step() if e.kind == "charged"]
-        return ex, charged
-
-    ex, charged = walk()
+    tasks = [len(world.victims) + 0, 14]
+    ex, charged = lone_first_walk(world, 3, tasks)
     assert ex.stranded and not charged and not ex.out_of_energy
     monkeypatch.setattr(first_walk, "FIRST_WALK_KEEP_FALLBACK", 1.5)
-    ex, charged = walk()
+    ex, charged = lone_first_walk(world, 3, tasks)
     assert charged[:1] == [2] and 14 in ex.rescued and not ex.stranded and not ex.out_of_energy, (charged, ex.rescued)
