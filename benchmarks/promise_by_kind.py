@@ -43,6 +43,10 @@ def table(rows: list[dict[str, Any]], blind: bool = False) -> str:
     for kind in sorted(by):
         lines.append(line(kind, by[kind]))
     lines.append(line("**all**", rows))
+    errors = [r for r in rows if "error" in r]
+    if errors:  # a mission that did not run kept no promise: counted above, and said here
+        lines.append(f"\n{len(errors)} of the missions ended in an error (counted as not kept): "
+                     + "; ".join(f"{r.get('map')} {r.get('condition')} s{r.get('seed')}: {r['error']}" for r in errors))
     return "\n".join(lines)
 
 
@@ -114,6 +118,9 @@ def main(argv: list[str] | None = None) -> int:
     print(table(rows, blind=args.blind))
     if args.rows:
         for r in rows:
+            if "error" in r:
+                print(f"{r['map']:32s} {r['condition']:18s} s{r['seed']} ERROR {r['error']}")
+                continue
             b = r.get("blind")
             cls = f" lost {b['lost']} blind-reachable {b['blind_reachable']}" if b else ""
             print(f"{r['map']:32s} {r['condition']:18s} s{r['seed']} {'ok  ' if r.get('ok') else 'FAIL'} "
