@@ -29,7 +29,7 @@ import robot.first_walk as first_walk_module
 from benchmarks.lost_victims import lone_blind_robot
 from benchmarks.mission_matrix import mission_config, parse_maps, parse_seeds
 from common.energy import FIRST_CHOICE_DETOUR, RESERVE, first_walk_keeps, fits_from_full
-from common.world import FULL_ENERGY, World, build_world, distance_fields
+from common.world import FULL_ENERGY, World, build_world, distance_fields, octile
 
 
 def walk(world: World, start: tuple[int, int], station: int, victim: int | None, first_walk: bool) -> dict[str, Any]:
@@ -72,12 +72,11 @@ def cases(world: World, lo: float, expeditions: bool,
                     out.append((st_xy[a], b, only[b], float(d[a, b])))
         return out
     d = at(np.asarray(world.robot_starts, dtype=np.int64))
-    blank = distance_fields(np.zeros_like(world.grid), st_xy, corner_cutting=world.corner_cutting)
-    starts = np.asarray(world.robot_starts, dtype=np.int64).reshape(-1, 2)
-    d_blank = blank[:, starts[:, 1], starts[:, 0]].T
     for r, xy in enumerate(world.robot_starts):
+        # On the blank map (the first plan's) every way is the octile distance, under either move rule.
+        blank = [octile(tuple(map(int, xy)), st) for st in st_xy] if near else []
         for s in range(len(st_xy)):
-            if near and not first_walk_keeps(d_blank[r, s], float(d_blank[r].min()), FIRST_CHOICE_DETOUR):
+            if near and not first_walk_keeps(blank[s], min(blank), FIRST_CHOICE_DETOUR):
                 continue
             if lo <= d[r, s] and (near or d[r, s] <= FULL_ENERGY - RESERVE):  # a plan may send it beyond reach
                 out.append(((int(xy[0]), int(xy[1])), s, only[s], float(d[r, s])))
