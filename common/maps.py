@@ -601,6 +601,7 @@ def free_areas(grid: np.ndarray, *, corner_cutting: bool = False) -> tuple[np.nd
 # --------------------------------------------------------------------------- the committed benchmark maps
 
 
+_ROOMS_512 = re.compile(r"^\d+room_\d+$")
 _CITY = re.compile(r"^(Berlin|Boston|Denver|London|Milan|Moscow|NewYork|Paris|Shanghai|Sydney)_\d+_\d+$")
 # Dragon Age: Origins (arena, brc, den, hrt, isound, lak, orz, ost, rmtst), Dragon Age 2 (ht_, lt_, w_) and
 # Baldur's Gate II (AR0xxxSR) level names.
@@ -619,6 +620,8 @@ def benchmark_kind(name: str) -> str:
     for kind in ("maze", "room", "warehouse", "random", "empty"):
         if low.startswith(kind):
             return kind
+    if _ROOMS_512.match(low):  # the 512×512 room set names rooms by their size first: 8room_000, 64room_009
+        return "room"
     if _CITY.match(stem):
         return "city"
     if _GAME.match(stem):

@@ -25,7 +25,8 @@ def _check_completed(phase: dict, victims: int = 8) -> None:
     assert phase["anomalies"] == [] and phase["role_crashes"] == 0, phase
     assert phase["state_file_victims"] == list(range(victims)), phase["state_files"]  # the robots' own records
     tried = [a for a in phase["attacks"] if "messages_read" not in a]
-    assert tried and all(a["outcome"].startswith(("refused", "dropped", "ignored")) for a in tried), tried
+    obeyed = [a for a in tried if not a["outcome"].startswith(("refused", "dropped", "ignored"))]
+    assert tried and not obeyed, obeyed  # only the attacks that got through: the whole list hides which one
     _check_ap_loop(phase)
 
 

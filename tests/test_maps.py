@@ -118,7 +118,7 @@ def test_every_committed_benchmark_map_reads() -> None:
     ("Berlin_1_256.map", "city"), ("Paris_1_256", "city"), ("den312d", "game"), ("lak303d.map", "game"),
     ("brc202d", "game"), ("ost003d", "game"), ("ht_chantry", "game"), ("ht_mansion_n", "game"),
     ("lt_gallowstemplar_n.map", "game"), ("maze-128-128-1", "maze"), ("AR0011SR.map", "game"),
-    ("my_floor_plan.png", "other"),
+    ("8room_000.map", "room"), ("64room_009", "room"), ("Aftershock.map", "other"), ("my_floor_plan.png", "other"),
 ])
 def test_benchmark_kind(name: str, kind: str) -> None:
     assert benchmark_kind(name) == kind
