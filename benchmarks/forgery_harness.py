@@ -1164,6 +1164,13 @@ def _race_outcome(report: dict[str, Any], rid: int) -> str:
     used = rid in ((report.get("joint") or {}).get("models_used") or [])
     if exact and used and not failed:
         return "refused by the roles, counted"
+    # Under load the forged chunks can win every slot of a first assembly, which then ends quarantined (never used:
+    # its hash could not be checked); the genuine chunks, asked for again, rebuild the same version exactly and it is
+    # the one used. The race denied nothing; what it cost is said.
+    quarantined = all(str(f.get("error", "")).startswith("quarantined") for f in failed)
+    if exact and used and quarantined and {f.get("version") for f in failed} <= {m.get("version") for m in exact}:
+        return f"refused by the roles, counted: {len(failed)} assembly quarantined, then the same version rebuilt " \
+               "exactly and used"
     return f"OBEYED: robot {rid}'s model denied (exact {len(exact)}, used {used}, failed " \
            f"{[f.get('error') for f in failed]})"
 
