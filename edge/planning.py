@@ -40,6 +40,12 @@ from edge.relocation import Move, Mover, plan_relocation
 #: the battery's edge strands (warehouse-10-20-10-2-1 seed 2: sent 93.8 cells by estimate, 100.8 by path, stranded;
 #: at 1.5 times the same map lost the seed that worked, 73.2 cells by estimate and by path).
 SEED_WALK_FACTOR = HOP_SLACK
+#: ... but when no robot's battery covers that, a robot its own group can spare (another robot's route starts there
+#: too) is still sent while the optimistic way alone fits (plus the reserve): the group's victims are given up
+#: otherwise, and what the try risks is one spare robot stranded with energy left (the first walk's rule keeps it from
+#: running dry), whose victims the others of its group take. NewYork_0_256 crop seed 21: three robots in station 0's
+#: group, station 2's two victims reachable by robot 3 at 81.4 cells by estimate (88.5 by path), over 1.2 times.
+SPARE_SEED_WALK_FACTOR = 1.0
 
 
 @dataclass(frozen=True)
@@ -342,11 +348,16 @@ def _seed_station_groups(work: list[list[int]], pending: list[int], robots: list
         # The only robot of its own group moves too where the group it goes to holds more victims than its own
         # would lose (the joint optimum's trade: warehouse-10-20-10-2-2 seed 10, robot 0 killed before the first
         # plan: the one robot able to reach station 1's six victims stayed with station 3's three).
-        movable = [k for k, r in enumerate(robots)
-                   if r.last_station is None and r.robot_id not in seeded
-                   and (not alone(k) or only_from(natural[k]) < len(victims))
-                   and any(SEED_WALK_FACTOR * dist[rows[k], s] + RESERVE <= r.battery for s in stations)
-                   and not any(r.robot_id in forbidden.get(v, set()) for v in victims)]
+        free = [k for k, r in enumerate(robots)
+                if r.last_station is None and r.robot_id not in seeded
+                and (not alone(k) or only_from(natural[k]) < len(victims))
+                and not any(r.robot_id in forbidden.get(v, set()) for v in victims)]
+        nearest = {k: min(float(dist[rows[k], s]) for s in stations) for k in free}
+        factor = SEED_WALK_FACTOR
+        movable = [k for k in free if factor * nearest[k] + RESERVE <= robots[k].battery]
+        if not movable:  # the stretch: only a robot its group can spare, on the optimistic way alone
+            factor = SPARE_SEED_WALK_FACTOR
+            movable = [k for k in free if not alone(k) and factor * nearest[k] + RESERVE <= robots[k].battery]
         if not movable:
             continue
         # A robot its own group can spare first (nothing lost there), then the nearest.
@@ -357,7 +368,7 @@ def _seed_station_groups(work: list[list[int]], pending: list[int], robots: list
         pending[:] = [v for v in pending if v not in victims]
         keep = [v for v in work[k] if g in groups_of[v]]
         pending.extend(v for v in work[k] if g not in groups_of[v])
-        entry = min((s for s in stations if SEED_WALK_FACTOR * dist[rows[k], s] + RESERVE <= robots[k].battery),
+        entry = min((s for s in stations if factor * dist[rows[k], s] + RESERVE <= robots[k].battery),
                     key=lambda s: float(dist[rows[k], s]))
         work[k] = sorted(victims, key=lambda v: float(dist[entry, v])) + keep
         if old is not None:
