@@ -418,3 +418,46 @@ def test_the_only_robot_of_a_group_goes_where_more_victims_need_it():
     states = [RobotPlanState(r, tuple(map(int, even.robot_starts[r])), FULL_ENERGY) for r in range(2)]
     plan = plan_routes({0: [1, 2], 1: [0]}, [], states, knowledge_distances(even.grid, even.targets(), states), 3)
     assert plan.seeded == {}, plan.seeded
+
+
+
+def _spare_robot_world(robots_at_a: int, far: int) -> World:
+    """Station A (2, 5) with `robots_at_a` robots beside it and one victim, station C `far` cells east with two
+    victims that fit only from C, on an open floor (no wall: the optimistic way is the true one)."""
+    cx = 4 + far
+    victims = [[4, 6], [cx + 2, 5], [cx - 2, 4]]
+    starts = [[5, 5], [6, 6]][:robots_at_a]
+    return World(np.zeros((10, cx + 10), dtype=np.uint8), victims=np.array(victims),
+                 stations=np.array([[2, 5], [cx, 5]]), robot_starts=np.array(starts), seed=0)
+
+
+def test_a_spare_robot_is_sent_to_a_group_only_the_optimistic_way_alone_reaches():
+    """Station C is 86-87 cells from the robots: over `SEED_WALK_FACTOR` (1.2 x 86 + 4 > 100), within the battery on
+    the optimistic way alone. Two robots start by A, so one can be spared: it is sent to C, reaches it and rescues
+    both victims there, and nobody runs dry. With the stretch off, C's victims get no robot; a robot alone at A is
+    never stretched."""
+    import edge.planning as planning
+
+    world = _spare_robot_world(2, 90)
+    states = [RobotPlanState(r, tuple(map(int, world.robot_starts[r])), FULL_ENERGY) for r in range(2)]
+    dist = knowledge_distances(world.grid, world.targets(), states)
+    n_victims, station_c = 3, 3 + 1
+    assert planning.SEED_WALK_FACTOR * dist[n_victims + 0, station_c] + 4.0 > FULL_ENERGY  # the case: past 1.2
+    plan = plan_routes({0: [0, 1, 2], 1: []}, [], states, dist, n_victims)
+    assert plan.seeded == {1: [station_c]}, plan.seeded  # robot 1, the nearer of the two
+    assert plan.sequences[1][0] == station_c and {1, 2} <= set(plan.sequences[1]), plan.sequences
+    ex = TaskExecutor(RobotBody(world, 1), AStarReplanPathfinder(world.grid.shape[1], 10), world.targets(),
+                      n_victims, RobotConfig())
+    ex.assign(plan.sequences[1], 1)
+    _walk(ex)
+    assert not ex.out_of_energy and sorted(ex.rescued) == [1, 2], ex.rescued
+    old = planning.SPARE_SEED_WALK_FACTOR
+    try:
+        planning.SPARE_SEED_WALK_FACTOR = planning.SEED_WALK_FACTOR  # the stretch off: as before it
+        assert plan_routes({0: [0, 1, 2], 1: []}, [], states, dist, n_victims).seeded == {}
+    finally:
+        planning.SPARE_SEED_WALK_FACTOR = old
+    alone = _spare_robot_world(1, 90)
+    states = [RobotPlanState(0, tuple(map(int, alone.robot_starts[0])), FULL_ENERGY)]
+    assert plan_routes({0: [0, 1, 2]}, [], states, knowledge_distances(alone.grid, alone.targets(), states),
+                       n_victims).seeded == {}
