@@ -45,7 +45,11 @@ SEED_WALK_FACTOR = HOP_SLACK
 #: otherwise, and what the try risks is one spare robot stranded with energy left (the first walk's rule keeps it from
 #: running dry), whose victims the others of its group take. NewYork_0_256 crop seed 21: three robots in station 0's
 #: group, station 2's two victims reachable by robot 3 at 81.4 cells by estimate (88.5 by path), over 1.2 times.
-SPARE_SEED_WALK_FACTOR = 1.0
+#: Measured and left off (= SEED_WALK_FACTOR, so the stretch finds nobody): over the 18 held-out missions where 1.0
+#: changes a first plan it kept the promise in 3 more and 4 fewer, 4 victims fewer in all; a stranded spare robot is
+#: not free, the hops and expeditions it would have made later are lost too (docs/energy.md, "The spare robot's
+#: stretch").
+SPARE_SEED_WALK_FACTOR = SEED_WALK_FACTOR
 
 
 @dataclass(frozen=True)

@@ -431,11 +431,12 @@ def _spare_robot_world(robots_at_a: int, far: int) -> World:
                  stations=np.array([[2, 5], [cx, 5]]), robot_starts=np.array(starts), seed=0)
 
 
-def test_a_spare_robot_is_sent_to_a_group_only_the_optimistic_way_alone_reaches():
+def test_a_spare_robot_is_sent_to_a_group_only_the_optimistic_way_alone_reaches(
+        monkeypatch: pytest.MonkeyPatch) -> None:
     """Station C is 86-87 cells from the robots: over `SEED_WALK_FACTOR` (1.2 x 86 + 4 > 100), within the battery on
-    the optimistic way alone. Two robots start by A, so one can be spared: it is sent to C, reaches it and rescues
-    both victims there, and nobody runs dry. With the stretch off, C's victims get no robot; a robot alone at A is
-    never stretched."""
+    the optimistic way alone. As the mission runs (the stretch measured and left off) C's victims get no robot. With
+    the stretch on (1.0), one of the two robots that start by A is spared: it is sent to C, reaches it and rescues
+    both victims there, and nobody runs dry; a robot alone at A is never stretched."""
     import edge.planning as planning
 
     world = _spare_robot_world(2, 90)
@@ -443,6 +444,8 @@ def test_a_spare_robot_is_sent_to_a_group_only_the_optimistic_way_alone_reaches(
     dist = knowledge_distances(world.grid, world.targets(), states)
     n_victims, station_c = 3, 3 + 1
     assert planning.SEED_WALK_FACTOR * dist[n_victims + 0, station_c] + 4.0 > FULL_ENERGY  # the case: past 1.2
+    assert plan_routes({0: [0, 1, 2], 1: []}, [], states, dist, n_victims).seeded == {}  # as the mission runs
+    monkeypatch.setattr(planning, "SPARE_SEED_WALK_FACTOR", 1.0)
     plan = plan_routes({0: [0, 1, 2], 1: []}, [], states, dist, n_victims)
     assert plan.seeded == {1: [station_c]}, plan.seeded  # robot 1, the nearer of the two
     assert plan.sequences[1][0] == station_c and {1, 2} <= set(plan.sequences[1]), plan.sequences
@@ -451,12 +454,6 @@ def test_a_spare_robot_is_sent_to_a_group_only_the_optimistic_way_alone_reaches(
     ex.assign(plan.sequences[1], 1)
     _walk(ex)
     assert not ex.out_of_energy and sorted(ex.rescued) == [1, 2], ex.rescued
-    old = planning.SPARE_SEED_WALK_FACTOR
-    try:
-        planning.SPARE_SEED_WALK_FACTOR = planning.SEED_WALK_FACTOR  # the stretch off: as before it
-        assert plan_routes({0: [0, 1, 2], 1: []}, [], states, dist, n_victims).seeded == {}
-    finally:
-        planning.SPARE_SEED_WALK_FACTOR = old
     alone = _spare_robot_world(1, 90)
     states = [RobotPlanState(0, tuple(map(int, alone.robot_starts[0])), FULL_ENERGY)]
     assert plan_routes({0: [0, 1, 2]}, [], states, knowledge_distances(alone.grid, alone.targets(), states),
