@@ -365,7 +365,7 @@ def _seed_station_groups(work: list[list[int]], pending: list[int], robots: list
         if not movable:
             continue
         # A robot its own group can spare first (nothing lost there), then the nearest.
-        k = min(movable, key=lambda k: (alone(k), min(float(dist[rows[k], s]) for s in stations)))
+        k = min(movable, key=lambda k: (alone(k), nearest[k]))
         old = natural[k]
         for order in work:
             order[:] = [v for v in order if v not in victims]

@@ -420,7 +420,6 @@ def test_the_only_robot_of_a_group_goes_where_more_victims_need_it():
     assert plan.seeded == {}, plan.seeded
 
 
-
 def _spare_robot_world(robots_at_a: int, far: int) -> World:
     """Station A (2, 5) with `robots_at_a` robots beside it and one victim, station C `far` cells east with two
     victims that fit only from C, on an open floor (no wall: the optimistic way is the true one)."""
