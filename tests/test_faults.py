@@ -126,8 +126,12 @@ def test_star_router_restart_every_process_reconnects(tmp_path):
     assert all(p["reported"] for p in report["processes"])
 
 
-def test_ten_second_outage_on_every_wireless_link(tmp_path):
-    la = launcher_for(tmp_path, "links.wireless.outages.schedule=[[3.0, 13.0]]")
+def test_ten_second_outages_on_every_wireless_link(tmp_path):
+    # Windows count from the shared clock origin, set before any process starts. On a loaded machine the roles
+    # took more than 13 s to start, so a single [3, 13) window passed before anyone sent a byte. A 10 s outage in
+    # every 15 s instead: any 5 s of the mission overlaps one, however late it starts.
+    windows = [[3.0 + 15.0 * k, 13.0 + 15.0 * k] for k in range(9)]
+    la = launcher_for(tmp_path, f"links.wireless.outages.schedule={windows}")
     try:
         la.open()
         report = la.finish(watch=True)
