@@ -17,7 +17,7 @@ if TYPE_CHECKING:
     from robot.executor import TaskExecutor
 
 #: A walk to a first station gives each station it heads for this many times its estimate then, plus a slack, of
-#: energy before it turns to another (`FirstWalk.steer`).
+#: energy before it turns to another, one nearer than that walk has cost (`FirstWalk.steer`).
 FIRST_WALK_BUDGET = 2.0
 FIRST_WALK_BUDGET_SLACK = 8.0
 #: ... unless that station is the only one its next victim fits from: then it keeps to it while the battery (less the
@@ -53,6 +53,7 @@ class FirstWalk:
         self._walk_inflated = False  # that way has grown past FIRST_WALK_KEEP_FALLBACK times the estimate
         self._walk_fallback: int | None = None  # the nearest other station when it turned to that one
         self._walk_dropped: set[int] = set()  # stations whose walk budget ran out
+        self._other_way: tuple[float, float] | None = None  # (energy used then, way to the nearest other station)
 
     def steer(self, task: int, heading: int) -> list[RobotEvent] | None:
         """The walk to a first station, decided again whenever an obstacle is learnt: on to the station it heads
@@ -63,11 +64,13 @@ class FirstWalk:
         The budget: an optimistic distance through unknown cells can stay short while the robot circles a closed
         room (the station behind a wall, the door far off), so each station gets `FIRST_WALK_BUDGET` times its
         estimate when the robot turned to it, plus `FIRST_WALK_BUDGET_SLACK`; spent, the station is dropped for the
-        rest of this walk, and the nearest of the others taken."""
+        rest of this walk, and the nearest of the others taken. Spent, but with no other station nearer than what the
+        walk to this one has cost, it keeps to it: in a maze every station is as much farther than it looks, and
+        the one the walk has learnt its way towards is the best bet left."""
         spent = self.ex.body.energy_used - self._walk_from
         needed = self._only_station_for_next_victim(heading)
         over_budget = heading == self._walk_heading and spent > self._walk_budget and not self.ex.expedition \
-            and not needed
+            and not needed and self._another_station_nearer_than(heading, spent)
         if not over_budget and heading == self._walk_heading and self._walk_inflated and not needed \
                 and not self.ex.expedition:
             switched = self._keep_fallback(task, heading)
@@ -115,6 +118,23 @@ class FirstWalk:
         self._begin_walk_budget(best, nearest.length)
         return None
 
+    def _another_station_nearer_than(self, heading: int, spent: float) -> bool:
+        """Whether some station other than `heading` (dropped ones too: a walk falls back on them) lies nearer than
+        `spent` on the optimistic way from here. A move changes that way by at most √2 and costs at least 1, and it
+        never shrinks as obstacles are learnt, so the last search stands for the moves after it while `spent` stays
+        below what it found less √2 per move since."""
+        used = self.ex.body.energy_used
+        if self._other_way is not None:
+            at, way = self._other_way
+            if spent <= way - math.sqrt(2.0) * (used - at):
+                return False
+        others = [self.ex.distances.xy(s) for s in self.ex.distances.station_ids() if s != heading]
+        k, nearest = astar_nearest(self.ex.known.obstacles(), self.ex.body.position, others,
+                                   corner_cutting=self.ex.corner_cutting)
+        way = nearest.length if k >= 0 else math.inf
+        self._other_way = (used, way)
+        return spent > way
+
     def _only_station_for_next_victim(self, station: int) -> bool:
         """Whether `station` is, on what the robot knows, the one station its next victim fits a full battery from
         (the AP sent it there for that victim: turning elsewhere would give the victim up)."""
@@ -129,6 +149,7 @@ class FirstWalk:
             self._walk_heading = station
             self._walk_from = self.ex.body.energy_used
             self._walk_budget = FIRST_WALK_BUDGET * estimate + FIRST_WALK_BUDGET_SLACK
+            self._other_way = None
             self._walk_estimate = estimate
             self._walk_inflated = False
             self._walk_fallback = None  # the nearest other station when it turned there (`_keep_fallback`)

@@ -419,3 +419,20 @@ def test_an_inflated_first_walk_can_keep_its_fallback_station_in_reach(monkeypat
     monkeypatch.setattr(first_walk, "FIRST_WALK_KEEP_FALLBACK", 1.5)
     ex, charged = lone_first_walk(world, 3, tasks)
     assert charged[:1] == [2] and 14 in ex.rescued and not ex.stranded and not ex.out_of_energy, (charged, ex.rescued)
+
+
+def test_a_spent_walk_budget_turns_only_to_a_station_nearer_than_the_walk_has_cost(monkeypatch):
+    """room-64-64-8, mission seed 3: robot 0 starts 26.5 cells by path from station 0, sent there for victim 0. The
+    rooms between make the walk spend its budget for station 0 (2 times its estimate, plus 8) with station 0 still
+    the nearest ahead. Turning then, to a station farther than what the walk had cost, it used to strand; now it
+    keeps to station 0, charges there and rescues the victim. With the old turn, it strands. Never dry either way."""
+    from robot.first_walk import FirstWalk
+
+    world = public_mission_world("room-64-64-8", 3, None)
+    assert tuple(int(v) for v in world.robot_starts[0]) == (60, 18)
+    tasks = [len(world.victims) + 0, 0]
+    ex, charged = lone_first_walk(world, 0, tasks)
+    assert charged[:1] == [0] and 0 in ex.rescued and not ex.stranded and not ex.out_of_energy, (charged, ex.rescued)
+    monkeypatch.setattr(FirstWalk, "_another_station_nearer_than", lambda self, heading, spent: True)
+    ex, charged = lone_first_walk(world, 0, tasks)
+    assert ex.stranded and not charged and not ex.out_of_energy, charged
