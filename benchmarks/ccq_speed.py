@@ -20,7 +20,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -31,9 +33,11 @@ from stable_baselines3.common.callbacks import BaseCallback
 from torch import nn
 from torch.nn import functional as F
 
-from policy.ccq import LearnerConfig, feature_dim
-from policy.envs import CCQGymEnv, MapBank
-from policy.train_ccq import CCQTrainConfig, evaluate_greedy, make_eval_tasks, train
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout, not the installed one
+
+from policy.ccq import LearnerConfig, feature_dim  # noqa: E402
+from policy.envs import CCQGymEnv, MapBank  # noqa: E402
+from policy.train_ccq import CCQTrainConfig, evaluate_greedy, make_eval_tasks, train  # noqa: E402
 
 
 class FlatMaskedObs(gym.ObservationWrapper):

@@ -27,18 +27,22 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import sys
 import time
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 
-from common.config import RobotConfig
-from common.world import FULL_ENERGY, MAP_KINDS, distance_field, generate_map, place_pois
-from edge.allocation import AllocationProblem, make_allocator
-from edge.planning import RobotPlanState, knowledge_distances, plan_routes
-from robot.body import RobotBody
-from robot.executor import TaskExecutor
-from robot.process import make_robot_pathfinder
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout, not the installed one
+
+from common.config import RobotConfig  # noqa: E402
+from common.world import FULL_ENERGY, MAP_KINDS, distance_field, generate_map, place_pois  # noqa: E402
+from edge.allocation import AllocationProblem, make_allocator  # noqa: E402
+from edge.planning import RobotPlanState, knowledge_distances, plan_routes  # noqa: E402
+from robot.body import RobotBody  # noqa: E402
+from robot.executor import TaskExecutor  # noqa: E402
+from robot.process import make_robot_pathfinder  # noqa: E402
 
 
 def main() -> None:

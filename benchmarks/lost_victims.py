@@ -26,12 +26,14 @@ from typing import Any
 
 import numpy as np
 
-from common.config import MissionConfig, RobotConfig
-from common.energy import RESERVE, fits_from_full, hop_fits, tether_components
-from common.world import FULL_ENERGY, World, build_world, distance_fields
-from policy.pathfinding import AStarReplanPathfinder
-from robot.body import RobotBody
-from robot.executor import TaskExecutor
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout, not the installed one
+
+from common.config import MissionConfig, RobotConfig  # noqa: E402
+from common.energy import RESERVE, fits_from_full, hop_fits, tether_components  # noqa: E402
+from common.world import FULL_ENERGY, World, build_world, distance_fields  # noqa: E402
+from policy.pathfinding import AStarReplanPathfinder  # noqa: E402
+from robot.body import RobotBody  # noqa: E402
+from robot.executor import TaskExecutor  # noqa: E402
 
 
 def lone_blind_robot(world: World, start: tuple[int, int]) -> tuple[TaskExecutor, int | None]:

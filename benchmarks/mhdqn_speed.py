@@ -14,15 +14,18 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
-from common.world import generate_map, place_pois
-from edge.allocation.env import AllocationEnv, EnvConfig
-from edge.allocation.mhdqn import MHDQNTrainConfig, Trainer, plateau
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout, not the installed one
+
+from common.world import generate_map, place_pois  # noqa: E402
+from edge.allocation.env import AllocationEnv, EnvConfig  # noqa: E402
+from edge.allocation.mhdqn import MHDQNTrainConfig, Trainer, plateau  # noqa: E402
 
 
 def heuristic_reward(env: AllocationEnv) -> float:

@@ -22,8 +22,10 @@ from typing import Any
 
 import numpy as np
 
-from common.config import MissionConfig
-from common.world import build_world, distance_field
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout, not the installed one
+
+from common.config import MissionConfig  # noqa: E402
+from common.world import build_world, distance_field  # noqa: E402
 
 
 def breakdown(run: Path) -> dict[str, Any]:

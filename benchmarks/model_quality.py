@@ -25,18 +25,22 @@ import argparse
 import hashlib
 import json
 import random
+import sys
 import time
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from common.chunks import decode_blob, encode_model, flatten_tensors, unflatten, weight_rmse
-from common.netem import BernoulliLoss
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout, not the installed one
+
+from common.chunks import decode_blob, encode_model, flatten_tensors, unflatten, weight_rmse  # noqa: E402
+from common.netem import BernoulliLoss  # noqa: E402
 from experiments.models import Task, fine_tuned_copies, make_tasks, simulate_transfer
-from policy.ccq import load_checkpoint
-from policy.ccq_pathfinder import DEFAULT_CHECKPOINTS, rollout_path
+from policy.ccq import load_checkpoint  # noqa: E402
+from policy.ccq_pathfinder import DEFAULT_CHECKPOINTS, rollout_path  # noqa: E402
 
 
 def roundtrip(weights: Mapping[str, np.ndarray], codec: str = "int8") -> dict[str, np.ndarray]:

@@ -47,14 +47,16 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from common import wire
-from common.chunks import encode_model
-from common.config import MissionConfig, load_config
-from common.ports import free_port
-from common.transport import ZenohBus
-from common.zenoh_cli import ZenohOptions, open_session
-from edge.model_receiver import ModelReceiver
-from robot.model_upload import ModelUploader
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout, not the installed one
+
+from common import wire  # noqa: E402
+from common.chunks import encode_model  # noqa: E402
+from common.config import MissionConfig, load_config  # noqa: E402
+from common.ports import free_port  # noqa: E402
+from common.transport import ZenohBus  # noqa: E402
+from common.zenoh_cli import ZenohOptions, open_session  # noqa: E402
+from edge.model_receiver import ModelReceiver  # noqa: E402
+from robot.model_upload import ModelUploader  # noqa: E402
 
 
 def thread_cpu_ns(pid: int | None = None) -> dict[str, int]:

@@ -18,11 +18,15 @@ import json
 import math
 import random
 import statistics
+import sys
 import time
+from pathlib import Path
 from typing import Any
 
-from common.config import LinkProfile
-from common.netem import GilbertElliottLoss, LinkEmulator, LinkModel, Verdict, kbps_to_bytes_per_s
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout, not the installed one
+
+from common.config import LinkProfile  # noqa: E402
+from common.netem import GilbertElliottLoss, LinkEmulator, LinkModel, Verdict, kbps_to_bytes_per_s  # noqa: E402
 
 PROFILES: dict[str, dict[str, Any]] = {
     "wireless-250k-bern10": {

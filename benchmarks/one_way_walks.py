@@ -23,13 +23,15 @@ from typing import Any
 
 import numpy as np
 
-import robot.executor as executor_module
-import robot.expedition as expedition_module
-import robot.first_walk as first_walk_module
-from benchmarks.lost_victims import lone_blind_robot
-from benchmarks.mission_matrix import mission_config, parse_maps, parse_seeds
-from common.energy import FIRST_CHOICE_DETOUR, RESERVE, first_walk_keeps, fits_from_full
-from common.world import FULL_ENERGY, World, build_world, distance_fields, octile
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout, not the installed one
+
+import robot.executor as executor_module  # noqa: E402
+import robot.expedition as expedition_module  # noqa: E402
+import robot.first_walk as first_walk_module  # noqa: E402
+from benchmarks.lost_victims import lone_blind_robot  # noqa: E402
+from benchmarks.mission_matrix import mission_config, parse_maps, parse_seeds  # noqa: E402
+from common.energy import FIRST_CHOICE_DETOUR, RESERVE, first_walk_keeps, fits_from_full  # noqa: E402
+from common.world import FULL_ENERGY, World, build_world, distance_fields, octile  # noqa: E402
 
 
 def walk(world: World, start: tuple[int, int], station: int, victim: int | None, first_walk: bool) -> dict[str, Any]:
