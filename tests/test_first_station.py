@@ -436,3 +436,31 @@ def test_a_spent_walk_budget_turns_only_to_a_station_nearer_than_the_walk_has_co
     monkeypatch.setattr(FirstWalk, "_another_station_nearer_than", lambda self, heading, spent: True)
     ex, charged = lone_first_walk(world, 0, tasks)
     assert ex.stranded and not charged and not ex.out_of_energy, charged
+
+
+def test_the_nearer_station_check_skips_a_search_only_where_the_search_agrees():
+    """`_another_station_nearer_than` reuses its last search while the spent energy stays below what that search
+    found less √2 per move since: along seeded walks through mazes, every answer equals a fresh search's."""
+    checked = skipped = 0
+    for seed in range(6):
+        case = trap_case(seed)
+        if case is None:
+            continue
+        world, station = case
+        body = RobotBody(world, 0)
+        h, w = world.grid.shape
+        ex = TaskExecutor(body, AStarReplanPathfinder(w, h), world.targets(), 0, RobotConfig())
+        ex.assign([station], 1)
+        walk = ex.first_walk
+        for _ in range(150):
+            if not ex.busy or ex.stranded:
+                break
+            for spent in (2.0, 8.0, 20.0, 45.0):
+                before = walk._other_way
+                answer = walk._another_station_nearer_than(station, spent)
+                skipped += walk._other_way is before and before is not None
+                walk._other_way = None
+                assert answer == walk._another_station_nearer_than(station, spent), (seed, body.position, spent)
+                checked += 1
+            ex.step()
+    assert checked > 300 and skipped > 0, (checked, skipped)
