@@ -67,11 +67,17 @@ def trap_case(seed: int) -> tuple[World, int] | None:
     return world, by_line
 
 
-def walk_to_first_station(world: World, station: int) -> tuple[TaskExecutor, list, float]:
-    body = RobotBody(world, 0)
+def first_walk_executor(world: World, station: int) -> TaskExecutor:
+    """Robot 0 of `world`, blind with A*, sent to `station` (a target id) as its first station."""
     h, w = world.grid.shape
-    ex = TaskExecutor(body, AStarReplanPathfinder(w, h), world.targets(), 0, RobotConfig())
+    ex = TaskExecutor(RobotBody(world, 0), AStarReplanPathfinder(w, h), world.targets(), 0, RobotConfig())
     ex.assign([station], 1)
+    return ex
+
+
+def walk_to_first_station(world: World, station: int) -> tuple[TaskExecutor, list, float]:
+    ex = first_walk_executor(world, station)
+    body = ex.body
     events, low = [], body.battery
     for _ in range(20_000):
         if not ex.busy or ex.stranded:
@@ -447,10 +453,7 @@ def test_the_nearer_station_check_skips_a_search_only_where_the_search_agrees():
         if case is None:
             continue
         world, station = case
-        body = RobotBody(world, 0)
-        h, w = world.grid.shape
-        ex = TaskExecutor(body, AStarReplanPathfinder(w, h), world.targets(), 0, RobotConfig())
-        ex.assign([station], 1)
+        ex = first_walk_executor(world, station)
         walk = ex.first_walk
         for _ in range(150):
             if not ex.busy or ex.stranded:
@@ -460,7 +463,7 @@ def test_the_nearer_station_check_skips_a_search_only_where_the_search_agrees():
                 answer = walk._another_station_nearer_than(station, spent)
                 skipped += walk._other_way is before and before is not None
                 walk._other_way = None
-                assert answer == walk._another_station_nearer_than(station, spent), (seed, body.position, spent)
+                assert answer == walk._another_station_nearer_than(station, spent), (seed, ex.body.position, spent)
                 checked += 1
             ex.step()
     assert checked > 300 and skipped > 0, (checked, skipped)
