@@ -35,8 +35,10 @@ MAX_EXPEDITIONS_PER_VICTIM = 3
 #: there, so the next sets out on a richer map (its estimate is the known way plus the unknown rest, and the commit
 #: rule then weighs only what is still unknown): scouting, bounded.
 MAX_TRIES_PER_STATION = 3
-#: A retry's commit factor: the way up to the last turning point is mapped, so only the rest is unknown.
-RETRY_COMMIT = 1.4
+#: A retry's commit factor: the way up to the last turning point is mapped, so only the rest is unknown. At 1.4,
+#: alone and blind on 184 expeditions of 24 public maps, 88 victims were rescued and 29 robots stranded; at 1.2, 104
+#: and 36 (0 dry either way; docs/energy.md, "Retried on the map it made").
+RETRY_COMMIT = 1.2
 #: An expedition's states as the fleet sees them (KnowledgeMessage.expedition: [station target id, state]).
 OUT, COMMITTED, STRANDED = 0, 1, 2
 #: A receiver forgets another robot's commitment not heard again for this long (it is repeated with every status,
