@@ -467,3 +467,38 @@ def test_the_nearer_station_check_skips_a_search_only_where_the_search_agrees():
                 checked += 1
             ex.step()
     assert checked > 300 and skipped > 0, (checked, skipped)
+
+
+def lone_expedition(world: World, station: int, victim: int) -> tuple[TaskExecutor, list[int]]:
+    """One robot alone and blind, standing on station `station` of `world` (charged there), sent on for `victim`: its
+    executor when it is done, stranded or dry, and the stations it charged at in turn."""
+    n_v = len(world.victims)
+    lone = World(world.grid, victims=world.victims, stations=world.stations,
+                 robot_starts=world.stations[station:station + 1], seed=0)
+    h, w = world.grid.shape
+    ex = TaskExecutor(RobotBody(lone, 0), AStarReplanPathfinder(w, h), lone.targets(), n_v, RobotConfig())
+    ex.assign([n_v + station, victim], 1)
+    charged = []
+    for _ in range(20_000):
+        if not ex.busy or ex.stranded or ex.out_of_energy:
+            break
+        charged += [e.target_id - n_v for e in ex.step() if e.kind == "charged"]
+    return ex, charged
+
+
+def test_a_retry_with_nothing_else_to_do_commits_on_the_optimistic_rest_times_1_2(monkeypatch):
+    """random-64-64-10, mission seed 8: victim 0 fits only from station 1, 85 cells by path from station 0 (one way
+    within a battery, beyond the tether). Each expedition from station 0 meets the scattered obstacles late and turns
+    back at its point of no return; the retries walk the mapped part and, with nothing else queued, commit at
+    `RETRY_COMMIT` (1.2) times the optimistic rest: the robot charges at station 1 and rescues. At 1.4 (before) it
+    turns back every time and refuses. Never dry either way."""
+    import robot.expedition as expedition
+
+    world = public_mission_world("random-64-64-10", 8, None)
+    assert tuple(int(v) for v in world.stations[0]) == (59, 9)
+    ex, charged = lone_expedition(world, 0, 0)
+    assert charged[-1:] == [1] and 0 in ex.rescued and ex.expeditions >= 2, (charged, ex.expeditions)
+    assert not ex.stranded and not ex.out_of_energy
+    monkeypatch.setattr(expedition, "RETRY_COMMIT", 1.4)
+    ex, charged = lone_expedition(world, 0, 0)
+    assert 1 not in charged and ex.rescued == [] and not ex.stranded and not ex.out_of_energy, charged
