@@ -382,21 +382,26 @@ def public_mission_world(name: str, seed: int, crop: list[int]) -> World:
     return build_world(cfg)
 
 
-def lone_first_walk(world: World, robot: int, tasks: list[int]) -> tuple[TaskExecutor, list[int]]:
-    """Robot `robot` of `world` alone and blind, given `tasks` (target ids): its executor when it is done, stranded
-    or dry, and the stations it charged at in turn."""
+def lone_walk(world: World, start: np.ndarray, tasks: list[int], steps: int = 5000) -> tuple[TaskExecutor, list[int]]:
+    """One robot alone and blind at cell `start` of `world`, given `tasks` (target ids), for at most `steps` steps:
+    its executor when it is done, stranded or dry, and the stations it charged at in turn."""
     n_v = len(world.victims)
     lone = World(world.grid, victims=world.victims, stations=world.stations,
-                 robot_starts=world.robot_starts[robot:robot + 1], seed=0)
+                 robot_starts=np.asarray(start).reshape(1, 2), seed=0)
     h, w = world.grid.shape
     ex = TaskExecutor(RobotBody(lone, 0), AStarReplanPathfinder(w, h), lone.targets(), n_v, RobotConfig())
     ex.assign(tasks, 1)
     charged = []
-    for _ in range(5000):
+    for _ in range(steps):
         if not ex.busy or ex.stranded or ex.out_of_energy:
             break
         charged += [e.target_id - n_v for e in ex.step() if e.kind == "charged"]
     return ex, charged
+
+
+def lone_first_walk(world: World, robot: int, tasks: list[int]) -> tuple[TaskExecutor, list[int]]:
+    """Robot `robot` of `world` alone and blind from its start, given `tasks` (target ids): `lone_walk`."""
+    return lone_walk(world, world.robot_starts[robot], tasks)
 
 
 def test_a_first_walk_through_a_public_maze_charges_at_the_station_it_reaches():
@@ -470,20 +475,9 @@ def test_the_nearer_station_check_skips_a_search_only_where_the_search_agrees():
 
 
 def lone_expedition(world: World, station: int, victim: int) -> tuple[TaskExecutor, list[int]]:
-    """One robot alone and blind, standing on station `station` of `world` (charged there), sent on for `victim`: its
-    executor when it is done, stranded or dry, and the stations it charged at in turn."""
-    n_v = len(world.victims)
-    lone = World(world.grid, victims=world.victims, stations=world.stations,
-                 robot_starts=world.stations[station:station + 1], seed=0)
-    h, w = world.grid.shape
-    ex = TaskExecutor(RobotBody(lone, 0), AStarReplanPathfinder(w, h), lone.targets(), n_v, RobotConfig())
-    ex.assign([n_v + station, victim], 1)
-    charged = []
-    for _ in range(20_000):
-        if not ex.busy or ex.stranded or ex.out_of_energy:
-            break
-        charged += [e.target_id - n_v for e in ex.step() if e.kind == "charged"]
-    return ex, charged
+    """One robot alone and blind, standing on station `station` of `world` (charged there), sent on for `victim`:
+    `lone_walk`."""
+    return lone_walk(world, world.stations[station], [len(world.victims) + station, victim], steps=20_000)
 
 
 def test_a_retry_with_nothing_else_to_do_commits_on_the_optimistic_rest_times_1_2(monkeypatch):
