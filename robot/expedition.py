@@ -135,6 +135,9 @@ class Expeditions:
         self._log: dict[int, set[int]] = {}  # victim -> stations expeditions for it left from or went to
         self._left: dict[int, set[int]] = {}  # victim -> stations expeditions for it left from (never targets again)
         self._tries: dict[tuple[int, int], tuple[int, int]] = {}  # (victim, station) -> (tries, known map version)
+        # What this expedition's setting out added to the records above, so that a re-plan that ends it before its
+        # point of no return can take it back: (try key, its record before, logged stations added, left added).
+        self._undo: tuple[tuple[int, int], tuple[int, int] | None, set[int], set[int]] | None = None
         self.committed = False  # past the point where it could come back: the first walk's rule
         self._from_energy = 0.0  # energy used when the expedition set out
         self._from_estimate = 1.0  # its optimistic way then
@@ -175,7 +178,24 @@ class Expeditions:
             return heading if heading >= ex.n_victims else self.station
         ex.expedition = False
         self.committed = False
+        self._take_back_the_try()
         return None
+
+    def _take_back_the_try(self) -> None:
+        """An expedition a re-plan ended before its point of no return neither turned back there nor stranded: it
+        was no try. Its records go back to what they were before it set out, so that the station stays a target for
+        the victim. Without this, on a map where the walk learnt no obstacle (`_may_retry` asks for a grown map), the
+        robot refused the victim from then on, however near its station."""
+        if self._undo is None:
+            return
+        (task, station), before, logged, left = self._undo
+        self._undo = None
+        if before is None:
+            self._tries.pop((task, station), None)
+        else:
+            self._tries[(task, station)] = before
+        self._log.get(task, set()).difference_update(logged)
+        self._left.get(task, set()).difference_update(left)
 
     def set_out(self, task: int, here: int, st_to_v: np.ndarray) -> bool:
         """For a victim no chain of tethered hops reaches from station `here` (a target id): set out on an
@@ -194,12 +214,14 @@ class Expeditions:
         # A retry commits on `RETRY_COMMIT` only when nothing else in its queue can be done from here: a robot that
         # strands past its point of no return loses what it would still have done, so only one with nothing else to do
         # where it stands risks it.
-        tries_before = self._tries.get((task, ex.n_victims + target), (0, -1))[0]
+        key = (task, ex.n_victims + target)
+        tries_before = self._tries.get(key, (0, -1))[0]
         self._commit_factor = RETRY_COMMIT if tries_before and self._nothing_else_here(here) else EXPEDITION_COMMIT
-        self._log.setdefault(task, set()).update({here, ex.n_victims + target})
-        self._left.setdefault(task, set()).add(here)
-        tries, _ = self._tries.get((task, ex.n_victims + target), (0, -1))
-        self._tries[(task, ex.n_victims + target)] = (tries + 1, ex.known.version)
+        logged, left = self._log.setdefault(task, set()), self._left.setdefault(task, set())
+        self._undo = (key, self._tries.get(key), {here, key[1]} - logged, {here} - left)
+        logged.update({here, key[1]})
+        left.add(here)
+        self._tries[key] = (tries_before + 1, ex.known.version)
         return True
 
     def claim(self) -> tuple[int, int] | None:
@@ -259,6 +281,7 @@ class Expeditions:
         self._from_estimate = opt
         self._commit_factor = RELOCATION_COMMIT
         tries, _ = self._tries.get((station, station), (0, -1))
+        self._undo = ((station, station), self._tries.get((station, station)), set(), set())
         self._tries[(station, station)] = (tries + 1, ex.known.version)
         return True
 
@@ -311,6 +334,7 @@ class Expeditions:
         """The expedition's station no longer fits (or has no path): drop it for this task and come back the way it
         came while that fits (a failed attempt, decided again at home); past that point, the first-walk rule."""
         heading = self.ex.leg_target(task)
+        self._undo = None  # a try that counts, whichever way it ends
         back = self.ex.distances.safe_distance(self.ex.body.position, fresh=True, raw=True)
         if back + RESERVE <= self.ex.body.battery + 1e-9:
             retry = heading >= self.ex.n_victims and self._may_retry(task, heading)

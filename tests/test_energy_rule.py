@@ -457,3 +457,36 @@ def test_a_spare_robot_is_sent_to_a_group_only_the_optimistic_way_alone_reaches(
     states = [RobotPlanState(0, tuple(map(int, alone.robot_starts[0])), FULL_ENERGY)]
     assert plan_routes({0: [0, 1, 2]}, [], states, knowledge_distances(alone.grid, alone.targets(), states),
                        n_victims).seeded == {}
+
+
+def _interrupted_expedition() -> tuple[TaskExecutor, list]:
+    """On the island map (no obstacle anywhere), a robot full at station 0 sets out for the island station for victim
+    1; a re-plan sends it to victim 0 next door, before its point of no return, and a later plan gives victim 1
+    back. The executor when that is done, and its events since the first re-plan."""
+    world = _island_world()
+    ex = TaskExecutor(RobotBody(World(world.grid, victims=world.victims, stations=world.stations,
+                                      robot_starts=np.array([[2, 5]]), seed=0), 0),
+                      AStarReplanPathfinder(80, 10), world.targets(), 2, RobotConfig())
+    ex.assign([2, 1], 1)
+    for _ in range(8):
+        ex.step()
+    assert ex.expedition and not ex.expedition_rules.committed, ex.body.position
+    ex.assign([0], 2)
+    events = _walk(ex)
+    assert ex.rescued == [0] and not ex.expedition
+    ex.assign([2, 1], 3)
+    return ex, events + _walk(ex)
+
+
+def test_an_expedition_a_replan_ends_before_its_point_of_no_return_is_no_try(monkeypatch):
+    """The interrupted walk of `_interrupted_expedition` learnt no obstacle: counted as a try, the island station
+    would not be tried again for victim 1 (`_may_retry` asks for a grown map) and the victim was refused, as with the
+    take-back patched out. It is not a try: the robot goes there and rescues it."""
+    from robot.expedition import Expeditions
+
+    ex, events = _interrupted_expedition()
+    assert ex.rescued == [0, 1] and not ex.stranded and not ex.out_of_energy, [(e.kind, e.code) for e in events]
+    assert not any(e.kind == "unreachable" for e in events)
+    monkeypatch.setattr(Expeditions, "_take_back_the_try", lambda self: None)
+    ex, events = _interrupted_expedition()
+    assert ex.rescued == [0] and [e.target_id for e in events if e.kind == "unreachable"] == [1]
