@@ -38,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout, n
 
 from common.chunks import decode_blob, encode_model, flatten_tensors, unflatten, weight_rmse  # noqa: E402
 from common.netem import BernoulliLoss  # noqa: E402
-from experiments.models import Task, fine_tuned_copies, make_tasks, simulate_transfer
+from experiments.models import Task, fine_tuned_copies, make_tasks, simulate_transfer  # noqa: E402
 from policy.ccq import load_checkpoint  # noqa: E402
 from policy.ccq_pathfinder import DEFAULT_CHECKPOINTS, rollout_path  # noqa: E402
 

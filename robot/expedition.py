@@ -280,9 +280,9 @@ class Expeditions:
         self._from_energy = ex.body.energy_used
         self._from_estimate = opt
         self._commit_factor = RELOCATION_COMMIT
-        tries, _ = self._tries.get((station, station), (0, -1))
-        self._undo = ((station, station), self._tries.get((station, station)), set(), set())
-        self._tries[(station, station)] = (tries + 1, ex.known.version)
+        key, before = (station, station), self._tries.get((station, station))
+        self._undo = (key, before, set(), set())
+        self._tries[key] = ((before or (0, -1))[0] + 1, ex.known.version)
         return True
 
     def move_is_safe(self, pos: tuple[int, int], nxt: tuple[int, int], after: float, goal: int) -> bool:
@@ -334,7 +334,6 @@ class Expeditions:
         """The expedition's station no longer fits (or has no path): drop it for this task and come back the way it
         came while that fits (a failed attempt, decided again at home); past that point, the first-walk rule."""
         heading = self.ex.leg_target(task)
-        self._undo = None  # a try that counts, whichever way it ends
         back = self.ex.distances.safe_distance(self.ex.body.position, fresh=True, raw=True)
         if back + RESERVE <= self.ex.body.battery + 1e-9:
             retry = heading >= self.ex.n_victims and self._may_retry(task, heading)

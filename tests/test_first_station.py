@@ -404,6 +404,12 @@ def lone_first_walk(world: World, robot: int, tasks: list[int]) -> tuple[TaskExe
     return lone_walk(world, world.robot_starts[robot], tasks)
 
 
+def lone_expedition(world: World, station: int, victim: int) -> tuple[TaskExecutor, list[int]]:
+    """One robot alone and blind, standing on station `station` of `world` (charged there), sent on for `victim`:
+    `lone_walk`."""
+    return lone_walk(world, world.stations[station], [len(world.victims) + station, victim], steps=20_000)
+
+
 def test_a_first_walk_through_a_public_maze_charges_at_the_station_it_reaches():
     """maze-128-128-2 (its 64x64 crop at 64,64), mission seed 9: robot 2 starts 17.2 cells by path from station 2.
     Walking there blind, its budget for that station ran out on the move that arrived, and it turned for station 1
@@ -472,12 +478,6 @@ def test_the_nearer_station_check_skips_a_search_only_where_the_search_agrees():
                 checked += 1
             ex.step()
     assert checked > 300 and skipped > 0, (checked, skipped)
-
-
-def lone_expedition(world: World, station: int, victim: int) -> tuple[TaskExecutor, list[int]]:
-    """One robot alone and blind, standing on station `station` of `world` (charged there), sent on for `victim`:
-    `lone_walk`."""
-    return lone_walk(world, world.stations[station], [len(world.victims) + station, victim], steps=20_000)
 
 
 def test_a_retry_with_nothing_else_to_do_commits_on_the_optimistic_rest_times_1_2(monkeypatch):
