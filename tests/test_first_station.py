@@ -440,11 +440,14 @@ def test_an_inflated_first_walk_can_keep_its_fallback_station_in_reach(monkeypat
 
 def test_a_spent_walk_budget_turns_only_to_a_station_nearer_than_the_walk_has_cost(monkeypatch):
     """room-64-64-8, mission seed 3: robot 0 starts 26.5 cells by path from station 0, sent there for victim 0. The
-    rooms between make the walk spend its budget for station 0 (2 times its estimate, plus 8) with station 0 still
+    rooms between make the walk spend a budget of 2 times its estimate, plus 8, for station 0 with station 0 still
     the nearest ahead. Turning then, to a station farther than what the walk had cost, it used to strand; now it
-    keeps to station 0, charges there and rescues the victim. With the old turn, it strands. Never dry either way."""
+    keeps to station 0, charges there and rescues the victim. With the old turn, it strands. Never dry either way.
+    (The default budget, `FIRST_WALK_BUDGET` 4, this walk does not spend: the test sets 2, where the turn is met.)"""
+    import robot.first_walk as first_walk
     from robot.first_walk import FirstWalk
 
+    monkeypatch.setattr(first_walk, "FIRST_WALK_BUDGET", 2.0)
     world = public_mission_world("room-64-64-8", 3, None)
     assert tuple(int(v) for v in world.robot_starts[0]) == (60, 18)
     tasks = [len(world.victims) + 0, 0]
@@ -453,6 +456,25 @@ def test_a_spent_walk_budget_turns_only_to_a_station_nearer_than_the_walk_has_co
     monkeypatch.setattr(FirstWalk, "_another_station_nearer_than", lambda self, heading, spent: True)
     ex, charged = lone_first_walk(world, 0, tasks)
     assert ex.stranded and not charged and not ex.out_of_energy, charged
+
+
+def test_a_walk_budget_of_four_times_the_estimate_lets_a_maze_walk_reach_its_station(monkeypatch):
+    """maze-32-32-2, mission seed 4: robot 0 starts 16.8 cells by path from station 1, robot 1 25.2 from station 0,
+    each sent there for a victim that fits from it. In the 2-cell corridors each walk spends twice its short
+    estimate (plus 8) in dead ends, and at `FIRST_WALK_BUDGET` 2 it dropped its station for one as near by estimate
+    and stranded. At 4 (the default) each charges at its station and rescues the victim. Never dry either way."""
+    import robot.first_walk as first_walk
+
+    world = public_mission_world("maze-32-32-2", 4, None)
+    walks = [(0, 1, 2), (1, 0, 0)]  # (robot, station, victim)
+    assert [tuple(int(v) for v in world.robot_starts[r]) for r, _, _ in walks] == [(11, 7), (14, 17)]
+    for robot, station, victim in walks:
+        ex, charged = lone_first_walk(world, robot, [len(world.victims) + station, victim])
+        assert charged[:1] == [station] and victim in ex.rescued and not ex.out_of_energy, (robot, charged)
+    monkeypatch.setattr(first_walk, "FIRST_WALK_BUDGET", 2.0)
+    for robot, station, victim in walks:
+        ex, charged = lone_first_walk(world, robot, [len(world.victims) + station, victim])
+        assert ex.stranded and not charged and not ex.out_of_energy, (robot, charged)
 
 
 def test_the_nearer_station_check_skips_a_search_only_where_the_search_agrees():
