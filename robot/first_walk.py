@@ -19,9 +19,9 @@ if TYPE_CHECKING:
 #: A walk to a first station gives each station it heads for this many times its estimate then, plus a slack, of
 #: energy before it turns to another, one nearer than that walk has cost (`FirstWalk.steer`). 4, not 2: in a maze's
 #: corridors a walk spends twice a short estimate in one dead end, and turned for a station that looks as near and is
-#: not (maze512-1-0 crop seed 4: dropped its station 7 cells off by path after 19 moves, and stranded). On 488 first
-#: walks a plan can choose (18 public maps, seeds 1-6): stranded 52 -> 44, charged 453 -> 461 (3: 46, 459; 6: 44, 462),
-#: 0 dry (docs/energy.md, "The first walk").
+#: not (maze512-1-0 crop seed 4: a robot 8 cells by path from its station dropped it after 19 moves, and stranded).
+#: On 488 first walks a plan can choose (18 public maps, seeds 1-6): stranded 52 -> 44, charged 453 -> 461 (3: 46,
+#: 459; 6: 44, 462), 0 dry (docs/energy.md, "The first walk").
 FIRST_WALK_BUDGET = 4.0
 FIRST_WALK_BUDGET_SLACK = 8.0
 #: ... unless that station is the only one its next victim fits from: then it keeps to it while the battery (less the
