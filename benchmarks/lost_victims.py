@@ -30,6 +30,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout, n
 
 from common.config import MissionConfig, RobotConfig  # noqa: E402
 from common.energy import RESERVE, fits_from_full, hop_fits, tether_components  # noqa: E402
+from common.errors import MapError  # noqa: E402
+from common.maps import BENCHMARK_DIR  # noqa: E402
 from common.world import FULL_ENERGY, World, build_world, distance_fields  # noqa: E402
 from policy.pathfinding import AStarReplanPathfinder  # noqa: E402
 from robot.body import RobotBody  # noqa: E402
@@ -101,10 +103,21 @@ def _events(run: Path) -> list[dict[str, Any]]:
     return out
 
 
+def _map_found(cfg: MissionConfig, run: Path) -> MissionConfig:
+    """A run's config whose map file is gone (a matrix run from a worktree since removed) reads the public map of the
+    same name from this checkout, and says so; any other missing map is the caller's MapError."""
+    name = cfg.world.map
+    if name is None or Path(name).exists() or not (BENCHMARK_DIR / Path(name).name).exists():
+        return cfg
+    here = BENCHMARK_DIR / Path(name).name
+    print(f"lost_victims: {run.name}: {name} is gone; reading {here}", file=sys.stderr)
+    return cfg.model_copy(update={"world": cfg.world.model_copy(update={"map": str(here)})})
+
+
 def analyse(run: Path) -> dict[str, Any]:
     """The analysis of one run folder (report.json, config.json, timeline.jsonl)."""
     report = json.loads((run / "report.json").read_text())
-    cfg = MissionConfig.model_validate(json.loads((run / "config.json").read_text()))
+    cfg = _map_found(MissionConfig.model_validate(json.loads((run / "config.json").read_text())), run)
     world = build_world(cfg)
     m = report["mission"]
     n_v = len(world.victims)
@@ -221,15 +234,20 @@ def main(argv: list[str] | None = None) -> int:
         else:
             print(f"lost_victims: {r}: not a run folder", file=sys.stderr)
             return 2
-    out = []
+    out, skipped = [], 0
     for run in folders:
-        a = analyse(run)
+        try:
+            a = analyse(run)
+        except MapError as e:  # one line per run it cannot rebuild, the others still analysed
+            print(f"lost_victims: {run}: skipped: {e}", file=sys.stderr)
+            skipped += 1
+            continue
         out.append(a)
         if a["lost"] or args.all or any(r["stranded"] for r in a["robots"].values()):
             _print(a)
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))
-    return 0
+    return 1 if skipped else 0
 
 
 if __name__ == "__main__":

@@ -56,3 +56,37 @@ def test_a_dead_end_bay_makes_it_blind_unreachable():
 
 def test_a_rescued_victim_is_not_lost():
     assert lv.classify({0}, [0], {}) == {"lost": [], "blind_reachable": [], "blind_unreachable": []}
+
+
+def _run_folder(tmp_path: Path, map_path: str) -> Path:
+    from common.config import MissionConfig
+
+    run = tmp_path / "run"
+    run.mkdir()
+    cfg = MissionConfig.model_validate({"seed": 1, "robots": 4, "aps": 2, "victims": 16, "world": {"map": map_path}})
+    (run / "config.json").write_text(cfg.model_dump_json())
+    (run / "report.json").write_text("{}")
+    return run
+
+
+def test_a_run_whose_worktree_is_gone_reads_the_public_map_of_the_same_name(tmp_path: Path, capsys) -> None:
+    """A matrix run from a worktree since removed names a map path that no longer exists: the analysis reads the
+    public map of that name from this checkout instead, and says so."""
+    from common.config import MissionConfig
+    from common.maps import BENCHMARK_DIR
+
+    run = _run_folder(tmp_path, "/gone/worktree/benchmarks/maps/movingai/maze-32-32-4.map")
+    cfg = MissionConfig.model_validate_json((run / "config.json").read_text())
+    found = lv._map_found(cfg, run)
+    assert found.world.map == str(BENCHMARK_DIR / "maze-32-32-4.map") and found.seed == cfg.seed
+    assert "is gone; reading" in capsys.readouterr().err
+    assert lv._map_found(found, run) is found, "a map that exists is read as it is"
+
+
+def test_a_run_whose_map_is_nowhere_is_skipped_with_one_line(tmp_path: Path, capsys) -> None:
+    """A map neither where the run names it nor among the public maps: one line naming the run, exit 1, no
+    traceback."""
+    run = _run_folder(tmp_path, "/gone/worktree/no-such-map.map")
+    assert lv.main([str(run)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "skipped" in err[0] and "no-such-map.map" in err[0]
