@@ -107,9 +107,11 @@ def _map_found(cfg: MissionConfig, run: Path) -> MissionConfig:
     """A run's config whose map file is gone (a matrix run from a worktree since removed) reads the public map of the
     same name from this checkout, and says so; any other missing map is the caller's MapError."""
     name = cfg.world.map
-    if name is None or Path(name).exists() or not (BENCHMARK_DIR / Path(name).name).exists():
+    if name is None:
         return cfg
     here = BENCHMARK_DIR / Path(name).name
+    if Path(name).exists() or not here.exists():
+        return cfg
     print(f"lost_victims: {run.name}: {name} is gone; reading {here}", file=sys.stderr)
     return cfg.model_copy(update={"world": cfg.world.model_copy(update={"map": str(here)})})
 

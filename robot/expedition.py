@@ -205,24 +205,40 @@ class Expeditions:
         if target is None:
             return False
         ex.stop = ex.n_victims + target
-        ex.expedition = True
-        ex.expeditions += 1
-        self.station = ex.n_victims + target
-        self._has_waited = False
-        self._from_energy = ex.body.energy_used
-        self._from_estimate = float(ex.distances.station_matrix()[here - ex.n_victims, target])
+        key = (task, ex.n_victims + target)
+        logged, left = self._log.setdefault(task, set()), self._left.setdefault(task, set())
+        tries_before = self._count_try(key, {here, key[1]} - logged, {here} - left)
+        logged.update({here, key[1]})
+        left.add(here)
         # A retry commits on `RETRY_COMMIT` only when nothing else in its queue can be done from here: a robot that
         # strands past its point of no return loses what it would still have done, so only one with nothing else to do
         # where it stands risks it.
-        key = (task, ex.n_victims + target)
-        tries_before = self._tries.get(key, (0, -1))[0]
-        self._commit_factor = RETRY_COMMIT if tries_before and self._nothing_else_here(here) else EXPEDITION_COMMIT
-        logged, left = self._log.setdefault(task, set()), self._left.setdefault(task, set())
-        self._undo = (key, self._tries.get(key), {here, key[1]} - logged, {here} - left)
-        logged.update({here, key[1]})
-        left.add(here)
-        self._tries[key] = (tries_before + 1, ex.known.version)
+        retry = tries_before and self._nothing_else_here(here)
+        self._begin(key[1], float(ex.distances.station_matrix()[here - ex.n_victims, target]),
+                    RETRY_COMMIT if retry else EXPEDITION_COMMIT)
         return True
+
+    def _begin(self, station: int, estimate: float, commit_factor: float) -> None:
+        """The expedition to station `station` (a target id) starts here: its optimistic way `estimate`, committing
+        on `commit_factor`; the fleet sees it (`claim`)."""
+        ex = self.ex
+        ex.expedition = True
+        ex.expeditions += 1
+        self.station = station
+        self._has_waited = False
+        self._from_energy = ex.body.energy_used
+        self._from_estimate = estimate
+        self._commit_factor = commit_factor
+
+    def _count_try(self, key: tuple[int, int], logged: set[int], left: set[int]) -> int:
+        """One more try at `key` (victim or relocated station, station), on the known map as it is now, with what a
+        re-plan that ends it before its point of no return takes back (`_take_back_the_try`: the try's record before,
+        and the stations it added to the logs). Returns the tries before it."""
+        before = self._tries.get(key)
+        self._undo = (key, before, logged, left)
+        tries = (before or (0, -1))[0]
+        self._tries[key] = (tries + 1, self.ex.known.version)
+        return tries
 
     def claim(self) -> tuple[int, int] | None:
         """This robot's expedition for the fleet (KnowledgeMessage.expedition): (station, state), or None."""
@@ -273,16 +289,8 @@ class Expeditions:
             return False
         if not self._nothing_else_here(here):
             return False  # victims queued after it can be done from here: not a robot with nothing else to do
-        ex.expedition = True
-        ex.expeditions += 1
-        self.station = station  # the fleet sees this expedition too (`claim`)
-        self._has_waited = False
-        self._from_energy = ex.body.energy_used
-        self._from_estimate = opt
-        self._commit_factor = RELOCATION_COMMIT
-        key, before = (station, station), self._tries.get((station, station))
-        self._undo = (key, before, set(), set())
-        self._tries[key] = ((before or (0, -1))[0] + 1, ex.known.version)
+        self._begin(station, opt, RELOCATION_COMMIT)
+        self._count_try((station, station), set(), set())
         return True
 
     def move_is_safe(self, pos: tuple[int, int], nxt: tuple[int, int], after: float, goal: int) -> bool:
