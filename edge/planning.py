@@ -50,6 +50,12 @@ SEED_WALK_FACTOR = HOP_SLACK
 #: not free, the hops and expeditions it would have made later are lost too (docs/energy.md, "The spare robot's
 #: stretch").
 SPARE_SEED_WALK_FACTOR = SEED_WALK_FACTOR
+#: Stations form one group for a first plan only where hops with this slack on their estimate join them: a blind hop
+#: of d cells on the blank map may cost much more on the true one (Boston_0_256, its 128x128 crop at 128,0, seed 42
+#: with robot 0 killed: two stations 38 cells apart by estimate, 237 by path, one group at `HOP_SLACK`; both robots
+#: that had not charged went for the one, and the other's five victims were lost). Each robot's first walk is free,
+#: and the only chance to put a robot at a station the tether never reaches from the others.
+SEED_GROUP_SLACK = 2.0
 
 
 @dataclass(frozen=True)
@@ -287,14 +293,14 @@ def _relocations(unproven: list[int], work: list[list[int]], robots: list[RobotP
     return now.moves, sorted(set(now.covered) | set(later.covered))
 
 
-def station_groups(station_dist: np.ndarray) -> list[int]:
-    """A group label per station: stations linked by hops that fit the tether with `HOP_SLACK` on their estimate.
+def station_groups(station_dist: np.ndarray, slack: float) -> list[int]:
+    """A group label per station: stations linked by hops that fit the tether with `slack` on their estimate.
     A charged robot reliably moves only within its group (a hop between groups may fit its bare estimate, and
     fail on the true map)."""
     label = [-1] * len(station_dist)
     for s0 in range(len(station_dist)):
         if label[s0] < 0:
-            for s in tether_closure(station_dist, [s0], HOP_SLACK):
+            for s in tether_closure(station_dist, [s0], slack):
                 label[s] = s0
     return label
 
@@ -314,7 +320,7 @@ def _seed_station_groups(work: list[list[int]], pending: list[int], robots: list
     n_targets = dist.shape[1]
     if n_targets <= n_victims or all(r.last_station is not None for r in robots):
         return {}  # every robot has charged: nobody's first station is left to choose
-    group = station_groups(dist[n_victims:n_targets, n_victims:n_targets])
+    group = station_groups(dist[n_victims:n_targets, n_victims:n_targets], SEED_GROUP_SLACK)
     fits = fits_from_full(dist[:n_victims, n_victims:n_targets])
     groups_of = {v: {group[s] for s in np.flatnonzero(fits[v])} for v in range(n_victims)}
 

@@ -21,7 +21,7 @@ from common.energy import (
 )
 from common.world import FULL_ENERGY, MAP_KINDS, World, generate_map, place_pois
 from edge.allocation import AllocationProblem, make_allocator
-from edge.planning import RobotPlanState, knowledge_distances, plan_routes
+from edge.planning import FleetPlan, RobotPlanState, knowledge_distances, plan_routes
 from policy.pathfinding import AStarReplanPathfinder
 from robot.body import RobotBody
 from robot.executor import TaskExecutor
@@ -399,25 +399,55 @@ def _lone_robot_world(far_victims: int) -> World:
                  stations=np.array([[2, 5], [50, 5], [110, 5]]), robot_starts=np.array([[55, 5], [5, 5]]), seed=0)
 
 
+def _first_plan(world: World, orders: dict[int, list[int]]) -> FleetPlan:
+    states = [RobotPlanState(r, tuple(map(int, world.robot_starts[r])), FULL_ENERGY)
+              for r in range(len(world.robot_starts))]
+    return plan_routes(orders, [], states, knowledge_distances(world.grid, world.targets(), states),
+                       len(world.victims))
+
+
 def test_the_only_robot_of_a_group_goes_where_more_victims_need_it():
     """Station C's two victims have no robot but robot 0, which is also station B's only robot (one victim): the
     first plan sends it to C (two victims kept, one given up, the joint optimum's trade), and it rescues both there;
     nobody runs dry. With one victim at C the trade gains nothing, and robot 0 stays with B."""
     world = _lone_robot_world(2)
-    states = [RobotPlanState(r, tuple(map(int, world.robot_starts[r])), FULL_ENERGY) for r in range(2)]
-    dist = knowledge_distances(world.grid, world.targets(), states)
     station_c = 4 + 2
-    plan = plan_routes({0: [1, 2, 3], 1: [0]}, [], states, dist, 4)
+    plan = _first_plan(world, {0: [1, 2, 3], 1: [0]})
     assert plan.seeded == {0: [station_c]}, plan.seeded
     assert plan.sequences[0][0] == station_c and {2, 3} <= set(plan.sequences[0]), plan.sequences
-    ex = TaskExecutor(RobotBody(world, 0), AStarReplanPathfinder(120, 10), world.targets(), 4, RobotConfig())
+    ex = TaskExecutor(RobotBody(world, 0), AStarReplanPathfinder(world.width, 10), world.targets(), 4, RobotConfig())
     ex.assign(plan.sequences[0], 1)
     _walk(ex)
     assert not ex.out_of_energy and sorted(ex.rescued) == [2, 3], ex.rescued
-    even = _lone_robot_world(1)
-    states = [RobotPlanState(r, tuple(map(int, even.robot_starts[r])), FULL_ENERGY) for r in range(2)]
-    plan = plan_routes({0: [1, 2], 1: [0]}, [], states, knowledge_distances(even.grid, even.targets(), states), 3)
-    assert plan.seeded == {}, plan.seeded
+    assert _first_plan(_lone_robot_world(1), {0: [1, 2], 1: [0]}).seeded == {}
+
+
+def test_stations_a_blind_hop_may_not_join_are_separate_groups_for_a_first_plan(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Stations A (2, 5) and B (40, 5), 38 cells apart: a tethered hop on the estimate (2 x (1.2 x 38 - 1) + 4 <= 100),
+    but not with `SEED_GROUP_SLACK` (2) on it. Both robots start by A, B's three victims fit only from B, and the
+    allocator gives them to robot 0 after A's: the first plan sends robot 1, the nearer spare, to B first, so that a
+    wall between the two (a city block: Boston_0_256, its crop at 128,0, seed 42 with robot 0 killed, 38 cells by
+    estimate and 237 by path) does not leave B without a robot. With the hop slack as the group rule, nobody is
+    sent."""
+    import edge.planning as planning
+
+    world = World(np.zeros((10, 60), dtype=np.uint8), victims=np.array([[4, 6], [48, 5], [49, 4], [50, 6]]),
+                  stations=np.array([[2, 5], [40, 5]]), robot_starts=np.array([[5, 5], [8, 6]]), seed=0)
+    station_b = 4 + 1
+    plan = _first_plan(world, {0: [0, 1, 2, 3], 1: []})
+    assert plan.seeded == {1: [station_b]}, plan.seeded
+    assert plan.sequences[1][0] == station_b and {1, 2, 3} <= set(plan.sequences[1]), plan.sequences
+    rescued = []
+    for r in range(2):
+        ex = TaskExecutor(RobotBody(world, r), AStarReplanPathfinder(60, 10), world.targets(), 4, RobotConfig())
+        ex.assign(plan.sequences[r], 1)
+        _walk(ex)
+        assert not ex.out_of_energy
+        rescued += ex.rescued
+    assert sorted(rescued) == [0, 1, 2, 3]
+    monkeypatch.setattr(planning, "SEED_GROUP_SLACK", planning.HOP_SLACK)
+    assert _first_plan(world, {0: [0, 1, 2, 3], 1: []}).seeded == {}
 
 
 def _spare_robot_world(robots_at_a: int, far: int) -> World:
