@@ -16,6 +16,7 @@ def test_a_rule_must_be_a_known_first_plan_constant_with_a_positive_value():
     assert first_charges.main(["--maps", "room-64-64-8", "--rule", "NOPE=1"]) == 2
 
 
+@pytest.mark.slow  # two fleets, two first plans each, walked alone and blind: ~12 s
 def test_separate_groups_for_blind_hops_give_a_city_crops_lone_station_its_first_robot(tmp_path, capsys):
     """Boston_0_256, its 128x128 crop at 128,0, seed 42 with robot 0 gone before the first plan: stations 2 and 3 are
     38 cells apart by estimate and 237 by path. With `SEED_GROUP_SLACK` the first plan sends robot 1 to station 2's
