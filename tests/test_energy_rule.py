@@ -329,6 +329,20 @@ def test_with_every_robot_out_of_service_the_victims_left_are_given_up_with_a_pr
     assert out["victims_lost"] == [] and not any(e["refuted"] for e in out["given_up"].values())
 
 
+def _rescued_by_the_fleet(world: World, plan: FleetPlan) -> list[int]:
+    """Every robot of `world` walks its route of `plan` with the robot's own rules, blind; what they rescued, sorted.
+    None may run dry."""
+    rescued = []
+    for r in range(len(world.robot_starts)):
+        ex = TaskExecutor(RobotBody(world, r), AStarReplanPathfinder(world.width, world.height), world.targets(),
+                          len(world.victims), RobotConfig())
+        ex.assign(plan.sequences[r], 1)
+        _walk(ex)
+        assert not ex.out_of_energy
+        rescued += ex.rescued
+    return sorted(rescued)
+
+
 def test_a_robot_that_has_not_charged_is_sent_to_a_station_group_no_robot_would_be_in():
     """Both robots would start at the stations on the left (robot 1 is nearer station (10, 5) than the island's);
     the island station is 60 cells from them, out of every hop. Robot 1, the nearer one that can reach it on its
@@ -341,14 +355,7 @@ def test_a_robot_that_has_not_charged_is_sent_to_a_station_group_no_robot_would_
     assert plan.seeded == {1: [6]} and not plan.unplaced and not plan.beyond_tether
     assert plan.sequences[1][0] == 6 and {2, 3} <= set(plan.sequences[1]), plan.sequences
     assert {0, 1} <= set(plan.sequences[0]), plan.sequences
-    rescued = []
-    for r in range(2):
-        ex = TaskExecutor(RobotBody(world, r), AStarReplanPathfinder(80, 10), world.targets(), 4, RobotConfig())
-        ex.assign(plan.sequences[r], 1)
-        _walk(ex)
-        assert not ex.out_of_energy
-        rescued += ex.rescued
-    assert sorted(rescued) == [0, 1, 2, 3]
+    assert _rescued_by_the_fleet(world, plan) == [0, 1, 2, 3]
     # Once every robot has charged, nobody is moved (the tether keeps them where they are).
     charged = [RobotPlanState(0, (3, 5), 100.0, back=1.0, last_station=4),
                RobotPlanState(1, (9, 5), 100.0, back=1.0, last_station=5)]
@@ -438,14 +445,7 @@ def test_stations_a_blind_hop_may_not_join_are_separate_groups_for_a_first_plan(
     plan = _first_plan(world, {0: [0, 1, 2, 3], 1: []})
     assert plan.seeded == {1: [station_b]}, plan.seeded
     assert plan.sequences[1][0] == station_b and {1, 2, 3} <= set(plan.sequences[1]), plan.sequences
-    rescued = []
-    for r in range(2):
-        ex = TaskExecutor(RobotBody(world, r), AStarReplanPathfinder(60, 10), world.targets(), 4, RobotConfig())
-        ex.assign(plan.sequences[r], 1)
-        _walk(ex)
-        assert not ex.out_of_energy
-        rescued += ex.rescued
-    assert sorted(rescued) == [0, 1, 2, 3]
+    assert _rescued_by_the_fleet(world, plan) == [0, 1, 2, 3]
     monkeypatch.setattr(planning, "SEED_GROUP_SLACK", planning.HOP_SLACK)
     assert _first_plan(world, {0: [0, 1, 2, 3], 1: []}).seeded == {}
 
