@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +36,7 @@ import edge.planning as planning  # noqa: E402
 from benchmarks.lost_victims import lone_blind_robot  # noqa: E402
 from benchmarks.mission_matrix import MapChoice, mission_config, parse_maps, parse_seeds  # noqa: E402
 from common.config import MissionConfig  # noqa: E402
-from common.energy import RESERVE, fits_from_full, tether_closure  # noqa: E402
+from common.energy import reachable_at_start  # noqa: E402
 from common.errors import MapError  # noqa: E402
 from common.world import FULL_ENERGY, World, build_world, distance_fields  # noqa: E402
 from edge.allocation.base import AllocationProblem  # noqa: E402
@@ -49,11 +50,14 @@ RULES = ("SEED_GROUP_SLACK", "SEED_WALK_FACTOR", "SPARE_SEED_WALK_FACTOR")
 PLAN_SECONDS = 0.5
 
 
+def _start(world: World, robot: int) -> tuple[int, int]:
+    return int(world.robot_starts[robot][0]), int(world.robot_starts[robot][1])
+
+
 def first_plan(world: World, cfg: MissionConfig, alive: list[int]) -> FleetPlan:
     """The first plan of the robots `alive`, from their starts, on the blank map (what the AP knows at first)."""
     n_v = len(world.victims)
-    robots = [RobotPlanState(i, (int(world.robot_starts[i][0]), int(world.robot_starts[i][1])), FULL_ENERGY)
-              for i in alive]
+    robots = [RobotPlanState(i, _start(world, i), FULL_ENERGY) for i in alive]
     dist = knowledge_distances(np.zeros_like(world.grid), world.targets(), robots,
                                corner_cutting=world.corner_cutting)
     problem = AllocationProblem(robot_positions=np.array([r.position for r in robots], dtype=np.float64),
@@ -84,16 +88,31 @@ def first_charge(world: World, start: tuple[int, int], route: list[int]) -> tupl
     return sent, None
 
 
-def measure(world: World, cfg: MissionConfig, alive: list[int], station_dist: np.ndarray, fits: np.ndarray,
-            optimum: list[int]) -> dict[str, Any]:
+@dataclass(frozen=True)
+class TrueMap:
+    """A world's true distances: station to station, and from each station to each robot start and each victim."""
+
+    station_dist: np.ndarray  # (stations, stations)
+    start_to_station: np.ndarray  # (robots, stations)
+    station_to_victim: np.ndarray  # (victims, stations)
+
+    def in_reach(self, start_to_station: np.ndarray) -> np.ndarray:
+        """Per victim, whether robots at these distances from the stations (full) can rescue it on the true map
+        (`reachable_at_start`: a first walk, then tethered hops)."""
+        return reachable_at_start(self.station_dist, start_to_station, self.station_to_victim,
+                                  [FULL_ENERGY] * len(start_to_station))
+
+
+def measure(world: World, cfg: MissionConfig, alive: list[int], truth: TrueMap, optimum: np.ndarray
+            ) -> dict[str, Any]:
     """One first plan on `world` with the constants as they are now, walked: see the module docstring."""
     plan = first_plan(world, cfg, alive)
-    firsts = {i: first_charge(world, (int(world.robot_starts[i][0]), int(world.robot_starts[i][1])),
-                              plan.sequences.get(i, [])) for i in alive}
-    charged = {at for _, at in firsts.values() if at is not None}
-    reach = sorted(tether_closure(station_dist, charged)) if charged else []
+    firsts = {i: first_charge(world, _start(world, i), plan.sequences.get(i, [])) for i in alive}
+    charged = sorted({at for _, at in firsts.values() if at is not None})
+    # A robot charged at a station stands on it: distance 0 there, and no first walk anywhere else.
+    on_station = np.where(np.eye(len(truth.station_dist), dtype=bool)[charged], 0.0, np.inf)
     n_v = len(world.victims)
-    return {"covered": sum(1 for v in optimum if reach and fits[v][reach].any()),
+    return {"covered": int((optimum & truth.in_reach(on_station)).sum()),
             "stranded": sum(1 for sent, at in firsts.values() if sent is not None and at is None),
             "first_charges": {str(i): {"sent": s, "charged": a} for i, (s, a) in firsts.items()},
             "seeded": {str(r): [t - n_v for t in st] for r, st in sorted(plan.seeded.items())}}
@@ -103,26 +122,25 @@ def world_rows(choice: MapChoice, seed: int, variant: dict[str, float]) -> list[
     """Both fleets (every robot; robot 0 gone) of one world, with the code's constants and, if any, the variant's."""
     cfg = mission_config("small", "default", seed, [], 300.0, map_choice=choice)
     world = build_world(cfg)
-    stations = [(int(x), int(y)) for x, y in world.stations]
-    fields = distance_fields(world.grid, stations, corner_cutting=world.corner_cutting)
-    station_dist = np.array([[fields[a][y, x] for x, y in stations] for a in range(len(stations))])
-    fits = fits_from_full(np.array([[fields[a][int(y), int(x)] for a in range(len(stations))]
-                                    for x, y in world.victims]))
+    fields = distance_fields(world.grid, [(int(x), int(y)) for x, y in world.stations],
+                             corner_cutting=world.corner_cutting)
+
+    def to_stations(cells: np.ndarray) -> np.ndarray:
+        return np.array([[field[int(y), int(x)] for field in fields] for x, y in cells]).reshape(-1, len(fields))
+
+    truth = TrueMap(to_stations(world.stations), to_stations(world.robot_starts), to_stations(world.victims))
     rows = []
     for killed in (False, True):
         alive = [i for i in range(len(world.robot_starts)) if not (killed and i == 0)]
-        entry = {a for i in alive for a in range(len(stations))
-                 if fields[a][int(world.robot_starts[i][1]), int(world.robot_starts[i][0])] + RESERVE <= FULL_ENERGY}
-        reach = sorted(tether_closure(station_dist, entry)) if entry else []
-        optimum = [v for v in range(len(world.victims)) if reach and fits[v][reach].any()]
-        row: dict[str, Any] = {"map": choice.name, "seed": seed, "robot_0_killed": killed, "optimum": len(optimum),
-                               "code": measure(world, cfg, alive, station_dist, fits, optimum)}
+        optimum = truth.in_reach(truth.start_to_station[alive])
+        row: dict[str, Any] = {"map": choice.name, "seed": seed, "robot_0_killed": killed,
+                               "optimum": int(optimum.sum()), "code": measure(world, cfg, alive, truth, optimum)}
         if variant:
             saved = {name: getattr(planning, name) for name in variant}
             try:
                 for name, value in variant.items():
                     setattr(planning, name, value)
-                row["variant"] = measure(world, cfg, alive, station_dist, fits, optimum)
+                row["variant"] = measure(world, cfg, alive, truth, optimum)
             finally:
                 for name, value in saved.items():
                     setattr(planning, name, value)
